@@ -1,0 +1,1 @@
+"""Backends: targets that consume the compiled IR."""

@@ -1,0 +1,39 @@
+"""``--target float``: run the traced graph in the float32 reference executor.
+
+Report section ``layers``: per LIF population ``name``, ``neurons`` and mean ``firing_rate``
+(spikes per neuron per timestep over all frames and steps); ``outputs``: mean of each output.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from rich.progress import Progress
+
+from nircompile.context import RunContext
+from nircompile.executor import run_float
+from nircompile.reports.tables import table
+
+
+def spikes_npz(spikes: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``spikes.npz`` content: LIF module path -> uint8 ``[T, B, ...]``."""
+    return {k: np.ascontiguousarray(v, dtype=np.uint8) for k, v in spikes.items()}
+
+
+def run(ctx: RunContext) -> int:
+    g = ctx.graph
+    with Progress(transient=True, disable=ctx.console is None) as bar:
+        task = bar.add_task("float reference", total=ctx.timesteps)
+        res = run_float(g, ctx.x, ctx.timesteps, device=ctx.args.device,
+                        progress=lambda: bar.advance(task))
+    shapes = g.infer_shapes()
+    layers = [{"name": n, "neurons": int(np.prod(shapes[n])),
+               "firing_rate": float(s.mean())} for n, s in res.spikes.items()]
+    ctx.report["layers"] = layers
+    ctx.report["outputs"] = {n: {"shape": list(v.shape[2:]), "mean": float(v.mean())}
+                             for n, v in res.outputs.items()}
+    if ctx.args.save_spikes:
+        ctx.out.write_npz("spikes.npz", spikes_npz(res.spikes))
+    if ctx.console is not None:
+        table("Float reference: firing rates", ["layer", "neurons", "firing_rate"],
+              [[r["name"], r["neurons"], r["firing_rate"]] for r in layers], ctx.console)
+    return 0

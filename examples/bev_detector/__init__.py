@@ -1,0 +1,1 @@
+"""The seed spiking BEV LiDAR detector, its data pipeline, losses, training and evaluation."""

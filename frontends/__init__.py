@@ -1,0 +1,1 @@
+"""Frontends: model formats to the nircompile IR."""

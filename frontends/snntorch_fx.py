@@ -1,0 +1,347 @@
+"""snnTorch frontend: trace one timestep of a model with ``torch.fx`` into the IR.
+
+Timestep convention: a model's ``step(x)`` method, if it has one, else ``forward(x)``, is one
+timestep; ``x`` is the frame ``[B, C, H, W]`` presented at that step. Neurons keep their state
+inside the module (``init_hidden=True``, or called with the input alone), so one call of
+``step`` is one update of every neuron. snnTorch neurons are traced as leaf modules.
+
+Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten``,
+``nn.AvgPool2d``, ``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, ``nn.Sequential``
+(inlined by fx), ``snn.Leaky``; ``torch.cat`` on channels, ``+`` / ``torch.add``,
+``torch.flatten`` / ``.flatten(1)``, and the functional forms ``F.conv2d``, ``F.linear``,
+``F.avg_pool2d``. Everything else is collected and reported in one :class:`UnsupportedModel`.
+"""
+
+from __future__ import annotations
+
+import operator
+
+import numpy as np
+import snntorch as snn
+import torch
+import torch.fx as fx
+import torch.nn.functional as F
+from torch import nn
+
+from nircompile.errors import UserError
+from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Concat, Conv2d, ConvTranspose2d,
+                           Flatten, Graph, GroupNorm, Input, Linear, Output)
+
+
+class UnsupportedModel(UserError):
+    """The model uses operations the frontend cannot translate (all listed)."""
+
+
+class _LeafTracer(fx.Tracer):
+    def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
+        return isinstance(m, snn.SpikingNeuron) or super().is_leaf_module(m, qualname)
+
+
+class _Step(nn.Module):
+    """Makes ``model.step`` traceable as a ``forward``; paths keep the model's names."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x):
+        fn = getattr(self.model, "step", None)
+        return fn(x) if callable(fn) else self.model(x)
+
+
+def _np(t) -> np.ndarray | None:
+    return None if t is None else t.detach().cpu().numpy().astype(np.float32).copy()
+
+
+def _param_array(t, n_channels: int | None) -> np.ndarray:
+    """snnTorch beta/threshold to an IR array: ``()`` scalar, else its own (broadcast) shape."""
+    a = np.asarray(_np(torch.as_tensor(t)), dtype=np.float32)
+    return a.reshape(()) if a.size == 1 else a
+
+
+def _lif_from(m: snn.Leaky, path: str, problems: list[str]) -> LIF:
+    if getattr(m, "reset_mechanism", "subtract") not in ("subtract", "zero"):
+        problems.append(f"{path}: snn.Leaky reset_mechanism={m.reset_mechanism!r} "
+                        "(supported: 'subtract', 'zero')")
+    if not getattr(m, "reset_delay", True):
+        problems.append(f"{path}: snn.Leaky reset_delay=False (supported: the default True)")
+    for flag in ("inhibition", "state_quant"):
+        if getattr(m, flag, False):
+            problems.append(f"{path}: snn.Leaky {flag}=True is not supported")
+    if float(getattr(m, "graded_spikes_factor", 1.0)) != 1.0:
+        problems.append(f"{path}: snn.Leaky graded_spikes_factor != 1 is not supported")
+    return LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
+               reset=m.reset_mechanism)
+
+
+def _module_node(m: nn.Module, path: str, problems: list[str]):
+    """IR node for a leaf module, ``"identity"`` for pass-through, or None (unsupported)."""
+    if isinstance(m, nn.Identity) or (isinstance(m, nn.Dropout) and not m.training):
+        return "identity"
+    if isinstance(m, nn.Conv2d):
+        if m.padding_mode != "zeros" or isinstance(m.padding, str):
+            if isinstance(m.padding, str) and m.padding == "valid":
+                pad = (0, 0)
+            elif m.padding_mode == "zeros" and m.padding == "same" and all(
+                    (m.dilation[a] * (m.kernel_size[a] - 1)) % 2 == 0 for a in (0, 1)):
+                pad = tuple(m.dilation[a] * (m.kernel_size[a] - 1) // 2 for a in (0, 1))
+            else:
+                problems.append(f"{path}: nn.Conv2d padding={m.padding!r} "
+                                f"padding_mode={m.padding_mode!r} is not supported")
+                return None
+        else:
+            pad = m.padding
+        return Conv2d(weight=_np(m.weight), bias=_np(m.bias), stride=m.stride, padding=pad,
+                      dilation=m.dilation, groups=m.groups)
+    if isinstance(m, nn.ConvTranspose2d):
+        return ConvTranspose2d(weight=_np(m.weight), bias=_np(m.bias), stride=m.stride,
+                               padding=m.padding, output_padding=m.output_padding,
+                               dilation=m.dilation, groups=m.groups)
+    if isinstance(m, nn.Linear):
+        return Linear(weight=_np(m.weight), bias=_np(m.bias))
+    if isinstance(m, nn.Flatten):
+        if m.start_dim != 1 or m.end_dim != -1:
+            problems.append(f"{path}: nn.Flatten(start_dim={m.start_dim}, end_dim={m.end_dim}) "
+                            "(supported: start_dim=1, end_dim=-1)")
+            return None
+        return Flatten()
+    if isinstance(m, nn.AvgPool2d):
+        if m.ceil_mode or not m.count_include_pad or m.divisor_override:
+            problems.append(f"{path}: nn.AvgPool2d with ceil_mode/count_include_pad=False/"
+                            "divisor_override is not supported")
+            return None
+        k = m.kernel_size
+        return AvgPool2d(kernel_size=k, stride=m.stride if m.stride is not None else k,
+                         padding=m.padding)
+    if isinstance(m, nn.BatchNorm2d):
+        if m.training or m.running_mean is None:
+            problems.append(f"{path}: nn.BatchNorm2d needs eval mode and running statistics")
+            return None
+        c = m.num_features
+        return BatchNorm2d(mean=_np(m.running_mean), var=_np(m.running_var),
+                           weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
+                           bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
+                           eps=float(m.eps))
+    if isinstance(m, nn.GroupNorm):
+        c = m.num_channels
+        return GroupNorm(num_groups=m.num_groups,
+                         weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
+                         bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
+                         eps=float(m.eps))
+    if isinstance(m, snn.Leaky) and type(m) is snn.Leaky:
+        return _lif_from(m, path, problems)
+    problems.append(f"{path}: {type(m).__module__}.{type(m).__name__} is not supported")
+    return None
+
+
+def _dim_arg(node: fx.Node, pos: int, name: str, default):
+    if len(node.args) > pos:
+        return node.args[pos]
+    return node.kwargs.get(name, default)
+
+
+class _Translator:
+    """Walks the fx graph; ``env`` maps fx nodes to IR node names (or tuples of names)."""
+
+    def __init__(self, root: _Step, gm: fx.GraphModule, input_shape):
+        self.root, self.gm, self.input_shape = root, gm, tuple(input_shape)
+        self.graph = Graph()
+        self.env: dict[fx.Node, object] = {}
+        self.problems: list[str] = []
+        self.counts: dict[str, int] = {}
+
+    @staticmethod
+    def _path(target: str) -> str:
+        return target[len("model."):] if target.startswith("model.") else target
+
+    def _name(self, base: str) -> str:
+        return self.graph.unique_name(base)
+
+    def _ir(self, a):
+        """IR name of an fx argument, or None (after recording a problem)."""
+        if isinstance(a, fx.Node):
+            v = self.env.get(a)
+            if isinstance(v, str):
+                return v
+            if isinstance(v, tuple) and v and isinstance(v[0], str):
+                return v[0]  # a neuron's (spk, mem) used whole: the spikes
+        return None
+
+    def _fn_name(self, node: fx.Node) -> str:
+        t = node.target
+        return getattr(t, "__name__", str(t))
+
+    def run(self) -> Graph:
+        for node in self.gm.graph.nodes:
+            try:
+                self._visit(node)
+            except _Skip:
+                pass
+        if self.problems:
+            uniq = list(dict.fromkeys(self.problems))
+            raise UnsupportedModel(
+                f"{len(uniq)} unsupported operation(s): " + "; ".join(uniq)
+                + ". Rewrite them with supported layers (see `nircompile --help`).")
+        return self.graph
+
+    def _fail(self, msg: str):
+        self.problems.append(msg)
+        raise _Skip
+
+    def _args(self, node: fx.Node, *idx) -> list[str]:
+        out = []
+        for i in idx:
+            name = self._ir(node.args[i]) if i < len(node.args) else None
+            if name is None:
+                raise _Skip  # its producer already failed, or it is not a tensor we track
+            out.append(name)
+        return out
+
+    def _visit(self, node: fx.Node):
+        g = self.graph
+        if node.op == "placeholder":
+            if self.env:
+                self._fail(f"{node.name}: step() takes more than one argument "
+                           "(one timestep must be a function of the frame alone)")
+            self.env[node] = g.add("input", Input(shape=self.input_shape))
+        elif node.op == "call_module":
+            path = self._path(str(node.target))
+            mod = self.root.get_submodule(str(node.target))
+            ir = _module_node(mod, path, self.problems)
+            if ir is None:
+                raise _Skip
+            (src,) = self._args(node, 0)
+            if len(node.args) > 1 or node.kwargs:
+                self._fail(f"{path}: called with extra arguments (neuron state must live in "
+                           "the module: use init_hidden=True or call it with the input only)")
+            if ir == "identity":
+                self.env[node] = src
+                return
+            name = self._name(path)
+            g.add(name, ir, [src])
+            returns_pair = getattr(mod, "output", False) or not getattr(mod, "init_hidden", False)
+            if isinstance(ir, LIF) and returns_pair:
+                self.env[node] = (name, None)  # the neuron returns (spk, mem)
+            else:
+                self.env[node] = name
+        elif node.op == "call_function":
+            self._function(node)
+        elif node.op == "call_method":
+            self._method(node)
+        elif node.op == "get_attr":
+            self.env[node] = ("attr", operator.attrgetter(str(node.target))(self.root))
+        elif node.op == "output":
+            self._outputs(node.args[0])
+
+    def _attr(self, a):
+        if a is None:
+            return None
+        v = self.env.get(a) if isinstance(a, fx.Node) else None
+        if isinstance(v, tuple) and len(v) == 2 and v[0] == "attr":
+            return v[1]
+        raise _Skip
+
+    def _function(self, node: fx.Node):
+        g, fn, t = self.graph, self._fn_name(node), node.target
+        base = self._name(node.name)
+        if t is operator.getitem:
+            src = self.env.get(node.args[0])
+            if isinstance(src, tuple) and len(src) == 2 and isinstance(src[0], str):
+                if node.args[1] == 0:
+                    self.env[node] = src[0]
+                    return
+                self._fail(f"{src[0]}: the membrane output of a neuron is used inside the "
+                           "step (only spikes may flow between layers)")
+            if isinstance(src, tuple):
+                self.env[node] = src[node.args[1]]
+                return
+            self._fail(f"{node.name}: indexing a tensor is not supported")
+        if t in (torch.cat, torch.concat, torch.concatenate):
+            tensors = node.args[0]
+            dim = _dim_arg(node, 1, "dim", 0)
+            if dim not in (1, -3):
+                self._fail(f"{node.name}: torch.cat along dim={dim} (supported: channels, dim=1)")
+            names = [self._ir(a) for a in tensors]
+            if any(n is None for n in names):
+                raise _Skip
+            self.env[node] = g.add(base, Concat(), names)
+        elif t in (operator.add, torch.add, operator.iadd):
+            if node.kwargs.get("alpha", 1) != 1:
+                self._fail(f"{node.name}: torch.add with alpha != 1")
+            names = [self._ir(a) for a in node.args[:2]]
+            if any(n is None for n in names):
+                self._fail(f"{node.name}: adding a constant to a tensor is not supported")
+            self.env[node] = g.add(base, Add(), names)
+        elif t is torch.flatten:
+            if _dim_arg(node, 1, "start_dim", 0) != 1 or _dim_arg(node, 2, "end_dim", -1) != -1:
+                self._fail(f"{node.name}: torch.flatten must use start_dim=1, end_dim=-1")
+            self.env[node] = g.add(base, Flatten(), self._args(node, 0))
+        elif t is F.conv2d:
+            w = _np(self._attr(node.args[1]))
+            b = _np(self._attr(_dim_arg(node, 2, "bias", None)))
+            conv = Conv2d(weight=w, bias=b, stride=_dim_arg(node, 3, "stride", 1),
+                          padding=_dim_arg(node, 4, "padding", 0),
+                          dilation=_dim_arg(node, 5, "dilation", 1),
+                          groups=_dim_arg(node, 6, "groups", 1))
+            self.env[node] = g.add(base, conv, self._args(node, 0))
+        elif t is F.linear:
+            w = _np(self._attr(node.args[1]))
+            b = _np(self._attr(_dim_arg(node, 2, "bias", None)))
+            self.env[node] = g.add(base, Linear(weight=w, bias=b), self._args(node, 0))
+        elif t is F.avg_pool2d:
+            k = _dim_arg(node, 1, "kernel_size", None)
+            s = _dim_arg(node, 2, "stride", None) or k
+            if _dim_arg(node, 4, "ceil_mode", False) or not _dim_arg(
+                    node, 5, "count_include_pad", True):
+                self._fail(f"{node.name}: F.avg_pool2d with ceil_mode or count_include_pad=False")
+            pool = AvgPool2d(kernel_size=k, stride=s, padding=_dim_arg(node, 3, "padding", 0))
+            self.env[node] = g.add(base, pool, self._args(node, 0))
+        else:
+            self._fail(f"{node.name}: function {fn} is not supported")
+
+    def _method(self, node: fx.Node):
+        m = node.target
+        if m == "flatten":
+            if _dim_arg(node, 1, "start_dim", 0) != 1 or _dim_arg(node, 2, "end_dim", -1) != -1:
+                self._fail(f"{node.name}: Tensor.flatten must use start_dim=1, end_dim=-1")
+            self.env[node] = self.graph.add(self._name(node.name), Flatten(), self._args(node, 0))
+        elif m in ("add", "__add__"):
+            self.env[node] = self.graph.add(self._name(node.name), Add(), self._args(node, 0, 1))
+        else:
+            self._fail(f"{node.name}: tensor method .{m}() is not supported")
+
+    def _outputs(self, out):
+        items = out if isinstance(out, (tuple, list)) else (
+            list(out.values()) if isinstance(out, dict) else [out])
+        keys = list(out.keys()) if isinstance(out, dict) else None
+        for k, a in enumerate(items):
+            name = self._ir(a)
+            if name is None:
+                self._fail(f"output {k}: is not a tensor produced by supported layers")
+            label = f"output.{keys[k]}" if keys else f"output.{k}"
+            self.graph.add(self._name(label), Output(), [name])
+
+
+class _Skip(Exception):
+    """Internal: stop translating one fx node (its problem is already recorded)."""
+
+
+def trace(model: nn.Module, input_shape) -> Graph:
+    """Trace one timestep of ``model`` (see module docstring) into an IR graph.
+
+    ``input_shape`` is the per-sample frame shape ``(C, H, W)`` or ``(N,)``.
+    Raises :class:`UnsupportedModel` listing every unsupported operation with its path.
+    """
+    model = model.eval()
+    root = _Step(model)
+    try:
+        fx_graph = _LeafTracer().trace(root)
+    except Exception as exc:  # fx raises many types for data-dependent Python control flow
+        raise UnsupportedModel(
+            f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free of "
+            "data-dependent Python control flow") from exc
+    gm = fx.GraphModule(root, fx_graph)
+    graph = _Translator(root, gm, input_shape).run()
+    graph.check()
+    return graph

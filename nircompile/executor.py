@@ -1,0 +1,181 @@
+"""Float reference executor: runs an IR graph for T timesteps in float32.
+
+Semantics are exactly snnTorch's (``Leaky`` with ``reset_delay=True``), operation for
+operation, so an untransformed graph reproduces snnTorch's spikes bit for bit:
+
+* subtract: ``m = (clamp(beta, 0, 1) * m_prev + I) - r * threshold``
+* zero:     ``m = clamp(beta, 0, 1) * ((1 - r) * m_prev) + I``
+
+with ``r = (m_prev > threshold)`` and ``I`` the sum of the node's inputs in input order (plus
+the folded per-channel ``bias``, when a pass set one). Spikes are ``m > threshold``.
+It dispatches on node type like ``torch.fx.Interpreter``; one ``_op_<Type>`` per node type.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .ir import LIF, Graph, Input, Output
+
+
+def _t(a, device) -> torch.Tensor | None:
+    return None if a is None else torch.as_tensor(np.asarray(a, dtype=np.float32), device=device)
+
+
+@dataclass
+class FloatRun:
+    """Result of :func:`run_float`: arrays ``[T, B, ...]`` keyed by node name."""
+
+    spikes: dict[str, np.ndarray] = field(default_factory=dict)   # uint8, per LIF
+    mems: dict[str, np.ndarray] = field(default_factory=dict)     # float32, per recorded LIF
+    outputs: dict[str, np.ndarray] = field(default_factory=dict)  # float32, per Output
+
+
+class FloatExecutor:
+    """Stateful executor; :meth:`reset` then :meth:`step` once per timestep."""
+
+    def __init__(self, graph: Graph, device: str = "cpu"):
+        self.graph, self.device = graph, torch.device(device)
+        self.order = graph.topo_order()
+        self.ins = {n: graph.inputs(n) for n in self.order}
+        self.nodes = {n: graph.node(n) for n in self.order}
+        self.params: dict[str, dict[str, torch.Tensor]] = {}
+        for name, node in self.nodes.items():
+            self.params[name] = {k: _t(v, self.device) for k, v in node.arrays().items()}
+        self.mem: dict[str, torch.Tensor] = {}
+
+    def reset(self) -> None:
+        self.mem = {}
+
+    @torch.no_grad()
+    def step(self, x: torch.Tensor, keep: set[str] | None = None) -> dict[str, torch.Tensor]:
+        """Advance one timestep on frame ``x``; returns values of the nodes in ``keep``
+        (default: every LIF and Output)."""
+        vals: dict[str, torch.Tensor] = {}
+        consumers_left = {n: 0 for n in self.order}
+        for n in self.order:
+            for i in self.ins[n]:
+                consumers_left[i] += 1
+        out = {}
+        for n in self.order:
+            node = self.nodes[n]
+            args = [vals[i] for i in self.ins[n]]
+            v = getattr(self, f"_op_{node.op}")(n, node, args, x)
+            vals[n] = v
+            if (keep is None and isinstance(node, (LIF, Output))) or (keep and n in keep):
+                out[n] = v
+            for i in self.ins[n]:  # free intermediates as soon as they are consumed
+                consumers_left[i] -= 1
+                if consumers_left[i] == 0 and i not in out:
+                    vals.pop(i, None)
+        return out
+
+    # one method per node type ------------------------------------------------------------
+    def _op_Input(self, n, node, args, x):
+        return x
+
+    def _op_Output(self, n, node, args, x):
+        return args[0]
+
+    def _op_Conv2d(self, n, node, args, x):
+        p = self.params[n]
+        return F.conv2d(args[0], p["weight"], p.get("bias"), node.stride, node.padding,
+                        node.dilation, node.groups)
+
+    def _op_ConvTranspose2d(self, n, node, args, x):
+        p = self.params[n]
+        return F.conv_transpose2d(args[0], p["weight"], p.get("bias"), node.stride,
+                                  node.padding, node.output_padding, node.groups, node.dilation)
+
+    def _op_Linear(self, n, node, args, x):
+        p = self.params[n]
+        return F.linear(args[0], p["weight"], p.get("bias"))
+
+    def _op_Flatten(self, n, node, args, x):
+        return args[0].flatten(1)
+
+    def _op_AvgPool2d(self, n, node, args, x):
+        return F.avg_pool2d(args[0], node.kernel_size, node.stride, node.padding)
+
+    def _op_SumPool2d(self, n, node, args, x):
+        return F.avg_pool2d(args[0], node.kernel_size, node.stride, node.padding,
+                            divisor_override=1)
+
+    def _op_BatchNorm2d(self, n, node, args, x):
+        p = self.params[n]
+        return F.batch_norm(args[0], p["mean"], p["var"], p["weight"], p["bias"], False, 0.0,
+                            node.eps)
+
+    def _op_GroupNorm(self, n, node, args, x):
+        p = self.params[n]
+        return F.group_norm(args[0], node.num_groups, p["weight"], p["bias"], node.eps)
+
+    def _op_Concat(self, n, node, args, x):
+        return torch.cat(args, dim=1)
+
+    def _op_Add(self, n, node, args, x):
+        v = args[0]
+        for a in args[1:]:
+            v = v + a
+        return v
+
+    def _op_LIF(self, n, node, args, x):
+        p = self.params[n]
+        cur = args[0]
+        for a in args[1:]:
+            cur = cur + a
+        if p.get("bias") is not None:
+            cur = cur + p["bias"]
+        beta, thr = p["beta"].clamp(0, 1), p["threshold"]
+        prev = self.mem.get(n)
+        if prev is None:
+            prev = torch.zeros_like(cur)
+        reset = (prev > thr).to(cur.dtype)
+        if node.reset == "subtract":
+            m = beta * prev + cur - reset * thr
+        else:
+            m = beta * ((1 - reset) * prev) + cur
+        self.mem[n] = m
+        return (m > thr).to(cur.dtype)
+
+
+def as_batch(x: np.ndarray | torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    """Frame(s) as a float32 ``[B, *shape]`` tensor (accepts ``shape`` or ``[B, *shape]``)."""
+    t = torch.as_tensor(np.asarray(x, dtype=np.float32))
+    if tuple(t.shape) == tuple(shape):
+        t = t.unsqueeze(0)
+    return t
+
+
+def run_float(graph: Graph, x, timesteps: int, record_mem: list[str] | None = None,
+              device: str = "cpu", progress=None) -> FloatRun:
+    """Run ``graph`` for ``timesteps`` steps on the frame ``x`` (same frame every step).
+
+    Returns every LIF's spikes and every Output's values as ``[T, B, ...]`` arrays, and the
+    membranes of the LIFs named in ``record_mem``. ``progress``: optional callable per step.
+    """
+    (inp,) = [graph.node(n) for n in graph.input_names()]
+    ex = FloatExecutor(graph, device)
+    xt = as_batch(x, inp.shape).to(ex.device)
+    lifs = graph.lif_names()
+    outs = graph.output_names()
+    record_mem = list(record_mem or [])
+    run = FloatRun()
+    trains = {n: [] for n in lifs + outs}
+    mems = {n: [] for n in record_mem}
+    for _ in range(timesteps):
+        vals = ex.step(xt)
+        for n in lifs + outs:
+            trains[n].append(vals[n].cpu())
+        for n in record_mem:
+            mems[n].append(ex.mem[n].cpu())
+        if progress is not None:
+            progress()
+    run.spikes = {n: torch.stack(trains[n]).numpy().astype(np.uint8) for n in lifs}
+    run.outputs = {n: torch.stack(trains[n]).numpy() for n in outs}
+    run.mems = {n: torch.stack(mems[n]).numpy() for n in record_mem}
+    return run

@@ -1,0 +1,381 @@
+"""Node types of the nircompile graph IR, one dataclass per operation (NIR style).
+
+Conventions shared by every node:
+
+* Tensors are per sample: a shape is ``(C, H, W)`` or ``(N,)``; the batch axis ``B`` is
+  implicit and always leading when a node is executed.
+* Weights are float32 numpy arrays in PyTorch layout.
+* Time is discrete: one graph execution is one timestep ``t``. Only :class:`LIF` holds state
+  across timesteps; every other node is a pure function of its inputs at step ``t``.
+* Synapse nodes (:class:`Conv2d`, :class:`ConvTranspose2d`, :class:`Linear`,
+  :class:`SumPool2d`, :class:`AvgPool2d`) may carry an integer form once the quantization pass
+  has run: ``weight_mant`` (int8 mantissas) and ``weight_exp`` (power-of-two exponent for the
+  whole group). Their integer contribution is ``shift(sum_i weight_mant_i * s_i, weight_exp)``
+  (see ``docs/semantics.md``).
+* :class:`LIF` may carry a :class:`LIFQuant` with the fixed-point neuron parameters.
+* ``delay`` (synapse nodes, timesteps, 0..62) and ``start_offset`` (LIF, timesteps) are set by
+  delay balancing for the pipelined schedule; 0 means none.
+
+``output_shape(in_shapes)`` is each node's shape rule; ``check(in_shapes)`` returns a list of
+human-readable problems (empty when the node is valid).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import ClassVar
+
+import numpy as np
+
+Shape = tuple[int, ...]
+
+
+def _pair(v) -> tuple[int, int]:
+    if isinstance(v, (tuple, list)):
+        return (int(v[0]), int(v[1]))
+    return (int(v), int(v))
+
+
+def _conv_out(size: int, k: int, s: int, p: int, d: int) -> int:
+    return (size + 2 * p - d * (k - 1) - 1) // s + 1
+
+
+@dataclass(eq=False)
+class Node:
+    """Base class. ``arity`` is the number of inputs (``None``: one or more)."""
+
+    arity: ClassVar[int | None] = 1
+    is_synapse: ClassVar[bool] = False
+
+    def output_shape(self, in_shapes: list[Shape]) -> Shape:
+        return in_shapes[0]
+
+    def check(self, in_shapes: list[Shape]) -> list[str]:
+        return []
+
+    @property
+    def op(self) -> str:
+        return type(self).__name__
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The node's array-valued fields (weights, per-channel parameters)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if isinstance(getattr(self, f.name), np.ndarray)}
+
+
+@dataclass(eq=False)
+class Input(Node):
+    """Graph input: the frame ``x`` presented at every timestep (direct / self coding).
+
+    ``x[t] = frame`` for all ``t``; values are real (the paper's BEV features lie in [0, 1]).
+    ``encoding_bits`` is set by quantization: the frame is sent as graded spikes
+    ``round(x * (2**bits - 1))`` clipped to ``[0, 2**bits - 1]``.
+    """
+
+    arity: ClassVar[int | None] = 0
+    shape: Shape = ()
+    encoding_bits: int | None = None
+
+    def output_shape(self, in_shapes):
+        return tuple(int(s) for s in self.shape)
+
+
+@dataclass(eq=False)
+class Output(Node):
+    """Graph output: ``y[t] = x[t]``. One node per model output, in the model's order."""
+
+
+@dataclass(eq=False)
+class Conv2d(Node):
+    """2-D cross-correlation, PyTorch ``nn.Conv2d``.
+
+    ``y[co, i, j] = b[co] + sum_{ci, m, n} W[co, ci, m, n] * x[g*Ci/G + ci, s*i + d*m - p,
+    s*j + d*n - p]`` with zero padding. ``weight``: ``[C_out, C_in / groups, kh, kw]``.
+    """
+
+    is_synapse: ClassVar[bool] = True
+    weight: np.ndarray = None
+    bias: np.ndarray | None = None
+    stride: tuple[int, int] = (1, 1)
+    padding: tuple[int, int] = (0, 0)
+    dilation: tuple[int, int] = (1, 1)
+    groups: int = 1
+    weight_mant: np.ndarray | None = None
+    weight_exp: int | None = None
+    delay: int = 0
+
+    def __post_init__(self):
+        self.stride, self.padding, self.dilation = (
+            _pair(self.stride), _pair(self.padding), _pair(self.dilation))
+
+    def output_shape(self, in_shapes):
+        c, h, w = in_shapes[0]
+        kh, kw = self.weight.shape[2:]
+        return (self.weight.shape[0],
+                _conv_out(h, kh, self.stride[0], self.padding[0], self.dilation[0]),
+                _conv_out(w, kw, self.stride[1], self.padding[1], self.dilation[1]))
+
+    def check(self, in_shapes):
+        if len(in_shapes[0]) != 3:
+            return [f"expects a (C, H, W) input, got {in_shapes[0]}"]
+        c = in_shapes[0][0]
+        if c != self.weight.shape[1] * self.groups:
+            return [f"input has {c} channels, weight expects "
+                    f"{self.weight.shape[1] * self.groups}"]
+        if min(self.output_shape(in_shapes)[1:]) < 1:
+            return [f"output would be empty for input {in_shapes[0]}"]
+        return []
+
+
+@dataclass(eq=False)
+class ConvTranspose2d(Node):
+    """Transposed 2-D convolution, PyTorch ``nn.ConvTranspose2d``.
+
+    Each input pixel ``x[ci, i, j]`` adds ``W[ci, co, m, n] * x[ci, i, j]`` to output pixel
+    ``(s*i + d*m - p, s*j + d*n - p)``; plus ``b[co]``. ``weight``: ``[C_in, C_out / groups,
+    kh, kw]``. Output size ``(H - 1)*s - 2p + d*(k - 1) + output_padding + 1``.
+    """
+
+    is_synapse: ClassVar[bool] = True
+    weight: np.ndarray = None
+    bias: np.ndarray | None = None
+    stride: tuple[int, int] = (1, 1)
+    padding: tuple[int, int] = (0, 0)
+    output_padding: tuple[int, int] = (0, 0)
+    dilation: tuple[int, int] = (1, 1)
+    groups: int = 1
+    weight_mant: np.ndarray | None = None
+    weight_exp: int | None = None
+    delay: int = 0
+
+    def __post_init__(self):
+        self.stride, self.padding = _pair(self.stride), _pair(self.padding)
+        self.output_padding, self.dilation = _pair(self.output_padding), _pair(self.dilation)
+
+    def output_shape(self, in_shapes):
+        c, h, w = in_shapes[0]
+        kh, kw = self.weight.shape[2:]
+        out = []
+        for size, k, a in ((h, kh, 0), (w, kw, 1)):
+            out.append((size - 1) * self.stride[a] - 2 * self.padding[a]
+                       + self.dilation[a] * (k - 1) + self.output_padding[a] + 1)
+        return (self.weight.shape[1] * self.groups, out[0], out[1])
+
+    def check(self, in_shapes):
+        if len(in_shapes[0]) != 3:
+            return [f"expects a (C, H, W) input, got {in_shapes[0]}"]
+        if in_shapes[0][0] != self.weight.shape[0]:
+            return [f"input has {in_shapes[0][0]} channels, weight expects {self.weight.shape[0]}"]
+        return []
+
+
+@dataclass(eq=False)
+class Linear(Node):
+    """Affine map, PyTorch ``nn.Linear``: ``y = W x + b``, ``weight``: ``[N_out, N_in]``."""
+
+    is_synapse: ClassVar[bool] = True
+    weight: np.ndarray = None
+    bias: np.ndarray | None = None
+    weight_mant: np.ndarray | None = None
+    weight_exp: int | None = None
+    delay: int = 0
+
+    def output_shape(self, in_shapes):
+        return (self.weight.shape[0],)
+
+    def check(self, in_shapes):
+        if len(in_shapes[0]) != 1 or in_shapes[0][0] != self.weight.shape[1]:
+            return [f"expects ({self.weight.shape[1]},) input, got {in_shapes[0]}"]
+        return []
+
+
+@dataclass(eq=False)
+class Flatten(Node):
+    """Reshape ``(C, H, W)`` (per sample) to ``(C*H*W,)``, C-order. Values unchanged."""
+
+    def output_shape(self, in_shapes):
+        return (int(np.prod(in_shapes[0])),)
+
+
+@dataclass(eq=False)
+class SumPool2d(Node):
+    """Sum pooling: ``y[c, i, j] = sum_{m, n < k} x[c, s*i + m - p, s*j + n - p]`` (zero pad).
+
+    As a synapse group every tap has weight 1 (``weight_mant``/``weight_exp`` after
+    quantization hold that scalar tap weight in the population's scale).
+    """
+
+    is_synapse: ClassVar[bool] = True
+    kernel_size: tuple[int, int] = (2, 2)
+    stride: tuple[int, int] = (2, 2)
+    padding: tuple[int, int] = (0, 0)
+    weight_mant: np.ndarray | None = None
+    weight_exp: int | None = None
+    delay: int = 0
+
+
+    def __post_init__(self):
+        self.kernel_size, self.stride = _pair(self.kernel_size), _pair(self.stride)
+        self.padding = _pair(self.padding)
+
+    def output_shape(self, in_shapes):
+        c, h, w = in_shapes[0]
+        return (c, _conv_out(h, self.kernel_size[0], self.stride[0], self.padding[0], 1),
+                _conv_out(w, self.kernel_size[1], self.stride[1], self.padding[1], 1))
+
+    def check(self, in_shapes):
+        if len(in_shapes[0]) != 3:
+            return [f"expects a (C, H, W) input, got {in_shapes[0]}"]
+        return []
+
+    def tap(self) -> float:
+        """Float weight of one pooling tap."""
+        return 1.0
+
+
+@dataclass(eq=False)
+class AvgPool2d(SumPool2d):
+    """Average pooling, PyTorch ``nn.AvgPool2d`` with ``count_include_pad=True``:
+    ``y = SumPool2d(x) / (kh * kw)``; every tap has weight ``1 / (kh * kw)``."""
+
+    def tap(self) -> float:
+        return 1.0 / (self.kernel_size[0] * self.kernel_size[1])
+
+
+@dataclass(eq=False)
+class BatchNorm2d(Node):
+    """Batch normalization with frozen (eval) statistics, per channel ``c``:
+    ``y = (x - mean[c]) / sqrt(var[c] + eps) * weight[c] + bias[c]``."""
+
+    mean: np.ndarray = None
+    var: np.ndarray = None
+    weight: np.ndarray = None
+    bias: np.ndarray = None
+    eps: float = 1e-5
+
+    def check(self, in_shapes):
+        if in_shapes[0][0] != self.mean.shape[0]:
+            return [f"input has {in_shapes[0][0]} channels, statistics have {self.mean.shape[0]}"]
+        return []
+
+
+@dataclass(eq=False)
+class GroupNorm(Node):
+    """Group normalization (statistics of each sample, PyTorch ``nn.GroupNorm``).
+
+    Channels are split into ``num_groups`` groups; for each sample and group ``g``,
+    ``mu_g, var_g`` are the mean and biased variance over the group's channels and all
+    pixels: ``y[c] = (x[c] - mu_g) / sqrt(var_g + eps) * weight[c] + bias[c]``.
+    No exact fold into a synapse exists; see ``passes/fold_groupnorm.py``.
+    """
+
+    num_groups: int = 1
+    weight: np.ndarray = None
+    bias: np.ndarray = None
+    eps: float = 1e-5
+
+    def check(self, in_shapes):
+        c = in_shapes[0][0]
+        if c % self.num_groups:
+            return [f"{c} channels are not divisible into {self.num_groups} groups"]
+        return []
+
+
+@dataclass(eq=False)
+class Concat(Node):
+    """Channel concatenation: ``y = [x_0 ; x_1 ; ...]`` along axis 0 (per sample)."""
+
+    arity: ClassVar[int | None] = None
+
+    def output_shape(self, in_shapes):
+        return (sum(s[0] for s in in_shapes),) + tuple(in_shapes[0][1:])
+
+    def check(self, in_shapes):
+        rest = {tuple(s[1:]) for s in in_shapes}
+        if len(rest) > 1:
+            return [f"inputs disagree on spatial shape: {sorted(rest)}"]
+        return []
+
+
+@dataclass(eq=False)
+class Add(Node):
+    """Elementwise sum of two or more equally shaped inputs: ``y = sum_k x_k``."""
+
+    arity: ClassVar[int | None] = None
+
+    def check(self, in_shapes):
+        if len(set(in_shapes)) > 1:
+            return [f"inputs disagree on shape: {in_shapes}"]
+        return []
+
+
+@dataclass(eq=False)
+class LIFQuant:
+    """Fixed-point parameters of a LIF population (``docs/semantics.md``).
+
+    ``du`` (0..4095, 12 bit) and ``dv`` (0..4095) are decay constants: the current keeps
+    ``(4096 - (du + 1)) / 4096`` and the voltage ``(4096 - dv) / 4096`` per step.
+    ``vth_mant`` (0..2**17 - 1, per channel, shape ``(C,)`` or ``(1,)``): threshold
+    ``theta = vth_mant << 6``. ``bias_mant`` (-4096..4095, shape ``(C,)`` or ``(1,)``),
+    ``bias_exp`` (0..7): bias ``b = bias_mant << bias_exp`` added to ``v`` each step.
+    ``scale`` (float, per channel): the population scale ``S`` with ``v_int ~ 64 * S * v``.
+    """
+
+    du: int
+    dv: int
+    vth_mant: np.ndarray
+    bias_mant: np.ndarray
+    bias_exp: int
+    scale: np.ndarray
+
+
+@dataclass(eq=False)
+class LIF(Node):
+    """Leaky integrate-and-fire population, exactly snnTorch ``Leaky`` (reset_delay=True).
+
+    With ``I[t]`` the sum of all inputs (several inputs are summed: they are the synapse
+    groups of one population), ``beta = clamp(beta, 0, 1)`` and ``bias`` a per-channel
+    current added each step (``0`` unless a pass folded one in):
+
+    * subtract: ``m[t] = beta * m[t-1] + (I[t] + bias) - s[t-1] * threshold``
+    * zero:     ``m[t] = beta * (1 - s[t-1]) * m[t-1] + (I[t] + bias)``
+    * ``s[t] = m[t] > threshold`` (strict), ``m[-1] = 0``, ``s[-1] = 0``.
+
+    Output is ``s[t]`` in {0, 1} (dimensionless). ``beta``/``threshold``/``bias`` are arrays
+    broadcastable to the neuron shape: ``()`` scalar or ``(C, 1, 1)`` per channel.
+    """
+
+    arity: ClassVar[int | None] = None
+    beta: np.ndarray = None
+    threshold: np.ndarray = None
+    reset: str = "subtract"
+    bias: np.ndarray | None = None
+    quant: LIFQuant | None = None
+    start_offset: int = 0
+
+    def output_shape(self, in_shapes):
+        return in_shapes[0]
+
+    def check(self, in_shapes):
+        problems = []
+        if len(set(in_shapes)) > 1:
+            problems.append(f"inputs disagree on shape: {in_shapes}")
+        if self.reset not in ("subtract", "zero"):
+            problems.append(f"reset must be 'subtract' or 'zero', got {self.reset!r}")
+        for name in ("beta", "threshold", "bias"):
+            a = getattr(self, name)
+            if a is None:
+                continue
+            try:
+                np.broadcast_shapes(a.shape, in_shapes[0])
+            except ValueError:
+                problems.append(f"{name} of shape {a.shape} does not broadcast to {in_shapes[0]}")
+        return problems
+
+
+NODE_TYPES: dict[str, type[Node]] = {
+    cls.__name__: cls
+    for cls in (Input, Output, Conv2d, ConvTranspose2d, Linear, Flatten, SumPool2d, AvgPool2d,
+                BatchNorm2d, GroupNorm, Concat, Add, LIF)
+}
+SYNAPSE_TYPES = tuple(c for c in NODE_TYPES.values() if c.is_synapse)

@@ -1,0 +1,1 @@
+"""Deployment passes: each is apply(graph) -> (graph, changed)."""

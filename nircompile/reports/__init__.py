@@ -1,0 +1,1 @@
+"""Reports: static layer statistics, tables and JSON."""
