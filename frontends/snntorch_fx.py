@@ -15,6 +15,7 @@ Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten``,
 from __future__ import annotations
 
 import operator
+from dataclasses import dataclass
 
 import numpy as np
 import snntorch as snn
@@ -165,6 +166,10 @@ class _Translator:
                 return v
             if isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]  # a neuron's (spk, mem) used whole: the spikes
+            if isinstance(v, _MemRef):
+                self.problems.append(
+                    f"{v.lif}: its membrane potential is used by {a.name} (only spikes may "
+                    "flow between layers; read membranes after the run instead)")
         return None
 
     def _fn_name(self, node: fx.Node) -> str:
@@ -181,7 +186,7 @@ class _Translator:
             uniq = list(dict.fromkeys(self.problems))
             raise UnsupportedModel(
                 f"{len(uniq)} unsupported operation(s): " + "; ".join(uniq)
-                + ". Rewrite them with supported layers (see `nircompile --help`).")
+                + ". Rewrite them with supported layers (README: 'Supported models').")
         return self.graph
 
     def _fail(self, msg: str):
@@ -247,11 +252,8 @@ class _Translator:
         if t is operator.getitem:
             src = self.env.get(node.args[0])
             if isinstance(src, tuple) and len(src) == 2 and isinstance(src[0], str):
-                if node.args[1] == 0:
-                    self.env[node] = src[0]
-                    return
-                self._fail(f"{src[0]}: the membrane output of a neuron is used inside the "
-                           "step (only spikes may flow between layers)")
+                self.env[node] = src[0] if node.args[1] == 0 else _MemRef(src[0])
+                return
             if isinstance(src, tuple):
                 self.env[node] = src[node.args[1]]
                 return
@@ -317,9 +319,18 @@ class _Translator:
         for k, a in enumerate(items):
             name = self._ir(a)
             if name is None:
+                if self.problems:
+                    raise _Skip  # follows from a problem already listed
                 self._fail(f"output {k}: is not a tensor produced by supported layers")
             label = f"output.{keys[k]}" if keys else f"output.{k}"
             self.graph.add(self._name(label), Output(), [name])
+
+
+@dataclass(frozen=True)
+class _MemRef:
+    """The membrane output of LIF ``lif`` (allowed to exist, not to be consumed)."""
+
+    lif: str
 
 
 class _Skip(Exception):

@@ -15,7 +15,6 @@ from __future__ import annotations
 import importlib
 import json
 import pickle
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,7 +75,7 @@ def _read(path: Path, trust_pickle: bool):
                 "(see README), or pass --trust-pickle if you trust the file's source") from exc
         raise UserError(f"{path} is not a readable PyTorch file ({exc}); re-save it "
                         "with torch.save") from exc
-    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError) as exc:
+    except Exception as exc:  # torch.load signals a damaged file with many exception types
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise UserError(f"{path} is truncated or corrupt and cannot be read as a PyTorch file "
                         f"({msg}); re-save it with torch.save") from exc

@@ -151,6 +151,10 @@ class Graph:
         Checked: acyclic; inputs recorded equal the edges; arity; at least one Input and one
         Output; Output nodes have no consumers; every node reaches an Output; shapes infer.
         """
+        undefined = [n for n in self.g.nodes if "node" not in self.g.nodes[n]]
+        if undefined:
+            return [f"{n}: referenced as an input of {self.consumers(n)} but never defined"
+                    for n in undefined]
         problems: list[str] = []
         if not nx.is_directed_acyclic_graph(self.g):
             cycle = nx.find_cycle(self.g)
@@ -161,9 +165,6 @@ class Graph:
             problems.append("graph has no Output node")
         for name in self.g.nodes:
             data = self.g.nodes[name]
-            if "node" not in data:
-                problems.append(f"{name}: referenced as an input but never defined")
-                continue
             node, ins = data["node"], data["inputs"]
             edges = sorted((k, s) for s, _, k in self.g.in_edges(name, keys=True))
             if [s for _, s in edges] != ins:
