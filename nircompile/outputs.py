@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -44,9 +45,10 @@ class OutputDir:
         return p
 
     def write_npz(self, name: str, arrays: dict[str, np.ndarray]) -> Path:
+        """``.npz`` readable by ``numpy.load``, byte-identical for identical arrays (fixed
+        member timestamps and order, unlike ``numpy.savez``)."""
         p = self.file(name)
-        with open(p, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+        write_npz(p, arrays)
         return p
 
     def commit(self) -> list[Path]:
@@ -80,3 +82,14 @@ def _json_default(o):
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serializable: {type(o).__name__}")
+
+
+def write_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    """Deterministic compressed ``.npz``: members in key order, timestamps fixed at 1980."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for key in sorted(arrays):
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            with zf.open(info, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(arrays[key]), allow_pickle=False)
