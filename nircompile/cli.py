@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="loihi2",
                    help="chip profile: loihi1, loihi2 or a JSON file (default loihi2)")
     p.add_argument("--gn-estimator", default="auto",
-                   help="GroupNorm statistics estimator: auto, pooled, per-timestep")
+                   help="GroupNorm statistics estimator: auto, pooled, per-timestep, affine-mean")
     p.add_argument("--quant-mode", default="per-channel", choices=["per-channel", "per-population"],
                    help="quantization scale granularity (default per-channel)")
     p.add_argument("--input-bits", type=int, default=8,
@@ -230,6 +230,8 @@ def _run_compile(args) -> int:
         out.abort()
         raise
     files = out.commit()
+    if args.html:
+        files.append(_write_html(ctx.report, args.html))
     if args.json:
         print(json.dumps(ctx.report, indent=1, sort_keys=True, default=str))
     elif ctx.console is not None:
@@ -237,6 +239,16 @@ def _run_compile(args) -> int:
     if code == 3:
         raise ParityError(ctx.report.get("parity", {}).get("verdict", "parity below threshold"))
     return code
+
+
+def _write_html(report: dict, path: str) -> Path:
+    from .reports.html import write_html
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        return write_html(report, path)
+    except OSError as exc:
+        raise UserError(f"cannot write the HTML report {path} ({exc.strerror or exc}); "
+                        "choose another --html path") from exc
 
 
 def _guard(args, fn) -> int:

@@ -1,0 +1,408 @@
+"""``--target nir``: write the float network as a standard NIR file (``OUTDIR/model.nir``).
+
+The exported graph is the *folded* float graph (BatchNorm/GroupNorm folded, concatenations
+lowered), so every population is one NIR neuron node and every synapse group one edge into it
+(NIR sums the edges that enter a node). The file loads with ``nir.read`` (type checking on).
+
+Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
+
+* ``LIF`` with beta < 1 -> ``nir.LIF`` in snnTorch's convention (``snntorch/export_nir.py``):
+  ``dt = 1e-4``, ``tau = dt / (1 - beta)``, ``r = tau / dt``, ``v_leak = 0``, ``v_reset = 0``;
+  ``beta == 1`` everywhere -> ``nir.IF`` with ``r = 1``. Parameters are written per neuron
+  (the population's full shape), as NIR's type checking requires.
+* A LIF's folded ``bias`` becomes the bias of its first bias-free Conv2d/Linear input (NIR
+  Affine for a Linear), which is exact; if it has none, ``v_leak = bias / (1 - beta)``.
+* ``Conv2d`` -> ``nir.Conv2d``; ``Linear`` -> ``nir.Linear`` / ``nir.Affine``; ``Flatten`` ->
+  ``nir.Flatten(start_dim=0)`` (NIR shapes have no batch axis); pools -> ``nir.SumPool2d`` /
+  ``nir.AvgPool2d``.
+* ``ConvTranspose2d``: NIR has no transposed convolution. With stride 1 (and no output
+  padding) it is exactly a ``nir.Conv2d`` with the kernel flipped and transposed; with a
+  stride > 1 no exact lowering to NIR primitives exists (it needs zero-stuffing or
+  depth-to-space), so the export is refused with a :class:`UserError` naming the node.
+* What NIR cannot say goes into node metadata under ``nircompile.*`` keys: the reset
+  mechanism (NIR's LIF resets to ``v_reset``; snnTorch's subtract reset is not expressible),
+  the exact float32 ``beta`` (``tau`` round-trips it only approximately), the original op of a
+  lowered node, bias placement, synaptic delays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Flatten,
+                           Graph, Input, Linear, Output, SumPool2d)
+
+DT = 1e-4  # snnTorch's export_to_nir convention
+PRODUCER = "nircompile"
+
+
+def _need_nir():
+    try:
+        import nir
+    except ImportError as exc:  # pragma: no cover - nir is a hard dependency
+        from nircompile.errors import MissingDependency
+        raise MissingDependency("the nir target needs the 'nir' package: "
+                                "pip install 'nir>=1.0.8,<1.1'") from exc
+    return nir
+
+
+# graph preparation ---------------------------------------------------------------------------
+def _lower_add_concat(graph: Graph) -> Graph:
+    """Remove Add (NIR sums incoming edges) and Concat feeding Conv2d/ConvTranspose2d/Linear
+    (split the consumer's weight by input channel: one synapse per concatenated part).
+
+    Works on a copy; anything else with a Concat is refused (the folded graph from the passes
+    has no Concat left)."""
+    g = graph.copy()
+    shapes = g.infer_shapes()
+    for name in list(g.topo_order()):
+        node = g.node(name)
+        if not isinstance(node, Concat):
+            continue
+        parts = g.inputs(name)
+        sizes = [shapes[p][0] for p in parts]
+        for dst in g.consumers(name):
+            dn = g.node(dst)
+            if isinstance(dn, Conv2d) and dn.groups == 1:
+                axis = 1
+            elif isinstance(dn, ConvTranspose2d) and dn.groups == 1:
+                axis = 0
+            else:
+                raise UserError(f"NIR export: concatenation {name} feeds {dst} ({dn.op}); only "
+                                "a Conv2d/ConvTranspose2d with groups=1 can be split per input "
+                                "(run the compile passes first, or restructure the model)")
+            lif_consumers = g.consumers(dst)
+            off = 0
+            new_names = []
+            for k, (p, c) in enumerate(zip(parts, sizes)):
+                sl = [slice(None)] * 4
+                sl[axis] = slice(off, off + c)
+                off += c
+                piece = type(dn)(**{f: getattr(dn, f) for f in dn.__dataclass_fields__})
+                piece.weight = np.ascontiguousarray(dn.weight[tuple(sl)])
+                piece.bias = dn.bias if k == 0 else None
+                nn = g.unique_name(f"{dst}.part{k}")
+                g.add(nn, piece, [p])
+                new_names.append(nn)
+            for c in lif_consumers:
+                ins = []
+                for i in g.inputs(c):
+                    ins += new_names if i == dst else [i]
+                g.set_inputs(c, ins)
+            g.remove(dst)
+        if not g.consumers(name):
+            g.remove(name)
+    for name in list(g.topo_order()):
+        node = g.node(name)
+        if isinstance(node, Add):
+            srcs = g.inputs(name)
+            if len(set(srcs)) != len(srcs):
+                raise UserError(f"NIR export: {name} adds {srcs} to itself; NIR cannot hold "
+                                "two identical edges")
+            for c in g.consumers(name):
+                ins = []
+                for i in g.inputs(c):
+                    ins += srcs if i == name else [i]
+                g.set_inputs(c, ins)
+            g.remove(name)
+    return g
+
+
+def shape_str(shape) -> str:
+    """A shape as metadata text (HDF5 cannot compress scalar or empty arrays): ``"4,1,1"``."""
+    return ",".join(str(int(s)) for s in shape)
+
+
+def parse_shape(text) -> tuple[int, ...]:
+    text = text.decode() if isinstance(text, bytes) else str(text)
+    return tuple(int(s) for s in text.split(",") if s.strip())
+
+
+def _full(a, shape) -> np.ndarray:
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float32), shape)).astype(
+        np.float32)
+
+
+def _tau_for(beta: np.ndarray) -> np.ndarray:
+    """float32 ``tau`` with ``1 - dt / tau == beta`` in float32 where a nearby value allows
+    (snnTorch's importer computes exactly that), else the plain ``dt / (1 - beta)``."""
+    b = beta.astype(np.float32)
+    tau = (DT / (1.0 - b.astype(np.float64))).astype(np.float32)
+    best = tau.copy()
+    ok = (np.float32(1) - np.float32(DT) / tau) == b
+    for k in range(1, 9):
+        for sign in (1, -1):
+            cand = tau
+            for _ in range(k):
+                cand = np.nextafter(cand, np.float32(np.inf * sign)).astype(np.float32)
+            hit = ~ok & ((np.float32(1) - np.float32(DT) / cand) == b)
+            best[hit] = cand[hit]
+            ok |= hit
+    return best
+
+
+def _conv_from_transpose(node: ConvTranspose2d, name: str) -> tuple[np.ndarray, tuple]:
+    if node.stride != (1, 1):
+        raise UserError(f"NIR export: {name} is a ConvTranspose2d with stride {node.stride}; NIR "
+                        "has no transposed convolution and a strided one has no exact form in "
+                        "NIR primitives. Export to ONNX (--target onnx) or replace it with "
+                        "upsampling by a stride-1 layer")
+    if node.output_padding != (0, 0):
+        raise UserError(f"NIR export: {name} (ConvTranspose2d) has output_padding "
+                        f"{node.output_padding}, which NIR's symmetric Conv2d padding cannot say")
+    kh, kw = node.weight.shape[2:]
+    pad = (node.dilation[0] * (kh - 1) - node.padding[0],
+           node.dilation[1] * (kw - 1) - node.padding[1])
+    if min(pad) < 0:
+        raise UserError(f"NIR export: {name} (ConvTranspose2d) has padding {node.padding} larger "
+                        "than its dilated kernel; no NIR Conv2d equals it")
+    return transpose_to_conv_weight(node.weight, node.groups), pad
+
+
+def transpose_to_conv_weight(w: np.ndarray, groups: int) -> np.ndarray:
+    """ConvTranspose2d weight ``[Cin, Cout/g, kh, kw]`` -> the Conv2d weight
+    ``[Cout, Cin/g, kh, kw]`` computing the same stride-1 map (flip + per-group transpose)."""
+    cin, coutg = w.shape[:2]
+    ws = w.reshape(groups, cin // groups, coutg, *w.shape[2:])
+    ws = ws.transpose(0, 2, 1, 3, 4)[..., ::-1, ::-1]
+    return np.ascontiguousarray(ws.reshape(groups * coutg, cin // groups, *w.shape[2:]))
+
+
+def grouped_to_dense(w: np.ndarray, groups: int) -> np.ndarray:
+    """Grouped Conv2d weight ``[Cout, Cin/g, kh, kw]`` -> block-diagonal ``[Cout, Cin, ...]``."""
+    cout, cing = w.shape[:2]
+    coutg = cout // groups
+    dense = np.zeros((cout, cing * groups) + w.shape[2:], w.dtype)
+    for gi in range(groups):
+        dense[gi * coutg:(gi + 1) * coutg, gi * cing:(gi + 1) * cing] = \
+            w[gi * coutg:(gi + 1) * coutg]
+    return dense
+
+
+def dense_to_grouped(w: np.ndarray, groups: int) -> np.ndarray | None:
+    """Inverse of :func:`grouped_to_dense`; None if ``w`` is not block diagonal."""
+    cout, cin = w.shape[:2]
+    if cout % groups or cin % groups:
+        return None
+    coutg, cing = cout // groups, cin // groups
+    out = np.zeros((cout, cing) + w.shape[2:], w.dtype)
+    rest = w.copy()
+    for gi in range(groups):
+        blk = (slice(gi * coutg, (gi + 1) * coutg), slice(gi * cing, (gi + 1) * cing))
+        out[gi * coutg:(gi + 1) * coutg] = w[blk]
+        rest[blk] = 0
+    return out if not np.any(rest) else None
+
+
+def conv_to_transpose_weight(w: np.ndarray, groups: int) -> np.ndarray:
+    """Inverse of :func:`transpose_to_conv_weight` (an exact permutation)."""
+    cout, cing = w.shape[:2]
+    ws = w.reshape(groups, cout // groups, cing, *w.shape[2:])
+    ws = ws.transpose(0, 2, 1, 3, 4)[..., ::-1, ::-1]
+    return np.ascontiguousarray(ws.reshape(groups * cing, cout // groups, *w.shape[2:]))
+
+
+# the export ----------------------------------------------------------------------------------
+def graph_to_nir(graph: Graph, timesteps: int | None = None):
+    """The NIR graph (``nir.NIRGraph``) of a float IR graph with only exportable nodes."""
+    nir = _need_nir()
+    g = _lower_add_concat(graph)
+    shapes = g.infer_shapes()
+    bad = [f"{n} ({g.node(n).op})" for n in g.topo_order()
+           if not isinstance(g.node(n), (Input, Output, LIF, Conv2d, ConvTranspose2d, Linear,
+                                         Flatten, SumPool2d, AvgPool2d))]
+    if bad:
+        raise UserError("NIR export: cannot export " + ", ".join(bad) + "; these must be "
+                        "folded first (the nir target exports the folded graph of the compile "
+                        "passes)")
+    if len(g.input_names()) != 1:
+        raise UserError(f"NIR export: the graph has {len(g.input_names())} inputs; NIR export "
+                        "supports one")
+
+    # where each LIF's bias goes: the first bias-free Conv2d/Linear input used by it alone
+    bias_host: dict[str, str] = {}
+    for n in g.lif_names():
+        lif = g.node(n)
+        if lif.bias is None or not np.any(np.asarray(lif.bias)):
+            continue
+        b = np.broadcast_to(np.asarray(lif.bias, np.float32), shapes[n])
+        per_channel = b.ndim == 1 or np.array_equal(b, np.broadcast_to(b[:, :1, :1], b.shape))
+        for src in g.inputs(n):
+            sn = g.node(src)
+            if (isinstance(sn, (Conv2d, Linear, ConvTranspose2d)) and sn.bias is None
+                    and g.consumers(src) == [n] and per_channel):
+                bias_host[src] = n
+                break
+
+    nodes, edges, problems = {}, [], []
+    for name in g.topo_order():
+        node = g.node(name)
+        ins = g.inputs(name)
+        meta: dict = {}
+        shape = shapes[name]
+        if isinstance(node, Input):
+            nodes[name] = nir.Input(input_type=np.array(shape))
+        elif isinstance(node, Output):
+            nodes[name] = nir.Output(output_type=np.array(shape))
+        elif isinstance(node, (Conv2d, ConvTranspose2d)):
+            if isinstance(node, ConvTranspose2d):
+                try:
+                    w, pad = _conv_from_transpose(node, name)
+                except UserError as exc:
+                    problems.append(str(exc).removeprefix("NIR export: "))
+                    continue
+                meta.update({"nircompile.op": "ConvTranspose2d",
+                             "nircompile.padding": np.array(node.padding, np.int64)})
+                stride, dil = (1, 1), node.dilation
+            else:
+                w, pad, stride, dil = node.weight, node.padding, node.stride, node.dilation
+            bias = node.bias
+            if name in bias_host:
+                lif = g.node(bias_host[name])
+                b = np.broadcast_to(np.asarray(lif.bias, np.float32), shapes[bias_host[name]])
+                bias = np.ascontiguousarray(b[:, 0, 0])
+                meta["nircompile.lif_bias_shape"] = shape_str(np.shape(lif.bias))
+            if bias is None:
+                bias = np.zeros(w.shape[0], np.float32)
+            groups = int(node.groups)
+            if groups > 1:
+                # nir 1.0.8 types a grouped Conv2d's input as C_in/groups channels, which
+                # fails its own type check; the block-diagonal dense kernel is the same map
+                w = grouped_to_dense(np.asarray(w, np.float32), groups)
+                meta["nircompile.groups"] = groups
+                groups = 1
+            nodes[name] = nir.Conv2d(
+                input_shape=tuple(int(s) for s in shapes[ins[0]][1:]),
+                weight=np.asarray(w, np.float32), stride=np.array(stride, np.int64),
+                padding=np.array(pad, np.int64), dilation=np.array(dil, np.int64),
+                groups=groups, bias=np.asarray(bias, np.float32))
+            if node.bias is None and name not in bias_host:
+                meta["nircompile.bias"] = "none"
+        elif isinstance(node, Linear):
+            bias = node.bias
+            if name in bias_host:
+                lif = g.node(bias_host[name])
+                bias = np.broadcast_to(np.asarray(lif.bias, np.float32), shape).copy()
+                meta["nircompile.lif_bias_shape"] = shape_str(np.shape(lif.bias))
+            if bias is None:
+                nodes[name] = nir.Linear(weight=np.asarray(node.weight, np.float32))
+            else:
+                nodes[name] = nir.Affine(weight=np.asarray(node.weight, np.float32),
+                                         bias=np.asarray(bias, np.float32))
+        elif isinstance(node, Flatten):
+            nodes[name] = nir.Flatten(input_type=np.array(shapes[ins[0]]), start_dim=0,
+                                      end_dim=-1)
+        elif isinstance(node, (SumPool2d, AvgPool2d)):
+            cls = nir.AvgPool2d if isinstance(node, AvgPool2d) else nir.SumPool2d
+            nodes[name] = cls(kernel_size=np.array(node.kernel_size, np.int64),
+                              stride=np.array(node.stride, np.int64),
+                              padding=np.array(node.padding, np.int64))
+        elif isinstance(node, LIF):
+            beta = np.clip(np.asarray(node.beta, np.float32), 0, 1)
+            thr = _full(node.threshold, shape)
+            betaf = _full(beta, shape)
+            meta["nircompile.reset"] = node.reset
+            meta["nircompile.beta"] = np.atleast_1d(beta).astype(np.float32)
+            meta["nircompile.beta_shape"] = shape_str(beta.shape)
+            if node.reset == "subtract":
+                meta["nircompile.note"] = ("snnTorch reset by subtraction (v -= threshold at "
+                                           "the next step); NIR's LIF resets to v_reset")
+            bias = None
+            if node.bias is not None and np.any(np.asarray(node.bias)):
+                if name not in bias_host.values():
+                    bias = _full(node.bias, shape)
+                    meta["nircompile.bias"] = np.atleast_1d(node.bias).astype(np.float32)
+                    meta["nircompile.bias_shape"] = shape_str(np.shape(node.bias))
+            if np.all(betaf == 1):
+                if bias is not None:
+                    problems.append(f"{name} (LIF): beta = 1 with a bias and no bias-free "
+                                    "Conv2d/Linear input to carry it; NIR IF has no leak term")
+                    continue
+                nodes[name] = nir.IF(r=np.ones(shape, np.float32), v_threshold=thr,
+                                     v_reset=np.zeros(shape, np.float32))
+            elif np.any(betaf == 1):
+                problems.append(f"{name} (LIF): beta is 1 for some neurons and < 1 for others; "
+                                "NIR needs one neuron type per node")
+                continue
+            else:
+                tau = _tau_for(betaf)
+                r = (tau.astype(np.float64) / DT).astype(np.float32)
+                v_leak = (np.zeros(shape, np.float32) if bias is None
+                          else (bias.astype(np.float64) / (1 - betaf.astype(np.float64))
+                                ).astype(np.float32))
+                nodes[name] = nir.LIF(tau=tau, r=r, v_leak=v_leak, v_threshold=thr,
+                                      v_reset=np.zeros(shape, np.float32))
+        else:  # pragma: no cover - filtered above
+            problems.append(f"{name} ({node.op}): not exportable")
+            continue
+        delay = int(getattr(node, "delay", 0) or 0)
+        if delay:
+            meta["nircompile.delay_steps"] = delay
+        nodes[name].metadata = meta
+        for src in ins:
+            edges.append((src, name))
+    if problems:
+        raise UserError("NIR export: " + "; ".join(problems))
+    gmeta = {"nircompile.producer": PRODUCER, "dt": DT,
+             "nircompile.lif_convention": "snntorch"}
+    if timesteps is not None:
+        gmeta["timesteps"] = int(timesteps)
+    try:
+        return nir.NIRGraph(nodes=nodes, edges=edges, metadata=gmeta, type_check=True)
+    except Exception as exc:  # a type error here is a bug in the mapping above
+        raise RuntimeError(f"NIR export produced an inconsistent graph: {exc}") from exc
+
+
+def write_nir(graph: Graph, path, timesteps: int | None = None):
+    nir = _need_nir()
+    ng = graph_to_nir(graph, timesteps)
+    nir.write(str(path), ng)
+    return ng
+
+
+def _folded_graph(ctx) -> Graph:
+    """The folded float graph of the passes; if the passes cannot lower the model but the
+    traced graph has nothing to fold, the traced graph (NIR can say more than the chip)."""
+    from nircompile.ir import BatchNorm2d, GroupNorm
+    try:
+        from nircompile.passes.pipelines import compile_from_ctx
+    except ImportError:
+        return ctx.graph
+    try:
+        res = compile_from_ctx(ctx, quantize=False)
+    except Exception as exc:
+        if ctx.graph.of_type(BatchNorm2d, GroupNorm):
+            raise
+        ctx.warn(f"NIR export: the compile passes could not lower the model "
+                 f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                 "exported the traced graph, which has nothing to fold")
+        return ctx.graph
+    return res.folded_graph if res.folded_graph is not None else res.graph
+
+
+def run(ctx) -> int:
+    g = _folded_graph(ctx)
+    path = ctx.out.file("model.nir")
+    ng = write_nir(g, path, ctx.timesteps)
+    subtract = [n for n in g.lif_names() if g.node(n).reset == "subtract"]
+    if subtract:
+        ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset, which NIR's "
+                 "LIF cannot say; it is kept in node metadata 'nircompile.reset' (NIR readers "
+                 "other than nircompile will reset to zero)")
+    ctx.report["nir"] = {
+        "file": "model.nir",
+        "nodes": len(ng.nodes), "edges": len(ng.edges),
+        "node_types": dict(sorted(_count(type(n).__name__ for n in ng.nodes.values()).items())),
+        "dt": DT, "convention": "snnTorch export_to_nir (tau = dt/(1-beta), r = tau/dt)",
+    }
+    if ctx.console is not None:
+        ctx.console.print(f"NIR: {len(ng.nodes)} nodes, {len(ng.edges)} edges -> model.nir")
+    return 0
+
+
+def _count(items) -> dict:
+    out: dict = {}
+    for i in items:
+        out[i] = out.get(i, 0) + 1
+    return out

@@ -1,0 +1,307 @@
+"""``--target onnx``: one timestep of the quantized integer network as ``OUTDIR/model.onnx``.
+
+The model computes exactly the integer semantics of ``docs/semantics.md`` (the ``aligned``
+schedule of ``loihi2-sim``), with integer ONNX operators only, and is checked by
+``onnx.checker``. Its interface (``B`` is a free batch dimension):
+
+* input ``input_q`` (uint8 ``[B, *input_shape]``): the graded input spikes
+  ``clip(rint(x * (2**b - 1)), 0, 2**b - 1)`` with ``b = Input.encoding_bits`` (<= 8);
+  :func:`encode_input` computes it;
+* per population ``P`` (LIF name), state inputs ``P:u``, ``P:v`` (int32, the 24-bit current
+  and voltage) and ``P:s`` (uint8, the spikes of the previous step), and the same three as
+  outputs ``P:u_next``, ``P:v_next``, ``P:s_next``; start from zeros and feed the outputs back;
+* per graph Output ``O``, an output ``O`` (uint8 spikes of the population it reads).
+
+Operators: ``ConvInteger`` (uint8 spikes x int8 mantissas; also the pools, as depthwise
+convolutions with the constant tap, and the transposed convolutions, as a convolution of the
+zero-stuffed input with the flipped kernel), ``MatMulInteger``, int64 ``Mul``/``Add``/``Sub``,
+``Div`` (exact or on non-negative values), ``Mod`` (floor modulo for the arithmetic right shift
+and the 24-bit wrap), ``Abs``/``Sign`` (decay rounds toward zero), ``Max``/``Min`` (saturation),
+``Greater``/``Where``/``Cast``, ``Pad``/``Reshape``/``Slice``/``Flatten``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nircompile.errors import UserError
+
+OPSET = 17
+V_MAX = 2 ** 23 - 1
+
+
+def _onnx():
+    try:
+        import onnx
+        from onnx import TensorProto, helper, numpy_helper
+    except ImportError as exc:  # pragma: no cover - onnx is a hard dependency
+        from nircompile.errors import MissingDependency
+        raise MissingDependency("the onnx target needs onnx: pip install 'onnx>=1.16'") from exc
+    return onnx, TensorProto, helper, numpy_helper
+
+
+def encode_input(x: np.ndarray, bits: int) -> np.ndarray:
+    """The model's ``input_q`` for float frames ``x`` (same as the simulator's encoding)."""
+    top = 2 ** int(bits) - 1
+    return np.clip(np.rint(np.asarray(x, np.float64) * top), 0, top).astype(np.uint8)
+
+
+class _Builder:
+    def __init__(self):
+        self.onnx, self.TP, self.h, self.nh = _onnx()
+        self.nodes, self.inits, self.inputs, self.outputs = [], [], [], []
+        self._k = 0
+        self._consts: dict = {}
+
+    def name(self, base: str) -> str:
+        self._k += 1
+        return f"{base}#{self._k}"
+
+    def const(self, value, dtype, base="c") -> str:
+        a = np.asarray(value, dtype=dtype)
+        key = (a.dtype.str, a.shape, a.tobytes())
+        if key in self._consts:
+            return self._consts[key]
+        n = self.name(base)
+        self.inits.append(self.nh.from_array(a, n))
+        self._consts[key] = n
+        return n
+
+    def op(self, op_type: str, ins: list[str], base: str = None, **attrs) -> str:
+        out = self.name(base or op_type)
+        self.nodes.append(self.h.make_node(op_type, ins, [out], name=out, **attrs))
+        return out
+
+    def op_to(self, op_type: str, ins: list[str], out: str, **attrs) -> str:
+        self.nodes.append(self.h.make_node(op_type, ins, [out], name=out, **attrs))
+        return out
+
+    def i64(self, x):
+        return self.op("Cast", [x], to=self.TP.INT64)
+
+    def shift(self, x: str, e: int) -> str:
+        """``x << e`` (e >= 0) or floor ``x >> -e`` on int64."""
+        if e == 0:
+            return x
+        if e > 0:
+            return self.op("Mul", [x, self.const(2 ** e, np.int64)])
+        k = self.const(2 ** (-e), np.int64)
+        m = self.op("Mod", [x, k], fmod=0)            # in [0, 2**-e): floor remainder
+        return self.op("Div", [self.op("Sub", [x, m]), k])  # exact division
+
+    def decay(self, x: str, f: int) -> str:
+        """``sign(x) * ((|x| * f) >> 12)`` on int64."""
+        ab = self.op("Mul", [self.op("Abs", [x]), self.const(f, np.int64)])
+        q = self.op("Div", [ab, self.const(4096, np.int64)])   # non-negative: floor
+        return self.op("Mul", [q, self.op("Sign", [x])])
+
+
+def _pads(top_left, bottom_right):
+    return [int(top_left[0]), int(top_left[1]), int(bottom_right[0]), int(bottom_right[1])]
+
+
+def _synapse(b: _Builder, grp, x: str) -> str:
+    """int64 ``shift(sum_i w_i x_i, e)`` of synapse group ``grp`` on uint8 tensor ``x``."""
+    from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
+    node = grp.node
+    w = np.asarray(node.weight_mant).astype(np.int8)
+    if isinstance(node, Linear):
+        if grp.flatten:
+            x = b.op("Flatten", [x], axis=1)
+        wt = b.const(np.ascontiguousarray(w.T), np.int8, f"{grp.name}.wT")
+        acc = b.op("MatMulInteger", [x, wt], base=grp.name)
+    elif isinstance(node, Conv2d):
+        acc = b.op("ConvInteger", [x, b.const(w, np.int8, f"{grp.name}.w")], base=grp.name,
+                   strides=list(node.stride), dilations=list(node.dilation),
+                   pads=_pads(node.padding, node.padding), group=int(node.groups))
+    elif isinstance(node, (SumPool2d, AvgPool2d)):
+        c = grp.in_shape[0]
+        tap = int(w.reshape(-1)[0])
+        wk = np.full((c, 1) + tuple(node.kernel_size), tap, np.int8)
+        acc = b.op("ConvInteger", [x, b.const(wk, np.int8, f"{grp.name}.w")], base=grp.name,
+                   strides=list(node.stride), pads=_pads(node.padding, node.padding), group=c)
+    elif isinstance(node, ConvTranspose2d):
+        acc = _conv_transpose(b, grp, node, w, x)
+    else:  # pragma: no cover - build_network only makes these groups
+        raise UserError(f"ONNX export: {grp.name} ({node.op}) has no integer form")
+    return b.shift(b.i64(acc), int(node.weight_exp))
+
+
+def _conv_transpose(b: _Builder, grp, node, w: np.ndarray, x: str) -> str:
+    """Exact integer transposed convolution: zero-stuff the input by the stride, pad by
+    ``d*(k-1) - p`` (+ output_padding at the end), correlate with the flipped, transposed
+    kernel (``ConvInteger`` with the same dilation)."""
+    from .nir_export import transpose_to_conv_weight
+    c, h, wd = grp.in_shape
+    s, d, p, op = node.stride, node.dilation, node.padding, node.output_padding
+    kh, kw = w.shape[2:]
+    if s != (1, 1):
+        # [B,C,H,W] -> [B,C,H,1,W,1] -> pad to [B,C,H,s0,W,s1] -> [B,C,H*s0,W*s1] -> crop
+        r = b.op("Reshape", [x, b.const([0, c, h, 1, wd, 1], np.int64)])
+        r = b.op("Pad", [r, b.const([0, 0, 0, 0, 0, 0, 0, 0, 0, s[0] - 1, 0, s[1] - 1],
+                                    np.int64)])
+        r = b.op("Reshape", [r, b.const([0, c, h * s[0], wd * s[1]], np.int64)])
+        x = b.op("Slice", [r, b.const([0, 0], np.int64),
+                           b.const([(h - 1) * s[0] + 1, (wd - 1) * s[1] + 1], np.int64),
+                           b.const([2, 3], np.int64)])
+    lo = [d[0] * (kh - 1) - p[0], d[1] * (kw - 1) - p[1]]
+    hi = [lo[0] + op[0], lo[1] + op[1]]
+    if min(lo + hi) < 0:  # negative padding = crop first
+        hs, ws = (h - 1) * s[0] + 1, (wd - 1) * s[1] + 1
+        starts = [max(0, -lo[0]), max(0, -lo[1])]
+        ends = [hs - max(0, -hi[0]), ws - max(0, -hi[1])]
+        x = b.op("Slice", [x, b.const(starts, np.int64), b.const(ends, np.int64),
+                           b.const([2, 3], np.int64)])
+        lo, hi = [max(0, v) for v in lo], [max(0, v) for v in hi]
+    wc = transpose_to_conv_weight(w, int(node.groups)).astype(np.int8)
+    return b.op("ConvInteger", [x, b.const(wc, np.int8, f"{grp.name}.w")], base=grp.name,
+                dilations=list(d), pads=_pads(lo, hi), group=int(node.groups))
+
+
+def build_model(graph, name: str = "nircompile_step"):
+    """The ``onnx.ModelProto`` of one aligned timestep of a lowered, quantized graph."""
+    from nircompile.backends.loihi2_sim.network import NotLowered, build_network
+    try:
+        net = build_network(graph)
+    except NotLowered as exc:
+        raise UserError(f"ONNX export needs a lowered, quantized graph: {exc}") from exc
+    if not 1 <= net.encoding_bits <= 8:
+        raise UserError(f"ONNX export: --input-bits {net.encoding_bits} does not fit the uint8 "
+                        "input of ConvInteger/MatMulInteger; use --input-bits 8 or fewer")
+    b = _Builder()
+    TP, h = b.TP, b.h
+    bdim = "B"
+    b.inputs.append(h.make_tensor_value_info("input_q", TP.UINT8,
+                                             [bdim, *map(int, net.input_shape)]))
+    spikes = {net.input: "input_q"}
+    for pname, pop in net.pops.items():
+        shape = [bdim, *map(int, pop.shape)]
+        for k, t in (("u", TP.INT32), ("v", TP.INT32), ("s", TP.UINT8)):
+            b.inputs.append(h.make_tensor_value_info(f"{pname}:{k}", t, shape))
+            b.outputs.append(h.make_tensor_value_info(f"{pname}:{k}_next", t, shape))
+        a = None
+        for gname in pop.groups:
+            grp = net.groups[gname]
+            contrib = _synapse(b, grp, spikes[grp.src])
+            a = contrib if a is None else b.op("Add", [a, contrib])
+        q = pop.q
+        bc = (-1,) + (1,) * (len(pop.shape) - 1)
+        theta = (pop.channel_param(q.vth_mant) << 6).reshape(bc)
+        bias = (pop.channel_param(q.bias_mant) << int(q.bias_exp)).reshape(bc)
+        u_prev = b.i64(f"{pname}:u")
+        v_prev = b.i64(f"{pname}:v")
+        # u = wrap24(decay(u, 4096 - (du + 1)) + (a << 6))
+        pre_u = b.op("Add", [b.decay(u_prev, 4096 - (int(q.du) + 1)),
+                             b.op("Mul", [a, b.const(64, np.int64)])])
+        half = b.const(2 ** 23, np.int64)
+        u = b.op("Sub", [b.op("Mod", [b.op("Add", [pre_u, half]),
+                                      b.const(2 ** 24, np.int64)], fmod=0), half])
+        # v = clamp(decay(v, 4096 - dv) + u + bias [- theta * s_prev], +-V_MAX)
+        pre_v = b.op("Add", [b.op("Add", [b.decay(v_prev, 4096 - int(q.dv)), u]),
+                             b.const(bias, np.int64)])
+        theta_c = b.const(theta, np.int64)
+        if pop.node.reset == "subtract":
+            sp = b.i64(f"{pname}:s")
+            pre_v = b.op("Sub", [pre_v, b.op("Mul", [sp, theta_c])])
+        v = b.op("Min", [b.op("Max", [pre_v, b.const(-V_MAX, np.int64)]),
+                         b.const(V_MAX, np.int64)])
+        fired = b.op("Greater", [v, theta_c])
+        if pop.node.reset == "zero":
+            v = b.op("Where", [fired, b.const(0, np.int64), v])
+        s = b.op_to("Cast", [fired], f"{pname}:s_next", to=TP.UINT8)
+        b.op_to("Cast", [u], f"{pname}:u_next", to=TP.INT32)
+        b.op_to("Cast", [v], f"{pname}:v_next", to=TP.INT32)
+        spikes[pname] = s
+    for oname, lif in net.outputs.items():
+        b.op_to("Identity", [spikes[lif]], oname)
+        b.outputs.append(h.make_tensor_value_info(oname, TP.UINT8,
+                                                  [bdim, *map(int, net.pops[lif].shape)]))
+    g = h.make_graph(b.nodes, name, b.inputs, b.outputs, initializer=b.inits)
+    model = h.make_model(g, opset_imports=[h.make_opsetid("", OPSET)],
+                         producer_name="nircompile")
+    model.ir_version = min(model.ir_version, 9)
+    model.doc_string = ("One aligned timestep of the integer network (docs/semantics.md). "
+                        "State P:u/P:v int32, P:s uint8; start at zero, feed *_next back.")
+    b.onnx.checker.check_model(model, full_check=True)
+    return model
+
+
+def state_names(graph) -> list[str]:
+    from nircompile.backends.loihi2_sim.network import build_network
+    return [f"{p}:{k}" for p in build_network(graph).pops for k in ("u", "v", "s")]
+
+
+def run_onnx(model, graph, x: np.ndarray, timesteps: int, bits: int | None = None):
+    """Run ``model`` for ``timesteps`` steps in onnxruntime on float frames ``x``; returns
+    ``(spikes, vmem, states)``: per population ``[T, B, ...]`` uint8 spikes and int32
+    voltages after the reset of each step (``P:v_next``), and the final state per name."""
+    import onnxruntime as ort
+    from nircompile.backends.loihi2_sim.network import build_network
+    net = build_network(graph)
+    x = np.asarray(x, np.float32)
+    if tuple(x.shape) == tuple(net.input_shape):
+        x = x[None]
+    q = encode_input(x, bits if bits is not None else net.encoding_bits)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(model.SerializeToString(), so,
+                                providers=["CPUExecutionProvider"])
+    B = q.shape[0]
+    state = {}
+    for p, pop in net.pops.items():
+        shp = (B, *pop.shape)
+        state[f"{p}:u"] = np.zeros(shp, np.int32)
+        state[f"{p}:v"] = np.zeros(shp, np.int32)
+        state[f"{p}:s"] = np.zeros(shp, np.uint8)
+    out_names = [o.name for o in sess.get_outputs()]
+    spikes = {p: [] for p in net.pops}
+    vmem = {p: [] for p in net.pops}
+    for _ in range(timesteps):
+        res = dict(zip(out_names, sess.run(out_names, {"input_q": q, **state})))
+        for k in list(state):
+            state[k] = res[f"{k}_next"]
+        for p in net.pops:
+            spikes[p].append(res[f"{p}:s_next"])
+            vmem[p].append(res[f"{p}:v_next"])
+    return ({p: np.stack(v) for p, v in spikes.items()},
+            {p: np.stack(v) for p, v in vmem.items()}, state)
+
+
+def _quantized_graph(ctx):
+    try:
+        from nircompile.passes.pipelines import compile_from_ctx
+    except ImportError as exc:
+        raise UserError("the onnx target needs the compile passes "
+                        "(nircompile.passes.pipelines)") from exc
+    res = compile_from_ctx(ctx)
+    for w in getattr(res, "warnings", []) or []:
+        ctx.warn(w)
+    return res.graph
+
+
+def run(ctx) -> int:
+    g = _quantized_graph(ctx)
+    model = build_model(g)
+    path = ctx.out.file("model.onnx")
+    path.write_bytes(model.SerializeToString())
+    from nircompile.backends.loihi2_sim.network import build_network
+    net = build_network(g)
+    ctx.report["onnx"] = {
+        "file": "model.onnx", "opset": OPSET, "schedule": "aligned",
+        "input": {"name": "input_q", "dtype": "uint8", "shape": ["B", *net.input_shape],
+                  "encoding": f"clip(rint(x * {2 ** net.encoding_bits - 1}), 0, "
+                              f"{2 ** net.encoding_bits - 1})"},
+        "state": {p: {"u": "int32", "v": "int32", "s": "uint8", "shape": ["B", *pop.shape]}
+                  for p, pop in net.pops.items()},
+        "outputs": list(net.outputs),
+        "nodes": len(model.graph.node),
+    }
+    delayed = [n for n, grp in net.groups.items() if grp.delay]
+    if delayed:
+        ctx.warn(f"ONNX export implements the aligned schedule; the synaptic delays of "
+                 f"{len(delayed)} group(s) (pipelined schedule) are not in model.onnx")
+    if ctx.console is not None:
+        ctx.console.print(f"ONNX: {len(model.graph.node)} operators, "
+                          f"{len(net.pops)} populations -> model.onnx")
+    return 0

@@ -1,0 +1,498 @@
+"""Load a NIR file (``.nir``, HDF5) into the IR.
+
+Node mapping (exact unless noted; ``docs/interop.md`` has the derivations):
+
+=============  ===============================================================================
+NIR            IR
+=============  ===============================================================================
+Input/Output   Input (per-sample shape) / Output
+Affine         Linear with bias;  Linear -> Linear
+Scale          (N,): Linear with ``diag(scale)``; (C,H,W) constant over H,W: depthwise 1x1
+               Conv2d (groups=C); other shapes: error
+Conv2d         Conv2d (``'same'``/``'valid'`` padding resolved to numbers)
+SumPool2d      SumPool2d;  AvgPool2d -> AvgPool2d (count_include_pad=True)
+Flatten        Flatten (only a flatten of the whole per-sample shape)
+LIF            LIF, zero reset (or subtract when nircompile wrote it, metadata)
+IF             LIF with beta = 1
+CubaLIF        LIF, only when the synaptic current has no memory (``tau_syn == dt``)
+Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
+Delay          zero delay: identity; non-zero: error (the IR's float semantics has no delays)
+LI, I, CubaLI  error: their output is a membrane value; IR populations output spikes
+=============  ===============================================================================
+
+Several edges into one NIR node are summed: into a neuron they become the population's input
+synapse groups, into any other node an explicit Add node ``<name>.sum`` is inserted.
+
+Continuous-time neurons are discretised with forward Euler at step ``dt`` (graph metadata
+``dt``, else snnTorch's ``1e-4``), which is what snnTorch's ``import_from_nir`` does:
+``tau dv/dt = (v_leak - v) + r I`` gives ``v[t] = beta v[t-1] + g I[t] + (dt/tau) v_leak``
+with ``beta = 1 - dt/tau`` and input gain ``g = r dt / tau``. The IR's LIF has gain 1, so
+``v`` is rescaled by ``1/g``: ``threshold = v_threshold / g``, ``bias = v_leak / r``
+(identical spikes in exact arithmetic; ``g`` within 1e-6 of 1 counts as exactly 1). IF
+(``dv/dt = r I``) is taken as ``v[t] = v[t-1] + r I[t]``, without ``dt``, as snnTorch does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph,
+                           Input, Linear, Output, SumPool2d)
+
+from .torch_file import LoadedModel
+
+DEFAULT_DT = 1e-4  # snnTorch's convention (export_nir.py / import_nir.py)
+GAIN_RTOL = 1e-6
+
+
+class UnsupportedNIR(UserError):
+    """The NIR graph uses nodes or parameters the IR cannot hold exactly (all listed)."""
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def read_nir(path: str | Path):
+    """``nir.read`` with type checking; a graph that fails NIR's own type inference is read
+    without it and left to the IR's shape checks. Bad files raise a one-line UserError."""
+    import h5py
+    import nir
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"NIR file {path} does not exist; check the path")
+    if path.is_dir():
+        raise UserError(f"NIR path {path} is a directory; pass a .nir file")
+    if not h5py.is_hdf5(path):
+        raise UserError(f"{path} is not an HDF5 file, so not a NIR graph (truncated or "
+                        "corrupt?); re-export it with nir.write")
+    try:
+        return nir.read(path)
+    except (ValueError, AssertionError, NotImplementedError, TypeError, IndexError):
+        pass  # type inference failed: try once more without it
+    except Exception as exc:  # h5py/OSError/KeyError: damaged file
+        raise UserError(f"{path} is truncated or corrupt and cannot be read as NIR "
+                        f"({_first_line(exc)}); re-export it with nir.write") from exc
+    try:
+        return nir.read(path, type_check=False)
+    except Exception as exc:
+        raise UserError(f"{path} is not a valid NIR graph ({type(exc).__name__}: "
+                        f"{_first_line(exc)}); re-export it with nir.write") from exc
+
+
+# parameter helpers ---------------------------------------------------------------------------
+def _arr(a) -> np.ndarray:
+    return np.asarray(a, dtype=np.float64)
+
+
+def _collapse(a, shape) -> np.ndarray:
+    """float32 array broadcastable to ``shape``: ``()`` if uniform, ``(C,1,1)`` if constant per
+    channel of a (C,H,W) population, else the full shape."""
+    a = np.broadcast_to(np.asarray(a, np.float32), shape)
+    if a.size and np.all(a == a.flat[0]):
+        return np.array(a.flat[0], dtype=np.float32)
+    if len(shape) == 3 and np.array_equal(a, np.broadcast_to(a[:, :1, :1], shape)):
+        return np.array(a[:, :1, :1], dtype=np.float32)
+    return np.array(a, dtype=np.float32)
+
+
+def _unbroadcast(full: np.ndarray, shape) -> np.ndarray:
+    """The array of ``shape`` that broadcasts to ``full`` (right-aligned numpy rules)."""
+    shape = tuple(shape)
+    lead = full.ndim - len(shape)
+    if lead < 0:
+        return np.ascontiguousarray(full)
+    idx = (0,) * lead + tuple(slice(0, d) for d in shape)
+    out = np.array(full[idx], dtype=np.float32)
+    return out if out.shape == shape else np.array(full, dtype=np.float32)
+
+
+def _meta(node) -> dict:
+    m = getattr(node, "metadata", None)
+    return m if isinstance(m, dict) else {}
+
+
+def _text(v) -> str:
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.ndarray) and v.shape == ():
+        return _text(v[()])
+    return str(v)
+
+
+def _meta_array(meta: dict, key: str, shape_key: str):
+    from nircompile.backends.nir_export import parse_shape
+    if key not in meta:
+        return None
+    a = np.asarray(meta[key], np.float32)
+    shp = parse_shape(meta.get(shape_key, ",".join(map(str, a.shape))))
+    try:
+        return a.reshape(shp)
+    except ValueError:
+        return None
+
+
+def _pair(v, what: str, name: str, problems: list[str]):
+    a = np.atleast_1d(np.asarray(v)).astype(np.int64).ravel()
+    if a.size == 1:
+        return (int(a[0]), int(a[0]))
+    if a.size == 2:
+        return (int(a[0]), int(a[1]))
+    problems.append(f"{name}: {what} {a.tolist()} is not one or two integers")
+    return None
+
+
+class _Converter:
+    def __init__(self, ng, dt: float, input_shape=None):
+        self.ng, self.dt = ng, float(dt)
+        self.graph = Graph()
+        self.problems: list[str] = []
+        self.out: dict[str, str | None] = {}      # NIR node -> IR name of its output
+        self.shapes: dict[str, tuple] = {}        # IR name -> shape
+        self.input_shape = input_shape
+        self.lif_bias_hosts: dict[str, tuple] = {}  # IR synapse -> bias shape for its LIF
+
+    # helpers
+    def _add(self, name, node, inputs):
+        self.graph.add(name, node, inputs)
+        try:
+            msgs = node.check([self.shapes[i] for i in inputs]) if inputs else []
+            if msgs:
+                self.problems += [f"{name} ({node.op}): {m}" for m in msgs]
+                return None
+            self.shapes[name] = tuple(int(s) for s in node.output_shape(
+                [self.shapes[i] for i in inputs]))
+        except Exception as exc:
+            self.problems.append(f"{name} ({node.op}): cannot infer shape ({_first_line(exc)})")
+            return None
+        return name
+
+    def _unique(self, base):
+        return self.graph.unique_name(base)
+
+    def run(self) -> Graph:
+        import networkx as nx
+        import nir
+        ng = self.ng
+        preds: dict[str, list[str]] = {k: [] for k in ng.nodes}
+        dg = nx.DiGraph()
+        dg.add_nodes_from(ng.nodes)
+        for a, b in ng.edges:
+            if a not in ng.nodes or b not in ng.nodes:
+                self.problems.append(f"edge ({a}, {b}) names a node that does not exist")
+                continue
+            preds[b].append(a)
+            dg.add_edge(a, b)
+        if self.problems:
+            raise UnsupportedNIR("NIR graph is malformed: " + "; ".join(self.problems))
+        if not nx.is_directed_acyclic_graph(dg):
+            cyc = [e[0] for e in nx.find_cycle(dg)]
+            raise UnsupportedNIR(f"NIR graph has a recurrent loop through {cyc}; nircompile "
+                                 "supports feed-forward graphs only")
+        inputs = [k for k, n in ng.nodes.items() if isinstance(n, nir.Input)]
+        if len(inputs) != 1:
+            raise UnsupportedNIR(f"NIR graph has {len(inputs)} Input nodes; nircompile needs "
+                                 "exactly one")
+        pos = {k: i for i, k in enumerate(ng.nodes)}
+        for name in nx.lexicographical_topological_sort(dg, key=lambda k: pos[k]):
+            srcs = [self.out.get(p) for p in preds[name]]
+            if any(s is None for s in srcs):
+                self.out[name] = None  # an input already failed
+                continue
+            try:
+                self.out[name] = self._node(name, ng.nodes[name], srcs)
+            except _Fail as f:
+                self.problems.append(f"{name} ({type(ng.nodes[name]).__name__}): {f}")
+                self.out[name] = None
+        if self.problems:
+            uniq = list(dict.fromkeys(self.problems))
+            raise UnsupportedNIR(f"{len(uniq)} NIR node(s) cannot be imported exactly: "
+                                 + "; ".join(uniq))
+        self._restore_lif_biases()
+        g = self.graph
+        g.check()
+        return g
+
+    def _restore_lif_biases(self):
+        """Biases nircompile's exporter moved from a LIF onto its input synapse go back."""
+        g = self.graph
+        for syn, shape in self.lif_bias_hosts.items():
+            cons = g.consumers(syn)
+            if len(cons) != 1 or not isinstance(g.node(cons[0]), LIF):
+                continue
+            lif, sn = g.node(cons[0]), g.node(syn)
+            if lif.bias is not None or sn.bias is None:
+                continue
+            b = np.asarray(sn.bias, np.float32)
+            if isinstance(sn, (Conv2d, ConvTranspose2d)):
+                full = np.broadcast_to(b[:, None, None], self.shapes[cons[0]])
+            else:
+                full = b
+            lif.bias = _unbroadcast(np.asarray(full, np.float32), shape)
+            sn.bias = None
+
+    def _summed(self, name, srcs):
+        if len(srcs) <= 1:
+            return srcs
+        shapes = {self.shapes[s] for s in srcs}
+        if len(shapes) > 1:
+            raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
+        n = self._add(self._unique(f"{name}.sum"), Add(), srcs)
+        if n is None:
+            raise _Fail("cannot sum its inputs")
+        return [n]
+
+    def _one(self, srcs):
+        if not srcs:
+            raise _Fail("has no incoming edge")
+        return srcs
+
+    def _node(self, name, node, srcs):
+        import nir
+        meta = _meta(node)
+        if isinstance(node, nir.Input):
+            shape = np.asarray(node.input_type["input"]).astype(np.int64).ravel()
+            shape = tuple(int(s) for s in shape)
+            if self.input_shape is not None:
+                shape = tuple(self.input_shape)
+            if not shape or min(shape) < 1:
+                raise _Fail(f"input shape {list(shape)} is not a per-sample (C, H, W) or (N,)")
+            self.shapes[name] = shape
+            self.graph.add(name, Input(shape=shape))
+            return name
+        if isinstance(node, nir.Output):
+            srcs = self._summed(name, self._one(srcs))
+            return self._add(name, Output(), srcs)
+        if isinstance(node, (nir.LIF, nir.IF, nir.CubaLIF, nir.Threshold)):
+            return self._neuron(name, node, self._one(srcs), meta)
+        if isinstance(node, (nir.LI, nir.I, nir.CubaLI)):
+            raise _Fail("its output is a membrane value, not spikes; nircompile populations "
+                        "emit spikes (use a spiking readout, or read it as a LIF)")
+        if isinstance(node, nir.NIRGraph):
+            raise _Fail("nested NIR subgraphs (e.g. recurrent RLeaky/RSynaptic) are not "
+                        "supported")
+        srcs = self._summed(name, self._one(srcs))
+        in_shape = self.shapes[srcs[0]]
+        if isinstance(node, nir.Delay):
+            d = _arr(node.delay)
+            if np.all(d == 0):
+                return srcs[0]
+            raise _Fail(f"delay {np.unique(d).tolist()}: the IR's float semantics has no "
+                        "delays (only the pipelined schedule adds them)")
+        if isinstance(node, nir.Affine):
+            w = np.asarray(node.weight, np.float32)
+            if w.ndim != 2:
+                raise _Fail(f"weight of shape {w.shape} is not a matrix")
+            out = self._add(name, Linear(weight=w, bias=np.asarray(node.bias, np.float32)
+                                         .reshape(-1)), srcs)
+            if out is not None and "nircompile.lif_bias_shape" in meta:
+                from nircompile.backends.nir_export import parse_shape
+                self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
+            return out
+        if isinstance(node, nir.Linear):
+            w = np.asarray(node.weight, np.float32)
+            if w.ndim != 2:
+                raise _Fail(f"weight of shape {w.shape} is not a matrix")
+            return self._add(name, Linear(weight=w), srcs)
+        if isinstance(node, nir.Scale):
+            s = np.asarray(node.scale, np.float32)
+            s = np.broadcast_to(s, in_shape) if s.size == 1 else s
+            if s.shape != in_shape:
+                raise _Fail(f"scale of shape {s.shape} does not match its input {in_shape}")
+            if len(in_shape) == 1:
+                return self._add(name, Linear(weight=np.diag(s).astype(np.float32)), srcs)
+            if len(in_shape) == 3 and np.array_equal(s, np.broadcast_to(s[:, :1, :1], s.shape)):
+                c = in_shape[0]
+                w = np.ascontiguousarray(s[:, :1, :1]).reshape(c, 1, 1, 1)
+                return self._add(name, Conv2d(weight=w, groups=c), srcs)
+            raise _Fail("a scale that varies over H, W has no exact IR synapse")
+        if isinstance(node, nir.Conv2d):
+            return self._conv(name, node, srcs, in_shape, meta)
+        if isinstance(node, nir.Conv1d):
+            raise _Fail("Conv1d is not supported (the IR has 2-D convolutions only)")
+        if isinstance(node, (nir.SumPool2d, nir.AvgPool2d)):
+            k = _pair(node.kernel_size, "kernel_size", name, self.problems)
+            s = _pair(node.stride, "stride", name, self.problems)
+            p = _pair(node.padding, "padding", name, self.problems)
+            if None in (k, s, p):
+                raise _Fail("bad pooling parameters")
+            cls = AvgPool2d if isinstance(node, nir.AvgPool2d) else SumPool2d
+            return self._add(name, cls(kernel_size=k, stride=s, padding=p), srcs)
+        if isinstance(node, nir.Flatten):
+            nd = len(in_shape)
+            sd = int(node.start_dim) % nd if nd else 0
+            ed = int(node.end_dim) % nd if nd else 0
+            if nd > 1 and not (sd == 0 and ed == nd - 1) and not all(
+                    in_shape[i] == 1 for i in range(nd) if i < sd or i > ed):
+                raise _Fail(f"flattens dims {int(node.start_dim)}..{int(node.end_dim)} of "
+                            f"{in_shape}; the IR flattens the whole per-sample shape")
+            if nd == 1:
+                return srcs[0]
+            return self._add(name, Flatten(), srcs)
+        raise _Fail("node type not supported by nircompile")
+
+    def _conv(self, name, node, srcs, in_shape, meta):
+        w = np.asarray(node.weight, np.float32)
+        if w.ndim != 4:
+            raise _Fail(f"weight of shape {w.shape} is not [C_out, C_in/groups, kh, kw]")
+        stride = _pair(node.stride, "stride", name, self.problems)
+        dil = _pair(node.dilation, "dilation", name, self.problems)
+        if None in (stride, dil):
+            raise _Fail("bad convolution parameters")
+        pad = node.padding
+        if isinstance(pad, (str, bytes, np.str_)):
+            pad = _text(pad)
+            if pad == "valid":
+                pad = (0, 0)
+            elif pad == "same":
+                if stride != (1, 1) or any((dil[a] * (w.shape[2 + a] - 1)) % 2 for a in (0, 1)):
+                    raise _Fail("padding 'same' with an even kernel or a stride is asymmetric")
+                pad = tuple(dil[a] * (w.shape[2 + a] - 1) // 2 for a in (0, 1))
+            else:
+                raise _Fail(f"padding {pad!r}")
+        else:
+            pad = _pair(pad, "padding", name, self.problems)
+            if pad is None:
+                raise _Fail("bad padding")
+        bias = None if node.bias is None else np.asarray(node.bias, np.float32).reshape(-1)
+        if _text(meta.get("nircompile.bias", "")) == "none" and bias is not None \
+                and not np.any(bias):
+            bias = None
+        groups = int(np.asarray(node.groups))
+        mg = int(np.asarray(meta.get("nircompile.groups", 1)))
+        if groups == 1 and mg > 1:   # nircompile exports grouped convs block-diagonally
+            from nircompile.backends.nir_export import dense_to_grouped
+            wg = dense_to_grouped(w, mg)
+            if wg is not None:
+                w, groups = wg, mg
+        if _text(meta.get("nircompile.op", "")) == "ConvTranspose2d":
+            from nircompile.backends.nir_export import conv_to_transpose_weight
+            tp = _pair(meta.get("nircompile.padding", (0, 0)), "padding", name, self.problems)
+            ir = ConvTranspose2d(weight=conv_to_transpose_weight(w, groups), bias=bias,
+                                 stride=(1, 1), padding=tp, dilation=dil, groups=groups)
+        else:
+            ir = Conv2d(weight=w, bias=bias, stride=stride, padding=pad, dilation=dil,
+                        groups=groups)
+        out = self._add(name, ir, srcs)
+        if out is not None and "nircompile.lif_bias_shape" in meta:
+            from nircompile.backends.nir_export import parse_shape
+            self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
+        return out
+
+    def _neuron(self, name, node, srcs, meta):
+        import nir
+        shapes = {self.shapes[s] for s in srcs}
+        if len(shapes) > 1:
+            raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
+        shape = shapes.pop()
+        dt = self.dt
+        reset = _text(meta.get("nircompile.reset", "zero"))
+        if reset not in ("zero", "subtract"):
+            raise _Fail(f"metadata nircompile.reset={reset!r}")
+
+        def full(a, what):
+            try:
+                return np.broadcast_to(_arr(a), shape)
+            except ValueError:
+                raise _Fail(f"{what} of shape {np.shape(a)} does not fit the population "
+                            f"{shape}") from None
+
+        if isinstance(node, nir.Threshold):
+            thr = full(node.threshold, "threshold")
+            return self._add(name, LIF(beta=np.array(0, np.float32),
+                                       threshold=_collapse(thr, shape), reset="zero"), srcs)
+        v_reset = full(node.v_reset if node.v_reset is not None else 0, "v_reset")
+        if np.any(v_reset != 0):
+            raise _Fail("v_reset != 0; the IR's LIF resets to 0 (or by subtraction)")
+        v_thr = full(node.v_threshold, "v_threshold")
+        if isinstance(node, nir.IF):
+            r = full(node.r, "r")
+            beta, gain, bias = np.ones(shape), r, None
+        else:
+            tau = full(node.tau if isinstance(node, nir.LIF) else node.tau_mem, "tau")
+            r = full(node.r, "r")
+            v_leak = full(node.v_leak, "v_leak")
+            if np.any(~np.isfinite(tau)) or np.any(tau < dt):
+                raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
+                            "forward Euler gives no decay factor in [0, 1]")
+            beta = 1.0 - dt / tau
+            gain = r * dt / tau
+            bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
+            if isinstance(node, nir.CubaLIF):
+                tau_syn = full(node.tau_syn, "tau_syn")
+                alpha = 1.0 - dt / tau_syn
+                if np.any(np.abs(alpha) > 1e-6):
+                    raise _Fail(f"synaptic decay alpha = 1 - dt/tau_syn = "
+                                f"{float(np.max(np.abs(alpha))):g} != 0 needs a current state "
+                                "the IR's LIF does not have")
+                gain = gain * full(node.w_in, "w_in") * (dt / tau_syn)
+        if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
+            raise _Fail("input gain r*dt/tau must be positive and finite")
+        if np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
+            gain = np.ones(shape)
+        thr = v_thr / gain
+        if bias is not None:
+            bias = bias / gain
+        # nircompile's own exports carry the exact float32 beta / bias
+        mb = _meta_array(meta, "nircompile.beta", "nircompile.beta_shape")
+        beta32 = _collapse(beta, shape)
+        if mb is not None:
+            try:
+                if np.allclose(np.broadcast_to(mb, shape), beta, rtol=1e-5, atol=1e-6):
+                    beta32 = mb
+            except ValueError:
+                pass
+        bias32 = None if bias is None else _collapse(bias, shape)
+        mbias = _meta_array(meta, "nircompile.bias", "nircompile.bias_shape")
+        if mbias is not None and bias is not None:
+            try:
+                if np.allclose(np.broadcast_to(mbias, shape), bias, rtol=1e-4, atol=1e-6):
+                    bias32 = mbias
+            except ValueError:
+                pass
+        lif = LIF(beta=beta32, threshold=_collapse(thr, shape), reset=reset, bias=bias32)
+        return self._add(name, lif, srcs)
+
+
+class _Fail(Exception):
+    pass
+
+
+def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
+    """Convert a ``nir.NIRGraph`` to an IR graph (raises :class:`UnsupportedNIR`)."""
+    gmeta = _meta(ng)
+    if dt is None:
+        dt = float(np.asarray(gmeta["dt"])) if "dt" in gmeta else DEFAULT_DT
+    return _Converter(ng, dt, input_shape).run()
+
+
+def load(path: str | Path, input_shape=None, timesteps: int | None = None,
+         dt: float | None = None) -> LoadedModel:
+    """Read and convert a NIR file. ``timesteps`` default: the file's metadata, else None."""
+    ng = read_nir(path)
+    import nir
+    if not isinstance(ng, nir.NIRGraph):
+        raise UserError(f"{path} holds a single NIR {type(ng).__name__}, not a graph")
+    graph = nir_to_graph(ng, dt, input_shape)
+    gmeta = _meta(ng)
+    T = timesteps
+    if T is None and "timesteps" in gmeta:
+        T = int(np.asarray(gmeta["timesteps"]))
+    (inp,) = [graph.node(n) for n in graph.input_names()]
+    source = {"path": str(path), "format": "nir",
+              "producer": _text(gmeta.get("nircompile.producer", "unknown"))}
+    graph.meta["blocks"] = {n: n.split(".")[0] for n in graph.names()}
+    graph.meta["timesteps"] = int(T) if T is not None else None
+    graph.meta["source"] = source
+    return LoadedModel(graph=graph, module=None, input_shape=tuple(inp.shape), timesteps=T,
+                       source=source)
+
+
+def load_from_args(path, args) -> LoadedModel:
+    """CLI entry for ``.nir`` model files (``--input-shape``/``--timesteps`` override)."""
+    return load(path, input_shape=getattr(args, "input_shape", None),
+                timesteps=getattr(args, "timesteps", None))

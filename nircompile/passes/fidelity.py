@@ -1,0 +1,123 @@
+"""Fidelity metrics between two spiking runs of (versions of) the same network.
+
+All functions take spike trains as ``{layer name: uint8 array [T, B, ...]}`` (what
+``nircompile.executor.run_float(...).spikes`` returns) and are reused by every pass that
+reports fidelity (GroupNorm folding, quantization) and by other targets.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def compare_spikes(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) -> dict[str, dict]:
+    """Per layer present in both: ``agreement`` (fraction of identical spikes over all
+    timesteps, samples and neurons), ``rate_mae`` (mean over neurons of |rate_ref - rate_test|,
+    rates = spike count / T), ``rate_ref`` and ``rate_test`` (mean firing rates)."""
+    out = {}
+    for name, r in ref.items():
+        if name not in test:
+            continue
+        t = test[name]
+        if r.shape != t.shape:
+            raise ValueError(f"{name}: spike shapes differ {r.shape} vs {t.shape}")
+        r8, t8 = r.astype(np.uint8), t.astype(np.uint8)
+        rr, tr = r8.mean(axis=0, dtype=np.float64), t8.mean(axis=0, dtype=np.float64)
+        out[name] = {"agreement": float((r8 == t8).mean()),
+                     "rate_mae": float(np.abs(rr - tr).mean()),
+                     "rate_ref": float(rr.mean()), "rate_test": float(tr.mean())}
+    return out
+
+
+def summarize(per_layer: dict[str, dict], output_layers: list[str] | None = None) -> dict:
+    """Mean / min agreement over layers and the firing-rate MAE of the output layers."""
+    if not per_layer:
+        return {"mean_agreement": None, "min_agreement": None, "output_rate_mae": None}
+    ag = {k: v["agreement"] for k, v in per_layer.items()}
+    worst = min(ag, key=ag.get)
+    outs = [k for k in (output_layers or []) if k in per_layer]
+    return {"mean_agreement": float(np.mean(list(ag.values()))),
+            "min_agreement": ag[worst], "worst_layer": worst,
+            "output_rate_mae": (float(np.mean([per_layer[k]["rate_mae"] for k in outs]))
+                                if outs else None)}
+
+
+def keypoint_peaks(spikes: np.ndarray, min_rate: float = 0.3,
+                   max_peaks: int = 100) -> list[list[tuple[int, int]]]:
+    """Peaks of the keypoint heatmap per sample.
+
+    ``spikes``: ``[T, B, 1, H, W]`` (or ``[T, B, H, W]``). The heatmap is the mean firing
+    rate over T; a pixel is a peak where it equals the 3x3 max-pooled heatmap (max-pool
+    suppression, as CenterNet decoding) and its rate is at least ``min_rate``; at most
+    ``max_peaks`` strongest per sample. Returns per sample a list of ``(row, col)``.
+    """
+    s = np.asarray(spikes, dtype=np.float32)
+    if s.ndim == 5:
+        s = s[:, :, 0]
+    rate = torch.from_numpy(s.mean(axis=0))[:, None]  # [B, 1, H, W]
+    pooled = F.max_pool2d(rate, 3, stride=1, padding=1)
+    keep = (rate == pooled) & (rate >= min_rate)
+    out = []
+    for b in range(rate.shape[0]):
+        idx = torch.nonzero(keep[b, 0])
+        vals = rate[b, 0][keep[b, 0]]
+        order = torch.argsort(vals, descending=True, stable=True)[:max_peaks]
+        out.append([(int(i), int(j)) for i, j in idx[order].tolist()])
+    return out
+
+
+def match_peaks(ref: list[tuple[int, int]], test: list[tuple[int, int]],
+                radius: int = 1) -> int:
+    """Greedy one-to-one matches with Chebyshev distance <= ``radius``."""
+    used = set()
+    n = 0
+    for (i, j) in ref:
+        for k, (a, b) in enumerate(test):
+            if k not in used and abs(a - i) <= radius and abs(b - j) <= radius:
+                used.add(k)
+                n += 1
+                break
+    return n
+
+
+def keypoint_agreement(ref: np.ndarray, test: np.ndarray, min_rate: float = 0.3,
+                       radius: int = 1, max_peaks: int = 100) -> dict:
+    """Agreement of decoded keypoints (see :func:`keypoint_peaks`) of two keypoint-output
+    spike trains: precision/recall/F1 of test peaks against reference peaks, matched within
+    ``radius`` pixels. With no peaks on either side all three are 1.0."""
+    rp = keypoint_peaks(ref, min_rate, max_peaks)
+    tp = keypoint_peaks(test, min_rate, max_peaks)
+    n_ref = sum(len(p) for p in rp)
+    n_test = sum(len(p) for p in tp)
+    matched = sum(match_peaks(r, t, radius) for r, t in zip(rp, tp))
+    prec = matched / n_test if n_test else (1.0 if n_ref == 0 else 0.0)
+    rec = matched / n_ref if n_ref else (1.0 if n_test == 0 else 0.0)
+    f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+    return {"precision": prec, "recall": rec, "f1": f1, "ref_peaks": n_ref,
+            "test_peaks": n_test, "matched": matched, "min_rate": min_rate, "radius": radius}
+
+
+def keypoint_layer(graph) -> str | None:
+    """The LIF read by the graph's first Output when that output has one channel (the
+    detector's keypoint heatmap); None otherwise."""
+    from nircompile.ir import LIF
+    outs = graph.output_names()
+    if not outs:
+        return None
+    (src,) = graph.inputs(outs[0])
+    shapes = graph.infer_shapes()
+    if isinstance(graph.node(src), LIF) and len(shapes[src]) == 3 and shapes[src][0] == 1:
+        return src
+    return None
+
+
+def fidelity_report(ref: dict[str, np.ndarray], test: dict[str, np.ndarray],
+                    output_layers: list[str], kp_layer: str | None) -> dict:
+    """Per-layer comparison + summary + keypoint agreement (when ``kp_layer``)."""
+    per = compare_spikes(ref, test)
+    rep = {"summary": summarize(per, output_layers), "per_layer": per}
+    if kp_layer and kp_layer in ref and kp_layer in test:
+        rep["keypoints"] = keypoint_agreement(ref[kp_layer], test[kp_layer])
+    return rep

@@ -1,0 +1,217 @@
+"""Normalization folding: BatchNorm (exact) and GroupNorm (calibrated, approximate).
+
+Both fold a per-output-channel affine ``y[c] = A[c] * z[c] + B[c]`` into the synapse ``z``
+that precedes the norm: weights are scaled along the output-channel axis (``Conv2d``/
+``Linear`` weight dim 0; ``ConvTranspose2d`` weight dim 1 per group) and the bias becomes
+``A * b + B``. The norm node is removed and its consumers read the synapse.
+
+* BatchNorm (eval statistics): ``A = w / sqrt(var + eps)``, ``B = b - mean * A``; exact up to
+  float rounding.
+* GroupNorm normalizes with the statistics of each input, so no fold is exact. The pass runs
+  the float graph for ``T`` steps on calibration frames, records per-sample, per-timestep
+  group statistics of each GN input, freezes them with an *estimator*, and folds
+  ``A[c] = gamma[c] * k[g(c)]``, ``B[c] = beta[c] - A[c] * mu[g(c)]``. Estimators:
+
+  - ``pooled``: ``mu`` and ``var`` over all timesteps, frames and pixels of the group
+    (``var`` includes the between-timestep spread); ``k = 1/sqrt(var + eps)``.
+  - ``per-timestep``: means over (t, frame) of the per-sample, per-timestep ``mu`` and
+    ``var`` (GN's own normalization, averaged); ``k = 1/sqrt(mean var + eps)``.
+  - ``affine-mean``: the mean over (t, frame) of GN's actual affine
+    ``x -> (x - mu_t) / sd_t``: ``k = mean(1/sd_t)``, ``mu = mean(mu_t/sd_t) / k``.
+
+  ``auto`` evaluates the candidate estimators (default ``pooled`` and ``per-timestep``;
+  ``affine-mean`` when requested or listed in ``candidates``) on held-out frames (per-layer spike agreement, output
+  firing-rate MAE, keypoint agreement) and picks the highest mean per-layer agreement (ties:
+  the order above). GN statistics are measured on the graph *after* BatchNorm folding and
+  before any GN is folded, i.e. all GNs are frozen from one calibration run of the original
+  network (each GN sees the statistics it sees in the unfolded network).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.ir import BatchNorm2d, Conv2d, ConvTranspose2d, Graph, GroupNorm, Linear
+
+from .calibrate import run_with_stats
+from .fidelity import fidelity_report, keypoint_layer
+
+ESTIMATORS = ("pooled", "per-timestep", "affine-mean")
+#: evaluated (and chosen from by ``auto``) unless ``candidates`` says otherwise; each costs one
+#: float run of T steps on the calibration + held-out frames.
+DEFAULT_CANDIDATES = ("pooled", "per-timestep")
+
+
+def _out_channels_of(node, c: int):
+    """Function scaling ``node``'s weight along output channels by ``A`` (length ``c``)."""
+    if isinstance(node, (Conv2d, Linear)):
+        def scale(w, A):
+            return w * A.reshape((-1,) + (1,) * (w.ndim - 1))
+        return scale
+    if isinstance(node, ConvTranspose2d):
+        G = node.groups
+
+        def scale(w, A):
+            cin, cog = w.shape[:2]
+            a = A.reshape(G, cog)  # out channel g * cog + j
+            ws = w.reshape((G, cin // G, cog) + w.shape[2:])
+            ws = ws * a[:, None, :, None, None]
+            return ws.reshape(w.shape)
+        return scale
+    return None
+
+
+def fold_affine(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray) -> str:
+    """Fold ``y = A * z + B`` (per channel) of norm node ``norm_name`` into its input
+    synapse and remove the norm node. Returns the synapse's name."""
+    (src,) = graph.inputs(norm_name)
+    syn = graph.node(src)
+    scale = _out_channels_of(syn, len(A))
+    norm = graph.node(norm_name)
+    if scale is None:
+        raise UserError(f"{norm_name} ({norm.op}) follows {src} ({syn.op}); only a norm right "
+                        "after a Conv2d, ConvTranspose2d or Linear can be folded; move the "
+                        "norm or remove it")
+    if len(graph.consumers(src)) > 1 or graph.inputs(norm_name).count(src) != 1:
+        raise UserError(f"{src} feeds {norm_name} and other layers ({graph.consumers(src)}); "
+                        "the norm cannot be folded into it; give the norm its own conv")
+    A = np.asarray(A, np.float64)
+    B = np.asarray(B, np.float64)
+    w = syn.weight.astype(np.float64)
+    syn.weight = scale(w, A).astype(np.float32)
+    b = np.zeros(len(A)) if syn.bias is None else syn.bias.astype(np.float64)
+    syn.bias = (A * b + B).astype(np.float32)
+    graph.redirect(norm_name, src)
+    graph.remove(norm_name)
+    return src
+
+
+class FoldBatchNorm:
+    """Fold every BatchNorm2d into the preceding conv / transposed conv / linear (exact)."""
+
+    name = "fold-batchnorm"
+
+    def __init__(self):
+        self.report = {}
+
+    def __call__(self, graph: Graph):
+        names = graph.of_type(BatchNorm2d)
+        for n in names:
+            bn = graph.node(n)
+            A = bn.weight.astype(np.float64) / np.sqrt(bn.var.astype(np.float64) + bn.eps)
+            B = bn.bias.astype(np.float64) - bn.mean.astype(np.float64) * A
+            fold_affine(graph, n, A, B)
+        self.report = {"folded": names}
+        return graph, bool(names)
+
+
+def estimate(stats: dict[str, np.ndarray], estimator: str, eps: float):
+    """Frozen per-group ``(mu, k)`` from recorded ``mean/var [T, B, G]``: GN output
+    ``(x - mu) * k`` (before gamma/beta)."""
+    mu_t = stats["mean"].astype(np.float64)
+    var_t = stats["var"].astype(np.float64)
+    if estimator == "pooled":
+        mu = mu_t.mean(axis=(0, 1))
+        var = (var_t + mu_t ** 2).mean(axis=(0, 1)) - mu ** 2
+        return mu, 1.0 / np.sqrt(np.maximum(var, 0.0) + eps)
+    if estimator == "per-timestep":
+        return mu_t.mean(axis=(0, 1)), 1.0 / np.sqrt(var_t.mean(axis=(0, 1)) + eps)
+    if estimator == "affine-mean":
+        inv = 1.0 / np.sqrt(var_t + eps)
+        k = inv.mean(axis=(0, 1))
+        return (mu_t * inv).mean(axis=(0, 1)) / k, k
+    raise UserError(f"unknown GroupNorm estimator {estimator!r}; use auto or one of "
+                    f"{', '.join(ESTIMATORS)}")
+
+
+def fold_groupnorms(graph: Graph, gn_stats: dict, estimator: str) -> Graph:
+    """A copy of ``graph`` with every GroupNorm frozen by ``estimator`` and folded."""
+    g = graph.copy()
+    for n in g.of_type(GroupNorm):
+        gn = g.node(n)
+        mu, k = estimate(gn_stats[n], estimator, gn.eps)
+        C = gn.weight.shape[0]
+        grp = np.arange(C) // (C // gn.num_groups)
+        gamma, beta = gn.weight.astype(np.float64), gn.bias.astype(np.float64)
+        A = gamma * k[grp]
+        B = beta - A * mu[grp]
+        fold_affine(g, n, A, B)
+    return g
+
+
+class FoldGroupNorm:
+    """Calibrated GroupNorm folding (see module docstring).
+
+    ``calib``: calibration frames ``[N, ...]``; ``heldout``: frames for the fidelity report;
+    ``estimator``: ``auto`` or one of :data:`ESTIMATORS`; ``calib_note``: where the frames
+    came from (copied into the report). After the pass: ``report`` (per-estimator fidelity,
+    choice and reason), ``lif_stats`` (membrane/input maxima of the chosen folded graph on
+    the calibration frames, reused by quantization) and ``heldout_spikes`` (the chosen folded
+    graph's spikes on the held-out frames, the reference for quantization fidelity).
+    """
+
+    name = "fold-groupnorm"
+
+    def __init__(self, calib: np.ndarray, heldout: np.ndarray, timesteps: int,
+                 estimator: str = "auto", calib_note: str = "",
+                 candidates: tuple[str, ...] | None = None):
+        if estimator != "auto" and estimator not in ESTIMATORS:
+            raise UserError(f"--gn-estimator {estimator!r} is unknown; use auto or one of "
+                            f"{', '.join(ESTIMATORS)}")
+        self.calib, self.heldout = np.asarray(calib, np.float32), np.asarray(heldout, np.float32)
+        self.timesteps, self.estimator, self.calib_note = int(timesteps), estimator, calib_note
+        cands = list(candidates or DEFAULT_CANDIDATES)
+        for c in cands:
+            if c not in ESTIMATORS:
+                raise UserError(f"unknown GroupNorm estimator {c!r}; use {', '.join(ESTIMATORS)}")
+        if estimator != "auto" and estimator not in cands:
+            cands.append(estimator)
+        self.candidates = tuple(cands)
+        self.report: dict = {}
+        self.lif_stats: dict | None = None
+        self.heldout_spikes: dict | None = None
+        self.heldout_reference: dict | None = None
+
+    def __call__(self, graph: Graph):
+        gns = graph.of_type(GroupNorm)
+        if not gns:
+            self.report = {"folded": []}
+            return graph, False
+        t0 = time.perf_counter()
+        T, nc = self.timesteps, len(self.calib)
+        both = np.concatenate([self.calib, self.heldout])
+        ref = run_with_stats(graph, both, T, n_stats=nc, gn=True, lif=False)
+        ref_h = {k: v[:, nc:] for k, v in ref.spikes.items()}
+        outs = [graph.inputs(o)[0] for o in graph.output_names()]
+        kp = keypoint_layer(graph)
+        per_est, runs = {}, {}
+        for est in self.candidates:
+            folded = fold_groupnorms(graph, ref.gn, est)
+            run = run_with_stats(folded, both, T, n_stats=nc, gn=False, lif=True)
+            test_h = {k: v[:, nc:] for k, v in run.spikes.items()}
+            per_est[est] = fidelity_report(ref_h, test_h, outs, kp)
+            runs[est] = (folded, run, test_h)
+        cands = self.candidates
+        scores = {e: per_est[e]["summary"]["mean_agreement"] for e in cands}
+        if self.estimator == "auto":
+            chosen = max(cands, key=lambda e: (scores[e], -cands.index(e)))
+            ranking = ", ".join(f"{e} {scores[e]:.4f}" for e in
+                                sorted(cands, key=lambda e: -scores[e]))
+            why = (f"auto: highest mean per-layer spike agreement with the unfolded float "
+                   f"model on the held-out frames ({ranking})")
+        else:
+            chosen = self.estimator
+            why = f"requested with --gn-estimator {chosen}"
+        folded, run, test_h = runs[chosen]
+        self.lif_stats, self.heldout_spikes, self.heldout_reference = run.lif, test_h, ref_h
+        self.report = {
+            "folded": gns, "estimators": per_est, "chosen": chosen, "reason": why,
+            "calibration": {"frames": int(nc), "heldout_frames": int(len(self.heldout)),
+                            "frame_shape": list(self.calib.shape[1:]), "timesteps": T,
+                            "source": self.calib_note},
+            "seconds": round(time.perf_counter() - t0, 3),
+        }
+        return folded, True

@@ -1,0 +1,251 @@
+"""Chip profiles and resource-limit checks.
+
+A profile is a JSON file (``nircompile/profiles/loihi1.json``, ``loihi2.json``, or a user's
+file given with ``--profile FILE``) with sections ``constants``, ``systems`` and ``energy``;
+every entry is ``{"value": V, "source": "public source"}`` or
+``{"value": V, "assumption": true, "note": "why"}``. :func:`load_profile` validates it.
+
+Checks (:func:`check_limits`, per population = LIF and per synapse group), with the
+*smallest legal tile* of a population being one neuron (tiles may split channels and pixels):
+
+* ``fan_in``: synapses per neuron, summed over the population's groups (conv
+  ``C_in/groups * kh * kw``; transposed conv ``C_in/groups * ceil(kh/sh) * ceil(kw/sw)``;
+  linear ``N_in``; pooling ``kh * kw``) must not exceed ``input_axons_per_core``: each
+  presynaptic neuron of the tile's receptive field arrives on its own input axon, so this is
+  also the input axons the smallest tile needs (``input_axons``).
+* ``synapse_memory``: the smallest tile's synapses (``fan_in * weight_bits``) must fit
+  ``synapse_memory_bits_per_core`` (same count with or without ``conv_weight_sharing``: one
+  neuron uses one kernel slice).
+* ``neurons_per_core``: reported per population as the minimum number of cores
+  ``ceil(neurons / neurons_per_core)`` (a tile of one neuron always fits); the total is
+  compared with ``usable_cores`` and the systems (information, not a violation).
+* bit widths (quantized graphs): ``|weight_mant| <= 2**(weight_bits-1) - 1`` (and
+  ``>= -2**(weight_bits-1)``), ``weight_exp_min <= weight_exp <= weight_exp_max``,
+  ``0 < vth_mant < 2**vth_bits``, ``bias_mant`` within ``bias_mant_bits`` signed,
+  ``0 <= bias_exp <= bias_exp_max``, ``du, dv < 2**decay_bits``, ``delay <= max_delay``.
+
+All violations are returned at once; ``strict`` turns them into one :class:`UserError`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.ir import Conv2d, ConvTranspose2d, Graph, Linear, SumPool2d
+
+REQUIRED = {
+    "constants": ["cores_per_chip", "usable_cores", "mesh_rows", "mesh_cols",
+                  "neurons_per_core", "input_axons_per_core", "output_axons_per_core",
+                  "synapse_memory_bits_per_core", "weight_bits", "weight_exp_min",
+                  "weight_exp_max", "vth_bits", "bias_mant_bits", "bias_exp_max", "decay_bits",
+                  "delay_bits", "max_delay", "conv_weight_sharing"],
+    "systems": ["oheo-gulch", "kapoho-point", "hala-point"],
+}
+SIGNED_OK = {"weight_exp_min"}
+BUILTIN = ("loihi1", "loihi2")
+
+
+class Profile(dict):
+    """A validated profile; ``p["neurons_per_core"]`` is the value, ``p.entries`` the raw."""
+
+    def __init__(self, name: str, values: dict, raw: dict, path: str):
+        super().__init__(values)
+        self.name, self.raw, self.path = name, raw, path
+
+    @property
+    def systems(self) -> dict[str, int]:
+        return {k: v["value"] for k, v in self.raw.get("systems", {}).items()}
+
+
+def _fail(where: str, key: str, problem: str, fix: str):
+    raise UserError(f"profile {where}: {key} {problem}; {fix}")
+
+
+def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
+    """Load and validate a built-in profile (``loihi1``, ``loihi2``) or a JSON file."""
+    name = str(name_or_path)
+    if name in BUILTIN:
+        text = resources.files("nircompile").joinpath(f"profiles/{name}.json").read_text()
+        where = f"{name} (built-in)"
+    else:
+        p = Path(name)
+        if not p.is_file():
+            raise UserError(f"--profile {name!r} is neither a built-in profile "
+                            f"({', '.join(BUILTIN)}) nor an existing JSON file; check the name")
+        text, where = p.read_text(), str(p)
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise UserError(f"profile {where} is not valid JSON ({exc}); fix the file") from exc
+    if not isinstance(raw, dict):
+        raise UserError(f"profile {where} must be a JSON object with 'constants' and 'systems'")
+    values = {}
+    for section in ("constants", "systems", "energy"):
+        entries = raw.get(section, {})
+        if not isinstance(entries, dict):
+            _fail(where, f"'{section}'", "is not an object", "make it {name: {value, source}}")
+        needed = REQUIRED.get(section, [])
+        for key in needed:
+            if key not in entries:
+                _fail(where, f"{section}.{key}", "is missing",
+                      f'add "{key}": {{"value": ..., "source": "..."}} or mark it '
+                      '"assumption": true')
+        for key, e in entries.items():
+            full = f"{section}.{key}"
+            if not isinstance(e, dict) or "value" not in e:
+                _fail(where, full, "has no 'value'", 'write {"value": V, "source": "..."}')
+            if not (isinstance(e.get("source"), str) and e["source"].strip()) and \
+                    e.get("assumption") is not True:
+                _fail(where, full, "names no source", 'add "source": "..." or '
+                      '"assumption": true')
+            v = e["value"]
+            if key == "conv_weight_sharing":
+                if not isinstance(v, bool):
+                    _fail(where, full, f"is {v!r}, not true/false", "use true or false")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                _fail(where, full, f"is {v!r}, not a number", "use a number")
+            elif v < 0 and key not in SIGNED_OK:
+                _fail(where, full, f"is negative ({v})", "use a value >= 0")
+            if section == "constants":
+                values[key] = v
+    return Profile(raw.get("name", Path(name).stem), values, raw, where)
+
+
+def _ceil_div(a, b):
+    return -(-a // b)
+
+
+def group_fan_in(node) -> int:
+    """Synapses per target neuron of one synapse group."""
+    if isinstance(node, Conv2d):
+        return int(node.weight.shape[1] * node.weight.shape[2] * node.weight.shape[3])
+    if isinstance(node, ConvTranspose2d):
+        kh, kw = node.weight.shape[2:]
+        return int(node.weight.shape[0] // node.groups * _ceil_div(kh, node.stride[0])
+                   * _ceil_div(kw, node.stride[1]))
+    if isinstance(node, Linear):
+        return int(node.weight.shape[1])
+    if isinstance(node, SumPool2d):
+        return int(node.kernel_size[0] * node.kernel_size[1])
+    raise TypeError(type(node).__name__)
+
+
+def _fan_in_text(node) -> str:
+    if isinstance(node, Conv2d):
+        c, kh, kw = node.weight.shape[1:]
+        return f"{c}x{kh}x{kw}"
+    if isinstance(node, ConvTranspose2d):
+        kh, kw = node.weight.shape[2:]
+        return (f"{node.weight.shape[0] // node.groups}x{_ceil_div(kh, node.stride[0])}x"
+                f"{_ceil_div(kw, node.stride[1])}")
+    if isinstance(node, Linear):
+        return str(node.weight.shape[1])
+    return f"{node.kernel_size[0]}x{node.kernel_size[1]}"
+
+
+def check_limits(graph: Graph, profile: Profile) -> tuple[list[dict], dict]:
+    """``(violations, per_population)`` for a lowered (optionally quantized) graph."""
+    P = profile
+    shapes = graph.infer_shapes()
+    viol, pops = [], {}
+    wmax = 2 ** (int(P["weight_bits"]) - 1) - 1
+    wmin = -(2 ** (int(P["weight_bits"]) - 1))
+    total_cores = 0
+
+    def add(layer, check, value, limit, msg):
+        viol.append({"layer": layer, "check": check, "value": value, "limit": limit,
+                     "message": msg})
+
+    for n in graph.lif_names():
+        lif = graph.node(n)
+        groups = [g for g in graph.inputs(n) if graph.node(g).is_synapse]
+        fans = {g: group_fan_in(graph.node(g)) for g in groups}
+        fan = sum(fans.values())
+        neurons = int(np.prod(shapes[n]))
+        cores = _ceil_div(neurons, int(P["neurons_per_core"]))
+        total_cores += cores
+        mem_bits = fan * int(P["weight_bits"])
+        pops[n] = {"neurons": neurons, "fan_in": fan, "groups": fans,
+                   "tile_input_axons": fan, "tile_synapse_bits": mem_bits,
+                   "min_cores_by_neurons": cores}
+        detail = " + ".join(f"{g} {_fan_in_text(graph.node(g))}={fans[g]:,}" for g in groups)
+        if fan > P["input_axons_per_core"]:
+            add(n, "input_axons", fan, P["input_axons_per_core"],
+                f"{n}: fan-in {fan:,} ({detail}) needs {fan:,} input axons for the smallest "
+                f"tile (1 neuron) > input_axons_per_core {P['input_axons_per_core']:,}")
+        if mem_bits > P["synapse_memory_bits_per_core"]:
+            add(n, "synapse_memory", mem_bits, P["synapse_memory_bits_per_core"],
+                f"{n}: smallest tile needs {mem_bits:,} synapse bits ({fan:,} x "
+                f"{P['weight_bits']} bit) > synapse_memory_bits_per_core "
+                f"{P['synapse_memory_bits_per_core']:,}")
+        q = lif.quant
+        if q is not None:
+            vmax = 2 ** int(P["vth_bits"]) - 1
+            vth = np.asarray(q.vth_mant)
+            if vth.max() > vmax or vth.min() < 1:
+                add(n, "vth_bits", int(vth.max()), vmax,
+                    f"{n}: vth_mant in {int(vth.min())}..{int(vth.max())} outside 1..{vmax}")
+            bm = np.asarray(q.bias_mant)
+            bhi, blo = 2 ** (int(P["bias_mant_bits"]) - 1) - 1, -(2 ** (int(P["bias_mant_bits"]) - 1))
+            if bm.size and (bm.max() > bhi or bm.min() < blo):
+                add(n, "bias_mant_bits", int(np.abs(bm).max()), bhi,
+                    f"{n}: bias_mant in {int(bm.min())}..{int(bm.max())} outside {blo}..{bhi}")
+            if not 0 <= q.bias_exp <= P["bias_exp_max"]:
+                add(n, "bias_exp", int(q.bias_exp), P["bias_exp_max"],
+                    f"{n}: bias_exp {q.bias_exp} outside 0..{P['bias_exp_max']}")
+            dmax = 2 ** int(P["decay_bits"]) - 1
+            for k in ("du", "dv"):
+                if not 0 <= getattr(q, k) <= dmax:
+                    add(n, "decay_bits", int(getattr(q, k)), dmax,
+                        f"{n}: {k} {getattr(q, k)} outside 0..{dmax}")
+        for g in groups:
+            node = graph.node(g)
+            if node.delay > P["max_delay"] or node.delay >= 2 ** int(P["delay_bits"]):
+                add(g, "delay", int(node.delay), P["max_delay"],
+                    f"{g}: delay {node.delay} > max_delay {P['max_delay']}")
+            if node.weight_mant is not None:
+                wm = np.asarray(node.weight_mant)
+                if wm.size and (wm.max() > wmax or wm.min() < wmin):
+                    add(g, "weight_bits", int(np.abs(wm).max()), wmax,
+                        f"{g}: weight_mant in {int(wm.min())}..{int(wm.max())} outside "
+                        f"{wmin}..{wmax} ({P['weight_bits']} bit)")
+                e = node.weight_exp
+                if e is not None and not P["weight_exp_min"] <= e <= P["weight_exp_max"]:
+                    add(g, "weight_exp", int(e), P["weight_exp_max"],
+                        f"{g}: weight_exp {e} outside {P['weight_exp_min']}.."
+                        f"{P['weight_exp_max']}")
+    per_chip = int(P["usable_cores"])
+    summary = {"min_cores_by_neurons": total_cores,
+               "chips_by_neurons": _ceil_div(total_cores, per_chip),
+               "fits_systems": {s: total_cores <= c * per_chip
+                                for s, c in profile.systems.items()}}
+    return viol, {"populations": pops, "summary": summary}
+
+
+class CheckLimits:
+    """Pass: record every limit violation (no graph change); ``strict`` raises UserError."""
+
+    name = "check-limits"
+
+    def __init__(self, profile: Profile | str = "loihi2", strict: bool = False):
+        self.profile = profile if isinstance(profile, Profile) else load_profile(profile)
+        self.strict = strict
+        self.report: dict = {}
+        self.violations: list[dict] = []
+
+    def __call__(self, graph: Graph):
+        viol, info = check_limits(graph, self.profile)
+        self.violations = viol
+        self.report = {"profile": self.profile.name, "profile_file": self.profile.path,
+                       "violations": viol, **info}
+        if viol and self.strict:
+            raise UserError(f"{len(viol)} chip-limit violation(s) with profile "
+                            f"{self.profile.name} (--strict): "
+                            + "; ".join(v["message"] for v in viol))
+        return graph, False

@@ -1,0 +1,288 @@
+"""Lowering to populations and synapse groups.
+
+After these passes (and the norm folds) a graph holds only ``Input``, ``Output``, ``LIF``,
+synapse nodes (``Conv2d``, ``ConvTranspose2d``, ``Linear``, ``SumPool2d``, ``AvgPool2d``) and
+``Flatten`` (only between a LIF/Input and a Linear):
+
+* every synapse node has exactly one input (Input, LIF or Flatten), ``bias=None``, and only
+  LIF consumers: it is one *synapse group*;
+* every LIF's inputs are one or more synapse groups; their sum is the population input;
+* the per-channel biases live in ``LIF.bias`` (shape ``(C, 1, 1)`` or ``(N,)``);
+* Outputs read LIFs.
+
+Naming: a synapse ``D`` split per source ``S`` becomes ``D[S]`` (``ub4_4.conv.conv[ub4_4.up.lif]``);
+if the same source occurs twice the second copy is ``D[S].1`` (``Graph.unique_name``). Nested
+concatenations are flattened first, so ``cat(up, cat(c2, pool))`` gives three groups.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.ir import (LIF, SYNAPSE_TYPES, Add, Concat, Conv2d, ConvTranspose2d,
+                           Flatten, Graph, GraphError, Input, Linear, Output)
+
+SPIKE_SOURCES = (LIF, Input)
+
+
+def _replace_with_many(graph: Graph, dst: str, old: str, new: list[str]) -> None:
+    ins = []
+    for i in graph.inputs(dst):
+        ins.extend(new if i == old else [i])
+    graph.set_inputs(dst, ins)
+
+
+def _move_consumers_to_groups(graph: Graph, syn: str, groups: list[str]) -> None:
+    for dst in graph.consumers(syn):
+        node = graph.node(dst)
+        if not isinstance(node, (LIF, Add)):
+            raise UserError(f"{syn} ({graph.node(syn).op}) feeds {dst} ({node.op}); after a "
+                            "split only a LIF (or an Add feeding one) may read a synapse; put "
+                            "a LIF after the synapse")
+        _replace_with_many(graph, dst, syn, groups)
+
+
+def _group_copy(syn, **changes):
+    g = copy.deepcopy(syn)
+    for k, v in changes.items():
+        setattr(g, k, v)
+    return g
+
+
+class LowerConcat:
+    """Replace channel concatenations by synapse groups (module docstring)."""
+
+    name = "lower-concat"
+
+    def __init__(self):
+        self.report = {}
+
+    def __call__(self, graph: Graph):
+        cats = graph.of_type(Concat)
+        if not cats:
+            return graph, False
+        shapes = graph.infer_shapes()
+        # flatten nested concatenations
+        for c in cats:
+            while any(isinstance(graph.node(i), Concat) for i in graph.inputs(c)):
+                ins = []
+                for i in graph.inputs(c):
+                    ins.extend(graph.inputs(i) if isinstance(graph.node(i), Concat) else [i])
+                graph.set_inputs(c, ins)
+        split = {}
+        for c in cats:
+            if c not in graph:
+                continue
+            srcs = graph.inputs(c)
+            sizes = [shapes[s][0] for s in srcs]
+            bounds = np.cumsum([0] + sizes)
+            for d in graph.consumers(c):
+                node = graph.node(d)
+                if isinstance(node, Concat):
+                    continue  # already flattened into d
+                if isinstance(node, (Conv2d, ConvTranspose2d)):
+                    if node.groups != 1:
+                        raise UserError(f"{d}: a grouped convolution (groups={node.groups}) "
+                                        f"reads the concatenation {c}; not supported")
+                    if graph.inputs(d) != [c]:
+                        raise UserError(f"{d}: unexpected inputs {graph.inputs(d)}")
+                    groups = []
+                    for k, s in enumerate(srcs):
+                        lo, hi = int(bounds[k]), int(bounds[k + 1])
+                        w = node.weight[:, lo:hi] if isinstance(node, Conv2d) else node.weight[lo:hi]
+                        name = graph.unique_name(f"{d}[{s}]")
+                        graph.add(name, _group_copy(node, weight=np.ascontiguousarray(w),
+                                                    bias=node.bias if k == 0 else None), [s])
+                        groups.append(name)
+                    _move_consumers_to_groups(graph, d, groups)
+                    graph.remove(d)
+                    split[d] = groups
+                elif isinstance(node, Flatten):
+                    hw = int(np.prod(shapes[c][1:]))
+                    for lin in graph.consumers(d):
+                        ln = graph.node(lin)
+                        if not isinstance(ln, Linear):
+                            raise UserError(f"{d} (Flatten of concatenation {c}) feeds {lin} "
+                                            f"({ln.op}); only a Linear may read it")
+                        groups = []
+                        for k, s in enumerate(srcs):
+                            fl = graph.unique_name(f"{d}[{s}]")
+                            graph.add(fl, Flatten(), [s])
+                            lo, hi = int(bounds[k]) * hw, int(bounds[k + 1]) * hw
+                            name = graph.unique_name(f"{lin}[{s}]")
+                            graph.add(name, _group_copy(
+                                ln, weight=np.ascontiguousarray(ln.weight[:, lo:hi]),
+                                bias=ln.bias if k == 0 else None), [fl])
+                            groups.append(name)
+                        _move_consumers_to_groups(graph, lin, groups)
+                        graph.remove(lin)
+                        split[lin] = groups
+                    graph.remove(d)
+                else:
+                    raise UserError(f"{d} ({node.op}) reads the concatenation {c}; only "
+                                    "Conv2d, ConvTranspose2d and Flatten->Linear can be split "
+                                    "into synapse groups; put a convolution after the concat")
+            graph.remove(c)
+        self.report = {"concats": cats, "split": split}
+        return graph, True
+
+
+class LowerAdd:
+    """Remove ``Add`` nodes.
+
+    * an Add of synapse outputs read by LIFs: the LIFs read the synapses directly (several
+      inputs of a LIF are summed: its synapse groups);
+    * an Add of spike tensors (LIF/Input outputs) read by synapses: each synapse is duplicated
+      per source, ``conv(a + b) = conv(a) + conv(b)`` (names ``D[a]``, ``D[b]``).
+    Nested Adds are flattened. Run to a fixed point.
+    """
+
+    name = "lower-add"
+
+    def __init__(self):
+        self.report = {"lowered": []}
+
+    def __call__(self, graph: Graph):
+        adds = graph.of_type(Add)
+        if not adds:
+            return graph, False
+        for a in adds:
+            if a not in graph:
+                continue
+            ins = []
+            for i in graph.inputs(a):
+                ins.extend(graph.inputs(i) if isinstance(graph.node(i), Add) else [i])
+            graph.set_inputs(a, ins)
+        for a in adds:
+            if a not in graph:
+                continue
+            ins = graph.inputs(a)
+            kinds = {type(graph.node(i)) for i in ins}
+            if any(isinstance(graph.node(i), Add) for i in ins):
+                continue  # next iteration
+            cons = graph.consumers(a)
+            if all(graph.node(i).is_synapse for i in ins):
+                for d in cons:
+                    nd = graph.node(d)
+                    if isinstance(nd, Add):
+                        continue
+                    if not isinstance(nd, LIF):
+                        raise UserError(f"{a}: a sum of synapse outputs feeds {d} ({nd.op}); "
+                                        "only a LIF may read it")
+                    _replace_with_many(graph, d, a, ins)
+            elif all(isinstance(graph.node(i), SPIKE_SOURCES) for i in ins):
+                for d in cons:
+                    nd = graph.node(d)
+                    if isinstance(nd, Add):
+                        continue
+                    if not nd.is_synapse or graph.inputs(d) != [a]:
+                        raise UserError(f"{a}: a sum of spike tensors feeds {d} ({nd.op}); "
+                                        "only a synapse (conv, linear, pooling) may read it")
+                    groups = []
+                    for k, s in enumerate(ins):
+                        name = graph.unique_name(f"{d}[{s}]")
+                        kw = {"bias": nd.bias if k == 0 else None} if hasattr(nd, "bias") else {}
+                        graph.add(name, _group_copy(nd, **kw), [s])
+                        groups.append(name)
+                    _move_consumers_to_groups(graph, d, groups)
+                    graph.remove(d)
+            else:
+                raise UserError(f"{a}: adds {sorted(k.__name__ for k in kinds)} outputs; an Add "
+                                "must sum only synapse outputs or only spike tensors")
+            if not graph.consumers(a):
+                graph.remove(a)
+                self.report["lowered"].append(a)
+        return graph, True
+
+
+class AbsorbBias:
+    """Move every synapse bias into the LIF(s) it feeds: ``LIF.bias`` (``(C,1,1)``/``(N,)``)."""
+
+    name = "absorb-bias"
+
+    def __init__(self):
+        self.report = {}
+
+    def __call__(self, graph: Graph):
+        shapes = graph.infer_shapes()
+        moved = []
+        for n in graph.of_type(*SYNAPSE_TYPES):
+            node = graph.node(n)
+            b = getattr(node, "bias", None)
+            if b is None:
+                continue
+            for d in graph.consumers(n):
+                lif = graph.node(d)
+                if not isinstance(lif, LIF):
+                    raise UserError(f"{n} ({node.op}) with a bias feeds {d} ({lif.op}); the "
+                                    "bias can only be absorbed by a LIF")
+                shp = shapes[d]
+                bb = np.asarray(b, np.float32).reshape((-1,) + (1,) * (len(shp) - 1))
+                bb = bb * np.ones((1,) + (1,) * (len(shp) - 1), np.float32)
+                lif.bias = bb if lif.bias is None else (lif.bias + bb).astype(np.float32)
+            node.bias = None
+            moved.append(n)
+        self.report = {"moved": moved}
+        return graph, bool(moved)
+
+
+def check_lowered(graph: Graph) -> list[str]:
+    """Every way ``graph`` breaks the lowered form (module docstring); empty: lowered."""
+    problems = []
+    for n, node in graph.items():
+        ins = [graph.node(i) for i in graph.inputs(n)]
+        cons = [graph.node(c) for c in graph.consumers(n)]
+        if isinstance(node, (Input,)):
+            continue
+        if isinstance(node, Output):
+            if not all(isinstance(i, LIF) for i in ins):
+                problems.append(f"{n} (Output): reads {[i.op for i in ins]}, not a LIF")
+        elif isinstance(node, LIF):
+            bad = [graph.inputs(n)[k] for k, i in enumerate(ins) if not i.is_synapse]
+            if bad:
+                problems.append(f"{n} (LIF): inputs {bad} are not synapse groups")
+        elif node.is_synapse:
+            if len(ins) != 1 or not isinstance(ins[0], (LIF, Input, Flatten)):
+                problems.append(f"{n} ({node.op}): must read one LIF, Input or Flatten")
+            if getattr(node, "bias", None) is not None:
+                problems.append(f"{n} ({node.op}): bias not absorbed into its LIF")
+            if not all(isinstance(c, LIF) for c in cons):
+                problems.append(f"{n} ({node.op}): feeds {[c.op for c in cons]}, not only LIFs")
+            if isinstance(node, Linear) and ins and not isinstance(ins[0], Flatten) and \
+                    len(graph.infer_shapes()[graph.inputs(n)[0]]) != 1:
+                problems.append(f"{n} (Linear): input is not flat")
+        elif isinstance(node, Flatten):
+            if not all(isinstance(i, (LIF, Input)) for i in ins) or \
+                    not all(isinstance(c, Linear) for c in cons):
+                problems.append(f"{n} (Flatten): allowed only between a LIF/Input and a Linear")
+        else:
+            problems.append(f"{n} ({node.op}): not allowed in the lowered graph")
+    return problems
+
+
+class CheckLowered:
+    """Raise :class:`GraphError` when the graph is not in lowered form (no change)."""
+
+    name = "check-lowered"
+
+    def __call__(self, graph: Graph):
+        problems = check_lowered(graph)
+        if problems:
+            raise GraphError(problems)
+        return graph, False
+
+
+def population_groups(graph: Graph) -> dict[str, list[str]]:
+    """LIF name -> its synapse groups (its inputs), for a lowered graph."""
+    return {n: graph.inputs(n) for n in graph.lif_names()}
+
+
+def group_source(graph: Graph, syn: str) -> str:
+    """The spike source of a synapse group (through a Flatten)."""
+    (src,) = graph.inputs(syn)
+    if isinstance(graph.node(src), Flatten):
+        (src,) = graph.inputs(src)
+    return src

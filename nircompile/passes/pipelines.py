@@ -1,0 +1,180 @@
+"""Explicit pass pipelines and the compile entry points used by the targets.
+
+``compile_graph`` runs, in this order (names as used by ``--stop-after`` / ``--dump-ir``)::
+
+    fold-batchnorm, fold-groupnorm, lower-concat, lower-add (to a fixed point), absorb-bias,
+    check-lowered, quantize (unless quantize=False), check-limits
+
+Calibration data (``docs/passes.md``): with ``calib`` frames ``[N, ...]`` the first
+``max_calib_frames`` are used; with N >= 2 the last ``max(1, N // 4)`` of them are held out
+for the fidelity reports and the rest calibrate; with N == 1 the frame calibrates and the
+held-out frame is ``x_default`` (or the calibration frame itself when they are equal).
+Without ``calib`` the documented default is: calibrate on ``x_default`` (the ``--input``
+frames, or the CLI's fixed pseudo-random frame), hold out a perturbed copy
+(``x + N(0, (0.05 * range(x))**2)``, numpy seed 1), and add a warning to the report.
+
+Cost: every calibration/fidelity run costs ``frames * T * MACs(frame)``. When the estimate
+for the runs of the pipeline exceeds ``calib_budget_macs`` (``calib_crop='auto'``), the
+frames are centre-cropped to the largest square (side a multiple of 16) that fits; the
+network is convolutional, so it runs unchanged on the crop. The report says so; statistics
+of a crop approximate those of the whole frame (fewer pixels, more border).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.ir import Graph
+
+from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per_step
+from .fold import FoldBatchNorm, FoldGroupNorm
+from .limits import CheckLimits, load_profile
+from .lower import AbsorbBias, CheckLowered, LowerAdd, LowerConcat
+from .manager import PassManager
+from .quantize import Quantize
+
+LOWERING = ("fold-batchnorm", "fold-groupnorm", "lower-concat", "lower-add", "absorb-bias",
+            "check-lowered")
+DEFAULT_BUDGET_MACS = 1.0e11
+RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
+
+
+@dataclass
+class CompileResult:
+    graph: Graph
+    folded_graph: Graph | None
+    report: dict
+    passes_run: list[str]
+    warnings: list[str] = field(default_factory=list)
+    violations: list[dict] = field(default_factory=list)
+
+
+def _frames(a: np.ndarray, shape, what: str) -> np.ndarray:
+    a = np.asarray(a, np.float32)
+    if tuple(a.shape) == tuple(shape):
+        return a[None]
+    if a.ndim == len(shape) + 1 and tuple(a.shape[1:]) == tuple(shape) and len(a):
+        return a
+    raise UserError(f"{what} has shape {list(a.shape)}, the model needs "
+                    f"[N, {', '.join(map(str, shape))}]; pass frames of the model's input shape")
+
+
+def split_calibration(calib, x_default, shape, max_frames: int, warnings: list[str]):
+    """``(calib_frames, heldout_frames, note)`` following the module docstring."""
+    x = _frames(x_default, shape, "the input")
+    if calib is None:
+        rng = np.random.default_rng(1)
+        span = float(x.max() - x.min()) or 1.0
+        held = (x[:1] + rng.normal(0, 0.05 * span, x[:1].shape)).astype(np.float32)
+        warnings.append("no --calib given: GroupNorm statistics and quantization scales come "
+                        "from the input frame(s); fidelity is measured on a perturbed copy. "
+                        "Pass --calib FILE.npy with representative frames")
+        return x[:max_frames], held, ("default: the input frame(s), held-out = perturbed copy "
+                                      "(+N(0, (0.05*range)^2), seed 1)")
+    c = _frames(calib, shape, "the calibration file")[:max_frames]
+    if len(c) >= 2:
+        k = max(1, len(c) // 4)
+        return c[:-k], c[-k:], f"--calib: {len(c) - k} calibration + {k} held-out frame(s)"
+    if x.shape[1:] == c.shape[1:] and not np.array_equal(x[:1], c):
+        return c, x[:1], "--calib: 1 calibration frame; held-out = the input frame"
+    warnings.append("only one calibration frame and no distinct input frame: fidelity is "
+                    "measured on the calibration frame itself (not held out)")
+    return c, c, "--calib: 1 frame, also used for fidelity (not held out)"
+
+
+def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarray,
+                  timesteps: int, profile: str | Path = "loihi2", gn_estimator: str = "auto",
+                  quant_mode: str = "per-channel", input_bits: int = 8, dump_ir=None,
+                  stop_after: str | None = None, strict: bool = False, quantize: bool = True,
+                  calib_crop: int | str | None = "auto", max_calib_frames: int = 4,
+                  calib_budget_macs: float = DEFAULT_BUDGET_MACS,
+                  headroom: float = 2.0) -> CompileResult:
+    """Fold, lower, quantize and limit-check ``graph`` (a copy; the input is untouched)."""
+    t0 = time.perf_counter()
+    prof = load_profile(profile)
+    graph = graph.copy()
+    (inp,) = [graph.node(n) for n in graph.input_names()]
+    shape = tuple(inp.shape)
+    warnings: list[str] = []
+    cal, held, note = split_calibration(calib, x_default, shape, max_calib_frames, warnings)
+    crop = None
+    full_cost = synapse_macs_per_step(graph) * timesteps * RUNS_PER_FRAME * (len(cal) + len(held))
+    if calib_crop == "auto":
+        crop = choose_crop(graph, len(cal) + len(held), timesteps, RUNS_PER_FRAME,
+                           calib_budget_macs)
+    elif calib_crop not in (None, 0):
+        crop = int(calib_crop)
+        if len(shape) != 3 or crop > min(shape[1:]) or not graph_accepts(
+                graph, (shape[0], crop, crop)):
+            raise UserError(f"calibration crop {crop} does not fit the model input {shape}; "
+                            "use a side that is a multiple of 16 and at most the frame size")
+    if crop is not None:
+        cal, held = center_crop(cal, crop), center_crop(held, crop)
+        warnings.append(f"calibration and fidelity runs use a centred {crop}x{crop} crop of the "
+                        f"frames (full frames would cost ~{full_cost:.2e} MAC-steps, budget "
+                        f"{calib_budget_macs:.2e}); statistics are approximate")
+    gn = FoldGroupNorm(cal, held, timesteps, gn_estimator, calib_note=note)
+    passes = [FoldBatchNorm(), gn, LowerConcat(), LowerAdd(), AbsorbBias(), CheckLowered()]
+    q = None
+    if quantize:
+        q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,
+                     stats_source=gn)
+        passes.append(q)
+    lim = CheckLimits(prof, strict=strict)
+    passes.append(lim)
+    pm = PassManager(passes, dump_ir=dump_ir, stop_after=stop_after, fixed_point=("lower-add",))
+    kept = {}
+
+    def on_pass(name, g):
+        if name == "check-lowered":
+            kept["folded"] = g.copy()
+
+    final = pm.run(graph, on_pass=on_pass)
+    if q is not None:
+        warnings += q.warnings
+    if lim.violations:
+        warnings.append(f"{len(lim.violations)} chip-limit violation(s) with profile "
+                        f"{prof.name}: " + "; ".join(v["message"] for v in lim.violations[:5])
+                        + (" ..." if len(lim.violations) > 5 else ""))
+    report = {
+        "pipeline": [type(p).__name__ for p in passes],
+        "passes": [{"name": r.name, "changed": r.changed, "seconds": round(r.seconds, 3),
+                    "iterations": r.iterations} for r in pm.records],
+        "stopped_after": stop_after,
+        "calibration": {"source": note, "frames": int(len(cal)), "heldout_frames": int(len(held)),
+                        "crop": crop, "timesteps": int(timesteps)},
+        "groupnorm": pm.reports.get("fold-groupnorm"),
+        "quantization": pm.reports.get("quantize"),
+        "limits": pm.reports.get("check-limits"),
+        "lowering": {k: pm.reports.get(k) for k in ("lower-concat", "lower-add", "absorb-bias")},
+        "warnings": warnings,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    return CompileResult(graph=final, folded_graph=kept.get("folded"), report=report,
+                         passes_run=pm.passes_run, warnings=warnings,
+                         violations=lim.violations)
+
+
+def compile_from_ctx(ctx, quantize: bool = True) -> CompileResult:
+    """:func:`compile_graph` with the CLI options of ``ctx.args``; adds
+    ``ctx.report["passes"]`` and the warnings (``ctx.warn``)."""
+    from nircompile.cli import load_npy
+    a = ctx.args
+    calib = load_npy(a.calib, "calibration") if getattr(a, "calib", None) else None
+    res = compile_graph(ctx.graph, calib=calib, x_default=ctx.x, timesteps=ctx.timesteps,
+                        profile=getattr(a, "profile", "loihi2") or "loihi2",
+                        gn_estimator=getattr(a, "gn_estimator", "auto") or "auto",
+                        quant_mode=getattr(a, "quant_mode", "per-channel") or "per-channel",
+                        input_bits=getattr(a, "input_bits", 8) or 8,
+                        dump_ir=getattr(a, "dump_ir", None),
+                        stop_after=getattr(a, "stop_after", None),
+                        strict=bool(getattr(a, "strict", False)), quantize=quantize)
+    ctx.report["passes"] = res.report
+    for w in res.warnings:
+        ctx.warn(w)
+    return res

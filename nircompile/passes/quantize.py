@@ -1,0 +1,356 @@
+"""Quantization of a lowered graph to the fixed-point neuron model (``docs/quantization.md``).
+
+Integer semantics (implemented bit-exactly by ``backends/loihi2_sim``, not here), per
+population with synapse groups ``g`` and timestep ``t``::
+
+    a[t] = sum_g shift(sum_i weight_mant_gi * s_i, weight_exp_g)   # shift: << e, or floor(/2**-e)
+    u[t] = wrap24(decay(u[t-1], 4096 - (du + 1)) + (a[t] << 6))     # du = 4095: u = a << 6
+    v[t] = clamp(decay(v[t-1], 4096 - dv) + u[t] + (bias_mant << bias_exp) - theta * s[t-1],
+                 -(2**23 - 1), 2**23 - 1)                           # subtract reset
+    s[t] = v[t] > theta,  theta = vth_mant << 6
+
+``s_i`` are binary spikes, or for groups reading the ``Input`` the graded payload
+``q = clip(round(x * (2**b - 1)), 0, 2**b - 1)`` (``b = Input.encoding_bits``).
+
+Float -> integer map with the population scale ``S`` (per channel ``c``): ``v_int ~ 64 S m``,
+so ``weight_mant * 2**e ~ W * S`` (``W * S / (2**b - 1)`` for graded input),
+``vth_mant ~ S * threshold``, ``bias_mant << bias_exp ~ 64 * S * bias``,
+``dv = round((1 - beta) * 4096)``, ``du = 4095``.
+
+Choice of ``S`` (why): the 8-bit mantissa with one exponent per group gives every weight the
+same *relative* precision whatever ``S`` is (``e`` absorbs the magnitude), and the error of a
+weight relative to the threshold is ``~2**(e-1) / (S * thr) = max|W| / (254 * thr)``,
+independent of ``S``. What ``S`` changes is (1) the resolution of threshold, bias and of the
+floor in ``shift`` (one unit of ``a`` against ``theta = 64 S thr``): larger is better; and
+(2) the range: ``|v| ~ 64 S |m|`` and ``|u| ~ 64 S |I|`` must stay below ``2**23`` and
+``vth_mant = S thr`` below ``2**17``. So ``S`` is as large as the range allows:
+
+    cap[c] = min((2**23 - 1) / (H * 64 * max|m[c]|),  (2**23 - 1) / (H * 64 * max|I[c]|),
+                 (2**17 - 1) / thr[c],  4095 * 2**7 / (64 * |bias[c]|))
+
+with ``max|m|``, ``max|I|`` measured by the float executor on the calibration frames
+(``max|m|`` at least ``thr``) and ``H`` the headroom factor (default 2).
+
+* ``per-population``: ``S = min_c cap[c]`` (one scale for the population).
+* ``per-channel``: each output channel gets its own ``S[c]``, chosen so that every channel
+  uses the full 8-bit mantissa range of the group exponent: with ``wn[c]`` the channel's
+  largest weight relative to the group's largest (max over the population's groups, at
+  least 1/128), ``S[c] = alpha / wn[c]`` with ``alpha = min_c cap[c] wn[c]`` (so
+  ``S[c] <= cap[c]``). The channel scale ends up in the per-channel ``vth_mant`` and
+  ``bias_mant``. A population with a pooling group uses one scale (its tap weight is a
+  single scalar).
+
+Rounding: round-half-to-even (``numpy.rint``) everywhere; ``weight_exp`` is the smallest
+exponent with ``|mant| <= 127``; ``bias_exp`` the smallest in 0..7 with
+``-4096 <= bias_mant <= 4095``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.ir import (Conv2d, ConvTranspose2d, Graph, Input, LIFQuant,
+                           Linear, SumPool2d)
+
+from .calibrate import run_with_stats
+from .fidelity import fidelity_report, keypoint_layer
+from .lower import check_lowered, group_source
+
+V_MAX = 2 ** 23 - 1
+VTH_MAX = 2 ** 17 - 1
+BIAS_MANT_MIN, BIAS_MANT_MAX, BIAS_EXP_MAX = -4096, 4095, 7
+W_MANT_MAX = 127
+MODES = ("per-channel", "per-population")
+
+
+def _per_channel(a, shape) -> np.ndarray:
+    """A LIF parameter (scalar, ``(C,1,1)`` or ``(N,)``) as a ``(C,)`` float64 vector."""
+    C = shape[0]
+    if a is None:
+        return np.zeros(C)
+    b = np.broadcast_to(np.asarray(a, np.float64), shape).reshape(C, -1)
+    return b[:, 0].copy()
+
+
+def _out_axis_scale(node, w: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``w`` scaled per output channel by ``s`` ``(C,)``."""
+    if isinstance(node, (Conv2d, Linear)):
+        return w * s.reshape((-1,) + (1,) * (w.ndim - 1))
+    if isinstance(node, ConvTranspose2d):
+        G = node.groups
+        cin, cog = w.shape[:2]
+        ws = w.reshape((G, cin // G, cog) + w.shape[2:]) * s.reshape(G, cog)[:, None, :, None, None]
+        return ws.reshape(w.shape)
+    raise TypeError(type(node).__name__)
+
+
+def _out_channel_max(node, w: np.ndarray) -> np.ndarray:
+    a = np.abs(w)
+    if isinstance(node, (Conv2d, Linear)):
+        return a.reshape(a.shape[0], -1).max(axis=1)
+    G = node.groups
+    cin, cog = w.shape[:2]
+    return a.reshape((G, cin // G, cog, -1)).max(axis=(1, 3)).reshape(-1)
+
+
+def quantize_mantissa(x: np.ndarray, mant_max: int = W_MANT_MAX) -> tuple[np.ndarray, int]:
+    """``(mant, e)`` with ``mant * 2**e ~ x``, ``|mant| <= mant_max``, smallest such ``e``."""
+    m = float(np.max(np.abs(x))) if np.size(x) else 0.0
+    if m == 0.0:
+        return np.zeros(np.shape(x), np.int8), 0
+    e = math.ceil(math.log2(m / mant_max) - 1e-9)  # the loop below fixes an undershoot
+    while True:
+        mant = np.rint(np.asarray(x, np.float64) / 2.0 ** e)
+        if np.max(np.abs(mant)) <= mant_max:
+            return mant.astype(np.int8), int(e)
+        e += 1
+
+
+def quantize_bias(b: np.ndarray) -> tuple[np.ndarray, int]:
+    """``(bias_mant int64, bias_exp)`` with ``bias_mant << bias_exp ~ b``, smallest exp."""
+    for e in range(BIAS_EXP_MAX + 1):
+        mant = np.rint(b / 2.0 ** e)
+        if mant.size == 0 or (mant.min() >= BIAS_MANT_MIN and mant.max() <= BIAS_MANT_MAX):
+            return mant.astype(np.int64), e
+    return np.clip(np.rint(b / 2.0 ** BIAS_EXP_MAX), BIAS_MANT_MIN,
+                   BIAS_MANT_MAX).astype(np.int64), BIAS_EXP_MAX
+
+
+def quantize_input(x: np.ndarray, bits: int) -> np.ndarray:
+    """The frame as the float executor sees it after graded-spike encoding:
+    ``clip(round(x * (2**b - 1)), 0, 2**b - 1) / (2**b - 1)``."""
+    L = 2 ** bits - 1
+    return (np.clip(np.rint(np.asarray(x, np.float64) * L), 0, L) / L).astype(np.float32)
+
+
+def _dv(beta) -> tuple[int, bool]:
+    b = np.clip(np.asarray(beta, np.float64), 0.0, 1.0)
+    uniform = bool(np.all(b == b.flat[0])) if b.size else True
+    return int(np.clip(np.rint((1.0 - float(b.mean())) * 4096), 0, 4095)), uniform
+
+
+class Quantize:
+    """Quantize a lowered graph (module docstring).
+
+    ``calib``/``timesteps``: frames for the membrane statistics (unless ``lif_stats`` is
+    given: ``{lif: {"max_abs_mem": (C,), "max_abs_in": (C,)}}``). ``heldout`` and
+    ``reference`` (spikes of the float graph on ``heldout``; computed when None) drive the
+    (``stats_source``: an object, e.g. the :class:`FoldGroupNorm` pass, whose ``lif_stats`` /
+    ``heldout_spikes`` are reused when set, saving two runs)
+    fidelity report, measured by running :func:`dequantize` of the result through the float
+    executor on :func:`quantize_input` frames (an approximation of the integer simulator).
+    """
+
+    name = "quantize"
+
+    def __init__(self, calib: np.ndarray, timesteps: int, mode: str = "per-channel",
+                 input_bits: int = 8, headroom: float = 2.0, lif_stats: dict | None = None,
+                 heldout: np.ndarray | None = None, reference: dict | None = None,
+                 stats_source=None):
+        if mode not in MODES:
+            raise UserError(f"--quant-mode {mode!r} is unknown; use one of {', '.join(MODES)}")
+        if not 1 <= int(input_bits) <= 24:
+            raise UserError(f"--input-bits {input_bits} is out of range; use 1..24")
+        if headroom < 1:
+            raise UserError(f"headroom factor {headroom} must be >= 1")
+        self.calib, self.timesteps, self.mode = calib, int(timesteps), mode
+        self.bits, self.headroom, self.lif_stats = int(input_bits), float(headroom), lif_stats
+        self.heldout, self.reference = heldout, reference
+        self.stats_source = stats_source  # e.g. the FoldGroupNorm pass: reuse its runs
+        self.report: dict = {}
+        self.warnings: list[str] = []
+
+    def __call__(self, graph: Graph):
+        problems = check_lowered(graph)
+        if problems:
+            raise UserError("quantization needs a lowered graph: " + "; ".join(problems[:3]))
+        t0 = time.perf_counter()
+        stats = self.lif_stats
+        src = self.stats_source
+        if stats is None and src is not None and getattr(src, "lif_stats", None) is not None:
+            stats = src.lif_stats
+            if self.reference is None:
+                self.reference = getattr(src, "heldout_spikes", None)
+        if stats is None:
+            stats = run_with_stats(graph, self.calib, self.timesteps, gn=False, lif=True).lif
+        float_graph = graph.copy() if self.heldout is not None else None
+        shapes = graph.infer_shapes()
+        L = 2 ** self.bits - 1
+        pops = {}
+        for n in graph.lif_names():
+            pops[n] = self._population(graph, n, shapes, stats.get(n), L)
+        for i in graph.input_names():
+            graph.node(i).encoding_bits = self.bits
+        self.report = {"mode": self.mode, "input_bits": self.bits,
+                       "headroom_factor": self.headroom,
+                       "headroom_definition": "2**23 / (64 * S * max|m|) on the calibration "
+                                              "frames (membrane); same with max|I| (current)",
+                       "populations": pops}
+        worst = min(pops, key=lambda k: pops[k]["headroom_v"]) if pops else None
+        if worst:
+            self.report["min_headroom"] = {"population": worst,
+                                           "headroom_v": pops[worst]["headroom_v"]}
+        if self.heldout is not None:
+            self.report["fidelity"] = self._fidelity(float_graph, graph)
+        self.report["warnings"] = self.warnings
+        self.report["seconds"] = round(time.perf_counter() - t0, 3)
+        return graph, True
+
+    def _population(self, graph: Graph, n: str, shapes, st, L) -> dict:
+        lif = graph.node(n)
+        shape = shapes[n]
+        C = shape[0]
+        thr = np.maximum(_per_channel(lif.threshold, shape), 1e-12)
+        bias = _per_channel(lif.bias, shape)
+        groups = graph.inputs(n)
+        if st is None:
+            self.warnings.append(f"{n}: no calibration statistics; headroom assumes |m| <= "
+                                 "4 * threshold")
+            mmax, imax = 4 * thr, 4 * thr
+        else:
+            mmax = np.maximum(st["max_abs_mem"], thr)
+            imax = st["max_abs_in"]
+        cap = V_MAX / (self.headroom * 64 * mmax)
+        with np.errstate(divide="ignore"):
+            cap = np.minimum(cap, np.where(imax > 0, V_MAX / (self.headroom * 64 * imax), np.inf))
+            cap = np.minimum(cap, VTH_MAX / thr)
+            cap = np.minimum(cap, np.where(bias != 0, BIAS_MANT_MAX * 2 ** BIAS_EXP_MAX /
+                                           (64 * np.abs(bias)), np.inf))
+        has_pool = any(isinstance(graph.node(g), SumPool2d) for g in groups)
+        mode = "per-population" if has_pool else self.mode
+        if mode == "per-population":
+            S = np.full(C, float(cap.min()))
+        else:
+            wn = np.zeros(C)
+            for g in groups:
+                node = graph.node(g)
+                cm = _out_channel_max(node, node.weight.astype(np.float64))
+                if cm.max() > 0:
+                    wn = np.maximum(wn, cm / cm.max())
+            wn = np.maximum(wn, 1.0 / 128)
+            alpha = float((cap * wn).min())
+            S = alpha / wn
+        S = S.astype(np.float64)
+        # Snap to the exponent grid of the largest group: scale S down (by at most 2x, which
+        # only adds headroom) so that its largest mantissa is exactly 127 (full 8-bit range).
+        big = [g for g in groups if not isinstance(graph.node(g), SumPool2d)]
+        if big:
+            from .limits import group_fan_in
+            g0 = max(big, key=lambda g: group_fan_in(graph.node(g)))
+            node = graph.node(g0)
+            k = 1.0 / L if isinstance(graph.node(group_source(graph, g0)), Input) else 1.0
+            m = float(np.max(np.abs(_out_axis_scale(node, node.weight.astype(np.float64), S)))) * k
+            if m > 0:
+                e = math.ceil(math.log2(m / W_MANT_MAX))
+                f = W_MANT_MAX * 2.0 ** e / m
+                if f > 1 + 1e-9:
+                    S = S * (f / 2)
+        grep = {}
+        for g in groups:
+            node = graph.node(g)
+            graded = isinstance(graph.node(group_source(graph, g)), Input)
+            k = 1.0 / L if graded else 1.0
+            if isinstance(node, SumPool2d):
+                target = np.asarray(node.tap() * S[0] * k)
+                mant, e = quantize_mantissa(target)
+                node.weight_mant, node.weight_exp = np.asarray(mant, np.int64).reshape(()), e
+                err = float(abs(mant * 2.0 ** e - target) / max(abs(float(target)), 1e-30))
+            else:
+                target = _out_axis_scale(node, node.weight.astype(np.float64), S) * k
+                mant, e = quantize_mantissa(target)
+                node.weight_mant, node.weight_exp = mant, e
+                m = np.max(np.abs(target))
+                err = float(np.max(np.abs(mant * 2.0 ** e - target)) / m) if m else 0.0
+            grep[g] = {"weight_exp": int(e), "graded_input": graded,
+                       "max_abs_mant": int(np.max(np.abs(node.weight_mant))),
+                       "max_rel_error": err}
+        vth = np.clip(np.rint(S * thr), 1, VTH_MAX).astype(np.int64)
+        if mode == "per-population" and np.all(vth == vth[0]):
+            vth = vth[:1]
+        bmant, bexp = quantize_bias(64 * S * bias)
+        dv, uniform = _dv(lif.beta)
+        if not uniform:
+            self.warnings.append(f"{n}: per-channel beta is not representable (one dv per "
+                                 "population); using the mean beta")
+        lif.quant = LIFQuant(du=4095, dv=dv, vth_mant=vth, bias_mant=bmant, bias_exp=int(bexp),
+                             scale=S)
+        hv = float(V_MAX / (64 * np.max(S * mmax)))
+        hu = float(V_MAX / (64 * np.max(S * imax))) if np.max(imax) > 0 else float("inf")
+        if hv <= 1 or hu <= 1:
+            self.warnings.append(f"{n}: headroom {min(hv, hu):.2f} <= 1; |v| may saturate")
+        return {"mode": mode, "scale_min": float(S.min()), "scale_max": float(S.max()),
+                "max_abs_mem": float(np.max(mmax)), "max_abs_in": float(np.max(imax)),
+                "headroom_v": hv, "headroom_u": hu if math.isfinite(hu) else None,
+                "dv": dv, "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
+                "bias_exp": int(bexp), "groups": grep}
+
+    def _fidelity(self, float_graph: Graph, qgraph: Graph) -> dict:
+        from nircompile.executor import run_float
+
+        from .calibrate import torch_threads
+        ref = self.reference
+        deq = dequantize(qgraph)
+        with torch_threads():
+            if ref is None:
+                ref = run_float(float_graph, self.heldout, self.timesteps).spikes
+            test = run_float(deq, quantize_input(self.heldout, self.bits),
+                             self.timesteps).spikes
+        outs = [qgraph.inputs(o)[0] for o in qgraph.output_names()]
+        rep = fidelity_report(ref, test, outs, keypoint_layer(qgraph))
+        rep["method"] = ("dequantized graph (quantized weights/thresholds/biases divided by "
+                         "the scales, inputs encoded to graded spikes) run by the float "
+                         "executor against the folded float graph on the held-out frames; "
+                         "approximates the integer simulator (no 24-bit saturation, no "
+                         "floor in shift/decay)")
+        return rep
+
+
+def dequantize(graph: Graph) -> Graph:
+    """Float graph carrying the quantized values divided back by the scales.
+
+    Weights ``weight_mant * 2**weight_exp / S[c]`` (times ``2**b - 1`` for groups reading the
+    graded input; feed the executor :func:`quantize_input` frames), thresholds
+    ``vth_mant / S``, biases ``(bias_mant << bias_exp) / (64 S)``, ``beta = 1 - dv/4096``.
+    Pooling groups become depthwise ``Conv2d`` with the quantized tap weight. The integer
+    fields are kept; rounding-toward-zero of ``decay`` and the floor of ``shift`` are not
+    modelled.
+    """
+    g = graph.copy()
+    shapes = g.infer_shapes()
+    bits = {i: g.node(i).encoding_bits for i in g.input_names()}
+    for n in g.lif_names():
+        lif = g.node(n)
+        q = lif.quant
+        if q is None:
+            continue
+        shape = shapes[n]
+        S = np.asarray(q.scale, np.float64)
+        pshape = (-1,) + (1,) * (len(shape) - 1)
+        vth = np.broadcast_to(np.asarray(q.vth_mant, np.float64), S.shape)
+        lif.threshold = (vth / S).reshape(pshape).astype(np.float32)
+        lif.bias = ((np.asarray(q.bias_mant, np.float64) * 2.0 ** q.bias_exp) / (64 * S)) \
+            .reshape(pshape).astype(np.float32)
+        lif.beta = np.asarray(1.0 - q.dv / 4096.0, np.float32)
+        for grp in g.inputs(n):
+            node = g.node(grp)
+            if node.weight_mant is None:
+                continue
+            src = group_source(g, grp)
+            b = bits.get(src)
+            k = float(2 ** b - 1) if b else 1.0
+            if isinstance(node, SumPool2d):
+                tap = float(node.weight_mant) * 2.0 ** node.weight_exp * k / S[0]
+                C = shape[0]
+                conv = Conv2d(weight=np.full((C, 1) + node.kernel_size, tap, np.float32),
+                              stride=node.stride, padding=node.padding, groups=C,
+                              weight_mant=node.weight_mant, weight_exp=node.weight_exp,
+                              delay=node.delay)
+                g.g.nodes[grp]["node"] = conv
+            else:
+                w = node.weight_mant.astype(np.float64) * 2.0 ** node.weight_exp * k
+                node.weight = _out_axis_scale(node, w, 1.0 / S).astype(np.float32)
+    return g
