@@ -34,7 +34,7 @@ import time
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import BatchNorm2d, Conv2d, ConvTranspose2d, Graph, GroupNorm, Linear
+from nircompile.ir import Add, BatchNorm2d, Conv2d, ConvTranspose2d, Graph, GroupNorm, Linear
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -66,27 +66,45 @@ def _out_channels_of(node, c: int):
 
 def fold_affine(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray) -> str:
     """Fold ``y = A * z + B`` (per channel) of norm node ``norm_name`` into its input
-    synapse and remove the norm node. Returns the synapse's name."""
+    synapse and remove the norm node. Returns the name of the node the norm read.
+
+    The input may also be an :class:`Add` of synapses (a residual sum): the affine
+    distributes, ``A * (z1 + z2) + B = (A z1 + B) + A z2``, so every branch is scaled by
+    ``A`` and ``B`` goes into the first branch's bias."""
     (src,) = graph.inputs(norm_name)
-    syn = graph.node(src)
-    scale = _out_channels_of(syn, len(A))
     norm = graph.node(norm_name)
-    if scale is None:
-        raise UserError(f"{norm_name} ({norm.op}) follows {src} ({syn.op}); only a norm right "
-                        "after a Conv2d, ConvTranspose2d or Linear can be folded; move the "
-                        "norm or remove it")
-    if len(graph.consumers(src)) > 1 or graph.inputs(norm_name).count(src) != 1:
+    if graph.inputs(norm_name).count(src) != 1 or len(graph.consumers(src)) > 1:
         raise UserError(f"{src} feeds {norm_name} and other layers ({graph.consumers(src)}); "
                         "the norm cannot be folded into it; give the norm its own conv")
     A = np.asarray(A, np.float64)
     B = np.asarray(B, np.float64)
-    w = syn.weight.astype(np.float64)
-    syn.weight = scale(w, A).astype(np.float32)
-    b = np.zeros(len(A)) if syn.bias is None else syn.bias.astype(np.float64)
-    syn.bias = (A * b + B).astype(np.float32)
+    _scale_into(graph, norm_name, norm, src, A, B)
     graph.redirect(norm_name, src)
     graph.remove(norm_name)
     return src
+
+
+def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
+    syn = graph.node(src)
+    if isinstance(syn, Add):
+        branches = graph.inputs(src)
+        for k, b in enumerate(branches):
+            if len(graph.consumers(b)) > 1 or branches.count(b) > 1:
+                raise UserError(f"{b} feeds {src} and other layers; {norm_name} ({norm.op}) "
+                                "cannot be folded through the sum; give each branch its own "
+                                "conv")
+            _scale_into(graph, norm_name, norm, b, A, B if k == 0 else None)
+        return
+    scale = _out_channels_of(syn, len(A))
+    if scale is None:
+        raise UserError(f"{norm_name} ({norm.op}) follows {src} ({syn.op}); only a norm right "
+                        "after a Conv2d, ConvTranspose2d, Linear or a sum of them can be "
+                        "folded; move the norm or remove it")
+    syn.weight = scale(syn.weight.astype(np.float64), A).astype(np.float32)
+    b = np.zeros(len(A)) if syn.bias is None else syn.bias.astype(np.float64)
+    if B is None and syn.bias is None:
+        return
+    syn.bias = (A * b + (B if B is not None else 0.0)).astype(np.float32)
 
 
 class FoldBatchNorm:

@@ -1,0 +1,221 @@
+"""``mapping.json`` (the artifact), its stand-alone verifier, the report section and the PNG.
+
+``mapping.json`` (sorted keys, no timestamps: byte-identical across runs):
+
+* ``format``: ``nircompile-loihi2-mapping/1``; ``profile``: name and every constant with its
+  source/assumption; ``limits``: per-core limits enforced (``null``: not enforced);
+* ``network``: every population (``shape``, ``role`` lif/relay, ``groups`` with source, source
+  channel range, channel rule ``conv_groups``, per-axis geometry ``ay``/``ax``
+  ``{n_in, n_out, k, s, p, d, transposed}``, ``delay``);
+* ``cores``: one entry per used core: ``core``, ``system``, ``chip``, ``mesh`` [row, col] on
+  the chip, ``chip_grid`` [row, col] in the system, ``population``, ``channels``/``rows``/
+  ``cols`` half-open ranges of the tile, ``usage`` of each resource;
+* ``totals``: cores, chips, systems, lower bound.
+
+:func:`verify` recomputes every core's usage from the file alone and returns the problems.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from .cost import RESOURCES
+from .network import Axis, Group, tap_matrix
+
+FORMAT = "nircompile-loihi2-mapping/1"
+
+
+def mapping_json(m) -> dict:
+    pl = m.placement
+    cores = []
+    for name, t in m.tilings.items():
+        u = m.usage[name]
+        for (ci, yi, xi), (c0, c1, y0, y1, x0, x1) in t.tiles():
+            k = int(pl.core_of(t, ci, yi, xi))
+            cores.append({
+                "core": k, "system": int(pl.system_index[k]), "chip": int(pl.chip[k]),
+                "mesh": [int(pl.row[k]), int(pl.col[k])],
+                "chip_grid": [int(pl.chip_row[k]), int(pl.chip_col[k])],
+                "population": name, "channels": [c0, c1], "rows": [y0, y1], "cols": [x0, x1],
+                "usage": {r: int(u[r][ci, yi, xi]) for r in RESOURCES},
+            })
+    cores.sort(key=lambda c: c["core"])
+    return {
+        "format": FORMAT,
+        "profile": {"name": m.prof.name, "constants": {
+            k: {kk: vv for kk, vv in v.items() if kk != "from"}
+            for k, v in m.prof.constants.items()}},
+        "limits": m.prof.limits(),
+        "system": {"name": pl.system, "chips_per_system": pl.chips_per_system},
+        "network": m.net.to_json(),
+        "tilings": {n: {"nc": t.nc, "bh": t.bh, "bw": t.bw, "blocks": list(t.nb),
+                        "first_core": pl.base[n]} for n, t in m.tilings.items()},
+        "cores": cores,
+        "totals": {"cores": pl.n_cores, "chips": pl.n_chips, "systems": pl.n_systems,
+                   "lower_bound_cores": m.lower_bound_cores},
+    }
+
+
+def write_mapping(m, path) -> None:
+    with open(path, "w") as fh:
+        json.dump(mapping_json(m), fh, sort_keys=True, separators=(",", ":"))
+        fh.write("\n")
+
+
+# ---------------------------------------------------------------- stand-alone verifier
+def _axis_sets(ax: Axis, o0: int, o1: int) -> tuple[int, int]:
+    T = tap_matrix(ax)[o0:o1]
+    return int((T.sum(0) > 0).sum()), int(T.sum())
+
+
+def usage_from_artifact(doc: dict) -> dict[int, dict[str, int]]:
+    """Recompute every core's usage from ``mapping.json`` content alone."""
+    consts = {k: v["value"] for k, v in doc["profile"]["constants"].items()}
+    pops = {p["name"]: p for p in doc["network"]["populations"]}
+    groups = {n: [Group.from_json(g) for g in p["groups"]] for n, p in pops.items()}
+    by_pop: dict[str, list[dict]] = {}
+    for c in doc["cores"]:
+        by_pop.setdefault(c["population"], []).append(c)
+    res = {}
+    for c in doc["cores"]:
+        name = c["population"]
+        (c0, c1), (y0, y1), (x0, x1) = c["channels"], c["rows"], c["cols"]
+        n = (c1 - c0) * (y1 - y0) * (x1 - x0)
+        in_ax = syn = 0
+        for g in groups[name]:
+            opg, ipg = g.c_out // g.conv_groups, g.cin_per_group
+            inch = ((c1 - 1) // opg - c0 // opg + 1) * ipg
+            wy, ty = _axis_sets(g.ay, y0, y1)
+            wx, tx = _axis_sets(g.ax, x0, x1)
+            in_ax += inch * wy * wx
+            eb = consts["weight_bits"] + (consts["delay_bits"] if g.delay else 0) \
+                + consts["synapse_entry_overhead_bits"]
+            stored = ((c1 - c0) * ipg * g.ay.k * g.ax.k if consts["conv_weights_shared"]
+                      else (c1 - c0) * ipg * ty * tx)
+            syn += stored * eb
+        out_ax = 0
+        for qname, qgroups in groups.items():
+            for g in qgroups:
+                if g.src != name:
+                    continue
+                lo, hi = max(c0, g.src_c0), min(c1, g.src_c1)
+                if lo >= hi:
+                    continue
+                for d in by_pop.get(qname, []):
+                    (d0, d1), (e0, e1), (f0, f1) = d["channels"], d["rows"], d["cols"]
+                    opg, ipg = g.c_out // g.conv_groups, g.cin_per_group
+                    j0, j1 = d0 // opg, (d1 - 1) // opg
+                    rc = np.arange(lo, hi) - g.src_c0
+                    nch = int(((rc // ipg >= j0) & (rc // ipg <= j1)).sum())
+                    Ty = tap_matrix(g.ay)[e0:e1].sum(0) > 0
+                    Tx = tap_matrix(g.ax)[f0:f1].sum(0) > 0
+                    out_ax += nch * int(Ty[y0:y1].sum()) * int(Tx[x0:x1].sum())
+        maxd = max((g.delay for g in groups[name]), default=0)
+        mem = (n * consts["neuron_state_bits"] + syn + in_ax * consts["input_axon_bits"]
+               + out_ax * consts["output_axon_bits"]
+               + n * maxd * consts["dendrite_accumulator_bits"])
+        res[c["core"]] = {"neurons": n, "input_axons": in_ax, "output_axons": out_ax,
+                          "synapse_bits": syn, "memory_bits": mem}
+    return res
+
+
+def verify(doc: dict) -> list[str]:
+    """Problems: a core over a limit, a recorded usage that differs from the recomputed one,
+    a core that is not on a usable position, a neuron covered twice or never."""
+    lim = doc["limits"]
+    consts = {k: v["value"] for k, v in doc["profile"]["constants"].items()}
+    probs = []
+    rec = usage_from_artifact(doc)
+    seen = set()
+    for c in doc["cores"]:
+        k = c["core"]
+        r, col = c["mesh"]
+        local = r * consts["mesh"][1] + (col if r % 2 == 0 else consts["mesh"][1] - 1 - col)
+        if local >= consts["usable_cores"] or (c["chip"], r, col) in seen:
+            probs.append(f"core {k}: mesh position {c['mesh']} unusable or taken")
+        seen.add((c["chip"], r, col))
+        for res in RESOURCES:
+            if rec[k][res] != c["usage"][res]:
+                probs.append(f"core {k}: recorded {res} {c['usage'][res]} != {rec[k][res]}")
+            if lim.get(res) and rec[k][res] > lim[res]:
+                probs.append(f"core {k}: {res} {rec[k][res]:,} > limit {lim[res]:,}")
+    cover: dict[str, int] = {}
+    for c in doc["cores"]:
+        (c0, c1), (y0, y1), (x0, x1) = c["channels"], c["rows"], c["cols"]
+        cover[c["population"]] = cover.get(c["population"], 0) + \
+            (c1 - c0) * (y1 - y0) * (x1 - x0)
+    for p in doc["network"]["populations"]:
+        if p["role"] != "input" and cover.get(p["name"], 0) != int(np.prod(p["shape"])):
+            probs.append(f"{p['name']}: tiles cover {cover.get(p['name'], 0)} of "
+                         f"{int(np.prod(p['shape']))} neurons")
+    return probs
+
+
+# ------------------------------------------------------------------------------ report
+def report_section(m, timesteps: int, rate_source: str) -> dict:
+    lim = m.prof.limits()
+    layers = []
+    for name, t in m.tilings.items():
+        u, b = m.usage[name], m.bounds[name]
+        pop = m.net.pops[name]
+        util = {r: float(u[r].mean() / lim[r]) for r in RESOURCES if lim[r]}
+        layers.append({"name": name, "role": pop.role, "block": pop.block,
+                       "shape": list(pop.shape), "neurons": pop.neurons,
+                       "tile": [t.nc, t.bh, t.bw], "cores": t.n_tiles,
+                       "lower_bound_cores": b["cores"], "binding_resource": b["binding"],
+                       "ratio": t.n_tiles / b["cores"], "utilisation": util,
+                       "rate": m.rates.get(name)})
+    pl, T = m.placement, m.traffic["totals"]
+    perf = {k: v for k, v in m.perf.items() if k != "core_ns"}
+    lb = m.lower_bound_cores
+    return {
+        "profile": m.prof.name, "system": pl.system,
+        "layers": layers,
+        "totals": {"cores": pl.n_cores, "chips": pl.n_chips, "systems": pl.n_systems,
+                   "system": pl.system, "neurons": sum(p.neurons for p in m.net.mapped()),
+                   "relay_populations": sum(p.role == "relay" for p in m.net.pops.values()),
+                   "lower_bound_cores": lb, "ratio": pl.n_cores / lb if lb else None,
+                   "lower_bound_cores_unsplit": m.lower_bound_cores_unsplit,
+                   "ratio_unsplit": (pl.n_cores / m.lower_bound_cores_unsplit
+                                     if m.lower_bound_cores_unsplit else None),
+                   "chips_lower_bound": -(-lb // m.prof.usable_cores)},
+        "fan_in_splits": list(m.log),
+        "traffic_per_step": {**T, "rates": rate_source},
+        "performance": perf,
+        "seconds": {k: round(v, 3) for k, v in m.seconds.items()},
+        "assumptions": {k: v for k, v in m.prof.constants.items() if v.get("assumption")},
+    }
+
+
+def core_map_png(m, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    pl = m.placement
+    rows, cols = m.prof.mesh
+    nchips = max(1, pl.n_chips)
+    gc = int(np.ceil(np.sqrt(nchips * rows / cols)))
+    gr = -(-nchips // gc)
+    img = np.full((gr * (rows + 1), gc * (cols + 1)), -1.0)
+    names = list(m.tilings)
+    lay = np.zeros(pl.n_cores, int)
+    for i, n in enumerate(names):
+        lay[pl.base[n]:pl.base[n] + m.tilings[n].n_tiles] = i
+    ch = pl.chip
+    y = (ch // gc) * (rows + 1) + pl.row
+    x = (ch % gc) * (cols + 1) + pl.col
+    img[y, x] = lay
+    cmap = ListedColormap(plt.get_cmap("tab20")(np.linspace(0, 1, 20)))
+    fig, ax = plt.subplots(figsize=(min(24, 2 + gc * 1.2), min(24, 2 + gr * 0.7)), dpi=100)
+    masked = np.ma.masked_less(img, 0)
+    ax.imshow(masked % 20, cmap=cmap, interpolation="nearest", vmin=0, vmax=19)
+    ax.set_title(f"{m.prof.name}: {pl.n_cores:,} cores on {pl.n_chips:,} chips "
+                 f"({rows}x{cols} mesh each), coloured by layer")
+    ax.set_xticks([]); ax.set_yticks([])  # noqa: E702
+    fig.tight_layout()
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)

@@ -1,0 +1,205 @@
+"""Chip profile for the mapper: every constant with its value and its source (or assumption).
+
+Constants come from the chip profile (``nircompile/profiles/<name>.json``, loaded with
+``nircompile.passes.limits.load_profile`` when that exists, else read directly, or a JSON file
+given as ``--profile FILE``). Keys the profile lacks are taken from this package's
+``data/constants.json`` (each entry documented there with its source or ``assumption: true``).
+A profile entry is ``{"value": v, "source": "..."}`` or ``{"value": v, "assumption": true}``;
+a bare number is accepted and recorded as ``source: "profile file"``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+from nircompile.errors import UserError
+
+DATA = Path(__file__).with_name("data") / "constants.json"
+
+#: mapper key -> other spellings a chip profile may use
+ALIASES = {
+    "cores_per_chip": ("cores_per_chip", "neuro_cores_per_chip", "cores"),
+    "usable_cores": ("usable_cores", "usable_cores_per_chip", "virtual_cores"),
+    "mesh": ("mesh", "mesh_shape", "core_mesh"),
+    "neurons_per_core": ("neurons_per_core", "compartments_per_core", "max_neurons_per_core"),
+    "input_axons_per_core": ("input_axons_per_core", "in_axons_per_core", "max_in_axons"),
+    "output_axons_per_core": ("output_axons_per_core", "out_axons_per_core", "max_out_axons"),
+    "synapse_memory_bits_per_core": ("synapse_memory_bits_per_core", "synapse_bits_per_core",
+                                     "max_synapse_bits"),
+    "memory_bits_per_core": ("memory_bits_per_core", "sram_bits_per_core"),
+    "weight_bits": ("weight_bits",),
+    "delay_bits": ("delay_bits",),
+    "conv_weights_shared": ("conv_weights_shared", "conv_weight_sharing", "conv_weight_shared",
+                            "shared_conv_weights", "weight_sharing"),
+    "synapse_entry_overhead_bits": ("synapse_entry_overhead_bits",),
+    "neuron_state_bits": ("neuron_state_bits", "state_bits_per_neuron"),
+    "input_axon_bits": ("input_axon_bits",),
+    "output_axon_bits": ("output_axon_bits",),
+    "dendrite_accumulator_bits": ("dendrite_accumulator_bits",),
+    "graded_payload_bits": ("graded_payload_bits", "graded_spike_bits", "max_graded_bits"),
+}
+
+
+#: mapper op-figure key -> profile "energy" key
+OPS_ALIASES = {"synop_pJ": "e_synop_pj", "synop_ns": "t_synop_ns",
+               "neuron_inactive_pJ": "e_neuron_update_inactive_pj",
+               "neuron_active_pJ": "e_neuron_update_active_pj",
+               "neuron_inactive_ns": "t_neuron_update_min_ns",
+               "neuron_active_ns": "t_neuron_update_max_ns",
+               "spike_in_tile_pJ": "e_spike_in_tile_pj", "spike_in_tile_ns": "t_spike_in_tile_ns",
+               "hop_ew_pJ": "e_hop_ew_pj", "hop_ns_pJ": "e_hop_ns_pj",
+               "hop_ew_ns": "t_hop_ew_ns", "hop_ns_ns": "t_hop_ns_ns",
+               "barrier_min_ns": "t_barrier_min_ns", "barrier_max_ns": "t_barrier_max_ns"}
+
+
+@lru_cache(maxsize=1)
+def supplementary() -> dict:
+    return json.loads(DATA.read_text())
+
+
+def _entry(v) -> dict:
+    if isinstance(v, dict) and "value" in v:
+        return v
+    return {"value": v, "source": "profile file"}
+
+
+def _load_raw(name_or_path: str) -> tuple[str, dict, str]:
+    """``(name, raw dict, where)`` for a profile name or JSON path."""
+    p = Path(name_or_path)
+    if p.suffix == ".json" or p.exists():
+        if not p.is_file():
+            raise UserError(f"profile file {p} does not exist; pass loihi1, loihi2 or a JSON file")
+        try:
+            raw = json.loads(p.read_text())
+        except json.JSONDecodeError as exc:
+            raise UserError(f"profile file {p} is not valid JSON ({exc})") from exc
+        return str(raw.get("name", p.stem)), raw, str(p)
+    try:  # the passes engineer's loader, when present
+        from nircompile.passes.limits import load_profile  # type: ignore
+        prof = load_profile(name_or_path)
+        raw = getattr(prof, "raw", None) or dict(prof)
+        return str(getattr(prof, "name", name_or_path)), dict(raw), \
+            f"nircompile.passes.limits.load_profile ({getattr(prof, 'path', name_or_path)})"
+    except ImportError:
+        pass
+    except UserError:
+        raise
+    except Exception:  # noqa: BLE001 - loader present but disagrees; fall back to the file
+        pass
+    f = Path(__file__).resolve().parents[2] / "nircompile" / "profiles" / f"{name_or_path}.json"
+    if f.is_file():
+        return name_or_path, json.loads(f.read_text()), str(f)
+    if name_or_path in supplementary():
+        return name_or_path, {}, "supplementary only"
+    raise UserError(f"unknown chip profile {name_or_path!r}; use loihi1, loihi2 or a JSON file")
+
+
+def _find(raw: dict, key: str):
+    """Look ``key`` (or an alias) up in the profile, also one level down (sections)."""
+    names = ALIASES.get(key, (key,))
+    for n in names:
+        if n in raw:
+            return raw[n]
+    for sect in raw.values():
+        if isinstance(sect, dict) and "value" not in sect:
+            for n in names:
+                if n in sect:
+                    return sect[n]
+    return None
+
+
+@dataclass
+class ChipProfile:
+    name: str
+    family: str  # loihi1 | loihi2 (which supplementary set filled the gaps)
+    where: str
+    constants: dict = field(default_factory=dict)  # key -> {"value", "source"|"assumption"}
+    systems: dict = field(default_factory=dict)     # name -> {"chips", "grid", "source"}
+    ops: dict = field(default_factory=dict)         # per-op figures, labeled
+
+    def __getattr__(self, key):
+        c = self.__dict__.get("constants", {})
+        if key in c:
+            return c[key]["value"]
+        raise AttributeError(key)
+
+    def op(self, key: str) -> float:
+        return float(self.ops[key]["value"])
+
+    def limits(self) -> dict[str, int]:
+        """Per-core resource limits the partitioner enforces (None: not limited)."""
+        return {"neurons": self.neurons_per_core,
+                "input_axons": self.input_axons_per_core,
+                "output_axons": self.output_axons_per_core,
+                "synapse_bits": self.synapse_memory_bits_per_core,
+                "memory_bits": self.memory_bits_per_core}
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "family": self.family, "loaded_from": self.where,
+                "constants": self.constants, "systems": self.systems, "ops": self.ops}
+
+
+def load(name_or_path: str = "loihi2") -> ChipProfile:
+    name, raw, where = _load_raw(name_or_path)
+    sup = supplementary()
+    fam = "loihi1" if "loihi1" in (name + str(raw.get("family", "")) +
+                                   str(raw.get("base", ""))).lower() else "loihi2"
+    consts = {}
+    for key in ALIASES:
+        v = _find(raw, key)
+        if key == "mesh" and v is None and _find(raw, "mesh_rows") is not None:
+            r, c = _entry(_find(raw, "mesh_rows")), _entry(_find(raw, "mesh_cols"))
+            v = {"value": [r["value"], c["value"]],
+                 "source": r.get("source") or r.get("note", "chip profile"),
+                 **({"assumption": True} if r.get("assumption") else {})}
+        if v is not None:
+            e = dict(_entry(v))
+            if not e.get("source"):
+                e["source"] = e.get("note") or e.get("reason") or "chip profile"
+            e["from"] = "profile"
+        else:
+            e = dict(sup[fam][key])
+            e["from"] = "loihi2_map/data/constants.json"
+        if key == "mesh" and e["value"] is not None:
+            e["value"] = [int(x) for x in e["value"]]
+        consts[key] = e
+    systems = {k: dict(v) for k, v in sup["systems"].items()}
+    rs = raw.get("systems")
+    if isinstance(rs, dict):
+        for k, v in rs.items():
+            chips = v.get("chips", v.get("value")) if isinstance(v, dict) else v
+            if isinstance(chips, dict):
+                chips = chips.get("value")
+            s = systems.setdefault(k, {"grid": None, "source": "chip profile"})
+            s["chips"] = int(chips)
+            s["from"] = "profile"
+    for k, s in systems.items():
+        if not s.get("grid"):
+            n = s["chips"]
+            a = int(n ** 0.5)
+            while n % a:
+                a -= 1
+            s["grid"] = [a, n // a]
+    ops = dict(sup["ops"])
+    en = raw.get("energy") or {}
+    for mine, theirs in OPS_ALIASES.items():  # the profile's figures win where present
+        if theirs in en:
+            ops[mine] = dict(_entry(en[theirs]), **{"from": "profile"})
+    prof = ChipProfile(name=name, family=fam, where=where, constants=consts, systems=systems,
+                       ops=ops)
+    for key in ("cores_per_chip", "usable_cores", "neurons_per_core", "input_axons_per_core",
+                "output_axons_per_core", "weight_bits"):
+        v = consts[key]["value"]
+        if not isinstance(v, int) or v < 1:
+            raise UserError(f"profile {name}: {key} must be a positive integer, got {v!r}")
+    if prof.usable_cores > prof.mesh[0] * prof.mesh[1]:
+        raise UserError(f"profile {name}: usable_cores {prof.usable_cores} exceed the mesh "
+                        f"{prof.mesh}")
+    return prof
+
+
+def default_rate() -> float:
+    return float(supplementary()["default_firing_rate"]["value"])

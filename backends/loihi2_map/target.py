@@ -1,0 +1,144 @@
+"""``--target loihi2``: compile, map onto Loihi-2-style chips, write the bundle + mapping.
+
+Steps: (1) lower and quantize with ``nircompile.passes.pipelines.compile_from_ctx`` when it is
+available (else the traced float graph is mapped stage by stage, with a warning, and no
+bundle is written); (2) write the loihi2-sim bundle (``write_bundle``) when available;
+(3) map (:mod:`.mapper`) with firing rates from an earlier simulator run in the report
+(``layers[].firing_rate``), else ``--firing-rates`` (per block), else the default rate;
+(4) write ``mapping.json`` and ``core_map.png``, add ``report["mapping"]``; (5) ``--fit SYSTEM``
+adds ``report["mapping"]["fit"]``. ``--strict``: any core over a limit is an error (exit 2).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from nircompile.errors import UserError
+
+from . import artifact, fit as fitmod, profile as profmod
+from .mapper import check_limits, map_network
+from .network import from_graph
+
+
+def _rates(ctx, net) -> tuple[dict[str, float], str]:
+    layers = ctx.report.get("layers") or []
+    measured = {r["name"]: float(r["firing_rate"]) for r in layers
+                if isinstance(r, dict) and "firing_rate" in r}
+    block_rates = None
+    fr = getattr(ctx.args, "firing_rates", None)
+    if fr:
+        try:
+            with open(fr) as fh:
+                block_rates = {k: float(v) for k, v in json.load(fh).items()}
+        except (OSError, ValueError, TypeError, AttributeError) as exc:
+            raise UserError(f"--firing-rates {fr} is not a JSON object of block -> rate "
+                            f"({exc})") from exc
+    d = profmod.default_rate()
+    rates, src = {}, set()
+    for p in net.mapped():
+        if p.name in measured:
+            rates[p.name] = measured[p.name]; src.add("simulator")  # noqa: E702
+        elif block_rates and p.block in block_rates:
+            rates[p.name] = block_rates[p.block]; src.add("--firing-rates")  # noqa: E702
+        elif p.role == "lif":
+            rates[p.name] = d; src.add(f"default {d}")  # noqa: E702
+    return rates, ", ".join(sorted(src)) or f"default {d}"
+
+
+def _lowered(ctx):
+    try:
+        from nircompile.passes.pipelines import compile_from_ctx
+    except ImportError:
+        ctx.warn("loihi2: nircompile.passes.pipelines is not available; mapping the traced "
+                 "float graph stage by stage (conv -> norm -> LIF as one population)")
+        return ctx.graph, False
+    res = compile_from_ctx(ctx)
+    return res.graph, True
+
+
+def _system_for(prof, n_cores: int, wanted: str | None) -> str:
+    if wanted:
+        return wanted
+    for name, s in sorted(prof.systems.items(), key=lambda kv: kv[1]["chips"]):
+        if n_cores <= s["chips"] * prof.usable_cores:
+            return name
+    return max(prof.systems, key=lambda k: prof.systems[k]["chips"])
+
+
+def run(ctx) -> int:
+    a = ctx.args
+    prof = profmod.load(getattr(a, "profile", None) or "loihi2")
+    fit_sys = getattr(a, "fit", None)
+    if fit_sys and fit_sys not in prof.systems:
+        raise UserError(f"--fit {fit_sys!r} is not a system of profile {prof.name}; use one of "
+                        f"{', '.join(sorted(prof.systems))}")
+    graph, lowered = _lowered(ctx)
+    if lowered:
+        try:
+            from nircompile.backends.loihi2_sim import write_bundle
+            write_bundle(graph, ctx.out)
+        except (ImportError, NotImplementedError):
+            ctx.warn("loihi2: the loihi2-sim bundle writer is not available yet; only "
+                     "mapping.json is written")
+    net = from_graph(graph)
+    rates, rate_src = _rates(ctx, net)
+    t0 = time.perf_counter()
+    # first pass sizes the system, the placement uses it
+    m = map_network(net, prof, rates, "hala-point", ctx.timesteps)
+    system = _system_for(prof, m.n_cores, None)
+    if system != "hala-point":
+        from .place import Placement, traffic
+        from .mapper import performance
+        m.placement = Placement(m.net, m.tilings, prof, system)
+        m.traffic = traffic(m.net, m.tilings, m.placement, m.rates)
+        m.perf = performance(m.net, m.tilings, m.placement, m.traffic, m.rates, prof,
+                             ctx.timesteps)
+    elapsed = time.perf_counter() - t0
+    bad = check_limits(m)
+    if bad:
+        msg = "loihi2 mapping over a per-core limit: " + "; ".join(bad[:5])
+        if getattr(a, "strict", False):
+            raise UserError(msg)
+        ctx.warn(msg)
+    if prof.graded_payload_bits == 0 and any(p.role == "relay" for p in m.net.pops.values()):
+        ctx.warn(f"loihi2: profile {prof.name} has binary spikes only; the fan-in relays of "
+                 "this mapping forward graded partial sums (a Loihi 2 feature)")
+    artifact.write_mapping(m, ctx.out.file("mapping.json"))
+    artifact.core_map_png(m, ctx.out.file("core_map.png"))
+    sec = artifact.report_section(m, ctx.timesteps, rate_src)
+    sec["graph"] = "lowered" if lowered else "float (stage by stage)"
+    sec["seconds"]["total_mapping"] = round(elapsed, 3)
+    if fit_sys:
+        sec["fit"] = fitmod.fit(ctx, graph, prof, fit_sys, m.n_cores)
+    ctx.report["mapping"] = sec
+    if ctx.console is not None:
+        _print(ctx.console, sec)
+    return 0
+
+
+def _print(console, sec) -> None:
+    from nircompile.reports.tables import table
+    rows = [[r["name"], "x".join(map(str, r["shape"])), "x".join(map(str, r["tile"])),
+             r["cores"], r["lower_bound_cores"], round(r["ratio"], 2), r["binding_resource"],
+             round(max(r["utilisation"].values()), 3)] for r in sec["layers"]]
+    table(f"Loihi mapping ({sec['profile']}, {sec['system']})",
+          ["layer", "shape", "tile", "cores", "lower bound", "ratio", "binding", "max util"],
+          rows, console)
+    t = sec["totals"]
+    table("Mapping totals", ["cores", "chips", "systems", "lower bound", "ratio", "relays"],
+          [[t["cores"], t["chips"], t["systems"], t["lower_bound_cores"],
+            round(t["ratio"], 3), t["relay_populations"]]], console)
+    tr = sec["traffic_per_step"]
+    table("Spike traffic per step", ["within core", "between cores", "between chips",
+                                     "from host", "E-W hops", "N-S hops"],
+          [[tr["within_core"], tr["between_cores"], tr["between_chips"], tr["from_host"],
+            tr["hops_ew"], tr["hops_ns"]]], console)
+    p = sec["performance"]
+    table(f"Time and energy ({p['model']})", ["step us", "frame ms", "fps", "uJ/frame"],
+          [[p["step_time_us"], p["frame_time_ms"], p["fps"] or 0.0,
+            p["energy_per_frame_uJ"]]], console)
+    if "fit" in sec:
+        console.print(f"fit: {sec['fit'].get('summary', '')}")

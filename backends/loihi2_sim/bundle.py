@@ -1,0 +1,194 @@
+"""Compiled bundle: ``network.json`` + ``weights.npz`` (format in ``docs/bundle.md``).
+
+:func:`write_bundle` writes both deterministically (sorted keys, fixed zip timestamps), so
+the same graph gives byte-identical files; :func:`load_bundle` rebuilds the integer network
+as a lowered IR graph that simulates bit for bit like the original.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
+                           Linear, LIFQuant, Output, SumPool2d)
+
+from .network import build_network
+
+FORMAT = "nircompile-loihi2-bundle"
+VERSION = 1
+_LAYOUT = {
+    "Conv2d": "torch Conv2d [C_out, C_in/groups, kh, kw]",
+    "ConvTranspose2d": "torch ConvTranspose2d [C_in, C_out/groups, kh, kw]",
+    "Linear": "torch Linear [N_out, N_in] (inputs flattened C-order from (C, H, W))",
+    "SumPool2d": "scalar: every tap has this mantissa",
+    "AvgPool2d": "scalar: every tap has this mantissa",
+}
+
+
+def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
+    """``(network.json content, weights.npz arrays)``."""
+    net = build_network(graph)
+    arrays: dict[str, np.ndarray] = {}
+    pops, groups = [], []
+    for i, (n, p) in enumerate(net.pops.items()):
+        q = p.q
+        key = f"p{i:03d}"
+        arrays[f"{key}.vth_mant"] = np.asarray(q.vth_mant, np.int32).reshape(-1)
+        arrays[f"{key}.bias_mant"] = np.asarray(q.bias_mant, np.int32).reshape(-1)
+        arrays[f"{key}.scale"] = np.asarray(q.scale, np.float32).reshape(-1)
+        pops.append({
+            "name": n, "shape": list(p.shape), "neurons": int(np.prod(p.shape)),
+            "du": int(q.du), "dv": int(q.dv), "vth_mant": f"{key}.vth_mant",
+            "bias_mant": f"{key}.bias_mant", "bias_exp": int(q.bias_exp),
+            "scale": f"{key}.scale", "reset": p.node.reset,
+            "start_offset": int(p.start_offset), "synapse_groups": list(p.groups),
+            "block": net.block_of(n),
+        })
+    flat_of = {}
+    for gname in net.groups:
+        src = graph.inputs(gname)[0]
+        if isinstance(graph.node(src), Flatten):
+            flat_of[gname] = src
+    for j, (gname, g) in enumerate(net.groups.items()):
+        node = g.node
+        key = f"g{j:03d}.weight_mant"
+        arrays[key] = np.asarray(node.weight_mant, np.int8)
+        row = {"name": gname, "source": g.src, "target": g.target, "kind": g.kind,
+               "flatten": flat_of.get(gname), "in_shape": list(g.in_shape),
+               "out_shape": list(g.out_shape),
+               "weight": {"key": key, "layout": _LAYOUT[g.kind], "dtype": "int8",
+                          "shape": list(np.shape(node.weight_mant))},
+               "weight_exp": int(node.weight_exp), "delay": int(node.delay or 0),
+               "graded_input": g.graded, "block": net.block_of(gname)}
+        if isinstance(node, (Conv2d, ConvTranspose2d)):
+            row.update(kernel=list(np.shape(node.weight_mant)[2:]), stride=list(node.stride),
+                       padding=list(node.padding), dilation=list(node.dilation),
+                       groups=int(node.groups))
+            if isinstance(node, ConvTranspose2d):
+                row["output_padding"] = list(node.output_padding)
+        elif isinstance(node, (SumPool2d, AvgPool2d)):
+            row.update(kernel=list(node.kernel_size), stride=list(node.stride),
+                       padding=list(node.padding))
+        groups.append(row)
+    top = 2 ** net.encoding_bits - 1
+    doc = {
+        "format": FORMAT, "version": VERSION,
+        "semantics": "nircompile loihi2-sim integer model v1 (docs/semantics.md)",
+        "input": {"name": net.input, "shape": list(net.input_shape),
+                  "encoding": {"kind": "graded", "bits": net.encoding_bits,
+                               "formula": f"q = clip(round(x * {top}), 0, {top}), the same "
+                                          "frame at every timestep"}},
+        "populations": pops, "synapse_groups": groups,
+        "outputs": [{"name": o, "population": l} for o, l in net.outputs.items()],
+        "blocks": {k: v for k, v in sorted(net.blocks.items())
+                   if k in net.pops or k in net.groups},
+        "totals": {"populations": len(pops), "synapse_groups": len(groups),
+                   "neurons": int(sum(p["neurons"] for p in pops)),
+                   "synapse_mantissas": int(sum(np.size(v) for k, v in arrays.items()
+                                                if k.endswith("weight_mant")))},
+    }
+    return doc, arrays
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """A ``.npz`` (readable by ``numpy.load``) with fixed timestamps and sorted members."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for k in sorted(arrays):
+            a = io.BytesIO()
+            np.lib.format.write_array(a, np.ascontiguousarray(arrays[k]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, a.getvalue())
+    return buf.getvalue()
+
+
+def write_bundle(graph: Graph, out) -> list[Path]:
+    """Write ``network.json`` and ``weights.npz`` for a lowered, quantized graph. ``out``: an
+    :class:`nircompile.outputs.OutputDir` (files are staged and committed by the CLI) or a
+    directory path."""
+    doc, arrays = bundle_dicts(graph)
+    text = json.dumps(doc, indent=1, sort_keys=True) + "\n"
+    blob = npz_bytes(arrays)
+    if hasattr(out, "file"):
+        p1, p2 = out.file("network.json"), out.file("weights.npz")
+    else:
+        d = Path(out)
+        d.mkdir(parents=True, exist_ok=True)
+        p1, p2 = d / "network.json", d / "weights.npz"
+    p1.write_text(text)
+    p2.write_bytes(blob)
+    return [p1, p2]
+
+
+def load_bundle(path) -> Graph:
+    """Rebuild the lowered integer graph of a bundle directory. Float fields are derived:
+    synapse ``weight = weight_mant * 2**weight_exp`` (integer units of the target
+    population), LIF ``beta = 1 - dv/4096``, ``threshold = vth_mant / scale``."""
+    d = Path(path)
+    try:
+        doc = json.loads((d / "network.json").read_text())
+        with np.load(d / "weights.npz", allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, json.JSONDecodeError, ValueError) as exc:
+        raise UserError(f"{d} is not a readable loihi2 bundle ({exc})") from exc
+    if doc.get("format") != FORMAT or doc.get("version") != VERSION:
+        raise UserError(f"{d}/network.json is not a {FORMAT} v{VERSION} file")
+    g = Graph(meta={"blocks": dict(doc.get("blocks", {})), "source": {"bundle": str(d)}})
+    inp = doc["input"]
+    g.add(inp["name"], Input(shape=tuple(inp["shape"]),
+                             encoding_bits=int(inp["encoding"]["bits"])))
+    groups = {r["name"]: r for r in doc["synapse_groups"]}
+    for p in doc["populations"]:
+        for gname in p["synapse_groups"]:
+            r = groups[gname]
+            wm = arrays[r["weight"]["key"]].astype(np.int8).reshape(r["weight"]["shape"])
+            e = int(r["weight_exp"])
+            wf = (wm.astype(np.float64) * 2.0 ** e).astype(np.float32)
+            kind = r["kind"]
+            common = dict(weight_mant=wm, weight_exp=e, delay=int(r["delay"]))
+            if kind == "Conv2d":
+                node = Conv2d(weight=wf, stride=r["stride"], padding=r["padding"],
+                              dilation=r["dilation"], groups=r["groups"], **common)
+            elif kind == "ConvTranspose2d":
+                node = ConvTranspose2d(weight=wf, stride=r["stride"], padding=r["padding"],
+                                       output_padding=r["output_padding"],
+                                       dilation=r["dilation"], groups=r["groups"], **common)
+            elif kind == "Linear":
+                node = Linear(weight=wf, **common)
+            elif kind in ("SumPool2d", "AvgPool2d"):
+                cls = SumPool2d if kind == "SumPool2d" else AvgPool2d
+                node = cls(kernel_size=r["kernel"], stride=r["stride"], padding=r["padding"],
+                           **common)
+            else:
+                raise UserError(f"bundle synapse group {gname}: unknown kind {kind!r}")
+            src = r["source"]
+            if r.get("flatten"):
+                if r["flatten"] not in g:
+                    g.add(r["flatten"], Flatten(), [src])
+                src = r["flatten"]
+            g.add(gname, node, [src])
+        vth = arrays[p["vth_mant"]].astype(np.int64)
+        scale = arrays[p["scale"]].astype(np.float32)
+        q = LIFQuant(du=int(p["du"]), dv=int(p["dv"]), vth_mant=vth,
+                     bias_mant=arrays[p["bias_mant"]].astype(np.int64),
+                     bias_exp=int(p["bias_exp"]), scale=scale)
+        c = p["shape"][0]
+        bc = (-1,) + (1,) * (len(p["shape"]) - 1)
+        thr = (vth / np.maximum(scale, 1e-30)).astype(np.float32)
+        g.add(p["name"], LIF(beta=np.float32(1 - int(p["dv"]) / 4096),
+                             threshold=thr.reshape(bc) if thr.size == c else
+                             np.float32(thr.reshape(-1)[0]),
+                             reset=p["reset"], quant=q, start_offset=int(p["start_offset"])),
+              p["synapse_groups"])
+    for o in doc["outputs"]:
+        g.add(o["name"], Output(), [o["population"]])
+    g.check()
+    return g

@@ -1,0 +1,226 @@
+"""The integer network the simulator runs, extracted from a lowered, quantized IR graph.
+
+Contract of the lowered graph (``nircompile.passes``): only ``Input``, ``Output``, ``LIF``,
+synapse nodes (``Conv2d``, ``ConvTranspose2d``, ``Linear``, ``SumPool2d``, ``AvgPool2d``) and
+``Flatten`` (only between a LIF/Input and a Linear). Every synapse node has one input (Input,
+LIF or Flatten), no float bias, and integer ``weight_mant``/``weight_exp``; every LIF reads
+one or more synapse nodes (its synapse groups) and carries a ``LIFQuant``; Outputs read LIFs;
+``Input.encoding_bits`` is set. :func:`build_network` checks all of it and names the node
+that breaks it.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
+                           Linear, Output, SumPool2d)
+
+SYNAPSES = (Conv2d, ConvTranspose2d, Linear, SumPool2d, AvgPool2d)
+V_MAX = 2 ** 23 - 1          #: |v| saturates here
+U_MOD = 2 ** 24              #: u wraps modulo 2**24 (two's complement, 24 bit)
+
+
+class NotLowered(UserError):
+    """The graph is not a lowered, quantized graph the simulator can run."""
+
+
+@dataclass
+class Group:
+    """One synapse group: ``node`` (the IR synapse node) from ``src`` into ``target``."""
+
+    name: str
+    node: object
+    src: str                 # an Input or LIF name (a Flatten in between is folded in)
+    target: str              # the LIF population
+    flatten: bool = False    # source passes through a Flatten (Linear only)
+    in_shape: tuple = ()     # per-sample shape the synapse node sees (after Flatten)
+    src_shape: tuple = ()    # per-sample shape of the source population / input
+    out_shape: tuple = ()
+    graded: bool = False     # source is the graded Input (MACs) rather than binary spikes
+
+    @property
+    def kind(self) -> str:
+        return type(self.node).__name__
+
+    @property
+    def delay(self) -> int:
+        return int(self.node.delay or 0)
+
+    @property
+    def exp(self) -> int:
+        return int(self.node.weight_exp)
+
+    def mant(self) -> np.ndarray:
+        return np.asarray(self.node.weight_mant)
+
+
+@dataclass
+class Population:
+    name: str
+    node: LIF
+    shape: tuple
+    groups: list[str] = field(default_factory=list)
+
+    @property
+    def q(self):
+        return self.node.quant
+
+    @property
+    def start_offset(self) -> int:
+        return int(self.node.start_offset or 0)
+
+    def channel_param(self, a, dtype=np.int64) -> np.ndarray:
+        """A ``(C,)`` or ``(1,)`` parameter broadcast to ``(C,)`` (C = shape[0])."""
+        a = np.asarray(a, dtype=dtype).reshape(-1)
+        c = self.shape[0]
+        if a.size == 1:
+            return np.full(c, a[0], dtype=dtype)
+        if a.size != c:
+            raise NotLowered(f"{self.name}: per-channel parameter has {a.size} values for {c} "
+                             "channels")
+        return a
+
+
+@dataclass
+class Network:
+    graph: Graph
+    input: str
+    input_shape: tuple
+    encoding_bits: int
+    pops: dict[str, Population]          # topological order
+    groups: dict[str, Group]             # topological order
+    outputs: dict[str, str]              # Output name -> LIF name
+    blocks: dict[str, str] = field(default_factory=dict)
+
+    def groups_from(self, src: str) -> list[Group]:
+        return [g for g in self.groups.values() if g.src == src]
+
+    def block_of(self, name: str) -> str:
+        return block_of(self.blocks, name)
+
+
+def block_of(blocks: dict, name: str) -> str:
+    """Paper block of a node; a split/renamed node (``db1.pool.conv.1``, ``..#g0``) maps to the
+    block of its longest known dotted prefix, else the first path component."""
+    if name in blocks and blocks[name]:
+        return blocks[name]
+    base = re.sub(r"(\[.*\]|#.*)$", "", name)
+    if base in blocks and blocks[base]:
+        return blocks[base]
+    parts = base.split(".")
+    for k in range(len(parts), 0, -1):
+        b = blocks.get(".".join(parts[:k]))
+        if b:
+            return b
+    return parts[0]
+
+
+def encode_input(x: np.ndarray, bits: int) -> np.ndarray:
+    """Graded input spikes ``clip(round(x * (2**b - 1)), 0, 2**b - 1)`` as int64."""
+    top = 2 ** int(bits) - 1
+    return np.clip(np.rint(np.asarray(x, dtype=np.float64) * top), 0, top).astype(np.int64)
+
+
+def build_network(graph: Graph) -> Network:
+    problems: list[str] = []
+    shapes = graph.infer_shapes()
+    inputs = graph.input_names()
+    if len(inputs) != 1:
+        raise NotLowered(f"the simulator needs exactly one Input node, the graph has {inputs}")
+    inp = inputs[0]
+    bits = graph.node(inp).encoding_bits
+    if bits is None:
+        problems.append(f"{inp} (Input): encoding_bits is not set (graph not quantized)")
+    pops: dict[str, Population] = {}
+    groups: dict[str, Group] = {}
+    outputs: dict[str, str] = {}
+    for name in graph.topo_order():
+        node = graph.node(name)
+        ins = graph.inputs(name)
+        if isinstance(node, Input):
+            continue
+        if isinstance(node, Output):
+            if not isinstance(graph.node(ins[0]), LIF):
+                problems.append(f"{name} (Output): reads {ins[0]}, not a LIF")
+            outputs[name] = ins[0]
+        elif isinstance(node, Flatten):
+            if not isinstance(graph.node(ins[0]), (LIF, Input)):
+                problems.append(f"{name} (Flatten): input {ins[0]} is not a LIF or Input")
+            if any(not isinstance(graph.node(c), Linear) for c in graph.consumers(name)):
+                problems.append(f"{name} (Flatten): feeds something other than Linear")
+        elif isinstance(node, SYNAPSES):
+            src, flat = ins[0], False
+            if isinstance(graph.node(src), Flatten):
+                flat, src = True, graph.inputs(src)[0]
+            if not isinstance(graph.node(src), (LIF, Input)):
+                problems.append(f"{name} ({node.op}): input {ins[0]} is not a LIF, Input or "
+                                "Flatten")
+                continue
+            if getattr(node, "bias", None) is not None:
+                problems.append(f"{name} ({node.op}): has a float bias (lowering moves biases "
+                                "into the LIF)")
+            if node.weight_mant is None or node.weight_exp is None:
+                problems.append(f"{name} ({node.op}): weight_mant/weight_exp not set "
+                                "(graph not quantized)")
+                continue
+            cons = graph.consumers(name)
+            if len(cons) != 1 or not isinstance(graph.node(cons[0]), LIF):
+                problems.append(f"{name} ({node.op}): must feed exactly one LIF, feeds {cons}")
+                continue
+            wm = np.asarray(node.weight_mant)
+            if wm.size and (wm.min() < -128 or wm.max() > 127):
+                problems.append(f"{name} ({node.op}): weight_mant outside -128..127")
+            if not 0 <= int(node.delay or 0) <= 62:
+                problems.append(f"{name} ({node.op}): delay {node.delay} outside 0..62")
+            groups[name] = Group(name=name, node=node, src=src, target=cons[0], flatten=flat,
+                                 in_shape=shapes[ins[0]], src_shape=shapes[src],
+                                 out_shape=shapes[name],
+                                 graded=isinstance(graph.node(src), Input))
+        elif isinstance(node, LIF):
+            bad = [i for i in ins if not isinstance(graph.node(i), SYNAPSES)]
+            if bad:
+                problems.append(f"{name} (LIF): inputs {bad} are not synapse groups")
+            if node.quant is None:
+                problems.append(f"{name} (LIF): no LIFQuant (graph not quantized)")
+            pops[name] = Population(name=name, node=node, shape=shapes[name], groups=list(ins))
+        else:
+            problems.append(f"{name} ({node.op}): not allowed in a lowered graph (fold/lower "
+                            "it first)")
+    if problems:
+        raise NotLowered("graph is not lowered for loihi2-sim: " + "; ".join(problems[:8])
+                         + (f" (+{len(problems) - 8} more)" if len(problems) > 8 else ""))
+    return Network(graph=graph, input=inp, input_shape=shapes[inp], encoding_bits=int(bits),
+                   pops=pops, groups=groups, outputs=outputs,
+                   blocks=dict(graph.meta.get("blocks") or {}))
+
+
+def group_bound(g: Group, bits: int) -> int:
+    """Upper bound of ``|sum_i w_i * s_i|`` over any subset of the terms of one output of group
+    ``g`` (so of every partial sum): ``max over outputs of sum |w_mant|`` times the largest
+    input value (1 for spikes, ``2**bits - 1`` for the graded input)."""
+    return int(weight_abs_fanin(g)) * ((2 ** bits - 1) if g.graded else 1)
+
+
+def weight_abs_fanin(g: Group) -> int:
+    node, w = g.node, np.abs(g.mant().astype(np.int64))
+    if isinstance(node, (SumPool2d, AvgPool2d)):
+        kh, kw = node.kernel_size
+        return int(w.reshape(-1)[0]) * kh * kw
+    if isinstance(node, Conv2d):
+        return int(w.reshape(w.shape[0], -1).sum(1).max(initial=0))
+    if isinstance(node, ConvTranspose2d):
+        # an output pixel receives at most every tap of every input channel of its group
+        return int(w.transpose(1, 0, 2, 3).reshape(w.shape[1], -1).sum(1).max(initial=0))
+    if isinstance(node, Linear):
+        return int(w.sum(1).max(initial=0))
+    raise TypeError(node)
+
+
+def shift(x, e: int):
+    """``x << e`` for ``e >= 0``, arithmetic ``x >> -e`` (floor) for ``e < 0``; numpy or torch."""
+    return x << e if e >= 0 else x >> (-e)

@@ -1,0 +1,121 @@
+"""``--target loihi2-sim``: compile (fold, lower, quantize), simulate bit-accurately, report.
+
+Report sections: ``schedule``, ``layers`` (per population: name, block, neurons,
+firing_rate, synaptic_events, graded_macs, macs_paper, connections, saturations, wraps),
+``groups`` (per synapse group), ``blocks``, ``totals``, ``energy``, ``parity``, ``outputs``,
+``simulation``. Files: ``network.json`` + ``weights.npz`` (bundle, ``docs/bundle.md``),
+``spikes.npz`` with ``--save-spikes`` (LIF path -> uint8 ``[T, B, ...]``, aligned steps).
+Returns 3 when parity is below ``--parity-threshold``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from nircompile.context import RunContext
+
+from .accounting import account
+from .bundle import write_bundle
+from .energy import energy_report
+from .fast import FastSimulator
+from .network import build_network
+from .parity import parity_report
+from .schedule import balance_delays, depths
+
+
+def _compile(ctx: RunContext):
+    from nircompile.passes.pipelines import compile_from_ctx
+    res = compile_from_ctx(ctx, quantize=True)
+    return res.graph, res.folded_graph
+
+
+def run(ctx: RunContext) -> int:
+    args = ctx.args
+    T = ctx.timesteps
+    qgraph, folded = _compile(ctx)
+    qgraph = qgraph.copy()
+    schedule = getattr(args, "schedule", "aligned") or "aligned"
+    net0 = build_network(qgraph)
+    dep = depths(net0)
+    depth = max((dep[n] for n in net0.pops), default=0)
+    sched = {"schedule": schedule, "depth": depth,
+             "output_depth": {o: dep[l] for o, l in net0.outputs.items()}}
+    if schedule == "pipelined":
+        bal = balance_delays(qgraph)
+        sched.update(max_delay_used=bal["max_delay_used"], steps_per_frame=T + bal["depth"],
+                     delays={k: v for k, v in bal["delays"].items() if v})
+    else:
+        sched["steps_per_frame"] = T
+    sched["pipelined_steps_per_frame"] = T + depth
+    net = build_network(qgraph)
+    device = getattr(args, "device", "cpu") or "cpu"
+    t0 = time.perf_counter()
+    sim = FastSimulator(net, device=device)
+    t_build = time.perf_counter() - t0
+    from rich.progress import Progress
+    out_lifs = list(dict.fromkeys(net.outputs.values()))
+    with Progress(transient=True, disable=ctx.console is None) as bar:
+        task = bar.add_task(f"loihi2-sim ({schedule})", total=sched["steps_per_frame"])
+        t0 = time.perf_counter()
+        res = sim.run(ctx.x, T, schedule, keep_spikes=True, record_vmem=out_lifs,
+                      progress=lambda: bar.advance(task))
+        t_sim = time.perf_counter() - t0
+    B = int(ctx.x.shape[0])
+    acc = account(net, res)
+    ctx.report["schedule"] = sched
+    ctx.report["layers"] = [{k: r[k] for k in (
+        "name", "block", "neurons", "firing_rate", "spikes", "synaptic_events", "graded_macs",
+        "macs_paper", "connections", "saturations", "wraps", "groups")} for r in acc["layers"]]
+    ctx.report["groups"] = acc["groups"]
+    ctx.report["blocks"] = acc["blocks"]
+    ctx.report["totals"] = {**acc["totals"], "batch": B}
+    ctx.report["energy"] = energy_report(acc, T, B, getattr(args, "firing_rates", None))
+    window = {n: res.window(n) for n in net.pops}
+    par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
+                        getattr(args, "parity_threshold", None), device)
+    ctx.report["parity"] = par
+    ctx.report["outputs"] = {
+        o: {"population": l, "shape": list(net.pops[l].shape),
+            "mean_rate": float(window[l].mean()),
+            "vmem_final_mean": float(res.vmem[l][res.latency[l] + T - 1].mean()),
+            "vmem_readout": "pre-reset v of the last aligned step (integer units)"}
+        for o, l in net.outputs.items()}
+    ctx.report["simulation"] = {"engine": "fast", "device": device, "build_s": round(t_build, 3),
+                                "simulate_s": round(t_sim, 3), "steps": res.steps,
+                                "methods": res.methods}
+    write_bundle(qgraph, ctx.out)
+    if getattr(args, "save_spikes", False):
+        ctx.out.write_npz("spikes.npz", {n: np.ascontiguousarray(v, np.uint8)
+                                         for n, v in window.items()})
+    if ctx.console is not None:
+        _print(ctx, acc, sched, par)
+    return 3 if par["passed"] is False else 0
+
+
+def _print(ctx, acc, sched, par):
+    from nircompile.reports.tables import table
+    cols = ["name", "block", "neurons", "firing_rate", "synaptic_events", "macs_paper",
+            "connections", "saturations", "wraps"]
+    table("loihi2-sim: populations", cols, [[r[c] for c in cols] for r in acc["layers"]],
+          ctx.console)
+    bcols = ["firing_rate", "synaptic_events", "graded_macs", "macs_paper", "connections"]
+    table("Blocks", ["block"] + bcols, [[b] + [v[c] for c in bcols]
+                                        for b, v in acc["blocks"].items()], ctx.console)
+    e = ctx.report["energy"]
+    pm, cm, l1 = e["paper_model"], e["counted"], e["loihi1"]
+    table("Energy per frame (uJ)", ["model", "E_SNN", "E_CNN", "ratio", "source"], [
+        ["paper model", pm["e_snn_uj"], pm["e_cnn_uj"], pm["ratio"] or 0.0, pm["rates_source"]],
+        ["counted events", cm["e_snn_uj"], cm["e_cnn_uj"], cm["ratio"] or 0.0, "this run"],
+        ["Loihi 1 per-op", l1["total_uj"], "", "", "Davies 2018 (pre-silicon)"]], ctx.console)
+    rows = []
+    for k, r in par["references"].items():
+        s = r["summary"]
+        kp = r.get("keypoints", {})
+        rows.append([k, s.get("mean_agreement"), s.get("min_agreement"),
+                     s.get("output_rate_mae") or 0.0, kp.get("f1", "")])
+    table("Parity (spike agreement)", ["reference", "mean", "min", "output_rate_mae",
+                                       "keypoint_f1"], rows, ctx.console)
+    ctx.console.print(f"schedule {sched['schedule']}: depth {sched['depth']}, "
+                      f"{sched['steps_per_frame']} steps per frame; parity: {par['verdict']}")

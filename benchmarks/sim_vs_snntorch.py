@@ -1,0 +1,160 @@
+"""Benchmark: loihi2-sim fast path vs the snnTorch float forward of the same detector.
+
+    python benchmarks/sim_vs_snntorch.py [--size 320] [--timesteps 13] [--width 1.0]
+                                         [--checkpoint CKPT.pt] [--threads N]
+
+Builds the seed detector (random init, torch seed 0, or ``--checkpoint``), compiles it with
+``nircompile.passes.pipelines.compile_graph`` (GN folding + quantization; calibration on a
+centre crop when the full frame is too expensive), then times, in the same process and on the
+same frame (numpy seed 0, U[0,1)):
+
+* snnTorch: ``model.step(x)`` for T steps (one frame) under ``torch.no_grad``;
+* the simulator: ``FastSimulator.run`` for one frame (simulation only; build time reported
+  separately), aligned schedule.
+
+Both get one warm-up step first; then ``--rounds`` frames of each alternate and each
+system's fastest frame counts (the machine may be shared: alternating exposes both to the
+same load). Peak memory of the simulator is measured in a separate
+process (``ru_maxrss`` of a child that loads the compiled bundle and simulates one frame).
+The last line is ``ratio: X`` = snnTorch time per frame / simulator time per frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _child(bundle: str, timesteps: int, threads: int | None) -> None:
+    from nircompile.backends.loihi2_sim import build_network, load_bundle
+    from nircompile.backends.loihi2_sim.fast import FastSimulator
+    if threads:
+        torch.set_num_threads(threads)
+    g = load_bundle(bundle)
+    x = np.load(Path(bundle) / "frame.npy")
+    sim = FastSimulator(build_network(g), measure=False)
+    t0 = time.perf_counter()
+    sim.run(x, timesteps, keep_spikes=False)
+    dt = time.perf_counter() - t0
+    print(json.dumps({"maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "simulate_s": dt}))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--size", type=int, default=320)
+    p.add_argument("--timesteps", type=int, default=13)
+    p.add_argument("--width", type=float, default=1.0)
+    p.add_argument("--checkpoint", help="checkpoint dict (arch/kwargs/state_dict) to load")
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    p.add_argument("--threshold-scale", type=float, default=1.5,
+                   help="multiply every LIF threshold of the random-init model (realistic "
+                        "firing rates ~0.05-0.15; default 1.5; ignored with --checkpoint)")
+    p.add_argument("--rounds", type=int, default=2,
+                   help="alternating timed frames per system; the fastest counts (default 2)")
+    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory child")
+    p.add_argument("--memory-child", help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.memory_child:
+        _child(a.memory_child, a.timesteps, a.threads)
+        return 0
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    from nircompile.backends.loihi2_sim import build_network, write_bundle
+    from nircompile.backends.loihi2_sim.accounting import account
+    from nircompile.backends.loihi2_sim.fast import FastSimulator
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector, block_of
+    from nircompile.frontends.snntorch_fx import trace
+    from nircompile.passes.pipelines import compile_graph
+
+    T, S = a.timesteps, a.size
+    torch.manual_seed(0)
+    if a.checkpoint:
+        ck = torch.load(a.checkpoint, weights_only=True)
+        kw = dict(ck.get("kwargs") or {})
+        kw.update(input_size=S, timesteps=T)
+        model = SpikingBEVDetector(**kw)
+        model.load_state_dict(ck["state_dict"])
+        src = a.checkpoint
+    else:
+        model = SpikingBEVDetector(width=a.width, input_size=S, timesteps=T)
+        import snntorch as snn
+        with torch.no_grad():
+            for mod in model.modules():
+                if isinstance(mod, snn.Leaky):
+                    mod.threshold.mul_(a.threshold_scale)
+        src = f"random init (torch seed 0), width {a.width}, thresholds x{a.threshold_scale}"
+    model.eval()
+    x = np.random.default_rng(0).random((1, 11, S, S), dtype=np.float32)
+    print(f"detector {src}, input 11x{S}x{S}, T={T}, torch threads {torch.get_num_threads()}",
+          flush=True)
+
+    g = trace(model, (11, S, S))
+    g.meta["blocks"] = {n: block_of(n) or n.split(".")[0] for n in g.names()}
+    t0 = time.perf_counter()
+    res = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    print(f"compile (fold + quantize): {time.perf_counter() - t0:.1f} s; "
+          f"calibration crop {res.report['calibration']['crop']}", flush=True)
+    net = build_network(res.graph)
+
+    # timing: frames of both alternate (`--rounds`), so that load from other processes on a
+    # shared machine hits both alike; the figure per system is its fastest frame
+    xt = torch.as_tensor(x)
+    t0 = time.perf_counter()
+    sim = FastSimulator(net)
+    t_build = time.perf_counter() - t0
+    with torch.no_grad():
+        model.reset_state()
+        model.step(xt)                       # warm-up
+    sim.run(x, 1, keep_spikes=False)         # warm-up
+    snn_times, sim_times = [], []
+    for r in range(a.rounds):
+        with torch.no_grad():
+            model.reset_state()
+            t0 = time.perf_counter()
+            for _ in range(T):
+                model.step(xt)
+            snn_times.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        out = sim.run(x, T, keep_spikes=False)
+        sim_times.append(time.perf_counter() - t0)
+        print(f"round {r + 1}: snnTorch {snn_times[-1]:.2f} s, simulator {sim_times[-1]:.2f} s "
+              "per frame", flush=True)
+    t_snn, t_sim = min(snn_times), min(sim_times)
+    print(f"snnTorch: {t_snn:.2f} s per frame ({t_snn / T:.3f} s per step)", flush=True)
+    print(f"simulator: {t_sim:.2f} s per frame ({t_sim / T:.3f} s per step); build "
+          f"{t_build:.1f} s; methods {sorted(set(out.methods.values()))}", flush=True)
+    acc = account(net, out)
+    rates = {b: round(v["firing_rate"], 3) for b, v in acc["blocks"].items()}
+    print(f"block firing rates: {rates}; overall {acc['totals']['firing_rate']:.3f}; "
+          f"saturations {acc['totals']['saturations']}, wraps {acc['totals']['wraps']}")
+    print(f"neurons {acc['totals']['neurons']:,}, synaptic events per frame "
+          f"{acc['totals']['synaptic_events']:,}")
+
+    if not a.no_memory:
+        with tempfile.TemporaryDirectory() as d:
+            write_bundle(res.graph, d)
+            np.save(Path(d) / "frame.npy", x)
+            cmd = [sys.executable, __file__, "--memory-child", d, "--timesteps", str(T)]
+            if a.threads:
+                cmd += ["--threads", str(a.threads)]
+            r = subprocess.run(cmd, capture_output=True, text=True, check=True)
+            info = json.loads(r.stdout.strip().splitlines()[-1])
+        print(f"simulator peak memory (separate process, ru_maxrss incl. torch): "
+              f"{info['maxrss_mib']:.0f} MiB ({info['maxrss_mib'] / 1024:.2f} GiB); "
+              f"that run: {info['simulate_s']:.2f} s per frame")
+    print(f"ratio: {t_snn / t_sim:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""Fan-in splitting with graded relays: bit-identical spikes with and without splitting."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nircompile.backends.loihi2_map import fanin, network, partition, profile
+from nircompile.ir import LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant, Output
+
+
+def _lif(c, vth):
+    q = LIFQuant(du=4095, dv=410, vth_mant=np.full(c, vth, np.int64),
+                 bias_mant=np.zeros(c, np.int64), bias_exp=0, scale=np.ones(c))
+    return LIF(beta=np.array(0.9, np.float32), threshold=np.array(1.0, np.float32), quant=q)
+
+
+def _conv(rng, co, ci, k, exp, stride=1, pad=None, transposed=False):
+    shape = (ci, co, k, k) if transposed else (co, ci, k, k)
+    wm = rng.integers(-128, 128, size=shape).astype(np.int8)
+    cls = ConvTranspose2d if transposed else Conv2d
+    kw = {} if transposed else {"padding": k // 2 if pad is None else pad}
+    return cls(weight=wm.astype(np.float32), bias=None, stride=stride, weight_mant=wm,
+               weight_exp=exp, **kw)
+
+
+def lowered_graph(seed=0):
+    """Input -> conv -> LIF a; a -> conv -> LIF b; b -> convT -> LIF c;
+    LIF d <- two groups (from a: 24 ch 3x3, from c: 20 ch 3x3, negative exponents)."""
+    rng = np.random.default_rng(seed)
+    g = Graph()
+    g.add("in", Input(shape=(3, 8, 8), encoding_bits=8))
+    g.add("a.conv", _conv(rng, 24, 3, 3, -5), ["in"])
+    g.add("a", _lif(24, 40), ["a.conv"])
+    g.add("b.conv", _conv(rng, 20, 24, 3, -3, stride=2), ["a"])
+    g.add("b", _lif(20, 30), ["b.conv"])
+    g.add("c.conv", _conv(rng, 20, 20, 2, -2, stride=2, transposed=True), ["b"])
+    g.add("c", _lif(20, 30), ["c.conv"])
+    g.add("d.g0", _conv(rng, 16, 24, 3, -3), ["a"])
+    g.add("d.g1", _conv(rng, 16, 20, 3, -4), ["c"])
+    g.add("d", _lif(16, 25), ["d.g0", "d.g1"])
+    g.add("out", Output(), ["d"])
+    g.check()
+    return g
+
+
+def small_profile(tmp_path, in_axons=96):
+    p = tmp_path / "tiny.json"
+    p.write_text(json.dumps({"name": "tiny-loihi2", "constants": {
+        "neurons_per_core": {"value": 256, "assumption": True},
+        "input_axons_per_core": {"value": in_axons, "assumption": True}}}))
+    return profile.load(str(p))
+
+
+def test_split_is_bit_exact(tmp_path):
+    sim = pytest.importorskip("nircompile.backends.loihi2_sim")
+    g = lowered_graph()
+    prof = small_profile(tmp_path)
+    net = network.from_graph(g)
+    log = []
+    tilings = partition.partition(net, prof, relays="needed", log=log)
+    plan = fanin.relay_plan(net)
+    # 24 x 9 = 216 and 20 x 9 = 180 > 96: b.conv and d's groups must be split
+    assert "b.conv" in plan and "d.g0" in plan and "d.g1" in plan, (plan, log)
+    assert all(t.n_tiles >= 1 for t in tilings.values())
+    split = fanin.split_graph(g, plan)
+    x = np.random.default_rng(1).random((2, 3, 8, 8), dtype=np.float32)
+    T = 6
+    ref = sim.simulate(g, x, T, engine="reference").spikes
+    mine = fanin.simulate_relays(g, x, T)
+    with_relays = fanin.simulate_relays(split, x, T)
+    assert set(ref) == set(with_relays) == {"a", "b", "c", "d"}
+    for n in ref:
+        assert np.array_equal(ref[n], mine[n]), n            # same arithmetic as loihi2-sim
+        assert np.array_equal(ref[n], with_relays[n]), n     # splitting changes nothing
+    assert sum(int(ref[n].sum()) for n in ref) > 0           # the test is not vacuous
+    # partial sums really differ from the shifted sum: the exponent is applied after the sum
+    assert any(graph_node.weight_exp < 0 for graph_node in
+               (g.node("d.g0"), g.node("d.g1")))
+
+
+def test_ub4_4_needs_relays_on_loihi1():
+    """992 input channels x 3 x 3 = 8,928 > 4,096 input axons: only relays make it fit."""
+    g = Graph()
+    g.add("in", Input(shape=(8, 4, 4), encoding_bits=8))
+    z = lambda co, ci, k: Conv2d(weight=np.zeros((co, ci, k, k), np.float32),  # noqa: E731
+                                 padding=k // 2)
+    g.add("up.conv", z(496, 8, 1), ["in"])
+    g.add("up", LIF(beta=np.array(0.9), threshold=np.array(1.0)), ["up.conv"])
+    g.add("skip.conv", z(496, 8, 1), ["in"])
+    g.add("skip", LIF(beta=np.array(0.9), threshold=np.array(1.0)), ["skip.conv"])
+    g.add("conv.g0", z(496, 496, 3), ["up"])
+    g.add("conv.g1", z(496, 496, 3), ["skip"])
+    g.add("conv", LIF(beta=np.array(0.9), threshold=np.array(1.0)), ["conv.g0", "conv.g1"])
+    g.add("out", Output(), ["conv"])
+    prof = profile.load("loihi1")
+    net = network.from_graph(g)
+    with pytest.raises(partition.NoFit):
+        partition.partition(network.from_graph(g), prof, relays="off")
+    tilings = partition.partition(net, prof, relays="needed")
+    relays = [p for p in net.pops.values() if p.role == "relay"]
+    assert relays and all(p.relay_of == "conv" for p in relays)
+    assert all(sum(gr.c_in for gr in p.groups) * 9 <= 4096 for p in relays)
+    assert sum(r.groups[0].c_in for r in relays) == 992
+    assert "conv" in tilings

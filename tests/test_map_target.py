@@ -1,0 +1,73 @@
+"""--target loihi2 run(ctx): artifact, report section, PNG, --fit, --strict."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from nircompile.backends.loihi2_map import fit as fitmod, target
+from nircompile.context import RunContext
+from nircompile.outputs import OutputDir
+
+
+def _ctx(tmp_path, name, **kw):
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector
+    from nircompile.frontends.snntorch_fx import trace
+    model = SpikingBEVDetector(width=0.125, input_size=32).eval()
+    g = trace(model, (11, 32, 32))
+    g.meta["source"] = {"kwargs": {"width": 0.125, "input_size": 32}}
+    args = argparse.Namespace(profile=kw.get("profile", "loihi2"), fit=kw.get("fit"),
+                              strict=True, firing_rates=None, json=True)
+    return RunContext(args=args, graph=g, module=model, x=np.zeros((1, 11, 32, 32), np.float32),
+                      timesteps=13, out=OutputDir(tmp_path / name), console=None)
+
+
+@pytest.fixture
+def float_only(monkeypatch):
+    # the passes pipeline is exercised by its own tests; here the float graph keeps it fast
+    monkeypatch.setattr(target, "_lowered", lambda ctx: (ctx.graph, False))
+
+
+def test_run_writes_artifacts(tmp_path, float_only):
+    files = []
+    for name in ("r1", "r2"):
+        ctx = _ctx(tmp_path, name)
+        assert target.run(ctx) == 0
+        ctx.out.commit()
+        files.append((tmp_path / name / "mapping.json").read_bytes())
+        sec = ctx.report["mapping"]
+        assert (tmp_path / name / "core_map.png").stat().st_size > 1000
+    assert files[0] == files[1]
+    t = sec["totals"]
+    assert t["cores"] >= t["lower_bound_cores"] > 0 and t["chips"] >= 1
+    assert {"within_core", "between_cores", "between_chips"} <= set(sec["traffic_per_step"])
+    p = sec["performance"]
+    assert p["fps"] > 0 and p["energy_per_frame_uJ"] > 0 and p["step_time_us"] > 0
+    assert sum(r["cores"] for r in sec["layers"]) == t["cores"]
+    json.dumps(sec)  # JSON-serialisable
+
+
+def test_fit_search(tmp_path, float_only, monkeypatch):
+    monkeypatch.setattr(fitmod, "WIDTHS", (0.125, 0.25))
+    ctx = _ctx(tmp_path, "fit", fit="oheo-gulch")
+    monkeypatch.setattr(fitmod.fit, "__defaults__", ((0.125, 0.25), 256, 60.0))
+    target.run(ctx)
+    f = ctx.report["mapping"]["fit"]
+    assert f["system"] == "oheo-gulch" and f["usable_cores"] == 120
+    rows = {r["width"]: r for r in f["search"]}
+    assert rows[0.125]["max_input_size"] >= rows[0.25]["max_input_size"] >= 16
+    assert rows[0.125]["cores"] <= 120
+    # the next size up does not fit
+    from nircompile.frontends.snntorch_fx import trace
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector
+    g = trace(SpikingBEVDetector(width=0.25, input_size=64), (11, 64, 64))
+    from nircompile.backends.loihi2_map import profile
+    c = fitmod.cores_for(g, profile.load("loihi2"), rows[0.25]["max_input_size"] + 16)
+    assert c is None or c > 120
+
+
+def test_unknown_fit_system(tmp_path, float_only):
+    from nircompile.errors import UserError
+    with pytest.raises(UserError, match="not a system"):
+        target.run(_ctx(tmp_path, "bad", fit="no-such-board"))

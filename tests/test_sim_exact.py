@@ -1,0 +1,129 @@
+"""Bit-exactness of the loihi2-sim engines: fast == reference, pipelined == shifted aligned."""
+
+import numpy as np
+import pytest
+import torch
+
+from nircompile.backends.loihi2_sim import balance_delays, build_network, simulate
+from nircompile.backends.loihi2_sim.fast import FastSimulator
+from nircompile.backends.loihi2_sim.synth import random_frame, random_graph
+
+T = 4
+
+
+def _same(a, b, vmem=True):
+    assert a.spikes.keys() == b.spikes.keys()
+    for n in a.spikes:
+        np.testing.assert_array_equal(a.spikes[n], b.spikes[n], err_msg=n)
+    if vmem:
+        for n in a.vmem:
+            np.testing.assert_array_equal(a.vmem[n], b.vmem[n], err_msg=n)
+    assert a.counts == b.counts
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fast_equals_reference_random(seed):
+    g = random_graph(seed)
+    x = random_frame(g, batch=2, seed=seed)
+    ref = simulate(g, x, T, engine="reference", record_vmem=True)
+    fast = simulate(g, x, T, record_vmem=True)
+    _same(ref, fast)
+    _same(ref, simulate(g, x, T), vmem=False)      # no readout: the 32-bit neuron kernel
+    assert any(v.any() for v in ref.spikes.values())
+
+
+def test_saturation_and_wrap_are_exercised_and_counted():
+    hot = [s for s in range(12) if (lambda r: sum(c["saturations"] + c["wraps"] for c in
+                                                   r.counts["pops"].values()))(
+        simulate(random_graph(s), random_frame(random_graph(s), 1), 3, engine="reference"))]
+    assert hot, "no random graph saturates"
+    g = random_graph(hot[0])
+    x = random_frame(g, 1)
+    _same(simulate(g, x, 3, engine="reference", record_vmem=True),
+          simulate(g, x, 3, record_vmem=True))
+
+
+@pytest.mark.parametrize("method", ["intmm", "f32", "f64"])
+def test_every_fast_method_is_exact(method):
+    g = random_graph(7)
+    x = random_frame(g, batch=1, seed=1)
+    ref = simulate(g, x, T, engine="reference", record_vmem=True)
+    net = build_network(g)
+    sim = FastSimulator(net, method=method)
+    _same(ref, sim.run(x, T, record_vmem=True))
+
+
+def test_torch_neuron_update_path_is_exact():
+    g = random_graph(3)
+    x = random_frame(g, batch=2)
+    ref = simulate(g, x, T, engine="reference", record_vmem=True)
+    sim = FastSimulator(build_network(g), use_ckernel=False)
+    _same(ref, sim.run(x, T, record_vmem=True))
+
+
+def _check_pipelined(g, x, engine="fast"):
+    info = balance_delays(g)
+    al = simulate(g, x, T, engine=engine)
+    pl = simulate(g, x, T, schedule="pipelined", engine=engine)
+    assert pl.steps == T + info["depth"]
+    for n in al.spikes:
+        d = info["latency"][n]
+        np.testing.assert_array_equal(pl.spikes[n][d:d + T], al.spikes[n], err_msg=n)
+        assert not pl.spikes[n][:d].any()
+    for o in al.outputs:
+        d = info["output_depth"][o]
+        np.testing.assert_array_equal(pl.outputs[o][d:d + T], al.outputs[o])
+    return info, al, pl
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pipelined_is_shifted_aligned_random(seed):
+    g = random_graph(seed + 20)
+    _check_pipelined(g, random_frame(g, 2, seed))
+
+
+def test_pipelined_reference_equals_fast():
+    g = random_graph(11)
+    balance_delays(g)
+    x = random_frame(g, 1)
+    _same(simulate(g, x, T, "pipelined", engine="reference", record_vmem=True),
+          simulate(g, x, T, "pipelined", record_vmem=True))
+
+
+def test_unbalanced_delays_still_match_reference():
+    g = random_graph(5)
+    for n in build_network(g).groups:
+        g.node(n).delay = int(np.random.default_rng(len(n)).integers(0, 3))
+    x = random_frame(g, 1)
+    _same(simulate(g, x, 3, "pipelined", engine="reference"),
+          simulate(g, x, 3, "pipelined"), vmem=False)
+
+
+# reduced detector, compiled by the project's passes ------------------------------------------
+@pytest.fixture(scope="module")
+def detector():
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector, block_of
+    from nircompile.frontends.snntorch_fx import trace
+    from nircompile.passes.pipelines import compile_graph
+    torch.manual_seed(0)
+    m = SpikingBEVDetector(width=0.25, input_size=32, timesteps=T)
+    g = trace(m, (11, 32, 32))
+    g.meta["blocks"] = {n: block_of(n) or n.split(".")[0] for n in g.names()}
+    x = np.random.default_rng(0).random((1, 11, 32, 32), dtype=np.float32)
+    res = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    return res.graph, x
+
+
+def test_detector_fast_equals_reference(detector):
+    g, x = detector
+    ref = simulate(g, x, T, engine="reference", record_vmem=True)
+    _same(ref, simulate(g, x, T, record_vmem=True))
+    _same(ref, simulate(g, x, T), vmem=False)
+
+
+def test_detector_pipelined_depth_23(detector):
+    g, x = detector
+    info, al, _ = _check_pipelined(g.copy(), x)
+    assert info["depth"] == 23
+    assert info["max_delay_used"] <= 62
+    assert any(v.any() for v in al.spikes.values())
