@@ -1,0 +1,151 @@
+"""BEV average precision of a checkpoint on the synthetic validation set (Car, IoU 0.5).
+
+``python -m nircompile.examples.bev_detector.evaluate --checkpoint examples/bev_detector/checkpoint.pt``
+builds the model from the checkpoint, draws ``--scenes`` held-out synthetic scenes with seed
+``--seed`` (default :data:`VAL_SEED`, never used for training), runs ``T`` steps, decodes both
+readouts (:mod:`.decode`) and prints AP@0.5 for the ``vmem`` and ``spike`` variants; the results
+go to a JSON file (``--json``, default ``<checkpoint>.eval.json``).
+
+AP: detections of all frames are ranked by score; each is a true positive if its rotated BEV
+IoU (:func:`geometry.iou_bev`) with a not-yet-matched ground-truth box of its frame is
+``>= iou_thr`` (greedy, best IoU). ``ap_voc``: area under the monotone precision envelope at every
+recall point (VOC 2010+ "all points"); ``ap_r40``: KITTI's 40 recall positions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .bev import BEVConfig
+from .decode import decode_batch, head_lif_params
+from .geometry import iou_bev
+from .synthetic import SceneConfig, SyntheticBEVDataset
+
+VAL_SEED = 1000     #: seed of the synthetic validation set
+CALIB_SEED = 2000   #: seed of the calibration frames
+
+
+def match_detections(dets, gts, iou_thr: float = 0.5):
+    """``(scores [D], tp [D] bool, n_gt)`` over frames; ``dets``: list of (boxes, scores)."""
+    all_s, all_tp, n_gt = [], [], 0
+    for (boxes, scores), gt in zip(dets, gts):
+        gt = np.asarray(gt, np.float64).reshape(-1, 7)
+        n_gt += len(gt)
+        order = np.argsort(-np.asarray(scores), kind="stable")
+        ious = iou_bev(np.asarray(boxes)[order], gt) if len(boxes) else np.zeros((0, len(gt)))
+        used = np.zeros(len(gt), bool)
+        for k, i in enumerate(order):
+            tp = False
+            if len(gt):
+                cand = np.where(used, -1.0, ious[k])
+                j = int(np.argmax(cand))
+                if cand[j] >= iou_thr:
+                    used[j], tp = True, True
+            all_s.append(float(scores[i]))
+            all_tp.append(tp)
+    return np.asarray(all_s), np.asarray(all_tp, bool), n_gt
+
+
+def average_precision(dets, gts, iou_thr: float = 0.5) -> dict:
+    """``{"ap_voc", "ap_r40", "n_gt", "n_det", "precision", "recall"}`` (final P/R)."""
+    s, tp, n_gt = match_detections(dets, gts, iou_thr)
+    if n_gt == 0:
+        return {"ap_voc": float("nan"), "ap_r40": float("nan"), "n_gt": 0, "n_det": len(s)}
+    if len(s) == 0:
+        return {"ap_voc": 0.0, "ap_r40": 0.0, "n_gt": n_gt, "n_det": 0, "precision": 0.0,
+                "recall": 0.0}
+    order = np.argsort(-s, kind="stable")
+    tpc = np.cumsum(tp[order])
+    fpc = np.cumsum(~tp[order])
+    rec = tpc / n_gt
+    prec = tpc / np.maximum(tpc + fpc, 1)
+    mrec = np.concatenate([[0.0], rec, [1.0]])
+    mpre = np.concatenate([[0.0], prec, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    idx = np.nonzero(mrec[1:] != mrec[:-1])[0]
+    ap_voc = float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
+    r40 = np.linspace(1 / 40, 1, 40)
+    env = np.array([prec[rec >= r].max() if np.any(rec >= r) else 0.0 for r in r40])
+    return {"ap_voc": ap_voc, "ap_r40": float(env.mean()), "n_gt": int(n_gt), "n_det": int(len(s)),
+            "precision": float(prec[-1]), "recall": float(rec[-1])}
+
+
+def load_checkpoint(path, variant: str | None = None):
+    """``(model, checkpoint dict)``; the model is built from ``arch`` + ``kwargs``."""
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    mod, cls = ck["arch"].split(":")
+    kwargs = dict(ck["kwargs"])
+    if variant:
+        kwargs["variant"] = variant
+    model = getattr(importlib.import_module(mod), cls)(**kwargs)
+    model.load_state_dict(ck["state_dict"])
+    model.eval()
+    return model, ck
+
+
+@torch.no_grad()
+def run(model, frames, T: int, batch: int = 8):
+    """Forward ``frames [N, 11, H, W]`` in batches; returns per-batch (spikes, mems) pairs."""
+    for i in range(0, len(frames), batch):
+        yield model(frames[i:i + batch], T)
+
+
+def evaluate(model, ds: SyntheticBEVDataset, T: int, iou_thr: float = 0.5,
+             threshold: float = 0.1, batch: int = 8, vmem_map=None, refine_k: int = 0) -> dict:
+    """AP per readout variant on dataset ``ds`` (``vmem_map``: ``checkpoint["vmem_readout"]``)."""
+    frames = torch.stack(ds.frames)
+    dets = {"vmem": [], "spike": []}
+    lif = head_lif_params(model)
+    for spikes, mems in run(model, frames, T, batch):
+        for v in dets:
+            dets[v] += decode_batch(spikes, mems, ds.bev_cfg, v, lif_params=lif,
+                                    vmem_map=vmem_map, threshold=threshold,
+                                    refine_k=refine_k)
+    return {v: average_precision(d, ds.boxes, iou_thr) for v, d in dets.items()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--seed", type=int, default=VAL_SEED)
+    ap.add_argument("--scenes", type=int, default=200)
+    ap.add_argument("--iou", type=float, default=0.5)
+    ap.add_argument("--threshold", type=float, default=0.1)
+    ap.add_argument("--refine-k", type=int, default=0,
+                    help="sub-cell centre by score centroid over k x k (0: peak cell centre)")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    t0 = time.time()
+    model, ck = load_checkpoint(a.checkpoint)
+    cfg = BEVConfig.from_dict(ck["bev"])
+    over = dict(ck.get("scene", {}))
+    if "cars" in over:
+        over["cars"] = tuple(over["cars"])
+    scene = SceneConfig.for_bev(cfg, **over)
+    ds = SyntheticBEVDataset(a.scenes, a.seed, cfg, scene)
+    res = evaluate(model, ds, int(ck["timesteps"]), a.iou, a.threshold,
+                   vmem_map=ck.get("vmem_readout"), refine_k=a.refine_k)
+    out = {"checkpoint": str(a.checkpoint), "val_seed": a.seed, "scenes": a.scenes,
+           "iou": a.iou, "threshold": a.threshold, "refine_k": a.refine_k, "timesteps": int(ck["timesteps"]),
+           "input_shape": list(ck["input_shape"]), "results": res,
+           "seconds": round(time.time() - t0, 1)}
+    for v in ("vmem", "spike"):
+        r = res[v]
+        print(f"{v:5s}  AP@{a.iou:.1f} (VOC all-point) = {r['ap_voc']:.4f}   "
+              f"AP R40 = {r['ap_r40']:.4f}   gt={r['n_gt']} det={r['n_det']}")
+    path = Path(a.json) if a.json else Path(str(a.checkpoint) + ".eval.json")
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
