@@ -112,3 +112,26 @@ def test_concat_into_unsupported_consumer_is_a_user_error():
     g = trace(Bad().eval(), (2, 4, 4))
     with pytest.raises(UserError, match="reads the concatenation"):
         LowerConcat()(g)
+
+
+def test_fold_pool_into_linear_is_exact():
+    import torch
+    import zoo
+
+    from nircompile.executor import run_float
+    from nircompile.frontends.snntorch_fx import trace
+    from nircompile.passes.lower import CheckLowered, FoldPoolIntoLinear
+    from nircompile.passes.pipelines import compile_graph
+    torch.manual_seed(0)
+    g = trace(zoo.ConvLinear().eval(), (2, 8, 8))
+    x = np.random.default_rng(0).random((2, 2, 8, 8), dtype=np.float32) * 2
+    before = run_float(g, x, 5, record_mem=["lif2"])
+    res = compile_graph(g, calib=None, x_default=x, timesteps=5, quantize=False)
+    after = run_float(res.folded_graph, x, 5, record_mem=["lif2"])
+    assert "fold-pool-into-linear" in res.passes_run
+    assert not any(res.folded_graph.node(n).op == "AvgPool2d" for n in res.folded_graph.names())
+    CheckLowered()(res.folded_graph)
+    np.testing.assert_allclose(after.mems["lif2"], before.mems["lif2"], atol=1e-5)
+    for n in before.spikes:
+        np.testing.assert_array_equal(after.spikes[n], before.spikes[n])
+    assert FoldPoolIntoLinear()(res.folded_graph)[1] is False  # fixed point

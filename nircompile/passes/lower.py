@@ -263,15 +263,63 @@ def check_lowered(graph: Graph) -> list[str]:
     return problems
 
 
+class FoldPoolIntoLinear:
+    """``Linear(Flatten(Pool(x)))`` -> ``Linear'(Flatten(x))`` (exact: both are linear).
+
+    A pooling layer read only by ``Flatten -> Linear`` is two synapse stages with no neuron
+    between them, which one synapse group cannot hold; composing them gives one dense group.
+    ``W'[o, c, h, w] = sum_{(i, j) whose window holds (h, w)} tap * W[o, c, i, j]``, i.e.
+    the transpose of the pooling applied to ``W`` (computed in float64 as a vector-Jacobian
+    product of the pooling)."""
+
+    name = "fold-pool-into-linear"
+
+    def __call__(self, graph: Graph):
+        import torch
+        import torch.nn.functional as F
+        changed = False
+        shapes = graph.infer_shapes()
+        for pool in graph.of_type(*[t for t in SYNAPSE_TYPES if t.__name__.endswith("Pool2d")]):
+            cons = graph.consumers(pool)
+            if len(cons) != 1 or not isinstance(graph.node(cons[0]), Flatten):
+                continue
+            flat = cons[0]
+            lins = graph.consumers(flat)
+            if not lins or not all(isinstance(graph.node(n), Linear) for n in lins):
+                continue
+            node = graph.node(pool)
+            (src,) = graph.inputs(pool)
+            c, h, w = shapes[src]
+            _, ho, wo = shapes[pool]
+            x0 = torch.zeros((1, c, h, w), dtype=torch.float64, requires_grad=True)
+            y = F.avg_pool2d(x0, node.kernel_size, node.stride, node.padding,
+                             divisor_override=1) * node.tap()
+            for lin in lins:
+                wl = torch.as_tensor(graph.node(lin).weight, dtype=torch.float64)
+                v = wl.reshape(wl.shape[0], c, ho, wo)
+                rows = [torch.autograd.grad(y, x0, v[o:o + 1], retain_graph=True)[0]
+                        for o in range(v.shape[0])]
+                graph.node(lin).weight = torch.cat(rows).reshape(wl.shape[0], -1).numpy() \
+                    .astype(np.float32)
+            graph.set_inputs(flat, [src])
+            graph.remove(pool)
+            changed = True
+        return graph, changed
+
+
 class CheckLowered:
-    """Raise :class:`GraphError` when the graph is not in lowered form (no change)."""
+    """Raise :class:`UserError` when the graph is not in lowered form (no change): the
+    model has a structure the target cannot hold, which is the user's to change."""
 
     name = "check-lowered"
 
     def __call__(self, graph: Graph):
         problems = check_lowered(graph)
         if problems:
-            raise GraphError(problems)
+            raise UserError("the model cannot be lowered to populations and synapse groups: "
+                            + "; ".join(problems[:5])
+                            + ("" if len(problems) <= 5 else f" (+{len(problems) - 5} more)")
+                            + "; put a LIF between consecutive synapse layers")
         return graph, False
 
 

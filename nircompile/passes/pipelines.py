@@ -3,7 +3,7 @@
 ``compile_graph`` runs, in this order (names as used by ``--stop-after`` / ``--dump-ir``)::
 
     fold-batchnorm, fold-groupnorm, lower-concat, lower-add (to a fixed point), absorb-bias,
-    check-lowered, quantize (unless quantize=False), check-limits
+    fold-pool-into-linear, check-lowered, quantize (unless quantize=False), check-limits
 
 Calibration data (``docs/passes.md``): with ``calib`` frames ``[N, ...]`` the first
 ``max_calib_frames`` are used; with N >= 2 the last ``max(1, N // 4)`` of them are held out
@@ -34,12 +34,12 @@ from nircompile.ir import Graph
 from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per_step
 from .fold import FoldBatchNorm, FoldGroupNorm
 from .limits import CheckLimits, load_profile
-from .lower import AbsorbBias, CheckLowered, LowerAdd, LowerConcat
+from .lower import AbsorbBias, CheckLowered, FoldPoolIntoLinear, LowerAdd, LowerConcat
 from .manager import PassManager
 from .quantize import Quantize
 
 LOWERING = ("fold-batchnorm", "fold-groupnorm", "lower-concat", "lower-add", "absorb-bias",
-            "check-lowered")
+            "fold-pool-into-linear", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
 
@@ -119,7 +119,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                         f"frames (full frames would cost ~{full_cost:.2e} MAC-steps, budget "
                         f"{calib_budget_macs:.2e}); statistics are approximate")
     gn = FoldGroupNorm(cal, held, timesteps, gn_estimator, calib_note=note)
-    passes = [FoldBatchNorm(), gn, LowerConcat(), LowerAdd(), AbsorbBias(), CheckLowered()]
+    passes = [FoldBatchNorm(), gn, LowerConcat(), LowerAdd(), AbsorbBias(),
+              FoldPoolIntoLinear(), CheckLowered()]
     q = None
     if quantize:
         q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,

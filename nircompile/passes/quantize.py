@@ -127,6 +127,18 @@ def quantize_input(x: np.ndarray, bits: int) -> np.ndarray:
     return (np.clip(np.rint(np.asarray(x, np.float64) * L), 0, L) / L).astype(np.float32)
 
 
+def _channels_rounded_to_zero(node, target: np.ndarray, mant: np.ndarray) -> list[int]:
+    """Output channels whose float weights are not all zero but whose mantissas are."""
+    if isinstance(node, ConvTranspose2d):
+        G = node.groups
+        t = target.reshape(G, target.shape[0] // G, target.shape[1], -1).transpose(0, 2, 1, 3)
+        m = mant.reshape(G, mant.shape[0] // G, mant.shape[1], -1).transpose(0, 2, 1, 3)
+        t, m = t.reshape(G * target.shape[1], -1), m.reshape(G * mant.shape[1], -1)
+    else:
+        t, m = target.reshape(target.shape[0], -1), mant.reshape(mant.shape[0], -1)
+    return [int(c) for c in np.flatnonzero(np.any(t != 0, axis=1) & np.all(m == 0, axis=1))]
+
+
 def _dv(beta) -> tuple[int, bool]:
     b = np.clip(np.asarray(beta, np.float64), 0.0, 1.0)
     uniform = bool(np.all(b == b.flat[0])) if b.size else True
@@ -204,7 +216,18 @@ class Quantize:
         lif = graph.node(n)
         shape = shapes[n]
         C = shape[0]
-        thr = np.maximum(_per_channel(lif.threshold, shape), 1e-12)
+        thr_raw = _per_channel(lif.threshold, shape)
+        if np.any(thr_raw < 0):
+            raise UserError(f"{n}: threshold {float(thr_raw.min()):g} is negative; the target's "
+                            "threshold (vth_mant << 6) is unsigned: retrain with thresholds > 0")
+        if np.any(thr_raw == 0):
+            self.warnings.append(f"{n}: threshold 0: the population fires whenever its "
+                                 "membrane is positive (vth_mant = 0)")
+        beta_raw = np.asarray(lif.beta, np.float64)
+        if np.any((beta_raw < 0) | (beta_raw > 1)):
+            self.warnings.append(f"{n}: beta {beta_raw.min():g}..{beta_raw.max():g} lies outside "
+                                 "[0, 1]; clamped to [0, 1] as snnTorch does")
+        thr = np.maximum(thr_raw, 1e-12)
         bias = _per_channel(lif.bias, shape)
         groups = graph.inputs(n)
         if st is None:
@@ -263,12 +286,27 @@ class Quantize:
                 target = _out_axis_scale(node, node.weight.astype(np.float64), S) * k
                 mant, e = quantize_mantissa(target)
                 node.weight_mant, node.weight_exp = mant, e
+                lost = _channels_rounded_to_zero(node, target, mant)
+                if lost:
+                    self.warnings.append(f"{g}: all weights of output channel(s) {lost[:8]} "
+                                         "round to zero at 8-bit precision")
                 m = np.max(np.abs(target))
                 err = float(np.max(np.abs(mant * 2.0 ** e - target)) / m) if m else 0.0
             grep[g] = {"weight_exp": int(e), "graded_input": graded,
                        "max_abs_mant": int(np.max(np.abs(node.weight_mant))),
                        "max_rel_error": err}
-        vth = np.clip(np.rint(S * thr), 1, VTH_MAX).astype(np.int64)
+        vth_float = S * thr_raw
+        if np.any((thr_raw > 0) & (vth_float < 0.5)):
+            ratio = float(np.max(mmax / thr))
+            raise UserError(
+                f"{n}: the membrane reaches {ratio:.3g} x its threshold on the calibration "
+                f"data; a 24-bit membrane with headroom {self.headroom:g} cannot hold that "
+                "range and still resolve the threshold (it would overflow or round to 0): "
+                "rescale the layer's weights, raise its threshold, or check the input scale")
+        if np.any((thr_raw > 0) & (vth_float < 16)):
+            self.warnings.append(f"{n}: threshold resolves to only {int(np.rint(vth_float.min()))}"
+                                 " threshold steps (membrane range is large against it)")
+        vth = np.clip(np.rint(vth_float), 0, VTH_MAX).astype(np.int64)
         if mode == "per-population" and np.all(vth == vth[0]):
             vth = vth[:1]
         bmant, bexp = quantize_bias(64 * S * bias)
