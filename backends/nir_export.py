@@ -364,18 +364,15 @@ def write_nir(graph: Graph, path, timesteps: int | None = None):
 def _folded_graph(ctx) -> Graph:
     """The folded float graph of the passes; if the passes cannot lower the model but the
     traced graph has nothing to fold, the traced graph (NIR can say more than the chip)."""
+    from nircompile.errors import UserError
     from nircompile.ir import BatchNorm2d, GroupNorm
-    try:
-        from nircompile.passes.pipelines import compile_from_ctx
-    except ImportError:
-        return ctx.graph
+    from nircompile.passes.pipelines import compile_from_ctx
     try:
         res = compile_from_ctx(ctx, quantize=False)
-    except Exception as exc:
+    except UserError as exc:
         if ctx.graph.of_type(BatchNorm2d, GroupNorm):
             raise
-        ctx.warn(f"NIR export: the compile passes could not lower the model "
-                 f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+        ctx.warn(f"NIR export: the compile passes could not lower the model ({exc}); "
                  "exported the traced graph, which has nothing to fold")
         return ctx.graph
     return res.folded_graph if res.folded_graph is not None else res.graph

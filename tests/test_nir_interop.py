@@ -275,11 +275,11 @@ def test_cli_nir_target_and_nir_model_file(tmp_path, capsys):
     ckpt = save_checkpoint(model, tmp_path / "m.pt", (2, 8, 8), 6,
                            arch="zoo:ConvLinear", kwargs={})
     out = tmp_path / "out"
-    # pool -> flatten -> linear is not lowerable for the chip, but NIR can say it
+    # the passes fold pool -> flatten -> linear into one Affine
     assert main([str(ckpt), "--target", "nir", "-o", str(out)]) == 0
     ng = nir.read(out / "model.nir")
-    assert {"LIF", "Conv2d", "Affine", "AvgPool2d"} <= {type(v).__name__
-                                                        for v in ng.nodes.values()}
+    kinds = {type(v).__name__ for v in ng.nodes.values()}
+    assert {"LIF", "Conv2d", "Affine"} <= kinds and "AvgPool2d" not in kinds
     rep = json.loads((out / "report.json").read_text())
     assert rep["nir"]["file"] == "model.nir"
     assert any("subtract reset" in w for w in rep["warnings"])

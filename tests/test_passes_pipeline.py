@@ -38,7 +38,7 @@ def test_full_pipeline_report(compiled, small):
     g = small[0]
     r = compiled
     assert r.passes_run == ["fold-batchnorm", "fold-groupnorm", "lower-concat", "lower-add",
-                            "absorb-bias", "check-lowered", "quantize", "check-limits"]
+                            "absorb-bias", "fold-pool-into-linear", "check-lowered", "quantize", "check-limits"]
     assert check_lowered(r.folded_graph) == [] and check_lowered(r.graph) == []
     assert all(r.graph.node(n).quant is not None for n in r.graph.lif_names())
     assert r.folded_graph.node("stem.lif").quant is None
