@@ -179,3 +179,31 @@ def test_console_script_exit_codes_no_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "nircompile.cli", "--help"],
                        capture_output=True, text=True)
     assert r.returncode == 0 and "UNSAFE" in r.stdout and "--trust-pickle" in r.stdout
+
+
+def test_corrupt_nir_and_bad_profiles_through_the_cli(tmp_path, ck, capsys):
+    from nircompile.passes.limits import load_profile
+    junk = tmp_path / "junk.nir"
+    junk.write_bytes(b"this is not hdf5" * 10)
+    assert main([str(junk), "--target", "float", "-o", str(tmp_path / "o")]) == 2
+    assert "junk.nir" in _err(capsys)
+    path, _ = ck
+    base = load_profile("loihi2").raw
+    cases = {
+        "missing": (lambda r: r["constants"].pop("neurons_per_core"), "is missing"),
+        "negative": (lambda r: r["constants"]["neurons_per_core"].update(value=-5), "negative"),
+        "text": (lambda r: r["constants"]["neurons_per_core"].update(value="many"),
+                 "not a number"),
+    }
+    for name, (mutate, expected) in cases.items():
+        raw = json.loads(json.dumps(base))
+        mutate(raw)
+        prof = tmp_path / f"{name}.json"
+        prof.write_text(json.dumps(raw))
+        for target in ("loihi2-sim", "loihi2"):
+            out = tmp_path / f"o-{name}-{target}"
+            assert main([str(path), "--target", target, "-o", str(out), "--profile",
+                         str(prof)]) == 2, (name, target)
+            line = _err(capsys)
+            assert expected in line and "neurons_per_core" in line, line
+            assert not out.exists() or not list(out.iterdir())

@@ -11,10 +11,6 @@ from conftest import save_checkpoint
 from nircompile.cli import main
 
 
-def _strip(rep: dict) -> dict:
-    return {k: v for k, v in rep.items() if k != "timing"}
-
-
 def _run(tmp_path, ck, target, threads, extra=()):
     old = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -27,18 +23,36 @@ def _run(tmp_path, ck, target, threads, extra=()):
     return out
 
 
-@pytest.mark.parametrize("target", ["float"])
-def test_float_target_deterministic_across_threads(tmp_path, capsys, target):
+def _strip_times(obj):
+    """Drop wall-clock figures (``seconds``, ``*_s`` keys, ``timing``) anywhere in a report."""
+    if isinstance(obj, dict):
+        return {k: _strip_times(v) for k, v in obj.items()
+                if k not in ("timing", "seconds", "simulation") and not k.endswith("_s")}
+    if isinstance(obj, list):
+        return [_strip_times(v) for v in obj]
+    return obj
+
+
+@pytest.mark.parametrize("target", ["float", "loihi2-sim", "loihi2", "onnx", "nir"])
+def test_targets_deterministic_across_runs_and_threads(tmp_path, capsys, target):
     torch.manual_seed(0)
-    ck = save_checkpoint(zoo.ConcatAdd().eval(), tmp_path / "m.pt", (2, 6, 6), 5,
-                         arch="zoo:ConcatAdd")
+    if target == "nir":  # NIR cannot say ConcatAdd's strided ConvTranspose
+        ck = save_checkpoint(zoo.ConvLinear().eval(), tmp_path / "m.pt", (2, 8, 8), 5,
+                             arch="zoo:ConvLinear")
+    else:
+        ck = save_checkpoint(zoo.ConcatAdd().eval(), tmp_path / "m.pt", (2, 6, 6), 5,
+                             arch="zoo:ConcatAdd")
     a = _run(tmp_path, ck, target, 1)
     b = _run(tmp_path, ck, target, 2)
     capsys.readouterr()
-    ra = _strip(json.loads((a / "report.json").read_text()))
-    rb = _strip(json.loads((b / "report.json").read_text()))
+    ra = _strip_times(json.loads((a / "report.json").read_text()))
+    rb = _strip_times(json.loads((b / "report.json").read_text()))
     assert ra == rb
-    assert (a / "spikes.npz").read_bytes() == (b / "spikes.npz").read_bytes()
+    files = sorted(p.name for p in a.iterdir())
+    assert files == sorted(p.name for p in b.iterdir())
+    for name in files:
+        if name != "report.json":
+            assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
 
 def test_npz_writer_is_byte_stable(tmp_path):

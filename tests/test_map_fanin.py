@@ -45,15 +45,18 @@ def lowered_graph(seed=0):
 
 
 def small_profile(tmp_path, in_axons=96):
+    from nircompile.passes.limits import load_profile
+    raw = json.loads(json.dumps(load_profile("loihi2").raw))
+    raw["name"] = "tiny-loihi2"
+    raw["constants"]["neurons_per_core"] = {"value": 256, "assumption": True}
+    raw["constants"]["input_axons_per_core"] = {"value": in_axons, "assumption": True}
     p = tmp_path / "tiny.json"
-    p.write_text(json.dumps({"name": "tiny-loihi2", "constants": {
-        "neurons_per_core": {"value": 256, "assumption": True},
-        "input_axons_per_core": {"value": in_axons, "assumption": True}}}))
+    p.write_text(json.dumps(raw))
     return profile.load(str(p))
 
 
 def test_split_is_bit_exact(tmp_path):
-    sim = pytest.importorskip("nircompile.backends.loihi2_sim")
+    import nircompile.backends.loihi2_sim as sim
     g = lowered_graph()
     prof = small_profile(tmp_path)
     net = network.from_graph(g)

@@ -58,3 +58,53 @@ def test_quantized_graph_respects_ranges_and_rounding_bound(seed, stages, mode, 
     mant, e = quantize_mantissa(w)
     assert np.abs(mant).max() <= 127
     assert np.all(np.abs(mant * 2.0 ** e - w) <= 2.0 ** (e - 1) * (1 + 1e-12))
+
+
+def _ctx(graph, x, T, target, outdir):
+    from nircompile.cli import build_parser
+    from nircompile.context import RunContext
+    from nircompile.outputs import OutputDir
+    args = build_parser().parse_args(["model.pt", "--target", target, "-o", str(outdir)])
+    return RunContext(args=args, graph=graph, module=None, x=x, timesteps=T,
+                      out=OutputDir(outdir), console=None)
+
+
+@settings(max_examples=6, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10_000), stages=st.integers(1, 4))
+def test_random_graphs_compile_on_every_target(tmp_path_factory, seed, stages):
+    from nircompile.cli import TARGETS, _resolve
+    from nircompile.errors import UserError
+    g = random_float_graph(seed, n_stages=stages)
+    x = random_frames(g, seed=seed)
+    for target in TARGETS:
+        ctx = _ctx(g, x, 3, target, tmp_path_factory.mktemp(target))
+        try:
+            code = _resolve(TARGETS[target])(ctx)
+        except UserError as exc:  # a clean refusal (e.g. NIR has no strided ConvTranspose)
+            assert target == "nir" and "ConvTranspose" in str(exc), (target, exc)
+            ctx.out.abort()
+            continue
+        assert code in (0, None), target
+        ctx.out.commit()
+
+
+@SETTINGS
+@given(seed=st.integers(0, 10_000), stages=st.integers(1, 4))
+def test_compiled_random_graphs_fast_equals_reference_and_pipelined_is_shifted(seed, stages):
+    from nircompile.backends.loihi2_sim import balance_delays, simulate
+    g = random_float_graph(seed, n_stages=stages)
+    x = random_frames(g, batch=1, seed=seed)
+    q = compile_graph(g, calib=x, x_default=x, timesteps=3).graph
+    T = 4
+    ref = simulate(q, x, T, engine="reference", record_vmem=True)
+    fast = simulate(q, x, T, record_vmem=True)
+    for n in ref.spikes:
+        np.testing.assert_array_equal(ref.spikes[n], fast.spikes[n], err_msg=n)
+        np.testing.assert_array_equal(ref.vmem[n], fast.vmem[n], err_msg=n)
+    assert ref.counts == fast.counts
+    info = balance_delays(q)
+    pipe = simulate(q, x, T, schedule="pipelined")
+    for n in ref.spikes:
+        np.testing.assert_array_equal(pipe.window(n), ref.spikes[n], err_msg=n)
+    assert info["depth"] >= 1

@@ -1,8 +1,7 @@
 """Chip profile for the mapper: every constant with its value and its source (or assumption).
 
-Constants come from the chip profile (``nircompile/profiles/<name>.json``, loaded with
-``nircompile.passes.limits.load_profile`` when that exists, else read directly, or a JSON file
-given as ``--profile FILE``). Keys the profile lacks are taken from this package's
+Constants come from the chip profile (``nircompile/profiles/<name>.json`` or a JSON file
+given as ``--profile FILE``), loaded and validated by ``nircompile.passes.limits.load_profile``. Keys the profile lacks are taken from this package's
 ``data/constants.json`` (each entry documented there with its source or ``assumption: true``).
 A profile entry is ``{"value": v, "source": "..."}`` or ``{"value": v, "assumption": true}``;
 a bare number is accepted and recorded as ``source: "profile file"``.
@@ -67,34 +66,11 @@ def _entry(v) -> dict:
 
 
 def _load_raw(name_or_path: str) -> tuple[str, dict, str]:
-    """``(name, raw dict, where)`` for a profile name or JSON path."""
-    p = Path(name_or_path)
-    if p.suffix == ".json" or p.exists():
-        if not p.is_file():
-            raise UserError(f"profile file {p} does not exist; pass loihi1, loihi2 or a JSON file")
-        try:
-            raw = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
-            raise UserError(f"profile file {p} is not valid JSON ({exc})") from exc
-        return str(raw.get("name", p.stem)), raw, str(p)
-    try:  # the passes engineer's loader, when present
-        from nircompile.passes.limits import load_profile  # type: ignore
-        prof = load_profile(name_or_path)
-        raw = getattr(prof, "raw", None) or dict(prof)
-        return str(getattr(prof, "name", name_or_path)), dict(raw), \
-            f"nircompile.passes.limits.load_profile ({getattr(prof, 'path', name_or_path)})"
-    except ImportError:
-        pass
-    except UserError:
-        raise
-    except Exception:  # noqa: BLE001 - loader present but disagrees; fall back to the file
-        pass
-    f = Path(__file__).resolve().parents[2] / "nircompile" / "profiles" / f"{name_or_path}.json"
-    if f.is_file():
-        return name_or_path, json.loads(f.read_text()), str(f)
-    if name_or_path in supplementary():
-        return name_or_path, {}, "supplementary only"
-    raise UserError(f"unknown chip profile {name_or_path!r}; use loihi1, loihi2 or a JSON file")
+    """``(name, raw dict, where)``: the profile as validated by the passes' loader (built-in
+    name or JSON file; a missing, negative or non-numeric value is a UserError there)."""
+    from nircompile.passes.limits import load_profile
+    prof = load_profile(name_or_path)
+    return prof.name, dict(prof.raw), f"nircompile.passes.limits.load_profile ({prof.path})"
 
 
 def _find(raw: dict, key: str):
