@@ -207,3 +207,15 @@ def test_corrupt_nir_and_bad_profiles_through_the_cli(tmp_path, ck, capsys):
             line = _err(capsys)
             assert expected in line and "neurons_per_core" in line, line
             assert not out.exists() or not list(out.iterdir())
+
+
+def test_html_report_option(tmp_path, ck, capsys):
+    from html.parser import HTMLParser
+    path, _ = ck
+    html = tmp_path / "out" / "report.html"
+    assert main([str(path), "--target", "loihi2-sim", "-o", str(tmp_path / "out"), "--html",
+                 str(html), "--json"]) == 0
+    capsys.readouterr()
+    text = html.read_text()
+    HTMLParser().feed(text)
+    assert "data:image/png;base64," in text and "firing" in text.lower()

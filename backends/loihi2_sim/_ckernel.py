@@ -187,9 +187,8 @@ _TRIED = False
 
 
 def _cache_dir() -> Path:
-    base = os.environ.get("NIRCOMPILE_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "nircompile")
-    return Path(base)
+    """Built kernels live in the user's cache (XDG base directory convention)."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")) / "nircompile"
 
 
 def _dlopen_passive(so: Path):
@@ -212,8 +211,6 @@ def load():
     if _TRIED:
         return _LIB
     _TRIED = True
-    if os.environ.get("NIRCOMPILE_NO_CKERNEL"):
-        return None
     cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if cc is None:
         return None
