@@ -157,3 +157,19 @@ def test_refined_centre_is_score_centroid():
     assert rr[0] == pytest.approx(3 + 0.5 / 2) and cc[0] == pytest.approx(3 + 0.5 / 2)
     rr, cc = refine_centres(s, np.array([0]), np.array([7]), 3)     # empty window: unchanged
     assert (rr[0], cc[0]) == (0, 7)
+
+
+def test_population_yaw():
+    from nircompile.examples.bev_detector.decode import population_yaw
+    n_bins = 31
+    v = torch.zeros(n_bins, 3)
+    v[5, 0] = 1.0                                   # single bin: its centre
+    v[5, 1], v[6, 1] = 1.0, 1.0                     # two equal bins: half way
+    v[30, 2], v[1, 2] = 1.0, 1.0                    # across the 0 == 180 deg wrap: 3 deg
+    y = population_yaw(v, 4)
+    step = math.pi / (n_bins - 1)
+    np.testing.assert_allclose(y, [5 * step, 5.5 * step, 0.5 * step], atol=1e-6)
+    cfg = reduced_bev(32, 0.5)
+    kp, box, rot = _maps(cfg, [(10, 5)], [np.log10([1.5, 1.8, 4.0]).tolist()], [7])
+    boxes, _ = decode_frame(kp, box, rot, cfg, threshold=0.3, yaw_window=4)
+    assert boxes[0, 6] == pytest.approx(7.75 * step, abs=0.05 * step)   # bins 7 (0.75), 10 (0.25)

@@ -19,11 +19,16 @@ Readouts (:func:`readout`), per batch item, from ``forward``'s spike trains and 
 ``threshold`` (at most ``max_det``), box dims ``10 ** population(box values, k)[peak]``
 (``k x k`` mean, metres), yaw = centre of the argmax rotation bin, centre = centre of the peak
 cell (or, with ``refine_k > 1``, the score-weighted centroid of the ``k x k`` window around it),
-``z = ground_z + h / 2``. Plateaus of equal rate can give adjacent duplicate peaks, so a
-greedy rotated-BEV-IoU NMS (``nms_iou``, cars do not overlap) follows.
+``z = ground_z + h / 2``. With ``yaw_window = w > 0`` the yaw is instead a population
+readout of the rotation bins: the circular mean (period pi) of the bin angles within ``+-w``
+bins of the argmax, weighted by their values (:func:`population_yaw`). Plateaus of equal
+rate can give adjacent duplicate peaks, so a greedy rotated-BEV-IoU NMS (``nms_iou``, cars do
+not overlap) follows.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import torch
@@ -122,9 +127,28 @@ def refine_centres(score: torch.Tensor, r, c, k: int = 3):
     return rr, cc
 
 
+def population_yaw(vals: torch.Tensor, window: int) -> np.ndarray:
+    """Yaw (rad, in ``[0, pi)``) from rotation-bin values ``vals [C, N]`` at ``N`` peaks: the
+    circular (period ``pi``) population mean of the bins within ``+-window`` of the argmax bin,
+    weighted by their non-negative values. The ``C = 31`` bins lie on a circle of ``C - 1``
+    (bins 0 and ``C - 1`` are the same footprint orientation; they are merged by max)."""
+    C = vals.shape[0]
+    n = C - 1
+    v = vals[:n].clone()
+    v[0] = torch.maximum(vals[0], vals[n])
+    am = v.argmax(0)
+    idx = (am[None, :] + torch.arange(-window, window + 1)[:, None]) % n        # [2w+1, N]
+    wgt = v.gather(0, idx).clamp(min=0)
+    ang = 2 * math.pi * idx.to(v.dtype) / n                                   # doubled angle
+    y = 0.5 * torch.atan2((wgt * torch.sin(ang)).sum(0), (wgt * torch.cos(ang)).sum(0))
+    return np.mod(y.numpy().astype(np.float64), math.pi)
+
+
 def decode_frame(kp_score, box_vals, rot_vals, cfg: BEVConfig, threshold: float = 0.1,
-                 box_k: int = 3, max_det: int = 50, nms_iou: float = 0.1, refine_k: int = 0):
-    """One frame -> ``(boxes [N, 7], scores [N])`` (see module docstring)."""
+                 box_k: int = 3, max_det: int = 50, nms_iou: float = 0.1, refine_k: int = 0,
+                 yaw_window: int = 0):
+    """One frame -> ``(boxes [N, 7], scores [N])`` (see module docstring). ``yaw_window > 0``:
+    yaw from :func:`population_yaw` instead of the argmax bin centre."""
     kp_score, box_vals, rot_vals = (torch.as_tensor(t).detach().float().cpu()
                                     for t in (kp_score, box_vals, rot_vals))
     r, c, v = find_peaks(kp_score, threshold, max_det)
@@ -133,8 +157,10 @@ def decode_frame(kp_score, box_vals, rot_vals, cfg: BEVConfig, threshold: float 
     pop = population(box_vals[None], box_k)[0]
     logd = pop[:, r, c].numpy().T.astype(np.float64)          # [N, 3] log10 h, w, l
     h, w, l = (10.0 ** logd).T
-    k = rot_vals[:, r, c].argmax(0).numpy()
-    yaw = bin_to_yaw(k, rot_vals.shape[0])
+    if yaw_window > 0:
+        yaw = population_yaw(rot_vals[:, r, c], yaw_window)
+    else:
+        yaw = bin_to_yaw(rot_vals[:, r, c].argmax(0).numpy(), rot_vals.shape[0])
     if refine_k > 1:
         x, y = cfg.cell_center(*refine_centres(kp_score, r, c, refine_k))
     else:

@@ -30,6 +30,9 @@ from .synthetic import SceneConfig, SyntheticBEVDataset
 
 VAL_SEED = 1000     #: seed of the synthetic validation set
 CALIB_SEED = 2000   #: seed of the calibration frames
+TUNE_SEED = 5000    #: seed of the scenes the decoder defaults below were chosen on
+#: default decoder settings of the evaluation CLI (chosen on TUNE_SEED scenes, see README)
+DECODE = {"refine_k": 3, "box_k": 5, "nms_iou": 0.2, "yaw_window": 4}
 
 
 def match_detections(dets, gts, iou_thr: float = 0.5):
@@ -98,7 +101,8 @@ def run(model, frames, T: int, batch: int = 8):
 
 
 def evaluate(model, ds: SyntheticBEVDataset, T: int, iou_thr: float = 0.5,
-             threshold: float = 0.1, batch: int = 8, vmem_map=None, refine_k: int = 0) -> dict:
+             threshold: float = 0.1, batch: int = 8, vmem_map=None, refine_k: int = 0,
+             box_k: int = 3, nms_iou: float = 0.1, yaw_window: int = 0) -> dict:
     """AP per readout variant on dataset ``ds`` (``vmem_map``: ``checkpoint["vmem_readout"]``)."""
     frames = torch.stack(ds.frames)
     dets = {"vmem": [], "spike": []}
@@ -107,7 +111,8 @@ def evaluate(model, ds: SyntheticBEVDataset, T: int, iou_thr: float = 0.5,
         for v in dets:
             dets[v] += decode_batch(spikes, mems, ds.bev_cfg, v, lif_params=lif,
                                     vmem_map=vmem_map, threshold=threshold,
-                                    refine_k=refine_k)
+                                    refine_k=refine_k, box_k=box_k, nms_iou=nms_iou,
+                                    yaw_window=yaw_window)
     return {v: average_precision(d, ds.boxes, iou_thr) for v, d in dets.items()}
 
 
@@ -118,8 +123,15 @@ def main(argv=None):
     ap.add_argument("--scenes", type=int, default=200)
     ap.add_argument("--iou", type=float, default=0.5)
     ap.add_argument("--threshold", type=float, default=0.1)
-    ap.add_argument("--refine-k", type=int, default=0,
+    # decoder settings: defaults chosen on 200 scenes of tuning seed TUNE_SEED (not the
+    # validation seed, not a training seed), see README
+    ap.add_argument("--refine-k", type=int, default=DECODE["refine_k"],
                     help="sub-cell centre by score centroid over k x k (0: peak cell centre)")
+    ap.add_argument("--box-k", type=int, default=DECODE["box_k"],
+                    help="k x k population of the box-dimension readout")
+    ap.add_argument("--nms-iou", type=float, default=DECODE["nms_iou"])
+    ap.add_argument("--yaw-window", type=int, default=DECODE["yaw_window"],
+                    help="population yaw over +-w bins around the argmax (0: argmax bin)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -132,9 +144,12 @@ def main(argv=None):
     scene = SceneConfig.for_bev(cfg, **over)
     ds = SyntheticBEVDataset(a.scenes, a.seed, cfg, scene)
     res = evaluate(model, ds, int(ck["timesteps"]), a.iou, a.threshold,
-                   vmem_map=ck.get("vmem_readout"), refine_k=a.refine_k)
+                   vmem_map=ck.get("vmem_readout"), refine_k=a.refine_k, box_k=a.box_k,
+                   nms_iou=a.nms_iou, yaw_window=a.yaw_window)
     out = {"checkpoint": str(a.checkpoint), "val_seed": a.seed, "scenes": a.scenes,
-           "iou": a.iou, "threshold": a.threshold, "refine_k": a.refine_k, "timesteps": int(ck["timesteps"]),
+           "iou": a.iou, "threshold": a.threshold, "refine_k": a.refine_k,
+           "box_k": a.box_k, "nms_iou": a.nms_iou, "yaw_window": a.yaw_window,
+           "timesteps": int(ck["timesteps"]),
            "input_shape": list(ck["input_shape"]), "results": res,
            "seconds": round(time.time() - t0, 1)}
     for v in ("vmem", "spike"):

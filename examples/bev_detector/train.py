@@ -42,7 +42,7 @@ import torch
 
 from . import losses as L
 from .bev import reduced_bev
-from .evaluate import CALIB_SEED, VAL_SEED
+from .evaluate import CALIB_SEED, TUNE_SEED, VAL_SEED
 from .model import SpikingBEVDetector
 from .synthetic import SceneConfig, SyntheticBEVDataset, collate
 
@@ -215,8 +215,11 @@ def parse(argv=None):
     return a
 
 
-def _save(a, argv, model, kwargs, cfg, scene_over, vmem_map, history, epochs_done, train_s):
-    """Write the checkpoint dict to ``a.out`` (also after every epoch, vmem_readout None)."""
+def _save(a, argv, model, kwargs, cfg, scene_over, vmem_map, history, epochs_done, train_s,
+          parent=None):
+    """Write the checkpoint dict to ``a.out`` (also after every epoch, vmem_readout None).
+    ``parent``: the ``training`` dict of the ``--init-from`` checkpoint (fine-tuning), kept
+    under ``training["parent"]`` so the whole training history stays in the checkpoint."""
     ck = {
         "arch": ARCH,
         "kwargs": kwargs,
@@ -239,6 +242,9 @@ def _save(a, argv, model, kwargs, cfg, scene_over, vmem_map, history, epochs_don
             "torch": str(torch.__version__), "val_seed": VAL_SEED, "calib_seed": CALIB_SEED,
         },
     }
+    if parent is not None:
+        ck["training"]["init_from"] = str(a.init_from)
+        ck["training"]["parent"] = parent
     torch.save(ck, a.out)
     return ck
 
@@ -250,16 +256,18 @@ def main(argv=None):
     np.random.seed(a.seed)
     cfg = reduced_bev(a.size, a.cell)
     train_seeds = {a.seed} | ({a.seed * 1000 + e + 1 for e in range(a.epochs)} if a.resample else set())
-    if train_seeds & {VAL_SEED, CALIB_SEED}:
-        raise ValueError("training scenes would overlap the validation/calibration seeds")
+    if train_seeds & {VAL_SEED, CALIB_SEED, TUNE_SEED}:
+        raise ValueError("training scenes would overlap the validation/calibration/tuning seeds")
     scene_over = {"cars": [1, a.max_cars], "yaw_mode": a.yaw_mode}
     scene = SceneConfig.for_bev(cfg, cars=(1, a.max_cars), yaw_mode=a.yaw_mode)
     kwargs = {"width": a.width, "in_channels": 11, "input_size": a.size,
               "timesteps": a.timesteps, "gn_groups": 8, "variant": "spike"}
     model = SpikingBEVDetector(**kwargs)
+    parent = None
     if a.init_from:
         prev = torch.load(a.init_from, map_location="cpu", weights_only=True)
         model.load_state_dict(prev["state_dict"])
+        parent = prev.get("training")
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
     ds = SyntheticBEVDataset(a.scenes, a.seed, cfg, scene, flip=True)
     steps_per_epoch = math.ceil(len(ds) / a.batch)
@@ -319,13 +327,14 @@ def main(argv=None):
             print("time cap reached", flush=True)
             break
         _save(a, argv, model, kwargs, cfg, scene_over, None, history, epochs_done,
-              time.time() - t_start)
+              time.time() - t_start, parent)
     train_s = time.time() - t_start
     cal_ds = SyntheticBEVDataset(a.calib_scenes, a.seed, cfg, scene)   # training-seed scenes
     vmem_map = calibrate_vmem(model, cal_ds, a.timesteps)
     vmem_map["fit_seed"], vmem_map["fit_scenes"] = a.seed, a.calib_scenes
     print("vmem box readout:", vmem_map, flush=True)
-    ck = _save(a, argv, model, kwargs, cfg, scene_over, vmem_map, history, epochs_done, train_s)
+    ck = _save(a, argv, model, kwargs, cfg, scene_over, vmem_map, history, epochs_done, train_s,
+               parent)
     print(f"saved {a.out}  ({train_s / 60:.1f} min training)")
     if a.sample_input:
         v = SyntheticBEVDataset(1, VAL_SEED, cfg, scene)
