@@ -173,3 +173,20 @@ def test_population_yaw():
     kp, box, rot = _maps(cfg, [(10, 5)], [np.log10([1.5, 1.8, 4.0]).tolist()], [7])
     boxes, _ = decode_frame(kp, box, rot, cfg, threshold=0.3, yaw_window=4)
     assert boxes[0, 6] == pytest.approx(7.75 * step, abs=0.05 * step)   # bins 7 (0.75), 10 (0.25)
+
+
+def test_evaluate_through_the_simulator(tmp_path):
+    """The shipped checkpoint, compiled and run bit-exactly in loihi2-sim, decodes to cars."""
+    from pathlib import Path
+
+    from nircompile.examples.bev_detector import evaluate as ev
+    ck = Path(ev.__file__).with_name("checkpoint.pt")
+    import torch
+    threads = torch.get_num_threads()
+    try:  # main() pins torch to one thread, as the CLI does
+        out = ev.main(["--checkpoint", str(ck), "--scenes", "6", "--engine", "loihi2-sim",
+                       "--json", str(tmp_path / "e.json")])
+    finally:
+        torch.set_num_threads(threads)
+    assert set(out["results"]) == {"spike"} and out["engine"] == "loihi2-sim"
+    assert out["results"]["spike"]["n_det"] > 0 and out["results"]["spike"]["ap_voc"] > 0.2

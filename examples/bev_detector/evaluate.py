@@ -100,14 +100,41 @@ def run(model, frames, T: int, batch: int = 8):
         yield model(frames[i:i + batch], T)
 
 
+HEAD_LIFS = ("kp.b.lif", "box.b.lif", "rot.b.lif")
+
+
+def run_loihi2_sim(model, frames, T: int, calib: np.ndarray, batch: int = 8):
+    """Like :func:`run`, but through the deployed network: trace, compile (GroupNorm fold
+    calibrated on ``calib``, Loihi-2 fixed-point quantization) and run the bit-exact integer
+    simulator. Yields ``(spikes, None)``: the chip gives the spike variant only."""
+    from nircompile.backends.loihi2_sim import build_network
+    from nircompile.backends.loihi2_sim.fast import FastSimulator
+    from nircompile.frontends.snntorch_fx import trace
+    from nircompile.passes.pipelines import compile_graph
+    graph = trace(model, tuple(frames.shape[1:]))
+    res = compile_graph(graph, calib=calib, x_default=frames[:1].numpy(), timesteps=T)
+    sim = FastSimulator(build_network(res.graph))
+    for i in range(0, len(frames), batch):
+        out = sim.run(frames[i:i + batch].numpy(), T, keep_spikes=list(HEAD_LIFS))
+        yield tuple(torch.from_numpy(out.spikes[n].astype(np.float32)) for n in HEAD_LIFS), None
+
+
 def evaluate(model, ds: SyntheticBEVDataset, T: int, iou_thr: float = 0.5,
              threshold: float = 0.1, batch: int = 8, vmem_map=None, refine_k: int = 0,
-             box_k: int = 3, nms_iou: float = 0.1, yaw_window: int = 0) -> dict:
-    """AP per readout variant on dataset ``ds`` (``vmem_map``: ``checkpoint["vmem_readout"]``)."""
+             box_k: int = 3, nms_iou: float = 0.1, yaw_window: int = 0,
+             calib: np.ndarray | None = None) -> dict:
+    """AP per readout variant on dataset ``ds`` (``vmem_map``: ``checkpoint["vmem_readout"]``).
+    With ``calib`` frames: the compiled network in the ``loihi2-sim`` simulator (spike
+    variant only), else the snnTorch model."""
     frames = torch.stack(ds.frames)
-    dets = {"vmem": [], "spike": []}
+    if calib is not None:
+        dets = {"spike": []}
+        runs = run_loihi2_sim(model, frames, T, calib, batch)
+    else:
+        dets = {"vmem": [], "spike": []}
+        runs = run(model, frames, T, batch)
     lif = head_lif_params(model)
-    for spikes, mems in run(model, frames, T, batch):
+    for spikes, mems in runs:
         for v in dets:
             dets[v] += decode_batch(spikes, mems, ds.bev_cfg, v, lif_params=lif,
                                     vmem_map=vmem_map, threshold=threshold,
@@ -132,6 +159,12 @@ def main(argv=None):
     ap.add_argument("--nms-iou", type=float, default=DECODE["nms_iou"])
     ap.add_argument("--yaw-window", type=int, default=DECODE["yaw_window"],
                     help="population yaw over +-w bins around the argmax (0: argmax bin)")
+    ap.add_argument("--engine", choices=["snntorch", "loihi2-sim"], default="snntorch",
+                    help="loihi2-sim: evaluate the compiled fixed-point network in the "
+                         "bit-exact simulator (spike variant), calibrated on --calib")
+    ap.add_argument("--calib", default=None,
+                    help="calibration frames .npy for --engine loihi2-sim (default: "
+                         "calib_frames.npy next to the checkpoint)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -143,16 +176,19 @@ def main(argv=None):
         over["cars"] = tuple(over["cars"])
     scene = SceneConfig.for_bev(cfg, **over)
     ds = SyntheticBEVDataset(a.scenes, a.seed, cfg, scene)
+    calib = None
+    if a.engine == "loihi2-sim":
+        calib = np.load(a.calib or Path(a.checkpoint).with_name("calib_frames.npy"))
     res = evaluate(model, ds, int(ck["timesteps"]), a.iou, a.threshold,
                    vmem_map=ck.get("vmem_readout"), refine_k=a.refine_k, box_k=a.box_k,
-                   nms_iou=a.nms_iou, yaw_window=a.yaw_window)
+                   nms_iou=a.nms_iou, yaw_window=a.yaw_window, calib=calib)
     out = {"checkpoint": str(a.checkpoint), "val_seed": a.seed, "scenes": a.scenes,
            "iou": a.iou, "threshold": a.threshold, "refine_k": a.refine_k,
            "box_k": a.box_k, "nms_iou": a.nms_iou, "yaw_window": a.yaw_window,
-           "timesteps": int(ck["timesteps"]),
+           "timesteps": int(ck["timesteps"]), "engine": a.engine,
            "input_shape": list(ck["input_shape"]), "results": res,
            "seconds": round(time.time() - t0, 1)}
-    for v in ("vmem", "spike"):
+    for v in res:
         r = res[v]
         print(f"{v:5s}  AP@{a.iou:.1f} (VOC all-point) = {r['ap_voc']:.4f}   "
               f"AP R40 = {r['ap_r40']:.4f}   gt={r['n_gt']} det={r['n_det']}")
