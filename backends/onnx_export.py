@@ -269,15 +269,8 @@ def run_onnx(model, graph, x: np.ndarray, timesteps: int, bits: int | None = Non
 
 
 def _quantized_graph(ctx):
-    try:
-        from nircompile.passes.pipelines import compile_from_ctx
-    except ImportError as exc:
-        raise UserError("the onnx target needs the compile passes "
-                        "(nircompile.passes.pipelines)") from exc
-    res = compile_from_ctx(ctx)
-    for w in getattr(res, "warnings", []) or []:
-        ctx.warn(w)
-    return res.graph
+    from nircompile.passes.pipelines import compile_from_ctx
+    return compile_from_ctx(ctx).graph  # its warnings go to the report via ctx.warn
 
 
 def run(ctx) -> int:

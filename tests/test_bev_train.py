@@ -40,7 +40,6 @@ def test_tiny_training_run_and_evaluate(tmp_path):
     assert res["val_seed"] == evaluate.VAL_SEED
 
 
-@pytest.mark.skipif(not (HERE / "checkpoint.pt").exists(), reason="no shipped checkpoint")
 def test_shipped_checkpoint_and_frames():
     path = HERE / "checkpoint.pt"
     assert path.stat().st_size <= 5 * 1024 * 1024

@@ -49,14 +49,10 @@ def _rates(ctx, net) -> tuple[dict[str, float], str]:
 
 
 def _lowered(ctx):
-    try:
-        from nircompile.passes.pipelines import compile_from_ctx
-    except ImportError:
-        ctx.warn("loihi2: nircompile.passes.pipelines is not available; mapping the traced "
-                 "float graph stage by stage (conv -> norm -> LIF as one population)")
-        return ctx.graph, False
-    res = compile_from_ctx(ctx)
-    return res.graph, True
+    """``(graph, lowered)``: the compiled fixed-point graph (tests may map the traced float
+    graph instead, stage by stage, to skip the passes)."""
+    from nircompile.passes.pipelines import compile_from_ctx
+    return compile_from_ctx(ctx).graph, True
 
 
 def _system_for(prof, n_cores: int, wanted: str | None) -> str:
@@ -77,12 +73,8 @@ def run(ctx) -> int:
                         f"{', '.join(sorted(prof.systems))}")
     graph, lowered = _lowered(ctx)
     if lowered:
-        try:
-            from nircompile.backends.loihi2_sim import write_bundle
-            write_bundle(graph, ctx.out)
-        except (ImportError, NotImplementedError):
-            ctx.warn("loihi2: the loihi2-sim bundle writer is not available yet; only "
-                     "mapping.json is written")
+        from nircompile.backends.loihi2_sim import write_bundle
+        write_bundle(graph, ctx.out)
     net = from_graph(graph)
     rates, rate_src = _rates(ctx, net)
     t0 = time.perf_counter()

@@ -12,43 +12,20 @@ from __future__ import annotations
 import numpy as np
 
 from nircompile.executor import run_float
-
-
-def _fidelity():
-    try:
-        from nircompile.passes import fidelity
-        return fidelity
-    except ImportError:  # pragma: no cover - the passes package ships with nircompile
-        return None
-
-
-def _compare(ref, test, outputs, kp):
-    fid = _fidelity()
-    if fid is not None:
-        return fid.fidelity_report(ref, test, outputs, kp)
-    per = {}
-    for n, r in ref.items():
-        if n in test:
-            t = test[n]
-            per[n] = {"agreement": float((r == t).mean()),
-                      "rate_mae": float(np.abs(r.mean(0) - t.mean(0)).mean())}
-    ag = [v["agreement"] for v in per.values()]
-    return {"per_layer": per, "summary": {"mean_agreement": float(np.mean(ag)) if ag else None,
-                                          "min_agreement": min(ag) if ag else None}}
+from nircompile.passes.fidelity import fidelity_report, keypoint_layer
 
 
 def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps: int,
                   output_lifs: list[str], threshold: float | None, device: str = "cpu") -> dict:
     """``sim_spikes``: aligned-equivalent trains ``[T, B, ...]`` of every population."""
-    fid = _fidelity()
-    kp = fid.keypoint_layer(graph) if fid is not None else None
+    kp = keypoint_layer(graph)
     refs = {"float_groupnorm": graph}
     if folded is not None:
         refs["float_folded"] = folded
     out = {"references": {}, "output_layers": list(output_lifs), "keypoint_layer": kp}
     for key, g in refs.items():
         ref = run_float(g, x, timesteps, device=device).spikes
-        rep = _compare(ref, sim_spikes, output_lifs, kp)
+        rep = fidelity_report(ref, sim_spikes, output_lifs, kp)
         rep["layers_compared"] = len(rep["per_layer"])
         out["references"][key] = rep
     basis = "float_folded" if "float_folded" in out["references"] else "float_groupnorm"
