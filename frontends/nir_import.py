@@ -72,11 +72,8 @@ def read_nir(path: str | Path):
                         "corrupt?); re-export it with nir.write")
     try:
         return nir.read(path)
-    except (ValueError, AssertionError, NotImplementedError, TypeError, IndexError):
-        pass  # type inference failed: try once more without it
-    except Exception as exc:  # h5py/OSError/KeyError: damaged file
-        raise UserError(f"{path} is truncated or corrupt and cannot be read as NIR "
-                        f"({_first_line(exc)}); re-export it with nir.write") from exc
+    except Exception:  # nir's type inference rejects some valid graphs: retry without it
+        pass
     try:
         return nir.read(path, type_check=False)
     except Exception as exc:

@@ -51,10 +51,9 @@ def test_profile_not_found():
         load_profile("loihi9")
 
 
-@pytest.fixture(scope="module")
-def full_width_lowered():
-    """Full-width detector, GN removed structurally (no calibration needed for limits)."""
-    g = trace(SpikingBEVDetector(), (11, 320, 320))
+
+def _lowered_without_gn(g):
+    """Drop GroupNorm structurally (limits need no calibration) and lower."""
     for n in g.of_type(GroupNorm):
         (src,) = g.inputs(n)
         g.redirect(n, src)
@@ -62,6 +61,11 @@ def full_width_lowered():
     for p in (LowerConcat(), LowerAdd(), AbsorbBias()):
         g, _ = p(g)
     return g
+
+@pytest.fixture(scope="module")
+def full_width_lowered():
+    """Full-width detector, GN removed structurally (no calibration needed for limits)."""
+    return _lowered_without_gn(trace(SpikingBEVDetector(), (11, 320, 320)))
 
 
 def test_loihi1_flags_ub4_4_conv(full_width_lowered):
@@ -85,13 +89,7 @@ def test_bit_width_violation_reported():
     from nircompile.ir import LIFQuant
     import torch
     torch.manual_seed(0)
-    g = trace(SpikingBEVDetector(width=0.25, input_size=32), (11, 32, 32))
-    for n in g.of_type(GroupNorm):
-        (src,) = g.inputs(n)
-        g.redirect(n, src)
-        g.remove(n)
-    for p in (LowerConcat(), LowerAdd(), AbsorbBias()):
-        g, _ = p(g)
+    g = _lowered_without_gn(trace(SpikingBEVDetector(width=0.25, input_size=32), (11, 32, 32)))
     g.node("stem.lif").quant = LIFQuant(du=4095, dv=5000, vth_mant=np.array([2 ** 18]),
                                         bias_mant=np.zeros(4, np.int64), bias_exp=9,
                                         scale=np.ones(4))

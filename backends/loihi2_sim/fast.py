@@ -40,6 +40,7 @@ import torch
 import torch.nn.functional as F
 
 from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
+from nircompile.reports.static import axis_fanout_conv, axis_fanout_convt
 
 from . import _ckernel
 from .network import Group, Network, encode_input, group_bound, shift
@@ -55,26 +56,6 @@ AUTO_MEASURE_MACS = 20_000_000
 SWITCH_MARGIN = 1.5   # another method must be this much faster than the preferred one   # groups smaller than this use the default without timing
 
 
-def _axis_fanout_conv(n_in, n_out, k, s, p, d):
-    cnt = np.zeros(n_in, np.int64)
-    for o in range(n_out):
-        for m in range(k):
-            i = s * o + d * m - p
-            if 0 <= i < n_in:
-                cnt[i] += 1
-    return cnt
-
-
-def _axis_fanout_convt(n_in, n_out, k, s, p, d):
-    cnt = np.zeros(n_in, np.int64)
-    for i in range(n_in):
-        for m in range(k):
-            o = s * i + d * m - p
-            if 0 <= o < n_out:
-                cnt[i] += 1
-    return cnt
-
-
 def fanout(g: Group):
     """``(rows, cols, per_channel)``: a spike at input pixel ``(h, w)`` drives
     ``rows[h] * cols[w] * per_channel`` synapses (borders and stride included); for a 1-D
@@ -85,17 +66,17 @@ def fanout(g: Group):
     (_, h, w), (co, ho, wo) = g.in_shape, g.out_shape
     if isinstance(node, Conv2d):
         kh, kw = node.weight_mant.shape[2:]
-        r = _axis_fanout_conv(h, ho, kh, node.stride[0], node.padding[0], node.dilation[0])
-        c = _axis_fanout_conv(w, wo, kw, node.stride[1], node.padding[1], node.dilation[1])
+        r = axis_fanout_conv(h, ho, kh, node.stride[0], node.padding[0], node.dilation[0])
+        c = axis_fanout_conv(w, wo, kw, node.stride[1], node.padding[1], node.dilation[1])
         return r, c, co // node.groups
     if isinstance(node, ConvTranspose2d):
         kh, kw = node.weight_mant.shape[2:]
-        r = _axis_fanout_convt(h, ho, kh, node.stride[0], node.padding[0], node.dilation[0])
-        c = _axis_fanout_convt(w, wo, kw, node.stride[1], node.padding[1], node.dilation[1])
+        r = axis_fanout_convt(h, ho, kh, node.stride[0], node.padding[0], node.dilation[0])
+        c = axis_fanout_convt(w, wo, kw, node.stride[1], node.padding[1], node.dilation[1])
         return r, c, node.weight_mant.shape[1]
     kh, kw = node.kernel_size
-    r = _axis_fanout_conv(h, ho, kh, node.stride[0], node.padding[0], 1)
-    c = _axis_fanout_conv(w, wo, kw, node.stride[1], node.padding[1], 1)
+    r = axis_fanout_conv(h, ho, kh, node.stride[0], node.padding[0], 1)
+    c = axis_fanout_conv(w, wo, kw, node.stride[1], node.padding[1], 1)
     return r, c, 1
 
 

@@ -23,18 +23,25 @@ from nircompile.ir import (LIF, Add, BatchNorm2d, Conv2d, ConvTranspose2d, Graph
 SYNAPSE_LAYERS = (Conv2d, ConvTranspose2d, Linear)
 
 
-def _axis_taps_conv(n_in: int, n_out: int, k: int, s: int, p: int, d: int) -> int:
-    o = np.arange(n_out)[:, None]
-    m = np.arange(k)[None, :]
-    idx = s * o + d * m - p
-    return int(((idx >= 0) & (idx < n_in)).sum())
+def axis_fanout_conv(n_in: int, n_out: int, k: int, s: int, p: int, d: int) -> np.ndarray:
+    """Per input index along one axis of a conv/pool: how many (output, tap) pairs read it."""
+    idx = s * np.arange(n_out)[:, None] + d * np.arange(k)[None, :] - p
+    idx = idx[(idx >= 0) & (idx < n_in)]
+    return np.bincount(idx, minlength=n_in).astype(np.int64)
 
 
-def _axis_taps_convt(n_in: int, n_out: int, k: int, s: int, p: int, d: int) -> int:
-    i = np.arange(n_in)[:, None]
-    m = np.arange(k)[None, :]
-    idx = s * i + d * m - p
-    return int(((idx >= 0) & (idx < n_out)).sum())
+def axis_fanout_convt(n_in: int, n_out: int, k: int, s: int, p: int, d: int) -> np.ndarray:
+    """Per input index along one axis of a transposed conv: taps landing inside the output."""
+    idx = s * np.arange(n_in)[:, None] + d * np.arange(k)[None, :] - p
+    return ((idx >= 0) & (idx < n_out)).sum(axis=1).astype(np.int64)
+
+
+def _axis_taps_conv(n_in, n_out, k, s, p, d) -> int:
+    return int(axis_fanout_conv(n_in, n_out, k, s, p, d).sum())
+
+
+def _axis_taps_convt(n_in, n_out, k, s, p, d) -> int:
+    return int(axis_fanout_convt(n_in, n_out, k, s, p, d).sum())
 
 
 def layer_counts(node, in_shape, out_shape) -> tuple[int, int]:
