@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib
 import json
 import pickle
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -66,7 +67,10 @@ def _read(path: Path, trust_pickle: bool):
     if path.stat().st_size == 0:
         raise UserError(f"model file {path} is empty; re-save the checkpoint")
     try:
-        return torch.load(path, map_location="cpu", weights_only=not trust_pickle)
+        with warnings.catch_warnings():
+            # torch's notes on pickle protocols are noise next to our own one-line verdict
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location="cpu", weights_only=not trust_pickle)
     except pickle.UnpicklingError as exc:
         if not trust_pickle and "weights_only" in str(exc):
             raise UserError(

@@ -127,3 +127,62 @@ def test_detector_pipelined_depth_23(detector):
     assert info["depth"] == 23
     assert info["max_delay_used"] <= 62
     assert any(v.any() for v in al.spikes.values())
+
+
+def _wide_graph(seed=0):
+    """Channel counts and transposed convs that select the oneDNN paths: a 2x2/s2 and a
+    3x3/s3 transposed conv (per-tap ``qconvt``), 140 -> 150 channels (``qconv_split``)."""
+    from nircompile.ir import LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant, Output
+    rng = np.random.default_rng(seed)
+
+    def lif(c, vth):
+        q = LIFQuant(du=4095, dv=410, vth_mant=rng.integers(vth // 2, vth, c),
+                     bias_mant=np.zeros(c, np.int64), bias_exp=0, scale=np.ones(c))
+        return LIF(beta=np.array(0.9, np.float32), threshold=np.array(1.0, np.float32),
+                   reset=["subtract", "zero"][seed % 2], quant=q)
+
+    def conv(co, ci, k, exp, stride=1, transposed=False):
+        wm = rng.integers(-128, 128, size=(ci, co, k, k) if transposed else (co, ci, k, k))
+        wm = wm.astype(np.int8)
+        if transposed:
+            return ConvTranspose2d(weight=wm.astype(np.float32), stride=stride, weight_mant=wm,
+                                   weight_exp=exp)
+        return Conv2d(weight=wm.astype(np.float32), stride=stride, padding=k // 2,
+                      weight_mant=wm, weight_exp=exp)
+
+    g = Graph()
+    g.add("in", Input(shape=(3, 6, 6), encoding_bits=8))
+    g.add("a.conv", conv(24, 3, 3, -5), ["in"])
+    g.add("a", lif(24, 40), ["a.conv"])
+    g.add("u.conv", conv(140, 24, 2, -2, stride=2, transposed=True), ["a"])
+    g.add("u", lif(140, 30), ["u.conv"])
+    g.add("t.conv", conv(20, 24, 3, 1, stride=3, transposed=True), ["a"])
+    g.add("t", lif(20, 30), ["t.conv"])
+    g.add("d.g0", conv(150, 140, 3, -5), ["u"])
+    g.add("d.g1", conv(150, 140, 1, -1), ["u"])
+    g.add("d", lif(150, 30), ["d.g0", "d.g1"])
+    g.add("e.g0", conv(16, 20, 3, -3), ["t"])
+    g.add("e", lif(16, 30), ["e.g0"])
+    g.add("out", Output(), ["d"])
+    g.add("out2", Output(), ["e"])
+    g.check()
+    return g
+
+
+@pytest.mark.parametrize("method", ["auto", "qconv", "qconv_split", "qconvt", "intmm", "f32"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_onednn_paths_are_exact(method, seed):
+    """Every method on wide and transposed layers equals the reference, through both neuron
+    kernels (64-bit with readout; the 32-bit one that reads per-tap outputs in place)."""
+    from nircompile.backends.loihi2_sim.fast import _HAS_QCONV
+    if method.startswith("qconv") and not _HAS_QCONV:
+        pytest.skip("this torch build has no oneDNN int8 convolution")
+    g = _wide_graph(seed)
+    x = random_frame(g, batch=2, seed=seed)
+    ref = simulate(g, x, T, engine="reference", record_vmem=True)
+    sim = FastSimulator(build_network(g), method=method)
+    if method.startswith("qconv"):
+        assert method in set(sim_m for sim_m in (k.method for k in sim.kernels.values()))
+    _same(ref, sim.run(x, T, record_vmem=True))
+    _same(ref, sim.run(x, T), vmem=False)
+    assert all(ref.spikes[n].any() for n in ("u", "t", "d", "e"))

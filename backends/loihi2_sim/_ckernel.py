@@ -124,60 +124,97 @@ static inline int32_t dcy32(int32_t x, int32_t f) {
 
 void lif_step32(i64 npix, i64 C, int nf, const float **A_f, const int32_t *exp_f,
                 int ni, const int32_t **A_i, const int32_t *exp_i,
+                int nph, const float **A_ph, const int32_t *exp_ph, const int32_t *k_ph,
+                i64 Hout, i64 Wout,
                 int32_t *v, const int8_t *s_prev, int8_t *s_out, const int32_t *theta,
                 const int32_t *bias, int32_t fv, int subtract, int zero_reset,
                 int32_t *pix_count, i64 *stats, int nthreads)
 {
+    /* Work in chunks of P whole pixels (P*C >= CHUNK elements when C is small) so that the
+       vector loops run over long flat ranges whatever C is; theta and bias are tiled to the
+       chunk length once. Per-pixel spike counts are summed from the chunk's int8 spikes.
+       Phase inputs (a transposed convolution whose stride equals its kernel kh x kw, given as
+       its kh*kw per-tap outputs [B, Hout/kh, Wout/kw, C], k_ph = kh, kw per group): output
+       pixel (oh, ow) reads tap (oh % kh, ow % kw) at (oh / kh, ow / kw). */
     const int32_t VMAX = (1 << 23) - 1, H = 1 << 23, M = (1 << 24) - 1;
+    const i64 CHUNK = 1024;
+    const i64 P = C >= CHUNK ? 1 : (CHUNK + C - 1) / C, L = P * C;
+    const i64 nchunks = (npix + P - 1) / P;
     i64 n_sp = 0, n_sat = 0, n_wrap = 0;
     const int sub = subtract && s_prev;
+    int32_t *th = (int32_t *)malloc(sizeof(int32_t) * L), *bi = (int32_t *)malloc(sizeof(int32_t) * L);
+    for (i64 i = 0; i < L; ++i) { th[i] = theta[i % C]; bi[i] = bias[i % C]; }
     #pragma omp parallel num_threads(nthreads) reduction(+:n_sp,n_sat,n_wrap)
     {
-        int32_t *restrict a = (int32_t *)malloc(sizeof(int32_t) * (C > 0 ? C : 1));
-        int8_t *zrow = (int8_t *)calloc(C > 0 ? C : 1, 1);
+        int32_t *restrict a = (int32_t *)malloc(sizeof(int32_t) * L);
+        int8_t *zrow = (int8_t *)calloc(L, 1);
         #pragma omp for schedule(static)
-        for (i64 p = 0; p < npix; ++p) {
-            const i64 base = p * C;
-            for (i64 c = 0; c < C; ++c) a[c] = 0;
+        for (i64 k = 0; k < nchunks; ++k) {
+            const i64 p0 = k * P, np_ = (p0 + P <= npix) ? P : npix - p0;
+            const i64 base = p0 * C, n = np_ * C;
+            for (i64 i = 0; i < n; ++i) a[i] = 0;
             for (int g = 0; g < nf; ++g) {
                 const float *restrict src = A_f[g] + base;
                 const int e = exp_f[g];
                 if (e >= 0) { const int32_t m = 1 << e;
-                    for (i64 c = 0; c < C; ++c) a[c] += (int32_t)src[c] * m; }
+                    for (i64 i = 0; i < n; ++i) a[i] += (int32_t)src[i] * m; }
                 else { const int r = -e;
-                    for (i64 c = 0; c < C; ++c) a[c] += ((int32_t)src[c]) >> r; }
+                    for (i64 i = 0; i < n; ++i) a[i] += ((int32_t)src[i]) >> r; }
             }
             for (int g = 0; g < ni; ++g) {
                 const int32_t *restrict src = A_i[g] + base;
                 const int e = exp_i[g];
                 if (e >= 0) { const int32_t m = 1 << e;
-                    for (i64 c = 0; c < C; ++c) a[c] += src[c] * m; }
+                    for (i64 i = 0; i < n; ++i) a[i] += src[i] * m; }
                 else { const int r = -e;
-                    for (i64 c = 0; c < C; ++c) a[c] += src[c] >> r; }
+                    for (i64 i = 0; i < n; ++i) a[i] += src[i] >> r; }
             }
-            int32_t cnt = 0, lsat = 0, lwrap = 0;
+            for (int g = 0, off = 0; g < nph; off += k_ph[2 * g] * k_ph[2 * g + 1], ++g) {
+                const i64 kh = k_ph[2 * g], kw = k_ph[2 * g + 1];
+                const i64 Hin = Hout / kh, Win = Wout / kw;
+                const int e = exp_ph[g];
+                for (i64 j = 0; j < np_; ++j) {
+                    const i64 q = p0 + j, ow = q % Wout, t = q / Wout, oh = t % Hout,
+                              b = t / Hout;
+                    const float *restrict src = A_ph[off + (oh % kh) * kw + ow % kw]
+                        + ((b * Hin + oh / kh) * Win + ow / kw) * C;
+                    int32_t *restrict aj = a + j * C;
+                    if (e >= 0) { const int32_t m = 1 << e;
+                        for (i64 c = 0; c < C; ++c) aj[c] += (int32_t)src[c] * m; }
+                    else { const int r = -e;
+                        for (i64 c = 0; c < C; ++c) aj[c] += ((int32_t)src[c]) >> r; }
+                }
+            }
+            int32_t lsat = 0, lwrap = 0;
             int32_t *restrict vp = v + base;
             int8_t *restrict so = s_out + base;
             const int8_t *restrict sp = sub ? s_prev + base : zrow;
-            for (i64 c = 0; c < C; ++c) {
-                const int32_t pu = a[c] * 64;
+            for (i64 i = 0; i < n; ++i) {
+                const int32_t pu = a[i] * 64;
                 const int32_t uu = ((pu + H) & M) - H;
                 lwrap += (uu != pu);
-                const int32_t pv = dcy32(vp[c], fv) + uu + bias[c] - theta[c] * (int32_t)sp[c];
+                const int32_t pv = dcy32(vp[i], fv) + uu + bi[i] - th[i] * (int32_t)sp[i];
                 int32_t vv = pv > VMAX ? VMAX : pv;
                 vv = vv < -VMAX ? -VMAX : vv;
                 lsat += (vv != pv);
-                const int32_t s = vv > theta[c];
-                vp[c] = (s & zero_reset) ? 0 : vv;
-                so[c] = (int8_t)s;
-                cnt += s;
+                const int32_t s = vv > th[i];
+                vp[i] = (s & zero_reset) ? 0 : vv;
+                so[i] = (int8_t)s;
             }
-            pix_count[p] = cnt;
-            n_sp += cnt; n_sat += lsat; n_wrap += lwrap;
+            i64 csum = 0;
+            for (i64 j = 0; j < np_; ++j) {
+                int32_t cnt = 0;
+                const int8_t *restrict sj = so + j * C;
+                for (i64 c = 0; c < C; ++c) cnt += sj[c];
+                pix_count[p0 + j] = cnt;
+                csum += cnt;
+            }
+            n_sp += csum; n_sat += lsat; n_wrap += lwrap;
         }
         free(a);
         free(zrow);
     }
+    free(th); free(bi);
     stats[0] += n_sp; stats[1] += n_sat; stats[2] += n_wrap;
 }
 """
@@ -241,7 +278,8 @@ def load():
     f.argtypes = [I64, I64, I, P, P, I, P, P, P, P, P, P, P, P, P, I64, I64, I, I, P, P, P, I]
     f.restype = None
     f32 = lib.lif_step32
-    f32.argtypes = [I64, I64, I, P, P, I, P, P, P, P, P, P, P, I, I, I, P, P, I]
+    f32.argtypes = [I64, I64, I, P, P, I, P, P, I, P, P, P, I64, I64,
+                    P, P, P, P, P, I, I, I, P, P, I]
     f32.restype = None
     _LIB = lib
     return lib

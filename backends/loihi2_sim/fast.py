@@ -18,6 +18,15 @@ method computes it exactly:
   integer sum. The bound is checked per group at build time, and the measured candidate is
   also compared against ``intmm`` on a random spike map before it is chosen;
 * ``f64``: the same in float64 (``B_g < 2**53``), the fallback for everything else;
+* ``qconv``: oneDNN's int8 convolution (uint8 spikes x int8 weights, int32 accumulation,
+  float32 output with unit scales): the output is the integer sum converted to float32, exact
+  under the same ``B_g < 2**24`` bound. ``qconv_split`` runs it per block of at most 128
+  output channels (oneDNN is several times slower on some wide outputs, measured here for
+  240 channels at 80 x 80); each block is the same integer sum of its channels;
+* ``qconvt``: a transposed convolution whose stride equals its kernel (``kh x kw``, no
+  padding) writes every output pixel from exactly one tap, so it is ``kh*kw`` independent
+  1x1 ``qconv`` (one per tap); the neuron kernel reads the per-tap outputs in place
+  (depth-to-space indexing, no copy);
 * pooling: float32 sum pooling of binary spikes (counts <= kh*kw) times the scalar mantissa.
 
 The exponent shift, the 24-bit wrap, decays (``sign(x) * ((|x| f) >> 12)`` in int64) and
@@ -80,6 +89,29 @@ def fanout(g: Group):
     return r, c, 1
 
 
+QCONV_BLOCK = 128   # output channels per oneDNN call in ``qconv_split``
+
+
+class PhaseOutput:
+    """A stride-equals-kernel transposed convolution's output as its ``kh*kw`` per-tap maps
+    (each ``[B, Hin, Win, C]`` float32): output pixel ``(oh, ow)`` is tap
+    ``(oh % kh, ow % kw)`` at ``(oh // kh, ow // kw)``."""
+
+    dtype = torch.float32
+
+    def __init__(self, phases: list[torch.Tensor], kh: int, kw: int):
+        self.phases, self.kh, self.kw = phases, kh, kw
+
+    def dense(self) -> torch.Tensor:
+        B, H, W, C = self.phases[0].shape
+        y = torch.stack(self.phases).view(self.kh, self.kw, B, H, W, C)
+        return y.permute(2, 3, 0, 4, 1, 5).reshape(B, H * self.kh, W * self.kw, C)
+
+
+def _dense(a):
+    return a.dense() if isinstance(a, PhaseOutput) else a
+
+
 class GroupKernel:
     """Computes one synapse group's integer output (before the exponent), channels-last."""
 
@@ -113,18 +145,20 @@ class GroupKernel:
         if self.is_pool:
             return ["pool"]
         c = []
-        if (not g.graded and isinstance(node, Conv2d) and self.bound < F32_EXACT
-                and self.device.type == "cpu" and _HAS_QCONV):
+        qok = (not g.graded and self.bound < F32_EXACT and self.device.type == "cpu"
+               and _HAS_QCONV)
+        if qok and isinstance(node, Conv2d):
             c.append("qconv")
+            if node.groups == 1 and node.weight_mant.shape[0] > QCONV_BLOCK:
+                c.append("qconv_split")
+        if qok and self._stride_is_kernel():
+            c.append("qconvt")
         if not g.graded and self.bound < I32_EXACT:
             if isinstance(node, Linear):
                 c.append("intmm")
             elif isinstance(node, Conv2d) and node.groups == 1:
                 c.append("intmm")
-            elif (isinstance(node, ConvTranspose2d) and node.groups == 1
-                  and tuple(node.stride) == tuple(node.weight_mant.shape[2:])
-                  and node.padding == (0, 0) and node.output_padding == (0, 0)
-                  and node.dilation == (1, 1)):
+            elif self._stride_is_kernel():
                 c.append("intmm")
         if self.bound < F32_EXACT:
             c.append("f32")
@@ -133,6 +167,30 @@ class GroupKernel:
         if not c:
             raise ValueError(f"{g.name}: |sum| bound {self.bound} too large for exact methods")
         return c
+
+    def _stride_is_kernel(self) -> bool:
+        node = self.node
+        return (isinstance(node, ConvTranspose2d) and node.groups == 1
+                and tuple(node.stride) == tuple(node.weight_mant.shape[2:])
+                and tuple(node.padding) == (0, 0) and tuple(node.output_padding) == (0, 0)
+                and tuple(node.dilation) == (1, 1))
+
+    @staticmethod
+    def _qpack(wm: np.ndarray, stride, padding, dilation, groups):
+        co = wm.shape[0]
+        ws = torch.ones(co, dtype=torch.float32)
+        wz = torch.zeros(co, dtype=torch.int64)
+        packed = torch.ops.onednn.qconv_prepack(
+            torch.as_tensor(np.ascontiguousarray(wm), dtype=torch.int8), ws, 1.0, 0,
+            list(stride), list(padding), list(dilation), groups, None)
+        return packed, ws, wz
+
+    @staticmethod
+    def _qrun(xu, pk, stride, padding, dilation, groups):
+        packed, ws, wz = pk
+        return torch.ops.onednn.qconv2d_pointwise(
+            xu, 1.0, 0, packed, ws, wz, None, list(stride), list(padding), list(dilation),
+            groups, 1.0, 0, torch.float32, "none", [], "")
 
     # weights per method (lazily, on the device) --------------------------------------------
     def _w(self, method):
@@ -153,13 +211,17 @@ class GroupKernel:
         elif method == "pool":
             w = float(wm.reshape(-1)[0])
         elif method == "qconv":
+            w = self._qpack(wm, node.stride, node.padding, node.dilation, node.groups)
+        elif method == "qconv_split":
             co = wm.shape[0]
-            ws = torch.ones(co, dtype=torch.float32)
-            wz = torch.zeros(co, dtype=torch.int64)
-            packed = torch.ops.onednn.qconv_prepack(
-                torch.as_tensor(wm, dtype=torch.int8), ws, 1.0, 0, list(node.stride),
-                list(node.padding), list(node.dilation), node.groups, None)
-            w = (packed, ws, wz)
+            nb = -(-co // QCONV_BLOCK)
+            size = -(-co // nb)
+            w = [self._qpack(wm[a:a + size], node.stride, node.padding, node.dilation, 1)
+                 for a in range(0, co, size)]
+        elif method == "qconvt":
+            kh, kw = wm.shape[2:]
+            w = [self._qpack(wm[:, :, i, j].T[:, :, None, None], (1, 1), (0, 0), (1, 1), 1)
+                 for i in range(kh) for j in range(kw)]
         else:
             dt = torch.float32 if method == "f32" else torch.float64
             w = torch.as_tensor(wm, dtype=dt)
@@ -169,8 +231,10 @@ class GroupKernel:
         self._prep[method] = w
         return w
 
-    def __call__(self, x: torch.Tensor, method: str | None = None) -> torch.Tensor:
-        """``x``: source values channels-last (int8 spikes, or the float64 graded frame)."""
+    def __call__(self, x: torch.Tensor, method: str | None = None, raw: bool = False):
+        """``x``: source values channels-last (int8 spikes, or the float64 graded frame).
+        Returns the output channels-last; with ``raw`` a ``qconvt`` output stays a
+        :class:`PhaseOutput` (the neuron kernel reads it in place)."""
         m = method or self.method
         node, w = self.node, self._w(m)
         B = x.shape[0]
@@ -186,12 +250,18 @@ class GroupKernel:
                              divisor_override=1)
             return (y.permute(0, 2, 3, 1) * w).contiguous()
         co, ho, wo = self.g.out_shape
-        if m == "qconv":
-            packed, ws, wz = w
+        if m in ("qconv", "qconv_split", "qconvt"):
             xu = x.view(torch.uint8).permute(0, 3, 1, 2)
-            y = torch.ops.onednn.qconv2d_pointwise(
-                xu, 1.0, 0, packed, ws, wz, None, list(node.stride), list(node.padding),
-                list(node.dilation), node.groups, 1.0, 0, torch.float32, "none", [], "")
+            if m == "qconvt":
+                kh, kw = node.weight_mant.shape[2:]
+                ph = PhaseOutput([self._qrun(xu, pk, (1, 1), (0, 0), (1, 1), 1)
+                                  .permute(0, 2, 3, 1).contiguous() for pk in w], kh, kw)
+                return ph if raw else ph.dense()
+            if m == "qconv":
+                y = self._qrun(xu, w, node.stride, node.padding, node.dilation, node.groups)
+            else:
+                y = torch.cat([self._qrun(xu, pk, node.stride, node.padding, node.dilation, 1)
+                               for pk in w], 1)
             return y.permute(0, 2, 3, 1).contiguous()
         if m == "intmm":
             return self._intmm_conv(x, w, ho, wo)
@@ -257,7 +327,7 @@ class GroupKernel:
                 best = float("inf")
                 for _ in range(2):
                     t0 = time.perf_counter()
-                    self(x, m)
+                    self(x, m, raw=True)
                     best = min(best, time.perf_counter() - t0)
                 times[m] = best
             best = min(times, key=times.get)
@@ -345,18 +415,28 @@ class FastSimulator:
         if self.lib is not None and all(a.dtype in (torch.int32, torch.float32) for a in As):
             pix = torch.empty(npix, dtype=torch.int32)
             stats = torch.zeros(3, dtype=torch.int64)
-            fl = [(a, e) for a, e in zip(As, exps) if a.dtype == torch.float32]
+            keep_u = prm["fu"] != 0
+            hot = not keep_u and vmem_out is None and prm["narrow"] and len(pix_shape) == 3
+            ph = [(a, e) for a, e in zip(As, exps) if isinstance(a, PhaseOutput)] if hot else []
+            fl = [(_dense(a), e) for a, e in zip(As, exps)
+                  if a.dtype == torch.float32 and not (hot and isinstance(a, PhaseOutput))]
             it = [(a, e) for a, e in zip(As, exps) if a.dtype == torch.int32]
             pf = (ctypes.c_void_p * max(1, len(fl)))(*[a.data_ptr() for a, _ in fl])
             pi = (ctypes.c_void_p * max(1, len(it)))(*[a.data_ptr() for a, _ in it])
             ef = torch.tensor([e for _, e in fl] or [0], dtype=torch.int32)
             ei = torch.tensor([e for _, e in it] or [0], dtype=torch.int32)
-            keep_u = prm["fu"] != 0
+            pp = [t.data_ptr() for a, _ in ph for t in a.phases]
+            pph = (ctypes.c_void_p * max(1, len(pp)))(*pp)
+            eph = torch.tensor([e for _, e in ph] or [0], dtype=torch.int32)
+            kph = torch.tensor([k for a, _ in ph for k in (a.kh, a.kw)] or [0, 0],
+                               dtype=torch.int32)
             u_new = torch.empty_like(v) if keep_u else None
             nt = self.threads if v.numel() > self.small else 1
             if not keep_u and vmem_out is None and prm["narrow"]:
+                H_out, W_out = (pix_shape[1], pix_shape[2]) if len(pix_shape) == 3 else (1, 1)
                 self.lib.lif_step32(
                     npix, C, len(fl), pf, ef.data_ptr(), len(it), pi, ei.data_ptr(),
+                    len(ph), pph, eph.data_ptr(), kph.data_ptr(), H_out, W_out,
                     v.data_ptr(), s_prev.data_ptr() if s_prev is not None else None,
                     s_out.data_ptr(), prm["theta32"].data_ptr(), prm["bias32"].data_ptr(),
                     prm["fv"], int(p.node.reset == "subtract"), int(p.node.reset == "zero"),
@@ -372,13 +452,13 @@ class FastSimulator:
                     vmem_out.data_ptr() if vmem_out is not None else None, pix.data_ptr(),
                     stats.data_ptr(), nt)
             st["u"] = u_new
-            del pf, pi, fl, it
+            del pf, pi, fl, it, ph, pph
             sp, sat, wr = (int(x) for x in stats)
         else:
             dev = v.device
             a = torch.zeros(v.shape, dtype=torch.int64, device=dev)
             for A, e in zip(As, exps):
-                a += shift(A.to(torch.int64), e)
+                a += shift(_dense(A).to(torch.int64), e)
             pre_u = a * 64
             if prm["fu"] != 0 and u is not None:
                 pre_u += _decay_t(u.to(torch.int64), prm["fu"])
@@ -482,7 +562,7 @@ class FastSimulator:
                             continue
                         kern = self.kernels[gname]
                         ev = kern.events(pix)
-                        As.append(kern(s_src))
+                        As.append(kern(s_src, raw=self.lib is not None))
                         del s_src
                     exps.append(g.exp)
                     c = counts["groups"][gname]
