@@ -158,18 +158,21 @@ def report_section(m, timesteps: int, rate_source: str) -> dict:
     lim = m.prof.limits()
     layers = []
     for name, t in m.tilings.items():
-        u, b = m.usage[name], m.bounds[name]
+        u, b, cb = m.usage[name], m.bounds[name], m.coupled[name]
         pop = m.net.pops[name]
         util = {r: float(u[r].mean() / lim[r]) for r in RESOURCES if lim[r]}
         layers.append({"name": name, "role": pop.role, "block": pop.block,
                        "shape": list(pop.shape), "neurons": pop.neurons,
                        "tile": [t.nc, t.bh, t.bw], "cores": t.n_tiles,
                        "lower_bound_cores": b["cores"], "binding_resource": b["binding"],
-                       "ratio": t.n_tiles / b["cores"], "utilisation": util,
+                       "ratio": t.n_tiles / b["cores"],
+                       "coupled_lower_bound_cores": cb["cores"],
+                       "coupled_binding_resource": cb["binding"],
+                       "ratio_coupled": t.n_tiles / cb["cores"], "utilisation": util,
                        "rate": m.rates.get(name)})
     pl, T = m.placement, m.traffic["totals"]
     perf = {k: v for k, v in m.perf.items() if k != "core_ns"}
-    lb = m.lower_bound_cores
+    lb, clb = m.lower_bound_cores, m.coupled_lower_bound_cores
     return {
         "profile": m.prof.name, "system": pl.system,
         "layers": layers,
@@ -180,6 +183,9 @@ def report_section(m, timesteps: int, rate_source: str) -> dict:
                    "lower_bound_cores_unsplit": m.lower_bound_cores_unsplit,
                    "ratio_unsplit": (pl.n_cores / m.lower_bound_cores_unsplit
                                      if m.lower_bound_cores_unsplit else None),
+                   "coupled_lower_bound_cores": clb,
+                   "ratio_coupled": pl.n_cores / clb if clb else None,
+                   "coupled_lower_bound_cores_unsplit": m.coupled_cores_unsplit,
                    "chips_lower_bound": -(-lb // m.prof.usable_cores)},
         "fan_in_splits": list(m.log),
         "traffic_per_step": {**T, "rates": rate_source},

@@ -187,3 +187,65 @@ def lower_bound(pop: Population, consumers, prof) -> dict:
     binding = max(ratio, key=ratio.get)
     return {"demand": demand, "per_core_ratio": ratio, "binding": binding,
             "cores": max(1, int(np.ceil(ratio[binding] - 1e-12)))}
+
+
+def max_channel_block(pop: Population, prof) -> int:
+    """The most output channels any tile of ``pop`` that fits one core can hold: a one-pixel
+    tile where its input windows are smallest (neurons, synapse memory, input axons; output
+    axons are left out, so this is an upper bound). 0 when not even one channel fits."""
+    C = pop.shape[0]
+    lim = prof.limits()
+    nc = np.arange(1, C + 1, dtype=np.int64)
+    syn = np.zeros(C, np.int64)
+    in_ax = np.zeros(C, np.int64)
+    for g in pop.groups:
+        wy, ty = axis_stats(g.ay, 1)
+        wx, tx = axis_stats(g.ax, 1)
+        inch = np.array([chan_stats(g, int(n)).min() for n in nc], np.int64)
+        in_ax += inch * int(wy.min()) * int(wx.min())
+        per = g.ay.k * g.ax.k if prof.conv_weights_shared else int(ty.min()) * int(tx.min())
+        syn += nc * g.cin_per_group * per * entry_bits(g, prof)
+    ok = nc <= lim["neurons"]
+    if lim["synapse_bits"]:
+        ok &= syn <= lim["synapse_bits"]
+    if lim["input_axons"]:
+        ok &= in_ax <= lim["input_axons"]
+    if lim["memory_bits"]:
+        ok &= (nc * prof.neuron_state_bits + syn + in_ax * prof.input_axon_bits) \
+            <= lim["memory_bits"]
+    return int(nc[ok].max()) if ok.any() else 0
+
+
+def coupled_lower_bound(pop: Population, consumers, ncmax: dict[str, int], prof) -> dict:
+    """:func:`lower_bound` with the replication no tiling avoids (see ``docs/mapping.md``):
+    a tile holds at most ``ncmax`` output channels (:func:`max_channel_block`), so at any
+    output pixel the ``opg`` channels that read one input channel span at least
+    ``ceil(opg / ncmax)`` tiles. Hence every source neuron read by a consumer needs that
+    many output axons, and every input the population reads needs that many input axons
+    (one per tile whose window holds it). Valid for any tiling of this network."""
+    base = lower_bound(pop, consumers, prof)
+    d = dict(base["demand"])
+    in_ax = 0
+    for g in pop.groups:
+        opg = g.c_out // g.conv_groups
+        uy = int((tap_matrix(g.ay).sum(0) > 0).sum())
+        ux = int((tap_matrix(g.ax).sum(0) > 0).sum())
+        in_ax += g.c_in * uy * ux * -(-opg // max(1, ncmax[pop.name]))
+    out_ax = 0
+    for qname, g in consumers:
+        opg = g.c_out // g.conv_groups
+        uy = int((tap_matrix(g.ay).sum(0) > 0).sum())
+        ux = int((tap_matrix(g.ax).sum(0) > 0).sum())
+        out_ax += g.c_in * uy * ux * -(-opg // max(1, ncmax[qname]))
+    d["input_axons"], d["output_axons"] = max(d["input_axons"], in_ax), max(d["output_axons"], out_ax)
+    maxd = max((g.delay for g in pop.groups), default=0)
+    n = pop.neurons
+    d["memory_bits"] = (n * prof.neuron_state_bits + d["synapse_bits"]
+                        + d["input_axons"] * prof.input_axon_bits
+                        + d["output_axons"] * prof.output_axon_bits
+                        + n * maxd * prof.dendrite_accumulator_bits)
+    lim = prof.limits()
+    ratio = {r: d[r] / lim[r] for r in RESOURCES if lim[r]}
+    binding = max(ratio, key=ratio.get)
+    return {"demand": d, "per_core_ratio": ratio, "binding": binding,
+            "cores": max(1, int(np.ceil(ratio[binding] - 1e-12)))}

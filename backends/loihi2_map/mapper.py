@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .cost import RESOURCES, Tiling, lens, tile_usage, consumer_fanout, lower_bound
+from .cost import (RESOURCES, Tiling, consumer_fanout, coupled_lower_bound, lens,
+                   lower_bound, max_channel_block, tile_usage)
 from .network import Network
 from .partition import partition
 from .place import Placement, traffic
@@ -44,6 +45,8 @@ class Mapping:
     log: list = field(default_factory=list)
     seconds: dict = field(default_factory=dict)
     lower_bound_cores_unsplit: int = 0   # lower bound of the network before fan-in relays
+    coupled: dict[str, dict] = field(default_factory=dict)   # coupled bound per population
+    coupled_cores_unsplit: int = 0       # coupled bound of the network before fan-in relays
 
     @property
     def n_cores(self) -> int:
@@ -52,6 +55,17 @@ class Mapping:
     @property
     def lower_bound_cores(self) -> int:
         return sum(b["cores"] for b in self.bounds.values())
+
+    @property
+    def coupled_lower_bound_cores(self) -> int:
+        return sum(b["cores"] for b in self.coupled.values())
+
+
+def coupled_bounds(net: Network, prof) -> dict[str, dict]:
+    """:func:`.cost.coupled_lower_bound` of every mapped population of ``net``."""
+    cons = net.consumers()
+    ncmax = {p.name: max_channel_block(p, prof) for p in net.mapped()}
+    return {p.name: coupled_lower_bound(p, cons[p.name], ncmax, prof) for p in net.mapped()}
 
 
 def _connections(t: Tiling, g) -> np.ndarray:
@@ -112,13 +126,18 @@ def performance(m_net, tilings, pl, tr, rates, prof, timesteps) -> dict:
     }
 
 
+PRODUCER_WEIGHT = 2.0   # lam of partition.choose_tiling (measured best of 0..6 on the detector)
+
+
 def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala-point",
-                timesteps: int = 13, relays: str = "auto") -> Mapping:
+                timesteps: int = 13, relays: str = "auto",
+                lam: float = PRODUCER_WEIGHT) -> Mapping:
     t0 = time.perf_counter()
     log: list[str] = []
     cons0 = net.consumers()
     lb0 = sum(lower_bound(p, cons0[p.name], prof)["cores"] for p in net.mapped())
-    tilings = partition(net, prof, relays=relays, log=log)
+    clb0 = sum(b["cores"] for b in coupled_bounds(net, prof).values())
+    tilings = partition(net, prof, relays=relays, log=log, lam=lam)
     t1 = time.perf_counter()
     cons = net.consumers()
     usage, bounds = {}, {}
@@ -137,7 +156,7 @@ def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala
     t3 = time.perf_counter()
     return Mapping(net, prof, tilings, usage, bounds, pl, tr, perf, rates, log,
                    {"partition": t1 - t0, "usage_place": t2 - t1, "traffic_perf": t3 - t2},
-                   lb0)
+                   lb0, coupled_bounds(net, prof), clb0)
 
 
 def check_limits(m: Mapping) -> list[str]:

@@ -18,7 +18,8 @@ import numpy as np
 from nircompile.errors import UserError
 
 from .cost import (RESOURCES, Tiling, axis_fanout, axis_stats, block_sums, chan_fanout,
-                   chan_stats, consumer_fanout, entry_bits, lower_bound, tile_usage)
+                   chan_stats, consumer_fanout, entry_bits, lower_bound, max_channel_block,
+                   tile_usage)
 from .network import Network, Population
 
 
@@ -38,35 +39,49 @@ class NoFit(Exception):
         super().__init__(f"{pop}: one-neuron tile needs {need:,} {resource} > {limit:,}")
 
 
-def _bound(pop, fanouts, prof, ncs, bh, bw) -> dict[str, np.ndarray | int]:
-    """Upper bound of per-tile usage for channel blocks ``ncs`` (vector) and ``bh`` x ``bw``."""
-    ncs = np.asarray(ncs, np.int64)
-    neurons = ncs * bh * bw
-    in_ax = np.zeros_like(ncs)
-    syn = np.zeros_like(ncs)
-    for g in pop.groups:
-        wy, ty = axis_stats(g.ay, bh)
-        wx, tx = axis_stats(g.ax, bw)
-        inch = np.array([chan_stats(g, int(n)).max() for n in ncs], np.int64)
-        in_ax = in_ax + inch * int(wy.max()) * int(wx.max())
-        if prof.conv_weights_shared:
-            stored = ncs * g.cin_per_group * g.ay.k * g.ax.k
-        else:
-            stored = ncs * g.cin_per_group * int(ty.max()) * int(tx.max())
-        syn = syn + stored * entry_bits(g, prof)
-    out_ax = np.zeros_like(ncs)
+def _out_axon_bound(fanouts, ncs, bhs, bws) -> np.ndarray:
+    """Upper bound of the output axons of every tile, per (nc, bh, bw) candidate: exact over
+    the channel blocks (consumers that read disjoint channel ranges, such as fan-in relays,
+    do not add up), the per-axis maximum over rows and columns of each consumer."""
+    out = np.zeros((len(ncs), len(bhs), len(bws)), np.int64)
+    if not fanouts:
+        return out
+    sp = []
     for fc, fy, fx in fanouts:
-        fcm = np.array([_winmax(fc, int(n)) for n in ncs], np.int64)
-        out_ax = out_ax + fcm * _winmax(fy, bh) * _winmax(fx, bw)
-    maxd = max((g.delay for g in pop.groups), default=0)
-    mem = (neurons * prof.neuron_state_bits + syn + in_ax * prof.input_axon_bits
-           + out_ax * prof.output_axon_bits + neurons * maxd * prof.dendrite_accumulator_bits)
-    return {"neurons": neurons, "input_axons": in_ax, "output_axons": out_ax,
-            "synapse_bits": syn, "memory_bits": mem}
+        my = np.array([_winmax(fy, int(b)) for b in bhs], np.int64)
+        mx = np.array([_winmax(fx, int(b)) for b in bws], np.int64)
+        sp.append(my[:, None] * mx[None, :])
+    for i, n in enumerate(ncs):
+        acc = None
+        for (fc, _, _), s2 in zip(fanouts, sp):
+            bs = block_sums(fc, int(n))
+            if not bs.any():
+                continue
+            term = bs[:, None, None] * s2[None]
+            acc = term if acc is None else acc + term
+        if acc is not None:
+            out[i] = acc.max(0)
+    return out
 
 
-def choose_tiling(pop: Population, fanouts, prof) -> Tiling:
-    """Exhaustive search over (nc, bh, bw), vectorised over all combinations at once."""
+def induced_out_axons(g, ncs, bhs, bws) -> np.ndarray:
+    """Output-axon entries a tiling of the reading population adds to ``g``'s source, per
+    (nc, bh, bw) candidate: every source neuron needs one entry per tile that reads it, and
+    the count factorises, ``sum_c fc * sum_y fy * sum_x fx``."""
+    sc = np.array([int(chan_fanout(g, int(n)).sum()) for n in ncs], np.int64)
+    sy = np.array([int(axis_fanout(g.ay, int(b)).sum()) for b in bhs], np.int64)
+    sx = np.array([int(axis_fanout(g.ax, int(b)).sum()) for b in bws], np.int64)
+    return sc[:, None, None] * sy[None, :, None] * sx[None, None, :]
+
+
+def choose_tiling(pop: Population, fanouts, prof, lam: float = 0.0,
+                  mapped_sources=frozenset()) -> Tiling:
+    """Exhaustive search over (nc, bh, bw), vectorised over all combinations at once.
+
+    Objective: tiles + ``lam`` x (output-axon entries the tiling makes its mapped sources
+    need) / (output axons per core). With ``lam = 0`` the fewest tiles win; ``lam > 0``
+    prefers coarser channel blocks and larger tiles that keep the producers' fan-out, and
+    so their core count, down (the producers are cut after their consumers)."""
     C, H, W = pop.shape
     lim = prof.limits()
     ncs, bhs, bws = _cands(C), _cands(H), _cands(W)
@@ -91,12 +106,7 @@ def choose_tiling(pop: Population, fanouts, prof) -> Tiling:
             tx = np.array([int(t.max()) for _, t in sx], np.int64)
             syn += ((ncs * g.cin_per_group * eb)[:, None, None] * ty[None, :, None]
                     * tx[None, None, :])
-    out_ax = np.zeros(n_tiles.shape, np.int64)
-    for fc, fy, fx in fanouts:
-        mc = np.array([_winmax(fc, int(n)) for n in ncs], np.int64)
-        my = np.array([_winmax(fy, int(b)) for b in bhs], np.int64)
-        mx = np.array([_winmax(fx, int(b)) for b in bws], np.int64)
-        out_ax += mc[:, None, None] * my[None, :, None] * mx[None, None, :]
+    out_ax = _out_axon_bound(fanouts, ncs, bhs, bws)
     maxd = max((g.delay for g in pop.groups), default=0)
     ok = neurons <= lim["neurons"]
     for r, v in (("input_axons", in_ax), ("output_axons", out_ax), ("synapse_bits", syn)):
@@ -113,12 +123,18 @@ def choose_tiling(pop: Population, fanouts, prof) -> Tiling:
             if lim[r] and int(v[0, 0, 0]) > lim[r]:
                 raise NoFit(pop.name, r, int(v[0, 0, 0]), lim[r])
         raise NoFit(pop.name, "memory_bits", 0, lim["memory_bits"] or 0)
+    cost = n_tiles.astype(np.float64)
+    if lam and lim["output_axons"]:
+        for g in pop.groups:
+            if g.src in mapped_sources:
+                cost = cost + lam * induced_out_axons(g, ncs, bhs, bws) / lim["output_axons"]
     idx = np.nonzero(ok.ravel())[0]
     nt = n_tiles.ravel()[idx]
+    cv = cost.ravel()[idx]
     ia = nt * in_ax.ravel()[idx]
     ncv = np.broadcast_to(NC, n_tiles.shape).ravel()[idx]
     bwv = np.broadcast_to(BW, n_tiles.shape).ravel()[idx]
-    i = idx[np.lexsort((-bwv, -ncv, ia, nt))[0]]
+    i = idx[np.lexsort((-bwv, -ncv, ia, nt, cv))[0]]
     ci, yi, xi = np.unravel_index(i, n_tiles.shape)
     return Tiling(pop, int(ncs[ci]), int(bhs[yi]), int(bws[xi]))
 
@@ -126,7 +142,22 @@ def choose_tiling(pop: Population, fanouts, prof) -> Tiling:
 RELAY_K = (2, 3, 4, 6, 8, 12, 16, 24, 32)
 
 
-def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=False):
+def _objective(new: dict[str, Tiling], lam: float, mapped, prof) -> float:
+    """Tiles of ``new`` plus ``lam`` x the output axons they make the populations outside
+    ``new`` need, in cores (see :func:`choose_tiling`)."""
+    cost = float(sum(t.n_tiles for t in new.values()))
+    A = prof.limits()["output_axons"]
+    if not lam or not A:
+        return cost
+    for t in new.values():
+        for g in t.pop.groups:
+            if g.src in mapped and g.src not in new:
+                cost += lam * float(induced_out_axons(g, [t.nc], [t.bh], [t.bw])[0, 0, 0]) / A
+    return cost
+
+
+def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=False,
+               lam: float = 0.0):
     """Tile ``name`` split into ``K`` input-channel parts: (cores, trial network, tilings)."""
     import copy as _copy
 
@@ -142,15 +173,18 @@ def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=Fa
     if not relays:
         return None
     cons = trial.consumers()
-    new = {name: choose_tiling(trial.pops[name], fan, prof)}
+    src = frozenset(p.name for p in trial.mapped())
+    new = {name: choose_tiling(trial.pops[name], fan, prof, lam, src)}
     tl = dict(tilings)
     tl.update(new)
     for r in relays:
-        new[r] = choose_tiling(trial.pops[r], consumer_fanout(trial.pops[r], cons[r], tl), prof)
-    return sum(t.n_tiles for t in new.values()), trial, new
+        new[r] = choose_tiling(trial.pops[r], consumer_fanout(trial.pops[r], cons[r], tl), prof,
+                               lam, src)
+    return _objective(new, lam, src, prof), trial, new
 
 
-def partition(net: Network, prof, relays: str = "auto", log=None) -> dict[str, Tiling]:
+def partition(net: Network, prof, relays: str = "auto", log=None,
+              lam: float = 0.0) -> dict[str, Tiling]:
     """Tilings of every mapped population (reverse topological order, see module doc).
 
     ``relays``: ``auto`` splits fan-in with graded relays where the smallest tile does not fit
@@ -165,19 +199,24 @@ def partition(net: Network, prof, relays: str = "auto", log=None) -> dict[str, T
         cons = net.consumers()
         fan = consumer_fanout(pop, cons[name], tilings)
         try:
-            t = choose_tiling(pop, fan, prof)
+            t = choose_tiling(pop, fan, prof, lam, frozenset(p.name for p in net.mapped()))
         except NoFit:
             if relays == "off" or pop.role != "lif":
                 raise
             t = None
-        best = (t.n_tiles if t else None, None, {name: t} if t else None)
+        mapped = frozenset(p.name for p in net.mapped())
+        best = (_objective({name: t}, lam, mapped, prof) if t else None, None,
+                {name: t} if t else None)
+        # relays pay off where tiles are far above the bound, or (lam > 0) where the weights
+        # force several channel blocks, whose fan-out the producers pay for
         want = pop.role == "lif" and relays != "off" and (
-            t is None or (relays == "auto" and graded
-                          and t.n_tiles > 1.5 * lower_bound(pop, cons[name], prof)["cores"]))
+            t is None or (relays == "auto" and graded and (
+                t.n_tiles > 1.5 * lower_bound(pop, cons[name], prof)["cores"]
+                or (lam and max_channel_block(pop, prof) < pop.shape[0]))))
         if want:
             for K, rall in [(k, False) for k in RELAY_K]:
                 try:
-                    r = _try_split(net, name, K, fan, tilings, prof, rall)
+                    r = _try_split(net, name, K, fan, tilings, prof, rall, lam)
                 except NoFit:
                     continue
                 if r and (best[0] is None or r[0] < 0.9 * best[0]):
@@ -187,8 +226,9 @@ def partition(net: Network, prof, relays: str = "auto", log=None) -> dict[str, T
         if best[1] is not None:
             net.pops = best[1].pops
             if log is not None:
+                n_new = sum(x.n_tiles for x in best[2].values())
                 log.append(f"{name}: fan-in split into {len(best[2]) - 1} graded relays "
-                           f"({best[0]:,} cores{'' if t is None else f' instead of {t.n_tiles:,}'})")
+                           f"({n_new:,} cores{'' if t is None else f' instead of {t.n_tiles:,}'})")
         tilings.update(best[2])
     order = [p.name for p in net.mapped()]
     return {n: tilings[n] for n in order}

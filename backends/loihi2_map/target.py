@@ -120,9 +120,17 @@ def _print(console, sec) -> None:
           ["layer", "shape", "tile", "cores", "lower bound", "ratio", "binding", "max util"],
           rows, console)
     t = sec["totals"]
-    table("Mapping totals", ["cores", "chips", "systems", "lower bound", "ratio", "relays"],
-          [[t["cores"], t["chips"], t["systems"], t["lower_bound_cores"],
-            round(t["ratio"], 3), t["relay_populations"]]], console)
+    table("Mapping totals", ["cores", "chips", "systems", "relay populations"],
+          [[t["cores"], t["chips"], t["systems"], t["relay_populations"]]], console)
+    r = lambda n, d: round(n / d, 3) if d else None  # noqa: E731
+    table("Lower bounds (cores)", ["bound", "cores", "achieved / bound"], [
+        ["demand sum, network as given", t["lower_bound_cores_unsplit"],
+         r(t["cores"], t["lower_bound_cores_unsplit"])],
+        ["demand sum, with the relays", t["lower_bound_cores"], r(t["cores"], t["lower_bound_cores"])],
+        ["coupled, with the relays", t["coupled_lower_bound_cores"],
+         r(t["cores"], t["coupled_lower_bound_cores"])],
+        ["coupled, network as given", t["coupled_lower_bound_cores_unsplit"],
+         r(t["cores"], t["coupled_lower_bound_cores_unsplit"])]], console)
     tr = sec["traffic_per_step"]
     table("Spike traffic per step", ["within core", "between cores", "between chips",
                                      "from host", "E-W hops", "N-S hops"],

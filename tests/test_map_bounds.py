@@ -1,0 +1,116 @@
+"""The coupled lower bound is a lower bound: every tiling whose tiles fit (neurons, synapse
+memory, input axons) needs at least its demand of each resource, summed over the tiles."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nircompile.backends.loihi2_map import cost, mapper, network, partition, profile
+from nircompile.ir import LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant, Output
+
+
+def _lif(c):
+    q = LIFQuant(du=4095, dv=410, vth_mant=np.full(c, 30, np.int64),
+                 bias_mant=np.zeros(c, np.int64), bias_exp=0, scale=np.ones(c))
+    return LIF(beta=np.array(0.9, np.float32), threshold=np.array(1.0, np.float32), quant=q)
+
+
+def _conv(co, ci, k, stride=1, transposed=False, groups=1):
+    wm = np.ones((ci, co, k, k) if transposed else (co, ci // groups, k, k), np.int8)
+    if transposed:
+        return ConvTranspose2d(weight=wm.astype(np.float32), stride=stride, weight_mant=wm,
+                               weight_exp=0)
+    return Conv2d(weight=wm.astype(np.float32), stride=stride, padding=k // 2, groups=groups,
+                  weight_mant=wm, weight_exp=0)
+
+
+def _graph():
+    """a (12 ch) -> b (3x3 s2, 16 ch) -> c (2x2 transposed, 16 ch); d reads a and c (concat
+    lowered to two dense groups, 20 ch), e is depthwise over d."""
+    g = Graph()
+    g.add("in", Input(shape=(3, 12, 12), encoding_bits=8))
+    g.add("a.conv", _conv(12, 3, 3), ["in"])
+    g.add("a", _lif(12), ["a.conv"])
+    g.add("b.conv", _conv(16, 12, 3, stride=2), ["a"])
+    g.add("b", _lif(16), ["b.conv"])
+    g.add("c.conv", _conv(16, 16, 2, stride=2, transposed=True), ["b"])
+    g.add("c", _lif(16), ["c.conv"])
+    g.add("d.g0", _conv(20, 12, 3), ["a"])
+    g.add("d.g1", _conv(20, 16, 3), ["c"])
+    g.add("d", _lif(20), ["d.g0", "d.g1"])
+    g.add("e.conv", _conv(20, 20, 3, groups=20), ["d"])
+    g.add("e", _lif(20), ["e.conv"])
+    g.add("out", Output(), ["e"])
+    g.check()
+    return g
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from nircompile.passes.limits import load_profile
+    raw = json.loads(json.dumps(load_profile("loihi2").raw))
+    raw["name"] = "tiny"
+    for k, v in {"neurons_per_core": 400, "input_axons_per_core": 700,
+                 "output_axons_per_core": 800,
+                 "synapse_memory_bits_per_core": 6 * 28 * 9 * 8}.items():
+        raw["constants"][k] = {"value": v, "assumption": True}
+    p = tmp_path_factory.mktemp("prof") / "tiny.json"
+    p.write_text(json.dumps(raw))
+    return profile.load(str(p))
+
+
+def _fits(u, lim):
+    return all(not lim[r] or int(u[r].max()) <= lim[r]
+               for r in ("neurons", "synapse_bits", "input_axons"))
+
+
+def test_coupled_demand_is_met_by_every_fitting_tiling(tiny):
+    net = network.from_graph(_graph())
+    lim = tiny.limits()
+    cons = net.consumers()
+    ncmax = {p.name: cost.max_channel_block(p, tiny) for p in net.mapped()}
+    bounds = {p.name: cost.coupled_lower_bound(p, cons[p.name], ncmax, tiny)
+              for p in net.mapped()}
+    naive = {p.name: cost.lower_bound(p, cons[p.name], tiny) for p in net.mapped()}
+    # the coupling is real on this network: some bound is above the demand-sum bound
+    assert any(bounds[n]["cores"] > naive[n]["cores"] for n in bounds)
+    rng = np.random.default_rng(0)
+    tried = 0
+    while tried < 60:
+        tl = {}
+        for p in net.mapped():
+            C, H, W = p.shape
+            tl[p.name] = cost.Tiling(p, rng.integers(1, C + 1), rng.integers(1, H + 1),
+                                     rng.integers(1, W + 1))
+        usage = {n: cost.tile_usage(t, cost.consumer_fanout(net.pops[n], cons[n], tl), tiny)
+                 for n, t in tl.items()}
+        if not all(_fits(u, lim) for u in usage.values()):
+            continue
+        tried += 1
+        for n, u in usage.items():
+            d = bounds[n]["demand"]
+            for r in ("neurons", "input_axons", "output_axons", "synapse_bits"):
+                assert int(u[r].sum()) >= d[r], (n, r, int(u[r].sum()), d[r])
+            if all(not lim[r] or int(u[r].max()) <= lim[r] for r in lim if r != "memory_bits"):
+                assert tl[n].n_tiles >= bounds[n]["cores"]
+
+
+def test_mapper_respects_both_bounds(tiny):
+    net = network.from_graph(_graph())
+    m = mapper.map_network(net, tiny, {}, "hala-point", 4, relays="off")
+    assert mapper.check_limits(m) == []
+    for name, t in m.tilings.items():
+        assert t.n_tiles >= m.coupled[name]["cores"] >= m.bounds[name]["cores"]
+    assert m.coupled_lower_bound_cores >= m.lower_bound_cores
+
+
+def test_producer_weight_lowers_total_cores(tiny):
+    """Counting the producers' output axons when cutting a consumer never costs cores here
+    (the detector: 19,785 -> 17,194 cores, docs/mapping.md)."""
+    tot = {}
+    for lam in (0.0, 2.0):
+        net = network.from_graph(_graph())
+        tot[lam] = sum(t.n_tiles for t in partition.partition(net, tiny, relays="off",
+                                                                lam=lam).values())
+    assert tot[2.0] <= tot[0.0]
