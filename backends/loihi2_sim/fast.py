@@ -148,9 +148,10 @@ class GroupKernel:
         qok = (not g.graded and self.bound < F32_EXACT and self.device.type == "cpu"
                and _HAS_QCONV)
         if qok and isinstance(node, Conv2d):
-            c.append("qconv")
+            # blocks first: never much slower, up to 2.5x faster (240 channels at 80 x 80)
             if node.groups == 1 and node.weight_mant.shape[0] > QCONV_BLOCK:
                 c.append("qconv_split")
+            c.append("qconv")
         if qok and self._stride_is_kernel():
             c.append("qconvt")
         if not g.graded and self.bound < I32_EXACT:
