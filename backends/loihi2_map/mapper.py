@@ -28,7 +28,7 @@ from .cost import (RESOURCES, Tiling, consumer_fanout, coupled_lower_bound, lens
                    lower_bound, max_channel_block, tile_usage)
 from .network import Network
 from .partition import partition
-from .place import Placement, traffic
+from .place import Placement, best_placement
 
 
 @dataclass
@@ -149,13 +149,12 @@ def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala
     for p in net.pops.values():
         if p.role == "relay":
             rates[p.name] = 1.0
-    pl = Placement(net, tilings, prof, system)
     t2 = time.perf_counter()
-    tr = traffic(net, tilings, pl, rates)
+    pl, tr = best_placement(net, tilings, prof, system, rates)
     perf = performance(net, tilings, pl, tr, rates, prof, timesteps)
     t3 = time.perf_counter()
     return Mapping(net, prof, tilings, usage, bounds, pl, tr, perf, rates, log,
-                   {"partition": t1 - t0, "usage_place": t2 - t1, "traffic_perf": t3 - t2},
+                   {"partition": t1 - t0, "usage": t2 - t1, "place_traffic_perf": t3 - t2},
                    lb0, coupled_bounds(net, prof), clb0)
 
 

@@ -1,11 +1,20 @@
 """Placement of tiles on cores, chips and systems, and spike traffic per timestep.
 
-Placement: tiles are numbered in topological order of their populations, and within a
-population in spatial raster order with channel blocks fastest (tiles that read the same input
-pixels sit together). Tile ``k`` goes to chip ``k // usable_cores`` and to position
-``k % usable_cores`` of a boustrophedon (snake) walk over the chip's ``rows x cols`` mesh, so
-consecutive tiles are mesh neighbours; chips are likewise snaked over the system's chip grid,
-and systems are stacked. One tile per core (a core never holds two populations).
+Placement: tiles are numbered (core ids) in topological order of their populations, and
+within a population in spatial raster order with channel blocks fastest. They are laid out in
+slot order: slot ``k`` is chip ``k // usable_cores``, position ``k % usable_cores`` of a
+boustrophedon (snake) walk over the chip's ``rows x cols`` mesh, so consecutive slots are
+mesh neighbours; chips are likewise snaked over the system's chip grid, and systems are
+stacked. One tile per core (a core never holds two populations).
+
+Slot order (``regions`` R): the image plane is cut into ``R x R`` regions, snaked over; a
+region takes the tiles of every layer whose centre lies in it, in topological order (R = 1:
+the core-id order, each layer on its own run of chips). Every layer shares the image's
+coordinates (a stride-2 layer covers the same area with half the pixels), so a tile and the
+tiles that read it tend to share a region, and so a chip. :func:`best_placement` tries
+``R = 1 .. ceil(sqrt(chips)) + 1`` and keeps the one with the fewest mesh hops per step
+(full-width detector: R = 4, messages between chips 4.21e7 -> 2.59e7 per step, hops
+4.39e9 -> 1.93e9, at rate 0.1).
 
 Traffic: a spike of source neuron ``n`` is one message to every destination core that reads
 ``n`` (the output-axon model of :mod:`.cost`). Messages per step = firing rate of the source x
@@ -33,7 +42,8 @@ def snake(local: np.ndarray, rows: int, cols: int) -> tuple[np.ndarray, np.ndarr
 class Placement:
     """Core ``k``: population, block index, chip, mesh position, global grid position."""
 
-    def __init__(self, net: Network, tilings: dict[str, Tiling], prof, system: str):
+    def __init__(self, net: Network, tilings: dict[str, Tiling], prof, system: str,
+                 regions: int = 1):
         self.prof = prof
         sysinfo = prof.systems[system]
         self.system = system
@@ -46,7 +56,8 @@ class Placement:
             k += t.n_tiles
         self.n_cores = k
         rows, cols = prof.mesh
-        idx = np.arange(k)
+        self.regions = int(regions)
+        idx = self._slots(tilings, k, self.regions) if self.regions > 1 else np.arange(k)
         self.chip = idx // prof.usable_cores
         self.row, self.col = snake(idx % prof.usable_cores, rows, cols)
         sys_i = self.chip // self.chips_per_system
@@ -57,6 +68,30 @@ class Placement:
         self.gx = cc * cols + self.col
         self.n_chips = int(self.chip.max()) + 1 if k else 0
         self.n_systems = -(-self.n_chips // self.chips_per_system) if k else 0
+
+    @staticmethod
+    def _slots(tilings: dict[str, Tiling], n: int, R: int) -> np.ndarray:
+        """Slot of every core id with ``R x R`` regions (module doc)."""
+        region = np.zeros(n, np.int64)
+        layer = np.zeros(n, np.int64)
+        k = 0
+        for li, t in enumerate(tilings.values()):
+            C, H, W = t.pop.shape
+            ci, yi, xi = np.meshgrid(np.arange(t.nb[0]), np.arange(t.nb[1]),
+                                     np.arange(t.nb[2]), indexing="ij")
+            ids = k + (yi * t.nb[2] + xi) * t.nb[0] + ci        # core_of
+            cy = (np.minimum(H, yi * t.bh + t.bh) + yi * t.bh) / (2.0 * H)
+            cx = (np.minimum(W, xi * t.bw + t.bw) + xi * t.bw) / (2.0 * W)
+            ry = np.minimum(R - 1, (cy * R).astype(np.int64))
+            rx = np.minimum(R - 1, (cx * R).astype(np.int64))
+            rx = np.where(ry % 2 == 1, R - 1 - rx, rx)
+            region[ids.ravel()] = (ry * R + rx).ravel()
+            layer[ids.ravel()] = li
+            k += t.n_tiles
+        order = np.lexsort((np.arange(n), layer, region))
+        slot = np.empty(n, np.int64)
+        slot[order] = np.arange(n)
+        return slot
 
     def core_of(self, t: Tiling, ci, yi, xi):
         """Global core index of tile block indices (arrays broadcast)."""
@@ -146,3 +181,19 @@ def traffic(net: Network, tilings: dict[str, Tiling], pl: Placement, rates: dict
                     max_lat = max(max_lat, float((hew * t_ew + hns * t_ns).max()))
     return {"totals": tot, "out_msgs": out_msgs, "in_msgs": in_msgs,
             "max_route_latency_ns": max_lat}
+
+
+def best_placement(net: Network, tilings: dict[str, Tiling], prof, system: str,
+                   rates: dict[str, float]) -> tuple[Placement, dict]:
+    """The placement (and its traffic) with the fewest mesh hops per step over the region
+    counts ``R = 1 .. ceil(sqrt(chips)) + 1`` (ties: smaller R)."""
+    n = sum(t.n_tiles for t in tilings.values())
+    r_max = int(np.ceil(np.sqrt(max(1.0, n / prof.usable_cores)))) + 1
+    best = None
+    for R in range(1, r_max + 1):
+        pl = Placement(net, tilings, prof, system, regions=R)
+        tr = traffic(net, tilings, pl, rates)
+        hops = tr["totals"]["hops_ew"] + tr["totals"]["hops_ns"]
+        if best is None or hops < best[0] - 1e-9:
+            best = (hops, pl, tr)
+    return best[1], best[2]

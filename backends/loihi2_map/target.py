@@ -82,10 +82,9 @@ def run(ctx) -> int:
     m = map_network(net, prof, rates, "hala-point", ctx.timesteps)
     system = _system_for(prof, m.n_cores, None)
     if system != "hala-point":
-        from .place import Placement, traffic
         from .mapper import performance
-        m.placement = Placement(m.net, m.tilings, prof, system)
-        m.traffic = traffic(m.net, m.tilings, m.placement, m.rates)
+        from .place import best_placement
+        m.placement, m.traffic = best_placement(m.net, m.tilings, prof, system, m.rates)
         m.perf = performance(m.net, m.tilings, m.placement, m.traffic, m.rates, prof,
                              ctx.timesteps)
     elapsed = time.perf_counter() - t0
