@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .ir import LIF, Graph, Input, Output
+from .ir import LIF, Graph, Output
 
 
 def _t(a, device) -> torch.Tensor | None:

@@ -3,7 +3,6 @@ independent brute-force checker; byte-identical across runs; lower bounds hold."
 
 import json
 
-import numpy as np
 import pytest
 
 from nircompile.backends.loihi2_map import artifact, mapper, network, profile

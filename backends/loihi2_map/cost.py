@@ -237,7 +237,8 @@ def coupled_lower_bound(pop: Population, consumers, ncmax: dict[str, int], prof)
         uy = int((tap_matrix(g.ay).sum(0) > 0).sum())
         ux = int((tap_matrix(g.ax).sum(0) > 0).sum())
         out_ax += g.c_in * uy * ux * -(-opg // max(1, ncmax[qname]))
-    d["input_axons"], d["output_axons"] = max(d["input_axons"], in_ax), max(d["output_axons"], out_ax)
+    d["input_axons"] = max(d["input_axons"], in_ax)
+    d["output_axons"] = max(d["output_axons"], out_ax)
     maxd = max((g.delay for g in pop.groups), default=0)
     n = pop.neurons
     d["memory_bits"] = (n * prof.neuron_state_bits + d["synapse_bits"]

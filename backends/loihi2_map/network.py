@@ -24,7 +24,7 @@ from functools import lru_cache
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Concat, Conv2d, ConvTranspose2d,
+from nircompile.ir import (LIF, Add, BatchNorm2d, Concat, Conv2d, ConvTranspose2d,
                            Flatten, Graph, GroupNorm, Input, Linear, SumPool2d)
 
 

@@ -132,7 +132,6 @@ def traffic(net: Network, tilings: dict[str, Tiling], pl: Placement, rates: dict
     for dname, dt in tilings.items():
         dpop = net.pops[dname]
         for g in dpop.groups:
-            sp = net.pops[g.src]
             rate = rates.get(g.src, 1.0)
             if g.src not in tilings:  # host input: graded frame every step
                 C, H, W = dpop.shape

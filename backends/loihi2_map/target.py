@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import time
 
-import numpy as np
 
 from nircompile.errors import UserError
 
@@ -125,7 +124,8 @@ def _print(console, sec) -> None:
     table("Lower bounds (cores)", ["bound", "cores", "achieved / bound"], [
         ["demand sum, network as given", t["lower_bound_cores_unsplit"],
          r(t["cores"], t["lower_bound_cores_unsplit"])],
-        ["demand sum, with the relays", t["lower_bound_cores"], r(t["cores"], t["lower_bound_cores"])],
+        ["demand sum, with the relays", t["lower_bound_cores"],
+         r(t["cores"], t["lower_bound_cores"])],
         ["coupled, with the relays", t["coupled_lower_bound_cores"],
          r(t["cores"], t["coupled_lower_bound_cores"])],
         ["coupled, network as given", t["coupled_lower_bound_cores_unsplit"],

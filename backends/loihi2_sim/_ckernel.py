@@ -142,7 +142,8 @@ void lif_step32(i64 npix, i64 C, int nf, const float **A_f, const int32_t *exp_f
     const i64 nchunks = (npix + P - 1) / P;
     i64 n_sp = 0, n_sat = 0, n_wrap = 0;
     const int sub = subtract && s_prev;
-    int32_t *th = (int32_t *)malloc(sizeof(int32_t) * L), *bi = (int32_t *)malloc(sizeof(int32_t) * L);
+    int32_t *th = (int32_t *)malloc(sizeof(int32_t) * L);
+    int32_t *bi = (int32_t *)malloc(sizeof(int32_t) * L);
     for (i64 i = 0; i < L; ++i) { th[i] = theta[i % C]; bi[i] = bias[i % C]; }
     #pragma omp parallel num_threads(nthreads) reduction(+:n_sp,n_sat,n_wrap)
     {

@@ -42,8 +42,6 @@ def random_graph(seed: int = 0, hw: int = 8, cin: int = 3, bits: int | None = No
     g = Graph(meta={"blocks": {}})
     g.add("input", Input(shape=(cin, hw, hw), encoding_bits=bits))
     srcs = {"input": (cin, hw, hw)}
-    depth = {"input": 0}
-    k = [0]
 
     def lif(name, groups, c, typical):
         g.add(name, LIF(beta=np.float32(0.9), threshold=np.float32(1.0),

@@ -22,7 +22,7 @@ human-readable problems (empty when the node is valid).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import ClassVar
 
 import numpy as np

@@ -23,7 +23,7 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, SYNAPSE_TYPES, Add, Concat, Conv2d, ConvTranspose2d,
-                           Flatten, Graph, GraphError, Input, Linear, Output)
+                           Flatten, Graph, Input, Linear, Output)
 
 SPIKE_SOURCES = (LIF, Input)
 
