@@ -114,3 +114,39 @@ def test_producer_weight_lowers_total_cores(tiny):
         tot[lam] = sum(t.n_tiles for t in partition.partition(net, tiny, relays="off",
                                                                 lam=lam).values())
     assert tot[2.0] <= tot[0.0]
+
+
+def _structures(net0, prof, rng, n=12):
+    """The network with random fan-in splits (any chunk per population), as the mapper's
+    relays would make it."""
+    import copy as _copy
+
+    from nircompile.backends.loihi2_map import fanin
+    for _ in range(n):
+        net = _copy.deepcopy(net0)
+        for p in [p for p in net.mapped() if p.role == "lif"]:
+            cmax = max((g.c_in for g in p.groups if g.conv_groups == 1), default=0)
+            if cmax >= 2 and rng.random() < 0.6:
+                fanin.split_population(net, p.name, int(rng.integers(1, cmax)))
+        yield net
+
+
+@pytest.mark.parametrize("prof_name", ["tiny", "loihi1", "loihi2"])
+def test_relay_free_bound_holds_for_every_relay_structure(tiny, prof_name):
+    """The bound of the network as given is below the coupled bound of every relay
+    structure (random splits, and the mapper's own), hence below any mapping of them."""
+    from nircompile.backends.loihi2_map.bounds import relay_free_bound
+    prof = tiny if prof_name == "tiny" else profile.load(prof_name)
+    net0 = network.from_graph(_graph())
+    bound = relay_free_bound(net0, prof)["cores"]
+    assert bound > 0
+    rng = np.random.default_rng(1)
+    for net in _structures(net0, prof, rng):
+        assert bound <= sum(b["cores"] for b in mapper.coupled_bounds(net, prof).values())
+    for relays in ("off", "auto"):
+        try:
+            m = mapper.map_network(network.from_graph(_graph()), prof, {}, "hala-point", 4,
+                                   relays=relays)
+        except partition.NoFit:
+            continue
+        assert bound <= m.coupled_lower_bound_cores <= m.n_cores

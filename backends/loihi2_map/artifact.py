@@ -186,6 +186,9 @@ def report_section(m, timesteps: int, rate_source: str) -> dict:
                    "coupled_lower_bound_cores": clb,
                    "ratio_coupled": pl.n_cores / clb if clb else None,
                    "coupled_lower_bound_cores_unsplit": m.coupled_cores_unsplit,
+                   "any_relays_lower_bound_cores": m.any_relays_bound,
+                   "ratio_any_relays": (pl.n_cores / m.any_relays_bound
+                                        if m.any_relays_bound else None),
                    "chips_lower_bound": -(-lb // m.prof.usable_cores)},
         "fan_in_splits": list(m.log),
         "traffic_per_step": {**T, "rates": rate_source},

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .bounds import relay_free_bound
 from .cost import (RESOURCES, Tiling, consumer_fanout, coupled_lower_bound, lens,
                    lower_bound, max_channel_block, tile_usage)
 from .network import Network
@@ -47,6 +48,7 @@ class Mapping:
     lower_bound_cores_unsplit: int = 0   # lower bound of the network before fan-in relays
     coupled: dict[str, dict] = field(default_factory=dict)   # coupled bound per population
     coupled_cores_unsplit: int = 0       # coupled bound of the network before fan-in relays
+    any_relays_bound: int = 0            # bounds.relay_free_bound: any relay structure
 
     @property
     def n_cores(self) -> int:
@@ -137,6 +139,7 @@ def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala
     cons0 = net.consumers()
     lb0 = sum(lower_bound(p, cons0[p.name], prof)["cores"] for p in net.mapped())
     clb0 = sum(b["cores"] for b in coupled_bounds(net, prof).values())
+    anyr = relay_free_bound(net, prof)["cores"] if relays != "off" else clb0
     tilings = partition(net, prof, relays=relays, log=log, lam=lam)
     t1 = time.perf_counter()
     cons = net.consumers()
@@ -155,7 +158,7 @@ def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala
     t3 = time.perf_counter()
     return Mapping(net, prof, tilings, usage, bounds, pl, tr, perf, rates, log,
                    {"partition": t1 - t0, "usage": t2 - t1, "place_traffic_perf": t3 - t2},
-                   lb0, coupled_bounds(net, prof), clb0)
+                   lb0, coupled_bounds(net, prof), clb0, anyr)
 
 
 def check_limits(m: Mapping) -> list[str]:

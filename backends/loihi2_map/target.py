@@ -121,15 +121,13 @@ def _print(console, sec) -> None:
     table("Mapping totals", ["cores", "chips", "systems", "relay populations"],
           [[t["cores"], t["chips"], t["systems"], t["relay_populations"]]], console)
     r = lambda n, d: round(n / d, 3) if d else None  # noqa: E731
-    table("Lower bounds (cores)", ["bound", "cores", "achieved / bound"], [
-        ["demand sum, network as given", t["lower_bound_cores_unsplit"],
-         r(t["cores"], t["lower_bound_cores_unsplit"])],
-        ["demand sum, with the relays", t["lower_bound_cores"],
-         r(t["cores"], t["lower_bound_cores"])],
-        ["coupled, with the relays", t["coupled_lower_bound_cores"],
-         r(t["cores"], t["coupled_lower_bound_cores"])],
-        ["coupled, network as given", t["coupled_lower_bound_cores_unsplit"],
-         r(t["cores"], t["coupled_lower_bound_cores_unsplit"])]], console)
+    rows = [("demand sum, network as given", "lower_bound_cores_unsplit"),
+            ("coupled, any relay structure", "any_relays_lower_bound_cores"),
+            ("demand sum, with its relays", "lower_bound_cores"),
+            ("coupled, with its relays", "coupled_lower_bound_cores"),
+            ("coupled, without relays", "coupled_lower_bound_cores_unsplit")]
+    table("Lower bounds (cores; docs/mapping.md)", ["bound", "cores", "achieved / bound"],
+          [[label, t[k], r(t["cores"], t[k])] for label, k in rows], console)
     tr = sec["traffic_per_step"]
     table("Spike traffic per step", ["within core", "between cores", "between chips",
                                      "from host", "E-W hops", "N-S hops"],
