@@ -417,10 +417,11 @@ class FastSimulator:
             pix = torch.empty(npix, dtype=torch.int32)
             stats = torch.zeros(3, dtype=torch.int64)
             keep_u = prm["fu"] != 0
-            hot = not keep_u and vmem_out is None and prm["narrow"] and len(pix_shape) == 3
-            ph = [(a, e) for a, e in zip(As, exps) if isinstance(a, PhaseOutput)] if hot else []
+            use32 = not keep_u and vmem_out is None and prm["narrow"]
+            in_place = use32 and len(pix_shape) == 3     # lif_step32 reads per-tap outputs
+            ph = [(a, e) for a, e in zip(As, exps) if in_place and isinstance(a, PhaseOutput)]
             fl = [(_dense(a), e) for a, e in zip(As, exps)
-                  if a.dtype == torch.float32 and not (hot and isinstance(a, PhaseOutput))]
+                  if a.dtype == torch.float32 and not (in_place and isinstance(a, PhaseOutput))]
             it = [(a, e) for a, e in zip(As, exps) if a.dtype == torch.int32]
             pf = (ctypes.c_void_p * max(1, len(fl)))(*[a.data_ptr() for a, _ in fl])
             pi = (ctypes.c_void_p * max(1, len(it)))(*[a.data_ptr() for a, _ in it])
@@ -433,7 +434,7 @@ class FastSimulator:
                                dtype=torch.int32)
             u_new = torch.empty_like(v) if keep_u else None
             nt = self.threads if v.numel() > self.small else 1
-            if not keep_u and vmem_out is None and prm["narrow"]:
+            if use32:
                 H_out, W_out = (pix_shape[1], pix_shape[2]) if len(pix_shape) == 3 else (1, 1)
                 self.lib.lif_step32(
                     npix, C, len(fl), pf, ef.data_ptr(), len(it), pi, ei.data_ptr(),
