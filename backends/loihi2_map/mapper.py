@@ -28,7 +28,7 @@ from .bounds import relay_free_bound
 from .cost import (RESOURCES, Tiling, consumer_fanout, coupled_lower_bound, lens,
                    lower_bound, max_channel_block, tile_usage)
 from .network import Network
-from .partition import partition
+from .partition import PRODUCER_WEIGHT, partition
 from .place import Placement, best_placement
 
 
@@ -126,9 +126,6 @@ def performance(m_net, tilings, pl, tr, rates, prof, timesteps) -> dict:
         "energy_breakdown_per_frame_uJ": {k: v * timesteps / 1e6 for k, v in e_pj.items()},
         "core_ns": core_ns,
     }
-
-
-PRODUCER_WEIGHT = 2.0   # lam of partition.choose_tiling (measured best of 0..6 on the detector)
 
 
 def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala-point",

@@ -140,6 +140,7 @@ def choose_tiling(pop: Population, fanouts, prof, lam: float = 0.0,
 
 
 RELAY_K = (2, 3, 4, 6, 8, 12, 16, 24, 32)
+PRODUCER_WEIGHT = 2.0   # default lam (best of 0..6 on the full-width detector, docs/mapping.md)
 
 
 def _objective(new: dict[str, Tiling], lam: float, mapped, prof) -> float:
@@ -184,7 +185,7 @@ def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=Fa
 
 
 def partition(net: Network, prof, relays: str = "auto", log=None,
-              lam: float = 0.0) -> dict[str, Tiling]:
+              lam: float = PRODUCER_WEIGHT) -> dict[str, Tiling]:
     """Tilings of every mapped population (reverse topological order, see module doc).
 
     ``relays``: ``auto`` splits fan-in with graded relays where the smallest tile does not fit
