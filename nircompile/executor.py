@@ -165,17 +165,25 @@ def run_float(graph: Graph, x, timesteps: int, record_mem: list[str] | None = No
     outs = graph.output_names()
     record_mem = list(record_mem or [])
     run = FloatRun()
-    trains = {n: [] for n in lifs + outs}
+    # spikes are 0/1: stored as uint8 step by step (a float32 history of the full-width
+    # detector would take 2.9 GB per run)
+    spikes: dict[str, np.ndarray] = {}
+    outputs = {n: [] for n in outs}
     mems = {n: [] for n in record_mem}
-    for _ in range(timesteps):
+    for t in range(timesteps):
         vals = ex.step(xt)
-        for n in lifs + outs:
-            trains[n].append(vals[n].cpu())
+        for n in lifs:
+            v = vals[n].to(torch.uint8).cpu().numpy()
+            if n not in spikes:
+                spikes[n] = np.empty((timesteps,) + v.shape, np.uint8)
+            spikes[n][t] = v
+        for n in outs:
+            outputs[n].append(vals[n].cpu())
         for n in record_mem:
             mems[n].append(ex.mem[n].cpu())
         if progress is not None:
             progress()
-    run.spikes = {n: torch.stack(trains[n]).numpy().astype(np.uint8) for n in lifs}
-    run.outputs = {n: torch.stack(trains[n]).numpy() for n in outs}
+    run.spikes = spikes
+    run.outputs = {n: torch.stack(outputs[n]).numpy() for n in outs}
     run.mems = {n: torch.stack(mems[n]).numpy() for n in record_mem}
     return run

@@ -525,7 +525,8 @@ class FastSimulator:
         counts = {"pops": {n: {"spikes": 0, "saturations": 0, "wraps": 0, "neuron_steps": 0}
                            for n in names},
                   "groups": {g: {"events": 0, "steps_active": 0} for g in net.groups}}
-        trains = {n: [] for n in keep}
+        # spike history, uint8 [steps, B, *shape], filled step by step (no stacking copy)
+        trains = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.uint8) for n in keep}
         vmems = {n: [] for n in rec}
         for t in range(steps):
             cur = {}
@@ -538,9 +539,7 @@ class FastSimulator:
                                 "u": None, "s": None}
                 st = state[n]
                 if schedule == "pipelined" and t < p.start_offset:     # held at rest
-                    cur[n] = (None, None)
-                    if n in keep:
-                        trains[n].append(np.zeros((B,) + tuple(p.shape), np.uint8))
+                    cur[n] = (None, None)                 # its spike history stays 0
                     if n in rec:
                         vmems[n].append(np.zeros((B,) + tuple(p.shape), np.int32))
                     continue
@@ -585,7 +584,7 @@ class FastSimulator:
                     pix_sum = pix.sum().reshape(1)
                 cur[n] = (s if sp else None, pix_sum)
                 if n in keep:
-                    trains[n].append(self._to_ir(s).astype(np.uint8))
+                    trains[n][t] = self._to_ir(s)
                 if vm is not None:
                     vmems[n].append(self._to_ir(vm))
             for n in names:
@@ -597,7 +596,7 @@ class FastSimulator:
         res = SimResult(schedule=schedule, steps=steps, timesteps=timesteps, latency=latency,
                         depth=depth, engine="fast", output_lif=dict(net.outputs),
                         methods={n: k.method for n, k in self.kernels.items()})
-        res.spikes = {n: np.stack(trains[n]) for n in keep}
+        res.spikes = trains
         res.vmem = {n: np.stack(vmems[n]) for n in rec}
         res.outputs = {o: res.spikes[l] for o, l in net.outputs.items()}
         res.counts = counts
