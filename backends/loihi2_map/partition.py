@@ -4,11 +4,13 @@ possible.
 Search space per population ``(C, H, W)``: channel blocks ``nc``, row blocks ``bh``, column
 blocks ``bw``, each over the sizes ``ceil(n / k)`` (the only sizes that give distinct block
 counts). For every combination the per-core usage is bounded by the product of per-axis maxima
-(:mod:`.cost`); the feasible combination with the fewest tiles wins, ties broken by the fewest
-input axons in total (less halo, less traffic), then by larger channel blocks. Populations are
-cut in reverse topological order so that a population's output-axon need (which depends on how
-its consumers are cut) is known when it is cut. Every chosen tiling is then checked tile by tile
-with the exact usage.
+(:mod:`.cost`; output axons exactly over the channel blocks); the feasible combination with the
+lowest objective wins: tiles plus ``lam`` x the output axons it makes its producers need, in
+cores (:func:`choose_tiling`), ties broken by fewer tiles, the fewest input axons in total
+(less halo, less traffic), then by larger channel blocks. Populations are cut in reverse
+topological order so that a population's output-axon need (which depends on how its consumers
+are cut) is known when it is cut. Every chosen tiling is then checked tile by tile with the
+exact usage.
 """
 
 from __future__ import annotations
@@ -159,7 +161,8 @@ def _objective(new: dict[str, Tiling], lam: float, mapped, prof) -> float:
 
 def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=False,
                lam: float = 0.0):
-    """Tile ``name`` split into ``K`` input-channel parts: (cores, trial network, tilings)."""
+    """Tile ``name`` split into ``K`` input-channel parts: (objective, trial network,
+    tilings of ``name`` and its relays)."""
     import copy as _copy
 
     from .fanin import split_population
@@ -199,13 +202,13 @@ def partition(net: Network, prof, relays: str = "auto", log=None,
         pop = net.pops[name]
         cons = net.consumers()
         fan = consumer_fanout(pop, cons[name], tilings)
+        mapped = frozenset(p.name for p in net.mapped())
         try:
-            t = choose_tiling(pop, fan, prof, lam, frozenset(p.name for p in net.mapped()))
+            t = choose_tiling(pop, fan, prof, lam, mapped)
         except NoFit:
             if relays == "off" or pop.role != "lif":
                 raise
             t = None
-        mapped = frozenset(p.name for p in net.mapped())
         best = (_objective({name: t}, lam, mapped, prof) if t else None, None,
                 {name: t} if t else None)
         # relays pay off where tiles are far above the bound, or (lam > 0) where the weights
