@@ -117,7 +117,7 @@ class _Choices:
                 if name in mapped and lim["output_axons"] else 0.0
 
         best = np.inf
-        base = aq["neurons"] * q.neurons / lim["neurons"]
+        base = aq["neurons"] * q.neurons / lim["neurons"] if lim["neurons"] else 0.0
         for S, per in self.sets:
             c = base
             for src, in_ax, syn in per:
@@ -138,10 +138,11 @@ class _Choices:
 
 def relay_free_bound(net: Network, prof, rounds: int = 3) -> dict:
     """``{"cores": bound, "weights": {population: binding resource}}`` for ``net`` as given
-    (no relays yet); valid for any relay structure of the family in the module doc."""
+    (no relays yet); valid for any relay structure of the family in the module doc.
+    ``cores`` is None when some population cannot be mapped whatever the relays."""
     lim = prof.limits()
     pops = [p for p in net.mapped() if p.role != "relay"]
-    mapped = frozenset(p.name for p in net.mapped())
+    mapped = frozenset(p.name for p in pops)
     choices = {p.name: _Choices(p, prof) for p in pops}
     res = [r for r in WEIGHTED if lim[r]]
     # start from each population's own binding resource in the relay-free structure
@@ -171,4 +172,5 @@ def relay_free_bound(net: Network, prof, rounds: int = 3) -> dict:
                     best, pick, improved = t, trial, True
         if not improved:
             break
-    return {"cores": int(np.ceil(best - 1e-9)), "weights": pick}
+    return {"cores": int(np.ceil(best - 1e-9)) if np.isfinite(best) else None,
+            "weights": pick}

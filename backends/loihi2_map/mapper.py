@@ -48,7 +48,7 @@ class Mapping:
     lower_bound_cores_unsplit: int = 0   # lower bound of the network before fan-in relays
     coupled: dict[str, dict] = field(default_factory=dict)   # coupled bound per population
     coupled_cores_unsplit: int = 0       # coupled bound of the network before fan-in relays
-    any_relays_bound: int = 0            # bounds.relay_free_bound: any relay structure
+    any_relays_bound: int | None = 0     # bounds.relay_free_bound: any relay structure
 
     @property
     def n_cores(self) -> int:
