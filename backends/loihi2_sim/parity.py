@@ -26,6 +26,7 @@ def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps
     for key, g in refs.items():
         ref = run_float(g, x, timesteps, device=device).spikes
         rep = fidelity_report(ref, sim_spikes, output_lifs, kp)
+        del ref                   # one reference's spike history alive at a time
         rep["layers_compared"] = len(rep["per_layer"])
         out["references"][key] = rep
     basis = "float_folded" if "float_folded" in out["references"] else "float_groupnorm"
