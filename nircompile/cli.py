@@ -196,6 +196,20 @@ def _compile(argv) -> int:
     return _guard(args, lambda: _run_compile(args))
 
 
+def _check_device(name: str) -> None:
+    """``--device``: a torch device this torch build can use."""
+    import torch
+    try:
+        dev = torch.device(name)
+    except RuntimeError as exc:
+        raise UserError(f"--device {name!r} is not a torch device; use cpu or cuda") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"--device {name}: this torch build sees no CUDA device; use --device "
+                        "cpu, or install a CUDA build of torch on a machine with a GPU")
+    if dev.type not in ("cpu", "cuda"):
+        raise UserError(f"--device {name}: only cpu and cuda are supported")
+
+
 def _run_compile(args) -> int:
     from .reports.tables import console_for
     t0 = time.perf_counter()
@@ -204,6 +218,7 @@ def _run_compile(args) -> int:
         raise UserError(f"--timesteps {args.timesteps} is out of range; use 1..{MAX_TIMESTEPS}")
     if args.input_bits is not None and not 1 <= args.input_bits <= 24:
         raise UserError(f"--input-bits {args.input_bits} is out of range; use 1..24")
+    _check_device(args.device)
     x = load_npy(args.input, "input") if args.input else None
     loaded = load_model_from_args(args)
     T = _timesteps(args, loaded)

@@ -108,6 +108,9 @@ def _bad_files(tmp_path):
         "nan weights": ([str(nan)], "NaN or Inf"),
         "timesteps 0": ([str(good), "--timesteps", "0"], "out of range"),
         "timesteps absurd": ([str(good), "--timesteps", "100000000"], "out of range"),
+        "unknown device": ([str(good), "--device", "potato"], "is not a torch device"),
+        **({} if torch.cuda.is_available() else
+           {"cuda without a GPU": ([str(good), "--device", "cuda"], "sees no CUDA device")}),
     }
 
 
