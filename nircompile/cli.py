@@ -57,8 +57,15 @@ def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--debug", action="store_true", help="show tracebacks")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its usage errors on one line (the usage text is behind ``--help``)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="nircompile",
         description="Compile a trained snnTorch spiking network for Loihi-2-style "
                     "neuromorphic targets. Also: `nircompile inspect MODEL`.")
@@ -98,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def build_inspect_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="nircompile inspect",
+    p = _Parser(prog="nircompile inspect",
                                 description="Per-layer and per-block MACs (paper convention), "
                                             "connections, neurons and parameters.")
     _model_args(p)
@@ -108,7 +115,7 @@ def build_inspect_parser() -> argparse.ArgumentParser:
 def _parse(parser: argparse.ArgumentParser, argv):
     try:
         return parser.parse_args(argv)
-    except SystemExit as exc:  # argparse already printed its one-line usage error
+    except SystemExit as exc:  # _Parser already printed its one-line usage error
         raise SystemExit(0 if exc.code == 0 else 2) from None
 
 
@@ -218,6 +225,9 @@ def _run_compile(args) -> int:
         raise UserError(f"--timesteps {args.timesteps} is out of range; use 1..{MAX_TIMESTEPS}")
     if args.input_bits is not None and not 1 <= args.input_bits <= 24:
         raise UserError(f"--input-bits {args.input_bits} is out of range; use 1..24")
+    if args.parity_threshold is not None and not 0.0 <= args.parity_threshold <= 1.0:
+        raise UserError(f"--parity-threshold {args.parity_threshold} is out of range; it is a "
+                        "spike agreement, use 0..1")
     _check_device(args.device)
     x = load_npy(args.input, "input") if args.input else None
     loaded = load_model_from_args(args)

@@ -109,6 +109,7 @@ def _bad_files(tmp_path):
         "timesteps 0": ([str(good), "--timesteps", "0"], "out of range"),
         "timesteps absurd": ([str(good), "--timesteps", "100000000"], "out of range"),
         "unknown device": ([str(good), "--device", "potato"], "is not a torch device"),
+        "parity threshold": ([str(good), "--parity-threshold", "2"], "out of range"),
         **({} if torch.cuda.is_available() else
            {"cuda without a GPU": ([str(good), "--device", "cuda"], "sees no CUDA device")}),
     }
@@ -222,3 +223,14 @@ def test_html_report_option(tmp_path, ck, capsys):
     text = html.read_text()
     HTMLParser().feed(text)
     assert "data:image/png;base64," in text and "firing" in text.lower()
+
+
+def test_usage_errors_are_one_line(capsys, tmp_path):
+    for argv, expected in ((["m.pt", "--target", "nosuch"], "invalid choice: 'nosuch'"),
+                           (["m.pt"], "--target"),
+                           (["inspect"], "required: model")):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        line = _err(capsys)
+        assert expected in line and "--help" in line, line
