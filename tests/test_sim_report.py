@@ -99,7 +99,7 @@ def test_target_aligned_report_files_and_parity_exit(checkpoint, tmp_path):
     from nircompile.cli import main
     out = tmp_path / "o"
     code = main([str(checkpoint), "--target", "loihi2-sim", "-o", str(out), "--json",
-                 "--save-spikes", "--parity-threshold", "1.01",
+                 "--save-spikes", "--parity-threshold", "1.0",
                  "--firing-rates", str(PAPER_RATES_FILE)])
     assert code == 3
     rep = json.loads((out / "report.json").read_text())
