@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import Graph
+from nircompile.ir import Graph, GraphError
 
 from .snntorch_fx import trace
 
@@ -161,7 +161,13 @@ def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | Non
     T = timesteps if timesteps is not None else T
     if T is None:
         T = getattr(model, "timesteps", None)
-    graph = trace(model, shape)
+    try:
+        graph = trace(model, shape)
+    except GraphError as exc:
+        if input_shape is None:
+            raise                      # the checkpoint's own shape: a tracer problem
+        raise UserError(f"the model does not accept --input-shape {','.join(map(str, shape))}: "
+                        f"{exc.problems[0]}; pass the C,H,W shape it was built for") from exc
     block_of = getattr(model, "block_of", None)
     graph.meta["blocks"] = {n: (block_of(n) if callable(block_of) else None) or n.split(".")[0]
                             for n in graph.names()}

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -229,6 +230,10 @@ def _run_compile(args) -> int:
         raise UserError(f"--parity-threshold {args.parity_threshold} is out of range; it is a "
                         "spike agreement, use 0..1")
     _check_device(args.device)
+    if args.target == "float" and (args.stop_after or args.dump_ir):
+        raise UserError("--stop-after and --dump-ir apply to the deployment passes, which "
+                        "--target float does not run; use --target loihi2-sim (or loihi2, "
+                        "nir, onnx)")
     x = load_npy(args.input, "input") if args.input else None
     loaded = load_model_from_args(args)
     T = _timesteps(args, loaded)
@@ -251,12 +256,19 @@ def _run_compile(args) -> int:
         ctx.report["warnings"] = ctx.warnings
         ctx.report["timing"] = {"total_s": round(time.perf_counter() - t0, 3)}
         out.write_json("report.json", ctx.report)
+        html = _write_html(ctx.report, args.html) if args.html else None   # staged
     except BaseException:
         out.abort()
         raise
-    files = out.commit()
-    if args.html:
-        files.append(_write_html(ctx.report, args.html))
+    try:
+        files = out.commit()
+    except BaseException:
+        if html is not None:
+            html.unlink(missing_ok=True)
+        raise
+    if html is not None:
+        os.replace(html, args.html)
+        files.append(Path(args.html))
     if args.json:
         print(json.dumps(ctx.report, indent=1, sort_keys=True, default=str))
     elif ctx.console is not None:
@@ -267,11 +279,18 @@ def _run_compile(args) -> int:
 
 
 def _write_html(report: dict, path: str) -> Path:
+    """Write the HTML report next to ``path`` under a temporary name (moved into place once
+    the output directory is complete, so a failed run leaves neither)."""
     from .reports.html import write_html
+    tmp = Path(path).with_name(Path(path).name + ".partial")
     try:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        return write_html(report, path)
+        return write_html(report, tmp)
     except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
         raise UserError(f"cannot write the HTML report {path} ({exc.strerror or exc}); "
                         "choose another --html path") from exc
 

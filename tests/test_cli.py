@@ -94,6 +94,8 @@ def _bad_files(tmp_path):
     with torch.no_grad():
         m.fc.weight[0, 0] = float("nan")
     save_checkpoint(m, nan, (2, 8, 8), 2, arch="zoo:ConvLinear")
+    ok = save_checkpoint(zoo.ConvLinear(), tmp_path / "ok.pt", (2, 8, 8), 2,
+                         arch="zoo:ConvLinear")
     return {
         "missing": ([str(tmp_path / "nope.pt")], "does not exist"),
         "empty": ([str(empty)], "is empty"),
@@ -110,6 +112,8 @@ def _bad_files(tmp_path):
         "timesteps absurd": ([str(good), "--timesteps", "100000000"], "out of range"),
         "unknown device": ([str(good), "--device", "potato"], "is not a torch device"),
         "parity threshold": ([str(good), "--parity-threshold", "2"], "out of range"),
+        "passes flag on float": ([str(good), "--stop-after", "quantize"], "does not run"),
+        "wrong input shape": ([str(ok), "--input-shape", "1,2"], "does not accept"),
         **({} if torch.cuda.is_available() else
            {"cuda without a GPU": ([str(good), "--device", "cuda"], "sees no CUDA device")}),
     }
@@ -234,3 +238,18 @@ def test_usage_errors_are_one_line(capsys, tmp_path):
         assert exc.value.code == 2
         line = _err(capsys)
         assert expected in line and "--help" in line, line
+
+
+def test_unwritable_html_leaves_nothing(tmp_path, capsys):
+    ok = save_checkpoint(zoo.ConvLinear(), tmp_path / "ok.pt", (2, 8, 8), 2,
+                         arch="zoo:ConvLinear")
+    out = tmp_path / "o"
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code = main([str(ok), "--target", "float", "-o", str(out),
+                 "--html", str(blocker / "r.html")])
+    assert code == 2 and "cannot write the HTML report" in _err(capsys)
+    assert not out.exists() or not list(out.iterdir())
+    good = tmp_path / "h" / "r.html"
+    assert main([str(ok), "--target", "float", "-o", str(out), "--html", str(good)]) == 0
+    assert good.exists() and not list(good.parent.glob("*.partial"))
