@@ -125,6 +125,10 @@ def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | Non
         model = obj
         source["format"] = "pickled-module"
     elif isinstance(obj, dict) and "state_dict" in obj and "arch" in obj:
+        if arch is not None or arch_kwargs is not None:
+            raise UserError(f"{path} is a checkpoint that names its architecture "
+                            f"({obj['arch']}); --arch and --arch-kwargs are only for plain "
+                            "state dicts, drop them")
         kwargs = obj.get("kwargs") or {}
         if not isinstance(kwargs, dict) or not isinstance(obj["state_dict"], dict):
             raise UserError(f"{path}: checkpoint 'kwargs' and 'state_dict' must be dicts")

@@ -114,6 +114,7 @@ def _bad_files(tmp_path):
         "parity threshold": ([str(good), "--parity-threshold", "2"], "out of range"),
         "passes flag on float": ([str(good), "--stop-after", "quantize"], "does not run"),
         "wrong input shape": ([str(ok), "--input-shape", "1,2"], "does not accept"),
+        "arch with a checkpoint": ([str(ok), "--arch-kwargs", "{bad"], "names its architecture"),
         **({} if torch.cuda.is_available() else
            {"cuda without a GPU": ([str(good), "--device", "cuda"], "sees no CUDA device")}),
     }
