@@ -129,3 +129,26 @@ def test_target_pipelined(checkpoint, tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["schedule"]["steps_per_frame"] == 3 + 23
     assert rep["parity"]["passed"] is True
+
+
+def test_streamed_parity_equals_whole_run_comparison():
+    """Parity compares the float reference step by step; it equals comparing whole runs."""
+    from nircompile.backends.loihi2_sim import simulate
+    from nircompile.backends.loihi2_sim.parity import parity_report
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector
+    from nircompile.executor import run_float
+    from nircompile.frontends.snntorch_fx import trace
+    from nircompile.passes.fidelity import fidelity_report, keypoint_layer
+    from nircompile.passes.pipelines import compile_graph
+    import torch
+    torch.manual_seed(0)
+    g = trace(SpikingBEVDetector(width=0.125, input_size=32), (11, 32, 32))
+    x = np.random.default_rng(0).random((1, 11, 32, 32), dtype=np.float32)
+    res = compile_graph(g, calib=None, x_default=x, timesteps=3)
+    sim = simulate(res.graph, x, 3).spikes
+    outs = [n for n in sim if n.endswith(".b.lif")]
+    rep = parity_report(sim, g, None, x, 3, outs, None)
+    whole = fidelity_report(run_float(g, x, 3).spikes, sim, outs, keypoint_layer(g))
+    got = rep["references"]["float_groupnorm"]
+    assert got["per_layer"] == whole["per_layer"] and got["summary"] == whole["summary"]
+    assert got.get("keypoints") == whole.get("keypoints")

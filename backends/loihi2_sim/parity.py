@@ -11,8 +11,30 @@ from __future__ import annotations
 
 import numpy as np
 
-from nircompile.executor import run_float
-from nircompile.passes.fidelity import fidelity_report, keypoint_layer
+import torch
+
+from nircompile.executor import FloatExecutor, as_batch
+from nircompile.passes.fidelity import SpikeTally, fidelity_from, keypoint_layer
+
+
+def _compare(graph, x, timesteps: int, sim_spikes, output_lifs, kp, device) -> dict:
+    """Run the float ``graph`` step by step and compare each step with the simulator's at
+    once (neither float spike history is kept: on the full-width detector it is 720 MB)."""
+    (inp,) = [graph.node(n) for n in graph.input_names()]
+    ex = FloatExecutor(graph, device)
+    xt = as_batch(x, inp.shape).to(ex.device)
+    names = [n for n in graph.lif_names() if n in sim_spikes]
+    tally, kp_ref = SpikeTally(), []
+    for t in range(timesteps):
+        vals = ex.step(xt, keep=set(names))
+        for n in names:
+            r = vals[n].to(torch.uint8).cpu().numpy()
+            tally.add(n, r, sim_spikes[n][t])
+            if n == kp:
+                kp_ref.append(r)
+        del vals
+    kp_pair = (np.stack(kp_ref), sim_spikes[kp]) if kp_ref else None
+    return fidelity_from(tally.result(), output_lifs, kp_pair)
 
 
 def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps: int,
@@ -24,9 +46,7 @@ def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps
         refs["float_folded"] = folded
     out = {"references": {}, "output_layers": list(output_lifs), "keypoint_layer": kp}
     for key, g in refs.items():
-        ref = run_float(g, x, timesteps, device=device).spikes
-        rep = fidelity_report(ref, sim_spikes, output_lifs, kp)
-        del ref                   # one reference's spike history alive at a time
+        rep = _compare(g, x, timesteps, sim_spikes, output_lifs, kp, device)
         rep["layers_compared"] = len(rep["per_layer"])
         out["references"][key] = rep
     basis = "float_folded" if "float_folded" in out["references"] else "float_groupnorm"

@@ -12,23 +12,57 @@ import torch
 import torch.nn.functional as F
 
 
+class SpikeTally:
+    """:func:`compare_spikes`, accumulated one timestep at a time (so that neither run's whole
+    spike history has to be kept): :meth:`add` each layer's ``[B, ...]`` 0/1 spikes of both
+    runs per step, then :meth:`result`."""
+
+    def __init__(self):
+        self.equal: dict[str, int] = {}
+        self.size: dict[str, int] = {}
+        self.steps: dict[str, int] = {}
+        self.count_ref: dict[str, np.ndarray] = {}
+        self.count_test: dict[str, np.ndarray] = {}
+
+    def add(self, name: str, ref: np.ndarray, test: np.ndarray) -> None:
+        if ref.shape != test.shape:
+            raise ValueError(f"{name}: spike shapes differ {ref.shape} vs {test.shape}")
+        r8, t8 = ref.astype(np.uint8, copy=False), test.astype(np.uint8, copy=False)
+        if name not in self.equal:
+            self.equal[name] = self.size[name] = self.steps[name] = 0
+            self.count_ref[name] = np.zeros(r8.shape, np.int32)
+            self.count_test[name] = np.zeros(r8.shape, np.int32)
+        self.equal[name] += int(np.count_nonzero(r8 == t8))
+        self.size[name] += r8.size
+        self.steps[name] += 1
+        self.count_ref[name] += r8
+        self.count_test[name] += t8
+
+    def result(self) -> dict[str, dict]:
+        out = {}
+        for name in self.equal:
+            rr = self.count_ref[name] / float(self.steps[name])
+            tr = self.count_test[name] / float(self.steps[name])
+            out[name] = {"agreement": self.equal[name] / self.size[name],
+                         "rate_mae": float(np.abs(rr - tr).mean()),
+                         "rate_ref": float(rr.mean()), "rate_test": float(tr.mean())}
+        return out
+
+
 def compare_spikes(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) -> dict[str, dict]:
     """Per layer present in both: ``agreement`` (fraction of identical spikes over all
     timesteps, samples and neurons), ``rate_mae`` (mean over neurons of |rate_ref - rate_test|,
     rates = spike count / T), ``rate_ref`` and ``rate_test`` (mean firing rates)."""
-    out = {}
+    tally = SpikeTally()
     for name, r in ref.items():
         if name not in test:
             continue
         t = test[name]
         if r.shape != t.shape:
             raise ValueError(f"{name}: spike shapes differ {r.shape} vs {t.shape}")
-        r8, t8 = r.astype(np.uint8), t.astype(np.uint8)
-        rr, tr = r8.mean(axis=0, dtype=np.float64), t8.mean(axis=0, dtype=np.float64)
-        out[name] = {"agreement": float((r8 == t8).mean()),
-                     "rate_mae": float(np.abs(rr - tr).mean()),
-                     "rate_ref": float(rr.mean()), "rate_test": float(tr.mean())}
-    return out
+        for step in range(r.shape[0]):
+            tally.add(name, r[step], t[step])
+    return tally.result()
 
 
 def summarize(per_layer: dict[str, dict], output_layers: list[str] | None = None) -> dict:
@@ -116,8 +150,15 @@ def keypoint_layer(graph) -> str | None:
 def fidelity_report(ref: dict[str, np.ndarray], test: dict[str, np.ndarray],
                     output_layers: list[str], kp_layer: str | None) -> dict:
     """Per-layer comparison + summary + keypoint agreement (when ``kp_layer``)."""
-    per = compare_spikes(ref, test)
-    rep = {"summary": summarize(per, output_layers), "per_layer": per}
-    if kp_layer and kp_layer in ref and kp_layer in test:
-        rep["keypoints"] = keypoint_agreement(ref[kp_layer], test[kp_layer])
+    kp = (ref[kp_layer], test[kp_layer]) if kp_layer and kp_layer in ref and kp_layer in test \
+        else None
+    return fidelity_from(compare_spikes(ref, test), output_layers, kp)
+
+
+def fidelity_from(per_layer: dict[str, dict], output_layers: list[str], kp=None) -> dict:
+    """:func:`fidelity_report` from per-layer results (:class:`SpikeTally`) and, for the
+    keypoint agreement, the keypoint layer's ``(ref, test)`` trains."""
+    rep = {"summary": summarize(per_layer, output_layers), "per_layer": per_layer}
+    if kp is not None:
+        rep["keypoints"] = keypoint_agreement(*kp)
     return rep
