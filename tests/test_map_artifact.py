@@ -41,7 +41,8 @@ def brute_usage(doc):
             chans = {co // opg for co in range(c0, c1)}
             sy, ty = _axis_inputs(g["ay"], y0, y1)
             sx, tx = _axis_inputs(g["ax"], x0, x1)
-            ax_in += len(chans) * ipg * len(sy) * len(sx)
+            pop = K.get("population_axons") and g["kind"] in ("conv", "convt", "pool")
+            ax_in += (1 if pop else len(chans) * ipg) * len(sy) * len(sx)
             bits = K["weight_bits"] + (K["delay_bits"] if g["delay"] else 0)
             stored = ((c1 - c0) * ipg * g["ay"]["k"] * g["ax"]["k"]
                       if K["conv_weights_shared"] else (c1 - c0) * ipg * ty * tx)
@@ -57,8 +58,10 @@ def brute_usage(doc):
                         for j in [co // opg] for q in range(ipg)}
                 sy, _ = _axis_inputs(g["ay"], *d["rows"])
                 sx, _ = _axis_inputs(g["ax"], *d["cols"])
-                ax_out += (len(read & set(range(c0, c1))) * len(sy & set(range(y0, y1)))
-                           * len(sx & set(range(x0, x1))))
+                nch = len(read & set(range(c0, c1)))
+                if K.get("population_axons") and g["kind"] in ("conv", "convt", "pool"):
+                    nch = min(nch, 1)   # one axon per source pixel, the channel as atom
+                ax_out += nch * len(sy & set(range(y0, y1))) * len(sx & set(range(x0, x1)))
         out[c["core"]] = {"neurons": n, "input_axons": ax_in, "output_axons": ax_out,
                           "synapse_bits": syn}
     return out

@@ -46,13 +46,16 @@ def _graph():
     return g
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+@pytest.fixture(scope="module", params=["discrete", "population"])
+def tiny(tmp_path_factory, request):
+    """Small limits that make the coupling real on :func:`_graph`, with one axon per source
+    neuron (discrete) or per source pixel (population axons, smaller axon limits)."""
     from nircompile.passes.limits import load_profile
     raw = json.loads(json.dumps(load_profile("loihi2").raw))
     raw["name"] = "tiny"
-    for k, v in {"neurons_per_core": 400, "input_axons_per_core": 700,
-                 "output_axons_per_core": 800,
+    pop = request.param == "population"
+    for k, v in {"neurons_per_core": 400, "input_axons_per_core": 60 if pop else 700,
+                 "output_axons_per_core": 80 if pop else 800, "population_axons": pop,
                  "synapse_memory_bits_per_core": 6 * 28 * 9 * 8}.items():
         raw["constants"][k] = {"value": v, "assumption": True}
     p = tmp_path_factory.mktemp("prof") / "tiny.json"
@@ -83,8 +86,8 @@ def test_coupled_demand_is_met_by_every_fitting_tiling(tiny):
             C, H, W = p.shape
             tl[p.name] = cost.Tiling(p, rng.integers(1, C + 1), rng.integers(1, H + 1),
                                      rng.integers(1, W + 1))
-        usage = {n: cost.tile_usage(t, cost.consumer_fanout(net.pops[n], cons[n], tl), tiny)
-                 for n, t in tl.items()}
+        usage = {n: cost.tile_usage(t, cost.consumer_fanout(net.pops[n], cons[n], tl, tiny),
+                                    tiny) for n, t in tl.items()}
         if not all(_fits(u, lim) for u in usage.values()):
             continue
         tried += 1

@@ -50,6 +50,8 @@ def small_profile(tmp_path, in_axons=96):
     raw["name"] = "tiny-loihi2"
     raw["constants"]["neurons_per_core"] = {"value": 256, "assumption": True}
     raw["constants"]["input_axons_per_core"] = {"value": in_axons, "assumption": True}
+    # one input axon per source neuron: the fan-in case relays exist for
+    raw["constants"]["population_axons"] = {"value": False, "assumption": True}
     p = tmp_path / "tiny.json"
     p.write_text(json.dumps(raw))
     return profile.load(str(p))

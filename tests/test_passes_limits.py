@@ -78,6 +78,15 @@ def test_loihi1_flags_ub4_4_conv(full_width_lowered):
     assert len(viol) > 1  # all listed at once
 
 
+def test_population_axons_count_pixels_not_channels(full_width_lowered):
+    """loihi2 (population axons): a conv group takes one input axon per presynaptic pixel,
+    so UB4_4's smallest tile needs 9 per concatenated source, not 992 x 9."""
+    info = check_limits(full_width_lowered, load_profile("loihi2"))[1]["populations"]
+    ub = info["ub4_4.conv.lif"]
+    assert ub["fan_in"] == 8928 and ub["tile_input_axons"] == 9 * len(ub["groups"])
+    assert load_profile("loihi1")["population_axons"] is False
+
+
 def test_strict_raises_with_all_violations(full_width_lowered):
     with pytest.raises(UserError, match="ub4_4.conv.lif"):
         CheckLimits("loihi1", strict=True)(full_width_lowered)

@@ -21,7 +21,7 @@ import json
 
 import numpy as np
 
-from .cost import RESOURCES
+from .cost import POPULATION_KINDS, RESOURCES
 from .network import Axis, Group, tap_matrix
 
 FORMAT = "nircompile-loihi2-mapping/1"
@@ -78,6 +78,9 @@ def usage_from_artifact(doc: dict) -> dict[int, dict[str, int]]:
     by_pop: dict[str, list[dict]] = {}
     for c in doc["cores"]:
         by_pop.setdefault(c["population"], []).append(c)
+    def popax(g):  # one axon per source pixel, channel as atom (see cost.pop_axons)
+        return bool(consts.get("population_axons")) and g.kind in POPULATION_KINDS
+
     res = {}
     for c in doc["cores"]:
         name = c["population"]
@@ -86,7 +89,7 @@ def usage_from_artifact(doc: dict) -> dict[int, dict[str, int]]:
         in_ax = syn = 0
         for g in groups[name]:
             opg, ipg = g.c_out // g.conv_groups, g.cin_per_group
-            inch = ((c1 - 1) // opg - c0 // opg + 1) * ipg
+            inch = 1 if popax(g) else ((c1 - 1) // opg - c0 // opg + 1) * ipg
             wy, ty = _axis_sets(g.ay, y0, y1)
             wx, tx = _axis_sets(g.ax, x0, x1)
             in_ax += inch * wy * wx
@@ -109,6 +112,8 @@ def usage_from_artifact(doc: dict) -> dict[int, dict[str, int]]:
                     j0, j1 = d0 // opg, (d1 - 1) // opg
                     rc = np.arange(lo, hi) - g.src_c0
                     nch = int(((rc // ipg >= j0) & (rc // ipg <= j1)).sum())
+                    if popax(g):
+                        nch = min(nch, 1)
                     Ty = tap_matrix(g.ay)[e0:e1].sum(0) > 0
                     Tx = tap_matrix(g.ax)[f0:f1].sum(0) > 0
                     out_ax += nch * int(Ty[y0:y1].sum()) * int(Tx[x0:x1].sum())

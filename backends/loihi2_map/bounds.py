@@ -25,7 +25,7 @@ import itertools
 
 import numpy as np
 
-from .cost import RESOURCES, coupled_lower_bound, entry_bits, max_channel_block
+from .cost import RESOURCES, axon_channels, coupled_lower_bound, entry_bits, max_channel_block
 from .fanin import part_ranges
 from .network import Axis, Group, Network, Population, tap_matrix
 
@@ -62,7 +62,7 @@ def _relay_terms(q: Population, g: Group, p: int, prof) -> tuple[float, int, int
                      ax=Axis(q.shape[2], q.shape[2]), graded=True)
         lb += count * coupled_lower_bound(r, [(q.name, rsum)], {r.name: nc, q.name: 1},
                                           prof)["cores"]
-        induced += count * size * _used(g) * -(-C // nc)
+        induced += count * axon_channels(part, prof) * _used(g) * -(-C // nc)
         n += count
     return lb, induced, n
 
@@ -98,7 +98,7 @@ class _Choices:
                     rep = -(-(g.c_out // g.conv_groups) // nc)
                     taps = g.ay.k * g.ax.k if prof.conv_weights_shared else \
                         int(tap_matrix(g.ay).sum()) * int(tap_matrix(g.ax).sum())
-                    per.append((g.src, g.c_in * _used(g) * rep,
+                    per.append((g.src, axon_channels(g, prof) * _used(g) * rep,
                                 C * g.cin_per_group * taps * entry_bits(g, prof)))
                 self.sets.append((S, per))
         self.npix = H * W

@@ -11,6 +11,11 @@ A tile is a product of ranges: output channels ``[c0, c1)`` x rows ``[y0, y1)`` 
   input rows ``i`` with some tap ``s*i + d*m - p`` inside the tile. Exact, from the tap matrix;
 * ``output_axons`` = sum over the neurons of the tile of the number of destination tiles
   (cores) that read the neuron, over every consumer group;
+* with ``population_axons`` (Loihi 2 profile), conv, transposed-conv and pool groups send a
+  pixel's spikes on one axon with the channel as its atom: input axons count window pixels
+  (not pixels x channels) and output axons count, per source pixel of the tile, the
+  destination tiles that read any of the tile's channels there. Linear and relay-sum groups
+  keep one axon per neuron;
 * ``synapse_bits`` = stored weight entries x (``weight_bits`` + ``delay_bits`` if the group has
   a delay + ``synapse_entry_overhead_bits``). Entries: with ``conv_weights_shared`` a
   convolution stores its kernel slice once per core (tile channels x input channels per
@@ -33,6 +38,20 @@ import numpy as np
 from .network import Axis, Group, Population, tap_matrix
 
 RESOURCES = ("neurons", "input_axons", "output_axons", "synapse_bits", "memory_bits")
+
+#: group kinds that use population axons where the profile has ``population_axons``
+POPULATION_KINDS = ("conv", "convt", "pool")
+
+
+def pop_axons(g: Group, prof) -> bool:
+    """Whether ``g``'s spikes travel on population axons (one axon per source pixel, the
+    channel as its atom) rather than one axon per source neuron."""
+    return bool(getattr(prof, "population_axons", False)) and g.kind in POPULATION_KINDS
+
+
+def axon_channels(g: Group, prof) -> int:
+    """Input axons one source pixel of ``g`` takes in a tile that reads all of it."""
+    return 1 if pop_axons(g, prof) else g.c_in
 
 
 def starts(n: int, b: int) -> np.ndarray:
@@ -75,6 +94,41 @@ def chan_fanout(g: Group, nc: int) -> np.ndarray:
     return ((j + 1) * opg - 1) // nc - (j * opg) // nc + 1
 
 
+def axon_chan_stats(g: Group, nc: int, prof) -> np.ndarray:
+    """Per destination channel block of size ``nc``: input axons per window pixel."""
+    c = chan_stats(g, nc)
+    return np.ones_like(c) if pop_axons(g, prof) else c
+
+
+class ChanFan:
+    """Output axons toward one consumer group, channel factor: per source channel block of
+    size ``nc`` (over the source population's ``C`` channels), the destination tiles at one
+    pixel that need an axon from the block. Per neuron (discrete axons): summed over the
+    block's channels. Population axons: the destination channel blocks that read any
+    channel of the block (one axon per pixel and destination tile)."""
+
+    def __init__(self, g: Group, dst_nc: int, C: int, population: bool):
+        self.g, self.dst_nc, self.C, self.population = g, int(dst_nc), int(C), population
+        if not population:
+            self.fc = np.zeros(C, np.int64)
+            self.fc[g.src_c0:g.src_c1] = chan_fanout(g, dst_nc)
+
+    def blocks(self, nc: int) -> np.ndarray:
+        if not self.population:
+            return block_sums(self.fc, nc)
+        g = self.g
+        s = starts(self.C, nc)
+        e = np.minimum(s + nc, self.C)
+        a = np.maximum(s, g.src_c0) - g.src_c0
+        b = np.minimum(e, g.src_c1) - g.src_c0
+        ok = a < b
+        opg, ipg = g.c_out // g.conv_groups, g.cin_per_group
+        lo = (a // ipg) * opg
+        hi = ((np.maximum(b, 1) - 1) // ipg + 1) * opg
+        n = (hi - 1) // self.dst_nc - lo // self.dst_nc + 1
+        return np.where(ok, n, 0).astype(np.int64)
+
+
 def entry_bits(g: Group, prof) -> int:
     return int(prof.weight_bits + (prof.delay_bits if g.delay else 0)
                + prof.synapse_entry_overhead_bits)
@@ -108,15 +162,14 @@ class Tiling:
                                          xi * self.bw, min(W, (xi + 1) * self.bw))
 
 
-def consumer_fanout(pop: Population, consumers, tilings) -> list[tuple]:
-    """Per consumer group reading ``pop``: (channel, row, column) fan-out count vectors over
-    ``pop``'s own indices (zero outside the channels the group reads)."""
+def consumer_fanout(pop: Population, consumers, tilings, prof) -> list[tuple]:
+    """Per consumer group reading ``pop``: (:class:`ChanFan`, row, column fan-out count
+    vectors over ``pop``'s own rows and columns)."""
     C, H, W = pop.shape
     res = []
     for qname, g in consumers:
         t = tilings[qname]
-        fc = np.zeros(C, np.int64)
-        fc[g.src_c0:g.src_c1] = chan_fanout(g, t.nc)
+        fc = ChanFan(g, t.nc, C, pop_axons(g, prof))
         res.append((fc, axis_fanout(g.ay, t.bh).astype(np.int64),
                     axis_fanout(g.ax, t.bw).astype(np.int64)))
     return res
@@ -137,7 +190,7 @@ def tile_usage(t: Tiling, fanouts, prof) -> dict[str, np.ndarray]:
     for g in pop.groups:
         wy, ty = axis_stats(g.ay, t.bh)
         wx, tx = axis_stats(g.ax, t.bw)
-        in_ax += outer(chan_stats(g, t.nc), wy, wx)
+        in_ax += outer(axon_chan_stats(g, t.nc, prof), wy, wx)
         c = outer(lc * g.cin_per_group, ty, tx)
         conns += c
         if prof.conv_weights_shared:
@@ -148,7 +201,7 @@ def tile_usage(t: Tiling, fanouts, prof) -> dict[str, np.ndarray]:
         syn += stored * entry_bits(g, prof)
     out_ax = np.zeros(t.nb, np.int64)
     for fc, fy, fx in fanouts:
-        out_ax += outer(block_sums(fc, t.nc), block_sums(fy, t.bh), block_sums(fx, t.bw))
+        out_ax += outer(fc.blocks(t.nc), block_sums(fy, t.bh), block_sums(fx, t.bw))
     maxd = max((g.delay for g in pop.groups), default=0)
     mem = (neurons * prof.neuron_state_bits + syn + in_ax * prof.input_axon_bits
            + out_ax * prof.output_axon_bits + neurons * maxd * prof.dendrite_accumulator_bits)
@@ -165,7 +218,7 @@ def lower_bound(pop: Population, consumers, prof) -> dict:
     for g in pop.groups:
         uy = int((tap_matrix(g.ay).sum(0) > 0).sum())
         ux = int((tap_matrix(g.ax).sum(0) > 0).sum())
-        in_ax += g.c_in * uy * ux
+        in_ax += axon_channels(g, prof) * uy * ux
         if prof.conv_weights_shared:
             syn += g.c_out * g.cin_per_group * g.ay.k * g.ax.k * entry_bits(g, prof)
         else:
@@ -176,7 +229,7 @@ def lower_bound(pop: Population, consumers, prof) -> dict:
     for _, g in consumers:
         uy = int((tap_matrix(g.ay).sum(0) > 0).sum())
         ux = int((tap_matrix(g.ax).sum(0) > 0).sum())
-        out_ax += g.c_in * uy * ux
+        out_ax += axon_channels(g, prof) * uy * ux
     maxd = max((g.delay for g in pop.groups), default=0)
     mem = (n * prof.neuron_state_bits + syn + in_ax * prof.input_axon_bits
            + out_ax * prof.output_axon_bits + n * maxd * prof.dendrite_accumulator_bits)
@@ -201,7 +254,7 @@ def max_channel_block(pop: Population, prof) -> int:
     for g in pop.groups:
         wy, ty = axis_stats(g.ay, 1)
         wx, tx = axis_stats(g.ax, 1)
-        inch = np.array([chan_stats(g, int(n)).min() for n in nc], np.int64)
+        inch = np.array([axon_chan_stats(g, int(n), prof).min() for n in nc], np.int64)
         in_ax += inch * int(wy.min()) * int(wx.min())
         per = g.ay.k * g.ax.k if prof.conv_weights_shared else int(ty.min()) * int(tx.min())
         syn += nc * g.cin_per_group * per * entry_bits(g, prof)
@@ -230,13 +283,13 @@ def coupled_lower_bound(pop: Population, consumers, ncmax: dict[str, int], prof)
         opg = g.c_out // g.conv_groups
         uy = int((tap_matrix(g.ay).sum(0) > 0).sum())
         ux = int((tap_matrix(g.ax).sum(0) > 0).sum())
-        in_ax += g.c_in * uy * ux * -(-opg // max(1, ncmax[pop.name]))
+        in_ax += axon_channels(g, prof) * uy * ux * -(-opg // max(1, ncmax[pop.name]))
     out_ax = 0
     for qname, g in consumers:
         opg = g.c_out // g.conv_groups
         uy = int((tap_matrix(g.ay).sum(0) > 0).sum())
         ux = int((tap_matrix(g.ax).sum(0) > 0).sum())
-        out_ax += g.c_in * uy * ux * -(-opg // max(1, ncmax[qname]))
+        out_ax += axon_channels(g, prof) * uy * ux * -(-opg // max(1, ncmax[qname]))
     d["input_axons"] = max(d["input_axons"], in_ax)
     d["output_axons"] = max(d["output_axons"], out_ax)
     maxd = max((g.delay for g in pop.groups), default=0)

@@ -143,7 +143,7 @@ def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala
     usage, bounds = {}, {}
     for name, t in tilings.items():
         pop = net.pops[name]
-        usage[name] = tile_usage(t, consumer_fanout(pop, cons[name], tilings), prof)
+        usage[name] = tile_usage(t, consumer_fanout(pop, cons[name], tilings, prof), prof)
         bounds[name] = lower_bound(pop, cons[name], prof)
     rates = dict(rates)
     for p in net.pops.values():

@@ -19,9 +19,9 @@ import numpy as np
 
 from nircompile.errors import UserError
 
-from .cost import (RESOURCES, Tiling, axis_fanout, axis_stats, block_sums, chan_fanout,
-                   chan_stats, consumer_fanout, entry_bits, lower_bound, max_channel_block,
-                   tile_usage)
+from .cost import (RESOURCES, Tiling, axis_fanout, axis_stats, axon_chan_stats, block_sums,
+                   chan_fanout, consumer_fanout, entry_bits, lower_bound, max_channel_block,
+                   pop_axons, tile_usage)
 from .network import Network, Population
 
 
@@ -56,7 +56,7 @@ def _out_axon_bound(fanouts, ncs, bhs, bws) -> np.ndarray:
     for i, n in enumerate(ncs):
         acc = None
         for (fc, _, _), s2 in zip(fanouts, sp):
-            bs = block_sums(fc, int(n))
+            bs = fc.blocks(int(n))
             if not bs.any():
                 continue
             term = bs[:, None, None] * s2[None]
@@ -66,11 +66,16 @@ def _out_axon_bound(fanouts, ncs, bhs, bws) -> np.ndarray:
     return out
 
 
-def induced_out_axons(g, ncs, bhs, bws) -> np.ndarray:
+def induced_out_axons(g, ncs, bhs, bws, prof) -> np.ndarray:
     """Output-axon entries a tiling of the reading population adds to ``g``'s source, per
     (nc, bh, bw) candidate: every source neuron needs one entry per tile that reads it, and
-    the count factorises, ``sum_c fc * sum_y fy * sum_x fx``."""
-    sc = np.array([int(chan_fanout(g, int(n)).sum()) for n in ncs], np.int64)
+    the count factorises, ``sum_c fc * sum_y fy * sum_x fx``. With population axons every
+    source pixel needs one per reading tile; the source's own channel blocks are not known
+    yet, so the channel factor is that of one source block (the reader's channel blocks)."""
+    if pop_axons(g, prof):
+        sc = np.array([-(-g.c_out // int(n)) for n in ncs], np.int64)
+    else:
+        sc = np.array([int(chan_fanout(g, int(n)).sum()) for n in ncs], np.int64)
     sy = np.array([int(axis_fanout(g.ay, int(b)).sum()) for b in bhs], np.int64)
     sx = np.array([int(axis_fanout(g.ax, int(b)).sum()) for b in bws], np.int64)
     return sc[:, None, None] * sy[None, :, None] * sx[None, None, :]
@@ -94,7 +99,7 @@ def choose_tiling(pop: Population, fanouts, prof, lam: float = 0.0,
     in_ax = np.zeros(n_tiles.shape, np.int64)
     syn = np.zeros(n_tiles.shape, np.int64)
     for g in pop.groups:
-        inch = np.array([chan_stats(g, int(n)).max() for n in ncs], np.int64)
+        inch = np.array([axon_chan_stats(g, int(n), prof).max() for n in ncs], np.int64)
         sy = [axis_stats(g.ay, int(b)) for b in bhs]
         sx = [axis_stats(g.ax, int(b)) for b in bws]
         wy = np.array([int(w.max()) for w, _ in sy], np.int64)
@@ -129,7 +134,7 @@ def choose_tiling(pop: Population, fanouts, prof, lam: float = 0.0,
     if lam and lim["output_axons"]:
         for g in pop.groups:
             if g.src in mapped_sources:
-                cost = cost + lam * induced_out_axons(g, ncs, bhs, bws) / lim["output_axons"]
+                cost = cost + lam * induced_out_axons(g, ncs, bhs, bws, prof) / lim["output_axons"]
     idx = np.nonzero(ok.ravel())[0]
     nt = n_tiles.ravel()[idx]
     cv = cost.ravel()[idx]
@@ -155,7 +160,7 @@ def _objective(new: dict[str, Tiling], lam: float, mapped, prof) -> float:
     for t in new.values():
         for g in t.pop.groups:
             if g.src in mapped and g.src not in new:
-                cost += lam * float(induced_out_axons(g, [t.nc], [t.bh], [t.bw])[0, 0, 0]) / A
+                cost += lam * float(induced_out_axons(g, [t.nc], [t.bh], [t.bw], prof)[0, 0, 0]) / A
     return cost
 
 
@@ -182,7 +187,7 @@ def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=Fa
     tl = dict(tilings)
     tl.update(new)
     for r in relays:
-        new[r] = choose_tiling(trial.pops[r], consumer_fanout(trial.pops[r], cons[r], tl), prof,
+        new[r] = choose_tiling(trial.pops[r], consumer_fanout(trial.pops[r], cons[r], tl, prof), prof,
                                lam, src)
     return _objective(new, lam, src, prof), trial, new
 
@@ -201,7 +206,7 @@ def partition(net: Network, prof, relays: str = "auto", log=None,
     for name in [p.name for p in reversed(net.mapped())]:
         pop = net.pops[name]
         cons = net.consumers()
-        fan = consumer_fanout(pop, cons[name], tilings)
+        fan = consumer_fanout(pop, cons[name], tilings, prof)
         mapped = frozenset(p.name for p in net.mapped())
         try:
             t = choose_tiling(pop, fan, prof, lam, mapped)
@@ -245,7 +250,7 @@ def usage_and_bounds(net: Network, tilings: dict[str, Tiling], prof) -> dict[str
     res = {}
     for name, t in tilings.items():
         pop = net.pops[name]
-        u = tile_usage(t, consumer_fanout(pop, cons[name], tilings), prof)
+        u = tile_usage(t, consumer_fanout(pop, cons[name], tilings, prof), prof)
         lb = lower_bound(pop, cons[name], prof)
         over = [f"{name}: a tile needs {int(u[r].max()):,} {r} > {lim[r]:,}"
                 for r in RESOURCES if lim[r] and int(u[r].max()) > lim[r]]

@@ -39,6 +39,7 @@ ALIASES = {
     "output_axon_bits": ("output_axon_bits",),
     "dendrite_accumulator_bits": ("dendrite_accumulator_bits",),
     "graded_payload_bits": ("graded_payload_bits", "graded_spike_bits", "max_graded_bits"),
+    "population_axons": ("population_axons", "conv_population_axons"),
 }
 
 

@@ -12,7 +12,10 @@ Checks (:func:`check_limits`, per population = LIF and per synapse group), with 
   ``C_in/groups * kh * kw``; transposed conv ``C_in/groups * ceil(kh/sh) * ceil(kw/sw)``;
   linear ``N_in``; pooling ``kh * kw``) must not exceed ``input_axons_per_core``: each
   presynaptic neuron of the tile's receptive field arrives on its own input axon, so this is
-  also the input axons the smallest tile needs (``input_axons``).
+  also the input axons the smallest tile needs (``input_axons``). With the optional
+  ``population_axons`` (Loihi 2 profile) a conv, transposed-conv or pool group takes one
+  axon per presynaptic pixel (the channel is the axon's atom): its input axons are its
+  kernel taps per output pixel, not its fan-in.
 * ``synapse_memory``: the smallest tile's synapses (``fan_in * weight_bits``) must fit
   ``synapse_memory_bits_per_core`` (same count with or without ``conv_weight_sharing``: one
   neuron uses one kernel slice).
@@ -48,6 +51,7 @@ REQUIRED = {
     "systems": ["oheo-gulch", "kapoho-point", "hala-point"],
 }
 SIGNED_OK = {"weight_exp_min"}
+BOOLEAN = {"conv_weight_sharing", "population_axons"}
 BUILTIN = ("loihi1", "loihi2")
 
 
@@ -105,7 +109,7 @@ def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
                 _fail(where, full, "names no source", 'add "source": "..." or '
                       '"assumption": true')
             v = e["value"]
-            if key == "conv_weight_sharing":
+            if key in BOOLEAN:
                 if not isinstance(v, bool):
                     _fail(where, full, f"is {v!r}, not true/false", "use true or false")
             elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -134,6 +138,20 @@ def group_fan_in(node) -> int:
     if isinstance(node, SumPool2d):
         return int(node.kernel_size[0] * node.kernel_size[1])
     raise TypeError(type(node).__name__)
+
+
+def group_input_axons(node, profile) -> int:
+    """Input axons one target neuron's tile needs for one synapse group: its fan-in, or with
+    ``population_axons`` for a conv, transposed conv or pool, its kernel taps (one axon per
+    presynaptic pixel)."""
+    fan = group_fan_in(node)
+    if not profile.get("population_axons") or isinstance(node, Linear):
+        return fan
+    if isinstance(node, Conv2d):
+        return fan // int(node.weight.shape[1])
+    if isinstance(node, ConvTranspose2d):
+        return fan // int(node.weight.shape[0] // node.groups)
+    return fan
 
 
 def _fan_in_text(node) -> str:
@@ -167,17 +185,18 @@ def check_limits(graph: Graph, profile: Profile) -> tuple[list[dict], dict]:
         groups = [g for g in graph.inputs(n) if graph.node(g).is_synapse]
         fans = {g: group_fan_in(graph.node(g)) for g in groups}
         fan = sum(fans.values())
+        axons = sum(group_input_axons(graph.node(g), P) for g in groups)
         neurons = int(np.prod(shapes[n]))
         cores = _ceil_div(neurons, int(P["neurons_per_core"]))
         total_cores += cores
         mem_bits = fan * int(P["weight_bits"])
         pops[n] = {"neurons": neurons, "fan_in": fan, "groups": fans,
-                   "tile_input_axons": fan, "tile_synapse_bits": mem_bits,
+                   "tile_input_axons": axons, "tile_synapse_bits": mem_bits,
                    "min_cores_by_neurons": cores}
         detail = " + ".join(f"{g} {_fan_in_text(graph.node(g))}={fans[g]:,}" for g in groups)
-        if fan > P["input_axons_per_core"]:
-            add(n, "input_axons", fan, P["input_axons_per_core"],
-                f"{n}: fan-in {fan:,} ({detail}) needs {fan:,} input axons for the smallest "
+        if axons > P["input_axons_per_core"]:
+            add(n, "input_axons", axons, P["input_axons_per_core"],
+                f"{n}: fan-in {fan:,} ({detail}) needs {axons:,} input axons for the smallest "
                 f"tile (1 neuron) > input_axons_per_core {P['input_axons_per_core']:,}")
         if mem_bits > P["synapse_memory_bits_per_core"]:
             add(n, "synapse_memory", mem_bits, P["synapse_memory_bits_per_core"],
