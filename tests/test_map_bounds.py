@@ -153,3 +153,31 @@ def test_relay_free_bound_holds_for_every_relay_structure(tiny, prof_name):
         except partition.NoFit:
             continue
         assert bound <= m.coupled_lower_bound_cores <= m.n_cores
+
+
+def test_population_axons_never_exceed_discrete():
+    """Per tile, population axons (one per source pixel) never need more input or output
+    axons than discrete ones (one per source neuron); other resources are the same. The
+    shipped discrete-axon profile differs from loihi2 in that one constant only."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    pop = profile.load("loihi2")
+    disc = profile.load(str(root / "examples/profiles/loihi2_discrete_axons.json"))
+    assert pop.population_axons and not disc.population_axons
+    assert {k: v["value"] for k, v in pop.constants.items() if k != "population_axons"} == \
+        {k: v["value"] for k, v in disc.constants.items() if k != "population_axons"}
+    net = network.from_graph(_graph())
+    cons = net.consumers()
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        tl = {p.name: cost.Tiling(p, rng.integers(1, p.shape[0] + 1),
+                                  rng.integers(1, p.shape[1] + 1),
+                                  rng.integers(1, p.shape[2] + 1)) for p in net.mapped()}
+        for n, t in tl.items():
+            up = cost.tile_usage(t, cost.consumer_fanout(net.pops[n], cons[n], tl, pop), pop)
+            ud = cost.tile_usage(t, cost.consumer_fanout(net.pops[n], cons[n], tl, disc), disc)
+            for r in ("input_axons", "output_axons"):
+                assert (up[r] <= ud[r]).all(), (n, r)
+            assert up["input_axons"].min() > 0 and (up["output_axons"].min() > 0) == bool(cons[n])
+            for r in ("neurons", "synapse_bits"):
+                assert (up[r] == ud[r]).all()

@@ -187,8 +187,8 @@ def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=Fa
     tl = dict(tilings)
     tl.update(new)
     for r in relays:
-        new[r] = choose_tiling(trial.pops[r], consumer_fanout(trial.pops[r], cons[r], tl, prof), prof,
-                               lam, src)
+        fan_r = consumer_fanout(trial.pops[r], cons[r], tl, prof)
+        new[r] = choose_tiling(trial.pops[r], fan_r, prof, lam, src)
     return _objective(new, lam, src, prof), trial, new
 
 
