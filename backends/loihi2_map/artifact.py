@@ -180,6 +180,10 @@ def report_section(m, timesteps: int, rate_source: str) -> dict:
     lb, clb = m.lower_bound_cores, m.coupled_lower_bound_cores
     return {
         "profile": m.prof.name, "system": pl.system,
+        "axon_model": ("population (conv, transposed conv, pool: one axon per source pixel; "
+                       "linear, relay sum: one per neuron)"
+                       if getattr(m.prof, "population_axons", False)
+                       else "discrete (one axon per source neuron)"),
         "layers": layers,
         "totals": {"cores": pl.n_cores, "chips": pl.n_chips, "systems": pl.n_systems,
                    "system": pl.system, "placement_regions": pl.regions,

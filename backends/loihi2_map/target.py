@@ -114,7 +114,8 @@ def _print(console, sec) -> None:
     rows = [[r["name"], "x".join(map(str, r["shape"])), "x".join(map(str, r["tile"])),
              r["cores"], r["lower_bound_cores"], round(r["ratio"], 2), r["binding_resource"],
              round(max(r["utilisation"].values()), 3)] for r in sec["layers"]]
-    table(f"Loihi mapping ({sec['profile']}, {sec['system']})",
+    table(f"Loihi mapping ({sec['profile']}, {sec['system']}, "
+          f"{sec['axon_model'].split(' ')[0]} axons)",
           ["layer", "shape", "tile", "cores", "lower bound", "ratio", "binding", "max util"],
           rows, console)
     t = sec["totals"]
