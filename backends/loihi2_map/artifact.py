@@ -78,6 +78,7 @@ def usage_from_artifact(doc: dict) -> dict[int, dict[str, int]]:
     by_pop: dict[str, list[dict]] = {}
     for c in doc["cores"]:
         by_pop.setdefault(c["population"], []).append(c)
+
     def popax(g):  # one axon per source pixel, channel as atom (see cost.pop_axons)
         return bool(consts.get("population_axons")) and g.kind in POPULATION_KINDS
 

@@ -134,7 +134,8 @@ def choose_tiling(pop: Population, fanouts, prof, lam: float = 0.0,
     if lam and lim["output_axons"]:
         for g in pop.groups:
             if g.src in mapped_sources:
-                cost = cost + lam * induced_out_axons(g, ncs, bhs, bws, prof) / lim["output_axons"]
+                induced = induced_out_axons(g, ncs, bhs, bws, prof)
+                cost = cost + lam * induced / lim["output_axons"]
     idx = np.nonzero(ok.ravel())[0]
     nt = n_tiles.ravel()[idx]
     cv = cost.ravel()[idx]
@@ -160,7 +161,8 @@ def _objective(new: dict[str, Tiling], lam: float, mapped, prof) -> float:
     for t in new.values():
         for g in t.pop.groups:
             if g.src in mapped and g.src not in new:
-                cost += lam * float(induced_out_axons(g, [t.nc], [t.bh], [t.bw], prof)[0, 0, 0]) / A
+                induced = induced_out_axons(g, [t.nc], [t.bh], [t.bw], prof)
+                cost += lam * float(induced[0, 0, 0]) / A
     return cost
 
 

@@ -1,8 +1,10 @@
 """Chip profile for the mapper: every constant with its value and its source (or assumption).
 
 Constants come from the chip profile (``nircompile/profiles/<name>.json`` or a JSON file
-given as ``--profile FILE``), loaded and validated by ``nircompile.passes.limits.load_profile``. Keys the profile lacks are taken from this package's
-``data/constants.json`` (each entry documented there with its source or ``assumption: true``).
+given as ``--profile FILE``), loaded and validated by
+``nircompile.passes.limits.load_profile``. Keys the profile lacks are taken from this
+package's ``data/constants.json`` (each entry documented there with its source or
+``assumption: true``).
 A profile entry is ``{"value": v, "source": "..."}`` or ``{"value": v, "assumption": true}``;
 a bare number is accepted and recorded as ``source: "profile file"``.
 """

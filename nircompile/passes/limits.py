@@ -211,7 +211,8 @@ def check_limits(graph: Graph, profile: Profile) -> tuple[list[dict], dict]:
                 add(n, "vth_bits", int(vth.max()), vmax,
                     f"{n}: vth_mant in {int(vth.min())}..{int(vth.max())} outside 1..{vmax}")
             bm = np.asarray(q.bias_mant)
-            bhi, blo = 2 ** (int(P["bias_mant_bits"]) - 1) - 1, -(2 ** (int(P["bias_mant_bits"]) - 1))
+            bbits = int(P["bias_mant_bits"])
+            bhi, blo = 2 ** (bbits - 1) - 1, -(2 ** (bbits - 1))
             if bm.size and (bm.max() > bhi or bm.min() < blo):
                 add(n, "bias_mant_bits", int(np.abs(bm).max()), bhi,
                     f"{n}: bias_mant in {int(bm.min())}..{int(bm.max())} outside {blo}..{bhi}")
