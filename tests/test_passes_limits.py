@@ -23,6 +23,16 @@ def test_builtin_profiles_load_and_cite(name):
     assert p["conv_weight_sharing"] is (name == "loihi2")
 
 
+@pytest.mark.parametrize("name", ["loihi2_discrete_axons", "loihi2_lava_density"])
+def test_example_profiles_load_and_cite(name):
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "examples" / "profiles" / f"{name}.json"
+    p = load_profile(str(path))
+    for section in ("constants", "systems", "energy"):
+        for key, e in p.raw[section].items():
+            assert e.get("source") or e.get("assumption") is True, key
+
+
 def _write(tmp_path, mutate):
     raw = json.loads(json.dumps(load_profile("loihi1").raw))
     mutate(raw)
