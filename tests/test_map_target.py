@@ -71,3 +71,17 @@ def test_unknown_fit_system(tmp_path, float_only):
     from nircompile.errors import UserError
     with pytest.raises(UserError, match="not a system"):
         target.run(_ctx(tmp_path, "bad", fit="no-such-board"))
+
+
+def test_full_width_detector_within_target_of_bound():
+    """Issue target on the full-width detector (55,417,600 neurons, 320 x 320): the mapping
+    respects every limit and its cores are within 1.25x of the demand-sum lower bound
+    (measured: 6,850 against 6,769, docs/mapping.md). Wall time is not asserted."""
+    from nircompile.backends.loihi2_map import mapper, network, profile
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector
+    from nircompile.frontends.snntorch_fx import trace
+    net = network.from_graph(trace(SpikingBEVDetector().eval(), (11, 320, 320)))
+    assert sum(p.neurons for p in net.mapped()) == 55_417_600
+    m = mapper.map_network(net, profile.load("loihi2"), {}, "hala-point", 13)
+    assert mapper.check_limits(m) == []
+    assert m.lower_bound_cores_unsplit <= m.n_cores <= 1.25 * m.lower_bound_cores_unsplit
