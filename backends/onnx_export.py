@@ -25,9 +25,11 @@ from __future__ import annotations
 import numpy as np
 
 from nircompile.errors import UserError
+from nircompile.intsem import (DECAY_ONE, LOIHI2, STATE_SHIFT, V_MAX, current_factor,
+                               encode_input as _encode, input_levels, theta as shifted_vth,
+                               voltage_factor)
 
 OPSET = 17
-V_MAX = 2 ** 23 - 1
 
 
 def _onnx():
@@ -41,9 +43,9 @@ def _onnx():
 
 
 def encode_input(x: np.ndarray, bits: int) -> np.ndarray:
-    """The model's ``input_q`` for float frames ``x`` (same as the simulator's encoding)."""
-    top = 2 ** int(bits) - 1
-    return np.clip(np.rint(np.asarray(x, np.float64) * top), 0, top).astype(np.uint8)
+    """The model's ``input_q`` for float frames ``x``: :func:`nircompile.intsem.encode_input`
+    as uint8."""
+    return _encode(x, bits, np.uint8)
 
 
 class _Builder:
@@ -90,9 +92,9 @@ class _Builder:
         return self.op("Div", [self.op("Sub", [x, m]), k])  # exact division
 
     def decay(self, x: str, f: int) -> str:
-        """``sign(x) * ((|x| * f) >> 12)`` on int64."""
+        """:func:`nircompile.intsem.decay` on int64: ``sign(x) * ((|x| * f) >> decay_bits)``."""
         ab = self.op("Mul", [self.op("Abs", [x]), self.const(f, np.int64)])
-        q = self.op("Div", [ab, self.const(4096, np.int64)])   # non-negative: floor
+        q = self.op("Div", [ab, self.const(DECAY_ONE, np.int64)])   # non-negative: floor
         return self.op("Mul", [q, self.op("Sign", [x])])
 
 
@@ -186,18 +188,18 @@ def build_model(graph, name: str = "nircompile_step"):
             a = contrib if a is None else b.op("Add", [a, contrib])
         q = pop.q
         bc = (-1,) + (1,) * (len(pop.shape) - 1)
-        theta = (pop.channel_param(q.vth_mant) << 6).reshape(bc)
+        theta = shifted_vth(pop.channel_param(q.vth_mant)).reshape(bc)
         bias = (pop.channel_param(q.bias_mant) << int(q.bias_exp)).reshape(bc)
         u_prev = b.i64(f"{pname}:u")
         v_prev = b.i64(f"{pname}:v")
-        # u = wrap24(decay(u, 4096 - (du + 1)) + (a << 6))
-        pre_u = b.op("Add", [b.decay(u_prev, 4096 - (int(q.du) + 1)),
-                             b.op("Mul", [a, b.const(64, np.int64)])])
-        half = b.const(2 ** 23, np.int64)
+        # intsem.lif_step: u = wrap(decay(u, current_factor(du)) + (a << STATE_SHIFT))
+        pre_u = b.op("Add", [b.decay(u_prev, current_factor(q.du)),
+                             b.op("Mul", [a, b.const(2 ** STATE_SHIFT, np.int64)])])
+        half = b.const(LOIHI2.state_modulus // 2, np.int64)
         u = b.op("Sub", [b.op("Mod", [b.op("Add", [pre_u, half]),
-                                      b.const(2 ** 24, np.int64)], fmod=0), half])
-        # v = clamp(decay(v, 4096 - dv) + u + bias [- theta * s_prev], +-V_MAX)
-        pre_v = b.op("Add", [b.op("Add", [b.decay(v_prev, 4096 - int(q.dv)), u]),
+                                      b.const(LOIHI2.state_modulus, np.int64)], fmod=0), half])
+        # v = saturate(decay(v, voltage_factor(dv)) + u + bias [- theta * s_prev])
+        pre_v = b.op("Add", [b.op("Add", [b.decay(v_prev, voltage_factor(q.dv)), u]),
                              b.const(bias, np.int64)])
         theta_c = b.const(theta, np.int64)
         if pop.node.reset == "subtract":
@@ -226,48 +228,6 @@ def build_model(graph, name: str = "nircompile_step"):
     return model
 
 
-def state_names(graph) -> list[str]:
-    from nircompile.backends.loihi2_sim.network import build_network
-    return [f"{p}:{k}" for p in build_network(graph).pops for k in ("u", "v", "s")]
-
-
-def run_onnx(model, graph, x: np.ndarray, timesteps: int, bits: int | None = None):
-    """Run ``model`` for ``timesteps`` steps in onnxruntime on float frames ``x``; returns
-    ``(spikes, vmem, states)``: per population ``[T, B, ...]`` uint8 spikes and int32
-    voltages after the reset of each step (``P:v_next``), and the final state per name."""
-    import onnxruntime as ort
-    from nircompile.backends.loihi2_sim.network import build_network
-    net = build_network(graph)
-    x = np.asarray(x, np.float32)
-    if tuple(x.shape) == tuple(net.input_shape):
-        x = x[None]
-    q = encode_input(x, bits if bits is not None else net.encoding_bits)
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    so.inter_op_num_threads = 1
-    sess = ort.InferenceSession(model.SerializeToString(), so,
-                                providers=["CPUExecutionProvider"])
-    B = q.shape[0]
-    state = {}
-    for p, pop in net.pops.items():
-        shp = (B, *pop.shape)
-        state[f"{p}:u"] = np.zeros(shp, np.int32)
-        state[f"{p}:v"] = np.zeros(shp, np.int32)
-        state[f"{p}:s"] = np.zeros(shp, np.uint8)
-    out_names = [o.name for o in sess.get_outputs()]
-    spikes = {p: [] for p in net.pops}
-    vmem = {p: [] for p in net.pops}
-    for _ in range(timesteps):
-        res = dict(zip(out_names, sess.run(out_names, {"input_q": q, **state})))
-        for k in list(state):
-            state[k] = res[f"{k}_next"]
-        for p in net.pops:
-            spikes[p].append(res[f"{p}:s_next"])
-            vmem[p].append(res[f"{p}:v_next"])
-    return ({p: np.stack(v) for p, v in spikes.items()},
-            {p: np.stack(v) for p, v in vmem.items()}, state)
-
-
 def _quantized_graph(ctx):
     from nircompile.passes.pipelines import compile_from_ctx
     return compile_from_ctx(ctx).graph  # its warnings go to the report via ctx.warn
@@ -283,8 +243,8 @@ def run(ctx) -> int:
     ctx.report["onnx"] = {
         "file": "model.onnx", "opset": OPSET, "schedule": "aligned",
         "input": {"name": "input_q", "dtype": "uint8", "shape": ["B", *net.input_shape],
-                  "encoding": f"clip(rint(x * {2 ** net.encoding_bits - 1}), 0, "
-                              f"{2 ** net.encoding_bits - 1})"},
+                  "encoding": f"clip(rint(x * {input_levels(net.encoding_bits)}), 0, "
+                              f"{input_levels(net.encoding_bits)})"},
         "state": {p: {"u": "int32", "v": "int32", "s": "uint8", "shape": ["B", *pop.shape]}
                   for p, pop in net.pops.items()},
         "outputs": list(net.outputs),

@@ -1,47 +1,11 @@
-"""Shared test helpers: snnTorch ground truth and small models."""
+"""Shared fixtures (helpers live in ``tests/helpers``)."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
-import snntorch as snn
 import torch
 
-
-def snntorch_run(model: torch.nn.Module, x: torch.Tensor, timesteps: int):
-    """Run ``model.step`` (or forward) ``timesteps`` times from reset; record every Leaky's
-    spikes and membranes as numpy ``[T, B, ...]`` keyed by module path."""
-    rec: dict[str, tuple[list, list]] = {}
-    hooks = []
-    for name, mod in model.named_modules():
-        if isinstance(mod, snn.SpikingNeuron):
-            mod.reset_mem()
-            rec[name] = ([], [])
-
-            def hook(m, inp, out, name=name):
-                spk = out[0] if isinstance(out, tuple) else out
-                rec[name][0].append(spk.detach().clone())
-                rec[name][1].append(m.mem.detach().clone())
-            hooks.append(mod.register_forward_hook(hook))
-    step = getattr(model, "step", None) or model
-    try:
-        with torch.no_grad():
-            for _ in range(timesteps):
-                step(x)
-    finally:
-        for h in hooks:
-            h.remove()
-    spikes = {k: torch.stack(v[0]).numpy().astype(np.uint8) for k, v in rec.items()}
-    mems = {k: torch.stack(v[1]).numpy() for k, v in rec.items()}
-    return spikes, mems
-
-
-def lower_thresholds(model: torch.nn.Module, value: float = 0.3) -> torch.nn.Module:
-    """Make a randomly initialised model fire: set every scalar Leaky threshold."""
-    for mod in model.modules():
-        if isinstance(mod, snn.Leaky):
-            mod.threshold.data = torch.full_like(mod.threshold.data, value)
-    return model
+from helpers.snn import lower_thresholds
 
 
 @pytest.fixture
@@ -49,10 +13,3 @@ def small_detector():
     from nircompile.examples.bev_detector.model import SpikingBEVDetector
     torch.manual_seed(0)
     return lower_thresholds(SpikingBEVDetector(width=0.25, input_size=32, timesteps=4), 0.5)
-
-
-def save_checkpoint(model, path, input_shape, timesteps, arch=None, kwargs=None):
-    torch.save({"arch": arch or f"{type(model).__module__}:{type(model).__name__}",
-                "kwargs": kwargs or {}, "state_dict": model.state_dict(),
-                "input_shape": list(input_shape), "timesteps": timesteps}, path)
-    return path

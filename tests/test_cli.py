@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 import zoo
-from conftest import save_checkpoint, snntorch_run
+from helpers.snn import save_checkpoint, snntorch_run
 
 from nircompile.cli import main
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 import zoo
-from conftest import snntorch_run
+from helpers.snn import snntorch_run
 
 from nircompile.executor import run_float
 from nircompile.frontends.snntorch_fx import trace

@@ -126,7 +126,7 @@ def test_tolerates_odd_and_partial_reports(tmp_path):
 def test_float_target_report_renders(tmp_path):
     import torch
     import zoo
-    from conftest import save_checkpoint
+    from helpers.snn import save_checkpoint
     from nircompile.cli import main
     torch.manual_seed(0)
     ck = save_checkpoint(zoo.ConvLinear().eval(), tmp_path / "m.pt", (2, 8, 8), 4,

@@ -46,7 +46,7 @@ def test_true_connections_of_transposed_convs(full_report):
 
 
 def test_inspect_cli_json(tmp_path, capsys, small_detector):
-    from conftest import save_checkpoint
+    from helpers.snn import save_checkpoint
     ck = save_checkpoint(small_detector, tmp_path / "d.pt", (11, 32, 32), 4,
                          kwargs={"width": 0.25, "input_size": 32, "timesteps": 4})
     assert main(["inspect", str(ck), "--json"]) == 0

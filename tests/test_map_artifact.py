@@ -7,7 +7,7 @@ import pytest
 
 from nircompile.backends.loihi2_map import artifact, mapper, network, profile
 
-from test_map_fanin import lowered_graph
+from helpers.relays import lowered_graph
 
 
 def _axis_inputs(a, o0, o1):

@@ -6,42 +6,9 @@ import numpy as np
 import pytest
 
 from nircompile.backends.loihi2_map import fanin, network, partition, profile
-from nircompile.ir import LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant, Output
+from nircompile.ir import LIF, Conv2d, Graph, Input, Output
 
-
-def _lif(c, vth):
-    q = LIFQuant(du=4095, dv=410, vth_mant=np.full(c, vth, np.int64),
-                 bias_mant=np.zeros(c, np.int64), bias_exp=0, scale=np.ones(c))
-    return LIF(beta=np.array(0.9, np.float32), threshold=np.array(1.0, np.float32), quant=q)
-
-
-def _conv(rng, co, ci, k, exp, stride=1, pad=None, transposed=False):
-    shape = (ci, co, k, k) if transposed else (co, ci, k, k)
-    wm = rng.integers(-128, 128, size=shape).astype(np.int8)
-    cls = ConvTranspose2d if transposed else Conv2d
-    kw = {} if transposed else {"padding": k // 2 if pad is None else pad}
-    return cls(weight=wm.astype(np.float32), bias=None, stride=stride, weight_mant=wm,
-               weight_exp=exp, **kw)
-
-
-def lowered_graph(seed=0):
-    """Input -> conv -> LIF a; a -> conv -> LIF b; b -> convT -> LIF c;
-    LIF d <- two groups (from a: 24 ch 3x3, from c: 20 ch 3x3, negative exponents)."""
-    rng = np.random.default_rng(seed)
-    g = Graph()
-    g.add("in", Input(shape=(3, 8, 8), encoding_bits=8))
-    g.add("a.conv", _conv(rng, 24, 3, 3, -5), ["in"])
-    g.add("a", _lif(24, 40), ["a.conv"])
-    g.add("b.conv", _conv(rng, 20, 24, 3, -3, stride=2), ["a"])
-    g.add("b", _lif(20, 30), ["b.conv"])
-    g.add("c.conv", _conv(rng, 20, 20, 2, -2, stride=2, transposed=True), ["b"])
-    g.add("c", _lif(20, 30), ["c.conv"])
-    g.add("d.g0", _conv(rng, 16, 24, 3, -3), ["a"])
-    g.add("d.g1", _conv(rng, 16, 20, 3, -4), ["c"])
-    g.add("d", _lif(16, 25), ["d.g0", "d.g1"])
-    g.add("out", Output(), ["d"])
-    g.check()
-    return g
+from helpers.relays import lowered_graph, simulate_relays
 
 
 def small_profile(tmp_path, in_axons=96):
@@ -72,8 +39,8 @@ def test_split_is_bit_exact(tmp_path):
     x = np.random.default_rng(1).random((2, 3, 8, 8), dtype=np.float32)
     T = 6
     ref = sim.simulate(g, x, T, engine="reference").spikes
-    mine = fanin.simulate_relays(g, x, T)
-    with_relays = fanin.simulate_relays(split, x, T)
+    mine = simulate_relays(g, x, T)
+    with_relays = simulate_relays(split, x, T)
     assert set(ref) == set(with_relays) == {"a", "b", "c", "d"}
     for n in ref:
         assert np.array_equal(ref[n], mine[n]), n            # same arithmetic as loihi2-sim

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 import zoo
-from conftest import save_checkpoint, snntorch_run
+from helpers.snn import save_checkpoint, snntorch_run
 
 import nir
 from nircompile.backends.nir_export import graph_to_nir, write_nir

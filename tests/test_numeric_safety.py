@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 import zoo
-from conftest import save_checkpoint
+from helpers.snn import save_checkpoint
 
 from nircompile.cli import main
 

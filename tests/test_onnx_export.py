@@ -7,11 +7,12 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import save_checkpoint
+from helpers.snn import save_checkpoint
 
 import onnx
 from nircompile.backends.loihi2_sim import simulate
-from nircompile.backends.onnx_export import build_model, encode_input, run_onnx
+from helpers.onnx_run import run_onnx
+from nircompile.backends.onnx_export import build_model, encode_input
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
                            Linear, LIFQuant, Output, SumPool2d)

@@ -6,7 +6,7 @@ import torch
 
 from nircompile.backends.loihi2_sim import balance_delays, build_network, simulate
 from nircompile.backends.loihi2_sim.fast import FastSimulator
-from nircompile.backends.loihi2_sim.synth import random_frame, random_graph
+from helpers.synth import random_frame, random_graph
 
 T = 4
 

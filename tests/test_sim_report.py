@@ -13,7 +13,7 @@ from nircompile.backends.loihi2_sim.energy import (PAPER_RATES_FILE, counted_mod
                                                    paper_model)
 from nircompile.backends.loihi2_sim.fast import fanout
 from nircompile.backends.loihi2_sim.network import block_of
-from nircompile.backends.loihi2_sim.synth import random_frame, random_graph
+from helpers.synth import random_frame, random_graph
 from nircompile.reports.static import layer_counts
 
 

@@ -7,7 +7,7 @@ API::
     network.from_graph(graph) -> Network                 # lowered or traced float graph
     mapper.map_network(net, prof, rates, system, T) -> Mapping
     artifact.write_mapping(m, path); artifact.verify(json_dict) -> [problems]
-    fanin.split_graph(graph, fanin.relay_plan(net)); fanin.simulate_relays(graph, x, T)
+    fanin.split_graph(graph, fanin.relay_plan(net))      # graded fan-in relays
     target.run(ctx)                                      # --target loihi2
 """
 

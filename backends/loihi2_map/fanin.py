@@ -24,8 +24,8 @@ Graph form (:func:`split_graph`): the synapse node ``s`` becomes a :class:`Relay
 same name (``weight_exp = e``, ``delay = s.delay``) reading :class:`GradedRelay` nodes
 ``s#relay{k}``, each fed by a copy ``s#part{k}`` of ``s`` whose ``weight_mant`` is zero outside
 part ``k``'s input channels and whose ``weight_exp`` is 0. ``graph.meta["relays"]`` records the
-channel ranges. :func:`simulate_relays` runs such a graph (the loihi2-sim simulator has no relay
-node yet); it reuses the simulator's synapse and neuron arithmetic.
+channel ranges. The tests run such a graph with ``tests/helpers/relays.py`` (the integer
+update of :mod:`nircompile.intsem`) and compare it bit for bit with the unsplit network.
 """
 
 from __future__ import annotations
@@ -167,77 +167,3 @@ def _rename(G, old, new):
     for n in H.nodes:
         H.nodes[n]["inputs"] = [new if i == old else i for i in H.nodes[n]["inputs"]]
     return H
-
-
-# --------------------------------------------------------------------- simulation
-def simulate_relays(graph: Graph, x: np.ndarray, timesteps: int) -> dict[str, np.ndarray]:
-    """Aligned-schedule integer simulation of a lowered graph that may hold relays.
-
-    Same arithmetic as ``backends/loihi2_sim`` (its reference synapse kernels and neuron
-    update are reused); relays follow the module doc. Returns LIF name -> uint8 spikes
-    ``[T, B, ...]``.
-    """
-    from nircompile.ir import LIF, Flatten, Input, Output
-
-    from nircompile.backends.loihi2_sim.network import (V_MAX, Group as SGroup,
-                                                        encode_input, shift)
-    from nircompile.backends.loihi2_sim.reference import decay, synapse, wrap24
-
-    shapes = graph.infer_shapes()
-    order = graph.topo_order()
-    x = np.asarray(x, np.float32)
-    inp = graph.input_names()[0]
-    if tuple(x.shape) == tuple(shapes[inp]):
-        x = x[None]
-    q = encode_input(x, graph.node(inp).encoding_bits)
-    B = q.shape[0]
-    sgroups = {}
-    for n in order:
-        node = graph.node(n)
-        if node.is_synapse and not isinstance(node, RelaySum):
-            (src,) = graph.inputs(n)
-            flat = isinstance(graph.node(src), Flatten)
-            real = graph.inputs(src)[0] if flat else src
-            sgroups[n] = SGroup(name=n, node=node, src=real, target="", flatten=flat,
-                                in_shape=shapes[src], src_shape=shapes[real],
-                                out_shape=shapes[n], graded=isinstance(graph.node(real), Input))
-    state, hist = {}, {}
-    for _ in range(timesteps):
-        val: dict[str, np.ndarray] = {inp: q}
-        for n in order:
-            node = graph.node(n)
-            ins = graph.inputs(n)
-            if isinstance(node, (Input, Output, Flatten)):
-                continue
-            if n in sgroups:
-                g = sgroups[n]
-                val[n] = synapse(g, val[g.src])
-                if not isinstance(graph.node(graph.consumers(n)[0]), GradedRelay):
-                    val[n] = shift(val[n], int(node.weight_exp))
-            elif isinstance(node, GradedRelay):
-                val[n] = val[ins[0]]                       # exact partial sum, unshifted
-            elif isinstance(node, RelaySum):
-                val[n] = shift(sum(val[i] for i in ins), int(node.weight_exp))
-            elif isinstance(node, LIF):
-                shape = (B,) + tuple(shapes[n])
-                bc = (-1,) + (1,) * (len(shape) - 2)
-                u, v, s_prev = state.get(n, (np.zeros(shape, np.int64),) * 3)
-                qz = node.quant
-                a = sum(val[i] for i in ins)
-                C = shapes[n][0]
-                ch = lambda arr: np.broadcast_to(np.asarray(arr, np.int64).reshape(-1),  # noqa
-                                                 (C,)) if np.size(arr) in (1, C) else arr
-                u = wrap24(decay(u, 4096 - (int(qz.du) + 1)) + (a << 6))
-                theta = (ch(qz.vth_mant) << 6).reshape(bc)
-                bias = (ch(qz.bias_mant) << int(qz.bias_exp)).reshape(bc)
-                pre_v = decay(v, 4096 - int(qz.dv)) + u + bias
-                if node.reset == "subtract":
-                    pre_v = pre_v - theta * s_prev
-                v = np.clip(pre_v, -V_MAX, V_MAX)
-                s = (v > theta).astype(np.int64)
-                if node.reset == "zero":
-                    v = np.where(s > 0, 0, v)
-                state[n] = (u, v, s)
-                val[n] = s
-                hist.setdefault(n, []).append(s)
-    return {n: np.stack(h).astype(np.uint8) for n, h in hist.items()}

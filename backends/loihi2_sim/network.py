@@ -17,12 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nircompile.errors import UserError
+from nircompile.intsem import LOIHI2, V_MAX, U_MOD, encode_input, input_levels, shift  # noqa: F401
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
                            Linear, Output, SumPool2d)
 
 SYNAPSES = (Conv2d, ConvTranspose2d, Linear, SumPool2d, AvgPool2d)
-V_MAX = 2 ** 23 - 1          #: |v| saturates here
-U_MOD = 2 ** 24              #: u wraps modulo 2**24 (two's complement, 24 bit)
 
 
 class NotLowered(UserError):
@@ -120,12 +119,6 @@ def block_of(blocks: dict, name: str) -> str:
     return parts[0]
 
 
-def encode_input(x: np.ndarray, bits: int) -> np.ndarray:
-    """Graded input spikes ``clip(round(x * (2**b - 1)), 0, 2**b - 1)`` as int64."""
-    top = 2 ** int(bits) - 1
-    return np.clip(np.rint(np.asarray(x, dtype=np.float64) * top), 0, top).astype(np.int64)
-
-
 def build_network(graph: Graph) -> Network:
     problems: list[str] = []
     shapes = graph.infer_shapes()
@@ -173,10 +166,12 @@ def build_network(graph: Graph) -> Network:
                 problems.append(f"{name} ({node.op}): must feed exactly one LIF, feeds {cons}")
                 continue
             wm = np.asarray(node.weight_mant)
-            if wm.size and (wm.min() < -128 or wm.max() > 127):
-                problems.append(f"{name} ({node.op}): weight_mant outside -128..127")
-            if not 0 <= int(node.delay or 0) <= 62:
-                problems.append(f"{name} ({node.op}): delay {node.delay} outside 0..62")
+            lo, hi = LOIHI2.weight_mant_min, LOIHI2.weight_mant_max
+            if wm.size and (wm.min() < lo or wm.max() > hi):
+                problems.append(f"{name} ({node.op}): weight_mant outside {lo}..{hi}")
+            if not 0 <= int(node.delay or 0) <= LOIHI2.max_delay:
+                problems.append(f"{name} ({node.op}): delay {node.delay} outside "
+                                f"0..{LOIHI2.max_delay}")
             groups[name] = Group(name=name, node=node, src=src, target=cons[0], flatten=flat,
                                  in_shape=shapes[ins[0]], src_shape=shapes[src],
                                  out_shape=shapes[name],
@@ -203,7 +198,7 @@ def group_bound(g: Group, bits: int) -> int:
     """Upper bound of ``|sum_i w_i * s_i|`` over any subset of the terms of one output of group
     ``g`` (so of every partial sum): ``max over outputs of sum |w_mant|`` times the largest
     input value (1 for spikes, ``2**bits - 1`` for the graded input)."""
-    return int(weight_abs_fanin(g)) * ((2 ** bits - 1) if g.graded else 1)
+    return int(weight_abs_fanin(g)) * (input_levels(bits) if g.graded else 1)
 
 
 def weight_abs_fanin(g: Group) -> int:
@@ -219,8 +214,3 @@ def weight_abs_fanin(g: Group) -> int:
     if isinstance(node, Linear):
         return int(w.sum(1).max(initial=0))
     raise TypeError(node)
-
-
-def shift(x, e: int):
-    """``x << e`` for ``e >= 0``, arithmetic ``x >> -e`` (floor) for ``e < 0``; numpy or torch."""
-    return x << e if e >= 0 else x >> (-e)

@@ -13,7 +13,9 @@ import numpy as np
 
 from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
 
-from .network import U_MOD, V_MAX, Group, Network, encode_input, shift
+from nircompile.intsem import V_MAX, encode_input, lif_step, shift, theta as shifted_vth
+
+from .network import Group, Network
 from .result import SimResult
 from .schedule import lags
 
@@ -92,15 +94,6 @@ def events(g: Group, x: np.ndarray) -> int:
     return int(synapse(g, (x != 0).astype(np.int64), ones).sum())
 
 
-def decay(x: np.ndarray, f: int) -> np.ndarray:
-    """``sign(x) * ((|x| * f) >> 12)``: multiply by ``f / 4096``, rounding toward zero."""
-    return np.sign(x) * ((np.abs(x) * f) >> 12)
-
-
-def wrap24(x: np.ndarray) -> np.ndarray:
-    return ((x + 2 ** 23) % U_MOD) - 2 ** 23
-
-
 def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
                        schedule: str = "aligned", record_vmem=None) -> SimResult:
     """Run ``net`` on frames ``x`` ``[B, *input_shape]`` (float, encoded with the Input's
@@ -142,19 +135,13 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
                 counts["groups"][gname]["steps_active"] += int(ev > 0)
                 a += shift(synapse(g, src), g.exp)
             qz = p.q
-            pre_u = decay(u, 4096 - (int(qz.du) + 1)) + (a << 6)
-            u = wrap24(pre_u)
-            theta = (p.channel_param(qz.vth_mant) << 6).reshape(bc)
+            theta = shifted_vth(p.channel_param(qz.vth_mant)).reshape(bc)
             bias = (p.channel_param(qz.bias_mant) << int(qz.bias_exp)).reshape(bc)
-            pre_v = decay(v, 4096 - int(qz.dv)) + u + bias
-            if p.node.reset == "subtract":
-                pre_v = pre_v - theta * s_prev
-            v = np.clip(pre_v, -V_MAX, V_MAX)
-            s = (v > theta).astype(np.int64)
+            st = lif_step(u, v, s_prev, a, du=int(qz.du), dv=int(qz.dv), theta=theta,
+                          bias=bias, reset=p.node.reset)
+            u, v, s, pre_u, pre_v = st.u, st.v, st.s, st.pre_u, st.pre_v
             if n in rec:
-                vmem[n].append(v.copy())
-            if p.node.reset == "zero":
-                v = np.where(s > 0, 0, v)
+                vmem[n].append(st.v_fire.copy())
             c = counts["pops"][n]
             c["spikes"] += int(s.sum())
             c["saturations"] += int((np.abs(pre_v) > V_MAX).sum())

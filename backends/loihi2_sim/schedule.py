@@ -19,8 +19,7 @@ steps needs ``T + depth`` steps.
 from __future__ import annotations
 
 from nircompile.errors import UserError
-
-MAX_DELAY = 62
+from nircompile.intsem import MAX_DELAY
 
 
 def depths(net) -> dict[str, int]:
@@ -74,12 +73,3 @@ def lags(net, schedule: str, timesteps: int):
     depth = max(lat.values(), default=0)
     return lag, lat, depth, int(timesteps) + depth
 
-
-def is_balanced(net) -> bool:
-    lat = {net.input: 0}
-    for n, p in net.pops.items():
-        arr = {lat[net.groups[g].src] + 1 + net.groups[g].delay for g in p.groups}
-        if len(arr) != 1 or p.start_offset != next(iter(arr)):
-            return False
-        lat[n] = next(iter(arr))
-    return True

@@ -1,0 +1,1 @@
+"""Test-only helpers (import as ``helpers.X``); not part of the library."""

@@ -1,0 +1,44 @@
+"""Run the ONNX export in onnxruntime step by step (test-only code)."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnxruntime as ort
+
+from nircompile.backends.loihi2_sim.network import build_network
+from nircompile.backends.onnx_export import encode_input
+
+
+def run_onnx(model, graph, x: np.ndarray, timesteps: int, bits: int | None = None):
+    """Run ``model`` for ``timesteps`` steps in onnxruntime on float frames ``x``; returns
+    ``(spikes, vmem, states)``: per population ``[T, B, ...]`` uint8 spikes and int32
+    voltages after the reset of each step (``P:v_next``), and the final state per name."""
+    net = build_network(graph)
+    x = np.asarray(x, np.float32)
+    if tuple(x.shape) == tuple(net.input_shape):
+        x = x[None]
+    q = encode_input(x, bits if bits is not None else net.encoding_bits)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(model.SerializeToString(), so,
+                                providers=["CPUExecutionProvider"])
+    B = q.shape[0]
+    state = {}
+    for p, pop in net.pops.items():
+        shp = (B, *pop.shape)
+        state[f"{p}:u"] = np.zeros(shp, np.int32)
+        state[f"{p}:v"] = np.zeros(shp, np.int32)
+        state[f"{p}:s"] = np.zeros(shp, np.uint8)
+    out_names = [o.name for o in sess.get_outputs()]
+    spikes = {p: [] for p in net.pops}
+    vmem = {p: [] for p in net.pops}
+    for _ in range(timesteps):
+        res = dict(zip(out_names, sess.run(out_names, {"input_q": q, **state})))
+        for k in list(state):
+            state[k] = res[f"{k}_next"]
+        for p in net.pops:
+            spikes[p].append(res[f"{p}:s_next"])
+            vmem[p].append(res[f"{p}:v_next"])
+    return ({p: np.stack(v) for p, v in spikes.items()},
+            {p: np.stack(v) for p, v in vmem.items()}, state)
