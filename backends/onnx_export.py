@@ -6,7 +6,7 @@ schedule of ``loihi2-sim``), with integer ONNX operators only, and is checked by
 
 * input ``input_q`` (uint8 ``[B, *input_shape]``): the graded input spikes
   ``clip(rint(x * (2**b - 1)), 0, 2**b - 1)`` with ``b = Input.encoding_bits`` (<= 8);
-  :func:`encode_input` computes it;
+  ``nircompile.intsem.encode_input(x, b, numpy.uint8)`` computes it;
 * per population ``P`` (LIF name), state inputs ``P:u``, ``P:v`` (int32, the 24-bit current
   and voltage) and ``P:s`` (uint8, the spikes of the previous step), and the same three as
   outputs ``P:u_next``, ``P:v_next``, ``P:s_next``; start from zeros and feed the outputs back;
@@ -26,7 +26,7 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.intsem import (DECAY_ONE, LOIHI2, STATE_SHIFT, V_MAX, current_factor,
-                               encode_input as _encode, input_levels, theta as shifted_vth,
+                               input_levels, theta as shifted_vth,
                                voltage_factor)
 
 OPSET = 17
@@ -40,12 +40,6 @@ def _onnx():
         from nircompile.errors import MissingDependency
         raise MissingDependency("the onnx target needs onnx: pip install 'onnx>=1.16'") from exc
     return onnx, TensorProto, helper, numpy_helper
-
-
-def encode_input(x: np.ndarray, bits: int) -> np.ndarray:
-    """The model's ``input_q`` for float frames ``x``: :func:`nircompile.intsem.encode_input`
-    as uint8."""
-    return _encode(x, bits, np.uint8)
 
 
 class _Builder:
@@ -81,7 +75,7 @@ class _Builder:
     def i64(self, x):
         return self.op("Cast", [x], to=self.TP.INT64)
 
-    def shift(self, x: str, e: int) -> str:
+    def shift_node(self, x: str, e: int) -> str:
         """``x << e`` (e >= 0) or floor ``x >> -e`` on int64."""
         if e == 0:
             return x
@@ -91,7 +85,7 @@ class _Builder:
         m = self.op("Mod", [x, k], fmod=0)            # in [0, 2**-e): floor remainder
         return self.op("Div", [self.op("Sub", [x, m]), k])  # exact division
 
-    def decay(self, x: str, f: int) -> str:
+    def decay_node(self, x: str, f: int) -> str:
         """:func:`nircompile.intsem.decay` on int64: ``sign(x) * ((|x| * f) >> decay_bits)``."""
         ab = self.op("Mul", [self.op("Abs", [x]), self.const(f, np.int64)])
         q = self.op("Div", [ab, self.const(DECAY_ONE, np.int64)])   # non-negative: floor
@@ -126,7 +120,7 @@ def _synapse(b: _Builder, grp, x: str) -> str:
         acc = _conv_transpose(b, grp, node, w, x)
     else:  # pragma: no cover - build_network only makes these groups
         raise UserError(f"ONNX export: {grp.name} ({node.op}) has no integer form")
-    return b.shift(b.i64(acc), int(node.weight_exp))
+    return b.shift_node(b.i64(acc), int(node.weight_exp))
 
 
 def _conv_transpose(b: _Builder, grp, node, w: np.ndarray, x: str) -> str:
@@ -193,13 +187,13 @@ def build_model(graph, name: str = "nircompile_step"):
         u_prev = b.i64(f"{pname}:u")
         v_prev = b.i64(f"{pname}:v")
         # intsem.lif_step: u = wrap(decay(u, current_factor(du)) + (a << STATE_SHIFT))
-        pre_u = b.op("Add", [b.decay(u_prev, current_factor(q.du)),
+        pre_u = b.op("Add", [b.decay_node(u_prev, current_factor(q.du)),
                              b.op("Mul", [a, b.const(2 ** STATE_SHIFT, np.int64)])])
         half = b.const(LOIHI2.state_modulus // 2, np.int64)
         u = b.op("Sub", [b.op("Mod", [b.op("Add", [pre_u, half]),
                                       b.const(LOIHI2.state_modulus, np.int64)], fmod=0), half])
         # v = saturate(decay(v, voltage_factor(dv)) + u + bias [- theta * s_prev])
-        pre_v = b.op("Add", [b.op("Add", [b.decay(v_prev, voltage_factor(q.dv)), u]),
+        pre_v = b.op("Add", [b.op("Add", [b.decay_node(v_prev, voltage_factor(q.dv)), u]),
                              b.const(bias, np.int64)])
         theta_c = b.const(theta, np.int64)
         if pop.node.reset == "subtract":

@@ -12,7 +12,8 @@ from helpers.snn import save_checkpoint
 import onnx
 from nircompile.backends.loihi2_sim import simulate
 from helpers.onnx_run import run_onnx
-from nircompile.backends.onnx_export import build_model, encode_input
+from nircompile.backends.onnx_export import build_model
+from nircompile.intsem import encode_input
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
                            Linear, LIFQuant, Output, SumPool2d)
@@ -125,7 +126,7 @@ def test_interface_and_encoding():
     outs = {o.name for o in model.graph.output}
     assert {"output.0", "output.1", "l1:u_next", "l1:v_next", "l1:s_next"} <= outs
     x = np.array([0.0, 0.5, 1.0, 2.0, -1.0, 0.002])
-    np.testing.assert_array_equal(encode_input(x, 8), [0, 128, 255, 255, 0, 1])
+    np.testing.assert_array_equal(encode_input(x, 8, np.uint8), [0, 128, 255, 255, 0, 1])
 
 
 def test_refuses_unquantized_graph():

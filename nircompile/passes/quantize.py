@@ -1,16 +1,9 @@
 """Quantization of a lowered graph to the fixed-point neuron model (``docs/quantization.md``).
 
-Integer semantics (implemented bit-exactly by ``backends/loihi2_sim``, not here), per
-population with synapse groups ``g`` and timestep ``t``::
-
-    a[t] = sum_g shift(sum_i weight_mant_gi * s_i, weight_exp_g)   # shift: << e, or floor(/2**-e)
-    u[t] = wrap24(decay(u[t-1], 4096 - (du + 1)) + (a[t] << 6))     # du = 4095: u = a << 6
-    v[t] = clamp(decay(v[t-1], 4096 - dv) + u[t] + (bias_mant << bias_exp) - theta * s[t-1],
-                 -(2**23 - 1), 2**23 - 1)                           # subtract reset
-    s[t] = v[t] > theta,  theta = vth_mant << 6
-
-``s_i`` are binary spikes, or for groups reading the ``Input`` the graded payload
-``q = clip(round(x * (2**b - 1)), 0, 2**b - 1)`` (``b = Input.encoding_bits``).
+Integer semantics: :mod:`nircompile.intsem` (decay toward zero with 12-bit factors, 24-bit
+``u`` wrap and ``v`` saturation, ``a << 6``, ``theta = vth_mant << 6``, graded input
+``q = clip(rint(x * (2**b - 1)), 0, 2**b - 1)`` with ``b = Input.encoding_bits``); the ranges
+below are the bit widths of :data:`nircompile.intsem.LOIHI2`.
 
 Float -> integer map with the population scale ``S`` (per channel ``c``): ``v_int ~ 64 S m``,
 so ``weight_mant * 2**e ~ W * S`` (``W * S / (2**b - 1)`` for graded input),
@@ -53,6 +46,7 @@ import time
 import numpy as np
 
 from nircompile.errors import UserError
+from nircompile.intsem import DECAY_ONE, LOIHI2, STATE_SHIFT, V_MAX, encode_input, input_levels
 from nircompile.ir import (Conv2d, ConvTranspose2d, Graph, Input, LIFQuant,
                            Linear, SumPool2d)
 
@@ -60,10 +54,11 @@ from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
 from .lower import check_lowered, group_source
 
-V_MAX = 2 ** 23 - 1
-VTH_MAX = 2 ** 17 - 1
-BIAS_MANT_MIN, BIAS_MANT_MAX, BIAS_EXP_MAX = -4096, 4095, 7
-W_MANT_MAX = 127
+VTH_MAX = LOIHI2.vth_max
+BIAS_MANT_MIN, BIAS_MANT_MAX, BIAS_EXP_MAX = (LOIHI2.bias_mant_min, LOIHI2.bias_mant_max,
+                                              LOIHI2.bias_exp_max)
+W_MANT_MAX = LOIHI2.weight_mant_max
+UNIT = 2 ** STATE_SHIFT   #: one unit of ``v`` per unit of ``a`` (``a << 6``)
 MODES = ("per-channel", "per-population")
 
 
@@ -123,8 +118,7 @@ def quantize_bias(b: np.ndarray) -> tuple[np.ndarray, int]:
 def quantize_input(x: np.ndarray, bits: int) -> np.ndarray:
     """The frame as the float executor sees it after graded-spike encoding:
     ``clip(round(x * (2**b - 1)), 0, 2**b - 1) / (2**b - 1)``."""
-    L = 2 ** bits - 1
-    return (np.clip(np.rint(np.asarray(x, np.float64) * L), 0, L) / L).astype(np.float32)
+    return (encode_input(x, bits, np.float64) / input_levels(bits)).astype(np.float32)
 
 
 def _channels_rounded_to_zero(node, target: np.ndarray, mant: np.ndarray) -> list[int]:
@@ -142,7 +136,7 @@ def _channels_rounded_to_zero(node, target: np.ndarray, mant: np.ndarray) -> lis
 def _dv(beta) -> tuple[int, bool]:
     b = np.clip(np.asarray(beta, np.float64), 0.0, 1.0)
     uniform = bool(np.all(b == b.flat[0])) if b.size else True
-    return int(np.clip(np.rint((1.0 - float(b.mean())) * 4096), 0, 4095)), uniform
+    return int(np.clip(np.rint((1.0 - float(b.mean())) * DECAY_ONE), 0, DECAY_ONE - 1)), uniform
 
 
 class Quantize:
@@ -237,12 +231,12 @@ class Quantize:
         else:
             mmax = np.maximum(st["max_abs_mem"], thr)
             imax = st["max_abs_in"]
-        cap = V_MAX / (self.headroom * 64 * mmax)
+        cap = V_MAX / (self.headroom * UNIT * mmax)
         with np.errstate(divide="ignore"):
-            cap = np.minimum(cap, np.where(imax > 0, V_MAX / (self.headroom * 64 * imax), np.inf))
+            cap = np.minimum(cap, np.where(imax > 0, V_MAX / (self.headroom * UNIT * imax), np.inf))
             cap = np.minimum(cap, VTH_MAX / thr)
             cap = np.minimum(cap, np.where(bias != 0, BIAS_MANT_MAX * 2 ** BIAS_EXP_MAX /
-                                           (64 * np.abs(bias)), np.inf))
+                                           (UNIT * np.abs(bias)), np.inf))
         has_pool = any(isinstance(graph.node(g), SumPool2d) for g in groups)
         mode = "per-population" if has_pool else self.mode
         if mode == "per-population":
@@ -309,15 +303,15 @@ class Quantize:
         vth = np.clip(np.rint(vth_float), 0, VTH_MAX).astype(np.int64)
         if mode == "per-population" and np.all(vth == vth[0]):
             vth = vth[:1]
-        bmant, bexp = quantize_bias(64 * S * bias)
+        bmant, bexp = quantize_bias(UNIT * S * bias)
         dv, uniform = _dv(lif.beta)
         if not uniform:
             self.warnings.append(f"{n}: per-channel beta is not representable (one dv per "
                                  "population); using the mean beta")
-        lif.quant = LIFQuant(du=4095, dv=dv, vth_mant=vth, bias_mant=bmant, bias_exp=int(bexp),
+        lif.quant = LIFQuant(du=DECAY_ONE - 1, dv=dv, vth_mant=vth, bias_mant=bmant, bias_exp=int(bexp),
                              scale=S)
-        hv = float(V_MAX / (64 * np.max(S * mmax)))
-        hu = float(V_MAX / (64 * np.max(S * imax))) if np.max(imax) > 0 else float("inf")
+        hv = float(V_MAX / (UNIT * np.max(S * mmax)))
+        hu = float(V_MAX / (UNIT * np.max(S * imax))) if np.max(imax) > 0 else float("inf")
         if hv <= 1 or hu <= 1:
             self.warnings.append(f"{n}: headroom {min(hv, hu):.2f} <= 1; |v| may saturate")
         return {"mode": mode, "scale_min": float(S.min()), "scale_max": float(S.max()),
@@ -370,9 +364,9 @@ def dequantize(graph: Graph) -> Graph:
         pshape = (-1,) + (1,) * (len(shape) - 1)
         vth = np.broadcast_to(np.asarray(q.vth_mant, np.float64), S.shape)
         lif.threshold = (vth / S).reshape(pshape).astype(np.float32)
-        lif.bias = ((np.asarray(q.bias_mant, np.float64) * 2.0 ** q.bias_exp) / (64 * S)) \
+        lif.bias = ((np.asarray(q.bias_mant, np.float64) * 2.0 ** q.bias_exp) / (UNIT * S)) \
             .reshape(pshape).astype(np.float32)
-        lif.beta = np.asarray(1.0 - q.dv / 4096.0, np.float32)
+        lif.beta = np.asarray(1.0 - q.dv / DECAY_ONE, np.float32)
         for grp in g.inputs(n):
             node = g.node(grp)
             if node.weight_mant is None:

@@ -6,7 +6,7 @@ import numpy as np
 import onnxruntime as ort
 
 from nircompile.backends.loihi2_sim.network import build_network
-from nircompile.backends.onnx_export import encode_input
+from nircompile.intsem import encode_input
 
 
 def run_onnx(model, graph, x: np.ndarray, timesteps: int, bits: int | None = None):
@@ -17,7 +17,7 @@ def run_onnx(model, graph, x: np.ndarray, timesteps: int, bits: int | None = Non
     x = np.asarray(x, np.float32)
     if tuple(x.shape) == tuple(net.input_shape):
         x = x[None]
-    q = encode_input(x, bits if bits is not None else net.encoding_bits)
+    q = encode_input(x, bits if bits is not None else net.encoding_bits, np.uint8)
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.inter_op_num_threads = 1
