@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nircompile.geometry import block_taps
+
 from .bounds import relay_free_bound
 from .cost import (RESOURCES, Tiling, consumer_fanout, coupled_lower_bound, lens,
                    lower_bound, max_channel_block, tile_usage)
@@ -71,10 +73,9 @@ def coupled_bounds(net: Network, prof) -> dict[str, dict]:
 
 
 def _connections(t: Tiling, g) -> np.ndarray:
-    from .cost import axis_stats
-    C, H, W = t.pop.shape
-    _, ty = axis_stats(g.ay, t.bh)
-    _, tx = axis_stats(g.ax, t.bw)
+    """Synapses of every tile of ``t`` in group ``g`` (:mod:`nircompile.geometry`)."""
+    C = t.pop.shape[0]
+    ty, tx = block_taps(g.ay, t.bh), block_taps(g.ax, t.bw)
     return ((lens(C, t.nc) * g.cin_per_group)[:, None, None] * ty[None, :, None]
             * tx[None, None, :]).astype(np.float64)
 

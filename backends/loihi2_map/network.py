@@ -19,48 +19,13 @@ population (depthwise 1x1, graded, see :mod:`.fanin`).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from functools import lru_cache
 
 import numpy as np
 
 from nircompile.errors import UserError
+from nircompile.geometry import Axis, spatial_axes, tap_matrix  # noqa: F401 (index rule)
 from nircompile.ir import (LIF, Add, BatchNorm2d, Concat, Conv2d, ConvTranspose2d,
                            Flatten, Graph, GroupNorm, Input, Linear, SumPool2d)
-
-
-@dataclass(frozen=True)
-class Axis:
-    """One spatial axis of a group: output index ``o`` reads input ``i`` through tap ``m`` when
-    ``i = s*o + d*m - p`` (conv) or ``o = s*i + d*m - p`` (transposed)."""
-
-    n_in: int
-    n_out: int
-    k: int = 1
-    s: int = 1
-    p: int = 0
-    d: int = 1
-    transposed: bool = False
-
-
-@lru_cache(maxsize=4096)
-def tap_matrix(ax: Axis) -> np.ndarray:
-    """``T[o, i]`` = number of kernel taps connecting input ``i`` to output ``o``."""
-    T = np.zeros((ax.n_out, ax.n_in), np.int32)
-    m = np.arange(ax.k)
-    if not ax.transposed:
-        o = np.arange(ax.n_out)[:, None]
-        i = ax.s * o + ax.d * m[None, :] - ax.p
-        oo = np.broadcast_to(o, i.shape)
-        ok = (i >= 0) & (i < ax.n_in)
-        np.add.at(T, (oo[ok], i[ok]), 1)
-    else:
-        i = np.arange(ax.n_in)[:, None]
-        o = ax.s * i + ax.d * m[None, :] - ax.p
-        ii = np.broadcast_to(i, o.shape)
-        ok = (o >= 0) & (o < ax.n_out)
-        np.add.at(T, (o[ok], ii[ok]), 1)
-    T.setflags(write=False)
-    return T
 
 
 @dataclass
@@ -173,29 +138,13 @@ def _group_of_node(graph, shapes, name, node, src, src_shape, c0, c1, flat_from)
         return Group(name=name, kind="linear", src=src, src_c0=c0, src_c1=c1, c_out=out[0],
                      conv_groups=1, ay=Axis(hs, 1, hs), ax=Axis(ws, 1, ws), delay=delay,
                      node=name, node_c0=0)
-    if isinstance(node, Conv2d):
-        kh, kw = node.weight.shape[2:]
-        return Group(name=name, kind="conv", src=src, src_c0=c0, src_c1=c1, c_out=out[0],
-                     conv_groups=int(node.groups),
-                     ay=Axis(hs, out[1], kh, node.stride[0], node.padding[0], node.dilation[0]),
-                     ax=Axis(ws, out[2], kw, node.stride[1], node.padding[1], node.dilation[1]),
-                     delay=delay, node=name)
-    if isinstance(node, ConvTranspose2d):
-        kh, kw = node.weight.shape[2:]
-        return Group(name=name, kind="convt", src=src, src_c0=c0, src_c1=c1, c_out=out[0],
-                     conv_groups=int(node.groups),
-                     ay=Axis(hs, out[1], kh, node.stride[0], node.padding[0], node.dilation[0],
-                             True),
-                     ax=Axis(ws, out[2], kw, node.stride[1], node.padding[1], node.dilation[1],
-                             True),
-                     delay=delay, node=name)
-    if isinstance(node, SumPool2d):  # AvgPool2d included
-        kh, kw = node.kernel_size
-        return Group(name=name, kind="pool", src=src, src_c0=c0, src_c1=c1, c_out=out[0],
-                     conv_groups=c1 - c0,
-                     ay=Axis(hs, out[1], kh, node.stride[0], node.padding[0]),
-                     ax=Axis(ws, out[2], kw, node.stride[1], node.padding[1]),
-                     delay=delay, node=name)
+    kinds = ((ConvTranspose2d, "convt"), (Conv2d, "conv"), (SumPool2d, "pool"))  # Avg incl.
+    kind = next((k for cls, k in kinds if isinstance(node, cls)), None)
+    if kind is not None:
+        ay, ax = spatial_axes(node, src_shape, out)
+        return Group(name=name, kind=kind, src=src, src_c0=c0, src_c1=c1, c_out=out[0],
+                     conv_groups=c1 - c0 if kind == "pool" else int(node.groups),
+                     ay=ay, ax=ax, delay=delay, node=name)
     raise UserError(f"{name}: {node.op} is not a synapse the mapper knows")
 
 

@@ -4,7 +4,7 @@
   input pixel), the number of synapses it actually drives (borders, stride and padding
   included), summed over the simulated steps. Counted exactly by both engines; for binary
   groups these are accumulate-only ops (AC), for the graded first layer they are MACs.
-* ``macs_paper`` / ``connections``: :func:`nircompile.reports.static.layer_counts` per group
+* ``macs_paper`` / ``connections``: :func:`nircompile.geometry.layer_counts` per group
   (paper convention ``C_in/groups * k^2 * C_out * H_out * W_out``; true synapses). A layer
   split into several groups (one per concatenated source) sums back to the original layer.
 * A population row sums the groups that drive it (its input synapses, the convention of the
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nircompile.reports.static import layer_counts
+from nircompile.geometry import layer_counts
 
 from .network import Network
 

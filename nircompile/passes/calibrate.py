@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from nircompile.executor import FloatExecutor, as_batch
+from nircompile.geometry import layer_counts
 from nircompile.ir import Graph
 
 
@@ -139,21 +140,12 @@ def graph_accepts(graph: Graph, shape: tuple[int, ...]) -> bool:
 
 
 def synapse_macs_per_step(graph: Graph) -> int:
-    """Multiply-accumulates of one timestep (true connection count, dense input)."""
-    from nircompile.ir import Conv2d, ConvTranspose2d, Linear, SumPool2d
+    """Multiply-accumulates of one timestep with every input non-zero, counted on the
+    synapses that exist (the ``connections`` of :func:`nircompile.geometry.layer_counts`,
+    summed over the synapse nodes): the cost unit of the calibration budget."""
     shapes = graph.infer_shapes()
-    total = 0
-    for n, node in graph.items():
-        if isinstance(node, Conv2d):
-            total += int(np.prod(shapes[n])) * node.weight[0].size
-        elif isinstance(node, ConvTranspose2d):
-            total += int(np.prod(shapes[graph.inputs(n)[0]])) * node.weight.shape[1] * \
-                int(np.prod(node.weight.shape[2:]))
-        elif isinstance(node, Linear):
-            total += node.weight.size
-        elif isinstance(node, SumPool2d):
-            total += int(np.prod(shapes[n])) * node.kernel_size[0] * node.kernel_size[1]
-    return total
+    return sum(layer_counts(node, shapes[graph.inputs(n)[0]], shapes[n])[1]
+               for n, node in graph.items() if node.is_synapse)
 
 
 def choose_crop(graph: Graph, frames: int, timesteps: int, runs: int,

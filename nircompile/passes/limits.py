@@ -40,7 +40,8 @@ from pathlib import Path
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import Conv2d, ConvTranspose2d, Graph, Linear, SumPool2d
+from nircompile.geometry import fan_in, fan_in_text, taps_per_pixel
+from nircompile.ir import Graph, Linear
 
 REQUIRED = {
     "constants": ["cores_per_chip", "usable_cores", "mesh_rows", "mesh_cols",
@@ -125,46 +126,13 @@ def _ceil_div(a, b):
     return -(-a // b)
 
 
-def group_fan_in(node) -> int:
-    """Synapses per target neuron of one synapse group."""
-    if isinstance(node, Conv2d):
-        return int(node.weight.shape[1] * node.weight.shape[2] * node.weight.shape[3])
-    if isinstance(node, ConvTranspose2d):
-        kh, kw = node.weight.shape[2:]
-        return int(node.weight.shape[0] // node.groups * _ceil_div(kh, node.stride[0])
-                   * _ceil_div(kw, node.stride[1]))
-    if isinstance(node, Linear):
-        return int(node.weight.shape[1])
-    if isinstance(node, SumPool2d):
-        return int(node.kernel_size[0] * node.kernel_size[1])
-    raise TypeError(type(node).__name__)
-
-
 def group_input_axons(node, profile) -> int:
     """Input axons one target neuron's tile needs for one synapse group: its fan-in, or with
     ``population_axons`` for a conv, transposed conv or pool, its kernel taps (one axon per
     presynaptic pixel)."""
-    fan = group_fan_in(node)
     if not profile.get("population_axons") or isinstance(node, Linear):
-        return fan
-    if isinstance(node, Conv2d):
-        return fan // int(node.weight.shape[1])
-    if isinstance(node, ConvTranspose2d):
-        return fan // int(node.weight.shape[0] // node.groups)
-    return fan
-
-
-def _fan_in_text(node) -> str:
-    if isinstance(node, Conv2d):
-        c, kh, kw = node.weight.shape[1:]
-        return f"{c}x{kh}x{kw}"
-    if isinstance(node, ConvTranspose2d):
-        kh, kw = node.weight.shape[2:]
-        return (f"{node.weight.shape[0] // node.groups}x{_ceil_div(kh, node.stride[0])}x"
-                f"{_ceil_div(kw, node.stride[1])}")
-    if isinstance(node, Linear):
-        return str(node.weight.shape[1])
-    return f"{node.kernel_size[0]}x{node.kernel_size[1]}"
+        return fan_in(node)
+    return taps_per_pixel(node)
 
 
 def check_limits(graph: Graph, profile: Profile) -> tuple[list[dict], dict]:
@@ -183,7 +151,7 @@ def check_limits(graph: Graph, profile: Profile) -> tuple[list[dict], dict]:
     for n in graph.lif_names():
         lif = graph.node(n)
         groups = [g for g in graph.inputs(n) if graph.node(g).is_synapse]
-        fans = {g: group_fan_in(graph.node(g)) for g in groups}
+        fans = {g: fan_in(graph.node(g)) for g in groups}
         fan = sum(fans.values())
         axons = sum(group_input_axons(graph.node(g), P) for g in groups)
         neurons = int(np.prod(shapes[n]))
@@ -193,7 +161,7 @@ def check_limits(graph: Graph, profile: Profile) -> tuple[list[dict], dict]:
         pops[n] = {"neurons": neurons, "fan_in": fan, "groups": fans,
                    "tile_input_axons": axons, "tile_synapse_bits": mem_bits,
                    "min_cores_by_neurons": cores}
-        detail = " + ".join(f"{g} {_fan_in_text(graph.node(g))}={fans[g]:,}" for g in groups)
+        detail = " + ".join(f"{g} {fan_in_text(graph.node(g))}={fans[g]:,}" for g in groups)
         if axons > P["input_axons_per_core"]:
             add(n, "input_axons", axons, P["input_axons_per_core"],
                 f"{n}: fan-in {fan:,} ({detail}) needs {axons:,} input axons for the smallest "

@@ -46,6 +46,7 @@ import time
 import numpy as np
 
 from nircompile.errors import UserError
+from nircompile.geometry import fan_in
 from nircompile.intsem import DECAY_ONE, LOIHI2, STATE_SHIFT, V_MAX, encode_input, input_levels
 from nircompile.ir import (Conv2d, ConvTranspose2d, Graph, Input, LIFQuant,
                            Linear, SumPool2d)
@@ -256,8 +257,7 @@ class Quantize:
         # only adds headroom) so that its largest mantissa is exactly 127 (full 8-bit range).
         big = [g for g in groups if not isinstance(graph.node(g), SumPool2d)]
         if big:
-            from .limits import group_fan_in
-            g0 = max(big, key=lambda g: group_fan_in(graph.node(g)))
+            g0 = max(big, key=lambda g: fan_in(graph.node(g)))
             node = graph.node(g0)
             k = 1.0 / L if isinstance(graph.node(group_source(graph, g0)), Input) else 1.0
             m = float(np.max(np.abs(_out_axis_scale(node, node.weight.astype(np.float64), S)))) * k
