@@ -355,4 +355,6 @@ def trace(model: nn.Module, input_shape) -> Graph:
     gm = fx.GraphModule(root, fx_graph)
     graph = _Translator(root, gm, input_shape).run()
     graph.check()
+    roles = getattr(model, "output_roles", None) or ()
+    graph.meta["output_roles"] = {o: str(r) for o, r in zip(graph.output_names(), roles) if r}
     return graph

@@ -105,6 +105,9 @@ class SpikingBEVDetector(nn.Module):
     """
 
     block_of = staticmethod(block_of)  # paper block of a module path, read by reports
+    #: role of each output (keypoint heatmap, box, rotation): the traced graph records it in
+    #: ``graph.meta["output_roles"]``; a "heatmap" output gets peak agreement in the reports
+    output_roles = ("heatmap", None, None)
 
     def __init__(self, width: float = 1.0, in_channels: int = 11, input_size: int = 320,
                  timesteps: int = 13, gn_groups: int = 8, variant: str = "spike",

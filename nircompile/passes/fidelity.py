@@ -11,6 +11,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from nircompile.ir import LIF
+
 
 class SpikeTally:
     """:func:`compare_spikes`, accumulated one timestep at a time (so that neither run's whole
@@ -134,16 +136,19 @@ def keypoint_agreement(ref: np.ndarray, test: np.ndarray, min_rate: float = 0.3,
 
 
 def keypoint_layer(graph) -> str | None:
-    """The LIF read by the graph's first Output when that output has one channel (the
-    detector's keypoint heatmap); None otherwise."""
-    from nircompile.ir import LIF
-    outs = graph.output_names()
-    if not outs:
-        return None
-    (src,) = graph.inputs(outs[0])
-    shapes = graph.infer_shapes()
-    if isinstance(graph.node(src), LIF) and len(shapes[src]) == 3 and shapes[src][0] == 1:
-        return src
+    """The LIF read by the first Output the model marked as a peak heatmap
+    (``graph.meta["output_roles"][output] == "heatmap"``, set by the frontend from the
+    model's ``output_roles``) when it is a one-channel ``(1, H, W)`` spike map; None when no
+    output has that role."""
+    roles = graph.meta.get("output_roles") or {}
+    shapes = None
+    for o in graph.output_names():
+        if roles.get(o) != "heatmap":
+            continue
+        (src,) = graph.inputs(o)
+        shapes = shapes or graph.infer_shapes()
+        if isinstance(graph.node(src), LIF) and len(shapes[src]) == 3 and shapes[src][0] == 1:
+            return src
     return None
 
 
