@@ -30,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from nircompile.errors import UserError
+from nircompile.geometry import transpose_to_conv_weight
 from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Flatten,
                            Graph, Input, Linear, Output, SumPool2d)
 
@@ -158,15 +159,6 @@ def _conv_from_transpose(node: ConvTranspose2d, name: str) -> tuple[np.ndarray, 
         raise UserError(f"NIR export: {name} (ConvTranspose2d) has padding {node.padding} larger "
                         "than its dilated kernel; no NIR Conv2d equals it")
     return transpose_to_conv_weight(node.weight, node.groups), pad
-
-
-def transpose_to_conv_weight(w: np.ndarray, groups: int) -> np.ndarray:
-    """ConvTranspose2d weight ``[Cin, Cout/g, kh, kw]`` -> the Conv2d weight
-    ``[Cout, Cin/g, kh, kw]`` computing the same stride-1 map (flip + per-group transpose)."""
-    cin, coutg = w.shape[:2]
-    ws = w.reshape(groups, cin // groups, coutg, *w.shape[2:])
-    ws = ws.transpose(0, 2, 1, 3, 4)[..., ::-1, ::-1]
-    return np.ascontiguousarray(ws.reshape(groups * coutg, cin // groups, *w.shape[2:]))
 
 
 def grouped_to_dense(w: np.ndarray, groups: int) -> np.ndarray:

@@ -204,6 +204,16 @@ def _compile(argv) -> int:
     return _guard(args, lambda: _run_compile(args))
 
 
+def _target_services(args, loaded) -> dict:
+    """What the CLI hands a target so that backends import no frontend or other backend:
+    the ``--fit`` model family and the integer bundle writer (``--target loihi2``)."""
+    if args.target != "loihi2":
+        return {}
+    from .frontends.family import family_of
+    return {"family": family_of(loaded.module, loaded.graph),
+            "bundle_writer": _resolve("nircompile.backends.loihi2_sim:write_bundle")}
+
+
 def _check_device(name: str) -> None:
     """``--device``: a torch device this torch build can use."""
     import torch
@@ -242,7 +252,7 @@ def _run_compile(args) -> int:
     run = _resolve(TARGETS[args.target])
     out = OutputDir(args.outdir)
     ctx = RunContext(args=args, graph=loaded.graph, module=loaded.module, x=x, timesteps=T,
-                     out=out, console=console_for(args))
+                     out=out, console=console_for(args), **_target_services(args, loaded))
     ctx.report.update({
         "tool": {"name": "nircompile", "version": __version__},
         "target": args.target,

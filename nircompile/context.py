@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,7 +20,10 @@ class RunContext:
     ``module``: the source ``torch.nn.Module`` when the model came from PyTorch, else None.
     ``x``: input frames ``[B, *input_shape]`` float32, presented at every timestep.
     ``report``: the JSON report; targets add their sections. ``warnings``: lines for the
-    report (never printed loose).
+    report (never printed loose). ``family``: the model family for ``--fit`` (an object with
+    ``graph(width, input_size) -> Graph``, ``name``, ``input_size``), or None.
+    ``bundle_writer``: ``(lowered graph, out) -> files`` writing the integer bundle, or None.
+    The CLI fills both; backends use them without importing a frontend or another backend.
     """
 
     args: argparse.Namespace
@@ -31,6 +35,8 @@ class RunContext:
     report: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     console: object | None = None
+    family: object | None = None
+    bundle_writer: Callable | None = None
 
     def warn(self, msg: str) -> None:
         if msg not in self.warnings:

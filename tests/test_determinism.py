@@ -50,6 +50,8 @@ def test_targets_deterministic_across_runs_and_threads(tmp_path, capsys, target)
     assert ra == rb
     files = sorted(p.name for p in a.iterdir())
     assert files == sorted(p.name for p in b.iterdir())
+    if target == "loihi2":   # the CLI hands the target the bundle writer
+        assert {"network.json", "weights.npz", "mapping.json"} <= set(files)
     for name in files:
         if name != "report.json":
             assert (a / name).read_bytes() == (b / name).read_bytes(), name

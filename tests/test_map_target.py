@@ -8,6 +8,7 @@ import pytest
 
 from nircompile.backends.loihi2_map import fit as fitmod, target
 from nircompile.context import RunContext
+from nircompile.frontends.family import family_of
 from nircompile.outputs import OutputDir
 
 
@@ -20,7 +21,8 @@ def _ctx(tmp_path, name, **kw):
     args = argparse.Namespace(profile=kw.get("profile", "loihi2"), fit=kw.get("fit"),
                               strict=True, firing_rates=None, json=True)
     return RunContext(args=args, graph=g, module=model, x=np.zeros((1, 11, 32, 32), np.float32),
-                      timesteps=13, out=OutputDir(tmp_path / name), console=None)
+                      timesteps=13, out=OutputDir(tmp_path / name), console=None,
+                      family=family_of(model, g))
 
 
 @pytest.fixture

@@ -1,17 +1,17 @@
 """``--fit SYSTEM``: what fits a system's usable cores (chips x ``usable_cores``).
 
-For a model family (the model's class with ``width`` / ``input_size`` constructor kwargs, as
-the seed detector has; found from ``ctx.module`` and ``graph.meta["source"]``): for each width
-multiplier of :data:`WIDTHS` the largest input size (a multiple of :data:`SIZE_STEP`) whose
-mapping fits, by bisection (core count grows with input size). A width's network is traced
-once; other sizes re-infer shapes from the same layers (mapping needs shapes, not weights).
+For a model family (``ctx.family``, handed over by the CLI: an object whose
+``graph(width, input_size)`` gives the traced graph of a family member, see
+``frontends/family.py``): for each width multiplier of :data:`WIDTHS` the largest input size
+(a multiple of :data:`SIZE_STEP`) whose mapping fits, by bisection (core count grows with
+input size). A width's network is built once; other sizes re-infer shapes from the same layers
+(mapping needs shapes, not weights).
 Otherwise (a fixed model): the chips the mapping needs and whether the system holds them.
 The fit search maps the traced stages (float graph) with fan-in relays, like the target.
 """
 
 from __future__ import annotations
 
-import inspect
 import time
 
 from .network import from_graph
@@ -36,43 +36,25 @@ def cores_for(graph, prof, size: int | None = None) -> int | None:
     return sum(x.n_tiles for x in t.values())
 
 
-def _family(ctx):
-    mod = getattr(ctx, "module", None)
-    if mod is None:
-        return None
-    try:
-        params = inspect.signature(type(mod).__init__).parameters
-    except (TypeError, ValueError):
-        return None
-    if "width" not in params or "input_size" not in params:
-        return None
-    kwargs = dict(((ctx.graph.meta.get("source") or {}).get("kwargs")) or {})
-    return type(mod), kwargs
-
-
 def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: int = 1280,
         time_budget_s: float = 240.0) -> dict:
     cap = prof.systems[system]["chips"] * prof.usable_cores
     chips = -(-n_cores // prof.usable_cores)
     res = {"system": system, "usable_cores": cap, "model_cores": n_cores,
            "model_chips": chips, "model_fits": n_cores <= cap}
-    fam = _family(ctx)
+    fam = getattr(ctx, "family", None)
     if fam is None:
         res["summary"] = (f"the model needs {n_cores:,} cores = {chips:,} chips; {system} has "
                           f"{cap:,} usable cores: {'fits' if n_cores <= cap else 'does not fit'}")
         return res
-    from nircompile.frontends.snntorch_fx import trace
-    cls, kwargs = fam
+    size = fam.input_size or 320
     t0 = time.perf_counter()
     rows = []
-    C = tuple(ctx.graph.node(ctx.graph.input_names()[0]).shape)[0]
     for w in widths:
         if time.perf_counter() - t0 > time_budget_s:
             rows.append({"width": w, "skipped": "time budget"})
             continue
-        kw = dict(kwargs, width=w, input_size=64)
-        model = cls(**kw).eval()
-        g = trace(model, (C, 64, 64))
+        g = fam.graph(w, 64)
         lo, hi = 0, max_size // SIZE_STEP   # sizes k * SIZE_STEP; lo fits (0 = none)
         best_cores = None
         while lo < hi:
@@ -84,17 +66,17 @@ def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: in
                 hi = mid - 1
         rows.append({"width": w, "max_input_size": lo * SIZE_STEP or None,
                      "cores": best_cores})
-    res["family"] = f"{cls.__module__}:{cls.__name__}"
+    res["family"] = fam.name
     res["search"] = rows
     res["seconds"] = round(time.perf_counter() - t0, 2)
     fits = [r for r in rows if r.get("max_input_size")]
     full = next((r for r in rows if r["width"] == 1.0), None)
-    at_size = [r for r in fits if r["max_input_size"] >= int(kwargs.get("input_size", 320))]
+    at_size = [r for r in fits if r["max_input_size"] >= size]
     res["summary"] = (
         f"{system} ({cap:,} usable cores): model as given needs {n_cores:,} cores "
         f"({chips:,} chips, {'fits' if n_cores <= cap else 'does not fit'}); "
         f"width 1.0 fits up to {full and full.get('max_input_size')}x"
         f"{full and full.get('max_input_size')}; largest width fitting "
-        f"{kwargs.get('input_size', 320)}x{kwargs.get('input_size', 320)}: "
+        f"{size}x{size}: "
         f"{max((r['width'] for r in at_size), default=None)}")
     return res

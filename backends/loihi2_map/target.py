@@ -2,7 +2,8 @@
 
 Steps: (1) lower and quantize with ``nircompile.passes.pipelines.compile_from_ctx`` when it is
 available (else the traced float graph is mapped stage by stage, with a warning, and no
-bundle is written); (2) write the loihi2-sim bundle (``write_bundle``) when available;
+bundle is written); (2) write the integer bundle with ``ctx.bundle_writer`` (the CLI hands
+over the loihi2-sim bundle writer; this backend does not import another backend);
 (3) map (:mod:`.mapper`) with firing rates from an earlier simulator run in the report
 (``layers[].firing_rate``), else ``--firing-rates`` (per block), else the default rate;
 (4) write ``mapping.json`` and ``core_map.png``, add ``report["mapping"]``; (5) ``--fit SYSTEM``
@@ -71,9 +72,8 @@ def run(ctx) -> int:
         raise UserError(f"--fit {fit_sys!r} is not a system of profile {prof.name}; use one of "
                         f"{', '.join(sorted(prof.systems))}")
     graph, lowered = _lowered(ctx)
-    if lowered:
-        from nircompile.backends.loihi2_sim import write_bundle
-        write_bundle(graph, ctx.out)
+    if lowered and ctx.bundle_writer is not None:
+        ctx.bundle_writer(graph, ctx.out)
     net = from_graph(graph)
     rates, rate_src = _rates(ctx, net)
     t0 = time.perf_counter()
