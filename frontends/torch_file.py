@@ -19,7 +19,6 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -178,11 +177,6 @@ def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | Non
     graph.meta["timesteps"] = int(T) if T is not None else None
     graph.meta["source"] = source
     return LoadedModel(graph=graph, module=model, input_shape=shape, timesteps=T, source=source)
-
-
-def finite_or_raise(x: np.ndarray, what: str) -> None:
-    if not np.isfinite(x).all():
-        raise UserError(f"{what} contains NaN or Inf values; clean the data")
 
 
 def load_from_args(path, args) -> LoadedModel:

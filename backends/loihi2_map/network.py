@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.geometry import Axis, spatial_axes, tap_matrix  # noqa: F401 (index rule)
+from nircompile.geometry import Axis, spatial_axes, tap_matrix  # noqa: F401 (cost, place)
 from nircompile.ir import (LIF, Add, BatchNorm2d, Concat, Conv2d, ConvTranspose2d,
                            Flatten, Graph, GroupNorm, Input, Linear, SumPool2d)
 

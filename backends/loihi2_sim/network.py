@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.intsem import LOIHI2, V_MAX, U_MOD, encode_input, input_levels, shift  # noqa: F401
+from nircompile.intsem import LOIHI2, encode_input, input_levels, shift  # noqa: F401 (fast.py)
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
                            Linear, Output, SumPool2d)
 

@@ -323,11 +323,6 @@ class CheckLowered:
         return graph, False
 
 
-def population_groups(graph: Graph) -> dict[str, list[str]]:
-    """LIF name -> its synapse groups (its inputs), for a lowered graph."""
-    return {n: graph.inputs(n) for n in graph.lif_names()}
-
-
 def group_source(graph: Graph, syn: str) -> str:
     """The spike source of a synapse group (through a Flatten)."""
     (src,) = graph.inputs(syn)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-
 from rich.console import Console
 from rich.table import Table
 
@@ -42,7 +40,3 @@ def print_static(rep: dict, console: Console | None = None) -> None:
           [[b] + [v[c] for c in bcols] for b, v in rep["blocks"].items()], console)
     t = rep["totals"]
     table("Totals", list(t), [[t[k] for k in t]], console)
-
-
-def stderr_console() -> Console:
-    return Console(file=sys.stderr, highlight=False)
