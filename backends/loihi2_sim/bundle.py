@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from nircompile.errors import UserError
+from nircompile.intsem import DECAY_ONE, input_levels
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
                            Linear, LIFQuant, Output, SumPool2d)
 
@@ -76,7 +77,7 @@ def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
             row.update(kernel=list(node.kernel_size), stride=list(node.stride),
                        padding=list(node.padding))
         groups.append(row)
-    top = 2 ** net.encoding_bits - 1
+    top = input_levels(net.encoding_bits)
     doc = {
         "format": FORMAT, "version": VERSION,
         "semantics": "nircompile loihi2-sim integer model v1 (docs/semantics.md)",
@@ -183,7 +184,7 @@ def load_bundle(path) -> Graph:
         c = p["shape"][0]
         bc = (-1,) + (1,) * (len(p["shape"]) - 1)
         thr = (vth / np.maximum(scale, 1e-30)).astype(np.float32)
-        g.add(p["name"], LIF(beta=np.float32(1 - int(p["dv"]) / 4096),
+        g.add(p["name"], LIF(beta=np.float32(1 - int(p["dv"]) / DECAY_ONE),
                              threshold=thr.reshape(bc) if thr.size == c else
                              np.float32(thr.reshape(-1)[0]),
                              reset=p["reset"], quant=q, start_offset=int(p["start_offset"])),

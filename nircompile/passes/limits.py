@@ -8,8 +8,8 @@ every entry is ``{"value": V, "source": "public source"}`` or
 Checks (:func:`check_limits`, per population = LIF and per synapse group), with the
 *smallest legal tile* of a population being one neuron (tiles may split channels and pixels):
 
-* ``fan_in``: synapses per neuron, summed over the population's groups (conv
-  ``C_in/groups * kh * kw``; transposed conv ``C_in/groups * ceil(kh/sh) * ceil(kw/sw)``;
+* ``fan_in``: synapses per neuron (:func:`nircompile.geometry.fan_in`), summed over the
+  population's groups (conv ``C_in/groups * kh * kw``; transposed conv ``C_in/groups * ceil(kh/sh) * ceil(kw/sw)``;
   linear ``N_in``; pooling ``kh * kw``) must not exceed ``input_axons_per_core``: each
   presynaptic neuron of the tile's receptive field arrives on its own input axon, so this is
   also the input axons the smallest tile needs (``input_axons``). With the optional

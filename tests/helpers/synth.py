@@ -1,4 +1,5 @@
-"""Random lowered, quantized graphs (tests, property checks) built directly from integers.
+"""Random lowered, quantized graphs built directly from integers (test-only code: the
+simulator and ONNX property tests).
 
 :func:`random_graph` draws a small network that uses every feature the simulator supports:
 graded input into a conv, 3x3/5x5/1x1 and strided/dilated/grouped convolutions,
