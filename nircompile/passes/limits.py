@@ -9,10 +9,11 @@ Checks (:func:`check_limits`, per population = LIF and per synapse group), with 
 *smallest legal tile* of a population being one neuron (tiles may split channels and pixels):
 
 * ``fan_in``: synapses per neuron (:func:`nircompile.geometry.fan_in`), summed over the
-  population's groups (conv ``C_in/groups * kh * kw``; transposed conv ``C_in/groups * ceil(kh/sh) * ceil(kw/sw)``;
-  linear ``N_in``; pooling ``kh * kw``) must not exceed ``input_axons_per_core``: each
-  presynaptic neuron of the tile's receptive field arrives on its own input axon, so this is
-  also the input axons the smallest tile needs (``input_axons``). With the optional
+  population's groups (conv ``C_in/groups * kh * kw``; transposed conv
+  ``C_in/groups * ceil(kh/sh) * ceil(kw/sw)``; linear ``N_in``; pooling ``kh * kw``) must
+  not exceed ``input_axons_per_core``: each presynaptic neuron of the tile's receptive field
+  arrives on its own input axon, so this is also the input axons the smallest tile needs
+  (``input_axons``). With the optional
   ``population_axons`` (Loihi 2 profile) a conv, transposed-conv or pool group takes one
   axon per presynaptic pixel (the channel is the axon's atom): its input axons are its
   kernel taps per output pixel, not its fan-in.

@@ -56,8 +56,8 @@ def simulate_relays(graph: Graph, x: np.ndarray, timesteps: int) -> dict[str, np
     """Aligned-schedule integer simulation of a lowered graph that may hold relays.
 
     The reference simulator's synapse kernels and the neuron update of
-    :func:`nircompile.intsem.lif_step`; relays follow ``backends/loihi2_map/fanin.py``. Returns LIF name -> uint8 spikes
-    ``[T, B, ...]``.
+    :func:`nircompile.intsem.lif_step`; relays follow ``backends/loihi2_map/fanin.py``.
+    Returns LIF name -> uint8 spikes ``[T, B, ...]``.
     """
     shapes = graph.infer_shapes()
     order = graph.topo_order()
