@@ -51,7 +51,6 @@ def lowered_graph(seed=0):
     return g
 
 
-
 def simulate_relays(graph: Graph, x: np.ndarray, timesteps: int) -> dict[str, np.ndarray]:
     """Aligned-schedule integer simulation of a lowered graph that may hold relays.
 
