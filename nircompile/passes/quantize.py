@@ -249,7 +249,7 @@ class Quantize:
                 cm = _out_channel_max(node, node.weight.astype(np.float64))
                 if cm.max() > 0:
                     wn = np.maximum(wn, cm / cm.max())
-            wn = np.maximum(wn, 1.0 / 128)
+            wn = np.maximum(wn, 1.0 / (W_MANT_MAX + 1))
             alpha = float((cap * wn).min())
             S = alpha / wn
         S = S.astype(np.float64)
