@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import lava as lavamod
 from .bounds import relay_free_bound
 from .cost import (RESOURCES, Tiling, consumer_fanout, coupled_lower_bound, lens,
                    lower_bound, max_channel_block, tile_usage)
@@ -49,6 +50,10 @@ class Mapping:
     coupled: dict[str, dict] = field(default_factory=dict)   # coupled bound per population
     coupled_cores_unsplit: int = 0       # coupled bound of the network before fan-in relays
     any_relays_bound: int | None = 0     # bounds.relay_free_bound: any relay structure
+    basis: str = "search"                # which tiling drives cores/chips/perf: lava | search
+    lava: dict[str, dict] = field(default_factory=dict)   # lava.partition info per population
+    lava_cores: int = 0                  # cores Lava's compiler is predicted to use
+    own_best_cores: int = 0              # the project's partitioner under the hardware limits
 
     @property
     def n_cores(self) -> int:
@@ -128,6 +133,29 @@ def performance(m_net, tilings, pl, tr, rates, prof, timesteps) -> dict:
     }
 
 
+def plan(net: Network, prof, relays: str = "auto", log=None,
+         lam: float = PRODUCER_WEIGHT, own_best: bool = True):
+    """``(tilings, basis, lava_info, lava_cores, own_best_cores)``.
+
+    ``basis`` is the profile's ``partitioner``: ``lava`` takes the tiles Lava's compiler is
+    predicted to make (:mod:`.lava`); ``search`` takes this project's partitioner under the
+    hardware limits (:func:`.partition.partition`, which may add relay populations to
+    ``net``). Both core counts are returned (``own_best=False`` skips the search where the
+    basis is ``lava``; its count is then 0)."""
+    basis = str(getattr(prof, "partitioner", "search") or "search")
+    lava_t, info = lavamod.partition(net, prof)
+    lava_cores = sum(t.n_tiles for t in lava_t.values())
+    if basis == "lava":
+        best = 0
+        if own_best:
+            trial = Network(pops=dict(net.pops), outputs=list(net.outputs), source=net.source)
+            best = sum(t.n_tiles for t in partition(trial, prof, relays=relays,
+                                                    lam=lam).values())
+        return lava_t, basis, info, lava_cores, best
+    tilings = partition(net, prof, relays=relays, log=log, lam=lam)
+    return tilings, basis, info, lava_cores, sum(t.n_tiles for t in tilings.values())
+
+
 def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala-point",
                 timesteps: int = 13, relays: str = "auto",
                 lam: float = PRODUCER_WEIGHT) -> Mapping:
@@ -137,7 +165,7 @@ def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala
     lb0 = sum(lower_bound(p, cons0[p.name], prof)["cores"] for p in net.mapped())
     clb0 = sum(b["cores"] for b in coupled_bounds(net, prof).values())
     anyr = relay_free_bound(net, prof)["cores"] if relays != "off" else clb0
-    tilings = partition(net, prof, relays=relays, log=log, lam=lam)
+    tilings, basis, linfo, lcores, best = plan(net, prof, relays=relays, log=log, lam=lam)
     t1 = time.perf_counter()
     cons = net.consumers()
     usage, bounds = {}, {}
@@ -155,11 +183,15 @@ def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala
     t3 = time.perf_counter()
     return Mapping(net, prof, tilings, usage, bounds, pl, tr, perf, rates, log,
                    {"partition": t1 - t0, "usage": t2 - t1, "place_traffic_perf": t3 - t2},
-                   lb0, coupled_bounds(net, prof), clb0, anyr)
+                   lb0, coupled_bounds(net, prof), clb0, anyr, basis, linfo, lcores, best)
 
 
 def check_limits(m: Mapping) -> list[str]:
-    """Every (core, resource) over its per-core limit, from the exact usage."""
+    """Every (core, resource) over its per-core limit, from the exact usage. With the
+    ``lava`` basis the tiles meet Lava's budgets by construction (:mod:`.lava`); the
+    hardware model's assumed limits are then not checked against them."""
+    if m.basis == "lava":
+        return []
     lim = m.prof.limits()
     bad = []
     for name, u in m.usage.items():

@@ -1,12 +1,16 @@
 """Chip profile for the mapper: every constant with its value and its source (or assumption).
 
 Constants come from the chip profile (``nircompile/profiles/<name>.json`` or a JSON file
-given as ``--profile FILE``), loaded and validated by
-``nircompile.passes.limits.load_profile``. Keys the profile lacks are taken from this
-package's ``data/constants.json`` (each entry documented there with its source or
-``assumption: true``).
-A profile entry is ``{"value": v, "source": "..."}`` or ``{"value": v, "assumption": true}``;
-a bare number is accepted and recorded as ``source: "profile file"``.
+given as ``--profile FILE``), loaded and validated by :func:`nircompile.profile.load_profile`,
+the loader every target uses (this module adds no validation of its own). Keys the profile
+lacks are taken from this package's ``data/constants.json`` (each entry documented there with
+its source or ``assumption: true``).
+
+``partitioner`` says which tiling drives cores, chips, placement, latency and energy:
+``lava`` (the built-in ``loihi2``) predicts what Lava's Loihi 2 compiler does, from the
+``lava_*`` cost-database constants (:mod:`.lava`); ``search`` (``loihi2-optimistic``,
+``loihi1``, and a profile that does not say) is this project's own partitioner under the
+hardware limits (:mod:`.partition`). Both figures are reported either way.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
-from nircompile.errors import UserError
+from nircompile.profile import load_profile
 
 DATA = Path(__file__).with_name("data") / "constants.json"
 
@@ -42,6 +46,14 @@ ALIASES = {
     "dendrite_accumulator_bits": ("dendrite_accumulator_bits",),
     "graded_payload_bits": ("graded_payload_bits", "graded_spike_bits", "max_graded_bits"),
     "population_axons": ("population_axons", "conv_population_axons"),
+    "partitioner": ("partitioner",),
+    "lava_neurons_per_core": ("lava_neurons_per_core",),
+    "lava_neuron_groups_per_core": ("lava_neuron_groups_per_core",),
+    "lava_input_axons_per_core": ("lava_input_axons_per_core",),
+    "lava_axon_map_entries_per_core": ("lava_axon_map_entries_per_core",),
+    "lava_synapse_memory_units_per_core": ("lava_synapse_memory_units_per_core",),
+    "lava_dense_units_per_synapse": ("lava_dense_units_per_synapse",),
+    "lava_conv_units_per_weight": ("lava_conv_units_per_weight",),
 }
 
 
@@ -69,11 +81,10 @@ def _entry(v) -> dict:
 
 
 def _load_raw(name_or_path: str) -> tuple[str, dict, str]:
-    """``(name, raw dict, where)``: the profile as validated by the passes' loader (built-in
-    name or JSON file; a missing, negative or non-numeric value is a UserError there)."""
-    from nircompile.passes.limits import load_profile
+    """``(name, raw dict, where)``: the profile as validated by the core loader (built-in
+    name or JSON file; every bad value is a UserError there)."""
     prof = load_profile(name_or_path)
-    return prof.name, dict(prof.raw), f"nircompile.passes.limits.load_profile ({prof.path})"
+    return prof.name, dict(prof.raw), f"nircompile.profile.load_profile ({prof.path})"
 
 
 def _find(raw: dict, key: str):
@@ -167,17 +178,8 @@ def load(name_or_path: str = "loihi2") -> ChipProfile:
     for mine, theirs in OPS_ALIASES.items():  # the profile's figures win where present
         if theirs in en:
             ops[mine] = dict(_entry(en[theirs]), **{"from": "profile"})
-    prof = ChipProfile(name=name, family=fam, where=where, constants=consts, systems=systems,
+    return ChipProfile(name=name, family=fam, where=where, constants=consts, systems=systems,
                        ops=ops)
-    for key in ("cores_per_chip", "usable_cores", "neurons_per_core", "input_axons_per_core",
-                "output_axons_per_core", "weight_bits"):
-        v = consts[key]["value"]
-        if not isinstance(v, int) or v < 1:
-            raise UserError(f"profile {name}: {key} must be a positive integer, got {v!r}")
-    if prof.usable_cores > prof.mesh[0] * prof.mesh[1]:
-        raise UserError(f"profile {name}: usable_cores {prof.usable_cores} exceed the mesh "
-                        f"{prof.mesh}")
-    return prof
 
 
 def default_rate() -> float:

@@ -11,11 +11,10 @@ adds ``report["mapping"]["fit"]``. ``--strict``: any core over a limit is an err
 
 from __future__ import annotations
 
-import json
 import time
 
-
 from nircompile.errors import UserError
+from nircompile.firing_rates import load_firing_rates
 
 from . import artifact, fit as fitmod, profile as profmod
 from .mapper import check_limits, map_network
@@ -26,15 +25,8 @@ def _rates(ctx, net) -> tuple[dict[str, float], str]:
     layers = ctx.report.get("layers") or []
     measured = {r["name"]: float(r["firing_rate"]) for r in layers
                 if isinstance(r, dict) and "firing_rate" in r}
-    block_rates = None
     fr = getattr(ctx.args, "firing_rates", None)
-    if fr:
-        try:
-            with open(fr) as fh:
-                block_rates = {k: float(v) for k, v in json.load(fh).items()}
-        except (OSError, ValueError, TypeError, AttributeError) as exc:
-            raise UserError(f"--firing-rates {fr} is not a JSON object of block -> rate "
-                            f"({exc})") from exc
+    block_rates = load_firing_rates(fr) if fr else None
     d = profmod.default_rate()
     rates, src = {}, set()
     for p in net.mapped():

@@ -19,10 +19,9 @@ hardware.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-from nircompile.errors import UserError
+from nircompile.firing_rates import load_firing_rates
 
 E_AC_PJ = 0.9
 E_MAC_PJ = 4.6
@@ -38,25 +37,8 @@ HALA_POINT_PJ_PER_SYNOP = 2.6e3 / 380e12 * 1e12
 PAPER_RATES_FILE = Path(__file__).with_name("paper_firing_rates.json")
 
 
-def load_rates(path) -> dict[str, float]:
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"--firing-rates file {p} does not exist; pass a JSON file "
-                        "{\"block\": rate, ...}")
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"--firing-rates file {p} is not valid JSON ({exc})") from exc
-    if not isinstance(data, dict):
-        raise UserError(f"--firing-rates file {p} must hold a JSON object {{block: rate}}")
-    rates = {}
-    for k, v in data.items():
-        if k.startswith("_"):
-            continue
-        if not isinstance(v, (int, float)) or not 0 <= v <= 1:
-            raise UserError(f"--firing-rates {p}: rate of {k!r} must be a number in [0, 1]")
-        rates[k] = float(v)
-    return rates
+#: the core's reader (one for every target)
+load_rates = load_firing_rates
 
 
 def paper_model(block_macs: dict[str, int], rates: dict[str, float], timesteps: int,

@@ -3,7 +3,8 @@
 A profile is a JSON file (``nircompile/profiles/loihi1.json``, ``loihi2.json``, or a user's
 file given with ``--profile FILE``) with sections ``constants``, ``systems`` and ``energy``;
 every entry is ``{"value": V, "source": "public source"}`` or
-``{"value": V, "assumption": true, "note": "why"}``. :func:`load_profile` validates it.
+``{"value": V, "assumption": true, "note": "why"}``. :func:`load_profile` is
+:func:`nircompile.profile.load_profile`, the one loader every target uses.
 
 Checks (:func:`check_limits`, per population = LIF and per synapse group), with the
 *smallest legal tile* of a population being one neuron (tiles may split channels and pixels):
@@ -32,93 +33,15 @@ All violations are returned at once; ``strict`` turns them into one :class:`User
 
 from __future__ import annotations
 
-import json
-import math
-from importlib import resources
-from pathlib import Path
-
 import numpy as np
 
+from nircompile import profile as _core_profile
 from nircompile.errors import UserError
 from nircompile.ir import Conv2d, ConvTranspose2d, Graph, Linear, SumPool2d
 
-REQUIRED = {
-    "constants": ["cores_per_chip", "usable_cores", "mesh_rows", "mesh_cols",
-                  "neurons_per_core", "input_axons_per_core", "output_axons_per_core",
-                  "synapse_memory_bits_per_core", "weight_bits", "weight_exp_min",
-                  "weight_exp_max", "vth_bits", "bias_mant_bits", "bias_exp_max", "decay_bits",
-                  "delay_bits", "max_delay", "conv_weight_sharing"],
-    "systems": ["oheo-gulch", "kapoho-point", "hala-point"],
-}
-SIGNED_OK = {"weight_exp_min"}
-BOOLEAN = {"conv_weight_sharing", "population_axons"}
-BUILTIN = ("loihi1", "loihi2")
-
-
-class Profile(dict):
-    """A validated profile; ``p["neurons_per_core"]`` is the value, ``p.entries`` the raw."""
-
-    def __init__(self, name: str, values: dict, raw: dict, path: str):
-        super().__init__(values)
-        self.name, self.raw, self.path = name, raw, path
-
-    @property
-    def systems(self) -> dict[str, int]:
-        return {k: v["value"] for k, v in self.raw.get("systems", {}).items()}
-
-
-def _fail(where: str, key: str, problem: str, fix: str):
-    raise UserError(f"profile {where}: {key} {problem}; {fix}")
-
-
-def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
-    """Load and validate a built-in profile (``loihi1``, ``loihi2``) or a JSON file."""
-    name = str(name_or_path)
-    if name in BUILTIN:
-        text = resources.files("nircompile").joinpath(f"profiles/{name}.json").read_text()
-        where = f"{name} (built-in)"
-    else:
-        p = Path(name)
-        if not p.is_file():
-            raise UserError(f"--profile {name!r} is neither a built-in profile "
-                            f"({', '.join(BUILTIN)}) nor an existing JSON file; check the name")
-        text, where = p.read_text(), str(p)
-    try:
-        raw = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise UserError(f"profile {where} is not valid JSON ({exc}); fix the file") from exc
-    if not isinstance(raw, dict):
-        raise UserError(f"profile {where} must be a JSON object with 'constants' and 'systems'")
-    values = {}
-    for section in ("constants", "systems", "energy"):
-        entries = raw.get(section, {})
-        if not isinstance(entries, dict):
-            _fail(where, f"'{section}'", "is not an object", "make it {name: {value, source}}")
-        needed = REQUIRED.get(section, [])
-        for key in needed:
-            if key not in entries:
-                _fail(where, f"{section}.{key}", "is missing",
-                      f'add "{key}": {{"value": ..., "source": "..."}} or mark it '
-                      '"assumption": true')
-        for key, e in entries.items():
-            full = f"{section}.{key}"
-            if not isinstance(e, dict) or "value" not in e:
-                _fail(where, full, "has no 'value'", 'write {"value": V, "source": "..."}')
-            if not (isinstance(e.get("source"), str) and e["source"].strip()) and \
-                    e.get("assumption") is not True:
-                _fail(where, full, "names no source", 'add "source": "..." or '
-                      '"assumption": true')
-            v = e["value"]
-            if key in BOOLEAN:
-                if not isinstance(v, bool):
-                    _fail(where, full, f"is {v!r}, not true/false", "use true or false")
-            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                _fail(where, full, f"is {v!r}, not a number", "use a number")
-            elif v < 0 and key not in SIGNED_OK:
-                _fail(where, full, f"is negative ({v})", "use a value >= 0")
-            if section == "constants":
-                values[key] = v
-    return Profile(raw.get("name", Path(name).stem), values, raw, where)
+# one loader for every target (issue 14 item 7, issue 18): validation lives in the core
+Profile = _core_profile.Profile
+load_profile = _core_profile.load_profile
 
 
 def _ceil_div(a, b):
