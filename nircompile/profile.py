@@ -102,6 +102,11 @@ def _short(v) -> str:
     return r if len(r) <= 40 else r[:37] + "..."
 
 
+def _key(k) -> str:
+    k = str(k)
+    return k if len(k) <= 40 else k[:37] + "..."
+
+
 def _as_int(v):
     """``v`` as an int when it is an integral number (not a bool), else None."""
     if isinstance(v, bool):
@@ -131,7 +136,8 @@ def check_value(where: str, full: str, key: str, v, kind):
             (isinstance(v, float) and not math.isfinite(v)):
         _fail(where, full, f"is {_short(v)}, not a number", "use a number")
     if v < 0 and not (k == "int" and kind[1] < 0) and not (k == "number" and kind[1] < 0):
-        _fail(where, full, f"is negative ({_short(v)})", "use a value >= 0")
+        _fail(where, full, f"is negative ({_short(v)})",
+              "use a positive integer" if k.startswith("count") else "use a value >= 0")
     if k == "number":
         lo, hi = kind[1], kind[2]
         if not lo <= v <= hi:
@@ -211,7 +217,7 @@ def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
         if key in SECTIONS:
             continue
         if key not in TEXT_KEYS:
-            _fail(where, f"top-level key {_short(key)}", "is not a profile section",
+            _fail(where, f"top-level key {_key(key)}", "is not a profile section",
                   f"use only {', '.join(SECTIONS)} (and {', '.join(TEXT_KEYS[:4])})")
         if not isinstance(v, str) or len(v) > MAX_TEXT:
             _fail(where, key, "is not a short string", "write text")
@@ -227,7 +233,7 @@ def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
                       '"assumption": true')
         kinds = KINDS.get(section, {})
         for key, e in entries.items():
-            full = f"{section}.{_short(key)}"
+            full = f"{section}.{_key(key)}"
             if not isinstance(e, dict) or "value" not in e:
                 _fail(where, full, "has no 'value'", 'write {"value": V, "source": "..."}')
             if not (isinstance(e.get("source"), str) and e["source"].strip()) and \
@@ -236,7 +242,7 @@ def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
                       '"assumption": true')
             for k2, v2 in e.items():
                 if k2 != "value" and not isinstance(v2, (str, bool)):
-                    _fail(where, f"{full}.{_short(k2)}", "is not text or true/false",
+                    _fail(where, f"{full}.{_key(k2)}", "is not text or true/false",
                           "keep notes as strings")
             v = e["value"]
             if section == "systems":

@@ -82,7 +82,7 @@ def _map(graph, prof, tmp_path, name):
     return m, p
 
 
-@pytest.mark.parametrize("prof_name", ["loihi1", "loihi2"])
+@pytest.mark.parametrize("prof_name", ["loihi1", "loihi2", "loihi2-optimistic"])
 def test_every_core_within_limits(small_float_graph, tmp_path, prof_name):
     prof = profile.load(prof_name)
     m, p = _map(small_float_graph, prof, tmp_path, "a")

@@ -51,7 +51,7 @@ def tiny(tmp_path_factory, request):
     """Small limits that make the coupling real on :func:`_graph`, with one axon per source
     neuron (discrete) or per source pixel (population axons, smaller axon limits)."""
     from nircompile.passes.limits import load_profile
-    raw = json.loads(json.dumps(load_profile("loihi2").raw))
+    raw = json.loads(json.dumps(load_profile("loihi2-optimistic").raw))
     raw["name"] = "tiny"
     pop = request.param == "population"
     for k, v in {"neurons_per_core": 400, "input_axons_per_core": 60 if pop else 700,
@@ -134,7 +134,7 @@ def _structures(net0, prof, rng, n=12):
         yield net
 
 
-@pytest.mark.parametrize("prof_name", ["tiny", "loihi1", "loihi2"])
+@pytest.mark.parametrize("prof_name", ["tiny", "loihi1", "loihi2", "loihi2-optimistic"])
 def test_relay_free_bound_holds_for_every_relay_structure(tiny, prof_name):
     """The bound of the network as given is below the coupled bound of every relay
     structure (random splits, and the mapper's own), hence below any mapping of them."""
@@ -161,7 +161,7 @@ def test_population_axons_never_exceed_discrete():
     shipped discrete-axon profile differs from loihi2 in that one constant only."""
     from pathlib import Path
     root = Path(__file__).resolve().parents[1]
-    pop = profile.load("loihi2")
+    pop = profile.load("loihi2-optimistic")
     disc = profile.load(str(root / "examples/profiles/loihi2_discrete_axons.json"))
     assert pop.population_axons and not disc.population_axons
     assert {k: v["value"] for k, v in pop.constants.items() if k != "population_axons"} == \

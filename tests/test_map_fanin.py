@@ -46,7 +46,7 @@ def lowered_graph(seed=0):
 
 def small_profile(tmp_path, in_axons=96):
     from nircompile.passes.limits import load_profile
-    raw = json.loads(json.dumps(load_profile("loihi2").raw))
+    raw = json.loads(json.dumps(load_profile("loihi2-optimistic").raw))
     raw["name"] = "tiny-loihi2"
     raw["constants"]["neurons_per_core"] = {"value": 256, "assumption": True}
     raw["constants"]["input_axons_per_core"] = {"value": in_axons, "assumption": True}

@@ -74,14 +74,17 @@ def test_unknown_fit_system(tmp_path, float_only):
 
 
 def test_full_width_detector_within_target_of_bound():
-    """Issue target on the full-width detector (55,417,600 neurons, 320 x 320): the mapping
-    respects every limit and its cores are within 1.25x of the demand-sum lower bound
-    (measured: 6,850 against 6,769, docs/mapping.md). Wall time is not asserted."""
+    """Issue target on the full-width detector (55,417,600 neurons, 320 x 320): the project's
+    own partitioner (profile loihi2-optimistic, hardware limits) respects every limit and its
+    cores are within 1.25x of the demand-sum lower bound (measured: 6,850 against 6,769,
+    docs/mapping.md); Lava's compiler is predicted to need more (the same mapping carries
+    that prediction). Wall time is not asserted."""
     from nircompile.backends.loihi2_map import mapper, network, profile
     from nircompile.examples.bev_detector.model import SpikingBEVDetector
     from nircompile.frontends.snntorch_fx import trace
     net = network.from_graph(trace(SpikingBEVDetector().eval(), (11, 320, 320)))
     assert sum(p.neurons for p in net.mapped()) == 55_417_600
-    m = mapper.map_network(net, profile.load("loihi2"), {}, "hala-point", 13)
-    assert mapper.check_limits(m) == []
+    m = mapper.map_network(net, profile.load("loihi2-optimistic"), {}, "hala-point", 13)
+    assert m.basis == "search" and mapper.check_limits(m) == []
     assert m.lower_bound_cores_unsplit <= m.n_cores <= 1.25 * m.lower_bound_cores_unsplit
+    assert m.own_best_cores == m.n_cores < m.lava_cores

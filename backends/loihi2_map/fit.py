@@ -6,7 +6,9 @@ multiplier of :data:`WIDTHS` the largest input size (a multiple of :data:`SIZE_S
 mapping fits, by bisection (core count grows with input size). A width's network is traced
 once; other sizes re-infer shapes from the same layers (mapping needs shapes, not weights).
 Otherwise (a fixed model): the chips the mapping needs and whether the system holds them.
-The fit search maps the traced stages (float graph) with fan-in relays, like the target.
+The fit search maps the traced stages (float graph) with the profile's partitioner, like the
+target: ``lava`` (the default ``loihi2``: what Lava's compiler is predicted to use) or
+``search`` (this project's partitioner with fan-in relays at the hardware limits).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import inspect
 import time
 
+from . import lava
 from .network import from_graph
 from .partition import NoFit, partition
 
@@ -30,7 +33,10 @@ def cores_for(graph, prof, size: int | None = None) -> int | None:
         g.node(inp).shape = (c, size, size)
     try:
         net = from_graph(g)
-        t = partition(net, prof)
+        if getattr(prof, "partitioner", "search") == "lava":
+            t, _ = lava.partition(net, prof)
+        else:
+            t = partition(net, prof)
     except NoFit:
         return None
     return sum(x.n_tiles for x in t.values())
@@ -54,7 +60,8 @@ def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: in
         time_budget_s: float = 240.0) -> dict:
     cap = prof.systems[system]["chips"] * prof.usable_cores
     chips = -(-n_cores // prof.usable_cores)
-    res = {"system": system, "usable_cores": cap, "model_cores": n_cores,
+    res = {"system": system, "basis": getattr(prof, "partitioner", "search"),
+           "usable_cores": cap, "model_cores": n_cores,
            "model_chips": chips, "model_fits": n_cores <= cap}
     fam = _family(ctx)
     if fam is None:

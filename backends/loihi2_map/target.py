@@ -21,12 +21,10 @@ from .mapper import check_limits, map_network
 from .network import from_graph
 
 
-def _rates(ctx, net) -> tuple[dict[str, float], str]:
+def _rates(ctx, net, block_rates) -> tuple[dict[str, float], str]:
     layers = ctx.report.get("layers") or []
     measured = {r["name"]: float(r["firing_rate"]) for r in layers
                 if isinstance(r, dict) and "firing_rate" in r}
-    fr = getattr(ctx.args, "firing_rates", None)
-    block_rates = load_firing_rates(fr) if fr else None
     d = profmod.default_rate()
     rates, src = {}, set()
     for p in net.mapped():
@@ -62,12 +60,14 @@ def run(ctx) -> int:
     if fit_sys and fit_sys not in prof.systems:
         raise UserError(f"--fit {fit_sys!r} is not a system of profile {prof.name}; use one of "
                         f"{', '.join(sorted(prof.systems))}")
+    fr = getattr(a, "firing_rates", None)
+    block_rates = load_firing_rates(fr) if fr else None   # a bad file fails before any work
     graph, lowered = _lowered(ctx)
     if lowered:
         from nircompile.backends.loihi2_sim import write_bundle
         write_bundle(graph, ctx.out)
     net = from_graph(graph)
-    rates, rate_src = _rates(ctx, net)
+    rates, rate_src = _rates(ctx, net, block_rates)
     t0 = time.perf_counter()
     # first pass sizes the system, the placement uses it
     m = map_network(net, prof, rates, "hala-point", ctx.timesteps)
@@ -92,6 +92,7 @@ def run(ctx) -> int:
     artifact.core_map_png(m, ctx.out.file("core_map.png"))
     sec = artifact.report_section(m, ctx.timesteps, rate_src)
     sec["graph"] = "lowered" if lowered else "float (stage by stage)"
+    _estimates(m, sec)
     sec["seconds"]["total_mapping"] = round(elapsed, 3)
     if fit_sys:
         sec["fit"] = fitmod.fit(ctx, graph, prof, fit_sys, m.n_cores)
@@ -101,15 +102,53 @@ def run(ctx) -> int:
     return 0
 
 
+BASIS = {"lava": "predicted for Lava's Loihi 2 compiler (partitioner lava, calibrated to "
+                 "lava-dl's per-core tables: benchmarks/map_vs_lava.py)",
+         "search": "this project's own partitioner at the profile's hardware limits"}
+
+
+def _estimates(m, sec) -> None:
+    """Both core counts, labelled: what Lava's compiler is predicted to use and the best
+    this project's partitioner reaches under the hardware limits; per layer Lava's
+    predicted tile. ``totals`` (cores, chips, placement, latency, energy) follow the
+    profile's ``partitioner`` (``basis``)."""
+    per_chip = m.prof.usable_cores
+    chips = lambda n: -(-n // per_chip) if n else None  # noqa: E731
+    sec["basis"] = m.basis
+    sec["estimates"] = {
+        "basis": m.basis, "basis_label": BASIS[m.basis],
+        "lava_predicted": {"cores": m.lava_cores, "chips": chips(m.lava_cores),
+                           "label": BASIS["lava"]},
+        "own_best": {"cores": m.own_best_cores or None, "chips": chips(m.own_best_cores),
+                     "label": BASIS["search"]},
+    }
+    for row in sec["layers"]:
+        li = m.lava.get(row["name"])
+        if li:
+            row["lava_tile_whc"], row["lava_cores"] = li["tile_whc"], li["cores"]
+            row["lava_binding"] = li["binding"]
+            row["lava_utilisation"] = li["utilisation"]
+            if m.basis == "lava":   # the tiles are Lava's: show use of Lava's budgets
+                row["hardware_utilisation"] = row["utilisation"]
+                row["utilisation"] = li["utilisation"]
+
+
 def _print(console, sec) -> None:
     from nircompile.reports.tables import table
     rows = [[r["name"], "x".join(map(str, r["shape"])), "x".join(map(str, r["tile"])),
-             r["cores"], r["lower_bound_cores"], round(r["ratio"], 2), r["binding_resource"],
+             r["cores"], r["lower_bound_cores"], round(r["ratio"], 2),
+             r["lava_binding"] if sec["basis"] == "lava" else r["binding_resource"],
              round(max(r["utilisation"].values()), 3)] for r in sec["layers"]]
     table(f"Loihi mapping ({sec['profile']}, {sec['system']}, "
-          f"{sec['axon_model'].split(' ')[0]} axons)",
+          f"{sec['axon_model'].split(' ')[0]} axons, tiles: {sec['basis']})",
           ["layer", "shape", "tile", "cores", "lower bound", "ratio", "binding", "max util"],
           rows, console)
+    e, t = sec["estimates"], sec["totals"]
+    other = e["own_best" if e["basis"] == "lava" else "lava_predicted"]
+    table("Core estimates (the totals below follow the first row)",
+          ["estimate", "cores", "chips"],
+          [[e["basis_label"], t["cores"], t["chips"]],
+           [other["label"], other["cores"], other["chips"]]], console)
     t = sec["totals"]
     table("Mapping totals", ["cores", "chips", "systems", "relay populations"],
           [[t["cores"], t["chips"], t["systems"], t["relay_populations"]]], console)
