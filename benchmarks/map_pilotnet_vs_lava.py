@@ -6,7 +6,9 @@ Lava's Loihi 2 compiler mapped PilotNet LIF onto 74 cores of one chip. The lava-
 The spec cites the same notebooks (`shared/specs/loihi2-target.md` section 3).
 
 This script builds the same network in snnTorch, traces it, and maps it with a chip profile
-(default ``loihi2``). It prints, per layer:
+(default ``loihi2-optimistic``: this project's own partitioner at the hardware limits; the
+default ``loihi2`` profile predicts Lava's cores instead, compared on all five public
+networks by ``benchmarks/map_vs_lava.py``). It prints, per layer:
 
 * Lava's tile, cores and per-core neurons, AxonIn and AxonMap;
 * this model's usage of Lava's own tiles (largest tile): neurons, input axons, output axons,
@@ -69,7 +71,7 @@ class PilotNetLIF(nn.Module):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--profile", default="loihi2")
+    ap.add_argument("--profile", default="loihi2-optimistic")
     a = ap.parse_args()
     from nircompile.backends.loihi2_map import cost, mapper, network, profile
     from nircompile.frontends.snntorch_fx import trace

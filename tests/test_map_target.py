@@ -45,6 +45,11 @@ def test_run_writes_artifacts(tmp_path, float_only):
     p = sec["performance"]
     assert p["fps"] > 0 and p["energy_per_frame_uJ"] > 0 and p["step_time_us"] > 0
     assert sum(r["cores"] for r in sec["layers"]) == t["cores"]
+    # default profile: the totals follow Lava's predicted tiles; the own best is beside them
+    e = sec["estimates"]
+    assert sec["basis"] == e["basis"] == "lava"
+    assert e["lava_predicted"]["cores"] == t["cores"] == sum(r["lava_cores"] for r in sec["layers"])
+    assert 0 < e["own_best"]["cores"] <= t["cores"] and e["own_best"]["label"] != e["basis_label"]
     json.dumps(sec)  # JSON-serialisable
 
 

@@ -10,7 +10,10 @@
 * ``cores``: one entry per used core: ``core``, ``system``, ``chip``, ``mesh`` [row, col] on
   the chip, ``chip_grid`` [row, col] in the system, ``population``, ``channels``/``rows``/
   ``cols`` half-open ranges of the tile, ``usage`` of each resource;
-* ``totals``: cores, chips, systems, lower bound.
+* ``totals``: cores, chips, systems, lower bound;
+* ``basis``: ``lava`` (tiles predicted for Lava's compiler, held to Lava's budgets, recorded
+  under ``lava``: ``budgets`` and per population ``tile_whc`` and ``cost``) or ``search``
+  (the own partitioner's tiles, held to ``limits``).
 
 :func:`verify` recomputes every core's usage from the file alone and returns the problems.
 """
@@ -22,6 +25,7 @@ import json
 import numpy as np
 
 from .cost import POPULATION_KINDS, RESOURCES
+from .lava import budgets as lava_budgets
 from .network import Axis, Group, tap_matrix
 
 FORMAT = "nircompile-loihi2-mapping/1"
@@ -55,6 +59,10 @@ def mapping_json(m) -> dict:
         "cores": cores,
         "totals": {"cores": pl.n_cores, "chips": pl.n_chips, "systems": pl.n_systems,
                    "lower_bound_cores": m.lower_bound_cores},
+        "basis": m.basis,
+        "lava": {"budgets": lava_budgets(m.prof),
+                 "tiles": {n: {"tile_whc": i["tile_whc"], "cost": i["cost"]}
+                           for n, i in m.lava.items()}},
     }
 
 
@@ -128,9 +136,11 @@ def usage_from_artifact(doc: dict) -> dict[int, dict[str, int]]:
 
 
 def verify(doc: dict) -> list[str]:
-    """Problems: a core over a limit, a recorded usage that differs from the recomputed one,
+    """Problems: a core over a limit (``limits`` for the ``search`` basis; Lava's budgets,
+    strict, for the ``lava`` basis), a recorded usage that differs from the recomputed one,
     a core that is not on a usable position, a neuron covered twice or never."""
-    lim = doc["limits"]
+    lava = doc.get("basis") == "lava"
+    lim = {} if lava else doc["limits"]
     consts = {k: v["value"] for k, v in doc["profile"]["constants"].items()}
     probs = []
     rec = usage_from_artifact(doc)
@@ -147,6 +157,11 @@ def verify(doc: dict) -> list[str]:
                 probs.append(f"core {k}: recorded {res} {c['usage'][res]} != {rec[k][res]}")
             if lim.get(res) and rec[k][res] > lim[res]:
                 probs.append(f"core {k}: {res} {rec[k][res]:,} > limit {lim[res]:,}")
+    if lava:
+        bud = doc["lava"]["budgets"]
+        for n, t in doc["lava"]["tiles"].items():
+            probs += [f"{n}: Lava {r} {v:,} >= budget {bud[r]:,}"
+                      for r, v in t["cost"].items() if v >= bud[r]]
     cover: dict[str, int] = {}
     for c in doc["cores"]:
         (c0, c1), (y0, y1), (x0, x1) = c["channels"], c["rows"], c["cols"]
