@@ -51,7 +51,8 @@ LAVA = {
                             ("dense3", (1, 1, 10), 1)],
 }
 SOURCE = {
-    "PilotNet LIF": "pilotnet_snn/benchmark.ipynb", "PilotNet SDNN": "pilotnet_sdnn/benchmark.ipynb",
+    "PilotNet LIF": "pilotnet_snn/benchmark.ipynb",
+    "PilotNet SDNN": "pilotnet_sdnn/benchmark.ipynb",
     "YOLO-KP SDNN": "yolo_kp/run.ipynb", "Oxford 200-256-200": "oxford/run.ipynb",
     "MNIST 784-128-64-10": "mnist/run.ipynb",
 }

@@ -78,3 +78,19 @@ def test_traced_mlp_through_the_mapper(prof, sizes, lava_cores):
                              profile.load("loihi2-optimistic"), {}, "oheo-gulch", 4)
     assert opt.basis == "search" and opt.n_cores == m.own_best_cores
     assert opt.lava_cores == m.lava_cores
+
+
+def test_fan_in_beyond_lavas_budget(prof):
+    """A dense layer reading 20,000 inputs exceeds Lava's budgets (16,000 input axons, 12,000
+    synapse-memory units per core) even for one neuron: the default profile says so in one
+    line; the optimistic profile maps it with fan-in relays and records that Lava's compiler
+    cannot."""
+    from nircompile.errors import UserError
+    torch.manual_seed(0)
+    g = trace(_mlp((20000, 16)), (20000,))
+    with pytest.raises(UserError, match="predicted not to map") as err:
+        mapper.map_network(network.from_graph(g), prof, {}, "oheo-gulch", 4)
+    assert "20,000" in str(err.value) and "\n" not in str(err.value)
+    m = mapper.map_network(network.from_graph(g), profile.load("loihi2-optimistic"), {},
+                           "oheo-gulch", 4)
+    assert m.n_cores > 0 and m.lava_cores == 0 and "_unmappable" in m.lava

@@ -62,7 +62,7 @@ def mapping_json(m) -> dict:
         "basis": m.basis,
         "lava": {"budgets": lava_budgets(m.prof),
                  "tiles": {n: {"tile_whc": i["tile_whc"], "cost": i["cost"]}
-                           for n, i in m.lava.items()}},
+                           for n, i in m.lava.items() if not n.startswith("_")}},
     }
 
 

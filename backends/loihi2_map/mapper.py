@@ -24,12 +24,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nircompile.errors import UserError
+
 from . import lava as lavamod
 from .bounds import relay_free_bound
 from .cost import (RESOURCES, Tiling, consumer_fanout, coupled_lower_bound, lens,
                    lower_bound, max_channel_block, tile_usage)
 from .network import Network
-from .partition import PRODUCER_WEIGHT, partition
+from .partition import PRODUCER_WEIGHT, NoFit, partition
 from .place import Placement, best_placement
 
 
@@ -143,14 +145,26 @@ def plan(net: Network, prof, relays: str = "auto", log=None,
     ``net``). Both core counts are returned (``own_best=False`` skips the search where the
     basis is ``lava``; its count is then 0)."""
     basis = str(getattr(prof, "partitioner", "search") or "search")
-    lava_t, info = lavamod.partition(net, prof)
-    lava_cores = sum(t.n_tiles for t in lava_t.values())
+    try:
+        lava_t, info = lavamod.partition(net, prof)
+        lava_cores = sum(t.n_tiles for t in lava_t.values())
+    except NoFit as exc:
+        if basis == "lava":
+            raise UserError(f"loihi2 (profile {prof.name}): Lava's compiler is predicted not "
+                            f"to map {exc.pop}: one neuron needs {exc.need:,} "
+                            f"{exc.resource.split()[-1]} >= Lava's budget {exc.limit:,}; the "
+                            "profile loihi2-optimistic maps it with fan-in relays") from None
+        lava_t, info, lava_cores = {}, {"_unmappable": {"population": exc.pop,
+                                                        "reason": str(exc)}}, 0
     if basis == "lava":
         best = 0
         if own_best:
             trial = Network(pops=dict(net.pops), outputs=list(net.outputs), source=net.source)
-            best = sum(t.n_tiles for t in partition(trial, prof, relays=relays,
-                                                    lam=lam).values())
+            try:
+                best = sum(t.n_tiles for t in partition(trial, prof, relays=relays,
+                                                        lam=lam).values())
+            except NoFit:
+                best = 0
         return lava_t, basis, info, lava_cores, best
     tilings = partition(net, prof, relays=relays, log=log, lam=lam)
     return tilings, basis, info, lava_cores, sum(t.n_tiles for t in tilings.values())

@@ -122,6 +122,8 @@ def _estimates(m, sec) -> None:
         "own_best": {"cores": m.own_best_cores or None, "chips": chips(m.own_best_cores),
                      "label": BASIS["search"]},
     }
+    if "_unmappable" in m.lava:
+        sec["estimates"]["lava_predicted"]["unmappable"] = m.lava["_unmappable"]
     for row in sec["layers"]:
         li = m.lava.get(row["name"])
         if li:
