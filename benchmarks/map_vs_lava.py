@@ -137,11 +137,11 @@ def passes(pred: int, ref: int) -> bool:
     return error(pred, ref) <= 0.10 or abs(pred - ref) <= 1
 
 
-def run(prof, best_prof, own: bool = True) -> list[dict]:
+def run(prof, best_prof, own: bool = True, order: str = "width") -> list[dict]:
     rows = []
     for net_name, layers in LAVA.items():
         net = NETWORKS[net_name]()
-        tilings, info = lava.partition(net, prof)
+        tilings, info = lava.partition(net, prof, order)
         best = {}
         if own:
             best = partition.partition(NETWORKS[net_name](), best_prof, relays="off")
@@ -160,17 +160,36 @@ def run(prof, best_prof, own: bool = True) -> list[dict]:
     return rows
 
 
+def _detector(prof) -> None:
+    from nircompile.backends.loihi2_map.network import from_graph
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector
+    from nircompile.frontends.snntorch_fx import trace
+    net = from_graph(trace(SpikingBEVDetector().eval(), (11, 320, 320)))
+    for order in lava.ORDERS:
+        t0 = time.perf_counter()
+        t, _ = lava.partition(net, prof, order)
+        n = sum(x.n_tiles for x in t.values())
+        print(f"full-width detector 320 x 320, order {order}: {n:,} predicted cores = "
+              f"{-(-n // prof.usable_cores):,} chips ({time.perf_counter() - t0:.2f} s)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--profile", default="loihi2", help="profile of the prediction")
     ap.add_argument("--best-profile", default="loihi2-optimistic",
                     help="profile of the project's own partitioner (hardware limits)")
     ap.add_argument("--no-own", action="store_true", help="skip the own partitioner")
+    ap.add_argument("--order", default="width", choices=lava.ORDERS,
+                    help="spatial halving order of conv tiles (backends/loihi2_map/lava.py)")
+    ap.add_argument("--detector", action="store_true",
+                    help="also print the full-width detector's predicted cores in both orders")
     a = ap.parse_args()
     prof, best_prof = profile.load(a.profile), profile.load(a.best_profile)
     t0 = time.perf_counter()
-    rows = run(prof, best_prof, not a.no_own)
+    rows = run(prof, best_prof, not a.no_own, a.order)
     secs = time.perf_counter() - t0
+    if a.detector:
+        _detector(prof)
     print(f"predicted: lava partitioner of profile {prof.name}; own best: this project's "
           f"partitioner, profile {best_prof.name} (hardware limits)")
     print("Lava's cores: lava-nc/lava-dl tutorials/lava/lib/dl/netx/<notebook>")

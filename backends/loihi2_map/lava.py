@@ -123,13 +123,20 @@ def _dense(pop: Population, prof, lim) -> tuple[int, int, int]:
         k *= int(max(bad.values())) + 1
 
 
-def _conv(pop: Population, prof, lim) -> tuple[int, int, int]:
+#: spatial halving orders: ``width`` (PilotNet's tables: width only, then height) and
+#: ``height2x`` (height when it exceeds twice the width, else width: 7 of YOLO-KP's 10 tiles)
+ORDERS = ("width", "height2x")
+
+
+def _conv(pop: Population, prof, lim, order: str = "width") -> tuple[int, int, int]:
     C, H, W = pop.shape
     tw, th, tc = _pow2(W), H, C
     while tc > 1 and synapse_units(pop, tc, prof) >= lim["synapse_units"]:
         tc = -(-tc // 2)
     while _violations(tile_cost(pop, tw, th, tc, prof), lim):
-        if tw > 1:
+        if order == "height2x" and th > 1 and (th > 2 * tw or tw == 1):
+            th = -(-th // 2)
+        elif tw > 1:
             tw //= 2
         elif th > 1:
             th = -(-th // 2)
@@ -167,13 +174,15 @@ def axon_map(net: Network, name: str, tilings: dict[str, Tiling], lava_tiles) ->
     return total
 
 
-def partition(net: Network, prof) -> tuple[dict[str, Tiling], dict[str, dict]]:
+def partition(net: Network, prof, order: str = "width"
+              ) -> tuple[dict[str, Tiling], dict[str, dict]]:
     """``(tilings, info)``: Lava's predicted tiling of every mapped population and, per
-    population, its Lava tile ``(W, H, C)``, cores, costs and binding budget."""
+    population, its Lava tile ``(W, H, C)``, cores, costs and binding budget. ``order``: the
+    spatial halving order (:data:`ORDERS`; ``width`` reproduces every table's core counts)."""
     lim = budgets(prof)
     tiles: dict[str, tuple[int, int, int]] = {}
     for p in net.mapped():
-        tiles[p.name] = _dense(p, prof, lim) if is_dense(p) else _conv(p, prof, lim)
+        tiles[p.name] = _dense(p, prof, lim) if is_dense(p) else _conv(p, prof, lim, order)
     tilings = {n: _tiling(net.pops[n], t) for n, t in tiles.items()}
     # the axon map depends on the consumers' tiles: split producers that overflow it
     for p in reversed(net.mapped()):
