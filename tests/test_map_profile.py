@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 import zoo
-from conftest import save_checkpoint
+from helpers.snn import save_checkpoint
 
 from nircompile.backends.loihi2_map import profile as mapprof
 from nircompile.backends.loihi2_sim.energy import PAPER_RATES_FILE
