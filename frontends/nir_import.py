@@ -42,6 +42,7 @@ from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph,
                            Input, Linear, Output, SumPool2d)
 
+from .nir_safety import check_nir_file
 from .torch_file import LoadedModel
 
 DEFAULT_DT = 1e-4  # snnTorch's convention (export_nir.py / import_nir.py)
@@ -70,6 +71,7 @@ def read_nir(path: str | Path):
     if not h5py.is_hdf5(path):
         raise UserError(f"{path} is not an HDF5 file, so not a NIR graph (truncated or "
                         "corrupt?); re-export it with nir.write")
+    check_nir_file(path)  # no links, external or virtual data, absurd sizes, non-finite values
     try:
         return nir.read(path)
     except Exception:  # nir's type inference rejects some valid graphs: retry without it

@@ -8,13 +8,23 @@ Three forms are accepted:
 2. a plain state dict plus ``--arch package.module:Class`` (and ``--arch-kwargs JSON``);
 3. a fully pickled ``nn.Module``, only with ``--trust-pickle``: unpickling runs arbitrary code
    from the file, so it is refused by default.
+
+What a file may make the tool do is bounded before anything runs: ``arch`` must resolve to a
+subclass of ``torch.nn.Module`` (:func:`import_arch`), ``kwargs`` must be small plain JSON-like
+data (:func:`check_kwargs`), the parameter count is taken from a build with the large tensors
+on the meta device and checked against the memory limit before the real build, and every
+message shows file data through :func:`bounded` reprs.
 """
 
 from __future__ import annotations
 
 import importlib
 import json
+import math
 import pickle
+import re
+import reprlib
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,13 +32,36 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.overrides import TorchFunctionMode
+from torch.utils._device import _device_constructors
 
 from nircompile.errors import UserError
 from nircompile.ir import Graph, GraphError
+from nircompile.resources import PARAM_COPIES, ResourceError, check_bytes, memory_limit
 
 from .snntorch_fx import trace
 
 CHECKPOINT_KEYS = ("arch", "kwargs", "state_dict", "input_shape", "timesteps")
+MAX_ARCH_CHARS = 200
+MAX_KWARGS_DEPTH = 16
+MAX_KWARGS_ITEMS = 10_000
+MAX_KWARGS_STR = 10_000
+#: tensors above this many elements are made on the meta device while counting parameters
+META_MIN_NUMEL = 1 << 16
+_ARCH_RE = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
+
+
+class _BoundedRepr(reprlib.Repr):
+    def repr_int(self, x, level):
+        if x.bit_length() > 128:
+            return f"<int of {x.bit_length()} bits>"
+        return super().repr_int(x, level)
+
+
+_REPR = _BoundedRepr()
+for _k, _v in dict(maxlevel=3, maxdict=6, maxlist=6, maxtuple=6, maxset=6, maxstring=60,
+                   maxlong=40, maxother=60).items():
+    setattr(_REPR, _k, _v)
 
 
 @dataclass
@@ -42,20 +75,37 @@ class LoadedModel:
     source: dict = field(default_factory=dict)
 
 
-def import_arch(spec: str):
-    """Resolve ``package.module:Class``; a clear UserError if it cannot be imported."""
-    if not isinstance(spec, str) or ":" not in spec:
-        raise UserError(f"architecture {spec!r} is not of the form 'package.module:Class'")
+def import_arch(spec) -> type:
+    """Resolve ``package.module:Class`` to a subclass of ``torch.nn.Module``.
+
+    Nothing is called: the module is imported (its top-level code runs, as for any import
+    from the Python path) and the attribute must be a class deriving from ``nn.Module``.
+    Functions (``subprocess:run``, ``torch:load``), builtins, other classes, standard-library
+    modules (which define no Modules) and dunder module names are refused with a UserError.
+    """
+    if not isinstance(spec, str) or len(spec) > MAX_ARCH_CHARS or not _ARCH_RE.fullmatch(spec):
+        raise UserError(f"architecture {bounded(spec)} is not of the form "
+                        "'package.module:Class'; fix the checkpoint's 'arch' or --arch")
     mod_name, _, cls_name = spec.partition(":")
+    parts = mod_name.split(".")
+    if parts[0] in sys.stdlib_module_names or any(p.startswith("__") for p in parts):
+        raise UserError(f"architecture {spec!r} names module {mod_name!r}, which defines no "
+                        "torch.nn.Module; nothing was imported or run. Name the model's class "
+                        "('package.module:Class')")
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as exc:
-        raise UserError(f"cannot import module {mod_name!r} for architecture {spec!r} ({exc}); "
-                        "install the package that defines it or fix the name") from exc
+        raise UserError(f"cannot import module {mod_name!r} for architecture {spec!r} "
+                        f"({bounded(str(exc))}); install the package that defines it or fix "
+                        "the name") from exc
     cls = getattr(mod, cls_name, None)
     if cls is None:
         raise UserError(f"module {mod_name!r} has no class {cls_name!r}; fix the architecture "
                         "name ('package.module:Class')")
+    if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
+        kind = "a class" if isinstance(cls, type) else f"a {type(cls).__name__}"
+        raise UserError(f"architecture {spec!r} is {kind}, not a subclass of torch.nn.Module; "
+                        "nothing was called. Name the model's class ('package.module:Class')")
     return cls
 
 
@@ -90,20 +140,154 @@ def _is_state_dict(obj) -> bool:
         isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items())
 
 
-def _build(arch: str, kwargs: dict, state_dict: dict, path: Path) -> nn.Module:
+def _build(arch: str, kwargs: dict, state_dict: dict, path: Path, what: str,
+           limit: int) -> nn.Module:
+    """Build ``arch(**kwargs)`` and load ``state_dict``: first with every large tensor on the
+    meta device to count the parameters (refused over ``limit``), then for real."""
     cls = import_arch(arch)
-    try:
-        model = cls(**(kwargs or {}))
-    except TypeError as exc:
-        raise UserError(f"cannot build {arch} with kwargs {kwargs} ({exc}); fix the "
-                        "checkpoint's 'kwargs' or --arch-kwargs") from exc
+    bad = next((k for k, v in state_dict.items()
+                if not isinstance(k, str) or not isinstance(v, torch.Tensor)), None)
+    if bad is not None:
+        raise UserError(f"{path}: state_dict entry {bounded(bad)} is not a tensor; re-save "
+                        "the checkpoint with model.state_dict()")
+    n = _count_on_meta(cls, kwargs, arch, what)
+    if n is not None:
+        check_bytes(PARAM_COPIES * 4 * n, limit,
+                    f"building {arch} with {what} {bounded(kwargs)} ({n:,} parameters)",
+                    f"fix {what}")
+    model = _construct(cls, kwargs, arch, what)
     try:
         model.load_state_dict(state_dict, strict=True)
-    except RuntimeError as exc:
-        first = str(exc).splitlines()[0]
-        raise UserError(f"the weights in {path} do not fit {arch}({kwargs}): {first}; "
-                        "check --arch / --arch-kwargs") from exc
+    except Exception as exc:  # RuntimeError for missing keys / shapes; others for odd values
+        raise UserError(f"the weights in {path} do not fit {arch}({bounded(kwargs)}): "
+                        f"{first_line(exc)}; check --arch / --arch-kwargs") from exc
     return model
+
+
+def _construct(cls, kwargs: dict, arch: str, what: str) -> nn.Module:
+    try:
+        return cls(**kwargs)
+    except MemoryError as exc:
+        raise ResourceError(f"building {arch}({bounded(kwargs)}) ran out of memory; fix "
+                            f"{what}") from exc
+    except Exception as exc:  # the class's own constructor: anything it raises is bad input
+        raise UserError(f"cannot build {arch} with {what} {bounded(kwargs)} "
+                        f"({type(exc).__name__}: {first_line(exc)}); fix {what}") from exc
+
+
+class _LargeOnMeta(TorchFunctionMode):
+    """Tensor factories (``torch.empty``, ``zeros``, ...) with more than
+    :data:`META_MIN_NUMEL` elements return meta tensors: a constructor runs without
+    allocating its weights, and small tensors stay real so ``.item()`` still works."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in _device_constructors() and kwargs.get("device") is None:
+            meta = func(*args, **{**kwargs, "device": "meta"})
+            if isinstance(meta, torch.Tensor) and meta.numel() > META_MIN_NUMEL:
+                return meta
+        return func(*args, **kwargs)
+
+
+def _count_on_meta(cls, kwargs: dict, arch: str, what: str) -> int | None:
+    """Parameters + buffers of ``cls(**kwargs)`` built with large tensors on meta; None when
+    the constructor needs real values of a large tensor (then it is built for real)."""
+    try:
+        with _LargeOnMeta():
+            model = cls(**kwargs)
+    except TypeError as exc:  # wrong kwargs: the same error the real build would give
+        raise UserError(f"cannot build {arch} with {what} {bounded(kwargs)} "
+                        f"({first_line(exc)}); fix {what}") from exc
+    except Exception:  # a constructor that computes with large values: count it for real
+        return None
+    return sum(t.numel() for t in model.parameters()) + sum(t.numel() for t in model.buffers())
+
+
+def check_kwargs(obj, what: str) -> dict:
+    """``obj`` must be a dict of plain JSON-like data (str keys; str, int, float, bool,
+    None, list, dict values) within :data:`MAX_KWARGS_DEPTH` levels and
+    :data:`MAX_KWARGS_ITEMS` items in all (shared references count every time they are
+    reached, so a reference bomb stops at the limit); ints within 64 bits, floats finite,
+    strings at most :data:`MAX_KWARGS_STR` characters."""
+    if not isinstance(obj, dict):
+        raise UserError(f"{what} must be a dict of constructor arguments, not a "
+                        f"{type(obj).__name__}")
+    seen = 0
+    stack = [(obj, 1)]
+    while stack:
+        v, depth = stack.pop()
+        seen += 1
+        if seen > MAX_KWARGS_ITEMS:
+            raise UserError(f"{what} hold more than {MAX_KWARGS_ITEMS:,} values; constructor "
+                            "arguments must be small plain data")
+        if depth > MAX_KWARGS_DEPTH:
+            raise UserError(f"{what} are nested more than {MAX_KWARGS_DEPTH} levels deep; "
+                            "constructor arguments must be small plain data")
+        if v is None or isinstance(v, bool):
+            continue
+        if isinstance(v, int):
+            if abs(v) >= 1 << 63:
+                raise UserError(f"{what} hold an integer of {v.bit_length()} bits; use values "
+                                "that fit 64 bits")
+        elif isinstance(v, float):
+            if not math.isfinite(v):
+                raise UserError(f"{what} hold a non-finite float ({v}); use finite numbers")
+        elif isinstance(v, str):
+            if len(v) > MAX_KWARGS_STR:
+                raise UserError(f"{what} hold a string of {len(v):,} characters (limit "
+                                f"{MAX_KWARGS_STR:,})")
+        elif isinstance(v, (list, tuple)):
+            stack.extend((x, depth + 1) for x in v[:MAX_KWARGS_ITEMS + 1])
+        elif isinstance(v, dict):
+            for k, x in list(v.items())[:MAX_KWARGS_ITEMS + 1]:
+                if not isinstance(k, str):
+                    raise UserError(f"{what} have a key {bounded(k)} that is not a string")
+                stack.append((x, depth + 1))
+        else:
+            raise UserError(f"{what} hold a {type(v).__name__}; only str, int, float, bool, "
+                            "None, lists and dicts are allowed")
+    return obj
+
+
+def bounded(obj, limit: int = 120) -> str:
+    """A repr of at most ``limit`` characters, cheap on huge or self-sharing containers."""
+    try:
+        text = _REPR.repr(obj)
+    except Exception:  # a value whose own repr fails
+        text = f"<{type(obj).__name__}>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def first_line(exc: BaseException, limit: int = 200) -> str:
+    text = str(exc).strip()
+    return bounded_text(text.splitlines()[0] if text else type(exc).__name__, limit)
+
+
+def bounded_text(text: str, limit: int = 200) -> str:
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def checkpoint_shape(value, what: str) -> tuple[int, ...]:
+    """A per-sample input shape: 1 to 4 positive integers (no bools, no fractions)."""
+    if isinstance(value, torch.Tensor) and value.ndim == 1 and value.numel() <= 4 and \
+            not value.is_floating_point():
+        value = value.tolist()
+    if not isinstance(value, (list, tuple)) or not 1 <= len(value) <= 4 or any(
+            isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in value):
+        raise UserError(f"{what} {bounded(value)} is not a shape; it must be 1 to 4 positive "
+                        "integers such as [11, 320, 320]")
+    return tuple(int(d) for d in value)
+
+
+def checkpoint_timesteps(value, what: str) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, torch.Tensor) and value.numel() == 1 and not value.is_floating_point():
+        value = int(value.item())
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise UserError(f"{what} {bounded(value)} is not a positive integer; fix it or pass "
+                        "--timesteps T")
+    return value
 
 
 def _check_finite(model: nn.Module, path: Path) -> None:
@@ -116,24 +300,35 @@ def _check_finite(model: nn.Module, path: Path) -> None:
 
 def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | None = None,
                trust_pickle: bool = False, input_shape=None,
-               timesteps: int | None = None) -> LoadedModel:
-    """Load, build and trace a model file. ``input_shape``/``timesteps`` override the file's."""
+               timesteps: int | None = None, max_memory=None) -> LoadedModel:
+    """Load, build and trace a model file. ``input_shape``/``timesteps`` override the file's.
+    ``max_memory``: memory limit for the parameter estimate (see :mod:`nircompile.resources`;
+    default: the memory available)."""
     path = Path(path)
+    limit = memory_limit(max_memory)
     obj = _read(path, trust_pickle)
     shape, T, source = None, None, {"path": str(path)}
+    shape_what = "the model's input_shape attribute"
     if isinstance(obj, nn.Module):
         model = obj
         source["format"] = "pickled-module"
     elif isinstance(obj, dict) and "state_dict" in obj and "arch" in obj:
         if arch is not None or arch_kwargs is not None:
             raise UserError(f"{path} is a checkpoint that names its architecture "
-                            f"({obj['arch']}); --arch and --arch-kwargs are only for plain "
-                            "state dicts, drop them")
-        kwargs = obj.get("kwargs") or {}
-        if not isinstance(kwargs, dict) or not isinstance(obj["state_dict"], dict):
-            raise UserError(f"{path}: checkpoint 'kwargs' and 'state_dict' must be dicts")
-        model = _build(obj["arch"], kwargs, obj["state_dict"], path)
-        shape, T = obj.get("input_shape"), obj.get("timesteps")
+                            f"({bounded(obj['arch'])}); --arch and --arch-kwargs are only for "
+                            "plain state dicts, drop them")
+        kwargs = check_kwargs(obj.get("kwargs") or {}, "the checkpoint's 'kwargs'")
+        if not isinstance(obj["state_dict"], dict):
+            raise UserError(f"{path}: the checkpoint's 'state_dict' must be a dict of tensors, "
+                            f"not a {type(obj['state_dict']).__name__}")
+        import_arch(obj["arch"])           # refuse a bad arch before looking at anything else
+        shape = obj.get("input_shape")
+        if shape is not None:
+            shape = checkpoint_shape(shape, "the checkpoint's 'input_shape'")
+        T = checkpoint_timesteps(obj.get("timesteps"), "the checkpoint's 'timesteps'")
+        shape_what = "the checkpoint's 'input_shape'"
+        model = _build(obj["arch"], kwargs, obj["state_dict"], path,
+                       "the checkpoint's 'kwargs'", limit)
         source.update(format="checkpoint", arch=obj["arch"], kwargs=kwargs)
     elif _is_state_dict(obj):
         if arch is None:
@@ -141,9 +336,10 @@ def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | Non
                             "--arch package.module:Class (and --arch-kwargs if needed)")
         try:
             kwargs = json.loads(arch_kwargs) if arch_kwargs else {}
-        except json.JSONDecodeError as exc:
-            raise UserError(f"--arch-kwargs is not valid JSON ({exc})") from exc
-        model = _build(arch, kwargs, obj, path)
+        except (json.JSONDecodeError, RecursionError) as exc:
+            raise UserError(f"--arch-kwargs is not valid JSON ({first_line(exc)})") from exc
+        kwargs = check_kwargs(kwargs, "--arch-kwargs")
+        model = _build(arch, kwargs, obj, path, "--arch-kwargs", limit)
         source.update(format="state-dict", arch=arch, kwargs=kwargs)
     else:
         kind = type(obj).__name__
@@ -153,25 +349,27 @@ def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | Non
     model = model.eval()
     _check_finite(model, path)
     if input_shape is not None:
-        shape = input_shape
+        shape, shape_what = input_shape, "--input-shape"
     if shape is None:
         shape = getattr(model, "input_shape", None)
-        if isinstance(shape, int):
+        if isinstance(shape, int) and not isinstance(shape, bool):
             shape = (getattr(model, "in_channels", 1), shape, shape)
+        if shape is not None:
+            shape = checkpoint_shape(shape, shape_what)
     if shape is None:
         raise UserError(f"{path} does not say its input shape; pass --input X.npy or "
                         "--input-shape C,H,W")
-    shape = tuple(int(s) for s in shape)
+    shape = checkpoint_shape(tuple(shape), shape_what)
     T = timesteps if timesteps is not None else T
     if T is None:
-        T = getattr(model, "timesteps", None)
+        T = checkpoint_timesteps(getattr(model, "timesteps", None),
+                                 "the model's timesteps attribute")
     try:
         graph = trace(model, shape)
     except GraphError as exc:
-        if input_shape is None:
-            raise                      # the checkpoint's own shape: a tracer problem
-        raise UserError(f"the model does not accept --input-shape {','.join(map(str, shape))}: "
-                        f"{exc.problems[0]}; pass the C,H,W shape it was built for") from exc
+        raise UserError(f"the model does not accept {shape_what} {','.join(map(str, shape))}: "
+                        f"{bounded_text(exc.problems[0])}; pass the C,H,W shape it was built "
+                        "for (--input-shape)") from exc
     block_of = getattr(model, "block_of", None)
     graph.meta["blocks"] = {n: (block_of(n) if callable(block_of) else None) or n.split(".")[0]
                             for n in graph.names()}
@@ -189,4 +387,4 @@ def load_from_args(path, args) -> LoadedModel:
     """CLI entry: :func:`load_model` with the options of ``nircompile`` (see ``cli.py``)."""
     return load_model(path, arch=args.arch, arch_kwargs=args.arch_kwargs,
                       trust_pickle=args.trust_pickle, input_shape=args.input_shape,
-                      timesteps=args.timesteps)
+                      timesteps=args.timesteps, max_memory=getattr(args, "max_memory", None))

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import contextlib
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -20,6 +23,7 @@ from . import __version__
 from .context import RunContext
 from .errors import ParityError, UserError
 from .outputs import OutputDir
+from .preflight import check_run_memory, preflight
 
 #: target name -> "module:function" taking a RunContext (explicit list, imported on use).
 TARGETS = {
@@ -56,6 +60,9 @@ def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timesteps", type=int, help="timesteps T (default: from the checkpoint)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--max-memory", metavar="SIZE",
+                   help="memory limit for the size estimates made before building anything "
+                        "(e.g. 64G; default: the memory available now)")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -67,7 +74,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
-        prog="nircompile",
+        prog="nircompile", allow_abbrev=False,
         description="Compile a trained snnTorch spiking network for Loihi-2-style "
                     "neuromorphic targets. Also: `nircompile inspect MODEL`.")
     _model_args(p)
@@ -106,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def build_inspect_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="nircompile inspect",
+    p = _Parser(prog="nircompile inspect", allow_abbrev=False,
                                 description="Per-layer and per-block MACs (paper convention), "
                                             "connections, neurons and parameters.")
     _model_args(p)
@@ -177,7 +184,10 @@ def _timesteps(args, loaded) -> int:
         raise UserError("the model file does not say how many timesteps to run; pass "
                         "--timesteps T")
     if not 1 <= int(T) <= MAX_TIMESTEPS:
-        raise UserError(f"--timesteps {T} is out of range; use 1..{MAX_TIMESTEPS}")
+        what = "--timesteps" if args.timesteps is not None else \
+            f"the model file's timesteps ({args.model})"
+        raise UserError(f"{what} {T} is out of range; use 1..{MAX_TIMESTEPS} (pass "
+                        "--timesteps T)")
     return int(T)
 
 
@@ -234,9 +244,11 @@ def _run_compile(args) -> int:
         raise UserError("--stop-after and --dump-ir apply to the deployment passes, which "
                         "--target float does not run; use --target loihi2-sim (or loihi2, "
                         "nir, onnx)")
+    preflight(args)  # option applicability, OUTDIR and --html places, .npy header sizes
     x = load_npy(args.input, "input") if args.input else None
     loaded = load_model_from_args(args)
     T = _timesteps(args, loaded)
+    check_run_memory(args, loaded.graph, x, T)
     shape = tuple(loaded.input_shape)
     x = _frames(x, shape, "input", args.input) if x is not None else default_input(shape)
     run = _resolve(TARGETS[args.target])
@@ -256,19 +268,12 @@ def _run_compile(args) -> int:
         ctx.report["warnings"] = ctx.warnings
         ctx.report["timing"] = {"total_s": round(time.perf_counter() - t0, 3)}
         out.write_json("report.json", ctx.report)
-        html = _write_html(ctx.report, args.html) if args.html else None   # staged
+        if args.html:
+            _write_html(ctx.report, args.html, out)   # staged; commit moves it into place
+        files = out.commit()
     except BaseException:
         out.abort()
         raise
-    try:
-        files = out.commit()
-    except BaseException:
-        if html is not None:
-            html.unlink(missing_ok=True)
-        raise
-    if html is not None:
-        os.replace(html, args.html)
-        files.append(Path(args.html))
     if args.json:
         print(json.dumps(ctx.report, indent=1, sort_keys=True, default=str))
     elif ctx.console is not None:
@@ -278,19 +283,13 @@ def _run_compile(args) -> int:
     return code
 
 
-def _write_html(report: dict, path: str) -> Path:
-    """Write the HTML report next to ``path`` under a temporary name (moved into place once
-    the output directory is complete, so a failed run leaves neither)."""
+def _write_html(report: dict, path: str, out: OutputDir) -> Path:
+    """Write the HTML report to its staging place (:meth:`OutputDir.place`), moved to
+    ``path`` by the commit, so a failed run leaves neither."""
     from .reports.html import write_html
-    tmp = Path(path).with_name(Path(path).name + ".partial")
     try:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        return write_html(report, tmp)
+        return write_html(report, out.place(path))
     except OSError as exc:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
         raise UserError(f"cannot write the HTML report {path} ({exc.strerror or exc}); "
                         "choose another --html path") from exc
 
@@ -307,9 +306,17 @@ def _guard(args, fn) -> int:
     except ParityError as exc:
         print(f"nircompile: parity check failed: {exc}", file=sys.stderr)
         return 3
+    except Terminated:
+        print("nircompile: terminated (SIGTERM); nothing was written", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("nircompile: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        _silence_stdout()
+        print("nircompile: error: standard output was closed before everything was printed "
+              "(broken pipe)", file=sys.stderr)
+        return 141
     except Exception as exc:  # internal error: one line unless --debug
         if debug:
             raise
@@ -318,11 +325,44 @@ def _guard(args, fn) -> int:
         return 1
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that it unwinds like Ctrl-C: staging removed."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """Handle SIGTERM as an interrupt while ``main`` runs (main thread only; the previous
+    handler is restored after)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    prev = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, prev)
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so the interpreter's final flush into a closed pipe is
+    silent (Python's documented recipe for SIGPIPE)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "inspect":
-        return _inspect(argv[1:])
-    return _compile(argv)
+    with _sigterm_as_interrupt():
+        if argv and argv[0] == "inspect":
+            return _inspect(argv[1:])
+        return _compile(argv)
 
 
 if __name__ == "__main__":

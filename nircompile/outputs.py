@@ -1,8 +1,16 @@
-"""Output directory that never holds half-written files.
+"""Output directory that holds exactly one run's files, or is left untouched.
 
-Every file is written into a hidden staging folder inside OUTDIR and moved into place with
-``os.replace`` only when the whole run succeeded (:meth:`OutputDir.commit`); on failure the
-staging folder is removed (:meth:`OutputDir.abort`), leaving OUTDIR as it was.
+The contract (README, "Command line"): the whole OUTDIR is built aside, in a hidden staging
+directory next to it (``.NAME.nircompile-XXXX`` in OUTDIR's parent, so the final rename stays
+on one filesystem), and swapped in as a whole by :meth:`OutputDir.commit` only when the run
+succeeded. Files of an earlier run never stay beside the new ones. On failure or interruption
+:meth:`OutputDir.abort` removes the staging directory and any parent directories this run
+created, so OUTDIR is exactly as before.
+
+Because OUTDIR is replaced as a whole, an existing OUTDIR must be empty or an earlier
+nircompile output (it holds a ``report.json`` written by nircompile); anything else is
+refused before any work. A file that goes outside OUTDIR (``--html PATH``) is staged next to
+its destination (``.NAME.partial-XXXX``) and moved into place right after the swap.
 """
 
 from __future__ import annotations
@@ -18,26 +26,107 @@ import numpy as np
 
 from .errors import UserError
 
+#: every file name a target may write into OUTDIR (``--html`` inside OUTDIR must not collide)
+OUTPUT_FILES = ("report.json", "spikes.npz", "network.json", "weights.npz", "mapping.json",
+                "core_map.png", "model.nir", "model.onnx")
+#: a ``report.json`` larger than this is not opened to recognise an earlier output
+_MAX_REPORT_BYTES = 256 << 20
+
+
+def is_previous_output(path: Path) -> bool:
+    """True if ``path`` is an empty directory or one written by nircompile (its
+    ``report.json`` names the tool)."""
+    try:
+        entries = list(path.iterdir())
+    except OSError:
+        return False
+    if not entries:
+        return True
+    rep = path / "report.json"
+    try:
+        if not rep.is_file() or rep.stat().st_size > _MAX_REPORT_BYTES:
+            return False
+        with open(rep) as fh:
+            obj = json.load(fh)
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(obj, dict) and isinstance(obj.get("tool"), dict) and \
+        obj["tool"].get("name") == "nircompile"
+
+
+def check_outdir(path: str | Path) -> Path:
+    """The real path of OUTDIR, after checking it can be replaced as a whole (exit 2 before any
+    work otherwise)."""
+    p = Path(path)
+    real = Path(os.path.realpath(p))
+    if real.exists() and not real.is_dir():
+        raise UserError(f"output directory {p} is a file; choose another -o/--outdir")
+    if real.is_dir() and not is_previous_output(real):
+        raise UserError(f"output directory {p} already holds files that are not a nircompile "
+                        "output; each run replaces OUTDIR as a whole, so choose a new or empty "
+                        "directory (-o/--outdir)")
+    if real.parent == real:
+        raise UserError(f"output directory {p} is a filesystem root; choose a subdirectory")
+    anc = real.parent
+    while not anc.exists():
+        anc = anc.parent
+    if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
+        raise UserError(f"cannot write to output directory {p} ({anc} is not a writable "
+                        "directory); choose another -o/--outdir")
+    return real
+
 
 class OutputDir:
+    """Staged OUTDIR; see the module docstring for the contract."""
+
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self._created = not self.path.exists()
+        self.real = check_outdir(self.path)
+        self.files: list[str] = []
+        self._extra: dict[Path, Path] = {}     # destination outside OUTDIR -> staged file
+        self._made: list[Path] = []            # parent directories this run created
+        parent = self.real.parent
+        missing = []
+        while not parent.exists():
+            missing.append(parent)
+            parent = parent.parent
         try:
-            self.path.mkdir(parents=True, exist_ok=True)
-            self.staging = Path(tempfile.mkdtemp(prefix=".nircompile-", dir=self.path))
+            for d in reversed(missing):
+                d.mkdir()
+                self._made.append(d)
+            self.staging = Path(tempfile.mkdtemp(prefix=f".{self.real.name}.nircompile-",
+                                                 dir=self.real.parent))
         except OSError as exc:
+            self._remove_made()
             raise UserError(f"cannot write to output directory {self.path} "
                             f"({exc.strerror or exc}); choose another -o/--outdir") from exc
-        self.files: list[str] = []
 
     def file(self, name: str) -> Path:
         """Staging path for ``name`` (relative to OUTDIR); write there, commit moves it."""
-        p = self.staging / name
+        rel = Path(name)
+        if rel.is_absolute() or ".." in rel.parts:
+            raise ValueError(f"output name {name!r} must be relative to OUTDIR")
+        p = self.staging / rel
         p.parent.mkdir(parents=True, exist_ok=True)
         if name not in self.files:
             self.files.append(name)
         return p
+
+    def place(self, path: str | Path) -> Path:
+        """Staging path for a file that :meth:`commit` puts at ``path``: inside OUTDIR it is
+        staged with the rest, elsewhere next to ``path`` under a hidden name."""
+        dest = Path(os.path.realpath(path))
+        try:
+            return self.file(str(dest.relative_to(self.real)))
+        except ValueError:
+            pass
+        for d in reversed([p for p in dest.parents if not p.exists()]):
+            d.mkdir()
+            self._made.append(d)
+        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.partial-", dir=dest.parent)
+        os.close(fd)
+        self._extra[dest] = Path(tmp)
+        return Path(tmp)
 
     def write_json(self, name: str, obj, indent: int | None = 1) -> Path:
         p = self.file(name)
@@ -52,24 +141,47 @@ class OutputDir:
         return p
 
     def commit(self) -> list[Path]:
-        done = []
-        for name in self.files:
-            src, dst = self.staging / name, self.path / name
-            if not src.exists():
-                continue
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(src, dst)
-            done.append(dst)
-        shutil.rmtree(self.staging, ignore_errors=True)
+        """Swap the staged directory in for OUTDIR (the earlier OUTDIR is removed), then move
+        the files staged outside OUTDIR into place. Returns the paths written."""
+        old = None
+        if self.real.exists():
+            old = self.staging.with_name(self.staging.name + ".old")
+            os.rename(self.real, old)
+            try:
+                os.rename(self.staging, self.real)
+            except BaseException:
+                os.rename(old, self.real)
+                raise
+        else:
+            os.rename(self.staging, self.real)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        done = [self.path / n for n in self.files if (self.real / n).exists()]
+        for dest, tmp in self._extra.items():
+            os.replace(tmp, dest)
+            done.append(dest)
+        self._extra.clear()
+        self._made.clear()
         return done
 
     def abort(self) -> None:
+        """Remove everything this run staged or created; OUTDIR stays as it was."""
         shutil.rmtree(self.staging, ignore_errors=True)
-        if self._created:
+        for tmp in self._extra.values():
             try:
-                self.path.rmdir()
+                tmp.unlink(missing_ok=True)
             except OSError:
                 pass
+        self._extra.clear()
+        self._remove_made()
+
+    def _remove_made(self) -> None:
+        for d in reversed(self._made):
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+        self._made.clear()
 
 
 def _json_default(o):

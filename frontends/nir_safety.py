@@ -1,0 +1,136 @@
+"""Checks on a ``.nir`` (HDF5) file before ``nir.read`` touches it.
+
+HDF5 can make a reader fetch bytes from other files (external links, external raw storage,
+virtual datasets) and can declare datasets far larger than the bytes it stores (unallocated
+chunks, fill values). A NIR file written by ``nir.write`` uses none of that, so
+:func:`check_nir_file` refuses, naming the HDF5 path:
+
+* soft and external links, datasets with external storage, virtual datasets;
+* datasets declaring more than :data:`MAX_EXPANSION` times the bytes they store (more than
+  deflate can compress) or, together, more than the memory available;
+* non-finite floating-point values (an infinite threshold would quantize to nothing);
+* a graph metadata ``timesteps`` that is not a positive integer;
+* node shapes (``shape``, ``input_type``, ...) whose float32 population alone exceeds the
+  memory available;
+* more than :data:`MAX_OBJECTS` objects or :data:`MAX_DEPTH` levels of groups.
+
+Every dataset is read at most once, after its declared size passed these bounds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nircompile.errors import UserError
+from nircompile.resources import check_bytes, fmt_bytes, memory_limit, numel
+
+#: declared bytes / stored bytes above which a dataset is refused (deflate tops out ~1032x)
+MAX_EXPANSION = 2048
+#: datasets declaring at most this many bytes are not held to MAX_EXPANSION
+SMALL_DATASET = 1 << 20
+MAX_OBJECTS = 200_000
+MAX_DEPTH = 64
+SHAPE_KEYS = ("shape", "input_shape", "input_type", "output_type")
+
+
+class UnsafeNIR(UserError):
+    """The NIR file uses an HDF5 feature that reads other files, or declares absurd data."""
+
+
+def check_nir_file(path: str | Path, max_memory=None) -> None:
+    """Refuse ``path`` (see module docstring) with an :class:`UnsafeNIR` naming the node.
+    ``max_memory``: the limit for declared sizes (default: the memory available)."""
+    import h5py
+    path = Path(path)
+    limit = memory_limit(max_memory)
+    try:
+        with h5py.File(path, "r") as f:
+            datasets = _walk(f, path)
+            total = sum(d.size * d.dtype.itemsize for _, d in datasets)
+            check_bytes(total, limit, f"{path} (its datasets together)")
+            for name, ds in datasets:
+                _check_dataset(name, ds, path, limit)
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
+        msg = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
+        raise UnsafeNIR(f"{path} cannot be read as HDF5 ({msg}); re-export it with "
+                        "nir.write") from exc
+
+
+def _node_of(name: str) -> str:
+    parts = name.strip("/").split("/")
+    if len(parts) >= 3 and parts[:2] == ["node", "nodes"]:
+        return f"node {parts[2]!r} ({'/'.join(parts[3:]) or 'group'})"
+    return f"HDF5 object {('/' + '/'.join(parts))[:120]!r}"
+
+
+def _walk(f, path: Path) -> list:
+    """Every dataset reachable by hard links, refusing links and HDF5 indirections."""
+    import h5py
+    out, count = [], 0
+    stack = [(f, "", 0)]
+    while stack:
+        group, prefix, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise UnsafeNIR(f"{path}: groups nest deeper than {MAX_DEPTH} levels at "
+                            f"{prefix[:120]!r}; a NIR file does not")
+        for key in group.keys():
+            count += 1
+            if count > MAX_OBJECTS:
+                raise UnsafeNIR(f"{path} holds more than {MAX_OBJECTS:,} HDF5 objects; a NIR "
+                                "graph of that size is not supported")
+            name = f"{prefix}/{key}"
+            link = group.get(key, getlink=True)
+            if isinstance(link, h5py.ExternalLink):
+                raise UnsafeNIR(f"{path}: {_node_of(name)} is an HDF5 external link to "
+                                f"{str(link.filename)[:120]!r}; a NIR file must not read "
+                                "other files. Re-export the graph with nir.write")
+            if isinstance(link, h5py.SoftLink):
+                raise UnsafeNIR(f"{path}: {_node_of(name)} is an HDF5 soft link; NIR files "
+                                "hold no links. Re-export the graph with nir.write")
+            obj = group[key]
+            if isinstance(obj, h5py.Group):
+                stack.append((obj, name, depth + 1))
+            elif isinstance(obj, h5py.Dataset):
+                if obj.is_virtual:
+                    raise UnsafeNIR(f"{path}: {_node_of(name)} is an HDF5 virtual dataset "
+                                    "(its data lives in other files); a NIR file must not "
+                                    "read other files. Re-export the graph with nir.write")
+                if obj.external:
+                    raise UnsafeNIR(f"{path}: {_node_of(name)} keeps its data in external "
+                                    f"file(s) ({str(obj.external[0][0])[:120]!r}); a NIR file "
+                                    "must not read other files. Re-export it with nir.write")
+                out.append((name, obj))
+            else:
+                raise UnsafeNIR(f"{path}: {_node_of(name)} is a {type(obj).__name__}, not a "
+                                "group or dataset")
+    return out
+
+
+def _check_dataset(name: str, ds, path: Path, limit: int) -> None:
+    declared = ds.size * ds.dtype.itemsize
+    stored = ds.id.get_storage_size()
+    if declared > SMALL_DATASET and declared > MAX_EXPANSION * stored:
+        raise UnsafeNIR(f"{path}: {_node_of(name)} declares {list(ds.shape)} "
+                        f"({fmt_bytes(declared)}) but stores {fmt_bytes(stored)}; refusing a "
+                        "dataset that expands beyond what compression can do")
+    kind = ds.dtype.kind
+    leaf = name.rsplit("/", 1)[-1]
+    if kind == "f":
+        a = ds[()]
+        if not np.isfinite(a).all():
+            raise UnsafeNIR(f"{path}: {_node_of(name)} has non-finite values (NaN or Inf); "
+                            "every NIR parameter must be a finite number. Fix the model and "
+                            "re-export")
+    if name.strip("/") == "node/metadata/timesteps":
+        v = ds[()]
+        if kind not in "iu" or np.ndim(v) != 0 or int(v) < 1:
+            raise UnsafeNIR(f"{path}: the graph metadata 'timesteps' ({str(v)[:40]}) is not a "
+                            "positive integer; fix it or re-export the graph")
+    if leaf in SHAPE_KEYS and kind in "iu" and ds.ndim == 1 and ds.size <= 8:
+        shape = [int(d) for d in ds[()]]
+        if all(d > 0 for d in shape):
+            check_bytes(4 * numel(shape), limit,
+                        f"{path}: {_node_of(name)} declares a population {shape} whose float32 "
+                        "values alone", "re-export the graph with its real shape")

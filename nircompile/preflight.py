@@ -1,0 +1,120 @@
+"""Checks a compile run makes before any work: options that apply to the target, the output
+places, the data files' declared sizes.
+
+:data:`APPLIES` is the one table of which option applies to which target; an option set to a
+value other than its default for a target it does not apply to is a usage error (exit 2), so a
+CI gate such as ``--parity-threshold`` can never be ignored silently.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .errors import UserError
+from .outputs import OUTPUT_FILES, check_outdir
+from .resources import check_npy, check_run, memory_limit
+
+PASSES = frozenset({"loihi2-sim", "loihi2", "nir", "onnx"})
+QUANTIZED = frozenset({"loihi2-sim", "loihi2", "onnx"})
+
+#: option (argparse dest / API keyword) -> (default, targets it applies to, what it does)
+APPLIES: dict[str, tuple[object, frozenset, str]] = {
+    "calib": (None, PASSES, "feeds the deployment passes"),
+    "save_spikes": (False, frozenset({"float", "loihi2-sim"}), "saves simulated spikes"),
+    "dump_ir": (None, PASSES, "dumps the deployment passes' IR"),
+    "stop_after": (None, PASSES, "stops the deployment passes"),
+    "strict": (False, PASSES, "makes chip-limit violations errors"),
+    "profile": ("loihi2", PASSES, "sets the chip profile of the limit checks"),
+    "gn_estimator": ("auto", PASSES, "sets GroupNorm folding"),
+    "quant_mode": ("per-channel", QUANTIZED, "sets the quantization"),
+    "input_bits": (8, QUANTIZED, "sets the quantized input"),
+    "schedule": ("aligned", frozenset({"loihi2-sim"}), "sets the simulator's timing"),
+    "device": ("cpu", frozenset({"float", "loihi2-sim"}), "picks where the simulation runs"),
+    "firing_rates": (None, frozenset({"loihi2-sim", "loihi2"}),
+                     "feeds the energy model and the mapping"),
+    "parity_threshold": (None, frozenset({"loihi2-sim"}),
+                         "gates the simulator's parity against the float model"),
+    "fit": (None, frozenset({"loihi2"}), "searches what fits a loihi2 system"),
+    "rates_from": (None, frozenset({"loihi2"}), "feeds measured rates into the mapping"),
+}
+#: options that only apply to PyTorch model files (not ``.nir``)
+TORCH_ONLY = {"arch": None, "arch_kwargs": None, "trust_pickle": False}
+
+
+def flag(option: str) -> str:
+    return "--" + option.replace("_", "-")
+
+
+def check_applicable(target: str, values: dict, model: str | Path | None = None) -> None:
+    """Refuse an option set (not its default) for a ``target`` (or model kind) it does not
+    apply to. ``values``: option -> value (e.g. ``vars(args)``)."""
+    for option, (default, targets, what) in APPLIES.items():
+        v = values.get(option, default)
+        if v != default and v is not None and target not in targets:
+            raise UserError(f"{flag(option)} {what}, which --target {target} does not use; it "
+                            f"applies to --target {' / '.join(sorted(targets))}, so drop it or "
+                            "change the target")
+    if model is not None and Path(model).suffix.lower() == ".nir":
+        for option, default in TORCH_ONLY.items():
+            if values.get(option, default) not in (default, None):
+                raise UserError(f"{flag(option)} applies to PyTorch model files; {model} is a "
+                                "NIR graph, so drop it")
+
+
+def _inside(path: str | Path, root: Path) -> bool:
+    return Path(os.path.realpath(path)).is_relative_to(root)
+
+
+def check_html(html: str | Path, outdir_real: Path) -> None:
+    """``--html PATH`` must be a writable file place that no output of the run collides with."""
+    real = Path(os.path.realpath(html))
+    if real.is_dir():
+        raise UserError(f"cannot write the HTML report {html}: it is a directory; give a file "
+                        "path such as report.html")
+    if real.is_relative_to(outdir_real):
+        rel = real.relative_to(outdir_real)
+        if not rel.parts or rel.parts[0] in OUTPUT_FILES:
+            raise UserError(f"cannot write the HTML report {html}: it collides with the run's "
+                            f"output {outdir_real.name}/{rel.parts[0] if rel.parts else ''}; "
+                            "choose another --html path")
+        return
+    if real.exists() and (not real.is_file() or not os.access(real, os.W_OK)):
+        raise UserError(f"cannot write the HTML report {html}: it is not a writable file; "
+                        "choose another --html path")
+    anc = real.parent
+    while not anc.exists():
+        anc = anc.parent
+    if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
+        raise UserError(f"cannot write the HTML report {html} ({anc} is not a writable "
+                        "directory); choose another --html path")
+
+
+def preflight(args) -> None:
+    """Everything checkable before loading the model: option applicability, OUTDIR and
+    ``--html`` places, inputs that OUTDIR's replacement would delete, ``.npy`` headers."""
+    values = vars(args)
+    check_applicable(args.target, values, getattr(args, "model", None))
+    limit = memory_limit(getattr(args, "max_memory", None))
+    out = check_outdir(args.outdir)
+    if getattr(args, "html", None):
+        check_html(args.html, out)
+    if out.exists():
+        for option in ("model", "input", "calib", "firing_rates", "profile", "dump_ir"):
+            v = values.get(option)
+            if v and (option != "profile" or Path(v).exists()) and _inside(v, out):
+                name = "the model file" if option == "model" else flag(option)
+                raise UserError(f"{name} {v} lies inside the output directory {args.outdir}, "
+                                "which the run replaces as a whole; move it out or choose "
+                                "another -o/--outdir")
+    for option, what in (("input", "input"), ("calib", "calibration")):
+        if values.get(option):
+            check_npy(values[option], what, limit)
+
+
+def check_run_memory(args, graph, x, timesteps: int) -> None:
+    """The run's memory estimate (:func:`nircompile.resources.check_run`) for the frames
+    ``x`` (None: the one default frame) against the limit, before the frames exist."""
+    (inp,) = [graph.node(n) for n in graph.input_names()]
+    batch = len(x) if x is not None and x.ndim == len(inp.shape) + 1 else 1
+    check_run(graph, batch, timesteps, memory_limit(getattr(args, "max_memory", None)))
