@@ -48,10 +48,13 @@ def check_nir_file(path: str | Path, max_memory=None) -> None:
     try:
         with h5py.File(path, "r") as f:
             datasets = _walk(f, path)
-            total = sum(d.size * d.dtype.itemsize for _, d in datasets)
-            check_bytes(total, limit, f"{path} (its datasets together)")
             for name, ds in datasets:
-                _check_dataset(name, ds, path, limit)
+                _check_expansion(name, ds, path)
+            total = sum(d.size * d.dtype.itemsize for _, d in datasets)
+            check_bytes(total, limit, f"{path} (its datasets together)",
+                        "re-export a smaller graph", option=max_memory is not None)
+            for name, ds in datasets:
+                _check_dataset(name, ds, path, limit, max_memory is not None)
     except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
         msg = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
         raise UnsafeNIR(f"{path} cannot be read as HDF5 ({msg}); re-export it with "
@@ -108,13 +111,16 @@ def _walk(f, path: Path) -> list:
     return out
 
 
-def _check_dataset(name: str, ds, path: Path, limit: int) -> None:
+def _check_expansion(name: str, ds, path: Path) -> None:
     declared = ds.size * ds.dtype.itemsize
     stored = ds.id.get_storage_size()
     if declared > SMALL_DATASET and declared > MAX_EXPANSION * stored:
         raise UnsafeNIR(f"{path}: {_node_of(name)} declares {list(ds.shape)} "
                         f"({fmt_bytes(declared)}) but stores {fmt_bytes(stored)}; refusing a "
                         "dataset that expands beyond what compression can do")
+
+
+def _check_dataset(name: str, ds, path: Path, limit: int, option: bool) -> None:
     kind = ds.dtype.kind
     leaf = name.rsplit("/", 1)[-1]
     if kind == "f":
@@ -133,4 +139,4 @@ def _check_dataset(name: str, ds, path: Path, limit: int) -> None:
         if all(d > 0 for d in shape):
             check_bytes(4 * numel(shape), limit,
                         f"{path}: {_node_of(name)} declares a population {shape} whose float32 "
-                        "values alone", "re-export the graph with its real shape")
+                        "values alone", "re-export the graph with its real shape", option)

@@ -70,13 +70,16 @@ def fmt_bytes(n: float) -> str:
     return f"{int(n)} B"
 
 
-def check_bytes(estimate: float, limit: int, what: str, fix: str = "") -> None:
-    """Raise :class:`ResourceError` when ``estimate`` bytes exceed ``limit``."""
+def check_bytes(estimate: float, limit: int, what: str, fix: str = "",
+                option: bool = True) -> None:
+    """Raise :class:`ResourceError` when ``estimate`` bytes exceed ``limit``. ``option``:
+    the message offers ``--max-memory`` (False where the limit is the memory available and
+    the option does not reach)."""
     if estimate > limit:
-        raise ResourceError(
-            f"{what} needs an estimated {fmt_bytes(estimate)}, more than the limit of "
-            f"{fmt_bytes(limit)}; {fix + ' or ' if fix else ''}pass --max-memory SIZE if the "
-            "machine really has that much")
+        tail = (f"{fix + ' or ' if fix else ''}pass --max-memory SIZE if the machine really has "
+                "that much") if option else (fix or "reduce it")
+        raise ResourceError(f"{what} needs an estimated {fmt_bytes(estimate)}, more than the "
+                            f"limit of {fmt_bytes(limit)}; {tail}")
 
 
 def numel(shape) -> int:
@@ -116,13 +119,13 @@ def check_npy(path: str | Path, what: str, limit: int) -> tuple[int, ...]:
         raise UserError(f"{what} file {p} holds Python objects; save a numeric array")
     n = numel(shape)
     stored = n * dtype.itemsize
+    check_bytes(stored + 4 * n, limit, f"{what} file {p} ({list(shape)} {dtype})",
+                "pass a smaller array")
     if stored > p.stat().st_size - offset:
         raise UserError(f"{what} file {p} declares {list(shape)} {dtype} "
                         f"({fmt_bytes(stored)}) but holds only "
                         f"{fmt_bytes(max(p.stat().st_size - offset, 0))} of data: truncated; "
                         "save it again with numpy.save")
-    check_bytes(stored + 4 * n, limit, f"{what} file {p} ({list(shape)} {dtype})",
-                "pass a smaller array")
     return shape
 
 
