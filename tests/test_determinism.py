@@ -16,7 +16,8 @@ def _run(tmp_path, ck, target, threads, extra=()):
     torch.set_num_threads(threads)
     try:
         out = tmp_path / f"{target}-{threads}"
-        assert main([str(ck), "--target", target, "-o", str(out), "--save-spikes",
+        spikes = ["--save-spikes"] if target in ("float", "loihi2-sim") else []
+        assert main([str(ck), "--target", target, "-o", str(out), *spikes,
                      "--json", *extra]) == 0
     finally:
         torch.set_num_threads(old)
