@@ -307,7 +307,7 @@ def _guard(args, fn) -> int:
         print(f"nircompile: parity check failed: {exc}", file=sys.stderr)
         return 3
     except Terminated:
-        print("nircompile: terminated (SIGTERM); nothing was written", file=sys.stderr)
+        print("nircompile: terminated (SIGTERM)", file=sys.stderr)
         return 143
     except KeyboardInterrupt:
         print("nircompile: interrupted", file=sys.stderr)

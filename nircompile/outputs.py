@@ -144,18 +144,23 @@ class OutputDir:
         """Swap the staged directory in for OUTDIR (the earlier OUTDIR is removed), then move
         the files staged outside OUTDIR into place. Returns the paths written."""
         old = None
-        if self.real.exists():
-            old = self.staging.with_name(self.staging.name + ".old")
-            os.rename(self.real, old)
-            try:
+        try:
+            if self.real.exists():
+                old = self.staging.with_name(self.staging.name + ".old")
+                os.rename(self.real, old)
+                try:
+                    os.rename(self.staging, self.real)
+                except BaseException:
+                    os.rename(old, self.real)
+                    raise
+            else:
                 os.rename(self.staging, self.real)
-            except BaseException:
-                os.rename(old, self.real)
-                raise
-        else:
-            os.rename(self.staging, self.real)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        except OSError as exc:
+            raise UserError(f"cannot replace the output directory {self.path} "
+                            f"({exc.strerror or exc}); choose another -o/--outdir") from exc
+        finally:
+            if old is not None and self.real.exists() and not self.staging.exists():
+                shutil.rmtree(old, ignore_errors=True)
         done = [self.path / n for n in self.files if (self.real / n).exists()]
         for dest, tmp in self._extra.items():
             os.replace(tmp, dest)

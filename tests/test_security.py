@@ -152,6 +152,11 @@ def test_constructor_exceptions_are_bad_input(tmp_path, capsys):
             ({"no_such_kwarg": 1}, "unexpected keyword argument"))):
         ck = _ck(tmp_path / f"c{i}.pt", kwargs=kwargs)
         _refused(capsys, [ck, "--target", "float"], expected, tmp_path / f"o{i}")
+    m = zoo.ConvLinear()
+    m.lif1.threshold.fill_(float("inf"))
+    inf = save_checkpoint(m, tmp_path / "inf.pt", (2, 8, 8), 2, arch="zoo:ConvLinear")
+    _refused(capsys, [str(inf), "--target", "loihi2-sim"], "NaN or Inf values in lif1.threshold",
+             tmp_path / "o-inf")
     ck = _ck(tmp_path / "sd.pt", state_dict={"conv.weight": 3})
     _refused(capsys, [ck, "--target", "float"], "is not a tensor", tmp_path / "o-sd")
 
@@ -255,6 +260,10 @@ def test_resource_bombs_are_refused_with_the_estimate(tmp_path, capsys, monkeypa
     line = _refused(capsys, [str(big), "--target", "float"], "needs an estimated",
                     tmp_path / "o1")
     assert "TiB" in line and "--max-memory" in line and "[3, 100000, 100000]" in line
+    line = _refused(capsys, [str(big), "--target", "loihi2-sim", "--input-shape",
+                             "3,50000,50000", "--timesteps", "9000"], "needs an estimated",
+                    tmp_path / "o0")
+    assert "[3, 50000, 50000]" in line and "9000 timesteps" in line
     torch.save({"arch": "torch.nn:Linear", "kwargs": {"in_features": 10**6,
                                                       "out_features": 10**6},
                 "state_dict": {}, "input_shape": [10**6], "timesteps": 1}, tmp_path / "lin.pt")
