@@ -1,14 +1,15 @@
 """Command line: ``nircompile MODEL --target T`` and ``nircompile inspect MODEL``.
 
 Exit codes: 0 success; 2 bad input or usage (one line on stderr, no traceback unless
-``--debug``); 3 parity below ``--parity-threshold``; 1 internal error.
+``--debug``); 3 parity below ``--parity-threshold``; 1 internal error; 130 Ctrl-C, 143 SIGTERM
+(staging removed, OUTDIR untouched); 141 stdout closed (broken pipe).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import contextlib
+import importlib
 import json
 import os
 import signal

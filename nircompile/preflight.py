@@ -97,16 +97,21 @@ def preflight(args) -> None:
     check_applicable(args.target, values, getattr(args, "model", None))
     limit = memory_limit(getattr(args, "max_memory", None))
     out = check_outdir(args.outdir)
-    if getattr(args, "html", None):
-        check_html(args.html, out)
-    if out.exists():
-        for option in ("model", "input", "calib", "firing_rates", "profile", "dump_ir"):
-            v = values.get(option)
-            if v and (option != "profile" or Path(v).exists()) and _inside(v, out):
-                name = "the model file" if option == "model" else flag(option)
-                raise UserError(f"{name} {v} lies inside the output directory {args.outdir}, "
-                                "which the run replaces as a whole; move it out or choose "
-                                "another -o/--outdir")
+    html = getattr(args, "html", None)
+    if html:
+        check_html(html, out)
+    for option in ("model", "input", "calib", "firing_rates", "profile", "dump_ir"):
+        v = values.get(option)
+        if not v or option == "profile" and not Path(v).exists():
+            continue
+        name = "the model file" if option == "model" else flag(option)
+        if _inside(v, out):
+            raise UserError(f"{name} {v} lies inside the output directory {args.outdir}, "
+                            "which the run replaces as a whole; move it out or choose "
+                            "another -o/--outdir")
+        if html and os.path.realpath(v) == os.path.realpath(html):
+            raise UserError(f"--html {html} is {name}; the report would overwrite it, so "
+                            "choose another --html path")
     for option, what in (("input", "input"), ("calib", "calibration")):
         if values.get(option):
             check_npy(values[option], what, limit)

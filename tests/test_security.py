@@ -356,6 +356,12 @@ def test_html_is_checked_before_any_work(tmp_path, capsys):
                            (blocker / "r.html", "is not a writable directory")):
         _refused(capsys, [missing, "--target", "float", "--html", str(html)], expected, out)
     assert blocker.read_text() == "x"
+    ok = _ck(tmp_path / "ok.pt")
+    before = Path(ok).read_bytes()
+    _refused(capsys, [ok, "--target", "float", "--html", ok], "--html", out)
+    _refused(capsys, [ok, "--target", "loihi2-sim", "--dump-ir", str(out / "ir")],
+             "--dump-ir", out)
+    assert Path(ok).read_bytes() == before
 
 
 # 5. signals and pipes -----------------------------------------------------------------------
