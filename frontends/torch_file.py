@@ -150,18 +150,36 @@ def _build(arch: str, kwargs: dict, state_dict: dict, path: Path, what: str,
     if bad is not None:
         raise UserError(f"{path}: state_dict entry {bounded(bad)} is not a tensor; re-save "
                         "the checkpoint with model.state_dict()")
+    bad = next((k for k, v in state_dict.items() if v.is_complex()), None)
+    if bad is not None:
+        raise UserError(f"{path}: state_dict entry {bounded(bad)} is complex "
+                        f"({state_dict[bad].dtype}); weights must be real numbers")
     n = _count_on_meta(cls, kwargs, arch, what)
     if n is not None:
         check_bytes(PARAM_COPIES * 4 * n, limit,
                     f"building {arch} with {what} {bounded(kwargs)} ({n:,} parameters)",
                     f"fix {what}")
     model = _construct(cls, kwargs, arch, what)
+    fix = "--arch / --arch-kwargs" if what.startswith("--") else \
+        "the checkpoint's 'arch' and 'kwargs'"
     try:
-        model.load_state_dict(state_dict, strict=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # torch's dtype-cast notes: not our one line
+            model.load_state_dict(state_dict, strict=True)
     except Exception as exc:  # RuntimeError for missing keys / shapes; others for odd values
         raise UserError(f"the weights in {path} do not fit {arch}({bounded(kwargs)}): "
-                        f"{first_line(exc)}; check --arch / --arch-kwargs") from exc
+                        f"{_state_dict_problem(exc)}; check "
+                        f"{fix}") from exc
     return model
+
+
+def _state_dict_problem(exc: BaseException) -> str:
+    """The first concrete problem of a ``load_state_dict`` error (torch's first line is only
+    'Error(s) in loading state_dict for X:')."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    if len(lines) > 1 and lines[0].startswith("Error(s) in loading state_dict"):
+        return bounded_text(lines[1], 240)
+    return first_line(exc, 240)
 
 
 def _construct(cls, kwargs: dict, arch: str, what: str) -> nn.Module:

@@ -159,6 +159,14 @@ def test_constructor_exceptions_are_bad_input(tmp_path, capsys):
              tmp_path / "o-inf")
     ck = _ck(tmp_path / "sd.pt", state_dict={"conv.weight": 3})
     _refused(capsys, [ck, "--target", "float"], "is not a tensor", tmp_path / "o-sd")
+    sd = zoo.ConvLinear().state_dict()
+    for name, state, expected in (
+            ("complex", {**sd, "fc.bias": torch.zeros(5, dtype=torch.complex64)}, "is complex"),
+            ("missing", {k: v for k, v in sd.items() if k != "fc.bias"},
+             "Missing key(s) in state_dict: \"fc.bias\"")):
+        ck = _ck(tmp_path / f"{name}.pt", state_dict=state)
+        line = _refused(capsys, [ck, "--target", "float"], expected, tmp_path / f"o-{name}")
+        assert "--arch" not in line, line       # the values came from the checkpoint
 
 
 # 2. HDF5 / NIR -----------------------------------------------------------------------------
