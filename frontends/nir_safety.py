@@ -9,7 +9,9 @@ chunks, fill values). A NIR file written by ``nir.write`` uses none of that, so
 * datasets declaring more than :data:`MAX_EXPANSION` times the bytes they store (more than
   deflate can compress) or, together, more than the memory available;
 * non-finite floating-point values (an infinite threshold would quantize to nothing);
-* a graph metadata ``timesteps`` that is not a positive integer;
+* a graph metadata ``timesteps`` that is not a positive integer, a ``dt`` that is not a
+  positive number; node ``stride`` / ``dilation`` / ``groups`` / ``kernel_size`` below 1;
+  fractional node shapes;
 * node shapes (``shape``, ``input_type``, ...) whose float32 population alone exceeds the
   memory available;
 * more than :data:`MAX_OBJECTS` objects or :data:`MAX_DEPTH` levels of groups.
@@ -33,6 +35,8 @@ SMALL_DATASET = 1 << 20
 MAX_OBJECTS = 200_000
 MAX_DEPTH = 64
 SHAPE_KEYS = ("shape", "input_shape", "input_type", "output_type")
+#: integer node parameters that are counts or steps (>= 1)
+POSITIVE_KEYS = ("stride", "dilation", "groups", "kernel_size")
 
 
 class UnsafeNIR(UserError):
@@ -134,7 +138,22 @@ def _check_dataset(name: str, ds, path: Path, limit: int, option: bool) -> None:
         if kind not in "iu" or np.ndim(v) != 0 or int(v) < 1:
             raise UnsafeNIR(f"{path}: the graph metadata 'timesteps' ({str(v)[:40]}) is not a "
                             "positive integer; fix it or re-export the graph")
-    if leaf in SHAPE_KEYS and kind in "iu" and ds.ndim == 1 and ds.size <= 8:
+    if name.strip("/") == "node/metadata/dt":
+        v = ds[()]
+        if kind not in "fiu" or np.ndim(v) != 0 or not float(v) > 0:
+            raise UnsafeNIR(f"{path}: the graph metadata 'dt' ({str(v)[:40]}) is not a "
+                            "positive number of seconds; fix it or re-export the graph")
+    if leaf in POSITIVE_KEYS and name.strip("/").startswith("node/nodes/"):
+        v = np.asarray(ds[()])
+        if kind not in "iu" or v.size > 8 or (v < 1).any():
+            raise UnsafeNIR(f"{path}: {_node_of(name)} must be positive integers, not "
+                            f"{str(v.tolist())[:60]}; fix the node and re-export")
+    if leaf in SHAPE_KEYS and kind == "f" and ds.size <= 8:
+        v = np.asarray(ds[()])
+        if (v != np.round(v)).any():
+            raise UnsafeNIR(f"{path}: {_node_of(name)} {str(v.tolist())[:60]} is not a shape "
+                            "of whole numbers; fix the node and re-export")
+    if leaf in SHAPE_KEYS and kind in "iuf" and ds.ndim == 1 and ds.size <= 8:
         shape = [int(d) for d in ds[()]]
         if all(d > 0 for d in shape):
             check_bytes(4 * numel(shape), limit,

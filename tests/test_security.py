@@ -248,6 +248,12 @@ NIR_CASES = {
                              "metadata 'timesteps' (2.5) is not a positive integer"),
     "text timesteps": (_setds("node/metadata/timesteps", "ten", h5py.string_dtype()),
                        "is not a positive integer"),
+    "text dt": (_setds("node/metadata/dt", "x", h5py.string_dtype()),
+                "metadata 'dt' (b'x') is not a positive number"),
+    "zero stride": (_setds("node/nodes/conv/stride", [0, 0], np.int64),
+                    "node 'conv' (stride) must be positive integers"),
+    "fractional shape": (_setds("node/nodes/input/shape", [2.5, 8, 8]),
+                         "node 'input' (shape) [2.5, 8.0, 8.0] is not a shape of whole"),
 }
 
 
