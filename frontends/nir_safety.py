@@ -145,7 +145,7 @@ def _check_dataset(name: str, ds, path: Path, limit: int, option: bool) -> None:
                             "positive number of seconds; fix it or re-export the graph")
     if leaf in POSITIVE_KEYS and name.strip("/").startswith("node/nodes/"):
         v = np.asarray(ds[()])
-        if kind not in "iu" or v.size > 8 or (v < 1).any():
+        if kind not in "iuf" or v.size > 8 or (v < 1).any() or (v != np.round(v)).any():
             raise UnsafeNIR(f"{path}: {_node_of(name)} must be positive integers, not "
                             f"{str(v.tolist())[:60]}; fix the node and re-export")
     if leaf in SHAPE_KEYS and kind == "f" and ds.size <= 8:
