@@ -96,13 +96,20 @@ def preflight(args) -> None:
     values = vars(args)
     check_applicable(args.target, values, getattr(args, "model", None))
     limit = memory_limit(getattr(args, "max_memory", None))
-    out = check_outdir(args.outdir)
+    if getattr(args, "outdir", None) is not None:
+        _check_places(args, values, check_outdir(args.outdir))
+    for option, what in (("input", "input"), ("calib", "calibration")):
+        if isinstance(values.get(option), (str, os.PathLike)):
+            check_npy(values[option], what, limit)
+
+
+def _check_places(args, values: dict, out: Path) -> None:
     html = getattr(args, "html", None)
     if html:
         check_html(html, out)
     for option in ("model", "input", "calib", "firing_rates", "profile", "dump_ir"):
         v = values.get(option)
-        if not v or option == "profile" and not Path(v).exists():
+        if not isinstance(v, (str, os.PathLike)) or option == "profile" and not Path(v).exists():
             continue
         name = "the model file" if option == "model" else flag(option)
         if _inside(v, out):
@@ -112,9 +119,6 @@ def preflight(args) -> None:
         if html and os.path.realpath(v) == os.path.realpath(html):
             raise UserError(f"--html {html} is {name}; the report would overwrite it, so "
                             "choose another --html path")
-    for option, what in (("input", "input"), ("calib", "calibration")):
-        if values.get(option):
-            check_npy(values[option], what, limit)
 
 
 def check_run_memory(args, graph, x, timesteps: int) -> None:

@@ -479,3 +479,15 @@ def test_checkpoint_values_are_bad_input_named_as_such(tmp_path, capsys):
     ck = _ck(tmp_path / "fine.pt")
     _refused(capsys, [ck, "--target", "float", "--input-shape", "2,8.5,8"],
              "is not a list of integers", tmp_path / "o-frac")
+
+
+def test_applicability_table_matches_the_parser():
+    from nircompile.cli import TARGETS, build_parser
+    from nircompile.preflight import APPLIES
+    p = build_parser()
+    dests = {a.dest for a in p._actions}
+    for option, (default, targets, _) in APPLIES.items():
+        assert targets <= set(TARGETS), option
+        if option in dests:
+            assert p.get_default(option) == default, option
+    assert {"parity_threshold", "save_spikes", "fit", "calib", "schedule"} <= set(APPLIES)
