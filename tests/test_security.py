@@ -439,6 +439,14 @@ def test_flags_that_do_not_apply_to_the_target(tmp_path, capsys, nir_file):
     for i, (target, extra, expected) in enumerate(cases):
         line = _refused(capsys, [ok, "--target", target, *extra], expected, tmp_path / f"o{i}")
         assert f"--target {target} does not use" in line, line
+    for i, (text, expected) in enumerate((("[" * 100_000 + "]" * 100_000, "not valid JSON"),
+                                          ('{"Stem": true}', "must be a number in [0, 1]"),
+                                          ('{"Stem": 2}', "must be a number"),
+                                          ("[0.1]", "must hold a JSON object"))):
+        rates = tmp_path / f"rates{i}.json"
+        rates.write_text(text)
+        _refused(capsys, [ok, "--target", "loihi2", "--firing-rates", str(rates)], expected,
+                 tmp_path / f"o-rates{i}")
     _refused(capsys, [str(nir_file), "--target", "float", "--trust-pickle"],
              "--trust-pickle applies to PyTorch model files", tmp_path / "o-nir")
 
