@@ -254,17 +254,17 @@ def _run_compile(args) -> int:
     x = _frames(x, shape, "input", args.input) if x is not None else default_input(shape)
     run = _resolve(TARGETS[args.target])
     out = OutputDir(args.outdir)
-    ctx = RunContext(args=args, graph=loaded.graph, module=loaded.module, x=x, timesteps=T,
-                     out=out, console=console_for(args))
-    ctx.report.update({
-        "tool": {"name": "nircompile", "version": __version__},
-        "target": args.target,
-        "model": loaded.source,
-        "timesteps": T,
-        "input": {"shape": list(x.shape),
-                  "source": args.input or "default: numpy.random.default_rng(0), U[0,1)"},
-    })
-    try:
+    try:  # from the moment the staging exists: an interrupt must remove it
+        ctx = RunContext(args=args, graph=loaded.graph, module=loaded.module, x=x, timesteps=T,
+                         out=out, console=console_for(args))
+        ctx.report.update({
+            "tool": {"name": "nircompile", "version": __version__},
+            "target": args.target,
+            "model": loaded.source,
+            "timesteps": T,
+            "input": {"shape": list(x.shape),
+                      "source": args.input or "default: numpy.random.default_rng(0), U[0,1)"},
+        })
         code = run(ctx) or 0
         ctx.report["warnings"] = ctx.warnings
         ctx.report["timing"] = {"total_s": round(time.perf_counter() - t0, 3)}

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import shutil
 import tempfile
 import zipfile
@@ -90,16 +91,26 @@ class OutputDir:
         while not parent.exists():
             missing.append(parent)
             parent = parent.parent
+        self.staging = self.real.parent / f".{self.real.name}.nircompile-unset"
         try:
             for d in reversed(missing):
                 d.mkdir()
                 self._made.append(d)
-            self.staging = Path(tempfile.mkdtemp(prefix=f".{self.real.name}.nircompile-",
-                                                 dir=self.real.parent))
+            for _ in range(100):   # mkdtemp's loop, with the name known before it exists
+                self.staging = self.real.parent / \
+                    f".{self.real.name}.nircompile-{secrets.token_hex(4)}"
+                try:
+                    self.staging.mkdir(mode=0o700)
+                    break
+                except FileExistsError:
+                    continue
         except OSError as exc:
             self._remove_made()
             raise UserError(f"cannot write to output directory {self.path} "
                             f"({exc.strerror or exc}); choose another -o/--outdir") from exc
+        except BaseException:   # interrupted while creating: leave nothing
+            self.abort()
+            raise
 
     def file(self, name: str) -> Path:
         """Staging path for ``name`` (relative to OUTDIR); write there, commit moves it."""
