@@ -98,6 +98,10 @@ def import_arch(spec) -> type:
         raise UserError(f"cannot import module {mod_name!r} for architecture {spec!r} "
                         f"({bounded(str(exc))}); install the package that defines it or fix "
                         "the name") from exc
+    except Exception as exc:  # the module's own top-level code failed
+        raise UserError(f"importing module {mod_name!r} for architecture {spec!r} failed "
+                        f"({type(exc).__name__}: {first_line(exc)}); fix that module or the "
+                        "name") from exc
     cls = getattr(mod, cls_name, None)
     if cls is None:
         raise UserError(f"module {mod_name!r} has no class {cls_name!r}; fix the architecture "

@@ -106,6 +106,14 @@ def test_arch_strings_never_call_anything(tmp_path, capsys):
     _refused(capsys, [str(sd), "--target", "float", "--arch", "subprocess:run", "--arch-kwargs",
                       json.dumps({"args": ["touch", str(marker)]}), "--input-shape", "2,8,8"],
              "names module 'subprocess'", tmp_path / "o-arch", marker)
+    (tmp_path / "broken_models.py").write_text("raise RuntimeError('half-installed')\n")
+    sys.path.insert(0, str(tmp_path))
+    try:
+        _refused(capsys, [_ck(tmp_path / "broken.pt", arch="broken_models:Net"), "--target",
+                          "float"], "RuntimeError: half-installed", tmp_path / "o-broken")
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("broken_models", None)
     _ck(tmp_path / "int.pt", arch=5)
     _refused(capsys, [str(tmp_path / "int.pt"), "--target", "float"], "is not of the form",
              tmp_path / "o-int")
