@@ -7,10 +7,10 @@ Report section ``layers``: per LIF population ``name``, ``neurons`` and mean ``f
 from __future__ import annotations
 
 import numpy as np
-from rich.progress import Progress
 
 from nircompile.context import RunContext
 from nircompile.executor import run_float
+from nircompile.reports.progress import progress_bar
 from nircompile.reports.tables import table
 
 
@@ -21,17 +21,15 @@ def spikes_npz(spikes: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def run(ctx: RunContext) -> int:
     g = ctx.graph
-    with Progress(transient=True, disable=ctx.console is None) as bar:
-        task = bar.add_task("float reference", total=ctx.timesteps)
-        res = run_float(g, ctx.x, ctx.timesteps, device=ctx.args.device,
-                        progress=lambda: bar.advance(task))
+    with progress_bar(ctx.console, "float reference: timesteps", ctx.timesteps) as advance:
+        res = run_float(g, ctx.x, ctx.timesteps, device=ctx.options.device, progress=advance)
     shapes = g.infer_shapes()
     layers = [{"name": n, "neurons": int(np.prod(shapes[n])),
                "firing_rate": float(s.mean())} for n, s in res.spikes.items()]
     ctx.report["layers"] = layers
     ctx.report["outputs"] = {n: {"shape": list(v.shape[2:]), "mean": float(v.mean())}
                              for n, v in res.outputs.items()}
-    if ctx.args.save_spikes:
+    if ctx.options.save_spikes:
         ctx.out.write_npz("spikes.npz", spikes_npz(res.spikes))
     if ctx.console is not None:
         table("Float reference: firing rates", ["layer", "neurons", "firing_rate"],

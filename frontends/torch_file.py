@@ -150,8 +150,15 @@ def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | Non
         raise UserError(f"{path} holds a {kind}, not a model; expected a checkpoint dict "
                         f"with keys {list(CHECKPOINT_KEYS)}, a state dict with --arch, or a "
                         "pickled module with --trust-pickle")
+    return _traced(model, str(path), shape, T, input_shape, timesteps, source)
+
+
+def _traced(model: nn.Module, what: str, shape, T, input_shape, timesteps,
+            source: dict) -> LoadedModel:
+    """Check, size and trace a built ``model``: ``shape``/``T`` from the file (or None) are
+    overridden by ``input_shape``/``timesteps``, then taken from the model's attributes."""
     model = model.eval()
-    _check_finite(model, path)
+    _check_finite(model, what)
     if input_shape is not None:
         shape = input_shape
     if shape is None:
@@ -159,7 +166,7 @@ def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | Non
         if isinstance(shape, int):
             shape = (getattr(model, "in_channels", 1), shape, shape)
     if shape is None:
-        raise UserError(f"{path} does not say its input shape; pass --input X.npy or "
+        raise UserError(f"{what} does not say its input shape; pass --input X.npy or "
                         "--input-shape C,H,W")
     shape = tuple(int(s) for s in shape)
     T = timesteps if timesteps is not None else T
@@ -178,6 +185,15 @@ def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | Non
     graph.meta["timesteps"] = int(T) if T is not None else None
     graph.meta["source"] = source
     return LoadedModel(graph=graph, module=model, input_shape=shape, timesteps=T, source=source)
+
+
+def load_module(model: nn.Module, input_shape=None, timesteps: int | None = None) -> LoadedModel:
+    """Trace an in-memory ``nn.Module`` (the Python API). ``input_shape`` (C, H, W) and
+    ``timesteps`` default to the module's ``input_shape`` / ``timesteps`` attributes."""
+    cls = type(model)
+    source = {"format": "module", "class": f"{cls.__module__}:{cls.__qualname__}"}
+    return _traced(model, f"model {cls.__qualname__}", None, None, input_shape, timesteps,
+                   source)
 
 
 def finite_or_raise(x: np.ndarray, what: str) -> None:

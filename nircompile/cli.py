@@ -7,43 +7,18 @@ Exit codes: 0 success; 2 bad input or usage (one line on stderr, no traceback un
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
-import os
 import sys
-import time
-from pathlib import Path
 
-import numpy as np
-
-from . import __version__
-from .context import RunContext
-from .errors import ParityError, UserError
-from .outputs import OutputDir
-
-#: target name -> "module:function" taking a RunContext (explicit list, imported on use).
-TARGETS = {
-    "float": "nircompile.backends.float_target:run",
-    "loihi2-sim": "nircompile.backends.loihi2_sim.target:run",
-    "loihi2": "nircompile.backends.loihi2_map.target:run",
-    "nir": "nircompile.backends.nir_export:run",
-    "onnx": "nircompile.backends.onnx_export:run",
-}
-#: model file suffix -> "module:function(path, args) -> LoadedModel".
-FRONTENDS = {
-    ".nir": "nircompile.frontends.nir_import:load_from_args",
-}
-DEFAULT_FRONTEND = "nircompile.frontends.torch_file:load_from_args"
-MAX_TIMESTEPS = 10_000
+from .api import TARGETS, load_model, run_options
+from .api import resolve as _resolve  # noqa: F401  (re-exported for tests and plugins)
+from .data import load_npy  # noqa: F401  (re-exported: older imports of cli.load_npy)
+from .errors import OptionError, ParityError, UserError
+from .options import MAX_TIMESTEPS, CompileOptions, parse_shape  # noqa: F401
 
 _PICKLE_HELP = ("load a fully pickled nn.Module. UNSAFE: unpickling runs arbitrary code "
                 "stored in the file, so only use it for files you created or trust; prefer a "
                 "checkpoint dict (loaded with torch.load(weights_only=True))")
-
-
-def _resolve(spec: str):
-    mod, _, fn = spec.partition(":")
-    return getattr(importlib.import_module(mod), fn)
 
 
 def _model_args(p: argparse.ArgumentParser) -> None:
@@ -69,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="nircompile",
         description="Compile a trained snnTorch spiking network for Loihi-2-style "
-                    "neuromorphic targets. Also: `nircompile inspect MODEL`.")
+                    "neuromorphic targets. Also: `nircompile inspect MODEL` and "
+                    "`nircompile validate MODEL --data FRAMES -o OUTDIR`.")
     _model_args(p)
     p.add_argument("--target", required=True, choices=list(TARGETS))
     p.add_argument("-o", "--outdir", default="nircompile-out",
@@ -98,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device for simulation (cpu, cuda)")
     p.add_argument("--firing-rates", help="JSON of per-block firing rates for the paper's "
                                           "energy model")
+    p.add_argument("--rates-from", metavar="REPORT|simulate",
+                   help="loihi2: firing rates for the time/energy estimate from a loihi2-sim "
+                        "run's report.json, or 'simulate' to run loihi2-sim on --input first")
     p.add_argument("--parity-threshold", type=float,
                    help="minimum spike agreement; below it the run exits with code 3")
     p.add_argument("--html", help="write a self-contained HTML report to this path")
@@ -120,65 +99,9 @@ def _parse(parser: argparse.ArgumentParser, argv):
         raise SystemExit(0 if exc.code == 0 else 2) from None
 
 
-def _shape_arg(text: str | None):
-    if text is None:
-        return None
-    try:
-        shape = tuple(int(s) for s in text.replace("x", ",").split(",") if s.strip())
-    except ValueError:
-        raise UserError(f"--input-shape {text!r} is not a list of integers like 11,320,320")
-    if not shape or min(shape) < 1:
-        raise UserError(f"--input-shape {text!r} must be positive integers like 11,320,320")
-    return shape
-
-
-def load_npy(path: str, what: str) -> np.ndarray:
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"{what} file {p} does not exist; check the path")
-    try:
-        a = np.load(p, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise UserError(f"{what} file {p} is not a readable .npy array ({exc}); save it with "
-                        "numpy.save") from exc
-    if not isinstance(a, np.ndarray):
-        raise UserError(f"{what} file {p} must hold one array (.npy), not an archive")
-    if a.dtype.kind not in "fub" or a.dtype.kind == "f" and a.dtype.itemsize > 8:
-        raise UserError(f"{what} file {p} has dtype {a.dtype}; use float32")
-    a = a.astype(np.float32)
-    if not np.isfinite(a).all():
-        raise UserError(f"{what} file {p} contains NaN or Inf values; clean the data")
-    return a
-
-
-def _frames(a: np.ndarray, shape: tuple[int, ...], what: str, path: str) -> np.ndarray:
-    if tuple(a.shape) == tuple(shape):
-        return a[None]
-    if a.ndim == len(shape) + 1 and tuple(a.shape[1:]) == tuple(shape) and a.shape[0] >= 1:
-        return a
-    raise UserError(f"{what} {path} has shape {list(a.shape)}, the model needs "
-                    f"[B, {', '.join(map(str, shape))}] or [{', '.join(map(str, shape))}]")
-
-
-def default_input(shape) -> np.ndarray:
-    """The documented default input: one frame, uniform in [0, 1), numpy seed 0."""
-    return np.random.default_rng(0).random((1, *shape), dtype=np.float32)
-
-
 def load_model_from_args(args):
-    suffix = Path(args.model).suffix.lower()
-    loader = _resolve(FRONTENDS.get(suffix, DEFAULT_FRONTEND))
-    return loader(args.model, args)
-
-
-def _timesteps(args, loaded) -> int:
-    T = args.timesteps if args.timesteps is not None else loaded.timesteps
-    if T is None:
-        raise UserError("the model file does not say how many timesteps to run; pass "
-                        "--timesteps T")
-    if not 1 <= int(T) <= MAX_TIMESTEPS:
-        raise UserError(f"--timesteps {T} is out of range; use 1..{MAX_TIMESTEPS}")
-    return int(T)
+    """The ``LoadedModel`` of ``args.model`` with the model options of ``args``."""
+    return load_model(args.model, CompileOptions.from_namespace(args))
 
 
 def _inspect(argv) -> int:
@@ -189,7 +112,10 @@ def _inspect(argv) -> int:
 def _run_inspect(args) -> int:
     from .reports.static import static_report
     from .reports.tables import print_static
-    args.input_shape = _shape_arg(args.input_shape)
+    try:
+        args.input_shape = parse_shape(args.input_shape)
+    except OptionError as exc:
+        raise UserError(exc.cli_message()) from exc
     loaded = load_model_from_args(args)
     rep = static_report(loaded.graph)
     if args.json:
@@ -204,95 +130,22 @@ def _compile(argv) -> int:
     return _guard(args, lambda: _run_compile(args))
 
 
-def _check_device(name: str) -> None:
-    """``--device``: a torch device this torch build can use."""
-    import torch
-    try:
-        dev = torch.device(name)
-    except RuntimeError as exc:
-        raise UserError(f"--device {name!r} is not a torch device; use cpu or cuda") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"--device {name}: this torch build sees no CUDA device; use --device "
-                        "cpu, or install a CUDA build of torch on a machine with a GPU")
-    if dev.type not in ("cpu", "cuda"):
-        raise UserError(f"--device {name}: only cpu and cuda are supported")
-
-
 def _run_compile(args) -> int:
+    """The CLI over :func:`nircompile.api.run_options`: argparse -> typed options, tables and
+    progress bars on the console (none with --json), the files written, exit codes."""
     from .reports.tables import console_for
-    t0 = time.perf_counter()
-    args.input_shape = _shape_arg(args.input_shape)
-    if args.timesteps is not None and not 1 <= args.timesteps <= MAX_TIMESTEPS:
-        raise UserError(f"--timesteps {args.timesteps} is out of range; use 1..{MAX_TIMESTEPS}")
-    if args.input_bits is not None and not 1 <= args.input_bits <= 24:
-        raise UserError(f"--input-bits {args.input_bits} is out of range; use 1..24")
-    if args.parity_threshold is not None and not 0.0 <= args.parity_threshold <= 1.0:
-        raise UserError(f"--parity-threshold {args.parity_threshold} is out of range; it is a "
-                        "spike agreement, use 0..1")
-    _check_device(args.device)
-    if args.target == "float" and (args.stop_after or args.dump_ir):
-        raise UserError("--stop-after and --dump-ir apply to the deployment passes, which "
-                        "--target float does not run; use --target loihi2-sim (or loihi2, "
-                        "nir, onnx)")
-    x = load_npy(args.input, "input") if args.input else None
-    loaded = load_model_from_args(args)
-    T = _timesteps(args, loaded)
-    shape = tuple(loaded.input_shape)
-    x = _frames(x, shape, "input", args.input) if x is not None else default_input(shape)
-    run = _resolve(TARGETS[args.target])
-    out = OutputDir(args.outdir)
-    ctx = RunContext(args=args, graph=loaded.graph, module=loaded.module, x=x, timesteps=T,
-                     out=out, console=console_for(args))
-    ctx.report.update({
-        "tool": {"name": "nircompile", "version": __version__},
-        "target": args.target,
-        "model": loaded.source,
-        "timesteps": T,
-        "input": {"shape": list(x.shape),
-                  "source": args.input or "default: numpy.random.default_rng(0), U[0,1)"},
-    })
+    opts = CompileOptions.from_namespace(args)
+    console = console_for(args)
     try:
-        code = run(ctx) or 0
-        ctx.report["warnings"] = ctx.warnings
-        ctx.report["timing"] = {"total_s": round(time.perf_counter() - t0, 3)}
-        out.write_json("report.json", ctx.report)
-        html = _write_html(ctx.report, args.html) if args.html else None   # staged
-    except BaseException:
-        out.abort()
-        raise
-    try:
-        files = out.commit()
-    except BaseException:
-        if html is not None:
-            html.unlink(missing_ok=True)
-        raise
-    if html is not None:
-        os.replace(html, args.html)
-        files.append(Path(args.html))
-    if args.json:
-        print(json.dumps(ctx.report, indent=1, sort_keys=True, default=str))
-    elif ctx.console is not None:
-        ctx.console.print(f"wrote {', '.join(str(f) for f in files)}")
-    if code == 3:
-        raise ParityError(ctx.report.get("parity", {}).get("verdict", "parity below threshold"))
-    return code
-
-
-def _write_html(report: dict, path: str) -> Path:
-    """Write the HTML report next to ``path`` under a temporary name (moved into place once
-    the output directory is complete, so a failed run leaves neither)."""
-    from .reports.html import write_html
-    tmp = Path(path).with_name(Path(path).name + ".partial")
-    try:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        return write_html(report, tmp)
-    except OSError as exc:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-        raise UserError(f"cannot write the HTML report {path} ({exc.strerror or exc}); "
-                        "choose another --html path") from exc
+        res = run_options(opts, args.model, console=console)
+    except OptionError as exc:
+        raise UserError(exc.cli_message()) from exc
+    if console is not None:
+        files = [res.path / f for f in res.files] + ([res.html] if res.html else [])
+        console.print(f"wrote {', '.join(str(f) for f in files)}")
+    if res.exit_code == 3:
+        raise ParityError(res.report.get("parity", {}).get("verdict", "parity below threshold"))
+    return res.exit_code
 
 
 def _guard(args, fn) -> int:
@@ -322,6 +175,9 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "inspect":
         return _inspect(argv[1:])
+    if argv and argv[0] == "validate":
+        from .validate import main as validate_main
+        return validate_main(argv[1:])
     return _compile(argv)
 
 

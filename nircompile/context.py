@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .ir import Graph
+from .options import CompileOptions
 from .outputs import OutputDir
 
 
@@ -15,22 +15,37 @@ from .outputs import OutputDir
 class RunContext:
     """One compile run.
 
+    ``options``: the typed options (:class:`~nircompile.options.CompileOptions`).
     ``graph``: the traced IR (untouched; targets copy before transforming).
     ``module``: the source ``torch.nn.Module`` when the model came from PyTorch, else None.
     ``x``: input frames ``[B, *input_shape]`` float32, presented at every timestep.
+    ``calib``: calibration frames ``[N, *input_shape]`` float32, or None (the documented
+    default in :mod:`nircompile.passes.pipelines`).
+    ``measured_rates``: population name -> firing rate (spikes / neuron / step) measured by a
+    loihi2-sim run, with ``rates_source`` naming where they came from (``--rates-from``).
     ``report``: the JSON report; targets add their sections. ``warnings``: lines for the
-    report (never printed loose).
+    report (never printed loose). ``compiled``: the pass pipeline's results of this run, keyed
+    by ``quantize`` (a second target in the same run reuses them).
     """
 
-    args: argparse.Namespace
+    options: CompileOptions
     graph: Graph
     module: object | None
     x: np.ndarray
     timesteps: int
     out: OutputDir
+    calib: np.ndarray | None = None
+    measured_rates: dict[str, float] | None = None
+    rates_source: str | None = None
     report: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     console: object | None = None
+    compiled: dict = field(default_factory=dict)
+
+    @property
+    def args(self) -> CompileOptions:
+        """The options under their former name (targets written against argparse)."""
+        return self.options
 
     def warn(self, msg: str) -> None:
         if msg not in self.warnings:

@@ -17,3 +17,19 @@ class ParityError(Exception):
 
 class MissingDependency(UserError):
     """An optional package is not installed; the message names the pip command."""
+
+
+class OptionError(UserError):
+    """An option has a bad value. ``str(err)`` names the API keyword
+    (``timesteps=0 is out of range; ...``); :meth:`cli_message` names the CLI flag."""
+
+    def __init__(self, option: str, value, problem: str):
+        self.option, self.value, self.problem = option, value, problem
+        super().__init__(f"{option}={value!r} {problem}")
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.option.replace("_", "-")
+
+    def cli_message(self) -> str:
+        return f"{self.flag} {self.value} {self.problem}"

@@ -1,6 +1,5 @@
 """--target loihi2 run(ctx): artifact, report section, PNG, --fit, --strict."""
 
-import argparse
 import json
 
 import numpy as np
@@ -8,6 +7,7 @@ import pytest
 
 from nircompile.backends.loihi2_map import fit as fitmod, target
 from nircompile.context import RunContext
+from nircompile.options import CompileOptions
 from nircompile.outputs import OutputDir
 
 
@@ -17,9 +17,9 @@ def _ctx(tmp_path, name, **kw):
     model = SpikingBEVDetector(width=0.125, input_size=32).eval()
     g = trace(model, (11, 32, 32))
     g.meta["source"] = {"kwargs": {"width": 0.125, "input_size": 32}}
-    args = argparse.Namespace(profile=kw.get("profile", "loihi2"), fit=kw.get("fit"),
-                              strict=True, firing_rates=None, json=True)
-    return RunContext(args=args, graph=g, module=model, x=np.zeros((1, 11, 32, 32), np.float32),
+    opts = CompileOptions(target="loihi2", profile=kw.get("profile", "loihi2"),
+                          fit=kw.get("fit"), strict=True, json=True)
+    return RunContext(options=opts, graph=g, module=model, x=np.zeros((1, 11, 32, 32), np.float32),
                       timesteps=13, out=OutputDir(tmp_path / name), console=None)
 
 

@@ -1,6 +1,5 @@
 """compile_graph / compile_from_ctx on a small detector: report sections, stop/dump."""
 
-import argparse
 import types
 
 import numpy as np
@@ -8,6 +7,7 @@ import pytest
 import torch
 
 from nircompile.errors import UserError
+from nircompile.options import CompileOptions
 from nircompile.examples.bev_detector.model import SpikingBEVDetector
 from nircompile.frontends.snntorch_fx import trace
 from nircompile.passes import check_lowered, compile_from_ctx, compile_graph
@@ -70,14 +70,11 @@ def test_stop_after_and_dump(small, tmp_path):
 
 def test_compile_from_ctx(small, tmp_path):
     g, x, calib = small
-    f = tmp_path / "calib.npy"
-    np.save(f, calib[:1])
-    args = argparse.Namespace(calib=str(f), profile="loihi2", gn_estimator="pooled",
-                              quant_mode="per-population", input_bits=6, dump_ir=None,
-                              stop_after=None, strict=False)
+    opts = CompileOptions(target="loihi2-sim", gn_estimator="pooled",
+                          quant_mode="per-population", input_bits=6)
     warnings = []
-    ctx = types.SimpleNamespace(args=args, graph=g, x=x, timesteps=2, report={},
-                                warn=warnings.append)
+    ctx = types.SimpleNamespace(options=opts, graph=g, x=x, calib=calib[:1], timesteps=2,
+                                report={}, warn=warnings.append, compiled={}, console=None)
     r = compile_from_ctx(ctx)
     assert ctx.report["passes"]["groupnorm"]["chosen"] == "pooled"
     assert ctx.report["passes"]["quantization"]["mode"] == "per-population"

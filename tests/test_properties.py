@@ -63,9 +63,10 @@ def test_quantized_graph_respects_ranges_and_rounding_bound(seed, stages, mode, 
 def _ctx(graph, x, T, target, outdir):
     from nircompile.cli import build_parser
     from nircompile.context import RunContext
+    from nircompile.options import CompileOptions
     from nircompile.outputs import OutputDir
     args = build_parser().parse_args(["model.pt", "--target", target, "-o", str(outdir)])
-    return RunContext(args=args, graph=graph, module=None, x=x, timesteps=T,
+    return RunContext(options=CompileOptions.from_namespace(args), graph=graph, module=None, x=x, timesteps=T,
                       out=OutputDir(outdir), console=None)
 
 

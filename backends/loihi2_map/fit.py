@@ -14,6 +14,8 @@ from __future__ import annotations
 import inspect
 import time
 
+from nircompile.reports.progress import progress_bar
+
 from .network import from_graph
 from .partition import NoFit, partition
 
@@ -61,29 +63,15 @@ def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: in
         res["summary"] = (f"the model needs {n_cores:,} cores = {chips:,} chips; {system} has "
                           f"{cap:,} usable cores: {'fits' if n_cores <= cap else 'does not fit'}")
         return res
-    from nircompile.frontends.snntorch_fx import trace
     cls, kwargs = fam
     t0 = time.perf_counter()
     rows = []
     C = tuple(ctx.graph.node(ctx.graph.input_names()[0]).shape)[0]
-    for w in widths:
-        if time.perf_counter() - t0 > time_budget_s:
-            rows.append({"width": w, "skipped": "time budget"})
-            continue
-        kw = dict(kwargs, width=w, input_size=64)
-        model = cls(**kw).eval()
-        g = trace(model, (C, 64, 64))
-        lo, hi = 0, max_size // SIZE_STEP   # sizes k * SIZE_STEP; lo fits (0 = none)
-        best_cores = None
-        while lo < hi:
-            mid = (lo + hi + 1) // 2
-            c = cores_for(g, prof, mid * SIZE_STEP)
-            if c is not None and c <= cap:
-                lo, best_cores = mid, c
-            else:
-                hi = mid - 1
-        rows.append({"width": w, "max_input_size": lo * SIZE_STEP or None,
-                     "cores": best_cores})
+    with progress_bar(getattr(ctx, "console", None), f"fit search ({system}): widths",
+                      len(widths)) as advance:
+        for w in widths:
+            rows.append(_fit_width(cls, kwargs, w, C, prof, cap, max_size, t0, time_budget_s))
+            advance()
     res["family"] = f"{cls.__module__}:{cls.__name__}"
     res["search"] = rows
     res["seconds"] = round(time.perf_counter() - t0, 2)
@@ -98,3 +86,24 @@ def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: in
         f"{kwargs.get('input_size', 320)}x{kwargs.get('input_size', 320)}: "
         f"{max((r['width'] for r in at_size), default=None)}")
     return res
+
+
+def _fit_width(cls, kwargs: dict, w: float, C: int, prof, cap: int, max_size: int, t0: float,
+               time_budget_s: float) -> dict:
+    """The largest input size (bisection over multiples of :data:`SIZE_STEP`) at width ``w``
+    whose mapping fits ``cap`` cores."""
+    from nircompile.frontends.snntorch_fx import trace
+    if time.perf_counter() - t0 > time_budget_s:
+        return {"width": w, "skipped": "time budget"}
+    model = cls(**dict(kwargs, width=w, input_size=64)).eval()
+    g = trace(model, (C, 64, 64))
+    lo, hi = 0, max_size // SIZE_STEP   # sizes k * SIZE_STEP; lo fits (0 = none)
+    best_cores = None
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        c = cores_for(g, prof, mid * SIZE_STEP)
+        if c is not None and c <= cap:
+            lo, best_cores = mid, c
+        else:
+            hi = mid - 1
+    return {"width": w, "max_input_size": lo * SIZE_STEP or None, "cores": best_cores}

@@ -15,7 +15,8 @@ import json
 import time
 
 
-from nircompile.errors import UserError
+from nircompile.errors import OptionError, UserError
+from nircompile.reports.progress import status
 
 from . import artifact, fit as fitmod, profile as profmod
 from .mapper import check_limits, map_network
@@ -23,23 +24,28 @@ from .network import from_graph
 
 
 def _rates(ctx, net) -> tuple[dict[str, float], str]:
-    layers = ctx.report.get("layers") or []
-    measured = {r["name"]: float(r["firing_rate"]) for r in layers
-                if isinstance(r, dict) and "firing_rate" in r}
+    measured, measured_src = ctx.measured_rates, ctx.rates_source or "simulator"
+    if measured is None:
+        layers = ctx.report.get("layers") or []
+        measured = {r["name"]: float(r["firing_rate"]) for r in layers
+                    if isinstance(r, dict) and "firing_rate" in r}
+    elif not any(p.name in measured for p in net.mapped()):
+        raise OptionError("rates_from", ctx.options.rates_from, "names none of this network's "
+                          "populations; measure the rates on the same model")
     block_rates = None
-    fr = getattr(ctx.args, "firing_rates", None)
+    fr = ctx.options.firing_rates
     if fr:
         try:
             with open(fr) as fh:
                 block_rates = {k: float(v) for k, v in json.load(fh).items()}
         except (OSError, ValueError, TypeError, AttributeError) as exc:
-            raise UserError(f"--firing-rates {fr} is not a JSON object of block -> rate "
-                            f"({exc})") from exc
+            raise OptionError("firing_rates", fr, f"is not a JSON object of block -> rate "
+                              f"({exc})") from exc
     d = profmod.default_rate()
     rates, src = {}, set()
     for p in net.mapped():
         if p.name in measured:
-            rates[p.name] = measured[p.name]; src.add("simulator")  # noqa: E702
+            rates[p.name] = measured[p.name]; src.add(measured_src)  # noqa: E702
         elif block_rates and p.block in block_rates:
             rates[p.name] = block_rates[p.block]; src.add("--firing-rates")  # noqa: E702
         elif p.role == "lif":
@@ -64,12 +70,12 @@ def _system_for(prof, n_cores: int, wanted: str | None) -> str:
 
 
 def run(ctx) -> int:
-    a = ctx.args
-    prof = profmod.load(getattr(a, "profile", None) or "loihi2")
-    fit_sys = getattr(a, "fit", None)
+    o = ctx.options
+    prof = profmod.load(o.profile)
+    fit_sys = o.fit
     if fit_sys and fit_sys not in prof.systems:
-        raise UserError(f"--fit {fit_sys!r} is not a system of profile {prof.name}; use one of "
-                        f"{', '.join(sorted(prof.systems))}")
+        raise OptionError("fit", fit_sys, f"is not a system of profile {prof.name}; use one "
+                          f"of {', '.join(sorted(prof.systems))}")
     graph, lowered = _lowered(ctx)
     if lowered:
         from nircompile.backends.loihi2_sim import write_bundle
@@ -78,19 +84,21 @@ def run(ctx) -> int:
     rates, rate_src = _rates(ctx, net)
     t0 = time.perf_counter()
     # first pass sizes the system, the placement uses it
-    m = map_network(net, prof, rates, "hala-point", ctx.timesteps)
-    system = _system_for(prof, m.n_cores, None)
-    if system != "hala-point":
-        from .mapper import performance
-        from .place import best_placement
-        m.placement, m.traffic = best_placement(m.net, m.tilings, prof, system, m.rates)
-        m.perf = performance(m.net, m.tilings, m.placement, m.traffic, m.rates, prof,
-                             ctx.timesteps)
+    with status(ctx.console, f"loihi2: mapping {len(net.mapped())} populations "
+                             "(tiling and placement search)"):
+        m = map_network(net, prof, rates, "hala-point", ctx.timesteps)
+        system = _system_for(prof, m.n_cores, None)
+        if system != "hala-point":
+            from .mapper import performance
+            from .place import best_placement
+            m.placement, m.traffic = best_placement(m.net, m.tilings, prof, system, m.rates)
+            m.perf = performance(m.net, m.tilings, m.placement, m.traffic, m.rates, prof,
+                                 ctx.timesteps)
     elapsed = time.perf_counter() - t0
     bad = check_limits(m)
     if bad:
         msg = "loihi2 mapping over a per-core limit: " + "; ".join(bad[:5])
-        if getattr(a, "strict", False):
+        if o.strict:
             raise UserError(msg)
         ctx.warn(msg)
     if prof.graded_payload_bits == 0 and any(p.role == "relay" for p in m.net.pops.values()):

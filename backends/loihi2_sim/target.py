@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from nircompile.context import RunContext
+from nircompile.reports.progress import progress_bar
 
 from .accounting import account
 from .bundle import write_bundle
@@ -32,11 +33,11 @@ def _compile(ctx: RunContext):
 
 
 def run(ctx: RunContext) -> int:
-    args = ctx.args
+    o = ctx.options
     T = ctx.timesteps
     qgraph, folded = _compile(ctx)
     qgraph = qgraph.copy()
-    schedule = getattr(args, "schedule", "aligned") or "aligned"
+    schedule = o.schedule
     net0 = build_network(qgraph)
     dep = depths(net0)
     depth = max((dep[n] for n in net0.pops), default=0)
@@ -50,17 +51,16 @@ def run(ctx: RunContext) -> int:
         sched["steps_per_frame"] = T
     sched["pipelined_steps_per_frame"] = T + depth
     net = build_network(qgraph)
-    device = getattr(args, "device", "cpu") or "cpu"
+    device = o.device
     t0 = time.perf_counter()
     sim = FastSimulator(net, device=device)
     t_build = time.perf_counter() - t0
-    from rich.progress import Progress
     out_lifs = list(dict.fromkeys(net.outputs.values()))
-    with Progress(transient=True, disable=ctx.console is None) as bar:
-        task = bar.add_task(f"loihi2-sim ({schedule})", total=sched["steps_per_frame"])
+    with progress_bar(ctx.console, f"loihi2-sim ({schedule}): steps",
+                      sched["steps_per_frame"]) as advance:
         t0 = time.perf_counter()
         res = sim.run(ctx.x, T, schedule, keep_spikes=True, record_vmem=out_lifs,
-                      progress=lambda: bar.advance(task))
+                      progress=advance)
         t_sim = time.perf_counter() - t0
     B = int(ctx.x.shape[0])
     acc = account(net, res)
@@ -71,10 +71,10 @@ def run(ctx: RunContext) -> int:
     ctx.report["groups"] = acc["groups"]
     ctx.report["blocks"] = acc["blocks"]
     ctx.report["totals"] = {**acc["totals"], "batch": B}
-    ctx.report["energy"] = energy_report(acc, T, B, getattr(args, "firing_rates", None))
+    ctx.report["energy"] = energy_report(acc, T, B, o.firing_rates)
     window = {n: res.window(n) for n in net.pops}
     par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
-                        getattr(args, "parity_threshold", None), device)
+                        o.parity_threshold, device)
     ctx.report["parity"] = par
     ctx.report["outputs"] = {
         o: {"population": l, "shape": list(net.pops[l].shape),
@@ -86,7 +86,7 @@ def run(ctx: RunContext) -> int:
                                 "simulate_s": round(t_sim, 3), "steps": res.steps,
                                 "methods": res.methods}
     write_bundle(qgraph, ctx.out)
-    if getattr(args, "save_spikes", False):
+    if o.save_spikes:
         ctx.out.write_npz("spikes.npz", {n: np.ascontiguousarray(v, np.uint8)
                                          for n, v in window.items()})
     if ctx.console is not None:

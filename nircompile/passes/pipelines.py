@@ -30,6 +30,7 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import Graph
+from nircompile.reports.progress import progress_bar
 
 from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per_step
 from .fold import FoldBatchNorm, FoldGroupNorm
@@ -93,8 +94,9 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                   stop_after: str | None = None, strict: bool = False, quantize: bool = True,
                   calib_crop: int | str | None = "auto", max_calib_frames: int = 4,
                   calib_budget_macs: float = DEFAULT_BUDGET_MACS,
-                  headroom: float = 2.0) -> CompileResult:
-    """Fold, lower, quantize and limit-check ``graph`` (a copy; the input is untouched)."""
+                  headroom: float = 2.0, console=None) -> CompileResult:
+    """Fold, lower, quantize and limit-check ``graph`` (a copy; the input is untouched).
+    ``console``: a rich console for the progress bar over the passes (None: no bar)."""
     t0 = time.perf_counter()
     prof = load_profile(profile)
     graph = graph.copy()
@@ -130,12 +132,13 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     passes.append(lim)
     pm = PassManager(passes, dump_ir=dump_ir, stop_after=stop_after, fixed_point=("lower-add",))
     kept = {}
+    with progress_bar(console, "passes", total=len(passes)) as advance:
+        def on_pass(name, g):
+            if name == "check-lowered":
+                kept["folded"] = g.copy()
+            advance(description=f"passes: {name} done")
 
-    def on_pass(name, g):
-        if name == "check-lowered":
-            kept["folded"] = g.copy()
-
-    final = pm.run(graph, on_pass=on_pass)
+        final = pm.run(graph, on_pass=on_pass)
     if q is not None:
         warnings += q.warnings
     if lim.violations:
@@ -162,19 +165,19 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
 
 
 def compile_from_ctx(ctx, quantize: bool = True) -> CompileResult:
-    """:func:`compile_graph` with the CLI options of ``ctx.args``; adds
-    ``ctx.report["passes"]`` and the warnings (``ctx.warn``)."""
-    from nircompile.cli import load_npy
-    a = ctx.args
-    calib = load_npy(a.calib, "calibration") if getattr(a, "calib", None) else None
-    res = compile_graph(ctx.graph, calib=calib, x_default=ctx.x, timesteps=ctx.timesteps,
-                        profile=getattr(a, "profile", "loihi2") or "loihi2",
-                        gn_estimator=getattr(a, "gn_estimator", "auto") or "auto",
-                        quant_mode=getattr(a, "quant_mode", "per-channel") or "per-channel",
-                        input_bits=getattr(a, "input_bits", 8) or 8,
-                        dump_ir=getattr(a, "dump_ir", None),
-                        stop_after=getattr(a, "stop_after", None),
-                        strict=bool(getattr(a, "strict", False)), quantize=quantize)
+    """:func:`compile_graph` with the options of ``ctx.options`` and the calibration frames
+    ``ctx.calib``; adds ``ctx.report["passes"]`` and the warnings (``ctx.warn``). The result
+    is kept in ``ctx.compiled`` so that a second target of the same run does not recompile."""
+    res = ctx.compiled.get(quantize)
+    if res is None:
+        o = ctx.options
+        res = compile_graph(ctx.graph, calib=ctx.calib, x_default=ctx.x,
+                            timesteps=ctx.timesteps, profile=o.profile,
+                            gn_estimator=o.gn_estimator, quant_mode=o.quant_mode,
+                            input_bits=o.input_bits, dump_ir=o.dump_ir,
+                            stop_after=o.stop_after, strict=o.strict, quantize=quantize,
+                            console=ctx.console)
+        ctx.compiled[quantize] = res
     ctx.report["passes"] = res.report
     for w in res.warnings:
         ctx.warn(w)

@@ -1,0 +1,347 @@
+"""Python API: ``nircompile.compile(model, target=..., ...)``; the CLI is a layer over it.
+
+::
+
+    import nircompile
+    res = nircompile.compile(model, target="loihi2-sim", input_shape=(11, 64, 64),
+                             timesteps=8, x=frames, calib=calib_frames, save_spikes=True)
+    res.report        # the dict of report.json
+    res.spikes        # LIF module path -> uint8 [T, B, ...] (save_spikes=True)
+    res.save("out")   # the files the CLI writes to -o out
+
+``model`` is an ``nn.Module`` (traced directly) or a model file path (``.pt`` checkpoint,
+state dict with ``arch=``, ``.nir``). ``x`` and ``calib`` are arrays (``[B, C, H, W]`` or
+``[C, H, W]``) or ``.npy`` paths. Every other keyword is a field of
+:class:`~nircompile.options.CompileOptions`, named as the CLI option without dashes.
+Errors: :class:`~nircompile.errors.UserError` (bad input; :class:`OptionError` names the
+keyword), :class:`~nircompile.errors.ParityError` when ``parity_threshold`` fails (its
+``result`` attribute holds the :class:`CompileOutput`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import html as htmlmod
+import importlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+import weakref
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .context import RunContext
+from .data import as_float_frames, batch_of, default_input, load_npy
+from .errors import OptionError, ParityError, UserError
+from .options import SIMULATE, CompileOptions
+from .outputs import OutputDir
+
+#: target name -> "module:function" taking a RunContext (explicit list, imported on use).
+TARGETS = {
+    "float": "nircompile.backends.float_target:run",
+    "loihi2-sim": "nircompile.backends.loihi2_sim.target:run",
+    "loihi2": "nircompile.backends.loihi2_map.target:run",
+    "nir": "nircompile.backends.nir_export:run",
+    "onnx": "nircompile.backends.onnx_export:run",
+}
+#: model file suffix -> "module:function(path, options) -> LoadedModel".
+FRONTENDS = {
+    ".nir": "nircompile.frontends.nir_import:load_from_args",
+}
+DEFAULT_FRONTEND = "nircompile.frontends.torch_file:load_from_args"
+MODULE_FRONTEND = "nircompile.frontends.torch_file:load_module"
+DEFAULT_INPUT_SOURCE = "default: numpy.random.default_rng(0), U[0,1)"
+
+
+def resolve(spec: str):
+    """``"package.module:function"`` -> the function (imported on use)."""
+    mod, _, fn = spec.partition(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def load_model(model, options: CompileOptions):
+    """``LoadedModel`` (traced graph, module, input shape, timesteps, source) from an
+    ``nn.Module`` or a model file path."""
+    try:
+        import torch
+        is_module = isinstance(model, torch.nn.Module)
+    except ImportError:  # pragma: no cover - torch is a hard dependency
+        is_module = False
+    if is_module:
+        return resolve(MODULE_FRONTEND)(model, input_shape=options.input_shape,
+                                        timesteps=options.timesteps)
+    if not isinstance(model, (str, os.PathLike)):
+        raise UserError(f"model must be a torch.nn.Module or a model file path, not "
+                        f"{type(model).__name__}")
+    loader = resolve(FRONTENDS.get(Path(model).suffix.lower(), DEFAULT_FRONTEND))
+    return loader(str(model), options)
+
+
+def frames_from(value, shape, what: str) -> tuple[np.ndarray, str]:
+    """``(frames [B, *shape] float32, source text)`` from an array or a ``.npy`` path."""
+    if isinstance(value, (str, os.PathLike)):
+        return batch_of(load_npy(value, what), shape, f"{what} {value}"), str(value)
+    a = as_float_frames(value, what)
+    return batch_of(a, shape, what), f"array {list(a.shape)} given to nircompile.compile"
+
+
+def _timesteps(options: CompileOptions, loaded) -> int:
+    T = options.timesteps if options.timesteps is not None else loaded.timesteps
+    if T is None:
+        raise OptionError("timesteps", None, "is not given and the model does not say how "
+                          "many timesteps to run; pass timesteps T")
+    T = int(T)
+    if not 1 <= T <= 10_000:
+        raise OptionError("timesteps", T, "(from the model file) is out of range; use "
+                          "1..10000")
+    return T
+
+
+class CompileOutput:
+    """The result of one compile run.
+
+    ``report``: the dict of ``report.json``; ``files``: names of the files written (relative
+    to :attr:`path`); ``path``: the directory holding them (``outdir``, or a temporary
+    directory that lives as long as this object); ``exit_code``: the CLI's (0, or 3 when
+    parity fell below ``parity_threshold``)."""
+
+    def __init__(self, report: dict, path: Path, files: list[str], exit_code: int,
+                 tmp: tempfile.TemporaryDirectory | None = None, html: Path | None = None):
+        self.report, self.path, self.files, self.exit_code = report, path, files, exit_code
+        self.html = html
+        self._tmp = tmp
+        if tmp is not None:
+            weakref.finalize(self, tmp.cleanup)
+        self._spikes = None
+
+    @property
+    def spikes(self) -> dict[str, np.ndarray] | None:
+        """LIF module path -> uint8 ``[T, B, ...]`` when the run saved spikes, else None."""
+        f = self.path / "spikes.npz"
+        if "spikes.npz" not in self.files or not f.is_file():
+            return None
+        if self._spikes is None:
+            with np.load(f, allow_pickle=False) as z:
+                self._spikes = {k: z[k] for k in z.files}
+        return self._spikes
+
+    def save(self, outdir: str | Path) -> list[Path]:
+        """Copy every file of the run to ``outdir`` (the CLI's ``-o``); all or nothing."""
+        out = OutputDir(outdir)
+        try:
+            for name in self.files:
+                shutil.copyfile(self.path / name, out.file(name))
+        except BaseException:
+            out.abort()
+            raise
+        return out.commit()
+
+    def _repr_html_(self) -> str:
+        return summary_html(self.report, self.path)
+
+    def __repr__(self) -> str:
+        r = self.report
+        return (f"<CompileOutput target={r.get('target')!r} timesteps={r.get('timesteps')} "
+                f"files={self.files} warnings={len(r.get('warnings') or [])}>")
+
+
+def summary_html(report: dict, path=None) -> str:
+    """A short HTML summary of a report (what a notebook shows for a result)."""
+    e = htmlmod.escape
+    rows = [("target", report.get("target")), ("timesteps", report.get("timesteps")),
+            ("input", (report.get("input") or {}).get("shape"))]
+    model = report.get("model") or {}
+    rows.append(("model", model.get("path") or model.get("class") or model.get("format")))
+    par = report.get("parity")
+    if isinstance(par, dict):
+        rows.append(("parity", f"{par.get('agreement')} ({par.get('verdict')})"))
+    tot = report.get("totals")
+    if isinstance(tot, dict) and "synaptic_events" in tot:
+        rows.append(("synaptic events", tot.get("synaptic_events")))
+    en = (report.get("energy") or {}).get("paper_model") if isinstance(
+        report.get("energy"), dict) else None
+    if isinstance(en, dict):
+        rows.append(("energy / frame (paper model)", f"{en.get('e_snn_uj')} uJ"))
+    mp = report.get("mapping")
+    if isinstance(mp, dict):
+        t = mp.get("totals") or {}
+        rows.append(("cores / chips", f"{t.get('cores')} / {t.get('chips')} "
+                                      f"({mp.get('system')})"))
+    if isinstance(report.get("layers"), list):
+        rows.append(("populations", len(report["layers"])))
+    if path is not None:
+        rows.append(("files in", str(path)))
+    body = "".join(f"<tr><th style='text-align:left'>{e(str(k))}</th><td>{e(str(v))}</td></tr>"
+                   for k, v in rows if v is not None)
+    warns = report.get("warnings") or []
+    w = "".join(f"<li>{e(x)}</li>" for x in warns)
+    return (f"<div><b>nircompile {e(str(report.get('target')))}</b><table>{body}</table>"
+            + (f"<details><summary>{len(warns)} warning(s)</summary><ul>{w}</ul></details>"
+               if warns else "") + "</div>")
+
+
+def _stage_html(report: dict, path: str | Path) -> Path:
+    """Write the HTML report next to ``path`` under a temporary name (moved into place once
+    the output directory is complete, so a failed run leaves neither)."""
+    from .reports.html import write_html
+    tmp = Path(path).with_name(Path(path).name + ".partial")
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        return write_html(report, tmp)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise OptionError("html", str(path), "is not writable: cannot write the HTML report "
+                          f"({exc.strerror or exc}); "
+                          "choose another path") from exc
+
+
+def _measure_rates(ctx: RunContext) -> None:
+    """``rates_from``: firing rates for the mapping, from a loihi2-sim report or a loihi2-sim
+    run of this input (``"simulate"``); sets ``ctx.measured_rates``/``ctx.rates_source``."""
+    src = ctx.options.rates_from
+    if str(src) == SIMULATE:
+        sub_opts = dataclasses.replace(ctx.options, target="loihi2-sim", save_spikes=False,
+                                       html=None, rates_from=None, parity_threshold=None,
+                                       fit=None)
+        with tempfile.TemporaryDirectory(prefix="nircompile-rates-") as tmp:
+            sub = RunContext(options=sub_opts, graph=ctx.graph, module=ctx.module, x=ctx.x,
+                             timesteps=ctx.timesteps, out=OutputDir(tmp), calib=ctx.calib,
+                             console=None, compiled=ctx.compiled)
+            resolve(TARGETS["loihi2-sim"])(sub)
+            sub.out.abort()
+        layers = sub.report["layers"]
+        for w in sub.warnings:
+            ctx.warn(w)
+        ctx.report["rates_measurement"] = {
+            "source": "loihi2-sim run of this input (rates_from=simulate)",
+            "schedule": sub.report["schedule"]["schedule"],
+            "frames": int(ctx.x.shape[0]),
+            "parity_agreement": sub.report["parity"]["agreement"]}
+        ctx.rates_source = "simulated (loihi2-sim, this input)"
+    else:
+        p = Path(src)
+        try:
+            rep = json.loads(p.read_text())
+        except (OSError, ValueError) as exc:
+            raise OptionError("rates_from", str(src), f"is not a readable report.json ({exc}); "
+                              "pass the report.json of a loihi2-sim run, or simulate") from exc
+        if not isinstance(rep, dict) or rep.get("target") != "loihi2-sim" or not isinstance(
+                rep.get("layers"), list):
+            raise OptionError("rates_from", str(src), "is not the report.json of a loihi2-sim "
+                              "run (it needs target loihi2-sim and its layers)")
+        layers = rep["layers"]
+        if rep.get("timesteps") != ctx.timesteps:
+            ctx.warn(f"rates_from {src}: measured with {rep.get('timesteps')} timesteps, this "
+                     f"run has {ctx.timesteps}")
+        if (rep.get("model") or {}).get("path") != (ctx.report.get("model") or {}).get("path"):
+            ctx.warn(f"rates_from {src}: measured on model {(rep.get('model') or {}).get('path')}"
+                     f", this run compiles {(ctx.report.get('model') or {}).get('path')}")
+        ctx.report["rates_measurement"] = {"source": str(src),
+                                           "input": (rep.get("input") or {}).get("source")}
+        ctx.rates_source = f"measured (loihi2-sim report {p.name})"
+    rates = {}
+    for r in layers:
+        if isinstance(r, dict) and isinstance(r.get("name"), str) and isinstance(
+                r.get("firing_rate"), (int, float)):
+            rates[r["name"]] = float(r["firing_rate"])
+    if not rates:
+        raise OptionError("rates_from", str(src), "holds no per-population firing rates")
+    ctx.measured_rates = rates
+
+
+def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
+                console=None) -> CompileOutput:
+    """Compile ``model`` (an ``nn.Module`` or a model file path; the CLI passes its MODEL)
+    with typed ``options``; ``x`` / ``calib`` (arrays or paths) override ``options.input`` /
+    ``options.calib``. Writes ``options.outdir`` (a temporary directory when None). ``console``: rich
+    console for tables and progress bars (None: silent)."""
+    t0 = time.perf_counter()
+    options.check()
+    loaded = load_model(model, options)
+    T = _timesteps(options, loaded)
+    shape = tuple(loaded.input_shape)
+    x = options.input if x is None else x
+    xs, x_src = (frames_from(x, shape, "input") if x is not None
+                 else (default_input(shape), DEFAULT_INPUT_SOURCE))
+    calib = options.calib if calib is None else calib
+    cal = frames_from(calib, shape, "calibration")[0] if calib is not None else None
+    tmp = None
+    if options.outdir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="nircompile-")
+    out = OutputDir(tmp.name if tmp is not None else options.outdir)
+    ctx = RunContext(options=options, graph=loaded.graph, module=loaded.module, x=xs,
+                     timesteps=T, out=out, calib=cal, console=console)
+    ctx.report.update({
+        "tool": {"name": "nircompile", "version": __version__},
+        "target": options.target,
+        "model": loaded.source,
+        "timesteps": T,
+        "input": {"shape": list(xs.shape), "source": x_src},
+    })
+    html = None
+    try:
+        if options.rates_from is not None:
+            _measure_rates(ctx)
+        code = resolve(TARGETS[options.target])(ctx) or 0
+        ctx.report["warnings"] = ctx.warnings
+        ctx.report["timing"] = {"total_s": round(time.perf_counter() - t0, 3)}
+        report_file = out.write_json("report.json", ctx.report)
+        report = json.loads(report_file.read_text())
+        html = _stage_html(report, options.html) if options.html else None
+    except BaseException:
+        out.abort()
+        if tmp is not None:
+            tmp.cleanup()
+        raise
+    try:
+        out.commit()
+    except BaseException:
+        if html is not None:
+            html.unlink(missing_ok=True)
+        raise
+    if html is not None:
+        os.replace(html, options.html)
+        html = Path(options.html)
+    res = CompileOutput(report, out.path, list(out.files), code, tmp=tmp, html=html)
+    if options.json:
+        print(json.dumps(report, indent=1, sort_keys=True, default=str))
+    return res
+
+
+def compile(model, target: str = "float", *, x=None, calib=None, outdir=None,
+            verbose: bool = False, **options) -> CompileOutput:
+    """Compile ``model`` for ``target`` (float, loihi2-sim, loihi2, nir, onnx).
+
+    ``x`` / ``calib``: input and calibration frames (arrays or ``.npy`` paths; default input:
+    one fixed pseudo-random frame, numpy seed 0). ``outdir``: also write the files there
+    (default: a temporary directory; :meth:`CompileOutput.save` copies them later).
+    ``verbose``: print the CLI's tables and progress bars. Other keywords: the fields of
+    :class:`~nircompile.options.CompileOptions` (``input_shape``, ``timesteps``,
+    ``save_spikes``, ``profile``, ``schedule``, ``parity_threshold``, ``rates_from``, ...).
+    Raises :class:`ParityError` (with ``.result``) when ``parity_threshold`` fails."""
+    unknown = sorted(set(options) - set(CompileOptions.names()))
+    if unknown:
+        raise TypeError(f"nircompile.compile() got unknown keyword(s) {', '.join(unknown)}; "
+                        f"the options are {', '.join(CompileOptions.names())}")
+    for k in ("input", "calib"):
+        if k in options:
+            raise TypeError(f"pass {k} frames as x= / calib= (arrays or .npy paths)")
+    opts = CompileOptions(target=target, outdir=outdir, **options)
+    console = None
+    if verbose and not opts.json:
+        from rich.console import Console
+        console = Console(highlight=False, file=sys.stdout)
+    res = run_options(opts, model, x=x, calib=calib, console=console)
+    if res.exit_code == 3:
+        err = ParityError(res.report.get("parity", {}).get("verdict", "parity below threshold"))
+        err.result = res
+        raise err
+    return res
