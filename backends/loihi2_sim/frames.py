@@ -1,0 +1,65 @@
+"""One compiled network, many frames: the per-frame work of ``nircompile validate``.
+
+:class:`FrameSimulator` is built once per worker process from the compiled graphs (pickled
+once) and simulates one frame per :meth:`FrameSimulator.run` call with the same engine,
+schedule and parity references as ``--target loihi2-sim`` (:mod:`.target`), returning the
+frame's numbers as a flat dict (one CSV row).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .accounting import account
+from .fast import FastSimulator
+from .network import build_network
+from .parity import parity_report
+from .schedule import balance_delays
+
+
+class FrameSimulator:
+    """``qgraph``: the quantized graph (as the loihi2-sim target simulates it); ``graph``:
+    the traced float graph; ``folded``: the folded float graph (or None). ``schedule``:
+    aligned or pipelined (delays balanced here, as the target does)."""
+
+    def __init__(self, qgraph, graph, folded, timesteps: int, schedule: str = "aligned",
+                 device: str = "cpu"):
+        qgraph = qgraph.copy()
+        if schedule == "pipelined":
+            balance_delays(qgraph)
+        self.net = build_network(qgraph)
+        self.sim = FastSimulator(self.net, device=device)
+        self.graph, self.folded = graph, folded
+        self.T, self.schedule, self.device = int(timesteps), schedule, device
+        self.out_lifs = list(dict.fromkeys(self.net.outputs.values()))
+
+    def run(self, x: np.ndarray) -> dict:
+        """Simulate frame ``x`` (``[C, H, W]`` or ``[1, C, H, W]`` float32) and compare with
+        both float references. Keys: ``agreement`` (mean per-layer spike agreement vs the
+        folded float model, the loihi2-sim verdict basis), ``min_layer_agreement`` and
+        ``worst_layer``, ``agreement_groupnorm`` (vs the traced float model with its
+        GroupNorm), ``output_rate_mae``, ``keypoint_f1`` (None without a keypoint head),
+        ``firing_rate`` (spikes / neuron / step over all populations), ``synaptic_events``,
+        ``seconds`` (this frame's wall time)."""
+        t0 = time.perf_counter()
+        x = np.asarray(x, np.float32)
+        if x.ndim == len(self.net.input_shape):
+            x = x[None]
+        res = self.sim.run(x, self.T, self.schedule, keep_spikes=True)
+        window = {n: res.window(n) for n in self.net.pops}
+        par = parity_report(window, self.graph, self.folded, x, self.T, self.out_lifs, None,
+                            self.device)
+        acc = account(self.net, res)
+        basis = par["verdict_basis"].rsplit(" ", 1)[-1]
+        s = par["references"][basis]["summary"]
+        kp = par["references"][basis].get("keypoints") or {}
+        gn = par["references"].get("float_groupnorm", {}).get("summary", {})
+        return {"agreement": par["agreement"], "min_layer_agreement": s.get("min_agreement"),
+                "worst_layer": s.get("worst_layer"),
+                "agreement_groupnorm": gn.get("mean_agreement"),
+                "output_rate_mae": s.get("output_rate_mae"), "keypoint_f1": kp.get("f1"),
+                "firing_rate": acc["totals"]["firing_rate"],
+                "synaptic_events": int(acc["totals"]["synaptic_events"]),
+                "seconds": round(time.perf_counter() - t0, 4)}
