@@ -209,33 +209,121 @@ def report_section(m, timesteps: int, rate_source: str) -> dict:
     }
 
 
-def core_map_png(m, path) -> None:
+def core_utilisation(m) -> np.ndarray:
+    """Per used core: the largest fraction of a per-core limit it uses (over resources)."""
+    lim = m.prof.limits()
+    util = np.zeros(m.placement.n_cores)
+    for name, t in m.tilings.items():
+        u = m.usage[name]
+        frac = np.max([u[r] / lim[r] for r in RESOURCES if lim[r]], axis=0)
+        ci, yi, xi = np.meshgrid(*[np.arange(n) for n in t.nb], indexing="ij")
+        util[m.placement.core_of(t, ci, yi, xi).ravel()] = frac.ravel()
+    return util
+
+
+#: layer colours: tab20, tab20b, tab20c (60 distinct), then repeated
+def _palette(n: int, plt) -> np.ndarray:
+    cols = np.concatenate([plt.get_cmap(c)(np.arange(20)) for c in ("tab20", "tab20b",
+                                                                     "tab20c")])
+    return cols[np.arange(n) % len(cols)]
+
+
+#: most pixels a picture gets per side, and the fewest a drawn core may get
+MAX_PX, MIN_CORE_PX = 2400, 3
+
+
+def core_map_png(m, path) -> dict:
+    """Draw the mapping: every chip's core mesh, cores coloured by the layer they hold, and
+    next to it the same mesh shaded by utilisation (largest fraction of a per-core limit).
+
+    Chips are tiled row-major with a one-core gap; each core gets as many pixels as fit in
+    :data:`MAX_PX` (a large model's picture stays big enough to read). When a core would get
+    fewer than :data:`MIN_CORE_PX` pixels, each chip is drawn as one cell (the layer holding
+    most of its cores, its mean utilisation) and the title says so. Returns the layout
+    (``level`` "core" or "chip", ``px_per_cell``, ``chips``, ``layers``)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
 
     pl = m.placement
     rows, cols = m.prof.mesh
-    nchips = max(1, pl.n_chips)
-    gc = int(np.ceil(np.sqrt(nchips * rows / cols)))
-    gr = -(-nchips // gc)
-    img = np.full((gr * (rows + 1), gc * (cols + 1)), -1.0)
     names = list(m.tilings)
+    nchips = max(1, pl.n_chips)
     lay = np.zeros(pl.n_cores, int)
     for i, n in enumerate(names):
         lay[pl.base[n]:pl.base[n] + m.tilings[n].n_tiles] = i
-    ch = pl.chip
-    y = (ch // gc) * (rows + 1) + pl.row
-    x = (ch % gc) * (cols + 1) + pl.col
-    img[y, x] = lay
-    cmap = ListedColormap(plt.get_cmap("tab20")(np.linspace(0, 1, 20)))
-    fig, ax = plt.subplots(figsize=(min(24, 2 + gc * 1.2), min(24, 2 + gr * 0.7)), dpi=100)
-    masked = np.ma.masked_less(img, 0)
-    ax.imshow(masked % 20, cmap=cmap, interpolation="nearest", vmin=0, vmax=19)
-    ax.set_title(f"{m.prof.name}: {pl.n_cores:,} cores on {pl.n_chips:,} chips "
-                 f"({rows}x{cols} mesh each), coloured by layer")
-    ax.set_xticks([]); ax.set_yticks([])  # noqa: E702
-    fig.tight_layout()
+    util = core_utilisation(m)
+    gc = max(1, int(np.ceil(np.sqrt(nchips * rows / cols))))
+    gr = -(-nchips // gc)
+    px_core = MAX_PX / max(gc * (cols + 1), gr * (rows + 1) * 2)
+    level = "core" if px_core >= MIN_CORE_PX else "chip"
+    if level == "core":
+        h, w = gr * (rows + 1) - 1, gc * (cols + 1) - 1
+        y = (pl.chip // gc) * (rows + 1) + pl.row
+        x = (pl.chip % gc) * (cols + 1) + pl.col
+        lay_img, util_img = np.full((h, w), -1), np.full((h, w), np.nan)
+        lay_img[y, x], util_img[y, x] = lay, util
+        px = min(24.0, px_core)
+    else:
+        gc = max(1, int(np.ceil(np.sqrt(nchips))))
+        gr = -(-nchips // gc)
+        h, w = gr, gc
+        lay_img, util_img = np.full((h, w), -1), np.full((h, w), np.nan)
+        for c in range(nchips):
+            sel = pl.chip == c
+            if sel.any():
+                lay_img[c // gc, c % gc] = np.bincount(lay[sel]).argmax()
+                util_img[c // gc, c % gc] = util[sel].mean()
+        px = min(24.0, MAX_PX / max(w, 2 * h))
+    colours = _palette(len(names), plt)
+    rgba = np.ones((h, w, 4))
+    rgba[..., :3] = 0.93                                     # unused cores: light grey
+    used = lay_img >= 0
+    rgba[used] = colours[lay_img[used]]
+    dpi = 100
+    map_w, map_h = max(w * px / dpi, 4.0), max(h * px / dpi, 1.5)
+    legend_rows = -(-len(names) // 4)
+    fig_w = max(2 * map_w + 1.6, 9.0)
+    fig_h = map_h + 1.4 + 0.22 * legend_rows
+    fig = plt.figure(figsize=(fig_w, fig_h), dpi=dpi)
+    top = 1 - 0.9 / fig_h
+    legend_h = (0.22 * legend_rows + 0.3) / fig_h
+    ax1 = fig.add_axes([0.02, legend_h + 0.02, 0.46, top - legend_h - 0.06])
+    ax2 = fig.add_axes([0.51, legend_h + 0.02, 0.42, top - legend_h - 0.06])
+    ax1.imshow(rgba, interpolation="nearest", aspect="equal")
+    im = ax2.imshow(np.ma.masked_invalid(util_img), cmap="viridis", vmin=0, vmax=1,
+                    interpolation="nearest", aspect="equal")
+    ax2.set_facecolor((0.93, 0.93, 0.93))
+    cell = "core" if level == "core" else "chip (layer with most cores, mean utilisation)"
+    ax1.set_title(f"layer of each {cell.split(' ')[0]}", fontsize=10)
+    ax2.set_title(f"utilisation of each {cell.split(' ')[0]} (largest fraction of a "
+                  "per-core limit)", fontsize=10)
+    for ax in (ax1, ax2):
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if px >= 6:   # thin white lines between cells: neighbouring layers stay apart
+            ax.set_xticks(np.arange(-0.5, w, 1), minor=True)
+            ax.set_yticks(np.arange(-0.5, h, 1), minor=True)
+            ax.grid(which="minor", color="white", linewidth=0.6)
+            ax.tick_params(which="minor", length=0)
+    cax = fig.add_axes([0.945, legend_h + 0.04, 0.012, top - legend_h - 0.1])
+    fig.colorbar(im, cax=cax)
+    counts = np.bincount(lay, minlength=len(names))
+    handles = [Patch(color=colours[i], label=f"{n} ({counts[i]:,})")
+               for i, n in enumerate(names)]
+    if handles:
+        fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=7, frameon=False,
+                   bbox_to_anchor=(0.5, 0.0), title="layer (cores)", title_fontsize=8)
+    mean_u = float(util.mean()) if len(util) else 0.0
+    fig.text(0.5, 1 - 0.15 / fig_h,
+             f"{m.prof.name} on {pl.system}: {pl.n_cores:,} cores on {pl.n_chips:,} "
+             f"chip{'s' if pl.n_chips != 1 else ''} "
+             f"({rows}x{cols} mesh each), {len(names)} layers, mean utilisation {mean_u:.0%}",
+             ha="center", va="top", fontsize=12, wrap=True)
+    fig.text(0.5, 1 - 0.5 / fig_h, f"one cell per {cell}; chips row-major, separated by a "
+             "gap; grey: unused", ha="center", va="top", fontsize=8.5, color="#444")
     fig.savefig(path, metadata={"Software": None})
     plt.close(fig)
+    return {"level": level, "px_per_cell": round(float(px), 2), "chips": int(pl.n_chips),
+            "layers": len(names), "size_px": [int(fig_w * dpi), int(fig_h * dpi)]}

@@ -105,8 +105,9 @@ def run(ctx) -> int:
         ctx.warn(f"loihi2: profile {prof.name} has binary spikes only; the fan-in relays of "
                  "this mapping forward graded partial sums (a Loihi 2 feature)")
     artifact.write_mapping(m, ctx.out.file("mapping.json"))
-    artifact.core_map_png(m, ctx.out.file("core_map.png"))
+    picture = artifact.core_map_png(m, ctx.out.file("core_map.png"))
     sec = artifact.report_section(m, ctx.timesteps, rate_src)
+    sec["core_map"] = {"file": "core_map.png", **picture}
     sec["graph"] = "lowered" if lowered else "float (stage by stage)"
     sec["seconds"]["total_mapping"] = round(elapsed, 3)
     if fit_sys:

@@ -23,15 +23,48 @@ def _fmt(v) -> str:
     return str(v)
 
 
+NAME_COLUMNS = ("name", "layer", "block", "op", "population", "reference", "bound", "model",
+                "metric", "source")
+
+
+def _fits(widths: list[int], header_words: list[int], total: int) -> bool:
+    # rich's heavy-head box: one space padding each side of a cell, one rule between cells
+    return sum(max(w, h) for w, h in zip(widths, header_words)) + 3 * len(widths) + 1 <= total
+
+
 def table(title: str, columns: list[str], rows: list[list], console: Console | None = None):
-    """Print one table; numbers are right-aligned with thousands separators."""
+    """Print one table; numbers right-aligned with thousands separators.
+
+    No cell is cut or wrapped (every column is at least as wide as its widest value; names
+    come whole): headers (``_`` shown as a space) wrap between words, and when the table is still wider
+    than the console (80 columns in a narrow terminal or a pipe) columns are dropped from the
+    right, with a note naming them (every value is in ``report.json``)."""
     console = console or Console(highlight=False)
+    cells = [[_fmt(v) for v in r] for r in rows]
+    keep = list(range(len(columns)))
+
+    def widths(idx):
+        return [max([len(r[i]) for r in cells] + [1]) for i in idx]
+
+    def header_words(idx):
+        return [max(len(w) for w in columns[i].replace("_", " ").split()) for i in idx]
+
+    while len(keep) > 1 and not _fits(widths(keep), header_words(keep), console.width):
+        keep.pop()
+    dropped = [columns[i] for i in range(len(columns)) if i not in keep]
     t = Table(title=title, title_justify="left")
-    for c in columns:
-        t.add_column(c, justify="left" if c in ("name", "layer", "block", "op") else "right")
-    for r in rows:
-        t.add_row(*[_fmt(v) for v in r])
+    for j, i in enumerate(keep):
+        c = columns[i]
+        is_name = c in NAME_COLUMNS or j == 0
+        t.add_column(c.replace("_", " "), justify="left" if is_name else "right",
+                     min_width=max(len(r[i]) for r in cells) if cells else None,
+                     overflow="fold")
+    for r in cells:
+        t.add_row(*[r[i] for i in keep])
     console.print(t)
+    if dropped:
+        console.print(f"  (columns not shown at {console.width} characters: "
+                      f"{', '.join(dropped)}; all values are in report.json)")
 
 
 def print_static(rep: dict, console: Console | None = None) -> None:
