@@ -185,14 +185,21 @@ def summary_html(report: dict, path=None) -> str:
                if warns else "") + "</div>")
 
 
-def _stage_html(report: dict, path: str | Path) -> Path:
+def _stage_html(report: dict, path: str | Path, staged: Path, raster=None) -> Path:
     """Write the HTML report next to ``path`` under a temporary name (moved into place once
-    the output directory is complete, so a failed run leaves neither)."""
+    the output directory is complete, so a failed run leaves neither). ``staged``: the
+    output directory's staging folder (spikes.npz and core_map.png are drawn from there)."""
     from .reports.html import write_html
+    spikes, images = None, {}
+    if (staged / "spikes.npz").is_file():
+        with np.load(staged / "spikes.npz", allow_pickle=False) as z:
+            spikes = {k: z[k] for k in z.files}
+    if (staged / "core_map.png").is_file():
+        images["core_map"] = (staged / "core_map.png").read_bytes()
     tmp = Path(path).with_name(Path(path).name + ".partial")
     try:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        return write_html(report, tmp)
+        return write_html(report, tmp, spikes=spikes, images=images, raster=raster)
     except OSError as exc:
         try:
             tmp.unlink(missing_ok=True)
@@ -295,7 +302,8 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
         ctx.report["timing"] = {"total_s": round(time.perf_counter() - t0, 3)}
         report_file = out.write_json("report.json", ctx.report)
         report = json.loads(report_file.read_text())
-        html = _stage_html(report, options.html) if options.html else None
+        html = (_stage_html(report, options.html, out.staging, options.raster)
+                if options.html else None)
     except BaseException:
         out.abort()
         if tmp is not None:

@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--parity-threshold", type=float,
                    help="minimum spike agreement; below it the run exits with code 3")
     p.add_argument("--html", help="write a self-contained HTML report to this path")
+    p.add_argument("--raster", metavar="POP[,POP]",
+                   help="populations for the HTML report's spike raster (with --html and "
+                        "--save-spikes; default: first, middle and output layers)")
     p.add_argument("--fit", help="loihi2: find what fits this system (e.g. kapoho-point)")
     return p
 

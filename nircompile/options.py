@@ -35,7 +35,9 @@ class CompileOptions:
     ``device``, ``firing_rates`` (JSON file, block -> spikes/neuron/step), ``rates_from``
     (a loihi2-sim ``report.json`` or ``"simulate"``; ``--target loihi2`` only),
     ``parity_threshold`` (0..1), ``fit``. Output: ``outdir``, ``save_spikes``, ``html``,
-    ``json`` (report as JSON on stdout, no tables or progress bars), ``debug``.
+    ``raster`` (populations for the HTML report's spike raster, a list or comma-separated; needs
+    ``save_spikes``), ``json`` (report as JSON on stdout, no tables or progress bars),
+    ``debug``.
     """
 
     target: str = "float"
@@ -56,6 +58,7 @@ class CompileOptions:
     rates_from: str | Path | None = None
     parity_threshold: float | None = None
     html: str | Path | None = None
+    raster: str | list[str] | None = None
     fit: str | None = None
     arch: str | None = None
     arch_kwargs: str | None = None
@@ -106,6 +109,11 @@ class CompileOptions:
         if self.rates_from is not None and self.firing_rates is not None:
             raise OptionError("rates_from", self.rates_from,
                               "and firing_rates both set the mapping's rates; give one")
+        if isinstance(self.raster, str):
+            self.raster = [r.strip() for r in self.raster.split(",") if r.strip()]
+        if self.raster and not (self.html and self.save_spikes):
+            raise OptionError("raster", ",".join(self.raster), "draws spikes in the HTML "
+                              "report; use it with html and save_spikes")
         check_device(self.device)
         return self
 

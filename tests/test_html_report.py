@@ -101,8 +101,9 @@ def test_full_report_is_self_contained(tmp_path):
     imgs = check_html(text)
     # firing rate, synaptic events, parity agreement, energy x2, core map
     assert len(imgs) >= 6
-    for heading in ("Per-layer statistics", "Parity", "Energy", "Mapping", "Core map",
-                    "passes", "Warnings"):
+    for heading in ("How active is each layer?", "Does the chip match the float model?",
+                    "Energy per frame", "Where it sits on the chip", "Core map",
+                    "What the compiler did", "Check these first: warnings", "Summary"):
         assert heading in text
     assert "&lt;b&gt;not bold&lt;/b&gt;" in text and "<b>" not in text
     assert "db1.c1.lif" in text

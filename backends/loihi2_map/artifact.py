@@ -283,12 +283,14 @@ def core_map_png(m, path) -> dict:
     rgba[used] = colours[lay_img[used]]
     dpi = 100
     map_w, map_h = max(w * px / dpi, 4.0), max(h * px / dpi, 1.5)
-    legend_rows = -(-len(names) // 4)
     fig_w = max(2 * map_w + 1.6, 9.0)
-    fig_h = map_h + 1.4 + 0.22 * legend_rows
+    fs = min(2.5, max(1.0, fig_w / 12))          # text grows with the picture
+    ncol = max(4, int(fig_w / (2.6 * fs)))
+    legend_rows = -(-len(names) // ncol)
+    fig_h = map_h + 1.4 * fs + 0.22 * fs * legend_rows
     fig = plt.figure(figsize=(fig_w, fig_h), dpi=dpi)
-    top = 1 - 0.9 / fig_h
-    legend_h = (0.22 * legend_rows + 0.3) / fig_h
+    top = 1 - 0.9 * fs / fig_h
+    legend_h = (0.22 * fs * legend_rows + 0.3 * fs) / fig_h
     ax1 = fig.add_axes([0.02, legend_h + 0.02, 0.46, top - legend_h - 0.06])
     ax2 = fig.add_axes([0.51, legend_h + 0.02, 0.42, top - legend_h - 0.06])
     ax1.imshow(rgba, interpolation="nearest", aspect="equal")
@@ -296,9 +298,9 @@ def core_map_png(m, path) -> dict:
                     interpolation="nearest", aspect="equal")
     ax2.set_facecolor((0.93, 0.93, 0.93))
     cell = "core" if level == "core" else "chip (layer with most cores, mean utilisation)"
-    ax1.set_title(f"layer of each {cell.split(' ')[0]}", fontsize=10)
+    ax1.set_title(f"layer of each {cell.split(' ')[0]}", fontsize=10 * fs)
     ax2.set_title(f"utilisation of each {cell.split(' ')[0]} (largest fraction of a "
-                  "per-core limit)", fontsize=10)
+                  "per-core limit)", fontsize=10 * fs)
     for ax in (ax1, ax2):
         ax.set_xticks([])
         ax.set_yticks([])
@@ -308,21 +310,22 @@ def core_map_png(m, path) -> dict:
             ax.grid(which="minor", color="white", linewidth=0.6)
             ax.tick_params(which="minor", length=0)
     cax = fig.add_axes([0.945, legend_h + 0.04, 0.012, top - legend_h - 0.1])
-    fig.colorbar(im, cax=cax)
+    fig.colorbar(im, cax=cax).ax.tick_params(labelsize=8 * fs)
     counts = np.bincount(lay, minlength=len(names))
     handles = [Patch(color=colours[i], label=f"{n} ({counts[i]:,})")
                for i, n in enumerate(names)]
     if handles:
-        fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=7, frameon=False,
-                   bbox_to_anchor=(0.5, 0.0), title="layer (cores)", title_fontsize=8)
+        fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=7 * fs,
+                   frameon=False, bbox_to_anchor=(0.5, 0.0), title="layer (cores)",
+                   title_fontsize=8 * fs)
     mean_u = float(util.mean()) if len(util) else 0.0
     fig.text(0.5, 1 - 0.15 / fig_h,
              f"{m.prof.name} on {pl.system}: {pl.n_cores:,} cores on {pl.n_chips:,} "
              f"chip{'s' if pl.n_chips != 1 else ''} "
              f"({rows}x{cols} mesh each), {len(names)} layers, mean utilisation {mean_u:.0%}",
-             ha="center", va="top", fontsize=12, wrap=True)
-    fig.text(0.5, 1 - 0.5 / fig_h, f"one cell per {cell}; chips row-major, separated by a "
-             "gap; grey: unused", ha="center", va="top", fontsize=8.5, color="#444")
+             ha="center", va="top", fontsize=12 * fs, wrap=True)
+    fig.text(0.5, 1 - 0.5 * fs / fig_h, f"one cell per {cell}; chips row-major, separated by a "
+             "gap; grey: unused", ha="center", va="top", fontsize=8.5 * fs, color="#444")
     fig.savefig(path, metadata={"Software": None})
     plt.close(fig)
     return {"level": level, "px_per_cell": round(float(px), 2), "chips": int(pl.n_chips),

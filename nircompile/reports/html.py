@@ -1,18 +1,23 @@
-"""Self-contained HTML report: ``write_html(report, path)``.
+"""Self-contained HTML report: ``write_html(report, path, spikes=None, images=None)``.
 
 One file, no external resources: charts are PNGs (matplotlib, Agg backend) embedded as
-base64 ``data:`` URIs, styles are inline. Every section of ``report.json`` that is present
-is rendered; unknown or oddly shaped sections fall back to generic tables, so a report from
-any target (float, loihi2-sim, loihi2, nir, onnx) renders:
+base64 ``data:`` URIs, styles are inline. Sections, in this order, each present when the
+report has what it needs (a report from any target renders; unknown or oddly shaped sections
+fall back to generic tables):
 
-* header (tool, target, model, timesteps, input) and warnings;
-* ``layers``: the per-layer table, bar charts of ``firing_rate`` and ``synaptic_events``
-  (and of any other numeric per-layer column named in ``_LAYER_CHARTS``);
-* ``parity``: its scalars and verdict; per-layer agreement as a table and a bar chart;
-* ``energy``: its scalars and a bar chart of every numeric breakdown;
-* ``mapping``: its scalars, per-core table and a core-map picture (cores coloured by the
-  layer they hold) when the section lists cores;
-* every other section: a key/value table (nested values as compact JSON).
+1. **Check these first**: the run's warnings;
+2. **Summary**: model, target, timesteps, input, and the headline figures (parity verdict,
+   energy per frame, cores and chips, wall time);
+3. **Does the chip match the float model?** (``parity``): verdict, agreement per reference,
+   per-layer spike agreement bars for every reference, float vs chip firing rates;
+4. **How active is each layer?** (``layers``): firing-rate and synaptic-event bars, table;
+5. **Spike raster**: spikes over time of chosen populations (needs ``spikes``: the arrays of
+   ``spikes.npz``; default populations: first, middle and output layers);
+6. **Energy per frame** (``energy``);
+7. **Where it sits on the chip** (``mapping``): the core map picture (``images["core_map"]``,
+   PNG bytes of ``core_map.png``), totals, cores and utilisation per layer;
+8. **What the compiler did** (``passes``): passes run, calibration, quantization, limits;
+9. **Other report sections**: everything else as key/value tables.
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ import io
 import json
 import math
 from pathlib import Path
+
+import numpy as np
 
 _LAYER_CHARTS = (("firing_rate", "Firing rate (spikes / neuron / step)"),
                  ("synaptic_events", "Synaptic events"),
@@ -347,56 +354,290 @@ def _generic(v) -> str:
     return f"<p>{_esc(_fmt(v))}</p>"
 
 
-_SECTIONS = (("layers", "Per-layer statistics", _layers), ("parity", "Parity", _parity),
-             ("energy", "Energy", _energy), ("mapping", "Mapping", _mapping))
-
-
-def _safe(fn, value) -> str:
+def _safe(fn, *args) -> str:
     try:
-        return fn(value)
+        return fn(*args)
     except Exception as exc:  # a malformed section must not lose the rest of the report
         return (f'<p class="warn">could not render this section ({_esc(type(exc).__name__)}:'
-                f' {_esc(exc)}); raw value below</p>' + _kv_table({"value": value}))
+                f' {_esc(exc)}); raw value below</p>' + _kv_table({"value": args[0]}))
 
 
-def render_html(report: dict) -> str:
-    """The report as one self-contained HTML document (a string)."""
-    report = report if isinstance(report, dict) else {"report": report}
-    tool = report.get("tool") or {}
-    title = f"nircompile report: {report.get('target', '')}"
-    parts = [f"<h1>{_esc(title)}</h1>"]
-    head = {}
-    for k in _HEADER_KEYS:
+def _dig(d, *keys):
+    for k in keys:
+        if not isinstance(d, dict):
+            return None
+        d = d.get(k)
+    return d
+
+
+def _summary(report: dict) -> str:
+    model = report.get("model")
+    rows = {}
+    if isinstance(model, dict):
+        rows["model"] = model.get("path") or model.get("class") or model.get("format")
+        if model.get("arch"):
+            rows["architecture"] = model["arch"]
+    for k in ("target", "timesteps"):
         if k in report:
-            head[k] = report[k]
-    if head:
-        parts.append(_kv_table({k: (v if not isinstance(v, dict) else
-                                    ", ".join(f"{a}={_fmt(b)}" for a, b in v.items()))
-                                for k, v in head.items()}))
+            rows[k] = report[k]
+    inp = report.get("input")
+    if isinstance(inp, dict):
+        rows["input"] = f"{inp.get('shape')} ({inp.get('source')})"
+    par = report.get("parity")
+    if isinstance(par, dict) and "verdict" in par:
+        rows["spike agreement with the float model"] = par.get("agreement")
+        rows["parity verdict"] = par.get("verdict")
+    tot = report.get("totals")
+    if isinstance(tot, dict):
+        for k in ("firing_rate", "synaptic_events", "populations"):
+            if k in tot:
+                rows[k.replace("_", " ")] = tot[k]
+    pm = _dig(report, "energy", "paper_model")
+    if isinstance(pm, dict):
+        rows["energy per frame, paper model (uJ)"] = pm.get("e_snn_uj")
+        rows["energy ratio E_CNN / E_SNN (paper model)"] = pm.get("ratio")
+    mt = _dig(report, "mapping", "totals")
+    if isinstance(mt, dict):
+        rows["cores / chips"] = f"{mt.get('cores')} / {mt.get('chips')} on " \
+                                f"{_dig(report, 'mapping', 'system')}"
+    perf = _dig(report, "mapping", "performance")
+    if isinstance(perf, dict):
+        rows["frames per second (estimate)"] = perf.get("fps")
+        rows["energy per frame, mapping estimate (uJ)"] = perf.get("energy_per_frame_uJ")
+    for k in ("nir", "onnx"):
+        if isinstance(report.get(k), dict):
+            rows[f"{k} file"] = report[k].get("file")
+    t = report.get("timing")
+    if isinstance(t, dict) and "total_s" in t:
+        rows["wall time (s)"] = t["total_s"]
+    tool = report.get("tool")
+    if isinstance(tool, dict):
+        rows["tool"] = f"{tool.get('name', '')} {tool.get('version', '')}"
+    return _kv_table(rows)
+
+
+def _grouped_bars(labels: list[str], series: dict[str, list[float]], title: str,
+                  ylabel: str = "") -> str:
+    """Side-by-side bars per label, one colour per series (e.g. float vs chip)."""
+    plt = _plt()
+    n, k = len(labels), max(1, len(series))
+    fig, ax = plt.subplots(figsize=(min(16, max(6, 0.32 * n * k / 1.5 + 2)), 3.8))
+    w = 0.8 / k
+    allv = [v for vs in series.values() for v in vs]
+    for j, (name, vals) in enumerate(series.items()):
+        ax.bar(np.arange(n) + (j - (k - 1) / 2) * w, vals, width=w, label=name)
+    ax.set_xticks(range(n))
+    ax.set_xticklabels(labels, rotation=70, ha="right", fontsize=7)
+    ax.set_xlim(-0.6, n - 0.4)
+    ax.set_title(title, fontsize=11)
+    ax.set_ylabel(ylabel)
+    lo = min(allv) if allv else 0
+    if allv and 0.5 < lo and max(allv) <= 1.0:   # agreement-like: zoom in
+        ax.set_ylim(max(0.0, lo - (1.0 - lo) * 0.3 - 1e-4), 1.0)
+    ax.grid(axis="y", alpha=.3)
+    ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def _network_order(report: dict, names) -> list[str]:
+    """``names`` in the order of ``report["layers"]`` (the network's order; JSON sorts
+    dict keys), the others after them."""
+    order = [r.get("name") for r in report.get("layers") or [] if isinstance(r, dict)]
+    names = list(names)
+    return [n for n in order if n in names] + [n for n in names if n not in order]
+
+
+def _parity_people(p, report: dict) -> str:
+    refs = p.get("references") if isinstance(p, dict) else None
+    if not isinstance(refs, dict) or not refs:
+        return _parity(p)
+    out = [_verdict(p), _kv_table({k: p.get(k) for k in ("agreement", "verdict_basis",
+                                                         "threshold", "keypoint_layer")
+                                   if k in p})]
+    rows = []
+    for name, r in refs.items():
+        s = r.get("summary") or {}
+        kp = r.get("keypoints") or {}
+        rows.append({"reference": name, "mean agreement": s.get("mean_agreement"),
+                     "worst layer": s.get("worst_layer"), "its agreement": s.get(
+                         "min_agreement"), "output rate error": s.get("output_rate_mae"),
+                     "keypoint F1": kp.get("f1")})
+    out.append(_rows_table(rows))
+    layers = []
+    for r in refs.values():
+        for n in (r.get("per_layer") or {}):
+            if n not in layers:
+                layers.append(n)
+    layers = _network_order(report, layers)
+    if layers:
+        out.append(_grouped_bars(layers, {k: [float(_dig(r, "per_layer", n, "agreement") or 0)
+                                              for n in layers] for k, r in refs.items()},
+                                 "spike agreement per layer (1 = every spike identical)",
+                                 "agreement"))
+        basis = next(iter(refs.values()))
+        if all(_is_num(_dig(basis, "per_layer", n, "rate_ref")) for n in layers):
+            out.append(_grouped_bars(
+                layers, {"float model": [basis["per_layer"][n]["rate_ref"] for n in layers],
+                         "integer chip": [basis["per_layer"][n]["rate_test"] for n in layers]},
+                f"firing rate per layer, float vs chip ({next(iter(refs))})",
+                "spikes / neuron / step"))
+    return "".join(out)
+
+
+def _default_raster(report: dict, names: list[str]) -> list[str]:
+    outs = [o.get("population") for o in (report.get("outputs") or {}).values()
+            if isinstance(o, dict)] if isinstance(report.get("outputs"), dict) else []
+    chosen = [names[0], names[len(names) // 2]] if names else []
+    chosen += [o for o in outs if o in names]
+    return list(dict.fromkeys(chosen))[:5]
+
+
+def _raster(spikes: dict, report: dict, populations=None, max_neurons: int = 160) -> str:
+    """One panel per population: neurons (an even sample of batch item 0) over timesteps."""
+    plt = _plt()
+    names = _network_order(report, spikes)
+    chosen = list(populations) if populations else _default_raster(report, names)
+    missing = [c for c in chosen if c not in spikes]
+    chosen = [c for c in chosen if c in spikes]
+    note = (f'<p class="warn">not in spikes.npz: {_esc(", ".join(missing))}</p>'
+            if missing else "")
+    if not chosen:
+        return note + "<p>no population to draw</p>"
+    fig, axes = plt.subplots(1, len(chosen), figsize=(3.2 * len(chosen) + 0.6, 3.6),
+                             squeeze=False)
+    for ax, n in zip(axes[0], chosen):
+        a = np.asarray(spikes[n])
+        a = a.reshape(a.shape[0], a.shape[1], -1)[:, 0]          # [T, neurons]
+        idx = np.linspace(0, a.shape[1] - 1, min(max_neurons, a.shape[1])).astype(int)
+        ax.imshow(a[:, idx].T, aspect="auto", cmap="Greys", interpolation="nearest",
+                  vmin=0, vmax=1, extent=(-0.5, a.shape[0] - 0.5, len(idx) - 0.5, -0.5))
+        ax.set_title(f"{n}\n{len(idx)} of {a.shape[1]:,} neurons, rate {a.mean():.3f}",
+                     fontsize=8)
+        ax.set_xlabel("timestep")
+    axes[0][0].set_ylabel("neuron (sample)")
+    fig.tight_layout()
+    return note + _png(fig) + (f"<p>black: a spike. Populations shown: "
+                               f"{_esc(', '.join(chosen))}; all {len(names)} are in "
+                               "spikes.npz.</p>")
+
+
+def _img_bytes(png: bytes, alt: str) -> str:
+    b64 = base64.b64encode(png).decode("ascii")
+    return f'<img alt="{_esc(alt)}" src="data:image/png;base64,{b64}">'
+
+
+def _mapping_people(m, images) -> str:
+    if not isinstance(m, dict) or not isinstance(m.get("layers"), list):
+        return _mapping(m)
+    out = []
+    png = (images or {}).get("core_map")
+    if png:
+        out.append("<h3>Core map</h3>" + _img_bytes(png, "core map: cores coloured by layer, "
+                                                         "and their utilisation"))
+    scal, _ = _split(m)
+    out.append(_kv_table(scal))
+    if isinstance(m.get("totals"), dict):
+        out.append("<h3>Totals</h3>" + _kv_table(m["totals"]))
+    rows = []
+    for r in m["layers"]:
+        if not isinstance(r, dict):
+            continue
+        u = r.get("utilisation") or {}
+        rows.append({"name": r.get("name"), "cores": r.get("cores"),
+                     "lower bound": r.get("lower_bound_cores"),
+                     "binding": r.get("binding_resource"),
+                     "max utilisation": max(u.values()) if u else None,
+                     "rate": r.get("rate"), "tile": r.get("tile")})
+    if rows:
+        labels = [str(r["name"]) for r in rows]
+        out.append(_bar(labels, [float(r["cores"] or 0) for r in rows], "cores per layer"))
+        out.append(_bar(labels, [float(r["max utilisation"] or 0) for r in rows],
+                        "utilisation per layer (mean over its cores of the binding resource)"))
+        out.append("<h3>Layers</h3>" + _rows_table(rows))
+    for k in ("performance", "traffic_per_step"):
+        if isinstance(m.get(k), dict):
+            out.append(f"<h3>{_esc(k.replace('_', ' '))}</h3>" + _generic(m[k]))
+    return "".join(out)
+
+
+def _passes_people(p) -> str:
+    if not isinstance(p, dict) or not isinstance(p.get("passes"), list):
+        return _generic(p)
+    out = ["<h3>Passes run</h3>", _rows_table(p["passes"])]
+    for k in ("calibration", "groupnorm", "quantization", "limits", "lowering"):
+        v = p.get(k)
+        if v:
+            out.append(f"<h3>{_esc(k)}</h3>" + _generic(v))
+    return "".join(out)
+
+
+#: (report key, heading for people, renderer taking (value, report, extras))
+_SECTIONS = (
+    ("parity", "Does the chip match the float model?",
+     lambda v, r, e: _parity_people(v, r)),
+    ("layers", "How active is each layer?", lambda v, r, e: _layers(v)),
+    ("energy", "Energy per frame", lambda v, r, e: _energy(v)),
+    ("mapping", "Where it sits on the chip", lambda v, r, e: _mapping_people(v, e["images"])),
+    ("passes", "What the compiler did", lambda v, r, e: _passes_people(v)),
+)
+
+
+def render_html(report: dict, spikes: dict | None = None, images: dict | None = None,
+                raster: list[str] | None = None) -> str:
+    """The report as one self-contained HTML document (a string). ``spikes``: population ->
+    uint8 ``[T, B, ...]`` for the raster; ``images``: name -> PNG bytes (``core_map``);
+    ``raster``: populations to draw (default: first, middle and output layers)."""
+    report = report if isinstance(report, dict) else {"report": report}
+    extras = {"images": images or {}}
+    tool = report.get("tool") or {}
+    model = report.get("model") if isinstance(report.get("model"), dict) else {}
+    what = model.get("path") or model.get("class") or ""
+    title = f"nircompile report: {report.get('target', '')}" + (f" of {what}" if what else "")
+    parts = [f"<h1>{_esc(title)}</h1>"]
+    nav = []
     warns = report.get("warnings") or []
     if warns:
-        parts.append("<h2>Warnings</h2>" + "".join(f'<div class="warn">{_esc(w)}</div>'
-                                                   for w in warns))
+        parts.append('<h2 id="warnings">Check these first: warnings</h2>'
+                     + "".join(f'<div class="warn">{_esc(w)}</div>' for w in warns))
+        nav.append(("warnings", "warnings"))
+    parts.append('<h2 id="summary">Summary</h2>' + _safe(_summary, report))
     for key, heading, fn in _SECTIONS:
         if key in report:
-            parts.append(f'<h2 id="{key}">{_esc(heading)}</h2>' + _safe(fn, report[key]))
-    shown = {k for k, _, _ in _SECTIONS} | set(_HEADER_KEYS) | {"warnings"}
-    for key, value in report.items():
-        if key not in shown:
-            parts.append(f'<h2 id="{_esc(key)}">{_esc(key)}</h2>' + _safe(_generic, value))
+            parts.append(f'<h2 id="{key}">{_esc(heading)}</h2>'
+                         + _safe(fn, report[key], report, extras))
+            nav.append((key, heading))
+        if key == "layers" and spikes:
+            parts.append('<h2 id="raster">Spike raster</h2>'
+                         + _safe(_raster, spikes, report, raster))
+            nav.append(("raster", "spike raster"))
+    if not spikes and report.get("target") in ("float", "loihi2-sim"):
+        parts.append('<h2 id="raster">Spike raster</h2><p>run with --save-spikes '
+                     '(save_spikes=True) to see spikes over time here.</p>')
+    shown = {k for k, _, _ in _SECTIONS} | {"warnings", "tool", "target", "model",
+                                             "timesteps", "input", "timing"}
+    rest = [k for k in report if k not in shown]
+    if rest:
+        parts.append('<h2 id="other">Other report sections</h2>')
+        for key in rest:
+            parts.append(f'<h3 id="{_esc(key)}">{_esc(key)}</h3>'
+                         + _safe(_generic, report[key]))
+    if nav:
+        parts.insert(1, "<p>" + " · ".join(f'<a href="#{_esc(k)}">{_esc(h)}</a>'
+                                            for k, h in nav) + "</p>")
     version = tool.get("version", "") if isinstance(tool, dict) else ""
     parts.append(f"<footer>generated by nircompile {_esc(version)}; self-contained file, "
-                 "charts embedded as PNG</footer>")
+                 "charts embedded as PNG; every number is in report.json</footer>")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
             f"<title>{_esc(title)}</title><style>{_CSS}</style></head><body>\n"
             + "\n".join(p for p in parts if p) + "\n</body></html>\n")
 
 
-def write_html(report: dict, path) -> Path:
-    """Write :func:`render_html` of ``report`` to ``path`` (atomic replace); returns it."""
+def write_html(report: dict, path, spikes: dict | None = None, images: dict | None = None,
+               raster: list[str] | None = None) -> Path:
+    """Write :func:`render_html` to ``path`` (atomic replace); returns it."""
     path = Path(path)
-    text = render_html(report)
+    text = render_html(report, spikes, images, raster)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     tmp.replace(path)
