@@ -139,3 +139,15 @@ def test_report_loads_in_a_real_browser(ck, tmp_path):
     assert m.group(1) and set(m.group(1)) == {"1"}   # every chart decoded by the browser
     assert text.count("<img") == len(m.group(1))
     assert "Does the chip match the float model?" in out.stdout
+
+
+def test_progress_bars_only_on_a_terminal():
+    import io
+    from nircompile.reports.progress import enabled, progress_bar
+    pipe = Console(file=io.StringIO())
+    tty = Console(file=io.StringIO(), force_terminal=True)
+    assert not enabled(None) and not enabled(pipe) and enabled(tty)
+    with progress_bar(pipe, "steps", 3) as advance:
+        for _ in range(3):
+            advance()
+    assert pipe.file.getvalue() == ""

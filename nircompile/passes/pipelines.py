@@ -36,7 +36,7 @@ from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per
 from .fold import FoldBatchNorm, FoldGroupNorm
 from .limits import CheckLimits, load_profile
 from .lower import AbsorbBias, CheckLowered, FoldPoolIntoLinear, LowerAdd, LowerConcat
-from .manager import PassManager
+from .manager import PassManager, pass_name
 from .quantize import Quantize
 
 LOWERING = ("fold-batchnorm", "fold-groupnorm", "lower-concat", "lower-add", "absorb-bias",
@@ -132,11 +132,13 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     passes.append(lim)
     pm = PassManager(passes, dump_ir=dump_ir, stop_after=stop_after, fixed_point=("lower-add",))
     kept = {}
-    with progress_bar(console, "passes", total=len(passes)) as advance:
+    names = [pass_name(p) for p in passes]
+    with progress_bar(console, f"passes: {names[0]}", total=len(passes)) as advance:
         def on_pass(name, g):
             if name == "check-lowered":
                 kept["folded"] = g.copy()
-            advance(description=f"passes: {name} done")
+            k = names.index(name) + 1
+            advance(description=f"passes: {names[k] if k < len(names) else 'done'}")
 
         final = pm.run(graph, on_pass=on_pass)
     if q is not None:
