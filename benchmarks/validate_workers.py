@@ -1,6 +1,7 @@
 """Frames per second of ``nircompile validate`` with 1 and N local workers, side by side.
 
     python benchmarks/validate_workers.py [--frames 8] [--workers 2] [--timesteps T] [--ray]
+                                          [--threads N]
 
 Runs the shipped detector checkpoint over its calibration frames (the first ``--frames``),
 once per worker count in a fresh output directory, and prints each run's simulation rate
@@ -22,9 +23,12 @@ from nircompile.validate import build_parser, run_validate
 EX = Path(__file__).resolve().parents[1] / "examples" / "bev_detector"
 
 
-def _run(data: Path, calib: Path, out: Path, workers: int, timesteps, ray: str | None):
+def _run(data: Path, calib: Path, out: Path, workers: int, timesteps, ray: str | None,
+         threads: int | None):
     argv = [str(EX / "checkpoint.pt"), "--data", str(data), "--calib", str(calib), "-o",
             str(out), "--workers", str(workers)]
+    if threads:
+        argv += ["--threads", str(threads)]
     if timesteps:
         argv += ["--timesteps", str(timesteps)]
     if ray:
@@ -38,6 +42,8 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--timesteps", type=int)
     p.add_argument("--ray", action="store_true")
+    p.add_argument("--threads", type=int, help="torch threads per worker (validate's "
+                                               "default: CPU cores / workers)")
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -49,7 +55,7 @@ def main() -> None:
         rows = []
         for label, w, ray in runs:
             r = _run(tmp / "frames.npy", EX / "calib_frames.npy", tmp / label.replace(" ", "_")
-                     .replace(",", ""), w, a.timesteps, ray)
+                     .replace(",", ""), w, a.timesteps, ray, a.threads)
             rows.append((label, r))
         base = rows[0][1]["frames_per_second"]
         for label, r in rows:

@@ -38,7 +38,7 @@ from . import __version__
 from .context import RunContext
 from .data import as_float_frames, batch_of, default_input, load_npy
 from .errors import OptionError, ParityError, UserError
-from .options import SIMULATE, CompileOptions
+from .options import MAX_TIMESTEPS, SIMULATE, CompileOptions
 from .outputs import OutputDir
 
 #: target name -> "module:function" taking a RunContext (explicit list, imported on use).
@@ -96,9 +96,9 @@ def _timesteps(options: CompileOptions, loaded) -> int:
         raise OptionError("timesteps", None, "is not given and the model does not say how "
                           "many timesteps to run; pass timesteps T")
     T = int(T)
-    if not 1 <= T <= 10_000:
-        raise OptionError("timesteps", T, "(from the model file) is out of range; use "
-                          "1..10000")
+    if not 1 <= T <= MAX_TIMESTEPS:
+        raise OptionError("timesteps", T, f"(from the model file) is out of range; use "
+                          f"1..{MAX_TIMESTEPS}")
     return T
 
 

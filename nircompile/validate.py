@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run frames on a Ray cluster: an address, 'auto' (the local "
                         "`ray start` cluster) or 'local' (start one for this run); needs "
                         "pip install 'nircompile[ray]'")
+    p.add_argument("--threads", type=int,
+                   help="torch threads per worker (default: CPU cores / workers; on a "
+                        "loaded machine 1 can be much faster)")
     p.add_argument("--restart", action="store_true",
                    help="discard the frames OUTDIR holds from an earlier run")
     p.add_argument("--calib", help=".npy calibration frames [N,C,H,W] (default: the first "
@@ -148,15 +151,21 @@ def _run_frame(x: np.ndarray) -> dict:
 
 
 class _Serial:
-    """In-process frames (``--workers 1``)."""
+    """In-process frames (``--workers 1``), with ``threads`` torch threads meanwhile."""
 
-    def __init__(self, payload: bytes):
+    def __init__(self, payload: bytes, threads: int):
+        import torch
         qgraph, graph, folded, T, schedule, device = pickle.loads(payload)
         self.sim = resolve(SIMULATOR)(qgraph, graph, folded, T, schedule, device)
+        self.torch, self.threads, self.saved = torch, threads, torch.get_num_threads()
 
     def map(self, items, on_done):
-        for key, x in items:
-            on_done(key, self.sim.run(x))
+        self.torch.set_num_threads(self.threads)
+        try:
+            for key, x in items:
+                on_done(key, self.sim.run(x))
+        finally:
+            self.torch.set_num_threads(self.saved)
 
     def close(self):
         pass
@@ -165,9 +174,8 @@ class _Serial:
 class _Processes:
     """``--workers N`` local processes (spawned: no forked torch thread pools)."""
 
-    def __init__(self, payload: bytes, workers: int):
+    def __init__(self, payload: bytes, workers: int, threads: int):
         import multiprocessing as mp
-        threads = max(1, (os.cpu_count() or 1) // workers)
         self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                         initializer=_init_worker, initargs=(payload, threads))
         self.workers = workers
@@ -200,7 +208,7 @@ class _Ray:
     """Frames on Ray actors, each holding one simulator (the compiled graphs are put in the
     object store once)."""
 
-    def __init__(self, payload: bytes, address: str, workers: int):
+    def __init__(self, payload: bytes, address: str, workers: int, threads: int = 1):
         try:
             import ray
         except ImportError as exc:
@@ -224,7 +232,7 @@ class _Ray:
         @ray.remote(num_cpus=1)
         class FrameActor:
             def __init__(self, payload):
-                _init_worker(payload, 1)
+                _init_worker(payload, threads)
 
             def run(self, x):
                 return _run_frame(x)
@@ -349,6 +357,9 @@ def run_validate(args, console=None) -> dict:
     t_start = time.perf_counter()
     if args.workers < 1 or args.workers > 256:
         raise OptionError("workers", args.workers, "is out of range; use 1..256")
+    if args.threads is not None and not 1 <= args.threads <= 256:
+        raise OptionError("threads", args.threads, "is out of range; use 1..256")
+    threads = args.threads or max(1, (os.cpu_count() or 1) // args.workers)
     opts = _options(args).check()
     loaded = load_model(args.model, opts)
     T = _timesteps(opts, loaded)
@@ -386,11 +397,11 @@ def run_validate(args, console=None) -> dict:
     t_sim, new = time.perf_counter(), []
     if todo:
         if args.ray:
-            pool = _Ray(payload, args.ray, args.workers)
+            pool = _Ray(payload, args.ray, args.workers, args.threads or 1)
         elif args.workers > 1:
-            pool = _Processes(payload, args.workers)
+            pool = _Processes(payload, args.workers, threads)
         else:
-            pool = _Serial(payload)
+            pool = _Serial(payload, threads)
         bar = make_progress(console, rate_unit="frames")
         try:
             with bar:
@@ -440,7 +451,9 @@ def run_validate(args, console=None) -> dict:
         "aggregate": aggregate(records),
         "worst_frames": worst_frames(records),
         "frames": records,
-        "run": {"backend": backend, "workers": args.workers, "frames_resumed": len(done) -
+        "run": {"backend": backend, "workers": args.workers,
+                "threads_per_worker": (args.threads or 1) if args.ray else threads,
+                "frames_resumed": len(done) -
                 len(new), "frames_simulated": len(new), "compile_s": round(compile_s, 3),
                 "simulate_s": round(sim_s, 3),
                 "frames_per_second": round(len(new) / sim_s, 4) if new and sim_s else None,
