@@ -52,13 +52,17 @@ def table(title: str, columns: list[str], rows: list[list], console: Console | N
     while len(keep) > 1 and not _fits(widths(keep), header_words(keep), console.width):
         keep.pop()
     dropped = [columns[i] for i in range(len(columns)) if i not in keep]
+    full = [len(columns[i]) for i in keep]
+    # headers in full when they fit, else every column exactly as wide as it must be
+    fixed = None if _fits(widths(keep), full, console.width) else [
+        max(w, h) for w, h in zip(widths(keep), header_words(keep))]
     t = Table(title=title, title_justify="left")
     for j, i in enumerate(keep):
         c = columns[i]
         is_name = c in NAME_COLUMNS or j == 0
         t.add_column(c.replace("_", " "), justify="left" if is_name else "right",
                      min_width=max(len(r[i]) for r in cells) if cells else None,
-                     overflow="fold")
+                     width=fixed[j] if fixed else None, overflow="fold")
     for r in cells:
         t.add_row(*[r[i] for i in keep])
     console.print(t)
