@@ -552,7 +552,7 @@ def _mapping_people(m, images) -> str:
         labels = [str(r["name"]) for r in rows]
         out.append(_bar(labels, [float(r["cores"] or 0) for r in rows], "cores per layer"))
         out.append(_bar(labels, [float(r["max utilisation"] or 0) for r in rows],
-                        "utilisation per layer (mean over its cores of the binding resource)"))
+                        "utilisation per layer (its most used resource, mean over its cores)"))
         out.append("<h3>Layers</h3>" + _rows_table(rows))
     for k in ("performance", "traffic_per_step"):
         if isinstance(m.get(k), dict):
