@@ -268,8 +268,8 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
                 console=None) -> CompileOutput:
     """Compile ``model`` (an ``nn.Module`` or a model file path; the CLI passes its MODEL)
     with typed ``options``; ``x`` / ``calib`` (arrays or paths) override ``options.input`` /
-    ``options.calib``. Writes ``options.outdir`` (a temporary directory when None). ``console``: rich
-    console for tables and progress bars (None: silent)."""
+    ``options.calib``. Writes ``options.outdir`` (a temporary directory when None).
+    ``console``: rich console for tables and progress bars (None: silent)."""
     t0 = time.perf_counter()
     options.check()
     loaded = load_model(model, options)

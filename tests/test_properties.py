@@ -66,7 +66,8 @@ def _ctx(graph, x, T, target, outdir):
     from nircompile.options import CompileOptions
     from nircompile.outputs import OutputDir
     args = build_parser().parse_args(["model.pt", "--target", target, "-o", str(outdir)])
-    return RunContext(options=CompileOptions.from_namespace(args), graph=graph, module=None, x=x, timesteps=T,
+    return RunContext(options=CompileOptions.from_namespace(args), graph=graph, module=None,
+                      x=x, timesteps=T,
                       out=OutputDir(outdir), console=None)
 
 

@@ -36,9 +36,9 @@ def table(title: str, columns: list[str], rows: list[list], console: Console | N
     """Print one table; numbers right-aligned with thousands separators.
 
     No cell is cut or wrapped (every column is at least as wide as its widest value; names
-    come whole): headers (``_`` shown as a space) wrap between words, and when the table is still wider
-    than the console (80 columns in a narrow terminal or a pipe) columns are dropped from the
-    right, with a note naming them (every value is in ``report.json``)."""
+    come whole): headers (``_`` shown as a space) wrap between words, and when the table is
+    still wider than the console (80 columns in a narrow terminal or a pipe) columns are
+    dropped from the right, with a note naming them (every value is in ``report.json``)."""
     console = console or Console(highlight=False)
     cells = [[_fmt(v) for v in r] for r in rows]
     keep = list(range(len(columns)))
