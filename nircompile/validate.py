@@ -15,7 +15,9 @@ fingerprint of the model file, the frame set and the options); a rerun with the 
 fingerprint skips the frames it holds, a different one is refused unless ``--restart``.
 At the end ``OUTDIR/validation.json`` (per-frame records, aggregate mean/min/max/percentiles,
 the worst frames by name) and ``OUTDIR/validation.csv`` (one row per frame) are written
-atomically. Exit codes as the compile command (2 bad input, 130 interrupted).
+atomically. ``--save-outputs`` also writes ``OUTDIR/outputs/NAME.npz`` per frame (the output
+populations' spikes), from which task metrics are computed (the detector example decodes its
+boxes from them). Exit codes as the compile command (2 bad input, 130 interrupted).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from .outputs import OutputDir
 
 SIMULATOR = "nircompile.backends.loihi2_sim.frames:FrameSimulator"
 JOURNAL = "frames.jsonl"
+OUTPUTS = "outputs"
 METRICS = ("agreement", "min_layer_agreement", "agreement_groupnorm", "output_rate_mae",
            "keypoint_f1", "firing_rate", "synaptic_events", "seconds")
 PERCENTILES = (5, 25, 50, 75, 95)
@@ -70,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int,
                    help="torch threads per worker (default: CPU cores / workers; on a "
                         "loaded machine 1 can be much faster)")
+    p.add_argument("--save-outputs", action="store_true",
+                   help="write OUTDIR/outputs/NAME.npz per frame: the output populations' "
+                        "spikes, uint8 [T,1,...] (for task metrics such as the detector's AP)")
     p.add_argument("--restart", action="store_true",
                    help="discard the frames OUTDIR holds from an earlier run")
     p.add_argument("--calib", help=".npy calibration frames [N,C,H,W] (default: the first "
@@ -142,12 +148,13 @@ _WORKER = {}
 def _init_worker(payload: bytes, threads: int) -> None:
     import torch
     torch.set_num_threads(max(1, threads))
-    qgraph, graph, folded, T, schedule, device = pickle.loads(payload)
+    qgraph, graph, folded, T, schedule, device, keep = pickle.loads(payload)
     _WORKER["sim"] = resolve(SIMULATOR)(qgraph, graph, folded, T, schedule, device)
+    _WORKER["keep"] = keep
 
 
 def _run_frame(x: np.ndarray) -> dict:
-    return _WORKER["sim"].run(x)
+    return _WORKER["sim"].run(x, keep_outputs=_WORKER["keep"])
 
 
 class _Serial:
@@ -155,7 +162,7 @@ class _Serial:
 
     def __init__(self, payload: bytes, threads: int):
         import torch
-        qgraph, graph, folded, T, schedule, device = pickle.loads(payload)
+        qgraph, graph, folded, T, schedule, device, self.keep = pickle.loads(payload)
         self.sim = resolve(SIMULATOR)(qgraph, graph, folded, T, schedule, device)
         self.torch, self.threads, self.saved = torch, threads, torch.get_num_threads()
 
@@ -163,7 +170,7 @@ class _Serial:
         self.torch.set_num_threads(self.threads)
         try:
             for key, x in items:
-                on_done(key, self.sim.run(x))
+                on_done(key, self.sim.run(x, keep_outputs=self.keep))
         finally:
             self.torch.set_num_threads(self.saved)
 
@@ -266,6 +273,15 @@ class _Ray:
             self.ray.shutdown()
 
 
+def _write_outputs(path: Path, outputs: dict) -> None:
+    """``OUTDIR/outputs/NAME.npz`` (written aside, then moved into place)."""
+    from .outputs import write_npz
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    write_npz(tmp, outputs)
+    os.replace(tmp, path)
+
+
 # ------------------------------------------------------------------------------ journal
 def _read_journal(path: Path, fingerprint: str, restart: bool) -> dict[str, dict]:
     """Records of finished frames by name (an unfinished last line is ignored)."""
@@ -344,6 +360,7 @@ def _fingerprint(args, opts: CompileOptions, frames: FrameSet, T: int) -> str:
     keys = ("arch", "arch_kwargs", "input_shape", "profile", "gn_estimator", "quant_mode",
             "input_bits", "schedule")
     h.update(json.dumps({"options": {k: getattr(opts, k) for k in keys}, "timesteps": T,
+                         "save_outputs": bool(args.save_outputs),
                          "frames": frames.fingerprint()}, sort_keys=True,
                         default=str).encode())
     return h.hexdigest()
@@ -381,7 +398,8 @@ def run_validate(args, console=None) -> dict:
         warnings.append("no --calib given: the model was calibrated on the first frame of "
                         "--data, which is then also validated (not held out)")
     payload = pickle.dumps((comp.graph, loaded.graph, comp.folded_graph, T, opts.schedule,
-                            opts.device), protocol=pickle.HIGHEST_PROTOCOL)
+                            opts.device, bool(args.save_outputs)),
+                           protocol=pickle.HIGHEST_PROTOCOL)
     try:
         outdir.mkdir(parents=True, exist_ok=True)
         mode = "a" if done else "w"
@@ -409,6 +427,9 @@ def run_validate(args, console=None) -> dict:
                                     completed=len(done), rate="-")
 
                 def on_done(i, rec):
+                    outputs = rec.pop("outputs", None)
+                    if outputs is not None:   # before the journal line: a done frame has it
+                        _write_outputs(outdir / OUTPUTS / f"{frames.names[i]}.npz", outputs)
                     rec = {"index": i, "name": frames.names[i], **rec}
                     fh.write(json.dumps(rec, sort_keys=True) + "\n")
                     fh.flush()
@@ -460,6 +481,9 @@ def run_validate(args, console=None) -> dict:
                 "total_s": round(time.perf_counter() - t_start, 3)},
         "warnings": warnings,
     }
+    if args.save_outputs:
+        doc["outputs"] = {"files": f"{OUTPUTS}/NAME.npz",
+                          "content": "output population -> uint8 spikes [T, 1, ...]"}
     out = OutputDir(outdir)
     try:
         out.write_json("validation.json", doc)

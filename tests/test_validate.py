@@ -35,11 +35,11 @@ def test_interrupted_run_resumes_on_two_workers(data, tmp_path, monkeypatch, cap
     out = tmp_path / "v"
     real_run, calls = frames_mod.FrameSimulator.run, []
 
-    def interrupt_second(self, x):
+    def interrupt_second(self, x, **kw):
         calls.append(1)
         if len(calls) == 2:
             raise KeyboardInterrupt
-        return real_run(self, x)
+        return real_run(self, x, **kw)
 
     monkeypatch.setattr(frames_mod.FrameSimulator, "run", interrupt_second)
     assert main(_argv(data, out)) == 130          # in-process, stopped after one frame
@@ -75,13 +75,18 @@ def test_ray_on_a_local_instance(data, tmp_path, capsys):
                                             "pip install 'nircompile[ray]' to run this test")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        assert main(_argv(data, tmp_path / "r", "--ray", "auto", "--workers", "2")) == 0
+        assert main(_argv(data, tmp_path / "r", "--ray", "auto", "--workers", "2",
+                          "--save-outputs")) == 0
     finally:
         ray.shutdown()
     doc = json.loads(capsys.readouterr().out)
     assert doc["run"]["backend"] == "ray auto" and doc["run"]["frames_simulated"] == 3
     assert [r["name"] for r in doc["frames"]] == ["frame-00000", "frame-00001", "frame-00002"]
     assert all(0.5 < r["agreement"] <= 1.0 for r in doc["frames"])
+    for r in doc["frames"]:     # the detector heads' spikes, one timestep, one frame
+        with np.load(tmp_path / "r" / "outputs" / f"{r['name']}.npz") as z:
+            assert set(z.files) == {"kp.b.lif", "box.b.lif", "rot.b.lif"}
+            assert z["kp.b.lif"].shape == (1, 1, 1, 64, 64) and z["kp.b.lif"].dtype == np.uint8
 
 
 def test_bad_data_one_line(tmp_path, capsys):

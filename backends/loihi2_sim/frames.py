@@ -35,14 +35,15 @@ class FrameSimulator:
         self.T, self.schedule, self.device = int(timesteps), schedule, device
         self.out_lifs = list(dict.fromkeys(self.net.outputs.values()))
 
-    def run(self, x: np.ndarray) -> dict:
+    def run(self, x: np.ndarray, keep_outputs: bool = False) -> dict:
         """Simulate frame ``x`` (``[C, H, W]`` or ``[1, C, H, W]`` float32) and compare with
         both float references. Keys: ``agreement`` (mean per-layer spike agreement vs the
         folded float model, the loihi2-sim verdict basis), ``min_layer_agreement`` and
         ``worst_layer``, ``agreement_groupnorm`` (vs the traced float model with its
         GroupNorm), ``output_rate_mae``, ``keypoint_f1`` (None without a keypoint head),
         ``firing_rate`` (spikes / neuron / step over all populations), ``synaptic_events``,
-        ``seconds`` (this frame's wall time)."""
+        ``seconds`` (this frame's wall time). With ``keep_outputs``: also ``outputs``, the
+        output populations' spikes (uint8 ``[T, 1, ...]``, aligned steps) by name."""
         t0 = time.perf_counter()
         x = np.asarray(x, np.float32)
         if x.ndim == len(self.net.input_shape):
@@ -56,10 +57,14 @@ class FrameSimulator:
         s = par["references"][basis]["summary"]
         kp = par["references"][basis].get("keypoints") or {}
         gn = par["references"].get("float_groupnorm", {}).get("summary", {})
-        return {"agreement": par["agreement"], "min_layer_agreement": s.get("min_agreement"),
+        rec = {"agreement": par["agreement"], "min_layer_agreement": s.get("min_agreement"),
                 "worst_layer": s.get("worst_layer"),
                 "agreement_groupnorm": gn.get("mean_agreement"),
                 "output_rate_mae": s.get("output_rate_mae"), "keypoint_f1": kp.get("f1"),
                 "firing_rate": acc["totals"]["firing_rate"],
                 "synaptic_events": int(acc["totals"]["synaptic_events"]),
                 "seconds": round(time.perf_counter() - t0, 4)}
+        if keep_outputs:
+            rec["outputs"] = {n: np.ascontiguousarray(window[n], np.uint8)
+                              for n in self.out_lifs}
+        return rec
