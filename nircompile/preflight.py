@@ -91,11 +91,15 @@ def check_html(html: str | Path, outdir_real: Path) -> None:
                         "directory); choose another --html path")
 
 
-def preflight(args) -> None:
+def preflight(args, model=None) -> None:
     """Everything checkable before loading the model: option applicability, OUTDIR and
-    ``--html`` places, inputs that OUTDIR's replacement would delete, ``.npy`` headers."""
-    values = vars(args)
-    check_applicable(args.target, values, getattr(args, "model", None))
+    ``--html`` places, inputs that OUTDIR's replacement would delete, ``.npy`` headers.
+    ``args``: an argparse Namespace or :class:`~nircompile.options.CompileOptions`;
+    ``model``: the model file path when ``args`` has none."""
+    values = dict(vars(args))
+    if model is not None:
+        values.setdefault("model", model)
+    check_applicable(args.target, values, values.get("model"))
     limit = memory_limit(getattr(args, "max_memory", None))
     if getattr(args, "outdir", None) is not None:
         _check_places(args, values, check_outdir(args.outdir))

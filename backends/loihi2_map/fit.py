@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import time
 
+from nircompile.reports.progress import progress_bar
+
 from . import lava
 from .network import from_graph
 from .partition import NoFit, partition
@@ -57,22 +59,11 @@ def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: in
     size = fam.input_size or 320
     t0 = time.perf_counter()
     rows = []
-    for w in widths:
-        if time.perf_counter() - t0 > time_budget_s:
-            rows.append({"width": w, "skipped": "time budget"})
-            continue
-        g = fam.graph(w, 64)
-        lo, hi = 0, max_size // SIZE_STEP   # sizes k * SIZE_STEP; lo fits (0 = none)
-        best_cores = None
-        while lo < hi:
-            mid = (lo + hi + 1) // 2
-            c = cores_for(g, prof, mid * SIZE_STEP)
-            if c is not None and c <= cap:
-                lo, best_cores = mid, c
-            else:
-                hi = mid - 1
-        rows.append({"width": w, "max_input_size": lo * SIZE_STEP or None,
-                     "cores": best_cores})
+    with progress_bar(getattr(ctx, "console", None), f"fit search ({system}): widths",
+                      len(widths)) as advance:
+        for w in widths:
+            rows.append(_fit_width(fam, w, prof, cap, max_size, t0, time_budget_s))
+            advance()
     res["family"] = fam.name
     res["search"] = rows
     res["seconds"] = round(time.perf_counter() - t0, 2)
@@ -87,3 +78,22 @@ def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: in
         f"{size}x{size}: "
         f"{max((r['width'] for r in at_size), default=None)}")
     return res
+
+
+def _fit_width(fam, w: float, prof, cap: int, max_size: int, t0: float,
+               time_budget_s: float) -> dict:
+    """The largest input size (bisection over multiples of :data:`SIZE_STEP`) at width ``w``
+    of the model family ``fam`` whose mapping fits ``cap`` cores."""
+    if time.perf_counter() - t0 > time_budget_s:
+        return {"width": w, "skipped": "time budget"}
+    g = fam.graph(w, 64)
+    lo, hi = 0, max_size // SIZE_STEP   # sizes k * SIZE_STEP; lo fits (0 = none)
+    best_cores = None
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        c = cores_for(g, prof, mid * SIZE_STEP)
+        if c is not None and c <= cap:
+            lo, best_cores = mid, c
+        else:
+            hi = mid - 1
+    return {"width": w, "max_input_size": lo * SIZE_STEP or None, "cores": best_cores}
