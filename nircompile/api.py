@@ -98,8 +98,8 @@ def _timesteps(options: CompileOptions, loaded) -> int:
                           "many timesteps to run; pass timesteps T")
     T = int(T)
     if not 1 <= T <= MAX_TIMESTEPS:
-        raise OptionError("timesteps", T, f"(from the model file) is out of range; use "
-                          f"1..{MAX_TIMESTEPS}")
+        raise UserError(f"the model file's timesteps {T} is out of range; use "
+                        f"1..{MAX_TIMESTEPS} (override it with --timesteps T)")
     return T
 
 
@@ -284,9 +284,11 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
     T = _timesteps(options, loaded)
     shape = tuple(loaded.input_shape)
     x = options.input if x is None else x
+    # the estimate comes before the default frame or a file's frames exist (headers were
+    # checked by preflight)
+    check_run_memory(options, loaded.graph, x if isinstance(x, np.ndarray) else None, T)
     xs, x_src = (frames_from(x, shape, "input") if x is not None
                  else (default_input(shape), DEFAULT_INPUT_SOURCE))
-    check_run_memory(options, loaded.graph, xs, T)
     calib = options.calib if calib is None else calib
     cal = frames_from(calib, shape, "calibration")[0] if calib is not None else None
     tmp = None

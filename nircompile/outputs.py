@@ -141,7 +141,7 @@ class OutputDir:
 
     def write_json(self, name: str, obj, indent: int | None = 1) -> Path:
         p = self.file(name)
-        p.write_text(json.dumps(obj, indent=indent, sort_keys=True, default=_json_default) + "\n")
+        p.write_text(json_text(obj, indent))
         return p
 
     def write_npz(self, name: str, arrays: dict[str, np.ndarray]) -> Path:
@@ -198,6 +198,27 @@ class OutputDir:
             except OSError:
                 pass
         self._made.clear()
+
+
+def json_text(obj, indent: int | None = 1) -> str:
+    """The JSON text nircompile writes (sorted keys, numpy scalars and arrays as numbers)."""
+    return json.dumps(obj, indent=indent, sort_keys=True, default=_json_default) + "\n"
+
+
+def replace_file(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` all or nothing: a hidden sibling, then an atomic rename (for
+    directories that are updated file by file, such as ``nircompile validate``'s resumable
+    OUTDIR; a compile run's OUTDIR is swapped as a whole by :class:`OutputDir`)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
 
 
 def _json_default(o):

@@ -42,7 +42,7 @@ from .api import load_model, resolve
 from .data import as_float_frames, frame_names
 from .errors import MissingDependency, OptionError, UserError
 from .options import CompileOptions
-from .outputs import OutputDir
+from .outputs import json_text, replace_file
 
 SIMULATOR = "nircompile.backends.loihi2_sim.frames:FrameSimulator"
 JOURNAL = "frames.jsonl"
@@ -484,14 +484,10 @@ def run_validate(args, console=None) -> dict:
     if args.save_outputs:
         doc["outputs"] = {"files": f"{OUTPUTS}/NAME.npz",
                           "content": "output population -> uint8 spikes [T, 1, ...]"}
-    out = OutputDir(outdir)
-    try:
-        out.write_json("validation.json", doc)
-        out.file("validation.csv").write_text(_csv_text(records))
-    except BaseException:
-        out.abort()
-        raise
-    out.commit()
+    # OUTDIR is resumable (the journal and outputs/ stay), so it is updated file by file,
+    # each file all or nothing
+    replace_file(outdir / "validation.json", json_text(doc))
+    replace_file(outdir / "validation.csv", _csv_text(records))
     return doc
 
 

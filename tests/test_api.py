@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 import zoo
-from conftest import save_checkpoint
+from helpers.snn import save_checkpoint
 
 import nircompile
 from nircompile.cli import main
 from nircompile.errors import OptionError, ParityError, UserError
 from nircompile.options import TARGETS
+from nircompile.preflight import APPLIES
 
 
 def _untimed(obj):
@@ -40,12 +41,17 @@ def model_files(tmp_path_factory):
 def test_api_report_equals_cli_on_every_target(model_files, target, tmp_path):
     d, path, _ = model_files
     cli_out = tmp_path / "cli"
+    # only the options that apply to the target (others are refused, see preflight.APPLIES)
+    calib = target in APPLIES["calib"][1]
+    spikes = target in APPLIES["save_spikes"][1]
     assert main([str(path), "--target", target, "-o", str(cli_out), "--input",
-                 str(d / "x.npy"), "--calib", str(d / "calib.npy"), "--save-spikes",
-                 "--json"]) == 0
+                 str(d / "x.npy"), "--json"]
+                + (["--calib", str(d / "calib.npy")] if calib else [])
+                + (["--save-spikes"] if spikes else [])) == 0
     cli_rep = json.loads((cli_out / "report.json").read_text())
     res = nircompile.compile(str(path), target=target, x=str(d / "x.npy"),
-                             calib=str(d / "calib.npy"), save_spikes=True)
+                             calib=str(d / "calib.npy") if calib else None,
+                             save_spikes=spikes)
     assert _untimed(res.report) == _untimed(cli_rep)
     saved = tmp_path / "api"
     res.save(saved)

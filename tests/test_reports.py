@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 import zoo
-from conftest import save_checkpoint
+from helpers.snn import save_checkpoint
 from rich.console import Console
 from test_html_report import check_html
 

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 import zoo
-from conftest import save_checkpoint
+from helpers.snn import save_checkpoint
 
 from nircompile.cli import main
 
