@@ -7,7 +7,7 @@ inside the module (``init_hidden=True``, or called with the input alone), so one
 
 Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten``,
 ``nn.AvgPool2d``, ``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, ``nn.Sequential``
-(inlined by fx), ``snn.Leaky``; ``torch.cat`` on channels, ``+`` / ``torch.add``,
+(inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``; ``torch.cat`` on channels, ``+`` / ``torch.add``,
 ``torch.flatten`` / ``.flatten(1)``, and the functional forms ``F.conv2d``, ``F.linear``,
 ``F.avg_pool2d``. Everything else is collected and reported in one :class:`UnsupportedModel`.
 """
@@ -60,19 +60,67 @@ def _param_array(t, n_channels: int | None) -> np.ndarray:
     return a.reshape(()) if a.size == 1 else a
 
 
-def _lif_from(m: snn.Leaky, path: str, problems: list[str]) -> LIF:
-    if getattr(m, "reset_mechanism", "subtract") not in ("subtract", "zero"):
-        problems.append(f"{path}: snn.Leaky reset_mechanism={m.reset_mechanism!r} "
+NEURONS = (snn.Leaky, snn.Synaptic, snn.RLeaky, snn.RSynaptic)
+
+
+def _lif_from(m, path: str, problems: list[str]) -> LIF:
+    """IR LIF of an snnTorch ``Leaky``/``Synaptic``/``RLeaky``/``RSynaptic`` (exact)."""
+    kind = type(m).__name__
+    reset = getattr(m, "reset_mechanism", "subtract")
+    if reset not in ("subtract", "zero"):
+        problems.append(f"{path}: snn.{kind} reset_mechanism={reset!r} "
                         "(supported: 'subtract', 'zero')")
-    if not getattr(m, "reset_delay", True):
-        problems.append(f"{path}: snn.Leaky reset_delay=False (supported: the default True)")
+    elif reset == "zero" and kind != "Leaky":
+        problems.append(f"{path}: snn.{kind} reset_mechanism='zero' zeroes the whole next "
+                        "membrane (input included), which the target cannot run; use "
+                        "'subtract' (the default)")
+    reset_delay = bool(getattr(m, "reset_delay", True))
+    if not reset_delay and reset == "zero":
+        problems.append(f"{path}: snn.{kind} reset_delay=False with reset_mechanism='zero' "
+                        "(supported with 'subtract')")
     for flag in ("inhibition", "state_quant"):
         if getattr(m, flag, False):
-            problems.append(f"{path}: snn.Leaky {flag}=True is not supported")
+            problems.append(f"{path}: snn.{kind} {flag}=True is not supported")
     if float(getattr(m, "graded_spikes_factor", 1.0)) != 1.0:
-        problems.append(f"{path}: snn.Leaky graded_spikes_factor != 1 is not supported")
-    return LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
-               reset=m.reset_mechanism)
+        problems.append(f"{path}: snn.{kind} graded_spikes_factor != 1 is not supported")
+    alpha = _param_array(m.alpha, None) if kind in ("Synaptic", "RSynaptic") else None
+    lif = LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
+              reset=reset if reset in ("subtract", "zero") else "subtract", alpha=alpha,
+              reset_delay=reset_delay)
+    if kind in ("RLeaky", "RSynaptic"):
+        rec = m.recurrent
+        if isinstance(rec, nn.Linear):
+            lif.recurrent = Linear(weight=_np(rec.weight), bias=_np(rec.bias))
+        elif isinstance(rec, nn.Conv2d):
+            lif.recurrent = Conv2d(weight=_np(rec.weight), bias=_np(rec.bias),
+                                   stride=rec.stride, padding=rec.padding,
+                                   dilation=rec.dilation, groups=rec.groups)
+        else:   # RecurrentOneToOne: x * V; resolved to a diagonal synapse once shapes are known
+            lif.recurrent = _OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
+    return lif
+
+
+@dataclass
+class _OneToOne:
+    """snnTorch's one-to-one recurrence ``s * V`` before the population shape is known."""
+
+    v: np.ndarray
+
+
+def _one_to_one_synapse(v: np.ndarray, shape) -> Linear | Conv2d | None:
+    """``s * V`` as an exact synapse: ``Linear(diag(V))`` for ``(N,)``, depthwise 1x1
+    ``Conv2d`` for ``(C, H, W)`` with ``V`` constant over H, W; None if neither fits."""
+    try:
+        full = np.broadcast_to(v, shape).astype(np.float32)
+    except ValueError:
+        return None
+    if len(shape) == 1:
+        return Linear(weight=np.diag(full).astype(np.float32))
+    if len(shape) == 3 and np.array_equal(full, np.broadcast_to(full[:, :1, :1], shape)):
+        c = shape[0]
+        return Conv2d(weight=np.ascontiguousarray(full[:, 0, 0]).reshape(c, 1, 1, 1),
+                      groups=c)
+    return None
 
 
 def _module_node(m: nn.Module, path: str, problems: list[str]):
@@ -129,7 +177,7 @@ def _module_node(m: nn.Module, path: str, problems: list[str]):
                          weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
                          bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
                          eps=float(m.eps))
-    if isinstance(m, snn.Leaky) and type(m) is snn.Leaky:
+    if type(m) in NEURONS:
         return _lif_from(m, path, problems)
     problems.append(f"{path}: {type(m).__module__}.{type(m).__name__} is not supported")
     return None
@@ -182,12 +230,30 @@ class _Translator:
                 self._visit(node)
             except _Skip:
                 pass
+        self._resolve_one_to_one()
         if self.problems:
             uniq = list(dict.fromkeys(self.problems))
             raise UnsupportedModel(
                 f"{len(uniq)} unsupported operation(s): " + "; ".join(uniq)
                 + ". Rewrite them with supported layers (README: 'Supported models').")
         return self.graph
+
+    def _resolve_one_to_one(self):
+        if self.problems:
+            return
+        g = self.graph
+        pending = {n: g.node(n).recurrent for n in g.lif_names()
+                   if isinstance(g.node(n).recurrent, _OneToOne)}
+        for n in pending:
+            g.node(n).recurrent = None
+        shapes = g.infer_shapes()
+        for n, one in pending.items():
+            syn = _one_to_one_synapse(one.v, shapes[n])
+            if syn is None:
+                self.problems.append(f"{n}: one-to-one recurrent V of shape {one.v.shape} "
+                                     f"does not fit {shapes[n]} (supported: scalar, per "
+                                     "neuron of a flat population, or per channel)")
+            g.node(n).recurrent = syn
 
     def _fail(self, msg: str):
         self.problems.append(msg)

@@ -1,7 +1,8 @@
 """Float reference executor: runs an IR graph for T timesteps in float32.
 
-Semantics are exactly snnTorch's (``Leaky`` with ``reset_delay=True``), operation for
-operation, so an untransformed graph reproduces snnTorch's spikes bit for bit:
+Semantics are exactly snnTorch's (``Leaky``, ``Synaptic``, ``RLeaky``, ``RSynaptic``),
+operation for operation in float32, so an untransformed graph reproduces snnTorch's spikes
+bit for bit (the update equations are in :class:`nircompile.ir.LIF`), e.g. for ``Leaky``:
 
 * subtract: ``m = (clamp(beta, 0, 1) * m_prev + I) - r * threshold``
 * zero:     ``m = clamp(beta, 0, 1) * ((1 - r) * m_prev) + I``
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .ir import LIF, Graph, Output
+from .ir import LIF, Graph, Linear, Output
 
 
 def _t(a, device) -> torch.Tensor | None:
@@ -46,10 +47,15 @@ class FloatExecutor:
         self.params: dict[str, dict[str, torch.Tensor]] = {}
         for name, node in self.nodes.items():
             self.params[name] = {k: _t(v, self.device) for k, v in node.arrays().items()}
+        self.rec_params = {n: {k: _t(v, self.device) for k, v in node.recurrent.arrays().items()}
+                           for n, node in self.nodes.items()
+                           if isinstance(node, LIF) and node.recurrent is not None}
         self.mem: dict[str, torch.Tensor] = {}
+        self.syn: dict[str, torch.Tensor] = {}   # synaptic current of Synaptic populations
+        self.spk: dict[str, torch.Tensor] = {}   # last spikes of recurrent populations
 
     def reset(self) -> None:
-        self.mem = {}
+        self.mem, self.syn, self.spk = {}, {}, {}
 
     @torch.no_grad()
     def step(self, x: torch.Tensor, keep: set[str] | None = None) -> dict[str, torch.Tensor]:
@@ -135,12 +141,42 @@ class FloatExecutor:
         if prev is None:
             prev = torch.zeros_like(cur)
         reset = (prev > thr).to(cur.dtype)
-        if node.reset == "subtract":
-            m = beta * prev + cur - reset * thr
+        rec = self._recurrent(n, node, cur)
+        if node.alpha is not None:           # Synaptic / RSynaptic: current state c
+            alpha = p["alpha"].clamp(0, 1)
+            c = self.syn.get(n)
+            c = alpha * (torch.zeros_like(cur) if c is None else c) + cur
+            if rec is not None:
+                c = c + rec
+            self.syn[n] = c
+            m = beta * prev + c - reset * thr
+        elif node.reset == "subtract":
+            m = beta * prev + cur
+            if rec is not None:
+                m = m + rec
+            m = m - reset * thr
         else:
             m = beta * ((1 - reset) * prev) + cur
+        s = (m > thr).to(cur.dtype)
+        if not node.reset_delay:             # snnTorch's immediate reset, no double reset
+            m = m - (s - reset) * thr
         self.mem[n] = m
-        return (m > thr).to(cur.dtype)
+        self.spk[n] = s
+        return s
+
+    def _recurrent(self, n, node, cur):
+        """``recurrent(s[t-1])`` (float32, as snnTorch's ``self.recurrent(self.spk)``)."""
+        rec = node.recurrent
+        if rec is None:
+            return None
+        s = self.spk.get(n)
+        if s is None:
+            s = torch.zeros_like(cur)
+        w = self.rec_params[n]
+        if isinstance(rec, Linear):
+            return F.linear(s, w["weight"], w.get("bias"))
+        return F.conv2d(s, w["weight"], w.get("bias"), rec.stride, rec.padding, rec.dilation,
+                        rec.groups)
 
 
 def as_batch(x: np.ndarray | torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:

@@ -319,6 +319,8 @@ class LIFQuant:
     ``theta = vth_mant << 6``. ``bias_mant`` (-4096..4095, shape ``(C,)`` or ``(1,)``),
     ``bias_exp`` (0..7): bias ``b = bias_mant << bias_exp`` added to ``v`` each step.
     ``scale`` (float, per channel): the population scale ``S`` with ``v_int ~ 64 * S * v``.
+    ``bias_to_u``: the bias is added to the current ``u`` instead of ``v`` (populations with
+    a synaptic current, ``du < 4095``, whose float bias sits inside the current).
     """
 
     du: int
@@ -327,22 +329,38 @@ class LIFQuant:
     bias_mant: np.ndarray
     bias_exp: int
     scale: np.ndarray
+    bias_to_u: bool = False
 
 
 @dataclass(eq=False)
 class LIF(Node):
-    """Leaky integrate-and-fire population, exactly snnTorch ``Leaky`` (reset_delay=True).
+    """Leaky integrate-and-fire population: exactly snnTorch ``Leaky``, ``Synaptic``,
+    ``RLeaky`` and ``RSynaptic`` (float32, operation for operation).
 
     With ``I[t]`` the sum of all inputs (several inputs are summed: they are the synapse
-    groups of one population), ``beta = clamp(beta, 0, 1)`` and ``bias`` a per-channel
-    current added each step (``0`` unless a pass folded one in):
+    groups of one population), ``bias`` a per-channel current added to ``I`` each step
+    (``0`` unless a pass folded one in), ``beta = clamp(beta, 0, 1)``,
+    ``r[t] = m[t-1] > threshold`` and ``R[t] = recurrent(s[t-1])`` (``0`` without
+    ``recurrent``):
 
-    * subtract: ``m[t] = beta * m[t-1] + (I[t] + bias) - s[t-1] * threshold``
-    * zero:     ``m[t] = beta * (1 - s[t-1]) * m[t-1] + (I[t] + bias)``
-    * ``s[t] = m[t] > threshold`` (strict), ``m[-1] = 0``, ``s[-1] = 0``.
+    * no current state (``alpha is None``, ``Leaky``/``RLeaky``):
+      ``m[t] = ((beta * m[t-1] + I[t]) + R[t]) - r[t] * threshold`` (subtract);
+      zero reset (``Leaky`` only): ``m[t] = beta * ((1 - r[t]) * m[t-1]) + I[t]``.
+    * synaptic current (``alpha`` set, ``Synaptic``/``RSynaptic``),
+      ``alpha = clamp(alpha, 0, 1)``: ``c[t] = (alpha * c[t-1] + I[t]) + R[t]``,
+      ``m[t] = (beta * m[t-1] + c[t]) - r[t] * threshold``.
+    * ``s[t] = m[t] > threshold`` (strict), ``m[-1] = c[-1] = 0``, ``s[-1] = 0``.
+    * ``reset_delay=False`` (subtract only): after the spike test
+      ``m[t] = m[t] - (s[t] - r[t]) * threshold`` (snnTorch's immediate reset).
 
-    Output is ``s[t]`` in {0, 1} (dimensionless). ``beta``/``threshold``/``bias`` are arrays
-    broadcastable to the neuron shape: ``()`` scalar or ``(C, 1, 1)`` per channel.
+    ``recurrent`` is the synapse group from the population's own spikes of the previous step
+    to its input: a :class:`Linear` (``(N,)`` populations; all-to-all, or diagonal for
+    snnTorch's one-to-one ``V``) or a :class:`Conv2d` (``(C, H, W)`` populations, same
+    shape in and out; one-to-one ``V`` is a depthwise 1x1). It is held by the node, not as a
+    graph edge, so the graph stays a DAG; every consumer reads it from here.
+
+    Output is ``s[t]`` in {0, 1} (dimensionless). ``beta``/``alpha``/``threshold``/``bias``
+    are arrays broadcastable to the neuron shape: ``()`` scalar or ``(C, 1, 1)`` per channel.
     """
 
     arity: ClassVar[int | None] = None
@@ -352,9 +370,18 @@ class LIF(Node):
     bias: np.ndarray | None = None
     quant: LIFQuant | None = None
     start_offset: int = 0
+    alpha: np.ndarray | None = None
+    recurrent: Node | None = None
+    reset_delay: bool = True
 
     def output_shape(self, in_shapes):
         return in_shapes[0]
+
+    @property
+    def kind(self) -> str:
+        """The snnTorch neuron this node is: Leaky, Synaptic, RLeaky or RSynaptic."""
+        return ("R" if self.recurrent is not None else "") + (
+            "Synaptic" if self.alpha is not None else "Leaky")
 
     def check(self, in_shapes):
         problems = []
@@ -362,7 +389,10 @@ class LIF(Node):
             problems.append(f"inputs disagree on shape: {in_shapes}")
         if self.reset not in ("subtract", "zero"):
             problems.append(f"reset must be 'subtract' or 'zero', got {self.reset!r}")
-        for name in ("beta", "threshold", "bias"):
+        if self.reset == "zero" and (self.kind != "Leaky" or not self.reset_delay):
+            problems.append(f"reset 'zero' is supported for Leaky with reset_delay=True only "
+                            f"(this is {self.kind}, reset_delay={self.reset_delay})")
+        for name in ("beta", "threshold", "bias", "alpha"):
             a = getattr(self, name)
             if a is None:
                 continue
@@ -370,6 +400,17 @@ class LIF(Node):
                 np.broadcast_shapes(a.shape, in_shapes[0])
             except ValueError:
                 problems.append(f"{name} of shape {a.shape} does not broadcast to {in_shapes[0]}")
+        rec = self.recurrent
+        if rec is not None and in_shapes:
+            if not isinstance(rec, (Linear, Conv2d)):
+                problems.append(f"recurrent synapse must be Linear or Conv2d, got {rec.op}")
+            else:
+                msgs = rec.check([in_shapes[0]])
+                if msgs:
+                    problems += [f"recurrent: {m}" for m in msgs]
+                elif tuple(rec.output_shape([in_shapes[0]])) != tuple(in_shapes[0]):
+                    problems.append(f"recurrent synapse maps {in_shapes[0]} to "
+                                    f"{rec.output_shape([in_shapes[0]])}, not to itself")
         return problems
 
 

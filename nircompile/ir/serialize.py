@@ -25,7 +25,7 @@ from .nodes import NODE_TYPES, LIFQuant
 
 FORMAT = "nircompile-ir"
 VERSION = 1
-_DATACLASSES = {"LIFQuant": LIFQuant}
+_DATACLASSES = {"LIFQuant": LIFQuant, **NODE_TYPES}  # LIF.recurrent holds a node
 
 
 def _encode(v):
