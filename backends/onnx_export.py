@@ -182,7 +182,8 @@ def build_model(graph, name: str = "nircompile_step"):
         a = None
         for gname in pop.groups:
             grp = net.groups[gname]
-            contrib = _synapse(b, grp, spikes[grp.src])
+            src = f"{pname}:s" if grp.recurrent else spikes[grp.src]  # previous step's spikes
+            contrib = _synapse(b, grp, src)
             a = contrib if a is None else b.op("Add", [a, contrib])
         q = pop.q
         bc = (-1,) + (1,) * (len(pop.shape) - 1)
@@ -190,24 +191,33 @@ def build_model(graph, name: str = "nircompile_step"):
         bias = (pop.channel_param(q.bias_mant) << int(q.bias_exp)).reshape(bc)
         u_prev = b.i64(f"{pname}:u")
         v_prev = b.i64(f"{pname}:v")
-        # u = wrap24(decay(u, 4096 - (du + 1)) + (a << 6))
+        to_u = bool(getattr(q, "bias_to_u", False))
+        delayed = bool(getattr(pop.node, "reset_delay", True))
+        theta_c = b.const(theta, np.int64)
+        # u = wrap24(decay(u, 4096 - (du + 1)) + (a << 6) [+ bias])
         pre_u = b.op("Add", [b.decay(u_prev, 4096 - (int(q.du) + 1)),
                              b.op("Mul", [a, b.const(64, np.int64)])])
+        if to_u:
+            pre_u = b.op("Add", [pre_u, b.const(bias, np.int64)])
         half = b.const(2 ** 23, np.int64)
         u = b.op("Sub", [b.op("Mod", [b.op("Add", [pre_u, half]),
                                       b.const(2 ** 24, np.int64)], fmod=0), half])
-        # v = clamp(decay(v, 4096 - dv) + u + bias [- theta * s_prev], +-V_MAX)
-        pre_v = b.op("Add", [b.op("Add", [b.decay(v_prev, 4096 - int(q.dv)), u]),
-                             b.const(bias, np.int64)])
-        theta_c = b.const(theta, np.int64)
+        # v = clamp(decay(v, 4096 - dv) + u [+ bias] [- theta * r], +-V_MAX)
+        pre_v = b.op("Add", [b.decay(v_prev, 4096 - int(q.dv)), u])
+        if not to_u:
+            pre_v = b.op("Add", [pre_v, b.const(bias, np.int64)])
+        # r: the previous spike (delayed reset) or v_prev > theta (immediate reset)
+        r = b.i64(f"{pname}:s") if delayed else b.i64(b.op("Greater", [v_prev, theta_c]))
         if pop.node.reset == "subtract":
-            sp = b.i64(f"{pname}:s")
-            pre_v = b.op("Sub", [pre_v, b.op("Mul", [sp, theta_c])])
-        v = b.op("Min", [b.op("Max", [pre_v, b.const(-V_MAX, np.int64)]),
-                         b.const(V_MAX, np.int64)])
+            pre_v = b.op("Sub", [pre_v, b.op("Mul", [r, theta_c])])
+        lo, hi = b.const(-V_MAX, np.int64), b.const(V_MAX, np.int64)
+        v = b.op("Min", [b.op("Max", [pre_v, lo]), hi])
         fired = b.op("Greater", [v, theta_c])
         if pop.node.reset == "zero":
             v = b.op("Where", [fired, b.const(0, np.int64), v])
+        if not delayed:
+            d = b.op("Sub", [b.i64(fired), r])
+            v = b.op("Min", [b.op("Max", [b.op("Sub", [v, b.op("Mul", [d, theta_c])]), lo]), hi])
         s = b.op_to("Cast", [fired], f"{pname}:s_next", to=TP.UINT8)
         b.op_to("Cast", [u], f"{pname}:u_next", to=TP.INT32)
         b.op_to("Cast", [v], f"{pname}:v_next", to=TP.INT32)

@@ -53,9 +53,10 @@ class FloatExecutor:
         self.mem: dict[str, torch.Tensor] = {}
         self.syn: dict[str, torch.Tensor] = {}   # synaptic current of Synaptic populations
         self.spk: dict[str, torch.Tensor] = {}   # last spikes of recurrent populations
+        self.u_in: dict[str, torch.Tensor] = {}  # the current u of Synaptic/recurrent LIFs
 
     def reset(self) -> None:
-        self.mem, self.syn, self.spk = {}, {}, {}
+        self.mem, self.syn, self.spk, self.u_in = {}, {}, {}, {}
 
     @torch.no_grad()
     def step(self, x: torch.Tensor, keep: set[str] | None = None) -> dict[str, torch.Tensor]:
@@ -148,12 +149,13 @@ class FloatExecutor:
             c = alpha * (torch.zeros_like(cur) if c is None else c) + cur
             if rec is not None:
                 c = c + rec
-            self.syn[n] = c
+            self.syn[n] = self.u_in[n] = c
             m = beta * prev + c - reset * thr
         elif node.reset == "subtract":
             m = beta * prev + cur
             if rec is not None:
                 m = m + rec
+                self.u_in[n] = cur + rec
             m = m - reset * thr
         else:
             m = beta * ((1 - reset) * prev) + cur

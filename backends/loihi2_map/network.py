@@ -143,7 +143,8 @@ class Network:
         out: dict[str, list] = {n: [] for n in self.pops}
         for p in self.pops.values():
             for g in p.groups:
-                out[g.src].append((p.name, g))
+                if g.src != p.name:   # a recurrent group's axons stay within its own tiles
+                    out[g.src].append((p.name, g))
         return out
 
     def to_json(self) -> dict:
@@ -295,6 +296,13 @@ def from_graph(graph: Graph) -> Network:
             continue
         for syn in _lif_synapses(graph, name):
             pop.groups += _synapse_groups(graph, shapes, syn, pops)
+        rec = graph.node(name).recurrent
+        if rec is not None:   # LIF.recurrent: a group from the population to itself
+            rn = f"{name}.recurrent"
+            g = _group_of_node(graph, {rn: shapes[name]}, rn, rec, name, pop.shape, 0,
+                               pop.shape[0], None)
+            g.node = None     # not a graph node (it cannot be split into graded relays)
+            pop.groups.append(g)
     outs = []
     for o in graph.output_names():
         src = graph.inputs(o)[0]

@@ -413,7 +413,10 @@ class FastSimulator:
         v, u, s_prev = st["v"], st["u"], st["s"]
         s_out = torch.empty_like(v, dtype=torch.int8)
         npix = v.numel() // C
-        if self.lib is not None and all(a.dtype in (torch.int32, torch.float32) for a in As):
+        # bias into u / immediate reset (docs/semantics.md) run in the torch update below
+        plain = not getattr(p.q, "bias_to_u", False) and getattr(p.node, "reset_delay", True)
+        if plain and self.lib is not None and all(a.dtype in (torch.int32, torch.float32)
+                                                  for a in As):
             pix = torch.empty(npix, dtype=torch.int32)
             stats = torch.zeros(3, dtype=torch.int64)
             keep_u = prm["fu"] != 0
@@ -461,16 +464,24 @@ class FastSimulator:
             a = torch.zeros(v.shape, dtype=torch.int64, device=dev)
             for A, e in zip(As, exps):
                 a += shift(_dense(A).to(torch.int64), e)
+            theta, bias = prm["theta"].to(dev), prm["bias"].to(dev)
+            to_u = not plain and getattr(p.q, "bias_to_u", False)
+            delayed = getattr(p.node, "reset_delay", True)
+            r = (v.to(torch.int64) > theta) if not delayed else None
             pre_u = a * 64
+            if to_u:
+                pre_u += bias
             if prm["fu"] != 0 and u is not None:
                 pre_u += _decay_t(u.to(torch.int64), prm["fu"])
             uu = ((pre_u + 2 ** 23) & (2 ** 24 - 1)) - 2 ** 23
             wr = int((uu != pre_u).sum())
             st["u"] = uu.to(torch.int32) if prm["fu"] != 0 else None
-            theta, bias = prm["theta"].to(dev), prm["bias"].to(dev)
-            pv = _decay_t(v.to(torch.int64), prm["fv"]) + uu + bias
-            if p.node.reset == "subtract" and s_prev is not None:
-                pv -= theta * s_prev.to(torch.int64)
+            pv = _decay_t(v.to(torch.int64), prm["fv"]) + uu + (0 if to_u else bias)
+            if p.node.reset == "subtract":
+                if r is not None:
+                    pv -= theta * r.to(torch.int64)
+                elif s_prev is not None:
+                    pv -= theta * s_prev.to(torch.int64)
             vmax = 2 ** 23 - 1
             vv = pv.clamp(-vmax, vmax)
             sat = int((vv != pv).sum())
@@ -479,6 +490,8 @@ class FastSimulator:
                 vmem_out.copy_(vv.to(torch.int32))
             if p.node.reset == "zero":
                 vv = vv.masked_fill(s, 0)
+            if r is not None:        # immediate reset (snnTorch reset_delay=False)
+                vv = (vv - (s.to(torch.int64) - r.to(torch.int64)) * theta).clamp(-vmax, vmax)
             v.copy_(vv.to(torch.int32))
             s_out.copy_(s.to(torch.int8))
             pix = s.reshape(npix, C).sum(1, dtype=torch.int32)

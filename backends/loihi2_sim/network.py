@@ -2,7 +2,9 @@
 
 Contract of the lowered graph (``nircompile.passes``): only ``Input``, ``Output``, ``LIF``,
 synapse nodes (``Conv2d``, ``ConvTranspose2d``, ``Linear``, ``SumPool2d``, ``AvgPool2d``) and
-``Flatten`` (only between a LIF/Input and a Linear). Every synapse node has one input (Input,
+``Flatten`` (only between a LIF/Input and a Linear). A LIF's ``recurrent`` synapse becomes the
+group ``<lif>.recurrent`` from the population to itself (it reads the previous step's spikes
+in both schedules). Every synapse node has one input (Input,
 LIF or Flatten), no float bias, and integer ``weight_mant``/``weight_exp``; every LIF reads
 one or more synapse nodes (its synapse groups) and carries a ``LIFQuant``; Outputs read LIFs;
 ``Input.encoding_bits`` is set. :func:`build_network` checks all of it and names the node
@@ -42,6 +44,7 @@ class Group:
     src_shape: tuple = ()    # per-sample shape of the source population / input
     out_shape: tuple = ()
     graded: bool = False     # source is the graded Input (MACs) rather than binary spikes
+    recurrent: bool = False  # the population's own spikes of the previous step (LIF.recurrent)
 
     @property
     def kind(self) -> str:
@@ -188,6 +191,20 @@ def build_network(graph: Graph) -> Network:
             if node.quant is None:
                 problems.append(f"{name} (LIF): no LIFQuant (graph not quantized)")
             pops[name] = Population(name=name, node=node, shape=shapes[name], groups=list(ins))
+            rec = node.recurrent
+            if rec is not None:
+                gname = f"{name}.recurrent"
+                if rec.weight_mant is None or rec.weight_exp is None:
+                    problems.append(f"{gname}: weight_mant/weight_exp not set (graph not "
+                                    "quantized)")
+                elif getattr(rec, "bias", None) is not None:
+                    problems.append(f"{gname}: has a float bias (quantization moves it into "
+                                    "the LIF)")
+                else:
+                    groups[gname] = Group(name=gname, node=rec, src=name, target=name,
+                                          in_shape=shapes[name], src_shape=shapes[name],
+                                          out_shape=shapes[name], recurrent=True)
+                    pops[name].groups.append(gname)
         else:
             problems.append(f"{name} ({node.op}): not allowed in a lowered graph (fold/lower "
                             "it first)")

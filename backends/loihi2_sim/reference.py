@@ -142,19 +142,24 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
                 counts["groups"][gname]["steps_active"] += int(ev > 0)
                 a += shift(synapse(g, src), g.exp)
             qz = p.q
-            pre_u = decay(u, 4096 - (int(qz.du) + 1)) + (a << 6)
-            u = wrap24(pre_u)
             theta = (p.channel_param(qz.vth_mant) << 6).reshape(bc)
             bias = (p.channel_param(qz.bias_mant) << int(qz.bias_exp)).reshape(bc)
-            pre_v = decay(v, 4096 - int(qz.dv)) + u + bias
+            to_u = bool(getattr(qz, "bias_to_u", False))
+            delayed = bool(getattr(p.node, "reset_delay", True))
+            r = s_prev if delayed else (v > theta).astype(np.int64)
+            pre_u = decay(u, 4096 - (int(qz.du) + 1)) + (a << 6) + (bias if to_u else 0)
+            u = wrap24(pre_u)
+            pre_v = decay(v, 4096 - int(qz.dv)) + u + (0 if to_u else bias)
             if p.node.reset == "subtract":
-                pre_v = pre_v - theta * s_prev
+                pre_v = pre_v - theta * r
             v = np.clip(pre_v, -V_MAX, V_MAX)
             s = (v > theta).astype(np.int64)
             if n in rec:
                 vmem[n].append(v.copy())
             if p.node.reset == "zero":
                 v = np.where(s > 0, 0, v)
+            if not delayed:          # immediate reset (snnTorch reset_delay=False)
+                v = np.clip(v - (s - r) * theta, -V_MAX, V_MAX)
             c = counts["pops"][n]
             c["spikes"] += int(s.sum())
             c["saturations"] += int((np.abs(pre_v) > V_MAX).sum())

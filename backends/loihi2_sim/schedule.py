@@ -4,7 +4,9 @@
   spikes its sources emitted in the same timestep (topological order); ``delay`` and
   ``start_offset`` are ignored. ``T`` steps are simulated.
 * **pipelined** (hardware timing, like Lava): a synapse group delivers the spikes of step
-  ``t - 1 - delay`` (one step of synaptic latency plus its programmed delay); a population is
+  ``t - 1 - delay`` (one step of synaptic latency plus its programmed delay); a recurrent
+group (a population's synapses onto itself) reads step ``t - 1`` in both schedules, which is
+the same aligned step once the population is shifted by its depth; a population is
   held at rest (``u = v = 0``, no spikes) while ``t < start_offset``. The graded input is the
   same frame at every step ``>= 0``.
 
@@ -26,7 +28,7 @@ MAX_DELAY = 62
 def depths(net) -> dict[str, int]:
     d = {net.input: 0}
     for n, p in net.pops.items():
-        d[n] = max(d[net.groups[g].src] + 1 for g in p.groups)
+        d[n] = max(d[net.groups[g].src] + 1 for g in p.groups if not net.groups[g].recurrent)
     return d
 
 
@@ -39,6 +41,8 @@ def balance_delays(graph, max_delay: int = MAX_DELAY) -> dict:
     d = depths(net)
     delays, too_long = {}, []
     for gname, g in net.groups.items():
+        if g.recurrent:
+            continue             # one step of latency is the recurrence itself: delay 0
         delay = d[g.target] - d[g.src] - 1
         if delay > max_delay:
             too_long.append(f"{gname} ({delay})")
@@ -61,7 +65,7 @@ def balance_delays(graph, max_delay: int = MAX_DELAY) -> dict:
 def lags(net, schedule: str, timesteps: int):
     """``(lag per group, latency per population, depth, steps)`` of a schedule."""
     if schedule == "aligned":
-        lag = {g: 0 for g in net.groups}
+        lag = {g: int(grp.recurrent) for g, grp in net.groups.items()}
         lat = {n: 0 for n in net.pops}
         return lag, lat, 0, int(timesteps)
     if schedule != "pipelined":
@@ -69,7 +73,8 @@ def lags(net, schedule: str, timesteps: int):
     lag = {g: 1 + grp.delay for g, grp in net.groups.items()}
     lat = {net.input: 0}
     for n, p in net.pops.items():
-        lat[n] = max(lat[net.groups[g].src] + lag[g] for g in p.groups)
+        lat[n] = max(lat[net.groups[g].src] + lag[g] for g in p.groups
+                     if not net.groups[g].recurrent)
     lat.pop(net.input)
     depth = max(lat.values(), default=0)
     return lag, lat, depth, int(timesteps) + depth
@@ -78,7 +83,8 @@ def lags(net, schedule: str, timesteps: int):
 def is_balanced(net) -> bool:
     lat = {net.input: 0}
     for n, p in net.pops.items():
-        arr = {lat[net.groups[g].src] + 1 + net.groups[g].delay for g in p.groups}
+        arr = {lat[net.groups[g].src] + 1 + net.groups[g].delay for g in p.groups
+               if not net.groups[g].recurrent}
         if len(arr) != 1 or p.start_offset != next(iter(arr)):
             return False
         lat[n] = next(iter(arr))

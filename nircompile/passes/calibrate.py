@@ -86,6 +86,7 @@ class _StatsExecutor(FloatExecutor):
             cur = args[0]
             for a in args[1:]:
                 cur = cur + a
+            cur = self.u_in.get(n, cur)   # synaptic current / recurrent input included
             mi = self._chan_max(self._sel(cur))
             mm = self._chan_max(self._sel(self.mem[n]))
             self.max_in[n] = mi if n not in self.max_in else torch.maximum(self.max_in[n], mi)

@@ -15,7 +15,12 @@ population with synapse groups ``g`` and timestep ``t``::
 Float -> integer map with the population scale ``S`` (per channel ``c``): ``v_int ~ 64 S m``,
 so ``weight_mant * 2**e ~ W * S`` (``W * S / (2**b - 1)`` for graded input),
 ``vth_mant ~ S * threshold``, ``bias_mant << bias_exp ~ 64 * S * bias``,
-``dv = round((1 - beta) * 4096)``, ``du = 4095``.
+``dv = round((1 - beta) * 4096)``, ``du = 4095`` (no current state) or, for a synaptic
+current (``LIF.alpha``, snnTorch ``Synaptic``), ``du = round(4095 - alpha * 4096)`` so that
+``u`` keeps ``alpha`` per step; such a population's bias goes into ``u``
+(``LIFQuant.bias_to_u``), where the float model adds it. A recurrent synapse
+(``LIF.recurrent``) is one more group of the population (source: its own spikes of the
+previous step), scaled and quantized with the others; its bias joins the LIF bias.
 
 Choice of ``S`` (why): the 8-bit mantissa with one exponent per group gives every weight the
 same *relative* precision whatever ``S`` is (``e`` absorbs the magnitude), and the error of a
@@ -145,6 +150,14 @@ def _dv(beta) -> tuple[int, bool]:
     return int(np.clip(np.rint((1.0 - float(b.mean())) * 4096), 0, 4095)), uniform
 
 
+def _du(alpha) -> tuple[int, bool, bool]:
+    """``du`` with ``(4096 - (du + 1)) / 4096 ~ alpha`` (0..4095), uniformity, clipped."""
+    a = np.clip(np.asarray(alpha, np.float64), 0.0, 1.0)
+    uniform = bool(np.all(a == a.flat[0])) if a.size else True
+    du = int(np.rint(4095 - float(a.mean()) * 4096))
+    return int(np.clip(du, 0, 4095)), uniform, du < 0
+
+
 class Quantize:
     """Quantize a lowered graph (module docstring).
 
@@ -228,8 +241,20 @@ class Quantize:
             self.warnings.append(f"{n}: beta {beta_raw.min():g}..{beta_raw.max():g} lies outside "
                                  "[0, 1]; clamped to [0, 1] as snnTorch does")
         thr = np.maximum(thr_raw, 1e-12)
+        rec = lif.recurrent
+        if rec is not None and rec.bias is not None:
+            # a constant every step: the same current as a population bias (exact)
+            rb = np.asarray(rec.bias, np.float32).reshape((-1,) + (1,) * (len(shape) - 1))
+            lif.bias = rb if lif.bias is None else (lif.bias + rb).astype(np.float32)
+            rec.bias = None
         bias = _per_channel(lif.bias, shape)
         groups = graph.inputs(n)
+        nodes = {g: graph.node(g) for g in groups}
+        graded_of = {g: isinstance(graph.node(group_source(graph, g)), Input) for g in groups}
+        if rec is not None:
+            groups = groups + [f"{n}.recurrent"]
+            nodes[f"{n}.recurrent"] = rec
+            graded_of[f"{n}.recurrent"] = False
         if st is None:
             self.warnings.append(f"{n}: no calibration statistics; headroom assumes |m| <= "
                                  "4 * threshold")
@@ -243,14 +268,14 @@ class Quantize:
             cap = np.minimum(cap, VTH_MAX / thr)
             cap = np.minimum(cap, np.where(bias != 0, BIAS_MANT_MAX * 2 ** BIAS_EXP_MAX /
                                            (64 * np.abs(bias)), np.inf))
-        has_pool = any(isinstance(graph.node(g), SumPool2d) for g in groups)
+        has_pool = any(isinstance(nodes[g], SumPool2d) for g in groups)
         mode = "per-population" if has_pool else self.mode
         if mode == "per-population":
             S = np.full(C, float(cap.min()))
         else:
             wn = np.zeros(C)
             for g in groups:
-                node = graph.node(g)
+                node = nodes[g]
                 cm = _out_channel_max(node, node.weight.astype(np.float64))
                 if cm.max() > 0:
                     wn = np.maximum(wn, cm / cm.max())
@@ -260,12 +285,12 @@ class Quantize:
         S = S.astype(np.float64)
         # Snap to the exponent grid of the largest group: scale S down (by at most 2x, which
         # only adds headroom) so that its largest mantissa is exactly 127 (full 8-bit range).
-        big = [g for g in groups if not isinstance(graph.node(g), SumPool2d)]
+        big = [g for g in groups if not isinstance(nodes[g], SumPool2d)]
         if big:
             from .limits import group_fan_in
-            g0 = max(big, key=lambda g: group_fan_in(graph.node(g)))
-            node = graph.node(g0)
-            k = 1.0 / L if isinstance(graph.node(group_source(graph, g0)), Input) else 1.0
+            g0 = max(big, key=lambda g: group_fan_in(nodes[g]))
+            node = nodes[g0]
+            k = 1.0 / L if graded_of[g0] else 1.0
             m = float(np.max(np.abs(_out_axis_scale(node, node.weight.astype(np.float64), S)))) * k
             if m > 0:
                 e = math.ceil(math.log2(m / W_MANT_MAX))
@@ -274,8 +299,8 @@ class Quantize:
                     S = S * (f / 2)
         grep = {}
         for g in groups:
-            node = graph.node(g)
-            graded = isinstance(graph.node(group_source(graph, g)), Input)
+            node = nodes[g]
+            graded = graded_of[g]
             k = 1.0 / L if graded else 1.0
             if isinstance(node, SumPool2d):
                 target = np.asarray(node.tap() * S[0] * k)
@@ -314,8 +339,17 @@ class Quantize:
         if not uniform:
             self.warnings.append(f"{n}: per-channel beta is not representable (one dv per "
                                  "population); using the mean beta")
-        lif.quant = LIFQuant(du=4095, dv=dv, vth_mant=vth, bias_mant=bmant, bias_exp=int(bexp),
-                             scale=S)
+        du = 4095
+        if lif.alpha is not None:
+            du, uniform, clipped = _du(lif.alpha)
+            if not uniform:
+                self.warnings.append(f"{n}: per-channel alpha is not representable (one du "
+                                     "per population); using the mean alpha")
+            if clipped:
+                self.warnings.append(f"{n}: alpha = 1 (a current that never decays) is not "
+                                     "representable; using du = 0 (alpha = 4095/4096)")
+        lif.quant = LIFQuant(du=du, dv=dv, vth_mant=vth, bias_mant=bmant, bias_exp=int(bexp),
+                             scale=S, bias_to_u=bool(lif.alpha is not None and np.any(bmant)))
         hv = float(V_MAX / (64 * np.max(S * mmax)))
         hu = float(V_MAX / (64 * np.max(S * imax))) if np.max(imax) > 0 else float("inf")
         if hv <= 1 or hu <= 1:
@@ -323,7 +357,7 @@ class Quantize:
         return {"mode": mode, "scale_min": float(S.min()), "scale_max": float(S.max()),
                 "max_abs_mem": float(np.max(mmax)), "max_abs_in": float(np.max(imax)),
                 "headroom_v": hv, "headroom_u": hu if math.isfinite(hu) else None,
-                "dv": dv, "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
+                "dv": dv, "du": du, "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
                 "bias_exp": int(bexp), "groups": grep}
 
     def _fidelity(self, float_graph: Graph, qgraph: Graph) -> dict:
@@ -373,6 +407,12 @@ def dequantize(graph: Graph) -> Graph:
         lif.bias = ((np.asarray(q.bias_mant, np.float64) * 2.0 ** q.bias_exp) / (64 * S)) \
             .reshape(pshape).astype(np.float32)
         lif.beta = np.asarray(1.0 - q.dv / 4096.0, np.float32)
+        if lif.alpha is not None:
+            lif.alpha = np.asarray((4096 - (q.du + 1)) / 4096.0, np.float32)
+        rec = lif.recurrent
+        if rec is not None and rec.weight_mant is not None:
+            w = rec.weight_mant.astype(np.float64) * 2.0 ** rec.weight_exp
+            rec.weight = _out_axis_scale(rec, w, 1.0 / S).astype(np.float32)
         for grp in g.inputs(n):
             node = g.node(grp)
             if node.weight_mant is None:

@@ -1,0 +1,78 @@
+"""Every supported neuron on the integer targets: loihi2-sim reference == fast (both
+schedules), onnxruntime == simulator, loihi2 maps, and the quantized spikes track float."""
+
+import numpy as np
+import pytest
+from neuron_models import CASES, build
+
+from nircompile.backends.loihi2_map import profile as profmod
+from nircompile.backends.loihi2_map.mapper import check_limits, map_network
+from nircompile.backends.loihi2_map.network import from_graph
+from nircompile.backends.loihi2_sim import balance_delays, build_network, simulate
+from nircompile.backends.onnx_export import build_model, run_onnx
+from nircompile.executor import run_float
+from nircompile.frontends.snntorch_fx import trace
+from nircompile.passes.pipelines import compile_graph
+
+T = 8
+
+
+def _compiled(case):
+    model, x = build(case)
+    graph = trace(model, tuple(x.shape[1:]))
+    x = np.clip(x.numpy() / 1.5, 0, 1)           # the graded input encodes [0, 1]
+    res = compile_graph(graph, calib=x, x_default=x, timesteps=T)
+    return graph, res, x
+
+
+def _same(a, b):
+    for n in a.spikes:
+        np.testing.assert_array_equal(a.spikes[n], b.spikes[n], err_msg=n)
+    for n in a.vmem:
+        np.testing.assert_array_equal(a.vmem[n], b.vmem[n], err_msg=n)
+    assert a.counts == b.counts
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_integer_targets(case):
+    graph, res, x = _compiled(case)
+    q = res.graph
+    lif1 = q.node("lif1")
+    if lif1.recurrent is not None:
+        assert lif1.recurrent.weight_mant is not None
+        assert "lif1.recurrent" in build_network(q).groups
+    if lif1.alpha is not None:
+        assert lif1.quant.du < 4095
+    ref = simulate(q, x, T, engine="reference", record_vmem=True)
+    fast = simulate(q, x, T, record_vmem=True)
+    _same(ref, fast)
+    assert sum(int(v.sum()) for v in ref.spikes.values()) > 0
+    # pipelined schedule: step t + depth(P) equals aligned step t
+    p = q.copy()
+    info = balance_delays(p)
+    pipe_ref = simulate(p, x, T, schedule="pipelined", engine="reference")
+    pipe = simulate(p, x, T, schedule="pipelined")
+    _same(pipe_ref, pipe)
+    for n, d in info["latency"].items():
+        np.testing.assert_array_equal(pipe.spikes[n][d:d + T], ref.spikes[n], err_msg=n)
+    # onnxruntime equals the simulator
+    spk, _, _ = run_onnx(build_model(q), q, x, T)
+    for n in spk:
+        np.testing.assert_array_equal(spk[n], ref.spikes[n], err_msg=n)
+    # loihi2 maps (the recurrent group is one more group into its population)
+    net = from_graph(q)
+    m = map_network(net, profmod.load("loihi2"), {p.name: 0.1 for p in net.mapped()},
+                    "hala-point", T)
+    assert m.n_cores >= 1 and not check_limits(m)
+    if lif1.recurrent is not None:
+        assert any(g.src == "lif1" for g in net.pops["lif1"].groups)
+
+
+@pytest.mark.parametrize("case", ["synaptic", "rleaky_linear", "rsynaptic_conv",
+                                  "no_reset_delay"])
+def test_quantized_spikes_track_float(case):
+    graph, res, x = _compiled(case)
+    f = run_float(graph, x, T).spikes
+    s = simulate(res.graph, x, T).spikes
+    agree = np.mean([np.mean(f[n] == s[n]) for n in f])
+    assert agree > 0.9, agree
