@@ -131,7 +131,7 @@ def _conv_transpose(b: _Builder, grp, node, w: np.ndarray, x: str) -> str:
     """Exact integer transposed convolution: zero-stuff the input by the stride, pad by
     ``d*(k-1) - p`` (+ output_padding at the end), correlate with the flipped, transposed
     kernel (``ConvInteger`` with the same dilation)."""
-    from .nir_export import transpose_to_conv_weight
+    from nircompile.ir.nir_forms import transpose_to_conv_weight
     c, h, wd = grp.in_shape
     s, d, p, op = node.stride, node.dilation, node.padding, node.output_padding
     kh, kw = w.shape[2:]

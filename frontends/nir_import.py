@@ -122,7 +122,7 @@ def _text(v) -> str:
 
 
 def _meta_array(meta: dict, key: str, shape_key: str):
-    from nircompile.backends.nir_export import parse_shape
+    from nircompile.ir.nir_forms import parse_shape
     if key not in meta:
         return None
     a = np.asarray(meta[key], np.float32)
@@ -287,7 +287,7 @@ class _Converter:
             out = self._add(name, Linear(weight=w, bias=np.asarray(node.bias, np.float32)
                                          .reshape(-1)), srcs)
             if out is not None and "nircompile.lif_bias_shape" in meta:
-                from nircompile.backends.nir_export import parse_shape
+                from nircompile.ir.nir_forms import parse_shape
                 self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
             return out
         if isinstance(node, nir.Linear):
@@ -362,12 +362,12 @@ class _Converter:
         groups = int(np.asarray(node.groups))
         mg = int(np.asarray(meta.get("nircompile.groups", 1)))
         if groups == 1 and mg > 1:   # nircompile exports grouped convs block-diagonally
-            from nircompile.backends.nir_export import dense_to_grouped
+            from nircompile.ir.nir_forms import dense_to_grouped
             wg = dense_to_grouped(w, mg)
             if wg is not None:
                 w, groups = wg, mg
         if _text(meta.get("nircompile.op", "")) == "ConvTranspose2d":
-            from nircompile.backends.nir_export import conv_to_transpose_weight
+            from nircompile.ir.nir_forms import conv_to_transpose_weight
             tp = _pair(meta.get("nircompile.padding", (0, 0)), "padding", name, self.problems)
             ir = ConvTranspose2d(weight=conv_to_transpose_weight(w, groups), bias=bias,
                                  stride=(1, 1), padding=tp, dilation=dil, groups=groups)
@@ -376,7 +376,7 @@ class _Converter:
                         groups=groups)
         out = self._add(name, ir, srcs)
         if out is not None and "nircompile.lif_bias_shape" in meta:
-            from nircompile.backends.nir_export import parse_shape
+            from nircompile.ir.nir_forms import parse_shape
             self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
         return out
 
