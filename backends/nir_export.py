@@ -263,7 +263,15 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                     bias = _full(node.bias, shape)
                     meta["nircompile.bias"] = np.atleast_1d(node.bias).astype(np.float32)
                     meta["nircompile.bias_shape"] = shape_str(np.shape(node.bias))
-            if np.all(betaf == 1):
+            if node.alpha is not None:
+                meta["nircompile.alpha"] = np.atleast_1d(
+                    np.clip(node.alpha, 0, 1)).astype(np.float32)
+                meta["nircompile.alpha_shape"] = shape_str(np.shape(node.alpha))
+                cuba = self_cuba(name, node, shape, betaf, bias, thr, problems)
+                if cuba is None:
+                    continue
+                nodes[name] = cuba
+            elif np.all(betaf == 1):
                 if bias is not None:
                     problems.append(f"{name} (LIF): beta = 1 with a bias and no bias-free "
                                     "Conv2d/Linear input to carry it; NIR IF has no leak term")
@@ -288,9 +296,18 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         delay = int(getattr(node, "delay", 0) or 0)
         if delay:
             meta["nircompile.delay_steps"] = delay
+        if isinstance(node, LIF) and not node.reset_delay:
+            meta["nircompile.reset_delay"] = 0
         nodes[name].metadata = meta
         for src in ins:
             edges.append((src, name))
+        if isinstance(node, LIF) and node.recurrent is not None:
+            rn = f"{name}.recurrent"            # the loop neuron -> synapse -> neuron
+            nodes[rn] = _recurrent_node(node.recurrent, shape)
+            nodes[rn].metadata = {"nircompile.recurrent_of": name}
+            if getattr(node.recurrent, "groups", 1) > 1:
+                nodes[rn].metadata["nircompile.groups"] = int(node.recurrent.groups)
+            edges += [(name, rn), (rn, name)]
     if problems:
         raise UserError("NIR export: " + "; ".join(problems))
     gmeta = {"nircompile.producer": PRODUCER, "dt": DT,
@@ -303,6 +320,47 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         raise RuntimeError(f"NIR export produced an inconsistent graph: {exc}") from exc
 
 
+def self_cuba(name, node: LIF, shape, betaf, bias, thr, problems):
+    """``nir.CubaLIF`` of a LIF with a synaptic current, in snnTorch's convention
+    (``snntorch/export_nir.py``): ``tau_syn = dt / (1 - alpha)``, ``tau_mem = dt / (1 - beta)``,
+    ``r = tau_mem / dt``, ``w_in = tau_syn / dt`` (input gain 1); None after a problem."""
+    nir = _need_nir()
+    alphaf = _full(np.clip(node.alpha, 0, 1), shape)
+    if np.any(betaf == 1) or np.any(alphaf == 1):
+        problems.append(f"{name} (LIF): a synaptic current with beta or alpha = 1 has no "
+                        "finite NIR CubaLIF time constant")
+        return None
+    if bias is not None:
+        problems.append(f"{name} (LIF): a synaptic current with a bias and no bias-free "
+                        "Conv2d/Linear input to carry it (CubaLIF's v_leak acts on v)")
+        return None
+    tau_syn, tau_mem = _tau_for(alphaf), _tau_for(betaf)
+    return nir.CubaLIF(tau_syn=tau_syn, tau_mem=tau_mem,
+                       r=(tau_mem.astype(np.float64) / DT).astype(np.float32),
+                       v_leak=np.zeros(shape, np.float32), v_threshold=thr,
+                       v_reset=np.zeros(shape, np.float32),
+                       w_in=(tau_syn.astype(np.float64) / DT).astype(np.float32))
+
+
+def _recurrent_node(rec, shape):
+    """NIR node of a LIF's recurrent synapse (``nir.Affine``/``Linear``/``Conv2d``)."""
+    nir = _need_nir()
+    if isinstance(rec, Linear):
+        if rec.bias is None:
+            return nir.Linear(weight=np.asarray(rec.weight, np.float32))
+        return nir.Affine(weight=np.asarray(rec.weight, np.float32),
+                          bias=np.asarray(rec.bias, np.float32))
+    w, groups = np.asarray(rec.weight, np.float32), int(rec.groups)
+    if groups > 1:
+        w, groups = grouped_to_dense(w, groups), 1
+    bias = rec.bias if rec.bias is not None else np.zeros(w.shape[0], np.float32)
+    return nir.Conv2d(input_shape=tuple(int(s) for s in shape[1:]), weight=w,
+                      stride=np.array(rec.stride, np.int64),
+                      padding=np.array(rec.padding, np.int64),
+                      dilation=np.array(rec.dilation, np.int64), groups=groups,
+                      bias=np.asarray(bias, np.float32))
+
+
 def write_nir(graph: Graph, path, timesteps: int | None = None):
     nir = _need_nir()
     ng = graph_to_nir(graph, timesteps)
@@ -311,27 +369,27 @@ def write_nir(graph: Graph, path, timesteps: int | None = None):
 
 
 def _folded_graph(ctx) -> Graph:
-    """The folded float graph of the passes; if the passes cannot lower the model but the
-    traced graph has nothing to fold, the traced graph (NIR can say more than the chip)."""
-    from nircompile.errors import UserError
+    """The float graph with BatchNorm folded (exact) and nothing lowered: NIR can say what the
+    chip's lowering rules exist for (pooling feeding a conv, affine readouts, recurrence).
+    GroupNorm needs the calibrated fold of the compile passes."""
     from nircompile.ir import BatchNorm2d, GroupNorm
-    from nircompile.passes.pipelines import compile_from_ctx
-    try:
+    from nircompile.passes.fold import FoldBatchNorm
+    if ctx.graph.of_type(GroupNorm):
+        from nircompile.passes.pipelines import compile_from_ctx
         res = compile_from_ctx(ctx, quantize=False)
-    except UserError as exc:
-        if ctx.graph.of_type(BatchNorm2d, GroupNorm):
-            raise
-        ctx.warn(f"NIR export: the compile passes could not lower the model ({exc}); "
-                 "exported the traced graph, which has nothing to fold")
-        return ctx.graph
-    return res.folded_graph if res.folded_graph is not None else res.graph
+        return res.folded_graph if res.folded_graph is not None else res.graph
+    g = ctx.graph.copy()
+    if g.of_type(BatchNorm2d):
+        g, _ = FoldBatchNorm()(g)
+    return g
 
 
 def run(ctx) -> int:
     g = _folded_graph(ctx)
     path = ctx.out.file("model.nir")
     ng = write_nir(g, path, ctx.timesteps)
-    subtract = [n for n in g.lif_names() if g.node(n).reset == "subtract"]
+    subtract = [n for n in g.lif_names() if g.node(n).reset == "subtract"
+                or not g.node(n).reset_delay]
     if subtract:
         ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset, which NIR's "
                  "LIF cannot say; it is kept in node metadata 'nircompile.reset' (NIR readers "

@@ -143,6 +143,64 @@ def _pair(v, what: str, name: str, problems: list[str]):
     return None
 
 
+NEURON_TYPES = ("LIF", "IF", "CubaLIF")
+RECURRENT_TYPES = ("Affine", "Linear", "Conv2d", "Scale")
+
+
+def _flatten(ng, problems: list[str], prefix: str = ""):
+    """``(nodes, edges)`` of ``ng`` with nested NIR graphs inlined (names ``sub.node``).
+
+    An edge into a subgraph enters its Input node(s), an edge out of it leaves its Output
+    node(s); the inner Input/Output nodes are then removed (edges go straight through)."""
+    import nir
+    nodes, edges, ports = {}, [], {}
+    for k, n in ng.nodes.items():
+        if isinstance(n, nir.NIRGraph):
+            sn, se = _flatten(n, problems, f"{prefix}{k}.")
+            ins = [f"{prefix}{k}.{i}" for i, m in n.nodes.items() if isinstance(m, nir.Input)]
+            outs = [f"{prefix}{k}.{o}" for o, m in n.nodes.items() if isinstance(m, nir.Output)]
+            nodes.update(sn)
+            edges += se
+            ports[f"{prefix}{k}"] = (ins, outs)
+        else:
+            nodes[f"{prefix}{k}"] = n
+    for a, b in ng.edges:
+        a, b = f"{prefix}{a}", f"{prefix}{b}"
+        srcs = ports[a][1] if a in ports else [a]
+        dsts = ports[b][0] if b in ports else [b]
+        for x in srcs + dsts:
+            if x not in nodes:
+                problems.append(f"edge ({a}, {b}) names a node that does not exist")
+        edges += [(x, y) for x in srcs for y in dsts]
+    if prefix:
+        return nodes, edges
+    inner = [k for k, n in nodes.items() if "." in k and k.rsplit(".", 1)[0] in ports
+             and isinstance(n, (nir.Input, nir.Output))]
+    for x in inner:
+        pre = [a for a, b in edges if b == x]
+        post = [b for a, b in edges if a == x]
+        edges = [e for e in edges if x not in e] + [(a, b) for a in pre for b in post]
+        del nodes[x]
+    return nodes, list(dict.fromkeys(edges))
+
+
+def _take_recurrent(nodes: dict, edges: list) -> dict:
+    """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only from
+    ``N`` and read only by ``N``) from ``nodes``/``edges``; returns ``{N: (W name, W)}``."""
+    found = {}
+    for w, node in list(nodes.items()):
+        if type(node).__name__ not in RECURRENT_TYPES:
+            continue
+        pre = [a for a, b in edges if b == w]
+        post = [b for a, b in edges if a == w]
+        if (len(pre) == 1 and pre == post and type(nodes[pre[0]]).__name__ in NEURON_TYPES
+                and pre[0] not in found):
+            found[pre[0]] = (w, node)
+            edges[:] = [e for e in edges if w not in e]
+            del nodes[w]
+    return found
+
+
 class _Converter:
     def __init__(self, ng, dt: float, input_shape=None):
         self.ng, self.dt = ng, float(dt)
@@ -152,6 +210,9 @@ class _Converter:
         self.shapes: dict[str, tuple] = {}        # IR name -> shape
         self.input_shape = input_shape
         self.lif_bias_hosts: dict[str, tuple] = {}  # IR synapse -> bias shape for its LIF
+        self.recurrent: dict[str, tuple] = {}     # NIR neuron -> (NIR name, its recurrent node)
+        self.snntorch_convention: list[str] = []  # neurons in snnTorch's reset-less form
+        self.warnings: list[str] = []
 
     # helpers
     def _add(self, name, node, inputs):
@@ -174,43 +235,54 @@ class _Converter:
     def run(self) -> Graph:
         import networkx as nx
         import nir
-        ng = self.ng
-        preds: dict[str, list[str]] = {k: [] for k in ng.nodes}
+        nodes, edges = _flatten(self.ng, self.problems)
+        if self.problems:
+            raise UnsupportedNIR("NIR graph is malformed: " + "; ".join(self.problems[:8]))
+        self.recurrent = _take_recurrent(nodes, edges)
+        self.nodes = nodes
+        preds: dict[str, list[str]] = {k: [] for k in nodes}
         dg = nx.DiGraph()
-        dg.add_nodes_from(ng.nodes)
-        for a, b in ng.edges:
-            if a not in ng.nodes or b not in ng.nodes:
-                self.problems.append(f"edge ({a}, {b}) names a node that does not exist")
-                continue
+        dg.add_nodes_from(nodes)
+        for a, b in edges:
             preds[b].append(a)
             dg.add_edge(a, b)
-        if self.problems:
-            raise UnsupportedNIR("NIR graph is malformed: " + "; ".join(self.problems))
         if not nx.is_directed_acyclic_graph(dg):
             cyc = [e[0] for e in nx.find_cycle(dg)]
-            raise UnsupportedNIR(f"NIR graph has a recurrent loop through {cyc}; nircompile "
-                                 "supports feed-forward graphs only")
-        inputs = [k for k, n in ng.nodes.items() if isinstance(n, nir.Input)]
+            raise UnsupportedNIR(f"NIR graph has a loop through {cyc} that is not a neuron's "
+                                 "own recurrent synapse (neuron -> Affine/Linear/Conv2d/Scale "
+                                 "-> same neuron); nircompile supports only those loops")
+        inputs = [k for k, n in nodes.items() if isinstance(n, nir.Input)]
         if len(inputs) != 1:
             raise UnsupportedNIR(f"NIR graph has {len(inputs)} Input nodes; nircompile needs "
                                  "exactly one")
-        pos = {k: i for i, k in enumerate(ng.nodes)}
+        pos = {k: i for i, k in enumerate(nodes)}
         for name in nx.lexicographical_topological_sort(dg, key=lambda k: pos[k]):
             srcs = [self.out.get(p) for p in preds[name]]
             if any(s is None for s in srcs):
                 self.out[name] = None  # an input already failed
                 continue
             try:
-                self.out[name] = self._node(name, ng.nodes[name], srcs)
+                self.out[name] = self._node(name, nodes[name], srcs)
             except _Fail as f:
-                self.problems.append(f"{name} ({type(ng.nodes[name]).__name__}): {f}")
+                self.problems.append(f"{name} ({type(nodes[name]).__name__}): {f}")
                 self.out[name] = None
         if self.problems:
             uniq = list(dict.fromkeys(self.problems))
             raise UnsupportedNIR(f"{len(uniq)} NIR node(s) cannot be imported exactly: "
-                                 + "; ".join(uniq))
+                                 + "; ".join(uniq[:10])
+                                 + (f" (+{len(uniq) - 10} more)" if len(uniq) > 10 else ""))
         self._restore_lif_biases()
         g = self.graph
+        if self.snntorch_convention:
+            n = self.snntorch_convention
+            self.warnings.append(
+                f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
+                f"{' ...' if len(n) > 3 else ''}) follow snnTorch's export convention "
+                "(r = tau/dt, v_reset = 0) without nircompile's reset metadata; snnTorch's "
+                "exporter writes this reset-to-zero also for its default subtract reset, so if "
+                "the model was trained with subtract reset the file disagrees with it (imported "
+                "as the file says: reset to zero)")
+        g.meta["import_warnings"] = list(self.warnings)
         g.check()
         return g
 
@@ -269,9 +341,6 @@ class _Converter:
         if isinstance(node, (nir.LI, nir.I, nir.CubaLI)):
             raise _Fail("its output is a membrane value, not spikes; nircompile populations "
                         "emit spikes (use a spiking readout, or read it as a LIF)")
-        if isinstance(node, nir.NIRGraph):
-            raise _Fail("nested NIR subgraphs (e.g. recurrent RLeaky/RSynaptic) are not "
-                        "supported")
         srcs = self._summed(name, self._one(srcs))
         in_shape = self.shapes[srcs[0]]
         if isinstance(node, nir.Delay):
@@ -406,6 +475,7 @@ class _Converter:
         if np.any(v_reset != 0):
             raise _Fail("v_reset != 0; the IR's LIF resets to 0 (or by subtraction)")
         v_thr = full(node.v_threshold, "v_threshold")
+        alpha = None
         if isinstance(node, nir.IF):
             r = full(node.r, "r")
             beta, gain, bias = np.ones(shape), r, None
@@ -421,11 +491,14 @@ class _Converter:
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
             if isinstance(node, nir.CubaLIF):
                 tau_syn = full(node.tau_syn, "tau_syn")
+                if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt):
+                    raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g}")
                 alpha = 1.0 - dt / tau_syn
-                if np.any(np.abs(alpha) > 1e-6):
-                    raise _Fail(f"synaptic decay alpha = 1 - dt/tau_syn = "
-                                f"{float(np.max(np.abs(alpha))):g} != 0 needs a current state "
-                                "the IR's LIF does not have")
+                if np.all(np.abs(alpha) <= 1e-6):
+                    alpha = None             # no current memory: a plain LIF
+                elif bias is not None:
+                    raise _Fail("v_leak != 0 with a synaptic current (tau_syn > dt): the "
+                                "IR's current-based LIF adds its bias to the current, not v")
                 gain = gain * full(node.w_in, "w_in") * (dt / tau_syn)
         if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
             raise _Fail("input gain r*dt/tau must be positive and finite")
@@ -451,8 +524,64 @@ class _Converter:
                     bias32 = mbias
             except ValueError:
                 pass
-        lif = LIF(beta=beta32, threshold=_collapse(thr, shape), reset=reset, bias=bias32)
+        if "nircompile.reset" not in meta and isinstance(node, (nir.LIF, nir.CubaLIF)) \
+                and np.all(gain == 1):
+            self.snntorch_convention.append(name)
+        lif = LIF(beta=beta32, threshold=_collapse(thr, shape), reset=reset, bias=bias32,
+                  alpha=None if alpha is None else _collapse(alpha, shape),
+                  reset_delay=int(np.asarray(meta.get("nircompile.reset_delay", 1))) != 0)
+        ma = _meta_array(meta, "nircompile.alpha", "nircompile.alpha_shape")
+        if ma is not None and alpha is not None:
+            try:
+                if np.allclose(np.broadcast_to(ma, shape), alpha, rtol=1e-5, atol=1e-6):
+                    lif.alpha = ma
+            except ValueError:
+                pass
+        if name in self.recurrent:
+            lif.recurrent = self._recurrent_synapse(*self.recurrent[name], shape)
         return self._add(name, lif, srcs)
+
+    def _recurrent_synapse(self, wname, w, shape):
+        """IR synapse of a neuron's own recurrent NIR node (same shape in and out)."""
+        import nir
+        if isinstance(w, (nir.Affine, nir.Linear)):
+            wt = np.asarray(w.weight, np.float32)
+            b = getattr(w, "bias", None)
+            syn = Linear(weight=wt, bias=None if b is None else np.asarray(b, np.float32)
+                         .reshape(-1))
+        elif isinstance(w, nir.Scale):
+            sc = np.broadcast_to(np.asarray(w.scale, np.float32), shape)
+            if len(shape) == 1:
+                syn = Linear(weight=np.diag(sc).astype(np.float32))
+            elif np.array_equal(sc, np.broadcast_to(sc[:, :1, :1], shape)):
+                syn = Conv2d(weight=np.ascontiguousarray(sc[:, 0, 0]).reshape(-1, 1, 1, 1),
+                             groups=shape[0])
+            else:
+                raise _Fail(f"recurrent Scale {wname} varies over H, W")
+        else:
+            pad = w.padding
+            k = np.asarray(w.weight).shape[2:]
+            if isinstance(pad, (str, bytes, np.str_)):
+                pad = tuple(int(x) - 1 for x in k) if _text(pad) == "same" else (0, 0)
+                pad = (pad[0] // 2, pad[1] // 2)
+            syn = Conv2d(weight=np.asarray(w.weight, np.float32),
+                         bias=None if w.bias is None or not np.any(w.bias)
+                         else np.asarray(w.bias, np.float32).reshape(-1),
+                         stride=_pair(w.stride, "stride", wname, self.problems),
+                         padding=_pair(pad, "padding", wname, self.problems),
+                         dilation=_pair(w.dilation, "dilation", wname, self.problems),
+                         groups=int(np.asarray(w.groups)))
+        mg = int(np.asarray(_meta(w).get("nircompile.groups", 1)))
+        if isinstance(syn, Conv2d) and syn.groups == 1 and mg > 1:
+            from nircompile.ir.nir_forms import dense_to_grouped
+            wg = dense_to_grouped(syn.weight, mg)
+            if wg is not None:
+                syn.weight, syn.groups = wg, mg
+        msgs = syn.check([shape])
+        if msgs or tuple(syn.output_shape([shape])) != tuple(shape):
+            raise _Fail(f"recurrent synapse {wname} does not map the population {shape} to "
+                        f"itself ({'; '.join(msgs) or syn.output_shape([shape])})")
+        return syn
 
 
 class _Fail(Exception):
@@ -481,7 +610,8 @@ def load(path: str | Path, input_shape=None, timesteps: int | None = None,
         T = int(np.asarray(gmeta["timesteps"]))
     (inp,) = [graph.node(n) for n in graph.input_names()]
     source = {"path": str(path), "format": "nir",
-              "producer": _text(gmeta.get("nircompile.producer", "unknown"))}
+              "producer": _text(gmeta.get("nircompile.producer", "unknown")),
+              "warnings": list(graph.meta.pop("import_warnings", []))}
     graph.meta["blocks"] = {n: n.split(".")[0] for n in graph.names()}
     graph.meta["timesteps"] = int(T) if T is not None else None
     graph.meta["source"] = source

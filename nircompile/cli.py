@@ -243,6 +243,8 @@ def _run_compile(args) -> int:
     out = OutputDir(args.outdir)
     ctx = RunContext(args=args, graph=loaded.graph, module=loaded.module, x=x, timesteps=T,
                      out=out, console=console_for(args))
+    for w in (loaded.source or {}).get("warnings", []):   # e.g. NIR import disagreements
+        ctx.warn(w)
     ctx.report.update({
         "tool": {"name": "nircompile", "version": __version__},
         "target": args.target,

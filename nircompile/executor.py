@@ -150,15 +150,20 @@ class FloatExecutor:
             if rec is not None:
                 c = c + rec
             self.syn[n] = self.u_in[n] = c
-            m = beta * prev + c - reset * thr
-        elif node.reset == "subtract":
-            m = beta * prev + cur
+            if node.reset == "subtract":
+                m = beta * prev + c - reset * thr
+            else:                            # NIR CubaLIF / Lava: v resets, c does not
+                m = beta * ((1 - reset) * prev) + c
+        else:
+            if node.reset == "subtract":
+                m = beta * prev + cur
+            else:
+                m = beta * ((1 - reset) * prev) + cur
             if rec is not None:
                 m = m + rec
                 self.u_in[n] = cur + rec
-            m = m - reset * thr
-        else:
-            m = beta * ((1 - reset) * prev) + cur
+            if node.reset == "subtract":
+                m = m - reset * thr
         s = (m > thr).to(cur.dtype)
         if not node.reset_delay:             # snnTorch's immediate reset, no double reset
             m = m - (s - reset) * thr

@@ -222,7 +222,7 @@ def test_handbuilt_nir_graph_continuous_parameters(tmp_path):
     assert 0 < ref.mean() < 1
 
 
-def test_cuba_lif_without_synaptic_memory_and_unsupported_listed(tmp_path):
+def test_cuba_lif_with_and_without_synaptic_memory_and_unsupported_listed(tmp_path):
     n = 3
     ok = nir.NIRGraph(nodes={
         "in": nir.Input(input_type=np.array([n])),
@@ -234,11 +234,20 @@ def test_cuba_lif_without_synaptic_memory_and_unsupported_listed(tmp_path):
     g = nir_to_graph(ok)
     assert float(g.node("cuba").beta) == pytest.approx(0.9)
     assert float(g.node("cuba").threshold) == pytest.approx(1.0)
-    bad = nir.NIRGraph(nodes={
+    assert g.node("cuba").alpha is None
+    mem = nir.NIRGraph(nodes={
         "in": nir.Input(input_type=np.array([n])),
         "lin": nir.Linear(weight=np.eye(n, dtype=np.float32)),
         "cuba": nir.CubaLIF(tau_syn=np.full(n, 5e-4), tau_mem=np.full(n, 1e-3),
                             r=np.full(n, 10.0), v_leak=np.zeros(n), v_threshold=np.ones(n)),
+        "out": nir.Output(output_type=np.array([n]))},
+        edges=[("in", "lin"), ("lin", "cuba"), ("cuba", "out")])
+    assert float(nir_to_graph(mem).node("cuba").alpha) == pytest.approx(0.8)
+    bad = nir.NIRGraph(nodes={
+        "in": nir.Input(input_type=np.array([n])),
+        "lin": nir.Linear(weight=np.eye(n, dtype=np.float32)),
+        "cuba": nir.CubaLIF(tau_syn=np.full(n, 5e-4), tau_mem=np.full(n, 1e-3),
+                            r=np.full(n, 10.0), v_leak=np.ones(n), v_threshold=np.ones(n)),
         "li": nir.LI(tau=np.full(n, 1e-3), r=np.ones(n), v_leak=np.zeros(n)),
         "dl": nir.Delay(delay=np.full(n, 3.0)),
         "lif": nir.LIF(tau=np.full(n, 1e-3), r=np.full(n, 10.0), v_leak=np.zeros(n),
@@ -275,11 +284,11 @@ def test_cli_nir_target_and_nir_model_file(tmp_path, capsys):
     ckpt = save_checkpoint(model, tmp_path / "m.pt", (2, 8, 8), 6,
                            arch="zoo:ConvLinear", kwargs={})
     out = tmp_path / "out"
-    # the passes fold pool -> flatten -> linear into one Affine
+    # the float graph as the user wrote it: NIR holds pool -> flatten -> linear as is
     assert main([str(ckpt), "--target", "nir", "-o", str(out)]) == 0
     ng = nir.read(out / "model.nir")
     kinds = {type(v).__name__ for v in ng.nodes.values()}
-    assert {"LIF", "Conv2d", "Affine"} <= kinds and "AvgPool2d" not in kinds
+    assert {"LIF", "Conv2d", "Affine", "AvgPool2d"} <= kinds
     rep = json.loads((out / "report.json").read_text())
     assert rep["nir"]["file"] == "model.nir"
     assert any("subtract reset" in w for w in rep["warnings"])

@@ -345,10 +345,13 @@ class LIF(Node):
 
     * no current state (``alpha is None``, ``Leaky``/``RLeaky``):
       ``m[t] = ((beta * m[t-1] + I[t]) + R[t]) - r[t] * threshold`` (subtract);
-      zero reset (``Leaky`` only): ``m[t] = beta * ((1 - r[t]) * m[t-1]) + I[t]``.
+      zero reset: ``m[t] = (beta * ((1 - r[t]) * m[t-1]) + I[t]) + R[t]``.
     * synaptic current (``alpha`` set, ``Synaptic``/``RSynaptic``),
       ``alpha = clamp(alpha, 0, 1)``: ``c[t] = (alpha * c[t-1] + I[t]) + R[t]``,
-      ``m[t] = (beta * m[t-1] + c[t]) - r[t] * threshold``.
+      ``m[t] = (beta * m[t-1] + c[t]) - r[t] * threshold`` (subtract);
+      zero reset: ``m[t] = beta * ((1 - r[t]) * m[t-1]) + c[t]`` (NIR's ``CubaLIF`` and
+      Lava: the current is not reset; snnTorch's own zero reset of ``Synaptic``/``RLeaky``
+      differs and the frontend refuses it).
     * ``s[t] = m[t] > threshold`` (strict), ``m[-1] = c[-1] = 0``, ``s[-1] = 0``.
     * ``reset_delay=False`` (subtract only): after the spike test
       ``m[t] = m[t] - (s[t] - r[t]) * threshold`` (snnTorch's immediate reset).
@@ -389,9 +392,8 @@ class LIF(Node):
             problems.append(f"inputs disagree on shape: {in_shapes}")
         if self.reset not in ("subtract", "zero"):
             problems.append(f"reset must be 'subtract' or 'zero', got {self.reset!r}")
-        if self.reset == "zero" and (self.kind != "Leaky" or not self.reset_delay):
-            problems.append(f"reset 'zero' is supported for Leaky with reset_delay=True only "
-                            f"(this is {self.kind}, reset_delay={self.reset_delay})")
+        if self.reset == "zero" and not self.reset_delay:
+            problems.append("reset 'zero' is supported with reset_delay=True only")
         for name in ("beta", "threshold", "bias", "alpha"):
             a = getattr(self, name)
             if a is None:

@@ -1,0 +1,146 @@
+"""An independent float64 simulation of a NIR graph's equations (test oracle).
+
+Written from NIR's node definitions (github:neuromorphs/NIR, ``nir/ir/*.py`` docstrings),
+not from nircompile's importer. Continuous-time neurons are stepped with forward Euler at
+``dt`` (the discretisation snnTorch's and norse's NIR importers use):
+
+* ``LIF``:     ``v += dt/tau * (v_leak - v + r * I)``
+* ``CubaLIF``: ``i += dt/tau_syn * (-i + w_in * I)``; then
+  ``v += dt/tau_mem * (v_leak - v + r * i)``
+* ``IF``:      ``v += r * I`` (the discrete-time reading sinabs' and snnTorch's exporters
+  and importers share for ``dv/dt = R I``)
+* spike ``v > v_threshold``, then ``v = v_reset`` at once (NIR's reset).
+
+Synapses: ``Affine`` ``W x + b``, ``Linear`` ``W x``, ``Scale`` ``s * x``, ``Conv2d``
+(PyTorch cross-correlation, float64), ``SumPool2d``/``AvgPool2d``, ``Flatten``, ``Delay`` of
+zero. Edges into a node are summed. Within a step nodes run in topological order; an edge
+that closes a loop delivers its source's value of the previous step. Nested graphs are
+inlined.
+"""
+
+from __future__ import annotations
+
+import networkx as nx
+import nir
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def _inline(ng, prefix=""):
+    nodes, edges, ports = {}, [], {}
+    for k, n in ng.nodes.items():
+        if isinstance(n, nir.NIRGraph):
+            sn, se = _inline(n, f"{prefix}{k}.")
+            nodes.update(sn)
+            edges += se
+            ports[prefix + k] = ([f"{prefix}{k}.{i}" for i, m in n.nodes.items()
+                                  if isinstance(m, nir.Input)],
+                                 [f"{prefix}{k}.{o}" for o, m in n.nodes.items()
+                                  if isinstance(m, nir.Output)])
+        else:
+            nodes[prefix + k] = n
+    for a, b in ng.edges:
+        a, b = prefix + a, prefix + b
+        for x in (ports[a][1] if a in ports else [a]):
+            for y in (ports[b][0] if b in ports else [b]):
+                edges.append((x, y))
+    return nodes, edges
+
+
+def _pair(v):
+    a = np.atleast_1d(np.asarray(v)).astype(int).ravel()
+    return (int(a[0]), int(a[-1]))
+
+
+def _synapse(node, x):
+    t = torch.as_tensor(x, dtype=torch.float64)
+    if isinstance(node, nir.Affine):
+        return x @ np.asarray(node.weight, np.float64).T + np.asarray(node.bias, np.float64)
+    if isinstance(node, nir.Linear):
+        return x @ np.asarray(node.weight, np.float64).T
+    if isinstance(node, nir.Scale):
+        return x * np.asarray(node.scale, np.float64)
+    if isinstance(node, nir.Conv2d):
+        pad = node.padding
+        if isinstance(pad, str):
+            pad = pad
+        else:
+            pad = _pair(pad)
+        b = None if node.bias is None else torch.as_tensor(np.asarray(node.bias, np.float64))
+        return F.conv2d(t, torch.as_tensor(np.asarray(node.weight, np.float64)), b,
+                        _pair(node.stride), pad, _pair(node.dilation),
+                        int(np.asarray(node.groups))).numpy()
+    if isinstance(node, (nir.SumPool2d, nir.AvgPool2d)):
+        y = F.avg_pool2d(t, _pair(node.kernel_size), _pair(node.stride), _pair(node.padding),
+                         divisor_override=1 if isinstance(node, nir.SumPool2d) else None)
+        return y.numpy()
+    if isinstance(node, nir.Flatten):
+        return x.reshape(x.shape[0], -1)
+    if isinstance(node, nir.Delay):
+        assert not np.any(node.delay)
+        return x
+    raise TypeError(type(node).__name__)
+
+
+def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4) -> dict[str, np.ndarray]:
+    """Spikes ``[T, B, ...]`` (uint8) of every neuron node for frame batch ``x`` held for
+    ``timesteps`` steps (the graph's Input sees ``x`` at every step)."""
+    nodes, edges = _inline(ng)
+    g = nx.DiGraph()
+    g.add_nodes_from(nodes)
+    g.add_edges_from(edges)
+    # a loop is cut at the edge into its first node in DFS order from the input
+    inp = [k for k, n in nodes.items() if isinstance(n, nir.Input) and "." not in k][0]
+    order = list(nx.dfs_preorder_nodes(g, inp))
+    order += [k for k in nodes if k not in order]
+    pos = {k: i for i, k in enumerate(order)}
+    back = {(a, b) for a, b in edges if pos[a] >= pos[b]}
+    dag = nx.DiGraph([(a, b) for a, b in edges if (a, b) not in back])
+    dag.add_nodes_from(nodes)
+    topo = list(nx.lexicographical_topological_sort(dag, key=lambda k: pos[k]))
+    preds = {k: [a for a, b in edges if b == k] for k in nodes}
+    prev: dict[str, np.ndarray] = {}
+    state: dict[str, dict] = {}
+    spikes = {k: [] for k, n in nodes.items() if isinstance(n, (nir.LIF, nir.IF, nir.CubaLIF))}
+    x = np.asarray(x, np.float64)
+    for _ in range(timesteps):
+        cur: dict[str, np.ndarray] = {}
+        for k in topo:
+            n = nodes[k]
+            if isinstance(n, nir.Input) and not preds[k]:
+                cur[k] = x
+                continue
+            ins = [cur[a] if (a, k) not in back else prev.get(a) for a in preds[k]]
+            ins = [v for v in ins if v is not None]
+            if not ins:   # only a loop input, first step: zeros of the node's own shape
+                ins = [np.zeros_like(prev.get(k, cur.get(next(iter(cur)))))]
+            total = ins[0]
+            for v in ins[1:]:
+                total = total + v
+            if isinstance(n, (nir.Input, nir.Output)):
+                cur[k] = total
+            elif isinstance(n, (nir.LIF, nir.IF, nir.CubaLIF)):
+                cur[k] = _neuron(n, state.setdefault(k, {}), total, dt)
+                spikes[k].append(cur[k].astype(np.uint8))
+            else:
+                cur[k] = _synapse(n, total)
+        prev = cur
+    return {k: np.stack(v) for k, v in spikes.items()}
+
+
+def _neuron(n, st, I, dt):
+    f = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    v = st.get("v", np.zeros_like(I))
+    if isinstance(n, nir.IF):
+        v = v + f(n.r) * I
+    elif isinstance(n, nir.LIF):
+        v = v + dt / f(n.tau) * (f(n.v_leak) - v + f(n.r) * I)
+    else:
+        i = st.get("i", np.zeros_like(I))
+        i = i + dt / f(n.tau_syn) * (-i + f(n.w_in) * I)
+        st["i"] = i
+        v = v + dt / f(n.tau_mem) * (f(n.v_leak) - v + f(n.r) * i)
+    s = v > f(n.v_threshold)
+    st["v"] = np.where(s, np.broadcast_to(f(n.v_reset), v.shape), v)
+    return s
