@@ -14,7 +14,8 @@ not from nircompile's importer. Continuous-time neurons are stepped with forward
 Synapses: ``Affine`` ``W x + b``, ``Linear`` ``W x``, ``Scale`` ``s * x``, ``Conv2d``
 (PyTorch cross-correlation, float64), ``SumPool2d``/``AvgPool2d``, ``Flatten``, ``Delay`` of
 zero. Edges into a node are summed. Within a step nodes run in topological order; an edge
-that closes a loop delivers its source's value of the previous step. Nested graphs are
+that closes a loop delivers its source's value of the previous step (at step 0 the loop
+synapse applied to zero spikes, e.g. an Affine's bias). Nested graphs are
 inlined.
 """
 
@@ -111,10 +112,13 @@ def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4) -> dict[st
             if isinstance(n, nir.Input) and not preds[k]:
                 cur[k] = x
                 continue
-            ins = [cur[a] if (a, k) not in back else prev.get(a) for a in preds[k]]
-            ins = [v for v in ins if v is not None]
-            if not ins:   # only a loop input, first step: zeros of the node's own shape
-                ins = [np.zeros_like(prev.get(k, cur.get(next(iter(cur)))))]
+            fwd = [cur[a] for a in preds[k] if (a, k) not in back]
+            ins = list(fwd)
+            for a in preds[k]:
+                if (a, k) in back:
+                    if a not in prev:   # step 0: the loop synapse applied to zero spikes
+                        prev[a] = _synapse(nodes[a], np.zeros_like(fwd[0]))
+                    ins.append(prev[a])
             total = ins[0]
             for v in ins[1:]:
                 total = total + v
