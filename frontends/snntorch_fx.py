@@ -25,8 +25,18 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Concat, Conv2d, ConvTranspose2d,
-                           Flatten, Graph, GroupNorm, Input, Linear, Output)
+from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, AddConstant, AvgPool2d, BatchNorm2d,
+                           Concat, Conv2d, ConvTranspose2d, Flatten, Graph, GroupNorm, Input,
+                           Linear, LPPool2d, MaxPool2d, Output)
+
+#: at most this many problems are listed in one error message (the rest are counted)
+MAX_LISTED = 8
+_DROPOUTS = (nn.Dropout, nn.Dropout1d, nn.Dropout2d, nn.Dropout3d, nn.AlphaDropout,
+             nn.FeatureAlphaDropout)
+ONE_STEP_HINT = ("nircompile traces one timestep with the neuron state inside the modules: "
+                 "build the neurons with init_hidden=True and give the model "
+                 "`def step(self, x): return self.lif2(self.fc2(self.lif1(self.fc1(x))))` "
+                 "(no time loop, no mem arguments); nircompile runs the steps")
 
 
 class UnsupportedModel(UserError):
@@ -77,8 +87,8 @@ def _lif_from(m: snn.Leaky, path: str, problems: list[str]) -> LIF:
 
 def _module_node(m: nn.Module, path: str, problems: list[str]):
     """IR node for a leaf module, ``"identity"`` for pass-through, or None (unsupported)."""
-    if isinstance(m, nn.Identity) or (isinstance(m, nn.Dropout) and not m.training):
-        return "identity"
+    if isinstance(m, nn.Identity) or (isinstance(m, _DROPOUTS) and not m.training):
+        return "identity"  # dropout is the identity in eval mode
     if isinstance(m, nn.Conv2d):
         if m.padding_mode != "zeros" or isinstance(m.padding, str):
             if isinstance(m.padding, str) and m.padding == "valid":
@@ -101,11 +111,26 @@ def _module_node(m: nn.Module, path: str, problems: list[str]):
     if isinstance(m, nn.Linear):
         return Linear(weight=_np(m.weight), bias=_np(m.bias))
     if isinstance(m, nn.Flatten):
-        if m.start_dim != 1 or m.end_dim != -1:
-            problems.append(f"{path}: nn.Flatten(start_dim={m.start_dim}, end_dim={m.end_dim}) "
-                            "(supported: start_dim=1, end_dim=-1)")
+        return ("flatten", m.start_dim, m.end_dim)
+    if isinstance(m, nn.Unflatten):
+        return ("unflatten", m.dim, tuple(m.unflattened_size))
+    if isinstance(m, nn.MaxPool2d):
+        if m.ceil_mode or m.return_indices or _pair_of(m.dilation) != (1, 1):
+            problems.append(f"{path}: nn.MaxPool2d with ceil_mode/return_indices/dilation is "
+                            "not supported")
             return None
-        return Flatten()
+        return MaxPool2d(kernel_size=m.kernel_size,
+                         stride=m.stride if m.stride is not None else m.kernel_size,
+                         padding=m.padding)
+    if isinstance(m, nn.AdaptiveAvgPool2d):
+        return ("adaptive_avg", m.output_size)
+    if isinstance(m, nn.LPPool2d):
+        if float(m.norm_type) != 1.0 or m.ceil_mode:
+            problems.append(f"{path}: nn.LPPool2d(norm_type={m.norm_type}) is not linear "
+                            "(supported: norm_type=1, a sum pool)")
+            return None
+        k = m.kernel_size
+        return LPPool2d(kernel_size=k, stride=m.stride if m.stride is not None else k)
     if isinstance(m, nn.AvgPool2d):
         if m.ceil_mode or not m.count_include_pad or m.divisor_override:
             problems.append(f"{path}: nn.AvgPool2d with ceil_mode/count_include_pad=False/"
@@ -133,6 +158,10 @@ def _module_node(m: nn.Module, path: str, problems: list[str]):
         return _lif_from(m, path, problems)
     problems.append(f"{path}: {type(m).__module__}.{type(m).__name__} is not supported")
     return None
+
+
+def _pair_of(v) -> tuple[int, int]:
+    return (int(v[0]), int(v[1])) if isinstance(v, (tuple, list)) else (int(v), int(v))
 
 
 def _dim_arg(node: fx.Node, pos: int, name: str, default):
@@ -172,11 +201,79 @@ class _Translator:
                     "flow between layers; read membranes after the run instead)")
         return None
 
+    def _shape(self, name: str) -> tuple:
+        return self.graph.infer_shapes()[name]
+
+    def _reshape(self, src: str, new: tuple, where: str) -> str:
+        """``src`` reshaped (per sample) to ``new``: itself, a Flatten, or a problem."""
+        old = self._shape(src)
+        if tuple(new) == tuple(old):
+            return src
+        if len(new) == 1 and int(new[0]) == int(np.prod(old)):
+            return self.graph.add(self._name(where), Flatten(), [src])
+        self._fail(f"{where}: reshaping {old} to {tuple(new)} per sample is not supported "
+                   "(supported: flattening to one axis, or a reshape that keeps the shape)")
+
+    def _directive(self, where: str, ir: tuple, src: str) -> str:
+        shp = self._shape(src)
+        rank = len(shp) + 1  # with the batch axis
+        if ir[0] == "flatten":
+            start, end = (d % rank for d in ir[1:])
+            if start == 0:
+                self._fail(f"{where}: flattening the batch axis (start_dim=0) is not supported")
+            new = shp[:start - 1] + (int(np.prod(shp[start - 1:end])),) + shp[end:]
+            return self._reshape(src, new, where)
+        if ir[0] == "unflatten":
+            d = ir[1] % rank
+            if d == 0:
+                self._fail(f"{where}: unflattening the batch axis is not supported")
+            sizes = list(ir[2])
+            if -1 in sizes:
+                k = sizes.index(-1)
+                rest = int(np.prod([v for v in sizes if v != -1]))
+                sizes[k] = shp[d - 1] // max(rest, 1)
+            return self._reshape(src, shp[:d - 1] + tuple(sizes) + shp[d:], where)
+        if ir[0] == "adaptive_avg":
+            out = ir[1] if isinstance(ir[1], (tuple, list)) else (ir[1], ir[1])
+            if len(shp) != 3:
+                self._fail(f"{where}: AdaptiveAvgPool2d needs a (C, H, W) input, got {shp}")
+            out = tuple(shp[1 + a] if out[a] is None else int(out[a]) for a in (0, 1))
+            return self.graph.add(self._name(where), AdaptiveAvgPool2d(output_size=out), [src])
+        raise ValueError(ir[0])
+
+    def _view(self, node: fx.Node, sizes) -> str:
+        """``x.view(*sizes)`` / ``x.reshape(*sizes)`` with the batch size as ``x.size(0)``,
+        ``x.shape[0]`` or a leading ``-1``."""
+        (src,) = self._args(node, 0)
+        if len(sizes) == 1 and isinstance(sizes[0], (tuple, list, torch.Size)):
+            sizes = list(sizes[0])
+        shp = self._shape(src)
+        n = int(np.prod(shp))
+        sizes = list(sizes)
+        if not sizes:
+            self._fail(f"{node.name}: reshape to a scalar is not supported")
+        first = self.env.get(sizes[0]) if isinstance(sizes[0], fx.Node) else sizes[0]
+        rest = [self.env.get(v) if isinstance(v, fx.Node) else v for v in sizes[1:]]
+        if any(not isinstance(v, int) for v in rest):
+            self._fail(f"{node.name}: reshape sizes must be constants after the batch size")
+        if isinstance(first, _SizeRef) and first.dim == 0:
+            if -1 in rest:
+                k = rest.index(-1)
+                known = int(np.prod([v for v in rest if v != -1]))
+                rest[k] = n // max(known, 1)
+        elif first == -1 and -1 not in rest and int(np.prod(rest)) == n:
+            pass
+        else:
+            self._fail(f"{node.name}: reshape must keep the batch axis first (x.size(0), "
+                       "x.shape[0] or -1)")
+        return self._reshape(src, tuple(rest), node.name)
+
     def _fn_name(self, node: fx.Node) -> str:
         t = node.target
         return getattr(t, "__name__", str(t))
 
     def run(self) -> Graph:
+        self._check_one_step()
         for node in self.gm.graph.nodes:
             try:
                 self._visit(node)
@@ -184,10 +281,33 @@ class _Translator:
                 pass
         if self.problems:
             uniq = list(dict.fromkeys(self.problems))
+            listed = "; ".join(uniq[:MAX_LISTED])
+            more = f" (+{len(uniq) - MAX_LISTED} more)" if len(uniq) > MAX_LISTED else ""
             raise UnsupportedModel(
-                f"{len(uniq)} unsupported operation(s): " + "; ".join(uniq)
-                + ". Rewrite them with supported layers (README: 'Supported models').")
+                f"{len(uniq)} unsupported operation(s): {listed}{more}. Rewrite them with "
+                "supported layers (README: 'Supported models').")
         return self.graph
+
+    def _check_one_step(self) -> None:
+        """Refuse, with one message, a forward that loops over time or passes neuron state."""
+        calls: dict[str, int] = {}
+        stateful = None
+        for node in self.gm.graph.nodes:
+            if node.op != "call_module":
+                continue
+            mod = self.root.get_submodule(str(node.target))
+            if not isinstance(mod, snn.SpikingNeuron):
+                continue
+            path = self._path(str(node.target))
+            calls[path] = calls.get(path, 0) + 1
+            if (len(node.args) > 1 or node.kwargs) and stateful is None:
+                stateful = path
+        looped = [p for p, k in calls.items() if k > 1]
+        if looped or stateful:
+            what = (f"neuron {looped[0]} is called {calls[looped[0]]} times (a loop over "
+                    "time)" if looped else f"neuron {stateful} is called with its state")
+            raise UnsupportedModel(f"the model's forward runs several timesteps or passes "
+                                   f"neuron state: {what}; {ONE_STEP_HINT}")
 
     def _fail(self, msg: str):
         self.problems.append(msg)
@@ -222,6 +342,9 @@ class _Translator:
             if ir == "identity":
                 self.env[node] = src
                 return
+            if isinstance(ir, tuple):
+                self.env[node] = self._directive(path, ir, src)
+                return
             name = self._name(path)
             g.add(name, ir, [src])
             returns_pair = getattr(mod, "output", False) or not getattr(mod, "init_hidden", False)
@@ -249,6 +372,16 @@ class _Translator:
     def _function(self, node: fx.Node):
         g, fn, t = self.graph, self._fn_name(node), node.target
         base = self._name(node.name)
+        if t is getattr and node.args[1] == "shape":
+            self.env[node] = _SizeRef(None)
+            return
+        if t is operator.getitem and isinstance(self.env.get(node.args[0]), _SizeRef):
+            self.env[node] = _SizeRef(int(node.args[1]))
+            return
+        if t in (F.dropout, F.dropout2d, F.dropout1d, F.alpha_dropout) and not (
+                _dim_arg(node, 2, "training", False)):
+            self.env[node] = self._args(node, 0)[0]
+            return
         if t is operator.getitem:
             src = self.env.get(node.args[0])
             if isinstance(src, tuple) and len(src) == 2 and isinstance(src[0], str):
@@ -270,14 +403,35 @@ class _Translator:
         elif t in (operator.add, torch.add, operator.iadd):
             if node.kwargs.get("alpha", 1) != 1:
                 self._fail(f"{node.name}: torch.add with alpha != 1")
-            names = [self._ir(a) for a in node.args[:2]]
+            a, b = node.args[:2]
+            const = [v for v in (a, b) if isinstance(v, (int, float))]
+            if const and len(const) == 1:
+                (src,) = self._args(node, 1 if isinstance(a, (int, float)) else 0)
+                self.env[node] = g.add(base, AddConstant(value=np.asarray(
+                    float(const[0]), np.float32)), [src])
+                return
+            names = [self._ir(v) for v in (a, b)]
             if any(n is None for n in names):
-                self._fail(f"{node.name}: adding a constant to a tensor is not supported")
+                self._fail(f"{node.name}: adding this value to a tensor is not supported "
+                           "(supported: tensors of the model, or a Python number)")
             self.env[node] = g.add(base, Add(), names)
         elif t is torch.flatten:
-            if _dim_arg(node, 1, "start_dim", 0) != 1 or _dim_arg(node, 2, "end_dim", -1) != -1:
-                self._fail(f"{node.name}: torch.flatten must use start_dim=1, end_dim=-1")
-            self.env[node] = g.add(base, Flatten(), self._args(node, 0))
+            (src,) = self._args(node, 0)
+            self.env[node] = self._directive(node.name, ("flatten", _dim_arg(
+                node, 1, "start_dim", 0), _dim_arg(node, 2, "end_dim", -1)), src)
+        elif t is F.max_pool2d:
+            k = _dim_arg(node, 1, "kernel_size", None)
+            if _dim_arg(node, 5, "ceil_mode", False) or _dim_arg(node, 6, "return_indices",
+                                                                  False) or \
+                    _pair_of(_dim_arg(node, 4, "dilation", 1)) != (1, 1):
+                self._fail(f"{node.name}: F.max_pool2d with ceil_mode/return_indices/dilation")
+            pool = MaxPool2d(kernel_size=k, stride=_dim_arg(node, 2, "stride", None) or k,
+                             padding=_dim_arg(node, 3, "padding", 0))
+            self.env[node] = g.add(base, pool, self._args(node, 0))
+        elif t is F.adaptive_avg_pool2d:
+            (src,) = self._args(node, 0)
+            self.env[node] = self._directive(node.name, ("adaptive_avg", _dim_arg(
+                node, 1, "output_size", None)), src)
         elif t is F.conv2d:
             w = _np(self._attr(node.args[1]))
             b = _np(self._attr(_dim_arg(node, 2, "bias", None)))
@@ -303,10 +457,16 @@ class _Translator:
 
     def _method(self, node: fx.Node):
         m = node.target
-        if m == "flatten":
-            if _dim_arg(node, 1, "start_dim", 0) != 1 or _dim_arg(node, 2, "end_dim", -1) != -1:
-                self._fail(f"{node.name}: Tensor.flatten must use start_dim=1, end_dim=-1")
-            self.env[node] = self.graph.add(self._name(node.name), Flatten(), self._args(node, 0))
+        if m == "size":
+            self.env[node] = _SizeRef(_dim_arg(node, 1, "dim", None))
+        elif m == "flatten":
+            (src,) = self._args(node, 0)
+            self.env[node] = self._directive(node.name, ("flatten", _dim_arg(
+                node, 1, "start_dim", 0), _dim_arg(node, 2, "end_dim", -1)), src)
+        elif m in ("view", "reshape"):
+            self.env[node] = self._view(node, node.args[1:])
+        elif m in ("contiguous", "clone", "detach"):
+            self.env[node] = self._args(node, 0)[0]
         elif m in ("add", "__add__"):
             self.env[node] = self.graph.add(self._name(node.name), Add(), self._args(node, 0, 1))
         else:
@@ -331,6 +491,13 @@ class _MemRef:
     """The membrane output of LIF ``lif`` (allowed to exist, not to be consumed)."""
 
     lif: str
+
+
+@dataclass(frozen=True)
+class _SizeRef:
+    """``x.size(dim)`` / ``x.shape[dim]`` (``dim`` None: the whole size)."""
+
+    dim: int | None
 
 
 class _Skip(Exception):

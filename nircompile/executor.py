@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .ir import LIF, Graph, Output
+from .ir import LIF, Graph, Output, Readout
 
 
 def _t(a, device) -> torch.Tensor | None:
@@ -47,9 +47,11 @@ class FloatExecutor:
         for name, node in self.nodes.items():
             self.params[name] = {k: _t(v, self.device) for k, v in node.arrays().items()}
         self.mem: dict[str, torch.Tensor] = {}
+        self.readout_value: dict[str, torch.Tensor] = {}
 
     def reset(self) -> None:
         self.mem = {}
+        self.readout_value = {}
 
     @torch.no_grad()
     def step(self, x: torch.Tensor, keep: set[str] | None = None) -> dict[str, torch.Tensor]:
@@ -79,6 +81,9 @@ class FloatExecutor:
         return x
 
     def _op_Output(self, n, node, args, x):
+        (src,) = self.ins[n]
+        if isinstance(self.nodes[src], Readout):
+            return self.readout_value[src]  # a readout's value is its input, not its spikes
         return args[0]
 
     def _op_Conv2d(self, n, node, args, x):
@@ -104,6 +109,33 @@ class FloatExecutor:
     def _op_SumPool2d(self, n, node, args, x):
         return F.avg_pool2d(args[0], node.kernel_size, node.stride, node.padding,
                             divisor_override=1)
+
+    def _op_LPPool2d(self, n, node, args, x):
+        return F.lp_pool2d(args[0], float(node.norm_type), node.kernel_size, node.stride)
+
+    def _op_AdaptiveAvgPool2d(self, n, node, args, x):
+        return F.adaptive_avg_pool2d(args[0], node.output_size)
+
+    def _op_MaxPool2d(self, n, node, args, x):
+        return F.max_pool2d(args[0], node.kernel_size, node.stride, node.padding)
+
+    def _op_AddConstant(self, n, node, args, x):
+        return args[0] + self.params[n]["value"]
+
+    def _op_Relay(self, n, node, args, x):
+        return self._op_LIF(n, node, args, x)
+
+    def _op_Readout(self, n, node, args, x):
+        p = self.params[n]
+        cur = args[0]
+        for a in args[1:]:
+            cur = cur + a
+        if p.get("bias") is not None:
+            cur = cur + p["bias"]
+        prev = self.mem.get(n)
+        self.mem[n] = cur if prev is None else prev + cur
+        self.readout_value[n] = cur
+        return torch.zeros_like(cur)
 
     def _op_BatchNorm2d(self, n, node, args, x):
         p = self.params[n]

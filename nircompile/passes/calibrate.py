@@ -93,6 +93,19 @@ class _StatsExecutor(FloatExecutor):
         return out
 
 
+    def _op_Readout(self, n, node, args, x):
+        out = super()._op_Readout(n, node, args, x)
+        if self.want_lif:
+            cur = args[0]
+            for a in args[1:]:
+                cur = cur + a
+            mi = self._chan_max(self._sel(cur))
+            mm = self._chan_max(self._sel(self.mem[n]))
+            self.max_in[n] = mi if n not in self.max_in else torch.maximum(self.max_in[n], mi)
+            self.max_mem[n] = mm if n not in self.max_mem else torch.maximum(self.max_mem[n], mm)
+        return out
+
+
 def run_with_stats(graph: Graph, x: np.ndarray, timesteps: int, n_stats: int | None = None,
                    gn: bool = True, lif: bool = True) -> CalibRun:
     """Run ``graph`` on frames ``x`` ``[B, ...]``; statistics from the first ``n_stats``

@@ -22,8 +22,8 @@ import copy
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, SYNAPSE_TYPES, Add, Concat, Conv2d, ConvTranspose2d,
-                           Flatten, Graph, Input, Linear, Output)
+from nircompile.ir import (LIF, SYNAPSE_TYPES, AdaptiveAvgPool2d, Add, Concat, Conv2d,
+                           ConvTranspose2d, Flatten, Graph, Input, Linear, Output)
 
 SPIKE_SOURCES = (LIF, Input)
 
@@ -164,6 +164,16 @@ class LowerAdd:
             if any(isinstance(graph.node(i), Add) for i in ins):
                 continue  # next iteration
             cons = graph.consumers(a)
+            spikes = [i for i in ins if isinstance(graph.node(i), SPIKE_SOURCES)]
+            if spikes and len(spikes) < len(ins) and all(
+                    graph.node(i).is_synapse or i in spikes for i in ins):
+                # current + spikes (spiking ResNet): the spikes enter through identity groups
+                shapes = graph.infer_shapes()
+                new = []
+                for i in ins:
+                    new.append(_identity_group(graph, a, i, shapes[i]) if i in spikes else i)
+                graph.set_inputs(a, new)
+                ins = new
             if all(graph.node(i).is_synapse for i in ins):
                 for d in cons:
                     nd = graph.node(d)
@@ -177,6 +187,9 @@ class LowerAdd:
                 for d in cons:
                     nd = graph.node(d)
                     if isinstance(nd, Add):
+                        continue
+                    if isinstance(nd, Flatten):
+                        _split_flatten(graph, a, d, ins)
                         continue
                     if not nd.is_synapse or graph.inputs(d) != [a]:
                         raise UserError(f"{a}: a sum of spike tensors feeds {d} ({nd.op}); "
@@ -196,6 +209,40 @@ class LowerAdd:
                 graph.remove(a)
                 self.report["lowered"].append(a)
         return graph, True
+
+
+def _identity_group(graph: Graph, add: str, src: str, shape) -> str:
+    """A synapse group from ``src`` whose output equals its input (weight 1): a depthwise
+    1x1 convolution for ``(C, H, W)``, an identity matrix for ``(N,)``."""
+    name = graph.unique_name(f"{add}.identity[{src}]")
+    if len(shape) == 3:
+        c = shape[0]
+        node = Conv2d(weight=np.ones((c, 1, 1, 1), np.float32), groups=c)
+    elif len(shape) == 1:
+        node = Linear(weight=np.eye(shape[0], dtype=np.float32))
+    else:
+        raise UserError(f"{add}: a residual add of spikes of shape {shape} is not supported")
+    graph.add(name, node, [src])
+    return name
+
+
+def _split_flatten(graph: Graph, add: str, flat: str, srcs: list[str]) -> None:
+    """``Linear(Flatten(a + b))`` -> ``Linear(Flatten(a)) + Linear(Flatten(b))``."""
+    for lin in graph.consumers(flat):
+        ln = graph.node(lin)
+        if not isinstance(ln, Linear):
+            raise UserError(f"{add}: a sum of spike tensors is flattened into {lin} ({ln.op}); "
+                            "only a Linear may read it")
+        groups = []
+        for k, s in enumerate(srcs):
+            fl = graph.unique_name(f"{flat}[{s}]")
+            graph.add(fl, Flatten(), [s])
+            name = graph.unique_name(f"{lin}[{s}]")
+            graph.add(name, _group_copy(ln, bias=ln.bias if k == 0 else None), [fl])
+            groups.append(name)
+        _move_consumers_to_groups(graph, lin, groups)
+        graph.remove(lin)
+    graph.remove(flat)
 
 
 class AbsorbBias:
@@ -279,7 +326,8 @@ class FoldPoolIntoLinear:
         import torch.nn.functional as F
         changed = False
         shapes = graph.infer_shapes()
-        for pool in graph.of_type(*[t for t in SYNAPSE_TYPES if t.__name__.endswith("Pool2d")]):
+        pool_types = [t for t in SYNAPSE_TYPES if t.__name__.endswith("Pool2d")]
+        for pool in graph.of_type(*pool_types, AdaptiveAvgPool2d):
             cons = graph.consumers(pool)
             if len(cons) != 1 or not isinstance(graph.node(cons[0]), Flatten):
                 continue
@@ -292,8 +340,11 @@ class FoldPoolIntoLinear:
             c, h, w = shapes[src]
             _, ho, wo = shapes[pool]
             x0 = torch.zeros((1, c, h, w), dtype=torch.float64, requires_grad=True)
-            y = F.avg_pool2d(x0, node.kernel_size, node.stride, node.padding,
-                             divisor_override=1) * node.tap()
+            if isinstance(node, AdaptiveAvgPool2d):
+                y = F.adaptive_avg_pool2d(x0, node.output_size)
+            else:
+                y = F.avg_pool2d(x0, node.kernel_size, node.stride, node.padding,
+                                 divisor_override=1) * node.tap()
             for lin in lins:
                 wl = torch.as_tensor(graph.node(lin).weight, dtype=torch.float64)
                 v = wl.reshape(wl.shape[0], c, ho, wo)
@@ -319,7 +370,8 @@ class CheckLowered:
             raise UserError("the model cannot be lowered to populations and synapse groups: "
                             + "; ".join(problems[:5])
                             + ("" if len(problems) <= 5 else f" (+{len(problems) - 5} more)")
-                            + "; put a LIF between consecutive synapse layers")
+                            + " (README 'Supported models' lists the structures every target "
+                            "holds exactly)")
         return graph, False
 
 

@@ -2,8 +2,9 @@
 
 ``compile_graph`` runs, in this order (names as used by ``--stop-after`` / ``--dump-ir``)::
 
-    fold-batchnorm, fold-groupnorm, lower-concat, lower-add (to a fixed point), absorb-bias,
-    fold-pool-into-linear, check-lowered, quantize (unless quantize=False), check-limits
+    canonicalize, fold-batchnorm, fold-groupnorm, lower-maxpool, compose-pools,
+    fold-pool-into-linear, insert-readout, lower-concat, lower-add (to a fixed point),
+    absorb-bias, check-lowered, quantize (unless quantize=False), check-limits
 
 Calibration data (``docs/passes.md``): with ``calib`` frames ``[N, ...]`` the first
 ``max_calib_frames`` are used; with N >= 2 the last ``max(1, N // 4)`` of them are held out
@@ -37,9 +38,11 @@ from .limits import CheckLimits, load_profile
 from .lower import AbsorbBias, CheckLowered, FoldPoolIntoLinear, LowerAdd, LowerConcat
 from .manager import PassManager
 from .quantize import Quantize
+from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 
-LOWERING = ("fold-batchnorm", "fold-groupnorm", "lower-concat", "lower-add", "absorb-bias",
-            "fold-pool-into-linear", "check-lowered")
+LOWERING = ("canonicalize", "fold-batchnorm", "fold-groupnorm", "lower-maxpool",
+            "compose-pools", "fold-pool-into-linear", "insert-readout", "lower-concat",
+            "lower-add", "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
 
@@ -119,8 +122,9 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                         f"frames (full frames would cost ~{full_cost:.2e} MAC-steps, budget "
                         f"{calib_budget_macs:.2e}); statistics are approximate")
     gn = FoldGroupNorm(cal, held, timesteps, gn_estimator, calib_note=note)
-    passes = [FoldBatchNorm(), gn, LowerConcat(), LowerAdd(), AbsorbBias(),
-              FoldPoolIntoLinear(), CheckLowered()]
+    passes = [Canonicalize(), FoldBatchNorm(), gn, LowerMaxPool(), ComposePools(),
+              FoldPoolIntoLinear(), InsertReadout(), LowerConcat(), LowerAdd(), AbsorbBias(),
+              CheckLowered()]
     q = None
     if quantize:
         q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,
@@ -152,7 +156,9 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
         "groupnorm": pm.reports.get("fold-groupnorm"),
         "quantization": pm.reports.get("quantize"),
         "limits": pm.reports.get("check-limits"),
-        "lowering": {k: pm.reports.get(k) for k in ("lower-concat", "lower-add", "absorb-bias")},
+        "lowering": {k: pm.reports.get(k) for k in ("canonicalize", "lower-maxpool",
+                                                    "compose-pools", "insert-readout",
+                                                    "lower-concat", "lower-add", "absorb-bias")},
         "warnings": warnings,
         "seconds": round(time.perf_counter() - t0, 3),
     }

@@ -53,8 +53,8 @@ import time
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import (Conv2d, ConvTranspose2d, Graph, Input, LIFQuant,
-                           Linear, SumPool2d)
+from nircompile.ir import (LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant, Linear,
+                           Readout, Relay, SumPool2d)
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -212,15 +212,42 @@ class Quantize:
         self.report["seconds"] = round(time.perf_counter() - t0, 3)
         return graph, True
 
+    def _relay(self, graph: Graph, n: str) -> dict:
+        """Exact OR population, scale ``S = 2``: tap ``mant 2, exp 0``, ``vth_mant = 1``
+        (``theta = 64``, float threshold 0.5), ``dv = du = 4095``, zero reset. With ``count``
+        spikes in the window ``v = 128 * count`` (a zero ``v`` decays to 0, a spike resets
+        it), so ``s = v > 64 = (count >= 1)``, the max of the spikes."""
+        lif = graph.node(n)
+        for g in graph.inputs(n):
+            node = graph.node(g)
+            src = graph.node(group_source(graph, g))
+            if type(node) is not SumPool2d or not isinstance(src, LIF):
+                raise UserError(f"{n}: a relay population must read sum pools of spikes, "
+                                f"{g} is a {node.op} of {type(src).__name__}")
+            node.weight_mant, node.weight_exp = np.asarray(2, np.int64), 0
+        lif.quant = LIFQuant(du=4095, dv=4095, vth_mant=np.ones(1, np.int64),
+                             bias_mant=np.zeros(1, np.int64), bias_exp=0,
+                             scale=np.full(graph.infer_shapes()[n][0], 2.0))
+        return {"mode": "relay (exact OR)", "scale_min": 2.0, "scale_max": 2.0, "dv": 4095,
+                "headroom_v": float(V_MAX / 128), "headroom_u": None, "vth_mant_min": 1,
+                "vth_mant_max": 1, "bias_exp": 0,
+                "groups": {g: {"weight_exp": 0, "graded_input": False, "max_abs_mant": 2,
+                               "max_rel_error": 0.0} for g in graph.inputs(n)}}
+
     def _population(self, graph: Graph, n: str, shapes, st, L) -> dict:
         lif = graph.node(n)
+        if isinstance(lif, Relay):
+            return self._relay(graph, n)
+        readout = isinstance(lif, Readout)
         shape = shapes[n]
         C = shape[0]
         thr_raw = _per_channel(lif.threshold, shape)
+        if readout:  # never spikes: no threshold to resolve, only range
+            thr_raw = np.zeros(C)
         if np.any(thr_raw < 0):
             raise UserError(f"{n}: threshold {float(thr_raw.min()):g} is negative; the target's "
                             "threshold (vth_mant << 6) is unsigned: retrain with thresholds > 0")
-        if np.any(thr_raw == 0):
+        if np.any(thr_raw == 0) and not readout:
             self.warnings.append(f"{n}: threshold 0: the population fires whenever its "
                                  "membrane is positive (vth_mant = 0)")
         beta_raw = np.asarray(lif.beta, np.float64)
@@ -237,10 +264,13 @@ class Quantize:
         else:
             mmax = np.maximum(st["max_abs_mem"], thr)
             imax = st["max_abs_in"]
+        if readout:
+            mmax = np.maximum(mmax, 1e-12)
         cap = V_MAX / (self.headroom * 64 * mmax)
         with np.errstate(divide="ignore"):
             cap = np.minimum(cap, np.where(imax > 0, V_MAX / (self.headroom * 64 * imax), np.inf))
-            cap = np.minimum(cap, VTH_MAX / thr)
+            if not readout:
+                cap = np.minimum(cap, VTH_MAX / thr)
             cap = np.minimum(cap, np.where(bias != 0, BIAS_MANT_MAX * 2 ** BIAS_EXP_MAX /
                                            (64 * np.abs(bias)), np.inf))
         has_pool = any(isinstance(graph.node(g), SumPool2d) for g in groups)
@@ -296,6 +326,8 @@ class Quantize:
                        "max_abs_mant": int(np.max(np.abs(node.weight_mant))),
                        "max_rel_error": err}
         vth_float = S * thr_raw
+        if readout:  # the largest threshold: |v| stays below it by the calibrated headroom
+            vth_float = np.full(C, float(VTH_MAX))
         if np.any((thr_raw > 0) & (vth_float < 0.5)):
             ratio = float(np.max(mmax / thr))
             raise UserError(
@@ -311,6 +343,8 @@ class Quantize:
             vth = vth[:1]
         bmant, bexp = quantize_bias(64 * S * bias)
         dv, uniform = _dv(lif.beta)
+        if readout:
+            dv, uniform = 0, True  # an integrator: v keeps (4096 - 0) / 4096
         if not uniform:
             self.warnings.append(f"{n}: per-channel beta is not representable (one dv per "
                                  "population); using the mean beta")
