@@ -10,7 +10,8 @@ schedule of ``loihi2-sim``), with integer ONNX operators only, and is checked by
 * per population ``P`` (LIF name), state inputs ``P:u``, ``P:v`` (int32, the 24-bit current
   and voltage) and ``P:s`` (uint8, the spikes of the previous step), and the same three as
   outputs ``P:u_next``, ``P:v_next``, ``P:s_next``; start from zeros and feed the outputs back;
-* per graph Output ``O``, an output ``O`` (uint8 spikes of the population it reads).
+* per graph Output ``O``, an output ``O`` (uint8 spikes of the population it reads; for a
+  non-spiking readout population, its int32 membrane ``v``, see ``readout_values``).
 
 Operators: ``ConvInteger`` (uint8 spikes x int8 mantissas; also the pools, as depthwise
 convolutions with the constant tap, and the transposed convolutions, as a convolution of the
@@ -213,8 +214,9 @@ def build_model(graph, name: str = "nircompile_step"):
         b.op_to("Cast", [v], f"{pname}:v_next", to=TP.INT32)
         spikes[pname] = s
     for oname, lif in net.outputs.items():
-        b.op_to("Identity", [spikes[lif]], oname)
-        b.outputs.append(h.make_tensor_value_info(oname, TP.UINT8,
+        readout = lif in net.readouts  # a non-spiking readout outputs its membrane
+        b.op_to("Identity", [f"{lif}:v_next" if readout else spikes[lif]], oname)
+        b.outputs.append(h.make_tensor_value_info(oname, TP.INT32 if readout else TP.UINT8,
                                                   [bdim, *map(int, net.pops[lif].shape)]))
     g = h.make_graph(b.nodes, name, b.inputs, b.outputs, initializer=b.inits)
     model = h.make_model(g, opset_imports=[h.make_opsetid("", OPSET)],

@@ -18,7 +18,7 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
-                           Linear, Output, SumPool2d)
+                           Linear, Output, Readout, SumPool2d)
 
 SYNAPSES = (Conv2d, ConvTranspose2d, Linear, SumPool2d, AvgPool2d)
 V_MAX = 2 ** 23 - 1          #: |v| saturates here
@@ -97,6 +97,11 @@ class Network:
     outputs: dict[str, str]              # Output name -> LIF name
     blocks: dict[str, str] = field(default_factory=dict)
 
+    @property
+    def readouts(self) -> list[str]:
+        """Non-spiking output populations (:class:`Readout`): their value is ``v``."""
+        return [n for n, p in self.pops.items() if isinstance(p.node, Readout)]
+
     def groups_from(self, src: str) -> list[Group]:
         return [g for g in self.groups.values() if g.src == src]
 
@@ -118,6 +123,16 @@ def block_of(blocks: dict, name: str) -> str:
         if b:
             return b
     return parts[0]
+
+
+def readout_values(pop: Population, v: np.ndarray) -> np.ndarray:
+    """Per-step float value of a readout population from its integer ``v`` ``[T, B, ...]``:
+    the readout integrates (``dv = 0``), so step ``t`` added ``v[t] - v[t-1]``, which is
+    ``64 * S * (I[t] + bias)`` in the population scale ``S`` (per channel)."""
+    v = np.asarray(v, np.float64)
+    d = np.diff(v, axis=0, prepend=np.zeros_like(v[:1]))
+    S = np.asarray(pop.q.scale, np.float64).reshape((-1,) + (1,) * (len(pop.shape) - 1))
+    return (d / (64.0 * S)).astype(np.float32)
 
 
 def encode_input(x: np.ndarray, bits: int) -> np.ndarray:

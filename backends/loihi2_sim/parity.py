@@ -37,6 +37,37 @@ def _compare(graph, x, timesteps: int, sim_spikes, output_lifs, kp, device) -> d
     return fidelity_from(tally.result(), output_lifs, kp_pair)
 
 
+def readout_parity(graph, x, timesteps: int, sim_values: dict[str, np.ndarray],
+                   device: str = "cpu") -> dict:
+    """Non-spiking readouts: the float ``graph``'s Output values ``[T, B, ...]`` against the
+    simulator's per-step readout values (``readout_values``), per Output name:
+    ``max_abs_error`` and ``rel_error`` (max |error| over max |float value|),
+    ``sum_rel_error`` (the same for the readout summed over time), and
+    ``argmax_agreement``: the fraction of samples whose time-summed readout has the same
+    largest entry (the classification)."""
+    (inp,) = [graph.node(n) for n in graph.input_names()]
+    ex = FloatExecutor(graph, device)
+    xt = as_batch(x, inp.shape).to(ex.device)
+    names = [o for o in graph.output_names() if o in sim_values]
+    ref = {o: [] for o in names}
+    for _ in range(timesteps):
+        vals = ex.step(xt, keep=set(names))
+        for o in names:
+            ref[o].append(vals[o].cpu().numpy())
+    out = {}
+    for o in names:
+        r, q = np.stack(ref[o]).astype(np.float64), np.asarray(sim_values[o], np.float64)
+        err = float(np.max(np.abs(r - q))) if r.size else 0.0
+        span = float(np.max(np.abs(r))) if r.size else 0.0
+        rs, qs = r.sum(0).reshape(r.shape[1], -1), q.sum(0).reshape(q.shape[1], -1)
+        sspan = float(np.max(np.abs(rs))) if rs.size else 0.0
+        serr = float(np.max(np.abs(rs - qs))) if rs.size else 0.0
+        out[o] = {"max_abs_error": err, "rel_error": err / span if span else 0.0,
+                  "sum_rel_error": serr / sspan if sspan else 0.0,
+                  "argmax_agreement": float(np.mean(rs.argmax(1) == qs.argmax(1)))}
+    return out
+
+
 def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps: int,
                   output_lifs: list[str], threshold: float | None, device: str = "cpu") -> dict:
     """``sim_spikes``: aligned-equivalent trains ``[T, B, ...]`` of every population."""

@@ -75,6 +75,17 @@ def run(ctx: RunContext) -> int:
     window = {n: res.window(n) for n in net.pops}
     par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
                         getattr(args, "parity_threshold", None), device)
+    if net.readouts:
+        from .network import readout_values
+        from .parity import readout_parity
+        vals = {o: readout_values(net.pops[l], res.window(l, "vmem"))
+                for o, l in net.outputs.items() if l in net.readouts}
+        par["readouts"] = {
+            "method": "per-step readout value (v[t] - v[t-1]) / (64 S) against the float "
+                      "model's output",
+            "float_groupnorm": readout_parity(ctx.graph, ctx.x, T, vals, device)}
+        if folded is not None:
+            par["readouts"]["float_folded"] = readout_parity(folded, ctx.x, T, vals, device)
     ctx.report["parity"] = par
     ctx.report["outputs"] = {
         o: {"population": l, "shape": list(net.pops[l].shape),

@@ -1,0 +1,46 @@
+"""The public zoo (``tests/public_zoo``) through every target: one row per architecture.
+
+Prints, per model: its source, and for each target ``ok`` with its figure, or the one-line
+reason it failed; the last line is ``zoo: K/N cases through every target``. Timings per case
+are wall-clock on this machine (noisy when it is shared).
+
+    python benchmarks/zoo.py [--only NAME ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from public_zoo import CASES  # noqa: E402
+from public_zoo.runner import TARGETS, run_case  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="*", help="case names to run")
+    a = ap.parse_args()
+    cases = [c for c in CASES if not a.only or c.name in a.only]
+    table = Table(title="public zoo", show_lines=True)
+    for col in ("model", "source", *TARGETS, "s"):
+        table.add_column(col, overflow="fold")
+    passed = 0
+    for c in cases:
+        t0 = time.perf_counter()
+        res = run_case(c)
+        ok = all(res.get(t, (False, ""))[0] for t in TARGETS)
+        passed += ok
+        cells = [("ok: " if res[t][0] else "FAIL: ") + res[t][1] for t in TARGETS]
+        table.add_row(c.name, c.source, *cells, f"{time.perf_counter() - t0:.1f}")
+    Console(width=250).print(table)
+    print(f"zoo: {passed}/{len(cases)} cases through every target")
+
+
+if __name__ == "__main__":
+    main()

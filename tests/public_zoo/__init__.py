@@ -1,0 +1,66 @@
+"""Public zoo: spiking architectures reconstructed from public sources (issue 13).
+
+``CASES`` is the explicit registry (no filesystem scanning): one :class:`ZooCase` per
+architecture, with the source repository and path, the per-sample input shape, the weight
+gain (:func:`.common.scale_weights`) and the timesteps. :mod:`.runner` runs a case through
+every target; ``python benchmarks/zoo.py`` prints the table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from . import lava_dl, sinabs_examples, snntorch_tutorials, spikingjelly_models, tet_vgg
+
+
+@dataclass(frozen=True)
+class ZooCase:
+    name: str
+    cls: type
+    source: str            # repository/path
+    input_shape: tuple
+    gain: float = 3.0
+    timesteps: int = 4
+
+
+CASES: list[ZooCase] = [
+    ZooCase("snntorch-tutorial5-fcn", snntorch_tutorials.Tutorial5FCN,
+            "jeshraghian/snntorch docs/tutorials/tutorial_5.rst", (64,), 4.0),
+    ZooCase("snntorch-tutorial6-csnn", snntorch_tutorials.Tutorial6CSNN,
+            "jeshraghian/snntorch docs/tutorials/tutorial_6.rst", (1, 16, 16), 4.0),
+    ZooCase("snntorch-tutorial7-nmnist", snntorch_tutorials.Tutorial7NMNIST,
+            "jeshraghian/snntorch docs/tutorials/tutorial_7.rst", (2, 16, 16), 4.0),
+    ZooCase("snntorch-quickstart", snntorch_tutorials.Quickstart,
+            "jeshraghian/snntorch docs/quickstart.rst", (1, 8, 8), 4.0),
+    ZooCase("spikingjelly-plif-mnist", spikingjelly_models.PLIFMNISTNet,
+            "fangwei123456/spikingjelly spikingjelly/activation_based/model/parametric_lif_net.py",
+            (1, 16, 16), 4.0),
+    ZooCase("spikingjelly-plif-cifar10", spikingjelly_models.PLIFCIFAR10Net,
+            "fangwei123456/spikingjelly spikingjelly/activation_based/model/parametric_lif_net.py",
+            (3, 16, 16), 4.0),
+    ZooCase("spikingjelly-plif-dvsgesture", spikingjelly_models.PLIFDVSGestureNet,
+            "fangwei123456/spikingjelly spikingjelly/activation_based/model/parametric_lif_net.py",
+            (2, 32, 32), 4.0),
+    ZooCase("spikingjelly-conv-fashion-mnist", spikingjelly_models.ConvFashionMNIST,
+            "fangwei123456/spikingjelly spikingjelly/activation_based/examples/"
+            "conv_fashion_mnist.py", (1, 16, 16), 3.0),
+    ZooCase("spikingjelly-spiking-resnet18", spikingjelly_models.SpikingResNet18,
+            "fangwei123456/spikingjelly spikingjelly/activation_based/model/spiking_resnet.py",
+            (3, 32, 32), 3.0),
+    ZooCase("spikingjelly-sew-resnet18", spikingjelly_models.SEWResNet18,
+            "fangwei123456/spikingjelly spikingjelly/activation_based/model/sew_resnet.py",
+            (3, 32, 32), 3.0),
+    ZooCase("spikingjelly-spiking-vgg11-bn", spikingjelly_models.SpikingVGG11BN,
+            "fangwei123456/spikingjelly spikingjelly/activation_based/model/spiking_vgg.py",
+            (3, 32, 32), 4.0),
+    ZooCase("tet-vggsnn", tet_vgg.TETVGGSNN,
+            "brain-intelligence-lab/temporal_efficient_training models/VGG_models.py",
+            (2, 32, 32), 4.0),
+    ZooCase("lava-dl-pilotnet-lif", lava_dl.PilotNetLIF,
+            "lava-nc/lava-dl tutorials/lava/lib/dl/netx/pilotnet_snn/benchmark.ipynb",
+            (3, 66, 100), 4.0),
+    ZooCase("sinabs-synops-snn", sinabs_examples.SinabsSynopsSNN,
+            "synsense/sinabs docs/how_tos (synops_loss_snn)", (1, 28, 28), 3.0),
+    ZooCase("sinabs-weight-transfer-cnn", sinabs_examples.SinabsWeightTransferCNN,
+            "synsense/sinabs docs/tutorials/weight_transfer_mnist.ipynb", (1, 28, 28), 3.0),
+]

@@ -1,0 +1,148 @@
+"""Run one zoo case through every target; each result is ``(ok, one-line text)``.
+
+* ``float``: the float executor on the traced graph equals the module's own snnTorch forward,
+  bit for bit, on every output and step;
+* ``loihi2-sim``: the fast engine equals the reference engine bit for bit (spikes and ``v``
+  of every population); the text gives the spike agreement with the folded float graph
+  (mean over populations) and, for readouts, the relative error of the readout value;
+* ``loihi2``: the lowered network maps (cores used);
+* ``onnx``: onnxruntime's spikes (and readout membranes) equal the simulator's;
+* ``nir``: the folded float graph exports to NIR, imports back, and the imported graph's
+  spikes equal the folded graph's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import snntorch.utils as sutils
+import torch
+
+from nircompile.errors import UserError
+from nircompile.executor import run_float
+from nircompile.frontends.snntorch_fx import trace
+from nircompile.passes.pipelines import compile_graph
+
+from . import ZooCase
+from .common import scale_weights
+
+TARGETS = ("float", "loihi2-sim", "loihi2", "onnx", "nir")
+
+
+def _line(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def build(case: ZooCase, seed: int = 0):
+    model = scale_weights(case.cls(), case.gain, seed)
+    x = np.random.default_rng(seed).random((2,) + tuple(case.input_shape)).astype(np.float32)
+    return model, x
+
+
+def snntorch_outputs(model, x: np.ndarray, timesteps: int) -> list[np.ndarray]:
+    """The module's own forward, ``timesteps`` times from reset: ``[T, B, ...]``."""
+    sutils.reset(model)
+    outs = []
+    with torch.no_grad():
+        xt = torch.as_tensor(x)
+        for _ in range(timesteps):
+            outs.append(model(xt).numpy().copy())
+    sutils.reset(model)
+    return np.stack(outs)
+
+
+def run_case(case: ZooCase, targets=TARGETS) -> dict[str, tuple[bool, str]]:
+    res: dict[str, tuple[bool, str]] = {}
+    T = case.timesteps
+    model, x = build(case)
+    try:
+        g = trace(model, case.input_shape)
+    except UserError as exc:
+        return {t: (False, f"trace: {_line(exc)}") for t in targets}
+    ref = snntorch_outputs(model, x, T)
+    got = list(run_float(g, x, T).outputs.values())[0]
+    same = got.shape == ref.shape and np.array_equal(got, ref)
+    res["float"] = (same, "bit-exact vs snnTorch" if same else "differs from snnTorch")
+    try:
+        comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    except UserError as exc:
+        for t in targets[1:]:
+            res[t] = (False, _line(exc))
+        return res
+    q, folded = comp.graph, comp.folded_graph
+    if "loihi2-sim" in targets:
+        res["loihi2-sim"], sim = _sim(q, folded, x, T)
+    else:
+        sim = None
+    if "loihi2" in targets:
+        res["loihi2"] = _map(q, sim, T)
+    if "onnx" in targets:
+        res["onnx"] = _onnx(q, sim, x, T)
+    if "nir" in targets:
+        res["nir"] = _nir(folded, x, T)
+    return res
+
+
+def _sim(q, folded, x, T):
+    from nircompile.backends.loihi2_sim import build_network, readout_values, simulate
+    from nircompile.backends.loihi2_sim.parity import readout_parity
+    net = build_network(q)
+    fast = simulate(net, x, T, record_vmem=True)
+    refr = simulate(net, x, T, engine="reference", record_vmem=True)
+    exact = all(np.array_equal(fast.spikes[n], refr.spikes[n]) for n in net.pops) and all(
+        np.array_equal(fast.vmem[n], refr.vmem[n]) for n in net.pops)
+    if not exact:
+        return (False, "fast engine differs from the reference engine"), fast
+    fl = run_float(folded, x, T)
+    spiking = [n for n in net.pops if n not in net.readouts and n in fl.spikes]
+    agree = float(np.mean([(fl.spikes[n] == fast.spikes[n]).mean() for n in spiking]))
+    text = f"fast == reference; spike agreement {agree:.3f}"
+    if net.readouts:
+        vals = {o: readout_values(net.pops[lif], fast.vmem[lif])
+                for o, lif in net.outputs.items() if lif in net.readouts}
+        rp = readout_parity(folded, x, T, vals)
+        text += "; readout " + ", ".join(
+            f"argmax agreement {v['argmax_agreement']:.2f}, time-summed rel. error "
+            f"{v['sum_rel_error']:.3f}" for v in rp.values())
+    return (True, text), fast
+
+
+def _map(q, sim, T):
+    from nircompile.backends.loihi2_map import profile
+    from nircompile.backends.loihi2_map.mapper import map_network
+    from nircompile.backends.loihi2_map.network import from_graph
+    try:
+        net = from_graph(q)
+        rates = {n: float(sim.spikes[n].mean()) if sim is not None and n in sim.spikes else 0.1
+                 for n in net.pops}
+        m = map_network(net, profile.load("loihi2"), rates, "hala-point", T)
+    except UserError as exc:
+        return (False, _line(exc))
+    return (True, f"{m.n_cores} cores")
+
+
+def _onnx(q, sim, x, T):
+    from nircompile.backends.loihi2_sim import build_network
+    from nircompile.backends.onnx_export import build_model, run_onnx
+    try:
+        model = build_model(q)
+    except UserError as exc:
+        return (False, _line(exc))
+    spikes, vmem, _ = run_onnx(model, q, x, T)
+    net = build_network(q)
+    same = all(np.array_equal(spikes[n], sim.spikes[n]) for n in net.pops) and all(
+        np.array_equal(vmem[n], sim.vmem[n]) for n in net.readouts)
+    return (same, "onnxruntime == simulator" if same else "onnxruntime differs from simulator")
+
+
+def _nir(folded, x, T):
+    from nircompile.backends.nir_export import graph_to_nir
+    from nircompile.frontends.nir_import import nir_to_graph
+    try:
+        back = nir_to_graph(graph_to_nir(folded, T))
+    except (UserError, ValueError, KeyError, TypeError) as exc:
+        return (False, f"{type(exc).__name__}: {_line(exc)}")
+    a, b = run_float(folded, x, T), run_float(back, x, T)
+    common = [n for n in a.spikes if n in b.spikes]
+    same = bool(common) and all(np.array_equal(a.spikes[n], b.spikes[n]) for n in common)
+    return (same, "round trip: same spikes" if same else "round trip changes the spikes")
