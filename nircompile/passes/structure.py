@@ -87,8 +87,20 @@ class Canonicalize:
                             "or a per-channel constant folds into a bias")
         vc = per_c[:, 0]
         node = graph.node(src)
-        if (node.is_synapse and not isinstance(node, SumPool2d) and
-                graph.consumers(src) == [n]):
+        if (isinstance(node, SumPool2d) and node.padding == (0, 0)
+                and graph.consumers(src) == [n]):
+            inner = graph.inputs(src)[0]
+            if (graph.node(inner).is_synapse and not isinstance(graph.node(inner), SumPool2d)
+                    and graph.consumers(inner) == [src]):
+                # pool(z) + c = pool(z + c / taps): every window sums taps * (1 / taps) = 1
+                node = graph.node(inner)
+                vc = vc / (graph.node(src).tap() * np.prod(graph.node(src).kernel_size))
+                src_for_bias = inner
+            else:
+                src_for_bias = None
+        else:
+            src_for_bias = src if node.is_synapse and not isinstance(node, SumPool2d) else None
+        if src_for_bias is not None and graph.consumers(src) == [n]:
             node.bias = (_bias_of(node, shp[0]) + vc).astype(np.float32)
         elif isinstance(node, Add) and graph.consumers(src) == [n] and all(
                 graph.node(i).is_synapse and not isinstance(graph.node(i), SumPool2d)
