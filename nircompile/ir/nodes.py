@@ -403,7 +403,8 @@ class LIF(Node):
             except ValueError:
                 problems.append(f"{name} of shape {a.shape} does not broadcast to {in_shapes[0]}")
         rec = self.recurrent
-        if rec is not None and in_shapes:
+        # (a frontend may hold a placeholder that is not a Node until shapes are known)
+        if isinstance(rec, Node) and in_shapes:
             if not isinstance(rec, (Linear, Conv2d)):
                 problems.append(f"recurrent synapse must be Linear or Conv2d, got {rec.op}")
             else:
