@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from . import lava_dl, sinabs_examples, snntorch_tutorials, spikingjelly_models, tet_vgg
+from . import (lava_dl, sinabs_examples, snntorch_neurons, snntorch_tutorials,
+               spikingjelly_models, tet_vgg)
 
 
 @dataclass(frozen=True)
@@ -63,4 +64,16 @@ CASES: list[ZooCase] = [
             "synsense/sinabs docs/how_tos (synops_loss_snn)", (1, 28, 28), 3.0),
     ZooCase("sinabs-weight-transfer-cnn", sinabs_examples.SinabsWeightTransferCNN,
             "synsense/sinabs docs/tutorials/weight_transfer_mnist.ipynb", (1, 28, 28), 3.0),
+    ZooCase("snntorch-synaptic-doc", snntorch_neurons.SynapticDocNet,
+            "jeshraghian/snntorch snntorch/_neurons/synaptic.py", (32,), 4.0, 6),
+    ZooCase("snntorch-rleaky-doc", snntorch_neurons.RLeakyDocNet,
+            "jeshraghian/snntorch snntorch/_neurons/rleaky.py", (32,), 4.0, 6),
+    ZooCase("snntorch-rsynaptic-doc", snntorch_neurons.RSynapticDocNet,
+            "jeshraghian/snntorch snntorch/_neurons/rsynaptic.py", (32,), 4.0, 6),
+    ZooCase("snntorch-conv-rleaky", snntorch_neurons.ConvRLeakyNet,
+            "jeshraghian/snntorch snntorch/_neurons/rleaky.py", (2, 8, 8), 4.0, 6),
+    ZooCase("nir-paper-braille-rsnn", snntorch_neurons.NIRPaperBrailleRSNN,
+            "neuromorphs/NIR paper/03_rnn/export_snntorch.py", (12,), 4.0, 6),
+    ZooCase("nir-paper-scnn", snntorch_neurons.NIRPaperSCNN,
+            "neuromorphs/NIR paper/02_cnn/mnist_sinabs_to_nir.py", (2, 34, 34), 4.0, 6),
 ]
