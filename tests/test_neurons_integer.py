@@ -59,6 +59,13 @@ def test_integer_targets(case):
     spk, _, _ = run_onnx(build_model(q), q, x, T)
     for n in spk:
         np.testing.assert_array_equal(spk[n], ref.spikes[n], err_msg=n)
+    # the compiled bundle rebuilds a graph that simulates bit for bit like this one
+    import tempfile
+
+    from nircompile.backends.loihi2_sim import load_bundle, write_bundle
+    with tempfile.TemporaryDirectory() as d:
+        write_bundle(q, d)
+        _same(ref, simulate(load_bundle(d), x, T, engine="reference", record_vmem=True))
     # loihi2 maps (the recurrent group is one more group into its population)
     net = from_graph(q)
     m = map_network(net, profmod.load("loihi2"), {p.name: 0.1 for p in net.mapped()},
@@ -76,3 +83,21 @@ def test_quantized_spikes_track_float(case):
     s = simulate(res.graph, x, T).spikes
     agree = np.mean([np.mean(f[n] == s[n]) for n in f])
     assert agree > 0.9, agree
+
+
+@pytest.mark.parametrize("target", ["loihi2-sim", "loihi2", "onnx", "nir"])
+def test_cli_every_target_on_a_recurrent_synaptic_model(target, tmp_path):
+    import json
+
+    import torch
+    from conftest import save_checkpoint
+
+    from nircompile.cli import main
+    from public_zoo.snntorch_neurons import RSynapticDocNet
+    torch.manual_seed(0)
+    ck = save_checkpoint(RSynapticDocNet().eval(), tmp_path / "m.pt", (32,), 6,
+                         arch="public_zoo.snntorch_neurons:RSynapticDocNet")
+    out = tmp_path / "out"
+    assert main([str(ck), "--target", target, "-o", str(out)]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["target"] == target

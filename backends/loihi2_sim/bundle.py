@@ -50,8 +50,14 @@ def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
             "start_offset": int(p.start_offset), "synapse_groups": list(p.groups),
             "block": net.block_of(n),
         })
+        if getattr(q, "bias_to_u", False):
+            pops[-1]["bias_to_u"] = True          # docs/semantics.md: bias added to u
+        if not getattr(p.node, "reset_delay", True):
+            pops[-1]["reset_delay"] = False       # immediate reset
     flat_of = {}
-    for gname in net.groups:
+    for gname, grp in net.groups.items():
+        if grp.recurrent:
+            continue
         src = graph.inputs(gname)[0]
         if isinstance(graph.node(src), Flatten):
             flat_of[gname] = src
@@ -66,6 +72,8 @@ def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
                           "shape": list(np.shape(node.weight_mant))},
                "weight_exp": int(node.weight_exp), "delay": int(node.delay or 0),
                "graded_input": g.graded, "block": net.block_of(gname)}
+        if g.recurrent:
+            row["recurrent"] = True   # reads its own population's spikes of the previous step
         if isinstance(node, (Conv2d, ConvTranspose2d)):
             row.update(kernel=list(np.shape(node.weight_mant)[2:]), stride=list(node.stride),
                        padding=list(node.padding), dilation=list(node.dilation),
@@ -147,6 +155,7 @@ def load_bundle(path) -> Graph:
                              encoding_bits=int(inp["encoding"]["bits"])))
     groups = {r["name"]: r for r in doc["synapse_groups"]}
     for p in doc["populations"]:
+        recurrent = None
         for gname in p["synapse_groups"]:
             r = groups[gname]
             wm = arrays[r["weight"]["key"]].astype(np.int8).reshape(r["weight"]["shape"])
@@ -169,6 +178,9 @@ def load_bundle(path) -> Graph:
                            **common)
             else:
                 raise UserError(f"bundle synapse group {gname}: unknown kind {kind!r}")
+            if r.get("recurrent"):
+                recurrent = node
+                continue
             src = r["source"]
             if r.get("flatten"):
                 if r["flatten"] not in g:
@@ -179,15 +191,19 @@ def load_bundle(path) -> Graph:
         scale = arrays[p["scale"]].astype(np.float32)
         q = LIFQuant(du=int(p["du"]), dv=int(p["dv"]), vth_mant=vth,
                      bias_mant=arrays[p["bias_mant"]].astype(np.int64),
-                     bias_exp=int(p["bias_exp"]), scale=scale)
+                     bias_exp=int(p["bias_exp"]), scale=scale,
+                     bias_to_u=bool(p.get("bias_to_u", False)))
         c = p["shape"][0]
         bc = (-1,) + (1,) * (len(p["shape"]) - 1)
         thr = (vth / np.maximum(scale, 1e-30)).astype(np.float32)
         g.add(p["name"], LIF(beta=np.float32(1 - int(p["dv"]) / 4096),
                              threshold=thr.reshape(bc) if thr.size == c else
                              np.float32(thr.reshape(-1)[0]),
-                             reset=p["reset"], quant=q, start_offset=int(p["start_offset"])),
-              p["synapse_groups"])
+                             reset=p["reset"], quant=q, start_offset=int(p["start_offset"]),
+                             alpha=None if int(p["du"]) == 4095 else
+                             np.float32((4095 - int(p["du"])) / 4096),
+                             recurrent=recurrent, reset_delay=bool(p.get("reset_delay", True))),
+              [n for n in p["synapse_groups"] if not groups[n].get("recurrent")])
     for o in doc["outputs"]:
         g.add(o["name"], Output(), [o["population"]])
     g.check()
