@@ -1,8 +1,9 @@
 """``--target nir``: write the float network as a standard NIR file (``OUTDIR/model.nir``).
 
-The exported graph is the *folded* float graph (BatchNorm/GroupNorm folded, concatenations
-lowered), so every population is one NIR neuron node and every synapse group one edge into it
-(NIR sums the edges that enter a node). The file loads with ``nir.read`` (type checking on).
+The exported graph is the float graph with BatchNorm folded (GroupNorm: the calibrated fold
+of the compile passes) and none of the chip's lowering: pooling feeding a conv, pool ->
+flatten -> linear and recurrence stay as written. Add nodes become summed edges, channel
+concatenations feeding a conv are split per part. The file loads with ``nir.read`` (type checking on).
 
 Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
 
@@ -10,6 +11,9 @@ Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
   ``dt = 1e-4``, ``tau = dt / (1 - beta)``, ``r = tau / dt``, ``v_leak = 0``, ``v_reset = 0``;
   ``beta == 1`` everywhere -> ``nir.IF`` with ``r = 1``. Parameters are written per neuron
   (the population's full shape), as NIR's type checking requires.
+* ``LIF`` with a synaptic current (``alpha``) -> ``nir.CubaLIF`` (``tau_syn = dt/(1-alpha)``,
+  ``w_in = tau_syn/dt``); a ``recurrent`` synapse -> a node ``<lif>.recurrent`` with the loop
+  edges ``lif -> <lif>.recurrent -> lif``; ``reset_delay=False`` -> metadata.
 * A LIF's folded ``bias`` becomes the bias of its first bias-free Conv2d/Linear input (NIR
   Affine for a Linear), which is exact; if it has none, ``v_leak = bias / (1 - beta)``.
 * ``Conv2d`` -> ``nir.Conv2d``; ``Linear`` -> ``nir.Linear`` / ``nir.Affine``; ``Flatten`` ->

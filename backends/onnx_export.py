@@ -90,8 +90,8 @@ class _Builder:
         m = self.op("Mod", [x, k], fmod=0)            # in [0, 2**-e): floor remainder
         return self.op("Div", [self.op("Sub", [x, m]), k])  # exact division
 
-    def decay(self, x: str, f: int) -> str:
-        """``sign(x) * ((|x| * f) >> 12)`` on int64."""
+    def decay(self, x: str, f) -> str:
+        """``sign(x) * ((|x| * f) >> 12)`` on int64 (``f``: int, or per channel)."""
         ab = self.op("Mul", [self.op("Abs", [x]), self.const(f, np.int64)])
         q = self.op("Div", [ab, self.const(4096, np.int64)])   # non-negative: floor
         return self.op("Mul", [q, self.op("Sign", [x])])
@@ -196,7 +196,11 @@ def build_model(graph, name: str = "nircompile_step"):
         delayed = bool(getattr(pop.node, "reset_delay", True))
         theta_c = b.const(theta, np.int64)
         # u = wrap24(decay(u, 4096 - (du + 1)) + (a << 6) [+ bias])
-        pre_u = b.op("Add", [b.decay(u_prev, 4096 - (int(q.du) + 1)),
+        fu = (4096 - (pop.channel_param(q.du) + 1)).reshape(bc)
+        fv = (4096 - pop.channel_param(q.dv)).reshape(bc)
+        fu = int(fu.reshape(-1)[0]) if np.all(fu == fu.reshape(-1)[0]) else fu
+        fv = int(fv.reshape(-1)[0]) if np.all(fv == fv.reshape(-1)[0]) else fv
+        pre_u = b.op("Add", [b.decay(u_prev, fu),
                              b.op("Mul", [a, b.const(64, np.int64)])])
         if to_u:
             pre_u = b.op("Add", [pre_u, b.const(bias, np.int64)])
@@ -204,7 +208,7 @@ def build_model(graph, name: str = "nircompile_step"):
         u = b.op("Sub", [b.op("Mod", [b.op("Add", [pre_u, half]),
                                       b.const(2 ** 24, np.int64)], fmod=0), half])
         # v = clamp(decay(v, 4096 - dv) + u [+ bias] [- theta * r], +-V_MAX)
-        pre_v = b.op("Add", [b.decay(v_prev, 4096 - int(q.dv)), u])
+        pre_v = b.op("Add", [b.decay(v_prev, fv), u])
         if not to_u:
             pre_v = b.op("Add", [pre_v, b.const(bias, np.int64)])
         # r: the previous spike (delayed reset) or v_prev > theta (immediate reset)

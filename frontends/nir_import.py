@@ -14,11 +14,19 @@ SumPool2d      SumPool2d;  AvgPool2d -> AvgPool2d (count_include_pad=True)
 Flatten        Flatten (only a flatten of the whole per-sample shape)
 LIF            LIF, zero reset (or subtract when nircompile wrote it, metadata)
 IF             LIF with beta = 1
-CubaLIF        LIF, only when the synaptic current has no memory (``tau_syn == dt``)
+CubaLIF        LIF with ``alpha = 1 - dt/tau_syn`` (snnTorch ``Synaptic``; ``tau_syn == dt``:
+               no current memory, a plain LIF); ``v_leak`` with a current memory: error
+N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Scale ``W``: the LIF's
+               ``recurrent`` synapse (previous step's spikes); other loops: error
+NIRGraph       nested graphs are inlined (names ``sub.node``; snnTorch's RLeaky export)
 Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
 Delay          zero delay: identity; non-zero: error (the IR's float semantics has no delays)
 LI, I, CubaLI  error: their output is a membrane value; IR populations output spikes
 =============  ===============================================================================
+
+A neuron in snnTorch's export convention (``r = tau/dt``, ``v_reset = 0``) without
+nircompile's ``nircompile.reset`` metadata adds a warning to the load (``source["warnings"]``):
+snnTorch writes that reset-to-zero form also for its default subtract reset.
 
 Several edges into one NIR node are summed: into a neuron they become the population's input
 synapse groups, into any other node an explicit Add node ``<name>.sum`` is inserted.

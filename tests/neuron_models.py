@@ -93,6 +93,7 @@ CASES = {
     "no_reset_delay": (no_reset_delay, False),
     "synaptic_no_reset_delay": (synaptic_no_reset_delay, True),
     "per_channel_beta": (per_channel_beta, True),
+    "per_neuron_beta": (per_channel_beta, False),
 }
 
 

@@ -42,7 +42,11 @@ def test_integer_targets(case):
         assert lif1.recurrent.weight_mant is not None
         assert "lif1.recurrent" in build_network(q).groups
     if lif1.alpha is not None:
-        assert lif1.quant.du < 4095
+        assert np.all(np.asarray(lif1.quant.du) < 4095)
+    if np.size(graph.node("lif1").beta) > 1:    # per channel / per neuron: one dv each
+        dv = np.asarray(lif1.quant.dv)
+        assert dv.shape == (lif1.quant.vth_mant.size if lif1.quant.vth_mant.size > 1 else
+                            dv.size,) and len(np.unique(dv)) > 1
     ref = simulate(q, x, T, engine="reference", record_vmem=True)
     fast = simulate(q, x, T, record_vmem=True)
     _same(ref, fast)

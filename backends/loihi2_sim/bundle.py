@@ -31,6 +31,16 @@ _LAYOUT = {
 }
 
 
+def _decay_json(d):
+    """A decay constant for network.json: an int, or a list per channel."""
+    a = np.asarray(d, np.int64).reshape(-1)
+    return int(a[0]) if a.size == 1 else [int(v) for v in a]
+
+
+def _decay_arr(d):
+    return int(d) if not isinstance(d, list) else np.asarray(d, np.int64)
+
+
 def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
     """``(network.json content, weights.npz arrays)``."""
     net = build_network(graph)
@@ -44,7 +54,7 @@ def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
         arrays[f"{key}.scale"] = np.asarray(q.scale, np.float32).reshape(-1)
         pops.append({
             "name": n, "shape": list(p.shape), "neurons": int(np.prod(p.shape)),
-            "du": int(q.du), "dv": int(q.dv), "vth_mant": f"{key}.vth_mant",
+            "du": _decay_json(q.du), "dv": _decay_json(q.dv), "vth_mant": f"{key}.vth_mant",
             "bias_mant": f"{key}.bias_mant", "bias_exp": int(q.bias_exp),
             "scale": f"{key}.scale", "reset": p.node.reset,
             "start_offset": int(p.start_offset), "synapse_groups": list(p.groups),
@@ -189,19 +199,22 @@ def load_bundle(path) -> Graph:
             g.add(gname, node, [src])
         vth = arrays[p["vth_mant"]].astype(np.int64)
         scale = arrays[p["scale"]].astype(np.float32)
-        q = LIFQuant(du=int(p["du"]), dv=int(p["dv"]), vth_mant=vth,
+        du, dv = _decay_arr(p["du"]), _decay_arr(p["dv"])
+        q = LIFQuant(du=du, dv=dv, vth_mant=vth,
                      bias_mant=arrays[p["bias_mant"]].astype(np.int64),
                      bias_exp=int(p["bias_exp"]), scale=scale,
                      bias_to_u=bool(p.get("bias_to_u", False)))
         c = p["shape"][0]
         bc = (-1,) + (1,) * (len(p["shape"]) - 1)
         thr = (vth / np.maximum(scale, 1e-30)).astype(np.float32)
-        g.add(p["name"], LIF(beta=np.float32(1 - int(p["dv"]) / 4096),
+        beta = np.asarray(1 - np.asarray(dv, np.float64) / 4096, np.float32)
+        alpha = np.asarray((4095 - np.asarray(du, np.float64)) / 4096, np.float32)
+        g.add(p["name"], LIF(beta=beta.reshape(bc) if beta.size > 1 else beta.reshape(()),
                              threshold=thr.reshape(bc) if thr.size == c else
                              np.float32(thr.reshape(-1)[0]),
                              reset=p["reset"], quant=q, start_offset=int(p["start_offset"]),
-                             alpha=None if int(p["du"]) == 4095 else
-                             np.float32((4095 - int(p["du"])) / 4096),
+                             alpha=None if np.all(np.asarray(du) == 4095) else
+                             (alpha.reshape(bc) if alpha.size > 1 else alpha.reshape(())),
                              recurrent=recurrent, reset_delay=bool(p.get("reset_delay", True))),
               [n for n in p["synapse_groups"] if not groups[n].get("recurrent")])
     for o in doc["outputs"]:

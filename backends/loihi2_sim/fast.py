@@ -345,7 +345,9 @@ class GroupKernel:
         return info
 
 
-def _decay_t(x: torch.Tensor, f: int) -> torch.Tensor:
+def _decay_t(x: torch.Tensor, f) -> torch.Tensor:
+    if torch.is_tensor(f):
+        f = f.to(x.device)       # per channel: the last axis (channels-last)
     ax = x.abs()
     r = (ax * f) >> 12
     return torch.where(x < 0, -r, r)
@@ -390,11 +392,26 @@ class FastSimulator:
                 "bias": torch.as_tensor(bias, dtype=torch.int64),
                 "theta32": torch.as_tensor(theta, dtype=torch.int32),
                 "bias32": torch.as_tensor(bias, dtype=torch.int32),
-                "fu": 4096 - (int(q.du) + 1), "fv": 4096 - int(q.dv),
+                **self._decays(p),
                 "narrow": 64 * bound_a + 2 ** 23 < 2 ** 31,
             }
 
     # -- helpers ------------------------------------------------------------------------------
+    @staticmethod
+    def _decays(p) -> dict:
+        """``fu``/``fv`` decay factors: ints, or ``(C,)`` int64 tensors for per-channel
+        ``du``/``dv`` (those populations run the torch neuron update)."""
+        out = {}
+        for key, d, off in (("fu", p.q.du, 1), ("fv", p.q.dv, 0)):
+            a = np.asarray(d, np.int64).reshape(-1)
+            if a.size == 1:
+                out[key] = 4096 - (int(a[0]) + off)
+            else:
+                out[key] = torch.as_tensor(4096 - (p.channel_param(a) + off), dtype=torch.int64)
+        out["keep_u"] = bool(np.any(np.asarray(out["fu"]) != 0))
+        out["per_channel"] = not isinstance(out["fu"], int) or not isinstance(out["fv"], int)
+        return out
+
     @staticmethod
     def _nhwc_shape(shape):
         return (shape[1], shape[2], shape[0]) if len(shape) == 3 else tuple(shape)
@@ -414,7 +431,8 @@ class FastSimulator:
         s_out = torch.empty_like(v, dtype=torch.int8)
         npix = v.numel() // C
         # bias into u / immediate reset (docs/semantics.md) run in the torch update below
-        plain = not getattr(p.q, "bias_to_u", False) and getattr(p.node, "reset_delay", True)
+        plain = not getattr(p.q, "bias_to_u", False) and getattr(p.node, "reset_delay", True) \
+            and not prm["per_channel"]
         if plain and self.lib is not None and all(a.dtype in (torch.int32, torch.float32)
                                                   for a in As):
             pix = torch.empty(npix, dtype=torch.int32)
@@ -471,11 +489,11 @@ class FastSimulator:
             pre_u = a * 64
             if to_u:
                 pre_u += bias
-            if prm["fu"] != 0 and u is not None:
+            if prm["keep_u"] and u is not None:
                 pre_u += _decay_t(u.to(torch.int64), prm["fu"])
             uu = ((pre_u + 2 ** 23) & (2 ** 24 - 1)) - 2 ** 23
             wr = int((uu != pre_u).sum())
-            st["u"] = uu.to(torch.int32) if prm["fu"] != 0 else None
+            st["u"] = uu.to(torch.int32) if prm["keep_u"] else None
             pv = _decay_t(v.to(torch.int64), prm["fv"]) + uu + (0 if to_u else bias)
             if p.node.reset == "subtract":
                 if r is not None:

@@ -147,9 +147,11 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
             to_u = bool(getattr(qz, "bias_to_u", False))
             delayed = bool(getattr(p.node, "reset_delay", True))
             r = s_prev if delayed else (v > theta).astype(np.int64)
-            pre_u = decay(u, 4096 - (int(qz.du) + 1)) + (a << 6) + (bias if to_u else 0)
+            fu = (4096 - (p.channel_param(qz.du) + 1)).reshape(bc)   # per channel or shared
+            fv = (4096 - p.channel_param(qz.dv)).reshape(bc)
+            pre_u = decay(u, fu) + (a << 6) + (bias if to_u else 0)
             u = wrap24(pre_u)
-            pre_v = decay(v, 4096 - int(qz.dv)) + u + (0 if to_u else bias)
+            pre_v = decay(v, fv) + u + (0 if to_u else bias)
             if p.node.reset == "subtract":
                 pre_v = pre_v - theta * r
             v = np.clip(pre_v, -V_MAX, V_MAX)

@@ -314,7 +314,9 @@ class LIFQuant:
     """Fixed-point parameters of a LIF population (``docs/semantics.md``).
 
     ``du`` (0..4095, 12 bit) and ``dv`` (0..4095) are decay constants: the current keeps
-    ``(4096 - (du + 1)) / 4096`` and the voltage ``(4096 - dv) / 4096`` per step.
+    ``(4096 - (du + 1)) / 4096`` and the voltage ``(4096 - dv) / 4096`` per step; an int, or
+    a ``(C,)`` int64 array when the float decay differs per channel (bit for bit the same
+    as one Lava LIF process per distinct ``(du, dv)``, sharing the synapse mantissas).
     ``vth_mant`` (0..2**17 - 1, per channel, shape ``(C,)`` or ``(1,)``): threshold
     ``theta = vth_mant << 6``. ``bias_mant`` (-4096..4095, shape ``(C,)`` or ``(1,)``),
     ``bias_exp`` (0..7): bias ``b = bias_mant << bias_exp`` added to ``v`` each step.

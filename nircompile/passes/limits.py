@@ -221,9 +221,10 @@ def check_limits(graph: Graph, profile: Profile) -> tuple[list[dict], dict]:
                     f"{n}: bias_exp {q.bias_exp} outside 0..{P['bias_exp_max']}")
             dmax = 2 ** int(P["decay_bits"]) - 1
             for k in ("du", "dv"):
-                if not 0 <= getattr(q, k) <= dmax:
-                    add(n, "decay_bits", int(getattr(q, k)), dmax,
-                        f"{n}: {k} {getattr(q, k)} outside 0..{dmax}")
+                d = np.asarray(getattr(q, k))
+                if d.size and not (0 <= d.min() and d.max() <= dmax):
+                    add(n, "decay_bits", int(d.max()), dmax,
+                        f"{n}: {k} {d.min()}..{d.max()} outside 0..{dmax}")
         for g in groups:
             node = graph.node(g)
             if node.delay > P["max_delay"] or node.delay >= 2 ** int(P["delay_bits"]):

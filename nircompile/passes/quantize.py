@@ -144,18 +144,33 @@ def _channels_rounded_to_zero(node, target: np.ndarray, mant: np.ndarray) -> lis
     return [int(c) for c in np.flatnonzero(np.any(t != 0, axis=1) & np.all(m == 0, axis=1))]
 
 
-def _dv(beta) -> tuple[int, bool]:
-    b = np.clip(np.asarray(beta, np.float64), 0.0, 1.0)
-    uniform = bool(np.all(b == b.flat[0])) if b.size else True
-    return int(np.clip(np.rint((1.0 - float(b.mean())) * 4096), 0, 4095)), uniform
+def _decay_const(x, shape, to_int):
+    """A decay constant per population (int) or, when the float parameter differs between
+    channels but is constant within each, per channel (``(C,)`` int64 array); the flag says
+    whether a per-pixel parameter had to be averaged."""
+    a = np.clip(np.asarray(x, np.float64), 0.0, 1.0)
+    if a.size <= 1 or np.all(a == a.flat[0]):
+        return int(to_int(float(a.flat[0]) if a.size else 0.0)), False
+    full = np.broadcast_to(a, shape).reshape(shape[0], -1)
+    if np.all(full == full[:, :1]):
+        return np.array([to_int(float(v)) for v in full[:, 0]], np.int64), False
+    return int(to_int(float(a.mean()))), True
 
 
-def _du(alpha) -> tuple[int, bool, bool]:
-    """``du`` with ``(4096 - (du + 1)) / 4096 ~ alpha`` (0..4095), uniformity, clipped."""
-    a = np.clip(np.asarray(alpha, np.float64), 0.0, 1.0)
-    uniform = bool(np.all(a == a.flat[0])) if a.size else True
-    du = int(np.rint(4095 - float(a.mean()) * 4096))
-    return int(np.clip(du, 0, 4095)), uniform, du < 0
+def _dv(beta, shape) -> tuple[int | np.ndarray, bool]:
+    """``dv = round((1 - beta) * 4096)`` (0..4095), per channel where beta is; averaged?"""
+    return _decay_const(beta, shape, lambda b: np.clip(np.rint((1.0 - b) * 4096), 0, 4095))
+
+
+def _du(alpha, shape) -> tuple[int | np.ndarray, bool, bool]:
+    """``du`` with ``(4096 - (du + 1)) / 4096 ~ alpha`` (0..4095); averaged?; clipped?"""
+    raw, avg = _decay_const(alpha, shape, lambda a: np.rint(4095 - a * 4096))
+    return np.clip(raw, 0, 4095) if isinstance(raw, np.ndarray) else int(np.clip(raw, 0, 4095)), \
+        avg, bool(np.any(np.asarray(raw) < 0))
+
+
+def _jsonable(d):
+    return d.tolist() if isinstance(d, np.ndarray) else d
 
 
 class Quantize:
@@ -367,18 +382,18 @@ class Quantize:
         if mode == "per-population" and np.all(vth == vth[0]):
             vth = vth[:1]
         bmant, bexp = quantize_bias(64 * S * bias)
-        dv, uniform = _dv(lif.beta)
+        dv, averaged = _dv(lif.beta, shape)
         if readout:
-            dv, uniform = 0, True  # an integrator: v keeps (4096 - 0) / 4096
-        if not uniform:
-            self.warnings.append(f"{n}: per-channel beta is not representable (one dv per "
-                                 "population); using the mean beta")
+            dv, averaged = 0, False  # an integrator: v keeps (4096 - 0) / 4096
+        if averaged:
+            self.warnings.append(f"{n}: beta varies within a channel; the target has one dv "
+                                 "per channel at most: using the mean beta")
         du = 4095
         if lif.alpha is not None:
-            du, uniform, clipped = _du(lif.alpha)
-            if not uniform:
-                self.warnings.append(f"{n}: per-channel alpha is not representable (one du "
-                                     "per population); using the mean alpha")
+            du, averaged, clipped = _du(lif.alpha, shape)
+            if averaged:
+                self.warnings.append(f"{n}: alpha varies within a channel; the target has one "
+                                     "du per channel at most: using the mean alpha")
             if clipped:
                 self.warnings.append(f"{n}: alpha = 1 (a current that never decays) is not "
                                      "representable; using du = 0 (alpha = 4095/4096)")
@@ -391,7 +406,10 @@ class Quantize:
         return {"mode": mode, "scale_min": float(S.min()), "scale_max": float(S.max()),
                 "max_abs_mem": float(np.max(mmax)), "max_abs_in": float(np.max(imax)),
                 "headroom_v": hv, "headroom_u": hu if math.isfinite(hu) else None,
-                "dv": dv, "du": du, "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
+                "dv": _jsonable(dv), "du": _jsonable(du),
+                "decay_processes": int(len(np.unique(np.stack(np.broadcast_arrays(
+                    np.asarray(dv).reshape(-1), np.asarray(du).reshape(-1))), axis=1))),
+                "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
                 "bias_exp": int(bexp), "groups": grep}
 
     def _fidelity(self, float_graph: Graph, qgraph: Graph) -> dict:
@@ -440,9 +458,13 @@ def dequantize(graph: Graph) -> Graph:
         lif.threshold = (vth / S).reshape(pshape).astype(np.float32)
         lif.bias = ((np.asarray(q.bias_mant, np.float64) * 2.0 ** q.bias_exp) / (64 * S)) \
             .reshape(pshape).astype(np.float32)
-        lif.beta = np.asarray(1.0 - q.dv / 4096.0, np.float32)
+        lif.beta = np.asarray(1.0 - np.asarray(q.dv, np.float64) / 4096.0, np.float32)
+        if lif.beta.size > 1:
+            lif.beta = lif.beta.reshape(pshape)
         if lif.alpha is not None:
-            lif.alpha = np.asarray((4096 - (q.du + 1)) / 4096.0, np.float32)
+            lif.alpha = np.asarray((4095 - np.asarray(q.du, np.float64)) / 4096.0, np.float32)
+            if lif.alpha.size > 1:
+                lif.alpha = lif.alpha.reshape(pshape)
         rec = lif.recurrent
         if rec is not None and rec.weight_mant is not None:
             w = rec.weight_mant.astype(np.float64) * 2.0 ** rec.weight_exp
