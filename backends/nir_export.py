@@ -392,12 +392,15 @@ def run(ctx) -> int:
     g = _folded_graph(ctx)
     path = ctx.out.file("model.nir")
     ng = write_nir(g, path, ctx.timesteps)
-    subtract = [n for n in g.lif_names() if g.node(n).reset == "subtract"
+    subtract = [n for n in g.lif_names() if g.node(n).reset != "zero"
                 or not g.node(n).reset_delay]
     if subtract:
-        ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset, which NIR's "
-                 "LIF cannot say; it is kept in node metadata 'nircompile.reset' (NIR readers "
-                 "other than nircompile will reset to zero)")
+        kinds = sorted({g.node(n).reset if g.node(n).reset_delay else "immediate"
+                        for n in subtract})
+        ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset "
+                 f"({', '.join(kinds)}), which NIR's LIF cannot say; it is kept in node "
+                 "metadata 'nircompile.reset' (NIR readers other than nircompile will reset "
+                 "to zero)")
     ctx.report["nir"] = {
         "file": "model.nir",
         "nodes": len(ng.nodes), "edges": len(ng.edges),

@@ -217,6 +217,9 @@ def build_model(graph, name: str = "nircompile_step"):
             pre_v = b.op("Sub", [pre_v, b.op("Mul", [r, theta_c])])
         lo, hi = b.const(-V_MAX, np.int64), b.const(V_MAX, np.int64)
         v = b.op("Min", [b.op("Max", [pre_v, lo]), hi])
+        if pop.node.reset == "refractory":   # the step after a spike keeps v = 0
+            v = b.op("Where", [b.op("Greater", [b.i64(f"{pname}:s"), b.const(0, np.int64)]),
+                               b.const(0, np.int64), v])
         fired = b.op("Greater", [v, theta_c])
         if pop.node.reset == "zero":
             v = b.op("Where", [fired, b.const(0, np.int64), v])

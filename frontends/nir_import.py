@@ -465,7 +465,7 @@ class _Converter:
         shape = shapes.pop()
         dt = self.dt
         reset = _text(meta.get("nircompile.reset", "zero"))
-        if reset not in ("zero", "subtract"):
+        if reset not in ("zero", "subtract", "refractory"):
             raise _Fail(f"metadata nircompile.reset={reset!r}")
 
         def full(a, what):

@@ -71,6 +71,10 @@ def _param_array(t, n_channels: int | None) -> np.ndarray:
 
 
 NEURONS = (snn.Leaky, snn.Synaptic, snn.RLeaky, snn.RSynaptic)
+#: (is Leaky, snnTorch reset_mechanism) -> IR reset: snnTorch's "zero" zeroes the previous
+#: membrane in Leaky, but the whole next membrane (input included) in the other neurons
+_IR_RESET = {(True, "subtract"): "subtract", (False, "subtract"): "subtract",
+             (True, "zero"): "zero", (False, "zero"): "refractory"}
 
 
 def _lif_from(m, path: str, problems: list[str]) -> LIF:
@@ -80,10 +84,6 @@ def _lif_from(m, path: str, problems: list[str]) -> LIF:
     if reset not in ("subtract", "zero"):
         problems.append(f"{path}: snn.{kind} reset_mechanism={reset!r} "
                         "(supported: 'subtract', 'zero')")
-    elif reset == "zero" and kind != "Leaky":
-        problems.append(f"{path}: snn.{kind} reset_mechanism='zero' zeroes the whole next "
-                        "membrane (input included), which the target cannot run; use "
-                        "'subtract' (the default)")
     reset_delay = bool(getattr(m, "reset_delay", True))
     if not reset_delay and reset == "zero":
         problems.append(f"{path}: snn.{kind} reset_delay=False with reset_mechanism='zero' "
@@ -95,7 +95,7 @@ def _lif_from(m, path: str, problems: list[str]) -> LIF:
         problems.append(f"{path}: snn.{kind} graded_spikes_factor != 1 is not supported")
     alpha = _param_array(m.alpha, None) if kind in ("Synaptic", "RSynaptic") else None
     lif = LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
-              reset=reset if reset in ("subtract", "zero") else "subtract", alpha=alpha,
+              reset=_IR_RESET.get((kind == "Leaky", reset), "subtract"), alpha=alpha,
               reset_delay=reset_delay)
     if kind in ("RLeaky", "RSynaptic"):
         rec = m.recurrent

@@ -184,18 +184,23 @@ class FloatExecutor:
             self.syn[n] = self.u_in[n] = c
             if node.reset == "subtract":
                 m = beta * prev + c - reset * thr
-            else:                            # NIR CubaLIF / Lava: v resets, c does not
+            elif node.reset == "zero":       # NIR CubaLIF / Lava: v resets, c does not
                 m = beta * ((1 - reset) * prev) + c
+            else:                            # snnTorch's Synaptic zero reset: m - r * m
+                m = beta * prev + c
+                m = m - reset * m
         else:
-            if node.reset == "subtract":
-                m = beta * prev + cur
-            else:
+            if node.reset == "zero":
                 m = beta * ((1 - reset) * prev) + cur
+            else:
+                m = beta * prev + cur
             if rec is not None:
                 m = m + rec
                 self.u_in[n] = cur + rec
             if node.reset == "subtract":
                 m = m - reset * thr
+            elif node.reset == "refractory":  # snnTorch's RLeaky zero reset: base - r * base
+                m = m - reset * m
         s = (m > thr).to(cur.dtype)
         if not node.reset_delay:             # snnTorch's immediate reset, no double reset
             m = m - (s - reset) * thr

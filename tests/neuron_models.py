@@ -78,6 +78,21 @@ def per_channel_beta(n, conv):
                      threshold=0.5, init_hidden=True)
 
 
+def synaptic_zero(n, conv):
+    return snn.Synaptic(alpha=0.7, beta=0.85, threshold=0.5, reset_mechanism="zero",
+                        init_hidden=True)
+
+
+def rleaky_zero(n, conv):
+    return snn.RLeaky(beta=0.8, threshold=0.5, linear_features=n, reset_mechanism="zero",
+                      init_hidden=True)
+
+
+def rsynaptic_conv_zero(n, conv):
+    return snn.RSynaptic(alpha=0.6, beta=0.8, threshold=0.5, conv2d_channels=n, kernel_size=3,
+                         reset_mechanism="zero", init_hidden=True)
+
+
 #: name -> (neuron factory, conv form)
 CASES = {
     "synaptic": (synaptic, False),
@@ -94,6 +109,9 @@ CASES = {
     "synaptic_no_reset_delay": (synaptic_no_reset_delay, True),
     "per_channel_beta": (per_channel_beta, True),
     "per_neuron_beta": (per_channel_beta, False),
+    "synaptic_zero": (synaptic_zero, False),
+    "rleaky_zero": (rleaky_zero, False),
+    "rsynaptic_conv_zero": (rsynaptic_conv_zero, True),
 }
 
 

@@ -432,7 +432,7 @@ class FastSimulator:
         npix = v.numel() // C
         # bias into u / immediate reset (docs/semantics.md) run in the torch update below
         plain = not getattr(p.q, "bias_to_u", False) and getattr(p.node, "reset_delay", True) \
-            and not prm["per_channel"]
+            and not prm["per_channel"] and p.node.reset != "refractory"
         if plain and self.lib is not None and all(a.dtype in (torch.int32, torch.float32)
                                                   for a in As):
             pix = torch.empty(npix, dtype=torch.int32)
@@ -503,6 +503,8 @@ class FastSimulator:
             vmax = 2 ** 23 - 1
             vv = pv.clamp(-vmax, vmax)
             sat = int((vv != pv).sum())
+            if p.node.reset == "refractory" and s_prev is not None:
+                vv = vv.masked_fill(s_prev.to(torch.bool), 0)
             s = vv > theta
             if vmem_out is not None:
                 vmem_out.copy_(vv.to(torch.int32))

@@ -155,6 +155,8 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
             if p.node.reset == "subtract":
                 pre_v = pre_v - theta * r
             v = np.clip(pre_v, -V_MAX, V_MAX)
+            if p.node.reset == "refractory":     # the step after a spike keeps v = 0
+                v = np.where(s_prev > 0, 0, v)
             s = (v > theta).astype(np.int64)
             if n in rec:
                 vmem[n].append(v.copy())

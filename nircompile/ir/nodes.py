@@ -334,6 +334,9 @@ class LIFQuant:
     bias_to_u: bool = False
 
 
+RESETS = ("subtract", "zero", "refractory")
+
+
 @dataclass(eq=False)
 class LIF(Node):
     """Leaky integrate-and-fire population: exactly snnTorch ``Leaky``, ``Synaptic``,
@@ -354,6 +357,10 @@ class LIF(Node):
       zero reset: ``m[t] = beta * ((1 - r[t]) * m[t-1]) + c[t]`` (NIR's ``CubaLIF`` and
       Lava: the current is not reset; snnTorch's own zero reset of ``Synaptic``/``RLeaky``
       differs and the frontend refuses it).
+    * refractory reset (snnTorch's ``reset_mechanism="zero"`` of ``Synaptic``, ``RLeaky``,
+      ``RSynaptic``): the subtract-free update, then ``m[t] = 0`` where ``r[t]`` (the step
+      after a spike discards its input; the current ``c`` is not reset). Lava's
+      ``LIFRefractory`` with ``refractory_period=1`` spikes the same.
     * ``s[t] = m[t] > threshold`` (strict), ``m[-1] = c[-1] = 0``, ``s[-1] = 0``.
     * ``reset_delay=False`` (subtract only): after the spike test
       ``m[t] = m[t] - (s[t] - r[t]) * threshold`` (snnTorch's immediate reset).
@@ -392,10 +399,10 @@ class LIF(Node):
         problems = []
         if len(set(in_shapes)) > 1:
             problems.append(f"inputs disagree on shape: {in_shapes}")
-        if self.reset not in ("subtract", "zero"):
-            problems.append(f"reset must be 'subtract' or 'zero', got {self.reset!r}")
-        if self.reset == "zero" and not self.reset_delay:
-            problems.append("reset 'zero' is supported with reset_delay=True only")
+        if self.reset not in RESETS:
+            problems.append(f"reset must be one of {', '.join(RESETS)}, got {self.reset!r}")
+        if self.reset != "subtract" and not self.reset_delay:
+            problems.append(f"reset {self.reset!r} is supported with reset_delay=True only")
         for name in ("beta", "threshold", "bias", "alpha"):
             a = getattr(self, name)
             if a is None:

@@ -86,17 +86,18 @@ class ConvRLeakyNet(nn.Module):
 class NIRPaperBrailleRSNN(nn.Module):
     """The NIR paper's recurrent network (``neuromorphs/NIR paper/03_rnn/
     export_snntorch.py``): ``fc1(12 -> 50) -> RSynaptic(alpha=0.5, beta=0.85,
-    linear_features=50) -> fc2(50 -> 27) -> Synaptic(alpha=0.2, beta=0.95)``. The source
-    uses ``reset_mechanism="zero"``, whose snnTorch form for these neurons zeroes the next
-    step's membrane input included, which the target cannot run; here the default subtract
-    reset (the file's NIR CubaLIF zero reset imports exactly: tests/test_nir_neurons.py)."""
+    linear_features=50) -> fc2(50 -> 27) -> Synaptic(alpha=0.2, beta=0.95)``, both with
+    ``reset_mechanism="zero"`` as there (for these neurons: the step after a spike has
+    membrane 0, nircompile's ``refractory`` reset)."""
 
     def __init__(self):
         super().__init__()
         self.fc1 = nn.Linear(12, 50)
-        self.lif1 = snn.RSynaptic(alpha=0.5, beta=0.85, linear_features=50, init_hidden=True)
+        self.lif1 = snn.RSynaptic(alpha=0.5, beta=0.85, linear_features=50,
+                                  reset_mechanism="zero", init_hidden=True)
         self.fc2 = nn.Linear(50, 27)
-        self.lif2 = snn.Synaptic(alpha=0.2, beta=0.95, init_hidden=True)
+        self.lif2 = snn.Synaptic(alpha=0.2, beta=0.95, reset_mechanism="zero",
+                                 init_hidden=True)
 
     def forward(self, x):
         return self.lif2(self.fc2(self.lif1(self.fc1(x))))
