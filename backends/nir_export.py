@@ -33,7 +33,7 @@ from nircompile.errors import UserError
 from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
                                      transpose_to_conv_weight)
 from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Flatten,
-                           Graph, Input, Linear, Output, SumPool2d)
+                           Graph, Input, Linear, Output, Relay, SumPool2d)
 
 DT = 1e-4  # snnTorch's export_to_nir convention
 PRODUCER = "nircompile"
@@ -247,6 +247,9 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             nodes[name] = cls(kernel_size=np.array(node.kernel_size, np.int64),
                               stride=np.array(node.stride, np.int64),
                               padding=np.array(node.padding, np.int64))
+        elif isinstance(node, Relay):  # max pool of spikes = sum pool -> Heaviside(x - 0.5)
+            nodes[name] = nir.Threshold(threshold=_full(node.threshold, shape))
+            meta["nircompile.op"] = "Relay"
         elif isinstance(node, LIF):
             beta = np.clip(np.asarray(node.beta, np.float32), 0, 1)
             thr = _full(node.threshold, shape)
@@ -378,9 +381,24 @@ def _folded_graph(ctx) -> Graph:
         from nircompile.passes.pipelines import compile_from_ctx
         res = compile_from_ctx(ctx, quantize=False)
         return res.folded_graph if res.folded_graph is not None else res.graph
-    g = ctx.graph.copy()
+    return nir_float_graph(ctx.graph)
+
+
+def nir_float_graph(graph: Graph) -> Graph:
+    """``graph`` with BatchNorm folded and the structural forms NIR lacks rewritten exactly
+    (``passes/structure.py``): LPPool2d(1) and divisible AdaptiveAvgPool2d as sum/average
+    pools, constants into biases, MaxPool2d of spikes as a sum pool into a Threshold, other
+    adaptive pools folded into the Flatten -> Linear that reads them."""
+    from nircompile.ir import BatchNorm2d
+    from nircompile.passes.fold import FoldBatchNorm
+    from nircompile.passes.lower import FoldPoolIntoLinear
+    from nircompile.passes.structure import Canonicalize, LowerMaxPool
+    g = graph.copy()
+    g, _ = Canonicalize()(g)
     if g.of_type(BatchNorm2d):
         g, _ = FoldBatchNorm()(g)
+    g, _ = LowerMaxPool()(g)
+    g, _ = FoldPoolIntoLinear(only_adaptive=True)(g)
     return g
 
 

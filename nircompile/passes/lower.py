@@ -321,13 +321,17 @@ class FoldPoolIntoLinear:
 
     name = "fold-pool-into-linear"
 
+    def __init__(self, only_adaptive: bool = False):
+        self.only_adaptive = only_adaptive  # NIR export: fold only what NIR cannot say
+
     def __call__(self, graph: Graph):
         import torch
         import torch.nn.functional as F
         changed = False
         shapes = graph.infer_shapes()
         pool_types = [t for t in SYNAPSE_TYPES if t.__name__.endswith("Pool2d")]
-        for pool in graph.of_type(*pool_types, AdaptiveAvgPool2d):
+        for pool in graph.of_type(*([] if self.only_adaptive else pool_types),
+                                  AdaptiveAvgPool2d):
             cons = graph.consumers(pool)
             if len(cons) != 1 or not isinstance(graph.node(cons[0]), Flatten):
                 continue

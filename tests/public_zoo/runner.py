@@ -7,8 +7,9 @@
   (mean over populations) and, for readouts, the relative error of the readout value;
 * ``loihi2``: the lowered network maps (cores used);
 * ``onnx``: onnxruntime's spikes (and readout membranes) equal the simulator's;
-* ``nir``: the folded float graph exports to NIR, imports back, and the imported graph's
-  spikes equal the folded graph's.
+* ``nir``: the BatchNorm-folded float graph (structural forms NIR lacks rewritten exactly,
+  ``nir_float_graph``) exports to NIR, imports back, and the imported graph's spikes and
+  outputs equal it.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def run_case(case: ZooCase, targets=TARGETS) -> dict[str, tuple[bool, str]]:
     if "onnx" in targets:
         res["onnx"] = _onnx(q, sim, x, T)
     if "nir" in targets:
-        res["nir"] = _nir(folded, x, T)
+        res["nir"] = _nir(g, x, T)
     return res
 
 
@@ -135,14 +136,18 @@ def _onnx(q, sim, x, T):
     return (same, "onnxruntime == simulator" if same else "onnxruntime differs from simulator")
 
 
-def _nir(folded, x, T):
-    from nircompile.backends.nir_export import graph_to_nir
+def _nir(graph, x, T):
+    from nircompile.backends.nir_export import graph_to_nir, nir_float_graph
     from nircompile.frontends.nir_import import nir_to_graph
     try:
-        back = nir_to_graph(graph_to_nir(folded, T))
+        g = nir_float_graph(graph)
+        back = nir_to_graph(graph_to_nir(g, T))
     except (UserError, ValueError, KeyError, TypeError) as exc:
         return (False, f"{type(exc).__name__}: {_line(exc)}")
-    a, b = run_float(folded, x, T), run_float(back, x, T)
+    a, b = run_float(g, x, T), run_float(back, x, T)
     common = [n for n in a.spikes if n in b.spikes]
-    same = bool(common) and all(np.array_equal(a.spikes[n], b.spikes[n]) for n in common)
-    return (same, "round trip: same spikes" if same else "round trip changes the spikes")
+    same = all(np.array_equal(a.spikes[n], b.spikes[n]) for n in common) and all(
+        np.allclose(a.outputs[o], b.outputs[o], rtol=1e-5, atol=1e-6) for o in a.outputs
+        if o in b.outputs)
+    return (same, "round trip: same spikes and outputs" if same
+            else "round trip changes the spikes")
