@@ -86,16 +86,16 @@ class TupleLeaky(nn.Module):
 
 
 class Unsupported(nn.Module):
-    """Uses two unsupported operations (MaxPool2d, torch.sigmoid)."""
+    """Uses two unsupported operations (Upsample, torch.sigmoid)."""
 
     def __init__(self):
         super().__init__()
         self.conv = nn.Conv2d(2, 4, 3)
-        self.mp = nn.MaxPool2d(2)
+        self.up = nn.Upsample(scale_factor=2)
         self.lif = leaky()
 
     def forward(self, x):
-        return self.lif(torch.sigmoid(self.mp(self.conv(x))))
+        return self.lif(torch.sigmoid(self.up(self.conv(x))))
 
 
 def heaviside(x):
