@@ -33,7 +33,8 @@ from nircompile.errors import UserError
 from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
                                      transpose_to_conv_weight)
 from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Flatten,
-                           Graph, Input, Linear, Output, Relay, SumPool2d)
+                           Graph, Input, Linear, MembraneOutput, Output, Relay,
+                           SumPool2d)
 
 DT = 1e-4  # snnTorch's export_to_nir convention
 PRODUCER = "nircompile"
@@ -192,6 +193,10 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         shape = shapes[name]
         if isinstance(node, Input):
             nodes[name] = nir.Input(input_type=np.array(shape))
+        elif isinstance(node, MembraneOutput):
+            problems.append(f"{name}: returns the membrane of {ins[0]}; a NIR Output carries "
+                            "the neuron's spikes (return the spikes, or an affine readout)")
+            continue
         elif isinstance(node, Output):
             nodes[name] = nir.Output(output_type=np.array(shape))
         elif isinstance(node, (Conv2d, ConvTranspose2d)):

@@ -11,7 +11,8 @@ schedule of ``loihi2-sim``), with integer ONNX operators only, and is checked by
   and voltage) and ``P:s`` (uint8, the spikes of the previous step), and the same three as
   outputs ``P:u_next``, ``P:v_next``, ``P:s_next``; start from zeros and feed the outputs back;
 * per graph Output ``O``, an output ``O`` (uint8 spikes of the population it reads; for a
-  non-spiking readout population, its int32 membrane ``v``, see ``readout_values``).
+  non-spiking readout population or a membrane output, the int32 pre-reset ``v``, see
+  ``loihi2_sim.output_values``).
 
 Operators: ``ConvInteger`` (uint8 spikes x int8 mantissas; also the pools, as depthwise
 convolutions with the constant tap, and the transposed convolutions, as a convolution of the
@@ -175,6 +176,7 @@ def build_model(graph, name: str = "nircompile_step"):
     b.inputs.append(h.make_tensor_value_info("input_q", TP.UINT8,
                                              [bdim, *map(int, net.input_shape)]))
     spikes = {net.input: "input_q"}
+    v_pre: dict[str, str] = {}  # pre-reset v per population (membrane outputs)
     for pname, pop in net.pops.items():
         shape = [bdim, *map(int, pop.shape)]
         for k, t in (("u", TP.INT32), ("v", TP.INT32), ("s", TP.UINT8)):
@@ -213,6 +215,7 @@ def build_model(graph, name: str = "nircompile_step"):
             pre_v = b.op("Sub", [pre_v, b.op("Mul", [r, theta_c])])
         lo, hi = b.const(-V_MAX, np.int64), b.const(V_MAX, np.int64)
         v = b.op("Min", [b.op("Max", [pre_v, lo]), hi])
+        v_pre[pname] = v
         fired = b.op("Greater", [v, theta_c])
         if pop.node.reset == "zero":
             v = b.op("Where", [fired, b.const(0, np.int64), v])
@@ -223,10 +226,14 @@ def build_model(graph, name: str = "nircompile_step"):
         b.op_to("Cast", [u], f"{pname}:u_next", to=TP.INT32)
         b.op_to("Cast", [v], f"{pname}:v_next", to=TP.INT32)
         spikes[pname] = s
+    valued = net.value_outputs()
     for oname, lif in net.outputs.items():
-        readout = lif in net.readouts  # a non-spiking readout outputs its membrane
-        b.op_to("Identity", [f"{lif}:v_next" if readout else spikes[lif]], oname)
-        b.outputs.append(h.make_tensor_value_info(oname, TP.INT32 if readout else TP.UINT8,
+        if oname in valued:  # readouts and membrane outputs: the pre-reset v, int32
+            b.op_to("Cast", [v_pre[lif]], oname, to=TP.INT32)
+        else:
+            b.op_to("Identity", [spikes[lif]], oname)
+        b.outputs.append(h.make_tensor_value_info(oname, TP.INT32 if oname in valued
+                                                  else TP.UINT8,
                                                   [bdim, *map(int, net.pops[lif].shape)]))
     g = h.make_graph(b.nodes, name, b.inputs, b.outputs, initializer=b.inits)
     model = h.make_model(g, opset_imports=[h.make_opsetid("", OPSET)],

@@ -27,7 +27,7 @@ from torch import nn
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, AddConstant, AvgPool2d, BatchNorm2d,
                            Concat, Conv2d, ConvTranspose2d, Flatten, Graph, GroupNorm, Input,
-                           Linear, LPPool2d, MaxPool2d, Output)
+                           Linear, LPPool2d, MaxPool2d, MembraneOutput, Output)
 
 #: at most this many problems are listed in one error message (the rest are counted)
 MAX_LISTED = 8
@@ -543,6 +543,11 @@ class _Translator:
             list(out.values()) if isinstance(out, dict) else [out])
         keys = list(out.keys()) if isinstance(out, dict) else None
         for k, a in enumerate(items):
+            mem = self.env.get(a) if isinstance(a, fx.Node) else None
+            if isinstance(mem, _MemRef):  # the membrane-potential variant of an output
+                label = f"output.{keys[k]}" if keys else f"output.{k}"
+                self.graph.add(self._name(label), MembraneOutput(), [mem.lif])
+                continue
             name = self._ir(a)
             if name is None:
                 if self.problems:

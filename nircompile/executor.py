@@ -117,6 +117,9 @@ class FloatExecutor:
         return F.avg_pool2d(args[0], node.kernel_size, node.stride, node.padding,
                             divisor_override=1)
 
+    def _op_MembraneOutput(self, n, node, args, x):
+        return self.mem[self.ins[n][0]]
+
     def _op_LPPool2d(self, n, node, args, x):
         return F.lp_pool2d(args[0], float(node.norm_type), node.kernel_size, node.stride)
 

@@ -240,3 +240,45 @@ def test_batchnorm_then_pool_compose():
     assert changed and check_lowered(AbsorbBias()(h)[0]) == []
     np.testing.assert_allclose(run_float(h, x, T).outputs["output.0"],
                                run_float(g, x, T).outputs["output.0"])
+
+
+def test_membrane_output_float_exact_and_integer_targets_agree():
+    import onnxruntime as ort
+    import snntorch.utils as su
+
+    from nircompile.backends.onnx_export import encode_input
+    from nircompile.ir import MembraneOutput
+
+    class MemOut(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.fc, self.l = nn.Linear(8, 6), lk(0.8)
+            self.fc2, self.l2 = nn.Linear(6, 3), lk(0.9, output=True, reset_mechanism="zero")
+
+        def forward(self, x):
+            spk, mem = self.l2(self.fc2(self.l(self.fc(x))))
+            return mem
+    m = _scaled(MemOut())
+    x = _x((8,))
+    g = trace(m, (8,))
+    assert isinstance(g.node("output.0"), MembraneOutput)
+    su.reset(m)
+    with torch.no_grad():
+        ref = np.stack([m(torch.as_tensor(x)).numpy() for _ in range(T)])
+    assert np.array_equal(run_float(g, x, T).outputs["output.0"], ref)
+    q = compile_graph(g, calib=None, x_default=x, timesteps=T).graph
+    net = build_network(q)
+    fast, slow = simulate(net, x, T), simulate(net, x, T, engine="reference")
+    assert np.array_equal(fast.outputs["output.0"], slow.outputs["output.0"])
+    model = build_model(q)
+    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    names = [o.name for o in sess.get_outputs()]
+    state = {i.name: np.zeros([2] + list(i.shape[1:]),
+                              np.uint8 if i.name.endswith(":s") else np.int32)
+             for i in sess.get_inputs() if i.name != "input_q"}
+    got = []
+    for _ in range(T):
+        out = dict(zip(names, sess.run(names, {"input_q": encode_input(x, 8), **state})))
+        state = {k: out[f"{k}_next"] for k in state}
+        got.append(out["output.0"])
+    assert np.array_equal(np.stack(got), fast.outputs["output.0"])

@@ -11,7 +11,7 @@ Public API (semantics in ``docs/semantics.md``, bundle format in ``docs/bundle.m
 from __future__ import annotations
 
 from .bundle import load_bundle, write_bundle
-from .network import Network, NotLowered, build_network, readout_values
+from .network import Network, NotLowered, build_network, output_values, readout_values
 from .result import SimResult
 from .schedule import balance_delays
 
@@ -46,14 +46,14 @@ def simulate(graph, x, timesteps: int, schedule: str = "aligned", engine: str = 
         raise ValueError(f"engine must be 'fast' or 'reference', got {engine!r}")
     from .fast import FastSimulator
     sim = simulator or FastSimulator(net, device=device, method=method)
-    if net.readouts and record_vmem is not True:
-        record_vmem = list(record_vmem or []) + net.readouts
+    valued = net.value_outputs()
+    if valued and record_vmem is not True:
+        record_vmem = list(record_vmem or []) + list(valued.values())
     res = sim.run(x, timesteps, schedule, keep_spikes, record_vmem, progress)
-    for o, lif in net.outputs.items():
-        if lif in net.readouts:  # a readout's output is its membrane, not its (absent) spikes
-            res.outputs[o] = res.vmem[lif]
+    for o, lif in valued.items():  # readouts and membrane outputs: the value is v
+        res.outputs[o] = res.vmem[lif]
     return res
 
 
 __all__ = ["simulate", "balance_delays", "write_bundle", "load_bundle", "build_network",
-           "readout_values", "Network", "NotLowered", "SimResult"]
+           "readout_values", "output_values", "Network", "NotLowered", "SimResult"]

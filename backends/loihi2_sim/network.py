@@ -20,7 +20,7 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
-                           Linear, Output, Readout, SumPool2d)
+                           Linear, MembraneOutput, Output, Readout, SumPool2d)
 
 SYNAPSES = (Conv2d, ConvTranspose2d, Linear, SumPool2d, AvgPool2d)
 V_MAX = 2 ** 23 - 1          #: |v| saturates here
@@ -105,6 +105,16 @@ class Network:
         """Non-spiking output populations (:class:`Readout`): their value is ``v``."""
         return [n for n, p in self.pops.items() if isinstance(p.node, Readout)]
 
+    @property
+    def membrane_outputs(self) -> list[str]:
+        """Outputs that return their population's membrane ``v`` (:class:`MembraneOutput`)."""
+        return [o for o in self.outputs if isinstance(self.graph.node(o), MembraneOutput)]
+
+    def value_outputs(self) -> dict[str, str]:
+        """Output -> population, for the outputs whose value is ``v`` (readouts, membranes)."""
+        return {o: p for o, p in self.outputs.items()
+                if p in self.readouts or o in self.membrane_outputs}
+
     def groups_from(self, src: str) -> list[Group]:
         return [g for g in self.groups.values() if g.src == src]
 
@@ -136,6 +146,19 @@ def readout_values(pop: Population, v: np.ndarray) -> np.ndarray:
     d = np.diff(v, axis=0, prepend=np.zeros_like(v[:1]))
     S = np.asarray(pop.q.scale, np.float64).reshape((-1,) + (1,) * (len(pop.shape) - 1))
     return (d / (64.0 * S)).astype(np.float32)
+
+
+def membrane_values(pop: Population, v: np.ndarray) -> np.ndarray:
+    """Float membrane ``m ~ v / (64 S)`` of a population from its integer pre-reset ``v``."""
+    S = np.asarray(pop.q.scale, np.float64).reshape((-1,) + (1,) * (len(pop.shape) - 1))
+    return (np.asarray(v, np.float64) / (64.0 * S)).astype(np.float32)
+
+
+def output_values(net: "Network", o: str, v: np.ndarray) -> np.ndarray:
+    """Float value of Output ``o`` from its population's integer ``v``: a readout's per-step
+    input (:func:`readout_values`) or a membrane output's membrane (:func:`membrane_values`)."""
+    pop = net.pops[net.outputs[o]]
+    return readout_values(pop, v) if pop.name in net.readouts else membrane_values(pop, v)
 
 
 def encode_input(x: np.ndarray, bits: int) -> np.ndarray:

@@ -109,7 +109,8 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
     q = encode_input(x, net.encoding_bits)
     B = q.shape[0]
     names = list(net.pops)
-    rec = set(names if record_vmem is True else (record_vmem or [])) | set(net.readouts)
+    valued = net.value_outputs()
+    rec = set(names if record_vmem is True else (record_vmem or [])) | set(valued.values())
     hist = {n: [] for n in names}                       # spikes per step, int64
     vmem = {n: [] for n in rec}
     state = {}
@@ -171,7 +172,7 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
                     depth=depth, engine="reference", output_lif=dict(net.outputs))
     res.spikes = {n: np.stack(hist[n]).astype(np.uint8) for n in names}
     res.vmem = {n: np.stack(vmem[n]).astype(np.int32) for n in rec}
-    res.outputs = {o: res.vmem[l] if l in net.readouts else res.spikes[l]
+    res.outputs = {o: res.vmem[l] if o in valued else res.spikes[l]
                    for o, l in net.outputs.items()}
     res.counts = counts
     return res

@@ -75,14 +75,15 @@ def run(ctx: RunContext) -> int:
     window = {n: res.window(n) for n in net.pops}
     par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
                         getattr(args, "parity_threshold", None), device)
-    if net.readouts:
-        from .network import readout_values
+    if net.value_outputs():
+        from .network import output_values
         from .parity import readout_parity
-        vals = {o: readout_values(net.pops[l], res.window(l, "vmem"))
-                for o, l in net.outputs.items() if l in net.readouts}
+        vals = {o: output_values(net, o, res.window(l, "vmem"))
+                for o, l in net.value_outputs().items()}
         par["readouts"] = {
-            "method": "per-step readout value (v[t] - v[t-1]) / (64 S) against the float "
-                      "model's output",
+            "method": "per-step value of each non-spiking output: a readout's (v[t] - v[t-1]) "
+                      "/ (64 S), a membrane output's v[t] / (64 S), against the float model's "
+                      "output",
             "float_groupnorm": readout_parity(ctx.graph, ctx.x, T, vals, device)}
         if folded is not None:
             par["readouts"]["float_folded"] = readout_parity(folded, ctx.x, T, vals, device)

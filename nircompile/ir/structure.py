@@ -15,6 +15,8 @@ of them are registered in :data:`NODE_TYPES` (JSON round trip) on import.
 * :class:`AddConstant`: ``y = x + value`` (a float scalar or a per-channel array).
 * :class:`Relay`: a LIF population that emits ``s = I > 0.5`` each step, no memory
   (``beta = 0``, zero reset, threshold ``0.5``); fed by a sum pool of spikes it is the OR.
+* :class:`MembraneOutput`: an Output returning a LIF's membrane ``m[t]`` (``spk, mem =
+  lif(x); return mem``), the integer targets return ``v``.
 * :class:`Readout`: a population that never spikes and integrates its input,
   ``m[t] = m[t-1] + I[t] + bias`` (``beta = 1``); its per-step value ``I[t] + bias`` is what
   an Output reading it returns (the model's non-spiking last layer).
@@ -26,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .nodes import LIF, NODE_TYPES, Node, SumPool2d, _pair
+from .nodes import LIF, NODE_TYPES, Node, Output, SumPool2d, _pair
 
 
 @dataclass(eq=False)
@@ -112,5 +114,12 @@ class Readout(LIF):
         self.reset = "subtract"
 
 
-STRUCTURE_TYPES = (LPPool2d, AdaptiveAvgPool2d, MaxPool2d, AddConstant, Relay, Readout)
+@dataclass(eq=False)
+class MembraneOutput(Output):
+    """Graph output of a LIF's membrane: ``y[t] = m[t]``, the membrane after the update of
+    step ``t`` and before that step's reset (what snnTorch returns as ``mem``)."""
+
+
+STRUCTURE_TYPES = (LPPool2d, AdaptiveAvgPool2d, MaxPool2d, AddConstant, Relay, Readout,
+                   MembraneOutput)
 NODE_TYPES.update({cls.__name__: cls for cls in STRUCTURE_TYPES})

@@ -85,7 +85,7 @@ def run_case(case: ZooCase, targets=TARGETS) -> dict[str, tuple[bool, str]]:
 
 
 def _sim(q, folded, x, T):
-    from nircompile.backends.loihi2_sim import build_network, readout_values, simulate
+    from nircompile.backends.loihi2_sim import build_network, output_values, simulate
     from nircompile.backends.loihi2_sim.parity import readout_parity
     net = build_network(q)
     fast = simulate(net, x, T, record_vmem=True)
@@ -98,9 +98,9 @@ def _sim(q, folded, x, T):
     spiking = [n for n in net.pops if n not in net.readouts and n in fl.spikes]
     agree = float(np.mean([(fl.spikes[n] == fast.spikes[n]).mean() for n in spiking]))
     text = f"fast == reference; spike agreement {agree:.3f}"
-    if net.readouts:
-        vals = {o: readout_values(net.pops[lif], fast.vmem[lif])
-                for o, lif in net.outputs.items() if lif in net.readouts}
+    if net.value_outputs():
+        vals = {o: output_values(net, o, fast.vmem[lif])
+                for o, lif in net.value_outputs().items()}
         rp = readout_parity(folded, x, T, vals)
         text += "; readout " + ", ".join(
             f"argmax agreement {v['argmax_agreement']:.2f}, time-summed rel. error "
@@ -132,7 +132,7 @@ def _onnx(q, sim, x, T):
     spikes, vmem, _ = run_onnx(model, q, x, T)
     net = build_network(q)
     same = all(np.array_equal(spikes[n], sim.spikes[n]) for n in net.pops) and all(
-        np.array_equal(vmem[n], sim.vmem[n]) for n in net.readouts)
+        np.array_equal(vmem[n], sim.vmem[n]) for n in net.readouts)  # no reset: v_next == v
     return (same, "onnxruntime == simulator" if same else "onnxruntime differs from simulator")
 
 
