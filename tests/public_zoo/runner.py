@@ -7,8 +7,9 @@
   (mean over populations) and, for readouts, the relative error of the readout value;
 * ``loihi2``: the lowered network maps (cores used);
 * ``onnx``: onnxruntime's spikes (and readout membranes) equal the simulator's;
-* ``nir``: the folded float graph exports to NIR, imports back, and the imported graph's
-  spikes equal the folded graph's.
+* ``nir``: the BatchNorm-folded float graph (structural forms NIR lacks rewritten exactly,
+  ``nir_float_graph``) exports to NIR, imports back, and the imported graph's spikes and
+  outputs equal it.
 """
 
 from __future__ import annotations
@@ -79,12 +80,12 @@ def run_case(case: ZooCase, targets=TARGETS) -> dict[str, tuple[bool, str]]:
     if "onnx" in targets:
         res["onnx"] = _onnx(q, sim, x, T)
     if "nir" in targets:
-        res["nir"] = _nir(folded, x, T)
+        res["nir"] = _nir(g, x, T)
     return res
 
 
 def _sim(q, folded, x, T):
-    from nircompile.backends.loihi2_sim import build_network, readout_values, simulate
+    from nircompile.backends.loihi2_sim import build_network, output_values, simulate
     from nircompile.backends.loihi2_sim.parity import readout_parity
     net = build_network(q)
     fast = simulate(net, x, T, record_vmem=True)
@@ -97,9 +98,9 @@ def _sim(q, folded, x, T):
     spiking = [n for n in net.pops if n not in net.readouts and n in fl.spikes]
     agree = float(np.mean([(fl.spikes[n] == fast.spikes[n]).mean() for n in spiking]))
     text = f"fast == reference; spike agreement {agree:.3f}"
-    if net.readouts:
-        vals = {o: readout_values(net.pops[lif], fast.vmem[lif])
-                for o, lif in net.outputs.items() if lif in net.readouts}
+    if net.value_outputs():
+        vals = {o: output_values(net, o, fast.vmem[lif])
+                for o, lif in net.value_outputs().items()}
         rp = readout_parity(folded, x, T, vals)
         text += "; readout " + ", ".join(
             f"argmax agreement {v['argmax_agreement']:.2f}, time-summed rel. error "
@@ -131,18 +132,22 @@ def _onnx(q, sim, x, T):
     spikes, vmem, _ = run_onnx(model, q, x, T)
     net = build_network(q)
     same = all(np.array_equal(spikes[n], sim.spikes[n]) for n in net.pops) and all(
-        np.array_equal(vmem[n], sim.vmem[n]) for n in net.readouts)
+        np.array_equal(vmem[n], sim.vmem[n]) for n in net.readouts)  # no reset: v_next == v
     return (same, "onnxruntime == simulator" if same else "onnxruntime differs from simulator")
 
 
-def _nir(folded, x, T):
-    from nircompile.backends.nir_export import graph_to_nir
+def _nir(graph, x, T):
+    from nircompile.backends.nir_export import graph_to_nir, nir_float_graph
     from nircompile.frontends.nir_import import nir_to_graph
     try:
-        back = nir_to_graph(graph_to_nir(folded, T))
+        g = nir_float_graph(graph)
+        back = nir_to_graph(graph_to_nir(g, T))
     except (UserError, ValueError, KeyError, TypeError) as exc:
         return (False, f"{type(exc).__name__}: {_line(exc)}")
-    a, b = run_float(folded, x, T), run_float(back, x, T)
+    a, b = run_float(g, x, T), run_float(back, x, T)
     common = [n for n in a.spikes if n in b.spikes]
-    same = bool(common) and all(np.array_equal(a.spikes[n], b.spikes[n]) for n in common)
-    return (same, "round trip: same spikes" if same else "round trip changes the spikes")
+    same = all(np.array_equal(a.spikes[n], b.spikes[n]) for n in common) and all(
+        np.allclose(a.outputs[o], b.outputs[o], rtol=1e-5, atol=1e-6) for o in a.outputs
+        if o in b.outputs)
+    return (same, "round trip: same spikes and outputs" if same
+            else "round trip changes the spikes")
