@@ -3,7 +3,8 @@
 The exported graph is the float graph with BatchNorm folded (GroupNorm: the calibrated fold
 of the compile passes) and none of the chip's lowering: pooling feeding a conv, pool ->
 flatten -> linear and recurrence stay as written. Add nodes become summed edges, channel
-concatenations feeding a conv are split per part. The file loads with ``nir.read`` (type checking on).
+concatenations feeding a conv are split per part. The file loads with ``nir.read`` (type
+checking on).
 
 Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
 

@@ -7,7 +7,8 @@ inside the module (``init_hidden=True``, or called with the input alone), so one
 
 Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten``,
 ``nn.AvgPool2d``, ``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, ``nn.Sequential``
-(inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``; ``torch.cat`` on channels, ``+`` / ``torch.add``,
+(inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``;
+``torch.cat`` on channels, ``+`` / ``torch.add``,
 ``torch.flatten`` / ``.flatten(1)``, and the functional forms ``F.conv2d``, ``F.linear``,
 ``F.avg_pool2d``. Everything else is collected and reported in one :class:`UnsupportedModel`.
 """
