@@ -93,6 +93,12 @@ def rsynaptic_conv_zero(n, conv):
                          reset_mechanism="zero", init_hidden=True)
 
 
+def synaptic_per_channel(n, conv):
+    alpha = torch.tensor([0.3, 0.6, 0.6, 0.9][:n]).reshape(-1, 1, 1)
+    beta = torch.tensor([0.9, 0.7, 0.5, 0.7][:n]).reshape(-1, 1, 1)
+    return snn.Synaptic(alpha=alpha, beta=beta, threshold=0.5, init_hidden=True)
+
+
 #: name -> (neuron factory, conv form)
 CASES = {
     "synaptic": (synaptic, False),
@@ -112,6 +118,7 @@ CASES = {
     "synaptic_zero": (synaptic_zero, False),
     "rleaky_zero": (rleaky_zero, False),
     "rsynaptic_conv_zero": (rsynaptic_conv_zero, True),
+    "synaptic_per_channel": (synaptic_per_channel, True),
 }
 
 

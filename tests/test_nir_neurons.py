@@ -250,3 +250,19 @@ def test_synaptic_zero_reset_graph_exports_as_cubalif_and_matches_reference():
     ng = graph_to_nir(g, T)
     assert type(ng.nodes["lif"]).__name__ == "CubaLIF"
     _agree_with_reference(ng, g, rng.uniform(0, 1, (4, 5)), 1e-4, min_agree=0.99)
+
+
+def test_cli_report_warns_about_snntorch_reset_convention(tmp_path):
+    import json
+
+    from snntorch.export_nir import export_to_nir
+
+    from nircompile.cli import main
+    torch.manual_seed(0)
+    model = _SnnTorchMLP(SNNTORCH_NEURONS["Synaptic"]()).eval()   # subtract reset in torch
+    path = tmp_path / "snntorch.nir"
+    nir.write(str(path), export_to_nir(model, torch.rand(1, 8), ignore_dims=[0]))
+    out = tmp_path / "out"
+    assert main([str(path), "--target", "float", "--timesteps", "4", "-o", str(out)]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert any("file disagrees" in w for w in rep["warnings"])
