@@ -175,9 +175,17 @@ def simulate_relays(graph: Graph, x: np.ndarray, timesteps: int) -> dict[str, np
 
     Same arithmetic as ``backends/loihi2_sim`` (its reference synapse kernels and neuron
     update are reused); relays follow the module doc. Returns LIF name -> uint8 spikes
-    ``[T, B, ...]``.
+    ``[T, B, ...]``. Plain CUBA populations only (no recurrent group, bias into ``u``,
+    immediate or refractory reset, per-channel decay): others raise :class:`UserError`.
     """
     from nircompile.ir import LIF, Flatten, Input, Output
+    for n in graph.lif_names():
+        node = graph.node(n)
+        q = node.quant
+        if (node.recurrent is not None or not node.reset_delay or node.reset == "refractory"
+                or (q is not None and (q.bias_to_u or np.size(q.du) > 1 or np.size(q.dv) > 1))):
+            raise UserError(f"{n}: simulate_relays models plain CUBA populations; simulate this "
+                            "graph with nircompile.backends.loihi2_sim.simulate")
 
     from nircompile.backends.loihi2_sim.network import (V_MAX, Group as SGroup,
                                                         encode_input, shift)
