@@ -36,6 +36,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from nircompile.errors import UserError
 from nircompile.ir import Conv2d, ConvTranspose2d, Graph, Linear, Node
 
 from .network import Axis, Group, Network, Population
