@@ -3,7 +3,10 @@
 Layout: populations are kept channels-last (``[B, H, W, C]``, ``[B, N]`` for 1-D), spikes
 as int8, ``v`` (and ``u`` unless ``du = 4095``, where ``u[t] = wrap24(a[t] << 6)`` carries
 nothing over) as int32. Only the current spikes (and, pipelined, the few past steps a
-delayed group still needs) are kept.
+delayed group still needs) are kept. A recurrent group reads its population's spikes of the
+previous step from the same history. Populations with a neuron variant the C kernel does not
+implement (bias into ``u``, immediate or refractory reset, per-channel ``du``/``dv``) run the
+int64 torch neuron update.
 
 Why it is exact (see ``docs/semantics.md``): every synapse group's output before its
 exponent is an integer sum ``sum_i w_i s_i`` with int8 mantissas and integer inputs. Each
