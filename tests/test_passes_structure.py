@@ -282,3 +282,19 @@ def test_membrane_output_float_exact_and_integer_targets_agree():
         state = {k: out[f"{k}_next"] for k in state}
         got.append(out["output.0"])
     assert np.array_equal(np.stack(got), fast.outputs["output.0"])
+
+
+def test_pipelined_schedule_with_relays_and_readouts_equals_aligned():
+    from nircompile.backends.loihi2_sim import balance_delays
+    g = _graph()
+    x = _x()
+    q = compile_graph(g, calib=None, x_default=x, timesteps=T).graph
+    aligned = simulate(build_network(q), x, T, record_vmem=True)
+    balance_delays(q)
+    net = build_network(q)
+    fast = simulate(net, x, T, schedule="pipelined", record_vmem=True)
+    slow = simulate(net, x, T, schedule="pipelined", engine="reference", record_vmem=True)
+    for n in net.pops:
+        assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
+        assert np.array_equal(fast.window(n), aligned.spikes[n]), n
+        assert np.array_equal(fast.window(n, "vmem"), aligned.vmem[n]), n

@@ -43,3 +43,53 @@ def scale_weights(model: nn.Module, gain: float, seed: int) -> nn.Module:
                 m.weight.copy_(torch.rand(c, generator=g) * 0.5 + 0.75)
                 m.bias.copy_(torch.rand(c, generator=g) * 0.2)
     return model.eval()
+
+
+def reset_neurons(model: nn.Module) -> None:
+    """Zero the hidden state of every snnTorch neuron in ``model``, however deeply nested
+    (``snntorch.utils.reset`` only looks at the direct children of the module)."""
+    for cls in {type(m) for m in model.modules() if isinstance(m, snn.SpikingNeuron)}:
+        cls.reset_hidden()
+
+
+def tune_rates(model: nn.Module, x, timesteps: int, target: float = 0.15,
+               rounds: int = 3) -> nn.Module:
+    """Scale each neuron's input layer so that the neuron fires near ``target`` spikes per
+    neuron per step on ``x`` (layer by layer in registration order; the input layer of a
+    neuron is the last Conv2d/Linear registered before it). Weights only change by positive
+    factors, so the architecture and the signs of the random weights are kept."""
+    mods = list(model.modules())
+    pairs, last = [], None
+    for m in mods:
+        if isinstance(m, (nn.Conv2d, nn.Linear)) and m.weight.requires_grad:
+            last = m
+        elif isinstance(m, snn.SpikingNeuron) and last is not None:
+            pairs.append((m, last))
+            last = None
+    rates: dict[int, list] = {}
+
+    def hook(mod, inp, out):
+        spk = out[0] if isinstance(out, tuple) else out
+        rates.setdefault(id(mod), []).append(float(spk.float().mean()))
+    handles = [n.register_forward_hook(hook) for n, _ in pairs]
+    xt = torch.as_tensor(x)
+    try:
+        with torch.no_grad():
+            for neuron, syn in pairs:
+                for _ in range(rounds):
+                    rates.clear()
+                    reset_neurons(model)
+                    for _ in range(timesteps):
+                        model(xt)
+                    r = sum(rates.get(id(neuron), [0.0])) / max(len(rates.get(id(neuron),
+                                                                              [0.0])), 1)
+                    f = min(4.0, (target / r) ** 0.7) if r > 0 else 4.0
+                    f = max(f, 0.25)
+                    if 0.5 * target <= r <= 2 * target:
+                        break
+                    syn.weight.mul_(f)
+    finally:
+        for h in handles:
+            h.remove()
+        reset_neurons(model)
+    return model

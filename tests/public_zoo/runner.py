@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import numpy as np
-import snntorch.utils as sutils
 import torch
 
 from nircompile.errors import UserError
@@ -24,7 +23,7 @@ from nircompile.frontends.snntorch_fx import trace
 from nircompile.passes.pipelines import compile_graph
 
 from . import ZooCase
-from .common import scale_weights
+from .common import reset_neurons, scale_weights, tune_rates
 
 TARGETS = ("float", "loihi2-sim", "loihi2", "onnx", "nir")
 
@@ -37,18 +36,18 @@ def _line(exc: BaseException) -> str:
 def build(case: ZooCase, seed: int = 0):
     model = scale_weights(case.cls(), case.gain, seed)
     x = np.random.default_rng(seed).random((2,) + tuple(case.input_shape)).astype(np.float32)
-    return model, x
+    return tune_rates(model, x, case.timesteps), x
 
 
 def snntorch_outputs(model, x: np.ndarray, timesteps: int) -> list[np.ndarray]:
     """The module's own forward, ``timesteps`` times from reset: ``[T, B, ...]``."""
-    sutils.reset(model)
+    reset_neurons(model)
     outs = []
     with torch.no_grad():
         xt = torch.as_tensor(x)
         for _ in range(timesteps):
             outs.append(model(xt).numpy().copy())
-    sutils.reset(model)
+    reset_neurons(model)
     return np.stack(outs)
 
 
