@@ -50,6 +50,9 @@ def reset_neurons(model: nn.Module) -> None:
     (``snntorch.utils.reset`` only looks at the direct children of the module)."""
     for cls in {type(m) for m in model.modules() if isinstance(m, snn.SpikingNeuron)}:
         cls.reset_hidden()
+    for m in model.modules():   # RSynaptic.reset_hidden leaves ``spk`` (its recurrent input)
+        if isinstance(m, snn.SpikingNeuron) and hasattr(m, "reset_mem"):
+            m.reset_mem()
 
 
 def tune_rates(model: nn.Module, x, timesteps: int, target: float = 0.15,
