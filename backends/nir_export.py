@@ -37,7 +37,7 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
                                      transpose_to_conv_weight)
-from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Flatten,
+from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Delay, Flatten,
                            Graph, Input, Linear, MembraneOutput, Output, Relay,
                            SumPool2d)
 
@@ -166,7 +166,7 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
     shapes = g.infer_shapes()
     bad = [f"{n} ({g.node(n).op})" for n in g.topo_order()
            if not isinstance(g.node(n), (Input, Output, LIF, Conv2d, ConvTranspose2d, Linear,
-                                         Flatten, SumPool2d, AvgPool2d))]
+                                         Flatten, SumPool2d, AvgPool2d, Delay))]
     if bad:
         raise UserError("NIR export: cannot export " + ", ".join(bad) + "; these must be "
                         "folded first (the nir target exports the folded graph of the compile "
@@ -249,6 +249,8 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             else:
                 nodes[name] = nir.Affine(weight=np.asarray(node.weight, np.float32),
                                          bias=np.asarray(bias, np.float32))
+        elif isinstance(node, Delay):   # NIR's delay is in time units: steps * dt
+            nodes[name] = nir.Delay(delay=np.full(shape, node.steps * DT, np.float32))
         elif isinstance(node, Flatten):
             nodes[name] = nir.Flatten(input_type=np.array(shapes[ins[0]]), start_dim=0,
                                       end_dim=-1)

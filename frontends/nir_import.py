@@ -20,7 +20,8 @@ N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Scale ``W``:
                ``recurrent`` synapse (previous step's spikes); other loops: error
 NIRGraph       nested graphs are inlined (names ``sub.node``; snnTorch's RLeaky export)
 Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
-Delay          zero delay: identity; non-zero: error (the IR's float semantics has no delays)
+Delay          a whole number of steps ``delay / dt``, the same for every neuron: IR ``Delay``
+               (float target and NIR export; the integer targets refuse it); zero: identity
 LI, I, CubaLI  error: their output is a membrane value; IR populations output spikes
 =============  ===============================================================================
 
@@ -47,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph,
+from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, Flatten, Graph,
                            Input, Linear, Output, SumPool2d)
 
 from .torch_file import LoadedModel
@@ -355,8 +356,11 @@ class _Converter:
             d = _arr(node.delay)
             if np.all(d == 0):
                 return srcs[0]
-            raise _Fail(f"delay {np.unique(d).tolist()}: the IR's float semantics has no "
-                        "delays (only the pipelined schedule adds them)")
+            steps = np.unique(d) / self.dt
+            if steps.size != 1 or abs(steps[0] - round(steps[0])) > 1e-6 * max(1, steps[0]):
+                raise _Fail(f"delay {np.unique(d).tolist()} is not one whole number of steps "
+                            f"of dt = {self.dt:g} for every neuron")
+            return self._add(name, Delay(steps=int(round(steps[0]))), srcs)
         if isinstance(node, nir.Affine):
             w = np.asarray(node.weight, np.float32)
             if w.ndim != 2:

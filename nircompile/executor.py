@@ -54,10 +54,11 @@ class FloatExecutor:
         self.syn: dict[str, torch.Tensor] = {}   # synaptic current of Synaptic populations
         self.spk: dict[str, torch.Tensor] = {}   # last spikes of recurrent populations
         self.u_in: dict[str, torch.Tensor] = {}  # the current u of Synaptic/recurrent LIFs
+        self.delay_buf: dict[str, list] = {}     # Delay nodes: their last ``steps`` inputs
         self.readout_value: dict[str, torch.Tensor] = {}
 
     def reset(self) -> None:
-        self.mem, self.syn, self.spk, self.u_in = {}, {}, {}, {}
+        self.mem, self.syn, self.spk, self.u_in, self.delay_buf = {}, {}, {}, {}, {}
         self.readout_value = {}
 
     @torch.no_grad()
@@ -164,6 +165,13 @@ class FloatExecutor:
         for a in args[1:]:
             v = v + a
         return v
+
+    def _op_Delay(self, n, node, args, x):
+        buf = self.delay_buf.setdefault(n, [])
+        buf.append(args[0])
+        if len(buf) > node.steps:
+            return buf.pop(0)
+        return torch.zeros_like(args[0])
 
     def _op_LIF(self, n, node, args, x):
         p = self.params[n]

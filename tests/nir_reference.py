@@ -12,8 +12,8 @@ not from nircompile's importer. Continuous-time neurons are stepped with forward
 * spike ``v > v_threshold``, then ``v = v_reset`` at once (NIR's reset).
 
 Synapses: ``Affine`` ``W x + b``, ``Linear`` ``W x``, ``Scale`` ``s * x``, ``Conv2d``
-(PyTorch cross-correlation, float64), ``SumPool2d``/``AvgPool2d``, ``Flatten``, ``Delay`` of
-zero. Edges into a node are summed. Within a step nodes run in topological order; an edge
+(PyTorch cross-correlation, float64), ``SumPool2d``/``AvgPool2d``, ``Flatten``, ``Delay``
+``y(t) = x(t - tau)`` (``tau`` a whole number of steps ``dt``). Edges into a node are summed. Within a step nodes run in topological order; an edge
 that closes a loop delivers its source's value of the previous step (at step 0 the loop
 synapse applied to zero spikes, e.g. an Affine's bias). Nested graphs are
 inlined.
@@ -78,9 +78,6 @@ def _synapse(node, x):
         return y.numpy()
     if isinstance(node, nir.Flatten):
         return x.reshape(x.shape[0], -1)
-    if isinstance(node, nir.Delay):
-        assert not np.any(node.delay)
-        return x
     raise TypeError(type(node).__name__)
 
 
@@ -124,6 +121,11 @@ def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4) -> dict[st
                 total = total + v
             if isinstance(n, (nir.Input, nir.Output)):
                 cur[k] = total
+            elif isinstance(n, nir.Delay):   # y(t) = x(t - tau), tau = steps * dt
+                steps = int(round(float(np.max(np.asarray(n.delay, np.float64))) / dt))
+                buf = state.setdefault(k, {"buf": []})["buf"]
+                buf.append(total)
+                cur[k] = buf.pop(0) if len(buf) > steps else np.zeros_like(total)
             elif isinstance(n, (nir.LIF, nir.IF, nir.CubaLIF)):
                 cur[k] = _neuron(n, state.setdefault(k, {}), total, dt)
                 spikes[k].append(cur[k].astype(np.uint8))

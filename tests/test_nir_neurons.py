@@ -266,3 +266,37 @@ def test_cli_report_warns_about_snntorch_reset_convention(tmp_path):
     assert main([str(path), "--target", "float", "--timesteps", "4", "-o", str(out)]) == 0
     rep = json.loads((out / "report.json").read_text())
     assert any("file disagrees" in w for w in rep["warnings"])
+
+
+def test_nir_delay_imports_runs_in_float_and_roundtrips():
+    """A NIR ``Delay`` of 3 steps between two neuron layers: the float executor equals the
+    NIR-equation reference, the export writes the same delay back, the integer targets
+    refuse it with one line naming it."""
+    from nircompile.errors import UserError
+    from nircompile.passes.pipelines import compile_graph
+    rng = np.random.default_rng(4)
+    n, m, dt = 6, 5, 1e-4
+    ng = nir.NIRGraph(nodes={
+        "input": nir.Input(input_type=np.array([m])),
+        "fc": nir.Affine(weight=rng.normal(0, 1, (n, m)).astype(np.float32),
+                         bias=np.zeros(n, np.float32)),
+        "l1": nir.IF(r=np.ones(n), v_threshold=np.full(n, 0.8), v_reset=np.zeros(n)),
+        "d": nir.Delay(delay=np.full(n, 3 * dt)),
+        "fc2": nir.Linear(weight=rng.normal(0, 1, (n, n)).astype(np.float32)),
+        "l2": nir.IF(r=np.ones(n), v_threshold=np.full(n, 0.8), v_reset=np.zeros(n)),
+        "output": nir.Output(output_type=np.array([n]))},
+        edges=[("input", "fc"), ("fc", "l1"), ("l1", "d"), ("d", "fc2"), ("fc2", "l2"),
+               ("l2", "output")])
+    g = nir_to_graph(ng, dt=dt)
+    assert g.node("d").steps == 3
+    x = rng.uniform(0, 1, (3, m))
+    ref = _agree_with_reference(ng, g, x, dt)
+    assert not ref["l2"][:3].any() and ref["l2"].any()    # nothing arrives before step 3
+    back = nir_to_graph(graph_to_nir(g, T), dt=dt)
+    assert back.node("d").steps == 3
+    a, b = run_float(g, x, T).spikes, run_float(back, x, T).spikes
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    with pytest.raises(UserError) as err:
+        compile_graph(g, calib=None, x_default=x.astype(np.float32), timesteps=T)
+    assert "\n" not in str(err.value) and "d (Delay)" in str(err.value)

@@ -426,9 +426,18 @@ class LIF(Node):
         return problems
 
 
+@dataclass(eq=False)
+class Delay(Node):
+    """A delay of ``steps`` timesteps (NIR ``Delay``): ``y[t] = x[t - steps]``, ``0`` for
+    ``t < steps``. The float executor runs it; the integer targets refuse it by name (their
+    synaptic delays are spent on the pipelined schedule's balancing)."""
+
+    steps: int = 1
+
+
 NODE_TYPES: dict[str, type[Node]] = {
     cls.__name__: cls
     for cls in (Input, Output, Conv2d, ConvTranspose2d, Linear, Flatten, SumPool2d, AvgPool2d,
-                BatchNorm2d, GroupNorm, Concat, Add, LIF)
+                BatchNorm2d, GroupNorm, Concat, Add, LIF, Delay)
 }
 SYNAPSE_TYPES = tuple(c for c in NODE_TYPES.values() if c.is_synapse)
