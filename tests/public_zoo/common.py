@@ -48,8 +48,12 @@ def scale_weights(model: nn.Module, gain: float, seed: int) -> nn.Module:
 def reset_neurons(model: nn.Module) -> None:
     """Zero the hidden state of every snnTorch neuron in ``model``, however deeply nested
     (``snntorch.utils.reset`` only looks at the direct children of the module)."""
-    for cls in {type(m) for m in model.modules() if isinstance(m, snn.SpikingNeuron)}:
-        cls.reset_hidden()
+    for m in model.modules():
+        if isinstance(m, snn.SpikingNeuron):
+            for name in ("mem", "syn", "spk"):  # the hidden states of the snnTorch neurons
+                v = getattr(m, name, None)
+                if isinstance(v, torch.Tensor):
+                    setattr(m, name, torch.zeros_like(v))
 
 
 def tune_rates(model: nn.Module, x, timesteps: int, target: float = 0.15,
