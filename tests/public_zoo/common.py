@@ -57,14 +57,14 @@ def reset_neurons(model: nn.Module) -> None:
 
 
 def tune_rates(model: nn.Module, x, timesteps: int, target: float = 0.15,
-               rounds: int = 3) -> nn.Module:
+               rounds: int = 4) -> nn.Module:
     """Scale each neuron's input layer so that the neuron fires near ``target`` spikes per
-    neuron per step on ``x`` (layer by layer in registration order; the input layer of a
-    neuron is the last Conv2d/Linear registered before it). Weights only change by positive
-    factors, so the architecture and the signs of the random weights are kept."""
-    mods = list(model.modules())
+    neuron per step on ``x`` (the input layer of a neuron is the last Conv2d/Linear
+    registered before it). Each round measures every neuron's rate in one run and rescales
+    the layers whose neuron is off by more than 2x. Weights only change by positive factors,
+    so the architecture and the signs of the random weights are kept."""
     pairs, last = [], None
-    for m in mods:
+    for m in model.modules():
         if isinstance(m, (nn.Conv2d, nn.Linear)) and m.weight.requires_grad:
             last = m
         elif isinstance(m, snn.SpikingNeuron) and last is not None:
@@ -77,22 +77,27 @@ def tune_rates(model: nn.Module, x, timesteps: int, target: float = 0.15,
         rates.setdefault(id(mod), []).append(float(spk.float().mean()))
     handles = [n.register_forward_hook(hook) for n, _ in pairs]
     xt = torch.as_tensor(x)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     try:
         with torch.no_grad():
-            for neuron, syn in pairs:
-                for _ in range(rounds):
-                    rates.clear()
-                    reset_neurons(model)
-                    for _ in range(timesteps):
-                        model(xt)
-                    r = sum(rates.get(id(neuron), [0.0])) / max(len(rates.get(id(neuron),
-                                                                              [0.0])), 1)
-                    f = min(4.0, (target / r) ** 0.7) if r > 0 else 4.0
-                    f = max(f, 0.25)
+            for _ in range(rounds):
+                rates.clear()
+                reset_neurons(model)
+                for _ in range(timesteps):
+                    model(xt)
+                done = True
+                for neuron, syn in pairs:
+                    seen = rates.get(id(neuron), [0.0])
+                    r = sum(seen) / len(seen)
                     if 0.5 * target <= r <= 2 * target:
-                        break
-                    syn.weight.mul_(f)
+                        continue
+                    done = False
+                    syn.weight.mul_(min(4.0, max(0.25, (target / r) ** 0.7)) if r > 0 else 4.0)
+                if done:
+                    break
     finally:
+        torch.set_num_threads(threads)
         for h in handles:
             h.remove()
         reset_neurons(model)
