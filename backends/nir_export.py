@@ -1,8 +1,10 @@
 """``--target nir``: write the float network as a standard NIR file (``OUTDIR/model.nir``).
 
-The exported graph is the *folded* float graph (BatchNorm/GroupNorm folded, concatenations
-lowered), so every population is one NIR neuron node and every synapse group one edge into it
-(NIR sums the edges that enter a node). The file loads with ``nir.read`` (type checking on).
+The exported graph is the float graph with BatchNorm folded (GroupNorm: the calibrated fold
+of the compile passes) and none of the chip's lowering: pooling feeding a conv, pool ->
+flatten -> linear and recurrence stay as written. Add nodes become summed edges, channel
+concatenations feeding a conv are split per part. The file loads with ``nir.read`` (type
+checking on).
 
 Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
 
@@ -10,6 +12,9 @@ Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
   ``dt = 1e-4``, ``tau = dt / (1 - beta)``, ``r = tau / dt``, ``v_leak = 0``, ``v_reset = 0``;
   ``beta == 1`` everywhere -> ``nir.IF`` with ``r = 1``. Parameters are written per neuron
   (the population's full shape), as NIR's type checking requires.
+* ``LIF`` with a synaptic current (``alpha``) -> ``nir.CubaLIF`` (``tau_syn = dt/(1-alpha)``,
+  ``w_in = tau_syn/dt``); a ``recurrent`` synapse -> a node ``<lif>.recurrent`` with the loop
+  edges ``lif -> <lif>.recurrent -> lif``; ``reset_delay=False`` -> metadata.
 * A LIF's folded ``bias`` becomes the bias of its first bias-free Conv2d/Linear input (NIR
   Affine for a Linear), which is exact; if it has none, ``v_leak = bias / (1 - beta)``.
 * ``Conv2d`` -> ``nir.Conv2d``; ``Linear`` -> ``nir.Linear`` / ``nir.Affine``; ``Flatten`` ->
@@ -30,9 +35,11 @@ from __future__ import annotations
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.geometry import transpose_to_conv_weight
-from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Flatten,
-                           Graph, Input, Linear, Output, SumPool2d)
+from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
+                                     transpose_to_conv_weight)
+from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Delay, Flatten,
+                           Graph, Input, Linear, MembraneOutput, Output, Relay,
+                           SumPool2d)
 
 DT = 1e-4  # snnTorch's export_to_nir convention
 PRODUCER = "nircompile"
@@ -110,16 +117,6 @@ def _lower_add_concat(graph: Graph) -> Graph:
     return g
 
 
-def shape_str(shape) -> str:
-    """A shape as metadata text (HDF5 cannot compress scalar or empty arrays): ``"4,1,1"``."""
-    return ",".join(str(int(s)) for s in shape)
-
-
-def parse_shape(text) -> tuple[int, ...]:
-    text = text.decode() if isinstance(text, bytes) else str(text)
-    return tuple(int(s) for s in text.split(",") if s.strip())
-
-
 def _full(a, shape) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float32), shape)).astype(
         np.float32)
@@ -161,40 +158,6 @@ def _conv_from_transpose(node: ConvTranspose2d, name: str) -> tuple[np.ndarray, 
     return transpose_to_conv_weight(node.weight, node.groups), pad
 
 
-def grouped_to_dense(w: np.ndarray, groups: int) -> np.ndarray:
-    """Grouped Conv2d weight ``[Cout, Cin/g, kh, kw]`` -> block-diagonal ``[Cout, Cin, ...]``."""
-    cout, cing = w.shape[:2]
-    coutg = cout // groups
-    dense = np.zeros((cout, cing * groups) + w.shape[2:], w.dtype)
-    for gi in range(groups):
-        dense[gi * coutg:(gi + 1) * coutg, gi * cing:(gi + 1) * cing] = \
-            w[gi * coutg:(gi + 1) * coutg]
-    return dense
-
-
-def dense_to_grouped(w: np.ndarray, groups: int) -> np.ndarray | None:
-    """Inverse of :func:`grouped_to_dense`; None if ``w`` is not block diagonal."""
-    cout, cin = w.shape[:2]
-    if cout % groups or cin % groups:
-        return None
-    coutg, cing = cout // groups, cin // groups
-    out = np.zeros((cout, cing) + w.shape[2:], w.dtype)
-    rest = w.copy()
-    for gi in range(groups):
-        blk = (slice(gi * coutg, (gi + 1) * coutg), slice(gi * cing, (gi + 1) * cing))
-        out[gi * coutg:(gi + 1) * coutg] = w[blk]
-        rest[blk] = 0
-    return out if not np.any(rest) else None
-
-
-def conv_to_transpose_weight(w: np.ndarray, groups: int) -> np.ndarray:
-    """Inverse of :func:`transpose_to_conv_weight` (an exact permutation)."""
-    cout, cing = w.shape[:2]
-    ws = w.reshape(groups, cout // groups, cing, *w.shape[2:])
-    ws = ws.transpose(0, 2, 1, 3, 4)[..., ::-1, ::-1]
-    return np.ascontiguousarray(ws.reshape(groups * cing, cout // groups, *w.shape[2:]))
-
-
 # the export ----------------------------------------------------------------------------------
 def graph_to_nir(graph: Graph, timesteps: int | None = None):
     """The NIR graph (``nir.NIRGraph``) of a float IR graph with only exportable nodes."""
@@ -203,7 +166,7 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
     shapes = g.infer_shapes()
     bad = [f"{n} ({g.node(n).op})" for n in g.topo_order()
            if not isinstance(g.node(n), (Input, Output, LIF, Conv2d, ConvTranspose2d, Linear,
-                                         Flatten, SumPool2d, AvgPool2d))]
+                                         Flatten, SumPool2d, AvgPool2d, Delay))]
     if bad:
         raise UserError("NIR export: cannot export " + ", ".join(bad) + "; these must be "
                         "folded first (the nir target exports the folded graph of the compile "
@@ -235,6 +198,10 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         shape = shapes[name]
         if isinstance(node, Input):
             nodes[name] = nir.Input(input_type=np.array(shape))
+        elif isinstance(node, MembraneOutput):
+            problems.append(f"{name}: returns the membrane of {ins[0]}; a NIR Output carries "
+                            "the neuron's spikes (return the spikes, or an affine readout)")
+            continue
         elif isinstance(node, Output):
             nodes[name] = nir.Output(output_type=np.array(shape))
         elif isinstance(node, (Conv2d, ConvTranspose2d)):
@@ -282,6 +249,8 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             else:
                 nodes[name] = nir.Affine(weight=np.asarray(node.weight, np.float32),
                                          bias=np.asarray(bias, np.float32))
+        elif isinstance(node, Delay):   # NIR's delay is in time units: steps * dt
+            nodes[name] = nir.Delay(delay=np.full(shape, node.steps * DT, np.float32))
         elif isinstance(node, Flatten):
             nodes[name] = nir.Flatten(input_type=np.array(shapes[ins[0]]), start_dim=0,
                                       end_dim=-1)
@@ -290,6 +259,9 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             nodes[name] = cls(kernel_size=np.array(node.kernel_size, np.int64),
                               stride=np.array(node.stride, np.int64),
                               padding=np.array(node.padding, np.int64))
+        elif isinstance(node, Relay):  # max pool of spikes = sum pool -> Heaviside(x - 0.5)
+            nodes[name] = nir.Threshold(threshold=_full(node.threshold, shape))
+            meta["nircompile.op"] = "Relay"
         elif isinstance(node, LIF):
             beta = np.clip(np.asarray(node.beta, np.float32), 0, 1)
             thr = _full(node.threshold, shape)
@@ -306,7 +278,15 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                     bias = _full(node.bias, shape)
                     meta["nircompile.bias"] = np.atleast_1d(node.bias).astype(np.float32)
                     meta["nircompile.bias_shape"] = shape_str(np.shape(node.bias))
-            if np.all(betaf == 1):
+            if node.alpha is not None:
+                meta["nircompile.alpha"] = np.atleast_1d(
+                    np.clip(node.alpha, 0, 1)).astype(np.float32)
+                meta["nircompile.alpha_shape"] = shape_str(np.shape(node.alpha))
+                cuba = self_cuba(name, node, shape, betaf, bias, thr, problems)
+                if cuba is None:
+                    continue
+                nodes[name] = cuba
+            elif np.all(betaf == 1):
                 if bias is not None:
                     problems.append(f"{name} (LIF): beta = 1 with a bias and no bias-free "
                                     "Conv2d/Linear input to carry it; NIR IF has no leak term")
@@ -331,9 +311,18 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         delay = int(getattr(node, "delay", 0) or 0)
         if delay:
             meta["nircompile.delay_steps"] = delay
+        if isinstance(node, LIF) and not node.reset_delay:
+            meta["nircompile.reset_delay"] = 0
         nodes[name].metadata = meta
         for src in ins:
             edges.append((src, name))
+        if isinstance(node, LIF) and node.recurrent is not None:
+            rn = f"{name}.recurrent"            # the loop neuron -> synapse -> neuron
+            nodes[rn] = _recurrent_node(node.recurrent, shape)
+            nodes[rn].metadata = {"nircompile.recurrent_of": name}
+            if getattr(node.recurrent, "groups", 1) > 1:
+                nodes[rn].metadata["nircompile.groups"] = int(node.recurrent.groups)
+            edges += [(name, rn), (rn, name)]
     if problems:
         raise UserError("NIR export: " + "; ".join(problems))
     gmeta = {"nircompile.producer": PRODUCER, "dt": DT,
@@ -346,6 +335,47 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         raise RuntimeError(f"NIR export produced an inconsistent graph: {exc}") from exc
 
 
+def self_cuba(name, node: LIF, shape, betaf, bias, thr, problems):
+    """``nir.CubaLIF`` of a LIF with a synaptic current, in snnTorch's convention
+    (``snntorch/export_nir.py``): ``tau_syn = dt / (1 - alpha)``, ``tau_mem = dt / (1 - beta)``,
+    ``r = tau_mem / dt``, ``w_in = tau_syn / dt`` (input gain 1); None after a problem."""
+    nir = _need_nir()
+    alphaf = _full(np.clip(node.alpha, 0, 1), shape)
+    if np.any(betaf == 1) or np.any(alphaf == 1):
+        problems.append(f"{name} (LIF): a synaptic current with beta or alpha = 1 has no "
+                        "finite NIR CubaLIF time constant")
+        return None
+    if bias is not None:
+        problems.append(f"{name} (LIF): a synaptic current with a bias and no bias-free "
+                        "Conv2d/Linear input to carry it (CubaLIF's v_leak acts on v)")
+        return None
+    tau_syn, tau_mem = _tau_for(alphaf), _tau_for(betaf)
+    return nir.CubaLIF(tau_syn=tau_syn, tau_mem=tau_mem,
+                       r=(tau_mem.astype(np.float64) / DT).astype(np.float32),
+                       v_leak=np.zeros(shape, np.float32), v_threshold=thr,
+                       v_reset=np.zeros(shape, np.float32),
+                       w_in=(tau_syn.astype(np.float64) / DT).astype(np.float32))
+
+
+def _recurrent_node(rec, shape):
+    """NIR node of a LIF's recurrent synapse (``nir.Affine``/``Linear``/``Conv2d``)."""
+    nir = _need_nir()
+    if isinstance(rec, Linear):
+        if rec.bias is None:
+            return nir.Linear(weight=np.asarray(rec.weight, np.float32))
+        return nir.Affine(weight=np.asarray(rec.weight, np.float32),
+                          bias=np.asarray(rec.bias, np.float32))
+    w, groups = np.asarray(rec.weight, np.float32), int(rec.groups)
+    if groups > 1:
+        w, groups = grouped_to_dense(w, groups), 1
+    bias = rec.bias if rec.bias is not None else np.zeros(w.shape[0], np.float32)
+    return nir.Conv2d(input_shape=tuple(int(s) for s in shape[1:]), weight=w,
+                      stride=np.array(rec.stride, np.int64),
+                      padding=np.array(rec.padding, np.int64),
+                      dilation=np.array(rec.dilation, np.int64), groups=groups,
+                      bias=np.asarray(bias, np.float32))
+
+
 def write_nir(graph: Graph, path, timesteps: int | None = None):
     nir = _need_nir()
     ng = graph_to_nir(graph, timesteps)
@@ -354,31 +384,49 @@ def write_nir(graph: Graph, path, timesteps: int | None = None):
 
 
 def _folded_graph(ctx) -> Graph:
-    """The folded float graph of the passes; if the passes cannot lower the model but the
-    traced graph has nothing to fold, the traced graph (NIR can say more than the chip)."""
-    from nircompile.errors import UserError
+    """The float graph with BatchNorm folded (exact) and nothing lowered: NIR can say what the
+    chip's lowering rules exist for (pooling feeding a conv, affine readouts, recurrence).
+    GroupNorm needs the calibrated fold of the compile passes."""
     from nircompile.ir import BatchNorm2d, GroupNorm
-    from nircompile.passes.pipelines import compile_from_ctx
-    try:
+    from nircompile.passes.fold import FoldBatchNorm
+    if ctx.graph.of_type(GroupNorm):
+        from nircompile.passes.pipelines import compile_from_ctx
         res = compile_from_ctx(ctx, quantize=False)
-    except UserError as exc:
-        if ctx.graph.of_type(BatchNorm2d, GroupNorm):
-            raise
-        ctx.warn(f"NIR export: the compile passes could not lower the model ({exc}); "
-                 "exported the traced graph, which has nothing to fold")
-        return ctx.graph
-    return res.folded_graph if res.folded_graph is not None else res.graph
+        return res.folded_graph if res.folded_graph is not None else res.graph
+    return nir_float_graph(ctx.graph)
+
+
+def nir_float_graph(graph: Graph) -> Graph:
+    """``graph`` with BatchNorm folded and the structural forms NIR lacks rewritten exactly
+    (``passes/structure.py``): LPPool2d(1) and divisible AdaptiveAvgPool2d as sum/average
+    pools, constants into biases, MaxPool2d of spikes as a sum pool into a Threshold, other
+    adaptive pools folded into the Flatten -> Linear that reads them."""
+    from nircompile.ir import BatchNorm2d
+    from nircompile.passes.fold import FoldBatchNorm
+    from nircompile.passes.lower import FoldPoolIntoLinear
+    from nircompile.passes.structure import Canonicalize, LowerMaxPool
+    g = graph.copy()
+    g, _ = Canonicalize()(g)
+    if g.of_type(BatchNorm2d):
+        g, _ = FoldBatchNorm()(g)
+    g, _ = LowerMaxPool()(g)
+    g, _ = FoldPoolIntoLinear(only_adaptive=True)(g)
+    return g
 
 
 def run(ctx) -> int:
     g = _folded_graph(ctx)
     path = ctx.out.file("model.nir")
     ng = write_nir(g, path, ctx.timesteps)
-    subtract = [n for n in g.lif_names() if g.node(n).reset == "subtract"]
+    subtract = [n for n in g.lif_names() if g.node(n).reset != "zero"
+                or not g.node(n).reset_delay]
     if subtract:
-        ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset, which NIR's "
-                 "LIF cannot say; it is kept in node metadata 'nircompile.reset' (NIR readers "
-                 "other than nircompile will reset to zero)")
+        kinds = sorted({g.node(n).reset if g.node(n).reset_delay else "immediate"
+                        for n in subtract})
+        ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset "
+                 f"({', '.join(kinds)}), which NIR's LIF cannot say; it is kept in node "
+                 "metadata 'nircompile.reset' (NIR readers other than nircompile will reset "
+                 "to zero)")
     ctx.report["nir"] = {
         "file": "model.nir",
         "nodes": len(ng.nodes), "edges": len(ng.edges),

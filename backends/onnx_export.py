@@ -10,7 +10,9 @@ schedule of ``loihi2-sim``), with integer ONNX operators only, and is checked by
 * per population ``P`` (LIF name), state inputs ``P:u``, ``P:v`` (int32, the 24-bit current
   and voltage) and ``P:s`` (uint8, the spikes of the previous step), and the same three as
   outputs ``P:u_next``, ``P:v_next``, ``P:s_next``; start from zeros and feed the outputs back;
-* per graph Output ``O``, an output ``O`` (uint8 spikes of the population it reads).
+* per graph Output ``O``, an output ``O`` (uint8 spikes of the population it reads; for a
+  non-spiking readout population or a membrane output, the int32 pre-reset ``v``, see
+  ``loihi2_sim.output_values``).
 
 Operators: ``ConvInteger`` (uint8 spikes x int8 mantissas; also the pools, as depthwise
 convolutions with the constant tap, and the transposed convolutions, as a convolution of the
@@ -86,8 +88,9 @@ class _Builder:
         m = self.op("Mod", [x, k], fmod=0)            # in [0, 2**-e): floor remainder
         return self.op("Div", [self.op("Sub", [x, m]), k])  # exact division
 
-    def decay_node(self, x: str, f: int) -> str:
-        """:func:`nircompile.intsem.decay` on int64: ``sign(x) * ((|x| * f) >> decay_bits)``."""
+    def decay_node(self, x: str, f) -> str:
+        """:func:`nircompile.intsem.decay` on int64: ``sign(x) * ((|x| * f) >> decay_bits)``
+        (``f``: int, or per channel)."""
         ab = self.op("Mul", [self.op("Abs", [x]), self.const(f, np.int64)])
         q = self.op("Div", [ab, self.const(DECAY_ONE, np.int64)])   # non-negative: floor
         return self.op("Mul", [q, self.op("Sign", [x])])
@@ -170,6 +173,7 @@ def build_model(graph, name: str = "nircompile_step"):
     b.inputs.append(h.make_tensor_value_info("input_q", TP.UINT8,
                                              [bdim, *map(int, net.input_shape)]))
     spikes = {net.input: "input_q"}
+    v_pre: dict[str, str] = {}  # pre-reset v per population (membrane outputs)
     for pname, pop in net.pops.items():
         shape = [bdim, *map(int, pop.shape)]
         for k, t in (("u", TP.INT32), ("v", TP.INT32), ("s", TP.UINT8)):
@@ -178,7 +182,8 @@ def build_model(graph, name: str = "nircompile_step"):
         a = None
         for gname in pop.groups:
             grp = net.groups[gname]
-            contrib = _synapse(b, grp, spikes[grp.src])
+            src = f"{pname}:s" if grp.recurrent else spikes[grp.src]  # previous step's spikes
+            contrib = _synapse(b, grp, src)
             a = contrib if a is None else b.op("Add", [a, contrib])
         q = pop.q
         bc = (-1,) + (1,) * (len(pop.shape) - 1)
@@ -186,31 +191,53 @@ def build_model(graph, name: str = "nircompile_step"):
         bias = (pop.channel_param(q.bias_mant) << int(q.bias_exp)).reshape(bc)
         u_prev = b.i64(f"{pname}:u")
         v_prev = b.i64(f"{pname}:v")
-        # intsem.lif_step: u = wrap(decay(u, current_factor(du)) + (a << STATE_SHIFT))
-        pre_u = b.op("Add", [b.decay_node(u_prev, current_factor(q.du)),
+        to_u = bool(getattr(q, "bias_to_u", False))
+        delayed = bool(getattr(pop.node, "reset_delay", True))
+        theta_c = b.const(theta, np.int64)
+        # intsem.lif_step: u = wrap(decay(u, current_factor(du)) + (a << STATE_SHIFT) [+ bias])
+        fu = current_factor(pop.channel_param(q.du)).reshape(bc)
+        fv = voltage_factor(pop.channel_param(q.dv)).reshape(bc)
+        fu = int(fu.reshape(-1)[0]) if np.all(fu == fu.reshape(-1)[0]) else fu
+        fv = int(fv.reshape(-1)[0]) if np.all(fv == fv.reshape(-1)[0]) else fv
+        pre_u = b.op("Add", [b.decay_node(u_prev, fu),
                              b.op("Mul", [a, b.const(2 ** STATE_SHIFT, np.int64)])])
+        if to_u:
+            pre_u = b.op("Add", [pre_u, b.const(bias, np.int64)])
         half = b.const(LOIHI2.state_modulus // 2, np.int64)
         u = b.op("Sub", [b.op("Mod", [b.op("Add", [pre_u, half]),
                                       b.const(LOIHI2.state_modulus, np.int64)], fmod=0), half])
-        # v = saturate(decay(v, voltage_factor(dv)) + u + bias [- theta * s_prev])
-        pre_v = b.op("Add", [b.op("Add", [b.decay_node(v_prev, voltage_factor(q.dv)), u]),
-                             b.const(bias, np.int64)])
-        theta_c = b.const(theta, np.int64)
+        # v = saturate(decay(v, voltage_factor(dv)) + u [+ bias] [- theta * r])
+        pre_v = b.op("Add", [b.decay_node(v_prev, fv), u])
+        if not to_u:
+            pre_v = b.op("Add", [pre_v, b.const(bias, np.int64)])
+        # r: the previous spike (delayed reset) or v_prev > theta (immediate reset)
+        r = b.i64(f"{pname}:s") if delayed else b.i64(b.op("Greater", [v_prev, theta_c]))
         if pop.node.reset == "subtract":
-            sp = b.i64(f"{pname}:s")
-            pre_v = b.op("Sub", [pre_v, b.op("Mul", [sp, theta_c])])
-        v = b.op("Min", [b.op("Max", [pre_v, b.const(-V_MAX, np.int64)]),
-                         b.const(V_MAX, np.int64)])
+            pre_v = b.op("Sub", [pre_v, b.op("Mul", [r, theta_c])])
+        lo, hi = b.const(-V_MAX, np.int64), b.const(V_MAX, np.int64)
+        v = b.op("Min", [b.op("Max", [pre_v, lo]), hi])
+        if pop.node.reset == "refractory":   # the step after a spike keeps v = 0
+            v = b.op("Where", [b.op("Greater", [b.i64(f"{pname}:s"), b.const(0, np.int64)]),
+                               b.const(0, np.int64), v])
+        v_pre[pname] = v
         fired = b.op("Greater", [v, theta_c])
         if pop.node.reset == "zero":
             v = b.op("Where", [fired, b.const(0, np.int64), v])
+        if not delayed:
+            d = b.op("Sub", [b.i64(fired), r])
+            v = b.op("Min", [b.op("Max", [b.op("Sub", [v, b.op("Mul", [d, theta_c])]), lo]), hi])
         s = b.op_to("Cast", [fired], f"{pname}:s_next", to=TP.UINT8)
         b.op_to("Cast", [u], f"{pname}:u_next", to=TP.INT32)
         b.op_to("Cast", [v], f"{pname}:v_next", to=TP.INT32)
         spikes[pname] = s
+    valued = net.value_outputs()
     for oname, lif in net.outputs.items():
-        b.op_to("Identity", [spikes[lif]], oname)
-        b.outputs.append(h.make_tensor_value_info(oname, TP.UINT8,
+        if oname in valued:  # readouts and membrane outputs: the pre-reset v, int32
+            b.op_to("Cast", [v_pre[lif]], oname, to=TP.INT32)
+        else:
+            b.op_to("Identity", [spikes[lif]], oname)
+        b.outputs.append(h.make_tensor_value_info(oname, TP.INT32 if oname in valued
+                                                  else TP.UINT8,
                                                   [bdim, *map(int, net.pops[lif].shape)]))
     g = h.make_graph(b.nodes, name, b.inputs, b.outputs, initializer=b.inits)
     model = h.make_model(g, opset_imports=[h.make_opsetid("", OPSET)],

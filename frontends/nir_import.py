@@ -14,11 +14,20 @@ SumPool2d      SumPool2d;  AvgPool2d -> AvgPool2d (count_include_pad=True)
 Flatten        Flatten (only a flatten of the whole per-sample shape)
 LIF            LIF, zero reset (or subtract when nircompile wrote it, metadata)
 IF             LIF with beta = 1
-CubaLIF        LIF, only when the synaptic current has no memory (``tau_syn == dt``)
+CubaLIF        LIF with ``alpha = 1 - dt/tau_syn`` (snnTorch ``Synaptic``; ``tau_syn == dt``:
+               no current memory, a plain LIF); ``v_leak`` with a current memory: error
+N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Scale ``W``: the LIF's
+               ``recurrent`` synapse (previous step's spikes); other loops: error
+NIRGraph       nested graphs are inlined (names ``sub.node``; snnTorch's RLeaky export)
 Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
-Delay          zero delay: identity; non-zero: error (the IR's float semantics has no delays)
+Delay          a whole number of steps ``delay / dt``, the same for every neuron: IR ``Delay``
+               (float target and NIR export; the integer targets refuse it); zero: identity
 LI, I, CubaLI  error: their output is a membrane value; IR populations output spikes
 =============  ===============================================================================
+
+A neuron in snnTorch's export convention (``r = tau/dt``, ``v_reset = 0``) without
+nircompile's ``nircompile.reset`` metadata adds a warning to the load (``source["warnings"]``):
+snnTorch writes that reset-to-zero form also for its default subtract reset.
 
 Several edges into one NIR node are summed: into a neuron they become the population's input
 synapse groups, into any other node an explicit Add node ``<name>.sum`` is inserted.
@@ -39,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph,
+from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, Flatten, Graph,
                            Input, Linear, Output, SumPool2d)
 
 from .nir_safety import check_nir_file
@@ -124,7 +133,7 @@ def _text(v) -> str:
 
 
 def _meta_array(meta: dict, key: str, shape_key: str):
-    from nircompile.backends.nir_export import parse_shape
+    from nircompile.ir.nir_forms import parse_shape
     if key not in meta:
         return None
     a = np.asarray(meta[key], np.float32)
@@ -145,6 +154,64 @@ def _pair(v, what: str, name: str, problems: list[str]):
     return None
 
 
+NEURON_TYPES = ("LIF", "IF", "CubaLIF")
+RECURRENT_TYPES = ("Affine", "Linear", "Conv2d", "Scale")
+
+
+def _flatten(ng, problems: list[str], prefix: str = ""):
+    """``(nodes, edges)`` of ``ng`` with nested NIR graphs inlined (names ``sub.node``).
+
+    An edge into a subgraph enters its Input node(s), an edge out of it leaves its Output
+    node(s); the inner Input/Output nodes are then removed (edges go straight through)."""
+    import nir
+    nodes, edges, ports = {}, [], {}
+    for k, n in ng.nodes.items():
+        if isinstance(n, nir.NIRGraph):
+            sn, se = _flatten(n, problems, f"{prefix}{k}.")
+            ins = [f"{prefix}{k}.{i}" for i, m in n.nodes.items() if isinstance(m, nir.Input)]
+            outs = [f"{prefix}{k}.{o}" for o, m in n.nodes.items() if isinstance(m, nir.Output)]
+            nodes.update(sn)
+            edges += se
+            ports[f"{prefix}{k}"] = (ins, outs)
+        else:
+            nodes[f"{prefix}{k}"] = n
+    for a, b in ng.edges:
+        a, b = f"{prefix}{a}", f"{prefix}{b}"
+        srcs = ports[a][1] if a in ports else [a]
+        dsts = ports[b][0] if b in ports else [b]
+        for x in srcs + dsts:
+            if x not in nodes:
+                problems.append(f"edge ({a}, {b}) names a node that does not exist")
+        edges += [(x, y) for x in srcs for y in dsts]
+    if prefix:
+        return nodes, edges
+    inner = [k for k, n in nodes.items() if "." in k and k.rsplit(".", 1)[0] in ports
+             and isinstance(n, (nir.Input, nir.Output))]
+    for x in inner:
+        pre = [a for a, b in edges if b == x]
+        post = [b for a, b in edges if a == x]
+        edges = [e for e in edges if x not in e] + [(a, b) for a in pre for b in post]
+        del nodes[x]
+    return nodes, list(dict.fromkeys(edges))
+
+
+def _take_recurrent(nodes: dict, edges: list) -> dict:
+    """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only from
+    ``N`` and read only by ``N``) from ``nodes``/``edges``; returns ``{N: (W name, W)}``."""
+    found = {}
+    for w, node in list(nodes.items()):
+        if type(node).__name__ not in RECURRENT_TYPES:
+            continue
+        pre = [a for a, b in edges if b == w]
+        post = [b for a, b in edges if a == w]
+        if (len(pre) == 1 and pre == post and type(nodes[pre[0]]).__name__ in NEURON_TYPES
+                and pre[0] not in found):
+            found[pre[0]] = (w, node)
+            edges[:] = [e for e in edges if w not in e]
+            del nodes[w]
+    return found
+
+
 class _Converter:
     def __init__(self, ng, dt: float, input_shape=None):
         self.ng, self.dt = ng, float(dt)
@@ -154,6 +221,9 @@ class _Converter:
         self.shapes: dict[str, tuple] = {}        # IR name -> shape
         self.input_shape = input_shape
         self.lif_bias_hosts: dict[str, tuple] = {}  # IR synapse -> bias shape for its LIF
+        self.recurrent: dict[str, tuple] = {}     # NIR neuron -> (NIR name, its recurrent node)
+        self.snntorch_convention: list[str] = []  # neurons in snnTorch's reset-less form
+        self.warnings: list[str] = []
 
     # helpers
     def _add(self, name, node, inputs):
@@ -176,43 +246,54 @@ class _Converter:
     def run(self) -> Graph:
         import networkx as nx
         import nir
-        ng = self.ng
-        preds: dict[str, list[str]] = {k: [] for k in ng.nodes}
+        nodes, edges = _flatten(self.ng, self.problems)
+        if self.problems:
+            raise UnsupportedNIR("NIR graph is malformed: " + "; ".join(self.problems[:8]))
+        self.recurrent = _take_recurrent(nodes, edges)
+        self.nodes = nodes
+        preds: dict[str, list[str]] = {k: [] for k in nodes}
         dg = nx.DiGraph()
-        dg.add_nodes_from(ng.nodes)
-        for a, b in ng.edges:
-            if a not in ng.nodes or b not in ng.nodes:
-                self.problems.append(f"edge ({a}, {b}) names a node that does not exist")
-                continue
+        dg.add_nodes_from(nodes)
+        for a, b in edges:
             preds[b].append(a)
             dg.add_edge(a, b)
-        if self.problems:
-            raise UnsupportedNIR("NIR graph is malformed: " + "; ".join(self.problems))
         if not nx.is_directed_acyclic_graph(dg):
             cyc = [e[0] for e in nx.find_cycle(dg)]
-            raise UnsupportedNIR(f"NIR graph has a recurrent loop through {cyc}; nircompile "
-                                 "supports feed-forward graphs only")
-        inputs = [k for k, n in ng.nodes.items() if isinstance(n, nir.Input)]
+            raise UnsupportedNIR(f"NIR graph has a loop through {cyc} that is not a neuron's "
+                                 "own recurrent synapse (neuron -> Affine/Linear/Conv2d/Scale "
+                                 "-> same neuron); nircompile supports only those loops")
+        inputs = [k for k, n in nodes.items() if isinstance(n, nir.Input)]
         if len(inputs) != 1:
             raise UnsupportedNIR(f"NIR graph has {len(inputs)} Input nodes; nircompile needs "
                                  "exactly one")
-        pos = {k: i for i, k in enumerate(ng.nodes)}
+        pos = {k: i for i, k in enumerate(nodes)}
         for name in nx.lexicographical_topological_sort(dg, key=lambda k: pos[k]):
             srcs = [self.out.get(p) for p in preds[name]]
             if any(s is None for s in srcs):
                 self.out[name] = None  # an input already failed
                 continue
             try:
-                self.out[name] = self._node(name, ng.nodes[name], srcs)
+                self.out[name] = self._node(name, nodes[name], srcs)
             except _Fail as f:
-                self.problems.append(f"{name} ({type(ng.nodes[name]).__name__}): {f}")
+                self.problems.append(f"{name} ({type(nodes[name]).__name__}): {f}")
                 self.out[name] = None
         if self.problems:
             uniq = list(dict.fromkeys(self.problems))
             raise UnsupportedNIR(f"{len(uniq)} NIR node(s) cannot be imported exactly: "
-                                 + "; ".join(uniq))
+                                 + "; ".join(uniq[:10])
+                                 + (f" (+{len(uniq) - 10} more)" if len(uniq) > 10 else ""))
         self._restore_lif_biases()
         g = self.graph
+        if self.snntorch_convention:
+            n = self.snntorch_convention
+            self.warnings.append(
+                f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
+                f"{' ...' if len(n) > 3 else ''}) follow snnTorch's export convention "
+                "(r = tau/dt, v_reset = 0) without nircompile's reset metadata; snnTorch's "
+                "exporter writes this reset-to-zero also for its default subtract reset, so if "
+                "the model was trained with subtract reset the file disagrees with it (imported "
+                "as the file says: reset to zero)")
+        g.meta["import_warnings"] = list(self.warnings)
         g.check()
         return g
 
@@ -271,17 +352,17 @@ class _Converter:
         if isinstance(node, (nir.LI, nir.I, nir.CubaLI)):
             raise _Fail("its output is a membrane value, not spikes; nircompile populations "
                         "emit spikes (use a spiking readout, or read it as a LIF)")
-        if isinstance(node, nir.NIRGraph):
-            raise _Fail("nested NIR subgraphs (e.g. recurrent RLeaky/RSynaptic) are not "
-                        "supported")
         srcs = self._summed(name, self._one(srcs))
         in_shape = self.shapes[srcs[0]]
         if isinstance(node, nir.Delay):
             d = _arr(node.delay)
             if np.all(d == 0):
                 return srcs[0]
-            raise _Fail(f"delay {np.unique(d).tolist()}: the IR's float semantics has no "
-                        "delays (only the pipelined schedule adds them)")
+            steps = np.unique(d) / self.dt
+            if steps.size != 1 or abs(steps[0] - round(steps[0])) > 1e-6 * max(1, steps[0]):
+                raise _Fail(f"delay {np.unique(d).tolist()} is not one whole number of steps "
+                            f"of dt = {self.dt:g} for every neuron")
+            return self._add(name, Delay(steps=int(round(steps[0]))), srcs)
         if isinstance(node, nir.Affine):
             w = np.asarray(node.weight, np.float32)
             if w.ndim != 2:
@@ -289,7 +370,7 @@ class _Converter:
             out = self._add(name, Linear(weight=w, bias=np.asarray(node.bias, np.float32)
                                          .reshape(-1)), srcs)
             if out is not None and "nircompile.lif_bias_shape" in meta:
-                from nircompile.backends.nir_export import parse_shape
+                from nircompile.ir.nir_forms import parse_shape
                 self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
             return out
         if isinstance(node, nir.Linear):
@@ -364,12 +445,12 @@ class _Converter:
         groups = int(np.asarray(node.groups))
         mg = int(np.asarray(meta.get("nircompile.groups", 1)))
         if groups == 1 and mg > 1:   # nircompile exports grouped convs block-diagonally
-            from nircompile.backends.nir_export import dense_to_grouped
+            from nircompile.ir.nir_forms import dense_to_grouped
             wg = dense_to_grouped(w, mg)
             if wg is not None:
                 w, groups = wg, mg
         if _text(meta.get("nircompile.op", "")) == "ConvTranspose2d":
-            from nircompile.backends.nir_export import conv_to_transpose_weight
+            from nircompile.ir.nir_forms import conv_to_transpose_weight
             tp = _pair(meta.get("nircompile.padding", (0, 0)), "padding", name, self.problems)
             ir = ConvTranspose2d(weight=conv_to_transpose_weight(w, groups), bias=bias,
                                  stride=(1, 1), padding=tp, dilation=dil, groups=groups)
@@ -378,7 +459,7 @@ class _Converter:
                         groups=groups)
         out = self._add(name, ir, srcs)
         if out is not None and "nircompile.lif_bias_shape" in meta:
-            from nircompile.backends.nir_export import parse_shape
+            from nircompile.ir.nir_forms import parse_shape
             self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
         return out
 
@@ -390,7 +471,7 @@ class _Converter:
         shape = shapes.pop()
         dt = self.dt
         reset = _text(meta.get("nircompile.reset", "zero"))
-        if reset not in ("zero", "subtract"):
+        if reset not in ("zero", "subtract", "refractory"):
             raise _Fail(f"metadata nircompile.reset={reset!r}")
 
         def full(a, what):
@@ -408,6 +489,7 @@ class _Converter:
         if np.any(v_reset != 0):
             raise _Fail("v_reset != 0; the IR's LIF resets to 0 (or by subtraction)")
         v_thr = full(node.v_threshold, "v_threshold")
+        alpha = None
         if isinstance(node, nir.IF):
             r = full(node.r, "r")
             beta, gain, bias = np.ones(shape), r, None
@@ -423,11 +505,14 @@ class _Converter:
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
             if isinstance(node, nir.CubaLIF):
                 tau_syn = full(node.tau_syn, "tau_syn")
+                if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt):
+                    raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g}")
                 alpha = 1.0 - dt / tau_syn
-                if np.any(np.abs(alpha) > 1e-6):
-                    raise _Fail(f"synaptic decay alpha = 1 - dt/tau_syn = "
-                                f"{float(np.max(np.abs(alpha))):g} != 0 needs a current state "
-                                "the IR's LIF does not have")
+                if np.all(np.abs(alpha) <= 1e-6):
+                    alpha = None             # no current memory: a plain LIF
+                elif bias is not None:
+                    raise _Fail("v_leak != 0 with a synaptic current (tau_syn > dt): the "
+                                "IR's current-based LIF adds its bias to the current, not v")
                 gain = gain * full(node.w_in, "w_in") * (dt / tau_syn)
         if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
             raise _Fail("input gain r*dt/tau must be positive and finite")
@@ -453,8 +538,64 @@ class _Converter:
                     bias32 = mbias
             except ValueError:
                 pass
-        lif = LIF(beta=beta32, threshold=_collapse(thr, shape), reset=reset, bias=bias32)
+        if "nircompile.reset" not in meta and isinstance(node, (nir.LIF, nir.CubaLIF)) \
+                and np.all(gain == 1):
+            self.snntorch_convention.append(name)
+        lif = LIF(beta=beta32, threshold=_collapse(thr, shape), reset=reset, bias=bias32,
+                  alpha=None if alpha is None else _collapse(alpha, shape),
+                  reset_delay=int(np.asarray(meta.get("nircompile.reset_delay", 1))) != 0)
+        ma = _meta_array(meta, "nircompile.alpha", "nircompile.alpha_shape")
+        if ma is not None and alpha is not None:
+            try:
+                if np.allclose(np.broadcast_to(ma, shape), alpha, rtol=1e-5, atol=1e-6):
+                    lif.alpha = ma
+            except ValueError:
+                pass
+        if name in self.recurrent:
+            lif.recurrent = self._recurrent_synapse(*self.recurrent[name], shape)
         return self._add(name, lif, srcs)
+
+    def _recurrent_synapse(self, wname, w, shape):
+        """IR synapse of a neuron's own recurrent NIR node (same shape in and out)."""
+        import nir
+        if isinstance(w, (nir.Affine, nir.Linear)):
+            wt = np.asarray(w.weight, np.float32)
+            b = getattr(w, "bias", None)
+            syn = Linear(weight=wt, bias=None if b is None else np.asarray(b, np.float32)
+                         .reshape(-1))
+        elif isinstance(w, nir.Scale):
+            sc = np.broadcast_to(np.asarray(w.scale, np.float32), shape)
+            if len(shape) == 1:
+                syn = Linear(weight=np.diag(sc).astype(np.float32))
+            elif np.array_equal(sc, np.broadcast_to(sc[:, :1, :1], shape)):
+                syn = Conv2d(weight=np.ascontiguousarray(sc[:, 0, 0]).reshape(-1, 1, 1, 1),
+                             groups=shape[0])
+            else:
+                raise _Fail(f"recurrent Scale {wname} varies over H, W")
+        else:
+            pad = w.padding
+            k = np.asarray(w.weight).shape[2:]
+            if isinstance(pad, (str, bytes, np.str_)):
+                pad = tuple(int(x) - 1 for x in k) if _text(pad) == "same" else (0, 0)
+                pad = (pad[0] // 2, pad[1] // 2)
+            syn = Conv2d(weight=np.asarray(w.weight, np.float32),
+                         bias=None if w.bias is None or not np.any(w.bias)
+                         else np.asarray(w.bias, np.float32).reshape(-1),
+                         stride=_pair(w.stride, "stride", wname, self.problems),
+                         padding=_pair(pad, "padding", wname, self.problems),
+                         dilation=_pair(w.dilation, "dilation", wname, self.problems),
+                         groups=int(np.asarray(w.groups)))
+        mg = int(np.asarray(_meta(w).get("nircompile.groups", 1)))
+        if isinstance(syn, Conv2d) and syn.groups == 1 and mg > 1:
+            from nircompile.ir.nir_forms import dense_to_grouped
+            wg = dense_to_grouped(syn.weight, mg)
+            if wg is not None:
+                syn.weight, syn.groups = wg, mg
+        msgs = syn.check([shape])
+        if msgs or tuple(syn.output_shape([shape])) != tuple(shape):
+            raise _Fail(f"recurrent synapse {wname} does not map the population {shape} to "
+                        f"itself ({'; '.join(msgs) or syn.output_shape([shape])})")
+        return syn
 
 
 class _Fail(Exception):
@@ -483,7 +624,8 @@ def load(path: str | Path, input_shape=None, timesteps: int | None = None,
         T = int(np.asarray(gmeta["timesteps"]))
     (inp,) = [graph.node(n) for n in graph.input_names()]
     source = {"path": str(path), "format": "nir",
-              "producer": _text(gmeta.get("nircompile.producer", "unknown"))}
+              "producer": _text(gmeta.get("nircompile.producer", "unknown")),
+              "warnings": list(graph.meta.pop("import_warnings", []))}
     graph.meta["blocks"] = {n: n.split(".")[0] for n in graph.names()}
     graph.meta["timesteps"] = int(T) if T is not None else None
     graph.meta["source"] = source

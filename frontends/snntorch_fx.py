@@ -7,7 +7,8 @@ inside the module (``init_hidden=True``, or called with the input alone), so one
 
 Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten``,
 ``nn.AvgPool2d``, ``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, ``nn.Sequential``
-(inlined by fx), ``snn.Leaky``; ``torch.cat`` on channels, ``+`` / ``torch.add``,
+(inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``;
+``torch.cat`` on channels, ``+`` / ``torch.add``,
 ``torch.flatten`` / ``.flatten(1)``, and the functional forms ``F.conv2d``, ``F.linear``,
 ``F.avg_pool2d``. Everything else is collected and reported in one :class:`UnsupportedModel`.
 """
@@ -25,8 +26,18 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Concat, Conv2d, ConvTranspose2d,
-                           Flatten, Graph, GroupNorm, Input, Linear, Output)
+from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, AddConstant, AvgPool2d, BatchNorm2d,
+                           Concat, Conv2d, ConvTranspose2d, Flatten, Graph, GroupNorm, Input,
+                           Linear, LPPool2d, MaxPool2d, MembraneOutput, Output)
+
+#: at most this many problems are listed in one error message (the rest are counted)
+MAX_LISTED = 8
+_DROPOUTS = (nn.Dropout, nn.Dropout1d, nn.Dropout2d, nn.Dropout3d, nn.AlphaDropout,
+             nn.FeatureAlphaDropout)
+ONE_STEP_HINT = ("nircompile traces one timestep with the neuron state inside the modules: "
+                 "build the neurons with init_hidden=True and give the model "
+                 "`def step(self, x): return self.lif2(self.fc2(self.lif1(self.fc1(x))))` "
+                 "(no time loop, no mem arguments); nircompile runs the steps")
 
 
 class UnsupportedModel(UserError):
@@ -60,25 +71,73 @@ def _param_array(t, n_channels: int | None) -> np.ndarray:
     return a.reshape(()) if a.size == 1 else a
 
 
-def _lif_from(m: snn.Leaky, path: str, problems: list[str]) -> LIF:
-    if getattr(m, "reset_mechanism", "subtract") not in ("subtract", "zero"):
-        problems.append(f"{path}: snn.Leaky reset_mechanism={m.reset_mechanism!r} "
+NEURONS = (snn.Leaky, snn.Synaptic, snn.RLeaky, snn.RSynaptic)
+#: (is Leaky, snnTorch reset_mechanism) -> IR reset: snnTorch's "zero" zeroes the previous
+#: membrane in Leaky, but the whole next membrane (input included) in the other neurons
+_IR_RESET = {(True, "subtract"): "subtract", (False, "subtract"): "subtract",
+             (True, "zero"): "zero", (False, "zero"): "refractory"}
+
+
+def _lif_from(m, path: str, problems: list[str]) -> LIF:
+    """IR LIF of an snnTorch ``Leaky``/``Synaptic``/``RLeaky``/``RSynaptic`` (exact)."""
+    kind = type(m).__name__
+    reset = getattr(m, "reset_mechanism", "subtract")
+    if reset not in ("subtract", "zero"):
+        problems.append(f"{path}: snn.{kind} reset_mechanism={reset!r} "
                         "(supported: 'subtract', 'zero')")
-    if not getattr(m, "reset_delay", True):
-        problems.append(f"{path}: snn.Leaky reset_delay=False (supported: the default True)")
+    reset_delay = bool(getattr(m, "reset_delay", True))
+    if not reset_delay and reset == "zero":
+        problems.append(f"{path}: snn.{kind} reset_delay=False with reset_mechanism='zero' "
+                        "(supported with 'subtract')")
     for flag in ("inhibition", "state_quant"):
         if getattr(m, flag, False):
-            problems.append(f"{path}: snn.Leaky {flag}=True is not supported")
+            problems.append(f"{path}: snn.{kind} {flag}=True is not supported")
     if float(getattr(m, "graded_spikes_factor", 1.0)) != 1.0:
-        problems.append(f"{path}: snn.Leaky graded_spikes_factor != 1 is not supported")
-    return LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
-               reset=m.reset_mechanism)
+        problems.append(f"{path}: snn.{kind} graded_spikes_factor != 1 is not supported")
+    alpha = _param_array(m.alpha, None) if kind in ("Synaptic", "RSynaptic") else None
+    lif = LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
+              reset=_IR_RESET.get((kind == "Leaky", reset), "subtract"), alpha=alpha,
+              reset_delay=reset_delay)
+    if kind in ("RLeaky", "RSynaptic"):
+        rec = m.recurrent
+        if isinstance(rec, nn.Linear):
+            lif.recurrent = Linear(weight=_np(rec.weight), bias=_np(rec.bias))
+        elif isinstance(rec, nn.Conv2d):
+            lif.recurrent = Conv2d(weight=_np(rec.weight), bias=_np(rec.bias),
+                                   stride=rec.stride, padding=rec.padding,
+                                   dilation=rec.dilation, groups=rec.groups)
+        else:   # RecurrentOneToOne: x * V; resolved to a diagonal synapse once shapes are known
+            lif.recurrent = _OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
+    return lif
+
+
+@dataclass
+class _OneToOne:
+    """snnTorch's one-to-one recurrence ``s * V`` before the population shape is known."""
+
+    v: np.ndarray
+
+
+def _one_to_one_synapse(v: np.ndarray, shape) -> Linear | Conv2d | None:
+    """``s * V`` as an exact synapse: ``Linear(diag(V))`` for ``(N,)``, depthwise 1x1
+    ``Conv2d`` for ``(C, H, W)`` with ``V`` constant over H, W; None if neither fits."""
+    try:
+        full = np.broadcast_to(v, shape).astype(np.float32)
+    except ValueError:
+        return None
+    if len(shape) == 1:
+        return Linear(weight=np.diag(full).astype(np.float32))
+    if len(shape) == 3 and np.array_equal(full, np.broadcast_to(full[:, :1, :1], shape)):
+        c = shape[0]
+        return Conv2d(weight=np.ascontiguousarray(full[:, 0, 0]).reshape(c, 1, 1, 1),
+                      groups=c)
+    return None
 
 
 def _module_node(m: nn.Module, path: str, problems: list[str]):
     """IR node for a leaf module, ``"identity"`` for pass-through, or None (unsupported)."""
-    if isinstance(m, nn.Identity) or (isinstance(m, nn.Dropout) and not m.training):
-        return "identity"
+    if isinstance(m, nn.Identity) or (isinstance(m, _DROPOUTS) and not m.training):
+        return "identity"  # dropout is the identity in eval mode
     if isinstance(m, nn.Conv2d):
         if m.padding_mode != "zeros" or isinstance(m.padding, str):
             if isinstance(m.padding, str) and m.padding == "valid":
@@ -101,11 +160,26 @@ def _module_node(m: nn.Module, path: str, problems: list[str]):
     if isinstance(m, nn.Linear):
         return Linear(weight=_np(m.weight), bias=_np(m.bias))
     if isinstance(m, nn.Flatten):
-        if m.start_dim != 1 or m.end_dim != -1:
-            problems.append(f"{path}: nn.Flatten(start_dim={m.start_dim}, end_dim={m.end_dim}) "
-                            "(supported: start_dim=1, end_dim=-1)")
+        return ("flatten", m.start_dim, m.end_dim)
+    if isinstance(m, nn.Unflatten):
+        return ("unflatten", m.dim, tuple(m.unflattened_size))
+    if isinstance(m, nn.MaxPool2d):
+        if m.ceil_mode or m.return_indices or _pair_of(m.dilation) != (1, 1):
+            problems.append(f"{path}: nn.MaxPool2d with ceil_mode/return_indices/dilation is "
+                            "not supported")
             return None
-        return Flatten()
+        return MaxPool2d(kernel_size=m.kernel_size,
+                         stride=m.stride if m.stride is not None else m.kernel_size,
+                         padding=m.padding)
+    if isinstance(m, nn.AdaptiveAvgPool2d):
+        return ("adaptive_avg", m.output_size)
+    if isinstance(m, nn.LPPool2d):
+        if float(m.norm_type) != 1.0 or m.ceil_mode:
+            problems.append(f"{path}: nn.LPPool2d(norm_type={m.norm_type}) is not linear "
+                            "(supported: norm_type=1, a sum pool)")
+            return None
+        k = m.kernel_size
+        return LPPool2d(kernel_size=k, stride=m.stride if m.stride is not None else k)
     if isinstance(m, nn.AvgPool2d):
         if m.ceil_mode or not m.count_include_pad or m.divisor_override:
             problems.append(f"{path}: nn.AvgPool2d with ceil_mode/count_include_pad=False/"
@@ -129,10 +203,14 @@ def _module_node(m: nn.Module, path: str, problems: list[str]):
                          weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
                          bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
                          eps=float(m.eps))
-    if isinstance(m, snn.Leaky) and type(m) is snn.Leaky:
+    if type(m) in NEURONS:
         return _lif_from(m, path, problems)
     problems.append(f"{path}: {type(m).__module__}.{type(m).__name__} is not supported")
     return None
+
+
+def _pair_of(v) -> tuple[int, int]:
+    return (int(v[0]), int(v[1])) if isinstance(v, (tuple, list)) else (int(v), int(v))
 
 
 def _dim_arg(node: fx.Node, pos: int, name: str, default):
@@ -172,22 +250,131 @@ class _Translator:
                     "flow between layers; read membranes after the run instead)")
         return None
 
+    def _shape(self, name: str) -> tuple:
+        return self.graph.infer_shapes()[name]
+
+    def _reshape(self, src: str, new: tuple, where: str) -> str:
+        """``src`` reshaped (per sample) to ``new``: itself, a Flatten, or a problem."""
+        old = self._shape(src)
+        if tuple(new) == tuple(old):
+            return src
+        if len(new) == 1 and int(new[0]) == int(np.prod(old)):
+            return self.graph.add(self._name(where), Flatten(), [src])
+        self._fail(f"{where}: reshaping {old} to {tuple(new)} per sample is not supported "
+                   "(supported: flattening to one axis, or a reshape that keeps the shape)")
+
+    def _directive(self, where: str, ir: tuple, src: str) -> str:
+        shp = self._shape(src)
+        rank = len(shp) + 1  # with the batch axis
+        if ir[0] == "flatten":
+            start, end = (d % rank for d in ir[1:])
+            if start == 0:
+                self._fail(f"{where}: flattening the batch axis (start_dim=0) is not supported")
+            new = shp[:start - 1] + (int(np.prod(shp[start - 1:end])),) + shp[end:]
+            return self._reshape(src, new, where)
+        if ir[0] == "unflatten":
+            d = ir[1] % rank
+            if d == 0:
+                self._fail(f"{where}: unflattening the batch axis is not supported")
+            sizes = list(ir[2])
+            if -1 in sizes:
+                k = sizes.index(-1)
+                rest = int(np.prod([v for v in sizes if v != -1]))
+                sizes[k] = shp[d - 1] // max(rest, 1)
+            return self._reshape(src, shp[:d - 1] + tuple(sizes) + shp[d:], where)
+        if ir[0] == "adaptive_avg":
+            out = ir[1] if isinstance(ir[1], (tuple, list)) else (ir[1], ir[1])
+            if len(shp) != 3:
+                self._fail(f"{where}: AdaptiveAvgPool2d needs a (C, H, W) input, got {shp}")
+            out = tuple(shp[1 + a] if out[a] is None else int(out[a]) for a in (0, 1))
+            return self.graph.add(self._name(where), AdaptiveAvgPool2d(output_size=out), [src])
+        raise ValueError(ir[0])
+
+    def _view(self, node: fx.Node, sizes) -> str:
+        """``x.view(*sizes)`` / ``x.reshape(*sizes)`` with the batch size as ``x.size(0)``,
+        ``x.shape[0]`` or a leading ``-1``."""
+        (src,) = self._args(node, 0)
+        if len(sizes) == 1 and isinstance(sizes[0], (tuple, list, torch.Size)):
+            sizes = list(sizes[0])
+        shp = self._shape(src)
+        n = int(np.prod(shp))
+        sizes = list(sizes)
+        if not sizes:
+            self._fail(f"{node.name}: reshape to a scalar is not supported")
+        first = self.env.get(sizes[0]) if isinstance(sizes[0], fx.Node) else sizes[0]
+        rest = [self.env.get(v) if isinstance(v, fx.Node) else v for v in sizes[1:]]
+        if any(not isinstance(v, int) for v in rest):
+            self._fail(f"{node.name}: reshape sizes must be constants after the batch size")
+        if isinstance(first, _SizeRef) and first.dim == 0:
+            if -1 in rest:
+                k = rest.index(-1)
+                known = int(np.prod([v for v in rest if v != -1]))
+                rest[k] = n // max(known, 1)
+        elif first == -1 and -1 not in rest and int(np.prod(rest)) == n:
+            pass
+        else:
+            self._fail(f"{node.name}: reshape must keep the batch axis first (x.size(0), "
+                       "x.shape[0] or -1)")
+        return self._reshape(src, tuple(rest), node.name)
+
     def _fn_name(self, node: fx.Node) -> str:
         t = node.target
         return getattr(t, "__name__", str(t))
 
     def run(self) -> Graph:
+        self._check_one_step()
         for node in self.gm.graph.nodes:
             try:
                 self._visit(node)
             except _Skip:
                 pass
+        self._resolve_one_to_one()
         if self.problems:
             uniq = list(dict.fromkeys(self.problems))
+            listed = "; ".join(uniq[:MAX_LISTED])
+            more = f" (+{len(uniq) - MAX_LISTED} more)" if len(uniq) > MAX_LISTED else ""
             raise UnsupportedModel(
-                f"{len(uniq)} unsupported operation(s): " + "; ".join(uniq)
-                + ". Rewrite them with supported layers (README: 'Supported models').")
+                f"{len(uniq)} unsupported operation(s): {listed}{more}. Rewrite them with "
+                "supported layers (README: 'Supported models').")
         return self.graph
+
+    def _check_one_step(self) -> None:
+        """Refuse, with one message, a forward that loops over time or passes neuron state."""
+        calls: dict[str, int] = {}
+        stateful = None
+        for node in self.gm.graph.nodes:
+            if node.op != "call_module":
+                continue
+            mod = self.root.get_submodule(str(node.target))
+            if not isinstance(mod, snn.SpikingNeuron):
+                continue
+            path = self._path(str(node.target))
+            calls[path] = calls.get(path, 0) + 1
+            if (len(node.args) > 1 or node.kwargs) and stateful is None:
+                stateful = path
+        looped = [p for p, k in calls.items() if k > 1]
+        if looped or stateful:
+            what = (f"neuron {looped[0]} is called {calls[looped[0]]} times (a loop over "
+                    "time)" if looped else f"neuron {stateful} is called with its state")
+            raise UnsupportedModel(f"the model's forward runs several timesteps or passes "
+                                   f"neuron state: {what}; {ONE_STEP_HINT}")
+
+    def _resolve_one_to_one(self):
+        if self.problems:
+            return
+        g = self.graph
+        pending = {n: g.node(n).recurrent for n in g.lif_names()
+                   if isinstance(g.node(n).recurrent, _OneToOne)}
+        for n in pending:
+            g.node(n).recurrent = None
+        shapes = g.infer_shapes()
+        for n, one in pending.items():
+            syn = _one_to_one_synapse(one.v, shapes[n])
+            if syn is None:
+                self.problems.append(f"{n}: one-to-one recurrent V of shape {one.v.shape} "
+                                     f"does not fit {shapes[n]} (supported: scalar, per "
+                                     "neuron of a flat population, or per channel)")
+            g.node(n).recurrent = syn
 
     def _fail(self, msg: str):
         self.problems.append(msg)
@@ -222,6 +409,9 @@ class _Translator:
             if ir == "identity":
                 self.env[node] = src
                 return
+            if isinstance(ir, tuple):
+                self.env[node] = self._directive(path, ir, src)
+                return
             name = self._name(path)
             g.add(name, ir, [src])
             returns_pair = getattr(mod, "output", False) or not getattr(mod, "init_hidden", False)
@@ -249,6 +439,16 @@ class _Translator:
     def _function(self, node: fx.Node):
         g, fn, t = self.graph, self._fn_name(node), node.target
         base = self._name(node.name)
+        if t is getattr and node.args[1] == "shape":
+            self.env[node] = _SizeRef(None)
+            return
+        if t is operator.getitem and isinstance(self.env.get(node.args[0]), _SizeRef):
+            self.env[node] = _SizeRef(int(node.args[1]))
+            return
+        if t in (F.dropout, F.dropout2d, F.dropout1d, F.alpha_dropout) and not (
+                _dim_arg(node, 2, "training", False)):
+            self.env[node] = self._args(node, 0)[0]
+            return
         if t is operator.getitem:
             src = self.env.get(node.args[0])
             if isinstance(src, tuple) and len(src) == 2 and isinstance(src[0], str):
@@ -270,14 +470,35 @@ class _Translator:
         elif t in (operator.add, torch.add, operator.iadd):
             if node.kwargs.get("alpha", 1) != 1:
                 self._fail(f"{node.name}: torch.add with alpha != 1")
-            names = [self._ir(a) for a in node.args[:2]]
+            a, b = node.args[:2]
+            const = [v for v in (a, b) if isinstance(v, (int, float))]
+            if const and len(const) == 1:
+                (src,) = self._args(node, 1 if isinstance(a, (int, float)) else 0)
+                self.env[node] = g.add(base, AddConstant(value=np.asarray(
+                    float(const[0]), np.float32)), [src])
+                return
+            names = [self._ir(v) for v in (a, b)]
             if any(n is None for n in names):
-                self._fail(f"{node.name}: adding a constant to a tensor is not supported")
+                self._fail(f"{node.name}: adding this value to a tensor is not supported "
+                           "(supported: tensors of the model, or a Python number)")
             self.env[node] = g.add(base, Add(), names)
         elif t is torch.flatten:
-            if _dim_arg(node, 1, "start_dim", 0) != 1 or _dim_arg(node, 2, "end_dim", -1) != -1:
-                self._fail(f"{node.name}: torch.flatten must use start_dim=1, end_dim=-1")
-            self.env[node] = g.add(base, Flatten(), self._args(node, 0))
+            (src,) = self._args(node, 0)
+            self.env[node] = self._directive(node.name, ("flatten", _dim_arg(
+                node, 1, "start_dim", 0), _dim_arg(node, 2, "end_dim", -1)), src)
+        elif t is F.max_pool2d:
+            k = _dim_arg(node, 1, "kernel_size", None)
+            if _dim_arg(node, 5, "ceil_mode", False) or _dim_arg(node, 6, "return_indices",
+                                                                  False) or \
+                    _pair_of(_dim_arg(node, 4, "dilation", 1)) != (1, 1):
+                self._fail(f"{node.name}: F.max_pool2d with ceil_mode/return_indices/dilation")
+            pool = MaxPool2d(kernel_size=k, stride=_dim_arg(node, 2, "stride", None) or k,
+                             padding=_dim_arg(node, 3, "padding", 0))
+            self.env[node] = g.add(base, pool, self._args(node, 0))
+        elif t is F.adaptive_avg_pool2d:
+            (src,) = self._args(node, 0)
+            self.env[node] = self._directive(node.name, ("adaptive_avg", _dim_arg(
+                node, 1, "output_size", None)), src)
         elif t is F.conv2d:
             w = _np(self._attr(node.args[1]))
             b = _np(self._attr(_dim_arg(node, 2, "bias", None)))
@@ -303,10 +524,16 @@ class _Translator:
 
     def _method(self, node: fx.Node):
         m = node.target
-        if m == "flatten":
-            if _dim_arg(node, 1, "start_dim", 0) != 1 or _dim_arg(node, 2, "end_dim", -1) != -1:
-                self._fail(f"{node.name}: Tensor.flatten must use start_dim=1, end_dim=-1")
-            self.env[node] = self.graph.add(self._name(node.name), Flatten(), self._args(node, 0))
+        if m == "size":
+            self.env[node] = _SizeRef(_dim_arg(node, 1, "dim", None))
+        elif m == "flatten":
+            (src,) = self._args(node, 0)
+            self.env[node] = self._directive(node.name, ("flatten", _dim_arg(
+                node, 1, "start_dim", 0), _dim_arg(node, 2, "end_dim", -1)), src)
+        elif m in ("view", "reshape"):
+            self.env[node] = self._view(node, node.args[1:])
+        elif m in ("contiguous", "clone", "detach"):
+            self.env[node] = self._args(node, 0)[0]
         elif m in ("add", "__add__"):
             self.env[node] = self.graph.add(self._name(node.name), Add(), self._args(node, 0, 1))
         else:
@@ -317,6 +544,11 @@ class _Translator:
             list(out.values()) if isinstance(out, dict) else [out])
         keys = list(out.keys()) if isinstance(out, dict) else None
         for k, a in enumerate(items):
+            mem = self.env.get(a) if isinstance(a, fx.Node) else None
+            if isinstance(mem, _MemRef):  # the membrane-potential variant of an output
+                label = f"output.{keys[k]}" if keys else f"output.{k}"
+                self.graph.add(self._name(label), MembraneOutput(), [mem.lif])
+                continue
             name = self._ir(a)
             if name is None:
                 if self.problems:
@@ -331,6 +563,13 @@ class _MemRef:
     """The membrane output of LIF ``lif`` (allowed to exist, not to be consumed)."""
 
     lif: str
+
+
+@dataclass(frozen=True)
+class _SizeRef:
+    """``x.size(dim)`` / ``x.shape[dim]`` (``dim`` None: the whole size)."""
+
+    dim: int | None
 
 
 class _Skip(Exception):

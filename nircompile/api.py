@@ -300,6 +300,8 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
         ctx = RunContext(options=options, graph=loaded.graph, module=loaded.module, x=xs,
                          timesteps=T, out=out, calib=cal, console=console,
                          **_target_services(options, loaded))
+        for w in (loaded.source or {}).get("warnings", []):   # e.g. NIR import disagreements
+            ctx.warn(w)
         ctx.report.update({
             "tool": {"name": "nircompile", "version": __version__},
             "target": options.target,

@@ -1,7 +1,8 @@
 """Float reference executor: runs an IR graph for T timesteps in float32.
 
-Semantics are exactly snnTorch's (``Leaky`` with ``reset_delay=True``), operation for
-operation, so an untransformed graph reproduces snnTorch's spikes bit for bit:
+Semantics are exactly snnTorch's (``Leaky``, ``Synaptic``, ``RLeaky``, ``RSynaptic``),
+operation for operation in float32, so an untransformed graph reproduces snnTorch's spikes
+bit for bit (the update equations are in :class:`nircompile.ir.LIF`), e.g. for ``Leaky``:
 
 * subtract: ``m = (clamp(beta, 0, 1) * m_prev + I) - r * threshold``
 * zero:     ``m = clamp(beta, 0, 1) * ((1 - r) * m_prev) + I``
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .ir import LIF, Graph, Output
+from .ir import LIF, Graph, Linear, Output, Readout
 
 
 def _t(a, device) -> torch.Tensor | None:
@@ -46,10 +47,19 @@ class FloatExecutor:
         self.params: dict[str, dict[str, torch.Tensor]] = {}
         for name, node in self.nodes.items():
             self.params[name] = {k: _t(v, self.device) for k, v in node.arrays().items()}
+        self.rec_params = {n: {k: _t(v, self.device) for k, v in node.recurrent.arrays().items()}
+                           for n, node in self.nodes.items()
+                           if isinstance(node, LIF) and node.recurrent is not None}
         self.mem: dict[str, torch.Tensor] = {}
+        self.syn: dict[str, torch.Tensor] = {}   # synaptic current of Synaptic populations
+        self.spk: dict[str, torch.Tensor] = {}   # last spikes of recurrent populations
+        self.u_in: dict[str, torch.Tensor] = {}  # the current u of Synaptic/recurrent LIFs
+        self.delay_buf: dict[str, list] = {}     # Delay nodes: their last ``steps`` inputs
+        self.readout_value: dict[str, torch.Tensor] = {}
 
     def reset(self) -> None:
-        self.mem = {}
+        self.mem, self.syn, self.spk, self.u_in, self.delay_buf = {}, {}, {}, {}, {}
+        self.readout_value = {}
 
     @torch.no_grad()
     def step(self, x: torch.Tensor, keep: set[str] | None = None) -> dict[str, torch.Tensor]:
@@ -79,6 +89,9 @@ class FloatExecutor:
         return x
 
     def _op_Output(self, n, node, args, x):
+        (src,) = self.ins[n]
+        if isinstance(self.nodes[src], Readout):
+            return self.readout_value[src]  # a readout's value is its input, not its spikes
         return args[0]
 
     def _op_Conv2d(self, n, node, args, x):
@@ -105,6 +118,36 @@ class FloatExecutor:
         return F.avg_pool2d(args[0], node.kernel_size, node.stride, node.padding,
                             divisor_override=1)
 
+    def _op_MembraneOutput(self, n, node, args, x):
+        return self.mem[self.ins[n][0]]
+
+    def _op_LPPool2d(self, n, node, args, x):
+        return F.lp_pool2d(args[0], float(node.norm_type), node.kernel_size, node.stride)
+
+    def _op_AdaptiveAvgPool2d(self, n, node, args, x):
+        return F.adaptive_avg_pool2d(args[0], node.output_size)
+
+    def _op_MaxPool2d(self, n, node, args, x):
+        return F.max_pool2d(args[0], node.kernel_size, node.stride, node.padding)
+
+    def _op_AddConstant(self, n, node, args, x):
+        return args[0] + self.params[n]["value"]
+
+    def _op_Relay(self, n, node, args, x):
+        return self._op_LIF(n, node, args, x)
+
+    def _op_Readout(self, n, node, args, x):
+        p = self.params[n]
+        cur = args[0]
+        for a in args[1:]:
+            cur = cur + a
+        if p.get("bias") is not None:
+            cur = cur + p["bias"]
+        prev = self.mem.get(n)
+        self.mem[n] = cur if prev is None else prev + cur
+        self.readout_value[n] = cur
+        return torch.zeros_like(cur)
+
     def _op_BatchNorm2d(self, n, node, args, x):
         p = self.params[n]
         return F.batch_norm(args[0], p["mean"], p["var"], p["weight"], p["bias"], False, 0.0,
@@ -123,6 +166,13 @@ class FloatExecutor:
             v = v + a
         return v
 
+    def _op_Delay(self, n, node, args, x):
+        buf = self.delay_buf.setdefault(n, [])
+        buf.append(args[0])
+        if len(buf) > node.steps:
+            return buf.pop(0)
+        return torch.zeros_like(args[0])
+
     def _op_LIF(self, n, node, args, x):
         p = self.params[n]
         cur = args[0]
@@ -135,12 +185,53 @@ class FloatExecutor:
         if prev is None:
             prev = torch.zeros_like(cur)
         reset = (prev > thr).to(cur.dtype)
-        if node.reset == "subtract":
-            m = beta * prev + cur - reset * thr
+        rec = self._recurrent(n, node, cur)
+        if node.alpha is not None:           # Synaptic / RSynaptic: current state c
+            alpha = p["alpha"].clamp(0, 1)
+            c = self.syn.get(n)
+            c = alpha * (torch.zeros_like(cur) if c is None else c) + cur
+            if rec is not None:
+                c = c + rec
+            self.syn[n] = self.u_in[n] = c
+            if node.reset == "subtract":
+                m = beta * prev + c - reset * thr
+            elif node.reset == "zero":       # NIR CubaLIF / Lava: v resets, c does not
+                m = beta * ((1 - reset) * prev) + c
+            else:                            # snnTorch's Synaptic zero reset: m - r * m
+                m = beta * prev + c
+                m = m - reset * m
         else:
-            m = beta * ((1 - reset) * prev) + cur
+            if node.reset == "zero":
+                m = beta * ((1 - reset) * prev) + cur
+            else:
+                m = beta * prev + cur
+            if rec is not None:
+                m = m + rec
+                self.u_in[n] = cur + rec
+            if node.reset == "subtract":
+                m = m - reset * thr
+            elif node.reset == "refractory":  # snnTorch's RLeaky zero reset: base - r * base
+                m = m - reset * m
+        s = (m > thr).to(cur.dtype)
+        if not node.reset_delay:             # snnTorch's immediate reset, no double reset
+            m = m - (s - reset) * thr
         self.mem[n] = m
-        return (m > thr).to(cur.dtype)
+        self.spk[n] = s
+        return s
+
+    def _recurrent(self, n, node, cur):
+        """``recurrent(s[t-1])`` (float32, as snnTorch's ``self.recurrent(self.spk)``)."""
+        rec = node.recurrent
+        if rec is None:
+            return None
+        s = self.spk.get(n)
+        if s is None:
+            s = torch.zeros_like(cur)
+        w = self.rec_params[n]
+        if isinstance(rec, Linear):
+            return F.linear(s, w["weight"], w.get("bias"))
+        return F.conv2d(s, w["weight"], w.get("bias"), rec.stride, rec.padding, rec.dilation,
+                        rec.groups)
 
 
 def as_batch(x: np.ndarray | torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:

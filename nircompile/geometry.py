@@ -30,6 +30,7 @@ from functools import lru_cache
 import numpy as np
 
 from nircompile.ir import Conv2d, ConvTranspose2d, Linear, SumPool2d
+from nircompile.ir.nir_forms import transpose_to_conv_weight  # noqa: F401  (its one definition)
 
 
 @dataclass(frozen=True)
@@ -195,12 +196,3 @@ def layer_counts(node, in_shape, out_shape) -> tuple[int, int]:
     c_in, c_out, groups = channels(node, in_shape)
     ay, ax = spatial_axes(node, in_shape, out_shape)
     return macs_paper(node, in_shape, out_shape), connections(c_out, c_in // groups, ay, ax)
-
-
-def transpose_to_conv_weight(w: np.ndarray, groups: int) -> np.ndarray:
-    """ConvTranspose2d weight ``[Cin, Cout/g, kh, kw]`` -> the Conv2d weight
-    ``[Cout, Cin/g, kh, kw]`` computing the same stride-1 map (flip + per-group transpose)."""
-    cin, coutg = w.shape[:2]
-    ws = w.reshape(groups, cin // groups, coutg, *w.shape[2:])
-    ws = ws.transpose(0, 2, 1, 3, 4)[..., ::-1, ::-1]
-    return np.ascontiguousarray(ws.reshape(groups * coutg, cin // groups, *w.shape[2:]))

@@ -121,14 +121,15 @@ def shift(x, e: int):
     return x << e if e >= 0 else x >> (-e)
 
 
-def current_factor(du: int, bits: int = DECAY_BITS) -> int:
-    """Decay factor of ``u``: ``2**bits - (du + 1)`` (``du = 2**bits - 1``: no memory)."""
-    return 2 ** bits - (int(du) + 1)
+def current_factor(du, bits: int = DECAY_BITS):
+    """Decay factor of ``u``: ``2**bits - (du + 1)`` (``du = 2**bits - 1``: no memory); ``du``
+    an int or an int array (one per channel)."""
+    return 2 ** bits - (np.asarray(du, np.int64) + 1) if np.ndim(du) else 2 ** bits - (int(du) + 1)
 
 
-def voltage_factor(dv: int, bits: int = DECAY_BITS) -> int:
-    """Decay factor of ``v``: ``2**bits - dv``."""
-    return 2 ** bits - int(dv)
+def voltage_factor(dv, bits: int = DECAY_BITS):
+    """Decay factor of ``v``: ``2**bits - dv`` (an int, or an int array per channel)."""
+    return 2 ** bits - np.asarray(dv, np.int64) if np.ndim(dv) else 2 ** bits - int(dv)
 
 
 def input_levels(bits: int) -> int:
@@ -160,19 +161,35 @@ class LIFStep:
     v_fire: np.ndarray   # v after saturation, before a zero reset (what is compared)
 
 
-def lif_step(u, v, s_prev, a, *, du: int, dv: int, theta, bias, reset: str,
-             widths: BitWidths = LOIHI2) -> LIFStep:
-    """The integer LIF update (module doc) on int64 arrays; ``theta``/``bias`` broadcast
-    against the state (already shifted: ``vth_mant << k``, ``bias_mant << bias_exp``);
-    ``reset`` is ``"subtract"`` (``- theta * s[t-1]``), ``"zero"`` (``v = 0`` after a spike)
-    or anything else for none."""
+def lif_step(u, v, s_prev, a, *, du, dv, theta, bias, reset: str, bias_to_u: bool = False,
+             reset_delay: bool = True, widths: BitWidths = LOIHI2) -> LIFStep:
+    """The integer LIF update (module doc) on int64 arrays; ``du``/``dv`` ints or arrays that
+    broadcast against the state (per-channel decays); ``theta``/``bias`` likewise (already
+    shifted: ``vth_mant << k``, ``bias_mant << bias_exp``).
+
+    ``reset``: ``"subtract"`` (``- theta * r``), ``"zero"`` (``v = 0`` after a spike),
+    ``"refractory"`` (``v = 0`` on the step after a spike, input included: snnTorch's zero
+    reset of Synaptic/RLeaky neurons, Lava's ``LIFRefractory`` with period 1) or anything else
+    for none. ``reset_delay`` (snnTorch's default): ``r = s[t-1]``; otherwise ``r`` is the
+    previous state's own spike test and the threshold is also removed right after this step's
+    spike (snnTorch ``reset_delay=False``). ``bias_to_u``: the bias enters ``u`` (Synaptic
+    neurons, where the float model adds it to the current) instead of ``v``."""
     b = widths.decay_bits
+    r = s_prev if reset_delay else (v > theta).astype(np.int64)
     pre_u = decay(u, current_factor(du, b), b) + (a << widths.state_shift)
+    if bias_to_u:
+        pre_u = pre_u + bias
     u = wrap(pre_u, widths.state_bits)
-    pre_v = decay(v, voltage_factor(dv, b), b) + u + bias
+    pre_v = decay(v, voltage_factor(dv, b), b) + u
+    if not bias_to_u:
+        pre_v = pre_v + bias
     if reset == "subtract":
-        pre_v = pre_v - theta * s_prev
+        pre_v = pre_v - theta * r
     v_fire = saturate(pre_v, widths.v_max)
+    if reset == "refractory":            # the step after a spike keeps v = 0
+        v_fire = np.where(s_prev > 0, 0, v_fire)
     s = (v_fire > theta).astype(np.int64)
     v = np.where(s > 0, 0, v_fire) if reset == "zero" else v_fire
+    if not reset_delay:                  # immediate reset (snnTorch reset_delay=False)
+        v = saturate(v - (s - r) * theta, widths.v_max)
     return LIFStep(u=u, v=v, s=s, pre_u=pre_u, pre_v=pre_v, v_fire=v_fire)

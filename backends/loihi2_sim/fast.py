@@ -3,7 +3,10 @@
 Layout: populations are kept channels-last (``[B, H, W, C]``, ``[B, N]`` for 1-D), spikes
 as int8, ``v`` (and ``u`` unless ``du = 4095``, where ``u[t] = wrap24(a[t] << 6)`` carries
 nothing over) as int32. Only the current spikes (and, pipelined, the few past steps a
-delayed group still needs) are kept.
+delayed group still needs) are kept. A recurrent group reads its population's spikes of the
+previous step from the same history. Populations with a neuron variant the C kernel does not
+implement (bias into ``u``, immediate or refractory reset, per-channel ``du``/``dv``) run the
+int64 torch neuron update.
 
 Why it is exact (see ``docs/semantics.md``): every synapse group's output before its
 exponent is an integer sum ``sum_i w_i s_i`` with int8 mantissas and integer inputs. Each
@@ -345,7 +348,9 @@ class GroupKernel:
         return info
 
 
-def _decay_t(x: torch.Tensor, f: int) -> torch.Tensor:
+def _decay_t(x: torch.Tensor, f) -> torch.Tensor:
+    if torch.is_tensor(f):
+        f = f.to(x.device)       # per channel: the last axis (channels-last)
     ax = x.abs()
     r = (ax * f) >> 12
     return torch.where(x < 0, -r, r)
@@ -390,11 +395,26 @@ class FastSimulator:
                 "bias": torch.as_tensor(bias, dtype=torch.int64),
                 "theta32": torch.as_tensor(theta, dtype=torch.int32),
                 "bias32": torch.as_tensor(bias, dtype=torch.int32),
-                "fu": 4096 - (int(q.du) + 1), "fv": 4096 - int(q.dv),
+                **self._decays(p),
                 "narrow": 64 * bound_a + 2 ** 23 < 2 ** 31,
             }
 
     # -- helpers ------------------------------------------------------------------------------
+    @staticmethod
+    def _decays(p) -> dict:
+        """``fu``/``fv`` decay factors: ints, or ``(C,)`` int64 tensors for per-channel
+        ``du``/``dv`` (those populations run the torch neuron update)."""
+        out = {}
+        for key, d, off in (("fu", p.q.du, 1), ("fv", p.q.dv, 0)):
+            a = np.asarray(d, np.int64).reshape(-1)
+            if a.size == 1:
+                out[key] = 4096 - (int(a[0]) + off)
+            else:
+                out[key] = torch.as_tensor(4096 - (p.channel_param(a) + off), dtype=torch.int64)
+        out["keep_u"] = bool(np.any(np.asarray(out["fu"]) != 0))
+        out["per_channel"] = not isinstance(out["fu"], int) or not isinstance(out["fv"], int)
+        return out
+
     @staticmethod
     def _nhwc_shape(shape):
         return (shape[1], shape[2], shape[0]) if len(shape) == 3 else tuple(shape)
@@ -413,7 +433,11 @@ class FastSimulator:
         v, u, s_prev = st["v"], st["u"], st["s"]
         s_out = torch.empty_like(v, dtype=torch.int8)
         npix = v.numel() // C
-        if self.lib is not None and all(a.dtype in (torch.int32, torch.float32) for a in As):
+        # bias into u / immediate reset (docs/semantics.md) run in the torch update below
+        plain = not getattr(p.q, "bias_to_u", False) and getattr(p.node, "reset_delay", True) \
+            and not prm["per_channel"] and p.node.reset != "refractory"
+        if plain and self.lib is not None and all(a.dtype in (torch.int32, torch.float32)
+                                                  for a in As):
             pix = torch.empty(npix, dtype=torch.int32)
             stats = torch.zeros(3, dtype=torch.int64)
             keep_u = prm["fu"] != 0
@@ -461,24 +485,36 @@ class FastSimulator:
             a = torch.zeros(v.shape, dtype=torch.int64, device=dev)
             for A, e in zip(As, exps):
                 a += shift(_dense(A).to(torch.int64), e)
+            theta, bias = prm["theta"].to(dev), prm["bias"].to(dev)
+            to_u = not plain and getattr(p.q, "bias_to_u", False)
+            delayed = getattr(p.node, "reset_delay", True)
+            r = (v.to(torch.int64) > theta) if not delayed else None
             pre_u = a * 64
-            if prm["fu"] != 0 and u is not None:
+            if to_u:
+                pre_u += bias
+            if prm["keep_u"] and u is not None:
                 pre_u += _decay_t(u.to(torch.int64), prm["fu"])
             uu = ((pre_u + 2 ** 23) & (2 ** 24 - 1)) - 2 ** 23
             wr = int((uu != pre_u).sum())
-            st["u"] = uu.to(torch.int32) if prm["fu"] != 0 else None
-            theta, bias = prm["theta"].to(dev), prm["bias"].to(dev)
-            pv = _decay_t(v.to(torch.int64), prm["fv"]) + uu + bias
-            if p.node.reset == "subtract" and s_prev is not None:
-                pv -= theta * s_prev.to(torch.int64)
+            st["u"] = uu.to(torch.int32) if prm["keep_u"] else None
+            pv = _decay_t(v.to(torch.int64), prm["fv"]) + uu + (0 if to_u else bias)
+            if p.node.reset == "subtract":
+                if r is not None:
+                    pv -= theta * r.to(torch.int64)
+                elif s_prev is not None:
+                    pv -= theta * s_prev.to(torch.int64)
             vmax = 2 ** 23 - 1
             vv = pv.clamp(-vmax, vmax)
             sat = int((vv != pv).sum())
+            if p.node.reset == "refractory" and s_prev is not None:
+                vv = vv.masked_fill(s_prev.to(torch.bool), 0)
             s = vv > theta
             if vmem_out is not None:
                 vmem_out.copy_(vv.to(torch.int32))
             if p.node.reset == "zero":
                 vv = vv.masked_fill(s, 0)
+            if r is not None:        # immediate reset (snnTorch reset_delay=False)
+                vv = (vv - (s.to(torch.int64) - r.to(torch.int64)) * theta).clamp(-vmax, vmax)
             v.copy_(vv.to(torch.int32))
             s_out.copy_(s.to(torch.int8))
             pix = s.reshape(npix, C).sum(1, dtype=torch.int32)

@@ -2,7 +2,9 @@
 
 Contract of the lowered graph (``nircompile.passes``): only ``Input``, ``Output``, ``LIF``,
 synapse nodes (``Conv2d``, ``ConvTranspose2d``, ``Linear``, ``SumPool2d``, ``AvgPool2d``) and
-``Flatten`` (only between a LIF/Input and a Linear). Every synapse node has one input (Input,
+``Flatten`` (only between a LIF/Input and a Linear). A LIF's ``recurrent`` synapse becomes the
+group ``<lif>.recurrent`` from the population to itself (it reads the previous step's spikes
+in both schedules). Every synapse node has one input (Input,
 LIF or Flatten), no float bias, and integer ``weight_mant``/``weight_exp``; every LIF reads
 one or more synapse nodes (its synapse groups) and carries a ``LIFQuant``; Outputs read LIFs;
 ``Input.encoding_bits`` is set. :func:`build_network` checks all of it and names the node
@@ -19,9 +21,10 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.intsem import LOIHI2, encode_input, input_levels, shift  # noqa: F401 (fast.py)
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
-                           Linear, Output, SumPool2d)
+                           Linear, MembraneOutput, Output, Readout, SumPool2d)
 
 SYNAPSES = (Conv2d, ConvTranspose2d, Linear, SumPool2d, AvgPool2d)
+UNIT = float(1 << LOIHI2.state_shift)   #: one unit of synaptic input in state units (64)
 
 
 class NotLowered(UserError):
@@ -41,6 +44,7 @@ class Group:
     src_shape: tuple = ()    # per-sample shape of the source population / input
     out_shape: tuple = ()
     graded: bool = False     # source is the graded Input (MACs) rather than binary spikes
+    recurrent: bool = False  # the population's own spikes of the previous step (LIF.recurrent)
 
     @property
     def kind(self) -> str:
@@ -96,6 +100,21 @@ class Network:
     outputs: dict[str, str]              # Output name -> LIF name
     blocks: dict[str, str] = field(default_factory=dict)
 
+    @property
+    def readouts(self) -> list[str]:
+        """Non-spiking output populations (:class:`Readout`): their value is ``v``."""
+        return [n for n, p in self.pops.items() if isinstance(p.node, Readout)]
+
+    @property
+    def membrane_outputs(self) -> list[str]:
+        """Outputs that return their population's membrane ``v`` (:class:`MembraneOutput`)."""
+        return [o for o in self.outputs if isinstance(self.graph.node(o), MembraneOutput)]
+
+    def value_outputs(self) -> dict[str, str]:
+        """Output -> population, for the outputs whose value is ``v`` (readouts, membranes)."""
+        return {o: p for o, p in self.outputs.items()
+                if p in self.readouts or o in self.membrane_outputs}
+
     def groups_from(self, src: str) -> list[Group]:
         return [g for g in self.groups.values() if g.src == src]
 
@@ -117,6 +136,29 @@ def block_of(blocks: dict, name: str) -> str:
         if b:
             return b
     return parts[0]
+
+
+def readout_values(pop: Population, v: np.ndarray) -> np.ndarray:
+    """Per-step float value of a readout population from its integer ``v`` ``[T, B, ...]``:
+    the readout integrates (``dv = 0``), so step ``t`` added ``v[t] - v[t-1]``, which is
+    ``64 * S * (I[t] + bias)`` in the population scale ``S`` (per channel)."""
+    v = np.asarray(v, np.float64)
+    d = np.diff(v, axis=0, prepend=np.zeros_like(v[:1]))
+    S = np.asarray(pop.q.scale, np.float64).reshape((-1,) + (1,) * (len(pop.shape) - 1))
+    return (d / (UNIT * S)).astype(np.float32)
+
+
+def membrane_values(pop: Population, v: np.ndarray) -> np.ndarray:
+    """Float membrane ``m ~ v / (64 S)`` of a population from its integer pre-reset ``v``."""
+    S = np.asarray(pop.q.scale, np.float64).reshape((-1,) + (1,) * (len(pop.shape) - 1))
+    return (np.asarray(v, np.float64) / (UNIT * S)).astype(np.float32)
+
+
+def output_values(net: "Network", o: str, v: np.ndarray) -> np.ndarray:
+    """Float value of Output ``o`` from its population's integer ``v``: a readout's per-step
+    input (:func:`readout_values`) or a membrane output's membrane (:func:`membrane_values`)."""
+    pop = net.pops[net.outputs[o]]
+    return readout_values(pop, v) if pop.name in net.readouts else membrane_values(pop, v)
 
 
 def build_network(graph: Graph) -> Network:
@@ -183,6 +225,20 @@ def build_network(graph: Graph) -> Network:
             if node.quant is None:
                 problems.append(f"{name} (LIF): no LIFQuant (graph not quantized)")
             pops[name] = Population(name=name, node=node, shape=shapes[name], groups=list(ins))
+            rec = node.recurrent
+            if rec is not None:
+                gname = f"{name}.recurrent"
+                if rec.weight_mant is None or rec.weight_exp is None:
+                    problems.append(f"{gname}: weight_mant/weight_exp not set (graph not "
+                                    "quantized)")
+                elif getattr(rec, "bias", None) is not None:
+                    problems.append(f"{gname}: has a float bias (quantization moves it into "
+                                    "the LIF)")
+                else:
+                    groups[gname] = Group(name=gname, node=rec, src=name, target=name,
+                                          in_shape=shapes[name], src_shape=shapes[name],
+                                          out_shape=shapes[name], recurrent=True)
+                    pops[name].groups.append(gname)
         else:
             problems.append(f"{name} ({node.op}): not allowed in a lowered graph (fold/lower "
                             "it first)")

@@ -102,7 +102,8 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
     q = encode_input(x, net.encoding_bits)
     B = q.shape[0]
     names = list(net.pops)
-    rec = set(names if record_vmem is True else (record_vmem or []))
+    valued = net.value_outputs()
+    rec = set(names if record_vmem is True else (record_vmem or [])) | set(valued.values())
     hist = {n: [] for n in names}                       # spikes per step, int64
     vmem = {n: [] for n in rec}
     state = {}
@@ -137,8 +138,10 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
             qz = p.q
             theta = shifted_vth(p.channel_param(qz.vth_mant)).reshape(bc)
             bias = (p.channel_param(qz.bias_mant) << int(qz.bias_exp)).reshape(bc)
-            st = lif_step(u, v, s_prev, a, du=int(qz.du), dv=int(qz.dv), theta=theta,
-                          bias=bias, reset=p.node.reset)
+            st = lif_step(u, v, s_prev, a, du=p.channel_param(qz.du).reshape(bc),
+                          dv=p.channel_param(qz.dv).reshape(bc), theta=theta, bias=bias,
+                          reset=p.node.reset, bias_to_u=bool(getattr(qz, "bias_to_u", False)),
+                          reset_delay=bool(getattr(p.node, "reset_delay", True)))
             u, v, s, pre_u, pre_v = st.u, st.v, st.s, st.pre_u, st.pre_v
             if n in rec:
                 vmem[n].append(st.v_fire.copy())
@@ -153,6 +156,7 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
                     depth=depth, engine="reference", output_lif=dict(net.outputs))
     res.spikes = {n: np.stack(hist[n]).astype(np.uint8) for n in names}
     res.vmem = {n: np.stack(vmem[n]).astype(np.int32) for n in rec}
-    res.outputs = {o: res.spikes[l] for o, l in net.outputs.items()}
+    res.outputs = {o: res.vmem[l] if o in valued else res.spikes[l]
+                   for o, l in net.outputs.items()}
     res.counts = counts
     return res

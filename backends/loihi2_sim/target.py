@@ -75,6 +75,18 @@ def run(ctx: RunContext) -> int:
     window = {n: res.window(n) for n in net.pops}
     par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
                         o.parity_threshold, device)
+    if net.value_outputs():
+        from .network import output_values
+        from .parity import readout_parity
+        vals = {o: output_values(net, o, res.window(l, "vmem"))
+                for o, l in net.value_outputs().items()}
+        par["readouts"] = {
+            "method": "per-step value of each non-spiking output: a readout's (v[t] - v[t-1]) "
+                      "/ (64 S), a membrane output's v[t] / (64 S), against the float model's "
+                      "output",
+            "float_groupnorm": readout_parity(ctx.graph, ctx.x, T, vals, device)}
+        if folded is not None:
+            par["readouts"]["float_folded"] = readout_parity(folded, ctx.x, T, vals, device)
     ctx.report["parity"] = par
     ctx.report["outputs"] = {
         o: {"population": l, "shape": list(net.pops[l].shape),

@@ -87,6 +87,20 @@ class _StatsExecutor(FloatExecutor):
             cur = args[0]
             for a in args[1:]:
                 cur = cur + a
+            cur = self.u_in.get(n, cur)   # synaptic current / recurrent input included
+            mi = self._chan_max(self._sel(cur))
+            mm = self._chan_max(self._sel(self.mem[n]))
+            self.max_in[n] = mi if n not in self.max_in else torch.maximum(self.max_in[n], mi)
+            self.max_mem[n] = mm if n not in self.max_mem else torch.maximum(self.max_mem[n], mm)
+        return out
+
+
+    def _op_Readout(self, n, node, args, x):
+        out = super()._op_Readout(n, node, args, x)
+        if self.want_lif:
+            cur = args[0]
+            for a in args[1:]:
+                cur = cur + a
             mi = self._chan_max(self._sel(cur))
             mm = self._chan_max(self._sel(self.mem[n]))
             self.max_in[n] = mi if n not in self.max_in else torch.maximum(self.max_in[n], mi)

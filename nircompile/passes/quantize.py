@@ -8,7 +8,12 @@ below are the bit widths of :data:`nircompile.intsem.LOIHI2`.
 Float -> integer map with the population scale ``S`` (per channel ``c``): ``v_int ~ 64 S m``,
 so ``weight_mant * 2**e ~ W * S`` (``W * S / (2**b - 1)`` for graded input),
 ``vth_mant ~ S * threshold``, ``bias_mant << bias_exp ~ 64 * S * bias``,
-``dv = round((1 - beta) * 4096)``, ``du = 4095``.
+``dv = round((1 - beta) * 4096)``, ``du = 4095`` (no current state) or, for a synaptic
+current (``LIF.alpha``, snnTorch ``Synaptic``), ``du = round(4095 - alpha * 4096)`` so that
+``u`` keeps ``alpha`` per step; such a population's bias goes into ``u``
+(``LIFQuant.bias_to_u``), where the float model adds it. A recurrent synapse
+(``LIF.recurrent``) is one more group of the population (source: its own spikes of the
+previous step), scaled and quantized with the others; its bias joins the LIF bias.
 
 Choice of ``S`` (why): the 8-bit mantissa with one exponent per group gives every weight the
 same *relative* precision whatever ``S`` is (``e`` absorbs the magnitude), and the error of a
@@ -48,8 +53,8 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.geometry import fan_in
 from nircompile.intsem import DECAY_ONE, LOIHI2, STATE_SHIFT, V_MAX, encode_input, input_levels
-from nircompile.ir import (Conv2d, ConvTranspose2d, Graph, Input, LIFQuant,
-                           Linear, SumPool2d)
+from nircompile.ir import (LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant, Linear,
+                           Readout, Relay, SumPool2d)
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -134,10 +139,34 @@ def _channels_rounded_to_zero(node, target: np.ndarray, mant: np.ndarray) -> lis
     return [int(c) for c in np.flatnonzero(np.any(t != 0, axis=1) & np.all(m == 0, axis=1))]
 
 
-def _dv(beta) -> tuple[int, bool]:
-    b = np.clip(np.asarray(beta, np.float64), 0.0, 1.0)
-    uniform = bool(np.all(b == b.flat[0])) if b.size else True
-    return int(np.clip(np.rint((1.0 - float(b.mean())) * DECAY_ONE), 0, DECAY_ONE - 1)), uniform
+def _decay_const(x, shape, to_int):
+    """A decay constant per population (int) or, when the float parameter differs between
+    channels but is constant within each, per channel (``(C,)`` int64 array); the flag says
+    whether a per-pixel parameter had to be averaged."""
+    a = np.clip(np.asarray(x, np.float64), 0.0, 1.0)
+    if a.size <= 1 or np.all(a == a.flat[0]):
+        return int(to_int(float(a.flat[0]) if a.size else 0.0)), False
+    full = np.broadcast_to(a, shape).reshape(shape[0], -1)
+    if np.all(full == full[:, :1]):
+        return np.array([to_int(float(v)) for v in full[:, 0]], np.int64), False
+    return int(to_int(float(a.mean()))), True
+
+
+def _dv(beta, shape) -> tuple[int | np.ndarray, bool]:
+    """``dv = round((1 - beta) * 2**12)`` (0..4095), per channel where beta is; averaged?"""
+    return _decay_const(beta, shape, lambda b: np.clip(np.rint((1.0 - b) * DECAY_ONE), 0, DECAY_ONE - 1))
+
+
+def _du(alpha, shape) -> tuple[int | np.ndarray, bool, bool]:
+    """``du`` with ``(4096 - (du + 1)) / 4096 ~ alpha`` (0..4095); averaged?; clipped?"""
+    top = DECAY_ONE - 1
+    raw, avg = _decay_const(alpha, shape, lambda a: np.rint(top - a * DECAY_ONE))
+    return np.clip(raw, 0, top) if isinstance(raw, np.ndarray) else int(np.clip(raw, 0, top)), \
+        avg, bool(np.any(np.asarray(raw) < 0))
+
+
+def _jsonable(d):
+    return d.tolist() if isinstance(d, np.ndarray) else d
 
 
 class Quantize:
@@ -207,15 +236,42 @@ class Quantize:
         self.report["seconds"] = round(time.perf_counter() - t0, 3)
         return graph, True
 
+    def _relay(self, graph: Graph, n: str) -> dict:
+        """Exact OR population, scale ``S = 2``: tap ``mant 2, exp 0``, ``vth_mant = 1``
+        (``theta = 64``, float threshold 0.5), ``dv = du = 4095``, zero reset. With ``count``
+        spikes in the window ``v = 128 * count`` (a zero ``v`` decays to 0, a spike resets
+        it), so ``s = v > 64 = (count >= 1)``, the max of the spikes."""
+        lif = graph.node(n)
+        for g in graph.inputs(n):
+            node = graph.node(g)
+            src = graph.node(group_source(graph, g))
+            if type(node) is not SumPool2d or not isinstance(src, LIF):
+                raise UserError(f"{n}: a relay population must read sum pools of spikes, "
+                                f"{g} is a {node.op} of {type(src).__name__}")
+            node.weight_mant, node.weight_exp = np.asarray(2, np.int64), 0
+        lif.quant = LIFQuant(du=4095, dv=4095, vth_mant=np.ones(1, np.int64),
+                             bias_mant=np.zeros(1, np.int64), bias_exp=0,
+                             scale=np.full(graph.infer_shapes()[n][0], 2.0))
+        return {"mode": "relay (exact OR)", "scale_min": 2.0, "scale_max": 2.0, "dv": 4095,
+                "headroom_v": float(V_MAX / 128), "headroom_u": None, "vth_mant_min": 1,
+                "vth_mant_max": 1, "bias_exp": 0,
+                "groups": {g: {"weight_exp": 0, "graded_input": False, "max_abs_mant": 2,
+                               "max_rel_error": 0.0} for g in graph.inputs(n)}}
+
     def _population(self, graph: Graph, n: str, shapes, st, L) -> dict:
         lif = graph.node(n)
+        if isinstance(lif, Relay):
+            return self._relay(graph, n)
+        readout = isinstance(lif, Readout)
         shape = shapes[n]
         C = shape[0]
         thr_raw = _per_channel(lif.threshold, shape)
+        if readout:  # never spikes: no threshold to resolve, only range
+            thr_raw = np.zeros(C)
         if np.any(thr_raw < 0):
             raise UserError(f"{n}: threshold {float(thr_raw.min()):g} is negative; the target's "
                             "threshold (vth_mant << 6) is unsigned: retrain with thresholds > 0")
-        if np.any(thr_raw == 0):
+        if np.any(thr_raw == 0) and not readout:
             self.warnings.append(f"{n}: threshold 0: the population fires whenever its "
                                  "membrane is positive (vth_mant = 0)")
         beta_raw = np.asarray(lif.beta, np.float64)
@@ -223,8 +279,20 @@ class Quantize:
             self.warnings.append(f"{n}: beta {beta_raw.min():g}..{beta_raw.max():g} lies outside "
                                  "[0, 1]; clamped to [0, 1] as snnTorch does")
         thr = np.maximum(thr_raw, 1e-12)
+        rec = lif.recurrent
+        if rec is not None and rec.bias is not None:
+            # a constant every step: the same current as a population bias (exact)
+            rb = np.asarray(rec.bias, np.float32).reshape((-1,) + (1,) * (len(shape) - 1))
+            lif.bias = rb if lif.bias is None else (lif.bias + rb).astype(np.float32)
+            rec.bias = None
         bias = _per_channel(lif.bias, shape)
         groups = graph.inputs(n)
+        nodes = {g: graph.node(g) for g in groups}
+        graded_of = {g: isinstance(graph.node(group_source(graph, g)), Input) for g in groups}
+        if rec is not None:
+            groups = groups + [f"{n}.recurrent"]
+            nodes[f"{n}.recurrent"] = rec
+            graded_of[f"{n}.recurrent"] = False
         if st is None:
             self.warnings.append(f"{n}: no calibration statistics; headroom assumes |m| <= "
                                  "4 * threshold")
@@ -232,20 +300,23 @@ class Quantize:
         else:
             mmax = np.maximum(st["max_abs_mem"], thr)
             imax = st["max_abs_in"]
+        if readout:
+            mmax = np.maximum(mmax, 1e-12)
         cap = V_MAX / (self.headroom * UNIT * mmax)
         with np.errstate(divide="ignore"):
             cap = np.minimum(cap, np.where(imax > 0, V_MAX / (self.headroom * UNIT * imax), np.inf))
-            cap = np.minimum(cap, VTH_MAX / thr)
+            if not readout:
+                cap = np.minimum(cap, VTH_MAX / thr)
             cap = np.minimum(cap, np.where(bias != 0, BIAS_MANT_MAX * 2 ** BIAS_EXP_MAX /
                                            (UNIT * np.abs(bias)), np.inf))
-        has_pool = any(isinstance(graph.node(g), SumPool2d) for g in groups)
+        has_pool = any(isinstance(nodes[g], SumPool2d) for g in groups)
         mode = "per-population" if has_pool else self.mode
         if mode == "per-population":
             S = np.full(C, float(cap.min()))
         else:
             wn = np.zeros(C)
             for g in groups:
-                node = graph.node(g)
+                node = nodes[g]
                 cm = _out_channel_max(node, node.weight.astype(np.float64))
                 if cm.max() > 0:
                     wn = np.maximum(wn, cm / cm.max())
@@ -255,11 +326,11 @@ class Quantize:
         S = S.astype(np.float64)
         # Snap to the exponent grid of the largest group: scale S down (by at most 2x, which
         # only adds headroom) so that its largest mantissa is exactly 127 (full 8-bit range).
-        big = [g for g in groups if not isinstance(graph.node(g), SumPool2d)]
+        big = [g for g in groups if not isinstance(nodes[g], SumPool2d)]
         if big:
-            g0 = max(big, key=lambda g: fan_in(graph.node(g)))
-            node = graph.node(g0)
-            k = 1.0 / L if isinstance(graph.node(group_source(graph, g0)), Input) else 1.0
+            g0 = max(big, key=lambda g: fan_in(nodes[g]))
+            node = nodes[g0]
+            k = 1.0 / L if graded_of[g0] else 1.0
             m = float(np.max(np.abs(_out_axis_scale(node, node.weight.astype(np.float64), S)))) * k
             if m > 0:
                 e = math.ceil(math.log2(m / W_MANT_MAX))
@@ -268,8 +339,8 @@ class Quantize:
                     S = S * (f / 2)
         grep = {}
         for g in groups:
-            node = graph.node(g)
-            graded = isinstance(graph.node(group_source(graph, g)), Input)
+            node = nodes[g]
+            graded = graded_of[g]
             k = 1.0 / L if graded else 1.0
             if isinstance(node, SumPool2d):
                 target = np.asarray(node.tap() * S[0] * k)
@@ -290,6 +361,8 @@ class Quantize:
                        "max_abs_mant": int(np.max(np.abs(node.weight_mant))),
                        "max_rel_error": err}
         vth_float = S * thr_raw
+        if readout:  # the largest threshold: |v| stays below it by the calibrated headroom
+            vth_float = np.full(C, float(VTH_MAX))
         if np.any((thr_raw > 0) & (vth_float < 0.5)):
             ratio = float(np.max(mmax / thr))
             raise UserError(
@@ -304,12 +377,23 @@ class Quantize:
         if mode == "per-population" and np.all(vth == vth[0]):
             vth = vth[:1]
         bmant, bexp = quantize_bias(UNIT * S * bias)
-        dv, uniform = _dv(lif.beta)
-        if not uniform:
-            self.warnings.append(f"{n}: per-channel beta is not representable (one dv per "
-                                 "population); using the mean beta")
-        lif.quant = LIFQuant(du=DECAY_ONE - 1, dv=dv, vth_mant=vth, bias_mant=bmant, bias_exp=int(bexp),
-                             scale=S)
+        dv, averaged = _dv(lif.beta, shape)
+        if readout:
+            dv, averaged = 0, False  # an integrator: v keeps (4096 - 0) / 4096
+        if averaged:
+            self.warnings.append(f"{n}: beta varies within a channel; the target has one dv "
+                                 "per channel at most: using the mean beta")
+        du = DECAY_ONE - 1
+        if lif.alpha is not None:
+            du, averaged, clipped = _du(lif.alpha, shape)
+            if averaged:
+                self.warnings.append(f"{n}: alpha varies within a channel; the target has one "
+                                     "du per channel at most: using the mean alpha")
+            if clipped:
+                self.warnings.append(f"{n}: alpha = 1 (a current that never decays) is not "
+                                     "representable; using du = 0 (alpha = 4095/4096)")
+        lif.quant = LIFQuant(du=du, dv=dv, vth_mant=vth, bias_mant=bmant, bias_exp=int(bexp),
+                             scale=S, bias_to_u=bool(lif.alpha is not None and np.any(bmant)))
         hv = float(V_MAX / (UNIT * np.max(S * mmax)))
         hu = float(V_MAX / (UNIT * np.max(S * imax))) if np.max(imax) > 0 else float("inf")
         if hv <= 1 or hu <= 1:
@@ -317,7 +401,10 @@ class Quantize:
         return {"mode": mode, "scale_min": float(S.min()), "scale_max": float(S.max()),
                 "max_abs_mem": float(np.max(mmax)), "max_abs_in": float(np.max(imax)),
                 "headroom_v": hv, "headroom_u": hu if math.isfinite(hu) else None,
-                "dv": dv, "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
+                "dv": _jsonable(dv), "du": _jsonable(du),
+                "decay_processes": int(len(np.unique(np.stack(np.broadcast_arrays(
+                    np.asarray(dv).reshape(-1), np.asarray(du).reshape(-1))), axis=1))),
+                "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
                 "bias_exp": int(bexp), "groups": grep}
 
     def _fidelity(self, float_graph: Graph, qgraph: Graph) -> dict:
@@ -366,7 +453,18 @@ def dequantize(graph: Graph) -> Graph:
         lif.threshold = (vth / S).reshape(pshape).astype(np.float32)
         lif.bias = ((np.asarray(q.bias_mant, np.float64) * 2.0 ** q.bias_exp) / (UNIT * S)) \
             .reshape(pshape).astype(np.float32)
-        lif.beta = np.asarray(1.0 - q.dv / DECAY_ONE, np.float32)
+        lif.beta = np.asarray(1.0 - np.asarray(q.dv, np.float64) / DECAY_ONE, np.float32)
+        if lif.beta.size > 1:
+            lif.beta = lif.beta.reshape(pshape)
+        if lif.alpha is not None:
+            lif.alpha = np.asarray((DECAY_ONE - 1 - np.asarray(q.du, np.float64)) / DECAY_ONE,
+                                   np.float32)
+            if lif.alpha.size > 1:
+                lif.alpha = lif.alpha.reshape(pshape)
+        rec = lif.recurrent
+        if rec is not None and rec.weight_mant is not None:
+            w = rec.weight_mant.astype(np.float64) * 2.0 ** rec.weight_exp
+            rec.weight = _out_axis_scale(rec, w, 1.0 / S).astype(np.float32)
         for grp in g.inputs(n):
             node = g.node(grp)
             if node.weight_mant is None:
