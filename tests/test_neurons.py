@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import snntorch_run
+from helpers.snn import snntorch_run
 from neuron_models import CASES, build
 
 from nircompile.executor import run_float

@@ -94,7 +94,7 @@ def test_cli_every_target_on_a_recurrent_synaptic_model(target, tmp_path):
     import json
 
     import torch
-    from conftest import save_checkpoint
+    from helpers.snn import save_checkpoint
 
     from nircompile.cli import main
     from public_zoo.snntorch_neurons import RSynapticDocNet

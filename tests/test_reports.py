@@ -11,7 +11,7 @@ import torch
 import zoo
 from helpers.snn import save_checkpoint
 from rich.console import Console
-from test_html_report import check_html
+from helpers.html import check_html
 
 import nircompile
 from nircompile.backends.loihi2_map import artifact
