@@ -9,7 +9,9 @@ from nircompile.backends.loihi2_map import profile as profmod
 from nircompile.backends.loihi2_map.mapper import check_limits, map_network
 from nircompile.backends.loihi2_map.network import from_graph
 from nircompile.backends.loihi2_sim import balance_delays, build_network, simulate
-from nircompile.backends.onnx_export import build_model, run_onnx
+from helpers.onnx_run import run_onnx
+
+from nircompile.backends.onnx_export import build_model
 from nircompile.executor import run_float
 from nircompile.frontends.snntorch_fx import trace
 from nircompile.passes.pipelines import compile_graph

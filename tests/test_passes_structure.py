@@ -10,7 +10,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.backends.loihi2_sim import build_network, readout_values, simulate
-from nircompile.backends.onnx_export import build_model, run_onnx
+from helpers.onnx_run import run_onnx
+
+from nircompile.backends.onnx_export import build_model
 from nircompile.errors import UserError
 from nircompile.executor import run_float
 from nircompile.frontends.snntorch_fx import UnsupportedModel, trace
@@ -246,7 +248,7 @@ def test_membrane_output_float_exact_and_integer_targets_agree():
     import onnxruntime as ort
     import snntorch.utils as su
 
-    from nircompile.backends.onnx_export import encode_input
+    from nircompile.intsem import encode_input
     from nircompile.ir import MembraneOutput
 
     class MemOut(nn.Module):
@@ -278,7 +280,7 @@ def test_membrane_output_float_exact_and_integer_targets_agree():
              for i in sess.get_inputs() if i.name != "input_q"}
     got = []
     for _ in range(T):
-        out = dict(zip(names, sess.run(names, {"input_q": encode_input(x, 8), **state})))
+        out = dict(zip(names, sess.run(names, {"input_q": encode_input(x, 8, np.uint8), **state})))
         state = {k: out[f"{k}_next"] for k in state}
         got.append(out["output.0"])
     assert np.array_equal(np.stack(got), fast.outputs["output.0"])

@@ -123,7 +123,9 @@ def _map(q, sim, T):
 
 def _onnx(q, sim, x, T):
     from nircompile.backends.loihi2_sim import build_network
-    from nircompile.backends.onnx_export import build_model, run_onnx
+    from helpers.onnx_run import run_onnx
+
+    from nircompile.backends.onnx_export import build_model
     try:
         model = build_model(q)
     except UserError as exc:
