@@ -4,7 +4,13 @@ References: (i) the traced float model with its original GroupNorm (``ctx.graph`
 folded float model (after GN/BN folding and lowering, before quantization). LIF names are
 unchanged by lowering, so layers are matched by name. Metrics come from
 :mod:`nircompile.passes.fidelity` (per-layer spike agreement, output-rate MAE, keypoint
-detection agreement: matched centres, precision/recall/F1).
+detection agreement: matched centres, precision/recall/F1) and, per output population, a
+task-level agreement (:func:`output_agreement`: top-1 of the spike counts for classifiers,
+per-pixel channel argmax for multi-channel maps, identical spike counts) plus an optional
+user ``readout_agreement(ref_outputs, test_outputs) -> dict`` (e.g. the detector's box and
+rotation agreement, ``examples/bev_detector/agreement.py``).
+:func:`deployable_parity` measures a ``nircompile.finetune.Deployable``: the simulator against
+the fine-tuned fake-quantized module (what was trained) and against its float weights.
 """
 
 from __future__ import annotations
@@ -17,36 +23,79 @@ from nircompile.executor import FloatExecutor, as_batch
 from nircompile.passes.fidelity import SpikeTally, fidelity_from, keypoint_layer
 
 
-def _compare(graph, x, timesteps: int, sim_spikes, output_lifs, kp, device) -> dict:
+def output_agreement(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) -> dict:
+    """Task-level agreement per output population of spike trains ``[T, B, ...]``:
+
+    * ``count_agreement``: fraction of neurons with the same spike count over T;
+    * ``top1`` (flat outputs ``[T, B, N]``): fraction of samples whose most-firing neuron
+      (spike count argmax, first on ties) is the same: a classifier's top-1 agreement;
+    * ``argmax_agreement`` (maps ``[T, B, C, H, W]`` with C > 1): fraction of pixels,
+      among those where either run spikes, with the same channel argmax of the counts
+      (e.g. a rotation-bin head).
+    """
+    out = {}
+    for name, r in ref.items():
+        if name not in test:
+            continue
+        cr = r.astype(np.int32).sum(0)
+        ct = test[name].astype(np.int32).sum(0)
+        rep = {"count_agreement": float(np.mean(cr == ct))}
+        if cr.ndim == 2:
+            rep["top1"] = float(np.mean(cr.argmax(1) == ct.argmax(1)))
+        elif cr.ndim == 4 and cr.shape[1] > 1:
+            active = (cr.sum(1) > 0) | (ct.sum(1) > 0)
+            same = cr.argmax(1) == ct.argmax(1)
+            rep["argmax_agreement"] = float(same[active].mean()) if active.any() else 1.0
+            rep["active_pixels"] = int(active.sum())
+        out[name] = rep
+    return out
+
+
+def _compare(graph, x, timesteps: int, sim_spikes, output_lifs, kp, device,
+             readout_agreement=None) -> dict:
     """Run the float ``graph`` step by step and compare each step with the simulator's at
     once (neither float spike history is kept: on the full-width detector it is 720 MB)."""
     (inp,) = [graph.node(n) for n in graph.input_names()]
     ex = FloatExecutor(graph, device)
     xt = as_batch(x, inp.shape).to(ex.device)
     names = [n for n in graph.lif_names() if n in sim_spikes]
-    tally, kp_ref = SpikeTally(), []
+    outs = [n for n in output_lifs if n in names]
+    tally, ref_out = SpikeTally(), {n: [] for n in outs}
     for t in range(timesteps):
         vals = ex.step(xt, keep=set(names))
         for n in names:
             r = vals[n].to(torch.uint8).cpu().numpy()
             tally.add(n, r, sim_spikes[n][t])
-            if n == kp:
-                kp_ref.append(r)
+            if n in ref_out:
+                ref_out[n].append(r)
         del vals
-    kp_pair = (np.stack(kp_ref), sim_spikes[kp]) if kp_ref else None
-    return fidelity_from(tally.result(), output_lifs, kp_pair)
+    ref_out = {n: np.stack(v) for n, v in ref_out.items()}
+    return _with_task(tally.result(), ref_out, {n: sim_spikes[n] for n in outs}, output_lifs,
+                      kp, readout_agreement)
+
+
+def _with_task(per_layer, ref_out, test_out, output_lifs, kp, readout_agreement) -> dict:
+    kp_pair = (ref_out[kp], test_out[kp]) if kp in ref_out else None
+    rep = fidelity_from(per_layer, output_lifs, kp_pair)
+    rep["outputs"] = output_agreement(ref_out, test_out)
+    if readout_agreement is not None:
+        rep["readout"] = readout_agreement(ref_out, test_out)
+    return rep
 
 
 def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps: int,
-                  output_lifs: list[str], threshold: float | None, device: str = "cpu") -> dict:
-    """``sim_spikes``: aligned-equivalent trains ``[T, B, ...]`` of every population."""
+                  output_lifs: list[str], threshold: float | None, device: str = "cpu",
+                  readout_agreement=None) -> dict:
+    """``sim_spikes``: aligned-equivalent trains ``[T, B, ...]`` of every population.
+    ``readout_agreement``: optional ``f(ref_outputs, test_outputs) -> dict`` over the output
+    populations' trains (reference = the float model), reported as ``readout``."""
     kp = keypoint_layer(graph)
     refs = {"float_groupnorm": graph}
     if folded is not None:
         refs["float_folded"] = folded
     out = {"references": {}, "output_layers": list(output_lifs), "keypoint_layer": kp}
     for key, g in refs.items():
-        rep = _compare(g, x, timesteps, sim_spikes, output_lifs, kp, device)
+        rep = _compare(g, x, timesteps, sim_spikes, output_lifs, kp, device, readout_agreement)
         rep["layers_compared"] = len(rep["per_layer"])
         out["references"][key] = rep
     basis = "float_folded" if "float_folded" in out["references"] else "float_groupnorm"
@@ -63,3 +112,36 @@ def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps
         out["verdict"] = (f"spike agreement {metric:.4f} {'>=' if out['passed'] else '<'} "
                           f"threshold {threshold} ({basis}; worst layer {worst})")
     return out
+
+
+def deployable_parity(dm, frames, readout_agreement=None, device: str = "cpu") -> dict:
+    """The compiled network of a :class:`nircompile.finetune.Deployable` in the bit-exact
+    simulator on ``frames`` against (i) ``module``: the fake-quantized training module
+    ``dm.model`` (what was fine-tuned), (ii) ``float_folded``: its float weights (the
+    compiler's folded float graph). Per-layer spike agreement, summary, keypoint and output
+    agreement (and ``readout`` when ``readout_agreement`` is given) for each."""
+    from .fast import FastSimulator
+    from .network import build_network
+    res = dm.compile()
+    net = build_network(res.graph)
+    T = dm.timesteps
+    x = np.asarray(frames, np.float32)
+    sim = FastSimulator(net, device=device).run(x, T, keep_spikes=True)
+    spikes = {n: sim.window(n) for n in net.pops}
+    out_lifs = list(dict.fromkeys(net.outputs.values()))
+    kp = keypoint_layer(res.graph)
+    mod = dm.spikes(x)
+    tally = SpikeTally()
+    for n in mod:
+        for t in range(T):
+            tally.add(n, mod[n][t], spikes[n][t])
+    refs = {"module": _with_task(tally.result(), {n: mod[n] for n in out_lifs},
+                                 {n: spikes[n] for n in out_lifs}, out_lifs, kp,
+                                 readout_agreement),
+            "float_folded": _compare(res.folded_graph, x, T, spikes, out_lifs, kp, device,
+                                     readout_agreement)}
+    for r in refs.values():
+        r["layers_compared"] = len(r["per_layer"])
+    return {"references": refs, "frames": int(len(x)), "timesteps": T,
+            "output_layers": out_lifs, "keypoint_layer": kp,
+            "approximations": dm.report.get("approximations", [])}

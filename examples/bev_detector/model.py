@@ -11,7 +11,9 @@ Every LIF is ``snn.Leaky`` with subtract reset, learnable scalar beta and thresh
 nircompile traces; ``forward(x)`` runs ``timesteps`` steps and returns spike trains.
 
 ``width`` scales every channel count (rounded, at least 1); ``gn_groups`` is the GroupNorm
-group count, reduced to ``gcd(channels, gn_groups)`` where it does not divide.
+group count, reduced to ``gcd(channels, gn_groups)`` where it does not divide; ``gn_groups=0``
+builds the deployable form without GroupNorm (each norm folded into its convolution by
+``nircompile.finetune.deployable``, which the deployment-aware fine-tuned checkpoint holds).
 """
 
 from __future__ import annotations
@@ -52,7 +54,10 @@ class ConvGNLIF(nn.Module):
             self.conv = nn.ConvTranspose2d(cin, cout, k, stride=stride)
         else:
             self.conv = nn.Conv2d(cin, cout, k, stride=stride, padding=k // 2)
-        self.gn = nn.GroupNorm(math.gcd(cout, gn_groups), cout) if norm else nn.Identity()
+        # gn_groups = 0: the deployable form, GroupNorm already folded into the conv
+        # (nircompile.finetune), no normalisation module
+        use_gn = norm and gn_groups > 0
+        self.gn = nn.GroupNorm(math.gcd(cout, gn_groups), cout) if use_gn else nn.Identity()
         self.lif = _lif(beta, threshold)
 
     def forward(self, x):

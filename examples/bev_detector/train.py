@@ -32,6 +32,7 @@ Optionally writes ``--sample-input`` (one validation-seed frame ``[1, 11, H, W]`
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import shlex
 import sys
@@ -39,6 +40,7 @@ import time
 
 import numpy as np
 import torch
+from torch.nn.utils.parametrize import cached
 
 from . import losses as L
 from .bev import reduced_bev
@@ -205,25 +207,35 @@ def parse(argv=None):
                    help="training-seed scenes to fit the vmem box readout on")
     p.add_argument("--init-from", default=None,
                    help="start from this checkpoint's weights (fine-tuning; no init_heads)")
+    p.add_argument("--deployable", default=None, metavar="CALIB.npy",
+                   help="deployment-aware fine-tuning (nircompile.finetune.deployable): train "
+                        "the network the compiler deploys with these calibration frames "
+                        "(GroupNorm folded, weights/thresholds/decays fake-quantized, graded "
+                        "input); needs --init-from; writes the folded form (gn_groups=0)")
+    p.add_argument("--refresh-every", type=int, default=10,
+                   help="with --deployable: recompute the quantization grid every N batches")
+    p.add_argument("--input-bits", type=int, default=8, help="with --deployable: graded input bits")
     p.add_argument("--max-minutes", type=float, default=0.0, help="stop after this (0: no cap)")
     p.add_argument("--sample-input", default=None)
     p.add_argument("--calib-frames", default=None)
     p.add_argument("--n-calib", type=int, default=8)
     a = p.parse_args(argv)
+    if a.deployable and not a.init_from:
+        p.error("--deployable fine-tunes a trained model: give --init-from CHECKPOINT")
     if a.e_gate < 0:
         a.e_gate = max(1, int(0.2 * a.epochs))
     return a
 
 
 def _save(a, argv, model, kwargs, cfg, scene_over, vmem_map, history, epochs_done, train_s,
-          parent=None):
+          parent=None, dm=None):
     """Write the checkpoint dict to ``a.out`` (also after every epoch, vmem_readout None).
     ``parent``: the ``training`` dict of the ``--init-from`` checkpoint (fine-tuning), kept
     under ``training["parent"]`` so the whole training history stays in the checkpoint."""
     ck = {
         "arch": ARCH,
         "kwargs": kwargs,
-        "state_dict": model.state_dict(),
+        "state_dict": model.state_dict() if dm is None else dm.state_dict(),
         "input_shape": [11, cfg.H, cfg.W],
         "timesteps": a.timesteps,
         "bev": cfg.to_dict(),
@@ -242,6 +254,12 @@ def _save(a, argv, model, kwargs, cfg, scene_over, vmem_map, history, epochs_don
             "torch": str(torch.__version__), "val_seed": VAL_SEED, "calib_seed": CALIB_SEED,
         },
     }
+    if dm is not None:
+        ck["training"]["deployable"] = {
+            "calib": str(a.deployable), "input_bits": a.input_bits,
+            "refresh_every": a.refresh_every, "refreshes": dm.report.get("refreshes"),
+            "groupnorm_estimator": dm.report["folded"].get("estimator"),
+            "groupnorm_folded": sorted(dm.report["folded"]["groupnorm"])}
     if parent is not None:
         ck["training"]["init_from"] = str(a.init_from)
         ck["training"]["parent"] = parent
@@ -262,12 +280,23 @@ def main(argv=None):
     scene = SceneConfig.for_bev(cfg, cars=(1, a.max_cars), yaw_mode=a.yaw_mode)
     kwargs = {"width": a.width, "in_channels": 11, "input_size": a.size,
               "timesteps": a.timesteps, "gn_groups": 8, "variant": "spike"}
-    model = SpikingBEVDetector(**kwargs)
-    parent = None
+    parent, dm = None, None
     if a.init_from:
         prev = torch.load(a.init_from, map_location="cpu", weights_only=True)
+        if a.deployable:
+            kwargs["gn_groups"] = prev["kwargs"].get("gn_groups", 8)
+        model = SpikingBEVDetector(**kwargs)
         model.load_state_dict(prev["state_dict"])
         parent = prev.get("training")
+    else:
+        model = SpikingBEVDetector(**kwargs)
+    if a.deployable:
+        from nircompile.finetune import deployable
+        dm = deployable(model, np.load(a.deployable), a.timesteps, input_bits=a.input_bits)
+        model = dm.model
+        kwargs["gn_groups"] = 0   # the folded form is what the checkpoint holds
+        print("deployable:", {k: dm.report["folded"].get(k) for k in ("estimator",)},
+              f"{dm.report['populations']} populations", flush=True)
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
     ds = SyntheticBEVDataset(a.scenes, a.seed, cfg, scene, flip=True)
     steps_per_epoch = math.ceil(len(ds) / a.batch)
@@ -299,9 +328,11 @@ def main(argv=None):
         sums, nb = {}, 0
         for i in range(0, len(perm), a.batch):
             x, tg = collate([ds[j] for j in perm[i:i + a.batch]])
-            spikes, mems = model(x, a.timesteps)
-            lifs = [(lif.beta, lif.threshold) for lif in model.head_lifs()]
-            ls = compute_losses(spikes, mems, tg, epoch, a, lifs)
+            # fake-quantized values are computed once per batch, not at every timestep
+            with cached() if dm is not None else contextlib.nullcontext():
+                spikes, mems = model(x, a.timesteps)
+                lifs = [(lif.beta, lif.threshold) for lif in model.head_lifs()]
+                ls = compute_losses(spikes, mems, tg, epoch, a, lifs)
             if a.act_floor > 0:
                 # activity floor on the heads' hidden LIFs: per channel mean rate >= act_floor
                 act = sum((torch.relu(a.act_floor - torch.stack(v).mean((0, 1, 3, 4))) ** 2).sum()
@@ -314,6 +345,8 @@ def main(argv=None):
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             sched.step()
+            if dm is not None and (nb + 1) % a.refresh_every == 0:
+                dm.refresh()
             for k, v in ls.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
             nb += 1
@@ -326,15 +359,19 @@ def main(argv=None):
         if a.max_minutes and el > 60 * a.max_minutes:
             print("time cap reached", flush=True)
             break
+        if dm is not None:
+            dm.refresh()
         _save(a, argv, model, kwargs, cfg, scene_over, None, history, epochs_done,
-              time.time() - t_start, parent)
+              time.time() - t_start, parent, dm)
     train_s = time.time() - t_start
+    if dm is not None:
+        dm.refresh()   # the grid of the final weights: the module is now what compiles
     cal_ds = SyntheticBEVDataset(a.calib_scenes, a.seed, cfg, scene)   # training-seed scenes
     vmem_map = calibrate_vmem(model, cal_ds, a.timesteps)
     vmem_map["fit_seed"], vmem_map["fit_scenes"] = a.seed, a.calib_scenes
     print("vmem box readout:", vmem_map, flush=True)
     ck = _save(a, argv, model, kwargs, cfg, scene_over, vmem_map, history, epochs_done, train_s,
-               parent)
+               parent, dm)
     print(f"saved {a.out}  ({train_s / 60:.1f} min training)")
     if a.sample_input:
         v = SyntheticBEVDataset(1, VAL_SEED, cfg, scene)
