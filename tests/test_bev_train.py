@@ -37,6 +37,21 @@ def test_tiny_training_run_and_evaluate(tmp_path):
     for v in ("vmem", "spike"):
         assert 0.0 <= js["results"][v]["ap_voc"] <= 1.0
     assert res["val_seed"] == evaluate.VAL_SEED
+    # stage 4: deployment-aware fine-tuning of that checkpoint writes the folded form
+    ft = tmp_path / "ft.pt"
+    train.main(["--out", str(ft), "--init-from", str(out), "--deployable",
+                str(tmp_path / "c.npy"), "--seed", "6", "--size", "32", "--width", "0.125",
+                "--epochs", "1", "--timesteps", "2", "--scenes", "4", "--batch", "4",
+                "--calib-scenes", "4", "--refresh-every", "1"])
+    ck = torch.load(ft, weights_only=True)
+    _check_format(ck)
+    assert ck["kwargs"]["gn_groups"] == 0 and ck["training"]["deployable"]["refreshes"] >= 3
+    assert not any(".gn." in k or "parametrizations" in k for k in ck["state_dict"])
+    model, _ = evaluate.load_checkpoint(ft)
+    assert not any(isinstance(m, torch.nn.GroupNorm) for m in model.modules())
+    train.main(["--vmem-only", "--init-from", str(ft), "--out", str(tmp_path / "v.pt"),
+                "--calib-scenes", "2"])
+    assert len(torch.load(tmp_path / "v.pt", weights_only=True)["vmem_readout"]["box_scale"]) == 3
 
 
 def test_shipped_checkpoint_and_frames():

@@ -43,7 +43,7 @@ import torch
 from torch.nn.utils.parametrize import cached
 
 from . import losses as L
-from .bev import reduced_bev
+from .bev import BEVConfig, reduced_bev
 from .evaluate import CALIB_SEED, TUNE_SEED, VAL_SEED
 from .model import SpikingBEVDetector
 from .synthetic import SceneConfig, SyntheticBEVDataset, collate
@@ -215,11 +215,16 @@ def parse(argv=None):
     p.add_argument("--refresh-every", type=int, default=10,
                    help="with --deployable: recompute the quantization grid every N batches")
     p.add_argument("--input-bits", type=int, default=8, help="with --deployable: graded input bits")
+    p.add_argument("--vmem-only", action="store_true",
+                   help="no training: copy --init-from to --out with the vmem box readout "
+                        "fitted (for a per-epoch checkpoint, which has none)")
     p.add_argument("--max-minutes", type=float, default=0.0, help="stop after this (0: no cap)")
     p.add_argument("--sample-input", default=None)
     p.add_argument("--calib-frames", default=None)
     p.add_argument("--n-calib", type=int, default=8)
     a = p.parse_args(argv)
+    if a.vmem_only and not a.init_from:
+        p.error("--vmem-only needs --init-from CHECKPOINT")
     if a.deployable and not a.init_from:
         p.error("--deployable fine-tunes a trained model: give --init-from CHECKPOINT")
     if a.e_gate < 0:
@@ -267,9 +272,31 @@ def _save(a, argv, model, kwargs, cfg, scene_over, vmem_map, history, epochs_don
     return ck
 
 
+def refit_vmem(a) -> dict:
+    """``--vmem-only``: the ``--init-from`` checkpoint with ``vmem_readout`` fitted on
+    ``--calib-scenes`` scenes of its own training seed, written to ``--out``."""
+    from .evaluate import load_checkpoint
+    model, ck = load_checkpoint(a.init_from)
+    seed = int(ck["training"]["seed"])
+    cfg = BEVConfig.from_dict(ck["bev"])
+    over = dict(ck.get("scene", {}))
+    if "cars" in over:
+        over["cars"] = tuple(over["cars"])
+    vmem_map = calibrate_vmem(model, SyntheticBEVDataset(a.calib_scenes, seed, cfg,
+                                                         SceneConfig.for_bev(cfg, **over)),
+                              int(ck["timesteps"]))
+    vmem_map["fit_seed"], vmem_map["fit_scenes"] = seed, a.calib_scenes
+    ck["vmem_readout"] = vmem_map
+    torch.save(ck, a.out)
+    print("vmem box readout:", vmem_map, f"-> {a.out}", flush=True)
+    return ck
+
+
 def main(argv=None):
     a = parse(argv)
     torch.set_num_threads(1)
+    if a.vmem_only:
+        return refit_vmem(a)
     torch.manual_seed(a.seed)
     np.random.seed(a.seed)
     cfg = reduced_bev(a.size, a.cell)
