@@ -130,3 +130,47 @@ def test_deployable_parity_reports_both_references(setup):
         assert set(r["outputs"]) == set(rep["output_layers"])
         assert r["readout"] == {"n": 3}
     assert rep["references"]["module"]["summary"]["mean_agreement"] >= 0.99
+
+
+def _bn_net(pool: bool):
+    import snntorch as snn
+    from torch import nn
+
+    class Net(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = nn.Conv2d(2, 6, 3, padding=1)
+            self.bn = nn.BatchNorm2d(6)
+            self.lif = snn.Leaky(beta=0.9, threshold=0.4, init_hidden=True)
+            self.pool = nn.AvgPool2d(2) if pool else nn.Identity()
+            self.lifp = snn.Leaky(beta=0.9, threshold=0.2, init_hidden=True) if pool \
+                else nn.Identity()
+            self.conv2 = nn.Conv2d(6, 3, 3, padding=1)
+            self.out = snn.Leaky(beta=0.8, threshold=0.4, init_hidden=True)
+
+        def step(self, x):
+            return self.out(self.conv2(self.lifp(self.pool(self.lif(self.bn(self.conv(x)))))))
+
+    torch.manual_seed(1)
+    net = Net()
+    with torch.no_grad():
+        net.bn.running_mean.uniform_(-0.2, 0.2)
+        net.bn.running_var.uniform_(0.5, 2.0)
+    return net.eval()
+
+
+def test_batchnorm_folds_exactly_and_pooling_is_refused():
+    rng = np.random.default_rng(2)
+    calib = rng.random((4, 2, 8, 8)).astype(np.float32)
+    net = _bn_net(pool=False)
+    dm = deployable(net, calib, T)
+    assert dm.report["folded"]["batchnorm"] == ["bn"]
+    assert isinstance(dm.export().bn, torch.nn.Identity)
+    ref = run_float(trace(net, (2, 8, 8)), calib, T).spikes          # BN model, float
+    fold = run_float(trace(dm.export(), (2, 8, 8)), calib, T).spikes  # folded, float
+    assert _mean(ref, fold) >= 0.999
+    sim = simulate(dm.compile().graph, calib, T)
+    mod = dm.spikes(calib)
+    assert _mean(mod, {n: sim.window(n) for n in mod}) >= 0.99
+    with pytest.raises(UserError, match="pooling"):
+        deployable(_bn_net(pool=True), calib, T)
