@@ -489,6 +489,8 @@ def deployable(model: nn.Module, calib, timesteps: int, *, input_shape=None,
                                     "headroom": headroom, "max_calib_frames": max_calib_frames},
                     tracer=trace, groups=groups)
     _register(dm, lowered, input_bits, chip_rounding)
+    shared = [lif for lif, gs in groups.items()
+              if sum(plain.get_submodule(m).bias is not None for m in {g.module for g in gs}) > 1]
     dm.report = {"folded": folds, "input_bits": int(input_bits), "quant_mode": quant_mode,
                  "populations": len(groups),
                  "approximations": (
@@ -497,7 +499,9 @@ def deployable(model: nn.Module, calib, timesteps: int, *, input_shape=None,
                       "subtracts 1/(128 S) more than the chip's per spike (tie margin)"]
                      if chip_rounding else
                      ["the module is the dequantized graph: no floor in shift(), no integer "
-                      "threshold ties, no decay truncation, no saturation"])}
+                      "threshold ties, no decay truncation, no saturation"])
+                 + ([f"{', '.join(shared)}: the biases of several modules are quantized one "
+                     "by one; the chip quantizes their sum"] if shared else [])}
     dm.refresh()
     return dm
 
