@@ -5,11 +5,19 @@ timestep; ``x`` is the frame ``[B, C, H, W]`` presented at that step. Neurons ke
 inside the module (``init_hidden=True``, or called with the input alone), so one call of
 ``step`` is one update of every neuron. snnTorch neurons are traced as leaf modules.
 
-Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten``,
-``nn.AvgPool2d``, ``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, ``nn.Sequential``
-(inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``; ``torch.cat`` on channels, ``+`` / ``torch.add``,
-``torch.flatten`` / ``.flatten(1)``, and the functional forms ``F.conv2d``, ``F.linear``,
-``F.avg_pool2d``. Everything else is collected and reported in one :class:`UnsupportedModel`.
+Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten(start, end)``
+/ ``nn.Unflatten`` / ``.view`` / ``.reshape`` (when the result is a full flatten or keeps the
+shape; the batch size as ``x.size(0)``, ``x.shape[0]`` or ``-1``), ``nn.AvgPool2d``,
+``nn.MaxPool2d``, ``nn.AdaptiveAvgPool2d`` (at the traced input size), ``nn.LPPool2d(1)``,
+``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, the dropouts (eval), ``nn.Sequential``
+(inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``, neurons
+with ``output=True`` (``spk, mem = lif(x)``; returning ``mem`` gives a
+:class:`MembraneOutput`); ``torch.cat`` on channels, ``+`` / ``torch.add`` (of tensors, or of
+a Python number: :class:`AddConstant`), ``torch.flatten``, and the functional forms
+``F.conv2d``, ``F.linear``, ``F.avg_pool2d``, ``F.max_pool2d``, ``F.adaptive_avg_pool2d``,
+``F.dropout``. A forward that loops over time or passes neuron state is refused with one
+message showing the one-step form. Everything else is collected and reported in one
+:class:`UnsupportedModel` (at most :data:`MAX_LISTED` problems listed, then a count).
 """
 
 from __future__ import annotations

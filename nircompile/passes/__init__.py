@@ -12,11 +12,13 @@ from .lower import AbsorbBias, CheckLowered, LowerAdd, LowerConcat, check_lowere
 from .manager import PassError, PassManager, pass_name
 from .pipelines import CompileResult, compile_from_ctx, compile_graph
 from .quantize import Quantize, dequantize, quantize_input
+from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 
 __all__ = [
     "PassManager", "PassError", "pass_name", "FoldBatchNorm", "FoldGroupNorm", "ESTIMATORS",
     "fold_groupnorms", "LowerConcat", "LowerAdd", "AbsorbBias", "CheckLowered",
     "check_lowered", "Quantize", "dequantize", "quantize_input", "CheckLimits", "Profile",
     "load_profile", "check_limits", "compare_spikes", "summarize", "keypoint_agreement",
-    "keypoint_peaks", "compile_graph", "compile_from_ctx", "CompileResult",
+    "keypoint_peaks", "compile_graph", "compile_from_ctx", "CompileResult", "Canonicalize",
+    "LowerMaxPool", "ComposePools", "InsertReadout",
 ]
