@@ -3,7 +3,8 @@
 The exported graph is the float graph with BatchNorm folded (GroupNorm: the calibrated fold
 of the compile passes) and none of the chip's lowering: pooling feeding a conv, pool ->
 flatten -> linear and recurrence stay as written. Add nodes become summed edges, channel
-concatenations feeding a conv are split per part. The file loads with ``nir.read`` (type checking on).
+concatenations feeding a conv are split per part. The file loads with ``nir.read`` (type
+checking on).
 
 Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
 
@@ -36,7 +37,7 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
                                      transpose_to_conv_weight)
-from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Flatten,
+from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Delay, Flatten,
                            Graph, Input, Linear, MembraneOutput, Output, Relay,
                            SumPool2d)
 
@@ -165,7 +166,7 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
     shapes = g.infer_shapes()
     bad = [f"{n} ({g.node(n).op})" for n in g.topo_order()
            if not isinstance(g.node(n), (Input, Output, LIF, Conv2d, ConvTranspose2d, Linear,
-                                         Flatten, SumPool2d, AvgPool2d))]
+                                         Flatten, SumPool2d, AvgPool2d, Delay))]
     if bad:
         raise UserError("NIR export: cannot export " + ", ".join(bad) + "; these must be "
                         "folded first (the nir target exports the folded graph of the compile "
@@ -248,6 +249,8 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             else:
                 nodes[name] = nir.Affine(weight=np.asarray(node.weight, np.float32),
                                          bias=np.asarray(bias, np.float32))
+        elif isinstance(node, Delay):   # NIR's delay is in time units: steps * dt
+            nodes[name] = nir.Delay(delay=np.full(shape, node.steps * DT, np.float32))
         elif isinstance(node, Flatten):
             nodes[name] = nir.Flatten(input_type=np.array(shapes[ins[0]]), start_dim=0,
                                       end_dim=-1)
@@ -415,12 +418,15 @@ def run(ctx) -> int:
     g = _folded_graph(ctx)
     path = ctx.out.file("model.nir")
     ng = write_nir(g, path, ctx.timesteps)
-    subtract = [n for n in g.lif_names() if g.node(n).reset == "subtract"
+    subtract = [n for n in g.lif_names() if g.node(n).reset != "zero"
                 or not g.node(n).reset_delay]
     if subtract:
-        ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset, which NIR's "
-                 "LIF cannot say; it is kept in node metadata 'nircompile.reset' (NIR readers "
-                 "other than nircompile will reset to zero)")
+        kinds = sorted({g.node(n).reset if g.node(n).reset_delay else "immediate"
+                        for n in subtract})
+        ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset "
+                 f"({', '.join(kinds)}), which NIR's LIF cannot say; it is kept in node "
+                 "metadata 'nircompile.reset' (NIR readers other than nircompile will reset "
+                 "to zero)")
     ctx.report["nir"] = {
         "file": "model.nir",
         "nodes": len(ng.nodes), "edges": len(ng.edges),

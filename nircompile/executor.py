@@ -54,10 +54,11 @@ class FloatExecutor:
         self.syn: dict[str, torch.Tensor] = {}   # synaptic current of Synaptic populations
         self.spk: dict[str, torch.Tensor] = {}   # last spikes of recurrent populations
         self.u_in: dict[str, torch.Tensor] = {}  # the current u of Synaptic/recurrent LIFs
+        self.delay_buf: dict[str, list] = {}     # Delay nodes: their last ``steps`` inputs
         self.readout_value: dict[str, torch.Tensor] = {}
 
     def reset(self) -> None:
-        self.mem, self.syn, self.spk, self.u_in = {}, {}, {}, {}
+        self.mem, self.syn, self.spk, self.u_in, self.delay_buf = {}, {}, {}, {}, {}
         self.readout_value = {}
 
     @torch.no_grad()
@@ -165,6 +166,13 @@ class FloatExecutor:
             v = v + a
         return v
 
+    def _op_Delay(self, n, node, args, x):
+        buf = self.delay_buf.setdefault(n, [])
+        buf.append(args[0])
+        if len(buf) > node.steps:
+            return buf.pop(0)
+        return torch.zeros_like(args[0])
+
     def _op_LIF(self, n, node, args, x):
         p = self.params[n]
         cur = args[0]
@@ -187,18 +195,23 @@ class FloatExecutor:
             self.syn[n] = self.u_in[n] = c
             if node.reset == "subtract":
                 m = beta * prev + c - reset * thr
-            else:                            # NIR CubaLIF / Lava: v resets, c does not
+            elif node.reset == "zero":       # NIR CubaLIF / Lava: v resets, c does not
                 m = beta * ((1 - reset) * prev) + c
+            else:                            # snnTorch's Synaptic zero reset: m - r * m
+                m = beta * prev + c
+                m = m - reset * m
         else:
-            if node.reset == "subtract":
-                m = beta * prev + cur
-            else:
+            if node.reset == "zero":
                 m = beta * ((1 - reset) * prev) + cur
+            else:
+                m = beta * prev + cur
             if rec is not None:
                 m = m + rec
                 self.u_in[n] = cur + rec
             if node.reset == "subtract":
                 m = m - reset * thr
+            elif node.reset == "refractory":  # snnTorch's RLeaky zero reset: base - r * base
+                m = m - reset * m
         s = (m > thr).to(cur.dtype)
         if not node.reset_delay:             # snnTorch's immediate reset, no double reset
             m = m - (s - reset) * thr

@@ -3,7 +3,10 @@
 Layout: populations are kept channels-last (``[B, H, W, C]``, ``[B, N]`` for 1-D), spikes
 as int8, ``v`` (and ``u`` unless ``du = 4095``, where ``u[t] = wrap24(a[t] << 6)`` carries
 nothing over) as int32. Only the current spikes (and, pipelined, the few past steps a
-delayed group still needs) are kept.
+delayed group still needs) are kept. A recurrent group reads its population's spikes of the
+previous step from the same history. Populations with a neuron variant the C kernel does not
+implement (bias into ``u``, immediate or refractory reset, per-channel ``du``/``dv``) run the
+int64 torch neuron update.
 
 Why it is exact (see ``docs/semantics.md``): every synapse group's output before its
 exponent is an integer sum ``sum_i w_i s_i`` with int8 mantissas and integer inputs. Each
@@ -432,7 +435,7 @@ class FastSimulator:
         npix = v.numel() // C
         # bias into u / immediate reset (docs/semantics.md) run in the torch update below
         plain = not getattr(p.q, "bias_to_u", False) and getattr(p.node, "reset_delay", True) \
-            and not prm["per_channel"]
+            and not prm["per_channel"] and p.node.reset != "refractory"
         if plain and self.lib is not None and all(a.dtype in (torch.int32, torch.float32)
                                                   for a in As):
             pix = torch.empty(npix, dtype=torch.int32)
@@ -503,6 +506,8 @@ class FastSimulator:
             vmax = 2 ** 23 - 1
             vv = pv.clamp(-vmax, vmax)
             sat = int((vv != pv).sum())
+            if p.node.reset == "refractory" and s_prev is not None:
+                vv = vv.masked_fill(s_prev.to(torch.bool), 0)
             s = vv > theta
             if vmem_out is not None:
                 vmem_out.copy_(vv.to(torch.int32))
