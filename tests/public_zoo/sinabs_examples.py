@@ -28,8 +28,8 @@ class SinabsSynopsSNN(nn.Module):
 
 
 class SinabsWeightTransferCNN(nn.Module):
-    """sinabs tutorial "Converting an ANN to an SNN" (``docs/tutorials/weight_transfer_mnist.ipynb``),
-    the converted model it prints: ``Conv2d(1, 20, 5, bias=False) -> IAF -> AvgPool2d(2, 2) ->
+    """sinabs tutorial "Converting an ANN to an SNN"
+    (``docs/tutorials/weight_transfer_mnist.ipynb``), the converted model it prints: ``Conv2d(1, 20, 5, bias=False) -> IAF -> AvgPool2d(2, 2) ->
     Conv2d(20, 32, 5) -> IAF -> AvgPool2d(2, 2) -> Conv2d(32, 128, 3) -> IAF -> AvgPool2d(2, 2)
     -> Flatten -> Linear(128, 500) -> IAF -> Linear(500, 10) -> IAF``; here channels 5-8-32 and
     Linear 32 -> 50 -> 10, 1x28x28."""

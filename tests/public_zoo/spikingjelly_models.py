@@ -187,13 +187,15 @@ def torch_flatten(x):
 
 
 class SpikingResNet18(_ResNet):
-    """``spiking_resnet.py`` ``spiking_resnet18`` (see :class:`_ResNet`, :class:`_SpikingBasicBlock`)."""
+    """``spiking_resnet.py`` ``spiking_resnet18`` (:class:`_ResNet` of
+    :class:`_SpikingBasicBlock`)."""
 
     block = _SpikingBasicBlock
 
 
 class SEWResNet18(_ResNet):
-    """``sew_resnet.py`` ``sew_resnet18(cnf='ADD')`` (see :class:`_ResNet`, :class:`_SEWBasicBlock`)."""
+    """``sew_resnet.py`` ``sew_resnet18(cnf='ADD')`` (:class:`_ResNet` of
+    :class:`_SEWBasicBlock`)."""
 
     block = _SEWBasicBlock
 
