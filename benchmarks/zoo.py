@@ -1,7 +1,8 @@
 """The public zoo (``tests/public_zoo``) through every target: one row per architecture.
 
 Prints, per model: its source, and for each target ``ok`` with its figure, or the one-line
-reason it failed; the last line is ``zoo: K/N cases through every target``. Timings per case
+reason it failed; then the measured parity of the opt-in approximation for the cases refused
+by default; the last line is ``zoo: K/N cases through every target``. Timings per case
 are wall-clock on this machine (noisy when it is shared).
 
     python benchmarks/zoo.py [--only NAME ...]
@@ -17,9 +18,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from public_zoo import CASES  # noqa: E402
-from public_zoo.runner import TARGETS, run_case  # noqa: E402
+from public_zoo.runner import TARGETS, approximation_parity, run_case  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
+
+
+#: cases refused by default (max pool of synaptic currents) whose opt-in approximation is
+#: measured below the table
+APPROXIMABLE = ("snntorch-tutorial6-csnn", "snntorch-tutorial7-nmnist")
 
 
 def main() -> None:
@@ -39,6 +45,13 @@ def main() -> None:
         cells = [("ok: " if res[t][0] else "FAIL: ") + res[t][1] for t in TARGETS]
         table.add_row(c.name, c.source, *cells, f"{time.perf_counter() - t0:.1f}")
     Console(width=250).print(table)
+    refused = [c for c in cases if c.name in APPROXIMABLE]
+    for c in refused:
+        p = approximation_parity(c)
+        print(f"opt-in approximation --maxpool-currents after-neuron, {c.name}: spike "
+              f"agreement with the original float model {p['float_agreement']:.3f} (float), "
+              f"{p['sim_agreement']:.3f} (loihi2-sim) over {len(p['populations'])} "
+              "populations")
     print(f"zoo: {passed}/{len(cases)} cases through every target")
 
 

@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="quantization scale granularity (default per-channel)")
     p.add_argument("--input-bits", type=int, default=8,
                    help="bits of the graded input spikes (default 8)")
+    p.add_argument("--maxpool-currents", default="refuse", choices=["refuse", "after-neuron"],
+                   help="conv -> MaxPool2d -> LIF has no exact form: refuse (default) or "
+                        "approximate it as conv -> LIF -> max pool of spikes (parity reported)")
     p.add_argument("--schedule", default="aligned", choices=["aligned", "pipelined"],
                    help="loihi2-sim timing: aligned (snnTorch) or pipelined (hardware)")
     p.add_argument("--device", default="cpu", help="torch device for simulation (cpu, cuda)")

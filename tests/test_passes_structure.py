@@ -298,3 +298,26 @@ def test_pipelined_schedule_with_relays_and_readouts_equals_aligned():
         assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
         assert np.array_equal(fast.window(n), aligned.spikes[n]), n
         assert np.array_equal(fast.window(n, "vmem"), aligned.vmem[n]), n
+
+
+def test_maxpool_of_currents_opt_in_approximation_is_named_and_measured():
+    class CurMax(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.c, self.mp, self.l = nn.Conv2d(1, 3, 3), nn.MaxPool2d(2), lk()
+            self.fc, self.l2 = nn.Linear(3 * 3 * 3, 4), lk()
+
+        def forward(self, x):
+            return self.l2(self.fc(self.l(self.mp(self.c(x))).flatten(1)))
+    g = trace(_scaled(CurMax()), (1, 8, 8))
+    x = _x((1, 8, 8))
+    with pytest.raises(UserError, match="--maxpool-currents after-neuron"):
+        compile_graph(g, calib=None, x_default=x, timesteps=T)
+    res = compile_graph(g, calib=None, x_default=x, timesteps=T, maxpool_currents="after-neuron")
+    assert any("approximation --maxpool-currents after-neuron: mp" in w for w in res.warnings)
+    assert isinstance(res.graph.node("l"), Relay) and "l.prepool" in res.graph
+    net = build_network(res.graph)
+    fast, slow = simulate(net, x, T), simulate(net, x, T, engine="reference")
+    assert all(np.array_equal(fast.spikes[n], slow.spikes[n]) for n in net.pops)
+    ref = run_float(g, x, T).spikes["l"]
+    assert fast.spikes["l"].shape == ref.shape  # parity compares it with the original neuron

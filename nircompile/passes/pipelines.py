@@ -96,7 +96,7 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                   stop_after: str | None = None, strict: bool = False, quantize: bool = True,
                   calib_crop: int | str | None = "auto", max_calib_frames: int = 4,
                   calib_budget_macs: float = DEFAULT_BUDGET_MACS,
-                  headroom: float = 2.0) -> CompileResult:
+                  headroom: float = 2.0, maxpool_currents: str = "refuse") -> CompileResult:
     """Fold, lower, quantize and limit-check ``graph`` (a copy; the input is untouched)."""
     t0 = time.perf_counter()
     prof = load_profile(profile)
@@ -122,7 +122,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                         f"frames (full frames would cost ~{full_cost:.2e} MAC-steps, budget "
                         f"{calib_budget_macs:.2e}); statistics are approximate")
     gn = FoldGroupNorm(cal, held, timesteps, gn_estimator, calib_note=note)
-    passes = [Canonicalize(), FoldBatchNorm(), gn, LowerMaxPool(), ComposePools(),
+    mp = LowerMaxPool(maxpool_currents)
+    passes = [Canonicalize(), FoldBatchNorm(), gn, mp, ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerConcat(), LowerAdd(), AbsorbBias(),
               CheckLowered()]
     q = None
@@ -140,6 +141,11 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
             kept["folded"] = g.copy()
 
     final = pm.run(graph, on_pass=on_pass)
+    if mp.report.get("approximated"):
+        warnings.append(f"approximation --maxpool-currents after-neuron: "
+                        f"{', '.join(mp.report['approximated']['pools'])} (max of synaptic "
+                        "currents) deployed as a max pool of full-resolution spikes; see "
+                        "parity.references.float_groupnorm for its agreement with the model")
     if q is not None:
         warnings += q.warnings
     if lim.violations:
@@ -180,7 +186,8 @@ def compile_from_ctx(ctx, quantize: bool = True) -> CompileResult:
                         input_bits=getattr(a, "input_bits", 8) or 8,
                         dump_ir=getattr(a, "dump_ir", None),
                         stop_after=getattr(a, "stop_after", None),
-                        strict=bool(getattr(a, "strict", False)), quantize=quantize)
+                        strict=bool(getattr(a, "strict", False)), quantize=quantize,
+                        maxpool_currents=getattr(a, "maxpool_currents", None) or "refuse")
     ctx.report["passes"] = res.report
     for w in res.warnings:
         ctx.warn(w)

@@ -28,6 +28,8 @@ after every pass.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -129,26 +131,65 @@ class Canonicalize:
         graph.remove(n)
 
 
+MAXPOOL_CURRENTS = ("refuse", "after-neuron")
+
+
 class LowerMaxPool:
-    """MaxPool2d of spikes -> SumPool2d + Relay (module docstring)."""
+    """MaxPool2d of spikes -> SumPool2d + Relay (module docstring).
+
+    ``currents="after-neuron"`` (opt-in approximation, CLI ``--maxpool-currents
+    after-neuron``): ``conv -> MaxPool2d -> LIF L`` becomes ``conv -> L' -> OR-pool``, the
+    neuron at full resolution (``L.prepool``, L's parameters) and the exact OR of its spikes
+    under L's name, so parity compares it with the original L. Not exact: the max of the
+    currents is replaced by the max of the spikes of per-pixel neurons."""
 
     name = "lower-maxpool"
 
-    def __init__(self):
+    def __init__(self, currents: str = "refuse"):
+        if currents not in MAXPOOL_CURRENTS:
+            raise UserError(f"--maxpool-currents {currents!r} is unknown; use one of "
+                            f"{', '.join(MAXPOOL_CURRENTS)}")
+        self.currents = currents
         self.report = {}
 
+    def _after_neuron(self, graph: Graph, n: str) -> list[str] | None:
+        lifs = graph.consumers(n)
+        if not lifs or not all(type(graph.node(c)) is LIF and graph.inputs(c) == [n]
+                               for c in lifs):
+            return None
+        (src,) = graph.inputs(n)
+        mp, done = graph.node(n), []
+        for lif in lifs:
+            pre = graph.unique_name(f"{lif}.prepool")
+            graph.add(pre, copy.deepcopy(graph.node(lif)), [src])
+            pool = graph.unique_name(f"{lif}.prepool.sum")
+            graph.add(pool, SumPool2d(kernel_size=mp.kernel_size, stride=mp.stride,
+                                      padding=mp.padding), [pre])
+            graph.g.nodes[lif]["node"] = Relay()
+            graph.set_inputs(lif, [pool])
+            done.append(lif)
+        graph.remove(n)
+        return done
+
     def __call__(self, graph: Graph):
-        relays = []
+        relays, approximated = [], []
         for n in graph.of_type(MaxPool2d):
             (src,) = graph.inputs(n)
             sn = graph.node(src)
+            if self.currents == "after-neuron" and (sn.is_synapse or isinstance(sn, Add)):
+                done = self._after_neuron(graph, n)
+                if done is not None:
+                    relays += done
+                    approximated.append(n)
+                    continue
             if not isinstance(sn, LIF) or isinstance(sn, Readout):
                 kind = ("a synaptic current" if sn.is_synapse or isinstance(sn, Add)
                         else "the graded input" if isinstance(sn, Input) else f"a {sn.op}")
                 raise UserError(
                     f"{n} (MaxPool2d) reads {src}, {kind}: a max of non-binary values has no "
                     "exact form on the chip; move the pool after the neuron (conv -> LIF -> "
-                    "MaxPool2d is exact) or use AvgPool2d")
+                    "MaxPool2d is exact), use AvgPool2d, or approximate with "
+                    "--maxpool-currents after-neuron")
             mp = graph.node(n)
             pool = graph.unique_name(f"{n}.sum")
             graph.add(pool, SumPool2d(kernel_size=mp.kernel_size, stride=mp.stride,
@@ -157,6 +198,12 @@ class LowerMaxPool:
             graph.set_inputs(n, [pool])
             relays.append(n)
         self.report = {"relays": relays}
+        if approximated:
+            self.report["approximated"] = {
+                "pools": approximated, "mode": "after-neuron",
+                "note": "conv -> MaxPool2d -> LIF deployed as conv -> LIF -> max pool of its "
+                        "spikes (not exact); parity compares the pooled spikes with the "
+                        "original neuron's"}
         return graph, bool(relays)
 
 

@@ -150,3 +150,21 @@ def _nir(graph, x, T):
         if o in b.outputs)
     return (same, "round trip: same spikes and outputs" if same
             else "round trip changes the spikes")
+
+
+def approximation_parity(case: ZooCase, mode: str = "after-neuron") -> dict:
+    """Measured parity of the opt-in ``--maxpool-currents`` approximation: mean spike
+    agreement, over the populations named in both, of the approximated float graph and of
+    the integer simulator with the original float model (the traced graph)."""
+    from nircompile.backends.loihi2_sim import simulate
+    T = case.timesteps
+    model, x = build(case)
+    g = trace(model, case.input_shape)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T, maxpool_currents=mode)
+    ref = run_float(g, x, T).spikes
+    approx = run_float(comp.folded_graph, x, T).spikes
+    sim = simulate(comp.graph, x, T).spikes
+    names = [n for n in ref if n in approx and approx[n].shape == ref[n].shape]
+    return {"populations": names,
+            "float_agreement": float(np.mean([(approx[n] == ref[n]).mean() for n in names])),
+            "sim_agreement": float(np.mean([(sim[n] == ref[n]).mean() for n in names]))}
