@@ -16,6 +16,7 @@ from .errors import OptionError
 TARGETS = ("float", "loihi2-sim", "loihi2", "nir", "onnx")
 MAX_TIMESTEPS = 10_000
 QUANT_MODES = ("per-channel", "per-population")
+MAXPOOL_CURRENTS = ("refuse", "after-neuron")
 SCHEDULES = ("aligned", "pipelined")
 GN_ESTIMATORS = ("auto", "pooled", "per-timestep", "affine-mean")
 #: ``rates_from`` value that measures the rates with a loihi2-sim run of the same input.
@@ -31,7 +32,8 @@ class CompileOptions:
     ``timesteps`` (T, 1..:data:`MAX_TIMESTEPS`; default from the model file).
     Data: ``input`` / ``calib`` are ``.npy`` paths (the API also takes arrays, see
     :func:`nircompile.compile`). Passes: ``profile``, ``gn_estimator``, ``quant_mode``,
-    ``input_bits`` (1..24), ``dump_ir``, ``stop_after``, ``strict``. Targets: ``schedule``,
+    ``input_bits`` (1..24), ``maxpool_currents`` (``"refuse"`` a conv -> MaxPool2d -> LIF, or
+    the opt-in approximation ``"after-neuron"``), ``dump_ir``, ``stop_after``, ``strict``. Targets: ``schedule``,
     ``device``, ``firing_rates`` (JSON file, block -> spikes/neuron/step), ``rates_from``
     (a loihi2-sim ``report.json`` or ``"simulate"``; ``--target loihi2`` only),
     ``parity_threshold`` (0..1), ``fit``. Output: ``outdir``, ``save_spikes``, ``html``,
@@ -53,6 +55,7 @@ class CompileOptions:
     gn_estimator: str = "auto"
     quant_mode: str = "per-channel"
     input_bits: int = 8
+    maxpool_currents: str = "refuse"
     schedule: str = "aligned"
     device: str = "cpu"
     firing_rates: str | Path | None = None
@@ -95,7 +98,8 @@ class CompileOptions:
         if self.parity_threshold is not None and not 0.0 <= float(self.parity_threshold) <= 1.0:
             raise OptionError("parity_threshold", self.parity_threshold,
                               "is out of range; it is a spike agreement, use 0..1")
-        for name, allowed in (("quant_mode", QUANT_MODES), ("schedule", SCHEDULES)):
+        for name, allowed in (("quant_mode", QUANT_MODES), ("schedule", SCHEDULES),
+                              ("maxpool_currents", MAXPOOL_CURRENTS)):
             if getattr(self, name) not in allowed:
                 raise OptionError(name, getattr(self, name),
                                   f"is not one of {', '.join(allowed)}")

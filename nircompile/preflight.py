@@ -30,6 +30,8 @@ APPLIES: dict[str, tuple[object, frozenset, str]] = {
     "gn_estimator": ("auto", PASSES, "sets GroupNorm folding"),
     "quant_mode": ("per-channel", QUANTIZED, "sets the quantization"),
     "input_bits": (8, QUANTIZED, "sets the quantized input"),
+    "maxpool_currents": ("refuse", PASSES, "sets how the deployment passes lower a max pool "
+                         "of synaptic currents"),
     "schedule": ("aligned", frozenset({"loihi2-sim"}), "sets the simulator's timing"),
     "device": ("cpu", frozenset({"float", "loihi2-sim"}), "picks where the simulation runs"),
     "firing_rates": (None, frozenset({"loihi2-sim", "loihi2"}),

@@ -97,8 +97,11 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                   stop_after: str | None = None, strict: bool = False, quantize: bool = True,
                   calib_crop: int | str | None = "auto", max_calib_frames: int = 4,
                   calib_budget_macs: float = DEFAULT_BUDGET_MACS,
-                  headroom: float = 2.0, console=None) -> CompileResult:
+                  headroom: float = 2.0, maxpool_currents: str = "refuse",
+                  console=None) -> CompileResult:
     """Fold, lower, quantize and limit-check ``graph`` (a copy; the input is untouched).
+    ``maxpool_currents``: ``"refuse"`` a max pool of synaptic currents (no exact form), or
+    ``"after-neuron"`` (an opt-in approximation, named in the report);
     ``console``: a rich console for the progress bar over the passes (None: no bar)."""
     t0 = time.perf_counter()
     prof = load_profile(profile)
@@ -124,7 +127,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                         f"frames (full frames would cost ~{full_cost:.2e} MAC-steps, budget "
                         f"{calib_budget_macs:.2e}); statistics are approximate")
     gn = FoldGroupNorm(cal, held, timesteps, gn_estimator, calib_note=note)
-    passes = [Canonicalize(), FoldBatchNorm(), gn, LowerMaxPool(), ComposePools(),
+    mp = LowerMaxPool(maxpool_currents)
+    passes = [Canonicalize(), FoldBatchNorm(), gn, mp, ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerConcat(), LowerAdd(), AbsorbBias(),
               CheckLowered()]
     q = None
@@ -145,6 +149,11 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
             advance(description=f"passes: {names[k] if k < len(names) else 'done'}")
 
         final = pm.run(graph, on_pass=on_pass)
+    if mp.report.get("approximated"):
+        warnings.append(f"approximation --maxpool-currents after-neuron: "
+                        f"{', '.join(mp.report['approximated']['pools'])} (max of synaptic "
+                        "currents) deployed as a max pool of full-resolution spikes; see "
+                        "parity.references.float_groupnorm for its agreement with the model")
     if q is not None:
         warnings += q.warnings
     if lim.violations:
@@ -184,6 +193,7 @@ def compile_from_ctx(ctx, quantize: bool = True) -> CompileResult:
                             gn_estimator=o.gn_estimator, quant_mode=o.quant_mode,
                             input_bits=o.input_bits, dump_ir=o.dump_ir,
                             stop_after=o.stop_after, strict=o.strict, quantize=quantize,
+                            maxpool_currents=o.maxpool_currents or "refuse",
                             console=ctx.console)
         ctx.compiled[quantize] = res
     ctx.report["passes"] = res.report
