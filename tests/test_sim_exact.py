@@ -9,6 +9,16 @@ from nircompile.backends.loihi2_sim.fast import FastSimulator
 from nircompile.backends.loihi2_sim.synth import random_frame, random_graph
 
 T = 4
+KERNELS = ["numba", "torch"]     # the neuron update: compiled (numba) and the torch-ops fallback
+
+
+@pytest.fixture(params=KERNELS)
+def kernel(request):
+    return request.param
+
+
+def _fast(g, kernel, method="auto", layered=True):
+    return FastSimulator(build_network(g), method=method, neuron_kernel=kernel, layered=layered)
 
 
 def _same(a, b, vmem=True):
@@ -22,17 +32,47 @@ def _same(a, b, vmem=True):
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_fast_equals_reference_random(seed):
+def test_fast_equals_reference_random(seed, kernel):
     g = random_graph(seed)
     x = random_frame(g, batch=2, seed=seed)
     ref = simulate(g, x, T, engine="reference", record_vmem=True)
-    fast = simulate(g, x, T, record_vmem=True)
-    _same(ref, fast)
-    _same(ref, simulate(g, x, T), vmem=False)      # no readout: the 32-bit neuron kernel
+    sim = _fast(g, kernel)
+    assert sim.neuron_kernel == kernel and sim.feedforward()
+    _same(ref, sim.run(x, T, record_vmem=True))
+    _same(ref, sim.run(x, T), vmem=False)          # no readout
     assert any(v.any() for v in ref.spikes.values())
 
 
-def test_saturation_and_wrap_are_exercised_and_counted():
+@pytest.mark.parametrize("seed", range(3))
+def test_step_by_step_equals_layer_by_layer(seed, kernel):
+    """The aligned schedule step by step (the path for recurrent networks) equals the
+    reference too."""
+    g = random_graph(seed + 30)
+    x = random_frame(g, batch=2, seed=seed)
+    ref = simulate(g, x, T, engine="reference", record_vmem=True)
+    _same(ref, _fast(g, kernel, layered=False).run(x, T, record_vmem=True))
+
+
+def test_layer_chunks_carry_state(monkeypatch):
+    """Populations split into chunks of one step each still equal the reference."""
+    from nircompile.backends.loihi2_sim import fast
+    monkeypatch.setattr(fast, "STEP_BUDGET_BYTES", 1)
+    g = random_graph(2)
+    x = random_frame(g, batch=2, seed=2)
+    ref = simulate(g, x, T, engine="reference", record_vmem=True)
+    sim = _fast(g, "numba")
+    assert all(sim._chunk(n, 2, T) == 1 for n in sim.net.pops)
+    _same(ref, sim.run(x, T, record_vmem=True))
+
+
+def test_torch_fallback_is_a_warning():
+    g = random_graph(0)
+    assert _fast(g, "numba").warnings == []
+    w = _fast(g, "torch").warnings
+    assert len(w) == 1 and "torch ops" in w[0]
+
+
+def test_saturation_and_wrap_are_exercised_and_counted(kernel):
     hot = [s for s in range(12) if (lambda r: sum(c["saturations"] + c["wraps"] for c in
                                                    r.counts["pops"].values()))(
         simulate(random_graph(s), random_frame(random_graph(s), 1), 3, engine="reference"))]
@@ -40,31 +80,22 @@ def test_saturation_and_wrap_are_exercised_and_counted():
     g = random_graph(hot[0])
     x = random_frame(g, 1)
     _same(simulate(g, x, 3, engine="reference", record_vmem=True),
-          simulate(g, x, 3, record_vmem=True))
+          _fast(g, kernel).run(x, 3, record_vmem=True))
 
 
 @pytest.mark.parametrize("method", ["intmm", "f32", "f64"])
-def test_every_fast_method_is_exact(method):
+def test_every_fast_method_is_exact(method, kernel):
     g = random_graph(7)
     x = random_frame(g, batch=1, seed=1)
     ref = simulate(g, x, T, engine="reference", record_vmem=True)
-    net = build_network(g)
-    sim = FastSimulator(net, method=method)
-    _same(ref, sim.run(x, T, record_vmem=True))
+    _same(ref, _fast(g, kernel, method).run(x, T, record_vmem=True))
 
 
-def test_torch_neuron_update_path_is_exact():
-    g = random_graph(3)
-    x = random_frame(g, batch=2)
-    ref = simulate(g, x, T, engine="reference", record_vmem=True)
-    sim = FastSimulator(build_network(g), use_ckernel=False)
-    _same(ref, sim.run(x, T, record_vmem=True))
-
-
-def _check_pipelined(g, x, engine="fast"):
+def _check_pipelined(g, x, kernel="numba"):
     info = balance_delays(g)
-    al = simulate(g, x, T, engine=engine)
-    pl = simulate(g, x, T, schedule="pipelined", engine=engine)
+    sim = _fast(g, kernel)
+    al = sim.run(x, T)
+    pl = sim.run(x, T, schedule="pipelined")
     assert pl.steps == T + info["depth"]
     for n in al.spikes:
         d = info["latency"][n]
@@ -77,26 +108,26 @@ def _check_pipelined(g, x, engine="fast"):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_pipelined_is_shifted_aligned_random(seed):
+def test_pipelined_is_shifted_aligned_random(seed, kernel):
     g = random_graph(seed + 20)
-    _check_pipelined(g, random_frame(g, 2, seed))
+    _check_pipelined(g, random_frame(g, 2, seed), kernel)
 
 
-def test_pipelined_reference_equals_fast():
+def test_pipelined_reference_equals_fast(kernel):
     g = random_graph(11)
     balance_delays(g)
     x = random_frame(g, 1)
     _same(simulate(g, x, T, "pipelined", engine="reference", record_vmem=True),
-          simulate(g, x, T, "pipelined", record_vmem=True))
+          _fast(g, kernel).run(x, T, "pipelined", record_vmem=True))
 
 
-def test_unbalanced_delays_still_match_reference():
+def test_unbalanced_delays_still_match_reference(kernel):
     g = random_graph(5)
     for n in build_network(g).groups:
         g.node(n).delay = int(np.random.default_rng(len(n)).integers(0, 3))
     x = random_frame(g, 1)
     _same(simulate(g, x, 3, "pipelined", engine="reference"),
-          simulate(g, x, 3, "pipelined"), vmem=False)
+          _fast(g, kernel).run(x, 3, "pipelined"), vmem=False)
 
 
 # reduced detector, compiled by the project's passes ------------------------------------------
@@ -114,11 +145,12 @@ def detector():
     return res.graph, x
 
 
-def test_detector_fast_equals_reference(detector):
+def test_detector_fast_equals_reference(detector, kernel):
     g, x = detector
     ref = simulate(g, x, T, engine="reference", record_vmem=True)
-    _same(ref, simulate(g, x, T, record_vmem=True))
-    _same(ref, simulate(g, x, T), vmem=False)
+    sim = _fast(g, kernel)
+    _same(ref, sim.run(x, T, record_vmem=True))
+    _same(ref, sim.run(x, T), vmem=False)
 
 
 def test_detector_pipelined_depth_23(detector):
@@ -171,16 +203,16 @@ def _wide_graph(seed=0):
 
 @pytest.mark.parametrize("method", ["auto", "qconv", "qconv_split", "qconvt", "intmm", "f32"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_onednn_paths_are_exact(method, seed):
-    """Every method on wide and transposed layers equals the reference, through both neuron
-    kernels (64-bit with readout; the 32-bit one that reads per-tap outputs in place)."""
+def test_onednn_paths_are_exact(method, seed, kernel):
+    """Every method on wide and transposed layers equals the reference, with and without
+    readout (the kernel reads a transposed convolution's phase layout in place)."""
     from nircompile.backends.loihi2_sim.fast import _HAS_QCONV
     if method.startswith("qconv") and not _HAS_QCONV:
         pytest.skip("this torch build has no oneDNN int8 convolution")
     g = _wide_graph(seed)
     x = random_frame(g, batch=2, seed=seed)
     ref = simulate(g, x, T, engine="reference", record_vmem=True)
-    sim = FastSimulator(build_network(g), method=method)
+    sim = _fast(g, kernel, method)
     if method.startswith("qconv"):
         assert method in set(sim_m for sim_m in (k.method for k in sim.kernels.values()))
     _same(ref, sim.run(x, T, record_vmem=True))

@@ -40,7 +40,6 @@ once; a group whose source emitted no spike this step is skipped (its output is 
 
 from __future__ import annotations
 
-import ctypes
 import time
 from collections import deque
 
@@ -51,7 +50,7 @@ import torch.nn.functional as F
 from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
 from nircompile.reports.static import axis_fanout_conv, axis_fanout_convt
 
-from . import _ckernel
+from . import lif_kernel
 from .network import Group, Network, encode_input, group_bound, shift
 from .result import SimResult
 from .schedule import lags
@@ -93,23 +92,19 @@ QCONV_BLOCK = 128   # output channels per oneDNN call in ``qconv_split``
 
 
 class PhaseOutput:
-    """A stride-equals-kernel transposed convolution's output as its ``kh*kw`` per-tap maps
-    (each ``[B, Hin, Win, C]`` float32): output pixel ``(oh, ow)`` is tap
-    ``(oh % kh, ow % kw)`` at ``(oh // kh, ow // kw)``."""
+    """A stride-equals-kernel transposed convolution's output in its phase layout ``y``
+    ``[B, Hin, Win, kh * kw * C]`` (channel ``(i * kw + j) * C + c``): output pixel
+    ``(oh, ow)`` is tap ``(oh % kh, ow % kw)`` of input pixel ``(oh // kh, ow // kw)``."""
 
-    dtype = torch.float32
-
-    def __init__(self, phases: list[torch.Tensor], kh: int, kw: int):
-        self.phases, self.kh, self.kw = phases, kh, kw
+    def __init__(self, y: torch.Tensor, kh: int, kw: int):
+        self.y, self.kh, self.kw = y, kh, kw
+        self.dtype = y.dtype
 
     def dense(self) -> torch.Tensor:
-        B, H, W, C = self.phases[0].shape
-        y = torch.stack(self.phases).view(self.kh, self.kw, B, H, W, C)
-        return y.permute(2, 3, 0, 4, 1, 5).reshape(B, H * self.kh, W * self.kw, C)
-
-
-def _dense(a):
-    return a.dense() if isinstance(a, PhaseOutput) else a
+        B, H, W, KC = self.y.shape
+        C = KC // (self.kh * self.kw)
+        return (self.y.view(B, H, W, self.kh, self.kw, C).permute(0, 1, 3, 2, 4, 5)
+                .reshape(B, H * self.kh, W * self.kw, C))
 
 
 class GroupKernel:
@@ -220,9 +215,9 @@ class GroupKernel:
             w = [self._qpack(wm[a:a + size], node.stride, node.padding, node.dilation, 1)
                  for a in range(0, co, size)]
         elif method == "qconvt":
-            kh, kw = wm.shape[2:]
-            w = [self._qpack(wm[:, :, i, j].T[:, :, None, None], (1, 1), (0, 0), (1, 1), 1)
-                 for i in range(kh) for j in range(kw)]
+            ci, co, kh, kw = wm.shape
+            w = self._qpack(wm.transpose(2, 3, 1, 0).reshape(kh * kw * co, ci, 1, 1),
+                            (1, 1), (0, 0), (1, 1), 1)
         else:
             dt = torch.float32 if method == "f32" else torch.float64
             w = torch.as_tensor(wm, dtype=dt)
@@ -255,8 +250,8 @@ class GroupKernel:
             xu = x.view(torch.uint8).permute(0, 3, 1, 2)
             if m == "qconvt":
                 kh, kw = node.weight_mant.shape[2:]
-                ph = PhaseOutput([self._qrun(xu, pk, (1, 1), (0, 0), (1, 1), 1)
-                                  .permute(0, 2, 3, 1).contiguous() for pk in w], kh, kw)
+                y = self._qrun(xu, w, (1, 1), (0, 0), (1, 1), 1).permute(0, 2, 3, 1)
+                ph = PhaseOutput(y.contiguous(), kh, kw)
                 return ph if raw else ph.dense()
             if m == "qconv":
                 y = self._qrun(xu, w, node.stride, node.padding, node.dilation, node.groups)
@@ -265,7 +260,8 @@ class GroupKernel:
                                for pk in w], 1)
             return y.permute(0, 2, 3, 1).contiguous()
         if m == "intmm":
-            return self._intmm_conv(x, w, ho, wo)
+            y = self._intmm_conv(x, w, ho, wo)
+            return y if raw or not isinstance(y, PhaseOutput) else y.dense()
         xf = x.to(w.dtype).permute(0, 3, 1, 2)
         if isinstance(node, Conv2d):
             y = F.conv2d(xf, w, None, node.stride, node.padding, node.dilation, node.groups)
@@ -281,9 +277,7 @@ class GroupKernel:
         if isinstance(node, ConvTranspose2d):
             kh, kw = node.weight_mant.shape[2:]
             y = torch._int_mm(x.reshape(-1, C), w)
-            co = w.shape[1] // (kh * kw)
-            return (y.view(B, H, W, kh, kw, co).permute(0, 1, 3, 2, 4, 5)
-                    .reshape(B, H * kh, W * kw, co))
+            return PhaseOutput(y.view(B, H, W, -1), kh, kw)
         kh, kw = node.weight_mant.shape[2:]
         (sh, sw), (ph, pw), (dh, dw) = node.stride, node.padding, node.dilation
         if (kh, kw, sh, sw, ph, pw) == (1, 1, 1, 1, 0, 0):
@@ -351,13 +345,42 @@ def _decay_t(x: torch.Tensor, f: int) -> torch.Tensor:
     return torch.where(x < 0, -r, r)
 
 
+def _as_input(a, steps: int):
+    """``(y, kh, kw)``: a group output for ``steps`` steps (batch ``steps * B``) as a 2-D
+    ``[steps, M]`` tensor in its own layout (phase layout when ``kh x kw > 1``)."""
+    if isinstance(a, PhaseOutput):
+        return a.y.reshape(steps, -1), a.kh, a.kw
+    return a.reshape(steps, -1), 1, 1
+
+
+def _dense_step(y, kh, kw, t, shp) -> torch.Tensor:
+    """Step ``t`` (or the only step) of a 2-D input as a dense int64 ``shp`` tensor."""
+    row = y[t if y.shape[0] > 1 else 0]
+    if kh == kw == 1:
+        return row.reshape(shp).to(torch.int64)
+    B, H, W, C = shp
+    return (row.view(B, H // kh, W // kw, kh, kw, C).permute(0, 1, 3, 2, 4, 5)
+            .reshape(shp).to(torch.int64))
+
+
+NEURON_KERNELS = ("auto", "numba", "torch")
+STEP_BUDGET_BYTES = 512 * 2 ** 20   # layer-at-a-time: working set of one population's chunk
+
+
 class FastSimulator:
-    """Build once per network (kernels, method choice), then :meth:`run` per frame batch."""
+    """Build once per network (kernels, method choice), then :meth:`run` per frame batch.
+
+    ``neuron_kernel``: ``auto``/``numba`` (the compiled update of :mod:`.lif_kernel`; the
+    torch ops when numba is missing) or ``torch`` (int64 torch ops, also used on CUDA). The
+    kernel used is :attr:`neuron_kernel`; a CPU run on the torch ops adds a line to
+    :attr:`warnings` (the target puts it into the report). ``layered=False`` runs the aligned
+    schedule step by step even where it could run layer by layer (same results)."""
 
     def __init__(self, net: Network, device: str = "cpu", method: str = "auto",
-                 measure: bool | None = None, use_ckernel: bool | None = None,
-                 threads: int | None = None):
+                 measure: bool | None = None, neuron_kernel: str = "auto",
+                 threads: int | None = None, layered: bool = True):
         self.net, self.device = net, torch.device(device)
+        self.layered = layered
         self.kernels = {n: GroupKernel(g, net.encoding_bits, self.device, method)
                         for n, g in net.groups.items()}
         if measure is None:
@@ -368,30 +391,34 @@ class FastSimulator:
                 k.wm[0].size if k.wm.ndim else 1) > AUTO_MEASURE_MACS
             self.method_info[n] = k.choose(measure and big) if (big or method == "auto") \
                 else k.choose(False)
-        if use_ckernel is None:
-            use_ckernel = self.device.type == "cpu"
-        self.lib = _ckernel.load() if use_ckernel and self.device.type == "cpu" else None
+        if neuron_kernel not in NEURON_KERNELS:
+            raise ValueError(f"neuron_kernel must be one of {NEURON_KERNELS}, got "
+                             f"{neuron_kernel!r}")
+        self.warnings: list[str] = []
+        if self.device.type != "cpu":
+            self.neuron_kernel = "torch"
+        elif neuron_kernel != "torch" and lif_kernel.available():
+            self.neuron_kernel = "numba"
+        else:
+            self.neuron_kernel = "torch"
+            why = ("forced (neuron_kernel='torch')" if neuron_kernel == "torch"
+                   else "numba is not installed (pip install numba)")
+            self.warnings.append(f"loihi2-sim: the neuron update runs as int64 torch ops, "
+                                 f"{why}; results are identical, the simulation is several "
+                                 "times slower")
         self.threads = threads or torch.get_num_threads()
-        self.small = 1 << 16   # neurons below which the C kernel runs single-threaded
         self.params = {}
         for n, p in net.pops.items():
             q = p.q
             theta = p.channel_param(q.vth_mant) << 6
             bias = p.channel_param(q.bias_mant) << int(q.bias_exp)
-            # bound of |a| (sum of the shifted group bounds): int32 arithmetic is exact
-            # when |64 a| + 2**23 < 2**31 and the group outputs fit in int32
-            bound_a = 0
-            for gn in p.groups:
-                k = self.kernels[gn]
-                e = net.groups[gn].exp
-                bound_a += (k.bound << e) if e >= 0 else -((-k.bound) >> (-e))
             self.params[n] = {
-                "theta": torch.as_tensor(theta, dtype=torch.int64),
-                "bias": torch.as_tensor(bias, dtype=torch.int64),
-                "theta32": torch.as_tensor(theta, dtype=torch.int32),
-                "bias32": torch.as_tensor(bias, dtype=torch.int32),
+                "theta": np.ascontiguousarray(theta, np.int64),
+                "bias": np.ascontiguousarray(bias, np.int64),
+                "theta_t": torch.as_tensor(theta, dtype=torch.int64),
+                "bias_t": torch.as_tensor(bias, dtype=torch.int64),
                 "fu": 4096 - (int(q.du) + 1), "fv": 4096 - int(q.dv),
-                "narrow": 64 * bound_a + 2 ** 23 < 2 ** 31,
+                "subtract": p.node.reset == "subtract", "zero": p.node.reset == "zero",
             }
 
     # -- helpers ------------------------------------------------------------------------------
@@ -401,90 +428,128 @@ class FastSimulator:
 
     @staticmethod
     def _to_ir(a: torch.Tensor) -> np.ndarray:
-        """channels-last -> IR layout (B, C, H, W) numpy."""
-        if a.dim() == 4:
-            a = a.permute(0, 3, 1, 2)
+        """channels-last ``[..., B, H, W, C]`` -> IR layout ``[..., B, C, H, W]`` numpy."""
+        if a.dim() >= 4 and a.dim() - 4 in (0, 1):
+            a = a.movedim(-1, -3)
         return a.cpu().numpy()
 
-    def _lif(self, n, As, exps, st, pix_shape, vmem_out):
-        """One neuron update; returns (spikes int8, pixel counts int32 [B, H, W] or [B])."""
+    def feedforward(self) -> bool:
+        """Whether every synapse group reads the graded input or an earlier population (no
+        recurrent group): then the aligned schedule runs layer by layer over all steps."""
+        order = {n: i for i, n in enumerate(self.net.pops)}
+        return all(g.graded or (g.src in order and order[g.src] < order.get(g.target, -1))
+                   for g in self.net.groups.values())
+
+    def _update(self, n, inputs, st, s_out, vmem):
+        """Neuron update of population ``n`` over ``Tc = s_out.shape[0]`` steps.
+
+        ``inputs``: ``(y, kh, kw, exp)`` per active synapse group (``y`` 2-D, see
+        :func:`_as_input`); ``st``: ``v`` (int32), ``u`` (int32 or None), ``s`` (int8 spikes of
+        the step before, or None), updated in place; ``s_out`` int8 ``[Tc, B, ...]`` and
+        ``vmem`` (int32, same shape, or None) are written. Returns ``(pix, spikes,
+        saturations, wraps)`` with ``pix`` int32 ``[Tc, npix]`` spikes per pixel and step."""
+        if self.neuron_kernel == "numba":
+            return self._update_numba(n, inputs, st, s_out, vmem)
+        return self._update_torch(n, inputs, st, s_out, vmem)
+
+    def _update_numba(self, n, inputs, st, s_out, vmem):
         p, prm = self.net.pops[n], self.params[n]
         C = p.shape[0]
-        v, u, s_prev = st["v"], st["u"], st["s"]
-        s_out = torch.empty_like(v, dtype=torch.int8)
-        npix = v.numel() // C
-        if self.lib is not None and all(a.dtype in (torch.int32, torch.float32) for a in As):
-            pix = torch.empty(npix, dtype=torch.int32)
-            stats = torch.zeros(3, dtype=torch.int64)
-            keep_u = prm["fu"] != 0
-            use32 = not keep_u and vmem_out is None and prm["narrow"]
-            in_place = use32 and len(pix_shape) == 3     # lif_step32 reads per-tap outputs
-            ph = [(a, e) for a, e in zip(As, exps) if in_place and isinstance(a, PhaseOutput)]
-            fl = [(_dense(a), e) for a, e in zip(As, exps)
-                  if a.dtype == torch.float32 and not (in_place and isinstance(a, PhaseOutput))]
-            it = [(a, e) for a, e in zip(As, exps) if a.dtype == torch.int32]
-            pf = (ctypes.c_void_p * max(1, len(fl)))(*[a.data_ptr() for a, _ in fl])
-            pi = (ctypes.c_void_p * max(1, len(it)))(*[a.data_ptr() for a, _ in it])
-            ef = torch.tensor([e for _, e in fl] or [0], dtype=torch.int32)
-            ei = torch.tensor([e for _, e in it] or [0], dtype=torch.int32)
-            pp = [t.data_ptr() for a, _ in ph for t in a.phases]
-            pph = (ctypes.c_void_p * max(1, len(pp)))(*pp)
-            eph = torch.tensor([e for _, e in ph] or [0], dtype=torch.int32)
-            kph = torch.tensor([k for a, _ in ph for k in (a.kh, a.kw)] or [0, 0],
-                               dtype=torch.int32)
-            u_new = torch.empty_like(v) if keep_u else None
-            nt = self.threads if v.numel() > self.small else 1
-            if use32:
-                H_out, W_out = (pix_shape[1], pix_shape[2]) if len(pix_shape) == 3 else (1, 1)
-                self.lib.lif_step32(
-                    npix, C, len(fl), pf, ef.data_ptr(), len(it), pi, ei.data_ptr(),
-                    len(ph), pph, eph.data_ptr(), kph.data_ptr(), H_out, W_out,
-                    v.data_ptr(), s_prev.data_ptr() if s_prev is not None else None,
-                    s_out.data_ptr(), prm["theta32"].data_ptr(), prm["bias32"].data_ptr(),
-                    prm["fv"], int(p.node.reset == "subtract"), int(p.node.reset == "zero"),
-                    pix.data_ptr(), stats.data_ptr(), nt)
-            else:
-                self.lib.lif_step(
-                    npix, C, len(fl), pf, ef.data_ptr(), len(it), pi, ei.data_ptr(),
-                    u.data_ptr() if (keep_u and u is not None) else None,
-                    u_new.data_ptr() if keep_u else None, v.data_ptr(),
-                    s_prev.data_ptr() if s_prev is not None else None, s_out.data_ptr(),
-                    prm["theta"].data_ptr(), prm["bias"].data_ptr(), prm["fu"], prm["fv"],
-                    int(p.node.reset == "subtract"), int(p.node.reset == "zero"),
-                    vmem_out.data_ptr() if vmem_out is not None else None, pix.data_ptr(),
-                    stats.data_ptr(), nt)
-            st["u"] = u_new
-            del pf, pi, fl, it, ph, pph
-            sp, sat, wr = (int(x) for x in stats)
+        v = st["v"]
+        nel = v.numel()
+        npix, Tc = nel // C, s_out.shape[0]
+        hout, wout = (p.shape[1], p.shape[2]) if len(p.shape) == 3 else (1, 1)
+        keep_u = prm["fu"] != 0
+        if keep_u and st["u"] is None:
+            st["u"] = torch.zeros_like(v)
+        u = st["u"].numpy().reshape(-1) if keep_u else np.zeros(1, np.int32)
+        if inputs:
+            prim, kh, kw, exp = inputs[0]
+            prim = prim.numpy()
         else:
-            dev = v.device
-            a = torch.zeros(v.shape, dtype=torch.int64, device=dev)
-            for A, e in zip(As, exps):
-                a += shift(_dense(A).to(torch.int64), e)
+            prim, kh, kw, exp = np.zeros((1, nel), np.int32), 1, 1, 0
+        rest = inputs[1:]
+        if rest:
+            acc = np.empty((Tc, nel), np.int64)
+            for k, (y, kh2, kw2, e2) in enumerate(rest):
+                lif_kernel.accumulate(acc, y.numpy(), kh2, kw2, e2, hout, wout, C, k == 0)
+        else:
+            acc = np.zeros((1, 1), np.int64)
+        s0 = st["s"].numpy().reshape(-1) if st["s"] is not None else np.zeros(nel, np.int8)
+        vm = vmem.numpy().reshape(Tc, nel) if vmem is not None else np.zeros((1, 1), np.int32)
+        pix = np.empty((Tc, npix), np.int32)
+        stats = np.zeros(3, np.int64)
+        lif_kernel.lif_steps(prim, kh, kw, exp, acc, bool(rest), hout, wout, C,
+                             v.numpy().reshape(-1), u, prm["fu"], s0, prm["subtract"],
+                             prm["zero"], prm["theta"], prm["bias"], prm["fv"],
+                             s_out.numpy().reshape(Tc, nel), vm, vmem is not None, pix, stats)
+        st["s"] = s_out[-1]
+        return torch.from_numpy(pix), int(stats[0]), int(stats[1]), int(stats[2])
+
+    def _update_torch(self, n, inputs, st, s_out, vmem):
+        p, prm = self.net.pops[n], self.params[n]
+        v = st["v"]
+        shp, dev = tuple(v.shape), v.device
+        C = p.shape[0]
+        npix = v.numel() // C
+        theta, bias = prm["theta_t"].to(dev), prm["bias_t"].to(dev)
+        pix = torch.empty((s_out.shape[0], npix), dtype=torch.int32, device=dev)
+        sp = sat = wr = 0
+        for t in range(s_out.shape[0]):
+            a = torch.zeros(shp, dtype=torch.int64, device=dev)
+            for y, kh, kw, e in inputs:
+                a += shift(_dense_step(y, kh, kw, t, shp), e)
             pre_u = a * 64
-            if prm["fu"] != 0 and u is not None:
-                pre_u += _decay_t(u.to(torch.int64), prm["fu"])
+            if prm["fu"] != 0 and st["u"] is not None:
+                pre_u += _decay_t(st["u"].to(torch.int64), prm["fu"])
             uu = ((pre_u + 2 ** 23) & (2 ** 24 - 1)) - 2 ** 23
-            wr = int((uu != pre_u).sum())
+            wr += int((uu != pre_u).sum())
             st["u"] = uu.to(torch.int32) if prm["fu"] != 0 else None
-            theta, bias = prm["theta"].to(dev), prm["bias"].to(dev)
             pv = _decay_t(v.to(torch.int64), prm["fv"]) + uu + bias
-            if p.node.reset == "subtract" and s_prev is not None:
-                pv -= theta * s_prev.to(torch.int64)
+            if prm["subtract"] and st["s"] is not None:
+                pv -= theta * st["s"].to(torch.int64)
             vmax = 2 ** 23 - 1
             vv = pv.clamp(-vmax, vmax)
-            sat = int((vv != pv).sum())
+            sat += int((vv != pv).sum())
             s = vv > theta
-            if vmem_out is not None:
-                vmem_out.copy_(vv.to(torch.int32))
-            if p.node.reset == "zero":
+            if vmem is not None:
+                vmem[t].copy_(vv.to(torch.int32))
+            if prm["zero"]:
                 vv = vv.masked_fill(s, 0)
             v.copy_(vv.to(torch.int32))
-            s_out.copy_(s.to(torch.int8))
-            pix = s.reshape(npix, C).sum(1, dtype=torch.int32)
-            sp = int(pix.sum())
-        pix = pix.view(pix_shape)
-        return s_out, pix, sp, sat, wr
+            s_out[t].copy_(s.to(torch.int8))
+            st["s"] = s_out[t]
+            pix[t] = s.reshape(npix, C).sum(1, dtype=torch.int32)
+            sp += int(pix[t].sum())
+        return pix, sp, sat, wr
+
+    def _graded(self, q, B):
+        """The graded groups' outputs (the same frame every step) and events per step."""
+        qt = torch.as_tensor(q, dtype=torch.float64)
+        if qt.dim() == 4:
+            qt = qt.permute(0, 2, 3, 1)
+        qt = qt.contiguous().to(self.device)
+        in_pix_sum = (qt != 0).sum(-1, dtype=torch.int32).sum(0).cpu()
+        const, const_events = {}, {}
+        for gname, g in self.net.groups.items():
+            if g.graded:
+                k = self.kernels[gname]
+                const[gname] = k(qt, "f64" if k.bound >= F32_EXACT else "f32", raw=True)
+                const_events[gname] = k.events(in_pix_sum)
+        return const, const_events
+
+    def _new_state(self, shp):
+        return {"v": torch.zeros(shp, dtype=torch.int32, device=self.device), "u": None,
+                "s": None}
+
+    @staticmethod
+    def _pix_sum(pix, pix_shape):
+        """Per-step spike counts per pixel summed over the batch: ``[Tc, H, W]`` or
+        ``[Tc, 1]``."""
+        pix = pix.view((pix.shape[0],) + tuple(pix_shape))
+        if pix.dim() > 2:
+            return pix.sum(1).cpu()
+        return pix.sum(1).reshape(-1, 1).cpu()
 
     # -- run ----------------------------------------------------------------------------------
     @torch.no_grad()
@@ -492,8 +557,11 @@ class FastSimulator:
             record_vmem=None, progress=None) -> SimResult:
         """Simulate frames ``x`` ``[B, *input_shape]``. ``keep_spikes``: True (all
         populations), False/None (Output populations only) or a list of names;
-        ``record_vmem``: True or a list of populations whose pre-reset ``v`` to return."""
-        net, dev = self.net, self.device
+        ``record_vmem``: True or a list of populations whose pre-reset ``v`` to return.
+
+        The aligned schedule of a feed-forward network runs layer by layer (each population
+        over all steps, a synapse group's steps as one batch); otherwise step by step."""
+        net = self.net
         lag, latency, depth, steps = lags(net, schedule, timesteps)
         q = encode_input(x, net.encoding_bits)
         B = q.shape[0]
@@ -501,56 +569,145 @@ class FastSimulator:
         out_lifs = set(net.outputs.values())
         keep = set(names) if keep_spikes is True else set(keep_spikes or []) | out_lifs
         rec = set(names) if record_vmem is True else set(record_vmem or [])
-        # the graded frame, channels-last float64, and the constant groups it feeds
-        qt = torch.as_tensor(q, dtype=torch.float64)
-        if qt.dim() == 4:
-            qt = qt.permute(0, 2, 3, 1)
-        qt = qt.contiguous().to(dev)
-        in_pix = (qt != 0).sum(-1, dtype=torch.int32) if qt.dim() == 4 else \
-            (qt != 0).sum(-1, dtype=torch.int32)
-        in_pix_sum = in_pix.sum(0).cpu()
-        const, const_events = {}, {}
-        for gname, g in net.groups.items():
-            if g.graded:
-                k = self.kernels[gname]
-                const[gname] = k(qt, "f64" if k.bound >= F32_EXACT else "f32")
-                const_events[gname] = k.events(in_pix_sum)
-        del qt
+        counts = {"pops": {n: {"spikes": 0, "saturations": 0, "wraps": 0, "neuron_steps": 0}
+                           for n in names},
+                  "groups": {g: {"events": 0, "steps_active": 0} for g in net.groups}}
+        trains = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.uint8) for n in keep}
+        vmems = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.int32) for n in rec}
+        old_threads = lif_kernel.get_threads()
+        lif_kernel.set_threads(self.threads)
+        try:
+            if schedule == "aligned" and self.layered and self.feedforward():
+                self._run_layers(q, steps, trains, vmems, counts, progress)
+            else:
+                self._run_steps(q, schedule, lag, steps, trains, vmems, counts, progress)
+        finally:
+            lif_kernel.set_threads(old_threads)
+        res = SimResult(schedule=schedule, steps=steps, timesteps=timesteps, latency=latency,
+                        depth=depth, engine="fast", output_lif=dict(net.outputs),
+                        methods={n: k.method for n, k in self.kernels.items()})
+        res.spikes = trains
+        res.vmem = vmems
+        res.outputs = {o: res.spikes[l] for o, l in net.outputs.items()}
+        res.counts = counts
+        return res
+
+    def _count(self, counts, n, sp, sat, wr, neurons):
+        c = counts["pops"][n]
+        c["spikes"] += sp
+        c["saturations"] += sat
+        c["wraps"] += wr
+        c["neuron_steps"] += neurons
+
+    def _chunk(self, n, B, steps) -> int:
+        """Steps per chunk of a population in the layer-at-a-time run: its synapse outputs,
+        state, spikes and the im2col copies of ``intmm`` groups stay within
+        ``STEP_BUDGET_BYTES``."""
+        p = self.net.pops[n]
+        N = int(np.prod(p.shape))
+        per_step = N * (4 * len(p.groups) + 8 * max(0, len(p.groups) - 1) + 2)
+        for gname in p.groups:
+            k = self.kernels[gname]
+            if k.method == "intmm" and isinstance(k.node, Conv2d):
+                kh, kw = k.node.weight_mant.shape[2:]
+                per_step += kh * kw * k.g.in_shape[0] * int(np.prod(k.g.out_shape[1:]))
+        return int(max(1, min(steps, STEP_BUDGET_BYTES // max(1, B * per_step))))
+
+    def _run_layers(self, q, steps, trains, vmems, counts, progress):
+        """Aligned schedule, feed-forward network: every population over all steps in turn
+        (in chunks of :meth:`_chunk` steps); a source's spikes (int8 ``[steps, B, ...]``
+        channels-last) are freed after its last reader."""
+        net = self.net
+        B = q.shape[0]
+        const, const_events = self._graded(q, B)
+        readers = {n: 0 for n in net.pops}
+        for g in net.groups.values():
+            if not g.graded:
+                readers[g.src] += 1
+        spikes, pixsum = {}, {}
+        names = list(net.pops)
+        done_steps = 0
+        for i, n in enumerate(names):
+            p = net.pops[n]
+            shp = (B,) + self._nhwc_shape(p.shape)
+            st = self._new_state(shp)
+            S = torch.empty((steps,) + shp, dtype=torch.int8)
+            vm_all = torch.empty((steps,) + shp, dtype=torch.int32) if n in vmems else None
+            pix_all = []
+            tc = self._chunk(n, B, steps)
+            for t0 in range(0, steps, tc):
+                t1 = min(steps, t0 + tc)
+                inputs = []
+                for gname in p.groups:
+                    g = net.groups[gname]
+                    c = counts["groups"][gname]
+                    if g.graded:
+                        inputs.append((*_as_input(const[gname], 1), g.exp))
+                        ev = [const_events[gname]] * (t1 - t0)
+                    else:
+                        kern = self.kernels[gname]
+                        src = spikes[g.src][t0:t1]
+                        x = src.reshape((-1,) + tuple(src.shape[2:]))
+                        inputs.append((*_as_input(kern(x, raw=True), t1 - t0), g.exp))
+                        ev = [kern.events(pixsum[g.src][t]) for t in range(t0, t1)]
+                    c["events"] += sum(ev)
+                    c["steps_active"] += sum(int(e > 0) for e in ev)
+                vm = vm_all[t0:t1] if vm_all is not None else None
+                pix, sp, sat, wr = self._update(n, inputs, st, S[t0:t1], vm)
+                del inputs
+                self._count(counts, n, sp, sat, wr, (t1 - t0) * st["v"].numel())
+                pix_all.append(self._pix_sum(pix, shp[:-1]))
+            pixsum[n] = torch.cat(pix_all)
+            if n in trains:
+                trains[n][:] = self._to_ir(S)
+            if vm_all is not None:
+                vmems[n][:] = self._to_ir(vm_all)
+            del vm_all, st
+            if readers[n]:
+                spikes[n] = S
+            del S
+            for gname in p.groups:
+                g = net.groups[gname]
+                if not g.graded:
+                    readers[g.src] -= 1
+                    if readers[g.src] == 0:
+                        spikes.pop(g.src, None)
+                        pixsum.pop(g.src, None)
+            if progress is not None:
+                while done_steps < (i + 1) * steps // len(names):
+                    progress()
+                    done_steps += 1
+
+    def _run_steps(self, q, schedule, lag, steps, trains, vmems, counts, progress):
+        """Any schedule and network, one timestep after the other: each population sees the
+        spikes of step ``t - lag`` of its sources (kept in a short history)."""
+        net = self.net
+        B = q.shape[0]
+        names = list(net.pops)
+        const, const_events = self._graded(q, B)
         maxlag = {n: 0 for n in names}
         for gname, g in net.groups.items():
             if not g.graded:
                 maxlag[g.src] = max(maxlag[g.src], lag[gname])
         hist = {n: deque(maxlen=max(1, maxlag[n])) for n in names}   # (spikes|None, pix)
-        state = {}
-        counts = {"pops": {n: {"spikes": 0, "saturations": 0, "wraps": 0, "neuron_steps": 0}
-                           for n in names},
-                  "groups": {g: {"events": 0, "steps_active": 0} for g in net.groups}}
-        # spike history, uint8 [steps, B, *shape], filled step by step (no stacking copy)
-        trains = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.uint8) for n in keep}
-        vmems = {n: [] for n in rec}
+        state = {n: self._new_state((B,) + self._nhwc_shape(net.pops[n].shape)) for n in names}
         for t in range(steps):
             cur = {}
             for n in names:
                 p = net.pops[n]
-                shp = (B,) + self._nhwc_shape(p.shape)
-                pix_shape = shp[:-1]
-                if n not in state:
-                    state[n] = {"v": torch.zeros(shp, dtype=torch.int32, device=dev),
-                                "u": None, "s": None}
                 st = state[n]
+                shp = tuple(st["v"].shape)
                 if schedule == "pipelined" and t < p.start_offset:     # held at rest
                     cur[n] = (None, None)                 # its spike history stays 0
-                    if n in rec:
-                        vmems[n].append(np.zeros((B,) + tuple(p.shape), np.int32))
                     continue
-                As, exps = [], []
+                inputs = []
                 for gname in p.groups:
                     g = net.groups[gname]
                     tau = t - lag[gname]
                     if tau < 0:
                         continue
                     if g.graded:
-                        As.append(const[gname])
+                        inputs.append((*_as_input(const[gname], 1), g.exp))
                         ev = const_events[gname]
                     else:
                         if lag[gname] == 0:
@@ -563,41 +720,24 @@ class FastSimulator:
                             continue
                         kern = self.kernels[gname]
                         ev = kern.events(pix)
-                        As.append(kern(s_src, raw=self.lib is not None))
+                        inputs.append((*_as_input(kern(s_src, raw=True), 1), g.exp))
                         del s_src
-                    exps.append(g.exp)
                     c = counts["groups"][gname]
                     c["events"] += ev
                     c["steps_active"] += int(ev > 0)
-                vm = torch.empty(shp, dtype=torch.int32) if n in rec else None
-                s, pix, sp, sat, wr = self._lif(n, As, exps, st, pix_shape, vm)
-                del As
-                st["s"] = s if sp else None
-                c = counts["pops"][n]
-                c["spikes"] += sp
-                c["saturations"] += sat
-                c["wraps"] += wr
-                c["neuron_steps"] += s.numel()
-                if pix.dim() > 1:
-                    pix_sum = (pix[0] if B == 1 else pix.sum(0)).cpu()
-                else:
-                    pix_sum = pix.sum().reshape(1)
-                cur[n] = (s if sp else None, pix_sum)
-                if n in keep:
-                    trains[n][t] = self._to_ir(s)
+                s = torch.empty((1,) + shp, dtype=torch.int8, device=self.device)
+                vm = torch.empty((1,) + shp, dtype=torch.int32) if n in vmems else None
+                pix, sp, sat, wr = self._update(n, inputs, st, s, vm)
+                del inputs
+                st["s"] = s[0] if sp else None
+                self._count(counts, n, sp, sat, wr, s.numel())
+                cur[n] = (s[0] if sp else None, self._pix_sum(pix, shp[:-1])[0])
+                if n in trains:
+                    trains[n][t] = self._to_ir(s[0])
                 if vm is not None:
-                    vmems[n].append(self._to_ir(vm))
+                    vmems[n][t] = self._to_ir(vm[0])
             for n in names:
                 if maxlag[n] > 0:
                     hist[n].appendleft(cur[n])
-            del cur
             if progress is not None:
                 progress()
-        res = SimResult(schedule=schedule, steps=steps, timesteps=timesteps, latency=latency,
-                        depth=depth, engine="fast", output_lif=dict(net.outputs),
-                        methods={n: k.method for n, k in self.kernels.items()})
-        res.spikes = trains
-        res.vmem = {n: np.stack(vmems[n]) for n in rec}
-        res.outputs = {o: res.spikes[l] for o, l in net.outputs.items()}
-        res.counts = counts
-        return res

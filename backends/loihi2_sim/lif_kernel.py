@@ -1,0 +1,147 @@
+"""The fused neuron update over a run of timesteps, compiled with numba (no system compiler).
+
+One call updates one population for ``Tc`` consecutive timesteps. Per neuron and step, in
+int64 (no overflow: every term is below 2**40), identical to :mod:`.reference` term by term:
+``a = sum_g shift(A_g, e_g)``, ``u = wrap24(decay(u, fu) + 64 a)`` (no ``u`` state when
+``du = 4095``: ``fu = 0``), ``v' = decay(v, fv) + u + b - theta * s_prev`` (subtract reset),
+``v = clamp(v', +-(2**23 - 1))``, ``s = v > theta``, pre-reset readout, zero reset; and the
+counts (spikes per pixel and step, saturations, wraps). ``decay(x, f)`` is
+``sign(x) * ((|x| f) >> 12)``.
+
+Inputs are 2-D ``[Ts, M]`` arrays (float32 with integer values, int32 or int64), ``Ts`` either
+the number of steps or 1 (the same input every step: the graded frame). A synapse group's
+output is read in its own layout: ``kh x kw`` phase layout ``[B, Hin, Win, kh, kw, C]`` (a
+transposed convolution whose stride equals its kernel: output pixel ``(oh, ow)`` is tap
+``(oh % kh, ow % kw)`` of input pixel ``(oh // kh, ow // kw)``), dense ``[B, H, W, C]`` when
+``kh = kw = 1``. The first group is read directly; the others are first summed (shifted) into
+one int64 ``acc`` with :func:`accumulate`.
+
+Compilation uses numba's default target, the CPU it runs on; numba keys its on-disk cache by
+the CPU name and features (``magic_tuple`` in numba's ``core/caching.py``), so a cache written
+on another CPU is a miss and is recompiled, never loaded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+    from numba import njit, prange
+except ImportError:          # the torch-ops neuron update is used instead (a report warning)
+    numba = None
+
+VMAX = (1 << 23) - 1
+HALF = 1 << 23
+MASK = (1 << 24) - 1
+
+if numba is not None:
+    @njit(inline="always")
+    def _decay(x, f):
+        sg = x >> 63
+        ax = (x ^ sg) - sg
+        r = (ax * f) >> 12
+        return (r ^ sg) - sg
+
+    @njit(inline="always")
+    def _offset(p, hw, wout, hin, win, kh, kw, C):
+        b = p // hw
+        r = p - b * hw
+        oh = r // wout
+        ow = r - oh * wout
+        return ((((b * hin + oh // kh) * win + ow // kw) * kh + oh % kh) * kw + ow % kw) * C
+
+    @njit(parallel=True, cache=True, nogil=True)
+    def accumulate(acc, src, kh, kw, exp, hout, wout, C, init):
+        """``acc[t, p*C + c] (+)= shift(src[t or 0, offset(p) + c], exp)`` over all steps and
+        pixels (``init``: overwrite instead of add)."""
+        T = acc.shape[0]
+        npix = acc.shape[1] // C
+        hw = hout * wout
+        hin, win = hout // kh, wout // kw
+        for p in prange(npix):
+            po = _offset(p, hw, wout, hin, win, kh, kw, C)
+            base = p * C
+            for t in range(T):
+                ts = t if src.shape[0] > 1 else 0
+                for c in range(C):
+                    x = np.int64(src[ts, po + c])
+                    x = x << exp if exp >= 0 else x >> (-exp)
+                    if init:
+                        acc[t, base + c] = x
+                    else:
+                        acc[t, base + c] += x
+
+    @njit(parallel=True, cache=True, nogil=True)
+    def lif_steps(prim, kh, kw, exp, acc, has_acc, hout, wout, C, v, u, fu, s0, subtract,
+                  zero_reset, theta, bias, fv, s_out, vmem, rec_vmem, pix, stats):
+        """Update ``v`` (int32 ``[npix*C]``, in place) and ``u`` (int32, in place, used when
+        ``fu != 0``) for ``s_out.shape[0]`` steps; ``s0`` (int8 ``[npix*C]``) holds the spikes
+        of the step before the first. Writes ``s_out`` (int8 ``[Tc, npix*C]``), ``vmem``
+        (pre-reset ``v``, int32 ``[Tc, npix*C]``, when ``rec_vmem``), ``pix`` (spikes per pixel
+        and step, int32 ``[Tc, npix]``) and adds spikes, saturations, wraps to ``stats``."""
+        T = s_out.shape[0]
+        npix = v.shape[0] // C
+        hw = hout * wout
+        hin, win = hout // kh, wout // kw
+        n_sp = 0
+        n_sat = 0
+        n_wrap = 0
+        for p in prange(npix):
+            po = _offset(p, hw, wout, hin, win, kh, kw, C)
+            base = p * C
+            lsp = 0
+            lsat = 0
+            lwrap = 0
+            for t in range(T):
+                ts = t if prim.shape[0] > 1 else 0
+                cnt = 0
+                for c in range(C):
+                    i = base + c
+                    a = np.int64(prim[ts, po + c])
+                    a = a << exp if exp >= 0 else a >> (-exp)
+                    if has_acc:
+                        a += acc[t, i]
+                    pu = a * 64
+                    if fu != 0:
+                        pu += _decay(np.int64(u[i]), fu)
+                    uu = ((pu + HALF) & MASK) - HALF
+                    lwrap += uu != pu
+                    if fu != 0:
+                        u[i] = uu
+                    pv = _decay(np.int64(v[i]), fv) + uu + bias[c]
+                    if subtract:
+                        sp = s0[i] if t == 0 else s_out[t - 1, i]
+                        pv -= theta[c] * np.int64(sp)
+                    vv = min(max(pv, -VMAX), VMAX)
+                    lsat += vv != pv
+                    s = vv > theta[c]
+                    if rec_vmem:
+                        vmem[t, i] = vv
+                    v[i] = 0 if (s and zero_reset) else vv
+                    s_out[t, i] = s
+                    cnt += s
+                pix[t, p] = cnt
+                lsp += cnt
+            n_sp += lsp
+            n_sat += lsat
+            n_wrap += lwrap
+        stats[0] += n_sp
+        stats[1] += n_sat
+        stats[2] += n_wrap
+
+
+def available() -> bool:
+    """Whether the numba kernel can be used (numba imports)."""
+    return numba is not None
+
+
+def get_threads() -> int:
+    """Threads the kernel calls use now (1 without numba)."""
+    return numba.get_num_threads() if numba is not None else 1
+
+
+def set_threads(n: int) -> None:
+    """Threads of the next kernel calls (numba's per-thread setting)."""
+    if numba is not None:
+        numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
