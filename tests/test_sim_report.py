@@ -107,6 +107,8 @@ def test_target_aligned_report_files_and_parity_exit(checkpoint, tmp_path):
         assert k in rep, k
     assert rep["parity"]["passed"] is False
     assert rep["schedule"]["depth"] == 23
+    assert rep["simulation"]["neuron_kernel"] == "numba"
+    assert not any("torch ops" in w for w in rep["warnings"])
     row = rep["layers"][0]
     for k in ("name", "firing_rate", "synaptic_events", "macs_paper", "connections",
               "saturations"):

@@ -54,6 +54,8 @@ def run(ctx: RunContext) -> int:
     t0 = time.perf_counter()
     sim = FastSimulator(net, device=device)
     t_build = time.perf_counter() - t0
+    for w in sim.warnings:
+        ctx.warn(w)
     from rich.progress import Progress
     out_lifs = list(dict.fromkeys(net.outputs.values()))
     with Progress(transient=True, disable=ctx.console is None) as bar:
@@ -84,6 +86,7 @@ def run(ctx: RunContext) -> int:
         for o, l in net.outputs.items()}
     ctx.report["simulation"] = {"engine": "fast", "device": device, "build_s": round(t_build, 3),
                                 "simulate_s": round(t_sim, 3), "steps": res.steps,
+                                "neuron_kernel": sim.neuron_kernel, "threads": sim.threads,
                                 "methods": res.methods}
     write_bundle(qgraph, ctx.out)
     if getattr(args, "save_spikes", False):
