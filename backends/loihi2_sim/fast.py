@@ -419,6 +419,8 @@ class FastSimulator:
                 "bias_t": torch.as_tensor(bias, dtype=torch.int64),
                 "fu": 4096 - (int(q.du) + 1), "fv": 4096 - int(q.dv),
                 "subtract": p.node.reset == "subtract", "zero": p.node.reset == "zero",
+                "theta_l": lif_kernel.tile(theta, p.shape[0]),
+                "bias_l": lif_kernel.tile(bias, p.shape[0]),
             }
 
     # -- helpers ------------------------------------------------------------------------------
@@ -479,10 +481,16 @@ class FastSimulator:
         vm = vmem.numpy().reshape(Tc, nel) if vmem is not None else np.zeros((1, 1), np.int32)
         pix = np.empty((Tc, npix), np.int32)
         stats = np.zeros(3, np.int64)
-        lif_kernel.lif_steps(prim, kh, kw, exp, acc, bool(rest), hout, wout, C,
-                             v.numpy().reshape(-1), u, prm["fu"], s0, prm["subtract"],
-                             prm["zero"], prm["theta"], prm["bias"], prm["fv"],
-                             s_out.numpy().reshape(Tc, nel), vm, vmem is not None, pix, stats)
+        if not keep_u and vmem is None:
+            lif_kernel.lif_steps_plain(
+                prim, kh, kw, exp, acc, bool(rest), hout, wout, C, v.numpy().reshape(-1), s0,
+                prm["subtract"], prm["zero"], prm["theta_l"], prm["bias_l"], prm["fv"],
+                s_out.numpy().reshape(Tc, nel), pix, stats)
+        else:
+                lif_kernel.lif_steps(
+                prim, kh, kw, exp, acc, bool(rest), hout, wout, C, v.numpy().reshape(-1), u,
+                prm["fu"], s0, prm["subtract"], prm["zero"], prm["theta"], prm["bias"],
+                prm["fv"], s_out.numpy().reshape(Tc, nel), vm, vmem is not None, pix, stats)
         st["s"] = s_out[-1]
         return torch.from_numpy(pix), int(stats[0]), int(stats[1]), int(stats[2])
 

@@ -131,6 +131,93 @@ if numba is not None:
         stats[2] += n_wrap
 
 
+    @njit(parallel=True, cache=True, nogil=True)
+    def lif_steps_plain(prim, kh, kw, exp, acc, has_acc, hout, wout, C, v, s0, subtract,
+                        zero_reset, theta_l, bias_l, fv, s_out, pix, stats):
+        """:func:`lif_steps` without ``u`` state (``du = 4095``) and without readout, in
+        branch-free loops over chunks of whole pixels (``theta_l``, ``bias_l``: the channel
+        parameters tiled to the chunk length ``L``, a multiple of ``C``); ``v`` of a chunk
+        stays in cache over all steps. Same integer operations, same results."""
+        T = s_out.shape[0]
+        npix = v.shape[0] // C
+        L = theta_l.shape[0]
+        P = L // C
+        nchunks = (npix + P - 1) // P
+        hw = hout * wout
+        hin, win = hout // kh, wout // kw
+        shl = max(exp, 0)
+        shr = max(-exp, 0)
+        sub = 1 if subtract else 0
+        keep = 0 if zero_reset else 1
+        dense = kh == 1 and kw == 1
+        n_sp = 0
+        n_sat = 0
+        n_wrap = 0
+        for k in prange(nchunks):
+            p0 = k * P
+            npk = min(P, npix - p0)
+            base = p0 * C
+            m = npk * C
+            a = np.empty(m, np.int64)
+            lsp = 0
+            lsat = 0
+            lwrap = 0
+            for t in range(T):
+                ts = t if prim.shape[0] > 1 else 0
+                if dense:
+                    src = prim[ts, base:base + m]
+                    for i in range(m):
+                        a[i] = (np.int64(src[i]) << shl) >> shr
+                else:
+                    for j in range(npk):
+                        po = _offset(p0 + j, hw, wout, hin, win, kh, kw, C)
+                        src = prim[ts, po:po + C]
+                        for c in range(C):
+                            a[j * C + c] = (np.int64(src[c]) << shl) >> shr
+                if has_acc:
+                    ac = acc[t, base:base + m]
+                    for i in range(m):
+                        a[i] += ac[i]
+                sp = s0[base:base + m] if t == 0 else s_out[t - 1, base:base + m]
+                so = s_out[t, base:base + m]
+                vc = v[base:base + m]
+                for i in range(m):
+                    pu = a[i] * 64
+                    uu = ((pu + HALF) & MASK) - HALF
+                    lwrap += uu != pu
+                    x = np.int64(vc[i])
+                    sg = x >> 63
+                    ax = (x ^ sg) - sg
+                    d = (((ax * fv) >> 12) ^ sg) - sg
+                    pv = d + uu + bias_l[i] - theta_l[i] * (np.int64(sp[i]) * sub)
+                    vv = min(max(pv, -VMAX), VMAX)
+                    lsat += vv != pv
+                    s = np.int64(vv > theta_l[i])
+                    vc[i] = vv * (1 - s * (1 - keep))
+                    so[i] = s
+                for j in range(npk):
+                    cnt = 0
+                    for c in range(C):
+                        cnt += so[j * C + c]
+                    pix[t, p0 + j] = cnt
+                    lsp += cnt
+            n_sp += lsp
+            n_sat += lsat
+            n_wrap += lwrap
+        stats[0] += n_sp
+        stats[1] += n_sat
+        stats[2] += n_wrap
+
+
+CHUNK = 2048   # neurons per chunk of :func:`lif_steps_plain` (whole pixels, at least one)
+
+
+def tile(param: np.ndarray, C: int) -> np.ndarray:
+    """A ``(C,)`` channel parameter tiled to the chunk length of :func:`lif_steps_plain`."""
+    P = max(1, -(-CHUNK // C))
+    return np.ascontiguousarray(np.tile(np.asarray(param, np.int64), P))
+
+
 def available() -> bool:
     """Whether the numba kernel can be used (numba imports)."""
     return numba is not None
