@@ -54,6 +54,7 @@ from . import lif_kernel
 from .network import Group, Network, encode_input, group_bound, shift
 from .result import SimResult
 from .schedule import lags
+from .threads import choose_threads
 
 _HAS_QCONV = hasattr(torch.ops, "onednn") and hasattr(torch.ops.onednn, "qconv2d_pointwise")
 
@@ -373,7 +374,9 @@ class FastSimulator:
     ``neuron_kernel``: ``auto``/``numba`` (the compiled update of :mod:`.lif_kernel`; the
     torch ops when numba is missing) or ``torch`` (int64 torch ops, also used on CUDA). The
     kernel used is :attr:`neuron_kernel`; a CPU run on the torch ops adds a line to
-    :attr:`warnings` (the target puts it into the report). ``layered=False`` runs the aligned
+    :attr:`warnings` (the target puts it into the report). ``threads``: threads of the
+    synapse and neuron kernels; default: torch's count, but at most the cores idle when a run
+    starts (:mod:`.threads`; :attr:`threads` is the last run's count). ``layered=False`` runs the aligned
     schedule step by step even where it could run layer by layer (same results)."""
 
     def __init__(self, net: Network, device: str = "cpu", method: str = "auto",
@@ -406,6 +409,7 @@ class FastSimulator:
             self.warnings.append(f"loihi2-sim: the neuron update runs as int64 torch ops, "
                                  f"{why}; results are identical, the simulation is several "
                                  "times slower")
+        self.fixed_threads = threads
         self.threads = threads or torch.get_num_threads()
         self.params = {}
         for n, p in net.pops.items():
@@ -582,8 +586,11 @@ class FastSimulator:
                   "groups": {g: {"events": 0, "steps_active": 0} for g in net.groups}}
         trains = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.uint8) for n in keep}
         vmems = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.int32) for n in rec}
-        old_threads = lif_kernel.get_threads()
+        old_threads, old_torch = lif_kernel.get_threads(), torch.get_num_threads()
+        self.threads = self.fixed_threads or choose_threads(old_torch)
         lif_kernel.set_threads(self.threads)
+        if self.threads != old_torch:
+            torch.set_num_threads(self.threads)
         try:
             if schedule == "aligned" and self.layered and self.feedforward():
                 self._run_layers(q, steps, trains, vmems, counts, progress)
@@ -591,6 +598,8 @@ class FastSimulator:
                 self._run_steps(q, schedule, lag, steps, trains, vmems, counts, progress)
         finally:
             lif_kernel.set_threads(old_threads)
+            if torch.get_num_threads() != old_torch:
+                torch.set_num_threads(old_torch)
         res = SimResult(schedule=schedule, steps=steps, timesteps=timesteps, latency=latency,
                         depth=depth, engine="fast", output_lif=dict(net.outputs),
                         methods={n: k.method for n, k in self.kernels.items()})
