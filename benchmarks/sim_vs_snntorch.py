@@ -2,6 +2,7 @@
 
     python benchmarks/sim_vs_snntorch.py [--size 320] [--timesteps 13] [--width 1.0]
                                          [--checkpoint CKPT.pt] [--threads N]
+                                         [--runs 5] [--rounds 2] [--no-busy]
 
 Builds the seed detector (random init, torch seed 0, or ``--checkpoint``), compiles it with
 ``nircompile.passes.pipelines.compile_graph`` (GN folding + quantization; calibration on a
@@ -12,17 +13,22 @@ same frame (numpy seed 0, U[0,1)):
 * the simulator: ``FastSimulator.run`` for one frame (simulation only; build time reported
   separately), aligned schedule.
 
-Both get one warm-up step first; then ``--rounds`` frames of each alternate and each
-system's fastest frame counts (the machine may be shared: alternating exposes both to the
-same load). Peak memory of the simulator is measured in a separate
-process (``ru_maxrss`` of a child that loads the compiled bundle and simulates one frame).
-The last line is ``ratio: X`` = snnTorch time per frame / simulator time per frame.
+Both get one warm-up step first. A run is ``--rounds`` frames of each, alternating, and
+each system's fastest frame counts (alternating exposes both to the same load); its ratio is
+snnTorch time per frame / simulator time per frame. ``--runs`` runs (default 5) follow each
+other; then, unless ``--no-busy``, one more run while a second process spins on one core
+(the simulator picks its threads itself, as in the main job). Peak memory of the simulator
+is measured in a separate process (``ru_maxrss`` of a child that loads the compiled bundle
+and simulates one frame). The closing lines give the machine, every run's ratio and the
+busy-process run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import resource
 import subprocess
 import sys
@@ -49,6 +55,24 @@ def _child(bundle: str, timesteps: int, threads: int | None) -> None:
                       "simulate_s": dt}))
 
 
+def _machine() -> str:
+    """One line: CPU model, cores, load average, library versions."""
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f
+                          if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    load = "n/a"
+    if hasattr(os, "getloadavg"):
+        load = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    import numba
+    return (f"machine: {model}, {os.cpu_count()} CPUs, load average {load}; "
+            f"python {platform.python_version()}, torch {torch.__version__}, "
+            f"numba {numba.__version__}, torch default threads {torch.get_num_threads()}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--size", type=int, default=320)
@@ -60,7 +84,11 @@ def main(argv=None) -> int:
                    help="multiply every LIF threshold of the random-init model (realistic "
                         "firing rates ~0.05-0.15; default 1.5; ignored with --checkpoint)")
     p.add_argument("--rounds", type=int, default=2,
-                   help="alternating timed frames per system; the fastest counts (default 2)")
+                   help="alternating timed frames per system and run; the fastest counts "
+                        "(default 2)")
+    p.add_argument("--runs", type=int, default=5, help="timed runs (default 5)")
+    p.add_argument("--no-busy", action="store_true",
+                   help="skip the run beside a second, busy process")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-memory child")
     p.add_argument("--memory-child", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -110,29 +138,47 @@ def main(argv=None) -> int:
     # shared machine hits both alike; the figure per system is its fastest frame
     xt = torch.as_tensor(x)
     t0 = time.perf_counter()
-    sim = FastSimulator(net)
+    sim = FastSimulator(net, threads=a.threads)
     t_build = time.perf_counter() - t0
     with torch.no_grad():
         model.reset_state()
         model.step(xt)                       # warm-up
     sim.run(x, 1, keep_spikes=False)         # warm-up
-    snn_times, sim_times = [], []
-    for r in range(a.rounds):
-        with torch.no_grad():
-            model.reset_state()
+    def timed_run(label):
+        snn_times, sim_times = [], []
+        for r in range(a.rounds):
+            with torch.no_grad():
+                model.reset_state()
+                t0 = time.perf_counter()
+                for _ in range(T):
+                    model.step(xt)
+                snn_times.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            for _ in range(T):
-                model.step(xt)
-            snn_times.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        out = sim.run(x, T, keep_spikes=False)
-        sim_times.append(time.perf_counter() - t0)
-        print(f"round {r + 1}: snnTorch {snn_times[-1]:.2f} s, simulator {sim_times[-1]:.2f} s "
-              "per frame", flush=True)
-    t_snn, t_sim = min(snn_times), min(sim_times)
-    print(f"snnTorch: {t_snn:.2f} s per frame ({t_snn / T:.3f} s per step)", flush=True)
-    print(f"simulator: {t_sim:.2f} s per frame ({t_sim / T:.3f} s per step); build "
-          f"{t_build:.1f} s; methods {sorted(set(out.methods.values()))}", flush=True)
+            o = sim.run(x, T, keep_spikes=False)
+            sim_times.append(time.perf_counter() - t0)
+            print(f"{label} round {r + 1}: snnTorch {snn_times[-1]:.2f} s, simulator "
+                  f"{sim_times[-1]:.2f} s per frame ({sim.threads} threads)", flush=True)
+        return min(snn_times), min(sim_times), o
+
+    runs = []
+    for k in range(a.runs):
+        t_snn, t_sim, out = timed_run(f"run {k + 1}")
+        runs.append((t_snn, t_sim, sim.threads))
+        print(f"run {k + 1}: snnTorch {t_snn:.2f} s per frame ({t_snn / T:.3f} s per step), "
+              f"simulator {t_sim:.2f} s per frame ({t_sim / T:.3f} s per step), ratio "
+              f"{t_snn / t_sim:.2f}", flush=True)
+    busy = None
+    if not a.no_busy:
+        spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            time.sleep(1.0)
+            t_snn_b, t_sim_b, _ = timed_run("busy")
+            busy = (t_snn_b, t_sim_b, sim.threads)
+        finally:
+            spin.kill()
+            spin.wait()
+    print(f"simulator build {t_build:.1f} s; methods {sorted(set(out.methods.values()))}; "
+          f"neuron kernel {sim.neuron_kernel}", flush=True)
     acc = account(net, out)
     rates = {b: round(v["firing_rate"], 3) for b, v in acc["blocks"].items()}
     print(f"block firing rates: {rates}; overall {acc['totals']['firing_rate']:.3f}; "
@@ -152,7 +198,18 @@ def main(argv=None) -> int:
         print(f"simulator peak memory (separate process, ru_maxrss incl. torch): "
               f"{info['maxrss_mib']:.0f} MiB ({info['maxrss_mib'] / 1024:.2f} GiB); "
               f"that run: {info['simulate_s']:.2f} s per frame")
-    print(f"ratio: {t_snn / t_sim:.2f}")
+    print(_machine(), flush=True)
+    ratios = [ts / tm for ts, tm, _ in runs]
+    for k, (ts, tm, nt) in enumerate(runs):
+        print(f"run {k + 1}: snnTorch {ts / T:.3f} s per step, simulator {tm / T:.3f} s per "
+              f"step ({nt} threads), ratio {ts / tm:.2f}")
+    if ratios:
+        print(f"ratios of {len(ratios)} runs: {', '.join(f'{r:.2f}' for r in ratios)}; "
+              f"min {min(ratios):.2f}")
+    if busy is not None:
+        ts, tm, nt = busy
+        print(f"beside a busy process: snnTorch {ts / T:.3f} s per step, simulator "
+              f"{tm / T:.3f} s per step ({nt} threads), ratio {ts / tm:.2f}")
     return 0
 
 

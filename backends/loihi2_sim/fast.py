@@ -365,6 +365,7 @@ def _dense_step(y, kh, kw, t, shp) -> torch.Tensor:
 
 
 NEURON_KERNELS = ("auto", "numba", "torch")
+PLAIN_DIRECT = 3                    # group outputs the plain neuron kernel reads in place
 STEP_BUDGET_BYTES = 512 * 2 ** 20   # layer-at-a-time: working set of one population's chunk
 
 
@@ -469,34 +470,47 @@ class FastSimulator:
         if keep_u and st["u"] is None:
             st["u"] = torch.zeros_like(v)
         u = st["u"].numpy().reshape(-1) if keep_u else np.zeros(1, np.int32)
-        if inputs:
-            prim, kh, kw, exp = inputs[0]
-            prim = prim.numpy()
-        else:
-            prim, kh, kw, exp = np.zeros((1, nel), np.int32), 1, 1, 0
-        rest = inputs[1:]
-        if rest:
-            acc = np.empty((Tc, nel), np.int64)
-            for k, (y, kh2, kw2, e2) in enumerate(rest):
-                lif_kernel.accumulate(acc, y.numpy(), kh2, kw2, e2, hout, wout, C, k == 0)
-        else:
-            acc = np.zeros((1, 1), np.int64)
         s0 = st["s"].numpy().reshape(-1) if st["s"] is not None else np.zeros(nel, np.int8)
-        vm = vmem.numpy().reshape(Tc, nel) if vmem is not None else np.zeros((1, 1), np.int32)
         pix = np.empty((Tc, npix), np.int32)
         stats = np.zeros(3, np.int64)
+        if not inputs:
+            inputs = [(torch.zeros((1, nel), dtype=torch.int32), 1, 1, 0)]
         if not keep_u and vmem is None:
+            # up to PLAIN_DIRECT groups read in place; any more summed into acc first
+            direct, rest = inputs[:PLAIN_DIRECT], inputs[PLAIN_DIRECT:]
+            acc = self._accumulate(rest, Tc, nel, hout, wout, C)
+            xs = [y.numpy() for y, _, _, _ in direct]
+            geo = np.array([(kh, kw, e) for _, kh, kw, e in direct]
+                           + [(1, 1, 0)] * (PLAIN_DIRECT - len(direct)), np.int64)
+            xs += [xs[0]] * (PLAIN_DIRECT - len(xs))
             lif_kernel.lif_steps_plain(
-                prim, kh, kw, exp, acc, bool(rest), hout, wout, C, v.numpy().reshape(-1), s0,
-                prm["subtract"], prm["zero"], prm["theta_l"], prm["bias_l"], prm["fv"],
-                s_out.numpy().reshape(Tc, nel), pix, stats)
+                xs[0], xs[1], xs[2], geo, len(direct), acc, bool(rest), hout, wout, C,
+                v.numpy().reshape(-1), s0, prm["subtract"], prm["zero"], prm["theta_l"],
+                prm["bias_l"], prm["fv"], s_out.numpy().reshape(Tc, nel), pix, stats)
         else:
-                lif_kernel.lif_steps(
-                prim, kh, kw, exp, acc, bool(rest), hout, wout, C, v.numpy().reshape(-1), u,
-                prm["fu"], s0, prm["subtract"], prm["zero"], prm["theta"], prm["bias"],
-                prm["fv"], s_out.numpy().reshape(Tc, nel), vm, vmem is not None, pix, stats)
+            prim, kh, kw, exp = inputs[0]
+            rest = inputs[1:]
+            acc = self._accumulate(rest, Tc, nel, hout, wout, C)
+            vm = vmem.numpy().reshape(Tc, nel) if vmem is not None \
+                else np.zeros((1, 1), np.int32)
+            lif_kernel.lif_steps(
+                prim.numpy(), kh, kw, exp, acc, bool(rest), hout, wout, C,
+                v.numpy().reshape(-1), u, prm["fu"], s0, prm["subtract"], prm["zero"],
+                prm["theta"], prm["bias"], prm["fv"], s_out.numpy().reshape(Tc, nel), vm,
+                vmem is not None, pix, stats)
         st["s"] = s_out[-1]
         return torch.from_numpy(pix), int(stats[0]), int(stats[1]), int(stats[2])
+
+    @staticmethod
+    def _accumulate(inputs, Tc, nel, hout, wout, C):
+        """``sum shift(y, exp)`` of ``inputs`` as int64 ``[Tc, nel]`` (``[1, 1]`` when
+        empty)."""
+        if not inputs:
+            return np.zeros((1, 1), np.int64)
+        acc = np.empty((Tc, nel), np.int64)
+        for k, (y, kh, kw, e) in enumerate(inputs):
+            lif_kernel.accumulate(acc, y.numpy(), kh, kw, e, hout, wout, C, k == 0)
+        return acc
 
     def _update_torch(self, n, inputs, st, s_out, vmem):
         p, prm = self.net.pops[n], self.params[n]

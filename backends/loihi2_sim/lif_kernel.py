@@ -131,25 +131,51 @@ if numba is not None:
         stats[2] += n_wrap
 
 
+    @njit(inline="always")
+    def _gather(a, x, t, kh, kw, exp, p0, npk, C, hout, wout, init):
+        """``a[j*C + c] (+)= shift(x[t or 0, offset(p0 + j) + c], exp)`` for the ``npk``
+        pixels of a chunk (one flat loop in the dense layout)."""
+        ts = t if x.shape[0] > 1 else 0
+        shl = max(exp, 0)
+        shr = max(-exp, 0)
+        m = npk * C
+        if kh == 1 and kw == 1:
+            src = x[ts, p0 * C:p0 * C + m]
+            if init:
+                for i in range(m):
+                    a[i] = (np.int64(src[i]) << shl) >> shr
+            else:
+                for i in range(m):
+                    a[i] += (np.int64(src[i]) << shl) >> shr
+        else:
+            hw = hout * wout
+            hin, win = hout // kh, wout // kw
+            for j in range(npk):
+                po = _offset(p0 + j, hw, wout, hin, win, kh, kw, C)
+                src = x[ts, po:po + C]
+                if init:
+                    for c in range(C):
+                        a[j * C + c] = (np.int64(src[c]) << shl) >> shr
+                else:
+                    for c in range(C):
+                        a[j * C + c] += (np.int64(src[c]) << shl) >> shr
+
     @njit(parallel=True, cache=True, nogil=True)
-    def lif_steps_plain(prim, kh, kw, exp, acc, has_acc, hout, wout, C, v, s0, subtract,
+    def lif_steps_plain(x0, x1, x2, geo, ng, acc, has_acc, hout, wout, C, v, s0, subtract,
                         zero_reset, theta_l, bias_l, fv, s_out, pix, stats):
-        """:func:`lif_steps` without ``u`` state (``du = 4095``) and without readout, in
-        branch-free loops over chunks of whole pixels (``theta_l``, ``bias_l``: the channel
-        parameters tiled to the chunk length ``L``, a multiple of ``C``); ``v`` of a chunk
-        stays in cache over all steps. Same integer operations, same results."""
+        """:func:`lif_steps` without ``u`` state (``du = 4095``) and without readout, reading
+        up to three group outputs ``x0, x1, x2`` directly (``ng`` of them; ``geo[g]`` =
+        ``(kh, kw, exp)``; more groups arrive summed in ``acc``), in branch-free loops over
+        chunks of whole pixels (``theta_l``, ``bias_l``: the channel parameters tiled to the
+        chunk length ``L``, a multiple of ``C``); ``v`` of a chunk stays in cache over all
+        steps. Same integer operations, same results."""
         T = s_out.shape[0]
         npix = v.shape[0] // C
         L = theta_l.shape[0]
         P = L // C
         nchunks = (npix + P - 1) // P
-        hw = hout * wout
-        hin, win = hout // kh, wout // kw
-        shl = max(exp, 0)
-        shr = max(-exp, 0)
         sub = 1 if subtract else 0
         keep = 0 if zero_reset else 1
-        dense = kh == 1 and kw == 1
         n_sp = 0
         n_sat = 0
         n_wrap = 0
@@ -158,22 +184,20 @@ if numba is not None:
             npk = min(P, npix - p0)
             base = p0 * C
             m = npk * C
-            a = np.empty(m, np.int64)
+            a = np.zeros(m, np.int64)
             lsp = 0
             lsat = 0
             lwrap = 0
             for t in range(T):
-                ts = t if prim.shape[0] > 1 else 0
-                if dense:
-                    src = prim[ts, base:base + m]
-                    for i in range(m):
-                        a[i] = (np.int64(src[i]) << shl) >> shr
-                else:
-                    for j in range(npk):
-                        po = _offset(p0 + j, hw, wout, hin, win, kh, kw, C)
-                        src = prim[ts, po:po + C]
-                        for c in range(C):
-                            a[j * C + c] = (np.int64(src[c]) << shl) >> shr
+                if ng > 0:
+                    _gather(a, x0, t, geo[0, 0], geo[0, 1], geo[0, 2], p0, npk, C, hout,
+                            wout, True)
+                if ng > 1:
+                    _gather(a, x1, t, geo[1, 0], geo[1, 1], geo[1, 2], p0, npk, C, hout,
+                            wout, False)
+                if ng > 2:
+                    _gather(a, x2, t, geo[2, 0], geo[2, 1], geo[2, 2], p0, npk, C, hout,
+                            wout, False)
                 if has_acc:
                     ac = acc[t, base:base + m]
                     for i in range(m):
