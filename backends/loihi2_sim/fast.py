@@ -24,18 +24,21 @@ method computes it exactly:
   output channels (oneDNN is several times slower on some wide outputs, measured here for
   240 channels at 80 x 80); each block is the same integer sum of its channels;
 * ``qconvt``: a transposed convolution whose stride equals its kernel (``kh x kw``, no
-  padding) writes every output pixel from exactly one tap, so it is ``kh*kw`` independent
-  1x1 ``qconv`` (one per tap); the neuron kernel reads the per-tap outputs in place
+  padding) writes every output pixel from exactly one tap, so it is one 1x1 ``qconv`` with
+  ``kh*kw*C`` outputs (:class:`PhaseOutput`); the neuron kernel reads that layout in place
   (depth-to-space indexing, no copy);
 * pooling: float32 sum pooling of binary spikes (counts <= kh*kw) times the scalar mantissa.
 
 The exponent shift, the 24-bit wrap, decays (``sign(x) * ((|x| f) >> 12)`` in int64) and
-the clamp are integer operations, done in one fused C pass per population
-(:mod:`._ckernel`) or, without a C compiler / on CUDA, with int64 torch ops.
+the clamp are integer operations, done in one fused numba pass per population and chunk of
+steps (:mod:`.lif_kernel`) or, without numba / on CUDA, with int64 torch ops.
 
-Other savings: the graded first layer sees the same frame at every step and is computed
-once; a group whose source emitted no spike this step is skipped (its output is zero);
-``auto`` picks the faster exact method per group by timing both on a realistic spike map.
+Order: the aligned schedule of a feed-forward network runs population by population over
+all steps (a synapse group's steps are one batched call); recurrent networks and the
+pipelined schedule run step by step. Other savings: the graded first layer sees the same
+frame at every step and is computed once; step by step, a group whose source emitted no
+spike is skipped (its output is zero); ``auto`` picks the faster exact method per group by
+timing both on a realistic spike map.
 """
 
 from __future__ import annotations
