@@ -1,5 +1,7 @@
 """Bit-exactness of the loihi2-sim engines: fast == reference, pipelined == shifted aligned."""
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -72,12 +74,21 @@ def test_torch_fallback_is_a_warning():
     assert len(w) == 1 and "torch ops" in w[0]
 
 
+@functools.lru_cache(maxsize=1)
+def _hot_seed():
+    """The first random graph whose reference run saturates or wraps."""
+    for s in range(12):
+        g = random_graph(s)
+        r = simulate(g, random_frame(g, 1), 3, engine="reference")
+        if sum(c["saturations"] + c["wraps"] for c in r.counts["pops"].values()):
+            return s
+    return None
+
+
 def test_saturation_and_wrap_are_exercised_and_counted(kernel):
-    hot = [s for s in range(12) if (lambda r: sum(c["saturations"] + c["wraps"] for c in
-                                                   r.counts["pops"].values()))(
-        simulate(random_graph(s), random_frame(random_graph(s), 1), 3, engine="reference"))]
-    assert hot, "no random graph saturates"
-    g = random_graph(hot[0])
+    hot = _hot_seed()
+    assert hot is not None, "no random graph saturates"
+    g = random_graph(hot)
     x = random_frame(g, 1)
     _same(simulate(g, x, 3, engine="reference", record_vmem=True),
           _fast(g, kernel).run(x, 3, record_vmem=True))

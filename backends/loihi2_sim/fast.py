@@ -304,9 +304,10 @@ class GroupKernel:
         return int(round(float(self.fan_rows @ cm @ self.fan_cols))) * self.fan_per
 
     def choose(self, measure: bool, density: float = 0.1, seed: int = 0) -> dict:
-        """Verify every candidate against ``f64`` on a random spike map (a candidate that is
-        not bit-exact here is dropped), then, when ``measure``, keep the fastest (min of two
-        timed calls after a warm-up)."""
+        """Verify every candidate against ``intmm`` (where it applies, else ``f64``) on a
+        random spike map (a candidate that is not bit-exact here is dropped), then, when
+        ``measure``, keep the fastest (min of two timed calls after a warm-up); the other
+        methods' prepared weights are dropped."""
         info = {"candidates": list(self.candidates), "method": self.method}
         if self.g.graded or len(self.candidates) < 2:
             return info
@@ -314,9 +315,13 @@ class GroupKernel:
         shp = (1,) + tuple(self.g.src_shape[1:]) + (self.g.src_shape[0],) \
             if len(self.g.src_shape) == 3 else (1,) + tuple(self.g.src_shape)
         x = (torch.rand(shp, generator=gen) < density).to(torch.int8).to(self.device)
-        ref = self(x, "f64").to(torch.int64)
-        ok = [m for m in self.candidates if m == "f64"
+        # the reference: intmm where it applies (int32 accumulation, exact by the bound
+        # check; its int8 im2col is an eighth of the float64 one), else f64
+        base = "intmm" if "intmm" in self.candidates else "f64"
+        ref = self(x, base).to(torch.int64)
+        ok = [m for m in self.candidates if m in (base, "f64")
               or torch.equal(self(x, m).to(torch.int64), ref)]
+        del ref
         self.candidates = ok
         times = {}
         if measure:
@@ -340,6 +345,7 @@ class GroupKernel:
             self.method = ok[0]
         info.update(method=self.method, candidates=ok,
                     times_s={k: round(v, 5) for k, v in times.items()})
+        self._prep = {m: w for m, w in self._prep.items() if m == self.method}
         return info
 
 
