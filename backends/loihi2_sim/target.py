@@ -64,6 +64,8 @@ def run(ctx: RunContext) -> int:
         res = sim.run(ctx.x, T, schedule, keep_spikes=True, record_vmem=out_lifs,
                       progress=lambda: bar.advance(task))
         t_sim = time.perf_counter() - t0
+    kernel_used, threads_used = sim.neuron_kernel, sim.threads
+    del sim          # its weights and buffers are not needed for parity (peak memory)
     B = int(ctx.x.shape[0])
     acc = account(net, res)
     ctx.report["schedule"] = sched
@@ -86,7 +88,7 @@ def run(ctx: RunContext) -> int:
         for o, l in net.outputs.items()}
     ctx.report["simulation"] = {"engine": "fast", "device": device, "build_s": round(t_build, 3),
                                 "simulate_s": round(t_sim, 3), "steps": res.steps,
-                                "neuron_kernel": sim.neuron_kernel, "threads": sim.threads,
+                                "neuron_kernel": kernel_used, "threads": threads_used,
                                 "methods": res.methods}
     write_bundle(qgraph, ctx.out)
     if getattr(args, "save_spikes", False):
