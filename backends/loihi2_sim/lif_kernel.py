@@ -35,6 +35,16 @@ VMAX = (1 << 23) - 1
 HALF = 1 << 23
 MASK = (1 << 24) - 1
 
+
+def _kernel(f):
+    """``@njit(parallel=True, cache=True)``; without a writable cache location (numba raises
+    RuntimeError when it finds none) the kernel is compiled per process instead."""
+    try:
+        return njit(parallel=True, cache=True, nogil=True)(f)
+    except RuntimeError:
+        return njit(parallel=True, nogil=True)(f)
+
+
 if numba is not None:
     @njit(inline="always")
     def _decay(x, f):
@@ -51,7 +61,7 @@ if numba is not None:
         ow = r - oh * wout
         return ((((b * hin + oh // kh) * win + ow // kw) * kh + oh % kh) * kw + ow % kw) * C
 
-    @njit(parallel=True, cache=True, nogil=True)
+    @_kernel
     def accumulate(acc, src, kh, kw, exp, hout, wout, C, init):
         """``acc[t, p*C + c] (+)= shift(src[t or 0, offset(p) + c], exp)`` over all steps and
         pixels (``init``: overwrite instead of add)."""
@@ -72,7 +82,7 @@ if numba is not None:
                     else:
                         acc[t, base + c] += x
 
-    @njit(parallel=True, cache=True, nogil=True)
+    @_kernel
     def lif_steps(prim, kh, kw, exp, acc, has_acc, hout, wout, C, v, u, fu, s0, subtract,
                   zero_reset, theta, bias, fv, s_out, vmem, rec_vmem, pix, stats):
         """Update ``v`` (int32 ``[npix*C]``, in place) and ``u`` (int32, in place, used when
@@ -160,7 +170,7 @@ if numba is not None:
                     for c in range(C):
                         a[j * C + c] += (np.int64(src[c]) << shl) >> shr
 
-    @njit(parallel=True, cache=True, nogil=True)
+    @_kernel
     def lif_steps_plain(x0, x1, x2, geo, ng, acc, has_acc, hout, wout, C, v, s0, subtract,
                         zero_reset, theta_l, bias_l, fv, s_out, pix, stats):
         """:func:`lif_steps` without ``u`` state (``du = 4095``) and without readout, reading
