@@ -10,6 +10,7 @@ Returns 3 when parity is below ``--parity-threshold``.
 
 from __future__ import annotations
 
+import gc
 import time
 
 import numpy as np
@@ -77,15 +78,18 @@ def run(ctx: RunContext) -> int:
     ctx.report["totals"] = {**acc["totals"], "batch": B}
     ctx.report["energy"] = energy_report(acc, T, B, getattr(args, "firing_rates", None))
     window = {n: res.window(n) for n in net.pops}
-    par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
-                        getattr(args, "parity_threshold", None), device)
-    ctx.report["parity"] = par
-    ctx.report["outputs"] = {
+    outputs = {
         o: {"population": l, "shape": list(net.pops[l].shape),
             "mean_rate": float(window[l].mean()),
             "vmem_final_mean": float(res.vmem[l][res.latency[l] + T - 1].mean()),
             "vmem_readout": "pre-reset v of the last aligned step (integer units)"}
         for o, l in net.outputs.items()}
+    res.vmem = {}    # only its last step was needed (peak memory: parity comes next)
+    gc.collect()
+    par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
+                        getattr(args, "parity_threshold", None), device)
+    ctx.report["parity"] = par
+    ctx.report["outputs"] = outputs
     ctx.report["simulation"] = {"engine": "fast", "device": device, "build_s": round(t_build, 3),
                                 "simulate_s": round(t_sim, 3), "steps": res.steps,
                                 "neuron_kernel": kernel_used, "threads": threads_used,
