@@ -375,7 +375,7 @@ def _dense_step(y, kh, kw, t, shp) -> torch.Tensor:
 
 NEURON_KERNELS = ("auto", "numba", "torch")
 PLAIN_DIRECT = 3                    # group outputs the plain neuron kernel reads in place
-STEP_BUDGET_BYTES = 512 * 2 ** 20   # layer-at-a-time: working set of one population's chunk
+STEP_BUDGET_BYTES = 256 * 2 ** 20   # layer-at-a-time: working set of one population's chunk
 
 
 class FastSimulator:
