@@ -10,6 +10,7 @@ Returns 3 when parity is below ``--parity-threshold``.
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import time
 
@@ -24,6 +25,17 @@ from .fast import FastSimulator
 from .network import build_network
 from .parity import parity_report
 from .schedule import balance_delays, depths
+
+
+def _release_freed_memory() -> None:
+    """Collect garbage and hand freed heap pages back to the OS (glibc ``malloc_trim``;
+    elsewhere only the collection): the simulation leaves many freed blocks that would
+    otherwise still count in the peak memory of the parity runs that follow."""
+    gc.collect()
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _compile(ctx: RunContext):
@@ -85,7 +97,7 @@ def run(ctx: RunContext) -> int:
             "vmem_readout": "pre-reset v of the last aligned step (integer units)"}
         for o, l in net.outputs.items()}
     res.vmem = {}    # only its last step was needed (peak memory: parity comes next)
-    gc.collect()
+    _release_freed_memory()
     par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
                         getattr(args, "parity_threshold", None), device)
     ctx.report["parity"] = par
