@@ -10,6 +10,8 @@ Returns 3 when parity is below ``--parity-threshold``.
 
 from __future__ import annotations
 
+import ctypes
+import gc
 import time
 
 import numpy as np
@@ -24,6 +26,17 @@ from .fast import FastSimulator
 from .network import build_network
 from .parity import parity_report
 from .schedule import balance_delays, depths
+
+
+def _release_freed_memory() -> None:
+    """Collect garbage and hand freed heap pages back to the OS (glibc ``malloc_trim``;
+    elsewhere only the collection): the simulation leaves many freed blocks that would
+    otherwise still count in the peak memory of the parity runs that follow."""
+    gc.collect()
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _compile(ctx: RunContext):
@@ -55,6 +68,8 @@ def run(ctx: RunContext) -> int:
     t0 = time.perf_counter()
     sim = FastSimulator(net, device=device)
     t_build = time.perf_counter() - t0
+    for w in sim.warnings:
+        ctx.warn(w)
     out_lifs = list(dict.fromkeys(net.outputs.values()))
     with progress_bar(ctx.console, f"loihi2-sim ({schedule}): steps",
                       sched["steps_per_frame"]) as advance:
@@ -62,6 +77,8 @@ def run(ctx: RunContext) -> int:
         res = sim.run(ctx.x, T, schedule, keep_spikes=True, record_vmem=out_lifs,
                       progress=advance)
         t_sim = time.perf_counter() - t0
+    kernel_used, threads_used = sim.neuron_kernel, sim.threads
+    del sim          # its weights and buffers are not needed for parity (peak memory)
     B = int(ctx.x.shape[0])
     acc = account(net, res)
     ctx.report["schedule"] = sched
@@ -73,13 +90,23 @@ def run(ctx: RunContext) -> int:
     ctx.report["totals"] = {**acc["totals"], "batch": B}
     ctx.report["energy"] = energy_report(acc, T, B, o.firing_rates)
     window = {n: res.window(n) for n in net.pops}
-    par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
-                        o.parity_threshold, device)
+    outputs = {
+        o: {"population": l, "shape": list(net.pops[l].shape),
+            "mean_rate": float(window[l].mean()),
+            "vmem_final_mean": float(res.vmem[l][res.latency[l] + T - 1].mean()),
+            "vmem_readout": "pre-reset v of the last aligned step (integer units)"}
+        for o, l in net.outputs.items()}
+    vals = None
     if net.value_outputs():
         from .network import output_values
+        vals = {name: output_values(net, name, res.window(pop, "vmem"))
+                for name, pop in net.value_outputs().items()}
+    res.vmem = {}    # only its last step was needed (peak memory: parity comes next)
+    _release_freed_memory()
+    par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
+                        o.parity_threshold, device)
+    if vals is not None:
         from .parity import readout_parity
-        vals = {o: output_values(net, o, res.window(l, "vmem"))
-                for o, l in net.value_outputs().items()}
         par["readouts"] = {
             "method": "per-step value of each non-spiking output: a readout's (v[t] - v[t-1]) "
                       "/ (64 S), a membrane output's v[t] / (64 S), against the float model's "
@@ -88,14 +115,10 @@ def run(ctx: RunContext) -> int:
         if folded is not None:
             par["readouts"]["float_folded"] = readout_parity(folded, ctx.x, T, vals, device)
     ctx.report["parity"] = par
-    ctx.report["outputs"] = {
-        o: {"population": l, "shape": list(net.pops[l].shape),
-            "mean_rate": float(window[l].mean()),
-            "vmem_final_mean": float(res.vmem[l][res.latency[l] + T - 1].mean()),
-            "vmem_readout": "pre-reset v of the last aligned step (integer units)"}
-        for o, l in net.outputs.items()}
+    ctx.report["outputs"] = outputs
     ctx.report["simulation"] = {"engine": "fast", "device": device, "build_s": round(t_build, 3),
                                 "simulate_s": round(t_sim, 3), "steps": res.steps,
+                                "neuron_kernel": kernel_used, "threads": threads_used,
                                 "methods": res.methods}
     write_bundle(qgraph, ctx.out)
     if o.save_spikes:
