@@ -24,7 +24,7 @@ def test_run_restores_torch_threads():
 
     from nircompile.backends.loihi2_sim import build_network
     from nircompile.backends.loihi2_sim.fast import FastSimulator
-    from nircompile.backends.loihi2_sim.synth import random_frame, random_graph
+    from helpers.synth import random_frame, random_graph
     g = random_graph(0)
     before = torch.get_num_threads()
     sim = FastSimulator(build_network(g))
