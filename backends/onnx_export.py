@@ -159,7 +159,7 @@ def _conv_transpose(b: _Builder, grp, node, w: np.ndarray, x: str) -> str:
 
 def build_model(graph, name: str = "nircompile_step"):
     """The ``onnx.ModelProto`` of one aligned timestep of a lowered, quantized graph."""
-    from nircompile.backends.loihi2_sim.network import NotLowered, build_network
+    from nircompile.lowered import NotLowered, build_network
     try:
         net = build_network(graph)
     except NotLowered as exc:
@@ -259,7 +259,7 @@ def run(ctx) -> int:
     model = build_model(g)
     path = ctx.out.file("model.onnx")
     path.write_bytes(model.SerializeToString())
-    from nircompile.backends.loihi2_sim.network import build_network
+    from nircompile.lowered import build_network
     net = build_network(g)
     ctx.report["onnx"] = {
         "file": "model.onnx", "opset": OPSET, "schedule": "aligned",

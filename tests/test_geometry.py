@@ -14,7 +14,7 @@ from helpers.synth import random_graph
 from nircompile import geometry as geo
 from nircompile.backends.loihi2_map import mapper, network as mnet
 from nircompile.backends.loihi2_map.cost import Tiling
-from nircompile.backends.loihi2_sim.network import build_network
+from nircompile.lowered import build_network
 from nircompile.ir import Conv2d, ConvTranspose2d
 from nircompile.passes.calibrate import synapse_macs_per_step
 from nircompile.reports.static import static_report

@@ -12,7 +12,7 @@ from nircompile.backends.loihi2_sim.accounting import account
 from nircompile.backends.loihi2_sim.energy import (PAPER_RATES_FILE, counted_model, load_rates,
                                                    paper_model)
 from nircompile.backends.loihi2_sim.fast import fanout
-from nircompile.backends.loihi2_sim.network import block_of
+from nircompile.lowered import block_of
 from helpers.synth import random_frame, random_graph
 from nircompile.reports.static import layer_counts
 

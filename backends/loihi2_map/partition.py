@@ -17,11 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from nircompile.errors import UserError
-
-from .cost import (RESOURCES, Tiling, axis_fanout, axis_stats, axon_chan_stats, block_sums,
-                   chan_fanout, consumer_fanout, entry_bits, lower_bound, max_channel_block,
-                   pop_axons, tile_usage)
+from .cost import (Tiling, axis_fanout, axis_stats, axon_chan_stats, block_sums, chan_fanout,
+                   consumer_fanout, entry_bits, lower_bound, max_channel_block, pop_axons)
 from .network import Network, Population
 
 
@@ -243,20 +240,3 @@ def partition(net: Network, prof, relays: str = "auto", log=None,
         tilings.update(best[2])
     order = [p.name for p in net.mapped()]
     return {n: tilings[n] for n in order}
-
-
-def usage_and_bounds(net: Network, tilings: dict[str, Tiling], prof) -> dict[str, dict]:
-    """Per population: exact tile usage arrays, the lower bound, and the checks."""
-    cons = net.consumers()
-    lim = prof.limits()
-    res = {}
-    for name, t in tilings.items():
-        pop = net.pops[name]
-        u = tile_usage(t, consumer_fanout(pop, cons[name], tilings, prof), prof)
-        lb = lower_bound(pop, cons[name], prof)
-        over = [f"{name}: a tile needs {int(u[r].max()):,} {r} > {lim[r]:,}"
-                for r in RESOURCES if lim[r] and int(u[r].max()) > lim[r]]
-        if over:
-            raise UserError("; ".join(over) + " (internal: bound and exact usage disagree)")
-        res[name] = {"usage": u, "lower_bound": lb}
-    return res

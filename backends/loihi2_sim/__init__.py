@@ -10,8 +10,9 @@ Public API (semantics in ``docs/semantics.md``, bundle format in ``docs/bundle.m
 
 from __future__ import annotations
 
+from nircompile.lowered import Network, NotLowered, build_network, output_values, readout_values
+
 from .bundle import load_bundle, write_bundle
-from .network import Network, NotLowered, build_network, output_values, readout_values
 from .result import SimResult
 from .schedule import balance_delays
 

@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 
 from nircompile.geometry import layer_counts
+from nircompile.lowered import Network
 
-from .network import Network
 
 
 def account(net: Network, res) -> dict:

@@ -19,7 +19,7 @@ from nircompile.intsem import DECAY_ONE, input_levels
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
                            Linear, LIFQuant, Output, SumPool2d)
 
-from .network import build_network
+from nircompile.lowered import build_network
 
 FORMAT = "nircompile-loihi2-bundle"
 VERSION = 1

@@ -53,11 +53,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from nircompile.intsem import encode_input, shift
 from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
+from nircompile.lowered import Group, Network, group_bound
 from nircompile.reports.static import axis_fanout_conv, axis_fanout_convt
 
 from . import lif_kernel
-from .network import Group, Network, encode_input, group_bound, shift
 from .result import SimResult
 from .schedule import lags
 from .threads import choose_threads

@@ -12,9 +12,10 @@ import time
 
 import numpy as np
 
+from nircompile.lowered import build_network
+
 from .accounting import account
 from .fast import FastSimulator
-from .network import build_network
 from .parity import parity_report
 from .schedule import balance_delays
 

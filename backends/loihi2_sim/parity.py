@@ -152,7 +152,7 @@ def deployable_parity(dm, frames, readout_agreement=None, device: str = "cpu") -
     compiler's folded float graph). Per-layer spike agreement, summary, keypoint and output
     agreement (and ``readout`` when ``readout_agreement`` is given) for each."""
     from .fast import FastSimulator
-    from .network import build_network
+    from nircompile.lowered import build_network
     res = dm.compile()
     net = build_network(res.graph)
     T = dm.timesteps

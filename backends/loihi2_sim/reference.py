@@ -14,8 +14,8 @@ import numpy as np
 from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
 
 from nircompile.intsem import V_MAX, encode_input, lif_step, shift, theta as shifted_vth
+from nircompile.lowered import Group, Network
 
-from .network import Group, Network
 from .result import SimResult
 from .schedule import lags
 

@@ -35,7 +35,7 @@ def balance_delays(graph, max_delay: int = MAX_DELAY) -> dict:
     """Set synapse ``delay`` and LIF ``start_offset`` of a lowered graph **in place** for the
     pipelined schedule. Returns ``{"depth", "latency": {pop: d}, "delays": {group: delay},
     "max_delay_used"}``; raises :class:`UserError` when a delay would exceed ``max_delay``."""
-    from .network import build_network
+    from nircompile.lowered import build_network
     net = build_network(graph)
     d = depths(net)
     delays, too_long = {}, []

@@ -18,12 +18,12 @@ import numpy as np
 
 from nircompile.context import RunContext
 from nircompile.reports.progress import progress_bar
+from nircompile.lowered import build_network
 
 from .accounting import account
 from .bundle import write_bundle
 from .energy import energy_report
 from .fast import FastSimulator
-from .network import build_network
 from .parity import parity_report
 from .schedule import balance_delays, depths
 
@@ -98,7 +98,7 @@ def run(ctx: RunContext) -> int:
         for o, l in net.outputs.items()}
     vals = None
     if net.value_outputs():
-        from .network import output_values
+        from nircompile.lowered import output_values
         vals = {name: output_values(net, name, res.window(pop, "vmem"))
                 for name, pop in net.value_outputs().items()}
     res.vmem = {}    # only its last step was needed (peak memory: parity comes next)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import onnxruntime as ort
 
-from nircompile.backends.loihi2_sim.network import build_network
+from nircompile.lowered import build_network
 from nircompile.intsem import encode_input
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from nircompile.backends.loihi2_map.fanin import GradedRelay, RelaySum
-from nircompile.backends.loihi2_sim.network import Group as SGroup
+from nircompile.lowered import Group as SGroup
 from nircompile.backends.loihi2_sim.reference import synapse
 from nircompile.intsem import encode_input, lif_step, shift, theta
 from nircompile.ir import (LIF, Conv2d, ConvTranspose2d, Flatten, Graph, Input, LIFQuant,

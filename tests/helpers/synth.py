@@ -116,7 +116,7 @@ def calibrate(g: Graph, x: np.ndarray, rng, hot: bool, steps: int = 3) -> None:
     """Set thresholds in topological order so every population fires at a moderate rate
     (a quantile of its synaptic input); ``hot`` populations get large exponents and the
     largest threshold so that ``v`` saturates and ``u`` wraps."""
-    from nircompile.backends.loihi2_sim.network import build_network
+    from nircompile.lowered import build_network
     from nircompile.backends.loihi2_sim.reference import simulate_reference, synapse
     from nircompile.intsem import encode_input, shift
     net = build_network(g)

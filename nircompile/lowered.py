@@ -1,4 +1,9 @@
-"""The integer network the simulator runs, extracted from a lowered, quantized IR graph.
+"""The lowered network: populations and synapse groups with their integer arrays, built once
+from a lowered, quantized IR graph (the last step of the shared pipeline).
+
+Every integer consumer takes it: both simulator engines (``backends/loihi2_sim``), the ONNX
+export and the bundle writer; none of them re-parses the graph. (The loihi2 mapper still
+builds its own geometric view, ``backends/loihi2_map/network.py``.)
 
 Contract of the lowered graph (``nircompile.passes``): only ``Input``, ``Output``, ``LIF``,
 synapse nodes (``Conv2d``, ``ConvTranspose2d``, ``Linear``, ``SumPool2d``, ``AvgPool2d``) and
@@ -19,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.intsem import LOIHI2, encode_input, input_levels, shift  # noqa: F401 (fast.py)
+from nircompile.intsem import LOIHI2, input_levels
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
                            Linear, MembraneOutput, Output, Readout, SumPool2d)
 
