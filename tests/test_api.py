@@ -16,10 +16,12 @@ from nircompile.preflight import APPLIES
 
 
 def _untimed(obj):
-    """``obj`` without wall times (keys ``timing``, ``seconds``, ``*_s``)."""
+    """``obj`` without what depends on the machine's state at run time: wall times (keys
+    ``timing``, ``seconds``, ``*_s``) and the simulator's thread count (chosen from the cores
+    idle when a run starts)."""
     if isinstance(obj, dict):
         return {k: _untimed(v) for k, v in obj.items()
-                if k not in ("timing", "seconds") and not k.endswith("_s")}
+                if k not in ("timing", "seconds", "threads") and not k.endswith("_s")}
     if isinstance(obj, list):
         return [_untimed(v) for v in obj]
     return obj
