@@ -8,11 +8,11 @@ CI gate such as ``--parity-threshold`` can never be ignored silently.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 from .errors import UserError
+from .firing_rates import load_firing_rates
 from .outputs import OUTPUT_FILES, check_outdir
 from .resources import check_npy, check_run, memory_limit
 
@@ -109,36 +109,7 @@ def preflight(args, model=None) -> None:
         if isinstance(values.get(option), (str, os.PathLike)):
             check_npy(values[option], what, limit)
     if isinstance(values.get("firing_rates"), (str, os.PathLike)):
-        check_rates_file(values["firing_rates"])
-
-
-#: a ``--firing-rates`` file larger than this is refused unread
-MAX_RATES_BYTES = 16 << 20
-
-
-def check_rates_file(path: str | Path) -> None:
-    """``--firing-rates``: a JSON object of block -> rate in [0, 1] (keys starting with ``_``
-    are comments), bounded in size and nesting so that reading it cannot fail internally."""
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"--firing-rates file {p} does not exist; pass a JSON file "
-                        '{"block": rate, ...}')
-    if p.stat().st_size > MAX_RATES_BYTES:
-        raise UserError(f"--firing-rates file {p} is larger than {MAX_RATES_BYTES >> 20} MiB; "
-                        'it should hold {"block": rate, ...}')
-    try:
-        data = json.loads(p.read_text())
-    except (ValueError, RecursionError, UnicodeDecodeError) as exc:
-        msg = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
-        raise UserError(f"--firing-rates file {p} is not valid JSON ({msg})") from exc
-    if not isinstance(data, dict):
-        raise UserError(f"--firing-rates file {p} must hold a JSON object {{block: rate}}")
-    for k, v in data.items():
-        if k.startswith("_"):
-            continue
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
-            raise UserError(f"--firing-rates {p}: rate of {k[:60]!r} must be a number in "
-                            "[0, 1]")
+        load_firing_rates(values["firing_rates"])   # the one reader validates it
 
 
 def _check_places(args, values: dict, out: Path) -> None:
