@@ -32,8 +32,9 @@ def load_firing_rates(path) -> dict[str, float]:
     except json.JSONDecodeError as exc:
         raise UserError(f"--firing-rates file {p} is not valid JSON ({exc})") from exc
     except (RecursionError, ValueError) as exc:
-        raise UserError(f"--firing-rates file {p} cannot be read as JSON "
-                        f"({type(exc).__name__}); pass {{\"block\": rate, ...}}") from None
+        what = "nested too deeply" if isinstance(exc, RecursionError) else type(exc).__name__
+        raise UserError(f"--firing-rates file {p} is not valid JSON ({what}); pass "
+                        "{\"block\": rate, ...}") from None
     if not isinstance(data, dict):
         raise UserError(f"--firing-rates file {p} must hold a JSON object {{block: rate}}")
     rates = {}
