@@ -155,6 +155,10 @@ class OutputDir:
         """Swap the staged directory in for OUTDIR (the earlier OUTDIR is removed), then move
         the files staged outside OUTDIR into place. Returns the paths written."""
         old = None
+        # the staging directory was made private (0700); OUTDIR gets the usual mode
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(self.staging, 0o777 & ~mask)
         try:
             if self.real.exists():
                 old = self.staging.with_name(self.staging.name + ".old")
