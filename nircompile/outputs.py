@@ -1,7 +1,7 @@
 """Output directory that holds exactly one run's files, or is left untouched.
 
 The contract (README, "Command line"): the whole OUTDIR is built aside, in a hidden staging
-directory next to it (``.NAME.nircompile-XXXX`` in OUTDIR's parent, so the final rename stays
+directory next to it (``.NAME.nircompile-<random>`` in OUTDIR's parent, so the final rename stays
 on one filesystem), and swapped in as a whole by :meth:`OutputDir.commit` only when the run
 succeeded. Files of an earlier run never stay beside the new ones. On failure or interruption
 :meth:`OutputDir.abort` removes the staging directory and any parent directories this run
@@ -10,7 +10,7 @@ created, so OUTDIR is exactly as before.
 Because OUTDIR is replaced as a whole, an existing OUTDIR must be empty or an earlier
 nircompile output (it holds a ``report.json`` written by nircompile); anything else is
 refused before any work. A file that goes outside OUTDIR (``--html PATH``) is staged next to
-its destination (``.NAME.partial-XXXX``) and moved into place right after the swap.
+its destination (``.NAME.partial-<random>``) and moved into place right after the swap.
 """
 
 from __future__ import annotations
