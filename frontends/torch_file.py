@@ -29,6 +29,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import snntorch as snn
 import torch
 from torch import nn
 from torch.overrides import TorchFunctionMode
@@ -185,13 +186,23 @@ def _state_dict_problem(exc: BaseException) -> str:
     return first_line(exc, 240)
 
 
+def _forget_neurons_since(before: list) -> None:
+    """snnTorch registers every neuron it builds in a class-level list that its reset helpers
+    (``snntorch.utils.reset``) walk; neurons of a build that failed or was thrown away must not
+    stay there, or a later reset in the same process fails on their missing state."""
+    snn.SpikingNeuron.instances[:] = before
+
+
 def _construct(cls, kwargs: dict, arch: str, what: str) -> nn.Module:
+    before = list(snn.SpikingNeuron.instances)
     try:
         return cls(**kwargs)
     except MemoryError as exc:
+        _forget_neurons_since(before)
         raise ResourceError(f"building {arch}({bounded(kwargs)}) ran out of memory; fix "
                             f"{what}") from exc
     except Exception as exc:  # the class's own constructor: anything it raises is bad input
+        _forget_neurons_since(before)
         raise UserError(f"cannot build {arch} with {what} {bounded(kwargs)} "
                         f"({type(exc).__name__}: {first_line(exc)}); fix {what}") from exc
 
@@ -213,6 +224,7 @@ class _LargeOnMeta(TorchFunctionMode):
 def _count_on_meta(cls, kwargs: dict, arch: str, what: str) -> int | None:
     """Parameters + buffers of ``cls(**kwargs)`` built with large tensors on meta; None when
     the constructor needs real values of a large tensor (then it is built for real)."""
+    before = list(snn.SpikingNeuron.instances)
     try:
         with _LargeOnMeta():
             model = cls(**kwargs)
@@ -221,6 +233,8 @@ def _count_on_meta(cls, kwargs: dict, arch: str, what: str) -> int | None:
                         f"({first_line(exc)}); fix {what}") from exc
     except Exception:  # a constructor that computes with large values: count it for real
         return None
+    finally:
+        _forget_neurons_since(before)   # the counting build is thrown away
     return sum(t.numel() for t in model.parameters()) + sum(t.numel() for t in model.buffers())
 
 
