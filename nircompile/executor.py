@@ -136,13 +136,19 @@ class FloatExecutor:
     def _op_Relay(self, n, node, args, x):
         return self._op_LIF(n, node, args, x)
 
-    def _op_Readout(self, n, node, args, x):
-        p = self.params[n]
+    @staticmethod
+    def _current(p, args):
+        """Sum of the synaptic inputs (in order) plus the neuron's bias, if any."""
         cur = args[0]
         for a in args[1:]:
             cur = cur + a
         if p.get("bias") is not None:
             cur = cur + p["bias"]
+        return cur
+
+    def _op_Readout(self, n, node, args, x):
+        p = self.params[n]
+        cur = self._current(p, args)
         prev = self.mem.get(n)
         self.mem[n] = cur if prev is None else prev + cur
         self.readout_value[n] = cur
@@ -175,11 +181,7 @@ class FloatExecutor:
 
     def _op_LIF(self, n, node, args, x):
         p = self.params[n]
-        cur = args[0]
-        for a in args[1:]:
-            cur = cur + a
-        if p.get("bias") is not None:
-            cur = cur + p["bias"]
+        cur = self._current(p, args)
         beta, thr = p["beta"].clamp(0, 1), p["threshold"]
         prev = self.mem.get(n)
         if prev is None:

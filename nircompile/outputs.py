@@ -68,13 +68,20 @@ def check_outdir(path: str | Path) -> Path:
                         "directory (-o/--outdir)")
     if real.parent == real:
         raise UserError(f"output directory {p} is a filesystem root; choose a subdirectory")
-    anc = real.parent
-    while not anc.exists():
-        anc = anc.parent
-    if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
+    anc = unwritable_ancestor(real)
+    if anc is not None:
         raise UserError(f"cannot write to output directory {p} ({anc} is not a writable "
                         "directory); choose another -o/--outdir")
     return real
+
+
+def unwritable_ancestor(path: Path) -> Path | None:
+    """The nearest existing ancestor of ``path`` when it is not a writable directory (so
+    ``path`` cannot be created), else None."""
+    anc = path.parent
+    while not anc.exists():
+        anc = anc.parent
+    return None if anc.is_dir() and os.access(anc, os.W_OK | os.X_OK) else anc
 
 
 class OutputDir:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from .errors import UserError
 from .firing_rates import load_firing_rates
-from .outputs import OUTPUT_FILES, check_outdir
+from .outputs import OUTPUT_FILES, check_outdir, unwritable_ancestor
 from .resources import check_npy, check_run, memory_limit
 
 PASSES = frozenset({"loihi2-sim", "loihi2", "nir", "onnx"})
@@ -85,10 +85,8 @@ def check_html(html: str | Path, outdir_real: Path) -> None:
     if real.exists() and (not real.is_file() or not os.access(real, os.W_OK)):
         raise UserError(f"cannot write the HTML report {html}: it is not a writable file; "
                         "choose another --html path")
-    anc = real.parent
-    while not anc.exists():
-        anc = anc.parent
-    if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
+    anc = unwritable_ancestor(real)
+    if anc is not None:
         raise UserError(f"cannot write the HTML report {html} ({anc} is not a writable "
                         "directory); choose another --html path")
 

@@ -128,6 +128,15 @@ def _dense(pop: Population, prof, lim) -> tuple[int, int, int]:
 ORDERS = ("width", "height2x")
 
 
+def _halve(tw: int, th: int, tc: int) -> tuple[int, int, int]:
+    """Lava's next smaller tile: halve the width, else the height, else the channels."""
+    if tw > 1:
+        return tw // 2, th, tc
+    if th > 1:
+        return tw, -(-th // 2), tc
+    return tw, th, -(-tc // 2)
+
+
 def _conv(pop: Population, prof, lim, order: str = "width") -> tuple[int, int, int]:
     C, H, W = pop.shape
     tw, th, tc = _pow2(W), H, C
@@ -136,12 +145,8 @@ def _conv(pop: Population, prof, lim, order: str = "width") -> tuple[int, int, i
     while _violations(tile_cost(pop, tw, th, tc, prof), lim):
         if order == "height2x" and th > 1 and (th > 2 * tw or tw == 1):
             th = -(-th // 2)
-        elif tw > 1:
-            tw //= 2
-        elif th > 1:
-            th = -(-th // 2)
-        elif tc > 1:
-            tc = -(-tc // 2)
+        elif (tw, th, tc) != (1, 1, 1):
+            tw, th, tc = _halve(tw, th, tc)
         else:
             bad = _violations(tile_cost(pop, 1, 1, 1, prof), lim)
             r = max(bad, key=bad.get)
@@ -187,17 +192,10 @@ def partition(net: Network, prof, order: str = "width"
     # the axon map depends on the consumers' tiles: split producers that overflow it
     for p in reversed(net.mapped()):
         while axon_map(net, p.name, tilings, tiles) >= lim["axon_map"]:
-            tw, th, tc = tiles[p.name]
-            if tw > 1:
-                tw //= 2
-            elif th > 1:
-                th = -(-th // 2)
-            elif tc > 1:
-                tc = -(-tc // 2)
-            else:
+            if tiles[p.name] == (1, 1, 1):
                 raise NoFit(p.name, "Lava axon_map", axon_map(net, p.name, tilings, tiles),
                             lim["axon_map"])
-            tiles[p.name] = (tw, th, tc)
+            tiles[p.name] = _halve(*tiles[p.name])
             tilings[p.name] = _tiling(p, tiles[p.name])
     info = {}
     for n, (tw, th, tc) in tiles.items():
