@@ -229,3 +229,29 @@ def test_onednn_paths_are_exact(method, seed, kernel):
     _same(ref, sim.run(x, T, record_vmem=True))
     _same(ref, sim.run(x, T), vmem=False)
     assert all(ref.spikes[n].any() for n in ("u", "t", "d", "e"))
+
+
+@pytest.mark.parametrize("case", ["random0", "random3", "random5", "wide-auto", "wide-intmm",
+                                  "wide-f32", "wide-qconvt", "detector"])
+def test_bands_of_rows_equal_reference(case, monkeypatch, detector):
+    """The layer-at-a-time run band by band (here the smallest bands: one row, or a
+    transposed convolution's kernel height, and one step each) equals the reference."""
+    from nircompile.backends.loihi2_sim import fast
+    monkeypatch.setattr(fast, "BAND_BYTES", 1)
+    kind, _, arg = case.partition("-")
+    if case == "detector":
+        g, x = detector
+    elif kind.startswith("random"):
+        g = random_graph(int(kind[6:]))
+        x = random_frame(g, batch=2, seed=1)
+    else:
+        g = _wide_graph(1)
+        x = random_frame(g, batch=2, seed=1)
+    ref = simulate(g, x, T, engine="reference", record_vmem=True)
+    sim = _fast(g, "numba", arg or "auto")
+    bands = {n: sim._band(n, x.shape[0], T) for n in sim.net.pops}
+    banded = [n for n, b in bands.items() if b is not None]
+    assert banded and all(bands[n][1] == 1 and bands[n][0] < sim.net.pops[n].shape[1]
+                          for n in banded if sim.net.pops[n].shape[1] > 3)
+    _same(ref, sim.run(x, T, record_vmem=True))
+    _same(ref, sim.run(x, T), vmem=False)

@@ -46,8 +46,10 @@ timing both on a realistic spike map.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -235,12 +237,15 @@ class GroupKernel:
         self._prep[method] = w
         return w
 
-    def __call__(self, x: torch.Tensor, method: str | None = None, raw: bool = False):
+    def __call__(self, x: torch.Tensor, method: str | None = None, raw: bool = False,
+                 padding=None):
         """``x``: source values channels-last (int8 spikes, or the float64 graded frame).
         Returns the output channels-last; with ``raw`` a ``qconvt`` output stays a
-        :class:`PhaseOutput` (the neuron kernel reads it in place)."""
+        :class:`PhaseOutput` (the neuron kernel reads it in place). ``padding`` replaces the
+        node's (a band of rows whose vertical padding :meth:`rows` made explicit)."""
         m = method or self.method
         node, w = self.node, self._w(m)
+        pad = tuple(padding if padding is not None else getattr(node, "padding", (0, 0)))
         B = x.shape[0]
         if isinstance(node, Linear):
             x2 = x.reshape(B, -1)
@@ -250,10 +255,8 @@ class GroupKernel:
             return y if m == "f32" else y.to(self.out_dtype)
         if m == "pool":
             xf = x.to(torch.float32).permute(0, 3, 1, 2)
-            y = F.avg_pool2d(xf, node.kernel_size, node.stride, node.padding,
-                             divisor_override=1)
+            y = F.avg_pool2d(xf, node.kernel_size, node.stride, pad, divisor_override=1)
             return (y.permute(0, 2, 3, 1) * w).contiguous()
-        co, ho, wo = self.g.out_shape
         if m in ("qconv", "qconv_split", "qconvt"):
             xu = x.view(torch.uint8).permute(0, 3, 1, 2)
             if m == "qconvt":
@@ -262,24 +265,24 @@ class GroupKernel:
                 ph = PhaseOutput(y.contiguous(), kh, kw)
                 return ph if raw else ph.dense()
             if m == "qconv":
-                y = self._qrun(xu, w, node.stride, node.padding, node.dilation, node.groups)
+                y = self._qrun(xu, w, node.stride, pad, node.dilation, node.groups)
             else:
-                y = torch.cat([self._qrun(xu, pk, node.stride, node.padding, node.dilation, 1)
+                y = torch.cat([self._qrun(xu, pk, node.stride, pad, node.dilation, 1)
                                for pk in w], 1)
             return y.permute(0, 2, 3, 1).contiguous()
         if m == "intmm":
-            y = self._intmm_conv(x, w, ho, wo)
+            y = self._intmm_conv(x, w, pad)
             return y if raw or not isinstance(y, PhaseOutput) else y.dense()
         xf = x.to(w.dtype).permute(0, 3, 1, 2)
         if isinstance(node, Conv2d):
-            y = F.conv2d(xf, w, None, node.stride, node.padding, node.dilation, node.groups)
+            y = F.conv2d(xf, w, None, node.stride, pad, node.dilation, node.groups)
         else:
             y = F.conv_transpose2d(xf, w, None, node.stride, node.padding,
                                    node.output_padding, node.groups, node.dilation)
         y = y.permute(0, 2, 3, 1)
         return (y if m == "f32" else y.to(self.out_dtype)).contiguous()
 
-    def _intmm_conv(self, x, w, ho, wo):
+    def _intmm_conv(self, x, w, pad):
         node = self.node
         B, H, W, C = x.shape
         if isinstance(node, ConvTranspose2d):
@@ -287,7 +290,9 @@ class GroupKernel:
             y = torch._int_mm(x.reshape(-1, C), w)
             return PhaseOutput(y.view(B, H, W, -1), kh, kw)
         kh, kw = node.weight_mant.shape[2:]
-        (sh, sw), (ph, pw), (dh, dw) = node.stride, node.padding, node.dilation
+        (sh, sw), (ph, pw), (dh, dw) = node.stride, pad, node.dilation
+        ho = (H + 2 * ph - dh * (kh - 1) - 1) // sh + 1
+        wo = (W + 2 * pw - dw * (kw - 1) - 1) // sw + 1
         if (kh, kw, sh, sw, ph, pw) == (1, 1, 1, 1, 0, 0):
             cols = x.reshape(-1, C)
         else:
@@ -298,6 +303,40 @@ class GroupKernel:
             cols = torch.stack(taps, dim=3).reshape(B * ho * wo, kh * kw * C)
             del taps, xp
         return torch._int_mm(cols, w).view(B, ho, wo, -1)
+
+    # bands of output rows (the layer-at-a-time run computes a population band by band) -----
+    def row_step(self) -> int | None:
+        """Output rows a band of :meth:`rows` must be a multiple of (a stride-equals-kernel
+        transposed convolution: its kernel height), or None when this group cannot compute a
+        band of rows on its own (``Linear``, other transposed convolutions)."""
+        node = self.node
+        if isinstance(node, (Conv2d, SumPool2d, AvgPool2d)):
+            return 1
+        if self._stride_is_kernel():
+            return int(node.weight_mant.shape[2])
+        return None
+
+    def rows(self, x: torch.Tensor, r0: int, r1: int):
+        """Output rows ``[r0, r1)`` of the group (all of ``x``'s batch), equal to rows
+        ``[r0, r1)`` of :meth:`__call__` (``raw``): the input rows they read, with the
+        vertical zero padding made explicit. ``x``: the whole source, channels-last."""
+        node = self.node
+        if isinstance(node, ConvTranspose2d):        # stride == kernel: one input row each
+            kh = int(node.weight_mant.shape[2])
+            return self(x[:, r0 // kh:r1 // kh], raw=True)
+        if isinstance(node, Conv2d):
+            kh, dh = int(node.weight_mant.shape[2]), int(node.dilation[0])
+        else:
+            kh, dh = int(node.kernel_size[0]), 1
+        sh, (ph, pw) = int(node.stride[0]), node.padding
+        H = x.shape[1]
+        i0 = r0 * sh - ph
+        i1 = (r1 - 1) * sh - ph + dh * (kh - 1) + 1
+        xi = x[:, max(i0, 0):min(i1, H)]
+        top, bottom = max(0, -i0), max(0, i1 - H)
+        if top or bottom:
+            xi = F.pad(xi, (0, 0, 0, 0, top, bottom))
+        return self(xi.contiguous(), raw=True, padding=(0, pw))
 
     def events(self, pix_count: torch.Tensor) -> int:
         """Synapses driven this step, from the per-pixel spike counts (summed over batch and
@@ -369,6 +408,20 @@ def _as_input(a, steps: int):
     return a.reshape(steps, -1), 1, 1
 
 
+def _ranges(n: int, parts: int, min_size: int = 1) -> list[tuple[int, int]]:
+    """``[0, n)`` as at most ``parts`` contiguous ranges of near-equal size (each at least
+    ``min_size`` long, except a shorter whole)."""
+    k = max(1, min(parts, n // max(1, min_size)))
+    cuts = [n * i // k for i in range(k + 1)]
+    return [(a, b) for a, b in zip(cuts, cuts[1:]) if b > a] or [(0, n)]
+
+
+def _mat(a: torch.Tensor, rows: int) -> np.ndarray:
+    """``a`` as a ``[rows, -1]`` numpy view of the same memory (torch's ``view`` raises rather
+    than copy: the kernels write into it)."""
+    return a.view(rows, -1).numpy()
+
+
 def _dense_step(y, kh, kw, t, shp) -> torch.Tensor:
     """Step ``t`` (or the only step) of a 2-D input as a dense int64 ``shp`` tensor."""
     row = y[t if y.shape[0] > 1 else 0]
@@ -382,6 +435,7 @@ def _dense_step(y, kh, kw, t, shp) -> torch.Tensor:
 NEURON_KERNELS = ("auto", "numba", "torch")
 PLAIN_DIRECT = 3                    # group outputs the plain neuron kernel reads in place
 STEP_BUDGET_BYTES = 256 * 2 ** 20   # layer-at-a-time: working set of one population's chunk
+BAND_BYTES = 8 * 2 ** 20            # layer-at-a-time: synapse outputs of one band of rows
 
 
 class FastSimulator:
@@ -427,6 +481,7 @@ class FastSimulator:
                                  "times slower")
         self.fixed_threads = threads
         self.threads = threads or torch.get_num_threads()
+        self._pool = None
         self.params = {}
         for n, p in net.pops.items():
             q = p.q
@@ -497,58 +552,70 @@ class FastSimulator:
             return self._update_numba(n, inputs, st, s_out, vmem)
         return self._update_torch(n, inputs, st, s_out, vmem)
 
-    def _update_numba(self, n, inputs, st, s_out, vmem):
+    def _update_numba(self, n, inputs, st, s_out, vmem, rows: int | None = None,
+                      split: bool = True):
+        """:meth:`_update` with the numba kernels; ``rows``: ``st``, ``s_out``, ``vmem`` and
+        the inputs hold a band of that many rows of one frame (see :meth:`_run_bands`).
+        ``split``: the pixels are divided among the simulator's threads (one serial kernel call
+        per thread on its own pixel range); a band is one call (the bands run in parallel)."""
         p, prm = self.net.pops[n], self.params[n]
         C = p.shape[0]
         v = st["v"]
         nel = v.numel()
         npix, Tc = nel // C, s_out.shape[0]
         hout, wout = (p.shape[1], p.shape[2]) if len(p.shape) == 3 else (1, 1)
+        if rows is not None:
+            hout = rows
         keep_u = prm["fu"] != 0
         if keep_u and st["u"] is None:
             st["u"] = torch.zeros_like(v)
         u = st["u"].numpy().reshape(-1) if keep_u else np.zeros(1, np.int32)
         s0 = st["s"].numpy().reshape(-1) if st["s"] is not None else np.zeros(nel, np.int8)
         pix = np.empty((Tc, npix), np.int32)
-        stats = np.zeros(3, np.int64)
         if not inputs:
             inputs = [(torch.zeros((1, nel), dtype=torch.int32), 1, 1, 0)]
-        if not keep_u and vmem is None:
-            # up to PLAIN_DIRECT groups read in place; any more summed into acc first
-            direct, rest = inputs[:PLAIN_DIRECT], inputs[PLAIN_DIRECT:]
-            acc = self._accumulate(rest, Tc, nel, hout, wout, C)
-            xs = [y.numpy() for y, _, _, _ in direct]
+        vn, so = v.numpy().reshape(-1), _mat(s_out, Tc)
+        plain = not keep_u and vmem is None
+        # the plain kernel reads up to PLAIN_DIRECT groups in place, the other one; any more
+        # are summed (shifted) into acc first, range by range
+        direct, rest = (inputs[:PLAIN_DIRECT], inputs[PLAIN_DIRECT:]) if plain \
+            else (inputs[:1], inputs[1:])
+        acc = np.empty((Tc, nel), np.int64) if rest else np.zeros((1, 1), np.int64)
+        xs = [y.numpy() for y, _, _, _ in direct]
+        if plain:
             geo = np.array([(kh, kw, e) for _, kh, kw, e in direct]
                            + [(1, 1, 0)] * (PLAIN_DIRECT - len(direct)), np.int64)
             xs += [xs[0]] * (PLAIN_DIRECT - len(xs))
-            lif_kernel.lif_steps_plain(
-                xs[0], xs[1], xs[2], geo, len(direct), acc, bool(rest), hout, wout, C,
-                v.numpy().reshape(-1), s0, prm["subtract"], prm["zero"], prm["theta_l"],
-                prm["bias_l"], prm["fv"], s_out.numpy().reshape(Tc, nel), pix, stats)
-        else:
-            prim, kh, kw, exp = inputs[0]
-            rest = inputs[1:]
-            acc = self._accumulate(rest, Tc, nel, hout, wout, C)
-            vm = vmem.numpy().reshape(Tc, nel) if vmem is not None \
-                else np.zeros((1, 1), np.int32)
-            lif_kernel.lif_steps(
-                prim.numpy(), kh, kw, exp, acc, bool(rest), hout, wout, C,
-                v.numpy().reshape(-1), u, prm["fu"], s0, prm["subtract"], prm["zero"],
-                prm["theta"], prm["bias"], prm["fv"], s_out.numpy().reshape(Tc, nel), vm,
-                vmem is not None, pix, stats)
+        vm = _mat(vmem, Tc) if vmem is not None else np.zeros((1, 1), np.int32)
+
+        def part(p0, p1):
+            stats = np.zeros(3, np.int64)
+            for k, (y, kh, kw, e) in enumerate(rest):
+                lif_kernel.accumulate(acc, y.numpy(), kh, kw, e, hout, wout, C, k == 0, p0, p1)
+            if plain:
+                lif_kernel.lif_steps_plain(
+                    xs[0], xs[1], xs[2], geo, len(direct), acc, bool(rest), hout, wout, C, vn,
+                    s0, prm["subtract"], prm["zero"], prm["theta_l"], prm["bias_l"],
+                    prm["fv"], so, pix, stats, p0, p1)
+            else:
+                _, kh, kw, exp = direct[0]
+                lif_kernel.lif_steps(
+                    xs[0], kh, kw, exp, acc, bool(rest), hout, wout, C, vn, u, prm["fu"], s0,
+                    prm["subtract"], prm["zero"], prm["theta"], prm["bias"], prm["fv"], so,
+                    vm, vmem is not None, pix, stats, p0, p1)
+            return stats
+
+        ranges = _ranges(npix, self.threads if split else 1, max(1, lif_kernel.CHUNK // C))
+        stats = sum(self._parallel(part, ranges))
         st["s"] = s_out[-1]
         return torch.from_numpy(pix), int(stats[0]), int(stats[1]), int(stats[2])
 
-    @staticmethod
-    def _accumulate(inputs, Tc, nel, hout, wout, C):
-        """``sum shift(y, exp)`` of ``inputs`` as int64 ``[Tc, nel]`` (``[1, 1]`` when
-        empty)."""
-        if not inputs:
-            return np.zeros((1, 1), np.int64)
-        acc = np.empty((Tc, nel), np.int64)
-        for k, (y, kh, kw, e) in enumerate(inputs):
-            lif_kernel.accumulate(acc, y.numpy(), kh, kw, e, hout, wout, C, k == 0)
-        return acc
+    def _parallel(self, fn, items) -> list:
+        """``[fn(*item) for item in items]``, on the simulator's thread pool when it has more
+        than one thread (the kernels release the GIL) and there is more than one item."""
+        if self._pool is None or len(items) < 2:
+            return [fn(*it) for it in items]
+        return list(self._pool.map(lambda it: fn(*it), items))
 
     def _update_torch(self, n, inputs, st, s_out, vmem):
         p, prm = self.net.pops[n], self.params[n]
@@ -651,18 +718,20 @@ class FastSimulator:
                   "groups": {g: {"events": 0, "steps_active": 0} for g in net.groups}}
         trains = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.uint8) for n in keep}
         vmems = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.int32) for n in rec}
-        old_threads, old_torch = lif_kernel.get_threads(), torch.get_num_threads()
+        old_torch = torch.get_num_threads()
         self.threads = self.fixed_threads or choose_threads(old_torch)
-        lif_kernel.set_threads(self.threads)
         if self.threads != old_torch:
             torch.set_num_threads(self.threads)
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         try:
             if schedule == "aligned" and self.layered and self.feedforward():
                 self._run_layers(q, steps, trains, vmems, counts, progress)
             else:
                 self._run_steps(q, schedule, lag, steps, trains, vmems, counts, progress)
         finally:
-            lif_kernel.set_threads(old_threads)
+            if self._pool is not None:
+                self._pool.shutdown()
+                self._pool = None
             if torch.get_num_threads() != old_torch:
                 torch.set_num_threads(old_torch)
         res = SimResult(schedule=schedule, steps=steps, timesteps=timesteps, latency=latency,
@@ -695,6 +764,129 @@ class FastSimulator:
                 per_step += kh * kw * k.g.in_shape[0] * int(np.prod(k.g.out_shape[1:]))
         return int(max(1, min(steps, STEP_BUDGET_BYTES // max(1, B * per_step))))
 
+    def _band(self, n, B, steps) -> tuple[int, int] | None:
+        """``(rows, steps)`` per band of population ``n`` in the layer-at-a-time run (its
+        synapse outputs for that many rows and steps stay within ``BAND_BYTES``, so the neuron
+        update reads them from cache), or None when the population runs whole: a 1-D
+        population, the torch neuron update, or a group that cannot compute a band of rows."""
+        p = self.net.pops[n]
+        if len(p.shape) != 3 or not self._numba_ok(n) or not p.groups:
+            return None
+        C, H, W = p.shape
+        step, row_bytes = 1, 0
+        for gname in p.groups:
+            k, g = self.kernels[gname], self.net.groups[gname]
+            if not g.graded:
+                rs = k.row_step()
+                if rs is None:
+                    return None
+                step = step * rs // math.gcd(step, rs)
+                row_bytes += W * C * 4
+                if k.method == "intmm" and isinstance(k.node, Conv2d):
+                    kh, kw = k.node.weight_mant.shape[2:]
+                    row_bytes += kh * kw * k.g.in_shape[0] * W
+        row_bytes = max(1, row_bytes * B)
+        tc = int(max(1, min(steps, BAND_BYTES // (step * row_bytes))))
+        rows = max(step, BAND_BYTES // (tc * row_bytes) // step * step)
+        per_thread = -(-H // max(1, self.threads * step)) * step   # a band for every thread
+        return int(min(rows, per_thread)), tc
+
+    def _run_bands(self, n, band, spikes, pixsum, const, const_events, st, S, vm_all, counts):
+        """Population ``n`` over all steps, ``band = (rows, tc)``: band of ``rows`` output
+        rows by band, ``tc`` steps at a time. Each band computes its rows of every group
+        (:meth:`GroupKernel.rows`, one oneDNN thread) and at once the neuron update of those
+        rows, so the synapse outputs are read from cache; the bands are independent and run
+        on the simulator's threads. Same integer operations as the whole population at once.
+        Returns the spikes per step and pixel ``[steps, H, W]`` (summed over the batch)."""
+        net, p = self.net, self.net.pops[n]
+        rows, tc = band
+        C, H, W = p.shape
+        steps, B = S.shape[0], S.shape[1]
+        for gname in p.groups:
+            g, c = net.groups[gname], counts["groups"][gname]
+            ev = [const_events[gname]] * steps if g.graded else \
+                [self.kernels[gname].events(pixsum[g.src][t]) for t in range(steps)]
+            c["events"] += sum(ev)
+            c["steps_active"] += sum(int(e > 0) for e in ev)
+        if self.params[n]["fu"] != 0 and st["u"] is None:
+            st["u"] = torch.zeros_like(st["v"])
+        pix_all = torch.zeros((steps, H, W), dtype=torch.int64)
+        tot = np.zeros(3, np.int64)
+
+        def one_band(t0, t1, src, r0, r1):
+            Tc = t1 - t0
+            outs = {gname: self.kernels[gname].rows(x, r0, r1) for gname, x in src.items()}
+            res = np.zeros(3, np.int64)
+            for b in range(B):
+                inputs = []
+                for gname in p.groups:
+                    g = net.groups[gname]
+                    if g.graded:
+                        inputs.append((const[gname][b, r0:r1].reshape(1, -1), 1, 1, g.exp))
+                        continue
+                    y = outs[gname]
+                    if isinstance(y, PhaseOutput):
+                        inputs.append((y.y.view(Tc, B, -1)[:, b], y.kh, y.kw, g.exp))
+                    else:
+                        inputs.append((y.view(Tc, B, -1)[:, b], 1, 1, g.exp))
+                part = {"v": st["v"][b, r0:r1],
+                        "u": None if st["u"] is None else st["u"][b, r0:r1],
+                        "s": S[t0 - 1, b, r0:r1] if t0 else None}
+                vm = vm_all[t0:t1, b, r0:r1] if vm_all is not None else None
+                pix, *c = self._update_numba(n, inputs, part, S[t0:t1, b, r0:r1], vm,
+                                             rows=r1 - r0, split=False)
+                pix_all[t0:t1, r0:r1] += pix.view(Tc, r1 - r0, W)
+                res += c
+            return res
+
+        torch.set_num_threads(1)          # one oneDNN thread per band
+        try:
+            for t0 in range(0, steps, tc):
+                t1 = min(steps, t0 + tc)
+                src = {}
+                for gname in p.groups:
+                    g = net.groups[gname]
+                    if not g.graded:
+                        a = spikes[g.src][t0:t1]
+                        src[gname] = a.reshape((-1,) + tuple(a.shape[2:]))
+                bands = [(t0, t1, src, r0, min(H, r0 + rows)) for r0 in range(0, H, rows)]
+                tot += sum(self._parallel(one_band, bands))
+        finally:
+            torch.set_num_threads(self.threads)
+        self._count(counts, n, *(int(v) for v in tot), steps * st["v"].numel())
+        return pix_all
+
+    def _run_chunks(self, n, tc, spikes, pixsum, const, const_events, st, S, vm_all, counts):
+        """Population ``n`` over all steps, ``tc`` steps at a time, each synapse group's
+        steps as one call over the whole population. Returns the spikes per step and pixel
+        (summed over the batch)."""
+        net, p = self.net, self.net.pops[n]
+        steps = S.shape[0]
+        pix_all = []
+        for t0 in range(0, steps, tc):
+            t1 = min(steps, t0 + tc)
+            inputs = []
+            for gname in p.groups:
+                g = net.groups[gname]
+                c = counts["groups"][gname]
+                if g.graded:
+                    inputs.append((*_as_input(const[gname], 1), g.exp))
+                    ev = [const_events[gname]] * (t1 - t0)
+                else:
+                    kern = self.kernels[gname]
+                    src = spikes[g.src][t0:t1]
+                    x = src.reshape((-1,) + tuple(src.shape[2:]))
+                    inputs.append((*_as_input(kern(x, raw=True), t1 - t0), g.exp))
+                    ev = [kern.events(pixsum[g.src][t]) for t in range(t0, t1)]
+                c["events"] += sum(ev)
+                c["steps_active"] += sum(int(e > 0) for e in ev)
+            vm = vm_all[t0:t1] if vm_all is not None else None
+            pix, sp, sat, wr = self._update(n, inputs, st, S[t0:t1], vm)
+            del inputs
+            self._count(counts, n, sp, sat, wr, (t1 - t0) * st["v"].numel())
+            pix_all.append(self._pix_sum(pix, tuple(S.shape[1:-1])))
+        return torch.cat(pix_all)
+
     def _run_layers(self, q, steps, trains, vmems, counts, progress):
         """Aligned schedule, feed-forward network: every population over all steps in turn
         (in chunks of :meth:`_chunk` steps); a source's spikes (int8 ``[steps, B, ...]``
@@ -715,31 +907,10 @@ class FastSimulator:
             st = self._new_state(shp)
             S = torch.empty((steps,) + shp, dtype=torch.int8)
             vm_all = torch.empty((steps,) + shp, dtype=torch.int32) if n in vmems else None
-            pix_all = []
-            tc = self._chunk(n, B, steps)
-            for t0 in range(0, steps, tc):
-                t1 = min(steps, t0 + tc)
-                inputs = []
-                for gname in p.groups:
-                    g = net.groups[gname]
-                    c = counts["groups"][gname]
-                    if g.graded:
-                        inputs.append((*_as_input(const[gname], 1), g.exp))
-                        ev = [const_events[gname]] * (t1 - t0)
-                    else:
-                        kern = self.kernels[gname]
-                        src = spikes[g.src][t0:t1]
-                        x = src.reshape((-1,) + tuple(src.shape[2:]))
-                        inputs.append((*_as_input(kern(x, raw=True), t1 - t0), g.exp))
-                        ev = [kern.events(pixsum[g.src][t]) for t in range(t0, t1)]
-                    c["events"] += sum(ev)
-                    c["steps_active"] += sum(int(e > 0) for e in ev)
-                vm = vm_all[t0:t1] if vm_all is not None else None
-                pix, sp, sat, wr = self._update(n, inputs, st, S[t0:t1], vm)
-                del inputs
-                self._count(counts, n, sp, sat, wr, (t1 - t0) * st["v"].numel())
-                pix_all.append(self._pix_sum(pix, shp[:-1]))
-            pixsum[n] = torch.cat(pix_all)
+            band = self._band(n, B, steps)
+            run = self._run_bands if band is not None else self._run_chunks
+            pixsum[n] = run(n, band or self._chunk(n, B, steps), spikes, pixsum, const,
+                            const_events, st, S, vm_all, counts)
             if n in trains:
                 trains[n][:] = self._to_ir(S)
             if vm_all is not None:

@@ -27,7 +27,7 @@ import numpy as np
 
 try:
     import numba
-    from numba import njit, prange
+    from numba import njit
 except ImportError:          # the torch-ops neuron update is used instead (a report warning)
     numba = None
 
@@ -37,12 +37,14 @@ MASK = (1 << 24) - 1
 
 
 def _kernel(f):
-    """``@njit(parallel=True, cache=True)``; without a writable cache location (numba raises
-    RuntimeError when it finds none) the kernel is compiled per process instead."""
+    """``@njit(cache=True, nogil=True)``: serial and releasing the GIL, so that the simulator
+    runs one call per thread of its own pool on disjoint pixel ranges (no barrier between a
+    numba and a oneDNN thread team, see :mod:`.threads`). Without a writable cache location
+    (numba raises RuntimeError when it finds none) the kernel is compiled per process."""
     try:
-        return njit(parallel=True, cache=True, nogil=True)(f)
+        return njit(cache=True, nogil=True)(f)
     except RuntimeError:
-        return njit(parallel=True, nogil=True)(f)
+        return njit(nogil=True)(f)
 
 
 if numba is not None:
@@ -62,14 +64,13 @@ if numba is not None:
         return ((((b * hin + oh // kh) * win + ow // kw) * kh + oh % kh) * kw + ow % kw) * C
 
     @_kernel
-    def accumulate(acc, src, kh, kw, exp, hout, wout, C, init):
+    def accumulate(acc, src, kh, kw, exp, hout, wout, C, init, p0, p1):
         """``acc[t, p*C + c] (+)= shift(src[t or 0, offset(p) + c], exp)`` over all steps and
-        pixels (``init``: overwrite instead of add)."""
+        the pixels ``p0 <= p < p1`` (``init``: overwrite instead of add)."""
         T = acc.shape[0]
-        npix = acc.shape[1] // C
         hw = hout * wout
         hin, win = hout // kh, wout // kw
-        for p in prange(npix):
+        for p in range(p0, p1):
             po = _offset(p, hw, wout, hin, win, kh, kw, C)
             base = p * C
             for t in range(T):
@@ -84,20 +85,20 @@ if numba is not None:
 
     @_kernel
     def lif_steps(prim, kh, kw, exp, acc, has_acc, hout, wout, C, v, u, fu, s0, subtract,
-                  zero_reset, theta, bias, fv, s_out, vmem, rec_vmem, pix, stats):
+                  zero_reset, theta, bias, fv, s_out, vmem, rec_vmem, pix, stats, p0, p1):
         """Update ``v`` (int32 ``[npix*C]``, in place) and ``u`` (int32, in place, used when
-        ``fu != 0``) for ``s_out.shape[0]`` steps; ``s0`` (int8 ``[npix*C]``) holds the spikes
-        of the step before the first. Writes ``s_out`` (int8 ``[Tc, npix*C]``), ``vmem``
-        (pre-reset ``v``, int32 ``[Tc, npix*C]``, when ``rec_vmem``), ``pix`` (spikes per pixel
-        and step, int32 ``[Tc, npix]``) and adds spikes, saturations, wraps to ``stats``."""
+        ``fu != 0``) of the pixels ``p0 <= p < p1`` for ``s_out.shape[0]`` steps; ``s0`` (int8
+        ``[npix*C]``) holds the spikes of the step before the first. Writes ``s_out`` (int8
+        ``[Tc, npix*C]``), ``vmem`` (pre-reset ``v``, int32 ``[Tc, npix*C]``, when
+        ``rec_vmem``), ``pix`` (spikes per pixel and step, int32 ``[Tc, npix]``) and adds
+        spikes, saturations, wraps to ``stats``."""
         T = s_out.shape[0]
-        npix = v.shape[0] // C
         hw = hout * wout
         hin, win = hout // kh, wout // kw
         n_sp = 0
         n_sat = 0
         n_wrap = 0
-        for p in prange(npix):
+        for p in range(p0, p1):
             po = _offset(p, hw, wout, hin, win, kh, kw, C)
             base = p * C
             lsp = 0
@@ -172,27 +173,26 @@ if numba is not None:
 
     @_kernel
     def lif_steps_plain(x0, x1, x2, geo, ng, acc, has_acc, hout, wout, C, v, s0, subtract,
-                        zero_reset, theta_l, bias_l, fv, s_out, pix, stats):
+                        zero_reset, theta_l, bias_l, fv, s_out, pix, stats, p0, p1):
         """:func:`lif_steps` without ``u`` state (``du = 4095``) and without readout, reading
         up to three group outputs ``x0, x1, x2`` directly (``ng`` of them; ``geo[g]`` =
         ``(kh, kw, exp)``; more groups arrive summed in ``acc``), in branch-free loops over
         chunks of whole pixels (``theta_l``, ``bias_l``: the channel parameters tiled to the
         chunk length ``L``, a multiple of ``C``); ``v`` of a chunk stays in cache over all
-        steps. Same integer operations, same results."""
+        steps. Pixels ``p0 <= p < p1``. Same integer operations, same results."""
         T = s_out.shape[0]
-        npix = v.shape[0] // C
         L = theta_l.shape[0]
         P = L // C
-        nchunks = (npix + P - 1) // P
+        nchunks = (p1 - p0 + P - 1) // P
         sub = 1 if subtract else 0
         keep = 0 if zero_reset else 1
         n_sp = 0
         n_sat = 0
         n_wrap = 0
-        for k in prange(nchunks):
-            p0 = k * P
-            npk = min(P, npix - p0)
-            base = p0 * C
+        for k in range(nchunks):
+            q0 = p0 + k * P
+            npk = min(P, p1 - q0)
+            base = q0 * C
             m = npk * C
             a = np.zeros(m, np.int64)
             lsp = 0
@@ -200,13 +200,13 @@ if numba is not None:
             lwrap = 0
             for t in range(T):
                 if ng > 0:
-                    _gather(a, x0, t, geo[0, 0], geo[0, 1], geo[0, 2], p0, npk, C, hout,
+                    _gather(a, x0, t, geo[0, 0], geo[0, 1], geo[0, 2], q0, npk, C, hout,
                             wout, True)
                 if ng > 1:
-                    _gather(a, x1, t, geo[1, 0], geo[1, 1], geo[1, 2], p0, npk, C, hout,
+                    _gather(a, x1, t, geo[1, 0], geo[1, 1], geo[1, 2], q0, npk, C, hout,
                             wout, False)
                 if ng > 2:
-                    _gather(a, x2, t, geo[2, 0], geo[2, 1], geo[2, 2], p0, npk, C, hout,
+                    _gather(a, x2, t, geo[2, 0], geo[2, 1], geo[2, 2], q0, npk, C, hout,
                             wout, False)
                 if has_acc:
                     ac = acc[t, base:base + m]
@@ -233,7 +233,7 @@ if numba is not None:
                     cnt = 0
                     for c in range(C):
                         cnt += so[j * C + c]
-                    pix[t, p0 + j] = cnt
+                    pix[t, q0 + j] = cnt
                     lsp += cnt
             n_sp += lsp
             n_sat += lsat
@@ -257,12 +257,4 @@ def available() -> bool:
     return numba is not None
 
 
-def get_threads() -> int:
-    """Threads the kernel calls use now (1 without numba)."""
-    return numba.get_num_threads() if numba is not None else 1
 
-
-def set_threads(n: int) -> None:
-    """Threads of the next kernel calls (numba's per-thread setting)."""
-    if numba is not None:
-        numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
