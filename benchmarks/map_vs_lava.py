@@ -88,7 +88,7 @@ class Builder:
                                          Axis(h, 1, h), Axis(w, 1, w)))
 
     def network(self) -> Network:
-        return Network(pops=self.pops, outputs=[self.last], source="lowered")
+        return Network(pops=self.pops, outputs=[self.last])
 
 
 def _pilotnet(with_input: bool) -> Network:

@@ -2,8 +2,9 @@
 from a lowered, quantized IR graph (the last step of the shared pipeline).
 
 Every integer consumer takes it: both simulator engines (``backends/loihi2_sim``), the ONNX
-export and the bundle writer; none of them re-parses the graph. (The loihi2 mapper still
-builds its own geometric view, ``backends/loihi2_map/network.py``.)
+export, the bundle writer and the loihi2 mapper (which derives its tiling view,
+``backends/loihi2_map/network.py``, from it); none of them re-parses the graph.
+:func:`at_input_shape` gives the same network for another frame size (the ``--fit`` search).
 
 Contract of the lowered graph (``nircompile.passes``): only ``Input``, ``Output``, ``LIF``,
 synapse nodes (``Conv2d``, ``ConvTranspose2d``, ``Linear``, ``SumPool2d``, ``AvgPool2d``) and
@@ -18,6 +19,7 @@ that breaks it.
 
 from __future__ import annotations
 
+import copy
 import re
 from dataclasses import dataclass, field
 
@@ -253,6 +255,20 @@ def build_network(graph: Graph) -> Network:
     return Network(graph=graph, input=inp, input_shape=shapes[inp], encoding_bits=int(bits),
                    pops=pops, groups=groups, outputs=outputs,
                    blocks=dict(graph.meta.get("blocks") or {}))
+
+
+def at_input_shape(net: Network, shape) -> Network:
+    """The lowered network of ``net.graph`` fed frames of per-sample ``shape`` instead (a
+    convolutional network runs unchanged on another frame size). Shapes are re-inferred by
+    :func:`build_network` on a graph that shares every node except the Input with
+    ``net.graph`` (no array is copied; ``net`` is unchanged). A layer that cannot take the
+    shape (a Linear whose flattened input changes size) raises
+    :class:`nircompile.ir.graph.GraphError`."""
+    g = Graph(net.graph.g.copy(), dict(net.graph.meta))
+    inp = copy.copy(net.graph.node(net.input))
+    inp.shape = tuple(int(v) for v in shape)
+    g.g.nodes[net.input]["node"] = inp
+    return build_network(g)
 
 
 def group_bound(g: Group, bits: int) -> int:

@@ -4,6 +4,8 @@ import json
 
 import numpy as np
 import pytest
+import torch
+from helpers.mapping import lower
 
 from nircompile.backends.loihi2_map import fit as fitmod, target
 from nircompile.context import RunContext
@@ -20,18 +22,13 @@ def _ctx(tmp_path, name, **kw):
     g.meta["source"] = {"kwargs": {"width": 0.125, "input_size": 32}}
     opts = CompileOptions(target="loihi2", profile=kw.get("profile", "loihi2"),
                           fit=kw.get("fit"), strict=True, json=True)
-    return RunContext(options=opts, graph=g, module=model, x=np.zeros((1, 11, 32, 32), np.float32),
+    x = np.random.default_rng(0).random((1, 11, 32, 32), dtype=np.float32)
+    return RunContext(options=opts, graph=g, module=model, x=x,
                       timesteps=13, out=OutputDir(tmp_path / name), console=None,
                       family=family_of(model, g))
 
 
-@pytest.fixture
-def float_only(monkeypatch):
-    # the passes pipeline is exercised by its own tests; here the float graph keeps it fast
-    monkeypatch.setattr(target, "_lowered", lambda ctx: (ctx.graph, False))
-
-
-def test_run_writes_artifacts(tmp_path, float_only):
+def test_run_writes_artifacts(tmp_path):
     files = []
     for name in ("r1", "r2"):
         ctx = _ctx(tmp_path, name)
@@ -55,7 +52,7 @@ def test_run_writes_artifacts(tmp_path, float_only):
     json.dumps(sec)  # JSON-serialisable
 
 
-def test_fit_search(tmp_path, float_only, monkeypatch):
+def test_fit_search(tmp_path, monkeypatch):
     monkeypatch.setattr(fitmod, "WIDTHS", (0.125, 0.25))
     ctx = _ctx(tmp_path, "fit", fit="oheo-gulch")
     monkeypatch.setattr(fitmod.fit, "__defaults__", ((0.125, 0.25), 256, 60.0))
@@ -65,33 +62,37 @@ def test_fit_search(tmp_path, float_only, monkeypatch):
     rows = {r["width"]: r for r in f["search"]}
     assert rows[0.125]["max_input_size"] >= rows[0.25]["max_input_size"] >= 16
     assert rows[0.125]["cores"] <= 120
-    # the next size up does not fit
-    from nircompile.frontends.snntorch_fx import trace
-    from nircompile.examples.bev_detector.model import SpikingBEVDetector
-    g = trace(SpikingBEVDetector(width=0.25, input_size=64), (11, 64, 64))
+    # the next size up does not fit (the same lowered family member at that frame size)
     from nircompile.backends.loihi2_map import profile
-    c = fitmod.cores_for(g, profile.load("loihi2"), rows[0.25]["max_input_size"] + 16)
+    net = fitmod.lower_member(ctx.family.graph(0.25, fitmod.BUILD_SIZE), ctx.options, 13)
+    assert net.input_shape == (11, 64, 64)
+    c = fitmod.cores_for(net, profile.load("loihi2"), rows[0.25]["max_input_size"] + 16)
     assert c is None or c > 120
 
 
-def test_unknown_fit_system(tmp_path, float_only):
+def test_unknown_fit_system(tmp_path):
     from nircompile.errors import UserError
     with pytest.raises(UserError, match="not a system"):
         target.run(_ctx(tmp_path, "bad", fit="no-such-board"))
 
 
 def test_full_width_detector_within_target_of_bound():
-    """Issue target on the full-width detector (55,417,600 neurons, 320 x 320): the project's
-    own partitioner (profile loihi2-optimistic, hardware limits) respects every limit and its
+    """Issue target on the full-width detector (55,417,600 neurons, 320 x 320), compiled by the
+    shared pipeline into the lowered network that ``nircompile FULL.pt --target loihi2
+    --profile loihi2-optimistic`` maps (calibrated on a small crop: the mapping reads only
+    geometry): the project's own partitioner (hardware limits) respects every limit and its
     cores are within 1.25x of the demand-sum lower bound (measured: 6,850 against 6,769,
-    docs/mapping.md); Lava's compiler is predicted to need more (the same mapping carries
-    that prediction). Wall time is not asserted."""
-    from nircompile.backends.loihi2_map import mapper, network, profile
+    docs/mapping.md); Lava's compiler is predicted to need more (21,470 cores, the same
+    mapping carries that prediction). Wall time is not asserted."""
+    from nircompile.backends.loihi2_map import mapper, profile
     from nircompile.examples.bev_detector.model import SpikingBEVDetector
     from nircompile.frontends.snntorch_fx import trace
-    net = network.from_graph(trace(SpikingBEVDetector().eval(), (11, 320, 320)))
-    assert sum(p.neurons for p in net.mapped()) == 55_417_600
+    torch.manual_seed(0)
+    net = lower(trace(SpikingBEVDetector().eval(), (11, 320, 320)), timesteps=13,
+                profile="loihi2-optimistic")
+    assert sum(int(np.prod(p.shape)) for p in net.pops.values()) == 55_417_600
     m = mapper.map_network(net, profile.load("loihi2-optimistic"), {}, "hala-point", 13)
     assert m.basis == "search" and mapper.check_limits(m) == []
     assert m.lower_bound_cores_unsplit <= m.n_cores <= 1.25 * m.lower_bound_cores_unsplit
     assert m.own_best_cores == m.n_cores < m.lava_cores
+    assert (m.n_cores, m.lower_bound_cores_unsplit, m.lava_cores) == (6_850, 6_769, 21_470)

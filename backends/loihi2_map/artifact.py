@@ -24,9 +24,11 @@ import json
 
 import numpy as np
 
+from nircompile.geometry import Axis, tap_matrix
+
 from .cost import POPULATION_KINDS, RESOURCES
 from .lava import budgets as lava_budgets
-from .network import Axis, Group, tap_matrix
+from .network import Group
 
 FORMAT = "nircompile-loihi2-mapping/1"
 

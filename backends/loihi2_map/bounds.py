@@ -25,9 +25,11 @@ import itertools
 
 import numpy as np
 
+from nircompile.geometry import Axis, tap_matrix
+
 from .cost import RESOURCES, axon_channels, coupled_lower_bound, entry_bits, max_channel_block
 from .fanin import part_ranges
-from .network import Axis, Group, Network, Population, tap_matrix
+from .network import Group, Network, Population
 
 WEIGHTED = ("neurons", "input_axons", "synapse_bits", "output_axons")
 

@@ -35,7 +35,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from .network import Axis, Group, Population, tap_matrix
+from nircompile.geometry import Axis, tap_matrix
+
+from .network import Group, Population
 
 RESOURCES = ("neurons", "input_axons", "output_axons", "synapse_bits", "memory_bits")
 

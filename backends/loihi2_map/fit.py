@@ -4,47 +4,69 @@ For a model family (``ctx.family``, handed over by the CLI: an object whose
 ``graph(width, input_size)`` gives the traced graph of a family member, see
 ``frontends/family.py``): for each width multiplier of :data:`WIDTHS` the largest input size
 (a multiple of :data:`SIZE_STEP`) whose mapping fits, by bisection (core count grows with
-input size). A width's network is built once; other sizes re-infer shapes from the same layers
-(mapping needs shapes, not weights).
-Otherwise (a fixed model): the chips the mapping needs and whether the system holds them.
-The fit search maps the traced stages (float graph) with the profile's partitioner, like the
-target: ``lava`` (the default ``loihi2``: what Lava's compiler is predicted to use) or
-``search`` (this project's partitioner with fan-in relays at the hardware limits).
+input size). Each width's member is lowered once by the shared pipeline
+(:func:`lower_member`) at :data:`BUILD_SIZE`; other sizes are the same lowered network at
+another frame size (:func:`nircompile.lowered.at_input_shape`: mapping needs shapes, not
+weights). Otherwise (a fixed model): the chips the mapping needs and whether the system holds
+them. The fit search maps with the profile's partitioner, like the target: ``lava`` (the
+default ``loihi2``: what Lava's compiler is predicted to use) or ``search`` (this project's
+partitioner with fan-in relays at the hardware limits).
 """
 
 from __future__ import annotations
 
 import time
 
+import numpy as np
+
+from nircompile.lowered import Network as Lowered, at_input_shape, build_network
+from nircompile.passes.pipelines import compile_graph
 from nircompile.reports.progress import progress_bar
 
 from . import lava
-from .network import from_graph
+from .network import from_lowered
 from .partition import NoFit, partition
 
 WIDTHS = (1.0, 0.75, 0.5, 0.375, 0.25, 0.125)
 SIZE_STEP = 16
+BUILD_SIZE = 64   #: input size each family member is built and lowered at
 
 
-def cores_for(graph, prof, size: int | None = None) -> int | None:
-    g = graph
+def lower_member(graph, options, timesteps: int) -> Lowered:
+    """The lowered network of a family member's traced ``graph``, by the shared pipeline
+    (:func:`nircompile.passes.pipelines.compile_graph`) with the run's profile, quantization
+    options and timesteps. It is calibrated on one pseudo-random frame in [0, 1) (numpy seed
+    0), centre-cropped to the smallest crop the graph accepts: the mapping reads the
+    network's geometry and delays only, never its weights or scales, so the calibration only
+    has to be cheap."""
+    (inp,) = graph.input_names()
+    x = np.random.default_rng(0).random((1, *graph.node(inp).shape), dtype=np.float32)
+    res = compile_graph(graph, calib=None, x_default=x, timesteps=timesteps,
+                        profile=options.profile, gn_estimator=options.gn_estimator,
+                        quant_mode=options.quant_mode,
+                        input_bits=options.input_bits,
+                        maxpool_currents=options.maxpool_currents or "refuse",
+                        calib_budget_macs=1.0)
+    return build_network(res.graph)
+
+
+def cores_for(net: Lowered, prof, size: int | None = None) -> int | None:
+    """Cores the profile's partitioner gives the lowered network ``net`` (at frames of
+    ``size x size`` when given); None when a population cannot be tiled."""
     if size is not None:
-        g = graph.copy()
-        (inp,) = g.input_names()
-        c = g.node(inp).shape[0]
-        g.node(inp).shape = (c, size, size)
+        net = at_input_shape(net, (net.input_shape[0], size, size))
+    view = from_lowered(net)
     try:
-        net = from_graph(g)
         if getattr(prof, "partitioner", "search") == "lava":
-            t, _ = lava.partition(net, prof)
+            t, _ = lava.partition(view, prof)
         else:
-            t = partition(net, prof)
+            t = partition(view, prof)
     except NoFit:
         return None
     return sum(x.n_tiles for x in t.values())
 
 
-def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: int = 1280,
+def fit(ctx, prof, system: str, n_cores: int, widths=WIDTHS, max_size: int = 1280,
         time_budget_s: float = 240.0) -> dict:
     cap = prof.systems[system]["chips"] * prof.usable_cores
     chips = -(-n_cores // prof.usable_cores)
@@ -62,7 +84,7 @@ def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: in
     with progress_bar(getattr(ctx, "console", None), f"fit search ({system}): widths",
                       len(widths)) as advance:
         for w in widths:
-            rows.append(_fit_width(fam, w, prof, cap, max_size, t0, time_budget_s))
+            rows.append(_fit_width(ctx, w, prof, cap, max_size, t0, time_budget_s))
             advance()
     res["family"] = fam.name
     res["search"] = rows
@@ -80,18 +102,18 @@ def fit(ctx, graph, prof, system: str, n_cores: int, widths=WIDTHS, max_size: in
     return res
 
 
-def _fit_width(fam, w: float, prof, cap: int, max_size: int, t0: float,
+def _fit_width(ctx, w: float, prof, cap: int, max_size: int, t0: float,
                time_budget_s: float) -> dict:
     """The largest input size (bisection over multiples of :data:`SIZE_STEP`) at width ``w``
-    of the model family ``fam`` whose mapping fits ``cap`` cores."""
+    of the model family ``ctx.family`` whose mapping fits ``cap`` cores."""
     if time.perf_counter() - t0 > time_budget_s:
         return {"width": w, "skipped": "time budget"}
-    g = fam.graph(w, 64)
+    net = lower_member(ctx.family.graph(w, BUILD_SIZE), ctx.options, ctx.timesteps)
     lo, hi = 0, max_size // SIZE_STEP   # sizes k * SIZE_STEP; lo fits (0 = none)
     best_cores = None
     while lo < hi:
         mid = (lo + hi + 1) // 2
-        c = cores_for(g, prof, mid * SIZE_STEP)
+        c = cores_for(net, prof, mid * SIZE_STEP)
         if c is not None and c <= cap:
             lo, best_cores = mid, c
         else:

@@ -1,6 +1,8 @@
 """End-to-end mapping: partition, place, traffic, latency and energy, artifact and report.
 
-``map_network(net, prof, rates, system, timesteps)`` -> :class:`Mapping`.
+``map_network(net, prof, rates, system, timesteps)`` -> :class:`Mapping`, for the lowered
+network of the core (:class:`nircompile.lowered.Network`, what ``--target loihi2`` maps) or a
+tiling view built directly (:mod:`.network`; benchmarks of published geometries).
 
 Latency/energy model (per timestep; every figure is the profile's ``ops`` entry, by default
 the Loihi 1 numbers of Davies et al. 2018, pre-silicon, 0.75 V, applied to both chips):
@@ -24,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nircompile import lowered
 from nircompile.errors import UserError
 from nircompile.geometry import block_taps
 
@@ -31,7 +34,7 @@ from . import lava as lavamod
 from .bounds import relay_free_bound
 from .cost import (RESOURCES, Tiling, consumer_fanout, coupled_lower_bound, lens,
                    lower_bound, max_channel_block, tile_usage)
-from .network import Network
+from .network import Network, from_lowered
 from .partition import PRODUCER_WEIGHT, NoFit, partition
 from .place import Placement, best_placement
 
@@ -159,7 +162,7 @@ def plan(net: Network, prof, relays: str = "auto", log=None,
     if basis == "lava":
         best = 0
         if own_best:
-            trial = Network(pops=dict(net.pops), outputs=list(net.outputs), source=net.source)
+            trial = Network(pops=dict(net.pops), outputs=list(net.outputs))
             try:
                 best = sum(t.n_tiles for t in partition(trial, prof, relays=relays,
                                                         lam=lam).values())
@@ -170,10 +173,15 @@ def plan(net: Network, prof, relays: str = "auto", log=None,
     return tilings, basis, info, lava_cores, sum(t.n_tiles for t in tilings.values())
 
 
-def map_network(net: Network, prof, rates: dict[str, float], system: str = "hala-point",
-                timesteps: int = 13, relays: str = "auto",
+def map_network(net: lowered.Network | Network, prof, rates: dict[str, float],
+                system: str = "hala-point", timesteps: int = 13, relays: str = "auto",
                 lam: float = PRODUCER_WEIGHT) -> Mapping:
+    """Partition, place and cost ``net`` (module doc). A lowered network is mapped through a
+    fresh tiling view (:func:`.network.from_lowered`); a view passed in gains the relay
+    populations the partitioner adds (``Mapping.net`` is the view either way)."""
     t0 = time.perf_counter()
+    if isinstance(net, lowered.Network):
+        net = from_lowered(net)
     log: list[str] = []
     cons0 = net.consumers()
     lb0 = sum(lower_bound(p, cons0[p.name], prof)["cores"] for p in net.mapped())

@@ -173,7 +173,7 @@ def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=Fa
     pops = dict(net.pops)
     pops[name] = _copy.copy(net.pops[name])
     pops[name].groups = list(pops[name].groups)
-    trial = Network(pops=pops, outputs=net.outputs, source=net.source)
+    trial = Network(pops=pops, outputs=net.outputs)
     cmax = max((g.c_in for g in pops[name].groups if g.conv_groups == 1), default=0)
     if cmax < 2:
         return None

@@ -28,8 +28,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from nircompile.geometry import tap_matrix
+
 from .cost import Tiling, starts
-from .network import Group, Network, tap_matrix
+from .network import Group, Network
 
 
 def snake(local: np.ndarray, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,10 +1,10 @@
 """``--target loihi2``: compile, map onto Loihi-2-style chips, write the bundle + mapping.
 
-Steps: (1) lower and quantize with ``nircompile.passes.pipelines.compile_from_ctx`` when it is
-available (else the traced float graph is mapped stage by stage, with a warning, and no
-bundle is written); (2) write the integer bundle with ``ctx.bundle_writer`` (the CLI hands
-over the loihi2-sim bundle writer; this backend does not import another backend);
-(3) map (:mod:`.mapper`) with firing rates from an earlier simulator run in the report
+Steps: (1) lower and quantize with ``nircompile.passes.pipelines.compile_from_ctx`` and build
+the one lowered network (:func:`nircompile.lowered.build_network`, as the simulator does);
+(2) write the integer bundle with ``ctx.bundle_writer`` (the CLI hands over the loihi2-sim
+bundle writer; this backend does not import another backend); (3) map the lowered network
+(:func:`.mapper.map_network`) with firing rates from an earlier simulator run in the report
 (``layers[].firing_rate``), else ``--firing-rates`` (per block), else the default rate;
 (4) write ``mapping.json`` and ``core_map.png``, add ``report["mapping"]``; (5) ``--fit SYSTEM``
 adds ``report["mapping"]["fit"]``. ``--strict``: any core over a limit is an error (exit 2).
@@ -16,39 +16,35 @@ import time
 
 from nircompile.errors import OptionError, UserError
 from nircompile.firing_rates import load_firing_rates
+from nircompile.lowered import build_network
+from nircompile.passes.pipelines import compile_from_ctx
 from nircompile.reports.progress import status
 
 from . import artifact, fit as fitmod, profile as profmod
-from .mapper import check_limits, map_network
-from .network import from_graph
+from .mapper import check_limits, map_network, performance
+from .place import best_placement
 
 
 def _rates(ctx, net, block_rates) -> tuple[dict[str, float], str]:
+    """Firing rate per population of the lowered network ``net`` and a note of the sources."""
     measured, measured_src = ctx.measured_rates, ctx.rates_source or "simulator"
     if measured is None:
         layers = ctx.report.get("layers") or []
         measured = {r["name"]: float(r["firing_rate"]) for r in layers
                     if isinstance(r, dict) and "firing_rate" in r}
-    elif not any(p.name in measured for p in net.mapped()):
+    elif not any(p in measured for p in net.pops):
         raise OptionError("rates_from", ctx.options.rates_from, "names none of this network's "
                           "populations; measure the rates on the same model")
     d = profmod.default_rate()
     rates, src = {}, set()
-    for p in net.mapped():
-        if p.name in measured:
-            rates[p.name] = measured[p.name]; src.add(measured_src)  # noqa: E702
-        elif block_rates and p.block in block_rates:
-            rates[p.name] = block_rates[p.block]; src.add("--firing-rates")  # noqa: E702
-        elif p.role == "lif":
-            rates[p.name] = d; src.add(f"default {d}")  # noqa: E702
+    for p in net.pops:
+        if p in measured:
+            rates[p] = measured[p]; src.add(measured_src)  # noqa: E702
+        elif block_rates and net.block_of(p) in block_rates:
+            rates[p] = block_rates[net.block_of(p)]; src.add("--firing-rates")  # noqa: E702
+        else:
+            rates[p] = d; src.add(f"default {d}")  # noqa: E702
     return rates, ", ".join(sorted(src)) or f"default {d}"
-
-
-def _lowered(ctx):
-    """``(graph, lowered)``: the compiled fixed-point graph (tests may map the traced float
-    graph instead, stage by stage, to skip the passes)."""
-    from nircompile.passes.pipelines import compile_from_ctx
-    return compile_from_ctx(ctx).graph, True
 
 
 def _system_for(prof, n_cores: int, wanted: str | None) -> str:
@@ -69,20 +65,18 @@ def run(ctx) -> int:
                           f"of {', '.join(sorted(prof.systems))}")
     fr = o.firing_rates
     block_rates = load_firing_rates(fr) if fr else None   # a bad file fails before any work
-    graph, lowered = _lowered(ctx)
-    if lowered and ctx.bundle_writer is not None:
+    graph = compile_from_ctx(ctx).graph
+    net = build_network(graph)
+    if ctx.bundle_writer is not None:
         ctx.bundle_writer(graph, ctx.out)
-    net = from_graph(graph)
     rates, rate_src = _rates(ctx, net, block_rates)
     t0 = time.perf_counter()
     # first pass sizes the system, the placement uses it
-    with status(ctx.console, f"loihi2: mapping {len(net.mapped())} populations "
+    with status(ctx.console, f"loihi2: mapping {len(net.pops)} populations "
                              "(tiling and placement search)"):
         m = map_network(net, prof, rates, "hala-point", ctx.timesteps)
         system = _system_for(prof, m.n_cores, None)
         if system != "hala-point":
-            from .mapper import performance
-            from .place import best_placement
             m.placement, m.traffic = best_placement(m.net, m.tilings, prof, system, m.rates)
             m.perf = performance(m.net, m.tilings, m.placement, m.traffic, m.rates, prof,
                                  ctx.timesteps)
@@ -100,11 +94,10 @@ def run(ctx) -> int:
     picture = artifact.core_map_png(m, ctx.out.file("core_map.png"))
     sec = artifact.report_section(m, ctx.timesteps, rate_src)
     sec["core_map"] = {"file": "core_map.png", **picture}
-    sec["graph"] = "lowered" if lowered else "float (stage by stage)"
     _estimates(m, sec)
     sec["seconds"]["total_mapping"] = round(elapsed, 3)
     if fit_sys:
-        sec["fit"] = fitmod.fit(ctx, graph, prof, fit_sys, m.n_cores)
+        sec["fit"] = fitmod.fit(ctx, prof, fit_sys, m.n_cores)
     ctx.report["mapping"] = sec
     if ctx.console is not None:
         _print(ctx.console, sec)
