@@ -74,11 +74,13 @@ def main() -> None:
     ap.add_argument("--profile", default="loihi2-optimistic")
     a = ap.parse_args()
     from nircompile.backends.loihi2_map import cost, mapper, network, profile
+    from nircompile.backends.loihi2_map.fit import lower_member
     from nircompile.frontends.snntorch_fx import trace
     torch.manual_seed(0)
     graph = trace(PilotNetLIF().eval(), (3, 66, 200))
     prof = profile.load(a.profile)
-    net = network.from_graph(graph)
+    lowered = lower_member(graph, 16, a.profile)   # the network --target loihi2 maps
+    net = network.from_lowered(lowered)
     pops = [p for p in net.mapped()]
     if len(pops) != len(LAVA):
         raise SystemExit(f"expected {len(LAVA)} populations, got {[p.name for p in pops]}")
@@ -90,7 +92,7 @@ def main() -> None:
         lava_t[p.name] = (cost.Tiling(p, C, th, tw) if H * W > 1
                           else cost.Tiling(p, tc, 1, 1))
     cons = net.consumers()
-    m = mapper.map_network(network.from_graph(graph), prof, {}, "oheo-gulch", 16)
+    m = mapper.map_network(lowered, prof, {}, "oheo-gulch", 16)
     print(f"profile {prof.name}; Lava figures from lava-dl pilotnet_snn/benchmark.ipynb")
     hdr = ("layer", "shape", "Lava tile", "Lava cores", "Lava n/core", "Lava AxonIn",
            "Lava AxonMap", "ours: neurons", "in axons", "out axons", "syn kbit", "our cores")

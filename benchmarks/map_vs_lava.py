@@ -160,11 +160,16 @@ def run(prof, best_prof, own: bool = True, order: str = "width") -> list[dict]:
     return rows
 
 
-def _detector(prof) -> None:
-    from nircompile.backends.loihi2_map.network import from_graph
+def _detector(prof, profile_arg: str) -> None:
+    """Lava-predicted cores of the full-width detector's lowered network (the network
+    ``nircompile FULL.pt --target loihi2`` maps; compiled by the shared pipeline with a cheap
+    calibration, :func:`nircompile.backends.loihi2_map.fit.lower_member`), both orders."""
+    from nircompile.backends.loihi2_map.fit import lower_member
+    from nircompile.backends.loihi2_map.network import from_lowered
     from nircompile.examples.bev_detector.model import SpikingBEVDetector
     from nircompile.frontends.snntorch_fx import trace
-    net = from_graph(trace(SpikingBEVDetector().eval(), (11, 320, 320)))
+    net = from_lowered(lower_member(trace(SpikingBEVDetector().eval(), (11, 320, 320)), 13,
+                                    profile_arg))
     for order in lava.ORDERS:
         t0 = time.perf_counter()
         t, _ = lava.partition(net, prof, order)
@@ -189,7 +194,7 @@ def main() -> None:
     rows = run(prof, best_prof, not a.no_own, a.order)
     secs = time.perf_counter() - t0
     if a.detector:
-        _detector(prof)
+        _detector(prof, a.profile)
     print(f"predicted: lava partitioner of profile {prof.name}; own best: this project's "
           f"partitioner, profile {best_prof.name} (hardware limits)")
     print("Lava's cores: lava-nc/lava-dl tutorials/lava/lib/dl/netx/<notebook>")

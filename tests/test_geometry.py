@@ -89,7 +89,7 @@ def test_one_connection_count_for_report_calibration_simulator_and_mapper():
     report and the calibration budget sum the same numbers."""
     g = random_graph(3)
     sim = build_network(g)
-    mp = mnet.from_graph(g)
+    mp = mnet.from_lowered(sim)
     groups = {gr.name: gr for p in mp.mapped() for gr in p.groups}
     total = 0
     for name, sg in sim.groups.items():

@@ -5,8 +5,10 @@ import json
 
 import pytest
 
-from nircompile.backends.loihi2_map import artifact, mapper, network, profile
+from nircompile.backends.loihi2_map import artifact, mapper, profile
+from nircompile.lowered import build_network
 
+from helpers.mapping import lower
 from helpers.relays import lowered_graph
 
 
@@ -68,14 +70,14 @@ def brute_usage(doc):
 
 
 @pytest.fixture(scope="module")
-def small_float_graph():
+def small_net():
+    """The lowered network of a small detector, compiled as ``--target loihi2`` does."""
     from nircompile.examples.bev_detector.model import SpikingBEVDetector
     from nircompile.frontends.snntorch_fx import trace
-    return trace(SpikingBEVDetector(width=0.125, input_size=32), (11, 32, 32))
+    return lower(trace(SpikingBEVDetector(width=0.125, input_size=32), (11, 32, 32)), 13)
 
 
-def _map(graph, prof, tmp_path, name):
-    net = network.from_graph(graph)
+def _map(net, prof, tmp_path, name):
     m = mapper.map_network(net, prof, {}, "hala-point", 13)
     p = tmp_path / f"{name}.json"
     artifact.write_mapping(m, p)
@@ -83,9 +85,9 @@ def _map(graph, prof, tmp_path, name):
 
 
 @pytest.mark.parametrize("prof_name", ["loihi1", "loihi2", "loihi2-optimistic"])
-def test_every_core_within_limits(small_float_graph, tmp_path, prof_name):
+def test_every_core_within_limits(small_net, tmp_path, prof_name):
     prof = profile.load(prof_name)
-    m, p = _map(small_float_graph, prof, tmp_path, "a")
+    m, p = _map(small_net, prof, tmp_path, "a")
     doc = json.loads(p.read_text())
     lim = doc["limits"]
     brute = brute_usage(doc)
@@ -107,9 +109,9 @@ def test_every_core_within_limits(small_float_graph, tmp_path, prof_name):
 
 def test_lowered_graph_and_determinism(tmp_path):
     prof = profile.load("loihi2")
-    g = lowered_graph()
-    _, p1 = _map(g, prof, tmp_path, "one")
-    _, p2 = _map(g, prof, tmp_path, "two")
+    net = build_network(lowered_graph())
+    _, p1 = _map(net, prof, tmp_path, "one")
+    _, p2 = _map(net, prof, tmp_path, "two")
     assert p1.read_bytes() == p2.read_bytes()
     doc = json.loads(p1.read_text())
     assert artifact.verify(doc) == []
@@ -117,9 +119,9 @@ def test_lowered_graph_and_determinism(tmp_path):
     assert [gr["src"] for gr in d["groups"]] == ["a", "c"]      # two groups into one LIF
 
 
-def test_verify_catches_a_violation(small_float_graph, tmp_path):
+def test_verify_catches_a_violation(small_net, tmp_path):
     prof = profile.load("loihi1")
-    _, p = _map(small_float_graph, prof, tmp_path, "v")
+    _, p = _map(small_net, prof, tmp_path, "v")
     doc = json.loads(p.read_text())
     doc["cores"][0]["rows"][1] += 1      # tile grows: usage no longer matches / coverage
     assert artifact.verify(doc)

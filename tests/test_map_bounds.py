@@ -8,6 +8,7 @@ import pytest
 
 from nircompile.backends.loihi2_map import cost, mapper, network, partition, profile
 from nircompile.ir import LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant, Output
+from nircompile.lowered import build_network
 
 
 def _lif(c):
@@ -46,6 +47,11 @@ def _graph():
     return g
 
 
+def _view():
+    """The mapper's tiling view of the lowered network of :func:`_graph`."""
+    return network.from_lowered(build_network(_graph()))
+
+
 @pytest.fixture(scope="module", params=["discrete", "population"])
 def tiny(tmp_path_factory, request):
     """Small limits that make the coupling real on :func:`_graph`, with one axon per source
@@ -69,7 +75,7 @@ def _fits(u, lim):
 
 
 def test_coupled_demand_is_met_by_every_fitting_tiling(tiny):
-    net = network.from_graph(_graph())
+    net = _view()
     lim = tiny.limits()
     cons = net.consumers()
     ncmax = {p.name: cost.max_channel_block(p, tiny) for p in net.mapped()}
@@ -100,7 +106,7 @@ def test_coupled_demand_is_met_by_every_fitting_tiling(tiny):
 
 
 def test_mapper_respects_both_bounds(tiny):
-    net = network.from_graph(_graph())
+    net = _view()
     m = mapper.map_network(net, tiny, {}, "hala-point", 4, relays="off")
     assert mapper.check_limits(m) == []
     for name, t in m.tilings.items():
@@ -113,7 +119,7 @@ def test_producer_weight_lowers_total_cores(tiny):
     (the detector: 19,785 -> 17,194 cores, docs/mapping.md)."""
     tot = {}
     for lam in (0.0, 2.0):
-        net = network.from_graph(_graph())
+        net = _view()
         tot[lam] = sum(t.n_tiles for t in partition.partition(net, tiny, relays="off",
                                                                 lam=lam).values())
     assert tot[2.0] <= tot[0.0]
@@ -140,7 +146,7 @@ def test_relay_free_bound_holds_for_every_relay_structure(tiny, prof_name):
     structure (random splits, and the mapper's own), hence below any mapping of them."""
     from nircompile.backends.loihi2_map.bounds import relay_free_bound
     prof = tiny if prof_name == "tiny" else profile.load(prof_name)
-    net0 = network.from_graph(_graph())
+    net0 = _view()
     bound = relay_free_bound(net0, prof)["cores"]
     assert bound > 0
     rng = np.random.default_rng(1)
@@ -148,7 +154,7 @@ def test_relay_free_bound_holds_for_every_relay_structure(tiny, prof_name):
         assert bound <= sum(b["cores"] for b in mapper.coupled_bounds(net, prof).values())
     for relays in ("off", "auto"):
         try:
-            m = mapper.map_network(network.from_graph(_graph()), prof, {}, "hala-point", 4,
+            m = mapper.map_network(_view(), prof, {}, "hala-point", 4,
                                    relays=relays)
         except partition.NoFit:
             continue
@@ -166,7 +172,7 @@ def test_population_axons_never_exceed_discrete():
     assert pop.population_axons and not disc.population_axons
     assert {k: v["value"] for k, v in pop.constants.items() if k != "population_axons"} == \
         {k: v["value"] for k, v in disc.constants.items() if k != "population_axons"}
-    net = network.from_graph(_graph())
+    net = _view()
     cons = net.consumers()
     rng = np.random.default_rng(2)
     for _ in range(20):

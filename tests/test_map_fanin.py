@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from nircompile.backends.loihi2_map import fanin, network, partition, profile
-from nircompile.ir import LIF, Conv2d, Graph, Input, Output
+from nircompile.ir import LIF, Conv2d, Graph, Input, LIFQuant, Output
+from nircompile.lowered import build_network
 
 from helpers.relays import lowered_graph, simulate_relays
 
@@ -28,7 +29,7 @@ def test_split_is_bit_exact(tmp_path):
     import nircompile.backends.loihi2_sim as sim
     g = lowered_graph()
     prof = small_profile(tmp_path)
-    net = network.from_graph(g)
+    net = network.from_lowered(build_network(g))
     log = []
     tilings = partition.partition(net, prof, relays="needed", log=log)
     plan = fanin.relay_plan(net)
@@ -53,22 +54,30 @@ def test_split_is_bit_exact(tmp_path):
 
 def test_ub4_4_needs_relays_on_loihi1():
     """992 input channels x 3 x 3 = 8,928 > 4,096 input axons: only relays make it fit."""
+    def z(co, ci, k):   # a quantized conv (the mapping reads its geometry only)
+        return Conv2d(weight=np.zeros((co, ci, k, k), np.float32), padding=k // 2,
+                      weight_mant=np.zeros((co, ci, k, k), np.int8), weight_exp=0)
+
+    def lif():
+        q = LIFQuant(du=4095, dv=410, vth_mant=np.array([30]), bias_mant=np.array([0]),
+                     bias_exp=0, scale=np.ones(1))
+        return LIF(beta=np.array(0.9), threshold=np.array(1.0), quant=q)
+
     g = Graph()
     g.add("in", Input(shape=(8, 4, 4), encoding_bits=8))
-    z = lambda co, ci, k: Conv2d(weight=np.zeros((co, ci, k, k), np.float32),  # noqa: E731
-                                 padding=k // 2)
     g.add("up.conv", z(496, 8, 1), ["in"])
-    g.add("up", LIF(beta=np.array(0.9), threshold=np.array(1.0)), ["up.conv"])
+    g.add("up", lif(), ["up.conv"])
     g.add("skip.conv", z(496, 8, 1), ["in"])
-    g.add("skip", LIF(beta=np.array(0.9), threshold=np.array(1.0)), ["skip.conv"])
+    g.add("skip", lif(), ["skip.conv"])
     g.add("conv.g0", z(496, 496, 3), ["up"])
     g.add("conv.g1", z(496, 496, 3), ["skip"])
-    g.add("conv", LIF(beta=np.array(0.9), threshold=np.array(1.0)), ["conv.g0", "conv.g1"])
+    g.add("conv", lif(), ["conv.g0", "conv.g1"])
     g.add("out", Output(), ["conv"])
     prof = profile.load("loihi1")
-    net = network.from_graph(g)
+    lowered = build_network(g)
+    net = network.from_lowered(lowered)
     with pytest.raises(partition.NoFit):
-        partition.partition(network.from_graph(g), prof, relays="off")
+        partition.partition(network.from_lowered(lowered), prof, relays="off")
     tilings = partition.partition(net, prof, relays="needed")
     relays = [p for p in net.pops.values() if p.role == "relay"]
     assert relays and all(p.relay_of == "conv" for p in relays)

@@ -9,7 +9,8 @@ import snntorch as snn
 import torch
 from torch import nn
 
-from nircompile.backends.loihi2_map import lava, mapper, network, profile
+from helpers.mapping import lower
+from nircompile.backends.loihi2_map import lava, mapper, profile
 from nircompile.frontends.snntorch_fx import trace
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,13 +70,12 @@ def test_traced_mlp_through_the_mapper(prof, sizes, lava_cores):
     """Issue 19's new-user case: small dense networks traced from snnTorch. The mapping's
     cores follow the Lava prediction; the own partitioner's best is reported beside it."""
     torch.manual_seed(0)
-    net = network.from_graph(trace(_mlp(sizes), (sizes[0],)))
+    net = lower(trace(_mlp(sizes), (sizes[0],)))
     m = mapper.map_network(net, prof, {}, "oheo-gulch", 4)
     assert m.basis == "lava" and m.n_cores == m.lava_cores
     assert abs(m.n_cores - lava_cores) <= 1
     assert 0 < m.own_best_cores < m.n_cores
-    opt = mapper.map_network(network.from_graph(trace(_mlp(sizes), (sizes[0],))),
-                             profile.load("loihi2-optimistic"), {}, "oheo-gulch", 4)
+    opt = mapper.map_network(net, profile.load("loihi2-optimistic"), {}, "oheo-gulch", 4)
     assert opt.basis == "search" and opt.n_cores == m.own_best_cores
     assert opt.lava_cores == m.lava_cores
 
@@ -87,10 +87,9 @@ def test_fan_in_beyond_lavas_budget(prof):
     cannot."""
     from nircompile.errors import UserError
     torch.manual_seed(0)
-    g = trace(_mlp((20000, 16)), (20000,))
+    net = lower(trace(_mlp((20000, 16)), (20000,)))
     with pytest.raises(UserError, match="predicted not to map") as err:
-        mapper.map_network(network.from_graph(g), prof, {}, "oheo-gulch", 4)
+        mapper.map_network(net, prof, {}, "oheo-gulch", 4)
     assert "20,000" in str(err.value) and "\n" not in str(err.value)
-    m = mapper.map_network(network.from_graph(g), profile.load("loihi2-optimistic"), {},
-                           "oheo-gulch", 4)
+    m = mapper.map_network(net, profile.load("loihi2-optimistic"), {}, "oheo-gulch", 4)
     assert m.n_cores > 0 and m.lava_cores == 0 and "_unmappable" in m.lava

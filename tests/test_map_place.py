@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from nircompile.backends.loihi2_map import mapper, network, place, profile
+from helpers.mapping import lower
+from nircompile.backends.loihi2_map import mapper, place, profile
 
 
 def test_region_placement(tmp_path):
@@ -10,7 +11,7 @@ def test_region_placement(tmp_path):
     from nircompile.frontends.snntorch_fx import trace
     g = trace(SpikingBEVDetector(width=0.25, input_size=96), (11, 96, 96))
     prof = profile.load("loihi2")
-    m = mapper.map_network(network.from_graph(g), prof, {}, "hala-point", 4)
+    m = mapper.map_network(lower(g), prof, {}, "hala-point", 4)
     assert m.placement.n_chips >= 2
     hops = {}
     for R in (1, 2, 3):

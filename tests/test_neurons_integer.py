@@ -7,7 +7,6 @@ from neuron_models import CASES, build
 
 from nircompile.backends.loihi2_map import profile as profmod
 from nircompile.backends.loihi2_map.mapper import check_limits, map_network
-from nircompile.backends.loihi2_map.network import from_graph
 from nircompile.backends.loihi2_sim import balance_delays, build_network, simulate
 from helpers.onnx_run import run_onnx
 
@@ -73,12 +72,11 @@ def test_integer_targets(case):
         write_bundle(q, d)
         _same(ref, simulate(load_bundle(d), x, T, engine="reference", record_vmem=True))
     # loihi2 maps (the recurrent group is one more group into its population)
-    net = from_graph(q)
-    m = map_network(net, profmod.load("loihi2"), {p.name: 0.1 for p in net.mapped()},
-                    "hala-point", T)
+    net = build_network(q)
+    m = map_network(net, profmod.load("loihi2"), {p: 0.1 for p in net.pops}, "hala-point", T)
     assert m.n_cores >= 1 and not check_limits(m)
     if lif1.recurrent is not None:
-        assert any(g.src == "lif1" for g in net.pops["lif1"].groups)
+        assert any(g.src == "lif1" for g in m.net.pops["lif1"].groups)
 
 
 @pytest.mark.parametrize("case", ["synaptic", "rleaky_linear", "rsynaptic_conv",

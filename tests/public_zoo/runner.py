@@ -110,9 +110,9 @@ def _sim(q, folded, x, T):
 def _map(q, sim, T):
     from nircompile.backends.loihi2_map import profile
     from nircompile.backends.loihi2_map.mapper import map_network
-    from nircompile.backends.loihi2_map.network import from_graph
+    from nircompile.lowered import build_network
     try:
-        net = from_graph(q)
+        net = build_network(q)
         rates = {n: float(sim.spikes[n].mean()) if sim is not None and n in sim.spikes else 0.1
                  for n in net.pops}
         m = map_network(net, profile.load("loihi2"), rates, "hala-point", T)
