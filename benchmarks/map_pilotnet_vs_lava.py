@@ -79,7 +79,7 @@ def main() -> None:
     torch.manual_seed(0)
     graph = trace(PilotNetLIF().eval(), (3, 66, 200))
     prof = profile.load(a.profile)
-    lowered = lower_member(graph, 16, a.profile)   # the network --target loihi2 maps
+    lowered = lower_member(graph, a.profile)   # the network --target loihi2 maps
     net = network.from_lowered(lowered)
     pops = [p for p in net.mapped()]
     if len(pops) != len(LAVA):

@@ -168,7 +168,7 @@ def _detector(prof, profile_arg: str) -> None:
     from nircompile.backends.loihi2_map.network import from_lowered
     from nircompile.examples.bev_detector.model import SpikingBEVDetector
     from nircompile.frontends.snntorch_fx import trace
-    net = from_lowered(lower_member(trace(SpikingBEVDetector().eval(), (11, 320, 320)), 13,
+    net = from_lowered(lower_member(trace(SpikingBEVDetector().eval(), (11, 320, 320)),
                                     profile_arg))
     for order in lava.ORDERS:
         t0 = time.perf_counter()

@@ -64,7 +64,7 @@ def test_fit_search(tmp_path, monkeypatch):
     assert rows[0.125]["cores"] <= 120
     # the next size up does not fit (the same lowered family member at that frame size)
     from nircompile.backends.loihi2_map import profile
-    net = fitmod.lower_member(ctx.family.graph(0.25, fitmod.BUILD_SIZE), 13)
+    net = fitmod.lower_member(ctx.family.graph(0.25, fitmod.BUILD_SIZE))
     assert net.input_shape == (11, 64, 64)
     c = fitmod.cores_for(net, profile.load("loihi2"), rows[0.25]["max_input_size"] + 16)
     assert c is None or c > 120

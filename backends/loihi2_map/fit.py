@@ -32,18 +32,18 @@ SIZE_STEP = 16
 BUILD_SIZE = 64   #: input size each family member is built and lowered at
 
 
-def lower_member(graph, timesteps: int, profile: str = "loihi2", gn_estimator: str = "auto",
+def lower_member(graph, profile: str = "loihi2", gn_estimator: str = "auto",
                  quant_mode: str = "per-channel", input_bits: int = 8,
                  maxpool_currents: str | None = None) -> Lowered:
     """The lowered network of a traced ``graph`` (a family member) by the shared pipeline
     (:func:`nircompile.passes.pipelines.compile_graph`, what ``--target loihi2`` runs) with
-    the run's profile, options and timesteps. It is calibrated on one pseudo-random frame in
-    [0, 1) (numpy seed 0), centre-cropped to the smallest crop the graph accepts: the mapping
-    reads the network's geometry and delays only, never its weights or scales, so the
-    calibration only has to be cheap."""
+    the run's profile and options. It is calibrated on one timestep of one pseudo-random
+    frame in [0, 1) (numpy seed 0), centre-cropped to the smallest crop the graph accepts:
+    the mapping reads the network's geometry and delays only (calibration sets neither),
+    never its weights or scales, so the calibration only has to be cheap."""
     (inp,) = graph.input_names()
     x = np.random.default_rng(0).random((1, *graph.node(inp).shape), dtype=np.float32)
-    res = compile_graph(graph, calib=None, x_default=x, timesteps=timesteps, profile=profile,
+    res = compile_graph(graph, calib=None, x_default=x, timesteps=1, profile=profile,
                         gn_estimator=gn_estimator, quant_mode=quant_mode,
                         input_bits=input_bits, maxpool_currents=maxpool_currents or "refuse",
                         calib_budget_macs=1.0)
@@ -109,8 +109,8 @@ def _fit_width(ctx, w: float, prof, cap: int, max_size: int, t0: float,
     if time.perf_counter() - t0 > time_budget_s:
         return {"width": w, "skipped": "time budget"}
     o = ctx.options
-    net = lower_member(ctx.family.graph(w, BUILD_SIZE), ctx.timesteps, o.profile,
-                       o.gn_estimator, o.quant_mode, o.input_bits, o.maxpool_currents)
+    net = lower_member(ctx.family.graph(w, BUILD_SIZE), o.profile, o.gn_estimator,
+                       o.quant_mode, o.input_bits, o.maxpool_currents)
     lo, hi = 0, max_size // SIZE_STEP   # sizes k * SIZE_STEP; lo fits (0 = none)
     best_cores = None
     while lo < hi:
