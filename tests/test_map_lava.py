@@ -9,9 +9,10 @@ import snntorch as snn
 import torch
 from torch import nn
 
-from helpers.mapping import lower
 from nircompile.backends.loihi2_map import lava, mapper, profile
 from nircompile.frontends.snntorch_fx import trace
+
+from helpers.mapping import lower
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -2,8 +2,9 @@
 
 import numpy as np
 
-from helpers.mapping import lower
 from nircompile.backends.loihi2_map import mapper, place, profile
+
+from helpers.mapping import lower
 
 
 def test_region_placement(tmp_path):

@@ -5,13 +5,14 @@ import json
 import numpy as np
 import pytest
 import torch
-from helpers.mapping import lower
 
 from nircompile.backends.loihi2_map import fit as fitmod, target
 from nircompile.context import RunContext
 from nircompile.frontends.family import family_of
 from nircompile.options import CompileOptions
 from nircompile.outputs import OutputDir
+
+from helpers.mapping import lower
 
 
 def _ctx(tmp_path, name, **kw):

@@ -4,8 +4,9 @@ traffic, latency/energy, ``mapping.json`` and ``--fit`` (see ``docs/mapping.md``
 API::
 
     profile.load(name_or_path) -> ChipProfile            # constants with sources
-    network.from_graph(graph) -> Network                 # lowered or traced float graph
-    mapper.map_network(net, prof, rates, system, T) -> Mapping
+    mapper.map_network(lowered, prof, rates, system, T) -> Mapping
+        # lowered: nircompile.lowered.Network (build_network of the compiled graph)
+    network.from_lowered(lowered) -> Network             # the mapper's tiling view
     artifact.write_mapping(m, path); artifact.verify(json_dict) -> [problems]
     fanin.split_graph(graph, fanin.relay_plan(net))      # graded fan-in relays
     target.run(ctx)                                      # --target loihi2

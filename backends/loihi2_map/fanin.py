@@ -34,12 +34,13 @@ import copy
 from dataclasses import dataclass
 from typing import ClassVar
 
+import networkx as nx
 import numpy as np
 
-from nircompile.errors import UserError
+from nircompile.geometry import Axis
 from nircompile.ir import Conv2d, ConvTranspose2d, Graph, Linear, Node
 
-from .network import Axis, Group, Network, Population
+from .network import Group, Network, Population
 
 
 # ---------------------------------------------------------------------------- IR nodes
@@ -163,7 +164,6 @@ def split_graph(graph: Graph, plan: dict[str, list[tuple[int, int]]]) -> Graph:
 
 
 def _rename(G, old, new):
-    import networkx as nx
     H = nx.relabel_nodes(G, {old: new}, copy=True)
     for n in H.nodes:
         H.nodes[n]["inputs"] = [new if i == old else i for i in H.nodes[n]["inputs"]]

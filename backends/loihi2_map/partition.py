@@ -15,10 +15,13 @@ exact usage.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from .cost import (Tiling, axis_fanout, axis_stats, axon_chan_stats, block_sums, chan_fanout,
                    consumer_fanout, entry_bits, lower_bound, max_channel_block, pop_axons)
+from .fanin import split_population
 from .network import Network, Population
 
 
@@ -167,11 +170,8 @@ def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=Fa
                lam: float = 0.0):
     """Tile ``name`` split into ``K`` input-channel parts: (objective, trial network,
     tilings of ``name`` and its relays)."""
-    import copy as _copy
-
-    from .fanin import split_population
     pops = dict(net.pops)
-    pops[name] = _copy.copy(net.pops[name])
+    pops[name] = copy.copy(net.pops[name])
     pops[name].groups = list(pops[name].groups)
     trial = Network(pops=pops, outputs=net.outputs)
     cmax = max((g.c_in for g in pops[name].groups if g.conv_groups == 1), default=0)

@@ -30,7 +30,7 @@ import numpy as np
 
 from nircompile.geometry import tap_matrix
 
-from .cost import Tiling, starts
+from .cost import Tiling, chan_stats, starts
 from .network import Group, Network
 
 
@@ -141,7 +141,6 @@ def traffic(net: Network, tilings: dict[str, Tiling], pl: Placement, rates: dict
                       > 0).sum(1)
                 Ax = (np.add.reduceat(tap_matrix(g.ax), starts(g.ax.n_out, dt.bw), axis=0)
                       > 0).sum(1)
-                from .cost import chan_stats
                 m = (chan_stats(g, dt.nc)[:, None, None] * Ay[None, :, None]
                      * Ax[None, None, :]).astype(np.float64) * rate
                 ci, yi, xi = np.indices(dt.nb)

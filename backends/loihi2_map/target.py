@@ -19,6 +19,7 @@ from nircompile.firing_rates import load_firing_rates
 from nircompile.lowered import build_network
 from nircompile.passes.pipelines import compile_from_ctx
 from nircompile.reports.progress import status
+from nircompile.reports.tables import table
 
 from . import artifact, fit as fitmod, profile as profmod
 from .mapper import check_limits, map_network, performance
@@ -138,7 +139,6 @@ def _estimates(m, sec) -> None:
 
 
 def _print(console, sec) -> None:
-    from nircompile.reports.tables import table
     rows = [[r["name"], "x".join(map(str, r["shape"])), "x".join(map(str, r["tile"])),
              r["cores"], r["lower_bound_cores"], round(r["ratio"], 2),
              r["lava_binding"] if sec["basis"] == "lava" else r["binding_resource"],
