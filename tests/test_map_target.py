@@ -39,6 +39,12 @@ def test_run_writes_artifacts(tmp_path):
         sec = ctx.report["mapping"]
         assert (tmp_path / name / "core_map.png").stat().st_size > 1000
     assert files[0] == files[1]
+    # the mapping's populations are those of the lowered network the run compiled
+    from nircompile.lowered import build_network
+    doc = json.loads(files[1])
+    lowered = build_network(ctx.compiled[True].graph)
+    assert {p["name"] for p in doc["network"]["populations"] if p["role"] == "lif"} == \
+        set(lowered.pops)
     t = sec["totals"]
     assert t["cores"] >= t["lower_bound_cores"] > 0 and t["chips"] >= 1
     assert {"within_core", "between_cores", "between_chips"} <= set(sec["traffic_per_step"])
@@ -97,3 +103,34 @@ def test_full_width_detector_within_target_of_bound():
     assert m.lower_bound_cores_unsplit <= m.n_cores <= 1.25 * m.lower_bound_cores_unsplit
     assert m.own_best_cores == m.n_cores < m.lava_cores
     assert (m.n_cores, m.lower_bound_cores_unsplit, m.lava_cores) == (6_850, 6_769, 21_470)
+
+
+def test_lowered_network_at_another_input_shape():
+    """``lowered.at_input_shape`` (what ``--fit`` maps at each size): the same network as
+    lowering the graph at that size, simulated bit for bit alike, sharing every array; the
+    original is unchanged; a Linear whose flattened input would change size is refused."""
+    import copy
+
+    from nircompile.backends.loihi2_sim import simulate
+    from nircompile.ir.graph import GraphError
+    from nircompile.lowered import at_input_shape, build_network
+
+    from helpers.relays import lowered_graph
+    from helpers.synth import random_graph
+    g = lowered_graph()
+    net = build_network(g)
+    big = at_input_shape(net, (3, 16, 12))
+    g2 = copy.deepcopy(g)
+    g2.node("in").shape = (3, 16, 12)
+    ref = build_network(g2)
+    assert big.input_shape == (3, 16, 12) and net.input_shape == g.node("in").shape == (3, 8, 8)
+    assert {n: p.shape for n, p in big.pops.items()} == {n: p.shape for n, p in ref.pops.items()}
+    assert all(big.groups[n].node is net.groups[n].node for n in net.groups)
+    x = np.random.default_rng(3).random((2, 3, 16, 12), dtype=np.float32)
+    a = simulate(big, x, 5, engine="reference").spikes
+    b = simulate(ref, x, 5, engine="reference").spikes
+    assert a.keys() == b.keys() and all(np.array_equal(a[n], b[n]) for n in a)
+    assert sum(int(v.sum()) for v in a.values()) > 0
+    flat = build_network(random_graph(1))          # holds Flatten -> Linear
+    with pytest.raises(GraphError):
+        at_input_shape(flat, (flat.input_shape[0], 16, 16))
