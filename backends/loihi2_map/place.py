@@ -28,8 +28,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cost import Tiling, starts
-from .network import Group, Network, tap_matrix
+from nircompile.geometry import tap_matrix
+
+from .cost import Tiling, chan_stats, starts
+from .network import Group, Network
 
 
 def snake(local: np.ndarray, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +141,6 @@ def traffic(net: Network, tilings: dict[str, Tiling], pl: Placement, rates: dict
                       > 0).sum(1)
                 Ax = (np.add.reduceat(tap_matrix(g.ax), starts(g.ax.n_out, dt.bw), axis=0)
                       > 0).sum(1)
-                from .cost import chan_stats
                 m = (chan_stats(g, dt.nc)[:, None, None] * Ay[None, :, None]
                      * Ax[None, None, :]).astype(np.float64) * rate
                 ci, yi, xi = np.indices(dt.nb)
