@@ -7,9 +7,10 @@ schedule of ``loihi2-sim``), with integer ONNX operators only, and is checked by
 * input ``input_q`` (uint8 ``[B, *input_shape]``): the graded input spikes
   ``clip(rint(x * (2**b - 1)), 0, 2**b - 1)`` with ``b = Input.encoding_bits`` (<= 8);
   ``nircompile.intsem.encode_input(x, b, numpy.uint8)`` computes it;
-* per population ``P`` (LIF name), state inputs ``P:u``, ``P:v`` (int32, the 24-bit current
-  and voltage) and ``P:s`` (uint8, the spikes of the previous step), and the same three as
-  outputs ``P:u_next``, ``P:v_next``, ``P:s_next``; start from zeros and feed the outputs back;
+* per population ``P`` (LIF name), state inputs ``P:u``, ``P:v`` (int32, the current and
+  voltage of ``state_bits`` bits, 24 for the loihi2 profile) and ``P:s`` (uint8, the spikes
+  of the previous step), and the same three as outputs ``P:u_next``, ``P:v_next``,
+  ``P:s_next``; start from zeros and feed the outputs back;
 * per graph Output ``O``, an output ``O`` (uint8 spikes of the population it reads; for a
   non-spiking readout population or a membrane output, the int32 pre-reset ``v``, see
   ``loihi2_sim.output_values``).
@@ -20,6 +21,11 @@ zero-stuffed input with the flipped kernel), ``MatMulInteger``, int64 ``Mul``/``
 ``Div`` (exact or on non-negative values), ``Mod`` (floor modulo for the arithmetic right shift
 and the 24-bit wrap), ``Abs``/``Sign`` (decay rounds toward zero), ``Max``/``Min`` (saturation),
 ``Greater``/``Where``/``Cast``, ``Pad``/``Reshape``/``Slice``/``Flatten``.
+
+Bit widths: those the network was quantized for (``Network.bits``, from ``--profile``): the
+decay resolution, the wrap and saturation at ``state_bits`` and the state shift are constants
+of the model. ``ConvInteger``/``MatMulInteger`` take int8 mantissas and int32 state holds the
+state, so ``weight_bits <= 8`` and ``state_bits <= 32`` (else a clear error).
 """
 
 from __future__ import annotations
@@ -28,9 +34,8 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.geometry import transpose_to_conv_weight
-from nircompile.intsem import (DECAY_ONE, LOIHI2, STATE_SHIFT, V_MAX, current_factor,
-                               input_levels, theta as shifted_vth,
-                               voltage_factor)
+from nircompile.intsem import (LOIHI2, BitWidths, current_factor, input_levels,
+                               theta as shifted_vth, voltage_factor)
 
 OPSET = 17
 
@@ -46,8 +51,9 @@ def _onnx():
 
 
 class _Builder:
-    def __init__(self):
+    def __init__(self, widths: BitWidths = LOIHI2):
         self.onnx, self.TP, self.h, self.nh = _onnx()
+        self.widths = widths
         self.nodes, self.inits, self.inputs, self.outputs = [], [], [], []
         self._k = 0
         self._consts: dict = {}
@@ -92,7 +98,7 @@ class _Builder:
         """:func:`nircompile.intsem.decay` on int64: ``sign(x) * ((|x| * f) >> decay_bits)``
         (``f``: int, or per channel)."""
         ab = self.op("Mul", [self.op("Abs", [x]), self.const(f, np.int64)])
-        q = self.op("Div", [ab, self.const(DECAY_ONE, np.int64)])   # non-negative: floor
+        q = self.op("Div", [ab, self.const(self.widths.decay_one, np.int64)])  # >= 0: floor
         return self.op("Mul", [q, self.op("Sign", [x])])
 
 
@@ -167,7 +173,13 @@ def build_model(graph, name: str = "nircompile_step"):
     if not 1 <= net.encoding_bits <= 8:
         raise UserError(f"ONNX export: --input-bits {net.encoding_bits} does not fit the uint8 "
                         "input of ConvInteger/MatMulInteger; use --input-bits 8 or fewer")
-    b = _Builder()
+    bw = net.bits
+    if bw.weight_bits > 8 or bw.state_bits > 32:
+        raise UserError(f"ONNX export: the profile's weight_bits {bw.weight_bits} / state_bits "
+                        f"{bw.state_bits} do not fit the int8 weights of ConvInteger/"
+                        "MatMulInteger and the int32 state; use a profile with weight_bits <= 8 "
+                        "and state_bits <= 32")
+    b = _Builder(bw)
     TP, h = b.TP, b.h
     bdim = "B"
     b.inputs.append(h.make_tensor_value_info("input_q", TP.UINT8,
@@ -187,25 +199,25 @@ def build_model(graph, name: str = "nircompile_step"):
             a = contrib if a is None else b.op("Add", [a, contrib])
         q = pop.q
         bc = (-1,) + (1,) * (len(pop.shape) - 1)
-        theta = shifted_vth(pop.channel_param(q.vth_mant)).reshape(bc)
+        theta = shifted_vth(pop.channel_param(q.vth_mant), bw.state_shift).reshape(bc)
         bias = (pop.channel_param(q.bias_mant) << int(q.bias_exp)).reshape(bc)
         u_prev = b.i64(f"{pname}:u")
         v_prev = b.i64(f"{pname}:v")
         to_u = bool(getattr(q, "bias_to_u", False))
         delayed = bool(getattr(pop.node, "reset_delay", True))
         theta_c = b.const(theta, np.int64)
-        # intsem.lif_step: u = wrap(decay(u, current_factor(du)) + (a << STATE_SHIFT) [+ bias])
-        fu = current_factor(pop.channel_param(q.du)).reshape(bc)
-        fv = voltage_factor(pop.channel_param(q.dv)).reshape(bc)
+        # intsem.lif_step: u = wrap(decay(u, current_factor(du)) + (a << state_shift) [+ bias])
+        fu = current_factor(pop.channel_param(q.du), bw.decay_bits).reshape(bc)
+        fv = voltage_factor(pop.channel_param(q.dv), bw.decay_bits).reshape(bc)
         fu = int(fu.reshape(-1)[0]) if np.all(fu == fu.reshape(-1)[0]) else fu
         fv = int(fv.reshape(-1)[0]) if np.all(fv == fv.reshape(-1)[0]) else fv
         pre_u = b.op("Add", [b.decay_node(u_prev, fu),
-                             b.op("Mul", [a, b.const(2 ** STATE_SHIFT, np.int64)])])
+                             b.op("Mul", [a, b.const(2 ** bw.state_shift, np.int64)])])
         if to_u:
             pre_u = b.op("Add", [pre_u, b.const(bias, np.int64)])
-        half = b.const(LOIHI2.state_modulus // 2, np.int64)
+        half = b.const(bw.state_modulus // 2, np.int64)
         u = b.op("Sub", [b.op("Mod", [b.op("Add", [pre_u, half]),
-                                      b.const(LOIHI2.state_modulus, np.int64)], fmod=0), half])
+                                      b.const(bw.state_modulus, np.int64)], fmod=0), half])
         # v = saturate(decay(v, voltage_factor(dv)) + u [+ bias] [- theta * r])
         pre_v = b.op("Add", [b.decay_node(v_prev, fv), u])
         if not to_u:
@@ -214,7 +226,7 @@ def build_model(graph, name: str = "nircompile_step"):
         r = b.i64(f"{pname}:s") if delayed else b.i64(b.op("Greater", [v_prev, theta_c]))
         if pop.node.reset == "subtract":
             pre_v = b.op("Sub", [pre_v, b.op("Mul", [r, theta_c])])
-        lo, hi = b.const(-V_MAX, np.int64), b.const(V_MAX, np.int64)
+        lo, hi = b.const(-bw.v_max, np.int64), b.const(bw.v_max, np.int64)
         v = b.op("Min", [b.op("Max", [pre_v, lo]), hi])
         if pop.node.reset == "refractory":   # the step after a spike keeps v = 0
             v = b.op("Where", [b.op("Greater", [b.i64(f"{pname}:s"), b.const(0, np.int64)]),

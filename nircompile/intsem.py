@@ -15,12 +15,14 @@ groups ``g`` and timestep ``t`` (all values int64, ``D = 2**decay_bits``,
 ``s_i`` are binary spikes, or for groups reading the Input the graded payload
 :func:`encode_input`. Bit widths are plain arguments whose defaults are the ones of
 ``nircompile/profiles/loihi2.json``; :meth:`BitWidths.from_profile` is the one place that
-reads them from a profile.
+reads them from a profile. The quantizer takes the chosen profile's widths and records them
+in the quantized graph (``graph.meta["bit_widths"]``); the lowered network carries them
+(``Network.bits``) to the reference simulator and the ONNX export.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -54,6 +56,10 @@ class BitWidths:
         vals = {k: int(profile[k]) for k in base.__dataclass_fields__
                 if k in profile and not isinstance(profile[k], bool)}
         return cls(**{**base.__dict__, **vals})
+
+    def as_dict(self) -> dict[str, int]:
+        """The widths as plain ints (``from_profile`` reads this back)."""
+        return asdict(self)
 
     @property
     def v_max(self) -> int:

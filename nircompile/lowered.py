@@ -24,12 +24,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.intsem import LOIHI2, input_levels
+from nircompile.intsem import LOIHI2, BitWidths, input_levels
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
                            Linear, MembraneOutput, Output, Readout, SumPool2d)
 
 SYNAPSES = (Conv2d, ConvTranspose2d, Linear, SumPool2d, AvgPool2d)
 UNIT = float(1 << LOIHI2.state_shift)   #: one unit of synaptic input in state units (64)
+#: ``graph.meta`` key of the bit widths the graph was quantized for (the quantizer sets it)
+WIDTHS_META = "bit_widths"
+
+
+def graph_widths(graph: Graph) -> BitWidths:
+    """The bit widths recorded in a quantized graph (the loihi2 defaults when none are)."""
+    return BitWidths.from_profile(graph.meta.get(WIDTHS_META) or {})
 
 
 class NotLowered(UserError):
@@ -104,6 +111,7 @@ class Network:
     groups: dict[str, Group]             # topological order
     outputs: dict[str, str]              # Output name -> LIF name
     blocks: dict[str, str] = field(default_factory=dict)
+    bits: BitWidths = LOIHI2             # the widths the graph was quantized for
 
     @property
     def readouts(self) -> list[str]:
@@ -143,27 +151,30 @@ def block_of(blocks: dict, name: str) -> str:
     return parts[0]
 
 
-def readout_values(pop: Population, v: np.ndarray) -> np.ndarray:
+def readout_values(pop: Population, v: np.ndarray, unit: float = UNIT) -> np.ndarray:
     """Per-step float value of a readout population from its integer ``v`` ``[T, B, ...]``:
     the readout integrates (``dv = 0``), so step ``t`` added ``v[t] - v[t-1]``, which is
-    ``64 * S * (I[t] + bias)`` in the population scale ``S`` (per channel)."""
+    ``64 * S * (I[t] + bias)`` in the population scale ``S`` (per channel; ``unit`` = 64 is
+    ``2**state_shift`` of the network's widths)."""
     v = np.asarray(v, np.float64)
     d = np.diff(v, axis=0, prepend=np.zeros_like(v[:1]))
     S = np.asarray(pop.q.scale, np.float64).reshape((-1,) + (1,) * (len(pop.shape) - 1))
-    return (d / (UNIT * S)).astype(np.float32)
+    return (d / (unit * S)).astype(np.float32)
 
 
-def membrane_values(pop: Population, v: np.ndarray) -> np.ndarray:
+def membrane_values(pop: Population, v: np.ndarray, unit: float = UNIT) -> np.ndarray:
     """Float membrane ``m ~ v / (64 S)`` of a population from its integer pre-reset ``v``."""
     S = np.asarray(pop.q.scale, np.float64).reshape((-1,) + (1,) * (len(pop.shape) - 1))
-    return (np.asarray(v, np.float64) / (UNIT * S)).astype(np.float32)
+    return (np.asarray(v, np.float64) / (unit * S)).astype(np.float32)
 
 
 def output_values(net: "Network", o: str, v: np.ndarray) -> np.ndarray:
     """Float value of Output ``o`` from its population's integer ``v``: a readout's per-step
     input (:func:`readout_values`) or a membrane output's membrane (:func:`membrane_values`)."""
     pop = net.pops[net.outputs[o]]
-    return readout_values(pop, v) if pop.name in net.readouts else membrane_values(pop, v)
+    unit = float(1 << net.bits.state_shift)
+    return (readout_values(pop, v, unit) if pop.name in net.readouts else
+            membrane_values(pop, v, unit))
 
 
 def build_network(graph: Graph) -> Network:
@@ -173,6 +184,7 @@ def build_network(graph: Graph) -> Network:
     if len(inputs) != 1:
         raise NotLowered(f"the simulator needs exactly one Input node, the graph has {inputs}")
     inp = inputs[0]
+    widths = graph_widths(graph)
     bits = graph.node(inp).encoding_bits
     if bits is None:
         problems.append(f"{inp} (Input): encoding_bits is not set (graph not quantized)")
@@ -213,12 +225,13 @@ def build_network(graph: Graph) -> Network:
                 problems.append(f"{name} ({node.op}): must feed exactly one LIF, feeds {cons}")
                 continue
             wm = np.asarray(node.weight_mant)
-            lo, hi = LOIHI2.weight_mant_min, LOIHI2.weight_mant_max
+            lo, hi = widths.weight_mant_min, widths.weight_mant_max
             if wm.size and (wm.min() < lo or wm.max() > hi):
-                problems.append(f"{name} ({node.op}): weight_mant outside {lo}..{hi}")
-            if not 0 <= int(node.delay or 0) <= LOIHI2.max_delay:
+                problems.append(f"{name} ({node.op}): weight_mant outside {lo}..{hi} "
+                                f"({widths.weight_bits} bit)")
+            if not 0 <= int(node.delay or 0) <= widths.max_delay:
                 problems.append(f"{name} ({node.op}): delay {node.delay} outside "
-                                f"0..{LOIHI2.max_delay}")
+                                f"0..{widths.max_delay}")
             groups[name] = Group(name=name, node=node, src=src, target=cons[0], flatten=flat,
                                  in_shape=shapes[ins[0]], src_shape=shapes[src],
                                  out_shape=shapes[name],
@@ -252,7 +265,7 @@ def build_network(graph: Graph) -> Network:
                          + (f" (+{len(problems) - 8} more)" if len(problems) > 8 else ""))
     return Network(graph=graph, input=inp, input_shape=shapes[inp], encoding_bits=int(bits),
                    pops=pops, groups=groups, outputs=outputs,
-                   blocks=dict(graph.meta.get("blocks") or {}))
+                   blocks=dict(graph.meta.get("blocks") or {}), bits=widths)
 
 
 def group_bound(g: Group, bits: int) -> int:

@@ -391,7 +391,7 @@ def run_validate(args, console=None) -> dict:
     comp = compile_graph(loaded.graph, calib=calib, x_default=frames.frame(0)[None],
                          timesteps=T, profile=opts.profile, gn_estimator=opts.gn_estimator,
                          quant_mode=opts.quant_mode, input_bits=opts.input_bits,
-                         console=console)
+                         flow=resolve(SIMULATOR).flow(opts), console=console)
     compile_s = time.perf_counter() - t0
     warnings = list(comp.warnings)
     if calib is None:

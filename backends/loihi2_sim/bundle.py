@@ -2,7 +2,10 @@
 
 :func:`write_bundle` writes both deterministically (sorted keys, fixed zip timestamps), so
 the same graph gives byte-identical files; :func:`load_bundle` rebuilds the integer network
-as a lowered IR graph that simulates bit for bit like the original.
+as a lowered IR graph that simulates bit for bit like the original. ``network.json`` holds
+the bit widths the network was quantized for (``bit_widths``, the fields of
+:class:`nircompile.intsem.BitWidths`; a bundle without them has the loihi2 widths); weight
+mantissas are stored in the smallest signed integer type that holds ``weight_bits``.
 """
 
 from __future__ import annotations
@@ -15,14 +18,16 @@ from pathlib import Path
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.intsem import DECAY_ONE, input_levels
+from nircompile.intsem import BitWidths, input_levels
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
                            Linear, LIFQuant, Output, SumPool2d)
 
-from nircompile.lowered import build_network
+from nircompile.lowered import WIDTHS_META, build_network
 
 FORMAT = "nircompile-loihi2-bundle"
 VERSION = 1
+#: weight mantissa dtype per ``weight_bits`` (at most 8, 16, 32)
+_WEIGHT_DTYPES = ((8, "int8"), (16, "int16"), (32, "int32"))
 _LAYOUT = {
     "Conv2d": "torch Conv2d [C_out, C_in/groups, kh, kw]",
     "ConvTranspose2d": "torch ConvTranspose2d [C_in, C_out/groups, kh, kw]",
@@ -42,9 +47,18 @@ def _decay_arr(d):
     return int(d) if not isinstance(d, list) else np.asarray(d, np.int64)
 
 
+def _weight_dtype(weight_bits: int) -> str:
+    for bits, name in _WEIGHT_DTYPES:
+        if weight_bits <= bits:
+            return name
+    raise UserError(f"bundle: weight_bits {weight_bits} exceeds 32; use a profile with "
+                    "weight_bits <= 32")
+
+
 def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
     """``(network.json content, weights.npz arrays)``."""
     net = build_network(graph)
+    wdt = _weight_dtype(net.bits.weight_bits)
     arrays: dict[str, np.ndarray] = {}
     pops, groups = [], []
     for i, (n, p) in enumerate(net.pops.items()):
@@ -75,11 +89,11 @@ def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
     for j, (gname, g) in enumerate(net.groups.items()):
         node = g.node
         key = f"g{j:03d}.weight_mant"
-        arrays[key] = np.asarray(node.weight_mant, np.int8)
+        arrays[key] = np.asarray(node.weight_mant, wdt)
         row = {"name": gname, "source": g.src, "target": g.target, "kind": g.kind,
                "flatten": flat_of.get(gname), "in_shape": list(g.in_shape),
                "out_shape": list(g.out_shape),
-               "weight": {"key": key, "layout": _LAYOUT[g.kind], "dtype": "int8",
+               "weight": {"key": key, "layout": _LAYOUT[g.kind], "dtype": wdt,
                           "shape": list(np.shape(node.weight_mant))},
                "weight_exp": int(node.weight_exp), "delay": int(node.delay or 0),
                "graded_input": g.graded, "block": net.block_of(gname)}
@@ -99,6 +113,7 @@ def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
     doc = {
         "format": FORMAT, "version": VERSION,
         "semantics": "nircompile loihi2-sim integer model v1 (docs/semantics.md)",
+        "bit_widths": net.bits.as_dict(),
         "input": {"name": net.input, "shape": list(net.input_shape),
                   "encoding": {"kind": "graded", "bits": net.encoding_bits,
                                "formula": f"q = clip(round(x * {top}), 0, {top}), the same "
@@ -148,9 +163,10 @@ def write_bundle(graph: Graph, out) -> list[Path]:
 
 
 def load_bundle(path) -> Graph:
-    """Rebuild the lowered integer graph of a bundle directory. Float fields are derived:
-    synapse ``weight = weight_mant * 2**weight_exp`` (integer units of the target
-    population), LIF ``beta = 1 - dv/4096``, ``threshold = vth_mant / scale``."""
+    """Rebuild the lowered integer graph of a bundle directory (with its ``bit_widths`` in
+    ``graph.meta``). Float fields are derived: synapse ``weight = weight_mant * 2**weight_exp``
+    (integer units of the target population), LIF ``beta = 1 - dv/2**decay_bits``,
+    ``threshold = vth_mant / scale``."""
     d = Path(path)
     try:
         doc = json.loads((d / "network.json").read_text())
@@ -160,7 +176,18 @@ def load_bundle(path) -> Graph:
         raise UserError(f"{d} is not a readable loihi2 bundle ({exc})") from exc
     if doc.get("format") != FORMAT or doc.get("version") != VERSION:
         raise UserError(f"{d}/network.json is not a {FORMAT} v{VERSION} file")
-    g = Graph(meta={"blocks": dict(doc.get("blocks", {})), "source": {"bundle": str(d)}})
+    raw_widths = doc.get("bit_widths", {})
+    known = set(BitWidths().as_dict())
+    if not isinstance(raw_widths, dict) or any(
+            k not in known or isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 64
+            for k, v in raw_widths.items()):
+        raise UserError(f"{d}/network.json: bit_widths must map {', '.join(sorted(known))} to "
+                        "integers in 0..64")
+    widths = BitWidths.from_profile(raw_widths)
+    wdt = _weight_dtype(widths.weight_bits)
+    one = widths.decay_one
+    g = Graph(meta={"blocks": dict(doc.get("blocks", {})), "source": {"bundle": str(d)},
+                    WIDTHS_META: widths.as_dict()})
     inp = doc["input"]
     g.add(inp["name"], Input(shape=tuple(inp["shape"]),
                              encoding_bits=int(inp["encoding"]["bits"])))
@@ -169,7 +196,7 @@ def load_bundle(path) -> Graph:
         recurrent = None
         for gname in p["synapse_groups"]:
             r = groups[gname]
-            wm = arrays[r["weight"]["key"]].astype(np.int8).reshape(r["weight"]["shape"])
+            wm = arrays[r["weight"]["key"]].astype(wdt).reshape(r["weight"]["shape"])
             e = int(r["weight_exp"])
             wf = (wm.astype(np.float64) * 2.0 ** e).astype(np.float32)
             kind = r["kind"]
@@ -208,13 +235,13 @@ def load_bundle(path) -> Graph:
         c = p["shape"][0]
         bc = (-1,) + (1,) * (len(p["shape"]) - 1)
         thr = (vth / np.maximum(scale, 1e-30)).astype(np.float32)
-        beta = np.asarray(1 - np.asarray(dv, np.float64) / DECAY_ONE, np.float32)
-        alpha = np.asarray((DECAY_ONE - 1 - np.asarray(du, np.float64)) / DECAY_ONE, np.float32)
+        beta = np.asarray(1 - np.asarray(dv, np.float64) / one, np.float32)
+        alpha = np.asarray((one - 1 - np.asarray(du, np.float64)) / one, np.float32)
         g.add(p["name"], LIF(beta=beta.reshape(bc) if beta.size > 1 else beta.reshape(()),
                              threshold=thr.reshape(bc) if thr.size == c else
                              np.float32(thr.reshape(-1)[0]),
                              reset=p["reset"], quant=q, start_offset=int(p["start_offset"]),
-                             alpha=None if np.all(np.asarray(du) == DECAY_ONE - 1) else
+                             alpha=None if np.all(np.asarray(du) == one - 1) else
                              (alpha.reshape(bc) if alpha.size > 1 else alpha.reshape(())),
                              recurrent=recurrent, reset_delay=bool(p.get("reset_delay", True))),
               [n for n in p["synapse_groups"] if not groups[n].get("recurrent")])

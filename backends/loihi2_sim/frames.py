@@ -3,7 +3,9 @@
 :class:`FrameSimulator` is built once per worker process from the compiled graphs (pickled
 once) and simulates one frame per :meth:`FrameSimulator.run` call with the same engine,
 schedule and parity references as ``--target loihi2-sim`` (:mod:`.target`), returning the
-frame's numbers as a flat dict (one CSV row).
+frame's numbers as a flat dict (one CSV row). The quantized graph must come from the
+target's flow (:func:`.target.flow`: for the pipelined schedule, delays balanced by the pass
+``balance-delays``); the engine is chosen as the target chooses it (:func:`.target.make_engine`).
 """
 
 from __future__ import annotations
@@ -15,23 +17,27 @@ import numpy as np
 from nircompile.lowered import build_network
 
 from .accounting import account
-from .fast import FastSimulator
 from .parity import parity_report
-from .schedule import balance_delays
+from .target import flow, make_engine
 
 
 class FrameSimulator:
-    """``qgraph``: the quantized graph (as the loihi2-sim target simulates it); ``graph``:
-    the traced float graph; ``folded``: the folded float graph (or None). ``schedule``:
-    aligned or pipelined (delays balanced here, as the target does)."""
+    """``qgraph``: the quantized graph as the loihi2-sim target simulates it (compiled with
+    the passes of :meth:`flow`); ``graph``: the traced float graph; ``folded``: the folded
+    float graph (or None). ``schedule``: aligned or pipelined. ``warnings``: report lines
+    (the engine's)."""
+
+    #: the passes the compile of ``qgraph`` must add for ``options.schedule``
+    flow = staticmethod(flow)
 
     def __init__(self, qgraph, graph, folded, timesteps: int, schedule: str = "aligned",
                  device: str = "cpu"):
-        qgraph = qgraph.copy()
-        if schedule == "pipelined":
-            balance_delays(qgraph)
         self.net = build_network(qgraph)
-        self.sim = FastSimulator(self.net, device=device)
+        if schedule == "pipelined" and not any(p.start_offset for p in self.net.pops.values()):
+            raise ValueError("the pipelined schedule needs a graph compiled with the "
+                             "balance-delays pass (FrameSimulator.flow)")
+        self.sim, note = make_engine(self.net, device=device)
+        self.warnings = ([note] if note else []) + list(self.sim.warnings)
         self.graph, self.folded = graph, folded
         self.T, self.schedule, self.device = int(timesteps), schedule, device
         self.out_lifs = list(dict.fromkeys(self.net.outputs.values()))

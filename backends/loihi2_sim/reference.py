@@ -13,7 +13,7 @@ import numpy as np
 
 from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
 
-from nircompile.intsem import V_MAX, encode_input, lif_step, shift, theta as shifted_vth
+from nircompile.intsem import encode_input, lif_step, shift, theta as shifted_vth
 from nircompile.lowered import Group, Network
 
 from .result import SimResult
@@ -97,7 +97,10 @@ def events(g: Group, x: np.ndarray) -> int:
 def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
                        schedule: str = "aligned", record_vmem=None) -> SimResult:
     """Run ``net`` on frames ``x`` ``[B, *input_shape]`` (float, encoded with the Input's
-    ``encoding_bits``) for ``timesteps`` frame steps; see :class:`SimResult`."""
+    ``encoding_bits``) for ``timesteps`` frame steps with the network's bit widths
+    (``net.bits``: decay resolution, ``u`` wrap and ``v`` saturation at ``state_bits``, state
+    shift); see :class:`SimResult`."""
+    widths = net.bits
     lag, latency, depth, steps = lags(net, schedule, timesteps)
     q = encode_input(x, net.encoding_bits)
     B = q.shape[0]
@@ -136,18 +139,19 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
                 counts["groups"][gname]["steps_active"] += int(ev > 0)
                 a += shift(synapse(g, src), g.exp)
             qz = p.q
-            theta = shifted_vth(p.channel_param(qz.vth_mant)).reshape(bc)
+            theta = shifted_vth(p.channel_param(qz.vth_mant), widths.state_shift).reshape(bc)
             bias = (p.channel_param(qz.bias_mant) << int(qz.bias_exp)).reshape(bc)
             st = lif_step(u, v, s_prev, a, du=p.channel_param(qz.du).reshape(bc),
                           dv=p.channel_param(qz.dv).reshape(bc), theta=theta, bias=bias,
                           reset=p.node.reset, bias_to_u=bool(getattr(qz, "bias_to_u", False)),
-                          reset_delay=bool(getattr(p.node, "reset_delay", True)))
+                          reset_delay=bool(getattr(p.node, "reset_delay", True)),
+                          widths=widths)
             u, v, s, pre_u, pre_v = st.u, st.v, st.s, st.pre_u, st.pre_v
             if n in rec:
                 vmem[n].append(st.v_fire.copy())
             c = counts["pops"][n]
             c["spikes"] += int(s.sum())
-            c["saturations"] += int((np.abs(pre_v) > V_MAX).sum())
+            c["saturations"] += int((np.abs(pre_v) > widths.v_max).sum())
             c["wraps"] += int((pre_u != u).sum())
             c["neuron_steps"] += int(s.size)
             state[n] = (u, v, s)
@@ -155,7 +159,8 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
     res = SimResult(schedule=schedule, steps=steps, timesteps=timesteps, latency=latency,
                     depth=depth, engine="reference", output_lif=dict(net.outputs))
     res.spikes = {n: np.stack(hist[n]).astype(np.uint8) for n in names}
-    res.vmem = {n: np.stack(vmem[n]).astype(np.int32) for n in rec}
+    vdt = np.int32 if widths.state_bits <= 32 else np.int64
+    res.vmem = {n: np.stack(vmem[n]).astype(vdt) for n in rec}
     res.outputs = {o: res.vmem[l] if o in valued else res.spikes[l]
                    for o, l in net.outputs.items()}
     res.counts = counts

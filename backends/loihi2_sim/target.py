@@ -6,6 +6,11 @@ firing_rate, synaptic_events, graded_macs, macs_paper, connections, saturations,
 ``simulation``. Files: ``network.json`` + ``weights.npz`` (bundle, ``docs/bundle.md``),
 ``spikes.npz`` with ``--save-spikes`` (LIF path -> uint8 ``[T, B, ...]``, aligned steps).
 Returns 3 when parity is below ``--parity-threshold``.
+
+Flow (:func:`flow`): the shared pipeline, plus ``balance-delays`` for the pipelined schedule
+(run by the pass manager, so ``--dump-ir``/``--stop-after`` see it). Engine: the fast engine,
+or the reference engine (with a report warning) for a network quantized with bit widths the
+fast engine does not implement (``--profile`` with other widths).
 """
 
 from __future__ import annotations
@@ -17,15 +22,51 @@ import time
 import numpy as np
 
 from nircompile.context import RunContext
+from nircompile.errors import UserError
 from nircompile.reports.progress import progress_bar
 from nircompile.lowered import build_network
 
+from . import fast_engine_problem, fast_simulator
 from .accounting import account
 from .bundle import write_bundle
 from .energy import energy_report
-from .fast import FastSimulator
 from .parity import parity_report
-from .schedule import balance_delays, depths
+from .reference import simulate_reference
+from .schedule import depths
+
+
+def flow(options) -> tuple[str, ...]:
+    """The passes this target adds to the shared pipeline (after quantize): the pipelined
+    schedule needs balanced delays."""
+    return ("balance-delays",) if options.schedule == "pipelined" else ()
+
+
+class ReferenceEngine:
+    """The reference simulator behind the fast engine's ``run`` interface (for bit widths
+    the fast engine does not implement)."""
+
+    neuron_kernel, threads = "reference (numpy int64)", 1
+
+    def __init__(self, net):
+        self.net = net
+        self.warnings: list[str] = []
+
+    def run(self, x, timesteps, schedule="aligned", keep_spikes=True, record_vmem=None,
+            progress=None):
+        res = simulate_reference(self.net, x, timesteps, schedule, record_vmem)
+        if progress is not None:
+            progress(res.steps)
+        return res
+
+
+def make_engine(net, device: str = "cpu", **kw):
+    """``(simulator, warning or None)``: the fast engine, or for bit widths it does not
+    implement the reference engine and a warning naming them."""
+    problem = fast_engine_problem(net)
+    if problem is None:
+        return fast_simulator(net, device=device, **kw), None
+    return ReferenceEngine(net), (f"loihi2-sim: {problem}; the slow reference engine "
+                                  "simulates it instead")
 
 
 def _release_freed_memory() -> None:
@@ -40,34 +81,40 @@ def _release_freed_memory() -> None:
 
 
 def _compile(ctx: RunContext):
+    """``(quantized graph, folded graph, report of balance-delays or None)``."""
     from nircompile.passes.pipelines import compile_from_ctx
-    res = compile_from_ctx(ctx, quantize=True)
-    return res.graph, res.folded_graph
+    steps = flow(ctx.options)
+    res = compile_from_ctx(ctx, quantize=True, flow=steps)
+    missing = [p for p in steps if p not in res.passes_run]
+    if missing:
+        raise UserError(f"--stop-after {ctx.options.stop_after} stops the passes before "
+                        f"{', '.join(missing)}, which --schedule {ctx.options.schedule} needs "
+                        f"to simulate; stop after {steps[-1]} (or drop --stop-after)")
+    return res.graph, res.folded_graph, res.report.get("flow", {}).get("balance-delays")
 
 
 def run(ctx: RunContext) -> int:
     o = ctx.options
     T = ctx.timesteps
-    qgraph, folded = _compile(ctx)
-    qgraph = qgraph.copy()
+    qgraph, folded, bal = _compile(ctx)
     schedule = o.schedule
-    net0 = build_network(qgraph)
-    dep = depths(net0)
-    depth = max((dep[n] for n in net0.pops), default=0)
+    net = build_network(qgraph)
+    dep = depths(net)
+    depth = max((dep[n] for n in net.pops), default=0)
     sched = {"schedule": schedule, "depth": depth,
-             "output_depth": {o: dep[l] for o, l in net0.outputs.items()}}
+             "output_depth": {o: dep[l] for o, l in net.outputs.items()}}
     if schedule == "pipelined":
-        bal = balance_delays(qgraph)
         sched.update(max_delay_used=bal["max_delay_used"], steps_per_frame=T + bal["depth"],
                      delays={k: v for k, v in bal["delays"].items() if v})
     else:
         sched["steps_per_frame"] = T
     sched["pipelined_steps_per_frame"] = T + depth
-    net = build_network(qgraph)
     device = o.device
     t0 = time.perf_counter()
-    sim = FastSimulator(net, device=device)
+    sim, engine_note = make_engine(net, device=device)
     t_build = time.perf_counter() - t0
+    if engine_note:
+        ctx.warn(engine_note)
     for w in sim.warnings:
         ctx.warn(w)
     out_lifs = list(dict.fromkeys(net.outputs.values()))
@@ -116,7 +163,7 @@ def run(ctx: RunContext) -> int:
             par["readouts"]["float_folded"] = readout_parity(folded, ctx.x, T, vals, device)
     ctx.report["parity"] = par
     ctx.report["outputs"] = outputs
-    ctx.report["simulation"] = {"engine": "fast", "device": device, "build_s": round(t_build, 3),
+    ctx.report["simulation"] = {"engine": res.engine or "fast", "device": device, "build_s": round(t_build, 3),
                                 "simulate_s": round(t_sim, 3), "steps": res.steps,
                                 "neuron_kernel": kernel_used, "threads": threads_used,
                                 "methods": res.methods}

@@ -12,6 +12,9 @@ and the passes that ran before it.  ``dump_ir=DIR`` writes ``DIR/NN_passname.jso
 (``nircompile.ir.to_json``) after each pass (``00_input.json`` is the graph before the first);
 ``stop_after=NAME`` stops after the pass of that name.  A pass listed with ``fixed_point=True``
 (see :meth:`PassManager.__init__`) is repeated until it reports ``changed=False``.
+A pass may declare ``requires`` and ``ensures`` (tuples of property names,
+:mod:`.properties`): before the pass runs, each requirement that no earlier pass of the run
+ensured is checked on the graph, and a missing one raises :class:`PassError` naming it.
 """
 
 from __future__ import annotations
@@ -25,14 +28,17 @@ from typing import Callable
 from nircompile.errors import UserError
 from nircompile.ir import Graph, to_json
 
+from . import properties
+
 
 class PassError(RuntimeError):
     """The graph failed ``verify()`` (or the pass raised) after pass ``pass_name``."""
 
-    def __init__(self, pass_name: str, before: list[str], problems: list[str]):
+    def __init__(self, pass_name: str, before: list[str], problems: list[str],
+                 what: str = "produced an invalid graph"):
         self.pass_name, self.before, self.problems = pass_name, list(before), list(problems)
         ran = ", ".join(before) if before else "none"
-        super().__init__(f"pass {pass_name!r} produced an invalid graph (passes run before it: "
+        super().__init__(f"pass {pass_name!r} {what} (passes run before it: "
                          f"{ran}): " + "; ".join(problems[:10])
                          + (f" (+{len(problems) - 10} more)" if len(problems) > 10 else ""))
 
@@ -98,8 +104,16 @@ class PassManager:
         if problems:
             raise PassError("<input>", [], problems)
         self._dump(0, "input", graph)
+        ensured: set[str] = set()
         for k, p in enumerate(self.passes, start=1):
             name = pass_name(p)
+            for prop in getattr(p, "requires", ()):
+                if prop not in ensured:
+                    why = properties.missing(prop, graph)
+                    if why:
+                        raise PassError(name, self.passes_run, why,
+                                        what=f"requires a {prop} graph, which this one is not")
+                    ensured.add(prop)
             t0 = time.perf_counter()
             changed_any, it = False, 0
             while True:
@@ -118,6 +132,7 @@ class PassManager:
                 if name not in self.fixed_point or not changed or it >= self.max_iterations:
                     break
             self.records.append(PassRecord(name, changed_any, time.perf_counter() - t0, it))
+            ensured.update(getattr(p, "ensures", ()))
             rep = getattr(p, "report", None)
             if rep:
                 self.reports[name] = rep

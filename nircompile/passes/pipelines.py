@@ -4,7 +4,14 @@
 
     canonicalize, fold-batchnorm, fold-groupnorm, lower-maxpool, compose-pools,
     fold-pool-into-linear, insert-readout, lower-concat, lower-add (to a fixed point),
-    absorb-bias, check-lowered, quantize (unless quantize=False), check-limits
+    absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
+    check-limits
+
+A target declares its *flow*: the names of the passes of :data:`TARGET_PASSES` it needs
+after quantization (``loihi2-sim --schedule pipelined``: ``("balance-delays",)``); they run
+in the same pass manager, so ``--dump-ir`` and ``--stop-after`` see them, and before
+``check-limits``, which checks what they wrote. The quantizer and these passes take their bit
+widths from the profile (:meth:`nircompile.intsem.BitWidths.from_profile`).
 
 Calibration data (``docs/passes.md``): with ``calib`` frames ``[N, ...]`` the first
 ``max_calib_frames`` are used; with N >= 2 the last ``max(1, N // 4)`` of them are held out
@@ -30,10 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from nircompile.errors import UserError
+from nircompile.intsem import BitWidths
 from nircompile.ir import Graph
 from nircompile.reports.progress import progress_bar
 
 from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per_step
+from .delays import BalanceDelays
 from .fold import FoldBatchNorm, FoldGroupNorm
 from .limits import CheckLimits, load_profile
 from .lower import AbsorbBias, CheckLowered, FoldPoolIntoLinear, LowerAdd, LowerConcat
@@ -46,6 +55,10 @@ LOWERING = ("canonicalize", "fold-batchnorm", "fold-groupnorm", "lower-maxpool",
             "lower-add", "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
+#: passes a target may add to its flow (after quantize), by name: factory of the bit widths
+TARGET_PASSES = {
+    "balance-delays": lambda widths: BalanceDelays(max_delay=widths.max_delay),
+}
 
 
 @dataclass
@@ -98,13 +111,20 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                   calib_crop: int | str | None = "auto", max_calib_frames: int = 4,
                   calib_budget_macs: float = DEFAULT_BUDGET_MACS,
                   headroom: float = 2.0, maxpool_currents: str = "refuse",
-                  console=None) -> CompileResult:
+                  flow: tuple[str, ...] = (), console=None) -> CompileResult:
     """Fold, lower, quantize and limit-check ``graph`` (a copy; the input is untouched).
     ``maxpool_currents``: ``"refuse"`` a max pool of synaptic currents (no exact form), or
     ``"after-neuron"`` (an opt-in approximation, named in the report);
+    ``flow``: the target's passes after quantize (names of :data:`TARGET_PASSES`);
     ``console``: a rich console for the progress bar over the passes (None: no bar)."""
     t0 = time.perf_counter()
+    unknown = [f for f in flow if f not in TARGET_PASSES]
+    if unknown:
+        raise ValueError(f"unknown target passes {unknown}; known: {', '.join(TARGET_PASSES)}")
+    if flow and not quantize:
+        raise ValueError(f"the target passes {list(flow)} need the quantized graph")
     prof = load_profile(profile)
+    widths = BitWidths.from_profile(prof)
     graph = graph.copy()
     (inp,) = [graph.node(n) for n in graph.input_names()]
     shape = tuple(inp.shape)
@@ -134,8 +154,9 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     q = None
     if quantize:
         q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,
-                     stats_source=gn)
+                     stats_source=gn, widths=widths)
         passes.append(q)
+    passes += [TARGET_PASSES[f](widths) for f in flow]
     lim = CheckLimits(prof, strict=strict)
     passes.append(lim)
     pm = PassManager(passes, dump_ir=dump_ir, stop_after=stop_after, fixed_point=("lower-add",))
@@ -173,6 +194,7 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
         "lowering": {k: pm.reports.get(k) for k in ("canonicalize", "lower-maxpool",
                                                     "compose-pools", "insert-readout",
                                                     "lower-concat", "lower-add", "absorb-bias")},
+        **({"flow": {f: pm.reports.get(f) for f in flow}} if flow else {}),
         "warnings": warnings,
         "seconds": round(time.perf_counter() - t0, 3),
     }
@@ -181,11 +203,13 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                          violations=lim.violations)
 
 
-def compile_from_ctx(ctx, quantize: bool = True) -> CompileResult:
-    """:func:`compile_graph` with the options of ``ctx.options`` and the calibration frames
-    ``ctx.calib``; adds ``ctx.report["passes"]`` and the warnings (``ctx.warn``). The result
-    is kept in ``ctx.compiled`` so that a second target of the same run does not recompile."""
-    res = ctx.compiled.get(quantize)
+def compile_from_ctx(ctx, quantize: bool = True, flow: tuple[str, ...] = ()) -> CompileResult:
+    """:func:`compile_graph` with the options of ``ctx.options``, the calibration frames
+    ``ctx.calib`` and the target's ``flow``; adds ``ctx.report["passes"]`` and the warnings
+    (``ctx.warn``). The result is kept in ``ctx.compiled`` (by ``quantize`` and ``flow``) so
+    that a second target of the same run does not recompile."""
+    key = (quantize, tuple(flow))
+    res = ctx.compiled.get(key)
     if res is None:
         o = ctx.options
         res = compile_graph(ctx.graph, calib=ctx.calib, x_default=ctx.x,
@@ -194,8 +218,8 @@ def compile_from_ctx(ctx, quantize: bool = True) -> CompileResult:
                             input_bits=o.input_bits, dump_ir=o.dump_ir,
                             stop_after=o.stop_after, strict=o.strict, quantize=quantize,
                             maxpool_currents=o.maxpool_currents or "refuse",
-                            console=ctx.console)
-        ctx.compiled[quantize] = res
+                            flow=tuple(flow), console=ctx.console)
+        ctx.compiled[key] = res
     ctx.report["passes"] = res.report
     for w in res.warnings:
         ctx.warn(w)

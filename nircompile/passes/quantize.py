@@ -3,7 +3,11 @@
 Integer semantics: :mod:`nircompile.intsem` (decay toward zero with 12-bit factors, 24-bit
 ``u`` wrap and ``v`` saturation, ``a << 6``, ``theta = vth_mant << 6``, graded input
 ``q = clip(rint(x * (2**b - 1)), 0, 2**b - 1)`` with ``b = Input.encoding_bits``); the ranges
-below are the bit widths of :data:`nircompile.intsem.LOIHI2`.
+below are those of the loihi2 profile. :class:`Quantize` takes the bit widths of the chosen
+profile (``widths``, :meth:`nircompile.intsem.BitWidths.from_profile`): the mantissa, threshold
+and bias ranges, the decay resolution and the state range below (``2**23``, ``2**17``, 127,
+4095, 4096, 64) become those of the widths, and the quantized graph records them in
+``graph.meta["bit_widths"]`` (read back by :func:`nircompile.lowered.build_network`).
 
 Float -> integer map with the population scale ``S`` (per channel ``c``): ``v_int ~ 64 S m``,
 so ``weight_mant * 2**e ~ W * S`` (``W * S / (2**b - 1)`` for graded input),
@@ -52,7 +56,8 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.geometry import fan_in
-from nircompile.intsem import DECAY_ONE, LOIHI2, STATE_SHIFT, V_MAX, encode_input, input_levels
+from nircompile.intsem import LOIHI2, BitWidths, encode_input, input_levels
+from nircompile.lowered import WIDTHS_META, graph_widths
 from nircompile.ir import (LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant, Linear,
                            Readout, Relay, SumPool2d)
 
@@ -60,12 +65,20 @@ from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
 from .lower import check_lowered, group_source
 
+# the loihi2 profile's ranges (the fine-tuning straight-through estimator uses them)
 VTH_MAX = LOIHI2.vth_max
 BIAS_MANT_MIN, BIAS_MANT_MAX, BIAS_EXP_MAX = (LOIHI2.bias_mant_min, LOIHI2.bias_mant_max,
                                               LOIHI2.bias_exp_max)
 W_MANT_MAX = LOIHI2.weight_mant_max
-UNIT = 2 ** STATE_SHIFT   #: one unit of ``v`` per unit of ``a`` (``a << 6``)
 MODES = ("per-channel", "per-population")
+
+
+def mant_dtype(mant_max: int):
+    """The smallest signed numpy integer type that holds ``-mant_max - 1 .. mant_max``."""
+    for t in (np.int8, np.int16, np.int32):
+        if mant_max <= np.iinfo(t).max:
+            return t
+    return np.int64
 
 
 def _per_channel(a, shape) -> np.ndarray:
@@ -99,26 +112,29 @@ def _out_channel_max(node, w: np.ndarray) -> np.ndarray:
 
 
 def quantize_mantissa(x: np.ndarray, mant_max: int = W_MANT_MAX) -> tuple[np.ndarray, int]:
-    """``(mant, e)`` with ``mant * 2**e ~ x``, ``|mant| <= mant_max``, smallest such ``e``."""
+    """``(mant, e)`` with ``mant * 2**e ~ x``, ``|mant| <= mant_max``, smallest such ``e``;
+    ``mant`` in :func:`mant_dtype` (int8 for the 8-bit mantissa)."""
+    dt = mant_dtype(mant_max)
     m = float(np.max(np.abs(x))) if np.size(x) else 0.0
     if m == 0.0:
-        return np.zeros(np.shape(x), np.int8), 0
+        return np.zeros(np.shape(x), dt), 0
     e = math.ceil(math.log2(m / mant_max) - 1e-9)  # the loop below fixes an undershoot
     while True:
         mant = np.rint(np.asarray(x, np.float64) / 2.0 ** e)
         if np.max(np.abs(mant)) <= mant_max:
-            return mant.astype(np.int8), int(e)
+            return mant.astype(dt), int(e)
         e += 1
 
 
-def quantize_bias(b: np.ndarray) -> tuple[np.ndarray, int]:
-    """``(bias_mant int64, bias_exp)`` with ``bias_mant << bias_exp ~ b``, smallest exp."""
-    for e in range(BIAS_EXP_MAX + 1):
+def quantize_bias(b: np.ndarray, widths: BitWidths = LOIHI2) -> tuple[np.ndarray, int]:
+    """``(bias_mant int64, bias_exp)`` with ``bias_mant << bias_exp ~ b``, smallest exp
+    (``bias_mant`` within ``widths.bias_mant_bits`` signed, ``bias_exp <= bias_exp_max``)."""
+    lo, hi, e_max = widths.bias_mant_min, widths.bias_mant_max, widths.bias_exp_max
+    for e in range(e_max + 1):
         mant = np.rint(b / 2.0 ** e)
-        if mant.size == 0 or (mant.min() >= BIAS_MANT_MIN and mant.max() <= BIAS_MANT_MAX):
+        if mant.size == 0 or (mant.min() >= lo and mant.max() <= hi):
             return mant.astype(np.int64), e
-    return np.clip(np.rint(b / 2.0 ** BIAS_EXP_MAX), BIAS_MANT_MIN,
-                   BIAS_MANT_MAX).astype(np.int64), BIAS_EXP_MAX
+    return np.clip(np.rint(b / 2.0 ** e_max), lo, hi).astype(np.int64), e_max
 
 
 def quantize_input(x: np.ndarray, bits: int) -> np.ndarray:
@@ -152,15 +168,16 @@ def _decay_const(x, shape, to_int):
     return int(to_int(float(a.mean()))), True
 
 
-def _dv(beta, shape) -> tuple[int | np.ndarray, bool]:
-    """``dv = round((1 - beta) * 2**12)`` (0..4095), per channel where beta is; averaged?"""
-    return _decay_const(beta, shape, lambda b: np.clip(np.rint((1.0 - b) * DECAY_ONE), 0, DECAY_ONE - 1))
+def _dv(beta, shape, one: int) -> tuple[int | np.ndarray, bool]:
+    """``dv = round((1 - beta) * one)`` (0..one-1; ``one = 2**decay_bits``), per channel where
+    beta is; averaged?"""
+    return _decay_const(beta, shape, lambda b: np.clip(np.rint((1.0 - b) * one), 0, one - 1))
 
 
-def _du(alpha, shape) -> tuple[int | np.ndarray, bool, bool]:
-    """``du`` with ``(4096 - (du + 1)) / 4096 ~ alpha`` (0..4095); averaged?; clipped?"""
-    top = DECAY_ONE - 1
-    raw, avg = _decay_const(alpha, shape, lambda a: np.rint(top - a * DECAY_ONE))
+def _du(alpha, shape, one: int) -> tuple[int | np.ndarray, bool, bool]:
+    """``du`` with ``(one - (du + 1)) / one ~ alpha`` (0..one-1); averaged?; clipped?"""
+    top = one - 1
+    raw, avg = _decay_const(alpha, shape, lambda a: np.rint(top - a * one))
     return np.clip(raw, 0, top) if isinstance(raw, np.ndarray) else int(np.clip(raw, 0, top)), \
         avg, bool(np.any(np.asarray(raw) < 0))
 
@@ -179,6 +196,7 @@ class Quantize:
     ``heldout_spikes`` are reused when set, saving two runs)
     fidelity report, measured by running :func:`dequantize` of the result through the float
     executor on :func:`quantize_input` frames (an approximation of the integer simulator).
+    ``widths``: the target's bit widths (the profile's, default the loihi2 profile).
     """
 
     name = "quantize"
@@ -186,7 +204,7 @@ class Quantize:
     def __init__(self, calib: np.ndarray, timesteps: int, mode: str = "per-channel",
                  input_bits: int = 8, headroom: float = 2.0, lif_stats: dict | None = None,
                  heldout: np.ndarray | None = None, reference: dict | None = None,
-                 stats_source=None):
+                 stats_source=None, widths: BitWidths = LOIHI2):
         if mode not in MODES:
             raise UserError(f"--quant-mode {mode!r} is unknown; use one of {', '.join(MODES)}")
         if not 1 <= int(input_bits) <= 24:
@@ -197,6 +215,8 @@ class Quantize:
         self.bits, self.headroom, self.lif_stats = int(input_bits), float(headroom), lif_stats
         self.heldout, self.reference = heldout, reference
         self.stats_source = stats_source  # e.g. the FoldGroupNorm pass: reuse its runs
+        self.widths = widths
+        self.unit = 2 ** widths.state_shift   # one unit of ``v`` per unit of ``a``
         self.report: dict = {}
         self.warnings: list[str] = []
 
@@ -221,11 +241,16 @@ class Quantize:
             pops[n] = self._population(graph, n, shapes, stats.get(n), L)
         for i in graph.input_names():
             graph.node(i).encoding_bits = self.bits
+        w = self.widths
+        graph.meta[WIDTHS_META] = w.as_dict()
         self.report = {"mode": self.mode, "input_bits": self.bits,
                        "headroom_factor": self.headroom,
-                       "headroom_definition": "2**23 / (64 * S * max|m|) on the calibration "
-                                              "frames (membrane); same with max|I| (current)",
+                       "headroom_definition": f"2**{w.state_bits - 1} / ({self.unit} * S * "
+                                              "max|m|) on the calibration frames (membrane); "
+                                              "same with max|I| (current)",
                        "populations": pops}
+        if w != LOIHI2:
+            self.report["bit_widths"] = w.as_dict()
         worst = min(pops, key=lambda k: pops[k]["headroom_v"]) if pops else None
         if worst:
             self.report["min_headroom"] = {"population": worst,
@@ -240,8 +265,10 @@ class Quantize:
         """Exact OR population, scale ``S = 2``: tap ``mant 2, exp 0``, ``vth_mant = 1``
         (``theta = 64``, float threshold 0.5), ``dv = du = 4095``, zero reset. With ``count``
         spikes in the window ``v = 128 * count`` (a zero ``v`` decays to 0, a spike resets
-        it), so ``s = v > 64 = (count >= 1)``, the max of the spikes."""
+        it), so ``s = v > 64 = (count >= 1)``, the max of the spikes. (64, 4095: with the
+        widths' ``2**state_shift`` and ``2**decay_bits - 1``.)"""
         lif = graph.node(n)
+        top = self.widths.decay_one - 1
         for g in graph.inputs(n):
             node = graph.node(g)
             src = graph.node(group_source(graph, g))
@@ -249,11 +276,12 @@ class Quantize:
                 raise UserError(f"{n}: a relay population must read sum pools of spikes, "
                                 f"{g} is a {node.op} of {type(src).__name__}")
             node.weight_mant, node.weight_exp = np.asarray(2, np.int64), 0
-        lif.quant = LIFQuant(du=4095, dv=4095, vth_mant=np.ones(1, np.int64),
+        lif.quant = LIFQuant(du=top, dv=top, vth_mant=np.ones(1, np.int64),
                              bias_mant=np.zeros(1, np.int64), bias_exp=0,
                              scale=np.full(graph.infer_shapes()[n][0], 2.0))
-        return {"mode": "relay (exact OR)", "scale_min": 2.0, "scale_max": 2.0, "dv": 4095,
-                "headroom_v": float(V_MAX / 128), "headroom_u": None, "vth_mant_min": 1,
+        return {"mode": "relay (exact OR)", "scale_min": 2.0, "scale_max": 2.0, "dv": top,
+                "headroom_v": float(self.widths.v_max / (2 * self.unit)), "headroom_u": None,
+                "vth_mant_min": 1,
                 "vth_mant_max": 1, "bias_exp": 0,
                 "groups": {g: {"weight_exp": 0, "graded_input": False, "max_abs_mant": 2,
                                "max_rel_error": 0.0} for g in graph.inputs(n)}}
@@ -263,6 +291,8 @@ class Quantize:
         if isinstance(lif, Relay):
             return self._relay(graph, n)
         readout = isinstance(lif, Readout)
+        w = self.widths
+        unit, v_max, vth_max, w_max = self.unit, w.v_max, w.vth_max, w.weight_mant_max
         shape = shapes[n]
         C = shape[0]
         thr_raw = _per_channel(lif.threshold, shape)
@@ -302,13 +332,13 @@ class Quantize:
             imax = st["max_abs_in"]
         if readout:
             mmax = np.maximum(mmax, 1e-12)
-        cap = V_MAX / (self.headroom * UNIT * mmax)
+        cap = v_max / (self.headroom * unit * mmax)
         with np.errstate(divide="ignore"):
-            cap = np.minimum(cap, np.where(imax > 0, V_MAX / (self.headroom * UNIT * imax), np.inf))
+            cap = np.minimum(cap, np.where(imax > 0, v_max / (self.headroom * unit * imax), np.inf))
             if not readout:
-                cap = np.minimum(cap, VTH_MAX / thr)
-            cap = np.minimum(cap, np.where(bias != 0, BIAS_MANT_MAX * 2 ** BIAS_EXP_MAX /
-                                           (UNIT * np.abs(bias)), np.inf))
+                cap = np.minimum(cap, vth_max / thr)
+            cap = np.minimum(cap, np.where(bias != 0, w.bias_mant_max * 2 ** w.bias_exp_max /
+                                           (unit * np.abs(bias)), np.inf))
         has_pool = any(isinstance(nodes[g], SumPool2d) for g in groups)
         mode = "per-population" if has_pool else self.mode
         if mode == "per-population":
@@ -320,7 +350,7 @@ class Quantize:
                 cm = _out_channel_max(node, node.weight.astype(np.float64))
                 if cm.max() > 0:
                     wn = np.maximum(wn, cm / cm.max())
-            wn = np.maximum(wn, 1.0 / (W_MANT_MAX + 1))
+            wn = np.maximum(wn, 1.0 / (w_max + 1))
             alpha = float((cap * wn).min())
             S = alpha / wn
         S = S.astype(np.float64)
@@ -333,8 +363,8 @@ class Quantize:
             k = 1.0 / L if graded_of[g0] else 1.0
             m = float(np.max(np.abs(_out_axis_scale(node, node.weight.astype(np.float64), S)))) * k
             if m > 0:
-                e = math.ceil(math.log2(m / W_MANT_MAX))
-                f = W_MANT_MAX * 2.0 ** e / m
+                e = math.ceil(math.log2(m / w_max))
+                f = w_max * 2.0 ** e / m
                 if f > 1 + 1e-9:
                     S = S * (f / 2)
         grep = {}
@@ -344,17 +374,17 @@ class Quantize:
             k = 1.0 / L if graded else 1.0
             if isinstance(node, SumPool2d):
                 target = np.asarray(node.tap() * S[0] * k)
-                mant, e = quantize_mantissa(target)
+                mant, e = quantize_mantissa(target, w_max)
                 node.weight_mant, node.weight_exp = np.asarray(mant, np.int64).reshape(()), e
                 err = float(abs(mant * 2.0 ** e - target) / max(abs(float(target)), 1e-30))
             else:
                 target = _out_axis_scale(node, node.weight.astype(np.float64), S) * k
-                mant, e = quantize_mantissa(target)
+                mant, e = quantize_mantissa(target, w_max)
                 node.weight_mant, node.weight_exp = mant, e
                 lost = _channels_rounded_to_zero(node, target, mant)
                 if lost:
                     self.warnings.append(f"{g}: all weights of output channel(s) {lost[:8]} "
-                                         "round to zero at 8-bit precision")
+                                         f"round to zero at {w.weight_bits}-bit precision")
                 m = np.max(np.abs(target))
                 err = float(np.max(np.abs(mant * 2.0 ** e - target)) / m) if m else 0.0
             grep[g] = {"weight_exp": int(e), "graded_input": graded,
@@ -362,30 +392,30 @@ class Quantize:
                        "max_rel_error": err}
         vth_float = S * thr_raw
         if readout:  # the largest threshold: |v| stays below it by the calibrated headroom
-            vth_float = np.full(C, float(VTH_MAX))
+            vth_float = np.full(C, float(vth_max))
         if np.any((thr_raw > 0) & (vth_float < 0.5)):
             ratio = float(np.max(mmax / thr))
             raise UserError(
                 f"{n}: the membrane reaches {ratio:.3g} x its threshold on the calibration "
-                f"data; a 24-bit membrane with headroom {self.headroom:g} cannot hold that "
+                f"data; a {w.state_bits}-bit membrane with headroom {self.headroom:g} cannot hold that "
                 "range and still resolve the threshold (it would overflow or round to 0): "
                 "rescale the layer's weights, raise its threshold, or check the input scale")
         if np.any((thr_raw > 0) & (vth_float < 16)):
             self.warnings.append(f"{n}: threshold resolves to only {int(np.rint(vth_float.min()))}"
                                  " threshold steps (membrane range is large against it)")
-        vth = np.clip(np.rint(vth_float), 0, VTH_MAX).astype(np.int64)
+        vth = np.clip(np.rint(vth_float), 0, vth_max).astype(np.int64)
         if mode == "per-population" and np.all(vth == vth[0]):
             vth = vth[:1]
-        bmant, bexp = quantize_bias(UNIT * S * bias)
-        dv, averaged = _dv(lif.beta, shape)
+        bmant, bexp = quantize_bias(unit * S * bias, w)
+        dv, averaged = _dv(lif.beta, shape, w.decay_one)
         if readout:
             dv, averaged = 0, False  # an integrator: v keeps (4096 - 0) / 4096
         if averaged:
             self.warnings.append(f"{n}: beta varies within a channel; the target has one dv "
                                  "per channel at most: using the mean beta")
-        du = DECAY_ONE - 1
+        du = w.decay_one - 1
         if lif.alpha is not None:
-            du, averaged, clipped = _du(lif.alpha, shape)
+            du, averaged, clipped = _du(lif.alpha, shape, w.decay_one)
             if averaged:
                 self.warnings.append(f"{n}: alpha varies within a channel; the target has one "
                                      "du per channel at most: using the mean alpha")
@@ -394,8 +424,8 @@ class Quantize:
                                      "representable; using du = 0 (alpha = 4095/4096)")
         lif.quant = LIFQuant(du=du, dv=dv, vth_mant=vth, bias_mant=bmant, bias_exp=int(bexp),
                              scale=S, bias_to_u=bool(lif.alpha is not None and np.any(bmant)))
-        hv = float(V_MAX / (UNIT * np.max(S * mmax)))
-        hu = float(V_MAX / (UNIT * np.max(S * imax))) if np.max(imax) > 0 else float("inf")
+        hv = float(v_max / (unit * np.max(S * mmax)))
+        hu = float(v_max / (unit * np.max(S * imax))) if np.max(imax) > 0 else float("inf")
         if hv <= 1 or hu <= 1:
             self.warnings.append(f"{n}: headroom {min(hv, hu):.2f} <= 1; |v| may saturate")
         return {"mode": mode, "scale_min": float(S.min()), "scale_max": float(S.max()),
@@ -433,12 +463,15 @@ def dequantize(graph: Graph) -> Graph:
 
     Weights ``weight_mant * 2**weight_exp / S[c]`` (times ``2**b - 1`` for groups reading the
     graded input; feed the executor :func:`quantize_input` frames), thresholds
-    ``vth_mant / S``, biases ``(bias_mant << bias_exp) / (64 S)``, ``beta = 1 - dv/4096``.
+    ``vth_mant / S``, biases ``(bias_mant << bias_exp) / (64 S)``, ``beta = 1 - dv/4096``
+    (64 and 4096 from the graph's recorded bit widths).
     Pooling groups become depthwise ``Conv2d`` with the quantized tap weight. The integer
     fields are kept; rounding-toward-zero of ``decay`` and the floor of ``shift`` are not
     modelled.
     """
     g = graph.copy()
+    bw = graph_widths(g)
+    unit, one = 2 ** bw.state_shift, bw.decay_one
     shapes = g.infer_shapes()
     bits = {i: g.node(i).encoding_bits for i in g.input_names()}
     for n in g.lif_names():
@@ -451,13 +484,13 @@ def dequantize(graph: Graph) -> Graph:
         pshape = (-1,) + (1,) * (len(shape) - 1)
         vth = np.broadcast_to(np.asarray(q.vth_mant, np.float64), S.shape)
         lif.threshold = (vth / S).reshape(pshape).astype(np.float32)
-        lif.bias = ((np.asarray(q.bias_mant, np.float64) * 2.0 ** q.bias_exp) / (UNIT * S)) \
+        lif.bias = ((np.asarray(q.bias_mant, np.float64) * 2.0 ** q.bias_exp) / (unit * S)) \
             .reshape(pshape).astype(np.float32)
-        lif.beta = np.asarray(1.0 - np.asarray(q.dv, np.float64) / DECAY_ONE, np.float32)
+        lif.beta = np.asarray(1.0 - np.asarray(q.dv, np.float64) / one, np.float32)
         if lif.beta.size > 1:
             lif.beta = lif.beta.reshape(pshape)
         if lif.alpha is not None:
-            lif.alpha = np.asarray((DECAY_ONE - 1 - np.asarray(q.du, np.float64)) / DECAY_ONE,
+            lif.alpha = np.asarray((one - 1 - np.asarray(q.du, np.float64)) / one,
                                    np.float32)
             if lif.alpha.size > 1:
                 lif.alpha = lif.alpha.reshape(pshape)
