@@ -122,8 +122,11 @@ def test_one_definition_of_each_piece():
         "MAX_DELAY": r"^\s*MAX_DELAY\s*=",
         "encoding": r"np\.rint\([^)]*\*\s*(top|L)\b",
         "state_bits": r"2 \*\* 23\b",
+        "lif_step": r"^\s*def lif_step\(",
+        "BitWidths": r"^\s*class BitWidths\b",
+        "width fields": r"^\s*(weight|state|decay|vth|delay)_bits:\s*int\s*=",
     }
-    skip = {"fast.py", "_ckernel.py"}
+    skip = {"fast.py", "_ckernel.py", "lif_kernel.py"}
     where: dict[str, list[str]] = {k: [] for k in patterns}
     for f in _library_sources():
         if f.name in skip:
@@ -135,3 +138,29 @@ def test_one_definition_of_each_piece():
     for k, files in where.items():
         assert files in ([], ["nircompile/intsem.py"]), (k, files)
     assert where["decay"] == where["encode_input"] == where["V_MAX"] == ["nircompile/intsem.py"]
+    assert where["lif_step"] == where["BitWidths"] == where["width fields"] == \
+        ["nircompile/intsem.py"]
+
+
+def test_widths_are_never_literal_constants_outside_intsem():
+    """grep: no module sets a bit-width constant (a saturation bound, modulus, decay one,
+    state shift, mantissa or exponent range) from a number; they all derive from
+    ``intsem.BitWidths`` (the fast engine's kernel, being rewritten, is tested against the
+    reference instead)."""
+    pat = re.compile(r"^\s*[A-Z_]*(V_?MAX|U_MOD|DECAY_ONE|STATE_SHIFT|VTH_MAX|MANT_MAX|"
+                     r"MANT_MIN|EXP_MAX|HALF|MASK)\s*=\s*[-(\s]*(\d|2 \*\*|1 <<)", re.M)
+    skip = {"fast.py", "lif_kernel.py"}
+    found = [str(f.relative_to(ROOT)) for f in _library_sources()
+             if f.name not in skip and pat.search(f.read_text())]
+    assert found == []
+
+
+def test_one_definition_of_the_mac_count_and_delay_balancing():
+    """grep: the MAC count (paper convention and true connections) is defined in
+    nircompile/geometry.py only, delay balancing in nircompile/passes/delays.py only."""
+    patterns = {"nircompile/geometry.py": r"^\s*def (macs_paper|layer_counts|connections)\(",
+                "nircompile/passes/delays.py": r"^\s*def (balance_delays|depths)\("}
+    for home, pat in patterns.items():
+        files = [str(f.relative_to(ROOT)) for f in _library_sources()
+                 if re.search(pat, f.read_text(), re.M)]
+        assert files == [home], (pat, files)

@@ -367,6 +367,7 @@ class CheckLowered:
     model has a structure the target cannot hold, which is the user's to change."""
 
     name = "check-lowered"
+    ensures = ("lowered",)
 
     def __call__(self, graph: Graph):
         problems = check_lowered(graph)

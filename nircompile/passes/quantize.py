@@ -200,6 +200,8 @@ class Quantize:
     """
 
     name = "quantize"
+    requires = ("lowered",)
+    ensures = ("quantized",)
 
     def __init__(self, calib: np.ndarray, timesteps: int, mode: str = "per-channel",
                  input_bits: int = 8, headroom: float = 2.0, lif_stats: dict | None = None,
