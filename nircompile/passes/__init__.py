@@ -5,6 +5,7 @@ building blocks: :class:`PassManager`, the pass classes, :func:`dequantize`,
 :func:`load_profile`, :func:`check_limits`, and the fidelity helpers.
 """
 
+from .delays import BalanceDelays, balance_delays
 from .fidelity import compare_spikes, keypoint_agreement, keypoint_peaks, summarize
 from .fold import ESTIMATORS, FoldBatchNorm, FoldGroupNorm, fold_groupnorms
 from .limits import CheckLimits, Profile, check_limits, load_profile
@@ -20,5 +21,5 @@ __all__ = [
     "check_lowered", "Quantize", "dequantize", "quantize_input", "CheckLimits", "Profile",
     "load_profile", "check_limits", "compare_spikes", "summarize", "keypoint_agreement",
     "keypoint_peaks", "compile_graph", "compile_from_ctx", "CompileResult", "Canonicalize",
-    "LowerMaxPool", "ComposePools", "InsertReadout",
+    "LowerMaxPool", "ComposePools", "InsertReadout", "BalanceDelays", "balance_delays",
 ]
