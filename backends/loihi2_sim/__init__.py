@@ -64,9 +64,10 @@ def simulate(graph, x, timesteps: int, schedule: str = "aligned", engine: str = 
     one step per synapse group plus its ``delay``; run :func:`balance_delays` first).
     ``engine``: ``fast`` (torch, :mod:`.fast`) or ``reference`` (numpy, :mod:`.reference`);
     both give identical results; ``fast`` raises ``ValueError`` for a network whose bit
-    widths it does not implement (:func:`fast_engine_problem`). ``method``: fast-path synapse method ``auto``, ``intmm``,
-    ``f32`` or ``f64`` (where exact). ``keep_spikes``: True (every population), False
-    (Output populations only) or a list; ``record_vmem``: True or a list of populations.
+    widths it does not implement (:func:`fast_engine_problem`). ``method``: fast-path
+    synapse method ``auto``, ``intmm``, ``f32`` or ``f64`` (where exact). ``keep_spikes``:
+    True (every population), False (Output populations only) or a list; ``record_vmem``: True
+    or a list of populations.
     ``simulator``: a prebuilt :class:`.fast.FastSimulator` to reuse.
     """
     import numpy as np
@@ -93,5 +94,6 @@ def simulate(graph, x, timesteps: int, schedule: str = "aligned", engine: str = 
     return res
 
 
-__all__ = ["simulate", "balance_delays", "fast_engine_problem", "fast_simulator", "FAST_WIDTHS", "write_bundle", "load_bundle", "build_network",
-           "readout_values", "output_values", "Network", "NotLowered", "SimResult"]
+__all__ = ["simulate", "balance_delays", "fast_engine_problem", "fast_simulator", "FAST_WIDTHS",
+           "write_bundle", "load_bundle", "build_network", "readout_values", "output_values",
+           "Network", "NotLowered", "SimResult"]

@@ -163,10 +163,10 @@ def run(ctx: RunContext) -> int:
             par["readouts"]["float_folded"] = readout_parity(folded, ctx.x, T, vals, device)
     ctx.report["parity"] = par
     ctx.report["outputs"] = outputs
-    ctx.report["simulation"] = {"engine": res.engine or "fast", "device": device, "build_s": round(t_build, 3),
-                                "simulate_s": round(t_sim, 3), "steps": res.steps,
-                                "neuron_kernel": kernel_used, "threads": threads_used,
-                                "methods": res.methods}
+    ctx.report["simulation"] = {"engine": res.engine or "fast", "device": device,
+                                "build_s": round(t_build, 3), "simulate_s": round(t_sim, 3),
+                                "steps": res.steps, "neuron_kernel": kernel_used,
+                                "threads": threads_used, "methods": res.methods}
     write_bundle(qgraph, ctx.out)
     if o.save_spikes:
         ctx.out.write_npz("spikes.npz", {n: np.ascontiguousarray(v, np.uint8)

@@ -55,7 +55,7 @@ LOWERING = ("canonicalize", "fold-batchnorm", "fold-groupnorm", "lower-maxpool",
             "lower-add", "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
-#: passes a target may add to its flow (after quantize), by name: factory of the bit widths
+#: passes a target may add to its flow (after quantize): name -> factory taking the bit widths
 TARGET_PASSES = {
     "balance-delays": lambda widths: BalanceDelays(max_delay=widths.max_delay),
 }

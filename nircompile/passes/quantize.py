@@ -399,9 +399,9 @@ class Quantize:
             ratio = float(np.max(mmax / thr))
             raise UserError(
                 f"{n}: the membrane reaches {ratio:.3g} x its threshold on the calibration "
-                f"data; a {w.state_bits}-bit membrane with headroom {self.headroom:g} cannot hold that "
-                "range and still resolve the threshold (it would overflow or round to 0): "
-                "rescale the layer's weights, raise its threshold, or check the input scale")
+                f"data; a {w.state_bits}-bit membrane with headroom {self.headroom:g} cannot "
+                "hold that range and still resolve the threshold (it would overflow or round to "
+                "0): rescale the layer's weights, raise its threshold, or check the input scale")
         if np.any((thr_raw > 0) & (vth_float < 16)):
             self.warnings.append(f"{n}: threshold resolves to only {int(np.rint(vth_float.min()))}"
                                  " threshold steps (membrane range is large against it)")
