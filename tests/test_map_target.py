@@ -42,7 +42,8 @@ def test_run_writes_artifacts(tmp_path):
     # the mapping's populations are those of the lowered network the run compiled
     from nircompile.lowered import build_network
     doc = json.loads(files[1])
-    lowered = build_network(ctx.compiled[True].graph)
+    (res,) = ctx.compiled.values()
+    lowered = build_network(res.graph)
     assert {p["name"] for p in doc["network"]["populations"] if p["role"] == "lif"} == \
         set(lowered.pops)
     t = sec["totals"]
