@@ -316,18 +316,29 @@ class GroupKernel:
             return int(node.weight_mant.shape[2])
         return None
 
+    def in_rows(self, r0: int, r1: int) -> tuple[int, int]:
+        """The source rows ``[i0, i1)`` (within the source) that output rows ``[r0, r1)``
+        read."""
+        node, H = self.node, self.g.src_shape[1]
+        if isinstance(node, ConvTranspose2d):
+            kh = int(node.weight_mant.shape[2])
+            return r0 // kh, r1 // kh
+        kh, dh = ((int(node.weight_mant.shape[2]), int(node.dilation[0]))
+                  if isinstance(node, Conv2d) else (int(node.kernel_size[0]), 1))
+        sh, ph = int(node.stride[0]), int(node.padding[0])
+        return max(0, r0 * sh - ph), min(H, (r1 - 1) * sh - ph + dh * (kh - 1) + 1)
+
     def rows(self, x: torch.Tensor, r0: int, r1: int):
         """Output rows ``[r0, r1)`` of the group (all of ``x``'s batch), equal to rows
         ``[r0, r1)`` of :meth:`__call__` (``raw``): the input rows they read, with the
         vertical zero padding made explicit. ``x``: the whole source, channels-last."""
         node = self.node
+
         if isinstance(node, ConvTranspose2d):        # stride == kernel: one input row each
             kh = int(node.weight_mant.shape[2])
             return self(x[:, r0 // kh:r1 // kh], raw=True)
-        if isinstance(node, Conv2d):
-            kh, dh = int(node.weight_mant.shape[2]), int(node.dilation[0])
-        else:
-            kh, dh = int(node.kernel_size[0]), 1
+        kh, dh = ((int(node.weight_mant.shape[2]), int(node.dilation[0]))
+                  if isinstance(node, Conv2d) else (int(node.kernel_size[0]), 1))
         sh, (ph, pw) = int(node.stride[0]), node.padding
         H = x.shape[1]
         i0 = r0 * sh - ph
@@ -432,6 +443,35 @@ def _dense_step(y, kh, kw, t, shp) -> torch.Tensor:
             .reshape(shp).to(torch.int64))
 
 
+class BufferPool:
+    """Reusable CPU buffers for the layer-at-a-time run (spike trains, neuron state).
+
+    A buffer of hundreds of MB that is freed goes back to the operating system and its
+    pages are faulted in (and zeroed) again by the next allocation; the run keeps freed
+    buffers here instead and hands out the smallest free one that is large enough (at most
+    twice the size asked for). The pool lives as long as its simulator: after a run it holds
+    at most that run's peak set of buffers."""
+
+    def __init__(self):
+        self.free: list[torch.Tensor] = []
+
+    def get(self, shape, dtype, zero: bool = False) -> torch.Tensor:
+        n = int(np.prod(shape)) * torch.empty((), dtype=dtype).element_size()
+        fits = [i for i, b in enumerate(self.free) if n <= b.numel() <= 2 * n]
+        if fits:
+            buf = self.free.pop(min(fits, key=lambda i: self.free[i].numel()))
+        else:
+            buf = torch.empty(n, dtype=torch.uint8)
+        t = buf[:n].view(dtype).view(shape)
+        return t.zero_() if zero else t
+
+    def put(self, t: torch.Tensor | None) -> None:
+        """Return a tensor from :meth:`get` (its whole buffer) to the pool."""
+        if t is not None and t.device.type == "cpu":
+            base = t._base if t._base is not None else t
+            self.free.append(base.view(torch.uint8).reshape(-1))
+
+
 NEURON_KERNELS = ("auto", "numba", "torch")
 PLAIN_DIRECT = 3                    # group outputs the plain neuron kernel reads in place
 STEP_BUDGET_BYTES = 256 * 2 ** 20   # layer-at-a-time: working set of one population's chunk
@@ -482,6 +522,7 @@ class FastSimulator:
         self.fixed_threads = threads
         self.threads = threads or torch.get_num_threads()
         self._pool = None
+        self.buffers = BufferPool()
         self.params = {}
         for n, p in net.pops.items():
             q = p.q
@@ -809,13 +850,22 @@ class FastSimulator:
             c["events"] += sum(ev)
             c["steps_active"] += sum(int(e > 0) for e in ev)
         if self.params[n]["fu"] != 0 and st["u"] is None:
-            st["u"] = torch.zeros_like(st["v"])
+            st["u"] = self.buffers.get(tuple(st["v"].shape), torch.int32, zero=True)
         pix_all = torch.zeros((steps, H, W), dtype=torch.int64)
         tot = np.zeros(3, np.int64)
 
         def one_band(t0, t1, src, r0, r1):
             Tc = t1 - t0
-            outs = {gname: self.kernels[gname].rows(x, r0, r1) for gname, x in src.items()}
+            outs = {}
+            for gname, x in src.items():
+                # source rows without a spike in all these steps give zero: not computed
+                # (computing only some of the steps was measured slower: a new oneDNN
+                # primitive per batch size, plus the scatter)
+                k = self.kernels[gname]
+                i0, i1 = k.in_rows(r0, r1)
+                act = pixsum[net.groups[gname].src][t0:t1, i0:i1]
+                if act.any():
+                    outs[gname] = k.rows(x, r0, r1)
             res = np.zeros(3, np.int64)
             for b in range(B):
                 inputs = []
@@ -823,6 +873,8 @@ class FastSimulator:
                     g = net.groups[gname]
                     if g.graded:
                         inputs.append((const[gname][b, r0:r1].reshape(1, -1), 1, 1, g.exp))
+                        continue
+                    if gname not in outs:          # silent source rows: zero input
                         continue
                     y = outs[gname]
                     if isinstance(y, PhaseOutput):
@@ -904,8 +956,8 @@ class FastSimulator:
         for i, n in enumerate(names):
             p = net.pops[n]
             shp = (B,) + self._nhwc_shape(p.shape)
-            st = self._new_state(shp)
-            S = torch.empty((steps,) + shp, dtype=torch.int8)
+            st = {"v": self.buffers.get(shp, torch.int32, zero=True), "u": None, "s": None}
+            S = self.buffers.get((steps,) + shp, torch.int8)
             vm_all = torch.empty((steps,) + shp, dtype=torch.int32) if n in vmems else None
             band = self._band(n, B, steps)
             run = self._run_bands if band is not None else self._run_chunks
@@ -915,16 +967,20 @@ class FastSimulator:
                 trains[n][:] = self._to_ir(S)
             if vm_all is not None:
                 vmems[n][:] = self._to_ir(vm_all)
+            self.buffers.put(st["v"])
+            self.buffers.put(st["u"])
             del vm_all, st
             if readers[n]:
                 spikes[n] = S
+            else:
+                self.buffers.put(S)
             del S
             for gname in p.groups:
                 g = net.groups[gname]
                 if not g.graded:
                     readers[g.src] -= 1
                     if readers[g.src] == 0:
-                        spikes.pop(g.src, None)
+                        self.buffers.put(spikes.pop(g.src, None))
                         pixsum.pop(g.src, None)
             if progress is not None:
                 while done_steps < (i + 1) * steps // len(names):
