@@ -449,8 +449,7 @@ class BufferPool:
     A buffer of hundreds of MB that is freed goes back to the operating system and its
     pages are faulted in (and zeroed) again by the next allocation; the run keeps freed
     buffers here instead and hands out the smallest free one that is large enough (at most
-    twice the size asked for). The pool lives as long as its simulator: after a run it holds
-    at most that run's peak set of buffers."""
+    twice the size asked for). A run empties the pool when it ends."""
 
     def __init__(self):
         self.free: list[torch.Tensor] = []
@@ -773,6 +772,7 @@ class FastSimulator:
             if self._pool is not None:
                 self._pool.shutdown()
                 self._pool = None
+            self.buffers.free.clear()          # a run's buffers do not outlive it
             if torch.get_num_threads() != old_torch:
                 torch.set_num_threads(old_torch)
         res = SimResult(schedule=schedule, steps=steps, timesteps=timesteps, latency=latency,

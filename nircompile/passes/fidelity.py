@@ -17,14 +17,19 @@ from nircompile.ir import LIF
 class SpikeTally:
     """:func:`compare_spikes`, accumulated one timestep at a time (so that neither run's whole
     spike history has to be kept): :meth:`add` each layer's ``[B, ...]`` 0/1 spikes of both
-    runs per step, then :meth:`result`."""
+    runs per step, then :meth:`result`.
+
+    Per neuron it keeps only the difference of the two spike counts (int16, widened to int32
+    before it could overflow), since ``|rate_ref - rate_test| = |count_ref - count_test| /
+    steps``; the mean rates come from the total counts."""
 
     def __init__(self):
         self.equal: dict[str, int] = {}
         self.size: dict[str, int] = {}
         self.steps: dict[str, int] = {}
-        self.count_ref: dict[str, np.ndarray] = {}
-        self.count_test: dict[str, np.ndarray] = {}
+        self.spikes_ref: dict[str, int] = {}
+        self.spikes_test: dict[str, int] = {}
+        self.diff: dict[str, np.ndarray] = {}
 
     def add(self, name: str, ref: np.ndarray, test: np.ndarray) -> None:
         if ref.shape != test.shape:
@@ -32,22 +37,28 @@ class SpikeTally:
         r8, t8 = ref.astype(np.uint8, copy=False), test.astype(np.uint8, copy=False)
         if name not in self.equal:
             self.equal[name] = self.size[name] = self.steps[name] = 0
-            self.count_ref[name] = np.zeros(r8.shape, np.int32)
-            self.count_test[name] = np.zeros(r8.shape, np.int32)
+            self.spikes_ref[name] = self.spikes_test[name] = 0
+            self.diff[name] = np.zeros(r8.shape, np.int16)
+        d = self.diff[name]
+        if self.steps[name] == np.iinfo(d.dtype).max:
+            d = self.diff[name] = d.astype(np.int32)
         self.equal[name] += int(np.count_nonzero(r8 == t8))
         self.size[name] += r8.size
         self.steps[name] += 1
-        self.count_ref[name] += r8
-        self.count_test[name] += t8
+        self.spikes_ref[name] += int(np.count_nonzero(r8))
+        self.spikes_test[name] += int(np.count_nonzero(t8))
+        np.add(d, r8, out=d, casting="unsafe")
+        np.subtract(d, t8, out=d, casting="unsafe")
 
     def result(self) -> dict[str, dict]:
         out = {}
         for name in self.equal:
-            rr = self.count_ref[name] / float(self.steps[name])
-            tr = self.count_test[name] / float(self.steps[name])
+            steps, n = float(self.steps[name]), self.size[name] / self.steps[name]
             out[name] = {"agreement": self.equal[name] / self.size[name],
-                         "rate_mae": float(np.abs(rr - tr).mean()),
-                         "rate_ref": float(rr.mean()), "rate_test": float(tr.mean())}
+                         "rate_mae": float(np.abs(self.diff[name]).mean(dtype=np.float64))
+                         / steps,
+                         "rate_ref": self.spikes_ref[name] / steps / n,
+                         "rate_test": self.spikes_test[name] / steps / n}
         return out
 
 
