@@ -1,7 +1,7 @@
 """Bit widths from the profile: the quantizer, the lowered network, the reference simulator,
 the ONNX export and the bundle use the widths ``--profile`` declares (nircompile.intsem
-BitWidths); the fast engine refuses widths it does not implement and the loihi2-sim target
-falls back to the reference engine with a report warning."""
+BitWidths); the fast engine (both neuron kernels, every synapse method) equals the reference
+at the declared widths."""
 
 from __future__ import annotations
 
@@ -15,8 +15,9 @@ from helpers.onnx_run import run_onnx
 from helpers.snn import save_checkpoint
 from helpers.synth import random_frame, random_graph
 
-from nircompile.backends.loihi2_sim import (fast_engine_problem, fast_simulator, load_bundle,
+from nircompile.backends.loihi2_sim import (load_bundle,
                                             simulate, write_bundle)
+from nircompile.backends.loihi2_sim.fast import FastSimulator
 from nircompile.backends.onnx_export import build_model
 from nircompile.cli import main
 from nircompile.errors import UserError
@@ -78,9 +79,13 @@ def test_reference_saturates_and_wraps_at_the_declared_width():
     assert wide.vmem["sat"][:, 0, 0, 0, 0].tolist() == [505_920 * k for k in (1, 2, 3)]
     assert wide.vmem["wrap"][:, 0, 0, 0, 0].tolist() == [1_011_840 * k for k in (1, 2, 3)]
     assert wide.counts["pops"]["wrap"]["wraps"] == 0
-    # the fast engine does not implement these widths: it refuses, naming the width
-    with pytest.raises(ValueError, match="state_bits 20"):
-        simulate(_drive_graph(_widths(state_bits=20)), x, T)
+    # the fast engine takes the same widths
+    for kernel in ("numba", "torch"):
+        fast = FastSimulator(build_network(_drive_graph(_widths(state_bits=20))),
+                             neuron_kernel=kernel).run(x, T, record_vmem=True)
+        for n in narrow.vmem:
+            np.testing.assert_array_equal(fast.vmem[n], narrow.vmem[n], err_msg=n)
+        assert fast.counts == narrow.counts
 
 
 def _narrowed(seed: int, widths: BitWidths) -> Graph:
@@ -159,16 +164,39 @@ def test_quantizer_takes_the_profile_widths(narrow_profile):
         np.testing.assert_array_equal(spikes[n], sim.spikes[n], err_msg=n)
 
 
-def test_fast_engine_refusal_names_each_width():
-    net = build_network(_drive_graph(_widths(state_bits=20, weight_bits=10, decay_bits=10)))
-    problem = fast_engine_problem(net)
-    for k in ("state_bits 20", "weight_bits 10", "decay_bits 10"):
-        assert k in problem
-    with pytest.raises(ValueError, match="engine='reference'"):
-        fast_simulator(net)
-    assert fast_engine_problem(build_network(_drive_graph(LOIHI2))) is None
-    # narrower weights fit the fast engine's int8 mantissas
-    assert fast_engine_problem(build_network(_drive_graph(_widths(weight_bits=6)))) is None
+@pytest.mark.parametrize("widths", [dict(state_bits=20, decay_bits=10),
+                                    dict(state_bits=20, weight_bits=10, decay_bits=10),
+                                    dict(state_bits=28, state_shift=4, weight_bits=6)])
+@pytest.mark.parametrize("kernel", ["numba", "torch"])
+def test_fast_engine_equals_the_reference_at_other_widths(widths, kernel):
+    """Random hot graphs narrowed to the widths (mantissas clipped; 10-bit weights leave the
+    int8 synapse methods out): both neuron kernels equal the reference, spikes, vmem and
+    counts, in both schedules of the fast engine."""
+    w = _widths(**widths)
+    for seed in (1, 6):
+        g = _narrowed(seed, w)
+        if w.weight_bits > 8:          # mantissas beyond int8: the int8 methods drop out
+            for grp in build_network(g).groups.values():
+                m = np.asarray(grp.node.weight_mant).astype(np.int16) * 4
+                grp.node.weight_mant = np.clip(m, w.weight_mant_min, w.weight_mant_max)
+        net = build_network(g)
+        x = random_frame(g, batch=2, seed=seed)
+        ref = simulate(g, x, 4, engine="reference", record_vmem=True)
+        for layered in (True, False):
+            sim = FastSimulator(net, neuron_kernel=kernel, layered=layered)
+            if w.weight_bits > 8:
+                assert not {"qconv", "qconv_split", "qconvt", "intmm"} & {
+                    k.method for k in sim.kernels.values() if k.wm.size and (
+                        k.wm.min() < -128 or k.wm.max() > 127)}
+            res = sim.run(x, 4, record_vmem=True)
+            for n in ref.spikes:
+                np.testing.assert_array_equal(res.spikes[n], ref.spikes[n], err_msg=n)
+                np.testing.assert_array_equal(res.vmem[n], ref.vmem[n], err_msg=n)
+            assert res.counts == ref.counts
+            plain = sim.run(x, 4)          # no readout: the int32 plain kernel
+            for n in ref.spikes:
+                np.testing.assert_array_equal(plain.spikes[n], ref.spikes[n], err_msg=n)
+            assert plain.counts == ref.counts
 
 
 def test_bundle_keeps_the_widths(tmp_path):
@@ -192,7 +220,7 @@ def test_bundle_keeps_the_widths(tmp_path):
         load_bundle(tmp_path)
 
 
-def test_cli_loihi2_sim_falls_back_to_the_reference_engine(narrow_profile, capsys):
+def test_cli_loihi2_sim_simulates_the_profile_widths(narrow_profile, capsys):
     d, prof = narrow_profile
     ck = save_checkpoint(_conv_linear(), d / "m.pt", (2, 8, 8), T, arch="zoo:ConvLinear")
     out = d / "out"
@@ -200,7 +228,6 @@ def test_cli_loihi2_sim_falls_back_to_the_reference_engine(narrow_profile, capsy
                  "--json"]) == 0
     capsys.readouterr()
     rep = json.loads((out / "report.json").read_text())
-    assert rep["simulation"]["engine"] == "reference"
-    assert any("reference engine" in w and "state_bits 20" in w for w in rep["warnings"])
+    assert rep["simulation"]["engine"] == "fast"
     assert json.loads((out / "network.json").read_text())["bit_widths"]["state_bits"] == 20
     assert rep["parity"]["agreement"] is not None

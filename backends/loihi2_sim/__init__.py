@@ -6,53 +6,18 @@ Public API (semantics in ``docs/semantics.md``, bundle format in ``docs/bundle.m
         -> SimResult
     balance_delays(graph) -> dict           # pipelined schedule: delays + start offsets
     write_bundle(graph, out) / load_bundle(dir) -> Graph
-    fast_engine_problem(net) -> str | None  # why the fast engine cannot run net's widths
 
-The fast engine (:mod:`.fast`, :mod:`.lif_kernel`) implements the loihi2 profile's bit widths
-(:data:`FAST_WIDTHS`); a network quantized for other widths (``--profile`` with e.g.
-``state_bits`` 20) runs on the reference engine, which takes the widths from the network.
+Both engines take the bit widths from the network (``Network.bits``, from the profile the
+graph was quantized with).
 """
 
 from __future__ import annotations
 
-from nircompile.intsem import LOIHI2
 from nircompile.lowered import Network, NotLowered, build_network, output_values, readout_values
 
 from .bundle import load_bundle, write_bundle
 from .result import SimResult
 from .schedule import balance_delays
-
-#: the bit widths the fast engine's constants implement (fast.py, lif_kernel.py): the decay
-#: resolution, the state range and shift exactly, and weight mantissas stored as int8
-FAST_WIDTHS = LOIHI2
-_FAST_EXACT = ("decay_bits", "state_bits", "state_shift")
-
-
-def fast_engine_problem(net: Network) -> str | None:
-    """Why the fast engine cannot simulate ``net`` bit for bit (its widths, ``net.bits``,
-    differ from :data:`FAST_WIDTHS`), naming each width; None when it can."""
-    b = net.bits
-    bad = [f"{k} {getattr(b, k)} (fast engine: {getattr(FAST_WIDTHS, k)})"
-           for k in _FAST_EXACT if getattr(b, k) != getattr(FAST_WIDTHS, k)]
-    if b.weight_bits > FAST_WIDTHS.weight_bits:
-        bad.append(f"weight_bits {b.weight_bits} (fast engine: at most "
-                   f"{FAST_WIDTHS.weight_bits}, int8 mantissas)")
-    if not bad:
-        return None
-    return ("the fast engine implements the loihi2 bit widths; this network was quantized "
-            "with " + ", ".join(bad))
-
-
-def fast_simulator(net: Network, **kw):
-    """A :class:`.fast.FastSimulator` of ``net`` (keywords passed on); ``ValueError`` naming
-    the width when the network's bit widths are not the fast engine's
-    (:func:`fast_engine_problem`): use ``engine="reference"`` for those."""
-    problem = fast_engine_problem(net)
-    if problem:
-        raise ValueError(problem + "; simulate it with engine='reference'")
-    from .fast import FastSimulator
-    return FastSimulator(net, **kw)
-
 
 def simulate(graph, x, timesteps: int, schedule: str = "aligned", engine: str = "fast",
              device: str = "cpu", method: str = "auto", keep_spikes=True, record_vmem=None,
@@ -84,7 +49,8 @@ def simulate(graph, x, timesteps: int, schedule: str = "aligned", engine: str = 
         return res
     if engine != "fast":
         raise ValueError(f"engine must be 'fast' or 'reference', got {engine!r}")
-    sim = simulator or fast_simulator(net, device=device, method=method)
+    from .fast import FastSimulator
+    sim = simulator or FastSimulator(net, device=device, method=method)
     valued = net.value_outputs()
     if valued and record_vmem is not True:
         record_vmem = list(record_vmem or []) + list(valued.values())
@@ -94,6 +60,6 @@ def simulate(graph, x, timesteps: int, schedule: str = "aligned", engine: str = 
     return res
 
 
-__all__ = ["simulate", "balance_delays", "fast_engine_problem", "fast_simulator", "FAST_WIDTHS",
+__all__ = ["simulate", "balance_delays", 
            "write_bundle", "load_bundle", "build_network", "readout_values", "output_values",
            "Network", "NotLowered", "SimResult"]

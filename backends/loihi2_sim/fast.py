@@ -32,8 +32,8 @@ method computes it exactly:
   (depth-to-space indexing, no copy);
 * pooling: float32 sum pooling of binary spikes (counts <= kh*kw) times the scalar mantissa.
 
-The exponent shift, the 24-bit wrap, decays (``sign(x) * ((|x| f) >> 12)`` in int64) and
-the clamp are integer operations, done in one fused numba pass per population and chunk of
+The exponent shift, the wrap of ``u``, decays (``sign(x) * ((|x| f) >> decay_bits)``) and
+the clamp are integer operations with the network's bit widths (``Network.bits``), done in one fused numba pass per population and chunk of
 steps (:mod:`.lif_kernel`) or, without numba / on CUDA, with int64 torch ops.
 
 Order: the aligned schedule of a feed-forward network runs population by population over
@@ -132,6 +132,8 @@ class GroupKernel:
             c, h, w = g.src_shape
             wm = wm.reshape(-1, c, h, w).transpose(0, 2, 3, 1).reshape(wm.shape[0], -1)
         self.wm = wm
+        # the int8 methods (oneDNN, _int_mm) need mantissas within int8 (weight_bits <= 8)
+        self.int8_ok = bool(wm.size == 0 or (wm.min() >= -128 and wm.max() <= 127))
         self.candidates = self._candidates()
         if method == "auto" or method not in self.candidates:
             method = self.candidates[0] if method == "auto" else self._fallback(method)
@@ -151,7 +153,7 @@ class GroupKernel:
             return ["pool"]
         c = []
         qok = (not g.graded and self.bound < F32_EXACT and self.device.type == "cpu"
-               and _HAS_QCONV)
+               and _HAS_QCONV and self.int8_ok)
         if qok and isinstance(node, Conv2d):
             # blocks first: never much slower, up to 2.5x faster (240 channels at 80 x 80)
             if node.groups == 1 and node.weight_mant.shape[0] > QCONV_BLOCK:
@@ -159,7 +161,7 @@ class GroupKernel:
             c.append("qconv")
         if qok and self._stride_is_kernel():
             c.append("qconvt")
-        if not g.graded and self.bound < I32_EXACT:
+        if not g.graded and self.bound < I32_EXACT and self.int8_ok:
             if isinstance(node, Linear):
                 c.append("intmm")
             elif isinstance(node, Conv2d) and node.groups == 1:
@@ -403,11 +405,11 @@ class GroupKernel:
         return info
 
 
-def _decay_t(x: torch.Tensor, f) -> torch.Tensor:
+def _decay_t(x: torch.Tensor, f, bits: int) -> torch.Tensor:
     if torch.is_tensor(f):
         f = f.to(x.device)       # per channel: the last axis (channels-last)
     ax = x.abs()
-    r = (ax * f) >> 12
+    r = (ax * f) >> bits
     return torch.where(x < 0, -r, r)
 
 
@@ -522,10 +524,12 @@ class FastSimulator:
         self.threads = threads or torch.get_num_threads()
         self._pool = None
         self.buffers = BufferPool()
+        self.bits = bits = net.bits
+        self.wid = lif_kernel.widths(bits)
         self.params = {}
         for n, p in net.pops.items():
             q = p.q
-            theta = p.channel_param(q.vth_mant) << 6
+            theta = p.channel_param(q.vth_mant) << bits.state_shift
             bias = p.channel_param(q.bias_mant) << int(q.bias_exp)
             self.params[n] = {
                 "theta": np.ascontiguousarray(theta, np.int64),
@@ -537,23 +541,25 @@ class FastSimulator:
                 # bias into u, immediate or refractory reset, per-channel decays: the torch
                 # neuron update (the numba kernels implement the plain CUBA update)
                 "plain": not getattr(q, "bias_to_u", False)
-                and getattr(p.node, "reset_delay", True) and p.node.reset != "refractory",
+                and getattr(p.node, "reset_delay", True) and p.node.reset != "refractory"
+                and lif_kernel.fits_int64(bits),
                 "theta_l": lif_kernel.tile(theta, p.shape[0]),
                 "bias_l": lif_kernel.tile(bias, p.shape[0]),
             }
 
     # -- helpers ------------------------------------------------------------------------------
-    @staticmethod
-    def _decays(p) -> dict:
-        """``fu``/``fv`` decay factors: ints, or ``(C,)`` int64 tensors for per-channel
-        ``du``/``dv`` (those populations run the torch neuron update)."""
+    def _decays(self, p) -> dict:
+        """``fu``/``fv`` decay factors (``2**decay_bits - du - 1``, ``2**decay_bits - dv``):
+        ints, or ``(C,)`` int64 tensors for per-channel ``du``/``dv`` (those populations run
+        the torch neuron update)."""
         out = {}
+        one = self.bits.decay_one
         for key, d, off in (("fu", p.q.du, 1), ("fv", p.q.dv, 0)):
             a = np.asarray(d, np.int64).reshape(-1)
             if a.size == 1:
-                out[key] = 4096 - (int(a[0]) + off)
+                out[key] = one - (int(a[0]) + off)
             else:
-                out[key] = torch.as_tensor(4096 - (p.channel_param(a) + off), dtype=torch.int64)
+                out[key] = torch.as_tensor(one - (p.channel_param(a) + off), dtype=torch.int64)
         out["keep_u"] = bool(np.any(np.asarray(out["fu"]) != 0))
         out["per_channel"] = not isinstance(out["fu"], int) or not isinstance(out["fv"], int)
         return out
@@ -636,13 +642,13 @@ class FastSimulator:
                 lif_kernel.lif_steps_plain(
                     xs[0], xs[1], xs[2], geo, len(direct), acc, bool(rest), hout, wout, C, vn,
                     s0, prm["subtract"], prm["zero"], prm["theta_l"], prm["bias_l"],
-                    prm["fv"], so, pix, stats, p0, p1)
+                    prm["fv"], so, pix, stats, p0, p1, self.wid)
             else:
                 _, kh, kw, exp = direct[0]
                 lif_kernel.lif_steps(
                     xs[0], kh, kw, exp, acc, bool(rest), hout, wout, C, vn, u, prm["fu"], s0,
                     prm["subtract"], prm["zero"], prm["theta"], prm["bias"], prm["fv"], so,
-                    vm, vmem is not None, pix, stats, p0, p1)
+                    vm, vmem is not None, pix, stats, p0, p1, self.wid)
             return stats
 
         ranges = _ranges(npix, self.threads if split else 1, max(1, lif_kernel.CHUNK // C))
@@ -658,7 +664,7 @@ class FastSimulator:
         return list(self._pool.map(lambda it: fn(*it), items))
 
     def _update_torch(self, n, inputs, st, s_out, vmem):
-        p, prm = self.net.pops[n], self.params[n]
+        p, prm, bw = self.net.pops[n], self.params[n], self.bits
         v = st["v"]
         shp, dev = tuple(v.shape), v.device
         C = p.shape[0]
@@ -674,21 +680,22 @@ class FastSimulator:
                 a += shift(_dense_step(y, kh, kw, t, shp), e)
             s_prev = st["s"]
             r = (v.to(torch.int64) > theta) if not delayed else None   # immediate reset
-            pre_u = a * 64
+            pre_u = a << bw.state_shift
             if to_u:
                 pre_u += bias
             if prm["keep_u"] and st["u"] is not None:
-                pre_u += _decay_t(st["u"].to(torch.int64), prm["fu"])
-            uu = ((pre_u + 2 ** 23) & (2 ** 24 - 1)) - 2 ** 23
+                pre_u += _decay_t(st["u"].to(torch.int64), prm["fu"], bw.decay_bits)
+            half = bw.state_modulus // 2
+            uu = ((pre_u + half) & (bw.state_modulus - 1)) - half
             wr += int((uu != pre_u).sum())
             st["u"] = uu.to(torch.int32) if prm["keep_u"] else None
-            pv = _decay_t(v.to(torch.int64), prm["fv"]) + uu + (0 if to_u else bias)
+            pv = _decay_t(v.to(torch.int64), prm["fv"], bw.decay_bits) + uu + (0 if to_u else bias)
             if prm["subtract"]:
                 if r is not None:
                     pv -= theta * r.to(torch.int64)
                 elif s_prev is not None:
                     pv -= theta * s_prev.to(torch.int64)
-            vmax = 2 ** 23 - 1
+            vmax = bw.v_max
             vv = pv.clamp(-vmax, vmax)
             sat += int((vv != pv).sum())
             if p.node.reset == "refractory" and s_prev is not None:

@@ -36,8 +36,8 @@ class FrameSimulator:
         if schedule == "pipelined" and not any(p.start_offset for p in self.net.pops.values()):
             raise ValueError("the pipelined schedule needs a graph compiled with the "
                              "balance-delays pass (FrameSimulator.flow)")
-        self.sim, note = make_engine(self.net, device=device)
-        self.warnings = ([note] if note else []) + list(self.sim.warnings)
+        self.sim = make_engine(self.net, device=device)
+        self.warnings = list(self.sim.warnings)
         self.graph, self.folded = graph, folded
         self.T, self.schedule, self.device = int(timesteps), schedule, device
         self.out_lifs = list(dict.fromkeys(self.net.outputs.values()))

@@ -1,12 +1,19 @@
 """The fused neuron update over a run of timesteps, compiled with numba (no system compiler).
 
-One call updates one population for ``Tc`` consecutive timesteps. Per neuron and step, in
-int64 (no overflow: every term is below 2**40), identical to :mod:`.reference` term by term:
-``a = sum_g shift(A_g, e_g)``, ``u = wrap24(decay(u, fu) + 64 a)`` (no ``u`` state when
-``du = 4095``: ``fu = 0``), ``v' = decay(v, fv) + u + b - theta * s_prev`` (subtract reset),
-``v = clamp(v', +-(2**23 - 1))``, ``s = v > theta``, pre-reset readout, zero reset; and the
-counts (spikes per pixel and step, saturations, wraps). ``decay(x, f)`` is
-``sign(x) * ((|x| f) >> 12)``.
+One call updates one population for ``Tc`` consecutive timesteps. Per neuron and step,
+identical to :func:`nircompile.intsem.lif_step` term by term, with the network's bit widths
+``wid = (state_bits S, state_shift K, decay_bits D)`` (:func:`widths`; loihi2: 24, 6, 12):
+``a = sum_g shift(A_g, e_g)``, ``u = wrapS(decay(u, fu) + (a << K))`` (no ``u`` state when
+``du = 2**D - 1``: ``fu = 0``), ``v' = decay(v, fv) + u + b - theta * s_prev`` (subtract
+reset), ``v = clamp(v', +-(2**(S-1) - 1))``, ``s = v > theta``, pre-reset readout, zero reset;
+and the counts (spikes per pixel and step, saturations, wraps). ``decay(x, f)`` is
+``sign(x) * ((|x| f) >> D)``.
+
+Both kernels compute in int64: no overflow while ``S + D < 62`` and the shifted synaptic sum
+stays below ``2**(62 - K)`` (:func:`fits_int64`). (An int32 variant of the hot loop, every
+operation narrowed back so that LLVM emits 32-bit lanes, was bit-identical and 20-30% faster
+on one dense input in isolation, but slower in the simulator, where the gathered int64 sums
+feed it.)
 
 Inputs are 2-D ``[Ts, M]`` arrays (float32 with integer values, int32 or int64), ``Ts`` either
 the number of steps or 1 (the same input every step: the graded frame). A synapse group's
@@ -31,9 +38,16 @@ try:
 except ImportError:          # the torch-ops neuron update is used instead (a report warning)
     numba = None
 
-VMAX = (1 << 23) - 1
-HALF = 1 << 23
-MASK = (1 << 24) - 1
+
+def widths(bits) -> np.ndarray:
+    """The kernels' ``wid`` argument for a :class:`nircompile.intsem.BitWidths`."""
+    return np.array([bits.state_bits, bits.state_shift, bits.decay_bits], np.int64)
+
+
+def fits_int64(bits) -> bool:
+    """Whether the kernels' int64 arithmetic is exact for these widths (|v| * f and the
+    shifted synaptic sum stay below 2**62)."""
+    return bits.state_bits + bits.decay_bits < 62 and bits.state_shift < 24
 
 
 def _kernel(f):
@@ -49,10 +63,10 @@ def _kernel(f):
 
 if numba is not None:
     @njit(inline="always")
-    def _decay(x, f):
+    def _decay(x, f, db):
         sg = x >> 63
         ax = (x ^ sg) - sg
-        r = (ax * f) >> 12
+        r = (ax * f) >> db
         return (r ^ sg) - sg
 
     @njit(inline="always")
@@ -85,7 +99,7 @@ if numba is not None:
 
     @_kernel
     def lif_steps(prim, kh, kw, exp, acc, has_acc, hout, wout, C, v, u, fu, s0, subtract,
-                  zero_reset, theta, bias, fv, s_out, vmem, rec_vmem, pix, stats, p0, p1):
+                  zero_reset, theta, bias, fv, s_out, vmem, rec_vmem, pix, stats, p0, p1, wid):
         """Update ``v`` (int32 ``[npix*C]``, in place) and ``u`` (int32, in place, used when
         ``fu != 0``) of the pixels ``p0 <= p < p1`` for ``s_out.shape[0]`` steps; ``s0`` (int8
         ``[npix*C]``) holds the spikes of the step before the first. Writes ``s_out`` (int8
@@ -95,6 +109,10 @@ if numba is not None:
         T = s_out.shape[0]
         hw = hout * wout
         hin, win = hout // kh, wout // kw
+        sb, ss, db = wid[0], wid[1], wid[2]
+        half = np.int64(1) << (sb - 1)
+        mask = (np.int64(1) << sb) - 1
+        vmax = half - 1
         n_sp = 0
         n_sat = 0
         n_wrap = 0
@@ -113,18 +131,18 @@ if numba is not None:
                     a = a << exp if exp >= 0 else a >> (-exp)
                     if has_acc:
                         a += acc[t, i]
-                    pu = a * 64
+                    pu = a << ss
                     if fu != 0:
-                        pu += _decay(np.int64(u[i]), fu)
-                    uu = ((pu + HALF) & MASK) - HALF
+                        pu += _decay(np.int64(u[i]), fu, db)
+                    uu = ((pu + half) & mask) - half
                     lwrap += uu != pu
                     if fu != 0:
                         u[i] = uu
-                    pv = _decay(np.int64(v[i]), fv) + uu + bias[c]
+                    pv = _decay(np.int64(v[i]), fv, db) + uu + bias[c]
                     if subtract:
                         sp = s0[i] if t == 0 else s_out[t - 1, i]
                         pv -= theta[c] * np.int64(sp)
-                    vv = min(max(pv, -VMAX), VMAX)
+                    vv = min(max(pv, -vmax), vmax)
                     lsat += vv != pv
                     s = vv > theta[c]
                     if rec_vmem:
@@ -173,7 +191,7 @@ if numba is not None:
 
     @_kernel
     def lif_steps_plain(x0, x1, x2, geo, ng, acc, has_acc, hout, wout, C, v, s0, subtract,
-                        zero_reset, theta_l, bias_l, fv, s_out, pix, stats, p0, p1):
+                        zero_reset, theta_l, bias_l, fv, s_out, pix, stats, p0, p1, wid):
         """:func:`lif_steps` without ``u`` state (``du = 4095``) and without readout, reading
         up to three group outputs ``x0, x1, x2`` directly (``ng`` of them; ``geo[g]`` =
         ``(kh, kw, exp)``; more groups arrive summed in ``acc``), in branch-free loops over
@@ -186,15 +204,19 @@ if numba is not None:
         nchunks = (p1 - p0 + P - 1) // P
         sub = 1 if subtract else 0
         keep = 0 if zero_reset else 1
+        sb, ss, db = wid[0], wid[1], wid[2]
+        half = np.int64(1) << (sb - 1)
+        mask = (np.int64(1) << sb) - 1
+        vmax = half - 1
         n_sp = 0
         n_sat = 0
         n_wrap = 0
+        a = np.zeros(L, np.int64)
         for k in range(nchunks):
             q0 = p0 + k * P
             npk = min(P, p1 - q0)
             base = q0 * C
             m = npk * C
-            a = np.zeros(m, np.int64)
             lsp = 0
             lsat = 0
             lwrap = 0
@@ -216,15 +238,15 @@ if numba is not None:
                 so = s_out[t, base:base + m]
                 vc = v[base:base + m]
                 for i in range(m):
-                    pu = a[i] * 64
-                    uu = ((pu + HALF) & MASK) - HALF
+                    pu = a[i] << ss
+                    uu = ((pu + half) & mask) - half
                     lwrap += uu != pu
                     x = np.int64(vc[i])
                     sg = x >> 63
                     ax = (x ^ sg) - sg
-                    d = (((ax * fv) >> 12) ^ sg) - sg
+                    d = (((ax * fv) >> db) ^ sg) - sg
                     pv = d + uu + bias_l[i] - theta_l[i] * (np.int64(sp[i]) * sub)
-                    vv = min(max(pv, -VMAX), VMAX)
+                    vv = min(max(pv, -vmax), vmax)
                     lsat += vv != pv
                     s = np.int64(vv > theta_l[i])
                     vc[i] = vv * (1 - s * (1 - keep))

@@ -9,8 +9,7 @@ Returns 3 when parity is below ``--parity-threshold``.
 
 Flow (:func:`flow`): the shared pipeline, plus ``balance-delays`` for the pipelined schedule
 (run by the pass manager, so ``--dump-ir``/``--stop-after`` see it). Engine: the fast engine,
-or the reference engine (with a report warning) for a network quantized with bit widths the
-fast engine does not implement (``--profile`` with other widths).
+with the bit widths the network was quantized for (``--profile``).
 """
 
 from __future__ import annotations
@@ -26,12 +25,11 @@ from nircompile.errors import UserError
 from nircompile.reports.progress import progress_bar
 from nircompile.lowered import build_network
 
-from . import fast_engine_problem, fast_simulator
 from .accounting import account
 from .bundle import write_bundle
 from .energy import energy_report
+from .fast import FastSimulator
 from .parity import parity_report
-from .reference import simulate_reference
 from .schedule import depths
 
 
@@ -41,32 +39,9 @@ def flow(options) -> tuple[str, ...]:
     return ("balance-delays",) if options.schedule == "pipelined" else ()
 
 
-class ReferenceEngine:
-    """The reference simulator behind the fast engine's ``run`` interface (for bit widths
-    the fast engine does not implement)."""
-
-    neuron_kernel, threads = "reference (numpy int64)", 1
-
-    def __init__(self, net):
-        self.net = net
-        self.warnings: list[str] = []
-
-    def run(self, x, timesteps, schedule="aligned", keep_spikes=True, record_vmem=None,
-            progress=None):
-        res = simulate_reference(self.net, x, timesteps, schedule, record_vmem)
-        if progress is not None:
-            progress(res.steps)
-        return res
-
-
-def make_engine(net, device: str = "cpu", **kw):
-    """``(simulator, warning or None)``: the fast engine, or for bit widths it does not
-    implement the reference engine and a warning naming them."""
-    problem = fast_engine_problem(net)
-    if problem is None:
-        return fast_simulator(net, device=device, **kw), None
-    return ReferenceEngine(net), (f"loihi2-sim: {problem}; the slow reference engine "
-                                  "simulates it instead")
+def make_engine(net, device: str = "cpu", **kw) -> FastSimulator:
+    """The simulator of a run: the fast engine (it takes the network's bit widths)."""
+    return FastSimulator(net, device=device, **kw)
 
 
 def _release_freed_memory() -> None:
@@ -111,10 +86,8 @@ def run(ctx: RunContext) -> int:
     sched["pipelined_steps_per_frame"] = T + depth
     device = o.device
     t0 = time.perf_counter()
-    sim, engine_note = make_engine(net, device=device)
+    sim = make_engine(net, device=device)
     t_build = time.perf_counter() - t0
-    if engine_note:
-        ctx.warn(engine_note)
     for w in sim.warnings:
         ctx.warn(w)
     out_lifs = list(dict.fromkeys(net.outputs.values()))
