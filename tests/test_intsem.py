@@ -110,8 +110,8 @@ def _library_sources():
 
 def test_one_definition_of_each_piece():
     """grep: the integer update pieces, the input encoding and the bit widths are defined in
-    nircompile/intsem.py only (the fast engine, being rewritten, is tested against the
-    reference instead)."""
+    nircompile/intsem.py only; the fast engine's kernels (an optimised restatement of the
+    same update, taking the widths as arguments) are tested bit for bit against it."""
     patterns = {
         "decay": r"^\s*def decay\(",
         "wrap": r"^\s*def wrap(24)?\(",
@@ -126,11 +126,8 @@ def test_one_definition_of_each_piece():
         "BitWidths": r"^\s*class BitWidths\b",
         "width fields": r"^\s*(weight|state|decay|vth|delay)_bits:\s*int\s*=",
     }
-    skip = {"fast.py", "_ckernel.py", "lif_kernel.py"}
     where: dict[str, list[str]] = {k: [] for k in patterns}
     for f in _library_sources():
-        if f.name in skip:
-            continue
         text = f.read_text()
         for k, pat in patterns.items():
             if re.search(pat, text, re.M):
@@ -145,13 +142,10 @@ def test_one_definition_of_each_piece():
 def test_widths_are_never_literal_constants_outside_intsem():
     """grep: no module sets a bit-width constant (a saturation bound, modulus, decay one,
     state shift, mantissa or exponent range) from a number; they all derive from
-    ``intsem.BitWidths`` (the fast engine's kernel, being rewritten, is tested against the
-    reference instead)."""
+    ``intsem.BitWidths`` (the fast engine's kernels take them as arguments)."""
     pat = re.compile(r"^\s*[A-Z_]*(V_?MAX|U_MOD|DECAY_ONE|STATE_SHIFT|VTH_MAX|MANT_MAX|"
                      r"MANT_MIN|EXP_MAX|HALF|MASK)\s*=\s*[-(\s]*(\d|2 \*\*|1 <<)", re.M)
-    skip = {"fast.py", "lif_kernel.py"}
-    found = [str(f.relative_to(ROOT)) for f in _library_sources()
-             if f.name not in skip and pat.search(f.read_text())]
+    found = [str(f.relative_to(ROOT)) for f in _library_sources() if pat.search(f.read_text())]
     assert found == []
 
 

@@ -55,10 +55,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from nircompile.geometry import axis_fanout_conv, axis_fanout_convt
 from nircompile.intsem import encode_input, shift
 from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
 from nircompile.lowered import Group, Network, group_bound
-from nircompile.reports.static import axis_fanout_conv, axis_fanout_convt
 
 from . import lif_kernel
 from .result import SimResult

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nircompile.geometry import axis_fanout_conv, axis_fanout_convt, layer_counts  # noqa: F401 (fast.py)
+from nircompile.geometry import layer_counts
 from nircompile.ir import (LIF, Add, BatchNorm2d, Conv2d, ConvTranspose2d, Graph, GroupNorm,
                            Linear)
 
