@@ -318,38 +318,36 @@ class GroupKernel:
             return int(node.weight_mant.shape[2])
         return None
 
-    def in_rows(self, r0: int, r1: int) -> tuple[int, int]:
-        """The source rows ``[i0, i1)`` (within the source) that output rows ``[r0, r1)``
-        read."""
-        node, H = self.node, self.g.src_shape[1]
-        if isinstance(node, ConvTranspose2d):
+    def _span(self, r0: int, r1: int) -> tuple[int, int]:
+        """The source rows ``[i0, i1)`` that output rows ``[r0, r1)`` read, padding rows
+        included (``i0 < 0``, ``i1 > H`` at the borders)."""
+        node = self.node
+        if isinstance(node, ConvTranspose2d):        # stride == kernel: one input row each
             kh = int(node.weight_mant.shape[2])
             return r0 // kh, r1 // kh
         kh, dh = ((int(node.weight_mant.shape[2]), int(node.dilation[0]))
                   if isinstance(node, Conv2d) else (int(node.kernel_size[0]), 1))
         sh, ph = int(node.stride[0]), int(node.padding[0])
-        return max(0, r0 * sh - ph), min(H, (r1 - 1) * sh - ph + dh * (kh - 1) + 1)
+        return r0 * sh - ph, (r1 - 1) * sh - ph + dh * (kh - 1) + 1
+
+    def in_rows(self, r0: int, r1: int) -> tuple[int, int]:
+        """:meth:`_span` within the source."""
+        i0, i1 = self._span(r0, r1)
+        return max(0, i0), min(self.g.src_shape[1], i1)
 
     def rows(self, x: torch.Tensor, r0: int, r1: int):
         """Output rows ``[r0, r1)`` of the group (all of ``x``'s batch), equal to rows
         ``[r0, r1)`` of :meth:`__call__` (``raw``): the input rows they read, with the
         vertical zero padding made explicit. ``x``: the whole source, channels-last."""
-        node = self.node
-
-        if isinstance(node, ConvTranspose2d):        # stride == kernel: one input row each
-            kh = int(node.weight_mant.shape[2])
-            return self(x[:, r0 // kh:r1 // kh], raw=True)
-        kh, dh = ((int(node.weight_mant.shape[2]), int(node.dilation[0]))
-                  if isinstance(node, Conv2d) else (int(node.kernel_size[0]), 1))
-        sh, (ph, pw) = int(node.stride[0]), node.padding
+        i0, i1 = self._span(r0, r1)
+        if isinstance(self.node, ConvTranspose2d):
+            return self(x[:, i0:i1], raw=True)
         H = x.shape[1]
-        i0 = r0 * sh - ph
-        i1 = (r1 - 1) * sh - ph + dh * (kh - 1) + 1
         xi = x[:, max(i0, 0):min(i1, H)]
         top, bottom = max(0, -i0), max(0, i1 - H)
         if top or bottom:
             xi = F.pad(xi, (0, 0, 0, 0, top, bottom))
-        return self(xi.contiguous(), raw=True, padding=(0, pw))
+        return self(xi.contiguous(), raw=True, padding=(0, self.node.padding[1]))
 
     def events(self, pix_count: torch.Tensor) -> int:
         """Synapses driven this step, from the per-pixel spike counts (summed over batch and
@@ -791,6 +789,14 @@ class FastSimulator:
         res.counts = counts
         return res
 
+    def _count_events(self, counts, gname, t0, t1, pixsum, const_events) -> None:
+        """Add group ``gname``'s synaptic events and active steps of steps ``[t0, t1)``."""
+        g, c = self.net.groups[gname], counts["groups"][gname]
+        ev = [const_events[gname]] * (t1 - t0) if g.graded else \
+            [self.kernels[gname].events(pixsum[g.src][t]) for t in range(t0, t1)]
+        c["events"] += sum(ev)
+        c["steps_active"] += sum(int(e > 0) for e in ev)
+
     def _count(self, counts, n, sp, sat, wr, neurons):
         c = counts["pops"][n]
         c["spikes"] += sp
@@ -851,11 +857,7 @@ class FastSimulator:
         C, H, W = p.shape
         steps, B = S.shape[0], S.shape[1]
         for gname in p.groups:
-            g, c = net.groups[gname], counts["groups"][gname]
-            ev = [const_events[gname]] * steps if g.graded else \
-                [self.kernels[gname].events(pixsum[g.src][t]) for t in range(steps)]
-            c["events"] += sum(ev)
-            c["steps_active"] += sum(int(e > 0) for e in ev)
+            self._count_events(counts, gname, 0, steps, pixsum, const_events)
         if self.params[n]["fu"] != 0 and st["u"] is None:
             st["u"] = self.buffers.get(tuple(st["v"].shape), torch.int32, zero=True)
         pix_all = torch.zeros((steps, H, W), dtype=torch.int64)
@@ -927,18 +929,14 @@ class FastSimulator:
             inputs = []
             for gname in p.groups:
                 g = net.groups[gname]
-                c = counts["groups"][gname]
+                self._count_events(counts, gname, t0, t1, pixsum, const_events)
                 if g.graded:
                     inputs.append((*_as_input(const[gname], 1), g.exp))
-                    ev = [const_events[gname]] * (t1 - t0)
                 else:
-                    kern = self.kernels[gname]
                     src = spikes[g.src][t0:t1]
                     x = src.reshape((-1,) + tuple(src.shape[2:]))
-                    inputs.append((*_as_input(kern(x, raw=True), t1 - t0), g.exp))
-                    ev = [kern.events(pixsum[g.src][t]) for t in range(t0, t1)]
-                c["events"] += sum(ev)
-                c["steps_active"] += sum(int(e > 0) for e in ev)
+                    inputs.append((*_as_input(self.kernels[gname](x, raw=True), t1 - t0),
+                                   g.exp))
             vm = vm_all[t0:t1] if vm_all is not None else None
             pix, sp, sat, wr = self._update(n, inputs, st, S[t0:t1], vm)
             del inputs
