@@ -597,11 +597,12 @@ class FastSimulator:
         return self._update_torch(n, inputs, st, s_out, vmem)
 
     def _update_numba(self, n, inputs, st, s_out, vmem, rows: int | None = None,
-                      split: bool = True):
+                      split: bool = True, pix: np.ndarray | None = None):
         """:meth:`_update` with the numba kernels; ``rows``: ``st``, ``s_out``, ``vmem`` and
         the inputs hold a band of that many rows of one frame (see :meth:`_run_bands`).
         ``split``: the pixels are divided among the simulator's threads (one serial kernel call
-        per thread on its own pixel range); a band is one call (the bands run in parallel)."""
+        per thread on its own pixel range); a band is one call (the bands run in parallel).
+        ``pix``: an int32 ``[Tc, npix]`` array (a view) to write the spike counts into."""
         p, prm = self.net.pops[n], self.params[n]
         C = p.shape[0]
         v = st["v"]
@@ -615,7 +616,8 @@ class FastSimulator:
             st["u"] = torch.zeros_like(v)
         u = st["u"].numpy().reshape(-1) if keep_u else np.zeros(1, np.int32)
         s0 = st["s"].numpy().reshape(-1) if st["s"] is not None else np.zeros(nel, np.int8)
-        pix = np.empty((Tc, npix), np.int32)
+        if pix is None:
+            pix = np.empty((Tc, npix), np.int32)
         if not inputs:
             inputs = [(torch.zeros((1, nel), dtype=torch.int32), 1, 1, 0)]
         vn, so = v.numpy().reshape(-1), _mat(s_out, Tc)
@@ -860,7 +862,10 @@ class FastSimulator:
             self._count_events(counts, gname, 0, steps, pixsum, const_events)
         if self.params[n]["fu"] != 0 and st["u"] is None:
             st["u"] = self.buffers.get(tuple(st["v"].shape), torch.int32, zero=True)
-        pix_all = torch.zeros((steps, H, W), dtype=torch.int64)
+        pix_all = np.zeros((steps, H * W), np.int32)
+        # per source: which of its rows hold a spike at each step ([steps, H], numpy)
+        busy = {g.src: pixsum[g.src].reshape(steps, pixsum[g.src].shape[1], -1).any(2).numpy()
+                for g in map(net.groups.get, p.groups) if not g.graded}
         tot = np.zeros(3, np.int64)
 
         def one_band(t0, t1, src, r0, r1):
@@ -872,8 +877,7 @@ class FastSimulator:
                 # primitive per batch size, plus the scatter)
                 k = self.kernels[gname]
                 i0, i1 = k.in_rows(r0, r1)
-                act = pixsum[net.groups[gname].src][t0:t1, i0:i1]
-                if act.any():
+                if busy[net.groups[gname].src][t0:t1, i0:i1].any():
                     outs[gname] = k.rows(x, r0, r1)
             res = np.zeros(3, np.int64)
             for b in range(B):
@@ -894,9 +898,12 @@ class FastSimulator:
                         "u": None if st["u"] is None else st["u"][b, r0:r1],
                         "s": S[t0 - 1, b, r0:r1] if t0 else None}
                 vm = vm_all[t0:t1, b, r0:r1] if vm_all is not None else None
+                pix_band = pix_all[t0:t1, r0 * W:r1 * W]
                 pix, *c = self._update_numba(n, inputs, part, S[t0:t1, b, r0:r1], vm,
-                                             rows=r1 - r0, split=False)
-                pix_all[t0:t1, r0:r1] += pix.view(Tc, r1 - r0, W)
+                                             rows=r1 - r0, split=False,
+                                             pix=pix_band if b == 0 else None)
+                if b:                                # summed over the batch
+                    pix_band += pix.numpy()
                 res += c
             return res
 
@@ -915,7 +922,7 @@ class FastSimulator:
         finally:
             torch.set_num_threads(self.threads)
         self._count(counts, n, *(int(v) for v in tot), steps * st["v"].numel())
-        return pix_all
+        return torch.from_numpy(pix_all).view(steps, H, W)
 
     def _run_chunks(self, n, tc, spikes, pixsum, const, const_events, st, S, vm_all, counts):
         """Population ``n`` over all steps, ``tc`` steps at a time, each synapse group's
