@@ -37,7 +37,8 @@ the clamp are integer operations with the network's bit widths (``Network.bits``
 steps (:mod:`.lif_kernel`) or, without numba / on CUDA, with int64 torch ops.
 
 Order: the aligned schedule of a feed-forward network runs population by population over
-all steps (a synapse group's steps are one batched call); recurrent networks and the
+all steps, a spatial population band of output rows by band (the bands in parallel on the
+simulator's thread pool, see :meth:`FastSimulator._run_bands`); recurrent networks and the
 pipelined schedule run step by step. Other savings: the graded first layer sees the same
 frame at every step and is computed once; step by step, a group whose source emitted no
 spike is skipped (its output is zero); ``auto`` picks the faster exact method per group by
