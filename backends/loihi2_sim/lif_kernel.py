@@ -70,6 +70,13 @@ if numba is not None:
         return (r ^ sg) - sg
 
     @njit(inline="always")
+    def _limits(wid):
+        """``(state_shift, decay_bits, 2**(S-1), 2**S - 1, V_MAX)`` from the kernels'
+        ``wid = (S, state_shift, decay_bits)``."""
+        half = np.int64(1) << (wid[0] - 1)
+        return wid[1], wid[2], half, (np.int64(1) << wid[0]) - 1, half - 1
+
+    @njit(inline="always")
     def _offset(p, hw, wout, hin, win, kh, kw, C):
         b = p // hw
         r = p - b * hw
@@ -109,10 +116,7 @@ if numba is not None:
         T = s_out.shape[0]
         hw = hout * wout
         hin, win = hout // kh, wout // kw
-        sb, ss, db = wid[0], wid[1], wid[2]
-        half = np.int64(1) << (sb - 1)
-        mask = (np.int64(1) << sb) - 1
-        vmax = half - 1
+        ss, db, half, mask, vmax = _limits(wid)
         n_sp = 0
         n_sat = 0
         n_wrap = 0
@@ -204,10 +208,7 @@ if numba is not None:
         nchunks = (p1 - p0 + P - 1) // P
         sub = 1 if subtract else 0
         keep = 0 if zero_reset else 1
-        sb, ss, db = wid[0], wid[1], wid[2]
-        half = np.int64(1) << (sb - 1)
-        mask = (np.int64(1) << sb) - 1
-        vmax = half - 1
+        ss, db, half, mask, vmax = _limits(wid)
         n_sp = 0
         n_sat = 0
         n_wrap = 0
