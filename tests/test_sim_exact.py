@@ -11,11 +11,17 @@ from nircompile.backends.loihi2_sim.fast import FastSimulator
 from helpers.synth import random_frame, random_graph
 
 T = 4
-KERNELS = ["numba", "torch"]     # the neuron update: compiled (numba) and the torch-ops fallback
+# the neuron update: compiled (numba: the int32 kernel where exact, else int64), numba with
+# the int64 kernels only, and the torch-ops fallback
+KERNELS = ["numba", "numba-int64", "torch"]
 
 
 @pytest.fixture(params=KERNELS)
-def kernel(request):
+def kernel(request, monkeypatch):
+    if request.param == "numba-int64":
+        from nircompile.backends.loihi2_sim import lif_kernel
+        monkeypatch.setattr(lif_kernel, "fits_int32", lambda *a: False)
+        return "numba"
     return request.param
 
 
@@ -253,5 +259,8 @@ def test_bands_of_rows_equal_reference(case, monkeypatch, detector):
     banded = [n for n, b in bands.items() if b is not None]
     assert banded and all(bands[n][1] == 1 and bands[n][0] < sim.net.pops[n].shape[1]
                           for n in banded if sim.net.pops[n].shape[1] > 3)
+    assert any(sim.params[n]["int32"] for n in banded)       # the int32 kernel is exercised
+    if case == "detector":                  # and the merged convolutions of concatenations
+        assert len(sim.concat) >= 4
     _same(ref, sim.run(x, T, record_vmem=True))
     _same(ref, sim.run(x, T), vmem=False)

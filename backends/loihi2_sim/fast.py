@@ -4,7 +4,7 @@ Layout: populations are kept channels-last (``[B, H, W, C]``, ``[B, N]`` for 1-D
 as int8, ``v`` (and ``u`` unless ``du = 4095``, where ``u[t] = wrap24(a[t] << 6)`` carries
 nothing over) as int32. Only the current spikes (and, pipelined, the few past steps a
 delayed group still needs) are kept. A recurrent group reads its population's spikes of the
-previous step from the same history. Populations with a neuron variant the C kernel does not
+previous step from the same history. Populations with a neuron variant the numba kernels do not
 implement (bias into ``u``, immediate or refractory reset, per-channel ``du``/``dv``) run the
 int64 torch neuron update.
 
@@ -30,7 +30,9 @@ method computes it exactly:
   padding) writes every output pixel from exactly one tap, so it is one 1x1 ``qconv`` with
   ``kh*kw*C`` outputs (:class:`PhaseOutput`); the neuron kernel reads that layout in place
   (depth-to-space indexing, no copy);
-* pooling: float32 sum pooling of binary spikes (counts <= kh*kw) times the scalar mantissa.
+* pooling: float32 sum pooling of binary spikes (counts <= kh*kw) times the scalar mantissa;
+* merged concatenations (:func:`concat_kernel`): one ``qconv`` for the groups a lowered
+  concatenation leaves when their exponent is ``>= 0`` (then the shifted sums add).
 
 The exponent shift, the wrap of ``u``, decays (``sign(x) * ((|x| f) >> decay_bits)``) and
 the clamp are integer operations with the network's bit widths (``Network.bits``), done in one fused numba pass per population and chunk of
@@ -47,6 +49,7 @@ timing both on a realistic spike map.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import deque
@@ -350,6 +353,20 @@ class GroupKernel:
             xi = F.pad(xi, (0, 0, 0, 0, top, bottom))
         return self(xi.contiguous(), raw=True, padding=(0, self.node.padding[1]))
 
+    def rows_cat(self, xs: list[torch.Tensor], r0: int, r1: int):
+        """:meth:`rows` of a :func:`concat_kernel`: its input is the sources ``xs`` (whole,
+        channels-last, one spatial shape) side by side along channels, built for the band's
+        input rows only (vertical padding rows stay zero)."""
+        i0, i1 = self._span(r0, r1)
+        N, H, W = xs[0].shape[:3]
+        a, b = max(i0, 0), min(i1, H)
+        buf = torch.zeros((N, i1 - i0, W, sum(int(x.shape[3]) for x in xs)), dtype=xs[0].dtype)
+        c = 0
+        for x in xs:
+            buf[:, a - i0:b - i0, :, c:c + x.shape[3]] = x[:, a:b]
+            c += int(x.shape[3])
+        return self(buf, raw=True, padding=(0, self.node.padding[1]))
+
     def events(self, pix_count: torch.Tensor) -> int:
         """Synapses driven this step, from the per-pixel spike counts (summed over batch and
         channels) of the source: ``sum_hw count[h, w] * rows[h] * cols[w] * per``."""
@@ -402,6 +419,41 @@ class GroupKernel:
                     times_s={k: round(v, 5) for k, v in times.items()})
         self._prep = {m: w for m, w in self._prep.items() if m == self.method}
         return info
+
+
+def concat_kernel(groups: list[Group], bits: int, device) -> GroupKernel | None:
+    """One oneDNN convolution for synapse groups into one population that differ only in
+    their source (what a lowered concatenation leaves): ``Conv2d`` of one geometry, one
+    exponent ``e >= 0``, spiking sources of one spatial shape. Its weights are the groups'
+    mantissas side by side along input channels, its input the sources' channels (in the
+    order of ``groups``, see :meth:`GroupKernel.rows_cat`): ``sum_g A_g`` in one call.
+    Exact for the population's input: ``sum_g (A_g << e) == (sum_g A_g) << e``; with
+    ``e < 0`` the floors differ, so those groups are not merged. None when the groups do not
+    qualify or the merged bound leaves no int8 oneDNN method."""
+    if len(groups) < 2:
+        return None
+    g0 = groups[0]
+    n0 = g0.node
+
+    def geo(g):
+        n = g.node
+        return (type(n), tuple(np.shape(n.weight_mant)[2:]), tuple(n.stride), tuple(n.padding),
+                tuple(n.dilation), n.groups, g.exp, g.delay, tuple(g.src_shape[1:]))
+    if any(not isinstance(g.node, Conv2d) or g.graded or g.recurrent or g.flatten
+           or len(g.src_shape) != 3 or g.node.groups != 1 or geo(g) != geo(g0)
+           for g in groups) or g0.exp < 0:
+        return None
+    ws = [g.node.weight for g in groups]
+    node = dataclasses.replace(
+        n0, bias=None, weight_mant=np.concatenate([g.mant() for g in groups], axis=1),
+        weight=None if any(w is None for w in ws) else np.concatenate(ws, axis=1))
+    ci = sum(int(g.src_shape[0]) for g in groups)
+    shape = (ci,) + tuple(g0.src_shape[1:])
+    merged = dataclasses.replace(g0, name="+".join(g.name for g in groups), node=node,
+                                 src="+".join(g.src for g in groups), in_shape=shape,
+                                 src_shape=shape)
+    k = GroupKernel(merged, bits, device)
+    return k if k.method in ("qconv", "qconv_split") else None
 
 
 def _decay_t(x: torch.Tensor, f, bits: int) -> torch.Tensor:
@@ -504,6 +556,25 @@ class FastSimulator:
                 k.wm[0].size if k.wm.ndim else 1) > AUTO_MEASURE_MACS
             self.method_info[n] = k.choose(measure and big) if (big or method == "auto") \
                 else k.choose(False)
+        # per population: the groups the band run computes as one convolution
+        # (concat_kernel), as [(kernel, [group names])]
+        self.concat = {}
+        if self.device.type == "cpu":
+            for n, p in net.pops.items():
+                sets = {}
+                for gname in p.groups:
+                    g = net.groups[gname]
+                    if isinstance(g.node, Conv2d) and not g.graded:
+                        sets.setdefault((g.exp, tuple(g.src_shape[1:]),
+                                         tuple(np.shape(g.node.weight_mant)[2:]),
+                                         tuple(g.node.stride), tuple(g.node.padding)),
+                                        []).append(gname)
+                for names in sets.values():
+                    k = concat_kernel([net.groups[m] for m in names], net.encoding_bits,
+                                      self.device)
+                    if k is not None:
+                        k.choose(measure)
+                        self.concat.setdefault(n, []).append((k, names))
         if neuron_kernel not in NEURON_KERNELS:
             raise ValueError(f"neuron_kernel must be one of {NEURON_KERNELS}, got "
                              f"{neuron_kernel!r}")
@@ -526,6 +597,11 @@ class FastSimulator:
         self.bits = bits = net.bits
         self.wid = lif_kernel.widths(bits)
         self.params = {}
+        a_bound = {n: 0 for n in net.pops}       # bound of |sum_g shift(A_g, e_g)| per population
+        for gname, g in net.groups.items():
+            if g.target in a_bound:
+                b, e = self.kernels[gname].bound, int(g.exp)
+                a_bound[g.target] += b << e if e >= 0 else -(-b >> -e)
         for n, p in net.pops.items():
             q = p.q
             theta = p.channel_param(q.vth_mant) << bits.state_shift
@@ -545,6 +621,14 @@ class FastSimulator:
                 "theta_l": lif_kernel.tile(theta, p.shape[0]),
                 "bias_l": lif_kernel.tile(bias, p.shape[0]),
             }
+            prm = self.params[n]
+            # the int32 kernel where its arithmetic is exact for this population
+            prm["int32"] = prm["plain"] and not prm["per_channel"] and lif_kernel.fits_int32(
+                bits, a_bound[n], int(np.abs(theta).max(initial=0)),
+                int(np.abs(bias).max(initial=0)), int(prm["fv"]))
+            if prm["int32"]:
+                prm["theta_l32"] = prm["theta_l"].astype(np.int32)
+                prm["bias_l32"] = prm["bias_l"].astype(np.int32)
 
     # -- helpers ------------------------------------------------------------------------------
     def _decays(self, p) -> dict:
@@ -627,19 +711,28 @@ class FastSimulator:
         # are summed (shifted) into acc first, range by range
         direct, rest = (inputs[:PLAIN_DIRECT], inputs[PLAIN_DIRECT:]) if plain \
             else (inputs[:1], inputs[1:])
-        acc = np.empty((Tc, nel), np.int64) if rest else np.zeros((1, 1), np.int64)
+        i32 = plain and prm["int32"]
+        adt = np.int32 if i32 else np.int64
+        acc = np.empty((Tc, nel), adt) if rest else np.zeros((1, 1), adt)
         xs = [y.numpy() for y, _, _, _ in direct]
         if plain:
             geo = np.array([(kh, kw, e) for _, kh, kw, e in direct]
                            + [(1, 1, 0)] * (PLAIN_DIRECT - len(direct)), np.int64)
             xs += [xs[0]] * (PLAIN_DIRECT - len(xs))
+        if i32:
+            k32 = lif_kernel.plain32(*(int(w) for w in self.wid))
+            scales = np.ldexp(np.float32(1), geo[:, 2].astype(np.int32)).astype(np.float32)
         vm = _mat(vmem, Tc) if vmem is not None else np.zeros((1, 1), np.int32)
 
         def part(p0, p1):
             stats = np.zeros(3, np.int64)
             for k, (y, kh, kw, e) in enumerate(rest):
                 lif_kernel.accumulate(acc, y.numpy(), kh, kw, e, hout, wout, C, k == 0, p0, p1)
-            if plain:
+            if i32:
+                k32(xs[0], xs[1], xs[2], geo, scales, len(direct), acc, bool(rest), hout, wout,
+                    C, vn, s0, prm["subtract"], prm["zero"], prm["theta_l32"], prm["bias_l32"],
+                    prm["fv"], so, pix, stats, p0, p1)
+            elif plain:
                 lif_kernel.lif_steps_plain(
                     xs[0], xs[1], xs[2], geo, len(direct), acc, bool(rest), hout, wout, C, vn,
                     s0, prm["subtract"], prm["zero"], prm["theta_l"], prm["bias_l"],
@@ -831,9 +924,12 @@ class FastSimulator:
             return None
         C, H, W = p.shape
         step, row_bytes = 1, 0
+        merged = {m for _, names in self.concat.get(n, ()) for m in names[1:]}
         for gname in p.groups:
             k, g = self.kernels[gname], self.net.groups[gname]
             if not g.graded:
+                if gname in merged:          # computed with the set's first group
+                    continue
                 rs = k.row_step()
                 if rs is None:
                     return None
@@ -869,13 +965,22 @@ class FastSimulator:
                 for g in map(net.groups.get, p.groups) if not g.graded}
         tot = np.zeros(3, np.int64)
 
+        concat = self.concat.get(n, [])
+        in_set = {m: names[0] for _, names in concat for m in names}
+
         def one_band(t0, t1, src, r0, r1):
             Tc = t1 - t0
             outs = {}
+            # source rows without a spike in all these steps give zero: not computed
+            # (computing only some of the steps was measured slower: a new oneDNN
+            # primitive per batch size, plus the scatter)
+            for k, names in concat:             # merged groups: one convolution
+                i0, i1 = k.in_rows(r0, r1)
+                if any(busy[net.groups[m].src][t0:t1, i0:i1].any() for m in names):
+                    outs[names[0]] = k.rows_cat([src[m] for m in names], r0, r1)
             for gname, x in src.items():
-                # source rows without a spike in all these steps give zero: not computed
-                # (computing only some of the steps was measured slower: a new oneDNN
-                # primitive per batch size, plus the scatter)
+                if gname in in_set:
+                    continue
                 k = self.kernels[gname]
                 i0, i1 = k.in_rows(r0, r1)
                 if busy[net.groups[gname].src][t0:t1, i0:i1].any():
@@ -887,6 +992,8 @@ class FastSimulator:
                     g = net.groups[gname]
                     if g.graded:
                         inputs.append((const[gname][b, r0:r1].reshape(1, -1), 1, 1, g.exp))
+                        continue
+                    if in_set.get(gname, gname) != gname:   # in its set's first group
                         continue
                     if gname not in outs:          # silent source rows: zero input
                         continue

@@ -10,10 +10,9 @@ and the counts (spikes per pixel and step, saturations, wraps). ``decay(x, f)`` 
 ``sign(x) * ((|x| f) >> D)``.
 
 Both kernels compute in int64: no overflow while ``S + D < 62`` and the shifted synaptic sum
-stays below ``2**(62 - K)`` (:func:`fits_int64`). (An int32 variant of the hot loop, every
-operation narrowed back so that LLVM emits 32-bit lanes, was bit-identical and 20-30% faster
-on one dense input in isolation, but slower in the simulator, where the gathered int64 sums
-feed it.)
+stays below ``2**(62 - K)`` (:func:`fits_int64`). :func:`plain32` is :func:`lif_steps_plain`
+in int32 lanes for populations whose bounds pass :func:`fits_int32` (the widths are
+compile-time constants there, so every shift is an immediate and LLVM keeps 32-bit lanes).
 
 Inputs are 2-D ``[Ts, M]`` arrays (float32 with integer values, int32 or int64), ``Ts`` either
 the number of steps or 1 (the same input every step: the graded frame). A synapse group's
@@ -29,6 +28,8 @@ on another CPU is a miss and is recompiled, never loaded.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -264,6 +265,142 @@ if numba is not None:
         stats[0] += n_sp
         stats[1] += n_sat
         stats[2] += n_wrap
+
+
+    @njit(inline="always")
+    def _gather32(a, x, t, kh, kw, scale, p0, npk, C, hout, wout, init):
+        """:func:`_gather` into int32 ``a``, the shift ``x >> k`` (``x << k``) as
+        ``floor(x * scale)`` with ``scale = 2**exp``: exact for integer-valued ``x`` (float32
+        products and floors by a power of two do not round; integer inputs are multiplied in
+        float64)."""
+        ts = t if x.shape[0] > 1 else 0
+        m = npk * C
+        if kh == 1 and kw == 1:
+            src = x[ts, p0 * C:p0 * C + m]
+            if init:
+                for i in range(m):
+                    a[i] = np.int32(np.floor(src[i] * scale))
+            else:
+                for i in range(m):
+                    a[i] = np.int32(a[i] + np.int32(np.floor(src[i] * scale)))
+        else:
+            hw = hout * wout
+            hin, win = hout // kh, wout // kw
+            for j in range(npk):
+                po = _offset(p0 + j, hw, wout, hin, win, kh, kw, C)
+                src = x[ts, po:po + C]
+                o = j * C
+                if init:
+                    for c in range(C):
+                        a[o + c] = np.int32(np.floor(src[c] * scale))
+                else:
+                    for c in range(C):
+                        a[o + c] = np.int32(a[o + c] + np.int32(np.floor(src[c] * scale)))
+
+
+def fits_int32(bits, a_bound: int, theta_max: int, bias_max: int, fv: int) -> bool:
+    """Whether :func:`plain32` is exact for a population: the synaptic sum ``|a| <=
+    a_bound`` keeps ``a << state_shift`` below 2**31; ``|decay(v) + u + bias - theta|`` stays
+    below ``2**S + bias_max + theta_max < 2**31``; the split decay (below) needs
+    ``2 * decay_bits <= 31`` and ``0 <= fv <= 2**decay_bits``."""
+    S, K, D = bits.state_bits, bits.state_shift, bits.decay_bits
+    lim = 2 ** 31
+    return (S <= 30 and 2 * D <= 31 and 0 <= fv <= 2 ** D and (a_bound << K) < lim
+            and 2 ** S + theta_max + bias_max < lim)
+
+
+@functools.lru_cache(maxsize=None)
+def plain32(state_bits: int, state_shift: int, decay_bits: int):
+    """:func:`lif_steps_plain` in int32 lanes for the widths ``(S, K, D)`` (compile-time
+    constants, so every shift is an immediate), for populations that pass
+    :func:`fits_int32`. Same integer results; per element about 1.6x faster (8 lanes per AVX2
+    register instead of 4, no 64-bit multiply).
+
+    Arguments as :func:`lif_steps_plain`, except ``scales`` (float32 ``2**exp`` per direct
+    group, replacing ``geo[:, 2]``), ``acc`` int32, ``theta_l``/``bias_l`` int32, no ``wid``.
+    The decay ``(|v| f) >> D`` is computed as ``(|v| >> D) f + (((|v| & (2**D - 1)) f) >> D)``
+    (exact: ``|v| = h 2**D + l`` and ``h f 2**D`` is a multiple of ``2**D``), each product
+    below 2**31. ``a << K`` is exact by the bound; ``((pu + half) & mask) - half`` is computed
+    modulo 2**32, which keeps it modulo ``2**S``."""
+    if numba is None:
+        raise RuntimeError("numba is not installed")
+    S, K, D = state_bits, state_shift, decay_bits
+    half = 1 << (S - 1)
+    mask = (1 << S) - 1
+    vmax = half - 1
+    dmask = (1 << D) - 1
+    i32, i8 = np.int32, np.int8
+
+    def kernel(x0, x1, x2, geo, scales, ng, acc, has_acc, hout, wout, C, v, s0, subtract,
+               zero_reset, theta_l, bias_l, fv, s_out, pix, stats, p0, p1):
+        T = s_out.shape[0]
+        L = theta_l.shape[0]
+        P = L // C
+        nchunks = (p1 - p0 + P - 1) // P
+        f = i32(fv)
+        subm = i8(-1) if subtract else i8(0)
+        keep = i32(0) if zero_reset else i32(-1)
+        n_sp = 0
+        n_sat = 0
+        n_wrap = 0
+        a = np.zeros(L, np.int32)
+        for k in range(nchunks):
+            q0 = p0 + k * P
+            npk = min(P, p1 - q0)
+            base = q0 * C
+            m = npk * C
+            lsp = 0
+            lsat = i32(0)
+            lwrap = i32(0)
+            for t in range(T):
+                if ng > 0:
+                    _gather32(a, x0, t, geo[0, 0], geo[0, 1], scales[0], q0, npk, C, hout,
+                              wout, True)
+                if ng > 1:
+                    _gather32(a, x1, t, geo[1, 0], geo[1, 1], scales[1], q0, npk, C, hout,
+                              wout, False)
+                if ng > 2:
+                    _gather32(a, x2, t, geo[2, 0], geo[2, 1], scales[2], q0, npk, C, hout,
+                              wout, False)
+                if has_acc:
+                    ac = acc[t, base:base + m]
+                    for i in range(m):
+                        a[i] = i32(a[i] + ac[i])
+                sp = s0[base:base + m] if t == 0 else s_out[t - 1, base:base + m]
+                so = s_out[t, base:base + m]
+                vc = v[base:base + m]
+                for i in range(m):
+                    pu = i32(a[i] << K)
+                    uu = i32(i32(i32(pu + half) & mask) - half)
+                    lwrap = i32(lwrap + i32(uu != pu))
+                    x = vc[i]
+                    sg = i32(x >> 31)
+                    ax = i32(i32(x ^ sg) - sg)
+                    r = i32(i32(i32(ax >> D) * f) + i32(i32(i32(ax & dmask) * f) >> D))
+                    d = i32(i32(r ^ sg) - sg)
+                    th = theta_l[i]
+                    rs = th if i8(sp[i] & subm) != 0 else i32(0)
+                    pv = i32(i32(i32(d + uu) + bias_l[i]) - rs)
+                    vv = min(max(pv, i32(-vmax)), i32(vmax))
+                    lsat = i32(lsat + i32(vv != pv))
+                    s = i32(vv > th)
+                    vc[i] = i32(vv & i32(keep | i32(s - 1)))
+                    so[i] = i8(s)
+                for j in range(npk):
+                    cnt = 0
+                    for c in range(C):
+                        cnt += so[j * C + c]
+                    pix[t, q0 + j] = cnt
+                    lsp += cnt
+            n_sp += lsp
+            n_sat += lsat
+            n_wrap += lwrap
+        stats[0] += n_sp
+        stats[1] += n_sat
+        stats[2] += n_wrap
+
+    # numba keys the on-disk cache of a closure by its frozen variables (S, K, D)
+    return _kernel(kernel)
 
 
 CHUNK = 2048   # neurons per chunk of :func:`lif_steps_plain` (whole pixels, at least one)
