@@ -284,10 +284,17 @@ if numba is not None:
                 for i in range(m):
                     a[i] = np.int32(a[i] + np.int32(np.floor(src[i] * scale)))
         else:
+            # the phase-layout position of pixel p0, then stepped pixel by pixel (no division
+            # per pixel): output (b, oh, ow) is tap (th, tw) of input pixel (b, ih, iw)
             hw = hout * wout
             hin, win = hout // kh, wout // kw
+            b = p0 // hw
+            oh = (p0 - b * hw) // wout
+            ow = p0 - b * hw - oh * wout
+            ih, th = oh // kh, oh % kh
+            iw, tw = ow // kw, ow % kw
             for j in range(npk):
-                po = _offset(p0 + j, hw, wout, hin, win, kh, kw, C)
+                po = ((((b * hin + ih) * win + iw) * kh + th) * kw + tw) * C
                 src = x[ts, po:po + C]
                 o = j * C
                 if init:
@@ -296,6 +303,21 @@ if numba is not None:
                 else:
                     for c in range(C):
                         a[o + c] = np.int32(a[o + c] + np.int32(np.floor(src[c] * scale)))
+                tw += 1
+                if tw == kw:
+                    tw = 0
+                    iw += 1
+                ow += 1
+                if ow == wout:
+                    ow, iw, tw = 0, 0, 0
+                    th += 1
+                    if th == kh:
+                        th = 0
+                        ih += 1
+                    oh += 1
+                    if oh == hout:
+                        oh, ih, th = 0, 0, 0
+                        b += 1
 
 
 def fits_int32(bits, a_bound: int, theta_max: int, bias_max: int, fv: int) -> bool:
