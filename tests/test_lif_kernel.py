@@ -78,7 +78,7 @@ def test_plain32_equals_int64_kernel(seed, fv):
                 sc = np.ldexp(np.float32(1), g3[:, 2].astype(np.int32)).astype(np.float32)
                 k32(*d3, g3, sc, len(direct), acc, bool(rest), H, W, C, v, s0, subtract, zero,
                     lk.tile(theta, C).astype(np.int32), lk.tile(bias, C).astype(np.int32), fv,
-                    so, pix, st, p0, p1)
+                    *lk.flat_rows(so), T, pix, st, p0, p1)
             else:
                 lk.lif_steps_plain(*d3, g3, len(direct), acc, bool(rest), H, W, C, v, s0,
                                    subtract, zero, lk.tile(theta, C), lk.tile(bias, C), fv, so,

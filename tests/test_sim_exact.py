@@ -264,3 +264,21 @@ def test_bands_of_rows_equal_reference(case, monkeypatch, detector):
         assert len(sim.concat) >= 4
     _same(ref, sim.run(x, T, record_vmem=True))
     _same(ref, sim.run(x, T), vmem=False)
+
+
+def test_buffers_kept_between_runs_do_not_alias_results(detector):
+    """The buffer pool outlives a run; a later run of the same simulator (another frame)
+    leaves the earlier result as it was, and both equal fresh simulators."""
+    g, x = detector
+    sim = _fast(g, "numba")
+    x2 = np.random.default_rng(5).random(x.shape, dtype=np.float32)
+    r1 = sim.run(x, T, keep_spikes=True)
+    kept = {n: v.copy() for n, v in r1.spikes.items()}
+    assert sim.buffers.free                      # kept for the next run
+    r2 = sim.run(x2, T, keep_spikes=True)
+    for n in kept:
+        np.testing.assert_array_equal(r1.spikes[n], kept[n], err_msg=n)
+    _same(r2, _fast(g, "numba").run(x2, T, keep_spikes=True), vmem=False)
+    assert any((r1.spikes[n] != r2.spikes[n]).any() for n in kept)
+    sim.release()
+    assert not sim.buffers.free

@@ -456,6 +456,13 @@ def concat_kernel(groups: list[Group], bits: int, device) -> GroupKernel | None:
     return k if k.method in ("qconv", "qconv_split") else None
 
 
+def _one_omp_thread() -> None:
+    """Pool-thread initializer: this thread's OpenMP (and torch intra-op) thread count is 1.
+    (``torch.set_num_threads`` sets the calling thread's OpenMP count; the run restores the
+    caller's setting when it ends.)"""
+    torch.set_num_threads(1)
+
+
 def _decay_t(x: torch.Tensor, f, bits: int) -> torch.Tensor:
     if torch.is_tensor(f):
         f = f.to(x.device)       # per channel: the last axis (channels-last)
@@ -502,7 +509,10 @@ class BufferPool:
     A buffer of hundreds of MB that is freed goes back to the operating system and its
     pages are faulted in (and zeroed) again by the next allocation; the run keeps freed
     buffers here instead and hands out the smallest free one that is large enough (at most
-    twice the size asked for). A run empties the pool when it ends."""
+    twice the size asked for). The pool outlives a run, so the next run of the same simulator
+    reuses its buffers (the full-width detector faulted about 60k fewer pages per frame, 9%
+    of the frame time); :meth:`FastSimulator.release` empties it. No result refers to a
+    pooled buffer (spike trains and readouts are copied out)."""
 
     def __init__(self):
         self.free: list[torch.Tensor] = []
@@ -630,6 +640,10 @@ class FastSimulator:
                 prm["theta_l32"] = prm["theta_l"].astype(np.int32)
                 prm["bias_l32"] = prm["bias_l"].astype(np.int32)
 
+    def release(self) -> None:
+        """Free the buffers kept for the next run (:class:`BufferPool`)."""
+        self.buffers.free.clear()
+
     # -- helpers ------------------------------------------------------------------------------
     def _decays(self, p) -> dict:
         """``fu``/``fv`` decay factors (``2**decay_bits - du - 1``, ``2**decay_bits - dv``):
@@ -721,6 +735,7 @@ class FastSimulator:
             xs += [xs[0]] * (PLAIN_DIRECT - len(xs))
         if i32:
             k32 = lif_kernel.plain32(*(int(w) for w in self.wid))
+            s_flat, s_stride = lif_kernel.flat_rows(so)
             scales = np.ldexp(np.float32(1), geo[:, 2].astype(np.int32)).astype(np.float32)
         vm = _mat(vmem, Tc) if vmem is not None else np.zeros((1, 1), np.int32)
 
@@ -731,7 +746,7 @@ class FastSimulator:
             if i32:
                 k32(xs[0], xs[1], xs[2], geo, scales, len(direct), acc, bool(rest), hout, wout,
                     C, vn, s0, prm["subtract"], prm["zero"], prm["theta_l32"], prm["bias_l32"],
-                    prm["fv"], so, pix, stats, p0, p1)
+                    prm["fv"], s_flat, s_stride, Tc, pix, stats, p0, p1)
             elif plain:
                 lif_kernel.lif_steps_plain(
                     xs[0], xs[1], xs[2], geo, len(direct), acc, bool(rest), hout, wout, C, vn,
@@ -863,7 +878,10 @@ class FastSimulator:
         self.threads = self.fixed_threads or choose_threads(old_torch)
         if self.threads != old_torch:
             torch.set_num_threads(self.threads)
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        # each pool thread runs its oneDNN calls on one thread: oneDNN (OpenMP) reads the
+        # calling thread's own OpenMP thread count, which is the core count in a new thread
+        self._pool = (ThreadPoolExecutor(self.threads, initializer=_one_omp_thread)
+                      if self.threads > 1 else None)
         try:
             if schedule == "aligned" and self.layered and self.feedforward():
                 self._run_layers(q, steps, trains, vmems, counts, progress)
@@ -873,7 +891,6 @@ class FastSimulator:
             if self._pool is not None:
                 self._pool.shutdown()
                 self._pool = None
-            self.buffers.free.clear()          # a run's buffers do not outlive it
             if torch.get_num_threads() != old_torch:
                 torch.set_num_threads(old_torch)
         res = SimResult(schedule=schedule, steps=steps, timesteps=timesteps, latency=latency,

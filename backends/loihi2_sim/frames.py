@@ -56,6 +56,7 @@ class FrameSimulator:
         if x.ndim == len(self.net.input_shape):
             x = x[None]
         res = self.sim.run(x, self.T, self.schedule, keep_spikes=True)
+        self.sim.release()      # the parity run that follows needs the memory
         window = {n: res.window(n) for n in self.net.pops}
         par = parity_report(window, self.graph, self.folded, x, self.T, self.out_lifs, None,
                             self.device)

@@ -339,7 +339,10 @@ def plain32(state_bits: int, state_shift: int, decay_bits: int):
     register instead of 4, no 64-bit multiply).
 
     Arguments as :func:`lif_steps_plain`, except ``scales`` (float32 ``2**exp`` per direct
-    group, replacing ``geo[:, 2]``), ``acc`` int32, ``theta_l``/``bias_l`` int32, no ``wid``.
+    group, replacing ``geo[:, 2]``), ``acc`` int32, ``theta_l``/``bias_l`` int32, no ``wid``,
+    and the spikes ``s_out[t, i]`` are ``s_flat[t * s_stride + i]`` for ``T`` steps
+    (:func:`flat_rows`: a band's rows of a bigger spike train are strided; as one contiguous
+    1-D array every call has the same array types, so one compiled variant serves both).
     The decay ``(|v| f) >> D`` is computed as ``(|v| >> D) f + (((|v| & (2**D - 1)) f) >> D)``
     (exact: ``|v| = h 2**D + l`` and ``h f 2**D`` is a multiple of ``2**D``), each product
     below 2**31. ``a << K`` is exact by the bound; ``((pu + half) & mask) - half`` is computed
@@ -354,8 +357,7 @@ def plain32(state_bits: int, state_shift: int, decay_bits: int):
     i32, i8 = np.int32, np.int8
 
     def kernel(x0, x1, x2, geo, scales, ng, acc, has_acc, hout, wout, C, v, s0, subtract,
-               zero_reset, theta_l, bias_l, fv, s_out, pix, stats, p0, p1):
-        T = s_out.shape[0]
+               zero_reset, theta_l, bias_l, fv, s_flat, s_stride, T, pix, stats, p0, p1):
         L = theta_l.shape[0]
         P = L // C
         nchunks = (p1 - p0 + P - 1) // P
@@ -388,8 +390,9 @@ def plain32(state_bits: int, state_shift: int, decay_bits: int):
                     ac = acc[t, base:base + m]
                     for i in range(m):
                         a[i] = i32(a[i] + ac[i])
-                sp = s0[base:base + m] if t == 0 else s_out[t - 1, base:base + m]
-                so = s_out[t, base:base + m]
+                so0 = t * s_stride + base
+                sp = s0[base:base + m] if t == 0 else s_flat[so0 - s_stride:so0 - s_stride + m]
+                so = s_flat[so0:so0 + m]
                 vc = v[base:base + m]
                 for i in range(m):
                     pu = i32(a[i] << K)
@@ -426,6 +429,18 @@ def plain32(state_bits: int, state_shift: int, decay_bits: int):
 
 
 CHUNK = 2048   # neurons per chunk of :func:`lif_steps_plain` (whole pixels, at least one)
+
+
+def flat_rows(a: np.ndarray) -> tuple[np.ndarray, int]:
+    """A 2-D array with contiguous rows as ``(flat, stride)``: a 1-D contiguous view ``flat``
+    from its first element to its last, with ``a[t, i] == flat[t * stride + i]``. (The
+    elements between rows belong to others and are not touched by the kernel.)"""
+    if a.ndim != 2 or (a.shape[1] > 1 and a.strides[1] != a.itemsize) \
+            or a.strides[0] % a.itemsize:
+        raise ValueError("flat_rows needs a 2-D array with contiguous rows")
+    stride = a.strides[0] // a.itemsize if a.shape[0] > 1 else a.shape[1]
+    span = (a.shape[0] - 1) * stride + a.shape[1]
+    return np.lib.stride_tricks.as_strided(a, shape=(span,), strides=(a.itemsize,)), stride
 
 
 def tile(param: np.ndarray, C: int) -> np.ndarray:
