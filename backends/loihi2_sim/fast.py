@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -343,24 +344,24 @@ class GroupKernel:
         """Output rows ``[r0, r1)`` of the group (all of ``x``'s batch), equal to rows
         ``[r0, r1)`` of :meth:`__call__` (``raw``): the input rows they read, with the
         vertical zero padding made explicit. ``x``: the whole source, channels-last."""
-        i0, i1 = self._span(r0, r1)
         if isinstance(self.node, ConvTranspose2d):
+            i0, i1 = self._span(r0, r1)
             return self(x[:, i0:i1], raw=True)
-        H = x.shape[1]
-        xi = x[:, max(i0, 0):min(i1, H)]
-        top, bottom = max(0, -i0), max(0, i1 - H)
-        if top or bottom:
-            xi = F.pad(xi, (0, 0, 0, 0, top, bottom))
-        return self(xi.contiguous(), raw=True, padding=(0, self.node.padding[1]))
+        return self.rows_cat([x], r0, r1)
 
     def rows_cat(self, xs: list[torch.Tensor], r0: int, r1: int):
-        """:meth:`rows` of a :func:`concat_kernel`: its input is the sources ``xs`` (whole,
-        channels-last, one spatial shape) side by side along channels, built for the band's
-        input rows only (vertical padding rows stay zero)."""
+        """:meth:`rows` with the sources ``xs`` (whole, channels-last, one spatial shape) side
+        by side along channels as the input (one source, or a :func:`concat_kernel`'s): the
+        band's input rows are copied into this thread's scratch buffer, vertical padding rows
+        zeroed."""
         i0, i1 = self._span(r0, r1)
         N, H, W = xs[0].shape[:3]
         a, b = max(i0, 0), min(i1, H)
-        buf = torch.zeros((N, i1 - i0, W, sum(int(x.shape[3]) for x in xs)), dtype=xs[0].dtype)
+        buf = _scratch((N, i1 - i0, W, sum(int(x.shape[3]) for x in xs)), xs[0].dtype)
+        if a > i0:
+            buf[:, :a - i0].zero_()
+        if i1 > b:
+            buf[:, b - i0:].zero_()
         c = 0
         for x in xs:
             buf[:, a - i0:b - i0, :, c:c + x.shape[3]] = x[:, a:b]
@@ -454,6 +455,20 @@ def concat_kernel(groups: list[Group], bits: int, device) -> GroupKernel | None:
                                  src_shape=shape)
     k = GroupKernel(merged, bits, device)
     return k if k.method in ("qconv", "qconv_split") else None
+
+
+_THREAD = threading.local()
+
+
+def _scratch(shape: tuple, dtype) -> torch.Tensor:
+    """A ``shape`` view of this thread's one reusable buffer (contents undefined; valid
+    until the thread's next call): a band's input rows, which a fresh allocation per band
+    would page-fault in again every time. The buffer grows to the largest band input."""
+    n = int(np.prod(shape)) * torch.empty((), dtype=dtype).element_size()
+    buf = getattr(_THREAD, "scratch", None)
+    if buf is None or buf.numel() < n:
+        buf = _THREAD.scratch = torch.empty(n, dtype=torch.uint8)
+    return buf[:n].view(dtype).view(shape)
 
 
 def _one_omp_thread() -> None:
@@ -602,7 +617,7 @@ class FastSimulator:
                                  "times slower")
         self.fixed_threads = threads
         self.threads = threads or torch.get_num_threads()
-        self._pool = None
+        self._pool, self._pool_threads = None, 0
         self.buffers = BufferPool()
         self.bits = bits = net.bits
         self.wid = lif_kernel.widths(bits)
@@ -641,8 +656,17 @@ class FastSimulator:
                 prm["bias_l32"] = prm["bias_l"].astype(np.int32)
 
     def release(self) -> None:
-        """Free the buffers kept for the next run (:class:`BufferPool`)."""
+        """Free the buffers and threads kept for the next run (:class:`BufferPool`, the
+        thread pool and its threads' scratch buffers)."""
         self.buffers.free.clear()
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __del__(self):
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=False)
 
     # -- helpers ------------------------------------------------------------------------------
     def _decays(self, p) -> dict:
@@ -879,18 +903,21 @@ class FastSimulator:
         if self.threads != old_torch:
             torch.set_num_threads(self.threads)
         # each pool thread runs its oneDNN calls on one thread: oneDNN (OpenMP) reads the
-        # calling thread's own OpenMP thread count, which is the core count in a new thread
-        self._pool = (ThreadPoolExecutor(self.threads, initializer=_one_omp_thread)
-                      if self.threads > 1 else None)
+        # calling thread's own OpenMP thread count, which is the core count in a new thread.
+        # The pool is kept for the next run with the same thread count (its threads keep
+        # their scratch buffers)
+        if self._pool is not None and self._pool_threads != self.threads:
+            self._pool.shutdown()
+            self._pool = None
+        if self._pool is None and self.threads > 1:
+            self._pool = ThreadPoolExecutor(self.threads, initializer=_one_omp_thread)
+            self._pool_threads = self.threads
         try:
             if schedule == "aligned" and self.layered and self.feedforward():
                 self._run_layers(q, steps, trains, vmems, counts, progress)
             else:
                 self._run_steps(q, schedule, lag, steps, trains, vmems, counts, progress)
         finally:
-            if self._pool is not None:
-                self._pool.shutdown()
-                self._pool = None
             if torch.get_num_threads() != old_torch:
                 torch.set_num_threads(old_torch)
         res = SimResult(schedule=schedule, steps=steps, timesteps=timesteps, latency=latency,
@@ -976,7 +1003,8 @@ class FastSimulator:
             self._count_events(counts, gname, 0, steps, pixsum, const_events)
         if self.params[n]["fu"] != 0 and st["u"] is None:
             st["u"] = self.buffers.get(tuple(st["v"].shape), torch.int32, zero=True)
-        pix_all = np.zeros((steps, H * W), np.int32)
+        pix_t = self.buffers.get((steps, H * W), torch.int32, zero=True)
+        pix_all = pix_t.numpy()
         # per source: which of its rows hold a spike at each step ([steps, H], numpy)
         busy = {g.src: pixsum[g.src].reshape(steps, pixsum[g.src].shape[1], -1).any(2).numpy()
                 for g in map(net.groups.get, p.groups) if not g.graded}
@@ -1047,7 +1075,7 @@ class FastSimulator:
         finally:
             torch.set_num_threads(self.threads)
         self._count(counts, n, *(int(v) for v in tot), steps * st["v"].numel())
-        return torch.from_numpy(pix_all).view(steps, H, W)
+        return pix_t.view(steps, H, W)        # a pooled buffer: _run_layers puts it back
 
     def _run_chunks(self, n, tc, spikes, pixsum, const, const_events, st, S, vm_all, counts):
         """Population ``n`` over all steps, ``tc`` steps at a time, each synapse group's
@@ -1111,6 +1139,7 @@ class FastSimulator:
                 spikes[n] = S
             else:
                 self.buffers.put(S)
+                self.buffers.put(pixsum.pop(n))
             del S
             for gname in p.groups:
                 g = net.groups[gname]
@@ -1118,7 +1147,7 @@ class FastSimulator:
                     readers[g.src] -= 1
                     if readers[g.src] == 0:
                         self.buffers.put(spikes.pop(g.src, None))
-                        pixsum.pop(g.src, None)
+                        self.buffers.put(pixsum.pop(g.src, None))
             if progress is not None:
                 while done_steps < (i + 1) * steps // len(names):
                     progress()
