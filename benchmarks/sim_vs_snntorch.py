@@ -18,7 +18,7 @@ each system's fastest frame counts (alternating exposes both to the same load); 
 snnTorch time per frame / simulator time per frame. ``--runs`` runs (default 5) follow each
 other; then, unless ``--no-busy``, one more run while a second process spins on one core
 (the simulator picks its threads itself, as in the main job). Peak memory of the simulator
-is measured in a separate process (``ru_maxrss`` of a child that loads the compiled bundle
+is measured in a separate process (``VmHWM`` of a child that loads the compiled bundle
 and simulates one frame). The closing lines give the machine, every run's ratio and the
 busy-process run.
 """
@@ -51,8 +51,19 @@ def _child(bundle: str, timesteps: int, threads: int | None) -> None:
     t0 = time.perf_counter()
     sim.run(x, timesteps, keep_spikes=False)
     dt = time.perf_counter() - t0
-    print(json.dumps({"maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                      "simulate_s": dt}))
+    print(json.dumps({"maxrss_mib": _peak_rss_mib(), "simulate_s": dt}))
+
+
+def _peak_rss_mib() -> float:
+    """This process's peak resident memory: ``VmHWM`` (Linux; the peak of this process's own
+    memory map), else ``ru_maxrss``, which Linux carries over from the parent at a fork."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _machine() -> str:
@@ -195,7 +206,7 @@ def main(argv=None) -> int:
                 cmd += ["--threads", str(a.threads)]
             r = subprocess.run(cmd, capture_output=True, text=True, check=True)
             info = json.loads(r.stdout.strip().splitlines()[-1])
-        print(f"simulator peak memory (separate process, ru_maxrss incl. torch): "
+        print(f"simulator peak memory (separate process, VmHWM incl. torch): "
               f"{info['maxrss_mib']:.0f} MiB ({info['maxrss_mib'] / 1024:.2f} GiB); "
               f"that run: {info['simulate_s']:.2f} s per frame")
     print(_machine(), flush=True)

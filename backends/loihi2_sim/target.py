@@ -98,7 +98,8 @@ def run(ctx: RunContext) -> int:
                       progress=advance)
         t_sim = time.perf_counter() - t0
     kernel_used, threads_used = sim.neuron_kernel, sim.threads
-    del sim          # its weights and buffers are not needed for parity (peak memory)
+    sim.release()    # its buffers, threads and weights are not needed for parity (peak
+    del sim          # memory)
     B = int(ctx.x.shape[0])
     acc = account(net, res)
     ctx.report["schedule"] = sched
