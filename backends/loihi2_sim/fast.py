@@ -545,8 +545,9 @@ class BufferPool:
     def put(self, t: torch.Tensor | None) -> None:
         """Return a tensor from :meth:`get` (its whole buffer) to the pool."""
         if t is not None and t.device.type == "cpu":
-            base = t._base if t._base is not None else t
-            self.free.append(base.view(torch.uint8).reshape(-1))
+            # the whole storage: ``t._base`` of a dtype view can be the truncated
+            # ``buf[:n]``, which would shrink the buffer by every round trip
+            self.free.append(torch.empty(0, dtype=torch.uint8).set_(t.untyped_storage()))
 
 
 NEURON_KERNELS = ("auto", "numba", "torch")
