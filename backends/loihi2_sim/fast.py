@@ -376,6 +376,15 @@ class GroupKernel:
         cm = pix_count.to(torch.float64)
         return int(round(float(self.fan_rows @ cm @ self.fan_cols))) * self.fan_per
 
+    def events_steps(self, pix: torch.Tensor) -> list[int]:
+        """:meth:`events` of every step of ``pix`` (``[steps, ...]``) in one call: per step
+        ``(count @ cols) @ rows`` in float64, exact (integers far below 2**53)."""
+        T = pix.shape[0]
+        if self.fan_rows is None:
+            return [int(v) * self.fan_per for v in pix.reshape(T, -1).sum(1).tolist()]
+        e = (pix.to(torch.float64) @ self.fan_cols) @ self.fan_rows
+        return [int(round(v)) * self.fan_per for v in e.tolist()]
+
     def choose(self, measure: bool, density: float = 0.1, seed: int = 0) -> dict:
         """Verify every candidate against ``intmm`` (where it applies, else ``f64``) on a
         random spike map (a candidate that is not bit-exact here is dropped), then, when
@@ -455,6 +464,16 @@ def concat_kernel(groups: list[Group], bits: int, device) -> GroupKernel | None:
                                  src_shape=shape)
     k = GroupKernel(merged, bits, device)
     return k if k.method in ("qconv", "qconv_split") else None
+
+
+def _copy_into(dst: np.ndarray, src: np.ndarray) -> None:
+    dst[...] = src
+
+
+def _wait(future) -> None:
+    """The result of a :meth:`FastSimulator._submit` future (None: it ran at once)."""
+    if future is not None:
+        future.result()
 
 
 _THREAD = threading.local()
@@ -790,6 +809,13 @@ class FastSimulator:
         st["s"] = s_out[-1]
         return torch.from_numpy(pix), int(stats[0]), int(stats[1]), int(stats[2])
 
+    def _submit(self, fn, *args):
+        """``fn(*args)`` on the pool (a future) or, without one, now (None)."""
+        if self._pool is None:
+            fn(*args)
+            return None
+        return self._pool.submit(fn, *args)
+
     def _parallel(self, fn, items) -> list:
         """``[fn(*item) for item in items]``, on the simulator's thread pool when it has more
         than one thread (the kernels release the GIL) and there is more than one item."""
@@ -934,7 +960,7 @@ class FastSimulator:
         """Add group ``gname``'s synaptic events and active steps of steps ``[t0, t1)``."""
         g, c = self.net.groups[gname], counts["groups"][gname]
         ev = [const_events[gname]] * (t1 - t0) if g.graded else \
-            [self.kernels[gname].events(pixsum[g.src][t]) for t in range(t0, t1)]
+            self.kernels[gname].events_steps(pixsum[g.src][t0:t1])
         c["events"] += sum(ev)
         c["steps_active"] += sum(int(e > 0) for e in ev)
 
@@ -1004,15 +1030,20 @@ class FastSimulator:
             self._count_events(counts, gname, 0, steps, pixsum, const_events)
         if self.params[n]["fu"] != 0 and st["u"] is None:
             st["u"] = self.buffers.get(tuple(st["v"].shape), torch.int32, zero=True)
-        pix_t = self.buffers.get((steps, H * W), torch.int32, zero=True)
+        # every band writes its counts of every step (the batch's first sample overwrites)
+        pix_t = self.buffers.get((steps, H * W), torch.int32)
         pix_all = pix_t.numpy()
-        # per source: which of its rows hold a spike at each step ([steps, H], numpy)
-        busy = {g.src: pixsum[g.src].reshape(steps, pixsum[g.src].shape[1], -1).any(2).numpy()
-                for g in map(net.groups.get, p.groups) if not g.graded}
         tot = np.zeros(3, np.int64)
+
+        def busy(src, t0, t1, i0, i1) -> bool:
+            """Whether rows ``[i0, i1)`` of source ``src`` hold a spike in steps ``[t0, t1)``
+            (per-pixel counts ``[steps, H, W]`` or ``[steps, N]``)."""
+            c = pixsum[src]
+            return bool(c.reshape(c.shape[0], c.shape[1], -1)[t0:t1, i0:i1].any())
 
         concat = self.concat.get(n, [])
         in_set = {m: names[0] for _, names in concat for m in names}
+        st_zero = st.get("zero_rows", False)
 
         def one_band(t0, t1, src, r0, r1):
             Tc = t1 - t0
@@ -1022,14 +1053,14 @@ class FastSimulator:
             # primitive per batch size, plus the scatter)
             for k, names in concat:             # merged groups: one convolution
                 i0, i1 = k.in_rows(r0, r1)
-                if any(busy[net.groups[m].src][t0:t1, i0:i1].any() for m in names):
+                if any(busy(net.groups[m].src, t0, t1, i0, i1) for m in names):
                     outs[names[0]] = k.rows_cat([src[m] for m in names], r0, r1)
             for gname, x in src.items():
                 if gname in in_set:
                     continue
                 k = self.kernels[gname]
                 i0, i1 = k.in_rows(r0, r1)
-                if busy[net.groups[gname].src][t0:t1, i0:i1].any():
+                if busy(net.groups[gname].src, t0, t1, i0, i1):
                     outs[gname] = k.rows(x, r0, r1)
             res = np.zeros(3, np.int64)
             for b in range(B):
@@ -1048,6 +1079,8 @@ class FastSimulator:
                         inputs.append((y.y.view(Tc, B, -1)[:, b], y.kh, y.kw, g.exp))
                     else:
                         inputs.append((y.view(Tc, B, -1)[:, b], 1, 1, g.exp))
+                if t0 == 0 and st_zero:           # this band's rows of the state (the
+                    st["v"][b, r0:r1].zero_()       # whole population is not zeroed first)
                 part = {"v": st["v"][b, r0:r1],
                         "u": None if st["u"] is None else st["u"][b, r0:r1],
                         "s": S[t0 - 1, b, r0:r1] if t0 else None}
@@ -1118,19 +1151,33 @@ class FastSimulator:
                 readers[g.src] += 1
         spikes, pixsum = {}, {}
         names = list(net.pops)
+        copy_out = {}          # population -> pending copy of its spikes into ``trains``
+        try:
+            self._layers(q, B, steps, names, readers, spikes, pixsum, const, const_events,
+                         trains, vmems, counts, progress, copy_out)
+        finally:
+            for f in copy_out.values():
+                _wait(f)
+
+    def _layers(self, q, B, steps, names, readers, spikes, pixsum, const, const_events,
+                trains, vmems, counts, progress, copy_out):
+        """The population loop of :meth:`_run_layers`."""
+        net = self.net
         done_steps = 0
         for i, n in enumerate(names):
             p = net.pops[n]
             shp = (B,) + self._nhwc_shape(p.shape)
-            st = {"v": self.buffers.get(shp, torch.int32, zero=True), "u": None, "s": None}
+            band = self._band(n, B, steps)
+            # a band run zeroes each band's rows of v itself (in parallel)
+            st = {"v": self.buffers.get(shp, torch.int32, zero=band is None), "u": None,
+                  "s": None, "zero_rows": band is not None}
             S = self.buffers.get((steps,) + shp, torch.int8)
             vm_all = torch.empty((steps,) + shp, dtype=torch.int32) if n in vmems else None
-            band = self._band(n, B, steps)
             run = self._run_bands if band is not None else self._run_chunks
             pixsum[n] = run(n, band or self._chunk(n, B, steps), spikes, pixsum, const,
                             const_events, st, S, vm_all, counts)
-            if n in trains:
-                trains[n][:] = self._to_ir(S)
+            if n in trains:        # the copy out runs beside the next populations' bands
+                copy_out[n] = self._submit(_copy_into, trains[n], self._to_ir(S))
             if vm_all is not None:
                 vmems[n][:] = self._to_ir(vm_all)
             self.buffers.put(st["v"])
@@ -1139,6 +1186,7 @@ class FastSimulator:
             if readers[n]:
                 spikes[n] = S
             else:
+                _wait(copy_out.pop(n, None))
                 self.buffers.put(S)
                 self.buffers.put(pixsum.pop(n))
             del S
@@ -1147,6 +1195,7 @@ class FastSimulator:
                 if not g.graded:
                     readers[g.src] -= 1
                     if readers[g.src] == 0:
+                        _wait(copy_out.pop(g.src, None))
                         self.buffers.put(spikes.pop(g.src, None))
                         self.buffers.put(pixsum.pop(g.src, None))
             if progress is not None:
