@@ -30,3 +30,45 @@ def test_run_restores_torch_threads():
     sim = FastSimulator(build_network(g))
     sim.run(random_frame(g, 1), 2)
     assert 1 <= sim.threads <= before and torch.get_num_threads() == before
+
+
+def test_chooser_uses_the_load_since_the_last_run(monkeypatch):
+    """The cores other processes kept busy decide; between runs of one simulator since the
+    last choice (no sleep), else over a fresh interval of ``sample_s`` (sleeping the rest)."""
+    clock = {"t": 100.0, "own": 10.0, "idle": 0, "total": 0}
+    load = {"own": 0.0, "others": 0.0}          # cores busy while time passes
+    slept = []
+
+    def advance(dt):
+        clock["t"] += dt
+        clock["own"] += load["own"] * dt
+        clock["total"] += round(2 * dt * 100)
+        clock["idle"] += round((2 - load["own"] - load["others"]) * dt * 100)
+
+    def sleep(s):
+        slept.append(s)
+        advance(s)
+    monkeypatch.setattr(threads.time, "monotonic", lambda: clock["t"])
+    monkeypatch.setattr(threads.time, "process_time", lambda: clock["own"])
+    monkeypatch.setattr(threads.time, "sleep", sleep)
+    monkeypatch.setattr(threads, "_cpu_times", lambda: (clock["idle"], clock["total"]))
+    monkeypatch.setattr(threads.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(threads.os, "sysconf", lambda name: 100)
+    monkeypatch.setattr(threads.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    ch = threads.ThreadChooser(max_age_s=2.0, sample_s=0.05)
+    ch.start()
+    advance(0.02)                                 # setup
+    assert ch.choose(2) == 2 and slept == [pytest.approx(0.03)]
+    load.update(own=1.9)                          # our run used both cores
+    advance(1.0)
+    ch.start()
+    assert ch.choose(2) == 2 and len(slept) == 1  # recent: no sleep
+    load.update(own=0.9, others=1.0)              # another process took one core
+    advance(1.0)
+    ch.start()
+    assert ch.choose(2) == 1 and len(slept) == 1
+    load.update(own=0.0, others=0.0)
+    advance(5.0)                                  # too long ago: a fresh interval
+    ch.start()
+    load.update(others=1.0)
+    assert ch.choose(2) == 1 and len(slept) == 2

@@ -68,7 +68,7 @@ from nircompile.lowered import Group, Network, group_bound
 from . import lif_kernel
 from .result import SimResult
 from .schedule import lags
-from .threads import choose_threads
+from .threads import ThreadChooser
 
 _HAS_QCONV = hasattr(torch.ops, "onednn") and hasattr(torch.ops.onednn, "qconv2d_pointwise")
 
@@ -638,6 +638,7 @@ class FastSimulator:
         self.fixed_threads = threads
         self.threads = threads or torch.get_num_threads()
         self._pool, self._pool_threads = None, 0
+        self._chooser = ThreadChooser()
         self.buffers = BufferPool()
         self.bits = bits = net.bits
         self.wid = lif_kernel.widths(bits)
@@ -913,6 +914,8 @@ class FastSimulator:
         The aligned schedule of a feed-forward network runs layer by layer (each population
         over all steps, a synapse group's steps as one batch); otherwise step by step."""
         net = self.net
+        if not self.fixed_threads:
+            self._chooser.start()        # the load is measured while the run sets up
         lag, latency, depth, steps = lags(net, schedule, timesteps)
         q = encode_input(x, net.encoding_bits)
         B = q.shape[0]
@@ -926,7 +929,7 @@ class FastSimulator:
         trains = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.uint8) for n in keep}
         vmems = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.int32) for n in rec}
         old_torch = torch.get_num_threads()
-        self.threads = self.fixed_threads or choose_threads(old_torch)
+        self.threads = self.fixed_threads or self._chooser.choose(old_torch)
         if self.threads != old_torch:
             torch.set_num_threads(self.threads)
         # each pool thread runs its oneDNN calls on one thread: oneDNN (OpenMP) reads the

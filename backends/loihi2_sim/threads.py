@@ -4,7 +4,9 @@ Parallel regions (oneDNN's convolutions through torch's OpenMP threads, the numb
 kernel) end at a barrier: with more threads than idle cores, a thread that the scheduler
 parks holds every other thread at the barrier, and a run with two threads on a two-core
 machine beside one busy process was measured 5-30x slower than with one thread (issue 17).
-So a run uses at most as many threads as cores were idle just before it started.
+So a run uses at most as many threads as cores other processes left idle just before it
+picked its threads (:class:`ThreadChooser`: over the last 50 ms, or since the previous run
+of the same simulator).
 """
 
 from __future__ import annotations
@@ -45,7 +47,10 @@ def idle_cpus(sample_s: float = SAMPLE_S) -> float | None:
 def choose_threads(default: int, sample_s: float = SAMPLE_S) -> int:
     """``default`` threads, but no more than the cores idle now (a core counts when at least
     70% of it is idle; at least 1): never more threads than cores that can run them."""
-    idle = idle_cpus(sample_s)
+    return _limit(default, idle_cpus(sample_s))
+
+
+def _limit(default: int, idle: float | None) -> int:
     if idle is None:
         return max(1, default)
     try:
@@ -53,3 +58,40 @@ def choose_threads(default: int, sample_s: float = SAMPLE_S) -> int:
     except AttributeError:
         allowed = default
     return int(max(1, min(default, allowed, int(idle + 0.3))))
+
+
+class ThreadChooser:
+    """:func:`choose_threads` for the runs of one simulator, measuring the cores the *other*
+    processes keep busy (all CPUs' busy time from ``/proc/stat`` minus this process's own
+    CPU time) over an interval that ends when the run picks its threads: since the previous
+    run's choice when that was at most ``max_age_s`` ago, else since :meth:`start` (the
+    run's setup runs meanwhile; a sleep makes up the rest of ``sample_s``). Consecutive
+    runs so sleep not at all, and this process's own work never counts as load."""
+
+    def __init__(self, max_age_s: float = 2.0, sample_s: float = SAMPLE_S):
+        self.max_age_s, self.sample_s = max_age_s, sample_s
+        self._last = None          # (monotonic s, (idle, total) jiffies, own CPU s)
+
+    @staticmethod
+    def _now():
+        return time.monotonic(), _cpu_times(), time.process_time()
+
+    def start(self) -> None:
+        """A run begins: open a new interval unless the previous choice is recent."""
+        if self._last is None or time.monotonic() - self._last[0] > self.max_age_s:
+            self._last = self._now()
+
+    def choose(self, default: int) -> int:
+        if self._last is None or time.monotonic() - self._last[0] > self.max_age_s:
+            self.start()
+        rest = self.sample_s - (time.monotonic() - self._last[0])
+        if rest > 0:
+            time.sleep(rest)
+        last, self._last = self._last, self._now()
+        (t0, c0, own0), (t1, c1, own1) = last, self._last
+        if c0 is None or c1 is None or c1[1] <= c0[1]:
+            return _limit(default, None)
+        hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        busy = ((c1[1] - c0[1]) - (c1[0] - c0[0])) / hz           # CPU seconds, everyone
+        others = max(0.0, busy - (own1 - own0)) / max(t1 - t0, 1e-9)
+        return _limit(default, max(0.0, (os.cpu_count() or 1) - others))
