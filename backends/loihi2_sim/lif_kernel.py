@@ -166,6 +166,19 @@ if numba is not None:
 
 
     @njit(inline="always")
+    def _count_pixels(so, pix, t, q0, npk, C):
+        """Spikes per pixel of step ``t`` of a chunk (``so``: its ``npk * C`` spikes) into
+        ``pix[t, q0:q0 + npk]``; returns their sum."""
+        tot = 0
+        for j in range(npk):
+            cnt = 0
+            for c in range(C):
+                cnt += so[j * C + c]
+            pix[t, q0 + j] = cnt
+            tot += cnt
+        return tot
+
+    @njit(inline="always")
     def _gather(a, x, t, kh, kw, exp, p0, npk, C, hout, wout, init):
         """``a[j*C + c] (+)= shift(x[t or 0, offset(p0 + j) + c], exp)`` for the ``npk``
         pixels of a chunk (one flat loop in the dense layout)."""
@@ -253,12 +266,7 @@ if numba is not None:
                     s = np.int64(vv > theta_l[i])
                     vc[i] = vv * (1 - s * (1 - keep))
                     so[i] = s
-                for j in range(npk):
-                    cnt = 0
-                    for c in range(C):
-                        cnt += so[j * C + c]
-                    pix[t, q0 + j] = cnt
-                    lsp += cnt
+                lsp += _count_pixels(so, pix, t, q0, npk, C)
             n_sp += lsp
             n_sat += lsat
             n_wrap += lwrap
@@ -411,12 +419,7 @@ def plain32(state_bits: int, state_shift: int, decay_bits: int):
                     s = i32(vv > th)
                     vc[i] = i32(vv & i32(keep | i32(s - 1)))
                     so[i] = i8(s)
-                for j in range(npk):
-                    cnt = 0
-                    for c in range(C):
-                        cnt += so[j * C + c]
-                    pix[t, q0 + j] = cnt
-                    lsp += cnt
+                lsp += _count_pixels(so, pix, t, q0, npk, C)
             n_sp += lsp
             n_sat += lsat
             n_wrap += lwrap
