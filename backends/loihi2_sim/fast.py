@@ -371,10 +371,7 @@ class GroupKernel:
     def events(self, pix_count: torch.Tensor) -> int:
         """Synapses driven this step, from the per-pixel spike counts (summed over batch and
         channels) of the source: ``sum_hw count[h, w] * rows[h] * cols[w] * per``."""
-        if self.fan_rows is None:
-            return int(pix_count.sum()) * self.fan_per
-        cm = pix_count.to(torch.float64)
-        return int(round(float(self.fan_rows @ cm @ self.fan_cols))) * self.fan_per
+        return self.events_steps(pix_count[None])[0]
 
     def events_steps(self, pix: torch.Tensor) -> list[int]:
         """:meth:`events` of every step of ``pix`` (``[steps, ...]``) in one call: per step
@@ -431,6 +428,17 @@ class GroupKernel:
         return info
 
 
+def concat_key(g: Group) -> tuple | None:
+    """What groups merged by :func:`concat_kernel` share (geometry, exponent, delay, the
+    sources' spatial shape), or None for a group that is never merged."""
+    n = g.node
+    if (not isinstance(n, Conv2d) or g.graded or g.recurrent or g.flatten
+            or len(g.src_shape) != 3 or n.groups != 1 or g.exp < 0):
+        return None
+    return (tuple(np.shape(n.weight_mant)[2:]), tuple(n.stride), tuple(n.padding),
+            tuple(n.dilation), g.exp, g.delay, tuple(g.src_shape[1:]))
+
+
 def concat_kernel(groups: list[Group], bits: int, device) -> GroupKernel | None:
     """One oneDNN convolution for synapse groups into one population that differ only in
     their source (what a lowered concatenation leaves): ``Conv2d`` of one geometry, one
@@ -444,14 +452,7 @@ def concat_kernel(groups: list[Group], bits: int, device) -> GroupKernel | None:
         return None
     g0 = groups[0]
     n0 = g0.node
-
-    def geo(g):
-        n = g.node
-        return (type(n), tuple(np.shape(n.weight_mant)[2:]), tuple(n.stride), tuple(n.padding),
-                tuple(n.dilation), n.groups, g.exp, g.delay, tuple(g.src_shape[1:]))
-    if any(not isinstance(g.node, Conv2d) or g.graded or g.recurrent or g.flatten
-           or len(g.src_shape) != 3 or g.node.groups != 1 or geo(g) != geo(g0)
-           for g in groups) or g0.exp < 0:
+    if concat_key(g0) is None or any(concat_key(g) != concat_key(g0) for g in groups):
         return None
     ws = [g.node.weight for g in groups]
     node = dataclasses.replace(
@@ -544,8 +545,8 @@ class BufferPool:
     pages are faulted in (and zeroed) again by the next allocation; the run keeps freed
     buffers here instead and hands out the smallest free one that is large enough (at most
     twice the size asked for). The pool outlives a run, so the next run of the same simulator
-    reuses its buffers (the full-width detector faulted about 60k fewer pages per frame, 9%
-    of the frame time); :meth:`FastSimulator.release` empties it. No result refers to a
+    reuses its buffers (a full-width detector frame faulted in about 130k pages with a fresh
+    pool each run, about 400 now); :meth:`FastSimulator.release` empties it. No result refers to a
     pooled buffer (spike trains and readouts are copied out)."""
 
     def __init__(self):
@@ -608,12 +609,9 @@ class FastSimulator:
             for n, p in net.pops.items():
                 sets = {}
                 for gname in p.groups:
-                    g = net.groups[gname]
-                    if isinstance(g.node, Conv2d) and not g.graded:
-                        sets.setdefault((g.exp, tuple(g.src_shape[1:]),
-                                         tuple(np.shape(g.node.weight_mant)[2:]),
-                                         tuple(g.node.stride), tuple(g.node.padding)),
-                                        []).append(gname)
+                    key = concat_key(net.groups[gname])
+                    if key is not None:
+                        sets.setdefault(key, []).append(gname)
                 for names in sets.values():
                     k = concat_kernel([net.groups[m] for m in names], net.encoding_bits,
                                       self.device)
