@@ -1,4 +1,4 @@
-"""The int32 neuron kernel (``lif_kernel.plain32``) equals the int64 one (``lif_steps_plain``)
+"""The int32 neuron kernel (``lif_kernel.plain32``) equals the general int64 one (``lif_steps``)
 bit for bit at the edges of its exactness condition (``fits_int32``), and the merged
 convolution of a lowered concatenation (``fast.concat_kernel``) is taken only where exact."""
 
@@ -18,7 +18,7 @@ T = 5
 def _case(rng, C, H, W, ngroups, phase, in_dtype, a_bound, fv, subtract, zero):
     """Group outputs whose shifted sum reaches +-a_bound, thresholds and biases at the
     largest magnitudes fits_int32 allows for them."""
-    S, K = LOIHI2.state_bits, LOIHI2.state_shift
+    S = LOIHI2.state_bits
     lim = 2 ** 31 - 2 ** S - 1
     theta = rng.integers(1, 2 ** (S - 1), C).astype(np.int64)
     theta[0] = lim // 2                     # never reached: channel 0 does not spike
@@ -67,9 +67,12 @@ def test_plain32_equals_int64_kernel(seed, fv):
     s0 = (rng.random(nel) < 0.5).astype(np.int8)
     out = []
     for i32 in (False, True):
-        acc = np.zeros((T, nel) if rest else (1, 1), np.int32 if i32 else np.int64)
-        for j, x in enumerate(rest):
-            kh, kw, e = geo[3 + j]
+        # int32: three groups read in place, the rest summed into acc; int64 (the general
+        # kernel, lif_steps): the first in place
+        first = 3 if i32 else 1
+        acc = np.zeros((T, nel) if xs[first:] else (1, 1), np.int32 if i32 else np.int64)
+        for j, x in enumerate(xs[first:]):
+            kh, kw, e = geo[first + j]
             lk.accumulate(acc, x, kh, kw, e, H, W, C, j == 0, 0, npix)
         v, so = v0.copy(), np.empty((T, nel), np.int8)
         pix, st = np.empty((T, npix), np.int32), np.zeros(3, np.int64)
@@ -80,9 +83,10 @@ def test_plain32_equals_int64_kernel(seed, fv):
                     lk.tile(theta, C).astype(np.int32), lk.tile(bias, C).astype(np.int32), fv,
                     *lk.flat_rows(so), T, pix, st, p0, p1)
             else:
-                lk.lif_steps_plain(*d3, g3, len(direct), acc, bool(rest), H, W, C, v, s0,
-                                   subtract, zero, lk.tile(theta, C), lk.tile(bias, C), fv, so,
-                                   pix, st, p0, p1, wid)
+                kh, kw, e = geo[0]
+                lk.lif_steps(xs[0], kh, kw, e, acc, len(xs) > 1, H, W, C, v,
+                             np.zeros(1, np.int32), 0, s0, subtract, zero, theta, bias, fv, so,
+                             np.zeros((1, 1), np.int32), False, pix, st, p0, p1, wid)
         out.append((v, so, pix, st))
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)

@@ -662,8 +662,6 @@ class FastSimulator:
                 "plain": not getattr(q, "bias_to_u", False)
                 and getattr(p.node, "reset_delay", True) and p.node.reset != "refractory"
                 and lif_kernel.fits_int64(bits),
-                "theta_l": lif_kernel.tile(theta, p.shape[0]),
-                "bias_l": lif_kernel.tile(bias, p.shape[0]),
             }
             prm = self.params[n]
             # the int32 kernel where its arithmetic is exact for this population
@@ -671,8 +669,8 @@ class FastSimulator:
                 bits, a_bound[n], int(np.abs(theta).max(initial=0)),
                 int(np.abs(bias).max(initial=0)), int(prm["fv"]))
             if prm["int32"]:
-                prm["theta_l32"] = prm["theta_l"].astype(np.int32)
-                prm["bias_l32"] = prm["bias_l"].astype(np.int32)
+                prm["theta_l"] = lif_kernel.tile(theta, p.shape[0]).astype(np.int32)
+                prm["bias_l"] = lif_kernel.tile(bias, p.shape[0]).astype(np.int32)
 
     def release(self) -> None:
         """Free the buffers and threads kept for the next run (:class:`BufferPool`, the
@@ -763,20 +761,19 @@ class FastSimulator:
         if not inputs:
             inputs = [(torch.zeros((1, nel), dtype=torch.int32), 1, 1, 0)]
         vn, so = v.numpy().reshape(-1), _mat(s_out, Tc)
-        plain = not keep_u and vmem is None
-        # the plain kernel reads up to PLAIN_DIRECT groups in place, the other one; any more
-        # are summed (shifted) into acc first, range by range
-        direct, rest = (inputs[:PLAIN_DIRECT], inputs[PLAIN_DIRECT:]) if plain \
+        # the int32 kernel (no u state, no readout, bounds checked) reads up to PLAIN_DIRECT
+        # groups in place, the general int64 one the first; any more are summed (shifted)
+        # into acc first, range by range
+        i32 = not keep_u and vmem is None and prm["int32"]
+        direct, rest = (inputs[:PLAIN_DIRECT], inputs[PLAIN_DIRECT:]) if i32 \
             else (inputs[:1], inputs[1:])
-        i32 = plain and prm["int32"]
         adt = np.int32 if i32 else np.int64
         acc = np.empty((Tc, nel), adt) if rest else np.zeros((1, 1), adt)
         xs = [y.numpy() for y, _, _, _ in direct]
-        if plain:
+        if i32:
             geo = np.array([(kh, kw, e) for _, kh, kw, e in direct]
                            + [(1, 1, 0)] * (PLAIN_DIRECT - len(direct)), np.int64)
             xs += [xs[0]] * (PLAIN_DIRECT - len(xs))
-        if i32:
             k32 = lif_kernel.plain32(*(int(w) for w in self.wid))
             s_flat, s_stride = lif_kernel.flat_rows(so)
             scales = np.ldexp(np.float32(1), geo[:, 2].astype(np.int32)).astype(np.float32)
@@ -788,13 +785,8 @@ class FastSimulator:
                 lif_kernel.accumulate(acc, y.numpy(), kh, kw, e, hout, wout, C, k == 0, p0, p1)
             if i32:
                 k32(xs[0], xs[1], xs[2], geo, scales, len(direct), acc, bool(rest), hout, wout,
-                    C, vn, s0, prm["subtract"], prm["zero"], prm["theta_l32"], prm["bias_l32"],
+                    C, vn, s0, prm["subtract"], prm["zero"], prm["theta_l"], prm["bias_l"],
                     prm["fv"], s_flat, s_stride, Tc, pix, stats, p0, p1)
-            elif plain:
-                lif_kernel.lif_steps_plain(
-                    xs[0], xs[1], xs[2], geo, len(direct), acc, bool(rest), hout, wout, C, vn,
-                    s0, prm["subtract"], prm["zero"], prm["theta_l"], prm["bias_l"],
-                    prm["fv"], so, pix, stats, p0, p1, self.wid)
             else:
                 _, kh, kw, exp = direct[0]
                 lif_kernel.lif_steps(

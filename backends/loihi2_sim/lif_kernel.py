@@ -9,18 +9,19 @@ reset), ``v = clamp(v', +-(2**(S-1) - 1))``, ``s = v > theta``, pre-reset readou
 and the counts (spikes per pixel and step, saturations, wraps). ``decay(x, f)`` is
 ``sign(x) * ((|x| f) >> D)``.
 
-Both kernels compute in int64: no overflow while ``S + D < 62`` and the shifted synaptic sum
-stays below ``2**(62 - K)`` (:func:`fits_int64`). :func:`plain32` is :func:`lif_steps_plain`
-in int32 lanes for populations whose bounds pass :func:`fits_int32` (the widths are
-compile-time constants there, so every shift is an immediate and LLVM keeps 32-bit lanes).
+:func:`lif_steps` is the general kernel, in int64: no overflow while ``S + D < 62`` and the
+shifted synaptic sum stays below ``2**(62 - K)`` (:func:`fits_int64`). :func:`plain32` is the
+common variant (no ``u`` state, no readout) in int32 lanes, for populations whose bounds pass
+:func:`fits_int32` (the widths are compile-time constants there, so every shift is an
+immediate and LLVM keeps 32-bit lanes); the others run :func:`lif_steps`.
 
 Inputs are 2-D ``[Ts, M]`` arrays (float32 with integer values, int32 or int64), ``Ts`` either
 the number of steps or 1 (the same input every step: the graded frame). A synapse group's
 output is read in its own layout: ``kh x kw`` phase layout ``[B, Hin, Win, kh, kw, C]`` (a
 transposed convolution whose stride equals its kernel: output pixel ``(oh, ow)`` is tap
 ``(oh % kh, ow % kw)`` of input pixel ``(oh // kh, ow // kw)``), dense ``[B, H, W, C]`` when
-``kh = kw = 1``. The first group is read directly; the others are first summed (shifted) into
-one int64 ``acc`` with :func:`accumulate`.
+``kh = kw = 1``. :func:`lif_steps` reads the first group directly, :func:`plain32` up to
+three; the others are first summed (shifted) into one ``acc`` with :func:`accumulate`.
 
 Compilation uses numba's default target, the CPU it runs on; numba keys its on-disk cache by
 the CPU name and features (``magic_tuple`` in numba's ``core/caching.py``), so a cache written
@@ -179,106 +180,10 @@ if numba is not None:
         return tot
 
     @njit(inline="always")
-    def _gather(a, x, t, kh, kw, exp, p0, npk, C, hout, wout, init):
-        """``a[j*C + c] (+)= shift(x[t or 0, offset(p0 + j) + c], exp)`` for the ``npk``
-        pixels of a chunk (one flat loop in the dense layout)."""
-        ts = t if x.shape[0] > 1 else 0
-        shl = max(exp, 0)
-        shr = max(-exp, 0)
-        m = npk * C
-        if kh == 1 and kw == 1:
-            src = x[ts, p0 * C:p0 * C + m]
-            if init:
-                for i in range(m):
-                    a[i] = (np.int64(src[i]) << shl) >> shr
-            else:
-                for i in range(m):
-                    a[i] += (np.int64(src[i]) << shl) >> shr
-        else:
-            hw = hout * wout
-            hin, win = hout // kh, wout // kw
-            for j in range(npk):
-                po = _offset(p0 + j, hw, wout, hin, win, kh, kw, C)
-                src = x[ts, po:po + C]
-                if init:
-                    for c in range(C):
-                        a[j * C + c] = (np.int64(src[c]) << shl) >> shr
-                else:
-                    for c in range(C):
-                        a[j * C + c] += (np.int64(src[c]) << shl) >> shr
-
-    @_kernel
-    def lif_steps_plain(x0, x1, x2, geo, ng, acc, has_acc, hout, wout, C, v, s0, subtract,
-                        zero_reset, theta_l, bias_l, fv, s_out, pix, stats, p0, p1, wid):
-        """:func:`lif_steps` without ``u`` state (``du = 4095``) and without readout, reading
-        up to three group outputs ``x0, x1, x2`` directly (``ng`` of them; ``geo[g]`` =
-        ``(kh, kw, exp)``; more groups arrive summed in ``acc``), in branch-free loops over
-        chunks of whole pixels (``theta_l``, ``bias_l``: the channel parameters tiled to the
-        chunk length ``L``, a multiple of ``C``); ``v`` of a chunk stays in cache over all
-        steps. Pixels ``p0 <= p < p1``. Same integer operations, same results."""
-        T = s_out.shape[0]
-        L = theta_l.shape[0]
-        P = L // C
-        nchunks = (p1 - p0 + P - 1) // P
-        sub = 1 if subtract else 0
-        keep = 0 if zero_reset else 1
-        ss, db, half, mask, vmax = _limits(wid)
-        n_sp = 0
-        n_sat = 0
-        n_wrap = 0
-        a = np.zeros(L, np.int64)
-        for k in range(nchunks):
-            q0 = p0 + k * P
-            npk = min(P, p1 - q0)
-            base = q0 * C
-            m = npk * C
-            lsp = 0
-            lsat = 0
-            lwrap = 0
-            for t in range(T):
-                if ng > 0:
-                    _gather(a, x0, t, geo[0, 0], geo[0, 1], geo[0, 2], q0, npk, C, hout,
-                            wout, True)
-                if ng > 1:
-                    _gather(a, x1, t, geo[1, 0], geo[1, 1], geo[1, 2], q0, npk, C, hout,
-                            wout, False)
-                if ng > 2:
-                    _gather(a, x2, t, geo[2, 0], geo[2, 1], geo[2, 2], q0, npk, C, hout,
-                            wout, False)
-                if has_acc:
-                    ac = acc[t, base:base + m]
-                    for i in range(m):
-                        a[i] += ac[i]
-                sp = s0[base:base + m] if t == 0 else s_out[t - 1, base:base + m]
-                so = s_out[t, base:base + m]
-                vc = v[base:base + m]
-                for i in range(m):
-                    pu = a[i] << ss
-                    uu = ((pu + half) & mask) - half
-                    lwrap += uu != pu
-                    x = np.int64(vc[i])
-                    sg = x >> 63
-                    ax = (x ^ sg) - sg
-                    d = (((ax * fv) >> db) ^ sg) - sg
-                    pv = d + uu + bias_l[i] - theta_l[i] * (np.int64(sp[i]) * sub)
-                    vv = min(max(pv, -vmax), vmax)
-                    lsat += vv != pv
-                    s = np.int64(vv > theta_l[i])
-                    vc[i] = vv * (1 - s * (1 - keep))
-                    so[i] = s
-                lsp += _count_pixels(so, pix, t, q0, npk, C)
-            n_sp += lsp
-            n_sat += lsat
-            n_wrap += lwrap
-        stats[0] += n_sp
-        stats[1] += n_sat
-        stats[2] += n_wrap
-
-
-    @njit(inline="always")
     def _gather32(a, x, t, kh, kw, scale, p0, npk, C, hout, wout, init):
-        """:func:`_gather` into int32 ``a``, the shift ``x >> k`` (``x << k``) as
-        ``floor(x * scale)`` with ``scale = 2**exp``: exact for integer-valued ``x`` (float32
+        """``a[j*C + c] (+)= shift(x[t or 0, offset(p0 + j) + c], exp)`` into int32 ``a`` for
+        the ``npk`` pixels of a chunk (one flat loop in the dense layout), the shift
+        ``x >> k`` (``x << k``) as ``floor(x * scale)`` with ``scale = 2**exp``: exact for integer-valued ``x`` (float32
         products and floors by a power of two do not round; integer inputs are multiplied in
         float64)."""
         ts = t if x.shape[0] > 1 else 0
@@ -341,14 +246,16 @@ def fits_int32(bits, a_bound: int, theta_max: int, bias_max: int, fv: int) -> bo
 
 @functools.lru_cache(maxsize=None)
 def plain32(state_bits: int, state_shift: int, decay_bits: int):
-    """:func:`lif_steps_plain` in int32 lanes for the widths ``(S, K, D)`` (compile-time
-    constants, so every shift is an immediate), for populations that pass
-    :func:`fits_int32`. Same integer results; per element about 1.6x faster (8 lanes per AVX2
-    register instead of 4, no 64-bit multiply).
+    """:func:`lif_steps` without ``u`` state (``du = 4095``) and without readout, in int32
+    lanes for the widths ``(S, K, D)`` (compile-time constants, so every shift is an
+    immediate), for populations that pass :func:`fits_int32`: same integer results, in
+    branch-free loops over chunks of whole pixels (a chunk's ``v`` stays in cache over all
+    steps), 8 lanes per AVX2 register and no 64-bit multiply.
 
-    Arguments as :func:`lif_steps_plain`, except ``scales`` (float32 ``2**exp`` per direct
-    group, replacing ``geo[:, 2]``), ``acc`` int32, ``theta_l``/``bias_l`` int32, no ``wid``,
-    and the spikes ``s_out[t, i]`` are ``s_flat[t * s_stride + i]`` for ``T`` steps
+    Reads up to three group outputs ``x0, x1, x2`` in place (``ng`` of them; ``geo[g] =
+    (kh, kw, exp)``, ``scales[g] = 2**exp`` float32; more groups arrive summed in int32
+    ``acc`` when ``has_acc``); ``theta_l``/``bias_l``: the int32 channel parameters tiled
+    to the chunk length (:func:`tile`); pixels ``p0 <= p < p1``; the spikes ``s_out[t, i]`` are ``s_flat[t * s_stride + i]`` for ``T`` steps
     (:func:`flat_rows`: a band's rows of a bigger spike train are strided; as one contiguous
     1-D array every call has the same array types, so one compiled variant serves both).
     The decay ``(|v| f) >> D`` is computed as ``(|v| >> D) f + (((|v| & (2**D - 1)) f) >> D)``
@@ -431,7 +338,7 @@ def plain32(state_bits: int, state_shift: int, decay_bits: int):
     return _kernel(kernel)
 
 
-CHUNK = 2048   # neurons per chunk of :func:`lif_steps_plain` (whole pixels, at least one)
+CHUNK = 2048   # neurons per chunk of :func:`plain32` (whole pixels, at least one)
 
 
 def flat_rows(a: np.ndarray) -> tuple[np.ndarray, int]:
@@ -447,7 +354,7 @@ def flat_rows(a: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def tile(param: np.ndarray, C: int) -> np.ndarray:
-    """A ``(C,)`` channel parameter tiled to the chunk length of :func:`lif_steps_plain`."""
+    """A ``(C,)`` channel parameter tiled to the chunk length of :func:`plain32`."""
     P = max(1, -(-CHUNK // C))
     return np.ascontiguousarray(np.tile(np.asarray(param, np.int64), P))
 
