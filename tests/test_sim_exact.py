@@ -25,8 +25,9 @@ def kernel(request, monkeypatch):
     return request.param
 
 
-def _fast(g, kernel, method="auto", layered=True):
-    return FastSimulator(build_network(g), method=method, neuron_kernel=kernel, layered=layered)
+def _fast(g, kernel, method="auto", layered=True, threads=None):
+    return FastSimulator(build_network(g), method=method, neuron_kernel=kernel, layered=layered,
+                         threads=threads)
 
 
 def _same(a, b, vmem=True):
@@ -239,9 +240,12 @@ def test_onednn_paths_are_exact(method, seed, kernel):
 
 @pytest.mark.parametrize("case", ["random0", "random3", "random5", "wide-auto", "wide-intmm",
                                   "wide-f32", "wide-qconvt", "detector"])
-def test_bands_of_rows_equal_reference(case, monkeypatch, detector):
+@pytest.mark.parametrize("threads", [1, 3])
+def test_bands_of_rows_equal_reference(case, threads, monkeypatch, detector):
     """The layer-at-a-time run band by band (here the smallest bands: one row, or a
-    transposed convolution's kernel height, and one step each) equals the reference."""
+    transposed convolution's kernel height, and one step each) equals the reference, on
+    the calling thread and as a wavefront on three threads (bands of up to ``WINDOW``
+    populations at once, rows of the result copied out by the bands)."""
     from nircompile.backends.loihi2_sim import fast
     monkeypatch.setattr(fast, "BAND_BYTES", 1)
     kind, _, arg = case.partition("-")
@@ -254,7 +258,7 @@ def test_bands_of_rows_equal_reference(case, monkeypatch, detector):
         g = _wide_graph(1)
         x = random_frame(g, batch=2, seed=1)
     ref = simulate(g, x, T, engine="reference", record_vmem=True)
-    sim = _fast(g, "numba", arg or "auto")
+    sim = _fast(g, "numba", arg or "auto", threads=threads)
     bands = {n: sim._band(n, x.shape[0], T) for n in sim.net.pops}
     banded = [n for n, b in bands.items() if b is not None]
     assert banded and all(bands[n][1] == 1 and bands[n][0] < sim.net.pops[n].shape[1]
@@ -264,6 +268,7 @@ def test_bands_of_rows_equal_reference(case, monkeypatch, detector):
         assert len(sim.concat) >= 4
     _same(ref, sim.run(x, T, record_vmem=True))
     _same(ref, sim.run(x, T), vmem=False)
+    assert sim.threads == threads
 
 
 def test_buffers_kept_between_runs_do_not_alias_results(detector):

@@ -39,8 +39,9 @@ the clamp are integer operations with the network's bit widths (``Network.bits``
 steps (:mod:`.lif_kernel`) or, without numba / on CUDA, with int64 torch ops.
 
 Order: the aligned schedule of a feed-forward network runs population by population over
-all steps, a spatial population band of output rows by band (the bands in parallel on the
-simulator's thread pool, see :meth:`FastSimulator._run_bands`); recurrent networks and the
+all steps, a spatial population band of output rows by band: the bands run as a wavefront
+on the simulator's thread pool, each as soon as the source rows it reads are done (see
+:meth:`FastSimulator._run_layers`); recurrent networks and the
 pipelined schedule run step by step. Other savings: the graded first layer sees the same
 frame at every step and is computed once; step by step, a group whose source emitted no
 spike is skipped (its output is zero); ``auto`` picks the faster exact method per group by
@@ -69,6 +70,7 @@ from . import lif_kernel
 from .result import SimResult
 from .schedule import lags
 from .threads import ThreadChooser
+from .wavefront import Wavefront
 
 _HAS_QCONV = hasattr(torch.ops, "onednn") and hasattr(torch.ops.onednn, "qconv2d_pointwise")
 
@@ -574,6 +576,47 @@ NEURON_KERNELS = ("auto", "numba", "torch")
 PLAIN_DIRECT = 3                    # group outputs the plain neuron kernel reads in place
 STEP_BUDGET_BYTES = 256 * 2 ** 20   # layer-at-a-time: working set of one population's chunk
 BAND_BYTES = 8 * 2 ** 20            # layer-at-a-time: synapse outputs of one band of rows
+WINDOW = 3                          # layer-at-a-time: populations in flight at once
+
+
+@dataclasses.dataclass
+class _OpenPop:
+    """A population of the layer-at-a-time run from its allocation to its close: state
+    ``st`` (``v``, ``u``), spikes ``S`` (int8 ``[steps, B, ...]``), recorded ``v`` and, run in
+    bands, ``band = (rows, tc)``, the spike counts ``pix`` (int32 ``[steps, H * W]``, summed
+    over the batch), the result's spike train its band tasks copy their rows into (uint8
+    ``[steps, B, C, H, W]``, or None), the summed ``(spikes, saturations, wraps)`` of its
+    finished band tasks and how many tasks are left."""
+    n: str
+    band: tuple | None
+    st: dict
+    S: torch.Tensor
+    vm_all: torch.Tensor | None
+    pix: torch.Tensor | None = None
+    train: np.ndarray | None = None
+    tot: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3, np.int64))
+    left: int = 0
+
+
+@dataclasses.dataclass
+class _LayerRun:
+    """What one layer-at-a-time run shares between its populations: readers left per
+    population, open spike trains and per-pixel counts by population, the graded groups'
+    outputs and events, the result's trains, ``v`` records and counts, pending copies out,
+    the open populations, and each population's ``(rows, tc)`` (None: run whole)."""
+    B: int
+    steps: int
+    readers: dict
+    spikes: dict
+    pixsum: dict
+    const: dict
+    const_events: dict
+    trains: dict
+    vmems: dict
+    counts: dict
+    copy_out: dict
+    open: dict
+    bands: dict = dataclasses.field(default_factory=dict)
 
 
 class FastSimulator:
@@ -739,7 +782,7 @@ class FastSimulator:
     def _update_numba(self, n, inputs, st, s_out, vmem, rows: int | None = None,
                       split: bool = True, pix: np.ndarray | None = None):
         """:meth:`_update` with the numba kernels; ``rows``: ``st``, ``s_out``, ``vmem`` and
-        the inputs hold a band of that many rows of one frame (see :meth:`_run_bands`).
+        the inputs hold a band of that many rows of one frame (see :meth:`_band_task`).
         ``split``: the pixels are divided among the simulator's threads (one serial kernel call
         per thread on its own pixel range); a band is one call (the bands run in parallel).
         ``pix``: an int32 ``[Tc, npix]`` array (a view) to write the spike counts into."""
@@ -1008,101 +1051,80 @@ class FastSimulator:
         per_thread = -(-H // max(1, self.threads * step)) * step   # a band for every thread
         return int(min(rows, per_thread)), tc
 
-    def _run_bands(self, n, band, spikes, pixsum, const, const_events, st, S, vm_all, counts):
-        """Population ``n`` over all steps, ``band = (rows, tc)``: band of ``rows`` output
-        rows by band, ``tc`` steps at a time. Each band computes its rows of every group
-        (:meth:`GroupKernel.rows`, one oneDNN thread) and at once the neuron update of those
-        rows, so the synapse outputs are read from cache; the bands are independent and run
-        on the simulator's threads. Same integer operations as the whole population at once.
-        Returns the spikes per step and pixel ``[steps, H, W]`` (summed over the batch)."""
-        net, p = self.net, self.net.pops[n]
-        rows, tc = band
-        C, H, W = p.shape
-        steps, B = S.shape[0], S.shape[1]
-        for gname in p.groups:
-            self._count_events(counts, gname, 0, steps, pixsum, const_events)
-        if self.params[n]["fu"] != 0 and st["u"] is None:
-            st["u"] = self.buffers.get(tuple(st["v"].shape), torch.int32, zero=True)
-        # every band writes its counts of every step (the batch's first sample overwrites)
-        pix_t = self.buffers.get((steps, H * W), torch.int32)
-        pix_all = pix_t.numpy()
-        tot = np.zeros(3, np.int64)
+    def _band_task(self, op: "_OpenPop", t0, t1, src, r0, r1, pixsum, const) -> np.ndarray:
+        """Band task of population ``op``: output rows ``[r0, r1)`` over steps ``[t0, t1)``.
+        It computes those rows of every group (:meth:`GroupKernel.rows`, one oneDNN thread)
+        and at once their neuron update, so the synapse outputs are read from cache. Its
+        source rows and the same rows' previous steps must be done (the wavefront's
+        dependencies, :meth:`_open`). Same integer operations as the whole population at
+        once. ``src``: the groups' source spikes of these steps (batch ``steps * B``).
+        Returns ``(spikes, saturations, wraps)``."""
+        net, n = self.net, op.n
+        p = net.pops[n]
+        W = p.shape[2]
+        B = op.S.shape[1]
+        st = op.st
+        Tc = t1 - t0
 
-        def busy(src, t0, t1, i0, i1) -> bool:
-            """Whether rows ``[i0, i1)`` of source ``src`` hold a spike in steps ``[t0, t1)``
-            (per-pixel counts ``[steps, H, W]`` or ``[steps, N]``)."""
-            c = pixsum[src]
+        def busy(s, i0, i1) -> bool:
+            """Whether rows ``[i0, i1)`` of source ``s`` hold a spike in these steps."""
+            c = pixsum[s]
             return bool(c.reshape(c.shape[0], c.shape[1], -1)[t0:t1, i0:i1].any())
 
         concat = self.concat.get(n, [])
         in_set = {m: names[0] for _, names in concat for m in names}
-        st_zero = st.get("zero_rows", False)
-
-        def one_band(t0, t1, src, r0, r1):
-            Tc = t1 - t0
-            outs = {}
-            # source rows without a spike in all these steps give zero: not computed
-            # (computing only some of the steps was measured slower: a new oneDNN
-            # primitive per batch size, plus the scatter)
-            for k, names in concat:             # merged groups: one convolution
-                i0, i1 = k.in_rows(r0, r1)
-                if any(busy(net.groups[m].src, t0, t1, i0, i1) for m in names):
-                    outs[names[0]] = k.rows_cat([src[m] for m in names], r0, r1)
-            for gname, x in src.items():
-                if gname in in_set:
+        outs = {}
+        # source rows without a spike in all these steps give zero: not computed
+        # (computing only some of the steps was measured slower: a new oneDNN
+        # primitive per batch size, plus the scatter)
+        for k, names in concat:             # merged groups: one convolution
+            i0, i1 = k.in_rows(r0, r1)
+            if any(busy(net.groups[m].src, i0, i1) for m in names):
+                outs[names[0]] = k.rows_cat([src[m] for m in names], r0, r1)
+        for gname, x in src.items():
+            if gname in in_set:
+                continue
+            k = self.kernels[gname]
+            i0, i1 = k.in_rows(r0, r1)
+            if busy(net.groups[gname].src, i0, i1):
+                outs[gname] = k.rows(x, r0, r1)
+        res = np.zeros(3, np.int64)
+        pix_all = op.pix.numpy()
+        for b in range(B):
+            inputs = []
+            for gname in p.groups:
+                g = net.groups[gname]
+                if g.graded:
+                    inputs.append((const[gname][b, r0:r1].reshape(1, -1), 1, 1, g.exp))
                     continue
-                k = self.kernels[gname]
-                i0, i1 = k.in_rows(r0, r1)
-                if busy(net.groups[gname].src, t0, t1, i0, i1):
-                    outs[gname] = k.rows(x, r0, r1)
-            res = np.zeros(3, np.int64)
-            for b in range(B):
-                inputs = []
-                for gname in p.groups:
-                    g = net.groups[gname]
-                    if g.graded:
-                        inputs.append((const[gname][b, r0:r1].reshape(1, -1), 1, 1, g.exp))
-                        continue
-                    if in_set.get(gname, gname) != gname:   # in its set's first group
-                        continue
-                    if gname not in outs:          # silent source rows: zero input
-                        continue
-                    y = outs[gname]
-                    if isinstance(y, PhaseOutput):
-                        inputs.append((y.y.view(Tc, B, -1)[:, b], y.kh, y.kw, g.exp))
-                    else:
-                        inputs.append((y.view(Tc, B, -1)[:, b], 1, 1, g.exp))
-                if t0 == 0 and st_zero:           # this band's rows of the state (the
-                    st["v"][b, r0:r1].zero_()       # whole population is not zeroed first)
-                part = {"v": st["v"][b, r0:r1],
-                        "u": None if st["u"] is None else st["u"][b, r0:r1],
-                        "s": S[t0 - 1, b, r0:r1] if t0 else None}
-                vm = vm_all[t0:t1, b, r0:r1] if vm_all is not None else None
-                pix_band = pix_all[t0:t1, r0 * W:r1 * W]
-                pix, *c = self._update_numba(n, inputs, part, S[t0:t1, b, r0:r1], vm,
-                                             rows=r1 - r0, split=False,
-                                             pix=pix_band if b == 0 else None)
-                if b:                                # summed over the batch
-                    pix_band += pix.numpy()
-                res += c
-            return res
-
-        torch.set_num_threads(1)          # one oneDNN thread per band
-        try:
-            for t0 in range(0, steps, tc):
-                t1 = min(steps, t0 + tc)
-                src = {}
-                for gname in p.groups:
-                    g = net.groups[gname]
-                    if not g.graded:
-                        a = spikes[g.src][t0:t1]
-                        src[gname] = a.reshape((-1,) + tuple(a.shape[2:]))
-                bands = [(t0, t1, src, r0, min(H, r0 + rows)) for r0 in range(0, H, rows)]
-                tot += sum(self._parallel(one_band, bands))
-        finally:
-            torch.set_num_threads(self.threads)
-        self._count(counts, n, *(int(v) for v in tot), steps * st["v"].numel())
-        return pix_t.view(steps, H, W)        # a pooled buffer: _run_layers puts it back
+                if in_set.get(gname, gname) != gname:   # in its set's first group
+                    continue
+                if gname not in outs:          # silent source rows: zero input
+                    continue
+                y = outs[gname]
+                if isinstance(y, PhaseOutput):
+                    inputs.append((y.y.view(Tc, B, -1)[:, b], y.kh, y.kw, g.exp))
+                else:
+                    inputs.append((y.view(Tc, B, -1)[:, b], 1, 1, g.exp))
+            if t0 == 0:                       # this band's rows of the state (the whole
+                st["v"][b, r0:r1].zero_()     # population is not zeroed first)
+            part = {"v": st["v"][b, r0:r1],
+                    "u": None if st["u"] is None else st["u"][b, r0:r1],
+                    "s": op.S[t0 - 1, b, r0:r1] if t0 else None}
+            vm = op.vm_all[t0:t1, b, r0:r1] if op.vm_all is not None else None
+            # every band writes its counts of every step (the batch's first sample
+            # overwrites, the others add)
+            pix_band = pix_all[t0:t1, r0 * W:r1 * W]
+            pix, *c = self._update_numba(n, inputs, part, op.S[t0:t1, b, r0:r1], vm,
+                                         rows=r1 - r0, split=False,
+                                         pix=pix_band if b == 0 else None)
+            if b:
+                pix_band += pix.numpy()
+            res += c
+        if op.train is not None:              # these rows of the result, IR layout
+            op.train[t0:t1, :, :, r0:r1] = np.moveaxis(
+                op.S[t0:t1, :, r0:r1].numpy(), -1, 2).view(np.uint8)
+        return res
 
     def _run_chunks(self, n, tc, spikes, pixsum, const, const_events, st, S, vm_all, counts):
         """Population ``n`` over all steps, ``tc`` steps at a time, each synapse group's
@@ -1132,9 +1154,12 @@ class FastSimulator:
         return torch.cat(pix_all)
 
     def _run_layers(self, q, steps, trains, vmems, counts, progress):
-        """Aligned schedule, feed-forward network: every population over all steps in turn
-        (in chunks of :meth:`_chunk` steps); a source's spikes (int8 ``[steps, B, ...]``
-        channels-last) are freed after its last reader."""
+        """Aligned schedule, feed-forward network: every population over all steps (a
+        synapse group's steps as one batch). Populations with bands (:meth:`_band`) run as
+        a wavefront of band tasks (:mod:`.wavefront`): a band starts when the source rows it
+        reads are done, so up to ``WINDOW`` consecutive populations are in flight; any other
+        population runs whole (:meth:`_run_chunks`), alone. A source's spikes (int8
+        ``[steps, B, ...]`` channels-last) are freed after its last reader."""
         net = self.net
         B = q.shape[0]
         const, const_events = self._graded(q, B)
@@ -1142,59 +1167,135 @@ class FastSimulator:
         for g in net.groups.values():
             if not g.graded:
                 readers[g.src] += 1
-        spikes, pixsum = {}, {}
         names = list(net.pops)
-        copy_out = {}          # population -> pending copy of its spikes into ``trains``
+        ctx = _LayerRun(B, steps, readers, {}, {}, const, const_events, trains, vmems,
+                        counts, {}, {})
+        wf = Wavefront(self._pool, self.threads)
+        opened: deque = deque()
+        nxt = done_steps = 0
         try:
-            self._layers(q, B, steps, names, readers, spikes, pixsum, const, const_events,
-                         trains, vmems, counts, progress, copy_out)
+            while opened or nxt < len(names):
+                # open populations ahead (a whole one only alone)
+                while nxt < len(names) and len(opened) < WINDOW:
+                    band = self._band(names[nxt], B, steps)
+                    if opened and (band is None or opened[-1].band is None):
+                        break
+                    opened.append(self._open(ctx, wf, nxt, names[nxt], band))
+                    nxt += 1
+                op = opened[0]
+                if op.band is None:              # nothing else is open
+                    ctx.pixsum[op.n] = self._run_chunks(
+                        op.n, self._chunk(op.n, B, steps), ctx.spikes, ctx.pixsum, const,
+                        const_events, op.st, op.S, op.vm_all, counts)
+                    op.left = 0
+                else:
+                    for key, res in wf.step():
+                        o = ctx.open[key[0]]
+                        if res is not None:
+                            o.tot += res
+                        o.left -= 1
+                while opened and opened[0].left == 0:
+                    self._close(ctx, opened.popleft())
+                    if progress is not None:
+                        while done_steps < (nxt - len(opened)) * steps // len(names):
+                            progress()
+                            done_steps += 1
         finally:
-            for f in copy_out.values():
+            wf.drain()
+            for f in ctx.copy_out.values():
                 _wait(f)
 
-    def _layers(self, q, B, steps, names, readers, spikes, pixsum, const, const_events,
-                trains, vmems, counts, progress, copy_out):
-        """The population loop of :meth:`_run_layers`."""
-        net = self.net
-        done_steps = 0
-        for i, n in enumerate(names):
-            p = net.pops[n]
-            shp = (B,) + self._nhwc_shape(p.shape)
-            band = self._band(n, B, steps)
-            # a band run zeroes each band's rows of v itself (in parallel)
-            st = {"v": self.buffers.get(shp, torch.int32, zero=band is None), "u": None,
-                  "s": None, "zero_rows": band is not None}
-            S = self.buffers.get((steps,) + shp, torch.int8)
-            vm_all = torch.empty((steps,) + shp, dtype=torch.int32) if n in vmems else None
-            run = self._run_bands if band is not None else self._run_chunks
-            pixsum[n] = run(n, band or self._chunk(n, B, steps), spikes, pixsum, const,
-                            const_events, st, S, vm_all, counts)
-            if n in trains:        # the copy out runs beside the next populations' bands
-                copy_out[n] = self._submit(_copy_into, trains[n], self._to_ir(S))
-            if vm_all is not None:
-                vmems[n][:] = self._to_ir(vm_all)
-            self.buffers.put(st["v"])
-            self.buffers.put(st["u"])
-            del vm_all, st
-            if readers[n]:
-                spikes[n] = S
-            else:
-                _wait(copy_out.pop(n, None))
-                self.buffers.put(S)
-                self.buffers.put(pixsum.pop(n))
-            del S
+    def _open(self, ctx: "_LayerRun", wf: Wavefront, index: int, n: str, band):
+        """Allocate population ``n``'s state and spikes and, with ``band = (rows, tc)``, add
+        its band tasks to ``wf``: task ``(n, k, j)`` is chunk ``k`` of ``tc`` steps of band
+        ``j`` of ``rows`` output rows, after the same band's previous chunk and the source
+        tasks whose rows and steps it reads (a source that runs whole is done by now)."""
+        net, B, steps = self.net, ctx.B, ctx.steps
+        p = net.pops[n]
+        shp = (B,) + self._nhwc_shape(p.shape)
+        # a band run zeroes each band's rows of v itself (in parallel)
+        st = {"v": self.buffers.get(shp, torch.int32, zero=band is None), "u": None,
+              "s": None}
+        S = self.buffers.get((steps,) + shp, torch.int8)
+        vm_all = torch.empty((steps,) + shp, dtype=torch.int32) if n in ctx.vmems else None
+        op = _OpenPop(n, band, st, S, vm_all, left=1,
+                      train=ctx.trains.get(n) if band is not None else None)
+        if ctx.readers[n]:
+            ctx.spikes[n] = S
+        ctx.open[n] = op
+        ctx.bands[n] = band
+        if band is None:
+            return op
+        rows, tc = band
+        C, H, W = p.shape
+        if self.params[n]["fu"] != 0:
+            st["u"] = self.buffers.get(shp, torch.int32, zero=True)
+        op.pix = self.buffers.get((steps, H * W), torch.int32)
+        ctx.pixsum[n] = op.pix.view(steps, H, W)
+        op.left = 0
+        for k, t0 in enumerate(range(0, steps, tc)):
+            t1 = min(steps, t0 + tc)
+            src = {}
             for gname in p.groups:
                 g = net.groups[gname]
                 if not g.graded:
-                    readers[g.src] -= 1
-                    if readers[g.src] == 0:
-                        _wait(copy_out.pop(g.src, None))
-                        self.buffers.put(spikes.pop(g.src, None))
-                        self.buffers.put(pixsum.pop(g.src, None))
-            if progress is not None:
-                while done_steps < (i + 1) * steps // len(names):
-                    progress()
-                    done_steps += 1
+                    a = ctx.spikes[g.src][t0:t1]
+                    src[gname] = a.reshape((-1,) + tuple(a.shape[2:]))
+            for j, r0 in enumerate(range(0, H, rows)):
+                r1 = min(H, r0 + rows)
+                deps = [(n, k - 1, j)] if k else []
+                for gname in src:
+                    sb = ctx.bands[net.groups[gname].src]
+                    i0, i1 = self.kernels[gname].in_rows(r0, r1)
+                    if sb is None or i1 <= i0:
+                        continue
+                    srows, stc = sb
+                    deps += [(net.groups[gname].src, ks, js)
+                             for ks in range(t0 // stc, (t1 - 1) // stc + 1)
+                             for js in range(i0 // srows, (i1 - 1) // srows + 1)]
+                wf.add((n, k, j), (index, k, j), self._band_task, op, t0, t1, src, r0, r1,
+                       ctx.pixsum, ctx.const, deps=deps)
+                op.left += 1
+        # the synaptic events of its groups, once its sources' counts are complete (on a
+        # worker: the main thread keeps starting tasks)
+        nk, nj = k + 1, j + 1
+        wf.add((n, "events"), (index, nk, nj), self._events_task, ctx, n,
+               deps=[(n, a, b) for a in range(nk) for b in range(nj)]
+               + [(net.groups[gname].src, "events") for gname in src])
+        op.left += 1
+        return op
+
+    def _events_task(self, ctx: "_LayerRun", n: str) -> None:
+        """Count the synaptic events of population ``n``'s groups over all steps."""
+        for gname in self.net.pops[n].groups:
+            self._count_events(ctx.counts, gname, 0, ctx.steps, ctx.pixsum, ctx.const_events)
+
+    def _close(self, ctx: "_LayerRun", op: "_OpenPop") -> None:
+        """Population ``op`` is done (and every earlier one): count its events, copy its
+        spikes out, return its buffers and those of sources it was the last reader of."""
+        net, n, steps = self.net, op.n, ctx.steps
+        p = net.pops[n]
+        if op.band is not None:
+            self._count(ctx.counts, n, *(int(v) for v in op.tot), steps * op.st["v"].numel())
+        elif n in ctx.trains:      # the copy out runs beside the next populations' bands
+            ctx.copy_out[n] = self._submit(_copy_into, ctx.trains[n], self._to_ir(op.S))
+        if op.vm_all is not None:
+            ctx.vmems[n][:] = self._to_ir(op.vm_all)
+        self.buffers.put(op.st["v"])
+        self.buffers.put(op.st["u"])
+        del ctx.open[n]
+        if not ctx.readers[n]:
+            _wait(ctx.copy_out.pop(n, None))
+            self.buffers.put(op.S)
+            self.buffers.put(ctx.pixsum.pop(n))
+        for gname in p.groups:
+            g = net.groups[gname]
+            if not g.graded:
+                ctx.readers[g.src] -= 1
+                if ctx.readers[g.src] == 0:
+                    _wait(ctx.copy_out.pop(g.src, None))
+                    self.buffers.put(ctx.spikes.pop(g.src, None))
+                    self.buffers.put(ctx.pixsum.pop(g.src, None))
 
     def _run_steps(self, q, schedule, lag, steps, trains, vmems, counts, progress):
         """Any schedule and network, one timestep after the other: each population sees the
