@@ -77,8 +77,9 @@ _HAS_QCONV = hasattr(torch.ops, "onednn") and hasattr(torch.ops.onednn, "qconv2d
 F32_EXACT = 2 ** 24
 I32_EXACT = 2 ** 31
 F64_EXACT = 2 ** 53
-AUTO_MEASURE_MACS = 20_000_000
-SWITCH_MARGIN = 1.5   # another method must be this much faster than the preferred one   # groups smaller than this use the default without timing
+SWITCH_MARGIN = 1.5   # another method must be this much faster than the preferred one
+AUTO_MEASURE_MACS = 20_000_000   # groups smaller than this use the default without timing
+MEASURE_STEPS = 8     # steps in the batch of a band timed by GroupKernel.choose
 
 
 def fanout(g: Group):
@@ -142,6 +143,7 @@ class GroupKernel:
         # the int8 methods (oneDNN, _int_mm) need mantissas within int8 (weight_bits <= 8)
         self.int8_ok = bool(wm.size == 0 or (wm.min() >= -128 and wm.max() <= 127))
         self.candidates = self._candidates()
+        self.auto = method == "auto"        # the method is ours to choose
         if method == "auto" or method not in self.candidates:
             method = self.candidates[0] if method == "auto" else self._fallback(method)
         self.method = method
@@ -384,11 +386,42 @@ class GroupKernel:
         e = (pix.to(torch.float64) @ self.fan_cols) @ self.fan_rows
         return [int(round(v)) * self.fan_per for v in e.tolist()]
 
-    def choose(self, measure: bool, density: float = 0.1, seed: int = 0) -> dict:
+    def _timing_call(self, x, gen, density):
+        """``run(method)``: the call :meth:`choose` times. A group that can compute a band of
+        rows is timed on one band as the layer-at-a-time run computes it (``MEASURE_STEPS``
+        steps as the batch, output rows within ``BAND_BYTES``: oneDNN's fastest method for a
+        band is not the fastest for the whole map), any other group on the whole map ``x``."""
+        step = self.row_step()
+        if step is None or len(self.g.src_shape) != 3:
+            return lambda m: self(x, m, raw=True)
+        co, ho, wo = self.g.out_shape
+        rows = max(step, min(ho, BAND_BYTES // (MEASURE_STEPS * wo * co * 4)) // step * step)
+        xb = (torch.rand((MEASURE_STEPS,) + tuple(x.shape[1:]), generator=gen) < density) \
+            .to(torch.int8).to(self.device)
+
+        def run(m):
+            keep, self.method = self.method, m
+            try:
+                self.rows(xb, 0, rows)
+            finally:
+                self.method = keep
+        return run
+
+    def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
+               band: bool = False) -> dict:
         """Verify every candidate against ``intmm`` (where it applies, else ``f64``) on a
         random spike map (a candidate that is not bit-exact here is dropped), then, when
-        ``measure``, keep the fastest (min of two timed calls after a warm-up); the other
-        methods' prepared weights are dropped."""
+        ``measure``, keep the fastest (min of three timed calls, see :meth:`_timing_call`;
+        ``band``: the group's population runs in bands); the other methods' prepared weights
+        are dropped."""
+        if band and self.auto and "qconv_split" in self.candidates:
+            # on a band oneDNN's single call is the faster one (measured: 15-30% on 240 and
+            # 496 outputs at 40-80 rows); blocks pay off on whole large maps
+            c = [m for m in self.candidates if m != "qconv"]
+            c.insert(c.index("qconv_split"), "qconv")
+            self.candidates = c
+            if self.method == "qconv_split":
+                self.method = "qconv"
         info = {"candidates": list(self.candidates), "method": self.method}
         if self.g.graded or len(self.candidates) < 2:
             return info
@@ -406,13 +439,14 @@ class GroupKernel:
         self.candidates = ok
         times = {}
         if measure:
+            run = self._timing_call(x, gen, density)
             for m in ok:
                 if m == "f64" and len(ok) > 1:
                     continue
                 best = float("inf")
-                for _ in range(2):
+                for _ in range(3):             # the first includes oneDNN's setup
                     t0 = time.perf_counter()
-                    self(x, m, raw=True)
+                    run(m)
                     best = min(best, time.perf_counter() - t0)
                 times[m] = best
             best = min(times, key=times.get)
@@ -637,30 +671,6 @@ class FastSimulator:
         self.layered = layered
         self.kernels = {n: GroupKernel(g, net.encoding_bits, self.device, method)
                         for n, g in net.groups.items()}
-        if measure is None:
-            measure = method == "auto"
-        self.method_info = {}
-        for n, k in self.kernels.items():
-            big = int(np.prod(net.groups[n].out_shape)) * (
-                k.wm[0].size if k.wm.ndim else 1) > AUTO_MEASURE_MACS
-            self.method_info[n] = k.choose(measure and big) if (big or method == "auto") \
-                else k.choose(False)
-        # per population: the groups the band run computes as one convolution
-        # (concat_kernel), as [(kernel, [group names])]
-        self.concat = {}
-        if self.device.type == "cpu":
-            for n, p in net.pops.items():
-                sets = {}
-                for gname in p.groups:
-                    key = concat_key(net.groups[gname])
-                    if key is not None:
-                        sets.setdefault(key, []).append(gname)
-                for names in sets.values():
-                    k = concat_kernel([net.groups[m] for m in names], net.encoding_bits,
-                                      self.device)
-                    if k is not None:
-                        k.choose(measure)
-                        self.concat.setdefault(n, []).append((k, names))
         if neuron_kernel not in NEURON_KERNELS:
             raise ValueError(f"neuron_kernel must be one of {NEURON_KERNELS}, got "
                              f"{neuron_kernel!r}")
@@ -714,6 +724,41 @@ class FastSimulator:
             if prm["int32"]:
                 prm["theta_l"] = lif_kernel.tile(theta, p.shape[0]).astype(np.int32)
                 prm["bias_l"] = lif_kernel.tile(bias, p.shape[0]).astype(np.int32)
+
+        if measure is None:
+            measure = method == "auto"
+        self._choose_methods(method, measure)
+
+    def _choose_methods(self, method: str, measure: bool) -> None:
+        """Pick each group's exact method (:meth:`GroupKernel.choose`; a group of a
+        population that runs in bands is timed on a band) and build the merged convolutions
+        of concatenations (:func:`concat_kernel`, used by the band run only)."""
+        net = self.net
+        self.method_info = {}
+        for n, k in self.kernels.items():
+            big = int(np.prod(net.groups[n].out_shape)) * (
+                k.wm[0].size if k.wm.ndim else 1) > AUTO_MEASURE_MACS
+            band = self._bandable(net.groups[n].target)
+            self.method_info[n] = k.choose(measure and big, band=band) \
+                if (big or method == "auto") else k.choose(False, band=band)
+        # per population: the groups the band run computes as one convolution
+        # (concat_kernel), as [(kernel, [group names])]
+        self.concat = {}
+        if self.device.type == "cpu":
+            for n, p in net.pops.items():
+                if not self._bandable(n):
+                    continue
+                sets = {}
+                for gname in p.groups:
+                    key = concat_key(net.groups[gname])
+                    if key is not None:
+                        sets.setdefault(key, []).append(gname)
+                for names in sets.values():
+                    k = concat_kernel([net.groups[m] for m in names], net.encoding_bits,
+                                      self.device)
+                    if k is not None:
+                        k.choose(measure, band=True)
+                        self.concat.setdefault(n, []).append((k, names))
 
     def release(self) -> None:
         """Free the buffers and threads kept for the next run (:class:`BufferPool`, the
@@ -1021,14 +1066,23 @@ class FastSimulator:
                 per_step += kh * kw * k.g.in_shape[0] * int(np.prod(k.g.out_shape[1:]))
         return int(max(1, min(steps, STEP_BUDGET_BYTES // max(1, B * per_step))))
 
+    def _bandable(self, n) -> bool:
+        """Whether population ``n`` runs in bands of rows in the layer-at-a-time run: a 2-D
+        population with synapse groups, the numba neuron kernel, and every group able to
+        compute a band of rows on its own (:meth:`GroupKernel.row_step`)."""
+        p = self.net.pops.get(n)
+        return (p is not None and len(p.shape) == 3 and bool(p.groups) and self._numba_ok(n)
+                and all(self.net.groups[g].graded or self.kernels[g].row_step() is not None
+                        for g in p.groups))
+
     def _band(self, n, B, steps) -> tuple[int, int] | None:
         """``(rows, steps)`` per band of population ``n`` in the layer-at-a-time run (its
         synapse outputs for that many rows and steps stay within ``BAND_BYTES``, so the neuron
         update reads them from cache), or None when the population runs whole: a 1-D
         population, the torch neuron update, or a group that cannot compute a band of rows."""
-        p = self.net.pops[n]
-        if len(p.shape) != 3 or not self._numba_ok(n) or not p.groups:
+        if not self._bandable(n):
             return None
+        p = self.net.pops[n]
         C, H, W = p.shape
         step, row_bytes = 1, 0
         merged = {m for _, names in self.concat.get(n, ()) for m in names[1:]}
@@ -1038,8 +1092,6 @@ class FastSimulator:
                 if gname in merged:          # computed with the set's first group
                     continue
                 rs = k.row_step()
-                if rs is None:
-                    return None
                 step = step * rs // math.gcd(step, rs)
                 row_bytes += W * C * 4
                 if k.method == "intmm" and isinstance(k.node, Conv2d):
