@@ -56,6 +56,7 @@ def test_chooser_uses_the_load_since_the_last_run(monkeypatch):
     monkeypatch.setattr(threads.os, "sysconf", lambda name: 100)
     monkeypatch.setattr(threads.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     ch = threads.ThreadChooser(max_age_s=2.0, sample_s=0.05)
+    assert ch.provisional(2) == 2                 # nothing chosen yet: the default
     ch.start()
     advance(0.02)                                 # setup
     assert ch.choose(2) == 2 and slept == [pytest.approx(0.03)]
@@ -72,3 +73,41 @@ def test_chooser_uses_the_load_since_the_last_run(monkeypatch):
     ch.start()
     load.update(others=1.0)
     assert ch.choose(2) == 1 and len(slept) == 2
+    # poll: the same choice, but never a sleep (None until the interval is complete)
+    assert ch.provisional(2) == 1                 # the last choice
+    load.update(others=0.0)
+    advance(5.0)
+    ch.start()
+    advance(0.03)
+    assert ch.poll(2) is None and len(slept) == 2
+    advance(0.03)
+    assert ch.poll(2) == 2 and len(slept) == 2
+
+
+def test_layered_run_settles_threads_without_waiting(monkeypatch):
+    """A layer-at-a-time run starts on the provisional count and switches to the chosen
+    one when the sample is complete (here: another process took a core), with the same
+    results; a step-by-step run waits for the choice."""
+    import numpy as np
+
+    from nircompile.backends.loihi2_sim import build_network
+    from nircompile.backends.loihi2_sim.fast import FastSimulator
+    from helpers.synth import random_frame, random_graph
+    g = random_graph(3)
+    x = random_frame(g, 2, seed=1)
+    ref = FastSimulator(build_network(g), threads=1).run(x, 4)
+    sim = FastSimulator(build_network(g))
+    polls = []
+
+    def poll(default):
+        polls.append(default)
+        return None if len(polls) == 1 else 1       # complete at the second poll
+    monkeypatch.setattr(sim._chooser, "poll", poll)
+    monkeypatch.setattr(sim._chooser, "provisional", lambda default: 2)
+    monkeypatch.setattr(sim._chooser, "choose", lambda default: 1)
+    monkeypatch.setattr(threads.time, "sleep", lambda s: None)
+    res = sim.run(x, 4)
+    assert len(polls) >= 2 and sim.threads == 1
+    for n in ref.spikes:
+        np.testing.assert_array_equal(ref.spikes[n], res.spikes[n])
+    assert ref.counts == res.counts

@@ -1007,21 +1007,34 @@ class FastSimulator:
         trains = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.uint8) for n in keep}
         vmems = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.int32) for n in rec}
         old_torch = torch.get_num_threads()
-        self.threads = self.fixed_threads or self._chooser.choose(old_torch)
+        top = self._top_threads = self.fixed_threads or old_torch
+        layered = schedule == "aligned" and self.layered and self.feedforward()
+        # the layer-at-a-time run does not wait for the load sample: it starts on the
+        # previous choice (or the default) and settles when the sample is complete
+        # (_settle_threads); the step-by-step run's parallel regions wait for it
+        self._deciding = False
+        if self.fixed_threads:
+            self.threads = self.fixed_threads
+        elif layered:
+            got = self._chooser.poll(old_torch)
+            self._deciding = got is None
+            self.threads = got or self._chooser.provisional(old_torch)
+        else:
+            self.threads = self._chooser.choose(old_torch)
         if self.threads != old_torch:
             torch.set_num_threads(self.threads)
         # each pool thread runs its oneDNN calls on one thread: oneDNN (OpenMP) reads the
         # calling thread's own OpenMP thread count, which is the core count in a new thread.
-        # The pool is kept for the next run with the same thread count (its threads keep
-        # their scratch buffers)
-        if self._pool is not None and self._pool_threads != self.threads:
+        # The pool (as many threads as the run may use) is kept for the next run with the
+        # same count (its threads keep their scratch buffers)
+        if self._pool is not None and self._pool_threads != top:
             self._pool.shutdown()
             self._pool = None
-        if self._pool is None and self.threads > 1:
-            self._pool = ThreadPoolExecutor(self.threads, initializer=_one_omp_thread)
-            self._pool_threads = self.threads
+        if self._pool is None and top > 1:
+            self._pool = ThreadPoolExecutor(top, initializer=_one_omp_thread)
+            self._pool_threads = top
         try:
-            if schedule == "aligned" and self.layered and self.feedforward():
+            if layered:
                 self._run_layers(q, steps, trains, vmems, counts, progress)
             else:
                 self._run_steps(q, schedule, lag, steps, trains, vmems, counts, progress)
@@ -1036,6 +1049,23 @@ class FastSimulator:
         res.outputs = {o: res.spikes[l] for o, l in net.outputs.items()}
         res.counts = counts
         return res
+
+    def _settle_threads(self, wf: Wavefront | None, wait: bool) -> None:
+        """Once the load sample of a run that started on a provisional thread count is
+        complete (with ``wait``: after sleeping the rest of it), use the chosen count from
+        now on: the wavefront's workers and torch's threads of this thread."""
+        if not self._deciding:
+            return
+        n = self._chooser.choose(self._top_threads) if wait \
+            else self._chooser.poll(self._top_threads)
+        if n is None:
+            return
+        self._deciding = False
+        if n != self.threads:
+            self.threads = n
+            torch.set_num_threads(n)
+            if wf is not None:
+                wf.set_workers(n)
 
     def _count_events(self, counts, gname, t0, t1, pixsum, const_events) -> None:
         """Add group ``gname``'s synaptic events and active steps of steps ``[t0, t1)``."""
@@ -1235,6 +1265,7 @@ class FastSimulator:
                     opened.append(self._open(ctx, wf, nxt, names[nxt], band))
                     nxt += 1
                 op = opened[0]
+                self._settle_threads(wf, wait=op.band is None)
                 if op.band is None:              # nothing else is open
                     ctx.pixsum[op.n] = self._run_chunks(
                         op.n, self._chunk(op.n, B, steps), ctx.spikes, ctx.pixsum, const,

@@ -6,7 +6,9 @@ parks holds every other thread at the barrier, and a run with two threads on a t
 machine beside one busy process was measured 5-30x slower than with one thread (issue 17).
 So a run uses at most as many threads as cores other processes left idle just before it
 picked its threads (:class:`ThreadChooser`: over the last 50 ms, or since the previous run
-of the same simulator).
+of the same simulator). The layer-at-a-time run, whose band tasks run one per thread with no
+barrier, does not wait for the sample: it starts on the previous choice and settles on the
+new one when the sample is complete (:meth:`ThreadChooser.poll`).
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ class ThreadChooser:
     def __init__(self, max_age_s: float = 2.0, sample_s: float = SAMPLE_S):
         self.max_age_s, self.sample_s = max_age_s, sample_s
         self._last = None          # (monotonic s, (idle, total) jiffies, own CPU s)
+        self._choice = None        # the last count chosen
 
     @staticmethod
     def _now():
@@ -81,7 +84,23 @@ class ThreadChooser:
         if self._last is None or time.monotonic() - self._last[0] > self.max_age_s:
             self._last = self._now()
 
+    def provisional(self, default: int) -> int:
+        """A count to start on before the sample is complete: the last choice, else
+        ``default``."""
+        return self._choice or max(1, default)
+
+    def poll(self, default: int) -> int | None:
+        """:meth:`choose` when the interval is complete (``sample_s`` long), else None:
+        never sleeps."""
+        if self._last is None or time.monotonic() - self._last[0] > self.max_age_s:
+            self.start()
+        if time.monotonic() - self._last[0] < self.sample_s:
+            return None
+        return self.choose(default)
+
     def choose(self, default: int) -> int:
+        """The thread count for ``default`` wanted threads, sleeping the rest of the
+        interval first if it is shorter than ``sample_s``."""
         if self._last is None or time.monotonic() - self._last[0] > self.max_age_s:
             self.start()
         rest = self.sample_s - (time.monotonic() - self._last[0])
@@ -94,4 +113,5 @@ class ThreadChooser:
         hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
         busy = ((c1[1] - c0[1]) - (c1[0] - c0[0])) / hz           # CPU seconds, everyone
         others = max(0.0, busy - (own1 - own0)) / max(t1 - t0, 1e-9)
-        return _limit(default, max(0.0, (os.cpu_count() or 1) - others))
+        self._choice = _limit(default, max(0.0, (os.cpu_count() or 1) - others))
+        return self._choice
