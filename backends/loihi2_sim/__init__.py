@@ -50,7 +50,7 @@ def simulate(graph, x, timesteps: int, schedule: str = "aligned", engine: str = 
     if engine != "fast":
         raise ValueError(f"engine must be 'fast' or 'reference', got {engine!r}")
     from .fast import FastSimulator
-    sim = simulator or FastSimulator(net, device=device, method=method)
+    sim = simulator or FastSimulator(net, device=device, method=method, keep_buffers=False)
     valued = net.value_outputs()
     if valued and record_vmem is not True:
         record_vmem = list(record_vmem or []) + list(valued.values())

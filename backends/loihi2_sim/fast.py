@@ -516,14 +516,16 @@ def _wait(future) -> None:
 _THREAD = threading.local()
 
 
-def _scratch(shape: tuple, dtype) -> torch.Tensor:
-    """A ``shape`` view of this thread's one reusable buffer (contents undefined; valid
-    until the thread's next call): a band's input rows, which a fresh allocation per band
-    would page-fault in again every time. The buffer grows to the largest band input."""
+def _scratch(shape: tuple, dtype, slot: str = "input") -> torch.Tensor:
+    """A ``shape`` view of this thread's reusable buffer ``slot`` (contents undefined; valid
+    until the thread's next call for the slot): a band's input rows (``input``) or recorded
+    ``v`` (``vmem``), which a fresh allocation per band would page-fault in again every
+    time. The buffer grows to the largest request."""
     n = int(np.prod(shape)) * torch.empty((), dtype=dtype).element_size()
-    buf = getattr(_THREAD, "scratch", None)
+    bufs = _THREAD.__dict__.setdefault("scratch", {})
+    buf = bufs.get(slot)
     if buf is None or buf.numel() < n:
-        buf = _THREAD.scratch = torch.empty(n, dtype=torch.uint8)
+        buf = bufs[slot] = torch.empty(n, dtype=torch.uint8)
     return buf[:n].view(dtype).view(shape)
 
 
@@ -583,13 +585,26 @@ class BufferPool:
     twice the size asked for). The pool outlives a run, so the next run of the same simulator
     reuses its buffers (a full-width detector frame faulted in about 130k pages with a fresh
     pool each run, about 400 now); :meth:`FastSimulator.release` empties it. No result refers to a
-    pooled buffer (spike trains and readouts are copied out)."""
+    pooled buffer (spike trains and readouts are copied out).
 
-    def __init__(self):
+    With ``keep=False`` (a simulator for one run, like the main job's) a returned buffer is
+    kept only while a request still to come in this run (:meth:`expect`) can take it, and
+    the pool is emptied when the run ends: the memory of finished populations is not held
+    beside the results."""
+
+    def __init__(self, keep: bool = True):
+        self.keep = keep
         self.free: list[torch.Tensor] = []
+        self.wanted: list[int] = []       # byte sizes still to be asked for (keep=False)
+
+    def expect(self, sizes) -> None:
+        """The byte sizes the rest of this run will ask for (used when ``keep=False``)."""
+        self.wanted = list(sizes)
 
     def get(self, shape, dtype, zero: bool = False) -> torch.Tensor:
         n = int(np.prod(shape)) * torch.empty((), dtype=dtype).element_size()
+        if n in self.wanted:
+            self.wanted.remove(n)
         fits = [i for i, b in enumerate(self.free) if n <= b.numel() <= 2 * n]
         if fits:
             buf = self.free.pop(min(fits, key=lambda i: self.free[i].numel()))
@@ -599,18 +614,28 @@ class BufferPool:
         return t.zero_() if zero else t
 
     def put(self, t: torch.Tensor | None) -> None:
-        """Return a tensor from :meth:`get` (its whole buffer) to the pool."""
+        """Return a tensor from :meth:`get` (its whole buffer) to the pool (``keep=False``:
+        only if a request still to come can take it)."""
         if t is not None and t.device.type == "cpu":
             # the whole storage: ``t._base`` of a dtype view can be the truncated
             # ``buf[:n]``, which would shrink the buffer by every round trip
-            self.free.append(torch.empty(0, dtype=torch.uint8).set_(t.untyped_storage()))
+            nb = t.untyped_storage().nbytes()
+            if self.keep or any(w <= nb <= 2 * w for w in self.wanted):
+                self.free.append(torch.empty(0, dtype=torch.uint8).set_(t.untyped_storage()))
+
+    def end_run(self) -> None:
+        """A run ended: with ``keep=False`` the pool is emptied."""
+        if not self.keep:
+            self.free.clear()
+            self.wanted = []
 
 
 NEURON_KERNELS = ("auto", "numba", "torch")
 PLAIN_DIRECT = 3                    # group outputs the plain neuron kernel reads in place
 STEP_BUDGET_BYTES = 256 * 2 ** 20   # layer-at-a-time: working set of one population's chunk
 BAND_BYTES = 8 * 2 ** 20            # layer-at-a-time: synapse outputs of one band of rows
-WINDOW = 3                          # layer-at-a-time: populations in flight at once
+WINDOW = 3                          # layer-at-a-time: populations in flight at once,
+WINDOW_BYTES = 128 * 2 ** 20        # more than two only while their buffers stay within this
 
 
 @dataclasses.dataclass
@@ -618,9 +643,9 @@ class _OpenPop:
     """A population of the layer-at-a-time run from its allocation to its close: state
     ``st`` (``v``, ``u``), spikes ``S`` (int8 ``[steps, B, ...]``), recorded ``v`` and, run in
     bands, ``band = (rows, tc)``, the spike counts ``pix`` (int32 ``[steps, H * W]``, summed
-    over the batch), the result's spike train its band tasks copy their rows into (uint8
-    ``[steps, B, C, H, W]``, or None), the summed ``(spikes, saturations, wraps)`` of its
-    finished band tasks and how many tasks are left."""
+    over the batch), the result's spike train and ``v`` record its band tasks copy their
+    rows into (uint8 and int32 ``[steps, B, C, H, W]``, or None), the summed ``(spikes, saturations, wraps)`` of its
+    finished band tasks, how many tasks are left and its pooled buffers' bytes."""
     n: str
     band: tuple | None
     st: dict
@@ -628,6 +653,8 @@ class _OpenPop:
     vm_all: torch.Tensor | None
     pix: torch.Tensor | None = None
     train: np.ndarray | None = None
+    vmem: np.ndarray | None = None
+    bytes: int = 0
     tot: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3, np.int64))
     left: int = 0
 
@@ -662,11 +689,13 @@ class FastSimulator:
     :attr:`warnings` (the target puts it into the report). ``threads``: threads of the
     synapse and neuron kernels; default: torch's count, but at most the cores idle when a run
     starts (:mod:`.threads`; :attr:`threads` is the last run's count). ``layered=False`` runs the aligned
-    schedule step by step even where it could run layer by layer (same results)."""
+    schedule step by step even where it could run layer by layer (same results).
+    ``keep_buffers``: keep the layer-at-a-time run's buffers for the next run (faster repeated
+    runs); False for a simulator that runs once (less memory beside the results)."""
 
     def __init__(self, net: Network, device: str = "cpu", method: str = "auto",
                  measure: bool | None = None, neuron_kernel: str = "auto",
-                 threads: int | None = None, layered: bool = True):
+                 threads: int | None = None, layered: bool = True, keep_buffers: bool = True):
         self.net, self.device = net, torch.device(device)
         self.layered = layered
         self.kernels = {n: GroupKernel(g, net.encoding_bits, self.device, method)
@@ -690,7 +719,7 @@ class FastSimulator:
         self.threads = threads or torch.get_num_threads()
         self._pool, self._pool_threads = None, 0
         self._chooser = ThreadChooser()
-        self.buffers = BufferPool()
+        self.buffers = BufferPool(keep_buffers)
         self.bits = bits = net.bits
         self.wid = lif_kernel.widths(bits)
         self.params = {}
@@ -1193,7 +1222,9 @@ class FastSimulator:
             part = {"v": st["v"][b, r0:r1],
                     "u": None if st["u"] is None else st["u"][b, r0:r1],
                     "s": op.S[t0 - 1, b, r0:r1] if t0 else None}
-            vm = op.vm_all[t0:t1, b, r0:r1] if op.vm_all is not None else None
+            # recorded v: this band's rows in scratch, copied into the result below
+            vm = None if op.vmem is None else \
+                _scratch((Tc, r1 - r0) + tuple(op.S.shape[3:]), torch.int32, "vmem")
             # every band writes its counts of every step (the batch's first sample
             # overwrites, the others add)
             pix_band = pix_all[t0:t1, r0 * W:r1 * W]
@@ -1202,6 +1233,8 @@ class FastSimulator:
                                          pix=pix_band if b == 0 else None)
             if b:
                 pix_band += pix.numpy()
+            if vm is not None:
+                op.vmem[t0:t1, b, :, r0:r1] = np.moveaxis(vm.numpy(), -1, 1)
             res += c
         if op.train is not None:              # these rows of the result, IR layout
             op.train[t0:t1, :, :, r0:r1] = np.moveaxis(
@@ -1250,6 +1283,8 @@ class FastSimulator:
             if not g.graded:
                 readers[g.src] += 1
         names = list(net.pops)
+        if not self.buffers.keep:
+            self.buffers.expect(b for n in names for b in self._buffer_bytes(n, B, steps))
         ctx = _LayerRun(B, steps, readers, {}, {}, const, const_events, trains, vmems,
                         counts, {}, {})
         wf = Wavefront(self._pool, self.threads)
@@ -1262,7 +1297,12 @@ class FastSimulator:
                     band = self._band(names[nxt], B, steps)
                     if opened and (band is None or opened[-1].band is None):
                         break
+                    need = sum(self._buffer_bytes(names[nxt], B, steps))
+                    # beyond the next population only within WINDOW_BYTES (memory)
+                    if len(opened) >= 2 and need + sum(o.bytes for o in opened) > WINDOW_BYTES:
+                        break
                     opened.append(self._open(ctx, wf, nxt, names[nxt], band))
+                    opened[-1].bytes = need
                     nxt += 1
                 op = opened[0]
                 self._settle_threads(wf, wait=op.band is None)
@@ -1287,6 +1327,19 @@ class FastSimulator:
             wf.drain()
             for f in ctx.copy_out.values():
                 _wait(f)
+            self.buffers.end_run()
+
+    def _buffer_bytes(self, n, B, steps) -> list[int]:
+        """Byte sizes of the pooled buffers :meth:`_open` asks for population ``n``: ``v``,
+        spikes, and run in bands ``u`` (when kept) and the per-pixel counts."""
+        p = self.net.pops[n]
+        N = B * int(np.prod(p.shape))
+        out = [4 * N, steps * N]
+        if self._band(n, B, steps) is not None:
+            if self.params[n]["fu"] != 0:
+                out.append(4 * N)
+            out.append(4 * steps * int(np.prod(p.shape[1:])))
+        return out
 
     def _open(self, ctx: "_LayerRun", wf: Wavefront, index: int, n: str, band):
         """Allocate population ``n``'s state and spikes and, with ``band = (rows, tc)``, add
@@ -1300,9 +1353,12 @@ class FastSimulator:
         st = {"v": self.buffers.get(shp, torch.int32, zero=band is None), "u": None,
               "s": None}
         S = self.buffers.get((steps,) + shp, torch.int8)
-        vm_all = torch.empty((steps,) + shp, dtype=torch.int32) if n in ctx.vmems else None
+        # recorded v: a band run writes its rows into the result itself
+        vm_all = torch.empty((steps,) + shp, dtype=torch.int32) \
+            if n in ctx.vmems and band is None else None
         op = _OpenPop(n, band, st, S, vm_all, left=1,
-                      train=ctx.trains.get(n) if band is not None else None)
+                      train=ctx.trains.get(n) if band is not None else None,
+                      vmem=ctx.vmems.get(n) if band is not None else None)
         if ctx.readers[n]:
             ctx.spikes[n] = S
         ctx.open[n] = op

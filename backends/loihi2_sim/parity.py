@@ -157,7 +157,7 @@ def deployable_parity(dm, frames, readout_agreement=None, device: str = "cpu") -
     net = build_network(res.graph)
     T = dm.timesteps
     x = np.asarray(frames, np.float32)
-    sim = FastSimulator(net, device=device).run(x, T, keep_spikes=True)
+    sim = FastSimulator(net, device=device, keep_buffers=False).run(x, T, keep_spikes=True)
     spikes = {n: sim.window(n) for n in net.pops}
     out_lifs = list(dict.fromkeys(net.outputs.values()))
     kp = keypoint_layer(res.graph)

@@ -86,7 +86,7 @@ def run(ctx: RunContext) -> int:
     sched["pipelined_steps_per_frame"] = T + depth
     device = o.device
     t0 = time.perf_counter()
-    sim = make_engine(net, device=device)
+    sim = make_engine(net, device=device, keep_buffers=False)     # one run
     t_build = time.perf_counter() - t0
     for w in sim.warnings:
         ctx.warn(w)
