@@ -81,7 +81,7 @@ def test_plain32_equals_int64_kernel(seed, fv):
                 sc = np.ldexp(np.float32(1), g3[:, 2].astype(np.int32)).astype(np.float32)
                 k32(*d3, g3, sc, len(direct), acc, bool(rest), H, W, C, v, s0, subtract, zero,
                     lk.tile(theta, C).astype(np.int32), lk.tile(bias, C).astype(np.int32), fv,
-                    *lk.flat_rows(so), T, pix, st, p0, p1)
+                    *lk.flat_rows(so), T, pix, st, p0, p1, False)
             else:
                 kh, kw, e = geo[0]
                 lk.lif_steps(xs[0], kh, kw, e, acc, len(xs) > 1, H, W, C, v,
@@ -89,6 +89,22 @@ def test_plain32_equals_int64_kernel(seed, fv):
                              np.zeros((1, 1), np.int32), False, pix, st, p0, p1, wid)
         out.append((v, so, pix, st))
     for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
+    # fresh: v starts at 0 whatever the buffer holds
+    res = []
+    for fresh, vin in ((False, np.zeros(nel, np.int32)), (True, v0.copy())):
+        v, so = vin, np.empty((T, nel), np.int8)
+        pix, st = np.empty((T, npix), np.int32), np.zeros(3, np.int64)
+        acc = np.zeros((T, nel) if rest else (1, 1), np.int32)
+        for j, x in enumerate(rest):
+            kh, kw, e = geo[3 + j]
+            lk.accumulate(acc, x, kh, kw, e, H, W, C, j == 0, 0, npix)
+        sc = np.ldexp(np.float32(1), g3[:, 2].astype(np.int32)).astype(np.float32)
+        k32(*d3, g3, sc, len(direct), acc, bool(rest), H, W, C, v, s0, subtract, zero,
+            lk.tile(theta, C).astype(np.int32), lk.tile(bias, C).astype(np.int32), fv,
+            *lk.flat_rows(so), T, pix, st, 0, npix, fresh)
+        res.append((v, so, pix, st))
+    for a, b in zip(*res):
         np.testing.assert_array_equal(a, b)
     if seed < 3:
         assert out[0][3][2] > 0            # the bound is large enough to wrap u

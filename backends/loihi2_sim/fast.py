@@ -664,7 +664,8 @@ class _LayerRun:
     """What one layer-at-a-time run shares between its populations: readers left per
     population, open spike trains and per-pixel counts by population, the graded groups'
     outputs and events, the result's trains, ``v`` records and counts, pending copies out,
-    the open populations, and each population's ``(rows, tc)`` (None: run whole)."""
+    the open populations, each population's ``(rows, tc)`` (None: run whole) and whether
+    its rows spiked per step (bool ``[steps, H]``)."""
     B: int
     steps: int
     readers: dict
@@ -678,6 +679,7 @@ class _LayerRun:
     copy_out: dict
     open: dict
     bands: dict = dataclasses.field(default_factory=dict)
+    rowany: dict = dataclasses.field(default_factory=dict)
 
 
 class FastSimulator:
@@ -854,12 +856,15 @@ class FastSimulator:
         return self._update_torch(n, inputs, st, s_out, vmem)
 
     def _update_numba(self, n, inputs, st, s_out, vmem, rows: int | None = None,
-                      split: bool = True, pix: np.ndarray | None = None):
+                      split: bool = True, pix: np.ndarray | None = None,
+                      fresh: bool = False):
         """:meth:`_update` with the numba kernels; ``rows``: ``st``, ``s_out``, ``vmem`` and
         the inputs hold a band of that many rows of one frame (see :meth:`_band_task`).
         ``split``: the pixels are divided among the simulator's threads (one serial kernel call
         per thread on its own pixel range); a band is one call (the bands run in parallel).
-        ``pix``: an int32 ``[Tc, npix]`` array (a view) to write the spike counts into."""
+        ``pix``: an int32 ``[Tc, npix]`` array (a view) to write the spike counts into.
+        ``fresh``: ``v`` starts at 0 (a band's first steps): zeroed here (by the int32 kernel
+        chunk by chunk, in cache)."""
         p, prm = self.net.pops[n], self.params[n]
         C = p.shape[0]
         v = st["v"]
@@ -882,6 +887,8 @@ class FastSimulator:
         # groups in place, the general int64 one the first; any more are summed (shifted)
         # into acc first, range by range
         i32 = not keep_u and vmem is None and prm["int32"]
+        if fresh and not i32:
+            v.zero_()
         direct, rest = (inputs[:PLAIN_DIRECT], inputs[PLAIN_DIRECT:]) if i32 \
             else (inputs[:1], inputs[1:])
         adt = np.int32 if i32 else np.int64
@@ -903,7 +910,7 @@ class FastSimulator:
             if i32:
                 k32(xs[0], xs[1], xs[2], geo, scales, len(direct), acc, bool(rest), hout, wout,
                     C, vn, s0, prm["subtract"], prm["zero"], prm["theta_l"], prm["bias_l"],
-                    prm["fv"], s_flat, s_stride, Tc, pix, stats, p0, p1)
+                    prm["fv"], s_flat, s_stride, Tc, pix, stats, p0, p1, fresh)
             else:
                 _, kh, kw, exp = direct[0]
                 lif_kernel.lif_steps(
@@ -1162,14 +1169,15 @@ class FastSimulator:
         per_thread = -(-H // max(1, self.threads * step)) * step   # a band for every thread
         return int(min(rows, per_thread)), tc
 
-    def _band_task(self, op: "_OpenPop", t0, t1, src, r0, r1, pixsum, const) -> np.ndarray:
+    def _band_task(self, op: "_OpenPop", t0, t1, src, r0, r1, rowany, const) -> np.ndarray:
         """Band task of population ``op``: output rows ``[r0, r1)`` over steps ``[t0, t1)``.
         It computes those rows of every group (:meth:`GroupKernel.rows`, one oneDNN thread)
         and at once their neuron update, so the synapse outputs are read from cache. Its
         source rows and the same rows' previous steps must be done (the wavefront's
         dependencies, :meth:`_open`). Same integer operations as the whole population at
-        once. ``src``: the groups' source spikes of these steps (batch ``steps * B``).
-        Returns ``(spikes, saturations, wraps)``."""
+        once. ``src``: the groups' source spikes of these steps (batch ``steps * B``);
+        ``rowany[pop]``: whether a row of a population spiked, per step (bool ``[steps,
+        H]``: this task writes its own). Returns ``(spikes, saturations, wraps)``."""
         net, n = self.net, op.n
         p = net.pops[n]
         W = p.shape[2]
@@ -1179,8 +1187,7 @@ class FastSimulator:
 
         def busy(s, i0, i1) -> bool:
             """Whether rows ``[i0, i1)`` of source ``s`` hold a spike in these steps."""
-            c = pixsum[s]
-            return bool(c.reshape(c.shape[0], c.shape[1], -1)[t0:t1, i0:i1].any())
+            return bool(rowany[s][t0:t1, i0:i1].any())
 
         concat = self.concat.get(n, [])
         in_set = {m: names[0] for _, names in concat for m in names}
@@ -1217,8 +1224,6 @@ class FastSimulator:
                     inputs.append((y.y.view(Tc, B, -1)[:, b], y.kh, y.kw, g.exp))
                 else:
                     inputs.append((y.view(Tc, B, -1)[:, b], 1, 1, g.exp))
-            if t0 == 0:                       # this band's rows of the state (the whole
-                st["v"][b, r0:r1].zero_()     # population is not zeroed first)
             part = {"v": st["v"][b, r0:r1],
                     "u": None if st["u"] is None else st["u"][b, r0:r1],
                     "s": op.S[t0 - 1, b, r0:r1] if t0 else None}
@@ -1230,12 +1235,14 @@ class FastSimulator:
             pix_band = pix_all[t0:t1, r0 * W:r1 * W]
             pix, *c = self._update_numba(n, inputs, part, op.S[t0:t1, b, r0:r1], vm,
                                          rows=r1 - r0, split=False,
-                                         pix=pix_band if b == 0 else None)
+                                         pix=pix_band if b == 0 else None,
+                                         fresh=t0 == 0)    # v is not zeroed beforehand
             if b:
                 pix_band += pix.numpy()
             if vm is not None:
                 op.vmem[t0:t1, b, :, r0:r1] = np.moveaxis(vm.numpy(), -1, 1)
             res += c
+        rowany[n][t0:t1, r0:r1] = pix_all[t0:t1, r0 * W:r1 * W].reshape(Tc, r1 - r0, W).any(2)
         if op.train is not None:              # these rows of the result, IR layout
             op.train[t0:t1, :, :, r0:r1] = np.moveaxis(
                 op.S[t0:t1, :, r0:r1].numpy(), -1, 2).view(np.uint8)
@@ -1307,9 +1314,11 @@ class FastSimulator:
                 op = opened[0]
                 self._settle_threads(wf, wait=op.band is None)
                 if op.band is None:              # nothing else is open
-                    ctx.pixsum[op.n] = self._run_chunks(
+                    pix = ctx.pixsum[op.n] = self._run_chunks(
                         op.n, self._chunk(op.n, B, steps), ctx.spikes, ctx.pixsum, const,
                         const_events, op.st, op.S, op.vm_all, counts)
+                    ctx.rowany[op.n] = pix.reshape(pix.shape[0], pix.shape[1], -1) \
+                        .any(-1).numpy()
                     op.left = 0
                 else:
                     for key, res in wf.step():
@@ -1371,6 +1380,7 @@ class FastSimulator:
             st["u"] = self.buffers.get(shp, torch.int32, zero=True)
         op.pix = self.buffers.get((steps, H * W), torch.int32)
         ctx.pixsum[n] = op.pix.view(steps, H, W)
+        ctx.rowany[n] = np.zeros((steps, H), bool)
         op.left = 0
         for k, t0 in enumerate(range(0, steps, tc)):
             t1 = min(steps, t0 + tc)
@@ -1393,7 +1403,7 @@ class FastSimulator:
                              for ks in range(t0 // stc, (t1 - 1) // stc + 1)
                              for js in range(i0 // srows, (i1 - 1) // srows + 1)]
                 wf.add((n, k, j), (index, k, j), self._band_task, op, t0, t1, src, r0, r1,
-                       ctx.pixsum, ctx.const, deps=deps)
+                       ctx.rowany, ctx.const, deps=deps)
                 op.left += 1
         # the synaptic events of its groups, once its sources' counts are complete (on a
         # worker: the main thread keeps starting tasks)

@@ -255,7 +255,8 @@ def plain32(state_bits: int, state_shift: int, decay_bits: int):
     Reads up to three group outputs ``x0, x1, x2`` in place (``ng`` of them; ``geo[g] =
     (kh, kw, exp)``, ``scales[g] = 2**exp`` float32; more groups arrive summed in int32
     ``acc`` when ``has_acc``); ``theta_l``/``bias_l``: the int32 channel parameters tiled
-    to the chunk length (:func:`tile`); pixels ``p0 <= p < p1``; the spikes ``s_out[t, i]`` are ``s_flat[t * s_stride + i]`` for ``T`` steps
+    to the chunk length (:func:`tile`); pixels ``p0 <= p < p1`` (``fresh``: their ``v``
+    starts at 0, whatever ``v`` holds); the spikes ``s_out[t, i]`` are ``s_flat[t * s_stride + i]`` for ``T`` steps
     (:func:`flat_rows`: a band's rows of a bigger spike train are strided; as one contiguous
     1-D array every call has the same array types, so one compiled variant serves both).
     The decay ``(|v| f) >> D`` is computed as ``(|v| >> D) f + (((|v| & (2**D - 1)) f) >> D)``
@@ -272,7 +273,8 @@ def plain32(state_bits: int, state_shift: int, decay_bits: int):
     i32, i8 = np.int32, np.int8
 
     def kernel(x0, x1, x2, geo, scales, ng, acc, has_acc, hout, wout, C, v, s0, subtract,
-               zero_reset, theta_l, bias_l, fv, s_flat, s_stride, T, pix, stats, p0, p1):
+               zero_reset, theta_l, bias_l, fv, s_flat, s_stride, T, pix, stats, p0, p1,
+               fresh):
         L = theta_l.shape[0]
         P = L // C
         nchunks = (p1 - p0 + P - 1) // P
@@ -291,6 +293,8 @@ def plain32(state_bits: int, state_shift: int, decay_bits: int):
             lsp = 0
             lsat = i32(0)
             lwrap = i32(0)
+            if fresh:              # v starts at rest: zeroed here, in cache
+                v[base:base + m] = 0
             for t in range(T):
                 if ng > 0:
                     _gather32(a, x0, t, geo[0, 0], geo[0, 1], scales[0], q0, npk, C, hout,
