@@ -386,7 +386,7 @@ class GroupKernel:
         e = (pix.to(torch.float64) @ self.fan_cols) @ self.fan_rows
         return [int(round(v)) * self.fan_per for v in e.tolist()]
 
-    def _timing_call(self, x, gen, density):
+    def _timing_call(self, x):
         """``run(method)``: the call :meth:`choose` times. A group that can compute a band of
         rows is timed on one band as the layer-at-a-time run computes it (``MEASURE_STEPS``
         steps as the batch, output rows within ``BAND_BYTES``: oneDNN's fastest method for a
@@ -396,8 +396,9 @@ class GroupKernel:
             return lambda m: self(x, m, raw=True)
         co, ho, wo = self.g.out_shape
         rows = max(step, min(ho, BAND_BYTES // (MEASURE_STEPS * wo * co * 4)) // step * step)
-        xb = (torch.rand((MEASURE_STEPS,) + tuple(x.shape[1:]), generator=gen) < density) \
-            .to(torch.int8).to(self.device)
+        # the source rows the band reads, the same spike map at every step
+        i1 = self.in_rows(0, rows)[1]
+        xb = x[:, :i1].expand((MEASURE_STEPS,) + tuple(x[:, :i1].shape[1:])).contiguous()
 
         def run(m):
             keep, self.method = self.method, m
@@ -439,7 +440,7 @@ class GroupKernel:
         self.candidates = ok
         times = {}
         if measure:
-            run = self._timing_call(x, gen, density)
+            run = self._timing_call(x)
             for m in ok:
                 if m == "f64" and len(ok) > 1:
                     continue
@@ -448,6 +449,9 @@ class GroupKernel:
                     t0 = time.perf_counter()
                     run(m)
                     best = min(best, time.perf_counter() - t0)
+                    # far slower than the preferred one even with its setup: no more calls
+                    if times and best > 4 * SWITCH_MARGIN * times[ok[0]]:
+                        break
                 times[m] = best
             best = min(times, key=times.get)
             first = ok[0]
