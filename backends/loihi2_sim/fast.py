@@ -1294,8 +1294,10 @@ class FastSimulator:
             if not g.graded:
                 readers[g.src] += 1
         names = list(net.pops)
+        bands = {n: self._band(n, B, steps) for n in names}       # once per run
+        sizes = {n: self._buffer_bytes(n, B, steps, bands[n]) for n in names}
         if not self.buffers.keep:
-            self.buffers.expect(b for n in names for b in self._buffer_bytes(n, B, steps))
+            self.buffers.expect(b for n in names for b in sizes[n])
         ctx = _LayerRun(B, steps, readers, {}, {}, const, const_events, trains, vmems,
                         counts, {}, {})
         wf = Wavefront(self._pool, self.threads)
@@ -1305,10 +1307,10 @@ class FastSimulator:
             while opened or nxt < len(names):
                 # open populations ahead (a whole one only alone)
                 while nxt < len(names) and len(opened) < WINDOW:
-                    band = self._band(names[nxt], B, steps)
+                    band = bands[names[nxt]]
                     if opened and (band is None or opened[-1].band is None):
                         break
-                    need = sum(self._buffer_bytes(names[nxt], B, steps))
+                    need = sum(sizes[names[nxt]])
                     # beyond the next population only within WINDOW_BYTES (memory)
                     if len(opened) >= 2 and need + sum(o.bytes for o in opened) > WINDOW_BYTES:
                         break
@@ -1342,13 +1344,14 @@ class FastSimulator:
                 _wait(f)
             self.buffers.end_run()
 
-    def _buffer_bytes(self, n, B, steps) -> list[int]:
+    def _buffer_bytes(self, n, B, steps, band) -> list[int]:
         """Byte sizes of the pooled buffers :meth:`_open` asks for population ``n``: ``v``,
-        spikes, and run in bands ``u`` (when kept) and the per-pixel counts."""
+        spikes, and run in bands (``band``, from :meth:`_band`) ``u`` (when kept) and the
+        per-pixel counts."""
         p = self.net.pops[n]
         N = B * int(np.prod(p.shape))
         out = [4 * N, steps * N]
-        if self._band(n, B, steps) is not None:
+        if band is not None:
             if self.params[n]["fu"] != 0:
                 out.append(4 * N)
             out.append(4 * steps * int(np.prod(p.shape[1:])))
