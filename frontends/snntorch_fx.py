@@ -35,7 +35,10 @@ from torch import nn
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, AddConstant, AvgPool2d, BatchNorm2d,
                            Concat, Conv2d, ConvTranspose2d, Flatten, Graph, GroupNorm, Input,
-                           Linear, LPPool2d, MaxPool2d, MembraneOutput, Output)
+                           Linear, LPPool2d, MaxPool2d, MembraneOutput, Output, Scale)
+
+from . import snntorch_ops as ops
+from .snntorch_loop import one_step
 
 #: at most this many problems are listed in one error message (the rest are counted)
 MAX_LISTED = 8
@@ -89,22 +92,32 @@ def _lif_from(m, path: str, problems: list[str]) -> LIF:
     """IR LIF of an snnTorch ``Leaky``/``Synaptic``/``RLeaky``/``RSynaptic`` (exact)."""
     kind = type(m).__name__
     reset = getattr(m, "reset_mechanism", "subtract")
-    if reset not in ("subtract", "zero"):
+    if reset not in ("subtract", "zero", "none"):
         problems.append(f"{path}: snn.{kind} reset_mechanism={reset!r} "
-                        "(supported: 'subtract', 'zero')")
+                        "(supported: 'subtract', 'zero', 'none')")
     reset_delay = bool(getattr(m, "reset_delay", True))
+    immediate_zero = False
     if not reset_delay and reset == "zero":
-        problems.append(f"{path}: snn.{kind} reset_delay=False with reset_mechanism='zero' "
-                        "(supported with 'subtract')")
+        # zeroed right after its spike, the next step's reset test never fires (m = 0 is not
+        # above a threshold >= 0): the membrane then evolves as the delayed zero reset of
+        # the previous membrane, m = beta * ((1 - r) m) + I, which the IR's "zero" is
+        thr = np.asarray(_np(torch.as_tensor(m.threshold)))
+        if kind not in ("Leaky", "Synaptic") or np.any(thr < 0):
+            problems.append(f"{path}: snn.{kind} reset_delay=False with reset_mechanism='zero' "
+                            "(supported for Leaky and Synaptic with a threshold >= 0)")
+        immediate_zero, reset_delay = True, True
+    if reset == "none":
+        reset_delay = True  # nothing to reset
     for flag in ("inhibition", "state_quant"):
         if getattr(m, flag, False):
             problems.append(f"{path}: snn.{kind} {flag}=True is not supported")
-    if float(getattr(m, "graded_spikes_factor", 1.0)) != 1.0:
-        problems.append(f"{path}: snn.{kind} graded_spikes_factor != 1 is not supported")
     alpha = _param_array(m.alpha, None) if kind in ("Synaptic", "RSynaptic") else None
+    ir_reset = ("zero" if immediate_zero else "none" if reset == "none"
+                else _IR_RESET.get((kind == "Leaky", reset), "subtract"))
     lif = LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
-              reset=_IR_RESET.get((kind == "Leaky", reset), "subtract"), alpha=alpha,
-              reset_delay=reset_delay)
+              reset=ir_reset, alpha=alpha, reset_delay=reset_delay)
+    if immediate_zero:
+        IMMEDIATE_ZERO.add(id(lif))
     if kind in ("RLeaky", "RSynaptic"):
         rec = m.recurrent
         if isinstance(rec, nn.Linear):
@@ -116,6 +129,11 @@ def _lif_from(m, path: str, problems: list[str]) -> LIF:
         else:   # RecurrentOneToOne: x * V; resolved to a diagonal synapse once shapes are known
             lif.recurrent = _OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
     return lif
+
+
+#: ids of LIF nodes made from a reset_delay=False zero reset: snnTorch returns their membrane
+#: after the reset (0 at a spike), the IR's membrane is the one before it
+IMMEDIATE_ZERO: set[int] = set()
 
 
 @dataclass
@@ -143,6 +161,9 @@ def _one_to_one_synapse(v: np.ndarray, shape) -> Linear | Conv2d | None:
 
 def _module_node(m: nn.Module, path: str, problems: list[str]):
     """IR node for a leaf module, ``"identity"`` for pass-through, or None (unsupported)."""
+    ext = ops.module_node(m, path, problems)
+    if ext is not ops.NOT_MINE:
+        return ext
     if isinstance(m, nn.Identity) or (isinstance(m, _DROPOUTS) and not m.training):
         return "identity"  # dropout is the identity in eval mode
     if isinstance(m, nn.Conv2d):
@@ -249,8 +270,13 @@ class _Translator:
             v = self.env.get(a)
             if isinstance(v, str):
                 return v
+            if isinstance(v, _NeuronOut):
+                return v.spk  # a neuron's (spk, mem) used whole: the spikes
             if isinstance(v, tuple) and v and isinstance(v[0], str):
-                return v[0]  # a neuron's (spk, mem) used whole: the spikes
+                return v[0]
+            if isinstance(v, _SynRef):
+                self.problems.append(f"{v.lif}: its synaptic current syn is used by {a.name} "
+                                     "(only spikes may flow between layers)")
             if isinstance(v, _MemRef):
                 self.problems.append(
                     f"{v.lif}: its membrane potential is used by {a.name} (only spikes may "
@@ -263,6 +289,7 @@ class _Translator:
     def _reshape(self, src: str, new: tuple, where: str) -> str:
         """``src`` reshaped (per sample) to ``new``: itself, a Flatten, or a problem."""
         old = self._shape(src)
+        new = ops.as_signal_shape(new)
         if tuple(new) == tuple(old):
             return src
         if len(new) == 1 and int(new[0]) == int(np.prod(old)):
@@ -289,6 +316,21 @@ class _Translator:
                 rest = int(np.prod([v for v in sizes if v != -1]))
                 sizes[k] = shp[d - 1] // max(rest, 1)
             return self._reshape(src, shp[:d - 1] + tuple(sizes) + shp[d:], where)
+        if ir[0] in ("upsample", "upsample_size"):
+            f = ir[1]
+            if ir[0] == "upsample_size":
+                size = f if isinstance(f, (tuple, list)) else (f,) * (len(shp) - 1)
+                spatial = shp[1:] if len(size) == 2 or shp[1] != 1 else shp[2:]
+                if len(size) != len(spatial) or any(int(a) % int(b) for a, b in zip(size,
+                                                                                  spatial)):
+                    self._fail(f"{where}: nearest upsampling of {shp} to size {tuple(size)} "
+                               "(supported: integer multiples of the input size)")
+                f = tuple(int(a) // int(b) for a, b in zip(size, spatial))
+            up = ops.upsample_node(tuple(f), shp)
+            if up is None:
+                self._fail(f"{where}: nearest upsampling of a {shp} tensor by {f} is not "
+                           "supported (supported: (C, H, W) images and (C, L) signals)")
+            return self.graph.add(self._name(where), up, [src])
         if ir[0] == "adaptive_avg":
             out = ir[1] if isinstance(ir[1], (tuple, list)) else (ir[1], ir[1])
             if len(shp) != 3:
@@ -338,6 +380,8 @@ class _Translator:
         self._resolve_one_to_one()
         if self.problems:
             uniq = list(dict.fromkeys(self.problems))
+            uniq = ([p for p in uniq if p.startswith(ops.NONLINEAR)]
+                    + [p for p in uniq if not p.startswith(ops.NONLINEAR)])
             listed = "; ".join(uniq[:MAX_LISTED])
             more = f" (+{len(uniq) - MAX_LISTED} more)" if len(uniq) > MAX_LISTED else ""
             raise UnsupportedModel(
@@ -402,7 +446,7 @@ class _Translator:
             if self.env:
                 self._fail(f"{node.name}: step() takes more than one argument "
                            "(one timestep must be a function of the frame alone)")
-            self.env[node] = g.add("input", Input(shape=self.input_shape))
+            self.env[node] = g.add("input", Input(shape=ops.as_signal_shape(self.input_shape)))
         elif node.op == "call_module":
             path = self._path(str(node.target))
             mod = self.root.get_submodule(str(node.target))
@@ -419,13 +463,24 @@ class _Translator:
             if isinstance(ir, tuple):
                 self.env[node] = self._directive(path, ir, src)
                 return
+            chain = ir if isinstance(ir, list) else [ir]
+            for k, item in enumerate(chain[:-1]):
+                src = g.add(self._name(f"{path}.in{k}"), item, [src])
+            ir = chain[-1]
             name = self._name(path)
             g.add(name, ir, [src])
+            spk = name
+            if isinstance(ir, LIF):
+                factor = np.asarray(_np(torch.as_tensor(getattr(mod, "graded_spikes_factor",
+                                                                1.0))), np.float32)
+                if np.any(factor != 1):
+                    spk = g.add(self._name(f"{path}.graded"), Scale(
+                        value=factor.reshape(()) if factor.size == 1 else factor), [name])
             returns_pair = getattr(mod, "output", False) or not getattr(mod, "init_hidden", False)
             if isinstance(ir, LIF) and returns_pair:
-                self.env[node] = (name, None)  # the neuron returns (spk, mem)
+                self.env[node] = _NeuronOut(spk, name, ir.alpha is not None)
             else:
-                self.env[node] = name
+                self.env[node] = spk
         elif node.op == "call_function":
             self._function(node)
         elif node.op == "call_method":
@@ -458,13 +513,21 @@ class _Translator:
             return
         if t is operator.getitem:
             src = self.env.get(node.args[0])
-            if isinstance(src, tuple) and len(src) == 2 and isinstance(src[0], str):
-                self.env[node] = src[0] if node.args[1] == 0 else _MemRef(src[0])
+            if isinstance(src, _NeuronOut):
+                k = node.args[1]
+                if k == 0:
+                    self.env[node] = src.spk
+                elif src.synaptic and k == 1:
+                    self.env[node] = _SynRef(src.lif)
+                else:
+                    self.env[node] = _MemRef(src.lif)
                 return
             if isinstance(src, tuple):
                 self.env[node] = src[node.args[1]]
                 return
             self._fail(f"{node.name}: indexing a tensor is not supported")
+        if self._linear_extra(node, t, fn, base):
+            return
         if t in (torch.cat, torch.concat, torch.concatenate):
             tensors = node.args[0]
             dim = _dim_arg(node, 1, "dim", 0)
@@ -529,8 +592,64 @@ class _Translator:
         else:
             self._fail(f"{node.name}: function {fn} is not supported")
 
+    def _tensor_args(self, node: fx.Node) -> int:
+        return sum(1 for a in list(node.args) + list(node.kwargs.values())
+                   if isinstance(a, fx.Node) and not (isinstance(self.env.get(a), tuple)
+                                                      and self.env.get(a)[:1] == ("attr",)))
+
+    def _scale_by(self, node: fx.Node, base: str) -> bool:
+        """``x * c`` / ``c * x`` with ``c`` constant: a Scale (True when handled)."""
+        a, b = node.args[:2]
+        for x, c in ((a, b), (b, a)):
+            if not isinstance(x, fx.Node) or isinstance(self.env.get(x), tuple) and \
+                    self.env.get(x)[:1] == ("attr",):
+                continue
+            cv = c if not isinstance(c, fx.Node) else self._attr_or_none(c)
+            value = ops.constant_factor(cv)
+            if value is None:
+                continue
+            (src,) = [self._ir(x)] if self._ir(x) is not None else [None]
+            if src is None:
+                raise _Skip
+            sc = ops.constant_scale(value, self._shape(src))
+            if sc is None:
+                self._fail(f"{node.name}: a constant factor of shape {value.shape} does not "
+                           f"broadcast to {self._shape(src)} per sample")
+            self.env[node] = self.graph.add(base, sc, [src])
+            return True
+        return False
+
+    def _attr_or_none(self, a):
+        v = self.env.get(a)
+        return v[1] if isinstance(v, tuple) and len(v) == 2 and v[0] == "attr" else None
+
+    def _linear_extra(self, node: fx.Node, t, fn: str, base: str) -> bool:
+        """Nearest upsampling, constant factors and the refusals of non-linear functions."""
+        if t is F.interpolate:
+            mode = _dim_arg(node, 3, "mode", "nearest")
+            ir = ops.upsample(mode, _dim_arg(node, 2, "scale_factor", None),
+                              _dim_arg(node, 1, "size", None), None, node.name, self.problems)
+            if ir is None:
+                raise _Skip
+            (src,) = self._args(node, 0)
+            self.env[node] = self._directive(node.name, ir, src)
+            return True
+        if t in (operator.mul, torch.mul, operator.imul) and self._scale_by(node, base):
+            return True
+        bad = ops.nonlinear_function(t, fn, node.name, self._tensor_args(node))
+        if bad:
+            self.problems.append(bad)
+            raise _Skip
+        return False
+
     def _method(self, node: fx.Node):
         m = node.target
+        if m in ("mul", "__mul__") and self._scale_by(node, self._name(node.name)):
+            return
+        bad = ops.nonlinear_method(m, node.name, self._tensor_args(node))
+        if bad:
+            self.problems.append(bad)
+            raise _Skip
         if m == "size":
             self.env[node] = _SizeRef(_dim_arg(node, 1, "dim", None))
         elif m == "flatten":
@@ -550,19 +669,56 @@ class _Translator:
         items = out if isinstance(out, (tuple, list)) else (
             list(out.values()) if isinstance(out, dict) else [out])
         keys = list(out.keys()) if isinstance(out, dict) else None
+        flat = []
         for k, a in enumerate(items):
-            mem = self.env.get(a) if isinstance(a, fx.Node) else None
+            v = self.env.get(a) if isinstance(a, fx.Node) else None
+            key = keys[k] if keys else k
+            if isinstance(v, _NeuronOut):  # `return lif(x)` of a neuron returning (spk, mem)
+                flat.append((f"{key}.0", v.spk))
+                if v.synaptic:
+                    flat.append((f"{key}.1", _SynRef(v.lif)))
+                flat.append((f"{key}.{2 if v.synaptic else 1}", _MemRef(v.lif)))
+            else:
+                flat.append((key, a))
+        for key, a in flat:
+            mem = self.env.get(a) if isinstance(a, fx.Node) else a
+            label = f"output.{key}"
+            if isinstance(mem, _SynRef):
+                self._fail(f"{mem.lif}: its synaptic current syn is returned; the chip returns "
+                           "spikes and membranes only (return spk and mem)")
             if isinstance(mem, _MemRef):  # the membrane-potential variant of an output
-                label = f"output.{keys[k]}" if keys else f"output.{k}"
+                if id(self.graph.node(mem.lif)) in IMMEDIATE_ZERO:
+                    self._fail(f"{mem.lif}: returns its membrane after an immediate zero reset "
+                               "(reset_delay=False), which the chip does not keep; return the "
+                               "spikes, or use reset_delay=True")
                 self.graph.add(self._name(label), MembraneOutput(), [mem.lif])
+                continue
+            if isinstance(a, str):
+                self.graph.add(self._name(label), Output(), [a])
                 continue
             name = self._ir(a)
             if name is None:
                 if self.problems:
                     raise _Skip  # follows from a problem already listed
-                self._fail(f"output {k}: is not a tensor produced by supported layers")
-            label = f"output.{keys[k]}" if keys else f"output.{k}"
+                self._fail(f"output {key}: is not a tensor produced by supported layers")
             self.graph.add(self._name(label), Output(), [name])
+
+
+@dataclass(frozen=True)
+class _NeuronOut:
+    """What a neuron call returns as a tuple: its spikes (a Scale of them for graded
+    spikes), the LIF node and whether it also returns a synaptic current (``spk, syn, mem``)."""
+
+    spk: str
+    lif: str
+    synaptic: bool
+
+
+@dataclass(frozen=True)
+class _SynRef:
+    """The synaptic current output of a ``Synaptic`` LIF (not an output the chip has)."""
+
+    lif: str
 
 
 @dataclass(frozen=True)
@@ -599,7 +755,15 @@ def trace(model: nn.Module, input_shape) -> Graph:
             f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free of "
             "data-dependent Python control flow") from exc
     gm = fx.GraphModule(root, fx_graph)
+    try:
+        step = one_step(gm, root, _Translator._path)
+    except UserError as exc:
+        raise UnsupportedModel(str(exc)) from None
+    if step is not None:
+        gm, loop = step
     graph = _Translator(root, gm, input_shape).run()
+    if step is not None:
+        graph.meta["time_loop"] = loop
     graph.check()
     roles = getattr(model, "output_roles", None) or ()
     graph.meta["output_roles"] = {o: str(r) for o, r in zip(graph.output_names(), roles) if r}

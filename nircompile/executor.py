@@ -154,6 +154,20 @@ class FloatExecutor:
         self.readout_value[n] = cur
         return torch.zeros_like(cur)
 
+    def _op_LeakyReadout(self, n, node, args, x):
+        p = self.params[n]
+        cur = self._current(p, args)
+        prev = self.mem.get(n)
+        self.mem[n] = cur if prev is None else p["beta"].clamp(0, 1) * prev + cur
+        self.readout_value[n] = cur
+        return torch.zeros_like(cur)
+
+    def _op_Scale(self, n, node, args, x):
+        return args[0] * self.params[n]["value"]
+
+    def _op_Upsample(self, n, node, args, x):
+        return F.interpolate(args[0], scale_factor=node.scale, mode="nearest")
+
     def _op_BatchNorm2d(self, n, node, args, x):
         p = self.params[n]
         return F.batch_norm(args[0], p["mean"], p["var"], p["weight"], p["bias"], False, 0.0,
@@ -199,6 +213,8 @@ class FloatExecutor:
                 m = beta * prev + c - reset * thr
             elif node.reset == "zero":       # NIR CubaLIF / Lava: v resets, c does not
                 m = beta * ((1 - reset) * prev) + c
+            elif node.reset == "none":       # snnTorch reset_mechanism="none"
+                m = beta * prev + c
             else:                            # snnTorch's Synaptic zero reset: m - r * m
                 m = beta * prev + c
                 m = m - reset * m
@@ -237,11 +253,31 @@ class FloatExecutor:
 
 
 def as_batch(x: np.ndarray | torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
-    """Frame(s) as a float32 ``[B, *shape]`` tensor (accepts ``shape`` or ``[B, *shape]``)."""
+    """Frame(s) as a float32 ``[B, *shape]`` tensor (accepts ``shape`` or ``[B, *shape]``,
+    or frames of the same per-sample size in the model's own layout: a 1-d signal model's
+    ``[B, C, L]`` frames are the graph's ``[B, C, 1, L]``, see :func:`frames_view`)."""
     t = torch.as_tensor(np.asarray(x, dtype=np.float32))
-    if tuple(t.shape) == tuple(shape):
-        t = t.unsqueeze(0)
-    return t
+    return torch.as_tensor(frames_view(t.numpy(), shape))
+
+
+def frames_view(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``x`` as ``[B, *shape]``: a single frame gets a batch axis; frames ``[B, *s]`` whose
+    per-sample size equals ``prod(shape)`` and differ from ``shape`` only by axes of size 1
+    (a 1-d signal ``(C, L)`` traced as ``(C, 1, L)``) are viewed as ``[B, *shape]`` (C order,
+    values unchanged). Anything else is returned unchanged (the caller's shape check
+    names it)."""
+    shape = tuple(int(s) for s in shape)
+    if tuple(x.shape) == shape:
+        return x[None]
+    if tuple(x.shape[1:]) == shape:
+        return x
+    squeeze = tuple(s for s in shape if s != 1)
+    for lead in (0, 1):  # a single frame, or a batch of frames
+        per = tuple(x.shape[lead:])
+        if tuple(s for s in per if s != 1) == squeeze and int(np.prod(per)) == int(
+                np.prod(shape)):
+            return x.reshape(((1,) if lead == 0 else (x.shape[0],)) + shape)
+    return x
 
 
 def run_float(graph: Graph, x, timesteps: int, record_mem: list[str] | None = None,

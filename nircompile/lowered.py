@@ -175,7 +175,8 @@ def output_values(net: "Network", o: str, v: np.ndarray) -> np.ndarray:
     input (:func:`readout_values`) or a membrane output's membrane (:func:`membrane_values`)."""
     pop = net.pops[net.outputs[o]]
     unit = float(1 << net.bits.state_shift)
-    return (readout_values(pop, v, unit) if pop.name in net.readouts else
+    return (membrane_values(pop, v, unit) if o in net.membrane_outputs else
+            readout_values(pop, v, unit) if pop.name in net.readouts else
             membrane_values(pop, v, unit))
 
 

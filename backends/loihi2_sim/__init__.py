@@ -37,9 +37,8 @@ def simulate(graph, x, timesteps: int, schedule: str = "aligned", engine: str = 
     """
     import numpy as np
     net = graph if isinstance(graph, Network) else build_network(graph)
-    x = np.asarray(x, dtype=np.float32)
-    if tuple(x.shape) == tuple(net.input_shape):
-        x = x[None]
+    from nircompile.executor import frames_view
+    x = frames_view(np.asarray(x, dtype=np.float32), net.input_shape)
     if engine == "reference":
         from .reference import simulate_reference
         res = simulate_reference(net, x, timesteps, schedule, record_vmem)

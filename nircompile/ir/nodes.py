@@ -334,7 +334,7 @@ class LIFQuant:
     bias_to_u: bool = False
 
 
-RESETS = ("subtract", "zero", "refractory")
+RESETS = ("subtract", "zero", "refractory", "none")
 
 
 @dataclass(eq=False)

@@ -14,9 +14,8 @@ def run_onnx(model, graph, x: np.ndarray, timesteps: int, bits: int | None = Non
     ``(spikes, vmem, states)``: per population ``[T, B, ...]`` uint8 spikes and int32
     voltages after the reset of each step (``P:v_next``), and the final state per name."""
     net = build_network(graph)
-    x = np.asarray(x, np.float32)
-    if tuple(x.shape) == tuple(net.input_shape):
-        x = x[None]
+    from nircompile.executor import frames_view
+    x = frames_view(np.asarray(x, np.float32), net.input_shape)
     q = encode_input(x, bits if bits is not None else net.encoding_bits, np.uint8)
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1

@@ -1,0 +1,235 @@
+"""The time loop snnTorch's tutorials teach, reduced to one timestep.
+
+A forward such as::
+
+    mem1 = self.lif1.init_leaky()
+    for step in range(num_steps):
+        spk1, mem1 = self.lif1(self.fc1(x), mem1)      # or self.fc1(x[step])
+        spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+        spk_rec.append(spk2); mem_rec.append(mem2)
+    return torch.stack(spk_rec), torch.stack(mem_rec)
+
+traces (``torch.fx`` unrolls the Python loop) into ``K = num_steps`` copies of one per-step
+graph. :func:`one_step` checks that it is exactly that, and returns the graph of step 0
+with the state arguments removed (the neuron keeps its state inside, which is what passing
+``mem`` back computes):
+
+* every neuron is called ``K`` times, once per step, in the same order;
+* step ``k`` repeats step 0 node for node (same module or function, same constants), its
+  tensors read step ``k``'s own values, the model's input, or, at a neuron's state
+  arguments only, that same neuron's state outputs of step ``k - 1``
+  (``mem``; ``syn, mem`` of ``Synaptic``);
+* step 0's state arguments are zero (``init_leaky()``/``reset_mem()``, or omitted);
+* the input is the same frame every step, or ``x[step]`` (time-major data: the graph's
+  input is then one step's frame);
+* the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple of
+  such stacks.
+
+Anything else raises :class:`UnsupportedModel` naming the first difference.
+"""
+
+from __future__ import annotations
+
+import operator
+
+import snntorch as snn
+import torch
+import torch.fx as fx
+
+from nircompile.errors import UserError
+
+
+class LoopError(UserError):
+    """The traced time loop is not K repeats of one step (the message names the difference)."""
+
+
+#: per neuron type, the positions of its state arguments and of its outputs they come from
+_STATE = {"Synaptic": ((1, 2), (1, 2)), "RSynaptic": ((1, 2), (1, 2))}
+_DEFAULT_STATE = ((1,), (1,))
+
+
+def _state_spec(mod) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    return _STATE.get(type(mod).__name__, _DEFAULT_STATE)
+
+
+def _neuron_calls(gm: fx.GraphModule, root) -> list[fx.Node]:
+    out = []
+    for node in gm.graph.nodes:
+        if node.op == "call_module" and isinstance(root.get_submodule(str(node.target)),
+                                                   snn.SpikingNeuron):
+            out.append(node)
+    return out
+
+
+def _is_zero_state(root, a) -> bool:
+    if a is None:
+        return True
+    if isinstance(a, fx.Node) and a.op == "get_attr":
+        t = operator.attrgetter(str(a.target))(root)
+        return isinstance(t, torch.Tensor) and (t.numel() == 0 or not bool(t.any()))
+    return False
+
+
+def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule, dict] | None:
+    """``(graph module of one step, info)`` for a traced time loop, None when ``gm`` calls
+    every neuron once without state arguments (already one step). ``info``: ``steps`` (K),
+    ``time_major`` (the input is indexed by the step). Raises :class:`LoopError`."""
+    calls = _neuron_calls(gm, root)
+    if not calls:
+        return None
+    stateful = any(len(c.args) > 1 or c.kwargs for c in calls)
+    order = [str(c.target) for c in calls]
+    names = list(dict.fromkeys(order))
+    if len(order) == len(names) and not stateful:
+        return None
+    n = len(names)
+    if len(order) % n or order != names * (len(order) // n):
+        counts = {path(t): order.count(t) for t in names}
+        raise LoopError("the forward loops over time but its steps differ: the neurons are "
+                        f"called {counts} times, not once each per step in one order")
+    K = len(order) // n
+    step_of: dict[fx.Node, int] = {}
+    for j, c in enumerate(calls):
+        step_of[c] = j // n
+    nodes = list(gm.graph.nodes)
+    placeholders = [v for v in nodes if v.op == "placeholder"]
+    # nodes with a neuron ancestor: the latest step among their inputs
+    epilogue: set[fx.Node] = set()
+    for v in nodes:
+        if v in step_of or v.op in ("placeholder", "get_attr", "output"):
+            continue
+        steps = {step_of[a] for a in v.all_input_nodes if a in step_of}
+        if any(a in epilogue for a in v.all_input_nodes) or len(steps) > 1:
+            epilogue.add(v)
+        elif steps:
+            step_of[v] = steps.pop()
+    # nodes without one (fc1(x), x[step]): the earliest step that reads them
+    for v in reversed(nodes):
+        if v in step_of or v in epilogue or v.op in ("placeholder", "output"):
+            continue
+        users = [step_of[u] for u in v.users if u in step_of]
+        if users:
+            step_of[v] = min(users)
+        elif any(u in epilogue for u in v.users):
+            epilogue.add(v)
+    per_step: list[list[fx.Node]] = [[] for _ in range(K)]
+    for v in nodes:
+        if v in step_of and v.op != "get_attr":
+            per_step[step_of[v]].append(v)
+    time_major = _check_steps(per_step, calls, n, root, placeholders, path)
+    return _build(gm, root, per_step, calls[:n], epilogue, nodes, K, time_major,
+                  placeholders, path), {"steps": K, "time_major": time_major}
+
+
+def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
+    """Step k repeats step 0 (module docstring); returns whether the input is ``x[step]``."""
+    first = per_step[0]
+    time_major = False
+    for k in range(1, len(per_step)):
+        cur = per_step[k]
+        if len(cur) != len(first):
+            raise LoopError(f"the forward loops over time but step {k} has {len(cur)} "
+                            f"operations and step 0 has {len(first)}: the steps differ")
+        corr = dict(zip(first, cur))
+        for a0, ak in zip(first, cur):
+            if (a0.op, a0.target) != (ak.op, ak.target):
+                raise LoopError(f"the forward loops over time but step {k} differs from step "
+                                f"0 at {ak.name} ({ak.target} instead of {a0.target})")
+            is_neuron = a0.op == "call_module" and a0 in calls
+            state_pos = _state_spec(root.get_submodule(str(a0.target)))[0] if is_neuron else ()
+            args0 = list(a0.args) + [a0.kwargs[key] for key in sorted(a0.kwargs)]
+            argsk = list(ak.args) + [ak.kwargs[key] for key in sorted(ak.kwargs)]
+            if len(args0) != len(argsk) or sorted(a0.kwargs) != sorted(ak.kwargs):
+                raise LoopError(f"the forward loops over time but {ak.name} of step {k} is "
+                                "called with other arguments than in step 0")
+            for pos, (x0, xk) in enumerate(zip(args0, argsk)):
+                if is_neuron and pos in state_pos:
+                    _check_state(ak, xk, calls, n, k, pos, root, path)
+                    continue
+                if (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
+                        and a0.args[0] in placeholders and x0 == 0 and xk == k):
+                    time_major = True
+                    continue
+                if isinstance(x0, fx.Node):
+                    if corr.get(x0, x0) is not xk:
+                        raise LoopError(f"the forward loops over time but {ak.name} of step "
+                                        f"{k} reads {xk} where step 0 reads {x0}: a value "
+                                        "carried between steps other than neuron state")
+                elif _plain(x0) != _plain(xk):
+                    raise LoopError(f"the forward loops over time but {ak.name} of step {k} "
+                                    f"has argument {xk!r} where step 0 has {x0!r}")
+    for c in calls[:n]:
+        for pos in _state_spec(root.get_submodule(str(c.target)))[0]:
+            a = c.args[pos] if pos < len(c.args) else None
+            if not _is_zero_state(root, a):
+                raise LoopError(f"neuron {path(str(c.target))} starts from a state other than "
+                                "zero (pass init_leaky()/reset_mem(), or nothing)")
+    return time_major
+
+
+def _plain(v):
+    if isinstance(v, (list, tuple)):
+        return type(v)(_plain(x) for x in v)
+    if isinstance(v, fx.Node):
+        return ("node", v.name)
+    return v
+
+
+def _check_state(ak, xk, calls, n, k, pos, root, path):
+    prev = calls[(k - 1) * n + calls[(k * n):(k * n + n)].index(ak)]
+    outs = _state_spec(root.get_submodule(str(ak.target)))[1]
+    want = outs[_state_spec(root.get_submodule(str(ak.target)))[0].index(pos)]
+    ok = (isinstance(xk, fx.Node) and xk.op == "call_function" and xk.target is operator.getitem
+          and xk.args[0] is prev and xk.args[1] == want)
+    if not ok:
+        raise LoopError(f"the forward loops over time but neuron {path(str(ak.target))} at "
+                        f"step {k} is not passed its own state of step {k - 1} (argument "
+                        f"{pos}); pass back what it returned")
+
+
+def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placeholders, path):
+    step0 = per_step[0]
+    g = fx.Graph()
+    env: dict[fx.Node, fx.Node] = {}
+    for p in placeholders:
+        env[p] = g.node_copy(p, lambda a: env[a])
+    for v in nodes:
+        if v.op == "get_attr" and any(u in step0 and not (u in neurons) for u in v.users):
+            env[v] = g.node_copy(v, lambda a: env[a])
+    for v in step0:
+        if v in neurons:
+            env[v] = g.call_module(v.target, (env[v.args[0]],))
+        elif (time_major and v.op == "call_function" and v.target is operator.getitem
+              and v.args[0] in placeholders and v.args[1] == 0):
+            env[v] = env[v.args[0]]
+        else:
+            env[v] = g.node_copy(v, lambda a: env[a])
+    (out,) = [v for v in nodes if v.op == "output"]
+    per_step_index = {v: i for i, v in enumerate(step0)}
+    result = out.args[0]
+    items = list(result) if isinstance(result, (tuple, list)) else [result]
+    new = []
+    for it in items:
+        if not (isinstance(it, fx.Node) and it in epilogue and it.op == "call_function"
+                and it.target in (torch.stack,)
+                and (it.args[1] if len(it.args) > 1 else it.kwargs.get("dim", 0)) == 0):
+            raise LoopError("the forward loops over time but does not return torch.stack(..., "
+                            "dim=0) of one value per step (supported: a stack, or a tuple of "
+                            f"stacks, of per-step values); found {getattr(it, 'name', it)!r}")
+        seq = list(it.args[0])
+        if len(seq) != K or seq[0] not in per_step_index:
+            raise LoopError(f"the forward loops over time ({K} steps) but stacks {len(seq)} "
+                            "values that are not one per step")
+        new.append(env[seq[0]])
+        _same_slot(seq, per_step)
+    g.output(tuple(new) if isinstance(result, (tuple, list)) else new[0])
+    return fx.GraphModule(root, g)
+
+
+def _same_slot(seq, per_step):
+    """The k-th stacked value is step k's copy of the first one (same position in its step)."""
+    idx0 = per_step[0].index(seq[0])
+    for k, v in enumerate(seq):
+        if per_step[k][idx0] is not v:
+            raise LoopError("the forward loops over time but the stacked values are not the "
+                            f"same value of every step (step {k} differs)")

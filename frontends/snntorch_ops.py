@@ -1,0 +1,264 @@
+"""snnTorch frontend, the layers beyond the 2-d core of :mod:`.snntorch_fx`.
+
+* 1-d signals: a per-sample ``(C, L)`` tensor is the graph's ``(C, 1, L)`` (an image of
+  height 1; C order, so flattening it gives the same ``C * L`` values), and ``nn.Conv1d``,
+  ``nn.AvgPool1d``, ``nn.MaxPool1d``, ``nn.BatchNorm1d`` become their 2-d forms with a
+  ``(1, k)`` kernel (the same numbers: PyTorch computes the 1-d forms through the 2-d
+  kernels); ``nn.BatchNorm1d`` on a flat ``(N,)`` tensor is a per-feature affine.
+* ``nn.Upsample`` / ``F.interpolate`` with ``mode="nearest"`` and integer factors:
+  :class:`~nircompile.ir.Upsample`.
+* constant factors: ``x * c`` (a Python number or a constant tensor) and snnTorch's
+  ``graded_spikes_factor`` (``spk * c``): :class:`~nircompile.ir.Scale`.
+* ``snn.Lapicque``: the LIF it is, ``m = ((I * R) * (1 / (R C))) * dt + (1 - dt / (R C)) m``,
+  the three input factors as Scales in snnTorch's order (bit for bit the same float32).
+* ``reset_mechanism="none"``: a LIF that never resets (``LIF.reset = "none"``).
+
+:func:`nonlinear_problem` names the operations that have no linear form (products of
+activations, ANN activations, norms with per-sample statistics, max of currents is named by
+the lowering): they are listed first in the frontend's message.
+"""
+
+from __future__ import annotations
+
+import operator
+
+import numpy as np
+import snntorch as snn
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from nircompile.ir import (LIF, AvgPool2d, BatchNorm2d, Conv2d, MaxPool2d, Scale, Upsample)
+
+#: marks a module this file does not translate (the core frontend's table takes it)
+NOT_MINE = object()
+#: message prefix of operations that are not linear (sorted first in the frontend's error)
+NONLINEAR = "not linear: "
+
+_ACTIVATIONS = (nn.ReLU, nn.ReLU6, nn.LeakyReLU, nn.PReLU, nn.ELU, nn.SELU, nn.CELU, nn.GELU,
+                nn.SiLU, nn.Mish, nn.Sigmoid, nn.Tanh, nn.Softmax, nn.LogSoftmax, nn.Softplus,
+                nn.Hardtanh, nn.Hardswish, nn.Hardsigmoid, nn.Softsign, nn.Tanhshrink)
+_NORMS = (nn.LayerNorm, nn.InstanceNorm1d, nn.InstanceNorm2d, nn.LocalResponseNorm,
+          nn.RMSNorm) if hasattr(nn, "RMSNorm") else (nn.LayerNorm, nn.InstanceNorm1d,
+                                                       nn.InstanceNorm2d, nn.LocalResponseNorm)
+_FN_ACTIVATIONS = {F.relu, torch.relu, F.relu6, F.leaky_relu, F.elu, F.selu, F.gelu, F.silu,
+                   F.mish, torch.sigmoid, F.sigmoid, torch.tanh, F.tanh, F.softmax,
+                   torch.softmax, F.log_softmax, F.softplus, F.hardtanh, F.hardswish,
+                   torch.exp, torch.log, torch.sqrt, torch.abs, torch.max, torch.amax,
+                   torch.maximum, torch.min, torch.minimum, torch.clamp}
+_FN_NORMS = {F.layer_norm, F.instance_norm, F.normalize}
+_PRODUCTS = {operator.mul, torch.mul, operator.matmul, torch.matmul, torch.bmm, torch.mm,
+             torch.einsum, operator.truediv, torch.div}
+_METHOD_ACTIVATIONS = {"relu", "sigmoid", "tanh", "softmax", "exp", "log", "sqrt", "abs",
+                       "clamp", "max", "min", "norm", "pow", "log_softmax"}
+_METHOD_PRODUCTS = {"mul", "matmul", "bmm", "__mul__", "__matmul__", "div", "__truediv__"}
+
+
+def nonlinear_module(m: nn.Module, path: str) -> str | None:
+    """The problem line of a module with no linear form, or None."""
+    if isinstance(m, _ACTIVATIONS):
+        return (f"{NONLINEAR}{path}: nn.{type(m).__name__} (an ANN activation) inside the net "
+                "has no spiking form; the neurons are the non-linearity")
+    if isinstance(m, _NORMS):
+        return (f"{NONLINEAR}{path}: nn.{type(m).__name__} normalizes with each sample's own "
+                "statistics (a division by a data-dependent value); use BatchNorm (eval "
+                "statistics fold exactly)")
+    if isinstance(m, nn.MultiheadAttention):
+        return (f"{NONLINEAR}{path}: nn.MultiheadAttention multiplies activations (q k^T) and "
+                "applies a softmax")
+    if isinstance(m, snn.Alpha):
+        return (f"{path}: snn.Alpha is a neuron with two synaptic currents (excitatory and "
+                "inhibitory) whose membrane does not leak on its own; the target's neuron "
+                "has one current: use snn.Synaptic")
+    return None
+
+
+def nonlinear_function(fn, name: str, where: str, n_tensor_args: int) -> str | None:
+    """The problem line of a function call with no linear form, or None."""
+    if fn in _PRODUCTS and n_tensor_args >= 2:
+        return (f"{NONLINEAR}{where}: {name} of two activations (a product, as in attention "
+                "q @ k^T) is not linear; only constant factors are")
+    if fn in _FN_ACTIVATIONS:
+        return f"{NONLINEAR}{where}: {name} inside the net has no spiking form"
+    if fn in _FN_NORMS:
+        return (f"{NONLINEAR}{where}: {name} normalizes with each sample's own statistics "
+                "(not linear)")
+    return None
+
+
+def nonlinear_method(m: str, where: str, n_tensor_args: int) -> str | None:
+    if m in _METHOD_PRODUCTS and n_tensor_args >= 2:
+        return (f"{NONLINEAR}{where}: .{m}() of two activations (a product, as in attention "
+                "q @ k^T) is not linear; only constant factors are")
+    if m in _METHOD_ACTIVATIONS:
+        return f"{NONLINEAR}{where}: .{m}() inside the net has no spiking form"
+    return None
+
+
+def _np(t) -> np.ndarray | None:
+    return None if t is None else t.detach().cpu().numpy().astype(np.float32).copy()
+
+
+def _one(v) -> int:
+    return int(v[0]) if isinstance(v, (tuple, list)) else int(v)
+
+
+def module_node(m: nn.Module, path: str, problems: list[str]):
+    """IR node(s) of a module this file handles, :data:`NOT_MINE` otherwise (a list is a
+    chain applied in order)."""
+    bad = nonlinear_module(m, path)
+    if bad:
+        problems.append(bad)
+        return None
+    if isinstance(m, nn.Conv1d):
+        if m.padding_mode != "zeros":
+            problems.append(f"{path}: nn.Conv1d padding_mode={m.padding_mode!r} is not supported")
+            return None
+        if isinstance(m.padding, str):
+            k, d = m.kernel_size[0], m.dilation[0]
+            if m.padding == "valid":
+                pad = 0
+            elif (d * (k - 1)) % 2 == 0:
+                pad = d * (k - 1) // 2
+            else:
+                problems.append(f"{path}: nn.Conv1d padding='same' with an even receptive field "
+                                "(asymmetric padding) is not supported")
+                return None
+        else:
+            pad = _one(m.padding)
+        return Conv2d(weight=_np(m.weight)[:, :, None, :], bias=_np(m.bias),
+                      stride=(1, _one(m.stride)), padding=(0, pad),
+                      dilation=(1, _one(m.dilation)), groups=m.groups)
+    if isinstance(m, nn.AvgPool1d):
+        if m.ceil_mode or not m.count_include_pad:
+            problems.append(f"{path}: nn.AvgPool1d with ceil_mode/count_include_pad=False is "
+                            "not supported")
+            return None
+        k = _one(m.kernel_size)
+        s = _one(m.stride) if m.stride is not None else k
+        return AvgPool2d(kernel_size=(1, k), stride=(1, s), padding=(0, _one(m.padding)))
+    if isinstance(m, nn.MaxPool1d):
+        if m.ceil_mode or m.return_indices or _one(m.dilation) != 1:
+            problems.append(f"{path}: nn.MaxPool1d with ceil_mode/return_indices/dilation is "
+                            "not supported")
+            return None
+        k = _one(m.kernel_size)
+        s = _one(m.stride) if m.stride is not None else k
+        return MaxPool2d(kernel_size=(1, k), stride=(1, s), padding=(0, _one(m.padding)))
+    if isinstance(m, nn.BatchNorm1d):
+        if m.training or m.running_mean is None:
+            problems.append(f"{path}: nn.BatchNorm1d needs eval mode and running statistics")
+            return None
+        c = m.num_features
+        return BatchNorm2d(mean=_np(m.running_mean), var=_np(m.running_var),
+                           weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
+                           bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
+                           eps=float(m.eps))
+    if isinstance(m, nn.Upsample):
+        return upsample(m.mode, m.scale_factor, m.size, getattr(m, "align_corners", None),
+                        path, problems)
+    if type(m) is snn.Lapicque:
+        return lapicque(m, path, problems)
+    return NOT_MINE
+
+
+def upsample(mode, scale_factor, size, align_corners, where: str, problems: list[str]):
+    """An :class:`Upsample` for ``mode="nearest"`` with integer factors (``size`` is resolved
+    against the input shape by the caller: returned as the directive ``("upsample_size",
+    size)``), else None with the problem recorded."""
+    if mode != "nearest":
+        problems.append(f"{where}: upsampling mode={mode!r} interpolates between neighbours; "
+                        "only mode='nearest' (a copy of each value) is supported exactly")
+        return None
+    if size is not None:
+        return ("upsample_size", size)
+    f = scale_factor if isinstance(scale_factor, (tuple, list)) else (scale_factor,)
+    if any(float(v) != int(v) or int(v) < 1 for v in f):
+        problems.append(f"{where}: nearest upsampling by {scale_factor} (supported: integer "
+                        "factors)")
+        return None
+    return ("upsample", tuple(int(v) for v in f))
+
+
+def upsample_node(factors: tuple[int, ...], shape: tuple) -> Upsample | None:
+    """The Upsample of per-axis integer ``factors`` for a tensor of per-sample ``shape``
+    (``(C, H, W)``; a 1-d signal is ``(C, 1, L)`` and takes one factor)."""
+    if len(shape) != 3:
+        return None
+    if len(factors) == 1:
+        f = factors[0]
+        return Upsample(scale=(1, f) if shape[1] == 1 else (f, f))
+    if len(factors) == 2:
+        return Upsample(scale=factors)
+    return None
+
+
+def lapicque(m, path: str, problems: list[str]):
+    """``snn.Lapicque`` as the chain ``Scale(R), Scale(1 / (R C)), Scale(dt), LIF``."""
+    reset = getattr(m, "reset_mechanism", "subtract")
+    for flag in ("inhibition", "state_quant"):
+        if getattr(m, flag, False):
+            problems.append(f"{path}: snn.Lapicque {flag}=True is not supported")
+            return None
+    if reset not in ("subtract", "zero", "none"):
+        problems.append(f"{path}: snn.Lapicque reset_mechanism={reset!r} is not supported")
+        return None
+    with torch.no_grad():
+        R, C, dt = m.R, m.C, m.time_step
+        g1 = torch.as_tensor(R)
+        g2 = 1 / (R * C)
+        beta = 1 - (dt / (R * C))
+    beta_a = np.asarray(_np(torch.as_tensor(beta, dtype=torch.float32)), np.float32)
+    if np.any(beta_a < 0) or np.any(beta_a > 1):
+        problems.append(f"{path}: snn.Lapicque decay 1 - dt/(R C) = {float(beta_a.min()):g} "
+                        "lies outside [0, 1] (an unstable membrane)")
+        return None
+    thr = np.asarray(_np(torch.as_tensor(m.threshold)), np.float32)
+    lif = LIF(beta=beta_a.reshape(()) if beta_a.size == 1 else beta_a,
+              threshold=thr.reshape(()) if thr.size == 1 else thr,
+              reset={"subtract": "subtract", "zero": "refractory", "none": "none"}[reset])
+    chain = []
+    for v in (g1, g2, dt):
+        a = np.asarray(torch.as_tensor(v).to(torch.float32).numpy(), np.float32)
+        chain.append(Scale(value=a.reshape(()) if a.size == 1 else a))
+    return chain + [lif]
+
+
+def as_signal_shape(shape: tuple) -> tuple:
+    """Per-sample shape in the graph: a 1-d signal ``(C, L)`` is ``(C, 1, L)``."""
+    shape = tuple(int(s) for s in shape)
+    return (shape[0], 1, shape[1]) if len(shape) == 2 else shape
+
+
+def constant_factor(v) -> np.ndarray | None:
+    """A constant factor (Python number or a tensor constant) as float32, else None."""
+    if isinstance(v, bool):
+        return None
+    if isinstance(v, (int, float)):
+        return np.asarray(float(v), np.float32)
+    if isinstance(v, torch.Tensor):
+        return np.asarray(_np(v), np.float32)
+    return None
+
+
+def constant_scale(value: np.ndarray, shape: tuple) -> Scale | None:
+    """A :class:`Scale` of a constant ``value`` against a tensor of per-sample ``shape``
+    (a tensor constant broadcasts against ``[B, *shape]`` in the model; a 1-d signal's
+    ``(C, L)`` constant is laid out as ``(C, 1, L)``)."""
+    v = np.asarray(value, np.float32)
+    if v.ndim > len(shape) + 1 or (v.ndim == len(shape) + 1 and v.shape[0] != 1):
+        return None
+    if v.ndim == len(shape) + 1:
+        v = v[0]
+    if len(shape) == 3 and shape[1] == 1 and v.ndim == 2:
+        v = v[:, None, :]
+    try:
+        np.broadcast_shapes(v.shape, tuple(shape))
+    except ValueError:
+        return None
+    return Scale(value=v)
+
+
+def graded_factor(m) -> float:
+    """snnTorch's ``graded_spikes_factor`` of a neuron (1.0: binary spikes)."""
+    return float(torch.as_tensor(getattr(m, "graded_spikes_factor", 1.0)).reshape(-1)[0])

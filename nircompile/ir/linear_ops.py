@@ -1,0 +1,74 @@
+"""Per-sample linear nodes with no synapse form of their own: constant scales and nearest
+upsampling. Lowering composes them into the synapse groups next to them
+(``passes/compose_linear.py``); the float executor runs them as written, so a traced graph
+computes exactly what the model's own forward computes.
+
+* :class:`Scale`: ``y = x * value`` (``value`` a float32 scalar ``()`` or an array that
+  broadcasts to the per-sample shape, e.g. ``(C, 1, 1)``); snnTorch's
+  ``graded_spikes_factor``, ``snn.Lapicque``'s input factors ``R``, ``1 / (R C)``, ``dt``,
+  and ``x * c`` in a forward.
+* :class:`Upsample`: PyTorch ``nn.Upsample(mode="nearest")`` / ``F.interpolate(...,
+  mode="nearest")`` with integer factors: ``y[c, i, j] = x[c, i // sh, j // sw]``.
+* :class:`LeakyReadout`: a population that never spikes and only leaks and integrates,
+  ``m[t] = clamp(beta, 0, 1) * m[t-1] + I[t] + bias`` (snnTorch ``reset_mechanism="none"``
+  when only ``mem`` is read: the leaky-integrator readout).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .nodes import NODE_TYPES, Node, _pair
+from .structure import Readout
+
+
+@dataclass(eq=False)
+class Scale(Node):
+    """``y = x * value`` (module docstring)."""
+
+    value: np.ndarray = None
+
+    def check(self, in_shapes):
+        try:
+            np.broadcast_shapes(np.shape(self.value), tuple(in_shapes[0]))
+        except ValueError:
+            return [f"scale of shape {np.shape(self.value)} does not broadcast to {in_shapes[0]}"]
+        return []
+
+
+@dataclass(eq=False)
+class Upsample(Node):
+    """Nearest upsampling by integer factors ``scale`` (rows, columns) of a ``(C, H, W)``."""
+
+    scale: tuple[int, int] = (2, 2)
+
+    def __post_init__(self):
+        self.scale = _pair(self.scale)
+
+    def output_shape(self, in_shapes):
+        c, h, w = in_shapes[0]
+        return (c, h * self.scale[0], w * self.scale[1])
+
+    def check(self, in_shapes):
+        if len(in_shapes[0]) != 3:
+            return [f"expects a (C, H, W) input, got {in_shapes[0]}"]
+        if min(self.scale) < 1:
+            return [f"scale factors must be >= 1, got {self.scale}"]
+        return []
+
+
+@dataclass(eq=False)
+class LeakyReadout(Readout):
+    """Non-spiking leaky integrator (module docstring); ``beta`` is kept."""
+
+    def __post_init__(self):
+        self.threshold = np.asarray(np.inf, np.float32)
+        self.reset = "subtract"
+        if self.beta is None:
+            self.beta = np.asarray(1.0, np.float32)
+
+
+LINEAR_OP_TYPES = (Scale, Upsample, LeakyReadout)
+NODE_TYPES.update({cls.__name__: cls for cls in LINEAR_OP_TYPES})
