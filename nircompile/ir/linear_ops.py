@@ -17,6 +17,7 @@ computes exactly what the model's own forward computes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -62,6 +63,8 @@ class Upsample(Node):
 @dataclass(eq=False)
 class LeakyReadout(Readout):
     """Non-spiking leaky integrator (module docstring); ``beta`` is kept."""
+
+    leaky: ClassVar[bool] = True   # the quantizer keeps its decay (a Readout's is 0)
 
     def __post_init__(self):
         self.threshold = np.asarray(np.inf, np.float32)

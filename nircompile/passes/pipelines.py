@@ -2,9 +2,9 @@
 
 ``compile_graph`` runs, in this order (names as used by ``--stop-after`` / ``--dump-ir``)::
 
-    canonicalize, fold-batchnorm, fold-groupnorm, lower-maxpool, compose-pools,
-    fold-pool-into-linear, insert-readout, lower-concat, lower-add (to a fixed point),
-    absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
+    canonicalize, fold-batchnorm, fold-scale, fold-groupnorm, lower-maxpool, compose-pools,
+    fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat, lower-add (to a
+    fixed point), compose-upsample, absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
     check-limits
 
 A target declares its *flow*: the names of the passes of :data:`TARGET_PASSES` it needs
@@ -41,6 +41,7 @@ from nircompile.intsem import BitWidths
 from nircompile.ir import Graph
 from nircompile.reports.progress import progress_bar
 
+from .compose_linear import ComposeUpsample, FoldScale, LowerResetNone
 from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per_step
 from .delays import BalanceDelays
 from .fold import FoldBatchNorm, FoldGroupNorm
@@ -50,9 +51,9 @@ from .manager import PassManager, pass_name
 from .quantize import Quantize
 from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 
-LOWERING = ("canonicalize", "fold-batchnorm", "fold-groupnorm", "lower-maxpool",
-            "compose-pools", "fold-pool-into-linear", "insert-readout", "lower-concat",
-            "lower-add", "absorb-bias", "check-lowered")
+LOWERING = ("canonicalize", "fold-batchnorm", "fold-scale", "fold-groupnorm", "lower-maxpool",
+            "compose-pools", "fold-pool-into-linear", "insert-readout", "lower-reset-none",
+            "lower-concat", "lower-add", "compose-upsample", "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
 #: passes a target may add to its flow (after quantize): name -> factory taking the bit widths
@@ -72,7 +73,8 @@ class CompileResult:
 
 
 def _frames(a: np.ndarray, shape, what: str) -> np.ndarray:
-    a = np.asarray(a, np.float32)
+    from nircompile.executor import frames_view
+    a = frames_view(np.asarray(a, np.float32), shape)
     if tuple(a.shape) == tuple(shape):
         return a[None]
     if a.ndim == len(shape) + 1 and tuple(a.shape[1:]) == tuple(shape) and len(a):
@@ -148,9 +150,9 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                         f"{calib_budget_macs:.2e}); statistics are approximate")
     gn = FoldGroupNorm(cal, held, timesteps, gn_estimator, calib_note=note)
     mp = LowerMaxPool(maxpool_currents)
-    passes = [Canonicalize(), FoldBatchNorm(), gn, mp, ComposePools(),
-              FoldPoolIntoLinear(), InsertReadout(), LowerConcat(), LowerAdd(), AbsorbBias(),
-              CheckLowered()]
+    passes = [Canonicalize(), FoldBatchNorm(), FoldScale(), gn, mp, ComposePools(),
+              FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
+              LowerAdd(), ComposeUpsample(), AbsorbBias(), CheckLowered()]
     q = None
     if quantize:
         q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,
@@ -191,9 +193,11 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
         "groupnorm": pm.reports.get("fold-groupnorm"),
         "quantization": pm.reports.get("quantize"),
         "limits": pm.reports.get("check-limits"),
-        "lowering": {k: pm.reports.get(k) for k in ("canonicalize", "lower-maxpool",
-                                                    "compose-pools", "insert-readout",
-                                                    "lower-concat", "lower-add", "absorb-bias")},
+        "lowering": {k: pm.reports.get(k) for k in ("canonicalize", "fold-scale",
+                                                    "lower-maxpool", "compose-pools",
+                                                    "insert-readout", "lower-reset-none",
+                                                    "lower-concat", "lower-add",
+                                                    "compose-upsample", "absorb-bias")},
         **({"flow": {f: pm.reports.get(f) for f in flow}} if flow else {}),
         "warnings": warnings,
         "seconds": round(time.perf_counter() - t0, 3),

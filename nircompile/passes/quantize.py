@@ -410,7 +410,7 @@ class Quantize:
             vth = vth[:1]
         bmant, bexp = quantize_bias(unit * S * bias, w)
         dv, averaged = _dv(lif.beta, shape, w.decay_one)
-        if readout:
+        if readout and not getattr(lif, "leaky", False):
             dv, averaged = 0, False  # an integrator: v keeps (4096 - 0) / 4096
         if averaged:
             self.warnings.append(f"{n}: beta varies within a channel; the target has one dv "

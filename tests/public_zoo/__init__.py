@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from . import (lava_dl, sinabs_examples, snntorch_neurons, snntorch_tutorials,
-               spikingjelly_models, tet_vgg)
+               spikingjelly_models, tet_vgg, torch_coverage)
 
 
 @dataclass(frozen=True)
@@ -22,6 +22,7 @@ class ZooCase:
     input_shape: tuple
     gain: float = 3.0
     timesteps: int = 4
+    loop: bool = False     # the forward loops over `timesteps` steps (snnTorch tutorial form)
 
 
 CASES: list[ZooCase] = [
@@ -76,4 +77,40 @@ CASES: list[ZooCase] = [
             "neuromorphs/NIR paper/03_rnn/export_snntorch.py", (12,), 4.0, 6),
     ZooCase("nir-paper-scnn", snntorch_neurons.NIRPaperSCNN,
             "neuromorphs/NIR paper/02_cnn/mnist_sinabs_to_nir.py", (2, 34, 34), 4.0, 6),
+    ZooCase("snntorch-tutorial5-loop", torch_coverage.Tutorial5Loop,
+            "jeshraghian/snntorch docs/tutorials/tutorial_5.rst", (64,), 4.0,
+            torch_coverage.NUM_STEPS, loop=True),
+    ZooCase("snntorch-lapicque-doc", torch_coverage.LapicqueDocNet,
+            "jeshraghian/snntorch snntorch/_neurons/lapicque.py", (32,), 4.0,
+            torch_coverage.NUM_STEPS, loop=True),
+    ZooCase("snntorch-synaptic-loop", torch_coverage.SynapticLoop,
+            "jeshraghian/snntorch snntorch/_neurons/synaptic.py", (32,), 4.0,
+            torch_coverage.NUM_STEPS, loop=True),
+    ZooCase("snntorch-alpha-doc", torch_coverage.AlphaDocNet,
+            "jeshraghian/snntorch snntorch/_neurons/alpha.py", (32,), 4.0, 6),
+    ZooCase("s2net-conv1d-bn1d-loop", torch_coverage.SHDConv1dBN,
+            "romainzimmer/s2net models.py", (16, 16), 4.0, torch_coverage.NUM_STEPS,
+            loop=True),
+    ZooCase("snn-delays-mlp-bn1d-readout", torch_coverage.DelaysMLPReadout,
+            "Thvnvtos/SNN-delays snn.py", (64,), 4.0, 6),
+    ZooCase("snntorch-graded-spikes-csnn", torch_coverage.GradedSpikesCSNN,
+            "jeshraghian/snntorch snntorch/_neurons/neurons.py", (2, 8, 8), 4.0),
+    ZooCase("ems-yolo-upsample-concat-neck", torch_coverage.EMSYoloNeck,
+            "BICLab/EMS-YOLO models/resnet34.yaml", (2, 16, 16), 4.0),
+    ZooCase("spike-deeplab-dilated", torch_coverage.SpikeDeepLab,
+            "jjd1123/snntorch-implement4spike-deeplab models/snn-deeplab.py", (2, 16, 16), 4.0),
+    ZooCase("snntorch-quickstart-spk-mem", torch_coverage.QuickstartPair,
+            "jeshraghian/snntorch docs/quickstart.rst", (1, 8, 8), 4.0),
+    ZooCase("snntorch-synaptic-immediate-zero", torch_coverage.ImmediateZeroSynaptic,
+            "jeshraghian/snntorch snntorch/_neurons/synaptic.py", (32,), 4.0, 6),
+    ZooCase("spike-fcn-upsample-skip", torch_coverage.UNetDecoderSNN,
+            "jjd1123/snntorch-implement4spike-deeplab models/snn-fcn.py", (2, 16, 16), 4.0),
+]
+
+#: architectures the compiler must refuse, each with the text its one-line reason must
+#: contain (the first non-linear operation): refused correctly is their expected result
+REFUSALS: list[tuple[ZooCase, str]] = [
+    (ZooCase("spikformer-ssa-block", torch_coverage.SpikformerSSA,
+             "fangwei123456/spikingjelly docs/source/tutorials/en/spikformer.rst", (32,), 4.0),
+     "product"),
 ]

@@ -30,13 +30,13 @@ def scale_weights(model: nn.Module, gain: float, seed: int) -> nn.Module:
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for m in model.modules():
-            if isinstance(m, (nn.Conv2d, nn.Linear)):
+            if isinstance(m, (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
                 fan_in = m.weight[0].numel()
                 bound = gain / fan_in ** 0.5
                 m.weight.copy_((torch.rand(m.weight.shape, generator=g) * 2 - 1) * bound)
                 if m.bias is not None:
                     m.bias.copy_((torch.rand(m.bias.shape, generator=g) * 2 - 1) * 0.1)
-            elif isinstance(m, nn.BatchNorm2d):
+            elif isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
                 c = m.num_features
                 m.running_mean.copy_(torch.rand(c, generator=g) * 0.2 - 0.1)
                 m.running_var.copy_(torch.rand(c, generator=g) * 0.5 + 0.75)
@@ -65,7 +65,8 @@ def tune_rates(model: nn.Module, x, timesteps: int, target: float = 0.15,
     so the architecture and the signs of the random weights are kept."""
     pairs, last = [], None
     for m in model.modules():
-        if isinstance(m, (nn.Conv2d, nn.Linear)) and m.weight.requires_grad:
+        if isinstance(m, (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d, nn.Linear)) and \
+                m.weight.requires_grad:
             last = m
         elif isinstance(m, snn.SpikingNeuron) and last is not None:
             pairs.append((m, last))

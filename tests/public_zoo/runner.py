@@ -39,16 +39,33 @@ def build(case: ZooCase, seed: int = 0):
     return tune_rates(model, x, case.timesteps), x
 
 
-def snntorch_outputs(model, x: np.ndarray, timesteps: int) -> list[np.ndarray]:
-    """The module's own forward, ``timesteps`` times from reset: ``[T, B, ...]``."""
+def snntorch_outputs(model, x: np.ndarray, timesteps: int, loop: bool = False
+                     ) -> list[np.ndarray]:
+    """The module's own forward, ``timesteps`` times from reset: one ``[T, B, ...]`` array
+    per output. ``loop``: the forward itself loops over the ``timesteps`` steps and returns
+    the stacked steps (snnTorch's tutorial form), so it is called once."""
     reset_neurons(model)
-    outs = []
     with torch.no_grad():
         xt = torch.as_tensor(x)
-        for _ in range(timesteps):
-            outs.append(model(xt).numpy().copy())
+        if loop:
+            out = model(xt)
+            outs = [o.numpy().copy() for o in (out if isinstance(out, tuple) else (out,))]
+        else:
+            steps = []
+            for _ in range(timesteps):
+                out = model(xt)
+                steps.append([o.numpy().copy() for o in (
+                    out if isinstance(out, tuple) else (out,))])
+            outs = [np.stack([s[k] for s in steps]) for k in range(len(steps[0]))]
     reset_neurons(model)
-    return np.stack(outs)
+    return outs
+
+
+def _same_outputs(got: list[np.ndarray], ref: list[np.ndarray]) -> bool:
+    """Every output equal bit for bit (a 1-d signal's ``(C, 1, L)`` is the model's
+    ``(C, L)``: the same values, compared in the model's shape)."""
+    return len(got) == len(ref) and all(
+        g.size == r.size and np.array_equal(g.reshape(r.shape), r) for g, r in zip(got, ref))
 
 
 def run_case(case: ZooCase, targets=TARGETS) -> dict[str, tuple[bool, str]]:
@@ -59,9 +76,9 @@ def run_case(case: ZooCase, targets=TARGETS) -> dict[str, tuple[bool, str]]:
         g = trace(model, case.input_shape)
     except UserError as exc:
         return {t: (False, f"trace: {_line(exc)}") for t in targets}
-    ref = snntorch_outputs(model, x, T)
-    got = list(run_float(g, x, T).outputs.values())[0]
-    same = got.shape == ref.shape and np.array_equal(got, ref)
+    ref = snntorch_outputs(model, x, T, case.loop)
+    got = list(run_float(g, x, T).outputs.values())
+    same = _same_outputs(got, ref)
     res["float"] = (same, "bit-exact vs snnTorch" if same else "differs from snnTorch")
     try:
         comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
@@ -143,7 +160,7 @@ def _nir(graph, x, T):
     try:
         g = nir_float_graph(graph)
         back = nir_to_graph(graph_to_nir(g, T))
-    except (UserError, ValueError, KeyError, TypeError) as exc:
+    except (UserError, ValueError, KeyError, TypeError, RuntimeError) as exc:
         return (False, f"{type(exc).__name__}: {_line(exc)}")
     a, b = run_float(g, x, T), run_float(back, x, T)
     common = [n for n in a.spikes if n in b.spikes]

@@ -1,0 +1,338 @@
+"""Composition of the linear nodes that have no synapse form of their own.
+
+Between two neuron populations any composition of linear maps is one linear map; these
+passes merge :class:`~nircompile.ir.Scale` and :class:`~nircompile.ir.Upsample` into the
+synapse groups next to them, keeping the structured form (conv, transposed conv, dense):
+
+* ``fold-scale`` — ``syn -> Scale(c)`` (c per output channel) multiplies the synapse's
+  weight and bias by ``c`` (also through a sum of synapses, and a pool becomes a depthwise
+  convolution with taps ``tap * c``); ``spikes -> Scale(c) -> syn`` (snnTorch's
+  ``graded_spikes_factor``) multiplies the consumer's weight along its input channels (a
+  pool becomes a depthwise convolution). A factor that varies within a channel, or a
+  scaled tensor feeding anything else, is refused naming the node.
+* ``lower-reset-none`` — a LIF with ``reset="none"`` whose only consumers are membrane
+  outputs (the leaky-integrator readout returning ``mem``) becomes a
+  :class:`~nircompile.ir.LeakyReadout` (it never spikes, so it never resets: the same
+  membrane). A reset-free LIF whose spikes are read is refused: the target's neuron always
+  resets after a spike.
+* ``compose-upsample`` — ``Upsample(s) -> Conv2d`` (stride 1, dilation 1, padding
+  ``p <= k - 1``) is one transposed convolution with stride ``s``, kernel ``k + s - 1``,
+  padding ``k - 1 - p``: ``W'[t] = sum_{m = p - d}^{p - d + s - 1} W[m]``, ``d = t - (k -
+  1 - p)``, per axis; a conv with stride ``s`` after it is a stride-1 conv with the taps of
+  each ``s``-block summed; ``Upsample -> Flatten -> Linear`` sums the Linear's weights over
+  each copied block. Every composition is checked on a random float64 input before it is
+  applied (equal to float32 rounding of the composite weights); one that does not reproduce the two-step map is refused naming the layers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from nircompile.errors import UserError
+from nircompile.ir import (LIF, Add, Conv2d, ConvTranspose2d, Flatten, Graph, LeakyReadout,
+                           Linear, MembraneOutput, Scale, SumPool2d, Upsample)
+
+from .fold import _out_channels_of
+
+_WEIGHTED = (Conv2d, ConvTranspose2d, Linear)
+
+
+def _per_channel(value, shape, where: str) -> np.ndarray:
+    """``value`` broadcast to ``shape`` as one factor per channel (axis 0), float64."""
+    full = np.broadcast_to(np.asarray(value, np.float64), shape).reshape(shape[0], -1)
+    if not np.all(full == full[:, :1]):
+        raise UserError(f"{where}: the constant factor varies within a channel; only a scalar "
+                        "or a per-channel factor folds into a synapse group")
+    return full[:, 0].copy()
+
+
+def _pool_as_conv(pool: SumPool2d, taps: np.ndarray) -> Conv2d:
+    """Depthwise convolution equal to ``pool`` with per-channel tap weights ``taps``."""
+    kh, kw = pool.kernel_size
+    c = len(taps)
+    w = np.broadcast_to(np.asarray(taps, np.float64).reshape(c, 1, 1, 1), (c, 1, kh, kw))
+    return Conv2d(weight=np.ascontiguousarray(w, np.float32), stride=pool.stride,
+                  padding=pool.padding, groups=c)
+
+
+def _in_channel_factor(node, v: np.ndarray, in_shape) -> object:
+    """``node`` reading ``x * v`` (``v`` per input channel, or per feature of a flat input)
+    as ``node'`` reading ``x``; None when no form is known."""
+    if isinstance(node, Linear):
+        full = np.broadcast_to(v.reshape((-1,) + (1,) * (len(in_shape) - 1)), in_shape)
+        node.weight = (node.weight.astype(np.float64) * full.reshape(1, -1)).astype(np.float32)
+        return node
+    if isinstance(node, Conv2d):
+        G = node.groups
+        co, cig = node.weight.shape[:2]
+        idx = (np.arange(co)[:, None] // (co // G)) * cig + np.arange(cig)[None, :]
+        node.weight = (node.weight.astype(np.float64)
+                       * v[idx][:, :, None, None]).astype(np.float32)
+        return node
+    if isinstance(node, ConvTranspose2d):
+        node.weight = (node.weight.astype(np.float64)
+                       * v.reshape(-1, 1, 1, 1)).astype(np.float32)
+        return node
+    if isinstance(node, SumPool2d):
+        return _pool_as_conv(node, node.tap() * v)
+    return None
+
+
+class FoldScale:
+    """Constant factors into the neighbouring synapse groups (module docstring)."""
+
+    name = "fold-scale"
+
+    def __init__(self):
+        self.report = {}
+
+    def __call__(self, graph: Graph):
+        done = []
+        while True:
+            todo = [m for m in graph.topo_order() if isinstance(graph.node(m), Scale)]
+            if not todo:
+                break
+            n = todo[0]
+            shapes = graph.infer_shapes()
+            (src,) = graph.inputs(n)
+            v = _per_channel(graph.node(n).value, shapes[n], n)
+            if isinstance(graph.node(src), SumPool2d) and graph.consumers(src) == [n]:
+                # pool(x) * c = pool(x * c) per channel: the factor goes on to the pool's
+                # consumers, so the pool keeps its form (and composes with a conv later)
+                try:
+                    self._into_consumers(graph, n, src, v, shapes, keep_pools=True)
+                except UserError:
+                    self._into_source(graph, n, src, v)
+            elif not self._into_source(graph, n, src, v):
+                self._into_consumers(graph, n, src, v, shapes)
+            graph.redirect(n, src)
+            graph.remove(n)
+            done.append(n)
+        self.report = {"folded": done}
+        return graph, bool(done)
+
+    def _into_source(self, graph: Graph, n: str, src: str, v) -> bool:
+        node = graph.node(src)
+        if graph.consumers(src) != [n]:
+            return False
+        if isinstance(node, _WEIGHTED):
+            scale = _out_channels_of(node, len(v))
+            node.weight = scale(node.weight.astype(np.float64), v).astype(np.float32)
+            if node.bias is not None:
+                node.bias = (node.bias.astype(np.float64) * v).astype(np.float32)
+            return True
+        if isinstance(node, SumPool2d):
+            graph.g.nodes[src]["node"] = _pool_as_conv(node, node.tap() * v)
+            return True
+        if isinstance(node, Add) and all(
+                graph.consumers(b) == [src] and isinstance(graph.node(b), _WEIGHTED + (SumPool2d,))
+                for b in graph.inputs(src)) and len(set(graph.inputs(src))) == len(
+                    graph.inputs(src)):
+            for b in graph.inputs(src):
+                self._into_source(graph, src, b, v)
+            return True
+        return False
+
+    @staticmethod
+    def _into_consumers(graph: Graph, n: str, src: str, v, shapes,
+                        keep_pools: bool = False) -> None:
+        cons = graph.consumers(n)
+        if keep_pools and not all(isinstance(graph.node(d), _WEIGHTED) or (
+                isinstance(graph.node(d), Flatten)) for d in cons):
+            raise UserError(f"{n}: the factor cannot pass the pool {src}")
+        for d in cons:
+            node = graph.node(d)
+            if isinstance(node, SumPool2d) and graph.inputs(d) == [n] and len(cons) == 1:
+                # pool(x * c) = pool(x) * c per channel: move the factor past the pool
+                after = graph.unique_name(f"{n}.after")
+                c = len(v)
+                graph.add(after, Scale(value=v.reshape(c, 1, 1).astype(np.float32)), [d])
+                for e in [e for e in graph.consumers(d) if e != after]:
+                    graph.replace_input(e, d, after)
+                continue
+            targets = [(d, node, shapes[n])]
+            if isinstance(node, Flatten):
+                targets = [(lin, graph.node(lin), shapes[d]) for lin in graph.consumers(d)]
+                if not all(isinstance(t[1], Linear) for t in targets):
+                    targets = []
+            if not targets:
+                raise UserError(f"{n} (a constant factor on {src}) is flattened into "
+                                f"{graph.consumers(d)}; only a Linear may read it")
+            for name, t, in_shape in targets:
+                if len(graph.inputs(name)) != 1 or (
+                        not isinstance(node, Flatten) and graph.consumers(n).count(d) != 1):
+                    raise UserError(f"{n}: the scaled tensor feeds {name} twice")
+                new = _in_channel_factor(t, v, in_shape)
+                if new is None:
+                    raise UserError(
+                        f"{n} (a constant factor, e.g. graded_spikes_factor, on {src}) feeds "
+                        f"{name} ({t.op}); it folds only into a Conv2d, ConvTranspose2d, "
+                        "Linear or pool reading it, or into the synapse that computes its "
+                        "input; the chip's outputs are binary spikes or membranes")
+                graph.g.nodes[name]["node"] = new
+
+
+class LowerResetNone:
+    """Reset-free LIFs read only as membranes become leaky readouts (module docstring)."""
+
+    name = "lower-reset-none"
+
+    def __init__(self):
+        self.report = {}
+
+    def __call__(self, graph: Graph):
+        made = []
+        for n in graph.lif_names():
+            lif = graph.node(n)
+            if type(lif) is not LIF or lif.reset != "none":
+                continue
+            readers = [c for c in graph.consumers(n)
+                       if not isinstance(graph.node(c), MembraneOutput)]
+            if readers or lif.alpha is not None or lif.recurrent is not None:
+                why = (f"its spikes are read by {readers[0]} ({graph.node(readers[0]).op})"
+                       if readers else "it has a synaptic current or a recurrent synapse")
+                raise UserError(
+                    f"{n}: reset_mechanism='none' and {why}; the target's neuron always "
+                    "resets after a spike, so only a reset-free Leaky whose membrane alone is "
+                    "returned (a leaky-integrator readout: return mem) deploys exactly")
+            graph.g.nodes[n]["node"] = LeakyReadout(beta=lif.beta, bias=lif.bias)
+            made.append(n)
+        self.report = {"readouts": made}
+        return graph, bool(made)
+
+
+def _ranges(k: int, s: int, p: int):
+    """Transposed-conv taps of one axis: for each tap ``t`` the conv taps ``m`` it sums."""
+    kk, pt = k + s - 1, k - 1 - p
+    out = []
+    for t in range(kk):
+        d = t - pt
+        out.append([m for m in range(p - d, p - d + s) if 0 <= m < k])
+    return out, kk, pt
+
+
+def _upsample_conv_transpose(conv: Conv2d, scale) -> ConvTranspose2d | None:
+    """``conv(upsample(x, scale))`` (stride 1, dilation 1) as one transposed conv."""
+    if conv.stride != (1, 1) or conv.dilation != (1, 1):
+        return None
+    kh, kw = conv.weight.shape[2:]
+    if conv.padding[0] > kh - 1 or conv.padding[1] > kw - 1:
+        return None
+    rh, KH, ph = _ranges(kh, scale[0], conv.padding[0])
+    rw, KW, pw = _ranges(kw, scale[1], conv.padding[1])
+    w = conv.weight.astype(np.float64)
+    co, cig = w.shape[:2]
+    comp = np.zeros((co, cig, KH, KW))
+    for a, ms in enumerate(rh):
+        for b, ns in enumerate(rw):
+            if ms and ns:
+                comp[:, :, a, b] = w[:, :, ms][:, :, :, ns].sum(axis=(2, 3))
+    G = conv.groups
+    cog = co // G
+    # conv layout [Co, Ci/G] -> transposed layout [Ci, Co/G], per group
+    wt = comp.reshape(G, cog, cig, KH, KW).transpose(0, 2, 1, 3, 4).reshape(G * cig, cog, KH, KW)
+    return ConvTranspose2d(weight=wt.astype(np.float32), bias=conv.bias, stride=scale,
+                           padding=(ph, pw), groups=G)
+
+
+def _upsample_strided_conv(conv: Conv2d, scale) -> Conv2d | None:
+    """``conv(upsample(x, s))`` with conv stride ``s`` (dilation 1) as a stride-1 conv."""
+    if tuple(conv.stride) != tuple(scale) or conv.dilation != (1, 1):
+        return None
+    axes = []
+    for a, k in enumerate(conv.weight.shape[2:]):
+        s, p = scale[a], conv.padding[a]
+        deltas = [(m - p) // s for m in range(k)]
+        lo = min(deltas)
+        axes.append((deltas, lo, max(deltas) - lo + 1))
+    (dh, loh, KH), (dw, low, KW) = axes
+    w = conv.weight.astype(np.float64)
+    comp = np.zeros(w.shape[:2] + (KH, KW))
+    for m, a in enumerate(dh):
+        for n, b in enumerate(dw):
+            comp[:, :, a - loh, b - low] += w[:, :, m, n]
+    return Conv2d(weight=comp.astype(np.float32), bias=conv.bias, padding=(-loh, -low),
+                  groups=conv.groups)
+
+
+def _apply(node, x: torch.Tensor) -> torch.Tensor:
+    """``node`` (Conv2d or ConvTranspose2d) on ``x`` in float64."""
+    w = torch.as_tensor(node.weight.astype(np.float64))
+    b = None if node.bias is None else torch.as_tensor(node.bias.astype(np.float64))
+    if isinstance(node, ConvTranspose2d):
+        return F.conv_transpose2d(x, w, b, node.stride, node.padding, node.output_padding,
+                                  node.groups, node.dilation)
+    return F.conv2d(x, w, b, node.stride, node.padding, node.dilation, node.groups)
+
+
+def _same(up: Upsample, conv, comp, in_shape) -> bool:
+    """Whether ``comp(x) == conv(upsample(x))`` on a random float64 input of ``in_shape``."""
+    x = torch.as_tensor(np.random.default_rng(0).standard_normal((2,) + tuple(in_shape)))
+    a = _apply(conv, F.interpolate(x, scale_factor=up.scale, mode="nearest"))
+    b = _apply(comp, x)
+    # the composite's weights are float32 sums of float32 weights: equal to float32 rounding
+    tol = 1e-5 * float(a.abs().max()) if a.numel() else 0.0
+    return a.shape == b.shape and bool(torch.allclose(a, b, rtol=0.0, atol=max(tol, 1e-12)))
+
+
+class ComposeUpsample:
+    """Nearest upsampling composed into the synapse that reads it (module docstring)."""
+
+    name = "compose-upsample"
+
+    def __init__(self):
+        self.report = {}
+
+    def __call__(self, graph: Graph):
+        done = []
+        for u in graph.of_type(Upsample):
+            shapes = graph.infer_shapes()
+            (src,) = graph.inputs(u)
+            up = graph.node(u)
+            for d in list(graph.consumers(u)):
+                node = graph.node(d)
+                comp = None
+                if type(node) is Conv2d and graph.inputs(d) == [u]:
+                    for make in (_upsample_conv_transpose, _upsample_strided_conv):
+                        cand = make(node, up.scale)
+                        if cand is not None and _same(up, node, cand, shapes[src]):
+                            comp = cand
+                            break
+                    if comp is not None:
+                        graph.g.nodes[d]["node"] = comp
+                        graph.replace_input(d, u, src)
+                        done.append(f"{u}+{d}")
+                        continue
+                elif isinstance(node, Flatten):
+                    self._into_linear(graph, u, d, shapes)
+                    done.append(f"{u}+{d}")
+                    continue
+                raise UserError(
+                    f"{u} (nearest upsampling x{up.scale}) feeds {d} ({node.op}) with no "
+                    "structured composite form (supported: a Conv2d of stride 1 with padding "
+                    "below its kernel size, a Conv2d of stride equal to the factor, a Flatten "
+                    "into a Linear; a channel concatenation in between is split first)")
+            if not graph.consumers(u):
+                graph.remove(u)
+        self.report = {"composed": done}
+        return graph, bool(done)
+
+    @staticmethod
+    def _into_linear(graph: Graph, u: str, flat: str, shapes) -> None:
+        (src,) = graph.inputs(u)
+        c, h, w = shapes[src]
+        sh, sw = graph.node(u).scale
+        for lin in graph.consumers(flat):
+            ln = graph.node(lin)
+            if not isinstance(ln, Linear):
+                raise UserError(f"{u} (nearest upsampling) is flattened into {lin} ({ln.op}); "
+                                "only a Linear may read it")
+            wt = ln.weight.astype(np.float64).reshape(-1, c, h, sh, w, sw).sum(axis=(3, 5))
+            ln.weight = wt.reshape(ln.weight.shape[0], -1).astype(np.float32)
+        fl = graph.unique_name(f"{flat}.src")
+        graph.add(fl, Flatten(), [src])
+        for lin in graph.consumers(flat):
+            graph.replace_input(lin, flat, fl)
+        graph.remove(flat)
