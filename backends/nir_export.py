@@ -411,7 +411,8 @@ def nir_float_graph(graph: Graph) -> Graph:
         g, _ = FoldBatchNorm()(g)
     g, _ = LowerMaxPool()(g)
     g, _ = FoldPoolIntoLinear(only_adaptive=True)(g)
-    return g
+    from nircompile.passes.compose_linear import exact_linear_forms
+    return exact_linear_forms(g)
 
 
 def run(ctx) -> int:

@@ -282,7 +282,8 @@ class ComposeUpsample:
 
     name = "compose-upsample"
 
-    def __init__(self):
+    def __init__(self, strict: bool = True):
+        self.strict = strict  # False: leave what has no composite form (NIR export)
         self.report = {}
 
     def __call__(self, graph: Graph):
@@ -308,6 +309,8 @@ class ComposeUpsample:
                 elif isinstance(node, Flatten):
                     self._into_linear(graph, u, d, shapes)
                     done.append(f"{u}+{d}")
+                    continue
+                if not self.strict:
                     continue
                 raise UserError(
                     f"{u} (nearest upsampling x{up.scale}) feeds {d} ({node.op}) with no "
@@ -336,3 +339,14 @@ class ComposeUpsample:
         for lin in graph.consumers(flat):
             graph.replace_input(lin, flat, fl)
         graph.remove(flat)
+
+
+def exact_linear_forms(graph: Graph) -> Graph:
+    """``graph`` with constant factors folded and nearest upsampling composed where a
+    composite synapse exists (exact; what is left keeps its node), for exporters that
+    read the float graph (NIR)."""
+    if graph.of_type(Scale):
+        graph, _ = FoldScale()(graph)
+    if graph.of_type(Upsample):
+        graph, _ = ComposeUpsample(strict=False)(graph)
+    return graph
