@@ -15,9 +15,13 @@ with ``output=True`` (``spk, mem = lif(x)``; returning ``mem`` gives a
 :class:`MembraneOutput`); ``torch.cat`` on channels, ``+`` / ``torch.add`` (of tensors, or of
 a Python number: :class:`AddConstant`), ``torch.flatten``, and the functional forms
 ``F.conv2d``, ``F.linear``, ``F.avg_pool2d``, ``F.max_pool2d``, ``F.adaptive_avg_pool2d``,
-``F.dropout``. A forward that loops over time or passes neuron state is refused with one
-message showing the one-step form. Everything else is collected and reported in one
-:class:`UnsupportedModel` (at most :data:`MAX_LISTED` problems listed, then a count).
+``F.dropout``; and the layers of :mod:`.snntorch_ops` (1-d convolutions, pools and
+BatchNorm1d on ``(C, 1, L)``, nearest upsampling, constant factors and graded spikes,
+``snn.Lapicque``, ``reset_mechanism="none"``). A forward in the tutorials' form, looping
+over ``num_steps`` and passing ``mem`` back, is reduced to its repeated step
+(:mod:`.snntorch_loop`). Everything else is collected and reported in one
+:class:`UnsupportedModel` (at most :data:`MAX_LISTED` problems listed, then a count; the
+operations that are not linear first).
 """
 
 from __future__ import annotations
@@ -116,8 +120,7 @@ def _lif_from(m, path: str, problems: list[str]) -> LIF:
                 else _IR_RESET.get((kind == "Leaky", reset), "subtract"))
     lif = LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
               reset=ir_reset, alpha=alpha, reset_delay=reset_delay)
-    if immediate_zero:
-        IMMEDIATE_ZERO.add(id(lif))
+    lif.__dict__["immediate_zero"] = immediate_zero  # not a field: the frontend's own note
     if kind in ("RLeaky", "RSynaptic"):
         rec = m.recurrent
         if isinstance(rec, nn.Linear):
@@ -129,11 +132,6 @@ def _lif_from(m, path: str, problems: list[str]) -> LIF:
         else:   # RecurrentOneToOne: x * V; resolved to a diagonal synapse once shapes are known
             lif.recurrent = _OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
     return lif
-
-
-#: ids of LIF nodes made from a reset_delay=False zero reset: snnTorch returns their membrane
-#: after the reset (0 at a spike), the IR's membrane is the one before it
-IMMEDIATE_ZERO: set[int] = set()
 
 
 @dataclass
@@ -319,8 +317,10 @@ class _Translator:
         if ir[0] in ("upsample", "upsample_size"):
             f = ir[1]
             if ir[0] == "upsample_size":
-                size = f if isinstance(f, (tuple, list)) else (f,) * (len(shp) - 1)
-                spatial = shp[1:] if len(size) == 2 or shp[1] != 1 else shp[2:]
+                signal = len(shp) == 3 and shp[1] == 1
+                size = tuple(f) if isinstance(f, (tuple, list)) else (
+                    (f,) if signal else (f, f))
+                spatial = shp[2:] if len(size) == 1 else shp[1:]
                 if len(size) != len(spatial) or any(int(a) % int(b) for a, b in zip(size,
                                                                                   spatial)):
                     self._fail(f"{where}: nearest upsampling of {shp} to size {tuple(size)} "
@@ -473,6 +473,10 @@ class _Translator:
             if isinstance(ir, LIF):
                 factor = np.asarray(_np(torch.as_tensor(getattr(mod, "graded_spikes_factor",
                                                                 1.0))), np.float32)
+                if np.any(factor != 1) and ir.recurrent is not None:
+                    self._fail(f"{path}: graded_spikes_factor != 1 on a recurrent neuron (its "
+                               "recurrence reads the graded spikes; the chip's reads binary "
+                               "ones)")
                 if np.any(factor != 1):
                     spk = g.add(self._name(f"{path}.graded"), Scale(
                         value=factor.reshape(()) if factor.size == 1 else factor), [name])
@@ -687,7 +691,7 @@ class _Translator:
                 self._fail(f"{mem.lif}: its synaptic current syn is returned; the chip returns "
                            "spikes and membranes only (return spk and mem)")
             if isinstance(mem, _MemRef):  # the membrane-potential variant of an output
-                if id(self.graph.node(mem.lif)) in IMMEDIATE_ZERO:
+                if self.graph.node(mem.lif).__dict__.get("immediate_zero"):
                     self._fail(f"{mem.lif}: returns its membrane after an immediate zero reset "
                                "(reset_delay=False), which the chip does not keep; return the "
                                "spikes, or use reset_delay=True")

@@ -103,13 +103,19 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
             epilogue.add(v)
         elif steps:
             step_of[v] = steps.pop()
-    # nodes without one (fc1(x), x[step]): the earliest step that reads them
+    # nodes without one (fc1(x), x[step]): the step that reads them, or, when read by
+    # several steps (computed once before the loop), step-invariant
+    invariant: set[fx.Node] = set()
     for v in reversed(nodes):
         if v in step_of or v in epilogue or v.op in ("placeholder", "output"):
             continue
-        users = [step_of[u] for u in v.users if u in step_of]
-        if users:
-            step_of[v] = min(users)
+        users = {step_of[u] for u in v.users if u in step_of}
+        if any(u in invariant for u in v.users):
+            users.add(-1)
+        if len(users) > 1 or users == {-1}:
+            invariant.add(v)
+        elif users:
+            step_of[v] = users.pop()
         elif any(u in epilogue for u in v.users):
             epilogue.add(v)
     per_step: list[list[fx.Node]] = [[] for _ in range(K)]
@@ -118,7 +124,7 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
             per_step[step_of[v]].append(v)
     time_major = _check_steps(per_step, calls, n, root, placeholders, path)
     return _build(gm, root, per_step, calls[:n], epilogue, nodes, K, time_major,
-                  placeholders, path), {"steps": K, "time_major": time_major}
+                  placeholders, invariant), {"steps": K, "time_major": time_major}
 
 
 def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
@@ -151,6 +157,9 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
                     time_major = True
                     continue
                 if isinstance(x0, fx.Node):
+                    if (x0.op == "get_attr" and isinstance(xk, fx.Node) and xk.op == "get_attr"
+                            and x0.target == xk.target):
+                        continue  # the same parameter, read again in each step
                     if corr.get(x0, x0) is not xk:
                         raise LoopError(f"the forward loops over time but {ak.name} of step "
                                         f"{k} reads {xk} where step 0 reads {x0}: a value "
@@ -187,14 +196,18 @@ def _check_state(ak, xk, calls, n, k, pos, root, path):
                         f"{pos}); pass back what it returned")
 
 
-def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placeholders, path):
+def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placeholders,
+           invariant):
     step0 = per_step[0]
     g = fx.Graph()
     env: dict[fx.Node, fx.Node] = {}
     for p in placeholders:
         env[p] = g.node_copy(p, lambda a: env[a])
     for v in nodes:
-        if v.op == "get_attr" and any(u in step0 and not (u in neurons) for u in v.users):
+        if v.op == "get_attr" and any((u in step0 or u in invariant) and u not in neurons
+                                      for u in v.users):
+            env[v] = g.node_copy(v, lambda a: env[a])
+        elif v in invariant:
             env[v] = g.node_copy(v, lambda a: env[a])
     for v in step0:
         if v in neurons:

@@ -190,7 +190,7 @@ def test_reshapes_dropouts_and_output_tuples_trace():
     assert ops.count("Flatten") == 1 and "Dropout2d" not in ops
 
 
-def test_time_loop_forward_is_refused_with_the_one_step_form():
+def test_time_loop_forward_is_traced_as_its_repeated_step():
     class Loop(nn.Module):
         def __init__(self):
             super().__init__()
@@ -203,10 +203,9 @@ def test_time_loop_forward_is_refused_with_the_one_step_form():
                 spk, mem = self.lif1(self.fc1(x), mem)
                 out.append(spk)
             return torch.stack(out)
-    with pytest.raises(UnsupportedModel) as e:
-        trace(Loop(), (4,))
-    msg = str(e.value)
-    assert "def step(self, x)" in msg and "init_hidden=True" in msg and len(msg) < 500
+    g = trace(Loop(), (4,))
+    assert g.meta["time_loop"]["steps"] == 25
+    assert [g.node(n).op for n in g.topo_order()] == ["Input", "Linear", "LIF", "Output"]
 
 
 def test_error_lists_at_most_ten_items():

@@ -77,6 +77,32 @@ def test_tutorial_loop_is_one_step_and_bit_exact():
     assert all(np.array_equal(a, b) for a, b in zip(got, ref))
 
 
+def test_loop_with_a_current_computed_once_before_it():
+    class Hoisted(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.fc1, self.lif1 = nn.Linear(12, 10), snn.Leaky(beta=0.9)
+            self.w2 = nn.Parameter(torch.rand(4, 10))
+            self.lif2 = snn.Leaky(beta=0.8)
+
+        def forward(self, x):
+            cur1 = self.fc1(x)                 # the same current every step
+            mem1, mem2 = self.lif1.init_leaky(), self.lif2.init_leaky()
+            rec = []
+            for _ in range(T):
+                spk1, mem1 = self.lif1(cur1, mem1)
+                spk2, mem2 = self.lif2(nn.functional.linear(spk1, self.w2), mem2)
+                rec.append(spk2)
+            return torch.stack(rec)
+    m = _gain(Hoisted())
+    x = _x((12,))
+    g = trace(m, (12,))
+    with torch.no_grad():
+        ref = m(torch.as_tensor(x)).numpy()
+    assert ref.sum() > 0
+    assert np.array_equal(list(run_float(g, x, T).outputs.values())[0], ref)
+
+
 def test_time_major_loop_reads_one_frame_per_step():
     m = _gain(_Loop(time_major=True))
     x = _x((12,))
