@@ -291,6 +291,12 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
                  else (default_input(shape), DEFAULT_INPUT_SOURCE))
     calib = options.calib if calib is None else calib
     cal = frames_from(calib, shape, "calibration")[0] if calib is not None else None
+    (inp,) = loaded.graph.input_names()
+    gshape = tuple(loaded.graph.node(inp).shape)
+    if gshape != shape:  # a 1-d signal (C, L) is the graph's (C, 1, L): the same values
+        from nircompile.executor import frames_view
+        xs = frames_view(xs, gshape)
+        cal = None if cal is None else frames_view(cal, gshape)
     tmp = None
     if options.outdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="nircompile-")
