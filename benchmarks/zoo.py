@@ -17,8 +17,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from public_zoo import CASES  # noqa: E402
-from public_zoo.runner import TARGETS, approximation_parity, run_case  # noqa: E402
+from public_zoo import CASES, REFUSALS  # noqa: E402
+from public_zoo.runner import TARGETS, approximation_parity, refusal_line, run_case  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
@@ -52,6 +52,12 @@ def main() -> None:
               f"agreement with the original float model {p['float_agreement']:.3f} (float), "
               f"{p['sim_agreement']:.3f} (loihi2-sim) over {len(p['populations'])} "
               "populations")
+    for c, words in REFUSALS:
+        if a.only and c.name not in a.only:
+            continue
+        line = refusal_line(c)
+        verdict = "refused as required" if line and words in line else "NOT refused as required"
+        print(f"{c.name} ({c.source}): {verdict}: {line or 'compiled'}")
     print(f"zoo: {passed}/{len(cases)} cases through every target")
 
 

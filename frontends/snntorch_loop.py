@@ -67,6 +67,9 @@ def _is_zero_state(root, a) -> bool:
     if isinstance(a, fx.Node) and a.op == "get_attr":
         t = operator.attrgetter(str(a.target))(root)
         return isinstance(t, torch.Tensor) and (t.numel() == 0 or not bool(t.any()))
+    if isinstance(a, fx.Node) and a.op == "call_function" and a.target in (
+            torch.zeros, torch.zeros_like):
+        return True   # mem = torch.zeros(...) before the loop
     return False
 
 

@@ -202,6 +202,23 @@ def test_fold_scale_into_the_synapse_before_and_the_synapses_after():
     assert a.spikes["n3"].sum() > 0
 
 
+def test_graded_spikes_of_an_image_into_a_flatten_linear():
+    per_c = np.asarray([0.5, 2.0], np.float32).reshape(2, 1, 1)
+    g = Graph()
+    g.add("input", Input(shape=(2, 3, 3)))
+    g.add("conv", Conv2d(weight=_w(2, 2, 3, 3), padding=1), ["input"])
+    g.add("lif", _lif(0.3), ["conv"])
+    g.add("graded", Scale(value=per_c), ["lif"])
+    from nircompile.ir import Flatten
+    g.add("flat", Flatten(), ["graded"])
+    g.add("fc", Linear(weight=_w(4, 18, seed=2)), ["flat"])
+    g.add("out_lif", _lif(), ["fc"])
+    g.add("out", Output(), ["out_lif"])
+    after, _ = FoldScale()(g.copy())
+    a, _ = _two_runs(g, after, _x((2, 3, 3)), ["out_lif"])
+    assert a.spikes["lif"].sum() > 0
+
+
 def test_fold_scale_refuses_a_factor_that_varies_within_a_channel_and_graded_outputs():
     g = _chain((2, 4, 4), Conv2d(weight=_w(2, 2, 1, 1)), Scale(value=_w(2, 4, 4)), _lif())
     with pytest.raises(UserError, match="varies within a channel"):
@@ -265,12 +282,16 @@ def test_lapicque_graded_spikes_and_immediate_zero_bit_exact():
             self.lif1 = snn.Lapicque(R=5.1, C=5e-3, time_step=1e-3, init_hidden=True)
             self.fc2 = nn.Linear(10, 8)
             self.lif2 = snn.Leaky(beta=0.9, init_hidden=True, graded_spikes_factor=0.25)
-            self.fc3 = nn.Linear(8, 4)
+            self.fc3 = nn.Linear(8, 6)
             self.lif3 = snn.Synaptic(alpha=0.8, beta=0.9, init_hidden=True,
                                      reset_mechanism="zero", reset_delay=False)
+            self.fc4 = nn.Linear(6, 4)
+            self.lif4 = snn.Leaky(beta=0.9, init_hidden=True, reset_mechanism="zero",
+                                  reset_delay=False)
 
         def forward(self, x):
-            return self.lif3(self.fc3(self.lif2(self.fc2(self.lif1(self.fc1(x * 2.0))))))
+            s = self.lif3(self.fc3(self.lif2(self.fc2(self.lif1(self.fc1(x * 2.0))))))
+            return self.lif4(self.fc4(s))
     m = _gain(Net(), 6.0)
     x = _x((12,))
     g = trace(m, (12,))

@@ -153,8 +153,8 @@ class FoldScale:
                     graph.replace_input(e, d, after)
                 continue
             targets = [(d, node, shapes[n])]
-            if isinstance(node, Flatten):
-                targets = [(lin, graph.node(lin), shapes[d]) for lin in graph.consumers(d)]
+            if isinstance(node, Flatten):  # the Linear's columns are the unflattened elements
+                targets = [(lin, graph.node(lin), shapes[n]) for lin in graph.consumers(d)]
                 if not all(isinstance(t[1], Linear) for t in targets):
                     targets = []
             if not targets:

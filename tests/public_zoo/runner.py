@@ -187,3 +187,14 @@ def approximation_parity(case: ZooCase, mode: str = "after-neuron") -> dict:
     return {"populations": names,
             "float_agreement": float(np.mean([(approx[n] == ref[n]).mean() for n in names])),
             "sim_agreement": float(np.mean([(sim[n] == ref[n]).mean() for n in names]))}
+
+
+def refusal_line(case: ZooCase) -> str | None:
+    """The one-line reason the frontend or the compile refuses ``case`` (None: accepted)."""
+    model, x = build(case)
+    try:
+        g = trace(model, case.input_shape)
+        compile_graph(g, calib=None, x_default=x, timesteps=case.timesteps)
+    except UserError as exc:
+        return _line(exc)
+    return None
