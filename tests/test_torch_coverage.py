@@ -14,7 +14,8 @@ from nircompile.frontends.snntorch_fx import UnsupportedModel, trace
 from nircompile.ir import (LIF, Conv2d, Graph, Input, LeakyReadout, Linear, MembraneOutput,
                            Output, Scale, Upsample)
 from nircompile.ir.nodes import AvgPool2d
-from nircompile.passes.compose_linear import ComposeUpsample, FoldScale, LowerResetNone
+from nircompile.passes.compose_linear import (ComposeConvs, ComposeUpsample, FoldScale,
+                                               LowerResetNone)
 from public_zoo import CASES, REFUSALS
 from public_zoo.common import reset_neurons
 from public_zoo.runner import TARGETS, build, run_case, snntorch_outputs
@@ -272,6 +273,40 @@ def test_compose_upsample_refuses_what_has_no_structured_form(conv):
     g = _chain((2, 4, 4), _lif(0.2), Upsample(scale=(2, 2)), conv, _lif())
     with pytest.raises(UserError, match="no structured composite form"):
         ComposeUpsample()(g)
+
+
+@pytest.mark.parametrize("inner, outer", [
+    (Conv2d(weight=_w(4, 1, 3, 3), bias=_w(4), padding=1, groups=4),     # depthwise ...
+     Conv2d(weight=_w(6, 4, 1, 1, seed=1), bias=_w(6))),                  # ... pointwise
+    (Conv2d(weight=_w(4, 4, 1, 1)), Conv2d(weight=_w(6, 2, 3, 3, seed=1), padding=1,
+                                           stride=2, groups=2)),
+    (Conv2d(weight=_w(4, 4, 3, 3), bias=_w(4), padding=1),
+     Conv2d(weight=_w(6, 4, 3, 3, seed=1), stride=2))])
+def test_compose_convs_with_no_neuron_between(inner, outer):
+    g = _chain((4, 7, 7), _lif(0.2), inner, outer, _lif())
+    after, changed = ComposeConvs()(g.copy())
+    assert changed and len(after.of_type(Conv2d)) == 1
+    a, _ = _two_runs(g, after, _x((4, 7, 7)), ["n3"])
+    assert a.spikes["n0"].sum() > 0
+
+
+def test_compose_convs_over_a_sum_and_refusal_of_a_padded_pair():
+    g = Graph()
+    g.add("input", Input(shape=(3, 6, 6)))
+    g.add("la", _lif(0.2), ["input"])
+    g.add("ca", Conv2d(weight=_w(4, 3, 1, 1)), ["la"])
+    g.add("cb", Conv2d(weight=_w(4, 3, 3, 3, seed=3), bias=_w(4), padding=1), ["input"])
+    from nircompile.ir import Add
+    g.add("sum", Add(), ["ca", "cb"])
+    g.add("c", Conv2d(weight=_w(5, 4, 3, 3, seed=4), bias=_w(5)), ["sum"])
+    g.add("lif", _lif(), ["c"])
+    g.add("out", Output(), ["lif"])
+    after, _ = ComposeConvs()(g.copy())
+    _two_runs(g, after, _x((3, 6, 6)), ["lif"])
+    bad = _chain((3, 6, 6), _lif(0.2), Conv2d(weight=_w(4, 3, 3, 3), padding=1),
+                 Conv2d(weight=_w(4, 4, 3, 3), padding=1), _lif())
+    with pytest.raises(UserError, match="no exact single-convolution form"):
+        ComposeConvs()(bad)
 
 
 def test_lapicque_graded_spikes_and_immediate_zero_bit_exact():

@@ -15,6 +15,13 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
   :class:`~nircompile.ir.LeakyReadout` (it never spikes, so it never resets: the same
   membrane). A reset-free LIF whose spikes are read is refused: the target's neuron always
   resets after a spike.
+* ``compose-convs`` — two convolutions with no neuron between them (a depthwise conv into
+  a pointwise one, a sum of synapse outputs or a concatenation of currents read by a conv)
+  are one convolution where that is exact: the outer conv has padding 0 (or the inner one
+  is a bias-free 1x1 of stride 1), both have dilation 1 and the inner stride 1; the kernel
+  is the full convolution of the two kernels (``k1 + k2 - 1``), the bias ``b2 + W2 . b1``;
+  the outer conv over a sum of synapses is split per branch first. Checked on a random
+  float64 input before it is applied; a pair without that form is refused naming both.
 * ``compose-upsample`` — ``Upsample(s) -> Conv2d`` (stride 1, dilation 1, padding
   ``p <= k - 1``) is one transposed convolution with stride ``s``, kernel ``k + s - 1``,
   padding ``k - 1 - p``: ``W'[t] = sum_{m = p - d}^{p - d + s - 1} W[m]``, ``d = t - (k -
@@ -339,6 +346,117 @@ class ComposeUpsample:
         for lin in graph.consumers(flat):
             graph.replace_input(lin, flat, fl)
         graph.remove(flat)
+
+
+def _conv_then_conv(a: Conv2d, c: Conv2d) -> Conv2d | None:
+    """``c(a(x))`` as one convolution (module docstring), None where it has no such form."""
+    if a.dilation != (1, 1) or c.dilation != (1, 1) or a.stride != (1, 1):
+        return None
+    inner_1x1 = a.weight.shape[2:] == (1, 1) and a.padding == (0, 0) and (
+        a.bias is None or not np.any(a.bias))
+    if c.padding != (0, 0) and not inner_1x1:
+        return None
+    wa = a.weight.astype(np.float64)
+    wc = c.weight.astype(np.float64)
+    ga, gc = a.groups, c.groups
+    wa_full = _dense_groups(wa, ga)            # [M, Ci, ka, ka]
+    wc_full = _dense_groups(wc, gc)            # [O, M, kc, kc]
+    kah, kaw = wa.shape[2:]
+    kch, kcw = wc.shape[2:]
+    # y = corr(corr(x, Wa), Wc): the kernel is sum_m (Wa[m, i] "full conv" Wc[o, m])
+    x = torch.as_tensor(wa_full.transpose(1, 0, 2, 3))              # [Ci, M, ka, ka]
+    k = torch.as_tensor(np.flip(wc_full, axis=(2, 3)).copy())      # true convolution
+    comp = F.conv2d(x, k, padding=(kch - 1, kcw - 1)).numpy()     # [Ci, O, ka+kc-1, ...]
+    w = comp.transpose(1, 0, 2, 3)
+    bias = None
+    if a.bias is not None or c.bias is not None:
+        bc = np.zeros(w.shape[0]) if c.bias is None else c.bias.astype(np.float64)
+        ba = np.zeros(wa_full.shape[0]) if a.bias is None else a.bias.astype(np.float64)
+        bias = (bc + wc_full.sum(axis=(2, 3)) @ ba).astype(np.float32)
+    return Conv2d(weight=w.astype(np.float32), bias=bias, stride=c.stride,
+                  padding=(a.padding[0] + c.padding[0], a.padding[1] + c.padding[1]))
+
+
+def _dense_groups(w: np.ndarray, groups: int) -> np.ndarray:
+    """A grouped conv weight ``[O, C/G, kh, kw]`` as the ungrouped ``[O, C, kh, kw]``."""
+    if groups == 1:
+        return w
+    o, cg = w.shape[:2]
+    out = np.zeros((o, cg * groups) + w.shape[2:], w.dtype)
+    og = o // groups
+    for g in range(groups):
+        out[g * og:(g + 1) * og, g * cg:(g + 1) * cg] = w[g * og:(g + 1) * og]
+    return out
+
+
+def _same_convs(a: Conv2d, c: Conv2d, comp: Conv2d, in_shape) -> bool:
+    x = torch.as_tensor(np.random.default_rng(0).standard_normal((2,) + tuple(in_shape)))
+    ref, got = _apply(c, _apply(a, x)), _apply(comp, x)
+    tol = 1e-5 * float(ref.abs().max()) if ref.numel() else 0.0
+    return ref.shape == got.shape and bool(torch.allclose(ref, got, rtol=0.0,
+                                                          atol=max(tol, 1e-12)))
+
+
+class ComposeConvs:
+    """Two convolutions with no neuron between them as one (module docstring)."""
+
+    name = "compose-convs"
+
+    def __init__(self):
+        self.report = {}
+
+    def __call__(self, graph: Graph):
+        done = []
+        changed = True
+        while changed:
+            changed = False
+            shapes = graph.infer_shapes()
+            for d in graph.of_type(Conv2d):
+                if type(graph.node(d)) is not Conv2d or len(graph.inputs(d)) != 1:
+                    continue
+                (src,) = graph.inputs(d)
+                sn = graph.node(src)
+                if isinstance(sn, Add) and graph.consumers(src) == [d] and all(
+                        type(graph.node(b)) is Conv2d and graph.consumers(b) == [src]
+                        for b in graph.inputs(src)):
+                    self._split_over_sum(graph, d, src)
+                    changed = True
+                    break
+                if type(sn) is not Conv2d or graph.consumers(src) != [d]:
+                    continue
+                comp = _conv_then_conv(sn, graph.node(d))
+                if comp is None or not _same_convs(sn, graph.node(d), comp,
+                                                   shapes[graph.inputs(src)[0]]):
+                    raise UserError(
+                        f"{src} ({sn.op}) feeds {d} (Conv2d) with no neuron between them and "
+                        "the two have no exact single-convolution form (the outer conv pads "
+                        "the inner one's output); put a neuron between them, or drop the "
+                        "outer padding")
+                graph.g.nodes[d]["node"] = comp
+                graph.set_inputs(d, graph.inputs(src))
+                graph.remove(src)
+                done.append(f"{src}+{d}")
+                changed = True
+                break
+        self.report = {"composed": done}
+        return graph, bool(done)
+
+    @staticmethod
+    def _split_over_sum(graph: Graph, d: str, add: str) -> None:
+        """``c(a + b) = c(a) + c(b)``: one copy of ``c`` per branch, their sum feeds on."""
+        import copy
+        node = graph.node(d)
+        parts = []
+        for k, b in enumerate(graph.inputs(add)):
+            name = graph.unique_name(f"{d}[{b}]")
+            part = copy.deepcopy(node)
+            if k:
+                part.bias = None
+            graph.add(name, part, [b])
+            parts.append(name)
+        graph.set_inputs(add, parts)
+        graph.redirect(d, add)
+        graph.remove(d)
 
 
 def exact_linear_forms(graph: Graph) -> Graph:

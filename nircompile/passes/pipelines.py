@@ -3,8 +3,8 @@
 ``compile_graph`` runs, in this order (names as used by ``--stop-after`` / ``--dump-ir``)::
 
     canonicalize, fold-batchnorm, fold-scale, fold-groupnorm, lower-maxpool, compose-pools,
-    fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat, lower-add (to a
-    fixed point), compose-upsample, absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
+    fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat, compose-convs,
+    lower-add (to a fixed point), compose-upsample, absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
     check-limits
 
 A target declares its *flow*: the names of the passes of :data:`TARGET_PASSES` it needs
@@ -41,7 +41,7 @@ from nircompile.intsem import BitWidths
 from nircompile.ir import Graph
 from nircompile.reports.progress import progress_bar
 
-from .compose_linear import ComposeUpsample, FoldScale, LowerResetNone
+from .compose_linear import ComposeConvs, ComposeUpsample, FoldScale, LowerResetNone
 from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per_step
 from .delays import BalanceDelays
 from .fold import FoldBatchNorm, FoldGroupNorm
@@ -53,7 +53,8 @@ from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 
 LOWERING = ("canonicalize", "fold-batchnorm", "fold-scale", "fold-groupnorm", "lower-maxpool",
             "compose-pools", "fold-pool-into-linear", "insert-readout", "lower-reset-none",
-            "lower-concat", "lower-add", "compose-upsample", "absorb-bias", "check-lowered")
+            "lower-concat", "compose-convs", "lower-add", "compose-upsample", "absorb-bias",
+            "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
 #: passes a target may add to its flow (after quantize): name -> factory taking the bit widths
@@ -152,7 +153,7 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     mp = LowerMaxPool(maxpool_currents)
     passes = [Canonicalize(), FoldBatchNorm(), FoldScale(), gn, mp, ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
-              LowerAdd(), ComposeUpsample(), AbsorbBias(), CheckLowered()]
+              ComposeConvs(), LowerAdd(), ComposeUpsample(), AbsorbBias(), CheckLowered()]
     q = None
     if quantize:
         q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,
@@ -196,8 +197,9 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
         "lowering": {k: pm.reports.get(k) for k in ("canonicalize", "fold-scale",
                                                     "lower-maxpool", "compose-pools",
                                                     "insert-readout", "lower-reset-none",
-                                                    "lower-concat", "lower-add",
-                                                    "compose-upsample", "absorb-bias")},
+                                                    "lower-concat", "compose-convs",
+                                                    "lower-add", "compose-upsample",
+                                                    "absorb-bias")},
         **({"flow": {f: pm.reports.get(f) for f in flow}} if flow else {}),
         "warnings": warnings,
         "seconds": round(time.perf_counter() - t0, 3),
