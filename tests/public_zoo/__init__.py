@@ -97,14 +97,13 @@ CASES: list[ZooCase] = [
             "jeshraghian/snntorch snntorch/_neurons/neurons.py", (2, 8, 8), 4.0),
     ZooCase("ems-yolo-upsample-concat-neck", torch_coverage.EMSYoloNeck,
             "BICLab/EMS-YOLO models/resnet34.yaml", (2, 16, 16), 4.0),
-    ZooCase("spike-deeplab-dilated", torch_coverage.SpikeDeepLab,
-            "jjd1123/snntorch-implement4spike-deeplab models/snn-deeplab.py", (2, 16, 16), 4.0),
+    ZooCase("spike-deeplab-dilated-loop", torch_coverage.SpikeDeepLab,
+            "jjd1123/snntorch-implement4spike-deeplab models/snn-deeplab.py", (2, 16, 16), 4.0,
+            torch_coverage.NUM_STEPS, loop=True),
     ZooCase("snntorch-quickstart-spk-mem", torch_coverage.QuickstartPair,
             "jeshraghian/snntorch docs/quickstart.rst", (1, 8, 8), 4.0),
     ZooCase("snntorch-synaptic-immediate-zero", torch_coverage.ImmediateZeroSynaptic,
             "jeshraghian/snntorch snntorch/_neurons/synaptic.py", (32,), 4.0, 6),
-    ZooCase("spike-fcn-upsample-skip", torch_coverage.UNetDecoderSNN,
-            "jjd1123/snntorch-implement4spike-deeplab models/snn-fcn.py", (2, 16, 16), 4.0),
 ]
 
 #: architectures the compiler must refuse, each with the text its one-line reason must

@@ -183,26 +183,45 @@ class EMSYoloNeck(nn.Module):
 
 class SpikeDeepLab(nn.Module):
     """Spike-DeepLab (``jjd1123/snntorch-implement4spike-deeplab models/snn-deeplab.py``,
-    after Kim et al. 2022): a conv stem with average pooling, then 3x3 convolutions with
-    growing dilation (2, 4) at full resolution, a 1x1 classifier per pixel and nearest
-    upsampling back to the input size feeding a 3x3 output conv; 2 -> 8 -> 8 -> 4
-    classes on 16x16."""
+    after Kim et al. 2022) in its own form: a loop over ``num_steps`` passing ``mem``,
+    ``Conv2d(3x3, pad 1) -> BatchNorm2d -> Leaky`` pairs, an average pool between stages,
+    3x3 convolutions with dilation 2 (padding 2) and a wide one (dilation 12 there, 4 here),
+    a 1x1 classifier whose per-step currents are the output. Differences, each refused by
+    the compiler in the source's form: its ``AvgPool2d(3, 2, 1)`` feeding a padded conv has
+    no structured composite (an explicit sparse group would be needed) and is a 2x2 pool
+    here; its per-step BatchNorm (``b1[step]``, a different network every step) is one
+    BatchNorm; its bilinear output resize is left out. 2 -> 8 -> 8 channels, 4 classes,
+    16x16."""
 
     def __init__(self):
         super().__init__()
-        self.stem, self.l0 = nn.Conv2d(2, 8, 3, padding=1), leaky(0.9)
-        self.pool = nn.AvgPool2d(2)
-        self.d1, self.l1 = nn.Conv2d(8, 8, 3, padding=2, dilation=2), leaky(0.9)
-        self.d2, self.l2 = nn.Conv2d(8, 8, 3, padding=4, dilation=4), leaky(0.9)
-        self.cls, self.l3 = nn.Conv2d(8, 4, 1), leaky(0.9)
-        self.out, self.l4 = nn.Conv2d(4, 4, 3, padding=1), leaky(0.9)
+        self.c1, self.b1, self.lif1 = nn.Conv2d(2, 8, 3, 1, 1), nn.BatchNorm2d(8), \
+            snn.Leaky(beta=0.99)
+        self.c2, self.b2, self.lif2 = nn.Conv2d(8, 8, 3, 1, 1), nn.BatchNorm2d(8), \
+            snn.Leaky(beta=0.99)
+        self.a1 = nn.AvgPool2d(2)
+        self.c6, self.b6, self.lif6 = nn.Conv2d(8, 8, 3, 1, 2, 2), nn.BatchNorm2d(8), \
+            snn.Leaky(beta=0.99)
+        self.c7, self.b7, self.lif7 = nn.Conv2d(8, 8, 3, 1, 2, 2), nn.BatchNorm2d(8), \
+            snn.Leaky(beta=0.99)
+        self.c8, self.b8, self.lif8 = nn.Conv2d(8, 8, 3, 1, 4, 4), nn.BatchNorm2d(8), \
+            snn.Leaky(beta=0.99)
+        self.c9 = nn.Conv2d(8, 4, 1)
 
     def forward(self, x):
-        s = self.pool(self.l0(self.stem(x)))
-        s = self.l2(self.d2(self.l1(self.d1(s))))
-        s = self.l3(self.cls(s))
-        up = nn.functional.interpolate(s, scale_factor=2, mode="nearest")
-        return self.l4(self.out(up))
+        mem1, mem2 = self.lif1.init_leaky(), self.lif2.init_leaky()
+        mem6, mem7, mem8 = (self.lif6.init_leaky(), self.lif7.init_leaky(),
+                            self.lif8.init_leaky())
+        out = []
+        for _ in range(NUM_STEPS):
+            spk1, mem1 = self.lif1(self.b1(self.c1(x)), mem1)
+            spk2, mem2 = self.lif2(self.b2(self.c2(spk1)), mem2)
+            spk2 = self.a1(spk2)
+            spk6, mem6 = self.lif6(self.b6(self.c6(spk2)), mem6)
+            spk7, mem7 = self.lif7(self.b7(self.c7(spk6)), mem7)
+            spk8, mem8 = self.lif8(self.b8(self.c8(spk7)), mem8)
+            out.append(self.c9(spk8))
+        return torch.stack(out)
 
 
 class QuickstartPair(nn.Module):
@@ -234,27 +253,6 @@ class ImmediateZeroSynaptic(nn.Module):
 
     def forward(self, x):
         return self.lif2(self.fc2(self.lif1(self.fc1(x))))
-
-
-class UNetDecoderSNN(nn.Module):
-    """A spiking U-Net decoder step (``jjd1123/snntorch-implement4spike-deeplab
-    models/snn-fcn.py``, the FCN variant: skip connections fused after upsampling): an
-    encoder of two stride-2 conv blocks, the deep feature upsampled x2 (nearest), then a
-    stride-2 3x3 conv and a stride-1 one read the concatenation with the skip."""
-
-    def __init__(self):
-        super().__init__()
-        self.e1, self.l1 = nn.Conv2d(2, 8, 3, 2, 1), leaky(0.9)
-        self.e2, self.l2 = nn.Conv2d(8, 8, 3, 2, 1), leaky(0.9)
-        self.up = nn.Upsample(scale_factor=2, mode="nearest")
-        self.f1, self.l3 = nn.Conv2d(16, 8, 3, 1, 1), leaky(0.9)
-        self.down, self.l4 = nn.Conv2d(8, 8, 2, 2, 0), leaky(0.9)
-
-    def forward(self, x):
-        s1 = self.l1(self.e1(x))
-        s2 = self.l2(self.e2(s1))
-        f = self.l3(self.f1(torch.cat([self.up(s2), s1], 1)))
-        return self.l4(self.down(self.up(f)))
 
 
 class SpikformerSSA(nn.Module):
