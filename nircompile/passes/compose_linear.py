@@ -98,10 +98,10 @@ class FoldScale:
     def __call__(self, graph: Graph):
         done = []
         while True:
-            todo = [m for m in graph.topo_order() if isinstance(graph.node(m), Scale)]
-            if not todo:
+            pending = [m for m in graph.topo_order() if isinstance(graph.node(m), Scale)]
+            if not pending:
                 break
-            n = todo[0]
+            n = pending[0]
             shapes = graph.infer_shapes()
             (src,) = graph.inputs(n)
             v = _per_channel(graph.node(n).value, shapes[n], n)
