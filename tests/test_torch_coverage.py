@@ -24,14 +24,19 @@ T = 5
 
 
 def _gain(model, g=3.0, seed=0):
-    torch.manual_seed(seed)
+    """Weights drawn again from a seeded generator (independent of the test order):
+    uniform with bound ``g / sqrt(fan_in)``, BatchNorm statistics random."""
+    gen = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for m in model.modules():
             if isinstance(m, (nn.Linear, nn.Conv1d, nn.Conv2d)):
-                m.weight.mul_(g)
+                bound = g / m.weight[0].numel() ** 0.5
+                m.weight.uniform_(-bound, bound, generator=gen)
+                if m.bias is not None:
+                    m.bias.uniform_(-0.1, 0.1, generator=gen)
             if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
-                m.running_mean.uniform_(-0.2, 0.2)
-                m.running_var.uniform_(0.5, 2.0)
+                m.running_mean.uniform_(-0.2, 0.2, generator=gen)
+                m.running_var.uniform_(0.5, 2.0, generator=gen)
     return model.eval()
 
 
@@ -83,7 +88,7 @@ def test_loop_with_a_current_computed_once_before_it():
         def __init__(self):
             super().__init__()
             self.fc1, self.lif1 = nn.Linear(12, 10), snn.Leaky(beta=0.9)
-            self.w2 = nn.Parameter(torch.rand(4, 10))
+            self.w2 = nn.Parameter(torch.rand(4, 10, generator=torch.Generator().manual_seed(1)))
             self.lif2 = snn.Leaky(beta=0.8)
 
         def forward(self, x):
