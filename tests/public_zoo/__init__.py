@@ -102,6 +102,8 @@ CASES: list[ZooCase] = [
             torch_coverage.NUM_STEPS, loop=True),
     ZooCase("snntorch-quickstart-spk-mem", torch_coverage.QuickstartPair,
             "jeshraghian/snntorch docs/quickstart.rst", (1, 8, 8), 4.0),
+    ZooCase("snntorch-sae-encoder", torch_coverage.SAEEncoder,
+            "jeshraghian/snntorch docs/tutorials/tutorial_sae.rst", (1, 16, 16), 4.0),
     ZooCase("snntorch-synaptic-immediate-zero", torch_coverage.ImmediateZeroSynaptic,
             "jeshraghian/snntorch snntorch/_neurons/synaptic.py", (32,), 4.0, 6),
 ]

@@ -255,6 +255,27 @@ class ImmediateZeroSynaptic(nn.Module):
         return self.lif2(self.fc2(self.lif1(self.fc1(x))))
 
 
+class SAEEncoder(nn.Module):
+    """The encoder of snnTorch's spiking autoencoder tutorial
+    (``docs/tutorials/tutorial_sae.rst``): ``Conv2d(3, padding 1, stride 2) -> BatchNorm2d ->
+    Leaky`` three times, ``Flatten``, ``Linear -> Leaky(output=True)`` returned whole
+    (``spk, mem``: the tutorial reads the membranes); 1 -> 32 -> 64 -> 128 channels on 32x32
+    there, 1 -> 4 -> 8 -> 8 on 16x16 here, latent 8. (Its decoder applies a neuron directly
+    to unflattened spikes, which needs an index-map group: not deployable yet.)"""
+
+    def __init__(self):
+        super().__init__()
+        self.encoder = nn.Sequential(
+            nn.Conv2d(1, 4, 3, padding=1, stride=2), nn.BatchNorm2d(4), leaky(0.9),
+            nn.Conv2d(4, 8, 3, padding=1, stride=2), nn.BatchNorm2d(8), leaky(0.9),
+            nn.Conv2d(8, 8, 3, padding=1, stride=2), nn.BatchNorm2d(8), leaky(0.9),
+            nn.Flatten(start_dim=1, end_dim=3), nn.Linear(8 * 2 * 2, 8),
+            leaky(0.9, output=True))
+
+    def forward(self, x):
+        return self.encoder(x)
+
+
 class SpikformerSSA(nn.Module):
     """Spikformer's spiking self-attention (``fangwei123456/spikingjelly
     docs/source/tutorials/en/spikformer.rst``, class ``SSA``): ``q, k, v`` each ``Linear ->
