@@ -22,8 +22,10 @@ Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
   ``nir.AvgPool2d``.
 * ``ConvTranspose2d``: NIR has no transposed convolution. With stride 1 (and no output
   padding) it is exactly a ``nir.Conv2d`` with the kernel flipped and transposed; with a
-  stride > 1 no exact lowering to NIR primitives exists (it needs zero-stuffing or
-  depth-to-space), so the export is refused with a :class:`UserError` naming the node.
+  stride > 1 it is that ``nir.Conv2d`` over the input zero-stuffed by the stride, which NIR
+  cannot say: the node carries ``nircompile.stride`` / ``nircompile.output_padding`` metadata
+  (read back exactly by nircompile; other readers see a stride-1 conv), the graph metadata
+  ``nircompile.strided_transpose`` lists those nodes and the file skips NIR's type check.
 * What NIR cannot say goes into node metadata under ``nircompile.*`` keys: the reset
   mechanism (NIR's LIF resets to ``v_reset``; snnTorch's subtract reset is not expressible),
   the exact float32 ``beta`` (``tau`` round-trips it only approximately), the original op of a
@@ -31,6 +33,8 @@ Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
 """
 
 from __future__ import annotations
+
+import copy
 
 import numpy as np
 
@@ -56,6 +60,24 @@ def _need_nir():
 
 
 # graph preparation ---------------------------------------------------------------------------
+def _inline_nested_concats(g: Graph) -> None:
+    """A concatenation read by another concatenation is replaced there by its own parts (the
+    channel order is the same), so every concatenation that remains reads no concatenation;
+    one that nothing reads any more is removed."""
+    for name in list(g.topo_order()):
+        if not isinstance(g.node(name), Concat):
+            continue
+        ins = []
+        for i in g.inputs(name):
+            ins += g.inputs(i) if isinstance(g.node(i), Concat) else [i]
+        if ins != g.inputs(name):
+            old = [i for i in g.inputs(name) if isinstance(g.node(i), Concat)]
+            g.set_inputs(name, ins)
+            for i in old:
+                if not g.consumers(i) and i not in g.output_names():
+                    g.remove(i)
+
+
 def _lower_add_concat(graph: Graph) -> Graph:
     """Remove Add (NIR sums incoming edges) and Concat feeding Conv2d/ConvTranspose2d/Linear
     (split the consumer's weight by input channel: one synapse per concatenated part).
@@ -63,8 +85,11 @@ def _lower_add_concat(graph: Graph) -> Graph:
     Works on a copy; anything else with a Concat is refused (the folded graph from the passes
     has no Concat left)."""
     g = graph.copy()
+    _inline_nested_concats(g)
     shapes = g.infer_shapes()
     for name in list(g.topo_order()):
+        if name not in g:        # a consumer split (and removed) by an earlier concatenation
+            continue
         node = g.node(name)
         if not isinstance(node, Concat):
             continue
@@ -87,7 +112,7 @@ def _lower_add_concat(graph: Graph) -> Graph:
                 sl = [slice(None)] * 4
                 sl[axis] = slice(off, off + c)
                 off += c
-                piece = type(dn)(**{f: getattr(dn, f) for f in dn.__dataclass_fields__})
+                piece = copy.copy(dn)   # a shallow copy keeps every field (the class vars stay)
                 piece.weight = np.ascontiguousarray(dn.weight[tuple(sl)])
                 piece.bias = dn.bias if k == 0 else None
                 nn = g.unique_name(f"{dst}.part{k}")
@@ -141,14 +166,8 @@ def _tau_for(beta: np.ndarray) -> np.ndarray:
 
 
 def _conv_from_transpose(node: ConvTranspose2d, name: str) -> tuple[np.ndarray, tuple]:
-    if node.stride != (1, 1):
-        raise UserError(f"NIR export: {name} is a ConvTranspose2d with stride {node.stride}; NIR "
-                        "has no transposed convolution and a strided one has no exact form in "
-                        "NIR primitives. Export to ONNX (--target onnx) or replace it with "
-                        "upsampling by a stride-1 layer")
-    if node.output_padding != (0, 0):
-        raise UserError(f"NIR export: {name} (ConvTranspose2d) has output_padding "
-                        f"{node.output_padding}, which NIR's symmetric Conv2d padding cannot say")
+    """The kernel and padding of the stride-1 ``Conv2d`` over the input zero-stuffed by the
+    transposed conv's stride (exactly the transposed conv; with stride 1 no stuffing)."""
     kh, kw = node.weight.shape[2:]
     pad = (node.dilation[0] * (kh - 1) - node.padding[0],
            node.dilation[1] * (kw - 1) - node.padding[1])
@@ -191,6 +210,7 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                 break
 
     nodes, edges, problems = {}, [], []
+    extension: list[str] = []   # strided transposed convs (metadata extension)
     for name in g.topo_order():
         node = g.node(name)
         ins = g.inputs(name)
@@ -213,6 +233,13 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                     continue
                 meta.update({"nircompile.op": "ConvTranspose2d",
                              "nircompile.padding": np.array(node.padding, np.int64)})
+                if node.stride != (1, 1) or node.output_padding != (0, 0):
+                    # nircompile's extension: NIR has no zero-stuffing, so only a reader of
+                    # these keys computes this node right (the file says so in its metadata)
+                    meta.update({"nircompile.stride": np.array(node.stride, np.int64),
+                                 "nircompile.output_padding":
+                                     np.array(node.output_padding, np.int64)})
+                    extension.append(name)
                 stride, dil = (1, 1), node.dilation
             else:
                 w, pad, stride, dil = node.weight, node.padding, node.stride, node.dilation
@@ -329,8 +356,11 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
              "nircompile.lif_convention": "snntorch"}
     if timesteps is not None:
         gmeta["timesteps"] = int(timesteps)
+    if extension:   # NIR's type check sees a stride-1 conv there: skipped for those files
+        gmeta["nircompile.strided_transpose"] = ",".join(extension)
     try:
-        return nir.NIRGraph(nodes=nodes, edges=edges, metadata=gmeta, type_check=True)
+        return nir.NIRGraph(nodes=nodes, edges=edges, metadata=gmeta,
+                            type_check=not extension)
     except Exception as exc:  # a type error here is a bug in the mapping above
         raise RuntimeError(f"NIR export produced an inconsistent graph: {exc}") from exc
 
@@ -427,6 +457,14 @@ def run(ctx) -> int:
                  f"({', '.join(kinds)}), which NIR's LIF cannot say; it is kept in node "
                  "metadata 'nircompile.reset' (NIR readers other than nircompile will reset "
                  "to zero)")
+    ext = str(ng.metadata.get("nircompile.strided_transpose", ""))
+    if ext:
+        names = ext.split(",")
+        ctx.warn(f"NIR export: {len(names)} strided transposed convolution(s) "
+                 f"({', '.join(names[:3])}{' ...' if len(names) > 3 else ''}) have no NIR "
+                 "primitive; each is written as the NIR Conv2d over its zero-stuffed input with "
+                 "metadata 'nircompile.stride' (nircompile reads it back exactly; other NIR "
+                 "readers see a stride-1 conv of the wrong output size)")
     ctx.report["nir"] = {
         "file": "model.nir",
         "nodes": len(ng.nodes), "edges": len(ng.edges),

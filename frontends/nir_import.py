@@ -452,8 +452,14 @@ class _Converter:
         if _text(meta.get("nircompile.op", "")) == "ConvTranspose2d":
             from nircompile.ir.nir_forms import conv_to_transpose_weight
             tp = _pair(meta.get("nircompile.padding", (0, 0)), "padding", name, self.problems)
+            ts = _pair(meta.get("nircompile.stride", (1, 1)), "stride", name, self.problems)
+            op = _pair(meta.get("nircompile.output_padding", (0, 0)), "output_padding", name,
+                       self.problems)
+            if None in (tp, ts, op):
+                raise _Fail("bad transposed-convolution metadata")
             ir = ConvTranspose2d(weight=conv_to_transpose_weight(w, groups), bias=bias,
-                                 stride=(1, 1), padding=tp, dilation=dil, groups=groups)
+                                 stride=ts, padding=tp, output_padding=op, dilation=dil,
+                                 groups=groups)
         else:
             ir = Conv2d(weight=w, bias=bias, stride=stride, padding=pad, dilation=dil,
                         groups=groups)

@@ -104,14 +104,50 @@ def test_roundtrip_folded_zoo_model(tmp_path):
     _same_spikes(folded, load(tmp_path / "f.nir").graph, x)
 
 
-def test_strided_conv_transpose_refused_naming_node():
+def test_strided_conv_transpose_round_trips_by_metadata(tmp_path):
+    """NIR has no strided transposed conv: written as the Conv2d over the zero-stuffed input
+    with nircompile.stride metadata, read back as the same ConvTranspose2d (same spikes)."""
     torch.manual_seed(0)
     g = trace(zoo.ConcatAdd().eval(), (2, 8, 8))
     from nircompile.passes.pipelines import compile_graph
-    x = np.random.default_rng(0).random((1, 2, 8, 8), dtype=np.float32)
+    x = np.random.default_rng(0).random((2, 2, 8, 8), dtype=np.float32)
     folded = compile_graph(g, calib=None, x_default=x, timesteps=4, quantize=False).folded_graph
-    with pytest.raises(UserError, match=r"up.*ConvTranspose2d with stride \(2, 2\)"):
-        graph_to_nir(folded)
+    ng = write_nir(folded, tmp_path / "m.nir")
+    ups = ng.metadata["nircompile.strided_transpose"].split(",")
+    assert ups and all(ng.nodes[u].metadata["nircompile.stride"].tolist() == [2, 2] for u in ups)
+    back = load(tmp_path / "m.nir").graph
+    assert all(isinstance(back.node(u), ConvTranspose2d) and back.node(u).stride == (2, 2)
+               for u in ups)
+    _same_spikes(folded, back, x, steps=4)
+
+
+def test_detector_concat_into_conv_round_trips(tmp_path, small_detector):
+    """A concatenation (of a concatenation) feeding a convolution, as in the detector's
+    up blocks: split per part, exported and read back with the same spikes."""
+    from nircompile.passes.pipelines import compile_graph
+    g = trace(small_detector.eval(), (11, 32, 32))
+    x = np.random.default_rng(0).random((1, 11, 32, 32), dtype=np.float32)
+    folded = compile_graph(g, calib=x, x_default=x, timesteps=4, quantize=False).folded_graph
+    write_nir(folded, tmp_path / "d.nir", timesteps=4)
+    r = _same_spikes(folded, load(tmp_path / "d.nir").graph, x, steps=4)
+    assert any(s.mean() > 0 for s in r.spikes.values())
+
+
+def test_cli_nir_target_on_shipped_detector(tmp_path):
+    """``nircompile examples/bev_detector/checkpoint.pt --target nir`` writes a file that
+    nircompile reads back (it used to fail in the concatenation split)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    ckpt = Path(__file__).resolve().parents[1] / "examples" / "bev_detector" / "checkpoint.pt"
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-c", "import sys; from nircompile.cli import main; "
+                        "sys.exit(main(sys.argv[1:]))", str(ckpt), "--target", "nir",
+                        "-o", str(out)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert any("strided transposed" in w for w in rep.get("warnings", [])), rep.get("warnings")
+    assert load(out / "model.nir").graph.lif_names()
 
 
 def _snn_step_outputs(m, x, steps):
