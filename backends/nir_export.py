@@ -318,7 +318,8 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                     problems.append(f"{name} (LIF): beta = 1 with a bias and no bias-free "
                                     "Conv2d/Linear input to carry it; NIR IF has no leak term")
                     continue
-                nodes[name] = nir.IF(r=np.ones(shape, np.float32), v_threshold=thr,
+                # NIR: dv/dt = R I, so v += I at step DT is R = 1/DT
+                nodes[name] = nir.IF(r=np.full(shape, 1.0 / DT, np.float32), v_threshold=thr,
                                      v_reset=np.zeros(shape, np.float32))
             elif np.any(betaf == 1):
                 problems.append(f"{name} (LIF): beta is 1 for some neurons and < 1 for others; "
@@ -352,7 +353,7 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             edges += [(name, rn), (rn, name)]
     if problems:
         raise UserError("NIR export: " + "; ".join(problems))
-    gmeta = {"nircompile.producer": PRODUCER, "dt": DT,
+    gmeta = {"nircompile.producer": PRODUCER, "dt": DT, "nircompile.if_r": "1/dt",
              "nircompile.lif_convention": "snntorch"}
     if timesteps is not None:
         gmeta["timesteps"] = int(timesteps)

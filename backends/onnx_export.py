@@ -198,17 +198,16 @@ def build_model(graph, name: str = "nircompile_step"):
             contrib = _synapse(b, grp, src)
             a = contrib if a is None else b.op("Add", [a, contrib])
         q = pop.q
-        bc = (-1,) + (1,) * (len(pop.shape) - 1)
-        theta = shifted_vth(pop.channel_param(q.vth_mant), bw.state_shift).reshape(bc)
-        bias = (pop.channel_param(q.bias_mant) << int(q.bias_exp)).reshape(bc)
+        theta = shifted_vth(pop.neuron_param(q.vth_mant), bw.state_shift)
+        bias = pop.neuron_param(q.bias_mant) << int(q.bias_exp)
         u_prev = b.i64(f"{pname}:u")
         v_prev = b.i64(f"{pname}:v")
         to_u = bool(getattr(q, "bias_to_u", False))
         delayed = bool(getattr(pop.node, "reset_delay", True))
         theta_c = b.const(theta, np.int64)
         # intsem.lif_step: u = wrap(decay(u, current_factor(du)) + (a << state_shift) [+ bias])
-        fu = current_factor(pop.channel_param(q.du), bw.decay_bits).reshape(bc)
-        fv = voltage_factor(pop.channel_param(q.dv), bw.decay_bits).reshape(bc)
+        fu = current_factor(pop.neuron_param(q.du), bw.decay_bits)
+        fv = voltage_factor(pop.neuron_param(q.dv), bw.decay_bits)
         fu = int(fu.reshape(-1)[0]) if np.all(fu == fu.reshape(-1)[0]) else fu
         fv = int(fv.reshape(-1)[0]) if np.all(fv == fv.reshape(-1)[0]) else fv
         pre_u = b.op("Add", [b.decay_node(u_prev, fu),

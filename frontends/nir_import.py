@@ -13,7 +13,7 @@ Conv2d         Conv2d (``'same'``/``'valid'`` padding resolved to numbers)
 SumPool2d      SumPool2d;  AvgPool2d -> AvgPool2d (count_include_pad=True)
 Flatten        Flatten (only a flatten of the whole per-sample shape)
 LIF            LIF, zero reset (or subtract when nircompile wrote it, metadata)
-IF             LIF with beta = 1
+IF             LIF with beta = 1, input gain ``r dt`` (``r = 1``: gain 1, see below)
 CubaLIF        LIF with ``alpha = 1 - dt/tau_syn`` (snnTorch ``Synaptic``; ``tau_syn == dt``:
                no current memory, a plain LIF); ``v_leak`` with a current memory: error
 N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Scale ``W``: the LIF's
@@ -38,7 +38,10 @@ Continuous-time neurons are discretised with forward Euler at step ``dt`` (graph
 with ``beta = 1 - dt/tau`` and input gain ``g = r dt / tau``. The IR's LIF has gain 1, so
 ``v`` is rescaled by ``1/g``: ``threshold = v_threshold / g``, ``bias = v_leak / r``
 (identical spikes in exact arithmetic; ``g`` within 1e-6 of 1 counts as exactly 1). IF
-(``dv/dt = r I``) is taken as ``v[t] = v[t-1] + r I[t]``, without ``dt``, as snnTorch does.
+(``dv/dt = r I``) is ``v[t] = v[t-1] + r dt I[t]`` (spikingjelly writes ``r = 1/dt``);
+``r = 1`` everywhere is read as ``v += I``, what the sinabs, norse and snnTorch exporters that
+write it compute (a warning says so). ``dt``: the ``dt=`` argument (``--dt``), else the file's
+``dt`` metadata, else :data:`DEFAULT_DT`; a missing dt is a warning.
 """
 
 from __future__ import annotations
@@ -213,8 +216,11 @@ def _take_recurrent(nodes: dict, edges: list) -> dict:
 
 
 class _Converter:
-    def __init__(self, ng, dt: float, input_shape=None):
+    def __init__(self, ng, dt: float, input_shape=None, dt_source: str = "default"):
         self.ng, self.dt = ng, float(dt)
+        self.dt_source = dt_source                # "option", "file" or "default"
+        self.if_unit_r: list[str] = []            # IF nodes read as v += I (r = 1, see _neuron)
+        self.if_gain: dict[str, float] = {}       # IF nodes whose r * dt is not 1
         self.graph = Graph()
         self.problems: list[str] = []
         self.out: dict[str, str | None] = {}      # NIR node -> IR name of its output
@@ -293,9 +299,38 @@ class _Converter:
                 "exporter writes this reset-to-zero also for its default subtract reset, so if "
                 "the model was trained with subtract reset the file disagrees with it (imported "
                 "as the file says: reset to zero)")
+        self._dt_warnings()
         g.meta["import_warnings"] = list(self.warnings)
+        g.meta["nir_dt"] = {"dt": self.dt, "source": self.dt_source}
         g.check()
         return g
+
+    def _dt_warnings(self):
+        """What the file leaves open about time: a missing dt, IF inputs read as ``v += I``,
+        IF gains ``r * dt`` other than 1."""
+        import nir
+        timed = [k for k, n in self.nodes.items()
+                 if isinstance(n, (nir.LIF, nir.CubaLIF, nir.Delay))
+                 or (isinstance(n, nir.IF) and k not in self.if_unit_r)]
+        if self.dt_source == "default" and timed:
+            self.warnings.append(
+                f"NIR import: the file carries no dt; its time constants ({', '.join(timed[:3])}"
+                f"{' ...' if len(timed) > 3 else ''}) are discretised with dt = {self.dt:g} "
+                "(snnTorch's and spikingjelly's default; norse's exporter uses 1e-3, rockpool's "
+                "its module dt): pass --dt with the step the model was trained at")
+        if self.if_unit_r and self.dt != 1:
+            n = self.if_unit_r
+            self.warnings.append(
+                f"NIR import: {len(n)} IF node(s) ({', '.join(n[:3])}{' ...' if len(n) > 3 else ''})"
+                " have r = 1: read as v += I, as the sinabs, norse and snnTorch exporters that "
+                "write r = 1 compute it; NIR's dv/dt = R I at this dt would give "
+                f"v += {self.dt:g} I (a file meant that way: write r = 1/dt, as spikingjelly "
+                "does)")
+        for k, gn in list(self.if_gain.items())[:3]:
+            self.warnings.append(
+                f"NIR import: IF node {k}: input gain r * dt = {gn:g} (dt = {self.dt:g}, "
+                f"{self.dt_source}); spikingjelly writes r = 1/dt, so a gain far from 1 means "
+                "the file was written at another dt: pass that --dt")
 
     def _restore_lif_biases(self):
         """Biases nircompile's exporter moved from a LIF onto its input synapse go back."""
@@ -498,7 +533,18 @@ class _Converter:
         alpha = None
         if isinstance(node, nir.IF):
             r = full(node.r, "r")
-            beta, gain, bias = np.ones(shape), r, None
+            # NIR: dv/dt = R I, forward Euler: v[t] = v[t-1] + R dt I[t] (spikingjelly writes
+            # r = 1/dt). sinabs', norse's and snnTorch's exporters write r = 1 for their
+            # v += I neuron (whatever dt): r = 1 everywhere is read as they compute it.
+            if np.all(r == 1):
+                gain = r
+                self.if_unit_r.append(name)
+            else:
+                gain = r * dt
+                g = float(np.max(np.abs(gain - 1)))
+                if g > 1e-3:
+                    self.if_gain[name] = float(np.median(gain))
+            beta, bias = np.ones(shape), None
         else:
             tau = full(node.tau if isinstance(node, nir.LIF) else node.tau_mem, "tau")
             r = full(node.r, "r")
@@ -609,11 +655,34 @@ class _Fail(Exception):
 
 
 def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
-    """Convert a ``nir.NIRGraph`` to an IR graph (raises :class:`UnsupportedNIR`)."""
+    """Convert a ``nir.NIRGraph`` to an IR graph (raises :class:`UnsupportedNIR`).
+
+    ``dt`` (seconds): the time step of the discretisation; None: the file's ``dt`` metadata,
+    else :data:`DEFAULT_DT`. Which one was used is in ``graph.meta["nir_dt"]``."""
     gmeta = _meta(ng)
-    if dt is None:
-        dt = float(np.asarray(gmeta["dt"])) if "dt" in gmeta else DEFAULT_DT
-    return _Converter(ng, dt, input_shape).run()
+    if dt is not None:
+        source = "option"
+    elif "dt" in gmeta:
+        dt, source = float(np.asarray(gmeta["dt"])), "file"
+    else:
+        dt, source = DEFAULT_DT, "default"
+    dt = check_dt(dt)
+    if source == "file" and _text(gmeta.get("nircompile.producer", "")).startswith("nircompile") \
+            and _text(gmeta.get("nircompile.if_r", "")) != "1/dt":
+        source = "default"   # nircompile's earlier files wrote IF with r = 1 (v += I)
+    return _Converter(ng, dt, input_shape, source).run()
+
+
+def check_dt(dt) -> float:
+    """``dt`` as a positive finite float (a UserError naming the value otherwise)."""
+    try:
+        v = float(dt)
+    except (TypeError, ValueError):
+        raise UserError(f"--dt {dt!r} is not a number; pass the time step in seconds, e.g. "
+                        "--dt 1e-4") from None
+    if not np.isfinite(v) or v <= 0:
+        raise UserError(f"--dt {dt!r} must be a positive number of seconds, e.g. --dt 1e-4")
+    return v
 
 
 def load(path: str | Path, input_shape=None, timesteps: int | None = None,
@@ -631,6 +700,7 @@ def load(path: str | Path, input_shape=None, timesteps: int | None = None,
     (inp,) = [graph.node(n) for n in graph.input_names()]
     source = {"path": str(path), "format": "nir",
               "producer": _text(gmeta.get("nircompile.producer", "unknown")),
+              "dt": graph.meta.pop("nir_dt", None),
               "warnings": list(graph.meta.pop("import_warnings", []))}
     graph.meta["blocks"] = {n: n.split(".")[0] for n in graph.names()}
     graph.meta["timesteps"] = int(T) if T is not None else None
@@ -642,4 +712,4 @@ def load(path: str | Path, input_shape=None, timesteps: int | None = None,
 def load_from_args(path, args) -> LoadedModel:
     """CLI entry for ``.nir`` model files (``--input-shape``/``--timesteps`` override)."""
     return load(path, input_shape=getattr(args, "input_shape", None),
-                timesteps=getattr(args, "timesteps", None))
+                timesteps=getattr(args, "timesteps", None), dt=getattr(args, "dt", None))

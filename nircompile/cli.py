@@ -34,6 +34,8 @@ def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trust-pickle", action="store_true", help=_PICKLE_HELP)
     p.add_argument("--input-shape", help="per-sample input shape C,H,W (overrides the file)")
     p.add_argument("--timesteps", type=int, help="timesteps T (default: from the checkpoint)")
+    p.add_argument("--dt", type=float, help="NIR files: time step in seconds for NIR's "
+                   "continuous-time neurons (default: the file's dt, else 1e-4)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--max-memory", metavar="SIZE",

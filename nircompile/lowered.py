@@ -91,6 +91,20 @@ class Population:
     def start_offset(self) -> int:
         return int(self.node.start_offset or 0)
 
+    def neuron_param(self, a, dtype=np.int64) -> np.ndarray:
+        """A ``(1,)``, ``(C,)`` or per-neuron (the population's shape) parameter as an array
+        that broadcasts to the population shape: ``(C, 1, 1)`` per channel, the full shape per
+        neuron."""
+        a = np.asarray(a, dtype=dtype)
+        if a.size == int(np.prod(self.shape)) and a.size != self.shape[0]:
+            return a.reshape(self.shape)
+        return self.channel_param(a, dtype).reshape((-1,) + (1,) * (len(self.shape) - 1))
+
+    def per_neuron(self, a) -> bool:
+        """Whether ``a`` holds one value per neuron (not per channel or per population)."""
+        n = int(np.size(a))
+        return n == int(np.prod(self.shape)) and n != self.shape[0]
+
     def channel_param(self, a, dtype=np.int64) -> np.ndarray:
         """A ``(C,)`` or ``(1,)`` parameter broadcast to ``(C,)`` (C = shape[0])."""
         a = np.asarray(a, dtype=dtype).reshape(-1)

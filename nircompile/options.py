@@ -29,7 +29,9 @@ class CompileOptions:
 
     Model loading: ``arch`` (``package.module:Class`` for a plain state dict), ``arch_kwargs``
     (JSON text of its constructor kwargs), ``trust_pickle``, ``input_shape`` (C, H, W),
-    ``timesteps`` (T, 1..:data:`MAX_TIMESTEPS`; default from the model file).
+    ``timesteps`` (T, 1..:data:`MAX_TIMESTEPS`; default from the model file), ``dt`` (NIR files:
+    the time step in seconds that discretises NIR's continuous-time neurons; default the
+    file's ``dt`` metadata, else 1e-4, ``docs/interop.md``).
     Data: ``input`` / ``calib`` are ``.npy`` paths (the API also takes arrays, see
     :func:`nircompile.compile`). Passes: ``profile``, ``gn_estimator``, ``quant_mode``,
     ``input_bits`` (1..24), ``maxpool_currents`` (``"refuse"`` a conv -> MaxPool2d -> LIF, or
@@ -69,6 +71,7 @@ class CompileOptions:
     trust_pickle: bool = False
     input_shape: tuple[int, ...] | None = None
     timesteps: int | None = None
+    dt: float | None = None
     json: bool = False
     debug: bool = False
     max_memory: str | int | None = None
@@ -93,6 +96,15 @@ class CompileOptions:
                     not 1 <= self.timesteps <= MAX_TIMESTEPS:
                 raise OptionError("timesteps", self.timesteps,
                                   f"is out of range; use 1..{MAX_TIMESTEPS}")
+        if self.dt is not None:
+            try:
+                dt = float(self.dt)
+            except (TypeError, ValueError):
+                dt = float("nan")
+            if isinstance(self.dt, bool) or not (dt > 0 and dt < float("inf")):
+                raise OptionError("dt", self.dt, "must be a positive number of seconds, e.g. "
+                                  "1e-4")
+            self.dt = dt
         if not isinstance(self.input_bits, int) or not 1 <= self.input_bits <= 24:
             raise OptionError("input_bits", self.input_bits, "is out of range; use 1..24")
         if self.parity_threshold is not None and not 0.0 <= float(self.parity_threshold) <= 1.0:

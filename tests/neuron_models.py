@@ -99,6 +99,22 @@ def synaptic_per_channel(n, conv):
     return snn.Synaptic(alpha=alpha, beta=beta, threshold=0.5, init_hidden=True)
 
 
+def per_neuron_threshold(n, conv):
+    """Learned thresholds of shape ``[C, H, W]`` (each pixel its own threshold)."""
+    g = torch.Generator().manual_seed(3)
+    return snn.Leaky(beta=0.9, threshold=0.3 + 0.5 * torch.rand(n, 6, 6, generator=g),
+                     learn_threshold=True, init_hidden=True)
+
+
+def per_neuron_decays(n, conv):
+    """``beta``, ``alpha`` and threshold per neuron ``[C, H, W]`` (a synaptic current)."""
+    g = torch.Generator().manual_seed(4)
+    return snn.Synaptic(alpha=0.3 + 0.6 * torch.rand(n, 6, 6, generator=g),
+                        beta=0.5 + 0.45 * torch.rand(n, 6, 6, generator=g),
+                        threshold=0.3 + 0.4 * torch.rand(n, 6, 6, generator=g),
+                        init_hidden=True)
+
+
 #: name -> (neuron factory, conv form)
 CASES = {
     "synaptic": (synaptic, False),
@@ -119,6 +135,8 @@ CASES = {
     "rleaky_zero": (rleaky_zero, False),
     "rsynaptic_conv_zero": (rsynaptic_conv_zero, True),
     "synaptic_per_channel": (synaptic_per_channel, True),
+    "per_neuron_threshold_conv": (per_neuron_threshold, True),
+    "per_neuron_decays_conv": (per_neuron_decays, True),
 }
 
 

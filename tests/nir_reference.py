@@ -7,8 +7,8 @@ not from nircompile's importer. Continuous-time neurons are stepped with forward
 * ``LIF``:     ``v += dt/tau * (v_leak - v + r * I)``
 * ``CubaLIF``: ``i += dt/tau_syn * (-i + w_in * I)``; then
   ``v += dt/tau_mem * (v_leak - v + r * i)``
-* ``IF``:      ``v += r * I`` (the discrete-time reading sinabs' and snnTorch's exporters
-  and importers share for ``dv/dt = R I``)
+* ``IF``:      ``v += r * dt * I`` (forward Euler of ``dv/dt = R I``); ``r = 1`` everywhere:
+  ``v += I``, the reading of the sinabs, norse and snnTorch exporters that write it
 * spike ``v > v_threshold``, then ``v = v_reset`` at once (NIR's reset).
 
 Synapses: ``Affine`` ``W x + b``, ``Linear`` ``W x``, ``Scale`` ``s * x``, ``Conv2d``
@@ -139,7 +139,8 @@ def _neuron(n, st, I, dt):
     f = lambda a: np.asarray(a, np.float64)  # noqa: E731
     v = st.get("v", np.zeros_like(I))
     if isinstance(n, nir.IF):
-        v = v + f(n.r) * I
+        r = f(n.r)
+        v = v + (r if np.all(r == 1) else r * dt) * I
     elif isinstance(n, nir.LIF):
         v = v + dt / f(n.tau) * (f(n.v_leak) - v + f(n.r) * I)
     else:

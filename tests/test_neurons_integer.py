@@ -46,8 +46,9 @@ def test_integer_targets(case):
         assert np.all(np.asarray(lif1.quant.du) < 4095)
     if np.size(graph.node("lif1").beta) > 1:    # per channel / per neuron: one dv each
         dv = np.asarray(lif1.quant.dv)
-        assert dv.shape == (lif1.quant.vth_mant.size if lif1.quant.vth_mant.size > 1 else
-                            dv.size,) and len(np.unique(dv)) > 1
+        vth = np.asarray(lif1.quant.vth_mant)
+        assert dv.shape == (vth.shape if vth.size > 1 else (dv.size,))
+        assert len(np.unique(dv)) > 1
     ref = simulate(q, x, T, engine="reference", record_vmem=True)
     fast = simulate(q, x, T, record_vmem=True)
     _same(ref, fast)
@@ -80,13 +81,31 @@ def test_integer_targets(case):
 
 
 @pytest.mark.parametrize("case", ["synaptic", "rleaky_linear", "rsynaptic_conv",
-                                  "no_reset_delay"])
+                                  "no_reset_delay", "per_neuron_threshold_conv",
+                                  "per_neuron_decays_conv"])
 def test_quantized_spikes_track_float(case):
     graph, res, x = _compiled(case)
     f = run_float(graph, x, T).spikes
     s = simulate(res.graph, x, T).spikes
     agree = np.mean([np.mean(f[n] == s[n]) for n in f])
     assert agree > 0.9, agree
+
+
+@pytest.mark.parametrize("case", ["per_neuron_threshold_conv", "per_neuron_decays_conv"])
+def test_per_neuron_parameters_held_per_neuron(case):
+    """A ``[C, H, W]`` threshold / beta / alpha is held neuron by neuron (not the value of
+    pixel (0, 0), not a channel mean): the integer values divided by the scale give back
+    every neuron's float parameter."""
+    graph, res, x = _compiled(case)
+    f, q = graph.node("lif1"), res.graph.node("lif1").quant
+    S = np.asarray(q.scale, np.float64).reshape(-1, 1, 1)
+    thr = np.broadcast_to(np.asarray(f.threshold, np.float64), (4, 6, 6))
+    assert np.shape(q.vth_mant) == (4, 6, 6)
+    np.testing.assert_allclose(np.asarray(q.vth_mant) / S, thr, rtol=0, atol=0.51 / S.min())
+    if np.size(f.beta) > 1:
+        beta = np.broadcast_to(np.asarray(f.beta, np.float64), (4, 6, 6))
+        np.testing.assert_allclose(1 - np.asarray(q.dv) / 4096, beta, atol=0.6 / 4096)
+    assert "vth_mant" in res.report["quantization"]["populations"]["lif1"]["per_neuron"]
 
 
 @pytest.mark.parametrize("target", ["loihi2-sim", "loihi2", "onnx", "nir"])

@@ -210,7 +210,7 @@ def _euler_reference(x, W1, b1, W2, tau, r, v_leak, vth, r_if, vth_if, scale, th
         v1 = v1 + dt / tau * (v_leak - v1 + r * i1)
         s1 = (v1 > vth).astype(float)
         v1 = np.where(s1 > 0, 0.0, v1)
-        v2 = v2 + r_if * (s1 * scale)
+        v2 = v2 + r_if * dt * (s1 * scale)            # IF: dv/dt = R I
         s2 = (v2 > vth_if).astype(float)
         v2 = np.where(s2 > 0, 0.0, v2)
         out.append((s2 > thr).astype(np.uint8))           # Threshold node
@@ -225,7 +225,7 @@ def test_handbuilt_nir_graph_continuous_parameters(tmp_path):
     W1, W2 = rng.normal(0, 1, (n, n_in)), rng.normal(0, 1, (n, n_in))
     b1 = rng.normal(0, .2, n)
     dt, tau, r, v_leak = 1e-3, np.full(n, 4e-3), np.full(n, 2.0), np.full(n, 0.25)
-    vth, r_if, vth_if = np.full(n, 0.7), np.full(n, 0.5), np.full(n, 0.4)
+    vth, r_if, vth_if = np.full(n, 0.7), np.full(n, 0.5 / dt), np.full(n, 0.4)
     scale, thr = np.linspace(0.5, 1.5, n), np.full(n, 0.5)
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
     ng = nir.NIRGraph(nodes={

@@ -225,24 +225,40 @@ def load_bundle(path) -> Graph:
                     g.add(r["flatten"], Flatten(), [src])
                 src = r["flatten"]
             g.add(gname, node, [src])
-        vth = arrays[p["vth_mant"]].astype(np.int64)
+        shape = tuple(p["shape"])
+        c = shape[0]
+        bc = (-1,) + (1,) * (len(shape) - 1)
+
+        def shaped(a):   # a per-neuron array back in the population's shape
+            a = np.asarray(a)
+            return a.reshape(shape) if a.size == int(np.prod(shape)) and a.size != c else a
+
+        vth = shaped(arrays[p["vth_mant"]].astype(np.int64))
         scale = arrays[p["scale"]].astype(np.float32)
         du, dv = _decay_arr(p["du"]), _decay_arr(p["dv"])
+        du = shaped(du) if isinstance(du, np.ndarray) else du
+        dv = shaped(dv) if isinstance(dv, np.ndarray) else dv
         q = LIFQuant(du=du, dv=dv, vth_mant=vth,
-                     bias_mant=arrays[p["bias_mant"]].astype(np.int64),
+                     bias_mant=shaped(arrays[p["bias_mant"]].astype(np.int64)),
                      bias_exp=int(p["bias_exp"]), scale=scale,
                      bias_to_u=bool(p.get("bias_to_u", False)))
-        c = p["shape"][0]
-        bc = (-1,) + (1,) * (len(p["shape"]) - 1)
-        thr = (vth / np.maximum(scale, 1e-30)).astype(np.float32)
+
+        def param(a):    # a float parameter: scalar, (C, 1, 1) or per neuron
+            a = np.asarray(a, np.float32)
+            if a.shape == shape and a.size != c:
+                return a
+            return a.reshape(bc) if a.size > 1 else a.reshape(())
+
+        S = np.maximum(scale, 1e-30)
+        thr = (vth / (S.reshape(bc) if vth.shape == shape and vth.size != c else S))
+        thr = np.asarray(thr, np.float32)
+        if thr.size != c and not (thr.shape == shape):
+            thr = np.float32(thr.reshape(-1)[0])
         beta = np.asarray(1 - np.asarray(dv, np.float64) / one, np.float32)
         alpha = np.asarray((one - 1 - np.asarray(du, np.float64)) / one, np.float32)
-        g.add(p["name"], LIF(beta=beta.reshape(bc) if beta.size > 1 else beta.reshape(()),
-                             threshold=thr.reshape(bc) if thr.size == c else
-                             np.float32(thr.reshape(-1)[0]),
+        g.add(p["name"], LIF(beta=param(beta), threshold=param(thr),
                              reset=p["reset"], quant=q, start_offset=int(p["start_offset"]),
-                             alpha=None if np.all(np.asarray(du) == one - 1) else
-                             (alpha.reshape(bc) if alpha.size > 1 else alpha.reshape(())),
+                             alpha=None if np.all(np.asarray(du) == one - 1) else param(alpha),
                              recurrent=recurrent, reset_delay=bool(p.get("reset_delay", True))),
               [n for n in p["synapse_groups"] if not groups[n].get("recurrent")])
     for o in doc["outputs"]:

@@ -540,6 +540,12 @@ def _one_omp_thread() -> None:
     torch.set_num_threads(1)
 
 
+def _channels_last(a: np.ndarray) -> np.ndarray:
+    """A per-neuron parameter ``(C, H, W)`` in the engine's channels-last layout ``(H, W, C)``
+    (a 1-D population's ``(N,)`` unchanged)."""
+    return np.moveaxis(a, 0, -1) if a.ndim == 3 else a
+
+
 def _decay_t(x: torch.Tensor, f, bits: int) -> torch.Tensor:
     if torch.is_tensor(f):
         f = f.to(x.device)       # per channel: the last axis (channels-last)
@@ -736,13 +742,18 @@ class FastSimulator:
                 a_bound[g.target] += b << e if e >= 0 else -(-b >> -e)
         for n, p in net.pops.items():
             q = p.q
-            theta = p.channel_param(q.vth_mant) << bits.state_shift
-            bias = p.channel_param(q.bias_mant) << int(q.bias_exp)
+            neuron = p.per_neuron(q.vth_mant) or p.per_neuron(q.bias_mant)
+            if neuron:   # per-neuron threshold or bias: the torch update, channels-last
+                theta = _channels_last(p.neuron_param(q.vth_mant) << bits.state_shift)
+                bias = _channels_last(p.neuron_param(q.bias_mant) << int(q.bias_exp))
+            else:
+                theta = p.channel_param(q.vth_mant) << bits.state_shift
+                bias = p.channel_param(q.bias_mant) << int(q.bias_exp)
             self.params[n] = {
                 "theta": np.ascontiguousarray(theta, np.int64),
                 "bias": np.ascontiguousarray(bias, np.int64),
-                "theta_t": torch.as_tensor(theta, dtype=torch.int64),
-                "bias_t": torch.as_tensor(bias, dtype=torch.int64),
+                "theta_t": torch.as_tensor(np.ascontiguousarray(theta), dtype=torch.int64),
+                "bias_t": torch.as_tensor(np.ascontiguousarray(bias), dtype=torch.int64),
                 **self._decays(p),
                 "subtract": p.node.reset == "subtract", "zero": p.node.reset == "zero",
                 # bias into u, immediate or refractory reset, per-channel decays: the torch
@@ -752,6 +763,7 @@ class FastSimulator:
                 and lif_kernel.fits_int64(bits),
             }
             prm = self.params[n]
+            prm["per_channel"] = prm["per_channel"] or neuron
             # the int32 kernel where its arithmetic is exact for this population
             prm["int32"] = prm["plain"] and not prm["per_channel"] and lif_kernel.fits_int32(
                 bits, a_bound[n], int(np.abs(theta).max(initial=0)),
@@ -819,6 +831,9 @@ class FastSimulator:
             a = np.asarray(d, np.int64).reshape(-1)
             if a.size == 1:
                 out[key] = one - (int(a[0]) + off)
+            elif p.per_neuron(a):
+                out[key] = torch.as_tensor(np.ascontiguousarray(
+                    _channels_last(one - (p.neuron_param(a) + off))), dtype=torch.int64)
             else:
                 out[key] = torch.as_tensor(one - (p.channel_param(a) + off), dtype=torch.int64)
         out["keep_u"] = bool(np.any(np.asarray(out["fu"]) != 0))

@@ -117,7 +117,6 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
         for n in names:
             p = net.pops[n]
             shape = (B,) + tuple(p.shape)
-            bc = (-1,) + (1,) * (len(p.shape) - 1)
             if n not in state:
                 state[n] = (np.zeros(shape, np.int64), np.zeros(shape, np.int64),
                             np.zeros(shape, np.int64))
@@ -139,10 +138,10 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
                 counts["groups"][gname]["steps_active"] += int(ev > 0)
                 a += shift(synapse(g, src), g.exp)
             qz = p.q
-            theta = shifted_vth(p.channel_param(qz.vth_mant), widths.state_shift).reshape(bc)
-            bias = (p.channel_param(qz.bias_mant) << int(qz.bias_exp)).reshape(bc)
-            st = lif_step(u, v, s_prev, a, du=p.channel_param(qz.du).reshape(bc),
-                          dv=p.channel_param(qz.dv).reshape(bc), theta=theta, bias=bias,
+            theta = shifted_vth(p.neuron_param(qz.vth_mant), widths.state_shift)
+            bias = p.neuron_param(qz.bias_mant) << int(qz.bias_exp)
+            st = lif_step(u, v, s_prev, a, du=p.neuron_param(qz.du),
+                          dv=p.neuron_param(qz.dv), theta=theta, bias=bias,
                           reset=p.node.reset, bias_to_u=bool(getattr(qz, "bias_to_u", False)),
                           reset_delay=bool(getattr(p.node, "reset_delay", True)),
                           widths=widths)

@@ -81,13 +81,21 @@ def mant_dtype(mant_max: int):
     return np.int64
 
 
-def _per_channel(a, shape) -> np.ndarray:
-    """A LIF parameter (scalar, ``(C,1,1)`` or ``(N,)``) as a ``(C,)`` float64 vector."""
+def _per_neuron(a, shape) -> np.ndarray:
+    """A LIF parameter (scalar, ``(C,1,1)``, ``(N,)`` or per neuron ``(C,H,W)``) as a
+    ``(C, neurons per channel)`` float64 array."""
     C = shape[0]
     if a is None:
-        return np.zeros(C)
-    b = np.broadcast_to(np.asarray(a, np.float64), shape).reshape(C, -1)
-    return b[:, 0].copy()
+        return np.zeros((C, int(np.prod(shape[1:], dtype=np.int64))))
+    return np.broadcast_to(np.asarray(a, np.float64), shape).reshape(C, -1)
+
+
+def _by_channel(rows: np.ndarray, shape, dtype=np.int64) -> np.ndarray:
+    """Integer ``(C, n)`` rows as ``(C,)`` where every channel holds one value, else in the
+    population's shape (per neuron: the integer network keeps every value)."""
+    if rows.shape[1] <= 1 or np.all(rows == rows[:, :1]):
+        return np.ascontiguousarray(rows[:, 0]).astype(dtype)
+    return np.ascontiguousarray(rows.reshape(shape)).astype(dtype)
 
 
 def _out_axis_scale(node, w: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -156,16 +164,15 @@ def _channels_rounded_to_zero(node, target: np.ndarray, mant: np.ndarray) -> lis
 
 
 def _decay_const(x, shape, to_int):
-    """A decay constant per population (int) or, when the float parameter differs between
-    channels but is constant within each, per channel (``(C,)`` int64 array); the flag says
-    whether a per-pixel parameter had to be averaged."""
+    """A decay constant per population (int), per channel (``(C,)`` int64 array, when the
+    float parameter differs between channels but is constant within each) or per neuron
+    (int64 array of the population's shape); the flag (always False) is kept for callers
+    that warned about averaging: nothing is averaged."""
     a = np.clip(np.asarray(x, np.float64), 0.0, 1.0)
     if a.size <= 1 or np.all(a == a.flat[0]):
         return int(to_int(float(a.flat[0]) if a.size else 0.0)), False
     full = np.broadcast_to(a, shape).reshape(shape[0], -1)
-    if np.all(full == full[:, :1]):
-        return np.array([to_int(float(v)) for v in full[:, 0]], np.int64), False
-    return int(to_int(float(a.mean()))), True
+    return _by_channel(np.asarray(to_int(full), np.int64), shape), False
 
 
 def _dv(beta, shape, one: int) -> tuple[int | np.ndarray, bool]:
@@ -297,13 +304,14 @@ class Quantize:
         unit, v_max, vth_max, w_max = self.unit, w.v_max, w.vth_max, w.weight_mant_max
         shape = shapes[n]
         C = shape[0]
-        thr_raw = _per_channel(lif.threshold, shape)
+        thr_rows = _per_neuron(lif.threshold, shape)   # (C, neurons per channel)
         if readout:  # never spikes: no threshold to resolve, only range
-            thr_raw = np.zeros(C)
-        if np.any(thr_raw < 0):
-            raise UserError(f"{n}: threshold {float(thr_raw.min()):g} is negative; the target's "
+            thr_rows = np.zeros_like(thr_rows)
+        thr_raw = thr_rows.max(axis=1)   # the channel's largest threshold sets its range
+        if np.any(thr_rows < 0):
+            raise UserError(f"{n}: threshold {float(thr_rows.min()):g} is negative; the target's "
                             "threshold (vth_mant << 6) is unsigned: retrain with thresholds > 0")
-        if np.any(thr_raw == 0) and not readout:
+        if np.any(thr_rows == 0) and not readout:
             self.warnings.append(f"{n}: threshold 0: the population fires whenever its "
                                  "membrane is positive (vth_mant = 0)")
         beta_raw = np.asarray(lif.beta, np.float64)
@@ -317,7 +325,8 @@ class Quantize:
             rb = np.asarray(rec.bias, np.float32).reshape((-1,) + (1,) * (len(shape) - 1))
             lif.bias = rb if lif.bias is None else (lif.bias + rb).astype(np.float32)
             rec.bias = None
-        bias = _per_channel(lif.bias, shape)
+        bias_rows = _per_neuron(lif.bias, shape)
+        bias = np.abs(bias_rows).max(axis=1)   # the channel's largest |bias| sets its range
         groups = graph.inputs(n)
         nodes = {g: graph.node(g) for g in groups}
         graded_of = {g: isinstance(graph.node(group_source(graph, g)), Input) for g in groups}
@@ -392,35 +401,31 @@ class Quantize:
             grep[g] = {"weight_exp": int(e), "graded_input": graded,
                        "max_abs_mant": int(np.max(np.abs(node.weight_mant))),
                        "max_rel_error": err}
-        vth_float = S * thr_raw
+        vth_float = S[:, None] * thr_rows
         if readout:  # the largest threshold: |v| stays below it by the calibrated headroom
-            vth_float = np.full(C, float(vth_max))
-        if np.any((thr_raw > 0) & (vth_float < 0.5)):
+            vth_float = np.full((C, 1), float(vth_max))
+        if np.any((thr_rows > 0) & (vth_float < 0.5)):
             ratio = float(np.max(mmax / thr))
             raise UserError(
                 f"{n}: the membrane reaches {ratio:.3g} x its threshold on the calibration "
                 f"data; a {w.state_bits}-bit membrane with headroom {self.headroom:g} cannot "
                 "hold that range and still resolve the threshold (it would overflow or round to "
                 "0): rescale the layer's weights, raise its threshold, or check the input scale")
-        if np.any((thr_raw > 0) & (vth_float < 16)):
-            self.warnings.append(f"{n}: threshold resolves to only {int(np.rint(vth_float.min()))}"
+        if np.any((thr_rows > 0) & (vth_float < 16)):
+            lo = int(np.rint(vth_float[thr_rows > 0].min()))
+            self.warnings.append(f"{n}: threshold resolves to only {lo}"
                                  " threshold steps (membrane range is large against it)")
-        vth = np.clip(np.rint(vth_float), 0, vth_max).astype(np.int64)
-        if mode == "per-population" and np.all(vth == vth[0]):
+        vth = _by_channel(np.clip(np.rint(vth_float), 0, vth_max).astype(np.int64), shape)
+        if mode == "per-population" and vth.ndim == 1 and np.all(vth == vth[0]):
             vth = vth[:1]
-        bmant, bexp = quantize_bias(unit * S * bias, w)
+        bmant, bexp = quantize_bias(unit * S[:, None] * bias_rows, w)
+        bmant = _by_channel(bmant, shape)
         dv, averaged = _dv(lif.beta, shape, w.decay_one)
         if readout:
             dv, averaged = 0, False  # an integrator: v keeps (4096 - 0) / 4096
-        if averaged:
-            self.warnings.append(f"{n}: beta varies within a channel; the target has one dv "
-                                 "per channel at most: using the mean beta")
         du = w.decay_one - 1
         if lif.alpha is not None:
             du, averaged, clipped = _du(lif.alpha, shape, w.decay_one)
-            if averaged:
-                self.warnings.append(f"{n}: alpha varies within a channel; the target has one "
-                                     "du per channel at most: using the mean alpha")
             if clipped:
                 self.warnings.append(f"{n}: alpha = 1 (a current that never decays) is not "
                                      "representable; using du = 0 (alpha = 4095/4096)")
@@ -430,10 +435,14 @@ class Quantize:
         hu = float(v_max / (unit * np.max(S * imax))) if np.max(imax) > 0 else float("inf")
         if hv <= 1 or hu <= 1:
             self.warnings.append(f"{n}: headroom {min(hv, hu):.2f} <= 1; |v| may saturate")
+        neuron = [k for k, a in (("vth_mant", vth), ("bias_mant", bmant), ("dv", dv),
+                                 ("du", du)) if np.ndim(a) > 1]
         return {"mode": mode, "scale_min": float(S.min()), "scale_max": float(S.max()),
+                **({"per_neuron": neuron} if neuron else {}),
                 "max_abs_mem": float(np.max(mmax)), "max_abs_in": float(np.max(imax)),
                 "headroom_v": hv, "headroom_u": hu if math.isfinite(hu) else None,
-                "dv": _jsonable(dv), "du": _jsonable(du),
+                "dv": _jsonable(dv) if np.ndim(dv) <= 1 else "per neuron",
+                "du": _jsonable(du) if np.ndim(du) <= 1 else "per neuron",
                 "decay_processes": int(len(np.unique(np.stack(np.broadcast_arrays(
                     np.asarray(dv).reshape(-1), np.asarray(du).reshape(-1))), axis=1))),
                 "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
@@ -484,18 +493,23 @@ def dequantize(graph: Graph) -> Graph:
         shape = shapes[n]
         S = np.asarray(q.scale, np.float64)
         pshape = (-1,) + (1,) * (len(shape) - 1)
-        vth = np.broadcast_to(np.asarray(q.vth_mant, np.float64), S.shape)
-        lif.threshold = (vth / S).reshape(pshape).astype(np.float32)
-        lif.bias = ((np.asarray(q.bias_mant, np.float64) * 2.0 ** q.bias_exp) / (unit * S)) \
-            .reshape(pshape).astype(np.float32)
-        lif.beta = np.asarray(1.0 - np.asarray(q.dv, np.float64) / one, np.float32)
-        if lif.beta.size > 1:
-            lif.beta = lif.beta.reshape(pshape)
+        Sp = np.broadcast_to(S, (shape[0],)).reshape(pshape)
+
+        def held(a):   # a quantized field broadcast like the population: (C,1,1) or per neuron
+            a = np.asarray(a, np.float64)
+            if a.size == int(np.prod(shape)) and a.size != shape[0]:
+                return a.reshape(shape)
+            return np.broadcast_to(a.reshape(-1), (shape[0],)).reshape(pshape) if a.size \
+                else a
+
+        lif.threshold = (held(q.vth_mant) / Sp).astype(np.float32)
+        lif.bias = (held(q.bias_mant) * 2.0 ** q.bias_exp / (unit * Sp)).astype(np.float32)
+        dv = np.asarray(q.dv, np.float64)
+        lif.beta = np.asarray(1.0 - (held(dv) if dv.size > 1 else dv) / one, np.float32)
         if lif.alpha is not None:
-            lif.alpha = np.asarray((one - 1 - np.asarray(q.du, np.float64)) / one,
+            du = np.asarray(q.du, np.float64)
+            lif.alpha = np.asarray((one - 1 - (held(du) if du.size > 1 else du)) / one,
                                    np.float32)
-            if lif.alpha.size > 1:
-                lif.alpha = lif.alpha.reshape(pshape)
         rec = lif.recurrent
         if rec is not None and rec.weight_mant is not None:
             w = rec.weight_mant.astype(np.float64) * 2.0 ** rec.weight_exp
