@@ -166,6 +166,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
         def on_pass(name, g):
             if name == "check-lowered":
                 kept["folded"] = g.copy()
+            elif name in ("fold-groupnorm", "lower-maxpool"):
+                kept[name] = g.copy()     # the folded float model, for the guard
             k = names.index(name) + 1
             advance(description=f"passes: {names[k] if k < len(names) else 'done'}")
 
@@ -181,8 +183,11 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
         warnings.append(f"{len(lim.violations)} chip-limit violation(s) with profile "
                         f"{prof.name}: " + "; ".join(v["message"] for v in lim.violations[:5])
                         + (" ..." if len(lim.violations) > 5 else ""))
+    guard = _guard(kept, final if q is not None and "quantize" in pm.passes_run else None,
+                   cal, timesteps, bool(mp.report.get("approximated")))
     report = {
         "pipeline": [type(p).__name__ for p in passes],
+        "guard": guard,
         "passes": [{"name": r.name, "changed": r.changed, "seconds": round(r.seconds, 3),
                     "iterations": r.iterations} for r in pm.records],
         "stopped_after": stop_after,
@@ -201,6 +206,21 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     return CompileResult(graph=final, folded_graph=kept.get("folded"), report=report,
                          passes_run=pm.passes_run, warnings=warnings,
                          violations=lim.violations)
+
+
+def _guard(kept: dict, quantized: Graph | None, cal: np.ndarray, timesteps: int,
+           maxpool_approximated: bool) -> dict:
+    """The accepted-but-wrong checks of :mod:`nircompile.passes.guard` (raise on a failure):
+    the lowered float graph against the folded one (after lower-maxpool when its opt-in
+    approximation ran), and every quantized parameter against its float value."""
+    from .guard import check_held, check_lowering
+    out: dict = {}
+    ref = kept.get("lower-maxpool" if maxpool_approximated else "fold-groupnorm")
+    if ref is not None and kept.get("folded") is not None and len(cal):
+        out["lowering"] = check_lowering(ref, kept["folded"], cal[:1], timesteps)
+    if quantized is not None:
+        out["parameters"] = check_held(quantized)
+    return out
 
 
 def compile_from_ctx(ctx, quantize: bool = True, flow: tuple[str, ...] = ()) -> CompileResult:
