@@ -37,6 +37,10 @@ def main() -> None:
     print(f"trace_s: {t1 - t0:.2f}")
     print(f"passes: {', '.join(res.passes_run)}")
     print(f"violations: {len(res.violations)}")
+    g = res.report.get("guard", {})
+    print("guard_s: lowering {:.2f} (crop {}), parameters {:.2f}".format(
+        g.get("lowering", {}).get("seconds", 0.0), g.get("lowering", {}).get("frame_shape"),
+        g.get("parameters", {}).get("seconds", 0.0)))
     print(f"compile_s: {t2 - t1:.2f}")
 
 

@@ -221,6 +221,7 @@ class _Converter:
         self.dt_source = dt_source                # "option", "file" or "default"
         self.if_unit_r: list[str] = []            # IF nodes read as v += I (r = 1, see _neuron)
         self.if_gain: dict[str, float] = {}       # IF nodes whose r * dt is not 1
+        self.rockpool_form: dict[str, float] = {}  # neurons with r = tau e^(-d/tau) / d
         self.graph = Graph()
         self.problems: list[str] = []
         self.out: dict[str, str | None] = {}      # NIR node -> IR name of its output
@@ -326,6 +327,17 @@ class _Converter:
                 "write r = 1 compute it; NIR's dv/dt = R I at this dt would give "
                 f"v += {self.dt:g} I (a file meant that way: write r = 1/dt, as spikingjelly "
                 "does)")
+        if self.rockpool_form:
+            n = list(self.rockpool_form)
+            d = self.rockpool_form[n[0]]
+            self.warnings.append(
+                f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
+                f"{' ...' if len(n) > 3 else ''}) have r = tau exp(-d/tau) / d with d = {d:.3g}"
+                ", the form rockpool's exporter writes (LIFTorch, dt = d): rockpool computes "
+                "exact decays exp(-dt/tau), an input gain of 1 into the current and several "
+                "spikes per step (max_spikes_per_dt), and the file says neither dt nor the "
+                f"reset: imported by NIR's Euler equations at dt = {self.dt:g} (binary spikes, "
+                "zero reset), which differs from what rockpool computed")
         for k, gn in list(self.if_gain.items())[:3]:
             self.warnings.append(
                 f"NIR import: IF node {k}: input gain r * dt = {gn:g} (dt = {self.dt:g}, "
@@ -551,9 +563,16 @@ class _Converter:
             v_leak = full(node.v_leak, "v_leak")
             if np.any(~np.isfinite(tau)) or np.any(tau < dt):
                 raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
-                            "forward Euler gives no decay factor in [0, 1]")
+                            "forward Euler gives no decay factor in [0, 1] (norse's exporter "
+                            "writes tau = dt / tau_mem_inv, i.e. dt * tau_mem, not tau_mem: "
+                            "such a file lost tau; pass --dt if the file's step is smaller)")
             beta = 1.0 - dt / tau
             gain = r * dt / tau
+            if not np.allclose(gain, 1.0, rtol=1e-4) and (
+                    isinstance(node, nir.LIF) or np.all(_arr(node.w_in) == 1)):
+                d = _rockpool_dt(tau, r)
+                if d is not None:
+                    self.rockpool_form.setdefault(name, d)
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
             if isinstance(node, nir.CubaLIF):
                 tau_syn = full(node.tau_syn, "tau_syn")
@@ -652,6 +671,25 @@ class _Converter:
 
 class _Fail(Exception):
     pass
+
+
+def _rockpool_dt(tau: np.ndarray, r: np.ndarray) -> float | None:
+    """The step ``d`` with ``r = tau exp(-d/tau) / d`` for every neuron (rockpool's export of
+    ``LIFTorch``: ``nir.py``, ``_extract_rockpool_module``), or None when there is none.
+    ``tau exp(-d/tau) / d`` falls with ``d``: bisection on the first neuron, checked on all."""
+    t0, r0 = float(np.ravel(tau)[0]), float(np.ravel(r)[0])
+    if not (t0 > 0 and r0 > 0 and np.isfinite(t0) and np.isfinite(r0)):
+        return None
+    lo, hi = 1e-12, 50.0 * t0
+    f = lambda d: t0 * np.exp(-d / t0) / d - r0  # noqa: E731
+    if f(lo) < 0 or f(hi) > 0:
+        return None
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
+    d = 0.5 * (lo + hi)
+    ok = np.allclose(tau * np.exp(-d / tau) / d, r, rtol=1e-4)
+    return d if ok and d < t0 else None
 
 
 def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:

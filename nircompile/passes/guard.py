@@ -135,19 +135,21 @@ def check_held(graph: Graph) -> dict:
                 return a.reshape(shape)
             return np.broadcast_to(a.reshape(-1), (C,)).reshape(pshape)
 
-        full = lambda a: np.broadcast_to(np.asarray(0 if a is None else a, np.float64),  # noqa
-                                         shape)
+        def full(a):   # a float parameter in its smallest broadcastable form (no copies
+            a = np.asarray(0 if a is None else a, np.float64)   # per pixel unless per neuron)
+            if a.size == int(np.prod(shape)) and a.size != C:
+                return a.reshape(shape)
+            return a.reshape(()) if a.size <= 1 else a.reshape(pshape)
         if not isinstance(lif, Readout):
             target = full(lif.threshold) * S.reshape(pshape)
-            got = np.broadcast_to(held(q.vth_mant), shape)
-            err = np.abs(got - np.clip(target, 0, bw.vth_max))
+            err = np.abs(held(q.vth_mant) - np.clip(target, 0, bw.vth_max))
             if np.any(err > 0.5 + 1e-6):
                 raise _bad(n, "the threshold", float(err.max()), "threshold steps")
             n_params += 1
         bias = full(lif.bias)
         if np.any(bias):
             target = bias * unit * S.reshape(pshape)
-            got = np.broadcast_to(held(q.bias_mant) * 2.0 ** q.bias_exp, shape)
+            got = held(q.bias_mant) * 2.0 ** q.bias_exp
             lim = bw.bias_mant_max * 2.0 ** bw.bias_exp_max
             err = np.abs(got - np.clip(target, -lim, lim))
             if np.any(err > 2.0 ** (q.bias_exp - 1) * (1 + 1e-6)):
@@ -156,7 +158,7 @@ def check_held(graph: Graph) -> dict:
         if not isinstance(lif, Readout):
             beta = np.clip(full(lif.beta), 1.0 / one, 1)   # beta = 0: dv = 4095 (the top)
             dv = np.asarray(q.dv)
-            got = 1.0 - np.broadcast_to(held(dv) if dv.size > 1 else dv, shape) / one
+            got = 1.0 - (held(dv) if dv.size > 1 else dv) / one
             err = np.abs(got - beta)
             if np.any(err > 0.5 / one + 1e-9):
                 raise _bad(n, "beta", float(err.max()), f"against a step of 1/{one}")
@@ -164,7 +166,7 @@ def check_held(graph: Graph) -> dict:
         if lif.alpha is not None:
             alpha = np.clip(full(lif.alpha), 0, (one - 1) / one)   # alpha = 1: du = 0
             du = np.asarray(q.du)
-            got = (one - 1 - np.broadcast_to(held(du) if du.size > 1 else du, shape)) / one
+            got = (one - 1 - (held(du) if du.size > 1 else du)) / one
             err = np.abs(got - alpha)
             if np.any(err > 0.5 / one + 1e-9):
                 raise _bad(n, "alpha", float(err.max()), f"against a step of 1/{one}")
