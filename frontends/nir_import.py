@@ -71,8 +71,8 @@ def _first_line(exc: BaseException) -> str:
 
 
 def read_nir(path: str | Path):
-    """``nir.read`` with type checking; a graph that fails NIR's own type inference is read
-    without it and left to the IR's shape checks. Bad files raise a one-line UserError."""
+    """``nir.read`` without NIR's own type inference (left to the IR's shape checks on
+    conversion). Bad files raise a one-line UserError."""
     import h5py
     import nir
     path = Path(path)
@@ -84,10 +84,8 @@ def read_nir(path: str | Path):
         raise UserError(f"{path} is not an HDF5 file, so not a NIR graph (truncated or "
                         "corrupt?); re-export it with nir.write")
     check_nir_file(path)  # no links, external or virtual data, absurd sizes, non-finite values
-    try:
-        return nir.read(path)
-    except Exception:  # nir's type inference rejects some valid graphs: retry without it
-        pass
+    # without nir's type inference (it rejects some valid graphs and its work grows with the
+    # square of the node count); the IR's shape checks follow on conversion
     try:
         return nir.read(path, type_check=False)
     except Exception as exc:
@@ -161,57 +159,116 @@ NEURON_TYPES = ("LIF", "IF", "CubaLIF")
 RECURRENT_TYPES = ("Affine", "Linear", "Conv2d", "Scale")
 
 
-def _flatten(ng, problems: list[str], prefix: str = ""):
-    """``(nodes, edges)`` of ``ng`` with nested NIR graphs inlined (names ``sub.node``).
+MAX_NESTING = 32       #: levels of nested NIR graphs accepted
+MAX_NODES = 100_000     #: NIR nodes accepted (after inlining)
+
+
+def _flatten(ng, problems: list[str]):
+    """``(nodes, edges)`` of ``ng`` with nested NIR graphs inlined, at any depth up to
+    :data:`MAX_NESTING`. A node's name is its path (``sub.node``, ``a.b.node``); a path that
+    spells the same name as another node's (an outer ``sub.lif`` beside a subgraph ``sub``
+    holding ``lif``) gets a ``~k`` suffix, so no two nodes merge.
 
     An edge into a subgraph enters its Input node(s), an edge out of it leaves its Output
     node(s); the inner Input/Output nodes are then removed (edges go straight through)."""
     import nir
-    nodes, edges, ports = {}, [], {}
-    for k, n in ng.nodes.items():
-        if isinstance(n, nir.NIRGraph):
-            sn, se = _flatten(n, problems, f"{prefix}{k}.")
-            ins = [f"{prefix}{k}.{i}" for i, m in n.nodes.items() if isinstance(m, nir.Input)]
-            outs = [f"{prefix}{k}.{o}" for o, m in n.nodes.items() if isinstance(m, nir.Output)]
-            nodes.update(sn)
-            edges += se
-            ports[f"{prefix}{k}"] = (ins, outs)
-        else:
-            nodes[f"{prefix}{k}"] = n
-    for a, b in ng.edges:
-        a, b = f"{prefix}{a}", f"{prefix}{b}"
-        srcs = ports[a][1] if a in ports else [a]
-        dsts = ports[b][0] if b in ports else [b]
-        for x in srcs + dsts:
-            if x not in nodes:
-                problems.append(f"edge ({a}, {b}) names a node that does not exist")
-        edges += [(x, y) for x in srcs for y in dsts]
-    if prefix:
-        return nodes, edges
-    inner = [k for k, n in nodes.items() if "." in k and k.rsplit(".", 1)[0] in ports
-             and isinstance(n, (nir.Input, nir.Output))]
-    for x in inner:
-        pre = [a for a, b in edges if b == x]
-        post = [b for a, b in edges if a == x]
-        edges = [e for e in edges if x not in e] + [(a, b) for a in pre for b in post]
-        del nodes[x]
-    return nodes, list(dict.fromkeys(edges))
+    nodes: dict[tuple, object] = {}
+    edges: list[tuple] = []
+    ports: dict[tuple, tuple] = {}    # subgraph path -> (its Input paths, its Output paths)
+    stack = [(ng, ())]
+    count = 0
+    while stack:
+        g, path = stack.pop()
+        if len(path) > MAX_NESTING:
+            raise UnsupportedNIR(f"NIR graph nests subgraphs {len(path)} levels deep at "
+                                 f"{'.'.join(path)!r}; nircompile accepts up to {MAX_NESTING}")
+        count += len(g.nodes)
+        if count > MAX_NODES:
+            raise UnsupportedNIR(f"NIR graph declares more than {MAX_NODES:,} nodes (at least "
+                                 f"{count:,}); nircompile imports graphs up to {MAX_NODES:,}")
+        for k, n in g.nodes.items():
+            p = path + (str(k),)
+            if isinstance(n, nir.NIRGraph):
+                ports[p] = ([p + (str(i),) for i, m in n.nodes.items() if isinstance(m, nir.Input)],
+                            [p + (str(o),) for o, m in n.nodes.items()
+                             if isinstance(m, nir.Output)])
+                stack.append((n, p))
+            else:
+                nodes[p] = n
+        for a, b in g.edges:
+            edges.append((path + (str(a),), path + (str(b),)))
+    # edges into / out of a subgraph go to its ports (a port may itself be a subgraph)
+    def ends(x, side):
+        out, todo = [], [x]
+        while todo:
+            y = todo.pop()
+            if y in ports:
+                todo += ports[y][side]
+            else:
+                out.append(y)
+        return out
+
+    flat = []
+    for a, b in edges:
+        for x in (a, b):
+            if x not in nodes and x not in ports:
+                problems.append(f"edge ({'.'.join(a)}, {'.'.join(b)}) names a node that does "
+                                "not exist")
+        flat += [(x, y) for x in ends(a, 1) for y in ends(b, 0)]
+    # splice out the inner Input/Output nodes of subgraphs (adjacency lists: linear work)
+    inner = {p for p, n in nodes.items() if len(p) > 1 and isinstance(n, (nir.Input, nir.Output))}
+    succ: dict[tuple, list] = {}
+    pred: dict[tuple, list] = {}
+    for a, b in dict.fromkeys(flat):
+        succ.setdefault(a, []).append(b)
+        pred.setdefault(b, []).append(a)
+
+    def through(x):   # the real successors of x, skipping spliced ports
+        out = []
+        for y in succ.get(x, []):
+            out += through(y) if y in inner else [y]
+        return out
+
+    result = []
+    for a in nodes:
+        if a in inner:
+            continue
+        result += [(a, b) for b in through(a)]
+    names = {}
+    taken: set[str] = set()
+    for p in sorted((p for p in nodes if p not in inner), key=len):
+        base = ".".join(p)
+        name, k = base, 1
+        while name in taken:
+            k += 1
+            name = f"{base}~{k}"
+        taken.add(name)
+        names[p] = name
+    return ({names[p]: n for p, n in nodes.items() if p not in inner},
+            list(dict.fromkeys((names[a], names[b]) for a, b in result)))
 
 
 def _take_recurrent(nodes: dict, edges: list) -> dict:
     """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only from
     ``N`` and read only by ``N``) from ``nodes``/``edges``; returns ``{N: (W name, W)}``."""
     found = {}
+    pre: dict[str, list] = {}
+    post: dict[str, list] = {}
+    for a, b in edges:
+        post.setdefault(a, []).append(b)
+        pre.setdefault(b, []).append(a)
+    drop = set()
     for w, node in list(nodes.items()):
         if type(node).__name__ not in RECURRENT_TYPES:
             continue
-        pre = [a for a, b in edges if b == w]
-        post = [b for a, b in edges if a == w]
-        if (len(pre) == 1 and pre == post and type(nodes[pre[0]]).__name__ in NEURON_TYPES
-                and pre[0] not in found):
-            found[pre[0]] = (w, node)
-            edges[:] = [e for e in edges if w not in e]
+        p, q = pre.get(w, []), post.get(w, [])
+        if (len(p) == 1 and p == q and type(nodes[p[0]]).__name__ in NEURON_TYPES
+                and p[0] not in found):
+            found[p[0]] = (w, node)
+            drop.add(w)
             del nodes[w]
+    if drop:
+        edges[:] = [e for e in edges if e[0] not in drop and e[1] not in drop]
     return found
 
 

@@ -14,7 +14,8 @@ chunks, fill values). A NIR file written by ``nir.write`` uses none of that, so
   fractional node shapes;
 * node shapes (``shape``, ``input_type``, ...) whose float32 population alone exceeds the
   memory available;
-* more than :data:`MAX_OBJECTS` objects or :data:`MAX_DEPTH` levels of groups.
+* more than :data:`MAX_OBJECTS` objects or :data:`MAX_DEPTH` levels of groups; more than
+  :data:`MAX_NIR_NODES` NIR nodes (the refusal gives the estimated reading time).
 
 Every dataset is read at most once, after its declared size passed these bounds.
 """
@@ -34,6 +35,10 @@ MAX_EXPANSION = 2048
 SMALL_DATASET = 1 << 20
 MAX_OBJECTS = 200_000
 MAX_DEPTH = 64
+#: NIR nodes (nested graphs' nodes included) a file may declare: reading costs ~5 ms of CPU
+#: per node (h5py, one object at a time), so 5,000 nodes read in about 25 s
+MAX_NIR_NODES = 5_000
+READ_SECONDS_PER_NODE = 0.005
 SHAPE_KEYS = ("shape", "input_shape", "input_type", "output_type")
 #: integer node parameters that are counts or steps (>= 1)
 POSITIVE_KEYS = ("stride", "dilation", "groups", "kernel_size")
@@ -51,6 +56,7 @@ def check_nir_file(path: str | Path, max_memory=None) -> None:
     limit = memory_limit(max_memory)
     try:
         with h5py.File(path, "r") as f:
+            _check_node_count(f, path)
             datasets = _walk(f, path)
             for name, ds in datasets:
                 _check_expansion(name, ds, path)
@@ -63,6 +69,28 @@ def check_nir_file(path: str | Path, max_memory=None) -> None:
         msg = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
         raise UnsafeNIR(f"{path} cannot be read as HDF5 ({msg}); re-export it with "
                         "nir.write") from exc
+
+
+def _check_node_count(f, path: Path) -> None:
+    """Count the NIR nodes (groups under a ``nodes`` group, at any nesting) and refuse more
+    than :data:`MAX_NIR_NODES` before anything is read."""
+    import h5py
+    count, stack = 0, [f]
+    while stack:
+        g = stack.pop()
+        for key in g.keys():
+            obj = g.get(key)
+            if not isinstance(obj, h5py.Group):
+                continue
+            if key == "nodes":
+                count += len(obj)
+                if count > MAX_NIR_NODES:
+                    break
+            stack.append(obj)
+        if count > MAX_NIR_NODES:
+            raise UnsafeNIR(f"{path} declares more than {MAX_NIR_NODES:,} NIR nodes (at least "
+                            f"{count:,}: ~{count * READ_SECONDS_PER_NODE:.0f} s or more to read "
+                            f"alone); nircompile imports graphs of up to {MAX_NIR_NODES:,} nodes")
 
 
 def _node_of(name: str) -> str:

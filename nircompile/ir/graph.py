@@ -178,8 +178,11 @@ class Graph:
         if problems:
             return problems
         outs = set(self.output_names())
+        reach = set(outs)      # one backward search per Output (linear in the graph size)
+        for o in outs:
+            reach |= nx.ancestors(self.g, o)
         for name in self.g.nodes:
-            if name not in outs and not (nx.descendants(self.g, name) & outs):
+            if name not in reach:
                 problems.append(f"{name} ({self.node(name).op}): does not reach any Output")
         problems += self._infer(stop_on_error=False)[1]
         return problems
