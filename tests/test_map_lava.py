@@ -83,14 +83,34 @@ def test_traced_mlp_through_the_mapper(prof, sizes, lava_cores):
 
 def test_fan_in_beyond_lavas_budget(prof):
     """A dense layer reading 20,000 inputs exceeds Lava's budgets (16,000 input axons, 12,000
-    synapse-memory units per core) even for one neuron: the default profile says so in one
-    line; the optimistic profile maps it with fan-in relays and records that Lava's compiler
-    cannot."""
-    from nircompile.errors import UserError
+    synapse-memory units per core) even for one neuron: under the default profile the mapping
+    says so (one line, for the target's warning) and is this project's partitioner's, with
+    fan-in relays, within the profile's limits; the optimistic profile maps it the same way."""
     torch.manual_seed(0)
     net = lower(trace(_mlp((20000, 16)), (20000,)))
-    with pytest.raises(UserError, match="predicted not to map") as err:
-        mapper.map_network(net, prof, {}, "oheo-gulch", 4)
-    assert "20,000" in str(err.value) and "\n" not in str(err.value)
+    d = mapper.map_network(net, prof, {}, "oheo-gulch", 4)
+    msg = d.lava["_unmappable"]["message"]
+    assert "predicted not to map" in msg and "20,000" in msg and "\n" not in msg
+    assert d.basis == "search" and d.n_cores > 0 and d.lava_cores == 0
+    assert any(p.role == "relay" for p in d.net.pops.values())
+    assert not mapper.check_limits(d)
     m = mapper.map_network(net, profile.load("loihi2-optimistic"), {}, "oheo-gulch", 4)
     assert m.n_cores > 0 and m.lava_cores == 0 and "_unmappable" in m.lava
+
+
+def test_target_loihi2_succeeds_where_lava_is_predicted_to_refuse(tmp_path):
+    """``--target loihi2`` with the default profile on that layer: exit 0, the own
+    partitioner's mapping, and a warning naming the population Lava would refuse."""
+    import numpy as np
+
+    import nircompile
+    torch.manual_seed(0)
+    model = _mlp((20000, 16))
+    x = np.random.default_rng(0).random((1, 20000), dtype=np.float32)
+    res = nircompile.compile(model, target="loihi2", x=x, outdir=tmp_path / "o",
+                             timesteps=2, input_shape=(20000,))
+    rep = res.report
+    w = [m for m in rep["warnings"] if "Lava's compiler is predicted not to map" in m]
+    assert w and "fan-in relays" in w[0]
+    assert rep["mapping"]["totals"]["cores"] > 0
+    assert rep["mapping"]["totals"]["relay_populations"] > 0

@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nircompile import lowered
-from nircompile.errors import UserError
 from nircompile.geometry import block_taps
 
 from . import lava as lavamod
@@ -152,13 +151,15 @@ def plan(net: Network, prof, relays: str = "auto", log=None,
         lava_t, info = lavamod.partition(net, prof)
         lava_cores = sum(t.n_tiles for t in lava_t.values())
     except NoFit as exc:
-        if basis == "lava":
-            raise UserError(f"loihi2 (profile {prof.name}): Lava's compiler is predicted not "
-                            f"to map {exc.pop}: one neuron needs {exc.need:,} "
-                            f"{exc.resource.split()[-1]} >= Lava's budget {exc.limit:,}; the "
-                            "profile loihi2-optimistic maps it with fan-in relays") from None
         lava_t, info, lava_cores = {}, {"_unmappable": {"population": exc.pop,
                                                         "reason": str(exc)}}, 0
+        if basis == "lava":
+            # Lava is predicted to refuse: this project's partitioner maps it under the same
+            # profile (fan-in relays); the target warns (Mapping.lava["_unmappable"])
+            info["_unmappable"]["message"] = (
+                f"Lava's compiler is predicted not to map {exc.pop}: one neuron needs "
+                f"{exc.need:,} {exc.resource.split()[-1]} >= Lava's budget {exc.limit:,}")
+            basis = "search"
     if basis == "lava":
         best = 0
         if own_best:

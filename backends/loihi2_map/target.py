@@ -82,6 +82,11 @@ def run(ctx) -> int:
             m.perf = performance(m.net, m.tilings, m.placement, m.traffic, m.rates, prof,
                                  ctx.timesteps)
     elapsed = time.perf_counter() - t0
+    refused = m.lava.get("_unmappable", {}).get("message") if isinstance(m.lava, dict) else None
+    if refused:
+        ctx.warn(f"loihi2 (profile {prof.name}): {refused}; the mapping below is this "
+                 "project's partitioner under the same profile (fan-in relays), which Lava's "
+                 "compiler would not produce")
     bad = check_limits(m)
     if bad:
         msg = "loihi2 mapping over a per-core limit: " + "; ".join(bad[:5])
