@@ -54,15 +54,16 @@ from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, Flatten, Graph,
                            Input, Linear, Output, SumPool2d)
 
+from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
+                         RECURRENT_TYPES, UnsupportedNIR)
+from .nir_inline import flatten as _flatten
+from .nir_inline import rockpool_dt as _rockpool_dt
+from .nir_inline import take_recurrent as _take_recurrent
 from .nir_safety import check_nir_file
 from .torch_file import LoadedModel
 
 DEFAULT_DT = 1e-4  # snnTorch's convention (export_nir.py / import_nir.py)
 GAIN_RTOL = 1e-6
-
-
-class UnsupportedNIR(UserError):
-    """The NIR graph uses nodes or parameters the IR cannot hold exactly (all listed)."""
 
 
 def _first_line(exc: BaseException) -> str:
@@ -155,121 +156,6 @@ def _pair(v, what: str, name: str, problems: list[str]):
     return None
 
 
-NEURON_TYPES = ("LIF", "IF", "CubaLIF")
-RECURRENT_TYPES = ("Affine", "Linear", "Conv2d", "Scale")
-
-
-MAX_NESTING = 32       #: levels of nested NIR graphs accepted
-MAX_NODES = 100_000     #: NIR nodes accepted (after inlining)
-
-
-def _flatten(ng, problems: list[str]):
-    """``(nodes, edges)`` of ``ng`` with nested NIR graphs inlined, at any depth up to
-    :data:`MAX_NESTING`. A node's name is its path (``sub.node``, ``a.b.node``); a path that
-    spells the same name as another node's (an outer ``sub.lif`` beside a subgraph ``sub``
-    holding ``lif``) gets a ``~k`` suffix, so no two nodes merge.
-
-    An edge into a subgraph enters its Input node(s), an edge out of it leaves its Output
-    node(s); the inner Input/Output nodes are then removed (edges go straight through)."""
-    import nir
-    nodes: dict[tuple, object] = {}
-    edges: list[tuple] = []
-    ports: dict[tuple, tuple] = {}    # subgraph path -> (its Input paths, its Output paths)
-    stack = [(ng, ())]
-    count = 0
-    while stack:
-        g, path = stack.pop()
-        if len(path) > MAX_NESTING:
-            raise UnsupportedNIR(f"NIR graph nests subgraphs {len(path)} levels deep at "
-                                 f"{'.'.join(path)!r}; nircompile accepts up to {MAX_NESTING}")
-        count += len(g.nodes)
-        if count > MAX_NODES:
-            raise UnsupportedNIR(f"NIR graph declares more than {MAX_NODES:,} nodes (at least "
-                                 f"{count:,}); nircompile imports graphs up to {MAX_NODES:,}")
-        for k, n in g.nodes.items():
-            p = path + (str(k),)
-            if isinstance(n, nir.NIRGraph):
-                ports[p] = ([p + (str(i),) for i, m in n.nodes.items() if isinstance(m, nir.Input)],
-                            [p + (str(o),) for o, m in n.nodes.items()
-                             if isinstance(m, nir.Output)])
-                stack.append((n, p))
-            else:
-                nodes[p] = n
-        for a, b in g.edges:
-            edges.append((path + (str(a),), path + (str(b),)))
-    # edges into / out of a subgraph go to its ports (a port may itself be a subgraph)
-    def ends(x, side):
-        out, todo = [], [x]
-        while todo:
-            y = todo.pop()
-            if y in ports:
-                todo += ports[y][side]
-            else:
-                out.append(y)
-        return out
-
-    flat = []
-    for a, b in edges:
-        for x in (a, b):
-            if x not in nodes and x not in ports:
-                problems.append(f"edge ({'.'.join(a)}, {'.'.join(b)}) names a node that does "
-                                "not exist")
-        flat += [(x, y) for x in ends(a, 1) for y in ends(b, 0)]
-    # splice out the inner Input/Output nodes of subgraphs (adjacency lists: linear work)
-    inner = {p for p, n in nodes.items() if len(p) > 1 and isinstance(n, (nir.Input, nir.Output))}
-    succ: dict[tuple, list] = {}
-    pred: dict[tuple, list] = {}
-    for a, b in dict.fromkeys(flat):
-        succ.setdefault(a, []).append(b)
-        pred.setdefault(b, []).append(a)
-
-    def through(x):   # the real successors of x, skipping spliced ports
-        out = []
-        for y in succ.get(x, []):
-            out += through(y) if y in inner else [y]
-        return out
-
-    result = []
-    for a in nodes:
-        if a in inner:
-            continue
-        result += [(a, b) for b in through(a)]
-    names = {}
-    taken: set[str] = set()
-    for p in sorted((p for p in nodes if p not in inner), key=len):
-        base = ".".join(p)
-        name, k = base, 1
-        while name in taken:
-            k += 1
-            name = f"{base}~{k}"
-        taken.add(name)
-        names[p] = name
-    return ({names[p]: n for p, n in nodes.items() if p not in inner},
-            list(dict.fromkeys((names[a], names[b]) for a, b in result)))
-
-
-def _take_recurrent(nodes: dict, edges: list) -> dict:
-    """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only from
-    ``N`` and read only by ``N``) from ``nodes``/``edges``; returns ``{N: (W name, W)}``."""
-    found = {}
-    pre: dict[str, list] = {}
-    post: dict[str, list] = {}
-    for a, b in edges:
-        post.setdefault(a, []).append(b)
-        pre.setdefault(b, []).append(a)
-    drop = set()
-    for w, node in list(nodes.items()):
-        if type(node).__name__ not in RECURRENT_TYPES:
-            continue
-        p, q = pre.get(w, []), post.get(w, [])
-        if (len(p) == 1 and p == q and type(nodes[p[0]]).__name__ in NEURON_TYPES
-                and p[0] not in found):
-            found[p[0]] = (w, node)
-            drop.add(w)
-            del nodes[w]
-    if drop:
-        edges[:] = [e for e in edges if e[0] not in drop and e[1] not in drop]
-    return found
 
 
 class _Converter:
@@ -728,25 +614,6 @@ class _Converter:
 
 class _Fail(Exception):
     pass
-
-
-def _rockpool_dt(tau: np.ndarray, r: np.ndarray) -> float | None:
-    """The step ``d`` with ``r = tau exp(-d/tau) / d`` for every neuron (rockpool's export of
-    ``LIFTorch``: ``nir.py``, ``_extract_rockpool_module``), or None when there is none.
-    ``tau exp(-d/tau) / d`` falls with ``d``: bisection on the first neuron, checked on all."""
-    t0, r0 = float(np.ravel(tau)[0]), float(np.ravel(r)[0])
-    if not (t0 > 0 and r0 > 0 and np.isfinite(t0) and np.isfinite(r0)):
-        return None
-    lo, hi = 1e-12, 50.0 * t0
-    f = lambda d: t0 * np.exp(-d / t0) / d - r0  # noqa: E731
-    if f(lo) < 0 or f(hi) > 0:
-        return None
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
-    d = 0.5 * (lo + hi)
-    ok = np.allclose(tau * np.exp(-d / tau) / d, r, rtol=1e-4)
-    return d if ok and d < t0 else None
 
 
 def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:

@@ -12,7 +12,7 @@ import pytest
 
 import nir
 from nircompile.executor import run_float
-from nircompile.frontends import nir_import, nir_safety
+from nircompile.frontends import nir_inline, nir_safety
 from nircompile.frontends.nir_import import UnsupportedNIR, load, nir_to_graph
 
 N, T = 3, 6
@@ -63,7 +63,7 @@ def test_nesting_of_any_depth_equals_the_flat_graph(depth):
 
 
 def test_nesting_beyond_the_bound_is_refused(monkeypatch):
-    monkeypatch.setattr(nir_import, "MAX_NESTING", 3)
+    monkeypatch.setattr(nir_inline, "MAX_NESTING", 3)
     nir_to_graph(_nested(2))          # sub.s1.s0: three levels
     with pytest.raises(UnsupportedNIR, match="nests subgraphs 4 levels deep.*up to 3"):
         nir_to_graph(_nested(3))
