@@ -13,7 +13,7 @@ Conv2d         Conv2d (``'same'``/``'valid'`` padding resolved to numbers)
 SumPool2d      SumPool2d;  AvgPool2d -> AvgPool2d (count_include_pad=True)
 Flatten        Flatten (only a flatten of the whole per-sample shape)
 LIF            LIF, zero reset (or subtract when nircompile wrote it, metadata)
-IF             LIF with beta = 1
+IF             LIF with beta = 1, input gain ``r dt`` (``r = 1``: gain 1, see below)
 CubaLIF        LIF with ``alpha = 1 - dt/tau_syn`` (snnTorch ``Synaptic``; ``tau_syn == dt``:
                no current memory, a plain LIF); ``v_leak`` with a current memory: error
 N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Scale ``W``: the LIF's
@@ -38,7 +38,10 @@ Continuous-time neurons are discretised with forward Euler at step ``dt`` (graph
 with ``beta = 1 - dt/tau`` and input gain ``g = r dt / tau``. The IR's LIF has gain 1, so
 ``v`` is rescaled by ``1/g``: ``threshold = v_threshold / g``, ``bias = v_leak / r``
 (identical spikes in exact arithmetic; ``g`` within 1e-6 of 1 counts as exactly 1). IF
-(``dv/dt = r I``) is taken as ``v[t] = v[t-1] + r I[t]``, without ``dt``, as snnTorch does.
+(``dv/dt = r I``) is ``v[t] = v[t-1] + r dt I[t]`` (spikingjelly writes ``r = 1/dt``);
+``r = 1`` everywhere is read as ``v += I``, what the sinabs, norse and snnTorch exporters that
+write it compute (a warning says so). ``dt``: the ``dt=`` argument (``--dt``), else the file's
+``dt`` metadata, else :data:`DEFAULT_DT`; a missing dt is a warning.
 """
 
 from __future__ import annotations
@@ -51,15 +54,16 @@ from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, Flatten, Graph,
                            Input, Linear, Output, SumPool2d)
 
+from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
+                         RECURRENT_TYPES, UnsupportedNIR)
+from .nir_inline import flatten as _flatten
+from .nir_inline import rockpool_dt as _rockpool_dt
+from .nir_inline import take_recurrent as _take_recurrent
 from .nir_safety import check_nir_file
 from .torch_file import LoadedModel
 
 DEFAULT_DT = 1e-4  # snnTorch's convention (export_nir.py / import_nir.py)
 GAIN_RTOL = 1e-6
-
-
-class UnsupportedNIR(UserError):
-    """The NIR graph uses nodes or parameters the IR cannot hold exactly (all listed)."""
 
 
 def _first_line(exc: BaseException) -> str:
@@ -68,8 +72,8 @@ def _first_line(exc: BaseException) -> str:
 
 
 def read_nir(path: str | Path):
-    """``nir.read`` with type checking; a graph that fails NIR's own type inference is read
-    without it and left to the IR's shape checks. Bad files raise a one-line UserError."""
+    """``nir.read`` without NIR's own type inference (left to the IR's shape checks on
+    conversion). Bad files raise a one-line UserError."""
     import h5py
     import nir
     path = Path(path)
@@ -81,10 +85,8 @@ def read_nir(path: str | Path):
         raise UserError(f"{path} is not an HDF5 file, so not a NIR graph (truncated or "
                         "corrupt?); re-export it with nir.write")
     check_nir_file(path)  # no links, external or virtual data, absurd sizes, non-finite values
-    try:
-        return nir.read(path)
-    except Exception:  # nir's type inference rejects some valid graphs: retry without it
-        pass
+    # without nir's type inference (it rejects some valid graphs and its work grows with the
+    # square of the node count); the IR's shape checks follow on conversion
     try:
         return nir.read(path, type_check=False)
     except Exception as exc:
@@ -154,67 +156,15 @@ def _pair(v, what: str, name: str, problems: list[str]):
     return None
 
 
-NEURON_TYPES = ("LIF", "IF", "CubaLIF")
-RECURRENT_TYPES = ("Affine", "Linear", "Conv2d", "Scale")
-
-
-def _flatten(ng, problems: list[str], prefix: str = ""):
-    """``(nodes, edges)`` of ``ng`` with nested NIR graphs inlined (names ``sub.node``).
-
-    An edge into a subgraph enters its Input node(s), an edge out of it leaves its Output
-    node(s); the inner Input/Output nodes are then removed (edges go straight through)."""
-    import nir
-    nodes, edges, ports = {}, [], {}
-    for k, n in ng.nodes.items():
-        if isinstance(n, nir.NIRGraph):
-            sn, se = _flatten(n, problems, f"{prefix}{k}.")
-            ins = [f"{prefix}{k}.{i}" for i, m in n.nodes.items() if isinstance(m, nir.Input)]
-            outs = [f"{prefix}{k}.{o}" for o, m in n.nodes.items() if isinstance(m, nir.Output)]
-            nodes.update(sn)
-            edges += se
-            ports[f"{prefix}{k}"] = (ins, outs)
-        else:
-            nodes[f"{prefix}{k}"] = n
-    for a, b in ng.edges:
-        a, b = f"{prefix}{a}", f"{prefix}{b}"
-        srcs = ports[a][1] if a in ports else [a]
-        dsts = ports[b][0] if b in ports else [b]
-        for x in srcs + dsts:
-            if x not in nodes:
-                problems.append(f"edge ({a}, {b}) names a node that does not exist")
-        edges += [(x, y) for x in srcs for y in dsts]
-    if prefix:
-        return nodes, edges
-    inner = [k for k, n in nodes.items() if "." in k and k.rsplit(".", 1)[0] in ports
-             and isinstance(n, (nir.Input, nir.Output))]
-    for x in inner:
-        pre = [a for a, b in edges if b == x]
-        post = [b for a, b in edges if a == x]
-        edges = [e for e in edges if x not in e] + [(a, b) for a in pre for b in post]
-        del nodes[x]
-    return nodes, list(dict.fromkeys(edges))
-
-
-def _take_recurrent(nodes: dict, edges: list) -> dict:
-    """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only from
-    ``N`` and read only by ``N``) from ``nodes``/``edges``; returns ``{N: (W name, W)}``."""
-    found = {}
-    for w, node in list(nodes.items()):
-        if type(node).__name__ not in RECURRENT_TYPES:
-            continue
-        pre = [a for a, b in edges if b == w]
-        post = [b for a, b in edges if a == w]
-        if (len(pre) == 1 and pre == post and type(nodes[pre[0]]).__name__ in NEURON_TYPES
-                and pre[0] not in found):
-            found[pre[0]] = (w, node)
-            edges[:] = [e for e in edges if w not in e]
-            del nodes[w]
-    return found
 
 
 class _Converter:
-    def __init__(self, ng, dt: float, input_shape=None):
+    def __init__(self, ng, dt: float, input_shape=None, dt_source: str = "default"):
         self.ng, self.dt = ng, float(dt)
+        self.dt_source = dt_source                # "option", "file" or "default"
+        self.if_unit_r: list[str] = []            # IF nodes read as v += I (r = 1, see _neuron)
+        self.if_gain: dict[str, float] = {}       # IF nodes whose r * dt is not 1
+        self.rockpool_form: dict[str, float] = {}  # neurons with r = tau e^(-d/tau) / d
         self.graph = Graph()
         self.problems: list[str] = []
         self.out: dict[str, str | None] = {}      # NIR node -> IR name of its output
@@ -293,9 +243,49 @@ class _Converter:
                 "exporter writes this reset-to-zero also for its default subtract reset, so if "
                 "the model was trained with subtract reset the file disagrees with it (imported "
                 "as the file says: reset to zero)")
+        self._dt_warnings()
         g.meta["import_warnings"] = list(self.warnings)
+        g.meta["nir_dt"] = {"dt": self.dt, "source": self.dt_source}
         g.check()
         return g
+
+    def _dt_warnings(self):
+        """What the file leaves open about time: a missing dt, IF inputs read as ``v += I``,
+        IF gains ``r * dt`` other than 1."""
+        import nir
+        timed = [k for k, n in self.nodes.items()
+                 if isinstance(n, (nir.LIF, nir.CubaLIF, nir.Delay))
+                 or (isinstance(n, nir.IF) and k not in self.if_unit_r)]
+        if self.dt_source == "default" and timed:
+            self.warnings.append(
+                f"NIR import: the file carries no dt; its time constants ({', '.join(timed[:3])}"
+                f"{' ...' if len(timed) > 3 else ''}) are discretised with dt = {self.dt:g} "
+                "(snnTorch's and spikingjelly's default; norse's exporter uses 1e-3, rockpool's "
+                "its module dt): pass --dt with the step the model was trained at")
+        if self.if_unit_r and self.dt != 1:
+            n = self.if_unit_r
+            self.warnings.append(
+                f"NIR import: {len(n)} IF node(s) ({', '.join(n[:3])}{' ...' if len(n) > 3 else ''})"
+                " have r = 1: read as v += I, as the sinabs, norse and snnTorch exporters that "
+                "write r = 1 compute it; NIR's dv/dt = R I at this dt would give "
+                f"v += {self.dt:g} I (a file meant that way: write r = 1/dt, as spikingjelly "
+                "does)")
+        if self.rockpool_form:
+            n = list(self.rockpool_form)
+            d = self.rockpool_form[n[0]]
+            self.warnings.append(
+                f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
+                f"{' ...' if len(n) > 3 else ''}) have r = tau exp(-d/tau) / d with d = {d:.3g}"
+                ", the form rockpool's exporter writes (LIFTorch, dt = d): rockpool computes "
+                "exact decays exp(-dt/tau), an input gain of 1 into the current and several "
+                "spikes per step (max_spikes_per_dt), and the file says neither dt nor the "
+                f"reset: imported by NIR's Euler equations at dt = {self.dt:g} (binary spikes, "
+                "zero reset), which differs from what rockpool computed")
+        for k, gn in list(self.if_gain.items())[:3]:
+            self.warnings.append(
+                f"NIR import: IF node {k}: input gain r * dt = {gn:g} (dt = {self.dt:g}, "
+                f"{self.dt_source}); spikingjelly writes r = 1/dt, so a gain far from 1 means "
+                "the file was written at another dt: pass that --dt")
 
     def _restore_lif_biases(self):
         """Biases nircompile's exporter moved from a LIF onto its input synapse go back."""
@@ -452,8 +442,14 @@ class _Converter:
         if _text(meta.get("nircompile.op", "")) == "ConvTranspose2d":
             from nircompile.ir.nir_forms import conv_to_transpose_weight
             tp = _pair(meta.get("nircompile.padding", (0, 0)), "padding", name, self.problems)
+            ts = _pair(meta.get("nircompile.stride", (1, 1)), "stride", name, self.problems)
+            op = _pair(meta.get("nircompile.output_padding", (0, 0)), "output_padding", name,
+                       self.problems)
+            if None in (tp, ts, op):
+                raise _Fail("bad transposed-convolution metadata")
             ir = ConvTranspose2d(weight=conv_to_transpose_weight(w, groups), bias=bias,
-                                 stride=(1, 1), padding=tp, dilation=dil, groups=groups)
+                                 stride=ts, padding=tp, output_padding=op, dilation=dil,
+                                 groups=groups)
         else:
             ir = Conv2d(weight=w, bias=bias, stride=stride, padding=pad, dilation=dil,
                         groups=groups)
@@ -492,16 +488,34 @@ class _Converter:
         alpha = None
         if isinstance(node, nir.IF):
             r = full(node.r, "r")
-            beta, gain, bias = np.ones(shape), r, None
+            # NIR: dv/dt = R I, forward Euler: v[t] = v[t-1] + R dt I[t] (spikingjelly writes
+            # r = 1/dt). sinabs', norse's and snnTorch's exporters write r = 1 for their
+            # v += I neuron (whatever dt): r = 1 everywhere is read as they compute it.
+            if np.all(r == 1):
+                gain = r
+                self.if_unit_r.append(name)
+            else:
+                gain = r * dt
+                g = float(np.max(np.abs(gain - 1)))
+                if g > 1e-3:
+                    self.if_gain[name] = float(np.median(gain))
+            beta, bias = np.ones(shape), None
         else:
             tau = full(node.tau if isinstance(node, nir.LIF) else node.tau_mem, "tau")
             r = full(node.r, "r")
             v_leak = full(node.v_leak, "v_leak")
             if np.any(~np.isfinite(tau)) or np.any(tau < dt):
                 raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
-                            "forward Euler gives no decay factor in [0, 1]")
+                            "forward Euler gives no decay factor in [0, 1] (norse's exporter "
+                            "writes tau = dt / tau_mem_inv, i.e. dt * tau_mem, not tau_mem: "
+                            "such a file lost tau; pass --dt if the file's step is smaller)")
             beta = 1.0 - dt / tau
             gain = r * dt / tau
+            if not np.allclose(gain, 1.0, rtol=1e-4) and (
+                    isinstance(node, nir.LIF) or np.all(_arr(node.w_in) == 1)):
+                d = _rockpool_dt(tau, r)
+                if d is not None:
+                    self.rockpool_form.setdefault(name, d)
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
             if isinstance(node, nir.CubaLIF):
                 tau_syn = full(node.tau_syn, "tau_syn")
@@ -603,11 +617,34 @@ class _Fail(Exception):
 
 
 def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
-    """Convert a ``nir.NIRGraph`` to an IR graph (raises :class:`UnsupportedNIR`)."""
+    """Convert a ``nir.NIRGraph`` to an IR graph (raises :class:`UnsupportedNIR`).
+
+    ``dt`` (seconds): the time step of the discretisation; None: the file's ``dt`` metadata,
+    else :data:`DEFAULT_DT`. Which one was used is in ``graph.meta["nir_dt"]``."""
     gmeta = _meta(ng)
-    if dt is None:
-        dt = float(np.asarray(gmeta["dt"])) if "dt" in gmeta else DEFAULT_DT
-    return _Converter(ng, dt, input_shape).run()
+    if dt is not None:
+        source = "option"
+    elif "dt" in gmeta:
+        dt, source = float(np.asarray(gmeta["dt"])), "file"
+    else:
+        dt, source = DEFAULT_DT, "default"
+    dt = check_dt(dt)
+    if source == "file" and _text(gmeta.get("nircompile.producer", "")).startswith("nircompile") \
+            and _text(gmeta.get("nircompile.if_r", "")) != "1/dt":
+        source = "default"   # nircompile's earlier files wrote IF with r = 1 (v += I)
+    return _Converter(ng, dt, input_shape, source).run()
+
+
+def check_dt(dt) -> float:
+    """``dt`` as a positive finite float (a UserError naming the value otherwise)."""
+    try:
+        v = float(dt)
+    except (TypeError, ValueError):
+        raise UserError(f"--dt {dt!r} is not a number; pass the time step in seconds, e.g. "
+                        "--dt 1e-4") from None
+    if not np.isfinite(v) or v <= 0:
+        raise UserError(f"--dt {dt!r} must be a positive number of seconds, e.g. --dt 1e-4")
+    return v
 
 
 def load(path: str | Path, input_shape=None, timesteps: int | None = None,
@@ -625,6 +662,7 @@ def load(path: str | Path, input_shape=None, timesteps: int | None = None,
     (inp,) = [graph.node(n) for n in graph.input_names()]
     source = {"path": str(path), "format": "nir",
               "producer": _text(gmeta.get("nircompile.producer", "unknown")),
+              "dt": graph.meta.pop("nir_dt", None),
               "warnings": list(graph.meta.pop("import_warnings", []))}
     graph.meta["blocks"] = {n: n.split(".")[0] for n in graph.names()}
     graph.meta["timesteps"] = int(T) if T is not None else None
@@ -636,4 +674,4 @@ def load(path: str | Path, input_shape=None, timesteps: int | None = None,
 def load_from_args(path, args) -> LoadedModel:
     """CLI entry for ``.nir`` model files (``--input-shape``/``--timesteps`` override)."""
     return load(path, input_shape=getattr(args, "input_shape", None),
-                timesteps=getattr(args, "timesteps", None))
+                timesteps=getattr(args, "timesteps", None), dt=getattr(args, "dt", None))

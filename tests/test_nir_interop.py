@@ -104,14 +104,50 @@ def test_roundtrip_folded_zoo_model(tmp_path):
     _same_spikes(folded, load(tmp_path / "f.nir").graph, x)
 
 
-def test_strided_conv_transpose_refused_naming_node():
+def test_strided_conv_transpose_round_trips_by_metadata(tmp_path):
+    """NIR has no strided transposed conv: written as the Conv2d over the zero-stuffed input
+    with nircompile.stride metadata, read back as the same ConvTranspose2d (same spikes)."""
     torch.manual_seed(0)
     g = trace(zoo.ConcatAdd().eval(), (2, 8, 8))
     from nircompile.passes.pipelines import compile_graph
-    x = np.random.default_rng(0).random((1, 2, 8, 8), dtype=np.float32)
+    x = np.random.default_rng(0).random((2, 2, 8, 8), dtype=np.float32)
     folded = compile_graph(g, calib=None, x_default=x, timesteps=4, quantize=False).folded_graph
-    with pytest.raises(UserError, match=r"up.*ConvTranspose2d with stride \(2, 2\)"):
-        graph_to_nir(folded)
+    ng = write_nir(folded, tmp_path / "m.nir")
+    ups = ng.metadata["nircompile.strided_transpose"].split(",")
+    assert ups and all(ng.nodes[u].metadata["nircompile.stride"].tolist() == [2, 2] for u in ups)
+    back = load(tmp_path / "m.nir").graph
+    assert all(isinstance(back.node(u), ConvTranspose2d) and back.node(u).stride == (2, 2)
+               for u in ups)
+    _same_spikes(folded, back, x, steps=4)
+
+
+def test_detector_concat_into_conv_round_trips(tmp_path, small_detector):
+    """A concatenation (of a concatenation) feeding a convolution, as in the detector's
+    up blocks: split per part, exported and read back with the same spikes."""
+    from nircompile.passes.pipelines import compile_graph
+    g = trace(small_detector.eval(), (11, 32, 32))
+    x = np.random.default_rng(0).random((1, 11, 32, 32), dtype=np.float32)
+    folded = compile_graph(g, calib=x, x_default=x, timesteps=4, quantize=False).folded_graph
+    write_nir(folded, tmp_path / "d.nir", timesteps=4)
+    r = _same_spikes(folded, load(tmp_path / "d.nir").graph, x, steps=4)
+    assert any(s.mean() > 0 for s in r.spikes.values())
+
+
+def test_cli_nir_target_on_shipped_detector(tmp_path):
+    """``nircompile examples/bev_detector/checkpoint.pt --target nir`` writes a file that
+    nircompile reads back (it used to fail in the concatenation split)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    ckpt = Path(__file__).resolve().parents[1] / "examples" / "bev_detector" / "checkpoint.pt"
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-c", "import sys; from nircompile.cli import main; "
+                        "sys.exit(main(sys.argv[1:]))", str(ckpt), "--target", "nir",
+                        "-o", str(out)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert any("strided transposed" in w for w in rep.get("warnings", [])), rep.get("warnings")
+    assert load(out / "model.nir").graph.lif_names()
 
 
 def _snn_step_outputs(m, x, steps):
@@ -174,7 +210,7 @@ def _euler_reference(x, W1, b1, W2, tau, r, v_leak, vth, r_if, vth_if, scale, th
         v1 = v1 + dt / tau * (v_leak - v1 + r * i1)
         s1 = (v1 > vth).astype(float)
         v1 = np.where(s1 > 0, 0.0, v1)
-        v2 = v2 + r_if * (s1 * scale)
+        v2 = v2 + r_if * dt * (s1 * scale)            # IF: dv/dt = R I
         s2 = (v2 > vth_if).astype(float)
         v2 = np.where(s2 > 0, 0.0, v2)
         out.append((s2 > thr).astype(np.uint8))           # Threshold node
@@ -189,7 +225,7 @@ def test_handbuilt_nir_graph_continuous_parameters(tmp_path):
     W1, W2 = rng.normal(0, 1, (n, n_in)), rng.normal(0, 1, (n, n_in))
     b1 = rng.normal(0, .2, n)
     dt, tau, r, v_leak = 1e-3, np.full(n, 4e-3), np.full(n, 2.0), np.full(n, 0.25)
-    vth, r_if, vth_if = np.full(n, 0.7), np.full(n, 0.5), np.full(n, 0.4)
+    vth, r_if, vth_if = np.full(n, 0.7), np.full(n, 0.5 / dt), np.full(n, 0.4)
     scale, thr = np.linspace(0.5, 1.5, n), np.full(n, 0.5)
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
     ng = nir.NIRGraph(nodes={
