@@ -15,11 +15,11 @@ import signal
 import sys
 import threading
 
-from .api import TARGETS, load_model, run_options
-from .api import resolve as _resolve  # noqa: F401  (re-exported for tests and plugins)
-from .data import load_npy  # noqa: F401  (re-exported: older imports of cli.load_npy)
-from .errors import OptionError, ParityError, UserError
-from .options import MAX_TIMESTEPS, CompileOptions, parse_shape  # noqa: F401
+from ..api import TARGETS, load_model, run_options
+from ..api import resolve as _resolve  # noqa: F401  (re-exported for tests and plugins)
+from ..data import load_npy  # noqa: F401  (re-exported: older imports of cli.load_npy)
+from ..errors import OptionError, ParityError, UserError
+from ..options import MAX_TIMESTEPS, CompileOptions, parse_shape  # noqa: F401
 
 _PICKLE_HELP = ("load a fully pickled nn.Module. UNSAFE: unpickling runs arbitrary code "
                 "stored in the file, so only use it for files you created or trust; prefer a "
@@ -124,8 +124,8 @@ def _inspect(argv) -> int:
 
 
 def _run_inspect(args) -> int:
-    from .reports.static import static_report
-    from .reports.tables import print_static
+    from ..reports.static import static_report
+    from ..reports.tables import print_static
     try:
         args.input_shape = parse_shape(args.input_shape)
     except OptionError as exc:
@@ -147,7 +147,7 @@ def _compile(argv) -> int:
 def _run_compile(args) -> int:
     """The CLI over :func:`nircompile.api.run_options`: argparse -> typed options, tables and
     progress bars on the console (none with --json), the files written, exit codes."""
-    from .reports.tables import console_for
+    from ..reports.tables import console_for
     opts = CompileOptions.from_namespace(args)
     console = console_for(args)
     try:
@@ -231,7 +231,7 @@ def main(argv=None) -> int:
         if argv and argv[0] == "inspect":
             return _inspect(argv[1:])
         if argv and argv[0] == "validate":
-            from .validate import main as validate_main
+            from ..validate import main as validate_main
             return validate_main(argv[1:])
         return _compile(argv)
 

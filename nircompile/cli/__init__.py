@@ -1,0 +1,11 @@
+"""The command line layer: ``nircompile MODEL --target T``, ``nircompile inspect MODEL`` and
+``nircompile validate MODEL --data FRAMES -o OUTDIR`` (:mod:`.app`, :mod:`.validate`).
+
+Nothing in the core imports this package; it is a layer over :mod:`nircompile.api` and the
+validate engine :mod:`nircompile.validate`.
+"""
+
+from .app import (TARGETS, _guard, _model_args, _parse, _Parser,  # noqa: F401
+                  build_inspect_parser, build_parser, main)
+
+__all__ = ["main", "build_parser", "build_inspect_parser"]
