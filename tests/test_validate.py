@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import nircompile.backends.loihi2_sim.frames as frames_mod
-from nircompile.validate import FrameSet, main
+from nircompile.cli.validate import main
+from nircompile.validate import FrameSet
 
 EX = Path(__file__).resolve().parents[1] / "examples" / "bev_detector"
 CK = EX / "checkpoint.pt"

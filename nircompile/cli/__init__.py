@@ -5,7 +5,6 @@ Nothing in the core imports this package; it is a layer over :mod:`nircompile.ap
 validate engine :mod:`nircompile.validate`.
 """
 
-from .app import (TARGETS, _guard, _model_args, _parse, _Parser,  # noqa: F401
-                  build_inspect_parser, build_parser, main)
+from .app import TARGETS, build_inspect_parser, build_parser, main  # noqa: F401
 
 __all__ = ["main", "build_parser", "build_inspect_parser"]

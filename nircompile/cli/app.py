@@ -8,44 +8,15 @@ Exit codes: 0 success; 2 bad input or usage (one line on stderr, no traceback un
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
-import signal
 import sys
-import threading
 
 from ..api import TARGETS, load_model, run_options
 from ..api import resolve as _resolve  # noqa: F401  (re-exported for tests and plugins)
 from ..data import load_npy  # noqa: F401  (re-exported: older imports of cli.load_npy)
 from ..errors import OptionError, ParityError, UserError
 from ..options import MAX_TIMESTEPS, CompileOptions, parse_shape  # noqa: F401
-
-_PICKLE_HELP = ("load a fully pickled nn.Module. UNSAFE: unpickling runs arbitrary code "
-                "stored in the file, so only use it for files you created or trust; prefer a "
-                "checkpoint dict (loaded with torch.load(weights_only=True))")
-
-
-def _model_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("model", help="model file: checkpoint .pt, state dict .pt with --arch, "
-                                 "or .nir")
-    p.add_argument("--arch", help="package.module:Class for a plain state dict")
-    p.add_argument("--arch-kwargs", help="JSON dict of constructor kwargs for --arch")
-    p.add_argument("--trust-pickle", action="store_true", help=_PICKLE_HELP)
-    p.add_argument("--input-shape", help="per-sample input shape C,H,W (overrides the file)")
-    p.add_argument("--timesteps", type=int, help="timesteps T (default: from the checkpoint)")
-    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
-    p.add_argument("--max-memory", metavar="SIZE",
-                   help="memory limit for the size estimates made before building anything "
-                        "(e.g. 64G; default: the memory available now)")
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with its usage errors on one line (the usage text is behind ``--help``)."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+from .common import _guard, _model_args, _parse, _Parser, _sigterm_as_interrupt
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -106,13 +77,6 @@ def build_inspect_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _parse(parser: argparse.ArgumentParser, argv):
-    try:
-        return parser.parse_args(argv)
-    except SystemExit as exc:  # _Parser already printed its one-line usage error
-        raise SystemExit(0 if exc.code == 0 else 2) from None
-
-
 def load_model_from_args(args):
     """The ``LoadedModel`` of ``args.model`` with the model options of ``args``."""
     return load_model(args.model, CompileOptions.from_namespace(args))
@@ -162,76 +126,13 @@ def _run_compile(args) -> int:
     return res.exit_code
 
 
-def _guard(args, fn) -> int:
-    debug = getattr(args, "debug", False)
-    try:
-        return fn()
-    except UserError as exc:
-        if debug:
-            raise
-        print(f"nircompile: error: {exc}", file=sys.stderr)
-        return 2
-    except ParityError as exc:
-        print(f"nircompile: parity check failed: {exc}", file=sys.stderr)
-        return 3
-    except Terminated:
-        print("nircompile: terminated (SIGTERM)", file=sys.stderr)
-        return 143
-    except KeyboardInterrupt:
-        print("nircompile: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        _silence_stdout()
-        print("nircompile: error: standard output was closed before everything was printed "
-              "(broken pipe)", file=sys.stderr)
-        return 141
-    except Exception as exc:  # internal error: one line unless --debug
-        if debug:
-            raise
-        print(f"nircompile: internal error: {type(exc).__name__}: {exc} "
-              "(rerun with --debug for the traceback and report it)", file=sys.stderr)
-        return 1
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread so that it unwinds like Ctrl-C: staging removed."""
-
-
-def _on_sigterm(signum, frame):
-    raise Terminated()
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt():
-    """Handle SIGTERM as an interrupt while ``main`` runs (main thread only; the previous
-    handler is restored after)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    prev = signal.signal(signal.SIGTERM, _on_sigterm)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, prev)
-
-
-def _silence_stdout() -> None:
-    """Point stdout at /dev/null so the interpreter's final flush into a closed pipe is
-    silent (Python's documented recipe for SIGPIPE)."""
-    try:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-    except (OSError, ValueError, AttributeError):
-        pass
-
-
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     with _sigterm_as_interrupt():
         if argv and argv[0] == "inspect":
             return _inspect(argv[1:])
         if argv and argv[0] == "validate":
-            from ..validate import main as validate_main
+            from .validate import main as validate_main
             return validate_main(argv[1:])
         return _compile(argv)
 
