@@ -10,8 +10,10 @@ import numpy as np
 
 from nircompile.context import RunContext
 from nircompile.executor import run_float
+from nircompile.options import OPTIONS
 from nircompile.reports.progress import progress_bar
 from nircompile.reports.tables import table
+from nircompile.target_contract import Needs, Target
 
 
 def spikes_npz(spikes: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -19,9 +21,10 @@ def spikes_npz(spikes: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: np.ascontiguousarray(v, dtype=np.uint8) for k, v in spikes.items()}
 
 
-def run(ctx: RunContext) -> int:
+def run(ctx: RunContext, compiled=None) -> int:
     g = ctx.graph
-    with progress_bar(ctx.console, "float reference: timesteps", ctx.timesteps) as advance:
+    with progress_bar(ctx.console, "float reference: timesteps", ctx.timesteps) as advance, \
+            ctx.timer.phase("float run"):
         res = run_float(g, ctx.x, ctx.timesteps, device=ctx.options.device, progress=advance)
     shapes = g.infer_shapes()
     layers = [{"name": n, "neurons": int(np.prod(shapes[n])),
@@ -35,3 +38,7 @@ def run(ctx: RunContext) -> int:
         table("Float reference: firing rates", ["layer", "neurons", "firing_rate"],
               [[r["name"], r["neurons"], r["firing_rate"]] for r in layers], ctx.console)
     return 0
+
+
+TARGET = Target("float", "float32 reference run of the traced graph", Needs.FLOAT, run,
+                options=(OPTIONS["save_spikes"], OPTIONS["device"]))

@@ -41,6 +41,8 @@ from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d,
                            Graph, Input, Linear, MembraneOutput, Output, Relay,
                            SumPool2d)
 
+from nircompile.target_contract import Needs, Target  # noqa: E402
+
 DT = 1e-4  # snnTorch's export_to_nir convention
 PRODUCER = "nircompile"
 
@@ -383,16 +385,18 @@ def write_nir(graph: Graph, path, timesteps: int | None = None):
     return ng
 
 
-def _folded_graph(ctx) -> Graph:
+def _needs_passes(graph: Graph) -> bool:
+    """GroupNorm needs the calibrated fold of the compile passes; nothing else does."""
+    from nircompile.ir import GroupNorm
+    return bool(graph.of_type(GroupNorm))
+
+
+def _folded_graph(ctx, compiled) -> Graph:
     """The float graph with BatchNorm folded (exact) and nothing lowered: NIR can say what the
     chip's lowering rules exist for (pooling feeding a conv, affine readouts, recurrence).
-    GroupNorm needs the calibrated fold of the compile passes."""
-    from nircompile.ir import BatchNorm2d, GroupNorm
-    from nircompile.passes.fold import FoldBatchNorm
-    if ctx.graph.of_type(GroupNorm):
-        from nircompile.passes.pipelines import compile_from_ctx
-        res = compile_from_ctx(ctx, quantize=False)
-        return res.folded_graph if res.folded_graph is not None else res.graph
+    With GroupNorm: the folded graph of the compile passes (``compiled``)."""
+    if compiled is not None:
+        return compiled.folded_graph if compiled.folded_graph is not None else compiled.graph
     return nir_float_graph(ctx.graph)
 
 
@@ -414,8 +418,8 @@ def nir_float_graph(graph: Graph) -> Graph:
     return g
 
 
-def run(ctx) -> int:
-    g = _folded_graph(ctx)
+def run(ctx, compiled=None) -> int:
+    g = _folded_graph(ctx, compiled)
     path = ctx.out.file("model.nir")
     ng = write_nir(g, path, ctx.timesteps)
     subtract = [n for n in g.lif_names() if g.node(n).reset != "zero"
@@ -443,3 +447,7 @@ def _count(items) -> dict:
     for i in items:
         out[i] = out.get(i, 0) + 1
     return out
+
+
+TARGET = Target("nir", "model.nir: the folded float network as a standard NIR graph",
+                Needs.FOLDED, run, needs_passes=_needs_passes)

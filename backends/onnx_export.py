@@ -36,6 +36,7 @@ from nircompile.errors import UserError
 from nircompile.geometry import transpose_to_conv_weight
 from nircompile.intsem import (LOIHI2, BitWidths, current_factor, input_levels,
                                theta as shifted_vth, voltage_factor)
+from nircompile.target_contract import Needs, Target
 
 OPSET = 17
 
@@ -261,13 +262,8 @@ def build_model(graph, name: str = "nircompile_step"):
     return model
 
 
-def _quantized_graph(ctx):
-    from nircompile.passes.pipelines import compile_from_ctx
-    return compile_from_ctx(ctx).graph  # its warnings go to the report via ctx.warn
-
-
-def run(ctx) -> int:
-    g = _quantized_graph(ctx)
+def run(ctx, compiled) -> int:
+    g = compiled.graph
     model = build_model(g)
     path = ctx.out.file("model.onnx")
     path.write_bytes(model.SerializeToString())
@@ -291,3 +287,7 @@ def run(ctx) -> int:
         ctx.console.print(f"ONNX: {len(model.graph.node)} operators, "
                           f"{len(net.pops)} populations -> model.onnx")
     return 0
+
+
+TARGET = Target("onnx", "model.onnx: one aligned integer timestep of the quantized network",
+                Needs.QUANTIZED, run)

@@ -39,23 +39,20 @@ from .context import RunContext
 from .data import as_float_frames, batch_of, default_input, load_npy
 from .errors import OptionError, ParityError, UserError
 from .options import MAX_TIMESTEPS, SIMULATE, CompileOptions
-from .outputs import OutputDir
+from .outputs import OutputDir, json_text
+from .passes.pipelines import PipelineConfig, compile_from_ctx, lower_for_mapping
 from .preflight import check_run_memory, preflight
+from .target_contract import Needs, Target
+from .targets import BUNDLE_WRITER, TARGETS
+from .timing import PhaseTimer
 
-#: target name -> "module:function" taking a RunContext (explicit list, imported on use).
-TARGETS = {
-    "float": "nircompile.backends.float_target:run",
-    "loihi2-sim": "nircompile.backends.loihi2_sim.target:run",
-    "loihi2": "nircompile.backends.loihi2_map.target:run",
-    "nir": "nircompile.backends.nir_export:run",
-    "onnx": "nircompile.backends.onnx_export:run",
-}
 #: model file suffix -> "module:function(path, options) -> LoadedModel".
 FRONTENDS = {
     ".nir": "nircompile.frontends.nir_import:load_from_args",
 }
 DEFAULT_FRONTEND = "nircompile.frontends.torch_file:load_from_args"
 MODULE_FRONTEND = "nircompile.frontends.torch_file:load_module"
+FAMILY = "nircompile.frontends.family:family_of"
 DEFAULT_INPUT_SOURCE = "default: numpy.random.default_rng(0), U[0,1)"
 
 
@@ -217,8 +214,8 @@ def _measure_rates(ctx: RunContext) -> None:
         with tempfile.TemporaryDirectory(prefix="nircompile-rates-") as tmp:
             sub = RunContext(options=sub_opts, graph=ctx.graph, module=ctx.module, x=ctx.x,
                              timesteps=ctx.timesteps, out=OutputDir(tmp), calib=ctx.calib,
-                             console=None, compiled=ctx.compiled)
-            resolve(TARGETS["loihi2-sim"])(sub)
+                             console=None, compiled=ctx.compiled, timer=ctx.timer)
+            run_target(sub)
             sub.out.abort()
         layers = sub.report["layers"]
         for w in sub.warnings:
@@ -260,14 +257,45 @@ def _measure_rates(ctx: RunContext) -> None:
     ctx.measured_rates = rates
 
 
-def _target_services(options: CompileOptions, loaded) -> dict:
-    """What a target is handed so that backends import no frontend or other backend: the
-    ``fit`` model family and the integer bundle writer (``target="loihi2"``)."""
-    if options.target != "loihi2":
-        return {}
-    family_of = resolve("nircompile.frontends.family:family_of")
-    return {"family": family_of(loaded.module, loaded.graph),
-            "bundle_writer": resolve("nircompile.backends.loihi2_sim:write_bundle")}
+def target_of(name: str) -> Target:
+    """The declaration of target ``name``; an :class:`OptionError` names the targets."""
+    try:
+        return TARGETS[name]
+    except (KeyError, TypeError):
+        raise OptionError("target", name, f"is not a target; use one of "
+                          f"{', '.join(TARGETS)}") from None
+
+
+def _hand_services(ctx: RunContext, target: Target) -> None:
+    """Fill the services ``target`` declares (:data:`~nircompile.target_contract.SERVICES`)
+    that ``ctx`` does not hold yet."""
+    if "family" in target.services and ctx.family is None:
+        ctx.family = resolve(FAMILY)(ctx.module, ctx.graph)
+    if "bundle_writer" in target.services and ctx.bundle_writer is None:
+        ctx.bundle_writer = BUNDLE_WRITER
+    if "lower_member" in target.services and ctx.lower_member is None:
+        config = PipelineConfig.from_options(ctx.options)
+        ctx.lower_member = lambda graph: lower_for_mapping(graph, config)
+
+
+def run_target(ctx: RunContext, target: Target | None = None) -> int:
+    """The driver's part of a run: run the pass pipeline once for what ``target`` (default
+    ``ctx.options.target``) needs, hand over its services, call ``target.run(ctx,
+    compiled)``; returns its exit code. A second target of the same run (``rates_from``)
+    reuses the compiled result (``ctx.compiled``)."""
+    target = target or target_of(ctx.options.target)
+    _hand_services(ctx, target)
+    compiled = None
+    if target.needs is not Needs.FLOAT and (target.needs_passes is None
+                                            or target.needs_passes(ctx.graph)):
+        with ctx.timer.phase("passes"):
+            compiled = compile_from_ctx(ctx, quantize=target.needs is Needs.QUANTIZED,
+                                        flow=target.flow(ctx.options))
+    t0, before = time.perf_counter(), sum(ctx.timer.phases.values())
+    code = target.run(ctx, compiled) or 0
+    own = time.perf_counter() - t0 - (sum(ctx.timer.phases.values()) - before)
+    ctx.timer.add(f"{target.name} (rest)", max(own, 0.0))
+    return code
 
 
 def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
@@ -276,11 +304,13 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
     with typed ``options``; ``x`` / ``calib`` (arrays or paths) override ``options.input`` /
     ``options.calib``. Writes ``options.outdir`` (a temporary directory when None).
     ``console``: rich console for tables and progress bars (None: silent)."""
-    t0 = time.perf_counter()
+    timer = PhaseTimer()
+    target = target_of(options.target)
     options.check()
     # option applicability, OUTDIR and html places, .npy header sizes: before any work
     preflight(options, model if isinstance(model, (str, os.PathLike)) else None)
-    loaded = load_model(model, options)
+    with timer.phase("load and trace"):
+        loaded = load_model(model, options)
     T = _timesteps(options, loaded)
     shape = tuple(loaded.input_shape)
     x = options.input if x is None else x
@@ -298,8 +328,7 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
     html = None
     try:  # from the moment the staging exists: an interrupt must remove it
         ctx = RunContext(options=options, graph=loaded.graph, module=loaded.module, x=xs,
-                         timesteps=T, out=out, calib=cal, console=console,
-                         **_target_services(options, loaded))
+                         timesteps=T, out=out, calib=cal, console=console, timer=timer)
         for w in (loaded.source or {}).get("warnings", []):   # e.g. NIR import disagreements
             ctx.warn(w)
         ctx.report.update({
@@ -311,14 +340,20 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
         })
         if options.rates_from is not None:
             _measure_rates(ctx)
-        code = resolve(TARGETS[options.target])(ctx) or 0
+        code = run_target(ctx, target)
         ctx.report["warnings"] = ctx.warnings
-        ctx.report["timing"] = {"total_s": round(time.perf_counter() - t0, 3)}
+        passes = (ctx.report.get("passes") or {}).get("passes")
+        if options.html:   # the page shows the timing up to here
+            ctx.report["timing"] = timer.report(passes)
+            with timer.phase("html writing"):
+                _stage_html(json.loads(json_text(ctx.report)), options.html, out,
+                            options.raster)
+            html = Path(options.html)
+        with timer.phase("report writing"):
+            json_text(ctx.report)
+        ctx.report["timing"] = timer.report(passes)
         report_file = out.write_json("report.json", ctx.report)
         report = json.loads(report_file.read_text())
-        if options.html:
-            _stage_html(report, options.html, out, options.raster)
-            html = Path(options.html)
         out.commit()
     except BaseException:
         out.abort()

@@ -10,6 +10,7 @@ import numpy as np
 from .ir import Graph
 from .options import CompileOptions
 from .outputs import OutputDir
+from .timing import PhaseTimer
 
 
 @dataclass
@@ -28,9 +29,13 @@ class RunContext:
     report (never printed loose). ``family``: the model family for ``--fit`` (an object with
     ``graph(width, input_size) -> Graph``, ``name``, ``input_size``), or None.
     ``bundle_writer``: ``(lowered graph, out) -> files`` writing the integer bundle, or None.
-    The CLI fills both; backends use them without importing a frontend or another backend.
-    ``compiled``: the pass pipeline's results of this run, keyed
-    by ``quantize`` (a second target in the same run reuses them).
+    ``lower_member``: ``(traced graph) -> quantized lowered graph`` by this run's pipeline.
+    The driver fills these services for a target that declares them
+    (:data:`nircompile.target_contract.SERVICES`); backends use them without importing a
+    frontend, another backend or the pipeline.
+    ``compiled``: the pass pipeline's results of this run, keyed by ``(quantize, flow)`` (a
+    second target in the same run reuses them). ``timer``: seconds per phase
+    (:class:`~nircompile.timing.PhaseTimer`), the report's ``timing``.
     """
 
     options: CompileOptions
@@ -47,7 +52,9 @@ class RunContext:
     console: object | None = None
     family: object | None = None
     bundle_writer: Callable | None = None
+    lower_member: Callable | None = None
     compiled: dict = field(default_factory=dict)
+    timer: PhaseTimer = field(default_factory=PhaseTimer)
 
     @property
     def args(self) -> CompileOptions:

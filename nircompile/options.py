@@ -13,19 +13,117 @@ from pathlib import Path
 
 from .errors import OptionError
 
-TARGETS = ("float", "loihi2-sim", "loihi2", "nir", "onnx")
 MAX_TIMESTEPS = 10_000
 QUANT_MODES = ("per-channel", "per-population")
 MAXPOOL_CURRENTS = ("refuse", "after-neuron")
 SCHEDULES = ("aligned", "pipelined")
 GN_ESTIMATORS = ("auto", "pooled", "per-timestep", "affine-mean")
+PROFILES = ("loihi1", "loihi2", "loihi2-optimistic")
 #: ``rates_from`` value that measures the rates with a loihi2-sim run of the same input.
 SIMULATE = "simulate"
 
 
+@dataclass(frozen=True)
+class Option:
+    """One option a target may accept, declared once: the API keyword and argparse dest
+    ``name`` (flag ``--name-with-dashes``), its ``default``, the ``help`` sentence of
+    ``--help`` and the option table, ``what`` it does (the clause of the refusal when a target
+    does not use it: ``--fit searches what fits a loihi2 system, which --target nir does not
+    use``), its value ``type`` (``bool``: a switch), ``choices`` and ``metavar``."""
+
+    name: str
+    default: object
+    help: str
+    what: str
+    type: type = str
+    choices: tuple[str, ...] | None = None
+    metavar: str | None = None
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+    def help_text(self) -> str:
+        """``help`` with the default appended (none for a switch or an unset default)."""
+        if self.type is bool or self.default is None:
+            return self.help
+        return f"{self.help} (default {self.default})"
+
+    def add_to(self, parser, help: str | None = None) -> None:
+        """Add this option to an argparse parser (``help``: a command's own sentence)."""
+        kw = {"dest": self.name, "default": self.default, "help": help or self.help_text()}
+        if self.type is bool:
+            kw["action"] = "store_true"
+        else:
+            if self.type is not str:
+                kw["type"] = self.type
+            if self.choices:
+                kw["choices"] = list(self.choices)
+            if self.metavar:
+                kw["metavar"] = self.metavar
+        parser.add_argument(self.flag, **kw)
+
+
+def _declare(*opts: Option) -> dict[str, Option]:
+    return {o.name: o for o in opts}
+
+
+#: Every option whose use depends on the target, by name. A target accepts the options of
+#: what it needs (:data:`PASS_OPTIONS`, :data:`QUANTIZER_OPTIONS`) and the ones it declares
+#: (:class:`nircompile.target_contract.Target`); nothing else lists names or defaults.
+OPTIONS: dict[str, Option] = _declare(
+    Option("calib", None, ".npy calibration frames [N,C,H,W] for GroupNorm folding and "
+           "quantization scales", "feeds the deployment passes"),
+    Option("dump_ir", None, "write the IR after every pass to DIR",
+           "dumps the deployment passes' IR", metavar="DIR"),
+    Option("stop_after", None, "stop the pipeline after this pass", "stops the deployment "
+           "passes", metavar="PASS"),
+    Option("strict", False, "treat chip-limit violations as errors (exit 2)",
+           "makes chip-limit violations errors", type=bool),
+    Option("profile", "loihi2", f"chip profile: {', '.join(PROFILES)} or a JSON file",
+           "sets the chip profile of the limit checks"),
+    Option("gn_estimator", "auto", "GroupNorm statistics estimator: "
+           + ", ".join(GN_ESTIMATORS), "sets GroupNorm folding"),
+    Option("maxpool_currents", "refuse", "conv -> MaxPool2d -> LIF has no exact form: refuse "
+           "it, or approximate it as conv -> LIF -> max pool of spikes (parity reported)",
+           "sets how the deployment passes lower a max pool of synaptic currents",
+           choices=MAXPOOL_CURRENTS),
+    Option("quant_mode", "per-channel", "quantization scale granularity",
+           "sets the quantization", choices=QUANT_MODES),
+    Option("input_bits", 8, "bits of the graded input spikes (1..24)",
+           "sets the quantized input", type=int),
+    Option("save_spikes", False, "write OUTDIR/spikes.npz: LIF path -> uint8 [T,B,...]",
+           "saves simulated spikes", type=bool),
+    Option("schedule", "aligned", "loihi2-sim timing: aligned (snnTorch) or pipelined "
+           "(hardware)", "sets the simulator's timing", choices=SCHEDULES),
+    Option("device", "cpu", "torch device for simulation (cpu, cuda)",
+           "picks where the simulation runs"),
+    Option("firing_rates", None, "JSON of per-block firing rates for the paper's energy "
+           "model", "feeds the energy model and the mapping"),
+    Option("parity_threshold", None, "minimum spike agreement (0..1); below it the run "
+           "exits with code 3", "gates the simulator's parity against the float model",
+           type=float),
+    Option("fit", None, "loihi2: find what fits this system (e.g. kapoho-point)",
+           "searches what fits a loihi2 system"),
+    Option("rates_from", None, "loihi2: firing rates for the time/energy estimate from a "
+           "loihi2-sim run's report.json, or 'simulate' to run loihi2-sim on --input first",
+           "feeds measured rates into the mapping", metavar="REPORT|simulate"),
+)
+#: the options of every target that runs the deployment passes
+PASS_OPTIONS = tuple(OPTIONS[n] for n in ("calib", "dump_ir", "stop_after", "strict",
+                                          "profile", "gn_estimator", "maxpool_currents"))
+#: the options of every target that needs the quantized graph (in addition)
+QUANTIZER_OPTIONS = tuple(OPTIONS[n] for n in ("quant_mode", "input_bits"))
+
+
+def _d(name: str):
+    return OPTIONS[name].default
+
+
 @dataclass
 class CompileOptions:
-    """One compile run's options (defaults are the CLI's).
+    """One compile run's options (the defaults of the target options are those of
+    :data:`OPTIONS`; the target name is checked against the registry by the driver).
 
     Model loading: ``arch`` (``package.module:Class`` for a plain state dict), ``arch_kwargs``
     (JSON text of its constructor kwargs), ``trust_pickle``, ``input_shape`` (C, H, W),
@@ -46,24 +144,24 @@ class CompileOptions:
     target: str = "float"
     outdir: str | Path | None = "nircompile-out"
     input: str | Path | None = None
-    calib: str | Path | None = None
-    save_spikes: bool = False
-    dump_ir: str | Path | None = None
-    stop_after: str | None = None
-    strict: bool = False
-    profile: str | Path = "loihi2"
-    gn_estimator: str = "auto"
-    quant_mode: str = "per-channel"
-    input_bits: int = 8
-    maxpool_currents: str = "refuse"
-    schedule: str = "aligned"
-    device: str = "cpu"
-    firing_rates: str | Path | None = None
-    rates_from: str | Path | None = None
-    parity_threshold: float | None = None
+    calib: str | Path | None = _d("calib")
+    save_spikes: bool = _d("save_spikes")
+    dump_ir: str | Path | None = _d("dump_ir")
+    stop_after: str | None = _d("stop_after")
+    strict: bool = _d("strict")
+    profile: str | Path = _d("profile")
+    gn_estimator: str = _d("gn_estimator")
+    quant_mode: str = _d("quant_mode")
+    input_bits: int = _d("input_bits")
+    maxpool_currents: str = _d("maxpool_currents")
+    schedule: str = _d("schedule")
+    device: str = _d("device")
+    firing_rates: str | Path | None = _d("firing_rates")
+    rates_from: str | Path | None = _d("rates_from")
+    parity_threshold: float | None = _d("parity_threshold")
     html: str | Path | None = None
     raster: str | list[str] | None = None
-    fit: str | None = None
+    fit: str | None = _d("fit")
     arch: str | None = None
     arch_kwargs: str | None = None
     trust_pickle: bool = False
@@ -84,9 +182,6 @@ class CompileOptions:
 
     def check(self) -> "CompileOptions":
         """Validate every field; returns self. Raises :class:`OptionError`."""
-        if self.target not in TARGETS:
-            raise OptionError("target", self.target, f"is not a target; use one of "
-                              f"{', '.join(TARGETS)}")
         self.input_shape = parse_shape(self.input_shape)
         if self.timesteps is not None:
             if isinstance(self.timesteps, bool) or not isinstance(self.timesteps, int) or \

@@ -1,9 +1,10 @@
 """Checks a compile run makes before any work: options that apply to the target, the output
 places, the data files' declared sizes.
 
-:data:`APPLIES` is the one table of which option applies to which target; an option set to a
-value other than its default for a target it does not apply to is a usage error (exit 2), so a
-CI gate such as ``--parity-threshold`` can never be ignored silently.
+:data:`APPLIES` is the table of which option applies to which target, derived from the target
+declarations; an option set to a value other than its default for a target it does not apply
+to is a usage error (exit 2), so a CI gate such as ``--parity-threshold`` can never be ignored
+silently.
 """
 
 from __future__ import annotations
@@ -15,32 +16,12 @@ from .errors import UserError
 from .firing_rates import load_firing_rates
 from .outputs import OUTPUT_FILES, check_outdir, unwritable_ancestor
 from .resources import check_npy, check_run, memory_limit
+from .targets import accepting, target_options
 
-PASSES = frozenset({"loihi2-sim", "loihi2", "nir", "onnx"})
-QUANTIZED = frozenset({"loihi2-sim", "loihi2", "onnx"})
-
-#: option (argparse dest / API keyword) -> (default, targets it applies to, what it does)
+#: option (argparse dest / API keyword) -> (default, targets it applies to, what it does),
+#: derived from the target declarations (:mod:`nircompile.targets`)
 APPLIES: dict[str, tuple[object, frozenset, str]] = {
-    "calib": (None, PASSES, "feeds the deployment passes"),
-    "save_spikes": (False, frozenset({"float", "loihi2-sim"}), "saves simulated spikes"),
-    "dump_ir": (None, PASSES, "dumps the deployment passes' IR"),
-    "stop_after": (None, PASSES, "stops the deployment passes"),
-    "strict": (False, PASSES, "makes chip-limit violations errors"),
-    "profile": ("loihi2", PASSES, "sets the chip profile of the limit checks"),
-    "gn_estimator": ("auto", PASSES, "sets GroupNorm folding"),
-    "quant_mode": ("per-channel", QUANTIZED, "sets the quantization"),
-    "input_bits": (8, QUANTIZED, "sets the quantized input"),
-    "maxpool_currents": ("refuse", PASSES, "sets how the deployment passes lower a max pool "
-                         "of synaptic currents"),
-    "schedule": ("aligned", frozenset({"loihi2-sim"}), "sets the simulator's timing"),
-    "device": ("cpu", frozenset({"float", "loihi2-sim"}), "picks where the simulation runs"),
-    "firing_rates": (None, frozenset({"loihi2-sim", "loihi2"}),
-                     "feeds the energy model and the mapping"),
-    "parity_threshold": (None, frozenset({"loihi2-sim"}),
-                         "gates the simulator's parity against the float model"),
-    "fit": (None, frozenset({"loihi2"}), "searches what fits a loihi2 system"),
-    "rates_from": (None, frozenset({"loihi2"}), "feeds measured rates into the mapping"),
-}
+    o.name: (o.default, accepting(o), o.what) for o in target_options()}
 #: options that only apply to PyTorch model files (not ``.nir``)
 TORCH_ONLY = {"arch": None, "arch_kwargs": None, "trust_pickle": False}
 

@@ -36,13 +36,18 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .api import load_model, resolve
+from .api import load_model
 from .data import as_float_frames, frame_names
 from .errors import MissingDependency, OptionError, UserError
 from .options import CompileOptions
 from .outputs import json_text, replace_file
+from .passes.pipelines import PipelineConfig
+from .targets import VALIDATE_SIMULATOR as SIMULATOR, VALIDATE_TARGET
 
-SIMULATOR = "nircompile.backends.loihi2_sim.frames:FrameSimulator"
+#: the options of the loihi2-sim target that validate takes (its runs write no spike files,
+#: IR dumps or energy model, cannot stop the passes, and gate nothing per frame)
+OPTIONS = tuple(o for o in VALIDATE_TARGET.accepts if o.name not in (
+    "save_spikes", "dump_ir", "stop_after", "firing_rates", "parity_threshold"))
 JOURNAL = "frames.jsonl"
 OUTPUTS = "outputs"
 METRICS = ("agreement", "min_layer_agreement", "agreement_groupnorm", "output_rate_mae",
@@ -110,7 +115,7 @@ def _init_worker(payload: bytes, threads: int) -> None:
     import torch
     torch.set_num_threads(max(1, threads))
     qgraph, graph, folded, T, schedule, device, keep = pickle.loads(payload)
-    _WORKER["sim"] = resolve(SIMULATOR)(qgraph, graph, folded, T, schedule, device)
+    _WORKER["sim"] = SIMULATOR(qgraph, graph, folded, T, schedule, device)
     _WORKER["keep"] = keep
 
 
@@ -124,7 +129,7 @@ class _Serial:
     def __init__(self, payload: bytes, threads: int):
         import torch
         qgraph, graph, folded, T, schedule, device, self.keep = pickle.loads(payload)
-        self.sim = resolve(SIMULATOR)(qgraph, graph, folded, T, schedule, device)
+        self.sim = SIMULATOR(qgraph, graph, folded, T, schedule, device)
         self.torch, self.threads, self.saved = torch, threads, torch.get_num_threads()
 
     def map(self, items, on_done):
@@ -319,7 +324,7 @@ def _fingerprint(args, opts: CompileOptions, frames: FrameSet, T: int) -> str:
     if opts.calib:
         h.update(Path(opts.calib).read_bytes())
     keys = ("arch", "arch_kwargs", "input_shape", "profile", "gn_estimator", "quant_mode",
-            "input_bits", "schedule")
+            "input_bits", "schedule", "maxpool_currents")
     h.update(json.dumps({"options": {k: getattr(opts, k) for k in keys}, "timesteps": T,
                          "save_outputs": bool(args.save_outputs),
                          "frames": frames.fingerprint()}, sort_keys=True,
@@ -350,9 +355,8 @@ def run_validate(args, console=None) -> dict:
     calib = frames_from(opts.calib, frames.shape, "calibration")[0] if opts.calib else None
     t0 = time.perf_counter()
     comp = compile_graph(loaded.graph, calib=calib, x_default=frames.frame(0)[None],
-                         timesteps=T, profile=opts.profile, gn_estimator=opts.gn_estimator,
-                         quant_mode=opts.quant_mode, input_bits=opts.input_bits,
-                         flow=resolve(SIMULATOR).flow(opts), console=console)
+                         timesteps=T, config=PipelineConfig.from_options(
+                             opts, flow=SIMULATOR.flow(opts)), console=console)
     compile_s = time.perf_counter() - t0
     warnings = list(comp.warnings)
     if calib is None:
@@ -415,7 +419,8 @@ def run_validate(args, console=None) -> dict:
         "timesteps": T,
         "schedule": opts.schedule,
         "options": {k: getattr(opts, k) for k in ("profile", "gn_estimator", "quant_mode",
-                                                   "input_bits", "calib")},
+                                                   "input_bits", "calib", "maxpool_currents",
+                                                   "strict")},
         "calibration": comp.report["calibration"],
         "quantization_fidelity": ((comp.report.get("quantization") or {}).get("fidelity")
                                   or {}).get("summary"),

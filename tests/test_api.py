@@ -11,7 +11,7 @@ from helpers.snn import save_checkpoint
 import nircompile
 from nircompile.cli import main
 from nircompile.errors import OptionError, ParityError, UserError
-from nircompile.options import TARGETS
+from nircompile.targets import TARGETS
 from nircompile.preflight import APPLIES
 
 
@@ -39,7 +39,7 @@ def model_files(tmp_path_factory):
     return d, path, m
 
 
-@pytest.mark.parametrize("target", TARGETS)
+@pytest.mark.parametrize("target", list(TARGETS))
 def test_api_report_equals_cli_on_every_target(model_files, target, tmp_path):
     d, path, _ = model_files
     cli_out = tmp_path / "cli"

@@ -233,7 +233,7 @@ def test_html_report_option(tmp_path, ck, capsys):
 def test_usage_errors_are_one_line(capsys, tmp_path):
     for argv, expected in ((["m.pt", "--target", "nosuch"], "invalid choice: 'nosuch'"),
                            (["m.pt"], "--target"),
-                           (["inspect"], "required: model")):
+                           (["inspect"], "the model file is required")):
         with pytest.raises(SystemExit) as exc:
             main(argv)
         assert exc.value.code == 2

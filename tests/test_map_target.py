@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from nircompile.backends.loihi2_map import fit as fitmod, target
+from nircompile.api import run_target
+from nircompile.backends.loihi2_map import fit as fitmod
 from nircompile.context import RunContext
 from nircompile.frontends.family import family_of
 from nircompile.options import CompileOptions
@@ -33,7 +34,7 @@ def test_run_writes_artifacts(tmp_path):
     files = []
     for name in ("r1", "r2"):
         ctx = _ctx(tmp_path, name)
-        assert target.run(ctx) == 0
+        assert run_target(ctx) == 0
         ctx.out.commit()
         files.append((tmp_path / name / "mapping.json").read_bytes())
         sec = ctx.report["mapping"]
@@ -64,7 +65,7 @@ def test_fit_search(tmp_path, monkeypatch):
     monkeypatch.setattr(fitmod, "WIDTHS", (0.125, 0.25))
     ctx = _ctx(tmp_path, "fit", fit="oheo-gulch")
     monkeypatch.setattr(fitmod.fit, "__defaults__", ((0.125, 0.25), 256, 60.0))
-    target.run(ctx)
+    run_target(ctx)
     f = ctx.report["mapping"]["fit"]
     assert f["system"] == "oheo-gulch" and f["usable_cores"] == 120
     rows = {r["width"]: r for r in f["search"]}
@@ -72,7 +73,8 @@ def test_fit_search(tmp_path, monkeypatch):
     assert rows[0.125]["cores"] <= 120
     # the next size up does not fit (the same lowered family member at that frame size)
     from nircompile.backends.loihi2_map import profile
-    net = fitmod.lower_member(ctx.family.graph(0.25, fitmod.BUILD_SIZE))
+    from nircompile.lowered import build_network
+    net = build_network(ctx.lower_member(ctx.family.graph(0.25, fitmod.BUILD_SIZE)))
     assert net.input_shape == (11, 64, 64)
     c = fitmod.cores_for(net, profile.load("loihi2"), rows[0.25]["max_input_size"] + 16)
     assert c is None or c > 120
@@ -81,7 +83,7 @@ def test_fit_search(tmp_path, monkeypatch):
 def test_unknown_fit_system(tmp_path):
     from nircompile.errors import UserError
     with pytest.raises(UserError, match="not a system"):
-        target.run(_ctx(tmp_path, "bad", fit="no-such-board"))
+        run_target(_ctx(tmp_path, "bad", fit="no-such-board"))
 
 
 def test_full_width_detector_within_target_of_bound():

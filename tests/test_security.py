@@ -461,10 +461,11 @@ def test_flags_that_do_not_apply_to_the_target(tmp_path, capsys, nir_file):
 
 def test_no_prefix_abbreviations(tmp_path, capsys):
     ok = _ck(tmp_path / "ok.pt")
-    for argv, expected in ((["inspect", ok, "--input", "x"], "unrecognized arguments: --input"),
+    for argv, expected in ((["inspect", ok, "--input", "x"], "unknown option --input"),
                            ([ok, "--target", "float", "--parity", "0.5"],
-                            "unrecognized arguments: --parity"),
-                           ([ok, "--targ", "float"], "--target")):
+                            "unknown option --parity: did you mean --parity-threshold?"),
+                           ([ok, "--targ", "float"], "unknown option --targ: did you mean "
+                                                     "--target?")):
         with pytest.raises(SystemExit) as exc:
             main(argv + ["-o", str(tmp_path / "o")])
         assert exc.value.code == 2

@@ -4,8 +4,9 @@ For a model family (``ctx.family``, handed over by the CLI: an object whose
 ``graph(width, input_size)`` gives the traced graph of a family member, see
 ``frontends/family.py``): for each width multiplier of :data:`WIDTHS` the largest input size
 (a multiple of :data:`SIZE_STEP`) whose mapping fits, by bisection (core count grows with
-input size). Each width's member is lowered once by the shared pipeline
-(:func:`lower_member`) at :data:`BUILD_SIZE`; other sizes are the same lowered network at
+input size). Each width's member is lowered once at :data:`BUILD_SIZE` by the driver
+(``ctx.lower_member``: the run's pipeline and options, see
+:func:`nircompile.passes.pipelines.lower_for_mapping`); other sizes are the same lowered network at
 another frame size (:func:`nircompile.lowered.at_input_shape`: mapping needs shapes, not
 weights). Otherwise (a fixed model): the chips the mapping needs and whether the system holds
 them. The fit search maps with the profile's partitioner, like the target: ``lava`` (the
@@ -17,10 +18,7 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
 from nircompile.lowered import Network as Lowered, at_input_shape, build_network
-from nircompile.passes.pipelines import compile_graph
 from nircompile.reports.progress import progress_bar
 
 from . import lava
@@ -30,24 +28,6 @@ from .partition import NoFit, partition
 WIDTHS = (1.0, 0.75, 0.5, 0.375, 0.25, 0.125)
 SIZE_STEP = 16
 BUILD_SIZE = 64   #: input size each family member is built and lowered at
-
-
-def lower_member(graph, profile: str = "loihi2", gn_estimator: str = "auto",
-                 quant_mode: str = "per-channel", input_bits: int = 8,
-                 maxpool_currents: str | None = None) -> Lowered:
-    """The lowered network of a traced ``graph`` (a family member) by the shared pipeline
-    (:func:`nircompile.passes.pipelines.compile_graph`, what ``--target loihi2`` runs) with
-    the run's profile and options. It is calibrated on one timestep of one pseudo-random
-    frame in [0, 1) (numpy seed 0), centre-cropped to the smallest crop the graph accepts:
-    the mapping reads the network's geometry and delays only (calibration sets neither),
-    never its weights or scales, so the calibration only has to be cheap."""
-    (inp,) = graph.input_names()
-    x = np.random.default_rng(0).random((1, *graph.node(inp).shape), dtype=np.float32)
-    res = compile_graph(graph, calib=None, x_default=x, timesteps=1, profile=profile,
-                        gn_estimator=gn_estimator, quant_mode=quant_mode,
-                        input_bits=input_bits, maxpool_currents=maxpool_currents or "refuse",
-                        calib_budget_macs=1.0)
-    return build_network(res.graph)
 
 
 def cores_for(net: Lowered, prof, size: int | None = None) -> int | None:
@@ -92,13 +72,15 @@ def fit(ctx, prof, system: str, n_cores: int, widths=WIDTHS, max_size: int = 128
     fits = [r for r in rows if r.get("max_input_size")]
     full = next((r for r in rows if r["width"] == 1.0), None)
     at_size = [r for r in fits if r["max_input_size"] >= size]
+    full_size = full and full.get("max_input_size")
+    best = max((r["width"] for r in at_size), default=None)
     res["summary"] = (
         f"{system} ({cap:,} usable cores): model as given needs {n_cores:,} cores "
         f"({chips:,} chips, {'fits' if n_cores <= cap else 'does not fit'}); "
-        f"width 1.0 fits up to {full and full.get('max_input_size')}x"
-        f"{full and full.get('max_input_size')}; largest width fitting "
-        f"{size}x{size}: "
-        f"{max((r['width'] for r in at_size), default=None)}")
+        + (f"width 1.0 fits up to {full_size}x{full_size}; " if full_size else
+           "width 1.0 fits at no input size searched; ")
+        + (f"largest width fitting {size}x{size}: {best}" if best is not None else
+           f"no width searched fits {size}x{size} (try a larger system)"))
     return res
 
 
@@ -108,9 +90,7 @@ def _fit_width(ctx, w: float, prof, cap: int, max_size: int, t0: float,
     of the model family ``ctx.family`` whose mapping fits ``cap`` cores."""
     if time.perf_counter() - t0 > time_budget_s:
         return {"width": w, "skipped": "time budget"}
-    o = ctx.options
-    net = lower_member(ctx.family.graph(w, BUILD_SIZE), o.profile, o.gn_estimator,
-                       o.quant_mode, o.input_bits, o.maxpool_currents)
+    net = build_network(ctx.lower_member(ctx.family.graph(w, BUILD_SIZE)))
     lo, hi = 0, max_size // SIZE_STEP   # sizes k * SIZE_STEP; lo fits (0 = none)
     best_cores = None
     while lo < hi:

@@ -1,7 +1,7 @@
 """``--target loihi2``: compile, map onto Loihi-2-style chips, write the bundle + mapping.
 
-Steps: (1) lower and quantize with ``nircompile.passes.pipelines.compile_from_ctx`` and build
-the one lowered network (:func:`nircompile.lowered.build_network`, as the simulator does);
+Steps: (1) take the quantized graph the driver compiled (``compiled.graph``) and build the
+one lowered network (:func:`nircompile.lowered.build_network`, as the simulator does);
 (2) write the integer bundle with ``ctx.bundle_writer`` (the CLI hands over the loihi2-sim
 bundle writer; this backend does not import another backend); (3) map the lowered network
 (:func:`.mapper.map_network`) with firing rates from an earlier simulator run in the report
@@ -17,9 +17,10 @@ import time
 from nircompile.errors import OptionError, UserError
 from nircompile.firing_rates import load_firing_rates
 from nircompile.lowered import build_network
-from nircompile.passes.pipelines import compile_from_ctx
+from nircompile.options import OPTIONS
 from nircompile.reports.progress import status
 from nircompile.reports.tables import table
+from nircompile.target_contract import Needs, Target
 
 from . import artifact, fit as fitmod, profile as profmod
 from .mapper import check_limits, map_network, performance
@@ -57,7 +58,7 @@ def _system_for(prof, n_cores: int, wanted: str | None) -> str:
     return max(prof.systems, key=lambda k: prof.systems[k]["chips"])
 
 
-def run(ctx) -> int:
+def run(ctx, compiled) -> int:
     o = ctx.options
     prof = profmod.load(o.profile)
     fit_sys = o.fit
@@ -66,7 +67,7 @@ def run(ctx) -> int:
                           f"of {', '.join(sorted(prof.systems))}")
     fr = o.firing_rates
     block_rates = load_firing_rates(fr) if fr else None   # a bad file fails before any work
-    graph = compile_from_ctx(ctx).graph
+    graph = compiled.graph
     net = build_network(graph)
     if ctx.bundle_writer is not None:
         ctx.bundle_writer(graph, ctx.out)
@@ -82,6 +83,7 @@ def run(ctx) -> int:
             m.perf = performance(m.net, m.tilings, m.placement, m.traffic, m.rates, prof,
                                  ctx.timesteps)
     elapsed = time.perf_counter() - t0
+    ctx.timer.add("mapping", elapsed)
     bad = check_limits(m)
     if bad:
         msg = "loihi2 mapping over a per-core limit: " + "; ".join(bad[:5])
@@ -98,7 +100,8 @@ def run(ctx) -> int:
     _estimates(m, sec)
     sec["seconds"]["total_mapping"] = round(elapsed, 3)
     if fit_sys:
-        sec["fit"] = fitmod.fit(ctx, prof, fit_sys, m.n_cores)
+        with ctx.timer.phase("fit search"):
+            sec["fit"] = fitmod.fit(ctx, prof, fit_sys, m.n_cores)
     ctx.report["mapping"] = sec
     if ctx.console is not None:
         _print(ctx.console, sec)
@@ -175,3 +178,10 @@ def _print(console, sec) -> None:
             p["energy_per_frame_uJ"]]], console)
     if "fit" in sec:
         console.print(f"fit: {sec['fit'].get('summary', '')}")
+
+
+TARGET = Target(
+    "loihi2", "core and chip mapping (mapping.json, core_map.png, time and energy)",
+    Needs.QUANTIZED, run,
+    options=tuple(OPTIONS[n] for n in ("firing_rates", "fit", "rates_from")),
+    services=frozenset({"family", "bundle_writer", "lower_member"}))

@@ -61,7 +61,7 @@ class FrameSimulator:
         par = parity_report(window, self.graph, self.folded, x, self.T, self.out_lifs, None,
                             self.device)
         acc = account(self.net, res)
-        basis = par["verdict_basis"].rsplit(" ", 1)[-1]
+        basis = par["basis"]
         s = par["references"][basis]["summary"]
         kp = par["references"][basis].get("keypoints") or {}
         gn = par["references"].get("float_groupnorm", {}).get("summary", {})

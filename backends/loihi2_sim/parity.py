@@ -15,6 +15,8 @@ the fine-tuned fake-quantized module (what was trained) and against its float we
 
 from __future__ import annotations
 
+from contextlib import nullcontext
+
 import numpy as np
 
 import torch
@@ -116,21 +118,27 @@ def readout_parity(graph, x, timesteps: int, sim_values: dict[str, np.ndarray],
 
 def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps: int,
                   output_lifs: list[str], threshold: float | None, device: str = "cpu",
-                  readout_agreement=None) -> dict:
+                  readout_agreement=None, timer=None) -> dict:
     """``sim_spikes``: aligned-equivalent trains ``[T, B, ...]`` of every population.
     ``readout_agreement``: optional ``f(ref_outputs, test_outputs) -> dict`` over the output
-    populations' trains (reference = the float model), reported as ``readout``."""
+    populations' trains (reference = the float model), reported as ``readout``.
+    ``basis``: the key of ``references`` the verdict and ``agreement`` come from (what other
+    modules read; ``verdict_basis`` says the same in words). ``timer``: a
+    :class:`nircompile.timing.PhaseTimer` that gets one phase per float reference run."""
     kp = keypoint_layer(graph)
     refs = {"float_groupnorm": graph}
     if folded is not None:
         refs["float_folded"] = folded
     out = {"references": {}, "output_layers": list(output_lifs), "keypoint_layer": kp}
     for key, g in refs.items():
-        rep = _compare(g, x, timesteps, sim_spikes, output_lifs, kp, device, readout_agreement)
+        with (timer.phase(f"parity vs {key}") if timer is not None else nullcontext()):
+            rep = _compare(g, x, timesteps, sim_spikes, output_lifs, kp, device,
+                           readout_agreement)
         rep["layers_compared"] = len(rep["per_layer"])
         out["references"][key] = rep
     basis = "float_folded" if "float_folded" in out["references"] else "float_groupnorm"
     metric = out["references"][basis]["summary"]["mean_agreement"]
+    out["basis"] = basis
     out["verdict_basis"] = f"mean per-layer spike agreement vs {basis}"
     out["agreement"] = metric
     out["threshold"] = threshold

@@ -22,13 +22,14 @@ import numpy as np
 
 from nircompile.context import RunContext
 from nircompile.errors import UserError
-from nircompile.reports.progress import progress_bar
 from nircompile.lowered import build_network
+from nircompile.options import OPTIONS
+from nircompile.reports.progress import progress_bar
+from nircompile.target_contract import Needs, Target
 
 from .accounting import account
 from .bundle import write_bundle
 from .energy import energy_report
-from .fast import FastSimulator
 from .parity import parity_report
 from .schedule import depths
 
@@ -41,6 +42,7 @@ def flow(options) -> tuple[str, ...]:
 
 def make_engine(net, device: str = "cpu", **kw) -> FastSimulator:
     """The simulator of a run: the fast engine (it takes the network's bit widths)."""
+    from .fast import FastSimulator
     return FastSimulator(net, device=device, **kw)
 
 
@@ -55,11 +57,10 @@ def _release_freed_memory() -> None:
         pass
 
 
-def _compile(ctx: RunContext):
-    """``(quantized graph, folded graph, report of balance-delays or None)``."""
-    from nircompile.passes.pipelines import compile_from_ctx
+def _compiled(ctx: RunContext, res):
+    """``(quantized graph, folded graph, report of balance-delays or None)`` of the driver's
+    pipeline result ``res`` (compiled with :func:`flow`)."""
     steps = flow(ctx.options)
-    res = compile_from_ctx(ctx, quantize=True, flow=steps)
     missing = [p for p in steps if p not in res.passes_run]
     if missing:
         raise UserError(f"--stop-after {ctx.options.stop_after} stops the passes before "
@@ -68,10 +69,10 @@ def _compile(ctx: RunContext):
     return res.graph, res.folded_graph, res.report.get("flow", {}).get("balance-delays")
 
 
-def run(ctx: RunContext) -> int:
+def run(ctx: RunContext, compiled) -> int:
     o = ctx.options
     T = ctx.timesteps
-    qgraph, folded, bal = _compile(ctx)
+    qgraph, folded, bal = _compiled(ctx, compiled)
     schedule = o.schedule
     net = build_network(qgraph)
     dep = depths(net)
@@ -88,6 +89,7 @@ def run(ctx: RunContext) -> int:
     t0 = time.perf_counter()
     sim = make_engine(net, device=device, keep_buffers=False)     # one run
     t_build = time.perf_counter() - t0
+    ctx.timer.add("simulator build", t_build)
     for w in sim.warnings:
         ctx.warn(w)
     out_lifs = list(dict.fromkeys(net.outputs.values()))
@@ -97,6 +99,7 @@ def run(ctx: RunContext) -> int:
         res = sim.run(ctx.x, T, schedule, keep_spikes=True, record_vmem=out_lifs,
                       progress=advance)
         t_sim = time.perf_counter() - t0
+    ctx.timer.add("simulation", t_sim)
     kernel_used, threads_used = sim.neuron_kernel, sim.threads
     sim.release()    # its buffers, threads and weights are not needed for parity (peak
     del sim          # memory)
@@ -125,7 +128,7 @@ def run(ctx: RunContext) -> int:
     res.vmem = {}    # only its last step was needed (peak memory: parity comes next)
     _release_freed_memory()
     par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
-                        o.parity_threshold, device)
+                        o.parity_threshold, device, timer=ctx.timer)
     if vals is not None:
         from .parity import readout_parity
         par["readouts"] = {
@@ -141,7 +144,8 @@ def run(ctx: RunContext) -> int:
                                 "build_s": round(t_build, 3), "simulate_s": round(t_sim, 3),
                                 "steps": res.steps, "neuron_kernel": kernel_used,
                                 "threads": threads_used, "methods": res.methods}
-    write_bundle(qgraph, ctx.out)
+    with ctx.timer.phase("bundle writing"):
+        write_bundle(qgraph, ctx.out)
     if o.save_spikes:
         ctx.out.write_npz("spikes.npz", {n: np.ascontiguousarray(v, np.uint8)
                                          for n, v in window.items()})
@@ -175,3 +179,10 @@ def _print(ctx, acc, sched, par):
                                        "keypoint_f1"], rows, ctx.console)
     ctx.console.print(f"schedule {sched['schedule']}: depth {sched['depth']}, "
                       f"{sched['steps_per_frame']} steps per frame; parity: {par['verdict']}")
+
+
+TARGET = Target(
+    "loihi2-sim", "bit-exact integer simulation, parity against the float model",
+    Needs.QUANTIZED, run, flow=flow,
+    options=tuple(OPTIONS[n] for n in ("save_spikes", "schedule", "device", "firing_rates",
+                                      "parity_threshold")))

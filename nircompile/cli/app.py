@@ -11,62 +11,62 @@ import argparse
 import json
 import sys
 
-from ..api import TARGETS, load_model, run_options
-from ..api import resolve as _resolve  # noqa: F401  (re-exported for tests and plugins)
+from ..api import TARGETS, load_model, run_options, run_target
 from ..data import load_npy  # noqa: F401  (re-exported: older imports of cli.load_npy)
 from ..errors import OptionError, ParityError, UserError
-from ..options import MAX_TIMESTEPS, CompileOptions, parse_shape  # noqa: F401
+from ..options import CompileOptions, parse_shape
+from ..targets import accepting, target_options
 from .common import _guard, _model_args, _parse, _Parser, _sigterm_as_interrupt
 
 
+def _resolve(target):
+    """``_resolve(TARGETS[name])(ctx)``: run a registered target on a ready ``RunContext`` as
+    the driver does (:func:`nircompile.api.run_target`), for callers that hold the
+    declaration."""
+    return lambda ctx: run_target(ctx, target)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The compile command's parser: the model arguments, the run's own options, then every
+    option a target declares (:mod:`nircompile.targets`), with the table of which target
+    takes which in the epilog."""
     p = _Parser(
         prog="nircompile", allow_abbrev=False,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Compile a trained snnTorch spiking network for Loihi-2-style "
                     "neuromorphic targets. Also: `nircompile inspect MODEL` and "
-                    "`nircompile validate MODEL --data FRAMES -o OUTDIR`.")
+                    "`nircompile validate MODEL --data FRAMES -o OUTDIR`.",
+        epilog=applicability_text())
     _model_args(p)
-    p.add_argument("--target", required=True, choices=list(TARGETS))
+    p.add_argument("--target", required=True, choices=list(TARGETS), metavar="TARGET",
+                   help="; ".join(f"{t.name}: {t.summary}" for t in TARGETS.values()))
     p.add_argument("-o", "--outdir", default="nircompile-out",
                    help="output directory (default: ./nircompile-out); report.json is always "
                         "written there")
     p.add_argument("--input", help=".npy frame(s) [B,C,H,W] or [C,H,W]; default: a fixed "
                                    "pseudo-random frame in [0,1) (numpy seed 0)")
-    p.add_argument("--calib", help=".npy calibration frames [N,C,H,W] for GroupNorm folding "
-                                   "and quantization scales")
-    p.add_argument("--save-spikes", action="store_true",
-                   help="write OUTDIR/spikes.npz: LIF path -> uint8 [T,B,...]")
-    p.add_argument("--dump-ir", metavar="DIR", help="write the IR after every pass to DIR")
-    p.add_argument("--stop-after", metavar="PASS", help="stop the pipeline after this pass")
-    p.add_argument("--strict", action="store_true",
-                   help="treat chip-limit violations as errors (exit 2)")
-    p.add_argument("--profile", default="loihi2",
-                   help="chip profile: loihi1, loihi2 or a JSON file (default loihi2)")
-    p.add_argument("--gn-estimator", default="auto",
-                   help="GroupNorm statistics estimator: auto, pooled, per-timestep, affine-mean")
-    p.add_argument("--quant-mode", default="per-channel", choices=["per-channel", "per-population"],
-                   help="quantization scale granularity (default per-channel)")
-    p.add_argument("--input-bits", type=int, default=8,
-                   help="bits of the graded input spikes (default 8)")
-    p.add_argument("--maxpool-currents", default="refuse", choices=["refuse", "after-neuron"],
-                   help="conv -> MaxPool2d -> LIF has no exact form: refuse (default) or "
-                        "approximate it as conv -> LIF -> max pool of spikes (parity reported)")
-    p.add_argument("--schedule", default="aligned", choices=["aligned", "pipelined"],
-                   help="loihi2-sim timing: aligned (snnTorch) or pipelined (hardware)")
-    p.add_argument("--device", default="cpu", help="torch device for simulation (cpu, cuda)")
-    p.add_argument("--firing-rates", help="JSON of per-block firing rates for the paper's "
-                                          "energy model")
-    p.add_argument("--rates-from", metavar="REPORT|simulate",
-                   help="loihi2: firing rates for the time/energy estimate from a loihi2-sim "
-                        "run's report.json, or 'simulate' to run loihi2-sim on --input first")
-    p.add_argument("--parity-threshold", type=float,
-                   help="minimum spike agreement; below it the run exits with code 3")
     p.add_argument("--html", help="write a self-contained HTML report to this path")
     p.add_argument("--raster", metavar="POP[,POP]",
                    help="populations for the HTML report's spike raster (with --html and "
                         "--save-spikes; default: first, middle and output layers)")
-    p.add_argument("--fit", help="loihi2: find what fits this system (e.g. kapoho-point)")
+    group = p.add_argument_group("target options (each accepted only by the targets of the "
+                                 "table below)")
+    for o in target_options():
+        o.add_to(group)
     return p
+
+
+def applicability_text() -> str:
+    """Which target takes which option, one line per option (the ``--help`` epilog)."""
+    names = list(TARGETS)
+    width = max(len(o.flag) for o in target_options())
+    head = f"{'option':<{width}}  " + "  ".join(names)
+    rows = [head]
+    for o in target_options():
+        ok = accepting(o)
+        rows.append((f"{o.flag:<{width}}  " + "  ".join(
+            ("x" if n in ok else "-").center(len(n)) for n in names)).rstrip())
+    return "which target takes which option (x):\n" + "\n".join(rows)
 
 
 def build_inspect_parser() -> argparse.ArgumentParser:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import difflib
 import os
 import signal
 import sys
@@ -39,10 +40,50 @@ def _model_args(p: argparse.ArgumentParser) -> None:
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with its usage errors on one line (the usage text is behind ``--help``)."""
+    """argparse with its usage errors on one line (the usage text is behind ``--help``), that
+    names an unknown option with the closest valid spelling before anything else (argparse
+    itself would first report a missing required option)."""
 
-    def error(self, message):
+    def parse_known_args(self, args=None, namespace=None):
+        argv = list(sys.argv[1:] if args is None else args)
+        self._check_unknown(argv)
+        return super().parse_known_args(argv, namespace)
+
+    def _check_unknown(self, argv) -> None:
+        known = [s for s in self._option_string_actions if s.startswith("--")]
+        for arg in argv:
+            if arg == "--":
+                break
+            if not arg.startswith("--"):
+                continue
+            name = arg.split("=", 1)[0]
+            if name in self._option_string_actions:
+                continue
+            # a prefix of a known option first (--targ: --target), then the closest spelling
+            close = [k for k in known if k.startswith(name)][:1] or \
+                difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+            hint = f"did you mean {close[0]}?" if close else "it is not an option of this command;"
+            self.error(f"unknown option {name}: {hint} see {self.prog} --help for the options",
+                       plain=True)
+
+    def error(self, message, plain: bool = False):
+        if plain:
+            self.exit(2, f"{self.prog}: error: {message}\n")
+        missing = "the following arguments are required: "
+        if message.startswith(missing):
+            what = message[len(missing):]
+            if what.split(",")[0].strip() == "model":
+                message = ("the model file is required: give MODEL (a .pt checkpoint or a "
+                           ".nir file) as the first argument")
+            else:
+                choices = self._choices_of(what)
+                message = (f"{what} is required: give it"
+                           + (f" (one of {', '.join(choices)})" if choices else ""))
         self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+
+    def _choices_of(self, what: str) -> list[str]:
+        act = self._option_string_actions.get(what.split(",")[0].strip())
+        return list(act.choices) if act is not None and act.choices else []
 
 
 def _parse(parser: argparse.ArgumentParser, argv):

@@ -9,8 +9,11 @@ import sys
 from pathlib import Path
 
 from ..errors import OptionError, UserError
-from ..validate import METRICS, run_validate
+from ..validate import METRICS, OPTIONS, run_validate
 from .common import _guard, _model_args, _parse, _Parser
+
+CALIB_HELP = (".npy calibration frames [N,C,H,W] (default: the first frame of --data, with a "
+              "warning)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,15 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "spikes, uint8 [T,1,...] (for task metrics such as the detector's AP)")
     p.add_argument("--restart", action="store_true",
                    help="discard the frames OUTDIR holds from an earlier run")
-    p.add_argument("--calib", help=".npy calibration frames [N,C,H,W] (default: the first "
-                                   "frame of --data, with a warning)")
-    p.add_argument("--profile", default="loihi2", help="chip profile (default loihi2)")
-    p.add_argument("--gn-estimator", default="auto", help="GroupNorm statistics estimator")
-    p.add_argument("--quant-mode", default="per-channel",
-                   choices=["per-channel", "per-population"])
-    p.add_argument("--input-bits", type=int, default=8)
-    p.add_argument("--schedule", default="aligned", choices=["aligned", "pipelined"])
-    p.add_argument("--device", default="cpu", help="torch device for simulation (cpu, cuda)")
+    for o in OPTIONS:   # the loihi2-sim target's declarations
+        o.add_to(p, help=CALIB_HELP if o.name == "calib" else None)
     return p
 
 

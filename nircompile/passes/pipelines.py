@@ -30,6 +30,7 @@ of a crop approximate those of the whole frame (fewer pixels, more border).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +40,7 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.intsem import BitWidths
 from nircompile.ir import Graph
+from nircompile.options import OPTIONS
 from nircompile.reports.progress import progress_bar
 
 from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per_step
@@ -54,6 +56,7 @@ LOWERING = ("canonicalize", "fold-batchnorm", "fold-groupnorm", "lower-maxpool",
             "compose-pools", "fold-pool-into-linear", "insert-readout", "lower-concat",
             "lower-add", "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
+_d = lambda name: OPTIONS[name].default  # noqa: E731
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
 #: passes a target may add to its flow (after quantize): name -> factory taking the bit widths
 TARGET_PASSES = {
@@ -104,19 +107,59 @@ def split_calibration(calib, x_default, shape, max_frames: int, warnings: list[s
     return c, c, "--calib: 1 frame, also used for fidelity (not held out)"
 
 
+@dataclass(frozen=True)
+class PipelineConfig:
+    """How :func:`compile_graph` runs: the run's pass options (defaults: those of
+    :data:`nircompile.options.OPTIONS`) and the pipeline's own settings.
+
+    ``profile`` (name or JSON path), ``gn_estimator``, ``quant_mode``, ``input_bits``,
+    ``maxpool_currents`` (``"refuse"`` a max pool of synaptic currents, which has no exact
+    form, or ``"after-neuron"``: an opt-in approximation, named in the report), ``dump_ir``,
+    ``stop_after``, ``strict``: as the options of the same name. ``quantize``: False stops
+    after the lowering (``check-lowered``); ``flow``: the target's passes after quantize
+    (names of :data:`TARGET_PASSES`). ``calib_crop`` (``"auto"``, a side, or None),
+    ``max_calib_frames``, ``calib_budget_macs``: the calibration cost rule of the module
+    docstring; ``headroom``: the quantizer's range headroom factor."""
+
+    profile: str | Path = _d("profile")
+    gn_estimator: str = _d("gn_estimator")
+    quant_mode: str = _d("quant_mode")
+    input_bits: int = _d("input_bits")
+    maxpool_currents: str = _d("maxpool_currents")
+    dump_ir: str | Path | None = _d("dump_ir")
+    stop_after: str | None = _d("stop_after")
+    strict: bool = _d("strict")
+    quantize: bool = True
+    flow: tuple[str, ...] = ()
+    calib_crop: int | str | None = "auto"
+    max_calib_frames: int = 4
+    calib_budget_macs: float = DEFAULT_BUDGET_MACS
+    headroom: float = 2.0
+
+    @classmethod
+    def from_options(cls, options, **settings) -> "PipelineConfig":
+        """The configuration of a run's :class:`~nircompile.options.CompileOptions` (the
+        fields of the same name), with ``settings`` (``quantize``, ``flow``, ...) on top."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        own = {k: getattr(options, k) for k in names if hasattr(options, k)}
+        own["maxpool_currents"] = own.get("maxpool_currents") or _d("maxpool_currents")
+        return cls(**{**own, **settings})
+
+
 def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarray,
-                  timesteps: int, profile: str | Path = "loihi2", gn_estimator: str = "auto",
-                  quant_mode: str = "per-channel", input_bits: int = 8, dump_ir=None,
-                  stop_after: str | None = None, strict: bool = False, quantize: bool = True,
-                  calib_crop: int | str | None = "auto", max_calib_frames: int = 4,
-                  calib_budget_macs: float = DEFAULT_BUDGET_MACS,
-                  headroom: float = 2.0, maxpool_currents: str = "refuse",
-                  flow: tuple[str, ...] = (), console=None) -> CompileResult:
-    """Fold, lower, quantize and limit-check ``graph`` (a copy; the input is untouched).
-    ``maxpool_currents``: ``"refuse"`` a max pool of synaptic currents (no exact form), or
-    ``"after-neuron"`` (an opt-in approximation, named in the report);
-    ``flow``: the target's passes after quantize (names of :data:`TARGET_PASSES`);
-    ``console``: a rich console for the progress bar over the passes (None: no bar)."""
+                  timesteps: int, config: PipelineConfig | None = None, console=None,
+                  **settings) -> CompileResult:
+    """Fold, lower, quantize and limit-check ``graph`` (a copy; the input is untouched) as
+    ``config`` says (default :class:`PipelineConfig`; ``settings``: fields of it to replace,
+    e.g. ``quantize=False``). ``console``: a rich console for the progress bar over the
+    passes (None: no bar)."""
+    cfg = dataclasses.replace(config or PipelineConfig(), **settings)
+    profile, gn_estimator, quant_mode = cfg.profile, cfg.gn_estimator, cfg.quant_mode
+    input_bits, dump_ir, stop_after, strict = (cfg.input_bits, cfg.dump_ir, cfg.stop_after,
+                                               cfg.strict)
+    quantize, calib_crop, max_calib_frames = cfg.quantize, cfg.calib_crop, cfg.max_calib_frames
+    calib_budget_macs, headroom = cfg.calib_budget_macs, cfg.headroom
+    maxpool_currents, flow = cfg.maxpool_currents, tuple(cfg.flow)
     t0 = time.perf_counter()
     unknown = [f for f in flow if f not in TARGET_PASSES]
     if unknown:
@@ -204,23 +247,33 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
 
 
 def compile_from_ctx(ctx, quantize: bool = True, flow: tuple[str, ...] = ()) -> CompileResult:
-    """:func:`compile_graph` with the options of ``ctx.options``, the calibration frames
-    ``ctx.calib`` and the target's ``flow``; adds ``ctx.report["passes"]`` and the warnings
-    (``ctx.warn``). The result is kept in ``ctx.compiled`` (by ``quantize`` and ``flow``) so
-    that a second target of the same run does not recompile."""
+    """:func:`compile_graph` with the configuration of ``ctx.options``
+    (:meth:`PipelineConfig.from_options`), the calibration frames ``ctx.calib`` and the
+    target's ``flow``; adds ``ctx.report["passes"]`` and the warnings (``ctx.warn``). The
+    result is kept in ``ctx.compiled`` (by ``quantize`` and ``flow``) so that a second target
+    of the same run (``rates_from="simulate"``) does not recompile."""
     key = (quantize, tuple(flow))
     res = ctx.compiled.get(key)
     if res is None:
-        o = ctx.options
+        cfg = PipelineConfig.from_options(ctx.options, quantize=quantize, flow=tuple(flow))
         res = compile_graph(ctx.graph, calib=ctx.calib, x_default=ctx.x,
-                            timesteps=ctx.timesteps, profile=o.profile,
-                            gn_estimator=o.gn_estimator, quant_mode=o.quant_mode,
-                            input_bits=o.input_bits, dump_ir=o.dump_ir,
-                            stop_after=o.stop_after, strict=o.strict, quantize=quantize,
-                            maxpool_currents=o.maxpool_currents or "refuse",
-                            flow=tuple(flow), console=ctx.console)
+                            timesteps=ctx.timesteps, config=cfg, console=ctx.console)
         ctx.compiled[key] = res
     ctx.report["passes"] = res.report
     for w in res.warnings:
         ctx.warn(w)
     return res
+
+
+def lower_for_mapping(graph: Graph, config: PipelineConfig) -> Graph:
+    """The quantized, lowered graph of a traced ``graph`` (a model family member of
+    ``--fit``) by the same pipeline and options as the run (``config``), calibrated on one
+    timestep of one pseudo-random frame in [0, 1) (numpy seed 0), centre-cropped to the
+    smallest crop the graph accepts: the mapping reads the network's geometry and delays only
+    (calibration sets neither), never its weights or scales, so the calibration only has to
+    be cheap. No dump, no stop, no flow."""
+    (inp,) = graph.input_names()
+    x = np.random.default_rng(0).random((1, *graph.node(inp).shape), dtype=np.float32)
+    cfg = dataclasses.replace(config, quantize=True, flow=(), dump_ir=None, stop_after=None,
+                              strict=False, calib_budget_macs=1.0)
+    return compile_graph(graph, calib=None, x_default=x, timesteps=1, config=cfg).graph

@@ -1,0 +1,50 @@
+"""Wall time per phase of a run, for ``report.json`` ``timing``.
+
+The driver records its phases (load, passes, the target, report writing); a backend adds its
+own (simulator build, simulation, float reference runs, parity) through the
+:class:`PhaseTimer` on ``ctx.timer``. Seconds are wall-clock (``time.perf_counter``), rounded
+to milliseconds; a phase timed twice adds up.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+
+
+class PhaseTimer:
+    """Seconds by phase name, in the order the phases first ran."""
+
+    def __init__(self):
+        self.t0 = time.perf_counter()
+        self.phases: dict[str, float] = {}
+
+    def add(self, name: str, seconds: float) -> None:
+        self.phases[name] = self.phases.get(name, 0.0) + float(seconds)
+
+    @contextlib.contextmanager
+    def phase(self, name: str):
+        """Time the ``with`` block as phase ``name``."""
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(name, time.perf_counter() - t)
+
+    def report(self, passes: list[dict] | None = None) -> dict:
+        """The ``timing`` section: ``total_s`` (since the timer was made), ``phases``
+        (name -> s) and ``passes`` (pass name -> s, from the pass manager's records)."""
+        out = {"total_s": round(time.perf_counter() - self.t0, 3),
+               "phases": {k: round(v, 3) for k, v in self.phases.items()}}
+        if passes:
+            per = {}
+            for r in passes:
+                per[r["name"]] = round(per.get(r["name"], 0.0) + r["seconds"], 3)
+            out["passes"] = per
+        return out
+
+
+def timing_line(timing: dict) -> str:
+    """One short line for the console: ``time 9.1 s: load 1.2, passes 3.4, ...``."""
+    parts = [f"{k} {v:.1f}" for k, v in (timing.get("phases") or {}).items() if v >= 0.05]
+    return f"time {timing.get('total_s', 0):.1f} s" + (": " + ", ".join(parts) if parts else "")
