@@ -16,6 +16,7 @@ from ..data import load_npy  # noqa: F401  (re-exported: older imports of cli.lo
 from ..errors import OptionError, ParityError, UserError
 from ..options import CompileOptions, parse_shape
 from ..targets import accepting, target_options
+from ..timing import timing_line
 from .common import _guard, _model_args, _parse, _Parser, _sigterm_as_interrupt
 
 
@@ -121,6 +122,7 @@ def _run_compile(args) -> int:
     if console is not None:
         files = [res.path / f for f in res.files] + ([res.html] if res.html else [])
         console.print(f"wrote {', '.join(str(f) for f in files)}")
+        console.print(timing_line(res.report.get("timing") or {}), soft_wrap=True)
     if res.exit_code == 3:
         raise ParityError(res.report.get("parity", {}).get("verdict", "parity below threshold"))
     return res.exit_code
