@@ -44,7 +44,12 @@ class PhaseTimer:
         return out
 
 
-def timing_line(timing: dict) -> str:
-    """One short line for the console: ``time 9.1 s: load 1.2, passes 3.4, ...``."""
-    parts = [f"{k} {v:.1f}" for k, v in (timing.get("phases") or {}).items() if v >= 0.05]
+def timing_line(timing: dict, most: int = 5) -> str:
+    """One short line for the console, the longest phases first:
+    ``time 9.1 s: simulation 4.0, passes 3.4, load and trace 1.2, other 0.5``."""
+    phases = sorted((timing.get("phases") or {}).items(), key=lambda kv: -kv[1])
+    parts = [f"{k} {v:.1f}" for k, v in phases[:most] if v >= 0.05]
+    rest = sum(v for _, v in phases[most:])
+    if rest >= 0.05:
+        parts.append(f"other {rest:.1f}")
     return f"time {timing.get('total_s', 0):.1f} s" + (": " + ", ".join(parts) if parts else "")
