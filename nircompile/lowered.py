@@ -28,9 +28,8 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.intsem import LOIHI2, BitWidths, input_levels
 from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, Flatten, Graph, Input,
-                           Linear, MembraneOutput, Output, Readout, SumPool2d)
+                           SYNAPSE_TYPES, Linear, MembraneOutput, Output, Readout, SumPool2d)
 
-SYNAPSES = (Conv2d, ConvTranspose2d, Linear, SumPool2d, AvgPool2d)
 UNIT = float(1 << LOIHI2.state_shift)   #: one unit of synaptic input in state units (64)
 #: ``graph.meta`` key of the bit widths the graph was quantized for (the quantizer sets it)
 WIDTHS_META = "bit_widths"
@@ -207,7 +206,7 @@ def build_network(graph: Graph) -> Network:
                 problems.append(f"{name} (Flatten): input {ins[0]} is not a LIF or Input")
             if any(not isinstance(graph.node(c), Linear) for c in graph.consumers(name)):
                 problems.append(f"{name} (Flatten): feeds something other than Linear")
-        elif isinstance(node, SYNAPSES):
+        elif isinstance(node, SYNAPSE_TYPES):
             src, flat = ins[0], False
             if isinstance(graph.node(src), Flatten):
                 flat, src = True, graph.inputs(src)[0]
@@ -239,7 +238,7 @@ def build_network(graph: Graph) -> Network:
                                  out_shape=shapes[name],
                                  graded=isinstance(graph.node(src), Input))
         elif isinstance(node, LIF):
-            bad = [i for i in ins if not isinstance(graph.node(i), SYNAPSES)]
+            bad = [i for i in ins if not isinstance(graph.node(i), SYNAPSE_TYPES)]
             if bad:
                 problems.append(f"{name} (LIF): inputs {bad} are not synapse groups")
             if node.quant is None:

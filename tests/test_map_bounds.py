@@ -108,7 +108,7 @@ def test_coupled_demand_is_met_by_every_fitting_tiling(tiny):
 def test_mapper_respects_both_bounds(tiny):
     net = _view()
     m = mapper.map_network(net, tiny, {}, "hala-point", 4, relays="off")
-    assert mapper.check_limits(m) == []
+    assert mapper.cores_over_limits(m) == []
     for name, t in m.tilings.items():
         assert t.n_tiles >= m.coupled[name]["cores"] >= m.bounds[name]["cores"]
     assert m.coupled_lower_bound_cores >= m.lower_bound_cores

@@ -102,7 +102,7 @@ def test_full_width_detector_within_target_of_bound():
                 profile="loihi2-optimistic")
     assert sum(int(np.prod(p.shape)) for p in net.pops.values()) == 55_417_600
     m = mapper.map_network(net, profile.load("loihi2-optimistic"), {}, "hala-point", 13)
-    assert m.basis == "search" and mapper.check_limits(m) == []
+    assert m.basis == "search" and mapper.cores_over_limits(m) == []
     assert m.lower_bound_cores_unsplit <= m.n_cores <= 1.25 * m.lower_bound_cores_unsplit
     assert m.own_best_cores == m.n_cores < m.lava_cores
     assert (m.n_cores, m.lower_bound_cores_unsplit, m.lava_cores) == (6_850, 6_769, 21_470)

@@ -6,7 +6,7 @@ import pytest
 from neuron_models import CASES, build
 
 from nircompile.backends.loihi2_map import profile as profmod
-from nircompile.backends.loihi2_map.mapper import check_limits, map_network
+from nircompile.backends.loihi2_map.mapper import cores_over_limits, map_network
 from nircompile.backends.loihi2_sim import balance_delays, build_network, simulate
 from helpers.onnx_run import run_onnx
 
@@ -74,7 +74,7 @@ def test_integer_targets(case):
     # loihi2 maps (the recurrent group is one more group into its population)
     net = build_network(q)
     m = map_network(net, profmod.load("loihi2"), {p: 0.1 for p in net.pops}, "hala-point", T)
-    assert m.n_cores >= 1 and not check_limits(m)
+    assert m.n_cores >= 1 and not cores_over_limits(m)
     if lif1.recurrent is not None:
         assert any(g.src == "lif1" for g in m.net.pops["lif1"].groups)
 

@@ -97,3 +97,11 @@ def test_report_timing_has_phases(ckpt, tmp_path):
             "parity vs float_groupnorm", "parity vs float_folded",
             "report writing"} <= set(t["phases"])
     assert "quantize" in t["passes"] and t["total_s"] >= sum(t["phases"].values()) - 0.05
+
+
+def test_one_answer_to_is_this_a_synapse():
+    import nircompile.ir.structure  # noqa: F401  (registers LPPool2d and the other forms)
+    from nircompile.ir import NODE_TYPES, SYNAPSE_TYPES
+    for cls in NODE_TYPES.values():
+        assert cls.is_synapse == issubclass(cls, SYNAPSE_TYPES), cls.__name__
+    assert NODE_TYPES["LPPool2d"].is_synapse

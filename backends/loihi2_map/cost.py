@@ -74,7 +74,7 @@ def axis_stats(ax: Axis, b: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @lru_cache(maxsize=65536)
-def axis_fanout(ax: Axis, b: int) -> np.ndarray:
+def block_fanout(ax: Axis, b: int) -> np.ndarray:
     """For destination blocks of size ``b``: per input index, how many blocks read it."""
     T = tap_matrix(ax)
     R = np.add.reduceat(T, starts(ax.n_out, b), axis=0)
@@ -172,8 +172,8 @@ def consumer_fanout(pop: Population, consumers, tilings, prof) -> list[tuple]:
     for qname, g in consumers:
         t = tilings[qname]
         fc = ChanFan(g, t.nc, C, pop_axons(g, prof))
-        res.append((fc, axis_fanout(g.ay, t.bh).astype(np.int64),
-                    axis_fanout(g.ax, t.bw).astype(np.int64)))
+        res.append((fc, block_fanout(g.ay, t.bh).astype(np.int64),
+                    block_fanout(g.ax, t.bw).astype(np.int64)))
     return res
 
 

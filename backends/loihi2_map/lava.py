@@ -50,7 +50,7 @@ import math
 
 import numpy as np
 
-from .cost import Tiling, axis_fanout
+from .cost import Tiling, block_fanout
 from .network import Group, Network, Population
 from .partition import NoFit
 
@@ -173,8 +173,8 @@ def axon_map(net: Network, name: str, tilings: dict[str, Tiling], lava_tiles) ->
         if g.kind == "linear":
             total += tw * th * tc
         else:
-            fy = int(np.max(axis_fanout(g.ay, t.bh))) if g.ay.n_in else 1
-            fx = int(np.max(axis_fanout(g.ax, t.bw))) if g.ax.n_in else 1
+            fy = int(np.max(block_fanout(g.ay, t.bh))) if g.ay.n_in else 1
+            fx = int(np.max(block_fanout(g.ax, t.bw))) if g.ax.n_in else 1
             total += pix * fy * fx * dst_c
     return total
 

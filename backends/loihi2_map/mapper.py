@@ -208,7 +208,7 @@ def map_network(net: lowered.Network | Network, prof, rates: dict[str, float],
                    lb0, coupled_bounds(net, prof), clb0, anyr, basis, linfo, lcores, best)
 
 
-def check_limits(m: Mapping) -> list[str]:
+def cores_over_limits(m: Mapping) -> list[str]:
     """Every (core, resource) over its per-core limit, from the exact usage. With the
     ``lava`` basis the tiles meet Lava's budgets by construction (:mod:`.lava`); the
     hardware model's assumed limits are then not checked against them."""

@@ -19,7 +19,7 @@ import copy
 
 import numpy as np
 
-from .cost import (Tiling, axis_fanout, axis_stats, axon_chan_stats, block_sums, chan_fanout,
+from .cost import (Tiling, block_fanout, axis_stats, axon_chan_stats, block_sums, chan_fanout,
                    consumer_fanout, entry_bits, lower_bound, max_channel_block, pop_axons)
 from .fanin import split_population
 from .network import Network, Population
@@ -76,8 +76,8 @@ def induced_out_axons(g, ncs, bhs, bws, prof) -> np.ndarray:
         sc = np.array([-(-g.c_out // int(n)) for n in ncs], np.int64)
     else:
         sc = np.array([int(chan_fanout(g, int(n)).sum()) for n in ncs], np.int64)
-    sy = np.array([int(axis_fanout(g.ay, int(b)).sum()) for b in bhs], np.int64)
-    sx = np.array([int(axis_fanout(g.ax, int(b)).sum()) for b in bws], np.int64)
+    sy = np.array([int(block_fanout(g.ay, int(b)).sum()) for b in bhs], np.int64)
+    sx = np.array([int(block_fanout(g.ax, int(b)).sum()) for b in bws], np.int64)
     return sc[:, None, None] * sy[None, :, None] * sx[None, None, :]
 
 

@@ -23,7 +23,7 @@ from nircompile.reports.tables import table
 from nircompile.target_contract import Needs, Target
 
 from . import artifact, fit as fitmod, profile as profmod
-from .mapper import check_limits, map_network, performance
+from .mapper import cores_over_limits, map_network, performance
 from .place import best_placement
 
 
@@ -84,7 +84,7 @@ def run(ctx, compiled) -> int:
                                  ctx.timesteps)
     elapsed = time.perf_counter() - t0
     ctx.timer.add("mapping", elapsed)
-    bad = check_limits(m)
+    bad = cores_over_limits(m)
     if bad:
         msg = "loihi2 mapping over a per-core limit: " + "; ".join(bad[:5])
         if o.strict:

@@ -440,4 +440,7 @@ NODE_TYPES: dict[str, type[Node]] = {
     for cls in (Input, Output, Conv2d, ConvTranspose2d, Linear, Flatten, SumPool2d, AvgPool2d,
                 BatchNorm2d, GroupNorm, Concat, Add, LIF, Delay)
 }
+#: The synapse node classes (``is_synapse``): the one answer to "is this a synapse?" is
+#: ``node.is_synapse``, the same as ``isinstance(node, SYNAPSE_TYPES)`` (subclasses such as
+#: ``LPPool2d``, a ``SumPool2d``, are synapses too).
 SYNAPSE_TYPES = tuple(c for c in NODE_TYPES.values() if c.is_synapse)
