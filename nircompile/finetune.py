@@ -52,7 +52,8 @@ from .ir import BatchNorm2d, Conv2d, ConvTranspose2d, GroupNorm, Input, Linear
 from .passes.calibrate import run_with_stats, torch_threads
 from .passes.fold import FoldGroupNorm, estimate
 from .passes.pipelines import compile_graph, split_calibration
-from .passes.quantize import (BIAS_MANT_MAX, BIAS_MANT_MIN, VTH_MAX, W_MANT_MAX)
+from .intsem import LOIHI2, BitWidths
+from .profile import load_profile
 
 #: the frontend that traces snnTorch models (imported on use, as the CLI does: the core
 #: names it, it does not import it at module load)
@@ -106,9 +107,11 @@ class FakeQuantWeight(nn.Module):
     ``clamp(rint(W S k / 2**e), -127, 127) 2**e / (S k)``, straight-through. Buffers:
     ``scale`` ``S`` per output channel (float64), ``step_exp`` ``e`` and ``k`` per slice."""
 
-    def __init__(self, out_dim: int, in_dim: int, bounds: list[tuple[int, int]]):
+    def __init__(self, out_dim: int, in_dim: int, bounds: list[tuple[int, int]],
+                 widths: BitWidths = LOIHI2):
         super().__init__()
         self.out_dim, self.in_dim, self.bounds = out_dim, in_dim, bounds
+        self.mant_max = widths.weight_mant_max
         self.register_buffer("scale", torch.ones(1, dtype=torch.float64))
         self.register_buffer("exps", torch.zeros(len(bounds), dtype=torch.float64))
         self.register_buffer("ks", torch.ones(len(bounds), dtype=torch.float64))
@@ -121,22 +124,25 @@ class FakeQuantWeight(nn.Module):
         for j, (lo, hi) in enumerate(self.bounds):
             part = w.narrow(self.in_dim, lo, hi - lo).double()
             step = 2.0 ** self.exps[j] / (S * self.ks[j])
-            parts.append(torch.clamp(torch.round(part / step), -W_MANT_MAX, W_MANT_MAX) * step)
+            parts.append(torch.clamp(torch.round(part / step), -self.mant_max, self.mant_max)
+                         * step)
         q = (parts[0] if len(parts) == 1 else torch.cat(parts, self.in_dim)).to(w.dtype)
         return w + (q - w).detach()
 
 
 class FakeQuantBias(nn.Module):
-    """``clamp(rint(64 S b / 2**bias_exp), -4096, 4095) 2**bias_exp / (64 S)``, straight-through."""
+    """``clamp(rint(64 S b / 2**bias_exp), -4096, 4095) 2**bias_exp / (64 S)``, straight-through
+    (the mantissa range of the profile's ``bias_mant_bits``; 13 bits on Loihi 2)."""
 
-    def __init__(self):
+    def __init__(self, widths: BitWidths = LOIHI2):
         super().__init__()
+        self.lo, self.hi = widths.bias_mant_min, widths.bias_mant_max
         self.register_buffer("scale", torch.ones(1, dtype=torch.float64))
         self.register_buffer("bias_exp", torch.zeros((), dtype=torch.float64))
 
     def forward(self, b: torch.Tensor) -> torch.Tensor:
         step = 2.0 ** self.bias_exp / (64.0 * self.scale)
-        q = (torch.clamp(torch.round(b.double() / step), BIAS_MANT_MIN, BIAS_MANT_MAX)
+        q = (torch.clamp(torch.round(b.double() / step), self.lo, self.hi)
              * step).to(b.dtype)
         return b + (q - b).detach()
 
@@ -151,15 +157,17 @@ class FakeQuantThreshold(nn.Module):
     module breaks those ties as the chip does; its reset then subtracts half a unit more
     than the chip's (``1 / (128 S)`` in float units, per spike)."""
 
-    def __init__(self, pshape: tuple[int, ...], margin: float = 0.0):
+    def __init__(self, pshape: tuple[int, ...], margin: float = 0.0,
+                 widths: BitWidths = LOIHI2):
         super().__init__()
         self.pshape, self.margin = pshape, float(margin)
+        self.vth_max = widths.vth_max
         self.register_buffer("scale", torch.ones(1, dtype=torch.float64))
 
     def forward(self, thr: torch.Tensor) -> torch.Tensor:
         S = self.scale.view(self.pshape)
         t = thr.double() * torch.ones_like(S)
-        q = (torch.clamp(torch.round(t * S), 0, VTH_MAX) + self.margin / 64.0) / S
+        q = (torch.clamp(torch.round(t * S), 0, self.vth_max) + self.margin / 64.0) / S
         return (t + (q - t).detach()).to(thr.dtype)
 
 
@@ -167,9 +175,14 @@ class FakeQuantDecay(nn.Module):
     """``beta`` on the 12-bit decay grid, ``1 - rint((1 - clamp(mean beta, 0, 1)) 4096) /
     4096`` (one ``dv`` per population, as the quantizer uses), straight-through."""
 
+    def __init__(self, widths: BitWidths = LOIHI2):
+        super().__init__()
+        self.one = widths.decay_one
+
     def forward(self, beta: torch.Tensor) -> torch.Tensor:
         m = beta.clamp(0, 1).mean()
-        q = 1.0 - torch.clamp(torch.round((1.0 - m.detach()) * 4096), 0, 4095) / 4096
+        one = self.one
+        q = 1.0 - torch.clamp(torch.round((1.0 - m.detach()) * one), 0, one - 1) / one
         return beta + (q - beta).detach()
 
 
@@ -446,7 +459,8 @@ def _map_groups(model: nn.Module, graph) -> dict[str, list[_Group]]:
 def deployable(model: nn.Module, calib, timesteps: int, *, input_shape=None,
                gn_estimator: str = "auto", gn_calib=None, quant_mode: str = "per-channel",
                input_bits: int = 8, headroom: float = 2.0, max_calib_frames: int = 4,
-               chip_rounding: bool = True, tracer=DEFAULT_TRACER) -> Deployable:
+               chip_rounding: bool = True, tracer=DEFAULT_TRACER,
+               profile: str = "loihi2") -> Deployable:
     """Build the deployable, fake-quantized training module of ``model`` (module docstring).
 
     ``calib``: calibration frames ``[N, *input_shape]`` exactly as the deployment compile
@@ -458,7 +472,9 @@ def deployable(model: nn.Module, calib, timesteps: int, *, input_shape=None,
     leaves out, the floor of ``shift`` for negative group exponents (:class:`ShiftFloor`) and
     the integer threshold comparison (:class:`FakeQuantThreshold` ``margin``); False gives
     exactly the compiler's dequantized graph (``passes.quantize.dequantize``).
-    ``tracer``: the frontend trace function (default: the snnTorch one).
+    ``tracer``: the frontend trace function (default: the snnTorch one). ``profile``: the
+    chip profile (as ``--profile``): the compile and every fake quantizer take their bit
+    widths from it (:meth:`nircompile.intsem.BitWidths.from_profile`).
     The input ``model`` is not modified.
     """
     trace = _tracer(tracer)
@@ -478,17 +494,19 @@ def deployable(model: nn.Module, calib, timesteps: int, *, input_shape=None,
         folds = _fold_norms(m, graph, gcal, held, timesteps, gn_estimator)
     plain = copy.deepcopy(m)
     graph = trace(plain, input_shape)
+    widths = BitWidths.from_profile(load_profile(profile))
     res = compile_graph(graph, calib=calib, x_default=calib[:1], timesteps=timesteps,
                         quant_mode=quant_mode, input_bits=input_bits, headroom=headroom,
-                        max_calib_frames=max_calib_frames)
+                        max_calib_frames=max_calib_frames, profile=profile)
     lowered = res.folded_graph
     groups = _map_groups(plain, lowered)
     dm = Deployable(model=m, plain=plain, calib=calib, timesteps=timesteps,
                     input_shape=input_shape,
                     compile_kwargs={"quant_mode": quant_mode, "input_bits": input_bits,
-                                    "headroom": headroom, "max_calib_frames": max_calib_frames},
+                                    "headroom": headroom, "max_calib_frames": max_calib_frames,
+                                    "profile": profile},
                     tracer=trace, groups=groups)
-    _register(dm, lowered, input_bits, chip_rounding)
+    _register(dm, lowered, input_bits, chip_rounding, widths)
     shared = [lif for lif, gs in groups.items()
               if sum(plain.get_submodule(m).bias is not None for m in {g.module for g in gs}) > 1]
     dm.report = {"folded": folds, "input_bits": int(input_bits), "quant_mode": quant_mode,
@@ -506,7 +524,8 @@ def deployable(model: nn.Module, calib, timesteps: int, *, input_shape=None,
     return dm
 
 
-def _register(dm: Deployable, lowered, input_bits: int, chip_rounding: bool) -> None:
+def _register(dm: Deployable, lowered, input_bits: int, chip_rounding: bool,
+              widths: BitWidths = LOIHI2) -> None:
     m = dm.model
     shapes = lowered.infer_shapes()
     bounds: dict[str, list[tuple[int, int]]] = {}
@@ -520,11 +539,11 @@ def _register(dm: Deployable, lowered, input_bits: int, chip_rounding: bool) -> 
                 graded.add(grp.module)
     for path, b in bounds.items():
         mod = m.get_submodule(path)
-        fq = FakeQuantWeight(_out_dim(mod), _in_dim(mod), sorted(b))
+        fq = FakeQuantWeight(_out_dim(mod), _in_dim(mod), sorted(b), widths)
         dm.weight_q[path] = fq
         parametrize.register_parametrization(mod, "weight", fq, unsafe=True)
         if mod.bias is not None:
-            fb = FakeQuantBias()
+            fb = FakeQuantBias(widths)
             dm.bias_q[path] = fb
             parametrize.register_parametrization(mod, "bias", fb, unsafe=True)
     for groups in dm.groups.values():
@@ -535,10 +554,11 @@ def _register(dm: Deployable, lowered, input_bits: int, chip_rounding: bool) -> 
     for lif in dm.groups:
         mod = m.get_submodule(lif)
         shp = shapes[lif]
-        ft = FakeQuantThreshold((-1,) + (1,) * (len(shp) - 1), 0.5 if chip_rounding else 0.0)
+        ft = FakeQuantThreshold((-1,) + (1,) * (len(shp) - 1), 0.5 if chip_rounding else 0.0,
+                                widths)
         dm.thr_q[lif] = ft
         parametrize.register_parametrization(mod, "threshold", ft, unsafe=True)
-        parametrize.register_parametrization(mod, "beta", FakeQuantDecay(), unsafe=True)
+        parametrize.register_parametrization(mod, "beta", FakeQuantDecay(widths), unsafe=True)
     for path in graded:
         m.get_submodule(path).register_forward_pre_hook(
             lambda mod, args, b=input_bits: (encode_graded(args[0], b),) + tuple(args[1:]))

@@ -105,3 +105,17 @@ def test_one_answer_to_is_this_a_synapse():
     for cls in NODE_TYPES.values():
         assert cls.is_synapse == issubclass(cls, SYNAPSE_TYPES), cls.__name__
     assert NODE_TYPES["LPPool2d"].is_synapse
+
+
+def test_finetune_fake_quantizes_at_the_profile_widths():
+    from nircompile.finetune import FakeQuantBias, FakeQuantThreshold, FakeQuantWeight
+    from nircompile.intsem import LOIHI2, BitWidths
+    from nircompile.profile import load_profile
+    w1 = BitWidths.from_profile(load_profile("loihi1"))
+    assert w1.weight_bits == 9 != LOIHI2.weight_bits
+    fq = FakeQuantWeight(0, 1, [(0, 4)], w1)
+    assert fq.mant_max == 255 and FakeQuantWeight(0, 1, [(0, 4)]).mant_max == 127
+    w = torch.full((2, 4), 1e6)
+    assert float(fq(w).max()) == 255.0       # scale 1, exponent 0: the mantissa bound
+    assert FakeQuantBias(w1).hi == w1.bias_mant_max
+    assert FakeQuantThreshold((-1,), widths=w1).vth_max == w1.vth_max
