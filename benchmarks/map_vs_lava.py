@@ -27,7 +27,7 @@ import argparse
 import time
 
 from nircompile.backends.loihi2_map import lava, partition, profile
-from nircompile.backends.loihi2_map.network import Axis, Group, Network, Population
+from nircompile.backends.loihi2_map.network import Axis, TiledGroup, TilingView, TiledPopulation
 
 #: network -> [(layer, Lava's tile (W, H, C), Lava's cores)], in layer order, from the tables
 LAVA = {
@@ -62,36 +62,36 @@ class Builder:
     """Populations in topological order; each layer reads the previous one."""
 
     def __init__(self, shape):
-        self.pops = {"in": Population("in", tuple(shape), role="input")}
+        self.pops = {"in": TiledPopulation("in", tuple(shape), role="input")}
         self.last = "in"
 
     def _add(self, name, shape, g):
-        self.pops[name] = Population(name, shape, groups=[g], block=name)
+        self.pops[name] = TiledPopulation(name, shape, groups=[g], block=name)
         self.last = name
 
     def conv(self, name, c_out, k, s=(1, 1), p=(0, 0)):
         c, h, w = self.pops[self.last].shape
         ho, wo = (h + 2 * p[0] - k) // s[0] + 1, (w + 2 * p[1] - k) // s[1] + 1
-        g = Group(f"{name}.w", "conv", self.last, 0, c, c_out, 1,
+        g = TiledGroup(f"{name}.w", "conv", self.last, 0, c, c_out, 1,
                   Axis(h, ho, k, s[0], p[0]), Axis(w, wo, k, s[1], p[1]))
         self._add(name, (c_out, ho, wo), g)
 
     def relay(self, name):
         """An on-chip copy of the previous layer (Lava's input layer): depthwise 1x1."""
         c, h, w = self.pops[self.last].shape
-        self._add(name, (c, h, w), Group(f"{name}.w", "pool", self.last, 0, c, c, c,
+        self._add(name, (c, h, w), TiledGroup(f"{name}.w", "pool", self.last, 0, c, c, c,
                                          Axis(h, h), Axis(w, w)))
 
     def dense(self, name, n):
         c, h, w = self.pops[self.last].shape
-        self._add(name, (n, 1, 1), Group(f"{name}.w", "linear", self.last, 0, c, n, 1,
+        self._add(name, (n, 1, 1), TiledGroup(f"{name}.w", "linear", self.last, 0, c, n, 1,
                                          Axis(h, 1, h), Axis(w, 1, w)))
 
-    def network(self) -> Network:
-        return Network(pops=self.pops, outputs=[self.last])
+    def network(self) -> TilingView:
+        return TilingView(pops=self.pops, outputs=[self.last])
 
 
-def _pilotnet(with_input: bool) -> Network:
+def _pilotnet(with_input: bool) -> TilingView:
     b = Builder((3, 66, 200))
     if with_input:
         b.relay("input")
@@ -105,7 +105,7 @@ def _pilotnet(with_input: bool) -> Network:
     return b.network()
 
 
-def _yolo() -> Network:
+def _yolo() -> TilingView:
     b = Builder((3, 448, 448))
     for i, (c, k, s) in enumerate([(16, 3, 2), (32, 3, 2), (64, 3, 2), (128, 3, 2),
                                    (256, 3, 1), (256, 3, 2), (512, 3, 1), (256, 1, 1),
@@ -114,7 +114,7 @@ def _yolo() -> Network:
     return b.network()
 
 
-def _dense(sizes) -> Network:
+def _dense(sizes) -> TilingView:
     b = Builder((sizes[0], 1, 1))
     for i, n in enumerate(sizes[1:], 1):
         b.dense(f"dense{i}", n)

@@ -28,7 +28,7 @@ from nircompile.geometry import Axis, tap_matrix
 
 from .cost import POPULATION_KINDS, RESOURCES
 from .lava import budgets as lava_budgets
-from .network import Group
+from .network import TiledGroup
 
 FORMAT = "nircompile-loihi2-mapping/1"
 
@@ -84,7 +84,7 @@ def usage_from_artifact(doc: dict) -> dict[int, dict[str, int]]:
     """Recompute every core's usage from ``mapping.json`` content alone."""
     consts = {k: v["value"] for k, v in doc["profile"]["constants"].items()}
     pops = {p["name"]: p for p in doc["network"]["populations"]}
-    groups = {n: [Group.from_json(g) for g in p["groups"]] for n, p in pops.items()}
+    groups = {n: [TiledGroup.from_json(g) for g in p["groups"]] for n, p in pops.items()}
     by_pop: dict[str, list[dict]] = {}
     for c in doc["cores"]:
         by_pop.setdefault(c["population"], []).append(c)

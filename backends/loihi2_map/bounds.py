@@ -29,20 +29,20 @@ from nircompile.geometry import Axis, tap_matrix
 
 from .cost import RESOURCES, axon_channels, coupled_lower_bound, entry_bits, max_channel_block
 from .fanin import part_ranges
-from .network import Group, Network, Population
+from .network import TiledGroup, TilingView, TiledPopulation
 
 WEIGHTED = ("neurons", "input_axons", "synapse_bits", "output_axons")
 
 
-def _used(g: Group) -> int:
+def _used(g: TiledGroup) -> int:
     return int((tap_matrix(g.ay).sum(0) > 0).sum()) * int((tap_matrix(g.ax).sum(0) > 0).sum())
 
 
-def _splittable(g: Group) -> bool:
+def _splittable(g: TiledGroup) -> bool:
     return g.conv_groups == 1 and g.c_in >= 2 and g.kind != "relay_sum"
 
 
-def _relay_terms(q: Population, g: Group, p: int, prof) -> tuple[float, int, int] | None:
+def _relay_terms(q: TiledPopulation, g: TiledGroup, p: int, prof) -> tuple[float, int, int] | None:
     """Parts of size ``p`` of group ``g``: (sum of the relays' coupled bounds, output-axon
     entries the relays make ``g``'s source need, number of relays); None if a relay cannot
     hold even one channel."""
@@ -55,11 +55,11 @@ def _relay_terms(q: Population, g: Group, p: int, prof) -> tuple[float, int, int
         a, b = 0, size
         part = copy.copy(g)
         part.src_c0, part.src_c1, part.delay = g.src_c0 + a, g.src_c0 + b, 0
-        r = Population(f"{q.name}#bound", q.shape, "relay", [part])
+        r = TiledPopulation(f"{q.name}#bound", q.shape, "relay", [part])
         nc = max_channel_block(r, prof)
         if nc == 0:
             return None
-        rsum = Group(name="sum", kind="relay_sum", src=r.name, src_c0=0, src_c1=C, c_out=C,
+        rsum = TiledGroup(name="sum", kind="relay_sum", src=r.name, src_c0=0, src_c1=C, c_out=C,
                      conv_groups=C, ay=Axis(q.shape[1], q.shape[1]),
                      ax=Axis(q.shape[2], q.shape[2]), graded=True)
         lb += count * coupled_lower_bound(r, [(q.name, rsum)], {r.name: nc, q.name: 1},
@@ -73,7 +73,7 @@ class _Choices:
     """Per LIF population: every split set ``S`` of its dense groups with the demands that do
     not depend on the weights; per split group the candidate part sizes."""
 
-    def __init__(self, q: Population, prof):
+    def __init__(self, q: TiledPopulation, prof):
         self.q = q
         C, H, W = q.shape
         lim = prof.limits()
@@ -91,7 +91,7 @@ class _Choices:
                 if any(not self.relay[i] for i in S):
                     continue
                 direct = [g for i, g in enumerate(q.groups) if i not in S]
-                view = Population(q.name, q.shape, q.role, direct)
+                view = TiledPopulation(q.name, q.shape, q.role, direct)
                 nc = max_channel_block(view, prof) if direct else C
                 if nc == 0:
                     continue
@@ -104,7 +104,7 @@ class _Choices:
                                 C * g.cin_per_group * taps * entry_bits(g, prof)))
                 self.sets.append((S, per))
         self.npix = H * W
-        self.sum_bits = entry_bits(Group(name="s", kind="relay_sum", src="", src_c0=0,
+        self.sum_bits = entry_bits(TiledGroup(name="s", kind="relay_sum", src="", src_c0=0,
                                          src_c1=1, c_out=1, conv_groups=1, ay=Axis(1, 1),
                                          ax=Axis(1, 1)), prof)
 
@@ -138,7 +138,7 @@ class _Choices:
         return float(best)
 
 
-def relay_free_bound(net: Network, prof, rounds: int = 3) -> dict:
+def relay_free_bound(net: TilingView, prof, rounds: int = 3) -> dict:
     """``{"cores": bound, "weights": {population: binding resource}}`` for ``net`` as given
     (no relays yet); valid for any relay structure of the family in the module doc.
     ``cores`` is None when some population cannot be mapped whatever the relays."""

@@ -37,7 +37,7 @@ import numpy as np
 
 from nircompile.geometry import Axis, tap_matrix
 
-from .network import Group, Population
+from .network import TiledGroup, TiledPopulation
 
 RESOURCES = ("neurons", "input_axons", "output_axons", "synapse_bits", "memory_bits")
 
@@ -45,13 +45,13 @@ RESOURCES = ("neurons", "input_axons", "output_axons", "synapse_bits", "memory_b
 POPULATION_KINDS = ("conv", "convt", "pool")
 
 
-def pop_axons(g: Group, prof) -> bool:
+def pop_axons(g: TiledGroup, prof) -> bool:
     """Whether ``g``'s spikes travel on population axons (one axon per source pixel, the
     channel as its atom) rather than one axon per source neuron."""
     return bool(getattr(prof, "population_axons", False)) and g.kind in POPULATION_KINDS
 
 
-def axon_channels(g: Group, prof) -> int:
+def axon_channels(g: TiledGroup, prof) -> int:
     """Input axons one source pixel of ``g`` takes in a tile that reads all of it."""
     return 1 if pop_axons(g, prof) else g.c_in
 
@@ -81,7 +81,7 @@ def block_fanout(ax: Axis, b: int) -> np.ndarray:
     return (R > 0).sum(0)
 
 
-def chan_stats(g: Group, nc: int) -> np.ndarray:
+def chan_stats(g: TiledGroup, nc: int) -> np.ndarray:
     """Input channels read by each destination channel block of size ``nc``."""
     opg = g.c_out // g.conv_groups
     s = starts(g.c_out, nc)
@@ -89,14 +89,14 @@ def chan_stats(g: Group, nc: int) -> np.ndarray:
     return ((e - 1) // opg - s // opg + 1) * g.cin_per_group
 
 
-def chan_fanout(g: Group, nc: int) -> np.ndarray:
+def chan_fanout(g: TiledGroup, nc: int) -> np.ndarray:
     """Per source channel of the group (``c_in`` of them): destination blocks reading it."""
     opg = g.c_out // g.conv_groups
     j = np.arange(g.c_in) // g.cin_per_group
     return ((j + 1) * opg - 1) // nc - (j * opg) // nc + 1
 
 
-def axon_chan_stats(g: Group, nc: int, prof) -> np.ndarray:
+def axon_chan_stats(g: TiledGroup, nc: int, prof) -> np.ndarray:
     """Per destination channel block of size ``nc``: input axons per window pixel."""
     c = chan_stats(g, nc)
     return np.ones_like(c) if pop_axons(g, prof) else c
@@ -109,7 +109,7 @@ class ChanFan:
     block's channels. Population axons: the destination channel blocks that read any
     channel of the block (one axon per pixel and destination tile)."""
 
-    def __init__(self, g: Group, dst_nc: int, C: int, population: bool):
+    def __init__(self, g: TiledGroup, dst_nc: int, C: int, population: bool):
         self.g, self.dst_nc, self.C, self.population = g, int(dst_nc), int(C), population
         if not population:
             self.fc = np.zeros(C, np.int64)
@@ -131,7 +131,7 @@ class ChanFan:
         return np.where(ok, n, 0).astype(np.int64)
 
 
-def entry_bits(g: Group, prof) -> int:
+def entry_bits(g: TiledGroup, prof) -> int:
     return int(prof.weight_bits + (prof.delay_bits if g.delay else 0)
                + prof.synapse_entry_overhead_bits)
 
@@ -143,7 +143,7 @@ def block_sums(v: np.ndarray, b: int) -> np.ndarray:
 class Tiling:
     """A population cut into ``nc`` channels x ``bh`` rows x ``bw`` columns blocks."""
 
-    def __init__(self, pop: Population, nc: int, bh: int, bw: int):
+    def __init__(self, pop: TiledPopulation, nc: int, bh: int, bw: int):
         self.pop, self.nc, self.bh, self.bw = pop, int(nc), int(bh), int(bw)
         C, H, W = pop.shape
         self.nb = (-(-C // nc), -(-H // bh), -(-W // bw))
@@ -164,7 +164,7 @@ class Tiling:
                                          xi * self.bw, min(W, (xi + 1) * self.bw))
 
 
-def consumer_fanout(pop: Population, consumers, tilings, prof) -> list[tuple]:
+def consumer_fanout(pop: TiledPopulation, consumers, tilings, prof) -> list[tuple]:
     """Per consumer group reading ``pop``: (:class:`ChanFan`, row, column fan-out count
     vectors over ``pop``'s own rows and columns)."""
     C, H, W = pop.shape
@@ -211,7 +211,7 @@ def tile_usage(t: Tiling, fanouts, prof) -> dict[str, np.ndarray]:
             "synapse_bits": syn, "memory_bits": mem, "connections": conns}
 
 
-def lower_bound(pop: Population, consumers, prof) -> dict:
+def lower_bound(pop: TiledPopulation, consumers, prof) -> dict:
     """Per resource: total demand of the population and ``demand / per-core capacity``;
     ``cores`` = ceil of the maximum (no tiling can use fewer cores)."""
     C, H, W = pop.shape
@@ -244,7 +244,7 @@ def lower_bound(pop: Population, consumers, prof) -> dict:
             "cores": max(1, int(np.ceil(ratio[binding] - 1e-12)))}
 
 
-def max_channel_block(pop: Population, prof) -> int:
+def max_channel_block(pop: TiledPopulation, prof) -> int:
     """The most output channels any tile of ``pop`` that fits one core can hold: a one-pixel
     tile where its input windows are smallest (neurons, synapse memory, input axons; output
     axons are left out, so this is an upper bound). 0 when not even one channel fits."""
@@ -271,7 +271,7 @@ def max_channel_block(pop: Population, prof) -> int:
     return int(nc[ok].max()) if ok.any() else 0
 
 
-def coupled_lower_bound(pop: Population, consumers, ncmax: dict[str, int], prof) -> dict:
+def coupled_lower_bound(pop: TiledPopulation, consumers, ncmax: dict[str, int], prof) -> dict:
     """:func:`lower_bound` with the replication no tiling avoids (see ``docs/mapping.md``):
     a tile holds at most ``ncmax`` output channels (:func:`max_channel_block`), so at any
     output pixel the ``opg`` channels that read one input channel span at least

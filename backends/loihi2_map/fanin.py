@@ -40,7 +40,7 @@ import numpy as np
 from nircompile.geometry import Axis
 from nircompile.ir import Conv2d, ConvTranspose2d, Graph, Linear, Node
 
-from .network import Group, Network, Population
+from .network import TiledGroup, TilingView, TiledPopulation
 
 
 # ---------------------------------------------------------------------------- IR nodes
@@ -66,7 +66,7 @@ def part_ranges(n: int, k: int) -> list[tuple[int, int]]:
     return [(a, min(n, a + step)) for a in range(0, n, step)]
 
 
-def split_population(net: Network, name: str, chunk: int, relay_all: bool = False) -> list[str]:
+def split_population(net: TilingView, name: str, chunk: int, relay_all: bool = False) -> list[str]:
     """Split every group of ``name`` into input-channel parts of at most ``chunk`` channels
     (per conv group), inserting relay populations before ``name`` (in place); with
     ``relay_all`` smaller dense groups also go through one relay (fewer target input axons).
@@ -88,10 +88,10 @@ def split_population(net: Network, name: str, chunk: int, relay_all: bool = Fals
             part.src_c0, part.src_c1 = g.src_c0 + a, g.src_c0 + b
             part.node_c0 = g.node_c0 + a
             part.delay = 0
-            relays.append(Population(rname, pop.shape, "relay", [part], pop.block,
+            relays.append(TiledPopulation(rname, pop.shape, "relay", [part], pop.block,
                                      relay_of=name))
             C = pop.shape[0]
-            new_groups.append(Group(
+            new_groups.append(TiledGroup(
                 name=f"{g.name}#sum{k}", kind="relay_sum", src=rname, src_c0=0, src_c1=C,
                 c_out=C, conv_groups=C, ay=Axis(pop.shape[1], pop.shape[1]),
                 ax=Axis(pop.shape[2], pop.shape[2]), delay=g.delay, graded=True,
@@ -103,7 +103,7 @@ def split_population(net: Network, name: str, chunk: int, relay_all: bool = Fals
     return [r.name for r in relays]
 
 
-def relay_plan(net: Network) -> dict[str, list[tuple[int, int]]]:
+def relay_plan(net: TilingView) -> dict[str, list[tuple[int, int]]]:
     """Synapse node -> input-channel ranges of its parts (for :func:`split_graph`)."""
     plan: dict[str, list] = {}
     for p in net.pops.values():

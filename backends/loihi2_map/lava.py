@@ -51,7 +51,7 @@ import math
 import numpy as np
 
 from .cost import Tiling, block_fanout
-from .network import Group, Network, Population
+from .network import TiledGroup, TilingView, TiledPopulation
 from .partition import NoFit
 
 BUDGETS = ("neurons", "synapse_units", "input_axons", "axon_map", "neuron_groups")
@@ -66,7 +66,7 @@ def budgets(prof) -> dict[str, int]:
             "neuron_groups": int(prof.lava_neuron_groups_per_core)}
 
 
-def is_dense(pop: Population) -> bool:
+def is_dense(pop: TiledPopulation) -> bool:
     return bool(pop.groups) and all(g.kind == "linear" for g in pop.groups)
 
 
@@ -74,7 +74,7 @@ def _pow2(n: int) -> int:
     return 1 << max(0, int(n) - 1).bit_length()
 
 
-def _rows(g: Group, tc: int) -> int:
+def _rows(g: TiledGroup, tc: int) -> int:
     """Weight rows of ``g`` a tile of ``tc`` output channels stores: (input channel,
     kernel tap) pairs of the conv groups the tile's channels belong to."""
     opg = max(1, g.c_out // g.conv_groups)
@@ -82,7 +82,7 @@ def _rows(g: Group, tc: int) -> int:
     return touched * g.cin_per_group * g.ay.k * g.ax.k
 
 
-def synapse_units(pop: Population, tc: int, prof) -> int:
+def synapse_units(pop: TiledPopulation, tc: int, prof) -> int:
     """Synapse-memory units of a tile of ``tc`` output channels (module doc)."""
     total = 0
     for g in pop.groups:
@@ -93,12 +93,12 @@ def synapse_units(pop: Population, tc: int, prof) -> int:
     return int(total)
 
 
-def input_axons(pop: Population) -> int:
+def input_axons(pop: TiledPopulation) -> int:
     return int(sum(g.c_in * g.ay.k * g.ax.k if g.kind == "linear" else 1
                    for g in pop.groups))
 
 
-def tile_cost(pop: Population, tw: int, th: int, tc: int, prof) -> dict[str, int]:
+def tile_cost(pop: TiledPopulation, tw: int, th: int, tc: int, prof) -> dict[str, int]:
     """Costs of one tile (``tw`` columns, ``th`` rows, ``tc`` channels), axon map aside."""
     return {"neurons": tw * th * tc, "synapse_units": synapse_units(pop, tc, prof),
             "input_axons": input_axons(pop), "neuron_groups": 1}
@@ -109,7 +109,7 @@ def _violations(cost: dict, lim: dict) -> dict[str, float]:
     return {k: v / lim[k] for k, v in cost.items() if v >= lim[k]}
 
 
-def _dense(pop: Population, prof, lim) -> tuple[int, int, int]:
+def _dense(pop: TiledPopulation, prof, lim) -> tuple[int, int, int]:
     C = pop.shape[0]
     k = 1
     while True:
@@ -137,7 +137,7 @@ def _halve(tw: int, th: int, tc: int) -> tuple[int, int, int]:
     return tw, th, -(-tc // 2)
 
 
-def _conv(pop: Population, prof, lim, order: str = "width") -> tuple[int, int, int]:
+def _conv(pop: TiledPopulation, prof, lim, order: str = "width") -> tuple[int, int, int]:
     C, H, W = pop.shape
     tw, th, tc = _pow2(W), H, C
     while tc > 1 and synapse_units(pop, tc, prof) >= lim["synapse_units"]:
@@ -154,13 +154,13 @@ def _conv(pop: Population, prof, lim, order: str = "width") -> tuple[int, int, i
     return tw, th, tc
 
 
-def _tiling(pop: Population, tile: tuple[int, int, int]) -> Tiling:
+def _tiling(pop: TiledPopulation, tile: tuple[int, int, int]) -> Tiling:
     tw, th, tc = tile
     C, H, W = pop.shape
     return Tiling(pop, min(tc, C), min(th, H), min(tw, W))
 
 
-def axon_map(net: Network, name: str, tilings: dict[str, Tiling], lava_tiles) -> int:
+def axon_map(net: TilingView, name: str, tilings: dict[str, Tiling], lava_tiles) -> int:
     """Axon-map entries of the fullest tile of ``name`` (module doc)."""
     tw, th, tc = lava_tiles[name]
     pix = tw * th
@@ -179,7 +179,7 @@ def axon_map(net: Network, name: str, tilings: dict[str, Tiling], lava_tiles) ->
     return total
 
 
-def partition(net: Network, prof, order: str = "width"
+def partition(net: TilingView, prof, order: str = "width"
               ) -> tuple[dict[str, Tiling], dict[str, dict]]:
     """``(tilings, info)``: Lava's predicted tiling of every mapped population and, per
     population, its Lava tile ``(W, H, C)``, cores, costs and binding budget. ``order``: the

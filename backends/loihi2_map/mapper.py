@@ -34,14 +34,14 @@ from . import lava as lavamod
 from .bounds import relay_free_bound
 from .cost import (RESOURCES, Tiling, consumer_fanout, coupled_lower_bound, lens,
                    lower_bound, max_channel_block, tile_usage)
-from .network import Network, from_lowered
+from .network import TilingView, from_lowered
 from .partition import PRODUCER_WEIGHT, NoFit, partition
 from .place import Placement, best_placement
 
 
 @dataclass
 class Mapping:
-    net: Network
+    net: TilingView
     prof: object
     tilings: dict[str, Tiling]
     usage: dict[str, dict]
@@ -74,7 +74,7 @@ class Mapping:
         return sum(b["cores"] for b in self.coupled.values())
 
 
-def coupled_bounds(net: Network, prof) -> dict[str, dict]:
+def coupled_bounds(net: TilingView, prof) -> dict[str, dict]:
     """:func:`.cost.coupled_lower_bound` of every mapped population of ``net``."""
     cons = net.consumers()
     ncmax = {p.name: max_channel_block(p, prof) for p in net.mapped()}
@@ -138,7 +138,7 @@ def performance(m_net, tilings, pl, tr, rates, prof, timesteps) -> dict:
     }
 
 
-def plan(net: Network, prof, relays: str = "auto", log=None,
+def plan(net: TilingView, prof, relays: str = "auto", log=None,
          lam: float = PRODUCER_WEIGHT, own_best: bool = True):
     """``(tilings, basis, lava_info, lava_cores, own_best_cores)``.
 
@@ -162,7 +162,7 @@ def plan(net: Network, prof, relays: str = "auto", log=None,
     if basis == "lava":
         best = 0
         if own_best:
-            trial = Network(pops=dict(net.pops), outputs=list(net.outputs))
+            trial = TilingView(pops=dict(net.pops), outputs=list(net.outputs))
             try:
                 best = sum(t.n_tiles for t in partition(trial, prof, relays=relays,
                                                         lam=lam).values())
@@ -173,7 +173,7 @@ def plan(net: Network, prof, relays: str = "auto", log=None,
     return tilings, basis, info, lava_cores, sum(t.n_tiles for t in tilings.values())
 
 
-def map_network(net: lowered.Network | Network, prof, rates: dict[str, float],
+def map_network(net: lowered.Network | TilingView, prof, rates: dict[str, float],
                 system: str = "hala-point", timesteps: int = 13, relays: str = "auto",
                 lam: float = PRODUCER_WEIGHT) -> Mapping:
     """Partition, place and cost ``net`` (module doc). A lowered network is mapped through a

@@ -1,5 +1,7 @@
 """The mapper's tiling view of a lowered network: populations (what occupies neurons) and
-synapse groups, geometry only (no weights).
+synapse groups, geometry only (no weights): a :class:`TilingView` of :class:`TiledPopulation`
+and :class:`TiledGroup` (named apart from the lowered network's ``Network``, ``Population``
+and ``Group``, which carry the weights).
 
 :func:`from_lowered` derives it from the one lowered network of the core
 (:class:`nircompile.lowered.Network`, built by :func:`nircompile.lowered.build_network` from the
@@ -31,7 +33,7 @@ from nircompile.ir import Conv2d, ConvTranspose2d, Linear, SumPool2d
 
 
 @dataclass
-class Group:
+class TiledGroup:
     """One synapse group into a population.
 
     ``src`` population, reading its channels ``[src_c0, src_c1)`` (``c_in`` of them);
@@ -71,18 +73,18 @@ class Group:
         return d
 
     @staticmethod
-    def from_json(d: dict) -> "Group":
+    def from_json(d: dict) -> "TiledGroup":
         d = dict(d)
         d["ay"], d["ax"] = Axis(**d["ay"]), Axis(**d["ax"])
-        return Group(**d)
+        return TiledGroup(**d)
 
 
 @dataclass
-class Population:
+class TiledPopulation:
     name: str
     shape: tuple[int, int, int]      # (C, H, W); 1-D populations are (N, 1, 1)
     role: str = "lif"                # input | lif | relay
-    groups: list[Group] = field(default_factory=list)
+    groups: list[TiledGroup] = field(default_factory=list)
     block: str = ""
     relay_of: str | None = None      # relay: the population it feeds
 
@@ -97,15 +99,15 @@ class Population:
 
 
 @dataclass
-class Network:
-    pops: dict[str, Population]      # in topological order (inputs first)
+class TilingView:
+    pops: dict[str, TiledPopulation]      # in topological order (inputs first)
     outputs: list[str] = field(default_factory=list)   # populations read by Output nodes
 
-    def mapped(self) -> list[Population]:
+    def mapped(self) -> list[TiledPopulation]:
         """Populations that occupy neuro cores (everything but the host-fed inputs)."""
         return [p for p in self.pops.values() if p.role != "input"]
 
-    def consumers(self) -> dict[str, list[tuple[str, Group]]]:
+    def consumers(self) -> dict[str, list[tuple[str, TiledGroup]]]:
         out: dict[str, list] = {n: [] for n in self.pops}
         for p in self.pops.values():
             for g in p.groups:
@@ -131,7 +133,7 @@ _KINDS = ((ConvTranspose2d, "convt"), (Conv2d, "conv"), (SumPool2d, "pool"))  # 
 
 
 def _group(g: lowered.Group, src_shape: tuple[int, int, int],
-           out_shape: tuple[int, int, int]) -> Group:
+           out_shape: tuple[int, int, int]) -> TiledGroup:
     """The view of one lowered synapse group (reading every channel of its source)."""
     node, cs = g.node, src_shape[0]
     common = dict(name=g.name, src=g.src, src_c0=0, src_c1=cs, c_out=out_shape[0],
@@ -139,27 +141,27 @@ def _group(g: lowered.Group, src_shape: tuple[int, int, int],
     if isinstance(node, Linear):
         # flatten(C, H, W) -> linear == a convolution whose kernel covers the whole source
         _, hs, ws = src_shape
-        return Group(kind="linear", conv_groups=1, ay=Axis(hs, 1, hs), ax=Axis(ws, 1, ws),
+        return TiledGroup(kind="linear", conv_groups=1, ay=Axis(hs, 1, hs), ax=Axis(ws, 1, ws),
                      **common)
     kind = next((k for cls, k in _KINDS if isinstance(node, cls)), None)
     if kind is None:
         raise UserError(f"{g.name}: {node.op} is not a synapse the mapper knows")
     ay, ax = spatial_axes(node, src_shape, out_shape)
-    return Group(kind=kind, conv_groups=cs if kind == "pool" else int(node.groups),
+    return TiledGroup(kind=kind, conv_groups=cs if kind == "pool" else int(node.groups),
                  ay=ay, ax=ax, **common)
 
 
-def from_lowered(net: lowered.Network) -> Network:
+def from_lowered(net: lowered.Network) -> TilingView:
     """The tiling view of ``net`` (module doc). Population blocks follow
     :meth:`nircompile.lowered.Network.block_of`; a recurrent group (``LIF.recurrent``) is a
     group from the population to itself that cannot be split into relays (``node`` None)."""
-    pops: dict[str, Population] = {
-        net.input: Population(net.input, _shape3(net.input_shape), "input", block="input")}
+    pops: dict[str, TiledPopulation] = {
+        net.input: TiledPopulation(net.input, _shape3(net.input_shape), "input", block="input")}
     for name, p in net.pops.items():
-        pops[name] = Population(name, _shape3(p.shape), "lif", block=net.block_of(name))
+        pops[name] = TiledPopulation(name, _shape3(p.shape), "lif", block=net.block_of(name))
     for name, p in net.pops.items():
         pop = pops[name]
         pop.groups = [_group(net.groups[gn], pops[net.groups[gn].src].shape, pop.shape)
                       for gn in p.groups]
     outs = list(dict.fromkeys(net.outputs.values()))
-    return Network(pops=pops, outputs=outs)
+    return TilingView(pops=pops, outputs=outs)

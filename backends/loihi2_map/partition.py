@@ -22,7 +22,7 @@ import numpy as np
 from .cost import (Tiling, block_fanout, axis_stats, axon_chan_stats, block_sums, chan_fanout,
                    consumer_fanout, entry_bits, lower_bound, max_channel_block, pop_axons)
 from .fanin import split_population
-from .network import Network, Population
+from .network import TilingView, TiledPopulation
 
 
 def _cands(n: int) -> np.ndarray:
@@ -81,7 +81,7 @@ def induced_out_axons(g, ncs, bhs, bws, prof) -> np.ndarray:
     return sc[:, None, None] * sy[None, :, None] * sx[None, None, :]
 
 
-def choose_tiling(pop: Population, fanouts, prof, lam: float = 0.0,
+def choose_tiling(pop: TiledPopulation, fanouts, prof, lam: float = 0.0,
                   mapped_sources=frozenset()) -> Tiling:
     """Exhaustive search over (nc, bh, bw), vectorised over all combinations at once.
 
@@ -166,14 +166,14 @@ def _objective(new: dict[str, Tiling], lam: float, mapped, prof) -> float:
     return cost
 
 
-def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=False,
+def _try_split(net: TilingView, name: str, K: int, fan, tilings, prof, relay_all=False,
                lam: float = 0.0):
     """Tile ``name`` split into ``K`` input-channel parts: (objective, trial network,
     tilings of ``name`` and its relays)."""
     pops = dict(net.pops)
     pops[name] = copy.copy(net.pops[name])
     pops[name].groups = list(pops[name].groups)
-    trial = Network(pops=pops, outputs=net.outputs)
+    trial = TilingView(pops=pops, outputs=net.outputs)
     cmax = max((g.c_in for g in pops[name].groups if g.conv_groups == 1), default=0)
     if cmax < 2:
         return None
@@ -191,7 +191,7 @@ def _try_split(net: Network, name: str, K: int, fan, tilings, prof, relay_all=Fa
     return _objective(new, lam, src, prof), trial, new
 
 
-def partition(net: Network, prof, relays: str = "auto", log=None,
+def partition(net: TilingView, prof, relays: str = "auto", log=None,
               lam: float = PRODUCER_WEIGHT) -> dict[str, Tiling]:
     """Tilings of every mapped population (reverse topological order, see module doc).
 

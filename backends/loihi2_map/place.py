@@ -31,7 +31,7 @@ import numpy as np
 from nircompile.geometry import tap_matrix
 
 from .cost import Tiling, chan_stats, starts
-from .network import Group, Network
+from .network import TiledGroup, TilingView
 
 
 def snake(local: np.ndarray, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +44,7 @@ def snake(local: np.ndarray, rows: int, cols: int) -> tuple[np.ndarray, np.ndarr
 class Placement:
     """Core ``k``: population, block index, chip, mesh position, global grid position."""
 
-    def __init__(self, net: Network, tilings: dict[str, Tiling], prof, system: str,
+    def __init__(self, net: TilingView, tilings: dict[str, Tiling], prof, system: str,
                  regions: int = 1):
         self.prof = prof
         sysinfo = prof.systems[system]
@@ -109,7 +109,7 @@ def _axis_overlap(ax, dst_b: int, src_b: int) -> np.ndarray:
     return np.add.reduceat(W, starts(ax.n_in, src_b), axis=1)
 
 
-def _chan_overlap(g: Group, dst_nc: int, src: Tiling) -> np.ndarray:
+def _chan_overlap(g: TiledGroup, dst_nc: int, src: Tiling) -> np.ndarray:
     C_src = src.pop.shape[0]
     opg = g.c_out // g.conv_groups
     s = starts(g.c_out, dst_nc)
@@ -121,7 +121,7 @@ def _chan_overlap(g: Group, dst_nc: int, src: Tiling) -> np.ndarray:
     return np.add.reduceat(M, starts(C_src, src.nc), axis=1)
 
 
-def traffic(net: Network, tilings: dict[str, Tiling], pl: Placement, rates: dict[str, float],
+def traffic(net: TilingView, tilings: dict[str, Tiling], pl: Placement, rates: dict[str, float],
             chunk: int = 2_000_000) -> dict:
     """Messages per timestep and per-core counters (see module doc)."""
     n = pl.n_cores
@@ -183,7 +183,7 @@ def traffic(net: Network, tilings: dict[str, Tiling], pl: Placement, rates: dict
             "max_route_latency_ns": max_lat}
 
 
-def best_placement(net: Network, tilings: dict[str, Tiling], prof, system: str,
+def best_placement(net: TilingView, tilings: dict[str, Tiling], prof, system: str,
                    rates: dict[str, float]) -> tuple[Placement, dict]:
     """The placement (and its traffic) with the fewest mesh hops per step over the region
     counts ``R = 1 .. ceil(sqrt(chips)) + 1`` (ties: smaller R)."""
