@@ -27,6 +27,9 @@ from nircompile.errors import UserError
 
 #: built-in profile names (``nircompile/profiles/<name>.json``)
 BUILTIN = ("loihi1", "loihi2", "loihi2-optimistic")
+#: chip families (``"family"`` of a profile; default loihi2, or that of the built-in profile
+#: its ``"base"`` names): which set of supplementary constants fills what a profile lacks
+FAMILIES = ("loihi1", "loihi2")
 MAX_BYTES = 1 << 20
 SECTIONS = ("constants", "systems", "energy")
 #: top-level keys that hold text (everything else at top level must be a section)
@@ -84,9 +87,9 @@ class Profile(dict):
     """A validated profile: ``p["neurons_per_core"]`` is the checked value of a constant,
     ``p.raw`` the file's entries (sources and notes), ``p.systems`` chips per system."""
 
-    def __init__(self, name: str, values: dict, raw: dict, path: str):
+    def __init__(self, name: str, values: dict, raw: dict, path: str, family: str = "loihi2"):
         super().__init__(values)
-        self.name, self.raw, self.path = name, raw, path
+        self.name, self.raw, self.path, self.family = name, raw, path, family
 
     @property
     def systems(self) -> dict[str, int]:
@@ -256,7 +259,20 @@ def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
             if section == "constants":
                 values[key] = e_val
     _cross_checks(where, values)
-    return Profile(raw.get("name", Path(name).stem), values, raw, where)
+    return Profile(raw.get("name", Path(name).stem), values, raw, where, _family(where, raw))
+
+
+def _family(where: str, raw: dict) -> str:
+    """The profile's chip family: its ``family``, else that of the built-in profile its
+    ``base`` names, else loihi2 (never guessed from a name)."""
+    fam = raw.get("family")
+    if fam is None and raw.get("base") in BUILTIN and raw.get("base") != raw.get("name"):
+        fam = load_profile(raw["base"]).family
+    fam = fam or "loihi2"
+    if fam not in FAMILIES:
+        _fail(where, "family", f"is {_short(fam)}, not a chip family", f"use one of "
+              f"{', '.join(FAMILIES)}")
+    return fam
 
 
 def _cross_checks(where: str, c: dict) -> None:

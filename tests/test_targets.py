@@ -119,3 +119,21 @@ def test_finetune_fake_quantizes_at_the_profile_widths():
     assert float(fq(w).max()) == 255.0       # scale 1, exponent 0: the mantissa bound
     assert FakeQuantBias(w1).hi == w1.bias_mant_max
     assert FakeQuantThreshold((-1,), widths=w1).vth_max == w1.vth_max
+
+
+def test_profile_family_is_declared_not_guessed(tmp_path):
+    from nircompile.backends.loihi2_map import profile as mapprof
+    from nircompile.errors import UserError
+    from nircompile.profile import load_profile
+    raw = json.loads(json.dumps(load_profile("loihi1").raw))
+    assert load_profile("loihi1").family == "loihi1" == mapprof.load("loihi1").family
+    del raw["family"]
+    raw["name"] = "my-loihi1-variant"          # a name is not a family
+    p = tmp_path / "my-loihi1-variant.json"
+    p.write_text(json.dumps(raw))
+    assert load_profile(p).family == "loihi2"
+    p.write_text(json.dumps({**raw, "base": "loihi1"}))
+    assert load_profile(p).family == "loihi1" == mapprof.load(str(p)).family
+    p.write_text(json.dumps({**raw, "family": "loihi3"}))
+    with pytest.raises(UserError, match="not a chip family"):
+        load_profile(p)

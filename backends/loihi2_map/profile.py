@@ -80,11 +80,12 @@ def _entry(v) -> dict:
     return {"value": v, "source": "profile file"}
 
 
-def _load_raw(name_or_path: str) -> tuple[str, dict, str]:
-    """``(name, raw dict, where)``: the profile as validated by the core loader (built-in
-    name or JSON file; every bad value is a UserError there)."""
+def _load_raw(name_or_path: str) -> tuple[str, dict, str, str]:
+    """``(name, raw dict, where, family)``: the profile as validated by the core loader
+    (built-in name or JSON file; every bad value is a UserError there)."""
     prof = load_profile(name_or_path)
-    return prof.name, dict(prof.raw), f"nircompile.profile.load_profile ({prof.path})"
+    return (prof.name, dict(prof.raw), f"nircompile.profile.load_profile ({prof.path})",
+            prof.family)
 
 
 def _find(raw: dict, key: str):
@@ -104,7 +105,7 @@ def _find(raw: dict, key: str):
 @dataclass
 class ChipProfile:
     name: str
-    family: str  # loihi1 | loihi2 (which supplementary set filled the gaps)
+    family: str  # loihi1 | loihi2: the profile's family (nircompile.profile), the supplementary set
     where: str
     constants: dict = field(default_factory=dict)  # key -> {"value", "source"|"assumption"}
     systems: dict = field(default_factory=dict)     # name -> {"chips", "grid", "source"}
@@ -133,10 +134,8 @@ class ChipProfile:
 
 
 def load(name_or_path: str = "loihi2") -> ChipProfile:
-    name, raw, where = _load_raw(name_or_path)
+    name, raw, where, fam = _load_raw(name_or_path)
     sup = supplementary()
-    fam = "loihi1" if "loihi1" in (name + str(raw.get("family", "")) +
-                                   str(raw.get("base", ""))).lower() else "loihi2"
     consts = {}
     for key in ALIASES:
         v = _find(raw, key)
