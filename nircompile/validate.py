@@ -22,7 +22,6 @@ boxes from them). Exit codes as the compile command (2 bad input, 130 interrupte
 
 from __future__ import annotations
 
-import argparse
 import csv
 import hashlib
 import io
@@ -30,7 +29,6 @@ import json
 import logging
 import os
 import pickle
-import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -38,56 +36,24 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .api import load_model, resolve
+from .api import load_model
 from .data import as_float_frames, frame_names
 from .errors import MissingDependency, OptionError, UserError
 from .options import CompileOptions
 from .outputs import json_text, replace_file
+from .passes.pipelines import PipelineConfig
+from .targets import VALIDATE_SIMULATOR as SIMULATOR, VALIDATE_TARGET
 
-SIMULATOR = "nircompile.backends.loihi2_sim.frames:FrameSimulator"
+#: the options of the loihi2-sim target that validate takes (its runs write no spike files,
+#: IR dumps or energy model, cannot stop the passes, and gate nothing per frame)
+OPTIONS = tuple(o for o in VALIDATE_TARGET.accepts if o.name not in (
+    "save_spikes", "dump_ir", "stop_after", "firing_rates", "parity_threshold"))
 JOURNAL = "frames.jsonl"
 OUTPUTS = "outputs"
 METRICS = ("agreement", "min_layer_agreement", "agreement_groupnorm", "output_rate_mae",
            "keypoint_f1", "firing_rate", "synaptic_events", "seconds")
 PERCENTILES = (5, 25, 50, 75, 95)
 WORST = 10
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from .cli import _model_args, _Parser
-    p = _Parser(prog="nircompile validate", allow_abbrev=False,
-                description="Compile once, simulate every frame of a data set on loihi2-sim "
-                            "and report per-frame and aggregate parity against the float "
-                            "model.")
-    _model_args(p)
-    p.add_argument("--data", required=True,
-                   help=".npy of [N,C,H,W] frames, or a directory of [C,H,W] .npy frames")
-    p.add_argument("-o", "--outdir", required=True,
-                   help="output directory: validation.json, validation.csv, frames.jsonl")
-    p.add_argument("--workers", type=int, default=1,
-                   help="parallel worker processes (or Ray actors with --ray); default 1")
-    p.add_argument("--ray", metavar="ADDRESS",
-                   help="run frames on a Ray cluster: an address, 'auto' (the local "
-                        "`ray start` cluster) or 'local' (start one for this run); needs "
-                        "pip install 'nircompile[ray]'")
-    p.add_argument("--threads", type=int,
-                   help="torch threads per worker (default: CPU cores / workers; on a "
-                        "loaded machine 1 can be much faster)")
-    p.add_argument("--save-outputs", action="store_true",
-                   help="write OUTDIR/outputs/NAME.npz per frame: the output populations' "
-                        "spikes, uint8 [T,1,...] (for task metrics such as the detector's AP)")
-    p.add_argument("--restart", action="store_true",
-                   help="discard the frames OUTDIR holds from an earlier run")
-    p.add_argument("--calib", help=".npy calibration frames [N,C,H,W] (default: the first "
-                                   "frame of --data, with a warning)")
-    p.add_argument("--profile", default="loihi2", help="chip profile (default loihi2)")
-    p.add_argument("--gn-estimator", default="auto", help="GroupNorm statistics estimator")
-    p.add_argument("--quant-mode", default="per-channel",
-                   choices=["per-channel", "per-population"])
-    p.add_argument("--input-bits", type=int, default=8)
-    p.add_argument("--schedule", default="aligned", choices=["aligned", "pipelined"])
-    p.add_argument("--device", default="cpu", help="torch device for simulation (cpu, cuda)")
-    return p
 
 
 # ------------------------------------------------------------------------------ frames
@@ -149,7 +115,7 @@ def _init_worker(payload: bytes, threads: int) -> None:
     import torch
     torch.set_num_threads(max(1, threads))
     qgraph, graph, folded, T, schedule, device, keep = pickle.loads(payload)
-    _WORKER["sim"] = resolve(SIMULATOR)(qgraph, graph, folded, T, schedule, device)
+    _WORKER["sim"] = SIMULATOR(qgraph, graph, folded, T, schedule, device)
     _WORKER["keep"] = keep
 
 
@@ -163,7 +129,7 @@ class _Serial:
     def __init__(self, payload: bytes, threads: int):
         import torch
         qgraph, graph, folded, T, schedule, device, self.keep = pickle.loads(payload)
-        self.sim = resolve(SIMULATOR)(qgraph, graph, folded, T, schedule, device)
+        self.sim = SIMULATOR(qgraph, graph, folded, T, schedule, device)
         self.torch, self.threads, self.saved = torch, threads, torch.get_num_threads()
 
     def map(self, items, on_done):
@@ -358,7 +324,7 @@ def _fingerprint(args, opts: CompileOptions, frames: FrameSet, T: int) -> str:
     if opts.calib:
         h.update(Path(opts.calib).read_bytes())
     keys = ("arch", "arch_kwargs", "input_shape", "profile", "gn_estimator", "quant_mode",
-            "input_bits", "schedule")
+            "input_bits", "schedule", "maxpool_currents")
     h.update(json.dumps({"options": {k: getattr(opts, k) for k in keys}, "timesteps": T,
                          "save_outputs": bool(args.save_outputs),
                          "frames": frames.fingerprint()}, sort_keys=True,
@@ -389,9 +355,8 @@ def run_validate(args, console=None) -> dict:
     calib = frames_from(opts.calib, frames.shape, "calibration")[0] if opts.calib else None
     t0 = time.perf_counter()
     comp = compile_graph(loaded.graph, calib=calib, x_default=frames.frame(0)[None],
-                         timesteps=T, profile=opts.profile, gn_estimator=opts.gn_estimator,
-                         quant_mode=opts.quant_mode, input_bits=opts.input_bits,
-                         flow=resolve(SIMULATOR).flow(opts), console=console)
+                         timesteps=T, config=PipelineConfig.from_options(
+                             opts, flow=SIMULATOR.flow(opts)), console=console)
     compile_s = time.perf_counter() - t0
     warnings = list(comp.warnings)
     if calib is None:
@@ -454,7 +419,8 @@ def run_validate(args, console=None) -> dict:
         "timesteps": T,
         "schedule": opts.schedule,
         "options": {k: getattr(opts, k) for k in ("profile", "gn_estimator", "quant_mode",
-                                                   "input_bits", "calib")},
+                                                   "input_bits", "calib", "maxpool_currents",
+                                                   "strict")},
         "calibration": comp.report["calibration"],
         "quantization_fidelity": ((comp.report.get("quantization") or {}).get("fidelity")
                                   or {}).get("summary"),
@@ -489,45 +455,3 @@ def run_validate(args, console=None) -> dict:
     replace_file(outdir / "validation.json", json_text(doc))
     replace_file(outdir / "validation.csv", _csv_text(records))
     return doc
-
-
-def print_summary(doc: dict, console) -> None:
-    from .reports.tables import table
-    agg = doc["aggregate"]
-    cols = ["mean", "min", "p5", "p50", "p95", "max"]
-    table(f"Validation over {doc['data']['frames']} frames ({doc['run']['backend']})",
-          ["metric", *cols],
-          [[m, *[agg[m].get(c, "") for c in cols]] for m in METRICS[:5]
-           if agg[m].get("frames")], console)
-    table("Worst frames (agreement)", ["name", "agreement", "worst_layer"],
-          [[r["name"], r["agreement"], r["worst_layer"]] for r in doc["worst_frames"][:5]],
-          console)
-    r = doc["run"]
-    console.print(f"{r['frames_simulated']} frame(s) simulated, {r['frames_resumed']} resumed; "
-                  f"{r['frames_per_second']} frames/s")
-
-
-def _run(args) -> int:
-    from .reports.tables import console_for
-    console = console_for(args)
-    try:
-        doc = run_validate(args, console)
-    except OptionError as exc:
-        raise UserError(exc.cli_message()) from exc
-    if args.json:
-        print(json.dumps(doc, indent=1, sort_keys=True, default=str))
-    elif console is not None:
-        print_summary(doc, console)
-        console.print(f"wrote {Path(args.outdir) / 'validation.json'}, "
-                      f"{Path(args.outdir) / 'validation.csv'}")
-    return 0
-
-
-def main(argv) -> int:
-    from .cli import _guard, _parse
-    args = _parse(build_parser(), argv)
-    return _guard(args, lambda: _run(args))
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,10 @@
+"""The command line layer: ``nircompile MODEL --target T``, ``nircompile inspect MODEL`` and
+``nircompile validate MODEL --data FRAMES -o OUTDIR`` (:mod:`.app`, :mod:`.validate`).
+
+Nothing in the core imports this package; it is a layer over :mod:`nircompile.api` and the
+validate engine :mod:`nircompile.validate`.
+"""
+
+from .app import TARGETS, _resolve, build_inspect_parser, build_parser, main  # noqa: F401
+
+__all__ = ["main", "build_parser", "build_inspect_parser"]
