@@ -49,6 +49,7 @@ TARGETS = {
     "loihi2": "nircompile.backends.loihi2_map.target:run",
     "nir": "nircompile.backends.nir_export:run",
     "onnx": "nircompile.backends.onnx_export:run",
+    "lava": "nircompile.backends.lava.target:run",
 }
 #: model file suffix -> "module:function(path, options) -> LoadedModel".
 FRONTENDS = {

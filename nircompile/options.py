@@ -13,7 +13,7 @@ from pathlib import Path
 
 from .errors import OptionError
 
-TARGETS = ("float", "loihi2-sim", "loihi2", "nir", "onnx")
+TARGETS = ("float", "loihi2-sim", "loihi2", "nir", "onnx", "lava")
 MAX_TIMESTEPS = 10_000
 QUANT_MODES = ("per-channel", "per-population")
 MAXPOOL_CURRENTS = ("refuse", "after-neuron")

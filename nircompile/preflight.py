@@ -16,8 +16,8 @@ from .firing_rates import load_firing_rates
 from .outputs import OUTPUT_FILES, check_outdir, unwritable_ancestor
 from .resources import check_npy, check_run, memory_limit
 
-PASSES = frozenset({"loihi2-sim", "loihi2", "nir", "onnx"})
-QUANTIZED = frozenset({"loihi2-sim", "loihi2", "onnx"})
+PASSES = frozenset({"loihi2-sim", "loihi2", "nir", "onnx", "lava"})
+QUANTIZED = frozenset({"loihi2-sim", "loihi2", "onnx", "lava"})
 
 #: option (argparse dest / API keyword) -> (default, targets it applies to, what it does)
 APPLIES: dict[str, tuple[object, frozenset, str]] = {
@@ -32,7 +32,7 @@ APPLIES: dict[str, tuple[object, frozenset, str]] = {
     "input_bits": (8, QUANTIZED, "sets the quantized input"),
     "maxpool_currents": ("refuse", PASSES, "sets how the deployment passes lower a max pool "
                          "of synaptic currents"),
-    "schedule": ("aligned", frozenset({"loihi2-sim"}), "sets the simulator's timing"),
+    "schedule": ("aligned", frozenset({"loihi2-sim", "lava"}), "sets the simulator's timing"),
     "device": ("cpu", frozenset({"float", "loihi2-sim"}), "picks where the simulation runs"),
     "firing_rates": (None, frozenset({"loihi2-sim", "loihi2"}),
                      "feeds the energy model and the mapping"),
