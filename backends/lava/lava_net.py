@@ -372,7 +372,7 @@ def _group_process(g: dict, arrays: dict):
                   num_message_bits=24 if g["graded"] else 0, name=g["name"])
         if g["kind"] == "DelayDense":
             from lava.proc.dense.process import DelayDense
-            return DelayDense(delays=np.full(w.shape, int(g["delay"]), np.int32), **kw)
+            return DelayDense(delays=int(g["delay"]), **kw)
         from lava.proc.dense.process import Dense
         return Dense(**kw)
     return NcSynapse(in_shape=tuple(g["in_shape"]), out_shape=tuple(g["out_shape"]),
