@@ -239,6 +239,43 @@ def test_random_lowered_graph_equals_loihi2_sim(seed, lava_python, tmp_path):
     lava_vs_sim(lava_python, g, random_frame(g, batch=2, seed=seed), tmp_path)
 
 
+def _nonsquare_graph(seed=0):
+    """Non-square frames and kernels, strides, dilation and groups with exponent 0: the
+    groups Lava's own ``Conv`` runs (its (W, H, C) layout and flipped kernel), next to
+    exponent != 0 convs (NcSynapse), stock-LIF populations (zero reset, one threshold)."""
+    from nircompile.ir import LIF, Conv2d, Graph, Input, LIFQuant, Output
+    rng = np.random.default_rng(seed)
+
+    def lif(vth, reset="zero", c=1):
+        q = LIFQuant(du=4095, dv=300, vth_mant=np.full(c, vth), bias_mant=np.full(c, 5),
+                     bias_exp=1, scale=np.ones(c))
+        return LIF(beta=np.float32(0.9), threshold=np.float32(1.0), reset=reset, quant=q)
+
+    def conv(co, ci, k, exp, **kw):
+        wm = rng.integers(-60, 128, size=(co, ci // kw.get("groups", 1)) + k).astype(np.int8)
+        return Conv2d(weight=wm.astype(np.float32), weight_mant=wm, weight_exp=exp, **kw)
+
+    g = Graph()
+    g.add("in", Input(shape=(2, 9, 6), encoding_bits=4))
+    g.add("a.conv", conv(4, 2, (3, 2), 0, stride=(2, 1), padding=(1, 0)), ["in"])
+    g.add("a", lif(40), ["a.conv"])
+    g.add("b.conv", conv(4, 4, (3, 3), 0, padding=(2, 1), dilation=(2, 1), groups=2), ["a"])
+    g.add("b.skip", conv(4, 4, (1, 3), -1, padding=(0, 1)), ["a"])
+    g.add("b", lif(3), ["b.conv", "b.skip"])
+    g.add("c.conv", conv(3, 4, (2, 3), 0, stride=(1, 2)), ["b"])
+    g.add("c", lif(2, "subtract", 3), ["c.conv"])
+    g.add("out", Output(), ["c"])
+    g.check()
+    return g
+
+
+def test_lava_conv_layout_nonsquare(lava_python, tmp_path):
+    g = _nonsquare_graph()
+    x = np.random.default_rng(1).random((2, 2, 9, 6)).astype(np.float32)
+    kinds = lava_vs_sim(lava_python, g, x, tmp_path)
+    assert kinds.get("Conv", 0) == 3 and kinds.get("LIFReset", 0) == 2, kinds
+
+
 def _cli(*args):
     from nircompile.cli import main
     assert main([str(a) for a in args]) == 0

@@ -4,7 +4,7 @@
 :class:`nircompile.lowered.Network` (balanced for the pipelined schedule), the Lava process
 that runs it bit for bit like ``loihi2-sim --schedule pipelined``, and collects the integer
 arrays. :func:`write_lava` writes the runtime (``lava_net.py`` of this package, copied
-verbatim: numpy + lava-nc 0.10 only) and the weights file (a JSON description under the key
+verbatim from ``lava_net.py.in``: numpy + lava-nc 0.10 only, no nircompile import) and the weights file (a JSON description under the key
 ``__spec__`` plus the arrays). The choices (checked against lava-nc 0.10's
 ``lava/proc/*/models.py``):
 
@@ -18,6 +18,8 @@ verbatim: numpy + lava-nc 0.10 only) and the weights file (a JSON description un
   the mantissas fit 8 bits and Lava's int32 arithmetic holds every sum (``2 * bound * 2**max(e,
   0) < 2**31``), and for ``DelayDense`` its per-step delay-weight matrix stays small; else
   ``NcSynapse``;
+* Conv2d group with exponent 0, no delay, ``bound < 2**23`` (Lava's CPU ``Conv`` ignores
+  ``weight_exp``, wraps its sum at 24 bits, has no delay) -> ``Conv``;
 * every other group -> ``NcSynapse`` (exact int64 sums through float64 BLAS below 2**53).
 """
 
@@ -33,7 +35,7 @@ from nircompile.intsem import LOIHI2, input_levels
 from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
 from nircompile.lowered import Network, group_bound
 
-RUNTIME = Path(__file__).with_name("lava_net.py")
+RUNTIME = Path(__file__).with_name("lava_net.py.in")
 #: DelayDense builds a (delay + 1) * out x in matrix every step; above this many entries the
 #: group runs as NcSynapse (same result)
 DELAY_DENSE_MAX = 1 << 22
@@ -132,7 +134,10 @@ def _group_entry(net: Network, name: str, arrays: dict) -> dict:
     if isinstance(node, Conv2d):
         entry.update(op="conv", stride=list(node.stride), padding=list(node.padding),
                      dilation=list(node.dilation), groups=int(node.groups))
-        why = "Lava's CPU Conv ignores weight_exp and has no delay"
+        if g.exp == 0 and g.delay == 0 and bound < (1 << (LOIHI2.state_bits - 1)):
+            return {**entry, "kind": "Conv", "reason": "Lava's Conv (exponent 0, no delay)"}
+        why = ("Lava's CPU Conv ignores weight_exp" if g.exp else
+               "Lava's Conv has no delay" if g.delay else "sum beyond Lava's 24-bit Conv")
     elif isinstance(node, ConvTranspose2d):
         entry.update(op="convt", stride=list(node.stride), padding=list(node.padding),
                      output_padding=list(node.output_padding), dilation=list(node.dilation),
