@@ -5,8 +5,8 @@ loihi2-sim on the same compiled network, steps per second side by side.
                                      [--lava-python .lava-venv/bin/python] [--rounds 2]
 
 Compiles the model (default: the shipped detector ``examples/bev_detector/checkpoint.pt``
-on its ``sample_input.npy``, 11 x 64 x 64, T = 8) once with ``--target lava`` through the
-CLI, then per round, alternating: loihi2-sim's fast engine on the pipelined schedule
+on its ``sample_input.npy``, 11 x 64 x 64, T = 8) once for ``--target lava``
+(``nircompile.compile``), then per round, alternating: loihi2-sim's fast engine on the pipelined schedule
 (``FastSimulator.run``, build excluded; the network balanced as ``--target lava`` balances
 it) and ``lava_net.py --timing`` in the Lava interpreter (its steps after the first: the
 first step includes Lava's compile and process start, reported separately). Each system's
@@ -50,8 +50,8 @@ def main() -> int:
     ap.add_argument("--lava-python", default=str(REPO / ".lava-venv" / "bin" / "python"))
     ap.add_argument("--rounds", type=int, default=2)
     a = ap.parse_args()
+    import nircompile
     from nircompile.backends.loihi2_sim.fast import FastSimulator
-    from nircompile.cli import main as cli
     from nircompile.frontends.torch_file import load_model
     from nircompile.lowered import build_network
     from nircompile.passes.pipelines import compile_graph
@@ -61,9 +61,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         np.save(tmp / "x.npy", x)
-        if cli([a.checkpoint, "--target", "lava", "--input", str(tmp / "x.npy"),
-                "-o", str(tmp / "lava")]) != 0:
-            return 1
+        nircompile.compile(a.checkpoint, target="lava", x=str(tmp / "x.npy")).save(tmp / "lava")
         loaded = load_model(a.checkpoint)
         T = loaded.timesteps
         q = compile_graph(loaded.graph, calib=None, x_default=x, timesteps=T,
