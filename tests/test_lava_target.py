@@ -195,7 +195,21 @@ class ConvStride(nn.Module):
         return self.l3(self.fc(self.l2(self.c2(self.l1(self.c1(x)))).flatten(1)))
 
 
+class FlatInput(nn.Module):
+    """Frames flattened straight into a Linear (the graded input through a flattened port)."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.l1 = nn.Linear(2 * 4 * 4, 8), lk(0.8, 0.4, reset_mechanism="zero")
+        self.fc2, self.l2 = nn.Linear(8, 3), lk(0.8, 0.3, reset_mechanism="zero")
+
+    def forward(self, x):
+        return self.l2(self.fc2(self.l1(self.fc1(x.flatten(1)))))
+
+
 MODELS = {
+    "flattened_frames_into_linear": (lambda: _scaled(FlatInput(), 1.5), (2, 4, 4),
+                                     "per-population"),
     "conv_stride_per_population": (lambda: _scaled(ConvStride(), 2.0), (2, 8, 8),
                                    "per-population"),
     "conv_stride_per_channel": (lambda: _scaled(ConvStride(), 2.0), (2, 8, 8), "per-channel"),
