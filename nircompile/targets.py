@@ -11,6 +11,7 @@ validate engine and the CLI import no backend but through it).
 from __future__ import annotations
 
 from nircompile.backends.float_target import TARGET as FLOAT
+from nircompile.backends.lava.target import TARGET as LAVA
 from nircompile.backends.loihi2_map.target import TARGET as LOIHI2
 from nircompile.backends.loihi2_sim.bundle import write_bundle
 from nircompile.backends.loihi2_sim.frames import FrameSimulator
@@ -22,7 +23,7 @@ from .options import OPTIONS, Option
 from .target_contract import Target
 
 #: target name -> declaration, in the order ``--help`` lists them
-TARGETS: dict[str, Target] = {t.name: t for t in (FLOAT, LOIHI2_SIM, LOIHI2, NIR, ONNX)}
+TARGETS: dict[str, Target] = {t.name: t for t in (FLOAT, LOIHI2_SIM, LOIHI2, NIR, ONNX, LAVA)}
 #: the integer bundle writer handed to targets that declare the ``bundle_writer`` service
 BUNDLE_WRITER = write_bundle
 #: the per-frame simulator of ``nircompile validate`` (the loihi2-sim target's, frame by frame)
