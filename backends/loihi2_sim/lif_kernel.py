@@ -34,6 +34,8 @@ import functools
 
 import numpy as np
 
+from nircompile.cachedir import user_cache_dir
+
 try:
     import numba
     from numba import njit
@@ -55,12 +57,17 @@ def fits_int64(bits) -> bool:
 def _kernel(f):
     """``@njit(cache=True, nogil=True)``: serial and releasing the GIL, so that the simulator
     runs one call per thread of its own pool on disjoint pixel ranges (no barrier between a
-    numba and a oneDNN thread team, see :mod:`.threads`). Without a writable cache location
-    (numba raises RuntimeError when it finds none) the kernel is compiled per process."""
+    numba and a oneDNN thread team, see :mod:`.threads`). Cached in the per-user cache
+    (:mod:`nircompile.cachedir`), never in the package folder; without one the kernel is
+    compiled per process. numba reads ``config.CACHE_DIR`` when the decorator runs."""
+    folder, prev = user_cache_dir("numba"), numba.config.CACHE_DIR
+    if folder is None:
+        return njit(nogil=True)(f)
+    numba.config.CACHE_DIR = str(folder)
     try:
         return njit(cache=True, nogil=True)(f)
-    except RuntimeError:
-        return njit(nogil=True)(f)
+    finally:
+        numba.config.CACHE_DIR = prev
 
 
 if numba is not None:
