@@ -147,6 +147,7 @@ def _compile(argv) -> int:
 def _run_compile(args) -> int:
     """The CLI over :func:`nircompile.api.run_options`: argparse -> typed options, tables and
     progress bars on the console (none with --json), the files written, exit codes."""
+    from .reports.messages import print_run_end
     from .reports.tables import console_for
     opts = CompileOptions.from_namespace(args)
     console = console_for(args)
@@ -154,9 +155,7 @@ def _run_compile(args) -> int:
         res = run_options(opts, args.model, console=console)
     except OptionError as exc:
         raise UserError(exc.cli_message()) from exc
-    if console is not None:
-        files = [res.path / f for f in res.files] + ([res.html] if res.html else [])
-        console.print(f"wrote {', '.join(str(f) for f in files)}")
+    print_run_end(console, res)
     if res.exit_code == 3:
         raise ParityError(res.report.get("parity", {}).get("verdict", "parity below threshold"))
     return res.exit_code

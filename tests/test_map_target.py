@@ -70,6 +70,10 @@ def test_fit_search(tmp_path, monkeypatch):
     rows = {r["width"]: r for r in f["search"]}
     assert rows[0.125]["max_input_size"] >= rows[0.25]["max_input_size"] >= 16
     assert rows[0.125]["cores"] <= 120
+    # the summary says what was found in words, never None
+    assert "None" not in f["summary"] and "width 1.0 was not searched" in f["summary"]
+    assert ("largest width fitting 64x64: 0.25" in f["summary"]) == (
+        rows[0.25]["max_input_size"] >= 64)
     # the next size up does not fit (the same lowered family member at that frame size)
     from nircompile.backends.loihi2_map import profile
     net = fitmod.lower_member(ctx.family.graph(0.25, fitmod.BUILD_SIZE))

@@ -105,13 +105,33 @@ def test_tables_keep_names_whole_at_80_columns():
     long = "ub1_2.up.decoder_stage.lif"
     cols = ["name", "block", "neurons", "firing_rate", "synaptic_events", "macs_paper",
             "connections", "saturations", "wraps"]
-    rows = [[long, "UB1_2", 126976, 0.3535, 123456789, 987654321, 55555555, 0, 0]] * 3
+    rows = [[long, "UB1_2", 126976, 0.3535, 123456789, 987654321, 55555555, 0, 0]] * 4
     con = Console(width=80, record=True, highlight=False)
     table("populations", cols, rows, con)
     text = con.export_text()
     assert all(len(line) <= 80 for line in text.splitlines())
     assert long in text and "123,456,789" in text and "…" not in text
-    assert "columns not shown at 80 characters" in text
+    # no column is dropped: the table is split over the columns, the name repeated
+    for v in ("987,654,321", "55,555,555", "0.3535", "126,976"):
+        assert v in text, v
+    assert "(1/2)" in text and "not shown" not in text and text.count(long) == 8
+
+
+def test_narrow_records_at_80_columns():
+    """A table whose labels are too long for columns becomes label: value lines."""
+    label = "predicted for Lava's Loihi 2 compiler (partitioner lava, calibrated to tables)"
+    con = Console(width=80, record=True, highlight=False)
+    table("Core estimates", ["estimate", "cores", "chips"],
+          [[label, 21470, 179], ["this project's own partitioner", 6850, 58]], con)
+    text = con.export_text()
+    assert all(len(line) <= 80 for line in text.splitlines())
+    assert "cores: 21,470" in text and "chips: 179" in text
+    assert "  this project's own partitioner\n    cores: 6,850\n    chips: 58" in text
+    con = Console(width=80, record=True, highlight=False)
+    table("Totals", ["abcdefghijklmn" + str(i) for i in range(8)],
+          [list(range(8))], con)
+    text = con.export_text()
+    assert "abcdefghijklmn7: 7" in text
 
 
 def _browser():

@@ -95,11 +95,20 @@ def fit(ctx, prof, system: str, n_cores: int, widths=WIDTHS, max_size: int = 128
     res["summary"] = (
         f"{system} ({cap:,} usable cores): model as given needs {n_cores:,} cores "
         f"({chips:,} chips, {'fits' if n_cores <= cap else 'does not fit'}); "
-        f"width 1.0 fits up to {full and full.get('max_input_size')}x"
-        f"{full and full.get('max_input_size')}; largest width fitting "
-        f"{size}x{size}: "
-        f"{max((r['width'] for r in at_size), default=None)}")
+        f"{_full_width_text(full)}; "
+        + (f"largest width fitting {size}x{size}: {max(r['width'] for r in at_size)}"
+           if at_size else f"no width fits {size}x{size}"))
     return res
+
+
+def _full_width_text(row: dict | None) -> str:
+    """What the search found for width 1.0, in words (never ``None``)."""
+    if row is None:
+        return "width 1.0 was not searched"
+    if row.get("skipped"):
+        return f"width 1.0 not searched ({row['skipped']} spent)"
+    n = row.get("max_input_size")
+    return f"width 1.0 fits up to {n}x{n}" if n else "width 1.0 fits at no input size"
 
 
 def _fit_width(ctx, w: float, prof, cap: int, max_size: int, t0: float,

@@ -33,13 +33,14 @@ def _fits(widths: list[int], header_words: list[int], total: int) -> bool:
 def table(title: str, columns: list[str], rows: list[list], console: Console | None = None):
     """Print one table; numbers right-aligned with thousands separators.
 
-    No cell is cut or wrapped (every column is at least as wide as its widest value; names
-    come whole): headers (``_`` shown as a space) wrap between words, and when the table is
-    still wider than the console (80 columns in a narrow terminal or a pipe) columns are
-    dropped from the right, with a note naming them (every value is in ``report.json``)."""
+    No cell is cut or wrapped and no value is left out (every column is at least as wide as
+    its widest value; names come whole; headers, ``_`` shown as a space, wrap between words).
+    A table wider than the console (80 columns in a narrow terminal or a pipe) is split into
+    several tables over the columns, each repeating the first (name) column; when even one
+    column does not fit beside the name, or the table has at most :data:`RECORD_ROWS` rows,
+    it is printed as ``label: value`` lines instead."""
     console = console or Console(highlight=False)
     cells = [[_fmt(v) for v in r] for r in rows]
-    keep = list(range(len(columns)))
 
     def widths(idx):
         return [max([len(r[i]) for r in cells] + [1]) for i in idx]
@@ -47,33 +48,70 @@ def table(title: str, columns: list[str], rows: list[list], console: Console | N
     def header_words(idx):
         return [max(len(w) for w in columns[i].replace("_", " ").split()) for i in idx]
 
-    while len(keep) > 1 and not _fits(widths(keep), header_words(keep), console.width):
-        keep.pop()
-    dropped = [columns[i] for i in range(len(columns)) if i not in keep]
+    def fits(idx):
+        return _fits(widths(idx), header_words(idx), console.width)
+
+    everything = list(range(len(columns)))
+    if fits(everything):
+        _print_table(console, title, columns, cells, everything)
+        return
+    parts, cur = [], [0]
+    for i in everything[1:]:
+        if fits(cur + [i]):
+            cur.append(i)
+        elif len(cur) > 1:
+            parts.append(cur)
+            cur = [0, i]
+        else:
+            cur = None
+            break
+    if cur is None or len(cells) <= RECORD_ROWS:
+        _print_records(console, title, columns, cells)
+        return
+    parts.append(cur)
+    for k, idx in enumerate(parts, 1):
+        _print_table(console, f"{title} ({k}/{len(parts)})", columns, cells, idx)
+
+
+RECORD_ROWS = 3   # tables of at most this many rows become label: value lines when too wide
+
+
+def _print_table(console, title, columns, cells, keep) -> None:
+    widths = [max([len(r[i]) for r in cells] + [1]) for i in keep]
+    words = [max(len(w) for w in columns[i].replace("_", " ").split()) for i in keep]
     full = [len(columns[i]) for i in keep]
     # headers in full when they fit, else every column exactly as wide as it must be
-    fixed = None if _fits(widths(keep), full, console.width) else [
-        max(w, h) for w, h in zip(widths(keep), header_words(keep))]
+    fixed = None if _fits(widths, full, console.width) else [
+        max(w, h) for w, h in zip(widths, words)]
     t = Table(title=title, title_justify="left")
     for j, i in enumerate(keep):
         c = columns[i]
         is_name = c in NAME_COLUMNS or j == 0
         t.add_column(c.replace("_", " "), justify="left" if is_name else "right",
-                     min_width=max(len(r[i]) for r in cells) if cells else None,
+                     min_width=widths[j] if cells else None,
                      width=fixed[j] if fixed else None, overflow="fold")
     for r in cells:
         t.add_row(*[r[i] for i in keep])
     console.print(t)
-    if dropped:
-        console.print(f"  (columns not shown at {console.width} characters: "
-                      f"{', '.join(dropped)}; all values are in report.json)")
 
 
-def print_static(rep: dict, console: Console | None = None) -> None:
-    cols = ["name", "op", "block", "macs_paper", "connections", "neurons", "params"]
-    table("Layers", cols, [[r[c] for c in cols] for r in rep["layers"]], console)
-    bcols = ["macs_paper", "connections", "neurons", "params"]
-    table("Blocks", ["block"] + bcols,
-          [[b] + [v[c] for c in bcols] for b, v in rep["blocks"].items()], console)
-    t = rep["totals"]
-    table("Totals", list(t), [[t[k] for k in t]], console)
+def _print_records(console, title, columns, cells) -> None:
+    """``label: value`` lines: a one-row table as one line per column; otherwise one line
+    per row (its first cell, then its other columns) when every row fits on one, else per
+    row its first cell and then one line per column."""
+    names = [c.replace("_", " ") for c in columns]
+    console.print(title, markup=False)
+    if len(cells) == 1:
+        for n, v in zip(names, cells[0]):
+            console.print(f"  {n}: {v}", markup=False)
+        return
+    lines = [f"  {r[0]}: " + ", ".join(f"{n} {v}" for n, v in zip(names[1:], r[1:]))
+             for r in cells]
+    if all(len(line) <= console.width for line in lines):
+        for line in lines:
+            console.print(line, markup=False)
+        return
+    for r in cells:
+        console.print(f"  {r[0]}", markup=False)
+        for n, v in zip(names[1:], r[1:]):
+            console.print(f"    {n}: {v}", markup=False)
