@@ -1,4 +1,4 @@
-"""Time the deployment passes on the full-width seed detector (issue target: < 30 s).
+"""Time the deployment passes on the full-width BEV detector (target: < 30 s).
 
 Builds ``SpikingBEVDetector()`` (random init), traces it at ``--size`` (default 320) and runs
 ``compile_graph`` (BN/GN folding with calibration, lowering, quantization, limit checks)

@@ -1,4 +1,4 @@
-"""Predicted cores against Lava's Loihi 2 compiler on every public network (issue 19).
+"""Predicted cores against Lava's Loihi 2 compiler on every public network.
 
 Lava's compiler prints its per-core distribution in five lava-dl notebooks (repository
 ``lava-nc/lava-dl``, ``tutorials/lava/lib/dl/netx/``):
@@ -16,7 +16,7 @@ This script rebuilds each network's layer shapes from the notebook's layer table
 and prints, per network and per layer: Lava's tile (W x H x C) and cores, the tile and cores
 predicted by the ``lava`` partitioner of the chosen profile (default ``loihi2``), the binding
 Lava budget, and the cores this project's own partitioner reaches at the hardware limits
-(profile ``loihi2-optimistic``). The pass criterion is issue 19's: within 10 % of Lava's cores
+(profile ``loihi2-optimistic``). The pass criterion: within 10 % of Lava's cores
 or within 1 core, per network and in total. The last line is ``max error: X%`` over the
 networks and the total.
 """
@@ -133,7 +133,7 @@ def error(pred: int, ref: int) -> float:
 
 
 def passes(pred: int, ref: int) -> bool:
-    """Issue 19's criterion: within 10 % or within 1 core."""
+    """The criterion: within 10 % or within 1 core."""
     return error(pred, ref) <= 0.10 or abs(pred - ref) <= 1
 
 

@@ -3,7 +3,7 @@
     python benchmarks/sim_threads_contention.py [--size 128] [--width 0.5] [--timesteps 13]
                                                 [--rounds 3] [--no-busy]
 
-Compiles the seed detector (random init, torch seed 0) and times one frame of the fast
+Compiles the BEV detector (random init, torch seed 0) and times one frame of the fast
 simulator with 1 thread, with 2 threads and with the default (``threads=None``: torch's
 count, but at most the cores idle when the run starts), alternating, ``--rounds`` frames
 each; the fastest frame of each counts. Unless ``--no-busy`` a second process spins on one

@@ -4,7 +4,7 @@
                                          [--checkpoint CKPT.pt] [--threads N]
                                          [--runs 5] [--rounds 2] [--no-busy]
 
-Builds the seed detector (random init, torch seed 0, or ``--checkpoint``), compiles it with
+Builds the BEV detector (random init, torch seed 0, or ``--checkpoint``), compiles it with
 ``nircompile.passes.pipelines.compile_graph`` (GN folding + quantization; calibration on a
 centre crop when the full frame is too expensive), then times, in the same process and on the
 same frame (numpy seed 0, U[0,1)):

@@ -2,7 +2,7 @@
 
 A model class belongs to a family when its constructor takes the scaling keywords
 :data:`SCALING_KEYWORDS` (``width``, a channel multiplier, and ``input_size``, the square
-frame side it is built for), as the seed detector does. :func:`family_of` returns a
+frame side it is built for), as the BEV detector does. :func:`family_of` returns a
 :class:`ModelFamily` that traces ``cls(**kwargs, width=w, input_size=s)`` at ``(C, s, s)``;
 the ``--fit`` search of the loihi2 target receives it from the CLI and never imports the
 frontend or the model's class itself. Only an already imported class is instantiated (the

@@ -186,7 +186,8 @@ def summary_html(report: dict, path=None) -> str:
                if warns else "") + "</div>")
 
 
-def _stage_html(report: dict, path: str | Path, out: OutputDir, raster=None) -> Path:
+def _stage_html(report: dict, path: str | Path, out: OutputDir, raster=None,
+                console=None) -> Path:
     """Write the HTML report to its staging place (:meth:`OutputDir.place`), moved to
     ``path`` by the commit, so a failed run leaves neither. spikes.npz and core_map.png are
     drawn from the output directory's staging folder."""
@@ -199,7 +200,8 @@ def _stage_html(report: dict, path: str | Path, out: OutputDir, raster=None) -> 
     if (staged / "core_map.png").is_file():
         images["core_map"] = (staged / "core_map.png").read_bytes()
     try:
-        return write_html(report, out.place(path), spikes=spikes, images=images, raster=raster)
+        return write_html(report, out.place(path), spikes=spikes, images=images, raster=raster,
+                          console=console)
     except OSError as exc:
         raise OptionError("html", str(path), "is not writable: cannot write the HTML report "
                           f"({exc.strerror or exc}); "
@@ -317,7 +319,7 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
         report_file = out.write_json("report.json", ctx.report)
         report = json.loads(report_file.read_text())
         if options.html:
-            _stage_html(report, options.html, out, options.raster)
+            _stage_html(report, options.html, out, options.raster, console)
             html = Path(options.html)
         out.commit()
     except BaseException:

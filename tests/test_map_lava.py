@@ -32,7 +32,7 @@ def prof():
 
 
 def test_every_public_network_within_issue_target(bench, prof):
-    """Issue 19's criterion (10 % or 1 core, per network and in total), and per layer the
+    """The criterion (10 % or 1 core, per network and in total), and per layer the
     core counts measured today (every layer but Oxford's first matches Lava's)."""
     rows = bench.run(prof, None, own=False)
     assert all(bench.passes(r["predicted"], r["lava"]) for r in rows)
@@ -68,7 +68,7 @@ def _mlp(sizes):
 
 @pytest.mark.parametrize("sizes,lava_cores", [((784, 128, 64, 10), 5), ((200, 256, 200), 5)])
 def test_traced_mlp_through_the_mapper(prof, sizes, lava_cores):
-    """Issue 19's new-user case: small dense networks traced from snnTorch. The mapping's
+    """The new-user case: small dense networks traced from snnTorch. The mapping's
     cores follow the Lava prediction; the own partitioner's best is reported beside it."""
     torch.manual_seed(0)
     net = lower(trace(_mlp(sizes), (sizes[0],)))

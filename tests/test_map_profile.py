@@ -1,4 +1,4 @@
-"""One profile loader and one --firing-rates reader for every target (issues 14.7 and 18):
+"""One profile loader and one --firing-rates reader for every target:
 bad profiles and rate files through the CLI give exit 2, one stderr line, no traceback and
 no output; the calibrated loihi2 profile carries a source for every Lava constant."""
 

@@ -89,7 +89,7 @@ def test_unknown_fit_system(tmp_path):
 
 
 def test_full_width_detector_within_target_of_bound():
-    """Issue target on the full-width detector (55,417,600 neurons, 320 x 320), compiled by the
+    """The target on the full-width detector (55,417,600 neurons, 320 x 320), compiled by the
     shared pipeline into the lowered network that ``nircompile FULL.pt --target loihi2
     --profile loihi2-optimistic`` maps (calibrated on a small crop: the mapping reads only
     geometry): the project's own partitioner (hardware limits) respects every limit and its

@@ -1,6 +1,6 @@
 """Structural lowering passes (nircompile/passes/structure.py, lower.py): every pass runs the
 float executor before and after and compares; the MaxPool relay is checked bit for bit on the
-integer simulator; the tracer idioms of issue 13 items 1, 2, 4, 5, 6 and 7."""
+integer simulator; the tracer idioms of public models."""
 
 import numpy as np
 import pytest

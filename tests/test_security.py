@@ -1,4 +1,4 @@
-"""Hostile and careless inputs (issue 14), each through the CLI.
+"""Hostile and careless inputs, each through the CLI.
 
 Every refusal: exit 2, exactly one stderr line, no traceback, nothing left in OUTDIR (nor a
 staging directory beside it), and the marker file the hostile input tries to create never

@@ -1,7 +1,7 @@
 """Energy estimates. Every figure carries its source; none is a measurement of this run's
 hardware.
 
-(a) **paper model** (45 nm, Horowitz 2014, as used by the seed paper):
+(a) **paper model** (45 nm, Horowitz 2014, as used by the BEV detector paper):
     ``E_SNN = sum_blocks N_MAC * FR * T * E_AC``, ``E_CNN = sum_blocks N_MAC * E_MAC`` with
     ``E_AC = 0.9 pJ``, ``E_MAC = 4.6 pJ``, ``N_MAC`` in the paper's convention
     (``macs_paper``) and ``FR`` the block firing rates: from ``--firing-rates FILE``
@@ -25,7 +25,7 @@ from nircompile.firing_rates import load_firing_rates
 
 E_AC_PJ = 0.9
 E_MAC_PJ = 4.6
-PAPER_SOURCE = "Horowitz 2014 (45 nm), as used by the seed paper: E_AC 0.9 pJ, E_MAC 4.6 pJ"
+PAPER_SOURCE = "Horowitz 2014 (45 nm), as used by the BEV detector paper: E_AC 0.9 pJ, E_MAC 4.6 pJ"
 LOIHI1 = {
     "synaptic_op_pj": 23.6, "neuron_update_inactive_pj": 52.0,
     "neuron_update_active_pj": 81.0, "spike_in_tile_pj": 1.7,

@@ -3,7 +3,7 @@
 Parallel regions (oneDNN's convolutions through torch's OpenMP threads, the numba neuron
 kernel) end at a barrier: with more threads than idle cores, a thread that the scheduler
 parks holds every other thread at the barrier, and a run with two threads on a two-core
-machine beside one busy process was measured 5-30x slower than with one thread (issue 17).
+machine beside one busy process was measured 5-30x slower than with one thread.
 So a run uses at most as many threads as cores other processes left idle just before it
 picked its threads (:class:`ThreadChooser`: over the last 50 ms, or since the previous run
 of the same simulator). The layer-at-a-time run, whose band tasks run one per thread with no

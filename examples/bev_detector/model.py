@@ -1,4 +1,4 @@
-"""The seed detector: spiking BEV encoder-decoder (U-Net) in snnTorch.
+"""The BEV detector: spiking BEV encoder-decoder (U-Net) in snnTorch.
 
 Architecture of ``shared/specs/seed-detector.md`` at ``width=1.0``: stem, four downsampling
 blocks DB1..DB4 (Conv5x5|GN|LIF, Conv3x3|GN|LIF, concat with the block input, strided
@@ -103,7 +103,7 @@ class Head(nn.Module):
 
 
 class SpikingBEVDetector(nn.Module):
-    """The seed detector. Input ``[B, in_channels, H, W]`` with ``H, W`` divisible by 16.
+    """The BEV detector. Input ``[B, in_channels, H, W]`` with ``H, W`` divisible by 16.
 
     ``variant``: ``"spike"`` (outputs decoded from mean firing rates) or ``"vmem"`` (from the
     heads' final membrane potentials). Both run the same network; only decoding differs.

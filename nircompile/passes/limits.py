@@ -41,7 +41,7 @@ from nircompile.errors import UserError
 from nircompile.geometry import fan_in, fan_in_text, taps_per_pixel
 from nircompile.ir import Graph, Linear
 
-# one loader for every target (issue 14 item 7, issue 18): validation lives in the core
+# one loader for every target: validation lives in the core
 Profile = _core_profile.Profile
 load_profile = _core_profile.load_profile
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import base64
 import html
 import io
-import json
 import math
 from pathlib import Path
 
@@ -52,6 +51,7 @@ margin:4px 0}.ok{color:#1a7f37;font-weight:700}.bad{color:#cf222e;font-weight:70
 img{max-width:100%;height:auto;display:block;margin:.4em 0 1em}
 .scroll{max-height:520px;overflow:auto;border:1px solid #eee;margin-bottom:1em}
 .scroll table{margin:0}code{font-size:.85em}
+ol.passes li{margin:.25em 0}ol.passes ul,td ul{margin:.1em 0;padding-left:1.2em}
 footer{margin-top:2em;color:#6e7781;font-size:.8em}
 """
 
@@ -80,10 +80,23 @@ def _fmt(v) -> str:
         return f"{v:,}"
     if v is None:
         return "–"
-    if isinstance(v, (dict, list)):
-        text = json.dumps(v, default=str, sort_keys=True)
-        return text if len(text) <= 160 else text[:157] + "..."
+    if isinstance(v, list):
+        return _list_text([_fmt(x) for x in v])
+    if isinstance(v, dict):
+        return _list_text([f"{k}: {_fmt(x)}" for k, x in v.items()], sep="; ")
     return str(v)
+
+
+MAX_ITEMS = 24   # items of a list shown as text; the rest are counted
+
+
+def _list_text(items: list[str], sep: str = ", ") -> str:
+    """Items as text (module paths ``a.b, c.d``), the first :data:`MAX_ITEMS`, then a
+    count of the rest (every item is in report.json)."""
+    if not items:
+        return "none"
+    more = len(items) - MAX_ITEMS
+    return sep.join(items[:MAX_ITEMS]) + (f"{sep}and {more} more" if more > 0 else "")
 
 
 def _cell(v) -> str:
@@ -96,13 +109,27 @@ def _kv_table(d: dict, cls="meta") -> str:
     return f'<table class="{cls}">{rows}</table>' if rows else ""
 
 
+#: columns in the order a person reads a per-layer table: what it is, how big, how active
+_COLUMN_ORDER = ("name", "layer", "population", "block", "op", "role", "shape", "neurons",
+                 "firing_rate", "spikes", "synaptic_events", "macs_paper", "graded_macs",
+                 "connections", "cores", "lower bound", "tile", "groups")
+
+
+def _ordered(cols: list[str]) -> list[str]:
+    """``cols`` with the known ones first, in :data:`_COLUMN_ORDER`, then the others in
+    their order of appearance."""
+    known = [c for c in _COLUMN_ORDER if c in cols]
+    return known + [c for c in cols if c not in known]
+
+
 def _rows_table(rows: list[dict], scroll: bool = True) -> str:
     cols: list[str] = []
     for r in rows:
         for k in r:
             if k not in cols:
                 cols.append(k)
-    head = "".join(f"<th>{_esc(c)}</th>" for c in cols)
+    cols = _ordered(cols)
+    head = "".join(f"<th>{_esc(str(c).replace('_', ' '))}</th>" for c in cols)
     body = "".join("<tr>" + "".join(_cell(r.get(c)) for c in cols) + "</tr>" for r in rows)
     t = f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
     return f'<div class="scroll">{t}</div>' if scroll and len(rows) > 20 else t
@@ -143,9 +170,16 @@ def _bar(labels: list[str], values: list[float], title: str, ylabel: str = "",
     ax.set_xlim(-0.6, n - 0.4)
     lo = min(values) if values else 0
     if values and not log and 0.5 < lo and max(values) <= 1.0:   # agreement-like: zoom in
-        ax.set_ylim(max(0.0, lo - (1.0 - lo) * 0.3 - 1e-4), 1.0)
+        _zoom_to_one(ax, lo)
     ax.grid(axis="y", alpha=.3)
     return _png(fig)
+
+
+def _zoom_to_one(ax, lo: float) -> None:
+    """y from a little below the lowest value ``lo`` (at least 0.05 below 1) to 1, with
+    plain tick labels (no offset such as ``1e-5+9.999e-1``)."""
+    ax.set_ylim(max(0.0, min(lo - (1.0 - lo) * 0.3, 0.95)), 1.0)
+    ax.ticklabel_format(axis="y", style="plain", useOffset=False)
 
 
 def _hbar(items: dict[str, float], title: str, unit: str = "") -> str:
@@ -344,6 +378,8 @@ def _generic(v) -> str:
         for k, x in rest.items():
             if isinstance(x, list) and x and all(isinstance(r, dict) for r in x):
                 out.append(f"<h3>{_esc(k)}</h3>" + _rows_table(x))
+            elif isinstance(x, dict):
+                out.append(f"<h3>{_esc(str(k).replace('_', ' '))}</h3>" + _tree(x))
             else:
                 out.append(_kv_table({k: x}))
         return "".join(out)
@@ -398,8 +434,13 @@ def _summary(report: dict) -> str:
         rows["energy ratio E_CNN / E_SNN (paper model)"] = pm.get("ratio")
     mt = _dig(report, "mapping", "totals")
     if isinstance(mt, dict):
-        rows["cores / chips"] = f"{mt.get('cores')} / {mt.get('chips')} on " \
+        rows["cores / chips"] = f"{_fmt(mt.get('cores'))} / {_fmt(mt.get('chips'))} on " \
                                 f"{_dig(report, 'mapping', 'system')}"
+    for key, label in (("lava_predicted", "cores / chips, predicted for Lava's compiler"),
+                       ("own_best", "cores / chips, own partitioner")):
+        e = _dig(report, "mapping", "estimates", key)
+        if isinstance(e, dict):
+            rows[label] = f"{_fmt(e.get('cores'))} / {_fmt(e.get('chips'))}"
     perf = _dig(report, "mapping", "performance")
     if isinstance(perf, dict):
         rows["frames per second (estimate)"] = perf.get("fps")
@@ -433,7 +474,7 @@ def _grouped_bars(labels: list[str], series: dict[str, list[float]], title: str,
     ax.set_ylabel(ylabel)
     lo = min(allv) if allv else 0
     if allv and 0.5 < lo and max(allv) <= 1.0:   # agreement-like: zoom in
-        ax.set_ylim(max(0.0, lo - (1.0 - lo) * 0.3 - 1e-4), 1.0)
+        _zoom_to_one(ax, lo)
     ax.grid(axis="y", alpha=.3)
     ax.legend(fontsize=8)
     return _png(fig)
@@ -536,6 +577,14 @@ def _mapping_people(m, images) -> str:
                                                          "and their utilisation"))
     scal, _ = _split(m)
     out.append(_kv_table(scal))
+    est = m.get("estimates")
+    if isinstance(est, dict):
+        first = "lava_predicted" if est.get("basis") == "lava" else "own_best"
+        rows = [{"estimate": e.get("label"), "cores": e.get("cores"), "chips": e.get("chips")}
+                for k in (first, ({"lava_predicted", "own_best"} - {first}).pop())
+                if isinstance(e := est.get(k), dict)]
+        out.append("<h3>Core estimates (the totals below follow the first row)</h3>"
+                   + _rows_table(rows))
     if isinstance(m.get("totals"), dict):
         out.append("<h3>Totals</h3>" + _kv_table(m["totals"]))
     rows = []
@@ -560,14 +609,55 @@ def _mapping_people(m, images) -> str:
     return "".join(out)
 
 
+def _tree(v) -> str:
+    """A nested value as HTML people read: a dict as a list of ``key: value`` items (a dict
+    of several records as a table, its keys in a ``name`` column), a list of records as a
+    table, a list of scalars as text."""
+    if isinstance(v, dict):
+        if len(v) > 3 and all(isinstance(x, dict) for x in v.values()):
+            return _rows_table([{"name": k, **x} for k, x in v.items()])
+        items = "".join(f"<li><strong>{_esc(str(k).replace('_', ' '))}</strong>: {_tree(x)}</li>"
+                        for k, x in v.items())
+        return f"<ul>{items}</ul>" if items else "none"
+    if isinstance(v, list) and v and all(isinstance(r, dict) for r in v):
+        return _rows_table(v)
+    return _esc(_fmt(v))
+
+
+def _pass_item(row: dict, details) -> str:
+    """One pass run: its name, whether it changed the graph, its time, what it did."""
+    name = row.get("name", "?")
+    changed = row.get("changed")
+    what = ("changed the graph" if changed else "no change") if changed is not None else ""
+    it = row.get("iterations")
+    if isinstance(it, int) and it > 1:
+        what += f" ({it} iterations)"
+    sec = row.get("seconds")
+    head = f"<strong>{_esc(name)}</strong>" + (f": {_esc(what)}" if what else "") + (
+        f", {_esc(_fmt(sec))} s" if _is_num(sec) else "")
+    extra = {k: x for k, x in row.items() if k not in ("name", "changed", "iterations",
+                                                       "seconds")}
+    if isinstance(details, dict):
+        extra.update(details)
+    return f"<li>{head}{_tree(extra) if extra else ''}</li>"
+
+
 def _passes_people(p) -> str:
     if not isinstance(p, dict) or not isinstance(p.get("passes"), list):
         return _generic(p)
-    out = ["<h3>Passes run</h3>", _rows_table(p["passes"])]
-    for k in ("calibration", "groupnorm", "quantization", "limits", "lowering"):
+    lowering = p.get("lowering") if isinstance(p.get("lowering"), dict) else {}
+    items = "".join(_pass_item(r, lowering.get(r.get("name"))) if isinstance(r, dict)
+                    else f"<li>{_esc(_fmt(r))}</li>" for r in p["passes"])
+    scal = {k: v for k, v in p.items() if not isinstance(v, (dict, list))}
+    out = [_kv_table(scal), "<h3>Passes run, in order</h3>", f'<ol class="passes">{items}</ol>']
+    for k in ("calibration", "groupnorm", "quantization", "limits"):
         v = p.get(k)
         if v:
-            out.append(f"<h3>{_esc(k)}</h3>" + _generic(v))
+            out.append(f"<h3>{_esc(k)}</h3>" + _tree(v))
+    rest = {k: v for k, v in lowering.items()
+            if k not in {r.get("name") for r in p["passes"] if isinstance(r, dict)}}
+    if rest:
+        out.append("<h3>lowering</h3>" + _tree(rest))
     return "".join(out)
 
 
@@ -583,10 +673,13 @@ _SECTIONS = (
 
 
 def render_html(report: dict, spikes: dict | None = None, images: dict | None = None,
-                raster: list[str] | None = None) -> str:
+                raster: list[str] | None = None, advance=None) -> str:
     """The report as one self-contained HTML document (a string). ``spikes``: population ->
     uint8 ``[T, B, ...]`` for the raster; ``images``: name -> PNG bytes (``core_map``);
-    ``raster``: populations to draw (default: first, middle and output layers)."""
+    ``raster``: populations to draw (default: first, middle and output layers);
+    ``advance``: called once per section drawn (a progress bar's, :data:`PROGRESS_STEPS`
+    calls in all)."""
+    advance = advance or (lambda: None)
     report = report if isinstance(report, dict) else {"report": report}
     extras = {"images": images or {}}
     tool = report.get("tool") or {}
@@ -606,10 +699,13 @@ def render_html(report: dict, spikes: dict | None = None, images: dict | None = 
             parts.append(f'<h2 id="{key}">{_esc(heading)}</h2>'
                          + _safe(fn, report[key], report, extras))
             nav.append((key, heading))
+        advance()
         if key == "layers" and spikes:
             parts.append('<h2 id="raster">Spike raster</h2>'
                          + _safe(_raster, spikes, report, raster))
             nav.append(("raster", "spike raster"))
+        if key == "layers":
+            advance()
     if not spikes and report.get("target") in ("float", "loihi2-sim"):
         parts.append('<h2 id="raster">Spike raster</h2><p>run with --save-spikes '
                      '(save_spikes=True) to see spikes over time here.</p>')
@@ -633,11 +729,17 @@ def render_html(report: dict, spikes: dict | None = None, images: dict | None = 
             + "\n".join(p for p in parts if p) + "\n</body></html>\n")
 
 
+PROGRESS_STEPS = len(_SECTIONS) + 1   # render_html's advance() calls: sections and raster
+
+
 def write_html(report: dict, path, spikes: dict | None = None, images: dict | None = None,
-               raster: list[str] | None = None) -> Path:
-    """Write :func:`render_html` to ``path`` (atomic replace); returns it."""
+               raster: list[str] | None = None, console=None) -> Path:
+    """Write :func:`render_html` to ``path`` (atomic replace); returns it. ``console``: a
+    progress bar there while the charts are drawn (terminal only)."""
+    from .progress import progress_bar
     path = Path(path)
-    text = render_html(report, spikes, images, raster)
+    with progress_bar(console, "writing the HTML report", PROGRESS_STEPS) as advance:
+        text = render_html(report, spikes, images, raster, advance=advance)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     tmp.replace(path)

@@ -51,9 +51,11 @@ def table(title: str, columns: list[str], rows: list[list], console: Console | N
     def fits(idx):
         return _fits(widths(idx), header_words(idx), console.width)
 
+    numeric = [any(isinstance(r[i], (int, float)) and not isinstance(r[i], bool) for r in rows)
+               for i in range(len(columns))]
     everything = list(range(len(columns)))
     if fits(everything):
-        _print_table(console, title, columns, cells, everything)
+        _print_table(console, title, columns, cells, everything, numeric)
         return
     parts, cur = [], [0]
     for i in everything[1:]:
@@ -70,13 +72,13 @@ def table(title: str, columns: list[str], rows: list[list], console: Console | N
         return
     parts.append(cur)
     for k, idx in enumerate(parts, 1):
-        _print_table(console, f"{title} ({k}/{len(parts)})", columns, cells, idx)
+        _print_table(console, f"{title} ({k}/{len(parts)})", columns, cells, idx, numeric)
 
 
 RECORD_ROWS = 3   # tables of at most this many rows become label: value lines when too wide
 
 
-def _print_table(console, title, columns, cells, keep) -> None:
+def _print_table(console, title, columns, cells, keep, numeric) -> None:
     widths = [max([len(r[i]) for r in cells] + [1]) for i in keep]
     words = [max(len(w) for w in columns[i].replace("_", " ").split()) for i in keep]
     full = [len(columns[i]) for i in keep]
@@ -86,7 +88,7 @@ def _print_table(console, title, columns, cells, keep) -> None:
     t = Table(title=title, title_justify="left")
     for j, i in enumerate(keep):
         c = columns[i]
-        is_name = c in NAME_COLUMNS or j == 0
+        is_name = c in NAME_COLUMNS or j == 0 or not numeric[i]
         t.add_column(c.replace("_", " "), justify="left" if is_name else "right",
                      min_width=widths[j] if cells else None,
                      width=fixed[j] if fixed else None, overflow="fold")

@@ -1,4 +1,4 @@
-"""Public zoo: spiking architectures reconstructed from public sources (issue 13).
+"""Public zoo: spiking architectures reconstructed from public sources.
 
 ``CASES`` is the explicit registry (no filesystem scanning): one :class:`ZooCase` per
 architecture, with the source repository and path, the per-sample input shape, the weight
