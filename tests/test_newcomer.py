@@ -90,3 +90,29 @@ def test_warnings_capped_with_a_count():
     lines = buf.getvalue().splitlines()
     assert len(lines) == 11 and lines[0] == "nircompile: warning: w0 second line"
     assert lines[-1] == "nircompile: ... and 3 more warnings (all are in report.json)"
+
+
+def test_evaluate_writes_one_file_per_engine_in_the_working_directory(tmp_path, monkeypatch):
+    """``evaluate`` writes ``<stem>.<engine>.eval.json`` in the working directory (never
+    next to the installed checkpoint), so the loihi2-sim run does not overwrite the float
+    results; on a terminal its steps show progress bars."""
+    from rich.console import Console
+
+    from nircompile.examples.bev_detector import evaluate as ev
+    ck = Path(ev.__file__).with_name("checkpoint.pt")
+    before = sorted(p.name for p in ck.parent.iterdir())
+    monkeypatch.chdir(tmp_path)
+    float_res = ev.main(["--checkpoint", str(ck), "--scenes", "2"])
+    sim_res = ev.main(["--checkpoint", str(ck), "--scenes", "2", "--engine", "loihi2-sim"])
+    files = {p.name: json.loads(p.read_text()) for p in tmp_path.glob("*.eval.json")}
+    assert set(files) == {"checkpoint.snntorch.eval.json", "checkpoint.loihi2-sim.eval.json"}
+    assert files["checkpoint.snntorch.eval.json"]["results"] == float_res["results"]
+    assert files["checkpoint.loihi2-sim.eval.json"]["results"] == sim_res["results"]
+    assert set(sim_res["results"]) == {"spike"} and set(float_res["results"]) == {"vmem", "spike"}
+    assert sorted(p.name for p in ck.parent.iterdir()) == before
+    model, meta = ev.load_checkpoint(ck)
+    ds = ev.SyntheticBEVDataset(2, ev.VAL_SEED, ev.BEVConfig.from_dict(meta["bev"]),
+                                ev.SceneConfig.for_bev(ev.BEVConfig.from_dict(meta["bev"])))
+    buf = io.StringIO()
+    ev.evaluate(model, ds, 2, console=Console(file=buf, force_terminal=True, width=100))
+    assert "evaluating (snntorch)" in buf.getvalue()

@@ -22,7 +22,7 @@ import numpy as np
 
 from nircompile.context import RunContext
 from nircompile.errors import UserError
-from nircompile.reports.progress import progress_bar
+from nircompile.reports.progress import progress_bar, status
 from nircompile.lowered import build_network
 
 from .accounting import account
@@ -86,7 +86,8 @@ def run(ctx: RunContext) -> int:
     sched["pipelined_steps_per_frame"] = T + depth
     device = o.device
     t0 = time.perf_counter()
-    sim = make_engine(net, device=device, keep_buffers=False)     # one run
+    with status(ctx.console, "loihi2-sim: building the simulator"):
+        sim = make_engine(net, device=device, keep_buffers=False)     # one run
     t_build = time.perf_counter() - t0
     for w in sim.warnings:
         ctx.warn(w)
@@ -124,8 +125,9 @@ def run(ctx: RunContext) -> int:
                 for name, pop in net.value_outputs().items()}
     res.vmem = {}    # only its last step was needed (peak memory: parity comes next)
     _release_freed_memory()
-    par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
-                        o.parity_threshold, device)
+    with status(ctx.console, "parity: running the float model"):
+        par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
+                            o.parity_threshold, device)
     if vals is not None:
         from .parity import readout_parity
         par["readouts"] = {

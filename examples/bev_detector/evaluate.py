@@ -4,7 +4,9 @@
 builds the model from the checkpoint, draws ``--scenes`` held-out synthetic scenes with seed
 ``--seed`` (default :data:`VAL_SEED`, never used for training), runs ``T`` steps, decodes both
 readouts (:mod:`.decode`) and prints AP@0.5 for the ``vmem`` and ``spike`` variants; the results
-go to a JSON file (``--json``, default ``<checkpoint>.eval.json``).
+go to a JSON file (``--json PATH``, default ``<checkpoint stem>.<engine>.eval.json`` in the
+working directory, so that each engine has its own file and nothing is written next to the
+installed example). On a terminal, progress bars show the compile and evaluation steps.
 
 AP: detections of all frames are ranked by score; each is a true positive if its rotated BEV
 IoU (:func:`geometry.iou_bev`) with a not-yet-matched ground-truth box of its frame is
@@ -22,6 +24,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from rich.console import Console
+
+from nircompile.reports.progress import progress_bar, status
 
 from .bev import BEVConfig
 from .decode import decode_batch, head_lif_params
@@ -103,7 +108,7 @@ def run(model, frames, T: int, batch: int = 8):
 HEAD_LIFS = ("kp.b.lif", "box.b.lif", "rot.b.lif")
 
 
-def run_loihi2_sim(model, frames, T: int, calib: np.ndarray, batch: int = 8):
+def run_loihi2_sim(model, frames, T: int, calib: np.ndarray, batch: int = 8, console=None):
     """Like :func:`run`, but through the deployed network: trace, compile (GroupNorm fold
     calibrated on ``calib``, Loihi-2 fixed-point quantization) and run the bit-exact integer
     simulator. Yields ``(spikes, None)``: the chip gives the spike variant only."""
@@ -111,9 +116,10 @@ def run_loihi2_sim(model, frames, T: int, calib: np.ndarray, batch: int = 8):
     from nircompile.backends.loihi2_sim.fast import FastSimulator
     from nircompile.frontends.snntorch_fx import trace
     from nircompile.passes.pipelines import compile_graph
-    graph = trace(model, tuple(frames.shape[1:]))
-    res = compile_graph(graph, calib=calib, x_default=frames[:1].numpy(), timesteps=T)
-    sim = FastSimulator(build_network(res.graph))
+    with status(console, "compiling the network for loihi2-sim"):
+        graph = trace(model, tuple(frames.shape[1:]))
+        res = compile_graph(graph, calib=calib, x_default=frames[:1].numpy(), timesteps=T)
+        sim = FastSimulator(build_network(res.graph))
     for i in range(0, len(frames), batch):
         out = sim.run(frames[i:i + batch].numpy(), T, keep_spikes=list(HEAD_LIFS))
         yield tuple(torch.from_numpy(out.spikes[n].astype(np.float32)) for n in HEAD_LIFS), None
@@ -122,25 +128,35 @@ def run_loihi2_sim(model, frames, T: int, calib: np.ndarray, batch: int = 8):
 def evaluate(model, ds: SyntheticBEVDataset, T: int, iou_thr: float = 0.5,
              threshold: float = 0.1, batch: int = 8, vmem_map=None, refine_k: int = 0,
              box_k: int = 3, nms_iou: float = 0.1, yaw_window: int = 0,
-             calib: np.ndarray | None = None) -> dict:
+             calib: np.ndarray | None = None, console=None) -> dict:
     """AP per readout variant on dataset ``ds`` (``vmem_map``: ``checkpoint["vmem_readout"]``).
     With ``calib`` frames: the compiled network in the ``loihi2-sim`` simulator (spike
-    variant only), else the snnTorch model."""
+    variant only), else the snnTorch model. ``console``: progress bars there (terminal
+    only)."""
     frames = torch.stack(ds.frames)
     if calib is not None:
         dets = {"spike": []}
-        runs = run_loihi2_sim(model, frames, T, calib, batch)
+        runs = run_loihi2_sim(model, frames, T, calib, batch, console)
+        what = "evaluating (loihi2-sim): scenes"
     else:
         dets = {"vmem": [], "spike": []}
         runs = run(model, frames, T, batch)
+        what = "evaluating (snntorch): scenes"
     lif = head_lif_params(model)
-    for spikes, mems in runs:
-        for v in dets:
-            dets[v] += decode_batch(spikes, mems, ds.bev_cfg, v, lif_params=lif,
-                                    vmem_map=vmem_map, threshold=threshold,
-                                    refine_k=refine_k, box_k=box_k, nms_iou=nms_iou,
-                                    yaw_window=yaw_window)
+    with progress_bar(console, what, len(frames)) as advance:
+        for i, (spikes, mems) in enumerate(runs):
+            for v in dets:
+                dets[v] += decode_batch(spikes, mems, ds.bev_cfg, v, lif_params=lif,
+                                        vmem_map=vmem_map, threshold=threshold,
+                                        refine_k=refine_k, box_k=box_k, nms_iou=nms_iou,
+                                        yaw_window=yaw_window)
+            advance(min(batch, len(frames) - i * batch))   # the frames of this batch
     return {v: average_precision(d, ds.boxes, iou_thr) for v, d in dets.items()}
+
+
+def default_json(checkpoint, engine: str) -> Path:
+    """``<checkpoint stem>.<engine>.eval.json`` in the working directory."""
+    return Path.cwd() / f"{Path(checkpoint).stem}.{engine}.eval.json"
 
 
 def main(argv=None):
@@ -165,8 +181,11 @@ def main(argv=None):
     ap.add_argument("--calib", default=None,
                     help="calibration frames .npy for --engine loihi2-sim (default: "
                          "calib_frames.npy next to the checkpoint)")
-    ap.add_argument("--json", default=None)
+    ap.add_argument("--json", default=None, metavar="PATH",
+                    help="results file (default: <checkpoint stem>.<engine>.eval.json in the "
+                         "working directory)")
     a = ap.parse_args(argv)
+    console = Console(stderr=True, highlight=False)
     torch.set_num_threads(1)
     t0 = time.time()
     model, ck = load_checkpoint(a.checkpoint)
@@ -181,7 +200,7 @@ def main(argv=None):
         calib = np.load(a.calib or Path(a.checkpoint).with_name("calib_frames.npy"))
     res = evaluate(model, ds, int(ck["timesteps"]), a.iou, a.threshold,
                    vmem_map=ck.get("vmem_readout"), refine_k=a.refine_k, box_k=a.box_k,
-                   nms_iou=a.nms_iou, yaw_window=a.yaw_window, calib=calib)
+                   nms_iou=a.nms_iou, yaw_window=a.yaw_window, calib=calib, console=console)
     out = {"checkpoint": str(a.checkpoint), "val_seed": a.seed, "scenes": a.scenes,
            "iou": a.iou, "threshold": a.threshold, "refine_k": a.refine_k,
            "box_k": a.box_k, "nms_iou": a.nms_iou, "yaw_window": a.yaw_window,
@@ -192,7 +211,7 @@ def main(argv=None):
         r = res[v]
         print(f"{v:5s}  AP@{a.iou:.1f} (VOC all-point) = {r['ap_voc']:.4f}   "
               f"AP R40 = {r['ap_r40']:.4f}   gt={r['n_gt']} det={r['n_det']}")
-    path = Path(a.json) if a.json else Path(str(a.checkpoint) + ".eval.json")
+    path = Path(a.json) if a.json else default_json(a.checkpoint, a.engine)
     path.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {path}")
     return out

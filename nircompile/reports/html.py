@@ -26,6 +26,7 @@ import base64
 import html
 import io
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -110,7 +111,8 @@ def _kv_table(d: dict, cls="meta") -> str:
 
 
 #: columns in the order a person reads a per-layer table: what it is, how big, how active
-_COLUMN_ORDER = ("name", "layer", "population", "block", "op", "role", "shape", "neurons",
+_COLUMN_ORDER = ("name", "layer", "population", "block", "estimate", "reference", "bound",
+                 "model", "metric", "op", "role", "shape", "neurons",
                  "firing_rate", "spikes", "synaptic_events", "macs_paper", "graded_macs",
                  "connections", "cores", "lower bound", "tile", "groups")
 
@@ -379,7 +381,7 @@ def _generic(v) -> str:
             if isinstance(x, list) and x and all(isinstance(r, dict) for r in x):
                 out.append(f"<h3>{_esc(k)}</h3>" + _rows_table(x))
             elif isinstance(x, dict):
-                out.append(f"<h3>{_esc(str(k).replace('_', ' '))}</h3>" + _tree(x))
+                out.append(f"<h3>{_esc(_key_text(k))}</h3>" + _tree(x))
             else:
                 out.append(_kv_table({k: x}))
         return "".join(out)
@@ -609,6 +611,13 @@ def _mapping_people(m, images) -> str:
     return "".join(out)
 
 
+def _key_text(k) -> str:
+    """A report key as words (``heldout_frames`` -> ``heldout frames``); names with digits
+    or dots (module paths such as ``ub1_2.conv``) stay as they are."""
+    k = str(k)
+    return k.replace("_", " ") if re.fullmatch(r"[a-z]+(_[a-z]+)+", k) else k
+
+
 def _tree(v) -> str:
     """A nested value as HTML people read: a dict as a list of ``key: value`` items (a dict
     of several records as a table, its keys in a ``name`` column), a list of records as a
@@ -616,7 +625,7 @@ def _tree(v) -> str:
     if isinstance(v, dict):
         if len(v) > 3 and all(isinstance(x, dict) for x in v.values()):
             return _rows_table([{"name": k, **x} for k, x in v.items()])
-        items = "".join(f"<li><strong>{_esc(str(k).replace('_', ' '))}</strong>: {_tree(x)}</li>"
+        items = "".join(f"<li><strong>{_esc(_key_text(k))}</strong>: {_tree(x)}</li>"
                         for k, x in v.items())
         return f"<ul>{items}</ul>" if items else "none"
     if isinstance(v, list) and v and all(isinstance(r, dict) for r in v):
