@@ -116,3 +116,11 @@ def test_evaluate_writes_one_file_per_engine_in_the_working_directory(tmp_path, 
     buf = io.StringIO()
     ev.evaluate(model, ds, 2, console=Console(file=buf, force_terminal=True, width=100))
     assert "evaluating (snntorch)" in buf.getvalue()
+
+
+def test_inspect_names_no_file_it_does_not_write(ck, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")
+    assert main(["inspect", str(ck)]) == 0
+    out = capsys.readouterr().out
+    assert "report.json" not in out and "None" not in out
+    assert all(len(line) <= 80 for line in out.splitlines())

@@ -117,3 +117,13 @@ def _print_records(console, title, columns, cells) -> None:
         console.print(f"  {r[0]}", markup=False)
         for n, v in zip(names[1:], r[1:]):
             console.print(f"    {n}: {v}", markup=False)
+
+
+def print_static(rep: dict, console: Console | None = None) -> None:
+    cols = ["name", "op", "block", "macs_paper", "connections", "neurons", "params"]
+    table("Layers", cols, [[r[c] for c in cols] for r in rep["layers"]], console)
+    bcols = ["macs_paper", "connections", "neurons", "params"]
+    table("Blocks", ["block"] + bcols,
+          [[b] + [v[c] for c in bcols] for b, v in rep["blocks"].items()], console)
+    t = rep["totals"]
+    table("Totals", list(t), [[t[k] for k in t]], console)
