@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strict", action="store_true",
                    help="treat chip-limit violations as errors (exit 2)")
     p.add_argument("--profile", default="loihi2",
-                   help="chip profile: loihi1, loihi2 or a JSON file (default loihi2)")
+                   help="chip profile: loihi1, loihi2, loihi2-optimistic or a JSON file "
+                        "(default loihi2)")
     p.add_argument("--gn-estimator", default="auto",
                    help="GroupNorm statistics estimator: auto, pooled, per-timestep, affine-mean")
     p.add_argument("--quant-mode", default="per-channel", choices=["per-channel", "per-population"],
