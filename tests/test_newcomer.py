@@ -2,6 +2,7 @@
 warnings on the terminal (and never in ``--json`` output), each written file named once."""
 
 import io
+import re
 import json
 import os
 import subprocess
@@ -124,3 +125,28 @@ def test_inspect_names_no_file_it_does_not_write(ck, capsys, monkeypatch):
     out = capsys.readouterr().out
     assert "report.json" not in out and "None" not in out
     assert all(len(line) <= 80 for line in out.splitlines())
+
+
+ROOT = HERE.parent
+#: words about the project's own history, which users do not need
+HISTORY = re.compile(r"\b(the issue|issue \d+|issues? #?\d+|this round|previous round|"
+                     r"earlier round|round \d+|seed paper)\b", re.IGNORECASE)
+
+
+def test_readme_and_docs_speak_to_users():
+    texts = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    texts += [p for d in ("nircompile", "backends", "frontends", "examples", "benchmarks")
+              for p in sorted((ROOT / d).rglob("*")) if p.suffix in (".py", ".json", ".md")]
+    hits = [f"{p.relative_to(ROOT)}:{n}: {line.strip()}" for p in texts
+            for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1)
+            if HISTORY.search(line)]
+    assert not hits, hits[:8]
+
+
+def test_readme_lists_every_option():
+    from nircompile.cli import build_parser
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    missing = [opt for a in build_parser()._actions for opt in a.option_strings
+               if opt.startswith("--") and opt != "--help" and f"`{opt}" not in readme]
+    assert not missing, missing
+    assert "loihi2-optimistic" in readme and "`--fit SYSTEM`" in readme
