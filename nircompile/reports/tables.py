@@ -42,14 +42,8 @@ def table(title: str, columns: list[str], rows: list[list], console: Console | N
     console = console or Console(highlight=False)
     cells = [[_fmt(v) for v in r] for r in rows]
 
-    def widths(idx):
-        return [max([len(r[i]) for r in cells] + [1]) for i in idx]
-
-    def header_words(idx):
-        return [max(len(w) for w in columns[i].replace("_", " ").split()) for i in idx]
-
     def fits(idx):
-        return _fits(widths(idx), header_words(idx), console.width)
+        return _fits(_widths(cells, idx), _header_words(columns, idx), console.width)
 
     numeric = [any(isinstance(r[i], (int, float)) and not isinstance(r[i], bool) for r in rows)
                for i in range(len(columns))]
@@ -78,9 +72,18 @@ def table(title: str, columns: list[str], rows: list[list], console: Console | N
 RECORD_ROWS = 3   # tables of at most this many rows become label: value lines when too wide
 
 
+def _widths(cells: list[list[str]], idx: list[int]) -> list[int]:
+    """The widest value of each column in ``idx``."""
+    return [max([len(r[i]) for r in cells] + [1]) for i in idx]
+
+
+def _header_words(columns: list[str], idx: list[int]) -> list[int]:
+    """The longest word of each header in ``idx`` (headers wrap between words)."""
+    return [max(len(w) for w in columns[i].replace("_", " ").split()) for i in idx]
+
+
 def _print_table(console, title, columns, cells, keep, numeric) -> None:
-    widths = [max([len(r[i]) for r in cells] + [1]) for i in keep]
-    words = [max(len(w) for w in columns[i].replace("_", " ").split()) for i in keep]
+    widths, words = _widths(cells, keep), _header_words(columns, keep)
     full = [len(columns[i]) for i in keep]
     # headers in full when they fit, else every column exactly as wide as it must be
     fixed = None if _fits(widths, full, console.width) else [
