@@ -581,10 +581,11 @@ def _mapping_people(m, images) -> str:
     out.append(_kv_table(scal))
     est = m.get("estimates")
     if isinstance(est, dict):
-        first = "lava_predicted" if est.get("basis") == "lava" else "own_best"
+        order = ("lava_predicted", "own_best")
+        if est.get("basis") != "lava":
+            order = order[::-1]
         rows = [{"estimate": e.get("label"), "cores": e.get("cores"), "chips": e.get("chips")}
-                for k in (first, ({"lava_predicted", "own_best"} - {first}).pop())
-                if isinstance(e := est.get(k), dict)]
+                for e in (est.get(k) for k in order) if isinstance(e, dict)]
         out.append("<h3>Core estimates (the totals below follow the first row)</h3>"
                    + _rows_table(rows))
     if isinstance(m.get("totals"), dict):
