@@ -59,8 +59,10 @@ def _kernel(f):
     runs one call per thread of its own pool on disjoint pixel ranges (no barrier between a
     numba and a oneDNN thread team, see :mod:`.threads`). Cached in the per-user cache
     (:mod:`nircompile.cachedir`), never in the package folder; without one the kernel is
-    compiled per process. numba reads ``config.CACHE_DIR`` when the decorator runs."""
-    folder, prev = user_cache_dir("numba"), numba.config.CACHE_DIR
+    compiled per process. numba reads ``config.CACHE_DIR`` when the decorator runs; a folder
+    the user chose for numba (``NUMBA_CACHE_DIR``) is kept."""
+    prev = numba.config.CACHE_DIR
+    folder = prev or user_cache_dir("numba")
     if folder is None:
         return njit(nogil=True)(f)
     numba.config.CACHE_DIR = str(folder)
