@@ -105,20 +105,23 @@ def _print_records(console, title, columns, cells) -> None:
     per row (its first cell, then its other columns) when every row fits on one, else per
     row its first cell and then one line per column."""
     names = [c.replace("_", " ") for c in columns]
+
+    def pairs(r, start):    # (column, value) of a row, empty cells left out
+        return [(n, v) for n, v in zip(names[start:], r[start:]) if v != ""]
+
     console.print(title, markup=False)
     if len(cells) == 1:
-        for n, v in zip(names, cells[0]):
+        for n, v in pairs(cells[0], 0):
             console.print(f"  {n}: {v}", markup=False)
         return
-    lines = [f"  {r[0]}: " + ", ".join(f"{n} {v}" for n, v in zip(names[1:], r[1:]))
-             for r in cells]
+    lines = [f"  {r[0]}: " + ", ".join(f"{n} {v}" for n, v in pairs(r, 1)) for r in cells]
     if all(len(line) <= console.width for line in lines):
         for line in lines:
             console.print(line, markup=False)
         return
     for r in cells:
         console.print(f"  {r[0]}", markup=False)
-        for n, v in zip(names[1:], r[1:]):
+        for n, v in pairs(r, 1):
             console.print(f"    {n}: {v}", markup=False)
 
 
