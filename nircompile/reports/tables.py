@@ -15,7 +15,7 @@ def console_for(args) -> Console | None:
 
 def _fmt(v) -> str:
     if isinstance(v, float):
-        return f"{v:.4f}"
+        return f"{v:,.1f}" if abs(v) >= 1000 else f"{v:.4f}"
     if isinstance(v, int):
         return f"{v:,}"
     return str(v)
@@ -91,7 +91,7 @@ def _print_table(console, title, columns, cells, keep, numeric) -> None:
     t = Table(title=title, title_justify="left")
     for j, i in enumerate(keep):
         c = columns[i]
-        is_name = c in NAME_COLUMNS or j == 0 or not numeric[i]
+        is_name = c in NAME_COLUMNS or not numeric[i]
         t.add_column(c.replace("_", " "), justify="left" if is_name else "right",
                      min_width=widths[j] if cells else None,
                      width=fixed[j] if fixed else None, overflow="fold")
