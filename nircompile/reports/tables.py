@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import textwrap
+
 from rich.console import Console
 from rich.table import Table
 
@@ -109,10 +111,15 @@ def _print_records(console, title, columns, cells) -> None:
     def pairs(r, start):    # (column, value) of a row, empty cells left out
         return [(n, v) for n, v in zip(names[start:], r[start:]) if v != ""]
 
+    def say(text: str, indent: str) -> None:   # wrapped between words, continuation indented
+        console.print(textwrap.fill(text, console.width, initial_indent=indent,
+                                    subsequent_indent=indent + "      ", break_long_words=False,
+                                    break_on_hyphens=False), markup=False)
+
     console.print(title, markup=False)
     if len(cells) == 1:
         for n, v in pairs(cells[0], 0):
-            console.print(f"  {n}: {v}", markup=False)
+            say(f"{n}: {v}", "  ")
         return
     lines = [f"  {r[0]}: " + ", ".join(f"{n} {v}" for n, v in pairs(r, 1)) for r in cells]
     if all(len(line) <= console.width for line in lines):
@@ -120,9 +127,9 @@ def _print_records(console, title, columns, cells) -> None:
             console.print(line, markup=False)
         return
     for r in cells:
-        console.print(f"  {r[0]}", markup=False)
+        say(r[0], "  ")
         for n, v in pairs(r, 1):
-            console.print(f"    {n}: {v}", markup=False)
+            say(f"{n}: {v}", "    ")
 
 
 def print_static(rep: dict, console: Console | None = None) -> None:
