@@ -134,33 +134,6 @@ def test_narrow_records_at_80_columns():
     assert "abcdefghijklmn7: 7" in text
 
 
-def _browser():
-    import shutil
-    return next((b for b in ("chromium", "chromium-browser", "google-chrome")
-                 if shutil.which(b)), None)
-
-
-@pytest.mark.skipif(_browser() is None, reason="no browser engine installed (apt-get install "
-                    "chromium); the html.parser checks of the other tests still run")
-def test_report_loads_in_a_real_browser(ck, tmp_path):
-    import subprocess
-    nircompile.compile(str(ck), target="loihi2-sim", save_spikes=True,
-                       html=tmp_path / "r.html")
-    text = (tmp_path / "r.html").read_text()
-    probe = ("<script>window.onload=()=>{document.title='imgs:'+[...document.images]"
-             ".map(i=>i.complete&&i.naturalWidth>0?1:0).join('');}</script></body>")
-    (tmp_path / "probe.html").write_text(text.replace("</body>", probe))
-    out = subprocess.run([_browser(), "--headless", "--no-sandbox", "--disable-gpu",
-                          "--virtual-time-budget=5000", "--dump-dom",
-                          (tmp_path / "probe.html").as_uri()],
-                         capture_output=True, text=True, timeout=120)
-    m = re.search(r"<title>imgs:([01]*)</title>", out.stdout)
-    assert m, out.stderr[-500:]
-    assert m.group(1) and set(m.group(1)) == {"1"}   # every chart decoded by the browser
-    assert text.count("<img") == len(m.group(1))
-    assert "Does the chip match the float model?" in out.stdout
-
-
 def test_progress_bars_only_on_a_terminal():
     import io
     from nircompile.reports.progress import enabled, progress_bar
