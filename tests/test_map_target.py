@@ -71,6 +71,10 @@ def test_fit_search(tmp_path, monkeypatch):
     rows = {r["width"]: r for r in f["search"]}
     assert rows[0.125]["max_input_size"] >= rows[0.25]["max_input_size"] >= 16
     assert rows[0.125]["cores"] <= 120
+    # the summary says what was found in words, never None
+    assert "None" not in f["summary"] and "width 1.0 was not searched" in f["summary"]
+    assert ("largest width fitting 64x64: 0.25" in f["summary"]) == (
+        rows[0.25]["max_input_size"] >= 64)
     # the next size up does not fit (the same lowered family member at that frame size)
     from nircompile.backends.loihi2_map import profile
     from nircompile.lowered import build_network
@@ -87,7 +91,7 @@ def test_unknown_fit_system(tmp_path):
 
 
 def test_full_width_detector_within_target_of_bound():
-    """Issue target on the full-width detector (55,417,600 neurons, 320 x 320), compiled by the
+    """The target on the full-width detector (55,417,600 neurons, 320 x 320), compiled by the
     shared pipeline into the lowered network that ``nircompile FULL.pt --target loihi2
     --profile loihi2-optimistic`` maps (calibrated on a small crop: the mapping reads only
     geometry): the project's own partitioner (hardware limits) respects every limit and its

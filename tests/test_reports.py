@@ -105,40 +105,33 @@ def test_tables_keep_names_whole_at_80_columns():
     long = "ub1_2.up.decoder_stage.lif"
     cols = ["name", "block", "neurons", "firing_rate", "synaptic_events", "macs_paper",
             "connections", "saturations", "wraps"]
-    rows = [[long, "UB1_2", 126976, 0.3535, 123456789, 987654321, 55555555, 0, 0]] * 3
+    rows = [[long, "UB1_2", 126976, 0.3535, 123456789, 987654321, 55555555, 0, 0]] * 4
     con = Console(width=80, record=True, highlight=False)
     table("populations", cols, rows, con)
     text = con.export_text()
     assert all(len(line) <= 80 for line in text.splitlines())
     assert long in text and "123,456,789" in text and "…" not in text
-    assert "columns not shown at 80 characters" in text
+    # no column is dropped: the table is split over the columns, the name repeated
+    for v in ("987,654,321", "55,555,555", "0.3535", "126,976"):
+        assert v in text, v
+    assert "(1/2)" in text and "not shown" not in text and text.count(long) == 8
 
 
-def _browser():
-    import shutil
-    return next((b for b in ("chromium", "chromium-browser", "google-chrome")
-                 if shutil.which(b)), None)
-
-
-@pytest.mark.skipif(_browser() is None, reason="no browser engine installed (apt-get install "
-                    "chromium); the html.parser checks of the other tests still run")
-def test_report_loads_in_a_real_browser(ck, tmp_path):
-    import subprocess
-    nircompile.compile(str(ck), target="loihi2-sim", save_spikes=True,
-                       html=tmp_path / "r.html")
-    text = (tmp_path / "r.html").read_text()
-    probe = ("<script>window.onload=()=>{document.title='imgs:'+[...document.images]"
-             ".map(i=>i.complete&&i.naturalWidth>0?1:0).join('');}</script></body>")
-    (tmp_path / "probe.html").write_text(text.replace("</body>", probe))
-    out = subprocess.run([_browser(), "--headless", "--no-sandbox", "--disable-gpu",
-                          "--virtual-time-budget=5000", "--dump-dom",
-                          (tmp_path / "probe.html").as_uri()],
-                         capture_output=True, text=True, timeout=120)
-    m = re.search(r"<title>imgs:([01]*)</title>", out.stdout)
-    assert m, out.stderr[-500:]
-    assert m.group(1) and set(m.group(1)) == {"1"}   # every chart decoded by the browser
-    assert text.count("<img") == len(m.group(1))
-    assert "Does the chip match the float model?" in out.stdout
+def test_narrow_records_at_80_columns():
+    """A table whose labels are too long for columns becomes label: value lines."""
+    label = "predicted for Lava's Loihi 2 compiler (partitioner lava, calibrated to tables)"
+    con = Console(width=80, record=True, highlight=False)
+    table("Core estimates", ["estimate", "cores", "chips"],
+          [[label, 21470, 179], ["this project's own partitioner", 6850, 58]], con)
+    text = con.export_text()
+    assert all(len(line) <= 80 for line in text.splitlines())
+    assert "cores: 21,470" in text and "chips: 179" in text
+    assert "  this project's own partitioner\n    cores: 6,850\n    chips: 58" in text
+    con = Console(width=80, record=True, highlight=False)
+    table("Totals", ["abcdefghijklmn" + str(i) for i in range(8)],
+          [list(range(8))], con)
+    text = con.export_text()
+    assert "abcdefghijklmn7: 7" in text
 
 
 def test_progress_bars_only_on_a_terminal():

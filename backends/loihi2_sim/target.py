@@ -24,7 +24,7 @@ from nircompile.context import RunContext
 from nircompile.errors import UserError
 from nircompile.lowered import build_network
 from nircompile.options import OPTIONS
-from nircompile.reports.progress import progress_bar
+from nircompile.reports.progress import progress_bar, status
 from nircompile.target_contract import Needs, Target
 
 from .accounting import account
@@ -87,7 +87,8 @@ def run(ctx: RunContext, compiled) -> int:
     sched["pipelined_steps_per_frame"] = T + depth
     device = o.device
     t0 = time.perf_counter()
-    sim = make_engine(net, device=device, keep_buffers=False)     # one run
+    with status(ctx.console, "loihi2-sim: building the simulator"):
+        sim = make_engine(net, device=device, keep_buffers=False)     # one run
     t_build = time.perf_counter() - t0
     ctx.timer.add("simulator build", t_build)
     for w in sim.warnings:
@@ -127,8 +128,9 @@ def run(ctx: RunContext, compiled) -> int:
                 for name, pop in net.value_outputs().items()}
     res.vmem = {}    # only its last step was needed (peak memory: parity comes next)
     _release_freed_memory()
-    par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
-                        o.parity_threshold, device, timer=ctx.timer)
+    with status(ctx.console, "parity: running the float model"):
+        par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
+                            o.parity_threshold, device, timer=ctx.timer)
     if vals is not None:
         from .parity import readout_parity
         par["readouts"] = {
