@@ -64,8 +64,8 @@ def test_step_by_step_equals_layer_by_layer(seed, kernel):
 
 def test_layer_chunks_carry_state(monkeypatch):
     """Populations split into chunks of one step each still equal the reference."""
-    from nircompile.backends.loihi2_sim import fast
-    monkeypatch.setattr(fast, "STEP_BUDGET_BYTES", 1)
+    from nircompile.backends.loihi2_sim import bands
+    monkeypatch.setattr(bands, "STEP_BUDGET_BYTES", 1)
     g = random_graph(2)
     x = random_frame(g, batch=2, seed=2)
     ref = simulate(g, x, T, engine="reference", record_vmem=True)
@@ -246,8 +246,8 @@ def test_bands_of_rows_equal_reference(case, threads, monkeypatch, detector):
     transposed convolution's kernel height, and one step each) equals the reference, on
     the calling thread and as a wavefront on three threads (bands of up to ``WINDOW``
     populations at once, rows of the result copied out by the bands)."""
-    from nircompile.backends.loihi2_sim import fast
-    monkeypatch.setattr(fast, "BAND_BYTES", 1)
+    from nircompile.backends.loihi2_sim import bands
+    monkeypatch.setattr(bands, "BAND_BYTES", 1)
     kind, _, arg = case.partition("-")
     if case == "detector":
         g, x = detector
