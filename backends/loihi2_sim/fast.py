@@ -38,6 +38,7 @@ timing both on a realistic spike map.
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -50,7 +51,7 @@ from .bands import BandPlan
 from .buffers import BufferPool
 from .events import EventCounts, fanout  # noqa: F401  (re-exported)
 from .layers import LayerRun
-from .methods import choose_methods
+from .methods import ChoiceCache, choose_methods, default_cache_path
 from .neuron import NEURON_KERNELS, NeuronUpdate
 from .result import SimResult
 from .schedule import lags
@@ -77,11 +78,15 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
     starts (:mod:`.threads`; :attr:`threads` is the last run's count). ``layered=False`` runs the aligned
     schedule step by step even where it could run layer by layer (same results).
     ``keep_buffers``: keep the layer-at-a-time run's buffers for the next run (faster repeated
-    runs); False for a simulator that runs once (less memory beside the results)."""
+    runs); False for a simulator that runs once (less memory beside the results).
+    ``method_cache``: where timed method choices are kept between builds (True: the
+    per-user cache directory, :func:`.methods.default_cache_path`; a path: that file;
+    False: none, every build times its methods)."""
 
     def __init__(self, net: Network, device: str = "cpu", method: str = "auto",
                  measure: bool | None = None, neuron_kernel: str = "auto",
-                 threads: int | None = None, layered: bool = True, keep_buffers: bool = True):
+                 threads: int | None = None, layered: bool = True, keep_buffers: bool = True,
+                 method_cache: bool | str = True):
         self.net, self.device = net, torch.device(device)
         self.layered = layered
         self.kernels = {n: GroupKernel(g, net.encoding_bits, self.device, method)
@@ -112,7 +117,9 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
 
         if measure is None:
             measure = method == "auto"
-        choose_methods(self, method, measure)
+        path = (default_cache_path() if method_cache is True
+                else Path(method_cache) if method_cache else None)
+        choose_methods(self, method, measure, ChoiceCache(path) if path else None)
 
     def release(self) -> None:
         """Free the buffers and threads kept for the next run (:class:`BufferPool`, the

@@ -1,13 +1,26 @@
 """Method choice: which exact method of :mod:`.synapse` each synapse group uses.
 
-Every candidate is first checked bit for bit against ``intmm`` (or ``f64``) on a random
-spike map; then, where timing is asked for, the fastest is kept (the first, preferred
-candidate unless another is ``SWITCH_MARGIN`` times faster).
+Every candidate is exact by its bound (:mod:`.synapse`). Each is first checked bit for bit
+against ``intmm`` (or ``f64``) on a random spike map; then, where timing is asked for, the
+fastest is kept (the first, preferred candidate unless another is ``SWITCH_MARGIN`` times
+faster).
+
+Timed choices are cached per CPU (:class:`ChoiceCache`: the CPU's model name and feature
+flags, torch's version and thread count) and per group geometry in the per-user cache
+directory, so a later build of a network with the same layers on the same machine times
+nothing (and skips the check: it ran when the choice was stored, with the same library
+and CPU).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import platform
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -43,12 +56,13 @@ def timing_call(self, x):
     return run
 
 def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
-       band: bool = False) -> dict:
+           band: bool = False, cache: "ChoiceCache | None" = None) -> dict:
     """Verify every candidate against ``intmm`` (where it applies, else ``f64``) on a
     random spike map (a candidate that is not bit-exact here is dropped), then, when
     ``measure``, keep the fastest (min of three timed calls, see :func:`timing_call`;
     ``band``: the group's population runs in bands); the other methods' prepared weights
-    are dropped."""
+    are dropped. ``cache``: a timed choice is taken from it when it holds one for this
+    group (no check, no timing; ``info["cached"]``) and stored in it otherwise."""
     if band and self.auto and "qconv_split" in self.candidates:
         # on a band oneDNN's single call is the faster one (measured: 15-30% on 240 and
         # 496 outputs at 40-80 rows); blocks pay off on whole large maps
@@ -59,6 +73,13 @@ def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
             self.method = "qconv"
     info = {"candidates": list(self.candidates), "method": self.method}
     if self.g.graded or len(self.candidates) < 2:
+        return info
+    key = group_key(self, band) if measure and cache is not None else None
+    hit = cache.get(key) if key is not None else None
+    if hit in self.candidates:
+        self.method = hit
+        self._prep = {m: w for m, w in self._prep.items() if m == hit}
+        info.update(method=hit, cached=True)
         return info
     gen = torch.Generator().manual_seed(seed)
     shp = (1,) + tuple(self.g.src_shape[1:]) + (self.g.src_shape[0],) \
@@ -94,6 +115,8 @@ def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
         if first in times and times[best] * SWITCH_MARGIN > times[first]:
             best = first
         self.method = best
+        if key is not None:
+            cache.put(key, best)
     elif self.method not in ok:
         self.method = ok[0]
     info.update(method=self.method, candidates=ok,
@@ -102,17 +125,18 @@ def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
     return info
 
 
-def choose_methods(self, method: str, measure: bool) -> None:
+def choose_methods(self, method: str, measure: bool, cache: "ChoiceCache | None") -> None:
     """Pick each group's exact method (:func:`choose`; a group of a
     population that runs in bands is timed on a band) and build the merged convolutions
-    of concatenations (:func:`concat_kernel`, used by the band run only)."""
+    of concatenations (:func:`concat_kernel`, used by the band run only). ``cache``: timed
+    choices already stored are reused, new ones stored (and written when the build ends)."""
     net = self.net
     self.method_info = {}
     for n, k in self.kernels.items():
         big = int(np.prod(net.groups[n].out_shape)) * (
             k.wm[0].size if k.wm.ndim else 1) > AUTO_MEASURE_MACS
         band = self._bandable(net.groups[n].target)
-        self.method_info[n] = choose(k, measure and big, band=band) \
+        self.method_info[n] = choose(k, measure and big, band=band, cache=cache) \
             if (big or method == "auto") else choose(k, False, band=band)
     # per population: the groups the band run computes as one convolution
     # (concat_kernel), as [(kernel, [group names])]
@@ -130,5 +154,96 @@ def choose_methods(self, method: str, measure: bool) -> None:
                 k = concat_kernel([net.groups[m] for m in names], net.encoding_bits,
                                   self.device)
                 if k is not None:
-                    choose(k, measure, band=True)
+                    choose(k, measure, band=True, cache=cache)
                     self.concat.setdefault(n, []).append((k, names))
+    if cache is not None:
+        cache.save()
+
+
+CACHE_FORMAT = 1
+
+
+def cpu_identity() -> str:
+    """What a timed choice is valid for: the CPU's model name and feature flags (Linux
+    ``/proc/cpuinfo``; elsewhere the platform's processor name), the core count, torch's
+    version and intra-op thread count, and numpy's version."""
+    info: dict[str, str] = {}
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                k, _, v = line.partition(":")
+                info.setdefault(k.strip(), v.strip())     # the first processor's
+    except OSError:
+        pass
+    model = info.get("model name") or platform.processor() or platform.machine()
+    flags = " ".join(sorted(info.get("flags", "").split()))
+    return (f"{model}|{flags}|cpus {os.cpu_count()}|torch {torch.__version__} "
+            f"threads {torch.get_num_threads()}|numpy {np.__version__}|format {CACHE_FORMAT}")
+
+
+def group_key(k, band: bool) -> str:
+    """A synapse group's geometry as far as the speed of its methods goes: the node kind,
+    weight shape, stride, padding, dilation, groups, source and output shapes, flatten,
+    whether it runs in bands, and its exact candidates (they follow from its bound)."""
+    n = k.node
+    attrs = [type(n).__name__, tuple(np.shape(k.wm)), tuple(k.g.src_shape),
+             tuple(k.g.out_shape), bool(k.g.flatten), bool(band), tuple(k.candidates)]
+    for a in ("stride", "padding", "dilation", "groups", "output_padding", "kernel_size"):
+        v = getattr(n, a, None)
+        attrs.append(tuple(v) if isinstance(v, (list, tuple)) else v)
+    return repr(attrs)
+
+
+def default_cache_path() -> Path | None:
+    """``<XDG_CACHE_HOME or ~/.cache>/nircompile/methods/<CPU hash>.json`` (created), or
+    None when there is no writable cache directory (then nothing is cached)."""
+    try:
+        xdg = os.environ.get("XDG_CACHE_HOME", "")
+        base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".cache"
+        d = base / "nircompile" / "methods"
+        d.mkdir(parents=True, exist_ok=True)
+    except (OSError, RuntimeError):      # RuntimeError: no home directory
+        return None
+    h = hashlib.sha256(cpu_identity().encode()).hexdigest()[:20]
+    return d / f"{h}.json"
+
+
+class ChoiceCache:
+    """Timed method choices of one CPU (:func:`cpu_identity`), by :func:`group_key`, in a
+    JSON file ``{"cpu": identity, "choices": {key: method}}``. An unreadable file or one of
+    another CPU is ignored (and replaced on :meth:`save`); the file is written whole
+    (a temporary file renamed over it), so a concurrent build never reads half a file."""
+
+    def __init__(self, path: Path | None):
+        self.path, self.identity = path, cpu_identity()
+        self.choices: dict[str, str] = {}
+        self.dirty = False
+        if path is None:
+            return
+        try:
+            data = json.loads(Path(path).read_text())
+            if data.get("cpu") == self.identity and isinstance(data.get("choices"), dict):
+                self.choices = {str(k): str(v) for k, v in data["choices"].items()}
+        except (OSError, ValueError, AttributeError):
+            pass
+
+    def get(self, key: str | None) -> str | None:
+        return self.choices.get(key) if key is not None else None
+
+    def put(self, key: str, method: str) -> None:
+        if self.choices.get(key) != method:
+            self.choices[key] = method
+            self.dirty = True
+
+    def save(self) -> None:
+        """Write the file when a choice was added (nothing on any error: a cache only)."""
+        if self.path is None or not self.dirty:
+            return
+        try:
+            fd, tmp = tempfile.mkstemp(dir=self.path.parent, suffix=".tmp")
+            with os.fdopen(fd, "w") as f:
+                json.dump({"cpu": self.identity, "choices": self.choices}, f)
+            os.replace(tmp, self.path)
+            self.dirty = False
+        except OSError:
+            pass
