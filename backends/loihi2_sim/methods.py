@@ -55,14 +55,36 @@ def timing_call(self, x):
             self.method = keep
     return run
 
+def int8_vnni() -> bool:
+    """Whether this CPU has int8 dot-product instructions (AVX-512 VNNI, AVX-VNNI or AMX),
+    which oneDNN's int8 convolution uses (Linux ``/proc/cpuinfo`` flags; False elsewhere)."""
+    flags = set(cpu_flags())
+    return bool(flags & {"avx512_vnni", "avx_vnni", "amx_int8"})
+
+
+def timed_candidates(self) -> list[str]:
+    """The candidates worth timing. On a CPU with int8 dot-product instructions
+    (:func:`int8_vnni`) a group with a oneDNN int8 convolution does not time ``f32``
+    (measured on an AMD EPYC with AVX-512 VNNI, 38 groups of the full-width detector:
+    ``f32`` was never ``SWITCH_MARGIN`` times faster than ``qconv``); ``f64`` is never timed
+    when another candidate exists."""
+    c = [m for m in self.candidates if m != "f64"] or list(self.candidates)
+    if int8_vnni() and any(m.startswith("qconv") for m in c):
+        c = [m for m in c if m != "f32"]
+    return c
+
+
 def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
            band: bool = False, cache: "ChoiceCache | None" = None) -> dict:
-    """Verify every candidate against ``intmm`` (where it applies, else ``f64``) on a
-    random spike map (a candidate that is not bit-exact here is dropped), then, when
-    ``measure``, keep the fastest (min of three timed calls, see :func:`timing_call`;
-    ``band``: the group's population runs in bands); the other methods' prepared weights
-    are dropped. ``cache``: a timed choice is taken from it when it holds one for this
-    group (no check, no timing; ``info["cached"]``) and stored in it otherwise."""
+    """Choose the group's method: without ``measure`` the first candidate, with it the
+    fastest of :func:`timed_candidates` (min of three calls each, the candidates taking
+    turns so that load from other processes hits them alike, see :func:`timing_call`;
+    ``band``: the group's population runs in bands), kept only when it is ``SWITCH_MARGIN``
+    times faster than the first. The chosen method is then checked bit for bit against
+    ``intmm`` (where it applies, else ``f64``) on a random spike map; one that differs is
+    dropped and the next is taken. The other methods' prepared weights are dropped.
+    ``cache``: a timed choice is taken from it when it holds one for this group (no
+    timing, no check; ``info["cached"]``) and stored in it otherwise."""
     if band and self.auto and "qconv_split" in self.candidates:
         # on a band oneDNN's single call is the faster one (measured: 15-30% on 240 and
         # 496 outputs at 40-80 rows); blocks pay off on whole large maps
@@ -85,43 +107,46 @@ def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
     shp = (1,) + tuple(self.g.src_shape[1:]) + (self.g.src_shape[0],) \
         if len(self.g.src_shape) == 3 else (1,) + tuple(self.g.src_shape)
     x = (torch.rand(shp, generator=gen) < density).to(torch.int8).to(self.device)
-    # the reference: intmm where it applies (int32 accumulation, exact by the bound
-    # check; its int8 im2col is an eighth of the float64 one), else f64
-    base = "intmm" if "intmm" in self.candidates else "f64"
-    ref = self(x, base).to(torch.int64)
-    ok = [m for m in self.candidates if m in (base, "f64")
-          or torch.equal(self(x, m).to(torch.int64), ref)]
-    del ref
-    self.candidates = ok
-    times = {}
+    times: dict[str, float] = {}
     if measure:
         run = timing_call(self, x)
-        for m in ok:
-            if m == "f64" and len(ok) > 1:
-                continue
-            best = float("inf")
-            for _ in range(3):             # the first includes oneDNN's setup
+        cands = timed_candidates(self)
+        for rep in range(3):                 # the first call includes oneDNN's setup
+            for m in cands:
+                # far slower than the first one even with its setup: no more calls
+                if rep and m in times and times[m] > 4 * SWITCH_MARGIN * times[cands[0]]:
+                    continue
                 t0 = time.perf_counter()
                 run(m)
-                best = min(best, time.perf_counter() - t0)
-                # far slower than the preferred one even with its setup: no more calls
-                if times and best > 4 * SWITCH_MARGIN * times[ok[0]]:
-                    break
-            times[m] = best
+                times[m] = min(times.get(m, float("inf")), time.perf_counter() - t0)
+    order = list(self.candidates)
+    if times:
+        first = min(order, key=lambda m: order.index(m) if m in times else len(order))
         best = min(times, key=times.get)
-        first = ok[0]
         # switch away from the preferred (first) candidate only for a clear win: timings
         # on a shared machine are noisy
-        if first in times and times[best] * SWITCH_MARGIN > times[first]:
-            best = first
-        self.method = best
-        if key is not None:
-            cache.put(key, best)
-    elif self.method not in ok:
-        self.method = ok[0]
-    info.update(method=self.method, candidates=ok,
+        if times[best] * SWITCH_MARGIN <= times[first]:
+            order.remove(best)
+            order.insert(0, best)
+    # the check: the reference is intmm where it applies (int32 accumulation, exact by the
+    # bound check; its int8 im2col is an eighth of the float64 one), else f64
+    base = "intmm" if "intmm" in self.candidates else "f64"
+    ref = None
+    for m in order:
+        if m in (base, "f64"):
+            break
+        if ref is None:
+            ref = self(x, base).to(torch.int64)
+        if torch.equal(self(x, m).to(torch.int64), ref):
+            break
+        self.candidates.remove(m)            # not bit-exact here: never used
+    del ref
+    self.method = m
+    if key is not None and m in times:
+        cache.put(key, m)
+    info.update(method=self.method, candidates=list(self.candidates),
                 times_s={k: round(v, 5) for k, v in times.items()})
-    self._prep = {m: w for m, w in self._prep.items() if m == self.method}
+    self._prep = {k: w for k, w in self._prep.items() if k == self.method}
     return info
 
 
@@ -163,20 +188,30 @@ def choose_methods(self, method: str, measure: bool, cache: "ChoiceCache | None"
 CACHE_FORMAT = 1
 
 
-def cpu_identity() -> str:
-    """What a timed choice is valid for: the CPU's model name and feature flags (Linux
-    ``/proc/cpuinfo``; elsewhere the platform's processor name), the core count, torch's
-    version and intra-op thread count, and numpy's version."""
+def _cpuinfo() -> dict[str, str]:
+    """The first processor's fields of Linux ``/proc/cpuinfo`` (empty elsewhere)."""
     info: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as f:
             for line in f:
                 k, _, v = line.partition(":")
-                info.setdefault(k.strip(), v.strip())     # the first processor's
+                info.setdefault(k.strip(), v.strip())
     except OSError:
         pass
-    model = info.get("model name") or platform.processor() or platform.machine()
-    flags = " ".join(sorted(info.get("flags", "").split()))
+    return info
+
+
+def cpu_flags() -> list[str]:
+    """The CPU's feature flags (sorted; empty where ``/proc/cpuinfo`` is missing)."""
+    return sorted(_cpuinfo().get("flags", "").split())
+
+
+def cpu_identity() -> str:
+    """What a timed choice is valid for: the CPU's model name and feature flags (Linux
+    ``/proc/cpuinfo``; elsewhere the platform's processor name), the core count, torch's
+    version and intra-op thread count, and numpy's version."""
+    model = _cpuinfo().get("model name") or platform.processor() or platform.machine()
+    flags = " ".join(cpu_flags())
     return (f"{model}|{flags}|cpus {os.cpu_count()}|torch {torch.__version__} "
             f"threads {torch.get_num_threads()}|numpy {np.__version__}|format {CACHE_FORMAT}")
 
