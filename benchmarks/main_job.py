@@ -1,0 +1,185 @@
+"""Benchmark: the main job (``nircompile FULL.pt --target loihi2-sim -o out``) against one
+snnTorch float forward of the same frame and T.
+
+    python benchmarks/main_job.py [--runs 1] [--keep DIR] [--size 320] [--width 1.0]
+
+``FULL.pt`` is written as the README says (the full-width detector, random init after
+``torch.manual_seed(0)``, 320 x 320, T = 13; ``--size``/``--width`` give a smaller
+detector for a quick check). A run is, alternating:
+
+* the main job: the CLI in a fresh process (``python -m nircompile.cli FULL.pt --target
+  loihi2-sim -o OUT``), its wall time from start to exit, imports included. Its phases come
+  from timers this benchmark wraps around the functions that do the work (loading and
+  tracing, the passes, the simulator build, the simulation, each float reference run of
+  parity, the bundle and ``report.json``), and from ``report.json`` (``simulation``,
+  ``timing``);
+* one snnTorch forward: ``model.step(x)`` for T steps on the main job's default frame
+  (``numpy.random.default_rng(0)``, U[0,1)), ``torch.no_grad``, after one warm-up step,
+  in this process.
+
+Each run's ratio is its main job's wall time over its own snnTorch forward; the last line
+is ``main job / snnTorch forward: X``, the largest ratio of the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ARCH = "nircompile.examples.bev_detector.model:SpikingBEVDetector"
+T = 13
+
+
+def _machine() -> str:
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f
+                          if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    return (f"machine: {model}, {os.cpu_count()} CPUs, load average {load}; torch "
+            f"{torch.__version__}, torch threads {torch.get_num_threads()}")
+
+
+def _write_full(path: Path, kwargs: dict, size: int) -> None:
+    """The README's ``FULL.pt`` (``kwargs`` empty, ``size`` 320), or a smaller detector."""
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector
+    torch.manual_seed(0)
+    torch.save({"arch": ARCH, "kwargs": kwargs,
+                "state_dict": SpikingBEVDetector(**kwargs).state_dict(),
+                "input_shape": [11, size, size], "timesteps": T}, path)
+
+
+# -- the child: the CLI with timers around its phases ------------------------------------------
+def _child(argv: list[str], phases_file: str) -> int:
+    """Run the CLI ``argv`` with timers wrapped around the functions of each phase; write
+    ``{phase: seconds}`` (summed over calls) to ``phases_file``."""
+    t_start = time.perf_counter()
+    import nircompile.cli as cli
+    from nircompile import api
+    from nircompile.backends.loihi2_sim import parity, target
+    from nircompile.passes import pipelines
+    from nircompile.reports import html  # noqa: F401  (imported by the CLI anyway)
+    phases: dict[str, float] = {"import": time.perf_counter() - t_start}
+
+    def timed(owner, name, phase):
+        fn = getattr(owner, name)
+
+        def wrapper(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                phases[phase] = phases.get(phase, 0.0) + time.perf_counter() - t0
+        setattr(owner, name, wrapper)
+
+    timed(api, "load_model", "load and trace")
+    timed(pipelines, "compile_from_ctx", "passes")
+    timed(target, "make_engine", "simulator build")
+    timed(target.FastSimulator, "run", "simulation")
+    timed(parity, "_compare", "parity float runs")
+    timed(parity, "readout_parity", "parity readout float runs")
+    timed(target, "write_bundle", "bundle")
+    timed(api.OutputDir, "write_json", "report.json")
+    t0 = time.perf_counter()
+    code = cli.main(argv)
+    phases["cli total"] = time.perf_counter() - t0
+    Path(phases_file).write_text(json.dumps(phases))
+    return code
+
+
+def _main_job(full: Path, out: Path) -> tuple[float, dict, dict]:
+    """``(wall seconds, phases, report)`` of one main job in a fresh process."""
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+        phases_file = f.name
+    cmd = [sys.executable, __file__, "--child", phases_file, "--", str(full),
+           "--target", "loihi2-sim", "-o", str(out)]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if r.returncode not in (0, 3):
+        sys.stderr.write(r.stderr)
+        raise SystemExit(f"main job failed with exit code {r.returncode}")
+    phases = json.loads(Path(phases_file).read_text())
+    os.unlink(phases_file)
+    report = json.loads((out / "report.json").read_text())
+    return wall, phases, report
+
+
+def _snntorch_forward(model, xt) -> float:
+    with torch.no_grad():
+        model.reset_state()
+        t0 = time.perf_counter()
+        for _ in range(T):
+            model.step(xt)
+        return time.perf_counter() - t0
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--child"]:
+        return _child(argv[3:], argv[1])
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", type=int, default=1, help="alternating runs (default 1)")
+    p.add_argument("--keep", help="directory for FULL.pt and the outputs (default: temporary)")
+    p.add_argument("--size", type=int, default=320, help="input side (default 320)")
+    p.add_argument("--width", type=float, default=1.0, help="channel width (default 1.0)")
+    a = p.parse_args(argv)
+    SIZE = a.size
+    kwargs = {} if (a.size, a.width) == (320, 1.0) else {"width": a.width, "input_size": a.size}
+    from nircompile.data import default_input
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector
+    with tempfile.TemporaryDirectory(prefix="main-job-") as tmp:
+        d = Path(a.keep or tmp)
+        d.mkdir(parents=True, exist_ok=True)
+        full = d / ("FULL.pt" if not kwargs else f"detector_{a.width}_{a.size}.pt")
+        if not full.is_file():
+            _write_full(full, kwargs, a.size)
+        ck = torch.load(full, weights_only=True)
+        model = SpikingBEVDetector(**ck["kwargs"])
+        model.load_state_dict(ck["state_dict"])
+        model.eval()
+        xt = torch.as_tensor(default_input((11, SIZE, SIZE)))
+        with torch.no_grad():
+            model.reset_state()
+            model.step(xt)                      # warm-up
+        print(f"detector width {a.width} (random init, torch seed 0), 11x{SIZE}x{SIZE}, "
+              f"T={T}", flush=True)
+        ratios = []
+        for k in range(a.runs):
+            wall, phases, rep = _main_job(full, d / f"out{k}")
+            t_snn = _snntorch_forward(model, xt)
+            sim = rep.get("simulation", {})
+            print(f"run {k + 1}: main job {wall:.2f} s wall; snnTorch forward {t_snn:.2f} s "
+                  f"({t_snn / T:.3f} s per step)")
+            print("  phases (benchmark timers): " + ", ".join(
+                f"{n} {v:.2f} s" for n, v in phases.items()))
+            other = phases.get("cli total", 0.0) - sum(
+                v for n, v in phases.items() if n not in ("import", "cli total"))
+            print(f"  rest of the CLI (reports, tables, checks): {other:.2f} s; process start "
+                  f"and exit: {wall - phases.get('cli total', 0.0) - phases['import']:.2f} s")
+            print(f"  report.json: simulation build_s {sim.get('build_s')}, simulate_s "
+                  f"{sim.get('simulate_s')}, threads {sim.get('threads')}; timing "
+                  f"{json.dumps(rep.get('timing'))}; parity {rep['parity'].get('agreement')}")
+            ratios.append(wall / t_snn)
+        print(_machine())
+        if len(ratios) > 1:
+            print(f"ratios of {len(ratios)} runs: {', '.join(f'{r:.2f}' for r in ratios)}")
+        print(f"main job / snnTorch forward: {max(ratios):.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
