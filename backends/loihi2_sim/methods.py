@@ -108,9 +108,9 @@ def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
         if len(self.g.src_shape) == 3 else (1,) + tuple(self.g.src_shape)
     x = (torch.rand(shp, generator=gen) < density).to(torch.int8).to(self.device)
     times: dict[str, float] = {}
-    if measure:
+    cands = timed_candidates(self) if measure else []
+    if len(cands) > 1:                       # one candidate: nothing to compare
         run = timing_call(self, x)
-        cands = timed_candidates(self)
         for rep in range(3):                 # the first call includes oneDNN's setup
             for m in cands:
                 # far slower than the first one even with its setup: no more calls
