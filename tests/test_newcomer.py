@@ -149,4 +149,13 @@ def test_readme_lists_every_option():
     missing = [opt for a in build_parser()._actions for opt in a.option_strings
                if opt.startswith("--") and opt != "--help" and f"`{opt}" not in readme]
     assert not missing, missing
-    assert "loihi2-optimistic" in readme and "`--fit SYSTEM`" in readme
+    assert "loihi2-optimistic" in readme
+
+
+def test_readme_option_table_is_the_generated_one():
+    """The README's option table is `python -m nircompile.cli.options_table`, verbatim."""
+    from nircompile.cli.options_table import markdown
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    start = "<!-- options-table: python -m nircompile.cli.options_table -->\n"
+    block = readme[readme.index(start) + len(start):readme.index("\n<!-- end options-table -->")]
+    assert block.strip() == markdown().strip()
