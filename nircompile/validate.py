@@ -1,56 +1,63 @@
 """``nircompile validate MODEL --data FRAMES -o OUTDIR [--workers N] [--ray ADDRESS]``.
 
-Compiles the model once (the loihi2-sim pipeline: fold, lower, quantize), then simulates every
-frame bit-accurately and compares it with the float model, as ``--target loihi2-sim`` does for
-one input. FRAMES is an ``.npy`` of ``[N, C, H, W]`` frames (names ``frame-00000`` ...) or a
+Compiles the model once (the loihi2-sim pipeline: fold, lower, quantize), builds one
+simulator (lowering and the engine's method timing done once), then simulates every frame
+bit-accurately and compares it with the float model, as ``--target loihi2-sim`` does for one
+input. FRAMES is an ``.npy`` of ``[N, C, H, W]`` frames (names ``frame-00000`` ...) or a
 directory of ``.npy`` frames ``[C, H, W]`` (names: file stems).
 
-Work is spread over ``--workers`` local processes (``concurrent.futures``, spawned) or over a
-Ray cluster with ``--ray ADDRESS`` (``auto``: the cluster ``ray start`` runs here; ``local``: a
-Ray instance started for this run; already initialised in this process: that one). Each
-worker builds the simulator once and takes one frame at a time.
+Work is spread over ``--workers`` local processes or over a Ray cluster with ``--ray
+ADDRESS`` (``auto``: the cluster ``ray start`` runs here; ``local``: a Ray instance started
+for this run; already initialised in this process: that one). Workers are started once per
+run, get the compiled network (not the model) and a stream of frames
+(:mod:`nircompile.validate_pool`); the results are the same for any worker count.
 
-Resume: every finished frame is appended to ``OUTDIR/frames.jsonl`` at once (first line: a
-fingerprint of the model file, the frame set and the options); a rerun with the same
-fingerprint skips the frames it holds, a different one is refused unless ``--restart``.
-At the end ``OUTDIR/validation.json`` (per-frame records, aggregate mean/min/max/percentiles,
-the worst frames by name) and ``OUTDIR/validation.csv`` (one row per frame) are written
-atomically. ``--save-outputs`` also writes ``OUTDIR/outputs/NAME.npz`` per frame (the output
-populations' spikes), from which task metrics are computed (the detector example decodes its
-boxes from them). Exit codes as the compile command (2 bad input, 130 interrupted).
+Resume: every finished frame is appended to ``OUTDIR/frames.jsonl`` at once, a checked
+record of the run (:mod:`nircompile.validate_journal`: model, data with a hash of every
+frame, options, profile content); a rerun on the same input skips the frames it holds, one
+on other input is refused naming the difference, unless ``--restart``. One run per OUTDIR at
+a time (``OUTDIR/validate.lock``). At the end ``OUTDIR/validation.json`` (per-frame records,
+aggregate mean/min/max/percentiles, the worst frames by name) and ``OUTDIR/validation.csv``
+(one row per frame) are written atomically with the user's umask. ``--save-outputs`` also
+writes ``OUTDIR/outputs/NAME.npz`` per frame (the output populations' spikes), from which
+task metrics are computed (the detector example decodes its boxes from them). Exit codes as
+the compile command (2 bad input, 130 interrupted, 143 SIGTERM).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import io
 import json
-import logging
 import os
-import pickle
+import stat
 import sys
+import tempfile
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
+import hashlib
 
 import numpy as np
 
 from . import __version__
 from .api import load_model, resolve
 from .data import as_float_frames, frame_names
-from .errors import MissingDependency, OptionError, UserError
+from .errors import OptionError, UserError
+from .inputs import regular_file
 from .options import CompileOptions
-from .outputs import json_text, replace_file
+from .outputs import current_umask, json_text, replace_file
+from .validate_journal import (JOURNAL, OUTPUTS, Journal, Lock, check_outdir, escaped,
+                               sha256_file)
 
 SIMULATOR = "nircompile.backends.loihi2_sim.frames:FrameSimulator"
-JOURNAL = "frames.jsonl"
-OUTPUTS = "outputs"
 METRICS = ("agreement", "min_layer_agreement", "agreement_groupnorm", "output_rate_mae",
            "keypoint_f1", "firing_rate", "synaptic_events", "seconds")
 PERCENTILES = (5, 25, 50, 75, 95)
 WORST = 10
+#: options recorded in the journal header: a resume with another value is refused
+HEADER_OPTIONS = ("arch", "arch_kwargs", "input_shape", "gn_estimator", "quant_mode",
+                  "input_bits", "schedule", "trust_pickle")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,223 +98,105 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------------------------ frames
+def _frame_hash(a: np.ndarray) -> str:
+    """SHA-256 of a frame as stored: dtype, shape and bytes."""
+    h = hashlib.sha256(f"{a.dtype.str}{list(a.shape)}".encode())
+    h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
 class FrameSet:
-    """Frames by name, read on use (an ``.npy`` stack is memory-mapped)."""
+    """Frames by name, read on use (an ``.npy`` stack is memory-mapped), each with the hash
+    of its content (:attr:`hashes`); a frame whose content changed since is refused."""
 
     def __init__(self, path: str | Path, shape: tuple[int, ...]):
         self.path = Path(path)
-        try:
-            self.names, self._src = frame_names(self.path)
-        except ValueError as exc:
-            raise UserError(f"frames file {self.path} is not a readable .npy array ({exc}); "
-                            "save [N, C, H, W] frames with numpy.save") from exc
         self.shape = tuple(shape)
         self._stack = None
         if not self.path.is_dir():
-            self._stack = np.load(self.path, mmap_mode="r", allow_pickle=False)
-            if tuple(self._stack.shape[1:]) != self.shape:
-                raise UserError(f"frames file {self.path} has shape {list(self._stack.shape)}; "
-                                f"the model needs [N, {', '.join(map(str, self.shape))}]")
+            regular_file(self.path, "frames file")
+            try:
+                stack = np.load(self.path, mmap_mode="r", allow_pickle=False)
+            except (ValueError, OSError, EOFError) as exc:
+                raise UserError(f"frames file {escaped(self.path)} is not a readable .npy "
+                                f"array ({escaped(exc)}); save [N, C, H, W] frames with "
+                                "numpy.save") from None
+            if not isinstance(stack, np.ndarray):
+                if hasattr(stack, "close"):
+                    stack.close()
+                raise UserError(f"frames file {escaped(self.path)} is an archive (.npz), not "
+                                "one array; save the [N, C, H, W] frames with numpy.save as "
+                                ".npy, or a directory of .npy frames")
+            if stack.ndim != len(self.shape) + 1 or tuple(stack.shape[1:]) != self.shape:
+                raise UserError(f"frames file {escaped(self.path)} has shape "
+                                f"{list(stack.shape)}; the model needs "
+                                f"[N, {', '.join(map(str, self.shape))}]")
+            self._stack = stack
+            self.names = [f"frame-{i:05d}" for i in range(stack.shape[0])]
+            self._src = list(range(stack.shape[0]))
+        else:
+            self.names, self._src = frame_names(self.path)
+        if not self.names:
+            raise UserError(f"frames {escaped(self.path)} hold no frames; pass at least one")
         if len(set(self.names)) != len(self.names):
-            raise UserError(f"frame names in {self.path} repeat; give each file its own name")
+            raise UserError(f"frame names in {escaped(self.path)} repeat; give each file its "
+                            "own name")
+        self.hashes = [_frame_hash(self._raw(i)) for i in range(len(self.names))]
 
     def __len__(self) -> int:
         return len(self.names)
 
+    def _raw(self, i: int) -> np.ndarray:
+        if self._stack is not None:
+            return np.asarray(self._stack[i])
+        p = regular_file(self._src[i], "frame file")
+        try:
+            a = np.load(p, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise UserError(f"frame file {escaped(p)} is not a readable .npy array "
+                            f"({escaped(exc)})") from None
+        if not isinstance(a, np.ndarray):
+            raise UserError(f"frame file {escaped(p)} is an archive, not one .npy array")
+        if a.ndim == len(self.shape) + 1 and a.shape[0] == 1:
+            a = a[0]
+        if tuple(a.shape) != self.shape:
+            raise UserError(f"frame file {escaped(p)} has shape {list(a.shape)}; the model "
+                            f"needs [{', '.join(map(str, self.shape))}]")
+        return a
+
     def frame(self, i: int) -> np.ndarray:
-        if self._stack is not None:
-            a = np.array(self._stack[i])
-            what = f"frame {i} of {self.path}"
-        else:
-            p = self._src[i]
-            try:
-                a = np.load(p, allow_pickle=False)
-            except (ValueError, OSError, EOFError) as exc:
-                raise UserError(f"frame file {p} is not a readable .npy array ({exc})") from exc
-            what = f"frame file {p}"
-            if a.ndim == len(self.shape) + 1 and a.shape[0] == 1:
-                a = a[0]
-            if tuple(a.shape) != self.shape:
-                raise UserError(f"{what} has shape {list(a.shape)}; the model needs "
-                                f"[{', '.join(map(str, self.shape))}]")
-        return as_float_frames(a, what)
+        a = self._raw(i)
+        if _frame_hash(a) != self.hashes[i]:
+            raise UserError(f"frame {i} ({escaped(self.names[i])}) of {escaped(self.path)} "
+                            "changed during the run; rerun on data that stays the same")
+        return as_float_frames(a, f"frame {escaped(self.names[i])} of {escaped(self.path)}")
 
-    def fingerprint(self) -> dict:
-        if self._stack is not None:
-            st = self.path.stat()
-            return {"path": str(self.path.resolve()), "bytes": st.st_size,
-                    "frames": len(self)}
+    def header(self) -> dict:
         return {"path": str(self.path.resolve()), "frames": len(self),
-                "names": hashlib.sha256("\n".join(self.names).encode()).hexdigest()}
-
-
-# ------------------------------------------------------------------------------ workers
-_WORKER = {}
-
-
-def _init_worker(payload: bytes, threads: int) -> None:
-    import torch
-    torch.set_num_threads(max(1, threads))
-    qgraph, graph, folded, T, schedule, device, keep = pickle.loads(payload)
-    _WORKER["sim"] = resolve(SIMULATOR)(qgraph, graph, folded, T, schedule, device)
-    _WORKER["keep"] = keep
-
-
-def _run_frame(x: np.ndarray) -> dict:
-    return _WORKER["sim"].run(x, keep_outputs=_WORKER["keep"])
-
-
-class _Serial:
-    """In-process frames (``--workers 1``), with ``threads`` torch threads meanwhile."""
-
-    def __init__(self, payload: bytes, threads: int):
-        import torch
-        qgraph, graph, folded, T, schedule, device, self.keep = pickle.loads(payload)
-        self.sim = resolve(SIMULATOR)(qgraph, graph, folded, T, schedule, device)
-        self.torch, self.threads, self.saved = torch, threads, torch.get_num_threads()
-
-    def map(self, items, on_done):
-        self.torch.set_num_threads(self.threads)
-        try:
-            for key, x in items:
-                on_done(key, self.sim.run(x, keep_outputs=self.keep))
-        finally:
-            self.torch.set_num_threads(self.saved)
-
-    def close(self):
-        pass
-
-
-class _Processes:
-    """``--workers N`` local processes (spawned: no forked torch thread pools)."""
-
-    def __init__(self, payload: bytes, workers: int, threads: int):
-        import multiprocessing as mp
-        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                        initializer=_init_worker, initargs=(payload, threads))
-        self.workers = workers
-
-    def map(self, items, on_done):
-        items = iter(items)
-        pending = {}
-
-        def submit():
-            for key, x in items:
-                pending[self.pool.submit(_run_frame, x)] = key
-                return True
-            return False
-
-        for _ in range(2 * self.workers):
-            if not submit():
-                break
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for f in done:
-                key = pending.pop(f)
-                on_done(key, f.result())
-                submit()
-
-    def close(self):
-        self.pool.shutdown(wait=True, cancel_futures=True)
-
-
-class _Ray:
-    """Frames on Ray actors, each holding one simulator (the compiled graphs are put in the
-    object store once)."""
-
-    def __init__(self, payload: bytes, address: str, workers: int, threads: int = 1):
-        try:
-            import ray
-        except ImportError as exc:
-            raise MissingDependency("--ray needs Ray: pip install 'nircompile[ray]'") from exc
-        self.ray = ray
-        self.started = False
-        if not ray.is_initialized():
-            try:
-                if address == "local":
-                    ray.init(num_cpus=max(1, workers), include_dashboard=False,
-                             log_to_driver=False, logging_level=logging.WARNING)
-                else:
-                    ray.init(address=address, log_to_driver=False,
-                             logging_level=logging.WARNING)
-            except (ConnectionError, RuntimeError, ValueError) as exc:
-                raise OptionError("ray", address, f"is not a reachable Ray cluster ({exc}); "
-                                  "start one with `ray start --head`, or use local") from exc
-            self.started = True
-        n = max(1, workers)
-
-        @ray.remote(num_cpus=1)
-        class FrameActor:
-            def __init__(self, payload):
-                _init_worker(payload, threads)
-
-            def run(self, x):
-                return _run_frame(x)
-
-        ref = ray.put(payload)
-        self.actors = [FrameActor.remote(ref) for _ in range(n)]
-
-    def map(self, items, on_done):
-        ray = self.ray
-        items = iter(items)
-        pending, idle = {}, list(self.actors)
-
-        def submit(actor):
-            for key, x in items:
-                pending[actor.run.remote(x)] = (key, actor)
-                return True
-            return False
-
-        while idle and submit(idle.pop()):
-            pass
-        while pending:
-            (ref,), _ = ray.wait(list(pending), num_returns=1)
-            key, actor = pending.pop(ref)
-            on_done(key, ray.get(ref))
-            submit(actor)
-
-    def close(self):
-        for a in self.actors:
-            self.ray.kill(a)
-        if self.started:
-            self.ray.shutdown()
+                "names": list(self.names), "sha256": list(self.hashes)}
 
 
 def _write_outputs(path: Path, outputs: dict) -> None:
-    """``OUTDIR/outputs/NAME.npz`` (written aside, then moved into place)."""
+    """``OUTDIR/outputs/NAME.npz`` (written to a new hidden file, then moved into place; no
+    symbolic link is followed)."""
     from .outputs import write_npz
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    write_npz(tmp, outputs)
-    os.replace(tmp, path)
-
-
-# ------------------------------------------------------------------------------ journal
-def _read_journal(path: Path, fingerprint: str, restart: bool) -> dict[str, dict]:
-    """Records of finished frames by name (an unfinished last line is ignored)."""
-    if not path.is_file() or restart:
-        return {}
-    lines = path.read_text().splitlines()
-    if not lines:
-        return {}
     try:
-        head = json.loads(lines[0])
-    except ValueError:
-        head = {}
-    if head.get("fingerprint") != fingerprint:
-        raise UserError(f"{path} holds frames of another model, frame set or options; pass "
-                        "--restart to discard them, or choose another -o/--outdir")
-    done = {}
-    for line in lines[1:]:
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            continue   # a line cut short by an interruption
-        if isinstance(rec, dict) and "name" in rec:
-            done[rec["name"]] = rec
-    return done
+        os.mkdir(path.parent)
+    except FileExistsError:
+        if not stat.S_ISDIR(os.lstat(path.parent).st_mode):
+            raise UserError(f"{escaped(path.parent)} is not a directory; remove it") from None
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
+    os.close(fd)
+    try:
+        write_npz(tmp, outputs)
+        os.chmod(tmp, 0o666 & ~current_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
+# ------------------------------------------------------------------------------ summary
 def _summary(values) -> dict:
     v = np.asarray([x for x in values if x is not None], np.float64)
     if not len(v):
@@ -349,103 +238,184 @@ def _options(args) -> CompileOptions:
     return CompileOptions(**ns)
 
 
-def _fingerprint(args, opts: CompileOptions, frames: FrameSet, T: int) -> str:
-    h = hashlib.sha256()
-    model = Path(args.model)
-    with open(model, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    if opts.calib:
-        h.update(Path(opts.calib).read_bytes())
-    keys = ("arch", "arch_kwargs", "input_shape", "profile", "gn_estimator", "quant_mode",
-            "input_bits", "schedule")
-    h.update(json.dumps({"options": {k: getattr(opts, k) for k in keys}, "timesteps": T,
-                         "save_outputs": bool(args.save_outputs),
-                         "frames": frames.fingerprint()}, sort_keys=True,
-                        default=str).encode())
-    return h.hexdigest()
+def _header(args, opts: CompileOptions, frames: FrameSet, T: int) -> dict:
+    """The journal header of this run (:mod:`nircompile.validate_journal`)."""
+    from .profile import load_profile
+    prof = load_profile(opts.profile)
+    return {"format": "nircompile-validate-journal", "version": 1,
+            "model": {"path": str(Path(args.model).resolve()),
+                      "sha256": sha256_file(args.model)},
+            "calib": ({"path": str(Path(opts.calib).resolve()),
+                       "sha256": sha256_file(opts.calib)} if opts.calib else None),
+            "profile": {"name": str(opts.profile), "sha256": hashlib.sha256(json.dumps(
+                prof.raw, sort_keys=True, default=str).encode()).hexdigest()},
+            "options": json.loads(json.dumps({k: getattr(opts, k) for k in HEADER_OPTIONS},
+                                             default=str)),
+            "timesteps": T, "save_outputs": bool(args.save_outputs),
+            "data": frames.header()}
+
+
+def _check_inputs(args) -> None:
+    """Every check that needs no model: option ranges, file kinds, OUTDIR (exit 2 before
+    any work)."""
+    if args.workers < 1 or args.workers > 256:
+        raise OptionError("workers", args.workers, "is out of range; use 1..256")
+    if args.threads is not None and not 1 <= args.threads <= 256:
+        raise OptionError("threads", args.threads, "is out of range; use 1..256")
+    check_outdir(args.outdir)
+    regular_file(args.model, "model file")
+    if not Path(args.data).is_dir():
+        regular_file(args.data, "frames file")
+    if args.calib:
+        regular_file(args.calib, "--calib file")
+    if args.profile and args.profile not in ("loihi1", "loihi2", "loihi2-optimistic") and \
+            os.path.lexists(args.profile):
+        regular_file(args.profile, "--profile file")
+
+
+def _open_outdir(outdir: Path) -> tuple[Lock, list[Path]]:
+    """Create OUTDIR (and missing parents) and lock it; the directories made are returned
+    so that a run refused before its first record leaves nothing behind."""
+    made = []
+    for d in reversed([outdir, *outdir.absolute().parents]):
+        if not os.path.lexists(d):
+            try:
+                os.mkdir(d)
+            except OSError as exc:
+                raise UserError(f"cannot create output directory {escaped(outdir)} "
+                                f"({exc.strerror or exc}); choose another -o/--outdir") from None
+            made.append(d)
+    lock = Lock(outdir)
+    try:
+        check_outdir(outdir)        # again, under the lock
+    except BaseException:
+        lock.release()
+        raise
+    return lock, made
+
+
+def _eta(new: int, remaining: int, elapsed: float) -> str:
+    """Time left as h:mm:ss from the frames simulated in this run so far (``-`` before the
+    first)."""
+    if new <= 0 or elapsed <= 0:
+        return "-"
+    left = int(round(remaining * elapsed / new))
+    return f"{left // 3600}:{left // 60 % 60:02d}:{left % 60:02d}"
+
+
+def _progress(console):
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn,
+                               TextColumn, TimeElapsedColumn)
+
+    from .reports.progress import enabled
+    return Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                    MofNCompleteColumn(), TextColumn("{task.fields[rate]} frames/s"),
+                    TimeElapsedColumn(), TextColumn("ETA {task.fields[eta]}"),
+                    console=console, transient=True, disable=not enabled(console))
+
+
+def _pool(args, sim, blob_of, threads: int, keep: bool):
+    from . import validate_pool as vp
+    if args.ray:
+        return vp.Ray(blob_of(), args.ray, args.workers, args.threads or 1)
+    if args.workers > 1:
+        return vp.Processes(blob_of(), args.workers, threads)
+    return vp.Serial(sim, keep, threads)
 
 
 def run_validate(args, console=None) -> dict:
     """The validation run of parsed ``args``; returns the validation.json dict."""
     from .api import _timesteps, frames_from
     from .passes.pipelines import compile_graph
-    from .reports.progress import make_progress
+    from .validate_pool import payload
     t_start = time.perf_counter()
-    if args.workers < 1 or args.workers > 256:
-        raise OptionError("workers", args.workers, "is out of range; use 1..256")
-    if args.threads is not None and not 1 <= args.threads <= 256:
-        raise OptionError("threads", args.threads, "is out of range; use 1..256")
+    _check_inputs(args)
     threads = args.threads or max(1, (os.cpu_count() or 1) // args.workers)
     opts = _options(args).check()
     loaded = load_model(args.model, opts)
     T = _timesteps(opts, loaded)
     frames = FrameSet(args.data, tuple(loaded.input_shape))
-    fp = _fingerprint(args, opts, frames, T)
-    outdir = Path(args.outdir)
-    journal = outdir / JOURNAL
-    done = _read_journal(journal, fp, args.restart)
-    todo = [i for i, n in enumerate(frames.names) if n not in done]
     calib = frames_from(opts.calib, frames.shape, "calibration")[0] if opts.calib else None
-    t0 = time.perf_counter()
-    comp = compile_graph(loaded.graph, calib=calib, x_default=frames.frame(0)[None],
-                         timesteps=T, profile=opts.profile, gn_estimator=opts.gn_estimator,
-                         quant_mode=opts.quant_mode, input_bits=opts.input_bits,
-                         flow=resolve(SIMULATOR).flow(opts), console=console)
-    compile_s = time.perf_counter() - t0
-    warnings = list(comp.warnings)
-    if calib is None:
-        warnings.append("no --calib given: the model was calibrated on the first frame of "
-                        "--data, which is then also validated (not held out)")
-    payload = pickle.dumps((comp.graph, loaded.graph, comp.folded_graph, T, opts.schedule,
-                            opts.device, bool(args.save_outputs)),
-                           protocol=pickle.HIGHEST_PROTOCOL)
+    header = _header(args, opts, frames, T)
+    outdir = Path(args.outdir)
+    lock, made = _open_outdir(outdir)
+    journal = None
     try:
-        outdir.mkdir(parents=True, exist_ok=True)
-        mode = "a" if done else "w"
-        fh = open(journal, mode)
-    except OSError as exc:
-        raise OptionError("outdir", str(outdir), f"cannot be written ({exc.strerror or exc})"
-                          "; choose another directory") from exc
-    if mode == "w":
-        fh.write(json.dumps({"fingerprint": fp, "model": loaded.source}) + "\n")
-        fh.flush()
-    backend = (f"ray {args.ray}" if args.ray else
-               f"{args.workers} local process(es)" if args.workers > 1 else "in-process")
-    t_sim, new = time.perf_counter(), []
-    if todo:
-        if args.ray:
-            pool = _Ray(payload, args.ray, args.workers, args.threads or 1)
-        elif args.workers > 1:
-            pool = _Processes(payload, args.workers, threads)
-        else:
-            pool = _Serial(payload, threads)
-        bar = make_progress(console, rate_unit="frames")
-        try:
-            with bar:
-                task = bar.add_task(f"validate ({backend})", total=len(frames),
-                                    completed=len(done), rate="-")
+        journal = Journal(outdir / JOURNAL, header, args.restart)
+        made = []       # OUTDIR now holds a journal: it stays
+        done = journal.done
+        todo = [i for i in range(len(frames)) if i not in done]
+        t0 = time.perf_counter()
+        comp = compile_graph(loaded.graph, calib=calib, x_default=frames.frame(0)[None],
+                             timesteps=T, profile=opts.profile, gn_estimator=opts.gn_estimator,
+                             quant_mode=opts.quant_mode, input_bits=opts.input_bits,
+                             flow=resolve(SIMULATOR).flow(opts), console=console)
+        warnings = list(comp.warnings)
+        if calib is None:
+            warnings.append("no --calib given: the model was calibrated on the first frame "
+                            "of --data, which is then also validated (not held out)")
+        keep = bool(args.save_outputs)
+        sim = resolve(SIMULATOR)(comp.graph, loaded.graph, comp.folded_graph, T,
+                                 opts.schedule, opts.device) if todo else None
+        compile_s = time.perf_counter() - t0
+        backend = (f"ray {args.ray}" if args.ray else
+                   f"{args.workers} local process(es)" if args.workers > 1 else "in-process")
+        t_sim, new, startup = time.perf_counter(), [], []
+        if todo:
+            pool = None
+            bar = _progress(console)
+            try:
+                with bar:
+                    task = bar.add_task(f"validate ({backend})", total=len(frames),
+                                        completed=len(done), rate="-", eta="-")
+                    pool = _pool(args, sim, lambda: payload(
+                        sim, loaded.graph, comp.folded_graph, T, opts.schedule, opts.device,
+                        keep), threads, keep)
+                    startup = pool.startup
+                    t_first = time.perf_counter()
 
-                def on_done(i, rec):
-                    outputs = rec.pop("outputs", None)
-                    if outputs is not None:   # before the journal line: a done frame has it
-                        _write_outputs(outdir / OUTPUTS / f"{frames.names[i]}.npz", outputs)
-                    rec = {"index": i, "name": frames.names[i], **rec}
-                    fh.write(json.dumps(rec, sort_keys=True) + "\n")
-                    fh.flush()
-                    done[rec["name"]] = rec
-                    new.append(rec)
-                    rate = len(new) / max(time.perf_counter() - t_sim, 1e-9)
-                    bar.update(task, advance=1, rate=f"{rate:.2f}")
+                    def on_done(i, rec):
+                        outputs = rec.pop("outputs", None)
+                        if outputs is not None:   # before the journal line: a done frame has it
+                            _write_outputs(outdir / OUTPUTS / f"{frames.names[i]}.npz", outputs)
+                        new.append(journal.append({"index": i, "name": frames.names[i], **rec}))
+                        el = time.perf_counter() - t_first
+                        bar.update(task, advance=1, rate=f"{len(new) / max(el, 1e-9):.2f}",
+                                   eta=_eta(len(new), len(todo) - len(new), el))
 
-                pool.map(((i, frames.frame(i)) for i in todo), on_done)
-        finally:
-            fh.close()
-            pool.close()
-    else:
-        fh.close()
-    sim_s = time.perf_counter() - t_sim
-    records = sorted(done.values(), key=lambda r: r["index"])
+                    pool.map(((i, frames.frame(i)) for i in todo), on_done)
+            finally:
+                if pool is not None:
+                    pool.close()
+        sim_s = time.perf_counter() - t_sim
+        records = sorted(done.values(), key=lambda r: r["index"])
+        records = [{k: v for k, v in r.items() if k != "journal"} for r in records]
+        doc = _document(args, loaded, frames, T, opts, comp, records, warnings, {
+            "backend": backend, "workers": args.workers,
+            "threads_per_worker": (args.threads or 1) if args.ray else threads,
+            "frames_resumed": len(done) - len(new), "frames_simulated": len(new),
+            "torn_record_redone": journal.dropped_torn,
+            "compile_s": round(compile_s, 3), "simulate_s": round(sim_s, 3),
+            "worker_startup": startup,
+            "frames_per_second": round(len(new) / sim_s, 4) if new and sim_s else None,
+            "total_s": round(time.perf_counter() - t_start, 3)})
+        # OUTDIR is resumable (the journal and outputs/ stay), so it is updated file by file,
+        # each file all or nothing
+        replace_file(outdir / "validation.json", json_text(doc))
+        replace_file(outdir / "validation.csv", _csv_text(records))
+        return doc
+    finally:
+        if journal is not None:
+            journal.close()
+        lock.release()
+        for d in reversed(made):
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+
+
+def _document(args, loaded, frames, T, opts, comp, records, warnings, run) -> dict:
     doc = {
         "tool": {"name": "nircompile", "version": __version__},
         "command": "validate",
@@ -468,26 +438,17 @@ def run_validate(args, console=None) -> dict:
             "keypoint_f1": "keypoint peak agreement F1 (models with a keypoint head)",
             "firing_rate": "spikes / neuron / step over all populations",
             "synaptic_events": "binary synaptic events of the frame",
-            "seconds": "wall time of the frame in its worker"},
+            "seconds": "wall time of the frame in its worker",
+            "frame_sha256": "SHA-256 of the frame as stored (dtype, shape, bytes)"},
         "aggregate": aggregate(records),
         "worst_frames": worst_frames(records),
         "frames": records,
-        "run": {"backend": backend, "workers": args.workers,
-                "threads_per_worker": (args.threads or 1) if args.ray else threads,
-                "frames_resumed": len(done) -
-                len(new), "frames_simulated": len(new), "compile_s": round(compile_s, 3),
-                "simulate_s": round(sim_s, 3),
-                "frames_per_second": round(len(new) / sim_s, 4) if new and sim_s else None,
-                "total_s": round(time.perf_counter() - t_start, 3)},
+        "run": run,
         "warnings": warnings,
     }
     if args.save_outputs:
         doc["outputs"] = {"files": f"{OUTPUTS}/NAME.npz",
                           "content": "output population -> uint8 spikes [T, 1, ...]"}
-    # OUTDIR is resumable (the journal and outputs/ stay), so it is updated file by file,
-    # each file all or nothing
-    replace_file(outdir / "validation.json", json_text(doc))
-    replace_file(outdir / "validation.csv", _csv_text(records))
     return doc
 
 

@@ -31,16 +31,30 @@ class FrameSimulator:
     flow = staticmethod(flow)
 
     def __init__(self, qgraph, graph, folded, timesteps: int, schedule: str = "aligned",
-                 device: str = "cpu"):
-        self.net = build_network(qgraph)
+                 device: str = "cpu", net=None, methods: dict | None = None):
+        """``net``/``methods``: the lowered network and the engine's method choice
+        (:meth:`methods`) of a simulator built before, to build this one without lowering or
+        timing again (``qgraph`` is then unused); the results are the same, every method is
+        exact."""
+        self.net = net if net is not None else build_network(qgraph)
         if schedule == "pipelined" and not any(p.start_offset for p in self.net.pops.values()):
             raise ValueError("the pipelined schedule needs a graph compiled with the "
                              "balance-delays pass (FrameSimulator.flow)")
-        self.sim = make_engine(self.net, device=device)
+        if methods is None:
+            self.sim = make_engine(self.net, device=device)
+        else:
+            self.sim = make_engine(self.net, device=device, measure=False)
+            _apply_methods(self.sim, methods)
         self.warnings = list(self.sim.warnings)
         self.graph, self.folded = graph, folded
         self.T, self.schedule, self.device = int(timesteps), schedule, device
         self.out_lifs = list(dict.fromkeys(self.net.outputs.values()))
+
+    def methods(self) -> dict:
+        """The engine's chosen synapse method per group and per merged concatenation."""
+        return {"groups": {n: k.method for n, k in self.sim.kernels.items()},
+                "concat": {p: [[names, k.method] for k, names in ks]
+                           for p, ks in getattr(self.sim, "concat", {}).items()}}
 
     def run(self, x: np.ndarray, keep_outputs: bool = False) -> dict:
         """Simulate frame ``x`` (``[C, H, W]`` or ``[1, C, H, W]`` float32) and compare with
@@ -76,3 +90,17 @@ class FrameSimulator:
             rec["outputs"] = {n: np.ascontiguousarray(window[n], np.uint8)
                               for n in self.out_lifs}
         return rec
+
+
+def _apply_methods(sim, methods: dict) -> None:
+    """Set the methods of :meth:`FrameSimulator.methods` where this engine verified them."""
+    for n, m in methods["groups"].items():
+        k = sim.kernels.get(n)
+        if k is not None and m in k.candidates:
+            k.method = m
+    for p, entries in methods["concat"].items():
+        chosen = {tuple(names): m for names, m in entries}
+        for k, names in getattr(sim, "concat", {}).get(p, []):
+            m = chosen.get(tuple(names))
+            if m is not None and m in k.candidates:
+                k.method = m
