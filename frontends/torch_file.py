@@ -26,6 +26,7 @@ import re
 import reprlib
 import sys
 import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -113,13 +114,32 @@ def import_arch(spec) -> type:
     return cls
 
 
-def _read(path: Path, trust_pickle: bool):
+def _declared_bytes(path: Path) -> int | None:
+    """The uncompressed size the members of a zip-format ``torch.save`` file declare (what
+    ``torch.load`` allocates for them), or None for another format."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return sum(max(0, i.file_size) for i in zf.infolist())
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError):
+        return None
+
+
+def _read(path: Path, trust_pickle: bool, limit: int | None = None):
     if not path.exists():
         raise UserError(f"model file {path} does not exist; check the path")
     if path.is_dir():
         raise UserError(f"model path {path} is a directory; pass a .pt or .nir file")
+    if not path.is_file():
+        raise UserError(f"model file {path} is not a regular file (a FIFO or device); pass a "
+                        ".pt or .nir file")
     if path.stat().st_size == 0:
         raise UserError(f"model file {path} is empty; re-save the checkpoint")
+    declared = _declared_bytes(path)
+    if limit is not None and declared is not None and declared > limit:
+        raise UserError(f"model file {path} declares {declared / 2**30:.2f} GiB of tensor "
+                        f"data once inflated, over the memory limit of {limit / 2**30:.2f} "
+                        "GiB; nothing was inflated. Pass a larger --max-memory if the model "
+                        "is that large")
     try:
         with warnings.catch_warnings():
             # torch's notes on pickle protocols are noise next to our own one-line verdict
@@ -341,7 +361,7 @@ def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | Non
     default: the memory available)."""
     path = Path(path)
     limit = memory_limit(max_memory)
-    obj = _read(path, trust_pickle)
+    obj = _read(path, trust_pickle, limit)
     shape, T, source = None, None, {"path": str(path)}
     shape_what = "the model's input_shape attribute"
     if isinstance(obj, nn.Module):
@@ -390,6 +410,7 @@ def _traced(model: nn.Module, what: str, shape, T, input_shape, timesteps, sourc
     overridden by ``input_shape``/``timesteps``, then taken from the model's attributes."""
     model = model.eval()
     _check_finite(model, what)
+    _refuse_hooks(model, what)
     if input_shape is not None:
         shape, shape_what = input_shape, "--input-shape"
     if shape is None:
@@ -418,6 +439,26 @@ def _traced(model: nn.Module, what: str, shape, T, input_shape, timesteps, sourc
     graph.meta["timesteps"] = int(T) if T is not None else None
     graph.meta["source"] = source
     return LoadedModel(graph=graph, module=model, input_shape=shape, timesteps=T, source=source)
+
+
+def _refuse_hooks(model: nn.Module, what: str) -> None:
+    """Forward (pre-)hooks change what a module computes, but the traced graph holds only
+    the modules' own operations: a model with any is refused, naming them."""
+    from torch.nn.modules import module as modmod
+    found = []
+    for name, m in model.named_modules():
+        for attr in ("_forward_pre_hooks", "_forward_hooks"):
+            for h in getattr(m, attr, {}).values():
+                found.append(f"{name or '(model)'}:{getattr(h, '__qualname__', type(h).__name__)}")
+    for attr in ("_global_forward_pre_hooks", "_global_forward_hooks"):
+        for h in getattr(modmod, attr, {}).values():
+            found.append(f"(global):{getattr(h, '__qualname__', type(h).__name__)}")
+    if found:
+        listed = ", ".join(bounded_text(f, 60) for f in found[:4])
+        more = f" and {len(found) - 4} more" if len(found) > 4 else ""
+        raise UserError(f"{what} has forward hooks the compiler cannot see ({listed}{more}): "
+                        "the compiled network would not be the model you run; remove them "
+                        "(handle.remove()) or build their effect into the module")
 
 
 def load_module(model: nn.Module, input_shape=None, timesteps: int | None = None) -> LoadedModel:

@@ -38,6 +38,7 @@ from . import __version__
 from .context import RunContext
 from .data import as_float_frames, batch_of, default_input, load_npy
 from .errors import OptionError, ParityError, UserError
+from .inputs import checked_report_rates, rates_file
 from .options import MAX_TIMESTEPS, SIMULATE, CompileOptions
 from .outputs import OutputDir
 from .preflight import check_run_memory, preflight
@@ -230,7 +231,7 @@ def _measure_rates(ctx: RunContext) -> None:
             "parity_agreement": sub.report["parity"]["agreement"]}
         ctx.rates_source = "simulated (loihi2-sim, this input)"
     else:
-        p = Path(src)
+        p = rates_file(src, ctx.options.outdir)
         try:
             rep = json.loads(p.read_text())
         except (OSError, ValueError) as exc:
@@ -250,11 +251,9 @@ def _measure_rates(ctx: RunContext) -> None:
         ctx.report["rates_measurement"] = {"source": str(src),
                                            "input": (rep.get("input") or {}).get("source")}
         ctx.rates_source = f"measured (loihi2-sim report {p.name})"
-    rates = {}
-    for r in layers:
-        if isinstance(r, dict) and isinstance(r.get("name"), str) and isinstance(
-                r.get("firing_rate"), (int, float)):
-            rates[r["name"]] = float(r["firing_rate"])
+    rates = checked_report_rates(ctx, src, layers) if str(src) != SIMULATE else {
+        r["name"]: float(r["firing_rate"]) for r in layers if isinstance(r, dict)
+        and isinstance(r.get("name"), str) and isinstance(r.get("firing_rate"), (int, float))}
     if not rates:
         raise OptionError("rates_from", str(src), "holds no per-population firing rates")
     ctx.measured_rates = rates

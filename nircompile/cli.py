@@ -18,7 +18,7 @@ import threading
 from .api import TARGETS, load_model, run_options
 from .api import resolve as _resolve  # noqa: F401  (re-exported for tests and plugins)
 from .data import load_npy  # noqa: F401  (re-exported: older imports of cli.load_npy)
-from .errors import OptionError, ParityError, UserError
+from .errors import OptionError, ParityError, UserError, storage_errors_as_user_errors
 from .options import MAX_TIMESTEPS, CompileOptions, parse_shape  # noqa: F401
 
 _PICKLE_HELP = ("load a fully pickled nn.Module. UNSAFE: unpickling runs arbitrary code "
@@ -165,7 +165,7 @@ def _run_compile(args) -> int:
 def _guard(args, fn) -> int:
     debug = getattr(args, "debug", False)
     try:
-        return fn()
+        return storage_errors_as_user_errors(fn)
     except UserError as exc:
         if debug:
             raise

@@ -33,3 +33,24 @@ class OptionError(UserError):
 
     def cli_message(self) -> str:
         return f"{self.flag} {self.value} {self.problem}"
+
+
+#: ``errno`` values of a write that ran out of room: file-size limit, disk full, quota
+STORAGE_ERRNOS = frozenset({27, 28, 122})    # EFBIG, ENOSPC, EDQUOT (Linux numbers)
+
+
+def storage_errors_as_user_errors(fn):
+    """``fn()``, with a write past a file-size limit, onto a full disk or past a quota turned
+    into a :class:`UserError` naming the file (bad circumstances, not a program error)."""
+    import errno
+    codes = STORAGE_ERRNOS | {getattr(errno, n) for n in ("EFBIG", "ENOSPC", "EDQUOT")
+                              if hasattr(errno, n)}
+    try:
+        return fn()
+    except OSError as exc:
+        if exc.errno not in codes:
+            raise
+        where = f" writing {exc.filename}" if exc.filename else ""
+        raise UserError(f"no room{where}: {exc.strerror or exc} (file-size limit, full disk "
+                        "or quota); free space, raise the limit or choose another "
+                        "-o/--outdir") from exc

@@ -14,6 +14,9 @@ from pathlib import Path
 
 from .errors import UserError
 
+#: a ``--rates-from`` report larger than this is refused unread
+MAX_REPORT_BYTES = 256 << 20
+
 
 def _kind(mode: int) -> str:
     if stat.S_ISDIR(mode):
@@ -68,3 +71,36 @@ def check_rates(rates: dict, populations: dict, sizes: dict, src) -> None:
             raise OptionError("rates_from", str(src), f"gives population {escaped(name)} "
                               f"{escaped(got)} neurons, this model has {n:,}; pass the report "
                               "of a loihi2-sim run of this model")
+
+
+def checked_report_rates(ctx, src, layers) -> dict:
+    """The per-population firing rates of a loihi2-sim report's ``layers`` for the run of
+    ``ctx`` (``rates_from``), checked with :func:`check_rates` against the traced graph's
+    LIF populations and their neuron counts."""
+    import numpy as np
+    rates, sizes = {}, {}
+    for r in layers:
+        if isinstance(r, dict) and isinstance(r.get("name"), str) and "firing_rate" in r:
+            rates[r["name"]] = r["firing_rate"]
+            n = r.get("neurons")
+            sizes[r["name"]] = n if isinstance(n, int) and not isinstance(n, bool) else None
+    shapes = ctx.graph.infer_shapes()
+    pops = {n: int(np.prod(shapes[n])) for n in ctx.graph.lif_names()}
+    check_rates(rates, pops, sizes, src)
+    return {k: float(v) for k, v in rates.items()}
+
+
+def rates_file(src, outdir) -> Path:
+    """``rates_from`` as a file: a regular file, outside OUTDIR (the run replaces OUTDIR, so
+    a report inside it is about to be overwritten)."""
+    from .errors import OptionError
+    p = regular_file(src, "--rates-from file")
+    if p.stat().st_size > MAX_REPORT_BYTES:
+        raise OptionError("rates_from", str(src), f"is over {MAX_REPORT_BYTES >> 20} MiB, "
+                          "larger than any report.json; pass the report of a loihi2-sim run")
+    if outdir is not None:
+        real, out = Path(os.path.realpath(p)), Path(os.path.realpath(outdir))
+        if out == real or out in real.parents:
+            raise OptionError("rates_from", str(src), "is inside the output directory this "
+                              "run replaces; copy the report elsewhere first")
+    return p

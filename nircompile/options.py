@@ -89,10 +89,12 @@ class CompileOptions:
                               f"{', '.join(TARGETS)}")
         self.input_shape = parse_shape(self.input_shape)
         if self.timesteps is not None:
+            self.timesteps = _integer(self.timesteps)
             if isinstance(self.timesteps, bool) or not isinstance(self.timesteps, int) or \
                     not 1 <= self.timesteps <= MAX_TIMESTEPS:
                 raise OptionError("timesteps", self.timesteps,
                                   f"is out of range; use 1..{MAX_TIMESTEPS}")
+        self.input_bits = _integer(self.input_bits)
         if not isinstance(self.input_bits, int) or not 1 <= self.input_bits <= 24:
             raise OptionError("input_bits", self.input_bits, "is out of range; use 1..24")
         if self.parity_threshold is not None and not 0.0 <= float(self.parity_threshold) <= 1.0:
@@ -154,3 +156,12 @@ def check_device(name: str) -> None:
                           "with a GPU")
     if dev.type not in ("cpu", "cuda"):
         raise OptionError("device", name, "is not supported; use cpu or cuda")
+
+
+def _integer(v):
+    """A numpy integer (``np.int64(4)``) as a Python int; anything else unchanged."""
+    import numbers
+    if isinstance(v, numbers.Integral) and not isinstance(v, (bool, int)) and \
+            type(v).__module__ == "numpy":
+        return int(v)
+    return v

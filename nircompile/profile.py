@@ -103,8 +103,33 @@ def _short(v) -> str:
 
 
 def _key(k) -> str:
+    """A key for a message: control characters (newlines, ANSI escapes) escaped, at most 40
+    characters."""
     k = str(k)
+    if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in k):
+        k = repr(k)[1:-1]
     return k if len(k) <= 40 else k[:37] + "..."
+
+
+def _printable(text: str) -> str:
+    """``text`` with control characters (newlines, ANSI escapes) shown as Python escapes."""
+    text = str(text)
+    return repr(text)[1:-1] if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in text) else text
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicates(pairs):
+    """``object_pairs_hook``: a JSON object naming a key twice is refused (json keeps the
+    last silently, so ``neurons_per_core`` 0 then 8192 would read as 8192)."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
 
 
 def _as_int(v):
@@ -190,7 +215,7 @@ def _read(name: str) -> tuple[str, str]:
         if size > MAX_BYTES:
             raise UserError(f"profile {p}: file is {size:,} bytes (over {MAX_BYTES:,}); a "
                             "chip profile is a small JSON object")
-        return p.read_text(encoding="utf-8"), str(p)
+        return p.read_text(encoding="utf-8"), _printable(str(p))
     except UnicodeDecodeError as exc:
         raise UserError(f"profile {p} is not UTF-8 text ({exc.reason}); fix the file") from exc
     except OSError as exc:
@@ -202,7 +227,10 @@ def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
     name = str(name_or_path)
     text, where = _read(name)
     try:
-        raw = json.loads(text)
+        raw = json.loads(text, object_pairs_hook=_no_duplicates)
+    except _DuplicateKey as exc:
+        raise UserError(f"profile {where} names the key {_key(exc.args[0])} twice; keep one "
+                        "entry per key") from None
     except json.JSONDecodeError as exc:
         raise UserError(f"profile {where} is not valid JSON ({exc}); fix the file") from exc
     except RecursionError:
@@ -256,7 +284,7 @@ def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
             if section == "constants":
                 values[key] = e_val
     _cross_checks(where, values)
-    return Profile(raw.get("name", Path(name).stem), values, raw, where)
+    return Profile(_printable(raw.get("name", Path(name).stem)), values, raw, where)
 
 
 def _cross_checks(where: str, c: dict) -> None:
