@@ -47,8 +47,8 @@ from .errors import OptionError, UserError
 from .inputs import regular_file
 from .options import CompileOptions
 from .outputs import current_umask, json_text, replace_file
-from .validate_journal import (JOURNAL, OUTPUTS, Journal, Lock, check_outdir, escaped,
-                               sha256_file)
+from .validate_journal import (JOURNAL, OUTPUTS, Journal, Lock, check_outdir, check_resume,
+                               escaped, sha256_file)
 
 SIMULATOR = "nircompile.backends.loihi2_sim.frames:FrameSimulator"
 METRICS = ("agreement", "min_layer_agreement", "agreement_groupnorm", "output_rate_mae",
@@ -338,6 +338,7 @@ def run_validate(args, console=None) -> dict:
     calib = frames_from(opts.calib, frames.shape, "calibration")[0] if opts.calib else None
     header = _header(args, opts, frames, T)
     outdir = Path(args.outdir)
+    check_resume(outdir / JOURNAL, header, args.restart)     # before anything is written
     lock, made = _open_outdir(outdir)
     journal = None
     try:

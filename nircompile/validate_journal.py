@@ -244,6 +244,53 @@ def difference(old: dict, new: dict) -> str | None:
     return None
 
 
+def _parse(path: Path, header: dict) -> tuple[dict[int, dict], int, bool, int]:
+    """``(records by index, byte length to keep, a torn last line was dropped, size)`` of
+    the journal at ``path`` written for ``header`` (read only; exit 2 on other input, a
+    damaged line before the last, or a record that is not this run's)."""
+    old = read_header(path)
+    diff = difference(old, header)
+    if diff is not None:
+        raise UserError(f"{escaped(path)} records a run on other input: {diff}; pass "
+                        "--restart to discard its frames, or choose another -o/--outdir")
+    fd = _open_nofollow(path, os.O_RDONLY)
+    with os.fdopen(fd, "rb") as fh:
+        data = fh.read()
+    lines = data.split(b"\n")
+    tail = lines.pop()          # b"" when the file ends with a newline
+    end, torn, done = len(data) - len(tail), bool(tail), {}
+    names, hashes = header["data"]["names"], header["data"]["sha256"]
+    digest = header_digest(header)
+    for k, raw in enumerate(lines[1:], start=2):
+        try:
+            rec = json.loads(raw)
+        except (ValueError, RecursionError):
+            rec = None
+        if rec is None and k == len(lines) and not tail:
+            end -= len(raw) + 1     # the last line does not parse: cut by a crash, dropped
+            torn = True
+            break
+        where = f"{escaped(path)} line {k}"
+        if not isinstance(rec, dict):
+            raise UserError(f"{where} is damaged; pass --restart to start over (its frames "
+                            "are simulated again)")
+        i = rec.get("index")
+        if not (isinstance(i, int) and not isinstance(i, bool) and 0 <= i < len(names)
+                and rec.get("name") == names[i] and rec.get("frame_sha256") == hashes[i]
+                and rec.get("journal") == digest) or i in done:
+            raise UserError(f"{where} is a record that does not belong to this data set and "
+                            "run (index, name, frame hash or journal digest differs, or a "
+                            "frame recorded twice); pass --restart to start over")
+        done[i] = rec
+    return done, end, torn, len(data)
+
+
+def check_resume(path: Path, header: dict, restart: bool) -> None:
+    """Refuse a resume on other input before anything is written (see :func:`_parse`)."""
+    if not restart and os.path.lexists(path):
+        _parse(path, header)
+
+
 class Journal:
     """Open journal of a run: :attr:`done` (records by frame index) from an earlier run of
     the same header, then :meth:`append` per finished frame."""
@@ -253,65 +300,19 @@ class Journal:
         self.digest = header_digest(header)
         self.done: dict[int, dict] = {}
         self.dropped_torn = False
-        exists = os.path.lexists(path)
-        if exists and not restart:
-            old = read_header(path)
-            diff = difference(old, header)
-            if diff is not None:
-                raise UserError(f"{escaped(path)} records a run on other input: {diff}; pass "
-                                "--restart to discard its frames, or choose another "
-                                "-o/--outdir")
-            self._load()
-        else:
-            self._create()
-        self.fd = _open_nofollow(path, os.O_WRONLY | os.O_APPEND)
-
-    def _create(self) -> None:
-        from .outputs import replace_file
-        replace_file(self.path, json.dumps(self.header, sort_keys=True) + "\n")
-
-    def _load(self) -> None:
-        fd = _open_nofollow(self.path, os.O_RDWR)
-        try:
-            with os.fdopen(os.dup(fd), "rb") as fh:
-                data = fh.read()
-            lines = data.split(b"\n")
-            tail = lines.pop()          # b"" when the file ends with a newline
-            end = len(data) - len(tail)
-            names, hashes = self.header["data"]["names"], self.header["data"]["sha256"]
-            for k, raw in enumerate(lines[1:], start=2):
+        if os.path.lexists(path) and not restart:
+            self.done, end, self.dropped_torn, size = _parse(path, header)
+            if end != size:
+                fd = _open_nofollow(path, os.O_RDWR)
                 try:
-                    rec = json.loads(raw)
-                except (ValueError, RecursionError):
-                    rec = None
-                if rec is None and k == len(lines) and not tail:
-                    # the last complete line does not parse: cut by a crash, dropped
-                    end -= len(raw) + 1
-                    self.dropped_torn = True
-                    break
-                where = f"{escaped(self.path)} line {k}"
-                if not isinstance(rec, dict):
-                    raise UserError(f"{where} is damaged; pass --restart to start over (its "
-                                    "frames are simulated again)")
-                i = rec.get("index")
-                if not (isinstance(i, int) and not isinstance(i, bool)
-                        and 0 <= i < len(names) and rec.get("name") == names[i]
-                        and rec.get("frame_sha256") == hashes[i]
-                        and rec.get("journal") == self.digest):
-                    raise UserError(f"{where} is a record that does not belong to this data "
-                                    "set and run (index, name, frame hash or journal digest "
-                                    "differs); pass --restart to start over")
-                if i in self.done:
-                    raise UserError(f"{where} records frame {i} ({escaped(names[i])}) a "
-                                    "second time; pass --restart to start over")
-                self.done[i] = rec
-            if tail:
-                self.dropped_torn = True
-            if end != len(data):
-                os.ftruncate(fd, end)
-                os.fsync(fd)
-        finally:
-            os.close(fd)
+                    os.ftruncate(fd, end)
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+        else:
+            from .outputs import replace_file
+            replace_file(self.path, json.dumps(self.header, sort_keys=True) + "\n")
+        self.fd = _open_nofollow(path, os.O_WRONLY | os.O_APPEND)
 
     def append(self, rec: dict) -> dict:
         """Write ``rec`` (a finished frame) as one line; returns the record as written."""

@@ -207,11 +207,11 @@ def test_resume_on_other_input_is_refused_naming_it(tiny, tmp_path, reference):
     _refused(base, "the content of frame 0 (frame-00000) differs", w)
     np.save(data, frames)
     # the profile edited, same file name
+    _refused(base[:-1] + ["--quant-mode", "per-population", "--json"],
+             "option --quant-mode differs", w)
     prof["constants"]["neurons_per_core"]["value"] = 4096
     (w / "p.json").write_text(json.dumps(prof))
     _refused(base, "the profile's content differs", w)
-    _refused(base[:-1] + ["--quant-mode", "per-population", "--json"],
-             "option --quant-mode differs", w)
     # --restart starts over: the same numbers as a plain run on this profile
     r = _cli(base + ["--restart"])
     assert r.returncode == 0, r.stderr
