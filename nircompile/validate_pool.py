@@ -186,13 +186,13 @@ class Ray:
         @ray.remote(num_cpus=1)
         class FrameActor:
             def __init__(self, ref):
-                self.info = _build(ref, threads)
+                self.info, self.sim, self.keep = _build(ref, threads)
 
             def ready(self):
                 return self.info
 
             def run(self, x):
-                return _STATE["sim"].run(x, keep_outputs=_STATE["keep"])
+                return self.sim.run(x, keep_outputs=self.keep)
 
         try:
             ref = ray.put(blob)
@@ -240,16 +240,15 @@ class Ray:
 
 
 # ------------------------------------------------------------------------------ worker side
-_STATE: dict = {}
-
-
-def _build(blob: bytes, threads: int) -> dict:
+def _build(blob: bytes, threads: int):
+    """``(timings, simulator, keep_outputs)`` of a worker."""
     t0 = time.perf_counter()
     import torch
     torch.set_num_threads(max(1, threads))
     t1 = time.perf_counter()
-    _STATE["sim"], _STATE["keep"] = simulator_from(blob)
-    return {"import_s": round(t1 - t0, 3), "build_s": round(time.perf_counter() - t1, 3)}
+    sim, keep = simulator_from(blob)
+    return ({"import_s": round(t1 - t0, 3), "build_s": round(time.perf_counter() - t1, 3)},
+            sim, keep)
 
 
 def _die_with_parent(parent: int) -> None:
@@ -284,12 +283,12 @@ def worker_main(argv) -> None:
 
     threading.Thread(target=reader, daemon=True).start()
     try:
-        info = _build(inbox.get(), threads)
+        info, sim, keep = _build(inbox.get(), threads)
         info["process_s"] = round(time.perf_counter() - t_start, 3)
         send.send_bytes(pickle.dumps(("ready", info)))
         while True:
             kind, key, x = pickle.loads(inbox.get())
-            rec = _STATE["sim"].run(x, keep_outputs=_STATE["keep"])
+            rec = sim.run(x, keep_outputs=keep)
             send.send_bytes(pickle.dumps(("done", key, rec), protocol=pickle.HIGHEST_PROTOCOL))
     except (EOFError, OSError, BrokenPipeError):
         os._exit(0)
