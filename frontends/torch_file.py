@@ -449,10 +449,10 @@ def _refuse_hooks(model: nn.Module, what: str) -> None:
     for name, m in model.named_modules():
         for attr in ("_forward_pre_hooks", "_forward_hooks"):
             for h in getattr(m, attr, {}).values():
-                found.append(f"{name or '(model)'}:{getattr(h, '__qualname__', type(h).__name__)}")
+                found.append(f"{name or '(model)'}:{getattr(h, '__name__', type(h).__name__)}")
     for attr in ("_global_forward_pre_hooks", "_global_forward_hooks"):
         for h in getattr(modmod, attr, {}).values():
-            found.append(f"(global):{getattr(h, '__qualname__', type(h).__name__)}")
+            found.append(f"(global):{getattr(h, '__name__', type(h).__name__)}")
     if found:
         listed = ", ".join(bounded_text(f, 60) for f in found[:4])
         more = f" and {len(found) - 4} more" if len(found) > 4 else ""

@@ -402,7 +402,7 @@ def test_rates_from_is_checked(tiny, tmp_path, sim_report):
     _refused(base + [out / "report.json"], "inside the output directory", w)
     # the plain case still works and uses the measured rates
     (w / "good.json").write_text(json.dumps(sim_report))
-    r = _cli(base[:3] + [w / "out2", "--rates-from", w / "good.json", "--json"])
+    r = _cli(base[:3] + ["-o", w / "out2", "--rates-from", w / "good.json", "--json"])
     assert r.returncode == 0, r.stderr
 
 
