@@ -38,7 +38,8 @@ from torch.utils._device import _device_constructors
 
 from nircompile.errors import UserError
 from nircompile.ir import Graph, GraphError
-from nircompile.resources import PARAM_COPIES, ResourceError, check_bytes, memory_limit
+from nircompile.resources import (PARAM_COPIES, ResourceError, check_bytes, fmt_bytes,
+                                  memory_limit)
 
 from .snntorch_fx import trace
 
@@ -136,10 +137,9 @@ def _read(path: Path, trust_pickle: bool, limit: int | None = None):
         raise UserError(f"model file {path} is empty; re-save the checkpoint")
     declared = _declared_bytes(path)
     if limit is not None and declared is not None and declared > limit:
-        raise UserError(f"model file {path} declares {declared / 2**30:.2f} GiB of tensor "
-                        f"data once inflated, over the memory limit of {limit / 2**30:.2f} "
-                        "GiB; nothing was inflated. Pass a larger --max-memory if the model "
-                        "is that large")
+        raise UserError(f"model file {path} declares {fmt_bytes(declared)} of tensor data "
+                        f"once inflated, over the memory limit of {fmt_bytes(limit)}; nothing "
+                        "was inflated. Pass a larger --max-memory if the model is that large")
     try:
         with warnings.catch_warnings():
             # torch's notes on pickle protocols are noise next to our own one-line verdict

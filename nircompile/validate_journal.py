@@ -104,9 +104,10 @@ def check_outdir(path: str | Path) -> Path:
         mode = os.lstat(p / n).st_mode
         want = stat.S_ISDIR if n == OUTPUTS else stat.S_ISREG
         if stat.S_ISLNK(mode) or not want(mode):
-            raise UserError(f"{escaped(p / n)} is {'a symbolic link' if stat.S_ISLNK(mode) else 'not a ' + ('directory' if n == OUTPUTS else 'regular file')}; "
-                            "validate writes only its own files in OUTDIR. Remove it or "
-                            "choose another -o/--outdir")
+            what = ("a symbolic link" if stat.S_ISLNK(mode) else
+                    "not a directory" if n == OUTPUTS else "not a regular file")
+            raise UserError(f"{escaped(p / n)} is {what}; validate writes only its own files "
+                            "in OUTDIR. Remove it or choose another -o/--outdir")
     if OUTPUTS in entries:
         for n in os.listdir(p / OUTPUTS):
             if not stat.S_ISREG(os.lstat(p / OUTPUTS / n).st_mode):

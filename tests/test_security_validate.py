@@ -437,7 +437,7 @@ def test_inflating_model_file_is_refused_before_inflating(tiny, tmp_path):
     assert bomb.stat().st_size < 2 << 20
     t0 = time.perf_counter()
     _refused([bomb, "--target", "float", "--max-memory", "64M", "-o", w / "out"],
-             "declares 0.25 GiB of tensor data once inflated", w)
+             "declares 256.0 MiB of tensor data once inflated", w)
     assert time.perf_counter() - t0 < 60
 
 
@@ -476,3 +476,20 @@ def test_api_hooks_refused_and_numpy_integers_accepted(tmp_path):
     with pytest.raises(UserError, match="lif1"):
         nircompile.compile(m, target="float", x=x, timesteps=4)
     h.remove()
+
+
+def test_profile_budget_below_one_neurons_fan_in(tiny, tmp_path):
+    """``input_axons_per_core`` below one neuron's fan-in: a named chip-limit violation
+    (exit 2 with ``--strict``), in validate as in the compile command; never an internal
+    error."""
+    w = _work(tmp_path, tiny)
+    prof = json.loads((ROOT / "nircompile" / "profiles" / "loihi2.json").read_text())
+    prof["constants"]["input_axons_per_core"]["value"] = 4
+    (w / "p.json").write_text(json.dumps(prof))
+    _refused([tiny / "m.pt", "--target", "loihi2", "--profile", w / "p.json", "--strict",
+              "-o", w / "out"], "input_axons_per_core 4", w)
+    for args in ([tiny / "m.pt", "--target", "loihi2", "--profile", w / "p.json", "-o",
+                  w / "o1", "--json"], _val(tiny, w / "o2", "--profile", w / "p.json")):
+        r = _cli(args)
+        assert r.returncode == 0, r.stderr
+        assert "input_axons_per_core 4" in json.dumps(json.loads(r.stdout)["warnings"])
