@@ -262,7 +262,7 @@ def _check_inputs(args) -> None:
         raise OptionError("workers", args.workers, "is out of range; use 1..256")
     if args.threads is not None and not 1 <= args.threads <= 256:
         raise OptionError("threads", args.threads, "is out of range; use 1..256")
-    check_outdir(args.outdir)
+    check_outdir(args.outdir, args.restart)
     regular_file(args.model, "model file")
     if not Path(args.data).is_dir():
         regular_file(args.data, "frames file")
@@ -273,7 +273,7 @@ def _check_inputs(args) -> None:
         regular_file(args.profile, "--profile file")
 
 
-def _open_outdir(outdir: Path) -> tuple[Lock, list[Path]]:
+def _open_outdir(outdir: Path, restart: bool) -> tuple[Lock, list[Path]]:
     """Create OUTDIR (and missing parents) and lock it; the directories made are returned
     so that a run refused before its first record leaves nothing behind."""
     made = []
@@ -287,11 +287,22 @@ def _open_outdir(outdir: Path) -> tuple[Lock, list[Path]]:
             made.append(d)
     lock = Lock(outdir)
     try:
-        check_outdir(outdir)        # again, under the lock
+        check_outdir(outdir, restart)        # again, under the lock
     except BaseException:
         lock.release()
         raise
     return lock, made
+
+
+def _discard_results(outdir: Path) -> None:
+    """Remove validation.json/.csv and outputs/ files of an earlier run (regular files, as
+    :func:`check_outdir` checked)."""
+    for name in ("validation.json", "validation.csv"):
+        (outdir / name).unlink(missing_ok=True)
+    if (outdir / OUTPUTS).is_dir() and not (outdir / OUTPUTS).is_symlink():
+        for f in (outdir / OUTPUTS).iterdir():
+            if f.is_file() and not f.is_symlink():
+                f.unlink()
 
 
 def _eta(new: int, remaining: int, elapsed: float) -> str:
@@ -339,10 +350,12 @@ def run_validate(args, console=None) -> dict:
     header = _header(args, opts, frames, T)
     outdir = Path(args.outdir)
     check_resume(outdir / JOURNAL, header, args.restart)     # before anything is written
-    lock, made = _open_outdir(outdir)
+    lock, made = _open_outdir(outdir, args.restart)
     journal = None
     try:
         journal = Journal(outdir / JOURNAL, header, args.restart)
+        if args.restart:        # nothing of the discarded run stays beside the new journal
+            _discard_results(outdir)
         made = []       # OUTDIR now holds a journal: it stays
         done = journal.done
         todo = [i for i in range(len(frames)) if i not in done]

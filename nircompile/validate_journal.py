@@ -66,9 +66,10 @@ def escaped(text) -> str:
 
 
 # ------------------------------------------------------------------------------ OUTDIR
-def check_outdir(path: str | Path) -> Path:
+def check_outdir(path: str | Path, restart: bool = False) -> Path:
     """OUTDIR as given, after checking (before any work) that it is new, empty or an earlier
-    validate output whose entries are ours and none a symbolic link."""
+    validate output whose entries are ours and none a symbolic link (with ``restart`` its
+    journal header is not read: it is replaced)."""
     p = Path(path)
     try:
         st = os.stat(p)
@@ -117,7 +118,7 @@ def check_outdir(path: str | Path) -> Path:
     if results and JOURNAL not in entries:
         raise UserError(f"output directory {escaped(p)} holds {results[0]} but no {JOURNAL}; "
                         "it is not a validate output, choose a new or empty directory")
-    if JOURNAL in entries:
+    if JOURNAL in entries and not restart:
         read_header(p / JOURNAL)
     return p
 
