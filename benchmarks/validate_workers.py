@@ -8,11 +8,13 @@ Runs the shipped detector checkpoint over its calibration frames (the first ``--
 repeated when more are asked for than the file holds), once per configuration in a fresh
 output directory, the configurations alternating ``--repeats`` times (1 worker, N workers,
 Ray, 1 worker, ...) so that a loaded machine's drift hits each alike. Prints each run's
-simulation rate (frames simulated / wall time of the simulation phase: worker start-up
-included, the one compile excluded), its ratio to the 1-worker run of the same repeat, the
-spread over repeats, and per worker the start-up wall time (process start, imports and the
-simulator built from the shipped compiled network; for Ray also ``ray.init``) and the part
-of it spent building the simulator. The CPU model is printed first.
+simulation rate (frames simulated / wall time of the simulation phase: from the end of the
+compile, so what worker start-up the compile did not hide is included), its ratio to the
+1-worker run of the same repeat, the whole command's wall time, the spread over repeats, and
+per worker the start-up (process start to ready: imports, overlapped with the parent's
+compile, and the simulator built from the shipped compiled network; for Ray also
+``ray.init``) and how long the run waited for it after compiling. The CPU model is printed
+first.
 """
 
 from __future__ import annotations
@@ -92,11 +94,14 @@ def main() -> None:
                 ratios[label].append(fps / base)
                 print(f"[{rep + 1}] {label:>22}: {r['frames_simulated']} frames in "
                       f"{r['simulate_s']:.1f} s = {fps:.4f} frames/s "
-                      f"({fps / base:.2f}x one worker; results {same})")
+                      f"({fps / base:.2f}x one worker; whole command {r['total_s']:.1f} s; "
+                      f"results {same})")
                 for k, s in enumerate(r["worker_startup"]):
                     extra = f", ray.init {s['ray_init_s']:.1f} s" if "ray_init_s" in s else ""
-                    print(f"      worker {k}: start-up {s['wall_s']:.1f} s (simulator "
-                          f"build {s['build_s']:.2f} s{extra})")
+                    print(f"      worker {k}: started to ready {s['started_s']:.1f} s "
+                          f"(imports {s['import_s']:.1f} s, simulator build "
+                          f"{s['build_s']:.2f} s{extra}; overlapped with the compile, the "
+                          f"run waited {s['waited_s']:.1f} s for it after compiling)")
             print(json.dumps({label: r for label, r, _ in rows}, indent=1))
         for label, vals in ratios.items():
             spread = (f"min {min(vals):.2f}, max {max(vals):.2f}, stdev "

@@ -325,24 +325,35 @@ def _progress(console):
                     console=console, transient=True, disable=not enabled(console))
 
 
-def _pool(args, sim, blob_of, threads: int, keep: bool):
+def _start_pool(args, threads: int):
+    """Local workers or Ray actors, started before the model is loaded so that their start-up
+    overlaps the compile (None for ``--workers 1``: frames run in this process)."""
     from . import validate_pool as vp
     if args.ray:
-        return vp.Ray(blob_of(), args.ray, args.workers, args.threads or 1)
+        return vp.Ray(args.ray, args.workers, args.threads or 1)
     if args.workers > 1:
-        return vp.Processes(blob_of(), args.workers, threads)
-    return vp.Serial(sim, keep, threads)
+        return vp.Processes(args.workers, threads)
+    return None
 
 
 def run_validate(args, console=None) -> dict:
     """The validation run of parsed ``args``; returns the validation.json dict."""
-    from .api import _timesteps, frames_from
-    from .passes.pipelines import compile_graph
-    from .validate_pool import payload
     t_start = time.perf_counter()
     _check_inputs(args)
     threads = args.threads or max(1, (os.cpu_count() or 1) // args.workers)
     opts = _options(args).check()
+    pool = _start_pool(args, threads)
+    try:
+        return _validate(args, opts, threads, pool, t_start, console)
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _validate(args, opts, threads, pool, t_start, console) -> dict:
+    from .api import _timesteps, frames_from
+    from .passes.pipelines import compile_graph
+    from .validate_pool import Serial, payload
     loaded = load_model(args.model, opts)
     T = _timesteps(opts, loaded)
     frames = FrameSet(args.data, tuple(loaded.input_shape))
@@ -376,15 +387,16 @@ def run_validate(args, console=None) -> dict:
                    f"{args.workers} local process(es)" if args.workers > 1 else "in-process")
         t_sim, new, startup = time.perf_counter(), [], []
         if todo:
-            pool = None
             bar = _progress(console)
             try:
                 with bar:
                     task = bar.add_task(f"validate ({backend})", total=len(frames),
                                         completed=len(done), rate="-", eta="-")
-                    pool = _pool(args, sim, lambda: payload(
-                        sim, loaded.graph, comp.folded_graph, T, opts.schedule, opts.device,
-                        keep), threads, keep)
+                    if pool is None:
+                        pool = Serial(sim, keep, threads)
+                    else:
+                        pool.load(payload(sim, loaded.graph, comp.folded_graph, T,
+                                          opts.schedule, opts.device, keep))
                     startup = pool.startup
                     t_first = time.perf_counter()
 
@@ -399,8 +411,7 @@ def run_validate(args, console=None) -> dict:
 
                     pool.map(((i, frames.frame(i)) for i in todo), on_done)
             finally:
-                if pool is not None:
-                    pool.close()
+                pool.close()
         sim_s = time.perf_counter() - t_sim
         records = sorted(done.values(), key=lambda r: r["index"])
         records = [{k: v for k, v in r.items() if k != "journal"} for r in records]

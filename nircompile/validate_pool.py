@@ -8,7 +8,7 @@ schedule (:func:`payload`), never the model file. Workers start once per run, bu
 simulator from that payload without timing anything, and then take a stream of frames:
 each worker holds up to :data:`IN_FLIGHT` frames, so it never waits for the parent.
 
-Local workers (``python -m nircompile.validate_pool``) die with their parent whatever kills
+Local workers (:func:`worker_main`, a fresh interpreter each) die with their parent whatever kills
 it: ``PR_SET_PDEATHSIG`` (SIGKILL, Linux, via ``prctl``), a watchdog thread that exits when
 the parent's end of the frame pipe closes (every platform) and a check of the parent pid
 right after start. They ignore SIGINT: a Ctrl-C in the terminal reaches the whole process
@@ -32,6 +32,10 @@ from .errors import MissingDependency, OptionError
 SIMULATOR = "nircompile.backends.loihi2_sim.frames:FrameSimulator"
 #: frames sent ahead to each worker (one simulated, the next waiting)
 IN_FLIGHT = 2
+#: a local worker's command: SIGINT ignored before anything is imported (a Ctrl-C during
+#: the imports prints nothing), then :func:`worker_main`
+_WORKER_BOOT = ("import signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                "from nircompile.validate_pool import worker_main; worker_main(sys.argv[1:])")
 
 
 def payload(sim, graph, folded, T: int, schedule: str, device: str, keep: bool) -> bytes:
@@ -78,7 +82,9 @@ class WorkerError(RuntimeError):
 class Processes:
     """``--workers N`` local processes, started once, fed frames over pipes."""
 
-    def __init__(self, blob: bytes, workers: int, threads: int):
+    def __init__(self, workers: int, threads: int):
+        """Start the processes (they import while the parent compiles); :meth:`load` then
+        hands them the compiled network."""
         from multiprocessing.connection import Connection
         self.procs, self.conns, self.startup = [], [], []
         self._t0 = time.perf_counter()
@@ -87,7 +93,7 @@ class Processes:
                 to_r, to_w = os.pipe()          # parent -> worker: payload, frames
                 from_r, from_w = os.pipe()      # worker -> parent: results
                 proc = subprocess.Popen(
-                    [sys.executable, "-m", "nircompile.validate_pool", str(to_r), str(from_w),
+                    [sys.executable, "-c", _WORKER_BOOT, str(to_r), str(from_w),
                      str(os.getpid()), str(threads)],
                     pass_fds=(to_r, from_w), stdin=subprocess.DEVNULL)
                 os.close(to_r)
@@ -95,14 +101,26 @@ class Processes:
                 self.procs.append(proc)
                 self.conns.append((Connection(to_w, readable=False),
                                    Connection(from_r, writable=False)))
+        except BaseException:
+            self.close()
+            raise
+
+    def load(self, blob: bytes) -> None:
+        """Send every worker the compiled network and wait until each has built its
+        simulator; :attr:`startup` per worker: ``started_s`` (process start to ready),
+        ``waited_s`` (what the run waited for it after compiling), ``import_s``,
+        ``build_s``."""
+        t_load = time.perf_counter()
+        try:
             for send, _ in self.conns:
                 send.send_bytes(blob)
-            for k, (_, recv) in enumerate(self.conns):
+            for k in range(len(self.conns)):
                 msg = self._recv(k)
                 if msg[0] != "ready":
                     raise WorkerError(f"validate worker {k} failed to start: {msg[-1]}")
-                self.startup.append({"wall_s": round(time.perf_counter() - self._t0, 3),
-                                     **msg[1]})
+                now = time.perf_counter()
+                self.startup.append({"started_s": round(now - self._t0, 3),
+                                     "waited_s": round(now - t_load, 3), **msg[1]})
         except BaseException:
             self.close()
             raise
@@ -162,13 +180,15 @@ class Ray:
     """Frames on Ray actors, each building its simulator once from the payload (put in the
     object store once), then taking up to :data:`IN_FLIGHT` frames at a time."""
 
-    def __init__(self, blob: bytes, address: str, workers: int, threads: int = 1):
+    def __init__(self, address: str, workers: int, threads: int = 1):
+        """Connect to (or start) Ray and create the actors (they import while the parent
+        compiles); :meth:`load` then hands them the compiled network."""
         try:
             import ray
         except ImportError as exc:
             raise MissingDependency("--ray needs Ray: pip install 'nircompile[ray]'") from exc
-        self.ray, self.started, self.actors = ray, False, []
-        t0 = time.perf_counter()
+        self.ray, self.started, self.actors, self.startup = ray, False, [], []
+        self._t0 = time.perf_counter()
         if not ray.is_initialized():
             try:
                 if address == "local":
@@ -181,29 +201,41 @@ class Ray:
                 raise OptionError("ray", address, f"is not a reachable Ray cluster ({exc}); "
                                   "start one with `ray start --head`, or use local") from exc
             self.started = True
-        init_s = time.perf_counter() - t0
+        self._init_s = time.perf_counter() - self._t0
 
         @ray.remote(num_cpus=1)
         class FrameActor:
-            def __init__(self, ref):
-                self.info, self.sim, self.keep = _build(ref, threads)
+            def __init__(self):
+                t0 = time.perf_counter()
+                resolve(SIMULATOR)
+                self.import_s = round(time.perf_counter() - t0, 3)
 
-            def ready(self):
-                return self.info
+            def load(self, ref):
+                info, self.sim, self.keep = _build(ref, threads)
+                return {**info, "import_s": self.import_s}
 
             def run(self, x):
                 return self.sim.run(x, keep_outputs=self.keep)
 
         try:
-            ref = ray.put(blob)
-            self.actors = [FrameActor.remote(ref) for _ in range(max(1, workers))]
-            infos = ray.get([a.ready.remote() for a in self.actors])
+            self.actors = [FrameActor.remote() for _ in range(max(1, workers))]
         except BaseException:
             self.close()
             raise
-        wall = time.perf_counter() - t0
-        self.startup = [{"wall_s": round(wall, 3), "ray_init_s": round(init_s, 3), **i}
-                        for i in infos]
+
+    def load(self, blob: bytes) -> None:
+        """Put the compiled network in the object store once; every actor builds from it."""
+        ray, t_load = self.ray, time.perf_counter()
+        try:
+            ref = ray.put(blob)
+            infos = ray.get([a.load.remote(ref) for a in self.actors])
+        except BaseException:
+            self.close()
+            raise
+        now = time.perf_counter()
+        self.startup = [{"started_s": round(now - self._t0, 3),
+                         "waited_s": round(now - t_load, 3),
+                         "ray_init_s": round(self._init_s, 3), **i} for i in infos]
 
     def map(self, items, on_done):
         ray = self.ray
@@ -283,7 +315,11 @@ def worker_main(argv) -> None:
 
     threading.Thread(target=reader, daemon=True).start()
     try:
+        t0 = time.perf_counter()
+        resolve(SIMULATOR)          # the imports, while the parent compiles
+        import_s = round(time.perf_counter() - t0, 3)
         info, sim, keep = _build(inbox.get(), threads)
+        info["import_s"] = import_s
         info["process_s"] = round(time.perf_counter() - t_start, 3)
         send.send_bytes(pickle.dumps(("ready", info)))
         while True:
