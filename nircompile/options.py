@@ -187,10 +187,12 @@ class CompileOptions:
         """Validate every field; returns self. Raises :class:`OptionError`."""
         self.input_shape = parse_shape(self.input_shape)
         if self.timesteps is not None:
+            self.timesteps = _integer(self.timesteps)
             if isinstance(self.timesteps, bool) or not isinstance(self.timesteps, int) or \
                     not 1 <= self.timesteps <= MAX_TIMESTEPS:
                 raise OptionError("timesteps", self.timesteps,
                                   f"is out of range; use 1..{MAX_TIMESTEPS}")
+        self.input_bits = _integer(self.input_bits)
         if self.dt is not None:
             try:
                 dt = float(self.dt)
@@ -261,3 +263,12 @@ def check_device(name: str) -> None:
                           "with a GPU")
     if dev.type not in ("cpu", "cuda"):
         raise OptionError("device", name, "is not supported; use cpu or cuda")
+
+
+def _integer(v):
+    """A numpy integer (``np.int64(4)``) as a Python int; anything else unchanged."""
+    import numbers
+    if isinstance(v, numbers.Integral) and not isinstance(v, (bool, int)) and \
+            type(v).__module__ == "numpy":
+        return int(v)
+    return v

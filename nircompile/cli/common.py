@@ -16,7 +16,7 @@ import signal
 import sys
 import threading
 
-from ..errors import ParityError, UserError
+from ..errors import ParityError, UserError, storage_errors_as_user_errors
 
 
 _PICKLE_HELP = ("load a fully pickled nn.Module. UNSAFE: unpickling runs arbitrary code "
@@ -98,7 +98,7 @@ def _parse(parser: argparse.ArgumentParser, argv):
 def _guard(args, fn) -> int:
     debug = getattr(args, "debug", False)
     try:
-        return fn()
+        return storage_errors_as_user_errors(fn)
     except UserError as exc:
         if debug:
             raise
