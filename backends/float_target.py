@@ -41,4 +41,4 @@ def run(ctx: RunContext, compiled=None) -> int:
 
 
 TARGET = Target("float", "float32 reference run of the traced graph", Needs.FLOAT, run,
-                options=(OPTIONS["save_spikes"], OPTIONS["device"]))
+                options=(OPTIONS["save_spikes"], OPTIONS["device"]), outputs=("spikes.npz",))

@@ -490,4 +490,4 @@ def _count(items) -> dict:
 
 
 TARGET = Target("nir", "model.nir: the folded float network as a standard NIR graph",
-                Needs.FOLDED, run, needs_passes=_needs_passes)
+                Needs.FOLDED, run, needs_passes=_needs_passes, outputs=("model.nir",))

@@ -289,4 +289,4 @@ def run(ctx, compiled) -> int:
 
 
 TARGET = Target("onnx", "model.onnx: one aligned integer timestep of the quantized network",
-                Needs.QUANTIZED, run)
+                Needs.QUANTIZED, run, outputs=("model.onnx",))

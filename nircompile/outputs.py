@@ -27,9 +27,6 @@ import numpy as np
 
 from .errors import UserError
 
-#: every file name a target may write into OUTDIR (``--html`` inside OUTDIR must not collide)
-OUTPUT_FILES = ("report.json", "spikes.npz", "network.json", "weights.npz", "mapping.json",
-                "core_map.png", "model.nir", "model.onnx", "lava_net.py", "lava_net.npz")
 #: a ``report.json`` larger than this is not opened to recognise an earlier output
 _MAX_REPORT_BYTES = 256 << 20
 

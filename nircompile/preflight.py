@@ -14,9 +14,9 @@ from pathlib import Path
 
 from .errors import UserError
 from .firing_rates import load_firing_rates
-from .outputs import OUTPUT_FILES, check_outdir, unwritable_ancestor
+from .outputs import check_outdir, unwritable_ancestor
 from .resources import check_npy, check_run, memory_limit
-from .targets import accepting, target_options
+from .targets import OUTPUT_FILES, accepting, target_options
 
 #: option (argparse dest / API keyword) -> (default, targets it applies to, what it does),
 #: derived from the target declarations (:mod:`nircompile.targets`)

@@ -65,6 +65,9 @@ class Target:
     flow: Callable[[CompileOptions], tuple[str, ...]] = no_flow
     services: frozenset[str] = field(default_factory=frozenset)
     needs_passes: Callable | None = None
+    #: the file names the target may write into OUTDIR besides ``report.json`` (an
+    #: ``--html`` file inside OUTDIR must not take one of them)
+    outputs: tuple[str, ...] = ()
 
     def __post_init__(self):
         unknown = set(self.services) - SERVICES

@@ -31,6 +31,11 @@ VALIDATE_TARGET = LOIHI2_SIM
 VALIDATE_SIMULATOR = FrameSimulator
 
 
+#: every file name a target may write into OUTDIR (``--html`` inside OUTDIR must not collide)
+OUTPUT_FILES: tuple[str, ...] = ("report.json", *sorted(
+    {f for t in TARGETS.values() for f in t.outputs}))
+
+
 def accepting(option: Option) -> frozenset[str]:
     """The names of the targets that accept ``option``."""
     return frozenset(t.name for t in TARGETS.values() if option in t.accepts)

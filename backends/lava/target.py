@@ -47,4 +47,5 @@ def generate(ctx: RunContext, net) -> int:
 
 TARGET = Target(
     "lava", "a standalone Lava (lava-nc 0.10) network, bit-exact with loihi2-sim",
-    Needs.QUANTIZED, run, flow=flow, options=(OPTIONS["schedule"],))
+    Needs.QUANTIZED, run, flow=flow, options=(OPTIONS["schedule"],),
+    outputs=("lava_net.py", "lava_net.npz"))

@@ -189,4 +189,5 @@ TARGET = Target(
     "loihi2", "core and chip mapping (mapping.json, core_map.png, time and energy)",
     Needs.QUANTIZED, run,
     options=tuple(OPTIONS[n] for n in ("firing_rates", "fit", "rates_from")),
-    services=frozenset({"family", "bundle_writer", "lower_member"}))
+    services=frozenset({"family", "bundle_writer", "lower_member"}),
+    outputs=("mapping.json", "core_map.png", "network.json", "weights.npz"))

@@ -187,4 +187,5 @@ TARGET = Target(
     "loihi2-sim", "bit-exact integer simulation, parity against the float model",
     Needs.QUANTIZED, run, flow=flow,
     options=tuple(OPTIONS[n] for n in ("save_spikes", "schedule", "device", "firing_rates",
-                                      "parity_threshold")))
+                                      "parity_threshold")),
+    outputs=("network.json", "weights.npz", "spikes.npz"))
