@@ -18,6 +18,8 @@ or ValueError escapes).
 
 from __future__ import annotations
 
+import difflib
+
 import json
 import math
 from importlib import resources
@@ -48,18 +50,13 @@ REQUIRED = {
 # ("count_or_null", hi); ("bool",); ("number", lo, hi) finite numbers; ("choice", words)
 _C = {
     **{k: ("count", 1 << 16) for k in (
-        "cores_per_chip", "neuro_cores_per_chip", "cores", "usable_cores",
-        "usable_cores_per_chip", "virtual_cores", "mesh_rows", "mesh_cols")},
+        "cores_per_chip", "usable_cores", "mesh_rows", "mesh_cols")},
     **{k: ("count", 1 << 24) for k in (
-        "neurons_per_core", "compartments_per_core", "max_neurons_per_core",
-        "input_axons_per_core", "in_axons_per_core", "max_in_axons",
-        "output_axons_per_core", "out_axons_per_core", "max_out_axons",
+        "neurons_per_core", "input_axons_per_core", "output_axons_per_core",
         "lava_neurons_per_core", "lava_neuron_groups_per_core", "lava_input_axons_per_core",
         "lava_axon_map_entries_per_core", "lava_synapse_memory_units_per_core")},
-    **{k: ("count", 1 << 40) for k in (
-        "synapse_memory_bits_per_core", "synapse_bits_per_core", "max_synapse_bits",
-        "synapses_per_chip")},
-    **{k: ("count_or_null", 1 << 40) for k in ("memory_bits_per_core", "sram_bits_per_core")},
+    **{k: ("count", 1 << 40) for k in ("synapse_memory_bits_per_core", "synapses_per_chip")},
+    "memory_bits_per_core": ("count_or_null", 1 << 40),
     **{k: ("int", 1, 32) for k in ("weight_bits", "vth_bits", "bias_mant_bits", "decay_bits")},
     "delay_bits": ("int", 1, 16),
     "state_bits": ("int", 1, 64),
@@ -68,13 +65,10 @@ _C = {
     "bias_exp_max": ("int", 0, 64),
     "max_delay": ("int", 0, 1 << 16),
     **{k: ("int", 0, 1 << 12) for k in (
-        "synapse_entry_overhead_bits", "neuron_state_bits", "state_bits_per_neuron",
-        "input_axon_bits", "output_axon_bits", "dendrite_accumulator_bits")},
-    **{k: ("int", 0, 64) for k in ("graded_payload_bits", "graded_spike_bits",
-                                   "max_graded_bits")},
-    **{k: ("bool",) for k in (
-        "conv_weight_sharing", "conv_weights_shared", "shared_conv_weights", "weight_sharing",
-        "conv_weight_shared", "population_axons", "conv_population_axons")},
+        "synapse_entry_overhead_bits", "neuron_state_bits", "input_axon_bits",
+        "output_axon_bits", "dendrite_accumulator_bits")},
+    "graded_payload_bits": ("int", 0, 64),
+    **{k: ("bool",) for k in ("conv_weight_sharing", "population_axons")},
     "partitioner": ("choice", ("lava", "search")),
     **{k: ("number", 1e-6, 64.0) for k in ("lava_dense_units_per_synapse",
                                            "lava_conv_units_per_weight")},
@@ -257,6 +251,13 @@ def load_profile(name_or_path: str | Path = "loihi2") -> Profile:
         entries = raw.get(section, {})
         if not isinstance(entries, dict):
             _fail(where, f"'{section}'", "is not an object", "make it {name: {value, source}}")
+        kinds = KINDS.get(section, {})
+        for key in entries:
+            if section == "constants" and key not in kinds:   # one spelling per constant
+                close = difflib.get_close_matches(str(key), list(kinds), n=1, cutoff=0.6)
+                _fail(where, f"{section}.{_key(key)}", "is not a constant nircompile knows",
+                      (f"did you mean {close[0]}? " if close else "") +
+                      "use the names of nircompile/profiles/loihi2.json")
         for key in REQUIRED.get(section, []):
             if key not in entries:
                 _fail(where, f"{section}.{key}", "is missing",

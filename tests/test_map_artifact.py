@@ -47,7 +47,7 @@ def brute_usage(doc):
             ax_in += (1 if pop else len(chans) * ipg) * len(sy) * len(sx)
             bits = K["weight_bits"] + (K["delay_bits"] if g["delay"] else 0)
             stored = ((c1 - c0) * ipg * g["ay"]["k"] * g["ax"]["k"]
-                      if K["conv_weights_shared"] else (c1 - c0) * ipg * ty * tx)
+                      if K["conv_weight_sharing"] else (c1 - c0) * ipg * ty * tx)
             syn += stored * bits
         ax_out = 0
         for d in cores:

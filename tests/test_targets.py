@@ -137,3 +137,22 @@ def test_profile_family_is_declared_not_guessed(tmp_path):
     p.write_text(json.dumps({**raw, "family": "loihi3"}))
     with pytest.raises(UserError, match="not a chip family"):
         load_profile(p)
+
+
+def test_profile_constants_have_one_spelling(tmp_path):
+    """A constant the core does not know (another spelling, a typo) is refused naming the
+    closest known name, never silently replaced by a default; the mapper reads the
+    profile's own names."""
+    import json
+
+    from nircompile.errors import UserError
+    from nircompile.backends.loihi2_map import profile as map_profile
+    from nircompile.profile import _C, load_profile
+    raw = json.loads(json.dumps(load_profile("loihi2").raw))
+    raw["constants"]["neuron_per_core"] = raw["constants"].pop("neurons_per_core")
+    bad = tmp_path / "typo.json"
+    bad.write_text(json.dumps(raw))
+    with pytest.raises(UserError, match="did you mean neurons_per_core"):
+        load_profile(str(bad))
+    assert set(map_profile.KEYS) - {"mesh"} <= set(_C)
+    assert map_profile.load("loihi1").conv_weight_sharing is False

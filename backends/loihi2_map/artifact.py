@@ -106,7 +106,7 @@ def usage_from_artifact(doc: dict) -> dict[int, dict[str, int]]:
             in_ax += inch * wy * wx
             eb = consts["weight_bits"] + (consts["delay_bits"] if g.delay else 0) \
                 + consts["synapse_entry_overhead_bits"]
-            stored = ((c1 - c0) * ipg * g.ay.k * g.ax.k if consts["conv_weights_shared"]
+            stored = ((c1 - c0) * ipg * g.ay.k * g.ax.k if consts["conv_weight_sharing"]
                       else (c1 - c0) * ipg * ty * tx)
             syn += stored * eb
         out_ax = 0

@@ -98,7 +98,7 @@ class _Choices:
                 per = []          # per direct group: (source, input-axon entries, syn bits)
                 for g in direct:
                     rep = -(-(g.c_out // g.conv_groups) // nc)
-                    taps = g.ay.k * g.ax.k if prof.conv_weights_shared else \
+                    taps = g.ay.k * g.ax.k if prof.conv_weight_sharing else \
                         int(tap_matrix(g.ay).sum()) * int(tap_matrix(g.ax).sum())
                     per.append((g.src, axon_channels(g, prof) * _used(g) * rep,
                                 C * g.cin_per_group * taps * entry_bits(g, prof)))

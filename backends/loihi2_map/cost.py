@@ -17,7 +17,7 @@ A tile is a product of ranges: output channels ``[c0, c1)`` x rows ``[y0, y1)`` 
   destination tiles that read any of the tile's channels there. Linear and relay-sum groups
   keep one axon per neuron;
 * ``synapse_bits`` = stored weight entries x (``weight_bits`` + ``delay_bits`` if the group has
-  a delay + ``synapse_entry_overhead_bits``). Entries: with ``conv_weights_shared`` a
+  a delay + ``synapse_entry_overhead_bits``). Entries: with ``conv_weight_sharing`` a
   convolution stores its kernel slice once per core (tile channels x input channels per
   conv group x kh x kw); otherwise one entry per connection (taps inside the input);
 * ``memory_bits`` (profiles with a shared SRAM, Loihi 2) = neurons x ``neuron_state_bits`` +
@@ -195,7 +195,7 @@ def tile_usage(t: Tiling, fanouts, prof) -> dict[str, np.ndarray]:
         in_ax += outer(axon_chan_stats(g, t.nc, prof), wy, wx)
         c = outer(lc * g.cin_per_group, ty, tx)
         conns += c
-        if prof.conv_weights_shared:
+        if prof.conv_weight_sharing:
             stored = np.broadcast_to((lc * g.cin_per_group * g.ay.k * g.ax.k)[:, None, None],
                                      t.nb)
         else:
@@ -221,7 +221,7 @@ def lower_bound(pop: TiledPopulation, consumers, prof) -> dict:
         uy = int((tap_matrix(g.ay).sum(0) > 0).sum())
         ux = int((tap_matrix(g.ax).sum(0) > 0).sum())
         in_ax += axon_channels(g, prof) * uy * ux
-        if prof.conv_weights_shared:
+        if prof.conv_weight_sharing:
             syn += g.c_out * g.cin_per_group * g.ay.k * g.ax.k * entry_bits(g, prof)
         else:
             ty = int(tap_matrix(g.ay).sum())
@@ -258,7 +258,7 @@ def max_channel_block(pop: TiledPopulation, prof) -> int:
         wx, tx = axis_stats(g.ax, 1)
         inch = np.array([axon_chan_stats(g, int(n), prof).min() for n in nc], np.int64)
         in_ax += inch * int(wy.min()) * int(wx.min())
-        per = g.ay.k * g.ax.k if prof.conv_weights_shared else int(ty.min()) * int(tx.min())
+        per = g.ay.k * g.ax.k if prof.conv_weight_sharing else int(ty.min()) * int(tx.min())
         syn += nc * g.cin_per_group * per * entry_bits(g, prof)
     ok = nc <= lim["neurons"]
     if lim["synapse_bits"]:

@@ -106,7 +106,7 @@ def choose_tiling(pop: TiledPopulation, fanouts, prof, lam: float = 0.0,
         wx = np.array([int(w.max()) for w, _ in sx], np.int64)
         in_ax += inch[:, None, None] * wy[None, :, None] * wx[None, None, :]
         eb = entry_bits(g, prof)
-        if prof.conv_weights_shared:
+        if prof.conv_weight_sharing:
             syn += (ncs * g.cin_per_group * g.ay.k * g.ax.k * eb)[:, None, None]
         else:
             ty = np.array([int(t.max()) for _, t in sy], np.int64)

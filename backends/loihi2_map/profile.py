@@ -24,37 +24,16 @@ from nircompile.profile import load_profile
 
 DATA = Path(__file__).with_name("data") / "constants.json"
 
-#: mapper key -> other spellings a chip profile may use
-ALIASES = {
-    "cores_per_chip": ("cores_per_chip", "neuro_cores_per_chip", "cores"),
-    "usable_cores": ("usable_cores", "usable_cores_per_chip", "virtual_cores"),
-    "mesh": ("mesh", "mesh_shape", "core_mesh"),
-    "neurons_per_core": ("neurons_per_core", "compartments_per_core", "max_neurons_per_core"),
-    "input_axons_per_core": ("input_axons_per_core", "in_axons_per_core", "max_in_axons"),
-    "output_axons_per_core": ("output_axons_per_core", "out_axons_per_core", "max_out_axons"),
-    "synapse_memory_bits_per_core": ("synapse_memory_bits_per_core", "synapse_bits_per_core",
-                                     "max_synapse_bits"),
-    "memory_bits_per_core": ("memory_bits_per_core", "sram_bits_per_core"),
-    "weight_bits": ("weight_bits",),
-    "delay_bits": ("delay_bits",),
-    "conv_weights_shared": ("conv_weights_shared", "conv_weight_sharing", "conv_weight_shared",
-                            "shared_conv_weights", "weight_sharing"),
-    "synapse_entry_overhead_bits": ("synapse_entry_overhead_bits",),
-    "neuron_state_bits": ("neuron_state_bits", "state_bits_per_neuron"),
-    "input_axon_bits": ("input_axon_bits",),
-    "output_axon_bits": ("output_axon_bits",),
-    "dendrite_accumulator_bits": ("dendrite_accumulator_bits",),
-    "graded_payload_bits": ("graded_payload_bits", "graded_spike_bits", "max_graded_bits"),
-    "population_axons": ("population_axons", "conv_population_axons"),
-    "partitioner": ("partitioner",),
-    "lava_neurons_per_core": ("lava_neurons_per_core",),
-    "lava_neuron_groups_per_core": ("lava_neuron_groups_per_core",),
-    "lava_input_axons_per_core": ("lava_input_axons_per_core",),
-    "lava_axon_map_entries_per_core": ("lava_axon_map_entries_per_core",),
-    "lava_synapse_memory_units_per_core": ("lava_synapse_memory_units_per_core",),
-    "lava_dense_units_per_synapse": ("lava_dense_units_per_synapse",),
-    "lava_conv_units_per_weight": ("lava_conv_units_per_weight",),
-}
+#: the constants the mapper reads, by the profile's own names (one spelling each: the core
+#: loader refuses any other); ``mesh`` is built from ``mesh_rows`` and ``mesh_cols``
+KEYS = ("cores_per_chip", "usable_cores", "mesh", "neurons_per_core", "input_axons_per_core",
+        "output_axons_per_core", "synapse_memory_bits_per_core", "memory_bits_per_core",
+        "weight_bits", "delay_bits", "conv_weight_sharing", "synapse_entry_overhead_bits",
+        "neuron_state_bits", "input_axon_bits", "output_axon_bits",
+        "dendrite_accumulator_bits", "graded_payload_bits", "population_axons", "partitioner",
+        "lava_neurons_per_core", "lava_neuron_groups_per_core", "lava_input_axons_per_core",
+        "lava_axon_map_entries_per_core", "lava_synapse_memory_units_per_core",
+        "lava_dense_units_per_synapse", "lava_conv_units_per_weight")
 
 
 #: mapper op-figure key -> profile "energy" key
@@ -89,16 +68,12 @@ def _load_raw(name_or_path: str) -> tuple[str, dict, str, str]:
 
 
 def _find(raw: dict, key: str):
-    """Look ``key`` (or an alias) up in the profile, also one level down (sections)."""
-    names = ALIASES.get(key, (key,))
-    for n in names:
-        if n in raw:
-            return raw[n]
+    """Look ``key`` up in the profile, also one level down (sections)."""
+    if key in raw:
+        return raw[key]
     for sect in raw.values():
-        if isinstance(sect, dict) and "value" not in sect:
-            for n in names:
-                if n in sect:
-                    return sect[n]
+        if isinstance(sect, dict) and "value" not in sect and key in sect:
+            return sect[key]
     return None
 
 
@@ -137,7 +112,7 @@ def load(name_or_path: str = "loihi2") -> ChipProfile:
     name, raw, where, fam = _load_raw(name_or_path)
     sup = supplementary()
     consts = {}
-    for key in ALIASES:
+    for key in KEYS:
         v = _find(raw, key)
         if key == "mesh" and v is None and _find(raw, "mesh_rows") is not None:
             r, c = _entry(_find(raw, "mesh_rows")), _entry(_find(raw, "mesh_cols"))
