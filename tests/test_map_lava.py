@@ -93,7 +93,7 @@ def test_fan_in_beyond_lavas_budget(prof):
     assert "predicted not to map" in msg and "20,000" in msg and "\n" not in msg
     assert d.basis == "search" and d.n_cores > 0 and d.lava_cores == 0
     assert any(p.role == "relay" for p in d.net.pops.values())
-    assert not mapper.check_limits(d)
+    assert not mapper.cores_over_limits(d)
     m = mapper.map_network(net, profile.load("loihi2-optimistic"), {}, "oheo-gulch", 4)
     assert m.n_cores > 0 and m.lava_cores == 0 and "_unmappable" in m.lava
 
