@@ -6,8 +6,9 @@ inside the module (``init_hidden=True``, or called with the input alone), so one
 ``step`` is one update of every neuron. snnTorch neurons are traced as leaf modules.
 
 Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten(start, end)``
-/ ``nn.Unflatten`` / ``.view`` / ``.reshape`` (when the result is a full flatten or keeps the
-shape; the batch size as ``x.size(0)``, ``x.shape[0]`` or ``-1``), ``nn.AvgPool2d``,
+/ ``nn.Unflatten`` / ``.view`` / ``.reshape`` (per sample; the batch size as ``x.size(0)``,
+``x.shape[0]`` or ``-1``), ``permute`` / ``transpose`` / ``x[:, ...]`` of non-batch axes
+(any reshape but a flatten is an :class:`IndexMap`), ``nn.AvgPool2d``,
 ``nn.MaxPool2d``, ``nn.AdaptiveAvgPool2d`` (at the traced input size), ``nn.LPPool2d(1)``,
 ``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, the dropouts (eval), ``nn.Sequential``
 (inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``, neurons
@@ -290,10 +291,20 @@ class _Translator:
         new = ops.as_signal_shape(new)
         if tuple(new) == tuple(old):
             return src
-        if len(new) == 1 and int(new[0]) == int(np.prod(old)):
+        if int(np.prod(new)) != int(np.prod(old)):
+            self._fail(f"{where}: reshaping {old} to {tuple(new)} changes the per-sample size")
+        if len(new) == 1:
             return self.graph.add(self._name(where), Flatten(), [src])
-        self._fail(f"{where}: reshaping {old} to {tuple(new)} per sample is not supported "
-                   "(supported: flattening to one axis, or a reshape that keeps the shape)")
+        return self.graph.add(self._name(where), ops.reshape_map(old, new), [src])
+
+    def _index_map(self, node: fx.Node, make, *args) -> None:
+        """An :class:`IndexMap` from ``make(shape, *args, where)`` (ValueError: a problem)."""
+        (src,) = self._args(node, 0)
+        try:
+            im = make(self._shape(src), *args, node.name)
+        except ValueError as e:
+            self._fail(str(e))
+        self.env[node] = self.graph.add(self._name(node.name), im, [src])
 
     def _directive(self, where: str, ir: tuple, src: str) -> str:
         shp = self._shape(src)
@@ -529,7 +540,9 @@ class _Translator:
             if isinstance(src, tuple):
                 self.env[node] = src[node.args[1]]
                 return
-            self._fail(f"{node.name}: indexing a tensor is not supported")
+            return self._index_map(node, ops.getitem_map, node.args[1])
+        if t in (torch.permute, torch.transpose, torch.swapaxes):
+            return self._method(node, "transpose" if t is not torch.permute else "permute")
         if self._linear_extra(node, t, fn, base):
             return
         if t in (torch.cat, torch.concat, torch.concatenate):
@@ -646,8 +659,8 @@ class _Translator:
             raise _Skip
         return False
 
-    def _method(self, node: fx.Node):
-        m = node.target
+    def _method(self, node: fx.Node, m: str | None = None):
+        m = m or node.target
         if m in ("mul", "__mul__") and self._scale_by(node, self._name(node.name)):
             return
         bad = ops.nonlinear_method(m, node.name, self._tensor_args(node))
@@ -662,6 +675,12 @@ class _Translator:
                 node, 1, "start_dim", 0), _dim_arg(node, 2, "end_dim", -1)), src)
         elif m in ("view", "reshape"):
             self.env[node] = self._view(node, node.args[1:])
+        elif m == "permute":
+            dims = node.args[1:] if len(node.args) > 2 or not isinstance(
+                node.args[1], (tuple, list)) else node.args[1]
+            self._index_map(node, ops.permute_map, list(dims or node.kwargs["dims"]))
+        elif m in ("transpose", "swapaxes"):
+            self._index_map(node, ops.transpose_map, int(node.args[1]), int(node.args[2]))
         elif m in ("contiguous", "clone", "detach"):
             self.env[node] = self._args(node, 0)[0]
         elif m in ("add", "__add__"):

@@ -12,6 +12,11 @@
 * ``snn.Lapicque``: the LIF it is, ``m = ((I * R) * (1 / (R C))) * dt + (1 - dt / (R C)) m``,
   the three input factors as Scales in snnTorch's order (bit for bit the same float32).
 * ``reset_mechanism="none"``: a LIF that never resets (``LIF.reset = "none"``).
+* per-sample index maps (:class:`~nircompile.ir.IndexMap`): reshapes other than a flatten,
+  ``nn.Unflatten``, ``permute`` / ``transpose`` of non-batch axes, ``x[:, ...]`` slicing
+  and integer indexing of non-batch axes. They are computed on the torch shape of the
+  tensor; a graph shape ``(C, 1, L)`` is a signal ``(C, L)`` or an image of height 1, and an
+  operation whose meaning depends on which (a ``transpose`` of two axes) is refused.
 
 :func:`nonlinear_problem` names the operations that have no linear form (products of
 activations, ANN activations, norms with per-sample statistics, max of currents is named by
@@ -28,7 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from nircompile.ir import (LIF, AvgPool2d, BatchNorm2d, Conv2d, MaxPool2d, Scale, Upsample)
+from nircompile.ir import (LIF, AvgPool2d, BatchNorm2d, Conv2d, IndexMap, MaxPool2d, Scale,
+                           Upsample)
 
 #: marks a module this file does not translate (the core frontend's table takes it)
 NOT_MINE = object()
@@ -262,3 +268,91 @@ def constant_scale(value: np.ndarray, shape: tuple) -> Scale | None:
 def graded_factor(m) -> float:
     """snnTorch's ``graded_spikes_factor`` of a neuron (1.0: binary spikes)."""
     return float(torch.as_tensor(getattr(m, "graded_spikes_factor", 1.0)).reshape(-1)[0])
+
+
+def _torch_shape(graph_shape: tuple, rank: int | None, where: str) -> tuple:
+    """The per-sample torch shape of a graph tensor; ``rank`` (with the batch axis) decides
+    between a signal ``(C, L)`` and an image ``(C, 1, L)`` where known."""
+    g = tuple(int(v) for v in graph_shape)
+    if len(g) == 3 and g[1] == 1:
+        if rank == 3:
+            return (g[0], g[2])
+        if rank != 4:
+            raise ValueError(f"{where}: a per-sample tensor {g} may be a signal ({g[0]}, "
+                             f"{g[2]}) or an image of height 1, and this operation means "
+                             "different things on each; name every axis (e.g. permute(0, 2, "
+                             "1)) or reshape first")
+    return g
+
+
+def _gather(positions: np.ndarray) -> IndexMap:
+    if positions.ndim == 0:
+        raise ValueError("the result has no per-sample axis left (x[:, i] of a flat tensor); "
+                         "slice instead (x[:, i:i + 1])")
+    return IndexMap(index=np.ascontiguousarray(positions.reshape(
+        as_signal_shape(positions.shape) if positions.ndim == 2 else positions.shape)))
+
+
+def reshape_map(old: tuple, new: tuple) -> IndexMap:
+    """A per-sample C-order reshape of ``old`` to ``new`` (graph shapes, equal sizes)."""
+    return IndexMap(index=np.arange(int(np.prod(old)), dtype=np.int64).reshape(new))
+
+
+def permute_map(graph_shape: tuple, dims: list[int], where: str) -> IndexMap:
+    """``x.permute(*dims)`` (``dims`` with the batch axis, which must stay first)."""
+    rank = len(dims)
+    dims = [int(d) % rank for d in dims]
+    if dims[0] != 0:
+        raise ValueError(f"{where}: permute must keep the batch axis first")
+    shp = _torch_shape(graph_shape, rank, where)
+    if len(shp) + 1 != rank:
+        raise ValueError(f"{where}: permute of {rank} axes on a tensor of {len(shp) + 1}")
+    pos = np.arange(int(np.prod(shp)), dtype=np.int64).reshape(shp)
+    return _gather(pos.transpose([d - 1 for d in dims[1:]]))
+
+
+def transpose_map(graph_shape: tuple, a: int, b: int, where: str) -> IndexMap:
+    """``x.transpose(a, b)`` of two non-batch axes (negative axes count from the end)."""
+    g = tuple(graph_shape)
+    ambiguous = len(g) == 3 and g[1] == 1
+    rank = (4 if (a == 3 or b == 3 or min(a, b) == -4) else None) if ambiguous else len(g) + 1
+    shp = _torch_shape(graph_shape, rank, where)
+    r = len(shp) + 1
+    a, b = a % r, b % r
+    if 0 in (a, b):
+        raise ValueError(f"{where}: transposing the batch axis is not supported")
+    order = list(range(len(shp)))
+    order[a - 1], order[b - 1] = order[b - 1], order[a - 1]
+    return _gather(np.arange(int(np.prod(shp)), dtype=np.int64).reshape(shp).transpose(order))
+
+
+def getitem_map(graph_shape: tuple, key, where: str) -> IndexMap:
+    """``x[key]`` where ``key`` keeps the whole batch axis first (``x[:, ...]``): slices,
+    integers, lists of integers and ``...`` on the other axes."""
+    key = key if isinstance(key, tuple) else (key,)
+    if not key or key[0] != slice(None):
+        raise ValueError(f"{where}: indexing must keep the whole batch axis first (x[:, ...])")
+    rest = key[1:]
+    ok = all(k is Ellipsis or isinstance(k, (int, slice)) or (
+        isinstance(k, (list, tuple)) and all(isinstance(v, int) for v in k)) for k in rest)
+    if not ok:
+        raise ValueError(f"{where}: index {key!r} (supported: slices, integers, lists of "
+                         "integers and ... on the non-batch axes)")
+    if sum(isinstance(k, list) for k in rest) > 1:
+        raise ValueError(f"{where}: more than one list index (advanced indexing) is not "
+                         "supported")
+    g = tuple(graph_shape)
+    explicit = sum(k is not Ellipsis for k in rest)
+    if len(g) == 3 and g[1] == 1:
+        rank = 4 if explicit == 3 and Ellipsis not in rest else None
+    else:
+        rank = len(g) + 1
+    shp = _torch_shape(g, rank, where)
+    pos = np.arange(int(np.prod(shp)), dtype=np.int64).reshape(shp)
+    try:
+        out = pos[tuple(list(k) if isinstance(k, tuple) else k for k in rest)]
+    except IndexError as e:
+        raise ValueError(f"{where}: index {key!r} on a per-sample tensor {shp}: {e}") from None
+    if out.size == 0:
+        raise ValueError(f"{where}: the index selects nothing from {shp}")
+    return _gather(np.asarray(out))

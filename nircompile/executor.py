@@ -165,6 +165,11 @@ class FloatExecutor:
     def _op_Scale(self, n, node, args, x):
         return args[0] * self.params[n]["value"]
 
+    def _op_IndexMap(self, n, node, args, x):
+        idx = torch.as_tensor(node.index.reshape(-1), device=args[0].device)
+        v = args[0].flatten(1).index_select(1, idx)
+        return v.reshape((v.shape[0],) + tuple(node.index.shape))
+
     def _op_Upsample(self, n, node, args, x):
         return F.interpolate(args[0], scale_factor=node.scale, mode="nearest")
 

@@ -9,6 +9,11 @@ computes exactly what the model's own forward computes.
   and ``x * c`` in a forward.
 * :class:`Upsample`: PyTorch ``nn.Upsample(mode="nearest")`` / ``F.interpolate(...,
   mode="nearest")`` with integer factors: ``y[c, i, j] = x[c, i // sh, j // sw]``.
+* :class:`IndexMap`: a per-sample gather, ``y.flat[k] = x.flat[index.flat[k]]`` (C order,
+  ``index`` int64 of the output's per-sample shape): reshapes, ``nn.Unflatten``, permutes and
+  transposes of non-batch axes, slicing and integer indexing of non-batch axes. It has no
+  synapse form of its own; ``passes/compose_dense.py`` composes it with the linear maps
+  around it into one dense synapse group.
 * :class:`LeakyReadout`: a population that never spikes and only leaks and integrates,
   ``m[t] = clamp(beta, 0, 1) * m[t-1] + I[t] + bias`` (snnTorch ``reset_mechanism="none"``
   when only ``mem`` is read: the leaky-integrator readout).
@@ -61,6 +66,33 @@ class Upsample(Node):
 
 
 @dataclass(eq=False)
+class IndexMap(Node):
+    """Per-sample gather (module docstring); ``index`` holds flat input positions."""
+
+    index: np.ndarray = None
+
+    def __post_init__(self):
+        self.index = np.asarray(self.index, np.int64)
+
+    def output_shape(self, in_shapes):
+        return tuple(int(v) for v in self.index.shape)
+
+    def check(self, in_shapes):
+        n = int(np.prod(in_shapes[0]))
+        if self.index.ndim == 0 or self.index.size == 0:
+            return [f"an index map needs a non-empty per-sample output, got {self.index.shape}"]
+        if int(self.index.min()) < 0 or int(self.index.max()) >= n:
+            return [f"index map positions must lie in [0, {n}) for input {in_shapes[0]}"]
+        return []
+
+    def is_flatten(self, in_shape) -> bool:
+        """Whether this is a plain C-order flatten of ``in_shape`` (a :class:`Flatten`)."""
+        n = int(np.prod(in_shape))
+        return self.index.ndim == 1 and self.index.size == n and bool(
+            np.array_equal(self.index, np.arange(n)))
+
+
+@dataclass(eq=False)
 class LeakyReadout(Readout):
     """Non-spiking leaky integrator (module docstring); ``beta`` is kept."""
 
@@ -73,5 +105,5 @@ class LeakyReadout(Readout):
             self.beta = np.asarray(1.0, np.float32)
 
 
-LINEAR_OP_TYPES = (Scale, Upsample, LeakyReadout)
+LINEAR_OP_TYPES = (Scale, Upsample, IndexMap, LeakyReadout)
 NODE_TYPES.update({cls.__name__: cls for cls in LINEAR_OP_TYPES})

@@ -21,7 +21,8 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
   is a bias-free 1x1 of stride 1), both have dilation 1 and the inner stride 1; the kernel
   is the full convolution of the two kernels (``k1 + k2 - 1``), the bias ``b2 + W2 . b1``;
   the outer conv over a sum of synapses is split per branch first. Checked on a random
-  float64 input before it is applied; a pair without that form is refused naming both.
+  float64 input before it is applied; a pair without that form is left to
+  ``compose-dense`` (``passes/compose_dense.py``: one explicit matrix, size-bounded).
 * ``compose-upsample`` — ``Upsample(s) -> Conv2d`` (stride 1, dilation 1, padding
   ``p <= k - 1``) is one transposed convolution with stride ``s``, kernel ``k + s - 1``,
   padding ``k - 1 - p``: ``W'[t] = sum_{m = p - d}^{p - d + s - 1} W[m]``, ``d = t - (k -
@@ -38,9 +39,10 @@ import torch
 import torch.nn.functional as F
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, Conv2d, ConvTranspose2d, Flatten, Graph, LeakyReadout,
-                           Linear, MembraneOutput, Scale, SumPool2d, Upsample)
+from nircompile.ir import (LIF, Add, Conv2d, ConvTranspose2d, Flatten, Graph, IndexMap,
+                           LeakyReadout, Linear, MembraneOutput, Scale, SumPool2d, Upsample)
 
+from .compose_dense import ComposeDense
 from .fold import _out_channels_of
 
 _WEIGHTED = (Conv2d, ConvTranspose2d, Linear)
@@ -427,11 +429,7 @@ class ComposeConvs:
                 comp = _conv_then_conv(sn, graph.node(d))
                 if comp is None or not _same_convs(sn, graph.node(d), comp,
                                                    shapes[graph.inputs(src)[0]]):
-                    raise UserError(
-                        f"{src} ({sn.op}) feeds {d} (Conv2d) with no neuron between them and "
-                        "the two have no exact single-convolution form (the outer conv pads "
-                        "the inner one's output); put a neuron between them, or drop the "
-                        "outer padding")
+                    continue  # no single-conv form: compose-dense makes it one matrix
                 graph.g.nodes[d]["node"] = comp
                 graph.set_inputs(d, graph.inputs(src))
                 graph.remove(src)
@@ -460,11 +458,16 @@ class ComposeConvs:
 
 
 def exact_linear_forms(graph: Graph) -> Graph:
-    """``graph`` with constant factors folded and nearest upsampling composed where a
-    composite synapse exists (exact; what is left keeps its node), for exporters that
-    read the float graph (NIR)."""
+    """``graph`` with constant factors folded, nearest upsampling composed where a
+    composite synapse exists and index-map chains composed into dense groups (exact; what
+    is left keeps its node), for exporters that read the float graph (NIR)."""
     if graph.of_type(Scale):
         graph, _ = FoldScale()(graph)
     if graph.of_type(Upsample):
         graph, _ = ComposeUpsample(strict=False)(graph)
+    if graph.of_type(IndexMap):
+        try:
+            graph, _ = ComposeDense()(graph.copy())
+        except UserError:
+            pass  # a chain with no dense form: the exporter names the index map it cannot hold
     return graph

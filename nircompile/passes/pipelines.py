@@ -4,7 +4,7 @@
 
     canonicalize, fold-batchnorm, fold-scale, fold-groupnorm, lower-maxpool, compose-pools,
     fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat, compose-convs,
-    lower-add (to a fixed point), compose-upsample, absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
+    lower-add (to a fixed point), compose-upsample, compose-dense, absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
     check-limits
 
 A target declares its *flow*: the names of the passes of :data:`TARGET_PASSES` it needs
@@ -43,6 +43,7 @@ from nircompile.ir import Graph
 from nircompile.options import OPTIONS
 from nircompile.reports.progress import progress_bar
 
+from .compose_dense import ComposeDense
 from .compose_linear import ComposeConvs, ComposeUpsample, FoldScale, LowerResetNone
 from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per_step
 from .delays import BalanceDelays
@@ -55,8 +56,8 @@ from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 
 LOWERING = ("canonicalize", "fold-batchnorm", "fold-scale", "fold-groupnorm", "lower-maxpool",
             "compose-pools", "fold-pool-into-linear", "insert-readout", "lower-reset-none",
-            "lower-concat", "compose-convs", "lower-add", "compose-upsample", "absorb-bias",
-            "check-lowered")
+            "lower-concat", "compose-convs", "lower-add", "compose-upsample", "compose-dense",
+            "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 _d = lambda name: OPTIONS[name].default  # noqa: E731
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
@@ -196,7 +197,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     mp = LowerMaxPool(maxpool_currents)
     passes = [Canonicalize(), FoldBatchNorm(), FoldScale(), gn, mp, ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
-              ComposeConvs(), LowerAdd(), ComposeUpsample(), AbsorbBias(), CheckLowered()]
+              ComposeConvs(), LowerAdd(), ComposeUpsample(), ComposeDense(), AbsorbBias(),
+              CheckLowered()]
     q = None
     if quantize:
         q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,
