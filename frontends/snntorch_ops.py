@@ -330,9 +330,9 @@ def getitem_map(graph_shape: tuple, key, where: str) -> IndexMap:
     """``x[key]`` where ``key`` keeps the whole batch axis first (``x[:, ...]``): slices,
     integers, lists of integers and ``...`` on the other axes."""
     key = key if isinstance(key, tuple) else (key,)
-    if not key or key[0] != slice(None):
+    if not key or not (key[0] is Ellipsis or key[0] == slice(None)):
         raise ValueError(f"{where}: indexing must keep the whole batch axis first (x[:, ...])")
-    rest = key[1:]
+    rest = key if key[0] is Ellipsis else key[1:]
     ok = all(k is Ellipsis or isinstance(k, (int, slice)) or (
         isinstance(k, (list, tuple)) and all(isinstance(v, int) for v in k)) for k in rest)
     if not ok:
@@ -348,6 +348,8 @@ def getitem_map(graph_shape: tuple, key, where: str) -> IndexMap:
     else:
         rank = len(g) + 1
     shp = _torch_shape(g, rank, where)
+    if key[0] is Ellipsis and explicit > len(shp):
+        raise ValueError(f"{where}: indexing must keep the whole batch axis first (x[:, ...])")
     pos = np.arange(int(np.prod(shp)), dtype=np.int64).reshape(shp)
     try:
         out = pos[tuple(list(k) if isinstance(k, tuple) else k for k in rest)]

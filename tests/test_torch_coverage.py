@@ -310,8 +310,8 @@ def test_compose_convs_over_a_sum_and_refusal_of_a_padded_pair():
     _two_runs(g, after, _x((3, 6, 6)), ["lif"])
     bad = _chain((3, 6, 6), _lif(0.2), Conv2d(weight=_w(4, 3, 3, 3), padding=1),
                  Conv2d(weight=_w(4, 4, 3, 3), padding=1), _lif())
-    with pytest.raises(UserError, match="no exact single-convolution form"):
-        ComposeConvs()(bad)
+    left, changed = ComposeConvs()(bad.copy())  # no single conv: left to compose-dense
+    assert not changed and len(left.of_type(Conv2d)) == 2
 
 
 def test_lapicque_graded_spikes_and_immediate_zero_bit_exact():

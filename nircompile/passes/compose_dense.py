@@ -21,7 +21,8 @@ basis through the chain with the float executor's own operations (``b = f(0)``,
 result is checked against the chain on a random input before it replaces it. The matrix
 size ``n_in * n_out * 8`` bytes is estimated before anything is built and a chain past
 ``max_entries`` (default 2^26 = 64M entries, 512 MiB in float64) is refused naming the
-chain and the size. A plain C-order flatten into a Linear stays a ``Flatten``.
+chain and the size. An index map that is a plain C-order flatten becomes a ``Flatten``
+and one that is the identity is removed.
 
 The target population of a dense group is flat ``(N,)`` (C order, the same neurons in the
 same order): its per-channel parameters are broadcast to per-neuron arrays, and each reader
@@ -175,12 +176,19 @@ class ComposeDense:
             n = self._next(graph)
             if n is None:
                 break
-            src, chain = chain_through(graph, n)
             shapes = graph.infer_shapes()
             node = graph.node(n)
-            if len(chain) == 1 and isinstance(node, IndexMap) and node.is_flatten(shapes[src]):
-                graph.g.nodes[n]["node"] = Flatten()
-                continue
+            if isinstance(node, IndexMap):
+                (i,) = graph.inputs(n)
+                if node.is_flatten(shapes[i]):       # the same values: a Flatten
+                    graph.g.nodes[n]["node"] = Flatten()
+                    continue
+                if node.index.shape == tuple(shapes[i]) and np.array_equal(
+                        node.index.reshape(-1), np.arange(node.index.size)):
+                    graph.redirect(n, i)             # the identity
+                    graph.remove(n)
+                    continue
+            src, chain = chain_through(graph, n)
             self._replace(graph, src, chain, shapes, flattened)
             done.append({"chain": [src] + chain, "shape": [int(np.prod(shapes[chain[-1]])),
                                                            int(np.prod(shapes[src]))]})

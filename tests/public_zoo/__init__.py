@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from . import (lava_dl, sinabs_examples, snntorch_neurons, snntorch_tutorials,
+from . import (dense_fallback, lava_dl, sinabs_examples, snntorch_neurons, snntorch_tutorials,
                spikingjelly_models, tet_vgg, torch_coverage)
 
 
@@ -106,6 +106,11 @@ CASES: list[ZooCase] = [
             "jeshraghian/snntorch docs/tutorials/tutorial_sae.rst", (1, 16, 16), 4.0),
     ZooCase("snntorch-synaptic-immediate-zero", torch_coverage.ImmediateZeroSynaptic,
             "jeshraghian/snntorch snntorch/_neurons/synaptic.py", (32,), 4.0, 6),
+    ZooCase("snntorch-sae-full-unflatten", dense_fallback.SAEFull,
+            "jeshraghian/snntorch docs/tutorials/tutorial_sae.rst", (1, 16, 16), 4.0),
+    ZooCase("spike-deeplab-avgpool-3-2-1", dense_fallback.SpikeDeepLabPool3,
+            "jjd1123/snntorch-implement4spike-deeplab models/snn-deeplab.py", (2, 16, 16), 4.0,
+            torch_coverage.NUM_STEPS, loop=True),
 ]
 
 #: architectures the compiler must refuse, each with the text its one-line reason must
