@@ -37,8 +37,14 @@ class _Ops(nn.Module):
         self.conv, self.l2 = nn.Conv2d(2, 3, 3, padding=1), _leaky(0.8)
 
     def forward(self, x):
-        s = self.l1(self.fc(x))
         m = self.mode
+        if m == "linear-unflatten-conv":      # no neuron between the Linear and the conv
+            return self.l2(self.conv(self.unflat(self.fc(x))))
+        if m == "upsample-dilated-conv":
+            s = self.unflat(self.l1(self.fc(x)))
+            up = nn.functional.interpolate(s, scale_factor=2, mode="nearest")
+            return self.l2(nn.functional.conv2d(up, self.conv.weight, None, 1, 2, 2))
+        s = self.l1(self.fc(x))
         if m == "view":
             y = s.view(x.size(0), 2, 4, 6)
         elif m == "reshape-permute":
@@ -53,7 +59,7 @@ class _Ops(nn.Module):
 
 
 MODES = ["view", "reshape-permute", "unflatten-transpose", "torch-permute-index",
-         "ellipsis-slices"]
+         "ellipsis-slices", "linear-unflatten-conv", "upsample-dilated-conv"]
 
 
 def _model(cls, *args, seed=0):

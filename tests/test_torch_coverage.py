@@ -274,10 +274,19 @@ def test_compose_upsample_into_the_conv(k, pad, groups, scale, stride):
     Conv2d(weight=_w(2, 2, 3, 3), padding=1, dilation=2),
     Conv2d(weight=_w(2, 2, 3, 3), padding=1, stride=2),   # one more row than the composite
     Conv2d(weight=_w(2, 2, 3, 3), padding=1, stride=3)])
-def test_compose_upsample_refuses_what_has_no_structured_form(conv):
+def test_compose_upsample_leaves_what_has_no_structured_form_to_the_dense_group(conv):
+    from nircompile.passes.compose_dense import ComposeDense
     g = _chain((2, 4, 4), _lif(0.2), Upsample(scale=(2, 2)), conv, _lif())
-    with pytest.raises(UserError, match="no structured composite form"):
-        ComposeUpsample()(g)
+    left, changed = ComposeUpsample()(g.copy())
+    assert not changed and left.of_type(Upsample)
+    dense, changed = ComposeDense()(left)
+    assert changed and not dense.of_type(Upsample) and dense.of_type(Linear)
+    x = _x((2, 4, 4))
+    a = run_float(g, x, T, record_mem=["n3"])
+    b = run_float(dense, x, T, record_mem=["n3"])
+    assert a.spikes["n0"].sum() > 0
+    np.testing.assert_allclose(a.mems["n3"].reshape(b.mems["n3"].shape), b.mems["n3"],
+                               rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("inner, outer", [

@@ -29,7 +29,9 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
   1 - p)``, per axis; a conv with stride ``s`` after it is a stride-1 conv with the taps of
   each ``s``-block summed; ``Upsample -> Flatten -> Linear`` sums the Linear's weights over
   each copied block. Every composition is checked on a random float64 input before it is
-  applied (equal to float32 rounding of the composite weights); one that does not reproduce the two-step map is refused naming the layers.
+  applied (equal to float32 rounding of the composite weights); a synapse with no such
+  composite (a dilated conv, a conv of another stride) is left to ``compose-dense`` (one
+  explicit matrix); any other reader is refused naming the layers.
 """
 
 from __future__ import annotations
@@ -319,8 +321,8 @@ class ComposeUpsample:
                     self._into_linear(graph, u, d, shapes)
                     done.append(f"{u}+{d}")
                     continue
-                if not self.strict:
-                    continue
+                if not self.strict or node.is_synapse:
+                    continue  # a synapse reading it: compose-dense makes the pair one matrix
                 raise UserError(
                     f"{u} (nearest upsampling x{up.scale}) feeds {d} ({node.op}) with no "
                     "structured composite form (supported: a Conv2d of stride 1 with padding "
