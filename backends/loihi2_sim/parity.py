@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from nircompile.executor import FloatExecutor, as_batch
-from nircompile.passes.fidelity import SpikeTally, fidelity_from, keypoint_layer
+from nircompile.passes.fidelity import SpikeTally, fidelity_from, keypoint_layer, same_neurons
 
 
 def output_agreement(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) -> dict:
@@ -40,7 +40,7 @@ def output_agreement(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) ->
         if name not in test:
             continue
         cr = r.astype(np.int32).sum(0)
-        ct = test[name].astype(np.int32).sum(0)
+        ct = same_neurons(name, r, test[name]).astype(np.int32).sum(0)
         rep = {"count_agreement": float(np.mean(cr == ct))}
         if cr.ndim == 2:
             rep["top1"] = float(np.mean(cr.argmax(1) == ct.argmax(1)))
@@ -104,7 +104,8 @@ def readout_parity(graph, x, timesteps: int, sim_values: dict[str, np.ndarray],
             ref[o].append(vals[o].cpu().numpy())
     out = {}
     for o in names:
-        r, q = np.stack(ref[o]).astype(np.float64), np.asarray(sim_values[o], np.float64)
+        r = np.stack(ref[o]).astype(np.float64)
+        q = same_neurons(o, r, np.asarray(sim_values[o], np.float64))
         err = float(np.max(np.abs(r - q))) if r.size else 0.0
         span = float(np.max(np.abs(r))) if r.size else 0.0
         rs, qs = r.sum(0).reshape(r.shape[1], -1), q.sum(0).reshape(q.shape[1], -1)

@@ -32,8 +32,7 @@ class SpikeTally:
         self.diff: dict[str, np.ndarray] = {}
 
     def add(self, name: str, ref: np.ndarray, test: np.ndarray) -> None:
-        if ref.shape != test.shape:
-            raise ValueError(f"{name}: spike shapes differ {ref.shape} vs {test.shape}")
+        test = same_neurons(name, ref, test)
         r8, t8 = ref.astype(np.uint8, copy=False), test.astype(np.uint8, copy=False)
         if name not in self.equal:
             self.equal[name] = self.size[name] = self.steps[name] = 0
@@ -62,6 +61,16 @@ class SpikeTally:
         return out
 
 
+def same_neurons(name: str, ref: np.ndarray, test: np.ndarray) -> np.ndarray:
+    """``test`` in the shape of ``ref``: equal, or a population that ``compose-dense`` made
+    flat (the same neurons in C order, the leading axis the same); else ValueError."""
+    if ref.shape == test.shape:
+        return test
+    if ref.size == test.size and ref.shape[:1] == test.shape[:1]:
+        return test.reshape(ref.shape)
+    raise ValueError(f"{name}: spike shapes differ {ref.shape} vs {test.shape}")
+
+
 def compare_spikes(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) -> dict[str, dict]:
     """Per layer present in both: ``agreement`` (fraction of identical spikes over all
     timesteps, samples and neurons), ``rate_mae`` (mean over neurons of |rate_ref - rate_test|,
@@ -70,9 +79,7 @@ def compare_spikes(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) -> d
     for name, r in ref.items():
         if name not in test:
             continue
-        t = test[name]
-        if r.shape != t.shape:
-            raise ValueError(f"{name}: spike shapes differ {r.shape} vs {t.shape}")
+        t = same_neurons(name, r, test[name])
         for step in range(r.shape[0]):
             tally.add(name, r[step], t[step])
     return tally.result()
