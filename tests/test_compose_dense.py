@@ -229,3 +229,26 @@ def test_compile_report_names_the_dense_chains():
                          timesteps=case.timesteps, quantize=False)
     rep = next(p for p in comp.report["passes"] if p["name"] == "compose-dense")
     assert rep["changed"]
+
+
+def test_returned_reshape_reads_the_population_and_a_returned_permute_is_refused():
+    class Ret(nn.Module):
+        def __init__(self, permute):
+            super().__init__()
+            self.permute = permute
+            self.fc, self.l1 = nn.Linear(12, 24), _leaky()
+
+        def forward(self, x):
+            s = self.l1(self.fc(x)).view(x.size(0), 2, 3, 4)
+            return s.permute(0, 1, 3, 2) if self.permute else s
+
+    m = _model(Ret, False)
+    x = np.random.default_rng(0).random((2, 12)).astype(np.float32)
+    g = trace(m, (12,))
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T, quantize=False)
+    (o,) = comp.folded_graph.output_names()
+    assert comp.folded_graph.inputs(o) == ["l1"]
+    a, b = run_float(g, x, T), run_float(comp.folded_graph, x, T)
+    np.testing.assert_array_equal(a.outputs[o].reshape(b.outputs[o].shape), b.outputs[o])
+    with pytest.raises(UserError, match="returns l1 -> .*reorder the result after the run"):
+        compile_graph(trace(_model(Ret, True), (12,)), calib=None, x_default=x, timesteps=T)

@@ -29,7 +29,9 @@ same order): its per-channel parameters are broadcast to per-neuron arrays, and 
 that needs its old shape reads it through an identity-order ``IndexMap`` (which is in turn
 composed by this pass); an ``Output`` reads it flat. A population that also reads another
 synapse group, or has a convolutional recurrent synapse, is refused (its other inputs keep
-their shape).
+their shape). An ``Output`` that reads a reshape of a population reads the population
+(the same values in C order); one that reads any other index or linear map of it is
+refused.
 """
 
 from __future__ import annotations
@@ -213,6 +215,18 @@ class ComposeDense:
     def _replace(self, graph: Graph, src: str, chain: list[str], shapes, flattened) -> None:
         last = chain[-1]
         readers = graph.consumers(last)
+        outs = [r for r in readers if isinstance(graph.node(r), Output)]
+        if outs:
+            ims = [graph.node(n) for n in chain]
+            if all(isinstance(m, IndexMap) for m in ims) and len(ims) == 1 and np.array_equal(
+                    ims[0].index.reshape(-1), np.arange(ims[0].index.size)):
+                graph.redirect(last, src)    # a reshape of a returned population: same values
+                graph.remove(last)
+                return
+            raise UserError(
+                f"{outs[0]} returns {' -> '.join([src] + chain)}, an index map or linear map "
+                "of a population's output; the chip returns populations as they are: return "
+                f"{src} and reorder the result after the run")
         for r in readers:
             rn = graph.node(r)
             if isinstance(rn, LIF) and len(shapes[last]) > 1 and (
