@@ -188,8 +188,8 @@ class SpikeDeepLab(nn.Module):
     3x3 convolutions with dilation 2 (padding 2) and a wide one (dilation 12 there, 4 here),
     a 1x1 classifier whose per-step currents are the output. Differences, each refused by
     the compiler in the source's form: its ``AvgPool2d(3, 2, 1)`` feeding a padded conv has
-    no structured composite (an explicit sparse group would be needed) and is a 2x2 pool
-    here; its per-step BatchNorm (``b1[step]``, a different network every step) is one
+    no structured composite and is a 2x2 pool here (the source's pool, one explicit matrix:
+    :class:`.dense_fallback.SpikeDeepLabPool3`); its per-step BatchNorm (``b1[step]``, a different network every step) is one
     BatchNorm; its bilinear output resize is left out. 2 -> 8 -> 8 channels, 4 classes,
     16x16."""
 
@@ -260,8 +260,8 @@ class SAEEncoder(nn.Module):
     (``docs/tutorials/tutorial_sae.rst``): ``Conv2d(3, padding 1, stride 2) -> BatchNorm2d ->
     Leaky`` three times, ``Flatten``, ``Linear -> Leaky(output=True)`` returned whole
     (``spk, mem``: the tutorial reads the membranes); 1 -> 32 -> 64 -> 128 channels on 32x32
-    there, 1 -> 4 -> 8 -> 8 on 16x16 here, latent 8. (Its decoder applies a neuron directly
-    to unflattened spikes, which needs an index-map group: not deployable yet.)"""
+    there, 1 -> 4 -> 8 -> 8 on 16x16 here, latent 8. (The whole autoencoder, whose decoder
+    applies a neuron to unflattened spikes, is :class:`.dense_fallback.SAEFull`.)"""
 
     def __init__(self):
         super().__init__()
