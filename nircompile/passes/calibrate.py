@@ -8,7 +8,10 @@ collects
   input (``gn[name] = {"mean": [T, B, G], "var": [T, B, G]}``);
 * per LIF, per channel (axis 1 of ``[B, C, ...]``): ``max_abs_mem`` (max ``|m|``, the membrane
   after the update and before the reset) and ``max_abs_in`` (max ``|I|``, the summed synaptic
-  input without the folded bias), the quantities the quantizer's headroom is computed from.
+  input without the folded bias), the quantities the quantizer's headroom is computed from;
+  per LIF, per neuron (the per-sample shape): ``mean_spikes``, the spike rate (spikes per
+  neuron per step, averaged over the selected samples and the ``T`` steps), which the
+  quantizer's scale search weighs the rounding error of each weight with.
 
 It also returns every LIF's spikes ``[T, B, ...]`` (uint8) for all samples, so one run gives
 both statistics (calibration frames) and reference spikes (held-out frames).
@@ -63,6 +66,8 @@ class _StatsExecutor(FloatExecutor):
         self.gn_var: dict[str, list] = {}
         self.max_mem: dict[str, torch.Tensor] = {}
         self.max_in: dict[str, torch.Tensor] = {}
+        self.spike_sum: dict[str, torch.Tensor] = {}
+        self.spike_steps: dict[str, int] = {}
 
     def _sel(self, t: torch.Tensor) -> torch.Tensor:
         return t if self.n_stats is None else t[:self.n_stats]  # a view: no copy
@@ -92,8 +97,10 @@ class _StatsExecutor(FloatExecutor):
             mm = self._chan_max(self._sel(self.mem[n]))
             self.max_in[n] = mi if n not in self.max_in else torch.maximum(self.max_in[n], mi)
             self.max_mem[n] = mm if n not in self.max_mem else torch.maximum(self.max_mem[n], mm)
+            rate = self._sel(out).double().mean(0)
+            self.spike_sum[n] = rate if n not in self.spike_sum else self.spike_sum[n] + rate
+            self.spike_steps[n] = self.spike_steps.get(n, 0) + 1
         return out
-
 
     def _op_Readout(self, n, node, args, x):
         out = super()._op_Readout(n, node, args, x)
@@ -129,6 +136,8 @@ def run_with_stats(graph: Graph, x: np.ndarray, timesteps: int, n_stats: int | N
               for n in ex.gn_mean}
     run.lif = {n: {"max_abs_mem": ex.max_mem[n].numpy().astype(np.float64),
                    "max_abs_in": ex.max_in[n].numpy().astype(np.float64)} for n in ex.max_mem}
+    for n, tot in ex.spike_sum.items():
+        run.lif[n]["mean_spikes"] = (tot / ex.spike_steps[n]).numpy()
     return run
 
 

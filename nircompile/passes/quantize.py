@@ -62,6 +62,7 @@ from nircompile.ir import (LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant,
                            Readout, Relay, SumPool2d)
 
 from .calibrate import run_with_stats
+from .scale_search import SEARCH_METHOD, search_scales
 from .fidelity import fidelity_report, keypoint_layer
 from .lower import check_lowered, group_source
 
@@ -119,14 +120,18 @@ def _out_channel_max(node, w: np.ndarray) -> np.ndarray:
     return a.reshape((G, cin // G, cog, -1)).max(axis=(1, 3)).reshape(-1)
 
 
-def quantize_mantissa(x: np.ndarray, mant_max: int = W_MANT_MAX) -> tuple[np.ndarray, int]:
-    """``(mant, e)`` with ``mant * 2**e ~ x``, ``|mant| <= mant_max``, smallest such ``e``;
-    ``mant`` in :func:`mant_dtype` (int8 for the 8-bit mantissa)."""
+def quantize_mantissa(x: np.ndarray, mant_max: int = W_MANT_MAX,
+                      exp: int | None = None) -> tuple[np.ndarray, int]:
+    """``(mant, e)`` with ``mant * 2**e ~ x`` (round half to even), ``|mant| <= mant_max``,
+    smallest such ``e`` (or ``exp`` when given and ``x`` fits it; a larger one when it does
+    not); ``mant`` in :func:`mant_dtype` (int8 for the 8-bit mantissa)."""
     dt = mant_dtype(mant_max)
     m = float(np.max(np.abs(x))) if np.size(x) else 0.0
     if m == 0.0:
-        return np.zeros(np.shape(x), dt), 0
+        return np.zeros(np.shape(x), dt), 0 if exp is None else int(exp)
     e = math.ceil(math.log2(m / mant_max) - 1e-9)  # the loop below fixes an undershoot
+    if exp is not None:
+        e = max(e, int(exp))
     while True:
         mant = np.rint(np.asarray(x, np.float64) / 2.0 ** e)
         if np.max(np.abs(mant)) <= mant_max:
@@ -213,7 +218,7 @@ class Quantize:
     def __init__(self, calib: np.ndarray, timesteps: int, mode: str = "per-channel",
                  input_bits: int = 8, headroom: float = 2.0, lif_stats: dict | None = None,
                  heldout: np.ndarray | None = None, reference: dict | None = None,
-                 stats_source=None, widths: BitWidths = LOIHI2):
+                 stats_source=None, widths: BitWidths = LOIHI2, scale_search: bool = True):
         if mode not in MODES:
             raise UserError(f"--quant-mode {mode!r} is unknown; use one of {', '.join(MODES)}")
         if not 1 <= int(input_bits) <= 24:
@@ -225,6 +230,9 @@ class Quantize:
         self.heldout, self.reference = heldout, reference
         self.stats_source = stats_source  # e.g. the FoldGroupNorm pass: reuse its runs
         self.widths = widths
+        self.scale_search = bool(scale_search)
+        self._stats: dict | None = None
+        self.search_seconds = 0.0
         self.unit = 2 ** widths.state_shift   # one unit of ``v`` per unit of ``a``
         self.report: dict = {}
         self.warnings: list[str] = []
@@ -246,10 +254,14 @@ class Quantize:
         shapes = graph.infer_shapes()
         L = 2 ** self.bits - 1
         pops = {}
+        self._stats = stats
         for n in graph.lif_names():
             pops[n] = self._population(graph, n, shapes, stats.get(n), L)
         for i in graph.input_names():
             graph.node(i).encoding_bits = self.bits
+        if self.scale_search:
+            self.report_search = {"method": SEARCH_METHOD,
+                                  "seconds": round(self.search_seconds, 3)}
         w = self.widths
         graph.meta[WIDTHS_META] = w.as_dict()
         self.report = {"mode": self.mode, "input_bits": self.bits,
@@ -258,6 +270,8 @@ class Quantize:
                                               "max|m|) on the calibration frames (membrane); "
                                               "same with max|I| (current)",
                        "populations": pops}
+        if self.scale_search:
+            self.report["scale_search"] = self.report_search
         if w != LOIHI2:
             self.report["bit_widths"] = w.as_dict()
         worst = min(pops, key=lambda k: pops[k]["headroom_v"]) if pops else None
@@ -378,6 +392,10 @@ class Quantize:
                 f = w_max * 2.0 ** e / m
                 if f > 1 + 1e-9:
                     S = S * (f / 2)
+        exps: dict = {}
+        if self.scale_search and big and (readout or float((S * thr).min()) >= 64):
+            S, exps = self._search(graph, n, groups, nodes, graded_of, S, L,
+                                   mmax if readout else thr, mode == "per-population")
         grep = {}
         for g in groups:
             node = nodes[g]
@@ -385,12 +403,12 @@ class Quantize:
             k = 1.0 / L if graded else 1.0
             if isinstance(node, SumPool2d):
                 target = np.asarray(node.tap() * S[0] * k)
-                mant, e = quantize_mantissa(target, w_max)
+                mant, e = quantize_mantissa(target, w_max, exps.get(g))
                 node.weight_mant, node.weight_exp = np.asarray(mant, np.int64).reshape(()), e
                 err = float(abs(mant * 2.0 ** e - target) / max(abs(float(target)), 1e-30))
             else:
                 target = _out_axis_scale(node, node.weight.astype(np.float64), S) * k
-                mant, e = quantize_mantissa(target, w_max)
+                mant, e = quantize_mantissa(target, w_max, exps.get(g))
                 node.weight_mant, node.weight_exp = mant, e
                 lost = _channels_rounded_to_zero(node, target, mant)
                 if lost:
@@ -447,6 +465,37 @@ class Quantize:
                     np.asarray(dv).reshape(-1), np.asarray(du).reshape(-1))), axis=1))),
                 "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
                 "bias_exp": int(bexp), "groups": grep}
+
+    def _moments(self, graph: Graph, n: str, g: str, graded: bool):
+        """``(mean, var, channels)`` of the input of group ``g`` of population ``n`` on the
+        calibration frames (:mod:`.scale_search`), or None when not measured."""
+        src = n if g == f"{n}.recurrent" else group_source(graph, g)
+        if graded:
+            x = quantize_input(np.asarray(self.calib), self.bits).astype(np.float64)
+            x = x.reshape(x.shape[0], x.shape[1], -1)
+            return x.mean(axis=(0, 2)), x.var(axis=(0, 2)), x.shape[1]
+        st = (self._stats or {}).get(src)
+        if st is None or "mean_spikes" not in st:
+            return None
+        m = np.asarray(st["mean_spikes"], np.float64)
+        return m, m * (1 - m), m.shape[0]
+
+    def _search(self, graph, n, groups, nodes, graded_of, S, L, norm, per_population):
+        """The searched scales and the group exponents they keep (:mod:`.scale_search`)."""
+        t0 = time.perf_counter()
+        w_max = self.widths.weight_mant_max
+        ks = {g: 1.0 / L if graded_of[g] else 1.0 for g in groups}
+        exps = {}
+        for g in groups:
+            node = nodes[g]
+            t = (np.asarray(node.tap() * S[0] * ks[g]) if isinstance(node, SumPool2d) else
+                 _out_axis_scale(node, node.weight.astype(np.float64), S) * ks[g])
+            exps[g] = quantize_mantissa(t, w_max)[1]
+        moments = {g: self._moments(graph, n, g, graded_of[g]) for g in groups}
+        S2, _ = search_scales(groups, nodes, ks, S, np.maximum(norm, 1e-12), moments,
+                              per_population, exps, w_max)
+        self.search_seconds += time.perf_counter() - t0
+        return S2, exps
 
     def _fidelity(self, float_graph: Graph, qgraph: Graph) -> dict:
         from nircompile.executor import run_float

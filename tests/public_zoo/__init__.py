@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from . import (lava_dl, sinabs_examples, snntorch_neurons, snntorch_tutorials,
-               spikingjelly_models, tet_vgg, torch_coverage)
+from . import (lava_dl, mobilenet_thresholds, sinabs_examples, snntorch_neurons,
+               snntorch_tutorials, spikingjelly_models, tet_vgg, torch_coverage)
 
 
 @dataclass(frozen=True)
@@ -106,6 +106,10 @@ CASES: list[ZooCase] = [
             "jeshraghian/snntorch docs/tutorials/tutorial_sae.rst", (1, 16, 16), 4.0),
     ZooCase("snntorch-synaptic-immediate-zero", torch_coverage.ImmediateZeroSynaptic,
             "jeshraghian/snntorch snntorch/_neurons/synaptic.py", (32,), 4.0, 6),
+    ZooCase("snntorch-mobilenet-learned-thresholds",
+            mobilenet_thresholds.MobileNetLearnedThresholds,
+            "public snnTorch MobileNetV1 (DepthwiseSeparableConv, MobileNetV1; repository not "
+            "named by the code index)", (2, 16, 16), 4.0),
 ]
 
 #: architectures the compiler must refuse, each with the text its one-line reason must
