@@ -42,6 +42,13 @@ with ``max|m|``, ``max|I|`` measured by the float executor on the calibration fr
   ``bias_mant``. A population with a pooling group uses one scale (its tap weight is a
   single scalar).
 
+Scale search (``scale_search=True``, the default; :mod:`.scale_search`): after the snap
+below, each channel's ``S[c]`` (the population's, with a pooling group) is multiplied by the
+factor ``f`` in ``(1/2, 1]`` (32 candidates, the group exponents of ``S`` kept) whose rounding
+minimises the current error against the threshold, weighted by the input variances measured
+on the calibration frames. Every range still holds (``S`` only shrinks) and every parameter
+is still rounded to nearest. The report's ``scale_search`` gives the method and its seconds.
+
 Rounding: round-half-to-even (``numpy.rint``) everywhere; ``weight_exp`` is the smallest
 exponent with ``|mant| <= 127``; ``bias_exp`` the smallest in 0..7 with
 ``-4096 <= bias_mant <= 4095``.
