@@ -192,3 +192,39 @@ def choose_crop(graph: Graph, frames: int, timesteps: int, runs: int,
         if graph_accepts(graph, (c, s, s)):
             return s
     return None
+
+
+class _TeacherForced(FloatExecutor):
+    """Every spiking population passes the reference spikes downstream and records its own:
+    each population sees the reference model's inputs, so its spikes measure its own error
+    only (teacher forcing)."""
+
+    def __init__(self, graph: Graph, reference: dict[str, torch.Tensor]):
+        super().__init__(graph)
+        self.reference, self.t = reference, 0
+        self.own: dict[str, list] = {n: [] for n in reference}
+
+    def _op_LIF(self, n, node, args, x):
+        out = super()._op_LIF(n, node, args, x)
+        ref = self.reference.get(n)
+        if ref is None:
+            return out
+        self.own[n].append(out.to(torch.uint8))
+        return ref[self.t].to(out.dtype)
+
+
+def run_teacher_forced(graph: Graph, x: np.ndarray, timesteps: int,
+                       reference: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Spikes ``[T, B, ...]`` (uint8) of every population of ``graph`` named in
+    ``reference`` when every such population's input spikes are the reference's (the same
+    population names, e.g. a dequantized graph against its float graph)."""
+    (inp,) = [graph.node(n) for n in graph.input_names()]
+    xt = as_batch(x, inp.shape)
+    ref = {n: torch.as_tensor(v) for n, v in reference.items()
+           if n in graph.lif_names()}
+    ex = _TeacherForced(graph, ref)
+    with torch_threads():
+        for t in range(timesteps):
+            ex.t = t
+            ex.step(xt)
+    return {n: torch.stack(v).numpy() for n, v in ex.own.items() if v}

@@ -79,6 +79,9 @@ BIAS_MANT_MIN, BIAS_MANT_MAX, BIAS_EXP_MAX = (LOIHI2.bias_mant_min, LOIHI2.bias_
                                               LOIHI2.bias_exp_max)
 W_MANT_MAX = LOIHI2.weight_mant_max
 MODES = ("per-channel", "per-population")
+SELECT_METHOD = ("; per channel, that factor or 1, whichever gives the higher teacher-forced "
+                 "spike agreement (each population fed the float model's input spikes) of the "
+                 "dequantized graph with the float graph on the calibration frames")
 
 
 def mant_dtype(mant_max: int):
@@ -239,6 +242,8 @@ class Quantize:
         self.widths = widths
         self.scale_search = bool(scale_search)
         self._stats: dict | None = None
+        self._factors: dict = {}
+        self._per_population: dict = {}
         self.search_seconds = 0.0
         self.unit = 2 ** widths.state_shift   # one unit of ``v`` per unit of ``a``
         self.report: dict = {}
@@ -260,17 +265,15 @@ class Quantize:
         float_graph = graph.copy() if self.heldout is not None else None
         shapes = graph.infer_shapes()
         L = 2 ** self.bits - 1
-        pops = {}
         self._stats = stats
-        for n in graph.lif_names():
-            pops[n] = self._population(graph, n, shapes, stats.get(n), L)
-        for i in graph.input_names():
-            graph.node(i).encoding_bits = self.bits
         if self.scale_search:
-            self.report_search = {"method": SEARCH_METHOD,
+            factors, sel = self._select(graph, shapes, stats, L)
+            pops = self._quantize_all(graph, shapes, stats, L, "given", factors)
+            self.report_search = {"method": SEARCH_METHOD + SELECT_METHOD, **sel,
                                   "seconds": round(self.search_seconds, 3)}
+        else:
+            pops = self._quantize_all(graph, shapes, stats, L, "off")
         w = self.widths
-        graph.meta[WIDTHS_META] = w.as_dict()
         self.report = {"mode": self.mode, "input_bits": self.bits,
                        "headroom_factor": self.headroom,
                        "headroom_definition": f"2**{w.state_bits - 1} / ({self.unit} * S * "
@@ -316,7 +319,11 @@ class Quantize:
                 "groups": {g: {"weight_exp": 0, "graded_input": False, "max_abs_mant": 2,
                                "max_rel_error": 0.0} for g in graph.inputs(n)}}
 
-    def _population(self, graph: Graph, n: str, shapes, st, L) -> dict:
+    def _population(self, graph: Graph, n: str, shapes, st, L, search: str = "off",
+                    factors: np.ndarray | None = None) -> dict:
+        """Quantize population ``n``; ``search``: ``"off"`` (the largest scales),
+        ``"estimate"`` (:mod:`.scale_search`, factors kept in ``self._factors``) or
+        ``"given"`` (the scales times ``factors``, ``(C,)``)."""
         lif = graph.node(n)
         if isinstance(lif, Relay):
             return self._relay(graph, n)
@@ -373,6 +380,7 @@ class Quantize:
                                            (unit * np.abs(bias)), np.inf))
         has_pool = any(isinstance(nodes[g], SumPool2d) for g in groups)
         mode = "per-population" if has_pool else self.mode
+        self._per_population[n] = mode == "per-population"
         if mode == "per-population":
             S = np.full(C, float(cap.min()))
         else:
@@ -400,9 +408,11 @@ class Quantize:
                 if f > 1 + 1e-9:
                     S = S * (f / 2)
         exps: dict = {}
-        if self.scale_search and big and (readout or float((S * thr).min()) >= 64):
-            S, exps = self._search(graph, n, groups, nodes, graded_of, S, L,
-                                   mmax if readout else thr, mode == "per-population")
+        if search != "off" and big and (readout or float((S * thr).min()) >= 64):
+            S, exps, fac = self._search(graph, n, groups, nodes, graded_of, S, L,
+                                        mmax if readout else thr, mode == "per-population",
+                                        factors if search == "given" else None)
+            self._factors[n] = fac
         grep = {}
         for g in groups:
             node = nodes[g]
@@ -487,8 +497,10 @@ class Quantize:
         m = np.asarray(st["mean_spikes"], np.float64)
         return m, m * (1 - m), m.shape[0]
 
-    def _search(self, graph, n, groups, nodes, graded_of, S, L, norm, per_population):
-        """The searched scales and the group exponents they keep (:mod:`.scale_search`)."""
+    def _search(self, graph, n, groups, nodes, graded_of, S, L, norm, per_population,
+                factors=None):
+        """``(S', exponents, factors)``: the searched scales (or ``S * factors`` when given)
+        and the group exponents of ``S`` they keep (:mod:`.scale_search`)."""
         t0 = time.perf_counter()
         w_max = self.widths.weight_mant_max
         ks = {g: 1.0 / L if graded_of[g] else 1.0 for g in groups}
@@ -498,11 +510,73 @@ class Quantize:
             t = (np.asarray(node.tap() * S[0] * ks[g]) if isinstance(node, SumPool2d) else
                  _out_axis_scale(node, node.weight.astype(np.float64), S) * ks[g])
             exps[g] = quantize_mantissa(t, w_max)[1]
+        if factors is not None:
+            return S * factors, exps, factors
         moments = {g: self._moments(graph, n, g, graded_of[g]) for g in groups}
-        S2, _ = search_scales(groups, nodes, ks, S, np.maximum(norm, 1e-12), moments,
-                              per_population, exps, w_max)
+        S2, fac = search_scales(groups, nodes, ks, S, np.maximum(norm, 1e-12), moments,
+                                per_population, exps, w_max)
         self.search_seconds += time.perf_counter() - t0
-        return S2, exps
+        return S2, exps, fac
+
+    def _quantize_all(self, graph: Graph, shapes, stats, L, search: str,
+                      factors: dict | None = None) -> dict:
+        pops = {}
+        for n in graph.lif_names():
+            fac = (factors or {}).get(n)
+            pops[n] = self._population(graph, n, shapes, stats.get(n), L,
+                                       "off" if search == "given" and fac is None else search,
+                                       fac)
+        for i in graph.input_names():
+            graph.node(i).encoding_bits = self.bits
+        graph.meta[WIDTHS_META] = self.widths.as_dict()
+        return pops
+
+    def _select(self, graph: Graph, shapes, stats, L) -> tuple[dict, dict]:
+        """Per channel, the searched factor or 1, whichever gives the higher teacher-forced
+        spike agreement with the float graph on the calibration frames (the module
+        docstring); returns the factors and the report entry."""
+        from nircompile.executor import run_float
+
+        from .calibrate import run_teacher_forced, torch_threads
+        t0 = time.perf_counter()
+        warnings = list(self.warnings)
+        variants = {}
+        for search in ("off", "estimate"):
+            g = graph.copy()
+            self._factors = {}
+            self._quantize_all(g, shapes, stats, L, search)
+            variants[search] = (dequantize(g), dict(self._factors))
+        self.warnings = warnings
+        calib = np.asarray(self.calib)
+        with torch_threads():
+            ref = run_float(graph, calib, self.timesteps).spikes
+        xq = quantize_input(calib, self.bits)
+        agree = {}
+        for search, (deq, _) in variants.items():
+            own = run_teacher_forced(deq, xq, self.timesteps, ref)
+            agree[search] = {n: (own[n] == ref[n]).reshape(own[n].shape[:2] + (
+                own[n].shape[2], -1)).mean(axis=(0, 1, 3)) for n in own}
+        est = variants["estimate"][1]
+        chosen, better = {}, 0
+        for n, fac in est.items():
+            a0, a1 = agree["off"].get(n), agree["estimate"].get(n)
+            if a0 is None:   # a readout: no spikes to compare, the estimate decides
+                chosen[n] = fac
+                continue
+            if self._per_population.get(n):   # one scale: one choice for the population
+                take = np.full(fac.shape, float(a1.mean()) > float(a0.mean()))
+            else:
+                take = a1 > a0
+            chosen[n] = np.where(take, fac, 1.0)
+            better += int(take.sum())
+        ag0 = float(np.mean([a.mean() for a in agree["off"].values()])) if agree["off"] else 1.0
+        ag1 = float(np.mean([np.where(chosen[n] != 1.0, agree["estimate"][n],
+                                      agree["off"][n]).mean() for n in agree["off"]
+                             if n in chosen] or [ag0]))
+        self.search_seconds += time.perf_counter() - t0
+        return chosen, {"channels_rescaled": better,
+                        "teacher_forced_agreement_default": round(ag0, 4),
+                        "teacher_forced_agreement_chosen": round(ag1, 4)}
 
     def _fidelity(self, float_graph: Graph, qgraph: Graph) -> dict:
         from nircompile.executor import run_float
