@@ -46,8 +46,15 @@ Scale search (``scale_search=True``, the default; :mod:`.scale_search`): after t
 below, each channel's ``S[c]`` (the population's, with a pooling group) is multiplied by the
 factor ``f`` in ``(1/2, 1]`` (32 candidates, the group exponents of ``S`` kept) whose rounding
 minimises the current error against the threshold, weighted by the input variances measured
-on the calibration frames. Every range still holds (``S`` only shrinks) and every parameter
-is still rounded to nearest. The report's ``scale_search`` gives the method and its seconds.
+on the calibration frames. That estimate is then checked per channel: the graph is
+quantized both ways, both are dequantized (:func:`dequantize`) and run by the float executor
+on the calibration frames with every population fed the float graph's input spikes
+(teacher forcing, :func:`.calibrate.run_teacher_forced`), and a channel keeps its factor only
+where its spike agreement with the float graph rises (readouts, which do not spike, keep the
+estimate). Cost: three float runs on the calibration frames (crop) plus the roundings.
+Every range still holds (``S`` only shrinks) and every parameter is still rounded to nearest.
+The report's ``scale_search`` gives the method, the channels rescaled, the teacher-forced
+agreements and its seconds.
 
 Rounding: round-half-to-even (``numpy.rint``) everywhere; ``weight_exp`` is the smallest
 exponent with ``|mant| <= 127``; ``bias_exp`` the smallest in 0..7 with
