@@ -76,7 +76,7 @@ from nircompile.ir import (LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant,
                            Readout, Relay, SumPool2d)
 
 from .calibrate import run_with_stats
-from .scale_search import SEARCH_METHOD, search_scales
+from .scale_search import CHECK_FACTORS, SEARCH_METHOD, search_scales
 from .fidelity import fidelity_report, keypoint_layer
 from .lower import check_lowered, group_source
 
@@ -539,51 +539,59 @@ class Quantize:
         return pops
 
     def _select(self, graph: Graph, shapes, stats, L) -> tuple[dict, dict]:
-        """Per channel, the searched factor or 1, whichever gives the higher teacher-forced
-        spike agreement with the float graph on the calibration frames (the module
-        docstring); returns the factors and the report entry."""
+        """Per channel, among the factors 1, the estimate's and :data:`CHECK_FACTORS`, the
+        one that gives the highest teacher-forced spike agreement with the float graph on the
+        calibration frames (the module docstring; ties: the earlier); returns the factors
+        and the report entry."""
         from nircompile.executor import run_float
 
         from .calibrate import run_teacher_forced, torch_threads
         t0 = time.perf_counter()
         warnings = list(self.warnings)
-        variants = {}
-        for search in ("off", "estimate"):
-            g = graph.copy()
-            self._factors = {}
-            self._quantize_all(g, shapes, stats, L, search)
-            variants[search] = (dequantize(g), dict(self._factors))
+        g = graph.copy()
+        self._factors = {}
+        self._quantize_all(g, shapes, stats, L, "estimate")
+        est, est_graph = dict(self._factors), dequantize(g)
+        cands = [{n: np.ones_like(f) for n, f in est.items()}, est] + [
+            {n: np.full_like(f, c) for n, f in est.items()} for c in CHECK_FACTORS]
+        deqs = []
+        for i, fac in enumerate(cands):
+            if i != 1:   # candidate 1 (the estimate) is quantized already
+                g = graph.copy()
+                self._quantize_all(g, shapes, stats, L, "given", fac)
+            deqs.append(dequantize(g) if i != 1 else est_graph)
         self.warnings = warnings
         calib = np.asarray(self.calib)
         with torch_threads():
             ref = run_float(graph, calib, self.timesteps).spikes
         xq = quantize_input(calib, self.bits)
-        agree = {}
-        for search, (deq, _) in variants.items():
+        agree = []
+        for deq in deqs:
             own = run_teacher_forced(deq, xq, self.timesteps, ref)
-            agree[search] = {n: (own[n] == ref[n]).reshape(own[n].shape[:2] + (
-                own[n].shape[2], -1)).mean(axis=(0, 1, 3)) for n in own}
-        est = variants["estimate"][1]
-        chosen, better = {}, 0
+            agree.append({n: (own[n] == ref[n]).reshape(own[n].shape[:2] + (
+                own[n].shape[2], -1)).mean(axis=(0, 1, 3)) for n in own})
+        chosen, rescaled, a_def, a_best = {}, 0, [], []
         for n, fac in est.items():
-            a0, a1 = agree["off"].get(n), agree["estimate"].get(n)
-            if a0 is None:   # a readout: no spikes to compare, the estimate decides
+            if n not in agree[0]:   # a readout: no spikes to compare, the estimate decides
                 chosen[n] = fac
                 continue
+            A = np.stack([a[n] for a in agree])                  # (candidates, C)
+            F = np.stack([c[n] for c in cands])
             if self._per_population.get(n):   # one scale: one choice for the population
-                take = np.full(fac.shape, float(a1.mean()) > float(a0.mean()))
+                pick = np.full(A.shape[1], int(np.argmax(A.mean(axis=1))))
             else:
-                take = a1 > a0
-            chosen[n] = np.where(take, fac, 1.0)
-            better += int(take.sum())
-        ag0 = float(np.mean([a.mean() for a in agree["off"].values()])) if agree["off"] else 1.0
-        ag1 = float(np.mean([np.where(chosen[n] != 1.0, agree["estimate"][n],
-                                      agree["off"][n]).mean() for n in agree["off"]
-                             if n in chosen] or [ag0]))
+                pick = np.argmax(A, axis=0)
+            cols = np.arange(A.shape[1])
+            chosen[n] = F[pick, cols]
+            rescaled += int(np.sum(chosen[n] != 1.0))
+            a_def.append(float(A[0].mean()))
+            a_best.append(float(A[pick, cols].mean()))
         self.search_seconds += time.perf_counter() - t0
-        return chosen, {"channels_rescaled": better,
-                        "teacher_forced_agreement_default": round(ag0, 4),
-                        "teacher_forced_agreement_chosen": round(ag1, 4)}
+        return chosen, {"candidates": len(cands), "channels_rescaled": rescaled,
+                        "teacher_forced_agreement_default": round(float(np.mean(a_def)), 4)
+                        if a_def else None,
+                        "teacher_forced_agreement_chosen": round(float(np.mean(a_best)), 4)
+                        if a_best else None}
 
     def _fidelity(self, float_graph: Graph, qgraph: Graph) -> dict:
         from nircompile.executor import run_float

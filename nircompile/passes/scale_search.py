@@ -31,6 +31,9 @@ import numpy as np
 from nircompile.ir import Conv2d, Linear, SumPool2d
 
 SEARCH_STEPS = 32
+#: uniform factors the quantizer also checks, besides 1 and the estimate, by the
+#: teacher-forced agreement (``quantize.Quantize._select``)
+CHECK_FACTORS = (2 ** -0.25, 2 ** -0.5, 2 ** -0.75)
 SEARCH_SPAN = 1.0   #: octaves below f = 1 the candidates cover
 
 SEARCH_METHOD = (f"per output channel (per population with a pooling group), the scale factor "
