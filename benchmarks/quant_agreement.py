@@ -8,6 +8,11 @@ the mean over spiking populations of the fraction of equal spikes, as the runner
 The last column is the seconds the search added to the quantize pass.
 
     python benchmarks/quant_agreement.py [--only NAME ...]
+    python benchmarks/quant_agreement.py --full-width [--size 320] [--repeat 2]
+
+``--full-width``: instead, the compile time of the full-width BEV detector (random init,
+T = 13, no calibration file, as ``benchmarks/compile_full_width.py``), search off and on
+alternately in this process, with the quantize pass's seconds and the search's.
 """
 
 from __future__ import annotations
@@ -31,11 +36,8 @@ from public_zoo import CASES  # noqa: E402
 from public_zoo.runner import build  # noqa: E402
 
 
-def agreement(case, search: bool) -> tuple[float, float]:
-    """(mean spike agreement, search seconds) of one compile of ``case``."""
-    model, x = build(case)
-    T = case.timesteps
-    g = trace(model, case.input_shape)
+def compile_with(g, x, T: int, search: bool):
+    """``(CompileResult, Quantize pass)`` of the default pipeline with the search set."""
     made = []
 
     def quantize(*a, **kw):
@@ -47,18 +49,53 @@ def agreement(case, search: bool) -> tuple[float, float]:
         comp = pipelines.compile_graph(g, calib=None, x_default=x, timesteps=T)
     finally:
         pipelines.Quantize = old
+    return comp, made[-1]
+
+
+def agreement(case, search: bool) -> tuple[float, float]:
+    """(mean spike agreement, search seconds) of one compile of ``case``."""
+    model, x = build(case)
+    T = case.timesteps
+    comp, q = compile_with(trace(model, case.input_shape), x, T, search)
     net = build_network(comp.graph)
     sim = simulate(net, x, T)
     fl = run_float(comp.folded_graph, x, T)
     spiking = [n for n in net.pops if n not in net.readouts and n in fl.spikes]
     agree = float(np.mean([(fl.spikes[n] == sim.spikes[n]).mean() for n in spiking]))
-    return agree, made[-1].search_seconds
+    return agree, q.search_seconds
+
+
+def full_width(size: int, repeat: int) -> None:
+    import time
+
+    import torch
+
+    from nircompile.examples.bev_detector.model import SpikingBEVDetector
+    torch.manual_seed(0)
+    g = trace(SpikingBEVDetector(input_size=size), (11, size, size))
+    x = np.random.default_rng(0).random((1, 11, size, size), dtype=np.float32)
+    for _ in range(repeat):
+        for search in (False, True):
+            t0 = time.perf_counter()
+            comp, q = compile_with(g, x, 13, search)
+            total = time.perf_counter() - t0
+            sec = {r["name"]: r["seconds"] for r in comp.report["passes"]}["quantize"]
+            sel = q.report.get("scale_search", {})
+            print(f"search {'on ' if search else 'off'}: compile {total:.2f} s, quantize pass "
+                  f"{sec:.2f} s, search {q.search_seconds:.2f} s "
+                  f"{ {k: v for k, v in sel.items() if k != 'method'} }", flush=True)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="*", help="case names to run")
+    ap.add_argument("--full-width", action="store_true", help="time the full-width detector")
+    ap.add_argument("--size", type=int, default=320)
+    ap.add_argument("--repeat", type=int, default=2)
     a = ap.parse_args()
+    if a.full_width:
+        full_width(a.size, a.repeat)
+        return
     print(f"{'case':40s} {'default':>8s} {'search':>8s} {'delta':>7s} {'search s':>9s}")
     rows = []
     for c in CASES:
