@@ -51,7 +51,11 @@ quantized both ways, both are dequantized (:func:`dequantize`) and run by the fl
 on the calibration frames with every population fed the float graph's input spikes
 (teacher forcing, :func:`.calibrate.run_teacher_forced`), and a channel keeps its factor only
 where its spike agreement with the float graph rises (readouts, which do not spike, keep the
-estimate). Cost: three float runs on the calibration frames (crop) plus the roundings.
+estimate); the candidates are 1, the estimate and the uniform factors ``CHECK_FACTORS``,
+and each channel takes the one with the highest agreement (ties: the earlier). Cost: six
+float runs of ``min(T, SELECT_STEPS)`` steps on the calibration frames, on a centred crop when
+that exceeds ``SELECT_BUDGET_MACS``; skipped (default scales, said in the report) when even the
+smallest crop costs twice the budget.
 Every range still holds (``S`` only shrinks) and every parameter is still rounded to nearest.
 The report's ``scale_search`` gives the method, the channels rescaled, the teacher-forced
 agreements and its seconds.
@@ -86,6 +90,11 @@ BIAS_MANT_MIN, BIAS_MANT_MAX, BIAS_EXP_MAX = (LOIHI2.bias_mant_min, LOIHI2.bias_
                                               LOIHI2.bias_exp_max)
 W_MANT_MAX = LOIHI2.weight_mant_max
 MODES = ("per-channel", "per-population")
+#: the teacher-forced check of the scale search: at most this many MAC-steps (a centred crop
+#: of the calibration frames when larger, as the calibration does; skipped, with the default
+#: scales, when even the smallest crop costs twice this) and this many timesteps
+SELECT_BUDGET_MACS = 5.0e9
+SELECT_STEPS = 8
 SELECT_METHOD = ("; per channel, that factor or 1, whichever gives the higher teacher-forced "
                  "spike agreement (each population fed the float model's input spikes) of the "
                  "dequantized graph with the float graph on the calibration frames")
@@ -545,8 +554,22 @@ class Quantize:
         and the report entry."""
         from nircompile.executor import run_float
 
-        from .calibrate import run_teacher_forced, torch_threads
+        from .calibrate import (center_crop, choose_crop, run_teacher_forced,
+                                synapse_macs_per_step, torch_threads)
         t0 = time.perf_counter()
+        calib = np.asarray(self.calib)
+        steps = min(self.timesteps, SELECT_STEPS)
+        runs = len(CHECK_FACTORS) + 3      # the reference and every candidate
+        crop = choose_crop(graph, len(calib), steps, runs, SELECT_BUDGET_MACS)
+        if crop is not None:
+            calib = center_crop(calib, crop)
+        macs = synapse_macs_per_step(graph) * len(calib) * steps * runs
+        if crop is not None:
+            macs = macs * crop * crop / float(np.prod(self.calib.shape[-2:]))
+        if macs > 2 * SELECT_BUDGET_MACS:
+            self.search_seconds += time.perf_counter() - t0
+            return {}, {"skipped": f"the check would cost ~{macs:.2e} MAC-steps (budget "
+                                   f"{SELECT_BUDGET_MACS:.0e}): default scales kept"}
         warnings = list(self.warnings)
         g = graph.copy()
         self._factors = {}
@@ -561,13 +584,12 @@ class Quantize:
                 self._quantize_all(g, shapes, stats, L, "given", fac)
             deqs.append(dequantize(g) if i != 1 else est_graph)
         self.warnings = warnings
-        calib = np.asarray(self.calib)
         with torch_threads():
-            ref = run_float(graph, calib, self.timesteps).spikes
+            ref = run_float(graph, calib, steps).spikes
         xq = quantize_input(calib, self.bits)
         agree = []
         for deq in deqs:
-            own = run_teacher_forced(deq, xq, self.timesteps, ref)
+            own = run_teacher_forced(deq, xq, steps, ref)
             agree.append({n: (own[n] == ref[n]).reshape(own[n].shape[:2] + (
                 own[n].shape[2], -1)).mean(axis=(0, 1, 3)) for n in own})
         chosen, rescaled, a_def, a_best = {}, 0, [], []
@@ -588,6 +610,8 @@ class Quantize:
             a_best.append(float(A[pick, cols].mean()))
         self.search_seconds += time.perf_counter() - t0
         return chosen, {"candidates": len(cands), "channels_rescaled": rescaled,
+                        "frames": int(len(calib)), "steps": int(steps),
+                        "crop": crop, "mac_steps": float(macs),
                         "teacher_forced_agreement_default": round(float(np.mean(a_def)), 4)
                         if a_def else None,
                         "teacher_forced_agreement_chosen": round(float(np.mean(a_best)), 4)
