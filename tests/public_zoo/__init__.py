@@ -108,8 +108,8 @@ CASES: list[ZooCase] = [
             "jeshraghian/snntorch snntorch/_neurons/synaptic.py", (32,), 4.0, 6),
     ZooCase("snntorch-mobilenet-learned-thresholds",
             mobilenet_thresholds.MobileNetLearnedThresholds,
-            "public snnTorch MobileNetV1 (DepthwiseSeparableConv, MobileNetV1; repository not "
-            "named by the code index)", (2, 16, 16), 4.0),
+            "snnTorch MobileNetV1 source, classes DepthwiseSeparableConv/MobileNetV1 (the "
+            "code index that found it names no repository)", (2, 16, 16), 4.0),
 ]
 
 #: architectures the compiler must refuse, each with the text its one-line reason must
