@@ -22,6 +22,10 @@ the three deepest cases 0.870 with it, 0.891 without.) ``f = 1`` is the
 first candidate and wins ties, so the search never picks a scale with a larger estimated
 error than the default. Cost: ``SEARCH_STEPS`` roundings of each weight tensor, no extra
 float run (the spike rates come from the calibration run the quantizer already makes).
+The estimate alone is not a reliable predictor of spike agreement (on the public zoo it
+lowered three cases by up to 0.017), so the quantizer keeps it per channel only where the
+teacher-forced spike agreement on the calibration frames confirms it
+(``quantize.Quantize._select``).
 """
 
 from __future__ import annotations
