@@ -42,6 +42,24 @@ with ``max|m|``, ``max|I|`` measured by the float executor on the calibration fr
   ``bias_mant``. A population with a pooling group uses one scale (its tap weight is a
   single scalar).
 
+Scale search (``scale_search=True``, the default; :mod:`.scale_search`): after the snap
+below, each channel's ``S[c]`` (the population's, with a pooling group) is multiplied by the
+factor ``f`` in ``(1/2, 1]`` (32 candidates, the group exponents of ``S`` kept) whose rounding
+minimises the current error against the threshold, weighted by the input variances measured
+on the calibration frames. That estimate is then checked per channel: the graph is
+quantized both ways, both are dequantized (:func:`dequantize`) and run by the float executor
+on the calibration frames with every population fed the float graph's input spikes
+(teacher forcing, :func:`.calibrate.run_teacher_forced`), and a channel keeps its factor only
+where its spike agreement with the float graph rises (readouts, which do not spike, keep the
+estimate); the candidates are 1, the estimate and the uniform factors ``CHECK_FACTORS``,
+and each channel takes the one with the highest agreement (ties: the earlier). Cost: six
+float runs of ``min(T, SELECT_STEPS)`` steps on the calibration frames, on a centred crop when
+that exceeds ``SELECT_BUDGET_MACS``; skipped (default scales, said in the report) when even the
+smallest crop costs twice the budget.
+Every range still holds (``S`` only shrinks) and every parameter is still rounded to nearest.
+The report's ``scale_search`` gives the method, the channels rescaled, the teacher-forced
+agreements and its seconds.
+
 Rounding: round-half-to-even (``numpy.rint``) everywhere; ``weight_exp`` is the smallest
 exponent with ``|mant| <= 127``; ``bias_exp`` the smallest in 0..7 with
 ``-4096 <= bias_mant <= 4095``.
@@ -62,6 +80,7 @@ from nircompile.ir import (LIF, Conv2d, ConvTranspose2d, Graph, Input, LIFQuant,
                            Readout, Relay, SumPool2d)
 
 from .calibrate import run_with_stats
+from .scale_search import CHECK_FACTORS, SEARCH_METHOD, search_scales
 from .fidelity import fidelity_report, keypoint_layer
 from .lower import check_lowered, group_source
 
@@ -71,6 +90,14 @@ BIAS_MANT_MIN, BIAS_MANT_MAX, BIAS_EXP_MAX = (LOIHI2.bias_mant_min, LOIHI2.bias_
                                               LOIHI2.bias_exp_max)
 W_MANT_MAX = LOIHI2.weight_mant_max
 MODES = ("per-channel", "per-population")
+#: the teacher-forced check of the scale search: at most this many MAC-steps (a centred crop
+#: of the calibration frames when larger, as the calibration does; skipped, with the default
+#: scales, when even the smallest crop costs twice this) and this many timesteps
+SELECT_BUDGET_MACS = 5.0e9
+SELECT_STEPS = 8
+SELECT_METHOD = ("; per channel, that factor or 1, whichever gives the higher teacher-forced "
+                 "spike agreement (each population fed the float model's input spikes) of the "
+                 "dequantized graph with the float graph on the calibration frames")
 
 
 def mant_dtype(mant_max: int):
@@ -119,14 +146,18 @@ def _out_channel_max(node, w: np.ndarray) -> np.ndarray:
     return a.reshape((G, cin // G, cog, -1)).max(axis=(1, 3)).reshape(-1)
 
 
-def quantize_mantissa(x: np.ndarray, mant_max: int = W_MANT_MAX) -> tuple[np.ndarray, int]:
-    """``(mant, e)`` with ``mant * 2**e ~ x``, ``|mant| <= mant_max``, smallest such ``e``;
-    ``mant`` in :func:`mant_dtype` (int8 for the 8-bit mantissa)."""
+def quantize_mantissa(x: np.ndarray, mant_max: int = W_MANT_MAX,
+                      exp: int | None = None) -> tuple[np.ndarray, int]:
+    """``(mant, e)`` with ``mant * 2**e ~ x`` (round half to even), ``|mant| <= mant_max``,
+    smallest such ``e`` (or ``exp`` when given and ``x`` fits it; a larger one when it does
+    not); ``mant`` in :func:`mant_dtype` (int8 for the 8-bit mantissa)."""
     dt = mant_dtype(mant_max)
     m = float(np.max(np.abs(x))) if np.size(x) else 0.0
     if m == 0.0:
-        return np.zeros(np.shape(x), dt), 0
+        return np.zeros(np.shape(x), dt), 0 if exp is None else int(exp)
     e = math.ceil(math.log2(m / mant_max) - 1e-9)  # the loop below fixes an undershoot
+    if exp is not None:
+        e = max(e, int(exp))
     while True:
         mant = np.rint(np.asarray(x, np.float64) / 2.0 ** e)
         if np.max(np.abs(mant)) <= mant_max:
@@ -213,7 +244,7 @@ class Quantize:
     def __init__(self, calib: np.ndarray, timesteps: int, mode: str = "per-channel",
                  input_bits: int = 8, headroom: float = 2.0, lif_stats: dict | None = None,
                  heldout: np.ndarray | None = None, reference: dict | None = None,
-                 stats_source=None, widths: BitWidths = LOIHI2):
+                 stats_source=None, widths: BitWidths = LOIHI2, scale_search: bool = True):
         if mode not in MODES:
             raise UserError(f"--quant-mode {mode!r} is unknown; use one of {', '.join(MODES)}")
         if not 1 <= int(input_bits) <= 24:
@@ -225,6 +256,11 @@ class Quantize:
         self.heldout, self.reference = heldout, reference
         self.stats_source = stats_source  # e.g. the FoldGroupNorm pass: reuse its runs
         self.widths = widths
+        self.scale_search = bool(scale_search)
+        self._stats: dict | None = None
+        self._factors: dict = {}
+        self._per_population: dict = {}
+        self.search_seconds = 0.0
         self.unit = 2 ** widths.state_shift   # one unit of ``v`` per unit of ``a``
         self.report: dict = {}
         self.warnings: list[str] = []
@@ -245,19 +281,23 @@ class Quantize:
         float_graph = graph.copy() if self.heldout is not None else None
         shapes = graph.infer_shapes()
         L = 2 ** self.bits - 1
-        pops = {}
-        for n in graph.lif_names():
-            pops[n] = self._population(graph, n, shapes, stats.get(n), L)
-        for i in graph.input_names():
-            graph.node(i).encoding_bits = self.bits
+        self._stats = stats
+        if self.scale_search:
+            factors, sel = self._select(graph, shapes, stats, L)
+            pops = self._quantize_all(graph, shapes, stats, L, "given", factors)
+            self.report_search = {"method": SEARCH_METHOD + SELECT_METHOD, **sel,
+                                  "seconds": round(self.search_seconds, 3)}
+        else:
+            pops = self._quantize_all(graph, shapes, stats, L, "off")
         w = self.widths
-        graph.meta[WIDTHS_META] = w.as_dict()
         self.report = {"mode": self.mode, "input_bits": self.bits,
                        "headroom_factor": self.headroom,
                        "headroom_definition": f"2**{w.state_bits - 1} / ({self.unit} * S * "
                                               "max|m|) on the calibration frames (membrane); "
                                               "same with max|I| (current)",
                        "populations": pops}
+        if self.scale_search:
+            self.report["scale_search"] = self.report_search
         if w != LOIHI2:
             self.report["bit_widths"] = w.as_dict()
         worst = min(pops, key=lambda k: pops[k]["headroom_v"]) if pops else None
@@ -295,7 +335,11 @@ class Quantize:
                 "groups": {g: {"weight_exp": 0, "graded_input": False, "max_abs_mant": 2,
                                "max_rel_error": 0.0} for g in graph.inputs(n)}}
 
-    def _population(self, graph: Graph, n: str, shapes, st, L) -> dict:
+    def _population(self, graph: Graph, n: str, shapes, st, L, search: str = "off",
+                    factors: np.ndarray | None = None) -> dict:
+        """Quantize population ``n``; ``search``: ``"off"`` (the largest scales),
+        ``"estimate"`` (:mod:`.scale_search`, factors kept in ``self._factors``) or
+        ``"given"`` (the scales times ``factors``, ``(C,)``)."""
         lif = graph.node(n)
         if isinstance(lif, Relay):
             return self._relay(graph, n)
@@ -352,6 +396,7 @@ class Quantize:
                                            (unit * np.abs(bias)), np.inf))
         has_pool = any(isinstance(nodes[g], SumPool2d) for g in groups)
         mode = "per-population" if has_pool else self.mode
+        self._per_population[n] = mode == "per-population"
         if mode == "per-population":
             S = np.full(C, float(cap.min()))
         else:
@@ -378,6 +423,12 @@ class Quantize:
                 f = w_max * 2.0 ** e / m
                 if f > 1 + 1e-9:
                     S = S * (f / 2)
+        exps: dict = {}
+        if search != "off" and big and (readout or float((S * thr).min()) >= 64):
+            S, exps, fac = self._search(graph, n, groups, nodes, graded_of, S, L,
+                                        mmax if readout else thr, mode == "per-population",
+                                        factors if search == "given" else None)
+            self._factors[n] = fac
         grep = {}
         for g in groups:
             node = nodes[g]
@@ -385,12 +436,12 @@ class Quantize:
             k = 1.0 / L if graded else 1.0
             if isinstance(node, SumPool2d):
                 target = np.asarray(node.tap() * S[0] * k)
-                mant, e = quantize_mantissa(target, w_max)
+                mant, e = quantize_mantissa(target, w_max, exps.get(g))
                 node.weight_mant, node.weight_exp = np.asarray(mant, np.int64).reshape(()), e
                 err = float(abs(mant * 2.0 ** e - target) / max(abs(float(target)), 1e-30))
             else:
                 target = _out_axis_scale(node, node.weight.astype(np.float64), S) * k
-                mant, e = quantize_mantissa(target, w_max)
+                mant, e = quantize_mantissa(target, w_max, exps.get(g))
                 node.weight_mant, node.weight_exp = mant, e
                 lost = _channels_rounded_to_zero(node, target, mant)
                 if lost:
@@ -447,6 +498,124 @@ class Quantize:
                     np.asarray(dv).reshape(-1), np.asarray(du).reshape(-1))), axis=1))),
                 "vth_mant_min": int(vth.min()), "vth_mant_max": int(vth.max()),
                 "bias_exp": int(bexp), "groups": grep}
+
+    def _moments(self, graph: Graph, n: str, g: str, graded: bool):
+        """``(mean, var, channels)`` of the input of group ``g`` of population ``n`` on the
+        calibration frames (:mod:`.scale_search`), or None when not measured."""
+        src = n if g == f"{n}.recurrent" else group_source(graph, g)
+        if graded:
+            x = quantize_input(np.asarray(self.calib), self.bits).astype(np.float64)
+            x = x.reshape(x.shape[0], x.shape[1], -1)
+            return x.mean(axis=(0, 2)), x.var(axis=(0, 2)), x.shape[1]
+        st = (self._stats or {}).get(src)
+        if st is None or "mean_spikes" not in st:
+            return None
+        m = np.asarray(st["mean_spikes"], np.float64)
+        return m, m * (1 - m), m.shape[0]
+
+    def _search(self, graph, n, groups, nodes, graded_of, S, L, norm, per_population,
+                factors=None):
+        """``(S', exponents, factors)``: the searched scales (or ``S * factors`` when given)
+        and the group exponents of ``S`` they keep (:mod:`.scale_search`)."""
+        t0 = time.perf_counter()
+        w_max = self.widths.weight_mant_max
+        ks = {g: 1.0 / L if graded_of[g] else 1.0 for g in groups}
+        exps = {}
+        for g in groups:
+            node = nodes[g]
+            t = (np.asarray(node.tap() * S[0] * ks[g]) if isinstance(node, SumPool2d) else
+                 _out_axis_scale(node, node.weight.astype(np.float64), S) * ks[g])
+            exps[g] = quantize_mantissa(t, w_max)[1]
+        if factors is not None:
+            return S * factors, exps, factors
+        moments = {g: self._moments(graph, n, g, graded_of[g]) for g in groups}
+        S2, fac = search_scales(groups, nodes, ks, S, np.maximum(norm, 1e-12), moments,
+                                per_population, exps, w_max)
+        self.search_seconds += time.perf_counter() - t0
+        return S2, exps, fac
+
+    def _quantize_all(self, graph: Graph, shapes, stats, L, search: str,
+                      factors: dict | None = None) -> dict:
+        pops = {}
+        for n in graph.lif_names():
+            fac = (factors or {}).get(n)
+            pops[n] = self._population(graph, n, shapes, stats.get(n), L,
+                                       "off" if search == "given" and fac is None else search,
+                                       fac)
+        for i in graph.input_names():
+            graph.node(i).encoding_bits = self.bits
+        graph.meta[WIDTHS_META] = self.widths.as_dict()
+        return pops
+
+    def _select(self, graph: Graph, shapes, stats, L) -> tuple[dict, dict]:
+        """Per channel, among the factors 1, the estimate's and :data:`CHECK_FACTORS`, the
+        one that gives the highest teacher-forced spike agreement with the float graph on the
+        calibration frames (the module docstring; ties: the earlier); returns the factors
+        and the report entry."""
+        from nircompile.executor import run_float
+
+        from .calibrate import (center_crop, choose_crop, run_teacher_forced,
+                                synapse_macs_per_step, torch_threads)
+        t0 = time.perf_counter()
+        calib = np.asarray(self.calib)
+        steps = min(self.timesteps, SELECT_STEPS)
+        runs = len(CHECK_FACTORS) + 3      # the reference and every candidate
+        crop = choose_crop(graph, len(calib), steps, runs, SELECT_BUDGET_MACS)
+        if crop is not None:
+            calib = center_crop(calib, crop)
+        macs = synapse_macs_per_step(graph) * len(calib) * steps * runs
+        if crop is not None:
+            macs = macs * crop * crop / float(np.prod(self.calib.shape[-2:]))
+        if macs > 2 * SELECT_BUDGET_MACS:
+            self.search_seconds += time.perf_counter() - t0
+            return {}, {"skipped": f"the check would cost ~{macs:.2e} MAC-steps (budget "
+                                   f"{SELECT_BUDGET_MACS:.0e}): default scales kept"}
+        warnings = list(self.warnings)
+        g = graph.copy()
+        self._factors = {}
+        self._quantize_all(g, shapes, stats, L, "estimate")
+        est, est_graph = dict(self._factors), dequantize(g)
+        cands = [{n: np.ones_like(f) for n, f in est.items()}, est] + [
+            {n: np.full_like(f, c) for n, f in est.items()} for c in CHECK_FACTORS]
+        deqs = []
+        for i, fac in enumerate(cands):
+            if i != 1:   # candidate 1 (the estimate) is quantized already
+                g = graph.copy()
+                self._quantize_all(g, shapes, stats, L, "given", fac)
+            deqs.append(dequantize(g) if i != 1 else est_graph)
+        self.warnings = warnings
+        with torch_threads():
+            ref = run_float(graph, calib, steps).spikes
+        xq = quantize_input(calib, self.bits)
+        agree = []
+        for deq in deqs:
+            own = run_teacher_forced(deq, xq, steps, ref)
+            agree.append({n: (own[n] == ref[n]).reshape(own[n].shape[:2] + (
+                own[n].shape[2], -1)).mean(axis=(0, 1, 3)) for n in own})
+        chosen, rescaled, a_def, a_best = {}, 0, [], []
+        for n, fac in est.items():
+            if n not in agree[0]:   # a readout: no spikes to compare, the estimate decides
+                chosen[n] = fac
+                continue
+            A = np.stack([a[n] for a in agree])                  # (candidates, C)
+            F = np.stack([c[n] for c in cands])
+            if self._per_population.get(n):   # one scale: one choice for the population
+                pick = np.full(A.shape[1], int(np.argmax(A.mean(axis=1))))
+            else:
+                pick = np.argmax(A, axis=0)
+            cols = np.arange(A.shape[1])
+            chosen[n] = F[pick, cols]
+            rescaled += int(np.sum(chosen[n] != 1.0))
+            a_def.append(float(A[0].mean()))
+            a_best.append(float(A[pick, cols].mean()))
+        self.search_seconds += time.perf_counter() - t0
+        return chosen, {"candidates": len(cands), "channels_rescaled": rescaled,
+                        "frames": int(len(calib)), "steps": int(steps),
+                        "crop": crop, "mac_steps": float(macs),
+                        "teacher_forced_agreement_default": round(float(np.mean(a_def)), 4)
+                        if a_def else None,
+                        "teacher_forced_agreement_chosen": round(float(np.mean(a_best)), 4)
+                        if a_best else None}
 
     def _fidelity(self, float_graph: Graph, qgraph: Graph) -> dict:
         from nircompile.executor import run_float

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from . import (dense_fallback, lava_dl, sinabs_examples, snntorch_neurons, snntorch_tutorials,
-               spikingjelly_models, tet_vgg, torch_coverage)
+from . import (dense_fallback, lava_dl, mobilenet_thresholds, sinabs_examples,
+               snntorch_neurons, snntorch_tutorials, spikingjelly_models, tet_vgg,
+               torch_coverage)
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,10 @@ CASES: list[ZooCase] = [
     ZooCase("spike-deeplab-avgpool-3-2-1", dense_fallback.SpikeDeepLabPool3,
             "jjd1123/snntorch-implement4spike-deeplab models/snn-deeplab.py", (2, 16, 16), 4.0,
             torch_coverage.NUM_STEPS, loop=True),
+    ZooCase("snntorch-mobilenet-learned-thresholds",
+            mobilenet_thresholds.MobileNetLearnedThresholds,
+            "snnTorch MobileNetV1 source, classes DepthwiseSeparableConv/MobileNetV1 (the "
+            "code index that found it names no repository)", (2, 16, 16), 4.0),
 ]
 
 #: architectures the compiler must refuse, each with the text its one-line reason must
