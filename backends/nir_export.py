@@ -42,8 +42,8 @@ from nircompile.errors import UserError
 from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
                                      transpose_to_conv_weight)
 from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Delay, Flatten,
-                           Graph, Input, Linear, MembraneOutput, Output, Relay,
-                           SumPool2d)
+                           Graph, Input, LeakyReadout, Linear, MembraneOutput, Output,
+                           Readout, Relay, SumPool2d, Upsample)
 
 from nircompile.target_contract import Needs, Target  # noqa: E402
 
@@ -187,7 +187,7 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
     shapes = g.infer_shapes()
     bad = [f"{n} ({g.node(n).op})" for n in g.topo_order()
            if not isinstance(g.node(n), (Input, Output, LIF, Conv2d, ConvTranspose2d, Linear,
-                                         Flatten, SumPool2d, AvgPool2d, Delay))]
+                                         Flatten, SumPool2d, AvgPool2d, Delay, Upsample))]
     if bad:
         raise UserError("NIR export: cannot export " + ", ".join(bad) + "; these must be "
                         "folded first (the nir target exports the folded graph of the compile "
@@ -213,6 +213,7 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
 
     nodes, edges, problems = {}, [], []
     extension: list[str] = []   # strided transposed convs (metadata extension)
+    membrane_ext: list[str] = []   # membrane outputs of spiking LIFs (metadata extension)
     for name in g.topo_order():
         node = g.node(name)
         ins = g.inputs(name)
@@ -221,20 +222,32 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         if isinstance(node, Input):
             nodes[name] = nir.Input(input_type=np.array(shape))
         elif isinstance(node, MembraneOutput):
-            problems.append(f"{name}: returns the membrane of {ins[0]}; a NIR Output carries "
-                            "the neuron's spikes (return the spikes, or an affine readout)")
-            continue
-        elif isinstance(node, Output):
+            # an LI/I population's output is its membrane (standard NIR); a spiking LIF's
+            # membrane has no NIR output: nircompile's metadata extension (listed in the graph)
             nodes[name] = nir.Output(output_type=np.array(shape))
-        elif isinstance(node, (Conv2d, ConvTranspose2d)):
+            meta["nircompile.op"] = "MembraneOutput"
+            if not _membrane_only(g, ins[0]):
+                membrane_ext.append(name)
+        elif isinstance(node, Output):
+            if isinstance(g.node(ins[0]), Readout):
+                problems.append(f"{name}: returns the per-step input of the readout {ins[0]}, "
+                                "not a membrane or spikes; NIR has no such output (export the "
+                                "graph before the compile passes make the readout)")
+                continue
+            nodes[name] = nir.Output(output_type=np.array(shape))
+        elif isinstance(node, (Conv2d, ConvTranspose2d, Upsample)):
+            if isinstance(node, Upsample):   # nearest upsampling: a ones-kernel strided
+                meta.update({"nircompile.op": "Upsample",    # transposed depthwise conv
+                             "nircompile.scale": np.array(node.scale, np.int64)})
+                node = upsample_as_transpose(node, shape[0])
             if isinstance(node, ConvTranspose2d):
                 try:
                     w, pad = _conv_from_transpose(node, name)
                 except UserError as exc:
                     problems.append(str(exc).removeprefix("NIR export: "))
                     continue
-                meta.update({"nircompile.op": "ConvTranspose2d",
-                             "nircompile.padding": np.array(node.padding, np.int64)})
+                meta.setdefault("nircompile.op", "ConvTranspose2d")
+                meta["nircompile.padding"] = np.array(node.padding, np.int64)
                 if node.stride != (1, 1) or node.output_padding != (0, 0):
                     # nircompile's extension: NIR has no zero-stuffing, so only a reader of
                     # these keys computes this node right (the file says so in its metadata)
@@ -260,9 +273,10 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                 w = grouped_to_dense(np.asarray(w, np.float32), groups)
                 meta["nircompile.groups"] = groups
                 groups = 1
+            w, pad = square_kernel(np.asarray(w, np.float32), pad, dil, meta)
             nodes[name] = nir.Conv2d(
                 input_shape=tuple(int(s) for s in shapes[ins[0]][1:]),
-                weight=np.asarray(w, np.float32), stride=np.array(stride, np.int64),
+                weight=w, stride=np.array(stride, np.int64),
                 padding=np.array(pad, np.int64), dilation=np.array(dil, np.int64),
                 groups=groups, bias=np.asarray(bias, np.float32))
             if node.bias is None and name not in bias_host:
@@ -291,6 +305,16 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         elif isinstance(node, Relay):  # max pool of spikes = sum pool -> Heaviside(x - 0.5)
             nodes[name] = nir.Threshold(threshold=_full(node.threshold, shape))
             meta["nircompile.op"] = "Relay"
+        elif isinstance(node, LIF) and _membrane_only(g, name):
+            integ = integrator_node(name, node, shape, name in bias_host.values(), meta,
+                                    problems)
+            if integ is None:
+                continue
+            nodes[name] = integ
+        elif isinstance(node, (LeakyReadout, Readout)):
+            problems.append(f"{name} ({node.op}): a non-spiking readout read other than as a "
+                            "membrane has no NIR node")
+            continue
         elif isinstance(node, LIF):
             beta = np.clip(np.asarray(node.beta, np.float32), 0, 1)
             thr = _full(node.threshold, shape)
@@ -349,7 +373,7 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         if isinstance(node, LIF) and node.recurrent is not None:
             rn = f"{name}.recurrent"            # the loop neuron -> synapse -> neuron
             nodes[rn] = _recurrent_node(node.recurrent, shape)
-            nodes[rn].metadata = {"nircompile.recurrent_of": name}
+            nodes[rn].metadata = {**(nodes[rn].metadata or {}), "nircompile.recurrent_of": name}
             if getattr(node.recurrent, "groups", 1) > 1:
                 nodes[rn].metadata["nircompile.groups"] = int(node.recurrent.groups)
             edges += [(name, rn), (rn, name)]
@@ -361,6 +385,8 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         gmeta["timesteps"] = int(timesteps)
     if extension:   # NIR's type check sees a stride-1 conv there: skipped for those files
         gmeta["nircompile.strided_transpose"] = ",".join(extension)
+    if membrane_ext:
+        gmeta["nircompile.membrane_outputs"] = ",".join(membrane_ext)
     try:
         return nir.NIRGraph(nodes=nodes, edges=edges, metadata=gmeta,
                             type_check=not extension)
@@ -390,6 +416,89 @@ def self_cuba(name, node: LIF, shape, betaf, bias, thr, problems):
                        w_in=(tau_syn.astype(np.float64) / DT).astype(np.float32))
 
 
+def _membrane_only(g: Graph, name: str) -> bool:
+    """Whether population ``name`` is a non-spiking integrator in NIR's sense: read only by
+    membrane outputs, never reset (``reset="none"``, or a Readout / LeakyReadout, which never
+    spike), no synaptic current and no recurrence. Its NIR form is ``LI`` (``I`` if beta = 1),
+    whose output is the membrane."""
+    node = g.node(name)
+    if not isinstance(node, LIF) or node.alpha is not None or node.recurrent is not None:
+        return False
+    cons = g.consumers(name)
+    if not cons or not all(isinstance(g.node(c), MembraneOutput) for c in cons):
+        return False
+    return isinstance(node, Readout) or node.reset == "none"
+
+
+def integrator_node(name, node: LIF, shape, bias_hosted: bool, meta: dict, problems):
+    """``nir.LI`` (beta < 1) or ``nir.I`` (beta = 1) of a non-spiking integrator
+    ``m[t] = beta m[t-1] + I[t] + bias`` (:func:`_membrane_only`), in the LIF's convention:
+    ``tau = dt / (1 - beta)``, ``r = tau / dt``, ``v_leak = bias / (1 - beta)`` (Euler:
+    ``v += (dt/tau)(v_leak - v + r I)`` is exactly that update with gain 1); ``I``:
+    ``r = 1 / dt`` (``v += r dt I``). None after a problem. The exact float32 beta, the
+    threshold (never reached) and the IR node type go into ``meta``."""
+    nir = _need_nir()
+    beta = np.clip(np.asarray(node.beta, np.float32), 0, 1)
+    betaf = _full(beta, shape)
+    meta.update({"nircompile.op": type(node).__name__, "nircompile.reset": node.reset,
+                 "nircompile.beta": np.atleast_1d(beta).astype(np.float32),
+                 "nircompile.beta_shape": shape_str(beta.shape),
+                 "nircompile.threshold": np.atleast_1d(
+                     np.asarray(node.threshold, np.float32)),
+                 "nircompile.threshold_shape": shape_str(np.shape(node.threshold))})
+    bias = None
+    if node.bias is not None and np.any(np.asarray(node.bias)) and not bias_hosted:
+        bias = _full(node.bias, shape)
+        meta["nircompile.bias"] = np.atleast_1d(node.bias).astype(np.float32)
+        meta["nircompile.bias_shape"] = shape_str(np.shape(node.bias))
+    if np.all(betaf == 1):
+        if bias is not None:
+            problems.append(f"{name} ({node.op}): an integrator (beta = 1) with a bias and no "
+                            "bias-free Conv2d/Linear input to carry it; NIR I has no leak term")
+            return None
+        return nir.I(r=np.full(shape, 1.0 / DT, np.float32))
+    if np.any(betaf == 1):
+        problems.append(f"{name} ({node.op}): beta is 1 for some neurons and < 1 for others; "
+                        "NIR needs one neuron type per node")
+        return None
+    tau = _tau_for(betaf)
+    v_leak = (np.zeros(shape, np.float32) if bias is None
+              else (bias.astype(np.float64) / (1 - betaf.astype(np.float64))).astype(np.float32))
+    return nir.LI(tau=tau, r=(tau.astype(np.float64) / DT).astype(np.float32), v_leak=v_leak)
+
+
+def upsample_as_transpose(node: Upsample, channels: int) -> ConvTranspose2d:
+    """Nearest upsampling by ``(sh, sw)`` as the transposed convolution it is: stride
+    ``(sh, sw)``, a depthwise ``sh x sw`` kernel of ones (each output pixel is one input pixel
+    times 1: exact in float)."""
+    sh, sw = node.scale
+    return ConvTranspose2d(weight=np.ones((channels, 1, sh, sw), np.float32), bias=None,
+                           stride=(sh, sw), padding=(0, 0), output_padding=(0, 0),
+                           dilation=(1, 1), groups=channels)
+
+
+def square_kernel(w: np.ndarray, pad, dil, meta: dict):
+    """nir 1.0.8's ``Conv2d`` computes its output size with ``weight.shape[2]`` on both axes,
+    so a ``kh x kw`` kernel with ``kh != kw`` (every Conv1d, a ``1 x k`` Conv2d in the IR)
+    gets the wrong type. The same map with a square kernel: the kernel embedded in the
+    middle of a ``K x K`` zero kernel (``K = max(kh, kw)``) and the padding of the short axis
+    grown by ``d (K - k) / 2``; the original size goes into ``nircompile.kernel`` (the
+    importer crops it back). Needs ``K - k`` even on the short axis (kernels of one parity;
+    otherwise the kernel is kept and the caller's type check reports it)."""
+    kh, kw = w.shape[2:]
+    if kh == kw:
+        return w, tuple(pad)
+    k = max(kh, kw)
+    if (k - kh) % 2 or (k - kw) % 2:
+        return w, tuple(pad)
+    oh, ow = (k - kh) // 2, (k - kw) // 2
+    sq = np.zeros(w.shape[:2] + (k, k), np.float32)
+    sq[:, :, oh:oh + kh, ow:ow + kw] = w
+    meta["nircompile.kernel"] = np.array([kh, kw], np.int64)
+    meta["nircompile.kernel_padding"] = np.array(pad, np.int64)
+    return sq, (pad[0] + dil[0] * oh, pad[1] + dil[1] * ow)
+
+
 def _recurrent_node(rec, shape):
     """NIR node of a LIF's recurrent synapse (``nir.Affine``/``Linear``/``Conv2d``)."""
     nir = _need_nir()
@@ -402,11 +511,15 @@ def _recurrent_node(rec, shape):
     if groups > 1:
         w, groups = grouped_to_dense(w, groups), 1
     bias = rec.bias if rec.bias is not None else np.zeros(w.shape[0], np.float32)
-    return nir.Conv2d(input_shape=tuple(int(s) for s in shape[1:]), weight=w,
+    meta: dict = {}
+    w, pad = square_kernel(w, rec.padding, rec.dilation, meta)
+    node = nir.Conv2d(input_shape=tuple(int(s) for s in shape[1:]), weight=w,
                       stride=np.array(rec.stride, np.int64),
-                      padding=np.array(rec.padding, np.int64),
+                      padding=np.array(pad, np.int64),
                       dilation=np.array(rec.dilation, np.int64), groups=groups,
                       bias=np.asarray(bias, np.float32))
+    node.metadata = meta
+    return node
 
 
 def write_nir(graph: Graph, path, timesteps: int | None = None):
@@ -471,6 +584,14 @@ def run(ctx, compiled=None) -> int:
                  "primitive; each is written as the NIR Conv2d over its zero-stuffed input with "
                  "metadata 'nircompile.stride' (nircompile reads it back exactly; other NIR "
                  "readers see a stride-1 conv of the wrong output size)")
+    mem = str(ng.metadata.get("nircompile.membrane_outputs", ""))
+    if mem:
+        names = mem.split(",")
+        ctx.warn(f"NIR export: {len(names)} output(s) ({', '.join(names[:3])}"
+                 f"{' ...' if len(names) > 3 else ''}) return the membrane of a spiking "
+                 "population, which NIR cannot say (a NIR neuron's output is its spikes): they "
+                 "carry metadata 'nircompile.op = MembraneOutput' (nircompile reads them back "
+                 "exactly; other NIR readers return the spikes there)")
     ctx.report["nir"] = {
         "file": "model.nir",
         "nodes": len(ng.nodes), "edges": len(ng.edges),

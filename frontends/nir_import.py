@@ -46,13 +46,15 @@ write it compute (a warning says so). ``dt``: the ``dt=`` argument (``--dt``), e
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, Flatten, Graph,
-                           Input, Linear, Output, SumPool2d)
+                           Input, LeakyReadout, Linear, MembraneOutput, Output, Readout,
+                           SumPool2d, Upsample)
 
 from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
                          RECURRENT_TYPES, UnsupportedNIR)
@@ -173,6 +175,7 @@ class _Converter:
         self.lif_bias_hosts: dict[str, tuple] = {}  # IR synapse -> bias shape for its LIF
         self.recurrent: dict[str, tuple] = {}     # NIR neuron -> (NIR name, its recurrent node)
         self.snntorch_convention: list[str] = []  # neurons in snnTorch's reset-less form
+        self.integrators: set[str] = set()        # IR populations of NIR LI / I (membranes)
         self.warnings: list[str] = []
 
     # helpers
@@ -334,14 +337,25 @@ class _Converter:
             self.shapes[name] = shape
             self.graph.add(name, Input(shape=shape))
             return name
+        reads_membrane = [s for s in srcs if s in self.integrators]
         if isinstance(node, nir.Output):
+            if _text(meta.get("nircompile.op", "")) == "MembraneOutput" or reads_membrane:
+                (src,) = self._one(srcs) if len(srcs) == 1 else (None,)
+                if src is None or not isinstance(self.graph.node(src), LIF):
+                    raise _Fail("a membrane output must read exactly one neuron population")
+                return self._add(name, MembraneOutput(), [src])
             srcs = self._summed(name, self._one(srcs))
             return self._add(name, Output(), srcs)
+        if reads_membrane:
+            raise _Fail(f"reads the membrane of {reads_membrane[0]} (NIR LI/I); nircompile "
+                        "passes spikes between populations, a membrane only to an Output")
         if isinstance(node, (nir.LIF, nir.IF, nir.CubaLIF, nir.Threshold)):
             return self._neuron(name, node, self._one(srcs), meta)
-        if isinstance(node, (nir.LI, nir.I, nir.CubaLI)):
-            raise _Fail("its output is a membrane value, not spikes; nircompile populations "
-                        "emit spikes (use a spiking readout, or read it as a LIF)")
+        if isinstance(node, (nir.LI, nir.I)):
+            return self._integrator(name, node, self._one(srcs), meta)
+        if isinstance(node, nir.CubaLI):
+            raise _Fail("a membrane readout with a synaptic current has no IR form (the "
+                        "IR's readouts have no current memory)")
         srcs = self._summed(name, self._one(srcs))
         in_shape = self.shapes[srcs[0]]
         if isinstance(node, nir.Delay):
@@ -439,7 +453,13 @@ class _Converter:
             wg = dense_to_grouped(w, mg)
             if wg is not None:
                 w, groups = wg, mg
-        if _text(meta.get("nircompile.op", "")) == "ConvTranspose2d":
+        if "nircompile.kernel" in meta:   # nircompile squared a kh x kw kernel (nir's Conv2d
+            w, pad = _crop_kernel(w, pad, dil, meta)  # types only square kernels right)
+        if _text(meta.get("nircompile.op", "")) == "Upsample":
+            up = _as_upsample(w, groups, meta, bias)
+            if up is not None:
+                return self._add(name, up, srcs)
+        if _text(meta.get("nircompile.op", "")) in ("ConvTranspose2d", "Upsample"):
             from nircompile.ir.nir_forms import conv_to_transpose_weight
             tp = _pair(meta.get("nircompile.padding", (0, 0)), "padding", name, self.problems)
             ts = _pair(meta.get("nircompile.stride", (1, 1)), "stride", name, self.problems)
@@ -467,7 +487,7 @@ class _Converter:
         shape = shapes.pop()
         dt = self.dt
         reset = _text(meta.get("nircompile.reset", "zero"))
-        if reset not in ("zero", "subtract", "refractory"):
+        if reset not in ("zero", "subtract", "refractory", "none"):
             raise _Fail(f"metadata nircompile.reset={reset!r}")
 
         def full(a, what):
@@ -569,6 +589,65 @@ class _Converter:
             lif.recurrent = self._recurrent_synapse(*self.recurrent[name], shape)
         return self._add(name, lif, srcs)
 
+    def _integrator(self, name, node, srcs, meta):
+        """NIR ``LI`` (``tau dv/dt = v_leak - v + r I``) or ``I`` (``dv/dt = r I``): a
+        population that never spikes, read as its membrane. Forward Euler at ``dt``:
+        ``v[t] = beta v[t-1] + g I[t] + (dt/tau) v_leak`` with ``beta = 1 - dt/tau``,
+        ``g = r dt/tau`` (``I``: ``beta = 1``, ``g = r dt``). The IR keeps ``v`` (its gain is
+        1), so ``g`` must be 1; nircompile's own files restore the exact node (``LIF`` with
+        ``reset="none"``, ``LeakyReadout`` or ``Readout``) from the metadata."""
+        import nir
+        shapes = {self.shapes[s] for s in srcs}
+        if len(shapes) > 1:
+            raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
+        shape = shapes.pop()
+        dt = self.dt
+
+        def full(a, what):
+            try:
+                return np.broadcast_to(_arr(a), shape)
+            except ValueError:
+                raise _Fail(f"{what} of shape {np.shape(a)} does not fit the population "
+                            f"{shape}") from None
+
+        r = full(node.r, "r")
+        if isinstance(node, nir.I):
+            beta, gain, bias = np.ones(shape), r * dt, None
+        else:
+            tau = full(node.tau, "tau")
+            if np.any(~np.isfinite(tau)) or np.any(tau < dt):
+                raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite)")
+            beta, gain = 1.0 - dt / tau, r * dt / tau
+            v_leak = full(node.v_leak, "v_leak")
+            bias = None if not np.any(v_leak) else (dt / tau) * v_leak
+        if not np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
+            raise _Fail(f"input gain r*dt/tau = {float(np.median(gain)):g} is not 1 (dt = "
+                        f"{dt:g}): the IR's readout membrane has gain 1 (pass the --dt the "
+                        "file was written at)")
+        beta32 = _collapse(beta, shape)
+        mb = _meta_array(meta, "nircompile.beta", "nircompile.beta_shape")
+        if mb is not None and np.allclose(np.broadcast_to(mb, shape), beta, rtol=1e-5,
+                                          atol=1e-6):
+            beta32 = mb
+        bias32 = None if bias is None else _collapse(bias, shape)
+        mbias = _meta_array(meta, "nircompile.bias", "nircompile.bias_shape")
+        if mbias is not None and bias is not None and np.allclose(
+                np.broadcast_to(mbias, shape), bias, rtol=1e-4, atol=1e-6):
+            bias32 = mbias
+        op = _text(meta.get("nircompile.op", ""))
+        if op == "Readout" and np.all(beta32 == 1):
+            ir = Readout(bias=bias32)
+        elif op == "LIF" and _text(meta.get("nircompile.reset", "")) == "none":
+            thr = _meta_array(meta, "nircompile.threshold", "nircompile.threshold_shape")
+            ir = LIF(beta=beta32, bias=bias32, reset="none",
+                     threshold=np.asarray(np.inf, np.float32) if thr is None else thr)
+        else:
+            ir = LeakyReadout(beta=beta32, bias=bias32)
+        out = self._add(name, ir, srcs)
+        if out is not None:
+            self.integrators.add(out)
+        return out
+
     def _recurrent_synapse(self, wname, w, shape):
         """IR synapse of a neuron's own recurrent NIR node (same shape in and out)."""
         import nir
@@ -589,6 +668,14 @@ class _Converter:
         else:
             pad = w.padding
             k = np.asarray(w.weight).shape[2:]
+            wmeta = _meta(w)
+            if "nircompile.kernel" in wmeta and not isinstance(pad, (str, bytes, np.str_)):
+                wt, pad = _crop_kernel(np.asarray(w.weight, np.float32),
+                                       _pair(pad, "padding", wname, self.problems),
+                                       _pair(w.dilation, "dilation", wname, self.problems),
+                                       wmeta)
+                w = copy.copy(w)
+                w.weight = wt
             if isinstance(pad, (str, bytes, np.str_)):
                 pad = tuple(int(x) - 1 for x in k) if _text(pad) == "same" else (0, 0)
                 pad = (pad[0] // 2, pad[1] // 2)
@@ -614,6 +701,49 @@ class _Converter:
 
 class _Fail(Exception):
     pass
+
+
+def _crop_kernel(w: np.ndarray, pad, dil, meta: dict):
+    """The ``kh x kw`` kernel and padding nircompile's exporter embedded in a square one
+    (``backends/nir_export.py`` ``square_kernel``); the file's own kernel and padding when the
+    metadata does not describe it (e.g. the zero border was edited)."""
+    k = np.atleast_1d(np.asarray(meta["nircompile.kernel"])).astype(np.int64).ravel()
+    if k.size != 2 or w.ndim != 4 or pad is None or dil is None:
+        return w, pad
+    kh, kw = int(k[0]), int(k[1])
+    K = w.shape[2]
+    if w.shape[3] != K or (K - kh) % 2 or (K - kw) % 2 or min(kh, kw) < 1 or max(kh, kw) > K:
+        return w, pad
+    oh, ow = (K - kh) // 2, (K - kw) // 2
+    inner = w[:, :, oh:oh + kh, ow:ow + kw]
+    if np.count_nonzero(w) != np.count_nonzero(inner):
+        return w, pad
+    newpad = (pad[0] - dil[0] * oh, pad[1] - dil[1] * ow)
+    if min(newpad) < 0:
+        return w, pad
+    return np.ascontiguousarray(inner), newpad
+
+
+def _as_upsample(w: np.ndarray, groups: int, meta: dict, bias):
+    """The IR ``Upsample`` nircompile's exporter wrote as a transposed depthwise conv of ones
+    (``nircompile.op = Upsample``), or None when the kernel is not exactly that."""
+    sc = np.atleast_1d(np.asarray(meta.get("nircompile.scale", ()))).astype(np.int64).ravel()
+    if sc.size != 2 or (bias is not None and np.any(bias)):
+        return None
+    st = np.atleast_1d(np.asarray(meta.get("nircompile.stride", ()))).astype(np.int64).ravel()
+    tp = np.atleast_1d(np.asarray(meta.get("nircompile.padding", (0, 0)))).astype(np.int64)
+    op = np.atleast_1d(np.asarray(meta.get("nircompile.output_padding", (0, 0)))).astype(
+        np.int64)
+    if st.tolist() != sc.tolist() or np.any(tp) or np.any(op):
+        return None
+    c = w.shape[0]
+    want = np.zeros((c, c, int(sc[0]), int(sc[1])), np.float32)
+    want[np.arange(c), np.arange(c)] = 1.0
+    if groups == c and w.shape == (c, 1, int(sc[0]), int(sc[1])) and np.all(w == 1):
+        return Upsample(scale=(int(sc[0]), int(sc[1])))
+    if groups == 1 and w.shape == want.shape and np.array_equal(w, want):
+        return Upsample(scale=(int(sc[0]), int(sc[1])))
+    return None
 
 
 def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
