@@ -42,7 +42,7 @@ from nircompile.errors import UserError
 from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
                                      transpose_to_conv_weight)
 from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Delay, Flatten,
-                           Graph, Input, LeakyReadout, Linear, MembraneOutput, Output,
+                           Graph, Input, Linear, MembraneOutput, Output,
                            Readout, Relay, SumPool2d, Upsample)
 
 from nircompile.target_contract import Needs, Target  # noqa: E402
@@ -120,6 +120,13 @@ def _lower_add_concat(graph: Graph) -> Graph:
                 nn = g.unique_name(f"{dst}.part{k}")
                 g.add(nn, piece, [p])
                 new_names.append(nn)
+            if not all(isinstance(g.node(c), LIF) for c in lif_consumers):
+                # only a population sums its inputs in the IR: the others (a concatenation,
+                # an output, a pool) read the parts' sum (NIR: several edges, summed)
+                total = g.unique_name(f"{dst}.sum")
+                g.add(total, Add(), new_names)
+                shapes[total] = shapes[dst]
+                new_names = [total]
             for c in lif_consumers:
                 ins = []
                 for i in g.inputs(c):
@@ -214,6 +221,8 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
     nodes, edges, problems = {}, [], []
     extension: list[str] = []   # strided transposed convs (metadata extension)
     membrane_ext: list[str] = []   # membrane outputs of spiking LIFs (metadata extension)
+    passthrough: dict[str, list] = {}   # readout read as its input -> its synapses
+    untyped: list[str] = []   # convs whose kernel nir 1.0's Conv2d types wrong
     for name in g.topo_order():
         node = g.node(name)
         ins = g.inputs(name)
@@ -229,11 +238,7 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             if not _membrane_only(g, ins[0]):
                 membrane_ext.append(name)
         elif isinstance(node, Output):
-            if isinstance(g.node(ins[0]), Readout):
-                problems.append(f"{name}: returns the per-step input of the readout {ins[0]}, "
-                                "not a membrane or spikes; NIR has no such output (export the "
-                                "graph before the compile passes make the readout)")
-                continue
+            ins = passthrough.get(ins[0], ins)
             nodes[name] = nir.Output(output_type=np.array(shape))
         elif isinstance(node, (Conv2d, ConvTranspose2d, Upsample)):
             if isinstance(node, Upsample):   # nearest upsampling: a ones-kernel strided
@@ -279,6 +284,11 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                 weight=w, stride=np.array(stride, np.int64),
                 padding=np.array(pad, np.int64), dilation=np.array(dil, np.int64),
                 groups=groups, bias=np.asarray(bias, np.float32))
+            if w.shape[2] != w.shape[3] and name not in extension:
+                # kh, kw of different parity: no square form; the true output type is
+                # written and the file, like the strided transposes, skips nir's type check
+                nodes[name].output_type = {"output": np.array(shape)}
+                untyped.append(name)
             if node.bias is None and name not in bias_host:
                 meta["nircompile.bias"] = "none"
         elif isinstance(node, Linear):
@@ -311,9 +321,18 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             if integ is None:
                 continue
             nodes[name] = integ
-        elif isinstance(node, (LeakyReadout, Readout)):
-            problems.append(f"{name} ({node.op}): a non-spiking readout read other than as a "
-                            "membrane has no NIR node")
+        elif isinstance(node, Readout):
+            # an Output of a readout returns its per-step input I[t] + bias: in NIR, the
+            # Output reads the readout's synapses (their edges are summed)
+            cons = g.consumers(name)
+            hosted = name in bias_host.values() or node.bias is None or not np.any(
+                np.asarray(node.bias))
+            if not hosted or not all(type(g.node(c)) is Output for c in cons):
+                problems.append(f"{name} ({node.op}): a non-spiking readout read both as a "
+                                "membrane and as its input, or with a bias no bias-free "
+                                "Conv2d/Linear input carries, has no NIR form")
+                continue
+            passthrough[name] = ins
             continue
         elif isinstance(node, LIF):
             beta = np.clip(np.asarray(node.beta, np.float32), 0, 1)
@@ -377,6 +396,9 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             if getattr(node.recurrent, "groups", 1) > 1:
                 nodes[rn].metadata["nircompile.groups"] = int(node.recurrent.groups)
             edges += [(name, rn), (rn, name)]
+            if isinstance(nodes[rn], nir.Conv2d) and nodes[rn].weight.shape[2] != \
+                    nodes[rn].weight.shape[3]:
+                untyped.append(rn)
     if problems:
         raise UserError("NIR export: " + "; ".join(problems))
     gmeta = {"nircompile.producer": PRODUCER, "dt": DT, "nircompile.if_r": "1/dt",
@@ -387,9 +409,11 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         gmeta["nircompile.strided_transpose"] = ",".join(extension)
     if membrane_ext:
         gmeta["nircompile.membrane_outputs"] = ",".join(membrane_ext)
+    if untyped:
+        gmeta["nircompile.untyped_kernels"] = ",".join(untyped)
     try:
         return nir.NIRGraph(nodes=nodes, edges=edges, metadata=gmeta,
-                            type_check=not extension)
+                            type_check=not (extension or untyped))
     except Exception as exc:  # a type error here is a bug in the mapping above
         raise RuntimeError(f"NIR export produced an inconsistent graph: {exc}") from exc
 
@@ -484,7 +508,7 @@ def square_kernel(w: np.ndarray, pad, dil, meta: dict):
     middle of a ``K x K`` zero kernel (``K = max(kh, kw)``) and the padding of the short axis
     grown by ``d (K - k) / 2``; the original size goes into ``nircompile.kernel`` (the
     importer crops it back). Needs ``K - k`` even on the short axis (kernels of one parity;
-    otherwise the kernel is kept and the caller's type check reports it)."""
+    otherwise the kernel is kept and the caller writes the output type itself)."""
     kh, kw = w.shape[2:]
     if kh == kw:
         return w, tuple(pad)
@@ -518,6 +542,8 @@ def _recurrent_node(rec, shape):
                       padding=np.array(pad, np.int64),
                       dilation=np.array(rec.dilation, np.int64), groups=groups,
                       bias=np.asarray(bias, np.float32))
+    if w.shape[2] != w.shape[3]:   # kernel sizes of different parity (square_kernel)
+        node.output_type = {"output": np.array(shape)}
     node.metadata = meta
     return node
 
@@ -584,6 +610,14 @@ def run(ctx, compiled=None) -> int:
                  "primitive; each is written as the NIR Conv2d over its zero-stuffed input with "
                  "metadata 'nircompile.stride' (nircompile reads it back exactly; other NIR "
                  "readers see a stride-1 conv of the wrong output size)")
+    untyped = str(ng.metadata.get("nircompile.untyped_kernels", ""))
+    if untyped:
+        names = untyped.split(",")
+        ctx.warn(f"NIR export: {len(names)} convolution(s) ({', '.join(names[:3])}"
+                 f"{' ...' if len(names) > 3 else ''}) have kernels with one even and one odd "
+                 "size, which nir 1.0's Conv2d types wrong (it sizes both axes by the first); "
+                 "the file is written without NIR's type check (nircompile reads it exactly; "
+                 "nir.read needs type_check=False)")
     mem = str(ng.metadata.get("nircompile.membrane_outputs", ""))
     if mem:
         names = mem.split(",")

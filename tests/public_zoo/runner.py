@@ -9,7 +9,8 @@
 * ``onnx``: onnxruntime's spikes (and readout membranes) equal the simulator's;
 * ``nir``: the BatchNorm-folded float graph (structural forms NIR lacks rewritten exactly,
   ``nir_float_graph``) exports to NIR, imports back, and the imported graph's spikes and
-  outputs equal it.
+  outputs equal it; where the file needs nircompile's metadata (no standard NIR form), the
+  text says what standard NIR cannot say.
 """
 
 from __future__ import annotations
@@ -159,7 +160,8 @@ def _nir(graph, x, T):
     from nircompile.frontends.nir_import import nir_to_graph
     try:
         g = nir_float_graph(graph)
-        back = nir_to_graph(graph_to_nir(g, T))
+        ng = graph_to_nir(g, T)
+        back = nir_to_graph(ng)
     except (UserError, ValueError, KeyError, TypeError, RuntimeError) as exc:
         return (False, f"{type(exc).__name__}: {_line(exc)}")
     a, b = run_float(g, x, T), run_float(back, x, T)
@@ -167,8 +169,21 @@ def _nir(graph, x, T):
     same = all(np.array_equal(a.spikes[n], b.spikes[n]) for n in common) and all(
         np.allclose(a.outputs[o], b.outputs[o], rtol=1e-5, atol=1e-6) for o in a.outputs
         if o in b.outputs)
-    return (same, "round trip: same spikes and outputs" if same
-            else "round trip changes the spikes")
+    text = "round trip: same spikes and outputs" if same else "round trip changes the spikes"
+    return (same, text + "".join(f"; {why}" for key, why in _NIR_EXTENSIONS.items()
+                                 if ng.metadata.get(key)))
+
+
+#: what a file with nircompile's metadata extensions cannot say in standard NIR (the zoo's
+#: NIR column names it: nircompile reads such a file back exactly, other readers do not)
+_NIR_EXTENSIONS = {
+    "nircompile.strided_transpose": "strided transposed conv / nearest upsampling: NIR has "
+                                    "no zero-stuffing or upsampling (nircompile metadata)",
+    "nircompile.membrane_outputs": "membrane of a spiking population: a NIR neuron outputs "
+                                   "spikes (nircompile metadata)",
+    "nircompile.untyped_kernels": "kernel of mixed parity: nir 1.0 types it wrong (file "
+                                  "without type check)",
+}
 
 
 def approximation_parity(case: ZooCase, mode: str = "after-neuron") -> dict:
