@@ -466,10 +466,11 @@ def integrator_node(name, node: LIF, shape, bias_hosted: bool, meta: dict, probl
     betaf = _full(beta, shape)
     meta.update({"nircompile.op": type(node).__name__, "nircompile.reset": node.reset,
                  "nircompile.beta": np.atleast_1d(beta).astype(np.float32),
-                 "nircompile.beta_shape": shape_str(beta.shape),
-                 "nircompile.threshold": np.atleast_1d(
-                     np.asarray(node.threshold, np.float32)),
-                 "nircompile.threshold_shape": shape_str(np.shape(node.threshold))})
+                 "nircompile.beta_shape": shape_str(beta.shape)})
+    thr = np.asarray(node.threshold, np.float32)
+    if np.all(np.isfinite(thr)):   # (a readout's is infinite: the importer's default)
+        meta.update({"nircompile.threshold": np.atleast_1d(thr),
+                     "nircompile.threshold_shape": shape_str(thr.shape)})
     bias = None
     if node.bias is not None and np.any(np.asarray(node.bias)) and not bias_hosted:
         bias = _full(node.bias, shape)
