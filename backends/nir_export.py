@@ -26,6 +26,13 @@ Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
   cannot say: the node carries ``nircompile.stride`` / ``nircompile.output_padding`` metadata
   (read back exactly by nircompile; other readers see a stride-1 conv), the graph metadata
   ``nircompile.strided_transpose`` lists those nodes and the file skips NIR's type check.
+* Non-square ``kh x kw`` kernels (every Conv1d) are written as the square kernel with a
+  zero border and grown padding (nir 1.0's ``Conv2d`` types only square kernels right);
+  nearest ``Upsample`` as the ones-kernel strided transposed conv it is (metadata route).
+* Membrane outputs: a non-spiking integrator (``reset="none"`` read only as ``mem``,
+  ``LeakyReadout``, ``Readout``) is ``nir.LI`` / ``nir.I``, whose output is the membrane; the
+  membrane of a spiking LIF has no NIR form: ``nircompile.op = MembraneOutput`` on the Output
+  (graph metadata ``nircompile.membrane_outputs``).
 * What NIR cannot say goes into node metadata under ``nircompile.*`` keys: the reset
   mechanism (NIR's LIF resets to ``v_reset``; snnTorch's subtract reset is not expressible),
   the exact float32 ``beta`` (``tau`` round-trips it only approximately), the original op of a

@@ -22,7 +22,14 @@ NIRGraph       nested graphs are inlined (names ``sub.node``; snnTorch's RLeaky 
 Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
 Delay          a whole number of steps ``delay / dt``, the same for every neuron: IR ``Delay``
                (float target and NIR export; the integer targets refuse it); zero: identity
-LI, I, CubaLI  error: their output is a membrane value; IR populations output spikes
+LI, I          a non-spiking readout (``LeakyReadout``; nircompile's files: the exact node from
+               metadata, ``LIF`` with ``reset="none"`` or ``Readout``) read as a membrane by
+               an Output (``MembraneOutput``); input gain must be 1; read by anything else:
+               error.  CubaLI: error (no readout with a current memory)
+Output         ``MembraneOutput`` with ``nircompile.op = MembraneOutput`` (a spiking LIF's
+               membrane, nircompile's metadata extension)
+Conv2d meta    ``nircompile.kernel``: the non-square kernel the exporter squared;
+               ``nircompile.op = Upsample``: nearest upsampling
 =============  ===============================================================================
 
 A neuron in snnTorch's export convention (``r = tau/dt``, ``v_reset = 0``) without
@@ -54,11 +61,13 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, Flatten, Graph,
                            Input, LeakyReadout, Linear, MembraneOutput, Output, Readout,
-                           SumPool2d, Upsample)
+                           SumPool2d)
 
 from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
                          RECURRENT_TYPES, UnsupportedNIR)
 from .nir_inline import flatten as _flatten
+from .nir_inline import as_upsample as _as_upsample
+from .nir_inline import crop_kernel as _crop_kernel
 from .nir_inline import rockpool_dt as _rockpool_dt
 from .nir_inline import take_recurrent as _take_recurrent
 from .nir_safety import check_nir_file
@@ -701,49 +710,6 @@ class _Converter:
 
 class _Fail(Exception):
     pass
-
-
-def _crop_kernel(w: np.ndarray, pad, dil, meta: dict):
-    """The ``kh x kw`` kernel and padding nircompile's exporter embedded in a square one
-    (``backends/nir_export.py`` ``square_kernel``); the file's own kernel and padding when the
-    metadata does not describe it (e.g. the zero border was edited)."""
-    k = np.atleast_1d(np.asarray(meta["nircompile.kernel"])).astype(np.int64).ravel()
-    if k.size != 2 or w.ndim != 4 or pad is None or dil is None:
-        return w, pad
-    kh, kw = int(k[0]), int(k[1])
-    K = w.shape[2]
-    if w.shape[3] != K or (K - kh) % 2 or (K - kw) % 2 or min(kh, kw) < 1 or max(kh, kw) > K:
-        return w, pad
-    oh, ow = (K - kh) // 2, (K - kw) // 2
-    inner = w[:, :, oh:oh + kh, ow:ow + kw]
-    if np.count_nonzero(w) != np.count_nonzero(inner):
-        return w, pad
-    newpad = (pad[0] - dil[0] * oh, pad[1] - dil[1] * ow)
-    if min(newpad) < 0:
-        return w, pad
-    return np.ascontiguousarray(inner), newpad
-
-
-def _as_upsample(w: np.ndarray, groups: int, meta: dict, bias):
-    """The IR ``Upsample`` nircompile's exporter wrote as a transposed depthwise conv of ones
-    (``nircompile.op = Upsample``), or None when the kernel is not exactly that."""
-    sc = np.atleast_1d(np.asarray(meta.get("nircompile.scale", ()))).astype(np.int64).ravel()
-    if sc.size != 2 or (bias is not None and np.any(bias)):
-        return None
-    st = np.atleast_1d(np.asarray(meta.get("nircompile.stride", ()))).astype(np.int64).ravel()
-    tp = np.atleast_1d(np.asarray(meta.get("nircompile.padding", (0, 0)))).astype(np.int64)
-    op = np.atleast_1d(np.asarray(meta.get("nircompile.output_padding", (0, 0)))).astype(
-        np.int64)
-    if st.tolist() != sc.tolist() or np.any(tp) or np.any(op):
-        return None
-    c = w.shape[0]
-    want = np.zeros((c, c, int(sc[0]), int(sc[1])), np.float32)
-    want[np.arange(c), np.arange(c)] = 1.0
-    if groups == c and w.shape == (c, 1, int(sc[0]), int(sc[1])) and np.all(w == 1):
-        return Upsample(scale=(int(sc[0]), int(sc[1])))
-    if groups == 1 and w.shape == want.shape and np.array_equal(w, want):
-        return Upsample(scale=(int(sc[0]), int(sc[1])))
-    return None
 
 
 def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:

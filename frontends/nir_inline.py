@@ -1,13 +1,16 @@
 """Inlining of nested NIR graphs and the graph-level forms the importer recognises
 (``frontends/nir_import.py``): :func:`flatten` (nested graphs of any depth, names by path,
 linear work), :func:`take_recurrent` (a neuron's own recurrent synapse) and
-:func:`rockpool_dt` (rockpool's exported neuron form)."""
+:func:`rockpool_dt` (rockpool's exported neuron form), and the forms nircompile's exporter
+writes for what nir 1.0 cannot type or say: :func:`crop_kernel` (a non-square kernel written
+square), :func:`as_upsample` (nearest upsampling written as a transposed conv)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from nircompile.errors import UserError
+from nircompile.ir import Upsample
 
 NEURON_TYPES = ("LIF", "IF", "CubaLIF")
 RECURRENT_TYPES = ("Affine", "Linear", "Conv2d", "Scale")
@@ -147,3 +150,46 @@ def rockpool_dt(tau: np.ndarray, r: np.ndarray) -> float | None:
     d = 0.5 * (lo + hi)
     ok = np.allclose(tau * np.exp(-d / tau) / d, r, rtol=1e-4)
     return d if ok and d < t0 else None
+
+
+def crop_kernel(w: np.ndarray, pad, dil, meta: dict):
+    """The ``kh x kw`` kernel and padding nircompile's exporter embedded in a square one
+    (``backends/nir_export.py`` ``square_kernel``); the file's own kernel and padding when the
+    metadata does not describe it (e.g. the zero border was edited)."""
+    k = np.atleast_1d(np.asarray(meta["nircompile.kernel"])).astype(np.int64).ravel()
+    if k.size != 2 or w.ndim != 4 or pad is None or dil is None:
+        return w, pad
+    kh, kw = int(k[0]), int(k[1])
+    K = w.shape[2]
+    if w.shape[3] != K or (K - kh) % 2 or (K - kw) % 2 or min(kh, kw) < 1 or max(kh, kw) > K:
+        return w, pad
+    oh, ow = (K - kh) // 2, (K - kw) // 2
+    inner = w[:, :, oh:oh + kh, ow:ow + kw]
+    if np.count_nonzero(w) != np.count_nonzero(inner):
+        return w, pad
+    newpad = (pad[0] - dil[0] * oh, pad[1] - dil[1] * ow)
+    if min(newpad) < 0:
+        return w, pad
+    return np.ascontiguousarray(inner), newpad
+
+
+def as_upsample(w: np.ndarray, groups: int, meta: dict, bias):
+    """The IR ``Upsample`` nircompile's exporter wrote as a transposed depthwise conv of ones
+    (``nircompile.op = Upsample``), or None when the kernel is not exactly that."""
+    sc = np.atleast_1d(np.asarray(meta.get("nircompile.scale", ()))).astype(np.int64).ravel()
+    if sc.size != 2 or (bias is not None and np.any(bias)):
+        return None
+    st = np.atleast_1d(np.asarray(meta.get("nircompile.stride", ()))).astype(np.int64).ravel()
+    tp = np.atleast_1d(np.asarray(meta.get("nircompile.padding", (0, 0)))).astype(np.int64)
+    op = np.atleast_1d(np.asarray(meta.get("nircompile.output_padding", (0, 0)))).astype(
+        np.int64)
+    if st.tolist() != sc.tolist() or np.any(tp) or np.any(op):
+        return None
+    c = w.shape[0]
+    want = np.zeros((c, c, int(sc[0]), int(sc[1])), np.float32)
+    want[np.arange(c), np.arange(c)] = 1.0
+    if groups == c and w.shape == (c, 1, int(sc[0]), int(sc[1])) and np.all(w == 1):
+        return Upsample(scale=(int(sc[0]), int(sc[1])))
+    if groups == 1 and w.shape == want.shape and np.array_equal(w, want):
+        return Upsample(scale=(int(sc[0]), int(sc[1])))
+    return None
