@@ -24,8 +24,8 @@ Delay          a whole number of steps ``delay / dt``, the same for every neuron
                (float target and NIR export; the integer targets refuse it); zero: identity
 LI, I          a non-spiking readout (``LeakyReadout``; nircompile's files: the exact node from
                metadata, ``LIF`` with ``reset="none"`` or ``Readout``) read as a membrane by
-               an Output (``MembraneOutput``); input gain must be 1; read by anything else:
-               error.  CubaLI: error (no readout with a current memory)
+               an Output (``MembraneOutput``); an input gain other than 1 is a ``Scale`` of
+               its input; read by anything else: error.  CubaLI: error (no readout with a current memory)
 Output         ``MembraneOutput`` with ``nircompile.op = MembraneOutput`` (a spiking LIF's
                membrane, nircompile's metadata extension)
 Conv2d meta    ``nircompile.kernel``: the non-square kernel the exporter squared;
@@ -61,7 +61,7 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, Flatten, Graph,
                            Input, LeakyReadout, Linear, MembraneOutput, Output, Readout,
-                           SumPool2d)
+                           Scale, SumPool2d)
 
 from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
                          RECURRENT_TYPES, UnsupportedNIR)
@@ -603,7 +603,8 @@ class _Converter:
         population that never spikes, read as its membrane. Forward Euler at ``dt``:
         ``v[t] = beta v[t-1] + g I[t] + (dt/tau) v_leak`` with ``beta = 1 - dt/tau``,
         ``g = r dt/tau`` (``I``: ``beta = 1``, ``g = r dt``). The IR keeps ``v`` (its gain is
-        1), so ``g`` must be 1; nircompile's own files restore the exact node (``LIF`` with
+        1), so a ``g`` other than 1 is an explicit ``Scale`` of the input (the output is the
+        file's ``v``); nircompile's own files restore the exact node (``LIF`` with
         ``reset="none"``, ``LeakyReadout`` or ``Readout``) from the metadata."""
         import nir
         shapes = {self.shapes[s] for s in srcs}
@@ -629,10 +630,16 @@ class _Converter:
             beta, gain = 1.0 - dt / tau, r * dt / tau
             v_leak = full(node.v_leak, "v_leak")
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak
+        if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
+            raise _Fail("input gain r*dt/tau must be positive and finite")
         if not np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
-            raise _Fail(f"input gain r*dt/tau = {float(np.median(gain)):g} is not 1 (dt = "
-                        f"{dt:g}): the IR's readout membrane has gain 1 (pass the --dt the "
-                        "file was written at)")
+            # the output is v itself, so the gain stays: an explicit Scale on the input
+            srcs = self._summed(name, srcs)
+            sc = self._add(self._unique(f"{name}.gain"), Scale(value=_collapse(gain, shape)),
+                           srcs)
+            if sc is None:
+                raise _Fail("cannot scale its input")
+            srcs = [sc]
         beta32 = _collapse(beta, shape)
         mb = _meta_array(meta, "nircompile.beta", "nircompile.beta_shape")
         if mb is not None and np.allclose(np.broadcast_to(mb, shape), beta, rtol=1e-5,

@@ -113,7 +113,8 @@ def test_readout_read_as_its_input_exports_its_synapses(tmp_path):
     assert np.array_equal(run_float(g, x, T).outputs["out"], run_float(back, x, T).outputs["out"])
 
 
-def test_foreign_li_file_is_euler_and_gain_other_than_one_is_refused():
+@pytest.mark.parametrize("r_of_tau", [lambda tau, dt: tau / dt, lambda tau, dt: np.ones(3)])
+def test_foreign_li_file_is_forward_euler(r_of_tau):
     dt = 1e-3
     tau, w = np.full(3, 0.01), np.eye(3, dtype=np.float32)
 
@@ -123,16 +124,16 @@ def test_foreign_li_file_is_euler_and_gain_other_than_one_is_refused():
             "li": nir.LI(tau=tau, r=r, v_leak=np.zeros(3)),
             "output": nir.Output(output_type=np.array([3]))},
             edges=[("input", "w"), ("w", "li"), ("li", "output")], metadata={"dt": dt})
-    g = nir_to_graph(graph(tau / dt))
+    r = r_of_tau(tau, dt)
+    g = nir_to_graph(graph(r))
     x = np.array([[1.0, 0.5, 0.0]], np.float32)
     got = run_float(g, x, 4).outputs["output"][:, 0]
     v, ref = np.zeros(3), []
     for _ in range(4):
-        v = v + dt / tau * (-v + (tau / dt) * x[0])
+        v = v + dt / tau * (-v + r * x[0])
         ref.append(v.copy())
     assert np.allclose(got, np.array(ref), rtol=1e-6)
-    with pytest.raises(UserError, match="gain"):
-        nir_to_graph(graph(np.ones(3)))
+    assert np.any(got)
 
 
 def test_a_membrane_read_by_a_synapse_is_refused():
