@@ -245,3 +245,18 @@ def test_concatenation_reading_a_split_convolution(tmp_path):
     assert np.any(a.outputs["out"])
     for n in ("l1", "l2", "lz"):
         assert np.array_equal(a.spikes[n], b.spikes[n]), n
+
+
+def test_nir_target_warns_about_membranes_of_spiking_populations(tmp_path):
+    """``--target nir``: the file is written and the run's warnings name the outputs that
+    only nircompile reads as membranes."""
+    from test_properties import _ctx
+
+    from nircompile.cli import TARGETS, _resolve
+    g, x = _mlp(_lif(0.9, 0.5, reset="subtract"), mem_only=False)
+    ctx = _ctx(g, x, T, "nir", tmp_path)
+    assert _resolve(TARGETS["nir"])(ctx) in (0, None)
+    ctx.out.commit()
+    assert any("membrane of a spiking population" in w and "mem" in w for w in ctx.warnings)
+    back = load(tmp_path / "model.nir").graph
+    assert isinstance(back.node("mem"), MembraneOutput)
