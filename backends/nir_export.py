@@ -601,12 +601,12 @@ def run(ctx, compiled=None) -> int:
     g = _folded_graph(ctx, compiled)
     path = ctx.out.file("model.nir")
     ng = write_nir(g, path, ctx.timesteps)
-    subtract = [n for n in g.lif_names() if g.node(n).reset != "zero"
-                or not g.node(n).reset_delay]
+    subtract = [n for n in g.lif_names() if (g.node(n).reset != "zero"
+                or not g.node(n).reset_delay) and not _membrane_only(g, n)]  # LI/I: exact
     if subtract:
         kinds = sorted({g.node(n).reset if g.node(n).reset_delay else "immediate"
                         for n in subtract})
-        ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset "
+        ctx.warn(f"NIR export: {len(subtract)} population(s) use subtract reset or none "
                  f"({', '.join(kinds)}), which NIR's LIF cannot say; it is kept in node "
                  "metadata 'nircompile.reset' (NIR readers other than nircompile will reset "
                  "to zero)")

@@ -260,3 +260,17 @@ def test_nir_target_warns_about_membranes_of_spiking_populations(tmp_path):
     assert any("membrane of a spiking population" in w and "mem" in w for w in ctx.warnings)
     back = load(tmp_path / "model.nir").graph
     assert isinstance(back.node("mem"), MembraneOutput)
+
+
+def test_recurrent_non_square_kernel_round_trips(tmp_path):
+    rng = np.random.default_rng(7)
+    g = Graph()
+    g.add("input", Input(shape=(2, 1, 10)))
+    g.add("c", Conv2d(weight=_w(rng, 3, 2, 1, 3), padding=(0, 1)), ["input"])
+    g.add("l", _lif(0.9, 0.5, recurrent=Conv2d(weight=_w(rng, 3, 3, 1, 3), padding=(0, 1))),
+          ["c"])
+    g.add("out", Output(), ["l"])
+    g.check()
+    x = rng.random((2, 2, 1, 10)).astype(np.float32) * 2
+    back, ng = _round_trip(g, x, tmp_path)
+    assert back.node("l").recurrent.weight.shape[2:] == (1, 3)
