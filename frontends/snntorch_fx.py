@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, AddConstant, AvgPool2d, BatchNorm2d,
+from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, AddConstant, AvgPool2d,
                            Concat, Conv2d, ConvTranspose2d, Flatten, Graph, GroupNorm, Input,
                            Linear, LPPool2d, MaxPool2d, MembraneOutput, Output, Scale)
 
@@ -216,14 +216,7 @@ def _module_node(m: nn.Module, path: str, problems: list[str]):
         return AvgPool2d(kernel_size=k, stride=m.stride if m.stride is not None else k,
                          padding=m.padding)
     if isinstance(m, nn.BatchNorm2d):
-        if m.training or m.running_mean is None:
-            problems.append(f"{path}: nn.BatchNorm2d needs eval mode and running statistics")
-            return None
-        c = m.num_features
-        return BatchNorm2d(mean=_np(m.running_mean), var=_np(m.running_var),
-                           weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
-                           bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
-                           eps=float(m.eps))
+        return ops.batchnorm(m, path, problems)
     if isinstance(m, nn.GroupNorm):
         c = m.num_channels
         return GroupNorm(num_groups=m.num_groups,

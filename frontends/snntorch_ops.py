@@ -152,20 +152,26 @@ def module_node(m: nn.Module, path: str, problems: list[str]):
         s = _one(m.stride) if m.stride is not None else k
         return MaxPool2d(kernel_size=(1, k), stride=(1, s), padding=(0, _one(m.padding)))
     if isinstance(m, nn.BatchNorm1d):
-        if m.training or m.running_mean is None:
-            problems.append(f"{path}: nn.BatchNorm1d needs eval mode and running statistics")
-            return None
-        c = m.num_features
-        return BatchNorm2d(mean=_np(m.running_mean), var=_np(m.running_var),
-                           weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
-                           bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
-                           eps=float(m.eps))
+        return batchnorm(m, path, problems)
     if isinstance(m, nn.Upsample):
         return upsample(m.mode, m.scale_factor, m.size, getattr(m, "align_corners", None),
                         path, problems)
     if type(m) is snn.Lapicque:
         return lapicque(m, path, problems)
     return NOT_MINE
+
+
+def batchnorm(m, path: str, problems: list[str]):
+    """An eval-mode ``nn.BatchNorm1d`` / ``nn.BatchNorm2d`` as the IR's per-channel
+    ``BatchNorm2d`` (a 1-d signal is the graph's ``(C, 1, L)``), or None with the problem."""
+    if m.training or m.running_mean is None:
+        problems.append(f"{path}: nn.{type(m).__name__} needs eval mode and running statistics")
+        return None
+    c = m.num_features
+    return BatchNorm2d(mean=_np(m.running_mean), var=_np(m.running_var),
+                       weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
+                       bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
+                       eps=float(m.eps))
 
 
 def upsample(mode, scale_factor, size, align_corners, where: str, problems: list[str]):
