@@ -610,30 +610,12 @@ def run(ctx, compiled=None) -> int:
                  f"({', '.join(kinds)}), which NIR's LIF cannot say; it is kept in node "
                  "metadata 'nircompile.reset' (NIR readers other than nircompile will reset "
                  "to zero)")
-    ext = str(ng.metadata.get("nircompile.strided_transpose", ""))
-    if ext:
-        names = ext.split(",")
-        ctx.warn(f"NIR export: {len(names)} strided transposed convolution(s) "
-                 f"({', '.join(names[:3])}{' ...' if len(names) > 3 else ''}) have no NIR "
-                 "primitive; each is written as the NIR Conv2d over its zero-stuffed input with "
-                 "metadata 'nircompile.stride' (nircompile reads it back exactly; other NIR "
-                 "readers see a stride-1 conv of the wrong output size)")
-    untyped = str(ng.metadata.get("nircompile.untyped_kernels", ""))
-    if untyped:
-        names = untyped.split(",")
-        ctx.warn(f"NIR export: {len(names)} convolution(s) ({', '.join(names[:3])}"
-                 f"{' ...' if len(names) > 3 else ''}) have kernels with one even and one odd "
-                 "size, which nir 1.0's Conv2d types wrong (it sizes both axes by the first); "
-                 "the file is written without NIR's type check (nircompile reads it exactly; "
-                 "nir.read needs type_check=False)")
-    mem = str(ng.metadata.get("nircompile.membrane_outputs", ""))
-    if mem:
-        names = mem.split(",")
-        ctx.warn(f"NIR export: {len(names)} output(s) ({', '.join(names[:3])}"
-                 f"{' ...' if len(names) > 3 else ''}) return the membrane of a spiking "
-                 "population, which NIR cannot say (a NIR neuron's output is its spikes): they "
-                 "carry metadata 'nircompile.op = MembraneOutput' (nircompile reads them back "
-                 "exactly; other NIR readers return the spikes there)")
+    for key, what, loss in _METADATA_WARNINGS:
+        listed = str(ng.metadata.get(key, ""))
+        if listed:
+            names = listed.split(",")
+            ctx.warn(f"NIR export: {len(names)} {what} ({', '.join(names[:3])}"
+                     f"{' ...' if len(names) > 3 else ''}) {loss}")
     ctx.report["nir"] = {
         "file": "model.nir",
         "nodes": len(ng.nodes), "edges": len(ng.edges),
@@ -651,6 +633,24 @@ def _count(items) -> dict:
         out[i] = out.get(i, 0) + 1
     return out
 
+
+
+#: graph-metadata lists of what a standard NIR reader gets wrong: (key, what is listed, what
+#: is lost), each reported as one warning of the ``nir`` target
+_METADATA_WARNINGS = (
+    ("nircompile.strided_transpose", "strided transposed convolution(s)",
+     "have no NIR primitive; each is written as the NIR Conv2d over its zero-stuffed input with "
+     "metadata 'nircompile.stride' (nircompile reads it back exactly; other NIR readers see a "
+     "stride-1 conv of the wrong output size)"),
+    ("nircompile.untyped_kernels", "convolution(s)",
+     "have kernels with one even and one odd size, which nir 1.0's Conv2d types wrong (it sizes "
+     "both axes by the first); the file is written without NIR's type check (nircompile reads "
+     "it exactly; nir.read needs type_check=False)"),
+    ("nircompile.membrane_outputs", "output(s)",
+     "return the membrane of a spiking population, which NIR cannot say (a NIR neuron's output "
+     "is its spikes): they carry metadata 'nircompile.op = MembraneOutput' (nircompile reads "
+     "them back exactly; other NIR readers return the spikes there)"),
+)
 
 TARGET = Target("nir", "model.nir: the folded float network as a standard NIR graph",
                 Needs.FOLDED, run, needs_passes=_needs_passes, outputs=("model.nir",))
