@@ -8,11 +8,9 @@ snnTorch float forward of the same frame and T.
 detector for a quick check). A run is, alternating:
 
 * the main job: the CLI in a fresh process (``python -m nircompile.cli FULL.pt --target
-  loihi2-sim -o OUT``), its wall time from start to exit, imports included. Its phases come
-  from timers this benchmark wraps around the functions that do the work (loading and
-  tracing, the passes, the simulator build, the simulation, each float reference run of
-  parity, the bundle and ``report.json``), and from ``report.json`` (``simulation``,
-  ``timing``);
+  loihi2-sim -o OUT``), its wall time from start to exit, imports included, and its
+  phases from ``report.json`` ``timing`` (load and trace, each pass, simulator build,
+  simulation, each float reference run of parity, bundle, report and HTML writing);
 * one snnTorch forward: ``model.step(x)`` for T steps on the main job's default frame
   (``numpy.random.default_rng(0)``, U[0,1)), ``torch.no_grad``, after one warm-up step,
   in this process.
@@ -64,35 +62,13 @@ def _write_full(path: Path, kwargs: dict, size: int) -> None:
 
 # -- the child: the CLI with timers around its phases ------------------------------------------
 def _child(argv: list[str], phases_file: str) -> int:
-    """Run the CLI ``argv`` with timers wrapped around the functions of each phase; write
-    ``{phase: seconds}`` (summed over calls) to ``phases_file``."""
+    """Run the CLI ``argv``; write the seconds of its imports and of ``cli.main`` to
+    ``phases_file``."""
     t_start = time.perf_counter()
     import nircompile.cli as cli
-    from nircompile import api
-    from nircompile.backends.loihi2_sim import parity, target
-    from nircompile.passes import pipelines
+    from nircompile.backends.loihi2_sim import target  # noqa: F401  (imported by the CLI)
     from nircompile.reports import html  # noqa: F401  (imported by the CLI anyway)
     phases: dict[str, float] = {"import": time.perf_counter() - t_start}
-
-    def timed(owner, name, phase):
-        fn = getattr(owner, name)
-
-        def wrapper(*a, **kw):
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **kw)
-            finally:
-                phases[phase] = phases.get(phase, 0.0) + time.perf_counter() - t0
-        setattr(owner, name, wrapper)
-
-    timed(api, "load_model", "load and trace")
-    timed(pipelines, "compile_from_ctx", "passes")
-    timed(target, "make_engine", "simulator build")
-    timed(target.FastSimulator, "run", "simulation")
-    timed(parity, "_compare", "parity float runs")
-    timed(parity, "readout_parity", "parity readout float runs")
-    timed(target, "write_bundle", "bundle")
-    timed(api.OutputDir, "write_json", "report.json")
     t0 = time.perf_counter()
     code = cli.main(argv)
     phases["cli total"] = time.perf_counter() - t0
@@ -164,15 +140,17 @@ def main(argv=None) -> int:
             sim = rep.get("simulation", {})
             print(f"run {k + 1}: main job {wall:.2f} s wall; snnTorch forward {t_snn:.2f} s "
                   f"({t_snn / T:.3f} s per step)")
-            print("  phases (benchmark timers): " + ", ".join(
-                f"{n} {v:.2f} s" for n, v in phases.items()))
-            other = phases.get("cli total", 0.0) - sum(
-                v for n, v in phases.items() if n not in ("import", "cli total"))
-            print(f"  rest of the CLI (reports, tables, checks): {other:.2f} s; process start "
-                  f"and exit: {wall - phases.get('cli total', 0.0) - phases['import']:.2f} s")
-            print(f"  report.json: simulation build_s {sim.get('build_s')}, simulate_s "
-                  f"{sim.get('simulate_s')}, threads {sim.get('threads')}; timing "
-                  f"{json.dumps(rep.get('timing'))}; parity {rep['parity'].get('agreement')}")
+            timing = rep.get("timing", {})
+            print("  phases (report.json timing): " + ", ".join(
+                f"{n} {v:.2f} s" for n, v in timing.get("phases", {}).items()))
+            other = phases.get("cli total", 0.0) - sum(timing.get("phases", {}).values())
+            print(f"  imports {phases['import']:.2f} s; rest of the CLI (tables, checks): "
+                  f"{other:.2f} s; process start and exit: "
+                  f"{wall - phases.get('cli total', 0.0) - phases['import']:.2f} s")
+            print(f"  passes: " + ", ".join(f"{n} {v:.2f}" for n, v in
+                                            timing.get("passes", {}).items() if v >= 0.05))
+            print(f"  simulator threads {sim.get('threads')}; parity "
+                  f"{rep['parity'].get('agreement')}")
             ratios.append(wall / t_snn)
         print(_machine())
         if len(ratios) > 1:
