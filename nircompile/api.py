@@ -287,15 +287,21 @@ def run_target(ctx: RunContext, target: Target | None = None) -> int:
     target = target or target_of(ctx.options.target)
     _hand_services(ctx, target)
     compiled = None
-    if target.needs is not Needs.FLOAT and (target.needs_passes is None
-                                            or target.needs_passes(ctx.graph)):
-        with ctx.timer.phase("passes"):
-            compiled = compile_from_ctx(ctx, quantize=target.needs is Needs.QUANTIZED,
-                                        flow=target.flow(ctx.options))
-    t0, before = time.perf_counter(), sum(ctx.timer.phases.values())
-    code = target.run(ctx, compiled) or 0
-    own = time.perf_counter() - t0 - (sum(ctx.timer.phases.values()) - before)
-    ctx.timer.add(f"{target.name} (rest)", max(own, 0.0))
+    ctx.started = target.start(ctx) if target.start is not None else None
+    try:
+        if target.needs is not Needs.FLOAT and (target.needs_passes is None
+                                                or target.needs_passes(ctx.graph)):
+            with ctx.timer.phase("passes"):
+                compiled = compile_from_ctx(ctx, quantize=target.needs is Needs.QUANTIZED,
+                                            flow=target.flow(ctx.options))
+        t0, before = time.perf_counter(), sum(ctx.timer.phases.values())
+        code = target.run(ctx, compiled) or 0
+        own = time.perf_counter() - t0 - (sum(ctx.timer.phases.values()) - before)
+        ctx.timer.add(f"{target.name} (rest)", max(own, 0.0))
+    finally:
+        if ctx.started is not None:
+            ctx.started.close()
+            ctx.started = None
     return code
 
 

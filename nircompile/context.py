@@ -35,7 +35,9 @@ class RunContext:
     frontend, another backend or the pipeline.
     ``compiled``: the pass pipeline's results of this run, keyed by ``(quantize, flow)`` (a
     second target in the same run reuses them). ``timer``: seconds per phase
-    (:class:`~nircompile.timing.PhaseTimer`), the report's ``timing``.
+    (:class:`~nircompile.timing.PhaseTimer`), the report's ``timing``. ``started``: what
+    the target's ``start`` hook began before the pass pipeline (e.g. a float reference run
+    on a thread of its own), or None; the driver closes it when the run ends.
     """
 
     options: CompileOptions
@@ -55,6 +57,7 @@ class RunContext:
     lower_member: Callable | None = None
     compiled: dict = field(default_factory=dict)
     timer: PhaseTimer = field(default_factory=PhaseTimer)
+    started: object | None = None
 
     @property
     def args(self) -> CompileOptions:

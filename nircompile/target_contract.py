@@ -7,6 +7,10 @@ of its own (``options``: :class:`~nircompile.options.Option` objects of
 :data:`nircompile.options.OPTIONS`), the passes it adds after quantization (``flow``:
 options -> names of :data:`nircompile.passes.pipelines.TARGET_PASSES`), the services it uses
 (``services``: names from :data:`SERVICES`) and ``run(ctx, compiled) -> exit code``.
+``start(ctx) -> handle``, when given, begins work that needs only the traced graph before
+the pipeline runs (loihi2-sim starts its float reference run on a core the calibration
+passes leave idle); the driver puts the handle on ``ctx.started`` and calls its ``close()``
+when the run ends, normally or not (a handle stops what is still running there).
 ``needs_passes(graph) -> bool``, when given, says whether this graph needs the pipeline at
 all (the NIR export folds GroupNorm by calibration only when the graph has one); when it
 says no, ``compiled`` is None.
@@ -65,6 +69,7 @@ class Target:
     flow: Callable[[CompileOptions], tuple[str, ...]] = no_flow
     services: frozenset[str] = field(default_factory=frozenset)
     needs_passes: Callable | None = None
+    start: Callable | None = None
     #: the file names the target may write into OUTDIR besides ``report.json`` (an
     #: ``--html`` file inside OUTDIR must not take one of them)
     outputs: tuple[str, ...] = ()

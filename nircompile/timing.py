@@ -18,9 +18,15 @@ class PhaseTimer:
     def __init__(self):
         self.t0 = time.perf_counter()
         self.phases: dict[str, float] = {}
+        self.background: dict[str, float] = {}
 
     def add(self, name: str, seconds: float) -> None:
         self.phases[name] = self.phases.get(name, 0.0) + float(seconds)
+
+    def add_background(self, name: str, seconds: float) -> None:
+        """Seconds of work that ran on another thread beside the phases (not part of their
+        sum: the phases that waited for it include the wait)."""
+        self.background[name] = self.background.get(name, 0.0) + float(seconds)
 
     @contextlib.contextmanager
     def phase(self, name: str):
@@ -33,9 +39,12 @@ class PhaseTimer:
 
     def report(self, passes: list[dict] | None = None) -> dict:
         """The ``timing`` section: ``total_s`` (since the timer was made), ``phases``
-        (name -> s) and ``passes`` (pass name -> s, from the pass manager's records)."""
+        (name -> s), ``background`` (work on other threads beside the phases, name -> s)
+        and ``passes`` (pass name -> s, from the pass manager's records)."""
         out = {"total_s": round(time.perf_counter() - self.t0, 3),
                "phases": {k: round(v, 3) for k, v in self.phases.items()}}
+        if self.background:
+            out["background"] = {k: round(v, 3) for k, v in self.background.items()}
         if passes:
             per = {}
             for r in passes:

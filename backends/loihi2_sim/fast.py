@@ -184,10 +184,12 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
     # -- run ----------------------------------------------------------------------------------
     @torch.no_grad()
     def run(self, x, timesteps: int, schedule: str = "aligned", keep_spikes=True,
-            record_vmem=None, progress=None) -> SimResult:
+            record_vmem=None, progress=None, max_threads: int | None = None) -> SimResult:
         """Simulate frames ``x`` ``[B, *input_shape]``. ``keep_spikes``: True (all
         populations), False/None (Output populations only) or a list of names;
         ``record_vmem``: True or a list of populations whose pre-reset ``v`` to return.
+        ``max_threads``: at most this many threads for this run (other threads of this
+        process use the other cores meanwhile; default: no limit beyond the usual choice).
 
         The aligned schedule of a feed-forward network runs layer by layer (each population
         over all steps, a synapse group's steps as one batch); otherwise step by step."""
@@ -207,20 +209,21 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
         trains = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.uint8) for n in keep}
         vmems = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.int32) for n in rec}
         old_torch = torch.get_num_threads()
-        top = self._top_threads = self.fixed_threads or old_torch
+        want = self.fixed_threads or old_torch
+        top = self._top_threads = max(1, min(want, max_threads or want))
         layered = schedule == "aligned" and self.layered and self.feedforward()
         # the layer-at-a-time run does not wait for the load sample: it starts on the
         # previous choice (or the default) and settles when the sample is complete
         # (_settle_threads); the step-by-step run's parallel regions wait for it
         self._deciding = False
         if self.fixed_threads:
-            self.threads = self.fixed_threads
+            self.threads = top
         elif layered:
-            got = self._chooser.poll(old_torch)
+            got = self._chooser.poll(top)
             self._deciding = got is None
-            self.threads = got or self._chooser.provisional(old_torch)
+            self.threads = min(got or self._chooser.provisional(top), top)
         else:
-            self.threads = self._chooser.choose(old_torch)
+            self.threads = self._chooser.choose(top)
         if self.threads != old_torch:
             torch.set_num_threads(self.threads)
         # each pool thread runs its oneDNN calls on one thread: oneDNN (OpenMP) reads the

@@ -34,13 +34,7 @@ import functools
 
 import numpy as np
 
-from nircompile.cachedir import user_cache_dir
-
-try:
-    import numba
-    from numba import njit
-except ImportError:          # the torch-ops neuron update is used instead (a report warning)
-    numba = None
+from nircompile.jit import kernel, njit, numba   # numba None: the torch-ops neuron update
 
 
 def widths(bits) -> np.ndarray:
@@ -55,21 +49,10 @@ def fits_int64(bits) -> bool:
 
 
 def _kernel(f):
-    """``@njit(cache=True, nogil=True)``: serial and releasing the GIL, so that the simulator
+    """:func:`nircompile.jit.kernel`: serial and releasing the GIL, so that the simulator
     runs one call per thread of its own pool on disjoint pixel ranges (no barrier between a
-    numba and a oneDNN thread team, see :mod:`.threads`). Cached in the per-user cache
-    (:mod:`nircompile.cachedir`), never in the package folder; without one the kernel is
-    compiled per process. numba reads ``config.CACHE_DIR`` when the decorator runs; a folder
-    the user chose for numba (``NUMBA_CACHE_DIR``) is kept."""
-    prev = numba.config.CACHE_DIR
-    folder = prev or user_cache_dir("numba")
-    if folder is None:
-        return njit(nogil=True)(f)
-    numba.config.CACHE_DIR = str(folder)
-    try:
-        return njit(cache=True, nogil=True)(f)
-    finally:
-        numba.config.CACHE_DIR = prev
+    numba and a oneDNN thread team, see :mod:`.threads`), cached in the per-user cache."""
+    return kernel(f)
 
 
 if numba is not None:

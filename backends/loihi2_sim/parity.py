@@ -19,10 +19,9 @@ from contextlib import nullcontext
 
 import numpy as np
 
-import torch
-
-from nircompile.executor import FloatExecutor, as_batch
 from nircompile.passes.fidelity import SpikeTally, fidelity_from, keypoint_layer, same_neurons
+
+from .reference_run import ReferenceRun
 
 
 def output_agreement(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) -> dict:
@@ -55,22 +54,27 @@ def output_agreement(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) ->
 
 def _compare(graph, x, timesteps: int, sim_spikes, output_lifs, kp, device,
              readout_agreement=None) -> dict:
-    """Run the float ``graph`` step by step and compare each step with the simulator's at
-    once (neither float spike history is kept: on the full-width detector it is 720 MB)."""
-    (inp,) = [graph.node(n) for n in graph.input_names()]
-    ex = FloatExecutor(graph, device)
-    xt = as_batch(x, inp.shape).to(ex.device)
-    names = [n for n in graph.lif_names() if n in sim_spikes]
+    """Run the float ``graph`` (:class:`.reference_run.ReferenceRun`, in this thread) and
+    compare it with the simulator's spikes (:func:`compare_reference`)."""
+    ref = ReferenceRun(graph, x, timesteps, device).run()
+    return compare_reference(ref, sim_spikes, output_lifs, kp, readout_agreement)
+
+
+def compare_reference(ref: ReferenceRun, sim_spikes, output_lifs, kp,
+                      readout_agreement=None) -> dict:
+    """Per-layer, keypoint and output agreement of a finished float reference run ``ref``
+    against the simulator's aligned trains ``sim_spikes`` (``[T, B, ...]`` per population),
+    one step at a time (the float spikes are unpacked per step: on the full-width detector
+    a whole float spike history is 720 MB)."""
+    names = [n for n in ref.lifs if n in sim_spikes]
     outs = [n for n in output_lifs if n in names]
     tally, ref_out = SpikeTally(), {n: [] for n in outs}
-    for t in range(timesteps):
-        vals = ex.step(xt, keep=set(names))
+    for t in range(ref.timesteps):
         for n in names:
-            r = vals[n].to(torch.uint8).cpu().numpy()
+            r = ref.spikes(n, t)
             tally.add(n, r, sim_spikes[n][t])
             if n in ref_out:
                 ref_out[n].append(r)
-        del vals
     ref_out = {n: np.stack(v) for n, v in ref_out.items()}
     return _with_task(tally.result(), ref_out, {n: sim_spikes[n] for n in outs}, output_lifs,
                       kp, readout_agreement)
@@ -88,23 +92,20 @@ def _with_task(per_layer, ref_out, test_out, output_lifs, kp, readout_agreement)
 def readout_parity(graph, x, timesteps: int, sim_values: dict[str, np.ndarray],
                    device: str = "cpu") -> dict:
     """Non-spiking readouts: the float ``graph``'s Output values ``[T, B, ...]`` against the
-    simulator's per-step readout values (``readout_values``), per Output name:
-    ``max_abs_error`` and ``rel_error`` (max |error| over max |float value|),
-    ``sum_rel_error`` (the same for the readout summed over time), and
+    simulator's per-step readout values (``readout_values``): :func:`readout_errors` of a
+    float run of ``graph``."""
+    ref = ReferenceRun(graph, x, timesteps, device, values=list(sim_values)).run()
+    return readout_errors(ref.values, sim_values)
+
+
+def readout_errors(ref_values: dict[str, np.ndarray], sim_values: dict[str, np.ndarray]) -> dict:
+    """Per Output name in both: ``max_abs_error`` and ``rel_error`` (max |error| over max
+    |float value|), ``sum_rel_error`` (the same for the readout summed over time), and
     ``argmax_agreement``: the fraction of samples whose time-summed readout has the same
     largest entry (the classification)."""
-    (inp,) = [graph.node(n) for n in graph.input_names()]
-    ex = FloatExecutor(graph, device)
-    xt = as_batch(x, inp.shape).to(ex.device)
-    names = [o for o in graph.output_names() if o in sim_values]
-    ref = {o: [] for o in names}
-    for _ in range(timesteps):
-        vals = ex.step(xt, keep=set(names))
-        for o in names:
-            ref[o].append(vals[o].cpu().numpy())
     out = {}
-    for o in names:
-        r = np.stack(ref[o]).astype(np.float64)
+    for o in [o for o in ref_values if o in sim_values]:
+        r = np.asarray(ref_values[o], np.float64)
         q = same_neurons(o, r, np.asarray(sim_values[o], np.float64))
         err = float(np.max(np.abs(r - q))) if r.size else 0.0
         span = float(np.max(np.abs(r))) if r.size else 0.0
@@ -119,22 +120,31 @@ def readout_parity(graph, x, timesteps: int, sim_values: dict[str, np.ndarray],
 
 def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps: int,
                   output_lifs: list[str], threshold: float | None, device: str = "cpu",
-                  readout_agreement=None, timer=None) -> dict:
+                  readout_agreement=None, timer=None, runs=None, threads=None) -> dict:
     """``sim_spikes``: aligned-equivalent trains ``[T, B, ...]`` of every population.
     ``readout_agreement``: optional ``f(ref_outputs, test_outputs) -> dict`` over the output
     populations' trains (reference = the float model), reported as ``readout``.
     ``basis``: the key of ``references`` the verdict and ``agreement`` come from (what other
     modules read; ``verdict_basis`` says the same in words). ``timer``: a
-    :class:`nircompile.timing.PhaseTimer` that gets one phase per float reference run."""
+    :class:`nircompile.timing.PhaseTimer` that gets one phase per reference (the wait for its
+    run and the comparison). ``runs``: ``{"float_groupnorm": ReferenceRun, "float_folded":
+    ...}`` started earlier on ``graph`` / ``folded`` (:meth:`ReferenceRun.start`); a
+    reference without one runs here, and the dict is filled with the finished runs (their
+    recorded Output values serve the readout parity). ``threads``: torch threads of a
+    reference run here (default: the current count)."""
     kp = keypoint_layer(graph)
     refs = {"float_groupnorm": graph}
     if folded is not None:
         refs["float_folded"] = folded
+    runs = {} if runs is None else runs
     out = {"references": {}, "output_layers": list(output_lifs), "keypoint_layer": kp}
     for key, g in refs.items():
         with (timer.phase(f"parity vs {key}") if timer is not None else nullcontext()):
-            rep = _compare(g, x, timesteps, sim_spikes, output_lifs, kp, device,
-                           readout_agreement)
+            run = runs.get(key)
+            run = (run.join() if run is not None
+                   else ReferenceRun(g, x, timesteps, device).run(threads=threads))
+            runs[key] = run
+            rep = compare_reference(run, sim_spikes, output_lifs, kp, readout_agreement)
         rep["layers_compared"] = len(rep["per_layer"])
         out["references"][key] = rep
     basis = "float_folded" if "float_folded" in out["references"] else "float_groupnorm"

@@ -24,13 +24,15 @@ from nircompile.context import RunContext
 from nircompile.errors import UserError
 from nircompile.lowered import build_network
 from nircompile.options import OPTIONS
+from nircompile.passes.calibrate import torch_threads
 from nircompile.reports.progress import progress_bar, status
 from nircompile.target_contract import Needs, Target
 
 from .accounting import account
 from .bundle import write_bundle
 from .energy import energy_report
-from .parity import parity_report
+from .parity import parity_report, readout_errors, readout_parity
+from .reference_run import ParityRuns
 from .schedule import depths
 
 
@@ -69,10 +71,22 @@ def _compiled(ctx: RunContext, res):
     return res.graph, res.folded_graph, res.report.get("flow", {}).get("balance-delays")
 
 
+def start(ctx: RunContext) -> ParityRuns:
+    """Before the pass pipeline: the float reference run of the traced graph (parity's
+    ``float_groupnorm``) on a thread of its own, on the core the calibration passes leave
+    idle (:mod:`.reference_run`). The folded graph's run starts when the simulation has
+    released its memory; the simulation meanwhile takes the cores the first run leaves."""
+    runs = ParityRuns(ctx.x, ctx.timesteps, ctx.options.device)
+    runs.start("float_groupnorm", ctx.graph)
+    return runs
+
+
 def run(ctx: RunContext, compiled) -> int:
     o = ctx.options
     T = ctx.timesteps
     qgraph, folded, bal = _compiled(ctx, compiled)
+    runs = ctx.started if isinstance(ctx.started, ParityRuns) else ParityRuns(
+        ctx.x, T, o.device)
     schedule = o.schedule
     net = build_network(qgraph)
     dep = depths(net)
@@ -87,7 +101,8 @@ def run(ctx: RunContext, compiled) -> int:
     sched["pipelined_steps_per_frame"] = T + depth
     device = o.device
     t0 = time.perf_counter()
-    with status(ctx.console, "loihi2-sim: building the simulator"):
+    with status(ctx.console, "loihi2-sim: building the simulator"), \
+            torch_threads(runs.free_cores()):
         sim = make_engine(net, device=device, keep_buffers=False)     # one run
     t_build = time.perf_counter() - t0
     ctx.timer.add("simulator build", t_build)
@@ -98,12 +113,13 @@ def run(ctx: RunContext, compiled) -> int:
                       sched["steps_per_frame"]) as advance:
         t0 = time.perf_counter()
         res = sim.run(ctx.x, T, schedule, keep_spikes=True, record_vmem=out_lifs,
-                      progress=advance)
+                      progress=advance, max_threads=runs.free_cores())
         t_sim = time.perf_counter() - t0
     ctx.timer.add("simulation", t_sim)
     kernel_used, threads_used = sim.neuron_kernel, sim.threads
     sim.release()    # its buffers, threads and weights are not needed for parity (peak
     del sim          # memory)
+    runs.start("float_folded", folded)   # now, beside the accounting and the other run
     B = int(ctx.x.shape[0])
     acc = account(net, res)
     ctx.report["schedule"] = sched
@@ -128,18 +144,23 @@ def run(ctx: RunContext, compiled) -> int:
                 for name, pop in net.value_outputs().items()}
     res.vmem = {}    # only its last step was needed (peak memory: parity comes next)
     _release_freed_memory()
+    runs.main_waits = True        # the references now get the main thread's core too
     with status(ctx.console, "parity: running the float model"):
         par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
-                            o.parity_threshold, device, timer=ctx.timer)
+                            o.parity_threshold, device, timer=ctx.timer, runs=runs.runs)
+    for key, r in runs.runs.items():
+        ctx.timer.add_background(f"float reference run {key}", r.seconds)
     if vals is not None:
-        from .parity import readout_parity
         par["readouts"] = {
             "method": "per-step value of each non-spiking output: a readout's (v[t] - v[t-1]) "
                       "/ (64 S), a membrane output's v[t] / (64 S), against the float model's "
-                      "output",
-            "float_groupnorm": readout_parity(ctx.graph, ctx.x, T, vals, device)}
-        if folded is not None:
-            par["readouts"]["float_folded"] = readout_parity(folded, ctx.x, T, vals, device)
+                      "output"}
+        for key, g in (("float_groupnorm", ctx.graph), ("float_folded", folded)):
+            if g is None:
+                continue
+            r = runs.runs[key]
+            par["readouts"][key] = (readout_errors(r.values, vals) if set(vals) <= set(r.values)
+                                    else readout_parity(g, ctx.x, T, vals, device))
     ctx.report["parity"] = par
     ctx.report["outputs"] = outputs
     ctx.report["simulation"] = {"engine": res.engine or "fast", "device": device,
@@ -185,7 +206,7 @@ def _print(ctx, acc, sched, par):
 
 TARGET = Target(
     "loihi2-sim", "bit-exact integer simulation, parity against the float model",
-    Needs.QUANTIZED, run, flow=flow,
+    Needs.QUANTIZED, run, flow=flow, start=start,
     options=tuple(OPTIONS[n] for n in ("save_spikes", "schedule", "device", "firing_rates",
                                       "parity_threshold")),
     outputs=("network.json", "weights.npz", "spikes.npz"))

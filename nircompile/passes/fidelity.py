@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from nircompile.ir import LIF
+from nircompile.jit import kernel, numba
 
 
 class SpikeTally:
@@ -41,13 +42,19 @@ class SpikeTally:
         d = self.diff[name]
         if self.steps[name] == np.iinfo(d.dtype).max:
             d = self.diff[name] = d.astype(np.int32)
-        self.equal[name] += int(np.count_nonzero(r8 == t8))
+        if _tally_step is not None and r8.shape == d.shape:
+            eq, nr, nt = _tally_step(np.ascontiguousarray(r8).reshape(-1),
+                                     np.ascontiguousarray(t8).reshape(-1), d.reshape(-1))
+        else:
+            eq, nr, nt = (np.count_nonzero(r8 == t8), np.count_nonzero(r8),
+                          np.count_nonzero(t8))
+            np.add(d, r8, out=d, casting="unsafe")
+            np.subtract(d, t8, out=d, casting="unsafe")
+        self.equal[name] += int(eq)
         self.size[name] += r8.size
         self.steps[name] += 1
-        self.spikes_ref[name] += int(np.count_nonzero(r8))
-        self.spikes_test[name] += int(np.count_nonzero(t8))
-        np.add(d, r8, out=d, casting="unsafe")
-        np.subtract(d, t8, out=d, casting="unsafe")
+        self.spikes_ref[name] += int(nr)
+        self.spikes_test[name] += int(nt)
 
     def result(self) -> dict[str, dict]:
         out = {}
@@ -59,6 +66,26 @@ class SpikeTally:
                          "rate_ref": self.spikes_ref[name] / steps / n,
                          "rate_test": self.spikes_test[name] / steps / n}
         return out
+
+
+def _tally_kernel(r, t, d):
+    """One pass over a step's 0/1 spikes ``r`` (reference) and ``t`` (test), flat uint8:
+    ``(equal, spikes of r, spikes of t)``, and ``d += r - t`` (d int16 or int32, as numpy's
+    unsafe-cast add and subtract would leave it)."""
+    eq = 0
+    nr = 0
+    nt = 0
+    for i in range(r.size):
+        a = r[i]
+        b = t[i]
+        eq += a == b
+        nr += a != 0
+        nt += b != 0
+        d[i] += np.int32(a) - np.int32(b)
+    return eq, nr, nt
+
+
+_tally_step = kernel(_tally_kernel) if numba is not None else None
 
 
 def same_neurons(name: str, ref: np.ndarray, test: np.ndarray) -> np.ndarray:

@@ -169,10 +169,16 @@ def quantize_bias(b: np.ndarray, widths: BitWidths = LOIHI2) -> tuple[np.ndarray
     """``(bias_mant int64, bias_exp)`` with ``bias_mant << bias_exp ~ b``, smallest exp
     (``bias_mant`` within ``widths.bias_mant_bits`` signed, ``bias_exp <= bias_exp_max``)."""
     lo, hi, e_max = widths.bias_mant_min, widths.bias_mant_max, widths.bias_exp_max
+    b = np.asarray(b)
+    if b.size == 0:
+        return np.rint(b).astype(np.int64), 0
+    # rint(v / 2**e) does not decrease with v, so the mantissas' extremes are those of the
+    # extremes of b: the exponent search needs only them (NaN stays NaN and fails alike)
+    ends = np.array([np.min(b), np.max(b)])
     for e in range(e_max + 1):
-        mant = np.rint(b / 2.0 ** e)
-        if mant.size == 0 or (mant.min() >= lo and mant.max() <= hi):
-            return mant.astype(np.int64), e
+        m = np.rint(ends / 2.0 ** e)
+        if m[0] >= lo and m[1] <= hi:
+            return np.rint(b / 2.0 ** e).astype(np.int64), e
     return np.clip(np.rint(b / 2.0 ** e_max), lo, hi).astype(np.int64), e_max
 
 

@@ -1,0 +1,179 @@
+"""Float reference runs that record what parity compares, on a thread of their own.
+
+A :class:`ReferenceRun` runs a float graph (:class:`nircompile.executor.FloatExecutor`) on
+the run's frame for ``T`` steps and keeps, per step,
+
+* every LIF's spikes, bit-packed (``numpy.packbits`` of the C-order ``[B, ...]`` 0/1 map:
+  one bit per neuron; 90 MB for the full-width detector's 55.4 M neurons over 13 steps,
+  against 720 MB unpacked);
+* the float32 value of every Output whose source is not a spiking population (readouts,
+  membrane outputs), for the readout parity.
+
+:meth:`ReferenceRun.start` runs it on a daemon thread with one torch (OpenMP) thread of its
+own, so that it uses a core the rest of the run leaves idle (the calibration passes run on
+one thread) and never joins an OpenMP team with the main thread. The target starts the run of
+the traced graph before the pass pipeline and the run of the folded graph right after it, and
+compares both with the simulator once the simulation is done: the same figures as running
+the references one after the other, on the cores the run had.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import numpy as np
+import torch
+
+from nircompile.executor import FloatExecutor, as_batch
+from nircompile.ir import LIF, MembraneOutput, Readout
+
+
+def _spiking(node) -> bool:
+    return isinstance(node, LIF) and not isinstance(node, Readout)
+
+
+class ReferenceRun:
+    """One float run of ``graph`` on frames ``x`` (``[B, ...]``) for ``timesteps`` steps.
+
+    After :meth:`run` (or :meth:`join` of a started run): :meth:`spikes` ``(name, t)`` is a
+    LIF's ``[B, ...]`` uint8 spikes of step ``t``; :attr:`values` maps an Output name to its
+    ``[T, B, ...]`` float32 values: the Outputs named in ``values``, by default those of
+    non-spiking sources and membrane outputs."""
+
+    def __init__(self, graph, x, timesteps: int, device: str = "cpu",
+                 values: list[str] | None = None):
+        self.graph, self.timesteps, self.device = graph, int(timesteps), device
+        (inp,) = [graph.node(n) for n in graph.input_names()]
+        self.x = as_batch(x, inp.shape)
+        self.lifs = [n for n in graph.lif_names()]
+        self.shapes: dict[str, tuple] = {}
+        self.packed: dict[str, list[np.ndarray]] = {n: [] for n in self.lifs}
+        outs = graph.output_names()
+        self.value_names = ([o for o in outs if o in values] if values is not None else
+                            [o for o in outs if isinstance(graph.node(o), MembraneOutput)
+                             or not _spiking(graph.node(graph.inputs(o)[0]))])
+        self.values: dict[str, np.ndarray] = {}
+        self.error: BaseException | None = None
+        self.seconds = 0.0
+        self._cancel = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # running -------------------------------------------------------------------------------
+    def run(self, threads=None) -> "ReferenceRun":
+        """Run in this thread. ``threads``: torch threads for the run, an int or a function
+        asked before each step (the count follows the cores the rest of the run leaves
+        free); the thread's previous count is restored after."""
+        t0 = time.perf_counter()
+        old = torch.get_num_threads()
+        try:
+            ex = FloatExecutor(self.graph, self.device)
+            xt = self.x.to(ex.device)
+            keep = set(self.lifs) | set(self.value_names)
+            vals_t = {o: [] for o in self.value_names}
+            for _ in range(self.timesteps):
+                if self._cancel.is_set():
+                    return self
+                n = threads() if callable(threads) else threads
+                if n and n != torch.get_num_threads():
+                    torch.set_num_threads(n)
+                vals = ex.step(xt, keep=keep)
+                for name in self.lifs:
+                    s = vals[name].to(torch.uint8).cpu().numpy()
+                    self.shapes[name] = s.shape
+                    self.packed[name].append(np.packbits(s.reshape(-1)))
+                for o in self.value_names:
+                    vals_t[o].append(vals[o].cpu().numpy().astype(np.float32, copy=False))
+                del vals
+            self.values = {o: np.stack(v) for o, v in vals_t.items()}
+        finally:
+            if torch.get_num_threads() != old:
+                torch.set_num_threads(old)
+            self.seconds = time.perf_counter() - t0
+        return self
+
+    def start(self, threads=None) -> "ReferenceRun":
+        """Run on a daemon thread (``threads`` as for :meth:`run`; default one torch
+        thread); :meth:`join` waits for it."""
+        def body():
+            try:
+                self.run(threads=threads or 1)
+            except BaseException as e:   # handed to the joining thread, raised there
+                self.error = e
+        self._thread = threading.Thread(target=body, name="nircompile-reference",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def join(self) -> "ReferenceRun":
+        """Wait for a started run; re-raise what it raised."""
+        if self._thread is not None:
+            self._thread.join()
+        if self.error is not None:
+            raise self.error
+        return self
+
+    def cancel(self) -> None:
+        """Stop a started run after its current step and wait for it (the run failed)."""
+        self._cancel.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    # reading -------------------------------------------------------------------------------
+    def spikes(self, name: str, t: int) -> np.ndarray:
+        shape = self.shapes[name]
+        n = int(np.prod(shape))
+        return np.unpackbits(self.packed[name][t], count=n).reshape(shape)
+
+
+def usable_cores() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+class ParityRuns:
+    """The float reference runs of one loihi2-sim run, by parity key (``float_groupnorm``,
+    ``float_folded``), each started on its own thread as soon as its graph exists; the
+    target's ``start`` handle (:meth:`close` stops what still runs when the run ends).
+    Background runs are used on CPU with at least two usable cores; otherwise parity runs
+    each reference itself, after the simulation."""
+
+    def __init__(self, x, timesteps: int, device: str = "cpu"):
+        self.x, self.timesteps, self.device = x, int(timesteps), device
+        self.enabled = device == "cpu" and usable_cores() >= 2
+        self.runs: dict[str, ReferenceRun] = {}
+        #: the main thread only waits for the runs now (parity), leaving its core to them
+        self.main_waits = False
+
+    def start(self, key: str, graph) -> None:
+        if self.enabled and graph is not None and key not in self.runs:
+            self.runs[key] = ReferenceRun(graph, self.x, self.timesteps,
+                                          self.device).start(self.share)
+
+    def share(self) -> int:
+        """Torch threads for each active run's next step: the cores the main thread leaves
+        (all of them while it only waits) divided among the active runs, at least 1."""
+        free = usable_cores() - (0 if self.main_waits else 1)
+        return max(1, free // max(1, self.active()))
+
+    def active(self) -> int:
+        """Reference runs still running on their threads."""
+        return sum(1 for r in self.runs.values() if r.running)
+
+    def free_cores(self) -> int:
+        """Cores the rest of the run may use now: the usable ones less one per active run
+        (at least 1)."""
+        return max(1, usable_cores() - self.active())
+
+    def close(self) -> None:
+        for r in self.runs.values():
+            if r.running:
+                r.cancel()

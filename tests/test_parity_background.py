@@ -1,0 +1,121 @@
+"""The float reference runs of loihi2-sim's parity run on threads of their own, beside the
+passes and the simulation (``backends/loihi2_sim/reference_run.py``): the report is the one
+the references give when run one after the other, and a failed run leaves no thread."""
+
+import json
+import threading
+
+import numpy as np
+import pytest
+import torch
+import zoo
+from helpers.snn import save_checkpoint
+
+from nircompile.backends.loihi2_sim import reference_run
+from nircompile.backends.loihi2_sim.parity import compare_reference, readout_errors
+from nircompile.backends.loihi2_sim.reference_run import ParityRuns, ReferenceRun
+from nircompile.cli import main
+from nircompile.executor import run_float
+from nircompile.frontends.snntorch_fx import trace
+from nircompile.passes.fidelity import SpikeTally, compare_spikes
+
+
+def _strip(d):
+    """A report without wall-clock figures and thread counts."""
+    if isinstance(d, dict):
+        return {k: _strip(v) for k, v in d.items()
+                if k not in ("timing", "seconds", "simulation", "threads")
+                and not k.endswith("_s")}
+    if isinstance(d, list):
+        return [_strip(v) for v in d]
+    return d
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bgparity")
+    torch.manual_seed(0)
+    return save_checkpoint(zoo.ConvLinear().eval(), d / "m.pt", (2, 8, 8), 4,
+                           arch="zoo:ConvLinear")
+
+
+def _threads():
+    return [t for t in threading.enumerate() if t.name == "nircompile-reference"]
+
+
+def test_background_report_equals_the_sequential_one(ckpt, tmp_path, monkeypatch):
+    a, b = tmp_path / "bg", tmp_path / "seq"
+    monkeypatch.setattr(reference_run, "usable_cores", lambda: 2)
+    assert main([str(ckpt), "--target", "loihi2-sim", "-o", str(a), "--json"]) == 0
+    monkeypatch.setattr(reference_run, "usable_cores", lambda: 1)  # no background runs
+    assert main([str(ckpt), "--target", "loihi2-sim", "-o", str(b), "--json"]) == 0
+    ra, rb = (json.loads((p / "report.json").read_text()) for p in (a, b))
+    assert _strip(ra["parity"]) == _strip(rb["parity"])
+    assert _strip(ra["layers"]) == _strip(rb["layers"])
+    bg = ra["timing"]["background"]
+    assert set(bg) == {"float reference run float_groupnorm", "float reference run float_folded"}
+    assert "background" not in rb["timing"] or set(rb["timing"]["background"]) == set(bg)
+    assert not _threads()
+
+
+def test_a_failed_run_stops_its_reference_thread(ckpt, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(reference_run, "usable_cores", lambda: 2)
+    started = []
+    orig = ReferenceRun.start
+
+    def spy(self, *a, **kw):
+        started.append(self)
+        return orig(self, *a, **kw)
+    monkeypatch.setattr(ReferenceRun, "start", spy)
+    # --stop-after before balance-delays: the target refuses after the pipeline ran
+    code = main([str(ckpt), "--target", "loihi2-sim", "--schedule", "pipelined",
+                 "--stop-after", "quantize", "-o", str(tmp_path / "x")])
+    assert code == 2 and "balance-delays" in capsys.readouterr().err
+    assert started and not any(r.running for r in started)
+    assert not _threads() and not (tmp_path / "x").exists()
+
+
+def test_recorded_spikes_and_values_equal_a_float_run():
+    torch.manual_seed(1)
+    g = trace(zoo.ConvLinear().eval(), (2, 8, 8))
+    x = np.random.default_rng(0).random((2, 2, 8, 8), dtype=np.float32)
+    ref = ReferenceRun(g, x, 5).start().join()
+    fr = run_float(g, x, 5)
+    for n, s in fr.spikes.items():
+        got = np.stack([ref.spikes(n, t) for t in range(5)])
+        assert got.dtype == np.uint8 and np.array_equal(got, s), n
+    # compared with itself: agreement 1, the same figures as compare_spikes
+    rep = compare_reference(ref, fr.spikes, list(fr.spikes)[-1:], None)
+    assert all(v["agreement"] == 1.0 for v in rep["per_layer"].values())
+    assert rep["per_layer"] == compare_spikes(fr.spikes, fr.spikes)
+    assert readout_errors({}, {}) == {}
+
+
+def test_parity_runs_close_cancels_and_free_cores(monkeypatch):
+    monkeypatch.setattr(reference_run, "usable_cores", lambda: 2)
+    torch.manual_seed(2)
+    g = trace(zoo.ConvLinear().eval(), (2, 8, 8))
+    x = np.zeros((1, 2, 8, 8), np.float32)
+    runs = ParityRuns(x, 10_000)
+    runs.start("float_groupnorm", g)
+    assert runs.active() == 1 and runs.free_cores() == 1
+    runs.close()
+    assert runs.active() == 0 and runs.free_cores() == 2 and not _threads()
+    monkeypatch.setattr(reference_run, "usable_cores", lambda: 1)
+    assert not ParityRuns(x, 3).enabled
+
+
+def test_tally_kernel_equals_numpy(monkeypatch):
+    from nircompile.passes import fidelity
+    rng = np.random.default_rng(3)
+    r = (rng.random((2, 3, 17, 9)) < 0.4).astype(np.uint8)
+    t = (rng.random((2, 3, 17, 9)) < 0.4).astype(np.uint8)
+    fast = SpikeTally()
+    for _ in range(4):
+        fast.add("p", r, t)
+    monkeypatch.setattr(fidelity, "_tally_step", None)
+    slow = SpikeTally()
+    for _ in range(4):
+        slow.add("p", r, t)
+    assert fast.result() == slow.result()
+    assert np.array_equal(fast.diff["p"], slow.diff["p"])
