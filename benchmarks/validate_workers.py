@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nircompile.validate import build_parser, run_validate
+from nircompile.cli.validate import build_parser
+from nircompile.validate import run_validate
 
 EX = Path(__file__).resolve().parents[1] / "examples" / "bev_detector"
 
