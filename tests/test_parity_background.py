@@ -113,9 +113,22 @@ def test_tally_kernel_equals_numpy(monkeypatch):
     fast = SpikeTally()
     for _ in range(4):
         fast.add("p", r, t)
-    monkeypatch.setattr(fidelity, "_tally_step", None)
+    assert fidelity._tally() is not None                  # numba is a dependency
+    monkeypatch.setattr(fidelity, "_tally", lambda: None)
     slow = SpikeTally()
     for _ in range(4):
         slow.add("p", r, t)
     assert fast.result() == slow.result()
     assert np.array_equal(fast.diff["p"], slow.diff["p"])
+
+
+def test_no_background_run_without_room_in_memory(ckpt, monkeypatch):
+    monkeypatch.setattr(reference_run, "usable_cores", lambda: 2)
+    torch.manual_seed(2)
+    g = trace(zoo.ConvLinear().eval(), (2, 8, 8))
+    x = np.zeros((1, 2, 8, 8), np.float32)
+    assert ParityRuns(x, 3, graph=g).enabled
+    from nircompile.resources import graph_bytes
+    need = 2 * graph_bytes(g, 1, 3)
+    assert not ParityRuns(x, 3, graph=g, max_memory=need - 1).enabled
+    assert ParityRuns(x, 3, graph=g, max_memory=need).enabled

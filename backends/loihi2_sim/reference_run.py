@@ -143,12 +143,21 @@ class ParityRuns:
     """The float reference runs of one loihi2-sim run, by parity key (``float_groupnorm``,
     ``float_folded``), each started on its own thread as soon as its graph exists; the
     target's ``start`` handle (:meth:`close` stops what still runs when the run ends).
-    Background runs are used on CPU with at least two usable cores; otherwise parity runs
-    each reference itself, after the simulation."""
+    Background runs are used on CPU with at least two usable cores and room in memory for
+    two runs at once (``graph``: the traced graph the estimate is made for; ``max_memory``:
+    the run's ``--max-memory``, default what is available); otherwise parity runs each
+    reference itself, after the simulation."""
 
-    def __init__(self, x, timesteps: int, device: str = "cpu"):
+    def __init__(self, x, timesteps: int, device: str = "cpu", graph=None,
+                 max_memory=None):
         self.x, self.timesteps, self.device = x, int(timesteps), device
         self.enabled = device == "cpu" and usable_cores() >= 2
+        if self.enabled and graph is not None:
+            # a reference run beside the simulation holds both at once: only with room for
+            # two runs' estimated peaks (nircompile.resources.graph_bytes) under the limit
+            from nircompile.resources import graph_bytes, memory_limit
+            need = 2 * graph_bytes(graph, int(np.shape(x)[0]), self.timesteps)
+            self.enabled = need <= memory_limit(max_memory)
         self.runs: dict[str, ReferenceRun] = {}
         #: the main thread only waits for the runs now (parity), leaving its core to them
         self.main_waits = False

@@ -76,7 +76,8 @@ def start(ctx: RunContext) -> ParityRuns:
     ``float_groupnorm``) on a thread of its own, on the core the calibration passes leave
     idle (:mod:`.reference_run`). The folded graph's run starts when the simulation has
     released its memory; the simulation meanwhile takes the cores the first run leaves."""
-    runs = ParityRuns(ctx.x, ctx.timesteps, ctx.options.device)
+    runs = ParityRuns(ctx.x, ctx.timesteps, ctx.options.device, ctx.graph,
+                      ctx.options.max_memory)
     runs.start("float_groupnorm", ctx.graph)
     return runs
 

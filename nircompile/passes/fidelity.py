@@ -12,7 +12,6 @@ import torch
 import torch.nn.functional as F
 
 from nircompile.ir import LIF
-from nircompile.jit import kernel, numba
 
 
 class SpikeTally:
@@ -42,8 +41,9 @@ class SpikeTally:
         d = self.diff[name]
         if self.steps[name] == np.iinfo(d.dtype).max:
             d = self.diff[name] = d.astype(np.int32)
-        if _tally_step is not None and r8.shape == d.shape:
-            eq, nr, nt = _tally_step(np.ascontiguousarray(r8).reshape(-1),
+        step = _tally()
+        if step is not None and r8.shape == d.shape:
+            eq, nr, nt = step(np.ascontiguousarray(r8).reshape(-1),
                                      np.ascontiguousarray(t8).reshape(-1), d.reshape(-1))
         else:
             eq, nr, nt = (np.count_nonzero(r8 == t8), np.count_nonzero(r8),
@@ -85,7 +85,16 @@ def _tally_kernel(r, t, d):
     return eq, nr, nt
 
 
-_tally_step = kernel(_tally_kernel) if numba is not None else None
+_TALLY: list = []
+
+
+def _tally():
+    """The compiled :func:`_tally_kernel` (numba imported and the kernel loaded on first
+    use, not when the module is imported), or None without numba."""
+    if not _TALLY:
+        from nircompile.jit import kernel, numba
+        _TALLY.append(kernel(_tally_kernel) if numba is not None else None)
+    return _TALLY[0]
 
 
 def same_neurons(name: str, ref: np.ndarray, test: np.ndarray) -> np.ndarray:
