@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from . import float_lif
 from .ir import LIF, Graph, Linear, Output, Readout
 
 
@@ -37,10 +38,34 @@ class FloatRun:
 
 
 class FloatExecutor:
-    """Stateful executor; :meth:`reset` then :meth:`step` once per timestep."""
+    """Stateful executor; :meth:`reset` then :meth:`step` once per timestep.
 
-    def __init__(self, graph: Graph, device: str = "cpu"):
+    ``fused``: update the neurons of LIF populations without a synaptic current with the
+    fused numba kernel (:mod:`nircompile.float_lif`: the same float32 operations in the same
+    order, bit for bit the torch operations' result) where it applies: CPU float32
+    contiguous tensors, no flush-to-zero mode, numba installed; everything else runs the
+    torch operations. ``fused=False`` always runs the torch operations.
+    ``spikes_uint8``: also keep each LIF's spikes of the last step as uint8 in
+    :attr:`spikes_u8` (written by the kernel in the same pass; converted otherwise).
+
+    The fused update writes a population's membrane into its buffer of the step before
+    last and its spikes into those of the last step when nothing outside the executor
+    references them any more (no Python reference, view, numpy array or DLPack capsule:
+    :func:`nircompile.float_lif.exclusive`), else into new tensors: values a caller keeps
+    never change. ``lif_threads``: threads of the fused update (1: a second thread did not
+    speed this memory-bound pass up on a 2-core machine; None: torch's thread count).
+    """
+
+    def __init__(self, graph: Graph, device: str = "cpu", fused: bool = True,
+                 spikes_uint8: bool = False):
         self.graph, self.device = graph, torch.device(device)
+        self.fused = bool(fused) and float_lif.available() and self.device.type == "cpu"
+        self.spikes_uint8 = bool(spikes_uint8)
+        self.spikes_u8: dict[str, torch.Tensor] = {}
+        self._layouts: dict = {}     # (node, shape) -> fused kernel layout, or None
+        self._spare: dict[str, torch.Tensor] = {}  # per LIF: the membrane before last
+        self._fuse_now = False
+        self.lif_threads: int | None = 1
         self.order = graph.topo_order()
         self.ins = {n: graph.inputs(n) for n in self.order}
         self.nodes = {n: graph.node(n) for n in self.order}
@@ -59,13 +84,14 @@ class FloatExecutor:
 
     def reset(self) -> None:
         self.mem, self.syn, self.spk, self.u_in, self.delay_buf = {}, {}, {}, {}, {}
-        self.readout_value = {}
+        self.readout_value, self.spikes_u8, self._spare = {}, {}, {}
 
     @torch.no_grad()
     def step(self, x: torch.Tensor, keep: set[str] | None = None) -> dict[str, torch.Tensor]:
         """Advance one timestep on frame ``x``; returns values of the nodes in ``keep``
         (default: every LIF and Output)."""
         vals: dict[str, torch.Tensor] = {}
+        self._fuse_now = self.fused and not float_lif.flushes_denormals()
         consumers_left = {n: 0 for n in self.order}
         for n in self.order:
             for i in self.ins[n]:
@@ -199,6 +225,14 @@ class FloatExecutor:
         return torch.zeros_like(args[0])
 
     def _op_LIF(self, n, node, args, x):
+        s = self._lif_fused(n, node, args) if self._fuse_now and node.alpha is None else None
+        if s is None:
+            s = self._lif_torch(n, node, args)
+            if self.spikes_uint8:
+                self.spikes_u8[n] = s.to(torch.uint8)
+        return s
+
+    def _lif_torch(self, n, node, args):
         p = self.params[n]
         cur = self._current(p, args)
         beta, thr = p["beta"].clamp(0, 1), p["threshold"]
@@ -242,6 +276,58 @@ class FloatExecutor:
         self.spk[n] = s
         return s
 
+    def _lif_fused(self, n, node, args):
+        """The update of :meth:`_lif_torch` (no synaptic current) by the fused kernel, or
+        None where the kernel does not apply (the caller then runs the torch operations)."""
+        shape = args[0].shape
+        prev = self.mem.get(n)
+        if not all(_plain(a, shape) for a in args) or (prev is not None
+                                                       and not _plain(prev, shape)):
+            return None
+        key = (n, tuple(shape))
+        if key not in self._layouts:
+            p = self.params[n]
+            self._layouts[key] = float_lif.param_layout(
+                shape, {"beta": p["beta"].clamp(0, 1), "thr": p["threshold"],
+                        "bias": p.get("bias")})
+        lay = self._layouts[key]
+        if lay is None:
+            return None
+        nch, inner, arr = lay
+        rec = None
+        if node.recurrent is not None:    # the current and R[t] by torch, as the torch path
+            cur = self._current(self.params[n], args)
+            rec = self._recurrent(n, node, cur)
+            if not _plain(rec, shape):
+                return None
+            self.u_in[n] = cur + rec
+            a0, a1, bias = cur, None, None
+        elif len(args) > 2:               # the first sums by torch, in input order
+            a0 = args[0]
+            for a in args[1:]:
+                a0 = a0 + a
+            a1, bias = None, arr["bias"]
+        else:
+            a0, a1, bias = args[0], (args[1] if len(args) == 2 else None), arr["bias"]
+        if prev is None:
+            prev = torch.zeros_like(a0)
+        # outputs into this population's own buffers of earlier steps when nothing else
+        # holds them (fresh memory costs a page fault per 4 KiB, several times the update)
+        m = _recycled(self._spare, n, a0)
+        s = _recycled(self.spk, n, a0)
+        s8 = (_recycled(self.spikes_u8, n, a0, torch.uint8) if self.spikes_uint8
+              else None)
+        flat = lambda t: None if t is None else t.reshape(-1).numpy()  # noqa: E731
+        float_lif.lif_update(flat(a0), flat(a1), bias, flat(prev), flat(rec), arr["beta"],
+                             arr["thr"], node.reset, bool(node.reset_delay), flat(m), flat(s),
+                             flat(s8), inner=inner, threads=self.lif_threads or torch.get_num_threads())
+        self._spare[n] = prev
+        self.mem[n] = m
+        self.spk[n] = s
+        if s8 is not None:
+            self.spikes_u8[n] = s8
+        return s
+
     def _recurrent(self, n, node, cur):
         """``recurrent(s[t-1])`` (float32, as snnTorch's ``self.recurrent(self.spk)``)."""
         rec = node.recurrent
@@ -255,6 +341,25 @@ class FloatExecutor:
             return F.linear(s, w["weight"], w.get("bias"))
         return F.conv2d(s, w["weight"], w.get("bias"), rec.stride, rec.padding, rec.dilation,
                         rec.groups)
+
+
+def _recycled(store: dict, n: str, like: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
+    """``store[n]`` (removed from ``store``) to be overwritten, when it matches ``like``'s
+    shape and ``dtype`` and nothing else references it (:func:`float_lif.exclusive`); else
+    a new tensor."""
+    t = store.pop(n, None)
+    if (t is not None and t.dtype == dtype and t.shape == like.shape and t.is_contiguous()
+            and float_lif.exclusive(t)):
+        return t
+    return torch.empty(like.shape, dtype=dtype)
+
+
+def _plain(t: torch.Tensor, shape) -> bool:
+    """Whether the fused kernel reads ``t`` as is: a contiguous float32 CPU tensor of
+    ``shape`` that autograd does not track."""
+    return (t.dtype == torch.float32 and t.device.type == "cpu" and t.is_contiguous()
+            and tuple(t.shape) == tuple(shape) and not t.requires_grad and t.numel() > 0
+            and t.ndim >= 2)
 
 
 def as_batch(x: np.ndarray | torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
@@ -293,7 +398,7 @@ def run_float(graph: Graph, x, timesteps: int, record_mem: list[str] | None = No
     membranes of the LIFs named in ``record_mem``. ``progress``: optional callable per step.
     """
     (inp,) = [graph.node(n) for n in graph.input_names()]
-    ex = FloatExecutor(graph, device)
+    ex = FloatExecutor(graph, device, spikes_uint8=True)
     xt = as_batch(x, inp.shape).to(ex.device)
     lifs = graph.lif_names()
     outs = graph.output_names()
@@ -307,14 +412,14 @@ def run_float(graph: Graph, x, timesteps: int, record_mem: list[str] | None = No
     for t in range(timesteps):
         vals = ex.step(xt)
         for n in lifs:
-            v = vals[n].to(torch.uint8).cpu().numpy()
             if n not in spikes:
-                spikes[n] = np.empty((timesteps,) + v.shape, np.uint8)
-            spikes[n][t] = v
+                spikes[n] = np.empty((timesteps,) + tuple(ex.spikes_u8[n].shape), np.uint8)
+            spikes[n][t] = ex.spikes_u8[n].cpu().numpy()
         for n in outs:
             outputs[n].append(vals[n].cpu())
         for n in record_mem:
             mems[n].append(ex.mem[n].cpu())
+        del vals   # this step's buffers may then be reused by the step after next
         if progress is not None:
             progress()
     run.spikes = spikes

@@ -1,0 +1,281 @@
+"""The float executor's fused neuron update: one numba pass per population and timestep.
+
+:meth:`nircompile.executor.FloatExecutor._op_LIF` written as torch operations reads and writes
+the whole population about 14 times per step; :func:`lif_update` computes the same float32
+operations in the same order per neuron, in one pass that reads the inputs and the previous
+membrane and writes the membrane and the spikes (and optionally a uint8 copy of the spikes).
+For a population without a synaptic current (``alpha is None``), per neuron:
+
+* ``I = ((a0 + a1) + bias)`` (the terms present, left to right, as ``_current``)
+* ``r = 1 if m_prev > thr else 0``
+* ``m = beta * ((1 - r) * m_prev) + I`` (zero reset) or ``m = beta * m_prev + I`` (others)
+* ``m = m + R`` (the recurrent input, computed by torch, when the population has one)
+* ``m = m - r * thr`` (subtract), ``m = m - r * m`` (refractory), nothing (zero, none)
+* ``s = 1 if m > thr else 0``; ``m = m - (s - r) * thr`` when ``reset_delay`` is False
+
+with ``beta`` already clamped to ``[0, 1]`` by torch. Every operation is one IEEE-754 float32
+operation rounded to nearest (numba's default: no fastmath, so LLVM neither contracts a
+multiply and an add into an FMA nor reassociates), so membranes and spikes equal the torch
+operations' bit for bit, NaN, infinities and subnormals included, as long as the thread has
+no flush-to-zero mode (torch's default; :func:`flushes_denormals` tells). Only the payload
+of a NaN that two NaN operands meet in may differ (IEEE leaves it open, and LLVM may commute
+operands); its spike (``NaN > thr`` is False) does not.
+
+The kernel is serial and releases the GIL; :func:`lif_update` splits the rows (batch x
+channel) into at most ``threads`` contiguous ranges run on a small pool of Python threads
+(idle threads wait on a lock, they do not spin beside torch's OpenMP threads). Compiled
+code is cached in the per-user cache (:mod:`nircompile.cachedir`).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import torch
+
+from nircompile.cachedir import user_cache_dir
+
+try:
+    import numba
+    from numba import njit, types
+    from numba.extending import overload
+except ImportError:          # the executor then runs the torch operations
+    numba = None
+
+RESET_CODES = {"subtract": 0, "zero": 1, "none": 2, "refractory": 3}
+_ONE = np.float32(1.0)
+_ZERO = np.float32(0.0)
+
+
+def available() -> bool:
+    """Whether numba is installed (else the executor keeps its torch operations)."""
+    return numba is not None
+
+
+def flushes_denormals() -> bool:
+    """Whether torch flushes subnormal float32 results to zero on this thread
+    (``torch.set_flush_denormal(True)``): probed with one tiny torch multiplication, since
+    torch has no getter. The fused kernel is used only when this is False."""
+    tiny = torch.tensor([1e-38], dtype=torch.float32)
+    return bool((tiny * 0.5)[0] == 0)
+
+
+def _counts(t: torch.Tensor) -> tuple[int, int, int] | None:
+    """References to ``t``: Python objects, C++ owners of its tensor, owners of its
+    storage (views, numpy arrays, DLPack capsules); None where torch lacks the counters."""
+    try:
+        return (sys.getrefcount(t), t._use_count(),
+                torch._C._storage_Use_Count(t.untyped_storage()._cdata))
+    except (AttributeError, TypeError, RuntimeError):
+        return None
+
+
+def _via(t):
+    return _counts(t)
+
+
+def _calibrate():
+    t = torch.empty(1)   # held by one local variable, as the caller of :func:`exclusive`
+    return _via(t)
+
+
+_ALONE = _calibrate()
+
+
+def exclusive(t: torch.Tensor) -> bool:
+    """Whether ``t`` (held by one local variable of the caller) is referenced by nothing
+    else: no other Python reference, no view, no numpy array or DLPack capsule sharing its
+    memory. Then the executor may overwrite it (buffers of a step before last); False
+    whenever in doubt."""
+    c = _counts(t)
+    return (_ALONE is not None and c is not None and c[0] <= _ALONE[0]
+            and c[1] == _ALONE[1] and c[2] == _ALONE[2])
+
+
+def _at(x, i):
+    """``x[i]`` for an array row, ``x`` for a scalar (compile-time choice in the kernel)."""
+    return x[i] if isinstance(x, np.ndarray) else x
+
+
+def _part(x, i0, i1):
+    """``x[i0:i1]`` for an array row, ``x`` for a scalar (compile-time choice)."""
+    return x[i0:i1] if isinstance(x, np.ndarray) else x
+
+
+def _kernel(f):
+    """``@njit(cache=True, nogil=True)`` with numba's cache in the per-user cache folder
+    (a folder the user chose for numba, ``NUMBA_CACHE_DIR``, is kept); in memory when
+    there is none."""
+    prev = numba.config.CACHE_DIR
+    folder = prev or user_cache_dir("numba")
+    if folder is None:
+        return njit(nogil=True)(f)
+    numba.config.CACHE_DIR = str(folder)
+    try:
+        return njit(cache=True, nogil=True)(f)
+    finally:
+        numba.config.CACHE_DIR = prev
+
+
+if numba is not None:
+    @overload(_at, inline="always")
+    def _at_impl(x, i):
+        if isinstance(x, types.Array):
+            return lambda x, i: x[i]
+        return lambda x, i: x
+
+    @overload(_part, inline="always")
+    def _part_impl(x, i0, i1):
+        if isinstance(x, types.Array):
+            return lambda x, i0, i1: x[i0:i1]
+        return lambda x, i0, i1: x
+
+    @_kernel
+    def _lif_range(a0, a1, bias, prev, rec, beta, thr, reset, delayed, m_out, s_out, s8_out,
+                   nch, inner, e0, e1):
+        """Neurons ``e0 <= e < e1`` of the flat float32 arrays of a ``[rows, inner]`` layout
+        (row = b * nch + c): ``a0`` input, ``a1`` second input or None, ``prev`` previous
+        membrane, ``rec`` recurrent input or None; ``beta``/``thr``/``bias`` (None allowed)
+        per channel ``[nch]`` or per neuron ``[nch, inner]``; writes ``m_out``, ``s_out``
+        (float32 0/1) and ``s8_out`` (uint8, or None). ``reset``: :data:`RESET_CODES`;
+        ``delayed``: ``reset_delay``. Each row's part is a slice indexed from 0 (LLVM
+        vectorizes that loop; indices offset inside the loop it did not)."""
+        start = e0
+        while start < e1:
+            row = start // inner
+            base = row * inner
+            i0 = start - base
+            i1 = min(inner, e1 - base)
+            stop = base + i1
+            c = row % nch
+            bc = _part(beta[c], i0, i1)
+            tc = _part(thr[c], i0, i1)
+            if bias is not None:
+                kc = _part(bias[c], i0, i1)
+            x0 = a0[start:stop]
+            p0 = prev[start:stop]
+            mo = m_out[start:stop]
+            so = s_out[start:stop]
+            if a1 is not None:
+                x1 = a1[start:stop]
+            if rec is not None:
+                rr = rec[start:stop]
+            if s8_out is not None:
+                s8 = s8_out[start:stop]
+            for j in range(stop - start):
+                x = x0[j]
+                if a1 is not None:
+                    x = x + x1[j]
+                if bias is not None:
+                    x = x + _at(kc, j)
+                b = _at(bc, j)
+                t = _at(tc, j)
+                p = p0[j]
+                r = _ONE if p > t else _ZERO
+                if reset == 1:
+                    m = b * ((_ONE - r) * p) + x
+                else:
+                    m = b * p + x
+                if rec is not None:
+                    m = m + rr[j]
+                if reset == 0:
+                    m = m - r * t
+                elif reset == 3:
+                    m = m - r * m
+                s = _ONE if m > t else _ZERO
+                if not delayed:
+                    m = m - (s - r) * t
+                mo[j] = m
+                so[j] = s
+                if s8_out is not None:
+                    s8[j] = np.uint8(s)
+            start = stop
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _pool(n: int) -> ThreadPoolExecutor:
+    """The helper threads of the row ranges after the first (the caller runs the first)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < n:
+            _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="nircompile-lif")
+        return _POOL
+
+
+def lif_update(a0, a1, bias, prev, rec, beta, thr, reset: str, reset_delay: bool,
+               m_out, s_out, s8_out=None, inner: int = 1, threads: int = 1,
+               min_work: int = 1 << 18) -> None:
+    """Fused update of one population (see the module docstring), into ``m_out``, ``s_out``
+    (and ``s8_out``). Arrays are flat C-contiguous numpy float32 (``s8_out`` uint8) of a
+    ``[rows, inner]`` layout, rows = batch x ``nch`` channels (``nch = len(beta)``); ``beta``/``thr``/``bias``
+    ``[nch]`` or ``[nch, inner]``. ``threads``: at most this many threads, fewer for small
+    populations (at least ``min_work`` neurons a thread)."""
+    total = a0.shape[0]
+    nch = beta.shape[0]
+    code = RESET_CODES[reset]
+    n = max(1, min(int(threads), total // max(1, min_work)))
+    if n == 1:
+        _lif_range(a0, a1, bias, prev, rec, beta, thr, code, reset_delay, m_out, s_out,
+                   s8_out, nch, inner, 0, total)
+        return
+    cuts = [total * k // n for k in range(n + 1)]
+    pool = _pool(n - 1)
+    futs = [pool.submit(_lif_range, a0, a1, bias, prev, rec, beta, thr, code, reset_delay,
+                        m_out, s_out, s8_out, nch, inner, cuts[k], cuts[k + 1])
+            for k in range(1, n)]
+    _lif_range(a0, a1, bias, prev, rec, beta, thr, code, reset_delay, m_out, s_out, s8_out,
+               nch, inner, cuts[0], cuts[1])
+    for f in futs:
+        f.result()
+
+
+def param_layout(shape: tuple[int, ...], params: dict) -> tuple[int, int, dict] | None:
+    """``(nch, inner, arrays)``: the kernel layout of a population of ``shape``
+    (``[B, C, ...]``) and its parameters (float32 CPU tensors or None, broadcastable to
+    ``shape``); ``arrays`` holds each as numpy ``[nch]`` (one value per channel, or ``[1]``
+    one for all) or ``[nch, inner]`` (per neuron; values copied, never computed). None
+    when a parameter varies along the batch axis or broadcasting would change ``shape``
+    (the torch operations then run)."""
+    shape = tuple(int(d) for d in shape)
+    if len(shape) < 2:
+        return None
+    C = shape[1]
+    inner = int(np.prod(shape[2:], dtype=np.int64))
+    kinds = {}
+    for k, v in params.items():
+        if v is None:
+            continue
+        if v.dtype != torch.float32 or v.device.type != "cpu" or v.ndim > len(shape):
+            return None
+        try:
+            if tuple(torch.broadcast_shapes(v.shape, shape)) != shape:
+                return None
+        except RuntimeError:
+            return None
+        q = v.reshape((1,) * (len(shape) - v.ndim) + tuple(v.shape))
+        if q.shape[0] != 1:
+            return None
+        kinds[k] = ("scalar" if q.numel() == 1 else
+                    "channel" if all(d == 1 for d in q.shape[2:]) else "neuron")
+    per_channel = inner > 1 and "channel" in kinds.values()
+    nch, width = (C, inner) if per_channel else (1, C * inner)
+    arrays = {}
+    for k, v in params.items():
+        if v is None:
+            arrays[k] = None
+            continue
+        q = v.reshape((1,) * (len(shape) - v.ndim) + tuple(v.shape))[0]
+        if kinds[k] == "scalar":
+            a = q.reshape(1).expand(nch)
+        elif kinds[k] == "channel" and per_channel:
+            a = q.reshape(C)
+        else:
+            a = q.expand(shape[1:]).reshape(nch, width)
+        arrays[k] = np.ascontiguousarray(a.numpy())
+    return nch, width, arrays
