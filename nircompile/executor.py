@@ -40,19 +40,20 @@ class FloatRun:
 class FloatExecutor:
     """Stateful executor; :meth:`reset` then :meth:`step` once per timestep.
 
-    ``fused``: update the neurons of LIF populations without a synaptic current with the
+    ``fused``: update the neurons of LIF populations (all four snnTorch kinds) with the
     fused numba kernel (:mod:`nircompile.float_lif`: the same float32 operations in the same
-    order, bit for bit the torch operations' result) where it applies: CPU float32
-    contiguous tensors, no flush-to-zero mode, numba installed; everything else runs the
-    torch operations. ``fused=False`` always runs the torch operations.
+    order, bit for bit the torch operations' result; a NaN membrane is NaN in both, its
+    sign and payload may differ) where it applies: CPU float32 contiguous tensors,
+    parameters constant along the batch axis, no flush-to-zero mode, numba installed;
+    everything else runs the torch operations. ``fused=False`` always runs the torch operations.
     ``spikes_uint8``: also keep each LIF's spikes of the last step as uint8 in
     :attr:`spikes_u8` (written by the kernel in the same pass; converted otherwise).
 
-    The fused update writes a population's membrane into its buffer of the step before
-    last and its spikes into those of the last step when nothing outside the executor
-    references them any more (no Python reference, view, numpy array or DLPack capsule:
-    :func:`nircompile.float_lif.exclusive`), else into new tensors: values a caller keeps
-    never change. ``lif_threads``: threads of the fused update (1: a second thread did not
+    The fused update writes a population's membrane (and synaptic current) into its buffer
+    of the step before last and its spikes into those of the last step when nothing outside
+    the executor references them any more (no Python reference, view, numpy array or DLPack
+    capsule: :func:`nircompile.float_lif.exclusive`), else into new tensors: values a
+    caller keeps never change. ``lif_threads``: threads of the fused update (1: a second thread did not
     speed this memory-bound pass up on a 2-core machine; None: torch's thread count).
     """
 
@@ -64,6 +65,7 @@ class FloatExecutor:
         self.spikes_u8: dict[str, torch.Tensor] = {}
         self._layouts: dict = {}     # (node, shape) -> fused kernel layout, or None
         self._spare: dict[str, torch.Tensor] = {}  # per LIF: the membrane before last
+        self._spare_c: dict[str, torch.Tensor] = {}  # and the synaptic current before last
         self._fuse_now = False
         self.lif_threads: int | None = 1
         self.order = graph.topo_order()
@@ -84,7 +86,7 @@ class FloatExecutor:
 
     def reset(self) -> None:
         self.mem, self.syn, self.spk, self.u_in, self.delay_buf = {}, {}, {}, {}, {}
-        self.readout_value, self.spikes_u8, self._spare = {}, {}, {}
+        self.readout_value, self.spikes_u8, self._spare, self._spare_c = {}, {}, {}, {}
 
     @torch.no_grad()
     def step(self, x: torch.Tensor, keep: set[str] | None = None) -> dict[str, torch.Tensor]:
@@ -225,7 +227,7 @@ class FloatExecutor:
         return torch.zeros_like(args[0])
 
     def _op_LIF(self, n, node, args, x):
-        s = self._lif_fused(n, node, args) if self._fuse_now and node.alpha is None else None
+        s = self._lif_fused(n, node, args) if self._fuse_now else None
         if s is None:
             s = self._lif_torch(n, node, args)
             if self.spikes_uint8:
@@ -277,38 +279,44 @@ class FloatExecutor:
         return s
 
     def _lif_fused(self, n, node, args):
-        """The update of :meth:`_lif_torch` (no synaptic current) by the fused kernel, or
+        """The update of :meth:`_lif_torch` by the fused kernel, or
         None where the kernel does not apply (the caller then runs the torch operations)."""
         shape = args[0].shape
         prev = self.mem.get(n)
         if not all(_plain(a, shape) for a in args) or (prev is not None
                                                        and not _plain(prev, shape)):
             return None
+        syn = node.alpha is not None
+        c_prev = self.syn.get(n) if syn else None
+        if c_prev is not None and not _plain(c_prev, shape):
+            return None
         key = (n, tuple(shape))
         if key not in self._layouts:
             p = self.params[n]
             self._layouts[key] = float_lif.param_layout(
                 shape, {"beta": p["beta"].clamp(0, 1), "thr": p["threshold"],
-                        "bias": p.get("bias")})
+                        "bias": p.get("bias"),
+                        "alpha": p["alpha"].clamp(0, 1) if syn else None})
         lay = self._layouts[key]
         if lay is None:
             return None
         nch, inner, arr = lay
-        rec = None
-        if node.recurrent is not None:    # the current and R[t] by torch, as the torch path
-            cur = self._current(self.params[n], args)
-            rec = self._recurrent(n, node, cur)
+        rec, bias = None, arr["bias"]
+        if node.recurrent is not None:    # R[t] by torch, as the torch path
+            rec = self._recurrent(n, node, args[0])
             if not _plain(rec, shape):
                 return None
+        if rec is not None and not syn:   # u = I + R by torch: the current summed there
+            cur = self._current(self.params[n], args)
             self.u_in[n] = cur + rec
             a0, a1, bias = cur, None, None
         elif len(args) > 2:               # the first sums by torch, in input order
             a0 = args[0]
             for a in args[1:]:
                 a0 = a0 + a
-            a1, bias = None, arr["bias"]
+            a1 = None
         else:
-            a0, a1, bias = args[0], (args[1] if len(args) == 2 else None), arr["bias"]
+            a0, a1 = args[0], (args[1] if len(args) == 2 else None)
         if prev is None:
             prev = torch.zeros_like(a0)
         # outputs into this population's own buffers of earlier steps when nothing else
@@ -317,13 +325,22 @@ class FloatExecutor:
         s = _recycled(self.spk, n, a0)
         s8 = (_recycled(self.spikes_u8, n, a0, torch.uint8) if self.spikes_uint8
               else None)
+        c = None
+        if syn:
+            c_prev = torch.zeros_like(a0) if c_prev is None else c_prev
+            c = _recycled(self._spare_c, n, a0)
         flat = lambda t: None if t is None else t.reshape(-1).numpy()  # noqa: E731
         float_lif.lif_update(flat(a0), flat(a1), bias, flat(prev), flat(rec), arr["beta"],
                              arr["thr"], node.reset, bool(node.reset_delay), flat(m), flat(s),
-                             flat(s8), inner=inner, threads=self.lif_threads or torch.get_num_threads())
+                             flat(s8), inner=inner,
+                             threads=self.lif_threads or torch.get_num_threads(),
+                             alpha=arr["alpha"], c_prev=flat(c_prev), c_out=flat(c))
         self._spare[n] = prev
         self.mem[n] = m
         self.spk[n] = s
+        if syn:
+            self._spare_c[n] = c_prev
+            self.syn[n] = self.u_in[n] = c
         if s8 is not None:
             self.spikes_u8[n] = s8
         return s

@@ -4,27 +4,30 @@
 the whole population about 14 times per step; :func:`lif_update` computes the same float32
 operations in the same order per neuron, in one pass that reads the inputs and the previous
 membrane and writes the membrane and the spikes (and optionally a uint8 copy of the spikes).
-For a population without a synaptic current (``alpha is None``), per neuron:
+Per neuron:
 
 * ``I = ((a0 + a1) + bias)`` (the terms present, left to right, as ``_current``)
+* with a synaptic current (``alpha``, clamped by torch): ``c = (alpha * c_prev + I) + R``
+  (``R`` the recurrent input, computed by torch, when the population has one), then ``I = c``
 * ``r = 1 if m_prev > thr else 0``
 * ``m = beta * ((1 - r) * m_prev) + I`` (zero reset) or ``m = beta * m_prev + I`` (others)
-* ``m = m + R`` (the recurrent input, computed by torch, when the population has one)
+* without ``alpha``: ``m = m + R`` (when the population has a recurrent input)
 * ``m = m - r * thr`` (subtract), ``m = m - r * m`` (refractory), nothing (zero, none)
 * ``s = 1 if m > thr else 0``; ``m = m - (s - r) * thr`` when ``reset_delay`` is False
 
 with ``beta`` already clamped to ``[0, 1]`` by torch. Every operation is one IEEE-754 float32
 operation rounded to nearest (numba's default: no fastmath, so LLVM neither contracts a
 multiply and an add into an FMA nor reassociates), so membranes and spikes equal the torch
-operations' bit for bit, NaN, infinities and subnormals included, as long as the thread has
-no flush-to-zero mode (torch's default; :func:`flushes_denormals` tells). Only the payload
-of a NaN that two NaN operands meet in may differ (IEEE leaves it open, and LLVM may commute
-operands); its spike (``NaN > thr`` is False) does not.
+operations' bit for bit, infinities and subnormals included, as long as the thread has no
+flush-to-zero mode (torch's default; :func:`flushes_denormals` tells). A NaN membrane is NaN
+in both, but its sign and payload may differ where an operation meets two NaNs (IEEE 754
+leaves open which one it returns; torch's vectorized and scalar loops already differ, and
+LLVM may commute operands); its spike (``NaN > thr`` is False) is the same.
 
-The kernel is serial and releases the GIL; :func:`lif_update` splits the rows (batch x
-channel) into at most ``threads`` contiguous ranges run on a small pool of Python threads
-(idle threads wait on a lock, they do not spin beside torch's OpenMP threads). Compiled
-code is cached in the per-user cache (:mod:`nircompile.cachedir`).
+The kernel is serial and releases the GIL; :func:`lif_update` splits the neurons into at
+most ``threads`` contiguous ranges run on a small pool of Python threads (idle threads wait
+on a lock, they do not spin beside torch's OpenMP threads). Compiled code is cached in the
+per-user cache (:mod:`nircompile.cachedir`).
 """
 
 from __future__ import annotations
@@ -134,15 +137,17 @@ if numba is not None:
         return lambda x, i0, i1: x
 
     @_kernel
-    def _lif_range(a0, a1, bias, prev, rec, beta, thr, reset, delayed, m_out, s_out, s8_out,
-                   nch, inner, e0, e1):
+    def _lif_range(a0, a1, bias, prev, rec, beta, thr, alpha, c_prev, c_out, reset, delayed,
+                   m_out, s_out, s8_out, nch, inner, e0, e1):
         """Neurons ``e0 <= e < e1`` of the flat float32 arrays of a ``[rows, inner]`` layout
         (row = b * nch + c): ``a0`` input, ``a1`` second input or None, ``prev`` previous
-        membrane, ``rec`` recurrent input or None; ``beta``/``thr``/``bias`` (None allowed)
-        per channel ``[nch]`` or per neuron ``[nch, inner]``; writes ``m_out``, ``s_out``
-        (float32 0/1) and ``s8_out`` (uint8, or None). ``reset``: :data:`RESET_CODES`;
-        ``delayed``: ``reset_delay``. Each row's part is a slice indexed from 0 (LLVM
-        vectorizes that loop; indices offset inside the loop it did not)."""
+        membrane, ``rec`` recurrent input or None; ``beta``/``thr``/``bias``/``alpha`` (the
+        last two may be None) per channel ``[nch]`` or per neuron ``[nch, inner]``; with
+        ``alpha``, ``c_prev`` the previous synaptic current and ``c_out`` the new one;
+        writes ``m_out``, ``s_out`` (float32 0/1) and ``s8_out`` (uint8, or None).
+        ``reset``: :data:`RESET_CODES`; ``delayed``: ``reset_delay``. Each row's part is a
+        slice indexed from 0 (LLVM vectorizes that loop; indices offset inside the loop it
+        did not)."""
         start = e0
         while start < e1:
             row = start // inner
@@ -155,6 +160,10 @@ if numba is not None:
             tc = _part(thr[c], i0, i1)
             if bias is not None:
                 kc = _part(bias[c], i0, i1)
+            if alpha is not None:
+                ac = _part(alpha[c], i0, i1)
+                cp = c_prev[start:stop]
+                co = c_out[start:stop]
             x0 = a0[start:stop]
             p0 = prev[start:stop]
             mo = m_out[start:stop]
@@ -171,6 +180,11 @@ if numba is not None:
                     x = x + x1[j]
                 if bias is not None:
                     x = x + _at(kc, j)
+                if alpha is not None:        # Synaptic: x becomes the current c
+                    x = _at(ac, j) * cp[j] + x
+                    if rec is not None:
+                        x = x + rr[j]
+                    co[j] = x
                 b = _at(bc, j)
                 t = _at(tc, j)
                 p = p0[j]
@@ -179,7 +193,7 @@ if numba is not None:
                     m = b * ((_ONE - r) * p) + x
                 else:
                     m = b * p + x
-                if rec is not None:
+                if alpha is None and rec is not None:
                     m = m + rr[j]
                 if reset == 0:
                     m = m - r * t
@@ -210,27 +224,27 @@ def _pool(n: int) -> ThreadPoolExecutor:
 
 def lif_update(a0, a1, bias, prev, rec, beta, thr, reset: str, reset_delay: bool,
                m_out, s_out, s8_out=None, inner: int = 1, threads: int = 1,
-               min_work: int = 1 << 18) -> None:
+               min_work: int = 1 << 18, alpha=None, c_prev=None, c_out=None) -> None:
     """Fused update of one population (see the module docstring), into ``m_out``, ``s_out``
-    (and ``s8_out``). Arrays are flat C-contiguous numpy float32 (``s8_out`` uint8) of a
-    ``[rows, inner]`` layout, rows = batch x ``nch`` channels (``nch = len(beta)``); ``beta``/``thr``/``bias``
-    ``[nch]`` or ``[nch, inner]``. ``threads``: at most this many threads, fewer for small
-    populations (at least ``min_work`` neurons a thread)."""
+    (and ``s8_out``; with ``alpha``, the synaptic current from ``c_prev`` into ``c_out``).
+    Arrays are flat C-contiguous numpy float32 (``s8_out`` uint8) of a ``[rows, inner]``
+    layout, rows = batch x ``nch`` channels (``nch = len(beta)``);
+    ``beta``/``thr``/``bias``/``alpha`` ``[nch]`` or ``[nch, inner]``. ``threads``: at most
+    this many threads, fewer for small populations (at least ``min_work`` neurons a
+    thread)."""
     total = a0.shape[0]
     nch = beta.shape[0]
     code = RESET_CODES[reset]
+    args = (a0, a1, bias, prev, rec, beta, thr, alpha, c_prev, c_out, code, reset_delay,
+            m_out, s_out, s8_out, nch, inner)
     n = max(1, min(int(threads), total // max(1, min_work)))
     if n == 1:
-        _lif_range(a0, a1, bias, prev, rec, beta, thr, code, reset_delay, m_out, s_out,
-                   s8_out, nch, inner, 0, total)
+        _lif_range(*args, 0, total)
         return
     cuts = [total * k // n for k in range(n + 1)]
     pool = _pool(n - 1)
-    futs = [pool.submit(_lif_range, a0, a1, bias, prev, rec, beta, thr, code, reset_delay,
-                        m_out, s_out, s8_out, nch, inner, cuts[k], cuts[k + 1])
-            for k in range(1, n)]
-    _lif_range(a0, a1, bias, prev, rec, beta, thr, code, reset_delay, m_out, s_out, s8_out,
-               nch, inner, cuts[0], cuts[1])
+    futs = [pool.submit(_lif_range, *args, cuts[k], cuts[k + 1]) for k in range(1, n)]
+    _lif_range(*args, cuts[0], cuts[1])
     for f in futs:
         f.result()
 

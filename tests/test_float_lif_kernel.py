@@ -5,7 +5,7 @@ see :func:`_same`), spikes exactly, over
 hypothesis-drawn populations: shapes, scalar / per-channel / per-neuron / partly broadcast
 parameters, beta outside [0, 1], thresholds 0 and negative, ties ``m == threshold``,
 huge values, subnormals, infinities, NaN, every reset, both reset timings, one to three
-inputs, a folded bias, a recurrent Linear, several steps.
+inputs, a folded bias, a synaptic current, a recurrent Linear, several steps.
 """
 
 import numpy as np
@@ -73,8 +73,12 @@ def population(draw):
     bias = None
     if draw(st.booleans()):
         bias = arr(_param_shape(draw, shape, draw(st.sampled_from(kinds))), value)
+    alpha = None
+    if draw(st.booleans()):                      # Synaptic / RSynaptic
+        alpha = arr(_param_shape(draw, shape, draw(st.sampled_from(kinds))),
+                    st.one_of(st.sampled_from([0.0, 0.5, 0.8, 1.0, -0.2, 1.3]), value))
     reset = draw(st.sampled_from(sorted(float_lif.RESET_CODES)))
-    node = LIF(beta=beta, threshold=thr, reset=reset, bias=bias,
+    node = LIF(beta=beta, threshold=thr, reset=reset, bias=bias, alpha=alpha,
                reset_delay=draw(st.booleans()))
     if len(shape) == 2 and draw(st.booleans()):
         N = shape[1]
@@ -116,8 +120,12 @@ def _run_both(shape, node, inputs, hold=False):
                 args = [torch.from_numpy(a.copy()) for a in step]
                 with torch.no_grad():
                     s = ex._op_LIF("lif", ex.nodes["lif"], args, None)
-                outs.append((s, ex.mem["lif"], ex.spikes_u8["lif"], ex.u_in.get("lif")))
-            (s1, m1, u1, i1), (s2, m2, u2, i2) = outs
+                outs.append((s, ex.mem["lif"], ex.spikes_u8["lif"], ex.u_in.get("lif"),
+                             ex.syn.get("lif")))
+            (s1, m1, u1, i1, c1), (s2, m2, u2, i2, c2) = outs
+            assert (c1 is None) == (c2 is None)
+            if c1 is not None:
+                assert _same(c1, c2)
             assert _same(m1, m2), (m1, m2)
             assert torch.equal(_bits(s1), _bits(s2))
             assert torch.equal(u1, u2)
@@ -126,7 +134,7 @@ def _run_both(shape, node, inputs, hold=False):
                 assert _same(i1, i2)
             if hold:
                 held.append((s1, m1.clone(), m1, s1.clone()))
-            del outs, s1, m1, u1, i1, s2, m2, u2, i2
+            del outs, s1, m1, u1, i1, c1, s2, m2, u2, i2, c2
     finally:
         float_lif.lif_update = orig
     return len(calls), held
@@ -173,7 +181,7 @@ def test_buffers_of_dropped_steps_are_reused():
 def test_uncovered_cases_run_the_torch_operations():
     shape = (2, 5)
     node = LIF(beta=np.full((5,), 0.8, np.float32), threshold=np.ones((), np.float32),
-               alpha=np.full((5,), 0.5, np.float32))           # Synaptic: torch
+               alpha=np.full((5,), 0.5, np.float32))
     fused, ref = _executors(shape, node)
     called = []
     orig = float_lif.lif_update
@@ -182,9 +190,8 @@ def test_uncovered_cases_run_the_torch_operations():
         for ex in (fused, ref):
             with torch.no_grad():
                 x = torch.arange(10, dtype=torch.float32).reshape(shape) / 4
-                ex._op_LIF("lif", ex.nodes["lif"], [x], None)
-                ex._op_LIF("lif", ex.nodes["lif"], [x.double().float().t().contiguous().t()],
-                           None)                                   # not contiguous: torch
+                for _ in range(2):                                 # not contiguous: torch
+                    ex._op_LIF("lif", ex.nodes["lif"], [x.t().contiguous().t()], None)
         assert _same(fused.mem["lif"], ref.mem["lif"])
         node2 = LIF(beta=np.array(0.9, np.float32), threshold=np.ones((), np.float32))
         f2, _ = _executors(shape, node2)
