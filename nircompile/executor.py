@@ -46,8 +46,9 @@ class FloatExecutor:
     sign and payload may differ) where it applies: CPU float32 contiguous tensors,
     parameters constant along the batch axis, no flush-to-zero mode, numba installed;
     everything else runs the torch operations. ``fused=False`` always runs the torch operations.
-    ``spikes_uint8``: also keep each LIF's spikes of the last step as uint8 in
-    :attr:`spikes_u8` (written by the kernel in the same pass; converted otherwise).
+    ``spikes_uint8``: also keep the spikes of the last step as uint8 in :attr:`spikes_u8`,
+    per spiking population (the LIF update's nodes: not readouts), written by the kernel in
+    the same pass (converted on the torch path).
 
     The fused update writes a population's membrane (and synaptic current) into its buffer
     of the step before last and its spikes into those of the last step when nothing outside
@@ -429,9 +430,12 @@ def run_float(graph: Graph, x, timesteps: int, record_mem: list[str] | None = No
     for t in range(timesteps):
         vals = ex.step(xt)
         for n in lifs:
+            u8 = ex.spikes_u8.get(n)   # readouts (no spikes) have none: their zeros
+            u8 = (vals[n].to(torch.uint8) if u8 is None else u8).cpu().numpy()
             if n not in spikes:
-                spikes[n] = np.empty((timesteps,) + tuple(ex.spikes_u8[n].shape), np.uint8)
-            spikes[n][t] = ex.spikes_u8[n].cpu().numpy()
+                spikes[n] = np.empty((timesteps,) + u8.shape, np.uint8)
+            spikes[n][t] = u8
+            del u8
         for n in outs:
             outputs[n].append(vals[n].cpu())
         for n in record_mem:
