@@ -54,8 +54,7 @@ class FloatExecutor:
     of the step before last and its spikes into those of the last step when nothing outside
     the executor references them any more (no Python reference, view, numpy array or DLPack
     capsule: :func:`nircompile.float_lif.exclusive`), else into new tensors: values a
-    caller keeps never change. ``lif_threads``: threads of the fused update (1: a second thread did not
-    speed this memory-bound pass up on a 2-core machine; None: torch's thread count).
+    caller keeps never change.
     """
 
     def __init__(self, graph: Graph, device: str = "cpu", fused: bool = True,
@@ -68,7 +67,6 @@ class FloatExecutor:
         self._spare: dict[str, torch.Tensor] = {}  # per LIF: the membrane before last
         self._spare_c: dict[str, torch.Tensor] = {}  # and the synaptic current before last
         self._fuse_now = False
-        self.lif_threads: int | None = 1
         self.order = graph.topo_order()
         self.ins = {n: graph.inputs(n) for n in self.order}
         self.nodes = {n: graph.node(n) for n in self.order}
@@ -333,9 +331,8 @@ class FloatExecutor:
         flat = lambda t: None if t is None else t.reshape(-1).numpy()  # noqa: E731
         float_lif.lif_update(flat(a0), flat(a1), bias, flat(prev), flat(rec), arr["beta"],
                              arr["thr"], node.reset, bool(node.reset_delay), flat(m), flat(s),
-                             flat(s8), inner=inner,
-                             threads=self.lif_threads or torch.get_num_threads(),
-                             alpha=arr["alpha"], c_prev=flat(c_prev), c_out=flat(c))
+                             flat(s8), inner=inner, alpha=arr["alpha"], c_prev=flat(c_prev),
+                             c_out=flat(c))
         self._spare[n] = prev
         self.mem[n] = m
         self.spk[n] = s

@@ -24,17 +24,13 @@ in both, but its sign and payload may differ where an operation meets two NaNs (
 leaves open which one it returns; torch's vectorized and scalar loops already differ, and
 LLVM may commute operands); its spike (``NaN > thr`` is False) is the same.
 
-The kernel is serial and releases the GIL; :func:`lif_update` splits the neurons into at
-most ``threads`` contiguous ranges run on a small pool of Python threads (idle threads wait
-on a lock, they do not spin beside torch's OpenMP threads). Compiled code is cached in the
-per-user cache (:mod:`nircompile.cachedir`).
+The kernel is serial (measured: no faster with a second thread) and releases the GIL.
+Compiled code is cached in the per-user cache (:mod:`nircompile.cachedir`).
 """
 
 from __future__ import annotations
 
 import sys
-import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -209,44 +205,19 @@ if numba is not None:
             start = stop
 
 
-_POOL: ThreadPoolExecutor | None = None
-_POOL_LOCK = threading.Lock()
-
-
-def _pool(n: int) -> ThreadPoolExecutor:
-    """The helper threads of the row ranges after the first (the caller runs the first)."""
-    global _POOL
-    with _POOL_LOCK:
-        if _POOL is None or _POOL._max_workers < n:
-            _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="nircompile-lif")
-        return _POOL
-
-
 def lif_update(a0, a1, bias, prev, rec, beta, thr, reset: str, reset_delay: bool,
-               m_out, s_out, s8_out=None, inner: int = 1, threads: int = 1,
-               min_work: int = 1 << 18, alpha=None, c_prev=None, c_out=None) -> None:
+               m_out, s_out, s8_out=None, inner: int = 1, alpha=None, c_prev=None,
+               c_out=None) -> None:
     """Fused update of one population (see the module docstring), into ``m_out``, ``s_out``
     (and ``s8_out``; with ``alpha``, the synaptic current from ``c_prev`` into ``c_out``).
     Arrays are flat C-contiguous numpy float32 (``s8_out`` uint8) of a ``[rows, inner]``
     layout, rows = batch x ``nch`` channels (``nch = len(beta)``);
-    ``beta``/``thr``/``bias``/``alpha`` ``[nch]`` or ``[nch, inner]``. ``threads``: at most
-    this many threads, fewer for small populations (at least ``min_work`` neurons a
-    thread)."""
-    total = a0.shape[0]
-    nch = beta.shape[0]
-    code = RESET_CODES[reset]
-    args = (a0, a1, bias, prev, rec, beta, thr, alpha, c_prev, c_out, code, reset_delay,
-            m_out, s_out, s8_out, nch, inner)
-    n = max(1, min(int(threads), total // max(1, min_work)))
-    if n == 1:
-        _lif_range(*args, 0, total)
-        return
-    cuts = [total * k // n for k in range(n + 1)]
-    pool = _pool(n - 1)
-    futs = [pool.submit(_lif_range, *args, cuts[k], cuts[k + 1]) for k in range(1, n)]
-    _lif_range(*args, cuts[0], cuts[1])
-    for f in futs:
-        f.result()
+    ``beta``/``thr``/``bias``/``alpha`` ``[nch]`` or ``[nch, inner]`` (:func:`param_layout`).
+    One thread: the pass is memory-bound, and splitting it over two threads made it slower
+    on the 2-core machine it was measured on (the full-width detector's LIF update: 0.061
+    against 0.042-0.049 s per step)."""
+    _lif_range(a0, a1, bias, prev, rec, beta, thr, alpha, c_prev, c_out, RESET_CODES[reset],
+               reset_delay, m_out, s_out, s8_out, beta.shape[0], inner, 0, a0.shape[0])
 
 
 def param_layout(shape: tuple[int, ...], params: dict) -> tuple[int, int, dict] | None:
