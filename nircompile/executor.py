@@ -20,8 +20,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import float_lif
 from .ir import LIF, Graph, Linear, Output, Readout
+
+
+def _float_lif():
+    """:mod:`nircompile.float_lif`, imported on first use (it imports numba: not a cost of
+    every command that imports the executor)."""
+    from . import float_lif
+    return float_lif
 
 
 def _t(a, device) -> torch.Tensor | None:
@@ -60,7 +66,8 @@ class FloatExecutor:
     def __init__(self, graph: Graph, device: str = "cpu", fused: bool = True,
                  spikes_uint8: bool = False):
         self.graph, self.device = graph, torch.device(device)
-        self.fused = bool(fused) and float_lif.available() and self.device.type == "cpu"
+        self.fused = (bool(fused) and self.device.type == "cpu"
+                      and _float_lif().available())
         self.spikes_uint8 = bool(spikes_uint8)
         self.spikes_u8: dict[str, torch.Tensor] = {}
         self._layouts: dict = {}     # (node, shape) -> fused kernel layout, or None
@@ -92,7 +99,7 @@ class FloatExecutor:
         """Advance one timestep on frame ``x``; returns values of the nodes in ``keep``
         (default: every LIF and Output)."""
         vals: dict[str, torch.Tensor] = {}
-        self._fuse_now = self.fused and not float_lif.flushes_denormals()
+        self._fuse_now = self.fused and not _float_lif().flushes_denormals()
         consumers_left = {n: 0 for n in self.order}
         for n in self.order:
             for i in self.ins[n]:
@@ -292,7 +299,7 @@ class FloatExecutor:
         key = (n, tuple(shape))
         if key not in self._layouts:
             p = self.params[n]
-            self._layouts[key] = float_lif.param_layout(
+            self._layouts[key] = _float_lif().param_layout(
                 shape, {"beta": p["beta"].clamp(0, 1), "thr": p["threshold"],
                         "bias": p.get("bias"),
                         "alpha": p["alpha"].clamp(0, 1) if syn else None})
@@ -329,7 +336,7 @@ class FloatExecutor:
             c_prev = torch.zeros_like(a0) if c_prev is None else c_prev
             c = _recycled(self._spare_c, n, a0)
         flat = lambda t: None if t is None else t.reshape(-1).numpy()  # noqa: E731
-        float_lif.lif_update(flat(a0), flat(a1), bias, flat(prev), flat(rec), arr["beta"],
+        _float_lif().lif_update(flat(a0), flat(a1), bias, flat(prev), flat(rec), arr["beta"],
                              arr["thr"], node.reset, bool(node.reset_delay), flat(m), flat(s),
                              flat(s8), inner=inner, alpha=arr["alpha"], c_prev=flat(c_prev),
                              c_out=flat(c))
@@ -364,7 +371,7 @@ def _recycled(store: dict, n: str, like: torch.Tensor, dtype=torch.float32) -> t
     a new tensor."""
     t = store.pop(n, None)
     if (t is not None and t.dtype == dtype and t.shape == like.shape and t.is_contiguous()
-            and float_lif.exclusive(t)):
+            and _float_lif().exclusive(t)):
         return t
     return torch.empty(like.shape, dtype=dtype)
 

@@ -35,11 +35,11 @@ import sys
 import numpy as np
 import torch
 
-from nircompile.cachedir import user_cache_dir
+from nircompile.jit import kernel
 
 try:
     import numba
-    from numba import njit, types
+    from numba import types
     from numba.extending import overload
 except ImportError:          # the executor then runs the torch operations
     numba = None
@@ -104,19 +104,7 @@ def _part(x, i0, i1):
     return x[i0:i1] if isinstance(x, np.ndarray) else x
 
 
-def _kernel(f):
-    """``@njit(cache=True, nogil=True)`` with numba's cache in the per-user cache folder
-    (a folder the user chose for numba, ``NUMBA_CACHE_DIR``, is kept); in memory when
-    there is none."""
-    prev = numba.config.CACHE_DIR
-    folder = prev or user_cache_dir("numba")
-    if folder is None:
-        return njit(nogil=True)(f)
-    numba.config.CACHE_DIR = str(folder)
-    try:
-        return njit(cache=True, nogil=True)(f)
-    finally:
-        numba.config.CACHE_DIR = prev
+_kernel = kernel   # nircompile.jit: the one cached-njit decorator
 
 
 if numba is not None:

@@ -11,6 +11,8 @@ where numba is not installed; callers then use their numpy or torch path.
 
 from __future__ import annotations
 
+import threading
+
 from nircompile.cachedir import user_cache_dir
 
 try:
@@ -21,14 +23,20 @@ except ImportError:          # callers fall back to their numpy / torch code
     njit = None
 
 
+#: ``numba.config.CACHE_DIR`` is process-wide: kernels are decorated one at a time (a float
+#: reference run on another thread may compile its kernels meanwhile)
+_LOCK = threading.Lock()
+
+
 def kernel(f):
     """``f`` compiled with ``@njit(cache=True, nogil=True)`` (module docstring)."""
-    prev = numba.config.CACHE_DIR
-    folder = prev or user_cache_dir("numba")
-    if folder is None:
-        return njit(nogil=True)(f)
-    numba.config.CACHE_DIR = str(folder)
-    try:
-        return njit(cache=True, nogil=True)(f)
-    finally:
-        numba.config.CACHE_DIR = prev
+    with _LOCK:
+        prev = numba.config.CACHE_DIR
+        folder = prev or user_cache_dir("numba")
+        if folder is None:
+            return njit(nogil=True)(f)
+        numba.config.CACHE_DIR = str(folder)
+        try:
+            return njit(cache=True, nogil=True)(f)
+        finally:
+            numba.config.CACHE_DIR = prev

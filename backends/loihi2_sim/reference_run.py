@@ -68,7 +68,7 @@ class ReferenceRun:
         t0 = time.perf_counter()
         old = torch.get_num_threads()
         try:
-            ex = FloatExecutor(self.graph, self.device)
+            ex = FloatExecutor(self.graph, self.device, spikes_uint8=True)
             xt = self.x.to(ex.device)
             keep = set(self.lifs) | set(self.value_names)
             vals_t = {o: [] for o in self.value_names}
@@ -79,10 +79,12 @@ class ReferenceRun:
                 if n and n != torch.get_num_threads():
                     torch.set_num_threads(n)
                 vals = ex.step(xt, keep=keep)
-                for name in self.lifs:
-                    s = vals[name].to(torch.uint8).cpu().numpy()
+                for name in self.lifs:    # the uint8 spikes the fused update wrote
+                    u8 = ex.spikes_u8.get(name)
+                    s = (vals[name].to(torch.uint8) if u8 is None else u8).cpu().numpy()
                     self.shapes[name] = s.shape
                     self.packed[name].append(np.packbits(s.reshape(-1)))
+                s = None   # no numpy view keeps a spike buffer from being reused
                 for o in self.value_names:
                     vals_t[o].append(vals[o].cpu().numpy().astype(np.float32, copy=False))
                 del vals
