@@ -28,7 +28,7 @@ class BandPlan:
         per_step = N * (4 * len(p.groups) + 8 * max(0, len(p.groups) - 1) + 2)
         for gname in p.groups:
             k = self.kernels[gname]
-            if k.method == "intmm" and isinstance(k.node, Conv2d):
+            if k.dense_method == "intmm" and isinstance(k.node, Conv2d):
                 kh, kw = k.node.weight_mant.shape[2:]
                 per_step += kh * kw * k.g.in_shape[0] * int(np.prod(k.g.out_shape[1:]))
         return int(max(1, min(steps, STEP_BUDGET_BYTES // max(1, B * per_step))))
@@ -61,7 +61,7 @@ class BandPlan:
                 rs = k.row_step()
                 step = step * rs // math.gcd(step, rs)
                 row_bytes += W * C * 4
-                if k.method == "intmm" and isinstance(k.node, Conv2d):
+                if k.dense_method == "intmm" and isinstance(k.node, Conv2d):
                     kh, kw = k.node.weight_mant.shape[2:]
                     row_bytes += kh * kw * k.g.in_shape[0] * W
         row_bytes = max(1, row_bytes * B)

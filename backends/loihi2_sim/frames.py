@@ -52,8 +52,8 @@ class FrameSimulator:
 
     def methods(self) -> dict:
         """The engine's chosen synapse method per group and per merged concatenation."""
-        return {"groups": {n: k.method for n, k in self.sim.kernels.items()},
-                "concat": {p: [[names, k.method] for k, names in ks]
+        return {"groups": {n: k.choice() for n, k in self.sim.kernels.items()},
+                "concat": {p: [[names, k.choice()] for k, names in ks]
                            for p, ks in getattr(self.sim, "concat", {}).items()}}
 
     def run(self, x: np.ndarray, keep_outputs: bool = False) -> dict:
@@ -96,11 +96,11 @@ def _apply_methods(sim, methods: dict) -> None:
     """Set the methods of :meth:`FrameSimulator.methods` where this engine verified them."""
     for n, m in methods["groups"].items():
         k = sim.kernels.get(n)
-        if k is not None and m in k.candidates:
-            k.method = m
+        if k is not None:
+            k.set_choice(m)
     for p, entries in methods["concat"].items():
         chosen = {tuple(names): m for names, m in entries}
         for k, names in getattr(sim, "concat", {}).get(p, []):
             m = chosen.get(tuple(names))
-            if m is not None and m in k.candidates:
-                k.method = m
+            if m is not None:
+                k.set_choice(m)

@@ -5,6 +5,13 @@ against ``intmm`` (or ``f64``) on a random spike map; then, where timing is aske
 fastest is kept (the first, preferred candidate unless another is ``SWITCH_MARGIN`` times
 faster).
 
+The event-driven method (``events``, :mod:`.event_kernel`) costs time in proportion to the
+spikes of its input, the dense ones do not: it is timed on its own, at two spike densities
+(``EVENT_DENSITIES``), against the chosen dense method, and kept where it is
+``SWITCH_MARGIN`` times faster at the lower one; then :attr:`GroupKernel.events_max` is the
+density up to which it is (interpolated linearly between the two), and each call counts its
+spikes and runs the dense method above it (:meth:`GroupKernel._events`).
+
 Timed choices are cached per CPU (:class:`ChoiceCache`: the CPU's model name and feature
 flags, torch's version and thread count) and per group geometry in the per-user cache
 directory, so a later build of a network with the same layers on the same machine times
@@ -33,14 +40,26 @@ from .synapse import concat_kernel, concat_key
 SWITCH_MARGIN = 1.5   # another method must be this much faster than the preferred one
 AUTO_MEASURE_MACS = 20_000_000   # groups smaller than this use the default without timing
 MEASURE_STEPS = 8     # steps in the batch of a band timed by GroupKernel.choose
+EVENT_DENSITIES = (0.02, 0.2)   # spike densities the event kernel is timed at
 
 
-def timing_call(self, x):
+def timing_call(self, x, force_events: bool = False):
     """``run(method)``: the call :func:`choose` times. A group that can compute a band of
     rows is timed on one band as the layer-at-a-time run computes it (``MEASURE_STEPS``
     steps as the batch, output rows within ``BAND_BYTES``: oneDNN's fastest method for a
     band is not the fastest for the whole map), any other group on the whole map ``x``."""
     step = self.row_step()
+    if force_events:                        # the event kernel at any density
+        keep_max = self.events_max
+        inner = timing_call(self, x)
+
+        def forced(m):
+            self.events_max = 1.0
+            try:
+                inner(m)
+            finally:
+                self.events_max = keep_max
+        return forced
     if step is None or len(self.g.src_shape) != 3:
         return lambda m: self(x, m, raw=True)
     co, ho, wo = self.g.out_shape
@@ -70,7 +89,7 @@ def timed_candidates(self) -> list[str]:
     (measured on an AMD EPYC with AVX-512 VNNI, 38 groups of the full-width detector:
     ``f32`` was never ``SWITCH_MARGIN`` times faster than ``qconv``); ``f64`` is never timed
     when another candidate exists."""
-    c = [m for m in self.candidates if m != "f64"] or list(self.candidates)
+    c = [m for m in self.candidates if m not in ("f64", "events")] or list(self.candidates)
     if int8_vnni() and any(m.startswith("qconv") for m in c):
         c = [m for m in c if m != "f32"]
     return c
@@ -100,15 +119,14 @@ def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
         return info
     key = group_key(self, band) if measure and cache is not None else None
     hit = cache.get(key) if key is not None else None
-    if hit in self.candidates:
-        self.method = hit
-        self._prep = {m: w for m, w in self._prep.items() if m == hit}
-        info.update(method=hit, cached=True)
+    if hit is not None and self.set_choice(hit):
+        self._prep = {m: w for m, w in self._prep.items() if m in (self.method,
+                                                                    self.events_dense)}
+        info.update(method=self.method, cached=True)
+        if self.method == "events":
+            info.update(events_dense=self.events_dense, events_max=self.events_max)
         return info
-    gen = torch.Generator().manual_seed(seed)
-    shp = (1,) + tuple(self.g.src_shape[1:]) + (self.g.src_shape[0],) \
-        if len(self.g.src_shape) == 3 else (1,) + tuple(self.g.src_shape)
-    x = (torch.rand(shp, generator=gen) < density).to(torch.int8).to(self.device)
+    x = spike_map(self, density, seed)
     times: dict[str, float] = {}
     cands = timed_candidates(self) if measure else []
     if len(cands) > 1:                       # one candidate: nothing to compare
@@ -122,6 +140,9 @@ def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
                 run(m)
                 times[m] = min(times.get(m, float("inf")), time.perf_counter() - t0)
     order = list(self.candidates)
+    if not self.auto and self.method in order:     # the method asked for comes first
+        order.remove(self.method)
+        order.insert(0, self.method)
     if times:
         first = min(order, key=lambda m: order.index(m) if m in times else len(order))
         best = min(times, key=times.get)
@@ -144,12 +165,66 @@ def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
         self.candidates.remove(m)            # not bit-exact here: never used
     del ref
     self.method = m
-    if key is not None and m in times:
-        cache.put(key, m)
+    timed = m in times
+    if measure and "events" in self.candidates and len(self.candidates) > 1:
+        timed = choose_events(self, x, times, info, seed) or timed
+    if key is not None and timed:
+        cache.put(key, self.choice())
     info.update(method=self.method, candidates=list(self.candidates),
                 times_s={k: round(v, 5) for k, v in times.items()})
-    self._prep = {k: w for k, w in self._prep.items() if k == self.method}
+    self._prep = {k: w for k, w in self._prep.items() if k in (self.method, self.events_dense)}
     return info
+
+
+def spike_map(self, density: float, seed: int) -> torch.Tensor:
+    """A random spike map (int8, channels-last, batch 1) of the group's source, each value
+    1 with probability ``density``."""
+    gen = torch.Generator().manual_seed(seed)
+    shp = (1,) + tuple(self.g.src_shape[1:]) + (self.g.src_shape[0],) \
+        if len(self.g.src_shape) == 3 else (1,) + tuple(self.g.src_shape)
+    return (torch.rand(shp, generator=gen) < density).to(torch.int8).to(self.device)
+
+
+def choose_events(self, x, times: dict, info: dict, seed: int) -> bool:
+    """Time the event kernel (forced, :func:`timing_call`) on spike maps of the two
+    ``EVENT_DENSITIES`` against the group's chosen dense method on the denser map (min of
+    three calls each, taking turns). It is kept when it is ``SWITCH_MARGIN`` times faster at
+    the lower density and bit for bit equal to the dense method on ``x`` and on an all-ones
+    map: then ``events_max`` is the density up to which it is that much faster (linear
+    between the two timings, at most the higher density). Records the times in ``times``
+    (``events@<density>``); returns whether anything was timed."""
+    dense = self.method
+    lo, hi = EVENT_DENSITIES
+    runs = {d: timing_call(self, spike_map(self, d, seed + 1), force_events=True)
+            for d in (lo, hi)}
+    t = {}
+    for rep in range(3):
+        for name, run, m in ((f"events@{lo}", runs[lo], "events"), (dense, runs[hi], dense),
+                             (f"events@{hi}", runs[hi], "events")):
+            t0 = time.perf_counter()
+            run(m)
+            t[name] = min(t.get(name, float("inf")), time.perf_counter() - t0)
+    times.update(t)
+    t_lo, t_hi, t_d = t[f"events@{lo}"], t[f"events@{hi}"], t[dense]
+    if t_lo * SWITCH_MARGIN > t_d:
+        self.candidates.remove("events")
+        return True
+    if t_hi * SWITCH_MARGIN <= t_d or t_hi <= t_lo:
+        dmax = hi
+    else:                                 # where t(d) * SWITCH_MARGIN == t_d
+        dmax = lo + (t_d / SWITCH_MARGIN - t_lo) * (hi - lo) / (t_hi - t_lo)
+    # the check: the event kernel against the dense method, on x and on all ones
+    keep_max, self.events_max, self.events_dense = self.events_max, 1.0, dense
+    ones = torch.ones_like(x)
+    exact = all(torch.equal(self(v, "events").to(torch.int64), self(v, dense).to(torch.int64))
+                for v in (x, ones))
+    if not exact:
+        self.events_max = keep_max
+        self.candidates.remove("events")
+        return True
+    self.method, self.events_max = "events", float(round(dmax, 4))
+    info.update(events_dense=dense, events_max=self.events_max)
+    return True
 
 
 def choose_methods(self, method: str, measure: bool, cache: "ChoiceCache | None") -> None:

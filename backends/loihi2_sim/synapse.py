@@ -26,7 +26,14 @@ method computes it exactly:
   (depth-to-space indexing, no copy);
 * pooling: float32 sum pooling of binary spikes (counts <= kh*kw) times the scalar mantissa;
 * merged concatenations (:func:`concat_kernel`): one ``qconv`` for the groups a lowered
-  concatenation leaves when their exponent is ``>= 0`` (then the shifted sums add).
+  concatenation leaves when their exponent is ``>= 0`` (then the shifted sums add);
+* ``events`` (:mod:`.event_kernel`, numba): only the synapses of the inputs that spiked,
+  int8 weight rows added in int32 (partial sums in int16 over at most 255 rows), exact for
+  ``B_g < 2**31`` like ``intmm``; for binary inputs of ``Conv2d`` (groups 1), ``Linear`` and
+  stride-equals-kernel transposed convolutions. It counts the call's spikes first and
+  computes the call with its dense method ``events_dense`` instead when their density is
+  above ``events_max`` (both set by the method choice, where the event kernel was timed
+  faster).
 
 Which method a group uses is chosen in :mod:`.methods`.
 """
@@ -42,6 +49,7 @@ import torch.nn.functional as F
 from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
 from nircompile.lowered import Group, group_bound
 
+from . import event_kernel
 from .buffers import _scratch
 from .events import fanout
 
@@ -87,11 +95,16 @@ class GroupKernel:
         self.wm = wm
         # the int8 methods (oneDNN, _int_mm) need mantissas within int8 (weight_bits <= 8)
         self.int8_ok = bool(wm.size == 0 or (wm.min() >= -128 and wm.max() <= 127))
+        # the "events" method: its dense method and the highest spike density it runs at
+        # (above it a call runs events_dense; set by methods.choose)
+        self.events_dense, self.events_max = None, 0.0
         self.candidates = self._candidates()
         self.auto = method == "auto"        # the method is ours to choose
         if method == "auto" or method not in self.candidates:
             method = self.candidates[0] if method == "auto" else self._fallback(method)
         self.method = method
+        if method == "events":            # asked for: at every density
+            self.events_dense, self.events_max = self.candidates[0], 1.0
         self._prep = {}
         r, c, per = fanout(g)
         self.fan_rows = None if r is None else torch.as_tensor(r, dtype=torch.float64)
@@ -128,7 +141,51 @@ class GroupKernel:
             c.append("f64")
         if not c:
             raise ValueError(f"{g.name}: |sum| bound {self.bound} too large for exact methods")
+        if self._events_ok():
+            c.append("events")             # last: never the default, only timed
         return c
+
+    def _events_ok(self) -> bool:
+        """Whether the event kernel covers this group: binary (spike) input, int8
+        mantissas, the bound within int32, on the CPU with numba, and a ``Linear``, a
+        ``Conv2d`` with ``groups = 1`` or a stride-equals-kernel transposed convolution."""
+        node = self.node
+        return (not self.g.graded and self.int8_ok and self.bound < I32_EXACT
+                and self.device.type == "cpu" and event_kernel.available()
+                and (isinstance(node, Linear)
+                     or (isinstance(node, Conv2d) and node.groups == 1)
+                     or self._stride_is_kernel()))
+
+    @property
+    def dense_method(self) -> str:
+        """The method a call computes densely with: :attr:`events_dense` for ``events``."""
+        return self.events_dense if self.method == "events" else self.method
+
+    def choice(self) -> str:
+        """The method as one string: ``events:<dense method>:<events_max>`` or the name."""
+        if self.method == "events":
+            return f"events:{self.events_dense}:{self.events_max!r}"
+        return self.method
+
+    def set_choice(self, text: str) -> bool:
+        """Use the method of :meth:`choice` ``text`` when every method in it is one of this
+        group's candidates; returns whether it was used."""
+        name, _, rest = str(text).partition(":")
+        if name != "events":
+            if name not in self.candidates:
+                return False
+            self.method = name
+            return True
+        dense, _, dmax = rest.partition(":")
+        try:
+            dmax = float(dmax)
+        except ValueError:
+            return False
+        if "events" not in self.candidates or dense not in self.candidates \
+                or dense == "events" or not 0.0 <= dmax <= 1.0:
+            return False
+        self.method, self.events_dense, self.events_max = "events", dense, dmax
+        return True
 
     def _stride_is_kernel(self) -> bool:
         node = self.node
@@ -172,6 +229,15 @@ class GroupKernel:
                                     dtype=torch.int8)
         elif method == "pool":
             w = float(wm.reshape(-1)[0])
+        elif method == "events":
+            if isinstance(node, Linear):                 # [1, 1, K, O]
+                wt = wm.T[None, None]
+            elif isinstance(node, Conv2d):               # [kh, kw, C, Co]
+                wt = wm.transpose(2, 3, 1, 0)
+            else:                                        # phase layout, a 1x1 conv
+                ci, co, kh, kw = wm.shape
+                wt = wm.transpose(0, 2, 3, 1).reshape(ci, kh * kw * co)[None, None]
+            w = event_kernel.event_weight(wt)
         elif method == "qconv":
             w = self._qpack(wm, node.stride, node.padding, node.dilation, node.groups)
         elif method == "qconv_split":
@@ -203,6 +269,8 @@ class GroupKernel:
         node, w = self.node, self._w(m)
         pad = tuple(padding if padding is not None else getattr(node, "padding", (0, 0)))
         B = x.shape[0]
+        if m == "events":
+            return self._events(x, w, raw, pad)
         if isinstance(node, Linear):
             x2 = x.reshape(B, -1)
             if m == "intmm":
@@ -237,6 +305,36 @@ class GroupKernel:
                                    node.output_padding, node.groups, node.dilation)
         y = y.permute(0, 2, 3, 1)
         return (y if m == "f32" else y.to(self.out_dtype)).contiguous()
+
+    def _events(self, x, w, raw, pad, force: bool = False):
+        """The ``events`` method (:mod:`.event_kernel`): int32 output channels-last (a
+        transposed convolution's phase layout, :class:`PhaseOutput`, with ``raw``). A call
+        whose spike density is above :attr:`events_max` runs :attr:`events_dense` instead
+        (``force``: never; the method check)."""
+        node = self.node
+        xn = np.ascontiguousarray(x.to(torch.int8).numpy())
+        n = event_kernel.count(xn)
+        if not force and n > self.events_max * xn.size:
+            return self(x, self.events_dense, raw=raw, padding=pad)
+        one = ((1, 1), (0, 0), (1, 1))
+        if isinstance(node, Linear):
+            B = xn.shape[0]
+            y = event_kernel.conv_events(xn.reshape(B, 1, 1, -1), w, (1, 1), self.wm.shape[0],
+                                         *one, (1, 1), n)
+            return torch.from_numpy(y.reshape(B, -1))
+        if isinstance(node, ConvTranspose2d):
+            ci, co, kh, kw = self.wm.shape
+            B, H, W, _ = xn.shape
+            y = event_kernel.conv_events(xn, w, (1, 1), kh * kw * co, *one, (H, W), n)
+            ph = PhaseOutput(torch.from_numpy(y), kh, kw)
+            return ph if raw else ph.dense()
+        co, _, kh, kw = self.wm.shape
+        B, H, W, _ = xn.shape
+        (sh, sw), (ph_, pw), (dh, dw) = node.stride, pad, node.dilation
+        ho = (H + 2 * ph_ - dh * (kh - 1) - 1) // sh + 1
+        wo = (W + 2 * pw - dw * (kw - 1) - 1) // sw + 1
+        return torch.from_numpy(event_kernel.conv_events(
+            xn, w, (kh, kw), co, node.stride, pad, node.dilation, (ho, wo), n))
 
     def _intmm_conv(self, x, w, pad):
         node = self.node
