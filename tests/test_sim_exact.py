@@ -101,7 +101,7 @@ def test_saturation_and_wrap_are_exercised_and_counted(kernel):
           _fast(g, kernel).run(x, 3, record_vmem=True))
 
 
-@pytest.mark.parametrize("method", ["intmm", "f32", "f64"])
+@pytest.mark.parametrize("method", ["intmm", "f32", "f64", "events"])
 def test_every_fast_method_is_exact(method, kernel):
     g = random_graph(7)
     x = random_frame(g, batch=1, seed=1)
@@ -219,7 +219,8 @@ def _wide_graph(seed=0):
     return g
 
 
-@pytest.mark.parametrize("method", ["auto", "qconv", "qconv_split", "qconvt", "intmm", "f32"])
+@pytest.mark.parametrize("method", ["auto", "qconv", "qconv_split", "qconvt", "intmm", "f32",
+                                    "events"])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_onednn_paths_are_exact(method, seed, kernel):
     """Every method on wide and transposed layers equals the reference, with and without
@@ -231,7 +232,7 @@ def test_onednn_paths_are_exact(method, seed, kernel):
     x = random_frame(g, batch=2, seed=seed)
     ref = simulate(g, x, T, engine="reference", record_vmem=True)
     sim = _fast(g, kernel, method)
-    if method.startswith("qconv"):
+    if method.startswith("qconv") or method in ("intmm", "events"):
         assert method in set(sim_m for sim_m in (k.method for k in sim.kernels.values()))
     _same(ref, sim.run(x, T, record_vmem=True))
     _same(ref, sim.run(x, T), vmem=False)
@@ -239,7 +240,7 @@ def test_onednn_paths_are_exact(method, seed, kernel):
 
 
 @pytest.mark.parametrize("case", ["random0", "random3", "random5", "wide-auto", "wide-intmm",
-                                  "wide-f32", "wide-qconvt", "detector"])
+                                  "wide-f32", "wide-qconvt", "wide-events", "detector"])
 @pytest.mark.parametrize("threads", [1, 3])
 def test_bands_of_rows_equal_reference(case, threads, monkeypatch, detector):
     """The layer-at-a-time run band by band (here the smallest bands: one row, or a
