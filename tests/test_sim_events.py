@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from nircompile.backends.loihi2_sim import build_network, event_kernel, methods, simulate
+from nircompile.backends.loihi2_sim import bands, build_network, event_kernel, methods, \
+    simulate
 from nircompile.backends.loihi2_sim.fast import FastSimulator
 from nircompile.ir import LIF, Conv2d, ConvTranspose2d, Flatten, Graph, Input, Linear, \
     LIFQuant, Output
@@ -106,18 +107,23 @@ def test_event_kernel_equals_dense_methods(geo):
 
 
 @pytest.mark.parametrize("geo", ["3x3", "5x3-stride2-pad", "convt-3x2", "linear"])
-def test_events_runs_equal_reference(geo):
-    """Whole runs with the event method (layer by layer in bands, and step by step) equal the
-    reference simulator: spikes, membrane readout and every count."""
+def test_events_runs_equal_reference(geo, monkeypatch):
+    """Whole runs with the event method (layer by layer in bands, and step by step; at every
+    density, or only up to 0.3, denser calls on the dense method) equal the reference
+    simulator: spikes, membrane readout and every count."""
     kind, co, kw = GEOMETRIES[geo]
     g = _graph(kind, co, seed=1, **dict(kw))
     x = np.random.default_rng(1).random((2, 2, 9, 7), dtype=np.float32)
     ref = simulate(g, x, 4, engine="reference", record_vmem=True)
     assert ref.spikes["a"].any() and ref.spikes["t"].any()
-    for layered in (True, False):
+    for layered, bands_rows, dmax in ((True, None, 1.0), (True, 1, 0.3), (False, None, 0.3)):
+        if bands_rows:                      # one-row bands, some above events_max (dense)
+            monkeypatch.setattr(bands, "BAND_BYTES", 1)
         sim = FastSimulator(build_network(g), method="events", layered=layered,
                             method_cache=False)
-        assert sim.kernels["t.conv"].method == "events"
+        k = sim.kernels["t.conv"]
+        assert k.method == "events"
+        k.events_max = dmax
         res = sim.run(x, 4, record_vmem=True)
         for n in ref.spikes:
             np.testing.assert_array_equal(ref.spikes[n], res.spikes[n], err_msg=n)
@@ -127,7 +133,8 @@ def test_events_runs_equal_reference(geo):
 
 def test_dense_switch_above_events_max(monkeypatch):
     """A call denser than ``events_max`` is computed by ``events_dense`` (the same integers);
-    one at or below it by the event kernel."""
+    one at or below it by the event kernel; also when the caller gives the spike count (the
+    band run, from its per-pixel counts)."""
     kind, co, kw = GEOMETRIES["3x3"]
     sim = FastSimulator(build_network(_graph(kind, co, **dict(kw))), method="events",
                         method_cache=False)
@@ -138,10 +145,17 @@ def test_dense_switch_above_events_max(monkeypatch):
     monkeypatch.setattr(event_kernel, "conv_events",
                         lambda *a, **kw: calls.append(1) or real(*a, **kw))
     for d, used in ((0.05, True), (0.5, False)):
-        calls.clear()
         x = _spikes(k, d)
-        assert torch.equal(k(x).to(torch.int64), k(x, "f64").to(torch.int64))
-        assert bool(calls) == used
+        for hint in (None, int(x.sum())):       # counted here, or the caller's count
+            calls.clear()
+            assert torch.equal(k(x, spikes=hint).to(torch.int64),
+                               k(x, "f64").to(torch.int64))
+            assert bool(calls) == used
+    # a count that says dense is followed without counting; one that says sparse is checked
+    x = _spikes(k, 0.5)
+    calls.clear()
+    assert torch.equal(k(x, spikes=0).to(torch.int64), k(x, "f64").to(torch.int64))
+    assert not calls
 
 
 def test_not_eligible_groups_have_no_events_candidate():

@@ -8,9 +8,17 @@ to int32. :func:`conv_events` does exactly that in two passes over one call's in
 ``x`` (int8 ``[N, H, W, C]``, channels-last, every value 0 or 1):
 
 1. compaction: per input pixel, the list of its spiking channels (``off``, ``lst``);
-2. gather: per output pixel, an int32 accumulator over the output channels starts at 0
-   and adds ``w[i, j, c, :]`` for every listed channel ``c`` of every tap ``(i, j)`` inside
-   the input (zero padding: a tap outside adds nothing); the accumulator is the output.
+2. gather: per output pixel, the weight rows ``w[i, j, c, :]`` of every listed channel ``c``
+   of every tap ``(i, j)`` inside the input (zero padding: a tap outside adds nothing) are
+   listed, then added, ``LANES`` output channels at a time: into int16 partial sums of at
+   most ``CHUNK`` = 255 rows (``|sum| <= 255 * 128 < 2**15``: exact), each added into an
+   int32 accumulator that starts at 0 and is the output.
+
+Speed (measured on an AMD EPYC, Zen 4, one core): about 45-60 G weight additions per second
+against about 230 G multiply-adds per second of oneDNN's int8 convolution, so it is faster
+only below a spike density of roughly 0.1-0.2 for wide layers (64 output channels and
+more), and about never for narrow ones; the method choice times it per group
+(:mod:`.methods`).
 
 Exactness: integer additions only; every partial sum of one output is a sum of a subset of
 its mantissas, of magnitude at most the group's bound ``B_g = max_out sum |w|`` (spikes:
@@ -19,9 +27,9 @@ the same bound as ``intmm``). The order of additions changes nothing in integer 
 Only 0/1 inputs are allowed (a non-zero value counts as one spike: the caller uses this
 kernel only for groups whose source is a spiking population).
 
-Only ``groups = 1`` convolutions (grouped ones are not eligible). A dense (``Linear``) group is the 1x1 case on a ``1 x 1`` map, a transposed
-convolution whose stride equals its kernel the 1x1 case with ``kh * kw * C_out`` outputs
-(its phase layout).
+Only ``groups = 1`` convolutions (grouped ones are not eligible). A dense (``Linear``)
+group is the 1x1 case on a ``1 x 1`` map, a transposed convolution whose stride equals its
+kernel the 1x1 case with ``kh * kw * C_out`` outputs (its phase layout).
 
 Serial and releasing the GIL (``nogil``): the layer-at-a-time run calls it from its own
 band tasks, one per thread (:mod:`.wavefront`), like the neuron kernel; no parallel
@@ -179,11 +187,13 @@ def conv_weight(wm: np.ndarray) -> np.ndarray:
 def conv_events(x: np.ndarray, w: np.ndarray, kernel, co: int, stride, padding, dilation,
                 out_hw: tuple[int, int], n: int | None = None) -> np.ndarray:
     """The convolution of binary ``x`` (int8 ``[N, H, W, C]``) with weight ``w``
-    (:func:`event_weight`, ``kernel = (kh, kw)``, ``co`` output channels) as int32 ``[N, Ho, Wo, co]``, exact (see
-    the module). ``n``: :func:`count` of ``x`` when the caller has it."""
+    (:func:`event_weight`, ``kernel = (kh, kw)``, ``co`` output channels) as int32
+    ``[N, Ho, Wo, co]``, exact (see the module). ``n``: :func:`count` of ``x`` when the
+    caller has it."""
     N, H, W, _ = x.shape
     off, lst = compact(x, count(x) if n is None else n)
     out = np.empty((N, out_hw[0], out_hw[1], co), np.int32)
-    gather(off, lst, N, H, W, w, int(kernel[0]), int(kernel[1]), co, out, int(stride[0]), int(stride[1]), int(padding[0]),
-           int(padding[1]), int(dilation[0]), int(dilation[1]))
+    gather(off, lst, N, H, W, w, int(kernel[0]), int(kernel[1]), co, out, int(stride[0]),
+           int(stride[1]), int(padding[0]), int(padding[1]), int(dilation[0]),
+           int(dilation[1]))
     return out

@@ -88,7 +88,8 @@ class LayerRun:
             if wf is not None:
                 wf.set_workers(n)
 
-    def _band_task(self, op: "_OpenPop", t0, t1, src, r0, r1, rowany, const) -> np.ndarray:
+    def _band_task(self, op: "_OpenPop", t0, t1, src, r0, r1, rowany, const,
+                   pixsum) -> np.ndarray:
         """Band task of population ``op``: output rows ``[r0, r1)`` over steps ``[t0, t1)``.
         It computes those rows of every group (:meth:`GroupKernel.rows`, one oneDNN thread)
         and at once their neuron update, so the synapse outputs are read from cache. Its
@@ -96,7 +97,9 @@ class LayerRun:
         dependencies, :meth:`_open`). Same integer operations as the whole population at
         once. ``src``: the groups' source spikes of these steps (batch ``steps * B``);
         ``rowany[pop]``: whether a row of a population spiked, per step (bool ``[steps,
-        H]``: this task writes its own). Returns ``(spikes, saturations, wraps)``."""
+        H]``: this task writes its own); ``pixsum[pop]``: its spikes per step and pixel
+        (summed over the batch; the ``events`` method decides from them whether to run).
+        Returns ``(spikes, saturations, wraps)``."""
         net, n = self.net, op.n
         p = net.pops[n]
         W = p.shape[2]
@@ -108,6 +111,13 @@ class LayerRun:
             """Whether rows ``[i0, i1)`` of source ``s`` hold a spike in these steps."""
             return bool(rowany[s][t0:t1, i0:i1].any())
 
+        def spikes(k, srcs, i0, i1) -> int | None:
+            """The spikes of sources ``srcs`` in rows ``[i0, i1)`` and these steps, for a
+            group on the ``events`` method (else None: not needed)."""
+            if k.method != "events":
+                return None
+            return sum(int(pixsum[s][t0:t1, i0:i1].sum()) for s in srcs)
+
         concat = self.concat.get(n, [])
         in_set = {m: names[0] for _, names in concat for m in names}
         outs = {}
@@ -117,14 +127,16 @@ class LayerRun:
         for k, names in concat:             # merged groups: one convolution
             i0, i1 = k.in_rows(r0, r1)
             if any(busy(net.groups[m].src, i0, i1) for m in names):
-                outs[names[0]] = k.rows_cat([src[m] for m in names], r0, r1)
+                n_in = spikes(k, [net.groups[m].src for m in names], i0, i1)
+                outs[names[0]] = k.rows_cat([src[m] for m in names], r0, r1, spikes=n_in)
         for gname, x in src.items():
             if gname in in_set:
                 continue
             k = self.kernels[gname]
             i0, i1 = k.in_rows(r0, r1)
             if busy(net.groups[gname].src, i0, i1):
-                outs[gname] = k.rows(x, r0, r1)
+                outs[gname] = k.rows(x, r0, r1,
+                                     spikes=spikes(k, [net.groups[gname].src], i0, i1))
         res = np.zeros(3, np.int64)
         pix_all = op.pix.numpy()
         for b in range(B):
@@ -313,7 +325,7 @@ class LayerRun:
                              for ks in range(t0 // stc, (t1 - 1) // stc + 1)
                              for js in range(i0 // srows, (i1 - 1) // srows + 1)]
                 wf.add((n, k, j), (index, k, j), self._band_task, op, t0, t1, src, r0, r1,
-                       ctx.rowany, ctx.const, deps=deps)
+                       ctx.rowany, ctx.const, ctx.pixsum, deps=deps)
                 op.left += 1
         # the synaptic events of its groups, once its sources' counts are complete (on a
         # worker: the main thread keeps starting tasks)

@@ -188,24 +188,29 @@ def spike_map(self, density: float, seed: int) -> torch.Tensor:
 def choose_events(self, x, times: dict, info: dict, seed: int) -> bool:
     """Time the event kernel (forced, :func:`timing_call`) on spike maps of the two
     ``EVENT_DENSITIES`` against the group's chosen dense method on the denser map (min of
-    three calls each, taking turns). It is kept when it is ``SWITCH_MARGIN`` times faster at
+    three calls each, taking turns; the dense time is the faster of this and its timing by
+    :func:`choose`). It is kept when it is ``SWITCH_MARGIN`` times faster at
     the lower density and bit for bit equal to the dense method on ``x`` and on an all-ones
     map: then ``events_max`` is the density up to which it is that much faster (linear
     between the two timings, at most the higher density). Records the times in ``times``
-    (``events@<density>``); returns whether anything was timed."""
+    (``events@<density>``, ``<dense>@<density>``); returns whether anything was timed."""
     dense = self.method
     lo, hi = EVENT_DENSITIES
     runs = {d: timing_call(self, spike_map(self, d, seed + 1), force_events=True)
             for d in (lo, hi)}
     t = {}
     for rep in range(3):
-        for name, run, m in ((f"events@{lo}", runs[lo], "events"), (dense, runs[hi], dense),
+        for name, run, m in ((f"events@{lo}", runs[lo], "events"),
+                             (f"{dense}@{hi}", runs[hi], dense),
                              (f"events@{hi}", runs[hi], "events")):
             t0 = time.perf_counter()
             run(m)
             t[name] = min(t.get(name, float("inf")), time.perf_counter() - t0)
     times.update(t)
-    t_lo, t_hi, t_d = t[f"events@{lo}"], t[f"events@{hi}"], t[dense]
+    # the dense time does not depend on the density: the fastest of both timings of it
+    # (load from other processes only ever adds)
+    t_lo, t_hi = t[f"events@{lo}"], t[f"events@{hi}"]
+    t_d = min(t[f"{dense}@{hi}"], times.get(dense, float("inf")))
     if t_lo * SWITCH_MARGIN > t_d:
         self.candidates.remove("events")
         return True

@@ -260,17 +260,19 @@ class GroupKernel:
         return w
 
     def __call__(self, x: torch.Tensor, method: str | None = None, raw: bool = False,
-                 padding=None):
+                 padding=None, spikes: int | None = None):
         """``x``: source values channels-last (int8 spikes, or the float64 graded frame).
         Returns the output channels-last; with ``raw`` a ``qconvt`` output stays a
         :class:`PhaseOutput` (the neuron kernel reads it in place). ``padding`` replaces the
-        node's (a band of rows whose vertical padding :meth:`rows` made explicit)."""
+        node's (a band of rows whose vertical padding :meth:`rows` made explicit).
+        ``spikes``: the number of spikes in ``x`` when the caller knows it (the ``events``
+        method then needs no count to decide)."""
         m = method or self.method
         node, w = self.node, self._w(m)
         pad = tuple(padding if padding is not None else getattr(node, "padding", (0, 0)))
         B = x.shape[0]
         if m == "events":
-            return self._events(x, w, raw, pad)
+            return self._events(x, w, raw, pad, spikes)
         if isinstance(node, Linear):
             x2 = x.reshape(B, -1)
             if m == "intmm":
@@ -306,15 +308,19 @@ class GroupKernel:
         y = y.permute(0, 2, 3, 1)
         return (y if m == "f32" else y.to(self.out_dtype)).contiguous()
 
-    def _events(self, x, w, raw, pad, force: bool = False):
+    def _events(self, x, w, raw, pad, spikes=None):
         """The ``events`` method (:mod:`.event_kernel`): int32 output channels-last (a
         transposed convolution's phase layout, :class:`PhaseOutput`, with ``raw``). A call
-        whose spike density is above :attr:`events_max` runs :attr:`events_dense` instead
-        (``force``: never; the method check)."""
+        whose spike density is above :attr:`events_max` runs :attr:`events_dense` instead,
+        decided from ``spikes`` (the caller's count of the spikes in ``x``) when given, else
+        from a count of ``x``; the kernel itself always counts ``x`` (it sizes its lists)."""
         node = self.node
+        size = x.numel()
+        if spikes is not None and spikes > self.events_max * size:
+            return self(x, self.events_dense, raw=raw, padding=pad)
         xn = np.ascontiguousarray(x.to(torch.int8).numpy())
         n = event_kernel.count(xn)
-        if not force and n > self.events_max * xn.size:
+        if n > self.events_max * size:
             return self(x, self.events_dense, raw=raw, padding=pad)
         one = ((1, 1), (0, 0), (1, 1))
         if isinstance(node, Linear):
@@ -387,16 +393,17 @@ class GroupKernel:
         i0, i1 = self._span(r0, r1)
         return max(0, i0), min(self.g.src_shape[1], i1)
 
-    def rows(self, x: torch.Tensor, r0: int, r1: int):
+    def rows(self, x: torch.Tensor, r0: int, r1: int, spikes: int | None = None):
         """Output rows ``[r0, r1)`` of the group (all of ``x``'s batch), equal to rows
         ``[r0, r1)`` of :meth:`__call__` (``raw``): the input rows they read, with the
-        vertical zero padding made explicit. ``x``: the whole source, channels-last."""
+        vertical zero padding made explicit. ``x``: the whole source, channels-last.
+        ``spikes``: see :meth:`__call__` (those rows' spikes)."""
         if isinstance(self.node, ConvTranspose2d):
             i0, i1 = self._span(r0, r1)
-            return self(x[:, i0:i1], raw=True)
-        return self.rows_cat([x], r0, r1)
+            return self(x[:, i0:i1], raw=True, spikes=spikes)
+        return self.rows_cat([x], r0, r1, spikes=spikes)
 
-    def rows_cat(self, xs: list[torch.Tensor], r0: int, r1: int):
+    def rows_cat(self, xs: list[torch.Tensor], r0: int, r1: int, spikes: int | None = None):
         """:meth:`rows` with the sources ``xs`` (whole, channels-last, one spatial shape) side
         by side along channels as the input (one source, or a :func:`concat_kernel`'s): the
         band's input rows are copied into this thread's scratch buffer, vertical padding rows
@@ -413,7 +420,7 @@ class GroupKernel:
         for x in xs:
             buf[:, a - i0:b - i0, :, c:c + x.shape[3]] = x[:, a:b]
             c += int(x.shape[3])
-        return self(buf, raw=True, padding=(0, self.node.padding[1]))
+        return self(buf, raw=True, padding=(0, self.node.padding[1]), spikes=spikes)
 
     def events(self, pix_count: torch.Tensor) -> int:
         """Synapses driven this step, from the per-pixel spike counts (summed over batch and
