@@ -200,6 +200,10 @@ def choose_events(self, x, times: dict, info: dict, seed: int) -> bool:
             for d in (lo, hi)}
     t = {}
     for rep in range(3):
+        # far slower than the dense method even at the low density: no more calls
+        if rep and t[f"events@{lo}"] > 2 * SWITCH_MARGIN * min(
+                t[f"{dense}@{hi}"], times.get(dense, float("inf"))):
+            break
         for name, run, m in ((f"events@{lo}", runs[lo], "events"),
                              (f"{dense}@{hi}", runs[hi], dense),
                              (f"events@{hi}", runs[hi], "events")):
