@@ -7,6 +7,7 @@ import pytest
 import torch
 import zoo
 from helpers.snn import save_checkpoint
+from helpers.untimed import untimed
 
 import nircompile
 from nircompile.cli import main
@@ -15,16 +16,7 @@ from nircompile.targets import TARGETS
 from nircompile.preflight import APPLIES
 
 
-def _untimed(obj):
-    """``obj`` without what depends on the machine's state at run time: wall times (keys
-    ``timing``, ``seconds``, ``*_s``) and the simulator's thread count (chosen from the cores
-    idle when a run starts)."""
-    if isinstance(obj, dict):
-        return {k: _untimed(v) for k, v in obj.items()
-                if k not in ("timing", "seconds", "threads") and not k.endswith("_s")}
-    if isinstance(obj, list):
-        return [_untimed(v) for v in obj]
-    return obj
+_untimed = untimed
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import pytest
 import torch
 import zoo
 from helpers.snn import save_checkpoint
+from helpers.untimed import TIMED, untimed
 
 from nircompile.backends.loihi2_sim import reference_run
 from nircompile.backends.loihi2_sim.parity import compare_reference, readout_errors
@@ -21,14 +22,8 @@ from nircompile.passes.fidelity import SpikeTally, compare_spikes
 
 
 def _strip(d):
-    """A report without wall-clock figures and thread counts."""
-    if isinstance(d, dict):
-        return {k: _strip(v) for k, v in d.items()
-                if k not in ("timing", "seconds", "simulation", "threads")
-                and not k.endswith("_s")}
-    if isinstance(d, list):
-        return [_strip(v) for v in d]
-    return d
+    """A report without wall-clock figures, thread counts and the simulation section."""
+    return untimed(d, TIMED + ("simulation",))
 
 
 @pytest.fixture(scope="module")
