@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -27,20 +26,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_model
 
 REPO = Path(__file__).resolve().parents[1]
 DET = REPO / "examples" / "bev_detector"
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for ln in fh:
-                if ln.startswith("model name"):
-                    return ln.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main() -> int:
@@ -97,7 +86,7 @@ def main() -> int:
         print(f"network: {Path(a.checkpoint).name}, input {tuple(x.shape[1:])}, T={T}, "
               f"{len(net.pops)} populations, {neurons} neurons, {len(net.groups)} groups, "
               f"{steps} pipelined steps; outputs identical (spikes of every population)")
-        print(f"CPU: {cpu_name()} ({os.cpu_count()} logical CPUs), best of {a.rounds} rounds")
+        print(f"CPU: {cpu_model()} ({os.cpu_count()} logical CPUs), best of {a.rounds} rounds")
         print(f"{'system':<40} {'steps/s':>10} {'s/step':>10}")
         print(f"{'loihi2-sim (fast engine, pipelined)':<40} {sim_sps:>10.2f} "
               f"{1 / sim_sps:>10.4f}")

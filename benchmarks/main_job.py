@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -33,22 +32,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _machine import machine_line
 
 ARCH = "nircompile.examples.bev_detector.model:SpikingBEVDetector"
 T = 13
-
-
-def _machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            model = next((ln.split(":", 1)[1].strip() for ln in f
-                          if ln.startswith("model name")), model)
-    except OSError:
-        pass
-    load = " ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    return (f"machine: {model}, {os.cpu_count()} CPUs, load average {load}; torch "
-            f"{torch.__version__}, torch threads {torch.get_num_threads()}")
 
 
 def _write_full(path: Path, kwargs: dict, size: int) -> None:
@@ -152,7 +139,7 @@ def main(argv=None) -> int:
             print(f"  simulator threads {sim.get('threads')}; parity "
                   f"{rep['parity'].get('agreement')}")
             ratios.append(wall / t_snn)
-        print(_machine())
+        print(machine_line())
         if len(ratios) > 1:
             print(f"ratios of {len(ratios)} runs: {', '.join(f'{r:.2f}' for r in ratios)}")
         print(f"main job / snnTorch forward: {max(ratios):.2f}")

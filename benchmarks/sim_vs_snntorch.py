@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import resource
 import subprocess
 import sys
@@ -38,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _machine import machine_line
 
 
 def _child(bundle: str, timesteps: int, threads: int | None) -> None:
@@ -64,24 +63,6 @@ def _peak_rss_mib() -> float:
     except OSError:
         pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def _machine() -> str:
-    """One line: CPU model, cores, load average, library versions."""
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            model = next((ln.split(":", 1)[1].strip() for ln in f
-                          if ln.startswith("model name")), model)
-    except OSError:
-        pass
-    load = "n/a"
-    if hasattr(os, "getloadavg"):
-        load = " ".join(f"{v:.2f}" for v in os.getloadavg())
-    import numba
-    return (f"machine: {model}, {os.cpu_count()} CPUs, load average {load}; "
-            f"python {platform.python_version()}, torch {torch.__version__}, "
-            f"numba {numba.__version__}, torch default threads {torch.get_num_threads()}")
 
 
 def main(argv=None) -> int:
@@ -209,7 +190,7 @@ def main(argv=None) -> int:
         print(f"simulator peak memory (separate process, VmHWM incl. torch): "
               f"{info['maxrss_mib']:.0f} MiB ({info['maxrss_mib'] / 1024:.2f} GiB); "
               f"that run: {info['simulate_s']:.2f} s per frame")
-    print(_machine(), flush=True)
+    print(machine_line(), flush=True)
     ratios = [ts / tm for ts, tm, _ in runs]
     for k, (ts, tm, nt) in enumerate(runs):
         print(f"run {k + 1}: snnTorch {ts / T:.3f} s per step, simulator {tm / T:.3f} s per "

@@ -21,27 +21,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import tempfile
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_model
 
 from nircompile.cli.validate import build_parser
 from nircompile.validate import run_validate
 
 EX = Path(__file__).resolve().parents[1] / "examples" / "bev_detector"
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _run(data: Path, calib: Path, out: Path, workers: int, timesteps, ray: str | None,
@@ -68,7 +58,7 @@ def main() -> None:
                                                "default: CPU cores / workers)")
     p.add_argument("--repeats", type=int, default=1)
     a = p.parse_args()
-    print(f"CPU: {_cpu()}, {__import__('os').cpu_count()} logical cores")
+    print(f"CPU: {cpu_model()}, {__import__('os').cpu_count()} logical cores")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         frames = np.load(EX / "calib_frames.npy")
