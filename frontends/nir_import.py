@@ -169,6 +169,16 @@ def _pair(v, what: str, name: str, problems: list[str]):
 
 
 
+def _full(a, shape, what: str) -> np.ndarray:
+    """Parameter ``a`` broadcast to the population ``shape``; a :class:`_Fail` naming
+    ``what`` when it does not fit."""
+    try:
+        return np.broadcast_to(_arr(a), shape)
+    except ValueError:
+        raise _Fail(f"{what} of shape {np.shape(a)} does not fit the population "
+                    f"{shape}") from None
+
+
 class _Converter:
     def __init__(self, ng, dt: float, input_shape=None, dt_source: str = "default"):
         self.ng, self.dt = ng, float(dt)
@@ -498,25 +508,17 @@ class _Converter:
         reset = _text(meta.get("nircompile.reset", "zero"))
         if reset not in ("zero", "subtract", "refractory", "none"):
             raise _Fail(f"metadata nircompile.reset={reset!r}")
-
-        def full(a, what):
-            try:
-                return np.broadcast_to(_arr(a), shape)
-            except ValueError:
-                raise _Fail(f"{what} of shape {np.shape(a)} does not fit the population "
-                            f"{shape}") from None
-
         if isinstance(node, nir.Threshold):
-            thr = full(node.threshold, "threshold")
+            thr = _full(node.threshold, shape, "threshold")
             return self._add(name, LIF(beta=np.array(0, np.float32),
                                        threshold=_collapse(thr, shape), reset="zero"), srcs)
-        v_reset = full(node.v_reset if node.v_reset is not None else 0, "v_reset")
+        v_reset = _full(node.v_reset if node.v_reset is not None else 0, shape, "v_reset")
         if np.any(v_reset != 0):
             raise _Fail("v_reset != 0; the IR's LIF resets to 0 (or by subtraction)")
-        v_thr = full(node.v_threshold, "v_threshold")
+        v_thr = _full(node.v_threshold, shape, "v_threshold")
         alpha = None
         if isinstance(node, nir.IF):
-            r = full(node.r, "r")
+            r = _full(node.r, shape, "r")
             # NIR: dv/dt = R I, forward Euler: v[t] = v[t-1] + R dt I[t] (spikingjelly writes
             # r = 1/dt). sinabs', norse's and snnTorch's exporters write r = 1 for their
             # v += I neuron (whatever dt): r = 1 everywhere is read as they compute it.
@@ -530,9 +532,9 @@ class _Converter:
                     self.if_gain[name] = float(np.median(gain))
             beta, bias = np.ones(shape), None
         else:
-            tau = full(node.tau if isinstance(node, nir.LIF) else node.tau_mem, "tau")
-            r = full(node.r, "r")
-            v_leak = full(node.v_leak, "v_leak")
+            tau = _full(node.tau if isinstance(node, nir.LIF) else node.tau_mem, shape, "tau")
+            r = _full(node.r, shape, "r")
+            v_leak = _full(node.v_leak, shape, "v_leak")
             if np.any(~np.isfinite(tau)) or np.any(tau < dt):
                 raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
                             "forward Euler gives no decay factor in [0, 1] (norse's exporter "
@@ -547,7 +549,7 @@ class _Converter:
                     self.rockpool_form.setdefault(name, d)
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
             if isinstance(node, nir.CubaLIF):
-                tau_syn = full(node.tau_syn, "tau_syn")
+                tau_syn = _full(node.tau_syn, shape, "tau_syn")
                 if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt):
                     raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g}")
                 alpha = 1.0 - dt / tau_syn
@@ -556,7 +558,7 @@ class _Converter:
                 elif bias is not None:
                     raise _Fail("v_leak != 0 with a synaptic current (tau_syn > dt): the "
                                 "IR's current-based LIF adds its bias to the current, not v")
-                gain = gain * full(node.w_in, "w_in") * (dt / tau_syn)
+                gain = gain * _full(node.w_in, shape, "w_in") * (dt / tau_syn)
         if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
             raise _Fail("input gain r*dt/tau must be positive and finite")
         if np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
@@ -612,23 +614,15 @@ class _Converter:
             raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
         shape = shapes.pop()
         dt = self.dt
-
-        def full(a, what):
-            try:
-                return np.broadcast_to(_arr(a), shape)
-            except ValueError:
-                raise _Fail(f"{what} of shape {np.shape(a)} does not fit the population "
-                            f"{shape}") from None
-
-        r = full(node.r, "r")
+        r = _full(node.r, shape, "r")
         if isinstance(node, nir.I):
             beta, gain, bias = np.ones(shape), r * dt, None
         else:
-            tau = full(node.tau, "tau")
+            tau = _full(node.tau, shape, "tau")
             if np.any(~np.isfinite(tau)) or np.any(tau < dt):
                 raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite)")
             beta, gain = 1.0 - dt / tau, r * dt / tau
-            v_leak = full(node.v_leak, "v_leak")
+            v_leak = _full(node.v_leak, shape, "v_leak")
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak
         if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
             raise _Fail("input gain r*dt/tau must be positive and finite")
