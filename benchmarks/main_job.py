@@ -60,7 +60,7 @@ def _child(argv: list[str], phases_file: str) -> int:
     code = cli.main(argv)
     phases["cli total"] = time.perf_counter() - t0
     Path(phases_file).write_text(json.dumps(phases))
-    return code
+    cli.exit_now(code)                  # as the ``nircompile`` command ends
 
 
 def _main_job(full: Path, out: Path) -> tuple[float, dict, dict]:

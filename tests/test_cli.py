@@ -1,9 +1,11 @@
 """CLI contract: targets write report.json/spikes.npz; bad input gives one line and exit 2."""
 
 import json
+import os
 import pickle
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -188,6 +190,30 @@ def test_console_script_exit_codes_no_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "nircompile.cli", "--help"],
                        capture_output=True, text=True)
     assert r.returncode == 0 and "UNSAFE" in r.stdout and "--trust-pickle" in r.stdout
+
+
+def test_exit_now_runs_exit_handlers_and_flushes():
+    """The console script ends with ``exit_now``: exit handlers run, buffered output is
+    written, the status is kept."""
+    code = ("import atexit, sys; from nircompile.cli import exit_now; "
+            "atexit.register(lambda: print('handler ran')); "
+            "print('buffered', end=' '); sys.stderr.write('err'); exit_now(3)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert (r.returncode, r.stdout, r.stderr) == (3, "buffered handler ran\n", "err")
+    r = subprocess.run([sys.executable, "-c", "from nircompile.cli import exit_now; "
+                        "exit_now(None)"], capture_output=True, text=True)
+    assert r.returncode == 0
+
+
+def test_console_script_run_writes_everything(tmp_path, ck):
+    path, _ = ck
+    out = tmp_path / "o"
+    env = {**os.environ, "PYTHONPATH": str(Path(zoo.__file__).parent)}   # the zoo's arch
+    r = subprocess.run([sys.executable, "-m", "nircompile.cli", str(path), "--target", "float",
+                        "-o", str(out)], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "report.json").read_text())["target"] == "float"
+    assert r.stdout.endswith("\n") and "Traceback" not in r.stderr
 
 
 def test_corrupt_nir_and_bad_profiles_through_the_cli(tmp_path, ck, capsys):

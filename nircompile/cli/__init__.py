@@ -5,6 +5,7 @@ Nothing in the core imports this package; it is a layer over :mod:`nircompile.ap
 validate engine :mod:`nircompile.validate`.
 """
 
-from .app import TARGETS, _resolve, build_inspect_parser, build_parser, main  # noqa: F401
+from .app import (TARGETS, _resolve, build_inspect_parser, build_parser, entry, exit_now,
+                  main)  # noqa: F401
 
 __all__ = ["main", "build_parser", "build_inspect_parser"]

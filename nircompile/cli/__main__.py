@@ -1,7 +1,5 @@
 """``python -m nircompile.cli``: the ``nircompile`` command."""
 
-import sys
+from .app import entry
 
-from .app import main
-
-sys.exit(main())
+entry()

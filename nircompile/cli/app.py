@@ -8,7 +8,9 @@ Exit codes: 0 success; 2 bad input or usage (one line on stderr, no traceback un
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
+import os
 import sys
 
 from ..api import TARGETS, load_model, run_options, run_target
@@ -137,6 +139,32 @@ def main(argv=None) -> int:
             from .validate import main as validate_main
             return validate_main(argv[1:])
         return _compile(argv)
+
+
+def entry() -> None:
+    """The ``nircompile`` console script: :func:`main`, then :func:`exit_now`. :func:`main`
+    itself returns normally, so an in-process caller (tests, the Python API) keeps the
+    ordinary exit."""
+    exit_now(main())
+
+
+def exit_now(code) -> None:
+    """End the process with exit status ``code`` (``None`` is 0) without the interpreter's
+    teardown.
+
+    After a full-width main job the heap holds a few GB of arrays and every imported module
+    (torch, numba's compiled kernels); tearing those down object by object took 0.7-1.5 s on a
+    2-core AMD EPYC, after every output was written. Nothing is skipped that has an effect
+    outside the process: the exit handlers run (Ray's shutdown, temporary directories,
+    logging), the standard streams are flushed, then ``os._exit`` hands the memory back to
+    the kernel at once."""
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):   # a closed pipe or stream: nothing left to write
+            pass
+    os._exit(0 if code is None else code if isinstance(code, int) else 1)
 
 
 if __name__ == "__main__":
