@@ -56,6 +56,15 @@ class FloatExecutor:
     per spiking population (the LIF update's nodes: not readouts), written by the kernel in
     the same pass (converted on the torch path).
 
+    ``channels_last``: keep 4-D activations in channels-last memory order (NHWC; the
+    convolution weights too), so oneDNN convolves them without reordering to and from its
+    blocked layout (about a quarter faster per step on the full-width detector on a 2-core
+    AMD EPYC). The values are the same model's in float32, but a convolution sums its terms
+    in another order than the NCHW kernels: a membrane within float32 rounding of its
+    threshold may spike in one order and not the other, so this is not bit for bit
+    snnTorch's default (NCHW) forward. For graphs no snnTorch model has, such as the
+    calibrated fold of a GroupNorm model.
+
     The fused update writes a population's membrane (and synaptic current) into its buffer
     of the step before last and its spikes into those of the last step when nothing outside
     the executor references them any more (no Python reference, view, numpy array or DLPack
@@ -64,8 +73,9 @@ class FloatExecutor:
     """
 
     def __init__(self, graph: Graph, device: str = "cpu", fused: bool = True,
-                 spikes_uint8: bool = False):
+                 spikes_uint8: bool = False, channels_last: bool = False):
         self.graph, self.device = graph, torch.device(device)
+        self.channels_last = bool(channels_last)
         self.fused = (bool(fused) and self.device.type == "cpu"
                       and _float_lif().available())
         self.spikes_uint8 = bool(spikes_uint8)
@@ -80,6 +90,9 @@ class FloatExecutor:
         self.params: dict[str, dict[str, torch.Tensor]] = {}
         for name, node in self.nodes.items():
             self.params[name] = {k: _t(v, self.device) for k, v in node.arrays().items()}
+            w = self.params[name].get("weight")
+            if self.channels_last and w is not None and w.ndim == 4:
+                self.params[name]["weight"] = w.contiguous(memory_format=torch.channels_last)
         self.rec_params = {n: {k: _t(v, self.device) for k, v in node.recurrent.arrays().items()}
                            for n, node in self.nodes.items()
                            if isinstance(node, LIF) and node.recurrent is not None}
@@ -120,6 +133,8 @@ class FloatExecutor:
 
     # one method per node type ------------------------------------------------------------
     def _op_Input(self, n, node, args, x):
+        if self.channels_last and x.ndim == 4:
+            return x.contiguous(memory_format=torch.channels_last)
         return x
 
     def _op_Output(self, n, node, args, x):
@@ -288,21 +303,23 @@ class FloatExecutor:
         """The update of :meth:`_lif_torch` by the fused kernel, or
         None where the kernel does not apply (the caller then runs the torch operations)."""
         shape = args[0].shape
+        order = _order(args[0], shape)
         prev = self.mem.get(n)
-        if not all(_plain(a, shape) for a in args) or (prev is not None
-                                                       and not _plain(prev, shape)):
+        if order is None or not all(_order(a, shape) == order for a in args) or (
+                prev is not None and _order(prev, shape) != order):
             return None
         syn = node.alpha is not None
         c_prev = self.syn.get(n) if syn else None
-        if c_prev is not None and not _plain(c_prev, shape):
+        if c_prev is not None and _order(c_prev, shape) != order:
             return None
-        key = (n, tuple(shape))
+        key = (n, tuple(shape), order)
         if key not in self._layouts:
             p = self.params[n]
             self._layouts[key] = _float_lif().param_layout(
                 shape, {"beta": p["beta"].clamp(0, 1), "thr": p["threshold"],
                         "bias": p.get("bias"),
-                        "alpha": p["alpha"].clamp(0, 1) if syn else None})
+                        "alpha": p["alpha"].clamp(0, 1) if syn else None},
+                channels_last=order == "nhwc")
         lay = self._layouts[key]
         if lay is None:
             return None
@@ -310,7 +327,7 @@ class FloatExecutor:
         rec, bias = None, arr["bias"]
         if node.recurrent is not None:    # R[t] by torch, as the torch path
             rec = self._recurrent(n, node, args[0])
-            if not _plain(rec, shape):
+            if _order(rec, shape) != order:
                 return None
         if rec is not None and not syn:   # u = I + R by torch: the current summed there
             cur = self._current(self.params[n], args)
@@ -335,7 +352,7 @@ class FloatExecutor:
         if syn:
             c_prev = torch.zeros_like(a0) if c_prev is None else c_prev
             c = _recycled(self._spare_c, n, a0)
-        flat = lambda t: None if t is None else t.reshape(-1).numpy()  # noqa: E731
+        flat = _flat_nhwc if order == "nhwc" else _flat
         _float_lif().lif_update(flat(a0), flat(a1), bias, flat(prev), flat(rec), arr["beta"],
                              arr["thr"], node.reset, bool(node.reset_delay), flat(m), flat(s),
                              flat(s8), inner=inner, alpha=arr["alpha"], c_prev=flat(c_prev),
@@ -367,21 +384,38 @@ class FloatExecutor:
 
 def _recycled(store: dict, n: str, like: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
     """``store[n]`` (removed from ``store``) to be overwritten, when it matches ``like``'s
-    shape and ``dtype`` and nothing else references it (:func:`float_lif.exclusive`); else
-    a new tensor."""
+    shape, memory order and ``dtype`` and nothing else references it
+    (:func:`float_lif.exclusive`); else a new tensor in ``like``'s memory order."""
     t = store.pop(n, None)
-    if (t is not None and t.dtype == dtype and t.shape == like.shape and t.is_contiguous()
-            and _float_lif().exclusive(t)):
+    if (t is not None and t.dtype == dtype and t.shape == like.shape
+            and t.stride() == like.stride() and _float_lif().exclusive(t)):
         return t
-    return torch.empty(like.shape, dtype=dtype)
+    return torch.empty_like(like, dtype=dtype)
 
 
-def _plain(t: torch.Tensor, shape) -> bool:
-    """Whether the fused kernel reads ``t`` as is: a contiguous float32 CPU tensor of
-    ``shape`` that autograd does not track."""
-    return (t.dtype == torch.float32 and t.device.type == "cpu" and t.is_contiguous()
-            and tuple(t.shape) == tuple(shape) and not t.requires_grad and t.numel() > 0
-            and t.ndim >= 2)
+def _order(t: torch.Tensor, shape) -> str | None:
+    """How the fused kernel reads ``t``, a float32 CPU tensor of ``shape`` that autograd
+    does not track: ``"nchw"`` (C-contiguous), ``"nhwc"`` (a 4-D channels-last tensor that
+    is not also C-contiguous), or None (another layout: the torch operations run)."""
+    if not (t.dtype == torch.float32 and t.device.type == "cpu" and not t.requires_grad
+            and tuple(t.shape) == tuple(shape) and t.numel() > 0 and t.ndim >= 2):
+        return None
+    if t.is_contiguous():
+        return "nchw"
+    if t.ndim == 4 and t.is_contiguous(memory_format=torch.channels_last):
+        return "nhwc"
+    return None
+
+
+def _flat(t):
+    """The memory of C-contiguous ``t`` as a flat numpy array (a view), or None."""
+    return None if t is None else t.reshape(-1).numpy()
+
+
+def _flat_nhwc(t):
+    """The memory of channels-last ``t`` ``[B, C, H, W]`` as a flat numpy array in its
+    ``[B, H, W, C]`` order (a view), or None."""
+    return None if t is None else t.permute(0, 2, 3, 1).reshape(-1).numpy()
 
 
 def as_batch(x: np.ndarray | torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:

@@ -208,16 +208,23 @@ def lif_update(a0, a1, bias, prev, rec, beta, thr, reset: str, reset_delay: bool
                reset_delay, m_out, s_out, s8_out, beta.shape[0], inner, 0, a0.shape[0])
 
 
-def param_layout(shape: tuple[int, ...], params: dict) -> tuple[int, int, dict] | None:
+def param_layout(shape: tuple[int, ...], params: dict,
+                 channels_last: bool = False) -> tuple[int, int, dict] | None:
     """``(nch, inner, arrays)``: the kernel layout of a population of ``shape``
     (``[B, C, ...]``) and its parameters (float32 CPU tensors or None, broadcastable to
     ``shape``); ``arrays`` holds each as numpy ``[nch]`` (one value per channel, or ``[1]``
     one for all) or ``[nch, inner]`` (per neuron; values copied, never computed). None
     when a parameter varies along the batch axis or broadcasting would change ``shape``
-    (the torch operations then run)."""
+    (the torch operations then run).
+
+    ``channels_last``: the arrays are in ``[B, H, W, C]`` memory order (4-D ``shape``):
+    rows are pixels, ``inner = C``, and a per-channel parameter is one ``[1, C]`` row
+    (``nch = 1``); with a per-neuron parameter the layout is refused (None)."""
     shape = tuple(int(d) for d in shape)
     if len(shape) < 2:
         return None
+    if channels_last:
+        return _nhwc_layout(shape, params)
     C = shape[1]
     inner = int(np.prod(shape[2:], dtype=np.int64))
     kinds = {}
@@ -252,3 +259,29 @@ def param_layout(shape: tuple[int, ...], params: dict) -> tuple[int, int, dict] 
             a = q.expand(shape[1:]).reshape(nch, width)
         arrays[k] = np.ascontiguousarray(a.numpy())
     return nch, width, arrays
+
+
+def _nhwc_layout(shape, params) -> tuple[int, int, dict] | None:
+    """:func:`param_layout` of a channels-last population (``[B, H, W, C]`` memory)."""
+    if len(shape) != 4:
+        return None
+    C = shape[1]
+    arrays = {}
+    for k, v in params.items():
+        if v is None:
+            arrays[k] = None
+            continue
+        if v.dtype != torch.float32 or v.device.type != "cpu" or v.ndim > 4:
+            return None
+        try:
+            if tuple(torch.broadcast_shapes(v.shape, shape)) != shape:
+                return None
+        except RuntimeError:
+            return None
+        q = v.reshape((1,) * (4 - v.ndim) + tuple(v.shape))
+        if q.shape[0] != 1 or q.shape[2] != 1 or q.shape[3] != 1:
+            return None          # per batch sample or per pixel: the torch operations
+        arrays[k] = (np.ascontiguousarray(q.reshape(1).numpy()) if q.numel() == 1 else
+                     np.ascontiguousarray(q.reshape(1, C).numpy()))
+    return 1, C, arrays
+

@@ -102,7 +102,7 @@ def _executors(shape, node):
     return fused, ref
 
 
-def _run_both(shape, node, inputs, hold=False):
+def _run_both(shape, node, inputs, hold=False, channels_last=False):
     fused, ref = _executors(shape, node)
     calls = []
     orig = float_lif.lif_update
@@ -118,6 +118,8 @@ def _run_both(shape, node, inputs, hold=False):
             outs = []
             for ex in (fused, ref):
                 args = [torch.from_numpy(a.copy()) for a in step]
+                if channels_last:
+                    args = [a.contiguous(memory_format=torch.channels_last) for a in args]
                 with torch.no_grad():
                     s = ex._op_LIF("lif", ex.nodes["lif"], args, None)
                 outs.append((s, ex.mem["lif"], ex.spikes_u8["lif"], ex.u_in.get("lif"),
@@ -146,6 +148,35 @@ def test_fused_update_equals_torch_bit_for_bit(case):
     shape, node, inputs = case
     calls, _ = _run_both(shape, node, inputs)
     assert calls == len(inputs)          # the fused kernel ran every step
+
+
+@st.composite
+def image_population(draw):
+    """A population of ``[B, C, H, W]`` with C > 1 and H * W > 1 (channels-last memory is
+    then not also C-contiguous)."""
+    shape, node, inputs = draw(population())
+    if len(shape) != 4 or shape[1] < 2 or shape[2] * shape[3] < 2:
+        shape = (shape[0], 3, 2, 3)
+        node.recurrent = None
+        reshaped = lambda a: np.resize(a, shape).astype(np.float32)  # noqa: E731
+        inputs = [[reshaped(a) for a in step] for step in inputs]
+        for k in ("beta", "threshold", "bias", "alpha"):
+            v = getattr(node, k)
+            if v is not None and v.size > 1:
+                setattr(node, k, np.resize(v, (3, 1, 1)).astype(np.float32))
+    return shape, node, inputs
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(image_population())
+def test_fused_update_channels_last_equals_torch(case):
+    """Channels-last populations: the fused kernel reads them in NHWC order, per-channel
+    parameters as one row per pixel; per-neuron parameters run the torch operations."""
+    shape, node, inputs = case
+    calls, _ = _run_both(shape, node, inputs, channels_last=True)
+    per_pixel = any(v is not None and v.ndim >= 2 and v.shape[-2:] != (1, 1)
+                    for v in (node.beta, node.threshold, node.bias, node.alpha))
+    assert calls == (0 if per_pixel else len(inputs))
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -232,3 +263,28 @@ def test_detector_fused_equals_torch(small_detector):
             assert np.array_equal(a.mems[n][t].view(np.int32),
                                   ex.mem[n].numpy().view(np.int32)), n
     assert sum(int(v.sum()) for v in a.spikes.values()) > 0
+
+
+def test_detector_channels_last(small_detector):
+    """A channels-last run: fused equals torch bit for bit (spikes and membranes, read in
+    logical order), the fused kernel runs, and it agrees with the NCHW run up to spikes
+    of membranes within float32 rounding of the threshold."""
+    g = trace(small_detector, (11, 32, 32))
+    x = torch.rand(1, 11, 32, 32)
+    fused = FloatExecutor(g, channels_last=True, spikes_uint8=True)
+    ref = FloatExecutor(g, channels_last=True, fused=False)
+    nchw = FloatExecutor(g)
+    differ = total = 0
+    for t in range(4):
+        a, b, c = fused.step(x), ref.step(x), nchw.step(x)
+        for n in g.lif_names():
+            assert torch.equal(a[n], b[n]), n
+            assert torch.equal(fused.spikes_u8[n], b[n].to(torch.uint8)), n
+            assert _same(fused.mem[n], ref.mem[n]), n
+            differ += int((a[n] != c[n]).sum())
+            total += a[n].numel()
+    assert any(k[2] == "nhwc" and v is not None for k, v in fused._layouts.items())
+    assert any(w.ndim == 4 and not w.is_contiguous() for p in fused.params.values()
+               for k, w in p.items() if k == "weight")
+    assert differ <= 1e-3 * total
+

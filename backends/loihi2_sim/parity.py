@@ -21,7 +21,7 @@ import numpy as np
 
 from nircompile.passes.fidelity import SpikeTally, fidelity_from, keypoint_layer, same_neurons
 
-from .reference_run import ReferenceRun
+from .reference_run import EVALUATION, ReferenceRun, channels_last
 
 
 def output_agreement(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) -> dict:
@@ -90,11 +90,12 @@ def _with_task(per_layer, ref_out, test_out, output_lifs, kp, readout_agreement)
 
 
 def readout_parity(graph, x, timesteps: int, sim_values: dict[str, np.ndarray],
-                   device: str = "cpu") -> dict:
+                   device: str = "cpu", channels_last: bool = False) -> dict:
     """Non-spiking readouts: the float ``graph``'s Output values ``[T, B, ...]`` against the
     simulator's per-step readout values (``readout_values``): :func:`readout_errors` of a
     float run of ``graph``."""
-    ref = ReferenceRun(graph, x, timesteps, device, values=list(sim_values)).run()
+    ref = ReferenceRun(graph, x, timesteps, device, values=list(sim_values),
+                       channels_last=channels_last).run()
     return readout_errors(ref.values, sim_values)
 
 
@@ -142,10 +143,12 @@ def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps
         with (timer.phase(f"parity vs {key}") if timer is not None else nullcontext()):
             run = runs.get(key)
             run = (run.join() if run is not None
-                   else ReferenceRun(g, x, timesteps, device).run(threads=threads))
+                   else ReferenceRun(g, x, timesteps, device,
+                                     channels_last=channels_last(key)).run(threads=threads))
             runs[key] = run
             rep = compare_reference(run, sim_spikes, output_lifs, kp, readout_agreement)
         rep["layers_compared"] = len(rep["per_layer"])
+        rep["evaluation"] = EVALUATION[key]
         out["references"][key] = rep
     basis = "float_folded" if "float_folded" in out["references"] else "float_groupnorm"
     metric = out["references"][basis]["summary"]["mean_agreement"]

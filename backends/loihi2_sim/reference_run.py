@@ -43,8 +43,9 @@ class ReferenceRun:
     non-spiking sources and membrane outputs."""
 
     def __init__(self, graph, x, timesteps: int, device: str = "cpu",
-                 values: list[str] | None = None):
+                 values: list[str] | None = None, channels_last: bool = False):
         self.graph, self.timesteps, self.device = graph, int(timesteps), device
+        self.channels_last = bool(channels_last)
         (inp,) = [graph.node(n) for n in graph.input_names()]
         self.x = as_batch(x, inp.shape)
         self.lifs = [n for n in graph.lif_names()]
@@ -68,7 +69,8 @@ class ReferenceRun:
         t0 = time.perf_counter()
         old = torch.get_num_threads()
         try:
-            ex = FloatExecutor(self.graph, self.device, spikes_uint8=True)
+            ex = FloatExecutor(self.graph, self.device, spikes_uint8=True,
+                               channels_last=self.channels_last)
             xt = self.x.to(ex.device)
             keep = set(self.lifs) | set(self.value_names)
             vals_t = {o: [] for o in self.value_names}
@@ -133,6 +135,23 @@ class ReferenceRun:
         return np.unpackbits(self.packed[name][t], count=n).reshape(shape)
 
 
+#: how each parity reference evaluates its float graph (``report.json`` ``parity.references
+#: [key].evaluation``). The traced graph is the user's model: NCHW, bit for bit snnTorch's
+#: forward. The folded graph is no model snnTorch has (GroupNorm folded by calibration): it
+#: runs channels-last, about a quarter faster (:class:`nircompile.executor.FloatExecutor`).
+EVALUATION = {
+    "float_groupnorm": "float32, NCHW convolutions: bit for bit snnTorch's forward of the model",
+    "float_folded": "float32, channels-last convolutions (the same float32 values summed in "
+                    "oneDNN's NHWC order; a membrane within rounding of its threshold may "
+                    "spike differently than in an NCHW run)",
+}
+
+
+def channels_last(key: str) -> bool:
+    """Whether parity reference ``key`` runs channels-last (see :data:`EVALUATION`)."""
+    return key == "float_folded"
+
+
 def usable_cores() -> int:
     """Cores this process may run on."""
     try:
@@ -166,8 +185,8 @@ class ParityRuns:
 
     def start(self, key: str, graph) -> None:
         if self.enabled and graph is not None and key not in self.runs:
-            self.runs[key] = ReferenceRun(graph, self.x, self.timesteps,
-                                          self.device).start(self.share)
+            self.runs[key] = ReferenceRun(graph, self.x, self.timesteps, self.device,
+                                          channels_last=channels_last(key)).start(self.share)
 
     def share(self) -> int:
         """Torch threads for each active run's next step: the cores the main thread leaves

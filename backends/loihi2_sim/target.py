@@ -32,7 +32,7 @@ from .accounting import account
 from .bundle import write_bundle
 from .energy import energy_report
 from .parity import parity_report, readout_errors, readout_parity
-from .reference_run import ParityRuns
+from .reference_run import ParityRuns, channels_last
 from .schedule import depths
 
 
@@ -161,7 +161,8 @@ def run(ctx: RunContext, compiled) -> int:
                 continue
             r = runs.runs[key]
             par["readouts"][key] = (readout_errors(r.values, vals) if set(vals) <= set(r.values)
-                                    else readout_parity(g, ctx.x, T, vals, device))
+                                    else readout_parity(g, ctx.x, T, vals, device,
+                                                        channels_last(key)))
     ctx.report["parity"] = par
     ctx.report["outputs"] = outputs
     ctx.report["simulation"] = {"engine": res.engine or "fast", "device": device,
