@@ -127,3 +127,57 @@ def test_no_background_run_without_room_in_memory(ckpt, monkeypatch):
     need = 2 * graph_bytes(g, 1, 3)
     assert not ParityRuns(x, 3, graph=g, max_memory=need - 1).enabled
     assert ParityRuns(x, 3, graph=g, max_memory=need).enabled
+    one = graph_bytes(g, 1, 3)
+    assert not ParityRuns(x, 3, graph=g, max_memory=3 * one - 1).both_beside
+    assert ParityRuns(x, 3, graph=g, max_memory=3 * one).both_beside
+
+
+def test_step_slots_take_turns_in_order_and_wake_on_cancel():
+    """Two runs on one lent core alternate step by step; a grown capacity lets both run; a
+    cancelled waiter stops waiting."""
+    from nircompile.backends.loihi2_sim.reference_run import StepSlots
+    cap = [1]
+    slots = StepSlots(lambda: cap[0])
+    order, inside, most = [], [0], [0]
+    lock = threading.Lock()
+    go = threading.Barrier(2)
+
+    def worker(name, steps):
+        go.wait()
+        for _ in range(steps):
+            with slots.step():
+                with lock:
+                    inside[0] += 1
+                    most[0] = max(most[0], inside[0])
+                    order.append(name)
+                threading.Event().wait(0.01)
+                with lock:
+                    inside[0] -= 1
+
+    ts = [threading.Thread(target=worker, args=(n, 6)) for n in "ab"]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert most[0] == 1 and sorted(order) == ["a"] * 6 + ["b"] * 6
+    assert sum(x != y for x, y in zip(order, order[1:])) >= 9    # they take turns
+    cap[0] = 2
+    slots.wake()
+    order.clear(), go.reset()
+    most[0] = 0
+    ts = [threading.Thread(target=worker, args=(n, 4)) for n in "ab"]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert most[0] == 2
+    cap[0] = 1
+    cancel, waited = threading.Event(), []
+    with slots.step():
+        t = threading.Thread(target=lambda: waited.append(
+            slots.step(cancel).__enter__() is None))
+        t.start()
+        cancel.set()
+        slots.wake()
+        t.join(5)
+        assert not t.is_alive() and waited == [True]

@@ -19,6 +19,8 @@ the references one after the other, on the cores the run had.
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import os
 import threading
 import time
@@ -62,10 +64,11 @@ class ReferenceRun:
         self._thread: threading.Thread | None = None
 
     # running -------------------------------------------------------------------------------
-    def run(self, threads=None) -> "ReferenceRun":
+    def run(self, threads=None, slots: "StepSlots | None" = None) -> "ReferenceRun":
         """Run in this thread. ``threads``: torch threads for the run, an int or a function
         asked before each step (the count follows the cores the rest of the run leaves
-        free); the thread's previous count is restored after."""
+        free); the thread's previous count is restored after. ``slots``: each step waits
+        for a core from them (:class:`StepSlots`)."""
         t0 = time.perf_counter()
         old = torch.get_num_threads()
         try:
@@ -75,21 +78,24 @@ class ReferenceRun:
             keep = set(self.lifs) | set(self.value_names)
             vals_t = {o: [] for o in self.value_names}
             for _ in range(self.timesteps):
-                if self._cancel.is_set():
-                    return self
-                n = threads() if callable(threads) else threads
-                if n and n != torch.get_num_threads():
-                    torch.set_num_threads(n)
-                vals = ex.step(xt, keep=keep)
-                for name in self.lifs:    # the uint8 spikes the fused update wrote
-                    u8 = ex.spikes_u8.get(name)
-                    s = (vals[name].to(torch.uint8) if u8 is None else u8).cpu().numpy()
-                    self.shapes[name] = s.shape
-                    self.packed[name].append(np.packbits(s.reshape(-1)))
-                s = None   # no numpy view keeps a spike buffer from being reused
-                for o in self.value_names:
-                    vals_t[o].append(vals[o].cpu().numpy().astype(np.float32, copy=False))
-                del vals
+                with (slots.step(self._cancel) if slots is not None
+                      else contextlib.nullcontext()):
+                    if self._cancel.is_set():
+                        return self
+                    n = threads() if callable(threads) else threads
+                    if n and n != torch.get_num_threads():
+                        torch.set_num_threads(n)
+                    vals = ex.step(xt, keep=keep)
+                    for name in self.lifs:    # the uint8 spikes the fused update wrote
+                        u8 = ex.spikes_u8.get(name)
+                        s = (vals[name].to(torch.uint8) if u8 is None else u8).cpu().numpy()
+                        self.shapes[name] = s.shape
+                        self.packed[name].append(np.packbits(s.reshape(-1)))
+                    s = None   # no numpy view keeps a spike buffer from being reused
+                    for o in self.value_names:
+                        vals_t[o].append(vals[o].cpu().numpy().astype(np.float32,
+                                                                      copy=False))
+                    del vals
             self.values = {o: np.stack(v) for o, v in vals_t.items()}
         finally:
             if torch.get_num_threads() != old:
@@ -97,12 +103,14 @@ class ReferenceRun:
             self.seconds = time.perf_counter() - t0
         return self
 
-    def start(self, threads=None) -> "ReferenceRun":
-        """Run on a daemon thread (``threads`` as for :meth:`run`; default one torch
-        thread); :meth:`join` waits for it."""
+    def start(self, threads=None, slots: "StepSlots | None" = None) -> "ReferenceRun":
+        """Run on a daemon thread (``threads`` and ``slots`` as for :meth:`run`; default
+        one torch thread); :meth:`join` waits for it."""
+        self._slots = slots
+
         def body():
             try:
-                self.run(threads=threads or 1)
+                self.run(threads=threads or 1, slots=slots)
             except BaseException as e:   # handed to the joining thread, raised there
                 self.error = e
         self._thread = threading.Thread(target=body, name="nircompile-reference",
@@ -125,6 +133,8 @@ class ReferenceRun:
     def cancel(self) -> None:
         """Stop a started run after its current step and wait for it (the run failed)."""
         self._cancel.set()
+        if getattr(self, "_slots", None) is not None:
+            self._slots.wake()          # a step waiting for a core sees the cancel
         if self._thread is not None:
             self._thread.join()
 
@@ -160,6 +170,41 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+class StepSlots:
+    """Cores for the reference runs, lent one step at a time in the order the steps ask
+    (two runs sharing one core take turns step by step instead of being time-sliced by
+    the operating system, which was measured to slow the simulation beside them by half).
+    ``capacity``: a function giving the cores lent now; call :meth:`wake` when it grows."""
+
+    def __init__(self, capacity):
+        self._capacity = capacity
+        self._cv = threading.Condition()
+        self._queue: collections.deque = collections.deque()
+        self._busy = 0
+
+    @contextlib.contextmanager
+    def step(self, cancel: threading.Event | None = None):
+        """Hold a core for one step (or give up waiting once ``cancel`` is set)."""
+        me = object()
+        with self._cv:
+            self._queue.append(me)
+            self._cv.wait_for(lambda: (cancel is not None and cancel.is_set()) or (
+                self._queue[0] is me and self._busy < max(1, self._capacity())))
+            self._queue.remove(me)
+            self._busy += 1
+            self._cv.notify_all()
+        try:
+            yield
+        finally:
+            with self._cv:
+                self._busy -= 1
+                self._cv.notify_all()
+
+    def wake(self) -> None:
+        with self._cv:
+            self._cv.notify_all()
+
+
 class ParityRuns:
     """The float reference runs of one loihi2-sim run, by parity key (``float_groupnorm``,
     ``float_folded``), each started on its own thread as soon as its graph exists; the
@@ -173,35 +218,56 @@ class ParityRuns:
                  max_memory=None):
         self.x, self.timesteps, self.device = x, int(timesteps), device
         self.enabled = device == "cpu" and usable_cores() >= 2
+        #: whether both references may run beside the simulation (three runs in memory)
+        self.both_beside = False
         if self.enabled and graph is not None:
             # a reference run beside the simulation holds both at once: only with room for
-            # two runs' estimated peaks (nircompile.resources.graph_bytes) under the limit
+            # two runs' estimated peaks (nircompile.resources.graph_bytes) under the limit;
+            # the second reference joins them early with room for three
             from nircompile.resources import graph_bytes, memory_limit
-            need = 2 * graph_bytes(graph, int(np.shape(x)[0]), self.timesteps)
-            self.enabled = need <= memory_limit(max_memory)
+            one = graph_bytes(graph, int(np.shape(x)[0]), self.timesteps)
+            limit = memory_limit(max_memory)
+            self.enabled = 2 * one <= limit
+            self.both_beside = 3 * one <= limit
         self.runs: dict[str, ReferenceRun] = {}
-        #: the main thread only waits for the runs now (parity), leaving its core to them
-        self.main_waits = False
+        self._main_waits = False
+        self.slots = StepSlots(self.lent)
+
+    @property
+    def main_waits(self) -> bool:
+        """Whether the main thread only waits for the runs now (parity), leaving its core
+        to them."""
+        return self._main_waits
+
+    @main_waits.setter
+    def main_waits(self, value: bool) -> None:
+        self._main_waits = bool(value)
+        self.slots.wake()
 
     def start(self, key: str, graph) -> None:
         if self.enabled and graph is not None and key not in self.runs:
             self.runs[key] = ReferenceRun(graph, self.x, self.timesteps, self.device,
-                                          channels_last=channels_last(key)).start(self.share)
+                                          channels_last=channels_last(key)).start(
+                                              self.share, self.slots)
+
+    def lent(self) -> int:
+        """Cores the reference runs may use now: all but the main thread's (all of them
+        while it only waits), at least 1."""
+        return max(1, usable_cores() - (0 if self.main_waits else 1))
 
     def share(self) -> int:
-        """Torch threads for each active run's next step: the cores the main thread leaves
-        (all of them while it only waits) divided among the active runs, at least 1."""
-        free = usable_cores() - (0 if self.main_waits else 1)
-        return max(1, free // max(1, self.active()))
+        """Torch threads for each active run's next step: the lent cores divided among the
+        active runs, at least 1."""
+        return max(1, self.lent() // max(1, self.active()))
 
     def active(self) -> int:
         """Reference runs still running on their threads."""
         return sum(1 for r in self.runs.values() if r.running)
 
     def free_cores(self) -> int:
-        """Cores the rest of the run may use now: the usable ones less one per active run
-        (at least 1)."""
-        return max(1, usable_cores() - self.active())
+        """Cores the rest of the run may use now: the usable ones less those the active
+        runs hold (at least 1)."""
+        return max(1, usable_cores() - min(self.active(), self.lent()))
 
     def close(self) -> None:
         for r in self.runs.values():

@@ -74,8 +74,9 @@ def _compiled(ctx: RunContext, res):
 def start(ctx: RunContext) -> ParityRuns:
     """Before the pass pipeline: the float reference run of the traced graph (parity's
     ``float_groupnorm``) on a thread of its own, on the core the calibration passes leave
-    idle (:mod:`.reference_run`). The folded graph's run starts when the simulation has
-    released its memory; the simulation meanwhile takes the cores the first run leaves."""
+    idle (:mod:`.reference_run`). The folded graph's run starts before the simulation where
+    memory has room for three runs (the two references then take turns on the core the
+    simulation leaves, step by step), else once the simulation has released its memory."""
     runs = ParityRuns(ctx.x, ctx.timesteps, ctx.options.device, ctx.graph,
                       ctx.options.max_memory)
     runs.start("float_groupnorm", ctx.graph)
@@ -101,6 +102,8 @@ def run(ctx: RunContext, compiled) -> int:
         sched["steps_per_frame"] = T
     sched["pipelined_steps_per_frame"] = T + depth
     device = o.device
+    if runs.both_beside:     # the folded graph's run too, taking turns with the other
+        runs.start("float_folded", folded)
     t0 = time.perf_counter()
     with status(ctx.console, "loihi2-sim: building the simulator"), \
             torch_threads(runs.free_cores()):
@@ -120,7 +123,7 @@ def run(ctx: RunContext, compiled) -> int:
     kernel_used, threads_used = sim.neuron_kernel, sim.threads
     sim.release()    # its buffers, threads and weights are not needed for parity (peak
     del sim          # memory)
-    runs.start("float_folded", folded)   # now, beside the accounting and the other run
+    runs.start("float_folded", folded)   # (if not yet) beside the accounting and the other run
     B = int(ctx.x.shape[0])
     acc = account(net, res)
     ctx.report["schedule"] = sched
@@ -145,6 +148,8 @@ def run(ctx: RunContext, compiled) -> int:
                 for name, pop in net.value_outputs().items()}
     res.vmem = {}    # only its last step was needed (peak memory: parity comes next)
     _release_freed_memory()
+    with ctx.timer.phase("bundle writing"):     # while the references still run
+        write_bundle(qgraph, ctx.out)
     runs.main_waits = True        # the references now get the main thread's core too
     with status(ctx.console, "parity: running the float model"):
         par = parity_report(window, ctx.graph, folded, ctx.x, T, out_lifs,
@@ -169,8 +174,6 @@ def run(ctx: RunContext, compiled) -> int:
                                 "build_s": round(t_build, 3), "simulate_s": round(t_sim, 3),
                                 "steps": res.steps, "neuron_kernel": kernel_used,
                                 "threads": threads_used, "methods": res.methods}
-    with ctx.timer.phase("bundle writing"):
-        write_bundle(qgraph, ctx.out)
     if o.save_spikes:
         ctx.out.write_npz("spikes.npz", {n: np.ascontiguousarray(v, np.uint8)
                                          for n, v in window.items()})
