@@ -53,6 +53,7 @@ def _child(argv: list[str], phases_file: str) -> int:
     ``phases_file``."""
     t_start = time.perf_counter()
     import nircompile.cli as cli
+    cli.keep_freed_memory()             # as the ``nircompile`` command starts
     from nircompile.backends.loihi2_sim import target  # noqa: F401  (imported by the CLI)
     from nircompile.reports import html  # noqa: F401  (imported by the CLI anyway)
     phases: dict[str, float] = {"import": time.perf_counter() - t_start}

@@ -6,6 +6,6 @@ validate engine :mod:`nircompile.validate`.
 """
 
 from .app import (TARGETS, _resolve, build_inspect_parser, build_parser, entry, exit_now,
-                  main)  # noqa: F401
+                  keep_freed_memory, main)  # noqa: F401
 
 __all__ = ["main", "build_parser", "build_inspect_parser"]
