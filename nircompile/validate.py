@@ -351,19 +351,19 @@ def _validate(args, opts, threads, pool, t_start, console) -> dict:
         compile_s = time.perf_counter() - t0
         backend = (f"ray {args.ray}" if args.ray else
                    f"{args.workers} local process(es)" if args.workers > 1 else "in-process")
-        t_sim, new, startup = time.perf_counter(), [], []
+        t_sim, new, startup, waiting = time.perf_counter(), [], [], 0
         if todo:
             bar = _progress(console)
             try:
                 with bar:
                     task = bar.add_task(f"validate ({backend})", total=len(frames),
                                         completed=len(done), rate="-", eta="-")
+                    local = Serial(sim, keep, threads)
                     if pool is None:
-                        pool = Serial(sim, keep, threads)
-                    else:
+                        pool = local
+                    else:       # returns at once: the parent simulates while they build
                         pool.load(payload(sim, loaded.graph, comp.folded_graph, T,
-                                          opts.schedule, opts.device, keep))
-                    startup = pool.startup
+                                          opts.schedule, opts.device, keep), local)
                     t_first = time.perf_counter()
 
                     def on_done(i, rec):
@@ -376,6 +376,7 @@ def _validate(args, opts, threads, pool, t_start, console) -> dict:
                                    eta=_eta(len(new), len(todo) - len(new), el))
 
                     pool.map(((i, frames.frame(i)) for i in todo), on_done)
+                    startup, waiting = pool.startup, pool.frames_while_waiting
             finally:
                 pool.close()
         sim_s = time.perf_counter() - t_sim
@@ -387,7 +388,7 @@ def _validate(args, opts, threads, pool, t_start, console) -> dict:
             "frames_resumed": len(done) - len(new), "frames_simulated": len(new),
             "torn_record_redone": journal.dropped_torn,
             "compile_s": round(compile_s, 3), "simulate_s": round(sim_s, 3),
-            "worker_startup": startup,
+            "worker_startup": startup, "frames_while_waiting": waiting,
             "frames_per_second": round(len(new) / sim_s, 4) if new and sim_s else None,
             "total_s": round(time.perf_counter() - t_start, 3)})
         # OUTDIR is resumable (the journal and outputs/ stay), so it is updated file by file,
