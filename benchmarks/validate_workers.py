@@ -11,10 +11,11 @@ Ray, 1 worker, ...) so that a loaded machine's drift hits each alike. Prints eac
 simulation rate (frames simulated / wall time of the simulation phase: from the end of the
 compile, so what worker start-up the compile did not hide is included), its ratio to the
 1-worker run of the same repeat, the whole command's wall time, the spread over repeats, and
-per worker the start-up (process start to ready: imports, overlapped with the parent's
+per worker the start-up (pool start to ready: imports, overlapped with the parent's
 compile, and the simulator built from the shipped compiled network; for Ray also
-``ray.init``) and how long the run waited for it after compiling. The CPU model is printed
-first.
+``ray.init``, before the compile), how long after the compile it became ready (the parent
+simulated frames on its cores meanwhile: the frames it took while waiting are printed) and
+the frames it simulated. The CPU model is printed first.
 """
 
 from __future__ import annotations
@@ -87,12 +88,15 @@ def main() -> None:
                       f"{r['simulate_s']:.1f} s = {fps:.4f} frames/s "
                       f"({fps / base:.2f}x one worker; whole command {r['total_s']:.1f} s; "
                       f"results {same})")
+                if r["worker_startup"]:
+                    print(f"      parent: {r['frames_while_waiting']} frame(s) simulated "
+                          f"while waiting for workers (compile {r['compile_s']:.1f} s)")
                 for k, s in enumerate(r["worker_startup"]):
                     extra = f", ray.init {s['ray_init_s']:.1f} s" if "ray_init_s" in s else ""
                     print(f"      worker {k}: started to ready {s['started_s']:.1f} s "
                           f"(imports {s['import_s']:.1f} s, simulator build "
-                          f"{s['build_s']:.2f} s{extra}; overlapped with the compile, the "
-                          f"run waited {s['waited_s']:.1f} s for it after compiling)")
+                          f"{s['build_s']:.2f} s{extra}), ready {s['waited_s']:.1f} s after "
+                          f"the compile; {s['frames']} frame(s)")
             print(json.dumps({label: r for label, r, _ in rows}, indent=1))
         for label, vals in ratios.items():
             spread = (f"min {min(vals):.2f}, max {max(vals):.2f}, stdev "

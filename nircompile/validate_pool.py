@@ -11,9 +11,10 @@ each worker holds up to :data:`IN_FLIGHT` frames, so it never waits for the pare
 Start-up is never waited for: :meth:`Processes.load` / :meth:`Ray.load` send the payload
 and return at once, each worker is sent its first :data:`IN_FLIGHT` frames at once (they
 wait in its queue while it builds), and for as long as some worker is not ready the parent
-takes the next frame of the same stream itself, on its own simulator, with as many torch
-threads as the workers not yet ready have (at least 1), one frame at a time, checking
-readiness between frames. Once every worker is ready the parent simulates nothing more
+takes the next frame of the same stream itself, on its own simulator, with the torch
+threads the workers not yet ready leave idle (:meth:`_Stream._spare`: their cores less the
+one each keeps busy while it starts, at least 1), one frame at a time, checking readiness
+between frames. Once every worker is ready the parent simulates nothing more
 (no core runs two simulations). Every frame is simulated exactly once, by exactly one
 simulator, and every simulator gives the same record (each method is exact), so the
 results are those of one worker whoever simulated a frame.
@@ -135,6 +136,14 @@ class _Stream:
         self.startup[k] = {"started_s": round(at - self._t0, 3),
                            "waited_s": round(max(0.0, at - self._t_load), 3), **info}
 
+    def _spare(self, waiting: int) -> int:
+        """The parent's torch threads beside ``waiting`` workers that are not ready: their
+        cores less the one each keeps busy while it starts (imports and the simulator build
+        run on one thread), at least 1. Measured on 2 cores beside two starting Ray actors:
+        two parent threads made a 0.3 s frame take 6-215 s (parallel regions end at a
+        barrier, a thread the scheduler parks holds the others), one thread kept 0.3 s."""
+        return max(1, waiting * (self.threads - 1))
+
     def map(self, items, on_done):
         items = iter(items)
         for k in range(self._n):
@@ -146,7 +155,7 @@ class _Stream:
                 nxt = next(items, None)
                 if nxt is not None:
                     key, x = nxt
-                    on_done(key, self.local.run(x, threads=waiting * self.threads))
+                    on_done(key, self.local.run(x, threads=self._spare(waiting)))
                     self.frames_while_waiting += 1
                     continue
             if not self._busy():

@@ -2,6 +2,7 @@
 processes and on a local Ray instance; an interrupted run resumes."""
 
 import csv
+import time
 import json
 from pathlib import Path
 
@@ -113,3 +114,146 @@ def test_frame_directory_names_and_shapes(tmp_path):
     np.save(d / "c.npy", np.zeros((3, 4, 4), np.float32))
     with pytest.raises(Exception, match="c.npy has shape"):
         FrameSet(d, (2, 4, 4)).frame(2)
+
+
+# ---------------------------------------------------------------- the pool's frame stream
+class _Call:
+    """Unpickles as ``fn(*args)``: a payload entry that makes a worker's build slow
+    (``time.sleep``) or end it (``os._exit``) without any hook in the shipped code."""
+
+    def __init__(self, fn, *args):
+        self.fn, self.args = fn, args
+
+    def __reduce__(self):
+        return self.fn, self.args
+
+
+@pytest.fixture(scope="module")
+def tiny_compiled():
+    """A two-population model compiled as validate compiles it: ``(simulator, payload,
+    frames)``."""
+    import torch
+    import zoo
+    from nircompile.api import load_model
+    from nircompile.options import CompileOptions
+    from nircompile.passes.pipelines import PipelineConfig, compile_graph
+    from nircompile.targets import VALIDATE_SIMULATOR as SIM
+    from nircompile.validate_pool import payload
+    torch.manual_seed(0)
+    opts = CompileOptions(target="loihi2-sim", outdir=None, input_shape=[2, 8, 8],
+                          timesteps=2).check()
+    loaded = load_model(zoo.ConvLinear(), opts)
+    frames = np.random.default_rng(0).random((8, 2, 8, 8), dtype=np.float32)
+    comp = compile_graph(loaded.graph, calib=frames[6:], x_default=frames[:1], timesteps=2,
+                         config=PipelineConfig.from_options(opts, flow=SIM.flow(opts)))
+    sim = SIM(comp.graph, loaded.graph, comp.folded_graph, 2, opts.schedule, opts.device)
+    blob = payload(sim, loaded.graph, comp.folded_graph, 2, opts.schedule, opts.device, False)
+    return sim, blob, frames[:6]
+
+
+def _with(blob, **extra):
+    import pickle
+    return pickle.dumps({**pickle.loads(blob), **extra})
+
+
+class _Local:
+    """The parent's simulator, recording the torch threads of every frame it simulates."""
+
+    def __init__(self, sim, fail=False):
+        from nircompile.validate_pool import Serial
+        self.serial, self.threads, self.fail = Serial(sim, False, 1), [], fail
+
+    def run(self, x, threads):
+        if self.fail:
+            raise AssertionError("the parent simulated a frame with every worker ready")
+        self.threads.append(threads)
+        return self.serial.run(x, threads)
+
+
+def _stream(pool, frames, local):
+    out = {}
+    pool.map(enumerate(frames), lambda k, rec: out.setdefault(k, rec))
+    return {k: {n: v for n, v in r.items() if n != "seconds"} for k, r in out.items()}
+
+
+def _serial(sim, frames):
+    from nircompile.validate_pool import Serial
+    out = {}
+    Serial(sim, False, 1).map(enumerate(frames), lambda k, rec: out.setdefault(k, rec))
+    return {k: {n: v for n, v in r.items() if n != "seconds"} for k, r in out.items()}
+
+
+def test_parent_simulates_while_workers_start(tiny_compiled):
+    """Workers slow to build (3 s): the parent takes frames from the same stream meanwhile,
+    on the cores the workers not ready leave idle (2 workers of 2 threads, each keeping one
+    busy while it starts: 2 threads), and every result equals the in-process run's."""
+    from nircompile.validate_pool import Processes
+    sim, blob, frames = tiny_compiled
+    pool = Processes(2, 2)
+    try:
+        local = _Local(sim)
+        pool.load(_with(blob, delay=_Call(time.sleep, 3.0)), local)
+        got = _stream(pool, frames, local)
+    finally:
+        pool.close()
+    assert got == _serial(sim, frames)
+    assert pool.frames_while_waiting == len(local.threads) > 0
+    assert local.threads[0] == 2 and set(local.threads) <= {1, 2}
+    assert pool.frames_while_waiting + sum(s["frames"] for s in pool.startup) == len(frames)
+    for s in pool.startup:      # ready after the 3 s build: the run's cores were not idle
+        assert s["waited_s"] >= 3.0 and s["started_s"] >= s["waited_s"]
+        assert s["import_s"] > 0 and s["build_s"] >= 3.0
+
+
+def test_no_parent_frame_once_every_worker_is_ready(tiny_compiled):
+    from nircompile.validate_pool import Processes
+    sim, blob, frames = tiny_compiled
+    pool = Processes(2, 1)
+    try:
+        pool.load(blob, _Local(sim, fail=True))
+        while not all(pool.ready):       # readiness only: no frame is out yet
+            pool._events(iter(()), None, block=True)
+        got = _stream(pool, frames, None)
+    finally:
+        pool.close()
+    assert got == _serial(sim, frames) and pool.frames_while_waiting == 0
+    assert sum(s["frames"] for s in pool.startup) == len(frames) and len(pool.startup) == 2
+
+
+@pytest.mark.parametrize("bad, message", [
+    (b"not a pickle", r"validate worker 0 failed to start: UnpicklingError"),
+    ("exit", r"validate worker 0 died \(exit code 3\)")], ids=["error", "died"])
+def test_a_worker_that_fails_to_start_fails_the_run(tiny_compiled, bad, message):
+    import os
+
+    from nircompile.validate_pool import Processes, WorkerError
+    sim, blob, frames = tiny_compiled
+    if bad == "exit":
+        bad = _with(blob, delay=_Call(os._exit, 3))
+    pool = Processes(1, 1)
+    try:
+        pool.load(bad, _Local(sim))
+        with pytest.raises(WorkerError, match=message):
+            _stream(pool, frames, None)
+    finally:
+        pool.close()
+    assert pool.procs == []
+
+
+def test_ray_parent_simulates_while_actors_start(tiny_compiled):
+    pytest.importorskip("ray", reason="Ray is the optional extra nircompile[ray]; "
+                                      "pip install 'nircompile[ray]' to run this test")
+    from nircompile.validate_pool import Ray
+    sim, blob, frames = tiny_compiled
+    pool = Ray("local", 2, 1)
+    try:
+        local = _Local(sim)
+        pool.load(_with(blob, delay=_Call(time.sleep, 3.0)), local)
+        got = _stream(pool, frames, local)
+    finally:
+        pool.close()
+    assert got == _serial(sim, frames)
+    assert pool.frames_while_waiting == len(local.threads) > 0
+    assert set(local.threads) == {1}     # actors of one thread: each keeps its core busy
+    assert pool.frames_while_waiting + sum(s["frames"] for s in pool.startup) == len(frames)
+    assert all(s["waited_s"] >= 3.0 and "ray_init_s" in s for s in pool.startup)
