@@ -310,6 +310,10 @@ class Ray(_Stream):
         self.threads, self._n, self.frames_while_waiting = threads, max(1, workers), 0
         self._t0 = time.time()
         if not ray.is_initialized():
+            # ray.init (on the main thread) replaces the SIGTERM handler with its own exit;
+            # the caller's (validate's: exit 143, workers stopped, one line) is put back
+            on_term = (signal.getsignal(signal.SIGTERM)
+                       if threading.current_thread() is threading.main_thread() else None)
             try:
                 if address == "local":
                     ray.init(num_cpus=max(1, workers), include_dashboard=False,
@@ -320,6 +324,9 @@ class Ray(_Stream):
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 raise OptionError("ray", address, f"is not a reachable Ray cluster ({exc}); "
                                   "start one with `ray start --head`, or use local") from exc
+            finally:
+                if on_term is not None:
+                    signal.signal(signal.SIGTERM, on_term)
             self.started = True
         self._init_s = time.time() - self._t0
 

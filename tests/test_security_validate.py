@@ -338,6 +338,27 @@ def test_ctrl_c_is_one_line_and_130(tiny, tmp_path, extra):
     assert _none_left(tag), _tagged_pids(tag)
 
 
+def test_sigterm_with_ray_is_one_line_and_143(tiny, tmp_path):
+    """ray.init replaces the SIGTERM handler with its own (the driver then aborted, exit -6);
+    validate puts its own back: one line, 143, no process left."""
+    pytest.importorskip("ray", reason="Ray is the optional extra nircompile[ray]")
+    data = tmp_path / "many.npy"
+    np.save(data, np.random.default_rng(1).random((64, 2, 8, 8), dtype=np.float32))
+    tag, out = uuid.uuid4().hex, tmp_path / "out"
+    p = _start(_val(tiny, out, "--ray", "local", "--workers", "2", data=data), tag)
+    try:
+        assert _wait_records(out / "frames.jsonl", 1, p), p.communicate()
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 143, err
+    assert err.strip().splitlines() == ["nircompile: terminated (SIGTERM)"], err
+    assert not (out / "validation.json").exists()
+    assert _none_left(tag), _tagged_pids(tag)
+
+
 def test_killed_five_times_and_resumed(tiny, tmp_path, reference):
     """SIGKILL of ``validate --workers 2`` at random points, five times, each followed by a
     resume: the result equals an uninterrupted run's and no process outlives a kill."""
