@@ -10,7 +10,10 @@ Work is spread over ``--workers`` local processes or over a Ray cluster with ``-
 ADDRESS`` (``auto``: the cluster ``ray start`` runs here; ``local``: a Ray instance started
 for this run; already initialised in this process: that one). Workers are started once per
 run, get the compiled network (not the model) and a stream of frames
-(:mod:`nircompile.validate_pool`); the results are the same for any worker count.
+(:mod:`nircompile.validate_pool`); while some worker is still starting the parent simulates
+frames of the same stream itself (``run.frames_while_waiting``; ``run.worker_startup``: per
+worker ``started_s``, ``waited_s`` from the end of the compile to ready, ``import_s``,
+``build_s``, ``frames``). The results are the same for any worker count.
 
 Resume: every finished frame is appended to ``OUTDIR/frames.jsonl`` at once, a checked
 record of the run (:mod:`nircompile.validate_journal`: model, data with a hash of every
