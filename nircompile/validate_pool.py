@@ -139,9 +139,10 @@ class _Stream:
     def _spare(self, waiting: int) -> int:
         """The parent's torch threads beside ``waiting`` workers that are not ready: their
         cores less the one each keeps busy while it starts (imports and the simulator build
-        run on one thread), at least 1. Measured on 2 cores beside two starting Ray actors:
-        two parent threads made a 0.3 s frame take 6-215 s (parallel regions end at a
-        barrier, a thread the scheduler parks holds the others), one thread kept 0.3 s."""
+        run on one thread), at least 1. Measured on 2 cores (shipped detector, T = 8)
+        beside two busy single-thread processes, alternating: two parent threads 0.8-20.7 s
+        a frame (parallel regions end at a barrier: a thread the scheduler parks holds the
+        others), one thread 0.31-0.34 s."""
         return max(1, waiting * (self.threads - 1))
 
     def map(self, items, on_done):
