@@ -231,15 +231,8 @@ def param_layout(shape: tuple[int, ...], params: dict,
     for k, v in params.items():
         if v is None:
             continue
-        if v.dtype != torch.float32 or v.device.type != "cpu" or v.ndim > len(shape):
-            return None
-        try:
-            if tuple(torch.broadcast_shapes(v.shape, shape)) != shape:
-                return None
-        except RuntimeError:
-            return None
-        q = v.reshape((1,) * (len(shape) - v.ndim) + tuple(v.shape))
-        if q.shape[0] != 1:
+        q = _full_rank(v, shape)
+        if q is None:
             return None
         kinds[k] = ("scalar" if q.numel() == 1 else
                     "channel" if all(d == 1 for d in q.shape[2:]) else "neuron")
@@ -271,17 +264,25 @@ def _nhwc_layout(shape, params) -> tuple[int, int, dict] | None:
         if v is None:
             arrays[k] = None
             continue
-        if v.dtype != torch.float32 or v.device.type != "cpu" or v.ndim > 4:
-            return None
-        try:
-            if tuple(torch.broadcast_shapes(v.shape, shape)) != shape:
-                return None
-        except RuntimeError:
-            return None
-        q = v.reshape((1,) * (4 - v.ndim) + tuple(v.shape))
-        if q.shape[0] != 1 or q.shape[2] != 1 or q.shape[3] != 1:
-            return None          # per batch sample or per pixel: the torch operations
+        q = _full_rank(v, shape)
+        if q is None or q.shape[2] != 1 or q.shape[3] != 1:
+            return None          # per pixel: the torch operations
         arrays[k] = (np.ascontiguousarray(q.reshape(1).numpy()) if q.numel() == 1 else
                      np.ascontiguousarray(q.reshape(1, C).numpy()))
     return 1, C, arrays
+
+
+def _full_rank(v: torch.Tensor, shape) -> torch.Tensor | None:
+    """Parameter ``v`` viewed with ``len(shape)`` axes, when the kernel can read it: a
+    float32 CPU tensor that broadcasts to ``shape`` without changing it and is constant
+    along the batch axis; else None."""
+    if v.dtype != torch.float32 or v.device.type != "cpu" or v.ndim > len(shape):
+        return None
+    try:
+        if tuple(torch.broadcast_shapes(v.shape, shape)) != tuple(shape):
+            return None
+    except RuntimeError:
+        return None
+    q = v.reshape((1,) * (len(shape) - v.ndim) + tuple(v.shape))
+    return q if q.shape[0] == 1 else None
 

@@ -183,19 +183,24 @@ def _serial(sim, frames):
     return {k: {n: v for n, v in r.items() if n != "seconds"} for k, r in out.items()}
 
 
+def _slow_start(pool, sim, blob, frames):
+    """``(pool, parent, results)`` of streaming ``frames`` to ``pool`` whose workers take
+    3 s to build their simulator, the parent (:class:`_Local`) simulating meanwhile."""
+    try:
+        local = _Local(sim)
+        pool.load(_with(blob, delay=_Call(time.sleep, 3.0)), local)
+        return pool, local, _stream(pool, frames, local)
+    finally:
+        pool.close()
+
+
 def test_parent_simulates_while_workers_start(tiny_compiled):
     """Workers slow to build (3 s): the parent takes frames from the same stream meanwhile,
     on the cores the workers not ready leave idle (2 workers of 2 threads, each keeping one
     busy while it starts: 2 threads), and every result equals the in-process run's."""
     from nircompile.validate_pool import Processes
     sim, blob, frames = tiny_compiled
-    pool = Processes(2, 2)
-    try:
-        local = _Local(sim)
-        pool.load(_with(blob, delay=_Call(time.sleep, 3.0)), local)
-        got = _stream(pool, frames, local)
-    finally:
-        pool.close()
+    pool, local, got = _slow_start(Processes(2, 2), sim, blob, frames)
     assert got == _serial(sim, frames)
     assert pool.frames_while_waiting == len(local.threads) > 0
     assert local.threads[0] == 2 and set(local.threads) <= {1, 2}
@@ -245,13 +250,7 @@ def test_ray_parent_simulates_while_actors_start(tiny_compiled):
                                       "pip install 'nircompile[ray]' to run this test")
     from nircompile.validate_pool import Ray
     sim, blob, frames = tiny_compiled
-    pool = Ray("local", 2, 1)
-    try:
-        local = _Local(sim)
-        pool.load(_with(blob, delay=_Call(time.sleep, 3.0)), local)
-        got = _stream(pool, frames, local)
-    finally:
-        pool.close()
+    pool, local, got = _slow_start(Ray("local", 2, 1), sim, blob, frames)
     assert got == _serial(sim, frames)
     assert pool.frames_while_waiting == len(local.threads) > 0
     assert set(local.threads) == {1}     # actors of one thread: each keeps its core busy
