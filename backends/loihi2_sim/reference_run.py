@@ -12,9 +12,11 @@ the run's frame for ``T`` steps and keeps, per step,
 :meth:`ReferenceRun.start` runs it on a daemon thread with one torch (OpenMP) thread of its
 own, so that it uses a core the rest of the run leaves idle (the calibration passes run on
 one thread) and never joins an OpenMP team with the main thread. The target starts the run of
-the traced graph before the pass pipeline and the run of the folded graph right after it, and
-compares both with the simulator once the simulation is done: the same figures as running
-the references one after the other, on the cores the run had.
+the traced graph before the pass pipeline and the run of the folded graph before the
+simulation (with room in memory for three runs; else after it), and compares both with the
+simulator once the simulation is done: the same figures as running the references one after
+the other, on the cores the run had. While the main thread works, the runs share the core
+it leaves by :class:`StepSlots`, a step at a time.
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ class ReferenceRun:
         self.seconds = 0.0
         self._cancel = threading.Event()
         self._thread: threading.Thread | None = None
+        self._slots: StepSlots | None = None
 
     # running -------------------------------------------------------------------------------
     def run(self, threads=None, slots: "StepSlots | None" = None) -> "ReferenceRun":
@@ -133,7 +136,7 @@ class ReferenceRun:
     def cancel(self) -> None:
         """Stop a started run after its current step and wait for it (the run failed)."""
         self._cancel.set()
-        if getattr(self, "_slots", None) is not None:
+        if self._slots is not None:
             self._slots.wake()          # a step waiting for a core sees the cancel
         if self._thread is not None:
             self._thread.join()
@@ -173,7 +176,8 @@ def usable_cores() -> int:
 class StepSlots:
     """Cores for the reference runs, lent one step at a time in the order the steps ask
     (two runs sharing one core take turns step by step instead of being time-sliced by
-    the operating system, which was measured to slow the simulation beside them by half).
+    the operating system: three compute threads on two cores made the full-width
+    simulation beside them take 11.7-14.7 s instead of 7, on a 2-core AMD EPYC).
     ``capacity``: a function giving the cores lent now; call :meth:`wake` when it grows."""
 
     def __init__(self, capacity):
