@@ -325,17 +325,25 @@ def test_ctrl_c_is_one_line_and_130(tiny, tmp_path, extra):
     tag = uuid.uuid4().hex
     out = tmp_path / "out"
     p = _start(_val(tiny, out, *extra, data=data), tag)
-    try:
-        assert _wait_records(out / "frames.jsonl", 1, p), p.communicate()
-        os.killpg(p.pid, signal.SIGINT)            # a terminal's Ctrl-C: the whole group
-        _, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
+    # a terminal's Ctrl-C: the whole group
+    err = _signal_after_first_frame(p, out, lambda: os.killpg(p.pid, signal.SIGINT))
     assert p.returncode == 130, err
     assert err.strip().splitlines() == ["nircompile: interrupted"], err
     assert not (out / "validation.json").exists()
     assert _none_left(tag), _tagged_pids(tag)
+
+
+def _signal_after_first_frame(p, out, send) -> str:
+    """Once validate process ``p`` has journalled a frame in ``out``, ``send()`` a signal and
+    return its stderr (the process group is killed if it is still there)."""
+    try:
+        assert _wait_records(out / "frames.jsonl", 1, p), p.communicate()
+        send()
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    return err
 
 
 def test_sigterm_with_ray_is_one_line_and_143(tiny, tmp_path):
@@ -346,13 +354,7 @@ def test_sigterm_with_ray_is_one_line_and_143(tiny, tmp_path):
     np.save(data, np.random.default_rng(1).random((64, 2, 8, 8), dtype=np.float32))
     tag, out = uuid.uuid4().hex, tmp_path / "out"
     p = _start(_val(tiny, out, "--ray", "local", "--workers", "2", data=data), tag)
-    try:
-        assert _wait_records(out / "frames.jsonl", 1, p), p.communicate()
-        p.send_signal(signal.SIGTERM)
-        _, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
+    err = _signal_after_first_frame(p, out, lambda: p.send_signal(signal.SIGTERM))
     assert p.returncode == 143, err
     assert err.strip().splitlines() == ["nircompile: terminated (SIGTERM)"], err
     assert not (out / "validation.json").exists()
