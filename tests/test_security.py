@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import torch
 import zoo
+from helpers.signals import as_in_a_terminal
 from helpers.snn import save_checkpoint
 
 from nircompile.cli import main
@@ -398,7 +399,7 @@ def _slow_run(tmp_path):
                                            (signal.SIGINT, 130, "interrupted")])
 def test_signals_remove_the_staging(tmp_path, sig, code, text):
     p = subprocess.Popen(_slow_run(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, cwd=ROOT / "tests")
+                         text=True, cwd=ROOT / "tests", preexec_fn=as_in_a_terminal)
     deadline = time.monotonic() + 120
     while not list(tmp_path.glob(".out.nircompile-*")) and p.poll() is None \
             and time.monotonic() < deadline:

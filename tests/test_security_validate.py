@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 import torch
 import zoo
+from helpers.signals import as_in_a_terminal
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = "import sys; from nircompile.cli import main; sys.exit(main())"
@@ -299,7 +300,8 @@ def test_eta_is_remaining_over_the_rate():
 def _start(args, tag):
     return subprocess.Popen([sys.executable, "-c", CLI, *map(str, args)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=_env(tag), cwd=ROOT / "tests", start_new_session=True)
+                            env=_env(tag), cwd=ROOT / "tests", start_new_session=True,
+                            preexec_fn=as_in_a_terminal)
 
 
 def _wait_records(journal: Path, n: int, proc, timeout=180):
