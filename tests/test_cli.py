@@ -280,3 +280,4 @@ def test_unwritable_html_leaves_nothing(tmp_path, capsys):
     good = tmp_path / "h" / "r.html"
     assert main([str(ok), "--target", "float", "-o", str(out), "--html", str(good)]) == 0
     assert good.exists() and not list(good.parent.glob("*.partial"))
+

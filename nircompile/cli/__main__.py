@@ -1,5 +1,5 @@
 """``python -m nircompile.cli``: the ``nircompile`` command."""
 
-from .app import entry
+from .process import entry
 
 entry()

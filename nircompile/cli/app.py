@@ -8,10 +8,7 @@ Exit codes: 0 success; 2 bad input or usage (one line on stderr, no traceback un
 from __future__ import annotations
 
 import argparse
-import atexit
-import ctypes
 import json
-import os
 import sys
 
 from ..api import TARGETS, load_model, run_options, run_target
@@ -140,54 +137,6 @@ def main(argv=None) -> int:
             from .validate import main as validate_main
             return validate_main(argv[1:])
         return _compile(argv)
-
-
-def entry() -> None:
-    """The ``nircompile`` console script: :func:`keep_freed_memory`, :func:`main`, then
-    :func:`exit_now`. :func:`main` itself returns normally and leaves the allocator alone,
-    so an in-process caller (tests, the Python API) keeps the ordinary process."""
-    keep_freed_memory()
-    exit_now(main())
-
-
-#: glibc ``mallopt`` parameters (malloc.h)
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-
-
-def keep_freed_memory() -> None:
-    """Let glibc's allocator keep freed blocks for reuse: blocks up to 32 MiB (its largest
-    mmap threshold) come from the heap, and free heap memory is not handed back to the
-    kernel before 1 GiB of it lies unused at the top. A float reference step allocates its
-    activations afresh, and fresh memory costs a page fault and a zeroed page per page
-    touched: on the full-width main job (2-core AMD EPYC) this took the page faults from
-    2.5-3.1 M to 2.2-2.7 M and the CPU time by 3-4 %, with the same peak memory. The
-    target still returns freed memory explicitly (``malloc_trim``) where it matters for the
-    peak. Nothing happens on other C libraries."""
-    try:
-        libc = ctypes.CDLL(None)
-        libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)
-        libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30)
-    except (OSError, AttributeError):
-        pass
-
-
-def exit_now(code) -> None:
-    """End the process with exit status ``code`` (``None`` is 0) without the interpreter's
-    teardown.
-
-    After a full-width main job the heap holds a few GB of arrays and every imported module
-    (torch, numba's compiled kernels); tearing those down object by object took 0.7-1.5 s on a
-    2-core AMD EPYC, after every output was written. Nothing is skipped that has an effect
-    outside the process: the exit handlers run (Ray's shutdown, temporary directories,
-    logging), the standard streams are flushed, then ``os._exit`` hands the memory back to
-    the kernel at once."""
-    atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):   # a closed pipe or stream: nothing left to write
-            pass
-    os._exit(0 if code is None else code if isinstance(code, int) else 1)
 
 
 if __name__ == "__main__":
