@@ -17,6 +17,12 @@ detector for a quick check). A run is, alternating:
 
 Each run's ratio is its main job's wall time over its own snnTorch forward; the last line
 is ``main job / snnTorch forward: X``, the largest ratio of the runs.
+
+The first main job on a machine also fills nircompile's per-user cache (numba's compiled
+kernels and the simulator's timed method choices, :mod:`nircompile.cachedir`); every later
+one reads it. So, unless ``--no-warmup``, one main job runs before the measured ones and is
+printed apart (``first main job``, saying whether the cache held anything before it): the
+ratios measure the command as a user runs it from the second time on.
 """
 
 from __future__ import annotations
@@ -100,6 +106,8 @@ def main(argv=None) -> int:
     p.add_argument("--keep", help="directory for FULL.pt and the outputs (default: temporary)")
     p.add_argument("--size", type=int, default=320, help="input side (default 320)")
     p.add_argument("--width", type=float, default=1.0, help="channel width (default 1.0)")
+    p.add_argument("--no-warmup", action="store_true",
+                   help="no first main job to fill the per-user cache before the runs")
     a = p.parse_args(argv)
     SIZE = a.size
     kwargs = {} if (a.size, a.width) == (320, 1.0) else {"width": a.width, "input_size": a.size}
@@ -121,6 +129,16 @@ def main(argv=None) -> int:
             model.step(xt)                      # warm-up
         print(f"detector width {a.width} (random init, torch seed 0), 11x{SIZE}x{SIZE}, "
               f"T={T}", flush=True)
+        if not a.no_warmup:
+            from nircompile.cachedir import cache_root
+            held = any(f.is_file() for f in cache_root().rglob("*")) \
+                if cache_root().is_dir() else False
+            wall, _, rep = _main_job(full, d / "out-first")
+            build = rep.get("timing", {}).get("phases", {}).get("simulator build", 0.0)
+            print(f"first main job {wall:.2f} s wall (simulator build {build:.2f} s); the "
+                  f"per-user cache {cache_root()} "
+                  f"{'held files before it' if held else 'was empty before it'}; not counted",
+                  flush=True)
         ratios = []
         for k in range(a.runs):
             wall, phases, rep = _main_job(full, d / f"out{k}")
