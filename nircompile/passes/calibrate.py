@@ -102,8 +102,7 @@ class _StatsExecutor(FloatExecutor):
             self.spike_steps[n] = self.spike_steps.get(n, 0) + 1
         return out
 
-    def _op_Readout(self, n, node, args, x):
-        out = super()._op_Readout(n, node, args, x)
+    def _readout_stats(self, n, args) -> None:
         if self.want_lif:
             cur = args[0]
             for a in args[1:]:
@@ -112,6 +111,17 @@ class _StatsExecutor(FloatExecutor):
             mm = self._chan_max(self._sel(self.mem[n]))
             self.max_in[n] = mi if n not in self.max_in else torch.maximum(self.max_in[n], mi)
             self.max_mem[n] = mm if n not in self.max_mem else torch.maximum(self.max_mem[n], mm)
+
+    # every readout type (``Readout`` and its subclasses, each with its own ``_op_``) records
+    # its statistics: the quantizer sizes a readout's scale from them alone
+    def _op_Readout(self, n, node, args, x):
+        out = super()._op_Readout(n, node, args, x)
+        self._readout_stats(n, args)
+        return out
+
+    def _op_LeakyReadout(self, n, node, args, x):
+        out = super()._op_LeakyReadout(n, node, args, x)
+        self._readout_stats(n, args)
         return out
 
 

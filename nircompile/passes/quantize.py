@@ -384,6 +384,10 @@ class Quantize:
             groups = groups + [f"{n}.recurrent"]
             nodes[f"{n}.recurrent"] = rec
             graded_of[f"{n}.recurrent"] = False
+        if st is None and readout:  # no threshold to assume a range from
+            raise UserError(f"{n}: the readout population has no calibration statistics, and "
+                            "its scale comes from its measured range alone; pass calibration "
+                            "frames that reach it (--calib FILE.npy)")
         if st is None:
             self.warnings.append(f"{n}: no calibration statistics; headroom assumes |m| <= "
                                  "4 * threshold")

@@ -1,0 +1,68 @@
+"""Small models a user would write that no other test covers, each run through the float
+target (bit for bit the module's own snnTorch forward) and the loihi2-sim lowering (the
+integer readout within quantization error of the folded float graph), or refused with one
+line that names the problem."""
+
+import numpy as np
+import pytest
+import snntorch as snn
+import torch
+from public_zoo.common import scale_weights, tune_rates
+from public_zoo.runner import snntorch_outputs
+from torch import nn
+
+from nircompile.backends.loihi2_sim import build_network, output_values, simulate
+from nircompile.executor import run_float
+from nircompile.frontends.snntorch_fx import trace
+from nircompile.passes.pipelines import compile_graph
+
+T = 5
+
+
+def _leaky(beta=0.8, thr=0.5, **kw):
+    return snn.Leaky(beta=beta, threshold=thr, init_hidden=True, **kw)
+
+
+class LeakyIntegratorHead(nn.Module):
+    """``nn.Sequential`` ending in ``Leaky(reset_mechanism="none", output=True)`` with beta
+    < 1 (a leaky readout), the caller taking its membrane."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(2, 4, 3, padding=1, bias=False), _leaky(), nn.MaxPool2d(2), nn.Flatten(),
+            nn.Linear(4 * 8 * 8, 5, bias=False),
+            snn.Leaky(beta=0.95, reset_mechanism="none", init_hidden=True, output=True))
+
+    def forward(self, x):
+        return self.net(x)[1]
+
+
+def _built(model, shape, seed=0):
+    model = scale_weights(model, 3.0, seed)
+    x = np.random.default_rng(seed).random((2,) + shape).astype(np.float32)
+    return tune_rates(model, x, T), x
+
+
+def _float_is_snntorch(model, g, x):
+    ref = snntorch_outputs(model, x, T)
+    got = list(run_float(g, x, T).outputs.values())
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        assert np.array_equal(a.reshape(b.shape), b)
+
+
+def test_leaky_readout_is_calibrated_and_simulated():
+    """A leaky (beta < 1) reset-free readout gets calibration statistics like any readout:
+    its weights are quantized in range and the simulator's readout follows the float one."""
+    model, x = _built(LeakyIntegratorHead(), (2, 16, 16))
+    g = trace(model, (2, 16, 16))
+    _float_is_snntorch(model, g, x)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert not [w for w in comp.report.get("warnings", []) if "weight_exp" in w]
+    net = build_network(comp.graph)
+    (o, lif), = net.value_outputs().items()
+    got = output_values(net, o, simulate(net, x, T, record_vmem=True).vmem[lif])
+    want = run_float(comp.folded_graph, x, T).outputs[o]
+    err = np.abs(got - want.reshape(got.shape)).max() / np.abs(want).max()
+    assert err < 0.2, err   # before statistics reached this readout type: 1.0 (all zero)
