@@ -253,10 +253,11 @@ def constant_factor(v) -> np.ndarray | None:
     return None
 
 
-def constant_scale(value: np.ndarray, shape: tuple) -> Scale | None:
-    """A :class:`Scale` of a constant ``value`` against a tensor of per-sample ``shape``
-    (a tensor constant broadcasts against ``[B, *shape]`` in the model; a 1-d signal's
-    ``(C, L)`` constant is laid out as ``(C, 1, L)``)."""
+def per_sample_constant(value, shape: tuple) -> np.ndarray | None:
+    """A tensor constant that the model broadcasts against ``[B, *torch shape]``, laid out
+    against the graph's per-sample ``shape`` (a 1-d signal's ``(C, L)`` constant as
+    ``(C, 1, L)``; a leading batch axis of 1 dropped), or None where it does not broadcast
+    to ``shape`` (it would change the tensor's shape or vary over the batch)."""
     v = np.asarray(value, np.float32)
     if v.ndim > len(shape) + 1 or (v.ndim == len(shape) + 1 and v.shape[0] != 1):
         return None
@@ -265,10 +266,39 @@ def constant_scale(value: np.ndarray, shape: tuple) -> Scale | None:
     if len(shape) == 3 and shape[1] == 1 and v.ndim == 2:
         v = v[:, None, :]
     try:
-        np.broadcast_shapes(v.shape, tuple(shape))
+        if np.broadcast_shapes(v.shape, tuple(shape)) != tuple(shape):
+            return None
     except ValueError:
         return None
-    return Scale(value=v)
+    return v
+
+
+def constant_scale(value: np.ndarray, shape: tuple) -> Scale | None:
+    """A :class:`Scale` of a constant ``value`` against a tensor of per-sample ``shape``
+    (:func:`per_sample_constant`)."""
+    v = per_sample_constant(value, shape)
+    return None if v is None else Scale(value=v)
+
+
+def neuron_parameter(value, shape: tuple) -> np.ndarray | None:
+    """A neuron's ``beta`` / ``threshold`` / ``alpha`` tensor as the IR holds it for a
+    population of per-sample graph ``shape``: snnTorch broadcasts it against the layer's
+    ``[B, *torch shape]`` input (:func:`per_sample_constant`), and the IR keeps ``()``,
+    per channel ``(C, 1, ...)`` or per neuron (``shape``); None where it does not broadcast.
+    A ``(W,)`` or ``(H, W)`` tensor on a ``(C, H, W)`` population is per neuron."""
+    v = per_sample_constant(value, shape)
+    if v is None or v.ndim == 0 or v.shape == tuple(shape):
+        return v
+    if v.size == 1:
+        return v.reshape(())
+    per_channel = (shape[0],) + (1,) * (len(shape) - 1)
+    if v.shape == per_channel:
+        return v
+    full = np.broadcast_to(v, shape)
+    if np.array_equal(full, np.broadcast_to(full[(slice(None),) + (slice(0, 1),) *
+                                                 (len(shape) - 1)], shape)):
+        return np.ascontiguousarray(full[(slice(None),) + (slice(0, 1),) * (len(shape) - 1)])
+    return np.ascontiguousarray(full)
 
 
 def graded_factor(m) -> float:

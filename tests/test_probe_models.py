@@ -12,6 +12,7 @@ from public_zoo.runner import snntorch_outputs
 from torch import nn
 
 from nircompile.backends.loihi2_sim import build_network, output_values, simulate
+from nircompile.errors import UserError
 from nircompile.executor import run_float
 from nircompile.frontends.snntorch_fx import trace
 from nircompile.passes.pipelines import compile_graph
@@ -66,3 +67,56 @@ def test_leaky_readout_is_calibrated_and_simulated():
     want = run_float(comp.folded_graph, x, T).outputs[o]
     err = np.abs(got - want.reshape(got.shape)).max() / np.abs(want).max()
     assert err < 0.2, err   # before statistics reached this readout type: 1.0 (all zero)
+
+
+class ParamShapes(nn.Module):
+    """Neuron parameters in the shapes snnTorch broadcasts against ``[B, C, H, W]`` /
+    ``[B, C, L]``: ``(W,)`` (with ``C == W``: per column, not per channel), ``(H, W)``,
+    ``(1, H, 1)``, ``(1, C, 1, 1)`` with the batch axis, and ``(C, 1)`` per channel of a 1-d
+    signal."""
+
+    def __init__(self, form):
+        super().__init__()
+        self.form = form
+        one_d = form == "signal-per-channel"
+        self.conv = (nn.Conv1d(2, 8, 3, padding=1) if one_d else nn.Conv2d(2, 8, 3, padding=1))
+        beta, thr = {
+            "last-axis": (torch.linspace(0.3, 0.95, 8), torch.linspace(0.5, 1.2, 8)),
+            "spatial-map": (torch.rand(8, 8, generator=torch.Generator().manual_seed(1)) * 0.5
+                            + 0.45, torch.linspace(0.5, 1.2, 8).reshape(1, 8, 1)),
+            "batch-axis": (0.9, torch.linspace(0.5, 1.2, 8).reshape(1, 8, 1, 1)),
+            "signal-per-channel": (torch.linspace(0.5, 0.9, 8).reshape(8, 1),
+                                   torch.linspace(0.5, 1.2, 8).reshape(8, 1)),
+        }[form]
+        self.lif = snn.Leaky(beta=beta, threshold=thr, init_hidden=True)
+
+    def forward(self, x):
+        return self.lif(self.conv(x))
+
+
+@pytest.mark.parametrize("form", ["last-axis", "spatial-map", "batch-axis",
+                                  "signal-per-channel"])
+def test_neuron_parameters_broadcast_as_snntorch_does(form):
+    """The float target is snnTorch's forward bit for bit, and the integer network holds each
+    parameter where snnTorch applies it (the guard passes; spikes follow the float graph)."""
+    shape = (2, 8) if form == "signal-per-channel" else (2, 8, 8)
+    model, x = _built(ParamShapes(form), shape)
+    g = trace(model, shape)
+    _float_is_snntorch(model, g, x)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    sim = simulate(build_network(comp.graph), x, T).spikes["lif"]
+    want = run_float(comp.folded_graph, x, T).spikes["lif"]
+    assert (sim == want.reshape(sim.shape)).mean() > 0.97
+
+
+def test_a_parameter_that_does_not_broadcast_is_refused_by_name():
+    class Bad(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = nn.Conv2d(2, 4, 3, padding=1)
+            self.lif = snn.Leaky(beta=0.9, threshold=torch.ones(4), init_hidden=True)
+
+        def forward(self, x):
+            return self.lif(self.conv(x))
+    with pytest.raises(UserError, match=r"lif: threshold of shape \(4,\) does not broadcast"):
+        trace(Bad(), (2, 8, 8))
