@@ -431,20 +431,6 @@ class _Translator:
                                      "neuron of a flat population, or per channel)")
             g.node(n).recurrent = syn
 
-    def _held_parameters(self, path: str, lif: LIF, shape: tuple):
-        """Every neuron parameter in the form the IR holds it for the population's ``shape``
-        (:func:`.snntorch_ops.neuron_parameter`: the broadcast snnTorch applies)."""
-        for name in ("beta", "threshold", "alpha"):
-            a = getattr(lif, name, None)
-            if a is None or np.ndim(a) == 0:
-                continue
-            held = ops.neuron_parameter(a, shape)
-            if held is None:
-                self._fail(f"{path}: {name} of shape {tuple(np.shape(a))} does not broadcast "
-                           f"against the layer's output (per sample {shape}); give it that "
-                           "shape, (C, 1, 1) per channel or a scalar")
-            setattr(lif, name, held)
-
     def _fail(self, msg: str):
         self.problems.append(msg)
         raise _Skip
@@ -485,8 +471,8 @@ class _Translator:
             for k, item in enumerate(chain[:-1]):
                 src = g.add(self._name(f"{path}.in{k}"), item, [src])
             ir = chain[-1]
-            if isinstance(ir, LIF):
-                self._held_parameters(path, ir, self._shape(src))
+            if isinstance(ir, LIF) and (bad := ops.hold_parameters(ir, self._shape(src))):
+                self._fail(f"{path}: {bad}")
             name = self._name(path)
             g.add(name, ir, [src])
             spk = name

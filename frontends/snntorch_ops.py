@@ -301,6 +301,22 @@ def neuron_parameter(value, shape: tuple) -> np.ndarray | None:
     return np.ascontiguousarray(full)
 
 
+def hold_parameters(lif, shape: tuple) -> str | None:
+    """Set every neuron parameter of ``lif`` to its held form for the population's ``shape``
+    (:func:`neuron_parameter`); the problem text where one does not broadcast, else None."""
+    for name in ("beta", "threshold", "alpha"):
+        a = getattr(lif, name, None)
+        if a is None or np.ndim(a) == 0:
+            continue
+        held = neuron_parameter(a, shape)
+        if held is None:
+            return (f"{name} of shape {tuple(np.shape(a))} does not broadcast against the "
+                    f"layer's output (per sample {shape}); give it that shape, (C, 1, 1) per "
+                    "channel or a scalar")
+        setattr(lif, name, held)
+    return None
+
+
 def graded_factor(m) -> float:
     """snnTorch's ``graded_spikes_factor`` of a neuron (1.0: binary spikes)."""
     return float(torch.as_tensor(getattr(m, "graded_spikes_factor", 1.0)).reshape(-1)[0])
