@@ -131,31 +131,8 @@ def _lif_from(m, path: str, problems: list[str]) -> LIF:
                                    stride=rec.stride, padding=rec.padding,
                                    dilation=rec.dilation, groups=rec.groups)
         else:   # RecurrentOneToOne: x * V; resolved to a diagonal synapse once shapes are known
-            lif.recurrent = _OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
+            lif.recurrent = ops.OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
     return lif
-
-
-@dataclass
-class _OneToOne:
-    """snnTorch's one-to-one recurrence ``s * V`` before the population shape is known."""
-
-    v: np.ndarray
-
-
-def _one_to_one_synapse(v: np.ndarray, shape) -> Linear | Conv2d | None:
-    """``s * V`` as an exact synapse: ``Linear(diag(V))`` for ``(N,)``, depthwise 1x1
-    ``Conv2d`` for ``(C, H, W)`` with ``V`` constant over H, W; None if neither fits."""
-    try:
-        full = np.broadcast_to(v, shape).astype(np.float32)
-    except ValueError:
-        return None
-    if len(shape) == 1:
-        return Linear(weight=np.diag(full).astype(np.float32))
-    if len(shape) == 3 and np.array_equal(full, np.broadcast_to(full[:, :1, :1], shape)):
-        c = shape[0]
-        return Conv2d(weight=np.ascontiguousarray(full[:, 0, 0]).reshape(c, 1, 1, 1),
-                      groups=c)
-    return None
 
 
 def _module_node(m: nn.Module, path: str, problems: list[str]):
@@ -419,12 +396,12 @@ class _Translator:
             return
         g = self.graph
         pending = {n: g.node(n).recurrent for n in g.lif_names()
-                   if isinstance(g.node(n).recurrent, _OneToOne)}
+                   if isinstance(g.node(n).recurrent, ops.OneToOne)}
         for n in pending:
             g.node(n).recurrent = None
         shapes = g.infer_shapes()
         for n, one in pending.items():
-            syn = _one_to_one_synapse(one.v, shapes[n])
+            syn = ops.one_to_one_synapse(one.v, shapes[n])
             if syn is None:
                 self.problems.append(f"{n}: one-to-one recurrent V of shape {one.v.shape} "
                                      f"does not fit {shapes[n]} (supported: scalar, per "
@@ -564,6 +541,8 @@ class _Translator:
                 self._fail(f"{node.name}: adding this value to a tensor is not supported "
                            "(supported: tensors of the model, or a Python number)")
             self.env[node] = g.add(base, Add(), names)
+        elif t in (operator.sub, torch.sub, operator.isub, operator.neg, torch.neg):
+            self._subtract(node, base)
         elif t is torch.flatten:
             (src,) = self._args(node, 0)
             self.env[node] = self._directive(node.name, ("flatten", _dim_arg(
@@ -631,6 +610,34 @@ class _Translator:
             return True
         return False
 
+    def _subtract(self, node: fx.Node, base: str):
+        """``a - b`` as ``a + (-1) * b`` and ``-x`` as ``(-1) * x`` (a sign flip and IEEE
+        ``a + (-b) == a - b``: bit for bit); a Python number ``c`` as ``AddConstant``."""
+        g = self.graph
+        if node.kwargs.get("alpha", 1) != 1:
+            self._fail(f"{node.name}: torch.sub with alpha != 1")
+        args = list(node.args[:2])
+        if len(args) == 1:   # -x
+            self.env[node] = g.add(base, Scale(value=np.asarray(-1, np.float32)),
+                                   self._args(node, 0))
+            return
+        a, b = args
+        if isinstance(b, (int, float)) and not isinstance(b, bool):   # x - c
+            self.env[node] = g.add(base, AddConstant(value=np.asarray(-float(b), np.float32)),
+                                   self._args(node, 0))
+            return
+        names = [a if isinstance(a, (int, float)) else self._ir(a), self._ir(b)]
+        if any(n is None for n in names):
+            self._fail(f"{node.name}: subtracting this value from a tensor is not supported "
+                       "(supported: tensors of the model, or a Python number)")
+        neg = g.add(self._name(f"{node.name}.neg"), Scale(value=np.asarray(-1, np.float32)),
+                    [names[1]])
+        if isinstance(a, (int, float)):   # c - x
+            self.env[node] = g.add(base, AddConstant(value=np.asarray(float(a), np.float32)),
+                                   [neg])
+        else:
+            self.env[node] = g.add(base, Add(), [names[0], neg])
+
     def _attr_or_none(self, a):
         v = self.env.get(a)
         return v[1] if isinstance(v, tuple) and len(v) == 2 and v[0] == "attr" else None
@@ -680,6 +687,8 @@ class _Translator:
             self.env[node] = self._args(node, 0)[0]
         elif m in ("add", "__add__"):
             self.env[node] = self.graph.add(self._name(node.name), Add(), self._args(node, 0, 1))
+        elif m in ("sub", "__sub__", "neg", "__neg__"):
+            self._subtract(node, self._name(node.name))
         else:
             self._fail(f"{node.name}: tensor method .{m}() is not supported")
 

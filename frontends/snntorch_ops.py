@@ -26,6 +26,7 @@ the lowering): they are listed first in the frontend's message.
 from __future__ import annotations
 
 import operator
+from dataclasses import dataclass
 
 import numpy as np
 import snntorch as snn
@@ -33,8 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from nircompile.ir import (LIF, AvgPool2d, BatchNorm2d, Conv2d, IndexMap, MaxPool2d, Scale,
-                           Upsample)
+from nircompile.ir import (LIF, AvgPool2d, BatchNorm2d, Conv2d, IndexMap, Linear, MaxPool2d,
+                           Scale, Upsample)
 
 #: marks a module this file does not translate (the core frontend's table takes it)
 NOT_MINE = object()
@@ -234,6 +235,29 @@ def lapicque(m, path: str, problems: list[str]):
         a = np.asarray(torch.as_tensor(v).to(torch.float32).numpy(), np.float32)
         chain.append(Scale(value=a.reshape(()) if a.size == 1 else a))
     return chain + [lif]
+
+
+@dataclass
+class OneToOne:
+    """snnTorch's one-to-one recurrence ``s * V`` before the population shape is known."""
+
+    v: np.ndarray
+
+
+def one_to_one_synapse(v: np.ndarray, shape) -> Linear | Conv2d | None:
+    """``s * V`` as an exact synapse: ``Linear(diag(V))`` for ``(N,)``, depthwise 1x1
+    ``Conv2d`` for ``(C, H, W)`` with ``V`` constant over H, W; None if neither fits."""
+    try:
+        full = np.broadcast_to(v, shape).astype(np.float32)
+    except ValueError:
+        return None
+    if len(shape) == 1:
+        return Linear(weight=np.diag(full).astype(np.float32))
+    if len(shape) == 3 and np.array_equal(full, np.broadcast_to(full[:, :1, :1], shape)):
+        c = shape[0]
+        return Conv2d(weight=np.ascontiguousarray(full[:, 0, 0]).reshape(c, 1, 1, 1),
+                      groups=c)
+    return None
 
 
 def as_signal_shape(shape: tuple) -> tuple:

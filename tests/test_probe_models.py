@@ -120,3 +120,36 @@ def test_a_parameter_that_does_not_broadcast_is_refused_by_name():
             return self.lif(self.conv(x))
     with pytest.raises(UserError, match=r"lif: threshold of shape \(4,\) does not broadcast"):
         trace(Bad(), (2, 8, 8))
+
+
+class Differences(nn.Module):
+    """Subtraction in its user forms: ``current - spikes`` (a residual difference),
+    ``a.sub(b)`` of two currents, ``-current`` and ``current - 0.25``."""
+
+    def __init__(self):
+        super().__init__()
+        self.a = nn.Conv2d(2, 4, 3, padding=1)
+        self.b = nn.Conv2d(2, 4, 1)
+        self.lif0, self.lif1 = _leaky(), _leaky()
+        self.c = nn.Conv2d(4, 4, 3, padding=1)
+        self.d = nn.Conv2d(4, 4, 1)
+        self.lif2 = _leaky()
+        self.fc = nn.Linear(4 * 8 * 8, 6)
+        self.lif3 = _leaky()
+
+    def forward(self, x):
+        s0 = self.lif0(self.b(x))
+        s1 = self.lif1(self.a(x) - s0)
+        s2 = self.lif2(-self.c(s1).sub(self.d(s0)))
+        return self.lif3(self.fc(s2.flatten(1)) - 0.25)
+
+
+def test_subtraction_is_exact_and_deploys():
+    model, x = _built(Differences(), (2, 8, 8))
+    g = trace(model, (2, 8, 8))
+    _float_is_snntorch(model, g, x)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    sim = simulate(build_network(comp.graph), x, T).spikes
+    want = run_float(comp.folded_graph, x, T).spikes
+    for n in ("lif1", "lif2", "lif3"):
+        assert want[n].any() and (sim[n] == want[n].reshape(sim[n].shape)).mean() > 0.97, n

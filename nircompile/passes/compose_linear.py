@@ -8,8 +8,10 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
   weight and bias by ``c`` (also through a sum of synapses, and a pool becomes a depthwise
   convolution with taps ``tap * c``); ``spikes -> Scale(c) -> syn`` (snnTorch's
   ``graded_spikes_factor``) multiplies the consumer's weight along its input channels (a
-  pool becomes a depthwise convolution). A factor that varies within a channel, or a
-  scaled tensor feeding anything else, is refused naming the node.
+  pool becomes a depthwise convolution); a scaled tensor added to another (``a - spk`` is
+  ``a + (-1) * spk``) is a synapse of its own: a depthwise 1x1 convolution (a diagonal
+  ``Linear`` for a flat tensor) with weight ``c``, exact. A factor that varies within a
+  channel, or a scaled tensor feeding anything else, is refused naming the node.
 * ``lower-reset-none`` — a LIF with ``reset="none"`` whose only consumers are membrane
   outputs (the leaky-integrator readout returning ``mem``) becomes a
   :class:`~nircompile.ir.LeakyReadout` (it never spikes, so it never resets: the same
@@ -57,6 +59,15 @@ def _per_channel(value, shape, where: str) -> np.ndarray:
         raise UserError(f"{where}: the constant factor varies within a channel; only a scalar "
                         "or a per-channel factor folds into a synapse group")
     return full[:, 0].copy()
+
+
+def _diagonal_synapse(v: np.ndarray, shape) -> Conv2d | Linear:
+    """The synapse ``y = v[c] * x[c]``: a depthwise 1x1 ``Conv2d`` of a ``(C, H, W)`` tensor,
+    a diagonal ``Linear`` of a flat one (``v`` per channel, :func:`_per_channel`)."""
+    if len(shape) == 1:
+        return Linear(weight=np.diag(v).astype(np.float32))
+    c = len(v)
+    return Conv2d(weight=np.asarray(v, np.float32).reshape(c, 1, 1, 1), groups=c)
 
 
 def _pool_as_conv(pool: SumPool2d, taps: np.ndarray) -> Conv2d:
@@ -117,6 +128,11 @@ class FoldScale:
                 except UserError:
                     self._into_source(graph, n, src, v)
             elif not self._into_source(graph, n, src, v):
+                if any(isinstance(graph.node(d), Add) for d in graph.consumers(n)):
+                    # one term of a sum: no consumer's weights to fold it into
+                    graph.g.nodes[n]["node"] = _diagonal_synapse(v, shapes[n])
+                    done.append(n)
+                    continue
                 self._into_consumers(graph, n, src, v, shapes)
             graph.redirect(n, src)
             graph.remove(n)
