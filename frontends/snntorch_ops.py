@@ -3,8 +3,9 @@
 * 1-d signals: a per-sample ``(C, L)`` tensor is the graph's ``(C, 1, L)`` (an image of
   height 1; C order, so flattening it gives the same ``C * L`` values), and ``nn.Conv1d``,
   ``nn.AvgPool1d``, ``nn.MaxPool1d``, ``nn.BatchNorm1d`` become their 2-d forms with a
-  ``(1, k)`` kernel (the same numbers: PyTorch computes the 1-d forms through the 2-d
-  kernels); ``nn.BatchNorm1d`` on a flat ``(N,)`` tensor is a per-feature affine.
+  ``(1, k)`` kernel and ``nn.AdaptiveAvgPool1d(n)`` the adaptive 2-d pool to ``(1, n)`` (the
+  same numbers: PyTorch computes the 1-d forms through the 2-d kernels);
+  ``nn.BatchNorm1d`` on a flat ``(N,)`` tensor is a per-feature affine.
 * ``nn.Upsample`` / ``F.interpolate`` with ``mode="nearest"`` and integer factors:
   :class:`~nircompile.ir.Upsample`.
 * constant factors: ``x * c`` (a Python number or a constant tensor) and snnTorch's
@@ -144,6 +145,8 @@ def module_node(m: nn.Module, path: str, problems: list[str]):
         k = _one(m.kernel_size)
         s = _one(m.stride) if m.stride is not None else k
         return AvgPool2d(kernel_size=(1, k), stride=(1, s), padding=(0, _one(m.padding)))
+    if isinstance(m, nn.AdaptiveAvgPool1d):   # PyTorch computes it as the 2-d pool of (1, L)
+        return ("adaptive_avg", (1, _one(m.output_size)))
     if isinstance(m, nn.MaxPool1d):
         if m.ceil_mode or m.return_indices or _one(m.dilation) != 1:
             problems.append(f"{path}: nn.MaxPool1d with ceil_mode/return_indices/dilation is "

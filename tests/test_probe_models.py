@@ -153,3 +153,46 @@ def test_subtraction_is_exact_and_deploys():
     want = run_float(comp.folded_graph, x, T).spikes
     for n in ("lif1", "lif2", "lif3"):
         assert want[n].any() and (sim[n] == want[n].reshape(sim[n].shape)).mean() > 0.97, n
+
+
+class GradedResidual(nn.Module):
+    """Graded spikes (``graded_spikes_factor=0.5``) read by a conv and added to its current."""
+
+    def __init__(self):
+        super().__init__()
+        self.c0 = nn.Conv2d(2, 4, 3, padding=1)
+        self.lif0 = _leaky(graded_spikes_factor=0.5)
+        self.c1 = nn.Conv2d(4, 4, 3, padding=1)
+        self.lif1 = _leaky()
+
+    def forward(self, x):
+        a = self.lif0(self.c0(x))
+        return self.lif1(self.c1(a) + a)
+
+
+class AudioAdaptivePool(nn.Module):
+    """A 1-d audio net ending in ``nn.AdaptiveAvgPool1d``, flatten and a Linear head."""
+
+    def __init__(self):
+        super().__init__()
+        self.c = nn.Conv1d(4, 8, 5, padding="same")
+        self.lif = _leaky()
+        self.pool = nn.AdaptiveAvgPool1d(5)
+        self.fc = nn.Linear(40, 4)
+        self.lif2 = _leaky()
+
+    def forward(self, x):
+        return self.lif2(self.fc(self.pool(self.lif(self.c(x))).flatten(1)))
+
+
+@pytest.mark.parametrize("cls,shape", [(GradedResidual, (2, 8, 8)),
+                                       (AudioAdaptivePool, (4, 20))])
+def test_graded_residual_and_adaptive_pool_1d_deploy(cls, shape):
+    model, x = _built(cls(), shape)
+    g = trace(model, shape)
+    _float_is_snntorch(model, g, x)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    sim = simulate(build_network(comp.graph), x, T).spikes
+    want = run_float(comp.folded_graph, x, T).spikes
+    for n in ("lif1",) if cls is GradedResidual else ("lif", "lif2"):
+        assert want[n].any() and (sim[n] == want[n].reshape(sim[n].shape)).mean() > 0.97, n

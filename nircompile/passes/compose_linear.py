@@ -128,12 +128,14 @@ class FoldScale:
                 except UserError:
                     self._into_source(graph, n, src, v)
             elif not self._into_source(graph, n, src, v):
-                if any(isinstance(graph.node(d), Add) for d in graph.consumers(n)):
-                    # one term of a sum: no consumer's weights to fold it into
-                    graph.g.nodes[n]["node"] = _diagonal_synapse(v, shapes[n])
-                    done.append(n)
-                    continue
-                self._into_consumers(graph, n, src, v, shapes)
+                adds = [d for d in graph.consumers(n) if isinstance(graph.node(d), Add)]
+                if adds:   # a term of a sum: no consumer weights to fold it into
+                    diag = graph.unique_name(f"{n}.diagonal")
+                    graph.add(diag, _diagonal_synapse(v, shapes[n]), [src])
+                    for d in adds:
+                        graph.replace_input(d, n, diag)
+                if graph.consumers(n):
+                    self._into_consumers(graph, n, src, v, shapes)
             graph.redirect(n, src)
             graph.remove(n)
             done.append(n)
