@@ -239,9 +239,13 @@ class _Translator:
             v = self.env.get(a)
             if isinstance(v, str):
                 return v
-            if isinstance(v, _NeuronOut):
-                return v.spk  # a neuron's (spk, mem) used whole: the spikes
-            if isinstance(v, tuple) and v and isinstance(v[0], str):
+            if isinstance(v, _NeuronOut):  # a neuron's (spk, mem) used whole: the spikes
+                return v.spk
+            if isinstance(v, tuple) and v[:1] == ("attr",):
+                self.problems.append(f"{self._path(str(a.target))}: a module attribute used "
+                                     "as a tensor; take a membrane from the neuron's call: "
+                                     "spk, mem = lif(x) with output=True")
+            elif isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]
             if isinstance(v, _SynRef):
                 self.problems.append(f"{v.lif}: its synaptic current syn is used by {a.name} "
@@ -450,6 +454,8 @@ class _Translator:
             ir = chain[-1]
             if isinstance(ir, LIF) and (bad := ops.hold_parameters(ir, self._shape(src))):
                 self._fail(f"{path}: {bad}")
+            if bad := ops.input_problem(ir, self._shape(src)):
+                self._fail(f"{path}: {bad}")
             name = self._name(path)
             g.add(name, ir, [src])
             spk = name
@@ -613,15 +619,13 @@ class _Translator:
     def _subtract(self, node: fx.Node, base: str):
         """``a - b`` as ``a + (-1) * b`` and ``-x`` as ``(-1) * x`` (a sign flip and IEEE
         ``a + (-b) == a - b``: bit for bit); a Python number ``c`` as ``AddConstant``."""
-        g = self.graph
+        g, minus = self.graph, Scale(value=np.asarray(-1, np.float32))
         if node.kwargs.get("alpha", 1) != 1:
             self._fail(f"{node.name}: torch.sub with alpha != 1")
-        args = list(node.args[:2])
-        if len(args) == 1:   # -x
-            self.env[node] = g.add(base, Scale(value=np.asarray(-1, np.float32)),
-                                   self._args(node, 0))
+        if len(node.args) == 1:   # -x
+            self.env[node] = g.add(base, minus, self._args(node, 0))
             return
-        a, b = args
+        a, b = node.args[:2]
         if isinstance(b, (int, float)) and not isinstance(b, bool):   # x - c
             self.env[node] = g.add(base, AddConstant(value=np.asarray(-float(b), np.float32)),
                                    self._args(node, 0))
@@ -630,8 +634,7 @@ class _Translator:
         if any(n is None for n in names):
             self._fail(f"{node.name}: subtracting this value from a tensor is not supported "
                        "(supported: tensors of the model, or a Python number)")
-        neg = g.add(self._name(f"{node.name}.neg"), Scale(value=np.asarray(-1, np.float32)),
-                    [names[1]])
+        neg = g.add(self._name(f"{node.name}.neg"), minus, [names[1]])
         if isinstance(a, (int, float)):   # c - x
             self.env[node] = g.add(base, AddConstant(value=np.asarray(float(a), np.float32)),
                                    [neg])

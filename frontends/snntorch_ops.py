@@ -344,6 +344,17 @@ def hold_parameters(lif, shape: tuple) -> str | None:
     return None
 
 
+def input_problem(ir, shape: tuple) -> str | None:
+    """Why the layer ``ir`` cannot read a per-sample ``shape`` input (its own check, with the
+    fix for a ``Linear`` given a tensor of several axes), or None."""
+    bad = ir.check([tuple(shape)])
+    if bad and isinstance(ir, Linear) and len(shape) > 1:
+        return (f"nn.Linear reads only the last axis of its per-sample {tuple(shape)} input; "
+                "the chip's dense layer reads the whole sample: flatten before it "
+                "(x.flatten(1)), or use a 1x1 convolution")
+    return bad[0] if bad else None
+
+
 def graded_factor(m) -> float:
     """snnTorch's ``graded_spikes_factor`` of a neuron (1.0: binary spikes)."""
     return float(torch.as_tensor(getattr(m, "graded_spikes_factor", 1.0)).reshape(-1)[0])

@@ -196,3 +196,40 @@ def test_graded_residual_and_adaptive_pool_1d_deploy(cls, shape):
     want = run_float(comp.folded_graph, x, T).spikes
     for n in ("lif1",) if cls is GradedResidual else ("lif", "lif2"):
         assert want[n].any() and (sim[n] == want[n].reshape(sim[n].shape)).mean() > 0.97, n
+
+
+class MemAttribute(nn.Module):
+    """Returns ``self.lif.mem`` read as an attribute after the call."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc = nn.Linear(8, 4)
+        self.lif = _leaky()
+
+    def forward(self, x):
+        spk = self.lif(self.fc(x))
+        return spk, self.lif.mem
+
+
+class LinearOverLength(nn.Module):
+    """``nn.Linear`` over the last axis of a ``(C, L)`` signal."""
+
+    def __init__(self):
+        super().__init__()
+        self.c = nn.Conv1d(2, 3, 3, padding=1)
+        self.lif = _leaky()
+        self.fc = nn.Linear(10, 4)
+
+    def forward(self, x):
+        return self.fc(self.lif(self.c(x)))
+
+
+@pytest.mark.parametrize("cls,shape,reason", [
+    (MemAttribute, (8,), r"lif\.mem: a module attribute used as a tensor; take a membrane "
+                         r"from the neuron's call"),
+    (LinearOverLength, (2, 10), r"fc: nn\.Linear reads only the last axis of its per-sample "
+                                r"\(3, 1, 10\) input; .* flatten before it")])
+def test_refused_in_one_line_naming_the_layer(cls, shape, reason):
+    with pytest.raises(UserError, match=reason) as e:
+        trace(cls(), shape)
+    assert "\n" not in str(e.value)
