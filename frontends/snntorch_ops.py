@@ -345,14 +345,14 @@ def hold_parameters(lif, shape: tuple) -> str | None:
 
 
 def input_problem(ir, shape: tuple) -> str | None:
-    """Why the layer ``ir`` cannot read a per-sample ``shape`` input (its own check, with the
-    fix for a ``Linear`` given a tensor of several axes), or None."""
-    bad = ir.check([tuple(shape)])
-    if bad and isinstance(ir, Linear) and len(shape) > 1:
+    """The problem of a ``Linear`` given a per-sample tensor of several axes (PyTorch applies
+    it to the last axis alone), with its fix; None otherwise (a wrong input size is the
+    loader's message: the model does not accept that input shape)."""
+    if isinstance(ir, Linear) and len(shape) > 1:
         return (f"nn.Linear reads only the last axis of its per-sample {tuple(shape)} input; "
                 "the chip's dense layer reads the whole sample: flatten before it "
                 "(x.flatten(1)), or use a 1x1 convolution")
-    return bad[0] if bad else None
+    return None
 
 
 def graded_factor(m) -> float:

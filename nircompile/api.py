@@ -279,12 +279,30 @@ def _hand_services(ctx: RunContext, target: Target) -> None:
         ctx.lower_member = lambda graph: lower_for_mapping(graph, config)
 
 
+def warn_saturated_input(ctx: RunContext) -> None:
+    """A report warning for input or calibration frames outside [0, 1]: the integer
+    targets send a frame as graded spikes ``clip(rint(x * (2**b - 1)), 0, 2**b - 1)``
+    (:func:`nircompile.intsem.encode_input`), so values outside saturate."""
+    for what, a in (("input", ctx.x), ("calibration", ctx.calib)):
+        if a is None or not a.size:
+            continue
+        out = float(np.mean((a < 0) | (a > 1)))
+        if out:
+            ctx.warn(f"{what} frames range {float(a.min()):.4g}..{float(a.max()):.4g}, but the "
+                     f"chip's {ctx.options.input_bits}-bit graded input encodes [0, 1]: "
+                     f"{out:.1%} of the values saturate, so the integer network sees another "
+                     "input than the float model; scale (and shift) the frames into [0, 1] and "
+                     "undo that in the first layer's weights (and bias)")
+
+
 def run_target(ctx: RunContext, target: Target | None = None) -> int:
     """The driver's part of a run: run the pass pipeline once for what ``target`` (default
     ``ctx.options.target``) needs, hand over its services, call ``target.run(ctx,
     compiled)``; returns its exit code. A second target of the same run (``rates_from``)
     reuses the compiled result (``ctx.compiled``)."""
     target = target or target_of(ctx.options.target)
+    if target.needs is Needs.QUANTIZED:
+        warn_saturated_input(ctx)
     _hand_services(ctx, target)
     compiled = None
     ctx.started = target.start(ctx) if target.start is not None else None

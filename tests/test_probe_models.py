@@ -233,3 +233,21 @@ def test_refused_in_one_line_naming_the_layer(cls, shape, reason):
     with pytest.raises(UserError, match=reason) as e:
         trace(cls(), shape)
     assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("lo,hi,warned", [(0.0, 1.0, False), (-1.0, 1.0, True),
+                                          (0.0, 8.0, True)])
+def test_frames_outside_the_encoded_input_range_are_named(lo, hi, warned):
+    """The graded input encodes [0, 1]; frames beyond it saturate in every integer target,
+    and the report says so (the float target runs them as they are)."""
+    import nircompile
+    model = scale_weights(Differences(), 3.0, 0)
+    x = (np.random.default_rng(0).random((1, 2, 8, 8)) * (hi - lo) + lo).astype(np.float32)
+    res = nircompile.compile(model, target="loihi2-sim", x=x, input_shape=[2, 8, 8],
+                             timesteps=2)
+    named = [w for w in res.report["warnings"] if "graded input encodes [0, 1]" in w]
+    assert bool(named) == warned
+    if warned:
+        assert f"input frames range {x.min():.4g}..{x.max():.4g}" in named[0]
+    flt = nircompile.compile(model, target="float", x=x, input_shape=[2, 8, 8], timesteps=2)
+    assert not [w for w in flt.report["warnings"] if "graded input" in w]
