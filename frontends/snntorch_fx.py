@@ -8,8 +8,8 @@ inside the module (``init_hidden=True``, or called with the input alone), so one
 Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten(start, end)``
 / ``nn.Unflatten`` / ``.view`` / ``.reshape`` (per sample; the batch size as ``x.size(0)``,
 ``x.shape[0]`` or ``-1``), ``permute`` / ``transpose`` / ``x[:, ...]`` of non-batch axes
-(any reshape but a flatten is an :class:`IndexMap`), ``nn.AvgPool2d``,
-``nn.MaxPool2d``, ``nn.AdaptiveAvgPool2d`` (at the traced input size), ``nn.LPPool2d(1)``,
+(any reshape but a flatten is an :class:`IndexMap`), ``nn.AvgPool2d``, ``nn.MaxPool2d``,
+``nn.AdaptiveAvgPool2d`` / ``nn.AdaptiveMaxPool2d`` (at the traced size), ``nn.LPPool2d(1)``,
 ``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, the dropouts (eval), ``nn.Sequential``
 (inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``, neurons
 with ``output=True`` (``spk, mem = lif(x)``; returning ``mem`` gives a
@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, AddConstant, AvgPool2d,
+from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d,
                            Concat, Conv2d, ConvTranspose2d, Flatten, Graph, GroupNorm, Input,
                            Linear, LPPool2d, MaxPool2d, MembraneOutput, Output, Scale)
 
@@ -175,8 +175,10 @@ def _module_node(m: nn.Module, path: str, problems: list[str]):
         return MaxPool2d(kernel_size=m.kernel_size,
                          stride=m.stride if m.stride is not None else m.kernel_size,
                          padding=m.padding)
-    if isinstance(m, nn.AdaptiveAvgPool2d):
-        return ("adaptive_avg", m.output_size)
+    if isinstance(m, (nn.AdaptiveAvgPool2d, nn.AdaptiveMaxPool2d)) and not getattr(
+            m, "return_indices", False):
+        return ("adaptive_avg" if isinstance(m, nn.AdaptiveAvgPool2d) else "adaptive_max",
+                m.output_size)
     if isinstance(m, nn.LPPool2d):
         if float(m.norm_type) != 1.0 or m.ceil_mode:
             problems.append(f"{path}: nn.LPPool2d(norm_type={m.norm_type}) is not linear "
@@ -316,12 +318,10 @@ class _Translator:
                 self._fail(f"{where}: nearest upsampling of a {shp} tensor by {f} is not "
                            "supported (supported: (C, H, W) images and (C, L) signals)")
             return self.graph.add(self._name(where), up, [src])
-        if ir[0] == "adaptive_avg":
-            out = ir[1] if isinstance(ir[1], (tuple, list)) else (ir[1], ir[1])
-            if len(shp) != 3:
-                self._fail(f"{where}: AdaptiveAvgPool2d needs a (C, H, W) input, got {shp}")
-            out = tuple(shp[1 + a] if out[a] is None else int(out[a]) for a in (0, 1))
-            return self.graph.add(self._name(where), AdaptiveAvgPool2d(output_size=out), [src])
+        if ir[0] in ("adaptive_avg", "adaptive_max"):
+            if isinstance(pool := ops.adaptive_pool(ir[0] == "adaptive_max", ir[1], shp), str):
+                self._fail(f"{where}: {pool}")
+            return self.graph.add(self._name(where), pool, [src])
         raise ValueError(ir[0])
 
     def _view(self, node: fx.Node, sizes) -> str:

@@ -35,8 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from nircompile.ir import (LIF, AvgPool2d, BatchNorm2d, Conv2d, IndexMap, Linear, MaxPool2d,
-                           Scale, Upsample)
+from nircompile.ir import (LIF, AdaptiveAvgPool2d, AvgPool2d, BatchNorm2d, Conv2d, IndexMap,
+                           Linear, MaxPool2d, Scale, Upsample)
 
 #: marks a module this file does not translate (the core frontend's table takes it)
 NOT_MINE = object()
@@ -353,6 +353,25 @@ def input_problem(ir, shape: tuple) -> str | None:
                 "the chip's dense layer reads the whole sample: flatten before it "
                 "(x.flatten(1)), or use a 1x1 convolution")
     return None
+
+
+def adaptive_pool(is_max: bool, size, shape: tuple):
+    """``nn.AdaptiveAvgPool2d(size)`` / ``nn.AdaptiveMaxPool2d(size)`` of a per-sample
+    ``shape`` input: :class:`AdaptiveAvgPool2d` at that size, or for max pooling the
+    ``MaxPool2d`` with kernel = stride = input / size it is where the size divides the input
+    (PyTorch's windows then tile it); the problem text otherwise."""
+    kind = "AdaptiveMaxPool2d" if is_max else "AdaptiveAvgPool2d"
+    if len(shape) != 3:
+        return f"{kind} needs a (C, H, W) input, got {shape}"
+    out = size if isinstance(size, (tuple, list)) else (size, size)
+    out = tuple(shape[1 + a] if out[a] is None else int(out[a]) for a in (0, 1))
+    if not is_max:
+        return AdaptiveAvgPool2d(output_size=out)
+    if shape[1] % out[0] or shape[2] % out[1]:
+        return (f"{kind} of a {shape} input to {out}: overlapping windows (supported: a size "
+                "that divides the input)")
+    k = (shape[1] // out[0], shape[2] // out[1])
+    return MaxPool2d(kernel_size=k, stride=k, padding=(0, 0))
 
 
 def graded_factor(m) -> float:

@@ -251,3 +251,36 @@ def test_frames_outside_the_encoded_input_range_are_named(lo, hi, warned):
         assert f"input frames range {x.min():.4g}..{x.max():.4g}" in named[0]
     flt = nircompile.compile(model, target="float", x=x, input_shape=[2, 8, 8], timesteps=2)
     assert not [w for w in flt.report["warnings"] if "graded input" in w]
+
+
+class AdaptiveMax(nn.Module):
+    """``nn.AdaptiveMaxPool2d`` of spikes: to (4, 4) of a 16 x 16 map, then global."""
+
+    def __init__(self, size=(4, 4)):
+        super().__init__()
+        self.c = nn.Conv2d(2, 4, 3, padding=1)
+        self.lif = _leaky()
+        self.mp = nn.AdaptiveMaxPool2d(size)
+        self.c2 = nn.Conv2d(4, 4, 3, padding=1)
+        self.lif2 = _leaky()
+        self.gmp = nn.AdaptiveMaxPool2d(1)
+        self.fc = nn.Linear(4, 3)
+        self.lif3 = _leaky()
+
+    def forward(self, x):
+        return self.lif3(self.fc(self.gmp(self.lif2(self.c2(self.mp(self.lif(self.c(x))))))
+                                 .flatten(1)))
+
+
+def test_adaptive_max_pool_of_spikes_is_the_max_pool_it_tiles():
+    model, x = _built(AdaptiveMax(), (2, 16, 16))
+    g = trace(model, (2, 16, 16))
+    _float_is_snntorch(model, g, x)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    sim = simulate(build_network(comp.graph), x, T).spikes
+    want = run_float(comp.folded_graph, x, T).spikes
+    for n in ("lif2", "lif3"):
+        assert want[n].any() and (sim[n] == want[n].reshape(sim[n].shape)).mean() > 0.97, n
+    with pytest.raises(UserError, match=r"mp: AdaptiveMaxPool2d of a \(4, 16, 16\) input to "
+                                        r"\(3, 3\): overlapping windows"):
+        trace(AdaptiveMax((3, 3)), (2, 16, 16))
