@@ -437,6 +437,11 @@ def _traced(model: nn.Module, what: str, shape, T, input_shape, timesteps, sourc
     graph.meta["blocks"] = {n: (block_of(n) if callable(block_of) else None) or n.split(".")[0]
                             for n in graph.names()}
     graph.meta["timesteps"] = int(T) if T is not None else None
+    if (graph.meta.get("time_loop") or {}).get("time_major"):
+        source.setdefault("warnings", []).append(
+            "the forward's loop reads x[step] (time-major input): it is deployed as its one "
+            "step, whose input is one frame, and every target feeds the same input frame at "
+            "every timestep (not a sequence of frames)")
     graph.meta["source"] = source
     return LoadedModel(graph=graph, module=model, input_shape=shape, timesteps=T, source=source)
 

@@ -284,3 +284,27 @@ def test_adaptive_max_pool_of_spikes_is_the_max_pool_it_tiles():
     with pytest.raises(UserError, match=r"mp: AdaptiveMaxPool2d of a \(4, 16, 16\) input to "
                                         r"\(3, 3\): overlapping windows"):
         trace(AdaptiveMax((3, 3)), (2, 16, 16))
+
+
+class TimeMajorLoop(nn.Module):
+    """snnTorch's tutorial loop over time-major data: ``fc1(x[step])``."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.lif1 = nn.Linear(8, 6), snn.Leaky(beta=0.9)
+        self.fc2, self.lif2 = nn.Linear(6, 3), snn.Leaky(beta=0.9)
+
+    def forward(self, x):
+        m1, m2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
+        for step in range(4):
+            s1, m1 = self.lif1(self.fc1(x[step]), m1)
+            s2, m2 = self.lif2(self.fc2(s1), m2)
+            rec.append(s2)
+        return torch.stack(rec)
+
+
+def test_a_time_major_loop_is_reported_as_fed_one_frame_every_step():
+    import nircompile
+    res = nircompile.compile(TimeMajorLoop(), target="float", input_shape=[8], timesteps=4)
+    assert any("reads x[step] (time-major input)" in w and "same input frame at every "
+               "timestep" in w for w in res.report["warnings"])
