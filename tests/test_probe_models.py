@@ -308,3 +308,27 @@ def test_a_time_major_loop_is_reported_as_fed_one_frame_every_step():
     res = nircompile.compile(TimeMajorLoop(), target="float", input_shape=[8], timesteps=4)
     assert any("reads x[step] (time-major input)" in w and "same input frame at every "
                "timestep" in w for w in res.report["warnings"])
+
+
+class ConcatFlat(nn.Module):
+    """Two Linear branches' spikes concatenated on the features, read by a Linear."""
+
+    def __init__(self):
+        super().__init__()
+        self.a, self.lif_a = nn.Linear(12, 5), _leaky()
+        self.b, self.lif_b = nn.Linear(12, 7), _leaky()
+        self.fc, self.lif = nn.Linear(12, 4), _leaky()
+
+    def forward(self, x):
+        return self.lif(self.fc(torch.cat([self.lif_a(self.a(x)), self.lif_b(self.b(x))], 1)))
+
+
+def test_a_linear_reading_concatenated_features_is_one_group_per_branch():
+    model, x = _built(ConcatFlat(), (12,))
+    g = trace(model, (12,))
+    _float_is_snntorch(model, g, x)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert sorted(comp.graph.inputs("lif")) == ["fc[lif_a]", "fc[lif_b]"]
+    sim = simulate(build_network(comp.graph), x, T).spikes["lif"]
+    want = run_float(comp.folded_graph, x, T).spikes["lif"]
+    assert want.any() and (sim == want).mean() > 0.97

@@ -100,6 +100,19 @@ class LowerConcat:
                     _move_consumers_to_groups(graph, d, groups)
                     graph.remove(d)
                     split[d] = groups
+                elif isinstance(node, Linear) and len(shapes[c]) == 1:
+                    # a Linear of concatenated flat tensors: its column blocks, one per source
+                    groups = []
+                    for k, s in enumerate(srcs):
+                        lo, hi = int(bounds[k]), int(bounds[k + 1])
+                        name = graph.unique_name(f"{d}[{s}]")
+                        graph.add(name, _group_copy(
+                            node, weight=np.ascontiguousarray(node.weight[:, lo:hi]),
+                            bias=node.bias if k == 0 else None), [s])
+                        groups.append(name)
+                    _move_consumers_to_groups(graph, d, groups)
+                    graph.remove(d)
+                    split[d] = groups
                 elif isinstance(node, Flatten):
                     hw = int(np.prod(shapes[c][1:]))
                     for lin in graph.consumers(d):
@@ -123,8 +136,8 @@ class LowerConcat:
                     graph.remove(d)
                 else:
                     raise UserError(f"{d} ({node.op}) reads the concatenation {c}; only "
-                                    "Conv2d, ConvTranspose2d and Flatten->Linear can be split "
-                                    "into synapse groups; put a convolution after the concat")
+                                    "Conv2d, ConvTranspose2d, Linear and Flatten->Linear can be "
+                                    "split into synapse groups; put one of them after the concat")
             graph.remove(c)
         self.report = {"concats": cats, "split": split}
         return graph, True
