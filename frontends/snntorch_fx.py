@@ -8,8 +8,8 @@ inside the module (``init_hidden=True``, or called with the input alone), so one
 Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten(start, end)``
 / ``nn.Unflatten`` / ``.view`` / ``.reshape`` (per sample; the batch size as ``x.size(0)``,
 ``x.shape[0]`` or ``-1``), ``permute`` / ``transpose`` / ``x[:, ...]`` of non-batch axes
-(any reshape but a flatten is an :class:`IndexMap`), ``nn.AvgPool2d``,
-``nn.MaxPool2d``, ``nn.AdaptiveAvgPool2d`` (at the traced input size), ``nn.LPPool2d(1)``,
+(any reshape but a flatten is an :class:`IndexMap`), ``nn.AvgPool2d``, ``nn.MaxPool2d``,
+``nn.AdaptiveAvgPool2d`` / ``nn.AdaptiveMaxPool2d`` (at the traced size), ``nn.LPPool2d(1)``,
 ``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, the dropouts (eval), ``nn.Sequential``
 (inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``, neurons
 with ``output=True`` (``spk, mem = lif(x)``; returning ``mem`` gives a
@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, AddConstant, AvgPool2d,
+from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d,
                            Concat, Conv2d, ConvTranspose2d, Flatten, Graph, GroupNorm, Input,
                            Linear, LPPool2d, MaxPool2d, MembraneOutput, Output, Scale)
 
@@ -131,31 +131,8 @@ def _lif_from(m, path: str, problems: list[str]) -> LIF:
                                    stride=rec.stride, padding=rec.padding,
                                    dilation=rec.dilation, groups=rec.groups)
         else:   # RecurrentOneToOne: x * V; resolved to a diagonal synapse once shapes are known
-            lif.recurrent = _OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
+            lif.recurrent = ops.OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
     return lif
-
-
-@dataclass
-class _OneToOne:
-    """snnTorch's one-to-one recurrence ``s * V`` before the population shape is known."""
-
-    v: np.ndarray
-
-
-def _one_to_one_synapse(v: np.ndarray, shape) -> Linear | Conv2d | None:
-    """``s * V`` as an exact synapse: ``Linear(diag(V))`` for ``(N,)``, depthwise 1x1
-    ``Conv2d`` for ``(C, H, W)`` with ``V`` constant over H, W; None if neither fits."""
-    try:
-        full = np.broadcast_to(v, shape).astype(np.float32)
-    except ValueError:
-        return None
-    if len(shape) == 1:
-        return Linear(weight=np.diag(full).astype(np.float32))
-    if len(shape) == 3 and np.array_equal(full, np.broadcast_to(full[:, :1, :1], shape)):
-        c = shape[0]
-        return Conv2d(weight=np.ascontiguousarray(full[:, 0, 0]).reshape(c, 1, 1, 1),
-                      groups=c)
-    return None
 
 
 def _module_node(m: nn.Module, path: str, problems: list[str]):
@@ -198,8 +175,10 @@ def _module_node(m: nn.Module, path: str, problems: list[str]):
         return MaxPool2d(kernel_size=m.kernel_size,
                          stride=m.stride if m.stride is not None else m.kernel_size,
                          padding=m.padding)
-    if isinstance(m, nn.AdaptiveAvgPool2d):
-        return ("adaptive_avg", m.output_size)
+    if isinstance(m, (nn.AdaptiveAvgPool2d, nn.AdaptiveMaxPool2d)) and not getattr(
+            m, "return_indices", False):
+        return ("adaptive_avg" if isinstance(m, nn.AdaptiveAvgPool2d) else "adaptive_max",
+                m.output_size)
     if isinstance(m, nn.LPPool2d):
         if float(m.norm_type) != 1.0 or m.ceil_mode:
             problems.append(f"{path}: nn.LPPool2d(norm_type={m.norm_type}) is not linear "
@@ -262,9 +241,13 @@ class _Translator:
             v = self.env.get(a)
             if isinstance(v, str):
                 return v
-            if isinstance(v, _NeuronOut):
-                return v.spk  # a neuron's (spk, mem) used whole: the spikes
-            if isinstance(v, tuple) and v and isinstance(v[0], str):
+            if isinstance(v, _NeuronOut):  # a neuron's (spk, mem) used whole: the spikes
+                return v.spk
+            if isinstance(v, tuple) and v[:1] == ("attr",):
+                self.problems.append(f"{self._path(str(a.target))}: a module attribute used "
+                                     "as a tensor; take a membrane from the neuron's call: "
+                                     "spk, mem = lif(x) with output=True")
+            elif isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]
             if isinstance(v, _SynRef):
                 self.problems.append(f"{v.lif}: its synaptic current syn is used by {a.name} "
@@ -335,12 +318,10 @@ class _Translator:
                 self._fail(f"{where}: nearest upsampling of a {shp} tensor by {f} is not "
                            "supported (supported: (C, H, W) images and (C, L) signals)")
             return self.graph.add(self._name(where), up, [src])
-        if ir[0] == "adaptive_avg":
-            out = ir[1] if isinstance(ir[1], (tuple, list)) else (ir[1], ir[1])
-            if len(shp) != 3:
-                self._fail(f"{where}: AdaptiveAvgPool2d needs a (C, H, W) input, got {shp}")
-            out = tuple(shp[1 + a] if out[a] is None else int(out[a]) for a in (0, 1))
-            return self.graph.add(self._name(where), AdaptiveAvgPool2d(output_size=out), [src])
+        if ir[0] in ("adaptive_avg", "adaptive_max"):
+            if isinstance(pool := ops.adaptive_pool(ir[0] == "adaptive_max", ir[1], shp), str):
+                self._fail(f"{where}: {pool}")
+            return self.graph.add(self._name(where), pool, [src])
         raise ValueError(ir[0])
 
     def _view(self, node: fx.Node, sizes) -> str:
@@ -419,12 +400,12 @@ class _Translator:
             return
         g = self.graph
         pending = {n: g.node(n).recurrent for n in g.lif_names()
-                   if isinstance(g.node(n).recurrent, _OneToOne)}
+                   if isinstance(g.node(n).recurrent, ops.OneToOne)}
         for n in pending:
             g.node(n).recurrent = None
         shapes = g.infer_shapes()
         for n, one in pending.items():
-            syn = _one_to_one_synapse(one.v, shapes[n])
+            syn = ops.one_to_one_synapse(one.v, shapes[n])
             if syn is None:
                 self.problems.append(f"{n}: one-to-one recurrent V of shape {one.v.shape} "
                                      f"does not fit {shapes[n]} (supported: scalar, per "
@@ -471,6 +452,10 @@ class _Translator:
             for k, item in enumerate(chain[:-1]):
                 src = g.add(self._name(f"{path}.in{k}"), item, [src])
             ir = chain[-1]
+            if isinstance(ir, LIF) and (bad := ops.hold_parameters(ir, self._shape(src))):
+                self._fail(f"{path}: {bad}")
+            if bad := ops.input_problem(ir, self._shape(src)):
+                self._fail(f"{path}: {bad}")
             name = self._name(path)
             g.add(name, ir, [src])
             spk = name
@@ -562,6 +547,8 @@ class _Translator:
                 self._fail(f"{node.name}: adding this value to a tensor is not supported "
                            "(supported: tensors of the model, or a Python number)")
             self.env[node] = g.add(base, Add(), names)
+        elif t in (operator.sub, torch.sub, operator.isub, operator.neg, torch.neg):
+            self._subtract(node, base)
         elif t is torch.flatten:
             (src,) = self._args(node, 0)
             self.env[node] = self._directive(node.name, ("flatten", _dim_arg(
@@ -629,6 +616,31 @@ class _Translator:
             return True
         return False
 
+    def _subtract(self, node: fx.Node, base: str):
+        """``a - b`` as ``a + (-1) * b`` and ``-x`` as ``(-1) * x`` (a sign flip and IEEE
+        ``a + (-b) == a - b``: bit for bit); a Python number ``c`` as ``AddConstant``."""
+        g, minus = self.graph, Scale(value=np.asarray(-1, np.float32))
+        if node.kwargs.get("alpha", 1) != 1:
+            self._fail(f"{node.name}: torch.sub with alpha != 1")
+        if len(node.args) == 1:   # -x
+            self.env[node] = g.add(base, minus, self._args(node, 0))
+            return
+        a, b = node.args[:2]
+        if isinstance(b, (int, float)) and not isinstance(b, bool):   # x - c
+            self.env[node] = g.add(base, AddConstant(value=np.asarray(-float(b), np.float32)),
+                                   self._args(node, 0))
+            return
+        names = [a if isinstance(a, (int, float)) else self._ir(a), self._ir(b)]
+        if any(n is None for n in names):
+            self._fail(f"{node.name}: subtracting this value from a tensor is not supported "
+                       "(supported: tensors of the model, or a Python number)")
+        neg = g.add(self._name(f"{node.name}.neg"), minus, [names[1]])
+        if isinstance(a, (int, float)):   # c - x
+            self.env[node] = g.add(base, AddConstant(value=np.asarray(float(a), np.float32)),
+                                   [neg])
+        else:
+            self.env[node] = g.add(base, Add(), [names[0], neg])
+
     def _attr_or_none(self, a):
         v = self.env.get(a)
         return v[1] if isinstance(v, tuple) and len(v) == 2 and v[0] == "attr" else None
@@ -678,6 +690,8 @@ class _Translator:
             self.env[node] = self._args(node, 0)[0]
         elif m in ("add", "__add__"):
             self.env[node] = self.graph.add(self._name(node.name), Add(), self._args(node, 0, 1))
+        elif m in ("sub", "__sub__", "neg", "__neg__"):
+            self._subtract(node, self._name(node.name))
         else:
             self._fail(f"{node.name}: tensor method .{m}() is not supported")
 

@@ -3,8 +3,9 @@
 * 1-d signals: a per-sample ``(C, L)`` tensor is the graph's ``(C, 1, L)`` (an image of
   height 1; C order, so flattening it gives the same ``C * L`` values), and ``nn.Conv1d``,
   ``nn.AvgPool1d``, ``nn.MaxPool1d``, ``nn.BatchNorm1d`` become their 2-d forms with a
-  ``(1, k)`` kernel (the same numbers: PyTorch computes the 1-d forms through the 2-d
-  kernels); ``nn.BatchNorm1d`` on a flat ``(N,)`` tensor is a per-feature affine.
+  ``(1, k)`` kernel and ``nn.AdaptiveAvgPool1d(n)`` the adaptive 2-d pool to ``(1, n)`` (the
+  same numbers: PyTorch computes the 1-d forms through the 2-d kernels);
+  ``nn.BatchNorm1d`` on a flat ``(N,)`` tensor is a per-feature affine.
 * ``nn.Upsample`` / ``F.interpolate`` with ``mode="nearest"`` and integer factors:
   :class:`~nircompile.ir.Upsample`.
 * constant factors: ``x * c`` (a Python number or a constant tensor) and snnTorch's
@@ -26,6 +27,7 @@ the lowering): they are listed first in the frontend's message.
 from __future__ import annotations
 
 import operator
+from dataclasses import dataclass
 
 import numpy as np
 import snntorch as snn
@@ -33,8 +35,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from nircompile.ir import (LIF, AvgPool2d, BatchNorm2d, Conv2d, IndexMap, MaxPool2d, Scale,
-                           Upsample)
+from nircompile.ir import (LIF, AdaptiveAvgPool2d, AvgPool2d, BatchNorm2d, Conv2d, IndexMap,
+                           Linear, MaxPool2d, Scale, Upsample)
 
 #: marks a module this file does not translate (the core frontend's table takes it)
 NOT_MINE = object()
@@ -143,6 +145,8 @@ def module_node(m: nn.Module, path: str, problems: list[str]):
         k = _one(m.kernel_size)
         s = _one(m.stride) if m.stride is not None else k
         return AvgPool2d(kernel_size=(1, k), stride=(1, s), padding=(0, _one(m.padding)))
+    if isinstance(m, nn.AdaptiveAvgPool1d):   # PyTorch computes it as the 2-d pool of (1, L)
+        return ("adaptive_avg", (1, _one(m.output_size)))
     if isinstance(m, nn.MaxPool1d):
         if m.ceil_mode or m.return_indices or _one(m.dilation) != 1:
             problems.append(f"{path}: nn.MaxPool1d with ceil_mode/return_indices/dilation is "
@@ -236,6 +240,29 @@ def lapicque(m, path: str, problems: list[str]):
     return chain + [lif]
 
 
+@dataclass
+class OneToOne:
+    """snnTorch's one-to-one recurrence ``s * V`` before the population shape is known."""
+
+    v: np.ndarray
+
+
+def one_to_one_synapse(v: np.ndarray, shape) -> Linear | Conv2d | None:
+    """``s * V`` as an exact synapse: ``Linear(diag(V))`` for ``(N,)``, depthwise 1x1
+    ``Conv2d`` for ``(C, H, W)`` with ``V`` constant over H, W; None if neither fits."""
+    try:
+        full = np.broadcast_to(v, shape).astype(np.float32)
+    except ValueError:
+        return None
+    if len(shape) == 1:
+        return Linear(weight=np.diag(full).astype(np.float32))
+    if len(shape) == 3 and np.array_equal(full, np.broadcast_to(full[:, :1, :1], shape)):
+        c = shape[0]
+        return Conv2d(weight=np.ascontiguousarray(full[:, 0, 0]).reshape(c, 1, 1, 1),
+                      groups=c)
+    return None
+
+
 def as_signal_shape(shape: tuple) -> tuple:
     """Per-sample shape in the graph: a 1-d signal ``(C, L)`` is ``(C, 1, L)``."""
     shape = tuple(int(s) for s in shape)
@@ -253,10 +280,11 @@ def constant_factor(v) -> np.ndarray | None:
     return None
 
 
-def constant_scale(value: np.ndarray, shape: tuple) -> Scale | None:
-    """A :class:`Scale` of a constant ``value`` against a tensor of per-sample ``shape``
-    (a tensor constant broadcasts against ``[B, *shape]`` in the model; a 1-d signal's
-    ``(C, L)`` constant is laid out as ``(C, 1, L)``)."""
+def per_sample_constant(value, shape: tuple) -> np.ndarray | None:
+    """A tensor constant that the model broadcasts against ``[B, *torch shape]``, laid out
+    against the graph's per-sample ``shape`` (a 1-d signal's ``(C, L)`` constant as
+    ``(C, 1, L)``; a leading batch axis of 1 dropped), or None where it does not broadcast
+    to ``shape`` (it would change the tensor's shape or vary over the batch)."""
     v = np.asarray(value, np.float32)
     if v.ndim > len(shape) + 1 or (v.ndim == len(shape) + 1 and v.shape[0] != 1):
         return None
@@ -265,10 +293,85 @@ def constant_scale(value: np.ndarray, shape: tuple) -> Scale | None:
     if len(shape) == 3 and shape[1] == 1 and v.ndim == 2:
         v = v[:, None, :]
     try:
-        np.broadcast_shapes(v.shape, tuple(shape))
+        if np.broadcast_shapes(v.shape, tuple(shape)) != tuple(shape):
+            return None
     except ValueError:
         return None
-    return Scale(value=v)
+    return v
+
+
+def constant_scale(value: np.ndarray, shape: tuple) -> Scale | None:
+    """A :class:`Scale` of a constant ``value`` against a tensor of per-sample ``shape``
+    (:func:`per_sample_constant`)."""
+    v = per_sample_constant(value, shape)
+    return None if v is None else Scale(value=v)
+
+
+def neuron_parameter(value, shape: tuple) -> np.ndarray | None:
+    """A neuron's ``beta`` / ``threshold`` / ``alpha`` tensor as the IR holds it for a
+    population of per-sample graph ``shape``: snnTorch broadcasts it against the layer's
+    ``[B, *torch shape]`` input (:func:`per_sample_constant`), and the IR keeps ``()``,
+    per channel ``(C, 1, ...)`` or per neuron (``shape``); None where it does not broadcast.
+    A ``(W,)`` or ``(H, W)`` tensor on a ``(C, H, W)`` population is per neuron."""
+    v = per_sample_constant(value, shape)
+    if v is None or v.ndim == 0 or v.shape == tuple(shape):
+        return v
+    if v.size == 1:
+        return v.reshape(())
+    per_channel = (shape[0],) + (1,) * (len(shape) - 1)
+    if v.shape == per_channel:
+        return v
+    full = np.broadcast_to(v, shape)
+    if np.array_equal(full, np.broadcast_to(full[(slice(None),) + (slice(0, 1),) *
+                                                 (len(shape) - 1)], shape)):
+        return np.ascontiguousarray(full[(slice(None),) + (slice(0, 1),) * (len(shape) - 1)])
+    return np.ascontiguousarray(full)
+
+
+def hold_parameters(lif, shape: tuple) -> str | None:
+    """Set every neuron parameter of ``lif`` to its held form for the population's ``shape``
+    (:func:`neuron_parameter`); the problem text where one does not broadcast, else None."""
+    for name in ("beta", "threshold", "alpha"):
+        a = getattr(lif, name, None)
+        if a is None or np.ndim(a) == 0:
+            continue
+        held = neuron_parameter(a, shape)
+        if held is None:
+            return (f"{name} of shape {tuple(np.shape(a))} does not broadcast against the "
+                    f"layer's output (per sample {shape}); give it that shape, (C, 1, 1) per "
+                    "channel or a scalar")
+        setattr(lif, name, held)
+    return None
+
+
+def input_problem(ir, shape: tuple) -> str | None:
+    """The problem of a ``Linear`` given a per-sample tensor of several axes (PyTorch applies
+    it to the last axis alone), with its fix; None otherwise (a wrong input size is the
+    loader's message: the model does not accept that input shape)."""
+    if isinstance(ir, Linear) and len(shape) > 1:
+        return (f"nn.Linear reads only the last axis of its per-sample {tuple(shape)} input; "
+                "the chip's dense layer reads the whole sample: flatten before it "
+                "(x.flatten(1)), or use a 1x1 convolution")
+    return None
+
+
+def adaptive_pool(is_max: bool, size, shape: tuple):
+    """``nn.AdaptiveAvgPool2d(size)`` / ``nn.AdaptiveMaxPool2d(size)`` of a per-sample
+    ``shape`` input: :class:`AdaptiveAvgPool2d` at that size, or for max pooling the
+    ``MaxPool2d`` with kernel = stride = input / size it is where the size divides the input
+    (PyTorch's windows then tile it); the problem text otherwise."""
+    kind = "AdaptiveMaxPool2d" if is_max else "AdaptiveAvgPool2d"
+    if len(shape) != 3:
+        return f"{kind} needs a (C, H, W) input, got {shape}"
+    out = size if isinstance(size, (tuple, list)) else (size, size)
+    out = tuple(shape[1 + a] if out[a] is None else int(out[a]) for a in (0, 1))
+    if not is_max:
+        return AdaptiveAvgPool2d(output_size=out)
+    if shape[1] % out[0] or shape[2] % out[1]:
+        return (f"{kind} of a {shape} input to {out}: overlapping windows (supported: a size "
+                "that divides the input)")
+    k = (shape[1] // out[0], shape[2] // out[1])
+    return MaxPool2d(kernel_size=k, stride=k, padding=(0, 0))
 
 
 def graded_factor(m) -> float:
