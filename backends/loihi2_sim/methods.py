@@ -41,6 +41,7 @@ SWITCH_MARGIN = 1.5   # another method must be this much faster than the preferr
 AUTO_MEASURE_MACS = 20_000_000   # groups smaller than this use the default without timing
 MEASURE_STEPS = 8     # steps in the batch of a band timed by GroupKernel.choose
 EVENT_DENSITIES = (0.02, 0.2)   # spike densities the event kernel is timed at
+EVENT_TURNS = 2       # calls of the event kernel per density (it has no per-shape set-up)
 
 
 def timing_call(self, x, force_events: bool = False):
@@ -187,34 +188,36 @@ def spike_map(self, density: float, seed: int) -> torch.Tensor:
 
 def choose_events(self, x, times: dict, info: dict, seed: int) -> bool:
     """Time the event kernel (forced, :func:`timing_call`) on spike maps of the two
-    ``EVENT_DENSITIES`` against the group's chosen dense method on the denser map (min of
-    three calls each, taking turns; the dense time is the faster of this and its timing by
-    :func:`choose`). It is kept when it is ``SWITCH_MARGIN`` times faster at
-    the lower density and bit for bit equal to the dense method on ``x`` and on an all-ones
-    map: then ``events_max`` is the density up to which it is that much faster (linear
-    between the two timings, at most the higher density). Records the times in ``times``
-    (``events@<density>``, ``<dense>@<density>``); returns whether anything was timed."""
+    ``EVENT_DENSITIES`` (min of ``EVENT_TURNS`` calls each, taking turns) against the group's
+    chosen dense method, whose time does not depend on the density: its timing by
+    :func:`choose` (timed here on the denser map only when :func:`choose` timed nothing). It
+    is kept when it is ``SWITCH_MARGIN`` times faster at the lower density and bit for bit
+    equal to the dense method on ``x`` and on an all-ones map: then ``events_max`` is the
+    density up to which it is that much faster (linear between the two timings, at most the
+    higher density). Records the times in ``times`` (``events@<density>``, and
+    ``<dense>@<density>`` where the dense method was timed here); returns whether anything
+    was timed."""
     dense = self.method
     lo, hi = EVENT_DENSITIES
     runs = {d: timing_call(self, spike_map(self, d, seed + 1), force_events=True)
             for d in (lo, hi)}
+    calls = [(f"events@{lo}", runs[lo], "events"), (f"events@{hi}", runs[hi], "events")]
+    if dense not in times:
+        calls.insert(1, (f"{dense}@{hi}", runs[hi], dense))
     t = {}
-    for rep in range(3):
+    for rep in range(EVENT_TURNS):
         # far slower than the dense method even at the low density: no more calls
         if rep and t[f"events@{lo}"] > 2 * SWITCH_MARGIN * min(
-                t[f"{dense}@{hi}"], times.get(dense, float("inf"))):
+                t.get(f"{dense}@{hi}", float("inf")), times.get(dense, float("inf"))):
             break
-        for name, run, m in ((f"events@{lo}", runs[lo], "events"),
-                             (f"{dense}@{hi}", runs[hi], dense),
-                             (f"events@{hi}", runs[hi], "events")):
+        for name, run, m in calls:
             t0 = time.perf_counter()
             run(m)
             t[name] = min(t.get(name, float("inf")), time.perf_counter() - t0)
     times.update(t)
-    # the dense time does not depend on the density: the fastest of both timings of it
-    # (load from other processes only ever adds)
+    # the fastest timing of the dense method (load from other processes only ever adds)
     t_lo, t_hi = t[f"events@{lo}"], t[f"events@{hi}"]
-    t_d = min(t[f"{dense}@{hi}"], times.get(dense, float("inf")))
+    t_d = min(t.get(f"{dense}@{hi}", float("inf")), times.get(dense, float("inf")))
     if t_lo * SWITCH_MARGIN > t_d:
         self.candidates.remove("events")
         return True
