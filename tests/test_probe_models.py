@@ -53,6 +53,20 @@ def _float_is_snntorch(model, g, x):
         assert np.array_equal(a.reshape(b.shape), b)
 
 
+def _deploys(model, shape, lifs):
+    """Trace ``model`` (the float target bit for bit snnTorch), compile it and simulate it:
+    each LIF of ``lifs`` spikes in the folded float graph, and the simulator agrees with it
+    on more than 97 % of the neuron-steps."""
+    model, x = _built(model, shape)
+    g = trace(model, shape)
+    _float_is_snntorch(model, g, x)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    sim = simulate(build_network(comp.graph), x, T).spikes
+    want = run_float(comp.folded_graph, x, T).spikes
+    for n in lifs:
+        assert want[n].any() and (sim[n] == want[n].reshape(sim[n].shape)).mean() > 0.97, n
+
+
 def test_leaky_readout_is_calibrated_and_simulated():
     """A leaky (beta < 1) reset-free readout gets calibration statistics like any readout:
     its weights are quantized in range and the simulator's readout follows the float one."""
@@ -145,14 +159,7 @@ class Differences(nn.Module):
 
 
 def test_subtraction_is_exact_and_deploys():
-    model, x = _built(Differences(), (2, 8, 8))
-    g = trace(model, (2, 8, 8))
-    _float_is_snntorch(model, g, x)
-    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
-    sim = simulate(build_network(comp.graph), x, T).spikes
-    want = run_float(comp.folded_graph, x, T).spikes
-    for n in ("lif1", "lif2", "lif3"):
-        assert want[n].any() and (sim[n] == want[n].reshape(sim[n].shape)).mean() > 0.97, n
+    _deploys(Differences(), (2, 8, 8), ("lif1", "lif2", "lif3"))
 
 
 class GradedResidual(nn.Module):
@@ -188,14 +195,7 @@ class AudioAdaptivePool(nn.Module):
 @pytest.mark.parametrize("cls,shape", [(GradedResidual, (2, 8, 8)),
                                        (AudioAdaptivePool, (4, 20))])
 def test_graded_residual_and_adaptive_pool_1d_deploy(cls, shape):
-    model, x = _built(cls(), shape)
-    g = trace(model, shape)
-    _float_is_snntorch(model, g, x)
-    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
-    sim = simulate(build_network(comp.graph), x, T).spikes
-    want = run_float(comp.folded_graph, x, T).spikes
-    for n in ("lif1",) if cls is GradedResidual else ("lif", "lif2"):
-        assert want[n].any() and (sim[n] == want[n].reshape(sim[n].shape)).mean() > 0.97, n
+    _deploys(cls(), shape, ("lif1",) if cls is GradedResidual else ("lif", "lif2"))
 
 
 class MemAttribute(nn.Module):
@@ -273,14 +273,7 @@ class AdaptiveMax(nn.Module):
 
 
 def test_adaptive_max_pool_of_spikes_is_the_max_pool_it_tiles():
-    model, x = _built(AdaptiveMax(), (2, 16, 16))
-    g = trace(model, (2, 16, 16))
-    _float_is_snntorch(model, g, x)
-    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
-    sim = simulate(build_network(comp.graph), x, T).spikes
-    want = run_float(comp.folded_graph, x, T).spikes
-    for n in ("lif2", "lif3"):
-        assert want[n].any() and (sim[n] == want[n].reshape(sim[n].shape)).mean() > 0.97, n
+    _deploys(AdaptiveMax(), (2, 16, 16), ("lif2", "lif3"))
     with pytest.raises(UserError, match=r"mp: AdaptiveMaxPool2d of a \(4, 16, 16\) input to "
                                         r"\(3, 3\): overlapping windows"):
         trace(AdaptiveMax((3, 3)), (2, 16, 16))

@@ -35,6 +35,23 @@ def _replace_with_many(graph: Graph, dst: str, old: str, new: list[str]) -> None
     graph.set_inputs(dst, ins)
 
 
+def _column_groups(graph, lin: str, srcs, inputs, bounds, hw: int) -> list[str]:
+    """Replace Linear ``lin`` of a concatenation by one synapse group per source ``srcs[k]``:
+    its column block ``[bounds[k] * hw, bounds[k + 1] * hw)`` reading ``inputs[k]`` (the
+    bias on the first group only); returns the groups' names."""
+    ln = graph.node(lin)
+    groups = []
+    for k, (s, inp) in enumerate(zip(srcs, inputs)):
+        lo, hi = int(bounds[k]) * hw, int(bounds[k + 1]) * hw
+        name = graph.unique_name(f"{lin}[{s}]")
+        graph.add(name, _group_copy(ln, weight=np.ascontiguousarray(ln.weight[:, lo:hi]),
+                                    bias=ln.bias if k == 0 else None), [inp])
+        groups.append(name)
+    _move_consumers_to_groups(graph, lin, groups)
+    graph.remove(lin)
+    return groups
+
+
 def _move_consumers_to_groups(graph: Graph, syn: str, groups: list[str]) -> None:
     for dst in graph.consumers(syn):
         node = graph.node(dst)
@@ -102,17 +119,7 @@ class LowerConcat:
                     split[d] = groups
                 elif isinstance(node, Linear) and len(shapes[c]) == 1:
                     # a Linear of concatenated flat tensors: its column blocks, one per source
-                    groups = []
-                    for k, s in enumerate(srcs):
-                        lo, hi = int(bounds[k]), int(bounds[k + 1])
-                        name = graph.unique_name(f"{d}[{s}]")
-                        graph.add(name, _group_copy(
-                            node, weight=np.ascontiguousarray(node.weight[:, lo:hi]),
-                            bias=node.bias if k == 0 else None), [s])
-                        groups.append(name)
-                    _move_consumers_to_groups(graph, d, groups)
-                    graph.remove(d)
-                    split[d] = groups
+                    split[d] = _column_groups(graph, d, srcs, srcs, bounds, 1)
                 elif isinstance(node, Flatten):
                     hw = int(np.prod(shapes[c][1:]))
                     for lin in graph.consumers(d):
@@ -120,19 +127,11 @@ class LowerConcat:
                         if not isinstance(ln, Linear):
                             raise UserError(f"{d} (Flatten of concatenation {c}) feeds {lin} "
                                             f"({ln.op}); only a Linear may read it")
-                        groups = []
-                        for k, s in enumerate(srcs):
-                            fl = graph.unique_name(f"{d}[{s}]")
-                            graph.add(fl, Flatten(), [s])
-                            lo, hi = int(bounds[k]) * hw, int(bounds[k + 1]) * hw
-                            name = graph.unique_name(f"{lin}[{s}]")
-                            graph.add(name, _group_copy(
-                                ln, weight=np.ascontiguousarray(ln.weight[:, lo:hi]),
-                                bias=ln.bias if k == 0 else None), [fl])
-                            groups.append(name)
-                        _move_consumers_to_groups(graph, lin, groups)
-                        graph.remove(lin)
-                        split[lin] = groups
+                        flats = []
+                        for s in srcs:
+                            flats.append(graph.unique_name(f"{d}[{s}]"))
+                            graph.add(flats[-1], Flatten(), [s])
+                        split[lin] = _column_groups(graph, lin, srcs, flats, bounds, hw)
                     graph.remove(d)
                 else:
                     raise UserError(f"{d} ({node.op}) reads the concatenation {c}; only "
