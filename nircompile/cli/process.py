@@ -32,8 +32,8 @@ def keep_freed_memory() -> None:
 
     A float reference step allocates its activations afresh, tens of MB each at full width,
     and fresh memory costs a page fault and a zeroed page per 4 KiB touched. On the full-width
-    main job (2-core AMD EPYC, alternating runs) this took the minor page faults from 2.3-2.5 M
-    to 1.0-1.6 M and the system time from 7.5-9.2 s to 4.1-6.0 s, peak RSS +3-6 %. The
+    main job (2-core AMD EPYC, alternating runs) this took the minor page faults from 2.3-2.7 M
+    to 1.1-1.6 M and the system time from 6.8-8.4 s to 4.2-5.8 s, peak RSS +3-5 %. The
     loihi2-sim target still returns freed memory explicitly (``malloc_trim``) where the peak
     needs it. Nothing happens on other C libraries."""
     try:
