@@ -38,17 +38,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d,
-                           Concat, Conv2d, ConvTranspose2d, Flatten, Graph, GroupNorm, Input,
-                           Linear, LPPool2d, MaxPool2d, MembraneOutput, Output, Scale)
+from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d, Concat, Conv2d, Flatten, Graph,
+                           Input, Linear, MaxPool2d, MembraneOutput, Output, Scale)
 
 from . import snntorch_ops as ops
 from .snntorch_loop import one_step
+from .snntorch_modules import module_node, np_array, pair_of
 
 #: at most this many problems are listed in one error message (the rest are counted)
 MAX_LISTED = 8
-_DROPOUTS = (nn.Dropout, nn.Dropout1d, nn.Dropout2d, nn.Dropout3d, nn.AlphaDropout,
-             nn.FeatureAlphaDropout)
 ONE_STEP_HINT = ("nircompile traces one timestep with the neuron state inside the modules: "
                  "build the neurons with init_hidden=True and give the model "
                  "`def step(self, x): return self.lif2(self.fc2(self.lif1(self.fc1(x))))` "
@@ -74,142 +72,6 @@ class _Step(nn.Module):
     def forward(self, x):
         fn = getattr(self.model, "step", None)
         return fn(x) if callable(fn) else self.model(x)
-
-
-def _np(t) -> np.ndarray | None:
-    return None if t is None else t.detach().cpu().numpy().astype(np.float32).copy()
-
-
-def _param_array(t, n_channels: int | None) -> np.ndarray:
-    """snnTorch beta/threshold to an IR array: ``()`` scalar, else its own (broadcast) shape."""
-    a = np.asarray(_np(torch.as_tensor(t)), dtype=np.float32)
-    return a.reshape(()) if a.size == 1 else a
-
-
-NEURONS = (snn.Leaky, snn.Synaptic, snn.RLeaky, snn.RSynaptic)
-#: (is Leaky, snnTorch reset_mechanism) -> IR reset: snnTorch's "zero" zeroes the previous
-#: membrane in Leaky, but the whole next membrane (input included) in the other neurons
-_IR_RESET = {(True, "subtract"): "subtract", (False, "subtract"): "subtract",
-             (True, "zero"): "zero", (False, "zero"): "refractory"}
-
-
-def _lif_from(m, path: str, problems: list[str]) -> LIF:
-    """IR LIF of an snnTorch ``Leaky``/``Synaptic``/``RLeaky``/``RSynaptic`` (exact)."""
-    kind = type(m).__name__
-    reset = getattr(m, "reset_mechanism", "subtract")
-    if reset not in ("subtract", "zero", "none"):
-        problems.append(f"{path}: snn.{kind} reset_mechanism={reset!r} "
-                        "(supported: 'subtract', 'zero', 'none')")
-    reset_delay = bool(getattr(m, "reset_delay", True))
-    immediate_zero = False
-    if not reset_delay and reset == "zero":
-        # zeroed right after its spike, the next step's reset test never fires (m = 0 is not
-        # above a threshold >= 0): the membrane then evolves as the delayed zero reset of
-        # the previous membrane, m = beta * ((1 - r) m) + I, which the IR's "zero" is
-        thr = np.asarray(_np(torch.as_tensor(m.threshold)))
-        if kind not in ("Leaky", "Synaptic") or np.any(thr < 0):
-            problems.append(f"{path}: snn.{kind} reset_delay=False with reset_mechanism='zero' "
-                            "(supported for Leaky and Synaptic with a threshold >= 0)")
-        immediate_zero, reset_delay = True, True
-    if reset == "none":
-        reset_delay = True  # nothing to reset
-    for flag in ("inhibition", "state_quant"):
-        if getattr(m, flag, False):
-            problems.append(f"{path}: snn.{kind} {flag}=True is not supported")
-    alpha = _param_array(m.alpha, None) if kind in ("Synaptic", "RSynaptic") else None
-    ir_reset = ("zero" if immediate_zero else "none" if reset == "none"
-                else _IR_RESET.get((kind == "Leaky", reset), "subtract"))
-    lif = LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
-              reset=ir_reset, alpha=alpha, reset_delay=reset_delay)
-    lif.__dict__["immediate_zero"] = immediate_zero  # not a field: the frontend's own note
-    if kind in ("RLeaky", "RSynaptic"):
-        rec = m.recurrent
-        if isinstance(rec, nn.Linear):
-            lif.recurrent = Linear(weight=_np(rec.weight), bias=_np(rec.bias))
-        elif isinstance(rec, nn.Conv2d):
-            lif.recurrent = Conv2d(weight=_np(rec.weight), bias=_np(rec.bias),
-                                   stride=rec.stride, padding=rec.padding,
-                                   dilation=rec.dilation, groups=rec.groups)
-        else:   # RecurrentOneToOne: x * V; resolved to a diagonal synapse once shapes are known
-            lif.recurrent = ops.OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
-    return lif
-
-
-def _module_node(m: nn.Module, path: str, problems: list[str]):
-    """IR node for a leaf module, ``"identity"`` for pass-through, or None (unsupported)."""
-    ext = ops.module_node(m, path, problems)
-    if ext is not ops.NOT_MINE:
-        return ext
-    if isinstance(m, nn.Identity) or (isinstance(m, _DROPOUTS) and not m.training):
-        return "identity"  # dropout is the identity in eval mode
-    if isinstance(m, nn.Conv2d):
-        if m.padding_mode != "zeros" or isinstance(m.padding, str):
-            if isinstance(m.padding, str) and m.padding == "valid":
-                pad = (0, 0)
-            elif m.padding_mode == "zeros" and m.padding == "same" and all(
-                    (m.dilation[a] * (m.kernel_size[a] - 1)) % 2 == 0 for a in (0, 1)):
-                pad = tuple(m.dilation[a] * (m.kernel_size[a] - 1) // 2 for a in (0, 1))
-            else:
-                problems.append(f"{path}: nn.Conv2d padding={m.padding!r} "
-                                f"padding_mode={m.padding_mode!r} is not supported")
-                return None
-        else:
-            pad = m.padding
-        return Conv2d(weight=_np(m.weight), bias=_np(m.bias), stride=m.stride, padding=pad,
-                      dilation=m.dilation, groups=m.groups)
-    if isinstance(m, nn.ConvTranspose2d):
-        return ConvTranspose2d(weight=_np(m.weight), bias=_np(m.bias), stride=m.stride,
-                               padding=m.padding, output_padding=m.output_padding,
-                               dilation=m.dilation, groups=m.groups)
-    if isinstance(m, nn.Linear):
-        return Linear(weight=_np(m.weight), bias=_np(m.bias))
-    if isinstance(m, nn.Flatten):
-        return ("flatten", m.start_dim, m.end_dim)
-    if isinstance(m, nn.Unflatten):
-        return ("unflatten", m.dim, tuple(m.unflattened_size))
-    if isinstance(m, nn.MaxPool2d):
-        if m.ceil_mode or m.return_indices or _pair_of(m.dilation) != (1, 1):
-            problems.append(f"{path}: nn.MaxPool2d with ceil_mode/return_indices/dilation is "
-                            "not supported")
-            return None
-        return MaxPool2d(kernel_size=m.kernel_size,
-                         stride=m.stride if m.stride is not None else m.kernel_size,
-                         padding=m.padding)
-    if isinstance(m, (nn.AdaptiveAvgPool2d, nn.AdaptiveMaxPool2d)) and not getattr(
-            m, "return_indices", False):
-        return ("adaptive_avg" if isinstance(m, nn.AdaptiveAvgPool2d) else "adaptive_max",
-                m.output_size)
-    if isinstance(m, nn.LPPool2d):
-        if float(m.norm_type) != 1.0 or m.ceil_mode:
-            problems.append(f"{path}: nn.LPPool2d(norm_type={m.norm_type}) is not linear "
-                            "(supported: norm_type=1, a sum pool)")
-            return None
-        k = m.kernel_size
-        return LPPool2d(kernel_size=k, stride=m.stride if m.stride is not None else k)
-    if isinstance(m, nn.AvgPool2d):
-        if m.ceil_mode or not m.count_include_pad or m.divisor_override:
-            problems.append(f"{path}: nn.AvgPool2d with ceil_mode/count_include_pad=False/"
-                            "divisor_override is not supported")
-            return None
-        k = m.kernel_size
-        return AvgPool2d(kernel_size=k, stride=m.stride if m.stride is not None else k,
-                         padding=m.padding)
-    if isinstance(m, nn.BatchNorm2d):
-        return ops.batchnorm(m, path, problems)
-    if isinstance(m, nn.GroupNorm):
-        c = m.num_channels
-        return GroupNorm(num_groups=m.num_groups,
-                         weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
-                         bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
-                         eps=float(m.eps))
-    if type(m) in NEURONS:
-        return _lif_from(m, path, problems)
-    problems.append(f"{path}: {type(m).__module__}.{type(m).__name__} is not supported")
-    return None
-
-
-def _pair_of(v) -> tuple[int, int]:
-    return (int(v[0]), int(v[1])) if isinstance(v, (tuple, list)) else (int(v), int(v))
 
 
 def _dim_arg(node: fx.Node, pos: int, name: str, default):
@@ -435,7 +297,7 @@ class _Translator:
         elif node.op == "call_module":
             path = self._path(str(node.target))
             mod = self.root.get_submodule(str(node.target))
-            ir = _module_node(mod, path, self.problems)
+            ir = module_node(mod, path, self.problems)
             if ir is None:
                 raise _Skip
             (src,) = self._args(node, 0)
@@ -460,7 +322,7 @@ class _Translator:
             g.add(name, ir, [src])
             spk = name
             if isinstance(ir, LIF):
-                factor = np.asarray(_np(torch.as_tensor(getattr(mod, "graded_spikes_factor",
+                factor = np.asarray(np_array(torch.as_tensor(getattr(mod, "graded_spikes_factor",
                                                                 1.0))), np.float32)
                 if np.any(factor != 1) and ir.recurrent is not None:
                     self._fail(f"{path}: graded_spikes_factor != 1 on a recurrent neuron (its "
@@ -557,7 +419,7 @@ class _Translator:
             k = _dim_arg(node, 1, "kernel_size", None)
             if _dim_arg(node, 5, "ceil_mode", False) or _dim_arg(node, 6, "return_indices",
                                                                   False) or \
-                    _pair_of(_dim_arg(node, 4, "dilation", 1)) != (1, 1):
+                    pair_of(_dim_arg(node, 4, "dilation", 1)) != (1, 1):
                 self._fail(f"{node.name}: F.max_pool2d with ceil_mode/return_indices/dilation")
             pool = MaxPool2d(kernel_size=k, stride=_dim_arg(node, 2, "stride", None) or k,
                              padding=_dim_arg(node, 3, "padding", 0))
@@ -567,16 +429,16 @@ class _Translator:
             self.env[node] = self._directive(node.name, ("adaptive_avg", _dim_arg(
                 node, 1, "output_size", None)), src)
         elif t is F.conv2d:
-            w = _np(self._attr(node.args[1]))
-            b = _np(self._attr(_dim_arg(node, 2, "bias", None)))
+            w = np_array(self._attr(node.args[1]))
+            b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
             conv = Conv2d(weight=w, bias=b, stride=_dim_arg(node, 3, "stride", 1),
                           padding=_dim_arg(node, 4, "padding", 0),
                           dilation=_dim_arg(node, 5, "dilation", 1),
                           groups=_dim_arg(node, 6, "groups", 1))
             self.env[node] = g.add(base, conv, self._args(node, 0))
         elif t is F.linear:
-            w = _np(self._attr(node.args[1]))
-            b = _np(self._attr(_dim_arg(node, 2, "bias", None)))
+            w = np_array(self._attr(node.args[1]))
+            b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
             self.env[node] = g.add(base, Linear(weight=w, bias=b), self._args(node, 0))
         elif t is F.avg_pool2d:
             k = _dim_arg(node, 1, "kernel_size", None)
