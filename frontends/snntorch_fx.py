@@ -16,8 +16,11 @@ with ``output=True`` (``spk, mem = lif(x)``; returning ``mem`` gives a
 :class:`MembraneOutput`); ``torch.cat`` on channels, ``+`` / ``torch.add`` (of tensors, or of
 a Python number: :class:`AddConstant`), ``torch.flatten``, and the functional forms
 ``F.conv2d``, ``F.linear``, ``F.avg_pool2d``, ``F.max_pool2d``, ``F.adaptive_avg_pool2d``,
-``F.dropout``; and the layers of :mod:`.snntorch_ops` (1-d convolutions, pools and
-BatchNorm1d on ``(C, 1, L)``, nearest upsampling, constant factors and graded spikes,
+``F.dropout``; ``x.mean`` / ``x.sum`` over all the spatial axes (global pools),
+``nn.ZeroPad2d`` / ``F.pad`` with zeros before a convolution (its padding) and
+``unsqueeze`` / ``squeeze`` (:mod:`.snntorch_tensor_ops`); and the layers of
+:mod:`.snntorch_ops` (1-d convolutions, pools and BatchNorm1d on ``(C, 1, L)``, nearest
+upsampling, constant factors and graded spikes,
 ``snn.Lapicque``, ``reset_mechanism="none"``). A forward in the tutorials' form, looping
 over ``num_steps`` and passing ``mem`` back, is reduced to its repeated step
 (:mod:`.snntorch_loop`). Everything else is collected and reported in one
@@ -42,6 +45,7 @@ from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d, Concat, Conv2d, Fla
                            Input, Linear, MaxPool2d, MembraneOutput, Output, Scale)
 
 from . import snntorch_ops as ops
+from . import snntorch_tensor_ops as tensor_ops
 from .snntorch_loop import one_step
 from .snntorch_modules import module_node, np_array, pair_of
 
@@ -111,6 +115,10 @@ class _Translator:
                                      "spk, mem = lif(x) with output=True")
             elif isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]
+            if isinstance(v, _ZeroPad):
+                self.problems.append(f"{v.where}: a zero padding read by an operation other "
+                                     "than a convolution (supported: right before nn.Conv2d, "
+                                     "nn.Conv1d or F.conv2d, folded into its padding)")
             if isinstance(v, _SynRef):
                 self.problems.append(f"{v.lif}: its synaptic current syn is used by {a.name} "
                                      "(only spikes may flow between layers)")
@@ -300,12 +308,15 @@ class _Translator:
             ir = module_node(mod, path, self.problems)
             if ir is None:
                 raise _Skip
-            (src,) = self._args(node, 0)
+            src, ir = self._conv_input(node, ir, path)
             if len(node.args) > 1 or node.kwargs:
                 self._fail(f"{path}: called with extra arguments (neuron state must live in "
                            "the module: use init_hidden=True or call it with the input only)")
             if ir == "identity":
                 self.env[node] = src
+                return
+            if isinstance(ir, tuple) and ir[0] == "zero_pad":
+                self.env[node] = _ZeroPad(src, ir[1], path)
                 return
             if isinstance(ir, tuple):
                 self.env[node] = self._directive(path, ir, src)
@@ -411,6 +422,18 @@ class _Translator:
             self.env[node] = g.add(base, Add(), names)
         elif t in (operator.sub, torch.sub, operator.isub, operator.neg, torch.neg):
             self._subtract(node, base)
+        elif t is F.pad:
+            (src,) = self._args(node, 0)
+            try:
+                pad = tensor_ops.zero_padding(_dim_arg(node, 1, "pad", None), _dim_arg(
+                    node, 2, "mode", "constant"), _dim_arg(node, 3, "value", None), node.name)
+            except ValueError as e:
+                self._fail(str(e))
+            self.env[node] = _ZeroPad(src, pad, node.name)
+        elif t in (torch.mean, torch.sum):
+            self._global_pool(node, fn)
+        elif t in (torch.unsqueeze, torch.squeeze):
+            self._resize(node, fn)
         elif t is torch.flatten:
             (src,) = self._args(node, 0)
             self.env[node] = self._directive(node.name, ("flatten", _dim_arg(
@@ -435,7 +458,8 @@ class _Translator:
                           padding=_dim_arg(node, 4, "padding", 0),
                           dilation=_dim_arg(node, 5, "dilation", 1),
                           groups=_dim_arg(node, 6, "groups", 1))
-            self.env[node] = g.add(base, conv, self._args(node, 0))
+            src, conv = self._conv_input(node, conv, node.name)
+            self.env[node] = g.add(base, conv, [src])
         elif t is F.linear:
             w = np_array(self._attr(node.args[1]))
             b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
@@ -450,6 +474,45 @@ class _Translator:
             self.env[node] = g.add(base, pool, self._args(node, 0))
         else:
             self._fail(f"{node.name}: function {fn} is not supported")
+
+    def _conv_input(self, node: fx.Node, ir, where: str):
+        """The IR input of a module or convolution call and its node: a zero padding read
+        by a convolution folds into the convolution's padding."""
+        v = self.env.get(node.args[0]) if node.args and isinstance(node.args[0], fx.Node) \
+            else None
+        if not isinstance(v, _ZeroPad) or not isinstance(ir, Conv2d):
+            return self._args(node, 0)[0], ir
+        try:
+            return v.src, tensor_ops.fold_padding(ir, v.pad, self._shape(v.src), v.where, where)
+        except ValueError as e:
+            self._fail(str(e))
+
+    def _global_pool(self, node: fx.Node, kind: str):
+        """``x.mean(dims)`` / ``x.sum(dims)`` over the spatial axes (a global pool)."""
+        (src,) = self._args(node, 0)
+        if node.kwargs.get("dtype") is not None:
+            self._fail(f"{node.name}: .{kind}(dtype=...) (the graph computes in float32)")
+        try:
+            chain = tensor_ops.global_pool(kind, self._shape(src), _dim_arg(node, 1, "dim", None),
+                                           bool(_dim_arg(node, 2, "keepdim", False)), node.name)
+        except ValueError as e:
+            self._fail(str(e))
+        for k, item in enumerate(chain):
+            src = self.graph.add(self._name(node.name if k == 0 else f"{node.name}.flatten"),
+                                 item, [src])
+        self.env[node] = src
+
+    def _resize(self, node: fx.Node, op: str):
+        """``x.unsqueeze(d)`` / ``x.squeeze(d)``: a reshape of the same data."""
+        (src,) = self._args(node, 0)
+        dim = _dim_arg(node, 1, "dim", None)
+        if op == "unsqueeze" and not isinstance(dim, int):
+            self._fail(f"{node.name}: unsqueeze(dim={dim!r}) (supported: a constant axis)")
+        try:
+            new = tensor_ops.resize_one_axes(op, self._shape(src), dim, node.name)
+        except ValueError as e:
+            self._fail(str(e))
+        self.env[node] = self._reshape(src, new, node.name)
 
     def _tensor_args(self, node: fx.Node) -> int:
         return sum(1 for a in list(node.args) + list(node.kwargs.values())
@@ -548,6 +611,10 @@ class _Translator:
             self._index_map(node, ops.permute_map, list(dims or node.kwargs["dims"]))
         elif m in ("transpose", "swapaxes"):
             self._index_map(node, ops.transpose_map, int(node.args[1]), int(node.args[2]))
+        elif m in ("mean", "sum"):
+            self._global_pool(node, m)
+        elif m in ("unsqueeze", "squeeze"):
+            self._resize(node, m)
         elif m in ("contiguous", "clone", "detach"):
             self.env[node] = self._args(node, 0)[0]
         elif m in ("add", "__add__"):
@@ -618,6 +685,16 @@ class _MemRef:
     """The membrane output of LIF ``lif`` (allowed to exist, not to be consumed)."""
 
     lif: str
+
+
+@dataclass(frozen=True)
+class _ZeroPad:
+    """``src`` zero-padded by ``pad`` = (top, bottom, left, right), waiting for the
+    convolution that folds it into its padding (``where``: the padding's name)."""
+
+    src: str
+    pad: tuple
+    where: str
 
 
 @dataclass(frozen=True)

@@ -18,9 +18,11 @@ from nircompile.ir import (LIF, AvgPool2d, Conv2d, ConvTranspose2d, GroupNorm, L
                            LPPool2d, MaxPool2d)
 
 from . import snntorch_ops as ops
+from . import snntorch_tensor_ops as tensor_ops
 
 _DROPOUTS = (nn.Dropout, nn.Dropout1d, nn.Dropout2d, nn.Dropout3d, nn.AlphaDropout,
              nn.FeatureAlphaDropout)
+_PADS = (nn.ZeroPad1d, nn.ZeroPad2d, nn.ConstantPad1d, nn.ConstantPad2d)
 
 
 def np_array(t) -> np.ndarray | None:
@@ -88,6 +90,13 @@ def module_node(m: nn.Module, path: str, problems: list[str]):
     ext = ops.module_node(m, path, problems)
     if ext is not ops.NOT_MINE:
         return ext
+    if isinstance(m, _PADS):   # folded into the convolution that reads it (the tracer)
+        try:
+            return ("zero_pad", tensor_ops.zero_padding(
+                m.padding, "constant", getattr(m, "value", 0.0), f"{path} (nn.{type(m).__name__})"))
+        except ValueError as e:
+            problems.append(str(e))
+            return None
     if isinstance(m, nn.Identity) or (isinstance(m, _DROPOUTS) and not m.training):
         return "identity"  # dropout is the identity in eval mode
     if isinstance(m, nn.Conv2d):

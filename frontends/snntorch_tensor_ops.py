@@ -1,0 +1,143 @@
+"""snnTorch frontend: tensor operations that are a pool, a padding or a reshape.
+
+Per-sample graph shapes are ``(N,)``, ``(C, 1, L)`` (a 1-d signal, torch ``(C, L)``) and
+``(C, H, W)``; the batch axis is never reduced, padded or reshaped. Every function raises
+``ValueError`` with the problem line (naming the operation and the fix) where the operation
+has no exact form.
+
+* ``x.mean(dims)`` / ``x.sum(dims)`` over all the spatial axes of an image (``(2, 3)``) or
+  the length of a signal (``-1``): a global average pool :class:`AdaptiveAvgPool2d` ``(1,
+  1)`` (PyTorch computes ``adaptive_avg_pool2d(x, 1)`` as this same mean: bit for bit) or a
+  global :class:`SumPool2d` (the same sum in another float32 order: bit for bit on spikes
+  and any integer-valued input below 2**24, within float32 rounding otherwise), then a
+  :class:`Flatten` unless ``keepdim=True``.
+* ``nn.ZeroPad2d`` / ``nn.ConstantPad2d(p, 0)`` / ``F.pad(x, p)`` (zeros) read by a
+  convolution alone: the convolution's own zero padding, where the sum with the
+  convolution's padding is the same on both sides of each axis (the same function; float32
+  sums may be ordered differently by the convolution kernel, a last-bit difference).
+* ``x.unsqueeze(d)`` / ``x.squeeze(d)``: a C-order reshape (the data order is unchanged).
+"""
+
+from __future__ import annotations
+
+from nircompile.ir import AdaptiveAvgPool2d, Conv2d, Flatten, SumPool2d
+
+
+def _dims(dims) -> tuple[int, ...]:
+    if isinstance(dims, int) and not isinstance(dims, bool):
+        return (dims,)
+    if isinstance(dims, (tuple, list)) and dims and all(
+            isinstance(d, int) and not isinstance(d, bool) for d in dims):
+        return tuple(dims)
+    raise TypeError
+
+
+def global_pool(kind: str, graph_shape: tuple, dims, keepdim: bool, where: str) -> list:
+    """``x.mean(dims, keepdim)`` / ``x.sum(dims, keepdim)`` (``kind``: "mean" or "sum") as
+    the chain of IR nodes it is (module docstring)."""
+    fix = ("reduce over all the spatial axes (x.mean((2, 3)) of an image, x.mean(-1) of a "
+           "signal), or use nn.AdaptiveAvgPool2d(1) / a 1x1 convolution")
+    try:
+        dims = _dims(dims)
+    except TypeError:
+        raise ValueError(f"{where}: .{kind}() over dim={dims!r} (the batch and channel axes "
+                         f"are never reduced); {fix}") from None
+    g = tuple(int(v) for v in graph_shape)
+    if len(g) != 3:
+        raise ValueError(f"{where}: .{kind}() of a flat ({g[0]},) tensor reduces its "
+                         f"features; {fix}")
+    as_image = len(set(dims)) == len(dims) and sorted({d % 4 for d in dims}) == [2, 3]
+    # (C, 1, L) is a signal (C, L) or an image of height 1: dim -1 is the whole length of
+    # either (only the result's rank differs, and a flat (C,) is kept), dim 2 is the length
+    # of the first but the height of the second
+    as_signal = g[1] == 1 and dims == (-1,)
+    if g[1] == 1 and dims == (2,):
+        raise ValueError(f"{where}: .{kind}(dim=2) of a per-sample {g} tensor is the length "
+                         f"of a signal ({g[0]}, {g[2]}) or the height of an image of height "
+                         "1; write dim=-1 for the length, or (2, 3) for an image")
+    if not (as_image or as_signal):
+        raise ValueError(f"{where}: .{kind}(dim={dims!r}) of a per-sample {g} tensor "
+                         f"(supported: all the spatial axes); {fix}")
+    pool = (AdaptiveAvgPool2d(output_size=(1, 1)) if kind == "mean"
+            else SumPool2d(kernel_size=(g[1], g[2]), stride=(g[1], g[2])))
+    return [pool] if keepdim else [pool, Flatten()]
+
+
+def zero_padding(pad, mode: str, value, where: str) -> tuple[int, int, int, int]:
+    """``F.pad``'s ``pad`` (``(left, right)`` or ``(left, right, top, bottom)``) with zeros,
+    as ``(top, bottom, left, right)``."""
+    if mode != "constant" or (value is not None and float(value) != 0.0):
+        raise ValueError(f"{where}: padding with mode={mode!r} value={value!r} (supported: "
+                         "zeros, folded into the next convolution's padding)")
+    try:
+        p = [int(v) for v in pad]
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: padding {pad!r} must be constant integers") from None
+    if len(p) not in (2, 4) or min(p) < 0:
+        raise ValueError(f"{where}: padding {tuple(p)} (supported: (left, right) or (left, "
+                         "right, top, bottom) >= 0 of the spatial axes)")
+    left, right = p[:2]
+    top, bottom = p[2:] if len(p) == 4 else (0, 0)
+    return top, bottom, left, right
+
+
+def fold_padding(conv: Conv2d, pad: tuple[int, int, int, int], graph_shape: tuple,
+                 where: str, reader: str) -> Conv2d:
+    """``conv(pad(x))`` as one convolution with the summed zero padding (module docstring)."""
+    top, bottom, left, right = pad
+    if len(graph_shape) != 3:
+        raise ValueError(f"{where}: padding a flat tensor is not supported")
+    if graph_shape[1] == 1 and (top or bottom):
+        raise ValueError(f"{where}: padding the second-to-last axis of a per-sample "
+                         f"{tuple(graph_shape)} tensor (the channels of a signal, or the "
+                         "height of an image of height 1); pad the last axis only: (left, "
+                         "right)")
+    ph, pw = conv.padding
+    if top != bottom or left != right:
+        raise ValueError(f"{where}: zero padding (left={left}, right={right}, top={top}, "
+                         f"bottom={bottom}) before {reader} is not the same on both sides of "
+                         "an axis, and the IR's convolution padding is symmetric; pad equally "
+                         "on both sides (or set the convolution's padding) instead")
+    return Conv2d(weight=conv.weight, bias=conv.bias, stride=conv.stride,
+                  padding=(ph + top, pw + left), dilation=conv.dilation, groups=conv.groups)
+
+
+def _torch_candidates(g: tuple) -> list[tuple]:
+    """The per-sample torch shapes a graph shape may stand for."""
+    if len(g) == 3 and g[1] == 1:
+        return [(g[0], g[2]), g]
+    return [g]
+
+
+def resize_one_axes(op: str, graph_shape: tuple, dim, where: str) -> tuple:
+    """``x.unsqueeze(dim)`` / ``x.squeeze(dim)`` (``dim`` None: every size-1 axis) as the new
+    per-sample torch shape (a C-order reshape of the same data)."""
+    g = tuple(int(v) for v in graph_shape)
+    results = set()
+    for shp in _torch_candidates(g):
+        rank = len(shp) + 1
+        if op == "unsqueeze":
+            d = int(dim) % (rank + 1)
+            if d == 0:
+                raise ValueError(f"{where}: unsqueeze(0) adds an axis before the batch axis")
+            new = shp[:d - 1] + (1,) + shp[d - 1:]
+        elif dim is None:
+            new = tuple(v for v in shp if v != 1) or (1,)
+        else:
+            try:
+                ds = {int(v) % rank for v in _dims(dim)}
+            except TypeError:
+                raise ValueError(f"{where}: squeeze(dim={dim!r}) (supported: constant "
+                                 "axes)") from None
+            if 0 in ds:
+                raise ValueError(f"{where}: squeezing the batch axis is not supported")
+            new = tuple(v for k, v in enumerate(shp, 1) if not (k in ds and v == 1))
+        if 1 <= len(new) <= 3:
+            results.add(new if len(new) != 2 else (new[0], 1, new[1]))
+    if len(results) != 1:
+        raise ValueError(f"{where}: .{op}({dim}) of a per-sample {g} tensor "
+                         + ("has more than three per-sample axes" if not results else
+                            f"means different things on a signal ({g[0]}, {g[2]}) and an image "
+                            "of height 1; reshape with explicit sizes (x.view(x.size(0), ...))"))
+    (new,) = results
+    return new
