@@ -17,8 +17,9 @@ from nircompile.backends.loihi2_sim import build_network, simulate
 from nircompile.errors import UserError
 from nircompile.executor import run_float
 from nircompile.frontends.snntorch_fx import trace
-from nircompile.ir import Graph, Input, Output, SumPool2d
+from nircompile.ir import AddConstant, Conv2d, Graph, Input, Output, Scale, SumPool2d
 from nircompile.passes.pipelines import compile_graph
+from nircompile.passes.structure import Canonicalize
 
 T = 5
 
@@ -220,3 +221,47 @@ def test_inexact_forms_are_refused_in_one_line(op, shape, reason):
     with pytest.raises(UserError, match=reason) as e:
         trace(_one_op(op, shape), shape)
     assert "\n" not in str(e.value)
+
+
+class NegatedPlusConstant(nn.Module):
+    """``-conv(h) + 0.5`` and ``0.25 - conv(h)``: a negated synapse output plus a constant."""
+
+    def __init__(self):
+        super().__init__()
+        self.c0 = nn.Conv2d(2, 4, 3, padding=1)
+        self.lif0 = _leaky()
+        self.c = nn.Conv2d(4, 4, 3, padding=1)
+        self.lif = _leaky()
+        self.fc = nn.Linear(4 * 8 * 8, 5)
+        self.lif2 = _leaky()
+
+    def forward(self, x):
+        s = self.lif(-self.c(self.lif0(self.c0(x))) + 0.5)
+        return self.lif2(0.25 - self.fc(s.flatten(1)))
+
+
+def test_a_negated_synapse_plus_a_constant_folds_its_sign_into_the_weights():
+    """The sign goes into the synapse's weights and bias (IEEE negation: exact), then the
+    constant into its bias; it was refused as a constant after a Scale."""
+    model, x = _built(NegatedPlusConstant(), (2, 8, 8))
+    g = trace(model, (2, 8, 8))
+    assert _float_agreement(model, g, x) == 1.0
+    _deploys(g, x, ("lif", "lif2"))
+
+
+def test_the_sign_fold_is_bit_for_bit():
+    """``-conv(x) + 0`` before and after canonicalize: the same float32 values (only the
+    constant's own fold into the bias may round differently, so it is 0 here)."""
+    rng = np.random.default_rng(1)
+    g = Graph()
+    g.add("input", Input(shape=(3, 9, 9)))
+    g.add("c", Conv2d(weight=rng.standard_normal((5, 3, 3, 3)).astype(np.float32),
+                      bias=rng.standard_normal(5).astype(np.float32), padding=1), ["input"])
+    g.add("neg", Scale(value=np.asarray(-1, np.float32)), ["c"])
+    g.add("add", AddConstant(value=np.asarray(0.0, np.float32)), ["neg"])
+    g.add("output.0", Output(), ["add"])
+    x = rng.standard_normal((2, 3, 9, 9)).astype(np.float32)
+    before = run_float(g, x, 1).outputs["output.0"]
+    after_g, _ = Canonicalize()(g)
+    assert not after_g.of_type(Scale) and not after_g.of_type(AddConstant)
+    assert np.array_equal(run_float(after_g, x, 1).outputs["output.0"], before)

@@ -7,7 +7,8 @@ after every pass.
 * ``canonicalize`` — ``LPPool2d(norm_type=1)`` becomes ``SumPool2d``; ``AdaptiveAvgPool2d``
   with ``H % Ho == W % Wo == 0`` becomes ``AvgPool2d(H // Ho, W // Wo)`` (the same windows);
   ``x + c`` (:class:`AddConstant`) after a synapse (or a sum of synapses) goes into that
-  synapse's bias, before a Linear it becomes ``W @ c`` added to the Linear's bias.
+  synapse's bias, before a Linear it becomes ``W @ c`` added to the Linear's bias; in
+  ``-syn(x) + c`` the sign first goes into the synapse's weights and bias (exact).
 * ``lower-maxpool`` — ``MaxPool2d`` of binary spikes is the OR of each window,
   ``max_w s = (sum_w s > 0.5)``: a ``SumPool2d`` group into a :class:`Relay` population named
   like the pool (exact, also with padding: ``-inf`` and ``0`` padding give the same OR). In the
@@ -37,7 +38,7 @@ import torch.nn.functional as F
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AdaptiveAvgPool2d, AddConstant, AvgPool2d, Conv2d,
                            Flatten, Graph, Input, Linear, LPPool2d, MaxPool2d, Output, Readout,
-                           Relay, SumPool2d)
+                           Relay, Scale, SumPool2d)
 
 POOLS = (SumPool2d,)  # AvgPool2d and LPPool2d are subclasses
 
@@ -79,6 +80,29 @@ class Canonicalize:
         return graph, bool(done) or changed
 
     @staticmethod
+    def _negated_synapse(graph: Graph, src: str, n: str) -> str:
+        """``-syn(x) + c``: the sign goes into the synapse's weights and bias (IEEE negation
+        is exact: ``(-W) x + (-b) == -(W x + b)`` bit for bit) so that ``c`` can go into its
+        bias; ``src`` itself where it is not a ``Scale(-1)`` read by ``n`` alone of a weighted
+        synapse read by the Scale alone."""
+        sc = graph.node(src)
+        if not isinstance(sc, Scale) or graph.consumers(src) != [n]:
+            return src
+        value = np.asarray(sc.value)
+        (inner,) = graph.inputs(src)
+        syn = graph.node(inner)
+        if value.size != 1 or float(value.reshape(())) != -1.0 or not syn.is_synapse or \
+                isinstance(syn, SumPool2d) or graph.consumers(inner) != [src] or \
+                getattr(syn, "weight", None) is None:
+            return src
+        syn.weight = -syn.weight
+        if getattr(syn, "bias", None) is not None:
+            syn.bias = -syn.bias
+        graph.redirect(src, inner)
+        graph.remove(src)
+        return inner
+
+    @staticmethod
     def _fold_constant(graph: Graph, n: str, shapes) -> None:
         (src,) = graph.inputs(n)
         value = np.asarray(graph.node(n).value, np.float64)
@@ -88,6 +112,7 @@ class Canonicalize:
             raise UserError(f"{n}: the added constant varies within a channel; only a scalar "
                             "or a per-channel constant folds into a bias")
         vc = per_c[:, 0]
+        src = Canonicalize._negated_synapse(graph, src, n)
         node = graph.node(src)
         if (isinstance(node, SumPool2d) and node.padding == (0, 0)
                 and graph.consumers(src) == [n]):
