@@ -544,7 +544,7 @@ class _Converter:
             gain = r * dt / tau
             if not np.allclose(gain, 1.0, rtol=1e-4) and (
                     isinstance(node, nir.LIF) or np.all(_arr(node.w_in) == 1)):
-                d = _rockpool_dt(tau, r)
+                d = _rockpool_dt(tau, r, dt if self.dt_source == "file" else None)
                 if d is not None:
                     self.rockpool_form.setdefault(name, d)
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step

@@ -133,12 +133,19 @@ def take_recurrent(nodes: dict, edges: list) -> dict:
     return found
 
 
-def rockpool_dt(tau: np.ndarray, r: np.ndarray) -> float | None:
+def rockpool_dt(tau: np.ndarray, r: np.ndarray, file_dt: float | None = None) -> float | None:
     """The step ``d`` with ``r = tau exp(-d/tau) / d`` for every neuron (rockpool's export of
     ``LIFTorch``: ``nir.py``, ``_extract_rockpool_module``), or None when there is none.
-    ``tau exp(-d/tau) / d`` falls with ``d``: bisection on the first neuron, checked on all."""
+    ``tau exp(-d/tau) / d`` falls with ``d``: bisection on the first neuron, checked on all.
+
+    Not rockpool's form (None): ``r = 1`` for every neuron, NIR's unit resistance, the plain
+    form the sinabs, norse and snnTorch exporters write (some ``d`` always solves
+    ``tau exp(-d/tau) / d = 1``, which says nothing about the file); and an ``r`` whose ``d``
+    is not the file's own ``dt`` (``file_dt``, from its metadata; rockpool writes none)."""
     t0, r0 = float(np.ravel(tau)[0]), float(np.ravel(r)[0])
     if not (t0 > 0 and r0 > 0 and np.isfinite(t0) and np.isfinite(r0)):
+        return None
+    if np.all(np.asarray(r) == 1):
         return None
     lo, hi = 1e-12, 50.0 * t0
     f = lambda d: t0 * np.exp(-d / t0) / d - r0  # noqa: E731
@@ -149,6 +156,8 @@ def rockpool_dt(tau: np.ndarray, r: np.ndarray) -> float | None:
         lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
     d = 0.5 * (lo + hi)
     ok = np.allclose(tau * np.exp(-d / tau) / d, r, rtol=1e-4)
+    if file_dt is not None and not np.isclose(d, file_dt, rtol=1e-3):
+        return None
     return d if ok and d < t0 else None
 
 

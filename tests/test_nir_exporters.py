@@ -125,3 +125,36 @@ def test_rockpool_lif_names_what_the_file_lost(tmp_path):
     lm = load(tmp_path / "rp.nir", input_shape=(12,))   # its Input type has a batch axis
     w = [m for m in lm.source["warnings"] if "rockpool" in m and "d = 0.001" in m]
     assert w and "several spikes per step" in w[0] and "neither dt nor the reset" in w[0]
+
+
+def _one_lif_file(r, dt=None, tau=1e-2):
+    rng = np.random.default_rng(0)
+    nodes = {"input": nir.Input(input_type=np.array([20])),
+             "fc": nir.Linear(weight=rng.normal(0, 0.5, (6, 20)).astype(np.float32)),
+             "lif": nir.LIF(tau=np.full(6, tau), r=np.full(6, r), v_leak=np.zeros(6),
+                            v_threshold=np.full(6, 0.2), v_reset=np.zeros(6)),
+             "output": nir.Output(output_type=np.array([6]))}
+    edges = [("input", "fc"), ("fc", "lif"), ("lif", "output")]
+    return nir.NIRGraph(nodes=nodes, edges=edges, metadata={} if dt is None else {"dt": dt})
+
+
+@pytest.mark.parametrize("r,file_dt,warned", [
+    (1.0, None, False), (1.0, 1e-3, False),            # NIR's unit resistance: the plain form
+    (1e-2 * np.exp(-0.1) / 1e-3, None, True),          # rockpool's form at d = 1e-3
+    (1e-2 * np.exp(-0.1) / 1e-3, 1e-3, True),          # ... and the file's own dt is d
+    (1e-2 * np.exp(-0.1) / 1e-3, 1e-4, False)])        # a d that is not the file's dt
+def test_rockpool_form_is_named_only_where_r_is_that_form(r, file_dt, warned):
+    """r = tau exp(-d/tau) / d is rockpool's form; r = 1 (which some d always solves) and a d
+    other than the file's own dt are not. The import itself is NIR's Euler equations either
+    way: the float run follows the NIR reference."""
+    from nir_reference import simulate_nir
+    ng = _one_lif_file(r, file_dt)
+    dt = file_dt or 1e-3
+    g = nir_to_graph(ng, dt=None if file_dt else dt)
+    named = [w for w in g.meta["import_warnings"] if "rockpool's exporter writes" in w]
+    assert bool(named) == warned, g.meta["import_warnings"]
+    assert not warned or "d = 0.001" in named[0]
+    x = np.random.default_rng(1).random((4, 20)).astype(np.float32) * 2
+    ref = simulate_nir(ng, x, 8, dt=dt)["lif"]
+    ours = run_float(g, x, 8).spikes["lif"]
+    assert ref.any() and np.mean(ours == ref) >= 0.99
