@@ -27,6 +27,7 @@ import reprlib
 import sys
 import warnings
 import zipfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -353,13 +354,42 @@ def _check_finite(model: nn.Module, path: Path) -> None:
                         f"{' and more' if len(bad) > 5 else ''}; retrain or repair the weights")
 
 
+@contextmanager
+def _library_warnings():
+    """Python warnings the model's libraries raise while it is built and traced (e.g.
+    snnTorch's deprecation notes), recorded instead of printed: :func:`_report_warnings`
+    puts them into the report's warnings (a refused model has its one error line alone)."""
+    with warnings.catch_warnings(record=True) as caught:
+        yield caught
+
+
+def _report_warnings(loaded: LoadedModel, caught: list) -> LoadedModel:
+    """Each distinct recorded warning as one report warning line, naming where it came
+    from."""
+    for w in caught:
+        text = bounded_text(str(w.message).strip().replace("\n", " "), 300)
+        line = (f"while the model was built and traced, {w.category.__name__} "
+                f"({Path(w.filename).name}:{w.lineno}): {text}")
+        lines = loaded.source.setdefault("warnings", [])
+        if line not in lines:
+            lines.append(line)
+    return loaded
+
+
 def load_model(path: str | Path, arch: str | None = None, arch_kwargs: str | None = None,
                trust_pickle: bool = False, input_shape=None,
                timesteps: int | None = None, max_memory=None) -> LoadedModel:
     """Load, build and trace a model file. ``input_shape``/``timesteps`` override the file's.
     ``max_memory``: memory limit for the parameter estimate (see :mod:`nircompile.resources`;
-    default: the memory available)."""
-    path = Path(path)
+    default: the memory available). Library warnings go into ``source["warnings"]``."""
+    with _library_warnings() as caught:
+        loaded = _load_model(Path(path), arch, arch_kwargs, trust_pickle, input_shape,
+                             timesteps, max_memory)
+    return _report_warnings(loaded, caught)
+
+
+def _load_model(path: Path, arch, arch_kwargs, trust_pickle, input_shape, timesteps,
+                max_memory) -> LoadedModel:
     limit = memory_limit(max_memory)
     obj = _read(path, trust_pickle, limit)
     shape, T, source = None, None, {"path": str(path)}
@@ -471,8 +501,10 @@ def load_module(model: nn.Module, input_shape=None, timesteps: int | None = None
     ``timesteps`` default to the module's ``input_shape`` / ``timesteps`` attributes."""
     cls = type(model)
     source = {"format": "module", "class": f"{cls.__module__}:{cls.__qualname__}"}
-    return _traced(model, f"model {cls.__qualname__}", None, None, input_shape, timesteps,
-                   source)
+    with _library_warnings() as caught:
+        loaded = _traced(model, f"model {cls.__qualname__}", None, None, input_shape,
+                         timesteps, source)
+    return _report_warnings(loaded, caught)
 
 
 def load_from_args(path, args) -> LoadedModel:

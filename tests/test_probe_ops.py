@@ -4,6 +4,8 @@ snnTorch forward, or within a measured float32 bound where the float32 summation
 differs) and through loihi2-sim (fast engine == reference engine, spike agreement with the
 folded float graph), or is refused in one line naming the operation and the fix."""
 
+import warnings
+
 import numpy as np
 import pytest
 import snntorch as snn
@@ -265,3 +267,37 @@ def test_the_sign_fold_is_bit_for_bit():
     after_g, _ = Canonicalize()(g)
     assert not after_g.of_type(Scale) and not after_g.of_type(AddConstant)
     assert np.array_equal(run_float(after_g, x, 1).outputs["output.0"], before)
+
+
+class WarnsWhenBuilt(nn.Module):
+    """A model whose constructor and step raise Python warnings, as a library does for a
+    deprecated option (snnTorch's ``inhibition=True``)."""
+
+    def __init__(self):
+        super().__init__()
+        warnings.warn("option X is deprecated", UserWarning)
+        self.fc = nn.Linear(8, 4)
+        self.lif = _leaky()
+
+    def forward(self, x):
+        warnings.warn("traced with a deprecated call", FutureWarning)
+        return self.lif(self.fc(x))
+
+
+def test_library_warnings_while_building_and_tracing_go_into_the_report(tmp_path, capfd):
+    import nircompile
+    path = tmp_path / "warns.pt"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sd = WarnsWhenBuilt().state_dict()
+    torch.save({"arch": "test_probe_ops:WarnsWhenBuilt", "kwargs": {}, "state_dict": sd,
+                "input_shape": [8]}, path)
+    capfd.readouterr()
+    with warnings.catch_warnings(record=True) as escaped:
+        warnings.simplefilter("always")
+        res = nircompile.compile(str(path), target="float", timesteps=2)
+    assert not escaped and not capfd.readouterr().err
+    got = [w for w in res.report["warnings"] if w.startswith("while the model was built")]
+    assert any("UserWarning" in w and "option X is deprecated" in w for w in got), got
+    assert any("FutureWarning" in w and "traced with a deprecated call" in w for w in got)
+    assert len(got) == len(set(got)) == 2   # the counting build's repeat is listed once
