@@ -16,7 +16,8 @@ with ``output=True`` (``spk, mem = lif(x)``; returning ``mem`` gives a
 :class:`MembraneOutput`); ``torch.cat`` on channels, ``+`` / ``torch.add`` (of tensors, or of
 a Python number: :class:`AddConstant`), ``torch.flatten``, and the functional forms
 ``F.conv2d``, ``F.linear``, ``F.avg_pool2d``, ``F.max_pool2d``, ``F.adaptive_avg_pool2d``,
-``F.dropout``; ``x.mean`` / ``x.sum`` over all the spatial axes (global pools),
+``F.dropout``; ``x.mean`` / ``x.sum`` over all the spatial axes (global pools) and
+``x.sum(1, keepdim=True)`` (a 1x1 convolution),
 ``nn.ZeroPad2d`` / ``F.pad`` with zeros before a convolution (its padding) and
 ``unsqueeze`` / ``squeeze`` (:mod:`.snntorch_tensor_ops`); and the layers of
 :mod:`.snntorch_ops` (1-d convolutions, pools and BatchNorm1d on ``(C, 1, L)``, nearest

@@ -10,7 +10,9 @@ has no exact form.
   1)`` (PyTorch computes ``adaptive_avg_pool2d(x, 1)`` as this same mean: bit for bit) or a
   global :class:`SumPool2d` (the same sum in another float32 order: bit for bit on spikes
   and any integer-valued input below 2**24, within float32 rounding otherwise), then a
-  :class:`Flatten` unless ``keepdim=True``.
+  :class:`Flatten` unless ``keepdim=True``. ``x.sum(1, keepdim=True)`` (over the channels)
+  is a 1x1 :class:`Conv2d` of weight 1 (exact likewise on spikes); a channel mean is refused
+  (its ``1 / C`` taps are not the division PyTorch does).
 * ``nn.ZeroPad2d`` / ``nn.ConstantPad2d(p, 0)`` / ``F.pad(x, p)`` (zeros) read by a
   convolution alone: the convolution's own zero padding, where the sum with the
   convolution's padding is the same on both sides of each axis (the same function; float32
@@ -19,6 +21,8 @@ has no exact form.
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 from nircompile.ir import AdaptiveAvgPool2d, Conv2d, Flatten, SumPool2d
 
@@ -40,9 +44,16 @@ def global_pool(kind: str, graph_shape: tuple, dims, keepdim: bool, where: str) 
     try:
         dims = _dims(dims)
     except TypeError:
-        raise ValueError(f"{where}: .{kind}() over dim={dims!r} (the batch and channel axes "
-                         f"are never reduced); {fix}") from None
+        raise ValueError(f"{where}: .{kind}() over dim={dims!r} (the batch axis is never "
+                         f"reduced); {fix}") from None
     g = tuple(int(v) for v in graph_shape)
+    # dim 1 is the channel axis of a signal (C, L) and of an image; dim -3 only of an image
+    if len(g) == 3 and (dims == (1,) or (dims == (-3,) and g[1] != 1)):
+        if kind != "sum" or not keepdim:
+            raise ValueError(f"{where}: .{kind}(dim={dims[0]}) over the channels (supported: "
+                             "x.sum(1, keepdim=True), a 1x1 convolution of weight 1; or write "
+                             "the 1x1 nn.Conv2d(C, 1, 1, bias=False) itself)")
+        return [Conv2d(weight=np.ones((1, g[0], 1, 1), np.float32), bias=None)]
     if len(g) != 3:
         raise ValueError(f"{where}: .{kind}() of a flat ({g[0]},) tensor reduces its "
                          f"features; {fix}")

@@ -97,13 +97,29 @@ class SumHead(nn.Module):
         return self.lif2(self.fc(torch.sum(self.lif(self.c(x)), (3, 2))))
 
 
+class ChannelSum(nn.Module):
+    """``x.sum(dim=1, keepdim=True)`` of spikes (a one-channel map) into a conv."""
+
+    def __init__(self):
+        super().__init__()
+        self.c = nn.Conv2d(2, 4, 3, padding=1)
+        self.lif = _leaky()
+        self.c2 = nn.Conv2d(1, 2, 3, padding=1)
+        self.lif2 = _leaky()
+
+    def forward(self, x):
+        return self.lif2(self.c2(self.lif(self.c(x)).sum(dim=1, keepdim=True)))
+
+
 @pytest.mark.parametrize("cls,shape,lifs", [
     (MeanHead, (2, 8, 8), ("lif", "lif2", "lif3")),
+    (ChannelSum, (2, 8, 8), ("lif", "lif2")),
     (SumHead, (2, 8, 8), ("lif", "lif2")),
     (lambda: SumHead(signal=True), (4, 12), ("lif", "lif2"))])
 def test_global_mean_and_sum_are_exact_pools(cls, shape, lifs):
     """mean: PyTorch computes adaptive_avg_pool2d(x, 1) as this same mean (bit for bit on
-    any input); sum of spikes: integer sums are exact in any order (bit for bit)."""
+    any input); sums of spikes (a global SumPool2d, a channel sum's 1x1 convolution of
+    weight 1): integer sums are exact in any order (bit for bit)."""
     model, x = _built(cls(), shape)
     g = trace(model, shape)
     assert _float_agreement(model, g, x) == 1.0
@@ -208,9 +224,12 @@ def _one_op(op, shape):
      r"pad: padding with mode='constant' value=0.5"),
     (lambda m, x: m.lif(F.max_pool2d(F.pad(m.c(x), (1, 1, 1, 1)), 2)), (2, 8, 8),
      r"pad: a zero padding read by an operation other than a convolution"),
-    (lambda m, x: m.lif(m.c(x)).sum(dim=1, keepdim=True), (2, 8, 8),
-     r"sum_1: \.sum\(dim=\(1,\)\) of a per-sample \(4, 6, 6\) tensor \(supported: all the "
-     r"spatial axes\)"),
+    (lambda m, x: m.lif(m.c(x)).mean(dim=1, keepdim=True), (2, 8, 8),
+     r"mean: \.mean\(dim=1\) over the channels \(supported: x\.sum\(1, keepdim=True\)"),
+    (lambda m, x: m.lif(m.c(x)).sum(1), (2, 8, 8), r"sum_1: \.sum\(dim=1\) over the channels"),
+    (lambda m, x: m.lif(m.c(x)).sum((1, 2, 3)), (2, 8, 8),
+     r"sum_1: \.sum\(dim=\(1, 2, 3\)\) of a per-sample \(4, 6, 6\) tensor \(supported: all "
+     r"the spatial axes\)"),
     (lambda m, x: m.lif(m.c(x)).mean(2), (2, 8, 8), r"mean: \.mean\(dim=\(2,\)\)"),
     (lambda m, x: m.lif(m.c(x)).mean(), (2, 8, 8), r"mean: \.mean\(\) over dim=None"),
     (lambda m, x: m.lif(m.c(x)).sum(2), (2, 8), r"sum_1: \.sum\(dim=2\) of a per-sample "
