@@ -16,8 +16,12 @@ with ``output=True`` (``spk, mem = lif(x)``; returning ``mem`` gives a
 :class:`MembraneOutput`); ``torch.cat`` on channels, ``+`` / ``torch.add`` (of tensors, or of
 a Python number: :class:`AddConstant`), ``torch.flatten``, and the functional forms
 ``F.conv2d``, ``F.linear``, ``F.avg_pool2d``, ``F.max_pool2d``, ``F.adaptive_avg_pool2d``,
-``F.dropout``; and the layers of :mod:`.snntorch_ops` (1-d convolutions, pools and
-BatchNorm1d on ``(C, 1, L)``, nearest upsampling, constant factors and graded spikes,
+``F.dropout``; ``x.mean`` / ``x.sum`` over all the spatial axes (global pools) and
+``x.sum(1, keepdim=True)`` (a 1x1 convolution),
+``nn.ZeroPad2d`` / ``F.pad`` with zeros before a convolution (its padding) and
+``unsqueeze`` / ``squeeze`` (:mod:`.snntorch_tensor_ops`); and the layers of
+:mod:`.snntorch_ops` (1-d convolutions, pools and BatchNorm1d on ``(C, 1, L)``, nearest
+upsampling, constant factors and graded spikes,
 ``snn.Lapicque``, ``reset_mechanism="none"``). A forward in the tutorials' form, looping
 over ``num_steps`` and passing ``mem`` back, is reduced to its repeated step
 (:mod:`.snntorch_loop`). Everything else is collected and reported in one
@@ -38,17 +42,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d,
-                           Concat, Conv2d, ConvTranspose2d, Flatten, Graph, GroupNorm, Input,
-                           Linear, LPPool2d, MaxPool2d, MembraneOutput, Output, Scale)
+from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d, Concat, Conv2d, Flatten, Graph,
+                           Input, Linear, MaxPool2d, MembraneOutput, Output, Scale)
 
 from . import snntorch_ops as ops
+from . import snntorch_tensor_ops as tensor_ops
 from .snntorch_loop import one_step
+from .snntorch_modules import module_node, np_array, pair_of
 
 #: at most this many problems are listed in one error message (the rest are counted)
 MAX_LISTED = 8
-_DROPOUTS = (nn.Dropout, nn.Dropout1d, nn.Dropout2d, nn.Dropout3d, nn.AlphaDropout,
-             nn.FeatureAlphaDropout)
 ONE_STEP_HINT = ("nircompile traces one timestep with the neuron state inside the modules: "
                  "build the neurons with init_hidden=True and give the model "
                  "`def step(self, x): return self.lif2(self.fc2(self.lif1(self.fc1(x))))` "
@@ -74,142 +77,6 @@ class _Step(nn.Module):
     def forward(self, x):
         fn = getattr(self.model, "step", None)
         return fn(x) if callable(fn) else self.model(x)
-
-
-def _np(t) -> np.ndarray | None:
-    return None if t is None else t.detach().cpu().numpy().astype(np.float32).copy()
-
-
-def _param_array(t, n_channels: int | None) -> np.ndarray:
-    """snnTorch beta/threshold to an IR array: ``()`` scalar, else its own (broadcast) shape."""
-    a = np.asarray(_np(torch.as_tensor(t)), dtype=np.float32)
-    return a.reshape(()) if a.size == 1 else a
-
-
-NEURONS = (snn.Leaky, snn.Synaptic, snn.RLeaky, snn.RSynaptic)
-#: (is Leaky, snnTorch reset_mechanism) -> IR reset: snnTorch's "zero" zeroes the previous
-#: membrane in Leaky, but the whole next membrane (input included) in the other neurons
-_IR_RESET = {(True, "subtract"): "subtract", (False, "subtract"): "subtract",
-             (True, "zero"): "zero", (False, "zero"): "refractory"}
-
-
-def _lif_from(m, path: str, problems: list[str]) -> LIF:
-    """IR LIF of an snnTorch ``Leaky``/``Synaptic``/``RLeaky``/``RSynaptic`` (exact)."""
-    kind = type(m).__name__
-    reset = getattr(m, "reset_mechanism", "subtract")
-    if reset not in ("subtract", "zero", "none"):
-        problems.append(f"{path}: snn.{kind} reset_mechanism={reset!r} "
-                        "(supported: 'subtract', 'zero', 'none')")
-    reset_delay = bool(getattr(m, "reset_delay", True))
-    immediate_zero = False
-    if not reset_delay and reset == "zero":
-        # zeroed right after its spike, the next step's reset test never fires (m = 0 is not
-        # above a threshold >= 0): the membrane then evolves as the delayed zero reset of
-        # the previous membrane, m = beta * ((1 - r) m) + I, which the IR's "zero" is
-        thr = np.asarray(_np(torch.as_tensor(m.threshold)))
-        if kind not in ("Leaky", "Synaptic") or np.any(thr < 0):
-            problems.append(f"{path}: snn.{kind} reset_delay=False with reset_mechanism='zero' "
-                            "(supported for Leaky and Synaptic with a threshold >= 0)")
-        immediate_zero, reset_delay = True, True
-    if reset == "none":
-        reset_delay = True  # nothing to reset
-    for flag in ("inhibition", "state_quant"):
-        if getattr(m, flag, False):
-            problems.append(f"{path}: snn.{kind} {flag}=True is not supported")
-    alpha = _param_array(m.alpha, None) if kind in ("Synaptic", "RSynaptic") else None
-    ir_reset = ("zero" if immediate_zero else "none" if reset == "none"
-                else _IR_RESET.get((kind == "Leaky", reset), "subtract"))
-    lif = LIF(beta=_param_array(m.beta, None), threshold=_param_array(m.threshold, None),
-              reset=ir_reset, alpha=alpha, reset_delay=reset_delay)
-    lif.__dict__["immediate_zero"] = immediate_zero  # not a field: the frontend's own note
-    if kind in ("RLeaky", "RSynaptic"):
-        rec = m.recurrent
-        if isinstance(rec, nn.Linear):
-            lif.recurrent = Linear(weight=_np(rec.weight), bias=_np(rec.bias))
-        elif isinstance(rec, nn.Conv2d):
-            lif.recurrent = Conv2d(weight=_np(rec.weight), bias=_np(rec.bias),
-                                   stride=rec.stride, padding=rec.padding,
-                                   dilation=rec.dilation, groups=rec.groups)
-        else:   # RecurrentOneToOne: x * V; resolved to a diagonal synapse once shapes are known
-            lif.recurrent = ops.OneToOne(v=np.asarray(_np(torch.as_tensor(rec.V)), np.float32))
-    return lif
-
-
-def _module_node(m: nn.Module, path: str, problems: list[str]):
-    """IR node for a leaf module, ``"identity"`` for pass-through, or None (unsupported)."""
-    ext = ops.module_node(m, path, problems)
-    if ext is not ops.NOT_MINE:
-        return ext
-    if isinstance(m, nn.Identity) or (isinstance(m, _DROPOUTS) and not m.training):
-        return "identity"  # dropout is the identity in eval mode
-    if isinstance(m, nn.Conv2d):
-        if m.padding_mode != "zeros" or isinstance(m.padding, str):
-            if isinstance(m.padding, str) and m.padding == "valid":
-                pad = (0, 0)
-            elif m.padding_mode == "zeros" and m.padding == "same" and all(
-                    (m.dilation[a] * (m.kernel_size[a] - 1)) % 2 == 0 for a in (0, 1)):
-                pad = tuple(m.dilation[a] * (m.kernel_size[a] - 1) // 2 for a in (0, 1))
-            else:
-                problems.append(f"{path}: nn.Conv2d padding={m.padding!r} "
-                                f"padding_mode={m.padding_mode!r} is not supported")
-                return None
-        else:
-            pad = m.padding
-        return Conv2d(weight=_np(m.weight), bias=_np(m.bias), stride=m.stride, padding=pad,
-                      dilation=m.dilation, groups=m.groups)
-    if isinstance(m, nn.ConvTranspose2d):
-        return ConvTranspose2d(weight=_np(m.weight), bias=_np(m.bias), stride=m.stride,
-                               padding=m.padding, output_padding=m.output_padding,
-                               dilation=m.dilation, groups=m.groups)
-    if isinstance(m, nn.Linear):
-        return Linear(weight=_np(m.weight), bias=_np(m.bias))
-    if isinstance(m, nn.Flatten):
-        return ("flatten", m.start_dim, m.end_dim)
-    if isinstance(m, nn.Unflatten):
-        return ("unflatten", m.dim, tuple(m.unflattened_size))
-    if isinstance(m, nn.MaxPool2d):
-        if m.ceil_mode or m.return_indices or _pair_of(m.dilation) != (1, 1):
-            problems.append(f"{path}: nn.MaxPool2d with ceil_mode/return_indices/dilation is "
-                            "not supported")
-            return None
-        return MaxPool2d(kernel_size=m.kernel_size,
-                         stride=m.stride if m.stride is not None else m.kernel_size,
-                         padding=m.padding)
-    if isinstance(m, (nn.AdaptiveAvgPool2d, nn.AdaptiveMaxPool2d)) and not getattr(
-            m, "return_indices", False):
-        return ("adaptive_avg" if isinstance(m, nn.AdaptiveAvgPool2d) else "adaptive_max",
-                m.output_size)
-    if isinstance(m, nn.LPPool2d):
-        if float(m.norm_type) != 1.0 or m.ceil_mode:
-            problems.append(f"{path}: nn.LPPool2d(norm_type={m.norm_type}) is not linear "
-                            "(supported: norm_type=1, a sum pool)")
-            return None
-        k = m.kernel_size
-        return LPPool2d(kernel_size=k, stride=m.stride if m.stride is not None else k)
-    if isinstance(m, nn.AvgPool2d):
-        if m.ceil_mode or not m.count_include_pad or m.divisor_override:
-            problems.append(f"{path}: nn.AvgPool2d with ceil_mode/count_include_pad=False/"
-                            "divisor_override is not supported")
-            return None
-        k = m.kernel_size
-        return AvgPool2d(kernel_size=k, stride=m.stride if m.stride is not None else k,
-                         padding=m.padding)
-    if isinstance(m, nn.BatchNorm2d):
-        return ops.batchnorm(m, path, problems)
-    if isinstance(m, nn.GroupNorm):
-        c = m.num_channels
-        return GroupNorm(num_groups=m.num_groups,
-                         weight=_np(m.weight) if m.affine else np.ones(c, np.float32),
-                         bias=_np(m.bias) if m.affine else np.zeros(c, np.float32),
-                         eps=float(m.eps))
-    if type(m) in NEURONS:
-        return _lif_from(m, path, problems)
-    problems.append(f"{path}: {type(m).__module__}.{type(m).__name__} is not supported")
-    return None
-
-
-def _pair_of(v) -> tuple[int, int]:
-    return (int(v[0]), int(v[1])) if isinstance(v, (tuple, list)) else (int(v), int(v))
 
 
 def _dim_arg(node: fx.Node, pos: int, name: str, default):
@@ -249,6 +116,10 @@ class _Translator:
                                      "spk, mem = lif(x) with output=True")
             elif isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]
+            if isinstance(v, _ZeroPad):
+                self.problems.append(f"{v.where}: a zero padding read by an operation other "
+                                     "than a convolution (supported: right before nn.Conv2d, "
+                                     "nn.Conv1d or F.conv2d, folded into its padding)")
             if isinstance(v, _SynRef):
                 self.problems.append(f"{v.lif}: its synaptic current syn is used by {a.name} "
                                      "(only spikes may flow between layers)")
@@ -435,15 +306,18 @@ class _Translator:
         elif node.op == "call_module":
             path = self._path(str(node.target))
             mod = self.root.get_submodule(str(node.target))
-            ir = _module_node(mod, path, self.problems)
+            ir = module_node(mod, path, self.problems)
             if ir is None:
                 raise _Skip
-            (src,) = self._args(node, 0)
+            src, ir = self._conv_input(node, ir, path)
             if len(node.args) > 1 or node.kwargs:
                 self._fail(f"{path}: called with extra arguments (neuron state must live in "
                            "the module: use init_hidden=True or call it with the input only)")
             if ir == "identity":
                 self.env[node] = src
+                return
+            if isinstance(ir, tuple) and ir[0] == "zero_pad":
+                self.env[node] = _ZeroPad(src, ir[1], path)
                 return
             if isinstance(ir, tuple):
                 self.env[node] = self._directive(path, ir, src)
@@ -460,7 +334,7 @@ class _Translator:
             g.add(name, ir, [src])
             spk = name
             if isinstance(ir, LIF):
-                factor = np.asarray(_np(torch.as_tensor(getattr(mod, "graded_spikes_factor",
+                factor = np.asarray(np_array(torch.as_tensor(getattr(mod, "graded_spikes_factor",
                                                                 1.0))), np.float32)
                 if np.any(factor != 1) and ir.recurrent is not None:
                     self._fail(f"{path}: graded_spikes_factor != 1 on a recurrent neuron (its "
@@ -549,6 +423,18 @@ class _Translator:
             self.env[node] = g.add(base, Add(), names)
         elif t in (operator.sub, torch.sub, operator.isub, operator.neg, torch.neg):
             self._subtract(node, base)
+        elif t is F.pad:
+            (src,) = self._args(node, 0)
+            try:
+                pad = tensor_ops.zero_padding(_dim_arg(node, 1, "pad", None), _dim_arg(
+                    node, 2, "mode", "constant"), _dim_arg(node, 3, "value", None), node.name)
+            except ValueError as e:
+                self._fail(str(e))
+            self.env[node] = _ZeroPad(src, pad, node.name)
+        elif t in (torch.mean, torch.sum):
+            self._global_pool(node, fn)
+        elif t in (torch.unsqueeze, torch.squeeze):
+            self._resize(node, fn)
         elif t is torch.flatten:
             (src,) = self._args(node, 0)
             self.env[node] = self._directive(node.name, ("flatten", _dim_arg(
@@ -557,7 +443,7 @@ class _Translator:
             k = _dim_arg(node, 1, "kernel_size", None)
             if _dim_arg(node, 5, "ceil_mode", False) or _dim_arg(node, 6, "return_indices",
                                                                   False) or \
-                    _pair_of(_dim_arg(node, 4, "dilation", 1)) != (1, 1):
+                    pair_of(_dim_arg(node, 4, "dilation", 1)) != (1, 1):
                 self._fail(f"{node.name}: F.max_pool2d with ceil_mode/return_indices/dilation")
             pool = MaxPool2d(kernel_size=k, stride=_dim_arg(node, 2, "stride", None) or k,
                              padding=_dim_arg(node, 3, "padding", 0))
@@ -567,16 +453,17 @@ class _Translator:
             self.env[node] = self._directive(node.name, ("adaptive_avg", _dim_arg(
                 node, 1, "output_size", None)), src)
         elif t is F.conv2d:
-            w = _np(self._attr(node.args[1]))
-            b = _np(self._attr(_dim_arg(node, 2, "bias", None)))
+            w = np_array(self._attr(node.args[1]))
+            b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
             conv = Conv2d(weight=w, bias=b, stride=_dim_arg(node, 3, "stride", 1),
                           padding=_dim_arg(node, 4, "padding", 0),
                           dilation=_dim_arg(node, 5, "dilation", 1),
                           groups=_dim_arg(node, 6, "groups", 1))
-            self.env[node] = g.add(base, conv, self._args(node, 0))
+            src, conv = self._conv_input(node, conv, node.name)
+            self.env[node] = g.add(base, conv, [src])
         elif t is F.linear:
-            w = _np(self._attr(node.args[1]))
-            b = _np(self._attr(_dim_arg(node, 2, "bias", None)))
+            w = np_array(self._attr(node.args[1]))
+            b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
             self.env[node] = g.add(base, Linear(weight=w, bias=b), self._args(node, 0))
         elif t is F.avg_pool2d:
             k = _dim_arg(node, 1, "kernel_size", None)
@@ -588,6 +475,45 @@ class _Translator:
             self.env[node] = g.add(base, pool, self._args(node, 0))
         else:
             self._fail(f"{node.name}: function {fn} is not supported")
+
+    def _conv_input(self, node: fx.Node, ir, where: str):
+        """The IR input of a module or convolution call and its node: a zero padding read
+        by a convolution folds into the convolution's padding."""
+        v = self.env.get(node.args[0]) if node.args and isinstance(node.args[0], fx.Node) \
+            else None
+        if not isinstance(v, _ZeroPad) or not isinstance(ir, Conv2d):
+            return self._args(node, 0)[0], ir
+        try:
+            return v.src, tensor_ops.fold_padding(ir, v.pad, self._shape(v.src), v.where, where)
+        except ValueError as e:
+            self._fail(str(e))
+
+    def _global_pool(self, node: fx.Node, kind: str):
+        """``x.mean(dims)`` / ``x.sum(dims)`` over the spatial axes (a global pool)."""
+        (src,) = self._args(node, 0)
+        if node.kwargs.get("dtype") is not None:
+            self._fail(f"{node.name}: .{kind}(dtype=...) (the graph computes in float32)")
+        try:
+            chain = tensor_ops.global_pool(kind, self._shape(src), _dim_arg(node, 1, "dim", None),
+                                           bool(_dim_arg(node, 2, "keepdim", False)), node.name)
+        except ValueError as e:
+            self._fail(str(e))
+        for k, item in enumerate(chain):
+            src = self.graph.add(self._name(node.name if k == 0 else f"{node.name}.flatten"),
+                                 item, [src])
+        self.env[node] = src
+
+    def _resize(self, node: fx.Node, op: str):
+        """``x.unsqueeze(d)`` / ``x.squeeze(d)``: a reshape of the same data."""
+        (src,) = self._args(node, 0)
+        dim = _dim_arg(node, 1, "dim", None)
+        if op == "unsqueeze" and not isinstance(dim, int):
+            self._fail(f"{node.name}: unsqueeze(dim={dim!r}) (supported: a constant axis)")
+        try:
+            new = tensor_ops.resize_one_axes(op, self._shape(src), dim, node.name)
+        except ValueError as e:
+            self._fail(str(e))
+        self.env[node] = self._reshape(src, new, node.name)
 
     def _tensor_args(self, node: fx.Node) -> int:
         return sum(1 for a in list(node.args) + list(node.kwargs.values())
@@ -686,6 +612,10 @@ class _Translator:
             self._index_map(node, ops.permute_map, list(dims or node.kwargs["dims"]))
         elif m in ("transpose", "swapaxes"):
             self._index_map(node, ops.transpose_map, int(node.args[1]), int(node.args[2]))
+        elif m in ("mean", "sum"):
+            self._global_pool(node, m)
+        elif m in ("unsqueeze", "squeeze"):
+            self._resize(node, m)
         elif m in ("contiguous", "clone", "detach"):
             self.env[node] = self._args(node, 0)[0]
         elif m in ("add", "__add__"):
@@ -756,6 +686,16 @@ class _MemRef:
     """The membrane output of LIF ``lif`` (allowed to exist, not to be consumed)."""
 
     lif: str
+
+
+@dataclass(frozen=True)
+class _ZeroPad:
+    """``src`` zero-padded by ``pad`` = (top, bottom, left, right), waiting for the
+    convolution that folds it into its padding (``where``: the padding's name)."""
+
+    src: str
+    pad: tuple
+    where: str
 
 
 @dataclass(frozen=True)
