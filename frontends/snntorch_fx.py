@@ -484,9 +484,18 @@ class _Translator:
         if not isinstance(v, _ZeroPad) or not isinstance(ir, Conv2d):
             return self._args(node, 0)[0], ir
         try:
-            return v.src, tensor_ops.fold_padding(ir, v.pad, self._shape(v.src), v.where, where)
+            folded = tensor_ops.fold_padding(ir, v.pad, self._shape(v.src), v.where, where)
         except ValueError as e:
             self._fail(str(e))
+        self._float_order(f"{v.where} (a zero padding) is computed as {where}'s own padding: "
+                          "the same function, its float32 sums in the convolution kernel's "
+                          "order (PyTorch's pad-then-convolve may differ in the last bit)")
+        return v.src, folded
+
+    def _float_order(self, note: str) -> None:
+        """Record where the traced graph sums in another float32 order than the model does
+        (``graph.meta["float_order"]``; the loader puts each into the report's warnings)."""
+        self.graph.meta.setdefault("float_order", []).append(note)
 
     def _global_pool(self, node: fx.Node, kind: str):
         """``x.mean(dims)`` / ``x.sum(dims)`` over the spatial axes (a global pool)."""
@@ -498,6 +507,10 @@ class _Translator:
                                            bool(_dim_arg(node, 2, "keepdim", False)), node.name)
         except ValueError as e:
             self._fail(str(e))
+        if kind == "sum" and not isinstance(self.graph.node(src), LIF):   # not 0/1 spikes
+            self._float_order(f"{node.name} (a sum of non-spike values) is computed by a "
+                              f"{chain[0].op}: the same sum, its float32 additions in that "
+                              "kernel's order (PyTorch's may differ within float32 rounding)")
         for k, item in enumerate(chain):
             src = self.graph.add(self._name(node.name if k == 0 else f"{node.name}.flatten"),
                                  item, [src])

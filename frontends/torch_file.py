@@ -467,6 +467,8 @@ def _traced(model: nn.Module, what: str, shape, T, input_shape, timesteps, sourc
     graph.meta["blocks"] = {n: (block_of(n) if callable(block_of) else None) or n.split(".")[0]
                             for n in graph.names()}
     graph.meta["timesteps"] = int(T) if T is not None else None
+    for note in graph.meta.pop("float_order", []):
+        source.setdefault("warnings", []).append(f"float reference: {note}")
     if (graph.meta.get("time_loop") or {}).get("time_major"):
         source.setdefault("warnings", []).append(
             "the forward's loop reads x[step] (time-major input): it is deployed as its one "

@@ -320,3 +320,20 @@ def test_library_warnings_while_building_and_tracing_go_into_the_report(tmp_path
     assert any("UserWarning" in w and "option X is deprecated" in w for w in got), got
     assert any("FutureWarning" in w and "traced with a deprecated call" in w for w in got)
     assert len(got) == len(set(got)) == 2   # the counting build's repeat is listed once
+
+
+def test_the_report_names_where_the_float_reference_sums_in_another_order(tmp_path):
+    """A folded zero padding and a sum pool of non-spike values are the same functions in
+    another float32 order: each is named in the report's warnings; a sum of spikes (exact)
+    is not."""
+    import nircompile
+    for cls, shape, expect in ((PaddedConvs, [2, 8, 8], ["as c's own padding",
+                                                         "as c2's own padding"]),
+                               (SumHead, [2, 8, 8], [])):
+        path = tmp_path / f"{cls.__name__}.pt"
+        torch.save({"arch": f"test_probe_ops:{cls.__name__}", "kwargs": {},
+                    "state_dict": cls().state_dict(), "input_shape": shape}, path)
+        res = nircompile.compile(str(path), target="float", timesteps=2)
+        notes = [w for w in res.report["warnings"] if w.startswith("float reference:")]
+        assert len(notes) == len(expect) and all(
+            any(e in n for n in notes) for e in expect), notes
