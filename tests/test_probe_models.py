@@ -325,3 +325,15 @@ def test_a_linear_reading_concatenated_features_is_one_group_per_branch():
     sim = simulate(build_network(comp.graph), x, T).spikes["lif"]
     want = run_float(comp.folded_graph, x, T).spikes["lif"]
     assert want.any() and (sim == want).mean() > 0.97
+
+
+def test_a_diagonal_synapse_of_a_large_flat_tensor_is_refused_by_size():
+    """A scaled flat term of a sum becomes a diagonal Linear: past the dense groups' weight
+    limit it is refused naming the node, not built as an N x N matrix."""
+    from nircompile.passes.compose_dense import MAX_ENTRIES
+    from nircompile.passes.compose_linear import _diagonal_synapse
+    small = _diagonal_synapse(np.arange(3.0), (3,), "neg")
+    assert np.array_equal(small.weight, np.diag(np.arange(3.0)).astype(np.float32))
+    n = int(MAX_ENTRIES ** 0.5) + 1
+    with pytest.raises(UserError, match=r"neg: a scaled flat tensor of \d+ values"):
+        _diagonal_synapse(np.ones(n), (n,), "neg")

@@ -46,7 +46,7 @@ from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, Conv2d, ConvTranspose2d, Flatten, Graph, IndexMap,
                            LeakyReadout, Linear, MembraneOutput, Scale, SumPool2d, Upsample)
 
-from .compose_dense import ComposeDense
+from .compose_dense import MAX_ENTRIES, ComposeDense
 from .fold import _out_channels_of
 
 _WEIGHTED = (Conv2d, ConvTranspose2d, Linear)
@@ -61,10 +61,15 @@ def _per_channel(value, shape, where: str) -> np.ndarray:
     return full[:, 0].copy()
 
 
-def _diagonal_synapse(v: np.ndarray, shape) -> Conv2d | Linear:
+def _diagonal_synapse(v: np.ndarray, shape, where: str) -> Conv2d | Linear:
     """The synapse ``y = v[c] * x[c]``: a depthwise 1x1 ``Conv2d`` of a ``(C, H, W)`` tensor,
-    a diagonal ``Linear`` of a flat one (``v`` per channel, :func:`_per_channel`)."""
+    a diagonal ``Linear`` of a flat one (``v`` per channel, :func:`_per_channel`; at most
+    ``MAX_ENTRIES`` weights, the dense groups' limit)."""
     if len(shape) == 1:
+        if len(v) ** 2 > MAX_ENTRIES:
+            raise UserError(f"{where}: a scaled flat tensor of {len(v)} values added to another "
+                            f"would be a diagonal Linear of {len(v) ** 2} weights (limit "
+                            f"{MAX_ENTRIES}); scale the layer that produces it instead")
         return Linear(weight=np.diag(v).astype(np.float32))
     c = len(v)
     return Conv2d(weight=np.asarray(v, np.float32).reshape(c, 1, 1, 1), groups=c)
@@ -131,7 +136,7 @@ class FoldScale:
                 adds = [d for d in graph.consumers(n) if isinstance(graph.node(d), Add)]
                 if adds:   # a term of a sum: no consumer weights to fold it into
                     diag = graph.unique_name(f"{n}.diagonal")
-                    graph.add(diag, _diagonal_synapse(v, shapes[n]), [src])
+                    graph.add(diag, _diagonal_synapse(v, shapes[n], n), [src])
                     for d in adds:
                         graph.replace_input(d, n, diag)
                 if graph.consumers(n):
