@@ -278,10 +278,10 @@ def _full_rank(v: torch.Tensor, shape) -> torch.Tensor | None:
     along the batch axis; else None."""
     if v.dtype != torch.float32 or v.device.type != "cpu" or v.ndim > len(shape):
         return None
-    try:
-        if tuple(torch.broadcast_shapes(v.shape, shape)) != tuple(shape):
+    try:     # numpy's: torch's imports sympy on first use (half a second)
+        if np.broadcast_shapes(tuple(v.shape), tuple(shape)) != tuple(shape):
             return None
-    except RuntimeError:
+    except ValueError:
         return None
     q = v.reshape((1,) * (len(shape) - v.ndim) + tuple(v.shape))
     return q if q.shape[0] == 1 else None

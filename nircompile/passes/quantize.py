@@ -110,11 +110,15 @@ def mant_dtype(mant_max: int):
 
 def _per_neuron(a, shape) -> np.ndarray:
     """A LIF parameter (scalar, ``(C,1,1)``, ``(N,)`` or per neuron ``(C,H,W)``) as a
-    ``(C, neurons per channel)`` float64 array."""
+    float64 array of rows by channel: ``(C, 1)`` where it is one value per channel (it
+    broadcasts along every axis but the first), else ``(C, neurons per channel)``."""
     C = shape[0]
     if a is None:
-        return np.zeros((C, int(np.prod(shape[1:], dtype=np.int64))))
-    return np.broadcast_to(np.asarray(a, np.float64), shape).reshape(C, -1)
+        return np.zeros((C, 1))
+    full = np.broadcast_to(np.asarray(a, np.float64), shape)     # a view: no copy
+    if all(st == 0 or d == 1 for st, d in zip(full.strides[1:], shape[1:])):
+        return full[(slice(None),) + (0,) * (len(shape) - 1)].reshape(C, 1).copy()
+    return full.reshape(C, -1)
 
 
 def _by_channel(rows: np.ndarray, shape, dtype=np.int64) -> np.ndarray:
