@@ -30,7 +30,8 @@ Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
   zero border and grown padding (nir 1.0's ``Conv2d`` types only square kernels right);
   nearest ``Upsample`` as the ones-kernel strided transposed conv it is (metadata route).
 * Membrane outputs: a non-spiking integrator (``reset="none"`` read only as ``mem``,
-  ``LeakyReadout``, ``Readout``) is ``nir.LI`` / ``nir.I``, whose output is the membrane; the
+  ``LeakyReadout``, ``Readout``) is ``nir.LI`` / ``nir.I`` (``nir.CubaLI`` with a synaptic
+  current), whose output is the membrane; the
   membrane of a spiking LIF has no NIR form: ``nircompile.op = MembraneOutput`` on the Output
   (graph metadata ``nircompile.membrane_outputs``).
 * What NIR cannot say goes into node metadata under ``nircompile.*`` keys: the reset
@@ -447,13 +448,39 @@ def self_cuba(name, node: LIF, shape, betaf, bias, thr, problems):
                        w_in=(tau_syn.astype(np.float64) / DT).astype(np.float32))
 
 
+def _cuba_integrator(name, node: LIF, shape, betaf, bias, meta: dict, problems):
+    """``nir.CubaLI`` of a non-spiking integrator with a synaptic current
+    (``c[t] = alpha c[t-1] + I[t]``, ``m[t] = beta m[t-1] + c[t]``), in the convention of
+    :func:`self_cuba`: ``tau_syn = dt / (1 - alpha)``, ``tau_mem = dt / (1 - beta)``,
+    ``r = tau_mem / dt``, ``w_in = tau_syn / dt`` (gain 1); the exact float32 alpha goes into
+    ``meta``. None after a problem."""
+    nir = _need_nir()
+    alpha = np.clip(np.asarray(node.alpha, np.float32), 0, 1)
+    alphaf = _full(alpha, shape)
+    meta.update({"nircompile.alpha": np.atleast_1d(alpha).astype(np.float32),
+                 "nircompile.alpha_shape": shape_str(alpha.shape)})
+    if np.any(betaf == 1) or np.any(alphaf == 1):
+        problems.append(f"{name} ({node.op}): a synaptic current with beta or alpha = 1 has "
+                        "no finite NIR CubaLI time constant")
+        return None
+    if bias is not None:
+        problems.append(f"{name} ({node.op}): a synaptic current with a bias and no bias-free "
+                        "Conv2d/Linear input to carry it (CubaLI's v_leak acts on v)")
+        return None
+    tau_syn, tau_mem = _tau_for(alphaf), _tau_for(betaf)
+    return nir.CubaLI(tau_syn=tau_syn, tau_mem=tau_mem,
+                      r=(tau_mem.astype(np.float64) / DT).astype(np.float32),
+                      v_leak=np.zeros(shape, np.float32),
+                      w_in=(tau_syn.astype(np.float64) / DT).astype(np.float32))
+
+
 def _membrane_only(g: Graph, name: str) -> bool:
     """Whether population ``name`` is a non-spiking integrator in NIR's sense: read only by
     membrane outputs, never reset (``reset="none"``, or a Readout / LeakyReadout, which never
-    spike), no synaptic current and no recurrence. Its NIR form is ``LI`` (``I`` if beta = 1),
-    whose output is the membrane."""
+    spike) and no recurrence. Its NIR form is ``LI`` (``I`` if beta = 1; ``CubaLI`` with a
+    synaptic current), whose output is the membrane."""
     node = g.node(name)
-    if not isinstance(node, LIF) or node.alpha is not None or node.recurrent is not None:
+    if not isinstance(node, LIF) or node.recurrent is not None:
         return False
     cons = g.consumers(name)
     if not cons or not all(isinstance(g.node(c), MembraneOutput) for c in cons):
@@ -483,6 +510,8 @@ def integrator_node(name, node: LIF, shape, bias_hosted: bool, meta: dict, probl
         bias = _full(node.bias, shape)
         meta["nircompile.bias"] = np.atleast_1d(node.bias).astype(np.float32)
         meta["nircompile.bias_shape"] = shape_str(np.shape(node.bias))
+    if node.alpha is not None:
+        return _cuba_integrator(name, node, shape, betaf, bias, meta, problems)
     if np.all(betaf == 1):
         if bias is not None:
             problems.append(f"{name} ({node.op}): an integrator (beta = 1) with a bias and no "

@@ -25,7 +25,8 @@ Delay          a whole number of steps ``delay / dt``, the same for every neuron
 LI, I          a non-spiking readout (``LeakyReadout``; nircompile's files: the exact node from
                metadata, ``LIF`` with ``reset="none"`` or ``Readout``) read as a membrane by
                an Output (``MembraneOutput``); an input gain other than 1 is a ``Scale`` of
-               its input; read by anything else: error.  CubaLI: error (no readout with a current memory)
+               its input; read by anything else: error.  CubaLI: the same readout with its
+               synaptic current (``alpha = 1 - dt/tau_syn``; ``v_leak != 0``: error)
 Output         ``MembraneOutput`` with ``nircompile.op = MembraneOutput`` (a spiking LIF's
                membrane, nircompile's metadata extension)
 Conv2d meta    ``nircompile.kernel``: the non-square kernel the exporter squared;
@@ -370,11 +371,8 @@ class _Converter:
                         "passes spikes between populations, a membrane only to an Output")
         if isinstance(node, (nir.LIF, nir.IF, nir.CubaLIF, nir.Threshold)):
             return self._neuron(name, node, self._one(srcs), meta)
-        if isinstance(node, (nir.LI, nir.I)):
+        if isinstance(node, (nir.LI, nir.I, nir.CubaLI)):
             return self._integrator(name, node, self._one(srcs), meta)
-        if isinstance(node, nir.CubaLI):
-            raise _Fail("a membrane readout with a synaptic current has no IR form (the "
-                        "IR's readouts have no current memory)")
         srcs = self._summed(name, self._one(srcs))
         in_shape = self.shapes[srcs[0]]
         if isinstance(node, nir.Delay):
@@ -607,7 +605,13 @@ class _Converter:
         ``g = r dt/tau`` (``I``: ``beta = 1``, ``g = r dt``). The IR keeps ``v`` (its gain is
         1), so a ``g`` other than 1 is an explicit ``Scale`` of the input (the output is the
         file's ``v``); nircompile's own files restore the exact node (``LIF`` with
-        ``reset="none"``, ``LeakyReadout`` or ``Readout``) from the metadata."""
+        ``reset="none"``, ``LeakyReadout`` or ``Readout``) from the metadata.
+
+        ``CubaLI`` (``tau_syn dI/dt = -I + w_in S``, ``tau_mem dv/dt = v_leak - v + r I``):
+        the same with a current memory, ``c[t] = alpha c[t-1] + g S[t]``,
+        ``v[t] = beta v[t-1] + c[t]``, ``alpha = 1 - dt/tau_syn``, ``beta = 1 - dt/tau_mem``,
+        ``g = w_in dt/tau_syn * r dt/tau_mem`` (``c`` is the file's ``I`` times
+        ``r dt/tau_mem``); ``v_leak != 0`` is refused (the IR adds a bias to the current)."""
         import nir
         shapes = {self.shapes[s] for s in srcs}
         if len(shapes) > 1:
@@ -615,15 +619,29 @@ class _Converter:
         shape = shapes.pop()
         dt = self.dt
         r = _full(node.r, shape, "r")
+        alpha = None
         if isinstance(node, nir.I):
             beta, gain, bias = np.ones(shape), r * dt, None
         else:
-            tau = _full(node.tau, shape, "tau")
+            cuba = isinstance(node, nir.CubaLI)
+            tau = _full(node.tau_mem if cuba else node.tau, shape, "tau")
             if np.any(~np.isfinite(tau)) or np.any(tau < dt):
                 raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite)")
             beta, gain = 1.0 - dt / tau, r * dt / tau
             v_leak = _full(node.v_leak, shape, "v_leak")
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak
+            if cuba:
+                tau_syn = _full(node.tau_syn, shape, "tau_syn")
+                if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt):
+                    raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g} "
+                                "(or not finite)")
+                if bias is not None:
+                    raise _Fail("v_leak != 0 with a synaptic current: the IR's current-based "
+                                "readout adds its bias to the current, not v")
+                alpha = 1.0 - dt / tau_syn
+                gain = gain * _full(node.w_in, shape, "w_in") * (dt / tau_syn)
+                if np.all(np.abs(alpha) <= 1e-6):
+                    alpha = None                 # no current memory: an LI
         if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
             raise _Fail("input gain r*dt/tau must be positive and finite")
         if not np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
@@ -645,14 +663,21 @@ class _Converter:
                 np.broadcast_to(mbias, shape), bias, rtol=1e-4, atol=1e-6):
             bias32 = mbias
         op = _text(meta.get("nircompile.op", ""))
-        if op == "Readout" and np.all(beta32 == 1):
+        alpha32 = None
+        if alpha is not None:
+            alpha32 = _collapse(alpha, shape)
+            ma = _meta_array(meta, "nircompile.alpha", "nircompile.alpha_shape")
+            if ma is not None and np.allclose(np.broadcast_to(ma, shape), alpha, rtol=1e-5,
+                                              atol=1e-6):
+                alpha32 = ma
+        if op == "Readout" and np.all(beta32 == 1) and alpha is None:
             ir = Readout(bias=bias32)
         elif op == "LIF" and _text(meta.get("nircompile.reset", "")) == "none":
             thr = _meta_array(meta, "nircompile.threshold", "nircompile.threshold_shape")
-            ir = LIF(beta=beta32, bias=bias32, reset="none",
+            ir = LIF(beta=beta32, bias=bias32, reset="none", alpha=alpha32,
                      threshold=np.asarray(np.inf, np.float32) if thr is None else thr)
         else:
-            ir = LeakyReadout(beta=beta32, bias=bias32)
+            ir = LeakyReadout(beta=beta32, bias=bias32, alpha=alpha32)
         out = self._add(name, ir, srcs)
         if out is not None:
             self.integrators.add(out)

@@ -206,9 +206,14 @@ class FloatExecutor:
     def _op_LeakyReadout(self, n, node, args, x):
         p = self.params[n]
         cur = self._current(p, args)
+        self.readout_value[n] = cur
+        if node.alpha is not None:     # a current memory (snnTorch Synaptic, NIR CubaLI): the
+            c = self.syn.get(n)        # operations of the LIF's alpha path, in their order
+            c = p["alpha"].clamp(0, 1) * (torch.zeros_like(cur) if c is None else c) + cur
+            self.syn[n] = self.u_in[n] = c
+            cur = c
         prev = self.mem.get(n)
         self.mem[n] = cur if prev is None else p["beta"].clamp(0, 1) * prev + cur
-        self.readout_value[n] = cur
         return torch.zeros_like(cur)
 
     def _op_Scale(self, n, node, args, x):

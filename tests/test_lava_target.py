@@ -207,7 +207,23 @@ class FlatInput(nn.Module):
         return self.l2(self.fc2(self.l1(self.fc1(x.flatten(1)))))
 
 
+class CubaReadout(nn.Module):
+    """conv -> Leaky -> flatten -> Linear -> ``Synaptic(reset_mechanism="none")`` whose
+    membrane is returned: a non-spiking readout with a current memory (du from alpha)."""
+
+    def __init__(self):
+        super().__init__()
+        self.c1, self.l1 = nn.Conv2d(2, 4, 3, padding=1), lk(0.9, 0.4)
+        self.fc = nn.Linear(4 * 6 * 6, 5)
+        self.ro = snn.Synaptic(alpha=0.7, beta=0.85, reset_mechanism="none", init_hidden=True,
+                               output=True)
+
+    def forward(self, x):
+        return self.ro(self.fc(self.l1(self.c1(x)).flatten(1)))[2]
+
+
 MODELS = {
+    "cuba_readout": (lambda: _scaled(CubaReadout(), 2.0), (2, 6, 6), "per-channel"),
     "flattened_frames_into_linear": (lambda: _scaled(FlatInput(), 1.5), (2, 4, 4),
                                      "per-population"),
     "conv_stride_per_population": (lambda: _scaled(ConvStride(), 2.0), (2, 8, 8),

@@ -107,6 +107,7 @@ class _StatsExecutor(FloatExecutor):
             cur = args[0]
             for a in args[1:]:
                 cur = cur + a
+            cur = self.u_in.get(n, cur)   # a current memory's state (what u holds)
             mi = self._chan_max(self._sel(cur))
             mm = self._chan_max(self._sel(self.mem[n]))
             self.max_in[n] = mi if n not in self.max_in else torch.maximum(self.max_in[n], mi)

@@ -15,7 +15,7 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
 * ``lower-reset-none`` — a LIF with ``reset="none"`` whose only consumers are membrane
   outputs (the leaky-integrator readout returning ``mem``) becomes a
   :class:`~nircompile.ir.LeakyReadout` (it never spikes, so it never resets: the same
-  membrane). A reset-free LIF whose spikes are read is refused: the target's neuron always
+  membrane; a synaptic current, snnTorch's ``Synaptic``, stays its current memory). A reset-free LIF whose spikes are read is refused: the target's neuron always
   resets after a spike.
 * ``compose-convs`` — two convolutions with no neuron between them (a depthwise conv into
   a pointwise one, a sum of synapse outputs or a concatenation of currents read by a conv)
@@ -224,14 +224,15 @@ class LowerResetNone:
                 continue
             readers = [c for c in graph.consumers(n)
                        if not isinstance(graph.node(c), MembraneOutput)]
-            if readers or lif.alpha is not None or lif.recurrent is not None:
+            if readers or lif.recurrent is not None:
                 why = (f"its spikes are read by {readers[0]} ({graph.node(readers[0]).op})"
-                       if readers else "it has a synaptic current or a recurrent synapse")
+                       if readers else "it has a recurrent synapse")
                 raise UserError(
                     f"{n}: reset_mechanism='none' and {why}; the target's neuron always "
                     "resets after a spike, so only a reset-free Leaky whose membrane alone is "
                     "returned (a leaky-integrator readout: return mem) deploys exactly")
-            graph.g.nodes[n]["node"] = LeakyReadout(beta=lif.beta, bias=lif.bias)
+            graph.g.nodes[n]["node"] = LeakyReadout(beta=lif.beta, bias=lif.bias,
+                                                    alpha=lif.alpha)
             made.append(n)
         self.report = {"readouts": made}
         return graph, bool(made)
