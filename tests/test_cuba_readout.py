@@ -133,3 +133,12 @@ def test_cubali_with_v_leak_is_refused_in_one_line():
     with pytest.raises(UserError, match="v_leak != 0 with a synaptic current") as e:
         nir_to_graph(ng, dt=1e-4)
     assert "\n" not in str(e.value)
+
+
+def test_cuba_readout_onnx_step_equals_the_simulator():
+    """The integer ONNX step of a network ending in the current-memory readout: spikes and
+    membranes (the readout's included) equal the reference simulator's."""
+    from test_onnx_export import _check_against_sim
+    model, x = _built(CubaReadoutHead(), (2, 16, 16))
+    comp = compile_graph(trace(model, (2, 16, 16)), calib=None, x_default=x, timesteps=T)
+    _check_against_sim(comp.graph, x, T)
