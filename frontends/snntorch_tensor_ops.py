@@ -14,9 +14,14 @@ has no exact form.
   is a 1x1 :class:`Conv2d` of weight 1 (exact likewise on spikes); a channel mean is refused
   (its ``1 / C`` taps are not the division PyTorch does).
 * ``nn.ZeroPad2d`` / ``nn.ConstantPad2d(p, 0)`` / ``F.pad(x, p)`` (zeros) read by a
-  convolution alone: the convolution's own zero padding, where the sum with the
-  convolution's padding is the same on both sides of each axis (the same function; float32
-  sums may be ordered differently by the convolution kernel, a last-bit difference).
+  convolution alone: the convolution's own zero padding (the same function; float32 sums
+  may be ordered differently by the convolution kernel, a last-bit difference). Where the
+  sum with the convolution's padding differs between the two sides of an axis (``lo``,
+  ``hi``: TensorFlow's "same" padding before a strided convolution), the convolution pads
+  ``max(lo, hi)`` on both sides and its kernel grows by ``|hi - lo| / dilation`` zero taps
+  on the side of the smaller padding: output ``o`` reads the same inputs with the same
+  weights (the zero taps add nothing) and the output size is the same; a difference that
+  is not a multiple of the dilation is refused.
 * ``x.unsqueeze(d)`` / ``x.squeeze(d)``: a C-order reshape (the data order is unchanged).
 """
 
@@ -104,13 +109,27 @@ def fold_padding(conv: Conv2d, pad: tuple[int, int, int, int], graph_shape: tupl
                          "height of an image of height 1); pad the last axis only: (left, "
                          "right)")
     ph, pw = conv.padding
-    if top != bottom or left != right:
-        raise ValueError(f"{where}: zero padding (left={left}, right={right}, top={top}, "
-                         f"bottom={bottom}) before {reader} is not the same on both sides of "
-                         "an axis, and the IR's convolution padding is symmetric; pad equally "
-                         "on both sides (or set the convolution's padding) instead")
-    return Conv2d(weight=conv.weight, bias=conv.bias, stride=conv.stride,
-                  padding=(ph + top, pw + left), dilation=conv.dilation, groups=conv.groups)
+    dh, dw = conv.dilation
+    w = np.asarray(conv.weight)
+    # each axis: (zeros on the low side, on the high side) after the fold, the symmetric
+    # padding max(lo, hi), and the kernel's zero taps that shift the window back by the
+    # difference (module docstring)
+    axes = []
+    for lo, hi, d, name in ((ph + top, ph + bottom, dh, "height"),
+                            (pw + left, pw + right, dw, "width")):
+        if (hi - lo) % d:
+            raise ValueError(f"{where}: zero padding (left={left}, right={right}, top={top}, "
+                             f"bottom={bottom}) before {reader} differs between the two sides "
+                             f"of the {name} axis by {abs(hi - lo)}, not a multiple of the "
+                             f"convolution's dilation {d}: it has no symmetric form; pad "
+                             "equally on both sides (or by a multiple of the dilation)")
+        axes.append((max(lo, hi), max(hi - lo, 0) // d, max(lo - hi, 0) // d))
+    (Ph, h0, h1), (Pw, w0, w1) = axes
+    if h0 or h1 or w0 or w1:
+        w = np.pad(w, ((0, 0), (0, 0), (h0, h1), (w0, w1)))
+    return Conv2d(weight=np.ascontiguousarray(w, dtype=np.asarray(conv.weight).dtype),
+                  bias=conv.bias, stride=conv.stride, padding=(Ph, Pw),
+                  dilation=conv.dilation, groups=conv.groups)
 
 
 def _torch_candidates(g: tuple) -> list[tuple]:

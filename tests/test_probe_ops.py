@@ -176,6 +176,60 @@ def test_zero_padding_folds_into_the_convolution():
     _deploys(g, x, ("lif", "lif2"))
 
 
+class AsymmetricPads(nn.Module):
+    """TensorFlow's "same" padding before a strided convolution (``F.pad(x, (0, 1, 0, 1))``
+    then stride 2, as ported Keras models write it), and ``nn.ZeroPad2d((1, 0, 2, 1))``
+    before a convolution with ``padding=1``."""
+
+    def __init__(self):
+        super().__init__()
+        self.c = nn.Conv2d(2, 4, 3, stride=2)
+        self.lif = _leaky()
+        self.pad = nn.ZeroPad2d((1, 0, 2, 1))
+        self.c2 = nn.Conv2d(4, 4, 3, padding=1)
+        self.lif2 = _leaky()
+
+    def forward(self, x):
+        return self.lif2(self.c2(self.pad(self.lif(self.c(F.pad(x, (0, 1, 0, 1)))))))
+
+
+def test_asymmetric_zero_padding_is_a_symmetric_one_with_zero_taps():
+    """The convolution pads max(lo, hi) on both sides, its kernel grows by the difference in
+    zero taps on the side of the smaller padding: the same windows, the same output size
+    (before: refused, the IR's padding being symmetric)."""
+    model, x = _built(AsymmetricPads(), (2, 9, 9))
+    g = trace(model, (2, 9, 9))
+    c, c2 = g.node("c"), g.node("c2")
+    assert c.padding == (1, 1) and c.weight.shape[2:] == (4, 4)
+    assert not c.weight[:, :, 0, :].any() and not c.weight[:, :, :, 0].any()
+    assert c2.padding == (3, 2) and c2.weight.shape[2:] == (4, 4)
+    assert _float_agreement(model, g, x) >= 0.999
+    xt = torch.from_numpy(x)
+    want = model.c(F.pad(xt, (0, 1, 0, 1))).detach().numpy()
+    got = F.conv2d(xt, torch.from_numpy(c.weight), torch.from_numpy(c.bias), stride=2,
+                   padding=c.padding).numpy()
+    assert got.shape == want.shape and np.abs(got - want).max() <= 1e-5 * np.abs(want).max()
+    _deploys(g, x, ("lif", "lif2"))
+
+
+class DilatedOddPad(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.c = nn.Conv2d(2, 4, 3, dilation=2)
+        self.lif = _leaky()
+
+    def forward(self, x):
+        return self.lif(self.c(F.pad(x, (1, 0, 0, 0))))
+
+
+def test_asymmetric_padding_off_the_dilation_grid_is_refused_in_one_line():
+    with pytest.raises(UserError, match=r"pad: zero padding \(left=1, right=0, top=0, "
+                       r"bottom=0\) before c differs between the two sides of the width axis "
+                       r"by 1, not a multiple of the convolution's dilation 2") as e:
+        trace(DilatedOddPad(), (2, 8, 8))
+    assert "\n" not in str(e.value)
+
+
 class Unsqueezed(nn.Module):
     """Flat spikes ``unsqueeze(1)``-ed to a one-channel signal for a ``Conv1d``, then
     ``unsqueeze(2)`` / ``squeeze(2)`` round trips and ``view`` of the same data."""
@@ -215,9 +269,6 @@ def _one_op(op, shape):
 
 
 @pytest.mark.parametrize("op,shape,reason", [
-    (lambda m, x: m.lif(m.c(F.pad(x, (1, 0, 2, 1)))), (2, 8, 8),
-     r"pad: zero padding \(left=1, right=0, top=2, bottom=1\) before c is not the same on "
-     r"both sides"),
     (lambda m, x: m.lif(m.c(F.pad(x, (1, 1, 1, 1), mode="reflect"))), (2, 8, 8),
      r"pad: padding with mode='reflect'"),
     (lambda m, x: m.lif(m.c(F.pad(x, (1, 1), value=0.5))), (2, 8),
