@@ -426,21 +426,31 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         raise RuntimeError(f"NIR export produced an inconsistent graph: {exc}") from exc
 
 
+def _cuba_taus(name, node: LIF, shape, betaf, bias, kind: str, problems):
+    """``(tau_syn, tau_mem)`` of a population with a synaptic current in snnTorch's
+    convention (``tau_syn = dt / (1 - alpha)``, ``tau_mem = dt / (1 - beta)``), or None after
+    a problem (NIR ``kind``: ``CubaLIF`` or ``CubaLI``)."""
+    alphaf = _full(np.clip(node.alpha, 0, 1), shape)
+    if np.any(betaf == 1) or np.any(alphaf == 1):
+        problems.append(f"{name} ({node.op}): a synaptic current with beta or alpha = 1 has "
+                        f"no finite NIR {kind} time constant")
+        return None
+    if bias is not None:
+        problems.append(f"{name} ({node.op}): a synaptic current with a bias and no bias-free "
+                        f"Conv2d/Linear input to carry it ({kind}'s v_leak acts on v)")
+        return None
+    return _tau_for(alphaf), _tau_for(betaf)
+
+
 def self_cuba(name, node: LIF, shape, betaf, bias, thr, problems):
     """``nir.CubaLIF`` of a LIF with a synaptic current, in snnTorch's convention
     (``snntorch/export_nir.py``): ``tau_syn = dt / (1 - alpha)``, ``tau_mem = dt / (1 - beta)``,
     ``r = tau_mem / dt``, ``w_in = tau_syn / dt`` (input gain 1); None after a problem."""
     nir = _need_nir()
-    alphaf = _full(np.clip(node.alpha, 0, 1), shape)
-    if np.any(betaf == 1) or np.any(alphaf == 1):
-        problems.append(f"{name} (LIF): a synaptic current with beta or alpha = 1 has no "
-                        "finite NIR CubaLIF time constant")
+    taus = _cuba_taus(name, node, shape, betaf, bias, "CubaLIF", problems)
+    if taus is None:
         return None
-    if bias is not None:
-        problems.append(f"{name} (LIF): a synaptic current with a bias and no bias-free "
-                        "Conv2d/Linear input to carry it (CubaLIF's v_leak acts on v)")
-        return None
-    tau_syn, tau_mem = _tau_for(alphaf), _tau_for(betaf)
+    tau_syn, tau_mem = taus
     return nir.CubaLIF(tau_syn=tau_syn, tau_mem=tau_mem,
                        r=(tau_mem.astype(np.float64) / DT).astype(np.float32),
                        v_leak=np.zeros(shape, np.float32), v_threshold=thr,
@@ -451,23 +461,16 @@ def self_cuba(name, node: LIF, shape, betaf, bias, thr, problems):
 def _cuba_integrator(name, node: LIF, shape, betaf, bias, meta: dict, problems):
     """``nir.CubaLI`` of a non-spiking integrator with a synaptic current
     (``c[t] = alpha c[t-1] + I[t]``, ``m[t] = beta m[t-1] + c[t]``), in the convention of
-    :func:`self_cuba`: ``tau_syn = dt / (1 - alpha)``, ``tau_mem = dt / (1 - beta)``,
-    ``r = tau_mem / dt``, ``w_in = tau_syn / dt`` (gain 1); the exact float32 alpha goes into
-    ``meta``. None after a problem."""
+    :func:`self_cuba` (gain 1); the exact float32 alpha goes into ``meta``. None after a
+    problem."""
     nir = _need_nir()
     alpha = np.clip(np.asarray(node.alpha, np.float32), 0, 1)
-    alphaf = _full(alpha, shape)
     meta.update({"nircompile.alpha": np.atleast_1d(alpha).astype(np.float32),
                  "nircompile.alpha_shape": shape_str(alpha.shape)})
-    if np.any(betaf == 1) or np.any(alphaf == 1):
-        problems.append(f"{name} ({node.op}): a synaptic current with beta or alpha = 1 has "
-                        "no finite NIR CubaLI time constant")
+    taus = _cuba_taus(name, node, shape, betaf, bias, "CubaLI", problems)
+    if taus is None:
         return None
-    if bias is not None:
-        problems.append(f"{name} ({node.op}): a synaptic current with a bias and no bias-free "
-                        "Conv2d/Linear input to carry it (CubaLI's v_leak acts on v)")
-        return None
-    tau_syn, tau_mem = _tau_for(alphaf), _tau_for(betaf)
+    tau_syn, tau_mem = taus
     return nir.CubaLI(tau_syn=tau_syn, tau_mem=tau_mem,
                       r=(tau_mem.astype(np.float64) / DT).astype(np.float32),
                       v_leak=np.zeros(shape, np.float32),
