@@ -5,8 +5,9 @@ schedule of ``loihi2-sim``), with integer ONNX operators only, and is checked by
 ``onnx.checker``. Its interface (``B`` is a free batch dimension):
 
 * input ``input_q`` (uint8 ``[B, *input_shape]``): the graded input spikes
-  ``clip(rint(x * (2**b - 1)), 0, 2**b - 1)`` with ``b = Input.encoding_bits`` (<= 8);
-  ``nircompile.intsem.encode_input(x, b, numpy.uint8)`` computes it;
+  ``clip(rint(x / s * (2**b - 1)), 0, 2**b - 1)`` with ``b = Input.encoding_bits`` (<= 8)
+  and ``s = Input.scale`` (1 for frames in [0, 1]); ``nircompile.intsem.encode_input(x, b,
+  numpy.uint8, s)`` computes it;
 * per population ``P`` (LIF name), state inputs ``P:u``, ``P:v`` (int32, the current and
   voltage of ``state_bits`` bits, 24 for the loihi2 profile) and ``P:s`` (uint8, the spikes
   of the previous step), and the same three as outputs ``P:u_next``, ``P:v_next``,
@@ -40,6 +41,12 @@ from nircompile.target_contract import Needs, Target
 
 OPSET = 17
 
+
+
+def _frame(net) -> str:
+    """The frame as the encoding reads it: ``x`` or ``x / scale`` (the Input's scale)."""
+    s = net.input_scale
+    return "x" if s == 1 else f"x / {s:g}"
 
 def _onnx():
     try:
@@ -271,7 +278,7 @@ def run(ctx, compiled) -> int:
     ctx.report["onnx"] = {
         "file": "model.onnx", "opset": OPSET, "schedule": "aligned",
         "input": {"name": "input_q", "dtype": "uint8", "shape": ["B", *net.input_shape],
-                  "encoding": f"clip(rint(x * {input_levels(net.encoding_bits)}), 0, "
+                  "encoding": f"clip(rint({_frame(net)} * {input_levels(net.encoding_bits)}), 0, "
                               f"{input_levels(net.encoding_bits)})"},
         "state": {p: {"u": "int32", "v": "int32", "s": "uint8", "shape": ["B", *pop.shape]}
                   for p, pop in net.pops.items()},

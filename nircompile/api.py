@@ -279,20 +279,23 @@ def _hand_services(ctx: RunContext, target: Target) -> None:
         ctx.lower_member = lambda graph: lower_for_mapping(graph, config)
 
 
-def warn_saturated_input(ctx: RunContext) -> None:
-    """A report warning for input or calibration frames outside [0, 1]: the integer
-    targets send a frame as graded spikes ``clip(rint(x * (2**b - 1)), 0, 2**b - 1)``
+def warn_saturated_input(ctx: RunContext, scale: float = 1.0) -> None:
+    """A report warning for input or calibration frames outside ``[0, scale]`` (the
+    compiled Input's scale, :mod:`nircompile.passes.input_scale`): the integer targets send
+    a frame as graded spikes ``clip(rint(x / scale * (2**b - 1)), 0, 2**b - 1)``
     (:func:`nircompile.intsem.encode_input`), so values outside saturate."""
     for what, a in (("input", ctx.x), ("calibration", ctx.calib)):
         if a is None or not a.size:
             continue
-        out = float(np.mean((a < 0) | (a > 1)))
+        out = float(np.mean((a < 0) | (a > scale)))
         if out:
             ctx.warn(f"{what} frames range {float(a.min()):.4g}..{float(a.max()):.4g}, but the "
-                     f"chip's {ctx.options.input_bits}-bit graded input encodes [0, 1]: "
-                     f"{out:.1%} of the values saturate, so the integer network sees another "
-                     "input than the float model; scale (and shift) the frames into [0, 1] and "
-                     "undo that in the first layer's weights (and bias)")
+                     f"chip's {ctx.options.input_bits}-bit graded input encodes "
+                     f"[0, {scale:g}]: {out:.1%} of the values saturate, so the integer "
+                     "network sees another input than the float model; "
+                     + ("scale (and shift) the frames into [0, 1] and undo that in the first "
+                        "layer's weights (and bias)" if float(a.min()) < 0 else
+                        "calibrate with frames that reach the largest value (--calib)"))
 
 
 def run_target(ctx: RunContext, target: Target | None = None) -> int:
@@ -301,8 +304,6 @@ def run_target(ctx: RunContext, target: Target | None = None) -> int:
     compiled)``; returns its exit code. A second target of the same run (``rates_from``)
     reuses the compiled result (``ctx.compiled``)."""
     target = target or target_of(ctx.options.target)
-    if target.needs is Needs.QUANTIZED:
-        warn_saturated_input(ctx)
     _hand_services(ctx, target)
     compiled = None
     ctx.started = target.start(ctx) if target.start is not None else None
@@ -312,6 +313,9 @@ def run_target(ctx: RunContext, target: Target | None = None) -> int:
             with ctx.timer.phase("passes"):
                 compiled = compile_from_ctx(ctx, quantize=target.needs is Needs.QUANTIZED,
                                             flow=target.flow(ctx.options))
+            if target.needs is Needs.QUANTIZED:
+                (inp,) = compiled.graph.input_names()
+                warn_saturated_input(ctx, float(compiled.graph.node(inp).scale))
         t0, before = time.perf_counter(), sum(ctx.timer.phases.values())
         code = target.run(ctx, compiled) or 0
         own = time.perf_counter() - t0 - (sum(ctx.timer.phases.values()) - before)

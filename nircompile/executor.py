@@ -133,6 +133,8 @@ class FloatExecutor:
 
     # one method per node type ------------------------------------------------------------
     def _op_Input(self, n, node, args, x):
+        if node.scale != 1:          # a power of two (``scale-input``): exact
+            x = x / float(node.scale)
         if self.channels_last and x.ndim == 4:
             return x.contiguous(memory_format=torch.channels_last)
         return x

@@ -143,11 +143,15 @@ def input_levels(bits: int) -> int:
     return 2 ** int(bits) - 1
 
 
-def encode_input(x, bits: int, dtype=np.int64) -> np.ndarray:
-    """Graded input spikes of float frames ``x`` (nominally in [0, 1]):
-    ``q = clip(rint(x * (2**b - 1)), 0, 2**b - 1)``, round half to even."""
+def encode_input(x, bits: int, dtype=np.int64, scale: float = 1.0) -> np.ndarray:
+    """Graded input spikes of float frames ``x`` (nominally in [0, scale]; ``scale`` a power
+    of two, :class:`~nircompile.ir.Input`): ``q = clip(rint(x / scale * (2**b - 1)), 0,
+    2**b - 1)``, round half to even."""
     top = input_levels(bits)
-    return np.clip(np.rint(np.asarray(x, dtype=np.float64) * top), 0, top).astype(dtype)
+    x = np.asarray(x, dtype=np.float64)
+    if scale != 1:
+        x = x / float(scale)
+    return np.clip(np.rint(x * top), 0, top).astype(dtype)
 
 
 def theta(vth_mant, k: int = STATE_SHIFT):

@@ -129,6 +129,11 @@ class Network:
     bits: BitWidths = LOIHI2             # the widths the graph was quantized for
 
     @property
+    def input_scale(self) -> float:
+        """The Input's ``scale``: frames are encoded as ``x / scale`` (power of two)."""
+        return float(self.graph.node(self.input).scale)
+
+    @property
     def readouts(self) -> list[str]:
         """Non-spiking output populations (:class:`Readout`): their value is ``v``."""
         return [n for n, p in self.pops.items() if isinstance(p.node, Readout)]

@@ -370,3 +370,13 @@ def test_steps_option_and_errors(lava_python, tmp_path):
     r = subprocess.run(base[:3] + [str(tmp_path / "o" / "wrong.npy")] + base[4:],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 2 and "shape" in r.stderr and not (tmp_path / "o" / "bad.npz").exists()
+
+
+def test_scaled_input_equals_loihi2_sim(lava_python, tmp_path):
+    """Frames of event counts (0..8): the compiled input scale (8) travels in the Lava spec
+    and the generated script encodes ``x / 8`` as the simulator does."""
+    x = np.random.default_rng(3).poisson(2.0, (2, 2, 8, 8)).astype(np.float32)
+    q = _compiled(_scaled(ConvStride(), 0.5), x)
+    (inp,) = q.input_names()
+    assert q.node(inp).scale > 1
+    lava_vs_sim(lava_python, q, x, tmp_path)

@@ -162,7 +162,7 @@ def lava_spec(net: Network, timesteps: int) -> tuple[dict, dict[str, np.ndarray]
     groups = [_group_entry(net, n, arrays) for n in net.groups]
     spec = {"format": "nircompile-lava-1", "lava": "lava-nc 0.10",
             "input": {"name": net.input, "shape": list(net.input_shape),
-                      "bits": int(net.encoding_bits),
+                      "bits": int(net.encoding_bits), "scale": net.input_scale,
                       "levels": input_levels(net.encoding_bits)},
             "timesteps": int(timesteps), "depth": int(depth), "steps": int(timesteps) + depth,
             "outputs": dict(net.outputs), "pops": pops, "groups": groups,

@@ -55,6 +55,20 @@ def _weight_dtype(weight_bits: int) -> str:
                     "weight_bits <= 32")
 
 
+def _input_scale(v) -> float:
+    """A bundle's input ``scale``: a power of two between 2**-64 and 2**64."""
+    import math
+    try:
+        s = float(v)
+        ok = math.isfinite(s) and s > 0 and math.frexp(s)[0] == 0.5 and abs(math.log2(s)) <= 64
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise UserError(f"bundle: input encoding scale {v!r} is not a power of two; "
+                        "recompile the model")
+    return s
+
+
 def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
     """``(network.json content, weights.npz arrays)``."""
     net = build_network(graph)
@@ -110,14 +124,16 @@ def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
                        padding=list(node.padding))
         groups.append(row)
     top = input_levels(net.encoding_bits)
+    s = net.input_scale
+    frame = "x" if s == 1 else f"x / {s:g}"
     doc = {
         "format": FORMAT, "version": VERSION,
         "semantics": "nircompile loihi2-sim integer model v1 (docs/semantics.md)",
         "bit_widths": net.bits.as_dict(),
         "input": {"name": net.input, "shape": list(net.input_shape),
-                  "encoding": {"kind": "graded", "bits": net.encoding_bits,
-                               "formula": f"q = clip(round(x * {top}), 0, {top}), the same "
-                                          "frame at every timestep"}},
+                  "encoding": {"kind": "graded", "bits": net.encoding_bits, "scale": s,
+                               "formula": f"q = clip(round({frame} * {top}), 0, {top}), the "
+                                          "same frame at every timestep"}},
         "populations": pops, "synapse_groups": groups,
         "outputs": [{"name": o, "population": l} for o, l in net.outputs.items()],
         "blocks": {k: v for k, v in sorted(net.blocks.items())
@@ -190,7 +206,8 @@ def load_bundle(path) -> Graph:
                     WIDTHS_META: widths.as_dict()})
     inp = doc["input"]
     g.add(inp["name"], Input(shape=tuple(inp["shape"]),
-                             encoding_bits=int(inp["encoding"]["bits"])))
+                             encoding_bits=int(inp["encoding"]["bits"]),
+                             scale=_input_scale(inp["encoding"].get("scale", 1.0))))
     groups = {r["name"]: r for r in doc["synapse_groups"]}
     for p in doc["populations"]:
         recurrent = None

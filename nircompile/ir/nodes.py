@@ -69,12 +69,15 @@ class Input(Node):
 
     ``x[t] = frame`` for all ``t``; values are real (the paper's BEV features lie in [0, 1]).
     ``encoding_bits`` is set by quantization: the frame is sent as graded spikes
-    ``round(x * (2**bits - 1))`` clipped to ``[0, 2**bits - 1]``.
+    ``round(x / scale * (2**bits - 1))`` clipped to ``[0, 2**bits - 1]``. ``scale`` (a power
+    of two, default 1) is set by the ``scale-input`` pass for frames beyond 1, whose first
+    synapses then carry the factor: the node's value is ``x / scale`` (exact in float).
     """
 
     arity: ClassVar[int | None] = 0
     shape: Shape = ()
     encoding_bits: int | None = None
+    scale: float = 1.0
 
     def output_shape(self, in_shapes):
         return tuple(int(s) for s in self.shape)

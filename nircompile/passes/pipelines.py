@@ -2,7 +2,7 @@
 
 ``compile_graph`` runs, in this order (names as used by ``--stop-after`` / ``--dump-ir``)::
 
-    canonicalize, fold-batchnorm, fold-scale, fold-groupnorm, lower-maxpool, compose-pools,
+    canonicalize, scale-input, fold-batchnorm, fold-scale, fold-groupnorm, lower-maxpool, compose-pools,
     fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat, compose-convs,
     lower-add (to a fixed point), compose-upsample, compose-dense, absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
     check-limits
@@ -48,15 +48,16 @@ from .compose_linear import ComposeConvs, ComposeUpsample, FoldScale, LowerReset
 from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per_step
 from .delays import BalanceDelays
 from .fold import FoldBatchNorm, FoldGroupNorm
+from .input_scale import ScaleInput
 from .limits import CheckLimits, load_profile
 from .lower import AbsorbBias, CheckLowered, FoldPoolIntoLinear, LowerAdd, LowerConcat
 from .manager import PassManager, pass_name
 from .quantize import Quantize
 from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 
-LOWERING = ("canonicalize", "fold-batchnorm", "fold-scale", "fold-groupnorm", "lower-maxpool",
-            "compose-pools", "fold-pool-into-linear", "insert-readout", "lower-reset-none",
-            "lower-concat", "compose-convs", "lower-add", "compose-upsample", "compose-dense",
+LOWERING = ("canonicalize", "scale-input", "fold-batchnorm", "fold-scale", "fold-groupnorm",
+            "lower-maxpool", "compose-pools", "fold-pool-into-linear", "insert-readout",
+            "lower-reset-none", "lower-concat", "compose-convs", "lower-add", "compose-upsample", "compose-dense",
             "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 _d = lambda name: OPTIONS[name].default  # noqa: E731
@@ -177,7 +178,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     shape = tuple(inp.shape)
     warnings: list[str] = []
     cal, held, note = split_calibration(calib, x_default, shape, max_calib_frames, warnings)
-    crop = None
+    frames = cal      # the calibration frames before any crop (held-out ones may be a
+    crop = None       # perturbed copy, with noise below 0)
     full_cost = synapse_macs_per_step(graph) * timesteps * RUNS_PER_FRAME * (len(cal) + len(held))
     if calib_crop == "auto":
         crop = choose_crop(graph, len(cal) + len(held), timesteps, RUNS_PER_FRAME,
@@ -195,7 +197,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                         f"{calib_budget_macs:.2e}); statistics are approximate")
     gn = FoldGroupNorm(cal, held, timesteps, gn_estimator, calib_note=note)
     mp = LowerMaxPool(maxpool_currents)
-    passes = [Canonicalize(), FoldBatchNorm(), FoldScale(), gn, mp, ComposePools(),
+    passes = [Canonicalize(), ScaleInput(frames), FoldBatchNorm(), FoldScale(), gn, mp,
+              ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
               ComposeConvs(), LowerAdd(), ComposeUpsample(), ComposeDense(), AbsorbBias(),
               CheckLowered()]
@@ -244,7 +247,7 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
         "groupnorm": pm.reports.get("fold-groupnorm"),
         "quantization": pm.reports.get("quantize"),
         "limits": pm.reports.get("check-limits"),
-        "lowering": {k: pm.reports.get(k) for k in ("canonicalize", "fold-scale",
+        "lowering": {k: pm.reports.get(k) for k in ("canonicalize", "scale-input", "fold-scale",
                                                     "lower-maxpool", "compose-pools",
                                                     "insert-readout", "lower-reset-none",
                                                     "lower-concat", "compose-convs",

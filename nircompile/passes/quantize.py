@@ -186,10 +186,12 @@ def quantize_bias(b: np.ndarray, widths: BitWidths = LOIHI2) -> tuple[np.ndarray
     return np.clip(np.rint(b / 2.0 ** e_max), lo, hi).astype(np.int64), e_max
 
 
-def quantize_input(x: np.ndarray, bits: int) -> np.ndarray:
-    """The frame as the float executor sees it after graded-spike encoding:
-    ``clip(round(x * (2**b - 1)), 0, 2**b - 1) / (2**b - 1)``."""
-    return (encode_input(x, bits, np.float64) / input_levels(bits)).astype(np.float32)
+def quantize_input(x: np.ndarray, bits: int, scale: float = 1.0) -> np.ndarray:
+    """The frame after graded-spike encoding, in the frame's units (what the Input of a graph
+    with that ``scale`` reads): ``clip(round(x / scale * (2**b - 1)), 0, 2**b - 1) /
+    (2**b - 1) * scale``."""
+    q = encode_input(x, bits, np.float64, scale) / input_levels(bits)
+    return (q * float(scale) if scale != 1 else q).astype(np.float32)
 
 
 def _channels_rounded_to_zero(node, target: np.ndarray, mant: np.ndarray) -> list[int]:
@@ -272,6 +274,7 @@ class Quantize:
         self._per_population: dict = {}
         self.search_seconds = 0.0
         self.unit = 2 ** widths.state_shift   # one unit of ``v`` per unit of ``a``
+        self.in_scale = 1.0                   # the Input's scale (set per graph)
         self.report: dict = {}
         self.warnings: list[str] = []
 
@@ -280,6 +283,8 @@ class Quantize:
         if problems:
             raise UserError("quantization needs a lowered graph: " + "; ".join(problems[:3]))
         t0 = time.perf_counter()
+        (inp,) = graph.input_names()
+        self.in_scale = float(graph.node(inp).scale)
         stats = self.lif_stats
         src = self.stats_source
         if stats is None and src is not None and getattr(src, "lif_stats", None) is not None:
@@ -518,7 +523,8 @@ class Quantize:
         calibration frames (:mod:`.scale_search`), or None when not measured."""
         src = n if g == f"{n}.recurrent" else group_source(graph, g)
         if graded:
-            x = quantize_input(np.asarray(self.calib), self.bits).astype(np.float64)
+            x = quantize_input(np.asarray(self.calib), self.bits,
+                               self.in_scale).astype(np.float64) / self.in_scale
             x = x.reshape(x.shape[0], x.shape[1], -1)
             return x.mean(axis=(0, 2)), x.var(axis=(0, 2)), x.shape[1]
         st = (self._stats or {}).get(src)
@@ -600,7 +606,7 @@ class Quantize:
         self.warnings = warnings
         with torch_threads():
             ref = run_float(graph, calib, steps).spikes
-        xq = quantize_input(calib, self.bits)
+        xq = quantize_input(calib, self.bits, self.in_scale)
         agree = []
         for deq in deqs:
             own = run_teacher_forced(deq, xq, steps, ref)
@@ -640,7 +646,7 @@ class Quantize:
         with torch_threads():
             if ref is None:
                 ref = run_float(float_graph, self.heldout, self.timesteps).spikes
-            test = run_float(deq, quantize_input(self.heldout, self.bits),
+            test = run_float(deq, quantize_input(self.heldout, self.bits, self.in_scale),
                              self.timesteps).spikes
         outs = [qgraph.inputs(o)[0] for o in qgraph.output_names()]
         rep = fidelity_report(ref, test, outs, keypoint_layer(qgraph))

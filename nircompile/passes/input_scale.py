@@ -1,0 +1,94 @@
+"""``scale-input``: frames beyond [0, 1] keep their range on the chip's graded input.
+
+The integer targets send the frame as graded spikes ``q = clip(rint(x / s * (2**b - 1)), 0,
+2**b - 1)`` (:func:`nircompile.intsem.encode_input`); with ``s = 1`` a value above 1 (event
+counts, raw pixel values) saturates. For non-negative calibration frames whose largest value
+``m`` exceeds 1 this pass sets the Input's ``scale`` to ``s = 2**ceil(log2 m)`` and multiplies
+the weights of the synapses that read the Input by ``s``. The Input's float value is then
+``x / s`` and ``W' (x / s) = (s W)(x / s) = W x``: both factors are powers of two, so the float
+function is the same bit for bit (barring overflow or subnormals, which are refused), and the
+frame's range is ``[0, s]`` in ``2**b - 1`` steps.
+
+Applied only where every reader of the Input is a ``Conv2d``, ``ConvTranspose2d`` or
+``Linear`` (also through a ``Flatten``); otherwise, and for frames with negative values (the
+graded input is unsigned), the graph is unchanged and the report says why (the run's warning
+about saturated input values stays).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from nircompile.ir import Conv2d, ConvTranspose2d, Flatten, Graph, Input, Linear
+
+_SYNAPSES = (Conv2d, ConvTranspose2d, Linear)
+
+
+def scale_for(frames: np.ndarray) -> float:
+    """The input scale for ``frames``: ``2**ceil(log2 max)`` for non-negative frames whose
+    largest value exceeds 1, else 1."""
+    a = np.asarray(frames)
+    if not a.size or not np.all(np.isfinite(a)) or float(a.min()) < 0:
+        return 1.0
+    m = float(a.max())
+    return 1.0 if m <= 1 else float(2.0 ** math.ceil(math.log2(m)))
+
+
+def _readers(graph: Graph, name: str) -> list[str] | None:
+    """The synapses reading ``name`` (through Flatten nodes), or None if anything else does."""
+    out = []
+    for c in graph.consumers(name):
+        node = graph.node(c)
+        if isinstance(node, _SYNAPSES):
+            out.append(c)
+        elif isinstance(node, Flatten):
+            more = _readers(graph, c)
+            if more is None:
+                return None
+            out += more
+        else:
+            return None
+    return out
+
+
+class ScaleInput:
+    """Sets the Input's ``scale`` for calibration frames beyond 1 (module docstring)."""
+
+    name = "scale-input"
+
+    def __init__(self, frames: np.ndarray):
+        self.frames = frames
+        self.report: dict = {}
+
+    def __call__(self, graph: Graph):
+        (inp,) = graph.input_names()
+        node = graph.node(inp)
+        s = scale_for(self.frames)
+        if not isinstance(node, Input) or s == 1 or node.scale != 1:
+            self.report = {"scale": float(node.scale)}
+            return graph, False
+        readers = _readers(graph, inp)
+        if not readers:
+            self.report = {"scale": 1.0, "not_applied": (
+                f"frames reach {float(np.max(self.frames)):g}, but the input is read by "
+                f"{', '.join(graph.consumers(inp))}, not only by convolutions or Linear layers "
+                "that could carry the factor")}
+            return graph, False
+        scaled = {}
+        for r in dict.fromkeys(readers):
+            w = np.asarray(graph.node(r).weight)
+            ws = (w.astype(np.float64) * s).astype(w.dtype)
+            tiny = np.finfo(w.dtype).tiny if np.issubdtype(w.dtype, np.floating) else 0
+            if not np.all(np.isfinite(ws)) or np.any((w != 0) & (np.abs(w) < tiny)):
+                self.report = {"scale": 1.0, "not_applied": f"{r}'s weights times {s:g} leave "
+                               "the float range exactly representable"}
+                return graph, False
+            scaled[r] = ws
+        for r, ws in scaled.items():
+            graph.node(r).weight = ws
+        node.scale = s
+        self.report = {"scale": s, "readers": list(scaled),
+                       "max_frame_value": float(np.max(self.frames))}
+        return graph, True
