@@ -64,7 +64,7 @@ def simulate_relays(graph: Graph, x: np.ndarray, timesteps: int) -> dict[str, np
     inp = graph.input_names()[0]
     if tuple(x.shape) == tuple(shapes[inp]):
         x = x[None]
-    q = encode_input(x, graph.node(inp).encoding_bits)
+    q = encode_input(x, graph.node(inp).encoding_bits, scale=graph.node(inp).scale)
     B = q.shape[0]
     sgroups = {}
     for n in order:

@@ -120,7 +120,7 @@ def calibrate(g: Graph, x: np.ndarray, rng, hot: bool, steps: int = 3) -> None:
     from nircompile.backends.loihi2_sim.reference import simulate_reference, synapse
     from nircompile.intsem import encode_input, shift
     net = build_network(g)
-    q = encode_input(x, net.encoding_bits)
+    q = encode_input(x, net.encoding_bits, scale=net.input_scale)
     for n, p in net.pops.items():
         make_hot = hot and rng.random() < 0.4
         if make_hot:
