@@ -18,7 +18,8 @@ with the state arguments removed (the neuron keeps its state inside, which is wh
 * step ``k`` repeats step 0 node for node (same module or function, same constants), its
   tensors read step ``k``'s own values, the model's input, or, at a neuron's state
   arguments only, that same neuron's state outputs of step ``k - 1``
-  (``mem``; ``syn, mem`` of ``Synaptic``);
+  (``mem``; ``syn, mem`` of ``Synaptic``; ``spk, mem`` of ``RLeaky``; ``spk, syn, mem`` of
+  ``RSynaptic``);
 * step 0's state arguments are zero (``init_leaky()``/``reset_mem()``, or omitted);
 * the input is the same frame every step, or ``x[step]`` (time-major data: the graph's
   input is then one step's frame);
@@ -44,7 +45,11 @@ class LoopError(UserError):
 
 
 #: per neuron type, the positions of its state arguments and of its outputs they come from
-_STATE = {"Synaptic": ((1, 2), (1, 2)), "RSynaptic": ((1, 2), (1, 2))}
+#: (snnTorch's signatures: ``Leaky(input_, mem) -> spk, mem``, ``Synaptic(input_, syn, mem)
+#: -> spk, syn, mem``, ``RLeaky(input_, spk, mem) -> spk, mem`` and ``RSynaptic(input_, spk,
+#: syn, mem) -> spk, syn, mem``: the recurrent neurons are passed back their spikes too)
+_STATE = {"Synaptic": ((1, 2), (1, 2)), "RLeaky": ((1, 2), (0, 1)),
+          "RSynaptic": ((1, 2, 3), (0, 1, 2))}
 _DEFAULT_STATE = ((1,), (1,))
 
 
