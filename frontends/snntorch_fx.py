@@ -111,9 +111,7 @@ class _Translator:
             if isinstance(v, _NeuronOut):  # a neuron's (spk, mem) used whole: the spikes
                 return v.spk
             if isinstance(v, tuple) and v[:1] == ("attr",):
-                self.problems.append(f"{self._path(str(a.target))}: a module attribute used "
-                                     "as a tensor; take a membrane from the neuron's call: "
-                                     "spk, mem = lif(x) with output=True")
+                self.problems.append(self._attribute_problem(str(a.target)))
             elif isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]
             if isinstance(v, _ZeroPad):
@@ -128,6 +126,19 @@ class _Translator:
                     f"{v.lif}: its membrane potential is used by {a.name} (only spikes may "
                     "flow between layers; read membranes after the run instead)")
         return None
+
+    def _attribute_problem(self, target: str) -> str:
+        """The problem line of a module attribute used as a tensor: a neuron's state (take
+        it from the call) or a layer's parameter computed on in the forward."""
+        owner = target.rpartition(".")[0]
+        if isinstance(operator.attrgetter(owner)(self.root) if owner else self.root,
+                      snn.SpikingNeuron):
+            return (f"{self._path(target)}: a module attribute used as a tensor; take a "
+                    "membrane from the neuron's call: spk, mem = lif(x) with output=True")
+        return (f"{self._path(target)}: a parameter used as a tensor in the forward "
+                "(a weight computed on, as in weight standardisation or a mask); nircompile "
+                "reads each layer's own parameters: compute the weight into the layer "
+                "before saving")
 
     def _shape(self, name: str) -> tuple:
         return self.graph.infer_shapes()[name]
@@ -555,6 +566,30 @@ class _Translator:
             return True
         return False
 
+    def _divide_by(self, node: fx.Node, base: str) -> bool:
+        """``x / c`` with ``c`` a constant: ``x * (1 / c)`` where that is the quotient bit for
+        bit (:func:`ops.reciprocal_factor`), else refused naming the divisor (True when
+        handled)."""
+        x, c = node.args[:2] if len(node.args) >= 2 else (node.args[0], node.kwargs.get("other"))
+        if not isinstance(x, fx.Node) or node.kwargs.get("rounding_mode") is not None:
+            return False
+        cv = c if not isinstance(c, fx.Node) else self._attr_or_none(c)
+        inv = ops.reciprocal_factor(cv, node.name)
+        if inv is None:
+            return False
+        if isinstance(inv, str):
+            self.problems.append(inv)
+            raise _Skip
+        src = self._ir(x)
+        if src is None:
+            raise _Skip
+        sc = ops.constant_scale(inv, self._shape(src))
+        if sc is None:
+            self._fail(f"{node.name}: a constant divisor of shape {inv.shape} does not "
+                       f"broadcast to {self._shape(src)} per sample")
+        self.env[node] = self.graph.add(base, sc, [src])
+        return True
+
     def _subtract(self, node: fx.Node, base: str):
         """``a - b`` as ``a + (-1) * b`` and ``-x`` as ``(-1) * x`` (a sign flip and IEEE
         ``a + (-b) == a - b``: bit for bit); a Python number ``c`` as ``AddConstant``."""
@@ -597,6 +632,9 @@ class _Translator:
             return True
         if t in (operator.mul, torch.mul, operator.imul) and self._scale_by(node, base):
             return True
+        if t in (operator.truediv, torch.div, torch.true_divide, operator.itruediv) and \
+                self._divide_by(node, base):
+            return True
         bad = ops.nonlinear_function(t, fn, node.name, self._tensor_args(node))
         if bad:
             self.problems.append(bad)
@@ -606,6 +644,9 @@ class _Translator:
     def _method(self, node: fx.Node, m: str | None = None):
         m = m or node.target
         if m in ("mul", "__mul__") and self._scale_by(node, self._name(node.name)):
+            return
+        if m in ("div", "__truediv__", "true_divide") and self._divide_by(
+                node, self._name(node.name)):
             return
         bad = ops.nonlinear_method(m, node.name, self._tensor_args(node))
         if bad:

@@ -179,12 +179,15 @@ def batchnorm(m, path: str, problems: list[str]):
 
 
 def upsample(mode, scale_factor, size, align_corners, where: str, problems: list[str]):
-    """An :class:`Upsample` for ``mode="nearest"`` with integer factors (``size`` is resolved
+    """An :class:`Upsample` for ``mode="nearest"`` or ``"nearest-exact"`` with integer
+    factors: at an integer factor ``f`` both copy input ``floor(d / f)`` to output ``d``
+    (nearest-exact's ``floor((d + 0.5) / f)`` is the same integer) (``size`` is resolved
     against the input shape by the caller: returned as the directive ``("upsample_size",
     size)``), else None with the problem recorded."""
-    if mode != "nearest":
+    if mode not in ("nearest", "nearest-exact"):
         problems.append(f"{where}: upsampling mode={mode!r} interpolates between neighbours; "
-                        "only mode='nearest' (a copy of each value) is supported exactly")
+                        "only mode='nearest' or 'nearest-exact' (a copy of each value) is "
+                        "supported exactly")
         return None
     if size is not None:
         return ("upsample_size", size)
@@ -278,6 +281,24 @@ def constant_factor(v) -> np.ndarray | None:
     if isinstance(v, torch.Tensor):
         return np.asarray(_np(v), np.float32)
     return None
+
+
+def reciprocal_factor(v, where: str) -> np.ndarray | str | None:
+    """``1 / c`` for the constant divisor ``c`` of ``x / c``, when it gives PyTorch's
+    quotient bit for bit: every element of ``c`` a signed power of two (``x / 2**k`` and
+    ``x * 2**-k`` are the same real number, so IEEE rounding gives the same float32, also
+    for subnormals). Another constant: the problem line (a float32 product by ``1 / c`` can
+    differ from the quotient in the last bit). Not a constant: None."""
+    c = constant_factor(v)
+    if c is None:
+        return None
+    m, _ = np.frexp(c.astype(np.float64))
+    if c.size == 0 or np.any(np.abs(m) != 0.5):
+        return (f"{where}: a division by {c.item() if c.size == 1 else 'a constant tensor'} "
+                "(supported: by powers of two, which are exact; PyTorch divides and a "
+                "product by 1/c can differ in the last bit): write x * (1 / c) in the model "
+                "(a constant factor) or fold 1/c into the previous layer's weights")
+    return (1.0 / c.astype(np.float64)).astype(np.float32)
 
 
 def per_sample_constant(value, shape: tuple) -> np.ndarray | None:

@@ -1,0 +1,267 @@
+"""More small models in the styles snnTorch users write, none covered by another test: the
+recurrent neurons in the tutorials' explicit-state loop, division by a constant, nearest-exact
+upsampling, and the refusal of a weight computed in the forward. Each accepted model: the
+float target is the module's own snnTorch forward bit for bit, and the loihi2-sim lowering
+(fast engine == reference engine) follows the folded float graph."""
+
+import numpy as np
+import pytest
+import snntorch as snn
+import torch
+import torch.nn.functional as F
+from public_zoo.common import scale_weights, tune_rates
+from public_zoo.runner import snntorch_outputs
+from torch import nn
+
+from nircompile.backends.loihi2_sim import build_network, simulate
+from nircompile.errors import UserError
+from nircompile.executor import run_float
+from nircompile.frontends.snntorch_fx import trace
+from nircompile.passes.pipelines import compile_graph
+
+T = 5
+
+
+def _leaky(beta=0.85, thr=0.6, **kw):
+    return snn.Leaky(beta=beta, threshold=thr, init_hidden=True, **kw)
+
+
+def _deploys(model, shape, loop=False, min_agreement=0.97):
+    """The float target equals snnTorch bit for bit on every output and step; the simulator's
+    engines agree bit for bit and follow the folded float graph on more than
+    ``min_agreement`` of all spiking neuron-steps (and 90 % of each population's: an output
+    layer of 4 neurons has 40 neuron-steps here)."""
+    model = scale_weights(model, 3.0, 0)
+    x = np.random.default_rng(0).random((2,) + shape).astype(np.float32)
+    if not loop:
+        model = tune_rates(model, x, T)
+    ref = snntorch_outputs(model, x, T, loop)
+    g = trace(model, shape)
+    got = list(run_float(g, x, T).outputs.values())
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        assert np.array_equal(a.reshape(b.shape), b)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    net = build_network(comp.graph)
+    fast = simulate(net, x, T)
+    slow = simulate(net, x, T, engine="reference")
+    want = run_float(comp.folded_graph, x, T).spikes
+    same = total = 0
+    for n in net.pops:
+        assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
+        if n in want and n not in net.readouts:
+            eq = fast.spikes[n] == want[n].reshape(fast.spikes[n].shape)
+            assert want[n].any() and eq.mean() > 0.9, (n, eq.mean())
+            same, total = same + eq.sum(), total + eq.size
+    assert same / total > min_agreement, same / total
+    return g
+
+
+class RLeakyLoop(nn.Module):
+    """``snn.RLeaky``'s docstring loop (``snntorch/_neurons/rleaky.py``): ``spk1, mem1 =
+    lif1.init_rleaky()`` and ``spk1, mem1 = lif1(cur1, spk1, mem1)`` per step (the recurrent
+    neuron is passed back its spikes as well as its membrane), returning the stacked spikes
+    and membranes of the output layer."""
+
+    def __init__(self, num_steps=T):
+        super().__init__()
+        self.num_steps = num_steps
+        self.fc1 = nn.Linear(16, 10)
+        self.lif1 = snn.RLeaky(beta=0.85, linear_features=10, threshold=0.5)
+        self.fc2 = nn.Linear(10, 4)
+        self.lif2 = snn.Leaky(beta=0.85, threshold=0.5)
+
+    def forward(self, x):
+        spk1, mem1 = self.lif1.init_rleaky()
+        mem2 = self.lif2.init_leaky()
+        spk_rec, mem_rec = [], []
+        for _ in range(self.num_steps):
+            spk1, mem1 = self.lif1(self.fc1(x), spk1, mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            spk_rec.append(spk2)
+            mem_rec.append(mem2)
+        return torch.stack(spk_rec), torch.stack(mem_rec)
+
+
+class RSynapticLoop(nn.Module):
+    """``snn.RSynaptic``'s loop (``snntorch/_neurons/rsynaptic.py``): ``spk, syn, mem =
+    lif(cur, spk, syn, mem)``, feeding a ``Synaptic`` passed ``syn, mem``."""
+
+    def __init__(self, num_steps=T):
+        super().__init__()
+        self.num_steps = num_steps
+        self.fc1 = nn.Linear(16, 10)
+        self.lif1 = snn.RSynaptic(alpha=0.8, beta=0.85, linear_features=10, threshold=0.5)
+        self.fc2 = nn.Linear(10, 4)
+        self.lif2 = snn.Synaptic(alpha=0.7, beta=0.85, threshold=0.5)
+
+    def forward(self, x):
+        spk1, syn1, mem1 = self.lif1.init_rsynaptic()
+        syn2, mem2 = self.lif2.init_synaptic()
+        rec = []
+        for _ in range(self.num_steps):
+            spk1, syn1, mem1 = self.lif1(self.fc1(x), spk1, syn1, mem1)
+            spk2, syn2, mem2 = self.lif2(self.fc2(spk1), syn2, mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+class ConvRLeakyLoop(nn.Module):
+    """A convolutional layer into ``RLeaky(all_to_all=False, V=0.3)`` (one-to-one
+    recurrence) in the explicit-state loop."""
+
+    def __init__(self, num_steps=T):
+        super().__init__()
+        self.num_steps = num_steps
+        self.conv = nn.Conv2d(2, 4, 3, padding=1)
+        self.lif1 = snn.RLeaky(beta=0.8, all_to_all=False, V=0.3, threshold=0.5)
+        self.fc = nn.Linear(4 * 8 * 8, 4)
+        self.lif2 = snn.Leaky(beta=0.85, threshold=0.5)
+
+    def forward(self, x):
+        spk1, mem1 = self.lif1.init_rleaky()
+        mem2 = self.lif2.init_leaky()
+        rec = []
+        for _ in range(self.num_steps):
+            spk1, mem1 = self.lif1(self.conv(x), spk1, mem1)
+            spk2, mem2 = self.lif2(self.fc(spk1.flatten(1)), mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+@pytest.mark.parametrize("cls, shape", [(RLeakyLoop, (16,)), (RSynapticLoop, (16,)),
+                                        (ConvRLeakyLoop, (2, 8, 8))])
+def test_recurrent_neurons_in_the_explicit_state_loop_deploy(cls, shape):
+    """Before: refused ("neuron lif1 at step 1 is not passed its own state of step 0
+    (argument 1)"): the loop check took RLeaky's and RSynaptic's first state argument for the
+    membrane, where snnTorch's signature passes the spikes first."""
+    _deploys(cls(), shape, loop=True)
+
+
+def test_a_recurrent_neuron_passed_another_state_is_still_refused():
+    """The loop check still names a neuron not passed back its own spikes."""
+
+    class Swapped(RLeakyLoop):
+        def forward(self, x):
+            spk1, mem1 = self.lif1.init_rleaky()
+            rec = []
+            for _ in range(self.num_steps):
+                out, mem1 = self.lif1(self.fc1(x), spk1, mem1)   # spk1 never updated
+                rec.append(out)
+            return torch.stack(rec)
+
+    with pytest.raises(UserError, match=r"lif1 at step 1 is not passed its own state"):
+        trace(Swapped(), (16,))
+
+
+class DividedCurrents(nn.Module):
+    """Division by constants that are signed powers of two: ``x / 0.5``, ``x.div(0.25)``,
+    ``h /= 2``, ``torch.div`` by a per-channel tensor of powers of two, ``torch.true_divide``
+    of a Linear's output."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv1 = nn.Conv2d(2, 4, 3, padding=1)
+        self.lif1 = _leaky()
+        self.conv2 = nn.Conv2d(4, 4, 3, padding=1)
+        self.register_buffer("d", torch.tensor([0.5, 1.0, -2.0, 4.0]).reshape(4, 1, 1))
+        self.lif2 = _leaky()
+        self.fc = nn.Linear(4 * 8 * 8, 5)
+        self.lif3 = _leaky()
+
+    def forward(self, x):
+        s = self.lif1(self.conv1(x).div(0.25) / 0.5)
+        h = self.conv2(s)
+        h /= 2
+        s = self.lif2(torch.div(h, self.d))
+        return self.lif3(torch.true_divide(self.fc(s.flatten(1)), 0.25))
+
+
+def test_division_by_a_power_of_two_is_exact_and_deploys():
+    """Before: refused ("function truediv is not supported", ".div() is not supported")."""
+    g = _deploys(DividedCurrents(), (2, 8, 8))
+    assert sum(type(g.node(n)).__name__ == "Scale" for n in g.names()) >= 4
+
+
+@pytest.mark.parametrize("divisor", [3.0, 0.3, torch.tensor([2.0, 3.0, 4.0, 8.0])])
+def test_division_by_another_constant_is_refused_in_one_line(divisor):
+    """A quotient by 3 is not a float32 product by 1/3 (last bit): refused naming the node
+    and the rewrite, never traced as a product that differs from PyTorch."""
+
+    class Divided(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = nn.Conv2d(2, 4, 3, padding=1)
+            self.register_buffer("d", torch.as_tensor(divisor).reshape(-1, 1, 1))
+            self.lif = _leaky()
+
+        def forward(self, x):
+            return self.lif(self.conv(x) / self.d)
+
+    with pytest.raises(UserError, match=r"truediv: a division by .* powers of two.*x \* "
+                                        r"\(1 / c\)") as e:
+        trace(Divided(), (2, 8, 8))
+    assert "\n" not in str(e.value)
+
+
+def test_a_product_by_the_reciprocal_differs_from_the_quotient():
+    """Why a division by 3 is refused: PyTorch's ``x / 3`` and ``x * (1 / 3)`` differ."""
+    x = torch.rand(10000, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(x / 3, x * (1 / 3))
+    assert torch.equal(x / 0.25, x * 4.0) and torch.equal(x / -8, x * -0.125)
+
+
+class NearestExactNeck(nn.Module):
+    """A decoder neck upsampling with ``mode="nearest-exact"`` (``nn.Upsample`` and
+    ``F.interpolate``) at integer factors."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv1 = nn.Conv2d(2, 4, 3, stride=2, padding=1)
+        self.lif1 = _leaky()
+        self.up = nn.Upsample(scale_factor=2, mode="nearest-exact")
+        self.conv2 = nn.Conv2d(4, 4, 3, padding=1)
+        self.lif2 = _leaky()
+        self.conv3 = nn.Conv2d(4, 4, 3, stride=2, padding=1)
+        self.lif3 = _leaky()
+        self.conv4 = nn.Conv2d(4, 2, 1)
+        self.lif4 = _leaky()
+
+    def forward(self, x):
+        s = self.lif2(self.conv2(self.up(self.lif1(self.conv1(x)))))
+        s = self.lif3(self.conv3(s))
+        return self.lif4(self.conv4(F.interpolate(s, scale_factor=2, mode="nearest-exact")))
+
+
+def test_nearest_exact_upsampling_at_an_integer_factor_deploys():
+    """Before: refused ("mode='nearest-exact' interpolates between neighbours"); at an integer
+    factor it copies the same input pixel as mode='nearest'."""
+    _deploys(NearestExactNeck(), (2, 8, 8))
+    x = torch.rand(1, 2, 3, 5)
+    for f in (2, 3, (2, 3)):
+        assert torch.equal(F.interpolate(x, scale_factor=f, mode="nearest-exact"),
+                           F.interpolate(x, scale_factor=f, mode="nearest"))
+
+
+def test_a_weight_computed_in_the_forward_is_refused_naming_the_parameter():
+    """Weight standardisation (a ``nn.Conv2d`` subclass computing on its weight): before, the
+    line told the user to take a membrane from a neuron call."""
+
+    class WSConv2d(nn.Conv2d):
+        def forward(self, x):
+            w = self.weight - self.weight.mean(dim=(1, 2, 3), keepdim=True)
+            return F.conv2d(x, w, self.bias, self.stride, self.padding)
+
+    class Net(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = WSConv2d(2, 4, 3, padding=1)
+            self.lif = _leaky()
+
+        def forward(self, x):
+            return self.lif(self.conv(x))
+
+    with pytest.raises(UserError, match=r"conv.weight: a parameter used as a tensor in the "
+                                        r"forward") as e:
+        trace(Net(), (2, 8, 8))
+    assert "membrane" not in str(e.value)
