@@ -143,7 +143,8 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
         cur = per_step[k]
         if len(cur) != len(first):
             raise LoopError(f"the forward loops over time but step {k} has {len(cur)} "
-                            f"operations and step 0 has {len(first)}: the steps differ")
+                            f"operations and step 0 has {len(first)}: the steps differ"
+                            f"{_SHARED_HINT if _shared(calls, n) else ''}")
         corr = dict(zip(first, cur))
         for a0, ak in zip(first, cur):
             if (a0.op, a0.target) != (ak.op, ak.target):
@@ -182,6 +183,28 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
                 raise LoopError(f"neuron {path(str(c.target))} starts from a state other than "
                                 "zero (pass init_leaky()/reset_mem(), or nothing)")
     return time_major
+
+
+#: appended where a neuron module called twice per step may be what made the steps differ
+_SHARED_HINT = ("; if one neuron module serves two layers (called twice in a step), give each "
+                "layer its own neuron: snnTorch keeps one state per module")
+
+
+def _shared(calls, n) -> bool:
+    """Whether a neuron module's next call reads its previous call's output through its input
+    current (argument 0): one module in series with itself, a loop of one neuron per step
+    being the other reading."""
+    for j in range(len(calls) - n):
+        seen, todo = set(), [calls[j + n].args[0]] if calls[j + n].args else []
+        while todo:
+            v = todo.pop()
+            if not isinstance(v, fx.Node) or v in seen:
+                continue
+            if v is calls[j]:
+                return True
+            seen.add(v)
+            todo.extend(v.all_input_nodes)
+    return False
 
 
 def _plain(v):

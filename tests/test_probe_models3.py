@@ -265,3 +265,23 @@ def test_a_weight_computed_in_the_forward_is_refused_naming_the_parameter():
                                         r"forward") as e:
         trace(Net(), (2, 8, 8))
     assert "membrane" not in str(e.value)
+
+
+def test_one_neuron_module_serving_two_layers_is_refused_naming_the_cause():
+    """One ``init_hidden=True`` Leaky applied after two layers reads, to the loop check, as a
+    time loop whose steps differ; the line now says what to change."""
+
+    class SharedNeuron(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.fc1 = nn.Linear(16, 10)
+            self.fc2 = nn.Linear(10, 10)
+            self.lif = _leaky()
+
+        def forward(self, x):
+            return self.lif(self.fc2(self.lif(self.fc1(x))))
+
+    with pytest.raises(UserError, match=r"steps differ; if one neuron module serves two "
+                                        r"layers .* give each layer its own neuron") as e:
+        trace(SharedNeuron(), (16,))
+    assert "\n" not in str(e.value)
