@@ -466,9 +466,12 @@ class _Translator:
         elif t is F.conv2d:
             w = np_array(self._attr(node.args[1]))
             b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
+            pad = ops.conv_padding(_dim_arg(node, 4, "padding", 0), w.shape[2:],
+                                   _dim_arg(node, 5, "dilation", 1), node.name)
+            if isinstance(pad, str):
+                self._fail(pad)
             conv = Conv2d(weight=w, bias=b, stride=_dim_arg(node, 3, "stride", 1),
-                          padding=_dim_arg(node, 4, "padding", 0),
-                          dilation=_dim_arg(node, 5, "dilation", 1),
+                          padding=pad, dilation=_dim_arg(node, 5, "dilation", 1),
                           groups=_dim_arg(node, 6, "groups", 1))
             src, conv = self._conv_input(node, conv, node.name)
             self.env[node] = g.add(base, conv, [src])
@@ -480,8 +483,10 @@ class _Translator:
             k = _dim_arg(node, 1, "kernel_size", None)
             s = _dim_arg(node, 2, "stride", None) or k
             if _dim_arg(node, 4, "ceil_mode", False) or not _dim_arg(
-                    node, 5, "count_include_pad", True):
-                self._fail(f"{node.name}: F.avg_pool2d with ceil_mode or count_include_pad=False")
+                    node, 5, "count_include_pad", True) or _dim_arg(
+                    node, 6, "divisor_override", None) is not None:
+                self._fail(f"{node.name}: F.avg_pool2d with ceil_mode, count_include_pad=False "
+                           "or divisor_override (supported: the average of each window)")
             pool = AvgPool2d(kernel_size=k, stride=s, padding=_dim_arg(node, 3, "padding", 0))
             self.env[node] = g.add(base, pool, self._args(node, 0))
         else:

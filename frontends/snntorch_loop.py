@@ -21,8 +21,8 @@ with the state arguments removed (the neuron keeps its state inside, which is wh
   (``mem``; ``syn, mem`` of ``Synaptic``; ``spk, mem`` of ``RLeaky``; ``spk, syn, mem`` of
   ``RSynaptic``);
 * step 0's state arguments are zero (``init_leaky()``/``reset_mem()``, or omitted);
-* the input is the same frame every step, or ``x[step]`` (time-major data: the graph's
-  input is then one step's frame);
+* the input is the same frame every step, or ``x[step]`` / ``x[:, step]`` (time-major or
+  batch-first data: the graph's input is then one step's frame);
 * the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple of
   such stacks.
 
@@ -81,7 +81,8 @@ def _is_zero_state(root, a) -> bool:
 def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule, dict] | None:
     """``(graph module of one step, info)`` for a traced time loop, None when ``gm`` calls
     every neuron once without state arguments (already one step). ``info``: ``steps`` (K),
-    ``time_major`` (the input is indexed by the step). Raises :class:`LoopError`."""
+    ``time_major`` (the input is indexed by the step), ``time_index`` (how: ``"x[step]"``,
+    ``"x[:, step]"``, or None). Raises :class:`LoopError`."""
     calls = _neuron_calls(gm, root)
     if not calls:
         return None
@@ -131,12 +132,14 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
         if v in step_of and v.op != "get_attr":
             per_step[step_of[v]].append(v)
     time_major = _check_steps(per_step, calls, n, root, placeholders, path)
-    return _build(gm, root, per_step, calls[:n], epilogue, nodes, K, time_major,
-                  placeholders, invariant), {"steps": K, "time_major": time_major}
+    return _build(gm, root, per_step, calls[:n], epilogue, nodes, K, bool(time_major),
+                  placeholders, invariant), {"steps": K, "time_major": bool(time_major),
+                                             "time_index": time_major or None}
 
 
-def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
-    """Step k repeats step 0 (module docstring); returns whether the input is ``x[step]``."""
+def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
+    """Step k repeats step 0 (module docstring); returns how the input is indexed by the
+    step (``"x[step]"``, ``"x[:, step]"``) or False."""
     first = per_step[0]
     time_major = False
     for k in range(1, len(per_step)):
@@ -162,8 +165,9 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
                     _check_state(ak, xk, calls, n, k, pos, root, path)
                     continue
                 if (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
-                        and a0.args[0] in placeholders and x0 == 0 and xk == k):
-                    time_major = True
+                        and a0.args[0] in placeholders and _time_index(x0, 0)
+                        and _time_index(xk, k) and _plain(x0) == _plain(_with_step(xk, 0))):
+                    time_major = "x[step]" if isinstance(x0, int) else "x[:, step]"
                     continue
                 if isinstance(x0, fx.Node):
                     if (x0.op == "get_attr" and isinstance(xk, fx.Node) and xk.op == "get_attr"
@@ -207,6 +211,19 @@ def _shared(calls, n) -> bool:
     return False
 
 
+def _time_index(idx, k: int) -> bool:
+    """Whether ``x[idx]`` reads step ``k`` of the input's time axis: ``x[k]`` (time-major)
+    or ``x[:, k]`` (batch-first, as SHD loaders give ``[B, T, ...]``)."""
+    if isinstance(idx, int) and not isinstance(idx, bool):
+        return idx == k
+    return (isinstance(idx, tuple) and len(idx) == 2 and idx[0] == slice(None)
+            and isinstance(idx[1], int) and not isinstance(idx[1], bool) and idx[1] == k)
+
+
+def _with_step(idx, k: int):
+    return k if isinstance(idx, int) else (idx[0], k)
+
+
 def _plain(v):
     if isinstance(v, (list, tuple)):
         return type(v)(_plain(x) for x in v)
@@ -244,7 +261,7 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
         if v in neurons:
             env[v] = g.call_module(v.target, (env[v.args[0]],))
         elif (time_major and v.op == "call_function" and v.target is operator.getitem
-              and v.args[0] in placeholders and v.args[1] == 0):
+              and v.args[0] in placeholders and _time_index(v.args[1], 0)):
             env[v] = env[v.args[0]]
         else:
             env[v] = g.node_copy(v, lambda a: env[a])

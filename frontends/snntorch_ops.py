@@ -283,6 +283,23 @@ def constant_factor(v) -> np.ndarray | None:
     return None
 
 
+def conv_padding(padding, kernel, dilation, where: str):
+    """``F.conv2d``'s ``padding`` as the IR's symmetric ``(ph, pw)``: numbers as given,
+    ``"valid"`` as 0, ``"same"`` where every axis's ``dilation * (kernel - 1)`` is even
+    (PyTorch then pads it equally on both sides); otherwise the problem line."""
+    if not isinstance(padding, str):
+        return padding
+    if padding == "valid":
+        return (0, 0)
+    dil = (dilation, dilation) if isinstance(dilation, int) else tuple(dilation)
+    span = [d * (int(k) - 1) for d, k in zip(dil, kernel)]
+    if padding == "same" and all(v % 2 == 0 for v in span):
+        return tuple(v // 2 for v in span)
+    return (f"{where}: F.conv2d padding={padding!r} with kernel {tuple(int(k) for k in kernel)} "
+            f"and dilation {dil} (supported: 'valid', or 'same' where dilation * (kernel - 1) "
+            "is even on each axis: the same padding on both sides)")
+
+
 def reciprocal_factor(v, where: str) -> np.ndarray | str | None:
     """``1 / c`` for the constant divisor ``c`` of ``x / c``, when it gives PyTorch's
     quotient bit for bit: every element of ``c`` a signed power of two (``x / 2**k`` and

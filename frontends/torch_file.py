@@ -469,9 +469,11 @@ def _traced(model: nn.Module, what: str, shape, T, input_shape, timesteps, sourc
     graph.meta["timesteps"] = int(T) if T is not None else None
     for note in graph.meta.pop("float_order", []):
         source.setdefault("warnings", []).append(f"float reference: {note}")
-    if (graph.meta.get("time_loop") or {}).get("time_major"):
+    if (loop := graph.meta.get("time_loop") or {}).get("time_major"):
+        read = loop.get("time_index") or "x[step]"
+        kind = "time-major" if read == "x[step]" else "batch-first"
         source.setdefault("warnings", []).append(
-            "the forward's loop reads x[step] (time-major input): it is deployed as its one "
+            f"the forward's loop reads {read} ({kind} input): it is deployed as its one "
             "step, whose input is one frame, and every target feeds the same input frame at "
             "every timestep (not a sequence of frames)")
     graph.meta["source"] = source

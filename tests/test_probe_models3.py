@@ -285,3 +285,89 @@ def test_one_neuron_module_serving_two_layers_is_refused_naming_the_cause():
                                         r"layers .* give each layer its own neuron") as e:
         trace(SharedNeuron(), (16,))
     assert "\n" not in str(e.value)
+
+
+class BatchFirstLoop(nn.Module):
+    """The SHD-style loop over batch-first data ``[B, T, C]``: ``fc1(x[:, step])``."""
+
+    def __init__(self, num_steps=T):
+        super().__init__()
+        self.num_steps = num_steps
+        self.fc1, self.lif1 = nn.Linear(16, 10), snn.Leaky(beta=0.85, threshold=0.5)
+        self.fc2, self.lif2 = nn.Linear(10, 4), snn.Leaky(beta=0.85, threshold=0.5)
+
+    def forward(self, x):
+        mem1, mem2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
+        for step in range(self.num_steps):
+            spk1, mem1 = self.lif1(self.fc1(x[:, step]), mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+def test_a_batch_first_loop_is_its_step_and_is_reported():
+    """Before: refused ("getitem_5 of step 1 has argument (slice(None, None, None), 1) where
+    step 0 has ... 0"). Now the step, fed one frame: equal to snnTorch's forward on that
+    frame repeated along the time axis, and named in the report like ``x[step]``."""
+    import nircompile
+    model = scale_weights(BatchFirstLoop(), 3.0, 0).eval()
+    g = trace(model, (16,))
+    assert g.meta["time_loop"]["time_index"] == "x[:, step]"
+    x = np.random.default_rng(0).random((2, 16)).astype(np.float32)
+    with torch.no_grad():
+        ref = model(torch.as_tensor(x)[:, None].repeat(1, T, 1)).numpy()
+    (got,) = run_float(g, x, T).outputs.values()
+    assert ref.any() and np.array_equal(got.reshape(ref.shape), ref)
+    res = nircompile.compile(BatchFirstLoop(), target="float", input_shape=[16], timesteps=T)
+    assert any("reads x[:, step] (batch-first input)" in w for w in res.report["warnings"])
+
+
+class FunctionalConvs(nn.Module):
+    """``F.conv2d`` with ``padding="same"`` (odd kernel, dilation 2) and ``"valid"``, reading
+    the weights of modules the forward does not call."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv1 = nn.Conv2d(2, 4, 3)
+        self.lif1 = _leaky()
+        self.conv2 = nn.Conv2d(4, 4, 3)
+        self.lif2 = _leaky()
+
+    def forward(self, x):
+        s = self.lif1(F.conv2d(x, self.conv1.weight, self.conv1.bias, padding="same",
+                               dilation=2))
+        return self.lif2(F.conv2d(s, self.conv2.weight, self.conv2.bias, padding="valid"))
+
+
+def test_functional_conv_with_a_padding_string_deploys():
+    """Before: a ValueError traceback (int('same')) from the tracer."""
+    _deploys(FunctionalConvs(), (2, 8, 8))
+
+
+@pytest.mark.parametrize("call, reason", [
+    (lambda s, m: F.conv2d(s, m.w4, padding="same"),
+     r"conv2d: F.conv2d padding='same' with kernel \(4, 4\)"),
+    (lambda s, m: F.avg_pool2d(s, 2, divisor_override=1),
+     r"avg_pool2d: F.avg_pool2d with .*divisor_override"),
+])
+def test_functional_forms_with_no_exact_trace_are_refused(call, reason):
+    """``F.avg_pool2d(..., divisor_override=1)`` (a sum pool) was traced as the average:
+    accepted, the float target 1.0 away from snnTorch on the output spikes; an even kernel's
+    'same' padding (one more on one side) has no symmetric form."""
+
+    class Net(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = nn.Conv2d(2, 4, 3, padding=1)
+            self.lif = _leaky()
+            self.register_buffer("w4", torch.rand(4, 4, 4, 4))
+            self.fc = nn.Linear(4 * 4 * 4, 3)
+            self.out = _leaky()
+
+        def forward(self, x):
+            s = call(self.lif(self.conv(x)), self)
+            return self.out(self.fc(F.adaptive_avg_pool2d(s, 4).flatten(1)))
+
+    with pytest.raises(UserError, match=reason) as e:
+        trace(Net(), (2, 8, 8))
+    assert "\n" not in str(e.value)
