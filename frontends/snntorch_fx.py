@@ -47,7 +47,7 @@ from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d, Concat, Conv2d, Fla
 
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
-from .snntorch_loop import one_step
+from .snntorch_loop import frame_hint, one_step
 from .snntorch_modules import module_node, np_array, pair_of
 
 #: at most this many problems are listed in one error message (the rest are counted)
@@ -128,17 +128,9 @@ class _Translator:
         return None
 
     def _attribute_problem(self, target: str) -> str:
-        """The problem line of a module attribute used as a tensor: a neuron's state (take
-        it from the call) or a layer's parameter computed on in the forward."""
         owner = target.rpartition(".")[0]
-        if isinstance(operator.attrgetter(owner)(self.root) if owner else self.root,
-                      snn.SpikingNeuron):
-            return (f"{self._path(target)}: a module attribute used as a tensor; take a "
-                    "membrane from the neuron's call: spk, mem = lif(x) with output=True")
-        return (f"{self._path(target)}: a parameter used as a tensor in the forward "
-                "(a weight computed on, as in weight standardisation or a mask); nircompile "
-                "reads each layer's own parameters: compute the weight into the layer "
-                "before saving")
+        return ops.attribute_problem(self._path(target), isinstance(
+            operator.attrgetter(owner)(self.root) if owner else self.root, snn.SpikingNeuron))
 
     def _shape(self, name: str) -> tuple:
         return self.graph.infer_shapes()[name]
@@ -790,7 +782,10 @@ def trace(model: nn.Module, input_shape) -> Graph:
         raise UnsupportedModel(str(exc)) from None
     if step is not None:
         gm, loop = step
-    graph = _Translator(root, gm, input_shape).run()
+    try:
+        graph = _Translator(root, gm, input_shape).run()
+    except UnsupportedModel as exc:
+        raise UnsupportedModel(f"{exc}{frame_hint(loop if step else None)}") from None
     if step is not None:
         graph.meta["time_loop"] = loop
     graph.check()

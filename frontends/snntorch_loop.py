@@ -81,8 +81,8 @@ def _is_zero_state(root, a) -> bool:
 def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule, dict] | None:
     """``(graph module of one step, info)`` for a traced time loop, None when ``gm`` calls
     every neuron once without state arguments (already one step). ``info``: ``steps`` (K),
-    ``time_major`` (the input is indexed by the step), ``time_index`` (how: ``"x[step]"``,
-    ``"x[:, step]"``, or None). Raises :class:`LoopError`."""
+    ``time_major`` (the input is indexed by the step) and then ``time_index`` (how:
+    ``"x[step]"`` or ``"x[:, step]"``). Raises :class:`LoopError`."""
     calls = _neuron_calls(gm, root)
     if not calls:
         return None
@@ -132,9 +132,11 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
         if v in step_of and v.op != "get_attr":
             per_step[step_of[v]].append(v)
     time_major = _check_steps(per_step, calls, n, root, placeholders, path)
+    info = {"steps": K, "time_major": bool(time_major)}
+    if time_major:
+        info["time_index"] = time_major
     return _build(gm, root, per_step, calls[:n], epilogue, nodes, K, bool(time_major),
-                  placeholders, invariant), {"steps": K, "time_major": bool(time_major),
-                                             "time_index": time_major or None}
+                  placeholders, invariant), info
 
 
 def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
@@ -209,6 +211,15 @@ def _shared(calls, n) -> bool:
             seen.add(v)
             todo.extend(v.all_input_nodes)
     return False
+
+
+def frame_hint(info: dict | None) -> str:
+    """Appended to a refusal of a loop that reads the input by step: what the traced input
+    is (one step's frame), since a shape given with the time axis fails inside the step."""
+    if not info or not info.get("time_major"):
+        return ""
+    return (f" (the forward's loop reads {info.get('time_index') or 'x[step]'}: the traced "
+            "input is one step's frame; give the input shape without the time axis)")
 
 
 def _time_index(idx, k: int) -> bool:

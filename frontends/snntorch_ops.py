@@ -283,6 +283,17 @@ def constant_factor(v) -> np.ndarray | None:
     return None
 
 
+def attribute_problem(path: str, of_neuron: bool) -> str:
+    """The problem line of a module attribute used as a tensor: a neuron's state (take it
+    from the call) or a layer's parameter computed on in the forward."""
+    if of_neuron:
+        return (f"{path}: a module attribute used as a tensor; take a membrane from the "
+                "neuron's call: spk, mem = lif(x) with output=True")
+    return (f"{path}: a parameter used as a tensor in the forward (a weight computed on, as "
+            "in weight standardisation or a mask); nircompile reads each layer's own "
+            "parameters: compute the weight into the layer before saving")
+
+
 def conv_padding(padding, kernel, dilation, where: str):
     """``F.conv2d``'s ``padding`` as the IR's symmetric ``(ph, pw)``: numbers as given,
     ``"valid"`` as 0, ``"same"`` where every axis's ``dilation * (kernel - 1)`` is even

@@ -371,3 +371,11 @@ def test_functional_forms_with_no_exact_trace_are_refused(call, reason):
     with pytest.raises(UserError, match=reason) as e:
         trace(Net(), (2, 8, 8))
     assert "\n" not in str(e.value)
+
+
+def test_a_batch_first_loop_traced_with_the_time_axis_says_what_the_input_is():
+    """The user's data is ``[B, T, C]``, so ``(T, C)`` is the natural input shape; the
+    refusal from inside the step now says that the traced input is one step's frame."""
+    with pytest.raises(UserError, match=r"reads x\[:, step\]: the traced input is one step's "
+                                        r"frame; give the input shape without the time axis"):
+        trace(BatchFirstLoop(), (T, 16))
