@@ -379,3 +379,50 @@ def test_a_batch_first_loop_traced_with_the_time_axis_says_what_the_input_is():
     with pytest.raises(UserError, match=r"reads x\[:, step\]: the traced input is one step's "
                                         r"frame; give the input shape without the time axis"):
         trace(BatchFirstLoop(), (T, 16))
+
+
+class NormAfterPool(nn.Module):
+    """``conv -> AvgPool2d(2) -> BatchNorm2d -> LIF`` and ``conv -> Upsample(2) ->
+    BatchNorm2d -> conv -> LIF``: the norm after a pool or an upsampling of a conv's
+    output."""
+
+    def __init__(self, pool=None):
+        super().__init__()
+        self.conv1 = nn.Conv2d(2, 4, 3, padding=1)
+        self.pool = pool or nn.AvgPool2d(2)
+        self.bn1 = nn.BatchNorm2d(4)
+        self.lif1 = _leaky()
+        self.conv2 = nn.Conv2d(4, 4, 3, stride=2, padding=1)
+        self.up = nn.Upsample(scale_factor=2)
+        self.bn2 = nn.BatchNorm2d(4)
+        self.conv3 = nn.Conv2d(4, 4, 3, padding=1)
+        self.lif2 = _leaky()
+
+    def forward(self, x):
+        s = self.lif1(self.bn1(self.pool(self.conv1(x))))
+        return self.lif2(self.conv3(self.bn2(self.up(self.conv2(s)))))
+
+
+def test_a_norm_after_an_average_pool_or_upsampling_folds():
+    """Before: refused ("bn1 (BatchNorm2d) follows pool (AvgPool2d); only a norm right after
+    a Conv2d ..."): a per-channel affine commutes with an unpadded average and a copy."""
+    model = scale_weights(NormAfterPool(), 3.0, 0)
+    x = np.random.default_rng(0).random((2, 2, 8, 8)).astype(np.float32)
+    model = tune_rates(model, x, T)
+    g = trace(model, (2, 8, 8))
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert not comp.folded_graph.of_type(type(g.node("bn1")))
+    a, b = run_float(g, x, T).spikes, run_float(comp.folded_graph, x, T).spikes
+    for n in ("lif1", "lif2"):
+        assert a[n].any() and (a[n].reshape(b[n].shape) == b[n]).mean() > 0.995, n
+    _deploys(NormAfterPool(), (2, 8, 8))
+
+
+def test_a_norm_after_a_zero_padded_average_pool_is_still_refused():
+    """With zero padding the border windows average fewer real values: ``A avg(z) + B`` is
+    not an average of ``A z + B`` there, so the norm stays refused by name."""
+    model = scale_weights(NormAfterPool(nn.AvgPool2d(3, stride=1, padding=1)), 3.0, 0)
+    x = np.random.default_rng(0).random((2, 2, 8, 8)).astype(np.float32)
+    g = trace(model, (2, 8, 8))
+    with pytest.raises(UserError, match=r"bn1 \(BatchNorm2d\) follows pool \(AvgPool2d\)"):
+        compile_graph(g, calib=None, x_default=x, timesteps=T)

@@ -34,7 +34,8 @@ import time
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import Add, BatchNorm2d, Conv2d, ConvTranspose2d, Graph, GroupNorm, Linear
+from nircompile.ir import (Add, AvgPool2d, BatchNorm2d, Conv2d, ConvTranspose2d, Graph,
+                           GroupNorm, Linear, Upsample)
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -95,10 +96,21 @@ def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
                                 "conv")
             _scale_into(graph, norm_name, norm, b, A, B if k == 0 else None)
         return
+    if (type(syn) is AvgPool2d and syn.padding == (0, 0)) or type(syn) is Upsample:
+        # a per-channel affine commutes with an average of whole windows (no zero padding
+        # inside: A avg(z) + B = avg(A z + B)) and with nearest upsampling (a copy)
+        (inner,) = graph.inputs(src)
+        if len(graph.consumers(inner)) > 1:
+            raise UserError(f"{inner} feeds {src} and other layers ({graph.consumers(inner)}); "
+                            f"{norm_name} ({norm.op}) after {src} cannot be folded into it; "
+                            "give the norm its own conv")
+        _scale_into(graph, norm_name, norm, inner, A, B)
+        return
     scale = _out_channels_of(syn, len(A))
     if scale is None:
         raise UserError(f"{norm_name} ({norm.op}) follows {src} ({syn.op}); only a norm right "
-                        "after a Conv2d, ConvTranspose2d, Linear or a sum of them can be "
+                        "after a Conv2d, ConvTranspose2d, Linear or a sum of them (or after "
+                        "an unpadded AvgPool2d or a nearest upsampling of one) can be "
                         "folded; move the norm or remove it")
     syn.weight = scale(syn.weight.astype(np.float64), A).astype(np.float32)
     b = np.zeros(len(A)) if syn.bias is None else syn.bias.astype(np.float64)
@@ -108,7 +120,8 @@ def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
 
 
 class FoldBatchNorm:
-    """Fold every BatchNorm2d into the preceding conv / transposed conv / linear (exact)."""
+    """Fold every BatchNorm2d into the preceding conv / transposed conv / linear (exact),
+    also through an unpadded average pool or a nearest upsampling between them."""
 
     name = "fold-batchnorm"
 
