@@ -667,7 +667,7 @@ class _Translator:
             self._global_pool(node, m)
         elif m in ("unsqueeze", "squeeze"):
             self._resize(node, m)
-        elif m in ("contiguous", "clone", "detach"):
+        elif m in ("contiguous", "clone", "detach", "float"):   # every tensor is float32
             self.env[node] = self._args(node, 0)[0]
         elif m in ("add", "__add__"):
             self.env[node] = self.graph.add(self._name(node.name), Add(), self._args(node, 0, 1))

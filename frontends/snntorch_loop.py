@@ -213,6 +213,20 @@ def _shared(calls, n) -> bool:
     return False
 
 
+def _stack_hint(it) -> str:
+    """What to change where the returned value is a stack along another axis, or a function
+    of a stack (a mean or sum over time)."""
+    if not isinstance(it, fx.Node):
+        return ""
+    if it.target is torch.stack:
+        return (": a stack along another axis than time; stack with dim=0 (the outputs are "
+                "[T, B, ...]) and move the axis after the run")
+    if any(isinstance(a, fx.Node) and a.target is torch.stack for a in it.all_input_nodes):
+        return (f": computed from the stacked steps; return the stack itself and apply "
+                f"{it.target if isinstance(it.target, str) else it.name} to the result")
+    return ""
+
+
 def frame_hint(info: dict | None) -> str:
     """Appended to a refusal of a loop that reads the input by step: what the traced input
     is (one step's frame), since a shape given with the time axis fails inside the step."""
@@ -285,9 +299,16 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
         if not (isinstance(it, fx.Node) and it in epilogue and it.op == "call_function"
                 and it.target in (torch.stack,)
                 and (it.args[1] if len(it.args) > 1 else it.kwargs.get("dim", 0)) == 0):
+            if K == 1 and not (isinstance(it, fx.Node) and it.target is torch.stack):
+                raise LoopError(
+                    "the forward passes state arguments (mem = lif.init_leaky()) to one call "
+                    "of each neuron and has no time loop, so in snnTorch every call starts "
+                    "from rest; build the neurons with init_hidden=True (nircompile runs the "
+                    "steps) or loop over num_steps and return torch.stack of the steps")
             raise LoopError("the forward loops over time but does not return torch.stack(..., "
                             "dim=0) of one value per step (supported: a stack, or a tuple of "
-                            f"stacks, of per-step values); found {getattr(it, 'name', it)!r}")
+                            f"stacks, of per-step values); found {getattr(it, 'name', it)!r}"
+                            f"{_stack_hint(it)}")
         seq = list(it.args[0])
         if len(seq) != K or seq[0] not in per_step_index:
             raise LoopError(f"the forward loops over time ({K} steps) but stacks {len(seq)} "

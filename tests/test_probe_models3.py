@@ -426,3 +426,67 @@ def test_a_norm_after_a_zero_padded_average_pool_is_still_refused():
     g = trace(model, (2, 8, 8))
     with pytest.raises(UserError, match=r"bn1 \(BatchNorm2d\) follows pool \(AvgPool2d\)"):
         compile_graph(g, calib=None, x_default=x, timesteps=T)
+
+
+class SingleCallWithState(nn.Module):
+    """``mem = lif.init_leaky()`` passed to the one call of a forward with no loop."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc = nn.Linear(16, 4)
+        self.lif = snn.Leaky(beta=0.85, threshold=0.3)
+
+    def forward(self, x):
+        mem = self.lif.init_leaky()
+        spk, mem = self.lif(self.fc(x.float()), mem)
+        return spk
+
+
+class MeanOverTime(nn.Module):
+    """The tutorial loop returning ``torch.stack(spk_rec).mean(0)`` or a stack along the
+    batch-first axis."""
+
+    def __init__(self, reduce):
+        super().__init__()
+        self.reduce = reduce
+        self.fc = nn.Linear(16, 4)
+        self.lif = snn.Leaky(beta=0.85, threshold=0.3)
+
+    def forward(self, x):
+        mem, rec = self.lif.init_leaky(), []
+        for _ in range(T):
+            spk, mem = self.lif(self.fc(x), mem)
+            rec.append(spk)
+        return torch.stack(rec).mean(0) if self.reduce else torch.stack(rec, dim=1)
+
+
+@pytest.mark.parametrize("model, reason", [
+    (SingleCallWithState(), r"has no time loop, so in snnTorch every call starts from rest; "
+                            r"build the neurons with init_hidden=True"),
+    (MeanOverTime(True), r"found 'mean': computed from the stacked steps; return the stack "
+                         r"itself and apply mean to the result"),
+    (MeanOverTime(False), r"found 'stack': a stack along another axis than time; stack with "
+                          r"dim=0"),
+])
+def test_loop_forms_with_no_one_step_form_say_what_to_change(model, reason):
+    """Before: "the forward loops over time but does not return torch.stack(..., dim=0) ...;
+    found 'getitem_2'" (no loop at all) or a bare node name."""
+    with pytest.raises(UserError, match=reason) as e:
+        trace(model, (16,))
+    assert "\n" not in str(e.value)
+
+
+def test_float_of_a_float32_tensor_is_the_identity():
+    """``x.float()`` at the start of a forward (event data stored as integers): was refused
+    ("tensor method .float() is not supported")."""
+
+    class Net(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.fc1, self.lif1 = nn.Linear(16, 10), _leaky()
+            self.fc2, self.lif2 = nn.Linear(10, 4), _leaky()
+
+        def forward(self, x):
+            return self.lif2(self.fc2(self.lif1(self.fc1(x.float())).float()))
+
+    _deploys(Net(), (16,))
