@@ -169,7 +169,7 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
                 if (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
                         and a0.args[0] in placeholders and _time_index(x0, 0)
                         and _time_index(xk, k) and _plain(x0) == _plain(_with_step(xk, 0))):
-                    time_major = "x[step]" if isinstance(x0, int) else "x[:, step]"
+                    time_major = "x[step]" if _time_axis(x0)[0] == 0 else "x[:, step]"
                     continue
                 if isinstance(x0, fx.Node):
                     if (x0.op == "get_attr" and isinstance(xk, fx.Node) and xk.op == "get_attr"
@@ -236,17 +236,37 @@ def frame_hint(info: dict | None) -> str:
             "input is one step's frame; give the input shape without the time axis)")
 
 
+def _time_axis(idx) -> tuple[int, int] | None:
+    """``(axis, step)`` where ``x[idx]`` takes one step of a time axis: ``idx`` an integer
+    (axis 0), or a tuple of one integer among full slices ``:`` and ``...`` before which
+    stand only full slices (``x[step, :, :]``: axis 0; ``x[:, step]``, ``x[:, step, ...]``:
+    axis 1); None otherwise."""
+    def is_int(v):
+        return isinstance(v, int) and not isinstance(v, bool)
+    if is_int(idx):
+        return 0, idx
+    if not isinstance(idx, tuple):
+        return None
+    ints = [j for j, v in enumerate(idx) if is_int(v)]
+    if len(ints) != 1 or ints[0] > 1 or any(
+            v != slice(None) and v is not Ellipsis for j, v in enumerate(idx) if j != ints[0]):
+        return None
+    if ints[0] == 1 and idx[0] is Ellipsis:
+        return None
+    return ints[0], idx[ints[0]]
+
+
 def _time_index(idx, k: int) -> bool:
-    """Whether ``x[idx]`` reads step ``k`` of the input's time axis: ``x[k]`` (time-major)
-    or ``x[:, k]`` (batch-first, as SHD loaders give ``[B, T, ...]``)."""
-    if isinstance(idx, int) and not isinstance(idx, bool):
-        return idx == k
-    return (isinstance(idx, tuple) and len(idx) == 2 and idx[0] == slice(None)
-            and isinstance(idx[1], int) and not isinstance(idx[1], bool) and idx[1] == k)
+    """Whether ``x[idx]`` reads step ``k`` of the input's time axis: ``x[k]`` / ``x[k, :]``
+    (time-major) or ``x[:, k]`` (batch-first, as SHD loaders give ``[B, T, ...]``)."""
+    t = _time_axis(idx)
+    return t is not None and t[1] == k
 
 
 def _with_step(idx, k: int):
-    return k if isinstance(idx, int) else (idx[0], k)
+    if not isinstance(idx, tuple):
+        return k
+    return tuple(k if isinstance(v, int) and not isinstance(v, bool) else v for v in idx)
 
 
 def _plain(v):

@@ -490,3 +490,46 @@ def test_float_of_a_float32_tensor_is_the_identity():
             return self.lif2(self.fc2(self.lif1(self.fc1(x.float())).float()))
 
     _deploys(Net(), (16,))
+
+
+class RegressionTutorial(nn.Module):
+    """snnTorch's regression tutorial (``docs/tutorials/tutorial_regression_1``): time-major
+    data read as ``x[step, :, :]``, per-neuron learnable beta and threshold, a reset-free
+    leaky readout whose stacked membrane is the output; ``batch_first`` reads
+    ``x[:, step, :]`` instead."""
+
+    def __init__(self, batch_first=False, hidden=8):
+        super().__init__()
+        self.batch_first = batch_first
+        g = torch.Generator().manual_seed(0)
+        self.fc1 = nn.Linear(2, hidden)
+        self.lif1 = snn.Leaky(beta=torch.rand(hidden, generator=g),
+                              threshold=torch.rand(hidden, generator=g) + 0.2,
+                              learn_beta=True, learn_threshold=True)
+        self.fc2 = nn.Linear(hidden, 1)
+        self.li = snn.Leaky(beta=0.8, learn_beta=True, reset_mechanism="none")
+
+    def forward(self, x):
+        mem_1, mem_2, mem2_rec = self.lif1.init_leaky(), self.li.init_leaky(), []
+        for step in range(T):
+            x_t = x[:, step, :] if self.batch_first else x[step, :, :]
+            spk1, mem_1 = self.lif1(self.fc1(x_t), mem_1)
+            _, mem_2 = self.li(self.fc2(spk1), mem_2)
+            mem2_rec.append(mem_2)
+        return torch.stack(mem2_rec)
+
+
+@pytest.mark.parametrize("batch_first", [False, True])
+def test_the_regression_tutorial_loop_with_full_slices_is_its_step(batch_first):
+    """Before: refused ("getitem_... of step 1 has argument (1, slice(None, None, None),
+    slice(None, None, None)) where step 0 has (0, ...)")."""
+    model = scale_weights(RegressionTutorial(batch_first), 3.0, 0).eval()
+    g = trace(model, (2,))
+    want = "x[:, step]" if batch_first else "x[step]"
+    assert g.meta["time_loop"]["time_index"] == want
+    x = np.random.default_rng(0).random((2, 2)).astype(np.float32)
+    xt = torch.as_tensor(x)[:, None] if batch_first else torch.as_tensor(x)[None]
+    with torch.no_grad():
+        ref = model(xt.repeat((1, T, 1) if batch_first else (T, 1, 1))).numpy()
+    (got,) = run_float(g, x, T).outputs.values()
+    assert np.array_equal(got.reshape(ref.shape), ref)
