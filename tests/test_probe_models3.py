@@ -533,3 +533,32 @@ def test_the_regression_tutorial_loop_with_full_slices_is_its_step(batch_first):
         ref = model(xt.repeat((1, T, 1) if batch_first else (T, 1, 1))).numpy()
     (got,) = run_float(g, x, T).outputs.values()
     assert np.array_equal(got.reshape(ref.shape), ref)
+
+
+class EncodingNeurons(nn.Module):
+    """An input encoding layer: the frame drives a Leaky directly (no synapse before it),
+    whose spikes drive a second Leaky directly (``flat``: a flat input) or a conv."""
+
+    def __init__(self, flat):
+        super().__init__()
+        self.flat = flat
+        self.enc = _leaky(thr=0.5)
+        self.relay = _leaky(thr=0.5)
+        self.conv = nn.Conv2d(2, 4, 3, padding=1)
+        self.fc = nn.Linear(16 if flat else 4 * 8 * 8, 4)
+        self.out = _leaky()
+
+    def forward(self, x):
+        s = self.enc(x)
+        s = self.relay(s) if self.flat else self.relay(self.conv(s))
+        return self.out(self.fc(s.flatten(1)))
+
+
+@pytest.mark.parametrize("flat, shape", [(True, (16,)), (False, (2, 8, 8))])
+def test_a_neuron_reading_the_input_or_spikes_directly_deploys(flat, shape):
+    """Before: refused at check-lowered ("enc (LIF): inputs ['input'] are not synapse
+    groups"); now it reads them through an identity group (weight 1, exact)."""
+    g = _deploys(EncodingNeurons(flat), shape)
+    comp = compile_graph(g, calib=None, x_default=np.zeros((1,) + shape, np.float32),
+                         timesteps=T)
+    assert "enc" in comp.report["lowering"]["identity-groups"]["inserted"]

@@ -257,6 +257,37 @@ def _split_flatten(graph: Graph, add: str, flat: str, srcs: list[str]) -> None:
     graph.remove(flat)
 
 
+class IdentityGroups:
+    """A LIF that reads a spike source directly (the network's input driving an encoding
+    neuron layer, ``lif2(lif1(x))``) reads it through an identity synapse group instead
+    (:func:`_identity_group`: weight 1, no bias), exact: the group's output is its input. A
+    flat source of ``N`` values becomes an ``N x N`` identity matrix, refused past the dense
+    groups' weight limit."""
+
+    name = "identity-groups"
+
+    def __init__(self):
+        self.report = {"inserted": []}
+
+    def __call__(self, graph: Graph):
+        from .compose_dense import MAX_ENTRIES
+        shapes = graph.infer_shapes()
+        done = []
+        for n in graph.of_type(LIF):
+            for src in graph.inputs(n):
+                if not isinstance(graph.node(src), SPIKE_SOURCES):
+                    continue
+                if len(shapes[src]) == 1 and shapes[src][0] ** 2 > MAX_ENTRIES:
+                    raise UserError(f"{n} (LIF) reads {src} directly: an identity group of a "
+                                    f"flat tensor of {shapes[src][0]} values would be "
+                                    f"{shapes[src][0] ** 2} weights (limit {MAX_ENTRIES}); put "
+                                    "a layer (Linear, conv) between them")
+                graph.replace_input(n, src, _identity_group(graph, n, src, shapes[src]))
+                done.append(n)
+        self.report = {"inserted": done}
+        return graph, bool(done)
+
+
 class AbsorbBias:
     """Move every synapse bias into the LIF(s) it feeds: ``LIF.bias`` (``(C,1,1)``/``(N,)``)."""
 

@@ -4,7 +4,8 @@
 
     canonicalize, fold-batchnorm, fold-scale, fold-groupnorm, lower-maxpool, compose-pools,
     fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat, compose-convs,
-    lower-add (to a fixed point), compose-upsample, compose-dense, absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
+    lower-add (to a fixed point), compose-upsample, compose-dense, identity-groups, absorb-bias,
+    check-lowered, quantize (unless quantize=False), [the target's flow],
     check-limits
 
 A target declares its *flow*: the names of the passes of :data:`TARGET_PASSES` it needs
@@ -49,7 +50,8 @@ from .calibrate import center_crop, choose_crop, graph_accepts, synapse_macs_per
 from .delays import BalanceDelays
 from .fold import FoldBatchNorm, FoldGroupNorm
 from .limits import CheckLimits, load_profile
-from .lower import AbsorbBias, CheckLowered, FoldPoolIntoLinear, LowerAdd, LowerConcat
+from .lower import (AbsorbBias, CheckLowered, FoldPoolIntoLinear, IdentityGroups, LowerAdd,
+                    LowerConcat)
 from .manager import PassManager, pass_name
 from .quantize import Quantize
 from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
@@ -57,7 +59,7 @@ from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 LOWERING = ("canonicalize", "fold-batchnorm", "fold-scale", "fold-groupnorm", "lower-maxpool",
             "compose-pools", "fold-pool-into-linear", "insert-readout", "lower-reset-none",
             "lower-concat", "compose-convs", "lower-add", "compose-upsample", "compose-dense",
-            "absorb-bias", "check-lowered")
+            "identity-groups", "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 _d = lambda name: OPTIONS[name].default  # noqa: E731
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
@@ -197,8 +199,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     mp = LowerMaxPool(maxpool_currents)
     passes = [Canonicalize(), FoldBatchNorm(), FoldScale(), gn, mp, ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
-              ComposeConvs(), LowerAdd(), ComposeUpsample(), ComposeDense(), AbsorbBias(),
-              CheckLowered()]
+              ComposeConvs(), LowerAdd(), ComposeUpsample(), ComposeDense(), IdentityGroups(),
+              AbsorbBias(), CheckLowered()]
     q = None
     if quantize:
         q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,
@@ -249,7 +251,7 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                                                     "insert-readout", "lower-reset-none",
                                                     "lower-concat", "compose-convs",
                                                     "lower-add", "compose-upsample",
-                                                    "absorb-bias")},
+                                                    "identity-groups", "absorb-bias")},
         **({"flow": {f: pm.reports.get(f) for f in flow}} if flow else {}),
         "warnings": warnings,
         "seconds": round(time.perf_counter() - t0, 3),
