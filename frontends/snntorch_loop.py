@@ -201,15 +201,15 @@ def _shared(calls, n) -> bool:
     current (argument 0): one module in series with itself, a loop of one neuron per step
     being the other reading."""
     for j in range(len(calls) - n):
-        seen, todo = set(), [calls[j + n].args[0]] if calls[j + n].args else []
-        while todo:
-            v = todo.pop()
+        seen, pending = set(), [calls[j + n].args[0]] if calls[j + n].args else []
+        while pending:
+            v = pending.pop()
             if not isinstance(v, fx.Node) or v in seen:
                 continue
             if v is calls[j]:
                 return True
             seen.add(v)
-            todo.extend(v.all_input_nodes)
+            pending.extend(v.all_input_nodes)
     return False
 
 
