@@ -47,7 +47,7 @@ from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d, Concat, Conv2d, Fla
 
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
-from .snntorch_loop import one_step
+from .snntorch_loop import frame_hint, one_step
 from .snntorch_modules import module_node, np_array, pair_of
 
 #: at most this many problems are listed in one error message (the rest are counted)
@@ -111,9 +111,7 @@ class _Translator:
             if isinstance(v, _NeuronOut):  # a neuron's (spk, mem) used whole: the spikes
                 return v.spk
             if isinstance(v, tuple) and v[:1] == ("attr",):
-                self.problems.append(f"{self._path(str(a.target))}: a module attribute used "
-                                     "as a tensor; take a membrane from the neuron's call: "
-                                     "spk, mem = lif(x) with output=True")
+                self.problems.append(self._attribute_problem(str(a.target)))
             elif isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]
             if isinstance(v, _ZeroPad):
@@ -128,6 +126,11 @@ class _Translator:
                     f"{v.lif}: its membrane potential is used by {a.name} (only spikes may "
                     "flow between layers; read membranes after the run instead)")
         return None
+
+    def _attribute_problem(self, target: str) -> str:
+        owner = target.rpartition(".")[0]
+        return ops.attribute_problem(self._path(target), isinstance(
+            operator.attrgetter(owner)(self.root) if owner else self.root, snn.SpikingNeuron))
 
     def _shape(self, name: str) -> tuple:
         return self.graph.infer_shapes()[name]
@@ -455,9 +458,12 @@ class _Translator:
         elif t is F.conv2d:
             w = np_array(self._attr(node.args[1]))
             b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
+            pad = ops.conv_padding(_dim_arg(node, 4, "padding", 0), w.shape[2:],
+                                   _dim_arg(node, 5, "dilation", 1), node.name)
+            if isinstance(pad, str):
+                self._fail(pad)
             conv = Conv2d(weight=w, bias=b, stride=_dim_arg(node, 3, "stride", 1),
-                          padding=_dim_arg(node, 4, "padding", 0),
-                          dilation=_dim_arg(node, 5, "dilation", 1),
+                          padding=pad, dilation=_dim_arg(node, 5, "dilation", 1),
                           groups=_dim_arg(node, 6, "groups", 1))
             src, conv = self._conv_input(node, conv, node.name)
             self.env[node] = g.add(base, conv, [src])
@@ -469,8 +475,10 @@ class _Translator:
             k = _dim_arg(node, 1, "kernel_size", None)
             s = _dim_arg(node, 2, "stride", None) or k
             if _dim_arg(node, 4, "ceil_mode", False) or not _dim_arg(
-                    node, 5, "count_include_pad", True):
-                self._fail(f"{node.name}: F.avg_pool2d with ceil_mode or count_include_pad=False")
+                    node, 5, "count_include_pad", True) or _dim_arg(
+                    node, 6, "divisor_override", None) is not None:
+                self._fail(f"{node.name}: F.avg_pool2d with ceil_mode, count_include_pad=False "
+                           "or divisor_override (supported: the average of each window)")
             pool = AvgPool2d(kernel_size=k, stride=s, padding=_dim_arg(node, 3, "padding", 0))
             self.env[node] = g.add(base, pool, self._args(node, 0))
         else:
@@ -555,6 +563,30 @@ class _Translator:
             return True
         return False
 
+    def _divide_by(self, node: fx.Node, base: str) -> bool:
+        """``x / c`` with ``c`` a constant: ``x * (1 / c)`` where that is the quotient bit for
+        bit (:func:`ops.reciprocal_factor`), else refused naming the divisor (True when
+        handled)."""
+        x, c = node.args[:2] if len(node.args) >= 2 else (node.args[0], node.kwargs.get("other"))
+        if not isinstance(x, fx.Node) or node.kwargs.get("rounding_mode") is not None:
+            return False
+        cv = c if not isinstance(c, fx.Node) else self._attr_or_none(c)
+        inv = ops.reciprocal_factor(cv, node.name)
+        if inv is None:
+            return False
+        if isinstance(inv, str):
+            self.problems.append(inv)
+            raise _Skip
+        src = self._ir(x)
+        if src is None:
+            raise _Skip
+        sc = ops.constant_scale(inv, self._shape(src))
+        if sc is None:
+            self._fail(f"{node.name}: a constant divisor of shape {inv.shape} does not "
+                       f"broadcast to {self._shape(src)} per sample")
+        self.env[node] = self.graph.add(base, sc, [src])
+        return True
+
     def _subtract(self, node: fx.Node, base: str):
         """``a - b`` as ``a + (-1) * b`` and ``-x`` as ``(-1) * x`` (a sign flip and IEEE
         ``a + (-b) == a - b``: bit for bit); a Python number ``c`` as ``AddConstant``."""
@@ -597,6 +629,9 @@ class _Translator:
             return True
         if t in (operator.mul, torch.mul, operator.imul) and self._scale_by(node, base):
             return True
+        if t in (operator.truediv, torch.div, torch.true_divide, operator.itruediv) and \
+                self._divide_by(node, base):
+            return True
         bad = ops.nonlinear_function(t, fn, node.name, self._tensor_args(node))
         if bad:
             self.problems.append(bad)
@@ -606,6 +641,9 @@ class _Translator:
     def _method(self, node: fx.Node, m: str | None = None):
         m = m or node.target
         if m in ("mul", "__mul__") and self._scale_by(node, self._name(node.name)):
+            return
+        if m in ("div", "__truediv__", "true_divide") and self._divide_by(
+                node, self._name(node.name)):
             return
         bad = ops.nonlinear_method(m, node.name, self._tensor_args(node))
         if bad:
@@ -629,7 +667,7 @@ class _Translator:
             self._global_pool(node, m)
         elif m in ("unsqueeze", "squeeze"):
             self._resize(node, m)
-        elif m in ("contiguous", "clone", "detach"):
+        elif m in ("contiguous", "clone", "detach", "float"):   # every tensor is float32
             self.env[node] = self._args(node, 0)[0]
         elif m in ("add", "__add__"):
             self.env[node] = self.graph.add(self._name(node.name), Add(), self._args(node, 0, 1))
@@ -744,7 +782,10 @@ def trace(model: nn.Module, input_shape) -> Graph:
         raise UnsupportedModel(str(exc)) from None
     if step is not None:
         gm, loop = step
-    graph = _Translator(root, gm, input_shape).run()
+    try:
+        graph = _Translator(root, gm, input_shape).run()
+    except UnsupportedModel as exc:
+        raise UnsupportedModel(f"{exc}{frame_hint(loop if step else None)}") from None
     if step is not None:
         graph.meta["time_loop"] = loop
     graph.check()

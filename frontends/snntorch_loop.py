@@ -18,10 +18,11 @@ with the state arguments removed (the neuron keeps its state inside, which is wh
 * step ``k`` repeats step 0 node for node (same module or function, same constants), its
   tensors read step ``k``'s own values, the model's input, or, at a neuron's state
   arguments only, that same neuron's state outputs of step ``k - 1``
-  (``mem``; ``syn, mem`` of ``Synaptic``);
+  (``mem``; ``syn, mem`` of ``Synaptic``; ``spk, mem`` of ``RLeaky``; ``spk, syn, mem`` of
+  ``RSynaptic``);
 * step 0's state arguments are zero (``init_leaky()``/``reset_mem()``, or omitted);
-* the input is the same frame every step, or ``x[step]`` (time-major data: the graph's
-  input is then one step's frame);
+* the input is the same frame every step, or ``x[step]`` / ``x[:, step]`` (time-major or
+  batch-first data: the graph's input is then one step's frame);
 * the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple of
   such stacks.
 
@@ -44,7 +45,11 @@ class LoopError(UserError):
 
 
 #: per neuron type, the positions of its state arguments and of its outputs they come from
-_STATE = {"Synaptic": ((1, 2), (1, 2)), "RSynaptic": ((1, 2), (1, 2))}
+#: (snnTorch's signatures: ``Leaky(input_, mem) -> spk, mem``, ``Synaptic(input_, syn, mem)
+#: -> spk, syn, mem``, ``RLeaky(input_, spk, mem) -> spk, mem`` and ``RSynaptic(input_, spk,
+#: syn, mem) -> spk, syn, mem``: the recurrent neurons are passed back their spikes too)
+_STATE = {"Synaptic": ((1, 2), (1, 2)), "RLeaky": ((1, 2), (0, 1)),
+          "RSynaptic": ((1, 2, 3), (0, 1, 2))}
 _DEFAULT_STATE = ((1,), (1,))
 
 
@@ -76,7 +81,8 @@ def _is_zero_state(root, a) -> bool:
 def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule, dict] | None:
     """``(graph module of one step, info)`` for a traced time loop, None when ``gm`` calls
     every neuron once without state arguments (already one step). ``info``: ``steps`` (K),
-    ``time_major`` (the input is indexed by the step). Raises :class:`LoopError`."""
+    ``time_major`` (the input is indexed by the step) and then ``time_index`` (how:
+    ``"x[step]"`` or ``"x[:, step]"``). Raises :class:`LoopError`."""
     calls = _neuron_calls(gm, root)
     if not calls:
         return None
@@ -126,19 +132,24 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
         if v in step_of and v.op != "get_attr":
             per_step[step_of[v]].append(v)
     time_major = _check_steps(per_step, calls, n, root, placeholders, path)
-    return _build(gm, root, per_step, calls[:n], epilogue, nodes, K, time_major,
-                  placeholders, invariant), {"steps": K, "time_major": time_major}
+    info = {"steps": K, "time_major": bool(time_major)}
+    if time_major:
+        info["time_index"] = time_major
+    return _build(gm, root, per_step, calls[:n], epilogue, nodes, K, bool(time_major),
+                  placeholders, invariant), info
 
 
-def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
-    """Step k repeats step 0 (module docstring); returns whether the input is ``x[step]``."""
+def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
+    """Step k repeats step 0 (module docstring); returns how the input is indexed by the
+    step (``"x[step]"``, ``"x[:, step]"``) or False."""
     first = per_step[0]
     time_major = False
     for k in range(1, len(per_step)):
         cur = per_step[k]
         if len(cur) != len(first):
             raise LoopError(f"the forward loops over time but step {k} has {len(cur)} "
-                            f"operations and step 0 has {len(first)}: the steps differ")
+                            f"operations and step 0 has {len(first)}: the steps differ"
+                            f"{_SHARED_HINT if _shared(calls, n) else ''}")
         corr = dict(zip(first, cur))
         for a0, ak in zip(first, cur):
             if (a0.op, a0.target) != (ak.op, ak.target):
@@ -156,8 +167,9 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
                     _check_state(ak, xk, calls, n, k, pos, root, path)
                     continue
                 if (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
-                        and a0.args[0] in placeholders and x0 == 0 and xk == k):
-                    time_major = True
+                        and a0.args[0] in placeholders and _time_index(x0, 0)
+                        and _time_index(xk, k) and _plain(x0) == _plain(_with_step(xk, 0))):
+                    time_major = "x[step]" if _time_axis(x0)[0] == 0 else "x[:, step]"
                     continue
                 if isinstance(x0, fx.Node):
                     if (x0.op == "get_attr" and isinstance(xk, fx.Node) and xk.op == "get_attr"
@@ -177,6 +189,84 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> bool:
                 raise LoopError(f"neuron {path(str(c.target))} starts from a state other than "
                                 "zero (pass init_leaky()/reset_mem(), or nothing)")
     return time_major
+
+
+#: appended where a neuron module called twice per step may be what made the steps differ
+_SHARED_HINT = ("; if one neuron module serves two layers (called twice in a step), give each "
+                "layer its own neuron: snnTorch keeps one state per module")
+
+
+def _shared(calls, n) -> bool:
+    """Whether a neuron module's next call reads its previous call's output through its input
+    current (argument 0): one module in series with itself, a loop of one neuron per step
+    being the other reading."""
+    for j in range(len(calls) - n):
+        seen, pending = set(), [calls[j + n].args[0]] if calls[j + n].args else []
+        while pending:
+            v = pending.pop()
+            if not isinstance(v, fx.Node) or v in seen:
+                continue
+            if v is calls[j]:
+                return True
+            seen.add(v)
+            pending.extend(v.all_input_nodes)
+    return False
+
+
+def _stack_hint(it) -> str:
+    """What to change where the returned value is a stack along another axis, or a function
+    of a stack (a mean or sum over time)."""
+    if not isinstance(it, fx.Node):
+        return ""
+    if it.target is torch.stack:
+        return (": a stack along another axis than time; stack with dim=0 (the outputs are "
+                "[T, B, ...]) and move the axis after the run")
+    if any(isinstance(a, fx.Node) and a.target is torch.stack for a in it.all_input_nodes):
+        return (f": computed from the stacked steps; return the stack itself and apply "
+                f"{it.target if isinstance(it.target, str) else it.name} to the result")
+    return ""
+
+
+def frame_hint(info: dict | None) -> str:
+    """Appended to a refusal of a loop that reads the input by step: what the traced input
+    is (one step's frame), since a shape given with the time axis fails inside the step."""
+    if not info or not info.get("time_major"):
+        return ""
+    return (f" (the forward's loop reads {info.get('time_index') or 'x[step]'}: the traced "
+            "input is one step's frame; give the input shape without the time axis)")
+
+
+def _time_axis(idx) -> tuple[int, int] | None:
+    """``(axis, step)`` where ``x[idx]`` takes one step of a time axis: ``idx`` an integer
+    (axis 0), or a tuple of one integer among full slices ``:`` and ``...`` before which
+    stand only full slices (``x[step, :, :]``: axis 0; ``x[:, step]``, ``x[:, step, ...]``:
+    axis 1); None otherwise."""
+    def is_int(v):
+        return isinstance(v, int) and not isinstance(v, bool)
+    if is_int(idx):
+        return 0, idx
+    if not isinstance(idx, tuple):
+        return None
+    ints = [j for j, v in enumerate(idx) if is_int(v)]
+    if len(ints) != 1 or ints[0] > 1 or any(
+            v != slice(None) and v is not Ellipsis for j, v in enumerate(idx) if j != ints[0]):
+        return None
+    if ints[0] == 1 and idx[0] is Ellipsis:
+        return None
+    return ints[0], idx[ints[0]]
+
+
+def _time_index(idx, k: int) -> bool:
+    """Whether ``x[idx]`` reads step ``k`` of the input's time axis: ``x[k]`` / ``x[k, :]``
+    (time-major) or ``x[:, k]`` (batch-first, as SHD loaders give ``[B, T, ...]``)."""
+    t = _time_axis(idx)
+    return t is not None and t[1] == k
+
+
+def _with_step(idx, k: int):
+    if not isinstance(idx, tuple):
+        return k
+    return tuple(k if isinstance(v, int) and not isinstance(v, bool) else v for v in idx)
 
 
 def _plain(v):
@@ -216,7 +306,7 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
         if v in neurons:
             env[v] = g.call_module(v.target, (env[v.args[0]],))
         elif (time_major and v.op == "call_function" and v.target is operator.getitem
-              and v.args[0] in placeholders and v.args[1] == 0):
+              and v.args[0] in placeholders and _time_index(v.args[1], 0)):
             env[v] = env[v.args[0]]
         else:
             env[v] = g.node_copy(v, lambda a: env[a])
@@ -229,9 +319,16 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
         if not (isinstance(it, fx.Node) and it in epilogue and it.op == "call_function"
                 and it.target in (torch.stack,)
                 and (it.args[1] if len(it.args) > 1 else it.kwargs.get("dim", 0)) == 0):
+            if K == 1 and not (isinstance(it, fx.Node) and it.target is torch.stack):
+                raise LoopError(
+                    "the forward passes state arguments (mem = lif.init_leaky()) to one call "
+                    "of each neuron and has no time loop, so in snnTorch every call starts "
+                    "from rest; build the neurons with init_hidden=True (nircompile runs the "
+                    "steps) or loop over num_steps and return torch.stack of the steps")
             raise LoopError("the forward loops over time but does not return torch.stack(..., "
                             "dim=0) of one value per step (supported: a stack, or a tuple of "
-                            f"stacks, of per-step values); found {getattr(it, 'name', it)!r}")
+                            f"stacks, of per-step values); found {getattr(it, 'name', it)!r}"
+                            f"{_stack_hint(it)}")
         seq = list(it.args[0])
         if len(seq) != K or seq[0] not in per_step_index:
             raise LoopError(f"the forward loops over time ({K} steps) but stacks {len(seq)} "

@@ -179,12 +179,15 @@ def batchnorm(m, path: str, problems: list[str]):
 
 
 def upsample(mode, scale_factor, size, align_corners, where: str, problems: list[str]):
-    """An :class:`Upsample` for ``mode="nearest"`` with integer factors (``size`` is resolved
+    """An :class:`Upsample` for ``mode="nearest"`` or ``"nearest-exact"`` with integer
+    factors: at an integer factor ``f`` both copy input ``floor(d / f)`` to output ``d``
+    (nearest-exact's ``floor((d + 0.5) / f)`` is the same integer) (``size`` is resolved
     against the input shape by the caller: returned as the directive ``("upsample_size",
     size)``), else None with the problem recorded."""
-    if mode != "nearest":
+    if mode not in ("nearest", "nearest-exact"):
         problems.append(f"{where}: upsampling mode={mode!r} interpolates between neighbours; "
-                        "only mode='nearest' (a copy of each value) is supported exactly")
+                        "only mode='nearest' or 'nearest-exact' (a copy of each value) is "
+                        "supported exactly")
         return None
     if size is not None:
         return ("upsample_size", size)
@@ -278,6 +281,52 @@ def constant_factor(v) -> np.ndarray | None:
     if isinstance(v, torch.Tensor):
         return np.asarray(_np(v), np.float32)
     return None
+
+
+def attribute_problem(path: str, of_neuron: bool) -> str:
+    """The problem line of a module attribute used as a tensor: a neuron's state (take it
+    from the call) or a layer's parameter computed on in the forward."""
+    if of_neuron:
+        return (f"{path}: a module attribute used as a tensor; take a membrane from the "
+                "neuron's call: spk, mem = lif(x) with output=True")
+    return (f"{path}: a parameter used as a tensor in the forward (a weight computed on, as "
+            "in weight standardisation or a mask); nircompile reads each layer's own "
+            "parameters: compute the weight into the layer before saving")
+
+
+def conv_padding(padding, kernel, dilation, where: str):
+    """``F.conv2d``'s ``padding`` as the IR's symmetric ``(ph, pw)``: numbers as given,
+    ``"valid"`` as 0, ``"same"`` where every axis's ``dilation * (kernel - 1)`` is even
+    (PyTorch then pads it equally on both sides); otherwise the problem line."""
+    if not isinstance(padding, str):
+        return padding
+    if padding == "valid":
+        return (0, 0)
+    dil = (dilation, dilation) if isinstance(dilation, int) else tuple(dilation)
+    span = [d * (int(k) - 1) for d, k in zip(dil, kernel)]
+    if padding == "same" and all(v % 2 == 0 for v in span):
+        return tuple(v // 2 for v in span)
+    return (f"{where}: F.conv2d padding={padding!r} with kernel {tuple(int(k) for k in kernel)} "
+            f"and dilation {dil} (supported: 'valid', or 'same' where dilation * (kernel - 1) "
+            "is even on each axis: the same padding on both sides)")
+
+
+def reciprocal_factor(v, where: str) -> np.ndarray | str | None:
+    """``1 / c`` for the constant divisor ``c`` of ``x / c``, when it gives PyTorch's
+    quotient bit for bit: every element of ``c`` a signed power of two (``x / 2**k`` and
+    ``x * 2**-k`` are the same real number, so IEEE rounding gives the same float32, also
+    for subnormals). Another constant: the problem line (a float32 product by ``1 / c`` can
+    differ from the quotient in the last bit). Not a constant: None."""
+    c = constant_factor(v)
+    if c is None:
+        return None
+    m, _ = np.frexp(c.astype(np.float64))
+    if c.size == 0 or np.any(np.abs(m) != 0.5):
+        return (f"{where}: a division by {c.item() if c.size == 1 else 'a constant tensor'} "
+                "(supported: by powers of two, which are exact; PyTorch divides and a "
+                "product by 1/c can differ in the last bit): write x * (1 / c) in the model "
+                "(a constant factor) or fold 1/c into the previous layer's weights")
+    return (1.0 / c.astype(np.float64)).astype(np.float32)
 
 
 def per_sample_constant(value, shape: tuple) -> np.ndarray | None:
