@@ -65,9 +65,10 @@ from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, 
 
 from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
                          RECURRENT_TYPES, UnsupportedNIR)
-from .nir_inline import flatten as _flatten
 from .nir_inline import as_upsample as _as_upsample
 from .nir_inline import crop_kernel as _crop_kernel
+from .nir_inline import drop_unused, per_sample_shape, threshold_readers
+from .nir_inline import flatten as _flatten
 from .nir_inline import rockpool_dt as _rockpool_dt
 from .nir_inline import take_recurrent as _take_recurrent
 from .nir_safety import check_nir_file
@@ -218,11 +219,19 @@ class _Converter:
     def run(self) -> Graph:
         import networkx as nx
         import nir
-        nodes, edges = _flatten(self.ng, self.problems)
+        dup: list[str] = []
+        nodes, edges = _flatten(self.ng, self.problems, dup)
         if self.problems:
             raise UnsupportedNIR("NIR graph is malformed: " + "; ".join(self.problems[:8]))
         self.recurrent = _take_recurrent(nodes, edges)
+        self._note("edge(s) listed twice, read once (as snnTorch's and spyx's importers do)",
+                   dup)
+        self._note("node(s) no Output depends on, left out (they change no output)",
+                   drop_unused(nodes, edges))
+        self.li_threshold = threshold_readers(nodes, edges)
         self.nodes = nodes
+        self.succ = {k: [b for a, b in edges if a == k] for k, n in nodes.items()
+                     if isinstance(n, nir.Input)}
         preds: dict[str, list[str]] = {k: [] for k in nodes}
         dg = nx.DiGraph()
         dg.add_nodes_from(nodes)
@@ -270,6 +279,11 @@ class _Converter:
         g.meta["nir_dt"] = {"dt": self.dt, "source": self.dt_source}
         g.check()
         return g
+
+    def _note(self, what: str, names: list[str]):
+        if names:
+            self.warnings.append(f"NIR import: {len(names)} {what}: {', '.join(names[:4])}"
+                                 f"{' ...' if len(names) > 4 else ''}")
 
     def _dt_warnings(self):
         """What the file leaves open about time: a missing dt, IF inputs read as ``v += I``,
@@ -351,6 +365,16 @@ class _Converter:
             shape = tuple(int(s) for s in shape)
             if self.input_shape is not None:
                 shape = tuple(self.input_shape)
+            else:
+                per = per_sample_shape(shape, [self.nodes[k] for k in self.succ.get(name, [])])
+                if per != shape:
+                    self.warnings.append(
+                        f"NIR import: the Input {name}'s type {list(shape)} has "
+                        f"{len(shape) - len(per)} leading axis(es) its consumers do not take "
+                        "(a batch or time axis, as nirtorch-based exporters write without "
+                        f"ignore_dims): read as the per-sample shape {list(per)}; pass "
+                        "--input-shape to override")
+                    shape = per
             if not shape or min(shape) < 1:
                 raise _Fail(f"input shape {list(shape)} is not a per-sample (C, H, W) or (N,)")
             self.shapes[name] = shape
@@ -368,6 +392,8 @@ class _Converter:
         if reads_membrane:
             raise _Fail(f"reads the membrane of {reads_membrane[0]} (NIR LI/I); nircompile "
                         "passes spikes between populations, a membrane only to an Output")
+        if isinstance(node, nir.Threshold) and name in self.li_threshold.values():
+            return self._one(srcs)[0]        # the LI's population spikes at this threshold
         if isinstance(node, (nir.LIF, nir.IF, nir.CubaLIF, nir.Threshold)):
             return self._neuron(name, node, self._one(srcs), meta)
         if isinstance(node, (nir.LI, nir.I)):
@@ -403,7 +429,10 @@ class _Converter:
             return self._add(name, Linear(weight=w), srcs)
         if isinstance(node, nir.Scale):
             s = np.asarray(node.scale, np.float32)
-            s = np.broadcast_to(s, in_shape) if s.size == 1 else s
+            try:   # NIR's x * scale: numpy broadcasting, e.g. a (C, 1, 1) scale per channel
+                s = np.array(np.broadcast_to(s, np.broadcast_shapes(s.shape, in_shape)))
+            except ValueError:
+                pass
             if s.shape != in_shape:
                 raise _Fail(f"scale of shape {s.shape} does not match its input {in_shape}")
             if len(in_shape) == 1:
@@ -626,6 +655,13 @@ class _Converter:
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak
         if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
             raise _Fail("input gain r*dt/tau must be positive and finite")
+        thr_node = self.nodes.get(self.li_threshold.get(name, ""))
+        if thr_node is not None:   # LI -> Threshold: spikes v > threshold, v never reset; as
+            g = 1.0 if np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0) else gain  # for LIF, v/g
+            thr = _full(thr_node.threshold, shape, "threshold") / g
+            return self._add(name, LIF(beta=_collapse(beta, shape), threshold=_collapse(
+                thr, shape), reset="none", bias=None if bias is None else _collapse(
+                bias / g, shape)), srcs)
         if not np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
             # the output is v itself, so the gain stays: an explicit Scale on the input
             srcs = self._summed(name, srcs)

@@ -24,14 +24,17 @@ MAX_NESTING = 32       #: levels of nested NIR graphs accepted
 MAX_NODES = 100_000     #: NIR nodes accepted (after inlining)
 
 
-def flatten(ng, problems: list[str]):
+def flatten(ng, problems: list[str], duplicates: list | None = None):
     """``(nodes, edges)`` of ``ng`` with nested NIR graphs inlined, at any depth up to
     :data:`MAX_NESTING`. A node's name is its path (``sub.node``, ``a.b.node``); a path that
     spells the same name as another node's (an outer ``sub.lif`` beside a subgraph ``sub``
     holding ``lif``) gets a ``~k`` suffix, so no two nodes merge.
 
     An edge into a subgraph enters its Input node(s), an edge out of it leaves its Output
-    node(s); the inner Input/Output nodes are then removed (edges go straight through)."""
+    node(s); the inner Input/Output nodes are then removed (edges go straight through).
+
+    An edge listed twice in one graph is one edge (snnTorch's and spyx's importers drop the
+    repeat); ``duplicates``, when given, receives each repeated edge ``"a -> b"`` once."""
     import nir
     nodes: dict[tuple, object] = {}
     edges: list[tuple] = []
@@ -56,8 +59,13 @@ def flatten(ng, problems: list[str]):
                 stack.append((n, p))
             else:
                 nodes[p] = n
+        seen: set = set()
         for a, b in g.edges:
-            edges.append((path + (str(a),), path + (str(b),)))
+            e = (path + (str(a),), path + (str(b),))
+            if e in seen and duplicates is not None:
+                duplicates.append(f"{'.'.join(e[0])} -> {'.'.join(e[1])}")
+            seen.add(e)
+            edges.append(e)
     # edges into / out of a subgraph go to its ports (a port may itself be a subgraph)
     def ends(x, side):
         out, todo = [], [x]
@@ -110,27 +118,136 @@ def flatten(ng, problems: list[str]):
 
 
 def take_recurrent(nodes: dict, edges: list) -> dict:
-    """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only from
-    ``N`` and read only by ``N``) from ``nodes``/``edges``; returns ``{N: (W name, W)}``."""
+    """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only by ``N``,
+    and read from ``N``) from ``nodes``/``edges``; returns ``{N: (W name, W)}``.
+
+    ``W`` read from ``N`` alone is the snnTorch form (``RLeaky``/``RSynaptic``: the subgraph's
+    input enters ``N``). ``W`` read from ``N`` and from other nodes is spyx's form (its
+    ``RLIF``/``RCuBaLIF`` subgraph's input enters ``W``): NIR sums the edges into ``W``, so
+    ``N`` receives ``W(x + s[t-1]) = W x + W s[t-1]`` (an Affine's bias once). ``W`` then stays
+    as ``N``'s feed-forward synapse of the other inputs, and its bias-free copy is the
+    recurrent synapse."""
     found = {}
     pre: dict[str, list] = {}
     post: dict[str, list] = {}
     for a, b in edges:
         post.setdefault(a, []).append(b)
         pre.setdefault(b, []).append(a)
-    drop = set()
+    drop, cut = set(), set()
     for w, node in list(nodes.items()):
         if type(node).__name__ not in RECURRENT_TYPES:
             continue
         p, q = pre.get(w, []), post.get(w, [])
-        if (len(p) == 1 and p == q and type(nodes[p[0]]).__name__ in NEURON_TYPES
-                and p[0] not in found):
-            found[p[0]] = (w, node)
+        if len(q) != 1 or q[0] not in p or type(nodes[q[0]]).__name__ not in NEURON_TYPES \
+                or q[0] in found:
+            continue
+        n = q[0]
+        if p == q:
+            found[n] = (w, node)
             drop.add(w)
             del nodes[w]
-    if drop:
-        edges[:] = [e for e in edges if e[0] not in drop and e[1] not in drop]
+        else:
+            found[n] = (w, _bias_free(node))
+            cut.add((n, w))
+    if drop or cut:
+        edges[:] = [e for e in edges if e[0] not in drop and e[1] not in drop and e not in cut]
     return found
+
+
+def _bias_free(node):
+    """``node`` (Affine/Linear/Conv2d/Scale) without its bias: an Affine is a Linear."""
+    import copy
+
+    import nir
+    if isinstance(node, nir.Affine):
+        return nir.Linear(weight=np.asarray(node.weight))
+    if isinstance(node, nir.Conv2d) and node.bias is not None:
+        node = copy.copy(node)
+        node.bias = np.zeros_like(np.asarray(node.bias))
+    return node
+
+
+def drop_unused(nodes: dict, edges: list) -> list[str]:
+    """Remove (in place) the nodes no Output depends on (no path from them to an Output,
+    e.g. a dangling node or a branch that ends in a neuron nothing reads): they change no
+    output. Returns their names."""
+    import nir
+    pre: dict[str, list] = {}
+    for a, b in edges:
+        pre.setdefault(b, []).append(a)
+    live = set()
+    todo = [k for k, n in nodes.items() if isinstance(n, nir.Output)]
+    while todo:
+        k = todo.pop()
+        if k in live:
+            continue
+        live.add(k)
+        todo += pre.get(k, [])
+    dead = [k for k, n in nodes.items() if k not in live and not isinstance(n, nir.Input)]
+    if dead:
+        gone = set(dead)
+        for k in dead:
+            del nodes[k]
+        edges[:] = [e for e in edges if e[0] not in gone and e[1] not in gone]
+    return dead
+
+
+def threshold_readers(nodes: dict, edges: list) -> dict:
+    """``{LI/I name: Threshold name}`` where the leaky integrator's only reader is one
+    ``Threshold`` that reads nothing else: together ``s = v > threshold`` with ``v`` never
+    reset, a spiking neuron without reset (spyx's ``PSU_LIF`` export)."""
+    pre: dict[str, list] = {}
+    post: dict[str, list] = {}
+    for a, b in edges:
+        post.setdefault(a, []).append(b)
+        pre.setdefault(b, []).append(a)
+    out = {}
+    for k, n in nodes.items():
+        if type(n).__name__ not in ("LI", "I"):
+            continue
+        q = post.get(k, [])
+        if len(q) == 1 and type(nodes[q[0]]).__name__ == "Threshold" and pre.get(q[0]) == [k]:
+            out[k] = q[0]
+    return out
+
+
+def per_sample_shape(shape: tuple, consumers: list) -> tuple:
+    """The per-sample shape of an Input whose type is ``shape``: ``shape`` less the leading
+    axes (a batch or time axis, as nirtorch-based exporters write without ``ignore_dims``)
+    that every consumer's parameters show it does not take (Affine/Linear ``(N,)`` with
+    ``N = in_features``, Conv2d ``(C, H, W)`` with ``C = C_in``, pools ``(C, H, W)``, a neuron
+    or Scale the shape of its parameters); ``shape`` itself when any consumer says nothing
+    or takes it whole."""
+    import nir
+    ranks = set()
+    for n in consumers:
+        if isinstance(n, (nir.Affine, nir.Linear)):
+            w = np.asarray(n.weight)
+            r, ok = 1, w.ndim == 2 and len(shape) >= 1 and shape[-1] == w.shape[1]
+        elif isinstance(n, nir.Conv2d):
+            w = np.asarray(n.weight)
+            r = 3
+            ok = w.ndim == 4 and len(shape) >= 3 and \
+                shape[-3] == w.shape[1] * int(np.asarray(n.groups))
+        elif isinstance(n, (nir.SumPool2d, nir.AvgPool2d)):
+            r, ok = 3, len(shape) >= 3
+        else:
+            dims = [np.shape(v) for k, v in vars(n).items()
+                    if k not in ("input_type", "output_type", "metadata")
+                    and isinstance(v, np.ndarray) and v.ndim]
+            if not dims or type(n).__name__ not in NEURON_TYPES + ("LI", "I", "Threshold",
+                                                                   "Scale", "Delay"):
+                return tuple(shape)
+            r = max(len(d) for d in dims)
+            ok = all(tuple(shape[len(shape) - len(d):]) == tuple(d) for d in dims
+                     if len(d) == r) and len(shape) >= r
+        if not ok:
+            return tuple(shape)
+        ranks.add(r)
+    if len(ranks) != 1 or not consumers:
+        return tuple(shape)
+    r = ranks.pop()
+    return tuple(shape[len(shape) - r:]) if r < len(shape) else tuple(shape)
 
 
 def rockpool_dt(tau: np.ndarray, r: np.ndarray, file_dt: float | None = None) -> float | None:

@@ -10,13 +10,16 @@ not from nircompile's importer. Continuous-time neurons are stepped with forward
 * ``IF``:      ``v += r * dt * I`` (forward Euler of ``dv/dt = R I``); ``r = 1`` everywhere:
   ``v += I``, the reading of the sinabs, norse and snnTorch exporters that write it
 * spike ``v > v_threshold``, then ``v = v_reset`` at once (NIR's reset).
+* ``LI``: ``v += dt/tau * (v_leak - v + r * I)``, ``I``: ``v += r * dt * I``; both output
+  ``v`` (never reset). ``Threshold``: ``x > threshold``.
 
 Synapses: ``Affine`` ``W x + b``, ``Linear`` ``W x``, ``Scale`` ``s * x``, ``Conv2d``
 (PyTorch cross-correlation, float64), ``SumPool2d``/``AvgPool2d``, ``Flatten``, ``Delay``
 ``y(t) = x(t - tau)`` (``tau`` a whole number of steps ``dt``). Edges into a node are summed. Within a step nodes run in topological order; an edge
 that closes a loop delivers its source's value of the previous step (at step 0 the loop
-synapse applied to zero spikes, e.g. an Affine's bias). Nested graphs are
-inlined.
+synapse applied to zero spikes, e.g. an Affine's bias; a neuron: zero spikes). Nested graphs
+are inlined. An edge listed twice is one edge (nirtorch reads the edges into a node as a set;
+snnTorch's and spyx's importers drop repeats). A node with no input is not computed.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ def _inline(ng, prefix=""):
                                   if isinstance(m, nir.Output)])
         else:
             nodes[prefix + k] = n
-    for a, b in ng.edges:
+    for a, b in dict.fromkeys((a, b) for a, b in ng.edges):
         a, b = prefix + a, prefix + b
         for x in (ports[a][1] if a in ports else [a]):
             for y in (ports[b][0] if b in ports else [b]):
@@ -81,9 +84,10 @@ def _synapse(node, x):
     raise TypeError(type(node).__name__)
 
 
-def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4) -> dict[str, np.ndarray]:
+def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4, outputs: bool = False):
     """Spikes ``[T, B, ...]`` (uint8) of every neuron node for frame batch ``x`` held for
-    ``timesteps`` steps (the graph's Input sees ``x`` at every step)."""
+    ``timesteps`` steps (the graph's Input sees ``x`` at every step); with ``outputs``, also
+    ``{Output name: [T, B, ...] float64}`` (a pair)."""
     nodes, edges = _inline(ng)
     g = nx.DiGraph()
     g.add_nodes_from(nodes)
@@ -101,6 +105,7 @@ def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4) -> dict[st
     prev: dict[str, np.ndarray] = {}
     state: dict[str, dict] = {}
     spikes = {k: [] for k, n in nodes.items() if isinstance(n, (nir.LIF, nir.IF, nir.CubaLIF))}
+    outs = {k: [] for k, n in nodes.items() if isinstance(n, nir.Output) and "." not in k}
     x = np.asarray(x, np.float64)
     for _ in range(timesteps):
         cur: dict[str, np.ndarray] = {}
@@ -109,11 +114,15 @@ def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4) -> dict[st
             if isinstance(n, nir.Input) and not preds[k]:
                 cur[k] = x
                 continue
-            fwd = [cur[a] for a in preds[k] if (a, k) not in back]
+            fwd = [cur[a] for a in preds[k] if (a, k) not in back and a in cur]
+            if not fwd:
+                continue      # no input (a dangling node): not computed
             ins = list(fwd)
             for a in preds[k]:
                 if (a, k) in back:
-                    if a not in prev:   # step 0: the loop synapse applied to zero spikes
+                    if a not in prev and isinstance(nodes[a], _NEURONS):
+                        prev[a] = np.zeros_like(fwd[0])   # step 0: no spikes yet
+                    elif a not in prev:   # step 0: the loop synapse applied to zero spikes
                         prev[a] = _synapse(nodes[a], np.zeros_like(fwd[0]))
                     ins.append(prev[a])
             total = ins[0]
@@ -121,6 +130,8 @@ def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4) -> dict[st
                 total = total + v
             if isinstance(n, (nir.Input, nir.Output)):
                 cur[k] = total
+                if k in outs:
+                    outs[k].append(total)
             elif isinstance(n, nir.Delay):   # y(t) = x(t - tau), tau = steps * dt
                 steps = int(round(float(np.max(np.asarray(n.delay, np.float64))) / dt))
                 buf = state.setdefault(k, {"buf": []})["buf"]
@@ -129,10 +140,25 @@ def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4) -> dict[st
             elif isinstance(n, (nir.LIF, nir.IF, nir.CubaLIF)):
                 cur[k] = _neuron(n, state.setdefault(k, {}), total, dt)
                 spikes[k].append(cur[k].astype(np.uint8))
+            elif isinstance(n, (nir.LI, nir.I)):   # output v, never reset
+                st = state.setdefault(k, {"v": np.zeros_like(total)})
+                r = np.asarray(n.r, np.float64)
+                if isinstance(n, nir.I):
+                    st["v"] = st["v"] + r * dt * total
+                else:
+                    st["v"] = st["v"] + dt / np.asarray(n.tau, np.float64) * (
+                        np.asarray(n.v_leak, np.float64) - st["v"] + r * total)
+                cur[k] = st["v"]
+            elif isinstance(n, nir.Threshold):
+                cur[k] = (total > np.asarray(n.threshold, np.float64)).astype(np.float64)
             else:
                 cur[k] = _synapse(n, total)
         prev = cur
-    return {k: np.stack(v) for k, v in spikes.items()}
+    spk = {k: np.stack(v) for k, v in spikes.items() if v}
+    return (spk, {k: np.stack(v) for k, v in outs.items() if v}) if outputs else spk
+
+
+_NEURONS = (nir.LIF, nir.IF, nir.CubaLIF)
 
 
 def _neuron(n, st, I, dt):
