@@ -71,6 +71,9 @@ from .nir_inline import drop_unused, per_sample_shape, threshold_readers
 from .nir_inline import flatten as _flatten
 from .nir_inline import rockpool_dt as _rockpool_dt
 from .nir_inline import take_recurrent as _take_recurrent
+from .nir_params import (arr as _arr, collapse as _collapse, meta as _meta,  # noqa: F401
+                         meta_array as _meta_array, pair as _pair, text as _text,
+                         unbroadcast as _unbroadcast)
 from .nir_safety import check_nir_file
 from .torch_file import LoadedModel
 
@@ -104,70 +107,6 @@ def read_nir(path: str | Path):
     except Exception as exc:
         raise UserError(f"{path} is not a valid NIR graph ({type(exc).__name__}: "
                         f"{_first_line(exc)}); re-export it with nir.write") from exc
-
-
-# parameter helpers ---------------------------------------------------------------------------
-def _arr(a) -> np.ndarray:
-    return np.asarray(a, dtype=np.float64)
-
-
-def _collapse(a, shape) -> np.ndarray:
-    """float32 array broadcastable to ``shape``: ``()`` if uniform, ``(C,1,1)`` if constant per
-    channel of a (C,H,W) population, else the full shape."""
-    a = np.broadcast_to(np.asarray(a, np.float32), shape)
-    if a.size and np.all(a == a.flat[0]):
-        return np.array(a.flat[0], dtype=np.float32)
-    if len(shape) == 3 and np.array_equal(a, np.broadcast_to(a[:, :1, :1], shape)):
-        return np.array(a[:, :1, :1], dtype=np.float32)
-    return np.array(a, dtype=np.float32)
-
-
-def _unbroadcast(full: np.ndarray, shape) -> np.ndarray:
-    """The array of ``shape`` that broadcasts to ``full`` (right-aligned numpy rules)."""
-    shape = tuple(shape)
-    lead = full.ndim - len(shape)
-    if lead < 0:
-        return np.ascontiguousarray(full)
-    idx = (0,) * lead + tuple(slice(0, d) for d in shape)
-    out = np.array(full[idx], dtype=np.float32)
-    return out if out.shape == shape else np.array(full, dtype=np.float32)
-
-
-def _meta(node) -> dict:
-    m = getattr(node, "metadata", None)
-    return m if isinstance(m, dict) else {}
-
-
-def _text(v) -> str:
-    if isinstance(v, bytes):
-        return v.decode()
-    if isinstance(v, np.ndarray) and v.shape == ():
-        return _text(v[()])
-    return str(v)
-
-
-def _meta_array(meta: dict, key: str, shape_key: str):
-    from nircompile.ir.nir_forms import parse_shape
-    if key not in meta:
-        return None
-    a = np.asarray(meta[key], np.float32)
-    shp = parse_shape(meta.get(shape_key, ",".join(map(str, a.shape))))
-    try:
-        return a.reshape(shp)
-    except ValueError:
-        return None
-
-
-def _pair(v, what: str, name: str, problems: list[str]):
-    a = np.atleast_1d(np.asarray(v)).astype(np.int64).ravel()
-    if a.size == 1:
-        return (int(a[0]), int(a[0]))
-    if a.size == 2:
-        return (int(a[0]), int(a[1]))
-    problems.append(f"{name}: {what} {a.tolist()} is not one or two integers")
-    return None
-
-
 
 
 def _full(a, shape, what: str) -> np.ndarray:
