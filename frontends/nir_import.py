@@ -466,8 +466,27 @@ class _Converter:
             self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
         return out
 
+    def _synaptic(self, name, srcs):
+        """``srcs`` with an identity synapse (a diagonal Linear of ones, or a depthwise 1x1
+        Conv2d of ones) before each that is no synapse (the Input, a neuron, a Flatten): NIR
+        lets a neuron read those directly, the lowered graph feeds a population synapse
+        groups only. Exact: ``1 * x``."""
+        out = []
+        for s in srcs:
+            shape = self.shapes[s]
+            if self.graph.node(s).is_synapse or len(shape) not in (1, 3):
+                out.append(s)
+                continue
+            ir = Linear(weight=np.eye(shape[0], dtype=np.float32)) if len(shape) == 1 else \
+                Conv2d(weight=np.ones((shape[0], 1, 1, 1), np.float32), groups=shape[0])
+            out.append(self._add(self._unique(f"{name}.identity"), ir, [s]))
+        if None in out:
+            raise _Fail("cannot feed it through an identity synapse")
+        return out
+
     def _neuron(self, name, node, srcs, meta):
         import nir
+        srcs = self._synaptic(name, srcs)
         shapes = {self.shapes[s] for s in srcs}
         if len(shapes) > 1:
             raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
@@ -577,6 +596,7 @@ class _Converter:
         file's ``v``); nircompile's own files restore the exact node (``LIF`` with
         ``reset="none"``, ``LeakyReadout`` or ``Readout``) from the metadata."""
         import nir
+        srcs = self._synaptic(name, srcs)
         shapes = {self.shapes[s] for s in srcs}
         if len(shapes) > 1:
             raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")

@@ -236,3 +236,60 @@ def test_spyx_psu_lif_leaky_integrator_then_threshold_is_a_reset_free_neuron(tmp
     np.testing.assert_array_equal(run_float(back, x, T).outputs["output"],
                                   run_float(g, x, T).outputs["output"])
     assert r.outputs["output"].any()
+
+
+@pytest.mark.parametrize("shape", [(5,), (3, 4, 4)])
+def test_a_neuron_reading_the_input_or_a_neuron_directly_gets_an_identity_synapse(shape):
+    """NIR's simplest graph, ``Input -> LIF -> Output`` (and a neuron reading a neuron): the
+    float run was right, the integer targets refused (``inputs ['input'] are not synapse
+    groups``); an identity synapse of ones in between is exact."""
+    n = int(np.prod(shape))
+    lif = nir.LIF(tau=np.full(shape, 2e-4), r=np.full(shape, 2.0), v_leak=np.zeros(shape),
+                  v_threshold=np.full(shape, 0.3), v_reset=np.zeros(shape))
+    nodes = {"input": nir.Input({"input": np.array(shape)}), "l1": lif,
+             "l2": _if(shape, 1.5), "output": nir.Output({"output": np.array(shape)})}
+    ng = _graph(nodes, _chain(nodes))
+    g = nir_to_graph(ng)
+    ident = [k for k in g.names() if ".identity" in k]
+    assert len(ident) == 2 and all(g.node(k).is_synapse for k in ident)
+    _same_as_reference(ng, g, shape)
+    _integer_engines_agree(g, shape)
+    assert n > 0
+
+
+def _integer_engines_agree(g, shape, min_agree=0.95):
+    """loihi2-sim: the reference and fast engines give the same spikes, and they agree with
+    the float run."""
+    from nircompile.backends.loihi2_sim import simulate
+    from nircompile.passes.pipelines import compile_graph
+    x = np.random.default_rng(2).random((2,) + tuple(shape)).astype(np.float32)
+    res = compile_graph(g, calib=x, x_default=x, timesteps=T)
+    ref = simulate(res.graph, x, T, engine="reference")
+    fast = simulate(res.graph, x, T)
+    flt = run_float(g, x, T).spikes
+    fired = 0
+    for k in ref.spikes:
+        np.testing.assert_array_equal(ref.spikes[k], fast.spikes[k], err_msg=k)
+        if k in flt:
+            fired += int(flt[k].sum())
+            assert np.mean(ref.spikes[k].reshape(flt[k].shape) == flt[k]) >= min_agree, k
+    assert fired > 0
+
+
+@pytest.mark.parametrize("form", ["sinabs-batch", "spyx-recurrent", "scale-c11"])
+def test_integer_targets_on_the_newly_imported_forms(form):
+    """The forms above on loihi2-sim: both engines agree bit for bit, high spike parity."""
+    if form == "sinabs-batch":
+        nodes = _sinabs_cnn((1,))
+        g, shape = nir_to_graph(_graph(nodes, _chain(nodes))), (2, 8, 8)
+    elif form == "spyx-recurrent":
+        ng = _spyx_recurrent(nir.LIF, nir.Affine(_w(5, 5, scale=0.8), _w(5, scale=0.3)))
+        g, shape = nir_to_graph(ng, dt=1.0), (8,)
+    else:
+        nodes = {"input": nir.Input({"input": np.array([2, 6, 6])}),
+                 "c": nir.Conv2d(input_shape=(6, 6), weight=_w(3, 2, 3, 3), stride=1,
+                                 padding=1, dilation=1, groups=1, bias=np.zeros(3, np.float32)),
+                 "s": nir.Scale(scale=np.array([0.5, 1.5, 2.0], np.float32).reshape(3, 1, 1)),
+                 "n": _if((3, 6, 6)), "output": nir.Output({"output": np.array([3, 6, 6])})}
+        g, shape = nir_to_graph(_graph(nodes, _chain(nodes))), (2, 6, 6)
+    _integer_engines_agree(g, shape, min_agree=0.9)

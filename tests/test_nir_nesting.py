@@ -79,7 +79,8 @@ def test_outer_dotted_name_beside_a_subgraph_is_not_merged():
     lifs = g.lif_names()
     assert len(lifs) == 2 and "sub.lif" in lifs
     other = [n for n in lifs if n != "sub.lif"][0]
-    assert g.inputs("sub.lif") == [other]        # the subgraph's neuron feeds the outer one
+    (src,) = g.inputs("sub.lif")    # the subgraph's neuron feeds the outer one (through an
+    assert g.inputs(src) == [other] and g.node(src).is_synapse   # identity synapse)
     assert float(g.node("sub.lif").threshold) == pytest.approx(0.3 / (2.0 * 1e-4 / 2e-4))
     # the same numbers as the graph written without nesting
     flat = _io({"aff": _aff(), "a": _lif(0.5), "b": _lif(0.3)},
