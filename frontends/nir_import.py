@@ -5,11 +5,14 @@ Node mapping (exact unless noted; ``docs/interop.md`` has the derivations):
 =============  ===============================================================================
 NIR            IR
 =============  ===============================================================================
-Input/Output   Input (per-sample shape) / Output
+Input/Output   Input (per-sample shape: leading axes the consumers do not take, a batch or
+               time axis, are dropped with a warning; a signal ``(C, L)`` is ``(C, 1, L)``)
+               / Output
 Affine         Linear with bias;  Linear -> Linear
-Scale          (N,): Linear with ``diag(scale)``; (C,H,W) constant over H,W: depthwise 1x1
-               Conv2d (groups=C); other shapes: error
+Scale          (N,): Linear with ``diag(scale)``; (C,H,W) constant over H,W (numpy
+               broadcasting, e.g. ``(C,1,1)``): depthwise 1x1 Conv2d (groups=C); else error
 Conv2d         Conv2d (``'same'``/``'valid'`` padding resolved to numbers)
+Conv1d         Conv2d with a ``1 x k`` kernel on the signal's ``(C, 1, L)``
 SumPool2d      SumPool2d;  AvgPool2d -> AvgPool2d (count_include_pad=True)
 Flatten        Flatten (only a flatten of the whole per-sample shape)
 LIF            LIF, zero reset (or subtract when nircompile wrote it, metadata)
@@ -17,7 +20,9 @@ IF             LIF with beta = 1, input gain ``r dt`` (``r = 1``: gain 1, see be
 CubaLIF        LIF with ``alpha = 1 - dt/tau_syn`` (snnTorch ``Synaptic``; ``tau_syn == dt``:
                no current memory, a plain LIF); ``v_leak`` with a current memory: error
 N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Scale ``W``: the LIF's
-               ``recurrent`` synapse (previous step's spikes); other loops: error
+               ``recurrent`` synapse (previous step's spikes); ``W`` also read from other
+               nodes (spyx): ``W`` feed-forward and its bias-free copy recurrent; other
+               loops: error
 NIRGraph       nested graphs are inlined (names ``sub.node``; snnTorch's RLeaky export)
 Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
 Delay          a whole number of steps ``delay / dt``, the same for every neuron: IR ``Delay``
@@ -25,7 +30,12 @@ Delay          a whole number of steps ``delay / dt``, the same for every neuron
 LI, I          a non-spiking readout (``LeakyReadout``; nircompile's files: the exact node from
                metadata, ``LIF`` with ``reset="none"`` or ``Readout``) read as a membrane by
                an Output (``MembraneOutput``); an input gain other than 1 is a ``Scale`` of
-               its input; read by anything else: error.  CubaLI: error (no readout with a current memory)
+               its input; read only by one Threshold (spyx ``PSU_LIF``): a LIF with
+               ``reset="none"`` spiking at that threshold; read by anything else: error.
+               CubaLI: error (no readout with a current memory)
+graph          a neuron reading the Input, a neuron or a Flatten directly: an identity
+               synapse of ones in between; nodes no Output depends on: left out; an edge
+               listed twice: one edge (each with a warning)
 Output         ``MembraneOutput`` with ``nircompile.op = MembraneOutput`` (a spiking LIF's
                membrane, nircompile's metadata extension)
 Conv2d meta    ``nircompile.kernel``: the non-square kernel the exporter squared;
@@ -67,7 +77,7 @@ from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
                          RECURRENT_TYPES, UnsupportedNIR)
 from .nir_inline import as_upsample as _as_upsample
 from .nir_inline import crop_kernel as _crop_kernel
-from .nir_inline import drop_unused, per_sample_shape, threshold_readers
+from .nir_inline import conv1d_as_2d, drop_unused, per_sample_shape, threshold_readers
 from .nir_inline import flatten as _flatten
 from .nir_inline import rockpool_dt as _rockpool_dt
 from .nir_inline import take_recurrent as _take_recurrent
@@ -112,8 +122,11 @@ def read_nir(path: str | Path):
 def _full(a, shape, what: str) -> np.ndarray:
     """Parameter ``a`` broadcast to the population ``shape``; a :class:`_Fail` naming
     ``what`` when it does not fit."""
+    a = _arr(a)
+    if len(shape) == 3 and shape[1] == 1 and a.shape == (shape[0], shape[2]):
+        a = a.reshape(shape)          # a 1-d signal's (C, L) parameter, the IR's (C, 1, L)
     try:
-        return np.broadcast_to(_arr(a), shape)
+        return np.broadcast_to(a, shape)
     except ValueError:
         raise _Fail(f"{what} of shape {np.shape(a)} does not fit the population "
                     f"{shape}") from None
@@ -316,6 +329,9 @@ class _Converter:
                     shape = per
             if not shape or min(shape) < 1:
                 raise _Fail(f"input shape {list(shape)} is not a per-sample (C, H, W) or (N,)")
+            if len(shape) == 2 and not any(isinstance(self.nodes[k], (nir.Affine, nir.Linear))
+                                           for k in self.succ.get(name, [])):
+                shape = (shape[0], 1, shape[1])   # a 1-d signal (C, L): the IR's (C, 1, L)
             self.shapes[name] = shape
             self.graph.add(name, Input(shape=shape))
             return name
@@ -368,6 +384,8 @@ class _Converter:
             return self._add(name, Linear(weight=w), srcs)
         if isinstance(node, nir.Scale):
             s = np.asarray(node.scale, np.float32)
+            if len(in_shape) == 3 and in_shape[1] == 1 and s.shape == in_shape[::2]:
+                s = s.reshape(in_shape)          # a 1-d signal's (C, L) scale
             try:   # NIR's x * scale: numpy broadcasting, e.g. a (C, 1, 1) scale per channel
                 s = np.array(np.broadcast_to(s, np.broadcast_shapes(s.shape, in_shape)))
             except ValueError:
@@ -384,7 +402,11 @@ class _Converter:
         if isinstance(node, nir.Conv2d):
             return self._conv(name, node, srcs, in_shape, meta)
         if isinstance(node, nir.Conv1d):
-            raise _Fail("Conv1d is not supported (the IR has 2-D convolutions only)")
+            c2 = conv1d_as_2d(node)
+            if c2 is None:
+                raise _Fail(f"weight of shape {np.shape(node.weight)} is not [C_out, "
+                            "C_in/groups, k]")
+            return self._conv(name, c2, srcs, in_shape, meta)
         if isinstance(node, (nir.SumPool2d, nir.AvgPool2d)):
             k = _pair(node.kernel_size, "kernel_size", name, self.problems)
             s = _pair(node.stride, "stride", name, self.problems)
@@ -706,6 +728,7 @@ class _Converter:
 
 class _Fail(Exception):
     pass
+
 
 
 def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:

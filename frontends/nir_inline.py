@@ -1,8 +1,10 @@
 """Inlining of nested NIR graphs and the graph-level forms the importer recognises
 (``frontends/nir_import.py``): :func:`flatten` (nested graphs of any depth, names by path,
-linear work), :func:`take_recurrent` (a neuron's own recurrent synapse) and
-:func:`rockpool_dt` (rockpool's exported neuron form), and the forms nircompile's exporter
-writes for what nir 1.0 cannot type or say: :func:`crop_kernel` (a non-square kernel written
+linear work), :func:`take_recurrent` (a neuron's own recurrent synapse, snnTorch's and
+spyx's forms), :func:`drop_unused` (nodes no Output depends on), :func:`threshold_readers`
+(``LI -> Threshold``), :func:`per_sample_shape` (an Input type's batch or time axes),
+:func:`conv1d_as_2d` and :func:`rockpool_dt` (rockpool's exported neuron form), and the
+forms nircompile's exporter writes for what nir 1.0 cannot type or say: :func:`crop_kernel` (a non-square kernel written
 square), :func:`as_upsample` (nearest upsampling written as a transposed conv)."""
 
 from __future__ import annotations
@@ -215,9 +217,9 @@ def per_sample_shape(shape: tuple, consumers: list) -> tuple:
     """The per-sample shape of an Input whose type is ``shape``: ``shape`` less the leading
     axes (a batch or time axis, as nirtorch-based exporters write without ``ignore_dims``)
     that every consumer's parameters show it does not take (Affine/Linear ``(N,)`` with
-    ``N = in_features``, Conv2d ``(C, H, W)`` with ``C = C_in``, pools ``(C, H, W)``, a neuron
-    or Scale the shape of its parameters); ``shape`` itself when any consumer says nothing
-    or takes it whole."""
+    ``N = in_features``, Conv2d ``(C, H, W)`` with ``C = C_in`` (Conv1d ``(C, L)``), pools
+    ``(C, H, W)``, a neuron or Scale the shape of its parameters); ``shape`` itself when any
+    consumer says nothing or takes it whole."""
     import nir
     ranks = set()
     for n in consumers:
@@ -229,6 +231,11 @@ def per_sample_shape(shape: tuple, consumers: list) -> tuple:
             r = 3
             ok = w.ndim == 4 and len(shape) >= 3 and \
                 shape[-3] == w.shape[1] * int(np.asarray(n.groups))
+        elif isinstance(n, nir.Conv1d):
+            w = np.asarray(n.weight)
+            r = 2
+            ok = w.ndim == 3 and len(shape) >= 2 and \
+                shape[-2] == w.shape[1] * int(np.asarray(n.groups))
         elif isinstance(n, (nir.SumPool2d, nir.AvgPool2d)):
             r, ok = 3, len(shape) >= 3
         else:
@@ -319,3 +326,22 @@ def as_upsample(w: np.ndarray, groups: int, meta: dict, bias):
     if groups == 1 and w.shape == want.shape and np.array_equal(w, want):
         return Upsample(scale=(int(sc[0]), int(sc[1])))
     return None
+
+
+def conv1d_as_2d(node):
+    """NIR ``Conv1d`` (weight ``[C_out, C_in / groups, k]`` on a ``(C, L)`` signal) as the
+    ``Conv2d`` of kernel ``1 x k`` on the IR's ``(C, 1, L)``: the same numbers (PyTorch
+    computes conv1d through the 2-d kernel); None for a weight that is not 3-d."""
+    import nir
+    w = np.asarray(node.weight)
+    if w.ndim != 3:
+        return None
+    one = lambda v: int(np.atleast_1d(np.asarray(v)).ravel()[0])  # noqa: E731
+    pad = node.padding
+    if isinstance(pad, (str, bytes, np.str_)):
+        pad = pad.decode() if isinstance(pad, bytes) else str(pad)
+    else:
+        pad = (0, one(pad))
+    return nir.Conv2d(input_shape=None, weight=w[:, :, None, :], stride=(1, one(node.stride)),
+                      padding=pad, dilation=(1, one(node.dilation)),
+                      groups=int(np.asarray(node.groups)), bias=node.bias)

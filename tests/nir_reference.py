@@ -13,8 +13,8 @@ not from nircompile's importer. Continuous-time neurons are stepped with forward
 * ``LI``: ``v += dt/tau * (v_leak - v + r * I)``, ``I``: ``v += r * dt * I``; both output
   ``v`` (never reset). ``Threshold``: ``x > threshold``.
 
-Synapses: ``Affine`` ``W x + b``, ``Linear`` ``W x``, ``Scale`` ``s * x``, ``Conv2d``
-(PyTorch cross-correlation, float64), ``SumPool2d``/``AvgPool2d``, ``Flatten``, ``Delay``
+Synapses: ``Affine`` ``W x + b``, ``Linear`` ``W x``, ``Scale`` ``s * x``, ``Conv2d`` and
+``Conv1d`` (PyTorch cross-correlation, float64), ``SumPool2d``/``AvgPool2d``, ``Flatten``, ``Delay``
 ``y(t) = x(t - tau)`` (``tau`` a whole number of steps ``dt``). Edges into a node are summed. Within a step nodes run in topological order; an edge
 that closes a loop delivers its source's value of the previous step (at step 0 the loop
 synapse applied to zero spikes, e.g. an Affine's bias; a neuron: zero spikes). Nested graphs
@@ -74,6 +74,12 @@ def _synapse(node, x):
         b = None if node.bias is None else torch.as_tensor(np.asarray(node.bias, np.float64))
         return F.conv2d(t, torch.as_tensor(np.asarray(node.weight, np.float64)), b,
                         _pair(node.stride), pad, _pair(node.dilation),
+                        int(np.asarray(node.groups))).numpy()
+    if isinstance(node, nir.Conv1d):
+        pad = node.padding if isinstance(node.padding, str) else _pair(node.padding)[0]
+        b = None if node.bias is None else torch.as_tensor(np.asarray(node.bias, np.float64))
+        return F.conv1d(t, torch.as_tensor(np.asarray(node.weight, np.float64)), b,
+                        _pair(node.stride)[0], pad, _pair(node.dilation)[0],
                         int(np.asarray(node.groups))).numpy()
     if isinstance(node, (nir.SumPool2d, nir.AvgPool2d)):
         y = F.avg_pool2d(t, _pair(node.kernel_size), _pair(node.stride), _pair(node.padding),

@@ -293,3 +293,34 @@ def test_integer_targets_on_the_newly_imported_forms(form):
                  "n": _if((3, 6, 6)), "output": nir.Output({"output": np.array([3, 6, 6])})}
         g, shape = nir_to_graph(_graph(nodes, _chain(nodes))), (2, 6, 6)
     _integer_engines_agree(g, shape, min_agree=0.9)
+
+
+@pytest.mark.parametrize("pad,stride,groups", [(1, 1, 1), ("same", 1, 1), (2, 2, 2)])
+def test_conv1d_on_a_signal_is_the_1xk_conv2d(pad, stride, groups):
+    """sinabs' to_nir of ``nn.Conv1d`` -> IAF -> Flatten -> Linear -> IAF: NIR ``Conv1d`` on a
+    ``(C, L)`` signal, per-neuron ``(C, L)`` thresholds. Imported as the IR's ``(C, 1, L)``
+    (a ``1 x k`` Conv2d, as the snnTorch frontend reads ``nn.Conv1d``). Before: refused
+    (``Conv1d is not supported``)."""
+    lo = (10 + 2 * (1 if pad == "same" else pad) - 3) // stride + 1
+    thr = np.linspace(0.5, 1.5, 4 * lo).reshape(4, lo).astype(np.float32)
+    nodes = {"input": nir.Input({"input": np.array([2, 10])}),
+             "c": nir.Conv1d(input_shape=10, weight=_w(4, 2 // groups, 3, scale=1.5),
+                             stride=stride, padding=pad, dilation=1, groups=groups,
+                             bias=_w(4, scale=0.1)),
+             "n": nir.IF(r=np.ones((4, lo), np.float32), v_threshold=thr),
+             "f": nir.Flatten(input_type={"input": np.array([4, lo])}, start_dim=0,
+                              end_dim=-1),
+             "a": nir.Affine(_w(3, 4 * lo, scale=1.5), np.full(3, 0.2, np.float32)),
+             "n2": _if((3,), 0.3),
+             "output": nir.Output({"output": np.array([3])})}
+    ng = _graph(nodes, _chain(nodes))
+    g = nir_to_graph(ng)
+    assert g.node("input").shape == (2, 1, 10) and g.node("c").weight.shape[2:] == (1, 3)
+    x = (np.random.default_rng(1).random((2, 2, 10)) * 2).astype(np.float32)
+    spikes, outs = simulate_nir(ng, x, T, outputs=True)
+    r = run_float(g, x[:, :, None, :], T)
+    for k, s in spikes.items():
+        np.testing.assert_array_equal(r.spikes[k].reshape(s.shape), s, err_msg=k)
+    np.testing.assert_array_equal(r.outputs["output"], outs["output"])
+    assert spikes["n"].any() and spikes["n2"].any()
+    _integer_engines_agree(g, (2, 1, 10), min_agree=0.9)
