@@ -80,6 +80,7 @@ from .nir_inline import crop_kernel as _crop_kernel
 from .nir_inline import conv1d_as_2d, drop_unused, per_sample_shape, threshold_readers
 from .nir_inline import flatten as _flatten
 from .nir_inline import rockpool_dt as _rockpool_dt
+from .nir_inline import exporter_form_warnings, spyx_dt
 from .nir_inline import take_recurrent as _take_recurrent
 from .nir_params import (arr as _arr, collapse as _collapse, meta as _meta,  # noqa: F401
                          meta_array as _meta_array, pair as _pair, text as _text,
@@ -139,6 +140,7 @@ class _Converter:
         self.if_unit_r: list[str] = []            # IF nodes read as v += I (r = 1, see _neuron)
         self.if_gain: dict[str, float] = {}       # IF nodes whose r * dt is not 1
         self.rockpool_form: dict[str, float] = {}  # neurons with r = tau e^(-d/tau) / d
+        self.spyx_form: dict[str, float] = {}     # neurons with r = 1 - d/tau (spyx)
         self.graph = Graph()
         self.problems: list[str] = []
         self.out: dict[str, str | None] = {}      # NIR node -> IR name of its output
@@ -258,17 +260,7 @@ class _Converter:
                 "write r = 1 compute it; NIR's dv/dt = R I at this dt would give "
                 f"v += {self.dt:g} I (a file meant that way: write r = 1/dt, as spikingjelly "
                 "does)")
-        if self.rockpool_form:
-            n = list(self.rockpool_form)
-            d = self.rockpool_form[n[0]]
-            self.warnings.append(
-                f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
-                f"{' ...' if len(n) > 3 else ''}) have r = tau exp(-d/tau) / d with d = {d:.3g}"
-                ", the form rockpool's exporter writes (LIFTorch, dt = d): rockpool computes "
-                "exact decays exp(-dt/tau), an input gain of 1 into the current and several "
-                "spikes per step (max_spikes_per_dt), and the file says neither dt nor the "
-                f"reset: imported by NIR's Euler equations at dt = {self.dt:g} (binary spikes, "
-                "zero reset), which differs from what rockpool computed")
+        self.warnings += exporter_form_warnings(self.spyx_form, self.rockpool_form, self.dt)
         for k, gn in list(self.if_gain.items())[:3]:
             self.warnings.append(
                 f"NIR import: IF node {k}: input gain r * dt = {gn:g} (dt = {self.dt:g}, "
@@ -553,8 +545,12 @@ class _Converter:
             gain = r * dt / tau
             if not np.allclose(gain, 1.0, rtol=1e-4) and (
                     isinstance(node, nir.LIF) or np.all(_arr(node.w_in) == 1)):
-                d = _rockpool_dt(tau, r, dt if self.dt_source == "file" else None)
+                d = spyx_dt(tau, r)
                 if d is not None:
+                    self.spyx_form.setdefault(name, d)
+                else:
+                    d = _rockpool_dt(tau, r, dt if self.dt_source == "file" else None)
+                if d is not None and name not in self.spyx_form:
                     self.rockpool_form.setdefault(name, d)
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
             if isinstance(node, nir.CubaLIF):

@@ -4,8 +4,9 @@ linear work), :func:`take_recurrent` (a neuron's own recurrent synapse, snnTorch
 spyx's forms), :func:`drop_unused` (nodes no Output depends on), :func:`threshold_readers`
 (``LI -> Threshold``), :func:`per_sample_shape` (an Input type's batch or time axes),
 :func:`conv1d_as_2d` and :func:`rockpool_dt` (rockpool's exported neuron form), and the
-forms nircompile's exporter writes for what nir 1.0 cannot type or say: :func:`crop_kernel` (a non-square kernel written
-square), :func:`as_upsample` (nearest upsampling written as a transposed conv)."""
+forms nircompile's exporter writes for what nir 1.0 cannot type or say: :func:`crop_kernel`
+(a non-square kernel written square), :func:`as_upsample` (nearest upsampling written as a
+transposed conv)."""
 
 from __future__ import annotations
 
@@ -285,6 +286,17 @@ def rockpool_dt(tau: np.ndarray, r: np.ndarray, file_dt: float | None = None) ->
     return d if ok and d < t0 else None
 
 
+def spyx_dt(tau: np.ndarray, r: np.ndarray) -> float | None:
+    """The step ``d`` with ``r = 1 - d/tau`` for every neuron, ``0 < r < 1`` (spyx's export of
+    ``LIF``/``CuBaLIF``, ``src/spyx/nir.py`` ``to_nir``: ``r = beta``, ``tau = dt/(1 - beta)``),
+    or None. rockpool's form (:func:`rockpool_dt`) has ``r < 1`` only where ``tau < d``."""
+    tau, r = np.asarray(tau, np.float64), np.asarray(r, np.float64)
+    if not (np.all(r > 0) and np.all(r < 1) and np.all(np.isfinite(tau)) and np.all(tau > 0)):
+        return None
+    d = tau * (1 - r)
+    return float(np.ravel(d)[0]) if np.allclose(d, np.ravel(d)[0], rtol=1e-4) else None
+
+
 def crop_kernel(w: np.ndarray, pad, dil, meta: dict):
     """The ``kh x kw`` kernel and padding nircompile's exporter embedded in a square one
     (``backends/nir_export.py`` ``square_kernel``); the file's own kernel and padding when the
@@ -345,3 +357,30 @@ def conv1d_as_2d(node):
     return nir.Conv2d(input_shape=None, weight=w[:, :, None, :], stride=(1, one(node.stride)),
                       padding=pad, dilation=(1, one(node.dilation)),
                       groups=int(np.asarray(node.groups)), bias=node.bias)
+
+
+def exporter_form_warnings(spyx: dict, rockpool: dict, dt: float) -> list[str]:
+    """The warnings naming the neurons in spyx's (:func:`spyx_dt`) and rockpool's
+    (:func:`rockpool_dt`) exported forms (``{node: d}``), imported at step ``dt``."""
+    out: list[str] = []
+    if spyx:
+        n = list(spyx)
+        out.append(
+            f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
+            f"{' ...' if len(n) > 3 else ''}) have r = 1 - d/tau with d = "
+            f"{spyx[n[0]]:.3g}, the form spyx's exporter writes (r = beta, tau = "
+            "dt/(1 - beta)): spyx computes v = beta v + I (input gain 1) and reads back "
+            "only tau; imported by NIR's Euler equations at dt = "
+            f"{dt:g} (input gain r dt/tau; at dt = d that is beta (1 - beta))")
+    if rockpool:
+        n = list(rockpool)
+        d = rockpool[n[0]]
+        out.append(
+            f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
+            f"{' ...' if len(n) > 3 else ''}) have r = tau exp(-d/tau) / d with d = {d:.3g}"
+            ", the form rockpool's exporter writes (LIFTorch, dt = d): rockpool computes "
+            "exact decays exp(-dt/tau), an input gain of 1 into the current and several "
+            "spikes per step (max_spikes_per_dt), and the file says neither dt nor the "
+            f"reset: imported by NIR's Euler equations at dt = {dt:g} (binary spikes, "
+            "zero reset), which differs from what rockpool computed")
+    return out

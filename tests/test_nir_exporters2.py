@@ -324,3 +324,20 @@ def test_conv1d_on_a_signal_is_the_1xk_conv2d(pad, stride, groups):
     np.testing.assert_array_equal(r.outputs["output"], outs["output"])
     assert spikes["n"].any() and spikes["n2"].any()
     _integer_engines_agree(g, (2, 1, 10), min_agree=0.9)
+
+
+def test_spyx_lif_form_is_named_as_spyx_not_rockpool():
+    """spyx writes ``LIF(tau = dt/(1 - beta), r = beta)`` (dt = 1, no dt in the file): the
+    import names that form and d = 1. Before: it was named rockpool's form with d = 6.06. The
+    numbers follow NIR's equations either way."""
+    beta = np.array([0.9, 0.8, 0.95, 0.7], np.float32)
+    nodes = {"input": nir.Input({"input": np.array([6])}), "layer_0": nir.Linear(_w(4, 6, scale=3)),
+             "layer_1": nir.LIF(tau=1 / (1 - beta), v_threshold=np.full(4, 0.1, np.float32),
+                                v_leak=np.zeros(4, np.float32), r=beta),
+             "output": nir.Output({"output": np.array([4])})}
+    ng = _graph(nodes, _chain(nodes))
+    g = nir_to_graph(ng, dt=1.0)
+    w = g.meta["import_warnings"]
+    assert any("spyx's exporter writes" in m and "d = 1," in m for m in w), w
+    assert not any("rockpool" in m for m in w), w
+    _same_as_reference(ng, g, (6,), dt=1.0, scale=2.0)
