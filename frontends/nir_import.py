@@ -538,9 +538,7 @@ class _Converter:
             v_leak = _full(node.v_leak, shape, "v_leak")
             if np.any(~np.isfinite(tau)) or np.any(tau < dt):
                 raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
-                            "forward Euler gives no decay factor in [0, 1] (norse's exporter "
-                            "writes tau = dt / tau_mem_inv, i.e. dt * tau_mem, not tau_mem: "
-                            "such a file lost tau; pass --dt if the file's step is smaller)")
+                            f"{_NORSE_TAU}")
             beta = 1.0 - dt / tau
             gain = r * dt / tau
             if not np.allclose(gain, 1.0, rtol=1e-4) and (
@@ -626,7 +624,8 @@ class _Converter:
         else:
             tau = _full(node.tau, shape, "tau")
             if np.any(~np.isfinite(tau)) or np.any(tau < dt):
-                raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite)")
+                raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
+                            f"{_NORSE_TAU}")
             beta, gain = 1.0 - dt / tau, r * dt / tau
             v_leak = _full(node.v_leak, shape, "v_leak")
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak
@@ -724,6 +723,11 @@ class _Converter:
 
 class _Fail(Exception):
     pass
+
+
+_NORSE_TAU = ("forward Euler gives no decay factor in [0, 1] (norse's exporter writes tau = "
+              "dt / tau_mem_inv, i.e. dt * tau_mem, not tau_mem: such a file lost tau; pass "
+              "--dt if the file's step is smaller)")
 
 
 

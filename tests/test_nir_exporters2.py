@@ -341,3 +341,38 @@ def test_spyx_lif_form_is_named_as_spyx_not_rockpool():
     assert any("spyx's exporter writes" in m and "d = 1," in m for m in w), w
     assert not any("rockpool" in m for m in w), w
     _same_as_reference(ng, g, (6,), dt=1.0, scale=2.0)
+
+
+def test_norse_export_needs_no_input_shape_and_its_li_tau_is_refused_naming_norse():
+    """norse 1.1 ``to_nir`` (the library itself): its Input type is ``x.shape`` with the batch
+    axis; read per sample with no ``input_shape`` (before: refused, ``expects (12,) input, got
+    (3, 12)``), the same spikes as norse. Its ``LIBoxCell`` is written with
+    ``tau = dt / tau_mem_inv``: refused naming that convention (before: no reason given)."""
+    norse = pytest.importorskip("norse.torch")
+    import torch
+    from torch import nn
+    torch.manual_seed(0)
+    net = norse.SequentialState(nn.Linear(12, 16), norse.IAFCell(), nn.Linear(16, 5),
+                                norse.IAFCell())
+    with torch.no_grad():
+        net[0].weight.mul_(2)
+        net[2].weight.mul_(3)
+    x = torch.rand(3, 12)
+    rec = {1: [], 3: []}
+    for i in rec:
+        net[i].register_forward_hook(lambda m, inp, out, i=i: rec[i].append(
+            (out[0] if isinstance(out, tuple) else out).detach().numpy().copy()))
+    state = None
+    with torch.no_grad():
+        for _ in range(T):
+            _, state = net(x, state)
+    g = nir_to_graph(norse.to_nir(net, x, dt=1e-3))
+    assert g.node("input").shape == (12,)
+    r = run_float(g, x.numpy(), T)
+    a, b = g.lif_names()
+    np.testing.assert_array_equal(r.spikes[a], np.stack(rec[1][:T]))   # (to_nir's own
+    np.testing.assert_array_equal(r.spikes[b], np.stack(rec[3][:T]))   # trace comes after)
+    assert r.spikes[b].sum() > 0
+    li = norse.SequentialState(nn.Linear(12, 4), norse.LIBoxCell())
+    with pytest.raises(UserError, match=r"1 \(LI\): tau .*norse's exporter writes tau"):
+        nir_to_graph(norse.to_nir(li, x, dt=1e-3))
