@@ -90,6 +90,7 @@ from .torch_file import LoadedModel
 
 DEFAULT_DT = 1e-4  # snnTorch's convention (export_nir.py / import_nir.py)
 GAIN_RTOL = 1e-6
+MAX_IDENTITY = 2048   # largest flat population given an N x N identity synapse (16 MiB)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -484,11 +485,13 @@ class _Converter:
         """``srcs`` with an identity synapse (a diagonal Linear of ones, or a depthwise 1x1
         Conv2d of ones) before each that is no synapse (the Input, a neuron, a Flatten): NIR
         lets a neuron read those directly, the lowered graph feeds a population synapse
-        groups only. Exact: ``1 * x``."""
+        groups only. Exact: ``1 * x``. A flat source of more than :data:`MAX_IDENTITY`
+        values is left as it is (its ``N x N`` matrix; the integer targets refuse it)."""
         out = []
         for s in srcs:
             shape = self.shapes[s]
-            if self.graph.node(s).is_synapse or len(shape) not in (1, 3):
+            if self.graph.node(s).is_synapse or len(shape) not in (1, 3) or (
+                    len(shape) == 1 and shape[0] > MAX_IDENTITY):
                 out.append(s)
                 continue
             ir = Linear(weight=np.eye(shape[0], dtype=np.float32)) if len(shape) == 1 else \
