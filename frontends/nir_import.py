@@ -5,11 +5,14 @@ Node mapping (exact unless noted; ``docs/interop.md`` has the derivations):
 =============  ===============================================================================
 NIR            IR
 =============  ===============================================================================
-Input/Output   Input (per-sample shape) / Output
+Input/Output   Input (per-sample shape: leading axes the consumers do not take, a batch or
+               time axis, are dropped with a warning; a signal ``(C, L)`` is ``(C, 1, L)``)
+               / Output
 Affine         Linear with bias;  Linear -> Linear
-Scale          (N,): Linear with ``diag(scale)``; (C,H,W) constant over H,W: depthwise 1x1
-               Conv2d (groups=C); other shapes: error
+Scale          (N,): Linear with ``diag(scale)``; (C,H,W) constant over H,W (numpy
+               broadcasting, e.g. ``(C,1,1)``): depthwise 1x1 Conv2d (groups=C); else error
 Conv2d         Conv2d (``'same'``/``'valid'`` padding resolved to numbers)
+Conv1d         Conv2d with a ``1 x k`` kernel on the signal's ``(C, 1, L)``
 SumPool2d      SumPool2d;  AvgPool2d -> AvgPool2d (count_include_pad=True)
 Flatten        Flatten (only a flatten of the whole per-sample shape)
 LIF            LIF, zero reset (or subtract when nircompile wrote it, metadata)
@@ -17,7 +20,9 @@ IF             LIF with beta = 1, input gain ``r dt`` (``r = 1``: gain 1, see be
 CubaLIF        LIF with ``alpha = 1 - dt/tau_syn`` (snnTorch ``Synaptic``; ``tau_syn == dt``:
                no current memory, a plain LIF); ``v_leak`` with a current memory: error
 N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Scale ``W``: the LIF's
-               ``recurrent`` synapse (previous step's spikes); other loops: error
+               ``recurrent`` synapse (previous step's spikes); ``W`` also read from other
+               nodes (spyx): ``W`` feed-forward and its bias-free copy recurrent; other
+               loops: error
 NIRGraph       nested graphs are inlined (names ``sub.node``; snnTorch's RLeaky export)
 Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
 Delay          a whole number of steps ``delay / dt``, the same for every neuron: IR ``Delay``
@@ -25,8 +30,13 @@ Delay          a whole number of steps ``delay / dt``, the same for every neuron
 LI, I          a non-spiking readout (``LeakyReadout``; nircompile's files: the exact node from
                metadata, ``LIF`` with ``reset="none"`` or ``Readout``) read as a membrane by
                an Output (``MembraneOutput``); an input gain other than 1 is a ``Scale`` of
-               its input; read by anything else: error.  CubaLI: the same readout with its
-               synaptic current (``alpha = 1 - dt/tau_syn``; ``v_leak != 0``: error)
+               its input; read only by one Threshold (spyx ``PSU_LIF``): a LIF with
+               ``reset="none"`` spiking at that threshold; read by anything else: error.
+               CubaLI: the same readout with its synaptic current (``alpha = 1 -
+               dt/tau_syn``; ``v_leak != 0``: error)
+graph          a neuron reading the Input, a neuron or a Flatten directly: an identity
+               synapse of ones in between; nodes no Output depends on: left out; an edge
+               listed twice: one edge (each with a warning)
 Output         ``MembraneOutput`` with ``nircompile.op = MembraneOutput`` (a spiking LIF's
                membrane, nircompile's metadata extension)
 Conv2d meta    ``nircompile.kernel``: the non-square kernel the exporter squared;
@@ -66,16 +76,25 @@ from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, 
 
 from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
                          RECURRENT_TYPES, UnsupportedNIR)
-from .nir_inline import flatten as _flatten
 from .nir_inline import as_upsample as _as_upsample
 from .nir_inline import crop_kernel as _crop_kernel
+from .nir_inline import conv1d_as_2d, drop_unused, per_sample_shape, threshold_readers
+from .nir_inline import flatten as _flatten
 from .nir_inline import rockpool_dt as _rockpool_dt
+from .nir_inline import exporter_form_warnings, spyx_dt
 from .nir_inline import take_recurrent as _take_recurrent
+from .nir_params import (arr as _arr, collapse as _collapse, meta as _meta,  # noqa: F401
+                         meta_array as _meta_array, pair as _pair, text as _text,
+                         unbroadcast as _unbroadcast)
 from .nir_safety import check_nir_file
 from .torch_file import LoadedModel
 
 DEFAULT_DT = 1e-4  # snnTorch's convention (export_nir.py / import_nir.py)
 GAIN_RTOL = 1e-6
+#: a time constant within float32 rounding of dt is dt (an exporter's ``dt / (1 - 0)``
+#: in float32 can land a last bit below it): decay 0, not a refusal
+TAU_RTOL = 1 - 1e-6
+MAX_IDENTITY = 2048   # largest flat population given an N x N identity synapse (16 MiB)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -106,75 +125,14 @@ def read_nir(path: str | Path):
                         f"{_first_line(exc)}); re-export it with nir.write") from exc
 
 
-# parameter helpers ---------------------------------------------------------------------------
-def _arr(a) -> np.ndarray:
-    return np.asarray(a, dtype=np.float64)
-
-
-def _collapse(a, shape) -> np.ndarray:
-    """float32 array broadcastable to ``shape``: ``()`` if uniform, ``(C,1,1)`` if constant per
-    channel of a (C,H,W) population, else the full shape."""
-    a = np.broadcast_to(np.asarray(a, np.float32), shape)
-    if a.size and np.all(a == a.flat[0]):
-        return np.array(a.flat[0], dtype=np.float32)
-    if len(shape) == 3 and np.array_equal(a, np.broadcast_to(a[:, :1, :1], shape)):
-        return np.array(a[:, :1, :1], dtype=np.float32)
-    return np.array(a, dtype=np.float32)
-
-
-def _unbroadcast(full: np.ndarray, shape) -> np.ndarray:
-    """The array of ``shape`` that broadcasts to ``full`` (right-aligned numpy rules)."""
-    shape = tuple(shape)
-    lead = full.ndim - len(shape)
-    if lead < 0:
-        return np.ascontiguousarray(full)
-    idx = (0,) * lead + tuple(slice(0, d) for d in shape)
-    out = np.array(full[idx], dtype=np.float32)
-    return out if out.shape == shape else np.array(full, dtype=np.float32)
-
-
-def _meta(node) -> dict:
-    m = getattr(node, "metadata", None)
-    return m if isinstance(m, dict) else {}
-
-
-def _text(v) -> str:
-    if isinstance(v, bytes):
-        return v.decode()
-    if isinstance(v, np.ndarray) and v.shape == ():
-        return _text(v[()])
-    return str(v)
-
-
-def _meta_array(meta: dict, key: str, shape_key: str):
-    from nircompile.ir.nir_forms import parse_shape
-    if key not in meta:
-        return None
-    a = np.asarray(meta[key], np.float32)
-    shp = parse_shape(meta.get(shape_key, ",".join(map(str, a.shape))))
-    try:
-        return a.reshape(shp)
-    except ValueError:
-        return None
-
-
-def _pair(v, what: str, name: str, problems: list[str]):
-    a = np.atleast_1d(np.asarray(v)).astype(np.int64).ravel()
-    if a.size == 1:
-        return (int(a[0]), int(a[0]))
-    if a.size == 2:
-        return (int(a[0]), int(a[1]))
-    problems.append(f"{name}: {what} {a.tolist()} is not one or two integers")
-    return None
-
-
-
-
 def _full(a, shape, what: str) -> np.ndarray:
     """Parameter ``a`` broadcast to the population ``shape``; a :class:`_Fail` naming
     ``what`` when it does not fit."""
+    a = _arr(a)
+    if len(shape) == 3 and shape[1] == 1 and a.shape == (shape[0], shape[2]):
+        a = a.reshape(shape)          # a 1-d signal's (C, L) parameter, the IR's (C, 1, L)
     try:
-        return np.broadcast_to(_arr(a), shape)
+        return np.broadcast_to(a, shape)
     except ValueError:
         raise _Fail(f"{what} of shape {np.shape(a)} does not fit the population "
                     f"{shape}") from None
@@ -187,6 +145,7 @@ class _Converter:
         self.if_unit_r: list[str] = []            # IF nodes read as v += I (r = 1, see _neuron)
         self.if_gain: dict[str, float] = {}       # IF nodes whose r * dt is not 1
         self.rockpool_form: dict[str, float] = {}  # neurons with r = tau e^(-d/tau) / d
+        self.spyx_form: dict[str, float] = {}     # neurons with r = 1 - d/tau (spyx)
         self.graph = Graph()
         self.problems: list[str] = []
         self.out: dict[str, str | None] = {}      # NIR node -> IR name of its output
@@ -219,11 +178,19 @@ class _Converter:
     def run(self) -> Graph:
         import networkx as nx
         import nir
-        nodes, edges = _flatten(self.ng, self.problems)
+        dup: list[str] = []
+        nodes, edges = _flatten(self.ng, self.problems, dup)
         if self.problems:
             raise UnsupportedNIR("NIR graph is malformed: " + "; ".join(self.problems[:8]))
         self.recurrent = _take_recurrent(nodes, edges)
+        self._note("edge(s) listed twice, read once (as snnTorch's and spyx's importers do)",
+                   dup)
+        self._note("node(s) no Output depends on, left out (they change no output)",
+                   drop_unused(nodes, edges))
+        self.li_threshold = threshold_readers(nodes, edges)
         self.nodes = nodes
+        self.succ = {k: [b for a, b in edges if a == k] for k, n in nodes.items()
+                     if isinstance(n, nir.Input)}
         preds: dict[str, list[str]] = {k: [] for k in nodes}
         dg = nx.DiGraph()
         dg.add_nodes_from(nodes)
@@ -272,6 +239,11 @@ class _Converter:
         g.check()
         return g
 
+    def _note(self, what: str, names: list[str]):
+        if names:
+            self.warnings.append(f"NIR import: {len(names)} {what}: {', '.join(names[:4])}"
+                                 f"{' ...' if len(names) > 4 else ''}")
+
     def _dt_warnings(self):
         """What the file leaves open about time: a missing dt, IF inputs read as ``v += I``,
         IF gains ``r * dt`` other than 1."""
@@ -293,17 +265,7 @@ class _Converter:
                 "write r = 1 compute it; NIR's dv/dt = R I at this dt would give "
                 f"v += {self.dt:g} I (a file meant that way: write r = 1/dt, as spikingjelly "
                 "does)")
-        if self.rockpool_form:
-            n = list(self.rockpool_form)
-            d = self.rockpool_form[n[0]]
-            self.warnings.append(
-                f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
-                f"{' ...' if len(n) > 3 else ''}) have r = tau exp(-d/tau) / d with d = {d:.3g}"
-                ", the form rockpool's exporter writes (LIFTorch, dt = d): rockpool computes "
-                "exact decays exp(-dt/tau), an input gain of 1 into the current and several "
-                "spikes per step (max_spikes_per_dt), and the file says neither dt nor the "
-                f"reset: imported by NIR's Euler equations at dt = {self.dt:g} (binary spikes, "
-                "zero reset), which differs from what rockpool computed")
+        self.warnings += exporter_form_warnings(self.spyx_form, self.rockpool_form, self.dt)
         for k, gn in list(self.if_gain.items())[:3]:
             self.warnings.append(
                 f"NIR import: IF node {k}: input gain r * dt = {gn:g} (dt = {self.dt:g}, "
@@ -352,8 +314,21 @@ class _Converter:
             shape = tuple(int(s) for s in shape)
             if self.input_shape is not None:
                 shape = tuple(self.input_shape)
+            else:
+                per = per_sample_shape(shape, [self.nodes[k] for k in self.succ.get(name, [])])
+                if per != shape:
+                    self.warnings.append(
+                        f"NIR import: the Input {name}'s type {list(shape)} has "
+                        f"{len(shape) - len(per)} leading axis(es) its consumers do not take "
+                        "(a batch or time axis, as nirtorch-based exporters write without "
+                        f"ignore_dims): read as the per-sample shape {list(per)}; pass "
+                        "--input-shape to override")
+                    shape = per
             if not shape or min(shape) < 1:
                 raise _Fail(f"input shape {list(shape)} is not a per-sample (C, H, W) or (N,)")
+            if len(shape) == 2 and not any(isinstance(self.nodes[k], (nir.Affine, nir.Linear))
+                                           for k in self.succ.get(name, [])):
+                shape = (shape[0], 1, shape[1])   # a 1-d signal (C, L): the IR's (C, 1, L)
             self.shapes[name] = shape
             self.graph.add(name, Input(shape=shape))
             return name
@@ -369,6 +344,8 @@ class _Converter:
         if reads_membrane:
             raise _Fail(f"reads the membrane of {reads_membrane[0]} (NIR LI/I); nircompile "
                         "passes spikes between populations, a membrane only to an Output")
+        if isinstance(node, nir.Threshold) and name in self.li_threshold.values():
+            return self._one(srcs)[0]        # the LI's population spikes at this threshold
         if isinstance(node, (nir.LIF, nir.IF, nir.CubaLIF, nir.Threshold)):
             return self._neuron(name, node, self._one(srcs), meta)
         if isinstance(node, (nir.LI, nir.I, nir.CubaLI)):
@@ -401,7 +378,12 @@ class _Converter:
             return self._add(name, Linear(weight=w), srcs)
         if isinstance(node, nir.Scale):
             s = np.asarray(node.scale, np.float32)
-            s = np.broadcast_to(s, in_shape) if s.size == 1 else s
+            if len(in_shape) == 3 and in_shape[1] == 1 and s.shape == in_shape[::2]:
+                s = s.reshape(in_shape)          # a 1-d signal's (C, L) scale
+            try:   # NIR's x * scale: numpy broadcasting, e.g. a (C, 1, 1) scale per channel
+                s = np.array(np.broadcast_to(s, np.broadcast_shapes(s.shape, in_shape)))
+            except ValueError:
+                pass
             if s.shape != in_shape:
                 raise _Fail(f"scale of shape {s.shape} does not match its input {in_shape}")
             if len(in_shape) == 1:
@@ -414,7 +396,11 @@ class _Converter:
         if isinstance(node, nir.Conv2d):
             return self._conv(name, node, srcs, in_shape, meta)
         if isinstance(node, nir.Conv1d):
-            raise _Fail("Conv1d is not supported (the IR has 2-D convolutions only)")
+            c2 = conv1d_as_2d(node)
+            if c2 is None:
+                raise _Fail(f"weight of shape {np.shape(node.weight)} is not [C_out, "
+                            "C_in/groups, k]")
+            return self._conv(name, c2, srcs, in_shape, meta)
         if isinstance(node, (nir.SumPool2d, nir.AvgPool2d)):
             k = _pair(node.kernel_size, "kernel_size", name, self.problems)
             s = _pair(node.stride, "stride", name, self.problems)
@@ -496,8 +482,29 @@ class _Converter:
             self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
         return out
 
+    def _synaptic(self, name, srcs):
+        """``srcs`` with an identity synapse (a diagonal Linear of ones, or a depthwise 1x1
+        Conv2d of ones) before each that is no synapse (the Input, a neuron, a Flatten): NIR
+        lets a neuron read those directly, the lowered graph feeds a population synapse
+        groups only. Exact: ``1 * x``. A flat source of more than :data:`MAX_IDENTITY`
+        values is left as it is (its ``N x N`` matrix; the integer targets refuse it)."""
+        out = []
+        for s in srcs:
+            shape = self.shapes[s]
+            if self.graph.node(s).is_synapse or len(shape) not in (1, 3) or (
+                    len(shape) == 1 and shape[0] > MAX_IDENTITY):
+                out.append(s)
+                continue
+            ir = Linear(weight=np.eye(shape[0], dtype=np.float32)) if len(shape) == 1 else \
+                Conv2d(weight=np.ones((shape[0], 1, 1, 1), np.float32), groups=shape[0])
+            out.append(self._add(self._unique(f"{name}.identity"), ir, [s]))
+        if None in out:
+            raise _Fail("cannot feed it through an identity synapse")
+        return out
+
     def _neuron(self, name, node, srcs, meta):
         import nir
+        srcs = self._synaptic(name, srcs)
         shapes = {self.shapes[s] for s in srcs}
         if len(shapes) > 1:
             raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
@@ -533,24 +540,26 @@ class _Converter:
             tau = _full(node.tau if isinstance(node, nir.LIF) else node.tau_mem, shape, "tau")
             r = _full(node.r, shape, "r")
             v_leak = _full(node.v_leak, shape, "v_leak")
-            if np.any(~np.isfinite(tau)) or np.any(tau < dt):
+            if np.any(~np.isfinite(tau)) or np.any(tau < dt * TAU_RTOL):
                 raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
-                            "forward Euler gives no decay factor in [0, 1] (norse's exporter "
-                            "writes tau = dt / tau_mem_inv, i.e. dt * tau_mem, not tau_mem: "
-                            "such a file lost tau; pass --dt if the file's step is smaller)")
-            beta = 1.0 - dt / tau
+                            f"{_NORSE_TAU}")
+            beta = np.maximum(1.0 - dt / tau, 0.0)
             gain = r * dt / tau
             if not np.allclose(gain, 1.0, rtol=1e-4) and (
                     isinstance(node, nir.LIF) or np.all(_arr(node.w_in) == 1)):
-                d = _rockpool_dt(tau, r, dt if self.dt_source == "file" else None)
+                d = spyx_dt(tau, r)
                 if d is not None:
+                    self.spyx_form.setdefault(name, d)
+                else:
+                    d = _rockpool_dt(tau, r, dt if self.dt_source == "file" else None)
+                if d is not None and name not in self.spyx_form:
                     self.rockpool_form.setdefault(name, d)
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
             if isinstance(node, nir.CubaLIF):
                 tau_syn = _full(node.tau_syn, shape, "tau_syn")
-                if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt):
+                if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt * TAU_RTOL):
                     raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g}")
-                alpha = 1.0 - dt / tau_syn
+                alpha = np.maximum(1.0 - dt / tau_syn, 0.0)
                 if np.all(np.abs(alpha) <= 1e-6):
                     alpha = None             # no current memory: a plain LIF
                 elif bias is not None:
@@ -613,6 +622,7 @@ class _Converter:
         ``g = w_in dt/tau_syn * r dt/tau_mem`` (``c`` is the file's ``I`` times
         ``r dt/tau_mem``); ``v_leak != 0`` is refused (the IR adds a bias to the current)."""
         import nir
+        srcs = self._synaptic(name, srcs)
         shapes = {self.shapes[s] for s in srcs}
         if len(shapes) > 1:
             raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
@@ -625,25 +635,33 @@ class _Converter:
         else:
             cuba = isinstance(node, nir.CubaLI)
             tau = _full(node.tau_mem if cuba else node.tau, shape, "tau")
-            if np.any(~np.isfinite(tau)) or np.any(tau < dt):
-                raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite)")
-            beta, gain = 1.0 - dt / tau, r * dt / tau
+            if np.any(~np.isfinite(tau)) or np.any(tau < dt * TAU_RTOL):
+                raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
+                            f"{_NORSE_TAU}")
+            beta, gain = np.maximum(1.0 - dt / tau, 0.0), r * dt / tau
             v_leak = _full(node.v_leak, shape, "v_leak")
             bias = None if not np.any(v_leak) else (dt / tau) * v_leak
             if cuba:
                 tau_syn = _full(node.tau_syn, shape, "tau_syn")
-                if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt):
+                if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt * TAU_RTOL):
                     raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g} "
                                 "(or not finite)")
                 if bias is not None:
                     raise _Fail("v_leak != 0 with a synaptic current: the IR's current-based "
                                 "readout adds its bias to the current, not v")
-                alpha = 1.0 - dt / tau_syn
+                alpha = np.maximum(1.0 - dt / tau_syn, 0.0)
                 gain = gain * _full(node.w_in, shape, "w_in") * (dt / tau_syn)
                 if np.all(np.abs(alpha) <= 1e-6):
                     alpha = None                 # no current memory: an LI
         if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
             raise _Fail("input gain r*dt/tau must be positive and finite")
+        thr_node = self.nodes.get(self.li_threshold.get(name, ""))
+        if thr_node is not None:   # LI -> Threshold: spikes v > threshold, v never reset; as
+            g = 1.0 if np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0) else gain  # for LIF, v/g
+            thr = _full(thr_node.threshold, shape, "threshold") / g
+            return self._add(name, LIF(beta=_collapse(beta, shape), threshold=_collapse(
+                thr, shape), reset="none", bias=None if bias is None else _collapse(
+                bias / g, shape)), srcs)
         if not np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
             # the output is v itself, so the gain stays: an explicit Scale on the input
             srcs = self._summed(name, srcs)
@@ -736,6 +754,12 @@ class _Converter:
 
 class _Fail(Exception):
     pass
+
+
+_NORSE_TAU = ("forward Euler gives no decay factor in [0, 1] (norse's exporter writes tau = "
+              "dt / tau_mem_inv, i.e. dt * tau_mem, not tau_mem: such a file lost tau; pass "
+              "--dt if the file's step is smaller)")
+
 
 
 def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:

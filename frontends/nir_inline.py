@@ -1,9 +1,12 @@
 """Inlining of nested NIR graphs and the graph-level forms the importer recognises
 (``frontends/nir_import.py``): :func:`flatten` (nested graphs of any depth, names by path,
-linear work), :func:`take_recurrent` (a neuron's own recurrent synapse) and
-:func:`rockpool_dt` (rockpool's exported neuron form), and the forms nircompile's exporter
-writes for what nir 1.0 cannot type or say: :func:`crop_kernel` (a non-square kernel written
-square), :func:`as_upsample` (nearest upsampling written as a transposed conv)."""
+linear work), :func:`take_recurrent` (a neuron's own recurrent synapse, snnTorch's and
+spyx's forms), :func:`drop_unused` (nodes no Output depends on), :func:`threshold_readers`
+(``LI -> Threshold``), :func:`per_sample_shape` (an Input type's batch or time axes),
+:func:`conv1d_as_2d` and :func:`rockpool_dt` (rockpool's exported neuron form), and the
+forms nircompile's exporter writes for what nir 1.0 cannot type or say: :func:`crop_kernel`
+(a non-square kernel written square), :func:`as_upsample` (nearest upsampling written as a
+transposed conv)."""
 
 from __future__ import annotations
 
@@ -24,14 +27,17 @@ MAX_NESTING = 32       #: levels of nested NIR graphs accepted
 MAX_NODES = 100_000     #: NIR nodes accepted (after inlining)
 
 
-def flatten(ng, problems: list[str]):
+def flatten(ng, problems: list[str], duplicates: list | None = None):
     """``(nodes, edges)`` of ``ng`` with nested NIR graphs inlined, at any depth up to
     :data:`MAX_NESTING`. A node's name is its path (``sub.node``, ``a.b.node``); a path that
     spells the same name as another node's (an outer ``sub.lif`` beside a subgraph ``sub``
     holding ``lif``) gets a ``~k`` suffix, so no two nodes merge.
 
     An edge into a subgraph enters its Input node(s), an edge out of it leaves its Output
-    node(s); the inner Input/Output nodes are then removed (edges go straight through)."""
+    node(s); the inner Input/Output nodes are then removed (edges go straight through).
+
+    An edge listed twice in one graph is one edge (snnTorch's and spyx's importers drop the
+    repeat); ``duplicates``, when given, receives each repeated edge ``"a -> b"`` once."""
     import nir
     nodes: dict[tuple, object] = {}
     edges: list[tuple] = []
@@ -56,8 +62,13 @@ def flatten(ng, problems: list[str]):
                 stack.append((n, p))
             else:
                 nodes[p] = n
+        seen: set = set()
         for a, b in g.edges:
-            edges.append((path + (str(a),), path + (str(b),)))
+            e = (path + (str(a),), path + (str(b),))
+            if e in seen and duplicates is not None:
+                duplicates.append(f"{'.'.join(e[0])} -> {'.'.join(e[1])}")
+            seen.add(e)
+            edges.append(e)
     # edges into / out of a subgraph go to its ports (a port may itself be a subgraph)
     def ends(x, side):
         out, todo = [], [x]
@@ -110,27 +121,141 @@ def flatten(ng, problems: list[str]):
 
 
 def take_recurrent(nodes: dict, edges: list) -> dict:
-    """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only from
-    ``N`` and read only by ``N``) from ``nodes``/``edges``; returns ``{N: (W name, W)}``."""
+    """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only by ``N``,
+    and read from ``N``) from ``nodes``/``edges``; returns ``{N: (W name, W)}``.
+
+    ``W`` read from ``N`` alone is the snnTorch form (``RLeaky``/``RSynaptic``: the subgraph's
+    input enters ``N``). ``W`` read from ``N`` and from other nodes is spyx's form (its
+    ``RLIF``/``RCuBaLIF`` subgraph's input enters ``W``): NIR sums the edges into ``W``, so
+    ``N`` receives ``W(x + s[t-1]) = W x + W s[t-1]`` (an Affine's bias once). ``W`` then stays
+    as ``N``'s feed-forward synapse of the other inputs, and its bias-free copy is the
+    recurrent synapse."""
     found = {}
     pre: dict[str, list] = {}
     post: dict[str, list] = {}
     for a, b in edges:
         post.setdefault(a, []).append(b)
         pre.setdefault(b, []).append(a)
-    drop = set()
+    drop, cut = set(), set()
     for w, node in list(nodes.items()):
         if type(node).__name__ not in RECURRENT_TYPES:
             continue
         p, q = pre.get(w, []), post.get(w, [])
-        if (len(p) == 1 and p == q and type(nodes[p[0]]).__name__ in NEURON_TYPES
-                and p[0] not in found):
-            found[p[0]] = (w, node)
+        if len(q) != 1 or q[0] not in p or type(nodes[q[0]]).__name__ not in NEURON_TYPES \
+                or q[0] in found:
+            continue
+        n = q[0]
+        if p == q:
+            found[n] = (w, node)
             drop.add(w)
             del nodes[w]
-    if drop:
-        edges[:] = [e for e in edges if e[0] not in drop and e[1] not in drop]
+        else:
+            found[n] = (w, _bias_free(node))
+            cut.add((n, w))
+    if drop or cut:
+        edges[:] = [e for e in edges if e[0] not in drop and e[1] not in drop and e not in cut]
     return found
+
+
+def _bias_free(node):
+    """``node`` (Affine/Linear/Conv2d/Scale) without its bias: an Affine is a Linear."""
+    import copy
+
+    import nir
+    if isinstance(node, nir.Affine):
+        return nir.Linear(weight=np.asarray(node.weight))
+    if isinstance(node, nir.Conv2d) and node.bias is not None:
+        node = copy.copy(node)
+        node.bias = np.zeros_like(np.asarray(node.bias))
+    return node
+
+
+def drop_unused(nodes: dict, edges: list) -> list[str]:
+    """Remove (in place) the nodes no Output depends on (no path from them to an Output,
+    e.g. a dangling node or a branch that ends in a neuron nothing reads): they change no
+    output. Returns their names."""
+    import nir
+    pre: dict[str, list] = {}
+    for a, b in edges:
+        pre.setdefault(b, []).append(a)
+    live = set()
+    todo = [k for k, n in nodes.items() if isinstance(n, nir.Output)]
+    while todo:
+        k = todo.pop()
+        if k in live:
+            continue
+        live.add(k)
+        todo += pre.get(k, [])
+    dead = [k for k, n in nodes.items() if k not in live and not isinstance(n, nir.Input)]
+    if dead:
+        gone = set(dead)
+        for k in dead:
+            del nodes[k]
+        edges[:] = [e for e in edges if e[0] not in gone and e[1] not in gone]
+    return dead
+
+
+def threshold_readers(nodes: dict, edges: list) -> dict:
+    """``{LI/I name: Threshold name}`` where the leaky integrator's only reader is one
+    ``Threshold`` that reads nothing else: together ``s = v > threshold`` with ``v`` never
+    reset, a spiking neuron without reset (spyx's ``PSU_LIF`` export)."""
+    pre: dict[str, list] = {}
+    post: dict[str, list] = {}
+    for a, b in edges:
+        post.setdefault(a, []).append(b)
+        pre.setdefault(b, []).append(a)
+    out = {}
+    for k, n in nodes.items():
+        if type(n).__name__ not in ("LI", "I"):
+            continue
+        q = post.get(k, [])
+        if len(q) == 1 and type(nodes[q[0]]).__name__ == "Threshold" and pre.get(q[0]) == [k]:
+            out[k] = q[0]
+    return out
+
+
+def per_sample_shape(shape: tuple, consumers: list) -> tuple:
+    """The per-sample shape of an Input whose type is ``shape``: ``shape`` less the leading
+    axes (a batch or time axis, as nirtorch-based exporters write without ``ignore_dims``)
+    that every consumer's parameters show it does not take (Affine/Linear ``(N,)`` with
+    ``N = in_features``, Conv2d ``(C, H, W)`` with ``C = C_in`` (Conv1d ``(C, L)``), pools
+    ``(C, H, W)``, a neuron or Scale the shape of its parameters); ``shape`` itself when any
+    consumer says nothing or takes it whole."""
+    import nir
+    ranks = set()
+    for n in consumers:
+        if isinstance(n, (nir.Affine, nir.Linear)):
+            w = np.asarray(n.weight)
+            r, ok = 1, w.ndim == 2 and len(shape) >= 1 and shape[-1] == w.shape[1]
+        elif isinstance(n, nir.Conv2d):
+            w = np.asarray(n.weight)
+            r = 3
+            ok = w.ndim == 4 and len(shape) >= 3 and \
+                shape[-3] == w.shape[1] * int(np.asarray(n.groups))
+        elif isinstance(n, nir.Conv1d):
+            w = np.asarray(n.weight)
+            r = 2
+            ok = w.ndim == 3 and len(shape) >= 2 and \
+                shape[-2] == w.shape[1] * int(np.asarray(n.groups))
+        elif isinstance(n, (nir.SumPool2d, nir.AvgPool2d)):
+            r, ok = 3, len(shape) >= 3
+        else:
+            dims = [np.shape(v) for k, v in vars(n).items()
+                    if k not in ("input_type", "output_type", "metadata")
+                    and isinstance(v, np.ndarray) and v.ndim]
+            if not dims or type(n).__name__ not in NEURON_TYPES + ("LI", "I", "Threshold",
+                                                                   "Scale", "Delay"):
+                return tuple(shape)
+            r = max(len(d) for d in dims)
+            ok = all(tuple(shape[len(shape) - len(d):]) == tuple(d) for d in dims
+                     if len(d) == r) and len(shape) >= r
+        if not ok:
+            return tuple(shape)
+        ranks.add(r)
+    if len(ranks) != 1 or not consumers:
+        return tuple(shape)
+    r = ranks.pop()
+    return tuple(shape[len(shape) - r:]) if r < len(shape) else tuple(shape)
 
 
 def rockpool_dt(tau: np.ndarray, r: np.ndarray, file_dt: float | None = None) -> float | None:
@@ -159,6 +284,17 @@ def rockpool_dt(tau: np.ndarray, r: np.ndarray, file_dt: float | None = None) ->
     if file_dt is not None and not np.isclose(d, file_dt, rtol=1e-3):
         return None
     return d if ok and d < t0 else None
+
+
+def spyx_dt(tau: np.ndarray, r: np.ndarray) -> float | None:
+    """The step ``d`` with ``r = 1 - d/tau`` for every neuron, ``0 < r < 1`` (spyx's export of
+    ``LIF``/``CuBaLIF``, ``src/spyx/nir.py`` ``to_nir``: ``r = beta``, ``tau = dt/(1 - beta)``),
+    or None. rockpool's form (:func:`rockpool_dt`) has ``r < 1`` only where ``tau < d``."""
+    tau, r = np.asarray(tau, np.float64), np.asarray(r, np.float64)
+    if not (np.all(r > 0) and np.all(r < 1) and np.all(np.isfinite(tau)) and np.all(tau > 0)):
+        return None
+    d = tau * (1 - r)
+    return float(np.ravel(d)[0]) if np.allclose(d, np.ravel(d)[0], rtol=1e-4) else None
 
 
 def crop_kernel(w: np.ndarray, pad, dil, meta: dict):
@@ -202,3 +338,49 @@ def as_upsample(w: np.ndarray, groups: int, meta: dict, bias):
     if groups == 1 and w.shape == want.shape and np.array_equal(w, want):
         return Upsample(scale=(int(sc[0]), int(sc[1])))
     return None
+
+
+def conv1d_as_2d(node):
+    """NIR ``Conv1d`` (weight ``[C_out, C_in / groups, k]`` on a ``(C, L)`` signal) as the
+    ``Conv2d`` of kernel ``1 x k`` on the IR's ``(C, 1, L)``: the same numbers (PyTorch
+    computes conv1d through the 2-d kernel); None for a weight that is not 3-d."""
+    import nir
+    w = np.asarray(node.weight)
+    if w.ndim != 3:
+        return None
+    one = lambda v: int(np.atleast_1d(np.asarray(v)).ravel()[0])  # noqa: E731
+    pad = node.padding
+    if isinstance(pad, (str, bytes, np.str_)):
+        pad = pad.decode() if isinstance(pad, bytes) else str(pad)
+    else:
+        pad = (0, one(pad))
+    return nir.Conv2d(input_shape=None, weight=w[:, :, None, :], stride=(1, one(node.stride)),
+                      padding=pad, dilation=(1, one(node.dilation)),
+                      groups=int(np.asarray(node.groups)), bias=node.bias)
+
+
+def exporter_form_warnings(spyx: dict, rockpool: dict, dt: float) -> list[str]:
+    """The warnings naming the neurons in spyx's (:func:`spyx_dt`) and rockpool's
+    (:func:`rockpool_dt`) exported forms (``{node: d}``), imported at step ``dt``."""
+    out: list[str] = []
+    if spyx:
+        n = list(spyx)
+        out.append(
+            f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
+            f"{' ...' if len(n) > 3 else ''}) have r = 1 - d/tau with d = "
+            f"{spyx[n[0]]:.3g}, the form spyx's exporter writes (r = beta, tau = "
+            "dt/(1 - beta)): spyx computes v = beta v + I (input gain 1) and reads back "
+            "only tau; imported by NIR's Euler equations at dt = "
+            f"{dt:g} (input gain r dt/tau; at dt = d that is beta (1 - beta))")
+    if rockpool:
+        n = list(rockpool)
+        d = rockpool[n[0]]
+        out.append(
+            f"NIR import: {len(n)} neuron node(s) ({', '.join(n[:3])}"
+            f"{' ...' if len(n) > 3 else ''}) have r = tau exp(-d/tau) / d with d = {d:.3g}"
+            ", the form rockpool's exporter writes (LIFTorch, dt = d): rockpool computes "
+            "exact decays exp(-dt/tau), an input gain of 1 into the current and several "
+            "spikes per step (max_spikes_per_dt), and the file says neither dt nor the "
+            f"reset: imported by NIR's Euler equations at dt = {dt:g} (binary spikes, "
+            "zero reset), which differs from what rockpool computed")
+    return out

@@ -274,3 +274,11 @@ def test_recurrent_non_square_kernel_round_trips(tmp_path):
     x = rng.random((2, 2, 1, 10)).astype(np.float32) * 2
     back, ng = _round_trip(g, x, tmp_path)
     assert back.node("l").recurrent.weight.shape[2:] == (1, 3)
+
+
+def test_beta_zero_neuron_round_trips(tmp_path):
+    """A memoryless LIF (beta = 0) is written with tau = dt, which float32 may round a last
+    bit below dt: read back as decay 0, bit for bit (it was refused as tau < dt)."""
+    g, x = _mlp(_lif(0.0, 0.6, reset="subtract"), mem_only=False)
+    back, ng = _round_trip(g, x, tmp_path)
+    assert np.asarray(back.node("ro").beta).max() == 0
