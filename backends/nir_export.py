@@ -426,10 +426,11 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
         raise RuntimeError(f"NIR export produced an inconsistent graph: {exc}") from exc
 
 
-def _cuba_taus(name, node: LIF, shape, betaf, bias, kind: str, problems):
-    """``(tau_syn, tau_mem)`` of a population with a synaptic current in snnTorch's
-    convention (``tau_syn = dt / (1 - alpha)``, ``tau_mem = dt / (1 - beta)``), or None after
-    a problem (NIR ``kind``: ``CubaLIF`` or ``CubaLI``)."""
+def _cuba_fields(name, node: LIF, shape, betaf, bias, kind: str, problems) -> dict | None:
+    """The fields NIR's ``CubaLIF`` and ``CubaLI`` share, for a population with a synaptic
+    current, in snnTorch's convention (``snntorch/export_nir.py``): ``tau_syn = dt / (1 -
+    alpha)``, ``tau_mem = dt / (1 - beta)``, ``r = tau_mem / dt``, ``w_in = tau_syn / dt``
+    (input gain 1), ``v_leak = 0``; None after a problem (NIR ``kind``)."""
     alphaf = _full(np.clip(node.alpha, 0, 1), shape)
     if np.any(betaf == 1) or np.any(alphaf == 1):
         problems.append(f"{name} ({node.op}): a synaptic current with beta or alpha = 1 has "
@@ -439,42 +440,30 @@ def _cuba_taus(name, node: LIF, shape, betaf, bias, kind: str, problems):
         problems.append(f"{name} ({node.op}): a synaptic current with a bias and no bias-free "
                         f"Conv2d/Linear input to carry it ({kind}'s v_leak acts on v)")
         return None
-    return _tau_for(alphaf), _tau_for(betaf)
+    tau_syn, tau_mem = _tau_for(alphaf), _tau_for(betaf)
+    return {"tau_syn": tau_syn, "tau_mem": tau_mem,
+            "r": (tau_mem.astype(np.float64) / DT).astype(np.float32),
+            "v_leak": np.zeros(shape, np.float32),
+            "w_in": (tau_syn.astype(np.float64) / DT).astype(np.float32)}
 
 
 def self_cuba(name, node: LIF, shape, betaf, bias, thr, problems):
-    """``nir.CubaLIF`` of a LIF with a synaptic current, in snnTorch's convention
-    (``snntorch/export_nir.py``): ``tau_syn = dt / (1 - alpha)``, ``tau_mem = dt / (1 - beta)``,
-    ``r = tau_mem / dt``, ``w_in = tau_syn / dt`` (input gain 1); None after a problem."""
-    nir = _need_nir()
-    taus = _cuba_taus(name, node, shape, betaf, bias, "CubaLIF", problems)
-    if taus is None:
-        return None
-    tau_syn, tau_mem = taus
-    return nir.CubaLIF(tau_syn=tau_syn, tau_mem=tau_mem,
-                       r=(tau_mem.astype(np.float64) / DT).astype(np.float32),
-                       v_leak=np.zeros(shape, np.float32), v_threshold=thr,
-                       v_reset=np.zeros(shape, np.float32),
-                       w_in=(tau_syn.astype(np.float64) / DT).astype(np.float32))
+    """``nir.CubaLIF`` of a LIF with a synaptic current (:func:`_cuba_fields`), resetting to
+    0 at ``thr``; None after a problem."""
+    fields = _cuba_fields(name, node, shape, betaf, bias, "CubaLIF", problems)
+    return None if fields is None else _need_nir().CubaLIF(
+        **fields, v_threshold=thr, v_reset=np.zeros(shape, np.float32))
 
 
 def _cuba_integrator(name, node: LIF, shape, betaf, bias, meta: dict, problems):
     """``nir.CubaLI`` of a non-spiking integrator with a synaptic current
-    (``c[t] = alpha c[t-1] + I[t]``, ``m[t] = beta m[t-1] + c[t]``), in the convention of
-    :func:`self_cuba` (gain 1); the exact float32 alpha goes into ``meta``. None after a
-    problem."""
-    nir = _need_nir()
+    (``c[t] = alpha c[t-1] + I[t]``, ``m[t] = beta m[t-1] + c[t]``; :func:`_cuba_fields`);
+    the exact float32 alpha goes into ``meta``. None after a problem."""
     alpha = np.clip(np.asarray(node.alpha, np.float32), 0, 1)
     meta.update({"nircompile.alpha": np.atleast_1d(alpha).astype(np.float32),
                  "nircompile.alpha_shape": shape_str(alpha.shape)})
-    taus = _cuba_taus(name, node, shape, betaf, bias, "CubaLI", problems)
-    if taus is None:
-        return None
-    tau_syn, tau_mem = taus
-    return nir.CubaLI(tau_syn=tau_syn, tau_mem=tau_mem,
-                      r=(tau_mem.astype(np.float64) / DT).astype(np.float32),
-                      v_leak=np.zeros(shape, np.float32),
-                      w_in=(tau_syn.astype(np.float64) / DT).astype(np.float32))
+    fields = _cuba_fields(name, node, shape, betaf, bias, "CubaLI", problems)
+    return None if fields is None else _need_nir().CubaLI(**fields)
 
 
 def _membrane_only(g: Graph, name: str) -> bool:

@@ -555,13 +555,18 @@ class _Translator:
             (src,) = [self._ir(x)] if self._ir(x) is not None else [None]
             if src is None:
                 raise _Skip
-            sc = ops.constant_scale(value, self._shape(src))
-            if sc is None:
-                self._fail(f"{node.name}: a constant factor of shape {value.shape} does not "
-                           f"broadcast to {self._shape(src)} per sample")
-            self.env[node] = self.graph.add(base, sc, [src])
-            return True
+            return self._add_scale(node, base, src, value, "factor")
         return False
+
+    def _add_scale(self, node: fx.Node, base: str, src: str, value, what: str) -> bool:
+        """``src`` times the constant ``value`` as a Scale node (True), refused where it does
+        not broadcast to the per-sample shape."""
+        sc = ops.constant_scale(value, self._shape(src))
+        if sc is None:
+            self._fail(f"{node.name}: a constant {what} of shape {value.shape} does not "
+                       f"broadcast to {self._shape(src)} per sample")
+        self.env[node] = self.graph.add(base, sc, [src])
+        return True
 
     def _divide_by(self, node: fx.Node, base: str) -> bool:
         """``x / c`` with ``c`` a constant: ``x * (1 / c)`` where that is the quotient bit for
@@ -580,12 +585,7 @@ class _Translator:
         src = self._ir(x)
         if src is None:
             raise _Skip
-        sc = ops.constant_scale(inv, self._shape(src))
-        if sc is None:
-            self._fail(f"{node.name}: a constant divisor of shape {inv.shape} does not "
-                       f"broadcast to {self._shape(src)} per sample")
-        self.env[node] = self.graph.add(base, sc, [src])
-        return True
+        return self._add_scale(node, base, src, inv, "divisor")
 
     def _subtract(self, node: fx.Node, base: str):
         """``a - b`` as ``a + (-1) * b`` and ``-x`` as ``(-1) * x`` (a sign flip and IEEE

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 import nir
+from helpers.norse_nets import iaf_mlp
 from nircompile.errors import UserError
 from nircompile.executor import run_float
 from nircompile.frontends.nir_import import load, nir_to_graph
@@ -85,13 +86,7 @@ def test_norse_iaf_reproduces_norse_and_lif_box_tau_refused_naming_the_loss(tmp_
     """norse's IAFCell (v += I, exported with r = 1): exact. norse's LIFBoxCell is written
     with tau = dt / tau_mem_inv (dt * tau_mem): below dt, refused saying so."""
     norse = pytest.importorskip("norse.torch")
-    torch.manual_seed(0)
-    net = norse.SequentialState(nn.Linear(12, 16), norse.IAFCell(), nn.Linear(16, 5),
-                                norse.IAFCell())
-    with torch.no_grad():
-        net[0].weight.mul_(2)
-        net[2].weight.mul_(3)
-    x = torch.rand(3, 12)
+    net, x = iaf_mlp(norse)
     ng = norse.to_nir(net, x, dt=1e-3)   # nir.write fails on it (a scalar dataset): in memory
     state, outs = None, []
     rec = _hooks([net[1], net[3]])

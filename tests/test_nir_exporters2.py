@@ -17,6 +17,7 @@ in one line naming the node. Built with the ``nir`` package as the exporters bui
 from __future__ import annotations
 
 import nir
+from helpers.norse_nets import iaf_mlp
 import numpy as np
 import pytest
 from nir_reference import simulate_nir
@@ -351,13 +352,7 @@ def test_norse_export_needs_no_input_shape_and_its_li_tau_is_refused_naming_nors
     norse = pytest.importorskip("norse.torch")
     import torch
     from torch import nn
-    torch.manual_seed(0)
-    net = norse.SequentialState(nn.Linear(12, 16), norse.IAFCell(), nn.Linear(16, 5),
-                                norse.IAFCell())
-    with torch.no_grad():
-        net[0].weight.mul_(2)
-        net[2].weight.mul_(3)
-    x = torch.rand(3, 12)
+    net, x = iaf_mlp(norse)
     rec = {1: [], 3: []}
     for i in rec:
         net[i].register_forward_hook(lambda m, inp, out, i=i: rec[i].append(
