@@ -6,8 +6,9 @@ counts, raw pixel values) saturates. For non-negative calibration frames whose l
 ``m`` exceeds 1 this pass sets the Input's ``scale`` to ``s = 2**ceil(log2 m)`` and multiplies
 the weights of the synapses that read the Input by ``s``. The Input's float value is then
 ``x / s`` and ``W' (x / s) = (s W)(x / s) = W x``: both factors are powers of two, so the float
-function is the same bit for bit (barring overflow or subnormals, which are refused), and the
-frame's range is ``[0, s]`` in ``2**b - 1`` steps.
+function is the same bit for bit (a weight that would overflow is refused; a frame value so
+small that ``x / s`` falls below float32's normal range, ``2**-126``, aside), and the frame's
+range is ``[0, s]`` in ``2**b - 1`` steps.
 
 Applied only where every reader of the Input is a ``Conv2d``, ``ConvTranspose2d`` or
 ``Linear`` (also through a ``Flatten``); otherwise, and for frames with negative values (the
@@ -80,10 +81,9 @@ class ScaleInput:
         for r in dict.fromkeys(readers):
             w = np.asarray(graph.node(r).weight)
             ws = (w.astype(np.float64) * s).astype(w.dtype)
-            tiny = np.finfo(w.dtype).tiny if np.issubdtype(w.dtype, np.floating) else 0
-            if not np.all(np.isfinite(ws)) or np.any((w != 0) & (np.abs(w) < tiny)):
-                self.report = {"scale": 1.0, "not_applied": f"{r}'s weights times {s:g} leave "
-                               "the float range exactly representable"}
+            if not np.all(np.isfinite(ws)):
+                self.report = {"scale": 1.0, "not_applied": f"{r}'s weights times {s:g} "
+                               "overflow float32"}
                 return graph, False
             scaled[r] = ws
         for r, ws in scaled.items():
