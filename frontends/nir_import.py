@@ -64,7 +64,6 @@ write it compute (a warning says so). ``dt``: the ``dt=`` argument (``--dt``), e
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +85,7 @@ from .nir_inline import take_recurrent as _take_recurrent
 from .nir_params import (arr as _arr, collapse as _collapse, meta as _meta,  # noqa: F401
                          meta_array as _meta_array, pair as _pair, text as _text,
                          unbroadcast as _unbroadcast)
+from .nir_recurrent import recurrent_synapse
 from .nir_safety import check_nir_file
 from .torch_file import LoadedModel
 
@@ -604,7 +604,10 @@ class _Converter:
             except ValueError:
                 pass
         if name in self.recurrent:
-            lif.recurrent = self._recurrent_synapse(*self.recurrent[name], shape)
+            try:
+                lif.recurrent = recurrent_synapse(*self.recurrent[name], shape, self.problems)
+            except ValueError as e:
+                raise _Fail(str(e)) from None
         return self._add(name, lif, srcs)
 
     def _integrator(self, name, node, srcs, meta):
@@ -700,56 +703,6 @@ class _Converter:
         if out is not None:
             self.integrators.add(out)
         return out
-
-    def _recurrent_synapse(self, wname, w, shape):
-        """IR synapse of a neuron's own recurrent NIR node (same shape in and out)."""
-        import nir
-        if isinstance(w, (nir.Affine, nir.Linear)):
-            wt = np.asarray(w.weight, np.float32)
-            b = getattr(w, "bias", None)
-            syn = Linear(weight=wt, bias=None if b is None else np.asarray(b, np.float32)
-                         .reshape(-1))
-        elif isinstance(w, nir.Scale):
-            sc = np.broadcast_to(np.asarray(w.scale, np.float32), shape)
-            if len(shape) == 1:
-                syn = Linear(weight=np.diag(sc).astype(np.float32))
-            elif np.array_equal(sc, np.broadcast_to(sc[:, :1, :1], shape)):
-                syn = Conv2d(weight=np.ascontiguousarray(sc[:, 0, 0]).reshape(-1, 1, 1, 1),
-                             groups=shape[0])
-            else:
-                raise _Fail(f"recurrent Scale {wname} varies over H, W")
-        else:
-            pad = w.padding
-            k = np.asarray(w.weight).shape[2:]
-            wmeta = _meta(w)
-            if "nircompile.kernel" in wmeta and not isinstance(pad, (str, bytes, np.str_)):
-                wt, pad = _crop_kernel(np.asarray(w.weight, np.float32),
-                                       _pair(pad, "padding", wname, self.problems),
-                                       _pair(w.dilation, "dilation", wname, self.problems),
-                                       wmeta)
-                w = copy.copy(w)
-                w.weight = wt
-            if isinstance(pad, (str, bytes, np.str_)):
-                pad = tuple(int(x) - 1 for x in k) if _text(pad) == "same" else (0, 0)
-                pad = (pad[0] // 2, pad[1] // 2)
-            syn = Conv2d(weight=np.asarray(w.weight, np.float32),
-                         bias=None if w.bias is None or not np.any(w.bias)
-                         else np.asarray(w.bias, np.float32).reshape(-1),
-                         stride=_pair(w.stride, "stride", wname, self.problems),
-                         padding=_pair(pad, "padding", wname, self.problems),
-                         dilation=_pair(w.dilation, "dilation", wname, self.problems),
-                         groups=int(np.asarray(w.groups)))
-        mg = int(np.asarray(_meta(w).get("nircompile.groups", 1)))
-        if isinstance(syn, Conv2d) and syn.groups == 1 and mg > 1:
-            from nircompile.ir.nir_forms import dense_to_grouped
-            wg = dense_to_grouped(syn.weight, mg)
-            if wg is not None:
-                syn.weight, syn.groups = wg, mg
-        msgs = syn.check([shape])
-        if msgs or tuple(syn.output_shape([shape])) != tuple(shape):
-            raise _Fail(f"recurrent synapse {wname} does not map the population {shape} to "
-                        f"itself ({'; '.join(msgs) or syn.output_shape([shape])})")
-        return syn
 
 
 class _Fail(Exception):

@@ -1,0 +1,67 @@
+"""The IR synapse of a NIR neuron's own recurrent loop (``N -> W -> N``, snnTorch's
+``RLeaky``/``RSynaptic`` exports): the LIF's ``recurrent`` synapse, applied to the previous
+step's spikes (``frontends/nir_import.py``)."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from nircompile.ir import Conv2d, Linear
+
+from .nir_inline import crop_kernel as _crop_kernel
+from .nir_params import meta as _meta, pair as _pair, text as _text
+
+
+def recurrent_synapse(wname, w, shape, problems: list):
+    """IR synapse of a neuron's own recurrent NIR node ``w`` (named ``wname``; the same shape
+    in and out): an Affine/Linear, a Scale (diagonal, per channel) or a Conv2d. Malformed
+    integer pairs go into ``problems``; a form with no IR synapse is a ``ValueError``."""
+    import nir
+    if isinstance(w, (nir.Affine, nir.Linear)):
+        wt = np.asarray(w.weight, np.float32)
+        b = getattr(w, "bias", None)
+        syn = Linear(weight=wt, bias=None if b is None else np.asarray(b, np.float32)
+                     .reshape(-1))
+    elif isinstance(w, nir.Scale):
+        sc = np.broadcast_to(np.asarray(w.scale, np.float32), shape)
+        if len(shape) == 1:
+            syn = Linear(weight=np.diag(sc).astype(np.float32))
+        elif np.array_equal(sc, np.broadcast_to(sc[:, :1, :1], shape)):
+            syn = Conv2d(weight=np.ascontiguousarray(sc[:, 0, 0]).reshape(-1, 1, 1, 1),
+                         groups=shape[0])
+        else:
+            raise ValueError(f"recurrent Scale {wname} varies over H, W")
+    else:
+        pad = w.padding
+        k = np.asarray(w.weight).shape[2:]
+        wmeta = _meta(w)
+        if "nircompile.kernel" in wmeta and not isinstance(pad, (str, bytes, np.str_)):
+            wt, pad = _crop_kernel(np.asarray(w.weight, np.float32),
+                                   _pair(pad, "padding", wname, problems),
+                                   _pair(w.dilation, "dilation", wname, problems),
+                                   wmeta)
+            w = copy.copy(w)
+            w.weight = wt
+        if isinstance(pad, (str, bytes, np.str_)):
+            pad = tuple(int(x) - 1 for x in k) if _text(pad) == "same" else (0, 0)
+            pad = (pad[0] // 2, pad[1] // 2)
+        syn = Conv2d(weight=np.asarray(w.weight, np.float32),
+                     bias=None if w.bias is None or not np.any(w.bias)
+                     else np.asarray(w.bias, np.float32).reshape(-1),
+                     stride=_pair(w.stride, "stride", wname, problems),
+                     padding=_pair(pad, "padding", wname, problems),
+                     dilation=_pair(w.dilation, "dilation", wname, problems),
+                     groups=int(np.asarray(w.groups)))
+    mg = int(np.asarray(_meta(w).get("nircompile.groups", 1)))
+    if isinstance(syn, Conv2d) and syn.groups == 1 and mg > 1:
+        from nircompile.ir.nir_forms import dense_to_grouped
+        wg = dense_to_grouped(syn.weight, mg)
+        if wg is not None:
+            syn.weight, syn.groups = wg, mg
+    msgs = syn.check([shape])
+    if msgs or tuple(syn.output_shape([shape])) != tuple(shape):
+        raise ValueError(f"recurrent synapse {wname} does not map the population {shape} to "
+                    f"itself ({'; '.join(msgs) or syn.output_shape([shape])})")
+    return syn
