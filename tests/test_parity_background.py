@@ -13,7 +13,8 @@ from helpers.snn import save_checkpoint
 from helpers.untimed import TIMED, untimed
 
 from nircompile.backends.loihi2_sim import reference_run
-from nircompile.backends.loihi2_sim.parity import compare_reference, readout_errors
+from nircompile.backends.loihi2_sim.parity import (StepCompare, compare_reference,
+                                                    readout_errors)
 from nircompile.backends.loihi2_sim.reference_run import ParityRuns, ReferenceRun
 from nircompile.cli import main
 from nircompile.executor import run_float
@@ -84,6 +85,46 @@ def test_recorded_spikes_and_values_equal_a_float_run():
     assert all(v["agreement"] == 1.0 for v in rep["per_layer"].values())
     assert rep["per_layer"] == compare_spikes(fr.spikes, fr.spikes)
     assert readout_errors({}, {}) == {}
+
+
+def test_a_compare_attached_to_a_running_reference_equals_the_one_after_it():
+    """Steps compared as they come (by the reference's thread, and by this one catching up
+    on the steps done before it attached) give the report of comparing the finished run."""
+    torch.manual_seed(4)
+    g = trace(zoo.ConvLinear().eval(), (2, 8, 8))
+    x = np.random.default_rng(5).random((2, 2, 8, 8), dtype=np.float32)
+    T = 40
+    other = run_float(trace(zoo.ConvLinear().eval(), (2, 8, 8)), x, T).spikes  # other weights
+    class Slow:                         # each step takes at least 2 ms
+        @staticmethod
+        def step(cancel):
+            import contextlib
+            import time
+
+            @contextlib.contextmanager
+            def cm():
+                time.sleep(0.002)
+                yield
+            return cm()
+    ref = ReferenceRun(g, x, T).start(slots=Slow())
+    while ref.steps_done < 3:
+        threading.Event().wait(0.001)
+    cmp = StepCompare(ref, other, list(other)[-1:])
+    by = []
+    add = cmp.tally.add
+
+    def spy(name, r, t):
+        by.append(threading.current_thread().name)
+        add(name, r, t)
+    cmp.tally.add = spy
+    cmp.attach()
+    ref.join()
+    cmp.feed()
+    streamed = cmp.result()
+    assert cmp.next == T
+    assert {"MainThread", "nircompile-reference"} <= set(by)
+    assert streamed == compare_reference(ref, other, list(other)[-1:], None)
+    assert any(v["agreement"] < 1.0 for v in streamed["per_layer"].values())
 
 
 def test_parity_runs_close_cancels_and_free_cores(monkeypatch):

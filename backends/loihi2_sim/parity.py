@@ -38,8 +38,8 @@ def output_agreement(ref: dict[str, np.ndarray], test: dict[str, np.ndarray]) ->
     for name, r in ref.items():
         if name not in test:
             continue
-        cr = r.astype(np.int32).sum(0)
-        ct = same_neurons(name, r, test[name]).astype(np.int32).sum(0)
+        cr = r.sum(0, dtype=np.int32)
+        ct = same_neurons(name, r, test[name]).sum(0, dtype=np.int32)
         rep = {"count_agreement": float(np.mean(cr == ct))}
         if cr.ndim == 2:
             rep["top1"] = float(np.mean(cr.argmax(1) == ct.argmax(1)))
@@ -66,18 +66,69 @@ def compare_reference(ref: ReferenceRun, sim_spikes, output_lifs, kp,
     against the simulator's aligned trains ``sim_spikes`` (``[T, B, ...]`` per population),
     one step at a time (the float spikes are unpacked per step: on the full-width detector
     a whole float spike history is 720 MB)."""
-    names = [n for n in ref.lifs if n in sim_spikes]
-    outs = [n for n in output_lifs if n in names]
-    tally, ref_out = SpikeTally(), {n: [] for n in outs}
-    for t in range(ref.timesteps):
-        for n in names:
-            r = ref.spikes(n, t)
-            tally.add(n, r, sim_spikes[n][t])
-            if n in ref_out:
-                ref_out[n].append(r)
-    ref_out = {n: np.stack(v) for n, v in ref_out.items()}
-    return _with_task(tally.result(), ref_out, {n: sim_spikes[n] for n in outs}, output_lifs,
-                      kp, readout_agreement)
+    cmp = StepCompare(ref, sim_spikes, output_lifs, kp, readout_agreement)
+    cmp.feed()
+    return cmp.result()
+
+
+class StepCompare:
+    """:func:`compare_reference` one reference step at a time, as the steps come: attached
+    to a running :class:`.reference_run.ReferenceRun` (:meth:`ReferenceRun.attach`), each
+    step is compared by whichever thread gets to it first, the reference's own thread right
+    after computing it or the main thread catching up, so that a run's comparison is not
+    left for the end of the command. Steps are compared in order, one thread at a time; the
+    thread that compares the last step also works out the report (:meth:`result`)."""
+
+    def __init__(self, ref: ReferenceRun, sim_spikes, output_lifs, kp=None,
+                 readout_agreement=None):
+        import threading
+        self.ref, self.sim = ref, sim_spikes
+        self.names = [n for n in ref.lifs if n in sim_spikes]
+        self.output_lifs = list(output_lifs)
+        self.kp, self.readout_agreement = kp, readout_agreement
+        self._result: dict | None = None
+        self.outs = [n for n in output_lifs if n in self.names]
+        self.tally = SpikeTally()
+        self.ref_out: dict[str, list] = {n: [] for n in self.outs}
+        self.next = 0
+        self._lock = threading.Lock()
+
+    def feed(self, wait: bool = True) -> None:
+        """Compare the steps the reference has finished and no thread has compared yet.
+        ``wait`` False: return at once if another thread is comparing (it compares this
+        step too: it checks for finished steps before it stops)."""
+        if not self._lock.acquire(blocking=wait):
+            return
+        try:
+            while self.next < self.ref.steps_done:
+                t = self.next
+                for n in self.names:
+                    r = self.ref.spikes(n, t)
+                    self.tally.add(n, r, self.sim[n][t])
+                    if n in self.ref_out:
+                        self.ref_out[n].append(r)
+                self.next = t + 1
+            if self.next == self.ref.timesteps and self._result is None:
+                self._result = self._report()
+        finally:
+            self._lock.release()
+
+    def attach(self) -> "StepCompare":
+        """Have the reference's thread compare each step it finishes from now on; compare
+        the steps it finished before in this thread."""
+        self.ref.listener = self
+        self.feed()
+        return self
+
+    def result(self) -> dict:
+        """The report of the compared steps (after the last :meth:`feed`)."""
+        with self._lock:
+            return self._result if self._result is not None else self._report()
+
+    def _report(self) -> dict:
+        ref_out = {n: np.stack(v) for n, v in self.ref_out.items()}
+        return _with_task(self.tally.result(), ref_out, {n: self.sim[n] for n in self.outs},
+                          self.output_lifs, self.kp, self.readout_agreement)
 
 
 def _with_task(per_layer, ref_out, test_out, output_lifs, kp, readout_agreement) -> dict:
@@ -139,14 +190,24 @@ def parity_report(sim_spikes: dict[str, np.ndarray], graph, folded, x, timesteps
         refs["float_folded"] = folded
     runs = {} if runs is None else runs
     out = {"references": {}, "output_layers": list(output_lifs), "keypoint_layer": kp}
+    # the runs started earlier are compared as their steps come, by their own threads from
+    # now on (the steps already done by this thread first), so that little is left to
+    # compare once the last run ends
+    cmps = {key: StepCompare(runs[key], sim_spikes, output_lifs, kp,
+                             readout_agreement).attach()
+            for key in refs if key in runs}
     for key, g in refs.items():
         with (timer.phase(f"parity vs {key}") if timer is not None else nullcontext()):
-            run = runs.get(key)
-            run = (run.join() if run is not None
-                   else ReferenceRun(g, x, timesteps, device,
-                                     channels_last=channels_last(key)).run(threads=threads))
-            runs[key] = run
-            rep = compare_reference(run, sim_spikes, output_lifs, kp, readout_agreement)
+            if key in cmps:
+                runs[key].join()
+                cmp = cmps[key]
+            else:
+                run = runs[key] = ReferenceRun(g, x, timesteps, device,
+                                               channels_last=channels_last(key)).run(
+                                                   threads=threads)
+                cmp = StepCompare(run, sim_spikes, output_lifs, kp, readout_agreement)
+            cmp.feed()
+            rep = cmp.result()
         rep["layers_compared"] = len(rep["per_layer"])
         rep["evaluation"] = EVALUATION[key]
         out["references"][key] = rep

@@ -62,6 +62,11 @@ class ReferenceRun:
         self.values: dict[str, np.ndarray] = {}
         self.error: BaseException | None = None
         self.seconds = 0.0
+        #: steps whose spikes are recorded (the ones :meth:`spikes` may be asked for)
+        self.steps_done = 0
+        #: an object whose ``feed(wait=False)`` this run calls after each step, from its
+        #: own thread (:class:`.parity.StepCompare`)
+        self.listener = None
         self._cancel = threading.Event()
         self._thread: threading.Thread | None = None
         self._slots: StepSlots | None = None
@@ -99,6 +104,10 @@ class ReferenceRun:
                         vals_t[o].append(vals[o].cpu().numpy().astype(np.float32,
                                                                       copy=False))
                     del vals
+                self.steps_done += 1
+                listener = self.listener
+                if listener is not None:       # compare the step now, unless another
+                    listener.feed(wait=False)  # thread is comparing (it takes this one)
             self.values = {o: np.stack(v) for o, v in vals_t.items()}
         finally:
             if torch.get_num_threads() != old:
