@@ -127,6 +127,41 @@ def test_a_compare_attached_to_a_running_reference_equals_the_one_after_it():
     assert any(v["agreement"] < 1.0 for v in streamed["per_layer"].values())
 
 
+def test_a_channels_last_reference_records_the_spikes_of_an_nchw_float_run():
+    """Packed in memory order (channels-last), read back in the IR's axis order."""
+    torch.manual_seed(6)
+    g = trace(zoo.ConvLinear().eval(), (2, 8, 8))
+    x = np.random.default_rng(7).random((2, 2, 8, 8), dtype=np.float32)
+    ref = ReferenceRun(g, x, 4, channels_last=True).run()
+    fr = run_float(g, x, 4)
+    assert any(o != tuple(range(len(o))) for o in ref.orders.values())
+    for n, s in fr.spikes.items():
+        got = np.stack([ref.spikes(n, t) for t in range(4)])
+        # channels-last sums differ from NCHW ones only within rounding: spikes are the same
+        # on this model, and the read-back axes are the IR's
+        assert got.shape == s.shape and np.array_equal(got, s), n
+
+
+@pytest.mark.parametrize("ref_cl,test_cl", [(False, False), (False, True), (True, True),
+                                            (True, False)])
+def test_tally_of_channels_last_views_equals_contiguous_arrays(ref_cl, test_cl):
+    """Whatever the memory order of either step's arrays, the tally is the one of their
+    C-order copies (the simulator's trains and a channels-last reference's spikes are
+    channels-last views)."""
+    rng = np.random.default_rng(8)
+
+    def view(a, cl):
+        return np.moveaxis(np.ascontiguousarray(np.moveaxis(a, 1, -1)), -1, 1) if cl else a
+    steps = [((rng.random((2, 5, 7, 3)) < 0.3).astype(np.uint8),
+              (rng.random((2, 5, 7, 3)) < 0.3).astype(np.uint8)) for _ in range(4)]
+    got, want = SpikeTally(), SpikeTally()
+    for r, t in steps:
+        got.add("p", view(r, ref_cl), view(t, test_cl))
+        want.add("p", r, t)
+    assert got.result() == want.result()
+    assert np.array_equal(got.diff["p"], want.diff["p"])
+
+
 def test_parity_runs_close_cancels_and_free_cores(monkeypatch):
     monkeypatch.setattr(reference_run, "usable_cores", lambda: 2)
     torch.manual_seed(2)

@@ -53,7 +53,7 @@ from .events import EventCounts, fanout  # noqa: F401  (re-exported)
 from .layers import LayerRun
 from .methods import ChoiceCache, choose_methods, default_cache_path
 from .neuron import NEURON_KERNELS, NeuronUpdate
-from .result import SimResult
+from .result import SimResult, ir_train
 from .schedule import lags
 from .steps import StepRun
 from .synapse import _HAS_QCONV, F32_EXACT, GroupKernel, concat_kernel  # noqa: F401
@@ -206,7 +206,7 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
         counts = {"pops": {n: {"spikes": 0, "saturations": 0, "wraps": 0, "neuron_steps": 0}
                            for n in names},
                   "groups": {g: {"events": 0, "steps_active": 0} for g in net.groups}}
-        trains = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.uint8) for n in keep}
+        trains = {n: ir_train(steps, B, tuple(net.pops[n].shape)) for n in keep}
         vmems = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.int32) for n in rec}
         old_torch = torch.get_num_threads()
         want = self.fixed_threads or old_torch

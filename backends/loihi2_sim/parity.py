@@ -15,6 +15,7 @@ the fine-tuned fake-quantized module (what was trained) and against its float we
 
 from __future__ import annotations
 
+import threading
 from contextlib import nullcontext
 
 import numpy as np
@@ -73,7 +74,7 @@ def compare_reference(ref: ReferenceRun, sim_spikes, output_lifs, kp,
 
 class StepCompare:
     """:func:`compare_reference` one reference step at a time, as the steps come: attached
-    to a running :class:`.reference_run.ReferenceRun` (:meth:`ReferenceRun.attach`), each
+    to a running :class:`.reference_run.ReferenceRun` (:meth:`attach`), each
     step is compared by whichever thread gets to it first, the reference's own thread right
     after computing it or the main thread catching up, so that a run's comparison is not
     left for the end of the command. Steps are compared in order, one thread at a time; the
@@ -81,7 +82,6 @@ class StepCompare:
 
     def __init__(self, ref: ReferenceRun, sim_spikes, output_lifs, kp=None,
                  readout_agreement=None):
-        import threading
         self.ref, self.sim = ref, sim_spikes
         self.names = [n for n in ref.lifs if n in sim_spikes]
         self.output_lifs = list(output_lifs)
@@ -95,8 +95,8 @@ class StepCompare:
 
     def feed(self, wait: bool = True) -> None:
         """Compare the steps the reference has finished and no thread has compared yet.
-        ``wait`` False: return at once if another thread is comparing (it compares this
-        step too: it checks for finished steps before it stops)."""
+        ``wait`` False: return at once if another thread is comparing (a step it leaves is
+        compared by a later call: at the latest the one after the run has ended)."""
         if not self._lock.acquire(blocking=wait):
             return
         try:

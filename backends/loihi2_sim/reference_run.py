@@ -3,8 +3,8 @@
 A :class:`ReferenceRun` runs a float graph (:class:`nircompile.executor.FloatExecutor`) on
 the run's frame for ``T`` steps and keeps, per step,
 
-* every LIF's spikes, bit-packed (``numpy.packbits`` of the C-order ``[B, ...]`` 0/1 map:
-  one bit per neuron; 90 MB for the full-width detector's 55.4 M neurons over 13 steps,
+* every LIF's spikes, bit-packed (``numpy.packbits`` of the ``[B, ...]`` 0/1 map in its
+  memory order, channels-last in a channels-last run: one bit per neuron; 90 MB for the full-width detector's 55.4 M neurons over 13 steps,
   against 720 MB unpacked);
 * the float32 value of every Output whose source is not a spiking population (readouts,
   membrane outputs), for the readout parity.
@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from nircompile.executor import FloatExecutor, as_batch
+from nircompile.passes.fidelity import memory_order
 from nircompile.ir import LIF, MembraneOutput, Readout
 
 
@@ -54,6 +55,8 @@ class ReferenceRun:
         self.x = as_batch(x, inp.shape)
         self.lifs = [n for n in graph.lif_names()]
         self.shapes: dict[str, tuple] = {}
+        #: per LIF, the axis order its spikes are packed in (their memory order)
+        self.orders: dict[str, tuple] = {}
         self.packed: dict[str, list[np.ndarray]] = {n: [] for n in self.lifs}
         outs = graph.output_names()
         self.value_names = ([o for o in outs if o in values] if values is not None else
@@ -97,8 +100,9 @@ class ReferenceRun:
                     for name in self.lifs:    # the uint8 spikes the fused update wrote
                         u8 = ex.spikes_u8.get(name)
                         s = (vals[name].to(torch.uint8) if u8 is None else u8).cpu().numpy()
-                        self.shapes[name] = s.shape
-                        self.packed[name].append(np.packbits(s.reshape(-1)))
+                        order = memory_order(s) or tuple(range(s.ndim))
+                        self.shapes[name], self.orders[name] = s.shape, order
+                        self.packed[name].append(np.packbits(s.transpose(order).reshape(-1)))
                     s = None   # no numpy view keeps a spike buffer from being reused
                     for o in self.value_names:
                         vals_t[o].append(vals[o].cpu().numpy().astype(np.float32,
@@ -152,9 +156,10 @@ class ReferenceRun:
 
     # reading -------------------------------------------------------------------------------
     def spikes(self, name: str, t: int) -> np.ndarray:
-        shape = self.shapes[name]
+        shape, order = self.shapes[name], self.orders[name]
         n = int(np.prod(shape))
-        return np.unpackbits(self.packed[name][t], count=n).reshape(shape)
+        a = np.unpackbits(self.packed[name][t], count=n).reshape([shape[i] for i in order])
+        return a.transpose(np.argsort(order))
 
 
 #: how each parity reference evaluates its float graph (``report.json`` ``parity.references

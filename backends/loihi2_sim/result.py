@@ -15,7 +15,8 @@ class SimResult:
     ``timesteps + depth`` for the pipelined one. ``latency[pop]`` is the step offset of a
     population against the aligned schedule (0 when aligned): pipelined step
     ``t + latency[pop]`` equals aligned step ``t``. Arrays are ``[steps, B, *shape]`` in the
-    IR's layout (``C, H, W``): ``spikes`` uint8 (populations asked for), ``vmem`` int32
+    IR's axis order (``C, H, W``; the fast engine's spike trains of such populations are
+    views of channels-last memory, :func:`ir_train`): ``spikes`` uint8 (populations asked for), ``vmem`` int32
     pre-reset ``v`` (populations asked for), ``outputs`` (Output name -> spikes of its LIF).
     ``counts["pops"][name]``: ``spikes``, ``saturations`` (``v`` clamped), ``wraps`` (``u``
     wrapped), ``neuron_steps`` (neurons x steps updated); ``counts["groups"][name]``:
@@ -45,3 +46,15 @@ class SimResult:
             lat = self.latency[name]
             a = getattr(self, which)[name]
         return a[lat:lat + self.timesteps]
+
+
+def ir_train(steps: int, B: int, shape: tuple, dtype=np.uint8) -> np.ndarray:
+    """Zeros ``[steps, B, *shape]`` in the IR's axis order. A ``(C, H, W)`` population's
+    array is a view of channels-last memory ``[steps, B, H, W, C]``, the order the fast
+    engine computes spikes in: copying a population's spikes in is then a plain copy, not a
+    transposition (about a second per frame of the full-width detector), and a float
+    reference run channels-last compares with it in the same order."""
+    if len(shape) == 3:
+        C, H, W = shape
+        return np.moveaxis(np.zeros((steps, B, H, W, C), dtype), -1, 2)
+    return np.zeros((steps, B) + tuple(shape), dtype)

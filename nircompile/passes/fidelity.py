@@ -32,19 +32,26 @@ class SpikeTally:
         self.diff: dict[str, np.ndarray] = {}
 
     def add(self, name: str, ref: np.ndarray, test: np.ndarray) -> None:
+        """Tally one step. The arrays may be views of memory in another axis order (a
+        channels-last run's ``[B, C, H, W]`` spikes): the comparison then runs in memory
+        order, and the per-neuron count differences are kept in the first step's order."""
         test = same_neurons(name, ref, test)
         r8, t8 = ref.astype(np.uint8, copy=False), test.astype(np.uint8, copy=False)
         if name not in self.equal:
             self.equal[name] = self.size[name] = self.steps[name] = 0
             self.spikes_ref[name] = self.spikes_test[name] = 0
-            self.diff[name] = np.zeros(r8.shape, np.int16)
+            self.diff[name] = np.zeros_like(r8, np.int16)     # r8's memory order
         d = self.diff[name]
         if self.steps[name] == np.iinfo(d.dtype).max:
-            d = self.diff[name] = d.astype(np.int32)
-        step = _tally()
-        if step is not None and r8.shape == d.shape:
-            eq, nr, nt = step(np.ascontiguousarray(r8).reshape(-1),
-                                     np.ascontiguousarray(t8).reshape(-1), d.reshape(-1))
+            d = self.diff[name] = d.astype(np.int32)          # the same order (K)
+        step = _tally() if r8.shape == d.shape else None
+        perm = memory_order(d)
+        if step is not None and perm is not None and all(
+                a.transpose(perm).flags.c_contiguous for a in (r8, t8)):
+            eq, nr, nt = step(*(a.transpose(perm).reshape(-1) for a in (r8, t8, d)))
+        elif step is not None and r8.ndim == 4 and perm == (0, 1, 2, 3) \
+                and r8.flags.c_contiguous and t8.transpose(0, 2, 3, 1).flags.c_contiguous:
+            eq, nr, nt = _tally_mixed()(r8, t8.transpose(0, 2, 3, 1), d)
         else:
             eq, nr, nt = (np.count_nonzero(r8 == t8), np.count_nonzero(r8),
                           np.count_nonzero(t8))
@@ -85,16 +92,55 @@ def _tally_kernel(r, t, d):
     return eq, nr, nt
 
 
-_TALLY: list = []
+def _tally_mixed_kernel(r, t, d):
+    """:func:`_tally_kernel` of ``[B, C, H, W]`` ``r`` and ``d`` (C order) against ``t``
+    given channels-last, ``[B, H, W, C]``: row by row, so that the ``W * C`` bytes of a row
+    of ``t`` stay in cache while its channels are read (instead of a transposed copy)."""
+    B, C, H, W = r.shape
+    eq = 0
+    nr = 0
+    nt = 0
+    for b in range(B):
+        for h in range(H):
+            for c in range(C):
+                for w in range(W):
+                    a = r[b, c, h, w]
+                    x = t[b, h, w, c]
+                    eq += a == x
+                    nr += a != 0
+                    nt += x != 0
+                    d[b, c, h, w] += np.int32(a) - np.int32(x)
+    return eq, nr, nt
+
+
+_TALLY: dict = {}
+
+
+def _compiled(f):
+    """``f`` compiled (numba imported and the kernel loaded on first use, not when the
+    module is imported), or None without numba."""
+    if f.__name__ not in _TALLY:
+        from nircompile.jit import kernel, numba
+        _TALLY[f.__name__] = kernel(f) if numba is not None else None
+    return _TALLY[f.__name__]
 
 
 def _tally():
-    """The compiled :func:`_tally_kernel` (numba imported and the kernel loaded on first
-    use, not when the module is imported), or None without numba."""
-    if not _TALLY:
-        from nircompile.jit import kernel, numba
-        _TALLY.append(kernel(_tally_kernel) if numba is not None else None)
-    return _TALLY[0]
+    """The compiled :func:`_tally_kernel`, or None without numba."""
+    return _compiled(_tally_kernel)
+
+
+def _tally_mixed():
+    """The compiled :func:`_tally_mixed_kernel` (only asked for where :func:`_tally` is
+    not None)."""
+    return _compiled(_tally_mixed_kernel)
+
+
+def memory_order(a: np.ndarray) -> tuple | None:
+    """The axis order ``p`` in which ``a.transpose(p)`` is C-contiguous (a's memory order:
+    ``(0, 2, 3, 1)`` for a channels-last ``[B, C, H, W]`` view), or None if there is none."""
+    p = tuple(int(i) for i in np.argsort([-st for st in a.strides], kind="stable"))
+    return p if a.transpose(p).flags.c_contiguous else None
 
 
 def same_neurons(name: str, ref: np.ndarray, test: np.ndarray) -> np.ndarray:
