@@ -162,6 +162,18 @@ def test_tally_of_channels_last_views_equals_contiguous_arrays(ref_cl, test_cl):
     assert np.array_equal(got.diff["p"], want.diff["p"])
 
 
+def test_tally_count_differences_widen_before_they_overflow():
+    """The per-neuron count difference starts as int8 and is widened as steps pass 127."""
+    r, t = np.ones((1, 2, 3, 3), np.uint8), np.zeros((1, 2, 3, 3), np.uint8)
+    tally = SpikeTally()
+    for _ in range(300):
+        tally.add("p", r, t)
+        tally.add("q", t, r)
+    assert tally.diff["p"].dtype == np.int16 and (tally.diff["p"] == 300).all()
+    assert (tally.diff["q"] == -300).all()
+    assert tally.result()["p"]["rate_mae"] == 1.0
+
+
 def test_parity_runs_close_cancels_and_free_cores(monkeypatch):
     monkeypatch.setattr(reference_run, "usable_cores", lambda: 2)
     torch.manual_seed(2)

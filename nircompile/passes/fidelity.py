@@ -19,7 +19,7 @@ class SpikeTally:
     spike history has to be kept): :meth:`add` each layer's ``[B, ...]`` 0/1 spikes of both
     runs per step, then :meth:`result`.
 
-    Per neuron it keeps only the difference of the two spike counts (int16, widened to int32
+    Per neuron it keeps only the difference of the two spike counts (int8, widened to int16 and int32
     before it could overflow), since ``|rate_ref - rate_test| = |count_ref - count_test| /
     steps``; the mean rates come from the total counts."""
 
@@ -40,10 +40,10 @@ class SpikeTally:
         if name not in self.equal:
             self.equal[name] = self.size[name] = self.steps[name] = 0
             self.spikes_ref[name] = self.spikes_test[name] = 0
-            self.diff[name] = np.zeros_like(r8, np.int16)     # r8's memory order
+            self.diff[name] = np.zeros_like(r8, np.int8)      # r8's memory order
         d = self.diff[name]
         if self.steps[name] == np.iinfo(d.dtype).max:
-            d = self.diff[name] = d.astype(np.int32)          # the same order (K)
+            d = self.diff[name] = d.astype(np.int16 if d.dtype == np.int8 else np.int32)
         step = _tally() if r8.shape == d.shape else None
         perm = memory_order(d)
         if step is not None and perm is not None and all(
@@ -77,7 +77,7 @@ class SpikeTally:
 
 def _tally_kernel(r, t, d):
     """One pass over a step's 0/1 spikes ``r`` (reference) and ``t`` (test), flat uint8:
-    ``(equal, spikes of r, spikes of t)``, and ``d += r - t`` (d int16 or int32, as numpy's
+    ``(equal, spikes of r, spikes of t)``, and ``d += r - t`` (d int8, int16 or int32, as numpy's
     unsafe-cast add and subtract would leave it)."""
     eq = 0
     nr = 0
