@@ -70,8 +70,7 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, Flatten, Graph,
-                           Input, LeakyReadout, Linear, MembraneOutput, Output, Readout,
-                           Scale, SumPool2d)
+                           Input, Linear, MembraneOutput, Output, SumPool2d)
 
 from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
                          RECURRENT_TYPES, UnsupportedNIR)
@@ -79,21 +78,17 @@ from .nir_inline import as_upsample as _as_upsample
 from .nir_inline import crop_kernel as _crop_kernel
 from .nir_inline import conv1d_as_2d, drop_unused, per_sample_shape, threshold_readers
 from .nir_inline import flatten as _flatten
-from .nir_inline import rockpool_dt as _rockpool_dt
-from .nir_inline import exporter_form_warnings, spyx_dt
+from .nir_inline import exporter_form_warnings
 from .nir_inline import take_recurrent as _take_recurrent
 from .nir_params import (arr as _arr, collapse as _collapse, meta as _meta,  # noqa: F401
                          meta_array as _meta_array, pair as _pair, text as _text,
                          unbroadcast as _unbroadcast)
-from .nir_recurrent import recurrent_synapse
+from .nir_neurons import (GAIN_RTOL, TAU_RTOL, _Fail, _full,  # noqa: F401
+                          integrator, neuron)
 from .nir_safety import check_nir_file
 from .torch_file import LoadedModel
 
 DEFAULT_DT = 1e-4  # snnTorch's convention (export_nir.py / import_nir.py)
-GAIN_RTOL = 1e-6
-#: a time constant within float32 rounding of dt is dt (an exporter's ``dt / (1 - 0)``
-#: in float32 can land a last bit below it): decay 0, not a refusal
-TAU_RTOL = 1 - 1e-6
 MAX_IDENTITY = 2048   # largest flat population given an N x N identity synapse (16 MiB)
 
 
@@ -123,19 +118,6 @@ def read_nir(path: str | Path):
     except Exception as exc:
         raise UserError(f"{path} is not a valid NIR graph ({type(exc).__name__}: "
                         f"{_first_line(exc)}); re-export it with nir.write") from exc
-
-
-def _full(a, shape, what: str) -> np.ndarray:
-    """Parameter ``a`` broadcast to the population ``shape``; a :class:`_Fail` naming
-    ``what`` when it does not fit."""
-    a = _arr(a)
-    if len(shape) == 3 and shape[1] == 1 and a.shape == (shape[0], shape[2]):
-        a = a.reshape(shape)          # a 1-d signal's (C, L) parameter, the IR's (C, 1, L)
-    try:
-        return np.broadcast_to(a, shape)
-    except ValueError:
-        raise _Fail(f"{what} of shape {np.shape(a)} does not fit the population "
-                    f"{shape}") from None
 
 
 class _Converter:
@@ -502,217 +484,8 @@ class _Converter:
             raise _Fail("cannot feed it through an identity synapse")
         return out
 
-    def _neuron(self, name, node, srcs, meta):
-        import nir
-        srcs = self._synaptic(name, srcs)
-        shapes = {self.shapes[s] for s in srcs}
-        if len(shapes) > 1:
-            raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
-        shape = shapes.pop()
-        dt = self.dt
-        reset = _text(meta.get("nircompile.reset", "zero"))
-        if reset not in ("zero", "subtract", "refractory", "none"):
-            raise _Fail(f"metadata nircompile.reset={reset!r}")
-        if isinstance(node, nir.Threshold):
-            thr = _full(node.threshold, shape, "threshold")
-            return self._add(name, LIF(beta=np.array(0, np.float32),
-                                       threshold=_collapse(thr, shape), reset="zero"), srcs)
-        v_reset = _full(node.v_reset if node.v_reset is not None else 0, shape, "v_reset")
-        if np.any(v_reset != 0):
-            raise _Fail("v_reset != 0; the IR's LIF resets to 0 (or by subtraction)")
-        v_thr = _full(node.v_threshold, shape, "v_threshold")
-        alpha = None
-        if isinstance(node, nir.IF):
-            r = _full(node.r, shape, "r")
-            # NIR: dv/dt = R I, forward Euler: v[t] = v[t-1] + R dt I[t] (spikingjelly writes
-            # r = 1/dt). sinabs', norse's and snnTorch's exporters write r = 1 for their
-            # v += I neuron (whatever dt): r = 1 everywhere is read as they compute it.
-            if np.all(r == 1):
-                gain = r
-                self.if_unit_r.append(name)
-            else:
-                gain = r * dt
-                g = float(np.max(np.abs(gain - 1)))
-                if g > 1e-3:
-                    self.if_gain[name] = float(np.median(gain))
-            beta, bias = np.ones(shape), None
-        else:
-            tau = _full(node.tau if isinstance(node, nir.LIF) else node.tau_mem, shape, "tau")
-            r = _full(node.r, shape, "r")
-            v_leak = _full(node.v_leak, shape, "v_leak")
-            if np.any(~np.isfinite(tau)) or np.any(tau < dt * TAU_RTOL):
-                raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
-                            f"{_NORSE_TAU}")
-            beta = np.maximum(1.0 - dt / tau, 0.0)
-            gain = r * dt / tau
-            if not np.allclose(gain, 1.0, rtol=1e-4) and (
-                    isinstance(node, nir.LIF) or np.all(_arr(node.w_in) == 1)):
-                d = spyx_dt(tau, r)
-                if d is not None:
-                    self.spyx_form.setdefault(name, d)
-                else:
-                    d = _rockpool_dt(tau, r, dt if self.dt_source == "file" else None)
-                if d is not None and name not in self.spyx_form:
-                    self.rockpool_form.setdefault(name, d)
-            bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
-            if isinstance(node, nir.CubaLIF):
-                tau_syn = _full(node.tau_syn, shape, "tau_syn")
-                if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt * TAU_RTOL):
-                    raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g}")
-                alpha = np.maximum(1.0 - dt / tau_syn, 0.0)
-                if np.all(np.abs(alpha) <= 1e-6):
-                    alpha = None             # no current memory: a plain LIF
-                elif bias is not None:
-                    raise _Fail("v_leak != 0 with a synaptic current (tau_syn > dt): the "
-                                "IR's current-based LIF adds its bias to the current, not v")
-                gain = gain * _full(node.w_in, shape, "w_in") * (dt / tau_syn)
-        if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
-            raise _Fail("input gain r*dt/tau must be positive and finite")
-        if np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
-            gain = np.ones(shape)
-        thr = v_thr / gain
-        if bias is not None:
-            bias = bias / gain
-        # nircompile's own exports carry the exact float32 beta / bias
-        mb = _meta_array(meta, "nircompile.beta", "nircompile.beta_shape")
-        beta32 = _collapse(beta, shape)
-        if mb is not None:
-            try:
-                if np.allclose(np.broadcast_to(mb, shape), beta, rtol=1e-5, atol=1e-6):
-                    beta32 = mb
-            except ValueError:
-                pass
-        bias32 = None if bias is None else _collapse(bias, shape)
-        mbias = _meta_array(meta, "nircompile.bias", "nircompile.bias_shape")
-        if mbias is not None and bias is not None:
-            try:
-                if np.allclose(np.broadcast_to(mbias, shape), bias, rtol=1e-4, atol=1e-6):
-                    bias32 = mbias
-            except ValueError:
-                pass
-        if "nircompile.reset" not in meta and isinstance(node, (nir.LIF, nir.CubaLIF)) \
-                and np.all(gain == 1):
-            self.snntorch_convention.append(name)
-        lif = LIF(beta=beta32, threshold=_collapse(thr, shape), reset=reset, bias=bias32,
-                  alpha=None if alpha is None else _collapse(alpha, shape),
-                  reset_delay=int(np.asarray(meta.get("nircompile.reset_delay", 1))) != 0)
-        ma = _meta_array(meta, "nircompile.alpha", "nircompile.alpha_shape")
-        if ma is not None and alpha is not None:
-            try:
-                if np.allclose(np.broadcast_to(ma, shape), alpha, rtol=1e-5, atol=1e-6):
-                    lif.alpha = ma
-            except ValueError:
-                pass
-        if name in self.recurrent:
-            try:
-                lif.recurrent = recurrent_synapse(*self.recurrent[name], shape, self.problems)
-            except ValueError as e:
-                raise _Fail(str(e)) from None
-        return self._add(name, lif, srcs)
-
-    def _integrator(self, name, node, srcs, meta):
-        """NIR ``LI`` (``tau dv/dt = v_leak - v + r I``) or ``I`` (``dv/dt = r I``): a
-        population that never spikes, read as its membrane. Forward Euler at ``dt``:
-        ``v[t] = beta v[t-1] + g I[t] + (dt/tau) v_leak`` with ``beta = 1 - dt/tau``,
-        ``g = r dt/tau`` (``I``: ``beta = 1``, ``g = r dt``). The IR keeps ``v`` (its gain is
-        1), so a ``g`` other than 1 is an explicit ``Scale`` of the input (the output is the
-        file's ``v``); nircompile's own files restore the exact node (``LIF`` with
-        ``reset="none"``, ``LeakyReadout`` or ``Readout``) from the metadata.
-
-        ``CubaLI`` (``tau_syn dI/dt = -I + w_in S``, ``tau_mem dv/dt = v_leak - v + r I``):
-        the same with a current memory, ``c[t] = alpha c[t-1] + g S[t]``,
-        ``v[t] = beta v[t-1] + c[t]``, ``alpha = 1 - dt/tau_syn``, ``beta = 1 - dt/tau_mem``,
-        ``g = w_in dt/tau_syn * r dt/tau_mem`` (``c`` is the file's ``I`` times
-        ``r dt/tau_mem``); ``v_leak != 0`` is refused (the IR adds a bias to the current)."""
-        import nir
-        srcs = self._synaptic(name, srcs)
-        shapes = {self.shapes[s] for s in srcs}
-        if len(shapes) > 1:
-            raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
-        shape = shapes.pop()
-        dt = self.dt
-        r = _full(node.r, shape, "r")
-        alpha = None
-        if isinstance(node, nir.I):
-            beta, gain, bias = np.ones(shape), r * dt, None
-        else:
-            cuba = isinstance(node, nir.CubaLI)
-            tau = _full(node.tau_mem if cuba else node.tau, shape, "tau")
-            if np.any(~np.isfinite(tau)) or np.any(tau < dt * TAU_RTOL):
-                raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
-                            f"{_NORSE_TAU}")
-            beta, gain = np.maximum(1.0 - dt / tau, 0.0), r * dt / tau
-            v_leak = _full(node.v_leak, shape, "v_leak")
-            bias = None if not np.any(v_leak) else (dt / tau) * v_leak
-            if cuba:
-                tau_syn = _full(node.tau_syn, shape, "tau_syn")
-                if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt * TAU_RTOL):
-                    raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g} "
-                                "(or not finite)")
-                if bias is not None:
-                    raise _Fail("v_leak != 0 with a synaptic current: the IR's current-based "
-                                "readout adds its bias to the current, not v")
-                alpha = np.maximum(1.0 - dt / tau_syn, 0.0)
-                gain = gain * _full(node.w_in, shape, "w_in") * (dt / tau_syn)
-                if np.all(np.abs(alpha) <= 1e-6):
-                    alpha = None                 # no current memory: an LI
-        if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
-            raise _Fail("input gain r*dt/tau must be positive and finite")
-        thr_node = self.nodes.get(self.li_threshold.get(name, ""))
-        if thr_node is not None:   # LI -> Threshold: spikes v > threshold, v never reset; as
-            g = 1.0 if np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0) else gain  # for LIF, v/g
-            thr = _full(thr_node.threshold, shape, "threshold") / g
-            return self._add(name, LIF(beta=_collapse(beta, shape), threshold=_collapse(
-                thr, shape), reset="none", bias=None if bias is None else _collapse(
-                bias / g, shape)), srcs)
-        if not np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
-            # the output is v itself, so the gain stays: an explicit Scale on the input
-            srcs = self._summed(name, srcs)
-            sc = self._add(self._unique(f"{name}.gain"), Scale(value=_collapse(gain, shape)),
-                           srcs)
-            if sc is None:
-                raise _Fail("cannot scale its input")
-            srcs = [sc]
-        beta32 = _collapse(beta, shape)
-        mb = _meta_array(meta, "nircompile.beta", "nircompile.beta_shape")
-        if mb is not None and np.allclose(np.broadcast_to(mb, shape), beta, rtol=1e-5,
-                                          atol=1e-6):
-            beta32 = mb
-        bias32 = None if bias is None else _collapse(bias, shape)
-        mbias = _meta_array(meta, "nircompile.bias", "nircompile.bias_shape")
-        if mbias is not None and bias is not None and np.allclose(
-                np.broadcast_to(mbias, shape), bias, rtol=1e-4, atol=1e-6):
-            bias32 = mbias
-        op = _text(meta.get("nircompile.op", ""))
-        alpha32 = None
-        if alpha is not None:
-            alpha32 = _collapse(alpha, shape)
-            ma = _meta_array(meta, "nircompile.alpha", "nircompile.alpha_shape")
-            if ma is not None and np.allclose(np.broadcast_to(ma, shape), alpha, rtol=1e-5,
-                                              atol=1e-6):
-                alpha32 = ma
-        if op == "Readout" and np.all(beta32 == 1) and alpha is None:
-            ir = Readout(bias=bias32)
-        elif op == "LIF" and _text(meta.get("nircompile.reset", "")) == "none":
-            thr = _meta_array(meta, "nircompile.threshold", "nircompile.threshold_shape")
-            ir = LIF(beta=beta32, bias=bias32, reset="none", alpha=alpha32,
-                     threshold=np.asarray(np.inf, np.float32) if thr is None else thr)
-        else:
-            ir = LeakyReadout(beta=beta32, bias=bias32, alpha=alpha32)
-        out = self._add(name, ir, srcs)
-        if out is not None:
-            self.integrators.add(out)
-        return out
-
-
-class _Fail(Exception):
-    pass
-
-
-_NORSE_TAU = ("forward Euler gives no decay factor in [0, 1] (norse's exporter writes tau = "
-              "dt / tau_mem_inv, i.e. dt * tau_mem, not tau_mem: such a file lost tau; pass "
-              "--dt if the file's step is smaller)")
-
+    _neuron = neuron
+    _integrator = integrator
 
 
 def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
