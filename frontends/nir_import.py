@@ -76,13 +76,14 @@ from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
                          RECURRENT_TYPES, UnsupportedNIR)
 from .nir_inline import as_upsample as _as_upsample
 from .nir_inline import crop_kernel as _crop_kernel
-from .nir_inline import conv1d_as_2d, drop_unused, per_sample_shape, threshold_readers
+from .nir_inline import (conv1d_as_2d, drop_unused, flatten_reading, per_sample_shape,
+                         threshold_readers)
 from .nir_inline import flatten as _flatten
 from .nir_inline import exporter_form_warnings
 from .nir_inline import take_recurrent as _take_recurrent
 from .nir_params import (arr as _arr, collapse as _collapse, meta as _meta,  # noqa: F401
                          meta_array as _meta_array, pair as _pair, text as _text,
-                         unbroadcast as _unbroadcast)
+                         same_padding, unbroadcast as _unbroadcast)
 from .nir_neurons import (GAIN_RTOL, TAU_RTOL, _Fail, _full,  # noqa: F401
                           integrator, neuron)
 from .nir_safety import check_nir_file
@@ -171,8 +172,10 @@ class _Converter:
                    drop_unused(nodes, edges))
         self.li_threshold = threshold_readers(nodes, edges)
         self.nodes = nodes
-        self.succ = {k: [b for a, b in edges if a == k] for k, n in nodes.items()
-                     if isinstance(n, nir.Input)}
+        self.post: dict[str, list[str]] = {}
+        for a, b in edges:
+            self.post.setdefault(a, []).append(b)
+        self.succ = {k: self.post.get(k, []) for k, n in nodes.items() if isinstance(n, nir.Input)}
         preds: dict[str, list[str]] = {k: [] for k in nodes}
         dg = nx.DiGraph()
         dg.add_nodes_from(nodes)
@@ -335,14 +338,7 @@ class _Converter:
         srcs = self._summed(name, self._one(srcs))
         in_shape = self.shapes[srcs[0]]
         if isinstance(node, nir.Delay):
-            d = _arr(node.delay)
-            if np.all(d == 0):
-                return srcs[0]
-            steps = np.unique(d) / self.dt
-            if steps.size != 1 or abs(steps[0] - round(steps[0])) > 1e-6 * max(1, steps[0]):
-                raise _Fail(f"delay {np.unique(d).tolist()} is not one whole number of steps "
-                            f"of dt = {self.dt:g} for every neuron")
-            return self._add(name, Delay(steps=int(round(steps[0]))), srcs)
+            return self._delay(name, node, srcs[0], in_shape)
         if isinstance(node, nir.Affine):
             w = np.asarray(node.weight, np.float32)
             if w.ndim != 2:
@@ -392,17 +388,56 @@ class _Converter:
             cls = AvgPool2d if isinstance(node, nir.AvgPool2d) else SumPool2d
             return self._add(name, cls(kernel_size=k, stride=s, padding=p), srcs)
         if isinstance(node, nir.Flatten):
-            nd = len(in_shape)
-            sd = int(node.start_dim) % nd if nd else 0
-            ed = int(node.end_dim) % nd if nd else 0
-            if nd > 1 and not (sd == 0 and ed == nd - 1) and not all(
-                    in_shape[i] == 1 for i in range(nd) if i < sd or i > ed):
+            kind, out, note = flatten_reading(node, in_shape,
+                                              [self.nodes[k] for k in self.post.get(name, [])])
+            if note:
+                self.warnings.append(f"NIR import: Flatten {name} {note}")
+            if kind == "partial":
                 raise _Fail(f"flattens dims {int(node.start_dim)}..{int(node.end_dim)} of "
-                            f"{in_shape}; the IR flattens the whole per-sample shape")
-            if nd == 1:
+                            f"{list(in_shape)} into {list(out)}: the IR holds (C, H, W) or (N,) "
+                            "signals, so only a flatten to (N,) or one that changes nothing "
+                            "is exact")
+            if kind == "same" or len(in_shape) == 1:
                 return srcs[0]
             return self._add(name, Flatten(), srcs)
         raise _Fail("node type not supported by nircompile")
+
+    def _delay(self, name, node, src, shape):
+        """NIR ``Delay`` ``y_i(t) = x_i(t - delay_i)`` with every delay a whole number of
+        steps ``dt``: one IR ``Delay`` when they are all equal (zero: the input itself);
+        per-neuron delays of a flat ``(N,)`` signal (or per channel of ``(C, H, W)``) as the
+        sum over the distinct delays ``k`` of ``Delay_k(m_k * x)``, ``m_k`` the 0/1 mask of
+        the neurons delayed by ``k`` (a diagonal Linear, or a depthwise 1x1 Conv2d): each
+        value is ``1 * x_i`` plus exact zeros, so exact in float."""
+        d = _arr(node.delay)
+        steps = d / self.dt
+        whole = np.rint(steps)
+        if np.any(~np.isfinite(steps)) or np.any(np.abs(steps - whole) > 1e-6 * np.maximum(
+                1, np.abs(steps))) or np.any(whole < 0):
+            raise _Fail(f"delay {np.unique(d).tolist()[:6]} is not a whole number of steps of "
+                        f"dt = {self.dt:g} (pass --dt with the file's step)")
+        ks = np.unique(whole).astype(int)
+        if ks.size == 1:
+            return src if ks[0] == 0 else self._add(name, Delay(steps=int(ks[0])), [src])
+        full = _full(whole, shape, "delay")
+        if len(shape) == 3 and not np.array_equal(full, np.broadcast_to(full[:, :1, :1], shape)):
+            raise _Fail("delays that differ within a channel of a (C, H, W) signal have no "
+                        "exact IR form (per neuron of a flat signal or per channel they do)")
+        if len(shape) not in (1, 3):
+            raise _Fail(f"per-neuron delays on a {shape} signal")
+        parts = []
+        for k in ks:
+            m = (full == k).astype(np.float32)
+            mask = Linear(weight=np.diag(m)) if len(shape) == 1 else Conv2d(
+                weight=np.ascontiguousarray(m[:, :1, :1]).reshape(shape[0], 1, 1, 1),
+                groups=shape[0])
+            p = self._add(self._unique(f"{name}.mask{k}"), mask, [src])
+            if p is not None and k:
+                p = self._add(self._unique(f"{name}.delay{k}"), Delay(steps=int(k)), [p])
+            parts.append(p)
+        if None in parts:
+            raise _Fail("cannot split its per-neuron delays")
+        return self._add(name, Add(), parts)
 
     def _conv(self, name, node, srcs, in_shape, meta):
         w = np.asarray(node.weight, np.float32)
@@ -418,9 +453,10 @@ class _Converter:
             if pad == "valid":
                 pad = (0, 0)
             elif pad == "same":
-                if stride != (1, 1) or any((dil[a] * (w.shape[2 + a] - 1)) % 2 for a in (0, 1)):
-                    raise _Fail("padding 'same' with an even kernel or a stride is asymmetric")
-                pad = tuple(dil[a] * (w.shape[2 + a] - 1) // 2 for a in (0, 1))
+                if stride != (1, 1):
+                    raise _Fail(f"padding 'same' with stride {list(stride)}: PyTorch defines "
+                                "'same' for stride 1 only; write the padding as numbers")
+                w, pad, dil = same_padding(w, dil)   # even kernels: a zero tap, symmetric
             else:
                 raise _Fail(f"padding {pad!r}")
         else:

@@ -196,9 +196,10 @@ def drop_unused(nodes: dict, edges: list) -> list[str]:
 
 
 def threshold_readers(nodes: dict, edges: list) -> dict:
-    """``{LI/I name: Threshold name}`` where the leaky integrator's only reader is one
+    """``{LI/I/CubaLI name: Threshold name}`` where the leaky integrator's only reader is one
     ``Threshold`` that reads nothing else: together ``s = v > threshold`` with ``v`` never
-    reset, a spiking neuron without reset (spyx's ``PSU_LIF`` export)."""
+    reset, a spiking neuron without reset (spyx's ``PSU_LIF`` export; with ``CubaLI``, the
+    same with a synaptic current)."""
     pre: dict[str, list] = {}
     post: dict[str, list] = {}
     for a, b in edges:
@@ -206,7 +207,7 @@ def threshold_readers(nodes: dict, edges: list) -> dict:
         pre.setdefault(b, []).append(a)
     out = {}
     for k, n in nodes.items():
-        if type(n).__name__ not in ("LI", "I"):
+        if type(n).__name__ not in ("LI", "I", "CubaLI"):
             continue
         q = post.get(k, [])
         if len(q) == 1 and type(nodes[q[0]]).__name__ == "Threshold" and pre.get(q[0]) == [k]:
@@ -384,3 +385,53 @@ def exporter_form_warnings(spyx: dict, rockpool: dict, dt: float) -> list[str]:
             f"reset: imported by NIR's Euler equations at dt = {dt:g} (binary spikes, "
             "zero reset), which differs from what rockpool computed")
     return out
+
+
+def flatten_reading(node, shape: tuple, consumers: list):
+    """How a NIR ``Flatten`` (``start_dim``..``end_dim``, numpy-style negatives) acts on its
+    per-sample input ``shape`` (the IR's; a 1-d ``(C, 1, L)`` is NIR's ``(C, L)`` when the
+    node's own ``input_type`` has two axes): ``("whole" | "same", out_shape, note)``, or
+    ``("partial", out_shape, None)`` for a flatten the IR cannot hold.
+
+    The dims count the axes of the node's ``input_type``; one with a leading batch axis
+    (nirtorch-based exporters write ``torch.nn.Flatten(1, -1)`` with the batched type) is
+    read per sample. Without such a type, a per-sample reading whose result no consumer can
+    take while every consumer (an Affine/Linear) takes the input's whole size is read as
+    nirtorch's interpreter and snnTorch's and norse's importers run it, ``torch.nn.Flatten(
+    start_dim, end_dim)`` on the batched tensor (``note`` says so)."""
+    it = getattr(node, "input_type", None) or {}
+    it = it.get("input") if isinstance(it, dict) else None
+    rank_it = None if it is None else int(np.size(np.ravel(it)))
+    nshape = tuple(shape)
+    if len(shape) == 3 and shape[1] == 1 and rank_it == 2:
+        nshape = (shape[0], shape[2])
+    n = len(nshape)
+
+    def read(lead):
+        sd = int(node.start_dim) % (n + lead) - lead
+        ed = int(node.end_dim) % (n + lead) - lead
+        sd, ed = max(sd, 0), max(ed, 0)
+        if ed < sd:
+            return None
+        return nshape[:sd] + (int(np.prod(nshape[sd:ed + 1])),) + nshape[ed + 1:]
+
+    lead = 1 if rank_it is not None and rank_it == n + 1 else 0
+    out = read(lead)
+    note = None
+    size = int(np.prod(nshape))
+    if lead == 0 and out is not None and len(out) > 1 and consumers and all(
+            type(c).__name__ in ("Affine", "Linear") and np.ndim(c.weight) == 2
+            and np.shape(c.weight)[1] == size != out[-1] for c in consumers):
+        alt = read(1)
+        if alt is not None and len([d for d in alt if d != 1]) <= 1:
+            out, note = alt, (f"flattens dims {int(node.start_dim)}..{int(node.end_dim)}, "
+                              f"which per sample gives {list(read(0))} but its consumers take "
+                              f"{size} values: read with the batch axis counted, as nirtorch's "
+                              "interpreter and snnTorch's and norse's importers run it")
+    if out is None:
+        return "partial", nshape, None
+    if len([d for d in out if d != 1]) <= 1 or out == (size,):
+        return "whole", (size,), note
+    if out == nshape:
+        return "same", out, note
+    return "partial", out, None

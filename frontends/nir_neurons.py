@@ -60,7 +60,11 @@ def neuron(self, name, node, srcs, meta):
                                    threshold=_collapse(thr, shape), reset="zero"), srcs)
     v_reset = _full(node.v_reset if node.v_reset is not None else 0, shape, "v_reset")
     if np.any(v_reset != 0):
-        raise _Fail("v_reset != 0; the IR's LIF resets to 0 (or by subtraction)")
+        raise _Fail(f"v_reset = {float(np.max(np.abs(v_reset))):g} != 0: the IR's zero reset "
+                    "of v - v_reset (threshold v_threshold - v_reset, leak target v_leak - "
+                    "v_reset as a bias) is exact only from the state v = v_reset, but NIR "
+                    "simulations start at v = 0, a start of -v_reset the IR's LIF (membrane "
+                    "0 at the first step) cannot hold; re-export with v_reset = 0")
     v_thr = _full(node.v_threshold, shape, "v_threshold")
     alpha = None
     if isinstance(node, nir.IF):
@@ -200,12 +204,12 @@ def integrator(self, name, node, srcs, meta):
     if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
         raise _Fail("input gain r*dt/tau must be positive and finite")
     thr_node = self.nodes.get(self.li_threshold.get(name, ""))
-    if thr_node is not None:   # LI -> Threshold: spikes v > threshold, v never reset; as
+    if thr_node is not None:   # LI/CubaLI -> Threshold: s = v > threshold, v never reset; as
         g = 1.0 if np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0) else gain  # for LIF, v/g
         thr = _full(thr_node.threshold, shape, "threshold") / g
         return self._add(name, LIF(beta=_collapse(beta, shape), threshold=_collapse(
             thr, shape), reset="none", bias=None if bias is None else _collapse(
-            bias / g, shape)), srcs)
+            bias / g, shape), alpha=None if alpha is None else _collapse(alpha, shape)), srcs)
     if not np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
         # the output is v itself, so the gain stays: an explicit Scale on the input
         srcs = self._summed(name, srcs)

@@ -65,3 +65,21 @@ def pair(v, what: str, name: str, problems: list[str]):
         return (int(a[0]), int(a[1]))
     problems.append(f"{name}: {what} {a.tolist()} is not one or two integers")
     return None
+
+
+def same_padding(w: np.ndarray, dil: tuple[int, int]):
+    """PyTorch's ``padding='same'`` (stride 1) of a ``[C_out, C_in/g, kh, kw]`` kernel with
+    dilation ``dil`` as a symmetric padding: ``(w, padding, dilation)``. Per axis the total
+    padding is ``d (k - 1)``, ``total // 2`` before and the rest after; an odd total (an even
+    kernel) is made symmetric by writing the dilated kernel densely (zero taps between) and
+    putting one zero tap before it, then padding ``ceil(total / 2)`` on both sides: the same
+    windows, the same output size, the extra taps multiply only zeros."""
+    total = [dil[a] * (w.shape[2 + a] - 1) for a in (0, 1)]
+    if all(t % 2 == 0 for t in total):
+        return w, tuple(t // 2 for t in total), tuple(dil)
+    dense = np.zeros(w.shape[:2] + tuple(t + 1 for t in total), w.dtype)
+    dense[:, :, ::dil[0], ::dil[1]] = w
+    lead = tuple(t % 2 for t in total)       # one zero tap before an axis of odd total
+    out = np.zeros(w.shape[:2] + tuple(t + 1 + e for t, e in zip(total, lead)), w.dtype)
+    out[:, :, lead[0]:, lead[1]:] = dense
+    return out, tuple((t + e) // 2 for t, e in zip(total, lead)), (1, 1)

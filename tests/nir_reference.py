@@ -10,8 +10,9 @@ not from nircompile's importer. Continuous-time neurons are stepped with forward
 * ``IF``:      ``v += r * dt * I`` (forward Euler of ``dv/dt = R I``); ``r = 1`` everywhere:
   ``v += I``, the reading of the sinabs, norse and snnTorch exporters that write it
 * spike ``v > v_threshold``, then ``v = v_reset`` at once (NIR's reset).
-* ``LI``: ``v += dt/tau * (v_leak - v + r * I)``, ``I``: ``v += r * dt * I``; both output
-  ``v`` (never reset). ``Threshold``: ``x > threshold``.
+* ``LI``: ``v += dt/tau * (v_leak - v + r * I)``, ``I``: ``v += r * dt * I``; ``CubaLI``:
+  ``i += dt/tau_syn * (-i + w_in * I)``, then ``v += dt/tau_mem * (v_leak - v + r * i)``; all
+  three output ``v`` (never reset). ``Threshold``: ``x > threshold``.
 
 Synapses: ``Affine`` ``W x + b``, ``Linear`` ``W x``, ``Scale`` ``s * x``, ``Conv2d`` and
 ``Conv1d`` (PyTorch cross-correlation, float64), ``SumPool2d``/``AvgPool2d``, ``Flatten``, ``Delay``
@@ -85,8 +86,14 @@ def _synapse(node, x):
         y = F.avg_pool2d(t, _pair(node.kernel_size), _pair(node.stride), _pair(node.padding),
                          divisor_override=1 if isinstance(node, nir.SumPool2d) else None)
         return y.numpy()
-    if isinstance(node, nir.Flatten):
-        return x.reshape(x.shape[0], -1)
+    if isinstance(node, nir.Flatten):   # dims of its own input type (per sample or not)
+        nd = x.ndim - 1
+        it = (node.input_type or {}).get("input")
+        lead = len(np.ravel(it)) - nd if it is not None and len(np.ravel(it)) > nd else 0
+        sd = (int(node.start_dim) % (nd + lead)) - lead
+        ed = (int(node.end_dim) % (nd + lead)) - lead
+        sd, ed = max(sd, 0), max(ed, 0)
+        return x.reshape(x.shape[:1 + sd] + (-1,) + x.shape[2 + ed:])
     raise TypeError(type(node).__name__)
 
 
@@ -138,18 +145,28 @@ def simulate_nir(ng, x: np.ndarray, timesteps: int, dt: float = 1e-4, outputs: b
                 cur[k] = total
                 if k in outs:
                     outs[k].append(total)
-            elif isinstance(n, nir.Delay):   # y(t) = x(t - tau), tau = steps * dt
-                steps = int(round(float(np.max(np.asarray(n.delay, np.float64))) / dt))
-                buf = state.setdefault(k, {"buf": []})["buf"]
-                buf.append(total)
-                cur[k] = buf.pop(0) if len(buf) > steps else np.zeros_like(total)
+            elif isinstance(n, nir.Delay):   # y_i(t) = x_i(t - tau_i), tau_i = steps_i * dt
+                steps = np.rint(np.asarray(n.delay, np.float64) / dt).astype(int)
+                hist = state.setdefault(k, {"hist": []})["hist"]
+                hist.append(total)
+                steps = np.broadcast_to(steps, total.shape[1:])
+                out = np.zeros_like(total)
+                for d in np.unique(steps):
+                    if len(hist) > d:
+                        m = steps == d
+                        out[:, m] = hist[-1 - d][:, m]
+                cur[k] = out
             elif isinstance(n, (nir.LIF, nir.IF, nir.CubaLIF)):
                 cur[k] = _neuron(n, state.setdefault(k, {}), total, dt)
                 spikes[k].append(cur[k].astype(np.uint8))
-            elif isinstance(n, (nir.LI, nir.I)):   # output v, never reset
-                st = state.setdefault(k, {"v": np.zeros_like(total)})
+            elif isinstance(n, (nir.LI, nir.I, nir.CubaLI)):   # output v, never reset
+                st = state.setdefault(k, {"v": np.zeros_like(total), "i": np.zeros_like(total)})
                 r = np.asarray(n.r, np.float64)
-                if isinstance(n, nir.I):
+                if isinstance(n, nir.CubaLI):
+                    f = lambda a: np.asarray(a, np.float64)  # noqa: E731
+                    st["i"] = st["i"] + dt / f(n.tau_syn) * (-st["i"] + f(n.w_in) * total)
+                    st["v"] = st["v"] + dt / f(n.tau_mem) * (f(n.v_leak) - st["v"] + r * st["i"])
+                elif isinstance(n, nir.I):
                     st["v"] = st["v"] + r * dt * total
                 else:
                     st["v"] = st["v"] + dt / np.asarray(n.tau, np.float64) * (

@@ -285,7 +285,7 @@ def test_cuba_lif_with_and_without_synaptic_memory_and_unsupported_listed(tmp_pa
         "cuba": nir.CubaLIF(tau_syn=np.full(n, 5e-4), tau_mem=np.full(n, 1e-3),
                             r=np.full(n, 10.0), v_leak=np.ones(n), v_threshold=np.ones(n)),
         "li": nir.LI(tau=np.full(n, 5e-5), r=np.ones(n), v_leak=np.zeros(n)),  # tau < dt
-        "dl": nir.Delay(delay=np.array([1e-4, 2e-4, 3e-4])[:n]),   # differs per neuron
+        "dl": nir.Delay(delay=np.array([1e-4, 1.5e-4, 3e-4])[:n]),   # not whole steps
         "lif": nir.LIF(tau=np.full(n, 1e-3), r=np.full(n, 10.0), v_leak=np.zeros(n),
                        v_threshold=np.ones(n), v_reset=np.full(n, -1.0)),
         "o1": nir.Output(output_type=np.array([n])), "o2": nir.Output(output_type=np.array([n])),
