@@ -11,10 +11,13 @@ Input/Output   Input (per-sample shape: leading axes the consumers do not take, 
 Affine         Linear with bias;  Linear -> Linear
 Scale          (N,): Linear with ``diag(scale)``; (C,H,W) constant over H,W (numpy
                broadcasting, e.g. ``(C,1,1)``): depthwise 1x1 Conv2d (groups=C); else error
-Conv2d         Conv2d (``'same'``/``'valid'`` padding resolved to numbers)
+Conv2d         Conv2d (``'same'``/``'valid'`` padding resolved to numbers; an even kernel's
+               ``'same'``: one zero tap and a symmetric padding)
 Conv1d         Conv2d with a ``1 x k`` kernel on the signal's ``(C, 1, L)``
 SumPool2d      SumPool2d;  AvgPool2d -> AvgPool2d (count_include_pad=True)
-Flatten        Flatten (only a flatten of the whole per-sample shape)
+Flatten        Flatten (dims of the node's own input type; a flatten to ``(N,)``; one that
+               changes nothing: identity; nirtorch's batched reading when only it fits the
+               consumers, warned; a partial flatten: error)
 LIF            LIF, zero reset (or subtract when nircompile wrote it, metadata)
 IF             LIF with beta = 1, input gain ``r dt`` (``r = 1``: gain 1, see below)
 CubaLIF        LIF with ``alpha = 1 - dt/tau_syn`` (snnTorch ``Synaptic``; ``tau_syn == dt``:
@@ -26,12 +29,14 @@ N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Scale ``W``:
 NIRGraph       nested graphs are inlined (names ``sub.node``; snnTorch's RLeaky export)
 Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
 Delay          a whole number of steps ``delay / dt``, the same for every neuron: IR ``Delay``
-               (float target and NIR export; the integer targets refuse it); zero: identity
+               (float target and NIR export; the integer targets refuse it); zero: identity;
+               per neuron (flat) or per channel: the masked sum of uniform delays
 LI, I          a non-spiking readout (``LeakyReadout``; nircompile's files: the exact node from
                metadata, ``LIF`` with ``reset="none"`` or ``Readout``) read as a membrane by
                an Output (``MembraneOutput``); an input gain other than 1 is a ``Scale`` of
                its input; read only by one Threshold (spyx ``PSU_LIF``): a LIF with
-               ``reset="none"`` spiking at that threshold; read by anything else: error.
+               ``reset="none"`` spiking at that threshold (CubaLI: with its current); read by
+               anything else: error.
                CubaLI: the same readout with its synaptic current (``alpha = 1 -
                dt/tau_syn``; ``v_leak != 0``: error)
 graph          a neuron reading the Input, a neuron or a Flatten directly: an identity
