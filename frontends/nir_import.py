@@ -405,6 +405,9 @@ class _Converter:
             if kind == "same" or len(in_shape) == 1:
                 return srcs[0]
             return self._add(name, Flatten(), srcs)
+        if node is None:
+            raise _Fail("is None, not a NIR node: its exporter could not map that module "
+                        "(norse's to_nir writes None for torch.nn.Flatten); export without it")
         raise _Fail("node type not supported by nircompile")
 
     def _delay(self, name, node, src, shape):

@@ -232,3 +232,33 @@ def test_v_reset_is_refused_naming_the_start_state(tmp_path):
     with pytest.raises(UserError, match="if1 \\(IF\\): v_reset = 0.5 != 0: .*start") as e:
         load(tmp_path / "v.nir")
     assert "\n" not in str(e.value)
+
+
+def test_snntorch_export_of_an_even_kernel_same_conv_gives_snntorchs_spikes(tmp_path):
+    """snnTorch 1.0 ``export_to_nir`` writes ``Conv2d(2, 3, 2, padding="same")`` with the
+    string 'same' (was refused): the import gives snnTorch's own spikes."""
+    import snntorch as snn
+    import snntorch.utils as su
+    import torch
+    from snntorch.export_nir import export_to_nir
+    torch.manual_seed(0)
+    lif = snn.Leaky(beta=torch.full((3, 6, 6), 0.9), threshold=torch.full((3, 6, 6), 0.5),
+                    init_hidden=True, reset_mechanism="zero")
+    model = torch.nn.Sequential(torch.nn.Conv2d(2, 3, 2, padding="same"), lif)
+    x = torch.rand(1, 2, 6, 6) * 2
+    nir.write(tmp_path / "m.nir", export_to_nir(model, torch.zeros_like(x), ignore_dims=[0]))
+    g = load(tmp_path / "m.nir").graph
+    su.reset(model)
+    with torch.no_grad():
+        truth = np.stack([model(x).numpy().copy() for _ in range(T)])
+    out = run_float(g, x.numpy(), T).spikes[g.lif_names()[0]]
+    np.testing.assert_array_equal(out.reshape(truth.shape), truth)
+    assert truth.sum() > 0
+
+
+def test_a_none_node_is_named_as_an_unmapped_module():
+    """norse 1.1's ``to_nir`` writes None for ``torch.nn.Flatten`` (in memory)."""
+    ng = _flatten_net(nir.Flatten(input_type=np.array([3, 6, 6]), start_dim=0, end_dim=-1))
+    ng.nodes["flat"] = None
+    with pytest.raises(UserError, match="flat \\(NoneType\\): is None, not a NIR node"):
+        nir_to_graph(ng)
