@@ -401,10 +401,11 @@ def flatten_reading(node, shape: tuple, consumers: list):
     start_dim, end_dim)`` on the batched tensor (``note`` says so)."""
     it = getattr(node, "input_type", None) or {}
     it = it.get("input") if isinstance(it, dict) else None
-    rank_it = None if it is None else int(np.size(np.ravel(it)))
+    it = None if it is None else tuple(int(v) for v in np.ravel(it))
+    rank_it = None if it is None else len(it)
     nshape = tuple(shape)
-    if len(shape) == 3 and shape[1] == 1 and rank_it == 2:
-        nshape = (shape[0], shape[2])
+    if len(shape) == 3 and shape[1] == 1 and it is not None and it[-2:] == (shape[0], shape[2]):
+        nshape = (shape[0], shape[2])          # NIR's (C, L) signal (batched or not)
     n = len(nshape)
 
     def read(lead):
@@ -415,7 +416,7 @@ def flatten_reading(node, shape: tuple, consumers: list):
             return None
         return nshape[:sd] + (int(np.prod(nshape[sd:ed + 1])),) + nshape[ed + 1:]
 
-    lead = 1 if rank_it is not None and rank_it == n + 1 else 0
+    lead = 1 if rank_it is not None and rank_it == n + 1 else 0   # one leading batch axis
     out = read(lead)
     note = None
     size = int(np.prod(nshape))

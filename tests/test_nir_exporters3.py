@@ -262,3 +262,23 @@ def test_a_none_node_is_named_as_an_unmapped_module():
     ng.nodes["flat"] = None
     with pytest.raises(UserError, match="flat \\(NoneType\\): is None, not a NIR node"):
         nir_to_graph(ng)
+
+
+@pytest.mark.parametrize("itype,sd", [([3, 10], 0), ([1, 3, 10], 1)])
+def test_flatten_of_a_signal_by_its_own_input_type(itype, sd):
+    """A ``(C, L)`` signal (the IR's ``(C, 1, L)``) flattened whole, per sample or with the
+    batch axis counted, into an Affine."""
+    rng = np.random.default_rng(14)
+    c1 = nir.Conv1d(input_shape=10, weight=_w(rng, 3, 2, 3, scale=0.7), stride=1, padding=1,
+                    dilation=1, groups=1, bias=_w(rng, 3, scale=0.1))
+    ng = _seq({"conv": c1, "lif1": _lif((3, 10), 0.6),
+               "flat": nir.Flatten(input_type=np.array(itype), start_dim=sd, end_dim=-1),
+               "fc": nir.Affine(_w(rng, 4, 30, scale=0.4), _w(rng, 4, scale=0.1)),
+               "lif2": _lif((4,), 0.4)}, [2, 10])
+    g = nir_to_graph(ng)
+    x = np.random.default_rng(1).random((2, 2, 10)).astype(np.float32)
+    ref = simulate_nir(ng, x, T, dt=DT)
+    r = run_float(g, x[:, :, None, :], T).spikes
+    for k in ("lif1", "lif2"):
+        np.testing.assert_array_equal(r[k].reshape(ref[k].shape), ref[k], err_msg=k)
+        assert ref[k].sum() > 0
