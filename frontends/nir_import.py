@@ -121,9 +121,40 @@ def read_nir(path: str | Path):
     # square of the node count); the IR's shape checks follow on conversion
     try:
         return nir.read(path, type_check=False)
+    except TypeError as exc:
+        if "'input_shape'" in str(exc):
+            try:
+                return _read_without_input_shape(path)
+            except Exception:
+                pass
+        err = exc
     except Exception as exc:
-        raise UserError(f"{path} is not a valid NIR graph ({type(exc).__name__}: "
-                        f"{_first_line(exc)}); re-export it with nir.write") from exc
+        err = exc
+    raise UserError(f"{path} is not a valid NIR graph ({type(err).__name__}: "
+                    f"{_first_line(err)}); re-export it with nir.write") from err
+
+
+def _read_without_input_shape(path):
+    """A file of a nir version before 1.0, whose ``Conv1d``/``Conv2d`` have no
+    ``input_shape`` (nir 1.0 added it for its type inference only; ``None`` there means
+    unknown): read with ``input_shape = None``."""
+    import h5py
+    import nir
+    from nir.serialization import hdf2dict
+
+    def fill(d):
+        if isinstance(d, dict):
+            t = d.get("type")
+            t = t.decode() if isinstance(t, bytes) else t
+            if t in ("Conv1d", "Conv2d") and "input_shape" not in d:
+                d["input_shape"] = None
+            for v in d.values():
+                fill(v)
+    with h5py.File(path, "r") as f:
+        data = hdf2dict(f["node"])
+    fill(data)
+    data["type_check"] = False
+    return nir.dict2NIRNode(data)
 
 
 class _Converter:

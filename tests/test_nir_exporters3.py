@@ -282,3 +282,21 @@ def test_flatten_of_a_signal_by_its_own_input_type(itype, sd):
     for k in ("lif1", "lif2"):
         np.testing.assert_array_equal(r[k].reshape(ref[k].shape), ref[k], err_msg=k)
         assert ref[k].sum() > 0
+
+
+def test_a_conv_without_input_shape_from_nir_before_1_0_is_read(tmp_path):
+    """nir before 1.0 wrote ``Conv2d`` without ``input_shape`` (1.0 added it for its type
+    inference) and no ``output_type``; ``nir.read`` 1.0.8 fails on it (was refused)."""
+    import h5py
+    rng = np.random.default_rng(15)
+    conv = nir.Conv2d(input_shape=(6, 6), weight=_w(rng, 3, 2, 3, 3, scale=0.7), stride=1,
+                      padding=1, dilation=1, groups=1, bias=_w(rng, 3, scale=0.1))
+    ng = _seq({"conv": conv, "lif1": _lif((3, 6, 6), 0.6)}, [2, 6, 6])
+    nir.write(tmp_path / "old.nir", ng)
+    with h5py.File(tmp_path / "old.nir", "r+") as f:
+        nodes = f["node"]["nodes"]
+        del nodes["conv"]["input_shape"]
+        for k in nodes:
+            if "output_type" in nodes[k]:
+                del nodes[k]["output_type"]
+    _same_as_reference(ng, load(tmp_path / "old.nir").graph, (2, 6, 6))
