@@ -60,7 +60,8 @@ def neuron(self, name, node, srcs, meta):
                                    threshold=_collapse(thr, shape), reset="zero"), srcs)
     v_reset = _full(node.v_reset if node.v_reset is not None else 0, shape, "v_reset")
     if np.any(v_reset != 0):
-        raise _Fail(f"v_reset = {float(np.max(np.abs(v_reset))):g} != 0: the IR's zero reset "
+        vr = float(v_reset.flat[int(np.argmax(np.abs(v_reset)))])
+        raise _Fail(f"v_reset = {vr:g} != 0: the IR's zero reset "
                     "of v - v_reset (threshold v_threshold - v_reset, leak target v_leak - "
                     "v_reset as a bias) is exact only from the state v = v_reset, but NIR "
                     "simulations start at v = 0, a start of -v_reset the IR's LIF (membrane "

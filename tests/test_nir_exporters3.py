@@ -229,7 +229,7 @@ def test_v_reset_is_refused_naming_the_start_state(tmp_path):
                "if1": nir.IF(r=np.ones(6, np.float32), v_threshold=np.ones(6, np.float32),
                              v_reset=np.full(6, -0.5, np.float32))}, [8])
     nir.write(tmp_path / "v.nir", ng)
-    with pytest.raises(UserError, match="if1 \\(IF\\): v_reset = 0.5 != 0: .*start") as e:
+    with pytest.raises(UserError, match="if1 \\(IF\\): v_reset = -0.5 != 0: .*start") as e:
         load(tmp_path / "v.nir")
     assert "\n" not in str(e.value)
 
