@@ -300,3 +300,14 @@ def test_a_conv_without_input_shape_from_nir_before_1_0_is_read(tmp_path):
             if "output_type" in nodes[k]:
                 del nodes[k]["output_type"]
     _same_as_reference(ng, load(tmp_path / "old.nir").graph, (2, 6, 6))
+
+
+@pytest.mark.parametrize("delay", [np.full(6, 2 * DT), np.array([1, 0, 3, 2, 1, 3]) * DT])
+def test_the_integer_targets_refuse_a_delay_naming_it(delay):
+    """Uniform or per-neuron: one line naming the Delay and the float target."""
+    from nircompile.passes.pipelines import compile_graph
+    ng, _ = _delay_net(delay, (6,))
+    x = np.random.default_rng(2).random((2, 8)).astype(np.float32)
+    with pytest.raises(UserError, match=r"\(Delay\): a delay of whole steps runs on the float "
+                                        "target"):
+        compile_graph(nir_to_graph(ng), calib=x, x_default=x, timesteps=T)

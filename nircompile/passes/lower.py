@@ -23,9 +23,13 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, SYNAPSE_TYPES, AdaptiveAvgPool2d, Add, Concat, Conv2d,
-                           ConvTranspose2d, Flatten, Graph, Input, Linear, Output)
+                           ConvTranspose2d, Delay, Flatten, Graph, Input, Linear, Output)
 
 SPIKE_SOURCES = (LIF, Input)
+#: why a ``Delay`` node (NIR ``Delay``) has no lowered form
+DELAY_REFUSAL = ("a delay of whole steps runs on the float target (and the NIR export) only; "
+                 "the integer targets' aligned schedule has no synaptic delay (their delays "
+                 "are the pipelined schedule's balancing)")
 
 
 def _replace_with_many(graph: Graph, dst: str, old: str, new: list[str]) -> None:
@@ -215,6 +219,9 @@ class LowerAdd:
                     _move_consumers_to_groups(graph, d, groups)
                     graph.remove(d)
             else:
+                delayed = [i for i in ins if isinstance(graph.node(i), Delay)]
+                if delayed:
+                    raise UserError(f"{delayed[0]} (Delay): {DELAY_REFUSAL}")
                 raise UserError(f"{a}: adds {sorted(k.__name__ for k in kinds)} outputs; an Add "
                                 "must sum only synapse outputs or only spike tensors")
             if not graph.consumers(a):
@@ -348,6 +355,8 @@ def check_lowered(graph: Graph) -> list[str]:
             if not all(isinstance(i, (LIF, Input)) for i in ins) or \
                     not all(isinstance(c, Linear) for c in cons):
                 problems.append(f"{n} (Flatten): allowed only between a LIF/Input and a Linear")
+        elif isinstance(node, Delay):
+            problems.append(f"{n} (Delay): {DELAY_REFUSAL}")
         else:
             problems.append(f"{n} ({node.op}): not allowed in the lowered graph")
     return problems
