@@ -31,7 +31,8 @@ import numpy as np
 class BitWidths:
     """Field widths of the neuron and synapse model (defaults: the loihi2 profile).
 
-    ``weight_bits`` signed weight mantissa; ``decay_bits`` for ``du``/``dv`` (the decay
+    ``weight_bits`` signed weight mantissa, ``weight_exp_max`` the largest weight exponent
+    (a group's weights are ``mant << weight_exp``); ``decay_bits`` for ``du``/``dv`` (the decay
     factors are ``f / 2**decay_bits``); ``state_bits`` for ``u`` (wraps) and ``v``
     (saturates); ``vth_bits`` unsigned threshold mantissa; ``bias_mant_bits`` signed bias
     mantissa, ``bias_exp_max`` its largest exponent; ``delay_bits``/``max_delay`` the synaptic
@@ -39,6 +40,7 @@ class BitWidths:
     """
 
     weight_bits: int = 8
+    weight_exp_max: int = 7
     decay_bits: int = 12
     state_bits: int = 24
     vth_bits: int = 17

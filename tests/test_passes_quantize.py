@@ -135,3 +135,38 @@ def test_quantize_report_fidelity():
     q(g)
     f = q.report["fidelity"]
     assert "dequantized" in f["method"] and f["summary"]["mean_agreement"] > 0.8
+
+
+class PoolToReset0(nn.Module):
+    """A LIF reading an average pool of spikes, reset to zero (a NIR file written with
+    snnTorch's convention): its membrane never goes far above one pooled input, so the
+    largest scale the membrane allows puts the pool's weight at exponent 8."""
+
+    def __init__(self):
+        super().__init__()
+        self.c1 = nn.Conv2d(2, 3, 3, padding=1)
+        self.l1 = snn.Leaky(beta=0.8, threshold=0.6, reset_mechanism="zero", init_hidden=True)
+        self.p = nn.AvgPool2d(2)
+        self.l2 = snn.Leaky(beta=0.8, threshold=0.3, reset_mechanism="zero", init_hidden=True)
+
+    def forward(self, x):
+        return self.l2(self.p(self.l1(self.c1(x))))
+
+
+def test_weight_exponents_stay_within_the_chip_range():
+    """The scale gives way (S shrinks) so that every group's exponent is at most 7, and the
+    quantized network still follows the float one."""
+    torch.manual_seed(3)
+    g = trace(PoolToReset0().eval(), (2, 8, 8))
+    g, _ = AbsorbBias()(g)
+    fl = g.copy()
+    x = np.random.default_rng(1).random((2, 2, 8, 8), dtype=np.float32)
+    qg, _ = Quantize(x, 6, input_bits=8)(g)
+    exps = [qg.node(grp).weight_exp for n in qg.lif_names() for grp in qg.inputs(n)]
+    assert max(exps) <= 7
+    from nircompile.lowered import build_network
+    from nircompile.backends.loihi2_sim import simulate
+    sim = simulate(build_network(qg), x, 6)
+    ref = run_float(fl, x, 6).spikes
+    agree = compare_spikes(ref, {n: sim.spikes[n] for n in ref})
+    assert min(v["agreement"] for v in agree.values()) > 0.9

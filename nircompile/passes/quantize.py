@@ -413,6 +413,16 @@ class Quantize:
                 cap = np.minimum(cap, vth_max / thr)
             cap = np.minimum(cap, np.where(bias != 0, w.bias_mant_max * 2 ** w.bias_exp_max /
                                            (unit * np.abs(bias)), np.inf))
+            # every group's largest weight of a channel within mant_max << weight_exp_max
+            # state units (a weight far above the threshold: the scale gives way, not the
+            # exponent field)
+            for g in groups:
+                node = nodes[g]
+                k = 1.0 / L if graded_of[g] else 1.0
+                cm = (np.full(C, abs(float(node.tap()))) if isinstance(node, SumPool2d)
+                      else _out_channel_max(node, node.weight.astype(np.float64))) * k
+                cap = np.minimum(cap, np.where(cm > 0, w_max * 2.0 ** w.weight_exp_max / cm,
+                                               np.inf))
         has_pool = any(isinstance(nodes[g], SumPool2d) for g in groups)
         mode = "per-population" if has_pool else self.mode
         self._per_population[n] = mode == "per-population"
