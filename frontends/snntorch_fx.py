@@ -42,13 +42,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d, Concat, Conv2d, Flatten, Graph,
+from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d, Concat, Conv2d, Graph,
                            Input, Linear, MaxPool2d, MembraneOutput, Output, Scale)
 
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
 from .snntorch_loop import frame_hint, one_step
 from .snntorch_modules import module_node, np_array, pair_of
+from .snntorch_reshape import ReshapeMixin, _dim_arg
 
 #: at most this many problems are listed in one error message (the rest are counted)
 MAX_LISTED = 8
@@ -79,13 +80,7 @@ class _Step(nn.Module):
         return fn(x) if callable(fn) else self.model(x)
 
 
-def _dim_arg(node: fx.Node, pos: int, name: str, default):
-    if len(node.args) > pos:
-        return node.args[pos]
-    return node.kwargs.get(name, default)
-
-
-class _Translator:
+class _Translator(ReshapeMixin):
     """Walks the fx graph; ``env`` maps fx nodes to IR node names (or tuples of names)."""
 
     def __init__(self, root: _Step, gm: fx.GraphModule, input_shape):
@@ -134,69 +129,6 @@ class _Translator:
 
     def _shape(self, name: str) -> tuple:
         return self.graph.infer_shapes()[name]
-
-    def _reshape(self, src: str, new: tuple, where: str) -> str:
-        """``src`` reshaped (per sample) to ``new``: itself, a Flatten, or a problem."""
-        old = self._shape(src)
-        new = ops.as_signal_shape(new)
-        if tuple(new) == tuple(old):
-            return src
-        if int(np.prod(new)) != int(np.prod(old)):
-            self._fail(f"{where}: reshaping {old} to {tuple(new)} changes the per-sample size")
-        if len(new) == 1:
-            return self.graph.add(self._name(where), Flatten(), [src])
-        return self.graph.add(self._name(where), ops.reshape_map(old, new), [src])
-
-    def _index_map(self, node: fx.Node, make, *args) -> None:
-        """An :class:`IndexMap` from ``make(shape, *args, where)`` (ValueError: a problem)."""
-        (src,) = self._args(node, 0)
-        try:
-            im = make(self._shape(src), *args, node.name)
-        except ValueError as e:
-            self._fail(str(e))
-        self.env[node] = self.graph.add(self._name(node.name), im, [src])
-
-    def _directive(self, where: str, ir: tuple, src: str) -> str:
-        shp = self._shape(src)
-        rank = len(shp) + 1  # with the batch axis
-        if ir[0] == "flatten":
-            start, end = (d % rank for d in ir[1:])
-            if start == 0:
-                self._fail(f"{where}: flattening the batch axis (start_dim=0) is not supported")
-            new = shp[:start - 1] + (int(np.prod(shp[start - 1:end])),) + shp[end:]
-            return self._reshape(src, new, where)
-        if ir[0] == "unflatten":
-            d = ir[1] % rank
-            if d == 0:
-                self._fail(f"{where}: unflattening the batch axis is not supported")
-            sizes = list(ir[2])
-            if -1 in sizes:
-                k = sizes.index(-1)
-                rest = int(np.prod([v for v in sizes if v != -1]))
-                sizes[k] = shp[d - 1] // max(rest, 1)
-            return self._reshape(src, shp[:d - 1] + tuple(sizes) + shp[d:], where)
-        if ir[0] in ("upsample", "upsample_size"):
-            f = ir[1]
-            if ir[0] == "upsample_size":
-                signal = len(shp) == 3 and shp[1] == 1
-                size = tuple(f) if isinstance(f, (tuple, list)) else (
-                    (f,) if signal else (f, f))
-                spatial = shp[2:] if len(size) == 1 else shp[1:]
-                if len(size) != len(spatial) or any(int(a) % int(b) for a, b in zip(size,
-                                                                                  spatial)):
-                    self._fail(f"{where}: nearest upsampling of {shp} to size {tuple(size)} "
-                               "(supported: integer multiples of the input size)")
-                f = tuple(int(a) // int(b) for a, b in zip(size, spatial))
-            up = ops.upsample_node(tuple(f), shp)
-            if up is None:
-                self._fail(f"{where}: nearest upsampling of a {shp} tensor by {f} is not "
-                           "supported (supported: (C, H, W) images and (C, L) signals)")
-            return self.graph.add(self._name(where), up, [src])
-        if ir[0] in ("adaptive_avg", "adaptive_max"):
-            if isinstance(pool := ops.adaptive_pool(ir[0] == "adaptive_max", ir[1], shp), str):
-                self._fail(f"{where}: {pool}")
-            return self.graph.add(self._name(where), pool, [src])
-        raise ValueError(ir[0])
 
     def _view(self, node: fx.Node, sizes) -> str:
         """``x.view(*sizes)`` / ``x.reshape(*sizes)`` with the batch size as ``x.size(0)``,
@@ -499,42 +431,6 @@ class _Translator:
                           "the same function, its float32 sums in the convolution kernel's "
                           "order (PyTorch's pad-then-convolve may differ in the last bit)")
         return v.src, folded
-
-    def _float_order(self, note: str) -> None:
-        """Record where the traced graph sums in another float32 order than the model does
-        (``graph.meta["float_order"]``; the loader puts each into the report's warnings)."""
-        self.graph.meta.setdefault("float_order", []).append(note)
-
-    def _global_pool(self, node: fx.Node, kind: str):
-        """``x.mean(dims)`` / ``x.sum(dims)`` over the spatial axes (a global pool)."""
-        (src,) = self._args(node, 0)
-        if node.kwargs.get("dtype") is not None:
-            self._fail(f"{node.name}: .{kind}(dtype=...) (the graph computes in float32)")
-        try:
-            chain = tensor_ops.global_pool(kind, self._shape(src), _dim_arg(node, 1, "dim", None),
-                                           bool(_dim_arg(node, 2, "keepdim", False)), node.name)
-        except ValueError as e:
-            self._fail(str(e))
-        if kind == "sum" and not isinstance(self.graph.node(src), LIF):   # not 0/1 spikes
-            self._float_order(f"{node.name} (a sum of non-spike values) is computed by a "
-                              f"{chain[0].op}: the same sum, its float32 additions in that "
-                              "kernel's order (PyTorch's may differ within float32 rounding)")
-        for k, item in enumerate(chain):
-            src = self.graph.add(self._name(node.name if k == 0 else f"{node.name}.flatten"),
-                                 item, [src])
-        self.env[node] = src
-
-    def _resize(self, node: fx.Node, op: str):
-        """``x.unsqueeze(d)`` / ``x.squeeze(d)``: a reshape of the same data."""
-        (src,) = self._args(node, 0)
-        dim = _dim_arg(node, 1, "dim", None)
-        if op == "unsqueeze" and not isinstance(dim, int):
-            self._fail(f"{node.name}: unsqueeze(dim={dim!r}) (supported: a constant axis)")
-        try:
-            new = tensor_ops.resize_one_axes(op, self._shape(src), dim, node.name)
-        except ValueError as e:
-            self._fail(str(e))
-        self.env[node] = self._reshape(src, new, node.name)
 
     def _tensor_args(self, node: fx.Node) -> int:
         return sum(1 for a in list(node.args) + list(node.kwargs.values())
