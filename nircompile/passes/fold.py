@@ -34,8 +34,8 @@ import time
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import (Add, AvgPool2d, BatchNorm2d, Conv2d, ConvTranspose2d, Graph,
-                           GroupNorm, Linear, Upsample)
+from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Conv2d, ConvTranspose2d,
+                           Flatten, Graph, GroupNorm, Input, Linear, Upsample)
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -119,9 +119,73 @@ def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
     syn.bias = (A * b + (B if B is not None else 0.0)).astype(np.float32)
 
 
+def fold_into_readers(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray) -> None:
+    """Fold ``y = A * s + B`` (per channel) of norm ``norm_name``, whose input is not a
+    synapse (a neuron population's spikes or the input), into the synapses that read ``y``:
+
+    * a ``Linear`` (also through a ``Flatten``, the channel factors repeated per pixel):
+      ``W (A s + B) + b = (W diag A) s + (W B + b)``;
+    * a ``Conv2d`` without zero padding: every tap reads an input value, so
+      ``W * (A s + B) + b`` is the conv with ``W[o, i] A[i]`` and bias
+      ``b[o] + sum_{i, kh, kw} W[o, i, kh, kw] B[i]`` (grouped convolutions by group).
+
+    Exact up to float rounding (weights and bias computed in float64). A zero-padded
+    convolution reads zeros at the border where the norm gives ``B``, so no bias reproduces
+    it; that case (and any other reader) is refused by name unless ``B`` is zero."""
+    (src,) = graph.inputs(norm_name)
+    norm = graph.node(norm_name)
+    shapes = graph.infer_shapes()
+    readers = []
+    for r in graph.consumers(norm_name):
+        node = graph.node(r)
+        if isinstance(node, Flatten) and len(graph.inputs(r)) == 1:
+            hw = int(np.prod(shapes[norm_name][1:]))
+            for lin in graph.consumers(r):
+                if not isinstance(graph.node(lin), Linear) or graph.inputs(lin) != [r]:
+                    raise UserError(_reader_problem(graph, norm_name, norm, src, lin))
+                readers.append((lin, np.repeat(A, hw), np.repeat(B, hw)))
+        elif isinstance(node, (Linear, Conv2d)) and graph.inputs(r) == [norm_name]:
+            if isinstance(node, Conv2d) and np.any(B) and any(
+                    int(p) for p in np.atleast_1d(node.padding)):
+                raise UserError(
+                    f"{norm_name} ({norm.op}) after {src} ({graph.node(src).op}) is read by {r}, "
+                    f"a convolution with zero padding {node.padding}: its border taps read "
+                    "zeros where the norm gives its shift (bias - mean * weight / sqrt(var + "
+                    "eps)), so no bias reproduces it; move the norm before the neuron, or "
+                    f"pad before the norm (nn.ZeroPad2d) and give {r} padding=0")
+            readers.append((r, A, B))
+        else:
+            raise UserError(_reader_problem(graph, norm_name, norm, src, r))
+    for r, a, b in readers:
+        syn = graph.node(r)
+        w = syn.weight.astype(np.float64)
+        bias = np.zeros(w.shape[0]) if syn.bias is None else syn.bias.astype(np.float64)
+        if isinstance(syn, Linear):
+            syn.weight = (w * a[None, :]).astype(np.float32)
+            shift = w @ b
+        else:
+            cout, cin_g = w.shape[:2]
+            grp = np.arange(cout) // (cout // syn.groups)
+            chans = grp[:, None] * cin_g + np.arange(cin_g)[None, :]     # (cout, cin_g)
+            syn.weight = (w * a[chans][:, :, None, None]).astype(np.float32)
+            shift = (w * b[chans][:, :, None, None]).sum(axis=(1, 2, 3))
+        if syn.bias is not None or np.any(shift):
+            syn.bias = (bias + shift).astype(np.float32)
+    graph.redirect(norm_name, src)
+    graph.remove(norm_name)
+
+
+def _reader_problem(graph: Graph, norm_name: str, norm, src: str, reader: str) -> str:
+    return (f"{norm_name} ({norm.op}) follows {src} ({graph.node(src).op}), not a synapse, "
+            f"and is read by {reader} ({graph.node(reader).op}); a norm after a neuron (or on "
+            "the input) is folded only into the Linear or unpadded Conv2d layers that read "
+            "it; move the norm before the neuron or remove it")
+
+
 class FoldBatchNorm:
     """Fold every BatchNorm2d into the preceding conv / transposed conv / linear (exact),
-    also through an unpadded average pool or a nearest upsampling between them."""
+    also through an unpadded average pool or a nearest upsampling between them; a norm of
+    spikes (or of the input) into the Linear / unpadded Conv2d layers reading it."""
 
     name = "fold-batchnorm"
 
@@ -134,7 +198,11 @@ class FoldBatchNorm:
             bn = graph.node(n)
             A = bn.weight.astype(np.float64) / np.sqrt(bn.var.astype(np.float64) + bn.eps)
             B = bn.bias.astype(np.float64) - bn.mean.astype(np.float64) * A
-            fold_affine(graph, n, A, B)
+            (src,) = graph.inputs(n)
+            if isinstance(graph.node(src), (LIF, Input)):
+                fold_into_readers(graph, n, A, B)
+            else:
+                fold_affine(graph, n, A, B)
         self.report = {"folded": names}
         return graph, bool(names)
 

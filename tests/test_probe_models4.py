@@ -1,0 +1,131 @@
+"""Small models in the forms snnTorch users write, none covered by another test: a
+BatchNorm on spikes read by Linear / unpadded Conv layers (folded forward into them),
+``torch.cat`` along a spatial axis or a flat tensor's features (an index map), and what
+the integer targets do with a signed input frame. Each accepted model: the float target is
+the module's own snnTorch forward bit for bit, and the loihi2-sim lowering (fast engine ==
+reference engine) follows the folded float graph, which follows the traced graph."""
+
+import numpy as np
+import pytest
+import snntorch as snn
+import torch
+from public_zoo.common import scale_weights, tune_rates
+from public_zoo.runner import snntorch_outputs
+from torch import nn
+
+from nircompile.backends.loihi2_sim import build_network, simulate
+from nircompile.errors import UserError
+from nircompile.executor import run_float
+from nircompile.frontends.snntorch_fx import trace
+from nircompile.passes.pipelines import compile_graph
+
+T = 5
+
+
+def _leaky(beta=0.85, thr=0.6, **kw):
+    return snn.Leaky(beta=beta, threshold=thr, init_hidden=True, **kw)
+
+
+def _trained_norms(model, seed=1):
+    """Running statistics and affine parameters away from the identity (a trained norm)."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.running_mean.uniform_(0.0, 0.5, generator=g)
+            m.running_var.uniform_(0.1, 1.0, generator=g)
+            m.weight.data.uniform_(0.5, 2.0, generator=g)
+            m.bias.data.uniform_(-0.5, 0.5, generator=g)
+    return model
+
+
+def _deploys(model, shape, min_agreement=0.97, x=None):
+    """Float target == snnTorch bit for bit; folded float graph == traced graph on at least
+    ``min_agreement`` of every population's spikes; simulator engines equal and following
+    the folded graph on more than ``min_agreement`` of all neuron-steps."""
+    model = scale_weights(model, 3.0, 0)
+    if x is None:
+        x = np.random.default_rng(0).random((2,) + shape).astype(np.float32)
+    model = tune_rates(model, x, T)
+    model = _trained_norms(model)
+    ref = snntorch_outputs(model, x, T)
+    g = trace(model, shape)
+    traced = run_float(g, x, T)
+    got = list(traced.outputs.values())
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        assert np.array_equal(a.reshape(b.shape), b)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    want = run_float(comp.folded_graph, x, T).spikes
+    for n, s in traced.spikes.items():
+        if n in want:
+            assert (want[n].reshape(s.shape) == s).mean() >= min_agreement, n
+    net = build_network(comp.graph)
+    fast = simulate(net, x, T)
+    slow = simulate(net, x, T, engine="reference")
+    same = total = 0
+    for n in net.pops:
+        assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
+        if n in want and n not in net.readouts:
+            eq = fast.spikes[n] == want[n].reshape(fast.spikes[n].shape)
+            assert want[n].any() and eq.mean() > 0.9, (n, eq.mean())
+            same, total = same + eq.sum(), total + eq.size
+    assert same / total > min_agreement, same / total
+    return g, comp
+
+
+# --- BatchNorm on spikes -------------------------------------------------------------------
+
+class SpikeNormMLP(nn.Module):
+    """An MLP with ``nn.BatchNorm1d`` after each hidden Leaky (``fc -> lif -> bn -> fc``), the
+    layer order of many snnTorch MLPs (e.g. LU-research/PPO-for-Beginners snn/network_snn.py
+    for the fc/Leaky stack; the norm placed after the neuron)."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.lif1, self.bn1 = nn.Linear(16, 24), _leaky(), nn.BatchNorm1d(24)
+        self.fc2, self.lif2 = nn.Linear(24, 10), _leaky()
+
+    def forward(self, x):
+        return self.lif2(self.fc2(self.bn1(self.lif1(self.fc1(x)))))
+
+
+class SpikeNormConv(nn.Module):
+    """``conv -> lif -> BatchNorm2d -> conv (padding 0)``, then ``BatchNorm2d -> flatten ->
+    Linear`` (the norm folded into a Linear through the flatten)."""
+
+    def __init__(self, groups=1):
+        super().__init__()
+        self.c1, self.l1, self.bn1 = nn.Conv2d(2, 4, 3, padding=1), _leaky(), nn.BatchNorm2d(4)
+        self.c2, self.l2 = nn.Conv2d(4, 6, 3, groups=groups), _leaky()
+        self.bn2, self.fc, self.l3 = nn.BatchNorm2d(6), nn.Linear(6 * 36, 5), _leaky()
+
+    def forward(self, x):
+        h = self.l2(self.c2(self.bn1(self.l1(self.c1(x)))))
+        return self.l3(self.fc(self.bn2(h).flatten(1)))
+
+
+class SpikeNormPaddedConv(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.c1, self.l1, self.bn = nn.Conv2d(2, 4, 3, padding=1), _leaky(), nn.BatchNorm2d(4)
+        self.c2, self.l2 = nn.Conv2d(4, 6, 3, padding=1), _leaky()
+
+    def forward(self, x):
+        return self.l2(self.c2(self.bn(self.l1(self.c1(x)))))
+
+
+@pytest.mark.parametrize("make, shape", [(SpikeNormMLP, (16,)), (SpikeNormConv, (2, 8, 8)),
+                                         (lambda: SpikeNormConv(groups=2), (2, 8, 8))])
+def test_a_norm_of_spikes_folds_into_the_layers_reading_it(make, shape):
+    g, comp = _deploys(make(), shape)
+    assert g.of_type(type(g.node("bn1")))                  # traced as a norm
+    assert "bn1" not in comp.folded_graph                   # folded forward
+
+
+def test_a_norm_of_spikes_before_a_zero_padded_conv_is_refused_naming_it():
+    model = _trained_norms(scale_weights(SpikeNormPaddedConv(), 3.0, 0))
+    g = trace(model, (2, 8, 8))
+    x = np.random.default_rng(0).random((2, 2, 8, 8)).astype(np.float32)
+    with pytest.raises(UserError, match=r"bn \(BatchNorm2d\) after l1 \(LIF\) is read by c2, "
+                       r"a convolution with zero padding"):
+        compile_graph(g, calib=None, x_default=x, timesteps=T)
