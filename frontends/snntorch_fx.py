@@ -13,8 +13,9 @@ Supported: ``nn.Conv2d``, ``nn.ConvTranspose2d``, ``nn.Linear``, ``nn.Flatten(st
 ``nn.BatchNorm2d``, ``nn.GroupNorm``, ``nn.Identity``, the dropouts (eval), ``nn.Sequential``
 (inlined by fx), ``snn.Leaky``, ``snn.Synaptic``, ``snn.RLeaky``, ``snn.RSynaptic``, neurons
 with ``output=True`` (``spk, mem = lif(x)``; returning ``mem`` gives a
-:class:`MembraneOutput`); ``torch.cat`` on channels, ``+`` / ``torch.add`` (of tensors, or of
-a Python number: :class:`AddConstant`), ``torch.flatten``, and the functional forms
+:class:`MembraneOutput`); ``torch.cat`` (channels, a spatial axis, a flat tensor's
+features), ``+`` / ``torch.add`` (of tensors, or of a Python number: :class:`AddConstant`),
+``torch.flatten``, and the functional forms
 ``F.conv2d``, ``F.linear``, ``F.avg_pool2d``, ``F.max_pool2d``, ``F.adaptive_avg_pool2d``,
 ``F.dropout``; ``x.mean`` / ``x.sum`` over all the spatial axes (global pools) and
 ``x.sum(1, keepdim=True)`` (a 1x1 convolution),
@@ -42,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d, Concat, Conv2d, Graph,
+from nircompile.ir import (LIF, Add, AddConstant, AvgPool2d, Conv2d, Graph,
                            Input, Linear, MaxPool2d, MembraneOutput, Output, Scale)
 
 from . import snntorch_ops as ops
@@ -333,14 +334,10 @@ class _Translator(ReshapeMixin):
         if self._linear_extra(node, t, fn, base):
             return
         if t in (torch.cat, torch.concat, torch.concatenate):
-            tensors = node.args[0]
-            dim = _dim_arg(node, 1, "dim", 0)
-            if dim not in (1, -3):
-                self._fail(f"{node.name}: torch.cat along dim={dim} (supported: channels, dim=1)")
-            names = [self._ir(a) for a in tensors]
+            names = [self._ir(a) for a in node.args[0]]
             if any(n is None for n in names):
                 raise _Skip
-            self.env[node] = g.add(base, Concat(), names)
+            self.env[node] = self._concat(node, names, _dim_arg(node, 1, "dim", 0))
         elif t in (operator.add, torch.add, operator.iadd):
             if node.kwargs.get("alpha", 1) != 1:
                 self._fail(f"{node.name}: torch.add with alpha != 1")

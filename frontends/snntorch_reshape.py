@@ -1,7 +1,8 @@
 """Shape and data-movement translation of the snnTorch tracer: reshapes (``flatten``,
 ``unflatten``, ``view``), index maps (``permute``, ``transpose``, ``x[:, ...]``), nearest
 upsampling and adaptive pools from their directives, global mean/sum pools and
-``unsqueeze`` / ``squeeze``. :class:`ReshapeMixin` is a base of the tracer's translator
+``unsqueeze`` / ``squeeze``, and ``torch.cat`` (channels: a :class:`Concat`; a spatial
+axis or a flat tensor's features: flat concatenation and an index map). :class:`ReshapeMixin` is a base of the tracer's translator
 (``frontends/snntorch_fx.py``): its methods use the translator's ``graph``, ``env``,
 ``_name``, ``_args`` and ``_fail``."""
 
@@ -10,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch.fx as fx
 
-from nircompile.ir import LIF, Flatten
+from nircompile.ir import LIF, Concat, Flatten, IndexMap
 
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
@@ -123,3 +124,52 @@ class ReshapeMixin:
         except ValueError as e:
             self._fail(str(e))
         self.env[node] = self._reshape(src, new, node.name)
+
+    def _concat(self, node: fx.Node, names: list[str], dim) -> str:
+        """``torch.cat(names, dim)``: along the channels (``dim=1``) a :class:`Concat`;
+        along a spatial axis (an image's H or W, a signal's length) the sources flattened,
+        concatenated and gathered back by an :class:`IndexMap` into the concatenated shape:
+        the same values in the same places (data movement only, bit for bit)."""
+        shapes = [tuple(self._shape(n)) for n in names]
+        axis = concat_axis(shapes[0], dim, node.name)
+        if isinstance(axis, str):
+            self._fail(axis)
+        if axis == 0 and len(shapes[0]) != 1 or len(names) == 1:
+            return self.graph.add(self._name(node.name), Concat(), names)
+        if any(len(s) != len(shapes[0]) or s[:axis] + s[axis + 1:] != shapes[0][:axis] +
+               shapes[0][axis + 1:] for s in shapes):
+            self._fail(f"{node.name}: torch.cat of shapes {shapes} along dim={dim}: the other "
+                       "axes differ")
+        if len(shapes[0]) == 1:
+            return self.graph.add(self._name(node.name), Concat(), names)
+        flat, blocks, offset = [], [], 0
+        for n, s in zip(names, shapes):
+            flat.append(self.graph.add(self._name(f"{node.name}.flat"), Flatten(), [n]))
+            size = int(np.prod(s))
+            blocks.append(offset + np.arange(size, dtype=np.int64).reshape(s))
+            offset += size
+        cat = self.graph.add(self._name(f"{node.name}.flat"), Concat(), flat)
+        index = np.ascontiguousarray(np.concatenate(blocks, axis=axis))
+        return self.graph.add(self._name(node.name), IndexMap(index=index), [cat])
+
+
+def concat_axis(graph_shape: tuple, dim, where: str) -> int | str:
+    """The graph axis of ``torch.cat(..., dim)`` on per-sample tensors of ``graph_shape``
+    (0 = channels, or a flat tensor's features), or the problem. A ``(C, 1, L)`` graph
+    tensor is a signal ``(C, L)`` or an image of height 1: ``dim=1`` (channels) and
+    ``dim=-1`` (the last axis) mean the same on both; other axes are refused as ambiguous."""
+    if not isinstance(dim, int):
+        return f"{where}: torch.cat with dim={dim!r} (supported: a constant axis)"
+    g = tuple(graph_shape)
+    if len(g) == 1:
+        if dim in (1, -1):
+            return 0
+        return f"{where}: torch.cat along dim={dim} of flat (batch, {g[0]}) tensors"
+    if len(g) == 3 and g[1] == 1 and dim not in (1, -1, 3):
+        return (f"{where}: torch.cat along dim={dim} of {g} tensors, which may be signals "
+                f"({g[0]}, {g[2]}) or images of height 1 (dim means another axis in each); "
+                "write dim=1 for the channels or dim=-1 for the length")
+    axis = {1: 0, -3: 0, 2: 1, -2: 1, 3: 2, -1: 2}.get(dim)
+    if axis is None:
+        return f"{where}: torch.cat along dim={dim} (the batch axis or no axis of {g})"
+    return axis

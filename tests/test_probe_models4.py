@@ -129,3 +129,72 @@ def test_a_norm_of_spikes_before_a_zero_padded_conv_is_refused_naming_it():
     with pytest.raises(UserError, match=r"bn \(BatchNorm2d\) after l1 \(LIF\) is read by c2, "
                        r"a convolution with zero padding"):
         compile_graph(g, calib=None, x_default=x, timesteps=T)
+
+
+# --- torch.cat along a spatial axis --------------------------------------------------------
+
+class WidthCat(nn.Module):
+    """Two branches concatenated side by side (``dim=3``, as in stereo / multi-view SNNs),
+    read by a padded conv whose windows straddle the seam."""
+
+    def __init__(self, dim=3):
+        super().__init__()
+        self.dim = dim
+        self.a, self.la = nn.Conv2d(2, 3, 3, padding=1), _leaky()
+        self.b, self.lb = nn.Conv2d(2, 3, 3, padding=1), _leaky()
+        self.c, self.lc = nn.Conv2d(3, 4, 3, padding=1), _leaky()
+
+    def forward(self, x):
+        return self.lc(self.c(torch.cat([self.la(self.a(x)), self.lb(self.b(x))], self.dim)))
+
+
+class HeightCatSlice(nn.Module):
+    """A branch concatenated below a slice of itself (``dim=-2``), then a strided conv."""
+
+    def __init__(self):
+        super().__init__()
+        self.a, self.la = nn.Conv2d(2, 3, 3, padding=1), _leaky()
+        self.c, self.lc = nn.Conv2d(3, 4, 3, stride=2), _leaky()
+
+    def forward(self, x):
+        h = self.la(self.a(x))
+        return self.lc(self.c(torch.cat((h, h[:, :, :4]), -2)))
+
+
+class FeatureCat(nn.Module):
+    """Flat features of two Linear branches concatenated with ``dim=-1``."""
+
+    def __init__(self):
+        super().__init__()
+        self.f1, self.l1 = nn.Linear(16, 8), _leaky()
+        self.f2, self.l2 = nn.Linear(16, 6), _leaky()
+        self.fc, self.l3 = nn.Linear(14, 4), _leaky()
+
+    def forward(self, x):
+        return self.l3(self.fc(torch.cat([self.l1(self.f1(x)), self.l2(self.f2(x))], -1)))
+
+
+class LengthCat(nn.Module):
+    """Two Conv1d branches of a signal concatenated along its length (``dim=-1``)."""
+
+    def __init__(self, dim=-1):
+        super().__init__()
+        self.dim = dim
+        self.a, self.la = nn.Conv1d(3, 4, 3, padding=1), _leaky()
+        self.b, self.lb = nn.Conv1d(3, 4, 5, padding=2), _leaky()
+        self.c, self.lc = nn.Conv1d(4, 4, 3), _leaky()
+
+    def forward(self, x):
+        return self.lc(self.c(torch.cat([self.la(self.a(x)), self.lb(self.b(x))], self.dim)))
+
+
+@pytest.mark.parametrize("make, shape", [(WidthCat, (2, 8, 8)), (HeightCatSlice, (2, 8, 8)),
+                                         (FeatureCat, (16,)), (LengthCat, (3, 12))])
+def test_a_concatenation_along_a_spatial_axis_is_an_index_map_and_deploys(make, shape):
+    _deploys(make(), shape)
+
+
+def test_an_ambiguous_concatenation_axis_of_a_signal_is_refused_in_one_line():
+    with pytest.raises(UserError, match=r"torch.cat along dim=2 of \(4, 1, 12\) tensors, which "
+                       r"may be signals .*write dim=1 for the channels or dim=-1"):
+        trace(LengthCat(dim=2), (3, 12))

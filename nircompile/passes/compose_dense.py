@@ -55,10 +55,10 @@ def _linear(graph: Graph, n: str) -> bool:
     return isinstance(graph.node(n), LINEAR_NODES) and len(graph.inputs(n)) == 1
 
 
-def chain_through(graph: Graph, n: str) -> tuple[str, list[str]]:
+def chain_through(graph: Graph, n: str, sources=(LIF, Input)) -> tuple[str, list[str]]:
     """``(source, chain)``: the maximal chain of linear nodes through ``n`` (module
     docstring); UserError where the linear maps around ``n`` branch or do not start at a
-    spike source."""
+    node of type ``sources`` (a spike source)."""
     chain = [n]
     while True:
         (src,) = graph.inputs(chain[0])
@@ -79,7 +79,7 @@ def chain_through(graph: Graph, n: str) -> tuple[str, list[str]]:
                             "the dense fallback composes one chain between two neuron layers; "
                             f"put a neuron after {chain[-1]}")
         chain.append(lin[0])
-    if not isinstance(graph.node(src), (LIF, Input)):
+    if not isinstance(graph.node(src), sources):
         raise UserError(f"{chain[0]} reads {src} ({graph.node(src).op}), not a neuron "
                         "population or the input; the dense fallback composes the linear maps "
                         "between two neuron layers")

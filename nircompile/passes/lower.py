@@ -23,7 +23,9 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, SYNAPSE_TYPES, AdaptiveAvgPool2d, Add, Concat, Conv2d,
-                           ConvTranspose2d, Flatten, Graph, Input, Linear, Output)
+                           ConvTranspose2d, Flatten, Graph, IndexMap, Input, Linear, Output)
+
+from .compose_dense import ComposeDense, chain_through
 
 SPIKE_SOURCES = (LIF, Input)
 
@@ -117,6 +119,15 @@ class LowerConcat:
                     _move_consumers_to_groups(graph, d, groups)
                     graph.remove(d)
                     split[d] = groups
+                elif isinstance(node, IndexMap) and len(shapes[c]) == 1:
+                    # a concatenation along a spatial axis (flat concatenation, then the
+                    # gather into the concatenated shape): the chain of linear maps after it
+                    # is one dense Linear of the flat concatenation (exact), split below
+                    _, chain = chain_through(graph, d, sources=(Concat,))
+                    before = set(graph.consumers(c))
+                    ComposeDense()._replace(graph, c, chain, shapes, [])
+                    (lin,) = [n for n in graph.consumers(c) if n not in before]
+                    split[lin] = _column_groups(graph, lin, srcs, srcs, bounds, 1)
                 elif isinstance(node, Linear) and len(shapes[c]) == 1:
                     # a Linear of concatenated flat tensors: its column blocks, one per source
                     split[d] = _column_groups(graph, d, srcs, srcs, bounds, 1)
