@@ -298,12 +298,31 @@ def warn_saturated_input(ctx: RunContext, scale: float = 1.0) -> None:
                         "calibrate with frames that reach the largest value (--calib)"))
 
 
+def refuse_signed_input(ctx: RunContext) -> None:
+    """UserError for input or calibration frames with negative values on a target that
+    sends frames as graded spikes: the graded input is unsigned
+    (:func:`nircompile.intsem.encode_input` clips to ``[0, scale]``), so every negative value
+    would reach the integer network as 0, another input than the model's; no weight or bias
+    change makes that exact (a shift is not exact under zero padding, and the encoders scale
+    only)."""
+    for what, a in (("input", ctx.x), ("calibration", ctx.calib)):
+        if a is not None and a.size and float(np.min(a)) < 0:
+            raise UserError(
+                f"{what} frames hold negative values ({float(np.mean(a < 0)):.1%} of them, "
+                f"min {float(np.min(a)):.4g}), but target {ctx.options.target} sends frames "
+                "as unsigned graded spikes (negative values would arrive as 0); shift and "
+                "scale the frames into [0, 1] and undo that in the first layer's weights and "
+                "bias, or use --target float or nir")
+
+
 def run_target(ctx: RunContext, target: Target | None = None) -> int:
     """The driver's part of a run: run the pass pipeline once for what ``target`` (default
     ``ctx.options.target``) needs, hand over its services, call ``target.run(ctx,
     compiled)``; returns its exit code. A second target of the same run (``rates_from``)
     reuses the compiled result (``ctx.compiled``)."""
     target = target or target_of(ctx.options.target)
+    if target.needs is Needs.QUANTIZED:
+        refuse_signed_input(ctx)
     _hand_services(ctx, target)
     compiled = None
     ctx.started = target.start(ctx) if target.start is not None else None

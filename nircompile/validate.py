@@ -111,7 +111,17 @@ class FrameSet:
         if len(set(self.names)) != len(self.names):
             raise UserError(f"frame names in {escaped(self.path)} repeat; give each file its "
                             "own name")
-        self.hashes = [_frame_hash(self._raw(i)) for i in range(len(self.names))]
+        self.hashes = []
+        for i in range(len(self.names)):
+            a = self._raw(i)
+            if a.size and float(np.min(a)) < 0:
+                raise UserError(
+                    f"frame {escaped(self.names[i])} of {escaped(self.path)} holds negative "
+                    f"values (min {float(np.min(a)):.4g}), but the integer simulator sends "
+                    "frames as unsigned graded spikes (negative values would arrive as 0); "
+                    "shift and scale the frames into [0, 1] and undo that in the first "
+                    "layer's weights and bias")
+            self.hashes.append(_frame_hash(a))
 
     def __len__(self) -> int:
         return len(self.names)

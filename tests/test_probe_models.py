@@ -235,11 +235,11 @@ def test_refused_in_one_line_naming_the_layer(cls, shape, reason):
     assert "\n" not in str(e.value)
 
 
-@pytest.mark.parametrize("lo,hi,warned", [(0.0, 1.0, False), (-1.0, 1.0, True),
-                                          (0.0, 8.0, False)])
+@pytest.mark.parametrize("lo,hi,warned", [(0.0, 1.0, False), (0.0, 8.0, False)])
 def test_frames_outside_the_encoded_input_range_are_named(lo, hi, warned):
-    """The graded input encodes [0, 1]; frames beyond it saturate in every integer target,
-    and the report says so (the float target runs them as they are)."""
+    """The graded input encodes [0, 1]; frames beyond it are scaled into it (``scale-input``)
+    and the report warns where they would saturate (the float target runs them as they are;
+    signed frames are refused: tests/test_probe_models4.py)."""
     import nircompile
     model = scale_weights(Differences(), 3.0, 0)
     x = (np.random.default_rng(0).random((1, 2, 8, 8)) * (hi - lo) + lo).astype(np.float32)

@@ -198,3 +198,47 @@ def test_an_ambiguous_concatenation_axis_of_a_signal_is_refused_in_one_line():
     with pytest.raises(UserError, match=r"torch.cat along dim=2 of \(4, 1, 12\) tensors, which "
                        r"may be signals .*write dim=1 for the channels or dim=-1"):
         trace(LengthCat(dim=2), (3, 12))
+
+
+# --- signed input frames -------------------------------------------------------------------
+
+class StandardisedFeatures(nn.Module):
+    """Standardised (zero-mean) MFCC frames of 40 coefficients into an MLP, the keyword-
+    spotting layout of ZhangShimin1/NEAT recipes/KeywordSpotting (40-300-300-14, shrunk)."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.l1 = nn.Linear(40, 30), _leaky()
+        self.fc2, self.l2 = nn.Linear(30, 14), _leaky()
+
+    def forward(self, x):
+        return self.l2(self.fc2(self.l1(self.fc1(x))))
+
+
+@pytest.mark.parametrize("target", ["loihi2-sim", "onnx", "loihi2", "lava"])
+@pytest.mark.parametrize("which", ["x", "calib"])
+def test_signed_frames_are_refused_by_the_integer_targets(target, which):
+    """Every integer target sends a frame as unsigned graded spikes (``encode_input``
+    clips at 0): a negative value would reach the network as 0. Refused in one line, for
+    the input frames and for the calibration frames; the float and NIR targets take them."""
+    import nircompile
+    model = scale_weights(StandardisedFeatures(), 3.0, 0)
+    x = np.random.default_rng(0).standard_normal((2, 40)).astype(np.float32)
+    frames = {"x": x} if which == "x" else {"x": np.abs(x), "calib": x}
+    with pytest.raises(UserError, match=rf"{'input' if which == 'x' else 'calibration'} "
+                       rf"frames hold negative values .* but target {target} sends frames as "
+                       "unsigned graded spikes") as e:
+        nircompile.compile(model, target=target, input_shape=[40], timesteps=2, **frames)
+    assert "\n" not in str(e.value)
+    for ok in ("float", "nir"):
+        nircompile.compile(model, target=ok, input_shape=[40], timesteps=2, **frames)
+
+
+def test_validate_refuses_a_signed_frame_naming_it(tmp_path):
+    from nircompile.validate import FrameSet
+    d = tmp_path / "frames"
+    d.mkdir()
+    np.save(d / "a.npy", np.zeros((40,), np.float32))
+    np.save(d / "b.npy", np.full((40,), -0.5, np.float32))
+    with pytest.raises(UserError, match=r"frame b of .* holds negative values \(min -0.5\)"):
+        FrameSet(d, (40,))
