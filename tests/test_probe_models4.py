@@ -242,3 +242,27 @@ def test_validate_refuses_a_signed_frame_naming_it(tmp_path):
     np.save(d / "b.npy", np.full((40,), -0.5, np.float32))
     with pytest.raises(UserError, match=r"frame b of .* holds negative values \(min -0.5\)"):
         FrameSet(d, (40,))
+
+
+class WidthCatMaxPool(nn.Module):
+    """Spikes of two branches side by side (``dim=3``), max-pooled, then a conv: the max of
+    a rearrangement of spikes is still the OR of spikes (a relay)."""
+
+    def __init__(self):
+        super().__init__()
+        self.a, self.la = nn.Conv2d(2, 3, 3, padding=1), _leaky()
+        self.b, self.lb = nn.Conv2d(2, 3, 3, padding=1), _leaky()
+        self.p, self.c, self.lc = nn.MaxPool2d(2), nn.Conv2d(3, 4, 3), _leaky()
+
+    def forward(self, x):
+        return self.lc(self.c(self.p(torch.cat([self.la(self.a(x)), self.lb(self.b(x))], 3))))
+
+
+def test_a_max_pool_of_concatenated_spikes_is_an_exact_relay():
+    g, comp = _deploys(WidthCatMaxPool(), (2, 8, 8))
+    x = np.random.default_rng(0).random((2, 2, 8, 8)).astype(np.float32)
+    net = build_network(comp.graph)
+    assert "p" in net.pops                       # the OR population
+    got = simulate(net, x, T).spikes["p"]
+    want = run_float(comp.folded_graph, x, T).spikes["p"]
+    assert want.any() and (got == want.reshape(got.shape)).mean() > 0.99

@@ -336,10 +336,15 @@ class Quantize:
         for g in graph.inputs(n):
             node = graph.node(g)
             src = graph.node(group_source(graph, g))
-            if type(node) is not SumPool2d or not isinstance(src, LIF):
+            counts = type(node) is Linear and np.array_equal(node.weight, np.rint(np.clip(
+                node.weight, 0, None))) and node.bias is None
+            if not (type(node) is SumPool2d or counts) or not isinstance(src, LIF):
                 raise UserError(f"{n}: a relay population must read sum pools of spikes, "
                                 f"{g} is a {node.op} of {type(src).__name__}")
-            node.weight_mant, node.weight_exp = np.asarray(2, np.int64), 0
+            # a Linear of window counts (a sum pool composed with an index map): 2 per tap
+            node.weight_mant = np.asarray(2, np.int64) if type(node) is SumPool2d else (
+                2 * node.weight.astype(np.int64))
+            node.weight_exp = 0
         lif.quant = LIFQuant(du=top, dv=top, vth_mant=np.ones(1, np.int64),
                              bias_mant=np.zeros(1, np.int64), bias_exp=0,
                              scale=np.full(graph.infer_shapes()[n][0], 2.0))

@@ -36,9 +36,9 @@ import torch
 import torch.nn.functional as F
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AdaptiveAvgPool2d, AddConstant, AvgPool2d, Conv2d,
-                           Flatten, Graph, Input, Linear, LPPool2d, MaxPool2d, Output, Readout,
-                           Relay, Scale, SumPool2d)
+from nircompile.ir import (LIF, Add, AdaptiveAvgPool2d, AddConstant, AvgPool2d, Concat,
+                           Conv2d, Flatten, Graph, IndexMap, Input, Linear, LPPool2d,
+                           MaxPool2d, Output, Readout, Relay, Scale, SumPool2d)
 
 POOLS = (SumPool2d,)  # AvgPool2d and LPPool2d are subclasses
 
@@ -159,6 +159,17 @@ class Canonicalize:
 MAXPOOL_CURRENTS = ("refuse", "after-neuron")
 
 
+def _binary(graph: Graph, n: str) -> bool:
+    """Whether ``n`` holds spikes (0/1): a spiking LIF, or a rearrangement of spikes (an
+    ``IndexMap``, ``Flatten`` or ``Concat`` of them: a spatial concatenation)."""
+    node = graph.node(n)
+    if isinstance(node, LIF):
+        return not isinstance(node, Readout)
+    if isinstance(node, (IndexMap, Flatten, Concat)):
+        return all(_binary(graph, i) for i in graph.inputs(n))
+    return False
+
+
 class LowerMaxPool:
     """MaxPool2d of spikes -> SumPool2d + Relay (module docstring).
 
@@ -207,7 +218,7 @@ class LowerMaxPool:
                     relays += done
                     approximated.append(n)
                     continue
-            if not isinstance(sn, LIF) or isinstance(sn, Readout):
+            if not _binary(graph, src):
                 kind = ("a synaptic current" if sn.is_synapse or isinstance(sn, Add)
                         else "the graded input" if isinstance(sn, Input) else f"a {sn.op}")
                 raise UserError(
