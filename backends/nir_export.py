@@ -89,8 +89,9 @@ def _inline_nested_concats(g: Graph) -> None:
 
 
 def _lower_add_concat(graph: Graph) -> Graph:
-    """Remove Add (NIR sums incoming edges) and Concat feeding Conv2d/ConvTranspose2d/Linear
-    (split the consumer's weight by input channel: one synapse per concatenated part).
+    """Remove Add (NIR sums incoming edges) and Concat feeding Conv2d/ConvTranspose2d (split
+    the consumer's weight by input channel: one synapse per concatenated part) or a Linear of
+    concatenated flat features (by column block).
 
     Works on a copy; anything else with a Concat is refused (the folded graph from the passes
     has no Concat left)."""
@@ -111,15 +112,18 @@ def _lower_add_concat(graph: Graph) -> Graph:
                 axis = 1
             elif isinstance(dn, ConvTranspose2d) and dn.groups == 1:
                 axis = 0
+            elif isinstance(dn, Linear) and len(shapes[name]) == 1:
+                axis = 1        # a Linear of concatenated flat features: its column blocks
             else:
                 raise UserError(f"NIR export: concatenation {name} feeds {dst} ({dn.op}); only "
-                                "a Conv2d/ConvTranspose2d with groups=1 can be split per input "
+                                "a Conv2d/ConvTranspose2d with groups=1 or a Linear of flat "
+                                "features can be split per input "
                                 "(run the compile passes first, or restructure the model)")
             lif_consumers = g.consumers(dst)
             off = 0
             new_names = []
             for k, (p, c) in enumerate(zip(parts, sizes)):
-                sl = [slice(None)] * 4
+                sl = [slice(None)] * dn.weight.ndim
                 sl[axis] = slice(off, off + c)
                 off += c
                 piece = copy.copy(dn)   # a shallow copy keeps every field (the class vars stay)

@@ -266,3 +266,19 @@ def test_a_max_pool_of_concatenated_spikes_is_an_exact_relay():
     got = simulate(net, x, T).spikes["p"]
     want = run_float(comp.folded_graph, x, T).spikes["p"]
     assert want.any() and (got == want.reshape(got.shape)).mean() > 0.99
+
+
+def test_a_linear_of_concatenated_features_exports_to_nir_and_back():
+    """The NIR export splits a Linear of concatenated flat features by column block (NIR
+    sums the edges into a node); the file read back runs the same spikes."""
+    from nircompile.backends.nir_export import graph_to_nir, nir_float_graph
+    from nircompile.frontends.nir_import import nir_to_graph
+    model = tune_rates(scale_weights(FeatureCat(), 3.0, 0),
+                       np.random.default_rng(0).random((2, 16)).astype(np.float32), T)
+    g = nir_float_graph(trace(model, (16,)))
+    back = nir_to_graph(graph_to_nir(g, T))
+    x = np.random.default_rng(1).random((2, 16)).astype(np.float32)
+    a, b = run_float(g, x, T), run_float(back, x, T)
+    assert a.spikes["l3"].any()
+    for n in ("l1", "l2", "l3"):
+        assert np.array_equal(a.spikes[n], b.spikes[n]), n
