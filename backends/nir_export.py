@@ -50,7 +50,7 @@ from nircompile.errors import UserError
 from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
                                      transpose_to_conv_weight)
 from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Delay, Flatten,
-                           Graph, Input, Linear, MembraneOutput, Output,
+                           Graph, IndexMap, Input, Linear, MembraneOutput, Output,
                            Readout, Relay, SumPool2d, Upsample)
 
 from nircompile.target_contract import Needs, Target  # noqa: E402
@@ -114,6 +114,12 @@ def _lower_add_concat(graph: Graph) -> Graph:
                 axis = 0
             elif isinstance(dn, Linear) and len(shapes[name]) == 1:
                 axis = 1        # a Linear of concatenated flat features: its column blocks
+            elif isinstance(dn, IndexMap):
+                raise UserError(f"NIR export: {dst} concatenates along a spatial axis (a flat "
+                                "concatenation gathered into the concatenated shape), which "
+                                "NIR cannot say (it has no index map); concatenate along the "
+                                "channels for NIR, or compile for loihi2-sim, loihi2 or onnx, "
+                                "which lower it")
             else:
                 raise UserError(f"NIR export: concatenation {name} feeds {dst} ({dn.op}); only "
                                 "a Conv2d/ConvTranspose2d with groups=1 or a Linear of flat "
