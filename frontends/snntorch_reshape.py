@@ -142,12 +142,14 @@ class ReshapeMixin:
                        "axes differ")
         if len(shapes[0]) == 1:
             return self.graph.add(self._name(node.name), Concat(), names)
-        flat, blocks, offset = [], [], 0
+        # each distinct source once in the flat concatenation; the gather reads a source
+        # given twice (torch.cat([a, b, a])) from the same place
+        flat, start, blocks, offset = [], {}, [], 0
         for n, s in zip(names, shapes):
-            flat.append(self.graph.add(self._name(f"{node.name}.flat"), Flatten(), [n]))
-            size = int(np.prod(s))
-            blocks.append(offset + np.arange(size, dtype=np.int64).reshape(s))
-            offset += size
+            if n not in start:
+                flat.append(self.graph.add(self._name(f"{node.name}.flat"), Flatten(), [n]))
+                start[n], offset = offset, offset + int(np.prod(s))
+            blocks.append(start[n] + np.arange(int(np.prod(s)), dtype=np.int64).reshape(s))
         cat = self.graph.add(self._name(f"{node.name}.flat"), Concat(), flat)
         index = np.ascontiguousarray(np.concatenate(blocks, axis=axis))
         return self.graph.add(self._name(node.name), IndexMap(index=index), [cat])

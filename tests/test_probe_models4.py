@@ -282,3 +282,29 @@ def test_a_linear_of_concatenated_features_exports_to_nir_and_back():
     assert a.spikes["l3"].any()
     for n in ("l1", "l2", "l3"):
         assert np.array_equal(a.spikes[n], b.spikes[n]), n
+
+
+def test_a_spatial_concatenation_is_refused_by_the_nir_export_naming_it():
+    from nircompile.backends.nir_export import graph_to_nir, nir_float_graph
+    with pytest.raises(UserError, match=r"NIR export: cat concatenates along a spatial axis "
+                       r".* NIR cannot say \(it has no index map\)"):
+        graph_to_nir(nir_float_graph(trace(WidthCat(), (2, 8, 8))), T)
+
+
+class HeightCatRepeated(nn.Module):
+    """Maps of two branches stacked along H with one of them twice (``cat([a, b, a], 2)``),
+    flattened into a Linear."""
+
+    def __init__(self):
+        super().__init__()
+        self.a, self.la = nn.Conv2d(2, 3, 3, padding=1), _leaky()
+        self.b, self.lb = nn.Conv2d(2, 3, 3, stride=2, padding=1), _leaky()
+        self.fc, self.l = nn.Linear(3 * 12 * 4, 4), _leaky()
+
+    def forward(self, x):
+        a = nn.functional.avg_pool2d(self.la(self.a(x)), 2)
+        return self.l(self.fc(torch.cat([a, self.lb(self.b(x)), a], 2).flatten(1)))
+
+
+def test_a_source_concatenated_twice_along_a_spatial_axis_deploys():
+    _deploys(HeightCatRepeated(), (2, 8, 8))
