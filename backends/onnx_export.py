@@ -7,7 +7,9 @@ schedule of ``loihi2-sim``), with integer ONNX operators only, and is checked by
 * input ``input_q`` (uint8 ``[B, *input_shape]``): the graded input spikes
   ``clip(rint(x / s * (2**b - 1)), 0, 2**b - 1)`` with ``b = Input.encoding_bits`` (<= 8)
   and ``s = Input.scale`` (1 for frames in [0, 1]); ``nircompile.intsem.encode_input(x, b,
-  numpy.uint8, s)`` computes it;
+  numpy.uint8, s)`` computes it. A signed Input (frames with negative values) takes int32
+  ``clip(..., -(2**b - 1), 2**b - 1)`` (``encode_input(x, b, numpy.int32, s, True)``);
+  its synapses sum the positive and the negative part apart (uint8 each) and subtract;
 * per population ``P`` (LIF name), state inputs ``P:u``, ``P:v`` (int32, the current and
   voltage of ``state_bits`` bits, 24 for the loihi2 profile) and ``P:s`` (uint8, the spikes
   of the previous step), and the same three as outputs ``P:u_next``, ``P:v_next``,
@@ -114,8 +116,22 @@ def _pads(top_left, bottom_right):
     return [int(top_left[0]), int(top_left[1]), int(bottom_right[0]), int(bottom_right[1])]
 
 
-def _synapse(b: _Builder, grp, x: str) -> str:
-    """int64 ``shift(sum_i w_i x_i, e)`` of synapse group ``grp`` on uint8 tensor ``x``."""
+def _synapse(b: _Builder, grp, x: str, signed: bool = False) -> str:
+    """int64 ``shift(sum_i w_i x_i, e)`` of synapse group ``grp`` on uint8 tensor ``x``;
+    ``signed``: ``x`` is the int32 signed graded input, summed as its positive part's sum
+    less its negative part's (each uint8), before the shift (exact)."""
+    if signed:
+        pos = b.op("Cast", [b.op("Max", [x, b.const(0, np.int32, "zero32")])],
+                   to=b.TP.UINT8)
+        neg = b.op("Cast", [b.op("Max", [b.op("Neg", [x]), b.const(0, np.int32, "zero32")])],
+                   to=b.TP.UINT8)
+        acc = b.op("Sub", [b.i64(_sum(b, grp, pos)), b.i64(_sum(b, grp, neg))])
+        return b.shift_node(acc, int(grp.node.weight_exp))
+    return b.shift_node(b.i64(_sum(b, grp, x)), int(grp.node.weight_exp))
+
+
+def _sum(b: _Builder, grp, x: str) -> str:
+    """int32 ``sum_i w_i x_i`` of synapse group ``grp`` on uint8 tensor ``x``."""
     from nircompile.ir import AvgPool2d, Conv2d, ConvTranspose2d, Linear, SumPool2d
     node = grp.node
     w = np.asarray(node.weight_mant).astype(np.int8)
@@ -138,7 +154,7 @@ def _synapse(b: _Builder, grp, x: str) -> str:
         acc = _conv_transpose(b, grp, node, w, x)
     else:  # pragma: no cover - build_network only makes these groups
         raise UserError(f"ONNX export: {grp.name} ({node.op}) has no integer form")
-    return b.shift_node(b.i64(acc), int(node.weight_exp))
+    return acc
 
 
 def _conv_transpose(b: _Builder, grp, node, w: np.ndarray, x: str) -> str:
@@ -190,7 +206,8 @@ def build_model(graph, name: str = "nircompile_step"):
     b = _Builder(bw)
     TP, h = b.TP, b.h
     bdim = "B"
-    b.inputs.append(h.make_tensor_value_info("input_q", TP.UINT8,
+    in_type = TP.INT32 if net.input_signed else TP.UINT8
+    b.inputs.append(h.make_tensor_value_info("input_q", in_type,
                                              [bdim, *map(int, net.input_shape)]))
     spikes = {net.input: "input_q"}
     v_pre: dict[str, str] = {}  # pre-reset v per population (membrane outputs)
@@ -203,7 +220,8 @@ def build_model(graph, name: str = "nircompile_step"):
         for gname in pop.groups:
             grp = net.groups[gname]
             src = f"{pname}:s" if grp.recurrent else spikes[grp.src]  # previous step's spikes
-            contrib = _synapse(b, grp, src)
+            contrib = _synapse(b, grp, src, signed=net.input_signed and not grp.recurrent
+                               and grp.src == net.input)
             a = contrib if a is None else b.op("Add", [a, contrib])
         q = pop.q
         theta = shifted_vth(pop.neuron_param(q.vth_mant), bw.state_shift)
@@ -277,8 +295,10 @@ def run(ctx, compiled) -> int:
     net = build_network(g)
     ctx.report["onnx"] = {
         "file": "model.onnx", "opset": OPSET, "schedule": "aligned",
-        "input": {"name": "input_q", "dtype": "uint8", "shape": ["B", *net.input_shape],
-                  "encoding": f"clip(rint({_frame(net)} * {input_levels(net.encoding_bits)}), 0, "
+        "input": {"name": "input_q", "dtype": "int32" if net.input_signed else "uint8",
+                  "shape": ["B", *net.input_shape],
+                  "encoding": f"clip(rint({_frame(net)} * {input_levels(net.encoding_bits)}), "
+                              f"{-input_levels(net.encoding_bits) if net.input_signed else 0}, "
                               f"{input_levels(net.encoding_bits)})"},
         "state": {p: {"u": "int32", "v": "int32", "s": "uint8", "shape": ["B", *pop.shape]}
                   for p, pop in net.pops.items()},

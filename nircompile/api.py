@@ -279,40 +279,25 @@ def _hand_services(ctx: RunContext, target: Target) -> None:
         ctx.lower_member = lambda graph: lower_for_mapping(graph, config)
 
 
-def warn_saturated_input(ctx: RunContext, scale: float = 1.0) -> None:
-    """A report warning for input or calibration frames outside ``[0, scale]`` (the
-    compiled Input's scale, :mod:`nircompile.passes.input_scale`): the integer targets send
-    a frame as graded spikes ``clip(rint(x / scale * (2**b - 1)), 0, 2**b - 1)``
+def warn_saturated_input(ctx: RunContext, scale: float = 1.0, signed: bool = False) -> None:
+    """A report warning for input or calibration frames outside ``[0, scale]`` (``[-scale,
+    scale]`` for a signed Input; the compiled Input's scale and sign,
+    :mod:`nircompile.passes.input_scale`): the integer targets send a frame as graded spikes
+    ``clip(rint(x / scale * (2**b - 1)), lo, 2**b - 1)``
     (:func:`nircompile.intsem.encode_input`), so values outside saturate."""
+    lo = -scale if signed else 0.0
     for what, a in (("input", ctx.x), ("calibration", ctx.calib)):
         if a is None or not a.size:
             continue
-        out = float(np.mean((a < 0) | (a > scale)))
+        out = float(np.mean((a < lo) | (a > scale)))
         if out:
             ctx.warn(f"{what} frames range {float(a.min()):.4g}..{float(a.max()):.4g}, but the "
                      f"chip's {ctx.options.input_bits}-bit graded input encodes "
-                     f"[0, {scale:g}]: {out:.1%} of the values saturate, so the integer "
+                     f"[{lo:g}, {scale:g}]: {out:.1%} of the values saturate, so the integer "
                      "network sees another input than the float model; "
-                     + ("scale (and shift) the frames into [0, 1] and undo that in the first "
-                        "layer's weights (and bias)" if float(a.min()) < 0 else
+                     + ("the sign of the input frame was not seen in the calibration frames: "
+                        "calibrate with frames like it (--calib)" if float(a.min()) < lo else
                         "calibrate with frames that reach the largest value (--calib)"))
-
-
-def refuse_signed_input(ctx: RunContext) -> None:
-    """UserError for input or calibration frames with negative values on a target that
-    sends frames as graded spikes: the graded input is unsigned
-    (:func:`nircompile.intsem.encode_input` clips to ``[0, scale]``), so every negative value
-    would reach the integer network as 0, another input than the model's; no weight or bias
-    change makes that exact (a shift is not exact under zero padding, and the encoders scale
-    only)."""
-    for what, a in (("input", ctx.x), ("calibration", ctx.calib)):
-        if a is not None and a.size and float(np.min(a)) < 0:
-            raise UserError(
-                f"{what} frames hold negative values ({float(np.mean(a < 0)):.1%} of them, "
-                f"min {float(np.min(a)):.4g}), but target {ctx.options.target} sends frames "
-                "as unsigned graded spikes (negative values would arrive as 0); shift and "
-                "scale the frames into [0, 1] and undo that in the first layer's weights and "
-                "bias, or use --target float or nir")
 
 
 def run_target(ctx: RunContext, target: Target | None = None) -> int:
@@ -321,8 +306,6 @@ def run_target(ctx: RunContext, target: Target | None = None) -> int:
     compiled)``; returns its exit code. A second target of the same run (``rates_from``)
     reuses the compiled result (``ctx.compiled``)."""
     target = target or target_of(ctx.options.target)
-    if target.needs is Needs.QUANTIZED:
-        refuse_signed_input(ctx)
     _hand_services(ctx, target)
     compiled = None
     ctx.started = target.start(ctx) if target.start is not None else None
@@ -334,7 +317,8 @@ def run_target(ctx: RunContext, target: Target | None = None) -> int:
                                             flow=target.flow(ctx.options))
             if target.needs is Needs.QUANTIZED:
                 (inp,) = compiled.graph.input_names()
-                warn_saturated_input(ctx, float(compiled.graph.node(inp).scale))
+                node = compiled.graph.node(inp)
+                warn_saturated_input(ctx, float(node.scale), bool(node.signed))
         t0, before = time.perf_counter(), sum(ctx.timer.phases.values())
         code = target.run(ctx, compiled) or 0
         own = time.perf_counter() - t0 - (sum(ctx.timer.phases.values()) - before)

@@ -145,15 +145,17 @@ def input_levels(bits: int) -> int:
     return 2 ** int(bits) - 1
 
 
-def encode_input(x, bits: int, dtype=np.int64, scale: float = 1.0) -> np.ndarray:
-    """Graded input spikes of float frames ``x`` (nominally in [0, scale]; ``scale`` a power
-    of two, :class:`~nircompile.ir.Input`): ``q = clip(rint(x / scale * (2**b - 1)), 0,
-    2**b - 1)``, round half to even."""
+def encode_input(x, bits: int, dtype=np.int64, scale: float = 1.0,
+                 signed: bool = False) -> np.ndarray:
+    """Graded input spikes of float frames ``x`` (nominally in [0, scale], or [-scale,
+    scale] when ``signed``; ``scale`` a power of two, :class:`~nircompile.ir.Input`):
+    ``q = clip(rint(x / scale * (2**b - 1)), lo, 2**b - 1)``, ``lo`` 0 or ``-(2**b - 1)``
+    when signed, round half to even."""
     top = input_levels(bits)
     x = np.asarray(x, dtype=np.float64)
     if scale != 1:
         x = x / float(scale)
-    return np.clip(np.rint(x * top), 0, top).astype(dtype)
+    return np.clip(np.rint(x * top), -top if signed else 0, top).astype(dtype)
 
 
 def theta(vth_mant, k: int = STATE_SHIFT):

@@ -134,6 +134,11 @@ class Network:
         return float(self.graph.node(self.input).scale)
 
     @property
+    def input_signed(self) -> bool:
+        """Whether the Input's graded spikes carry a sign (:class:`~nircompile.ir.Input`)."""
+        return bool(getattr(self.graph.node(self.input), "signed", False))
+
+    @property
     def readouts(self) -> list[str]:
         """Non-spiking output populations (:class:`Readout`): their value is ``v``."""
         return [n for n, p in self.pops.items() if isinstance(p.node, Readout)]

@@ -117,10 +117,11 @@ class FrameSet:
             if a.size and float(np.min(a)) < 0:
                 raise UserError(
                     f"frame {escaped(self.names[i])} of {escaped(self.path)} holds negative "
-                    f"values (min {float(np.min(a)):.4g}), but the integer simulator sends "
-                    "frames as unsigned graded spikes (negative values would arrive as 0); "
-                    "shift and scale the frames into [0, 1] and undo that in the first "
-                    "layer's weights and bias")
+                    f"values (min {float(np.min(a)):.4g}); validate sends frames as "
+                    "unsigned graded spikes (negative values would arrive as 0): shift and "
+                    "scale the frames into [0, 1] and undo that in the first layer's weights "
+                    "and bias, or run such a frame with nircompile MODEL --input FRAME.npy "
+                    "(a signed input)")
             self.hashes.append(_frame_hash(a))
 
     def __len__(self) -> int:

@@ -22,8 +22,9 @@ T = 8
 
 
 @pytest.mark.parametrize("lo,hi,want", [(0, 1, 1.0), (0, 0.5, 1.0), (0, 7, 8.0), (0, 8, 8.0),
-                                        (0, 8.5, 16.0), (-0.1, 7, 1.0), (0, 300, 512.0)])
-def test_scale_is_the_power_of_two_at_or_above_the_largest_value(lo, hi, want):
+                                        (0, 8.5, 16.0), (-0.1, 7, 8.0), (-3, 1, 4.0),
+                                        (0, 300, 512.0)])
+def test_scale_is_the_power_of_two_at_or_above_the_largest_magnitude(lo, hi, want):
     assert scale_for(np.array([lo, hi], np.float32)) == want
 
 

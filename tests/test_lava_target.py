@@ -380,3 +380,14 @@ def test_scaled_input_equals_loihi2_sim(lava_python, tmp_path):
     (inp,) = q.input_names()
     assert q.node(inp).scale > 1
     lava_vs_sim(lava_python, q, x, tmp_path)
+
+
+def test_signed_input_equals_loihi2_sim(lava_python, tmp_path):
+    """Standardised frames (values of both signs): the compiled Input is signed, the Lava
+    spec says so and the generated script encodes ``clip(rint(x * 255), -255, 255)`` as the
+    simulator does."""
+    x = np.random.default_rng(4).standard_normal((2, 2, 8, 8)).astype(np.float32) * 0.6
+    q = _compiled(_scaled(ConvStride(), 0.5), x)
+    (inp,) = q.input_names()
+    assert q.node(inp).signed
+    lava_vs_sim(lava_python, q, x, tmp_path)

@@ -215,23 +215,32 @@ class StandardisedFeatures(nn.Module):
         return self.l2(self.fc2(self.l1(self.fc1(x))))
 
 
-@pytest.mark.parametrize("target", ["loihi2-sim", "onnx", "loihi2", "lava"])
 @pytest.mark.parametrize("which", ["x", "calib"])
-def test_signed_frames_are_refused_by_the_integer_targets(target, which):
-    """Every integer target sends a frame as unsigned graded spikes (``encode_input``
-    clips at 0): a negative value would reach the network as 0. Refused in one line, for
-    the input frames and for the calibration frames; the float and NIR targets take them."""
+def test_signed_frames_deploy_as_signed_graded_spikes(which, tmp_path):
+    """Frames with negative values (in the input frame or the calibration frames) make the
+    compiled Input signed: graded spikes in ``[-255, 255]``. The simulator follows the float
+    model; ONNX equals the simulator bit for bit; the loihi2 mapping takes it."""
     import nircompile
+    from helpers.onnx_run import run_onnx
+
+    from nircompile.backends.loihi2_sim import simulate
+    from nircompile.lowered import build_network
     model = scale_weights(StandardisedFeatures(), 3.0, 0)
-    x = np.random.default_rng(0).standard_normal((2, 40)).astype(np.float32)
+    x = np.random.default_rng(0).standard_normal((2, 40)).astype(np.float32) * 0.4
     frames = {"x": x} if which == "x" else {"x": np.abs(x), "calib": x}
-    with pytest.raises(UserError, match=rf"{'input' if which == 'x' else 'calibration'} "
-                       rf"frames hold negative values .* but target {target} sends frames as "
-                       "unsigned graded spikes") as e:
-        nircompile.compile(model, target=target, input_shape=[40], timesteps=2, **frames)
-    assert "\n" not in str(e.value)
-    for ok in ("float", "nir"):
-        nircompile.compile(model, target=ok, input_shape=[40], timesteps=2, **frames)
+    res = nircompile.compile(model, target="loihi2-sim", input_shape=[40], timesteps=4,
+                             **frames)
+    assert res.report["parity"]["agreement"] > 0.95
+    from nircompile.backends.loihi2_sim.bundle import load_bundle
+    q = load_bundle(res.path)
+    (inp,) = q.input_names()
+    assert q.node(inp).signed
+    sim = simulate(build_network(q), x, 4)
+    spikes, _, _ = run_onnx(__import__("nircompile.backends.onnx_export",
+                                       fromlist=["build_model"]).build_model(q), q, x, 4)
+    for n, s in spikes.items():
+        assert np.array_equal(s, sim.spikes[n]), n
+    nircompile.compile(model, target="loihi2", input_shape=[40], timesteps=4, **frames)
 
 
 def test_validate_refuses_a_signed_frame_naming_it(tmp_path):

@@ -163,6 +163,7 @@ def lava_spec(net: Network, timesteps: int) -> tuple[dict, dict[str, np.ndarray]
     spec = {"format": "nircompile-lava-1", "lava": "lava-nc 0.10",
             "input": {"name": net.input, "shape": list(net.input_shape),
                       "bits": int(net.encoding_bits), "scale": net.input_scale,
+                      "signed": net.input_signed,
                       "levels": input_levels(net.encoding_bits)},
             "timesteps": int(timesteps), "depth": int(depth), "steps": int(timesteps) + depth,
             "outputs": dict(net.outputs), "pops": pops, "groups": groups,

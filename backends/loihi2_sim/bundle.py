@@ -132,7 +132,9 @@ def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
         "bit_widths": net.bits.as_dict(),
         "input": {"name": net.input, "shape": list(net.input_shape),
                   "encoding": {"kind": "graded", "bits": net.encoding_bits, "scale": s,
-                               "formula": f"q = clip(round({frame} * {top}), 0, {top}), the "
+                               "signed": net.input_signed,
+                               "formula": f"q = clip(round({frame} * {top}), "
+                                          f"{-top if net.input_signed else 0}, {top}), the "
                                           "same frame at every timestep"}},
         "populations": pops, "synapse_groups": groups,
         "outputs": [{"name": o, "population": l} for o, l in net.outputs.items()],
@@ -207,7 +209,8 @@ def load_bundle(path) -> Graph:
     inp = doc["input"]
     g.add(inp["name"], Input(shape=tuple(inp["shape"]),
                              encoding_bits=int(inp["encoding"]["bits"]),
-                             scale=_input_scale(inp["encoding"].get("scale", 1.0))))
+                             scale=_input_scale(inp["encoding"].get("scale", 1.0)),
+                             signed=inp["encoding"].get("signed", False) is True))
     groups = {r["name"]: r for r in doc["synapse_groups"]}
     for p in doc["populations"]:
         recurrent = None

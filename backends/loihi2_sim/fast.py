@@ -197,7 +197,7 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
         if not self.fixed_threads:
             self._chooser.start()        # the load is measured while the run sets up
         lag, latency, depth, steps = lags(net, schedule, timesteps)
-        q = encode_input(x, net.encoding_bits, scale=net.input_scale)
+        q = encode_input(x, net.encoding_bits, scale=net.input_scale, signed=net.input_signed)
         B = q.shape[0]
         names = list(net.pops)
         out_lifs = set(net.outputs.values())

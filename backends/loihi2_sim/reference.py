@@ -102,7 +102,7 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
     shift); see :class:`SimResult`."""
     widths = net.bits
     lag, latency, depth, steps = lags(net, schedule, timesteps)
-    q = encode_input(x, net.encoding_bits, scale=net.input_scale)
+    q = encode_input(x, net.encoding_bits, scale=net.input_scale, signed=net.input_signed)
     B = q.shape[0]
     names = list(net.pops)
     valued = net.value_outputs()

@@ -72,12 +72,15 @@ class Input(Node):
     ``round(x / scale * (2**bits - 1))`` clipped to ``[0, 2**bits - 1]``. ``scale`` (a power
     of two, default 1) is set by the ``scale-input`` pass for frames beyond 1, whose first
     synapses then carry the factor: the node's value is ``x / scale`` (exact in float).
+    ``signed`` (set by the same pass for frames with negative values): the graded spikes are
+    clipped to ``[-(2**bits - 1), 2**bits - 1]`` instead, the sign carried by the payload.
     """
 
     arity: ClassVar[int | None] = 0
     shape: Shape = ()
     encoding_bits: int | None = None
     scale: float = 1.0
+    signed: bool = False
 
     def output_shape(self, in_shapes):
         return tuple(int(s) for s in self.shape)

@@ -11,9 +11,14 @@ small that ``x / s`` falls below float32's normal range, ``2**-126``, aside), an
 range is ``[0, s]`` in ``2**b - 1`` steps.
 
 Applied only where every reader of the Input is a ``Conv2d``, ``ConvTranspose2d`` or
-``Linear`` (also through a ``Flatten``); otherwise, and for frames with negative values (the
-graded input is unsigned), the graph is unchanged and the report says why (the run's warning
-about saturated input values stays).
+``Linear`` (also through a ``Flatten``); otherwise the scale stays 1 and the report says why
+(the run's warning about saturated input values stays).
+
+Frames with negative values (standardised features, MFCCs): the Input becomes ``signed``,
+its graded spikes ``clip(rint(x / s * (2**b - 1)), -(2**b - 1), 2**b - 1)`` (a payload with
+a sign; no weight changes), and ``s`` comes from the largest ``|x|``. The sign is read from
+the calibration frames and the run's input frame alike (a frame the encoding would clip at 0
+must not pass unnoticed).
 """
 
 from __future__ import annotations
@@ -28,13 +33,19 @@ _SYNAPSES = (Conv2d, ConvTranspose2d, Linear)
 
 
 def scale_for(frames: np.ndarray) -> float:
-    """The input scale for ``frames``: ``2**ceil(log2 max)`` for non-negative frames whose
-    largest value exceeds 1, else 1."""
+    """The input scale for ``frames``: ``2**ceil(log2 m)`` for frames whose largest
+    magnitude ``m`` exceeds 1, else 1."""
     a = np.asarray(frames)
-    if not a.size or not np.all(np.isfinite(a)) or float(a.min()) < 0:
+    if not a.size or not np.all(np.isfinite(a)):
         return 1.0
-    m = float(a.max())
+    m = float(np.abs(a).max())
     return 1.0 if m <= 1 else float(2.0 ** math.ceil(math.log2(m)))
+
+
+def has_negative(*frames) -> bool:
+    """Whether any of ``frames`` (arrays or None) holds a finite negative value."""
+    return any(a is not None and np.size(a) and float(np.nanmin(np.asarray(a))) < 0
+               for a in frames)
 
 
 def _readers(graph: Graph, name: str) -> list[str] | None:
@@ -59,36 +70,41 @@ class ScaleInput:
 
     name = "scale-input"
 
-    def __init__(self, frames: np.ndarray):
-        self.frames = frames
+    def __init__(self, frames: np.ndarray, input_frames: np.ndarray | None = None):
+        self.frames, self.input_frames = frames, input_frames
         self.report: dict = {}
 
     def __call__(self, graph: Graph):
         (inp,) = graph.input_names()
         node = graph.node(inp)
+        signed = False
+        if isinstance(node, Input) and not node.signed and has_negative(self.frames,
+                                                                        self.input_frames):
+            node.signed = signed = True
         s = scale_for(self.frames)
         if not isinstance(node, Input) or s == 1 or node.scale != 1:
-            self.report = {"scale": float(node.scale)}
-            return graph, False
+            self.report = {"scale": float(node.scale), "signed": bool(
+                getattr(node, "signed", False))}
+            return graph, signed
         readers = _readers(graph, inp)
         if not readers:
-            self.report = {"scale": 1.0, "not_applied": (
-                f"frames reach {float(np.max(self.frames)):g}, but the input is read by "
+            self.report = {"scale": 1.0, "signed": signed, "not_applied": (
+                f"frames reach {float(np.max(np.abs(self.frames))):g}, but the input is read by "
                 f"{', '.join(graph.consumers(inp))}, not only by convolutions or Linear layers "
                 "that could carry the factor")}
-            return graph, False
+            return graph, signed
         scaled = {}
         for r in dict.fromkeys(readers):
             w = np.asarray(graph.node(r).weight)
             ws = (w.astype(np.float64) * s).astype(w.dtype)
             if not np.all(np.isfinite(ws)):
-                self.report = {"scale": 1.0, "not_applied": f"{r}'s weights times {s:g} "
-                               "overflow float32"}
-                return graph, False
+                self.report = {"scale": 1.0, "signed": signed,
+                               "not_applied": f"{r}'s weights times {s:g} overflow float32"}
+                return graph, signed
             scaled[r] = ws
         for r, ws in scaled.items():
             graph.node(r).weight = ws
         node.scale = s
-        self.report = {"scale": s, "readers": list(scaled),
-                       "max_frame_value": float(np.max(self.frames))}
+        self.report = {"scale": s, "signed": bool(node.signed), "readers": list(scaled),
+                       "max_frame_value": float(np.max(np.abs(self.frames)))}
         return graph, True

@@ -200,7 +200,7 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                         f"{calib_budget_macs:.2e}); statistics are approximate")
     gn = FoldGroupNorm(cal, held, timesteps, gn_estimator, calib_note=note)
     mp = LowerMaxPool(maxpool_currents)
-    passes = [Canonicalize(), ScaleInput(frames), FoldBatchNorm(), FoldScale(), gn, mp,
+    passes = [Canonicalize(), ScaleInput(frames, x_default), FoldBatchNorm(), FoldScale(), gn, mp,
               ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
               ComposeConvs(), LowerAdd(), ComposeUpsample(), ComposeDense(), IdentityGroups(),

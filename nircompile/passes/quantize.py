@@ -186,11 +186,12 @@ def quantize_bias(b: np.ndarray, widths: BitWidths = LOIHI2) -> tuple[np.ndarray
     return np.clip(np.rint(b / 2.0 ** e_max), lo, hi).astype(np.int64), e_max
 
 
-def quantize_input(x: np.ndarray, bits: int, scale: float = 1.0) -> np.ndarray:
+def quantize_input(x: np.ndarray, bits: int, scale: float = 1.0,
+                   signed: bool = False) -> np.ndarray:
     """The frame after graded-spike encoding, in the frame's units (what the Input of a graph
-    with that ``scale`` reads): ``clip(round(x / scale * (2**b - 1)), 0, 2**b - 1) /
-    (2**b - 1) * scale``."""
-    q = encode_input(x, bits, np.float64, scale) / input_levels(bits)
+    with that ``scale`` and ``signed`` reads): ``encode_input(x, b, scale=scale,
+    signed=signed) / (2**b - 1) * scale``."""
+    q = encode_input(x, bits, np.float64, scale, signed) / input_levels(bits)
     return (q * float(scale) if scale != 1 else q).astype(np.float32)
 
 
@@ -275,6 +276,7 @@ class Quantize:
         self.search_seconds = 0.0
         self.unit = 2 ** widths.state_shift   # one unit of ``v`` per unit of ``a``
         self.in_scale = 1.0                   # the Input's scale (set per graph)
+        self.in_signed = False                # whether its graded spikes carry a sign
         self.report: dict = {}
         self.warnings: list[str] = []
 
@@ -285,6 +287,7 @@ class Quantize:
         t0 = time.perf_counter()
         (inp,) = graph.input_names()
         self.in_scale = float(graph.node(inp).scale)
+        self.in_signed = bool(graph.node(inp).signed)
         stats = self.lif_stats
         src = self.stats_source
         if stats is None and src is not None and getattr(src, "lif_stats", None) is not None:
@@ -538,8 +541,8 @@ class Quantize:
         calibration frames (:mod:`.scale_search`), or None when not measured."""
         src = n if g == f"{n}.recurrent" else group_source(graph, g)
         if graded:
-            x = quantize_input(np.asarray(self.calib), self.bits,
-                               self.in_scale).astype(np.float64) / self.in_scale
+            x = quantize_input(np.asarray(self.calib), self.bits, self.in_scale,
+                               self.in_signed).astype(np.float64) / self.in_scale
             x = x.reshape(x.shape[0], x.shape[1], -1)
             return x.mean(axis=(0, 2)), x.var(axis=(0, 2)), x.shape[1]
         st = (self._stats or {}).get(src)
@@ -621,7 +624,7 @@ class Quantize:
         self.warnings = warnings
         with torch_threads():
             ref = run_float(graph, calib, steps).spikes
-        xq = quantize_input(calib, self.bits, self.in_scale)
+        xq = quantize_input(calib, self.bits, self.in_scale, self.in_signed)
         agree = []
         for deq in deqs:
             own = run_teacher_forced(deq, xq, steps, ref)
@@ -661,7 +664,8 @@ class Quantize:
         with torch_threads():
             if ref is None:
                 ref = run_float(float_graph, self.heldout, self.timesteps).spikes
-            test = run_float(deq, quantize_input(self.heldout, self.bits, self.in_scale),
+            test = run_float(deq, quantize_input(self.heldout, self.bits, self.in_scale,
+                                                 self.in_signed),
                              self.timesteps).spikes
         outs = [qgraph.inputs(o)[0] for o in qgraph.output_names()]
         rep = fidelity_report(ref, test, outs, keypoint_layer(qgraph))

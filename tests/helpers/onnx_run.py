@@ -16,8 +16,9 @@ def run_onnx(model, graph, x: np.ndarray, timesteps: int, bits: int | None = Non
     net = build_network(graph)
     from nircompile.executor import frames_view
     x = frames_view(np.asarray(x, np.float32), net.input_shape)
-    q = encode_input(x, bits if bits is not None else net.encoding_bits, np.uint8,
-                     net.input_scale)
+    q = encode_input(x, bits if bits is not None else net.encoding_bits,
+                     np.int32 if net.input_signed else np.uint8, net.input_scale,
+                     net.input_signed)
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.inter_op_num_threads = 1
