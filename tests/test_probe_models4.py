@@ -236,6 +236,10 @@ def test_signed_frames_deploy_as_signed_graded_spikes(which, tmp_path):
     (inp,) = q.input_names()
     assert q.node(inp).signed
     sim = simulate(build_network(q), x, 4)
+    slow = simulate(build_network(q), x, 4, engine="reference")
+    assert any((sim.spikes[n] != 0).any() for n in sim.spikes)
+    for n in sim.spikes:
+        assert np.array_equal(sim.spikes[n], slow.spikes[n]), n
     spikes, _, _ = run_onnx(__import__("nircompile.backends.onnx_export",
                                        fromlist=["build_model"]).build_model(q), q, x, 4)
     for n, s in spikes.items():
