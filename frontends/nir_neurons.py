@@ -43,13 +43,19 @@ def _full(a, shape, what: str) -> np.ndarray:
                     f"{shape}") from None
 
 
-def neuron(self, name, node, srcs, meta):
-    import nir
+def _inputs(self, name, srcs) -> tuple[list, tuple]:
+    """``(sources, shape)`` of a neuron node's incoming edges, each read through a synapse
+    (``self._synaptic``); their shapes must agree."""
     srcs = self._synaptic(name, srcs)
     shapes = {self.shapes[s] for s in srcs}
     if len(shapes) > 1:
         raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
-    shape = shapes.pop()
+    return srcs, shapes.pop()
+
+
+def neuron(self, name, node, srcs, meta):
+    import nir
+    srcs, shape = _inputs(self, name, srcs)
     dt = self.dt
     reset = _text(meta.get("nircompile.reset", "zero"))
     if reset not in ("zero", "subtract", "refractory", "none"):
@@ -171,11 +177,7 @@ def integrator(self, name, node, srcs, meta):
     ``g = w_in dt/tau_syn * r dt/tau_mem`` (``c`` is the file's ``I`` times
     ``r dt/tau_mem``); ``v_leak != 0`` is refused (the IR adds a bias to the current)."""
     import nir
-    srcs = self._synaptic(name, srcs)
-    shapes = {self.shapes[s] for s in srcs}
-    if len(shapes) > 1:
-        raise _Fail(f"incoming edges disagree on shape {sorted(shapes)}")
-    shape = shapes.pop()
+    srcs, shape = _inputs(self, name, srcs)
     dt = self.dt
     r = _full(node.r, shape, "r")
     alpha = None

@@ -10,10 +10,10 @@ import snntorch as snn
 import torch
 import torch.nn.functional as F
 from public_zoo.common import scale_weights, tune_rates
+from helpers.snn import assert_sim_follows
 from public_zoo.runner import snntorch_outputs
 from torch import nn
 
-from nircompile.backends.loihi2_sim import build_network, simulate
 from nircompile.errors import UserError
 from nircompile.executor import run_float
 from nircompile.frontends.snntorch_fx import trace
@@ -42,18 +42,8 @@ def _deploys(model, shape, loop=False, min_agreement=0.97):
     for a, b in zip(got, ref):
         assert np.array_equal(a.reshape(b.shape), b)
     comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
-    net = build_network(comp.graph)
-    fast = simulate(net, x, T)
-    slow = simulate(net, x, T, engine="reference")
     want = run_float(comp.folded_graph, x, T).spikes
-    same = total = 0
-    for n in net.pops:
-        assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
-        if n in want and n not in net.readouts:
-            eq = fast.spikes[n] == want[n].reshape(fast.spikes[n].shape)
-            assert want[n].any() and eq.mean() > 0.9, (n, eq.mean())
-            same, total = same + eq.sum(), total + eq.size
-    assert same / total > min_agreement, same / total
+    assert_sim_follows(comp.graph, x, T, want, min_agreement)
     return g
 
 

@@ -10,6 +10,7 @@ import pytest
 import snntorch as snn
 import torch
 from public_zoo.common import scale_weights, tune_rates
+from helpers.snn import assert_sim_follows
 from public_zoo.runner import snntorch_outputs
 from torch import nn
 
@@ -59,17 +60,7 @@ def _deploys(model, shape, min_agreement=0.97, x=None):
     for n, s in traced.spikes.items():
         if n in want:
             assert (want[n].reshape(s.shape) == s).mean() >= min_agreement, n
-    net = build_network(comp.graph)
-    fast = simulate(net, x, T)
-    slow = simulate(net, x, T, engine="reference")
-    same = total = 0
-    for n in net.pops:
-        assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
-        if n in want and n not in net.readouts:
-            eq = fast.spikes[n] == want[n].reshape(fast.spikes[n].shape)
-            assert want[n].any() and eq.mean() > 0.9, (n, eq.mean())
-            same, total = same + eq.sum(), total + eq.size
-    assert same / total > min_agreement, same / total
+    assert_sim_follows(comp.graph, x, T, want, min_agreement)
     return g, comp
 
 

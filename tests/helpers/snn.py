@@ -48,3 +48,21 @@ def save_checkpoint(model, path, input_shape, timesteps, arch=None, kwargs=None)
                 "kwargs": kwargs or {}, "state_dict": model.state_dict(),
                 "input_shape": list(input_shape), "timesteps": timesteps}, path)
     return path
+
+
+def assert_sim_follows(graph, x, timesteps: int, want: dict, min_agreement: float) -> None:
+    """The compiled ``graph``'s two simulator engines agree bit for bit, and follow the float
+    spikes ``want`` (``[T, B, ...]`` by population) on more than ``min_agreement`` of all
+    spiking neuron-steps and on 90 % of each population's."""
+    from nircompile.backends.loihi2_sim import build_network, simulate
+    net = build_network(graph)
+    fast = simulate(net, x, timesteps)
+    slow = simulate(net, x, timesteps, engine="reference")
+    same = total = 0
+    for n in net.pops:
+        assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
+        if n in want and n not in net.readouts:
+            eq = fast.spikes[n] == want[n].reshape(fast.spikes[n].shape)
+            assert want[n].any() and eq.mean() > 0.9, (n, eq.mean())
+            same, total = same + eq.sum(), total + eq.size
+    assert same / total > min_agreement, same / total
