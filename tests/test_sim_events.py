@@ -62,6 +62,8 @@ GEOMETRIES = {
     "1x1": ("conv", 64, dict(kernel=(1, 1))),
     "5x3-stride2-pad": ("conv", 130, dict(kernel=(5, 3), stride=(2, 1), padding=(2, 1))),
     "3x3-dilated": ("conv", 12, dict(padding=(2, 2), dilation=(2, 2))),
+    # 100 inputs x 9 taps: the int16 partial sums of CHUNK rows end within and across taps
+    "3x3-wide-input": ("conv", 130, dict(padding=(1, 1), cin=100)),
     "2x2-stride2-nopad": ("conv", 1, dict(kernel=(2, 2), stride=(2, 2))),
     "convt-2x2": ("convt", 40, dict(kernel=(2, 2))),
     "convt-3x2": ("convt", 9, dict(kernel=(3, 2))),
@@ -186,7 +188,8 @@ def test_choice_strings_round_trip():
 def test_choose_events_by_timing(monkeypatch):
     """The method choice keeps ``events`` only where it is ``SWITCH_MARGIN`` times faster
     than the dense method at the lower timed density; ``events_max`` interpolates between
-    the two timed densities. (Times are set here; the real ones depend on the CPU.)"""
+    the two timed densities, up to where it is ``EVENTS_MAX_MARGIN`` times faster. (Times
+    are set here; the real ones depend on the CPU.)"""
     kind, co, kw = GEOMETRIES["3x3"]
     net = build_network(_graph(kind, co, **dict(kw)))
     lo, hi = methods.EVENT_DENSITIES
@@ -212,7 +215,40 @@ def test_choose_events_by_timing(monkeypatch):
             assert k.method != "events" and "events" not in k.candidates
             continue
         assert k.method == "events" and k.events_dense in k.candidates
-        # t(d) = 1 + 50 (d - lo); t(d) * 1.5 = 4 at d = lo + (4 / 1.5 - 1) / 50
-        assert k.events_max == pytest.approx(lo + (4 / 1.5 - 1) / 50, abs=1e-4)
+        # t(d) = 1 + 50 (d - lo); t(d) * margin = 4 at d = lo + (4 / margin - 1) / 50
+        m = methods.EVENTS_MAX_MARGIN
+        assert k.events_max == pytest.approx(lo + (4 / m - 1) / 50, abs=1e-4)
         info = sim.method_info["t.conv"]
         assert info["events_max"] == k.events_max and info["events_dense"] == k.events_dense
+
+
+def test_band_groups_are_timed_on_one_thread(monkeypatch):
+    """A group computed in band tasks (one oneDNN thread each) is timed on one thread, a
+    group computed whole at torch's thread count; torch's count is restored after."""
+    kind, co, kw = GEOMETRIES["3x3"]
+    net = build_network(_graph(kind, co, **dict(kw)))
+    seen = []
+    real = methods.timing_call
+
+    def spy(self, x, force_events=False):
+        run = real(self, x, force_events)
+
+        def timed(m):
+            seen.append(torch.get_num_threads())
+            run(m)
+        return timed
+
+    monkeypatch.setattr(methods, "timing_call", spy)
+    monkeypatch.setattr(methods, "AUTO_MEASURE_MACS", 0)
+    keep = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        sim = FastSimulator(net, method_cache=False)
+        k = sim.kernels["t.conv"]
+        for band in (True, False):
+            seen.clear()
+            methods.choose(k, True, band=band)
+            assert seen and set(seen) == ({1} if band else {2})
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(keep)

@@ -8,17 +8,20 @@ to int32. :func:`conv_events` does exactly that in two passes over one call's in
 ``x`` (int8 ``[N, H, W, C]``, channels-last, every value 0 or 1):
 
 1. compaction: per input pixel, the list of its spiking channels (``off``, ``lst``);
-2. gather: per output pixel, the weight rows ``w[i, j, c, :]`` of every listed channel ``c``
-   of every tap ``(i, j)`` inside the input (zero padding: a tap outside adds nothing) are
-   listed, then added, ``LANES`` output channels at a time: into int16 partial sums of at
-   most ``CHUNK`` = 255 rows (``|sum| <= 255 * 128 < 2**15``: exact), each added into an
-   int32 accumulator that starts at 0 and is the output.
+2. gather: one output row at a time and one block of ``LANES`` output channels at a time
+   over the whole row, per output pixel the weight rows ``w[i, j, c, :]`` of every listed
+   channel ``c`` of every tap ``(i, j)`` inside the input (zero padding: a tap outside adds
+   nothing) are added: into int16 partial sums of at most ``CHUNK`` = 255 rows (``|sum| <=
+   255 * 128 < 2**15``: exact), each added into an int32 accumulator that starts at 0 and is
+   the output.
 
-Speed (measured on an AMD EPYC, Zen 4, one core): about 45-60 G weight additions per second
-against about 230 G multiply-adds per second of oneDNN's int8 convolution, so it is faster
-only below a spike density of roughly 0.1-0.2 for wide layers (64 output channels and
-more), and about never for narrow ones; the method choice times it per group
-(:mod:`.methods`).
+Speed (measured on an AMD EPYC Zen 5, one core, 8 steps x 11 rows x 80 columns, 3x3, 736
+inputs, 256 outputs): 45 G weight additions per second at a spike density of 0.15 (25 G
+before the gather went block by block, when each pixel read the whole 1.6 MB weight); oneDNN's
+int8 convolution of the same band does about 300 G multiply-adds per second, so the event
+kernel is faster below a density of about 0.15 there, and less far for narrow layers (few
+input channels per tap: 18 G additions per second at 64 inputs, where the per-tap work
+dominates); the method choice times it per group (:mod:`.methods`).
 
 Exactness: integer additions only; every partial sum of one output is a sum of a subset of
 its mantissas, of magnitude at most the group's bound ``B_g = max_out sum |w|`` (spikes:
@@ -96,13 +99,13 @@ if numba is not None:
     @_kernel
     def compact(x, n):
         """Per input pixel ``p`` of ``x`` (int8 ``[N, H, W, C]``, ``n`` non-zero values, see
-        :func:`count`) the channels that are non-zero: ``lst[off[p]:off[p + 1]]`` (int32),
+        :func:`count`) the channels that are non-zero: ``lst[off[p]:off[p + 1]]`` (uint32),
         pixels in C order. Returns ``(off, lst)``."""
         N, H, W, C = x.shape
         P = N * H * W
         xf = x.reshape(P, C)
         off = np.empty(P + 1, np.int64)
-        lst = np.empty(n + C, np.int32)     # branch-free writes may run C past the end
+        lst = np.empty(n + C, np.uint32)     # branch-free writes may run C past the end
         k = 0
         for p in range(P):
             off[p] = k
@@ -116,67 +119,80 @@ if numba is not None:
     def gather(off, lst, N, H, W, w, kh, kw, cog, out, sh, sw, ph, pw, dh, dw):
         """The gather pass of :func:`conv_events`: ``out`` (int32 ``[N, Ho, Wo, cog]``) from
         the compacted input (:func:`compact` of an ``[N, H, W, C]`` map) and the weight
-        ``w`` (int8 ``[kh * kw * C, nb, LANES]``, row ``(i * kw + j) * C + c``, output
-        channels zero-padded to ``nb`` blocks), stride, padding, dilation. Per output pixel
-        the weight rows of its active inputs are listed once, then summed one block of
-        ``LANES`` output channels at a time, the int32 accumulator in registers."""
-        R, nb, _ = w.shape
+        ``w`` (int8 ``[nb, kh * kw * C, LANES]``: block ``b`` holds output channels
+        ``[b * LANES, (b + 1) * LANES)``, zero-padded; row ``(i * kw + j) * C + c``), stride,
+        padding, dilation.
+
+        One output row at a time, one block of ``LANES`` output channels at a time over the
+        whole row: per pixel, the weight rows of every tap's listed channels are read
+        straight from the compacted input and added, the int32 accumulator in registers.
+        Block by block, the rows read are one block's slab (``kh * kw * C * LANES`` bytes,
+        contiguous), which stays in the core's L2 cache over the output row. (Listing each
+        pixel's rows first and then summing them per block cost as much as one block's sum
+        again, measured on an AMD EPYC Zen 5; and pixel by pixel over all blocks the whole
+        weight is read per pixel.)"""
+        nb, R, _ = w.shape
         C = R // (kh * kw)
         _, Ho, Wo, _ = out.shape
         out2 = out.reshape(N * Ho * Wo, cog)
         acc = _stack(LANES, _I32)
         a16 = _stack(LANES, _I16)
-        rows = np.empty(R, np.int64)
-        po = 0
         for n in range(N):
             for oh in range(Ho):
-                for ow in range(Wo):
-                    k = 0
-                    for i in range(kh):
-                        ih = oh * sh - ph + i * dh
-                        if ih < 0 or ih >= H:
-                            continue
-                        for j in range(kw):
-                            iw = ow * sw - pw + j * dw
-                            if iw < 0 or iw >= W:
-                                continue
-                            p = (n * H + ih) * W + iw
-                            base = (i * kw + j) * C
-                            for t in range(off[p], off[p + 1]):
-                                rows[k] = base + lst[t]
-                                k += 1
-                    for b in range(nb):
+                po0 = (n * Ho + oh) * Wo
+                for b in range(nb):
+                    wb = w[b]
+                    q0 = b * LANES
+                    nq = min(LANES, cog - q0)
+                    for ow in range(Wo):
                         for q in range(LANES):
                             acc[q] = 0
+                            a16[q] = 0
                         # int16 partial sums of at most CHUNK rows (|sum| <= 255 * 128 <
-                        # 2**15: exact), added into the int32 accumulator
-                        t0 = 0
-                        while t0 < k:
-                            te = min(k, t0 + CHUNK)
-                            for q in range(LANES):
-                                a16[q] = 0
-                            for t in range(t0, te):
-                                wr = w[rows[t], b]
-                                for q in range(LANES):
-                                    a16[q] += wr[q]
-                            for q in range(LANES):
-                                acc[q] += a16[q]
-                            t0 = te
-                        q0 = b * LANES
-                        for q in range(min(LANES, cog - q0)):
-                            out2[po, q0 + q] = acc[q]
-                    po += 1
+                        # 2**15: exact), added into the int32 accumulator when full
+                        cnt = 0
+                        for i in range(kh):
+                            ih = oh * sh - ph + i * dh
+                            if ih < 0 or ih >= H:
+                                continue
+                            for j in range(kw):
+                                iw = ow * sw - pw + j * dw
+                                if iw < 0 or iw >= W:
+                                    continue
+                                p = (n * H + ih) * W + iw
+                                # unsigned indices: no negative-index fix-up per row
+                                base = np.uint64((i * kw + j) * C)
+                                t = off[p]
+                                te = off[p + 1]
+                                while t < te:
+                                    take = min(te - t, CHUNK - cnt)
+                                    for c in lst[t:t + take]:
+                                        wr = wb[base + c]
+                                        for q in range(LANES):
+                                            a16[q] += wr[q]
+                                    cnt += take
+                                    t += take
+                                    if cnt == CHUNK:
+                                        for q in range(LANES):
+                                            acc[q] += a16[q]
+                                            a16[q] = 0
+                                        cnt = 0
+                        for q in range(LANES):
+                            acc[q] += a16[q]
+                        o = out2[po0 + ow]
+                        for q in range(nq):
+                            o[q0 + q] = acc[q]
 
 
 def event_weight(wt: np.ndarray) -> np.ndarray:
     """A weight ``[kh, kw, C, Co]`` (tap, input channel, output channel) as
-    :func:`gather`'s int8 ``[kh * kw * C, nb, LANES]``, the output channels zero-padded
-    to ``nb * LANES``."""
+    :func:`gather`'s int8 ``[nb, kh * kw * C, LANES]``, the output channels zero-padded
+    to ``nb * LANES``, each block of ``LANES`` output channels contiguous."""
     kh, kw, c, co = wt.shape
     nb = -(-co // LANES)
     w = np.zeros((kh, kw, c, nb * LANES), np.int8)
     w[..., :co] = wt
-    return w.reshape(kh * kw * c, nb, LANES)
+    return np.ascontiguousarray(w.reshape(kh * kw * c, nb, LANES).transpose(1, 0, 2))
 
 
 def conv_weight(wm: np.ndarray) -> np.ndarray:
@@ -191,7 +207,8 @@ def conv_events(x: np.ndarray, w: np.ndarray, kernel, co: int, stride, padding, 
     ``[N, Ho, Wo, co]``, exact (see the module). ``n``: :func:`count` of ``x`` when the
     caller has it."""
     N, H, W, _ = x.shape
-    off, lst = compact(x, count(x) if n is None else n)
+    n = count(x) if n is None else n
+    off, lst = compact(x, n)
     out = np.empty((N, out_hw[0], out_hw[1], co), np.int32)
     gather(off, lst, N, H, W, w, int(kernel[0]), int(kernel[1]), co, out, int(stride[0]),
            int(stride[1]), int(padding[0]), int(padding[1]), int(dilation[0]),

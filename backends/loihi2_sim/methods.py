@@ -42,6 +42,7 @@ AUTO_MEASURE_MACS = 20_000_000   # groups smaller than this use the default with
 MEASURE_STEPS = 8     # steps in the batch of a band timed by GroupKernel.choose
 EVENT_DENSITIES = (0.02, 0.2)   # spike densities the event kernel is timed at
 EVENT_TURNS = 2       # calls of the event kernel per density (it has no per-shape set-up)
+EVENTS_MAX_MARGIN = 1.1   # events_max: the density up to which events is this much faster
 
 
 def timing_call(self, x, force_events: bool = False):
@@ -109,7 +110,25 @@ def choose(self, measure: bool, density: float = 0.1, seed: int = 0,
     dropped and the next is taken. The other methods' prepared weights are dropped.
     ``cache``: a timed choice is taken from it when it holds one for this group (no
     timing, no check; ``info["cached"]``) and stored in it otherwise. ``maps``: the build's
-    random spike maps by shape (:func:`spike_map`), shared by its groups."""
+    random spike maps by shape (:func:`spike_map`), shared by its groups.
+
+    A group whose population runs in bands is timed on one thread: the band run computes
+    it in band tasks of one oneDNN thread each, one task per core (:mod:`.layers`). (Timed
+    at torch's thread count, a dense method took half its band-run time on 2 cores
+    against the serial event kernel, which then was hardly ever kept.)"""
+    keep = torch.get_num_threads()
+    if band and keep != 1:
+        torch.set_num_threads(1)
+    try:
+        return _choose(self, measure, density, seed, band, cache, maps)
+    finally:
+        if band and keep != 1:
+            torch.set_num_threads(keep)
+
+
+def _choose(self, measure: bool, density: float, seed: int, band: bool,
+            cache: "ChoiceCache | None", maps: dict | None) -> dict:
+    """:func:`choose` at the thread count it runs at."""
     if band and self.auto and "qconv_split" in self.candidates:
         # on a band oneDNN's single call is the faster one (measured: 15-30% on 240 and
         # 496 outputs at 40-80 rows); blocks pay off on whole large maps
@@ -221,8 +240,11 @@ def choose_events(self, x, times: dict, info: dict, seed: int,
     :func:`choose` (timed here on the denser map only when :func:`choose` timed nothing). It
     is kept when it is ``SWITCH_MARGIN`` times faster at the lower density and bit for bit
     equal to the dense method on ``x`` and on an all-ones map: then ``events_max`` is the
-    density up to which it is that much faster (linear between the two timings, at most the
-    higher density). Records the times in ``times`` (``events@<density>``, and
+    density up to which it is ``EVENTS_MAX_MARGIN`` times faster (linear between the two
+    timings, at most the higher density). The smaller margin there: each call picks by its
+    own density, and near that density both methods take about as long, so a misplaced
+    ``events_max`` costs little, while the 1.5 margin left a call on the dense method where
+    the event kernel took 0.67-0.9 of its time. Records the times in ``times`` (``events@<density>``, and
     ``<dense>@<density>`` where the dense method was timed here); returns whether anything
     was timed."""
     dense = self.method
@@ -249,10 +271,10 @@ def choose_events(self, x, times: dict, info: dict, seed: int,
     if t_lo * SWITCH_MARGIN > t_d:
         self.candidates.remove("events")
         return True
-    if t_hi * SWITCH_MARGIN <= t_d or t_hi <= t_lo:
+    if t_hi * EVENTS_MAX_MARGIN <= t_d or t_hi <= t_lo:
         dmax = hi
-    else:                                 # where t(d) * SWITCH_MARGIN == t_d
-        dmax = lo + (t_d / SWITCH_MARGIN - t_lo) * (hi - lo) / (t_hi - t_lo)
+    else:                                 # where t(d) * EVENTS_MAX_MARGIN == t_d
+        dmax = lo + (t_d / EVENTS_MAX_MARGIN - t_lo) * (hi - lo) / (t_hi - t_lo)
     # the check: the event kernel against the dense method, on x and on all ones
     keep_max, self.events_max, self.events_dense = self.events_max, 1.0, dense
     ones = torch.ones_like(x)
@@ -303,7 +325,9 @@ def choose_methods(self, method: str, measure: bool, cache: "ChoiceCache | None"
         cache.save()
 
 
-CACHE_FORMAT = 1
+# raised when a method's speed changes, so that choices timed before are timed again
+# (2: the event kernel's gather by blocks of output channels)
+CACHE_FORMAT = 2
 
 
 def _cpuinfo() -> dict[str, str]:
