@@ -36,3 +36,13 @@ def test_main_job_child_runs_the_cli(tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert r.returncode in (0, 3), r.stderr[-2000:]
     assert (tmp_path / "out" / "report.json").is_file() and phases.is_file()
+
+
+def test_event_kernel_benchmark_runs_small():
+    """The event-kernel benchmark's whole path on a small detector (every group shown)."""
+    script = SCRIPTS[[s.name for s in SCRIPTS].index("event_kernel.py")]
+    r = subprocess.run([sys.executable, str(script), "--width", "0.125", "--size", "32",
+                        "--timesteps", "2", "--min-gmac", "0", "--densities", "0.1"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "event kernel faster than the fastest dense method, of" in r.stdout
