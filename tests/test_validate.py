@@ -256,3 +256,36 @@ def test_ray_parent_simulates_while_actors_start(tiny_compiled):
     assert set(local.threads) == {1}     # actors of one thread: each keeps its core busy
     assert pool.frames_while_waiting + sum(s["frames"] for s in pool.startup) == len(frames)
     assert all(s["waited_s"] >= 3.0 and "ray_init_s" in s for s in pool.startup)
+
+
+def test_a_signal_model_validates_as_the_main_job_compiles_it(tmp_path, capsys):
+    """A 1-d signal model (Conv1d, frames ``[N, C, L]`` in its own layout, traced as
+    ``(C, 1, L)``) validates on one and two workers, each frame's agreement the one the
+    main job reports for that frame (the frames were passed on unreshaped, and the
+    simulator crashed on them)."""
+    import sys
+    import torch
+    from helpers.snn import save_checkpoint
+    from nircompile.cli import main as compile_main
+    sys.path.insert(0, str(Path(__file__).parent))
+    from public_zoo.torch_coverage import SHDConv1dBN
+    torch.manual_seed(0)
+    ck = save_checkpoint(SHDConv1dBN().eval(), tmp_path / "m.pt", (16, 16), 6,
+                         arch="public_zoo.torch_coverage:SHDConv1dBN")
+    f = np.random.default_rng(0).random((5, 16, 16), dtype=np.float32)
+    np.save(tmp_path / "frames.npy", f[:2])
+    np.save(tmp_path / "one.npy", f[:1])
+    np.save(tmp_path / "calib.npy", f[2:])
+    docs = []
+    for workers in ("1", "2"):
+        assert main([str(ck), "--data", str(tmp_path / "frames.npy"), "--calib",
+                     str(tmp_path / "calib.npy"), "-o", str(tmp_path / f"v{workers}"),
+                     "--json", "--workers", workers]) == 0
+        docs.append(json.loads(capsys.readouterr().out))
+    assert [r["agreement"] for r in docs[0]["frames"]] == \
+        [r["agreement"] for r in docs[1]["frames"]]
+    assert compile_main([str(ck), "--target", "loihi2-sim", "--input", str(tmp_path / "one.npy"),
+                         "--calib", str(tmp_path / "calib.npy"), "-o", str(tmp_path / "c"),
+                         "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert docs[0]["frames"][0]["agreement"] == rep["parity"]["agreement"]

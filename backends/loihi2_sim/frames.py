@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from nircompile.executor import frames_view
 from nircompile.lowered import build_network
 
 from .accounting import account
@@ -57,7 +58,8 @@ class FrameSimulator:
                            for p, ks in getattr(self.sim, "concat", {}).items()}}
 
     def run(self, x: np.ndarray, keep_outputs: bool = False) -> dict:
-        """Simulate frame ``x`` (``[C, H, W]`` or ``[1, C, H, W]`` float32) and compare with
+        """Simulate frame ``x`` (``[C, H, W]`` or ``[1, C, H, W]`` float32; a 1-d signal
+        model's ``[C, L]`` or ``[1, C, L]``, see :func:`nircompile.executor.frames_view`) and compare with
         both float references. Keys: ``agreement`` (mean per-layer spike agreement vs the
         folded float model, the loihi2-sim verdict basis), ``min_layer_agreement`` and
         ``worst_layer``, ``agreement_groupnorm`` (vs the traced float model with its
@@ -66,9 +68,8 @@ class FrameSimulator:
         ``seconds`` (this frame's wall time). With ``keep_outputs``: also ``outputs``, the
         output populations' spikes (uint8 ``[T, 1, ...]``, aligned steps) by name."""
         t0 = time.perf_counter()
-        x = np.asarray(x, np.float32)
-        if x.ndim == len(self.net.input_shape):
-            x = x[None]
+        # a 1-d signal model's frames come in its own [C, L] layout: the graph's [C, 1, L]
+        x = frames_view(np.asarray(x, np.float32), tuple(self.net.input_shape))
         res = self.sim.run(x, self.T, self.schedule, keep_spikes=True)
         self.sim.release()      # the parity run that follows needs the memory
         window = {n: res.window(n) for n in self.net.pops}
