@@ -34,12 +34,14 @@ operations that are not linear first).
 
 from __future__ import annotations
 
+import math
 import operator
 from dataclasses import dataclass
 
 import numpy as np
 import snntorch as snn
 import torch
+from snntorch import spikegen
 import torch.fx as fx
 import torch.nn.functional as F
 from torch import nn
@@ -50,11 +52,12 @@ from nircompile.ir import (LIF, Add, AddConstant, Conv2d, Graph, Input, Linear,
 
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
-from .snntorch_loop import (frame_hint, fx_hint, neuron_states, one_step, positional_calls,
-                            reset_in_step)
+from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hint,
+                            neuron_states, one_step, positional_calls, reset_in_step)
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
-from .snntorch_reshape import MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, ReshapeMixin, _dim_arg
+from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
+                               ReshapeMixin, _dim_arg)
 from .snntorch_signal import FUNCTIONS as SIGNAL_FUNCTIONS
 from .snntorch_signal import MODULES_1D, POOLS_2D, SignalMixin, traced_size
 from .snntorch_signal import SizeRef as _SizeRef
@@ -71,9 +74,19 @@ class UnsupportedModel(UserError):
     """The model uses operations the frontend cannot translate (all listed)."""
 
 
+#: modules traced as one call (refused by name, not by the operations inside them)
+_OPAQUE = tuple(c for c in (getattr(snn, "LeakyParallel", None), nn.RNNBase,
+                            nn.RNNCellBase) if c is not None)
+
+
 class _LeafTracer(fx.Tracer):
+    def __init__(self):
+        # snntorch.spikegen's encoders are recorded as one call each (refused by name)
+        super().__init__(autowrap_modules=(math, spikegen))
+
     def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
-        return isinstance(m, snn.SpikingNeuron) or super().is_leaf_module(m, qualname)
+        return isinstance(m, (snn.SpikingNeuron, *_OPAQUE)) or super().is_leaf_module(
+            m, qualname)
 
     def create_arg(self, a):
         """numpy scalars (``np.ceil(...).astype(int)`` paddings) as the Python numbers they
@@ -104,6 +117,7 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         self.counts: dict[str, int] = {}
         self.states = set(neuron_states(root.model))
         self._traced = None   # torch_values of the step, computed where a form needs it
+        self._pads: dict[int, str] = {}   # zero paddings made into convolutions (_padded)
 
     @staticmethod
     def _path(target: str) -> str:
@@ -129,9 +143,7 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             elif isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]
             if isinstance(v, _ZeroPad):
-                self.problems.append(f"{v.where}: a zero padding read by an operation other "
-                                     "than a convolution (supported: right before nn.Conv2d, "
-                                     "nn.Conv1d or F.conv2d, folded into its padding)")
+                return self._padded(v)
             if isinstance(v, _SynRef):
                 self.problems.append(f"{v.lif}: its synaptic current syn is used by {a.name} "
                                      "(only spikes may flow between layers)")
@@ -140,6 +152,32 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
                     f"{v.lif}: its membrane potential is used by {a.name} (only spikes may "
                     "flow between layers; read membranes after the run instead)")
         return None
+
+    def _padded(self, v: "_ZeroPad") -> str | None:
+        """A zero padding read by an operation other than a convolution (``torch.cat`` of a
+        padded skip, as UNet's decoders pad an odd map): the identity depthwise 1x1
+        convolution with that padding (its kernel's zero taps shift an uneven one:
+        :func:`~.snntorch_tensor_ops.pad_into_conv`), each value ``1 * x`` or a zero, as
+        PyTorch's padding; made once per padding."""
+        done = self._pads.get(id(v))
+        if done is not None:
+            return done
+        shp = self._shape(v.src)
+        if len(shp) != 3:
+            self.problems.append(f"{v.where}: a zero padding of a {shp} tensor (supported: "
+                                 "(C, H, W) images and (C, L) signals)")
+            return None
+        c = int(shp[0])
+        ident = Conv2d(weight=np.ones((c, 1, 1, 1), np.float32), bias=None, stride=(1, 1),
+                       padding=(0, 0), dilation=(1, 1), groups=c)
+        try:
+            conv = tensor_ops.pad_into_conv(ident, v.pad, v.where, "its reader")
+        except ValueError as e:
+            self.problems.append(str(e))
+            return None
+        name = self.graph.add(self._name(v.where), conv, [v.src])
+        self._pads[id(v)] = name
+        return name
 
     def _attribute_problem(self, target: str) -> str:
         owner = target.rpartition(".")[0]
@@ -265,6 +303,9 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             mod = self.root.get_submodule(str(node.target))
             if self._identity_on_spikes(node, mod):
                 return
+            if isinstance(mod, MOVEMENT_MODULES):   # nn.PixelShuffle, ...: data movement
+                self._movement(node, mod)
+                return
             ir = module_node(mod, path, self.problems)
             if ir is None:
                 raise _Skip
@@ -348,7 +389,7 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             self.env[node] = _TensorMeta(node.args[1])
             return
         if t is operator.getitem and isinstance(self.env.get(node.args[0]), _SizeRef):
-            self.env[node] = _SizeRef(int(node.args[1]), node.args[0].args[0])
+            self.env[node] = self._size_item(node)
             return
         if t in (F.dropout, F.dropout2d, F.dropout1d, F.alpha_dropout) and not (
                 _dim_arg(node, 2, "training", False)):
@@ -408,18 +449,23 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         elif t is F.pad and _dim_arg(node, 2, "mode", "constant") in tensor_ops.EDGE_MODES:
             (src,) = self._args(node, 0)
             try:
-                pad = tensor_ops.pad_sides(_dim_arg(node, 1, "pad", None), node.name)
+                pad = tensor_ops.pad_sides(self._size_arg(_dim_arg(node, 1, "pad", None),
+                                                          node.name), node.name)
             except ValueError as e:
                 self._fail(str(e))
             self.env[node] = self._edge_pad(src, _dim_arg(node, 2, "mode", None), pad, base)
         elif t is F.pad:
             (src,) = self._args(node, 0)
             try:
-                pad = tensor_ops.zero_padding(_dim_arg(node, 1, "pad", None), _dim_arg(
-                    node, 2, "mode", "constant"), _dim_arg(node, 3, "value", None), node.name)
+                pad = tensor_ops.zero_padding(
+                    self._size_arg(_dim_arg(node, 1, "pad", None), node.name),
+                    _dim_arg(node, 2, "mode", "constant"), _dim_arg(node, 3, "value", None),
+                    node.name)
             except ValueError as e:
                 self._fail(str(e))
-            self.env[node] = _ZeroPad(src, pad, node.name)
+            # a padding of nothing (UNet's F.pad by the size difference of equal maps) is
+            # the identity
+            self.env[node] = src if not any(pad) else _ZeroPad(src, pad, node.name)
         elif t in (torch.mean, torch.sum):
             self._global_pool(node, fn)
         elif t in (torch.unsqueeze, torch.squeeze):
@@ -655,6 +701,48 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
                        "shape or vary it over the batch)")
         self.env[node] = self.graph.add(base, AddConstant(value=value), [src])
 
+    def _size_item(self, node: fx.Node):
+        """``x.shape[k]`` / ``x.size()[k]``: the size of axis ``k``; ``x.shape[2:]`` (a slice,
+        as in ``F.interpolate(y, size=x.shape[2:])``): the tuple of those axes' sizes, each a
+        non-batch axis's traced number (a constant of the step), the batch axis's a
+        :class:`SizeRef` of axis 0."""
+        of, key = node.args[0].args[0], node.args[1]
+        if isinstance(key, int) and not isinstance(key, bool):
+            return _SizeRef(int(key), of)
+        if not isinstance(key, slice) or not isinstance(of, fx.Node) or any(
+                v is not None and not isinstance(v, int) for v in (key.start, key.stop,
+                                                                   key.step)):
+            self._fail(f"{node.name}: the size index {key!r} (supported: an integer or a "
+                       "slice of integers)")
+        rank = len(self.traced.get(of.name) or ())
+        if not rank:
+            self._fail(f"{node.name}: the sizes of {of.name} are not known in the traced step")
+        out = []
+        for d in range(rank)[key]:
+            out.append(_SizeRef(0, of) if d == 0 else traced_size(self.traced, of, d))
+        return tuple(out)
+
+    def _size_arg(self, a, where: str):
+        """A size argument (``F.interpolate``'s ``size``, ``F.pad``'s ``pad``) with the
+        traced sizes of non-batch axes (``x.shape[2:]``, ``(x.shape[2], x.size(3))``,
+        ``x.shape[-1] * 2``, ``(x2.size(2) - x1.size(2)) // 2``) resolved to their numbers
+        (constants of the step); a value computed from tensor data is refused by name."""
+        if isinstance(a, (tuple, list)):
+            return type(a)(self._size_arg(v, where) for v in a)
+        if not isinstance(a, fx.Node):
+            return a
+        v = self.env.get(a)
+        if isinstance(v, _SizeRef) and v.dim not in (None, 0):
+            v = traced_size(self.traced, v.of, v.dim)
+        if isinstance(v, tuple):
+            return tuple(self._size_arg(e, where) if not isinstance(e, _SizeRef) else
+                         self._fail(f"{where}: a size that includes the batch axis")
+                         for e in v)
+        if isinstance(v, int) and not isinstance(v, bool):
+            return v
+        self._fail(f"{where}: the size {a.name} is not a constant of the step (supported: "
+                   "numbers and the sizes of the non-batch axes, e.g. x.shape[2:])")
+
     def _attr_or_none(self, a):
         v = self.env.get(a)
         return v[1] if isinstance(v, tuple) and len(v) == 2 and v[0] == "attr" else None
@@ -664,7 +752,8 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         if t is F.interpolate:
             mode = _dim_arg(node, 3, "mode", "nearest")
             ir = ops.upsample(mode, _dim_arg(node, 2, "scale_factor", None),
-                              _dim_arg(node, 1, "size", None), None, node.name, self.problems)
+                              self._size_arg(_dim_arg(node, 1, "size", None), node.name), None,
+                              node.name, self.problems)
             if ir is None:
                 raise _Skip
             (src,) = self._args(node, 0)
@@ -829,6 +918,49 @@ def _uncompiled(model: nn.Module) -> nn.Module:
     return model
 
 
+#: PyTorch's other names of the same functions and methods (``torch.multiply`` is
+#: ``torch.mul``, ...): one name for the loop reduction and the translator
+_FUNCTION_ALIASES = {torch.multiply: torch.mul, torch.subtract: torch.sub,
+                     torch.divide: torch.div, torch.negative: torch.neg,
+                     torch.absolute: torch.abs, torch.clip: torch.clamp}
+_METHOD_ALIASES = {"multiply": "mul", "subtract": "sub", "divide": "div", "negative": "neg",
+                   "absolute": "abs", "clip": "clamp"}
+#: the binary functions whose operands may be passed by name (``torch.mul(input=x,
+#: other=w)``): rewritten to positions, as the translator reads them
+_BINARY = (torch.mul, torch.sub, torch.div, torch.add, torch.true_divide)
+
+
+def _random_call(gm: fx.GraphModule) -> str | None:
+    """The refusal of the first call of ``gm`` that draws random numbers, or None (named
+    before the time loop is reduced: it is what makes the steps differ)."""
+    for node in gm.graph.nodes:
+        if node.op == "call_function" and node.target in ops.RANDOM:
+            return ops.random_problem(node.name, f"torch.{node.target.__name__}")
+        if node.op == "call_method" and node.target in ops.RANDOM_METHODS:
+            return ops.random_problem(node.name, f".{node.target}()")
+    return None
+
+
+def canonical_aliases(gm: fx.GraphModule) -> None:
+    """Rewrite the calls of ``gm`` by an alias of a function or method to the function's
+    own name, and ``input`` / ``other`` passed by keyword to a binary function to its
+    positions (the other keywords, e.g. ``alpha``, stay)."""
+    for node in gm.graph.nodes:
+        if node.op == "call_function" and node.target in _FUNCTION_ALIASES:
+            node.target = _FUNCTION_ALIASES[node.target]
+        elif node.op == "call_method" and node.target in _METHOD_ALIASES:
+            node.target = _METHOD_ALIASES[node.target]
+        if node.op == "call_function" and node.target in _BINARY and (
+                "input" in node.kwargs or "other" in node.kwargs):
+            kw = dict(node.kwargs)
+            args = list(node.args)
+            for k, name in enumerate(("input", "other")):
+                if len(args) == k and name in kw:
+                    args.append(kw.pop(name))
+            if len(args) == 2:
+                node.args, node.kwargs = tuple(args), kw
+
+
 def trace(model: nn.Module, input_shape) -> Graph:
     """Trace one timestep of ``model`` (see module docstring) into an IR graph.
 
@@ -842,6 +974,8 @@ def trace(model: nn.Module, input_shape) -> Graph:
     try:
         fx_graph = _LeafTracer().trace(root)
     except Exception as exc:  # fx raises many types for data-dependent Python control flow
+        if (encoder := encoder_in_forward(exc)):
+            raise UnsupportedModel(encoder) from exc
         raise UnsupportedModel(
             f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
             f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free of "
@@ -851,6 +985,9 @@ def trace(model: nn.Module, input_shape) -> Graph:
     if assigned:
         raise UnsupportedModel(assigned)
     gm = fx.GraphModule(root, fx_graph)
+    if (encoder := encoder_call(gm) or _random_call(gm)):
+        raise UnsupportedModel(encoder)
+    canonical_aliases(gm)
     positional_calls(gm, root)
     try:
         step = one_step(gm, root, _Translator._path)

@@ -99,7 +99,10 @@ _FX_HINTS = (
      "torch.zeros(x.shape[0], n): start the state with init_leaky() or leave it out"),
     ("cannot be used as inputs to control flow", "a Python if or while on a traced value, "
      "e.g. `if x.shape[1] == 1: x = x.repeat(1, 3, 1, 1)`: the sizes of one timestep are "
-     "fixed, so keep the branch the deployed input takes and remove the test"))
+     "fixed, so keep the branch the deployed input takes and remove the test"),
+    ("'len' is not supported", "len() of a traced value, e.g. a tensor made of sizes, "
+     "torch.tensor([x2.size(2) - x1.size(2)]) as UNet's F.pad amounts: use the Python "
+     "numbers themselves, x2.size(2) - x1.size(2)"))
 
 
 def positional_calls(gm: fx.GraphModule, root) -> None:
@@ -138,6 +141,36 @@ def positional_calls(gm: fx.GraphModule, root) -> None:
                 head[len(args) - 1].default is None:
             args.pop()
         node.args, node.kwargs = tuple(args), {}
+
+
+def encoder_in_forward(exc: BaseException) -> str | None:
+    """The refusal of a forward that calls one of ``snntorch.spikegen``'s encoders (``rate``,
+    ``latency``, ``delta``, ...: torch.fx cannot trace them), named from the traceback of
+    the tracing error, or None."""
+    tb = exc.__traceback__
+    while tb is not None:
+        frame = tb.tb_frame
+        if str(frame.f_globals.get("__name__", "")).startswith("snntorch.spikegen"):
+            return encoder_problem(frame.f_code.co_name)
+        tb = tb.tb_next
+    return None
+
+
+def encoder_problem(name: str) -> str:
+    """The refusal of a call of ``snntorch.spikegen.<name>`` in the traced forward."""
+    return (f"the forward calls snntorch.spikegen.{name}: encoding the data into spikes is "
+            "not part of the deployed network (the chip is fed the encoded frames); encode "
+            f"outside the model (spikegen.{name}(data, ...)) and trace the model on one "
+            "encoded frame")
+
+
+def encoder_call(gm: fx.GraphModule) -> str | None:
+    """The refusal of the first ``snntorch.spikegen`` function ``gm`` calls, or None."""
+    for node in gm.graph.nodes:
+        if node.op == "call_function" and str(getattr(node.target, "__module__", "")
+                                               ).startswith("snntorch.spikegen"):
+            return encoder_problem(node.target.__name__)
+    return None
 
 
 def fx_hint(message: str) -> str:
@@ -226,7 +259,10 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
     for v in nodes:
         if v in step_of and v.op != "get_attr":
             per_step[step_of[v]].append(v)
-    time_major = _check_steps(per_step, calls, n, root, placeholders, path)
+    carried = next((v for v in nodes if v in epilogue and v.op in (
+        "call_function", "call_method") and v.target not in (torch.stack, "stack") and len(
+        {step_of[a] for a in v.all_input_nodes if a in step_of}) > 1), None)
+    time_major = _check_steps(per_step, calls, n, root, placeholders, path, carried)
     info = {"steps": K, "time_major": bool(time_major)}
     if time_major:
         info["time_index"] = time_major
@@ -234,13 +270,20 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
                   placeholders, invariant), info
 
 
-def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
+def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> str | bool:
     """Step k repeats step 0 (module docstring); returns how the input is indexed by the
-    step (``"x[step]"``, ``"x[:, step]"``) or False."""
+    step (``"x[step]"``, ``"x[:, step]"``) or False. ``carried``: an operation outside the
+    steps that combines values of two steps (``acc = acc + mem``), named where the steps
+    differ."""
     first = per_step[0]
     time_major = False
     for k in range(1, len(per_step)):
         cur = per_step[k]
+        if len(cur) != len(first) and carried is not None:
+            raise LoopError(f"the forward loops over time but {carried.name} combines values "
+                            "of different steps (an accumulator such as acc = acc + mem): "
+                            "return torch.stack of the per-step values and sum them over "
+                            "the time axis after the run")
         if len(cur) != len(first):
             raise LoopError(f"the forward loops over time but step {k} has {len(cur)} "
                             f"operations and step 0 has {len(first)}: the steps differ"
@@ -274,6 +317,13 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
                         raise LoopError(f"the forward loops over time but {ak.name} of step "
                                         f"{k} reads {xk} where step 0 reads {x0}: a value "
                                         "carried between steps other than neuron state")
+                elif (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
+                      and _time_index(x0, 0) and _time_index(xk, k)):
+                    raise LoopError(f"the forward loops over time but {ak.name} indexes "
+                                    f"{a0.args[0]}, a value computed in the forward, by the "
+                                    "step; only the model's input may be (x[step] or x[:, "
+                                    "step]): compute each step's value from x[step] inside "
+                                    "the loop")
                 elif _plain(x0) != _plain(xk):
                     raise LoopError(f"the forward loops over time but {ak.name} of step {k} "
                                     f"has argument {xk!r} where step 0 has {x0!r}")

@@ -69,9 +69,8 @@ def _lif_from(m, path: str, problems: list[str]) -> LIF:
         immediate_zero, reset_delay = True, True
     if reset == "none":
         reset_delay = True  # nothing to reset
-    for flag in ("inhibition", "state_quant"):
-        if getattr(m, flag, False):
-            problems.append(f"{path}: snn.{kind} {flag}=True is not supported")
+    if (bad := ops.neuron_flag_problem(m, path)):
+        problems.append(bad)
     alpha = _param_array(m.alpha, None) if kind in ("Synaptic", "RSynaptic") else None
     ir_reset = ("zero" if immediate_zero else "none" if reset == "none"
                 else _IR_RESET.get((kind == "Leaky", reset), "subtract"))

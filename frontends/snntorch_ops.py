@@ -89,11 +89,61 @@ def nonlinear_module(m: nn.Module, path: str) -> str | None:
         return (f"{path}: snn.Alpha is a neuron with two synaptic currents (excitatory and "
                 "inhibitory) whose membrane does not leak on its own; the target's neuron "
                 "has one current: use snn.Synaptic")
+    for cls, why in _OTHER_NEURONS:
+        if cls is not None and type(m) is cls:
+            return f"{path}: snn.{cls.__name__} {why}"
+    if isinstance(m, _ANN_RECURRENT):
+        return (f"{NONLINEAR}{path}: nn.{type(m).__name__} is an ANN recurrent layer "
+                "(tanh/ReLU/sigmoid gates over its hidden state) with no spiking form; use "
+                "nn.Linear + snn.RLeaky (one timestep per call)")
     return None
+
+
+_ANN_RECURRENT = (nn.RNNBase, nn.RNNCellBase)
+_ONE_STEP = "(one timestep per call, init_hidden=True)"
+#: snnTorch neurons with no exact form on the target's neuron: the reason and the fix
+_OTHER_NEURONS = (
+    (getattr(snn, "SLSTM", None), "is a spiking LSTM: its gates are sigmoid and tanh of the "
+     "input and state, which the target's neuron cannot compute; use nn.Linear + snn.RLeaky "
+     + _ONE_STEP),
+    (getattr(snn, "SConv2dLSTM", None), "is a spiking convolutional LSTM: its gates are "
+     "sigmoid and tanh of the input and state, which the target's neuron cannot compute; use "
+     "nn.Conv2d + snn.RLeaky(conv2d_channels=..., kernel_size=...) " + _ONE_STEP),
+    (getattr(snn, "LeakyParallel", None), "runs a whole [T, B, N] sequence through an nn.RNN "
+     "(a ReLU membrane with no reset) in one call; the target runs one timestep at a time: "
+     "use nn.Linear + snn.Leaky " + _ONE_STEP),
+    (getattr(snn, "LinearLeaky", None), "filters a whole [T, B, N] sequence in one call (an "
+     "exp(-t / tau) kernel over time, no reset); the target runs one timestep at a time: use "
+     "nn.Linear + snn.Leaky(beta=exp(-1 / tau), reset_mechanism='none') " + _ONE_STEP),
+    (getattr(snn, "StateLeaky", None), "filters a whole [T, B, N] sequence in one call (an "
+     "exp(-t / tau) kernel over time, no reset); the target runs one timestep at a time: use "
+     "snn.Leaky(beta=exp(-1 / tau), reset_mechanism='none') " + _ONE_STEP),
+    (getattr(snn, "DeltaLeaky", None), "spikes where the membrane's change |u[t] - u[t-1]| "
+     "exceeds delta_threshold, which the target's threshold neuron cannot compute; use "
+     "snn.Leaky"),
+    (getattr(snn, "AssociativeLeaky", None), "multiplies activations (an associative "
+     "memory of key-value products), which is not linear; use nn.Linear + snn.Leaky"),
+)
+
+
+#: functions and methods that draw random numbers (stochastic spike encoders)
+RANDOM = {torch.rand, torch.rand_like, torch.randn, torch.randn_like, torch.randint,
+           torch.randint_like, torch.bernoulli, torch.poisson, torch.normal,
+           torch.multinomial}
+RANDOM_METHODS = {"bernoulli", "bernoulli_", "uniform_", "normal_", "random_",
+                   "exponential_", "geometric_", "cauchy_", "log_normal_"}
+
+
+def random_problem(where: str, name: str) -> str:
+    return (f"{where}: {name} draws random numbers in the forward (a stochastic spike "
+            "encoder); the deployed network is deterministic: encode the data outside the "
+            "model and trace the model on one encoded frame")
 
 
 def nonlinear_function(fn, name: str, where: str, n_tensor_args: int) -> str | None:
     """The problem line of a function call with no linear form, or None."""
+    if fn in RANDOM:
+        return random_problem(where, f"torch.{name}")
     if fn in _PRODUCTS and n_tensor_args >= 2:
         return (f"{NONLINEAR}{where}: {name} of two activations (a product, as in attention "
                 "q @ k^T) is not linear; only constant factors are")
@@ -106,6 +156,8 @@ def nonlinear_function(fn, name: str, where: str, n_tensor_args: int) -> str | N
 
 
 def nonlinear_method(m: str, where: str, n_tensor_args: int) -> str | None:
+    if m in RANDOM_METHODS:
+        return random_problem(where, f".{m}()")
     if m in _METHOD_PRODUCTS and n_tensor_args >= 2:
         return (f"{NONLINEAR}{where}: .{m}() of two activations (a product, as in attention "
                 "q @ k^T) is not linear; only constant factors are")
@@ -409,10 +461,9 @@ def lapicque(m, path: str, problems: list[str]):
     if mixed:
         problems.append(mixed)
         return None
-    for flag in ("inhibition", "state_quant"):
-        if getattr(m, flag, False):
-            problems.append(f"{path}: snn.Lapicque {flag}=True is not supported")
-            return None
+    if (bad := neuron_flag_problem(m, path)):
+        problems.append(bad)
+        return None
     if reset not in ("subtract", "zero", "none"):
         problems.append(f"{path}: snn.Lapicque reset_mechanism={reset!r} is not supported")
         return None
@@ -435,6 +486,21 @@ def lapicque(m, path: str, problems: list[str]):
         a = np.asarray(torch.as_tensor(v).to(torch.float32).numpy(), np.float32)
         chain.append(Scale(value=a.reshape(()) if a.size == 1 else a))
     return chain + [lif]
+
+
+def neuron_flag_problem(m, path: str) -> str | None:
+    """The refusal of an snnTorch neuron option that changes what the neuron computes and
+    has no form on the target's neuron (``inhibition``, ``state_quant``), or None."""
+    kind = type(m).__name__
+    if getattr(m, "inhibition", False):
+        return (f"{path}: snn.{kind} inhibition=True (winner-take-all: each step at most the "
+                "one neuron of the largest membrane in a sample spikes) has no form on the "
+                "target's independent neurons; remove it")
+    if getattr(m, "state_quant", False):
+        return (f"{path}: snn.{kind} state_quant (the membrane rounded to the quantizer's "
+                "levels every step) has no form on the target's neuron; build the neuron "
+                "without it (nircompile quantizes the deployed network itself)")
+    return None
 
 
 @dataclass

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.fx as fx
+import torch.nn.functional as F
+from torch import nn
 
 from nircompile.ir import LIF, Concat, Flatten, IndexMap
 
@@ -31,20 +33,28 @@ MOVEMENT_METHODS = {"repeat", "expand", "tile", "flip", "fliplr", "flipud", "rol
 MOVEMENT_FUNCTIONS = {torch.flip: "flip", torch.fliplr: "fliplr", torch.flipud: "flipud",
                       torch.roll: "roll", torch.tile: "tile",
                       torch.repeat_interleave: "repeat_interleave", torch.movedim: "movedim",
-                      torch.moveaxis: "moveaxis", torch.narrow: "narrow"}
+                      torch.moveaxis: "moveaxis", torch.narrow: "narrow",
+                      F.pixel_shuffle: F.pixel_shuffle, F.pixel_unshuffle: F.pixel_unshuffle,
+                      F.channel_shuffle: F.channel_shuffle}
+#: data-movement modules: each called on the positions as the model calls it
+MOVEMENT_MODULES = (nn.PixelShuffle, nn.PixelUnshuffle, nn.ChannelShuffle)
 
 
 class ReshapeMixin:
     """The translator's reshape, index-map and pool-directive methods."""
 
-    def _movement(self, node: fx.Node, name: str) -> None:
+    def _movement(self, node: fx.Node, name) -> None:
         """``x.repeat(...)``, ``x.expand(...)``, ``torch.flip`` / ``roll`` / ``tile`` / ... (a
-        function of :data:`MOVEMENT_METHODS`): each output value is a copy of one input
-        value, so the op applied to the positions of a two-sample tensor gives its
-        :class:`IndexMap` (PyTorch's own data movement, bit for bit); refused where it mixes
-        or resizes the batch axis or reads a traced value."""
+        function of :data:`MOVEMENT_METHODS`), ``F.pixel_shuffle`` and the modules of
+        :data:`MOVEMENT_MODULES` (``name`` a callable: called with the positions first):
+        each output value is a copy of one input value, so the op applied to the positions
+        of a two-sample tensor gives its :class:`IndexMap` (PyTorch's own data movement, bit
+        for bit); refused where it mixes or resizes the batch axis or reads a traced
+        value."""
         from .snntorch_signal import SizeRef, traced_size   # (it imports this module)
-        where = f"{node.name} ({name})"
+        label = name if isinstance(name, str) else getattr(name, "__name__", None) or \
+            type(name).__name__
+        where = f"{node.name} ({label})"
         (src,) = self._args(node, 0)
         src_arg = node.args[0]
 
@@ -70,7 +80,8 @@ class ReshapeMixin:
         n = int(np.prod(tshape))
         pos = torch.arange(2 * n, dtype=torch.int64).reshape((2,) + tuple(tshape))
         try:
-            out = getattr(pos, name)(*args, **kwargs)
+            out = name(pos, *args, **kwargs) if callable(name) else \
+                getattr(pos, name)(*args, **kwargs)
         except Exception as e:  # noqa: BLE001 - the model's own call fails on this shape
             self._fail(f"{where}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
         if out.dim() < 2 or out.shape[0] != 2 or not bool((out[0] < n).all()) or \

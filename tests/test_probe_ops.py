@@ -274,8 +274,10 @@ def _one_op(op, shape):
      r"pad: reflect padding of the second-to-last axis of a per-sample \(2, 1, 8\)"),
     (lambda m, x: m.lif(m.c(F.pad(x, (1, 1), value=0.5))), (2, 8),
      r"pad: padding with mode='constant' value=0.5"),
-    (lambda m, x: m.lif(F.max_pool2d(F.pad(m.c(x), (1, 1, 1, 1)), 2)), (2, 8, 8),
-     r"pad: a zero padding read by an operation other than a convolution"),
+    # (a zero padding of an image read by another operation is the identity depthwise
+    # convolution with that padding now: test_probe_models9)
+    (lambda m, x: m.lif(F.pad(m.c(x).flatten(1), (1, 1))), (2, 8, 8),
+     r"pad: a zero padding of a \(144,\) tensor"),
     (lambda m, x: m.lif(m.c(x)).mean(dim=1, keepdim=True), (2, 8, 8),
      r"mean: \.mean\(dim=1\) over the channels \(supported: x\.sum\(1, keepdim=True\)"),
     (lambda m, x: m.lif(m.c(x)).sum(1), (2, 8, 8), r"sum_1: \.sum\(dim=1\) over the channels"),
