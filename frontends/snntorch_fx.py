@@ -47,8 +47,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AddConstant, Conv2d, Graph, Input, Linear,
-                           MembraneOutput, Output, Scale)
+from nircompile.ir import (LIF, Add, AddConstant, Conv2d, ConvTranspose2d, Graph, Input,
+                           Linear, MembraneOutput, Output, Scale)
 
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
@@ -319,10 +319,14 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             if isinstance(mod, POOLS_2D):
                 self.env[node] = self._pool2d(node, ir, path)
                 return
+            extra = len(node.args) > 1 or node.kwargs
+            if extra and isinstance(mod, (nn.ConvTranspose1d, nn.ConvTranspose2d)) and \
+                    isinstance(ir, ConvTranspose2d):
+                ir, extra = self._output_size(node, mod, ir, path), False
             src, ir = self._conv_input(node, ir, path)
             if isinstance(mod, MODULES_1D):
                 self._signal_only(src, path)
-            if len(node.args) > 1 or node.kwargs:
+            if extra:
                 self._fail(f"{path}: called with extra arguments (neuron state must live in "
                            "the module: use init_hidden=True or call it with the input only)")
             if ir == "identity":
@@ -722,7 +726,37 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             out.append(_SizeRef(0, of) if d == 0 else traced_size(self.traced, of, d))
         return tuple(out)
 
-    def _size_arg(self, a, where: str):
+    def _output_size(self, node: fx.Node, mod, ir: ConvTranspose2d, path: str):
+        """``up(x, output_size=skip.size())`` of an ``nn.ConvTranspose2d`` / ``1d`` (UNet
+        decoders size the upsampling to the skip so): the transposed convolution with the
+        ``output_padding`` PyTorch's own ``_output_padding`` computes at the traced sizes."""
+        names = set(node.kwargs) - {"output_size"}
+        if len(node.args) > 2 or names:
+            self._fail(f"{path}: called with extra arguments {sorted(names)} (supported: the "
+                       "input and output_size)")
+        arg = node.args[1] if len(node.args) > 1 else node.kwargs.get("output_size")
+        k = 1 if isinstance(mod, nn.ConvTranspose1d) else 2
+        size = self._size_arg(arg, path, batch=True)
+        size = [size] if isinstance(size, int) else list(size or ())
+        if size and size[0] is None:
+            size = size[1:]
+        size = size[-k:]
+        if any(not isinstance(v, int) for v in size):
+            self._fail(f"{path}: output_size {arg} (supported: sizes of the step)")
+        (src,) = self._args(node, 0)
+        try:
+            tshape = ops._torch_shape(self._shape(src), 3 if k == 1 else 4, path)
+        except ValueError as e:
+            self._fail(str(e))
+        try:
+            pad = mod._output_padding(torch.zeros((1,) + tuple(tshape)), size, mod.stride,
+                                      mod.padding, mod.kernel_size, k, mod.dilation)
+        except Exception as e:  # noqa: BLE001 - PyTorch refuses this size itself
+            self._fail(f"{path}: output_size {size}: {str(e).splitlines()[0] if str(e) else e}")
+        ir.output_padding = (0, int(pad[0])) if k == 1 else tuple(int(v) for v in pad)
+        return ir
+
+    def _size_arg(self, a, where: str, batch: bool = False):
         """A size argument (``F.interpolate``'s ``size``, ``F.pad``'s ``pad``) with the
         traced sizes of non-batch axes (``x.shape[2:]``, ``(x.shape[2], x.size(3))``,
         ``x.shape[-1] * 2``, ``(x2.size(2) - x1.size(2)) // 2``) resolved to their numbers
@@ -734,8 +768,13 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         v = self.env.get(a)
         if isinstance(v, _SizeRef) and v.dim not in (None, 0):
             v = traced_size(self.traced, v.of, v.dim)
+        elif isinstance(v, _SizeRef) and v.dim is None and isinstance(
+                of := (v.of if v.of is not None else a.args[0]), fx.Node):   # x.size()
+            shape = self.traced.get(of.name)
+            v = (_SizeRef(0),) + tuple(int(d) for d in shape[1:]) if shape else v
         if isinstance(v, tuple):
             return tuple(self._size_arg(e, where) if not isinstance(e, _SizeRef) else
+                         None if batch else
                          self._fail(f"{where}: a size that includes the batch axis")
                          for e in v)
         if isinstance(v, int) and not isinstance(v, bool):
@@ -753,11 +792,12 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             mode = _dim_arg(node, 3, "mode", "nearest")
             ir = ops.upsample(mode, _dim_arg(node, 2, "scale_factor", None),
                               self._size_arg(_dim_arg(node, 1, "size", None), node.name), None,
-                              node.name, self.problems)
+                              node.name, self.problems,
+                              _dim_arg(node, 5, "recompute_scale_factor", None))
             if ir is None:
                 raise _Skip
             (src,) = self._args(node, 0)
-            self.env[node] = self._directive(node.name, ir, src)
+            self.env[node] = self._directive(node.name, ir, src, self._rank(node.args[0]))
             return True
         if t in (operator.mul, torch.mul, operator.imul) and self._scale_by(node, base):
             return True

@@ -202,7 +202,7 @@ def module_node(m: nn.Module, path: str, problems: list[str]):
         return batchnorm(m, path, problems)
     if isinstance(m, nn.Upsample):
         return upsample(m.mode, m.scale_factor, m.size, getattr(m, "align_corners", None),
-                        path, problems)
+                        path, problems, getattr(m, "recompute_scale_factor", None))
     if type(m) is snn.Lapicque:
         return lapicque(m, path, problems)
     return NOT_MINE
@@ -421,24 +421,26 @@ def batchnorm(m, path: str, problems: list[str]):
                        eps=float(m.eps))
 
 
-def upsample(mode, scale_factor, size, align_corners, where: str, problems: list[str]):
+def upsample(mode, scale_factor, size, align_corners, where: str, problems: list[str],
+             recompute=None):
     """An :class:`Upsample` for ``mode="nearest"`` or ``"nearest-exact"`` with integer
     factors: at an integer factor ``f`` both copy input ``floor(d / f)`` to output ``d``
     (nearest-exact's ``floor((d + 0.5) / f)`` is the same integer) (``size`` is resolved
     against the input shape by the caller: returned as the directive ``("upsample_size",
-    size)``), else None with the problem recorded."""
+    size, mode)``); another factor (``0.5``, ``1.5``): the directive ``("nearest_map", mode,
+    None, scale_factor, recompute)``, the gather PyTorch's nearest resampling is, read at
+    the input's shape (as a size that is not a multiple of the input's); None with the
+    problem recorded for an interpolating mode."""
     if mode not in ("nearest", "nearest-exact"):
         problems.append(f"{where}: upsampling mode={mode!r} interpolates between neighbours; "
                         "only mode='nearest' or 'nearest-exact' (a copy of each value) is "
                         "supported exactly")
         return None
     if size is not None:
-        return ("upsample_size", size)
+        return ("upsample_size", size, mode)
     f = scale_factor if isinstance(scale_factor, (tuple, list)) else (scale_factor,)
     if any(float(v) != int(v) or int(v) < 1 for v in f):
-        problems.append(f"{where}: nearest upsampling by {scale_factor} (supported: integer "
-                        "factors)")
-        return None
+        return ("nearest_map", mode, None, scale_factor, recompute)
     return ("upsample", tuple(int(v) for v in f))
 
 

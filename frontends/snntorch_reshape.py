@@ -116,9 +116,34 @@ class ReshapeMixin:
             self._fail(str(e))
         self.env[node] = self.graph.add(self._name(node.name), im, [src])
 
+    def _nearest_map(self, src: str, rank: int | None, where: str, mode: str, size,
+                     scale=None, recompute=None) -> str:
+        """PyTorch's nearest resampling (``F.interpolate`` / ``nn.Upsample`` with ``mode=
+        "nearest"`` or ``"nearest-exact"``) at a factor or size that is no integer
+        upsampling: each output value a copy of one input value, so PyTorch's own
+        resampling of the positions (float64, exact integers) gives its :class:`IndexMap`;
+        the index each output reads depends on the sizes and factors only."""
+        try:
+            tshape = ops._torch_shape(self._shape(src), rank, where)
+        except ValueError as e:
+            self._fail(str(e))
+        n = int(np.prod(tshape))
+        pos = torch.arange(n, dtype=torch.float64).reshape((1,) + tuple(tshape))
+        try:
+            out = F.interpolate(pos, size=size, scale_factor=scale, mode=mode,
+                                recompute_scale_factor=recompute)
+        except Exception as e:  # noqa: BLE001 - the model's own call fails on this shape
+            self._fail(f"{where}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+        try:
+            im = ops._gather(out[0].numpy().astype(np.int64))
+        except ValueError as e:
+            self._fail(f"{where}: {e}")
+        return self.graph.add(self._name(where), im, [src])
+
     def _directive(self, where: str, ir: tuple, src: str, rank: int | None = None) -> str:
         """The IR of a directive of ``src``; ``rank``: the torch rank of the source where the
         traced step tells it (3: a ``(C, 1, L)`` tensor is a signal ``(C, L)``)."""
+        traced_rank = rank
         shp = self._shape(src)
         if rank == 3 and len(shp) == 3 and shp[1] == 1 and ir[0] in ("flatten", "unflatten"):
             shp = (shp[0], shp[2])
@@ -139,6 +164,8 @@ class ReshapeMixin:
                 rest = int(np.prod([v for v in sizes if v != -1]))
                 sizes[k] = shp[d - 1] // max(rest, 1)
             return self._reshape(src, shp[:d - 1] + tuple(sizes) + shp[d:], where)
+        if ir[0] == "nearest_map":
+            return self._nearest_map(src, traced_rank, where, *ir[1:])
         if ir[0] in ("upsample", "upsample_size"):
             f = ir[1]
             if ir[0] == "upsample_size":
@@ -148,8 +175,8 @@ class ReshapeMixin:
                 spatial = shp[2:] if len(size) == 1 else shp[1:]
                 if len(size) != len(spatial) or any(int(a) % int(b) for a, b in zip(size,
                                                                                   spatial)):
-                    self._fail(f"{where}: nearest upsampling of {shp} to size {tuple(size)} "
-                               "(supported: integer multiples of the input size)")
+                    return self._nearest_map(src, traced_rank, where,
+                                             ir[2] if len(ir) > 2 else "nearest", ir[1])
                 f = tuple(int(a) // int(b) for a, b in zip(size, spatial))
             up = ops.upsample_node(tuple(f), shp)
             if up is None:

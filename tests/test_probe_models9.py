@@ -161,6 +161,76 @@ def test_unet_padding_by_a_tensor_of_sizes_names_the_fix():
     _refused(TensorSizes(), (2, 8, 8), "torch.tensor([x2.size(2) - x1.size(2)])")
 
 
+class SizedTransposedUp(nn.Module):
+    """A decoder that sizes its transposed convolution to the skip, ``up(x,
+    output_size=skip.size())`` (``nn.ConvTranspose2d.forward``'s ``output_size``, the form
+    PyTorch documents for a stride-2 layer to invert an odd map, e.g. 9 -> 5 -> 9)."""
+
+    def __init__(self, how="size()"):
+        super().__init__()
+        self.how = how
+        self.e1 = nn.Sequential(nn.Conv2d(2, 4, 3, padding=1), _lif())
+        self.e2 = nn.Sequential(nn.Conv2d(4, 8, 3, stride=2, padding=1), _lif())
+        self.up, self.lu = nn.ConvTranspose2d(8, 4, 3, stride=2, padding=1), _lif()
+        self.d = nn.Sequential(nn.Conv2d(8, 4, 3, padding=1), _lif())
+
+    def forward(self, x):
+        a = self.e1(x)
+        b = self.e2(a)
+        size = a.size() if self.how == "size()" else [a.size(2), a.size(3)]
+        return self.d(torch.cat([a, self.lu(self.up(b, output_size=size))], 1))
+
+
+def test_a_transposed_convolution_sized_to_its_skip_deploys():
+    """Before: refused as 'called with extra arguments (neuron state must live in the
+    module ...)'. After: the output_padding PyTorch computes for that size."""
+    g = _deploys(SizedTransposedUp(), (2, 9, 9))
+    (up,) = [g.node(n) for n in g.names() if n.startswith("up")]
+    assert tuple(up.output_padding) == (0, 0)
+    g = _deploys(SizedTransposedUp("list"), (2, 8, 8))
+    (up,) = [g.node(n) for n in g.names() if n.startswith("up")]
+    assert tuple(up.output_padding) == (1, 1)
+
+
+class Resampled(nn.Module):
+    """Nearest resampling at factors and sizes that are no integer upsampling (a 0.5 or 1.5
+    factor, a size that is not a multiple), of spikes and of a conv's currents."""
+
+    def __init__(self, up, spikes=True, conv=nn.Conv2d):
+        super().__init__()
+        self.c1, self.l1 = conv(2, 4, 3, padding=1), _lif()
+        self.c2, self.l2 = conv(4, 4, 3, padding=1), _lif()
+        self.up, self.spikes = up, spikes
+
+    def forward(self, x):
+        if self.spikes:
+            return self.l2(self.c2(self.up(self.l1(self.c1(x)))))
+        return self.l2(self.c2(self.l1(self.up(self.c1(x)))))
+
+
+class _Interpolate(nn.Module):
+    def __init__(self, **kw):
+        super().__init__()
+        self.kw = kw
+
+    def forward(self, x):
+        return F.interpolate(x, **self.kw)
+
+
+def test_nearest_resampling_at_any_factor_or_size_deploys():
+    """Before: refused ('nearest upsampling by 0.5 (supported: integer factors)', 'to size
+    (5, 11) (supported: integer multiples of the input size)'). After: the gather PyTorch's
+    nearest resampling is, read from PyTorch itself."""
+    for up, spikes in ((nn.Upsample(scale_factor=1.5), True),
+                       (nn.Upsample(size=(5, 11), mode="nearest-exact"), True),
+                       (_Interpolate(scale_factor=(0.5, 2.0)), True),
+                       (_Interpolate(scale_factor=0.75, recompute_scale_factor=True), False)):
+        _deploys(Resampled(up, spikes), (2, 8, 8))
+    _deploys(Resampled(nn.Upsample(scale_factor=0.5), conv=nn.Conv1d), (2, 16))
+    same_as_snntorch(Resampled(_Interpolate(scale_factor=0.5, mode="nearest-exact")),
+                     (2, 8, 8), T, any_spikes=True)
+
+
 # --- pixel and channel shuffles -----------------------------------------------------------
 
 class Shuffles(nn.Module):
