@@ -53,7 +53,8 @@ from nircompile.ir import (LIF, Add, AddConstant, Conv2d, ConvTranspose2d, Graph
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
 from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hint,
-                            neuron_states, one_step, positional_calls, reset_in_step)
+                            InplaceProxy, inplace_updates, neuron_states, one_step,
+                            positional_calls, reset_in_step)
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -87,6 +88,9 @@ class _LeafTracer(fx.Tracer):
     def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
         return isinstance(m, (snn.SpikingNeuron, *_OPAQUE)) or super().is_leaf_module(
             m, qualname)
+
+    def proxy(self, node: fx.Node) -> fx.Proxy:
+        return InplaceProxy(node, self)
 
     def create_arg(self, a):
         """numpy scalars (``np.ceil(...).astype(int)`` paddings) as the Python numbers they
@@ -1028,6 +1032,10 @@ def trace(model: nn.Module, input_shape) -> Graph:
     if (encoder := encoder_call(gm) or _random_call(gm)):
         raise UnsupportedModel(encoder)
     canonical_aliases(gm)
+    try:
+        inplace_updates(gm, root, _Translator._path)
+    except UserError as exc:
+        raise UnsupportedModel(str(exc)) from None
     positional_calls(gm, root)
     try:
         step = one_step(gm, root, _Translator._path)

@@ -143,6 +143,111 @@ def positional_calls(gm: fx.GraphModule, root) -> None:
         node.args, node.kwargs = tuple(args), {}
 
 
+#: Python's augmented assignments: on a tensor, an update of the tensor itself
+_INPLACE = (operator.iadd, operator.isub, operator.imul, operator.itruediv)
+#: operations whose result may share the storage of their first argument (a view, or the
+#: argument itself): an in-place update through one is seen through the others
+_ALIAS_METHODS = {"view", "view_as", "reshape", "reshape_as", "flatten", "unflatten",
+                  "permute", "transpose", "swapaxes", "t", "squeeze", "unsqueeze", "expand",
+                  "expand_as", "narrow", "chunk", "split", "unbind", "select", "movedim",
+                  "moveaxis", "diagonal", "unfold", "contiguous", "detach", "float", "to",
+                  "type_as", "as_strided"}
+_ALIAS_FUNCTIONS = {operator.getitem, torch.flatten, torch.reshape, torch.permute,
+                    torch.transpose, torch.swapaxes, torch.squeeze, torch.unsqueeze,
+                    torch.chunk, torch.split, torch.unbind, torch.narrow, torch.select,
+                    torch.movedim, torch.moveaxis, torch.detach,
+                    torch.nn.functional.dropout, torch.nn.functional.dropout1d,
+                    torch.nn.functional.dropout2d}
+_ALIAS_MODULES = (torch.nn.Identity, torch.nn.Flatten, torch.nn.Unflatten,
+                  torch.nn.Dropout, torch.nn.Dropout1d, torch.nn.Dropout2d)
+
+
+def _aliases(v: fx.Node, root) -> bool:
+    """Whether the result of ``v`` may share its first argument's storage."""
+    if v.op == "call_method":
+        return v.target in _ALIAS_METHODS
+    if v.op == "call_function":
+        return v.target in _ALIAS_FUNCTIONS
+    if v.op == "call_module":
+        return isinstance(root.get_submodule(str(v.target)), _ALIAS_MODULES)
+    return False
+
+
+def inplace_updates(gm: fx.GraphModule, root, path=lambda t: t) -> None:
+    """PyTorch's semantics of ``a += b`` (``-=``, ``*=``, ``/=``) on a tensor: the tensor
+    ``a`` itself is updated, so every later read of ``a`` under another name (``skip = a``
+    before it) reads the update: those reads are rewired to the update's result. Raises
+    :class:`LoopError` where the update reaches values the graph cannot follow: a view of
+    another tensor or a tensor with a view read after the update (they share storage), the
+    model's input (the caller's frame, fed again at the next step), a model tensor, or a
+    neuron's output (snnTorch keeps its membrane, and a recurrent neuron's spikes, as its
+    state)."""
+    order = {v: k for k, v in enumerate(gm.graph.nodes)}
+    for n in list(gm.graph.nodes):
+        if n.op != "call_function" or n.target not in _INPLACE or not n.args or \
+                not isinstance(n.args[0], fx.Node):
+            continue
+        a = n.args[0]
+        later = [u for u in a.users if u is not n and order[u] > order[n]]
+        what = None
+        if a.op == "placeholder":
+            what = "the model's input (the caller's frame, fed again at the next step)"
+        elif a.op == "get_attr":
+            what = f"the model tensor {path(str(a.target))}"
+        elif a.op == "call_module" and isinstance(root.get_submodule(str(a.target)),
+                                                  snn.SpikingNeuron) or (
+                a.op == "call_function" and a.target is operator.getitem and isinstance(
+                    a.args[0], fx.Node) and a.args[0].op == "call_module" and isinstance(
+                    root.get_submodule(str(a.args[0].target)), snn.SpikingNeuron) and (
+                    a.args[1] != 0 or type(root.get_submodule(str(a.args[0].target))
+                                           ).__name__ in ("RLeaky", "RSynaptic"))):
+            mod = root.get_submodule(str((a if a.op == "call_module" else a.args[0]).target))
+            if a.op != "call_module" or type(mod).__name__ in ("RLeaky", "RSynaptic") or \
+                    getattr(mod, "output", False) or not getattr(mod, "init_hidden", False):
+                what = f"an output of neuron {path(str((a if a.op == 'call_module' else a.args[0]).target))}, which it keeps as its state"
+        elif _aliases(a, root):
+            what = f"{a.name}, which shares its storage with {a.args[0]}"
+        elif any(_aliases(u, root) and order[u] < order[n] and any(
+                order[w] > order[n] for w in u.users) for u in a.users):
+            what = f"{a.name}, a view of which is read after the update"
+        if what is not None:
+            raise LoopError(f"{n.name}: an in-place update ({_OP_TEXT[n.target]}) of {what}; "
+                            "write it out of place (x = x + y)")
+        for u in later:
+            u.replace_input_with(a, n)
+    for n in gm.graph.nodes:   # then each is its out-of-place operation
+        if n.op == "call_function" and n.target in _INPLACE:
+            n.target = _OUT_OF_PLACE[n.target]
+    gm.recompile()
+
+
+_OP_TEXT = {operator.iadd: "+=", operator.isub: "-=", operator.imul: "*=",
+            operator.itruediv: "/="}
+_OUT_OF_PLACE = {operator.iadd: operator.add, operator.isub: operator.sub,
+                 operator.imul: operator.mul, operator.itruediv: operator.truediv}
+
+
+class InplaceProxy(fx.Proxy):
+    """A traced value whose augmented assignments are recorded as such (``a += b`` as
+    ``operator.iadd``; torch.fx's own Proxy records ``a = a + b``, losing the update of
+    ``a`` that :func:`inplace_updates` follows)."""
+
+    def _inplace(self, op, other):
+        return self.tracer.create_proxy("call_function", op, (self, other), {})
+
+    def __iadd__(self, other):
+        return self._inplace(operator.iadd, other)
+
+    def __isub__(self, other):
+        return self._inplace(operator.isub, other)
+
+    def __imul__(self, other):
+        return self._inplace(operator.imul, other)
+
+    def __itruediv__(self, other):
+        return self._inplace(operator.itruediv, other)
+
+
 def encoder_in_forward(exc: BaseException) -> str | None:
     """The refusal of a forward that calls one of ``snntorch.spikegen``'s encoders (``rate``,
     ``latency``, ``delta``, ...: torch.fx cannot trace them), named from the traceback of

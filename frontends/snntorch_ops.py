@@ -135,9 +135,9 @@ RANDOM_METHODS = {"bernoulli", "bernoulli_", "uniform_", "normal_", "random_",
 
 
 def random_problem(where: str, name: str) -> str:
-    return (f"{where}: {name} draws random numbers in the forward (a stochastic spike "
-            "encoder); the deployed network is deterministic: encode the data outside the "
-            "model and trace the model on one encoded frame")
+    return (f"{where}: {name} is a random draw in the forward (a stochastic spike encoder, "
+            "noise on a weight); the deployed network is deterministic: encode the data "
+            "outside the model and trace the model on one encoded frame, and leave noise out")
 
 
 def nonlinear_function(fn, name: str, where: str, n_tensor_args: int) -> str | None:

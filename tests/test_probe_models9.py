@@ -231,6 +231,107 @@ def test_nearest_resampling_at_any_factor_or_size_deploys():
                      (2, 8, 8), T, any_spikes=True)
 
 
+# --- augmented assignment -----------------------------------------------------------------
+
+class SharedUpdate(nn.Module):
+    """``a += b`` (``*=``, ``-=``) on a tensor another name still reads (``keep = a``
+    before it): PyTorch updates the tensor itself, so ``keep`` reads the update too. As
+    SEW-style blocks write a residual in place (``out += identity``) on a value kept for a
+    second branch."""
+
+    def __init__(self, op):
+        super().__init__()
+        self.op = op
+        self.c1, self.l1 = nn.Conv2d(2, 4, 3, padding=1), _lif()
+        self.c2, self.l2 = nn.Conv2d(2, 4, 3, padding=1), _lif()
+        self.c3, self.l3 = nn.Conv2d(4, 4, 3, padding=1), _lif()
+        self.c4, self.l4 = nn.Conv2d(4, 4, 3, padding=1), _lif()
+
+    def forward(self, x):
+        a = self.c1(x)
+        keep = a
+        if self.op == "+=":
+            a += self.c2(x)
+        elif self.op == "*=":
+            a *= 0.5
+        elif self.op == "-=":
+            a -= 0.1
+        else:   # on spikes
+            s = self.l1(a)
+            kept = s
+            s += self.l2(self.c2(x))
+            return self.l3(self.c3(s)), self.l4(self.c4(kept))
+        return self.l3(self.c3(self.l1(a))), self.l4(self.c4(self.l2(keep)))
+
+
+def test_an_augmented_assignment_updates_every_name_of_the_tensor():
+    """Before: accepted and silently wrong (the float target read ``keep`` before the
+    update: torch.fx records ``a += b`` as ``a = a + b``). After: the update is traced as
+    such and every later read of the tensor reads it; bit for bit, and deployed."""
+    for op in ("*=", "-=", "spikes"):
+        same_as_snntorch(SharedUpdate(op), (2, 8, 8), T, any_spikes=True)
+    _deploys(SharedUpdate("+="), (2, 8, 8))
+
+
+class TwoTimescales(nn.Module):
+    """One conv's current driving two neuron layers of different leaks (a fast and a slow
+    population reading the same synapse, as multi-timescale SNNs write it), and a sum of
+    two convs read by two neurons."""
+
+    def __init__(self):
+        super().__init__()
+        self.c1, self.c2 = nn.Conv2d(2, 4, 3, padding=1), nn.Conv2d(2, 4, 3, padding=1)
+        self.fast, self.slow = _lif(beta=0.5), _lif(beta=0.95)
+        self.a, self.b = _lif(), _lif(beta=0.8)
+        self.fc = nn.Conv2d(16, 4, 1)
+        self.out = _lif()
+
+    def forward(self, x):
+        cur, both = self.c1(x), self.c1(x) + self.c2(x)
+        s = torch.cat([self.fast(cur), self.slow(cur), self.a(both), self.b(both)], 1)
+        return self.out(self.fc(s))
+
+
+def test_a_synapse_read_by_two_neuron_layers_deploys():
+    """Before: float exact, but loihi2-sim refused ('graph is not lowered for loihi2-sim: c1
+    (Conv2d): must feed exactly one LIF, feeds [...]'). After: each neuron layer gets its own
+    copy of the synapse group (SplitSharedSynapses)."""
+    _deploys(TwoTimescales(), (2, 8, 8))
+
+
+def test_an_augmented_assignment_the_graph_cannot_follow_is_refused_in_one_line():
+    """An update through a view (it changes the viewed tensor too), of the model's input
+    (the caller's frame, fed again next step) or of a neuron's membrane (its state)."""
+    class ThroughView(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.fc, self.lif = nn.Linear(16, 24), _lif()
+
+        def forward(self, x):
+            c = self.fc(x)
+            v = c.view(c.size(0), 4, 6)
+            v += 1.0
+            return self.lif(c)
+
+    class OfInput(ThroughView):
+        def forward(self, x):
+            x += 0.5
+            return self.lif(self.fc(x))
+
+    class OfMembrane(ThroughView):
+        def __init__(self):
+            super().__init__()
+            self.lif = _lif(output=True)
+
+        def forward(self, x):
+            spk, mem = self.lif(self.fc(x))
+            mem *= 0.5
+            return spk, mem
+    _refused(ThroughView(), (16,), "an in-place update (+=) of view", "out of place")
+    _refused(OfInput(), (16,), "of the model's input")
+    _refused(OfMembrane(), (16,), "an output of neuron lif, which it keeps as its state")
+
+
 # --- pixel and channel shuffles -----------------------------------------------------------
 
 class Shuffles(nn.Module):
@@ -407,7 +508,7 @@ def test_spike_encoders_in_the_forward_are_refused_naming_the_fix():
     line naming the encoder and saying to encode outside the model."""
     for how in ("rate", "latency", "delta"):
         _refused(Encoded(how), (16,), f"snntorch.spikegen.{how}", "encode outside the model")
-    _refused(Encoded("bernoulli"), (16,), "torch.bernoulli draws random numbers",
+    _refused(Encoded("bernoulli"), (16,), "torch.bernoulli is a random draw",
              "encode the data outside the model")
 
 

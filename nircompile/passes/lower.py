@@ -307,6 +307,34 @@ class IdentityGroups:
         return graph, bool(done)
 
 
+class SplitSharedSynapses:
+    """A synapse read by several LIFs (one conv's current driving two neuron layers, or a
+    sum of synapses after :class:`LowerAdd` gave each reader the summands) becomes one
+    synapse group per LIF: a copy of the synapse (its weights and bias) reading the same
+    input, exact: each LIF receives the same current as before."""
+
+    name = "split-shared-synapses"
+
+    def __init__(self):
+        self.report = {"split": []}
+
+    def __call__(self, graph: Graph):
+        done = []
+        for syn in graph.topo_order():
+            node = graph.node(syn)
+            cons = list(dict.fromkeys(graph.consumers(syn)))
+            if not node.is_synapse or len(cons) < 2 or not all(
+                    isinstance(graph.node(c), LIF) for c in cons):
+                continue
+            for lif in cons[1:]:
+                name = graph.unique_name(f"{syn}[{lif}]")
+                graph.add(name, _group_copy(node), list(graph.inputs(syn)))
+                graph.replace_input(lif, syn, name)
+            done.append(syn)
+        self.report = {"split": done}
+        return graph, bool(done)
+
+
 class AbsorbBias:
     """Move every synapse bias into the LIF(s) it feeds: ``LIF.bias`` (``(C,1,1)``/``(N,)``)."""
 

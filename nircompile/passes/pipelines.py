@@ -5,8 +5,8 @@
     canonicalize, scale-input, fold-batchnorm, fold-scale, fold-groupnorm, lower-maxpool,
     compose-pools, fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat,
     compose-convs,
-    lower-add (to a fixed point), compose-upsample, compose-dense, identity-groups, absorb-bias,
-    check-lowered, quantize (unless quantize=False), [the target's flow],
+    lower-add (to a fixed point), compose-upsample, compose-dense, identity-groups,
+    split-shared-synapses, absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
     check-limits
 
 A target declares its *flow*: the names of the passes of :data:`TARGET_PASSES` it needs
@@ -53,7 +53,7 @@ from .fold import FoldBatchNorm, FoldGroupNorm
 from .input_scale import ScaleInput
 from .limits import CheckLimits, load_profile
 from .lower import (AbsorbBias, CheckLowered, FoldPoolIntoLinear, IdentityGroups, LowerAdd,
-                    LowerConcat)
+                    LowerConcat, SplitSharedSynapses)
 from .manager import PassManager, pass_name
 from .quantize import Quantize
 from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
@@ -61,7 +61,8 @@ from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 LOWERING = ("canonicalize", "scale-input", "fold-batchnorm", "fold-scale", "fold-groupnorm",
             "lower-maxpool", "compose-pools", "fold-pool-into-linear", "insert-readout",
             "lower-reset-none", "lower-concat", "compose-convs", "lower-add", "compose-upsample",
-            "compose-dense", "identity-groups", "absorb-bias", "check-lowered")
+            "compose-dense", "identity-groups", "split-shared-synapses", "absorb-bias",
+            "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 _d = lambda name: OPTIONS[name].default  # noqa: E731
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
@@ -207,7 +208,7 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
               ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
               ComposeConvs(), LowerAdd(), ComposeUpsample(), ComposeDense(), IdentityGroups(),
-              AbsorbBias(), CheckLowered()]
+              SplitSharedSynapses(), AbsorbBias(), CheckLowered()]
     q = None
     if quantize:
         q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,
@@ -258,7 +259,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                                                     "insert-readout", "lower-reset-none",
                                                     "lower-concat", "compose-convs",
                                                     "lower-add", "compose-upsample",
-                                                    "identity-groups", "absorb-bias")},
+                                                    "identity-groups", "split-shared-synapses",
+                                                    "absorb-bias")},
         **({"flow": {f: pm.reports.get(f) for f in flow}} if flow else {}),
         "warnings": warnings,
         "seconds": round(time.perf_counter() - t0, 3),
