@@ -53,8 +53,8 @@ from nircompile.ir import (LIF, Add, AddConstant, Conv2d, ConvTranspose2d, Graph
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
 from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hint,
-                            InplaceProxy, inplace_updates, neuron_states, one_step,
-                            positional_calls, reset_in_step)
+                            InplaceProxy, PartsProxy, inplace_updates, known_parts,
+                            neuron_states, one_step, positional_calls, reset_in_step)
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -90,7 +90,7 @@ class _LeafTracer(fx.Tracer):
             m, qualname)
 
     def proxy(self, node: fx.Node) -> fx.Proxy:
-        return InplaceProxy(node, self)
+        return (PartsProxy if known_parts(node) else InplaceProxy)(node, self)
 
     def create_arg(self, a):
         """numpy scalars (``np.ceil(...).astype(int)`` paddings) as the Python numbers they

@@ -173,6 +173,29 @@ def _aliases(v: fx.Node, root) -> bool:
     return False
 
 
+def _is_size(v, memo: dict) -> bool:
+    """Whether the fx value ``v`` is a size (``x.shape``, ``x.size(d)``, an item of one, or
+    arithmetic on them): a Python number in the eager forward, so ``n += 1`` rebinds it."""
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return True
+    if not isinstance(v, fx.Node):
+        return False
+    if v not in memo:
+        memo[v] = False
+        if v.op == "call_method" and v.target in ("size", "dim", "numel"):
+            memo[v] = True
+        elif v.op == "call_function" and v.target is getattr and v.args[1] in ("shape",
+                                                                                "ndim"):
+            memo[v] = True
+        elif v.op == "call_function" and v.target is operator.getitem:
+            memo[v] = _is_size(v.args[0], memo)
+        elif v.op == "call_function" and v.target in (
+                operator.add, operator.sub, operator.mul, operator.floordiv, operator.truediv,
+                *_INPLACE):
+            memo[v] = all(_is_size(a, memo) for a in v.args)
+    return memo[v]
+
+
 def inplace_updates(gm: fx.GraphModule, root, path=lambda t: t) -> None:
     """PyTorch's semantics of ``a += b`` (``-=``, ``*=``, ``/=``) on a tensor: the tensor
     ``a`` itself is updated, so every later read of ``a`` under another name (``skip = a``
@@ -183,10 +206,11 @@ def inplace_updates(gm: fx.GraphModule, root, path=lambda t: t) -> None:
     neuron's output (snnTorch keeps its membrane, and a recurrent neuron's spikes, as its
     state)."""
     order = {v: k for k, v in enumerate(gm.graph.nodes)}
+    sizes: dict = {}
     for n in list(gm.graph.nodes):
         if n.op != "call_function" or n.target not in _INPLACE or not n.args or \
-                not isinstance(n.args[0], fx.Node):
-            continue
+                not isinstance(n.args[0], fx.Node) or _is_size(n.args[0], sizes):
+            continue   # (a size is a number: n += 1 rebinds it)
         a = n.args[0]
         later = [u for u in a.users if u is not n and order[u] > order[n]]
         what = None
@@ -246,6 +270,38 @@ class InplaceProxy(fx.Proxy):
 
     def __itruediv__(self, other):
         return self._inplace(operator.itruediv, other)
+
+
+def known_parts(node: fx.Node) -> int | None:
+    """The number of parts of ``x.chunk(n, dim)`` / ``x.split([sizes], dim)`` (their
+    functions too) as the call says it, or None (``split`` by one size: it depends on the
+    traced shape)."""
+    if node.op == "call_method" and node.target in ("chunk", "split"):
+        name, arg = node.target, (node.args[1] if len(node.args) > 1 else None)
+    elif node.op == "call_function" and node.target in (torch.chunk, torch.split):
+        name = "chunk" if node.target is torch.chunk else "split"
+        arg = node.args[1] if len(node.args) > 1 else None
+    else:
+        return None
+    if arg is None:
+        arg = node.kwargs.get("chunks" if name == "chunk" else "split_size_or_sections")
+    if name == "chunk" and isinstance(arg, int) and not isinstance(arg, bool):
+        return arg
+    if name == "split" and isinstance(arg, (list, tuple)):
+        return len(arg)
+    return None
+
+
+class PartsProxy(InplaceProxy):
+    """The traced parts of a chunk or split whose count the call gives: iterable as that
+    many parts (``list(x.chunk(2, 1))``, ``for p in x.split([2, 6], 1)``, as YOLO's C2f
+    writes it; torch.fx iterates a value only where it is unpacked, ``a, b = ...``)."""
+
+    def __iter__(self):
+        return iter([self[k] for k in range(known_parts(self.node))])
+
+    def __len__(self):
+        return known_parts(self.node)
 
 
 def encoder_in_forward(exc: BaseException) -> str | None:

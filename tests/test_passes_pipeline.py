@@ -40,7 +40,8 @@ def test_full_pipeline_report(compiled, small):
     assert r.passes_run == ["canonicalize", "scale-input", "fold-batchnorm", "fold-scale",
                             "fold-groupnorm", "lower-maxpool", "compose-pools",
                             "fold-pool-into-linear", "insert-readout", "lower-reset-none",
-                            "lower-concat", "compose-convs", "lower-add", "compose-upsample",
+                            "lower-concat", "select-channels", "compose-convs", "lower-add",
+                            "compose-upsample",
                             "compose-dense", "identity-groups", "split-shared-synapses",
                             "absorb-bias", "check-lowered", "quantize", "check-limits"]
     assert check_lowered(r.folded_graph) == [] and check_lowered(r.graph) == []

@@ -272,6 +272,15 @@ def test_an_augmented_assignment_updates_every_name_of_the_tensor():
         same_as_snntorch(SharedUpdate(op), (2, 8, 8), T, any_spikes=True)
     _deploys(SharedUpdate("+="), (2, 8, 8))
 
+    class SizeUpdate(SharedUpdate):   # a size is a number: h *= 2 rebinds it
+        def forward(self, x):
+            y = self.l1(self.c1(x))
+            h, w = y.shape[2], y.size(3)
+            h *= 2
+            w += w
+            return self.l3(self.c3(F.interpolate(y, size=(h, w))))
+    same_as_snntorch(SizeUpdate("size"), (2, 8, 8), T, any_spikes=True)
+
 
 class TwoTimescales(nn.Module):
     """One conv's current driving two neuron layers of different leaks (a fast and a slow
@@ -330,6 +339,46 @@ def test_an_augmented_assignment_the_graph_cannot_follow_is_refused_in_one_line(
     _refused(ThroughView(), (16,), "an in-place update (+=) of view", "out of place")
     _refused(OfInput(), (16,), "of the model's input")
     _refused(OfMembrane(), (16,), "an output of neuron lif, which it keeps as its state")
+
+
+# --- YOLO necks --------------------------------------------------------------------------
+
+class C2f(nn.Module):
+    """ultralytics' C2f (``ultralytics/nn/modules/block.py``): ``y = list(self.cv1(x).chunk(2,
+    1))``, ``y.extend(m(y[-1]) for m in self.m)``, ``self.cv2(torch.cat(y, 1))`` (``split``
+    with the sizes in its ``forward_split``), then its SPPF (``cv1``, three chained
+    ``MaxPool2d(5, 1, 2)``, ``cat``, ``cv2``); spiking (a Leaky after each conv + BN), fewer
+    channels."""
+
+    def __init__(self, split=False, c=2, n=2):
+        super().__init__()
+        self.split, self.c = split, c
+        self.stem = nn.Sequential(nn.Conv2d(2, 2 * c, 3, padding=1), _lif())
+        self.cv1 = nn.Sequential(nn.Conv2d(2 * c, 2 * c, 1, bias=False), nn.BatchNorm2d(2 * c),
+                                 _lif())
+        self.m = nn.ModuleList(nn.Sequential(nn.Conv2d(c, c, 3, padding=1), _lif())
+                               for _ in range(n))
+        self.cv2 = nn.Sequential(nn.Conv2d((2 + n) * c, 2 * c, 1), _lif())
+        self.pool = nn.MaxPool2d(kernel_size=5, stride=1, padding=2)
+        self.sppf = nn.Sequential(nn.Conv2d(8 * c, 2 * c, 1), _lif())
+
+    def forward(self, x):
+        h = self.cv1(self.stem(x))
+        y = list(h.split((self.c, self.c), 1) if self.split else h.chunk(2, 1))
+        y.extend(m(y[-1]) for m in self.m)
+        z = [self.cv2(torch.cat(y, 1))]
+        z.extend(self.pool(z[-1]) for _ in range(3))
+        return self.sppf(torch.cat(z, 1))
+
+
+def test_yolo_c2f_and_sppf_deploy():
+    """Before: torch.fx could not iterate ``list(x.chunk(2, 1))`` (a 'Proxy object cannot
+    be iterated' refusal); with that traced, loihi2-sim refused the channel slice read by a
+    conv ('... is composed into one dense synapse group, so the population becomes flat').
+    After: the parts of a chunk/split of known count iterate; a conv reading whole channels
+    reads the tensor with zero kernel taps on the others (select-channels)."""
+    _deploys(C2f(), (2, 8, 8))
+    _deploys(C2f(split=True), (2, 8, 8))
 
 
 # --- pixel and channel shuffles -----------------------------------------------------------

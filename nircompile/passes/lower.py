@@ -307,6 +307,56 @@ class IdentityGroups:
         return graph, bool(done)
 
 
+def _selected_channels(index: np.ndarray, in_shape) -> list[int] | None:
+    """The input channel of each output channel where the :class:`IndexMap` ``index`` of a
+    ``(C, H, W)`` input takes whole channels (a channel slice, ``chunk`` / ``split`` along
+    the channels, a channel permutation), distinct ones; None otherwise."""
+    if len(in_shape) != 3 or index.ndim != 3 or tuple(index.shape[1:]) != tuple(in_shape[1:]):
+        return None
+    hw = int(in_shape[1]) * int(in_shape[2])
+    plane = np.arange(hw, dtype=np.int64).reshape(in_shape[1:])
+    chans = [int(index[k, 0, 0]) // hw for k in range(index.shape[0])]
+    if len(set(chans)) != len(chans) or not all(
+            np.array_equal(index[k], c * hw + plane) for k, c in enumerate(chans)):
+        return None
+    return chans
+
+
+class SelectChannelsIntoConv:
+    """A convolution (``groups=1``) reading whole channels of a tensor (an :class:`IndexMap`
+    from ``x.chunk(2, 1)``, ``x[:, a:b]``, ``torch.split`` along the channels: YOLO's C2f
+    and CSP blocks) reads the tensor itself, its kernel zero on the channels not selected:
+    the same synapse group, exact (each added term is ``0 * x``), with no dense group."""
+
+    name = "select-channels"
+
+    def __init__(self):
+        self.report = {"folded": []}
+
+    def __call__(self, graph: Graph):
+        shapes = graph.infer_shapes()
+        done = []
+        for m in graph.of_type(IndexMap):
+            (src,) = graph.inputs(m)
+            chans = _selected_channels(np.asarray(graph.node(m).index), shapes[src])
+            if chans is None:
+                continue
+            for conv in list(dict.fromkeys(graph.consumers(m))):
+                node = graph.node(conv)
+                if type(node) is not Conv2d or node.groups != 1 or graph.inputs(conv) != [m]:
+                    continue
+                w = np.asarray(node.weight)
+                full = np.zeros((w.shape[0], shapes[src][0]) + w.shape[2:], w.dtype)
+                full[:, chans] = w
+                graph.g.nodes[conv]["node"] = _group_copy(node, weight=full)
+                graph.set_inputs(conv, [src])
+                done.append(conv)
+            if not graph.consumers(m):
+                graph.remove(m)
+        self.report = {"folded": done}
+        return graph, bool(done)
+
+
 class SplitSharedSynapses:
     """A synapse read by several LIFs (one conv's current driving two neuron layers, or a
     sum of synapses after :class:`LowerAdd` gave each reader the summands) becomes one

@@ -4,10 +4,10 @@
 
     canonicalize, scale-input, fold-batchnorm, fold-scale, fold-groupnorm, lower-maxpool,
     compose-pools, fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat,
-    compose-convs,
+    select-channels, compose-convs,
     lower-add (to a fixed point), compose-upsample, compose-dense, identity-groups,
-    split-shared-synapses, absorb-bias, check-lowered, quantize (unless quantize=False), [the target's flow],
-    check-limits
+    split-shared-synapses, absorb-bias, check-lowered, quantize (unless quantize=False),
+    [the target's flow], check-limits
 
 A target declares its *flow*: the names of the passes of :data:`TARGET_PASSES` it needs
 after quantization (``loihi2-sim --schedule pipelined``: ``("balance-delays",)``); they run
@@ -53,16 +53,16 @@ from .fold import FoldBatchNorm, FoldGroupNorm
 from .input_scale import ScaleInput
 from .limits import CheckLimits, load_profile
 from .lower import (AbsorbBias, CheckLowered, FoldPoolIntoLinear, IdentityGroups, LowerAdd,
-                    LowerConcat, SplitSharedSynapses)
+                    LowerConcat, SelectChannelsIntoConv, SplitSharedSynapses)
 from .manager import PassManager, pass_name
 from .quantize import Quantize
 from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 
 LOWERING = ("canonicalize", "scale-input", "fold-batchnorm", "fold-scale", "fold-groupnorm",
             "lower-maxpool", "compose-pools", "fold-pool-into-linear", "insert-readout",
-            "lower-reset-none", "lower-concat", "compose-convs", "lower-add", "compose-upsample",
-            "compose-dense", "identity-groups", "split-shared-synapses", "absorb-bias",
-            "check-lowered")
+            "lower-reset-none", "lower-concat", "select-channels", "compose-convs", "lower-add",
+            "compose-upsample", "compose-dense", "identity-groups", "split-shared-synapses",
+            "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 _d = lambda name: OPTIONS[name].default  # noqa: E731
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
@@ -207,7 +207,7 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     passes = [Canonicalize(), ScaleInput(frames, x_default, signed=cfg.signed_input), FoldBatchNorm(), FoldScale(), gn, mp,
               ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
-              ComposeConvs(), LowerAdd(), ComposeUpsample(), ComposeDense(), IdentityGroups(),
+              SelectChannelsIntoConv(), ComposeConvs(), LowerAdd(), ComposeUpsample(), ComposeDense(), IdentityGroups(),
               SplitSharedSynapses(), AbsorbBias(), CheckLowered()]
     q = None
     if quantize:
@@ -257,7 +257,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
         "lowering": {k: pm.reports.get(k) for k in ("canonicalize", "scale-input", "fold-scale",
                                                     "lower-maxpool", "compose-pools",
                                                     "insert-readout", "lower-reset-none",
-                                                    "lower-concat", "compose-convs",
+                                                    "lower-concat", "select-channels",
+                                                    "compose-convs",
                                                     "lower-add", "compose-upsample",
                                                     "identity-groups", "split-shared-synapses",
                                                     "absorb-bias")},
