@@ -196,6 +196,26 @@ def _is_size(v, memo: dict) -> bool:
     return memo[v]
 
 
+def _kept_state(a: fx.Node, root) -> str | None:
+    """The neuron whose state tensor the fx value ``a`` is (the target of its call), or
+    None: a membrane or current output (``spk, mem = lif(x)``: ``mem``), and any output of
+    a recurrent neuron (snnTorch's next step reads its spikes); a plain neuron's spikes are
+    a new tensor."""
+    call, k = (a, None) if a.op == "call_module" else (
+        a.args[0], a.args[1]) if a.op == "call_function" and a.target is operator.getitem \
+        and isinstance(a.args[0], fx.Node) and a.args[0].op == "call_module" else (None, None)
+    if call is None:
+        return None
+    mod = root.get_submodule(str(call.target))
+    if not isinstance(mod, snn.SpikingNeuron):
+        return None
+    recurrent = type(mod).__name__ in ("RLeaky", "RSynaptic")
+    pair = getattr(mod, "output", False) or not getattr(mod, "init_hidden", False)
+    if recurrent or (k is not None and k != 0) or (k is None and pair):
+        return str(call.target)
+    return None
+
+
 def inplace_updates(gm: fx.GraphModule, root, path=lambda t: t) -> None:
     """PyTorch's semantics of ``a += b`` (``-=``, ``*=``, ``/=``) on a tensor: the tensor
     ``a`` itself is updated, so every later read of ``a`` under another name (``skip = a``
@@ -218,17 +238,8 @@ def inplace_updates(gm: fx.GraphModule, root, path=lambda t: t) -> None:
             what = "the model's input (the caller's frame, fed again at the next step)"
         elif a.op == "get_attr":
             what = f"the model tensor {path(str(a.target))}"
-        elif a.op == "call_module" and isinstance(root.get_submodule(str(a.target)),
-                                                  snn.SpikingNeuron) or (
-                a.op == "call_function" and a.target is operator.getitem and isinstance(
-                    a.args[0], fx.Node) and a.args[0].op == "call_module" and isinstance(
-                    root.get_submodule(str(a.args[0].target)), snn.SpikingNeuron) and (
-                    a.args[1] != 0 or type(root.get_submodule(str(a.args[0].target))
-                                           ).__name__ in ("RLeaky", "RSynaptic"))):
-            mod = root.get_submodule(str((a if a.op == "call_module" else a.args[0]).target))
-            if a.op != "call_module" or type(mod).__name__ in ("RLeaky", "RSynaptic") or \
-                    getattr(mod, "output", False) or not getattr(mod, "init_hidden", False):
-                what = f"an output of neuron {path(str((a if a.op == 'call_module' else a.args[0]).target))}, which it keeps as its state"
+        elif (neuron := _kept_state(a, root)) is not None:
+            what = f"an output of neuron {path(neuron)}, which it keeps as its state"
         elif _aliases(a, root):
             what = f"{a.name}, which shares its storage with {a.args[0]}"
         elif any(_aliases(u, root) and order[u] < order[n] and any(
@@ -452,8 +463,11 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> 
         corr = dict(zip(first, cur))
         for a0, ak in zip(first, cur):
             if (a0.op, a0.target) != (ak.op, ak.target):
+                by_step = a0.op == ak.op == "call_module" and \
+                    str(a0.target).rpartition(".")[0] == str(ak.target).rpartition(".")[0]
                 raise LoopError(f"the forward loops over time but step {k} differs from step "
-                                f"0 at {ak.name} ({ak.target} instead of {a0.target})")
+                                f"0 at {ak.name} ({ak.target} instead of {a0.target})"
+                                f"{_BY_STEP_HINT if by_step else ''}")
             is_neuron = a0.op == "call_module" and a0 in calls
             state_pos = _state_spec(root.get_submodule(str(a0.target)))[0] if is_neuron else ()
             args0 = list(a0.args) + [a0.kwargs[key] for key in sorted(a0.kwargs)]
@@ -496,6 +510,11 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> 
                                 "zero (pass init_leaky()/reset_mem(), or nothing)")
     return time_major
 
+
+#: appended where the steps call different modules of one container (``self.bn[step]``)
+_BY_STEP_HINT = ("; a layer chosen by the step (as snn.BatchNormTT1d/2d's per-step norms) "
+                 "has no deployed form: the network runs the same layers at every step "
+                 "(use one nn.BatchNorm for all steps)")
 
 #: appended where a neuron module called twice per step may be what made the steps differ
 _SHARED_HINT = ("; if one neuron module serves two layers (called twice in a step), give each "

@@ -471,6 +471,15 @@ def test_neurons_and_options_with_no_exact_form_are_refused_naming_the_fix():
     LeakyParallel by its inner nn.RNN and a ``gt`` function, ``state_quant=True`` for a
     quantizer function. After: one line naming the layer, what it computes and the fix."""
     from snntorch.functional import quant
+    before = list(snn.SpikingNeuron.instances)
+    try:
+        _refuse_other_neurons(quant)
+    finally:   # snnTorch's reset of a class visits every instance ever built (DeltaLeaky's
+        # mem is None): leave the registry as it was for the tests after this one
+        snn.SpikingNeuron.instances[:] = before
+
+
+def _refuse_other_neurons(quant):
     cases = [
         (_on_linear(snn.SLSTM(24, 24, init_hidden=True)), (16,), "snn.SLSTM", "snn.RLeaky"),
         (_on_conv(snn.SConv2dLSTM(4, 4, 3, init_hidden=True)), (2, 6, 6), "snn.SConv2dLSTM",
@@ -480,7 +489,7 @@ def test_neurons_and_options_with_no_exact_form_are_refused_naming_the_fix():
          "reset_mechanism='none'"),
         (_on_linear(snn.LinearLeaky(beta=0.9, in_features=24, out_features=24)), (16,),
          "snn.LinearLeaky", "nn.Linear + snn.Leaky"),
-        (_on_linear(snn.DeltaLeaky(beta=0.9, init_hidden=True)), (16,), "snn.DeltaLeaky",
+        (_on_linear(snn.DeltaLeaky(beta=0.9)), (16,), "snn.DeltaLeaky",
          "delta_threshold"),
         (_on_linear(_lif(inhibition=True)), (16,), "lif: snn.Leaky inhibition=True",
          "winner-take-all", "remove it"),
@@ -559,6 +568,25 @@ def test_spike_encoders_in_the_forward_are_refused_naming_the_fix():
         _refused(Encoded(how), (16,), f"snntorch.spikegen.{how}", "encode outside the model")
     _refused(Encoded("bernoulli"), (16,), "torch.bernoulli is a random draw",
              "encode the data outside the model")
+
+
+def test_batch_norm_through_time_is_refused_naming_the_per_step_layer():
+    """snnTorch's ``BatchNormTT1d`` (``snntorch/_layers/bntt.py``: one ``BatchNorm1d`` per
+    step, called as ``self.bn[step](cur)`` in the loop): a layer that changes with the step.
+    Before: only 'step 1 differs from step 0 at model_bn_1'. After: names why."""
+    class BNTT(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.fc, self.bn, self.lif = nn.Linear(16, 8), snn.BatchNormTT1d(8, T), snn.Leaky(
+                beta=0.9)
+
+        def forward(self, x):
+            mem, rec = self.lif.init_leaky(), []
+            for step in range(T):
+                spk, mem = self.lif(self.bn[step](self.fc(x)), mem)
+                rec.append(spk)
+            return torch.stack(rec)
+    _refused(BNTT(), (16,), "model.bn.1 instead of model.bn.0", "a layer chosen by the step")
 
 
 def test_membranes_accumulated_over_the_loop_are_refused_naming_the_fix():

@@ -207,8 +207,9 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
     passes = [Canonicalize(), ScaleInput(frames, x_default, signed=cfg.signed_input), FoldBatchNorm(), FoldScale(), gn, mp,
               ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
-              SelectChannelsIntoConv(), ComposeConvs(), LowerAdd(), ComposeUpsample(), ComposeDense(), IdentityGroups(),
-              SplitSharedSynapses(), AbsorbBias(), CheckLowered()]
+              SelectChannelsIntoConv(), ComposeConvs(), LowerAdd(), ComposeUpsample(),
+              ComposeDense(), IdentityGroups(), SplitSharedSynapses(), AbsorbBias(),
+              CheckLowered()]
     q = None
     if quantize:
         q = Quantize(cal, timesteps, quant_mode, input_bits, headroom=headroom, heldout=held,
