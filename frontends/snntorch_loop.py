@@ -99,7 +99,10 @@ _FX_HINTS = (
      "torch.zeros(x.shape[0], n): start the state with init_leaky() or leave it out"),
     ("cannot be used as inputs to control flow", "a Python if or while on a traced value, "
      "e.g. `if x.shape[1] == 1: x = x.repeat(1, 3, 1, 1)`: the sizes of one timestep are "
-     "fixed, so keep the branch the deployed input takes and remove the test"))
+     "fixed, so keep the branch the deployed input takes and remove the test"),
+    ("'len' is not supported", "len() of a traced value, e.g. a tensor made of sizes, "
+     "torch.tensor([x2.size(2) - x1.size(2)]) as UNet's F.pad amounts: use the Python "
+     "numbers themselves, x2.size(2) - x1.size(2)"))
 
 
 def positional_calls(gm: fx.GraphModule, root) -> None:
@@ -138,6 +141,208 @@ def positional_calls(gm: fx.GraphModule, root) -> None:
                 head[len(args) - 1].default is None:
             args.pop()
         node.args, node.kwargs = tuple(args), {}
+
+
+#: Python's augmented assignments: on a tensor, an update of the tensor itself
+_INPLACE = (operator.iadd, operator.isub, operator.imul, operator.itruediv)
+#: operations whose result may share the storage of their first argument (a view, or the
+#: argument itself): an in-place update through one is seen through the others
+_ALIAS_METHODS = {"view", "view_as", "reshape", "reshape_as", "flatten", "unflatten",
+                  "permute", "transpose", "swapaxes", "t", "squeeze", "unsqueeze", "expand",
+                  "expand_as", "narrow", "chunk", "split", "unbind", "select", "movedim",
+                  "moveaxis", "diagonal", "unfold", "contiguous", "detach", "float", "to",
+                  "type_as", "as_strided"}
+_ALIAS_FUNCTIONS = {operator.getitem, torch.flatten, torch.reshape, torch.permute,
+                    torch.transpose, torch.swapaxes, torch.squeeze, torch.unsqueeze,
+                    torch.chunk, torch.split, torch.unbind, torch.narrow, torch.select,
+                    torch.movedim, torch.moveaxis, torch.detach,
+                    torch.nn.functional.dropout, torch.nn.functional.dropout1d,
+                    torch.nn.functional.dropout2d}
+_ALIAS_MODULES = (torch.nn.Identity, torch.nn.Flatten, torch.nn.Unflatten,
+                  torch.nn.Dropout, torch.nn.Dropout1d, torch.nn.Dropout2d)
+
+
+def _aliases(v: fx.Node, root) -> bool:
+    """Whether the result of ``v`` may share its first argument's storage."""
+    if v.op == "call_method":
+        return v.target in _ALIAS_METHODS
+    if v.op == "call_function":
+        return v.target in _ALIAS_FUNCTIONS
+    if v.op == "call_module":
+        return isinstance(root.get_submodule(str(v.target)), _ALIAS_MODULES)
+    return False
+
+
+def _is_size(v, memo: dict) -> bool:
+    """Whether the fx value ``v`` is a size (``x.shape``, ``x.size(d)``, an item of one, or
+    arithmetic on them): a Python number in the eager forward, so ``n += 1`` rebinds it."""
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return True
+    if not isinstance(v, fx.Node):
+        return False
+    if v not in memo:
+        memo[v] = False
+        if v.op == "call_method" and v.target in ("size", "dim", "numel"):
+            memo[v] = True
+        elif v.op == "call_function" and v.target is getattr and v.args[1] in ("shape",
+                                                                                "ndim"):
+            memo[v] = True
+        elif v.op == "call_function" and v.target is operator.getitem:
+            memo[v] = _is_size(v.args[0], memo)
+        elif v.op == "call_function" and v.target in (
+                operator.add, operator.sub, operator.mul, operator.floordiv, operator.truediv,
+                *_INPLACE):
+            memo[v] = all(_is_size(a, memo) for a in v.args)
+    return memo[v]
+
+
+def _kept_state(a: fx.Node, root) -> str | None:
+    """The neuron whose state tensor the fx value ``a`` is (the target of its call), or
+    None: a membrane or current output (``spk, mem = lif(x)``: ``mem``), and any output of
+    a recurrent neuron (snnTorch's next step reads its spikes); a plain neuron's spikes are
+    a new tensor."""
+    call, k = (a, None) if a.op == "call_module" else (
+        a.args[0], a.args[1]) if a.op == "call_function" and a.target is operator.getitem \
+        and isinstance(a.args[0], fx.Node) and a.args[0].op == "call_module" else (None, None)
+    if call is None:
+        return None
+    mod = root.get_submodule(str(call.target))
+    if not isinstance(mod, snn.SpikingNeuron):
+        return None
+    recurrent = type(mod).__name__ in ("RLeaky", "RSynaptic")
+    pair = getattr(mod, "output", False) or not getattr(mod, "init_hidden", False)
+    if recurrent or (k is not None and k != 0) or (k is None and pair):
+        return str(call.target)
+    return None
+
+
+def inplace_updates(gm: fx.GraphModule, root, path=lambda t: t) -> None:
+    """PyTorch's semantics of ``a += b`` (``-=``, ``*=``, ``/=``) on a tensor: the tensor
+    ``a`` itself is updated, so every later read of ``a`` under another name (``skip = a``
+    before it) reads the update: those reads are rewired to the update's result. Raises
+    :class:`LoopError` where the update reaches values the graph cannot follow: a view of
+    another tensor or a tensor with a view read after the update (they share storage), the
+    model's input (the caller's frame, fed again at the next step), a model tensor, or a
+    neuron's output (snnTorch keeps its membrane, and a recurrent neuron's spikes, as its
+    state)."""
+    order = {v: k for k, v in enumerate(gm.graph.nodes)}
+    sizes: dict = {}
+    for n in list(gm.graph.nodes):
+        if n.op != "call_function" or n.target not in _INPLACE or not n.args or \
+                not isinstance(n.args[0], fx.Node) or _is_size(n.args[0], sizes):
+            continue   # (a size is a number: n += 1 rebinds it)
+        a = n.args[0]
+        later = [u for u in a.users if u is not n and order[u] > order[n]]
+        what = None
+        if a.op == "placeholder":
+            what = "the model's input (the caller's frame, fed again at the next step)"
+        elif a.op == "get_attr":
+            what = f"the model tensor {path(str(a.target))}"
+        elif (neuron := _kept_state(a, root)) is not None:
+            what = f"an output of neuron {path(neuron)}, which it keeps as its state"
+        elif _aliases(a, root):
+            what = f"{a.name}, which shares its storage with {a.args[0]}"
+        elif any(_aliases(u, root) and order[u] < order[n] and any(
+                order[w] > order[n] for w in u.users) for u in a.users):
+            what = f"{a.name}, a view of which is read after the update"
+        if what is not None:
+            raise LoopError(f"{n.name}: an in-place update ({_OP_TEXT[n.target]}) of {what}; "
+                            "write it out of place (x = x + y)")
+        for u in later:
+            u.replace_input_with(a, n)
+    for n in gm.graph.nodes:   # then each is its out-of-place operation
+        if n.op == "call_function" and n.target in _INPLACE:
+            n.target = _OUT_OF_PLACE[n.target]
+    gm.recompile()
+
+
+_OP_TEXT = {operator.iadd: "+=", operator.isub: "-=", operator.imul: "*=",
+            operator.itruediv: "/="}
+_OUT_OF_PLACE = {operator.iadd: operator.add, operator.isub: operator.sub,
+                 operator.imul: operator.mul, operator.itruediv: operator.truediv}
+
+
+class InplaceProxy(fx.Proxy):
+    """A traced value whose augmented assignments are recorded as such (``a += b`` as
+    ``operator.iadd``; torch.fx's own Proxy records ``a = a + b``, losing the update of
+    ``a`` that :func:`inplace_updates` follows)."""
+
+    def _inplace(self, op, other):
+        return self.tracer.create_proxy("call_function", op, (self, other), {})
+
+    def __iadd__(self, other):
+        return self._inplace(operator.iadd, other)
+
+    def __isub__(self, other):
+        return self._inplace(operator.isub, other)
+
+    def __imul__(self, other):
+        return self._inplace(operator.imul, other)
+
+    def __itruediv__(self, other):
+        return self._inplace(operator.itruediv, other)
+
+
+def known_parts(node: fx.Node) -> int | None:
+    """The number of parts of ``x.chunk(n, dim)`` / ``x.split([sizes], dim)`` (their
+    functions too) as the call says it, or None (``split`` by one size: it depends on the
+    traced shape)."""
+    if node.op == "call_method" and node.target in ("chunk", "split"):
+        name, arg = node.target, (node.args[1] if len(node.args) > 1 else None)
+    elif node.op == "call_function" and node.target in (torch.chunk, torch.split):
+        name = "chunk" if node.target is torch.chunk else "split"
+        arg = node.args[1] if len(node.args) > 1 else None
+    else:
+        return None
+    if arg is None:
+        arg = node.kwargs.get("chunks" if name == "chunk" else "split_size_or_sections")
+    if name == "chunk" and isinstance(arg, int) and not isinstance(arg, bool):
+        return arg
+    if name == "split" and isinstance(arg, (list, tuple)):
+        return len(arg)
+    return None
+
+
+class PartsProxy(InplaceProxy):
+    """The traced parts of a chunk or split whose count the call gives: iterable as that
+    many parts (``list(x.chunk(2, 1))``, ``for p in x.split([2, 6], 1)``, as YOLO's C2f
+    writes it; torch.fx iterates a value only where it is unpacked, ``a, b = ...``)."""
+
+    def __iter__(self):
+        return iter([self[k] for k in range(known_parts(self.node))])
+
+    def __len__(self):
+        return known_parts(self.node)
+
+
+def encoder_in_forward(exc: BaseException) -> str | None:
+    """The refusal of a forward that calls one of ``snntorch.spikegen``'s encoders (``rate``,
+    ``latency``, ``delta``, ...: torch.fx cannot trace them), named from the traceback of
+    the tracing error, or None."""
+    tb = exc.__traceback__
+    while tb is not None:
+        frame = tb.tb_frame
+        if str(frame.f_globals.get("__name__", "")).startswith("snntorch.spikegen"):
+            return encoder_problem(frame.f_code.co_name)
+        tb = tb.tb_next
+    return None
+
+
+def encoder_problem(name: str) -> str:
+    """The refusal of a call of ``snntorch.spikegen.<name>`` in the traced forward."""
+    return (f"the forward calls snntorch.spikegen.{name}: encoding the data into spikes is "
+            "not part of the deployed network (the chip is fed the encoded frames); encode "
+            f"outside the model (spikegen.{name}(data, ...)) and trace the model on one "
+            "encoded frame")
+
+
+def encoder_call(gm: fx.GraphModule) -> str | None:
+    """The refusal of the first ``snntorch.spikegen`` function ``gm`` calls, or None."""
+    for node in gm.graph.nodes:
+        if node.op == "call_function" and str(getattr(node.target, "__module__", "")
+                                               ).startswith("snntorch.spikegen"):
+            return encoder_problem(node.target.__name__)
+    return None
 
 
 def fx_hint(message: str) -> str:
@@ -226,7 +431,10 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
     for v in nodes:
         if v in step_of and v.op != "get_attr":
             per_step[step_of[v]].append(v)
-    time_major = _check_steps(per_step, calls, n, root, placeholders, path)
+    carried = next((v for v in nodes if v in epilogue and v.op in (
+        "call_function", "call_method") and v.target not in (torch.stack, "stack") and len(
+        {step_of[a] for a in v.all_input_nodes if a in step_of}) > 1), None)
+    time_major = _check_steps(per_step, calls, n, root, placeholders, path, carried)
     info = {"steps": K, "time_major": bool(time_major)}
     if time_major:
         info["time_index"] = time_major
@@ -234,13 +442,20 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
                   placeholders, invariant), info
 
 
-def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
+def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> str | bool:
     """Step k repeats step 0 (module docstring); returns how the input is indexed by the
-    step (``"x[step]"``, ``"x[:, step]"``) or False."""
+    step (``"x[step]"``, ``"x[:, step]"``) or False. ``carried``: an operation outside the
+    steps that combines values of two steps (``acc = acc + mem``), named where the steps
+    differ."""
     first = per_step[0]
     time_major = False
     for k in range(1, len(per_step)):
         cur = per_step[k]
+        if len(cur) != len(first) and carried is not None:
+            raise LoopError(f"the forward loops over time but {carried.name} combines values "
+                            "of different steps (an accumulator such as acc = acc + mem): "
+                            "return torch.stack of the per-step values and sum them over "
+                            "the time axis after the run")
         if len(cur) != len(first):
             raise LoopError(f"the forward loops over time but step {k} has {len(cur)} "
                             f"operations and step 0 has {len(first)}: the steps differ"
@@ -248,8 +463,11 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
         corr = dict(zip(first, cur))
         for a0, ak in zip(first, cur):
             if (a0.op, a0.target) != (ak.op, ak.target):
+                by_step = a0.op == ak.op == "call_module" and \
+                    str(a0.target).rpartition(".")[0] == str(ak.target).rpartition(".")[0]
                 raise LoopError(f"the forward loops over time but step {k} differs from step "
-                                f"0 at {ak.name} ({ak.target} instead of {a0.target})")
+                                f"0 at {ak.name} ({ak.target} instead of {a0.target})"
+                                f"{_BY_STEP_HINT if by_step else ''}")
             is_neuron = a0.op == "call_module" and a0 in calls
             state_pos = _state_spec(root.get_submodule(str(a0.target)))[0] if is_neuron else ()
             args0 = list(a0.args) + [a0.kwargs[key] for key in sorted(a0.kwargs)]
@@ -274,6 +492,13 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
                         raise LoopError(f"the forward loops over time but {ak.name} of step "
                                         f"{k} reads {xk} where step 0 reads {x0}: a value "
                                         "carried between steps other than neuron state")
+                elif (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
+                      and _time_index(x0, 0) and _time_index(xk, k)):
+                    raise LoopError(f"the forward loops over time but {ak.name} indexes "
+                                    f"{a0.args[0]}, a value computed in the forward, by the "
+                                    "step; only the model's input may be (x[step] or x[:, "
+                                    "step]): compute each step's value from x[step] inside "
+                                    "the loop")
                 elif _plain(x0) != _plain(xk):
                     raise LoopError(f"the forward loops over time but {ak.name} of step {k} "
                                     f"has argument {xk!r} where step 0 has {x0!r}")
@@ -285,6 +510,11 @@ def _check_steps(per_step, calls, n, root, placeholders, path) -> str | bool:
                                 "zero (pass init_leaky()/reset_mem(), or nothing)")
     return time_major
 
+
+#: appended where the steps call different modules of one container (``self.bn[step]``)
+_BY_STEP_HINT = ("; a layer chosen by the step (as snn.BatchNormTT1d/2d's per-step norms) "
+                 "has no deployed form: the network runs the same layers at every step "
+                 "(use one nn.BatchNorm for all steps)")
 
 #: appended where a neuron module called twice per step may be what made the steps differ
 _SHARED_HINT = ("; if one neuron module serves two layers (called twice in a step), give each "
