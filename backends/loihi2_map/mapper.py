@@ -190,11 +190,11 @@ def map_network(net: lowered.Network | TilingView, prof, rates: dict[str, float]
     anyr = relay_free_bound(net, prof)["cores"] if relays != "off" else clb0
     tilings, basis, linfo, lcores, best = plan(net, prof, relays=relays, log=log, lam=lam)
     t1 = time.perf_counter()
-    cons = net.consumers()
+    cons, loops = net.consumers(), net.consumers(loops=True)
     usage, bounds = {}, {}
     for name, t in tilings.items():
         pop = net.pops[name]
-        usage[name] = tile_usage(t, consumer_fanout(pop, cons[name], tilings, prof), prof)
+        usage[name] = tile_usage(t, consumer_fanout(pop, loops[name], tilings, prof), prof)
         bounds[name] = lower_bound(pop, cons[name], prof)
     rates = dict(rates)
     for p in net.pops.values():

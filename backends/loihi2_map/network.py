@@ -107,11 +107,16 @@ class TilingView:
         """Populations that occupy neuro cores (everything but the host-fed inputs)."""
         return [p for p in self.pops.values() if p.role != "input"]
 
-    def consumers(self) -> dict[str, list[tuple[str, TiledGroup]]]:
+    def consumers(self, loops: bool = False) -> dict[str, list[tuple[str, TiledGroup]]]:
+        """Per population, the ``(reader, group)`` pairs that read it. A recurrent group (a
+        population reading itself) is listed only with ``loops``: its spikes need output
+        axons toward the population's own tiles like any other reader's, but its fan-out
+        depends on the tiling being chosen (``partition.choose_tiling`` counts it per
+        candidate; the final usage, with every tiling known, reads it here)."""
         out: dict[str, list] = {n: [] for n in self.pops}
         for p in self.pops.values():
             for g in p.groups:
-                if g.src != p.name:   # a recurrent group's axons stay within its own tiles
+                if loops or g.src != p.name:
                     out[g.src].append((p.name, g))
         return out
 

@@ -19,7 +19,7 @@ import copy
 
 import numpy as np
 
-from .cost import (Tiling, block_fanout, axis_stats, axon_chan_stats, block_sums, chan_fanout,
+from .cost import (ChanFan, Tiling, block_fanout, axis_stats, axon_chan_stats, block_sums, chan_fanout,
                    consumer_fanout, entry_bits, lower_bound, max_channel_block, pop_axons)
 from .fanin import split_population
 from .network import TilingView, TiledPopulation
@@ -41,22 +41,31 @@ class NoFit(Exception):
         super().__init__(f"{pop}: one-neuron tile needs {need:,} {resource} > {limit:,}")
 
 
-def _out_axon_bound(fanouts, ncs, bhs, bws) -> np.ndarray:
+def _out_axon_bound(fanouts, ncs, bhs, bws, loops=(), C: int = 0, prof=None) -> np.ndarray:
     """Upper bound of the output axons of every tile, per (nc, bh, bw) candidate: exact over
     the channel blocks (consumers that read disjoint channel ranges, such as fan-in relays,
-    do not add up), the per-axis maximum over rows and columns of each consumer."""
+    do not add up), the per-axis maximum over rows and columns of each consumer. ``loops``:
+    the population's recurrent groups (it reads itself), whose destination tiles are the
+    candidate tiling's own: their fan-out is counted per candidate (``C`` channels)."""
     out = np.zeros((len(ncs), len(bhs), len(bws)), np.int64)
-    if not fanouts:
+    if not fanouts and not loops:
         return out
     sp = []
     for fc, fy, fx in fanouts:
         my = np.array([_winmax(fy, int(b)) for b in bhs], np.int64)
         mx = np.array([_winmax(fx, int(b)) for b in bws], np.int64)
         sp.append(my[:, None] * mx[None, :])
+    sl = []
+    for g in loops:
+        my = np.array([_winmax(block_fanout(g.ay, int(b)), int(b)) for b in bhs], np.int64)
+        mx = np.array([_winmax(block_fanout(g.ax, int(b)), int(b)) for b in bws], np.int64)
+        sl.append((g, my[:, None] * mx[None, :]))
     for i, n in enumerate(ncs):
         acc = None
-        for (fc, _, _), s2 in zip(fanouts, sp):
-            bs = fc.blocks(int(n))
+        terms = [(fc.blocks(int(n)), s2) for (fc, _, _), s2 in zip(fanouts, sp)]
+        terms += [(ChanFan(g, int(n), C, pop_axons(g, prof)).blocks(int(n)), s2)
+                  for g, s2 in sl]
+        for bs, s2 in terms:
             if not bs.any():
                 continue
             term = bs[:, None, None] * s2[None]
@@ -113,7 +122,8 @@ def choose_tiling(pop: TiledPopulation, fanouts, prof, lam: float = 0.0,
             tx = np.array([int(t.max()) for _, t in sx], np.int64)
             syn += ((ncs * g.cin_per_group * eb)[:, None, None] * ty[None, :, None]
                     * tx[None, None, :])
-    out_ax = _out_axon_bound(fanouts, ncs, bhs, bws)
+    loops = [g for g in pop.groups if g.src == pop.name]    # recurrent: reads itself
+    out_ax = _out_axon_bound(fanouts, ncs, bhs, bws, loops, C, prof)
     maxd = max((g.delay for g in pop.groups), default=0)
     ok = neurons <= lim["neurons"]
     for r, v in (("input_axons", in_ax), ("output_axons", out_ax), ("synapse_bits", syn)):
