@@ -322,8 +322,48 @@ def _same(up: Upsample, conv, comp, in_shape) -> bool:
     return a.shape == b.shape and bool(torch.allclose(a, b, rtol=0.0, atol=max(tol, 1e-12)))
 
 
+def _conv_then_upsample(conv: Conv2d, scale) -> ConvTranspose2d | None:
+    """``upsample(conv(x))`` (nearest, factor ``s`` per axis) as one transposed convolution,
+    None where it has no such form. Per axis, output ``s*q + r`` of the upsampled conv is
+    ``sum_m W[m] x[q + m - p]``; a transposed conv of stride ``s``, kernel ``s*K`` and
+    padding ``P = s*(K - 1 - p)`` gives ``sum_t w[s*(q - t) + r + P] x[t]``, so with ``t = q
+    + m - p`` its tap ``s*(K - 1 - m) + r`` is ``W[m]`` for every ``r < s`` (``p <= K - 1``,
+    stride 1, dilation 1). Weights are copied, not summed: exact; the bias is the conv's."""
+    if conv.stride != (1, 1) or conv.dilation != (1, 1):
+        return None
+    (sh, sw) = scale
+    O, cpg, kh, kw = conv.weight.shape
+    ph, pw = conv.padding
+    if ph > kh - 1 or pw > kw - 1:
+        return None
+    G = conv.groups
+    C, opg = cpg * G, O // G
+    w = np.zeros((C, opg, sh * kh, sw * kw), np.float32)
+    for co in range(O):
+        j = co // opg
+        for m in range(kh):
+            for n in range(kw):
+                a, b = sh * (kh - 1 - m), sw * (kw - 1 - n)
+                w[j * cpg:(j + 1) * cpg, co - j * opg, a:a + sh, b:b + sw] = \
+                    conv.weight[co, :, m, n][:, None, None]
+    return ConvTranspose2d(weight=w, bias=conv.bias, stride=(sh, sw),
+                           padding=(sh * (kh - 1 - ph), sw * (kw - 1 - pw)), groups=G)
+
+
+def _same_after(conv: Conv2d, up: Upsample, comp, in_shape) -> bool:
+    """Whether ``comp(x) == upsample(conv(x))`` on a random float64 input of ``in_shape``."""
+    x = torch.as_tensor(np.random.default_rng(0).standard_normal((2,) + tuple(in_shape)))
+    a = F.interpolate(_apply(conv, x), scale_factor=up.scale, mode="nearest")
+    b = _apply(comp, x)
+    tol = 1e-5 * float(a.abs().max()) if a.numel() else 0.0
+    return a.shape == b.shape and bool(torch.allclose(a, b, rtol=0.0, atol=max(tol, 1e-12)))
+
+
 class ComposeUpsample:
-    """Nearest upsampling composed into the synapse that reads it (module docstring)."""
+    """Nearest upsampling composed into the synapse that reads it (module docstring); on
+    the chip's pipeline (``strict``) also the upsampling of a convolution's output (a
+    current read by a neuron or a sum) into that convolution, as one transposed conv
+    (:func:`_conv_then_upsample`)."""
 
     name = "compose-upsample"
 
@@ -337,6 +377,9 @@ class ComposeUpsample:
             shapes = graph.infer_shapes()
             (src,) = graph.inputs(u)
             up = graph.node(u)
+            if self.strict and self._after_conv(graph, u, src, shapes):
+                done.append(f"{src}+{u}")
+                continue
             for d in list(graph.consumers(u)):
                 node = graph.node(d)
                 comp = None
@@ -366,6 +409,26 @@ class ComposeUpsample:
                 graph.remove(u)
         self.report = {"composed": done}
         return graph, bool(done)
+
+    @staticmethod
+    def _after_conv(graph: Graph, u: str, src: str, shapes) -> bool:
+        """Compose ``u`` into the Conv2d ``src`` it upsamples when no reader of ``u`` is a
+        synapse or a Flatten (those compose with ``u`` themselves); the conv stays where
+        something else reads it."""
+        conv = graph.node(src)
+        if type(conv) is not Conv2d or any(
+                graph.node(d).is_synapse or isinstance(graph.node(d), Flatten)
+                for d in graph.consumers(u)):
+            return False
+        comp = _conv_then_upsample(conv, graph.node(u).scale)
+        (x,) = graph.inputs(src)
+        if comp is None or not _same_after(conv, graph.node(u), comp, shapes[x]):
+            return False
+        graph.g.nodes[u]["node"] = comp
+        graph.set_inputs(u, [x])
+        if not graph.consumers(src) and src not in graph.output_names():
+            graph.remove(src)
+        return True
 
     @staticmethod
     def _into_linear(graph: Graph, u: str, flat: str, shapes) -> None:

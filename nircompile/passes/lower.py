@@ -24,7 +24,7 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, SYNAPSE_TYPES, AdaptiveAvgPool2d, Add, Concat, Conv2d,
                            ConvTranspose2d, Delay, Flatten, Graph, IndexMap, Input, Linear,
-                           Output)
+                           Output, Upsample)
 
 from .compose_dense import ComposeDense, chain_through
 
@@ -188,9 +188,17 @@ class LowerAdd:
             if a not in graph:
                 continue
             ins = graph.inputs(a)
-            kinds = {type(graph.node(i)) for i in ins}
             if any(isinstance(graph.node(i), Add) for i in ins):
                 continue  # next iteration
+            ups = [i for i in ins if isinstance(graph.node(i), Upsample)]
+            if ups:
+                # the upsampled output of a conv is a synapse output: its transposed conv
+                from .compose_linear import ComposeUpsample
+                shapes = graph.infer_shapes()
+                for u in ups:
+                    (src,) = graph.inputs(u)
+                    ComposeUpsample._after_conv(graph, u, src, shapes)
+            kinds = {type(graph.node(i)) for i in ins}
             cons = graph.consumers(a)
             spikes = [i for i in ins if isinstance(graph.node(i), SPIKE_SOURCES)]
             if spikes and len(spikes) < len(ins) and all(
@@ -234,6 +242,14 @@ class LowerAdd:
                 delayed = [i for i in ins if isinstance(graph.node(i), Delay)]
                 if delayed:
                     raise UserError(f"{delayed[0]} (Delay): {DELAY_REFUSAL}")
+                ups = [i for i in ins if isinstance(graph.node(i), Upsample)]
+                if ups:
+                    (src,) = graph.inputs(ups[0])
+                    raise UserError(
+                        f"{a}: adds the nearest upsampling {ups[0]} of {src} "
+                        f"({graph.node(src).op}), which has no synapse form (the upsampling "
+                        "of a Conv2d of stride 1, dilation 1 and padding below its kernel "
+                        "size has: a transposed conv); upsample spikes, or such a conv")
                 raise UserError(f"{a}: adds {sorted(k.__name__ for k in kinds)} outputs; an Add "
                                 "must sum only synapse outputs or only spike tensors")
             if not graph.consumers(a):
