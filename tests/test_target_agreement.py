@@ -385,12 +385,20 @@ def assert_onnx_is_sim(q, x):
 
 
 def assert_mapping_accounts(q):
-    """Every neuron of every population mapped once, every group listed, usage verified."""
+    """Every neuron of every population mapped once, every group listed, usage verified,
+    the tiles' synapses those of the network (``geometry.layer_counts``)."""
+    from nircompile.geometry import layer_counts
     net = build_network(q)
     m = map_network(net, map_profile.load("loihi2"), rates={p: 0.1 for p in net.pops},
                     timesteps=T)
     doc = artifact.mapping_json(m)
     assert artifact.verify(doc) == []
+    if not any(p.role == "relay" for p in m.net.pops.values()):
+        want = sum(layer_counts(net.groups[g].node, tuple(
+            net.pops[net.groups[g].src].shape if net.groups[g].src in net.pops
+            else net.input_shape), tuple(pop.shape))[1]
+            for pop in net.pops.values() for g in pop.groups)
+        assert sum(int(u["connections"].sum()) for u in m.usage.values()) == want
     pops = {p["name"]: p for p in doc["network"]["populations"]}
     for name, pop in net.pops.items():
         seen = np.zeros(pop.shape if len(pop.shape) == 3 else (pop.shape[0], 1, 1), int)
