@@ -606,3 +606,27 @@ def test_upsampled_strided_conv_current_is_refused_in_one_line():
     with pytest.raises(UserError, match="upsampling interpolate of inner") as e:
         compile_graph(g, calib=None, x_default=x, timesteps=T)
     assert "\n" not in str(e.value)
+
+
+def test_cli_lava_agrees_with_cli_loihi2_sim(lava_python, tmp_path):
+    """``--target lava`` from the CLI, its ``lava_net.py`` run in lava-nc 0.10 on the same
+    frames: the spikes of ``loihi2-sim --schedule pipelined --save-spikes`` (aligned steps
+    both), on a 1-d model with per-neuron thresholds (``PerNeuronBeta1d``)."""
+    from nircompile.cli import main
+    from test_lava_target import run_lava
+    torch.manual_seed(0)
+    model, x, _ = same_as_snntorch(PerNeuronBeta1d().eval(), (2, 12), T)
+    ck = save_checkpoint(model, tmp_path / "m.pt", (2, 12), T,
+                         arch="test_target_agreement:PerNeuronBeta1d")
+    np.save(tmp_path / "x.npy", x)
+    common = [str(ck), "--input", str(tmp_path / "x.npy"), "--timesteps", str(T)]
+    assert main([*common, "--target", "lava", "-o", str(tmp_path / "lava")]) == 0
+    assert main([*common, "--target", "loihi2-sim", "--schedule", "pipelined",
+                 "--save-spikes", "-o", str(tmp_path / "sim")]) == 0
+    with np.load(tmp_path / "sim" / "spikes.npz") as z:
+        sim = {k: z[k] for k in z.files}
+    got, _ = run_lava(lava_python, tmp_path / "lava", x, membranes=False)
+    assert sorted(got) == sorted(sim)
+    for p in sim:
+        np.testing.assert_array_equal(got[p], sim[p], err_msg=p)
+    assert any(v.any() for v in sim.values())
