@@ -482,22 +482,26 @@ class WideRecurrent(nn.Module):
         return self.l2(self.c2(self.r1(self.c1(x))))
 
 
-def test_mapping_counts_the_output_axons_of_a_recurrent_group():
+@pytest.mark.parametrize("profile", ["loihi2", "loihi2-optimistic"])
+def test_mapping_counts_the_output_axons_of_a_recurrent_group(profile):
     """A recurrent population's spikes reach its own tiles through output axons like any
     reader's. The mapper left them out of its cost (its usage differed from the one
     ``mapping.json`` gives by recomputation: ``recorded output_axons 256 != 320`` on
     :class:`ConvRecurrent`); now the tiling search counts them per candidate and the
-    recorded usage is the recomputed one, here with the loop across several tiles."""
+    recorded usage is the recomputed one, here with the loop across several tiles, for the
+    tiles predicted for Lava's compiler (``loihi2``: the loop's axon-map entries counted
+    too) and for the own partitioner (``loihi2-optimistic``)."""
     from nircompile.frontends.snntorch_fx import trace
     torch.manual_seed(0)
     g = trace(WideRecurrent().eval(), (2, 32, 32))
     x = np.random.default_rng(0).random((1, 2, 32, 32), dtype=np.float32)
     q = compile_graph(g, calib=None, x_default=x, timesteps=2).graph
     net = build_network(q)
-    m = map_network(net, map_profile.load("loihi2"), rates={p: 0.1 for p in net.pops},
+    m = map_network(net, map_profile.load(profile), rates={p: 0.1 for p in net.pops},
                     timesteps=2)
     doc = artifact.mapping_json(m)
     assert artifact.verify(doc) == []
+    assert doc["basis"] == {"loihi2": "lava", "loihi2-optimistic": "search"}[profile]
     tiles = [c for c in doc["cores"] if c["population"] == "r1"]
     assert len(tiles) > 1
     assert all(c["usage"]["output_axons"] > 0 for c in tiles)

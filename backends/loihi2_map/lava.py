@@ -161,11 +161,12 @@ def _tiling(pop: TiledPopulation, tile: tuple[int, int, int]) -> Tiling:
 
 
 def axon_map(net: TilingView, name: str, tilings: dict[str, Tiling], lava_tiles) -> int:
-    """Axon-map entries of the fullest tile of ``name`` (module doc)."""
+    """Axon-map entries of the fullest tile of ``name`` (module doc); a recurrent group (the
+    population reading itself) is one of its readers."""
     tw, th, tc = lava_tiles[name]
     pix = tw * th
     total = 0
-    for qname, g in net.consumers()[name]:
+    for qname, g in net.consumers(loops=True)[name]:
         if qname not in tilings:
             continue
         t = tilings[qname]
