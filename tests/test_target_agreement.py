@@ -304,7 +304,24 @@ class PerNeuronBeta1d(nn.Module):
 
 
 
+class CatPool(nn.Module):
+    """Two branches' spikes concatenated, average-pooled, then a conv (a DenseNet transition:
+    ``torchvision/models/densenet.py`` ``_Transition`` pools the concatenated features of a
+    dense block before the next block's convs)."""
+
+    def __init__(self):
+        super().__init__()
+        self.c1, self.l1 = nn.Conv2d(2, 3, 3, padding=1), lk()
+        self.c2, self.l2 = nn.Conv2d(2, 2, 1), lk(0.8, 0.4)
+        self.c3, self.l3 = nn.Conv2d(5, 4, 3, padding=1), lk()
+
+    def forward(self, x):
+        s = torch.cat([self.l1(self.c1(x)), self.l2(self.c2(x))], 1)
+        return self.l3(self.c3(F.avg_pool2d(s, 2)))
+
+
 MODELS = {
+    "CatPool": (CatPool, (2, 8, 8)),
     "Audio1d": (Audio1d, (2, 32)),
     "BN1dMLP": (BN1dMLP, (16,)),
     "UpNeck": (UpNeck, (2, 8, 8)),
@@ -634,3 +651,33 @@ def test_cli_lava_agrees_with_cli_loihi2_sim(lava_python, tmp_path):
     for p in sim:
         np.testing.assert_array_equal(got[p], sim[p], err_msg=p)
     assert any(v.any() for v in sim.values())
+
+
+def test_nir_target_writes_a_pool_of_a_concatenation(tmp_path):
+    """``avg_pool(cat(a, b)) -> conv``: loihi2-sim, onnx and loihi2 ran it, the ``nir`` target
+    refused it (``concatenation cat feeds avg_pool2d (AvgPool2d); only a Conv2d ... can be
+    split per input``). A pool is per channel, so it is the concatenation of the pooled
+    parts; the conv after it is split per part. The file, read back, is the float target."""
+    import nircompile
+    torch.manual_seed(0)
+    model, x, g = same_as_snntorch(CatPool().eval(), (2, 8, 8), T, any_spikes=True)
+    r = nircompile.compile(model, target="nir", x=x, input_shape=(2, 8, 8), timesteps=T)
+    assert r.report["nir"]["node_types"]["AvgPool2d"] == 2
+    back = load_nir(r.path / "model.nir").graph
+    (a,), (b,) = run_float(back, x, T).outputs.values(), run_float(g, x, T).outputs.values()
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", ["Audio1d", "PerNeuronBeta1d", "RecurrentMLP", "MemOut"])
+def test_nir_file_compiles_to_the_same_integer_network(name, tmp_path):
+    """The ``nir`` export read back and compiled for loihi2-sim: the same spikes at every
+    output's population as the model compiled from PyTorch (one float network, one
+    quantization)."""
+    _, x, g, comp = _built(name)
+    back = load_nir(assert_nir_round_trip(g, x, tmp_path)).graph
+    qb = compile_graph(back, calib=None, x_default=x, timesteps=T).graph
+    na, nb = build_network(comp.graph), build_network(qb)
+    a, b = simulate(na, x, T), simulate(nb, x, T)
+    assert list(na.outputs) == list(nb.outputs)
+    for o in na.outputs:
+        np.testing.assert_array_equal(b.spikes[nb.outputs[o]], a.spikes[na.outputs[o]], o)
