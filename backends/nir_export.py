@@ -4,7 +4,7 @@ The exported graph is the float graph with BatchNorm folded (GroupNorm: the cali
 of the compile passes) and none of the chip's lowering: pooling feeding a conv, pool ->
 flatten -> linear and recurrence stay as written. Add nodes become summed edges, channel
 concatenations feeding a conv are split per part (a pool or an upsampling of a concatenation
-is the concatenation of the pooled parts: it moves before it). The file loads with ``nir.read`` (type
+is the concatenation of the pooled parts: it moves before it, as does a relay). The file loads with ``nir.read`` (type
 checking on).
 
 Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
@@ -89,33 +89,6 @@ def _inline_nested_concats(g: Graph) -> None:
                     g.remove(i)
 
 
-def _concat_after_pools(g: Graph) -> None:
-    """A per-channel map (a pool, a nearest upsampling) of a channel concatenation is the
-    concatenation of the map of each part (``pool(cat(a, b)) == cat(pool(a), pool(b))``,
-    exact): the map moves before the concatenation, which then reaches the synapse that
-    splits it per input (or is refused there by name)."""
-    changed = True
-    while changed:
-        changed = False
-        for name in list(g.topo_order()):
-            node = g.node(name)
-            if not isinstance(node, (SumPool2d, Upsample)):
-                continue
-            (src,) = g.inputs(name)
-            if not isinstance(g.node(src), Concat):
-                continue
-            parts = []
-            for k, p in enumerate(g.inputs(src)):
-                parts.append(g.add(g.unique_name(f"{name}.part{k}"), copy.copy(node), [p]))
-            cat = g.add(g.unique_name(f"{src}.{name}"), Concat(), parts)
-            g.redirect(name, cat)
-            g.remove(name)
-            if not g.consumers(src) and src not in g.output_names():
-                g.remove(src)
-            changed = True
-            break
-
-
 def _lower_add_concat(graph: Graph) -> Graph:
     """Remove Add (NIR sums incoming edges) and Concat feeding Conv2d/ConvTranspose2d (split
     the consumer's weight by input channel: one synapse per concatenated part) or a Linear of
@@ -124,7 +97,8 @@ def _lower_add_concat(graph: Graph) -> Graph:
     Works on a copy; anything else with a Concat is refused (the folded graph from the passes
     has no Concat left)."""
     g = graph.copy()
-    _concat_after_pools(g)
+    from nircompile.passes.lower import concat_after_channel_maps
+    concat_after_channel_maps(g)   # pool(cat(a, b)) == cat(pool(a), pool(b))
     _inline_nested_concats(g)
     shapes = g.infer_shapes()
     for name in list(g.topo_order()):

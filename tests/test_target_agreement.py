@@ -25,7 +25,9 @@ with per-neuron thresholds, an upsampling neck concatenated with a skip, residua
 MaxPool2d of spikes, global average pooling, per-neuron beta/threshold, recurrent neurons
 (RLeaky, linear and convolutional), Synaptic neurons, leaky-integrator readouts, a plain
 Linear readout, membrane outputs, two heads, immediate reset (``reset_delay=False``),
-depthwise-separable convs and a strided transposed conv.
+depthwise-separable convs and a strided transposed conv; and the forms this file's fixes
+made deployable: upsampled conv currents (an FPN merge), pools and upsamplings of a
+concatenation (DenseNet transitions, a U-Net decoder), recurrent populations across tiles.
 """
 
 from __future__ import annotations
@@ -318,6 +320,26 @@ class CatPool(nn.Module):
     def forward(self, x):
         s = torch.cat([self.l1(self.c1(x)), self.l2(self.c2(x))], 1)
         return self.l3(self.c3(F.avg_pool2d(s, 2)))
+
+
+class CatMap(nn.Module):
+    """Two branches' spikes concatenated, then max-pooled (``mode="max"``: a DenseNet-BC
+    stem/transition written with ``nn.MaxPool2d``) or nearest-upsampled (``mode="up"``: a
+    U-Net decoder that upsamples the merged features, ``F.interpolate(torch.cat(...))``)
+    before a conv."""
+
+    def __init__(self, mode="max"):
+        super().__init__()
+        self.mode = mode
+        s = 1 if mode == "max" else 2
+        self.c1, self.l1 = nn.Conv2d(2, 3, 3, padding=1, stride=s), lk()
+        self.c2, self.l2 = nn.Conv2d(2, 2, 1, stride=s), lk(0.8, 0.4)
+        self.c3, self.l3 = nn.Conv2d(5, 4, 3, padding=1), lk()
+
+    def forward(self, x):
+        s = torch.cat([self.l1(self.c1(x)), self.l2(self.c2(x))], 1)
+        m = F.max_pool2d(s, 2) if self.mode == "max" else F.interpolate(s, scale_factor=2)
+        return self.l3(self.c3(m))
 
 
 MODELS = {
@@ -681,3 +703,23 @@ def test_nir_file_compiles_to_the_same_integer_network(name, tmp_path):
     assert list(na.outputs) == list(nb.outputs)
     for o in na.outputs:
         np.testing.assert_array_equal(b.spikes[nb.outputs[o]], a.spikes[na.outputs[o]], o)
+
+
+@pytest.mark.parametrize("mode", ["max", "up"])
+def test_a_pool_or_upsampling_of_a_concatenation_deploys(mode, tmp_path):
+    """``max_pool2d(cat(a, b))`` / ``interpolate(cat(a, b))`` before a conv: refused by
+    loihi2-sim, onnx and loihi2 (``max_pool2d.sum (SumPool2d) reads the concatenation cat``,
+    ``interpolate (Upsample) reads the concatenation cat; only Conv2d, ... can be split``) and
+    for max by nir too, while the float target ran them. A per-channel map of a
+    concatenation is the concatenation of the mapped parts (``passes.lower.
+    concat_after_channel_maps``, shared by lower-concat and the NIR export). Float ==
+    snnTorch, the simulator follows the folded graph, onnx == loihi2-sim, the mapping
+    accounts, the NIR file is the float target."""
+    from helpers.snn import assert_sim_follows
+    torch.manual_seed(0)
+    model, x, g = same_as_snntorch(CatMap(mode).eval(), (2, 8, 8), T, any_spikes=True)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert_sim_follows(comp.graph, x, T, run_float(comp.folded_graph, x, T).spikes, 0.97)
+    assert_onnx_is_sim(comp.graph, x)
+    assert_mapping_accounts(comp.graph)
+    assert_nir_round_trip(g, x, tmp_path)

@@ -76,8 +76,49 @@ def _group_copy(syn, **changes):
     return g
 
 
+def _per_channel_map(node) -> bool:
+    """Whether ``node`` maps each channel on its own, the same way for every channel: a
+    pool (sum or average), a nearest upsampling, a relay (memoryless ``s = I > 0.5``) with
+    one threshold."""
+    from nircompile.ir import Relay, SumPool2d, Upsample
+    if isinstance(node, Relay):
+        return np.asarray(node.threshold).size == 1 and node.recurrent is None
+    return isinstance(node, (SumPool2d, Upsample))
+
+
+def concat_after_channel_maps(graph: Graph) -> bool:
+    """A per-channel map of a channel concatenation is the concatenation of the map of each
+    part (``pool(cat(a, b)) == cat(pool(a), pool(b))``, exact): the map moves before the
+    concatenation (one copy per part), until no concatenation feeds such a map; the
+    concatenation then reaches the synapse that splits it per input. Returns whether the
+    graph changed."""
+    import copy
+    changed, any_change = True, False
+    while changed:
+        changed = False
+        for name in list(graph.topo_order()):
+            node = graph.node(name)
+            ins = graph.inputs(name)
+            if len(ins) != 1 or not isinstance(graph.node(ins[0]), Concat) or \
+                    not _per_channel_map(node):
+                continue
+            src = ins[0]
+            parts = [graph.add(graph.unique_name(f"{name}.part{k}"), copy.deepcopy(node), [p])
+                     for k, p in enumerate(graph.inputs(src))]
+            cat = graph.add(graph.unique_name(f"{src}.{name}"), Concat(), parts)
+            graph.redirect(name, cat)
+            graph.remove(name)
+            if not graph.consumers(src) and src not in graph.output_names():
+                graph.remove(src)
+            changed = any_change = True
+            break
+    return any_change
+
+
 class LowerConcat:
-    """Replace channel concatenations by synapse groups (module docstring)."""
+    """Replace channel concatenations by synapse groups (module docstring); a pool, an
+    upsampling or a relay of a concatenation first moves before it
+    (:func:`concat_after_channel_maps`)."""
 
     name = "lower-concat"
 
@@ -85,9 +126,10 @@ class LowerConcat:
         self.report = {}
 
     def __call__(self, graph: Graph):
-        cats = graph.of_type(Concat)
-        if not cats:
+        if not graph.of_type(Concat):
             return graph, False
+        concat_after_channel_maps(graph)
+        cats = graph.of_type(Concat)
         shapes = graph.infer_shapes()
         # flatten nested concatenations
         for c in cats:
