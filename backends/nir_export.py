@@ -3,7 +3,8 @@
 The exported graph is the float graph with BatchNorm folded (GroupNorm: the calibrated fold
 of the compile passes) and none of the chip's lowering: pooling feeding a conv, pool ->
 flatten -> linear and recurrence stay as written. Add nodes become summed edges, channel
-concatenations feeding a conv are split per part. The file loads with ``nir.read`` (type
+concatenations feeding a conv are split per part (a pool or an upsampling of a concatenation
+is the concatenation of the pooled parts: it moves before it, as does a relay). The file loads with ``nir.read`` (type
 checking on).
 
 Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
@@ -96,6 +97,8 @@ def _lower_add_concat(graph: Graph) -> Graph:
     Works on a copy; anything else with a Concat is refused (the folded graph from the passes
     has no Concat left)."""
     g = graph.copy()
+    from nircompile.passes.lower import concat_after_channel_maps
+    concat_after_channel_maps(g)   # pool(cat(a, b)) == cat(pool(a), pool(b))
     _inline_nested_concats(g)
     shapes = g.infer_shapes()
     for name in list(g.topo_order()):
