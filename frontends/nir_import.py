@@ -124,27 +124,24 @@ def read_nir(path: str | Path):
         raise UserError(f"{path} is not an HDF5 file, so not a NIR graph (truncated or "
                         "corrupt?); re-export it with nir.write")
     check_nir_file(path)  # no links, external or virtual data, absurd sizes, non-finite values
-    # without nir's type inference (it rejects some valid graphs and its work grows with the
-    # square of the node count); the IR's shape checks follow on conversion
+    # without nir's type inference, at every nesting level (it rejects some valid graphs,
+    # e.g. a recurrent subgraph whose neuron has (1,) parameters for a population, and its
+    # work grows with the square of the node count); the IR's shape checks follow on
+    # conversion
     try:
-        return nir.read(path, type_check=False)
-    except TypeError as exc:
-        if "'input_shape'" in str(exc):
-            try:
-                return _read_without_input_shape(path)
-            except Exception:
-                pass
-        err = exc
+        return _read_untyped(path)
     except Exception as exc:
         err = exc
     raise UserError(f"{path} is not a valid NIR graph ({type(err).__name__}: "
                     f"{_first_line(err)}); re-export it with nir.write") from err
 
 
-def _read_without_input_shape(path):
-    """A file of a nir version before 1.0, whose ``Conv1d``/``Conv2d`` have no
-    ``input_shape`` (nir 1.0 added it for its type inference only; ``None`` there means
-    unknown): read with ``input_shape = None``."""
+def _read_untyped(path):
+    """``nir.read(path, type_check=False)`` with the type check off in nested graphs too
+    (``nir.read`` passes it to the top graph only; ``NIRGraph.from_dict`` builds the nested
+    ones with ``type_check=True``), and a ``Conv1d``/``Conv2d`` without ``input_shape`` (a
+    file of a nir version before 1.0, which added it for its type inference only) read
+    with ``input_shape = None`` (unknown)."""
     import h5py
     import nir
     from nir.serialization import hdf2dict
@@ -155,12 +152,16 @@ def _read_without_input_shape(path):
             t = t.decode() if isinstance(t, bytes) else t
             if t in ("Conv1d", "Conv2d") and "input_shape" not in d:
                 d["input_shape"] = None
+            if t == "NIRGraph":
+                if "type_check" in d:
+                    raise ValueError("a graph holds a 'type_check' entry, which nir.read "
+                                     "refuses too")
+                d["type_check"] = False
             for v in d.values():
                 fill(v)
     with h5py.File(path, "r") as f:
         data = hdf2dict(f["node"])
     fill(data)
-    data["type_check"] = False
     return nir.dict2NIRNode(data)
 
 
@@ -362,7 +363,10 @@ class _Converter:
             if self.input_shape is not None:
                 shape = tuple(self.input_shape)
             else:
-                per = per_sample_shape(shape, [self.nodes[k] for k in self.succ.get(name, [])])
+                ids = {id(v): k for k, v in self.nodes.items()}
+                per = per_sample_shape(
+                    shape, [self.nodes[k] for k in self.succ.get(name, [])],
+                    lambda n: [self.nodes[k] for k in self.post.get(ids[id(n)], [])])
                 if per != shape:
                     self.warnings.append(
                         f"NIR import: the Input {name}'s type {list(shape)} has "

@@ -217,14 +217,50 @@ def threshold_readers(nodes: dict, edges: list) -> dict:
     return out
 
 
-def per_sample_shape(shape: tuple, consumers: list) -> tuple:
+def _shape_free(n) -> bool:
+    """Whether NIR node ``n`` keeps its input's shape and says nothing about it: an
+    elementwise node (neuron, readout, Threshold, Scale, Delay) whose parameters all have
+    one value, or a Flatten of one axis (``start_dim == end_dim``: no change)."""
+    name = type(n).__name__
+    if name == "Flatten":
+        return int(np.asarray(n.start_dim)) == int(np.asarray(n.end_dim))
+    if name not in NEURON_TYPES + ("LI", "I", "CubaLI", "Threshold", "Scale", "Delay"):
+        return False
+    return all(np.size(v) == 1 for k, v in vars(n).items()
+               if k not in ("input_type", "output_type", "metadata")
+               and isinstance(v, np.ndarray))
+
+
+def _telling(consumers: list, readers) -> list:
+    """``consumers`` with each node that says nothing about its input's shape
+    (:func:`_shape_free`) replaced by its own readers (``readers(node)``), transitively
+    (each node once)."""
+    out, seen, todo = [], set(), list(consumers)
+    while todo:
+        n = todo.pop(0)
+        if id(n) in seen:
+            continue
+        seen.add(id(n))
+        nxt = readers(n) if readers is not None and _shape_free(n) else None
+        if nxt:
+            todo += nxt
+        else:
+            out.append(n)
+    return out
+
+
+def per_sample_shape(shape: tuple, consumers: list, readers=None) -> tuple:
     """The per-sample shape of an Input whose type is ``shape``: ``shape`` less the leading
     axes (a batch or time axis, as nirtorch-based exporters write without ``ignore_dims``)
     that every consumer's parameters show it does not take (Affine/Linear ``(N,)`` with
     ``N = in_features``, Conv2d ``(C, H, W)`` with ``C = C_in`` (Conv1d ``(C, L)``), pools
-    ``(C, H, W)``, a neuron or Scale the shape of its parameters); ``shape`` itself when any
-    consumer says nothing or takes it whole."""
+    ``(C, H, W)``, a Flatten its input type, a neuron or Scale the shape of its
+    parameters); ``shape`` itself when any consumer says nothing or takes it whole. With
+    ``readers`` (node -> the nodes reading it), a consumer that keeps the shape and says
+    nothing about it (one value per parameter: a Delay, a scalar Scale or neuron; a
+    Flatten of one axis) is read through to its readers."""
     import nir
+    consumers = _telling(consumers, readers)
     ranks = set()
     for n in consumers:
         if isinstance(n, (nir.Affine, nir.Linear)):
@@ -242,6 +278,10 @@ def per_sample_shape(shape: tuple, consumers: list) -> tuple:
                 shape[-2] == w.shape[1] * int(np.asarray(n.groups))
         elif isinstance(n, (nir.SumPool2d, nir.AvgPool2d)):
             r, ok = 3, len(shape) >= 3
+        elif isinstance(n, nir.Flatten) and _flatten_type(n) is not None:
+            it = _flatten_type(n)    # its input type is its input's shape
+            r = len(it)
+            ok = len(shape) >= r and tuple(shape[len(shape) - r:]) == it
         else:
             dims = [np.shape(v) for k, v in vars(n).items()
                     if k not in ("input_type", "output_type", "metadata")
@@ -250,8 +290,11 @@ def per_sample_shape(shape: tuple, consumers: list) -> tuple:
                                                                    "Scale", "Delay"):
                 return tuple(shape)
             r = max(len(d) for d in dims)
-            ok = all(tuple(shape[len(shape) - len(d):]) == tuple(d) for d in dims
-                     if len(d) == r) and len(shape) >= r
+            # its first axis is the input's, later ones may be 1 (a per-channel (C, 1, 1))
+            ok = len(shape) >= r and all(
+                d[0] == shape[len(shape) - r] and all(
+                    a in (1, b) for a, b in zip(d[1:], shape[len(shape) - r + 1:]))
+                for d in dims if len(d) == r)
         if not ok:
             return tuple(shape)
         ranks.add(r)
@@ -259,6 +302,15 @@ def per_sample_shape(shape: tuple, consumers: list) -> tuple:
         return tuple(shape)
     r = ranks.pop()
     return tuple(shape[len(shape) - r:]) if r < len(shape) else tuple(shape)
+
+
+def _flatten_type(node):
+    """A NIR ``Flatten``'s input type as a tuple of ints, or None when it has none."""
+    it = getattr(node, "input_type", None) or {}
+    it = it.get("input") if isinstance(it, dict) else None
+    if it is None or np.ndim(it) != 1 or not np.size(it):
+        return None
+    return tuple(int(v) for v in np.ravel(it))
 
 
 def rockpool_dt(tau: np.ndarray, r: np.ndarray, file_dt: float | None = None) -> float | None:
@@ -433,6 +485,10 @@ def flatten_reading(node, shape: tuple, consumers: list):
                               "interpreter and snnTorch's and norse's importers run it")
     if out is None:
         return "partial", nshape, None
+    flat_readers = bool(consumers) and all(type(c).__name__ in ("Affine", "Linear")
+                                           for c in consumers)
+    if out == nshape and not flat_readers:   # changes nothing: NIR's shape stays
+        return "same", out, note
     if len([d for d in out if d != 1]) <= 1 or out == (size,):
         return "whole", (size,), note
     if out == nshape:

@@ -15,7 +15,8 @@ def fit(a, shape) -> np.ndarray | None:
     ``shape`` by NIR's numpy rules, read in NIR's own coordinates; None when it does not fit.
 
     Two readings numpy's rules on the IR shape alone miss: leading axes of size 1 (an
-    exporter's ``(1, N)`` for ``(N,)``: the same values per neuron) are dropped, and a
+    exporter's ``(1, N)`` for ``(N,)``, ``(1, C, L)`` for a signal's ``(C, L)``: the same
+    values per neuron) are dropped, and a
     1-d signal, NIR's ``(C, L)`` held by the IR as ``(C, 1, L)``, broadcasts a parameter
     against ``(C, L)`` (its per-channel ``(C, 1)``, its full ``(C, L)``), then takes the
     IR's middle axis. A ``(C, 1, L)`` that is an image of height 1 reads such a parameter
@@ -28,7 +29,11 @@ def fit(a, shape) -> np.ndarray | None:
         return np.broadcast_to(a, shape)
     except ValueError:
         pass
-    if len(shape) == 3 and shape[1] == 1 and a.ndim <= 2:
+    if len(shape) == 3 and shape[1] == 1:
+        while a.ndim > 2 and a.shape[0] == 1:   # (1, C, L): a leading axis of NIR's (C, L)
+            a = a.reshape(a.shape[1:])
+        if a.ndim > 2:
+            return None
         try:
             sig = np.broadcast_to(a, (shape[0], shape[2]))
         except ValueError:
