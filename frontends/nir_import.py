@@ -40,7 +40,8 @@ LI, I          a non-spiking readout (``LeakyReadout``; nircompile's files: the 
                ``reset="none"`` spiking at that threshold (CubaLI: with its current); read by
                anything else: error.
                CubaLI: the same readout with its synaptic current (``alpha = 1 -
-               dt/tau_syn``; ``v_leak != 0``: error)
+               dt/tau_syn``; ``v_leak != 0``: its drive through the current, from a
+               start current, as for CubaLIF)
 graph          a neuron reading the Input, a neuron or a Flatten directly: an identity
                synapse of ones in between; nodes no Output depends on: left out; an edge
                listed twice: one edge (each with a warning)

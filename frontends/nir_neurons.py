@@ -194,7 +194,10 @@ def integrator(self, name, node, srcs, meta):
     the same with a current memory, ``c[t] = alpha c[t-1] + g S[t]``,
     ``v[t] = beta v[t-1] + c[t]``, ``alpha = 1 - dt/tau_syn``, ``beta = 1 - dt/tau_mem``,
     ``g = w_in dt/tau_syn * r dt/tau_mem`` (``c`` is the file's ``I`` times
-    ``r dt/tau_mem``); ``v_leak != 0`` is refused (the IR adds a bias to the current)."""
+    ``r dt/tau_mem``); ``v_leak != 0`` drives ``v`` by ``b = (dt/tau_mem) v_leak`` per
+    step, which the IR's bias (added to the current) gives as ``b (1 - alpha)`` from the
+    start current ``c[-1] = b``: a reset-free LIF with that ``syn_init`` (the integer
+    targets refuse a start state in one line)."""
     import nir
     srcs, shape = _inputs(self, name, srcs)
     dt = self.dt
@@ -216,9 +219,6 @@ def integrator(self, name, node, srcs, meta):
             if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt * TAU_RTOL):
                 raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g} "
                             "(or not finite)")
-            if bias is not None:
-                raise _Fail("v_leak != 0 with a synaptic current: the IR's current-based "
-                            "readout adds its bias to the current, not v")
             alpha = np.maximum(1.0 - dt / tau_syn, 0.0)
             gain = gain * _full(node.w_in, shape, "w_in") * (dt / tau_syn)
             if np.all(np.abs(alpha) <= 1e-6):
@@ -229,9 +229,14 @@ def integrator(self, name, node, srcs, meta):
     if thr_node is not None:   # LI/CubaLI -> Threshold: s = v > threshold, v never reset; as
         g = 1.0 if np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0) else gain  # for LIF, v/g
         thr = _full(thr_node.threshold, shape, "threshold") / g
-        return self._add(name, LIF(beta=_collapse(beta, shape), threshold=_collapse(
-            thr, shape), reset="none", bias=None if bias is None else _collapse(
-            bias / g, shape), alpha=None if alpha is None else _collapse(alpha, shape)), srcs)
+        b = None if bias is None else bias / g
+        lif = LIF(beta=_collapse(beta, shape), threshold=_collapse(thr, shape), reset="none",
+                  bias=None if b is None else _collapse(b, shape),
+                  alpha=None if alpha is None else _collapse(alpha, shape))
+        if alpha is not None and b is not None:   # the drive through the current (below)
+            lif.syn_init = _collapse(b, shape)
+            lif.bias = _collapse(b * (1 - np.clip(alpha, 0, 1)), shape)
+        return self._add(name, lif, srcs)
     if not np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
         # the output is v itself, so the gain stays: an explicit Scale on the input
         srcs = self._summed(name, srcs)
@@ -251,6 +256,12 @@ def integrator(self, name, node, srcs, meta):
             np.broadcast_to(mbias, shape), bias, rtol=1e-4, atol=1e-6):
         bias32 = mbias
     op = _text(meta.get("nircompile.op", ""))
+    syn_init = None
+    if alpha is not None and bias32 is not None:
+        # v's constant drive b per step through the current (as for a CubaLIF):
+        # c[t] = alpha c[t-1] + I[t] + b (1 - alpha) from c[-1] = b keeps the bias part at b
+        syn_init = np.asarray(bias32, np.float32)
+        bias32 = _collapse(np.asarray(bias32, np.float64) * (1 - np.clip(alpha, 0, 1)), shape)
     alpha32 = None
     if alpha is not None:
         alpha32 = _collapse(alpha, shape)
@@ -258,12 +269,16 @@ def integrator(self, name, node, srcs, meta):
         if ma is not None and np.allclose(np.broadcast_to(ma, shape), alpha, rtol=1e-5,
                                           atol=1e-6):
             alpha32 = ma
-    if op == "Readout" and np.all(beta32 == 1) and alpha is None:
+    if op == "Readout" and np.all(beta32 == 1) and alpha is None and syn_init is None:
         ir = Readout(bias=bias32)
     elif op == "LIF" and _text(meta.get("nircompile.reset", "")) == "none":
         thr = _meta_array(meta, "nircompile.threshold", "nircompile.threshold_shape")
         ir = LIF(beta=beta32, bias=bias32, reset="none", alpha=alpha32,
-                 threshold=np.asarray(np.inf, np.float32) if thr is None else thr)
+                 threshold=np.asarray(np.inf, np.float32) if thr is None else thr,
+                 syn_init=syn_init)
+    elif syn_init is not None:   # (a LeakyReadout starts at 0: the same as a reset-free LIF)
+        ir = LIF(beta=beta32, bias=bias32, reset="none", alpha=alpha32,
+                 threshold=np.asarray(np.inf, np.float32), syn_init=syn_init)
     else:
         ir = LeakyReadout(beta=beta32, bias=bias32, alpha=alpha32)
     out = self._add(name, ir, srcs)

@@ -81,7 +81,6 @@ def test_cuba_readout_is_exact_in_float_and_follows_in_integers(alpha, beta):
 import nir  # noqa: E402
 from test_nir_readouts import T as NT, _lif, _mlp, _round_trip  # noqa: E402
 
-from nircompile.errors import UserError  # noqa: E402
 from nircompile.frontends.nir_import import nir_to_graph  # noqa: E402
 
 
@@ -128,11 +127,22 @@ def test_foreign_cubali_file_is_forward_euler():
     assert np.allclose(got.reshape(10, 2, 4), np.stack(want), rtol=1e-5, atol=1e-6)
 
 
-def test_cubali_with_v_leak_is_refused_in_one_line():
-    ng, _ = _cubali_file(v_leak=0.2)
-    with pytest.raises(UserError, match="v_leak != 0 with a synaptic current") as e:
-        nir_to_graph(ng, dt=1e-4)
-    assert "\n" not in str(e.value)
+@pytest.mark.parametrize("v_leak", [0.2, -0.3])
+def test_cubali_with_v_leak_is_forward_euler(v_leak):
+    """``v_leak != 0`` (refused before): v's drive ``(dt/tau_mem) v_leak`` per step goes
+    through the current from a start current (``tests/test_nir_fuzz.py``), the float run
+    is forward Euler of NIR's equations."""
+    ng, w = _cubali_file(v_leak=v_leak)
+    g = nir_to_graph(ng, dt=1e-4)
+    x = np.random.default_rng(4).random((2, 6)).astype(np.float32)
+    got = list(run_float(g, x, 10).outputs.values())[0]
+    dt, i, v, want = 1e-4, np.zeros((2, 4)), np.zeros((2, 4)), []
+    I = x.astype(np.float64) @ w.T.astype(np.float64)
+    for _ in range(10):
+        i = i + dt / (4 * dt) * (-i + 1.5 * I)
+        v = v + dt / (10 * dt) * (v_leak - v + 2.0 * i)
+        want.append(v.copy())
+    assert np.allclose(got.reshape(10, 2, 4), np.stack(want), rtol=1e-5, atol=1e-5)
 
 
 def test_cuba_readout_onnx_step_equals_the_simulator():
