@@ -290,11 +290,20 @@ def per_sample_shape(shape: tuple, consumers: list, readers=None) -> tuple:
                                                                    "Scale", "Delay"):
                 return tuple(shape)
             r = max(len(d) for d in dims)
+            top = [d for d in dims if len(d) == r]
+            lead = min(len(d) - len(np.trim_zeros(np.array(d) - 1, "f")) for d in top)
+            if lead and readers is not None and readers(n):
+                # (1, C, H, W) parameters of a (1, C, H, W) type: rank 4 or 3 (the leading
+                # ones a batch axis, as fit() reads them); its readers decide when they can
+                sub = len(per_sample_shape(shape, readers(n), readers))
+                if r - lead <= sub < r:
+                    top = [d[r - sub:] for d in top]
+                    r = sub
             # its first axis is the input's, later ones may be 1 (a per-channel (C, 1, 1))
             ok = len(shape) >= r and all(
                 d[0] == shape[len(shape) - r] and all(
                     a in (1, b) for a, b in zip(d[1:], shape[len(shape) - r + 1:]))
-                for d in dims if len(d) == r)
+                for d in top)
         if not ok:
             return tuple(shape)
         ranks.add(r)

@@ -20,7 +20,8 @@ def fit(a, shape) -> np.ndarray | None:
     1-d signal, NIR's ``(C, L)`` held by the IR as ``(C, 1, L)``, broadcasts a parameter
     against ``(C, L)`` (its per-channel ``(C, 1)``, its full ``(C, L)``), then takes the
     IR's middle axis. A ``(C, 1, L)`` that is an image of height 1 reads such a parameter
-    the same wherever numpy's rules on ``(C, 1, W)`` accept it at all."""
+    the same wherever numpy's rules on ``(C, 1, W)`` accept it at all. A parameter that
+    differs from ``shape`` only in axes of size 1 holds the same values in C order."""
     a = np.asarray(a)
     shape = tuple(int(d) for d in shape)
     while a.ndim > len(shape) and a.shape[0] == 1:
@@ -29,6 +30,11 @@ def fit(a, shape) -> np.ndarray | None:
         return np.broadcast_to(a, shape)
     except ValueError:
         pass
+    if a.size == int(np.prod(shape)) and [d for d in a.shape if d != 1] == \
+            [d for d in shape if d != 1]:
+        # only axes of size 1 differ (NIR's (C, 1) after a flatten the IR holds as (C,)):
+        # the same values in C order
+        return a.reshape(shape)
     if len(shape) == 3 and shape[1] == 1:
         while a.ndim > 2 and a.shape[0] == 1:   # (1, C, L): a leading axis of NIR's (C, L)
             a = a.reshape(a.shape[1:])

@@ -661,6 +661,38 @@ def test_input_time_axis_seen_through_per_channel_parameters(tmp):
     _exact(ng, (2, 4, 4), tmp, sim=False)
 
 
+def test_input_batch_axis_with_batched_neuron_parameters(tmp):
+    """An Input typed ``(1, C, H, W)`` read by a neuron whose parameters are ``(1, C, H,
+    W)`` too (both with the batch axis), then a Conv2d: the parameters alone allow rank 4
+    or 3, so the batch axis was kept and the Conv2d refused (``expects a (C, H, W) input,
+    got (1, 2, 5, 5)``); the neuron's readers now decide (rank 3)."""
+    rng = np.random.default_rng(8)
+    ng = _chain({"input": nir.Input(np.array([1, 2, 5, 5])), "l": _lif((1, 2, 5, 5), 0.3),
+                 "c": nir.Conv2d(input_shape=(5, 5), weight=_w(rng, 2, 2, 3, 3), stride=1,
+                                 padding=1, dilation=1, groups=1,
+                                 bias=np.full(2, 0.3, np.float32)),
+                 "l2": _lif((2, 5, 5), 0.3), "output": nir.Output(np.array([1]))})
+    _exact(ng, (2, 5, 5), tmp)
+
+
+def test_parameters_that_differ_only_in_unit_axes(tmp):
+    """A conv's ``(4, 1, 1)`` output flattened from dim 1 is NIR's ``(4, 1)``, which the
+    IR holds as ``(4,)``; a neuron with ``(4, 1)`` parameters reads it: refused before
+    (``v_reset of shape (4, 1) does not fit the population (4,)``); only axes of size 1
+    differ, so the same values in C order."""
+    rng = np.random.default_rng(9)
+    lif = _lif((4, 1), 0.3)
+    lif.v_threshold = np.array([[0.2], [0.3], [0.4], [0.25]], np.float32)
+    ng = _chain({"input": nir.Input(np.array([2, 3, 3])),
+                 "c": nir.Conv2d(input_shape=(3, 3), weight=_w(rng, 4, 2, 3, 3, scale=0.5),
+                                 stride=1, padding=0, dilation=1, groups=1,
+                                 bias=np.full(4, 0.3, np.float32)),
+                 "f": nir.Flatten(input_type={"input": np.array([4, 1, 1])}, start_dim=1,
+                                  end_dim=-1),
+                 "l": lif, "output": nir.Output(np.array([1]))})
+    _exact(ng, (2, 3, 3), tmp)
+
+
 @pytest.mark.parametrize("end", ["output", "threshold"])
 @pytest.mark.parametrize("v_leak", [0.3, -0.2])
 def test_cuba_readout_with_v_leak(end, v_leak, tmp):
