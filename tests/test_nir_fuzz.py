@@ -48,7 +48,7 @@ from nircompile.frontends.nir_import import load
 
 DT = 1e-4
 T = 14
-EXAMPLES = int(os.environ.get("NIR_FUZZ_EXAMPLES", "60"))
+EXAMPLES = int(os.environ.get("NIR_FUZZ_EXAMPLES", "250"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
                 suppress_health_check=list(HealthCheck))
 SPIKING = ("LIF", "CubaLIF", "IF", "Threshold")
@@ -452,12 +452,14 @@ def _pool_of_input(graph) -> bool:
         isinstance(graph.node(i), Input) for i in graph.inputs(n)) for n in graph.names())
 
 
-def sim_follows(graph, x, want: dict, min_agreement: float = 0.9) -> None:
+def sim_follows(graph, x, want: dict, min_agreement: float = 0.85) -> None:
     """``helpers.snn.assert_sim_follows``' rule where a random graph may have a population
     that never spikes: both engines bit for bit; all neuron-steps of the populations the
     float graph makes spike agree over ``min_agreement``, each population of 8 neurons or
     more over 80 % (a population of two neurons behind a recurrent one drifts by
-    quantization: 84 % seen) with its firing rate within 0.1 of the float graph's."""
+    quantization: 84 % seen) with its firing rate within 0.1 of the float graph's.
+    ``min_agreement`` 0.85, not the helper's 0.9: three recurrent populations of 4 neurons
+    in a chain drift to 90 % by quantization over 14 steps, their rates within 0.03."""
     from nircompile.backends.loihi2_sim import build_network, simulate
     net = build_network(graph)
     slow = simulate(net, x, T, engine="reference")
