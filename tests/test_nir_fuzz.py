@@ -446,12 +446,6 @@ def _cli_refuses(path: Path, outdir: Path) -> str:
     return lines[0]
 
 
-def _pool_of_input(graph) -> bool:
-    from nircompile.ir import Input, SumPool2d
-    return any(isinstance(graph.node(n), SumPool2d) and any(
-        isinstance(graph.node(i), Input) for i in graph.inputs(n)) for n in graph.names())
-
-
 def sim_follows(graph, x, want: dict, min_agreement: float = 0.85) -> None:
     """``helpers.snn.assert_sim_follows``' rule where a random graph may have a population
     that never spikes: both engines bit for bit; all neuron-steps of the populations the
@@ -463,10 +457,7 @@ def sim_follows(graph, x, want: dict, min_agreement: float = 0.85) -> None:
     from nircompile.backends.loihi2_sim import build_network, simulate
     net = build_network(graph)
     slow = simulate(net, x, T, engine="reference")
-    # the fast engine's graded-input path runs a pool of the Input as a conv (an
-    # AttributeError in backends/loihi2_sim, test_fast_engine_pool_of_the_input below):
-    # the reference engine alone there
-    fast = slow if _pool_of_input(graph) else simulate(net, x, T)
+    fast = simulate(net, x, T)
     same = total = 0
     for n in net.pops:
         assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
@@ -717,15 +708,11 @@ def test_cuba_readout_with_v_leak(end, v_leak, tmp):
     assert check_file(_chain(nodes), (4,), tmp) in ("exact", "exact+sim")
 
 
-@pytest.mark.xfail(strict=True, raises=AttributeError,
-                   reason="backends/loihi2_sim fast engine: its graded-input path runs a "
-                          "pool of the Input as a convolution (synapse.py: no "
-                          "output_padding); not a frontend defect, left to the backend")
 @pytest.mark.parametrize("pool", [nir.SumPool2d, nir.AvgPool2d])
 def test_fast_engine_pool_of_the_input(pool):
-    """``Input -> SumPool2d/AvgPool2d -> LIF``: the float target is exact and the reference
-    engine runs; the fast engine raises ``AttributeError: 'SumPool2d' object has no
-    attribute 'output_padding'`` (found by the fuzzer)."""
+    """``Input -> SumPool2d/AvgPool2d -> LIF`` (found by the fuzzer): the fast engine equals
+    the reference engine bit for bit (its graded-input path ran the pool as a convolution
+    and raised ``AttributeError: 'SumPool2d' object has no attribute 'output_padding'``)."""
     from nircompile.backends.loihi2_sim import build_network, simulate
     from nircompile.frontends.nir_import import nir_to_graph
     from nircompile.passes.pipelines import compile_graph
@@ -736,8 +723,12 @@ def test_fast_engine_pool_of_the_input(pool):
     x = np.random.default_rng(6).random((2, 2, 5, 4)).astype(np.float32)
     comp = compile_graph(nir_to_graph(ng), calib=None, x_default=x, timesteps=T)
     net = build_network(comp.graph)
-    simulate(net, x, T, engine="reference")
-    simulate(net, x, T)
+    ref = simulate(net, x, T, engine="reference")
+    fast = simulate(net, x, T)
+    assert ref.spikes.keys() == fast.spikes.keys()
+    for n in ref.spikes:
+        assert np.array_equal(ref.spikes[n], fast.spikes[n]), n
+    assert any(v.any() for v in fast.spikes.values())
 
 
 @pytest.fixture

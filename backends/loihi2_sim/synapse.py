@@ -25,6 +25,7 @@ method computes it exactly:
   ``kh*kw*C`` outputs (:class:`PhaseOutput`); the neuron kernel reads that layout in place
   (depth-to-space indexing, no copy);
 * pooling: float32 sum pooling of binary spikes (counts <= kh*kw) times the scalar mantissa;
+  of the graded input frame, in float32 below the ``B_g < 2**24`` bound, else in float64;
 * merged concatenations (:func:`concat_kernel`): one ``qconv`` for the groups a lowered
   concatenation leaves when their exponent is ``>= 0`` (then the shifted sums add);
 * ``events`` (:mod:`.event_kernel`, numba): only the synapses of the inputs that spiked,
@@ -279,10 +280,13 @@ class GroupKernel:
                 return torch._int_mm(x2.to(torch.int8).contiguous(), w)
             y = x2.to(w.dtype) @ w.T
             return y if m == "f32" else y.to(self.out_dtype)
-        if m == "pool":
-            xf = x.to(torch.float32).permute(0, 3, 1, 2)
+        if self.is_pool:
+            # sum pooling times the scalar mantissa: float32 for spikes ("pool") and for a
+            # graded frame within the float32 bound ("f32"), float64 above it ("f64")
+            dt = torch.float64 if m == "f64" else torch.float32
+            xf = x.to(dt).permute(0, 3, 1, 2)
             y = F.avg_pool2d(xf, node.kernel_size, node.stride, pad, divisor_override=1)
-            return (y.permute(0, 2, 3, 1) * w).contiguous()
+            return (y.permute(0, 2, 3, 1) * float(self.wm.reshape(-1)[0])).contiguous()
         if m in ("qconv", "qconv_split", "qconvt"):
             xu = x.view(torch.uint8).permute(0, 3, 1, 2)
             if m == "qconvt":
