@@ -111,27 +111,12 @@ def _cubali_file(v_leak=0.0, r=2.0, w_in=1.5, dt=1e-4):
     return nir.NIRGraph(nodes=nodes, edges=edges), w
 
 
-def test_foreign_cubali_file_is_forward_euler():
+@pytest.mark.parametrize("v_leak", [0.0, 0.2, -0.3])
+def test_foreign_cubali_file_is_forward_euler(v_leak):
     """A CubaLI written by another library (no nircompile metadata, gains r and w_in not 1):
-    the float run is forward Euler of NIR's equations, the output the membrane."""
-    ng, w = _cubali_file()
-    g = nir_to_graph(ng, dt=1e-4)
-    x = np.random.default_rng(4).random((2, 6)).astype(np.float32)
-    got = list(run_float(g, x, 10).outputs.values())[0]
-    dt, i, v, want = 1e-4, np.zeros((2, 4)), np.zeros((2, 4)), []
-    I = x.astype(np.float64) @ w.T.astype(np.float64)
-    for _ in range(10):
-        i = i + dt / (4 * dt) * (-i + 1.5 * I)
-        v = v + dt / (10 * dt) * (-v + 2.0 * i)
-        want.append(v.copy())
-    assert np.allclose(got.reshape(10, 2, 4), np.stack(want), rtol=1e-5, atol=1e-6)
-
-
-@pytest.mark.parametrize("v_leak", [0.2, -0.3])
-def test_cubali_with_v_leak_is_forward_euler(v_leak):
-    """``v_leak != 0`` (refused before): v's drive ``(dt/tau_mem) v_leak`` per step goes
-    through the current from a start current (``tests/test_nir_fuzz.py``), the float run
-    is forward Euler of NIR's equations."""
+    the float run is forward Euler of NIR's equations, the output the membrane. With
+    ``v_leak != 0`` (refused before) v's drive ``(dt/tau_mem) v_leak`` per step goes
+    through the current from a start current (found by ``tests/test_nir_fuzz.py``)."""
     ng, w = _cubali_file(v_leak=v_leak)
     g = nir_to_graph(ng, dt=1e-4)
     x = np.random.default_rng(4).random((2, 6)).astype(np.float32)
@@ -142,7 +127,8 @@ def test_cubali_with_v_leak_is_forward_euler(v_leak):
         i = i + dt / (4 * dt) * (-i + 1.5 * I)
         v = v + dt / (10 * dt) * (v_leak - v + 2.0 * i)
         want.append(v.copy())
-    assert np.allclose(got.reshape(10, 2, 4), np.stack(want), rtol=1e-5, atol=1e-5)
+    assert np.allclose(got.reshape(10, 2, 4), np.stack(want), rtol=1e-5,
+                       atol=1e-6 if v_leak == 0 else 1e-5)
 
 
 def test_cuba_readout_onnx_step_equals_the_simulator():
