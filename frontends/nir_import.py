@@ -125,6 +125,11 @@ def read_nir(path: str | Path):
         raise UserError(f"{path} is not an HDF5 file, so not a NIR graph (truncated or "
                         "corrupt?); re-export it with nir.write")
     check_nir_file(path)  # no links, external or virtual data, absurd sizes, non-finite values
+    with h5py.File(path, "r") as f:
+        if "node" not in f:
+            raise UserError(f"{path} is an HDF5 file but not a NIR graph (it has no 'node' "
+                            "group at its root, which nir.write writes); pass the NIR file "
+                            "the model was exported to")
     # without nir's type inference, at every nesting level (it rejects some valid graphs,
     # e.g. a recurrent subgraph whose neuron has (1,) parameters for a population, and its
     # work grows with the square of the node count); the IR's shape checks follow on

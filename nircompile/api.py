@@ -42,6 +42,7 @@ from .inputs import checked_report_rates, rates_file
 from .options import MAX_TIMESTEPS, SIMULATE, CompileOptions
 from .outputs import OutputDir, json_text
 from .passes.pipelines import PipelineConfig, compile_from_ctx, lower_for_mapping
+from .file_kinds import sniff
 from .preflight import check_run_memory, preflight
 from .target_contract import Needs, Target
 from .targets import BUNDLE_WRITER, TARGETS
@@ -77,8 +78,20 @@ def load_model(model, options: CompileOptions):
     if not isinstance(model, (str, os.PathLike)):
         raise UserError(f"model must be a torch.nn.Module or a model file path, not "
                         f"{type(model).__name__}")
-    loader = resolve(FRONTENDS.get(Path(model).suffix.lower(), DEFAULT_FRONTEND))
-    return loader(str(model), options)
+    return resolve(frontend_of(model))(str(model), options)
+
+
+def frontend_of(path) -> str:
+    """The loader (``"module:function"``) for model file ``path``: by its content where its
+    bytes tell (:func:`nircompile.file_kinds.sniff`: a NIR graph whatever its suffix), else
+    by its suffix. A file no frontend reads is refused here, in one line."""
+    path = Path(path)
+    kind = sniff(path) if path.is_file() else None
+    if kind is not None and kind.refusal:
+        raise UserError(kind.refusal)
+    if kind is not None and kind.frontend is not None:
+        return FRONTENDS[".nir"] if kind.frontend == "nir" else DEFAULT_FRONTEND
+    return FRONTENDS.get(path.suffix.lower(), DEFAULT_FRONTEND)
 
 
 def frames_from(value, shape, what: str) -> tuple[np.ndarray, str]:
