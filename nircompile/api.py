@@ -55,6 +55,8 @@ FRONTENDS = {
 DEFAULT_FRONTEND = "nircompile.frontends.torch_file:load_from_args"
 MODULE_FRONTEND = "nircompile.frontends.torch_file:load_module"
 FAMILY = "nircompile.frontends.family:family_of"
+#: ``(loaded, frame, timesteps)``: the traced graph against the module's forward, or refused
+TRACE_CHECK = "nircompile.frontends.snntorch_check:check_against_module"
 DEFAULT_INPUT_SOURCE = "default: numpy.random.default_rng(0), U[0,1)"
 
 
@@ -92,6 +94,16 @@ def frontend_of(path) -> str:
     if kind is not None and kind.frontend is not None:
         return FRONTENDS[".nir"] if kind.frontend == "nir" else DEFAULT_FRONTEND
     return FRONTENDS.get(path.suffix.lower(), DEFAULT_FRONTEND)
+
+
+def check_trace(loaded, frame: np.ndarray, timesteps: int) -> dict | None:
+    """The traced graph against the model's own forward on ``frame`` ``[1, *input shape]``
+    (models given as an ``nn.Module`` or a ``.pt`` file: :data:`TRACE_CHECK`); refuses a
+    difference (:class:`UserError`). Records ``model.trace_check`` in the report; None for a
+    NIR graph (no forward to compare with)."""
+    if loaded.module is None:
+        return None
+    return resolve(TRACE_CHECK)(loaded, frame, timesteps)
 
 
 def frames_from(value, shape, what: str) -> tuple[np.ndarray, str]:
@@ -366,6 +378,8 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
                  else (default_input(shape), DEFAULT_INPUT_SOURCE))
     calib = options.calib if calib is None else calib
     cal = frames_from(calib, shape, "calibration")[0] if calib is not None else None
+    with timer.phase("trace check"):
+        check_trace(loaded, xs[:1], T)
     (inp,) = loaded.graph.input_names()
     gshape = tuple(loaded.graph.node(inp).shape)
     if gshape != shape:  # a 1-d signal (C, L) is the graph's (C, 1, L): the same values

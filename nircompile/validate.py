@@ -328,12 +328,13 @@ def run_validate(args, console=None) -> dict:
 
 
 def _validate(args, opts, threads, pool, t_start, console) -> dict:
-    from .api import _timesteps, frames_from
+    from .api import _timesteps, check_trace, frames_from
     from .passes.pipelines import compile_graph
     from .validate_pool import Serial, payload
     loaded = load_model(args.model, opts)
     T = _timesteps(opts, loaded)
     frames = FrameSet(args.data, tuple(loaded.input_shape))
+    check_trace(loaded, frames.frame(0)[None], T)    # before anything is written
     calib = frames_from(opts.calib, frames.shape, "calibration")[0] if opts.calib else None
     header = _header(args, opts, frames, T)
     outdir = Path(args.outdir)

@@ -91,7 +91,20 @@ def same_as_snntorch(model, shape, timesteps: int, tune: bool = True, scale: boo
     for a, b in zip(got, ref):
         assert np.array_equal(a.reshape(b.shape), b)
         assert b.any() or not any_spikes
+    assert_trace_check_passes(model, g, x, shape, timesteps)
     return model, x, g
+
+
+def assert_trace_check_passes(model, graph, x, shape, timesteps: int) -> dict:
+    """The run's trace check (nircompile.frontends.snntorch_check) on a model whose float
+    target equals snnTorch: it must not refuse, and compares something."""
+    from nircompile.frontends.snntorch_check import check_against_module
+    from nircompile.frontends.torch_file import LoadedModel
+    loaded = LoadedModel(graph=graph, module=model, input_shape=tuple(shape),
+                         timesteps=timesteps, source={})
+    section = check_against_module(loaded, x[:1], timesteps)
+    assert section["result"] == "equal", section
+    return section
 
 
 def deploys_like_snntorch(model, shape, timesteps: int, min_agreement: float = 0.97,

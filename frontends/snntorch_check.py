@@ -1,0 +1,182 @@
+"""The traced graph against the model's own forward, before anything is deployed.
+
+Tracing reads a model's Python forward as a graph. A form it read wrongly would deploy a
+network that computes something else, and every report would describe that other network:
+an accepted-but-wrong result. So every run from an ``nn.Module`` first runs both on the run's
+first input frame for the first :data:`CHECK_STEPS` timesteps (a loop model: its forward's
+loop, compared on those steps):
+
+* the model itself, from reset, with forward hooks on its snnTorch neuron modules;
+* the traced graph in the float executor (:func:`nircompile.executor.run_float`).
+
+Compared bit for bit: every graph output against the forward's return value in the same
+order (where the counts and sizes match), and every neuron layer's spikes against its
+module's (where the module is called once per step and returns 0/1 spikes). A difference is
+a tracing defect: the run is refused in one line naming the layer and step, unless the
+frontend already noted that the float graph computes in another float order or precision
+than the model (report ``model.warnings`` "float reference: ..."), where it is a warning.
+
+Report ``model.trace_check``: ``steps``, ``outputs`` and ``populations`` compared, and
+``result``: ``"equal"`` or what differed (or why nothing could be compared).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import snntorch as snn
+import torch
+
+from nircompile.errors import UserError
+
+from .snntorch_fx import _uncompiled
+
+#: timesteps compared (a tracing defect shows in the first step, a state defect in the second)
+CHECK_STEPS = 2
+
+
+class TraceMismatch(UserError):
+    """The traced graph computes something else than the model's forward."""
+
+
+def check_against_module(loaded, frame: np.ndarray, timesteps: int) -> dict:
+    """Compare ``loaded.graph`` with ``loaded.module`` on ``frame`` (``[1, *model input
+    shape]``, float32); returns the report section, records it in ``loaded.source``
+    (``trace_check``) and raises :class:`TraceMismatch` on a difference (see module
+    docstring)."""
+    from nircompile.executor import frames_view, run_float
+    graph, model = loaded.graph, _uncompiled(loaded.module)
+    loop = graph.meta.get("time_loop") or {}
+    steps = min(CHECK_STEPS, int(timesteps), int(loop.get("steps") or timesteps))
+    (inp,) = graph.input_names()
+    gframe = frames_view(np.ascontiguousarray(frame, np.float32), tuple(graph.node(inp).shape))
+    lifs = [n for n in graph.lif_names() if graph.node(n).op == "LIF"]
+    try:
+        ref_out, ref_spk = _module_run(model, frame, steps, loop, lifs)
+    except Exception as exc:   # noqa: BLE001  (the user's forward may raise anything)
+        return _record(loaded, {"steps": 0, "result": f"not compared: the model's forward "
+                                f"raised {type(exc).__name__} on the input frame"})
+    got = run_float(graph, gframe, steps)
+    gouts = [got.outputs[n] for n in graph.output_names()]
+    problems, n_out, n_pop = [], 0, 0
+    if len(gouts) == len(ref_out) and all(g.size == r.size for g, r in zip(gouts, ref_out)):
+        for name, g, r in zip(graph.output_names(), gouts, ref_out):
+            n_out += 1
+            if (t := _first_difference(g.reshape(r.shape), r)) is not None:
+                problems.append(f"output {name} at step {t + 1}")
+    for name, r in ref_spk.items():
+        g = got.spikes.get(name)
+        if g is None or g.size != r.size:
+            continue
+        n_pop += 1
+        if (t := _first_difference(g.reshape(r.shape), r)) is not None:
+            problems.append(f"the spikes of {name} at step {t + 1}")
+    section = {"steps": steps, "outputs": n_out, "populations": n_pop,
+               "result": "equal" if not problems else "differs: " + "; ".join(problems)}
+    if n_out + n_pop == 0:
+        section["result"] = "not compared: no output or neuron layer matched one to one"
+    _record(loaded, section)
+    if problems:
+        notes = [w for w in loaded.source.get("warnings", []) if w.startswith("float reference")]
+        if notes:
+            loaded.source.setdefault("warnings", []).append(
+                f"the float graph differs from the model's own forward ({problems[0]}), as "
+                "its float reference note says")
+        else:
+            raise TraceMismatch(
+                f"the traced graph does not compute what the model's forward computes: "
+                f"{problems[0]} differs on the input frame (of {steps} steps compared), so "
+                "nircompile read a form of this model wrongly and deploys nothing; please "
+                "report it with the model, and rewrite that part of the forward in a plainer "
+                "form meanwhile")
+    return section
+
+
+def _record(loaded, section: dict) -> dict:
+    loaded.source["trace_check"] = section
+    if section["result"].startswith("not compared"):
+        loaded.source.setdefault("warnings", []).append(
+            f"the trace was not checked against the model's own forward "
+            f"({section['result'][len('not compared: '):]})")
+    return section
+
+
+def _first_difference(a: np.ndarray, b: np.ndarray) -> int | None:
+    """First step (axis 0) where ``a`` and ``b`` differ bit for bit (NaN equals NaN)."""
+    for t in range(a.shape[0]):
+        if not np.array_equal(a[t], b[t], equal_nan=True):
+            return t
+    return None
+
+
+def _module_run(model, frame, steps: int, loop: dict, lifs: list[str]):
+    """``(outputs, spikes)`` of ``model``'s own forward from reset: outputs as ``[steps, B,
+    ...]`` arrays in return order; spikes ``[steps, B, ...]`` of each neuron module in
+    ``lifs`` called once per step with 0/1 outputs."""
+    dtype = next((p.dtype for p in model.parameters()), torch.float32)
+    x = torch.as_tensor(np.asarray(frame, np.float32)).to(dtype)
+    named = dict(model.named_modules())
+    calls: dict[str, list] = {n: [] for n in lifs
+                              if isinstance(named.get(n), snn.SpikingNeuron)}
+    hooks = []
+    for n in calls:
+        def hook(mod, inp, out, n=n):
+            spk = out[0] if isinstance(out, tuple) else out
+            if isinstance(spk, torch.Tensor):
+                calls[n].append(spk.detach().float().cpu().numpy().copy())
+        hooks.append(named[n].register_forward_hook(hook))
+    was = model.training
+    model.eval()
+    step = getattr(model, "step", None)
+    fn = step if callable(step) else model
+    try:
+        _reset(model)
+        # the forward's own warnings were reported when it was traced: not twice
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if loop:
+                n = int(loop["steps"])
+                index = loop.get("time_index") if loop.get("time_major") else None
+                xin = (x if index is None else
+                       torch.stack([x] * n, dim=0 if index == "x[step]" else 1))
+                out = fn(xin)
+                outs = [_steps_first(o, n, int(x.shape[0]))[:steps]
+                        for o in (out if isinstance(out, tuple) else (out,))]
+            else:
+                per = []
+                for _ in range(steps):
+                    out = fn(x)
+                    per.append([o.detach().float().cpu().numpy().copy()
+                                for o in (out if isinstance(out, tuple) else (out,))])
+                outs = [np.stack([s[k] for s in per]) for k in range(len(per[0]))]
+    finally:
+        for h in hooks:
+            h.remove()
+        _reset(model)
+        model.train(was)
+    want = int(loop["steps"]) if loop else steps
+    spikes = {}
+    for n, v in calls.items():
+        if len(v) == want and all(np.isin(a, (0.0, 1.0)).all() for a in v[:steps]):
+            spikes[n] = np.stack(v[:steps])
+    return [o for o in outs if o is not None], spikes
+
+
+def _steps_first(o, n: int, batch: int):
+    """A loop forward's stacked output as ``[n, B, ...]`` (stacked on dim 0 or, batch-first,
+    dim 1), else None (not comparable step by step)."""
+    if not isinstance(o, torch.Tensor):
+        return None
+    a = o.detach().float().cpu().numpy()
+    if a.ndim >= 2 and a.shape[0] == n and a.shape[1] == batch:
+        return a
+    if a.ndim >= 2 and a.shape[0] == batch and a.shape[1] == n:
+        return np.swapaxes(a, 0, 1)
+    return None
+
+
+def _reset(model) -> None:
+    for m in model.modules():
+        if isinstance(m, snn.SpikingNeuron):
+            m.reset_mem()
