@@ -54,13 +54,14 @@ def check_against_module(loaded, frame: np.ndarray, timesteps: int) -> dict:
     lifs = [n for n in graph.lif_names() if graph.node(n).op == "LIF"]
     try:
         ref_out, ref_spk = _module_run(model, frame, steps, loop, lifs)
-    except Exception as exc:   # noqa: BLE001  (the user's forward may raise anything)
+    except _ForwardFailed as exc:
         return _record(loaded, {"steps": 0, "result": f"not compared: the model's forward "
-                                f"raised {type(exc).__name__} on the input frame"})
+                                f"raised {type(exc.__cause__).__name__} on the input frame"})
     got = run_float(graph, gframe, steps)
     gouts = [got.outputs[n] for n in graph.output_names()]
     problems, n_out, n_pop = [], 0, 0
-    if len(gouts) == len(ref_out) and all(g.size == r.size for g, r in zip(gouts, ref_out)):
+    if len(gouts) == len(ref_out) and all(r is not None and g.size == r.size
+                                          for g, r in zip(gouts, ref_out)):
         for name, g, r in zip(graph.output_names(), gouts, ref_out):
             n_out += 1
             if (t := _first_difference(g.reshape(r.shape), r)) is not None:
@@ -140,16 +141,13 @@ def _module_run(model, frame, steps: int, loop: dict, lifs: list[str]):
                 index = loop.get("time_index") if loop.get("time_major") else None
                 xin = (x if index is None else
                        torch.stack([x] * n, dim=0 if index == "x[step]" else 1))
-                out = fn(xin)
-                outs = [_steps_first(o, n, int(x.shape[0]))[:steps]
-                        for o in (out if isinstance(out, tuple) else (out,))]
+                outs = [None if (a := _steps_first(o, n, int(x.shape[0]))) is None
+                        else a[:steps] for o in _values(_call(fn, xin))]
             else:
-                per = []
-                for _ in range(steps):
-                    out = fn(x)
-                    per.append([o.detach().float().cpu().numpy().copy()
-                                for o in (out if isinstance(out, tuple) else (out,))])
-                outs = [np.stack([s[k] for s in per]) for k in range(len(per[0]))]
+                per = [_values(_call(fn, x)) for _ in range(steps)]
+                outs = [None if any(s[k] is None or s[k].shape != per[0][k].shape
+                                    for s in per) else np.stack([s[k] for s in per])
+                        for k in range(len(per[0]))]
     finally:
         for h in hooks:
             h.remove()
@@ -160,7 +158,24 @@ def _module_run(model, frame, steps: int, loop: dict, lifs: list[str]):
     for n, v in calls.items():
         if len(v) == want and all(np.isin(a, (0.0, 1.0)).all() for a in v[:steps]):
             spikes[n] = np.stack(v[:steps])
-    return [o for o in outs if o is not None], spikes
+    return outs, spikes
+
+
+class _ForwardFailed(Exception):
+    """The model's own forward raised (``__cause__``) on the check's input."""
+
+
+def _call(fn, x):
+    try:
+        return fn(x)
+    except Exception as exc:   # noqa: BLE001  (the user's forward may raise anything)
+        raise _ForwardFailed() from exc
+
+
+def _values(out) -> list:
+    """A forward's return value as arrays, in return order (None where not a tensor)."""
+    return [o.detach().float().cpu().numpy().copy() if isinstance(o, torch.Tensor) else None
+            for o in (out if isinstance(out, tuple) else (out,))]
 
 
 def _steps_first(o, n: int, batch: int):

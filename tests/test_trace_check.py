@@ -168,3 +168,31 @@ def test_graph_lif_names_are_the_modules_checked():
     g = trace(m, (2, 8, 8))
     names = {n for n in g.lif_names() if isinstance(g.node(n), LIF)}
     assert names <= {n for n, mod in m.named_modules() if isinstance(mod, snn.SpikingNeuron)}
+
+
+class _DictOut(zoo.ConvLinear):
+    def forward(self, x):
+        return {"spikes": super().forward(x)}
+
+
+class _Fails(zoo.ConvLinear):
+    def forward(self, x):
+        raise RuntimeError("needs a batch of 2")
+
+
+def test_a_return_value_it_cannot_compare_leaves_the_layers_compared():
+    torch.manual_seed(0)
+    m = _gain(zoo.ConvLinear())
+    g = trace(m, (2, 8, 8))
+    x = np.random.default_rng(0).random((1, 2, 8, 8), np.float32)
+    other = _DictOut()
+    other.load_state_dict(m.state_dict())
+    section = check_against_module(LoadedModel(graph=g, module=other, input_shape=(2, 8, 8),
+                                               timesteps=3, source={}), x, 3)
+    assert section == {"steps": 2, "outputs": 0, "populations": 2, "result": "equal"}
+    src = {}
+    section = check_against_module(LoadedModel(graph=g, module=_Fails(), input_shape=(2, 8, 8),
+                                               timesteps=3, source=src), x, 3)
+    assert section["result"] == ("not compared: the model's forward raised RuntimeError on "
+                                 "the input frame")
+    assert any("not checked against the model's own forward" in w for w in src["warnings"])
