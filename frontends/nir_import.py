@@ -52,8 +52,9 @@ Conv2d meta    ``nircompile.kernel``: the non-square kernel the exporter squared
 =============  ===============================================================================
 
 Per-neuron parameters (neurons, Threshold, Scale, Delay) broadcast to the population by numpy's
-rules in NIR's coordinates (``nir_params.fit``: leading axes of size 1 dropped, a signal's
-parameters read against ``(C, L)``).
+rules in NIR's coordinates (``nir_params.fit``: leading axes of size 1 or of copies
+dropped, a signal's parameters read against ``(C, L)``, a parameter of one value fits any
+population).
 
 A neuron in snnTorch's export convention (``r = tau/dt``, ``v_reset = 0``) without
 nircompile's ``nircompile.reset`` metadata adds a warning to the load (``source["warnings"]``):
@@ -158,12 +159,36 @@ def _read_untyped(path):
                     raise ValueError("a graph holds a 'type_check' entry, which nir.read "
                                      "refuses too")
                 d["type_check"] = False
+                if "edges" in d:   # node names as HDF5 keeps them: strings
+                    d["edges"] = [_edge(e) for e in d["edges"]]
             for v in d.values():
                 fill(v)
     with h5py.File(path, "r") as f:
         data = hdf2dict(f["node"])
     fill(data)
     return nir.dict2NIRNode(data)
+
+
+def _edge(e) -> tuple[str, str]:
+    """A stored edge as a pair of node names (:func:`_edge_end`)."""
+    if isinstance(e, (str, bytes)) or np.ndim(e) != 1 or len(e) != 2:
+        raise ValueError(f"edge {e!r} is not a pair of node names")
+    return (_edge_end(e[0]), _edge_end(e[1]))
+
+
+def _edge_end(v) -> str:
+    """One end of a stored edge as the name of its node. HDF5 keeps node names as group
+    keys (strings); ``nir.write`` stores the edges as given, so a graph whose nodes are
+    keyed by integers (lava-dl's ``lava_to_nir`` in github:neuromorphs/NIR,
+    ``docs/source/examples/lava/lava_to_nir.py``, numbers its layers) holds integer edges
+    that name the nodes ``"0"``, ``"1"``, ... (``nir.read`` refuses them)."""
+    if isinstance(v, (bytes, np.bytes_)):
+        return bytes(v).decode("utf8")
+    if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+        return str(int(v))
+    if isinstance(v, str):
+        return str(v)
+    raise TypeError(f"edge end {v!r} is not a node name")
 
 
 class _Converter:

@@ -14,18 +14,24 @@ def fit(a, shape) -> np.ndarray | None:
     """Parameter ``a`` (a NIR node's per-neuron array) broadcast to the IR population
     ``shape`` by NIR's numpy rules, read in NIR's own coordinates; None when it does not fit.
 
-    Two readings numpy's rules on the IR shape alone miss: leading axes of size 1 (an
-    exporter's ``(1, N)`` for ``(N,)``, ``(1, C, L)`` for a signal's ``(C, L)``: the same
-    values per neuron) are dropped, and a
+    Three readings numpy's rules on the IR shape alone miss: leading axes beyond the
+    population's rank that hold one slice (size 1: an exporter's ``(1, N)`` for ``(N,)``,
+    ``(1, C, L)`` for a signal's ``(C, L)``; or copies of one slice: sinabs writes its
+    neuron's ``v_mem`` shape, ``(B, C, H, W)`` after a batch of ``B``) are dropped, the
+    same values per neuron; a
     1-d signal, NIR's ``(C, L)`` held by the IR as ``(C, 1, L)``, broadcasts a parameter
     against ``(C, L)`` (its per-channel ``(C, 1)``, its full ``(C, L)``), then takes the
     IR's middle axis. A ``(C, 1, L)`` that is an image of height 1 reads such a parameter
     the same wherever numpy's rules on ``(C, 1, W)`` accept it at all. A parameter that
-    differs from ``shape`` only in axes of size 1 holds the same values in C order."""
+    differs from ``shape`` only in axes of size 1 holds the same values in C order.
+
+    A parameter no reading fits but whose values are all one number (snnTorch's
+    ``RLeaky``/``RSynaptic`` export of a convolutional recurrence sizes its neuron's
+    parameters by the channels, ``(C,)``, for a ``(C, H, W)`` population) is that number
+    for every neuron: whatever axis it was meant for, each neuron gets the same value."""
     a = np.asarray(a)
     shape = tuple(int(d) for d in shape)
-    while a.ndim > len(shape) and a.shape[0] == 1:
-        a = a.reshape(a.shape[1:])
+    a = _drop_copies(a, len(shape))
     try:
         return np.broadcast_to(a, shape)
     except ValueError:
@@ -36,15 +42,29 @@ def fit(a, shape) -> np.ndarray | None:
         # the same values in C order
         return a.reshape(shape)
     if len(shape) == 3 and shape[1] == 1:
-        while a.ndim > 2 and a.shape[0] == 1:   # (1, C, L): a leading axis of NIR's (C, L)
-            a = a.reshape(a.shape[1:])
-        if a.ndim > 2:
-            return None
+        sig = _drop_copies(a, 2)   # (1, C, L), (B, C, L): leading axes of NIR's (C, L)
         try:
-            sig = np.broadcast_to(a, (shape[0], shape[2]))
+            if sig.ndim <= 2:
+                return np.broadcast_to(sig, (shape[0], shape[2])).reshape(shape)
         except ValueError:
-            return None
-        return sig.reshape(shape)
+            pass
+    return _uniform(a, shape)
+
+
+def _drop_copies(a: np.ndarray, rank: int) -> np.ndarray:
+    """``a`` less its leading axes beyond ``rank`` along which every slice is the same (an
+    axis of size 1, or a batch of copies)."""
+    while a.ndim > rank and (a.shape[0] == 1 or np.array_equal(
+            a, np.broadcast_to(a[:1], a.shape))):
+        a = a[0]
+    return a
+
+
+def _uniform(a: np.ndarray, shape) -> np.ndarray | None:
+    """``a``'s one value broadcast to ``shape`` when every value of ``a`` is the same
+    (NaN never is), else None."""
+    if a.size and np.all(a == a.flat[0]):
+        return np.broadcast_to(a.flat[0], shape)
     return None
 
 

@@ -149,7 +149,9 @@ def test_parameters_broadcast_in_nirs_own_coordinates(form, tmp_path):
 
 def test_a_parameter_that_fits_no_reading_is_still_refused():
     ng, _ = _lead_axis()
-    ng.nodes["l1"].v_threshold = np.full((2, 6), 0.5, np.float32)   # (2, N): not per neuron
+    # (2, N) whose rows differ: not per neuron (equal rows are a batch of copies,
+    # tests/test_nir_exporters7.py)
+    ng.nodes["l1"].v_threshold = np.repeat(np.array([[0.5], [0.6]], np.float32), 6, axis=1)
     with pytest.raises(UserError, match=r"v_threshold of shape \(2, 6\) does not fit"):
         nir_to_graph(ng)
 

@@ -1,0 +1,236 @@
+"""NIR forms real exporters write that the importer refused before; each now exact against
+NIR's own equations (``tests/nir_reference.py``, float64) on the graph's well-typed
+equivalent, with the loihi2-sim lowering following the folded float graph, and through the
+command line (``float``, ``loihi2-sim``, ``inspect``, and ``--target nir`` read back to the
+same outputs):
+
+* a neuron whose parameters are sized by its channels, ``(C,)``, for a ``(C, H, W)``
+  population, all one value: snnTorch's ``export_to_nir`` of ``RLeaky``/``RSynaptic`` with a
+  convolutional recurrence (github:jeshraghian/snntorch, ``snntorch/export_nir.py``: the
+  subgraph ``input -> lif <-> w_rec``, ``lif -> output`` with ``n_neurons =
+  w_rec.weight.shape[0]``, the conv's output channels, and ``np.ones(n_neurons) * beta``).
+  Before: ``v_reset of shape (4,) does not fit the population (4, 6, 6)``;
+* parameters carrying a batch of copies, ``(B, C, H, W)``: sinabs' ``to_nir``
+  (github:synsense/sinabs, ``sinabs/nir.py``) writes an ``IAF``'s ``r`` and
+  ``v_threshold`` in the shape of its ``v_mem``, which holds the batch of the sample data;
+  the Input's type carries it too (nirtorch's ``extract_nir_graph``). Before: ``v_reset of
+  shape (3, 4, 6, 6) does not fit the population (4, 6, 6)``; parameters whose slices
+  differ stay refused;
+* node names kept as integers: a graph whose nodes are keyed ``0, 1, ...`` (lava-dl's
+  ``lava_to_nir`` example, github:neuromorphs/NIR ``docs/source/examples/lava/
+  lava_to_nir.py``, numbers its layers) is written by ``nir.write`` with integer edges that
+  ``nir.read`` refuses; HDF5 keeps the names as strings ``"0"``, ``"1"``. Before: exit 2,
+  ``not a valid NIR graph (TypeError: Unexpected non-string type ...)``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import nir
+import numpy as np
+import pytest
+from helpers.nir_nodes import nir_lif, normal_weights
+from helpers.snn import assert_sim_follows
+from nir_reference import simulate_nir
+
+from nircompile.errors import UserError
+from nircompile.executor import run_float
+from nircompile.frontends.nir_import import load, nir_to_graph
+from nircompile.passes.pipelines import compile_graph
+
+T = 16
+DT = 1e-4
+C = 4
+_w = normal_weights
+
+
+def _conv(rng, cin, cout, scale=1.0):
+    return nir.Conv2d(input_shape=np.array([6, 6]), weight=_w(rng, cout, cin, 3, 3, scale=scale),
+                      bias=_w(rng, cout, scale=0.1), stride=1, padding=1, dilation=1, groups=1)
+
+
+def _graph(nodes, edges=None):
+    keys = list(nodes)
+    edges = list(zip(keys[:-1], keys[1:])) if edges is None else edges
+    return nir.NIRGraph(nodes=nodes, edges=edges, metadata={"dt": DT}, type_check=False)
+
+
+def _params_to(ng, shapes: dict):
+    """``ng`` with each named neuron's array parameters broadcast to its population's shape
+    (dropping the copies along leading axes): the well-typed graph of the same values."""
+    ng = copy.deepcopy(ng)
+    for path, shape in shapes.items():
+        g = ng
+        *subs, leaf = path.split(".")
+        for s in subs:
+            g = g.nodes[s]
+        n = g.nodes[leaf]
+        for k, v in vars(n).items():
+            if isinstance(v, np.ndarray) and k not in ("input_type", "output_type"):
+                while v.ndim > len(shape):
+                    v = v[0]
+                if v.shape[-1:] != shape[-1:] and np.all(v == v.flat[0]):
+                    v = v.flat[0]    # one value for every neuron
+                setattr(n, k, np.ascontiguousarray(np.broadcast_to(v, shape)))
+    return ng
+
+
+def _exact(path, ref_ng, x):
+    """The file's import == NIR's equations on ``ref_ng`` (every neuron's spikes bit for
+    bit, each fires; every Output within float32 rounding); the loihi2-sim lowering follows
+    the folded float graph."""
+    g = load(path).graph
+    spikes, outs = simulate_nir(ref_ng, x, T, dt=DT, outputs=True)
+    r = run_float(g, x, T)
+    for k, s in spikes.items():
+        np.testing.assert_array_equal(r.spikes[k].reshape(s.shape), s, err_msg=k)
+        assert s.any(), k
+    for k, ref in outs.items():
+        np.testing.assert_allclose(r.outputs[k].reshape(ref.shape), ref, atol=1e-5, err_msg=k)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert_sim_follows(comp.graph, x, T, run_float(comp.folded_graph, x, T).spikes, 0.9)
+    return g, r
+
+
+def _cli_targets(path, x, tmp_path, capsys):
+    """float, loihi2-sim and inspect exit 0 without an error line; the ``--target nir``
+    file reads back to the same outputs bit for bit."""
+    from nircompile.cli import main
+    np.save(tmp_path / "x.npy", x[:1])
+    for target in ("float", "loihi2-sim", "nir"):
+        out = tmp_path / f"out-{target}"
+        code = main([str(path), "--target", target, "-o", str(out), "--input",
+                     str(tmp_path / "x.npy"), "--timesteps", str(T)])
+        err = capsys.readouterr().err
+        assert code == 0 and "error" not in err, (target, err)
+    assert main(["inspect", str(path)]) == 0
+    assert "error" not in capsys.readouterr().err
+    a = run_float(load(path).graph, x, T)
+    b = run_float(load(tmp_path / "out-nir" / "model.nir").graph, x, T)
+    assert set(a.outputs) == set(b.outputs)
+    for o in a.outputs:
+        np.testing.assert_array_equal(a.outputs[o], b.outputs[o].reshape(a.outputs[o].shape))
+
+
+# --- snnTorch's RLeaky / RSynaptic with a conv recurrence ---------------------------------
+
+def _snntorch_conv_recurrent(cuba: bool):
+    """conv -> subgraph ``r`` (snnTorch's layout, the neuron's parameters ``(C,)``) ->
+    Flatten -> Affine -> LIF."""
+    rng = np.random.default_rng(0)
+    ones = np.ones(C, np.float32)
+    if cuba:   # RSynaptic: tau_syn = dt/(1 - alpha), w_in = tau_syn/dt, r = tau_mem/dt
+        ts, tm = DT / (1 - 0.5) * ones, DT / (1 - 0.8) * ones
+        lif = nir.CubaLIF(tau_syn=ts, tau_mem=tm, r=tm / DT, v_leak=0 * ones,
+                          v_threshold=0.4 * ones, w_in=ts / DT, v_reset=0 * ones)
+    else:      # RLeaky: tau = dt/(1 - beta), r = tau/dt
+        tau = DT / (1 - 0.8) * ones
+        lif = nir.LIF(tau=tau, r=tau / DT, v_leak=0 * ones, v_threshold=0.5 * ones,
+                      v_reset=0 * ones)
+    w_rec = _conv(rng, C, C, scale=0.3)
+    sub = nir.NIRGraph(nodes={"input": nir.Input(np.array([C])), "lif": lif, "w_rec": w_rec,
+                              "output": nir.Output(np.array([C]))},
+                       edges=[("input", "lif"), ("lif", "w_rec"), ("w_rec", "lif"),
+                              ("lif", "output")], type_check=False)
+    ng = _graph({"input": nir.Input(np.array([2, 6, 6])), "c": _conv(rng, 2, C), "r": sub,
+                 "f": nir.Flatten(input_type={"input": np.array([C, 6, 6])}, start_dim=0,
+                                  end_dim=-1),
+                 "fc": nir.Affine(_w(rng, 5, C * 36, scale=0.2), _w(rng, 5, scale=0.1)),
+                 "o": nir_lif((5,), 0.3, 5e-4, DT), "output": nir.Output(np.array([5]))})
+    return ng, _params_to(ng, {"r.lif": (C, 6, 6)})
+
+
+@pytest.mark.parametrize("cuba", [False, True], ids=["RLeaky", "RSynaptic"])
+def test_snntorch_conv_recurrence_with_channel_sized_parameters(cuba, tmp_path, capsys):
+    ng, ref = _snntorch_conv_recurrent(cuba)
+    path = tmp_path / "m.nir"
+    nir.write(str(path), ng)
+    x = np.random.default_rng(1).random((2, 2, 6, 6)).astype(np.float32)
+    g, _ = _exact(path, ref, x)
+    lif = g.node("r.lif")
+    assert lif.recurrent is not None and np.asarray(lif.threshold).size == 1
+    assert (lif.alpha is not None) == cuba
+    _cli_targets(path, x, tmp_path, capsys)
+
+
+def test_channel_sized_parameters_that_differ_are_still_refused():
+    """``(C,)`` values that differ fit no reading of a ``(C, H, W)`` population (numpy
+    aligns them with W): refused in one line naming the shapes."""
+    ng, _ = _snntorch_conv_recurrent(False)
+    ng.nodes["r"].nodes["lif"].v_threshold = np.array([0.3, 0.4, 0.5, 0.6], np.float32)
+    with pytest.raises(UserError, match=r"v_threshold of shape \(4,\) does not fit the "
+                                        r"population \(4, 6, 6\)"):
+        nir_to_graph(ng)
+
+
+# --- sinabs: parameters in the shape of v_mem, batch included -------------------------------
+
+def _sinabs_batched(batch: int):
+    """sinabs' ``Conv2d -> IAF -> SumPool2d -> Flatten -> Linear -> IAF`` (to_nir after a
+    forward of ``batch`` samples: IF parameters ``(B, ...)``, the Input type ``(B, C, H, W)``,
+    the Flatten's type sinabs' placeholder ``[0, 0, 0, 0]``, the Linear an Affine with zero
+    bias)."""
+    rng = np.random.default_rng(2)
+
+    def iaf(shape, thr):
+        return nir.IF(r=np.ones(shape, np.float32), v_threshold=np.full(shape, thr, np.float32),
+                      v_reset=np.zeros(shape, np.float32))
+    b = (batch,)
+    ng = _graph({"input": nir.Input(np.array(b + (2, 6, 6))), "0": _conv(rng, 2, C),
+                 "1": iaf(b + (C, 6, 6), 1.0),
+                 "2": nir.SumPool2d(np.array([2, 2]), np.array([2, 2]), np.array([0, 0])),
+                 "3": nir.Flatten(input_type={"input": np.array([0, 0, 0, 0])}, start_dim=1,
+                                  end_dim=-1),
+                 "4": nir.Affine(_w(rng, 5, C * 9, scale=0.5), np.zeros(5, np.float32)),
+                 "5": iaf(b + (5,), 0.5), "output": nir.Output(np.array(b + (5,)))})
+    return ng, _params_to(ng, {"1": (C, 6, 6), "5": (5,)})
+
+
+@pytest.mark.parametrize("batch", [3])
+def test_sinabs_parameters_with_a_batch_of_copies(batch, tmp_path, capsys):
+    ng, ref = _sinabs_batched(batch)
+    path = tmp_path / "m.nir"
+    nir.write(str(path), ng)
+    x = np.random.default_rng(3).random((2, 2, 6, 6)).astype(np.float32) * 2
+    _exact(path, ref, x)
+    _cli_targets(path, x, tmp_path, capsys)
+
+
+def test_batch_slices_that_differ_are_still_refused():
+    ng, _ = _sinabs_batched(3)
+    thr = np.asarray(ng.nodes["5"].v_threshold).copy()
+    thr[1] += 0.25
+    ng.nodes["5"].v_threshold = thr
+    with pytest.raises(UserError, match=r"v_threshold of shape \(3, 5\) does not fit"):
+        nir_to_graph(ng)
+
+
+# --- integer node names ---------------------------------------------------------------------
+
+def test_integer_node_names_and_edges(tmp_path, capsys):
+    """lava-dl's layout: ``Input -> Linear -> CubaLIF -> Affine -> CubaLIF -> Output``
+    keyed ``0..5`` (CubaLIF in lava_to_nir's convention: ``tau = dt / decay``,
+    ``r = tau_mem/dt``, ``w_in = tau_syn/dt``), the edges integers."""
+    rng = np.random.default_rng(4)
+
+    def cuba(n, vdecay, idecay, thr):
+        tm, ts = DT / vdecay, DT / idecay
+        return nir.CubaLIF(tau_syn=np.full(n, ts), tau_mem=np.full(n, tm), r=np.full(n, tm / DT),
+                           v_leak=np.zeros(n), v_threshold=np.full(n, thr),
+                           w_in=np.full(n, ts / DT), v_reset=np.zeros(n))
+    nodes = {0: nir.Input(np.array([6])), 1: nir.Linear(_w(rng, 8, 6)),
+             2: cuba(8, 0.25, 0.5, 0.5), 3: nir.Affine(_w(rng, 4, 8), _w(rng, 4, scale=0.1)),
+             4: cuba(4, 0.1, 1.0, 0.3), 5: nir.Output(np.array([4]))}
+    edges = [(k, k + 1) for k in range(5)]
+    path = tmp_path / "m.nir"
+    nir.write(str(path), nir.NIRGraph(nodes=nodes, edges=edges, metadata={"dt": DT},
+                                      type_check=False))
+    with pytest.raises(TypeError):
+        nir.read(str(path))          # nir's own reader refuses the integer edges
+    ref = nir.NIRGraph(nodes={str(k): v for k, v in nodes.items()},
+                       edges=[(str(a), str(b)) for a, b in edges], type_check=False)
+    x = np.random.default_rng(5).random((2, 6)).astype(np.float32)
+    g, _ = _exact(path, ref, x)
+    assert set(g.lif_names()) == {"2", "4"}
+    _cli_targets(path, x, tmp_path, capsys)
