@@ -554,10 +554,13 @@ def integrator_node(name, node: LIF, shape, bias_hosted: bool, meta: dict, probl
     ``r = 1 / dt`` (``v += r dt I``). None after a problem. The exact float32 beta, the
     threshold (never reached) and the IR node type go into ``meta``."""
     nir = _need_nir()
+    drive = None
     if not node.starts_at_rest:
-        problems.append(f"{name} ({node.op}): an integrator starting at a state other than 0 "
-                        "has no NIR form (NIR's LI / I start at v = 0)")
-        return None
+        drive = _current_drive(node, shape)
+        if drive is None:
+            problems.append(f"{name} ({node.op}): an integrator starting at a state other "
+                            "than 0 has no NIR form (NIR's LI / I start at v = 0)")
+            return None
     beta = np.clip(np.asarray(node.beta, np.float32), 0, 1)
     betaf = _full(beta, shape)
     meta.update({"nircompile.op": type(node).__name__, "nircompile.reset": node.reset,
@@ -572,6 +575,13 @@ def integrator_node(name, node: LIF, shape, bias_hosted: bool, meta: dict, probl
         bias = _full(node.bias, shape)
         meta["nircompile.bias"] = np.atleast_1d(node.bias).astype(np.float32)
         meta["nircompile.bias_shape"] = shape_str(np.shape(node.bias))
+    if drive is not None:   # v's constant drive b through the current: CubaLI's v_leak
+        meta["nircompile.bias"] = np.atleast_1d(node.syn_init).astype(np.float32)
+        meta["nircompile.bias_shape"] = shape_str(np.shape(node.syn_init))
+        cuba = _cuba_integrator(name, node, shape, betaf, None, meta, problems)
+        if cuba is not None:
+            cuba.v_leak = (drive / (1 - betaf.astype(np.float64))).astype(np.float32)
+        return cuba
     if node.alpha is not None:
         return _cuba_integrator(name, node, shape, betaf, bias, meta, problems)
     if np.all(betaf == 1):
@@ -588,6 +598,23 @@ def integrator_node(name, node: LIF, shape, bias_hosted: bool, meta: dict, probl
     v_leak = (np.zeros(shape, np.float32) if bias is None
               else (bias.astype(np.float64) / (1 - betaf.astype(np.float64))).astype(np.float32))
     return nir.LI(tau=tau, r=(tau.astype(np.float64) / DT).astype(np.float32), v_leak=v_leak)
+
+
+def _current_drive(node: LIF, shape) -> np.ndarray | None:
+    """The constant per-step drive ``b`` of ``v`` (float64, full) of a population with a
+    synaptic current whose only start state is the start current ``syn_init = b`` with the
+    current's bias ``b (1 - alpha)`` (what the importer makes of NIR's ``CubaLI`` /
+    ``CubaLIF`` ``v_leak``: the bias part of ``c`` stays ``b`` at every step); None for any
+    other start state."""
+    if node.alpha is None or node.syn_init is None or (
+            node.mem_init is not None and np.any(np.asarray(node.mem_init))):
+        return None
+    c0 = _full(node.syn_init, shape).astype(np.float64)
+    a = _full(np.clip(node.alpha, 0, 1), shape).astype(np.float64)
+    b = np.zeros(shape) if node.bias is None else _full(node.bias, shape).astype(np.float64)
+    if not np.allclose(b, c0 * (1 - a), rtol=1e-5, atol=1e-7 * max(1.0, np.abs(c0).max())):
+        return None
+    return c0
 
 
 def upsample_as_transpose(node: Upsample, channels: int) -> ConvTranspose2d:

@@ -234,3 +234,52 @@ def test_integer_node_names_and_edges(tmp_path, capsys):
     g, _ = _exact(path, ref, x)
     assert set(g.lif_names()) == {"2", "4"}
     _cli_targets(path, x, tmp_path, capsys)
+
+
+# --- CubaLI with v_leak: the NIR export writes it back ----------------------------------------
+
+def test_cubali_with_v_leak_is_exported_back_and_refused_by_loihi2_sim_in_one_line(
+        tmp_path, capsys):
+    """A ``CubaLI`` readout with ``v_leak != 0`` and ``r = w_in = 1`` (norse's ``LICell``
+    export, github:norse/norse ``norse/torch/utils/export_nir.py`` ``_map_leaky_integrator``;
+    hxtorch writes its readouts so too). The import (a start current ``syn_init = b`` with
+    the current's bias ``b (1 - alpha)``) equals NIR's equations; ``--target nir`` writes it
+    back as a type-checked ``CubaLI`` with that ``v_leak`` (before: exit 2, ``an integrator
+    starting at a state other than 0 has no NIR form``), which reads back to the same
+    membranes; loihi2-sim refuses it in one line naming ``v_leak``."""
+    from nircompile.cli import main
+    rng = np.random.default_rng(6)
+    n = 4
+    li = nir.CubaLI(tau_mem=np.full(n, 4e-3, np.float32), tau_syn=np.full(n, 2e-3, np.float32),
+                    r=np.ones(n, np.float32), v_leak=np.array([0.2, -0.1, 0.0, 0.5], np.float32),
+                    w_in=np.ones(n, np.float32))
+    tau = np.full(8, 5e-3, np.float32)
+    ng = nir.NIRGraph.from_list(
+        nir.Input(np.array([6])), nir.Affine(_w(rng, 8, 6, scale=2.0), _w(rng, 8, scale=0.1)),
+        nir.LIF(tau=tau, r=tau / 1e-3, v_leak=np.zeros(8, np.float32),
+                v_threshold=np.full(8, 0.5, np.float32), v_reset=np.zeros(8, np.float32)),
+        nir.Linear(_w(rng, n, 8, scale=3.0)), li, nir.Output(np.array([n])), type_check=False)
+    ng.metadata = {"dt": 1e-3}
+    path = tmp_path / "m.nir"
+    nir.write(str(path), ng)
+    x = np.random.default_rng(7).random((2, 6)).astype(np.float32)
+    spikes, outs = simulate_nir(ng, x, T, dt=1e-3, outputs=True)
+    r = run_float(load(path).graph, x, T)
+    np.testing.assert_array_equal(r.spikes["lif"], spikes["lif"])
+    assert spikes["lif"].any()
+    np.testing.assert_allclose(r.outputs["output"], outs["output"], rtol=1e-5, atol=1e-6)
+    np.save(tmp_path / "x.npy", x[:1])
+    assert main([str(path), "--target", "nir", "-o", str(tmp_path / "o"), "--timesteps",
+                 str(T)]) == 0, capsys.readouterr().err
+    back = nir.read(str(tmp_path / "o" / "model.nir"))       # nir's type check on
+    (cli,) = [v for v in back.nodes.values() if isinstance(v, nir.CubaLI)]
+    assert np.any(np.asarray(cli.v_leak))
+    rb = run_float(load(tmp_path / "o" / "model.nir").graph, x, T)
+    np.testing.assert_allclose(rb.outputs["output"], r.outputs["output"], rtol=1e-5, atol=1e-6)
+    capsys.readouterr()
+    code = main([str(path), "--target", "loihi2-sim", "-o", str(tmp_path / "s"), "--input",
+                 str(tmp_path / "x.npy"), "--timesteps", str(T)])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if "error" in ln]
+    assert code == 2 and len(lines) == 1 and "v_leak" in lines[0], err
+    assert "Traceback" not in err and "internal error" not in err

@@ -240,7 +240,9 @@ class LowerResetNone:
                     "returned (a leaky-integrator readout: return mem) deploys exactly")
             if not lif.starts_at_rest:
                 raise UserError(f"{n}: a reset-free LIF with a start state other than 0 "
-                                "(mem_init / syn_init) has no readout form; start it at 0")
+                                "(mem_init / syn_init; a NIR CubaLI's v_leak != 0 is read as "
+                                "a start current) has no readout form; start it at 0 (NIR: "
+                                "v_leak = 0), or use the float or nir target")
             graph.g.nodes[n]["node"] = LeakyReadout(beta=lif.beta, bias=lif.bias,
                                                     alpha=lif.alpha)
             made.append(n)
