@@ -419,17 +419,21 @@ class _Converter:
                 return self._add(name, MembraneOutput(), [src])
             srcs = self._summed(name, self._one(srcs))
             return self._add(name, Output(), srcs)
-        if reads_membrane and isinstance(node, nir.Flatten) and len(srcs) == 1 and \
+        if isinstance(node, nir.Flatten) and len(srcs) == 1 and \
+                isinstance(self.graph.node(srcs[0]), LIF) and \
                 self.post.get(name) and all(isinstance(self.nodes[k], nir.Output)
                                             for k in self.post[name]):
-            # a membrane flattened for its Output(s): the same values in C order, so the
-            # Output reads the readout population itself (its output keeps that shape)
+            # a population's spikes or membrane flattened for its Output(s) (sinabs'
+            # DynapCNN-style nets end in conv -> IAF -> Flatten): the same values in C order,
+            # so the Output reads the population itself (its output keeps that shape; the
+            # integer targets read outputs from populations)
             kind, _, _ = flatten_reading(node, self.shapes[srcs[0]], [])
             if kind != "partial":
                 if len(self.shapes[srcs[0]]) > 1:
+                    what = "the membrane" if reads_membrane else "the spikes of"
                     self.warnings.append(
-                        f"NIR import: Flatten {name} of the membrane {srcs[0]} is read only by "
-                        f"Output(s): they read {srcs[0]} itself, in its shape "
+                        f"NIR import: Flatten {name} of {what} {srcs[0]} is read only "
+                        f"by Output(s): they read {srcs[0]} itself, in its shape "
                         f"{list(self.shapes[srcs[0]])} (the same values in C order)")
                 return srcs[0]
         if reads_membrane:

@@ -20,7 +20,12 @@ same outputs):
   ``lava_to_nir`` example, github:neuromorphs/NIR ``docs/source/examples/lava/
   lava_to_nir.py``, numbers its layers) is written by ``nir.write`` with integer edges that
   ``nir.read`` refuses; HDF5 keeps the names as strings ``"0"``, ``"1"``. Before: exit 2,
-  ``not a valid NIR graph (TypeError: Unexpected non-string type ...)``.
+  ``not a valid NIR graph (TypeError: Unexpected non-string type ...)``;
+* a ``CubaLI`` readout with ``v_leak != 0`` (norse's ``LICell``): ``--target nir`` refused to
+  write back what it had read; now a ``CubaLI`` with that ``v_leak``;
+* a population's spikes flattened for the Output (sinabs' DynapCNN-style ``conv -> IAF ->
+  Flatten``): loihi2-sim refused the Output reading a Flatten; now the Output reads the
+  population.
 """
 
 from __future__ import annotations
@@ -283,3 +288,35 @@ def test_cubali_with_v_leak_is_exported_back_and_refused_by_loihi2_sim_in_one_li
     lines = [ln for ln in err.splitlines() if "error" in ln]
     assert code == 2 and len(lines) == 1 and "v_leak" in lines[0], err
     assert "Traceback" not in err and "internal error" not in err
+
+
+# --- spikes flattened for the Output ----------------------------------------------------------
+
+def test_spikes_flattened_for_the_output_are_the_population(tmp_path, capsys):
+    """sinabs' DynapCNN-style net ends ``Conv2d -> IAF -> Flatten`` (an all-conv net whose
+    last conv leaves ``(10, 1, 1)``; sinabs' ``to_nir`` writes the Flatten as the last node,
+    the Output reading it). The Output reads the population's spikes, in its shape (the same
+    values in C order, warned). Before: the float target ran, loihi2-sim refused ``f
+    (Flatten): allowed only between a LIF/Input and a Linear; output (Output): reads
+    ['Flatten'], not a LIF``."""
+    rng = np.random.default_rng(8)
+
+    def iaf(shape, thr):
+        return nir.IF(r=np.ones(shape, np.float32), v_threshold=np.full(shape, thr, np.float32),
+                      v_reset=np.zeros(shape, np.float32))
+    last = nir.Conv2d(input_shape=np.array([3, 3]), weight=_w(rng, 10, C, 3, 3, scale=0.6),
+                      bias=_w(rng, 10, scale=0.1), stride=1, padding=0, dilation=1, groups=1)
+    ng = _graph({"input": nir.Input(np.array([2, 6, 6])), "0": _conv(rng, 2, C),
+                 "1": iaf((C, 6, 6), 1.0),
+                 "2": nir.SumPool2d(np.array([2, 2]), np.array([2, 2]), np.array([0, 0])),
+                 "3": last, "4": iaf((10, 1, 1), 0.5),
+                 "5": nir.Flatten(input_type={"input": np.array([10, 1, 1])}, start_dim=0,
+                                  end_dim=-1),
+                 "output": nir.Output(np.array([10]))})
+    path = tmp_path / "m.nir"
+    nir.write(str(path), ng)
+    x = np.random.default_rng(9).random((2, 2, 6, 6)).astype(np.float32) * 2
+    lm = load(path)
+    assert any("Flatten 5 of the spikes of 4" in w for w in lm.source["warnings"])
+    _exact(path, ng, x)
+    _cli_targets(path, x, tmp_path, capsys)
