@@ -417,6 +417,16 @@ class _Converter:
                 if src is None or not isinstance(self.graph.node(src), LIF):
                     raise _Fail("a membrane output must read exactly one neuron population")
                 return self._add(name, MembraneOutput(), [src])
+            if len(srcs) == 1 and isinstance(self.graph.node(srcs[0]), Flatten):
+                (pop,) = self.graph.inputs(srcs[0])
+                if isinstance(self.graph.node(pop), LIF):
+                    # spikes flattened for this Output and for a synapse too: the Output
+                    # reads the population itself (as for a Flatten read only by Outputs)
+                    self.warnings.append(
+                        f"NIR import: Output {name} reads the Flatten {srcs[0]} of the spikes "
+                        f"of {pop}: it reads {pop} itself, in its shape "
+                        f"{list(self.shapes[pop])} (the same values in C order)")
+                    srcs = [pop]
             srcs = self._summed(name, self._one(srcs))
             return self._add(name, Output(), srcs)
         if isinstance(node, nir.Flatten) and len(srcs) == 1 and \

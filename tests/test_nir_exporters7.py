@@ -292,13 +292,15 @@ def test_cubali_with_v_leak_is_exported_back_and_refused_by_loihi2_sim_in_one_li
 
 # --- spikes flattened for the Output ----------------------------------------------------------
 
-def test_spikes_flattened_for_the_output_are_the_population(tmp_path, capsys):
+@pytest.mark.parametrize("shared", [False, True], ids=["output-only", "output-and-affine"])
+def test_spikes_flattened_for_the_output_are_the_population(shared, tmp_path, capsys):
     """sinabs' DynapCNN-style net ends ``Conv2d -> IAF -> Flatten`` (an all-conv net whose
     last conv leaves ``(10, 1, 1)``; sinabs' ``to_nir`` writes the Flatten as the last node,
     the Output reading it). The Output reads the population's spikes, in its shape (the same
     values in C order, warned). Before: the float target ran, loihi2-sim refused ``f
     (Flatten): allowed only between a LIF/Input and a Linear; output (Output): reads
-    ['Flatten'], not a LIF``."""
+    ['Flatten'], not a LIF``. ``shared``: the Flatten feeds an Affine -> LIF too (its own
+    Output), so it stays for the Affine and the Output reads the population."""
     rng = np.random.default_rng(8)
 
     def iaf(shape, thr):
@@ -313,10 +315,15 @@ def test_spikes_flattened_for_the_output_are_the_population(tmp_path, capsys):
                  "5": nir.Flatten(input_type={"input": np.array([10, 1, 1])}, start_dim=0,
                                   end_dim=-1),
                  "output": nir.Output(np.array([10]))})
+    if shared:
+        ng.nodes.update({"6": nir.Affine(_w(rng, 3, 10, scale=1.5), _w(rng, 3, scale=0.1)),
+                         "7": nir_lif((3,), 0.3, 5e-4, DT), "out2": nir.Output(np.array([3]))})
+        ng.edges += [("5", "6"), ("6", "7"), ("7", "out2")]
     path = tmp_path / "m.nir"
     nir.write(str(path), ng)
     x = np.random.default_rng(9).random((2, 2, 6, 6)).astype(np.float32) * 2
     lm = load(path)
-    assert any("Flatten 5 of the spikes of 4" in w for w in lm.source["warnings"])
+    said = "Output output reads the Flatten 5" if shared else "Flatten 5 of the spikes of 4"
+    assert any(said in w for w in lm.source["warnings"]), lm.source["warnings"]
     _exact(path, ng, x)
     _cli_targets(path, x, tmp_path, capsys)
