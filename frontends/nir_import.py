@@ -52,8 +52,9 @@ Conv2d meta    ``nircompile.kernel``: the non-square kernel the exporter squared
 =============  ===============================================================================
 
 Per-neuron parameters (neurons, Threshold, Scale, Delay) broadcast to the population by numpy's
-rules in NIR's coordinates (``nir_params.fit``: leading axes of size 1 dropped, a signal's
-parameters read against ``(C, L)``).
+rules in NIR's coordinates (``nir_params.fit``: leading axes of size 1 or of copies
+dropped, a signal's parameters read against ``(C, L)``, a parameter of one value fits any
+population).
 
 A neuron in snnTorch's export convention (``r = tau/dt``, ``v_reset = 0``) without
 nircompile's ``nircompile.reset`` metadata adds a warning to the load (``source["warnings"]``):
@@ -163,12 +164,36 @@ def _read_untyped(path):
                     raise ValueError("a graph holds a 'type_check' entry, which nir.read "
                                      "refuses too")
                 d["type_check"] = False
+                if "edges" in d:   # node names as HDF5 keeps them: strings
+                    d["edges"] = [_edge(e) for e in d["edges"]]
             for v in d.values():
                 fill(v)
     with h5py.File(path, "r") as f:
         data = hdf2dict(f["node"])
     fill(data)
     return nir.dict2NIRNode(data)
+
+
+def _edge(e) -> tuple[str, str]:
+    """A stored edge as a pair of node names (:func:`_edge_end`)."""
+    if isinstance(e, (str, bytes)) or np.ndim(e) != 1 or len(e) != 2:
+        raise ValueError(f"edge {e!r} is not a pair of node names")
+    return (_edge_end(e[0]), _edge_end(e[1]))
+
+
+def _edge_end(v) -> str:
+    """One end of a stored edge as the name of its node. HDF5 keeps node names as group
+    keys (strings); ``nir.write`` stores the edges as given, so a graph whose nodes are
+    keyed by integers (lava-dl's ``lava_to_nir`` in github:neuromorphs/NIR,
+    ``docs/source/examples/lava/lava_to_nir.py``, numbers its layers) holds integer edges
+    that name the nodes ``"0"``, ``"1"``, ... (``nir.read`` refuses them)."""
+    if isinstance(v, (bytes, np.bytes_)):
+        return bytes(v).decode("utf8")
+    if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+        return str(int(v))
+    if isinstance(v, str):
+        return str(v)
+    raise TypeError(f"edge end {v!r} is not a node name")
 
 
 class _Converter:
@@ -397,19 +422,33 @@ class _Converter:
                 if src is None or not isinstance(self.graph.node(src), LIF):
                     raise _Fail("a membrane output must read exactly one neuron population")
                 return self._add(name, MembraneOutput(), [src])
+            if len(srcs) == 1 and isinstance(self.graph.node(srcs[0]), Flatten):
+                (pop,) = self.graph.inputs(srcs[0])
+                if isinstance(self.graph.node(pop), LIF):
+                    # spikes flattened for this Output and for a synapse too: the Output
+                    # reads the population itself (as for a Flatten read only by Outputs)
+                    self.warnings.append(
+                        f"NIR import: Output {name} reads the Flatten {srcs[0]} of the spikes "
+                        f"of {pop}: it reads {pop} itself, in its shape "
+                        f"{list(self.shapes[pop])} (the same values in C order)")
+                    srcs = [pop]
             srcs = self._summed(name, self._one(srcs))
             return self._add(name, Output(), srcs)
-        if reads_membrane and isinstance(node, nir.Flatten) and len(srcs) == 1 and \
+        if isinstance(node, nir.Flatten) and len(srcs) == 1 and \
+                isinstance(self.graph.node(srcs[0]), LIF) and \
                 self.post.get(name) and all(isinstance(self.nodes[k], nir.Output)
                                             for k in self.post[name]):
-            # a membrane flattened for its Output(s): the same values in C order, so the
-            # Output reads the readout population itself (its output keeps that shape)
+            # a population's spikes or membrane flattened for its Output(s) (sinabs'
+            # DynapCNN-style nets end in conv -> IAF -> Flatten): the same values in C order,
+            # so the Output reads the population itself (its output keeps that shape; the
+            # integer targets read outputs from populations)
             kind, _, _ = flatten_reading(node, self.shapes[srcs[0]], [])
             if kind != "partial":
                 if len(self.shapes[srcs[0]]) > 1:
+                    what = "the membrane" if reads_membrane else "the spikes of"
                     self.warnings.append(
-                        f"NIR import: Flatten {name} of the membrane {srcs[0]} is read only by "
-                        f"Output(s): they read {srcs[0]} itself, in its shape "
+                        f"NIR import: Flatten {name} of {what} {srcs[0]} is read only "
+                        f"by Output(s): they read {srcs[0]} itself, in its shape "
                         f"{list(self.shapes[srcs[0]])} (the same values in C order)")
                 return srcs[0]
         if reads_membrane:
