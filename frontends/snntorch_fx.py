@@ -53,8 +53,9 @@ from nircompile.ir import (LIF, Add, AddConstant, Conv2d, ConvTranspose2d, Graph
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
 from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hint,
-                            InplaceProxy, PartsProxy, inplace_updates, known_parts,
-                            neuron_states, one_step, positional_calls, reset_in_step)
+                            InplaceProxy, NeuronProxy, PartsProxy, inplace_updates,
+                            known_parts, neuron_outputs, neuron_states, one_step,
+                            positional_calls, reset_in_step, SequenceInput)
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -81,15 +82,22 @@ _OPAQUE = tuple(c for c in (getattr(snn, "LeakyParallel", None), nn.RNNBase,
 
 
 class _LeafTracer(fx.Tracer):
-    def __init__(self):
+    def __init__(self, sequence: tuple[int, int] | None = None):
         # snntorch.spikegen's encoders are recorded as one call each (refused by name)
         super().__init__(autowrap_modules=(math, spikegen))
+        #: ``(time axis, frame rank)``: trace the input as the whole sequence (SequenceInput)
+        self.sequence = sequence
 
     def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
         return isinstance(m, (snn.SpikingNeuron, *_OPAQUE)) or super().is_leaf_module(
             m, qualname)
 
     def proxy(self, node: fx.Node) -> fx.Proxy:
+        if node.op == "placeholder" and self.sequence is not None:
+            return SequenceInput(node, self)
+        if node.op == "call_module" and neuron_outputs(self.root.get_submodule(
+                str(node.target))):
+            return NeuronProxy(node, self)
         return (PartsProxy if known_parts(node) else InplaceProxy)(node, self)
 
     def create_arg(self, a):
@@ -1005,6 +1013,25 @@ def canonical_aliases(gm: fx.GraphModule) -> None:
                 node.args, node.kwargs = tuple(args), kw
 
 
+#: how a loop over the input's time axis reads its steps, by the axis
+_TIME_INDEX = {0: "x[step]", 1: "x[:, step]"}
+
+
+def _trace_sequence(root: nn.Module, frame_rank: int, refusal: UnsupportedModel):
+    """``(fx graph, (time axis, refusal))`` of a forward that torch.fx could not trace with
+    the input's sizes unknown, traced with the input as the whole sequence, time-major
+    ``[T, B, ...]`` first, then batch-first ``[B, T, ...]`` (:class:`SequenceInput`): a loop
+    over the input's time axis (``range(x.size(0))``) or a test of its rank. The caller keeps
+    the trace only where the loop reads the input by the step on that axis; ``refusal``
+    (raised here where no layout traces) is the refusal of the plain trace."""
+    for time_axis in (0, 1):
+        try:
+            return _LeafTracer((time_axis, frame_rank)).trace(root), (time_axis, refusal)
+        except Exception:
+            continue
+    raise refusal
+
+
 def trace(model: nn.Module, input_shape) -> Graph:
     """Trace one timestep of ``model`` (see module docstring) into an IR graph.
 
@@ -1015,15 +1042,19 @@ def trace(model: nn.Module, input_shape) -> Graph:
     root = _Step(model)
     before = neuron_states(model)
     held = tensor_attributes(model)
+    sequence = None   # the time axis where the forward reads the sizes of a sequence
     try:
-        fx_graph = _LeafTracer().trace(root)
-    except Exception as exc:  # fx raises many types for data-dependent Python control flow
-        if (encoder := encoder_in_forward(exc)):
-            raise UnsupportedModel(encoder) from exc
-        raise UnsupportedModel(
-            f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
-            f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free of "
-            f"data-dependent Python control flow{fx_hint(str(exc))}") from exc
+        try:
+            fx_graph = _LeafTracer().trace(root)
+        except Exception as exc:  # fx raises many types for data-dependent control flow
+            if (encoder := encoder_in_forward(exc)):
+                raise UnsupportedModel(encoder) from exc
+            refusal = UnsupportedModel(
+                f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
+                f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free "
+                f"of data-dependent Python control flow{fx_hint(str(exc))}")
+            refusal.__cause__ = exc
+            fx_graph, sequence = _trace_sequence(root, len(tuple(input_shape)), refusal)
     finally:
         assigned = assigned_in_step(model, held)
     if assigned:
@@ -1041,6 +1072,11 @@ def trace(model: nn.Module, input_shape) -> Graph:
         step = one_step(gm, root, _Translator._path)
     except UserError as exc:
         raise UnsupportedModel(str(exc)) from None
+    if sequence is not None:
+        if step is None or step[1].get("time_index") != _TIME_INDEX[sequence[0]]:
+            raise sequence[1]
+        step[1]["steps"] = None       # the input's time axis: as long as the run's timesteps
+        step[1]["steps_from_input"] = True
     if step is not None:
         gm, loop = step
     elif (reset := reset_in_step(model, before)):

@@ -315,6 +315,89 @@ class PartsProxy(InplaceProxy):
         return known_parts(self.node)
 
 
+#: the number of values a neuron returns as a tuple (``spk, mem``; ``spk, syn, mem``;
+#: snn.Alpha's ``spk, syn_exc, syn_inh, mem``), by class name; others return two
+_OUTPUTS = {"Synaptic": 3, "RSynaptic": 3, "SLSTM": 3, "SConv2dLSTM": 3, "Alpha": 4}
+
+
+def neuron_outputs(mod) -> int | None:
+    """How many values a call of snnTorch neuron ``mod`` returns as a tuple: every call
+    without ``init_hidden``, and with ``init_hidden=True, output=True``; None where it
+    returns its spikes alone (a tensor)."""
+    if not isinstance(mod, snn.SpikingNeuron):
+        return None
+    if getattr(mod, "init_hidden", False) and not getattr(mod, "output", False):
+        return None
+    return _OUTPUTS.get(type(mod).__name__, 2)
+
+
+class NeuronProxy(InplaceProxy):
+    """The traced result of a neuron call that returns a tuple: iterable as its values, so
+    that star-unpacking (``spk, *_ = lif(cur, mem)``, ``spk, *rest = net(x)``) traces as
+    indexing does (torch.fx itself iterates a value only where it is unpacked into a fixed
+    number of names)."""
+
+    def __iter__(self):
+        return iter([self[k] for k in range(len(self))])
+
+    def __len__(self):
+        return neuron_outputs(self.tracer.root.get_submodule(str(self.node.target)))
+
+
+#: steps of a loop over the input's own time axis when it is traced (any two or more show
+#: that the steps repeat; the run takes its timesteps from the user)
+SIZED_STEPS = 3
+
+
+class SequenceInput(InplaceProxy):
+    """The model's input traced as the whole sequence a forward that loops over the input's
+    own time axis reads (``for t in range(x.size(0)): ... x[t]``; ``for step in
+    range(x.shape[1]): ... x[:, step]``; ``if x.dim() != 3: raise``): ``[T, B, *frame]``
+    (``time_axis`` 0) or ``[B, T, *frame]`` (1). Its rank and time length are Python
+    numbers (:data:`SIZED_STEPS`), the batch and frame sizes the sizes of the traced frame,
+    which the input of the one-step graph is (its ``x[t]``)."""
+
+    def _layout(self):
+        time_axis, frame_rank = self.tracer.sequence
+        return time_axis, frame_rank + 2
+
+    def dim(self):
+        return self._layout()[1]
+
+    def ndimension(self):
+        return self.dim()
+
+    @property
+    def ndim(self):
+        return self.dim()
+
+    def size(self, dim=None):
+        rank = self.dim()
+        if dim is None:
+            return tuple(self._axis(d) for d in range(rank))
+        return self._axis(dim)
+
+    @property
+    def shape(self):
+        return self.size()
+
+    def __len__(self):
+        n = self._axis(0)
+        if not isinstance(n, int):
+            raise TypeError("len() of the batch axis of the input")
+        return n
+
+    def _axis(self, d):
+        time_axis, rank = self._layout()
+        if not isinstance(d, int) or not -rank <= d < rank:
+            raise IndexError(f"dimension {d} of a {rank}-d input")
+        d = d + rank if d < 0 else d
+        if d == time_axis:
+            return SIZED_STEPS
+        return self.tracer.create_proxy("call_method", "size",
+                                        (self, d - 1 if d > time_axis else d), {})
+
+
 def encoder_in_forward(exc: BaseException) -> str | None:
     """The refusal of a forward that calls one of ``snntorch.spikegen``'s encoders (``rate``,
     ``latency``, ``delta``, ...: torch.fx cannot trace them), named from the traceback of
@@ -375,6 +458,9 @@ def _is_zero_state(root, a) -> bool:
     if isinstance(a, fx.Node) and a.op == "call_function" and a.target in (
             torch.zeros, torch.zeros_like):
         return True   # mem = torch.zeros(...) before the loop
+    if isinstance(a, fx.Node) and a.op == "call_method" and a.target in (
+            "new_zeros",):
+        return True   # mem = x.new_zeros(...)
     return False
 
 
@@ -412,11 +498,12 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
             epilogue.add(v)
         elif steps:
             step_of[v] = steps.pop()
+    start = _start_states(nodes, calls[:n], root, step_of, epilogue)
     # nodes without one (fc1(x), x[step]): the step that reads them, or, when read by
     # several steps (computed once before the loop), step-invariant
     invariant: set[fx.Node] = set()
     for v in reversed(nodes):
-        if v in step_of or v in epilogue or v.op in ("placeholder", "output"):
+        if v in step_of or v in epilogue or v in start or v.op in ("placeholder", "output"):
             continue
         users = {step_of[u] for u in v.users if u in step_of}
         if any(u in invariant for u in v.users):
@@ -434,7 +521,8 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
     carried = next((v for v in nodes if v in epilogue and v.op in (
         "call_function", "call_method") and v.target not in (torch.stack, "stack") and len(
         {step_of[a] for a in v.all_input_nodes if a in step_of}) > 1), None)
-    time_major = _check_steps(per_step, calls, n, root, placeholders, path, carried)
+    after = _after_loop(nodes, per_step[-1], calls[-n:]) if K > 1 else []
+    time_major = _check_steps(per_step, calls, n, root, placeholders, path, carried, after)
     info = {"steps": K, "time_major": bool(time_major)}
     if time_major:
         info["time_index"] = time_major
@@ -442,7 +530,80 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
                   placeholders, invariant), info
 
 
-def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> str | bool:
+def _after_loop(nodes, last, last_calls) -> list[fx.Node]:
+    """What the result computes from the last step other than through a ``torch.stack`` of
+    per-step values, in graph order: the operations after that step's neurons
+    (``torch.sigmoid(mem - 0.5)``), or the value itself (``return mem``); [] if none."""
+    (out,) = [v for v in nodes if v.op == "output"]
+    seen: set[fx.Node] = set()
+    pending = list(out.all_input_nodes)
+    while pending:
+        v = pending.pop()
+        if v in seen or (v.op == "call_function" and v.target is torch.stack):
+            continue
+        seen.add(v)
+        pending.extend(v.all_input_nodes)
+    read = [v for v in nodes if v in seen and v in set(last)]
+    if not read:
+        return []
+    feeds: set[fx.Node] = set()     # what the step's neurons read: the step itself
+    pending = list(last_calls)
+    while pending:
+        v = pending.pop()
+        if v not in feeds:
+            feeds.add(v)
+            pending.extend(v.all_input_nodes)
+    ops = [v for v in read if v not in feeds and not (
+        v.target is operator.getitem and v.args[0] in last_calls)]
+    return ops or read[-1:]
+
+
+def _op_name(v: fx.Node) -> str:
+    t = v.target
+    what = t if isinstance(t, str) else getattr(t, "__name__", str(t))
+    return f"{v.name} ({what})" if what != v.name else v.name
+
+
+def _start_states(nodes, first_calls, root, step_of, epilogue) -> set[fx.Node]:
+    """The nodes that compute only the states the first step's neurons start from
+    (``mem = torch.zeros_like(fc(x))``, ``torch.zeros((x.shape[0], n), device=x.device)``):
+    no part of any step, and checked to be zero by :func:`_is_zero_state`."""
+    state_args: dict[fx.Node, set[int]] = {}
+    for c in first_calls:
+        for pos in _state_spec(root.get_submodule(str(c.target)))[0]:
+            if pos < len(c.args) and isinstance(c.args[pos], fx.Node):
+                state_args.setdefault(c.args[pos], set()).add(id(c))
+    first = {id(c): c for c in first_calls}
+    start: set[fx.Node] = set()
+    for v in reversed(nodes):
+        if v in step_of or v in epilogue or v.op in ("placeholder", "get_attr", "output"):
+            continue
+        if not v.users:
+            continue
+        ok = True
+        for u in v.users:
+            if u in start:
+                continue
+            if id(u) in state_args.get(v, ()) and v not in u.args[:1] and u in first.values():
+                continue
+            ok = False
+            break
+        if ok:
+            start.add(v)
+    return start
+
+
+def _last_step_only(after) -> LoopError:
+    names = ", ".join(_op_name(v) for v in after[:3]) + (
+        f" and {len(after) - 3} more" if len(after) > 3 else "")
+    return LoopError("the forward loops over time but returns a value of its last step only "
+                     f"({names}, after the loop); return torch.stack of that value at every "
+                     "step (dim=0: the outputs are [T, B, ...]) and take the last step, or "
+                     "compute from it, after the run")
+
+
+def _check_steps(per_step, calls, n, root, placeholders, path, carried=None,
+                 after=()) -> str | bool:
     """Step k repeats step 0 (module docstring); returns how the input is indexed by the
     step (``"x[step]"``, ``"x[:, step]"``) or False. ``carried``: an operation outside the
     steps that combines values of two steps (``acc = acc + mem``), named where the steps
@@ -456,6 +617,9 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> 
                             "of different steps (an accumulator such as acc = acc + mem): "
                             "return torch.stack of the per-step values and sum them over "
                             "the time axis after the run")
+        if len(cur) > len(first) and k == len(per_step) - 1 and after and not _shared(
+                calls, n):
+            raise _last_step_only(after)
         if len(cur) != len(first):
             raise LoopError(f"the forward loops over time but step {k} has {len(cur)} "
                             f"operations and step 0 has {len(first)}: the steps differ"
@@ -499,7 +663,7 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> 
                                     "step; only the model's input may be (x[step] or x[:, "
                                     "step]): compute each step's value from x[step] inside "
                                     "the loop")
-                elif _plain(x0) != _plain(xk):
+                elif not _same_argument(x0, xk, corr):
                     raise LoopError(f"the forward loops over time but {ak.name} of step {k} "
                                     f"has argument {xk!r} where step 0 has {x0!r}")
     for c in calls[:n]:
@@ -594,6 +758,30 @@ def _with_step(idx, k: int):
     return tuple(k if isinstance(v, int) and not isinstance(v, bool) else v for v in idx)
 
 
+def _same_argument(x0, xk, corr) -> bool:
+    """Whether argument ``xk`` of step k is step 0's ``x0``: equal constants, and in a list,
+    tuple, slice or dict (``torch.cat([x, spk], 1)``, ``x[:, a:b]``) each traced value step
+    k's copy of step 0's (``corr``), or the same value where both read one computed before the
+    loop or the same parameter."""
+    if isinstance(x0, fx.Node) or isinstance(xk, fx.Node):
+        if not (isinstance(x0, fx.Node) and isinstance(xk, fx.Node)):
+            return False
+        if x0.op == xk.op == "get_attr":
+            return x0.target == xk.target
+        return corr.get(x0, x0) is xk
+    if isinstance(x0, (list, tuple)) or isinstance(xk, (list, tuple)):
+        return (type(x0) is type(xk) and len(x0) == len(xk)
+                and all(_same_argument(a, b, corr) for a, b in zip(x0, xk)))
+    if isinstance(x0, slice) or isinstance(xk, slice):
+        return isinstance(x0, slice) and isinstance(xk, slice) and all(
+            _same_argument(getattr(x0, f), getattr(xk, f), corr)
+            for f in ("start", "stop", "step"))
+    if isinstance(x0, dict) or isinstance(xk, dict):
+        return (isinstance(x0, dict) and isinstance(xk, dict) and sorted(x0) == sorted(xk)
+                and all(_same_argument(x0[key], xk[key], corr) for key in x0))
+    return _plain(x0) == _plain(xk)
+
+
 def _plain(v):
     if isinstance(v, (list, tuple)):
         return type(v)(_plain(x) for x in v)
@@ -644,6 +832,8 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
         if not (isinstance(it, fx.Node) and it in epilogue and it.op == "call_function"
                 and it.target in (torch.stack,)
                 and (it.args[1] if len(it.args) > 1 else it.kwargs.get("dim", 0)) == 0):
+            if K > 1 and isinstance(it, fx.Node) and it in per_step[-1]:
+                raise _last_step_only([it])
             if K == 1 and not (isinstance(it, fx.Node) and it.target is torch.stack):
                 raise LoopError(
                     "the forward passes state arguments (mem = lif.init_leaky()) to one call "

@@ -311,9 +311,13 @@ class _SizedLoop(nn.Module):
         return torch.stack(rec)
 
 
-def test_a_loop_over_the_input_size_names_the_fixed_step_count():
-    with pytest.raises(UserError, match=r"range\(x\.size\(0\)\).*fixed number of steps"):
-        trace(_SizedLoop(), (16,))
+def test_a_loop_over_the_input_size_is_its_step():
+    """Was refused ('range(x.size(0)) ... loop over a fixed number of steps'); now traced
+    with the input as the sequence it is (test_probe_models10), the loop as long as the
+    run's timesteps."""
+    g = trace(_SizedLoop(), (16,))
+    assert g.meta["time_loop"]["time_index"] == "x[step]"
+    assert g.meta["time_loop"]["steps"] is None
 
 
 class _OnDevice(nn.Module):

@@ -122,7 +122,7 @@ def test_time_major_loop_reads_one_frame_per_step():
 @pytest.mark.parametrize("mode, words", [
     ("swap", "not passed its own state"),
     ("nonzero", "starts from a state other than zero"),
-    ("last", "does not return torch.stack"),
+    ("last", r"returns a value of its last step only .*; return torch.stack"),
 ])
 def test_loops_that_are_not_one_repeated_step_are_refused(mode, words):
     with pytest.raises(UnsupportedModel, match=words):

@@ -1,0 +1,544 @@
+"""Public snnTorch models in the forms their authors wrote, none covered by another test:
+loops over the input's own time axis (``for t in range(x.size(0))``, ``range(x.shape[1])``,
+``if x.dim() < 5``), star-unpacking of a neuron's outputs (``spk, *_ = net(x)``), the
+input concatenated with spikes inside the loop (``torch.cat([x, spk], 1)``), a first state
+made with the input's sizes (``torch.zeros((batch, n), device=x.device)``,
+``torch.zeros_like(fc(x))``) and values of the last step only. Each accepted model: the float
+target is the module's own snnTorch forward bit for bit (a forward that reads the input by
+the step run on the frame repeated along its time axis), and the loihi2-sim lowering (fast
+engine == reference engine) follows the folded float graph; each refused one is refused in
+one line naming the problem and the fix.
+"""
+
+import numpy as np
+import pytest
+import snntorch as snn
+import torch
+from helpers.snn import assert_sim_follows, deploys_like_snntorch
+from public_zoo.common import reset_neurons, scale_weights
+from snntorch import surrogate, utils
+from torch import nn
+
+import nircompile
+from nircompile.errors import UserError
+from nircompile.executor import run_float
+from nircompile.frontends.snntorch_fx import trace
+from nircompile.passes.pipelines import compile_graph
+
+T = 5
+
+
+def _reference(model, x, layout):
+    """snnTorch's own forward: called once on the frame (``"loop"``: the forward loops
+    ``T`` steps itself) or on the frame repeated along the time axis (``"x[step]"``:
+    ``[T, B, ...]``; ``"x[:, step]"``: ``[B, T, ...]``); one array per output."""
+    reset_neurons(model)
+    xt = torch.as_tensor(x)
+    if layout == "x[step]":
+        xt = xt[None].repeat(T, *([1] * xt.dim()))
+    elif layout == "x[:, step]":
+        xt = xt[:, None].repeat(1, T, *([1] * (xt.dim() - 1)))
+    with torch.no_grad():
+        out = model(xt)
+    return [o.numpy() for o in (out if isinstance(out, tuple) else (out,))]
+
+
+def _deploys(model, shape, layout="loop", gain=3.0, min_agreement=0.95):
+    """Float target == snnTorch bit for bit on every output; the simulator follows the
+    folded float graph. Returns the traced graph."""
+    model = scale_weights(model, gain, 0).eval()
+    x = np.random.default_rng(0).random((2,) + tuple(shape)).astype(np.float32)
+    ref = _reference(model, x, layout)
+    g = trace(model, shape)
+    got = list(run_float(g, x, T).outputs.values())
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        assert b.any() and np.array_equal(a.reshape(b.shape), b)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    want = run_float(comp.folded_graph, x, T).spikes
+    assert_sim_follows(comp.graph, x, T, want, min_agreement)
+    return g
+
+
+def _refused(model, shape, *match):
+    with pytest.raises(UserError) as e:
+        trace(model.eval(), shape)
+    text = str(e.value)
+    assert "\n" not in text
+    for m in match:
+        assert m in text, (m, text)
+    return text
+
+
+# --- loops over the input's own time axis -------------------------------------------------
+
+class EMGTimeMajor(nn.Module):
+    """VShreya-git/STMInnovationFair2026 EMG-SNN-Prosthetic/SNN_Training/snn_model.py: a
+    two-layer MLP over time-major EMG features, ``for t in range(x.size(0))`` reading
+    ``fc1(x[t])``, returning the stacked output spikes (32 hidden, 2 classes; 8 features
+    here)."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.lif1 = nn.Linear(8, 32), snn.Leaky(beta=0.95, threshold=0.5)
+        self.fc2, self.lif2 = nn.Linear(32, 2), snn.Leaky(beta=0.95, threshold=0.5)
+
+    def forward(self, x):
+        mem1, mem2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
+        for t in range(x.size(0)):
+            spk1, mem1 = self.lif1(self.fc1(x[t]), mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+class SHDSequential(nn.Module):
+    """An SHD MLP in ``nn.Sequential`` with ``init_hidden=True`` Leakys (learn_beta, atan
+    surrogate, output=True last), reset by ``utils.reset(self.net)``, looping ``for step in
+    range(data.size(1))`` over batch-first ``data[:, step, :]`` and returning the stacked
+    spikes and membranes (a public snnTorch SHD script, 140 -> 256 -> 256 -> 20; the code
+    index that found it names no repository; 20 -> 24 -> 24 -> 6 here)."""
+
+    def __init__(self):
+        super().__init__()
+        kw = dict(beta=0.9, spike_grad=surrogate.atan(), init_hidden=True, learn_beta=True,
+                  threshold=0.5)
+        self.net = nn.Sequential(nn.Linear(20, 24), snn.Leaky(**kw), nn.Linear(24, 24),
+                                 snn.Leaky(**kw), nn.Linear(24, 6),
+                                 snn.Leaky(output=True, **kw))
+
+    def forward(self, data):
+        spk_rec, mem_rec = [], []
+        utils.reset(self.net)
+        for step in range(data.size(1)):
+            spk, mem = self.net(data[:, step, :])
+            spk_rec.append(spk)
+            mem_rec.append(mem)
+        return torch.stack(spk_rec), torch.stack(mem_rec)
+
+
+def _pilot_leaky(width, **kw):
+    return snn.Leaky(beta=torch.ones(width) * 0.5, threshold=torch.ones(width) * 0.5,
+                     learn_beta=True, learn_threshold=True, init_hidden=True,
+                     spike_grad=surrogate.fast_sigmoid(slope=25), **kw)
+
+
+class SpikingPilotNet(nn.Module):
+    """The snnTorch PilotNet of a steering-regression study (``SNNDrivingNet._build_pilotnet``
+    of a public pytorch-lightning/optuna script; the code index names no repository): a
+    ``1 x 66 x 200`` frame, 5 x 5 stride-2 convolutions, each Leaky with ``beta`` and
+    ``threshold`` tensors of the map's width (``torch.ones(98) * beta``, then 47: they
+    broadcast over the last axis), a reset-free ``output=True`` Leaky readout; the forward
+    adds a time axis where the data has none (``if x.dim() < 5: x = x.unsqueeze(1)``) and
+    loops ``for step in range(x.size(1))`` over ``x[:, step, :, :, :]``. The first two of its
+    five convolutions (fewer channels) and one Linear to the readout here; ``last``: it
+    returns ``mem_out`` of the last step, as the source does."""
+
+    def __init__(self, last=False):
+        super().__init__()
+        self.last = last
+        self.net = nn.Sequential(
+            nn.Conv2d(1, 6, 5, stride=2), _pilot_leaky(98), nn.Conv2d(6, 8, 5, stride=2),
+            _pilot_leaky(47), nn.Flatten(), nn.Linear(8 * 14 * 47, 1),
+            _pilot_leaky(1, reset_mechanism="none", output=True))
+
+    def forward(self, x):
+        utils.reset(self.net)
+        rec = []
+        if x.dim() < 5:
+            x = x.unsqueeze(1)
+        for step in range(x.size(1)):
+            _, mem_out = self.net(x[:, step, :, :, :])
+            rec.append(mem_out)
+        return mem_out if self.last else torch.stack(rec)
+
+
+@pytest.mark.parametrize("cls, shape, layout", [
+    (EMGTimeMajor, (8,), "x[step]"), (SHDSequential, (20,), "x[:, step]"),
+    (SpikingPilotNet, (1, 66, 200), "x[:, step]")])
+def test_a_loop_over_the_input_time_axis_deploys(cls, shape, layout):
+    """Before: refused ("torch.fx cannot trace the model's step (TypeError: 'InplaceProxy'
+    object cannot be interpreted as an integer) ... loop over a fixed number of steps", and
+    for PilotNet's rank test "symbolically traced variables cannot be used as inputs to
+    control flow"). Now the input is traced as the sequence the forward reads (time-major,
+    else batch-first), the loop reduced to its step, the run as long as its timesteps."""
+    g = _deploys(cls(), shape, layout, gain=4.0 if cls is SpikingPilotNet else 3.0)
+    assert g.meta["time_loop"]["time_index"] == layout
+    assert g.meta["time_loop"]["steps"] is None
+
+
+def test_a_loop_over_the_input_time_axis_runs_the_given_timesteps():
+    """Its length comes from the run (the forward's own length is the data's), and the report
+    says that every step is fed the same frame."""
+    res = nircompile.compile(EMGTimeMajor(), target="float", input_shape=[8], timesteps=7)
+    assert res.report["timesteps"] == 7
+    assert any("reads x[step] (time-major input)" in w for w in res.report["warnings"])
+    assert not any("loops over" in w and "timesteps but the run takes" in w
+                   for w in res.report["warnings"])
+
+
+class LITimeMeanReadout(nn.Module):
+    """A public snnTorch classifier ("LIF SNN classifier built on snntorch"; the code index
+    names no repository): time-major ``(T, B, F)`` spikes, ``if spikes.dim() != 3: raise``,
+    two Leakys and a leaky-integrator readout (``threshold=1e9, reset_mechanism="none"``),
+    returning the time mean of the readout membranes."""
+
+    def __init__(self):
+        super().__init__()
+        sg = surrogate.fast_sigmoid(slope=25)
+        self.fc1, self.lif1 = nn.Linear(16, 12), snn.Leaky(beta=0.9, spike_grad=sg)
+        self.fc2, self.lif2 = nn.Linear(12, 8), snn.Leaky(beta=0.9, spike_grad=sg)
+        self.fc_out = nn.Linear(8, 4)
+        self.li = snn.Leaky(beta=0.9, threshold=1e9, spike_grad=sg, reset_mechanism="none")
+
+    def forward(self, spikes):
+        if spikes.dim() != 3:
+            raise ValueError("spikes must be (T, B, F)")
+        m1, m2, mo, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), \
+            self.li.init_leaky(), []
+        for t in range(spikes.size(0)):
+            s1, m1 = self.lif1(self.fc1(spikes[t]), m1)
+            s2, m2 = self.lif2(self.fc2(s1), m2)
+            _, mo = self.li(self.fc_out(s2), mo)
+            rec.append(mo)
+        return torch.stack(rec, dim=0).mean(dim=0)
+
+
+class WrongAxis(EMGTimeMajor):
+    """A loop over ``x.size(0)`` that indexes ``x[:, t]``: no layout reads it consistently."""
+
+    def forward(self, x):
+        mem1, mem2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
+        for t in range(x.size(0)):
+            spk1, mem1 = self.lif1(self.fc1(x[:, t]), mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+def test_loops_over_the_input_time_axis_with_no_deployed_form_are_refused_in_one_line():
+    """A time mean of the readout is refused by what the loop returns (before: refused as
+    untraceable control flow); PilotNet's last-step ``mem_out`` names that value (before:
+    the same control-flow refusal); a loop that indexes another axis than it counts keeps
+    the plain trace's refusal."""
+    _refused(LITimeMeanReadout(), (16,), "found 'mean': computed from the stacked steps; "
+             "return the stack itself")
+    _refused(SpikingPilotNet(last=True), (1, 66, 200),
+             "returns a value of its last step only", "return torch.stack of that value")
+    _refused(WrongAxis(), (8,), "loop over a tensor's size")
+
+
+# --- star-unpacking of a neuron's outputs --------------------------------------------------
+
+class NMNISTStar(nn.Module):
+    """An event-camera CSNN (a public snnTorch framework comparison, ``SNN_TORCH`` in
+    ``learning/frameworks``; the code index names no repository): 2 x 34 x 34 N-MNIST
+    frames, ``Conv2d(2, 12, 5) -> Leaky -> MaxPool2d(2) -> Conv2d(12, 32, 5) -> Leaky ->
+    MaxPool2d(2) -> Flatten -> Linear(800, 10) -> Leaky(output=True)`` in ``nn.Sequential``
+    (the source's commented-out Leaky form; its ``snn.Alpha`` is refused by name),
+    ``utils.reset(self.net)``, then ``for step in range(data.size(0)): spk_out, *_ =
+    self.net(data[step])``."""
+
+    def __init__(self, neuron=snn.Leaky, sized=True):
+        super().__init__()
+        self.sized = sized
+        kw = dict(alpha=0.95, beta=0.85) if neuron is snn.Alpha else dict(beta=0.85)
+
+        def lif(**more):
+            return neuron(spike_grad=surrogate.atan(), init_hidden=True, **kw, **more)
+        self.net = nn.Sequential(nn.Conv2d(2, 12, 5), lif(), nn.MaxPool2d(2),
+                                 nn.Conv2d(12, 32, 5), lif(), nn.MaxPool2d(2), nn.Flatten(),
+                                 nn.Linear(32 * 5 * 5, 10), lif(output=True))
+
+    def forward(self, data):
+        rec = []
+        utils.reset(self.net)
+        for step in range(data.size(0)) if self.sized else range(T):
+            spk_out, *_ = self.net(data[step])
+            rec.append(spk_out)
+        return torch.stack(rec)
+
+
+class SynapticStar(nn.Module):
+    """``spk1, *state = lif1(cur, syn1, mem1); syn1, mem1 = state`` (snn.Synaptic's three
+    outputs star-unpacked), then the plain three-name form."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.lif1 = nn.Linear(16, 12), snn.Synaptic(alpha=0.8, beta=0.9)
+        self.fc2, self.lif2 = nn.Linear(12, 4), snn.Synaptic(alpha=0.7, beta=0.9)
+
+    def forward(self, x):
+        syn1, mem1 = self.lif1.init_synaptic()
+        syn2, mem2 = self.lif2.init_synaptic()
+        rec = []
+        for _ in range(T):
+            spk1, *state = self.lif1(self.fc1(x), syn1, mem1)
+            syn1, mem1 = state
+            spk2, syn2, mem2 = self.lif2(self.fc2(spk1), syn2, mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+@pytest.mark.parametrize("model, shape, layout", [
+    (lambda: NMNISTStar(sized=False), (2, 34, 34), "x[step]"),
+    (NMNISTStar, (2, 34, 34), "x[step]"), (SynapticStar, (16,), "loop")])
+def test_star_unpacking_of_a_neuron_output_deploys(model, shape, layout):
+    """Before: refused ("torch.fx cannot trace the model's step (TraceError: Proxy object
+    cannot be iterated ...)"): torch.fx iterates a value only where it is unpacked into a
+    fixed number of names; a neuron call returns as many values as its class says."""
+    _deploys(model(), shape, layout)
+
+
+def test_star_unpacking_reaches_the_refusal_of_the_neuron():
+    """snn.Alpha (the source's own neuron) is now refused by name, not as untraceable."""
+    _refused(NMNISTStar(snn.Alpha), (2, 34, 34), "snn.Alpha is a neuron with two synaptic "
+             "currents", "use snn.Synaptic")
+
+
+# --- the input beside spikes in the loop ---------------------------------------------------
+
+class ECGSkip(nn.Module):
+    """A public snnTorch ECG heartbeat classifier (``SkipLargeSNN`` in
+    ``experiments/gen2_combined.py``; the code index names no repository): 17 features,
+    ``fc1`` computed once before the loop (with dropout), two ``RLeaky(learn_beta=True,
+    learn_threshold=True)`` layers of 48 and 24 neurons, each next layer reading the raw
+    features beside the spikes (``fc2(torch.cat([x, s1], 1))``), 5 classes, returning three
+    stacks. ``norm``: the source's ``nn.BatchNorm1d`` of the input features first."""
+
+    def __init__(self, norm=False):
+        super().__init__()
+        self.bn = nn.BatchNorm1d(17) if norm else nn.Identity()
+        self.fc1, self.drop1 = nn.Linear(17, 48), nn.Dropout(0.1)
+        self.rlif1 = snn.RLeaky(beta=0.9, linear_features=48, learn_beta=True,
+                                learn_threshold=True)
+        self.fc2, self.drop2 = nn.Linear(17 + 48, 24), nn.Dropout(0.1)
+        self.rlif2 = snn.RLeaky(beta=0.9, linear_features=24, learn_beta=True,
+                                learn_threshold=True)
+        self.fc3 = nn.Linear(17 + 24, 5)
+        self.lif_out = snn.Leaky(beta=0.9, learn_beta=True, learn_threshold=True)
+
+    def forward(self, x, num_steps=T):
+        s1, m1 = self.rlif1.init_rleaky()
+        s2, m2 = self.rlif2.init_rleaky()
+        mo = self.lif_out.init_leaky()
+        out_rec, mem_rec, s1_rec = [], [], []
+        x = self.bn(x)
+        cur1 = self.drop1(self.fc1(x))
+        for _ in range(num_steps):
+            s1, m1 = self.rlif1(cur1, s1, m1)
+            s1_rec.append(s1)
+            s2, m2 = self.rlif2(self.drop2(self.fc2(torch.cat([x, s1], 1))), s2, m2)
+            so, mo = self.lif_out(self.fc3(torch.cat([x, s2], 1)), mo)
+            out_rec.append(so)
+            mem_rec.append(mo)
+        return torch.stack(out_rec), torch.stack(mem_rec), torch.stack(s1_rec)
+
+
+def test_a_loop_concatenating_the_input_with_spikes_deploys():
+    """Before: refused, falsely ("the forward loops over time but cat_2 of step 1 has
+    argument [model_bn, getitem_6] where step 0 has [model_bn, getitem]"): the loop check
+    compared the traced values inside a list by name, not as each step's copy."""
+    _deploys(ECGSkip(), (17,))
+
+
+def test_the_input_norm_read_beside_spikes_is_refused_in_one_line():
+    """The source's input BatchNorm1d, read by a Linear directly and through a concatenation
+    beside spikes: refused by name with the fix (now past the loop check)."""
+    model = ECGSkip(norm=True).eval()
+    g = trace(model, (17,))
+    x = np.random.default_rng(0).random((2, 17)).astype(np.float32)
+    with pytest.raises(UserError, match=r"bn \(BatchNorm\w*\) follows input") as e:
+        compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert "\n" not in str(e.value)
+
+
+# --- a first state made with the input's sizes --------------------------------------------
+
+class RecurrentPolicy(nn.Module):
+    """A recurrent spiking policy (``RecurrentSpikingPolicy``, a public snnTorch agent; the
+    code index names no repository): ``batch, seq, _ = x.shape``, the RLeaky's first spikes
+    and membrane ``torch.zeros((batch, n), device=x.device)``, ``for t in range(seq)`` over
+    ``x[:, t, :]``. The source applies ``torch.relu`` to the current and stacks with
+    ``dim=1`` (both refused below); here the deployable form."""
+
+    def __init__(self, relu=False, dim=0):
+        super().__init__()
+        self.relu, self.dim = relu, dim
+        self.enc = nn.Linear(12, 16)
+        self.lif = snn.RLeaky(beta=0.95, linear_features=16, threshold=0.5)
+
+    def forward(self, x):
+        batch, seq, _ = x.shape
+        spk = torch.zeros((batch, self.enc.out_features), device=x.device)
+        mem = torch.zeros((batch, self.enc.out_features), device=x.device)
+        rec = []
+        for t in range(seq):
+            cur = self.enc(x[:, t, :])
+            spk, mem = self.lif(torch.relu(cur) if self.relu else cur, spk, mem)
+            rec.append(spk)
+        return torch.stack(rec, dim=self.dim)
+
+
+class ZerosLike(nn.Module):
+    """``mem = torch.zeros_like(self.fc(x))`` before a fixed loop."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc, self.lif = nn.Linear(12, 16), snn.Leaky(beta=0.9, threshold=0.5)
+
+    def forward(self, x):
+        mem, rec = torch.zeros_like(self.fc(x)), []
+        for _ in range(T):
+            spk, mem = self.lif(self.fc(x), mem)
+            rec.append(spk)
+        return torch.stack(rec)
+
+
+@pytest.mark.parametrize("model, shape, layout", [
+    (RecurrentPolicy, (12,), "x[:, step]"), (ZerosLike, (12,), "loop")])
+def test_a_zero_first_state_made_with_the_input_sizes_deploys(model, shape, layout):
+    """Before: refused ("step 1 has 6 operations and step 0 has 11: the steps differ"): what
+    computes the first step's zero state (its sizes, the zeros) was counted as part of step
+    0; it is the start, checked to be zero."""
+    _deploys(model(), shape, layout)
+
+
+def test_the_policy_forms_with_no_deployed_form_are_refused_in_one_line():
+    _refused(RecurrentPolicy(dim=1), (12,), "a stack along another axis than time")
+    _refused(RecurrentPolicy(relu=True), (12,), "relu")
+
+
+# --- values of the last step only ----------------------------------------------------------
+
+def _conv_leaky(**kw):
+    return snn.Leaky(beta=0.8, spike_grad=surrogate.atan(), init_hidden=True,
+                     learn_beta=True, learn_threshold=True, **kw)
+
+
+class SigmoidOfLastMembrane(nn.Module):
+    """A public snnTorch binary classifier (``BaseFunction`` / ``Conv3Full2BatchNorm``; the
+    code index names no repository): a list of ``nn.Sequential`` stages, each reset by
+    ``utils.reset`` before a loop over ``data[step]``, the last stage a reset-free
+    ``output=True`` Leaky, returning ``torch.cat([1 - p, p], 1)`` with ``p =
+    torch.sigmoid(mem - 0.5)`` of the last step's membrane. (Its convolutional stages are
+    ``conv -> MaxPool2d -> BatchNorm2d -> Leaky``; a Linear stage here.)"""
+
+    def __init__(self):
+        super().__init__()
+        self.stage1 = nn.Sequential(nn.Linear(16, 12), nn.BatchNorm1d(12), _conv_leaky(),
+                                    nn.Dropout(0.4))
+        self.output = nn.Sequential(nn.Linear(12, 1),
+                                    _conv_leaky(output=True, reset_mechanism="none"))
+        self.network_lst = [self.stage1, self.output]
+
+    def forward(self, data):
+        for net in self.network_lst:
+            utils.reset(net)
+        for step in range(T):
+            d = self.stage1(data[step])
+            d, mem = self.output(d)
+        p = torch.sigmoid(mem - 0.5)
+        return torch.cat([1 - p, p], dim=1)
+
+
+def test_a_value_computed_from_the_last_step_is_refused_naming_it():
+    """Before: refused as "step 4 has 30 operations and step 0 has 26: the steps differ"
+    (the operations after the loop counted in the last step)."""
+    _refused(SigmoidOfLastMembrane(), (16,), "returns a value of its last step only (sub, "
+             "sigmoid", "return torch.stack of that value at every step")
+
+
+# --- forms that already deploy (coverage of their sources) ---------------------------------
+
+class RecurrentClassifier(nn.Module):
+    """A public snnTorch recurrent classifier head (``RecurrentClassifier``; the code index
+    names no repository): ``Linear -> RLeaky -> Linear -> RLeaky(V=1)``, both passed back
+    their spikes and membranes, returning the stacked spikes and membranes."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.rlif1 = nn.Linear(32, 24), snn.RLeaky(beta=0.9, linear_features=24)
+        self.fc2, self.rlif2 = nn.Linear(24, 6), snn.RLeaky(beta=0.9, linear_features=6, V=1)
+
+    def forward(self, x):
+        spk1, mem1 = self.rlif1.init_rleaky()
+        spk2, mem2 = self.rlif2.init_rleaky()
+        spk_rec, mem_rec = [], []
+        for _ in range(T):
+            spk1, mem1 = self.rlif1(self.fc1(x), spk1, mem1)
+            spk2, mem2 = self.rlif2(self.fc2(spk1), spk2, mem2)
+            spk_rec.append(spk2)
+            mem_rec.append(mem2)
+        return torch.stack(spk_rec, dim=0), torch.stack(mem_rec, dim=0)
+
+
+class SynapticReadout(nn.Module):
+    """A Synaptic network with a reset-free ``Synaptic(learn_alpha=True, learn_beta=True,
+    reset_mechanism="none")`` readout (a public snnTorch script; the code index names no
+    repository), recording the hidden spikes and the readout membrane."""
+
+    def __init__(self):
+        super().__init__()
+        self.i2r = nn.Linear(16, 12)
+        self.r = snn.Synaptic(alpha=0.8, beta=0.9, learn_alpha=True, learn_beta=True)
+        self.r2o = nn.Linear(12, 3)
+        self.o = snn.Synaptic(alpha=0.8, beta=0.9, learn_alpha=True, learn_beta=True,
+                              reset_mechanism="none")
+
+    def forward(self, x):
+        syn1, mem1 = self.r.init_synaptic()
+        syn2, mem2 = self.o.init_synaptic()
+        spk_rec, mem_rec = [], []
+        for _ in range(T):
+            spk1, syn1, mem1 = self.r(self.i2r(x), syn1, mem1)
+            _, syn2, mem2 = self.o(self.r2o(spk1), syn2, mem2)
+            spk_rec.append(spk1)
+            mem_rec.append(mem2)
+        return torch.stack(spk_rec, dim=0), torch.stack(mem_rec, dim=0)
+
+
+@pytest.mark.parametrize("cls, shape", [(RecurrentClassifier, (32,)),
+                                        (SynapticReadout, (16,))])
+def test_recurrent_and_synaptic_readout_heads_deploy(cls, shape):
+    _deploys(cls(), shape)
+
+
+class MiniNet(nn.Module):
+    """The same study's ``mininet`` (``_build_mininet``): strided convolutions, each Leaky
+    then ``MaxPool2d(2)`` of its spikes, ``AdaptiveAvgPool2d((1, 1))``, a reset-free
+    ``output=True`` Leaky readout; its step returns the readout's membrane."""
+
+    def __init__(self):
+        super().__init__()
+
+        def lif(**kw):
+            return snn.Leaky(beta=0.5, threshold=0.5, learn_beta=True, init_hidden=True,
+                             spike_grad=surrogate.fast_sigmoid(slope=25), **kw)
+        self.net = nn.Sequential(
+            nn.Conv2d(1, 8, 5, stride=2), lif(), nn.MaxPool2d(2),
+            nn.Conv2d(8, 16, 3, stride=2), lif(), nn.MaxPool2d(2),
+            nn.Conv2d(16, 16, 3, stride=2), lif(), nn.AdaptiveAvgPool2d((1, 1)), nn.Flatten(),
+            nn.Linear(16, 8), lif(), nn.Linear(8, 1), lif(output=True, reset_mechanism="none"))
+
+    def forward(self, x):
+        return self.net(x)[1]
+
+
+def test_a_strided_cnn_with_a_reset_free_readout_deploys():
+    deploys_like_snntorch(MiniNet(), (1, 66, 200), T, 0.95)
+
+
+def test_a_reset_free_neuron_whose_spikes_are_read_is_refused_in_one_line():
+    """MiniNet's step returning the readout's ``(spk, mem)`` pair as the Sequential gives it:
+    the spikes of a reset-free neuron have no deployed form (named with the fix)."""
+
+    class Both(MiniNet):
+        def forward(self, x):
+            return self.net(x)
+
+    g = trace(Both().eval(), (1, 66, 200))
+    x = np.random.default_rng(0).random((2, 1, 66, 200)).astype(np.float32)
+    with pytest.raises(UserError, match=r"reset_mechanism='none' and its spikes are read") as e:
+        compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert "\n" not in str(e.value)
