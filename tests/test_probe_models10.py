@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import snntorch as snn
 import torch
-from helpers.snn import assert_sim_follows, deploys_like_snntorch
+from helpers.snn import assert_sim_follows, deploys_like_snntorch, same_as_snntorch
 from public_zoo.common import reset_neurons, scale_weights
 from snntorch import surrogate, utils
 from torch import nn
@@ -540,5 +540,70 @@ def test_a_reset_free_neuron_whose_spikes_are_read_is_refused_in_one_line():
     g = trace(Both().eval(), (1, 66, 200))
     x = np.random.default_rng(0).random((2, 1, 66, 200)).astype(np.float32)
     with pytest.raises(UserError, match=r"reset_mechanism='none' and its spikes are read") as e:
+        compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert "\n" not in str(e.value)
+
+
+# --- a norm after a max pool ----------------------------------------------------------------
+
+class PoolThenNorm(nn.Module):
+    """The convolutional stages of the same classifier (``Conv3Full2BatchNorm``):
+    ``Conv2d(5, padding=2) -> MaxPool2d(2) -> BatchNorm2d -> Leaky -> Dropout2d``, the last
+    stage ending in ``AdaptiveMaxPool2d((1, 1))``, then ``Flatten -> Linear -> BatchNorm1d ->
+    Leaky`` and a Linear readout Leaky (2 x 32 x 32 frames, 8 and 16 channels here), with
+    trained-looking norms (positive scales unless ``negative``)."""
+
+    def __init__(self, negative=False):
+        super().__init__()
+        self.s1 = nn.Sequential(nn.Conv2d(2, 8, 5, padding=2), nn.MaxPool2d(2),
+                                nn.BatchNorm2d(8), _conv_leaky(), nn.Dropout2d(0.4))
+        self.s2 = nn.Sequential(nn.Conv2d(8, 16, 5, padding=2), nn.MaxPool2d(2),
+                                nn.BatchNorm2d(16), _conv_leaky(), nn.AdaptiveMaxPool2d((1, 1)))
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(16, 12), nn.BatchNorm1d(12),
+                                  _conv_leaky(), nn.Linear(12, 3), _conv_leaky())
+        gen = torch.Generator().manual_seed(3)
+        for m in self.modules():
+            if isinstance(m, (nn.BatchNorm2d, nn.BatchNorm1d)):
+                m.running_mean.copy_(torch.rand(m.num_features, generator=gen) * 0.2)
+                m.running_var.copy_(torch.rand(m.num_features, generator=gen) + 0.5)
+                m.weight.data.copy_(torch.rand(m.num_features, generator=gen) + 0.5)
+                m.bias.data.copy_(torch.rand(m.num_features, generator=gen) * 0.2 - 0.1)
+        if negative:
+            self.s1[2].weight.data[1] = -0.5
+
+    def forward(self, x):
+        return self.head(self.s2(self.s1(x)))
+
+
+def test_a_norm_after_a_max_pool_folds_where_its_scale_is_positive():
+    """Before: refused ("s1.2 (BatchNorm2d) follows s1.1 (MaxPool2d); only a norm right after
+    a Conv2d ..."). A per-channel ``A z + B`` with ``A >= 0`` commutes with the max (float
+    rounding is monotone), so the norm folds into the conv before the pool; the graph then
+    meets the rule for a max of currents (named, with its option), and with
+    ``--maxpool-currents after-neuron`` it deploys (the simulator follows the folded graph)."""
+    from nircompile.passes.fold import FoldBatchNorm
+    model, x, g = same_as_snntorch(
+        PoolThenNorm(), (2, 32, 32), T, any_spikes=True)
+    folded, _ = FoldBatchNorm()(g.copy())
+    assert not folded.of_type(type(g.node("s1.2")))
+    a, b = run_float(g, x, T).spikes, run_float(folded, x, T).spikes
+    for n in a:
+        assert a[n].any() and (a[n] == b[n].reshape(a[n].shape)).mean() > 0.995, n
+    with pytest.raises(UserError, match=r"s1.1 \(MaxPool2d\) reads s1.0, a synaptic current.*"
+                                        r"--maxpool-currents after-neuron"):
+        compile_graph(g, calib=None, x_default=x, timesteps=T)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T,
+                         maxpool_currents="after-neuron")
+    want = run_float(comp.folded_graph, x, T).spikes
+    assert_sim_follows(comp.graph, x, T, want, 0.95)
+
+
+def test_a_norm_after_a_max_pool_with_a_negative_scale_is_refused_in_one_line():
+    model = PoolThenNorm(negative=True).eval()
+    g = trace(model, (2, 32, 32))
+    x = np.random.default_rng(0).random((2, 2, 32, 32)).astype(np.float32)
+    with pytest.raises(UserError, match=r"s1.2 \(BatchNorm2d\) follows s1.1 \(MaxPool2d\) "
+                                        r"with a negative scale .* channel\(s\) 1: .* move the "
+                                        r"norm before the pool") as e:
         compile_graph(g, calib=None, x_default=x, timesteps=T)
     assert "\n" not in str(e.value)

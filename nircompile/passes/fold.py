@@ -35,7 +35,7 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Conv2d, ConvTranspose2d,
-                           Flatten, Graph, GroupNorm, Input, Linear, Upsample)
+                           Flatten, Graph, GroupNorm, Input, Linear, MaxPool2d, Upsample)
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -96,9 +96,19 @@ def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
                                 "conv")
             _scale_into(graph, norm_name, norm, b, A, B if k == 0 else None)
         return
-    if (type(syn) is AvgPool2d and syn.padding == (0, 0)) or type(syn) is Upsample:
+    if type(syn) is MaxPool2d and np.any(A < 0):
+        neg = np.flatnonzero(A < 0)
+        raise UserError(f"{norm_name} ({norm.op}) follows {src} (MaxPool2d) with a negative "
+                        f"scale (weight / sqrt(var + eps)) in channel(s) "
+                        f"{', '.join(map(str, neg[:4]))}{' ...' if len(neg) > 4 else ''}: "
+                        "there the norm of the maximum is the minimum of the norms, which no "
+                        "folded weight gives; move the norm before the pool")
+    if ((type(syn) is AvgPool2d and syn.padding == (0, 0)) or type(syn) is Upsample
+            or type(syn) is MaxPool2d):
         # a per-channel affine commutes with an average of whole windows (no zero padding
-        # inside: A avg(z) + B = avg(A z + B)) and with nearest upsampling (a copy)
+        # inside: A avg(z) + B = avg(A z + B)), with nearest upsampling (a copy) and, where
+        # A >= 0, with a max pool (A max(z) + B = max(A z + B): rounding is monotone, and
+        # the pool's padding is -inf, which the affine keeps)
         (inner,) = graph.inputs(src)
         if len(graph.consumers(inner)) > 1:
             raise UserError(f"{inner} feeds {src} and other layers ({graph.consumers(inner)}); "
@@ -110,8 +120,8 @@ def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
     if scale is None:
         raise UserError(f"{norm_name} ({norm.op}) follows {src} ({syn.op}); only a norm right "
                         "after a Conv2d, ConvTranspose2d, Linear or a sum of them (or after "
-                        "an unpadded AvgPool2d or a nearest upsampling of one) can be "
-                        "folded; move the norm or remove it")
+                        "an unpadded AvgPool2d, a MaxPool2d or a nearest upsampling of one) "
+                        "can be folded; move the norm or remove it")
     syn.weight = scale(syn.weight.astype(np.float64), A).astype(np.float32)
     b = np.zeros(len(A)) if syn.bias is None else syn.bias.astype(np.float64)
     if B is None and syn.bias is None:
