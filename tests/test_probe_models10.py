@@ -3,7 +3,8 @@ loops over the input's own time axis (``for t in range(x.size(0))``, ``range(x.s
 ``if x.dim() < 5``), star-unpacking of a neuron's outputs (``spk, *_ = net(x)``), the
 input concatenated with spikes inside the loop (``torch.cat([x, spk], 1)``), a first state
 made with the input's sizes (``torch.zeros((batch, n), device=x.device)``,
-``torch.zeros_like(fc(x))``) and values of the last step only. Each accepted model: the float
+``torch.zeros_like(fc(x))``), values of the last step only, and norms after a max pool or
+read through a concatenation beside spikes. Each accepted model: the float
 target is the module's own snnTorch forward bit for bit (a forward that reads the input by
 the step run on the frame repeated along its time axis), and the loihi2-sim lowering (fast
 engine == reference engine) follows the folded float graph; each refused one is refused in
@@ -342,13 +343,53 @@ def test_a_loop_concatenating_the_input_with_spikes_deploys():
     _deploys(ECGSkip(), (17,))
 
 
-def test_the_input_norm_read_beside_spikes_is_refused_in_one_line():
-    """The source's input BatchNorm1d, read by a Linear directly and through a concatenation
-    beside spikes: refused by name with the fix (now past the loop check)."""
-    model = ECGSkip(norm=True).eval()
-    g = trace(model, (17,))
+def _trained(norm, seed=3):
+    """Running statistics and affine parameters away from the identity."""
+    gen = torch.Generator().manual_seed(seed)
+    n = norm.num_features
+    norm.running_mean.copy_(torch.rand(n, generator=gen) * 0.2)
+    norm.running_var.copy_(torch.rand(n, generator=gen) + 0.5)
+    norm.weight.data.copy_(torch.rand(n, generator=gen) + 0.5)
+    norm.bias.data.copy_(torch.rand(n, generator=gen) * 0.2 - 0.1)
+    return norm
+
+
+def test_the_input_norm_read_beside_spikes_folds():
+    """The source's input BatchNorm1d, read by ``fc1`` directly and by ``fc2`` / ``fc3``
+    through ``torch.cat([x, s], 1)``. Before: refused ("bn (BatchNorm2d) follows input
+    (Input), not a synapse, and is read by cat (Concat) ..."); now folded into the columns of
+    the concatenation that carry it (the others kept), the folded graph spiking as the traced
+    one, and deployed."""
+    model = ECGSkip(norm=True)
+    _trained(model.bn)
+    g = _deploys(model, (17,))
     x = np.random.default_rng(0).random((2, 17)).astype(np.float32)
-    with pytest.raises(UserError, match=r"bn \(BatchNorm\w*\) follows input") as e:
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert not comp.folded_graph.of_type(type(g.node("bn")))
+    a, b = run_float(g, x, T).spikes, run_float(comp.folded_graph, x, T).spikes
+    for n in ("rlif1", "rlif2", "lif_out"):
+        assert a[n].any() and (a[n] == b[n].reshape(a[n].shape)).mean() > 0.995, n
+
+
+class NormBesideSpikes(nn.Module):
+    """A normed input map concatenated with a conv layer's spikes, read by a padded conv."""
+
+    def __init__(self):
+        super().__init__()
+        self.bn = _trained(nn.BatchNorm2d(2))
+        self.conv1, self.lif1 = nn.Conv2d(2, 4, 3, padding=1), _conv_leaky()
+        self.conv2, self.lif2 = nn.Conv2d(6, 4, 3, padding=1), _conv_leaky()
+
+    def forward(self, x):
+        return self.lif2(self.conv2(torch.cat([self.bn(x), self.lif1(self.conv1(x))], 1)))
+
+
+def test_an_input_norm_through_a_concat_into_a_padded_conv_is_refused_in_one_line():
+    g = trace(NormBesideSpikes().eval(), (2, 8, 8))
+    x = np.random.default_rng(0).random((2, 2, 8, 8)).astype(np.float32)
+    with pytest.raises(UserError, match=r"bn \(BatchNorm2d\) after input \(Input\) is read by "
+                                        r"conv2 through cat\w* \(Concat\), a convolution with "
+                                        r"zero padding") as e:
         compile_graph(g, calib=None, x_default=x, timesteps=T)
     assert "\n" not in str(e.value)
 
@@ -561,13 +602,9 @@ class PoolThenNorm(nn.Module):
                                 nn.BatchNorm2d(16), _conv_leaky(), nn.AdaptiveMaxPool2d((1, 1)))
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(16, 12), nn.BatchNorm1d(12),
                                   _conv_leaky(), nn.Linear(12, 3), _conv_leaky())
-        gen = torch.Generator().manual_seed(3)
-        for m in self.modules():
-            if isinstance(m, (nn.BatchNorm2d, nn.BatchNorm1d)):
-                m.running_mean.copy_(torch.rand(m.num_features, generator=gen) * 0.2)
-                m.running_var.copy_(torch.rand(m.num_features, generator=gen) + 0.5)
-                m.weight.data.copy_(torch.rand(m.num_features, generator=gen) + 0.5)
-                m.bias.data.copy_(torch.rand(m.num_features, generator=gen) * 0.2 - 0.1)
+        for k, m in enumerate(m for m in self.modules()
+                              if isinstance(m, (nn.BatchNorm2d, nn.BatchNorm1d))):
+            _trained(m, seed=3 + k)
         if negative:
             self.s1[2].weight.data[1] = -0.5
 

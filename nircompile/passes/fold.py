@@ -34,8 +34,9 @@ import time
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Conv2d, ConvTranspose2d,
-                           Flatten, Graph, GroupNorm, Input, Linear, MaxPool2d, Upsample)
+from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Concat, Conv2d,
+                           ConvTranspose2d, Flatten, Graph, GroupNorm, Input, Linear, MaxPool2d,
+                           Upsample)
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -139,6 +140,9 @@ def fold_into_readers(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray
       ``W * (A s + B) + b`` is the conv with ``W[o, i] A[i]`` and bias
       ``b[o] + sum_{i, kh, kw} W[o, i, kh, kw] B[i]`` (grouped convolutions by group).
 
+    Also through a ``Concat`` beside other values (``fc(torch.cat([bn(x), spk], 1))``): the
+    norm's channels of the concatenation are scaled and shifted, the others kept.
+
     Exact up to float rounding (weights and bias computed in float64). A zero-padded
     convolution reads zeros at the border where the norm gives ``B``, so no bias reproduces
     it; that case (and any other reader) is refused by name unless ``B`` is zero."""
@@ -146,26 +150,42 @@ def fold_into_readers(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray
     norm = graph.node(norm_name)
     shapes = graph.infer_shapes()
     readers = []
-    for r in graph.consumers(norm_name):
-        node = graph.node(r)
-        if isinstance(node, Flatten) and len(graph.inputs(r)) == 1:
-            hw = int(np.prod(shapes[norm_name][1:]))
-            for lin in graph.consumers(r):
-                if not isinstance(graph.node(lin), Linear) or graph.inputs(lin) != [r]:
-                    raise UserError(_reader_problem(graph, norm_name, norm, src, lin))
-                readers.append((lin, np.repeat(A, hw), np.repeat(B, hw)))
-        elif isinstance(node, (Linear, Conv2d)) and graph.inputs(r) == [norm_name]:
-            if isinstance(node, Conv2d) and np.any(B) and any(
-                    int(p) for p in np.atleast_1d(node.padding)):
-                raise UserError(
-                    f"{norm_name} ({norm.op}) after {src} ({graph.node(src).op}) is read by {r}, "
-                    f"a convolution with zero padding {node.padding}: its border taps read "
-                    "zeros where the norm gives its shift (bias - mean * weight / sqrt(var + "
-                    "eps)), so no bias reproduces it; move the norm before the neuron, or "
-                    f"pad before the norm (nn.ZeroPad2d) and give {r} padding=0")
-            readers.append((r, A, B))
-        else:
-            raise UserError(_reader_problem(graph, norm_name, norm, src, r))
+
+    def synapses_of(value: str, a, b, via: str) -> None:
+        """The synapses reading ``value`` (the norm, or a concatenation of it) with the
+        per-channel factors ``a, b`` of their input, through a Flatten too."""
+        for r in graph.consumers(value):
+            node = graph.node(r)
+            if isinstance(node, Flatten) and len(graph.inputs(r)) == 1:
+                hw = int(np.prod(shapes[value][1:]))
+                for lin in graph.consumers(r):
+                    if not isinstance(graph.node(lin), Linear) or graph.inputs(lin) != [r]:
+                        raise UserError(_reader_problem(graph, norm_name, norm, src, lin))
+                    readers.append((lin, np.repeat(a, hw), np.repeat(b, hw)))
+            elif isinstance(node, (Linear, Conv2d)) and graph.inputs(r) == [value]:
+                if isinstance(node, Conv2d) and np.any(b) and any(
+                        int(p) for p in np.atleast_1d(node.padding)):
+                    raise UserError(
+                        f"{norm_name} ({norm.op}) after {src} ({graph.node(src).op}) is read "
+                        f"by {r}{via}, a convolution with zero padding {node.padding}: its "
+                        "border taps read zeros where the norm gives its shift (bias - mean "
+                        "* weight / sqrt(var + eps)), so no bias reproduces it; move the norm "
+                        "before the neuron, or pad before the norm (nn.ZeroPad2d) and give "
+                        f"{r} padding=0")
+                readers.append((r, a, b))
+            elif isinstance(node, Concat) and value == norm_name and r not in concats:
+                concats.add(r)
+                sizes = [shapes[i][0] for i in graph.inputs(r)]
+                a_cat, b_cat = np.ones(sum(sizes)), np.zeros(sum(sizes))
+                for i, off in zip(graph.inputs(r), np.cumsum([0] + sizes[:-1])):
+                    if i == norm_name:
+                        a_cat[off:off + len(a)], b_cat[off:off + len(b)] = a, b
+                synapses_of(r, a_cat, b_cat, f" through {r} (Concat)")
+            elif not (isinstance(node, Concat) and r in concats):
+                raise UserError(_reader_problem(graph, norm_name, norm, src, r))
+
+    concats: set[str] = set()
+    synapses_of(norm_name, A, B, "")
     for r, a, b in readers:
         syn = graph.node(r)
         w = syn.weight.astype(np.float64)
