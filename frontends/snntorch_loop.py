@@ -351,8 +351,8 @@ SIZED_STEPS = 3
 
 class SequenceInput(InplaceProxy):
     """The model's input traced as the whole sequence a forward that loops over the input's
-    own time axis reads (``for t in range(x.size(0)): ... x[t]``; ``for step in
-    range(x.shape[1]): ... x[:, step]``; ``if x.dim() != 3: raise``): ``[T, B, *frame]``
+    own time axis reads (``for t in range(x.size(0)): ... x[t]``, ``for x_t in x``; ``for
+    step in range(x.shape[1]): ... x[:, step]``; ``if x.dim() != 3: raise``): ``[T, B, *frame]``
     (``time_axis`` 0) or ``[B, T, *frame]`` (1). Its rank and time length are Python
     numbers (:data:`SIZED_STEPS`), the batch and frame sizes the sizes of the traced frame,
     which the input of the one-step graph is (its ``x[t]``)."""
@@ -386,6 +386,10 @@ class SequenceInput(InplaceProxy):
         if not isinstance(n, int):
             raise TypeError("len() of the batch axis of the input")
         return n
+
+    def __iter__(self):
+        """``for x_t in x`` / ``enumerate(x)`` over a time-major input: its steps."""
+        return iter([self[k] for k in range(len(self))])
 
     def _axis(self, d):
         time_axis, rank = self._layout()
@@ -827,6 +831,12 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
     per_step_index = {v: i for i, v in enumerate(step0)}
     result = out.args[0]
     items = list(result) if isinstance(result, (tuple, list)) else [result]
+    if K > 1 and len(items) == K and all(isinstance(it, fx.Node) and it in per_step[k]
+                                         for k, it in enumerate(items)):
+        raise LoopError(f"the forward loops over time but returns the {K} per-step values "
+                        f"themselves (a {'tuple' if isinstance(result, tuple) else 'list'}, "
+                        "e.g. spk_rec); return "
+                        "torch.stack(spk_rec) (dim=0: the outputs are [T, B, ...])")
     new = []
     for it in items:
         if not (isinstance(it, fx.Node) and it in epilogue and it.op == "call_function"

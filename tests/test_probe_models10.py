@@ -1,6 +1,6 @@
 """Public snnTorch models in the forms their authors wrote, none covered by another test:
 loops over the input's own time axis (``for t in range(x.size(0))``, ``range(x.shape[1])``,
-``if x.dim() < 5``), star-unpacking of a neuron's outputs (``spk, *_ = net(x)``), the
+``if x.dim() < 5``, ``for x_t in x``), star-unpacking of a neuron's outputs (``spk, *_ = net(x)``), the
 input concatenated with spikes inside the loop (``torch.cat([x, spk], 1)``), a first state
 made with the input's sizes (``torch.zeros((batch, n), device=x.device)``,
 ``torch.zeros_like(fc(x))``), values of the last step only, and norms after a max pool or
@@ -166,6 +166,31 @@ def test_a_loop_over_the_input_time_axis_deploys(cls, shape, layout):
     g = _deploys(cls(), shape, layout, gain=4.0 if cls is SpikingPilotNet else 3.0)
     assert g.meta["time_loop"]["time_index"] == layout
     assert g.meta["time_loop"]["steps"] is None
+
+
+class EMGIterated(EMGTimeMajor):
+    """The same model iterating over the time-major input itself (``for x_t in x``, and
+    ``for t, x_t in enumerate(x)``), as sequence code often loops."""
+
+    def __init__(self, enumerated=False):
+        super().__init__()
+        self.enumerated = enumerated
+
+    def forward(self, x):
+        mem1, mem2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
+        for x_t in (x_t for _, x_t in enumerate(x)) if self.enumerated else x:
+            spk1, mem1 = self.lif1(self.fc1(x_t), mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+@pytest.mark.parametrize("enumerated", [False, True])
+def test_a_loop_iterating_over_the_input_deploys(enumerated):
+    """Before: refused ("torch.fx cannot trace the model's step (TraceError: Proxy object
+    cannot be iterated ...)"); a time-major input iterates over its steps."""
+    g = _deploys(EMGIterated(enumerated), (8,), "x[step]")
+    assert g.meta["time_loop"]["time_index"] == "x[step]"
 
 
 def test_a_loop_over_the_input_time_axis_runs_the_given_timesteps():
@@ -481,6 +506,25 @@ class SigmoidOfLastMembrane(nn.Module):
             d, mem = self.output(d)
         p = torch.sigmoid(mem - 0.5)
         return torch.cat([1 - p, p], dim=1)
+
+
+class ListOfSteps(EMGTimeMajor):
+    """A fixed loop returning the Python list of per-step spikes (no ``torch.stack``)."""
+
+    def forward(self, x):
+        mem1, mem2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
+        for _ in range(T):
+            spk1, mem1 = self.lif1(self.fc1(x), mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            rec.append(spk2)
+        return rec
+
+
+def test_the_list_of_per_step_values_is_refused_naming_the_stack():
+    """Before: refused as "does not return torch.stack(..., dim=0) ...; found 'getitem_2'"
+    (the first item read as one output of K)."""
+    _refused(ListOfSteps(), (8,), "returns the 5 per-step values themselves (a list",
+             "return torch.stack(spk_rec)")
 
 
 def test_a_value_computed_from_the_last_step_is_refused_naming_it():
