@@ -391,6 +391,35 @@ class SequenceInput(InplaceProxy):
         """``for x_t in x`` / ``enumerate(x)`` over a time-major input: its steps."""
         return iter([self[k] for k in range(len(self))])
 
+    def _kept(self, name, *args, **kwargs):
+        """A :data:`PASS_THROUGH` method: the same sequence (``x = x.float()``)."""
+        node = self.tracer.create_proxy("call_method", name, (self,) + args, kwargs).node
+        return SequenceInput(node, self.tracer)
+
+    def float(self, *a, **k):
+        return self._kept("float", *a, **k)
+
+    def to(self, *a, **k):
+        return self._kept("to", *a, **k)
+
+    def type(self, *a, **k):
+        return self._kept("type", *a, **k)
+
+    def contiguous(self, *a, **k):
+        return self._kept("contiguous", *a, **k)
+
+    def detach(self, *a, **k):
+        return self._kept("detach", *a, **k)
+
+    def cpu(self, *a, **k):
+        return self._kept("cpu", *a, **k)
+
+    def cuda(self, *a, **k):
+        return self._kept("cuda", *a, **k)
+
+    def clone(self, *a, **k):
+        return self._kept("clone", *a, **k)
+
     def _axis(self, d):
         time_axis, rank = self._layout()
         if not isinstance(d, int) or not -rank <= d < rank:
@@ -648,7 +677,7 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None,
                     _check_state(ak, xk, calls, n, k, pos, root, path)
                     continue
                 if (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
-                        and a0.args[0] in placeholders and _time_index(x0, 0)
+                        and _of_input(a0.args[0], placeholders) and _time_index(x0, 0)
                         and _time_index(xk, k) and _plain(x0) == _plain(_with_step(xk, 0))):
                     time_major = "x[step]" if _time_axis(x0)[0] == 0 else "x[:, step]"
                     continue
@@ -727,6 +756,20 @@ def frame_hint(info: dict | None) -> str:
         return ""
     return (f" (the forward's loop reads {info.get('time_index') or 'x[step]'}: the traced "
             "input is one step's frame; give the input shape without the time axis)")
+
+
+#: tensor methods that keep every value where it is (a conversion or a copy): the step of
+#: ``x.float()`` is ``x[step].float()``
+PASS_THROUGH = frozenset({"float", "to", "type", "contiguous", "detach", "cpu", "cuda",
+                          "clone", "requires_grad_"})
+
+
+def _of_input(v, placeholders) -> bool:
+    """Whether ``v`` is the model's input or a :data:`PASS_THROUGH` method of it
+    (``x = x.float()`` before the loop reads ``x[step]``)."""
+    while isinstance(v, fx.Node) and v.op == "call_method" and v.target in PASS_THROUGH:
+        v = v.args[0]
+    return v in placeholders
 
 
 def _time_axis(idx) -> tuple[int, int] | None:
@@ -823,7 +866,7 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
         if v in neurons:
             env[v] = g.call_module(v.target, (env[v.args[0]],))
         elif (time_major and v.op == "call_function" and v.target is operator.getitem
-              and v.args[0] in placeholders and _time_index(v.args[1], 0)):
+              and _of_input(v.args[0], placeholders) and _time_index(v.args[1], 0)):
             env[v] = env[v.args[0]]
         else:
             env[v] = g.node_copy(v, lambda a: env[a])

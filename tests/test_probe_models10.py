@@ -1,7 +1,7 @@
 """Public snnTorch models in the forms their authors wrote, none covered by another test:
 loops over the input's own time axis (``for t in range(x.size(0))``, ``range(x.shape[1])``,
-``if x.dim() < 5``, ``for x_t in x``), star-unpacking of a neuron's outputs (``spk, *_ = net(x)``), the
-input concatenated with spikes inside the loop (``torch.cat([x, spk], 1)``), a first state
+``if x.dim() < 5``, ``for x_t in x``, after ``x = x.float()``), star-unpacking of a neuron's
+outputs (``spk, *_ = net(x)``), the input concatenated with spikes inside the loop (``torch.cat([x, spk], 1)``), a first state
 made with the input's sizes (``torch.zeros((batch, n), device=x.device)``,
 ``torch.zeros_like(fc(x))``), values of the last step only, and norms after a max pool or
 read through a concatenation beside spikes. Each accepted model: the float
@@ -191,6 +191,51 @@ def test_a_loop_iterating_over_the_input_deploys(enumerated):
     cannot be iterated ...)"); a time-major input iterates over its steps."""
     g = _deploys(EMGIterated(enumerated), (8,), "x[step]")
     assert g.meta["time_loop"]["time_index"] == "x[step]"
+
+
+class LayerLists(nn.Module):
+    """``LIFNet`` of a public snnTorch event-data benchmark (``nn.ModuleList`` of bias-free
+    Linears and of Leakys, ``mems = [lif.init_leaky() for lif in self.lifs]`` updated by
+    index, ``for t in range(x.shape[0])``, ``h = x[t]``; the code index names no
+    repository). The source sums ``fc_out(h)`` over the steps (refused as an accumulator,
+    test_probe_models9); here an output Leaky whose stacked spikes and membranes are
+    returned. ``convert``: the input converted first (``x = x.float()`` / ``.to(device)``)."""
+
+    def __init__(self, convert=None, sized=True):
+        super().__init__()
+        self.convert, self.sized = convert, sized
+        self.fcs = nn.ModuleList(nn.Linear(a, b, bias=False) for a, b in ((20, 16), (16, 16)))
+        self.lifs = nn.ModuleList(snn.Leaky(beta=0.9, threshold=0.5,
+                                            spike_grad=surrogate.fast_sigmoid())
+                                  for _ in range(2))
+        self.fc_out, self.lif_out = nn.Linear(16, 6, bias=False), snn.Leaky(beta=0.9,
+                                                                            threshold=0.5)
+
+    def forward(self, x):
+        if self.convert == "float":
+            x = x.float()
+        elif self.convert == "to":
+            x = x.to(self.fc_out.weight.device).contiguous()
+        mems = [lif.init_leaky() for lif in self.lifs]
+        mem_out, spk_rec, mem_rec = self.lif_out.init_leaky(), [], []
+        for t in range(x.shape[0]) if self.sized else range(T):
+            h = x[t]
+            for i, (fc, lif) in enumerate(zip(self.fcs, self.lifs)):
+                h, mems[i] = lif(fc(h), mems[i])
+            spk, mem_out = self.lif_out(self.fc_out(h), mem_out)
+            spk_rec.append(spk)
+            mem_rec.append(mem_out)
+        return torch.stack(spk_rec), torch.stack(mem_rec)
+
+
+@pytest.mark.parametrize("convert, sized", [(None, True), ("float", True), ("to", True),
+                                            ("float", False)])
+def test_layer_lists_over_a_converted_input_deploy(convert, sized):
+    """``x = x.float()`` (or ``.to(device)``, ``.contiguous()``) before the loop reads
+    ``x[t]``: before, refused in a fixed loop ("getitem_3 indexes float_1, a value computed
+    in the forward, by the step ...") and as untraceable over ``x.shape[0]``; a conversion
+    keeps every value where it is, so ``x.float()[t]`` is ``x[t].float()``."""
+    _deploys(LayerLists(convert, sized), (20,), "x[step]")
 
 
 def test_a_loop_over_the_input_time_axis_runs_the_given_timesteps():
