@@ -1,12 +1,12 @@
 """Public snnTorch models in the forms their authors wrote, none covered by another test:
 loops over the input's own time axis (``for t in range(x.size(0))``, ``range(x.shape[1])``,
 ``if x.dim() < 5``, ``for x_t in x``, after ``x = x.float()``), star-unpacking of a neuron's
-outputs (``spk, *_ = net(x)``), the input concatenated with spikes inside the loop (``torch.cat([x, spk], 1)``), a first state
-made with the input's sizes (``torch.zeros((batch, n), device=x.device)``,
-``torch.zeros_like(fc(x))``), values of the last step only, and norms after a max pool or
-read through a concatenation beside spikes. Each accepted model: the float
-target is the module's own snnTorch forward bit for bit (a forward that reads the input by
-the step run on the frame repeated along its time axis), and the loihi2-sim lowering (fast
+outputs (``spk, *_ = net(x)``), the input concatenated with spikes inside the loop
+(``torch.cat([x, spk], 1)``), a first state made with the input's sizes (``torch.zeros((batch,
+n), device=x.device)``, ``torch.zeros_like(fc(x))``), values of the last step only, and norms
+after a max pool or read through a concatenation beside spikes. Each accepted model: the
+float target is the module's own snnTorch forward bit for bit (a forward that reads the input
+by the step run on the frame repeated along its time axis), and the loihi2-sim lowering (fast
 engine == reference engine) follows the folded float graph; each refused one is refused in
 one line naming the problem and the fix.
 """
