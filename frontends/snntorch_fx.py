@@ -34,6 +34,7 @@ operations that are not linear first).
 
 from __future__ import annotations
 
+import inspect
 import math
 import operator
 from dataclasses import dataclass
@@ -53,9 +54,9 @@ from nircompile.ir import (LIF, Add, AddConstant, Conv2d, ConvTranspose2d, Graph
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
 from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hint,
-                            InplaceProxy, NeuronProxy, PartsProxy, inplace_updates,
-                            known_parts, neuron_outputs, neuron_states, one_step,
-                            positional_calls, reset_in_step, SequenceInput)
+                            index_name, InplaceProxy, NeuronProxy, PartsProxy,
+                            inplace_updates, known_parts, neuron_outputs, neuron_states,
+                            one_step, positional_calls, reset_in_step, SequenceInput)
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -1013,18 +1014,38 @@ def canonical_aliases(gm: fx.GraphModule) -> None:
                 node.args, node.kwargs = tuple(args), kw
 
 
-#: how a loop over the input's time axis reads its steps, by the axis
-_TIME_INDEX = {0: "x[step]", 1: "x[:, step]"}
+def _required_extra_arguments(model: nn.Module):
+    """``(what, names)`` of the parameters after the input that ``model.step`` (or its
+    forward) requires (``forward(self, x, num_steps)``), or None."""
+    fn = getattr(model, "step", None)
+    what = "step" if callable(fn) else "forward"
+    try:
+        params = list(inspect.signature(fn if callable(fn) else model.forward).parameters
+                      .values())
+    except (TypeError, ValueError):
+        return None
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    if not positional or positional[0].default is not inspect.Parameter.empty:
+        return None
+    names = [p.name for p in params[1:] if p.default is inspect.Parameter.empty
+             and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+    return (what, names) if names else None
+
+
+#: how a loop over the input's time axis reads its steps, by the traced layout (the
+#: time axis first, second, or last: ``[B, C, T]`` signals, ``x[..., t]``)
+_TIME_INDEX = {0: ("x[step]",), 1: ("x[:, step]",), -1: ("x[..., step]",)}
 
 
 def _trace_sequence(root: nn.Module, frame_rank: int, refusal: UnsupportedModel):
     """``(fx graph, (time axis, refusal))`` of a forward that torch.fx could not trace with
     the input's sizes unknown, traced with the input as the whole sequence, time-major
-    ``[T, B, ...]`` first, then batch-first ``[B, T, ...]`` (:class:`SequenceInput`): a loop
+    ``[T, B, ...]`` first, then batch-first ``[B, T, ...]``, then time-last ``[B, ..., T]``
+    (:class:`SequenceInput`): a loop
     over the input's time axis (``range(x.size(0))``) or a test of its rank. The caller keeps
     the trace only where the loop reads the input by the step on that axis; ``refusal``
     (raised here where no layout traces) is the refusal of the plain trace."""
-    for time_axis in (0, 1):
+    for time_axis in (0, 1, -1):
         try:
             return _LeafTracer((time_axis, frame_rank)).trace(root), (time_axis, refusal)
         except Exception:
@@ -1039,6 +1060,15 @@ def trace(model: nn.Module, input_shape) -> Graph:
     Raises :class:`UnsupportedModel` listing every unsupported operation with its path.
     """
     model = _uncompiled(model).eval()
+    if (extra := _required_extra_arguments(model)):
+        steps = next((n for n in extra[1] if "step" in n.lower() or n in ("T", "t", "time")),
+                     None)
+        raise UnsupportedModel(
+            f"the model's {extra[0]} takes {', '.join(extra[1])} besides the input; "
+            "nircompile calls it with the input frame alone: give "
+            f"{'them defaults' if len(extra[1]) > 1 else 'it a default'}"
+            f"{f' (e.g. {steps}=25)' if steps else ''}"
+            " or add a step(self, x) method that calls it")
     root = _Step(model)
     before = neuron_states(model)
     held = tensor_attributes(model)
@@ -1073,7 +1103,9 @@ def trace(model: nn.Module, input_shape) -> Graph:
     except UserError as exc:
         raise UnsupportedModel(str(exc)) from None
     if sequence is not None:
-        if step is None or step[1].get("time_index") != _TIME_INDEX[sequence[0]]:
+        last = index_name(len(tuple(input_shape)) + 1)   # the last axis of [B, *frame, T]
+        reads = _TIME_INDEX[sequence[0]] + ((last,) if sequence[0] == -1 else ())
+        if step is None or step[1].get("time_index") not in reads:
             raise sequence[1]
         step[1]["steps"] = None       # the input's time axis: as long as the run's timesteps
         step[1]["steps_from_input"] = True

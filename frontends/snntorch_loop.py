@@ -21,8 +21,10 @@ with the state arguments removed (the neuron keeps its state inside, which is wh
   (``mem``; ``syn, mem`` of ``Synaptic``; ``spk, mem`` of ``RLeaky``; ``spk, syn, mem`` of
   ``RSynaptic``);
 * step 0's state arguments are zero (``init_leaky()``/``reset_mem()``, or omitted);
-* the input is the same frame every step, or ``x[step]`` / ``x[:, step]`` (time-major or
-  batch-first data: the graph's input is then one step's frame);
+* the input is the same frame every step, or ``x[step]`` / ``x[:, step]`` / ``x[:, :, step]``
+  / ``x[..., step]`` (time-major, batch-first or time-last data: the graph's input is then
+  one step's frame), also where the loop runs over the input's own time axis
+  (:class:`SequenceInput`);
 * the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple of
   such stacks.
 
@@ -359,7 +361,7 @@ class SequenceInput(InplaceProxy):
 
     def _layout(self):
         time_axis, frame_rank = self.tracer.sequence
-        return time_axis, frame_rank + 2
+        return (frame_rank + 1 if time_axis == -1 else time_axis), frame_rank + 2
 
     def dim(self):
         return self._layout()[1]
@@ -679,7 +681,7 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None,
                 if (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
                         and _of_input(a0.args[0], placeholders) and _time_index(x0, 0)
                         and _time_index(xk, k) and _plain(x0) == _plain(_with_step(xk, 0))):
-                    time_major = "x[step]" if _time_axis(x0)[0] == 0 else "x[:, step]"
+                    time_major = index_name(_time_axis(x0)[0])
                     continue
                 if isinstance(x0, fx.Node):
                     if (x0.op == "get_attr" and isinstance(xk, fx.Node) and xk.op == "get_attr"
@@ -774,9 +776,9 @@ def _of_input(v, placeholders) -> bool:
 
 def _time_axis(idx) -> tuple[int, int] | None:
     """``(axis, step)`` where ``x[idx]`` takes one step of a time axis: ``idx`` an integer
-    (axis 0), or a tuple of one integer among full slices ``:`` and ``...`` before which
-    stand only full slices (``x[step, :, :]``: axis 0; ``x[:, step]``, ``x[:, step, ...]``:
-    axis 1); None otherwise."""
+    (axis 0), or a tuple of one integer after only full slices ``:`` (``x[step, :, :]``:
+    axis 0; ``x[:, step]``, ``x[:, step, ...]``: axis 1; ``x[:, :, step]``: axis 2, as
+    ``[B, C, T]`` signals come), or ``x[..., step]`` (the last axis, -1); None otherwise."""
     def is_int(v):
         return isinstance(v, int) and not isinstance(v, bool)
     if is_int(idx):
@@ -784,12 +786,21 @@ def _time_axis(idx) -> tuple[int, int] | None:
     if not isinstance(idx, tuple):
         return None
     ints = [j for j, v in enumerate(idx) if is_int(v)]
-    if len(ints) != 1 or ints[0] > 1 or any(
-            v != slice(None) and v is not Ellipsis for j, v in enumerate(idx) if j != ints[0]):
+    if len(ints) != 1:
         return None
-    if ints[0] == 1 and idx[0] is Ellipsis:
+    j = ints[0]
+    if len(idx) == 2 and j == 1 and idx[0] is Ellipsis:
+        return -1, idx[1]
+    if any(v != slice(None) for v in idx[:j]) or any(
+            v != slice(None) and v is not Ellipsis for v in idx[j + 1:]):
         return None
-    return ints[0], idx[ints[0]]
+    return j, idx[j]
+
+
+def index_name(axis: int) -> str:
+    """How a loop reads the step on ``axis`` (:func:`_time_axis`): ``"x[step]"``,
+    ``"x[:, step]"``, ``"x[:, :, step]"``, ``"x[..., step]"``."""
+    return "x[..., step]" if axis == -1 else f"x[{':, ' * axis}step]"
 
 
 def _time_index(idx, k: int) -> bool:

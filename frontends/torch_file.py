@@ -523,7 +523,7 @@ def _traced(model: nn.Module, what: str, shape, T, input_shape, timesteps, sourc
         source.setdefault("warnings", []).append(f"float reference: {note}")
     if (loop := graph.meta.get("time_loop") or {}).get("time_major"):
         read = loop.get("time_index") or "x[step]"
-        kind = "time-major" if read == "x[step]" else "batch-first"
+        kind = {"x[step]": "time-major", "x[:, step]": "batch-first"}.get(read, "time-last")
         source.setdefault("warnings", []).append(
             f"the forward's loop reads {read} ({kind} input): it is deployed as its one "
             "step, whose input is one frame, and every target feeds the same input frame at "

@@ -238,6 +238,74 @@ def test_layer_lists_over_a_converted_input_deploy(convert, sized):
     _deploys(LayerLists(convert, sized), (20,), "x[step]")
 
 
+class SpikingAutoencoder(nn.Module):
+    """A public snnTorch spiking autoencoder (``MultilayerAE``; the code index names no
+    repository): Linear encoder and decoder layers in ``nn.ModuleList``, one Leaky each,
+    ``mems = [lif.init_leaky() for lif in self.lif_layers]`` updated by index, looping ``for
+    t in range(x.size(2))`` over ``x[:, :, t]`` of ``[B, C, T]`` data and returning
+    ``torch.stack(spk_out, dim=2)`` (``dim``; refused below). 16 -> 12 -> 8 -> 12 -> 16 here."""
+
+    def __init__(self, dim=0):
+        super().__init__()
+        self.dim = dim
+        sizes = [(16, 12), (12, 8), (8, 12), (12, 16)]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in sizes)
+        self.lif_layers = nn.ModuleList(snn.Leaky(beta=0.9, threshold=0.5,
+                                                  spike_grad=surrogate.atan())
+                                        for _ in sizes)
+
+    def forward(self, x):
+        mems = [lif.init_leaky() for lif in self.lif_layers]
+        spk_out = []
+        for t in range(x.size(2)):
+            out = x[:, :, t]
+            for i in range(len(self.layers)):
+                out, mems[i] = self.lif_layers[i](self.layers[i](out), mems[i])
+            spk_out.append(out)
+        return torch.stack(spk_out, dim=self.dim)
+
+
+class LastAxisLoop(EMGTimeMajor):
+    """NeuroBench's snnTorch wrapper loop (NeuroBench neurobench/models/snntorch_models.py
+    ``SNNTorchModel.__call__``): ``for step in range(data.shape[-1])`` over
+    ``data[..., step]``, the time axis last."""
+
+    def forward(self, data):
+        mem1, mem2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
+        for step in range(data.shape[-1]):
+            spk1, mem1 = self.lif1(self.fc1(data[..., step]), mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+@pytest.mark.parametrize("model, shape, read", [
+    (SpikingAutoencoder, (16,), "x[:, :, step]"), (LastAxisLoop, (8,), "x[..., step]")])
+def test_a_loop_over_a_last_time_axis_deploys(model, shape, read):
+    """Before: refused as untraceable (``range(x.size(2))``) and, in a fixed loop, as
+    "getitem of step 1 has argument (slice(None, None, None), slice(None, None, None), 1)
+    where step 0 has ... 0". Now ``[B, ..., T]`` data: the traced input is the frame
+    without its last axis."""
+    m = scale_weights(model(), 3.0, 0).eval()
+    x = np.random.default_rng(0).random((2,) + shape).astype(np.float32)
+    reset_neurons(m)
+    with torch.no_grad():
+        ref = m(torch.as_tensor(x)[..., None].repeat(1, 1, T)).numpy()
+    g = trace(m, shape)
+    assert g.meta["time_loop"]["time_index"] == read
+    (got,) = run_float(g, x, T).outputs.values()
+    assert ref.any() and np.array_equal(got.reshape(ref.shape), ref)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert_sim_follows(comp.graph, x, T, run_float(comp.folded_graph, x, T).spikes, 0.95)
+    res = nircompile.compile(model(), target="float", input_shape=list(shape), timesteps=T)
+    assert any(f"reads {read} (time-last input)" in w for w in res.report["warnings"])
+
+
+def test_the_autoencoder_stacking_along_its_time_axis_is_refused_in_one_line():
+    _refused(SpikingAutoencoder(dim=2), (16,), "a stack along another axis than time; stack "
+             "with dim=0")
+
+
 def test_a_loop_over_the_input_time_axis_runs_the_given_timesteps():
     """Its length comes from the run (the forward's own length is the data's), and the report
     says that every step is fed the same frame."""
@@ -422,6 +490,21 @@ def _trained(norm, seed=3):
     norm.weight.data.copy_(torch.rand(n, generator=gen) + 0.5)
     norm.bias.data.copy_(torch.rand(n, generator=gen) * 0.2 - 0.1)
     return norm
+
+
+class ECGSkipSteps(ECGSkip):
+    """The source's own signature: ``forward(self, x, num_steps)`` (no default)."""
+
+    def forward(self, x, num_steps):
+        return super().forward(x, num_steps)
+
+
+def test_a_forward_requiring_a_number_of_steps_is_refused_naming_the_argument():
+    """Before: "torch.fx cannot trace the model's step (TypeError: ... missing 1 required
+    positional argument: 'num_steps'); one timestep must be free of data-dependent Python
+    control flow" (not the problem). With a default it deploys (above)."""
+    _refused(ECGSkipSteps(), (17,), "the model's forward takes num_steps besides the input",
+             "give it a default (e.g. num_steps=25) or add a step(self, x) method")
 
 
 def test_the_input_norm_read_beside_spikes_folds():
