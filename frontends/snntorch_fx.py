@@ -56,7 +56,8 @@ from . import snntorch_tensor_ops as tensor_ops
 from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hint,
                             index_name, InplaceProxy, NeuronProxy, PartsProxy,
                             inplace_updates, known_parts, neuron_outputs, neuron_states,
-                            one_step, positional_calls, reset_in_step, SequenceInput)
+                            one_step, positional_calls, reads_by_step, reset_in_step,
+                            SequenceInput)
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -1033,23 +1034,29 @@ def _required_extra_arguments(model: nn.Module):
 
 
 #: how a loop over the input's time axis reads its steps, by the traced layout (the
-#: time axis first, second, or last: ``[B, C, T]`` signals, ``x[..., t]``)
+#: time axis first, second, or last: ``[B, C, T]`` signals, ``x[..., t]``; there also the
+#: last axis by position, ``x[:, :, t]``)
 _TIME_INDEX = {0: ("x[step]",), 1: ("x[:, step]",), -1: ("x[..., step]",)}
 
 
 def _trace_sequence(root: nn.Module, frame_rank: int, refusal: UnsupportedModel):
-    """``(fx graph, (time axis, refusal))`` of a forward that torch.fx could not trace with
-    the input's sizes unknown, traced with the input as the whole sequence, time-major
-    ``[T, B, ...]`` first, then batch-first ``[B, T, ...]``, then time-last ``[B, ..., T]``
-    (:class:`SequenceInput`): a loop
-    over the input's time axis (``range(x.size(0))``) or a test of its rank. The caller keeps
-    the trace only where the loop reads the input by the step on that axis; ``refusal``
-    (raised here where no layout traces) is the refusal of the plain trace."""
+    """``(fx graph, (time axis, refusal), reads)`` of a forward that torch.fx could not
+    trace with the input's sizes unknown (a loop over the input's time axis,
+    ``range(x.size(0))``, or a test of its rank), traced with the input as the whole
+    sequence (:class:`SequenceInput`): time-major ``[T, B, ...]`` first, then batch-first
+    ``[B, T, ...]``, then time-last ``[B, ..., T]``. A layout is taken only where the forward
+    then reads the input by the step on its time axis (``reads``: how, :func:`index_name`;
+    the caller checks that its loop is that one). ``refusal`` (raised where no layout does)
+    is the refusal of the plain trace."""
     for time_axis in (0, 1, -1):
+        reads = _TIME_INDEX[time_axis] + ((index_name(frame_rank + 1),) if time_axis == -1
+                                          else ())
         try:
-            return _LeafTracer((time_axis, frame_rank)).trace(root), (time_axis, refusal)
+            graph = _LeafTracer((time_axis, frame_rank)).trace(root)
         except Exception:
             continue
+        if reads_by_step(graph, reads):   # else the sizes were not those of a sequence
+            return graph, (time_axis, refusal), reads
     raise refusal
 
 
@@ -1084,7 +1091,8 @@ def trace(model: nn.Module, input_shape) -> Graph:
                 f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free "
                 f"of data-dependent Python control flow{fx_hint(str(exc))}")
             refusal.__cause__ = exc
-            fx_graph, sequence = _trace_sequence(root, len(tuple(input_shape)), refusal)
+            fx_graph, sequence, reads = _trace_sequence(root, len(tuple(input_shape)),
+                                                        refusal)
     finally:
         assigned = assigned_in_step(model, held)
     if assigned:
@@ -1103,8 +1111,6 @@ def trace(model: nn.Module, input_shape) -> Graph:
     except UserError as exc:
         raise UnsupportedModel(str(exc)) from None
     if sequence is not None:
-        last = index_name(len(tuple(input_shape)) + 1)   # the last axis of [B, *frame, T]
-        reads = _TIME_INDEX[sequence[0]] + ((last,) if sequence[0] == -1 else ())
         if step is None or step[1].get("time_index") not in reads:
             raise sequence[1]
         step[1]["steps"] = None       # the input's time axis: as long as the run's timesteps

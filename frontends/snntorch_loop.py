@@ -691,6 +691,13 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None,
                         raise LoopError(f"the forward loops over time but {ak.name} of step "
                                         f"{k} reads {xk} where step 0 reads {x0}: a value "
                                         "carried between steps other than neuron state")
+                elif ((a0.op, a0.target) in (("call_function", operator.setitem),
+                                             ("call_method", "__setitem__")) and pos == 1
+                      and _time_index(x0, 0) and _time_index(xk, k)):
+                    raise LoopError("the forward loops over time but writes each step into "
+                                    "a tensor made before the loop (rec[step] = spk); append "
+                                    "the steps' values to a list and return torch.stack of "
+                                    "it (dim=0)")
                 elif (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
                       and _time_index(x0, 0) and _time_index(xk, k)):
                     raise LoopError(f"the forward loops over time but {ak.name} indexes "
@@ -745,6 +752,10 @@ def _stack_hint(it) -> str:
     if it.target is torch.stack:
         return (": a stack along another axis than time; stack with dim=0 (the outputs are "
                 "[T, B, ...]) and move the axis after the run")
+    if it.target is torch.cat:
+        return (": torch.cat joins the steps along an axis they have (dim 0 of [B, ...] is "
+                "the batch); return torch.stack(rec) (dim=0), or torch.cat of each step's "
+                "value.unsqueeze(0)")
     if any(isinstance(a, fx.Node) and a.target is torch.stack for a in it.all_input_nodes):
         return (f": computed from the stacked steps; return the stack itself and apply "
                 f"{it.target if isinstance(it.target, str) else it.name} to the result")
@@ -795,6 +806,20 @@ def _time_axis(idx) -> tuple[int, int] | None:
             v != slice(None) and v is not Ellipsis for v in idx[j + 1:]):
         return None
     return j, idx[j]
+
+
+def reads_by_step(graph: fx.Graph, names) -> bool:
+    """Whether ``graph`` reads its input (or a :data:`PASS_THROUGH` of it) by the step, at
+    steps 0 and 1 at least, in one of the ways ``names`` (:func:`index_name`) says."""
+    placeholders = [v for v in graph.nodes if v.op == "placeholder"]
+    steps = set()
+    for v in graph.nodes:
+        if (v.op == "call_function" and v.target is operator.getitem
+                and _of_input(v.args[0], placeholders)):
+            t = _time_axis(v.args[1])
+            if t is not None and index_name(t[0]) in names:
+                steps.add(t[1])
+    return {0, 1} <= steps
 
 
 def index_name(axis: int) -> str:
@@ -873,7 +898,14 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
             env[v] = g.node_copy(v, lambda a: env[a])
         elif v in invariant:
             env[v] = g.node_copy(v, lambda a: env[a])
+    (out,) = [v for v in nodes if v.op == "output"]
+    # the steps' v.unsqueeze(0) that torch.cat joins into the stack of the v: not the step's
+    wrappers = {u for it in out.all_input_nodes if it.target is torch.cat
+                and _steps_joined(it) is not None
+                for u in it.all_input_nodes if len(u.users) == 1}
     for v in step0:
+        if v in wrappers:
+            continue
         if v in neurons:
             env[v] = g.call_module(v.target, (env[v.args[0]],))
         elif (time_major and v.op == "call_function" and v.target is operator.getitem
@@ -881,7 +913,6 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
             env[v] = env[v.args[0]]
         else:
             env[v] = g.node_copy(v, lambda a: env[a])
-    (out,) = [v for v in nodes if v.op == "output"]
     per_step_index = {v: i for i, v in enumerate(step0)}
     result = out.args[0]
     items = list(result) if isinstance(result, (tuple, list)) else [result]
@@ -893,9 +924,8 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
                         "torch.stack(spk_rec) (dim=0: the outputs are [T, B, ...])")
     new = []
     for it in items:
-        if not (isinstance(it, fx.Node) and it in epilogue and it.op == "call_function"
-                and it.target in (torch.stack,)
-                and (it.args[1] if len(it.args) > 1 else it.kwargs.get("dim", 0)) == 0):
+        seq = _steps_joined(it) if isinstance(it, fx.Node) and it in epilogue else None
+        if seq is None:
             if K > 1 and isinstance(it, fx.Node) and it in per_step[-1]:
                 raise _last_step_only([it])
             if K == 1 and not (isinstance(it, fx.Node) and it.target is torch.stack):
@@ -908,7 +938,6 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
                             "dim=0) of one value per step (supported: a stack, or a tuple of "
                             f"stacks, of per-step values); found {getattr(it, 'name', it)!r}"
                             f"{_stack_hint(it)}")
-        seq = list(it.args[0] if it.args else it.kwargs["tensors"])
         if len(seq) != K or seq[0] not in per_step_index:
             raise LoopError(f"the forward loops over time ({K} steps) but stacks {len(seq)} "
                             "values that are not one per step")
@@ -916,6 +945,31 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
         _same_slot(seq, per_step)
     g.output(tuple(new) if isinstance(result, (tuple, list)) else new[0])
     return fx.GraphModule(root, g)
+
+
+def _dim_of(node: fx.Node, default=0):
+    return node.args[1] if len(node.args) > 1 else node.kwargs.get("dim", default)
+
+
+def _steps_joined(it: fx.Node) -> list | None:
+    """The per-step values ``it`` joins along a new first axis, or None: ``torch.stack(rec)``
+    (``dim=0``), or ``torch.cat(rec, 0)`` of values each ``v.unsqueeze(0)`` (the stack of
+    the ``v``)."""
+    if it.op != "call_function" or it.target not in (torch.stack, torch.cat):
+        return None
+    seq = list(it.args[0] if it.args else it.kwargs.get("tensors", ()))
+    if _dim_of(it) != 0:
+        return None
+    if it.target is torch.stack:
+        return seq
+    inner = []
+    for v in seq:
+        if not (isinstance(v, fx.Node) and _dim_of(v, None) == 0 and (
+                (v.op == "call_method" and v.target == "unsqueeze")
+                or (v.op == "call_function" and v.target is torch.unsqueeze))):
+            return None
+        inner.append(v.args[0])
+    return inner
 
 
 def _same_slot(seq, per_step):

@@ -655,6 +655,45 @@ def test_the_list_of_per_step_values_is_refused_naming_the_stack():
              "return torch.stack(spk_rec)")
 
 
+class JoinedSteps(EMGTimeMajor):
+    """The per-step output spikes joined after a fixed loop: ``torch.cat`` of each step's
+    ``spk.unsqueeze(0)`` (a stack along a new first axis), or ``how``: ``torch.cat(rec)``
+    (the batch axis), or written into ``rec = torch.zeros(T, 2, 2)`` by ``rec[t] = spk``."""
+
+    def __init__(self, how="unsqueeze"):
+        super().__init__()
+        self.how = how
+
+    def forward(self, x):
+        mem1, mem2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
+        if self.how == "preallocated":
+            rec = torch.zeros(T, 2, 2)
+        for t in range(T):
+            spk1, mem1 = self.lif1(self.fc1(x), mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            if self.how == "preallocated":
+                rec[t] = spk2
+            else:
+                rec.append(spk2.unsqueeze(0) if self.how == "unsqueeze" else spk2)
+        return rec if self.how == "preallocated" else torch.cat(rec, 0)
+
+
+def test_steps_joined_by_cat_along_a_new_axis_deploy():
+    """Before: refused ("does not return torch.stack(..., dim=0) ...; found 'cat'"):
+    ``torch.cat([s.unsqueeze(0) for s in rec])`` is ``torch.stack(rec)``."""
+    _deploys(JoinedSteps(), (8,))
+
+
+def test_steps_joined_along_the_batch_or_written_into_a_tensor_are_refused_in_one_line():
+    """``torch.cat(rec)`` now names what it joins; ``rec[t] = spk`` into a tensor made
+    before the loop was refused as "setitem_1 of step 1 has argument 1 where step 0 has
+    0"."""
+    _refused(JoinedSteps("batch"), (8,), "torch.cat joins the steps along an axis they have",
+             "return torch.stack(rec)")
+    _refused(JoinedSteps("preallocated"), (8,), "writes each step into a tensor made before "
+             "the loop (rec[step] = spk); append the steps' values to a list")
+
+
 def test_a_value_computed_from_the_last_step_is_refused_naming_it():
     """Before: refused as "step 4 has 30 operations and step 0 has 26: the steps differ"
     (the operations after the loop counted in the last step)."""
