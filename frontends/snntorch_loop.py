@@ -25,8 +25,8 @@ with the state arguments removed (the neuron keeps its state inside, which is wh
   / ``x[..., step]`` (time-major, batch-first or time-last data: the graph's input is then
   one step's frame), also where the loop runs over the input's own time axis
   (:class:`SequenceInput`);
-* the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple of
-  such stacks.
+* the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple
+  (or dict) of such stacks.
 
 Anything else raises :class:`UnsupportedModel` naming the first difference.
 """
@@ -915,7 +915,8 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
             env[v] = g.node_copy(v, lambda a: env[a])
     per_step_index = {v: i for i, v in enumerate(step0)}
     result = out.args[0]
-    items = list(result) if isinstance(result, (tuple, list)) else [result]
+    items = (list(result.values()) if isinstance(result, dict) else list(result)
+             if isinstance(result, (tuple, list)) else [result])
     if K > 1 and len(items) == K and all(isinstance(it, fx.Node) and it in per_step[k]
                                          for k, it in enumerate(items)):
         raise LoopError(f"the forward loops over time but returns the {K} per-step values "
@@ -935,15 +936,16 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
                     "from rest; build the neurons with init_hidden=True (nircompile runs the "
                     "steps) or loop over num_steps and return torch.stack of the steps")
             raise LoopError("the forward loops over time but does not return torch.stack(..., "
-                            "dim=0) of one value per step (supported: a stack, or a tuple of "
-                            f"stacks, of per-step values); found {getattr(it, 'name', it)!r}"
+                            "dim=0) of one value per step (supported: a stack, or a tuple or dict "
+                            f"of stacks, of per-step values); found {getattr(it, 'name', it)!r}"
                             f"{_stack_hint(it)}")
         if len(seq) != K or seq[0] not in per_step_index:
             raise LoopError(f"the forward loops over time ({K} steps) but stacks {len(seq)} "
                             "values that are not one per step")
         new.append(env[seq[0]])
         _same_slot(seq, per_step)
-    g.output(tuple(new) if isinstance(result, (tuple, list)) else new[0])
+    g.output(dict(zip(result, new)) if isinstance(result, dict) else tuple(new)
+             if isinstance(result, (tuple, list)) else new[0])
     return fx.GraphModule(root, g)
 
 

@@ -694,6 +694,46 @@ def test_steps_joined_along_the_batch_or_written_into_a_tensor_are_refused_in_on
              "the loop (rec[step] = spk); append the steps' values to a list")
 
 
+class DictOfStacks(RecurrentPolicy):
+    """The policy's dict result (``{"action_logits": ..., "size_logits": ...}``) as a loop
+    gives it: a dict of stacked per-step values."""
+
+    def __init__(self):
+        super().__init__()
+        self.head = nn.Linear(16, 4)
+        self.out = snn.Leaky(beta=0.9, threshold=0.5)
+
+    def forward(self, x):
+        batch, seq, _ = x.shape
+        spk = torch.zeros((batch, 16), device=x.device)
+        mem = torch.zeros((batch, 16), device=x.device)
+        mem_out, spk_rec, mem_rec = self.out.init_leaky(), [], []
+        for t in range(seq):
+            spk, mem = self.lif(self.enc(x[:, t, :]), spk, mem)
+            so, mem_out = self.out(self.head(spk), mem_out)
+            spk_rec.append(so)
+            mem_rec.append(mem_out)
+        return {"spikes": torch.stack(spk_rec), "membranes": torch.stack(mem_rec)}
+
+
+def test_a_loop_returning_a_dict_of_stacks_deploys():
+    """Before: refused ("does not return torch.stack(..., dim=0) ...; found {'spikes':
+    stack, ...}") where a one-step forward's dict was taken."""
+    model = scale_weights(DictOfStacks(), 3.0, 0).eval()
+    x = np.random.default_rng(0).random((2, 12)).astype(np.float32)
+    reset_neurons(model)
+    with torch.no_grad():
+        ref = model(torch.as_tensor(x)[:, None].repeat(1, T, 1))
+    g = trace(model, (12,))
+    assert g.output_names() == ["output.spikes", "output.membranes"]
+    got = run_float(g, x, T).outputs
+    for name, key in zip(g.output_names(), ref):
+        want = ref[key].numpy()
+        assert want.any() and np.array_equal(got[name].reshape(want.shape), want)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert_sim_follows(comp.graph, x, T, run_float(comp.folded_graph, x, T).spikes, 0.95)
+
+
 def test_a_value_computed_from_the_last_step_is_refused_naming_it():
     """Before: refused as "step 4 has 30 operations and step 0 has 26: the steps differ"
     (the operations after the loop counted in the last step)."""
