@@ -34,6 +34,7 @@ operations that are not linear first).
 
 from __future__ import annotations
 
+import inspect
 import math
 import operator
 from dataclasses import dataclass
@@ -53,8 +54,10 @@ from nircompile.ir import (LIF, Add, AddConstant, Conv2d, ConvTranspose2d, Graph
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
 from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hint,
-                            InplaceProxy, PartsProxy, inplace_updates, known_parts,
-                            neuron_states, one_step, positional_calls, reset_in_step)
+                            index_name, InplaceProxy, NeuronProxy, PartsProxy,
+                            inplace_updates, known_parts, neuron_outputs, neuron_states,
+                            one_step, positional_calls, reads_by_step, reset_in_step,
+                            SequenceInput)
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -81,15 +84,22 @@ _OPAQUE = tuple(c for c in (getattr(snn, "LeakyParallel", None), nn.RNNBase,
 
 
 class _LeafTracer(fx.Tracer):
-    def __init__(self):
+    def __init__(self, sequence: tuple[int, int] | None = None):
         # snntorch.spikegen's encoders are recorded as one call each (refused by name)
         super().__init__(autowrap_modules=(math, spikegen))
+        #: ``(time axis, frame rank)``: trace the input as the whole sequence (SequenceInput)
+        self.sequence = sequence
 
     def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
         return isinstance(m, (snn.SpikingNeuron, *_OPAQUE)) or super().is_leaf_module(
             m, qualname)
 
     def proxy(self, node: fx.Node) -> fx.Proxy:
+        if node.op == "placeholder" and self.sequence is not None:
+            return SequenceInput(node, self)
+        if node.op == "call_module" and neuron_outputs(self.root.get_submodule(
+                str(node.target))):
+            return NeuronProxy(node, self)
         return (PartsProxy if known_parts(node) else InplaceProxy)(node, self)
 
     def create_arg(self, a):
@@ -1005,6 +1015,51 @@ def canonical_aliases(gm: fx.GraphModule) -> None:
                 node.args, node.kwargs = tuple(args), kw
 
 
+def _required_extra_arguments(model: nn.Module):
+    """``(what, names)`` of the parameters after the input that ``model.step`` (or its
+    forward) requires (``forward(self, x, num_steps)``), or None."""
+    fn = getattr(model, "step", None)
+    what = "step" if callable(fn) else "forward"
+    try:
+        params = list(inspect.signature(fn if callable(fn) else model.forward).parameters
+                      .values())
+    except (TypeError, ValueError):
+        return None
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    if not positional or positional[0].default is not inspect.Parameter.empty:
+        return None
+    names = [p.name for p in params[1:] if p.default is inspect.Parameter.empty
+             and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+    return (what, names) if names else None
+
+
+#: how a loop over the input's time axis reads its steps, by the traced layout (the
+#: time axis first, second, or last: ``[B, C, T]`` signals, ``x[..., t]``; there also the
+#: last axis by position, ``x[:, :, t]``)
+_TIME_INDEX = {0: ("x[step]",), 1: ("x[:, step]",), -1: ("x[..., step]",)}
+
+
+def _trace_sequence(root: nn.Module, frame_rank: int, refusal: UnsupportedModel):
+    """``(fx graph, (time axis, refusal), reads)`` of a forward that torch.fx could not
+    trace with the input's sizes unknown (a loop over the input's time axis,
+    ``range(x.size(0))``, or a test of its rank), traced with the input as the whole
+    sequence (:class:`SequenceInput`): time-major ``[T, B, ...]`` first, then batch-first
+    ``[B, T, ...]``, then time-last ``[B, ..., T]``. A layout is taken only where the forward
+    then reads the input by the step on its time axis (``reads``: how, :func:`index_name`;
+    the caller checks that its loop is that one). ``refusal`` (raised where no layout does)
+    is the refusal of the plain trace."""
+    for time_axis in (0, 1, -1):
+        reads = _TIME_INDEX[time_axis] + ((index_name(frame_rank + 1),) if time_axis == -1
+                                          else ())
+        try:
+            graph = _LeafTracer((time_axis, frame_rank)).trace(root)
+        except Exception:
+            continue
+        if reads_by_step(graph, reads):   # else the sizes were not those of a sequence
+            return graph, (time_axis, refusal), reads
+    raise refusal
+
+
 def trace(model: nn.Module, input_shape) -> Graph:
     """Trace one timestep of ``model`` (see module docstring) into an IR graph.
 
@@ -1012,18 +1067,32 @@ def trace(model: nn.Module, input_shape) -> Graph:
     Raises :class:`UnsupportedModel` listing every unsupported operation with its path.
     """
     model = _uncompiled(model).eval()
+    if (extra := _required_extra_arguments(model)):
+        steps = next((n for n in extra[1] if "step" in n.lower() or n in ("T", "t", "time")),
+                     None)
+        raise UnsupportedModel(
+            f"the model's {extra[0]} takes {', '.join(extra[1])} besides the input; "
+            "nircompile calls it with the input frame alone: give "
+            f"{'them defaults' if len(extra[1]) > 1 else 'it a default'}"
+            f"{f' (e.g. {steps}=25)' if steps else ''}"
+            " or add a step(self, x) method that calls it")
     root = _Step(model)
     before = neuron_states(model)
     held = tensor_attributes(model)
+    sequence = None   # the time axis where the forward reads the sizes of a sequence
     try:
-        fx_graph = _LeafTracer().trace(root)
-    except Exception as exc:  # fx raises many types for data-dependent Python control flow
-        if (encoder := encoder_in_forward(exc)):
-            raise UnsupportedModel(encoder) from exc
-        raise UnsupportedModel(
-            f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
-            f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free of "
-            f"data-dependent Python control flow{fx_hint(str(exc))}") from exc
+        try:
+            fx_graph = _LeafTracer().trace(root)
+        except Exception as exc:  # fx raises many types for data-dependent control flow
+            if (encoder := encoder_in_forward(exc)):
+                raise UnsupportedModel(encoder) from exc
+            refusal = UnsupportedModel(
+                f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
+                f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free "
+                f"of data-dependent Python control flow{fx_hint(str(exc))}")
+            refusal.__cause__ = exc
+            fx_graph, sequence, reads = _trace_sequence(root, len(tuple(input_shape)),
+                                                        refusal)
     finally:
         assigned = assigned_in_step(model, held)
     if assigned:
@@ -1041,6 +1110,11 @@ def trace(model: nn.Module, input_shape) -> Graph:
         step = one_step(gm, root, _Translator._path)
     except UserError as exc:
         raise UnsupportedModel(str(exc)) from None
+    if sequence is not None:
+        if step is None or step[1].get("time_index") not in reads:
+            raise sequence[1]
+        step[1]["steps"] = None       # the input's time axis: as long as the run's timesteps
+        step[1]["steps_from_input"] = True
     if step is not None:
         gm, loop = step
     elif (reset := reset_in_step(model, before)):

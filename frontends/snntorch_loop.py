@@ -21,10 +21,12 @@ with the state arguments removed (the neuron keeps its state inside, which is wh
   (``mem``; ``syn, mem`` of ``Synaptic``; ``spk, mem`` of ``RLeaky``; ``spk, syn, mem`` of
   ``RSynaptic``);
 * step 0's state arguments are zero (``init_leaky()``/``reset_mem()``, or omitted);
-* the input is the same frame every step, or ``x[step]`` / ``x[:, step]`` (time-major or
-  batch-first data: the graph's input is then one step's frame);
-* the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple of
-  such stacks.
+* the input is the same frame every step, or ``x[step]`` / ``x[:, step]`` / ``x[:, :, step]``
+  / ``x[..., step]`` (time-major, batch-first or time-last data: the graph's input is then
+  one step's frame), also where the loop runs over the input's own time axis
+  (:class:`SequenceInput`);
+* the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple
+  (or dict) of such stacks.
 
 Anything else raises :class:`UnsupportedModel` naming the first difference.
 """
@@ -315,6 +317,122 @@ class PartsProxy(InplaceProxy):
         return known_parts(self.node)
 
 
+#: the number of values a neuron returns as a tuple (``spk, mem``; ``spk, syn, mem``;
+#: snn.Alpha's ``spk, syn_exc, syn_inh, mem``), by class name; others return two
+_OUTPUTS = {"Synaptic": 3, "RSynaptic": 3, "SLSTM": 3, "SConv2dLSTM": 3, "Alpha": 4}
+
+
+def neuron_outputs(mod) -> int | None:
+    """How many values a call of snnTorch neuron ``mod`` returns as a tuple: every call
+    without ``init_hidden``, and with ``init_hidden=True, output=True``; None where it
+    returns its spikes alone (a tensor)."""
+    if not isinstance(mod, snn.SpikingNeuron):
+        return None
+    if getattr(mod, "init_hidden", False) and not getattr(mod, "output", False):
+        return None
+    return _OUTPUTS.get(type(mod).__name__, 2)
+
+
+class NeuronProxy(InplaceProxy):
+    """The traced result of a neuron call that returns a tuple: iterable as its values, so
+    that star-unpacking (``spk, *_ = lif(cur, mem)``, ``spk, *rest = net(x)``) traces as
+    indexing does (torch.fx itself iterates a value only where it is unpacked into a fixed
+    number of names)."""
+
+    def __iter__(self):
+        return iter([self[k] for k in range(len(self))])
+
+    def __len__(self):
+        return neuron_outputs(self.tracer.root.get_submodule(str(self.node.target)))
+
+
+#: steps of a loop over the input's own time axis when it is traced (any two or more show
+#: that the steps repeat; the run takes its timesteps from the user)
+SIZED_STEPS = 3
+
+
+class SequenceInput(InplaceProxy):
+    """The model's input traced as the whole sequence a forward that loops over the input's
+    own time axis reads (``for t in range(x.size(0)): ... x[t]``, ``for x_t in x``; ``for
+    step in range(x.shape[1]): ... x[:, step]``; ``if x.dim() != 3: raise``): ``[T, B, *frame]``
+    (``time_axis`` 0) or ``[B, T, *frame]`` (1). Its rank and time length are Python
+    numbers (:data:`SIZED_STEPS`), the batch and frame sizes the sizes of the traced frame,
+    which the input of the one-step graph is (its ``x[t]``)."""
+
+    def _layout(self):
+        time_axis, frame_rank = self.tracer.sequence
+        return (frame_rank + 1 if time_axis == -1 else time_axis), frame_rank + 2
+
+    def dim(self):
+        return self._layout()[1]
+
+    def ndimension(self):
+        return self.dim()
+
+    @property
+    def ndim(self):
+        return self.dim()
+
+    def size(self, dim=None):
+        rank = self.dim()
+        if dim is None:
+            return tuple(self._axis(d) for d in range(rank))
+        return self._axis(dim)
+
+    @property
+    def shape(self):
+        return self.size()
+
+    def __len__(self):
+        n = self._axis(0)
+        if not isinstance(n, int):
+            raise TypeError("len() of the batch axis of the input")
+        return n
+
+    def __iter__(self):
+        """``for x_t in x`` / ``enumerate(x)`` over a time-major input: its steps."""
+        return iter([self[k] for k in range(len(self))])
+
+    def _kept(self, name, *args, **kwargs):
+        """A :data:`PASS_THROUGH` method: the same sequence (``x = x.float()``)."""
+        node = self.tracer.create_proxy("call_method", name, (self,) + args, kwargs).node
+        return SequenceInput(node, self.tracer)
+
+    def float(self, *a, **k):
+        return self._kept("float", *a, **k)
+
+    def to(self, *a, **k):
+        return self._kept("to", *a, **k)
+
+    def type(self, *a, **k):
+        return self._kept("type", *a, **k)
+
+    def contiguous(self, *a, **k):
+        return self._kept("contiguous", *a, **k)
+
+    def detach(self, *a, **k):
+        return self._kept("detach", *a, **k)
+
+    def cpu(self, *a, **k):
+        return self._kept("cpu", *a, **k)
+
+    def cuda(self, *a, **k):
+        return self._kept("cuda", *a, **k)
+
+    def clone(self, *a, **k):
+        return self._kept("clone", *a, **k)
+
+    def _axis(self, d):
+        time_axis, rank = self._layout()
+        if not isinstance(d, int) or not -rank <= d < rank:
+            raise IndexError(f"dimension {d} of a {rank}-d input")
+        d = d + rank if d < 0 else d
+        if d == time_axis:
+            return SIZED_STEPS
+        return self.tracer.create_proxy("call_method", "size",
+                                        (self, d - 1 if d > time_axis else d), {})
+
+
 def encoder_in_forward(exc: BaseException) -> str | None:
     """The refusal of a forward that calls one of ``snntorch.spikegen``'s encoders (``rate``,
     ``latency``, ``delta``, ...: torch.fx cannot trace them), named from the traceback of
@@ -375,6 +493,9 @@ def _is_zero_state(root, a) -> bool:
     if isinstance(a, fx.Node) and a.op == "call_function" and a.target in (
             torch.zeros, torch.zeros_like):
         return True   # mem = torch.zeros(...) before the loop
+    if isinstance(a, fx.Node) and a.op == "call_method" and a.target in (
+            "new_zeros",):
+        return True   # mem = x.new_zeros(...)
     return False
 
 
@@ -412,11 +533,12 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
             epilogue.add(v)
         elif steps:
             step_of[v] = steps.pop()
+    start = _start_states(nodes, calls[:n], root, step_of, epilogue)
     # nodes without one (fc1(x), x[step]): the step that reads them, or, when read by
     # several steps (computed once before the loop), step-invariant
     invariant: set[fx.Node] = set()
     for v in reversed(nodes):
-        if v in step_of or v in epilogue or v.op in ("placeholder", "output"):
+        if v in step_of or v in epilogue or v in start or v.op in ("placeholder", "output"):
             continue
         users = {step_of[u] for u in v.users if u in step_of}
         if any(u in invariant for u in v.users):
@@ -434,7 +556,8 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
     carried = next((v for v in nodes if v in epilogue and v.op in (
         "call_function", "call_method") and v.target not in (torch.stack, "stack") and len(
         {step_of[a] for a in v.all_input_nodes if a in step_of}) > 1), None)
-    time_major = _check_steps(per_step, calls, n, root, placeholders, path, carried)
+    after = _after_loop(nodes, per_step[-1], calls[-n:]) if K > 1 else []
+    time_major = _check_steps(per_step, calls, n, root, placeholders, path, carried, after)
     info = {"steps": K, "time_major": bool(time_major)}
     if time_major:
         info["time_index"] = time_major
@@ -442,7 +565,80 @@ def one_step(gm: fx.GraphModule, root, path=lambda t: t) -> tuple[fx.GraphModule
                   placeholders, invariant), info
 
 
-def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> str | bool:
+def _after_loop(nodes, last, last_calls) -> list[fx.Node]:
+    """What the result computes from the last step other than through a ``torch.stack`` of
+    per-step values, in graph order: the operations after that step's neurons
+    (``torch.sigmoid(mem - 0.5)``), or the value itself (``return mem``); [] if none."""
+    (out,) = [v for v in nodes if v.op == "output"]
+    seen: set[fx.Node] = set()
+    pending = list(out.all_input_nodes)
+    while pending:
+        v = pending.pop()
+        if v in seen or (v.op == "call_function" and v.target is torch.stack):
+            continue
+        seen.add(v)
+        pending.extend(v.all_input_nodes)
+    read = [v for v in nodes if v in seen and v in set(last)]
+    if not read:
+        return []
+    feeds: set[fx.Node] = set()     # what the step's neurons read: the step itself
+    pending = list(last_calls)
+    while pending:
+        v = pending.pop()
+        if v not in feeds:
+            feeds.add(v)
+            pending.extend(v.all_input_nodes)
+    ops = [v for v in read if v not in feeds and not (
+        v.target is operator.getitem and v.args[0] in last_calls)]
+    return ops or read[-1:]
+
+
+def _op_name(v: fx.Node) -> str:
+    t = v.target
+    what = t if isinstance(t, str) else getattr(t, "__name__", str(t))
+    return f"{v.name} ({what})" if what != v.name else v.name
+
+
+def _start_states(nodes, first_calls, root, step_of, epilogue) -> set[fx.Node]:
+    """The nodes that compute only the states the first step's neurons start from
+    (``mem = torch.zeros_like(fc(x))``, ``torch.zeros((x.shape[0], n), device=x.device)``):
+    no part of any step, and checked to be zero by :func:`_is_zero_state`."""
+    state_args: dict[fx.Node, set[int]] = {}
+    for c in first_calls:
+        for pos in _state_spec(root.get_submodule(str(c.target)))[0]:
+            if pos < len(c.args) and isinstance(c.args[pos], fx.Node):
+                state_args.setdefault(c.args[pos], set()).add(id(c))
+    first = {id(c): c for c in first_calls}
+    start: set[fx.Node] = set()
+    for v in reversed(nodes):
+        if v in step_of or v in epilogue or v.op in ("placeholder", "get_attr", "output"):
+            continue
+        if not v.users:
+            continue
+        ok = True
+        for u in v.users:
+            if u in start:
+                continue
+            if id(u) in state_args.get(v, ()) and v not in u.args[:1] and u in first.values():
+                continue
+            ok = False
+            break
+        if ok:
+            start.add(v)
+    return start
+
+
+def _last_step_only(after) -> LoopError:
+    names = ", ".join(_op_name(v) for v in after[:3]) + (
+        f" and {len(after) - 3} more" if len(after) > 3 else "")
+    return LoopError("the forward loops over time but returns a value of its last step only "
+                     f"({names}, after the loop); return torch.stack of that value at every "
+                     "step (dim=0: the outputs are [T, B, ...]) and take the last step, or "
+                     "compute from it, after the run")
+
+
+def _check_steps(per_step, calls, n, root, placeholders, path, carried=None,
+                 after=()) -> str | bool:
     """Step k repeats step 0 (module docstring); returns how the input is indexed by the
     step (``"x[step]"``, ``"x[:, step]"``) or False. ``carried``: an operation outside the
     steps that combines values of two steps (``acc = acc + mem``), named where the steps
@@ -456,6 +652,9 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> 
                             "of different steps (an accumulator such as acc = acc + mem): "
                             "return torch.stack of the per-step values and sum them over "
                             "the time axis after the run")
+        if len(cur) > len(first) and k == len(per_step) - 1 and after and not _shared(
+                calls, n):
+            raise _last_step_only(after)
         if len(cur) != len(first):
             raise LoopError(f"the forward loops over time but step {k} has {len(cur)} "
                             f"operations and step 0 has {len(first)}: the steps differ"
@@ -480,9 +679,9 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> 
                     _check_state(ak, xk, calls, n, k, pos, root, path)
                     continue
                 if (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
-                        and a0.args[0] in placeholders and _time_index(x0, 0)
+                        and _of_input(a0.args[0], placeholders) and _time_index(x0, 0)
                         and _time_index(xk, k) and _plain(x0) == _plain(_with_step(xk, 0))):
-                    time_major = "x[step]" if _time_axis(x0)[0] == 0 else "x[:, step]"
+                    time_major = index_name(_time_axis(x0)[0])
                     continue
                 if isinstance(x0, fx.Node):
                     if (x0.op == "get_attr" and isinstance(xk, fx.Node) and xk.op == "get_attr"
@@ -492,6 +691,13 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> 
                         raise LoopError(f"the forward loops over time but {ak.name} of step "
                                         f"{k} reads {xk} where step 0 reads {x0}: a value "
                                         "carried between steps other than neuron state")
+                elif ((a0.op, a0.target) in (("call_function", operator.setitem),
+                                             ("call_method", "__setitem__")) and pos == 1
+                      and _time_index(x0, 0) and _time_index(xk, k)):
+                    raise LoopError("the forward loops over time but writes each step into "
+                                    "a tensor made before the loop (rec[step] = spk); append "
+                                    "the steps' values to a list and return torch.stack of "
+                                    "it (dim=0)")
                 elif (a0.op == "call_function" and a0.target is operator.getitem and pos == 1
                       and _time_index(x0, 0) and _time_index(xk, k)):
                     raise LoopError(f"the forward loops over time but {ak.name} indexes "
@@ -499,7 +705,7 @@ def _check_steps(per_step, calls, n, root, placeholders, path, carried=None) -> 
                                     "step; only the model's input may be (x[step] or x[:, "
                                     "step]): compute each step's value from x[step] inside "
                                     "the loop")
-                elif _plain(x0) != _plain(xk):
+                elif not _same_argument(x0, xk, corr):
                     raise LoopError(f"the forward loops over time but {ak.name} of step {k} "
                                     f"has argument {xk!r} where step 0 has {x0!r}")
     for c in calls[:n]:
@@ -546,6 +752,10 @@ def _stack_hint(it) -> str:
     if it.target is torch.stack:
         return (": a stack along another axis than time; stack with dim=0 (the outputs are "
                 "[T, B, ...]) and move the axis after the run")
+    if it.target is torch.cat:
+        return (": torch.cat joins the steps along an axis they have (dim 0 of [B, ...] is "
+                "the batch); return torch.stack(rec) (dim=0), or torch.cat of each step's "
+                "value.unsqueeze(0)")
     if any(isinstance(a, fx.Node) and a.target is torch.stack for a in it.all_input_nodes):
         return (f": computed from the stacked steps; return the stack itself and apply "
                 f"{it.target if isinstance(it.target, str) else it.name} to the result")
@@ -561,11 +771,25 @@ def frame_hint(info: dict | None) -> str:
             "input is one step's frame; give the input shape without the time axis)")
 
 
+#: tensor methods that keep every value where it is (a conversion or a copy): the step of
+#: ``x.float()`` is ``x[step].float()``
+PASS_THROUGH = frozenset({"float", "to", "type", "contiguous", "detach", "cpu", "cuda",
+                          "clone", "requires_grad_"})
+
+
+def _of_input(v, placeholders) -> bool:
+    """Whether ``v`` is the model's input or a :data:`PASS_THROUGH` method of it
+    (``x = x.float()`` before the loop reads ``x[step]``)."""
+    while isinstance(v, fx.Node) and v.op == "call_method" and v.target in PASS_THROUGH:
+        v = v.args[0]
+    return v in placeholders
+
+
 def _time_axis(idx) -> tuple[int, int] | None:
     """``(axis, step)`` where ``x[idx]`` takes one step of a time axis: ``idx`` an integer
-    (axis 0), or a tuple of one integer among full slices ``:`` and ``...`` before which
-    stand only full slices (``x[step, :, :]``: axis 0; ``x[:, step]``, ``x[:, step, ...]``:
-    axis 1); None otherwise."""
+    (axis 0), or a tuple of one integer after only full slices ``:`` (``x[step, :, :]``:
+    axis 0; ``x[:, step]``, ``x[:, step, ...]``: axis 1; ``x[:, :, step]``: axis 2, as
+    ``[B, C, T]`` signals come), or ``x[..., step]`` (the last axis, -1); None otherwise."""
     def is_int(v):
         return isinstance(v, int) and not isinstance(v, bool)
     if is_int(idx):
@@ -573,12 +797,35 @@ def _time_axis(idx) -> tuple[int, int] | None:
     if not isinstance(idx, tuple):
         return None
     ints = [j for j, v in enumerate(idx) if is_int(v)]
-    if len(ints) != 1 or ints[0] > 1 or any(
-            v != slice(None) and v is not Ellipsis for j, v in enumerate(idx) if j != ints[0]):
+    if len(ints) != 1:
         return None
-    if ints[0] == 1 and idx[0] is Ellipsis:
+    j = ints[0]
+    if len(idx) == 2 and j == 1 and idx[0] is Ellipsis:
+        return -1, idx[1]
+    if any(v != slice(None) for v in idx[:j]) or any(
+            v != slice(None) and v is not Ellipsis for v in idx[j + 1:]):
         return None
-    return ints[0], idx[ints[0]]
+    return j, idx[j]
+
+
+def reads_by_step(graph: fx.Graph, names) -> bool:
+    """Whether ``graph`` reads its input (or a :data:`PASS_THROUGH` of it) by the step, at
+    steps 0 and 1 at least, in one of the ways ``names`` (:func:`index_name`) says."""
+    placeholders = [v for v in graph.nodes if v.op == "placeholder"]
+    steps = set()
+    for v in graph.nodes:
+        if (v.op == "call_function" and v.target is operator.getitem
+                and _of_input(v.args[0], placeholders)):
+            t = _time_axis(v.args[1])
+            if t is not None and index_name(t[0]) in names:
+                steps.add(t[1])
+    return {0, 1} <= steps
+
+
+def index_name(axis: int) -> str:
+    """How a loop reads the step on ``axis`` (:func:`_time_axis`): ``"x[step]"``,
+    ``"x[:, step]"``, ``"x[:, :, step]"``, ``"x[..., step]"``."""
+    return "x[..., step]" if axis == -1 else f"x[{':, ' * axis}step]"
 
 
 def _time_index(idx, k: int) -> bool:
@@ -592,6 +839,30 @@ def _with_step(idx, k: int):
     if not isinstance(idx, tuple):
         return k
     return tuple(k if isinstance(v, int) and not isinstance(v, bool) else v for v in idx)
+
+
+def _same_argument(x0, xk, corr) -> bool:
+    """Whether argument ``xk`` of step k is step 0's ``x0``: equal constants, and in a list,
+    tuple, slice or dict (``torch.cat([x, spk], 1)``, ``x[:, a:b]``) each traced value step
+    k's copy of step 0's (``corr``), or the same value where both read one computed before the
+    loop or the same parameter."""
+    if isinstance(x0, fx.Node) or isinstance(xk, fx.Node):
+        if not (isinstance(x0, fx.Node) and isinstance(xk, fx.Node)):
+            return False
+        if x0.op == xk.op == "get_attr":
+            return x0.target == xk.target
+        return corr.get(x0, x0) is xk
+    if isinstance(x0, (list, tuple)) or isinstance(xk, (list, tuple)):
+        return (type(x0) is type(xk) and len(x0) == len(xk)
+                and all(_same_argument(a, b, corr) for a, b in zip(x0, xk)))
+    if isinstance(x0, slice) or isinstance(xk, slice):
+        return isinstance(x0, slice) and isinstance(xk, slice) and all(
+            _same_argument(getattr(x0, f), getattr(xk, f), corr)
+            for f in ("start", "stop", "step"))
+    if isinstance(x0, dict) or isinstance(xk, dict):
+        return (isinstance(x0, dict) and isinstance(xk, dict) and sorted(x0) == sorted(xk)
+                and all(_same_argument(x0[key], xk[key], corr) for key in x0))
+    return _plain(x0) == _plain(xk)
 
 
 def _plain(v):
@@ -627,23 +898,37 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
             env[v] = g.node_copy(v, lambda a: env[a])
         elif v in invariant:
             env[v] = g.node_copy(v, lambda a: env[a])
+    (out,) = [v for v in nodes if v.op == "output"]
+    # the steps' v.unsqueeze(0) that torch.cat joins into the stack of the v: not the step's
+    wrappers = {u for it in out.all_input_nodes if it.target is torch.cat
+                and _steps_joined(it) is not None
+                for u in it.all_input_nodes if len(u.users) == 1}
     for v in step0:
+        if v in wrappers:
+            continue
         if v in neurons:
             env[v] = g.call_module(v.target, (env[v.args[0]],))
         elif (time_major and v.op == "call_function" and v.target is operator.getitem
-              and v.args[0] in placeholders and _time_index(v.args[1], 0)):
+              and _of_input(v.args[0], placeholders) and _time_index(v.args[1], 0)):
             env[v] = env[v.args[0]]
         else:
             env[v] = g.node_copy(v, lambda a: env[a])
-    (out,) = [v for v in nodes if v.op == "output"]
     per_step_index = {v: i for i, v in enumerate(step0)}
     result = out.args[0]
-    items = list(result) if isinstance(result, (tuple, list)) else [result]
+    items = (list(result.values()) if isinstance(result, dict) else list(result)
+             if isinstance(result, (tuple, list)) else [result])
+    if K > 1 and len(items) == K and all(isinstance(it, fx.Node) and it in per_step[k]
+                                         for k, it in enumerate(items)):
+        raise LoopError(f"the forward loops over time but returns the {K} per-step values "
+                        f"themselves (a {'tuple' if isinstance(result, tuple) else 'list'}, "
+                        "e.g. spk_rec); return "
+                        "torch.stack(spk_rec) (dim=0: the outputs are [T, B, ...])")
     new = []
     for it in items:
-        if not (isinstance(it, fx.Node) and it in epilogue and it.op == "call_function"
-                and it.target in (torch.stack,)
-                and (it.args[1] if len(it.args) > 1 else it.kwargs.get("dim", 0)) == 0):
+        seq = _steps_joined(it) if isinstance(it, fx.Node) and it in epilogue else None
+        if seq is None:
+            if K > 1 and isinstance(it, fx.Node) and it in per_step[-1]:
+                raise _last_step_only([it])
             if K == 1 and not (isinstance(it, fx.Node) and it.target is torch.stack):
                 raise LoopError(
                     "the forward passes state arguments (mem = lif.init_leaky()) to one call "
@@ -651,17 +936,42 @@ def _build(gm, root, per_step, neurons, epilogue, nodes, K, time_major, placehol
                     "from rest; build the neurons with init_hidden=True (nircompile runs the "
                     "steps) or loop over num_steps and return torch.stack of the steps")
             raise LoopError("the forward loops over time but does not return torch.stack(..., "
-                            "dim=0) of one value per step (supported: a stack, or a tuple of "
-                            f"stacks, of per-step values); found {getattr(it, 'name', it)!r}"
+                            "dim=0) of one value per step (supported: a stack, or a tuple or dict "
+                            f"of stacks, of per-step values); found {getattr(it, 'name', it)!r}"
                             f"{_stack_hint(it)}")
-        seq = list(it.args[0] if it.args else it.kwargs["tensors"])
         if len(seq) != K or seq[0] not in per_step_index:
             raise LoopError(f"the forward loops over time ({K} steps) but stacks {len(seq)} "
                             "values that are not one per step")
         new.append(env[seq[0]])
         _same_slot(seq, per_step)
-    g.output(tuple(new) if isinstance(result, (tuple, list)) else new[0])
+    g.output(dict(zip(result, new)) if isinstance(result, dict) else tuple(new)
+             if isinstance(result, (tuple, list)) else new[0])
     return fx.GraphModule(root, g)
+
+
+def _dim_of(node: fx.Node, default=0):
+    return node.args[1] if len(node.args) > 1 else node.kwargs.get("dim", default)
+
+
+def _steps_joined(it: fx.Node) -> list | None:
+    """The per-step values ``it`` joins along a new first axis, or None: ``torch.stack(rec)``
+    (``dim=0``), or ``torch.cat(rec, 0)`` of values each ``v.unsqueeze(0)`` (the stack of
+    the ``v``)."""
+    if it.op != "call_function" or it.target not in (torch.stack, torch.cat):
+        return None
+    seq = list(it.args[0] if it.args else it.kwargs.get("tensors", ()))
+    if _dim_of(it) != 0:
+        return None
+    if it.target is torch.stack:
+        return seq
+    inner = []
+    for v in seq:
+        if not (isinstance(v, fx.Node) and _dim_of(v, None) == 0 and (
+                (v.op == "call_method" and v.target == "unsqueeze")
+                or (v.op == "call_function" and v.target is torch.unsqueeze))):
+            return None
+        inner.append(v.args[0])
+    return inner
 
 
 def _same_slot(seq, per_step):

@@ -34,8 +34,9 @@ import time
 import numpy as np
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Conv2d, ConvTranspose2d,
-                           Flatten, Graph, GroupNorm, Input, Linear, Upsample)
+from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Concat, Conv2d,
+                           ConvTranspose2d, Flatten, Graph, GroupNorm, Input, Linear, MaxPool2d,
+                           Upsample)
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -96,9 +97,19 @@ def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
                                 "conv")
             _scale_into(graph, norm_name, norm, b, A, B if k == 0 else None)
         return
-    if (type(syn) is AvgPool2d and syn.padding == (0, 0)) or type(syn) is Upsample:
+    if type(syn) is MaxPool2d and np.any(A < 0):
+        neg = np.flatnonzero(A < 0)
+        raise UserError(f"{norm_name} ({norm.op}) follows {src} (MaxPool2d) with a negative "
+                        f"scale (weight / sqrt(var + eps)) in channel(s) "
+                        f"{', '.join(map(str, neg[:4]))}{' ...' if len(neg) > 4 else ''}: "
+                        "there the norm of the maximum is the minimum of the norms, which no "
+                        "folded weight gives; move the norm before the pool")
+    if ((type(syn) is AvgPool2d and syn.padding == (0, 0)) or type(syn) is Upsample
+            or type(syn) is MaxPool2d):
         # a per-channel affine commutes with an average of whole windows (no zero padding
-        # inside: A avg(z) + B = avg(A z + B)) and with nearest upsampling (a copy)
+        # inside: A avg(z) + B = avg(A z + B)), with nearest upsampling (a copy) and, where
+        # A >= 0, with a max pool (A max(z) + B = max(A z + B): rounding is monotone, and
+        # the pool's padding is -inf, which the affine keeps)
         (inner,) = graph.inputs(src)
         if len(graph.consumers(inner)) > 1:
             raise UserError(f"{inner} feeds {src} and other layers ({graph.consumers(inner)}); "
@@ -110,8 +121,8 @@ def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
     if scale is None:
         raise UserError(f"{norm_name} ({norm.op}) follows {src} ({syn.op}); only a norm right "
                         "after a Conv2d, ConvTranspose2d, Linear or a sum of them (or after "
-                        "an unpadded AvgPool2d or a nearest upsampling of one) can be "
-                        "folded; move the norm or remove it")
+                        "an unpadded AvgPool2d, a MaxPool2d or a nearest upsampling of one) "
+                        "can be folded; move the norm or remove it")
     syn.weight = scale(syn.weight.astype(np.float64), A).astype(np.float32)
     b = np.zeros(len(A)) if syn.bias is None else syn.bias.astype(np.float64)
     if B is None and syn.bias is None:
@@ -129,6 +140,9 @@ def fold_into_readers(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray
       ``W * (A s + B) + b`` is the conv with ``W[o, i] A[i]`` and bias
       ``b[o] + sum_{i, kh, kw} W[o, i, kh, kw] B[i]`` (grouped convolutions by group).
 
+    Also through a ``Concat`` beside other values (``fc(torch.cat([bn(x), spk], 1))``): the
+    norm's channels of the concatenation are scaled and shifted, the others kept.
+
     Exact up to float rounding (weights and bias computed in float64). A zero-padded
     convolution reads zeros at the border where the norm gives ``B``, so no bias reproduces
     it; that case (and any other reader) is refused by name unless ``B`` is zero."""
@@ -136,26 +150,42 @@ def fold_into_readers(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray
     norm = graph.node(norm_name)
     shapes = graph.infer_shapes()
     readers = []
-    for r in graph.consumers(norm_name):
-        node = graph.node(r)
-        if isinstance(node, Flatten) and len(graph.inputs(r)) == 1:
-            hw = int(np.prod(shapes[norm_name][1:]))
-            for lin in graph.consumers(r):
-                if not isinstance(graph.node(lin), Linear) or graph.inputs(lin) != [r]:
-                    raise UserError(_reader_problem(graph, norm_name, norm, src, lin))
-                readers.append((lin, np.repeat(A, hw), np.repeat(B, hw)))
-        elif isinstance(node, (Linear, Conv2d)) and graph.inputs(r) == [norm_name]:
-            if isinstance(node, Conv2d) and np.any(B) and any(
-                    int(p) for p in np.atleast_1d(node.padding)):
-                raise UserError(
-                    f"{norm_name} ({norm.op}) after {src} ({graph.node(src).op}) is read by {r}, "
-                    f"a convolution with zero padding {node.padding}: its border taps read "
-                    "zeros where the norm gives its shift (bias - mean * weight / sqrt(var + "
-                    "eps)), so no bias reproduces it; move the norm before the neuron, or "
-                    f"pad before the norm (nn.ZeroPad2d) and give {r} padding=0")
-            readers.append((r, A, B))
-        else:
-            raise UserError(_reader_problem(graph, norm_name, norm, src, r))
+
+    def synapses_of(value: str, a, b, via: str) -> None:
+        """The synapses reading ``value`` (the norm, or a concatenation of it) with the
+        per-channel factors ``a, b`` of their input, through a Flatten too."""
+        for r in graph.consumers(value):
+            node = graph.node(r)
+            if isinstance(node, Flatten) and len(graph.inputs(r)) == 1:
+                hw = int(np.prod(shapes[value][1:]))
+                for lin in graph.consumers(r):
+                    if not isinstance(graph.node(lin), Linear) or graph.inputs(lin) != [r]:
+                        raise UserError(_reader_problem(graph, norm_name, norm, src, lin))
+                    readers.append((lin, np.repeat(a, hw), np.repeat(b, hw)))
+            elif isinstance(node, (Linear, Conv2d)) and graph.inputs(r) == [value]:
+                if isinstance(node, Conv2d) and np.any(b) and any(
+                        int(p) for p in np.atleast_1d(node.padding)):
+                    raise UserError(
+                        f"{norm_name} ({norm.op}) after {src} ({graph.node(src).op}) is read "
+                        f"by {r}{via}, a convolution with zero padding {node.padding}: its "
+                        "border taps read zeros where the norm gives its shift (bias - mean "
+                        "* weight / sqrt(var + eps)), so no bias reproduces it; move the norm "
+                        "before the neuron, or pad before the norm (nn.ZeroPad2d) and give "
+                        f"{r} padding=0")
+                readers.append((r, a, b))
+            elif isinstance(node, Concat) and value == norm_name and r not in concats:
+                concats.add(r)
+                sizes = [shapes[i][0] for i in graph.inputs(r)]
+                a_cat, b_cat = np.ones(sum(sizes)), np.zeros(sum(sizes))
+                for i, off in zip(graph.inputs(r), np.cumsum([0] + sizes[:-1])):
+                    if i == norm_name:
+                        a_cat[off:off + len(a)], b_cat[off:off + len(b)] = a, b
+                synapses_of(r, a_cat, b_cat, f" through {r} (Concat)")
+            elif not (isinstance(node, Concat) and r in concats):
+                raise UserError(_reader_problem(graph, norm_name, norm, src, r))
+
+    concats: set[str] = set()
+    synapses_of(norm_name, A, B, "")
     for r, a, b in readers:
         syn = graph.node(r)
         w = syn.weight.astype(np.float64)
