@@ -137,10 +137,10 @@ def _module_run(model, frame, steps: int, loop: dict, lifs: list[str]):
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if loop:
-                n = int(loop["steps"])
+                # a loop over the input's own time axis runs as many steps as it is given
+                n = int(loop.get("steps") or steps)
                 index = loop.get("time_index") if loop.get("time_major") else None
-                xin = (x if index is None else
-                       torch.stack([x] * n, dim=0 if index == "x[step]" else 1))
+                xin = x if index is None else torch.stack([x] * n, dim=_time_axis(index))
                 outs = [None if (a := _steps_first(o, n, int(x.shape[0]))) is None
                         else a[:steps] for o in _values(_call(fn, xin))]
             else:
@@ -153,12 +153,18 @@ def _module_run(model, frame, steps: int, loop: dict, lifs: list[str]):
             h.remove()
         _reset(model)
         model.train(was)
-    want = int(loop["steps"]) if loop else steps
+    want = int(loop.get("steps") or steps) if loop else steps
     spikes = {}
     for n, v in calls.items():
         if len(v) == want and all(np.isin(a, (0.0, 1.0)).all() for a in v[:steps]):
             spikes[n] = np.stack(v[:steps])
     return outs, spikes
+
+
+def _time_axis(index: str) -> int:
+    """The input's time axis of a loop that reads ``index`` (``"x[step]"``: 0,
+    ``"x[:, step]"``: 1, ``"x[:, :, step]"``: 2, ``"x[..., step]"``: -1)."""
+    return -1 if "..." in index else index.count(":")
 
 
 class _ForwardFailed(Exception):
