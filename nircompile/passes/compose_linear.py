@@ -20,7 +20,9 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
 * ``compose-convs`` — two convolutions with no neuron between them (a depthwise conv into
   a pointwise one, a sum of synapse outputs or a concatenation of currents read by a conv)
   are one convolution where that is exact: the outer conv has padding 0 (or the inner one
-  is a bias-free 1x1 of stride 1), both have dilation 1 and the inner stride 1; the kernel
+  is bias-free and zero past its outputs: every non-zero tap ``t`` in ``[k - 1 - p, p]``
+  on each padded axis, e.g. a 1x1, or a zero padding written as an identity depthwise
+  conv), both have dilation 1 and the inner stride 1; the kernel
   is the full convolution of the two kernels (``k1 + k2 - 1``), the bias ``b2 + W2 . b1``;
   the outer conv over a sum of synapses is split per branch first. Checked on a random
   float64 input before it is applied; a pair without that form is left to
@@ -453,9 +455,7 @@ def _conv_then_conv(a: Conv2d, c: Conv2d) -> Conv2d | None:
     """``c(a(x))`` as one convolution (module docstring), None where it has no such form."""
     if a.dilation != (1, 1) or c.dilation != (1, 1) or a.stride != (1, 1):
         return None
-    inner_1x1 = a.weight.shape[2:] == (1, 1) and a.padding == (0, 0) and (
-        a.bias is None or not np.any(a.bias))
-    if c.padding != (0, 0) and not inner_1x1:
+    if c.padding != (0, 0) and not _zero_beyond_its_outputs(a, c.padding):
         return None
     wa = a.weight.astype(np.float64)
     wc = c.weight.astype(np.float64)
@@ -476,6 +476,27 @@ def _conv_then_conv(a: Conv2d, c: Conv2d) -> Conv2d | None:
         bias = (bc + wc_full.sum(axis=(2, 3)) @ ba).astype(np.float32)
     return Conv2d(weight=w.astype(np.float32), bias=bias, stride=c.stride,
                   padding=(a.padding[0] + c.padding[0], a.padding[1] + c.padding[1]))
+
+
+def _zero_beyond_its_outputs(a: Conv2d, outer_padding) -> bool:
+    """Whether ``a`` (stride 1, dilation 1), evaluated past its own outputs over a zero
+    extension of its input, is zero there on every axis the outer conv pads: then the outer
+    conv's zero padding of ``a(x)`` is what the composite conv computes from the padding of
+    ``x``. It holds when ``a`` has no bias and every non-zero tap ``t`` of a kernel of size
+    ``k`` with padding ``p`` lies in ``[k - 1 - p, p]`` per padded axis: a bias-free 1x1 with
+    no padding, a zero padding written as an identity depthwise conv (its taps shift an
+    uneven padding), a "full" convolution (``p >= k - 1``)."""
+    if a.bias is not None and np.any(a.bias):
+        return False
+    nz = np.any(a.weight != 0, axis=(0, 1))
+    for ax, pc in enumerate(outer_padding):
+        if not pc:
+            continue
+        k, p = a.weight.shape[2 + ax], a.padding[ax]
+        taps = np.flatnonzero(np.any(nz, axis=1 - ax))
+        if len(taps) and (taps.min() < k - 1 - p or taps.max() > p):
+            return False
+    return True
 
 
 def _dense_groups(w: np.ndarray, groups: int) -> np.ndarray:
