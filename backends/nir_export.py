@@ -97,8 +97,9 @@ def _lower_add_concat(graph: Graph) -> Graph:
     Works on a copy; anything else with a Concat is refused (the folded graph from the passes
     has no Concat left)."""
     g = graph.copy()
-    from nircompile.passes.lower import concat_after_channel_maps
+    from nircompile.passes.lower import concat_after_channel_maps, concat_of_currents_as_sums
     concat_after_channel_maps(g)   # pool(cat(a, b)) == cat(pool(a), pool(b))
+    concat_of_currents_as_sums(g)  # lif(cat(a(x), b(y))) == lif(a'(x) + b'(y))
     _inline_nested_concats(g)
     shapes = g.infer_shapes()
     for name in list(g.topo_order()):

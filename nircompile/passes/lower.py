@@ -115,10 +115,137 @@ def concat_after_channel_maps(graph: Graph) -> bool:
     return any_change
 
 
+def _into_channels(node, lo: int, total: int, in_shape, where: str):
+    """A copy of the synapse ``node`` whose output has ``total`` channels, its own at
+    ``[lo, lo + C)`` and zeros (weights and bias) elsewhere: the same values in its channels,
+    exact zeros in the others. A grouped convolution or a pool becomes an ungrouped one
+    (the other groups' weights are zeros); None where ``node`` has no such form."""
+    from nircompile.ir import SumPool2d
+    from .compose_linear import _dense_groups, _pool_as_conv
+    if isinstance(node, SumPool2d):
+        node = _pool_as_conv(node, np.full(in_shape[0], node.tap()))
+    node = copy.deepcopy(node)
+    if isinstance(node, Conv2d):
+        w = _dense_groups(node.weight, node.groups)
+        full = np.zeros((total,) + w.shape[1:], np.float32)
+        full[lo:lo + w.shape[0]] = w
+        node.groups, c = 1, w.shape[0]
+    elif isinstance(node, ConvTranspose2d):
+        ci, og = node.weight.shape[:2]
+        w = np.zeros((ci, og * node.groups) + node.weight.shape[2:], np.float32)
+        for k in range(ci):
+            g = k // (ci // node.groups)
+            w[k, g * og:(g + 1) * og] = node.weight[k]
+        full = np.zeros((ci, total) + w.shape[2:], np.float32)
+        full[:, lo:lo + w.shape[1]] = w
+        node.groups, c = 1, w.shape[1]
+    elif isinstance(node, Linear):
+        full = np.zeros((total, node.weight.shape[1]), np.float32)
+        full[lo:lo + node.weight.shape[0]] = node.weight
+        c = node.weight.shape[0]
+    else:
+        return None
+    node.weight = full
+    if node.bias is not None:
+        b = np.zeros(total, np.float32)
+        b[lo:lo + c] = node.bias
+        node.bias = b
+    return node
+
+
+def _current_into_channels(graph: Graph, part: str, lo: int, total: int, shapes,
+                           where: str) -> str | None:
+    """The tensor ``part`` of a concatenation (a synapse's output, a sum of them, the
+    nearest upsampling of one, or spikes through an identity group) as a tensor of ``total``
+    channels holding it at ``[lo, lo + C)`` and zeros elsewhere; None where it is no such
+    current."""
+    node = graph.node(part)
+    if isinstance(node, SPIKE_SOURCES):
+        shp = shapes[part]
+        c = shp[0]
+        ident = (Conv2d(weight=np.eye(c, dtype=np.float32).reshape(c, c, 1, 1))
+                 if len(shp) == 3 else Linear(weight=np.eye(c, dtype=np.float32)))
+        ext = _into_channels(ident, lo, total, shp, where)
+        return graph.add(graph.unique_name(f"{where}.identity[{part}]"), ext, [part])
+    if isinstance(node, (Add, Upsample)):
+        terms = [_current_into_channels(graph, i, lo, total, shapes, where)
+                 for i in graph.inputs(part)]
+        if any(t is None for t in terms):
+            for t in terms:
+                if t is not None:
+                    graph.remove(t)
+            return None
+        return graph.add(graph.unique_name(f"{part}[{where}]"), copy.deepcopy(node), terms)
+    if not node.is_synapse or len(graph.inputs(part)) != 1:
+        return None
+    (src,) = graph.inputs(part)
+    ext = _into_channels(node, lo, total, shapes[src], where)
+    if ext is None:
+        return None
+    return graph.add(graph.unique_name(f"{part}[{where}]"), ext, [src])
+
+
+def concat_of_currents_as_sums(graph: Graph) -> bool:
+    """A channel concatenation of currents read by a neuron population (or by a sum that
+    feeds one) is the sum of its parts, each a synapse group into its own channel range of
+    the concatenated tensor (zero weights and bias in the others: ``cat(a(x), b(y)) ==
+    a'(x) + b'(y)``, exact, the zeros added being exact in float32 too); the reader then
+    reads that sum. Parts: synapse outputs, sums of them, nearest upsamplings of them
+    (composed later) and spikes (an identity group). Returns whether the graph changed."""
+    changed = False
+    for name in list(graph.topo_order()):
+        if name not in graph or not isinstance(graph.node(name), Concat):
+            continue
+        # a sum reading a concatenation of spikes alone is a sum of spike tensors (its
+        # synapse after it is split per source by lower-add)
+        currents = not all(isinstance(graph.node(p), SPIKE_SOURCES) for p in graph.inputs(name))
+        readers = [d for d in graph.consumers(name) if isinstance(graph.node(d), LIF) or (
+            currents and isinstance(graph.node(d), Add))]
+        if not readers:
+            continue
+        shapes = graph.infer_shapes()
+        total, lo, terms = shapes[name][0], 0, []
+        for part in graph.inputs(name):
+            t = _current_into_channels(graph, part, lo, total, shapes, name)
+            if t is None:
+                for done in terms:
+                    _remove_tree(graph, done)
+                terms = None
+                break
+            terms.append(t)
+            lo += shapes[part][0]
+        if terms is None:
+            continue
+        total_name = graph.add(graph.unique_name(f"{name}.sum"), Add(), terms)
+        for d in readers:
+            graph.set_inputs(d, [total_name if i == name else i for i in graph.inputs(d)])
+        if not graph.consumers(name) and name not in graph.output_names():
+            parts = graph.inputs(name)
+            graph.remove(name)
+            for p in parts:
+                if not graph.consumers(p) and p not in graph.output_names() and \
+                        not isinstance(graph.node(p), SPIKE_SOURCES):
+                    _remove_tree(graph, p)
+        changed = True
+    return changed
+
+
+def _remove_tree(graph: Graph, name: str) -> None:
+    """Remove ``name`` and every node only it read (not neurons or inputs)."""
+    ins = graph.inputs(name)
+    graph.remove(name)
+    for i in ins:
+        if i in graph and not graph.consumers(i) and i not in graph.output_names() and \
+                not isinstance(graph.node(i), SPIKE_SOURCES):
+            _remove_tree(graph, i)
+
+
 class LowerConcat:
     """Replace channel concatenations by synapse groups (module docstring); a pool, an
     upsampling or a relay of a concatenation first moves before it
-    (:func:`concat_after_channel_maps`)."""
+    (:func:`concat_after_channel_maps`), and a concatenation of currents read by a
+    population becomes the sum of its parts, each in its own channel range
+    (:func:`concat_of_currents_as_sums`)."""
 
     name = "lower-concat"
 
@@ -129,6 +256,7 @@ class LowerConcat:
         if not graph.of_type(Concat):
             return graph, False
         concat_after_channel_maps(graph)
+        concat_of_currents_as_sums(graph)
         cats = graph.of_type(Concat)
         shapes = graph.infer_shapes()
         # flatten nested concatenations
