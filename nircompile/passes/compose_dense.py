@@ -229,6 +229,11 @@ class ComposeDense:
                 f"{src} and reorder the result after the run")
         for r in readers:
             rn = graph.node(r)
+            if len(shapes[last]) > 1 and not isinstance(rn, (LIF, Output, Flatten)):
+                raise UserError(
+                    f"{' -> '.join([src] + chain)} would be composed into one dense synapse "
+                    f"group, whose flat output {r} ({rn.op}) cannot read in place of the "
+                    f"{tuple(shapes[last])} tensor; give the chain its own neuron layer")
             if isinstance(rn, LIF) and len(shapes[last]) > 1 and (
                     len(graph.inputs(r)) > 1 or isinstance(rn.recurrent, Conv2d)):
                 raise UserError(
