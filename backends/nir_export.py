@@ -51,7 +51,7 @@ from nircompile.errors import UserError
 from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
                                      transpose_to_conv_weight)
 from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Delay, Flatten,
-                           Graph, IndexMap, Input, Linear, MembraneOutput, Output,
+                           Graph, IndexMap, Interpolate, Input, Linear, MembraneOutput, Output,
                            Readout, Relay, SumPool2d, Upsample)
 
 from nircompile.target_contract import Needs, Target  # noqa: E402
@@ -217,6 +217,12 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
     bad = [f"{n} ({g.node(n).op})" for n in g.topo_order()
            if not isinstance(g.node(n), (Input, Output, LIF, Conv2d, ConvTranspose2d, Linear,
                                          Flatten, SumPool2d, AvgPool2d, Delay, Upsample))]
+    maps = [n for n in g.topo_order() if isinstance(g.node(n), (IndexMap, Interpolate))]
+    if maps:
+        raise UserError(f"NIR export: {maps[0]} ({g.node(maps[0]).op}) has no NIR node; it is "
+                        "written composed with the linear maps between two neuron layers into "
+                        "one dense Linear, which needs a chain whose reader is a neuron layer "
+                        "reading nothing else; give the chain its own neuron layer")
     if bad:
         raise UserError("NIR export: cannot export " + ", ".join(bad) + "; these must be "
                         "folded first (the nir target exports the folded graph of the compile "

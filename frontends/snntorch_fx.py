@@ -794,8 +794,12 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         """Nearest upsampling, constant factors and the refusals of non-linear functions."""
         if t is F.interpolate:
             mode = _dim_arg(node, 3, "mode", "nearest")
+            if _dim_arg(node, 6, "antialias", False):
+                self._fail(f"{node.name}: F.interpolate(antialias=True) is not supported "
+                           "(write antialias=False)")
             ir = ops.upsample(mode, _dim_arg(node, 2, "scale_factor", None),
-                              self._size_arg(_dim_arg(node, 1, "size", None), node.name), None,
+                              self._size_arg(_dim_arg(node, 1, "size", None), node.name),
+                              _dim_arg(node, 4, "align_corners", None),
                               node.name, self.problems,
                               _dim_arg(node, 5, "recompute_scale_factor", None))
             if ir is None:

@@ -430,11 +430,16 @@ def upsample(mode, scale_factor, size, align_corners, where: str, problems: list
     size, mode)``); another factor (``0.5``, ``1.5``): the directive ``("nearest_map", mode,
     None, scale_factor, recompute)``, the gather PyTorch's nearest resampling is, read at
     the input's shape (as a size that is not a multiple of the input's); None with the
-    problem recorded for an interpolating mode."""
+    problem recorded for another interpolating mode; ``mode="bilinear"``: the directive
+    ``("interpolate", mode, size, scale_factor, align_corners, recompute)`` (an
+    :class:`~nircompile.ir.Interpolate` at the input's shape)."""
+    if mode == "bilinear":
+        # a fixed weighted sum of neighbours: resolved at the input's shape by the caller
+        return ("interpolate", mode, size, scale_factor, bool(align_corners), recompute)
     if mode not in ("nearest", "nearest-exact"):
-        problems.append(f"{where}: upsampling mode={mode!r} interpolates between neighbours; "
-                        "only mode='nearest' or 'nearest-exact' (a copy of each value) is "
-                        "supported exactly")
+        problems.append(f"{where}: upsampling mode={mode!r} is not supported (supported: "
+                        "'nearest', 'nearest-exact' (a copy of each value) and 'bilinear' of "
+                        "an image)")
         return None
     if size is not None:
         return ("upsample_size", size, mode)

@@ -14,7 +14,7 @@ import torch.fx as fx
 import torch.nn.functional as F
 from torch import nn
 
-from nircompile.ir import LIF, Concat, Flatten, IndexMap
+from nircompile.ir import LIF, Concat, Flatten, IndexMap, Interpolate
 
 from . import snntorch_ops as ops
 from . import snntorch_tensor_ops as tensor_ops
@@ -140,6 +140,30 @@ class ReshapeMixin:
             self._fail(f"{where}: {e}")
         return self.graph.add(self._name(where), im, [src])
 
+    def _interpolate(self, src: str, rank: int | None, where: str, mode: str, size, scale,
+                     align_corners: bool, recompute) -> str:
+        """PyTorch's bilinear resampling of an image: an :class:`Interpolate` holding the
+        model's own arguments, its output size read from PyTorch at the input's shape."""
+        shp = self._shape(src)
+        if len(shp) != 3 or rank == 3 or shp[1] == 1 and rank != 4:
+            self._fail(f"{where}: mode={mode!r} resamples a (C, H, W) image; this input is "
+                       f"{shp} (a 1-d signal takes mode='linear', which is not supported)")
+        if scale is not None:
+            scale = tuple(scale) if isinstance(scale, (tuple, list)) else (scale, scale)
+            size = None
+        elif size is not None:
+            size = tuple(size) if isinstance(size, (tuple, list)) else (size, size)
+        node = Interpolate(size=(1, 1), mode=mode, align_corners=align_corners,
+                           scale=scale, recompute=recompute)
+        try:
+            if scale is None:
+                node.size = tuple(int(v) for v in size)
+            out = node.apply(torch.zeros((1,) + tuple(shp)))
+        except Exception as e:  # noqa: BLE001 - the model's own call fails on this shape
+            self._fail(f"{where}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+        node.size = tuple(int(v) for v in out.shape[2:])
+        return self.graph.add(self._name(where), node, [src])
+
     def _directive(self, where: str, ir: tuple, src: str, rank: int | None = None) -> str:
         """The IR of a directive of ``src``; ``rank``: the torch rank of the source where the
         traced step tells it (3: a ``(C, 1, L)`` tensor is a signal ``(C, L)``)."""
@@ -166,6 +190,8 @@ class ReshapeMixin:
             return self._reshape(src, shp[:d - 1] + tuple(sizes) + shp[d:], where)
         if ir[0] == "nearest_map":
             return self._nearest_map(src, traced_rank, where, *ir[1:])
+        if ir[0] == "interpolate":
+            return self._interpolate(src, traced_rank, where, *ir[1:])
         if ir[0] in ("upsample", "upsample_size"):
             f = ir[1]
             if ir[0] == "upsample_size":

@@ -226,6 +226,9 @@ class FloatExecutor:
         v = args[0].flatten(1).index_select(1, idx)
         return v.reshape((v.shape[0],) + tuple(node.index.shape))
 
+    def _op_Interpolate(self, n, node, args, x):
+        return node.apply(args[0])
+
     def _op_Upsample(self, n, node, args, x):
         return F.interpolate(args[0], scale_factor=node.scale, mode="nearest")
 

@@ -6,7 +6,7 @@ from .nodes import (LIF, NODE_TYPES, SYNAPSE_TYPES, Add, AvgPool2d, BatchNorm2d,
                     Output, SumPool2d)
 from .structure import (AdaptiveAvgPool2d, AddConstant, LPPool2d, MaxPool2d, MembraneOutput,
                         Readout, Relay)
-from .linear_ops import IndexMap, LeakyReadout, Scale, Upsample
+from .linear_ops import IndexMap, Interpolate, LeakyReadout, Scale, Upsample
 from .serialize import from_dict, from_json, to_dict, to_json
 
 __all__ = [
@@ -14,5 +14,5 @@ __all__ = [
     "Flatten", "SumPool2d", "AvgPool2d", "BatchNorm2d", "GroupNorm", "Concat", "Add", "LIF",
     "LIFQuant", "LPPool2d", "AdaptiveAvgPool2d", "MaxPool2d", "AddConstant", "Relay",
     "MembraneOutput", "Delay",
-    "Readout", "Scale", "Upsample", "IndexMap", "LeakyReadout", "NODE_TYPES", "SYNAPSE_TYPES", "to_dict", "from_dict", "to_json", "from_json",
+    "Readout", "Scale", "Upsample", "IndexMap", "Interpolate", "LeakyReadout", "NODE_TYPES", "SYNAPSE_TYPES", "to_dict", "from_dict", "to_json", "from_json",
 ]

@@ -14,6 +14,14 @@ computes exactly what the model's own forward computes.
   transposes of non-batch axes, slicing and integer indexing of non-batch axes. It has no
   synapse form of its own; ``passes/compose_dense.py`` composes it with the linear maps
   around it into one dense synapse group.
+* :class:`Interpolate`: PyTorch's bilinear resampling (``nn.Upsample(mode="bilinear")``,
+  ``F.interpolate(..., mode="bilinear")``, either ``align_corners``) of a ``(C, H, W)``
+  tensor: each output value a fixed weighted sum of at most four input values of its
+  channel, the weights read from the sizes and factors only. The float executor calls
+  ``F.interpolate`` with the model's own arguments (bit for bit PyTorch); it has no synapse
+  form of its own (its border clamps the positions: a replicate padding, an index map), so
+  ``passes/compose_dense.py`` composes it with the linear maps around it into one dense
+  synapse group.
 * :class:`LeakyReadout`: a population that never spikes and only leaks and integrates,
   ``m[t] = clamp(beta, 0, 1) * m[t-1] + I[t] + bias`` (snnTorch ``reset_mechanism="none"``
   when only ``mem`` is read: the leaky-integrator readout).
@@ -93,6 +101,40 @@ class IndexMap(Node):
 
 
 @dataclass(eq=False)
+class Interpolate(Node):
+    """Bilinear resampling (module docstring): ``F.interpolate(x, size=size if scale is None
+    else None, scale_factor=scale, mode=mode, align_corners=align_corners,
+    recompute_scale_factor=recompute)``; ``size`` is the output's ``(H, W)`` either way."""
+
+    size: tuple[int, int] = (1, 1)
+    mode: str = "bilinear"
+    align_corners: bool = False
+    scale: tuple[float, float] | None = None
+    recompute: bool | None = None
+
+    def __post_init__(self):
+        self.size = tuple(int(v) for v in self.size)
+        if self.scale is not None:
+            self.scale = tuple(float(v) for v in self.scale)
+
+    def output_shape(self, in_shapes):
+        return (in_shapes[0][0],) + tuple(self.size)
+
+    def check(self, in_shapes):
+        if len(in_shapes[0]) != 3:
+            return [f"expects a (C, H, W) input, got {in_shapes[0]}"]
+        return []
+
+    def apply(self, x):
+        """The resampling of ``x`` (a torch tensor ``[B, C, H, W]``) as PyTorch computes it."""
+        import torch.nn.functional as F
+        return F.interpolate(x, size=None if self.scale is not None else self.size,
+                             scale_factor=self.scale, mode=self.mode,
+                             align_corners=self.align_corners,
+                             recompute_scale_factor=self.recompute)
+
+
+@dataclass(eq=False)
 class LeakyReadout(Readout):
     """Non-spiking leaky integrator (module docstring); ``beta`` is kept."""
 
@@ -105,5 +147,5 @@ class LeakyReadout(Readout):
             self.beta = np.asarray(1.0, np.float32)
 
 
-LINEAR_OP_TYPES = (Scale, Upsample, IndexMap, LeakyReadout)
+LINEAR_OP_TYPES = (Scale, Upsample, IndexMap, Interpolate, LeakyReadout)
 NODE_TYPES.update({cls.__name__: cls for cls in LINEAR_OP_TYPES})

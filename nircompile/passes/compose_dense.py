@@ -8,7 +8,8 @@ group (a form every target runs). ``compose-dense`` (after the structured compos
 the composite has one) takes every chain that is left:
 
 * a chain holding an :class:`~nircompile.ir.IndexMap` (a reshape, unflatten, permute,
-  transpose or index map between layers), or
+  transpose or index map between layers) or an :class:`~nircompile.ir.Interpolate` (a
+  bilinear resampling), or
 * a synapse reading another linear node that no structured pass could compose (an
   overlapping pool into a padded conv, two convolutions whose outer padding makes them
   inexact as one conv, ``Linear -> Unflatten -> Conv``).
@@ -41,12 +42,12 @@ import torch
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, AddConstant, AdaptiveAvgPool2d, BatchNorm2d, Conv2d,
-                           ConvTranspose2d, Flatten, Graph, IndexMap, Input, Linear, Output,
-                           Scale, SumPool2d, Upsample)
+                           ConvTranspose2d, Flatten, Graph, IndexMap, Input, Interpolate,
+                           Linear, Output, Scale, SumPool2d, Upsample)
 
 #: nodes that are affine maps of one input (the chain's members)
 LINEAR_NODES = (Conv2d, ConvTranspose2d, Linear, SumPool2d, Flatten, IndexMap, Scale,
-                Upsample, BatchNorm2d, AdaptiveAvgPool2d, AddConstant)
+                Upsample, BatchNorm2d, AdaptiveAvgPool2d, AddConstant, Interpolate)
 MAX_ENTRIES = 1 << 26
 _CHUNK = 1 << 24  # float64 values held per basis chunk at any point of the chain
 
@@ -199,10 +200,11 @@ class ComposeDense:
 
     @staticmethod
     def _next(graph: Graph) -> str | None:
-        """The next node to compose: an IndexMap, or a synapse reading a linear node."""
+        """The next node to compose: an IndexMap or a bilinear resampling, or a synapse
+        reading a linear node."""
         for n in graph.topo_order():
             node = graph.node(n)
-            if isinstance(node, IndexMap):
+            if isinstance(node, (IndexMap, Interpolate)):
                 return n
             if isinstance(node, LINEAR_NODES) and node.is_synapse and len(graph.inputs(n)) == 1:
                 (src,) = graph.inputs(n)

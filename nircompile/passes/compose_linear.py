@@ -46,8 +46,8 @@ import torch.nn.functional as F
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, Conv2d, ConvTranspose2d, Flatten, Graph, GraphError,
-                           IndexMap, LeakyReadout, Linear, MembraneOutput, Scale, SumPool2d,
-                           Upsample)
+                           IndexMap, Interpolate, LeakyReadout, Linear, MembraneOutput, Scale,
+                           SumPool2d, Upsample)
 
 from .compose_dense import MAX_ENTRIES, ComposeDense
 from .fold import _out_channels_of
@@ -585,7 +585,7 @@ def exact_linear_forms(graph: Graph) -> Graph:
         graph, _ = FoldScale()(graph)
     if graph.of_type(Upsample):
         graph, _ = ComposeUpsample(strict=False)(graph)
-    if graph.of_type(IndexMap):
+    if graph.of_type(IndexMap) or graph.of_type(Interpolate):
         try:
             graph, _ = ComposeDense()(graph.copy())
         except (UserError, GraphError):
