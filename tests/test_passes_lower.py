@@ -98,20 +98,45 @@ def test_add_lowering_identical_spikes():
     assert sum(v.sum() for v in before.values()) > 0
 
 
+def test_a_neuron_reading_a_concatenation_reads_its_parts_in_their_channel_ranges():
+    """``lif2(cat(lif(c(x)), x))``: refused before ('reads the concatenation'); a
+    concatenation read by a population is the sum of its parts, each a synapse group into
+    its own channel range (here spikes through identity groups), the same float run."""
+    class CatIntoLif(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.c = nn.Conv2d(2, 2, 1)
+            self.l = snn.Leaky(beta=0.5, threshold=0.3, init_hidden=True)
+            self.l2 = snn.Leaky(beta=0.5, threshold=0.3, init_hidden=True)
+
+        def forward(self, x):
+            return self.l2(torch.cat([self.l(self.c(x)), x], 1))
+
+    torch.manual_seed(0)
+    g = trace(CatIntoLif().eval(), (2, 4, 4))
+    x = np.random.default_rng(0).random((2, 2, 4, 4), dtype=np.float32)
+    before = run_float(g, x, 5).spikes
+    g2, _ = LowerConcat()(g.copy())
+    g2, _ = LowerAdd()(g2)
+    assert not g2.of_type(Concat) and not g2.of_type(Add) and len(g2.inputs("l2")) == 2
+    _same(before, run_float(g2, x, 5).spikes)
+    assert before["l2"].any()
+
+
 def test_concat_into_unsupported_consumer_is_a_user_error():
     class Bad(nn.Module):
         def __init__(self):
             super().__init__()
             self.c = nn.Conv2d(2, 2, 1)
             self.l = snn.Leaky(beta=0.5, init_hidden=True)
-            self.l2 = snn.Leaky(beta=0.5, init_hidden=True)
 
         def forward(self, x):
-            return self.l2(torch.cat([self.l(self.c(x)), x], 1))
+            return self.l(torch.nn.functional.max_pool2d(torch.cat([self.c(x), x], 1), 2))
 
     g = trace(Bad().eval(), (2, 4, 4))
-    with pytest.raises(UserError, match="reads the concatenation"):
+    with pytest.raises(UserError) as e:
         LowerConcat()(g)
+    assert "\n" not in str(e.value)
 
 
 def test_fold_pool_into_linear_is_exact():

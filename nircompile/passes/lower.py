@@ -167,13 +167,23 @@ def _current_into_channels(graph: Graph, part: str, lo: int, total: int, shapes,
                  if len(shp) == 3 else Linear(weight=np.eye(c, dtype=np.float32)))
         ext = _into_channels(ident, lo, total, shp, where)
         return graph.add(graph.unique_name(f"{where}.identity[{part}]"), ext, [part])
+    if isinstance(node, Concat):      # a nested concatenation: its parts at their offsets
+        offsets = np.cumsum([lo] + [shapes[i][0] for i in graph.inputs(part)])
+        terms = [_current_into_channels(graph, i, int(o), total, shapes, where)
+                 for i, o in zip(graph.inputs(part), offsets)]
+        if any(t is None for t in terms):
+            for t in terms:
+                if t is not None:
+                    _remove_tree(graph, t)
+            return None
+        return graph.add(graph.unique_name(f"{part}[{where}]"), Add(), terms)
     if isinstance(node, (Add, Upsample)):
         terms = [_current_into_channels(graph, i, lo, total, shapes, where)
                  for i in graph.inputs(part)]
         if any(t is None for t in terms):
             for t in terms:
                 if t is not None:
-                    graph.remove(t)
+                    _remove_tree(graph, t)
             return None
         return graph.add(graph.unique_name(f"{part}[{where}]"), copy.deepcopy(node), terms)
     if not node.is_synapse or len(graph.inputs(part)) != 1:
@@ -191,7 +201,8 @@ def concat_of_currents_as_sums(graph: Graph) -> bool:
     the concatenated tensor (zero weights and bias in the others: ``cat(a(x), b(y)) ==
     a'(x) + b'(y)``, exact, the zeros added being exact in float32 too); the reader then
     reads that sum. Parts: synapse outputs, sums of them, nearest upsamplings of them
-    (composed later) and spikes (an identity group). Returns whether the graph changed."""
+    (composed later), nested concatenations of such parts and spikes (an identity group).
+    Returns whether the graph changed."""
     changed = False
     for name in list(graph.topo_order()):
         if name not in graph or not isinstance(graph.node(name), Concat):
