@@ -680,7 +680,9 @@ def nir_float_graph(graph: Graph) -> Graph:
     """``graph`` with BatchNorm folded and the structural forms NIR lacks rewritten exactly
     (``passes/structure.py``): LPPool2d(1) and divisible AdaptiveAvgPool2d as sum/average
     pools, constants into biases, MaxPool2d of spikes as a sum pool into a Threshold, other
-    adaptive pools folded into the Flatten -> Linear that reads them."""
+    adaptive pools folded into the Flatten -> Linear that reads them; index maps and bilinear
+    resamplings composed into dense groups (``compose_linear.exact_linear_forms``, then with
+    concatenations and sums split into the populations' edges where that is needed)."""
     from nircompile.ir import BatchNorm2d
     from nircompile.passes.fold import FoldBatchNorm
     from nircompile.passes.lower import FoldPoolIntoLinear
@@ -692,7 +694,20 @@ def nir_float_graph(graph: Graph) -> Graph:
     g, _ = LowerMaxPool()(g)
     g, _ = FoldPoolIntoLinear(only_adaptive=True)(g)
     from nircompile.passes.compose_linear import exact_linear_forms
-    return exact_linear_forms(g)
+    g = exact_linear_forms(g)
+    if g.of_type(IndexMap) or g.of_type(Interpolate):
+        # a chain read beside other inputs of a population (a concatenation or a sum of
+        # currents): with those split into the population's edges, the population and its
+        # other inputs become dense groups too (``compose-dense``)
+        from nircompile.ir import GraphError
+        from nircompile.passes.compose_dense import ComposeDense
+        try:
+            g2 = _lower_add_concat(g)
+            g2, _ = ComposeDense()(g2)
+            g = g2
+        except (UserError, GraphError):
+            pass      # graph_to_nir names the map it cannot hold
+    return g
 
 
 def run(ctx, compiled=None) -> int:

@@ -84,21 +84,18 @@ def test_upsampling_to_the_size_of_a_skip_deploys():
         same_as_snntorch(SkipSizedDecoder(how), (2, 8, 8), T, any_spikes=True)
 
 
-def test_bilinear_upsampling_to_the_size_of_a_skip_is_refused_in_one_line():
+def test_bilinear_upsampling_to_the_size_of_a_skip_deploys():
     """Before: refused at the trace (``mode='bilinear'``). Now the float target runs it as
-    PyTorch does (bit for bit); the integer lowering, whose dense group for the bilinear
-    resampling would make the population flat while it also reads the skip, refuses in one
-    line (``tests/test_target_agreement2.py`` deploys the forms that have a group)."""
+    PyTorch does (bit for bit), and the integer lowering composes the resampling with the
+    conv after the concatenation into a dense group; the population it makes flat reads the
+    skip's group densely too (``tests/test_target_agreement2.py``: every target)."""
     class Bilinear(SkipSizedDecoder):
         def forward(self, x):
             a = self.e1(x)
             b = self.e2(F.max_pool2d(a, 2))
             return self.d1(torch.cat((a, F.interpolate(b, size=a.shape[2:], mode="bilinear")),
                                      1))
-    _, x, g = same_as_snntorch(Bilinear("slice"), (2, 8, 8), T, any_spikes=True)
-    with pytest.raises(UserError, match="one dense synapse group") as e:
-        compile_graph(g, calib=None, x_default=x, timesteps=T)
-    assert "\n" not in str(e.value)
+    _deploys(Bilinear("slice"), (2, 8, 8))
 
 
 class UNetUp(nn.Module):

@@ -28,9 +28,10 @@ and one that is the identity is removed.
 The target population of a dense group is flat ``(N,)`` (C order, the same neurons in the
 same order): its per-channel parameters are broadcast to per-neuron arrays, and each reader
 that needs its old shape reads it through an identity-order ``IndexMap`` (which is in turn
-composed by this pass); an ``Output`` reads it flat. A population that also reads another
-synapse group, or has a convolutional recurrent synapse, is refused (its other inputs keep
-their shape). An ``Output`` that reads a reshape of a population reads the population
+composed by this pass); an ``Output`` reads it flat. Its other synapse groups (a skip's conv
+beside a bilinear upsampling's chain, both read by one population) become dense groups too,
+each composed the same way and size-checked; a population with a convolutional recurrent
+synapse is refused. An ``Output`` that reads a reshape of a population reads the population
 (the same values in C order); one that reads any other index or linear map of it is
 refused.
 """
@@ -236,25 +237,52 @@ class ComposeDense:
                     f"{' -> '.join([src] + chain)} would be composed into one dense synapse "
                     f"group, whose flat output {r} ({rn.op}) cannot read in place of the "
                     f"{tuple(shapes[last])} tensor; give the chain its own neuron layer")
-            if isinstance(rn, LIF) and len(shapes[last]) > 1 and (
-                    len(graph.inputs(r)) > 1 or isinstance(rn.recurrent, Conv2d)):
+            if isinstance(rn, LIF) and len(shapes[last]) > 1 and isinstance(rn.recurrent,
+                                                                            Conv2d):
                 raise UserError(
                     f"{' -> '.join([src] + chain)} is composed into one dense synapse group, "
-                    f"so the population {r} becomes flat, but {r} also reads "
-                    f"{', '.join(i for i in graph.inputs(r) if i != last) or 'a recurrent conv'}"
-                    "; give the chain its own neuron layer")
-        lin = dense_of(graph, src, chain, shapes, self.max_entries)
-        ins = [src]
-        if len(shapes[src]) > 1:
-            fl = graph.unique_name(f"{chain[0]}.flat")
-            graph.add(fl, Flatten(), [src])
-            ins = [fl]
-        name = graph.unique_name(f"{last}.dense")
-        graph.add(name, lin, ins)
-        for r in readers:
-            graph.replace_input(r, last, name)
-        for n in reversed(chain):
-            graph.remove(n)
+                    f"so the population {r} becomes flat, but {r} also reads a recurrent "
+                    "conv; give the chain its own neuron layer")
+        # a population this group makes flat reads its other groups as dense groups too
+        others = []
+        if len(shapes[last]) > 1:
+            for r in readers:
+                if not isinstance(graph.node(r), LIF):
+                    continue
+                for o in graph.inputs(r):
+                    if o == last or any(o == c[-1] for _, c in others):
+                        continue
+                    why = None
+                    if not _linear(graph, o):
+                        why = f"{o} ({graph.node(o).op}) is no synapse"
+                    else:
+                        try:
+                            others.append(chain_through(graph, o))
+                        except UserError as e:
+                            why = str(e)
+                    if why is None and not set(graph.consumers(o)) <= set(readers):
+                        why = f"{o} is also read by " + ", ".join(
+                            c for c in graph.consumers(o) if c not in readers)
+                    if why is not None:
+                        raise UserError(
+                            f"{' -> '.join([src] + chain)} is composed into one dense synapse "
+                            f"group, so the population {r} becomes flat, and its other input "
+                            f"{o} cannot become a dense group ({why}); give the chain its own "
+                            "neuron layer")
+        dense = [(src, chain, dense_of(graph, src, chain, shapes, self.max_entries))]
+        dense += [(s, c, dense_of(graph, s, c, shapes, self.max_entries)) for s, c in others]
+        for s, c, lin in dense:
+            ins = [s]
+            if len(shapes[s]) > 1:
+                fl = graph.unique_name(f"{c[0]}.flat")
+                graph.add(fl, Flatten(), [s])
+                ins = [fl]
+            name = graph.unique_name(f"{c[-1]}.dense")
+            graph.add(name, lin, ins)
+            for r in graph.consumers(c[-1]):
+                graph.replace_input(r, c[-1], name)
+            for n in reversed(c):
+                graph.remove(n)
         if len(shapes[last]) > 1:
             for r in readers:
                 if isinstance(graph.node(r), LIF):

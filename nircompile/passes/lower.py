@@ -383,7 +383,7 @@ class LowerAdd:
             cons = graph.consumers(a)
             spikes = [i for i in ins if isinstance(graph.node(i), SPIKE_SOURCES)]
             if spikes and len(spikes) < len(ins) and all(
-                    graph.node(i).is_synapse or i in spikes for i in ins):
+                    _current(graph.node(i)) or i in spikes for i in ins):
                 # current + spikes (spiking ResNet): the spikes enter through identity groups
                 shapes = graph.infer_shapes()
                 new = []
@@ -391,7 +391,7 @@ class LowerAdd:
                     new.append(_identity_group(graph, a, i, shapes[i]) if i in spikes else i)
                 graph.set_inputs(a, new)
                 ins = new
-            if all(graph.node(i).is_synapse for i in ins):
+            if all(_current(graph.node(i)) for i in ins):
                 for d in cons:
                     nd = graph.node(d)
                     if isinstance(nd, Add):
@@ -437,6 +437,14 @@ class LowerAdd:
                 graph.remove(a)
                 self.report["lowered"].append(a)
         return graph, True
+
+
+def _current(node) -> bool:
+    """Whether ``node``'s output is a synapse current for a sum read by a population: a
+    synapse, or an index map or bilinear resampling (of one), which ``compose-dense``
+    composes with the maps before it into a dense group of that population."""
+    from nircompile.ir import Interpolate
+    return node.is_synapse or isinstance(node, (IndexMap, Interpolate))
 
 
 def _identity_group(graph: Graph, add: str, src: str, shape) -> str:
