@@ -430,16 +430,17 @@ def upsample(mode, scale_factor, size, align_corners, where: str, problems: list
     size, mode)``); another factor (``0.5``, ``1.5``): the directive ``("nearest_map", mode,
     None, scale_factor, recompute)``, the gather PyTorch's nearest resampling is, read at
     the input's shape (as a size that is not a multiple of the input's); None with the
-    problem recorded for another interpolating mode; ``mode="bilinear"``: the directive
+    problem recorded for another interpolating mode; ``mode="bilinear"`` / ``"linear"``: the
+    directive
     ``("interpolate", mode, size, scale_factor, align_corners, recompute)`` (an
     :class:`~nircompile.ir.Interpolate` at the input's shape)."""
-    if mode == "bilinear":
+    if mode in ("bilinear", "linear"):
         # a fixed weighted sum of neighbours: resolved at the input's shape by the caller
         return ("interpolate", mode, size, scale_factor, bool(align_corners), recompute)
     if mode not in ("nearest", "nearest-exact"):
         problems.append(f"{where}: upsampling mode={mode!r} is not supported (supported: "
-                        "'nearest', 'nearest-exact' (a copy of each value) and 'bilinear' of "
-                        "an image)")
+                        "'nearest', 'nearest-exact' (a copy of each value), 'bilinear' of an "
+                        "image and 'linear' of a 1-d signal)")
         return None
     if size is not None:
         return ("upsample_size", size, mode)

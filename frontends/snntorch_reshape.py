@@ -142,17 +142,24 @@ class ReshapeMixin:
 
     def _interpolate(self, src: str, rank: int | None, where: str, mode: str, size, scale,
                      align_corners: bool, recompute) -> str:
-        """PyTorch's bilinear resampling of an image: an :class:`Interpolate` holding the
-        model's own arguments, its output size read from PyTorch at the input's shape."""
+        """PyTorch's bilinear resampling of an image (``mode="linear"``: of a 1-d signal): an
+        :class:`Interpolate` holding the model's own arguments, its output size read from
+        PyTorch at the input's shape."""
         shp = self._shape(src)
-        if len(shp) != 3 or rank == 3 or shp[1] == 1 and rank != 4:
+        signal = len(shp) == 3 and shp[1] == 1 and rank == 3
+        if mode == "linear" and not signal:
+            self._fail(f"{where}: mode='linear' resamples a 1-d (C, L) signal; this input is "
+                       f"{shp} (an image takes mode='bilinear')")
+        if mode == "bilinear" and (len(shp) != 3 or rank == 3 or shp[1] == 1 and rank != 4):
             self._fail(f"{where}: mode={mode!r} resamples a (C, H, W) image; this input is "
-                       f"{shp} (a 1-d signal takes mode='linear', which is not supported)")
+                       f"{shp} (a 1-d signal takes mode='linear')")
+        n = 1 if signal else 2
         if scale is not None:
-            scale = tuple(scale) if isinstance(scale, (tuple, list)) else (scale, scale)
+            scale = tuple(scale) if isinstance(scale, (tuple, list)) else (scale,) * n
             size = None
         elif size is not None:
-            size = tuple(size) if isinstance(size, (tuple, list)) else (size, size)
+            size = tuple(size) if isinstance(size, (tuple, list)) else (size,) * n
+            size = (1,) + size if signal else size
         node = Interpolate(size=(1, 1), mode=mode, align_corners=align_corners,
                            scale=scale, recompute=recompute)
         try:

@@ -16,8 +16,8 @@ computes exactly what the model's own forward computes.
   around it into one dense synapse group.
 * :class:`Interpolate`: PyTorch's bilinear resampling (``nn.Upsample(mode="bilinear")``,
   ``F.interpolate(..., mode="bilinear")``, either ``align_corners``) of a ``(C, H, W)``
-  tensor: each output value a fixed weighted sum of at most four input values of its
-  channel, the weights read from the sizes and factors only. The float executor calls
+  tensor, or the linear one (``mode="linear"``) of a ``(C, 1, L)`` signal: each output value
+  a fixed weighted sum of at most four (two) input values of its channel, the weights read from the sizes and factors only. The float executor calls
   ``F.interpolate`` with the model's own arguments (bit for bit PyTorch); it has no synapse
   form of its own (its border clamps the positions: a replicate padding, an index map), so
   ``passes/compose_dense.py`` composes it with the linear maps around it into one dense
@@ -102,9 +102,10 @@ class IndexMap(Node):
 
 @dataclass(eq=False)
 class Interpolate(Node):
-    """Bilinear resampling (module docstring): ``F.interpolate(x, size=size if scale is None
-    else None, scale_factor=scale, mode=mode, align_corners=align_corners,
-    recompute_scale_factor=recompute)``; ``size`` is the output's ``(H, W)`` either way."""
+    """Bilinear or linear resampling (module docstring): ``F.interpolate(x, size=size if
+    scale is None else None, scale_factor=scale, mode=mode, align_corners=align_corners,
+    recompute_scale_factor=recompute)``; ``size`` is the output's ``(H, W)`` (a signal's
+    ``(1, L)``) either way, ``scale`` one factor per resampled axis."""
 
     size: tuple[int, int] = (1, 1)
     mode: str = "bilinear"
@@ -126,12 +127,16 @@ class Interpolate(Node):
         return []
 
     def apply(self, x):
-        """The resampling of ``x`` (a torch tensor ``[B, C, H, W]``) as PyTorch computes it."""
+        """The resampling of ``x`` (a torch tensor ``[B, C, H, W]``; ``mode="linear"``: a
+        signal ``[B, C, 1, L]``, resampled as the ``[B, C, L]`` PyTorch was given) as PyTorch
+        computes it."""
         import torch.nn.functional as F
-        return F.interpolate(x, size=None if self.scale is not None else self.size,
-                             scale_factor=self.scale, mode=self.mode,
-                             align_corners=self.align_corners,
-                             recompute_scale_factor=self.recompute)
+        signal = self.mode == "linear"
+        size = None if self.scale is not None else (self.size[1:] if signal else self.size)
+        y = F.interpolate(x[:, :, 0] if signal else x, size=size, scale_factor=self.scale,
+                          mode=self.mode, align_corners=self.align_corners,
+                          recompute_scale_factor=self.recompute)
+        return y[:, :, None] if signal else y
 
 
 @dataclass(eq=False)

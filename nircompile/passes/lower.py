@@ -78,12 +78,12 @@ def _group_copy(syn, **changes):
 
 def _per_channel_map(node) -> bool:
     """Whether ``node`` maps each channel on its own, the same way for every channel: a
-    pool (sum or average), a nearest upsampling, a relay (memoryless ``s = I > 0.5``) with
-    one threshold."""
-    from nircompile.ir import Relay, SumPool2d, Upsample
+    pool (sum or average), a nearest upsampling, a bilinear resampling, a relay
+    (memoryless ``s = I > 0.5``) with one threshold."""
+    from nircompile.ir import Interpolate, Relay, SumPool2d, Upsample
     if isinstance(node, Relay):
         return np.asarray(node.threshold).size == 1 and node.recurrent is None
-    return isinstance(node, (SumPool2d, Upsample))
+    return isinstance(node, (SumPool2d, Upsample, Interpolate))
 
 
 def concat_after_channel_maps(graph: Graph) -> bool:
