@@ -176,17 +176,38 @@ class CatCurrents(nn.Module):
         return self.l2(self.fc(self.l1(cur).flatten(1)))
 
 
-@pytest.mark.parametrize("mode", ["conv", "flat", "up", "spikes", "nested"])
+class CatTransposedPool(nn.Module):
+    """A grouped transposed conv's current and an average pool of spikes concatenated into
+    one population (the parts that become ungrouped convolutions in their channel range)."""
+
+    def __init__(self):
+        super().__init__()
+        self.c0, self.l0 = nn.Conv2d(2, 4, 3, stride=2, padding=1), lk()
+        self.c1, self.l1 = nn.Conv2d(2, 4, 3, padding=1), lk()
+        self.ct, self.l2 = nn.ConvTranspose2d(4, 4, 2, stride=2, groups=2), lk(0.8, 0.3)
+        self.fc, self.l3 = nn.Linear(8 * 16, 3), lk()
+
+    def forward(self, x):
+        a, b = self.l0(self.c0(x)), self.l1(self.c1(x))
+        cur = torch.cat([self.ct(a), F.avg_pool2d(b, 3, 1, 1)], 1)
+        return self.l3(self.fc(F.avg_pool2d(self.l2(cur), 2).flatten(1)))
+
+
+@pytest.mark.parametrize("mode", ["conv", "flat", "up", "spikes", "nested", "transposed"])
 def test_a_neuron_reading_concatenated_currents_deploys_on_every_target(mode, tmp_path):
     """Before: refused by every integer target and by nir (``l1 (LIF) reads the
     concatenation cat; only Conv2d, ... can be split``). A concatenation of currents read by
     a population is the sum of its parts, each a synapse group into its own channel range
     (zero weights and bias elsewhere, exact in float32 too); the population reads them as
     its groups."""
-    x, g, comp = _every_target(CatCurrents(mode), (2, 8, 8), tmp_path)
+    if mode == "transposed":
+        model, pop = CatTransposedPool(), "l2"
+    else:
+        model, pop = CatCurrents(mode), "l1"
+    x, g, comp = _every_target(model, (2, 8, 8), tmp_path)
     q = comp.graph
-    assert len(q.inputs("l1")) >= 2
-    assert tuple(q.infer_shapes()["l1"]) == tuple(g.infer_shapes()["l1"])
+    assert len(q.inputs(pop)) >= 2
+    assert tuple(q.infer_shapes()[pop]) == tuple(g.infer_shapes()[pop])
 
 
 # --- (c) bilinear upsampling -----------------------------------------------------------------
