@@ -680,8 +680,11 @@ def nir_float_graph(graph: Graph) -> Graph:
     """``graph`` with BatchNorm folded and the structural forms NIR lacks rewritten exactly
     (``passes/structure.py``): LPPool2d(1) and divisible AdaptiveAvgPool2d as sum/average
     pools, constants into biases, MaxPool2d of spikes as a sum pool into a Threshold, other
-    adaptive pools folded into the Flatten -> Linear that reads them; index maps and bilinear
-    resamplings composed into dense groups (``compose_linear.exact_linear_forms``, then with
+    adaptive pools folded into the Flatten -> Linear that reads them; concatenated currents
+    read by a population as the sum of widened synapses (``passes.lower.
+    concat_of_currents_as_sums``: the same function, float32 sums possibly in another order,
+    which the ``nir`` target's warnings name); index maps and bilinear resamplings composed
+    into dense groups (``compose_linear.exact_linear_forms``, then with
     concatenations and sums split into the populations' edges where that is needed)."""
     from nircompile.ir import BatchNorm2d
     from nircompile.passes.fold import FoldBatchNorm
@@ -694,6 +697,9 @@ def nir_float_graph(graph: Graph) -> Graph:
     g, _ = LowerMaxPool()(g)
     g, _ = FoldPoolIntoLinear(only_adaptive=True)(g)
     from nircompile.passes.compose_linear import exact_linear_forms
+    from nircompile.passes.lower import concat_after_channel_maps, concat_of_currents_as_sums
+    concat_after_channel_maps(g)
+    concat_of_currents_as_sums(g)   # the sum of widened synapses the file holds
     g = exact_linear_forms(g)
     if g.of_type(IndexMap) or g.of_type(Interpolate):
         # a chain read beside other inputs of a population (a concatenation or a sum of
@@ -723,6 +729,8 @@ def run(ctx, compiled=None) -> int:
                  f"({', '.join(kinds)}), which NIR's LIF cannot say; it is kept in node "
                  "metadata 'nircompile.reset' (NIR readers other than nircompile will reset "
                  "to zero)")
+    if (order := _float_order_note(ctx.graph)):
+        ctx.warn(order)
     for key, what, loss in _METADATA_WARNINGS:
         listed = str(ng.metadata.get(key, ""))
         if listed:
@@ -738,6 +746,24 @@ def run(ctx, compiled=None) -> int:
     if ctx.console is not None:
         ctx.console.print(f"NIR: {len(ng.nodes)} nodes, {len(ng.edges)} edges -> model.nir")
     return 0
+
+
+def _float_order_note(graph: Graph) -> str | None:
+    """One warning naming the forms the file holds as the same function summed in another
+    float32 order than the float target (None where there is none): a bilinear resampling
+    composed into a dense Linear, concatenated currents read by a population as the sum of
+    synapses widened with zero channels."""
+    interp = [n for n in graph.topo_order() if isinstance(graph.node(n), Interpolate)]
+    cats = [n for n in graph.topo_order() if isinstance(graph.node(n), Concat) and any(
+        isinstance(graph.node(c), (LIF, Add)) for c in graph.consumers(n))]
+    if not interp and not cats:
+        return None
+    what = ([f"bilinear resampling {', '.join(interp[:3])} (a dense Linear with the layers "
+             "next to it)"] if interp else []) + (
+        [f"concatenated currents {', '.join(cats[:3])} (a sum of synapses widened with zero "
+         "channels)"] if cats else [])
+    return ("NIR export: " + "; ".join(what) + ": the same function as the float target, "
+            "its float32 sums in another order (membranes may differ in the last bit)")
 
 
 def _count(items) -> dict:

@@ -17,11 +17,11 @@ computes exactly what the model's own forward computes.
 * :class:`Interpolate`: PyTorch's bilinear resampling (``nn.Upsample(mode="bilinear")``,
   ``F.interpolate(..., mode="bilinear")``, either ``align_corners``) of a ``(C, H, W)``
   tensor, or the linear one (``mode="linear"``) of a ``(C, 1, L)`` signal: each output value
-  a fixed weighted sum of at most four (two) input values of its channel, the weights read from the sizes and factors only. The float executor calls
-  ``F.interpolate`` with the model's own arguments (bit for bit PyTorch); it has no synapse
-  form of its own (its border clamps the positions: a replicate padding, an index map), so
-  ``passes/compose_dense.py`` composes it with the linear maps around it into one dense
-  synapse group.
+  a fixed weighted sum of at most four (two) input values of its channel, the weights read
+  from the sizes and factors only. The float executor calls ``F.interpolate`` with the
+  model's own arguments (bit for bit PyTorch); it has no synapse form of its own (its border
+  clamps the positions: a replicate padding, an index map), so ``passes/compose_dense.py``
+  composes it with the linear maps around it into one dense synapse group.
 * :class:`LeakyReadout`: a population that never spikes and only leaks and integrates,
   ``m[t] = clamp(beta, 0, 1) * m[t-1] + I[t] + bias`` (snnTorch ``reset_mechanism="none"``
   when only ``mem`` is read: the leaky-integrator readout).

@@ -117,9 +117,10 @@ def concat_after_channel_maps(graph: Graph) -> bool:
 
 def _into_channels(node, lo: int, total: int, in_shape, where: str):
     """A copy of the synapse ``node`` whose output has ``total`` channels, its own at
-    ``[lo, lo + C)`` and zeros (weights and bias) elsewhere: the same values in its channels,
-    exact zeros in the others. A grouped convolution or a pool becomes an ungrouped one
-    (the other groups' weights are zeros); None where ``node`` has no such form."""
+    ``[lo, lo + C)`` and zeros (weights and bias) elsewhere: the same function in its
+    channels (its float32 sums may take another order), exact zeros in the others. A grouped
+    convolution or a pool becomes an ungrouped one (the other groups' weights are zeros);
+    None where ``node`` has no such form."""
     from nircompile.ir import SumPool2d
     from .compose_linear import _dense_groups, _pool_as_conv
     if isinstance(node, SumPool2d):
@@ -199,8 +200,9 @@ def concat_of_currents_as_sums(graph: Graph) -> bool:
     """A channel concatenation of currents read by a neuron population (or by a sum that
     feeds one) is the sum of its parts, each a synapse group into its own channel range of
     the concatenated tensor (zero weights and bias in the others: ``cat(a(x), b(y)) ==
-    a'(x) + b'(y)``, exact, the zeros added being exact in float32 too); the reader then
-    reads that sum. Parts: synapse outputs, sums of them, nearest upsamplings of them
+    a'(x) + b'(y)``, exact; in float32 the added zeros are exact, but a widened synapse may
+    sum in another order, e.g. a wider matmul: membranes may differ in the last bit); the
+    reader then reads that sum. Parts: synapse outputs, sums of them, nearest upsamplings of them
     (composed later), nested concatenations of such parts and spikes (an identity group).
     Returns whether the graph changed."""
     changed = False
