@@ -210,6 +210,71 @@ def test_a_neuron_reading_concatenated_currents_deploys_on_every_target(mode, tm
     assert tuple(q.infer_shapes()[pop]) == tuple(g.infer_shapes()[pop])
 
 
+class CatReadout(nn.Module):
+    """Two Linear currents concatenated into a leaky-integrator readout returning ``mem``."""
+
+    def __init__(self):
+        super().__init__()
+        self.c0, self.l0 = nn.Conv2d(2, 4, 3, stride=2, padding=1), lk()
+        self.fa, self.fb = nn.Linear(64, 3), nn.Linear(128, 2)
+        self.ro = snn.Leaky(beta=0.8, init_hidden=True, reset_mechanism="none", output=True)
+
+    def forward(self, x):
+        _, mem = self.ro(torch.cat([self.fa(self.l0(self.c0(x)).flatten(1)),
+                                    self.fb(x.flatten(1))], 1))
+        return mem
+
+
+def test_a_readout_of_concatenated_currents_and_the_nir_targets_float_order_note(tmp_path):
+    """The membrane readout of concatenated currents: float == snnTorch bit for bit, onnx ==
+    loihi2-sim, the mapping accounts. The NIR file holds the sum of widened synapses: read
+    back it is that graph bit for bit, the float target's function up to float32 order
+    (a wider matmul sums in another order: membranes differed in the last bit), and the
+    ``nir`` target's warnings say so."""
+    import nircompile
+    from nircompile.backends.nir_export import nir_float_graph, write_nir
+    from nircompile.frontends.nir_import import load as load_nir
+    torch.manual_seed(0)
+    model, x, g = same_as_snntorch(CatReadout().eval(), (2, 8, 8), T)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert_onnx_is_sim(comp.graph, x)
+    assert_mapping_accounts(comp.graph)
+    ng = nir_float_graph(g)
+    write_nir(ng, tmp_path / "m.nir", T)
+    back = load_nir(tmp_path / "m.nir").graph
+    (a,), (b,), (c,) = (run_float(h, x, T).outputs.values() for h in (ng, back, g))
+    np.testing.assert_array_equal(b, a)
+    np.testing.assert_allclose(a.reshape(c.shape), c, rtol=0, atol=1e-5 * float(np.abs(c).max()))
+    r = nircompile.compile(model, target="nir", x=x, input_shape=(2, 8, 8), timesteps=T,
+                           outdir=str(tmp_path / "o"))
+    assert any("concatenated currents" in w and "float32" in w for w in r.report["warnings"])
+
+
+def test_concatenated_currents_returned_without_a_neuron_deploy_as_one_readout(tmp_path):
+    """``return torch.cat([fc_a(s), fc_b(x)], 1)`` (the last layer without a neuron, two
+    heads' currents side by side): before, refused by the integer targets (``output.0
+    (Output) reads the concatenation cat``); now one readout population (``insert-readout``)
+    whose groups are the two Linears in their channel ranges. loihi2-sim follows the folded
+    graph, onnx == loihi2-sim (the readout's values too), the mapping accounts; the NIR export
+    (no concatenation in NIR, no population to sum into) refuses in one line."""
+    import nircompile
+
+    class Plain(CatReadout):
+        def forward(self, x):
+            return torch.cat([self.fa(self.l0(self.c0(x)).flatten(1)), self.fb(x.flatten(1))],
+                             1)
+    torch.manual_seed(0)
+    model, x, g = same_as_snntorch(Plain().eval(), (2, 8, 8), T)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert_sim_follows(comp.graph, x, T, run_float(comp.folded_graph, x, T).spikes, 0.95)
+    assert_onnx_is_sim(comp.graph, x)
+    assert_mapping_accounts(comp.graph)
+    with pytest.raises(UserError) as e:
+        nircompile.compile(model, target="nir", x=x, input_shape=(2, 8, 8), timesteps=T,
+                           outdir=str(tmp_path / "o"))
+    assert "\n" not in str(e.value) and "cat" in str(e.value)
+
+
 # --- (c) bilinear upsampling -----------------------------------------------------------------
 
 class _Interp(nn.Module):

@@ -24,7 +24,8 @@ after every pass.
   ``pool -> conv`` becomes one convolution with kernel ``s d (k1 - 1) + k``, stride ``s s1``,
   padding ``s p1``, where this is exact (conv padding 0, or a non-overlapping pool tiling the
   input). Each composition is verified on a random float64 input before it is applied.
-* ``insert-readout`` — an Output reading a synapse (the classifier head ``fc(x)``) reads a
+* ``insert-readout`` — an Output reading a synapse (the classifier head ``fc(x)``; also a sum
+  or a channel concatenation of synapse outputs) reads a
   :class:`Readout` population instead: it never spikes, integrates ``I + bias``, and the
   Output returns its per-step input, the value the model returned.
 """
@@ -392,6 +393,18 @@ class ComposePools:
         return False
 
 
+def _currents(graph: Graph, name: str) -> bool:
+    """Whether ``name`` is a synapse's output, or a sum or channel concatenation of such
+    (a concatenation of currents read by a population is the sum of its parts in their
+    channel ranges: ``lower-concat``)."""
+    from nircompile.ir import Concat
+    node = graph.node(name)
+    if node.is_synapse:
+        return True
+    return isinstance(node, (Add, Concat)) and all(_currents(graph, i)
+                                                   for i in graph.inputs(name))
+
+
 class InsertReadout:
     """An Output reading a synapse reads a :class:`Readout` population (module docstring)."""
 
@@ -404,9 +417,7 @@ class InsertReadout:
         made = []
         for o in graph.output_names():
             (src,) = graph.inputs(o)
-            sn = graph.node(src)
-            if not (sn.is_synapse or (isinstance(sn, Add) and all(
-                    graph.node(i).is_synapse for i in graph.inputs(src)))):
+            if not _currents(graph, src):
                 continue
             name = graph.unique_name(f"{src}.readout")
             graph.add(name, Readout(), [src])
