@@ -136,7 +136,7 @@ def test_unsupported_lists_every_op_with_path(tmp_path, capsys):
     p = save_checkpoint(zoo.Unsupported(), tmp_path / "u.pt", (2, 8, 8), 2, arch="zoo:Unsupported")
     assert main([str(p), "--target", "float", "-o", str(tmp_path / "o")]) == 2
     line = _err(capsys)
-    assert "up: upsampling mode='bilinear'" in line and "sigmoid" in line
+    assert "up: upsampling mode='bicubic'" in line and "sigmoid" in line
 
 
 def test_pickled_module_refused_without_running_code(tmp_path, capsys):

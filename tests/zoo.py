@@ -86,12 +86,12 @@ class TupleLeaky(nn.Module):
 
 
 class Unsupported(nn.Module):
-    """Uses two unsupported operations (bilinear Upsample, torch.sigmoid)."""
+    """Uses two unsupported operations (bicubic Upsample, torch.sigmoid)."""
 
     def __init__(self):
         super().__init__()
         self.conv = nn.Conv2d(2, 4, 3)
-        self.up = nn.Upsample(scale_factor=2, mode="bilinear")
+        self.up = nn.Upsample(scale_factor=2, mode="bicubic")
         self.lif = leaky()
 
     def forward(self, x):
