@@ -114,6 +114,51 @@ def test_the_unet_up_of_an_odd_map_deploys_on_every_target(model, tmp_path):
     assert "pad" not in comp.folded_graph and "conv.0[pad]" in comp.folded_graph
 
 
+class TransposedThenConv(nn.Module):
+    """A transposed conv's output read by a conv with no neuron between (a decoder's
+    ``ConvTranspose2d`` upsampling straight into its ``DoubleConv``'s first conv)."""
+
+    def __init__(self, pad=1):
+        super().__init__()
+        self.c1, self.l1 = nn.Conv2d(2, 4, 3, stride=2, padding=1), lk()
+        self.ct = nn.ConvTranspose2d(4, 4, 2, stride=2, groups=2, bias=pad == 0)
+        self.c2, self.l2 = nn.Conv2d(4, 3, 3, padding=pad), lk(0.8, 0.4)
+
+    def forward(self, x):
+        return self.l2(self.c2(self.ct(self.l1(self.c1(x)))))
+
+
+@pytest.mark.parametrize("pad", [1, 0])
+def test_a_transposed_conv_into_a_conv_is_one_transposed_conv(pad, tmp_path):
+    """Before: a dense group (``compose-dense``; the population flat). A stride-1 conv after a
+    transposed conv is one transposed conv (kernel the full convolution of the two, padding
+    ``p + kc - 1 - pc``) where the transposed conv is zero past its outputs (padding and
+    output padding 0, no bias) or the conv has no padding (then a bias folds too)."""
+    from nircompile.ir import ConvTranspose2d, Linear
+    x, g, comp = _every_target(TransposedThenConv(pad), (2, 8, 8), tmp_path)
+    q = comp.graph
+    assert isinstance(q.node("c2"), ConvTranspose2d) and not q.of_type(Linear)
+
+
+def test_the_nir_file_of_the_odd_map_up_compiles_to_the_same_integer_network(tmp_path):
+    """The ``nir`` file of :class:`NearestUp` holds the upsampling and the padding as one
+    depthwise transposed conv before the conv (NIR has no zero padding node); compiled again
+    it made the population flat (a dense group: 0.4 % of the output spikes differed from the
+    model compiled from PyTorch). With the transposed conv composed into the conv it is the
+    same integer network, spike for spike."""
+    from nircompile.backends.loihi2_sim import build_network, simulate
+    from nircompile.frontends.nir_import import load as load_nir
+    torch.manual_seed(0)
+    _, x, g = same_as_snntorch(NearestUp().eval(), (2, 9, 9), T, any_spikes=True)
+    back = load_nir(assert_nir_round_trip(g, x, tmp_path)).graph
+    na = build_network(compile_graph(g, calib=None, x_default=x, timesteps=T).graph)
+    nb = build_network(compile_graph(back, calib=None, x_default=x, timesteps=T).graph)
+    a, b = simulate(na, x, T), simulate(nb, x, T)
+    assert list(na.pops) == list(nb.pops)
+    for p in na.pops:
+        np.testing.assert_array_equal(b.spikes[p], a.spikes[p], err_msg=p)
+
+
 def test_a_conv_with_bias_or_taps_past_its_padding_stays_two_convs():
     """The rule's other side: an inner conv with a bias, or a 3x3 tap outside ``[k - 1 - p,
     p]`` (padding 1 of a 3x3: only the centre), is not zero past its outputs, so no single

@@ -24,7 +24,10 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
   on each padded axis, e.g. a 1x1, or a zero padding written as an identity depthwise
   conv), both have dilation 1 and the inner stride 1; the kernel
   is the full convolution of the two kernels (``k1 + k2 - 1``), the bias ``b2 + W2 . b1``;
-  the outer conv over a sum of synapses is split per branch first. Checked on a random
+  the outer conv over a sum of synapses is split per branch first. A stride-1 conv after a
+  transposed conv is one transposed conv of the same stride, kernel the full convolution of
+  the two, padding ``p + kc - 1 - pc``, where the transposed conv is zero past its outputs
+  (padding and output padding 0 and no bias, or the conv unpadded). Checked on a random
   float64 input before it is applied; a pair without that form is left to
   ``compose-dense`` (``passes/compose_dense.py``: one explicit matrix, size-bounded).
 * ``compose-upsample`` — ``Upsample(s) -> Conv2d`` (stride 1, dilation 1, padding
@@ -478,6 +481,41 @@ def _conv_then_conv(a: Conv2d, c: Conv2d) -> Conv2d | None:
                   padding=(a.padding[0] + c.padding[0], a.padding[1] + c.padding[1]))
 
 
+def _transposed_then_conv(a: ConvTranspose2d, c: Conv2d) -> ConvTranspose2d | None:
+    """``c(a(x))``, a stride-1 conv after a transposed conv, as one transposed conv (stride
+    ``s`` of ``a``), None where it has no such form. Per axis ``a(x)[o] = sum_i x[i] W[o - s
+    i + p]`` and ``c`` reads ``a(x)`` zero-padded by ``pc``; where ``a`` is zero past its
+    outputs (padding and output padding 0, no bias, or ``pc = 0``) the composite is ``sum_i
+    x[i] K[o - s i + p']`` with ``K = W * flip(Wc)`` (the full convolution, kernel ``k + kc -
+    1``) and ``p' = p + kc - 1 - pc`` (``>= 0``: ``pc <= kc - 1``); the bias ``bc + Wc . b``
+    (``pc = 0`` only). Checked on a random input by the caller."""
+    if a.dilation != (1, 1) or c.dilation != (1, 1) or c.stride != (1, 1) or c.groups != 1:
+        return None
+    kch, kcw = c.weight.shape[2:]
+    for ax, (pc, kc) in enumerate(zip(c.padding, (kch, kcw))):
+        if pc > kc - 1:
+            return None
+        if pc and (a.padding[ax] or a.output_padding[ax]):
+            return None
+    if c.padding != (0, 0) and a.bias is not None and np.any(a.bias):
+        return None
+    ci, og = a.weight.shape[:2]
+    w = np.zeros((ci, og * a.groups) + a.weight.shape[2:], np.float64)
+    for k in range(ci):
+        g = k // (ci // a.groups)
+        w[k, g * og:(g + 1) * og] = a.weight[k]
+    wc = c.weight.astype(np.float64)
+    K = F.conv2d(torch.as_tensor(w), torch.as_tensor(wc), padding=(kch - 1, kcw - 1)).numpy()
+    bias = None
+    if a.bias is not None or c.bias is not None:
+        bc = np.zeros(wc.shape[0]) if c.bias is None else c.bias.astype(np.float64)
+        ba = np.zeros(w.shape[1]) if a.bias is None else a.bias.astype(np.float64)
+        bias = (bc + wc.sum(axis=(2, 3)) @ ba).astype(np.float32)
+    pad = tuple(a.padding[ax] + kc - 1 - c.padding[ax] for ax, kc in enumerate((kch, kcw)))
+    return ConvTranspose2d(weight=K.astype(np.float32), bias=bias, stride=a.stride,
+                           padding=pad, output_padding=a.output_padding)
+
+
 def _zero_beyond_its_outputs(a: Conv2d, outer_padding) -> bool:
     """Whether ``a`` (stride 1, dilation 1), evaluated past its own outputs over a zero
     extension of its input, is zero there on every axis the outer conv pads: then the outer
@@ -544,9 +582,10 @@ class ComposeConvs:
                     self._split_over_sum(graph, d, src)
                     changed = True
                     break
-                if type(sn) is not Conv2d or graph.consumers(src) != [d]:
+                if type(sn) not in (Conv2d, ConvTranspose2d) or graph.consumers(src) != [d]:
                     continue
-                comp = _conv_then_conv(sn, graph.node(d))
+                comp = (_conv_then_conv(sn, graph.node(d)) if type(sn) is Conv2d
+                        else _transposed_then_conv(sn, graph.node(d)))
                 if comp is None or not _same_convs(sn, graph.node(d), comp,
                                                    shapes[graph.inputs(src)[0]]):
                     continue  # no single-conv form: compose-dense makes it one matrix
