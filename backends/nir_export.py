@@ -51,7 +51,7 @@ from nircompile.errors import UserError
 from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  # noqa: F401
                                      transpose_to_conv_weight)
 from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Delay, Flatten,
-                           Graph, IndexMap, Input, Linear, MembraneOutput, Output,
+                           Graph, IndexMap, Interpolate, Input, Linear, MembraneOutput, Output,
                            Readout, Relay, SumPool2d, Upsample)
 
 from nircompile.target_contract import Needs, Target  # noqa: E402
@@ -97,8 +97,9 @@ def _lower_add_concat(graph: Graph) -> Graph:
     Works on a copy; anything else with a Concat is refused (the folded graph from the passes
     has no Concat left)."""
     g = graph.copy()
-    from nircompile.passes.lower import concat_after_channel_maps
+    from nircompile.passes.lower import concat_after_channel_maps, concat_of_currents_as_sums
     concat_after_channel_maps(g)   # pool(cat(a, b)) == cat(pool(a), pool(b))
+    concat_of_currents_as_sums(g)  # lif(cat(a(x), b(y))) == lif(a'(x) + b'(y))
     _inline_nested_concats(g)
     shapes = g.infer_shapes()
     for name in list(g.topo_order()):
@@ -216,6 +217,12 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
     bad = [f"{n} ({g.node(n).op})" for n in g.topo_order()
            if not isinstance(g.node(n), (Input, Output, LIF, Conv2d, ConvTranspose2d, Linear,
                                          Flatten, SumPool2d, AvgPool2d, Delay, Upsample))]
+    maps = [n for n in g.topo_order() if isinstance(g.node(n), (IndexMap, Interpolate))]
+    if maps:
+        raise UserError(f"NIR export: {maps[0]} ({g.node(maps[0]).op}) has no NIR node; it is "
+                        "written composed with the linear maps between two neuron layers into "
+                        "one dense Linear, which needs a chain whose reader is a neuron layer "
+                        "reading nothing else; give the chain its own neuron layer")
     if bad:
         raise UserError("NIR export: cannot export " + ", ".join(bad) + "; these must be "
                         "folded first (the nir target exports the folded graph of the compile "
@@ -700,7 +707,12 @@ def nir_float_graph(graph: Graph) -> Graph:
     """``graph`` with BatchNorm folded and the structural forms NIR lacks rewritten exactly
     (``passes/structure.py``): LPPool2d(1) and divisible AdaptiveAvgPool2d as sum/average
     pools, constants into biases, MaxPool2d of spikes as a sum pool into a Threshold, other
-    adaptive pools folded into the Flatten -> Linear that reads them."""
+    adaptive pools folded into the Flatten -> Linear that reads them; concatenated currents
+    read by a population as the sum of widened synapses (``passes.lower.
+    concat_of_currents_as_sums``: the same function, float32 sums possibly in another order,
+    which the ``nir`` target's warnings name); index maps and bilinear resamplings composed
+    into dense groups (``compose_linear.exact_linear_forms``, then with
+    concatenations and sums split into the populations' edges where that is needed)."""
     from nircompile.ir import BatchNorm2d
     from nircompile.passes.fold import FoldBatchNorm
     from nircompile.passes.lower import FoldPoolIntoLinear
@@ -712,7 +724,23 @@ def nir_float_graph(graph: Graph) -> Graph:
     g, _ = LowerMaxPool()(g)
     g, _ = FoldPoolIntoLinear(only_adaptive=True)(g)
     from nircompile.passes.compose_linear import exact_linear_forms
-    return exact_linear_forms(g)
+    from nircompile.passes.lower import concat_after_channel_maps, concat_of_currents_as_sums
+    concat_after_channel_maps(g)
+    concat_of_currents_as_sums(g)   # the sum of widened synapses the file holds
+    g = exact_linear_forms(g)
+    if g.of_type(IndexMap) or g.of_type(Interpolate):
+        # a chain read beside other inputs of a population (a concatenation or a sum of
+        # currents): with those split into the population's edges, the population and its
+        # other inputs become dense groups too (``compose-dense``)
+        from nircompile.ir import GraphError
+        from nircompile.passes.compose_dense import ComposeDense
+        try:
+            g2 = _lower_add_concat(g)
+            g2, _ = ComposeDense()(g2)
+            g = g2
+        except (UserError, GraphError):
+            pass      # graph_to_nir names the map it cannot hold
+    return g
 
 
 def run(ctx, compiled=None) -> int:
@@ -728,6 +756,8 @@ def run(ctx, compiled=None) -> int:
                  f"({', '.join(kinds)}), which NIR's LIF cannot say; it is kept in node "
                  "metadata 'nircompile.reset' (NIR readers other than nircompile will reset "
                  "to zero)")
+    if (order := _float_order_note(ctx.graph)):
+        ctx.warn(order)
     for key, what, loss in _METADATA_WARNINGS:
         listed = str(ng.metadata.get(key, ""))
         if listed:
@@ -743,6 +773,24 @@ def run(ctx, compiled=None) -> int:
     if ctx.console is not None:
         ctx.console.print(f"NIR: {len(ng.nodes)} nodes, {len(ng.edges)} edges -> model.nir")
     return 0
+
+
+def _float_order_note(graph: Graph) -> str | None:
+    """One warning naming the forms the file holds as the same function summed in another
+    float32 order than the float target (None where there is none): a bilinear resampling
+    composed into a dense Linear, concatenated currents read by a population as the sum of
+    synapses widened with zero channels."""
+    interp = [n for n in graph.topo_order() if isinstance(graph.node(n), Interpolate)]
+    cats = [n for n in graph.topo_order() if isinstance(graph.node(n), Concat) and any(
+        isinstance(graph.node(c), (LIF, Add)) for c in graph.consumers(n))]
+    if not interp and not cats:
+        return None
+    what = ([f"bilinear resampling {', '.join(interp[:3])} (a dense Linear with the layers "
+             "next to it)"] if interp else []) + (
+        [f"concatenated currents {', '.join(cats[:3])} (a sum of synapses widened with zero "
+         "channels)"] if cats else [])
+    return ("NIR export: " + "; ".join(what) + ": the same function as the float target, "
+            "its float32 sums in another order (membranes may differ in the last bit)")
 
 
 def _count(items) -> dict:

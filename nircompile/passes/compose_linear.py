@@ -20,9 +20,14 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
 * ``compose-convs`` — two convolutions with no neuron between them (a depthwise conv into
   a pointwise one, a sum of synapse outputs or a concatenation of currents read by a conv)
   are one convolution where that is exact: the outer conv has padding 0 (or the inner one
-  is a bias-free 1x1 of stride 1), both have dilation 1 and the inner stride 1; the kernel
+  is bias-free and zero past its outputs: every non-zero tap ``t`` in ``[k - 1 - p, p]``
+  on each padded axis, e.g. a 1x1, or a zero padding written as an identity depthwise
+  conv), both have dilation 1 and the inner stride 1; the kernel
   is the full convolution of the two kernels (``k1 + k2 - 1``), the bias ``b2 + W2 . b1``;
-  the outer conv over a sum of synapses is split per branch first. Checked on a random
+  the outer conv over a sum of synapses is split per branch first. A stride-1 conv after a
+  transposed conv is one transposed conv of the same stride, kernel the full convolution of
+  the two, padding ``p + kc - 1 - pc``, where the transposed conv is zero past its outputs
+  (padding and output padding 0 and no bias, or the conv unpadded). Checked on a random
   float64 input before it is applied; a pair without that form is left to
   ``compose-dense`` (``passes/compose_dense.py``: one explicit matrix, size-bounded).
 * ``compose-upsample`` — ``Upsample(s) -> Conv2d`` (stride 1, dilation 1, padding
@@ -44,8 +49,8 @@ import torch.nn.functional as F
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, Conv2d, ConvTranspose2d, Flatten, Graph, GraphError,
-                           IndexMap, LeakyReadout, Linear, MembraneOutput, Scale, SumPool2d,
-                           Upsample)
+                           IndexMap, Interpolate, LeakyReadout, Linear, MembraneOutput, Scale,
+                           SumPool2d, Upsample)
 
 from .compose_dense import MAX_ENTRIES, ComposeDense
 from .fold import _out_channels_of
@@ -455,9 +460,7 @@ def _conv_then_conv(a: Conv2d, c: Conv2d) -> Conv2d | None:
     """``c(a(x))`` as one convolution (module docstring), None where it has no such form."""
     if a.dilation != (1, 1) or c.dilation != (1, 1) or a.stride != (1, 1):
         return None
-    inner_1x1 = a.weight.shape[2:] == (1, 1) and a.padding == (0, 0) and (
-        a.bias is None or not np.any(a.bias))
-    if c.padding != (0, 0) and not inner_1x1:
+    if c.padding != (0, 0) and not _zero_beyond_its_outputs(a, c.padding):
         return None
     wa = a.weight.astype(np.float64)
     wc = c.weight.astype(np.float64)
@@ -478,6 +481,62 @@ def _conv_then_conv(a: Conv2d, c: Conv2d) -> Conv2d | None:
         bias = (bc + wc_full.sum(axis=(2, 3)) @ ba).astype(np.float32)
     return Conv2d(weight=w.astype(np.float32), bias=bias, stride=c.stride,
                   padding=(a.padding[0] + c.padding[0], a.padding[1] + c.padding[1]))
+
+
+def _transposed_then_conv(a: ConvTranspose2d, c: Conv2d) -> ConvTranspose2d | None:
+    """``c(a(x))``, a stride-1 conv after a transposed conv, as one transposed conv (stride
+    ``s`` of ``a``), None where it has no such form. Per axis ``a(x)[o] = sum_i x[i] W[o - s
+    i + p]`` and ``c`` reads ``a(x)`` zero-padded by ``pc``; where ``a`` is zero past its
+    outputs (padding and output padding 0, no bias, or ``pc = 0``) the composite is ``sum_i
+    x[i] K[o - s i + p']`` with ``K = W * flip(Wc)`` (the full convolution, kernel ``k + kc -
+    1``) and ``p' = p + kc - 1 - pc`` (``>= 0``: ``pc <= kc - 1``); the bias ``bc + Wc . b``
+    (``pc = 0`` only). Checked on a random input by the caller."""
+    if a.dilation != (1, 1) or c.dilation != (1, 1) or c.stride != (1, 1) or c.groups != 1:
+        return None
+    kch, kcw = c.weight.shape[2:]
+    for ax, (pc, kc) in enumerate(zip(c.padding, (kch, kcw))):
+        if pc > kc - 1:
+            return None
+        if pc and (a.padding[ax] or a.output_padding[ax]):
+            return None
+    if c.padding != (0, 0) and a.bias is not None and np.any(a.bias):
+        return None
+    ci, og = a.weight.shape[:2]
+    w = np.zeros((ci, og * a.groups) + a.weight.shape[2:], np.float64)
+    for k in range(ci):
+        g = k // (ci // a.groups)
+        w[k, g * og:(g + 1) * og] = a.weight[k]
+    wc = c.weight.astype(np.float64)
+    K = F.conv2d(torch.as_tensor(w), torch.as_tensor(wc), padding=(kch - 1, kcw - 1)).numpy()
+    bias = None
+    if a.bias is not None or c.bias is not None:
+        bc = np.zeros(wc.shape[0]) if c.bias is None else c.bias.astype(np.float64)
+        ba = np.zeros(w.shape[1]) if a.bias is None else a.bias.astype(np.float64)
+        bias = (bc + wc.sum(axis=(2, 3)) @ ba).astype(np.float32)
+    pad = tuple(a.padding[ax] + kc - 1 - c.padding[ax] for ax, kc in enumerate((kch, kcw)))
+    return ConvTranspose2d(weight=K.astype(np.float32), bias=bias, stride=a.stride,
+                           padding=pad, output_padding=a.output_padding)
+
+
+def _zero_beyond_its_outputs(a: Conv2d, outer_padding) -> bool:
+    """Whether ``a`` (stride 1, dilation 1), evaluated past its own outputs over a zero
+    extension of its input, is zero there on every axis the outer conv pads: then the outer
+    conv's zero padding of ``a(x)`` is what the composite conv computes from the padding of
+    ``x``. It holds when ``a`` has no bias and every non-zero tap ``t`` of a kernel of size
+    ``k`` with padding ``p`` lies in ``[k - 1 - p, p]`` per padded axis: a bias-free 1x1 with
+    no padding, a zero padding written as an identity depthwise conv (its taps shift an
+    uneven padding), a "full" convolution (``p >= k - 1``)."""
+    if a.bias is not None and np.any(a.bias):
+        return False
+    nz = np.any(a.weight != 0, axis=(0, 1))
+    for ax, pc in enumerate(outer_padding):
+        if not pc:
+            continue
+        k, p = a.weight.shape[2 + ax], a.padding[ax]
+        taps = np.flatnonzero(np.any(nz, axis=1 - ax))
+        if len(taps) and (taps.min() < k - 1 - p or taps.max() > p):
+            return False
+    return True
 
 
 def _dense_groups(w: np.ndarray, groups: int) -> np.ndarray:
@@ -525,9 +584,10 @@ class ComposeConvs:
                     self._split_over_sum(graph, d, src)
                     changed = True
                     break
-                if type(sn) is not Conv2d or graph.consumers(src) != [d]:
+                if type(sn) not in (Conv2d, ConvTranspose2d) or graph.consumers(src) != [d]:
                     continue
-                comp = _conv_then_conv(sn, graph.node(d))
+                comp = (_conv_then_conv(sn, graph.node(d)) if type(sn) is Conv2d
+                        else _transposed_then_conv(sn, graph.node(d)))
                 if comp is None or not _same_convs(sn, graph.node(d), comp,
                                                    shapes[graph.inputs(src)[0]]):
                     continue  # no single-conv form: compose-dense makes it one matrix
@@ -566,7 +626,7 @@ def exact_linear_forms(graph: Graph) -> Graph:
         graph, _ = FoldScale()(graph)
     if graph.of_type(Upsample):
         graph, _ = ComposeUpsample(strict=False)(graph)
-    if graph.of_type(IndexMap):
+    if graph.of_type(IndexMap) or graph.of_type(Interpolate):
         try:
             graph, _ = ComposeDense()(graph.copy())
         except (UserError, GraphError):
