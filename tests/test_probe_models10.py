@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import snntorch as snn
 import torch
-from helpers.snn import assert_sim_follows, deploys_like_snntorch, same_as_snntorch
+from helpers.snn import (assert_sim_follows, deploys_like_snntorch, refused_at_trace,
+                         same_as_snntorch)
 from public_zoo.common import reset_neurons, scale_weights
 from snntorch import surrogate, utils
 from torch import nn
@@ -62,13 +63,7 @@ def _deploys(model, shape, layout="loop", gain=3.0, min_agreement=0.95):
 
 
 def _refused(model, shape, *match):
-    with pytest.raises(UserError) as e:
-        trace(model.eval(), shape)
-    text = str(e.value)
-    assert "\n" not in text
-    for m in match:
-        assert m in text, (m, text)
-    return text
+    return refused_at_trace(model, shape, *match)
 
 
 # --- loops over the input's own time axis -------------------------------------------------

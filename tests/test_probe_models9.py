@@ -13,12 +13,12 @@ import pytest
 import snntorch as snn
 import torch
 import torch.nn.functional as F
-from helpers.snn import assert_sim_follows, deploys_like_snntorch, same_as_snntorch
+from helpers.snn import (assert_sim_follows, deploys_like_snntorch, refused_at_trace,
+                         same_as_snntorch)
 from snntorch import spikegen
 from torch import nn
 
 from nircompile.errors import UserError
-from nircompile.frontends.snntorch_fx import trace
 from nircompile.ir import Conv2d, IndexMap
 from nircompile.passes.pipelines import compile_graph
 
@@ -35,13 +35,7 @@ def _deploys(model, shape, min_agreement=0.95):
 
 
 def _refused(model, shape, *match):
-    with pytest.raises(UserError) as e:
-        trace(model.eval(), shape)
-    text = str(e.value)
-    assert "\n" not in text
-    for m in match:
-        assert m in text, (m, text)
-    return text
+    return refused_at_trace(model, shape, *match)
 
 
 # --- sizes of a skip connection -----------------------------------------------------------

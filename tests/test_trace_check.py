@@ -147,10 +147,7 @@ def test_loop_models_are_compared_step_by_step(time_major, stack_dim):
     torch.manual_seed(0)
     m = _gain(_Loop(time_major, stack_dim))
     x = np.random.default_rng(0).random((1, 12), np.float32)
-    try:
-        g = trace(m, (12,))
-    except UserError:
-        pytest.skip("this loop form is refused by the tracer")
+    g = trace(m, (12,))
     loaded = LoadedModel(graph=g, module=m, input_shape=(12,), timesteps=5, source={})
     section = check_against_module(loaded, x, 5)
     assert section["result"] == "equal", section

@@ -118,3 +118,18 @@ def deploys_like_snntorch(model, shape, timesteps: int, min_agreement: float = 0
     want = run_float(comp.folded_graph, x, timesteps).spikes
     assert_sim_follows(comp.graph, x, timesteps, want, min_agreement)
     return model, x, g
+
+
+def refused_at_trace(model, shape, *match) -> str:
+    """The one-line refusal (UserError) of tracing ``model``, holding every ``match``."""
+    import pytest
+
+    from nircompile.errors import UserError
+    from nircompile.frontends.snntorch_fx import trace
+    with pytest.raises(UserError) as e:
+        trace(model.eval(), shape)
+    text = str(e.value)
+    assert "\n" not in text
+    for m in match:
+        assert m in text, (m, text)
+    return text
