@@ -57,7 +57,8 @@ from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hin
                             index_name, InplaceProxy, NeuronProxy, PartsProxy,
                             inplace_updates, known_parts, neuron_outputs, neuron_states,
                             one_step, positional_calls, reads_by_step, reset_in_step,
-                            SequenceInput)
+                            SequenceInput, PASS_THROUGH)
+from .snntorch_permute import axis_order, read_steps_unpermuted
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -89,18 +90,39 @@ class _LeafTracer(fx.Tracer):
         super().__init__(autowrap_modules=(math, spikegen))
         #: ``(time axis, frame rank)``: trace the input as the whole sequence (SequenceInput)
         self.sequence = sequence
+        #: the values that are the traced sequence, its pass-throughs (x.float()) and
+        #: reorderings of its axes (x.permute(1, 0, 2)): for each axis, the input's axis
+        self.sequence_views: dict[fx.Node, tuple[int, ...]] = {}
+        self.sequence_input: fx.Node | None = None
 
     def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
         return isinstance(m, (snn.SpikingNeuron, *_OPAQUE)) or super().is_leaf_module(
             m, qualname)
 
     def proxy(self, node: fx.Node) -> fx.Proxy:
-        if node.op == "placeholder" and self.sequence is not None:
+        if self.sequence is not None and (view := self._sequence_view(node)) is not None:
+            self.sequence_views[node] = view
             return SequenceInput(node, self)
         if node.op == "call_module" and neuron_outputs(self.root.get_submodule(
                 str(node.target))):
             return NeuronProxy(node, self)
         return (PartsProxy if known_parts(node) else InplaceProxy)(node, self)
+
+    def _sequence_view(self, node: fx.Node) -> tuple[int, ...] | None:
+        """Where ``node`` is the traced sequence, a pass-through of it (``x.float()``) or a
+        reordering of its axes (``x.permute(1, 0, 2, 3, 4)``): for each of its axes, the
+        input's axis (:class:`SequenceInput`); else None."""
+        if node.op == "placeholder":
+            self.sequence_input = node
+            return tuple(range(self.sequence[1] + 2))
+        parent = node.args[0] if node.args else None
+        if not isinstance(parent, fx.Node) or parent not in self.sequence_views:
+            return None
+        order = self.sequence_views[parent]
+        if node.op == "call_method" and node.target in PASS_THROUGH:
+            return order
+        p = axis_order(node, len(order))
+        return None if p is None else tuple(order[i] for i in p)
 
     def create_arg(self, a):
         """numpy scalars (``np.ceil(...).astype(int)`` paddings) as the Python numbers they
@@ -1052,6 +1074,7 @@ def _trace_sequence(root: nn.Module, frame_rank: int, refusal: UnsupportedModel)
     then reads the input by the step on its time axis (``reads``: how, :func:`index_name`;
     the caller checks that its loop is that one). ``refusal`` (raised where no layout does)
     is the refusal of the plain trace."""
+    reordered = None   # the refusal of a loop over a permutation that reorders the frame
     for time_axis in (0, 1, -1):
         reads = _TIME_INDEX[time_axis] + ((index_name(frame_rank + 1),) if time_axis == -1
                                           else ())
@@ -1059,8 +1082,11 @@ def _trace_sequence(root: nn.Module, frame_rank: int, refusal: UnsupportedModel)
             graph = _LeafTracer((time_axis, frame_rank)).trace(root)
         except Exception:
             continue
+        reordered = reordered or read_steps_unpermuted(graph, frame_rank + 2)
         if reads_by_step(graph, reads):   # else the sizes were not those of a sequence
             return graph, (time_axis, refusal), reads
+    if reordered:
+        raise UnsupportedModel(reordered) from None
     raise refusal
 
 
@@ -1101,6 +1127,9 @@ def trace(model: nn.Module, input_shape) -> Graph:
         assigned = assigned_in_step(model, held)
     if assigned:
         raise UnsupportedModel(assigned)
+    if sequence is None and (reordered := read_steps_unpermuted(
+            fx_graph, len(tuple(input_shape)) + 2)):
+        raise UnsupportedModel(reordered)
     gm = fx.GraphModule(root, fx_graph)
     if (encoder := encoder_call(gm) or _random_call(gm)):
         raise UnsupportedModel(encoder)

@@ -24,7 +24,8 @@ with the state arguments removed (the neuron keeps its state inside, which is wh
 * the input is the same frame every step, or ``x[step]`` / ``x[:, step]`` / ``x[:, :, step]``
   / ``x[..., step]`` (time-major, batch-first or time-last data: the graph's input is then
   one step's frame), also where the loop runs over the input's own time axis
-  (:class:`SequenceInput`);
+  (:class:`SequenceInput`), and after a permutation that moves only the time axis
+  (``x = x.permute(1, 0, 2, 3, 4)`` then ``x[step]``: :mod:`.snntorch_permute`);
 * the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple
   (or dict) of such stacks.
 
@@ -357,11 +358,27 @@ class SequenceInput(InplaceProxy):
     step in range(x.shape[1]): ... x[:, step]``; ``if x.dim() != 3: raise``): ``[T, B, *frame]``
     (``time_axis`` 0) or ``[B, T, *frame]`` (1). Its rank and time length are Python
     numbers (:data:`SIZED_STEPS`), the batch and frame sizes the sizes of the traced frame,
-    which the input of the one-step graph is (its ``x[t]``)."""
+    which the input of the one-step graph is (its ``x[t]``). Its pass-throughs (``x.float()``)
+    and reorderings of its axes (``x.permute(1, 0, 2, 3, 4)``: the time axis moved, see
+    :mod:`.snntorch_permute`) are sequences too, each with its own order of the axes."""
 
     def _layout(self):
+        """``(time axis, rank)`` of this value: the traced layout's, or where the forward
+        reordered the input's axes (``x.permute(1, 0, 2)``, ``x.transpose(0, 1)``), that
+        reordering's (:meth:`order`)."""
+        order = self.order()
+        return order.index(self._base_time()), len(order)
+
+    def _base_time(self):
         time_axis, frame_rank = self.tracer.sequence
-        return (frame_rank + 1 if time_axis == -1 else time_axis), frame_rank + 2
+        return frame_rank + 1 if time_axis == -1 else time_axis
+
+    def order(self) -> tuple[int, ...]:
+        """For each axis of this value, the axis of the traced input it is."""
+        views = self.tracer.sequence_views
+        if self.node not in views:
+            views[self.node] = tuple(range(self.tracer.sequence[1] + 2))
+        return views[self.node]
 
     def dim(self):
         return self._layout()[1]
@@ -423,14 +440,17 @@ class SequenceInput(InplaceProxy):
         return self._kept("clone", *a, **k)
 
     def _axis(self, d):
-        time_axis, rank = self._layout()
+        rank = self._layout()[1]
         if not isinstance(d, int) or not -rank <= d < rank:
             raise IndexError(f"dimension {d} of a {rank}-d input")
-        d = d + rank if d < 0 else d
-        if d == time_axis:
+        d = self.order()[d + rank if d < 0 else d]
+        base_time = self._base_time()
+        if d == base_time:
             return SIZED_STEPS
+        # a size of the traced frame itself (the graph's input: one step of the input)
+        base = SequenceInput(self.tracer.sequence_input, self.tracer)
         return self.tracer.create_proxy("call_method", "size",
-                                        (self, d - 1 if d > time_axis else d), {})
+                                        (base, d - 1 if d > base_time else d), {})
 
 
 def encoder_in_forward(exc: BaseException) -> str | None:

@@ -1,0 +1,194 @@
+"""A time loop that reads its steps from a permuted input.
+
+Data loaders give event streams as ``[B, T, C, H, W]`` or ``[T, B, ...]``, and a forward
+often moves the time axis first before its loop::
+
+    x = x.permute(1, 0, 2, 3, 4)         # or x.transpose(0, 1), x.movedim(1, 0)
+    for step in range(x.size(0)):
+        cur = self.conv(x[step])
+
+Step ``s`` of the permuted tensor on its axis ``a`` is step ``s`` of the input on the axis
+``a`` came from, with the other axes in the permuted order. Where that order is the input's
+own (only the time axis moved), the read is the same values as ``x[:, s]`` (or ``x[s]``,
+``x[:, :, s]``, ...) of the input itself, bit for bit: :func:`read_steps_unpermuted`
+rewrites it so, and the loop is the loop over the input's own time axis. Where the permutation
+also reorders the step's frame, the loop is refused in one line.
+"""
+
+from __future__ import annotations
+
+import operator
+
+import torch
+import torch.fx as fx
+
+#: tensor methods and functions that only reorder their first argument's axes (views)
+REORDER_METHODS = frozenset({"permute", "transpose", "swapaxes", "swapdims", "movedim",
+                             "moveaxis", "t"})
+REORDER_FUNCTIONS = {torch.permute: "permute", torch.transpose: "transpose",
+                     torch.swapaxes: "swapaxes", torch.swapdims: "swapdims",
+                     torch.movedim: "movedim", torch.moveaxis: "moveaxis", torch.t: "t"}
+
+
+def _ints(v) -> tuple[int, ...] | None:
+    v = tuple(v) if isinstance(v, (list, tuple)) else (v,)
+    if all(isinstance(a, int) and not isinstance(a, bool) for a in v):
+        return v
+    return None
+
+
+def reorder_name(node: fx.Node) -> str | None:
+    """``"permute"``, ``"transpose"``, ... where ``node`` reorders its first argument's axes."""
+    if node.op == "call_method" and node.target in REORDER_METHODS:
+        return node.target
+    if node.op == "call_function" and node.target in REORDER_FUNCTIONS:
+        return REORDER_FUNCTIONS[node.target]
+    return None
+
+
+def explicit_rank(node: fx.Node) -> int | None:
+    """The rank a ``permute`` names (the length of its dims), else None."""
+    if reorder_name(node) != "permute":
+        return None
+    dims = _permute_dims(node)
+    return len(dims) if dims is not None else None
+
+
+def _permute_dims(node):
+    args = list(node.args[1:])
+    if "dims" in node.kwargs:
+        args = [node.kwargs["dims"]]
+    if len(args) == 1 and isinstance(args[0], (list, tuple)):
+        args = list(args[0])
+    return _ints(args)
+
+
+def axis_order(node: fx.Node, rank: int) -> tuple[int, ...] | None:
+    """For ``node`` reordering the axes of a ``rank``-d first argument: for each of its
+    result's axes, the argument's axis it is; None where ``node`` does not reorder axes or
+    its arguments are not constant axes of that rank."""
+    name = reorder_name(node)
+    if name is None:
+        return None
+
+    def norm(d):
+        return d + rank if -rank <= d < 0 else d if 0 <= d < rank else None
+    args, kw = list(node.args[1:]), node.kwargs
+    if name == "permute":
+        dims = _permute_dims(node)
+        if dims is None or len(dims) != rank:
+            return None
+        dims = tuple(norm(d) for d in dims)
+        return dims if sorted(d for d in dims if d is not None) == list(range(rank)) \
+            and None not in dims else None
+    if name == "t":
+        return (1, 0) if rank == 2 else tuple(range(rank)) if rank < 2 else None
+    if name in ("transpose", "swapaxes", "swapdims"):
+        keys = {"transpose": ("dim0", "dim1"), "swapaxes": ("axis0", "axis1"),
+                "swapdims": ("dim0", "dim1")}[name]
+        pair = args + [kw[k] for k in keys[len(args):] if k in kw]
+        if len(pair) != 2 or _ints(pair) is None:
+            return None
+        a, b = (norm(d) for d in pair)
+        if a is None or b is None:
+            return None
+        order = list(range(rank))
+        order[a], order[b] = b, a
+        return tuple(order)
+    # movedim / moveaxis (source, destination): ints or sequences of them
+    pair = args + [kw[k] for k in ("source", "destination")[len(args):] if k in kw]
+    if len(pair) != 2:
+        return None
+    src, dst = _ints(pair[0]), _ints(pair[1])
+    if src is None or dst is None or len(src) != len(dst):
+        return None
+    src, dst = [norm(d) for d in src], [norm(d) for d in dst]
+    if None in src or None in dst or len(set(src)) < len(src) or len(set(dst)) < len(dst):
+        return None
+    order: list[int | None] = [None] * rank
+    for s, d in zip(src, dst):
+        order[d] = s
+    rest = iter(d for d in range(rank) if d not in src)
+    return tuple(o if o is not None else next(rest) for o in order)
+
+
+def _time_axis(idx):
+    from .snntorch_loop import _time_axis as time_axis
+    return time_axis(idx)
+
+
+def _chain(top: fx.Node, placeholders, rank: int):
+    """``(chain, order, rank)`` where ``top`` is the model's input through pass-through
+    methods and reorderings of its axes, at least one (``chain``: those nodes, ``top``
+    first; ``order``: for each axis of ``top``, the input's axis); None otherwise."""
+    from .snntorch_loop import PASS_THROUGH
+    chain, u = [], top
+    while isinstance(u, fx.Node) and u not in placeholders:
+        if not (u.op == "call_method" and u.target in PASS_THROUGH) and reorder_name(u) is None:
+            return None
+        chain.append(u)
+        u = u.args[0] if u.args else None
+    if u not in placeholders or not any(reorder_name(c) for c in chain):
+        return None
+    r = next((k for c in chain if (k := explicit_rank(c)) is not None), rank)
+    order = tuple(range(r))
+    for c in reversed(chain):
+        if reorder_name(c) is None:
+            continue
+        p = axis_order(c, r)
+        if p is None:
+            return None
+        order = tuple(order[i] for i in p)
+    return chain, order, r
+
+
+def read_steps_unpermuted(graph: fx.Graph, rank: int) -> str | None:
+    """Rewrite a loop's step reads of a permuted input (module docstring) into reads of the
+    input on the axis that the step's axis came from, where the permutation keeps the step
+    frame's axes in order; ``rank``: the input's rank where no ``permute`` names it. Only
+    reads at steps 0 and 1 at least, of one axis, are a loop's. Returns the refusal of a loop
+    whose permutation reorders the step's frame too (the graph left as it is), else None."""
+    placeholders = [v for v in graph.nodes if v.op == "placeholder"]
+    reads: dict[fx.Node, list[fx.Node]] = {}
+    for v in graph.nodes:
+        if (v.op == "call_function" and v.target is operator.getitem
+                and isinstance(v.args[0], fx.Node) and _time_axis(v.args[1]) is not None):
+            reads.setdefault(v.args[0], []).append(v)
+    refusal = None
+    for top, gets in reads.items():
+        found = _chain(top, placeholders, rank)
+        if found is None:
+            continue
+        chain, order, r = found
+        axes = {}
+        for g in gets:
+            a, s = _time_axis(g.args[1])
+            axes.setdefault(r - 1 if a == -1 else a, set()).add(s)
+        if len(axes) != 1 or not {0, 1} <= next(iter(axes.values())):
+            continue   # not a loop's steps
+        (a,) = axes
+        if a >= r:
+            continue
+        o, rest = order[a], order[:a] + order[a + 1:]
+        if list(rest) != sorted(rest):
+            refusal = refusal or (
+                f"the forward loops over time reading {top.name} by the step, which "
+                f"reorders the input's axes to {order}: each step's frame then has the "
+                f"input's axes {rest}, not in their order; only the time axis may move "
+                f"(x.permute(1, 0, 2, 3, 4) of a [B, T, C, H, W] input): read the step in the "
+                "input's own axis order and reorder the frame inside the loop")
+            continue
+        low = max(k for k, c in enumerate(chain) if reorder_name(c))
+        cur = chain[low].args[0]
+        with graph.inserting_before(top):
+            for c in reversed(chain[:low]):
+                if reorder_name(c) is None:   # a pass-through above the reordering: kept
+                    cur = graph.call_method(c.target, (cur,) + tuple(c.args[1:]),
+                                            dict(c.kwargs))
+        for g in gets:
+            step = _time_axis(g.args[1])[1]
+            g.args = (cur, step if o == 0 else (slice(None),) * o + (step,))
+        for c in chain:
+            if not c.users:
+                graph.erase_node(c)
+    return refusal

@@ -1,0 +1,172 @@
+"""snnTorch loop models that move the time axis of their input before the loop, as event
+(DVS) loaders give ``[B, T, C, H, W]``: ``x = x.permute(1, 0, 2, 3, 4)``,
+``torch.transpose(x, 0, 1)``, ``x.movedim(-1, 0)``, then ``x[step]`` / ``for x_t in x``. Where
+only the time axis moves, each step is the input's step on its own time axis, and the model
+deploys as that loop: the float target is the module's own forward bit for bit (on the frame
+repeated along the input's time axis), the trace check passes, and the loihi2-sim lowering
+follows the folded float graph. A permutation that also reorders the step's frame is refused
+in one line.
+"""
+
+import numpy as np
+import pytest
+import snntorch as snn
+import torch
+from helpers.snn import assert_sim_follows, assert_trace_check_passes
+from public_zoo.common import reset_neurons, scale_weights
+from snntorch import surrogate
+from torch import nn
+
+from nircompile.errors import UserError
+from nircompile.executor import run_float
+from nircompile.frontends.snntorch_fx import trace
+from nircompile.passes.pipelines import compile_graph
+
+T = 5
+
+
+def _reference(model, x, axis):
+    """The module's own forward on the frame ``x`` repeated ``T`` times along ``axis`` of
+    the input it reads; one ``[T, B, ...]`` array per output (its stack)."""
+    reset_neurons(model)
+    xt = torch.stack([torch.as_tensor(x)] * T, dim=axis)
+    with torch.no_grad():
+        out = model(xt)
+    reset_neurons(model)
+    return [o.numpy() for o in (out if isinstance(out, tuple) else (out,))]
+
+
+def _deploys(model, shape, axis, index, gain=3.0, min_agreement=0.95, **settings):
+    model = scale_weights(model, gain, 0).eval()
+    x = np.random.default_rng(0).random((2,) + tuple(shape)).astype(np.float32)
+    ref = _reference(model, x, axis)
+    g = trace(model, shape)
+    assert g.meta["time_loop"]["time_index"] == index
+    got = list(run_float(g, x, T).outputs.values())
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        assert b.any() and np.array_equal(a.reshape(b.shape), b)
+    assert_trace_check_passes(model, g, x, shape, T)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T, **settings)
+    want = run_float(comp.folded_graph, x, T).spikes
+    assert_sim_follows(comp.graph, x, T, want, min_agreement)
+    return g
+
+
+class NMNISTConvNet(nn.Module):
+    """A public snnTorch N-MNIST conv net (``FullModel`` of an evaluation script beside a
+    SpiNNaker simulator; the code index that found it names no repository, file id
+    79801950769): ``init_hidden`` Leakys reset by ``reset_hidden()`` in the forward (the last
+    ``output=True``, ``s5, _ = lif5(...)``), ``x = x.permute(1, 0, 2, 3, 4)`` of the loader's
+    ``[B, T, 2, H, W]``, ``for step in range(x.shape[0])`` over ``conv -> pool -> lif`` twice,
+    flatten, ``fc -> lif``; the output spikes stacked (it sums them over time, which the
+    deployed network leaves to the caller; 2 -> 32 -> 64 channels, 5x5 kernels, 1024 -> 512 ->
+    10; 2 -> 6 -> 8 on 16 x 16, one 8 -> 4 layer here)."""
+
+    def __init__(self):
+        super().__init__()
+        kw = dict(beta=0.9, spike_grad=surrogate.atan(), init_hidden=True, threshold=0.5)
+        self.conv1, self.pool1, self.lif1 = nn.Conv2d(2, 6, 5), nn.MaxPool2d(2), snn.Leaky(**kw)
+        self.conv2, self.pool2, self.lif2 = nn.Conv2d(6, 8, 5), nn.MaxPool2d(2), snn.Leaky(**kw)
+        self.flat = nn.Flatten()
+        self.fc3, self.lif5 = nn.Linear(8, 4), snn.Leaky(output=True, **kw)
+
+    def forward(self, x):
+        for lif in [self.lif1, self.lif2, self.lif5]:
+            lif.reset_hidden()
+        x = x.permute(1, 0, 2, 3, 4)
+        spk_rec = []
+        for step in range(x.shape[0]):
+            s1 = self.lif1(self.pool1(self.conv1(x[step])))
+            s2 = self.lif2(self.pool2(self.conv2(s1)))
+            s5, _ = self.lif5(self.fc3(self.flat(s2)))
+            spk_rec.append(s5)
+        return torch.stack(spk_rec, dim=0)
+
+
+def test_permuted_batch_first_events_loop_deploys():
+    torch.manual_seed(0)
+    # its pools read currents: the chip's rule for them is an option (passes/structure.py)
+    _deploys(NMNISTConvNet(), (2, 16, 16), 1, "x[:, step]",
+             maxpool_currents="after-neuron")
+
+
+class DVSTransposeFixed(nn.Module):
+    """A DVS encoder's ``torch.transpose(x, 0, 1)`` of ``(b, t, 2, h, w)`` events (a public
+    SNN encoder class, ``SnnEncoder.dvs``; the code index names no repository), then a fixed
+    ``num_steps`` loop passing ``mem`` back, after ``.float()`` (a pass-through kept above
+    the transpose)."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv, self.lif1 = nn.Conv2d(2, 4, 3), snn.Leaky(beta=0.8, threshold=0.5)
+        self.fc, self.lif2 = nn.Linear(4 * 6 * 6, 5), snn.Leaky(beta=0.8, threshold=0.5)
+
+    def forward(self, x):
+        x = torch.transpose(x, 0, 1).float()
+        mem1, mem2 = self.lif1.init_leaky(), self.lif2.init_leaky()
+        spk_rec, mem_rec = [], []
+        for step in range(T):
+            spk1, mem1 = self.lif1(self.conv(x[step]), mem1)
+            spk2, mem2 = self.lif2(self.fc(spk1.flatten(1)), mem2)
+            spk_rec.append(spk2)
+            mem_rec.append(mem2)
+        return torch.stack(spk_rec), torch.stack(mem_rec)
+
+
+def test_transposed_events_fixed_loop_deploys():
+    torch.manual_seed(1)
+    _deploys(DVSTransposeFixed(), (2, 8, 8), 1, "x[:, step]")
+
+
+class SignalMovedim(nn.Module):
+    """A ``[B, C, T]`` signal moved time-first (``x.movedim(-1, 0)``), a first membrane of
+    the moved tensor's batch size, then ``for x_t in x`` (the tutorials' loop over a
+    time-major tensor)."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.lif1 = nn.Linear(6, 12), snn.Leaky(beta=0.9, threshold=0.5)
+        self.fc2, self.lif2 = nn.Linear(12, 3), snn.Leaky(beta=0.9, threshold=0.5)
+
+    def forward(self, x):
+        x = x.movedim(-1, 0)
+        mem1 = torch.zeros((x.size(1), 12), device=x.device)   # [T, B, C]: the batch
+        mem2, rec = self.lif2.init_leaky(), []
+        for x_t in x:
+            spk1, mem1 = self.lif1(self.fc1(x_t), mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+def test_time_last_signal_moved_first_deploys():
+    torch.manual_seed(2)
+    _deploys(SignalMovedim(), (6,), -1, "x[:, :, step]")
+
+
+class ReorderingPermute(NMNISTConvNet):
+    """As :class:`NMNISTConvNet`, but the permutation also swaps H and W of each step."""
+
+    def forward(self, x):
+        for lif in [self.lif1, self.lif2, self.lif5]:
+            lif.reset_hidden()
+        x = x.permute(1, 0, 2, 4, 3)
+        spk_rec = []
+        for step in range(x.shape[0] if self.sized else T):
+            s1 = self.lif1(self.pool1(self.conv1(x[step])))
+            s2 = self.lif2(self.pool2(self.conv2(s1)))
+            spk_rec.append(self.lif5(self.fc3(self.flat(s2)))[0])
+        return torch.stack(spk_rec, dim=0)
+
+
+@pytest.mark.parametrize("sized", [True, False])
+def test_permute_reordering_the_frame_is_refused(sized):
+    model = ReorderingPermute().eval()
+    model.sized = sized
+    with pytest.raises(UserError) as e:
+        trace(model, (2, 16, 16))
+    text = str(e.value)
+    assert "\n" not in text
+    assert "reorders the input's axes to (1, 0, 2, 4, 3)" in text
+    assert "only the time axis may move" in text
