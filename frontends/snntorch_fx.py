@@ -1090,6 +1090,18 @@ def _trace_sequence(root: nn.Module, frame_rank: int, refusal: UnsupportedModel)
     raise refusal
 
 
+def _calls_a_neuron_twice(graph: fx.Graph, root: nn.Module) -> bool:
+    """Whether ``graph`` calls one snnTorch neuron module more than once (a time loop)."""
+    seen = set()
+    for v in graph.nodes:
+        if v.op == "call_module" and isinstance(root.get_submodule(str(v.target)),
+                                                snn.SpikingNeuron):
+            if v.target in seen:
+                return True
+            seen.add(v.target)
+    return False
+
+
 def trace(model: nn.Module, input_shape) -> Graph:
     """Trace one timestep of ``model`` (see module docstring) into an IR graph.
 
@@ -1128,8 +1140,8 @@ def trace(model: nn.Module, input_shape) -> Graph:
     if assigned:
         raise UnsupportedModel(assigned)
     if sequence is None and (reordered := read_steps_unpermuted(
-            fx_graph, len(tuple(input_shape)) + 2)):
-        raise UnsupportedModel(reordered)
+            fx_graph, len(tuple(input_shape)) + 2)) and _calls_a_neuron_twice(fx_graph, root):
+        raise UnsupportedModel(reordered)   # (a graph without a time loop is left to the rest)
     gm = fx.GraphModule(root, fx_graph)
     if (encoder := encoder_call(gm) or _random_call(gm)):
         raise UnsupportedModel(encoder)

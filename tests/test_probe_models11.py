@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import snntorch as snn
 import torch
-from helpers.snn import assert_sim_follows, assert_trace_check_passes
+from helpers.snn import assert_sim_follows, assert_trace_check_passes, same_as_snntorch
 from public_zoo.common import reset_neurons, scale_weights
 from snntorch import surrogate
 from torch import nn
@@ -170,3 +170,27 @@ def test_permute_reordering_the_frame_is_refused(sized):
     assert "\n" not in text
     assert "reorders the input's axes to (1, 0, 2, 4, 3)" in text
     assert "only the time axis may move" in text
+
+
+class PermutedColumns(nn.Module):
+    """No time loop: a one-step forward that adds two columns of a permuted frame
+    (``y = x.permute(0, 3, 2, 1)``, ``y[:, 0] + y[:, 1]``: also [B, H, C], other axes
+    reordered) is no loop over a permuted input, and is not refused as one; where accepted,
+    its float target is snnTorch's."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc, self.lif = nn.Linear(6, 4), snn.Leaky(beta=0.9, init_hidden=True)
+
+    def forward(self, x):
+        y = x.permute(0, 3, 2, 1)
+        return self.lif(self.fc((y[:, 0] + y[:, 1]).flatten(1)))
+
+
+def test_a_permuted_frame_without_a_loop_is_not_a_loop_refusal():
+    try:
+        trace(PermutedColumns().eval(), (2, 3, 4))
+    except UserError as exc:
+        assert "loops over time" not in str(exc) and "\n" not in str(exc), str(exc)
+    else:
+        same_as_snntorch(PermutedColumns(), (2, 3, 4), T, tune=False)
