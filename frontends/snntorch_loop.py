@@ -410,6 +410,16 @@ class SequenceInput(InplaceProxy):
         """``for x_t in x`` / ``enumerate(x)`` over a time-major input: its steps."""
         return iter([self[k] for k in range(len(self))])
 
+    def unbind(self, dim=0):
+        """``for x_t in x.unbind(1)`` over the time axis: its steps, each ``x[:, t]`` (on
+        another axis, the traced call)."""
+        time_axis, rank = self._layout()
+        d = dim + rank if isinstance(dim, int) and -rank <= dim < 0 else dim
+        if d != time_axis:
+            return self.tracer.create_proxy("call_method", "unbind", (self, dim), {})
+        return tuple(self[k if d == 0 else (slice(None),) * d + (k,)]
+                     for k in range(SIZED_STEPS))
+
     def _kept(self, name, *args, **kwargs):
         """A :data:`PASS_THROUGH` method: the same sequence (``x = x.float()``)."""
         node = self.tracer.create_proxy("call_method", name, (self,) + args, kwargs).node
