@@ -373,8 +373,9 @@ class SequenceInput(InplaceProxy):
         time_axis, frame_rank = self.tracer.sequence
         return frame_rank + 1 if time_axis == -1 else time_axis
 
-    def order(self) -> tuple[int, ...]:
-        """For each axis of this value, the axis of the traced input it is."""
+    def order(self) -> tuple:
+        """For each axis of this value, the axis of the traced input it is (None: a new
+        axis, ``x.unsqueeze(2)``)."""
         views = self.tracer.sequence_views
         if self.node not in views:
             views[self.node] = tuple(range(self.tracer.sequence[1] + 2))
@@ -457,6 +458,8 @@ class SequenceInput(InplaceProxy):
         base_time = self._base_time()
         if d == base_time:
             return SIZED_STEPS
+        if d is None:
+            return 1   # a new axis (x.unsqueeze(2))
         # a size of the traced frame itself (the graph's input: one step of the input)
         base = SequenceInput(self.tracer.sequence_input, self.tracer)
         return self.tracer.create_proxy("call_method", "size",

@@ -12,7 +12,9 @@ Step ``s`` of the permuted tensor on its axis ``a`` is step ``s`` of the input o
 own (only the time axis moved), the read is the same values as ``x[:, s]`` (or ``x[s]``,
 ``x[:, :, s]``, ...) of the input itself, bit for bit: :func:`read_steps_unpermuted`
 rewrites it so, and the loop is the loop over the input's own time axis. Where the permutation
-also reorders the step's frame, the loop is refused in one line.
+also reorders the step's frame, the loop is refused in one line. A new axis added before
+the loop (``x = x.unsqueeze(2)`` of ``[B, T, H, W]`` frames, then ``x[:, step]``) is the
+same rule: the step is ``x[:, step].unsqueeze(1)``, the step's read then its new axis.
 """
 
 from __future__ import annotations
@@ -117,29 +119,58 @@ def _time_axis(idx):
     return time_axis(idx)
 
 
+def unsqueeze_dim(node: fx.Node, rank: int) -> int | None:
+    """Where ``node`` is ``x.unsqueeze(d)`` of a ``rank``-d ``x``: the new axis's position
+    (``d`` taken from the end where negative), else None."""
+    if not ((node.op == "call_method" and node.target == "unsqueeze")
+            or (node.op == "call_function" and node.target is torch.unsqueeze)):
+        return None
+    d = node.args[1] if len(node.args) > 1 else node.kwargs.get("dim")
+    if not isinstance(d, int) or isinstance(d, bool) or not -rank - 1 <= d <= rank:
+        return None
+    return d + rank + 1 if d < 0 else d
+
+
+def _moves(u: fx.Node) -> bool:
+    """Whether ``u`` moves its argument's axes or adds one (``permute``, ``unsqueeze``)."""
+    return reorder_name(u) is not None or (
+        (u.op == "call_method" and u.target == "unsqueeze")
+        or (u.op == "call_function" and u.target is torch.unsqueeze))
+
+
 def _chain(top: fx.Node, placeholders, rank: int):
-    """``(chain, order, rank)`` where ``top`` is the model's input through pass-through
-    methods and reorderings of its axes, at least one (``chain``: those nodes, ``top``
-    first; ``order``: for each axis of ``top``, the input's axis); None otherwise."""
+    """``(chain, order)`` where ``top`` is the model's input through pass-through methods,
+    reorderings of its axes and new axes (``unsqueeze``), at least one of the latter
+    (``chain``: those nodes, ``top`` first; ``order``: for each axis of ``top``, the input's
+    axis, None for a new one); None otherwise."""
     from .snntorch_loop import PASS_THROUGH
     chain, u = [], top
     while isinstance(u, fx.Node) and u not in placeholders:
-        if not (u.op == "call_method" and u.target in PASS_THROUGH) and reorder_name(u) is None:
+        if not (u.op == "call_method" and u.target in PASS_THROUGH) and not _moves(u):
             return None
         chain.append(u)
         u = u.args[0] if u.args else None
-    if u not in placeholders or not any(reorder_name(c) for c in chain):
+    if u not in placeholders or not any(_moves(c) for c in chain):
         return None
-    r = next((k for c in chain if (k := explicit_rank(c)) is not None), rank)
-    order = tuple(range(r))
+    r, added = rank, 0     # the input's rank: where a permute names it, from its dims
     for c in reversed(chain):
-        if reorder_name(c) is None:
-            continue
-        p = axis_order(c, r)
-        if p is None:
-            return None
-        order = tuple(order[i] for i in p)
-    return chain, order, r
+        if explicit_rank(c) is not None:
+            r = explicit_rank(c) - added
+            break
+        added += reorder_name(c) is None and _moves(c)
+    order: tuple = tuple(range(r))
+    for c in reversed(chain):
+        if reorder_name(c) is not None:
+            p = axis_order(c, len(order))
+            if p is None:
+                return None
+            order = tuple(order[i] for i in p)
+        elif _moves(c):
+            d = unsqueeze_dim(c, len(order))
+            if d is None:
+                return None
+            order = order[:d] + (None,) + order[d:]
+    return chain, order
 
 
 def read_steps_unpermuted(graph: fx.Graph, rank: int) -> str | None:
@@ -159,35 +190,48 @@ def read_steps_unpermuted(graph: fx.Graph, rank: int) -> str | None:
         found = _chain(top, placeholders, rank)
         if found is None:
             continue
-        chain, order, r = found
+        chain, order = found
+        r = len(order)
         axes = {}
         for g in gets:
-            a, s = _time_axis(g.args[1])
-            axes.setdefault(r - 1 if a == -1 else a, set()).add(s)
+            a, st = _time_axis(g.args[1])
+            axes.setdefault(r - 1 if a == -1 else a, set()).add(st)
         if len(axes) != 1 or not {0, 1} <= next(iter(axes.values())):
             continue   # not a loop's steps
         (a,) = axes
-        if a >= r:
+        if a >= r or order[a] is None:
             continue
         o, rest = order[a], order[:a] + order[a + 1:]
-        if list(rest) != sorted(rest):
+        kept = [v for v in rest if v is not None]
+        if kept != sorted(kept):
+            shown = tuple("new" if v is None else v for v in order)
             refusal = refusal or (
                 f"the forward loops over time reading {top.name} by the step, which "
-                f"reorders the input's axes to {order}: each step's frame then has the "
-                f"input's axes {rest}, not in their order; only the time axis may move "
+                f"reorders the input's axes to {shown}: each step's frame then has the "
+                f"input's axes {tuple(kept)}, not in their order; only the time axis may move "
                 f"(x.permute(1, 0, 2, 3, 4) of a [B, T, C, H, W] input): read the step in the "
                 "input's own axis order and reorder the frame inside the loop")
             continue
-        low = max(k for k, c in enumerate(chain) if reorder_name(c))
+        new_axes = [j for j, v in enumerate(rest) if v is None]   # the step's unsqueezes
+        low = max(k for k, c in enumerate(chain) if _moves(c))
         cur = chain[low].args[0]
         with graph.inserting_before(top):
             for c in reversed(chain[:low]):
-                if reorder_name(c) is None:   # a pass-through above the reordering: kept
+                if not _moves(c):   # a pass-through above the reordering: kept
                     cur = graph.call_method(c.target, (cur,) + tuple(c.args[1:]),
                                             dict(c.kwargs))
-        for g in gets:
+        for g in list(gets):
             step = _time_axis(g.args[1])[1]
-            g.args = (cur, step if o == 0 else (slice(None),) * o + (step,))
+            idx = step if o == 0 else (slice(None),) * o + (step,)
+            if not new_axes:
+                g.args = (cur, idx)
+                continue
+            with graph.inserting_before(g):
+                v = graph.call_function(operator.getitem, (cur, idx))
+                for j in new_axes:
+                    v = graph.call_method("unsqueeze", (v, j))
+            g.replace_all_uses_with(v)
+            graph.erase_node(g)
         for c in chain:
             if not c.users:
                 graph.erase_node(c)

@@ -220,3 +220,54 @@ class UnbindBatchFirst(nn.Module):
 def test_unbind_of_the_time_axis_loop_deploys():
     torch.manual_seed(3)
     _deploys(UnbindBatchFirst(), (8,), 1, "x[:, step]")
+
+
+class EventFramesUnsqueezed(nn.Module):
+    """A public snnTorch event-camera net (``SNNTorchConv``, file id 38480989754 of the code
+    index, which names no repository): ``[B, T, W, H]`` frames given a channel axis before
+    the loop (``x = x.unsqueeze(2)``), then ``conv(x[:, step])`` over ``nb_steps`` steps, conv
+    ("same") -> max pool -> ``Synaptic`` twice, flatten, fc -> ``Synaptic``, ``syn, mem =
+    init_synaptic()``; the membranes and spikes stacked (on dim 1 there; ``dim0`` False keeps
+    that, refused in one line: the outputs are [T, B, ...]). 1 -> 4 -> 4 channels on 240 x 180;
+    12 x 12 here, 3 classes. ``sized``: the loop runs over ``range(x.size(1))``."""
+
+    def __init__(self, dim0=True, sized=False):
+        super().__init__()
+        self.dim0, self.sized = dim0, sized
+        kw = dict(alpha=float(np.exp(-1e-2 / 5e-2)), beta=float(np.exp(-1e-2 / 10e-2)),
+                  threshold=0.5)
+        self.conv1, self.mp1, self.lif1 = (nn.Conv2d(1, 4, 5, padding="same"),
+                                           nn.MaxPool2d(2), snn.Synaptic(**kw))
+        self.conv2, self.mp2, self.lif2 = (nn.Conv2d(4, 4, 5, padding="same"),
+                                           nn.MaxPool2d(2), snn.Synaptic(**kw))
+        self.fc, self.lif3 = nn.Linear(4 * 3 * 3, 3), snn.Synaptic(**kw)
+
+    def forward(self, x):
+        syn1, mem1 = self.lif1.init_synaptic()
+        syn2, mem2 = self.lif2.init_synaptic()
+        syn3, mem3 = self.lif3.init_synaptic()
+        spk3_rec, mem3_rec = [], []
+        x = x.unsqueeze(2)
+        for step in range(x.size(1) if self.sized else T):
+            cur1 = self.conv1(x[:, step])
+            spk1, syn1, mem1 = self.lif1(self.mp1(cur1), syn1, mem1)
+            spk2, syn2, mem2 = self.lif2(self.mp2(self.conv2(spk1)), syn2, mem2)
+            spk3, syn3, mem3 = self.lif3(self.fc(spk2.flatten(1)), syn3, mem3)
+            spk3_rec.append(spk3)
+            mem3_rec.append(mem3)
+        d = 0 if self.dim0 else 1
+        return torch.stack(mem3_rec, dim=d), torch.stack(spk3_rec, dim=d)
+
+
+@pytest.mark.parametrize("sized", [False, True])
+def test_a_channel_axis_added_before_the_loop_deploys(sized):
+    torch.manual_seed(4)
+    # the pools read currents: the chip's rule for them is an option (passes/structure.py)
+    _deploys(EventFramesUnsqueezed(sized=sized), (12, 12), 1, "x[:, step]",
+             maxpool_currents="after-neuron")
+
+
+def test_a_channel_axis_added_before_the_loop_stacked_on_dim_1_is_refused():
+    with pytest.raises(UserError) as e:
+        trace(EventFramesUnsqueezed(dim0=False).eval(), (12, 12))
+    assert "\n" not in str(e.value) and "stack with dim=0" in str(e.value), str(e.value)
