@@ -185,11 +185,12 @@ def _values(out) -> list:
 
 
 def _steps_first(o, n: int, batch: int):
-    """A loop forward's stacked output as ``[n, B, ...]`` (stacked on dim 0 or, batch-first,
-    dim 1), else None (not comparable step by step)."""
-    if not isinstance(o, torch.Tensor):
+    """A loop forward's stacked output (a tensor, or the array :func:`_values` made of it) as
+    ``[n, B, ...]`` (stacked on dim 0 or, batch-first, dim 1), else None (not comparable
+    step by step)."""
+    if o is None:
         return None
-    a = o.detach().float().cpu().numpy()
+    a = o.detach().float().cpu().numpy() if isinstance(o, torch.Tensor) else np.asarray(o)
     if a.ndim >= 2 and a.shape[0] == n and a.shape[1] == batch:
         return a
     if a.ndim >= 2 and a.shape[0] == batch and a.shape[1] == n:

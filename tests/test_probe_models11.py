@@ -271,3 +271,18 @@ def test_a_channel_axis_added_before_the_loop_stacked_on_dim_1_is_refused():
     with pytest.raises(UserError) as e:
         trace(EventFramesUnsqueezed(dim0=False).eval(), (12, 12))
     assert "\n" not in str(e.value) and "stack with dim=0" in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize("model, shape", [(DVSTransposeFixed, (2, 8, 8)),
+                                          (UnbindBatchFirst, (8,)),
+                                          (EventFramesUnsqueezed, (12, 12))])
+def test_the_trace_check_compares_a_loop_models_outputs(model, shape):
+    """The trace check compares a loop forward's stacked outputs, not only its neurons'
+    spikes (its comparison read the outputs after they were made arrays, as no tensor, and
+    compared none: a membrane output read wrongly went unseen)."""
+    torch.manual_seed(5)
+    m = scale_weights(model(), 3.0, 0).eval()
+    g = trace(m, shape)
+    x = np.random.default_rng(0).random((2,) + tuple(shape)).astype(np.float32)
+    section = assert_trace_check_passes(m, g, x, shape, T)
+    assert section["outputs"] == len(g.output_names()) == 2, section
