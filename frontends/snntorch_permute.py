@@ -14,7 +14,9 @@ own (only the time axis moved), the read is the same values as ``x[:, s]`` (or `
 rewrites it so, and the loop is the loop over the input's own time axis. Where the permutation
 also reorders the step's frame, the loop is refused in one line. A new axis added before
 the loop (``x = x.unsqueeze(2)`` of ``[B, T, H, W]`` frames, then ``x[:, step]``) is the
-same rule: the step is ``x[:, step].unsqueeze(1)``, the step's read then its new axis.
+same rule: the step is ``x[:, step].unsqueeze(1)``, the step's read then its new axis; and
+so is a merge of frame axes (``x = x.flatten(2)`` of ``[B, T, C, H, W]``: the step is
+``x[:, step].flatten(1)``).
 """
 
 from __future__ import annotations
@@ -131,18 +133,35 @@ def unsqueeze_dim(node: fx.Node, rank: int) -> int | None:
     return d + rank + 1 if d < 0 else d
 
 
+def flatten_dims(node: fx.Node, rank: int) -> tuple[int, int] | None:
+    """Where ``node`` is ``x.flatten(start, end)`` of a ``rank``-d ``x``: ``(start, end)``
+    (from the end where negative), else None."""
+    if not ((node.op == "call_method" and node.target == "flatten")
+            or (node.op == "call_function" and node.target is torch.flatten)):
+        return None
+    args = list(node.args[1:]) + [node.kwargs[k] for k in ("start_dim", "end_dim")[
+        len(node.args) - 1:] if k in node.kwargs]
+    start, end = (args + [0, -1][len(args):])[:2]
+    if _ints((start, end)) is None or not (-rank <= start < rank and -rank <= end < rank):
+        return None
+    start, end = start % rank, end % rank
+    return (start, end) if start <= end else None
+
+
 def _moves(u: fx.Node) -> bool:
-    """Whether ``u`` moves its argument's axes or adds one (``permute``, ``unsqueeze``)."""
+    """Whether ``u`` moves its argument's axes, adds one or merges some (``permute``,
+    ``unsqueeze``, ``flatten``)."""
     return reorder_name(u) is not None or (
-        (u.op == "call_method" and u.target == "unsqueeze")
-        or (u.op == "call_function" and u.target is torch.unsqueeze))
+        (u.op == "call_method" and u.target in ("unsqueeze", "flatten"))
+        or (u.op == "call_function" and u.target in (torch.unsqueeze, torch.flatten)))
 
 
 def _chain(top: fx.Node, placeholders, rank: int):
     """``(chain, order)`` where ``top`` is the model's input through pass-through methods,
-    reorderings of its axes and new axes (``unsqueeze``), at least one of the latter
-    (``chain``: those nodes, ``top`` first; ``order``: for each axis of ``top``, the input's
-    axis, None for a new one); None otherwise."""
+    reorderings of its axes, new axes (``unsqueeze``) and merged ones (``flatten``), at
+    least one of the latter (``chain``: those nodes, ``top`` first; ``order``: for each axis
+    of ``top``, the input's axes it holds: one, none for a new one, several merged); None
+    otherwise."""
     from .snntorch_loop import PASS_THROUGH
     chain, u = [], top
     while isinstance(u, fx.Node) and u not in placeholders:
@@ -152,24 +171,29 @@ def _chain(top: fx.Node, placeholders, rank: int):
         u = u.args[0] if u.args else None
     if u not in placeholders or not any(_moves(c) for c in chain):
         return None
-    r, added = rank, 0     # the input's rank: where a permute names it, from its dims
+    # the input's rank: where a permute names it (after new axes only), from its dims
+    r, added = rank, 0
     for c in reversed(chain):
         if explicit_rank(c) is not None:
             r = explicit_rank(c) - added
             break
+        if c.target in ("flatten", torch.flatten):
+            break
         added += reorder_name(c) is None and _moves(c)
-    order: tuple = tuple(range(r))
+    order: tuple = tuple((d,) for d in range(r))
     for c in reversed(chain):
         if reorder_name(c) is not None:
             p = axis_order(c, len(order))
             if p is None:
                 return None
             order = tuple(order[i] for i in p)
+        elif (f := flatten_dims(c, len(order))) is not None:
+            order = order[:f[0]] + (sum(order[f[0]:f[1] + 1], ()),) + order[f[1] + 1:]
         elif _moves(c):
             d = unsqueeze_dim(c, len(order))
             if d is None:
                 return None
-            order = order[:d] + (None,) + order[d:]
+            order = order[:d] + ((),) + order[d:]
     return chain, order
 
 
@@ -199,12 +223,12 @@ def read_steps_unpermuted(graph: fx.Graph, rank: int) -> str | None:
         if len(axes) != 1 or not {0, 1} <= next(iter(axes.values())):
             continue   # not a loop's steps
         (a,) = axes
-        if a >= r or order[a] is None:
+        if a >= r or len(order[a]) != 1:
             continue
-        o, rest = order[a], order[:a] + order[a + 1:]
-        kept = [v for v in rest if v is not None]
-        if kept != sorted(kept):
-            shown = tuple("new" if v is None else v for v in order)
+        (o,), rest = order[a], order[:a] + order[a + 1:]
+        kept = sum(rest, ())
+        if list(kept) != sorted(kept):
+            shown = tuple(v[0] if len(v) == 1 else v or "new" for v in order)
             refusal = refusal or (
                 f"the forward loops over time reading {top.name} by the step, which "
                 f"reorders the input's axes to {shown}: each step's frame then has the "
@@ -212,7 +236,14 @@ def read_steps_unpermuted(graph: fx.Graph, rank: int) -> str | None:
                 f"(x.permute(1, 0, 2, 3, 4) of a [B, T, C, H, W] input): read the step in the "
                 "input's own axis order and reorder the frame inside the loop")
             continue
-        new_axes = [j for j, v in enumerate(rest) if v is None]   # the step's unsqueezes
+        # the step's own new and merged axes, left to right on the step's frame
+        ops, p = [], 0
+        for grp in rest:
+            if not grp:
+                ops.append(("unsqueeze", (p,)))
+            elif len(grp) > 1:
+                ops.append(("flatten", (p, p + len(grp) - 1)))
+            p += 1
         low = max(k for k, c in enumerate(chain) if _moves(c))
         cur = chain[low].args[0]
         with graph.inserting_before(top):
@@ -223,13 +254,13 @@ def read_steps_unpermuted(graph: fx.Graph, rank: int) -> str | None:
         for g in list(gets):
             step = _time_axis(g.args[1])[1]
             idx = step if o == 0 else (slice(None),) * o + (step,)
-            if not new_axes:
+            if not ops:
                 g.args = (cur, idx)
                 continue
             with graph.inserting_before(g):
                 v = graph.call_function(operator.getitem, (cur, idx))
-                for j in new_axes:
-                    v = graph.call_method("unsqueeze", (v, j))
+                for name, args in ops:
+                    v = graph.call_method(name, (v,) + args)
             g.replace_all_uses_with(v)
             graph.erase_node(g)
         for c in chain:

@@ -286,3 +286,30 @@ def test_the_trace_check_compares_a_loop_models_outputs(model, shape):
     x = np.random.default_rng(0).random((2,) + tuple(shape)).astype(np.float32)
     section = assert_trace_check_passes(m, g, x, shape, T)
     assert section["outputs"] == len(g.output_names()) == 2, section
+
+
+class FlattenedEvents(nn.Module):
+    """``[B, T, 2, H, W]`` events flattened per step before the loop (``x = x.flatten(2)``,
+    then ``fc(x[:, step])``; ``swap``: time-major first, ``x.transpose(0, 1).flatten(2)`` and
+    ``x[step]``): the step is ``x[:, step].flatten(1)``. 2 x 4 x 4 -> 10 -> 3."""
+
+    def __init__(self, swap=False):
+        super().__init__()
+        self.swap = swap
+        self.fc1, self.lif1 = nn.Linear(32, 10), snn.Leaky(beta=0.9, threshold=0.5)
+        self.fc2, self.lif2 = nn.Linear(10, 3), snn.Leaky(beta=0.9, threshold=0.5)
+
+    def forward(self, x):
+        x = x.transpose(0, 1).flatten(2) if self.swap else x.flatten(2)
+        mem1, mem2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
+        for step in range(T):
+            spk1, mem1 = self.lif1(self.fc1(x[step] if self.swap else x[:, step]), mem1)
+            spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
+            rec.append(spk2)
+        return torch.stack(rec)
+
+
+@pytest.mark.parametrize("swap", [False, True])
+def test_frame_axes_merged_before_the_loop_deploys(swap):
+    torch.manual_seed(6)
+    _deploys(FlattenedEvents(swap), (2, 4, 4), 1, "x[:, step]")
