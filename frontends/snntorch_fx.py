@@ -58,7 +58,7 @@ from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hin
                             inplace_updates, known_parts, neuron_outputs, neuron_states,
                             one_step, positional_calls, reads_by_step, reset_in_step,
                             SequenceInput, PASS_THROUGH)
-from .snntorch_permute import axis_order, read_steps_unpermuted, unsqueeze_dim
+from .snntorch_permute import axis_order, flatten_dims, read_steps_unpermuted, unsqueeze_dim
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -111,11 +111,11 @@ class _LeafTracer(fx.Tracer):
     def _sequence_view(self, node: fx.Node) -> tuple[int, ...] | None:
         """Where ``node`` is the traced sequence, a pass-through of it (``x.float()``), a
         reordering of its axes (``x.permute(1, 0, 2, 3, 4)``) or a new axis
-        (``x.unsqueeze(2)``): for each of its axes, the input's axis (None: a new one;
-        :class:`SequenceInput`); else None."""
+        (``x.unsqueeze(2)``) or merged ones (``x.flatten(2)``): for each of its axes, the
+        input's axes it holds (:class:`SequenceInput`); else None.""" 
         if node.op == "placeholder":
             self.sequence_input = node
-            return tuple(range(self.sequence[1] + 2))
+            return tuple((d,) for d in range(self.sequence[1] + 2))
         parent = node.args[0] if node.args else None
         if not isinstance(parent, fx.Node) or parent not in self.sequence_views:
             return None
@@ -123,7 +123,9 @@ class _LeafTracer(fx.Tracer):
         if node.op == "call_method" and node.target in PASS_THROUGH:
             return order
         if (d := unsqueeze_dim(node, len(order))) is not None:
-            return order[:d] + (None,) + order[d:]   # a new axis of size 1
+            return order[:d] + ((),) + order[d:]   # a new axis of size 1
+        if (f := flatten_dims(node, len(order))) is not None:   # merged axes
+            return order[:f[0]] + (sum(order[f[0]:f[1] + 1], ()),) + order[f[1] + 1:]
         p = axis_order(node, len(order))
         return None if p is None else tuple(order[i] for i in p)
 

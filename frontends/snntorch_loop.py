@@ -366,19 +366,19 @@ class SequenceInput(InplaceProxy):
         """``(time axis, rank)`` of this value: the traced layout's, or where the forward
         reordered the input's axes (``x.permute(1, 0, 2)``, ``x.transpose(0, 1)``), that
         reordering's (:meth:`order`)."""
-        order = self.order()
-        return order.index(self._base_time()), len(order)
+        order, base_time = self.order(), self._base_time()
+        return next(k for k, g in enumerate(order) if base_time in g), len(order)
 
     def _base_time(self):
         time_axis, frame_rank = self.tracer.sequence
         return frame_rank + 1 if time_axis == -1 else time_axis
 
     def order(self) -> tuple:
-        """For each axis of this value, the axis of the traced input it is (None: a new
-        axis, ``x.unsqueeze(2)``)."""
+        """For each axis of this value, the axes of the traced input it holds: one, none (a
+        new axis, ``x.unsqueeze(2)``) or several (merged, ``x.flatten(2)``)."""
         views = self.tracer.sequence_views
         if self.node not in views:
-            views[self.node] = tuple(range(self.tracer.sequence[1] + 2))
+            views[self.node] = tuple((d,) for d in range(self.tracer.sequence[1] + 2))
         return views[self.node]
 
     def dim(self):
@@ -454,16 +454,22 @@ class SequenceInput(InplaceProxy):
         rank = self._layout()[1]
         if not isinstance(d, int) or not -rank <= d < rank:
             raise IndexError(f"dimension {d} of a {rank}-d input")
-        d = self.order()[d + rank if d < 0 else d]
+        axes = self.order()[d + rank if d < 0 else d]
         base_time = self._base_time()
-        if d == base_time:
+        if axes == (base_time,):
             return SIZED_STEPS
-        if d is None:
-            return 1   # a new axis (x.unsqueeze(2))
-        # a size of the traced frame itself (the graph's input: one step of the input)
+        if base_time in axes:
+            raise TypeError("the time axis merged with others")
+        # sizes of the traced frame itself (the graph's input: one step of the input); a new
+        # axis is 1, merged axes the product of theirs
         base = SequenceInput(self.tracer.sequence_input, self.tracer)
-        return self.tracer.create_proxy("call_method", "size",
-                                        (base, d - 1 if d > base_time else d), {})
+        sizes = [self.tracer.create_proxy("call_method", "size",
+                                          (base, a - 1 if a > base_time else a), {})
+                 for a in axes]
+        size = sizes[0] if sizes else 1
+        for s in sizes[1:]:
+            size = size * s
+        return size
 
 
 def encoder_in_forward(exc: BaseException) -> str | None:

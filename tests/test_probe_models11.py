@@ -291,25 +291,27 @@ def test_the_trace_check_compares_a_loop_models_outputs(model, shape):
 class FlattenedEvents(nn.Module):
     """``[B, T, 2, H, W]`` events flattened per step before the loop (``x = x.flatten(2)``,
     then ``fc(x[:, step])``; ``swap``: time-major first, ``x.transpose(0, 1).flatten(2)`` and
-    ``x[step]``): the step is ``x[:, step].flatten(1)``. 2 x 4 x 4 -> 10 -> 3."""
+    ``x[step]``): the step is ``x[:, step].flatten(1)``; ``sized``: over ``range(x.size(1))``
+    of the merged tensor (``x.size(0)`` swapped). 2 x 4 x 4 -> 10 -> 3."""
 
-    def __init__(self, swap=False):
+    def __init__(self, swap=False, sized=False):
         super().__init__()
-        self.swap = swap
+        self.swap, self.sized = swap, sized
         self.fc1, self.lif1 = nn.Linear(32, 10), snn.Leaky(beta=0.9, threshold=0.5)
         self.fc2, self.lif2 = nn.Linear(10, 3), snn.Leaky(beta=0.9, threshold=0.5)
 
     def forward(self, x):
         x = x.transpose(0, 1).flatten(2) if self.swap else x.flatten(2)
         mem1, mem2, rec = self.lif1.init_leaky(), self.lif2.init_leaky(), []
-        for step in range(T):
+        for step in range(x.size(0 if self.swap else 1) if self.sized else T):
             spk1, mem1 = self.lif1(self.fc1(x[step] if self.swap else x[:, step]), mem1)
             spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
             rec.append(spk2)
         return torch.stack(rec)
 
 
-@pytest.mark.parametrize("swap", [False, True])
-def test_frame_axes_merged_before_the_loop_deploys(swap):
+@pytest.mark.parametrize("swap, sized", [(False, False), (True, False), (False, True),
+                                         (True, True)])
+def test_frame_axes_merged_before_the_loop_deploys(swap, sized):
     torch.manual_seed(6)
-    _deploys(FlattenedEvents(swap), (2, 4, 4), 1, "x[:, step]")
+    _deploys(FlattenedEvents(swap, sized), (2, 4, 4), 1, "x[:, step]")
