@@ -1144,9 +1144,11 @@ def trace(model: nn.Module, input_shape) -> Graph:
         assigned = assigned_in_step(model, held)
     if assigned:
         raise UnsupportedModel(assigned)
-    if sequence is None and (reordered := read_steps_unpermuted(
-            fx_graph, len(tuple(input_shape)) + 2)) and _calls_a_neuron_twice(fx_graph, root):
-        raise UnsupportedModel(reordered)   # (a graph without a time loop is left to the rest)
+    # a loop's input is [T, B, *frame] (or another order of those axes); a graph without a
+    # time loop is left as it is (its input is [B, *frame], no step of it is read)
+    if sequence is None and _calls_a_neuron_twice(fx_graph, root) and (
+            reordered := read_steps_unpermuted(fx_graph, len(tuple(input_shape)) + 2)):
+        raise UnsupportedModel(reordered)
     gm = fx.GraphModule(root, fx_graph)
     if (encoder := encoder_call(gm) or _random_call(gm)):
         raise UnsupportedModel(encoder)

@@ -175,25 +175,25 @@ def test_permute_reordering_the_frame_is_refused(sized):
 class PermutedColumns(nn.Module):
     """No time loop: a one-step forward that adds two columns of a permuted frame
     (``y = x.permute(0, 3, 2, 1)``, ``y[:, 0] + y[:, 1]``: also [B, H, C], other axes
-    reordered) is no loop over a permuted input, and is not refused as one; where accepted,
-    its float target is snnTorch's."""
+    reordered) is no loop over a permuted input: it is deployed as it reads, its float target
+    snnTorch's."""
 
-    def __init__(self):
+    def __init__(self, negative=False):
         super().__init__()
+        self.negative = negative
         self.fc, self.lif = nn.Linear(6, 4), snn.Leaky(beta=0.9, init_hidden=True)
 
     def forward(self, x):
-        y = x.permute(0, 3, 2, 1)
+        y = x.movedim(-1, 1) if self.negative else x.permute(0, 3, 2, 1)
         return self.lif(self.fc((y[:, 0] + y[:, 1]).flatten(1)))
 
 
-def test_a_permuted_frame_without_a_loop_is_not_a_loop_refusal():
-    try:
-        trace(PermutedColumns().eval(), (2, 3, 4))
-    except UserError as exc:
-        assert "loops over time" not in str(exc) and "\n" not in str(exc), str(exc)
-    else:
-        same_as_snntorch(PermutedColumns(), (2, 3, 4), T, tune=False)
+@pytest.mark.parametrize("negative", [False, True])
+def test_a_permuted_frame_without_a_loop_is_not_a_loop_refusal(negative):
+    """Also with axes from the end (``x.movedim(-1, 1)``), which are not those of a
+    loop's ``[T, B, ...]`` input: left as the one-step forward reads them (read as a loop's,
+    its reads became 5-d indexes of the 4-d input, refused)."""
+    same_as_snntorch(PermutedColumns(negative), (2, 3, 4), T, tune=False)
 
 
 class UnbindBatchFirst(nn.Module):
