@@ -411,6 +411,14 @@ class SequenceInput(InplaceProxy):
         """``for x_t in x`` / ``enumerate(x)`` over a time-major input: its steps."""
         return iter([self[k] for k in range(len(self))])
 
+    @classmethod
+    def __torch_function__(cls, orig_method, types, args=None, kwargs=None):
+        """``torch.unbind(x, dim=1)`` as ``x.unbind(1)``."""
+        args, kwargs = tuple(args or ()), dict(kwargs or {})
+        if orig_method is torch.unbind and args and isinstance(args[0], SequenceInput):
+            return args[0].unbind(*args[1:], **kwargs)
+        return super().__torch_function__(orig_method, types, args, kwargs)
+
     def unbind(self, dim=0):
         """``for x_t in x.unbind(1)`` over the time axis: its steps, each ``x[:, t]`` (on
         another axis, the traced call)."""

@@ -200,16 +200,19 @@ class UnbindBatchFirst(nn.Module):
     """``for index, x_step in enumerate(x.unbind(1))`` over batch-first ``[B, T, N]`` data (a
     public spiking memory-task model, norse's ``LICell`` readout, file id 2916724322 of the
     code index, which names no repository), with snnTorch neurons here; the steps of an
-    ``unbind`` of the time axis are its ``x[:, t]``. 8 -> 10 -> 3."""
+    ``unbind`` of the time axis are its ``x[:, t]``; ``function``: ``torch.unbind(x,
+    dim=1)``. 8 -> 10 -> 3."""
 
-    def __init__(self):
+    def __init__(self, function=False):
         super().__init__()
+        self.function = function
         self.fc1, self.lif1 = nn.Linear(8, 10), snn.Leaky(beta=0.9, threshold=0.5)
         self.fc2, self.lif2 = nn.Linear(10, 3), snn.Leaky(beta=0.9, threshold=0.5)
 
     def forward(self, x):
         mem1, mem2, spk_rec, mem_rec = None, None, [], []
-        for index, x_step in enumerate(x.unbind(1)):
+        steps = torch.unbind(x, dim=1) if self.function else x.unbind(1)
+        for index, x_step in enumerate(steps):
             spk1, mem1 = self.lif1(self.fc1(x_step), mem1)
             spk2, mem2 = self.lif2(self.fc2(spk1), mem2)
             spk_rec.append(spk2)
@@ -217,9 +220,10 @@ class UnbindBatchFirst(nn.Module):
         return torch.stack(spk_rec), torch.stack(mem_rec)
 
 
-def test_unbind_of_the_time_axis_loop_deploys():
+@pytest.mark.parametrize("function", [False, True])
+def test_unbind_of_the_time_axis_loop_deploys(function):
     torch.manual_seed(3)
-    _deploys(UnbindBatchFirst(), (8,), 1, "x[:, step]")
+    _deploys(UnbindBatchFirst(function), (8,), 1, "x[:, step]")
 
 
 class EventFramesUnsqueezed(nn.Module):
