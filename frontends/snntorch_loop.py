@@ -796,6 +796,11 @@ def _stack_hint(it) -> str:
     of a stack (a mean or sum over time)."""
     if not isinstance(it, fx.Node):
         return ""
+    if it.op == "get_attr":
+        return (": a constant, computed from tensor attributes alone (e.g. a stack of "
+                "self.lif.mem, a neuron's state read from outside, which tracing reads as its "
+                "value at reset); record what the neuron returns instead (an init_hidden "
+                "neuron with output=True returns spk, mem)")
     if it.target is torch.stack:
         return (": a stack along another axis than time; stack with dim=0 (the outputs are "
                 "[T, B, ...]) and move the axis after the run")

@@ -319,3 +319,29 @@ class FlattenedEvents(nn.Module):
 def test_frame_axes_merged_before_the_loop_deploys(swap, sized):
     torch.manual_seed(6)
     _deploys(FlattenedEvents(swap, sized), (2, 4, 4), 1, "x[:, step]")
+
+
+class RecordsNeuronAttribute(nn.Module):
+    """An ``init_hidden`` loop that records ``self.lif2.mem`` (the neuron's state read from
+    outside) beside the spikes: tracing reads the attribute as its value at reset, a
+    constant; refused in one line naming the form and the fix."""
+
+    def __init__(self):
+        super().__init__()
+        kw = dict(beta=0.9, threshold=0.5, init_hidden=True)
+        self.fc1, self.lif1 = nn.Linear(8, 10), snn.Leaky(**kw)
+        self.fc2, self.lif2 = nn.Linear(10, 3), snn.Leaky(**kw)
+
+    def forward(self, x):
+        spk_rec, mem_rec = [], []
+        for step in range(T):
+            spk_rec.append(self.lif2(self.fc2(self.lif1(self.fc1(x)))))
+            mem_rec.append(self.lif2.mem)
+        return torch.stack(spk_rec), torch.stack(mem_rec)
+
+
+def test_recording_a_neurons_state_attribute_is_refused_in_one_line():
+    with pytest.raises(UserError) as e:
+        trace(RecordsNeuronAttribute().eval(), (8,))
+    text = str(e.value)
+    assert "\n" not in text and "self.lif.mem" in text and "output=True" in text, text
