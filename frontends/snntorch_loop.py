@@ -24,7 +24,8 @@ with the state arguments removed (the neuron keeps its state inside, which is wh
 * the input is the same frame every step, or ``x[step]`` / ``x[:, step]`` / ``x[:, :, step]``
   / ``x[..., step]`` (time-major, batch-first or time-last data: the graph's input is then
   one step's frame), also where the loop runs over the input's own time axis
-  (:class:`SequenceInput`);
+  (:class:`SequenceInput`), and after a permutation that moves only the time axis
+  (``x = x.permute(1, 0, 2, 3, 4)`` then ``x[step]``: :mod:`.snntorch_permute`);
 * the result is ``torch.stack`` (``dim=0``) of one per-step value per step, or a tuple
   (or dict) of such stacks.
 
@@ -357,11 +358,28 @@ class SequenceInput(InplaceProxy):
     step in range(x.shape[1]): ... x[:, step]``; ``if x.dim() != 3: raise``): ``[T, B, *frame]``
     (``time_axis`` 0) or ``[B, T, *frame]`` (1). Its rank and time length are Python
     numbers (:data:`SIZED_STEPS`), the batch and frame sizes the sizes of the traced frame,
-    which the input of the one-step graph is (its ``x[t]``)."""
+    which the input of the one-step graph is (its ``x[t]``). Its pass-throughs (``x.float()``)
+    and reorderings of its axes (``x.permute(1, 0, 2, 3, 4)``: the time axis moved, see
+    :mod:`.snntorch_permute`) are sequences too, each with its own order of the axes."""
 
     def _layout(self):
+        """``(time axis, rank)`` of this value: the traced layout's, or where the forward
+        reordered the input's axes (``x.permute(1, 0, 2)``, ``x.transpose(0, 1)``), that
+        reordering's (:meth:`order`)."""
+        order, base_time = self.order(), self._base_time()
+        return next(k for k, g in enumerate(order) if base_time in g), len(order)
+
+    def _base_time(self):
         time_axis, frame_rank = self.tracer.sequence
-        return (frame_rank + 1 if time_axis == -1 else time_axis), frame_rank + 2
+        return frame_rank + 1 if time_axis == -1 else time_axis
+
+    def order(self) -> tuple:
+        """For each axis of this value, the axes of the traced input it holds: one, none (a
+        new axis, ``x.unsqueeze(2)``) or several (merged, ``x.flatten(2)``)."""
+        views = self.tracer.sequence_views
+        if self.node not in views:
+            views[self.node] = tuple((d,) for d in range(self.tracer.sequence[1] + 2))
+        return views[self.node]
 
     def dim(self):
         return self._layout()[1]
@@ -393,6 +411,24 @@ class SequenceInput(InplaceProxy):
         """``for x_t in x`` / ``enumerate(x)`` over a time-major input: its steps."""
         return iter([self[k] for k in range(len(self))])
 
+    @classmethod
+    def __torch_function__(cls, orig_method, types, args=None, kwargs=None):
+        """``torch.unbind(x, dim=1)`` as ``x.unbind(1)``."""
+        args, kwargs = tuple(args or ()), dict(kwargs or {})
+        if orig_method is torch.unbind and args and isinstance(args[0], SequenceInput):
+            return args[0].unbind(*args[1:], **kwargs)
+        return super().__torch_function__(orig_method, types, args, kwargs)
+
+    def unbind(self, dim=0):
+        """``for x_t in x.unbind(1)`` over the time axis: its steps, each ``x[:, t]`` (on
+        another axis, the traced call)."""
+        time_axis, rank = self._layout()
+        d = dim + rank if isinstance(dim, int) and -rank <= dim < 0 else dim
+        if d != time_axis:
+            return self.tracer.create_proxy("call_method", "unbind", (self, dim), {})
+        return tuple(self[k if d == 0 else (slice(None),) * d + (k,)]
+                     for k in range(SIZED_STEPS))
+
     def _kept(self, name, *args, **kwargs):
         """A :data:`PASS_THROUGH` method: the same sequence (``x = x.float()``)."""
         node = self.tracer.create_proxy("call_method", name, (self,) + args, kwargs).node
@@ -423,14 +459,25 @@ class SequenceInput(InplaceProxy):
         return self._kept("clone", *a, **k)
 
     def _axis(self, d):
-        time_axis, rank = self._layout()
+        rank = self._layout()[1]
         if not isinstance(d, int) or not -rank <= d < rank:
             raise IndexError(f"dimension {d} of a {rank}-d input")
-        d = d + rank if d < 0 else d
-        if d == time_axis:
+        axes = self.order()[d + rank if d < 0 else d]
+        base_time = self._base_time()
+        if axes == (base_time,):
             return SIZED_STEPS
-        return self.tracer.create_proxy("call_method", "size",
-                                        (self, d - 1 if d > time_axis else d), {})
+        if base_time in axes:
+            raise TypeError("the time axis merged with others")
+        # sizes of the traced frame itself (the graph's input: one step of the input); a new
+        # axis is 1, merged axes the product of theirs
+        base = SequenceInput(self.tracer.sequence_input, self.tracer)
+        sizes = [self.tracer.create_proxy("call_method", "size",
+                                          (base, a - 1 if a > base_time else a), {})
+                 for a in axes]
+        size = sizes[0] if sizes else 1
+        for s in sizes[1:]:
+            size = size * s
+        return size
 
 
 def encoder_in_forward(exc: BaseException) -> str | None:
@@ -749,6 +796,11 @@ def _stack_hint(it) -> str:
     of a stack (a mean or sum over time)."""
     if not isinstance(it, fx.Node):
         return ""
+    if it.op == "get_attr":
+        return (": a constant, computed from tensor attributes alone (e.g. a stack of "
+                "self.lif.mem, a neuron's state read from outside, which tracing reads as its "
+                "value at reset); record what the neuron returns instead (an init_hidden "
+                "neuron with output=True returns spk, mem)")
     if it.target is torch.stack:
         return (": a stack along another axis than time; stack with dim=0 (the outputs are "
                 "[T, B, ...]) and move the axis after the run")
