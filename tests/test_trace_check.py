@@ -151,7 +151,7 @@ def test_loop_models_are_compared_step_by_step(time_major, stack_dim):
     loaded = LoadedModel(graph=g, module=m, input_shape=(12,), timesteps=5, source={})
     section = check_against_module(loaded, x, 5)
     assert section["result"] == "equal", section
-    assert section["populations"] == 2
+    assert section["populations"] == 2 and section["outputs"] == 1
     lin = next(n for n in g.topo_order() if isinstance(g.node(n), Linear))
     g.node(lin).weight = g.node(lin).weight * np.float32(-1.0)
     with pytest.raises(UserError, match="at step 1"):
