@@ -32,9 +32,8 @@ from __future__ import annotations
 import nir
 import numpy as np
 import pytest
-from helpers.nir_nodes import nir_lif, normal_weights
+from helpers.nir_nodes import assert_follows_nir, nir_lif, normal_weights
 from helpers.snn import assert_sim_follows
-from nir_reference import simulate_nir
 
 from nircompile.errors import UserError
 from nircompile.executor import run_float
@@ -77,17 +76,7 @@ def _exact(ng, x, sim=True, tmp_path=None):
         g = load(tmp_path / "m.nir").graph
     else:
         g = nir_to_graph(ng)
-    spikes, outs = simulate_nir(ng, x, T, dt=DT, outputs=True)
-    r = run_float(g, x, T)
-    for k, s in spikes.items():
-        np.testing.assert_array_equal(r.spikes[k].reshape(s.shape), s, err_msg=k)
-        assert s.any(), k
-    for k, ref in outs.items():
-        np.testing.assert_allclose(r.outputs[k].reshape(ref.shape), ref, atol=1e-5, err_msg=k)
-    if sim:
-        comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
-        want = run_float(comp.folded_graph, x, T).spikes
-        assert_sim_follows(comp.graph, x, T, want, 0.9)
+    assert_follows_nir(g, ng, x, T, DT, sim)
     return g
 
 

@@ -35,14 +35,12 @@ import copy
 import nir
 import numpy as np
 import pytest
-from helpers.nir_nodes import nir_lif, normal_weights
-from helpers.snn import assert_sim_follows
+from helpers.nir_nodes import assert_follows_nir, nir_lif, normal_weights
 from nir_reference import simulate_nir
 
 from nircompile.errors import UserError
 from nircompile.executor import run_float
 from nircompile.frontends.nir_import import load, nir_to_graph
-from nircompile.passes.pipelines import compile_graph
 
 T = 16
 DT = 1e-4
@@ -86,16 +84,7 @@ def _exact(path, ref_ng, x):
     bit, each fires; every Output within float32 rounding); the loihi2-sim lowering follows
     the folded float graph."""
     g = load(path).graph
-    spikes, outs = simulate_nir(ref_ng, x, T, dt=DT, outputs=True)
-    r = run_float(g, x, T)
-    for k, s in spikes.items():
-        np.testing.assert_array_equal(r.spikes[k].reshape(s.shape), s, err_msg=k)
-        assert s.any(), k
-    for k, ref in outs.items():
-        np.testing.assert_allclose(r.outputs[k].reshape(ref.shape), ref, atol=1e-5, err_msg=k)
-    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
-    assert_sim_follows(comp.graph, x, T, run_float(comp.folded_graph, x, T).spikes, 0.9)
-    return g, r
+    return g, assert_follows_nir(g, ref_ng, x, T, DT)
 
 
 def _cli_targets(path, x, tmp_path, capsys):
