@@ -40,15 +40,24 @@ class TraceMismatch(UserError):
     """The traced graph computes something else than the model's forward."""
 
 
-def check_against_module(loaded, frame: np.ndarray, timesteps: int) -> dict:
+def steps_compared(graph, timesteps: int) -> int:
+    """The timesteps :func:`check_against_module` compares for ``graph`` run ``timesteps``
+    steps: :data:`CHECK_STEPS`, fewer where the run or the model's own loop is shorter."""
+    loop = graph.meta.get("time_loop") or {}
+    return min(CHECK_STEPS, int(timesteps), int(loop.get("steps") or timesteps))
+
+
+def check_against_module(loaded, frame: np.ndarray, timesteps: int, graph_run=None) -> dict:
     """Compare ``loaded.graph`` with ``loaded.module`` on ``frame`` (``[1, *model input
     shape]``, float32); returns the report section, records it in ``loaded.source``
     (``trace_check``) and raises :class:`TraceMismatch` on a difference (see module
-    docstring)."""
+    docstring). ``graph_run``: ``steps -> FloatRun | None``, the traced graph's float run on
+    this frame from elsewhere (a target's reference run that runs it anyway); None, or a
+    None result, runs it here (:func:`nircompile.executor.run_float`)."""
     from nircompile.executor import frames_view, run_float
     graph, model = loaded.graph, _uncompiled(loaded.module)
     loop = graph.meta.get("time_loop") or {}
-    steps = min(CHECK_STEPS, int(timesteps), int(loop.get("steps") or timesteps))
+    steps = steps_compared(graph, timesteps)
     (inp,) = graph.input_names()
     gframe = frames_view(np.ascontiguousarray(frame, np.float32), tuple(graph.node(inp).shape))
     lifs = [n for n in graph.lif_names() if graph.node(n).op == "LIF"]
@@ -57,7 +66,10 @@ def check_against_module(loaded, frame: np.ndarray, timesteps: int) -> dict:
     except _ForwardFailed as exc:
         return _record(loaded, {"steps": 0, "result": f"not compared: the model's forward "
                                 f"raised {type(exc.__cause__).__name__} on the input frame"})
-    got = run_float(graph, gframe, steps)
+    got = graph_run(steps) if graph_run is not None else None
+    shared = got is not None
+    if got is None:
+        got = run_float(graph, gframe, steps)
     gouts = [got.outputs[n] for n in graph.output_names()]
     problems, n_out, n_pop = [], 0, 0
     if len(gouts) == len(ref_out) and all(r is not None and g.size == r.size
@@ -74,6 +86,8 @@ def check_against_module(loaded, frame: np.ndarray, timesteps: int) -> dict:
         if (t := _first_difference(g.reshape(r.shape), r)) is not None:
             problems.append(f"the spikes of {name} at step {t + 1}")
     section = {"steps": steps, "outputs": n_out, "populations": n_pop,
+               "graph_run": ("the target's float reference run of the traced graph"
+                             if shared else "its own"),
                "result": "equal" if not problems else "differs: " + "; ".join(problems)}
     if n_out + n_pop == 0:
         section["result"] = "not compared: no output or neuron layer matched one to one"
@@ -125,7 +139,7 @@ def _module_run(model, frame, steps: int, loop: dict, lifs: list[str]):
         def hook(mod, inp, out, n=n):
             spk = out[0] if isinstance(out, tuple) else out
             if isinstance(spk, torch.Tensor):
-                calls[n].append(spk.detach().float().cpu().numpy().copy())
+                calls[n].append(_binary(spk.detach()))
         hooks.append(named[n].register_forward_hook(hook))
     was = model.training
     model.eval()
@@ -156,9 +170,19 @@ def _module_run(model, frame, steps: int, loop: dict, lifs: list[str]):
     want = int(loop.get("steps") or steps) if loop else steps
     spikes = {}
     for n, v in calls.items():
-        if len(v) == want and all(np.isin(a, (0.0, 1.0)).all() for a in v[:steps]):
+        if len(v) == want and all(a is not None for a in v[:steps]):
             spikes[n] = np.stack(v[:steps])
     return outs, spikes
+
+
+def _binary(spk: torch.Tensor) -> np.ndarray | None:
+    """A neuron module's output as uint8 when every value is exactly 0 or 1 (then equal to
+    the float values bit for bit, -0.0 as 0), else None (not compared as spikes). A quarter
+    of the float copy's bytes: the full-width detector's 55 M neurons per step."""
+    u8 = spk.to(torch.uint8)
+    if u8.numel() and (int(u8.max()) > 1 or not bool((u8 == spk).all())):
+        return None
+    return u8.cpu().numpy()
 
 
 def _time_axis(index: str) -> int:

@@ -55,8 +55,11 @@ FRONTENDS = {
 DEFAULT_FRONTEND = "nircompile.frontends.torch_file:load_from_args"
 MODULE_FRONTEND = "nircompile.frontends.torch_file:load_module"
 FAMILY = "nircompile.frontends.family:family_of"
-#: ``(loaded, frame, timesteps)``: the traced graph against the module's forward, or refused
+#: ``(loaded, frame, timesteps, graph_run=None)``: the traced graph against the module's
+#: forward, or refused
 TRACE_CHECK = "nircompile.frontends.snntorch_check:check_against_module"
+#: ``(graph, timesteps) -> int``: the steps the trace check compares
+TRACE_CHECK_STEPS = "nircompile.frontends.snntorch_check:steps_compared"
 DEFAULT_INPUT_SOURCE = "default: numpy.random.default_rng(0), U[0,1)"
 
 
@@ -96,14 +99,27 @@ def frontend_of(path) -> str:
     return FRONTENDS.get(path.suffix.lower(), DEFAULT_FRONTEND)
 
 
-def check_trace(loaded, frame: np.ndarray, timesteps: int) -> dict | None:
+def check_trace(loaded, frame: np.ndarray, timesteps: int, started=None) -> dict | None:
     """The traced graph against the model's own forward on ``frame`` ``[1, *input shape]``
     (models given as an ``nn.Module`` or a ``.pt`` file: :data:`TRACE_CHECK`); refuses a
     difference (:class:`UserError`). Records ``model.trace_check`` in the report; None for a
-    NIR graph (no forward to compare with)."""
+    NIR graph (no forward to compare with). ``started``: the target's start handle; where it
+    runs the traced graph on this frame anyway (``traced_steps``,
+    :class:`~nircompile.target_contract.StartedWork`) the check reads that run's first steps,
+    and the model's forward runs on the cores the handle leaves (``free_cores``)."""
     if loaded.module is None:
         return None
-    return resolve(TRACE_CHECK)(loaded, frame, timesteps)
+    from .passes.calibrate import torch_threads
+    free = getattr(started, "free_cores", None)
+    with torch_threads(free() if free is not None else 0):
+        return resolve(TRACE_CHECK)(loaded, frame, timesteps,
+                                    graph_run=getattr(started, "traced_steps", None))
+
+
+def check_steps(loaded, timesteps: int) -> int:
+    """The steps :func:`check_trace` compares (0 for a graph without a forward)."""
+    return 0 if loaded.module is None else int(resolve(TRACE_CHECK_STEPS)(loaded.graph,
+                                                                           timesteps))
 
 
 def frames_from(value, shape, what: str) -> tuple[np.ndarray, str]:
@@ -333,7 +349,8 @@ def run_target(ctx: RunContext, target: Target | None = None) -> int:
     target = target or target_of(ctx.options.target)
     _hand_services(ctx, target)
     compiled = None
-    ctx.started = target.start(ctx) if target.start is not None else None
+    if ctx.started is None and target.start is not None:   # (the driver may have started it)
+        ctx.started = target.start(ctx)
     try:
         if target.needs is not Needs.FLOAT and (target.needs_passes is None
                                                 or target.needs_passes(ctx.graph)):
@@ -378,8 +395,7 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
                  else (default_input(shape), DEFAULT_INPUT_SOURCE))
     calib = options.calib if calib is None else calib
     cal = frames_from(calib, shape, "calibration")[0] if calib is not None else None
-    with timer.phase("trace check"):
-        check_trace(loaded, xs[:1], T)
+    frame = xs[:1]        # the model's own layout, for the trace check
     (inp,) = loaded.graph.input_names()
     gshape = tuple(loaded.graph.node(inp).shape)
     if gshape != shape:  # a 1-d signal (C, L) is the graph's (C, 1, L): the same values
@@ -390,10 +406,15 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
     if options.outdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="nircompile-")
     out = OutputDir(tmp.name if tmp is not None else options.outdir)
-    html = None
+    html, ctx = None, None
     try:  # from the moment the staging exists: an interrupt must remove it
         ctx = RunContext(options=options, graph=loaded.graph, module=loaded.module, x=xs,
-                         timesteps=T, out=out, calib=cal, console=console, timer=timer)
+                         timesteps=T, out=out, calib=cal, console=console, timer=timer,
+                         check_steps=check_steps(loaded, T))
+        if target.start is not None and options.rates_from is None:
+            ctx.started = target.start(ctx)     # e.g. a float reference run the check reads
+        with timer.phase("trace check"):
+            check_trace(loaded, frame, T, ctx.started)
         for w in (loaded.source or {}).get("warnings", []):   # e.g. NIR import disagreements
             ctx.warn(w)
         ctx.report.update({
@@ -421,6 +442,8 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
         report = json.loads(report_file.read_text())
         out.commit()
     except BaseException:
+        if ctx is not None and ctx.started is not None:
+            ctx.started.close()
         out.abort()
         if tmp is not None:
             tmp.cleanup()

@@ -38,6 +38,10 @@ class RunContext:
     (:class:`~nircompile.timing.PhaseTimer`), the report's ``timing``. ``started``: what
     the target's ``start`` hook began before the pass pipeline (e.g. a float reference run
     on a thread of its own), or None; the driver closes it when the run ends.
+    ``check_steps``: the steps of the traced graph's float run that the driver's trace check
+    compares with the model's own forward (0: no check); a ``started`` handle that runs the
+    traced graph on this input may keep them for the check
+    (:class:`nircompile.target_contract.StartedWork`).
     """
 
     options: CompileOptions
@@ -58,6 +62,7 @@ class RunContext:
     compiled: dict = field(default_factory=dict)
     timer: PhaseTimer = field(default_factory=PhaseTimer)
     started: object | None = None
+    check_steps: int = 0
 
     @property
     def args(self) -> CompileOptions:

@@ -381,7 +381,8 @@ def _fold_norms(model: nn.Module, graph, calib: np.ndarray, heldout: np.ndarray,
         fg(graph.copy())
         chosen = fg.report["chosen"]
         rep["estimator_reason"] = fg.report["reason"]
-    stats = run_with_stats(graph, calib, timesteps, gn=True, lif=False).gn
+    stats = run_with_stats(graph, calib, timesteps, gn=True, lif=False,
+                           spikes_from=None).gn
     rep["estimator"] = chosen
     for n in gns:
         gn = graph.node(n)

@@ -255,21 +255,43 @@ def param_layout(shape: tuple[int, ...], params: dict,
 
 
 def _nhwc_layout(shape, params) -> tuple[int, int, dict] | None:
-    """:func:`param_layout` of a channels-last population (``[B, H, W, C]`` memory)."""
+    """:func:`param_layout` of a channels-last population (``[B, H, W, C]`` memory).
+
+    A per-channel parameter varies along the innermost axis, so a row of the kernel's
+    layout holds ``K`` whole pixels (``inner = K * C``, the ``[C]`` values repeated ``K``
+    times: copied, never computed), ``K`` the largest divisor of the pixel count with rows
+    of at most :data:`_NHWC_ROW` values; rows of one pixel each cost the kernel a loop set-up
+    per pixel (measured 2-3x the NCHW update's time on the full-width detector)."""
     if len(shape) != 4:
         return None
-    C = shape[1]
-    arrays = {}
+    B, C, H, W = shape
+    views = {}
     for k, v in params.items():
         if v is None:
-            arrays[k] = None
             continue
         q = _full_rank(v, shape)
         if q is None or q.shape[2] != 1 or q.shape[3] != 1:
             return None          # per pixel: the torch operations
-        arrays[k] = (np.ascontiguousarray(q.reshape(1).numpy()) if q.numel() == 1 else
-                     np.ascontiguousarray(q.reshape(1, C).numpy()))
-    return 1, C, arrays
+        views[k] = q
+    pixels = B * H * W
+    if all(q.numel() == 1 for q in views.values()):
+        reps = pixels            # one row: nothing varies along it
+    else:
+        reps = max((d for d in range(1, max(1, _NHWC_ROW // C) + 1) if pixels % d == 0),
+                   default=1)
+    arrays = {}
+    for k, v in params.items():
+        if v is None:
+            arrays[k] = None
+        elif views[k].numel() == 1:
+            arrays[k] = np.ascontiguousarray(views[k].reshape(1).numpy())
+        else:
+            arrays[k] = np.ascontiguousarray(np.tile(views[k].reshape(C).numpy(), reps)[None])
+    return 1, reps * C, arrays
+
+
+#: the longest row (values) of a channels-last layout with per-channel parameters
+_NHWC_ROW = 8192
 
 
 def _full_rank(v: torch.Tensor, shape) -> torch.Tensor | None:

@@ -10,7 +10,8 @@ options -> names of :data:`nircompile.passes.pipelines.TARGET_PASSES`), the serv
 ``start(ctx) -> handle``, when given, begins work that needs only the traced graph before
 the pipeline runs (loihi2-sim starts its float reference run on a core the calibration
 passes leave idle); the driver puts the handle on ``ctx.started`` and calls its ``close()``
-when the run ends, normally or not (a handle stops what is still running there).
+when the run ends, normally or not (a handle stops what is still running there). A handle
+may also offer what :class:`StartedWork` names, which the driver then uses.
 ``needs_passes(graph) -> bool``, when given, says whether this graph needs the pipeline at
 all (the NIR export folds GroupNorm by calibration only when the graph has one); when it
 says no, ``compiled`` is None.
@@ -27,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Protocol
 
 from .options import PASS_OPTIONS, QUANTIZER_OPTIONS, CompileOptions, Option
 
@@ -35,6 +37,22 @@ from .options import PASS_OPTIONS, QUANTIZER_OPTIONS, CompileOptions, Option
 #: integer bundle writer), ``lower_member`` (``(traced graph) -> quantized lowered graph`` by
 #: the run's pipeline and options, for the family members of ``--fit``)
 SERVICES = frozenset({"family", "bundle_writer", "lower_member"})
+
+
+class StartedWork(Protocol):
+    """What a ``start`` hook returns. ``close()`` is required; the rest is optional, and the
+    driver asks for it with ``getattr``:
+
+    * ``traced_steps(n) -> FloatRun | None``: the traced graph's float run on this run's
+      input for its first ``n`` steps (:func:`nircompile.executor.run_float`'s result:
+      every LIF's spikes, every Output's values), when the handle runs that graph anyway
+      and kept them (``ctx.check_steps``); the driver's trace check compares them with the
+      model's forward instead of running the graph a second time. None: run it yourself.
+    * ``free_cores() -> int``: the cores the rest of the run may use now (the handle's
+      threads hold the others); the driver runs its own work on that many torch threads.
+    """
+
+    def close(self) -> None: ...
 
 
 class Needs(Enum):

@@ -72,7 +72,7 @@ def test_module_and_arrays_give_the_file_and_path_results(model_files):
     a, b = _untimed(by_path.report), _untimed(by_module.report)
     assert b["model"].pop("trace_check")["result"] == "equal"
     assert a["model"].pop("trace_check") == {"steps": 2, "outputs": 1, "populations": 2,
-                                             "result": "equal"}
+                                             "result": "equal", "graph_run": "its own"}
     assert b["model"] == {"format": "module", "class": "zoo:ConvLinear"}
     assert b["input"]["source"].startswith("array [2, 2, 8, 8]")
     for k in ("model", "input"):

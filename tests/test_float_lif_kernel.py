@@ -171,7 +171,8 @@ def image_population(draw):
 @given(image_population())
 def test_fused_update_channels_last_equals_torch(case):
     """Channels-last populations: the fused kernel reads them in NHWC order, per-channel
-    parameters as one row per pixel; per-neuron parameters run the torch operations."""
+    parameters repeated along rows of whole pixels; per-neuron parameters run the torch
+    operations."""
     shape, node, inputs = case
     calls, _ = _run_both(shape, node, inputs, channels_last=True)
     per_pixel = any(v is not None and v.ndim >= 2 and v.shape[-2:] != (1, 1)
@@ -263,6 +264,25 @@ def test_detector_fused_equals_torch(small_detector):
             assert np.array_equal(a.mems[n][t].view(np.int32),
                                   ex.mem[n].numpy().view(np.int32)), n
     assert sum(int(v.sum()) for v in a.spikes.values()) > 0
+
+
+@pytest.mark.parametrize("row", [3, 12, 21, 8192])
+def test_channels_last_rows_of_several_pixels_equal_torch(monkeypatch, row):
+    """Rows of one pixel (``row`` = C), of several pixels over several rows, of a pixel count
+    that does not divide the population, and of the whole population, bit for bit."""
+    monkeypatch.setattr(float_lif, "_NHWC_ROW", row)
+    rng = np.random.default_rng(row)
+    shape = (2, 3, 5, 7)
+    node = LIF(beta=rng.random((3, 1, 1), np.float32), threshold=np.float32(0.7) +
+               rng.random((3, 1, 1), np.float32), reset="subtract",
+               bias=rng.standard_normal((3, 1, 1)).astype(np.float32))
+    inputs = [[rng.standard_normal(shape).astype(np.float32)] for _ in range(4)]
+    calls, _ = _run_both(shape, node, inputs, channels_last=True)
+    assert calls == len(inputs)
+    nch, inner, arrays = float_lif.param_layout(
+        shape, {"beta": torch.from_numpy(node.beta), "thr": None}, channels_last=True)
+    assert nch == 1 and inner % 3 == 0 and 70 % (inner // 3) == 0
+    assert inner // 3 == max(d for d in range(1, max(1, row // 3) + 1) if 70 % d == 0)
 
 
 def test_detector_channels_last(small_detector):

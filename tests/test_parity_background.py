@@ -87,6 +87,45 @@ def test_recorded_spikes_and_values_equal_a_float_run():
     assert readout_errors({}, {}) == {}
 
 
+def test_first_steps_kept_for_the_trace_check_equal_a_float_run():
+    """The early steps a started run keeps (every Output's values, every LIF's spikes) are
+    run_float's of the same graph and frame, bit for bit; asked for more steps than it keeps,
+    or of a run cancelled before them, it answers None."""
+    torch.manual_seed(2)
+    g = trace(zoo.ConvLinear().eval(), (2, 8, 8))
+    x = np.random.default_rng(3).random((1, 2, 8, 8), dtype=np.float32)
+    ref = ReferenceRun(g, x, 5, early=2).start()
+    got = ref.first_steps(2)
+    fr = run_float(g, x, 2)
+    assert set(got.outputs) == set(fr.outputs) and set(got.spikes) == set(fr.spikes)
+    for n, v in fr.outputs.items():
+        assert got.outputs[n].dtype == v.dtype and np.array_equal(got.outputs[n], v), n
+    for n, v in fr.spikes.items():
+        assert got.spikes[n].dtype == v.dtype and np.array_equal(got.spikes[n], v), n
+    assert ref.first_steps(3) is None
+    ref.join()
+    cancelled = ReferenceRun(g, x, 5, early=2)
+    cancelled._cancel.set()
+    assert cancelled.start().first_steps(2) is None
+
+
+def test_parity_runs_share_the_traced_run_with_the_check_for_one_frame_only():
+    torch.manual_seed(2)
+    g = trace(zoo.ConvLinear().eval(), (2, 8, 8))
+    one = np.random.default_rng(3).random((1, 2, 8, 8), dtype=np.float32)
+    runs = ParityRuns(one, 4, "cpu", check_steps=2)
+    runs.enabled = True
+    runs.start("float_groupnorm", g)
+    assert runs.traced_steps(2) is not None
+    runs.close()
+    two = np.concatenate([one, one])
+    runs = ParityRuns(two, 4, "cpu", check_steps=2)
+    runs.enabled = True
+    runs.start("float_groupnorm", g)
+    assert runs.traced_steps(2) is None     # a batch is not the check's single frame
+    runs.close()
+
+
 def test_a_compare_attached_to_a_running_reference_equals_the_one_after_it():
     """Steps compared as they come (by the reference's thread, and by this one catching up
     on the steps done before it attached) give the report of comparing the finished run."""

@@ -71,6 +71,23 @@ def test_a_faithful_trace_is_checked_and_reported(tmp_path):
     assert "trace check" in rep["timing"]["phases"]
 
 
+def test_loihi2_sim_checks_against_its_reference_run(tmp_path, monkeypatch):
+    """On loihi2-sim the check reads the traced graph's steps from the float reference run
+    the target starts anyway (one frame, background runs on): the same result as running
+    the graph itself; with two frames it runs the graph itself."""
+    from nircompile.backends.loihi2_sim import reference_run
+    monkeypatch.setattr(reference_run, "usable_cores", lambda: 2)
+    _, ck = _ck(tmp_path)
+    x2 = tmp_path / "x2.npy"
+    np.save(x2, np.random.default_rng(0).random((2, 2, 8, 8), np.float32))
+    for args, run in (([], "the target's float reference run of the traced graph"),
+                      (["--input", str(x2)], "its own")):
+        out = tmp_path / f"o{len(args)}"
+        assert main([ck, "--target", "loihi2-sim", "-o", str(out)] + args) == 0
+        chk = json.loads((out / "report.json").read_text())["model"]["trace_check"]
+        assert chk["graph_run"] == run and chk["result"] == "equal", chk
+
+
 @pytest.mark.parametrize("edit, step", [(_weight_off, 1), (_decay_off, 2)])
 @pytest.mark.parametrize("target", ["float", "loihi2-sim", "nir"])
 def test_a_wrong_trace_is_refused_before_anything_is_written(tmp_path, capsys, monkeypatch,
@@ -186,7 +203,8 @@ def test_a_return_value_it_cannot_compare_leaves_the_layers_compared():
     other.load_state_dict(m.state_dict())
     section = check_against_module(LoadedModel(graph=g, module=other, input_shape=(2, 8, 8),
                                                timesteps=3, source={}), x, 3)
-    assert section == {"steps": 2, "outputs": 0, "populations": 2, "result": "equal"}
+    assert section == {"steps": 2, "outputs": 0, "populations": 2, "result": "equal",
+                       "graph_run": "its own"}
     src = {}
     section = check_against_module(LoadedModel(graph=g, module=_Fails(), input_shape=(2, 8, 8),
                                                timesteps=3, source=src), x, 3)

@@ -30,7 +30,7 @@ import time
 import numpy as np
 import torch
 
-from nircompile.executor import FloatExecutor, as_batch
+from nircompile.executor import FloatExecutor, FloatRun, as_batch
 from nircompile.passes.fidelity import memory_order
 from nircompile.ir import LIF, MembraneOutput, Readout
 
@@ -48,8 +48,13 @@ class ReferenceRun:
     non-spiking sources and membrane outputs."""
 
     def __init__(self, graph, x, timesteps: int, device: str = "cpu",
-                 values: list[str] | None = None, channels_last: bool = False):
+                 values: list[str] | None = None, channels_last: bool = False,
+                 early: int = 0):
         self.graph, self.timesteps, self.device = graph, int(timesteps), device
+        #: steps for which every Output's value is kept too (:meth:`first_steps`)
+        self.early = min(int(early), self.timesteps)
+        self.early_values: dict[str, list[np.ndarray]] = {o: [] for o in graph.output_names()}
+        self._progress = threading.Condition()
         self.channels_last = bool(channels_last)
         (inp,) = [graph.node(n) for n in graph.input_names()]
         self.x = as_batch(x, inp.shape)
@@ -71,6 +76,7 @@ class ReferenceRun:
         #: own thread (:class:`.parity.StepCompare`)
         self.listener = None
         self._cancel = threading.Event()
+        self._finished = False
         self._thread: threading.Thread | None = None
         self._slots: StepSlots | None = None
 
@@ -96,7 +102,8 @@ class ReferenceRun:
                     n = threads() if callable(threads) else threads
                     if n and n != torch.get_num_threads():
                         torch.set_num_threads(n)
-                    vals = ex.step(xt, keep=keep)
+                    vals = ex.step(xt, keep=keep if self.steps_done >= self.early
+                                   else keep | set(self.early_values))
                     for name in self.lifs:    # the uint8 spikes the fused update wrote
                         u8 = ex.spikes_u8.get(name)
                         s = (vals[name].to(torch.uint8) if u8 is None else u8).cpu().numpy()
@@ -104,11 +111,16 @@ class ReferenceRun:
                         self.shapes[name], self.orders[name] = s.shape, order
                         self.packed[name].append(np.packbits(s.transpose(order).reshape(-1)))
                     s = None   # no numpy view keeps a spike buffer from being reused
+                    if self.steps_done < self.early:
+                        for o, kept in self.early_values.items():
+                            kept.append(vals[o].cpu().numpy().copy())
                     for o in self.value_names:
                         vals_t[o].append(vals[o].cpu().numpy().astype(np.float32,
                                                                       copy=False))
                     del vals
-                self.steps_done += 1
+                with self._progress:
+                    self.steps_done += 1
+                    self._progress.notify_all()
                 listener = self.listener
                 if listener is not None:       # compare the step now, unless another
                     listener.feed(wait=False)  # thread is comparing (it takes this one)
@@ -117,6 +129,9 @@ class ReferenceRun:
             if torch.get_num_threads() != old:
                 torch.set_num_threads(old)
             self.seconds = time.perf_counter() - t0
+            with self._progress:
+                self._finished = True
+                self._progress.notify_all()
         return self
 
     def start(self, threads=None, slots: "StepSlots | None" = None) -> "ReferenceRun":
@@ -155,6 +170,23 @@ class ReferenceRun:
             self._thread.join()
 
     # reading -------------------------------------------------------------------------------
+    def first_steps(self, n: int) -> FloatRun | None:
+        """The first ``n`` steps as :func:`nircompile.executor.run_float` returns them (every
+        LIF's uint8 spikes, every Output's float32 values, ``[n, B, ...]``), waiting for a
+        started run to reach step ``n``; None where this run keeps fewer early steps or
+        stops (fails, is cancelled) before."""
+        if n > self.early:
+            return None
+        with self._progress:
+            self._progress.wait_for(lambda: self.steps_done >= n or self._finished)
+        if self.steps_done < n:
+            return None
+        run = FloatRun()
+        run.spikes = {name: np.stack([self.spikes(name, t) for t in range(n)])
+                      for name in self.lifs}
+        run.outputs = {o: np.stack(v[:n]) for o, v in self.early_values.items()}
+        return run
+
     def spikes(self, name: str, t: int) -> np.ndarray:
         shape, order = self.shapes[name], self.orders[name]
         n = int(np.prod(shape))
@@ -233,8 +265,11 @@ class ParityRuns:
     reference itself, after the simulation."""
 
     def __init__(self, x, timesteps: int, device: str = "cpu", graph=None,
-                 max_memory=None):
+                 max_memory=None, check_steps: int = 0):
         self.x, self.timesteps, self.device = x, int(timesteps), device
+        #: early steps the traced graph's run keeps for the trace check (one input frame:
+        #: a batch of frames is another computation than the check's single frame)
+        self.check_steps = int(check_steps) if int(np.shape(x)[0]) == 1 else 0
         self.enabled = device == "cpu" and usable_cores() >= 2
         #: whether both references may run beside the simulation (three runs in memory)
         self.both_beside = False
@@ -264,9 +299,16 @@ class ParityRuns:
 
     def start(self, key: str, graph) -> None:
         if self.enabled and graph is not None and key not in self.runs:
-            self.runs[key] = ReferenceRun(graph, self.x, self.timesteps, self.device,
-                                          channels_last=channels_last(key)).start(
-                                              self.share, self.slots)
+            self.runs[key] = ReferenceRun(
+                graph, self.x, self.timesteps, self.device, channels_last=channels_last(key),
+                early=self.check_steps if key == "float_groupnorm" else 0).start(
+                    self.share, self.slots)
+
+    def traced_steps(self, n: int):
+        """The traced graph's first ``n`` steps from its reference run (``float_groupnorm``),
+        when it keeps them (:class:`nircompile.target_contract.StartedWork`); else None."""
+        run = self.runs.get("float_groupnorm")
+        return None if run is None else run.first_steps(n)
 
     def lent(self) -> int:
         """Cores the reference runs may use now: all but the main thread's (all of them

@@ -127,9 +127,10 @@ class _StatsExecutor(FloatExecutor):
 
 
 def run_with_stats(graph: Graph, x: np.ndarray, timesteps: int, n_stats: int | None = None,
-                   gn: bool = True, lif: bool = True) -> CalibRun:
+                   gn: bool = True, lif: bool = True, spikes_from: int | None = 0) -> CalibRun:
     """Run ``graph`` on frames ``x`` ``[B, ...]``; statistics from the first ``n_stats``
-    samples (all when None)."""
+    samples (all when None). ``spikes``: every LIF's uint8 spikes ``[T, B', ...]`` of the
+    samples from ``spikes_from`` on (None: no spikes kept)."""
     (inp,) = [graph.node(n) for n in graph.input_names()]
     xt = as_batch(x, inp.shape)
     B = xt.shape[0]
@@ -139,10 +140,13 @@ def run_with_stats(graph: Graph, x: np.ndarray, timesteps: int, n_stats: int | N
     with torch_threads():
         for _ in range(timesteps):
             vals = ex.step(xt)
-            for n in lifs:
-                trains[n].append(vals[n].to(torch.uint8))
+            if spikes_from is not None:
+                for n in lifs:
+                    trains[n].append(vals[n][spikes_from:].to(torch.uint8))
+            del vals
     run = CalibRun()
-    run.spikes = {n: torch.stack(trains[n]).numpy() for n in lifs}
+    if spikes_from is not None:
+        run.spikes = {n: torch.stack(trains[n]).numpy() for n in lifs}
     run.gn = {n: {"mean": np.stack(ex.gn_mean[n]), "var": np.stack(ex.gn_var[n])}
               for n in ex.gn_mean}
     run.lif = {n: {"max_abs_mem": ex.max_mem[n].numpy().astype(np.float64),

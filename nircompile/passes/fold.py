@@ -312,15 +312,16 @@ class FoldGroupNorm:
         t0 = time.perf_counter()
         T, nc = self.timesteps, len(self.calib)
         both = np.concatenate([self.calib, self.heldout])
-        ref = run_with_stats(graph, both, T, n_stats=nc, gn=True, lif=False)
-        ref_h = {k: v[:, nc:] for k, v in ref.spikes.items()}
+        ref = run_with_stats(graph, both, T, n_stats=nc, gn=True, lif=False, spikes_from=nc)
+        ref_h = ref.spikes
         outs = [graph.inputs(o)[0] for o in graph.output_names()]
         kp = keypoint_layer(graph)
         per_est, runs = {}, {}
         for est in self.candidates:
             folded = fold_groupnorms(graph, ref.gn, est)
-            run = run_with_stats(folded, both, T, n_stats=nc, gn=False, lif=True)
-            test_h = {k: v[:, nc:] for k, v in run.spikes.items()}
+            run = run_with_stats(folded, both, T, n_stats=nc, gn=False, lif=True,
+                                  spikes_from=nc)
+            test_h = run.spikes
             per_est[est] = fidelity_report(ref_h, test_h, outs, kp)
             runs[est] = (folded, run, test_h)
         cands = self.candidates

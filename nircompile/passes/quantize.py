@@ -341,7 +341,8 @@ class Quantize:
             if self.reference is None:
                 self.reference = getattr(src, "heldout_spikes", None)
         if stats is None:
-            stats = run_with_stats(graph, self.calib, self.timesteps, gn=False, lif=True).lif
+            stats = run_with_stats(graph, self.calib, self.timesteps, gn=False, lif=True,
+                                   spikes_from=None).lif
         float_graph = graph.copy() if self.heldout is not None else None
         shapes = graph.infer_shapes()
         L = 2 ** self.bits - 1
