@@ -51,61 +51,100 @@ def check_against_module(loaded, frame: np.ndarray, timesteps: int, graph_run=No
     """Compare ``loaded.graph`` with ``loaded.module`` on ``frame`` (``[1, *model input
     shape]``, float32); returns the report section, records it in ``loaded.source``
     (``trace_check``) and raises :class:`TraceMismatch` on a difference (see module
-    docstring). ``graph_run``: ``steps -> FloatRun | None``, the traced graph's float run on
-    this frame from elsewhere (a target's reference run that runs it anyway); None, or a
-    None result, runs it here (:func:`nircompile.executor.run_float`)."""
-    from nircompile.executor import frames_view, run_float
+    docstring). ``graph_run``: as for :meth:`PendingCheck.finish`."""
+    return start_check(loaded, frame, timesteps).finish(graph_run)
+
+
+def start_check(loaded, frame: np.ndarray, timesteps: int) -> "PendingCheck":
+    """The first half of :func:`check_against_module`: run the model's own forward now;
+    :meth:`PendingCheck.finish` compares the traced graph with it later (a driver finishes
+    the check once a float reference run it started anyway has done those steps, and
+    before anything is written)."""
     graph, model = loaded.graph, _uncompiled(loaded.module)
     loop = graph.meta.get("time_loop") or {}
     steps = steps_compared(graph, timesteps)
-    (inp,) = graph.input_names()
-    gframe = frames_view(np.ascontiguousarray(frame, np.float32), tuple(graph.node(inp).shape))
     lifs = [n for n in graph.lif_names() if graph.node(n).op == "LIF"]
+    pending = PendingCheck(loaded, frame, steps)
     try:
-        ref_out, ref_spk = _module_run(model, frame, steps, loop, lifs)
+        pending.ref_out, pending.ref_spk = _module_run(model, frame, steps, loop, lifs)
     except _ForwardFailed as exc:
-        return _record(loaded, {"steps": 0, "result": f"not compared: the model's forward "
-                                f"raised {type(exc.__cause__).__name__} on the input frame"})
-    got = graph_run(steps) if graph_run is not None else None
-    shared = got is not None
-    if got is None:
-        got = run_float(graph, gframe, steps)
-    gouts = [got.outputs[n] for n in graph.output_names()]
-    problems, n_out, n_pop = [], 0, 0
-    if len(gouts) == len(ref_out) and all(r is not None and g.size == r.size
-                                          for g, r in zip(gouts, ref_out)):
-        for name, g, r in zip(graph.output_names(), gouts, ref_out):
-            n_out += 1
+        pending.section = _record(loaded, {
+            "steps": 0, "result": f"not compared: the model's forward raised "
+                                  f"{type(exc.__cause__).__name__} on the input frame"})
+    return pending
+
+
+class PendingCheck:
+    """A trace check whose model forward has run (:func:`start_check`); :meth:`finish`
+    runs or reads the traced graph's steps and compares."""
+
+    def __init__(self, loaded, frame: np.ndarray, steps: int):
+        self.loaded, self.frame, self.steps = loaded, frame, steps
+        self.ref_out: list = []
+        self.ref_spk: dict = {}
+        #: the report section once finished (or when there was nothing to compare)
+        self.section: dict | None = None
+        self.error: TraceMismatch | None = None
+
+    def finish(self, graph_run=None) -> dict:
+        """Compare; returns the report section, records it in ``loaded.source``
+        (``trace_check``) and raises :class:`TraceMismatch` on a difference.
+        ``graph_run``: ``steps -> FloatRun | None``, the traced graph's float run on this
+        frame from elsewhere (a target's reference run that runs it anyway); None, or a
+        None result, runs it here (:func:`nircompile.executor.run_float`)."""
+        if self.error is not None:
+            raise self.error
+        if self.section is not None:
+            return self.section
+        from nircompile.executor import frames_view, run_float
+        loaded, steps = self.loaded, self.steps
+        graph, ref_out, ref_spk = loaded.graph, self.ref_out, self.ref_spk
+        got = graph_run(steps) if graph_run is not None else None
+        shared = got is not None
+        if got is None:
+            (inp,) = graph.input_names()
+            gframe = frames_view(np.ascontiguousarray(self.frame, np.float32),
+                                 tuple(graph.node(inp).shape))
+            got = run_float(graph, gframe, steps)
+        gouts = [got.outputs[n] for n in graph.output_names()]
+        problems, n_out, n_pop = [], 0, 0
+        if len(gouts) == len(ref_out) and all(r is not None and g.size == r.size
+                                              for g, r in zip(gouts, ref_out)):
+            for name, g, r in zip(graph.output_names(), gouts, ref_out):
+                n_out += 1
+                if (t := _first_difference(g.reshape(r.shape), r)) is not None:
+                    problems.append(f"output {name} at step {t + 1}")
+        for name, r in ref_spk.items():
+            g = got.spikes.get(name)
+            if g is None or g.size != r.size:
+                continue
+            n_pop += 1
             if (t := _first_difference(g.reshape(r.shape), r)) is not None:
-                problems.append(f"output {name} at step {t + 1}")
-    for name, r in ref_spk.items():
-        g = got.spikes.get(name)
-        if g is None or g.size != r.size:
-            continue
-        n_pop += 1
-        if (t := _first_difference(g.reshape(r.shape), r)) is not None:
-            problems.append(f"the spikes of {name} at step {t + 1}")
-    section = {"steps": steps, "outputs": n_out, "populations": n_pop,
-               "graph_run": ("the target's float reference run of the traced graph"
-                             if shared else "its own"),
-               "result": "equal" if not problems else "differs: " + "; ".join(problems)}
-    if n_out + n_pop == 0:
-        section["result"] = "not compared: no output or neuron layer matched one to one"
-    _record(loaded, section)
-    if problems:
-        notes = [w for w in loaded.source.get("warnings", []) if w.startswith("float reference")]
-        if notes:
-            loaded.source.setdefault("warnings", []).append(
-                f"the float graph differs from the model's own forward ({problems[0]}), as "
-                "its float reference note says")
-        else:
-            raise TraceMismatch(
-                f"the traced graph does not compute what the model's forward computes: "
-                f"{problems[0]} differs on the input frame (of {steps} steps compared), so "
-                "nircompile read a form of this model wrongly and deploys nothing; please "
-                "report it with the model, and rewrite that part of the forward in a plainer "
-                "form meanwhile")
-    return section
+                problems.append(f"the spikes of {name} at step {t + 1}")
+        section = {"steps": steps, "outputs": n_out, "populations": n_pop,
+                   "graph_run": ("the target's float reference run of the traced graph"
+                                 if shared else "its own"),
+                   "result": "equal" if not problems else "differs: " + "; ".join(problems)}
+        if n_out + n_pop == 0:
+            section["result"] = "not compared: no output or neuron layer matched one to one"
+        self.section = _record(loaded, section)
+        self.ref_out, self.ref_spk = [], {}
+        if problems:
+            notes = [w for w in loaded.source.get("warnings", [])
+                     if w.startswith("float reference")]
+            if notes:
+                loaded.source.setdefault("warnings", []).append(
+                    f"the float graph differs from the model's own forward ({problems[0]}), "
+                    "as its float reference note says")
+            else:
+                self.error = TraceMismatch(
+                    f"the traced graph does not compute what the model's forward computes: "
+                    f"{problems[0]} differs on the input frame (of {steps} steps compared), "
+                    "so nircompile read a form of this model wrongly and deploys nothing; "
+                    "please report it with the model, and rewrite that part of the forward "
+                    "in a plainer form meanwhile")
+                raise self.error
+        return section
 
 
 def _record(loaded, section: dict) -> dict:

@@ -55,9 +55,9 @@ FRONTENDS = {
 DEFAULT_FRONTEND = "nircompile.frontends.torch_file:load_from_args"
 MODULE_FRONTEND = "nircompile.frontends.torch_file:load_module"
 FAMILY = "nircompile.frontends.family:family_of"
-#: ``(loaded, frame, timesteps, graph_run=None)``: the traced graph against the module's
-#: forward, or refused
-TRACE_CHECK = "nircompile.frontends.snntorch_check:check_against_module"
+#: ``(loaded, frame, timesteps) -> pending``: the trace check's model forward, now;
+#: ``pending.finish(graph_run=None)`` compares the traced graph with it, or refuses
+TRACE_CHECK = "nircompile.frontends.snntorch_check:start_check"
 #: ``(graph, timesteps) -> int``: the steps the trace check compares
 TRACE_CHECK_STEPS = "nircompile.frontends.snntorch_check:steps_compared"
 DEFAULT_INPUT_SOURCE = "default: numpy.random.default_rng(0), U[0,1)"
@@ -99,21 +99,31 @@ def frontend_of(path) -> str:
     return FRONTENDS.get(path.suffix.lower(), DEFAULT_FRONTEND)
 
 
-def check_trace(loaded, frame: np.ndarray, timesteps: int, started=None) -> dict | None:
-    """The traced graph against the model's own forward on ``frame`` ``[1, *input shape]``
-    (models given as an ``nn.Module`` or a ``.pt`` file: :data:`TRACE_CHECK`); refuses a
-    difference (:class:`UserError`). Records ``model.trace_check`` in the report; None for a
-    NIR graph (no forward to compare with). ``started``: the target's start handle; where it
-    runs the traced graph on this frame anyway (``traced_steps``,
-    :class:`~nircompile.target_contract.StartedWork`) the check reads that run's first steps,
-    and the model's forward runs on the cores the handle leaves (``free_cores``)."""
+def check_trace(loaded, frame: np.ndarray, timesteps: int):
+    """The first half of the trace check (models given as an ``nn.Module`` or a ``.pt``
+    file: :data:`TRACE_CHECK`): the model's own forward on ``frame`` ``[1, *input shape]``,
+    now, on every core. Returns the pending check (None for a NIR graph: no forward to
+    compare with), which :func:`finish_trace_check` completes."""
     if loaded.module is None:
         return None
-    from .passes.calibrate import torch_threads
-    free = getattr(started, "free_cores", None)
-    with torch_threads(free() if free is not None else 0):
-        return resolve(TRACE_CHECK)(loaded, frame, timesteps,
-                                    graph_run=getattr(started, "traced_steps", None))
+    return resolve(TRACE_CHECK)(loaded, frame, timesteps)
+
+
+def finish_trace_check(ctx: RunContext) -> None:
+    """Compare the traced graph with the forward the pending check ran (``ctx.pending_check``)
+    and refuse a difference (:class:`UserError`); records ``model.trace_check``. Where the
+    target's start handle runs the traced graph on this input anyway (``traced_steps``,
+    :class:`~nircompile.target_contract.StartedWork`) the check reads that run's first
+    steps instead of running the graph again. The driver finishes it after the pass pipeline
+    (the handle's run has then done those steps beside the passes), and before the target
+    runs, or at once when the pipeline fails."""
+    pending, ctx.pending_check = ctx.pending_check, None
+    if pending is None:
+        return
+    with ctx.timer.phase("trace check"):
+        pending.finish(getattr(ctx.started, "traced_steps", None))
+    for w in (pending.loaded.source or {}).get("warnings", []):
+        ctx.warn(w)
 
 
 def check_steps(loaded, timesteps: int) -> int:
@@ -349,18 +359,22 @@ def run_target(ctx: RunContext, target: Target | None = None) -> int:
     target = target or target_of(ctx.options.target)
     _hand_services(ctx, target)
     compiled = None
-    if ctx.started is None and target.start is not None:   # (the driver may have started it)
-        ctx.started = target.start(ctx)
+    ctx.started = target.start(ctx) if target.start is not None else None
     try:
         if target.needs is not Needs.FLOAT and (target.needs_passes is None
                                                 or target.needs_passes(ctx.graph)):
-            with ctx.timer.phase("passes"):
-                compiled = compile_from_ctx(ctx, quantize=target.needs is Needs.QUANTIZED,
-                                            flow=target.flow(ctx.options))
-            if target.needs is Needs.QUANTIZED:
-                (inp,) = compiled.graph.input_names()
-                node = compiled.graph.node(inp)
-                warn_saturated_input(ctx, float(node.scale), bool(node.signed))
+            try:
+                with ctx.timer.phase("passes"):
+                    compiled = compile_from_ctx(ctx, quantize=target.needs is Needs.QUANTIZED,
+                                                flow=target.flow(ctx.options))
+            except Exception:
+                finish_trace_check(ctx)   # a wrong trace is the first thing to say
+                raise
+        finish_trace_check(ctx)
+        if compiled is not None and target.needs is Needs.QUANTIZED:
+            (inp,) = compiled.graph.input_names()
+            node = compiled.graph.node(inp)
+            warn_saturated_input(ctx, float(node.scale), bool(node.signed))
         t0, before = time.perf_counter(), sum(ctx.timer.phases.values())
         code = target.run(ctx, compiled) or 0
         own = time.perf_counter() - t0 - (sum(ctx.timer.phases.values()) - before)
@@ -395,7 +409,8 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
                  else (default_input(shape), DEFAULT_INPUT_SOURCE))
     calib = options.calib if calib is None else calib
     cal = frames_from(calib, shape, "calibration")[0] if calib is not None else None
-    frame = xs[:1]        # the model's own layout, for the trace check
+    with timer.phase("trace check"):
+        pending = check_trace(loaded, xs[:1], T)
     (inp,) = loaded.graph.input_names()
     gshape = tuple(loaded.graph.node(inp).shape)
     if gshape != shape:  # a 1-d signal (C, L) is the graph's (C, 1, L): the same values
@@ -411,10 +426,7 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
         ctx = RunContext(options=options, graph=loaded.graph, module=loaded.module, x=xs,
                          timesteps=T, out=out, calib=cal, console=console, timer=timer,
                          check_steps=check_steps(loaded, T))
-        if target.start is not None and options.rates_from is None:
-            ctx.started = target.start(ctx)     # e.g. a float reference run the check reads
-        with timer.phase("trace check"):
-            check_trace(loaded, frame, T, ctx.started)
+        ctx.pending_check = pending
         for w in (loaded.source or {}).get("warnings", []):   # e.g. NIR import disagreements
             ctx.warn(w)
         ctx.report.update({
@@ -425,6 +437,7 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
             "input": {"shape": list(xs.shape), "source": x_src},
         })
         if options.rates_from is not None:
+            finish_trace_check(ctx)    # before the measuring run
             _measure_rates(ctx)
         code = run_target(ctx, target)
         ctx.report["warnings"] = ctx.warnings

@@ -41,7 +41,8 @@ class RunContext:
     ``check_steps``: the steps of the traced graph's float run that the driver's trace check
     compares with the model's own forward (0: no check); a ``started`` handle that runs the
     traced graph on this input may keep them for the check
-    (:class:`nircompile.target_contract.StartedWork`).
+    (:class:`nircompile.target_contract.StartedWork`). ``pending_check``: that check, its
+    model forward run, until the driver finishes it (:func:`nircompile.api.finish_trace_check`).
     """
 
     options: CompileOptions
@@ -63,6 +64,7 @@ class RunContext:
     timer: PhaseTimer = field(default_factory=PhaseTimer)
     started: object | None = None
     check_steps: int = 0
+    pending_check: object | None = None
 
     @property
     def args(self) -> CompileOptions:

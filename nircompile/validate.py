@@ -334,7 +334,9 @@ def _validate(args, opts, threads, pool, t_start, console) -> dict:
     loaded = load_model(args.model, opts)
     T = _timesteps(opts, loaded)
     frames = FrameSet(args.data, tuple(loaded.input_shape))
-    check_trace(loaded, frames.frame(0)[None], T)    # before anything is written
+    pending = check_trace(loaded, frames.frame(0)[None], T)    # before anything is written
+    if pending is not None:
+        pending.finish()
     calib = frames_from(opts.calib, frames.shape, "calibration")[0] if opts.calib else None
     header = _header(args, opts, frames, T)
     outdir = Path(args.outdir)
