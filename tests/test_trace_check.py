@@ -103,6 +103,22 @@ def test_a_wrong_trace_is_refused_before_anything_is_written(tmp_path, capsys, m
     assert not out.exists()
 
 
+def test_a_wrong_trace_is_named_before_a_pass_that_fails_on_it(tmp_path, capsys, monkeypatch):
+    """The comparison comes after the pass pipeline (it may read the target's reference
+    run); when a pass fails, the check is finished first, and the wrong trace is what the
+    one line says."""
+    import nircompile.api as api
+    _, ck = _ck(tmp_path)
+    _broken(monkeypatch, _weight_off)
+
+    def failing(*a, **k):
+        raise UserError("a pass failed on the graph")
+    monkeypatch.setattr(api, "compile_from_ctx", failing)
+    code = main([ck, "--target", "loihi2-sim", "-o", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "does not compute what" in err[0], err
+
+
 def test_the_api_refuses_a_wrong_trace_of_a_module(monkeypatch):
     torch.manual_seed(0)
     m = _gain(zoo.ConvLinear())
