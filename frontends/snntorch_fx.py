@@ -84,7 +84,33 @@ _OPAQUE = tuple(c for c in (getattr(snn, "LeakyParallel", None), nn.RNNBase,
                             nn.RNNCellBase) if c is not None)
 
 
+#: tensor factories a forward calls with its sizes one by one (``torch.zeros(x.size(0), n)``)
+_SIZED_FACTORIES = ("zeros", "ones", "empty")
+
+
+def _sizes_as_one_tuple(factory):
+    """``factory`` taking its sizes one by one where one of them is traced: torch's argument
+    parser takes no fx Proxy as a size of its own (``TypeError: zeros() takes 1 positional
+    argument but 2 were given``), but does inside a tuple, which is the same call
+    (``torch.zeros((x.size(0), n))``; fx records it so)."""
+    def call(*size, **kwargs):
+        if len(size) > 1 and any(isinstance(s, fx.Proxy) for s in size):
+            return factory(tuple(size), **kwargs)
+        return factory(*size, **kwargs)
+    return call
+
+
 class _LeafTracer(fx.Tracer):
+    def trace(self, root, concrete_args=None):
+        originals = {n: getattr(torch, n) for n in _SIZED_FACTORIES}
+        try:
+            for n, f in originals.items():
+                setattr(torch, n, _sizes_as_one_tuple(f))
+            return super().trace(root, concrete_args)
+        finally:
+            for n, f in originals.items():
+                setattr(torch, n, f)
+
     def __init__(self, sequence: tuple[int, int] | None = None):
         # snntorch.spikegen's encoders are recorded as one call each (refused by name)
         super().__init__(autowrap_modules=(math, spikegen))
@@ -180,7 +206,7 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
                                      "(supported: take them apart, a, b = x.chunk(2, 1))")
                 return None
             if isinstance(v, tuple) and v[:1] == ("attr",):
-                self.problems.append(self._attribute_problem(str(a.target)))
+                self.problems.append(self._attribute_problem(self._attr_origin(a)))
             elif isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]
             if isinstance(v, _ZeroPad):
@@ -220,7 +246,30 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         self._pads[id(v)] = name
         return name
 
+    def _attr_origin(self, a: fx.Node) -> str:
+        """The module attribute a value computed from model tensors reads (``lif3.mem`` of
+        ``self.v * self.lif3.mem[:, 0]``): a neuron's state where one is read (it is no
+        constant: the neuron changes it at every step), else the first one; the value's own
+        target where it reads none."""
+        seen, pending, found = set(), [a], []
+        while pending:
+            v = pending.pop()
+            if v in seen:
+                continue
+            seen.add(v)
+            if v.op == "get_attr":
+                found.append(str(v.target))
+            pending.extend(v.all_input_nodes)
+        state = [t for t in found
+                 if tuple(self._path(t).rpartition(".")[::2]) in self.states]
+        return (state or sorted(found) or [str(a.target)])[0]
+
     def _attribute_problem(self, target: str) -> str:
+        if target.startswith("_tensor_constant"):   # fx's name of a tensor computed eagerly
+            return (f"{target}: a tensor computed while tracing from module attributes that "
+                    "are no parameters or buffers of a layer (such as a neuron's state "
+                    "self.lif.mem read outside its call, taken at its traced value); take a "
+                    "membrane from the neuron's call: spk, mem = lif(x) with output=True")
         owner = target.rpartition(".")[0]
         return ops.attribute_problem(self._path(target), isinstance(
             operator.attrgetter(owner)(self.root) if owner else self.root, snn.SpikingNeuron))
@@ -1107,6 +1156,20 @@ def _calls_a_neuron_twice(graph: fx.Graph, root: nn.Module) -> bool:
     return False
 
 
+def uninitialised(model: nn.Module) -> str | None:
+    """The refusal of a model holding a parameter or buffer that is not initialised yet
+    (``nn.LazyLinear`` / ``LazyConv2d`` / ``LazyBatchNorm2d`` before their first forward:
+    torch raises at any use of it), naming the first such module; else None."""
+    for path, m in model.named_modules():
+        held = list(m.parameters(recurse=False)) + list(m.buffers(recurse=False))
+        if any(nn.parameter.is_lazy(t) for t in held):
+            return (f"{path or type(model).__name__} ({type(m).__name__}) is not initialised "
+                    "yet: a lazy layer gets its parameters at its first forward "
+                    "(torch.nn.UninitializedParameter until then); load the trained state "
+                    "dict into the model, or call it once on an input, before compiling")
+    return None
+
+
 def trace(model: nn.Module, input_shape) -> Graph:
     """Trace one timestep of ``model`` (see module docstring) into an IR graph.
 
@@ -1114,6 +1177,8 @@ def trace(model: nn.Module, input_shape) -> Graph:
     Raises :class:`UnsupportedModel` listing every unsupported operation with its path.
     """
     model = _uncompiled(model).eval()
+    if (lazy := uninitialised(model)):
+        raise UnsupportedModel(lazy)
     if (extra := _required_extra_arguments(model)):
         steps = next((n for n in extra[1] if "step" in n.lower() or n in ("T", "t", "time")),
                      None)

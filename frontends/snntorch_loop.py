@@ -801,6 +801,11 @@ def _stack_hint(it) -> str:
                 "self.lif.mem, a neuron's state read from outside, which tracing reads as its "
                 "value at reset); record what the neuron returns instead (an init_hidden "
                 "neuron with output=True returns spk, mem)")
+    if it.target in (torch.zeros, torch.zeros_like, torch.ones, torch.empty) or (
+            it.op == "call_method" and it.target == "new_zeros"):
+        return (": a tensor made before the loop and updated at every step (an accumulator "
+                "such as out = torch.zeros(...); out += softmax(mem)); return torch.stack of "
+                "the per-step values (dim=0) and sum them over the time axis after the run")
     if it.target is torch.stack:
         return (": a stack along another axis than time; stack with dim=0 (the outputs are "
                 "[T, B, ...]) and move the axis after the run")

@@ -44,7 +44,7 @@ from nircompile.ir import Graph, GraphError
 from nircompile.resources import (PARAM_COPIES, ResourceError, check_bytes, fmt_bytes,
                                   memory_limit)
 
-from .snntorch_fx import trace
+from .snntorch_fx import trace, uninitialised
 
 CHECKPOINT_KEYS = ("arch", "kwargs", "state_dict", "input_shape", "timesteps")
 MAX_ARCH_CHARS = 200
@@ -482,6 +482,8 @@ def _traced(model: nn.Module, what: str, shape, T, input_shape, timesteps, sourc
     """Check, size and trace a built ``model``: ``shape``/``T`` from the file (or None) are
     overridden by ``input_shape``/``timesteps``, then taken from the model's attributes."""
     model = model.eval()
+    if (lazy := uninitialised(model)):
+        raise UserError(f"{what}: {lazy}")
     _check_finite(model, what)
     _refuse_hooks(model, what)
     if input_shape is not None:
