@@ -42,8 +42,9 @@ def test_full_pipeline_report(compiled, small):
                             "fold-pool-into-linear", "insert-readout", "lower-reset-none",
                             "lower-concat", "select-channels", "compose-convs", "lower-add",
                             "compose-upsample",
-                            "compose-dense", "identity-groups", "split-shared-synapses",
-                            "absorb-bias", "check-lowered", "quantize", "check-limits"]
+                            "compose-dense", "identity-groups", "neuron-before-flatten",
+                            "split-shared-synapses", "absorb-bias", "check-lowered", "quantize",
+                            "check-limits"]
     assert check_lowered(r.folded_graph) == [] and check_lowered(r.graph) == []
     assert all(r.graph.node(n).quant is not None for n in r.graph.lif_names())
     assert r.folded_graph.node("stem.lif").quant is None

@@ -564,6 +564,54 @@ class SelectChannelsIntoConv:
         return graph, bool(done)
 
 
+class NeuronBeforeFlatten:
+    """``syn -> Flatten -> LIF -> Linear`` becomes ``syn -> LIF -> Flatten -> Linear``: a
+    neuron layer reading a flattened current (``lif(F.avg_pool2d(conv(x), 2).view(-1, n))``,
+    snnTorch's NIR tutorial) is the same neurons with their ``(C, H, W)`` shape, C order.
+    The LIF updates every neuron on its own, so flattening before or after it computes the
+    same values bit for bit; its per-neuron ``(N,)`` parameters and start states take the
+    synapse's shape (scalars stay). Done where the Flatten feeds only that LIF, the LIF
+    reads only the Flatten and has no recurrent group, and every reader of its spikes is a
+    ``Linear`` (the lowered form's place of a Flatten)."""
+
+    name = "neuron-before-flatten"
+    _PARAMS = ("beta", "threshold", "bias", "alpha", "mem_init", "syn_init")
+
+    def __init__(self):
+        self.report = {}
+
+    def __call__(self, graph: Graph):
+        shapes = graph.infer_shapes()
+        moved = []
+        for f in graph.of_type(Flatten):
+            (src,) = graph.inputs(f)
+            cons = graph.consumers(f)
+            if not graph.node(src).is_synapse or len(cons) != 1:
+                continue
+            lif_name, shp = cons[0], tuple(shapes[src])
+            lif = graph.node(lif_name)
+            if not isinstance(lif, LIF) or graph.inputs(lif_name) != [f] or \
+                    lif.recurrent is not None or len(shp) < 2:
+                continue
+            readers = graph.consumers(lif_name)
+            if not readers or not all(isinstance(graph.node(r), Linear) for r in readers):
+                continue
+            n = int(np.prod(shp))
+            params = {k: getattr(lif, k) for k in self._PARAMS if getattr(lif, k) is not None}
+            if any(np.size(v) not in (1, n) for v in params.values()):
+                continue
+            for k, v in params.items():
+                if np.size(v) == n:
+                    setattr(lif, k, np.asarray(v).reshape(shp))
+            graph.replace_input(lif_name, f, src)
+            graph.set_inputs(f, [lif_name])
+            for r in readers:
+                graph.replace_input(r, lif_name, f)
+            moved.append(lif_name)
+        self.report = {"moved": moved}
+        return graph, bool(moved)
+
+
 class SplitSharedSynapses:
     """A synapse read by several LIFs (one conv's current driving two neuron layers, or a
     sum of synapses after :class:`LowerAdd` gave each reader the summands) becomes one

@@ -6,7 +6,8 @@
     compose-pools, fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat,
     select-channels, compose-convs,
     lower-add (to a fixed point), compose-upsample, compose-dense, identity-groups,
-    split-shared-synapses, absorb-bias, check-lowered, quantize (unless quantize=False),
+    neuron-before-flatten, split-shared-synapses, absorb-bias, check-lowered,
+    quantize (unless quantize=False),
     [the target's flow], check-limits
 
 A target declares its *flow*: the names of the passes of :data:`TARGET_PASSES` it needs
@@ -53,7 +54,8 @@ from .fold import FoldBatchNorm, FoldGroupNorm
 from .input_scale import ScaleInput
 from .limits import CheckLimits, load_profile
 from .lower import (AbsorbBias, CheckLowered, FoldPoolIntoLinear, IdentityGroups, LowerAdd,
-                    LowerConcat, SelectChannelsIntoConv, SplitSharedSynapses)
+                    LowerConcat, NeuronBeforeFlatten, SelectChannelsIntoConv,
+                    SplitSharedSynapses)
 from .manager import PassManager, pass_name
 from .quantize import Quantize
 from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
@@ -61,8 +63,8 @@ from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 LOWERING = ("canonicalize", "scale-input", "fold-batchnorm", "fold-scale", "fold-groupnorm",
             "lower-maxpool", "compose-pools", "fold-pool-into-linear", "insert-readout",
             "lower-reset-none", "lower-concat", "select-channels", "compose-convs", "lower-add",
-            "compose-upsample", "compose-dense", "identity-groups", "split-shared-synapses",
-            "absorb-bias", "check-lowered")
+            "compose-upsample", "compose-dense", "identity-groups", "neuron-before-flatten",
+            "split-shared-synapses", "absorb-bias", "check-lowered")
 DEFAULT_BUDGET_MACS = 1.0e11
 _d = lambda name: OPTIONS[name].default  # noqa: E731
 RUNS_PER_FRAME = 3.5  # reference + 2 GN estimators on calib+held-out, quant fidelity on held-out
@@ -208,7 +210,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
               ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
               SelectChannelsIntoConv(), ComposeConvs(), LowerAdd(), ComposeUpsample(),
-              ComposeDense(), IdentityGroups(), SplitSharedSynapses(), AbsorbBias(),
+              ComposeDense(), IdentityGroups(), NeuronBeforeFlatten(), SplitSharedSynapses(),
+              AbsorbBias(),
               CheckLowered()]
     q = None
     if quantize:
@@ -261,7 +264,9 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                                                     "lower-concat", "select-channels",
                                                     "compose-convs",
                                                     "lower-add", "compose-upsample",
-                                                    "identity-groups", "split-shared-synapses",
+                                                    "identity-groups",
+                                                    "neuron-before-flatten",
+                                                    "split-shared-synapses",
                                                     "absorb-bias")},
         **({"flow": {f: pm.reports.get(f) for f in flow}} if flow else {}),
         "warnings": warnings,
