@@ -57,7 +57,8 @@ from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hin
                             index_name, InplaceProxy, NeuronProxy, PartsProxy,
                             inplace_updates, known_parts, neuron_outputs, neuron_states,
                             one_step, positional_calls, reads_by_step, reset_in_step,
-                            SequenceInput, PASS_THROUGH)
+                            SequenceInput, PASS_THROUGH, state_read_refusal,
+                            watch_state_reads)
 from .snntorch_permute import axis_order, flatten_dims, read_steps_unpermuted, unsqueeze_dim
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
@@ -1156,6 +1157,26 @@ def _calls_a_neuron_twice(graph: fx.Graph, root: nn.Module) -> bool:
     return False
 
 
+def _traced_step(root: nn.Module, input_shape):
+    """``(fx graph, sequence, reads)`` of the model's step (:func:`_trace_sequence` where
+    the plain trace fails); the refusal in place of the graph where neither traces (raised
+    by the caller after it looked at what the forward did while it was traced)."""
+    try:
+        return _LeafTracer().trace(root), None, None
+    except Exception as exc:  # fx raises many types for data-dependent control flow
+        if (encoder := encoder_in_forward(exc)):
+            return UnsupportedModel(encoder), None, None
+        refusal = UnsupportedModel(
+            f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free "
+            f"of data-dependent Python control flow{fx_hint(str(exc))}")
+        refusal.__cause__ = exc
+        try:
+            return _trace_sequence(root, len(tuple(input_shape)), refusal)
+        except UserError as e:
+            return e, None, None
+
+
 def uninitialised(model: nn.Module) -> str | None:
     """The refusal of a model holding a parameter or buffer that is not initialised yet
     (``nn.LazyLinear`` / ``LazyConv2d`` / ``LazyBatchNorm2d`` before their first forward:
@@ -1193,20 +1214,14 @@ def trace(model: nn.Module, input_shape) -> Graph:
     held = tensor_attributes(model)
     sequence = None   # the time axis where the forward reads the sizes of a sequence
     try:
-        try:
-            fx_graph = _LeafTracer().trace(root)
-        except Exception as exc:  # fx raises many types for data-dependent control flow
-            if (encoder := encoder_in_forward(exc)):
-                raise UnsupportedModel(encoder) from exc
-            refusal = UnsupportedModel(
-                f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
-                f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free "
-                f"of data-dependent Python control flow{fx_hint(str(exc))}")
-            refusal.__cause__ = exc
-            fx_graph, sequence, reads = _trace_sequence(root, len(tuple(input_shape)),
-                                                        refusal)
+        with watch_state_reads(model) as state_reads:
+            fx_graph, sequence, reads = _traced_step(root, input_shape)
     finally:
         assigned = assigned_in_step(model, held)
+    if state_reads:
+        raise UnsupportedModel(state_read_refusal(state_reads))
+    if isinstance(fx_graph, Exception):
+        raise fx_graph
     if assigned:
         raise UnsupportedModel(assigned)
     # a loop's input is [T, B, *frame] (or another order of those axes); a graph without a

@@ -34,6 +34,7 @@ Anything else raises :class:`UnsupportedModel` naming the first difference.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import operator
 
@@ -71,6 +72,71 @@ def neuron_states(model: torch.nn.Module) -> dict[tuple[str, str], torch.Tensor]
                         and k not in kept:
                     states[(path, k)] = v
     return states
+
+
+#: torch functions that read only a tensor's size, type or place (``init_leaky()``'s
+#: ``torch.zeros_like(self.mem, device=self.mem.device)``), not its values
+_SIZE_ONLY = frozenset({torch.zeros_like, torch.empty_like, torch.Tensor.size,
+                        torch.Tensor.dim, torch.Tensor.numel, torch.Tensor.__len__,
+                        torch.Tensor.new_zeros, torch.Tensor.new_empty})
+
+
+class _NeuronState(torch.Tensor):
+    """A neuron's state tensor while the forward is traced: the neuron modules are leaves
+    (not run), so a torch operation on its values comes from the forward reading the state
+    outside the neuron's call (``self.lif.mem[:, 0]``), which tracing would take as a
+    constant of its present value; each such read is recorded in :data:`_STATE_READS`."""
+
+    @classmethod
+    def __torch_function__(cls, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        flat = list(args) + list(kwargs.values())
+        if any(isinstance(a, fx.Proxy) for a in flat):
+            return NotImplemented   # fx records it (a get_attr of the state, named later)
+        if func not in _SIZE_ONLY and getattr(func, "__name__", "") != "__get__":
+            _STATE_READS.extend(getattr(a, "_state_path", "?") for a in flat
+                                if isinstance(a, _NeuronState))
+        with torch._C.DisableTorchFunctionSubclass():
+            return func(*args, **kwargs)
+
+
+_STATE_READS: list[str] = []
+
+
+@contextlib.contextmanager
+def watch_state_reads(model: torch.nn.Module):
+    """While tracing: each neuron's state tensor (:func:`neuron_states`) stands in as a
+    :class:`_NeuronState`; yields the list of ``path.name`` of the states whose values the
+    forward read. The tensors are put back after (where the forward did not replace them)."""
+    swapped = []
+    for (path, k), v in neuron_states(model).items():
+        m = model.get_submodule(path)
+        w = v.as_subclass(_NeuronState)
+        w._state_path = f"{path}.{k}" if path else k
+        if k in m._buffers:
+            m._buffers[k] = w
+        else:
+            object.__setattr__(m, k, w)
+        swapped.append((m, k, v, w))
+    _STATE_READS.clear()
+    reads: list[str] = []
+    try:
+        yield reads
+    finally:
+        reads.extend(dict.fromkeys(_STATE_READS))
+        _STATE_READS.clear()
+        for m, k, v, w in swapped:
+            if k in m._buffers and m._buffers[k] is w:
+                m._buffers[k] = v
+            elif vars(m).get(k) is w:
+                object.__setattr__(m, k, v)
+
+
+def state_read_refusal(reads: list[str]) -> str:
+    return (f"{reads[0]}: the forward reads the neuron's state outside its call (tracing would "
+            "take it as a constant of its present value, while the neuron changes it at every "
+            "step); take the membrane from the neuron's call: spk, mem = lif(x) with "
+            "output=True, and compute from that")
 
 
 def reset_in_step(model: torch.nn.Module, before: dict) -> str | None:
