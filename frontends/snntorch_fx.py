@@ -57,7 +57,8 @@ from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hin
                             index_name, InplaceProxy, NeuronProxy, PartsProxy,
                             inplace_updates, known_parts, neuron_outputs, neuron_states,
                             one_step, positional_calls, reads_by_step, reset_in_step,
-                            SequenceInput, PASS_THROUGH)
+                            SequenceInput, PASS_THROUGH, state_read_refusal,
+                            watch_state_reads)
 from .snntorch_permute import axis_order, flatten_dims, read_steps_unpermuted, unsqueeze_dim
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
@@ -84,7 +85,33 @@ _OPAQUE = tuple(c for c in (getattr(snn, "LeakyParallel", None), nn.RNNBase,
                             nn.RNNCellBase) if c is not None)
 
 
+#: tensor factories a forward calls with its sizes one by one (``torch.zeros(x.size(0), n)``)
+_SIZED_FACTORIES = ("zeros", "ones", "empty")
+
+
+def _sizes_as_one_tuple(factory):
+    """``factory`` taking its sizes one by one where one of them is traced: torch's argument
+    parser takes no fx Proxy as a size of its own (``TypeError: zeros() takes 1 positional
+    argument but 2 were given``), but does inside a tuple, which is the same call
+    (``torch.zeros((x.size(0), n))``; fx records it so)."""
+    def call(*size, **kwargs):
+        if len(size) > 1 and any(isinstance(s, fx.Proxy) for s in size):
+            return factory(tuple(size), **kwargs)
+        return factory(*size, **kwargs)
+    return call
+
+
 class _LeafTracer(fx.Tracer):
+    def trace(self, root, concrete_args=None):
+        originals = {n: getattr(torch, n) for n in _SIZED_FACTORIES}
+        try:
+            for n, f in originals.items():
+                setattr(torch, n, _sizes_as_one_tuple(f))
+            return super().trace(root, concrete_args)
+        finally:
+            for n, f in originals.items():
+                setattr(torch, n, f)
+
     def __init__(self, sequence: tuple[int, int] | None = None):
         # snntorch.spikegen's encoders are recorded as one call each (refused by name)
         super().__init__(autowrap_modules=(math, spikegen))
@@ -180,7 +207,7 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
                                      "(supported: take them apart, a, b = x.chunk(2, 1))")
                 return None
             if isinstance(v, tuple) and v[:1] == ("attr",):
-                self.problems.append(self._attribute_problem(str(a.target)))
+                self.problems.append(self._attribute_problem(self._attr_origin(a)))
             elif isinstance(v, tuple) and v and isinstance(v[0], str):
                 return v[0]
             if isinstance(v, _ZeroPad):
@@ -220,7 +247,30 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         self._pads[id(v)] = name
         return name
 
+    def _attr_origin(self, a: fx.Node) -> str:
+        """The module attribute a value computed from model tensors reads (``lif3.mem`` of
+        ``self.v * self.lif3.mem[:, 0]``): a neuron's state where one is read (it is no
+        constant: the neuron changes it at every step), else the first one; the value's own
+        target where it reads none."""
+        seen, pending, found = set(), [a], []
+        while pending:
+            v = pending.pop()
+            if v in seen:
+                continue
+            seen.add(v)
+            if v.op == "get_attr":
+                found.append(str(v.target))
+            pending.extend(v.all_input_nodes)
+        state = [t for t in found
+                 if tuple(self._path(t).rpartition(".")[::2]) in self.states]
+        return (state or sorted(found) or [str(a.target)])[0]
+
     def _attribute_problem(self, target: str) -> str:
+        if target.startswith("_tensor_constant"):   # fx's name of a tensor computed eagerly
+            return (f"{target}: a tensor computed while tracing from module attributes that "
+                    "are no parameters or buffers of a layer (such as a neuron's state "
+                    "self.lif.mem read outside its call, taken at its traced value); take a "
+                    "membrane from the neuron's call: spk, mem = lif(x) with output=True")
         owner = target.rpartition(".")[0]
         return ops.attribute_problem(self._path(target), isinstance(
             operator.attrgetter(owner)(self.root) if owner else self.root, snn.SpikingNeuron))
@@ -1107,6 +1157,40 @@ def _calls_a_neuron_twice(graph: fx.Graph, root: nn.Module) -> bool:
     return False
 
 
+def _traced_step(root: nn.Module, input_shape):
+    """``(fx graph, sequence, reads)`` of the model's step (:func:`_trace_sequence` where
+    the plain trace fails); the refusal in place of the graph where neither traces (raised
+    by the caller after it looked at what the forward did while it was traced)."""
+    try:
+        return _LeafTracer().trace(root), None, None
+    except Exception as exc:  # fx raises many types for data-dependent control flow
+        if (encoder := encoder_in_forward(exc)):
+            return UnsupportedModel(encoder), None, None
+        refusal = UnsupportedModel(
+            f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free "
+            f"of data-dependent Python control flow{fx_hint(str(exc))}")
+        refusal.__cause__ = exc
+        try:
+            return _trace_sequence(root, len(tuple(input_shape)), refusal)
+        except UserError as e:
+            return e, None, None
+
+
+def uninitialised(model: nn.Module) -> str | None:
+    """The refusal of a model holding a parameter or buffer that is not initialised yet
+    (``nn.LazyLinear`` / ``LazyConv2d`` / ``LazyBatchNorm2d`` before their first forward:
+    torch raises at any use of it), naming the first such module; else None."""
+    for path, m in model.named_modules():
+        held = list(m.parameters(recurse=False)) + list(m.buffers(recurse=False))
+        if any(nn.parameter.is_lazy(t) for t in held):
+            return (f"{path or type(model).__name__} ({type(m).__name__}) is not initialised "
+                    "yet: a lazy layer gets its parameters at its first forward "
+                    "(torch.nn.UninitializedParameter until then); load the trained state "
+                    "dict into the model, or call it once on an input, before compiling")
+    return None
+
+
 def trace(model: nn.Module, input_shape) -> Graph:
     """Trace one timestep of ``model`` (see module docstring) into an IR graph.
 
@@ -1114,6 +1198,8 @@ def trace(model: nn.Module, input_shape) -> Graph:
     Raises :class:`UnsupportedModel` listing every unsupported operation with its path.
     """
     model = _uncompiled(model).eval()
+    if (lazy := uninitialised(model)):
+        raise UnsupportedModel(lazy)
     if (extra := _required_extra_arguments(model)):
         steps = next((n for n in extra[1] if "step" in n.lower() or n in ("T", "t", "time")),
                      None)
@@ -1128,20 +1214,14 @@ def trace(model: nn.Module, input_shape) -> Graph:
     held = tensor_attributes(model)
     sequence = None   # the time axis where the forward reads the sizes of a sequence
     try:
-        try:
-            fx_graph = _LeafTracer().trace(root)
-        except Exception as exc:  # fx raises many types for data-dependent control flow
-            if (encoder := encoder_in_forward(exc)):
-                raise UnsupportedModel(encoder) from exc
-            refusal = UnsupportedModel(
-                f"torch.fx cannot trace the model's step ({type(exc).__name__}: "
-                f"{str(exc).splitlines()[0] if str(exc) else ''}); one timestep must be free "
-                f"of data-dependent Python control flow{fx_hint(str(exc))}")
-            refusal.__cause__ = exc
-            fx_graph, sequence, reads = _trace_sequence(root, len(tuple(input_shape)),
-                                                        refusal)
+        with watch_state_reads(model) as state_reads:
+            fx_graph, sequence, reads = _traced_step(root, input_shape)
     finally:
         assigned = assigned_in_step(model, held)
+    if state_reads:
+        raise UnsupportedModel(state_read_refusal(state_reads))
+    if isinstance(fx_graph, Exception):
+        raise fx_graph
     if assigned:
         raise UnsupportedModel(assigned)
     # a loop's input is [T, B, *frame] (or another order of those axes); a graph without a
