@@ -25,8 +25,8 @@ CubaLIF        LIF with ``alpha = 1 - dt/tau_syn`` (snnTorch ``Synaptic``; ``tau
                no current memory, a plain LIF); ``v_leak`` with a current memory: error
 N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Conv1d/Scale ``W``: the LIF's
                ``recurrent`` synapse (previous step's spikes); ``W`` also read from other
-               nodes (spyx): ``W`` feed-forward and its bias-free copy recurrent; other
-               loops: error
+               nodes (spyx): ``W`` feed-forward and its bias-free copy recurrent; an
+               edge ``N -> N``: the loop through an identity (ones); other loops: error
 NIRGraph       nested graphs are inlined (names ``sub.node``; snnTorch's RLeaky export)
 Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
 Delay          a whole number of steps ``delay / dt``, the same for every neuron: IR ``Delay``
@@ -153,10 +153,19 @@ def _read_untyped(path):
     import nir
     from nir.serialization import hdf2dict
 
-    def fill(d):
+    known = set(vars(nir.ir).get("__all_ir", ())) or \
+        set(nir.ir.__all__) - {"NIRNode", "str2NIRNode", "dict2NIRNode"}
+
+    def fill(d, where="the graph", node=True):
         if isinstance(d, dict):
             t = d.get("type")
             t = t.decode() if isinstance(t, bytes) else t
+            if node and str(t) not in known:
+                # (nir's reader says only "AssertionError" or "KeyError: 'type'")
+                raise ValueError(f"{where} has type {str(t)[:40]!r}, which is not a NIR node "
+                                 f"type (nir {getattr(nir, '__version__', '')} knows "
+                                 f"{', '.join(sorted(known))})" if t is not None else
+                                 f"{where} has no 'type' entry, so it is no NIR node")
             if t in ("Conv1d", "Conv2d") and "input_shape" not in d:
                 d["input_shape"] = None
             if t == "NIRGraph":
@@ -166,8 +175,12 @@ def _read_untyped(path):
                 d["type_check"] = False
                 if "edges" in d:   # node names as HDF5 keeps them: strings
                     d["edges"] = [_edge(e) for e in d["edges"]]
-            for v in d.values():
-                fill(v)
+            for k, v in d.items():   # a graph's nodes are nodes; other entries are not
+                if t == "NIRGraph" and k == "nodes" and isinstance(v, dict):
+                    for name, n in v.items():
+                        fill(n, f"node {str(name)!r}", True)
+                else:
+                    fill(v, where, False)
     with h5py.File(path, "r") as f:
         data = hdf2dict(f["node"])
     fill(data)
@@ -224,11 +237,20 @@ class _Converter:
             if msgs:
                 self.problems += [f"{name} ({node.op}): {m}" for m in msgs]
                 return None
-            self.shapes[name] = tuple(int(s) for s in node.output_shape(
-                [self.shapes[i] for i in inputs]))
+            shape = tuple(int(s) for s in node.output_shape([self.shapes[i] for i in inputs]))
         except Exception as exc:
             self.problems.append(f"{name} ({node.op}): cannot infer shape ({_first_line(exc)})")
             return None
+        if shape and min(shape) < 1:
+            # (an Affine of 0 outputs, a conv whose window is larger than its padded input):
+            # every target needs at least one value per signal (the integer lowering raised
+            # an internal error on a population of no neurons)
+            self.problems.append(f"{name} ({node.op}): its output {list(shape)} holds no "
+                                 "values (a layer of 0 units, or a window larger than its "
+                                 "input); re-export the model with at least one unit per "
+                                 "layer")
+            return None
+        self.shapes[name] = shape
         return name
 
     def _unique(self, base):
@@ -272,7 +294,8 @@ class _Converter:
             cyc = [e[0] for e in nx.find_cycle(dg)]
             raise UnsupportedNIR(f"NIR graph has a loop through {cyc} that is not a neuron's "
                                  "own recurrent synapse (neuron -> Affine/Linear/Conv2d/Conv1d/"
-                                 "Scale -> same neuron); nircompile supports only those loops")
+                                 "Scale -> same neuron, or neuron -> itself); nircompile "
+                                 "supports only those loops")
         inputs = [k for k, n in nodes.items() if isinstance(n, nir.Input)]
         if len(inputs) != 1:
             raise UnsupportedNIR(f"NIR graph has {len(inputs)} Input nodes; nircompile needs "
@@ -667,7 +690,7 @@ def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
     if dt is not None:
         source = "option"
     elif "dt" in gmeta:
-        dt, source = float(np.asarray(gmeta["dt"])), "file"
+        dt, source = _one_number(gmeta["dt"], "dt"), "file"
     else:
         dt, source = DEFAULT_DT, "default"
     dt = check_dt(dt)
@@ -675,6 +698,19 @@ def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
             and _text(gmeta.get("nircompile.if_r", "")) != "1/dt":
         source = "default"   # nircompile's earlier files wrote IF with r = 1 (v += I)
     return _Converter(ng, dt, input_shape, source).run()
+
+
+def _one_number(v, key: str) -> float:
+    """Graph metadata ``key`` as one number: a scalar or an array of one element (``[1e-4]``
+    holds one step as well as ``1e-4``); a UserError naming the key otherwise."""
+    try:
+        a = np.asarray(v, dtype=np.float64)
+        if a.size == 1:
+            return float(a.reshape(-1)[0])
+    except (TypeError, ValueError):
+        pass
+    raise UserError(f"the graph metadata {key!r} ({str(v)[:40]}) is not one number; fix it "
+                    "or re-export the graph")
 
 
 def check_dt(dt) -> float:
@@ -700,7 +736,7 @@ def load(path: str | Path, input_shape=None, timesteps: int | None = None,
     gmeta = _meta(ng)
     T = timesteps
     if T is None and "timesteps" in gmeta:
-        T = int(np.asarray(gmeta["timesteps"]))
+        T = int(_one_number(gmeta["timesteps"], "timesteps"))
     (inp,) = [graph.node(n) for n in graph.input_names()]
     source = {"path": str(path), "format": "nir",
               "producer": _text(gmeta.get("nircompile.producer", "unknown")),

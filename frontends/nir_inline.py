@@ -124,7 +124,8 @@ def flatten(ng, problems: list[str], duplicates: list | None = None):
 def take_recurrent(nodes: dict, edges: list) -> dict:
     """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only by ``N``,
     and read from ``N``) from ``nodes``/``edges``; returns ``{N: [(W name, W), ...]}`` (a
-    neuron with several such loops receives their sum).
+    neuron with several such loops receives their sum). A neuron's edge to itself,
+    ``N -> N``, is the loop through an identity: ``W`` a ``Scale`` of ones.
 
     ``W`` read from ``N`` alone is the snnTorch form (``RLeaky``/``RSynaptic``: the subgraph's
     input enters ``N``). ``W`` read from ``N`` and from other nodes is spyx's form (its
@@ -133,6 +134,16 @@ def take_recurrent(nodes: dict, edges: list) -> dict:
     as ``N``'s feed-forward synapse of the other inputs, and its bias-free copy is the
     recurrent synapse."""
     found = {}
+    selfs = [a for a, b in dict.fromkeys(edges) if a == b
+             and type(nodes.get(a)).__name__ in NEURON_TYPES]
+    if selfs:
+        # a neuron's edge to itself: NIR sums its previous step's spikes into its input (an
+        # edge that closes a loop delivers the previous step), the loop through an identity
+        # synapse: a Scale of ones (one value, fits any population)
+        import nir
+        for n in selfs:
+            found.setdefault(n, []).append((f"{n} -> {n}", nir.Scale(np.ones(1, np.float32))))
+        edges[:] = [e for e in edges if not (e[0] == e[1] and e[0] in selfs)]
     pre: dict[str, list] = {}
     post: dict[str, list] = {}
     for a, b in edges:

@@ -9,6 +9,7 @@ chunks, fill values). A NIR file written by ``nir.write`` uses none of that, so
 * datasets declaring more than :data:`MAX_EXPANSION` times the bytes they store (more than
   deflate can compress) or, together, more than the memory available;
 * non-finite floating-point values (an infinite threshold would quantize to nothing);
+  parameters that are not real numbers (text, complex) where NIR holds numbers;
 * a graph metadata ``timesteps`` that is not a positive integer, a ``dt`` that is not a
   positive number; node ``stride`` / ``dilation`` / ``groups`` / ``kernel_size`` below 1;
   fractional node shapes;
@@ -42,6 +43,10 @@ READ_SECONDS_PER_NODE = 0.005
 SHAPE_KEYS = ("shape", "input_shape", "input_type", "output_type")
 #: integer node parameters that are counts or steps (>= 1)
 POSITIVE_KEYS = ("stride", "dilation", "groups", "kernel_size")
+#: node parameters that are numbers (a Conv's ``padding`` may be text: 'same', 'valid')
+NUMERIC_KEYS = ("weight", "bias", "tau", "tau_mem", "tau_syn", "r", "v_leak", "v_threshold",
+                "v_reset", "w_in", "threshold", "scale", "delay", "start_dim", "end_dim",
+                ) + POSITIVE_KEYS + SHAPE_KEYS
 
 
 class UnsafeNIR(UserError):
@@ -155,6 +160,16 @@ def _check_expansion(name: str, ds, path: Path) -> None:
 def _check_dataset(name: str, ds, path: Path, limit: int, option: bool) -> None:
     kind = ds.dtype.kind
     leaf = name.rsplit("/", 1)[-1]
+    parts = name.strip("/").split("/")
+    if parts[:2] == ["node", "nodes"] and "metadata" not in parts and (
+            kind == "c" or (kind not in "biuf" and (
+                leaf in NUMERIC_KEYS or parts[-2] in ("input_type", "output_type")))):
+        # text where a number belongs raised an internal error on conversion; complex
+        # numbers lost their imaginary part silently (NIR's parameters are real)
+        what = "complex numbers" if kind == "c" else \
+            f"{'text' if kind in 'SUO' else ds.dtype.str} values, not numbers"
+        raise UnsafeNIR(f"{path}: {_node_of(name)} holds {what}; every NIR parameter is a "
+                        "real number (an array of float or int). Fix the node and re-export")
     if kind == "f":
         a = ds[()]
         if not np.isfinite(a).all():
@@ -163,12 +178,12 @@ def _check_dataset(name: str, ds, path: Path, limit: int, option: bool) -> None:
                             "re-export")
     if name.strip("/") == "node/metadata/timesteps":
         v = ds[()]
-        if kind not in "iu" or np.ndim(v) != 0 or int(v) < 1:
+        if kind not in "iu" or np.size(v) != 1 or int(np.ravel(v)[0]) < 1:   # ([T]: T)
             raise UnsafeNIR(f"{path}: the graph metadata 'timesteps' ({str(v)[:40]}) is not a "
                             "positive integer; fix it or re-export the graph")
     if name.strip("/") == "node/metadata/dt":
         v = ds[()]
-        if kind not in "fiu" or np.ndim(v) != 0 or not float(v) > 0:
+        if kind not in "fiu" or np.size(v) != 1 or not float(np.ravel(v)[0]) > 0:
             raise UnsafeNIR(f"{path}: the graph metadata 'dt' ({str(v)[:40]}) is not a "
                             "positive number of seconds; fix it or re-export the graph")
     if leaf in POSITIVE_KEYS and name.strip("/").startswith("node/nodes/"):

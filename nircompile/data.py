@@ -40,11 +40,19 @@ def as_float_frames(a, what: str) -> np.ndarray:
 
 
 def batch_of(a: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
-    """``[B, *shape]`` from ``a`` of shape ``shape`` or ``[B, *shape]``."""
+    """``[B, *shape]`` from ``a`` of shape ``shape`` or ``[B, *shape]``, or of those shapes
+    less ``shape``'s axes of size 1 (the same values in C order: a NIR file's 1-d signal
+    ``(C, L)``, which the model holds as ``(C, 1, L)``)."""
     if tuple(a.shape) == tuple(shape):
         return a[None]
     if a.ndim == len(shape) + 1 and tuple(a.shape[1:]) == tuple(shape) and a.shape[0] >= 1:
         return a
+    lean = tuple(d for d in shape if d != 1)
+    if lean != tuple(shape):
+        if tuple(a.shape) == lean:
+            return a.reshape((1,) + tuple(shape))
+        if a.ndim == len(lean) + 1 and tuple(a.shape[1:]) == lean and a.shape[0] >= 1:
+            return a.reshape((a.shape[0],) + tuple(shape))
     raise UserError(f"{what} has shape {list(a.shape)}, the model needs "
                     f"[B, {', '.join(map(str, shape))}] or [{', '.join(map(str, shape))}]")
 

@@ -25,13 +25,16 @@ class OptionError(UserError):
 
     def __init__(self, option: str, value, problem: str):
         self.option, self.value, self.problem = option, value, problem
-        super().__init__(f"{option}={value!r} {problem}")
+        super().__init__(f"{option} {problem}" if value is None else
+                         f"{option}={value!r} {problem}")
 
     @property
     def flag(self) -> str:
         return "--" + self.option.replace("_", "-")
 
     def cli_message(self) -> str:
+        if self.value is None:   # an option not given ("--timesteps is not given ...")
+            return f"{self.flag} {self.problem}"
         return f"{self.flag} {self.value} {self.problem}"
 
 
