@@ -107,6 +107,18 @@ DEFAULT_DT = 1e-4  # snnTorch's convention (export_nir.py / import_nir.py)
 MAX_IDENTITY = 2048   # largest flat population given an N x N identity synapse (16 MiB)
 
 
+def _vector(b, n: int, what: str) -> np.ndarray:
+    """A synapse's bias as a flat float32 vector: its axes other than those of size 1 must be
+    ``[n]`` (``(n,)``, ``(1, n)``, ``(n, 1, 1)``) or none (one value); a ``_Fail`` otherwise
+    (a ``(2, 4)`` bias of 8 outputs fits no reading of NIR's ``W x + b``; it was flattened).
+    The IR's checks refuse a bias of the wrong size in one line."""
+    b = np.asarray(b, np.float32)
+    if [d for d in b.shape if d != 1] not in ([], [n]):
+        raise _Fail(f"bias of shape {b.shape} does not fit {n} {what}s (one value per "
+                    f"{what}: shape ({n},))")
+    return b.reshape(-1)
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
@@ -491,8 +503,8 @@ class _Converter:
             w = np.asarray(node.weight, np.float32)
             if w.ndim != 2:
                 raise _Fail(f"weight of shape {w.shape} is not a matrix")
-            out = self._add(name, Linear(weight=w, bias=np.asarray(node.bias, np.float32)
-                                         .reshape(-1)), srcs)
+            out = self._add(name, Linear(weight=w, bias=_vector(node.bias, w.shape[0],
+                                                                "output")), srcs)
             if out is not None and "nircompile.lif_bias_shape" in meta:
                 from nircompile.ir.nir_forms import parse_shape
                 self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
@@ -620,7 +632,7 @@ class _Converter:
         if min(pad) < 0:
             raise _Fail(f"padding {list(pad)} is negative: a convolution pads by 0 or more "
                         "(PyTorch's and NIR's); re-export it with padding 0 or more")
-        bias = None if node.bias is None else np.asarray(node.bias, np.float32).reshape(-1)
+        bias = None if node.bias is None else _vector(node.bias, w.shape[0], "output channel")
         if _text(meta.get("nircompile.bias", "")) == "none" and bias is not None \
                 and not np.any(bias):
             bias = None

@@ -34,7 +34,12 @@ Defects fixed here (before -> after):
   ``(C, L)``, which the model holds as ``(C, 1, L)``): exit 2 ``the model needs [B, C, 1,
   L]`` -> the same values read in the model's shape (``nircompile/data.py`` ``batch_of``);
 * no ``timesteps`` anywhere: ``--timesteps None is not given`` -> ``--timesteps is not
-  given``.
+  given``;
+* an Affine/Conv bias whose size is not the outputs (``(3,)`` for 8, ``(1,)`` for 3
+  channels, a per-position ``(C, H, W)``) or a Conv's groups that do not divide its output
+  channels: imported, then exit 1 ``internal error: RuntimeError`` at the float run; a
+  ``(2, 4)`` bias of 8 outputs flattened and run -> one line naming the node (the IR's
+  ``Linear``/``Conv2d`` checks, and the importer's reading of NIR's ``W x + b``).
 """
 
 from __future__ import annotations
@@ -535,3 +540,56 @@ def test_a_file_without_timesteps_names_the_option_not_none(tmp_path, capsys):
     lines = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
     assert code == 2 and len(lines) == 1, lines
     assert "--timesteps is not given" in lines[0] and "None" not in lines[0], lines[0]
+
+
+def _synapse_file(path, form):
+    rng = np.random.default_rng(25)
+    if form.startswith("affine"):
+        b = {"affine-bias-of-3-for-8": _w(rng, 3), "affine-bias-2x4-for-8": _w(rng, 2, 4)}[form]
+        ng = _chain({"input": nir.Input(np.array([6])), "fc": nir.Affine(_w(rng, 8, 6), b),
+                     "l1": _lif((8,), 0.3), "output": nir.Output(np.array([8]))})
+    else:
+        groups = 2 if form == "conv-groups-not-dividing" else 1
+        bias = {"conv-bias-of-1-for-3": np.array([0.3], np.float32),
+                "conv-bias-per-position": _w(rng, 3, 6, 6)}.get(form, _w(rng, 3))
+        c = nir.Conv2d(input_shape=np.array([6, 6]), weight=_w(rng, 3, 2 // groups, 3, 3),
+                       bias=bias, stride=1, padding=1, dilation=1, groups=groups)
+        ng = _chain({"input": nir.Input(np.array([2, 6, 6])), "c": c, "l1": _lif((3, 6, 6)),
+                     "output": nir.Output(np.array([3, 6, 6]))})
+    nir.write(str(path), ng)
+
+
+@pytest.mark.parametrize("form,said", [
+    ("affine-bias-of-3-for-8", "fc (Affine): bias of shape (3,) does not fit 8 outputs"),
+    ("affine-bias-2x4-for-8", "fc (Affine): bias of shape (2, 4) does not fit 8 outputs"),
+    ("conv-bias-of-1-for-3", "c (Conv2d): bias holds 1 value(s) for 3 output channels"),
+    ("conv-bias-per-position", "c (Conv2d): bias of shape (3, 6, 6) does not fit 3 output "
+                               "channels"),
+    ("conv-groups-not-dividing", "c (Conv2d): groups 2 does not divide the 3 output "
+                                 "channels")])
+def test_a_synapse_bias_or_groups_that_fit_no_reading_are_refused_in_one_line(
+        form, said, tmp_path, capsys):
+    """A bias whose size is not the synapse's outputs, a Conv's groups that do not divide
+    its output channels. Before: imported, then exit 1 ``internal error: RuntimeError: The
+    expanded size of the tensor (8) must match ...`` / ``Given groups=2, expected weight to
+    be divisible by 2`` at the float run; the ``(2, 4)`` bias of 8 outputs was flattened and
+    run (NIR's ``W x + b`` does not broadcast it)."""
+    _synapse_file(tmp_path / "m.nir", form)
+    _refused(tmp_path / "m.nir", capsys, tmp_path, said, target="float")
+
+
+def test_a_bias_with_unit_axes_is_the_per_output_bias(tmp_path, capsys):
+    """``(1, N)`` for an Affine and ``(C, 1, 1)`` for a Conv2d (numpy's broadcasting of
+    ``W x + b`` and of a conv's per-channel bias): exact, as before."""
+    rng = np.random.default_rng(26)
+    c = nir.Conv2d(input_shape=np.array([6, 6]), weight=_w(rng, 3, 2, 3, 3),
+                   bias=_w(rng, 3, 1, 1, scale=0.2), stride=1, padding=1, dilation=1, groups=1)
+    ng = _chain({"input": nir.Input(np.array([2, 6, 6])), "c": c, "l1": _lif((3, 6, 6), 0.4),
+                 "f": nir.Flatten(input_type={"input": np.array([3, 6, 6])}, start_dim=0,
+                                  end_dim=-1),
+                 "fc": nir.Affine(_w(rng, 5, 108, scale=0.3), _w(rng, 1, 5, scale=0.3)),
+                 "l2": _lif((5,), 0.3), "output": nir.Output(np.array([5]))})
+    ref = copy.deepcopy(ng)
+    ref.nodes["c"].bias = ref.nodes["c"].bias.reshape(3)
+    ref.nodes["fc"].bias = ref.nodes["fc"].bias.reshape(5)
+    _deploys(ng, _frames(rng, 2, 6, 6), tmp_path, capsys, ref=ref)

@@ -128,6 +128,13 @@ class Conv2d(Node):
         if c != self.weight.shape[1] * self.groups:
             return [f"input has {c} channels, weight expects "
                     f"{self.weight.shape[1] * self.groups}"]
+        co = self.weight.shape[0]
+        if self.groups < 1 or co % self.groups:   # (PyTorch raised at the first run)
+            return [f"groups {self.groups} does not divide the {co} output channels of "
+                    f"weight {list(self.weight.shape)}"]
+        if self.bias is not None and np.size(self.bias) != co:
+            return [f"bias holds {np.size(self.bias)} value(s) for {co} output channels "
+                    "(one per channel)"]
         if min(self.output_shape(in_shapes)[1:]) < 1:
             return [f"output would be empty for input {in_shapes[0]}"]
         return []
@@ -192,6 +199,9 @@ class Linear(Node):
     def check(self, in_shapes):
         if len(in_shapes[0]) != 1 or in_shapes[0][0] != self.weight.shape[1]:
             return [f"expects ({self.weight.shape[1]},) input, got {in_shapes[0]}"]
+        if self.bias is not None and np.size(self.bias) not in (1, self.weight.shape[0]):
+            return [f"bias holds {np.size(self.bias)} values for {self.weight.shape[0]} "
+                    "outputs (one per output, or one for all)"]
         return []
 
 
