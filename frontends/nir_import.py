@@ -532,7 +532,10 @@ class _Converter:
         if isinstance(node, nir.Conv2d):
             return self._conv(name, node, srcs, in_shape, meta)
         if isinstance(node, nir.Conv1d):
-            c2 = conv1d_as_2d(node)
+            try:
+                c2 = conv1d_as_2d(node)
+            except ValueError as e:
+                raise _Fail(str(e)) from None
             if c2 is None:
                 raise _Fail(f"weight of shape {np.shape(node.weight)} is not [C_out, "
                             "C_in/groups, k]")

@@ -418,19 +418,27 @@ def as_upsample(w: np.ndarray, groups: int, meta: dict, bias):
 def conv1d_as_2d(node):
     """NIR ``Conv1d`` (weight ``[C_out, C_in / groups, k]`` on a ``(C, L)`` signal) as the
     ``Conv2d`` of kernel ``1 x k`` on the IR's ``(C, 1, L)``: the same numbers (PyTorch
-    computes conv1d through the 2-d kernel); None for a weight that is not 3-d."""
+    computes conv1d through the 2-d kernel); None for a weight that is not 3-d; a
+    ``ValueError`` for a stride, padding or dilation of more than one value."""
     import nir
     w = np.asarray(node.weight)
     if w.ndim != 3:
         return None
-    one = lambda v: int(np.atleast_1d(np.asarray(v)).ravel()[0])  # noqa: E731
+
+    def one(v, what):   # an int or PyTorch's one-element tuple (a pair was read as its first)
+        a = np.atleast_1d(np.asarray(v)).ravel()
+        if a.size != 1:
+            raise ValueError(f"{what} {a.tolist()} of a Conv1d is not one integer (a 1-d "
+                             "convolution has one per parameter)")
+        return int(a[0])
     pad = node.padding
     if isinstance(pad, (str, bytes, np.str_)):
         pad = pad.decode() if isinstance(pad, bytes) else str(pad)
     else:
-        pad = (0, one(pad))
-    return nir.Conv2d(input_shape=None, weight=w[:, :, None, :], stride=(1, one(node.stride)),
-                      padding=pad, dilation=(1, one(node.dilation)),
+        pad = (0, one(pad, "padding"))
+    return nir.Conv2d(input_shape=None, weight=w[:, :, None, :],
+                      stride=(1, one(node.stride, "stride")),
+                      padding=pad, dilation=(1, one(node.dilation, "dilation")),
                       groups=int(np.asarray(node.groups)), bias=node.bias)
 
 

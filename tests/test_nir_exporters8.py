@@ -39,7 +39,9 @@ Defects fixed here (before -> after):
   channels, a per-position ``(C, H, W)``) or a Conv's groups that do not divide its output
   channels: imported, then exit 1 ``internal error: RuntimeError`` at the float run; a
   ``(2, 4)`` bias of 8 outputs flattened and run -> one line naming the node (the IR's
-  ``Linear``/``Conv2d`` checks, and the importer's reading of NIR's ``W x + b``).
+  ``Linear``/``Conv2d`` checks, and the importer's reading of NIR's ``W x + b``);
+* a Conv1d ``stride``/``dilation``/``padding`` of two values: the first taken silently ->
+  one line (a one-element tuple stays exact).
 """
 
 from __future__ import annotations
@@ -593,3 +595,19 @@ def test_a_bias_with_unit_axes_is_the_per_output_bias(tmp_path, capsys):
     ref.nodes["c"].bias = ref.nodes["c"].bias.reshape(3)
     ref.nodes["fc"].bias = ref.nodes["fc"].bias.reshape(5)
     _deploys(ng, _frames(rng, 2, 6, 6), tmp_path, capsys, ref=ref)
+
+
+@pytest.mark.parametrize("field", ["stride", "dilation", "padding"])
+def test_a_conv1d_parameter_of_two_values_is_refused_in_one_line(field, tmp_path, capsys):
+    """A Conv1d has one stride, dilation and padding (PyTorch's ``(k,)``: one value, read
+    exactly, as ``test_sinabs_conv1d_with_tuple_parameters_and_batch_axes``); a pair fits no
+    reading. Before: its first value was taken silently (a stride ``[2, 3]`` ran as 2)."""
+    rng = np.random.default_rng(27)
+    kw = dict(stride=1, padding=1, dilation=1)
+    kw[field] = np.array([2, 3])
+    c1 = nir.Conv1d(input_shape=16, weight=_w(rng, 4, 3, 3), bias=_w(rng, 4), groups=1, **kw)
+    nir.write(str(tmp_path / "m.nir"),
+              _chain({"input": nir.Input(np.array([3, 16])), "c": c1, "l1": _lif((4, 8)),
+                      "output": nir.Output(np.array([4, 8]))}))
+    _refused(tmp_path / "m.nir", capsys, tmp_path,
+             f"c (Conv1d): {field} [2, 3] of a Conv1d is not one integer", target="float")
