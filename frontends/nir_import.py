@@ -25,8 +25,8 @@ CubaLIF        LIF with ``alpha = 1 - dt/tau_syn`` (snnTorch ``Synaptic``; ``tau
                no current memory, a plain LIF); ``v_leak`` with a current memory: error
 N -> W -> N    a neuron's own loop through one Affine/Linear/Conv2d/Conv1d/Scale ``W``: the LIF's
                ``recurrent`` synapse (previous step's spikes); ``W`` also read from other
-               nodes (spyx): ``W`` feed-forward and its bias-free copy recurrent; other
-               loops: error
+               nodes (spyx): ``W`` feed-forward and its bias-free copy recurrent; an
+               edge ``N -> N``: the loop through an identity (ones); other loops: error
 NIRGraph       nested graphs are inlined (names ``sub.node``; snnTorch's RLeaky export)
 Threshold      LIF with beta = 0, reset zero (a stateless Heaviside ``x > threshold``)
 Delay          a whole number of steps ``delay / dt``, the same for every neuron: IR ``Delay``
@@ -107,6 +107,18 @@ DEFAULT_DT = 1e-4  # snnTorch's convention (export_nir.py / import_nir.py)
 MAX_IDENTITY = 2048   # largest flat population given an N x N identity synapse (16 MiB)
 
 
+def _vector(b, n: int, what: str) -> np.ndarray:
+    """A synapse's bias as a flat float32 vector: its axes other than those of size 1 must be
+    ``[n]`` (``(n,)``, ``(1, n)``, ``(n, 1, 1)``) or none (one value); a ``_Fail`` otherwise
+    (a ``(2, 4)`` bias of 8 outputs fits no reading of NIR's ``W x + b``; it was flattened).
+    The IR's checks refuse a bias of the wrong size in one line."""
+    b = np.asarray(b, np.float32)
+    if [d for d in b.shape if d != 1] not in ([], [n]):
+        raise _Fail(f"bias of shape {b.shape} does not fit {n} {what}s (one value per "
+                    f"{what}: shape ({n},))")
+    return b.reshape(-1)
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
@@ -153,10 +165,19 @@ def _read_untyped(path):
     import nir
     from nir.serialization import hdf2dict
 
-    def fill(d):
+    known = set(vars(nir.ir).get("__all_ir", ())) or \
+        set(nir.ir.__all__) - {"NIRNode", "str2NIRNode", "dict2NIRNode"}
+
+    def fill(d, where="the graph", node=True):
         if isinstance(d, dict):
             t = d.get("type")
             t = t.decode() if isinstance(t, bytes) else t
+            if node and str(t) not in known:
+                # (nir's reader says only "AssertionError" or "KeyError: 'type'")
+                raise ValueError(f"{where} has type {str(t)[:40]!r}, which is not a NIR node "
+                                 f"type (nir {getattr(nir, '__version__', '')} knows "
+                                 f"{', '.join(sorted(known))})" if t is not None else
+                                 f"{where} has no 'type' entry, so it is no NIR node")
             if t in ("Conv1d", "Conv2d") and "input_shape" not in d:
                 d["input_shape"] = None
             if t == "NIRGraph":
@@ -166,8 +187,12 @@ def _read_untyped(path):
                 d["type_check"] = False
                 if "edges" in d:   # node names as HDF5 keeps them: strings
                     d["edges"] = [_edge(e) for e in d["edges"]]
-            for v in d.values():
-                fill(v)
+            for k, v in d.items():   # a graph's nodes are nodes; other entries are not
+                if t == "NIRGraph" and k == "nodes" and isinstance(v, dict):
+                    for name, n in v.items():
+                        fill(n, f"node {str(name)!r}", True)
+                else:
+                    fill(v, where, False)
     with h5py.File(path, "r") as f:
         data = hdf2dict(f["node"])
     fill(data)
@@ -224,11 +249,20 @@ class _Converter:
             if msgs:
                 self.problems += [f"{name} ({node.op}): {m}" for m in msgs]
                 return None
-            self.shapes[name] = tuple(int(s) for s in node.output_shape(
-                [self.shapes[i] for i in inputs]))
+            shape = tuple(int(s) for s in node.output_shape([self.shapes[i] for i in inputs]))
         except Exception as exc:
             self.problems.append(f"{name} ({node.op}): cannot infer shape ({_first_line(exc)})")
             return None
+        if shape and min(shape) < 1:
+            # (an Affine of 0 outputs, a conv whose window is larger than its padded input):
+            # every target needs at least one value per signal (the integer lowering raised
+            # an internal error on a population of no neurons)
+            self.problems.append(f"{name} ({node.op}): its output {list(shape)} holds no "
+                                 "values (a layer of 0 units, or a window larger than its "
+                                 "input); re-export the model with at least one unit per "
+                                 "layer")
+            return None
+        self.shapes[name] = shape
         return name
 
     def _unique(self, base):
@@ -272,7 +306,8 @@ class _Converter:
             cyc = [e[0] for e in nx.find_cycle(dg)]
             raise UnsupportedNIR(f"NIR graph has a loop through {cyc} that is not a neuron's "
                                  "own recurrent synapse (neuron -> Affine/Linear/Conv2d/Conv1d/"
-                                 "Scale -> same neuron); nircompile supports only those loops")
+                                 "Scale -> same neuron, or neuron -> itself); nircompile "
+                                 "supports only those loops")
         inputs = [k for k, n in nodes.items() if isinstance(n, nir.Input)]
         if len(inputs) != 1:
             raise UnsupportedNIR(f"NIR graph has {len(inputs)} Input nodes; nircompile needs "
@@ -468,8 +503,8 @@ class _Converter:
             w = np.asarray(node.weight, np.float32)
             if w.ndim != 2:
                 raise _Fail(f"weight of shape {w.shape} is not a matrix")
-            out = self._add(name, Linear(weight=w, bias=np.asarray(node.bias, np.float32)
-                                         .reshape(-1)), srcs)
+            out = self._add(name, Linear(weight=w, bias=_vector(node.bias, w.shape[0],
+                                                                "output")), srcs)
             if out is not None and "nircompile.lif_bias_shape" in meta:
                 from nircompile.ir.nir_forms import parse_shape
                 self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
@@ -497,7 +532,10 @@ class _Converter:
         if isinstance(node, nir.Conv2d):
             return self._conv(name, node, srcs, in_shape, meta)
         if isinstance(node, nir.Conv1d):
-            c2 = conv1d_as_2d(node)
+            try:
+                c2 = conv1d_as_2d(node)
+            except ValueError as e:
+                raise _Fail(str(e)) from None
             if c2 is None:
                 raise _Fail(f"weight of shape {np.shape(node.weight)} is not [C_out, "
                             "C_in/groups, k]")
@@ -597,7 +635,7 @@ class _Converter:
         if min(pad) < 0:
             raise _Fail(f"padding {list(pad)} is negative: a convolution pads by 0 or more "
                         "(PyTorch's and NIR's); re-export it with padding 0 or more")
-        bias = None if node.bias is None else np.asarray(node.bias, np.float32).reshape(-1)
+        bias = None if node.bias is None else _vector(node.bias, w.shape[0], "output channel")
         if _text(meta.get("nircompile.bias", "")) == "none" and bias is not None \
                 and not np.any(bias):
             bias = None
@@ -667,7 +705,7 @@ def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
     if dt is not None:
         source = "option"
     elif "dt" in gmeta:
-        dt, source = float(np.asarray(gmeta["dt"])), "file"
+        dt, source = _one_number(gmeta["dt"], "dt"), "file"
     else:
         dt, source = DEFAULT_DT, "default"
     dt = check_dt(dt)
@@ -675,6 +713,19 @@ def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
             and _text(gmeta.get("nircompile.if_r", "")) != "1/dt":
         source = "default"   # nircompile's earlier files wrote IF with r = 1 (v += I)
     return _Converter(ng, dt, input_shape, source).run()
+
+
+def _one_number(v, key: str) -> float:
+    """Graph metadata ``key`` as one number: a scalar or an array of one element (``[1e-4]``
+    holds one step as well as ``1e-4``); a UserError naming the key otherwise."""
+    try:
+        a = np.asarray(v, dtype=np.float64)
+        if a.size == 1:
+            return float(a.reshape(-1)[0])
+    except (TypeError, ValueError):
+        pass
+    raise UserError(f"the graph metadata {key!r} ({str(v)[:40]}) is not one number; fix it "
+                    "or re-export the graph")
 
 
 def check_dt(dt) -> float:
@@ -700,7 +751,7 @@ def load(path: str | Path, input_shape=None, timesteps: int | None = None,
     gmeta = _meta(ng)
     T = timesteps
     if T is None and "timesteps" in gmeta:
-        T = int(np.asarray(gmeta["timesteps"]))
+        T = int(_one_number(gmeta["timesteps"], "timesteps"))
     (inp,) = [graph.node(n) for n in graph.input_names()]
     source = {"path": str(path), "format": "nir",
               "producer": _text(gmeta.get("nircompile.producer", "unknown")),

@@ -124,7 +124,8 @@ def flatten(ng, problems: list[str], duplicates: list | None = None):
 def take_recurrent(nodes: dict, edges: list) -> dict:
     """Remove every neuron's own recurrent synapse ``N -> W -> N`` (``W`` read only by ``N``,
     and read from ``N``) from ``nodes``/``edges``; returns ``{N: [(W name, W), ...]}`` (a
-    neuron with several such loops receives their sum).
+    neuron with several such loops receives their sum). A neuron's edge to itself,
+    ``N -> N``, is the loop through an identity: ``W`` a ``Scale`` of ones.
 
     ``W`` read from ``N`` alone is the snnTorch form (``RLeaky``/``RSynaptic``: the subgraph's
     input enters ``N``). ``W`` read from ``N`` and from other nodes is spyx's form (its
@@ -133,6 +134,16 @@ def take_recurrent(nodes: dict, edges: list) -> dict:
     as ``N``'s feed-forward synapse of the other inputs, and its bias-free copy is the
     recurrent synapse."""
     found = {}
+    selfs = [a for a, b in dict.fromkeys(edges) if a == b
+             and type(nodes.get(a)).__name__ in NEURON_TYPES]
+    if selfs:
+        # a neuron's edge to itself: NIR sums its previous step's spikes into its input (an
+        # edge that closes a loop delivers the previous step), the loop through an identity
+        # synapse: a Scale of ones (one value, fits any population)
+        import nir
+        for n in selfs:
+            found.setdefault(n, []).append((f"{n} -> {n}", nir.Scale(np.ones(1, np.float32))))
+        edges[:] = [e for e in edges if not (e[0] == e[1] and e[0] in selfs)]
     pre: dict[str, list] = {}
     post: dict[str, list] = {}
     for a, b in edges:
@@ -407,19 +418,27 @@ def as_upsample(w: np.ndarray, groups: int, meta: dict, bias):
 def conv1d_as_2d(node):
     """NIR ``Conv1d`` (weight ``[C_out, C_in / groups, k]`` on a ``(C, L)`` signal) as the
     ``Conv2d`` of kernel ``1 x k`` on the IR's ``(C, 1, L)``: the same numbers (PyTorch
-    computes conv1d through the 2-d kernel); None for a weight that is not 3-d."""
+    computes conv1d through the 2-d kernel); None for a weight that is not 3-d; a
+    ``ValueError`` for a stride, padding or dilation of more than one value."""
     import nir
     w = np.asarray(node.weight)
     if w.ndim != 3:
         return None
-    one = lambda v: int(np.atleast_1d(np.asarray(v)).ravel()[0])  # noqa: E731
+
+    def one(v, what):   # an int or PyTorch's one-element tuple (a pair was read as its first)
+        a = np.atleast_1d(np.asarray(v)).ravel()
+        if a.size != 1:
+            raise ValueError(f"{what} {a.tolist()} of a Conv1d is not one integer (a 1-d "
+                             "convolution has one per parameter)")
+        return int(a[0])
     pad = node.padding
     if isinstance(pad, (str, bytes, np.str_)):
         pad = pad.decode() if isinstance(pad, bytes) else str(pad)
     else:
-        pad = (0, one(pad))
-    return nir.Conv2d(input_shape=None, weight=w[:, :, None, :], stride=(1, one(node.stride)),
-                      padding=pad, dilation=(1, one(node.dilation)),
+        pad = (0, one(pad, "padding"))
+    return nir.Conv2d(input_shape=None, weight=w[:, :, None, :],
+                      stride=(1, one(node.stride, "stride")),
+                      padding=pad, dilation=(1, one(node.dilation, "dilation")),
                       groups=int(np.asarray(node.groups)), bias=node.bias)
 
 
