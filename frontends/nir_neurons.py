@@ -196,8 +196,8 @@ def integrator(self, name, node, srcs, meta):
     ``g = w_in dt/tau_syn * r dt/tau_mem`` (``c`` is the file's ``I`` times
     ``r dt/tau_mem``); ``v_leak != 0`` drives ``v`` by ``b = (dt/tau_mem) v_leak`` per
     step, which the IR's bias (added to the current) gives as ``b (1 - alpha)`` from the
-    start current ``c[-1] = b``: a reset-free LIF with that ``syn_init`` (the integer
-    targets refuse a start state in one line)."""
+    start current ``c[-1] = b``: a reset-free LIF with that ``syn_init`` (its readout,
+    a ``LeakyReadout``, keeps it; Lava refuses a start state in one line)."""
     import nir
     srcs, shape = _inputs(self, name, srcs)
     dt = self.dt

@@ -211,10 +211,13 @@ class FloatExecutor:
         self.readout_value[n] = cur
         if node.alpha is not None:     # a current memory (snnTorch Synaptic, NIR CubaLI): the
             c = self.syn.get(n)        # operations of the LIF's alpha path, in their order
-            c = p["alpha"].clamp(0, 1) * (torch.zeros_like(cur) if c is None else c) + cur
+            c = p["alpha"].clamp(0, 1) * (_start(p.get("syn_init"), cur) if c is None
+                                          else c) + cur
             self.syn[n] = self.u_in[n] = c
             cur = c
         prev = self.mem.get(n)
+        if prev is None and p.get("mem_init") is not None:
+            prev = _start(p["mem_init"], cur)   # a start state (a reset-free LIF's)
         self.mem[n] = cur if prev is None else p["beta"].clamp(0, 1) * prev + cur
         return torch.zeros_like(cur)
 

@@ -194,10 +194,10 @@ def refuse_start_states(net: Network, target: str) -> None:
     if bad:
         raise UserError(
             f"{', '.join(bad)}: the neuron starts at a state other than 0 (a NIR neuron with "
-            "v_reset != 0 starts at v = 0, -v_reset from its reset state; a CubaLIF's "
-            f"v_leak != 0 is a start current); --target {target} starts every neuron at 0: "
-            "use --target loihi2-sim, onnx, float or nir, or re-export the model with v_reset = 0 "
-            "(and a CubaLIF with v_leak = 0)")
+            "v_reset != 0 starts at v = 0, -v_reset from its reset state; a CubaLIF's or "
+            f"CubaLI's v_leak != 0 is a start current); --target {target} starts every neuron "
+            "at 0: use --target loihi2-sim, onnx, float or nir, or re-export the model with "
+            "v_reset = 0 (and a CubaLIF or CubaLI with v_leak = 0)")
 
 
 def block_of(blocks: dict, name: str) -> str:

@@ -232,15 +232,16 @@ def test_integer_node_names_and_edges(tmp_path, capsys):
 
 # --- CubaLI with v_leak: the NIR export writes it back ----------------------------------------
 
-def test_cubali_with_v_leak_is_exported_back_and_refused_by_loihi2_sim_in_one_line(
-        tmp_path, capsys):
+def test_cubali_with_v_leak_is_exported_back_and_deploys_on_loihi2_sim(tmp_path, capsys):
     """A ``CubaLI`` readout with ``v_leak != 0`` and ``r = w_in = 1`` (norse's ``LICell``
     export, github:norse/norse ``norse/torch/utils/export_nir.py`` ``_map_leaky_integrator``;
     hxtorch writes its readouts so too). The import (a start current ``syn_init = b`` with
     the current's bias ``b (1 - alpha)``) equals NIR's equations; ``--target nir`` writes it
     back as a type-checked ``CubaLI`` with that ``v_leak`` (before: exit 2, ``an integrator
     starting at a state other than 0 has no NIR form``), which reads back to the same
-    membranes; loihi2-sim refuses it in one line naming ``v_leak``."""
+    membranes; loihi2-sim runs it (it refused it in one line naming ``v_leak`` until the
+    readout lowering kept the start current: ``tests/test_known_gaps12.py`` checks the
+    simulator's values)."""
     from nircompile.cli import main
     rng = np.random.default_rng(6)
     n = 4
@@ -274,9 +275,7 @@ def test_cubali_with_v_leak_is_exported_back_and_refused_by_loihi2_sim_in_one_li
     code = main([str(path), "--target", "loihi2-sim", "-o", str(tmp_path / "s"), "--input",
                  str(tmp_path / "x.npy"), "--timesteps", str(T)])
     err = capsys.readouterr().err
-    lines = [ln for ln in err.splitlines() if "error" in ln]
-    assert code == 2 and len(lines) == 1 and "v_leak" in lines[0], err
-    assert "Traceback" not in err and "internal error" not in err
+    assert code == 0 and "error" not in err, err
 
 
 # --- spikes flattened for the Output ----------------------------------------------------------

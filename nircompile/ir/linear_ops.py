@@ -144,6 +144,8 @@ class LeakyReadout(Readout):
     """Non-spiking leaky integrator (module docstring); ``beta`` is kept."""
 
     leaky: ClassVar[bool] = True   # the quantizer keeps its decay (a Readout's is 0)
+    #: a start state ``mem_init`` / ``syn_init`` (NIR CubaLI's ``v_leak`` as a start current)
+    takes_start_state: ClassVar[bool] = True
 
     def __post_init__(self):
         self.threshold = np.asarray(np.inf, np.float32)

@@ -393,6 +393,9 @@ class LIF(Node):
     """
 
     arity: ClassVar[int | None] = None
+    #: whether ``mem_init`` / ``syn_init`` may be set (a LIF, a LeakyReadout; a Relay or an
+    #: integrating Readout starts at 0)
+    takes_start_state: ClassVar[bool] = True
     beta: np.ndarray = None
     threshold: np.ndarray = None
     reset: str = "subtract"
@@ -439,8 +442,9 @@ class LIF(Node):
                 problems.append(f"{name} of shape {a.shape} does not broadcast to {in_shapes[0]}")
         if self.syn_init is not None and self.alpha is None:
             problems.append("syn_init needs a synaptic current (alpha)")
-        if type(self) is not LIF and not self.starts_at_rest:
-            problems.append(f"a {self.op} starts at 0: mem_init / syn_init are for LIF only")
+        if not self.takes_start_state and not self.starts_at_rest:
+            problems.append(f"a {self.op} starts at 0: mem_init / syn_init are for LIF and "
+                            "LeakyReadout only")
         rec = self.recurrent
         # (a frontend may hold a placeholder that is not a Node until shapes are known)
         if isinstance(rec, Node) and in_shapes:

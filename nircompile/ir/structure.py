@@ -25,6 +25,7 @@ of them are registered in :data:`NODE_TYPES` (JSON round trip) on import.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -97,6 +98,8 @@ class AddConstant(Node):
 class Relay(LIF):
     """Memoryless threshold population ``s = I > 0.5`` (module docstring)."""
 
+    takes_start_state: ClassVar[bool] = False
+
     def __post_init__(self):
         self.beta = np.asarray(0.0, np.float32) if self.beta is None else self.beta
         self.threshold = (np.asarray(0.5, np.float32) if self.threshold is None
@@ -107,6 +110,8 @@ class Relay(LIF):
 @dataclass(eq=False)
 class Readout(LIF):
     """Non-spiking integrating output population (module docstring)."""
+
+    takes_start_state: ClassVar[bool] = False
 
     def __post_init__(self):
         self.beta = np.asarray(1.0, np.float32)

@@ -15,8 +15,10 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
 * ``lower-reset-none`` — a LIF with ``reset="none"`` whose only consumers are membrane
   outputs (the leaky-integrator readout returning ``mem``) becomes a
   :class:`~nircompile.ir.LeakyReadout` (it never spikes, so it never resets: the same
-  membrane; a synaptic current, snnTorch's ``Synaptic``, stays its current memory). A reset-free LIF whose spikes are read is refused: the target's neuron always
-  resets after a spike.
+  membrane; a synaptic current, snnTorch's ``Synaptic``, stays its current memory; a start
+  state, NIR ``CubaLI``'s ``v_leak`` read as a start current, stays its start state). A
+  reset-free LIF whose spikes are read is refused: the target's neuron always resets after
+  a spike.
 * ``compose-convs`` — two convolutions with no neuron between them (a depthwise conv into
   a pointwise one, a sum of synapse outputs or a concatenation of currents read by a conv)
   are one convolution where that is exact: the outer conv has padding 0 (or the inner one
@@ -243,13 +245,11 @@ class LowerResetNone:
                     f"{n}: reset_mechanism='none' and {why}; the target's neuron always "
                     "resets after a spike, so only a reset-free Leaky whose membrane alone is "
                     "returned (a leaky-integrator readout: return mem) deploys exactly")
-            if not lif.starts_at_rest:
-                raise UserError(f"{n}: a reset-free LIF with a start state other than 0 "
-                                "(mem_init / syn_init; a NIR CubaLI's v_leak != 0 is read as "
-                                "a start current) has no readout form; start it at 0 (NIR: "
-                                "v_leak = 0), or use the float or nir target")
+            # its start state (a NIR CubaLI's v_leak != 0: a start current) comes along: a
+            # readout never spikes, so it starts where the reset-free LIF starts
             graph.g.nodes[n]["node"] = LeakyReadout(beta=lif.beta, bias=lif.bias,
-                                                    alpha=lif.alpha)
+                                                    alpha=lif.alpha, mem_init=lif.mem_init,
+                                                    syn_init=lif.syn_init)
             made.append(n)
         self.report = {"readouts": made}
         return graph, bool(made)
