@@ -196,6 +196,26 @@ def _tau_for(beta: np.ndarray) -> np.ndarray:
     return best
 
 
+def _tau_or_inf(decay: np.ndarray) -> np.ndarray:
+    """:func:`_tau_for`, and ``inf`` where the decay is 1 (no leak)."""
+    one = decay.astype(np.float32) == 1
+    tau = _tau_for(np.where(one, np.float32(0.5), decay))
+    return np.where(one, np.float32(np.inf), tau).astype(np.float32)
+
+
+def _drive_as_v_leak(name, node: LIF, drive: np.ndarray, betaf: np.ndarray, problems):
+    """NIR's ``v_leak`` ``b / (1 - beta)`` of ``v``'s constant drive ``b`` per step; None
+    (a problem) where the drive meets ``beta = 1``: ``tau = inf`` has no leak term."""
+    if np.any((betaf == 1) & (np.asarray(drive) != 0)):
+        problems.append(f"{name} ({node.op}): a constant drive of v with beta = 1 has no NIR "
+                        "form (tau = inf leaves no v_leak term)")
+        return None
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(betaf == 1, 0.0, np.asarray(drive, np.float64)
+                     / (1 - betaf.astype(np.float64)))
+    return v.astype(np.float32)
+
+
 def _conv_from_transpose(node: ConvTranspose2d, name: str) -> tuple[np.ndarray, tuple]:
     """The kernel and padding of the stride-1 ``Conv2d`` over the input zero-stuffed by the
     transposed conv's stride (exactly the transposed conv; with stride 1 no stuffing)."""
@@ -396,8 +416,9 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                 if cuba is None:
                     continue
                 if node.syn_init is not None:   # v's drive b: v_leak - v_reset = b/(1-beta)
-                    cuba.v_leak = (bias.astype(np.float64) / (1 - betaf.astype(np.float64))
-                                   ).astype(np.float32)
+                    cuba.v_leak = _drive_as_v_leak(name, node, bias, betaf, problems)
+                    if cuba.v_leak is None:
+                        continue
                 _shift_rest(cuba, m0, shape)
                 nodes[name] = cuba
             elif np.all(betaf == 1):
@@ -503,17 +524,15 @@ def _cuba_fields(name, node: LIF, shape, betaf, bias, kind: str, problems) -> di
     """The fields NIR's ``CubaLIF`` and ``CubaLI`` share, for a population with a synaptic
     current, in snnTorch's convention (``snntorch/export_nir.py``): ``tau_syn = dt / (1 -
     alpha)``, ``tau_mem = dt / (1 - beta)``, ``r = tau_mem / dt``, ``w_in = tau_syn / dt``
-    (input gain 1), ``v_leak = 0``; None after a problem (NIR ``kind``)."""
+    (input gain 1), ``v_leak = 0``; a decay of 1 (no leak) is ``tau = inf`` with ``r`` or
+    ``w_in = inf`` (lava-dl's ``lava_to_nir`` writing, which the importer reads as the
+    limit: decay 1, gain 1); None after a problem (NIR ``kind``)."""
     alphaf = _full(np.clip(node.alpha, 0, 1), shape)
-    if np.any(betaf == 1) or np.any(alphaf == 1):
-        problems.append(f"{name} ({node.op}): a synaptic current with beta or alpha = 1 has "
-                        f"no finite NIR {kind} time constant")
-        return None
     if bias is not None:
         problems.append(f"{name} ({node.op}): a synaptic current with a bias and no bias-free "
                         f"Conv2d/Linear input to carry it ({kind}'s v_leak acts on v)")
         return None
-    tau_syn, tau_mem = _tau_for(alphaf), _tau_for(betaf)
+    tau_syn, tau_mem = _tau_or_inf(alphaf), _tau_or_inf(betaf)
     return {"tau_syn": tau_syn, "tau_mem": tau_mem,
             "r": (tau_mem.astype(np.float64) / DT).astype(np.float32),
             "v_leak": np.zeros(shape, np.float32),
@@ -587,8 +606,8 @@ def integrator_node(name, node: LIF, shape, bias_hosted: bool, meta: dict, probl
         meta["nircompile.bias_shape"] = shape_str(np.shape(node.syn_init))
         cuba = _cuba_integrator(name, node, shape, betaf, None, meta, problems)
         if cuba is not None:
-            cuba.v_leak = (drive / (1 - betaf.astype(np.float64))).astype(np.float32)
-        return cuba
+            cuba.v_leak = _drive_as_v_leak(name, node, drive, betaf, problems)
+        return None if cuba is None or cuba.v_leak is None else cuba
     if node.alpha is not None:
         return _cuba_integrator(name, node, shape, betaf, bias, meta, problems)
     if np.all(betaf == 1):

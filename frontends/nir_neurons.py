@@ -40,6 +40,42 @@ def _full(a, shape, what: str) -> np.ndarray:
     return full
 
 
+def _euler(tau, r, dt: float, what: str, rname: str, note: str = "") -> tuple:
+    """``(decay, gain, leak)`` of forward Euler of ``tau dv/dt = -v + r I (+ v_leak)`` at
+    ``dt``: ``1 - dt/tau`` (0 where ``tau`` is dt), ``r dt/tau`` and ``dt/tau`` (the
+    factor of ``v_leak``). ``tau = inf`` is the limit, no leak (lava-dl's ``lava_to_nir``
+    writes ``tau = dt / decay`` and ``inf`` for ``decay = 0``, with ``r = tau/dt``):
+    decay 1, leak factor 0, and the gain's limit ``r dt/tau = 1`` where ``r`` is infinite
+    with it (``r = tau/dt``); a finite ``r`` there lets no input through (gain 0): a
+    :class:`_Fail`, as any ``tau`` below ``dt`` or not a number."""
+    tau = np.asarray(tau, np.float64)
+    r = np.asarray(r, np.float64)
+    inf = np.isposinf(tau)
+    bad = np.isnan(tau) | np.isneginf(tau) | (~inf & (tau < dt * TAU_RTOL))
+    if np.any(bad):
+        raise _Fail(f"{what} {float(np.min(np.where(bad, tau, np.inf))):g} is below dt = "
+                    f"{dt:g} (or not a number){note}")
+    if np.any(inf & np.isfinite(r)):
+        raise _Fail(f"{what} = inf (no leak) with a finite {rname}: NIR's {rname} dt/{what} "
+                    f"is then 0 and no input reaches the neuron; write {rname} = {what}/dt "
+                    "(inf, lava-dl's convention: an input gain of 1) or a finite "
+                    f"{what}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = np.where(inf, 0.0, dt / np.where(inf, 1.0, tau))
+        gain = np.where(inf, 1.0, r * dt / tau)
+    return np.maximum(1.0 - f, 0.0), gain, f
+
+
+def _times_syn_gain(gain, node, shape, dt: float):
+    """``(alpha, gain * w_in dt/tau_syn)`` of a NIR current (``CubaLIF``/``CubaLI``), by
+    :func:`_euler`'s rules (``tau_syn = inf``: ``alpha = 1``, ``w_in = inf`` its gain 1)."""
+    tau_syn = _full(node.tau_syn, shape, "tau_syn")
+    w_in = _full(node.w_in, shape, "w_in")
+    alpha, _, _ = _euler(tau_syn, w_in, dt, "tau_syn", "w_in")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return alpha, np.where(np.isposinf(tau_syn), gain, gain * w_in * (dt / tau_syn))
+
+
 def _inputs(self, name, srcs) -> tuple[list, tuple]:
     """``(sources, shape)`` of a neuron node's incoming edges, each read through a synapse
     (``self._synaptic``); their shapes must agree."""
@@ -93,12 +129,8 @@ def neuron(self, name, node, srcs, meta):
         tau = _full(node.tau if isinstance(node, nir.LIF) else node.tau_mem, shape, "tau")
         r = _full(node.r, shape, "r")
         v_leak = _full(node.v_leak, shape, "v_leak") - v_reset
-        if np.any(~np.isfinite(tau)) or np.any(tau < dt * TAU_RTOL):
-            raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
-                        f"{_NORSE_TAU}")
-        beta = np.maximum(1.0 - dt / tau, 0.0)
-        gain = r * dt / tau
-        if not np.allclose(gain, 1.0, rtol=1e-4) and (
+        beta, gain, leak = _euler(tau, r, dt, "tau", "r", f"; {_NORSE_TAU}")
+        if not np.allclose(gain, 1.0, rtol=1e-4) and np.all(np.isfinite(tau)) and (
                 isinstance(node, nir.LIF) or np.all(_arr(node.w_in) == 1)):
             d = spyx_dt(tau, r)
             if d is not None:
@@ -107,15 +139,11 @@ def neuron(self, name, node, srcs, meta):
                 d = _rockpool_dt(tau, r, dt if self.dt_source == "file" else None)
             if d is not None and name not in self.spyx_form:
                 self.rockpool_form.setdefault(name, d)
-        bias = None if not np.any(v_leak) else (dt / tau) * v_leak   # added per step
+        bias = None if not np.any(leak * v_leak) else leak * v_leak   # added per step
         if isinstance(node, nir.CubaLIF):
-            tau_syn = _full(node.tau_syn, shape, "tau_syn")
-            if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt * TAU_RTOL):
-                raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g}")
-            alpha = np.maximum(1.0 - dt / tau_syn, 0.0)
+            alpha, gain = _times_syn_gain(gain, node, shape, dt)
             if np.all(np.abs(alpha) <= 1e-6):
                 alpha = None             # no current memory: a plain LIF
-            gain = gain * _full(node.w_in, shape, "w_in") * (dt / tau_syn)
     if np.any(~np.isfinite(gain)) or np.any(gain <= 0):
         raise _Fail("input gain r*dt/tau must be positive and finite")
     if np.allclose(gain, 1.0, rtol=GAIN_RTOL, atol=0):
@@ -208,19 +236,11 @@ def integrator(self, name, node, srcs, meta):
     else:
         cuba = isinstance(node, nir.CubaLI)
         tau = _full(node.tau_mem if cuba else node.tau, shape, "tau")
-        if np.any(~np.isfinite(tau)) or np.any(tau < dt * TAU_RTOL):
-            raise _Fail(f"tau {float(np.min(tau)):g} is below dt = {dt:g} (or not finite); "
-                        f"{_NORSE_TAU}")
-        beta, gain = np.maximum(1.0 - dt / tau, 0.0), r * dt / tau
+        beta, gain, leak = _euler(tau, r, dt, "tau", "r", f"; {_NORSE_TAU}")
         v_leak = _full(node.v_leak, shape, "v_leak")
-        bias = None if not np.any(v_leak) else (dt / tau) * v_leak
+        bias = None if not np.any(leak * v_leak) else leak * v_leak
         if cuba:
-            tau_syn = _full(node.tau_syn, shape, "tau_syn")
-            if np.any(~np.isfinite(tau_syn)) or np.any(tau_syn < dt * TAU_RTOL):
-                raise _Fail(f"tau_syn {float(np.min(tau_syn)):g} is below dt = {dt:g} "
-                            "(or not finite)")
-            alpha = np.maximum(1.0 - dt / tau_syn, 0.0)
-            gain = gain * _full(node.w_in, shape, "w_in") * (dt / tau_syn)
+            alpha, gain = _times_syn_gain(gain, node, shape, dt)
             if np.all(np.abs(alpha) <= 1e-6):
                 alpha = None                 # no current memory: an LI
     if np.any(~np.isfinite(gain)) or np.any(gain <= 0):

@@ -8,7 +8,8 @@ chunks, fill values). A NIR file written by ``nir.write`` uses none of that, so
 * soft and external links, datasets with external storage, virtual datasets;
 * datasets declaring more than :data:`MAX_EXPANSION` times the bytes they store (more than
   deflate can compress) or, together, more than the memory available;
-* non-finite floating-point values (an infinite threshold would quantize to nothing);
+* non-finite floating-point values (an infinite threshold would quantize to nothing), but
+  ``+inf`` in a neuron's time constants and their gains (``tau = inf``: no leak);
 * a graph metadata ``timesteps`` that is not a positive integer, a ``dt`` that is not a
   positive number; node ``stride`` / ``dilation`` / ``groups`` / ``kernel_size`` below 1;
   fractional node shapes;
@@ -152,12 +153,20 @@ def _check_expansion(name: str, ds, path: Path) -> None:
                         "dataset that expands beyond what compression can do")
 
 
+#: neuron parameters that may be +inf (a time constant without leak and its gains)
+TIME_CONSTANT_KEYS = frozenset({"tau", "tau_mem", "tau_syn", "r", "w_in"})
+
+
 def _check_dataset(name: str, ds, path: Path, limit: int, option: bool) -> None:
     kind = ds.dtype.kind
     leaf = name.rsplit("/", 1)[-1]
     if kind == "f":
         a = ds[()]
-        if not np.isfinite(a).all():
+        # +inf is a time constant without leak (lava-dl writes tau = dt / 0) and the gain
+        # derived from it (r = tau/dt, w_in = tau_syn/dt): the neuron importer takes the limit
+        # (frontends/nir_neurons.py _euler) or refuses the node by name
+        ok = np.isfinite(a) | (np.isposinf(a) if leaf in TIME_CONSTANT_KEYS else False)
+        if not ok.all():
             raise UnsafeNIR(f"{path}: {_node_of(name)} has non-finite values (NaN or Inf); "
                             "every NIR parameter must be a finite number. Fix the model and "
                             "re-export")

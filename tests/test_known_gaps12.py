@@ -111,3 +111,125 @@ def test_cubali_v_leak_on_lava_is_refused_in_one_line_naming_the_form():
     with pytest.raises(UserError) as e:
         refuse_start_states(build_network(comp.graph), "lava")
     assert "\n" not in str(e.value) and "CubaLI" in str(e.value)
+
+
+# --- lava-dl: tau = inf, no leak -----------------------------------------------------------------
+
+LDT = 1e-4
+
+
+def _lava_cuba(n, vdecay, idecay, thr):
+    """A CubaLIF as lava-dl's ``lava_to_nir`` writes it (github:neuromorphs/NIR
+    ``docs/source/examples/lava/lava_to_nir.py`` ``read_cuba_lif``): ``tau = dt / decay``,
+    ``inf`` for a decay of 0, ``r = tau_mem/dt``, ``w_in = tau_syn/dt`` (both ``inf`` then),
+    dt = 1e-4."""
+    tm = LDT / vdecay if vdecay else np.inf
+    ts = LDT / idecay if idecay else np.inf
+    return nir.CubaLIF(tau_syn=np.full(n, ts), tau_mem=np.full(n, tm), r=np.full(n, tm / LDT),
+                       v_leak=np.zeros(n), v_threshold=np.full(n, thr),
+                       w_in=np.full(n, ts / LDT), v_reset=np.zeros(n))
+
+
+def _lava_net(d1, d2, kind="CubaLIF"):
+    """Linear -> neuron ``d1 = (vdecay, idecay)`` -> Affine -> neuron ``d2`` (or, ``kind``,
+    a NIR ``LIF`` / ``LI`` with ``tau = inf`` and ``r = inf``) -> Output."""
+    rng = np.random.default_rng(11)
+    nodes = {"input": nir.Input(np.array([6])), "fc1": nir.Linear(_w(rng, 8, 6, scale=0.6)),
+             "n1": _lava_cuba(8, *d1, 0.5),
+             "fc2": nir.Affine(_w(rng, 4, 8, scale=0.8), _w(rng, 4, scale=0.1))}
+    inf = np.full(4, np.inf)
+    nodes["n2"] = {"CubaLIF": lambda: _lava_cuba(4, *d2, 0.4),
+                   "LIF": lambda: nir.LIF(tau=inf, r=inf, v_leak=np.zeros(4),
+                                          v_threshold=np.full(4, 0.4), v_reset=np.zeros(4)),
+                   "LI": lambda: nir.LI(tau=inf, r=inf, v_leak=np.zeros(4))}[kind]()
+    nodes["output"] = nir.Output(np.array([4]))
+    keys = list(nodes)
+    return nir.NIRGraph(nodes=nodes, edges=list(zip(keys[:-1], keys[1:])),
+                        metadata={"dt": LDT}, type_check=False)
+
+
+def _lava_dl_reference(ng, x, timesteps):
+    """lava-dl's own CUBA update in float64 (its decays, not NIR's Euler; the same here):
+    ``i = (1 - idecay) i + W s``, ``v = (1 - vdecay) v + i``, spike ``v > thr``, ``v = 0``;
+    an LIF/LI with ``tau = inf``: ``v = v + W s``. Returns spikes and the last node's
+    per-step value."""
+    def step_fns(node):
+        if isinstance(node, nir.CubaLIF):
+            dv = np.where(np.isinf(node.tau_mem), 0, LDT / node.tau_mem)
+            di = np.where(np.isinf(node.tau_syn), 0, LDT / node.tau_syn)
+            return dv, di, node.v_threshold
+        return 0.0, None, getattr(node, "v_threshold", None)
+    s = x.astype(np.float64)
+    spikes, out = {}, None
+    pops = [("fc1", "n1"), ("fc2", "n2")]
+    state = {n: [0.0, 0.0] for _, n in pops}
+    recs = {n: [] for _, n in pops}
+    for _ in range(timesteps):
+        s = x.astype(np.float64)
+        for syn, n in pops:
+            w = ng.nodes[syn]
+            a = s @ np.asarray(w.weight, np.float64).T + np.asarray(
+                getattr(w, "bias", 0.0), np.float64)
+            dv, di, thr = step_fns(ng.nodes[n])
+            i, v = state[n]
+            i = a if di is None else (1 - di) * i + a
+            v = (1 - dv) * v + i
+            if thr is None:
+                recs[n].append(v.copy())
+                s = v
+            else:
+                s = (v > thr).astype(np.float64)
+                recs[n].append(s)
+                v = np.where(s > 0, 0.0, v)
+            state[n] = [i, v]
+    for _, n in pops:
+        spikes[n] = np.stack(recs[n])
+    out = spikes.pop("n2") if getattr(ng.nodes["n2"], "v_threshold", None) is None else None
+    return spikes, out
+
+
+@pytest.mark.parametrize("d1, d2, kind", [
+    ((0, 0.5), (0.1, 1.0), "CubaLIF"),     # no voltage leak
+    ((0.25, 0), (0, 0), "CubaLIF"),        # a current that never decays; both
+    ((0.25, 0.5), None, "LIF"),            # a NIR LIF with tau = r = inf: v += I
+    ((0.25, 0.5), None, "LI"),             # an LI readout with tau = r = inf: an integrator
+], ids=["vdecay0", "idecay0", "LIF-inf", "LI-inf"])
+def test_lava_dl_tau_inf_is_a_neuron_without_leak(d1, d2, kind, tmp_path, capsys):
+    """Before: ``tau inf is below dt = 0.0001 (or not finite)`` (refused). Now ``tau = inf``
+    is the limit of NIR's Euler step, no leak (decay 1, gain ``r dt/tau = 1`` with
+    ``r = tau/dt``): exact against lava-dl's own update, the loihi2-sim lowering follows
+    the folded float graph (a current that never decays: ``du = 0``, warned), and the
+    command line runs float, loihi2-sim, inspect and the NIR round trip."""
+    from test_nir_exporters7 import _cli_targets
+    ng = _lava_net(d1, d2, kind)
+    x = (np.random.default_rng(12).random((2, 6)) * 1.5).astype(np.float32)
+    g = nir_to_graph(ng)
+    spikes, out = _lava_dl_reference(ng, x, T)
+    r = run_float(g, x, T)
+    for k, s in spikes.items():
+        np.testing.assert_array_equal(r.spikes[k].reshape(s.shape), s, err_msg=k)
+        assert s.any() and not s.all(), k
+    if out is not None:
+        np.testing.assert_allclose(r.outputs["output"].reshape(out.shape), out, rtol=1e-5,
+                                   atol=1e-5)
+    assert np.all(np.asarray(g.node("n1").beta) == (1 if d1[0] == 0 else 0.75))
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    want = run_float(comp.folded_graph, x, T).spikes
+    from helpers.snn import assert_sim_follows
+    assert_sim_follows(comp.graph, x, T, want, 0.9)
+    path = tmp_path / "lava.nir"
+    nir.write(str(path), ng)
+    _cli_targets(path, x, tmp_path, capsys)
+
+
+@pytest.mark.parametrize("field", ["r", "w_in"])
+def test_tau_inf_with_a_finite_gain_is_refused_in_one_line(field):
+    """``tau = inf`` with a finite ``r`` (or ``tau_syn = inf``, finite ``w_in``): NIR's
+    equations let no input through; refused naming the parameters and lava-dl's writing."""
+    from nircompile.frontends.nir_import import UnsupportedNIR
+    ng = _lava_net((0, 0), (0.1, 1.0))
+    setattr(ng.nodes["n1"], field, np.ones(8))
+    with pytest.raises((UserError, UnsupportedNIR)) as e:
+        nir_to_graph(ng)
+    msg = str(e.value)
+    assert "\n" not in msg and "= inf (no leak) with a finite " + field in msg, msg
