@@ -233,3 +233,61 @@ def test_tau_inf_with_a_finite_gain_is_refused_in_one_line(field):
         nir_to_graph(ng)
     msg = str(e.value)
     assert "\n" not in msg and "= inf (no leak) with a finite " + field in msg, msg
+
+
+# --- inspect: the layers of a concatenated population -----------------------------------------
+
+import snntorch as snn  # noqa: E402
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+
+
+def _lk():
+    return snn.Leaky(beta=0.9, threshold=0.5, init_hidden=True)
+
+
+class CatHead(nn.Module):
+    """Two convs of one input concatenated along channels (``torch.cat`` of currents, the
+    skip-and-branch form of a UNet decoder or an Inception block) into one Leaky, the second
+    with or without a BatchNorm of its own; then Linear -> Leaky. (A BatchNorm of the
+    concatenation itself is refused in one line by the fold: ``bn (BatchNorm2d) follows cat
+    (Concat)``.)"""
+
+    def __init__(self, bn: bool = False):
+        super().__init__()
+        self.a = nn.Conv2d(2, 3, 3, padding=1)
+        self.b = nn.Conv2d(2, 5, 1)
+        self.bn = nn.BatchNorm2d(5) if bn else nn.Identity()
+        self.l1 = _lk()
+        self.fc = nn.Linear(8 * 6 * 6, 4)
+        self.l2 = _lk()
+
+    def forward(self, x):
+        s = self.l1(torch.cat([self.a(x), self.bn(self.b(x))], 1))
+        return self.l2(self.fc(s.flatten(1)))
+
+
+@pytest.mark.parametrize("bn", [False, True], ids=["cat", "cat-bn"])
+def test_inspect_counts_the_part_of_a_concatenated_population(bn, tmp_path, capsys):
+    """Before: ``a`` and ``b`` had 0 neurons (the walk from a layer to its population stopped
+    at the Concat); now each drives its own part, 3 x 6 x 6 and 5 x 6 x 6 of the 8 x 6 x 6
+    population, the parts summing to it. The model runs as snnTorch (float, bit for bit) and
+    the loihi2-sim lowering follows the folded graph: the report describes what runs."""
+    import json
+
+    from helpers.snn import deploys_like_snntorch, save_checkpoint
+
+    from nircompile.cli import main
+    from nircompile.reports.static import static_report
+    torch.manual_seed(0)
+    model = CatHead(bn).eval()
+    _, _, g = deploys_like_snntorch(model, (2, 6, 6), 4, min_agreement=0.9)
+    rows = {r["name"]: r for r in static_report(g)["layers"]}
+    assert (rows["a"]["neurons"], rows["b"]["neurons"]) == (3 * 36, 5 * 36)
+    assert rows["a"]["neurons"] + rows["b"]["neurons"] == 8 * 36 and rows["fc"]["neurons"] == 4
+    ck = save_checkpoint(model, tmp_path / "m.pt", (2, 6, 6), 4,
+                         arch="test_known_gaps12:CatHead", kwargs={"bn": bn})
+    assert main(["inspect", str(ck), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert [r["neurons"] for r in rep["layers"]] == [108, 180, 4]
+    assert sum(b["neurons"] for b in rep["blocks"].values()) == rep["totals"]["neurons"]

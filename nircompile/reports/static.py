@@ -5,6 +5,9 @@ parameters; summed per block (the detector's Stem, DB1..DB4, UB4_4..UB1_2, heads
   convention ``C_in/groups * kh * kw * C_out * H_out * W_out``, transposed convolutions at
   their output resolution; and the synapses that exist, borders and stride included).
 * ``neurons``: size of the LIF population the layer drives (through normalization nodes);
+  a layer whose output is concatenated with others into one population (``torch.cat`` of
+  currents, read by a LIF) drives its own part of it: its output's size (the parts of a
+  concatenation sum to the population);
   ``params``: the layer's weights and bias plus the parameters of the normalization and LIF
   nodes it drives, so the column sums to the model's parameter count.
 """
@@ -14,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 
 from nircompile.geometry import layer_counts
-from nircompile.ir import (LIF, Add, BatchNorm2d, Conv2d, ConvTranspose2d, Graph, GroupNorm,
-                           Linear)
+from nircompile.ir import (LIF, Add, BatchNorm2d, Concat, Conv2d, ConvTranspose2d, Graph,
+                           GroupNorm, Linear)
 
 SYNAPSE_LAYERS = (Conv2d, ConvTranspose2d, Linear)
 
@@ -47,6 +50,25 @@ def driven_chain(graph: Graph, name: str) -> list[str]:
         return chain
 
 
+def concat_part(graph: Graph, name: str) -> str | None:
+    """The LIF a synapse layer drives a part of through a concatenation (single-consumer
+    normalization and Concat nodes on the way, one Concat at least), or None (a sum, Add,
+    on the way: its summands share the part, counted as :func:`driven_chain` does)."""
+    cur, through = name, False
+    while True:
+        cons = graph.consumers(cur)
+        if len(cons) != 1:
+            return None
+        cur = cons[0]
+        node = graph.node(cur)
+        if isinstance(node, LIF):
+            return cur if through else None
+        if isinstance(node, Concat):
+            through = True
+        elif not isinstance(node, (BatchNorm2d, GroupNorm)):
+            return None
+
+
 def static_report(graph: Graph) -> dict:
     """``{"layers": [...], "blocks": {...}, "totals": {...}}`` for ``nircompile inspect``."""
     shapes = graph.infer_shapes()
@@ -61,11 +83,14 @@ def static_report(graph: Graph) -> dict:
         chain = [n for n in driven_chain(graph, name) if n not in owned]
         owned.update(chain)
         lif = next((n for n in chain if isinstance(graph.node(n), LIF)), None)
+        neurons = int(np.prod(shapes[lif])) if lif else 0
+        if lif is None and concat_part(graph, name) is not None:
+            neurons = int(np.prod(shapes[name]))   # its part of the concatenated population
         layers.append({
             "name": name, "op": node.op, "block": blocks_of.get(name, name.split(".")[0]),
             "in_shape": list(shapes[src]), "out_shape": list(shapes[name]),
             "macs_paper": macs, "connections": conns,
-            "neurons": int(np.prod(shapes[lif])) if lif else 0,
+            "neurons": neurons,
             "params": _n_params(node) + sum(_n_params(graph.node(n)) for n in chain),
         })
     # parameters of nodes no layer owns (a LIF fed by several layers, a lone GN)
