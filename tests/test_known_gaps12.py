@@ -291,3 +291,83 @@ def test_inspect_counts_the_part_of_a_concatenated_population(bn, tmp_path, caps
     rep = json.loads(capsys.readouterr().out)
     assert [r["neurons"] for r in rep["layers"]] == [108, 180, 4]
     assert sum(b["neurons"] for b in rep["blocks"].values()) == rep["totals"]["neurons"]
+
+
+# --- an Output that returns the Input -----------------------------------------------------------
+
+def _returns_input(kind):
+    """NIR graphs whose Output reads the Input: alone (``identity``), beside a spiking path
+    (``beside``), through a Flatten (``flatten``)."""
+    rng = np.random.default_rng(13)
+    from helpers.nir_nodes import nir_lif
+    inp = nir.Input(np.array([6]))
+    if kind == "identity":
+        nodes, edges = {"input": inp, "output": nir.Output(np.array([6]))}, [("input", "output")]
+    elif kind == "beside":
+        nodes = {"input": inp, "fc": nir.Affine(_w(rng, 4, 6, scale=2.0), _w(rng, 4)),
+                 "lif": nir_lif((4,), 0.3, 5e-4, LDT), "output": nir.Output(np.array([4])),
+                 "raw": nir.Output(np.array([6]))}
+        edges = [("input", "fc"), ("fc", "lif"), ("lif", "output"), ("input", "raw")]
+    else:
+        nodes = {"input": nir.Input(np.array([2, 3, 3])),
+                 "f": nir.Flatten(input_type={"input": np.array([2, 3, 3])}, start_dim=0,
+                                  end_dim=-1),
+                 "output": nir.Output(np.array([18]))}
+        edges = [("input", "f"), ("f", "output")]
+    return nir.NIRGraph(nodes=nodes, edges=edges, metadata={"dt": LDT}, type_check=False)
+
+
+class InputBeside(nn.Module):
+    """snnTorch: ``return spk, x.flatten(1)`` (the input returned for plotting)."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc = nn.Linear(18, 4)
+        self.lif = _lk()
+
+    def forward(self, x):
+        f = x.flatten(1)
+        return self.lif(self.fc(f)), f
+
+
+@pytest.mark.parametrize("kind", ["identity", "beside", "flatten", "snntorch"])
+def test_an_output_returning_the_input_runs_on_float_and_is_refused_in_one_line(
+        kind, tmp_path, capsys):
+    """The float target returns the input itself (bit for bit, every step); the integer
+    targets (loihi2-sim, loihi2, lava, onnx) refuse in one line naming the Output, the
+    Input and the fix. Before: ``output (Output): reads ['Input'], not a LIF`` (through a
+    Flatten also ``f (Flatten): allowed only between a LIF/Input and a Linear``)."""
+    from helpers.snn import save_checkpoint
+
+    from nircompile.cli import main
+    if kind == "snntorch":
+        torch.manual_seed(0)
+        model = InputBeside().eval()
+        path = save_checkpoint(model, tmp_path / "m.pt", (2, 3, 3), 4,
+                               arch="test_known_gaps12:InputBeside")
+        from nircompile.frontends.snntorch_fx import trace
+        g, shape, out = trace(model, (2, 3, 3)), (2, 3, 3), "output.1"
+    else:
+        ng = _returns_input(kind)
+        path = tmp_path / "m.nir"
+        nir.write(str(path), ng)
+        g = nir_to_graph(ng)
+        shape = (2, 3, 3) if kind == "flatten" else (6,)
+        out = "raw" if kind == "beside" else "output"
+    x = (np.random.default_rng(14).random((2,) + shape) > 0.5).astype(np.float32)
+    r = run_float(g, x, 4)
+    got = r.outputs[out].reshape(4, 2, -1)
+    assert np.array_equal(got, np.broadcast_to(x.reshape(1, 2, -1), got.shape))
+    np.save(tmp_path / "x.npy", x[:1])
+    for target in ("loihi2-sim", "loihi2", "lava", "onnx"):
+        code = main([str(path), "--target", target, "-o", str(tmp_path / target), "--input",
+                     str(tmp_path / "x.npy"), "--timesteps", "4"])
+        err = capsys.readouterr().err
+        lines = [ln for ln in err.splitlines() if "error" in ln]
+        assert code == 2 and len(lines) == 1, (target, err)
+        assert f"{out} (Output): returns the Input 'input' unchanged" in lines[0], lines[0]
+        assert "drop this output" in lines[0] and "Flatten)" not in lines[0]
+        assert "Traceback" not in err
+    code = main([str(path), "--target", "float", "-o", str(tmp_path / "f"), "--input",
+                 str(tmp_path / "x.npy"), "--timesteps", "4"])
+    assert code == 0, capsys.readouterr().err

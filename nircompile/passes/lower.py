@@ -623,15 +623,41 @@ class AbsorbBias:
         return graph, bool(moved)
 
 
+def input_read_by(graph: Graph, n: str) -> tuple[str, list[str]] | None:
+    """``(input, shape nodes)`` when Output ``n`` returns the graph's Input itself, directly
+    or through Flattens only (a model returning its input beside its spikes); else None."""
+    via, cur = [], n
+    while len(graph.inputs(cur)) == 1:
+        cur = graph.inputs(cur)[0]
+        node = graph.node(cur)
+        if isinstance(node, Input):
+            return cur, via
+        if not isinstance(node, Flatten):
+            return None
+        via.append(cur)
+    return None
+
+
 def check_lowered(graph: Graph) -> list[str]:
     """Every way ``graph`` breaks the lowered form (module docstring); empty: lowered."""
     problems = []
+    passed = {}     # Output -> (Input, Flattens) of an Output that returns the input
+    for n, node in graph.items():
+        if isinstance(node, Output) and (hit := input_read_by(graph, n)) is not None:
+            passed[n] = hit
     for n, node in graph.items():
         ins = [graph.node(i) for i in graph.inputs(n)]
-        cons = [graph.node(c) for c in graph.consumers(n)]
+        cons = [graph.node(c) for c in graph.consumers(n) if c not in passed]
         if isinstance(node, (Input,)):
             continue
-        if isinstance(node, Output):
+        if n in passed:
+            inp, via = passed[n]
+            problems.append(
+                f"{n} ({node.op}): returns the Input {inp!r} unchanged"
+                + (f" (through {', '.join(via)})" if via else "")
+                + ": no population computes it, so the chip has nothing to send for it; "
+                "drop this output (the host has its input), or use --target float or nir")
+        elif isinstance(node, Output):
             if not all(isinstance(i, LIF) for i in ins):
                 problems.append(f"{n} (Output): reads {[i.op for i in ins]}, not a LIF")
         elif isinstance(node, LIF):
@@ -649,6 +675,8 @@ def check_lowered(graph: Graph) -> list[str]:
                     len(graph.infer_shapes()[graph.inputs(n)[0]]) != 1:
                 problems.append(f"{n} (Linear): input is not flat")
         elif isinstance(node, Flatten):
+            if any(n in v[1] for v in passed.values()) and not cons:
+                continue            # only a returned input reads it: said at its Output
             if not all(isinstance(i, (LIF, Input)) for i in ins) or \
                     not all(isinstance(c, Linear) for c in cons):
                 problems.append(f"{n} (Flatten): allowed only between a LIF/Input and a Linear")
