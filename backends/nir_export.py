@@ -243,6 +243,12 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                         "written composed with the linear maps between two neuron layers into "
                         "one dense Linear, which needs a chain whose reader is a neuron layer "
                         "reading nothing else; give the chain its own neuron layer")
+    rows = [n for n in g.topo_order() if isinstance(g.node(n), Linear)
+            and len(shapes[g.inputs(n)[0]]) > 1]
+    if rows:
+        raise UserError(f"NIR export: {rows[0]} (Linear) is applied to each row of its "
+                        f"per-sample {shapes[g.inputs(rows[0])[0]]} input; NIR's Affine / "
+                        "Linear read one vector: flatten before it, or use another target")
     if bad:
         raise UserError("NIR export: cannot export " + ", ".join(bad) + "; these must be "
                         "folded first (the nir target exports the folded graph of the compile "

@@ -664,17 +664,6 @@ def hold_parameters(lif, shape: tuple) -> str | None:
     return None
 
 
-def input_problem(ir, shape: tuple) -> str | None:
-    """The problem of a ``Linear`` given a per-sample tensor of several axes (PyTorch applies
-    it to the last axis alone), with its fix; None otherwise (a wrong input size is the
-    loader's message: the model does not accept that input shape)."""
-    if isinstance(ir, Linear) and len(shape) > 1:
-        return (f"nn.Linear reads only the last axis of its per-sample {tuple(shape)} input; "
-                "the chip's dense layer reads the whole sample: flatten before it "
-                "(x.flatten(1)), or use a 1x1 convolution")
-    return None
-
-
 def adaptive_pool(is_max: bool, size, shape: tuple):
     """``nn.AdaptiveAvgPool2d(size)`` / ``nn.AdaptiveMaxPool2d(size)`` of a per-sample
     ``shape`` input: :class:`AdaptiveAvgPool2d` at that size, or for max pooling the

@@ -164,7 +164,9 @@ class SignalMixin:
         """``nn.Linear`` / ``F.linear`` of ``src`` (PyTorch: over its last axis). Of a tensor
         whose other per-sample axes are all 1 (``x.permute(0, 2, 1)`` of a globally pooled
         ``(C, 1)`` signal: ``(1, C)``) that is the Linear of the flat sample, its output
-        reshaped back to ``(1, ..., n)``; of any other multi-axis tensor it is refused."""
+        reshaped back to ``(1, ..., n)``; of any other multi-axis tensor the Linear of its
+        last axis (the IR's, as PyTorch's; the lowering makes it a block-diagonal dense
+        layer of the flat sample)."""
         shp = self._shape(src)
         if len(shp) > 1 and int(np.prod(shp[:-1])) == 1:
             flat = self.graph.add(self._name(f"{where}.flat"), Flatten(), [src])
@@ -172,8 +174,6 @@ class SignalMixin:
             n = int(ir.weight.shape[0])
             return self.graph.add(self._name(f"{where}.rows"),
                                   ops.reshape_map((n,), tuple(shp[:-1]) + (n,)), [out])
-        if bad := ops.input_problem(ir, shp):
-            self._fail(f"{where}: {bad}")
         return self.graph.add(name, ir, [src])
 
     def _signal_only(self, src: str, where: str) -> None:

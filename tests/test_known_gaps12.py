@@ -371,3 +371,109 @@ def test_an_output_returning_the_input_runs_on_float_and_is_refused_in_one_line(
     code = main([str(path), "--target", "float", "-o", str(tmp_path / "f"), "--input",
                  str(tmp_path / "x.npy"), "--timesteps", "4"])
     assert code == 0, capsys.readouterr().err
+
+
+# --- a Linear of the last axis of a multi-axis sample -------------------------------------------
+
+class RowsLinear(nn.Module):
+    """``nn.Linear`` of ``[B, T', F]`` / ``[B, C, F]`` (or ``[B, C, H, W]``): PyTorch applies
+    it to the last axis, the same map on every row. ``form``: ``flatten`` (then a Linear of
+    the flat spikes), ``twice`` (a second row Linear), ``readout`` (the row Linear's output
+    returned, no neuron), ``sum`` (two row Linears summed into one Leaky), ``conv`` (a conv's
+    ``(C, H, W)`` spikes, the Linear over W)."""
+
+    def __init__(self, form: str = "flatten"):
+        super().__init__()
+        self.form = form
+        f_in = 6
+        if form == "conv":
+            self.c = nn.Conv2d(2, 3, 3, padding=1)
+            self.l0 = _lk()
+        self.fc = nn.Linear(f_in, 5)
+        self.fcb = nn.Linear(f_in, 5) if form == "sum" else None
+        self.l1 = _lk()
+        self.fc2 = nn.Linear(15, 4) if form == "flatten" else nn.Linear(5, 4)
+        self.l2 = _lk()
+
+    def forward(self, x):
+        if self.form == "conv":
+            x = self.l0(self.c(x))
+        cur = self.fc(x) if self.fcb is None else self.fc(x) + self.fcb(x)
+        s = self.l1(cur)
+        if self.form in ("sum", "conv"):
+            return s
+        if self.form == "flatten":
+            return self.l2(self.fc2(s.flatten(1)))
+        if self.form == "readout":
+            return self.fc2(s)
+        return self.l2(self.fc2(s))
+
+
+ROWS_SHAPES = {"flatten": (3, 6), "twice": (3, 6), "readout": (3, 6), "sum": (3, 6),
+               "conv": (2, 5, 6)}
+
+
+@pytest.mark.parametrize("form", list(ROWS_SHAPES))
+def test_linear_of_the_last_axis_deploys(form, tmp_path, capsys):
+    """Before: every target refused at the trace, ``nn.Linear reads only the last axis of
+    its per-sample (3, 1, 6) input``. Now the IR's Linear is PyTorch's (the last axis): the
+    float target is snnTorch bit for bit; the lowering makes it the block-diagonal Linear of
+    the flat sample (``canonicalize``), and loihi2-sim follows the folded float graph (a
+    returned row Linear: its readout within quantisation); the command line runs float,
+    loihi2-sim, onnx and loihi2, ``inspect`` counts one copy of the weights per row, and the
+    NIR export writes the block-diagonal Affine (NIR's Affine reads one vector), read back
+    to the float target's outputs bit for bit."""
+    from helpers.snn import deploys_like_snntorch, save_checkpoint
+
+    from nircompile.cli import main
+    from nircompile.reports.static import static_report
+    shape = ROWS_SHAPES[form]
+    torch.manual_seed(0)
+    model = RowsLinear(form).eval()
+    _, x, g = deploys_like_snntorch(model, shape, 4, min_agreement=0.9)
+    assert g.infer_shapes()["fc"][-1] == 5 and len(g.infer_shapes()["fc"]) == 3
+    if form == "readout":
+        _, vals = _readout_runs(g, x, 4)
+        (got, want), = vals.values()
+        assert _rel(got, want) < 0.1
+    rows = {r["name"]: r for r in static_report(g)["layers"]}
+    n_rows = int(np.prod(shape[:-1])) if form != "conv" else 3 * 5
+    assert rows["fc"]["macs_paper"] == n_rows * 5 * 6
+    ck = save_checkpoint(model, tmp_path / "m.pt", shape, 4, arch="test_known_gaps12:RowsLinear",
+                         kwargs={"form": form})
+    np.save(tmp_path / "x.npy", x[:1])
+    for target in ("float", "loihi2-sim", "onnx", "loihi2"):
+        code = main([str(ck), "--target", target, "-o", str(tmp_path / target), "--input",
+                     str(tmp_path / "x.npy"), "--timesteps", "4"])
+        err = capsys.readouterr().err
+        assert code == 0 and "error" not in err, (target, err)
+    assert main([str(ck), "--target", "nir", "-o", str(tmp_path / "nir")]) == 0
+    assert "error" not in capsys.readouterr().err
+    from nircompile.frontends.nir_import import load
+    a = run_float(g, x, 4).outputs
+    b = run_float(load(tmp_path / "nir" / "model.nir").graph, x, 4).outputs
+    for o in a:
+        np.testing.assert_array_equal(a[o].reshape(-1), b[o].reshape(-1))
+
+
+def test_nir_affine_of_the_last_axis_of_a_signal():
+    """A NIR ``Conv1d -> LIF -> Affine -> LIF`` whose Affine reads the ``(C, L)`` signal's
+    last axis (nirtorch's reading: NIR's Affine is ``torch.nn.Linear``). Before: ``fc
+    (Linear): expects (8,) input, got (4, 1, 8)`` (refused); now exact against NIR's
+    equations (``tests/nir_reference.py``: ``x @ W.T`` of the signal), and the loihi2-sim
+    lowering follows the folded float graph."""
+    from helpers.nir_nodes import assert_follows_nir, nir_lif
+    rng = np.random.default_rng(15)
+    nodes = {"input": nir.Input(np.array([2, 8])),
+             "c": nir.Conv1d(input_shape=8, weight=_w(rng, 4, 2, 3), stride=1, padding=1,
+                             dilation=1, groups=1, bias=_w(rng, 4, scale=0.1)),
+             "l1": nir_lif((4, 8), 0.3, 5e-4, LDT),
+             "fc": nir.Affine(_w(rng, 5, 8), _w(rng, 5, scale=0.1)),
+             "lif": nir_lif((4, 5), 0.3, 5e-4, LDT), "output": nir.Output(np.array([4, 5]))}
+    keys = list(nodes)
+    ng = nir.NIRGraph(nodes=nodes, edges=list(zip(keys[:-1], keys[1:])),
+                      metadata={"dt": LDT}, type_check=False)
+    g = nir_to_graph(ng)
+    assert g.infer_shapes()["fc"] == (4, 1, 5)
+    x = (np.random.default_rng(16).random((2, 2, 8)) * 2).astype(np.float32)
+    assert_follows_nir(g, ng, x, T, LDT)

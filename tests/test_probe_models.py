@@ -224,11 +224,19 @@ class LinearOverLength(nn.Module):
         return self.fc(self.lif(self.c(x)))
 
 
+def test_linear_over_the_length_of_a_signal_deploys():
+    """Refused until the IR's Linear became PyTorch's (``fc: nn.Linear reads only the last
+    axis of its per-sample (3, 1, 10) input``; ``tests/test_known_gaps12.py``): the
+    returned per-channel Linear is a readout of 3 x 4 values, the float target snnTorch's
+    forward bit for bit."""
+    from helpers.snn import same_as_snntorch
+    _, _, g = same_as_snntorch(LinearOverLength().eval(), (2, 10), 4)
+    assert g.infer_shapes()["fc"] == (3, 1, 4)
+
+
 @pytest.mark.parametrize("cls,shape,reason", [
     (MemAttribute, (8,), r"lif\.mem: a module attribute used as a tensor; take a membrane "
-                         r"from the neuron's call"),
-    (LinearOverLength, (2, 10), r"fc: nn\.Linear reads only the last axis of its per-sample "
-                                r"\(3, 1, 10\) input; .* flatten before it")])
+                         r"from the neuron's call")])
 def test_refused_in_one_line_naming_the_layer(cls, shape, reason):
     with pytest.raises(UserError, match=reason) as e:
         trace(cls(), shape)

@@ -420,9 +420,12 @@ class LinearPerStep(nn.Module):
         return self.l2(self.fc(self.l1(self.c1(x)).transpose(1, 2)))
 
 
-def test_a_linear_over_the_last_axis_of_a_matrix_is_still_refused():
-    with pytest.raises(UserError, match="reads only the last axis"):
-        trace(LinearPerStep(), (8, 16))
+def test_a_linear_over_the_last_axis_of_a_matrix_deploys():
+    """Refused until the IR's Linear became PyTorch's (the last axis; the lowering's
+    block-diagonal Linear of the flat sample, ``tests/test_known_gaps12.py``): the
+    per-step Linear of a transposed signal."""
+    g = _deploys(LinearPerStep(), (8, 16), min_agreement=0.9)
+    assert g.infer_shapes()["fc"] == (16, 1, 5)
 
 
 # --- dropout ----------------------------------------------------------------------------

@@ -177,7 +177,10 @@ class ConvTranspose2d(Node):
 
 @dataclass(eq=False)
 class Linear(Node):
-    """Affine map, PyTorch ``nn.Linear``: ``y = W x + b``, ``weight``: ``[N_out, N_in]``."""
+    """Affine map, PyTorch ``nn.Linear``: ``y = W x + b``, ``weight``: ``[N_out, N_in]``, of
+    the last axis of its input, as PyTorch: a ``(..., N_in)`` sample gives ``(..., N_out)``
+    (the lowering's ``canonicalize`` makes it the block-diagonal Linear of the flat sample;
+    a recurrent synapse and the lowered form read a flat ``(N_in,)``)."""
 
     is_synapse: ClassVar[bool] = True
     weight: np.ndarray = None
@@ -187,11 +190,11 @@ class Linear(Node):
     delay: int = 0
 
     def output_shape(self, in_shapes):
-        return (self.weight.shape[0],)
+        return tuple(in_shapes[0][:-1]) + (self.weight.shape[0],)
 
     def check(self, in_shapes):
-        if len(in_shapes[0]) != 1 or in_shapes[0][0] != self.weight.shape[1]:
-            return [f"expects ({self.weight.shape[1]},) input, got {in_shapes[0]}"]
+        if not in_shapes[0] or in_shapes[0][-1] != self.weight.shape[1]:
+            return [f"expects (..., {self.weight.shape[1]}) input, got {in_shapes[0]}"]
         return []
 
 
@@ -450,6 +453,9 @@ class LIF(Node):
         if isinstance(rec, Node) and in_shapes:
             if not isinstance(rec, (Linear, Conv2d)):
                 problems.append(f"recurrent synapse must be Linear or Conv2d, got {rec.op}")
+            elif isinstance(rec, Linear) and len(in_shapes[0]) != 1:
+                problems.append(f"a recurrent Linear needs a flat population, not "
+                                f"{in_shapes[0]}")
             else:
                 msgs = rec.check([in_shapes[0]])
                 if msgs:

@@ -4,7 +4,12 @@ Each pass rewrites an idiom into the lowered contract of :mod:`.lower` (LIF popu
 synapse groups) with the same float function; the tests run the float executor before and
 after every pass.
 
-* ``canonicalize`` — ``LPPool2d(norm_type=1)`` becomes ``SumPool2d``; ``AdaptiveAvgPool2d``
+* ``canonicalize`` — a ``Linear`` of the last axis of a sample with other axes (PyTorch's
+  ``nn.Linear`` of a ``(C, L)`` or ``(C, H, W)`` tensor: the same map on every row) becomes
+  the block-diagonal Linear ``kron(I_P, W)`` (bias ``b`` per row) of the flattened sample,
+  its output reshaped back to ``(..., N_out)`` (an :class:`IndexMap` the dense composition
+  takes in; an Output reads the flat values, the same in C order): exact, each output is
+  the same sum; ``LPPool2d(norm_type=1)`` becomes ``SumPool2d``; ``AdaptiveAvgPool2d``
   with ``H % Ho == W % Wo == 0`` becomes ``AvgPool2d(H // Ho, W // Wo)`` (the same windows);
   ``x + c`` (:class:`AddConstant`) after a synapse (or a sum of synapses) goes into that
   synapse's bias, before a Linear it becomes ``W @ c`` added to the Linear's bias; in
@@ -44,6 +49,8 @@ from nircompile.ir import (LIF, Add, AdaptiveAvgPool2d, AddConstant, AvgPool2d, 
                            MaxPool2d, Output, Readout, Relay, Scale, SumPool2d)
 
 POOLS = (SumPool2d,)  # AvgPool2d and LPPool2d are subclasses
+#: the most weights the block-diagonal form of a Linear applied to several rows may hold
+MAX_ROWS_WEIGHTS = 1 << 24
 
 
 def _bias_of(node, c: int) -> np.ndarray:
@@ -62,6 +69,13 @@ class Canonicalize:
     def __call__(self, graph: Graph):
         changed, done = False, []
         shapes = graph.infer_shapes()
+        for n in graph.of_type(Linear):
+            (src,) = graph.inputs(n)
+            if len(shapes[src]) > 1:
+                self._rows_linear(graph, n, src, shapes[src])
+                done.append(n)
+        if done:
+            shapes = graph.infer_shapes()
         for n in graph.of_type(LPPool2d):
             p = graph.node(n)
             graph.g.nodes[n]["node"] = SumPool2d(kernel_size=p.kernel_size, stride=p.stride,
@@ -81,6 +95,36 @@ class Canonicalize:
             changed = True
         self.report = {"rewritten": done}
         return graph, bool(done) or changed
+
+    @staticmethod
+    def _rows_linear(graph: Graph, n: str, src: str, shape: tuple) -> None:
+        """Linear ``n`` of the last axis of ``src`` (per-sample ``shape``) as the Linear of
+        the flat sample (module docstring)."""
+        node = graph.node(n)
+        rows = int(np.prod(shape[:-1]))
+        n_out, n_in = node.weight.shape
+        if (rows * n_out) * (rows * n_in) > MAX_ROWS_WEIGHTS:
+            raise UserError(
+                f"{n} (Linear): applied to each of the {rows} rows of its per-sample {shape} "
+                f"input it is a dense layer of {rows * n_out} x {rows * n_in} weights (one "
+                "copy per row), too large for one synapse group; flatten before it, or apply "
+                "it to fewer rows")
+        flat = graph.add(graph.unique_name(f"{n}.flat"), Flatten(), [src])
+        cons = list(dict.fromkeys(graph.consumers(n)))
+        graph.g.nodes[n]["node"] = Linear(
+            weight=np.kron(np.eye(rows, dtype=np.float32), node.weight).astype(np.float32),
+            bias=None if node.bias is None else np.tile(np.asarray(node.bias, np.float32),
+                                                        rows),
+            delay=node.delay)
+        graph.set_inputs(n, [flat])
+        back = graph.add(graph.unique_name(f"{n}.rows"),
+                         IndexMap(index=np.arange(rows * n_out, dtype=np.int64).reshape(
+                             tuple(shape[:-1]) + (n_out,))), [n])
+        for c in cons:        # an Output returns the flat values (the same, in C order)
+            if not isinstance(graph.node(c), Output):
+                graph.replace_input(c, n, back)
+        if not graph.consumers(back):
+            graph.remove(back)
 
     @staticmethod
     def _negated_synapse(graph: Graph, src: str, n: str) -> str:
