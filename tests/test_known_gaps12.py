@@ -8,7 +8,16 @@ and executed before and after:
   spikes, so it starts where the reset-free LIF it replaces starts; the integer targets
   carry start states already (``LIFQuant.u_init``). Before: loihi2-sim, onnx and loihi2
   refused ``has no readout form``; after: the simulator's readout follows the folded float
-  graph (Lava, which starts every neuron at 0, refuses in one line naming ``CubaLI``).
+  graph (Lava, which starts every neuron at 0, refuses in one line naming ``CubaLI``);
+* ``tau = inf`` (lava-dl's ``lava_to_nir``: a decay of 0): the limit of NIR's Euler step,
+  no leak, gain 1 (LIF, CubaLIF, LI, CubaLI); before: refused ``tau inf is below dt``;
+  the NIR export writes a decay of 1 so (it refused ``no finite time constant``);
+* an Output returning the Input (directly or through Flattens): the float target returns
+  it; the integer targets refuse in one line naming the Output, the Input and the fix;
+* ``nircompile inspect``: a layer concatenated into one population counts its part (was 0);
+* a Linear of the last axis of a multi-axis sample (``nn.Linear`` of ``[B, C, F]``, a NIR
+  Affine of a ``(C, L)`` signal): PyTorch's map, lowered to the block-diagonal Linear of
+  the flat sample; before: refused at the trace on every target.
 """
 
 from __future__ import annotations

@@ -126,7 +126,8 @@ def test_a_leading_axis_a_consumer_takes_is_kept():
     nodes = {"input": nir.Input({"input": np.array([2, 12])}),
              "a": nir.Affine(_w(3, 24), np.zeros(3, np.float32)), "n": _if((3,)),
              "output": nir.Output({"output": np.array([3])})}
-    with pytest.raises(UserError, match=r"a \(Linear\): expects \(24,\) input, got \(2, 12\)"):
+    with pytest.raises(UserError, match=r"a \(Linear\): expects \(\.\.\., 24\) input, "
+                                        r"got \(2, 12\)"):
         nir_to_graph(_graph(nodes, _chain(nodes)))
 
 
