@@ -386,6 +386,12 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             ir = chain[-1]
             if isinstance(ir, LIF) and (bad := ops.hold_parameters(ir, self._shape(src))):
                 self._fail(f"{path}: {bad}")
+            if isinstance(ir, LIF) and isinstance(ir.recurrent, Linear) and \
+                    len(self._shape(src)) > 1:
+                self._fail(f"{path}: a linear recurrence (RLeaky/RSynaptic linear_features) of "
+                           f"a per-sample {self._shape(src)} population applies its Linear to "
+                           "each row; the chip's recurrence reads the whole population: "
+                           "flatten before the layer that feeds it, or use a conv recurrence")
             name = self._name(path)
             spk = self._linear(src, ir, name, path) if isinstance(ir, Linear) else \
                 g.add(name, ir, [src])

@@ -486,3 +486,42 @@ def test_nir_affine_of_the_last_axis_of_a_signal():
     assert g.infer_shapes()["fc"] == (4, 1, 5)
     x = (np.random.default_rng(16).random((2, 2, 8)) * 2).astype(np.float32)
     assert_follows_nir(g, ng, x, T, LDT)
+
+
+class RowsNeighbours(nn.Module):
+    """``bn``: a BatchNorm1d of the channels after a row Linear (``C == F_out``: folding it
+    as a norm of the Linear's outputs would be silently wrong); ``rec``: an RLeaky with a
+    linear recurrence of a ``(C, F)`` population (snnTorch applies it to each row)."""
+
+    def __init__(self, form: str):
+        super().__init__()
+        self.form = form
+        self.fc = nn.Linear(6, 3)
+        if form == "bn":
+            self.bn = nn.BatchNorm1d(3)
+            with torch.no_grad():
+                self.bn.running_mean.uniform_(-0.3, 0.3)
+                self.bn.running_var.uniform_(0.5, 2.0)
+                self.bn.weight.uniform_(0.5, 2.0)
+            self.lif = _lk()
+        else:
+            self.lif = snn.RLeaky(beta=0.9, linear_features=3, init_hidden=True)
+
+    def forward(self, x):
+        if self.form == "bn":
+            return self.lif(self.bn(self.fc(x)))
+        return self.lif(self.fc(x))[0]
+
+
+def test_neighbours_of_the_row_linear_are_exact_or_refused_in_one_line():
+    """The norm: the float target is snnTorch bit for bit, the lowering refuses it in one
+    line (never folded into the Linear's rows); the row recurrence: refused at the trace in
+    one line naming the layer (before both were refused at the trace by the row Linear)."""
+    from helpers.snn import refused_at_trace, same_as_snntorch
+    torch.manual_seed(0)
+    _, x, g = same_as_snntorch(RowsNeighbours("bn").eval(), (3, 6), 4)
+    with pytest.raises(UserError) as e:
+        compile_graph(g, calib=None, x_default=x, timesteps=4)
+    assert "\n" not in str(e.value) and "bn (BatchNorm2d)" in str(e.value)
+    refused_at_trace(RowsNeighbours("rec"), (3, 6), "lif: a linear recurrence",
+                     "applies its Linear to each row")
