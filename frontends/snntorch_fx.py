@@ -1101,6 +1101,19 @@ def _trace_sequence(root: nn.Module, frame_rank: int, refusal: UnsupportedModel)
     raise refusal
 
 
+def _rows_of_a_timed_frame(graph, loop: dict, input_shape) -> str | None:
+    """A Linear applied to the rows of a frame whose first axis is as long as the loop that
+    reads the input by step (``x[:, step]`` of a shape given with its time axis): the name
+    of the first such Linear, or None. A frame's own row Linear (PyTorch's ``nn.Linear`` of
+    ``[B, C, F]``) is the IR's; here the first axis is far likelier the time axis again."""
+    shape = tuple(input_shape)
+    if not loop.get("time_major") or not shape or loop.get("steps") != shape[0]:
+        return None
+    shapes = graph.infer_shapes()
+    return next((n for n in graph.of_type(Linear)
+                 if len(shapes[graph.inputs(n)[0]]) > 1), None)
+
+
 def _calls_a_neuron_twice(graph: fx.Graph, root: nn.Module) -> bool:
     """Whether ``graph`` calls one snnTorch neuron module more than once (a time loop)."""
     seen = set()
@@ -1181,6 +1194,9 @@ def trace(model: nn.Module, input_shape) -> Graph:
         graph = _Translator(root, gm, input_shape).run()
     except UnsupportedModel as exc:
         raise UnsupportedModel(f"{exc}{frame_hint(loop if step else None)}") from None
+    if step is not None and (rows := _rows_of_a_timed_frame(graph, loop, input_shape)):
+        raise UnsupportedModel(f"{rows}: nn.Linear of each row of the per-sample "
+                               f"{tuple(input_shape)} frame{frame_hint(loop)}")
     if step is not None:
         graph.meta["time_loop"] = loop
     graph.check()
