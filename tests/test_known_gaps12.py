@@ -17,7 +17,10 @@ and executed before and after:
 * ``nircompile inspect``: a layer concatenated into one population counts its part (was 0);
 * a Linear of the last axis of a multi-axis sample (``nn.Linear`` of ``[B, C, F]``, a NIR
   Affine of a ``(C, L)`` signal): PyTorch's map, lowered to the block-diagonal Linear of
-  the flat sample; before: refused at the trace on every target.
+  the flat sample; before: refused at the trace on every target. Neighbours: a row
+  recurrence (RLeaky ``linear_features`` of a ``(C, F)`` population) and a BatchNorm1d
+  after a row Linear stay refused in one line; a loop reading ``x[:, step]`` traced with
+  the time axis in the shape keeps its refusal (``tests/test_probe_models3.py``).
 """
 
 from __future__ import annotations
