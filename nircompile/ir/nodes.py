@@ -184,7 +184,10 @@ class ConvTranspose2d(Node):
 
 @dataclass(eq=False)
 class Linear(Node):
-    """Affine map, PyTorch ``nn.Linear``: ``y = W x + b``, ``weight``: ``[N_out, N_in]``."""
+    """Affine map, PyTorch ``nn.Linear``: ``y = W x + b``, ``weight``: ``[N_out, N_in]``, of
+    the last axis of its input, as PyTorch: a ``(..., N_in)`` sample gives ``(..., N_out)``
+    (the lowering's ``canonicalize`` makes it the block-diagonal Linear of the flat sample;
+    a recurrent synapse and the lowered form read a flat ``(N_in,)``)."""
 
     is_synapse: ClassVar[bool] = True
     weight: np.ndarray = None
@@ -194,11 +197,11 @@ class Linear(Node):
     delay: int = 0
 
     def output_shape(self, in_shapes):
-        return (self.weight.shape[0],)
+        return tuple(in_shapes[0][:-1]) + (self.weight.shape[0],)
 
     def check(self, in_shapes):
-        if len(in_shapes[0]) != 1 or in_shapes[0][0] != self.weight.shape[1]:
-            return [f"expects ({self.weight.shape[1]},) input, got {in_shapes[0]}"]
+        if not in_shapes[0] or in_shapes[0][-1] != self.weight.shape[1]:
+            return [f"expects (..., {self.weight.shape[1]}) input, got {in_shapes[0]}"]
         if self.bias is not None and np.size(self.bias) not in (1, self.weight.shape[0]):
             return [f"bias holds {np.size(self.bias)} values for {self.weight.shape[0]} "
                     "outputs (one per output, or one for all)"]
@@ -403,6 +406,9 @@ class LIF(Node):
     """
 
     arity: ClassVar[int | None] = None
+    #: whether ``mem_init`` / ``syn_init`` may be set (a LIF, a LeakyReadout; a Relay or an
+    #: integrating Readout starts at 0)
+    takes_start_state: ClassVar[bool] = True
     beta: np.ndarray = None
     threshold: np.ndarray = None
     reset: str = "subtract"
@@ -449,13 +455,17 @@ class LIF(Node):
                 problems.append(f"{name} of shape {a.shape} does not broadcast to {in_shapes[0]}")
         if self.syn_init is not None and self.alpha is None:
             problems.append("syn_init needs a synaptic current (alpha)")
-        if type(self) is not LIF and not self.starts_at_rest:
-            problems.append(f"a {self.op} starts at 0: mem_init / syn_init are for LIF only")
+        if not self.takes_start_state and not self.starts_at_rest:
+            problems.append(f"a {self.op} starts at 0: mem_init / syn_init are for LIF and "
+                            "LeakyReadout only")
         rec = self.recurrent
         # (a frontend may hold a placeholder that is not a Node until shapes are known)
         if isinstance(rec, Node) and in_shapes:
             if not isinstance(rec, (Linear, Conv2d)):
                 problems.append(f"recurrent synapse must be Linear or Conv2d, got {rec.op}")
+            elif isinstance(rec, Linear) and len(in_shapes[0]) != 1:
+                problems.append(f"a recurrent Linear needs a flat population, not "
+                                f"{in_shapes[0]}")
             else:
                 msgs = rec.check([in_shapes[0]])
                 if msgs:
