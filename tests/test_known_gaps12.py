@@ -28,6 +28,7 @@ from __future__ import annotations
 import nir
 import numpy as np
 import pytest
+from helpers.nir_nodes import leaky_readout_net
 from helpers.nir_nodes import normal_weights as _w
 from nir_reference import simulate_nir
 
@@ -67,23 +68,7 @@ def _rel(a, b):
 
 def _cubali_net(v_leak, cuba=True):
     """Affine -> LIF -> Linear -> CubaLI (or LI) readout, ``r = w_in = 1`` (norse's form)."""
-    rng = np.random.default_rng(6)
-    n = 4
-    v_leak = np.asarray(v_leak, np.float32)
-    if cuba:
-        li = nir.CubaLI(tau_mem=np.full(n, 4e-3, np.float32),
-                        tau_syn=np.full(n, 2e-3, np.float32), r=np.ones(n, np.float32),
-                        v_leak=v_leak, w_in=np.ones(n, np.float32))
-    else:
-        li = nir.LI(tau=np.full(n, 4e-3, np.float32), r=np.ones(n, np.float32), v_leak=v_leak)
-    tau = np.full(8, 5e-3, np.float32)
-    ng = nir.NIRGraph.from_list(
-        nir.Input(np.array([6])), nir.Affine(_w(rng, 8, 6, scale=2.0), _w(rng, 8, scale=0.1)),
-        nir.LIF(tau=tau, r=tau / 1e-3, v_leak=np.zeros(8, np.float32),
-                v_threshold=np.full(8, 0.5, np.float32), v_reset=np.zeros(8, np.float32)),
-        nir.Linear(_w(rng, n, 8, scale=3.0)), li, nir.Output(np.array([n])), type_check=False)
-    ng.metadata = {"dt": 1e-3}
-    return ng
+    return leaky_readout_net(v_leak, cuba)
 
 
 @pytest.mark.parametrize("cuba", [True, False], ids=["CubaLI", "LI"])

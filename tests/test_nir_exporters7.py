@@ -35,7 +35,7 @@ import copy
 import nir
 import numpy as np
 import pytest
-from helpers.nir_nodes import assert_follows_nir, nir_lif, normal_weights
+from helpers.nir_nodes import assert_follows_nir, leaky_readout_net, nir_lif, normal_weights
 from nir_reference import simulate_nir
 
 from nircompile.errors import UserError
@@ -243,18 +243,7 @@ def test_cubali_with_v_leak_is_exported_back_and_deploys_on_loihi2_sim(tmp_path,
     readout lowering kept the start current: ``tests/test_known_gaps12.py`` checks the
     simulator's values)."""
     from nircompile.cli import main
-    rng = np.random.default_rng(6)
-    n = 4
-    li = nir.CubaLI(tau_mem=np.full(n, 4e-3, np.float32), tau_syn=np.full(n, 2e-3, np.float32),
-                    r=np.ones(n, np.float32), v_leak=np.array([0.2, -0.1, 0.0, 0.5], np.float32),
-                    w_in=np.ones(n, np.float32))
-    tau = np.full(8, 5e-3, np.float32)
-    ng = nir.NIRGraph.from_list(
-        nir.Input(np.array([6])), nir.Affine(_w(rng, 8, 6, scale=2.0), _w(rng, 8, scale=0.1)),
-        nir.LIF(tau=tau, r=tau / 1e-3, v_leak=np.zeros(8, np.float32),
-                v_threshold=np.full(8, 0.5, np.float32), v_reset=np.zeros(8, np.float32)),
-        nir.Linear(_w(rng, n, 8, scale=3.0)), li, nir.Output(np.array([n])), type_check=False)
-    ng.metadata = {"dt": 1e-3}
+    ng = leaky_readout_net([0.2, -0.1, 0.0, 0.5])
     path = tmp_path / "m.nir"
     nir.write(str(path), ng)
     x = np.random.default_rng(7).random((2, 6)).astype(np.float32)

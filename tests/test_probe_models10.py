@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import snntorch as snn
 import torch
-from helpers.snn import (assert_sim_follows, deploys_like_snntorch, refused_at_trace,
-                         same_as_snntorch)
+from helpers.snn import (assert_sim_follows, deploys_like_snntorch, loop_reference,
+                         refused_at_trace, same_as_snntorch)
 from public_zoo.common import reset_neurons, scale_weights
 from snntorch import surrogate, utils
 from torch import nn
@@ -31,18 +31,7 @@ T = 5
 
 
 def _reference(model, x, layout):
-    """snnTorch's own forward: called once on the frame (``"loop"``: the forward loops
-    ``T`` steps itself) or on the frame repeated along the time axis (``"x[step]"``:
-    ``[T, B, ...]``; ``"x[:, step]"``: ``[B, T, ...]``); one array per output."""
-    reset_neurons(model)
-    xt = torch.as_tensor(x)
-    if layout == "x[step]":
-        xt = xt[None].repeat(T, *([1] * xt.dim()))
-    elif layout == "x[:, step]":
-        xt = xt[:, None].repeat(1, T, *([1] * (xt.dim() - 1)))
-    with torch.no_grad():
-        out = model(xt)
-    return [o.numpy() for o in (out if isinstance(out, tuple) else (out,))]
+    return loop_reference(model, x, layout, T)
 
 
 def _deploys(model, shape, layout="loop", gain=3.0, min_agreement=0.95):

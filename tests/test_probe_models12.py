@@ -21,9 +21,9 @@ import pytest
 import snntorch as snn
 import torch
 import torch.nn.functional as F
-from helpers.snn import (assert_sim_follows, deploys_like_snntorch, refused_at_trace,
-                         same_as_snntorch)
-from public_zoo.common import reset_neurons, scale_weights
+from helpers.snn import (assert_sim_follows, deploys_like_snntorch, loop_reference,
+                         refused_at_compile, refused_at_trace, same_as_snntorch)
+from public_zoo.common import scale_weights
 from snntorch import surrogate, utils
 from torch import nn
 
@@ -38,18 +38,7 @@ T = 5
 
 
 def _reference(model, x, layout):
-    """The module's own forward on the frame (``"loop"``: it loops ``T`` steps itself) or on
-    the frame repeated along the time axis it reads (``"x[step]"``: ``[T, B, ...]``,
-    ``"x[:, step]"``: ``[B, T, ...]``); one array per output."""
-    reset_neurons(model)
-    xt = torch.as_tensor(x)
-    if layout == "x[step]":
-        xt = xt[None].repeat(T, *([1] * xt.dim()))
-    elif layout == "x[:, step]":
-        xt = xt[:, None].repeat(1, T, *([1] * (xt.dim() - 1)))
-    with torch.no_grad():
-        out = model(xt)
-    return [o.numpy() for o in (out if isinstance(out, tuple) else (out,))]
+    return loop_reference(model, x, layout, T)
 
 
 def _loop_traced(model, shape, layout="loop", gain=3.0):
@@ -78,13 +67,7 @@ def _loop_deploys(model, shape, layout="loop", gain=3.0, min_agreement=0.95):
 def _refused_at_compile(model, shape, *match, loop=False):
     """Traced (the float target equals snnTorch), refused by the lowering in one line."""
     x, g = _loop_traced(model, shape) if loop else same_as_snntorch(model, shape, T)[1:]
-    with pytest.raises(UserError) as e:
-        compile_graph(g, calib=None, x_default=x, timesteps=T)
-    text = str(e.value)
-    assert "\n" not in text
-    for m in match:
-        assert m in text, (m, text)
-    return text
+    return refused_at_compile(g, x, T, *match)
 
 
 # --- snnTorch's binarized SNN tutorial ------------------------------------------------------

@@ -29,7 +29,8 @@ import pytest
 import snntorch as snn
 import torch
 import torch.nn.functional as F
-from helpers.snn import assert_sim_follows, same_as_snntorch, save_checkpoint
+from helpers.snn import (assert_sim_follows, refused_at_compile, same_as_snntorch,
+                         save_checkpoint)
 from test_lava_target import lava_python, lava_vs_sim  # noqa: F401  (fixture)
 from test_probe_models9 import UNetUp
 from test_target_agreement import (assert_mapping_accounts, assert_nir_round_trip,
@@ -65,13 +66,7 @@ def _every_target(model, shape, tmp_path, timesteps=T, min_agreement=0.95):
 
 
 def _refused(g, x, *match):
-    with pytest.raises(UserError) as e:
-        compile_graph(g, calib=None, x_default=x, timesteps=T)
-    text = str(e.value)
-    assert "\n" not in text
-    for m in match:
-        assert m in text, (m, text)
-    return text
+    return refused_at_compile(g, x, T, *match)
 
 
 # --- (a) the UNet Up of an odd map ----------------------------------------------------------

@@ -20,6 +20,30 @@ def nir_lif(shape, thr: float, tau: float, dt: float) -> nir.LIF:
                    v_reset=np.zeros(shape, np.float32))
 
 
+def leaky_readout_net(v_leak, cuba: bool = True) -> nir.NIRGraph:
+    """Affine (6 -> 8) -> LIF -> Linear (8 -> 4) -> a CubaLI (or LI) readout with ``v_leak``
+    and ``r = w_in = 1`` (norse's ``LICell`` form), ``dt = 1 ms``; seeded weights."""
+    rng = np.random.default_rng(6)
+    n = 4
+    v_leak = np.asarray(v_leak, np.float32)
+    if cuba:
+        li = nir.CubaLI(tau_mem=np.full(n, 4e-3, np.float32),
+                        tau_syn=np.full(n, 2e-3, np.float32), r=np.ones(n, np.float32),
+                        v_leak=v_leak, w_in=np.ones(n, np.float32))
+    else:
+        li = nir.LI(tau=np.full(n, 4e-3, np.float32), r=np.ones(n, np.float32), v_leak=v_leak)
+    tau = np.full(8, 5e-3, np.float32)
+    ng = nir.NIRGraph.from_list(
+        nir.Input(np.array([6])),
+        nir.Affine(normal_weights(rng, 8, 6, scale=2.0), normal_weights(rng, 8, scale=0.1)),
+        nir.LIF(tau=tau, r=tau / 1e-3, v_leak=np.zeros(8, np.float32),
+                v_threshold=np.full(8, 0.5, np.float32), v_reset=np.zeros(8, np.float32)),
+        nir.Linear(normal_weights(rng, n, 8, scale=3.0)), li, nir.Output(np.array([n])),
+        type_check=False)
+    ng.metadata = {"dt": 1e-3}
+    return ng
+
+
 def assert_follows_nir(g, ng, x, timesteps: int, dt: float, sim: bool = True):
     """The imported graph ``g`` == NIR's equations on ``ng`` (tests/nir_reference.py): every
     neuron's spikes bit for bit (each fires), every Output within float32 rounding; with

@@ -133,3 +133,36 @@ def refused_at_trace(model, shape, *match) -> str:
     for m in match:
         assert m in text, (m, text)
     return text
+
+
+def loop_reference(model, x, layout: str, timesteps: int) -> list:
+    """The module's own forward on the frame ``x`` (``"loop"``: it loops ``timesteps``
+    steps itself) or on the frame repeated along the time axis it reads (``"x[step]"``:
+    ``[T, B, ...]``, ``"x[:, step]"``: ``[B, T, ...]``), from reset; one array per output."""
+    from public_zoo.common import reset_neurons
+    reset_neurons(model)
+    xt = torch.as_tensor(x)
+    if layout == "x[step]":
+        xt = xt[None].repeat(timesteps, *([1] * xt.dim()))
+    elif layout == "x[:, step]":
+        xt = xt[:, None].repeat(1, timesteps, *([1] * (xt.dim() - 1)))
+    with torch.no_grad():
+        out = model(xt)
+    return [o.numpy() for o in (out if isinstance(out, tuple) else (out,))]
+
+
+def refused_at_compile(graph, x, timesteps: int, *match) -> str:
+    """The one-line refusal (UserError) of compiling ``graph`` for loihi2-sim's pipeline on
+    frames ``x``, holding every ``match``."""
+    import pytest
+
+    from nircompile.errors import UserError
+    from nircompile.passes.pipelines import compile_graph
+    with pytest.raises(UserError) as e:
+        compile_graph(graph, calib=None, x_default=x, timesteps=timesteps)
+    text = str(e.value)
+    assert "\n" not in text
+    for m in match:
+        assert m in text, (m, text)
+    return text
+
