@@ -173,15 +173,22 @@ def taps_per_pixel(node) -> int:
     return fan_in(node)
 
 
-def _rows(in_shape) -> int:
-    """The rows a Linear is applied to: the product of its input's axes but the last."""
-    return int(np.prod(tuple(in_shape)[:-1])) if in_shape is not None else 1
+def _rows(node, in_shape) -> int:
+    """The rows a Linear is applied to: the product of its input's axes but the last, or 1
+    where it reads the whole sample as one vector (a lowered network's dense group reads
+    its source population flat, whatever that population's shape)."""
+    if in_shape is None:
+        return 1
+    shape = tuple(int(d) for d in in_shape)
+    if int(np.prod(shape, dtype=np.int64)) == int(node.weight.shape[1]):
+        return 1
+    return int(np.prod(shape[:-1], dtype=np.int64))
 
 
 def macs_paper(node, in_shape, out_shape) -> int:
     """Multiply-accumulates of one step in the paper's convention (module doc)."""
     if isinstance(node, Linear):
-        return int(node.weight.size) * _rows(in_shape)
+        return int(node.weight.size) * _rows(node, in_shape)
     c_in, c_out, groups = channels(node, in_shape)
     ay, ax = spatial_axes(node, in_shape, out_shape)
     return int(c_in // groups * ay.k * ax.k * c_out * ay.n_out * ax.n_out)
@@ -196,7 +203,7 @@ def connections(c_out: int, cin_per_group: int, ay: Axis, ax: Axis) -> int:
 def layer_counts(node, in_shape, out_shape) -> tuple[int, int]:
     """``(macs_paper, connections)`` of one synapse node (module doc)."""
     if isinstance(node, Linear):
-        n = int(node.weight.size) * _rows(in_shape)
+        n = int(node.weight.size) * _rows(node, in_shape)
         return n, n
     c_in, c_out, groups = channels(node, in_shape)
     ay, ax = spatial_axes(node, in_shape, out_shape)

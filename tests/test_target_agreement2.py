@@ -570,7 +570,10 @@ def test_further_forms_agree_on_every_target(name, tmp_path):
     _every_target(make(), shape, tmp_path)
 
 
-def test_a_linear_of_a_two_axis_sample_is_refused_in_one_line():
+def test_a_linear_of_a_two_axis_sample_deploys():
+    """``nn.Linear`` on the last axis of a ``(4, 6)`` sample (refused at the trace until the
+    IR's Linear applied to the last axis, as PyTorch's: tests/test_known_gaps12.py): the
+    float target is snnTorch bit for bit and the simulator follows the folded graph."""
     class LinT(nn.Module):
         def __init__(self):
             super().__init__()
@@ -578,9 +581,10 @@ def test_a_linear_of_a_two_axis_sample_is_refused_in_one_line():
 
         def forward(self, x):
             return self.l1(self.fc(x))
-    with pytest.raises(UserError) as e:
-        trace(LinT().eval(), (4, 6))
-    assert "\n" not in str(e.value) and "flatten before it" in str(e.value)
+    torch.manual_seed(0)
+    _, x, g = same_as_snntorch(LinT().eval(), (4, 6), T)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert_sim_follows(comp.graph, x, T, run_float(comp.folded_graph, x, T).spikes, 0.95)
 
 
 @pytest.mark.parametrize("model", [CatCurrents, BiUNet])
