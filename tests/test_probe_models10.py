@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import snntorch as snn
 import torch
-from helpers.snn import (assert_sim_follows, deploys_like_snntorch, loop_reference,
+from helpers.snn import (assert_sim_follows, deploys_like_snntorch, loop_deploys,
                          refused_at_trace, same_as_snntorch)
 from public_zoo.common import reset_neurons, scale_weights
 from snntorch import surrogate, utils
@@ -30,25 +30,10 @@ from nircompile.passes.pipelines import compile_graph
 T = 5
 
 
-def _reference(model, x, layout):
-    return loop_reference(model, x, layout, T)
-
-
 def _deploys(model, shape, layout="loop", gain=3.0, min_agreement=0.95):
     """Float target == snnTorch bit for bit on every output; the simulator follows the
     folded float graph. Returns the traced graph."""
-    model = scale_weights(model, gain, 0).eval()
-    x = np.random.default_rng(0).random((2,) + tuple(shape)).astype(np.float32)
-    ref = _reference(model, x, layout)
-    g = trace(model, shape)
-    got = list(run_float(g, x, T).outputs.values())
-    assert len(got) == len(ref)
-    for a, b in zip(got, ref):
-        assert b.any() and np.array_equal(a.reshape(b.shape), b)
-    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
-    want = run_float(comp.folded_graph, x, T).spikes
-    assert_sim_follows(comp.graph, x, T, want, min_agreement)
-    return g
+    return loop_deploys(model, shape, T, layout, gain, min_agreement)
 
 
 def _refused(model, shape, *match):

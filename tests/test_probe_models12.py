@@ -21,47 +21,25 @@ import pytest
 import snntorch as snn
 import torch
 import torch.nn.functional as F
-from helpers.snn import (assert_sim_follows, deploys_like_snntorch, loop_reference,
-                         refused_at_compile, refused_at_trace, same_as_snntorch)
-from public_zoo.common import scale_weights
+from helpers.snn import (deploys_like_snntorch, loop_deploys, loop_traced, refused_at_compile,
+                         refused_at_trace, same_as_snntorch)
 from snntorch import surrogate, utils
 from torch import nn
 
 import nircompile
 from nircompile.errors import UserError
-from nircompile.executor import run_float
 from nircompile.ir import Linear
-from nircompile.frontends.snntorch_fx import trace
 from nircompile.passes.pipelines import compile_graph
 
 T = 5
 
 
-def _reference(model, x, layout):
-    return loop_reference(model, x, layout, T)
-
-
 def _loop_traced(model, shape, layout="loop", gain=3.0):
-    """``(x, graph)``: a loop model traced, its float target == snnTorch bit for bit on every
-    output (each output non-zero somewhere)."""
-    model = scale_weights(model, gain, 0).eval()
-    x = np.random.default_rng(0).random((2,) + tuple(shape)).astype(np.float32)
-    ref = _reference(model, x, layout)
-    g = trace(model, shape)
-    got = list(run_float(g, x, T).outputs.values())
-    assert len(got) == len(ref)
-    for a, b in zip(got, ref):
-        assert b.any() and np.array_equal(a.reshape(b.shape), b)
-    return x, g
+    return loop_traced(model, shape, T, layout, gain)
 
 
 def _loop_deploys(model, shape, layout="loop", gain=3.0, min_agreement=0.95):
-    """:func:`_loop_traced`, then the simulator follows the folded float graph."""
-    x, g = _loop_traced(model, shape, layout, gain)
-    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
-    want = run_float(comp.folded_graph, x, T).spikes
-    assert_sim_follows(comp.graph, x, T, want, min_agreement)
-    return g
+    return loop_deploys(model, shape, T, layout, gain, min_agreement)
 
 
 def _refused_at_compile(model, shape, *match, loop=False):

@@ -166,3 +166,35 @@ def refused_at_compile(graph, x, timesteps: int, *match) -> str:
         assert m in text, (m, text)
     return text
 
+
+def loop_traced(model, shape, timesteps: int, layout: str = "loop", gain: float = 3.0):
+    """``(x, graph)``: a loop model (weights scaled by ``gain``) traced, its float target
+    equal to the module's own forward (:func:`loop_reference`) bit for bit on every output,
+    each output non-zero somewhere; ``x`` a seeded U[0, 1) batch of two frames."""
+    from public_zoo.common import scale_weights
+
+    from nircompile.executor import run_float
+    from nircompile.frontends.snntorch_fx import trace
+    model = scale_weights(model, gain, 0).eval()
+    x = np.random.default_rng(0).random((2,) + tuple(shape)).astype(np.float32)
+    ref = loop_reference(model, x, layout, timesteps)
+    g = trace(model, shape)
+    got = list(run_float(g, x, timesteps).outputs.values())
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        assert b.any() and np.array_equal(a.reshape(b.shape), b)
+    return x, g
+
+
+def loop_deploys(model, shape, timesteps: int, layout: str = "loop", gain: float = 3.0,
+                 min_agreement: float = 0.95):
+    """:func:`loop_traced`, then the loihi2-sim lowering follows the folded float graph;
+    returns the traced graph."""
+    from nircompile.executor import run_float
+    from nircompile.passes.pipelines import compile_graph
+    x, g = loop_traced(model, shape, timesteps, layout, gain)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=timesteps)
+    assert_sim_follows(comp.graph, x, timesteps, run_float(comp.folded_graph, x, timesteps).spikes,
+                       min_agreement)
+    return g
+
