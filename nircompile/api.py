@@ -421,7 +421,7 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
     if options.outdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="nircompile-")
     out = OutputDir(tmp.name if tmp is not None else options.outdir)
-    html, ctx = None, None
+    html = None
     try:  # from the moment the staging exists: an interrupt must remove it
         ctx = RunContext(options=options, graph=loaded.graph, module=loaded.module, x=xs,
                          timesteps=T, out=out, calib=cal, console=console, timer=timer,
@@ -455,8 +455,6 @@ def run_options(options: CompileOptions, model=None, *, x=None, calib=None,
         report = json.loads(report_file.read_text())
         out.commit()
     except BaseException:
-        if ctx is not None and ctx.started is not None:
-            ctx.started.close()
         out.abort()
         if tmp is not None:
             tmp.cleanup()

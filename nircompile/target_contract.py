@@ -48,8 +48,6 @@ class StartedWork(Protocol):
       every LIF's spikes, every Output's values), when the handle runs that graph anyway
       and kept them (``ctx.check_steps``); the driver's trace check compares them with the
       model's forward instead of running the graph a second time. None: run it yourself.
-    * ``free_cores() -> int``: the cores the rest of the run may use now (the handle's
-      threads hold the others); the driver runs its own work on that many torch threads.
     """
 
     def close(self) -> None: ...
