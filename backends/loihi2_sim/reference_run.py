@@ -172,7 +172,7 @@ class ReferenceRun:
     # reading -------------------------------------------------------------------------------
     def first_steps(self, n: int) -> FloatRun | None:
         """The first ``n`` steps as :func:`nircompile.executor.run_float` returns them (every
-        LIF's uint8 spikes, every Output's float32 values, ``[n, B, ...]``), waiting for a
+        LIF's uint8 spikes, every Output's values, ``[n, B, ...]``), waiting for a
         started run to reach step ``n``; None where this run keeps fewer early steps or
         stops (fails, is cancelled) before."""
         if n > self.early:
