@@ -76,8 +76,9 @@ def start(ctx: RunContext) -> ParityRuns:
     ``float_groupnorm``) on a thread of its own, on the core the calibration passes leave
     idle (:mod:`.reference_run`); it keeps its first ``ctx.check_steps`` steps for the
     driver's trace check, finished after the passes (``ParityRuns.traced_steps``). The
-    folded graph's run starts before the simulation where memory has room for three runs (the two references then take turns on the core the
-    simulation leaves, step by step), else once the simulation has released its memory."""
+    folded graph's run starts before the simulation where memory has room for three runs
+    (the two references then take turns on the core the simulation leaves, step by step),
+    else once the simulation has released its memory."""
     runs = ParityRuns(ctx.x, ctx.timesteps, ctx.options.device, ctx.graph,
                       ctx.options.max_memory, ctx.check_steps)
     runs.start("float_groupnorm", ctx.graph)
