@@ -52,7 +52,7 @@ from nircompile.ir.nir_forms import (grouped_to_dense, parse_shape, shape_str,  
                                      transpose_to_conv_weight)
 from nircompile.ir import (LIF, Add, AvgPool2d, Concat, Conv2d, ConvTranspose2d, Delay, Flatten,
                            Graph, IndexMap, Interpolate, Input, Linear, MembraneOutput, Output,
-                           Readout, Relay, SumPool2d, Upsample)
+                           Readout, Relay, Scale, SumPool2d, Upsample)
 
 from nircompile.target_contract import Needs, Target  # noqa: E402
 
@@ -236,7 +236,8 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
     shapes = g.infer_shapes()
     bad = [f"{n} ({g.node(n).op})" for n in g.topo_order()
            if not isinstance(g.node(n), (Input, Output, LIF, Conv2d, ConvTranspose2d, Linear,
-                                         Flatten, SumPool2d, AvgPool2d, Delay, Upsample))]
+                                         Flatten, SumPool2d, AvgPool2d, Delay, Upsample,
+                                         Scale))]
     maps = [n for n in g.topo_order() if isinstance(g.node(n), (IndexMap, Interpolate))]
     if maps:
         raise UserError(f"NIR export: {maps[0]} ({g.node(maps[0]).op}) has no NIR node; it is "
@@ -356,6 +357,8 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             else:
                 nodes[name] = nir.Affine(weight=np.asarray(node.weight, np.float32),
                                          bias=np.asarray(bias, np.float32))
+        elif isinstance(node, Scale):   # a synapse's output times c (kept: exact order)
+            nodes[name] = nir.Scale(scale=_full(node.value, shape))
         elif isinstance(node, Delay):   # NIR's delay is in time units: steps * dt
             nodes[name] = nir.Delay(delay=np.full(shape, node.steps * DT, np.float32))
         elif isinstance(node, Flatten):

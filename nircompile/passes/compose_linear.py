@@ -115,18 +115,53 @@ def _in_channel_factor(node, v: np.ndarray, in_shape) -> object:
     return None
 
 
+def _power_of_two(value) -> bool:
+    v = np.asarray(value, np.float64)
+    return bool(np.all((np.abs(np.frexp(v)[0]) == 0.5) | (v == 0)))
+
+
+def _rounding_factors(graph: Graph) -> set[str]:
+    """The factors a synapse's output is multiplied by (``syn -> Scale(c)``, or a chain of
+    them) whose fold into the weights rounds differently in float32 (``(W c) x`` is not
+    ``c (W x)`` unless ``c`` is a power of two): an exporter that must run as the float graph
+    keeps them as nodes. A power-of-two factor after a kept one is merged into it (exact)."""
+    keep: set[str] = set()
+    for n in list(graph.topo_order()):
+        node = graph.node(n)
+        if not isinstance(node, Scale):
+            continue
+        (src,) = graph.inputs(n)
+        sn = graph.node(src)
+        if src in keep:
+            a, b = np.asarray(sn.value, np.float32), np.asarray(node.value, np.float32)
+            if (_power_of_two(b) and graph.consumers(src) == [n]
+                    and (a.ndim == 0 or b.ndim == 0 or a.shape == b.shape)):
+                sn.value = (a * b).astype(np.float32)
+                graph.redirect(n, src)
+                graph.remove(n)
+            else:
+                keep.add(n)
+        elif (isinstance(sn, _WEIGHTED) and graph.consumers(src) == [n]
+              and not _power_of_two(node.value)):
+            keep.add(n)
+    return keep
+
+
 class FoldScale:
-    """Constant factors into the neighbouring synapse groups (module docstring)."""
+    """Constant factors into the neighbouring synapse groups (module docstring); those in
+    ``keep`` stay nodes."""
 
     name = "fold-scale"
 
-    def __init__(self):
+    def __init__(self, keep=()):
         self.report = {}
+        self.keep = set(keep)
 
     def __call__(self, graph: Graph):
         done = []
         while True:
-            pending = [m for m in graph.topo_order() if isinstance(graph.node(m), Scale)]
+            pending = [m for m in graph.topo_order() if isinstance(graph.node(m), Scale)
+                       and m not in self.keep]
             if not pending:
                 break
             n = pending[0]
@@ -623,7 +658,7 @@ def exact_linear_forms(graph: Graph) -> Graph:
     composite synapse exists and index-map chains composed into dense groups (exact; what
     is left keeps its node), for exporters that read the float graph (NIR)."""
     if graph.of_type(Scale):
-        graph, _ = FoldScale()(graph)
+        graph, _ = FoldScale(keep=_rounding_factors(graph))(graph)
     if graph.of_type(Upsample):
         graph, _ = ComposeUpsample(strict=False)(graph)
     if graph.of_type(IndexMap) or graph.of_type(Interpolate):
