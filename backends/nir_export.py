@@ -20,7 +20,8 @@ Mapping (see ``docs/interop.md`` for the full table and the metadata keys):
   Affine for a Linear), which is exact; if it has none, ``v_leak = bias / (1 - beta)``.
 * ``Conv2d`` -> ``nir.Conv2d``; ``Linear`` -> ``nir.Linear`` / ``nir.Affine``; ``Flatten`` ->
   ``nir.Flatten(start_dim=0)`` (NIR shapes have no batch axis); pools -> ``nir.SumPool2d`` /
-  ``nir.AvgPool2d``.
+  ``nir.AvgPool2d``; a synapse's output factor that is not a power of two -> ``nir.Scale``
+  (folded into the weights it would round otherwise).
 * ``ConvTranspose2d``: NIR has no transposed convolution. With stride 1 (and no output
   padding) it is exactly a ``nir.Conv2d`` with the kernel flipped and transposed; with a
   stride > 1 it is that ``nir.Conv2d`` over the input zero-stuffed by the stride, which NIR
