@@ -142,3 +142,16 @@ def test_a_power_of_two_factor_still_folds_and_others_stay_a_scale():
     x = rng.standard_normal((2, 6)).astype(np.float32)
     (a,), (b,) = (run_float(h, x, 1).outputs.values() for h in (g, e))
     np.testing.assert_array_equal(b, a)
+
+
+def test_a_neuron_on_flattened_currents_whose_spikes_are_returned_names_the_fix(tmp_path):
+    """The neighbour the ``neuron-before-flatten`` rule leaves (its spikes also returned,
+    flat): the integer targets (loihi2-sim, onnx, loihi2, lava: one lowering) refuse it in
+    one line that now names the fix too (before: only ``the bias can only be absorbed by a
+    LIF``); the float target is snnTorch bit for bit and the NIR file reads back as it."""
+    from helpers.snn import refused_at_compile
+    torch.manual_seed(0)
+    _, x, g = same_as_snntorch(pm.FlatCurrents(returned=True), (2, 8, 8), T)
+    refused_at_compile(g, x, T, "conv (Conv2d) with a bias feeds flatten (Flatten)",
+                       "let a neuron layer read conv itself", "float or nir target")
+    assert_nir_round_trip(g, x, tmp_path)

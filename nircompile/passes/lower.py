@@ -660,7 +660,9 @@ class AbsorbBias:
                 lif = graph.node(d)
                 if not isinstance(lif, LIF):
                     raise UserError(f"{n} ({node.op}) with a bias feeds {d} ({lif.op}); the "
-                                    "bias can only be absorbed by a LIF")
+                                    "bias can only be absorbed by a LIF: let a neuron layer "
+                                    f"read {n} itself (flatten its spikes, not the current, "
+                                    "and only for a Linear), or use the float or nir target")
                 shp = shapes[d]
                 bb = np.asarray(b, np.float32).reshape((-1,) + (1,) * (len(shp) - 1))
                 bb = bb * np.ones((1,) + (1,) * (len(shp) - 1), np.float32)
