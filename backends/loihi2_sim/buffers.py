@@ -9,10 +9,6 @@ import numpy as np
 import torch
 
 
-def _copy_into(dst: np.ndarray, src: np.ndarray) -> None:
-    dst[...] = src
-
-
 _THREAD = threading.local()
 
 

@@ -152,13 +152,6 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
         return all(g.graded or (g.src in order and order[g.src] < order.get(g.target, -1))
                    for g in self.net.groups.values())
 
-    def _submit(self, fn, *args):
-        """``fn(*args)`` on the pool (a future) or, without one, now (None)."""
-        if self._pool is None:
-            fn(*args)
-            return None
-        return self._pool.submit(fn, *args)
-
     def _parallel(self, fn, items) -> list:
         """``[fn(*item) for item in items]``, on the simulator's thread pool when it has more
         than one thread (the kernels release the GIL) and there is more than one item."""
@@ -206,7 +199,6 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
         counts = {"pops": {n: {"spikes": 0, "saturations": 0, "wraps": 0, "neuron_steps": 0}
                            for n in names},
                   "groups": {g: {"events": 0, "steps_active": 0} for g in net.groups}}
-        trains = {n: ir_train(steps, B, tuple(net.pops[n].shape)) for n in keep}
         vmems = {n: np.zeros((steps, B) + tuple(net.pops[n].shape), np.int32) for n in rec}
         old_torch = torch.get_num_threads()
         want = self.fixed_threads or old_torch
@@ -237,9 +229,10 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
             self._pool = ThreadPoolExecutor(top, initializer=_one_omp_thread)
             self._pool_threads = top
         try:
-            if layered:
-                self._run_layers(q, steps, trains, vmems, counts, progress)
+            if layered:     # each kept population's own spikes, handed over
+                trains = self._run_layers(q, steps, keep, vmems, counts, progress)
             else:
+                trains = {n: ir_train(steps, B, tuple(net.pops[n].shape)) for n in keep}
                 self._run_steps(q, schedule, lag, steps, trains, vmems, counts, progress)
         finally:
             if torch.get_num_threads() != old_torch:

@@ -12,16 +12,10 @@ import numpy as np
 import torch
 
 from . import bands as plan
-from .buffers import _copy_into, _scratch
+from .buffers import _scratch
 from .synapse import PhaseOutput
 from .neuron import _as_input
 from .wavefront import Wavefront
-
-
-def _wait(future) -> None:
-    """The result of a :meth:`FastSimulator._submit` future (None: it ran at once)."""
-    if future is not None:
-        future.result()
 
 
 @dataclasses.dataclass
@@ -29,8 +23,8 @@ class _OpenPop:
     """A population of the layer-at-a-time run from its allocation to its close: state
     ``st`` (``v``, ``u``), spikes ``S`` (int8 ``[steps, B, ...]``), recorded ``v`` and, run in
     bands, ``band = (rows, tc)``, the spike counts ``pix`` (int32 ``[steps, H * W]``, summed
-    over the batch), the result's spike train and ``v`` record its band tasks copy their
-    rows into (uint8 and int32 ``[steps, B, C, H, W]``, or None), the summed ``(spikes, saturations, wraps)`` of its
+    over the batch), the result's ``v`` record its band tasks copy their rows into (int32
+    ``[steps, B, C, H, W]``, or None), the summed ``(spikes, saturations, wraps)`` of its
     finished band tasks, how many tasks are left and its pooled buffers' bytes."""
     n: str
     band: tuple | None
@@ -38,7 +32,6 @@ class _OpenPop:
     S: torch.Tensor
     vm_all: torch.Tensor | None
     pix: torch.Tensor | None = None
-    train: np.ndarray | None = None
     vmem: np.ndarray | None = None
     bytes: int = 0
     tot: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3, np.int64))
@@ -49,7 +42,9 @@ class _OpenPop:
 class _LayerRun:
     """What one layer-at-a-time run shares between its populations: readers left per
     population, open spike trains and per-pixel counts by population, the graded groups'
-    outputs and events, the result's trains, ``v`` records and counts, pending copies out,
+    outputs and events, the populations whose trains the result keeps (``keep``) and those
+    trains (``trains``: each population's own spikes ``S``, handed over at its close instead
+    of copied), ``v`` records and counts,
     the open populations, each population's ``(rows, tc)`` (None: run whole) and whether
     its rows spiked per step (bool ``[steps, H]``)."""
     B: int
@@ -59,10 +54,10 @@ class _LayerRun:
     pixsum: dict
     const: dict
     const_events: dict
+    keep: set
     trains: dict
     vmems: dict
     counts: dict
-    copy_out: dict
     open: dict
     bands: dict = dataclasses.field(default_factory=dict)
     rowany: dict = dataclasses.field(default_factory=dict)
@@ -174,9 +169,6 @@ class LayerRun:
                 op.vmem[t0:t1, b, :, r0:r1] = np.moveaxis(vm.numpy(), -1, 1)
             res += c
         rowany[n][t0:t1, r0:r1] = pix_all[t0:t1, r0 * W:r1 * W].reshape(Tc, r1 - r0, W).any(2)
-        if op.train is not None:              # these rows of the result, IR layout
-            op.train[t0:t1, :, :, r0:r1] = np.moveaxis(
-                op.S[t0:t1, :, r0:r1].numpy(), -1, 2).view(np.uint8)
         return res
 
     def _run_chunks(self, n, tc, spikes, pixsum, const, const_events, st, S, vm_all, counts):
@@ -206,13 +198,16 @@ class LayerRun:
             pix_all.append(self._pix_sum(pix, tuple(S.shape[1:-1])))
         return torch.cat(pix_all)
 
-    def _run_layers(self, q, steps, trains, vmems, counts, progress):
+    def _run_layers(self, q, steps, keep, vmems, counts, progress) -> dict:
         """Aligned schedule, feed-forward network: every population over all steps (a
         synapse group's steps as one batch). Populations with bands (:meth:`_band`) run as
         a wavefront of band tasks (:mod:`.wavefront`): a band starts when the source rows it
         reads are done, so up to ``WINDOW`` consecutive populations are in flight; any other
         population runs whole (:meth:`_run_chunks`), alone. A source's spikes (int8
-        ``[steps, B, ...]`` channels-last) are freed after its last reader."""
+        ``[steps, B, ...]`` channels-last) are freed after its last reader, unless ``keep``
+        names it: then they are its train in the result (uint8, IR axis order, a view of
+        the channels-last memory: :func:`.result.ir_train`'s layout, without a copy).
+        Returns those trains."""
         net = self.net
         B = q.shape[0]
         const, const_events = self._graded(q, B)
@@ -225,8 +220,8 @@ class LayerRun:
         sizes = {n: self._buffer_bytes(n, B, steps, bands[n]) for n in names}
         if not self.buffers.keep:
             self.buffers.expect(b for n in names for b in sizes[n])
-        ctx = _LayerRun(B, steps, readers, {}, {}, const, const_events, trains, vmems,
-                        counts, {}, {})
+        ctx = _LayerRun(B, steps, readers, {}, {}, const, const_events, set(keep), {},
+                        vmems, counts, {})
         wf = Wavefront(self._pool, self.threads)
         opened: deque = deque()
         nxt = done_steps = 0
@@ -268,9 +263,8 @@ class LayerRun:
                             done_steps += 1
         finally:
             wf.drain()
-            for f in ctx.copy_out.values():
-                _wait(f)
             self.buffers.end_run()
+        return ctx.trains
 
     def _open(self, ctx: "_LayerRun", wf: Wavefront, index: int, n: str, band):
         """Allocate population ``n``'s state and spikes and, with ``band = (rows, tc)``, add
@@ -290,7 +284,6 @@ class LayerRun:
         vm_all = torch.empty((steps,) + shp, dtype=torch.int32) \
             if n in ctx.vmems and band is None else None
         op = _OpenPop(n, band, st, S, vm_all, left=1,
-                      train=ctx.trains.get(n) if band is not None else None,
                       vmem=ctx.vmems.get(n) if band is not None else None)
         if ctx.readers[n]:
             ctx.spikes[n] = S
@@ -339,28 +332,30 @@ class LayerRun:
         return op
 
     def _close(self, ctx: "_LayerRun", op: "_OpenPop") -> None:
-        """Population ``op`` is done (and every earlier one): count its events, copy its
-        spikes out, return its buffers and those of sources it was the last reader of."""
+        """Population ``op`` is done (and every earlier one): count its events, hand its
+        spikes to the result (``ctx.keep``), return its buffers and those of sources it was
+        the last reader of (spikes handed over stay with the result)."""
         net, n, steps = self.net, op.n, ctx.steps
         p = net.pops[n]
         if op.band is not None:
             self._count(ctx.counts, n, *(int(v) for v in op.tot), steps * op.st["v"].numel())
-        elif n in ctx.trains:      # the copy out runs beside the next populations' bands
-            ctx.copy_out[n] = self._submit(_copy_into, ctx.trains[n], self._to_ir(op.S))
+        if n in ctx.keep:
+            ctx.trains[n] = self._to_ir(op.S).view(np.uint8)
         if op.vm_all is not None:
             ctx.vmems[n][:] = self._to_ir(op.vm_all)
         self.buffers.put(op.st["v"])
         self.buffers.put(op.st["u"])
         del ctx.open[n]
         if not ctx.readers[n]:
-            _wait(ctx.copy_out.pop(n, None))
-            self.buffers.put(op.S)
+            if n not in ctx.keep:
+                self.buffers.put(op.S)
             self.buffers.put(ctx.pixsum.pop(n))
         for gname in p.groups:
             g = net.groups[gname]
             if not g.graded:
                 ctx.readers[g.src] -= 1
                 if ctx.readers[g.src] == 0:
-                    _wait(ctx.copy_out.pop(g.src, None))
-                    self.buffers.put(ctx.spikes.pop(g.src, None))
+                    S = ctx.spikes.pop(g.src, None)
+                    if g.src not in ctx.keep:
+                        self.buffers.put(S)
                     self.buffers.put(ctx.pixsum.pop(g.src, None))

@@ -13,7 +13,7 @@ import os
 import sys
 
 #: glibc ``mallopt`` parameters (malloc.h)
-_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
 
 
 def entry() -> None:
@@ -28,18 +28,25 @@ def keep_freed_memory() -> None:
     """Let glibc's allocator keep freed memory for reuse: no block is mapped on its own
     (``M_MMAP_MAX`` 0: every block comes from the heap, and a freed one serves the next
     request instead of going back to the kernel), and free heap memory is handed back to the
-    kernel only once 1 GiB of it lies unused at its top (``M_TRIM_THRESHOLD``).
+    kernel only once 1 GiB of it lies unused at its top (``M_TRIM_THRESHOLD``), and every
+    thread allocates from that one heap (``M_ARENA_MAX`` 1): a thread of its own would get
+    arenas of at most 64 MiB each, mapped and unmapped on their own, and the float reference
+    runs' threads allocate the largest activations.
 
     A float reference step allocates its activations afresh, tens of MB each at full width,
     and fresh memory costs a page fault and a zeroed page per 4 KiB touched. On the full-width
     main job (2-core AMD EPYC, alternating runs) this took the minor page faults from 2.3-2.7 M
     to 1.1-1.6 M and the system time from 6.8-8.4 s to 4.2-5.8 s, peak RSS +3-5 %. The
     loihi2-sim target still returns freed memory explicitly (``malloc_trim``) where the peak
-    needs it. Nothing happens on other C libraries."""
+    needs it. The one arena (with the simulator's spike trains handed over instead of
+    copied) took the main job to 0.93x the wall time, 0.92x the CPU time and 0.88x the peak
+    RSS (medians of 4 alternating pairs; system time 4.6 against 6.3 s) on the same
+    machine. Nothing happens on other C libraries."""
     try:
         libc = ctypes.CDLL(None)
         libc.mallopt(_M_MMAP_MAX, 0)
         libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+        libc.mallopt(_M_ARENA_MAX, 1)
     except (OSError, AttributeError):
         pass
 
