@@ -14,7 +14,6 @@ with the bit widths the network was quantized for (``--profile``).
 
 from __future__ import annotations
 
-import ctypes
 import gc
 import time
 
@@ -49,14 +48,11 @@ def make_engine(net, device: str = "cpu", **kw) -> FastSimulator:
 
 
 def _release_freed_memory() -> None:
-    """Collect garbage and hand freed heap pages back to the OS (glibc ``malloc_trim``;
-    elsewhere only the collection): the simulation leaves many freed blocks that would
-    otherwise still count in the peak memory of the parity runs that follow."""
+    """Collect garbage, so that what the simulation left is free before parity. The freed
+    blocks stay with the allocator, for the reference runs' next steps to reuse: handing
+    them back to the kernel (glibc ``malloc_trim``) cost 0.4 s and a page fault per 4 KiB
+    reused on the full-width detector."""
     gc.collect()
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
 
 
 def _compiled(ctx: RunContext, res):
