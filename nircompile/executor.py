@@ -69,7 +69,11 @@ class FloatExecutor:
     of the step before last and its spikes into those of the last step when nothing outside
     the executor references them any more (no Python reference, view, numpy array or DLPack
     capsule: :func:`nircompile.float_lif.exclusive`), else into new tensors: values a
-    caller keeps never change.
+    caller keeps never change. In NCHW memory with one sample, the spikes of a population
+    that a Concat reads (non-recurrent; the first Concat that reads it) are written straight
+    into their channels of that Concat's output, which then copies only its other inputs
+    (:meth:`_op_Concat`): the same values as ``torch.cat``, without the copy. That output is
+    recycled the same way.
     """
 
     def __init__(self, graph: Graph, device: str = "cpu", fused: bool = True,
@@ -87,6 +91,10 @@ class FloatExecutor:
         self.order = graph.topo_order()
         self.ins = {n: graph.inputs(n) for n in self.order}
         self.nodes = {n: graph.node(n) for n in self.order}
+        #: LIF -> (Concat, first channel) whose output its spikes are written into
+        self._into = {} if self.channels_last else _concat_slots(graph, self.order)
+        self._cat_prev: dict[str, torch.Tensor] = {}   # per Concat: its output of last step
+        self._cat_now: dict[str, torch.Tensor] = {}    # per Concat: this step's output
         self.params: dict[str, dict[str, torch.Tensor]] = {}
         for name, node in self.nodes.items():
             self.params[name] = {k: _t(v, self.device) for k, v in node.arrays().items()}
@@ -106,6 +114,7 @@ class FloatExecutor:
     def reset(self) -> None:
         self.mem, self.syn, self.spk, self.u_in, self.delay_buf = {}, {}, {}, {}, {}
         self.readout_value, self.spikes_u8, self._spare, self._spare_c = {}, {}, {}, {}
+        self._cat_prev, self._cat_now = {}, {}
 
     @torch.no_grad()
     def step(self, x: torch.Tensor, keep: set[str] | None = None) -> dict[str, torch.Tensor]:
@@ -113,6 +122,8 @@ class FloatExecutor:
         (default: every LIF and Output)."""
         vals: dict[str, torch.Tensor] = {}
         self._fuse_now = self.fused and not _float_lif().flushes_denormals()
+        self._cat_prev.update(self._cat_now)
+        self._cat_now = {}
         consumers_left = {n: 0 for n in self.order}
         for n in self.order:
             for i in self.ins[n]:
@@ -245,7 +256,38 @@ class FloatExecutor:
         return F.group_norm(args[0], node.num_groups, p["weight"], p["bias"], node.eps)
 
     def _op_Concat(self, n, node, args, x):
-        return torch.cat(args, dim=1)
+        buf = self._cat_now.pop(n, None)
+        if buf is None:
+            return torch.cat(args, dim=1)
+        c0 = 0
+        for a in args:          # inputs not written in place: copied into their channels
+            part = buf[:, c0:c0 + a.shape[1]]
+            if not (a.data_ptr() == part.data_ptr() and a.shape == part.shape
+                    and a.stride() == part.stride()):
+                part.copy_(a)
+            c0 += a.shape[1]
+        self._cat_prev[n] = buf
+        return buf
+
+    def _cat_slice(self, n: str, like: torch.Tensor) -> torch.Tensor | None:
+        """LIF ``n``'s spikes buffer in this step's output of the Concat that reads it, or
+        None (it has none, or its channels there would not be C-contiguous like ``like``)."""
+        slot = self._into.get(n)
+        if slot is None or like.dim() < 2 or not like.is_contiguous():
+            return None
+        cat, c0, total = slot
+        buf = self._cat_now.get(cat)
+        if buf is None:
+            shape = (like.shape[0], total) + tuple(like.shape[2:])
+            old = self._cat_prev.pop(cat, None)
+            buf = (old if old is not None and tuple(old.shape) == shape
+                   and old.dtype == like.dtype and old.is_contiguous()
+                   and _float_lif().exclusive(old) else
+                   torch.empty(shape, dtype=like.dtype, device=like.device))
+            del old
+            self._cat_now[cat] = buf
+        part = buf[:, c0:c0 + like.shape[1]]
+        return part if part.is_contiguous() and part.shape == like.shape else None
 
     def _op_Add(self, n, node, args, x):
         v = args[0]
@@ -358,7 +400,10 @@ class FloatExecutor:
         # outputs into this population's own buffers of earlier steps when nothing else
         # holds them (fresh memory costs a page fault per 4 KiB, several times the update)
         m = _recycled(self._spare, n, a0)
-        s = _recycled(self.spk, n, a0)
+        s = self._cat_slice(n, a0) if n in self._into else None
+        in_cat = s is not None
+        if not in_cat:
+            s = _recycled(self.spk, n, a0)
         s8 = (_recycled(self.spikes_u8, n, a0, torch.uint8) if self.spikes_uint8
               else None)
         c = None
@@ -372,7 +417,10 @@ class FloatExecutor:
                              c_out=flat(c))
         self._spare[n] = prev
         self.mem[n] = m
-        self.spk[n] = s
+        if in_cat:       # the Concat's output is recycled as a whole
+            self.spk.pop(n, None)
+        else:
+            self.spk[n] = s
         if syn:
             self._spare_c[n] = c_prev
             self.syn[n] = self.u_in[n] = c
@@ -393,6 +441,30 @@ class FloatExecutor:
             return F.linear(s, w["weight"], w.get("bias"))
         return F.conv2d(s, w["weight"], w.get("bias"), rec.stride, rec.padding, rec.dilation,
                         rec.groups)
+
+
+def _concat_slots(graph: Graph, order: list[str]) -> dict[str, tuple[str, int, int]]:
+    """``{LIF: (Concat, its first channel there, the Concat's channels)}``: the spiking,
+    non-recurrent populations whose spikes a Concat reads (once; the first such Concat in
+    ``order``), which :class:`FloatExecutor` writes into that Concat's output."""
+    from nircompile.ir import Concat
+    out: dict[str, tuple[str, int, int]] = {}
+    if not any(isinstance(graph.node(c), Concat) for c in order):
+        return out
+    shapes = graph.infer_shapes()
+    for c in order:
+        if not isinstance(graph.node(c), Concat):
+            continue
+        ins = graph.inputs(c)
+        total = sum(int(shapes[i][0]) for i in ins)
+        c0 = 0
+        for i in ins:
+            node = graph.node(i)
+            if (type(node) is LIF and node.recurrent is None and ins.count(i) == 1
+                    and i not in out):
+                out[i] = (c, c0, total)
+            c0 += int(shapes[i][0])
+    return out
 
 
 def _start(init: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:

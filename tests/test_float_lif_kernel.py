@@ -308,3 +308,61 @@ def test_detector_channels_last(small_detector):
                for k, w in p.items() if k == "weight")
     assert differ <= 1e-3 * total
 
+
+
+def _concat_graph() -> Graph:
+    """input -> conv -> lif_a; lif_a -> conv -> lif_b; cat(lif_b, lif_a) -> conv -> lif_c;
+    cat(lif_c, cat_1, input) -> output: spikes of two populations in one Concat, a Concat
+    reading another Concat and the input, a population read by two Concats."""
+    from nircompile.ir import Concat, Conv2d
+    rng = np.random.default_rng(5)
+
+    def conv(cin, cout):
+        return Conv2d(weight=rng.normal(0, 0.6, (cout, cin, 3, 3)).astype(np.float32),
+                      bias=rng.normal(0, 0.1, (cout,)).astype(np.float32), padding=(1, 1))
+
+    def lif(c):
+        return LIF(beta=np.asarray(0.85, np.float32),
+                   threshold=rng.uniform(0.3, 0.7, (c, 1, 1)).astype(np.float32))
+    g = Graph()
+    g.add("input", Input(shape=(2, 6, 6)))
+    g.add("ca", conv(2, 3), ["input"])
+    g.add("lif_a", lif(3), ["ca"])
+    g.add("cb", conv(3, 4), ["lif_a"])
+    g.add("lif_b", lif(4), ["cb"])
+    g.add("cat_1", Concat(), ["lif_b", "lif_a"])
+    g.add("cc", conv(7, 5), ["cat_1"])
+    g.add("lif_c", lif(5), ["cc"])
+    g.add("cat_2", Concat(), ["lif_c", "cat_1", "input"])
+    g.add("cd", conv(14, 2), ["cat_2"])
+    g.add("lif_d", lif(2), ["cd"])
+    g.add("output", Output(), ["lif_d"])
+    g.add("output_cat", Output(), ["cat_2"])
+    return g
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_spikes_written_into_concat_outputs_equal_torch_cat(batch):
+    """NCHW, one sample: the spikes of populations a Concat reads are written into its
+    output (no copy; checked by address), and every value of every step equals the torch
+    operations' (``torch.cat``) bit for bit, values held across steps included; with two
+    samples the Concat copies, with the same values."""
+    g = _concat_graph()
+    x = torch.as_tensor(np.random.default_rng(1).random((batch, 2, 6, 6), dtype=np.float32) * 3)
+    fused, ref = FloatExecutor(g), FloatExecutor(g, fused=False)
+    assert set(fused._into) == {"lif_a", "lif_b", "lif_c"}
+    held = []
+    with torch.no_grad():
+        for t in range(6):
+            keep = {"lif_a", "lif_b", "lif_c", "cat_1", "cat_2", "output"}
+            a, b = fused.step(x, keep=keep), ref.step(x, keep=keep)
+            for k in keep:
+                assert torch.equal(a[k], b[k]), (t, k)
+            if batch == 1:
+                assert a["cat_1"].data_ptr() == a["lif_b"].data_ptr()
+                assert a["cat_2"].data_ptr() == a["lif_c"].data_ptr()
+            if t % 2:
+                held.append((a, {k: v.clone() for k, v in a.items()}))
+    for a, copy in held:
+        for k in a:
+            assert torch.equal(a[k], copy[k]), k
