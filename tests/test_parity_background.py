@@ -308,30 +308,3 @@ def test_step_slots_take_turns_in_order_and_wake_on_cancel():
         slots.wake()
         t.join(5)
         assert not t.is_alive() and waited == [True]
-
-
-@pytest.mark.parametrize("ref_cl,test_cl,flat_test", [
-    (False, False, False), (False, True, False), (True, True, False), (True, False, False),
-    (False, False, True)])
-def test_tally_of_packed_reference_bits_equals_the_unpacked_tally(ref_cl, test_cl, flat_test):
-    """``add_packed`` (the bits a ReferenceRun records, read where they lie) tallies what
-    ``add`` of the unpacked arrays tallies, bit for bit, whatever the memory order of either
-    run (an NCHW reference against channels-last simulator trains: the mixed kernel; the
-    same order: the flat kernel; other orders: unpacked), a flat (``compose-dense``) test
-    population included, and past the int8 widening of the count differences."""
-    rng = np.random.default_rng(11)
-
-    def view(a, cl):
-        return np.moveaxis(np.ascontiguousarray(np.moveaxis(a, 1, -1)), -1, 1) if cl else a
-    got, want = SpikeTally(), SpikeTally()
-    for k in range(140):
-        r = (rng.random((2, 5, 7, 3)) < (0.9 if k < 130 else 0.3)).astype(np.uint8)
-        t = (rng.random((2, 5, 7, 3)) < 0.2).astype(np.uint8)
-        rv, tv = view(r, ref_cl), view(t, test_cl)
-        order = reference_run.memory_order(rv)
-        packed = np.packbits(rv.transpose(order).reshape(-1))
-        got.add_packed("p", packed, rv.shape, order, tv.reshape(2, -1) if flat_test else tv)
-        want.add("p", r, t)
-    assert got.result() == want.result()
-    assert got.diff["p"].dtype == np.int16
-    assert np.array_equal(got.diff["p"], want.diff["p"])

@@ -103,12 +103,10 @@ class StepCompare:
             while self.next < self.ref.steps_done:
                 t = self.next
                 for n in self.names:
+                    r = self.ref.spikes(n, t)
+                    self.tally.add(n, r, self.sim[n][t])
                     if n in self.ref_out:
-                        r = self.ref.spikes(n, t)
-                        self.tally.add(n, r, self.sim[n][t])
                         self.ref_out[n].append(r)
-                    else:        # the recorded bits as they are (no unpacked copy)
-                        self.tally.add_packed(n, *self.ref.packed_step(n, t), self.sim[n][t])
                 self.next = t + 1
             if self.next == self.ref.timesteps and self._result is None:
                 self._result = self._report()

@@ -187,11 +187,6 @@ class ReferenceRun:
         run.outputs = {o: np.stack(v[:n]) for o, v in self.early_values.items()}
         return run
 
-    def packed_step(self, name: str, t: int) -> tuple[np.ndarray, tuple, tuple]:
-        """A LIF's step ``t`` as recorded: ``(packed bits, [B, ...] shape, axis order)``
-        (:meth:`nircompile.passes.fidelity.SpikeTally.add_packed` reads it as it is)."""
-        return self.packed[name][t], self.shapes[name], self.orders[name]
-
     def spikes(self, name: str, t: int) -> np.ndarray:
         shape, order = self.shapes[name], self.orders[name]
         n = int(np.prod(shape))

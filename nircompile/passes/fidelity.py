@@ -63,52 +63,6 @@ class SpikeTally:
         self.spikes_ref[name] += int(nr)
         self.spikes_test[name] += int(nt)
 
-    def add_packed(self, name: str, packed: np.ndarray, shape: tuple, order: tuple,
-                   test: np.ndarray) -> None:
-        """:meth:`add` of a reference step given bit-packed, as
-        :class:`nircompile.backends.loihi2_sim.reference_run.ReferenceRun` keeps it:
-        ``packed`` is ``numpy.packbits`` (big-endian bit order) of the ``[B, ...]`` 0/1 map of
-        ``shape`` laid out in axis order ``order`` (its memory order). The bits are read where
-        they lie, without an unpacked copy; the tally is :meth:`add`'s, bit for bit."""
-        shape, order = tuple(int(d) for d in shape), tuple(int(i) for i in order)
-        test = np.asarray(test)
-        if test.shape != shape:
-            if test.size != int(np.prod(shape)) or test.shape[:1] != shape[:1]:
-                raise ValueError(f"{name}: spike shapes differ {shape} vs {test.shape}")
-            test = test.reshape(shape)
-        t8 = test.astype(np.uint8, copy=False)
-        inv = tuple(int(i) for i in np.argsort(order))
-        step, mixed = _compiled(_tally_packed_kernel), None
-        d = self.diff.get(name)
-        if d is None:
-            d = np.zeros([shape[i] for i in order], np.int8).transpose(inv)
-        same = (step is not None and d.shape == shape and memory_order(d) == order
-                and t8.transpose(order).flags.c_contiguous)
-        if not same and step is not None and len(shape) == 4 and order == (0, 1, 2, 3) \
-                and d.flags.c_contiguous and t8.transpose(0, 2, 3, 1).flags.c_contiguous:
-            mixed = _compiled(_tally_packed_mixed_kernel)
-        if not same and mixed is None:      # unpacked, then :meth:`add`
-            ref = np.unpackbits(packed, count=t8.size).reshape(
-                [shape[i] for i in order]).transpose(inv)
-            self.add(name, ref, t8)
-            return
-        if name not in self.equal:
-            self.equal[name] = self.size[name] = self.steps[name] = 0
-            self.spikes_ref[name] = self.spikes_test[name] = 0
-            self.diff[name] = d
-        if self.steps[name] == np.iinfo(d.dtype).max:
-            d = self.diff[name] = d.astype(np.int16 if d.dtype == np.int8 else np.int32)
-        if same:
-            eq, nr, nt = step(packed, t8.transpose(order).reshape(-1),
-                              d.transpose(order).reshape(-1))
-        else:
-            eq, nr, nt = mixed(packed, t8.transpose(0, 2, 3, 1), d)
-        self.equal[name] += int(eq)
-        self.size[name] += t8.size
-        self.steps[name] += 1
-        self.spikes_ref[name] += int(nr)
-        self.spikes_test[name] += int(nt)
-
     def result(self) -> dict[str, dict]:
         out = {}
         for name in self.equal:
@@ -154,45 +108,6 @@ def _tally_mixed_kernel(r, t, d):
                     x = t[b, h, w, c]
                     eq += a == x
                     nr += a != 0
-                    nt += x != 0
-                    d[b, c, h, w] += np.int32(a) - np.int32(x)
-    return eq, nr, nt
-
-
-def _tally_packed_kernel(p, t, d):
-    """:func:`_tally_kernel` with the reference given as packed bits ``p`` (big-endian:
-    neuron ``i`` is bit ``7 - i % 8`` of byte ``i // 8``), in the order of ``t`` and ``d``."""
-    eq = 0
-    nr = 0
-    nt = 0
-    for i in range(t.size):
-        a = (p[i >> 3] >> (7 - (i & 7))) & 1
-        b = t[i]
-        eq += a == b
-        nr += a
-        nt += b != 0
-        d[i] += np.int32(a) - np.int32(b)
-    return eq, nr, nt
-
-
-def _tally_packed_mixed_kernel(p, t, d):
-    """:func:`_tally_mixed_kernel` with the reference given as packed bits ``p`` of its
-    ``[B, C, H, W]`` map in C order (the order of ``d``), ``t`` channels-last
-    ``[B, H, W, C]``."""
-    B, C, H, W = d.shape
-    eq = 0
-    nr = 0
-    nt = 0
-    for b in range(B):
-        for h in range(H):
-            for c in range(C):
-                base = ((b * C + c) * H + h) * W
-                for w in range(W):
-                    i = base + w
-                    a = (p[i >> 3] >> (7 - (i & 7))) & 1
-                    x = t[b, h, w, c]
-                    eq += a == x
-                    nr += a
                     nt += x != 0
                     d[b, c, h, w] += np.int32(a) - np.int32(x)
     return eq, nr, nt
