@@ -293,13 +293,17 @@ def build_model(graph, name: str = "nircompile_step"):
         spikes[pname] = s
     valued = net.value_outputs()
     for oname, lif in net.outputs.items():
-        if oname in valued:  # readouts and membrane outputs: the pre-reset v, int32
-            b.op_to("Cast", [v_pre[lif]], oname, to=TP.INT32)
-        else:
-            b.op_to("Identity", [spikes[lif]], oname)
+        shp = net.output_shape(oname)
+        val = (b.op("Cast", [v_pre[lif]], to=TP.INT32) if oname in valued  # the pre-reset v
+               else spikes[lif])
+        if shp is None:
+            b.op_to("Identity", [val], oname)
+        else:   # the model's C-order reshape of the population's values
+            b.op_to("Reshape", [val, b.const(np.asarray((0,) + shp, np.int64), np.int64)],
+                    oname)
         b.outputs.append(h.make_tensor_value_info(oname, TP.INT32 if oname in valued
                                                   else TP.UINT8,
-                                                  [bdim, *map(int, net.pops[lif].shape)]))
+                                                  [bdim, *map(int, shp or net.pops[lif].shape)]))
     g = h.make_graph(b.nodes, name, b.inputs, b.outputs, initializer=b.inits)
     model = h.make_model(g, opset_imports=[h.make_opsetid("", OPSET)],
                          producer_name="nircompile")

@@ -16,7 +16,10 @@ with ``output=True`` (``spk, mem = lif(x)``; returning ``mem`` gives a
 :class:`MembraneOutput`); ``torch.cat`` (channels, a spatial axis, a flat tensor's
 features), ``+`` / ``-`` / ``torch.add`` (of tensors, or of a Python number or a model
 constant tensor broadcast per sample: :class:`AddConstant`),
-``torch.flatten``, and the functional forms
+``torch.flatten``, matrix products with a constant weight (``x @ W``, ``torch.matmul`` /
+``mm`` / ``addmm`` / ``einsum``: :mod:`.snntorch_matmul`), ``torch.stack(...).sum(d)`` /
+``.mean(d)`` of branches, ``torch.add(a, b, alpha=k)`` (``k`` a power of two), and the
+functional forms
 ``F.conv2d``, ``F.linear``, ``F.avg_pool2d``, ``F.max_pool2d``, ``F.adaptive_avg_pool2d``,
 ``F.dropout`` (and the 1-d / transposed functions of :mod:`.snntorch_signal`); ``x.mean`` /
 ``x.sum`` over all the spatial axes (global pools) and
@@ -60,6 +63,8 @@ from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hin
                             SequenceInput, PASS_THROUGH, state_read_refusal,
                             watch_state_reads)
 from .snntorch_permute import axis_order, flatten_dims, read_steps_unpermuted, unsqueeze_dim
+from .snntorch_matmul import (MATMUL_FUNCTIONS, MATMUL_METHODS, MatmulMixin, Stacked,
+                              linear_weight_problem)
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -174,7 +179,7 @@ class _Step(nn.Module):
         return fn(x) if callable(fn) else self.model(x)
 
 
-class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
+class _Translator(ReshapeMixin, PartsMixin, SignalMixin, MatmulMixin):
     """Walks the fx graph; ``env`` maps fx nodes to IR node names (or tuples of names)."""
 
     def __init__(self, root: _Step, gm: fx.GraphModule, input_shape):
@@ -212,6 +217,12 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
                 return v[0]
             if isinstance(v, _ZeroPad):
                 return self._padded(v)
+            if isinstance(v, Stacked):
+                self.problems.append(
+                    f"{a.name}: torch.stack ({v.where}) used other than summed or averaged "
+                    "over its new axis (supported: torch.stack([a, b]).sum(0) / .mean(0); "
+                    "return branches as a tuple, or join them with torch.cat)")
+                return None
             if isinstance(v, _SynRef):
                 self.problems.append(f"{v.lif}: its synaptic current syn is used by {a.name} "
                                      "(only spikes may flow between layers)")
@@ -522,6 +533,13 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             return self._method(node, "transpose" if t is not torch.permute else "permute")
         if self._linear_extra(node, t, fn, base):
             return
+        if t in MATMUL_FUNCTIONS:
+            what = "the product @" if t is operator.matmul else f"torch.{fn}"
+            return self._matmul(node, what, *(list(node.args) + list(node.kwargs.values()))[:2])
+        if t is torch.addmm:
+            return self._addmm(node)
+        if t is torch.einsum:
+            return self._einsum(node)
         if t is torch.where and len(node.args) == 3 and not node.kwargs:
             return self._where(node, base)
         if t in (torch.chunk, torch.split):
@@ -534,13 +552,14 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             if any(n is None for n in names):
                 raise _Skip
             self.env[node] = self._concat(node, names, _dim_arg(node, 1, "dim", 0))
+        elif t is torch.stack:
+            self._stack(node)
         elif t in (operator.add, torch.add, operator.iadd):
-            if node.kwargs.get("alpha", 1) != 1:
-                self._fail(f"{node.name}: torch.add with alpha != 1")
             a, b = node.args[:2]
+            b = self._alpha_term(node, b, node.kwargs.get("alpha", 1), 1, "torch.add")
             if self._add_constant(node, base, a, b):
                 return
-            names = [self._ir(v) for v in (a, b)]
+            names = [v if isinstance(v, str) else self._ir(v) for v in (a, b)]
             if any(n is None for n in names):
                 self._fail(f"{node.name}: adding this value to a tensor is not supported "
                            "(supported: tensors of the model, or a Python number)")
@@ -568,7 +587,8 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             # the identity
             self.env[node] = src if not any(pad) else _ZeroPad(src, pad, node.name)
         elif t in (torch.mean, torch.sum):
-            self._global_pool(node, fn)
+            if not self._reduce_stacked(node, fn):
+                self._global_pool(node, fn)
         elif t in (torch.unsqueeze, torch.squeeze):
             self._resize(node, fn)
         elif t is torch.flatten:
@@ -589,7 +609,11 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             self.env[node] = self._pool2d(node, ("adaptive_avg", _dim_arg(
                 node, 1, "output_size", None)), node.name)
         elif t is F.conv2d:
-            w = np_array(self._attr(node.args[1]))
+            if bad := linear_weight_problem(node, _dim_arg(node, 1, "weight", None),
+                                            _dim_arg(node, 2, "bias", None), self._weight_of,
+                                            "F.conv2d"):
+                self._fail(bad)
+            w = np_array(self._attr(_dim_arg(node, 1, "weight", None)))
             b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
             pad = ops.conv_padding(_dim_arg(node, 4, "padding", 0), w.shape[2:],
                                    _dim_arg(node, 5, "dilation", 1), node.name)
@@ -604,7 +628,10 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             src, conv = self._conv_input(node, conv, node.name)
             self.env[node] = g.add(base, conv, [src])
         elif t is F.linear:
-            w = np_array(self._attr(node.args[1]))
+            if bad := linear_weight_problem(node, _dim_arg(node, 1, "weight", None),
+                                            _dim_arg(node, 2, "bias", None), self._weight_of):
+                self._fail(bad)
+            w = np_array(self._attr(_dim_arg(node, 1, "weight", None)))
             b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
             self.env[node] = self._linear(self._args(node, 0)[0], Linear(weight=w, bias=b),
                                           base, node.name)
@@ -734,8 +761,20 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         """``a - b`` as ``a + (-1) * b`` and ``-x`` as ``(-1) * x`` (a sign flip and IEEE
         ``a + (-b) == a - b``: bit for bit); a Python number ``c`` as ``AddConstant``."""
         g, minus = self.graph, Scale(value=np.asarray(-1, np.float32))
-        if node.kwargs.get("alpha", 1) != 1:
-            self._fail(f"{node.name}: torch.sub with alpha != 1")
+        alpha = node.kwargs.get("alpha", 1)
+        if alpha != 1:   # a - alpha * b: a + (-alpha) b, exact for a power of two
+            a, b = node.args[0], node.args[1] if len(node.args) > 1 else node.kwargs["other"]
+            term = self._alpha_term(node, b, alpha, -1, "torch.sub")
+            if isinstance(term, np.ndarray):
+                term = np.asarray(-term, np.float32)
+            if self._add_constant(node, base, a, term):
+                return
+            names = [self._ir(a), term if isinstance(term, str) else None]
+            if any(n is None for n in names):
+                self._fail(f"{node.name}: torch.sub with alpha of these values (supported: "
+                           "tensors of the model)")
+            self.env[node] = g.add(base, Add(), names)
+            return
         if len(node.args) == 1:   # -x
             self.env[node] = g.add(base, minus, self._args(node, 0))
             return
@@ -788,7 +827,7 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         if (ca is None) == (cb is None):
             return False
         x, c = (b, ca) if ca is not None else (a, cb)
-        src = self._ir(x)
+        src = x if isinstance(x, str) else self._ir(x)
         if src is None:
             raise _Skip
         self._constant_node(node, base, src, c)
@@ -926,6 +965,9 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         if bad:
             self.problems.append(bad)
             raise _Skip
+        if m in MATMUL_METHODS:
+            return self._matmul(node, f".{m}()", node.args[0],
+                                node.args[1] if len(node.args) > 1 else node.kwargs.get("other"))
         if m == "size":
             dim = _dim_arg(node, 1, "dim", None)
             self.env[node] = _SizeRef(dim, node.args[0])
@@ -944,7 +986,8 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
             self._index_map(node, ops.transpose_map, int(node.args[1]), int(node.args[2]),
                             traced_rank=self._rank(node.args[0]))
         elif m in ("mean", "sum"):
-            self._global_pool(node, m)
+            if not self._reduce_stacked(node, m):
+                self._global_pool(node, m)
         elif m in ("unsqueeze", "squeeze"):
             self._resize(node, m)
         elif m in ("chunk", "split"):
@@ -954,11 +997,14 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin):
         elif m in ("to", "type"):
             self._same_type(node, m)
         elif m in ("add", "__add__"):
-            if node.kwargs.get("alpha", 1) != 1:
-                self._fail(f"{node.name}: .add() with alpha != 1")
-            if not self._add_constant(node, self._name(node.name), *node.args[:2]):
-                self.env[node] = self.graph.add(self._name(node.name), Add(),
-                                                self._args(node, 0, 1))
+            a = node.args[0]
+            b = node.args[1] if len(node.args) > 1 else node.kwargs.get("other")
+            b = self._alpha_term(node, b, node.kwargs.get("alpha", 1), 1, ".add()")
+            if not self._add_constant(node, self._name(node.name), a, b):
+                names = [v if isinstance(v, str) else self._ir(v) for v in (a, b)]
+                if any(n is None for n in names):
+                    raise _Skip
+                self.env[node] = self.graph.add(self._name(node.name), Add(), names)
         elif m in ("sub", "__sub__", "neg", "__neg__"):
             self._subtract(node, self._name(node.name))
         elif m in MOVEMENT_METHODS:

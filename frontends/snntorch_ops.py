@@ -82,6 +82,10 @@ def nonlinear_module(m: nn.Module, path: str) -> str | None:
         return (f"{NONLINEAR}{path}: nn.{type(m).__name__} normalizes with each sample's own "
                 "statistics (a division by a data-dependent value); use BatchNorm (eval "
                 "statistics fold exactly)")
+    if isinstance(m, nn.Bilinear):
+        return (f"{NONLINEAR}{path}: nn.Bilinear computes x1^T W x2, a product of its two "
+                "inputs (not linear, even of one input read twice); use nn.Linear of "
+                "torch.cat([x1, x2], 1)")
     if isinstance(m, nn.MultiheadAttention):
         return (f"{NONLINEAR}{path}: nn.MultiheadAttention multiplies activations (q k^T) and "
                 "applies a softmax")
@@ -142,6 +146,9 @@ def random_problem(where: str, name: str) -> str:
 
 def nonlinear_function(fn, name: str, where: str, n_tensor_args: int) -> str | None:
     """The problem line of a function call with no linear form, or None."""
+    if fn is F.bilinear:
+        return (f"{NONLINEAR}{where}: F.bilinear computes x1^T W x2, a product of its two "
+                "inputs (not linear); use F.linear of torch.cat([x1, x2], 1)")
     if fn in RANDOM:
         return random_problem(where, f"torch.{name}")
     if fn in _PRODUCTS and n_tensor_args >= 2:

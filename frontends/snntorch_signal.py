@@ -87,6 +87,10 @@ class SignalMixin:
         problems: list[str] = []
         arg = lambda pos, name, default: _dim_arg(node, pos, name, default)  # noqa: E731
         if t in (F.conv1d, F.conv_transpose1d, F.conv_transpose2d):
+            from .snntorch_matmul import linear_weight_problem
+            if bad := linear_weight_problem(node, arg(1, "weight", None), arg(2, "bias", None),
+                                            self._weight_of, f"F.{t.__name__}"):
+                self._fail(bad)
             w = self._attr(node.args[1] if len(node.args) > 1 else node.kwargs.get("weight"))
             b = self._attr(arg(2, "bias", None))
             if t is F.conv1d:

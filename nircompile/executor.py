@@ -141,9 +141,11 @@ class FloatExecutor:
 
     def _op_Output(self, n, node, args, x):
         (src,) = self.ins[n]
-        if isinstance(self.nodes[src], Readout):
-            return self.readout_value[src]  # a readout's value is its input, not its spikes
-        return args[0]
+        v = self.readout_value[src] if isinstance(self.nodes[src], Readout) else args[0]
+        # (a readout's value is its input, not its spikes)
+        if node.shape is not None:   # the model's reshape of its source's values
+            v = v.reshape((v.shape[0],) + tuple(int(d) for d in node.shape))
+        return v
 
     def _op_Conv2d(self, n, node, args, x):
         p = self.params[n]
@@ -157,7 +159,22 @@ class FloatExecutor:
 
     def _op_Linear(self, n, node, args, x):
         p = self.params[n]
-        return F.linear(args[0], p["weight"], p.get("bias"))
+        op = node.float_op
+        if op == "linear":
+            return F.linear(args[0], p["weight"], p.get("bias"))
+        if "operand" not in p:   # the source's matrix, row-major as it held it
+            p["operand"] = einsum_operand(op, p["weight"]).contiguous()
+        if op == "matmul":   # x @ M; addmm(b, x, M) with a bias: F.linear of M's transpose
+            return F.linear(args[0], p["operand"].t(), p.get("bias"))
+        eq = op.split(" ", 1)[1]
+        xin = args[0]
+        xs = einsum_parts(eq)[0]
+        signal = "." not in xs and xin.dim() == len(xs) + 1 and xin.shape[2] == 1
+        if signal:   # a (C, 1, L) signal is torch's (B, C, L): the same memory
+            xin = xin.squeeze(2)
+        y = torch.einsum(eq, *einsum_order(eq, xin, p["operand"]))
+        y = y.unsqueeze(2) if signal else y
+        return y if p.get("bias") is None else y + p["bias"]
 
     def _op_Flatten(self, n, node, args, x):
         return args[0].flatten(1)
@@ -393,6 +410,30 @@ class FloatExecutor:
             return F.linear(s, w["weight"], w.get("bias"))
         return F.conv2d(s, w["weight"], w.get("bias"), rec.stride, rec.padding, rec.dilation,
                         rec.groups)
+
+
+def einsum_parts(eq: str) -> tuple[str, str, str, int]:
+    """``(x's subscripts, the weight's, the output's, the weight's operand index)`` of an
+    einsum equation of one tensor and a 2-d weight (:class:`~.ir.Linear` ``float_op``): the
+    weight is the operand of two letters without the output's first (batch) one."""
+    lhs, out = eq.replace(" ", "").split("->")
+    a, b = lhs.split(",")
+    k = 1 if (len(b) == 2 and "." not in b and out[:1] not in b) else 0
+    return (a, b, out, 1) if k == 1 else (b, a, out, 0)
+
+
+def einsum_operand(op: str, weight: torch.Tensor) -> torch.Tensor:
+    """The source's matrix of a Linear's ``float_op`` from its ``(N_out, N_in)`` weight:
+    ``weight.T`` for ``matmul`` and an einsum whose weight subscripts put the contracted
+    (input) axis first, else ``weight``."""
+    if op == "matmul":
+        return weight.t()
+    _, w, out, _ = einsum_parts(op.split(" ", 1)[1])
+    return weight.t() if w[0] not in out else weight
+
+
+def einsum_order(eq: str, x, operand) -> tuple:
+    return (x, operand) if einsum_parts(eq)[3] == 1 else (operand, x)
 
 
 def _start(init: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:

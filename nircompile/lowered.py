@@ -180,6 +180,17 @@ class Network:
         return {o: p for o, p in self.outputs.items()
                 if p in self.readouts or o in self.membrane_outputs}
 
+    def output_shape(self, o: str) -> tuple | None:
+        """The per-sample shape Output ``o`` returns its population's values in (a C-order
+        reshape, :attr:`~nircompile.ir.Output.shape`), or None: the population's own."""
+        shp = getattr(self.graph.node(o), "shape", None)
+        return None if shp is None else tuple(int(v) for v in shp)
+
+    def as_output(self, o: str, a):
+        """A population's ``[steps, B, ...]`` array as Output ``o`` returns it."""
+        shp = self.output_shape(o)
+        return a if shp is None else a.reshape(tuple(a.shape[:2]) + shp)
+
     def groups_from(self, src: str) -> list[Group]:
         return [g for g in self.groups.values() if g.src == src]
 

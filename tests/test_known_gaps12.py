@@ -502,14 +502,13 @@ class RowsNeighbours(nn.Module):
 
 
 def test_neighbours_of_the_row_linear_are_exact_or_refused_in_one_line():
-    """The norm: the float target is snnTorch bit for bit, the lowering refuses it in one
-    line (never folded into the Linear's rows); the row recurrence: refused at the trace in
-    one line naming the layer (before both were refused at the trace by the row Linear)."""
-    from helpers.snn import refused_at_trace, same_as_snntorch
+    """The norm: the float target is snnTorch bit for bit, and the lowering folds it into the
+    block-diagonal Linear's rows, one factor per row of the sample (it had refused naming
+    the internal ``fc.rows``; ``tests/test_known_gaps14.py``); the row recurrence: refused
+    at the trace in one line naming the layer (before both were refused at the trace by the
+    row Linear)."""
+    from helpers.snn import deploys_like_snntorch, refused_at_trace
     torch.manual_seed(0)
-    _, x, g = same_as_snntorch(RowsNeighbours("bn").eval(), (3, 6), 4)
-    with pytest.raises(UserError) as e:
-        compile_graph(g, calib=None, x_default=x, timesteps=4)
-    assert "\n" not in str(e.value) and "bn (BatchNorm2d)" in str(e.value)
+    deploys_like_snntorch(RowsNeighbours("bn").eval(), (3, 6), 4, min_agreement=0.9)
     refused_at_trace(RowsNeighbours("rec"), (3, 6), "lif: a linear recurrence",
                      "applies its Linear to each row")

@@ -416,7 +416,7 @@ def assert_onnx_is_sim(q, x):
     valued = net.value_outputs()
     assert set(outs) == set(net.outputs) and outs
     for o, p in net.outputs.items():
-        want = sim.vmem[p] if o in valued else sim.spikes[p]
+        want = net.as_output(o, sim.vmem[p] if o in valued else sim.spikes[p])
         np.testing.assert_array_equal(outs[o].astype(np.int64), want.astype(np.int64),
                                       err_msg=o)
     assert any(s.any() for s in sim.spikes.values())

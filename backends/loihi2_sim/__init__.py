@@ -55,7 +55,7 @@ def simulate(graph, x, timesteps: int, schedule: str = "aligned", engine: str = 
         record_vmem = list(record_vmem or []) + list(valued.values())
     res = sim.run(x, timesteps, schedule, keep_spikes, record_vmem, progress)
     for o, lif in valued.items():  # readouts and membrane outputs: the value is v
-        res.outputs[o] = res.vmem[lif]
+        res.outputs[o] = net.as_output(o, res.vmem[lif])
     return res
 
 

@@ -142,7 +142,9 @@ def bundle_dicts(graph: Graph) -> tuple[dict, dict[str, np.ndarray]]:
                                           f"{-top if net.input_signed else 0}, {top}), the "
                                           "same frame at every timestep"}},
         "populations": pops, "synapse_groups": groups,
-        "outputs": [{"name": o, "population": l} for o, l in net.outputs.items()],
+        "outputs": [{"name": o, "population": l, **(
+            {"shape": list(net.output_shape(o))} if net.output_shape(o) else {})}
+            for o, l in net.outputs.items()],
         "blocks": {k: v for k, v in sorted(net.blocks.items())
                    if k in net.pops or k in net.groups},
         "totals": {"populations": len(pops), "synapse_groups": len(groups),

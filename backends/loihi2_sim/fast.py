@@ -249,6 +249,6 @@ class FastSimulator(NeuronUpdate, BandPlan, LayerRun, StepRun, EventCounts):
                         methods={n: k.method for n, k in self.kernels.items()})
         res.spikes = trains
         res.vmem = vmems
-        res.outputs = {o: res.spikes[l] for o, l in net.outputs.items()}
+        res.outputs = {o: net.as_output(o, res.spikes[l]) for o, l in net.outputs.items()}
         res.counts = counts
         return res

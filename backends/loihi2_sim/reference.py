@@ -159,7 +159,7 @@ def simulate_reference(net: Network, x: np.ndarray, timesteps: int,
     res.spikes = {n: np.stack(hist[n]).astype(np.uint8) for n in names}
     vdt = np.int32 if widths.state_bits <= 32 else np.int64
     res.vmem = {n: np.stack(vmem[n]).astype(vdt) for n in rec}
-    res.outputs = {o: res.vmem[l] if o in valued else res.spikes[l]
+    res.outputs = {o: net.as_output(o, res.vmem[l] if o in valued else res.spikes[l])
                    for o, l in net.outputs.items()}
     res.counts = counts
     return res

@@ -88,7 +88,22 @@ class Input(Node):
 
 @dataclass(eq=False)
 class Output(Node):
-    """Graph output: ``y[t] = x[t]``. One node per model output, in the model's order."""
+    """Graph output: ``y[t] = x[t]``. One node per model output, in the model's order.
+
+    ``shape``: the per-sample shape the model returns its source's values in, a C-order
+    reshape of them (None: the source's own); the lowering's ``outputs-of-populations``
+    sets it where the model returns a reshape of a population's values (``spk.flatten(1)``)."""
+
+    shape: tuple | None = None
+
+    def output_shape(self, in_shapes):
+        return tuple(in_shapes[0]) if self.shape is None else tuple(int(v) for v in self.shape)
+
+    def check(self, in_shapes):
+        if self.shape is not None and int(np.prod(self.shape)) != int(np.prod(in_shapes[0])):
+            return [f"shape {tuple(self.shape)} holds another number of values than its "
+                    f"input {in_shapes[0]}"]
+        return []
 
 
 @dataclass(eq=False)
@@ -187,7 +202,17 @@ class Linear(Node):
     """Affine map, PyTorch ``nn.Linear``: ``y = W x + b``, ``weight``: ``[N_out, N_in]``, of
     the last axis of its input, as PyTorch: a ``(..., N_in)`` sample gives ``(..., N_out)``
     (the lowering's ``canonicalize`` makes it the block-diagonal Linear of the flat sample;
-    a recurrent synapse and the lowered form read a flat ``(N_in,)``)."""
+    a recurrent synapse and the lowered form read a flat ``(N_in,)``).
+
+    ``float_op``: how the source summed the same map in float32, which the float target
+    repeats (the map is ``weight`` in every case; float32 sums depend on the memory order
+    of the matrix the kernel reads): ``"linear"``: ``F.linear(x, weight, bias)`` of the
+    row-major ``(N_out, N_in)`` weight (``nn.Linear``; also ``x @ M`` of a matrix ``M``
+    stored as the transpose of a row-major one, ``x @ W.t()``); ``"matmul"``: ``x @ M``
+    (``torch.addmm(bias, x, M)`` with a bias) of the row-major ``(N_in, N_out)`` matrix
+    ``M = weight.T``; ``"einsum <equation>"``: ``torch.einsum(equation, ...)`` of ``x``
+    and the row-major operand (``weight`` or ``weight.T``, as the equation's subscripts
+    order it), in the equation's operand order."""
 
     is_synapse: ClassVar[bool] = True
     weight: np.ndarray = None
@@ -195,6 +220,7 @@ class Linear(Node):
     weight_mant: np.ndarray | None = None
     weight_exp: int | None = None
     delay: int = 0
+    float_op: str = "linear"
 
     def output_shape(self, in_shapes):
         return tuple(in_shapes[0][:-1]) + (self.weight.shape[0],)

@@ -35,8 +35,8 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Concat, Conv2d,
-                           ConvTranspose2d, Flatten, Graph, GroupNorm, Input, Linear, MaxPool2d,
-                           Upsample)
+                           ConvTranspose2d, Flatten, Graph, GroupNorm, IndexMap, Input, Linear,
+                           MaxPool2d, Upsample)
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -117,8 +117,26 @@ def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
                             "give the norm its own conv")
         _scale_into(graph, norm_name, norm, inner, A, B)
         return
+    if type(syn) is IndexMap and _scale_through_gather(graph, norm_name, norm, src, A, B):
+        return
     scale = _out_channels_of(syn, len(A))
+    if isinstance(syn, Linear) and len(graph.infer_shapes()[src]) > 1:
+        # a Linear of the last axis of a multi-axis sample: its weight's rows are the last
+        # axis, not the norm's channels (canonicalize makes it a flat one first)
+        raise UserError(f"{norm_name} ({norm.op}) follows {src} (Linear) of the last axis of "
+                        f"a per-sample {graph.infer_shapes()[src]} tensor: the norm's channels "
+                        "are its rows, not its outputs; apply the norm before the layer, or "
+                        "remove it")
     if scale is None:
+        if type(syn) is IndexMap and len(graph.inputs(src)) == 1:
+            inner = graph.inputs(src)[0]
+            while type(graph.node(inner)) is IndexMap and len(graph.inputs(inner)) == 1:
+                inner = graph.inputs(inner)[0]   # the layer, not the lowering's own maps
+            raise UserError(
+                f"{norm_name} ({norm.op}) follows {graph.node(inner).op} {inner} through "
+                f"{src}, a rearrangement of its outputs that mixes the norm's channels; a "
+                "norm is folded only into the layer whose outputs it normalizes one channel "
+                "each: apply the norm right after that layer, or remove it")
         raise UserError(f"{norm_name} ({norm.op}) follows {src} ({syn.op}); only a norm right "
                         "after a Conv2d, ConvTranspose2d, Linear or a sum of them (or after "
                         "an unpadded AvgPool2d, a MaxPool2d or a nearest upsampling of one) "
@@ -128,6 +146,46 @@ def _scale_into(graph: Graph, norm_name: str, norm, src: str, A, B) -> None:
     if B is None and syn.bias is None:
         return
     syn.bias = (A * b + (B if B is not None else 0.0)).astype(np.float32)
+
+
+def _scale_through_gather(graph: Graph, norm_name: str, norm, src: str, A, B) -> bool:
+    """A per-channel affine after an :class:`IndexMap` that only rearranges a flat Linear's
+    outputs (each read once: a reshape or permutation, as the lowering's block-diagonal form
+    of a Linear of the last axis reshapes its rows back, or a chain of them: a BatchNorm1d
+    after ``nn.Linear`` of a ``[B, C, F]`` tensor, also transposed): each output value is
+    one Linear row times the factor of the channel it lands in, so the rows are scaled and shifted so (exact up to float rounding,
+    as every fold); True when folded."""
+    shapes = graph.infer_shapes()
+    idx, cur = np.asarray(graph.node(src).index).reshape(-1), src
+    while True:   # a chain of gathers, each read by the next alone: one composed gather
+        if len(graph.consumers(cur)) != 1 or len(graph.inputs(cur)) != 1:
+            return False
+        (inner,) = graph.inputs(cur)
+        if type(graph.node(inner)) is not IndexMap:
+            break
+        idx, cur = np.asarray(graph.node(inner).index).reshape(-1)[idx], inner
+    lin = graph.node(inner)
+    if not isinstance(lin, Linear) or len(shapes[inner]) != 1 or \
+            len(graph.consumers(inner)) != 1:
+        return False
+    n = int(shapes[inner][0])
+    if idx.size != n or not np.array_equal(np.sort(idx), np.arange(n)):
+        return False
+    shp = shapes[src]
+    if len(A) != shp[0]:
+        return False
+    per = int(np.prod(shp[1:]))
+    row_a = np.empty(n)
+    row_a[idx] = np.repeat(A, per)
+    row_b = np.zeros(n)
+    if B is not None:
+        row_b[idx] = np.repeat(B, per)
+    lin.weight = (lin.weight.astype(np.float64) * row_a[:, None]).astype(np.float32)
+    b = np.zeros(n) if lin.bias is None else np.broadcast_to(
+        lin.bias.astype(np.float64), (n,))
+    if B is not None or lin.bias is not None:
+        lin.bias = (row_a * b + row_b).astype(np.float32)
+    return True
 
 
 def fold_into_readers(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray) -> None:

@@ -564,6 +564,44 @@ class SelectChannelsIntoConv:
         return graph, bool(done)
 
 
+class OutputsOfPopulations:
+    """An Output that returns a C-order reshape of a population's values (``return
+    spk.flatten(1)``, ``spk.view(B, -1)``, ``spk.reshape(B, C, -1)``: a chain of Flattens and
+    index maps that keep the order) reads the population itself and returns its values
+    reshaped (:attr:`Output.shape`): the same values in the same order, so every target
+    returns what the float target does. The chain's nodes that nothing else reads go.
+    (Another rearrangement, a permute of spikes, stays refused by ``check-lowered``.)"""
+
+    name = "outputs-of-populations"
+
+    def __init__(self):
+        self.report = {}
+
+    def __call__(self, graph: Graph):
+        shapes = graph.infer_shapes()
+        done = []
+        for o in graph.of_type(Output):
+            chain, cur = [], graph.inputs(o)[0]
+            while isinstance(graph.node(cur), (Flatten, IndexMap)):
+                node = graph.node(cur)
+                if isinstance(node, IndexMap) and not np.array_equal(
+                        np.asarray(node.index).reshape(-1), np.arange(node.index.size)):
+                    break
+                chain.append(cur)
+                cur = graph.inputs(cur)[0]
+            if not chain or not isinstance(graph.node(cur), LIF):
+                continue
+            out = graph.node(o)
+            out.shape = tuple(int(v) for v in shapes[o])
+            graph.replace_input(o, chain[0], cur)
+            for n in chain:
+                if not graph.consumers(n):
+                    graph.remove(n)
+            done.append(o)
+        self.report = {"outputs": done}
+        return graph, bool(done)
+
+
 class NeuronBeforeFlatten:
     """``syn -> Flatten -> LIF -> Linear`` becomes ``syn -> LIF -> Flatten -> Linear``: a
     neuron layer reading a flattened current (``lif(F.avg_pool2d(conv(x), 2).view(-1, n))``,
@@ -572,7 +610,9 @@ class NeuronBeforeFlatten:
     same values bit for bit; its per-neuron ``(N,)`` parameters and start states take the
     synapse's shape (scalars stay). Done where the Flatten feeds only that LIF, the LIF
     reads only the Flatten and has no recurrent group, and every reader of its spikes is a
-    ``Linear`` (the lowered form's place of a Flatten)."""
+    ``Linear`` (the lowered form's place of a Flatten) or an Output, which then returns the
+    population's values flat (:attr:`Output.shape`, C order: the same values as before;
+    ``lif(conv(x).mean(-1))`` returned)."""
 
     name = "neuron-before-flatten"
     _PARAMS = ("beta", "threshold", "bias", "alpha", "mem_init", "syn_init")
@@ -594,7 +634,8 @@ class NeuronBeforeFlatten:
                     lif.recurrent is not None or len(shp) < 2:
                 continue
             readers = graph.consumers(lif_name)
-            if not readers or not all(isinstance(graph.node(r), Linear) for r in readers):
+            if not readers or not all(isinstance(graph.node(r), (Linear, Output))
+                                      for r in readers):
                 continue
             n = int(np.prod(shp))
             params = {k: getattr(lif, k) for k in self._PARAMS if getattr(lif, k) is not None}
@@ -606,7 +647,13 @@ class NeuronBeforeFlatten:
             graph.replace_input(lif_name, f, src)
             graph.set_inputs(f, [lif_name])
             for r in readers:
-                graph.replace_input(r, lif_name, f)
+                if isinstance(graph.node(r), Output):   # the flat values, as returned
+                    out = graph.node(r)
+                    out.shape = tuple(out.shape) if out.shape is not None else (n,)
+                else:
+                    graph.replace_input(r, lif_name, f)
+            if not graph.consumers(f):
+                graph.remove(f)
             moved.append(lif_name)
         self.report = {"moved": moved}
         return graph, bool(moved)

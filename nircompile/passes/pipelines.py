@@ -2,7 +2,8 @@
 
 ``compile_graph`` runs, in this order (names as used by ``--stop-after`` / ``--dump-ir``)::
 
-    canonicalize, scale-input, fold-batchnorm, fold-scale, fold-groupnorm, lower-maxpool,
+    canonicalize, outputs-of-populations, scale-input, fold-batchnorm, fold-scale,
+    fold-groupnorm, lower-maxpool,
     compose-pools, fold-pool-into-linear, insert-readout, lower-reset-none, lower-concat,
     select-channels, compose-convs,
     lower-add (to a fixed point), compose-upsample, compose-dense, identity-groups,
@@ -54,13 +55,15 @@ from .fold import FoldBatchNorm, FoldGroupNorm
 from .input_scale import ScaleInput
 from .limits import CheckLimits, load_profile
 from .lower import (AbsorbBias, CheckLowered, FoldPoolIntoLinear, IdentityGroups, LowerAdd,
-                    LowerConcat, NeuronBeforeFlatten, SelectChannelsIntoConv,
+                    LowerConcat, NeuronBeforeFlatten, OutputsOfPopulations,
+                    SelectChannelsIntoConv,
                     SplitSharedSynapses)
 from .manager import PassManager, pass_name
 from .quantize import Quantize
 from .structure import Canonicalize, ComposePools, InsertReadout, LowerMaxPool
 
-LOWERING = ("canonicalize", "scale-input", "fold-batchnorm", "fold-scale", "fold-groupnorm",
+LOWERING = ("canonicalize", "outputs-of-populations", "scale-input", "fold-batchnorm",
+            "fold-scale", "fold-groupnorm",
             "lower-maxpool", "compose-pools", "fold-pool-into-linear", "insert-readout",
             "lower-reset-none", "lower-concat", "select-channels", "compose-convs", "lower-add",
             "compose-upsample", "compose-dense", "identity-groups", "neuron-before-flatten",
@@ -206,7 +209,8 @@ def compile_graph(graph: Graph, *, calib: np.ndarray | None, x_default: np.ndarr
                         f"{calib_budget_macs:.2e}); statistics are approximate")
     gn = FoldGroupNorm(cal, held, timesteps, gn_estimator, calib_note=note)
     mp = LowerMaxPool(maxpool_currents)
-    passes = [Canonicalize(), ScaleInput(frames, x_default, signed=cfg.signed_input), FoldBatchNorm(), FoldScale(), gn, mp,
+    passes = [Canonicalize(), OutputsOfPopulations(),
+              ScaleInput(frames, x_default, signed=cfg.signed_input), FoldBatchNorm(), FoldScale(), gn, mp,
               ComposePools(),
               FoldPoolIntoLinear(), InsertReadout(), LowerResetNone(), LowerConcat(),
               SelectChannelsIntoConv(), ComposeConvs(), LowerAdd(), ComposeUpsample(),
