@@ -358,6 +358,8 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
             else:
                 nodes[name] = nir.Affine(weight=np.asarray(node.weight, np.float32),
                                          bias=np.asarray(bias, np.float32))
+            if node.float_op != "linear":   # the order the source summed in (float, exact)
+                meta["nircompile.float_op"] = node.float_op
         elif isinstance(node, Scale):   # a synapse's output times c (kept: exact order)
             nodes[name] = nir.Scale(scale=_full(node.value, shape))
         elif isinstance(node, Delay):   # NIR's delay is in time units: steps * dt

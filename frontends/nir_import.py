@@ -457,6 +457,7 @@ class _Converter:
                 if src is None or not isinstance(self.graph.node(src), LIF):
                     raise _Fail("a membrane output must read exactly one neuron population")
                 return self._add(name, MembraneOutput(), [src])
+            shape = getattr(self, "flat_outputs", {}).get(name)
             if len(srcs) == 1 and isinstance(self.graph.node(srcs[0]), Flatten):
                 (pop,) = self.graph.inputs(srcs[0])
                 if isinstance(self.graph.node(pop), LIF):
@@ -464,11 +465,12 @@ class _Converter:
                     # reads the population itself (as for a Flatten read only by Outputs)
                     self.warnings.append(
                         f"NIR import: Output {name} reads the Flatten {srcs[0]} of the spikes "
-                        f"of {pop}: it reads {pop} itself, in its shape "
-                        f"{list(self.shapes[pop])} (the same values in C order)")
+                        f"of {pop}: it reads {pop} itself and returns its values flat, "
+                        f"{list(self.shapes[srcs[0]])} (the same values in C order)")
+                    shape = tuple(self.shapes[srcs[0]])
                     srcs = [pop]
             srcs = self._summed(name, self._one(srcs))
-            return self._add(name, Output(), srcs)
+            return self._add(name, Output(shape=shape), srcs)
         if isinstance(node, nir.Flatten) and len(srcs) == 1 and \
                 isinstance(self.graph.node(srcs[0]), LIF) and \
                 self.post.get(name) and all(isinstance(self.nodes[k], nir.Output)
@@ -477,14 +479,18 @@ class _Converter:
             # DynapCNN-style nets end in conv -> IAF -> Flatten): the same values in C order,
             # so the Output reads the population itself (its output keeps that shape; the
             # integer targets read outputs from populations)
-            kind, _, _ = flatten_reading(node, self.shapes[srcs[0]], [])
+            kind, out_shape, _ = flatten_reading(node, self.shapes[srcs[0]], [])
             if kind != "partial":
                 if len(self.shapes[srcs[0]]) > 1:
                     what = "the membrane" if reads_membrane else "the spikes of"
                     self.warnings.append(
                         f"NIR import: Flatten {name} of {what} {srcs[0]} is read only "
-                        f"by Output(s): they read {srcs[0]} itself, in its shape "
-                        f"{list(self.shapes[srcs[0]])} (the same values in C order)")
+                        f"by Output(s): they read {srcs[0]} itself and return its values as "
+                        f"{list(out_shape)} (the same values in C order)")
+                    if tuple(out_shape) != tuple(self.shapes[srcs[0]]) and not reads_membrane:
+                        flat = self.__dict__.setdefault("flat_outputs", {})
+                        for k in self.post[name]:
+                            flat[k] = tuple(int(v) for v in out_shape)
                 return srcs[0]
         if reads_membrane:
             raise _Fail(f"reads the membrane of {reads_membrane[0]} (NIR LI/I); nircompile "
@@ -504,7 +510,8 @@ class _Converter:
             if w.ndim != 2:
                 raise _Fail(f"weight of shape {w.shape} is not a matrix")
             out = self._add(name, Linear(weight=w, bias=_vector(node.bias, w.shape[0],
-                                                                "output")), srcs)
+                                                                "output"),
+                                         float_op=_float_op(meta)), srcs)
             if out is not None and "nircompile.lif_bias_shape" in meta:
                 from nircompile.ir.nir_forms import parse_shape
                 self.lif_bias_hosts[out] = parse_shape(meta["nircompile.lif_bias_shape"])
@@ -513,7 +520,7 @@ class _Converter:
             w = np.asarray(node.weight, np.float32)
             if w.ndim != 2:
                 raise _Fail(f"weight of shape {w.shape} is not a matrix")
-            return self._add(name, Linear(weight=w), srcs)
+            return self._add(name, Linear(weight=w, float_op=_float_op(meta)), srcs)
         if isinstance(node, nir.Scale):
             # NIR's x * scale: numpy broadcasting in NIR's coordinates, e.g. a (C, 1, 1)
             # scale per channel, a 1-d signal's (C, 1) or (C, L)
@@ -738,6 +745,22 @@ def check_dt(dt) -> float:
     if not np.isfinite(v) or v <= 0:
         raise UserError(f"--dt {dt!r} must be a positive number of seconds, e.g. --dt 1e-4")
     return v
+
+
+def _float_op(meta: dict) -> str:
+    """nircompile's ``nircompile.float_op`` metadata of an Affine / Linear: the memory order
+    the source summed in (:attr:`~nircompile.ir.Linear.float_op`); ``"linear"`` without it.
+    Anything but ``matmul`` or an einsum of one tensor and the weight is refused."""
+    import re
+    op = meta.get("nircompile.float_op", "linear")
+    if op in ("linear", "matmul"):
+        return op
+    eq = str(op)[len("einsum "):] if str(op).startswith("einsum ") else None
+    if eq is not None and re.fullmatch(r"(\.\.\.)?[a-zA-Z]+,[a-zA-Z]{2}->(\.\.\.)?[a-zA-Z]+|"
+                                       r"[a-zA-Z]{2},(\.\.\.)?[a-zA-Z]+->(\.\.\.)?[a-zA-Z]+", eq):
+        return f"einsum {eq}"
+    raise _Fail(f"metadata nircompile.float_op {str(op)[:40]!r} (nircompile writes 'matmul' or "
+                "'einsum <equation>')")
 
 
 def load(path: str | Path, input_shape=None, timesteps: int | None = None,

@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from helpers.snn import (deploys_like_snntorch, loop_traced, refused_at_trace,
                          same_as_snntorch)
+from test_lava_target import lava_python  # noqa: F401  (fixture)
 from torch import nn
 
 from nircompile.executor import run_float
@@ -469,3 +470,131 @@ def test_a_norm_after_a_rearrangement_that_mixes_channels_names_the_layer():
         compile_graph(g, calib=None, x_default=x, timesteps=2)
     msg = str(e.value)
     assert "\n" not in msg and "follows Linear fc through fc.pick" in msg, msg
+
+
+# --- further forms of the same families ---------------------------------------------------------
+
+class Functional(nn.Module):
+    """Functional layers with parameter weights: ``F.conv2d`` / ``F.conv1d`` with the weight
+    by keyword, and a neuron on a time-less axis's mean of a conv current, returned
+    (``lif(conv(x).mean(-1))``)."""
+
+    def __init__(self, form: str):
+        super().__init__()
+        self.form = form
+        self.w2 = nn.Parameter(torch.randn(4, 2, 3, 3) * 0.5)
+        self.w1 = nn.Parameter(torch.randn(4, 2, 3) * 0.5)
+        self.b = nn.Parameter(torch.randn(4) * 0.1)
+        self.c1 = nn.Conv1d(2, 4, 3, padding=1)
+        self.c2 = nn.Conv2d(2, 4, 3, padding=1)
+        self.lif = _lk(output=True)
+
+    def forward(self, x):
+        f = self.form
+        if f == "F.conv2d-kw":
+            cur = F.conv2d(x, weight=self.w2, bias=self.b, padding=1)
+        elif f == "F.conv1d-kw":
+            cur = F.conv1d(x, weight=self.w1, bias=self.b, padding=1)
+        elif f == "mean-L":
+            cur = self.c1(x).mean(-1)
+        elif f == "mean-HW":
+            cur = self.c2(x).mean((2, 3))
+        elif f == "F.conv2d-traced":
+            cur = F.conv2d(x, x.sum(0, keepdim=True)[:, :, :3, :3].expand(4, 2, 3, 3))
+        return self.lif(cur)
+
+
+FUNCTIONAL_SHAPES = {"F.conv2d-kw": (2, 5, 5), "F.conv1d-kw": (2, 8), "mean-L": (2, 8),
+                     "mean-HW": (2, 5, 5)}
+
+
+@pytest.mark.parametrize("form", list(FUNCTIONAL_SHAPES))
+def test_functional_forms_deploy(form):
+    """Before: ``F.conv2d(x, weight=w)`` crashed with ``IndexError: tuple index out of
+    range`` (a traceback), ``F.conv1d(x, weight=w)`` likewise read its weight by position; a
+    neuron on a global mean of a conv current whose spikes are returned was refused by the
+    integer targets (``mean (Conv2d) with a bias feeds mean.flatten (Flatten)``: the
+    ``neuron-before-flatten`` rule took only Linear readers; an Output reader now returns the
+    population's spikes flat). Now the float target is snnTorch bit for bit and loihi2-sim
+    follows the folded float graph."""
+    torch.manual_seed(0)
+    deploys_like_snntorch(Functional(form).eval(), FUNCTIONAL_SHAPES[form], T,
+                          min_agreement=0.9)
+
+
+class BilinearLayer(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.bil = nn.Bilinear(6, 6, 4)
+        self.lif = _lk()
+
+    def forward(self, x):
+        return self.lif(self.bil(x, x))
+
+
+def test_traced_conv_weights_and_bilinear_are_refused_in_one_line():
+    refused_at_trace(Functional("F.conv2d-traced"), (2, 5, 5), "F.conv2d with a traced weight")
+    refused_at_trace(BilinearLayer(), (6,), "nn.Bilinear computes x1^T W x2", "torch.cat")
+
+
+# --- every target ------------------------------------------------------------------------------
+
+AGREE = ["x@W", "addmm", "einsum-oi", "rows@W", "stack-mean", "alpha-2", "flatten", "both",
+         "loop", "norm-rows", "mean-L", "F.conv1d-kw"]
+
+
+def _agree_case(name):
+    torch.manual_seed(0)
+    if name in PRODUCTS:
+        return same_as_snntorch(Product(name).eval(), _shape(name), T)[1:]
+    if name in ("stack-mean", "alpha-2"):
+        return same_as_snntorch(Branches(name, 2).eval(), (N_IN,), T)[1:]
+    if name in FLAT:
+        return _flat_case(name)
+    if name == "norm-rows":
+        return same_as_snntorch(RowsNorm("rows", 5).eval(), (3, 6), T)[1:]
+    return same_as_snntorch(Functional(name).eval(), FUNCTIONAL_SHAPES[name], T)[1:]
+
+
+#: NIR's Affine reads one vector: a Linear of the last axis is exported as the block-diagonal
+#: Linear of the flat sample, whose float32 sums are not the rows' (nor are a folded norm's);
+#: there the file reads back as the exported float graph bit for bit, and its spikes follow
+#: the float target's
+NIR_NOT_EXACT = ("rows@W", "norm-rows")
+
+
+def _nir_reads_back(g, x, tmp_path):
+    from nircompile.backends.nir_export import nir_float_graph, write_nir
+    from nircompile.frontends.nir_import import load
+    ng = nir_float_graph(g)
+    write_nir(ng, tmp_path / "m.nir", T)
+    back = load(tmp_path / "m.nir").graph
+    want, got, fl = run_float(ng, x, T), run_float(back, x, T), run_float(g, x, T)
+    for a, b, c in zip(want.outputs.values(), got.outputs.values(), fl.outputs.values()):
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
+        np.testing.assert_allclose(np.asarray(a).reshape(np.shape(c)), c, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", AGREE)
+def test_the_new_forms_agree_on_every_target(name, lava_python, tmp_path):
+    """Each new form on every target (as ``tests/test_target_agreement3.py``): loihi2-sim
+    follows the folded float graph, onnxruntime == loihi2-sim bit for bit, the NIR file read
+    back runs as the float target bit for bit (a product's memory order rides in
+    ``nircompile.float_op`` metadata: membranes too), the loihi2 mapping accounts for every
+    neuron, and the Lava program == loihi2-sim pipelined."""
+    import copy
+
+    from helpers.snn import assert_sim_follows
+    from test_lava_target import lava_vs_sim
+    from test_target_agreement import (assert_mapping_accounts, assert_nir_round_trip,
+                                       assert_onnx_is_sim)
+    x, g = _agree_case(name)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert_sim_follows(comp.graph, x, T, run_float(comp.folded_graph, x, T).spikes, 0.9)
+    assert_onnx_is_sim(comp.graph, x)
+    if name in NIR_NOT_EXACT:
+        _nir_reads_back(g, x, tmp_path)
+    else:
+        assert_nir_round_trip(g, x, tmp_path)
+    assert_mapping_accounts(comp.graph)
+    lava_vs_sim(lava_python, copy.deepcopy(comp.graph), x, tmp_path, T)
