@@ -295,6 +295,19 @@ def graph_to_nir(graph: Graph, timesteps: int | None = None):
                 membrane_ext.append(name)
         elif isinstance(node, Output):
             ins = passthrough.get(ins[0], ins)
+            if node.shape is not None and tuple(shape) != tuple(shapes[ins[0]]):
+                # the population's values returned reshaped (Output.shape): NIR says a
+                # flattening, no other reshape
+                if len(shape) != 1:
+                    problems.append(f"{name} (Output): returns its population's values "
+                                    f"reshaped to {tuple(shape)}, which NIR cannot say (only "
+                                    "a flattening); return them flat or in their own shape")
+                    continue
+                flat = f"{name}.flatten"
+                nodes[flat] = nir.Flatten(input_type=np.array(shapes[ins[0]]),
+                                          start_dim=0, end_dim=-1)
+                edges.extend((src, flat) for src in ins)
+                ins = [flat]
             nodes[name] = nir.Output(output_type=np.array(shape))
         elif isinstance(node, (Conv2d, ConvTranspose2d, Upsample)):
             if isinstance(node, Upsample):   # nearest upsampling: a ones-kernel strided

@@ -37,7 +37,8 @@ def compiled(small):
 def test_full_pipeline_report(compiled, small):
     g = small[0]
     r = compiled
-    assert r.passes_run == ["canonicalize", "scale-input", "fold-batchnorm", "fold-scale",
+    assert r.passes_run == ["canonicalize", "outputs-of-populations", "scale-input",
+                            "fold-batchnorm", "fold-scale",
                             "fold-groupnorm", "lower-maxpool", "compose-pools",
                             "fold-pool-into-linear", "insert-readout", "lower-reset-none",
                             "lower-concat", "select-channels", "compose-convs", "lower-add",
@@ -68,7 +69,7 @@ def test_stop_after_and_dump(small, tmp_path):
     r = compile_graph(g, calib=None, x_default=x, timesteps=2, stop_after="lower-concat",
                       dump_ir=tmp_path)
     assert r.passes_run[-1] == "lower-concat" and r.folded_graph is None
-    assert (tmp_path / "11_lower-concat.json").is_file()
+    assert (tmp_path / "12_lower-concat.json").is_file()
     assert any("no --calib" in w for w in r.warnings)
     with pytest.raises(UserError, match="stop-after"):
         compile_graph(g, calib=None, x_default=x, timesteps=2, stop_after="bogus")

@@ -625,11 +625,12 @@ def test_a_neuron_on_flattened_currents_takes_the_synapse_shape():
     absorbed by a LIF' (also for NetWithAvgPool above), or without a bias 'the model cannot
     be lowered ...: feeds ['Flatten'], not only LIFs'. Now ``neuron-before-flatten`` moves the
     Flatten after the neuron, whose per-neuron thresholds take the (C, H, W) shape; where the
-    spikes are also returned, the lowering still refuses it in one line."""
+    spikes are also returned (flat) the Output returns the population's spikes flat
+    (``tests/test_known_gaps14.py``; it had been refused in one line)."""
     _, x, g = deploys_like_snntorch(FlatCurrents(), (2, 8, 8), T)
     comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
     lif1 = comp.folded_graph.node("lif1")
     assert comp.folded_graph.infer_shapes()["lif1"] == (3, 6, 6)
     assert lif1.threshold.shape == (3, 6, 6)
     assert np.array_equal(lif1.threshold.reshape(-1), torch.linspace(0.5, 1.5, 108).numpy())
-    _refused_at_compile(FlatCurrents(returned=True), (2, 8, 8), "conv")
+    deploys_like_snntorch(FlatCurrents(returned=True), (2, 8, 8), T)

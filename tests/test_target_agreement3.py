@@ -144,14 +144,19 @@ def test_a_power_of_two_factor_still_folds_and_others_stay_a_scale():
     np.testing.assert_array_equal(b, a)
 
 
-def test_a_neuron_on_flattened_currents_whose_spikes_are_returned_names_the_fix(tmp_path):
-    """The neighbour the ``neuron-before-flatten`` rule leaves (its spikes also returned,
-    flat): the integer targets (loihi2-sim, onnx, loihi2, lava: one lowering) refuse it in
-    one line that now names the fix too (before: only ``the bias can only be absorbed by a
-    LIF``); the float target is snnTorch bit for bit and the NIR file reads back as it."""
-    from helpers.snn import refused_at_compile
+def test_a_neuron_on_flattened_currents_whose_spikes_are_returned_deploys(lava_python,
+                                                                          tmp_path):
+    """The neighbour the ``neuron-before-flatten`` rule had left (its spikes also returned,
+    flat; refused in one line naming the fix): an Output reader now returns the population's
+    spikes flat (``Output.shape``, ``tests/test_known_gaps14.py``), so it deploys: the float
+    target is snnTorch bit for bit, loihi2-sim follows the folded float graph, onnx ==
+    loihi2-sim, the NIR file reads back as the float target, the mapping accounts for every
+    neuron and Lava == loihi2-sim pipelined."""
     torch.manual_seed(0)
     _, x, g = same_as_snntorch(pm.FlatCurrents(returned=True), (2, 8, 8), T)
-    refused_at_compile(g, x, T, "conv (Conv2d) with a bias feeds flatten (Flatten)",
-                       "let a neuron layer read conv itself", "float or nir target")
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    assert_sim_follows(comp.graph, x, T, run_float(comp.folded_graph, x, T).spikes, 0.9)
+    assert_onnx_is_sim(comp.graph, x)
     assert_nir_round_trip(g, x, tmp_path)
+    assert_mapping_accounts(comp.graph)
+    lava_vs_sim(lava_python, copy.deepcopy(comp.graph), x, tmp_path, T)
