@@ -64,7 +64,7 @@ from .snntorch_loop import (encoder_call, encoder_in_forward, frame_hint, fx_hin
                             watch_state_reads)
 from .snntorch_permute import axis_order, flatten_dims, read_steps_unpermuted, unsqueeze_dim
 from .snntorch_matmul import (MATMUL_FUNCTIONS, MATMUL_METHODS, MatmulMixin, Stacked,
-                              linear_weight_problem)
+                              linear_order, linear_weight_problem)
 from .snntorch_modules import module_node, np_array, pair_of, same_padded
 from .snntorch_parts import Parts, PartsMixin, assigned_in_step, tensor_attributes
 from .snntorch_reshape import (MOVEMENT_FUNCTIONS, MOVEMENT_METHODS, MOVEMENT_MODULES,
@@ -442,6 +442,9 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin, MatmulMixin):
                     node.args[0] if node.args else None))
                 return
             chain = ir if isinstance(ir, list) else [ir]
+            if isinstance(chain[-1], Linear) and isinstance(getattr(mod, "weight", None),
+                                                             torch.Tensor):
+                chain[-1].float_op = linear_order(mod.weight)   # a tied W.t(): x @ W
             for k, item in enumerate(chain[:-1]):
                 src = g.add(self._name(f"{path}.in{k}"), item, [src])
             ir = chain[-1]
@@ -631,10 +634,11 @@ class _Translator(ReshapeMixin, PartsMixin, SignalMixin, MatmulMixin):
             if bad := linear_weight_problem(node, _dim_arg(node, 1, "weight", None),
                                             _dim_arg(node, 2, "bias", None), self._weight_of):
                 self._fail(bad)
-            w = np_array(self._attr(_dim_arg(node, 1, "weight", None)))
+            wt = self._attr(_dim_arg(node, 1, "weight", None))
+            w = np_array(wt)
             b = np_array(self._attr(_dim_arg(node, 2, "bias", None)))
-            self.env[node] = self._linear(self._args(node, 0)[0], Linear(weight=w, bias=b),
-                                          base, node.name)
+            self.env[node] = self._linear(self._args(node, 0)[0], Linear(
+                weight=w, bias=b, float_op=linear_order(wt)), base, node.name)
         elif t is F.avg_pool2d:
             k = _dim_arg(node, 1, "kernel_size", None)
             pool = ops.pool_2d("avg", k, _dim_arg(node, 2, "stride", None) or k,

@@ -99,8 +99,7 @@ class MatmulMixin:
             self.env[node] = self._reshape(out, tuple(shp[:-1]), f"{node.name}.squeeze")
             return
         # the order PyTorch sums in depends on the memory order of the matrix it reads
-        op = "matmul" if wb.is_contiguous() else "linear" if wb.t().is_contiguous() else \
-            "matmul"
+        op = "linear" if not wb.is_contiguous() and wb.t().is_contiguous() else "matmul"
         lin = Linear(weight=np.ascontiguousarray(np_array(wb).T), bias=b_arr, float_op=op)
         self.env[node] = self._linear(src, lin, self._name(node.name), node.name)
 
@@ -261,6 +260,15 @@ class MatmulMixin:
         self.env[node] = self._linear(src, lin, self._name(node.name), node.name)
 
 
+def linear_order(weight: torch.Tensor) -> str:
+    """The :attr:`Linear.float_op` of ``F.linear(x, weight)`` / ``nn.Linear``: ``"matmul"``
+    where the ``(out, in)`` weight is the transpose of a row-major ``(in, out)`` matrix (a
+    tied ``W.t()``: PyTorch then sums ``x @ W``), else ``"linear"``."""
+    if weight.dim() == 2 and not weight.is_contiguous() and weight.t().is_contiguous():
+        return "matmul"
+    return "linear"
+
+
 def linear_weight_problem(node: fx.Node, weight_arg, bias_arg, weight_of,
                           fn: str = "F.linear") -> str | None:
     """The problem line of ``F.linear(x, w, b)`` (``fn``: or ``F.conv2d``, ...) whose ``w``
@@ -297,5 +305,5 @@ def power_of_two(v) -> bool:
     return m == 0.5
 
 
-__all__ = ["Stacked", "power_of_two", "MATMUL_FUNCTIONS", "MATMUL_METHODS", "MatmulMixin",
+__all__ = ["Stacked", "power_of_two", "linear_order", "MATMUL_FUNCTIONS", "MATMUL_METHODS", "MatmulMixin",
            "linear_weight_problem"]

@@ -76,6 +76,7 @@ class Product(nn.Module):
             "buffer": lambda: x @ self.Wb,
             "x@W+b": lambda: x @ W + self.b,
             "F.linear": lambda: F.linear(x, Wt, self.b),
+            "F.linear(W.t())": lambda: F.linear(x, W.t(), self.b),
             "addmm": lambda: torch.addmm(self.b, x, W),
             "addmm-t": lambda: torch.addmm(self.b, x, Wt.t()),
             "einsum-io": lambda: torch.einsum("bi,io->bo", x, W),
@@ -90,10 +91,11 @@ class Product(nn.Module):
 
 
 PRODUCTS = ["x@W", "matmul", "mm", "x.matmul(Wt.t())", "x@Wt.T", "x.mm(W)", "buffer", "x@W+b",
-            "F.linear", "addmm", "addmm-t", "einsum-io", "einsum-oi", "einsum-W-first",
+            "F.linear", "F.linear(W.t())", "addmm", "addmm-t", "einsum-io", "einsum-oi", "einsum-W-first",
             "einsum-list", "rows@W", "rows-einsum", "rows@v"]
 ORDER = {"x@W": "matmul", "matmul": "matmul", "mm": "matmul", "x.mm(W)": "matmul",
          "buffer": "matmul", "x@W+b": "matmul", "addmm": "matmul", "rows@W": "matmul",
+         "F.linear(W.t())": "matmul",
          "x.matmul(Wt.t())": "linear", "x@Wt.T": "linear", "F.linear": "linear",
          "addmm-t": "linear", "rows@v": "linear"}
 
@@ -120,6 +122,34 @@ def test_a_product_with_a_constant_weight_is_a_linear(form):
     want = {"F.linear": m.Wt, "x.matmul(Wt.t())": m.Wt, "x@Wt.T": m.Wt, "addmm-t": m.Wt,
             "einsum-oi": m.Wt, "buffer": m.Wb.T, "rows@v": m.v[None]}.get(form, m.W.T)
     np.testing.assert_array_equal(node.weight, want.detach().numpy())
+
+
+class TiedDecoder(nn.Module):
+    """An autoencoder's tied decoder: ``dec.weight`` the transpose of ``enc.weight`` (a
+    view, not contiguous), as ``F.linear(x, enc.weight.t())`` computes it."""
+
+    def __init__(self):
+        super().__init__()
+        self.enc = nn.Linear(N_OUT, N_IN)
+        self.dec = nn.Linear(N_IN, N_OUT)
+        self.dec.weight = nn.Parameter(self.enc.weight.detach().t())
+        self.lif = _lk(output=True)
+
+    def forward(self, x):
+        return self.lif(self.dec(x))
+
+
+def test_a_tied_transposed_weight_sums_as_pytorch_does():
+    """Before (accepted, a last bit off): ``F.linear(x, self.W.t())`` and an ``nn.Linear``
+    whose weight is a transposed view (a tied decoder) ran as ``F.linear`` of a contiguous
+    copy, another float32 order than PyTorch's ``x @ W``: the membranes differed from
+    snnTorch in the last bit (the spikes where one sat at its threshold). Now the Linear
+    keeps that order (``float_op="matmul"``): bit for bit."""
+    torch.manual_seed(0)
+    model = TiedDecoder().eval()
+    assert not model.dec.weight.is_contiguous()
+    _, x, g = deploys_like_snntorch(model, (N_IN,), T, min_agreement=0.9, scale=False)
+    assert g.node("dec").float_op == "matmul"
 
 
 def test_the_memory_order_of_the_weight_is_what_the_float_target_repeats():
@@ -264,7 +294,7 @@ def test_a_sum_that_rounds_otherwise_is_refused_in_one_line(form, n, match):
 class FlatSpikes(nn.Module):
     """``conv -> Leaky``, the spikes returned flattened (``flatten``: ``spk.flatten(1)``;
     ``view``: ``spk.view(spk.size(0), -1)``; ``both``: the spikes and their flattening;
-    ``rows``: ``spk.reshape(B, 3, -1)``; ``head``: the flat spikes returned and read by a
+    ``rows``: ``spk.reshape(B, 3, -1)``; ``end_dim``: ``torch.flatten(spk, 1, 2)``; ``head``: the flat spikes returned and read by a
     Linear -> Leaky)."""
 
     def __init__(self, form: str):
@@ -284,6 +314,8 @@ class FlatSpikes(nn.Module):
             return spk.view(spk.size(0), -1)
         if self.form == "rows":
             return spk.reshape(spk.shape[0], 3, -1)
+        if self.form == "end_dim":
+            return torch.flatten(spk, 1, 2)
         f = spk.flatten(1)
         if self.form == "head":
             return self.l2(self.fc(f)), f
@@ -307,7 +339,7 @@ class FlatSpikesLoop(nn.Module):
         return torch.stack(rec)
 
 
-FLAT = ["flatten", "view", "both", "rows", "head", "loop"]
+FLAT = ["flatten", "view", "both", "rows", "end_dim", "head", "loop"]
 
 
 def _flat_case(form):
@@ -540,7 +572,7 @@ def test_traced_conv_weights_and_bilinear_are_refused_in_one_line():
 # --- every target ------------------------------------------------------------------------------
 
 AGREE = ["x@W", "addmm", "einsum-oi", "rows@W", "stack-mean", "alpha-2", "flatten", "both",
-         "loop", "norm-rows", "mean-L", "F.conv1d-kw"]
+         "end_dim", "loop", "norm-rows", "mean-L", "F.conv1d-kw", "tied"]
 
 
 def _agree_case(name):
@@ -551,6 +583,8 @@ def _agree_case(name):
         return same_as_snntorch(Branches(name, 2).eval(), (N_IN,), T)[1:]
     if name in FLAT:
         return _flat_case(name)
+    if name == "tied":
+        return same_as_snntorch(TiedDecoder().eval(), (N_IN,), T, scale=False)[1:]
     if name == "norm-rows":
         return same_as_snntorch(RowsNorm("rows", 5).eval(), (3, 6), T)[1:]
     return same_as_snntorch(Functional(name).eval(), FUNCTIONAL_SHAPES[name], T)[1:]
