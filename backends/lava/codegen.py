@@ -204,6 +204,9 @@ def lava_spec(net: Network, timesteps: int) -> tuple[dict, dict[str, np.ndarray]
                       "levels": input_levels(net.encoding_bits)},
             "timesteps": int(timesteps), "depth": int(depth), "steps": int(timesteps) + depth,
             "outputs": dict(net.outputs), "pops": pops, "groups": groups,
+            # an Output returning its population's values reshaped (C order): that shape
+            "output_shapes": {o: list(net.output_shape(o)) for o in net.outputs
+                              if net.output_shape(o) is not None},
             "bit_widths": net.bits.as_dict()}
     return spec, arrays
 
