@@ -19,7 +19,13 @@ the loihi2-sim lowering follows the folded float graph):
   ``flatten (Flatten): allowed only between a LIF/Input and a Linear``;
 * a BatchNorm1d after ``nn.Linear`` of a ``[B, C, F]`` tensor (normalizing the C rows, also
   after a transpose): folded into the rows of the block-diagonal Linear. Before: refused
-  naming the lowering's internal ``fc.rows (IndexMap)``.
+  naming the lowering's internal ``fc.rows (IndexMap)``;
+* probed further: ``F.linear(x, W.t())`` and a tied transposed ``nn.Linear`` weight (were a
+  last bit off snnTorch: now the product's order), ``F.conv2d`` / ``F.conv1d`` with the
+  weight by keyword (crashed), traced conv weights and ``nn.Bilinear`` (refused in one line),
+  a returned neuron on a global mean of a conv current, ``torch.flatten(spk, 1, 2)``
+  returned (deploy), a scaled difference of spikes read by a layer (the refusal names the
+  form and the fix); every new form on every target (loihi2-sim, onnx, nir, loihi2, lava).
 """
 
 from __future__ import annotations
@@ -632,3 +638,40 @@ def test_the_new_forms_agree_on_every_target(name, lava_python, tmp_path):
         assert_nir_round_trip(g, x, tmp_path)
     assert_mapping_accounts(comp.graph)
     lava_vs_sim(lava_python, copy.deepcopy(comp.graph), x, tmp_path, T)
+
+
+class ScaledSpikeSum(nn.Module):
+    """Two Leaky layers' spikes combined ``a - b`` / ``a.sub(b, alpha=2)`` (``fix``: the
+    layer applied to each term, ``a @ W - 2 * (b @ W)``) and read by one product layer."""
+
+    def __init__(self, form: str):
+        super().__init__()
+        self.form = form
+        self.fa, self.fb = nn.Linear(N_IN, N_OUT), nn.Linear(N_IN, N_OUT)
+        self.la, self.lb = _lk(), _lk()
+        self.W = nn.Parameter(torch.randn(N_OUT, 6) * 0.5)
+        self.lif = _lk(output=True)
+
+    def forward(self, x):
+        a, b = self.la(self.fa(x)), self.lb(self.fb(x))
+        if self.form == "sub":
+            return self.lif((a - b) @ self.W)
+        if self.form == "sub-alpha":
+            return self.lif(a.sub(b, alpha=2) @ self.W)
+        return self.lif(a @ self.W - 2 * (b @ self.W))
+
+
+@pytest.mark.parametrize("form", ["sub", "sub-alpha"])
+def test_a_scaled_sum_of_spikes_read_by_a_layer_names_the_fix(form):
+    """The neighbour of the branch sums: a difference (or a power-of-two alpha) of spike
+    tensors read by a layer runs on the float target bit for bit, and the integer lowering
+    refuses it in one line naming the form and the fix (before: ``sub: a sum of synapse
+    outputs feeds matmul (Linear); only a LIF may read it``, an internal reading); the fix
+    itself deploys."""
+    from helpers.snn import refused_at_compile
+    torch.manual_seed(0)
+    _, x, g = same_as_snntorch(ScaledSpikeSum(form).eval(), (N_IN,), T)
+    refused_at_compile(g, x, T, "a difference or scaled sum of spike tensors",
+                       "apply the layer to each term")
+    torch.manual_seed(0)
+    deploys_like_snntorch(ScaledSpikeSum("fix").eval(), (N_IN,), T, min_agreement=0.9)

@@ -399,6 +399,14 @@ class LowerAdd:
                     if isinstance(nd, Add):
                         continue
                     if not isinstance(nd, LIF):
+                        scaled = [i for i in ins if i.endswith(".diagonal")]
+                        if scaled and nd.is_synapse:   # fold-scale's factor on a spike term
+                            raise UserError(
+                                f"{a}: a difference or scaled sum of spike tensors (a - b, "
+                                f"a + c * b) feeds {d} ({nd.op}); the "
+                                "chip's synapses read unscaled spikes, so the factor needs a "
+                                "layer of its own: apply the layer to each term (fc(a) - 2 * "
+                                "fc(b)), or put the factor into a layer before the neuron")
                         raise UserError(f"{a}: a sum of synapse outputs feeds {d} ({nd.op}); "
                                         "only a LIF may read it")
                     _replace_with_many(graph, d, a, ins)
