@@ -10,7 +10,8 @@ Input/Output   Input (per-sample shape: leading axes the consumers do not take, 
                / Output (at least one)
 Affine         Linear with bias;  Linear -> Linear
 Scale          (N,): Linear with ``diag(scale)``; (C,H,W) constant over H,W (numpy
-               broadcasting, e.g. ``(C,1,1)``): depthwise 1x1 Conv2d (groups=C); else error
+               broadcasting, e.g. ``(C,1,1)``): depthwise 1x1 Conv2d (groups=C); else the
+               IR's elementwise Scale (float target; the integer targets refuse it by name)
 Conv2d         Conv2d (``'same'``/``'valid'`` padding resolved to numbers; an even kernel's
                ``'same'``: one zero tap and a symmetric padding)
 Conv1d         Conv2d with a ``1 x k`` kernel on the signal's ``(C, 1, L)``
@@ -72,7 +73,8 @@ with ``beta = 1 - dt/tau`` and input gain ``g = r dt / tau``. The IR's LIF has g
 (``dv/dt = r I``) is ``v[t] = v[t-1] + r dt I[t]`` (spikingjelly writes ``r = 1/dt``);
 ``r = 1`` everywhere is read as ``v += I``, what the sinabs, norse and snnTorch exporters that
 write it compute (a warning says so). ``dt``: the ``dt=`` argument (``--dt``), else the file's
-``dt`` metadata, else :data:`DEFAULT_DT`; a missing dt is a warning.
+``dt`` metadata (the top graph's, else a nested graph's; every nested graph's ``dt`` must agree
+with it), else :data:`DEFAULT_DT`; a missing dt is a warning.
 """
 
 from __future__ import annotations
@@ -83,7 +85,7 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, Conv2d, ConvTranspose2d, Delay, Flatten, Graph,
-                           Input, Linear, MembraneOutput, Output, SumPool2d)
+                           Input, Linear, MembraneOutput, Output, Scale, SumPool2d)
 
 from .nir_inline import (MAX_NESTING, MAX_NODES, NEURON_TYPES,  # noqa: F401
                          RECURRENT_TYPES, UnsupportedNIR)
@@ -239,6 +241,8 @@ class _Converter:
         self.snntorch_convention: list[str] = []  # neurons in snnTorch's reset-less form
         self.shifted_rest: list[str] = []         # neurons with v_reset != 0 (mem_init)
         self.integrators: set[str] = set()        # IR populations of NIR LI / I (membranes)
+        self.through: dict[str, str | None] = {}  # NIR Output read by other nodes -> what
+        #                                           its readers read (the value it receives)
         self.warnings: list[str] = []
 
     # helpers
@@ -314,7 +318,7 @@ class _Converter:
                                  "exactly one")
         pos = {k: i for i, k in enumerate(nodes)}
         for name in nx.lexicographical_topological_sort(dg, key=lambda k: pos[k]):
-            srcs = [self.out.get(p) for p in preds[name]]
+            srcs = [self.through.get(p, self.out.get(p)) for p in preds[name]]
             if any(s is None for s in srcs):
                 self.out[name] = None  # an input already failed
                 continue
@@ -350,7 +354,14 @@ class _Converter:
         self._dt_warnings()
         g.meta["import_warnings"] = list(self.warnings)
         g.meta["nir_dt"] = {"dt": self.dt, "source": self.dt_source}
-        g.check()
+        problems = g.verify()
+        if problems:
+            # (a form the conversion above does not know leaves the IR's invariants broken:
+            # one line naming it, not an internal error)
+            raise UnsupportedNIR("NIR graph has a structure nircompile cannot import: "
+                                 + "; ".join(problems[:4])
+                                 + (f" (+{len(problems) - 4} more)" if len(problems) > 4
+                                    else ""))
         return g
 
     def _note(self, what: str, names: list[str]):
@@ -452,23 +463,7 @@ class _Converter:
             return name
         reads_membrane = [s for s in srcs if s in self.integrators]
         if isinstance(node, nir.Output):
-            if _text(meta.get("nircompile.op", "")) == "MembraneOutput" or reads_membrane:
-                (src,) = self._one(srcs) if len(srcs) == 1 else (None,)
-                if src is None or not isinstance(self.graph.node(src), LIF):
-                    raise _Fail("a membrane output must read exactly one neuron population")
-                return self._add(name, MembraneOutput(), [src])
-            if len(srcs) == 1 and isinstance(self.graph.node(srcs[0]), Flatten):
-                (pop,) = self.graph.inputs(srcs[0])
-                if isinstance(self.graph.node(pop), LIF):
-                    # spikes flattened for this Output and for a synapse too: the Output
-                    # reads the population itself (as for a Flatten read only by Outputs)
-                    self.warnings.append(
-                        f"NIR import: Output {name} reads the Flatten {srcs[0]} of the spikes "
-                        f"of {pop}: it reads {pop} itself, in its shape "
-                        f"{list(self.shapes[pop])} (the same values in C order)")
-                    srcs = [pop]
-            srcs = self._summed(name, self._one(srcs))
-            return self._add(name, Output(), srcs)
+            return self._output(name, srcs, meta, reads_membrane)
         if isinstance(node, nir.Flatten) and len(srcs) == 1 and \
                 isinstance(self.graph.node(srcs[0]), LIF) and \
                 self.post.get(name) and all(isinstance(self.nodes[k], nir.Output)
@@ -528,7 +523,10 @@ class _Converter:
                 c = in_shape[0]
                 w = np.ascontiguousarray(s[:, :1, :1]).reshape(c, 1, 1, 1)
                 return self._add(name, Conv2d(weight=w, groups=c), srcs)
-            raise _Fail("a scale that varies over H, W has no exact IR synapse")
+            # varies within a channel: no synapse form, the IR's elementwise Scale (the
+            # float target runs it; the integer lowering folds only scalar and per-channel
+            # factors and refuses this one by name)
+            return self._add(name, Scale(value=_collapse(s, in_shape)), srcs)
         if isinstance(node, nir.Conv2d):
             return self._conv(name, node, srcs, in_shape, meta)
         if isinstance(node, nir.Conv1d):
@@ -570,6 +568,40 @@ class _Converter:
             raise _Fail("is None, not a NIR node: its exporter could not map that module "
                         "(norse's to_nir writes None for torch.nn.Flatten); export without it")
         raise _Fail("node type not supported by nircompile")
+
+    def _output(self, name, srcs, meta, reads_membrane):
+        """A NIR Output: the IR Output of what it receives (summed), or a ``MembraneOutput``
+        of a readout's (or nircompile's spiking LIF's) membrane. An Output that other nodes
+        read too is, as every NIR edge, an identity for them: they read the value it
+        receives (``self.through``; the IR's Outputs have no consumers); a membrane, which
+        nircompile passes to Outputs only, is refused at its readers."""
+        membrane = _text(meta.get("nircompile.op", "")) == "MembraneOutput" or reads_membrane
+        readers = self.post.get(name, [])
+        if membrane:
+            (src,) = self._one(srcs) if len(srcs) == 1 else (None,)
+            if src is None or not isinstance(self.graph.node(src), LIF):
+                raise _Fail("a membrane output must read exactly one neuron population")
+            if readers and src not in self.integrators:   # (a readout's: refused at its
+                self.through[name] = None                   # reader, which reads it)
+                raise _Fail(f"is the membrane of {src} and {readers[0]} reads it; nircompile "
+                            "passes spikes between populations, a membrane only to an Output")
+            if readers:
+                self.through[name] = src
+            return self._add(name, MembraneOutput(), [src])
+        if len(srcs) == 1 and isinstance(self.graph.node(srcs[0]), Flatten) and not readers:
+            (pop,) = self.graph.inputs(srcs[0])
+            if isinstance(self.graph.node(pop), LIF):
+                # spikes flattened for this Output and for a synapse too: the Output
+                # reads the population itself (as for a Flatten read only by Outputs)
+                self.warnings.append(
+                    f"NIR import: Output {name} reads the Flatten {srcs[0]} of the spikes "
+                    f"of {pop}: it reads {pop} itself, in its shape "
+                    f"{list(self.shapes[pop])} (the same values in C order)")
+                srcs = [pop]
+        srcs = self._summed(name, self._one(srcs))
+        if readers:
+            self.through[name] = srcs[0]
+        return self._add(name, Output(), srcs)
 
     def _delay(self, name, node, src, shape):
         """NIR ``Delay`` ``y_i(t) = x_i(t - delay_i)`` with every delay a whole number of
@@ -702,17 +734,43 @@ def nir_to_graph(ng, dt: float | None = None, input_shape=None) -> Graph:
     ``dt`` (seconds): the time step of the discretisation; None: the file's ``dt`` metadata,
     else :data:`DEFAULT_DT`. Which one was used is in ``graph.meta["nir_dt"]``."""
     gmeta = _meta(ng)
+    nested = _nested_dts(ng)
     if dt is not None:
         source = "option"
     elif "dt" in gmeta:
         dt, source = _one_number(gmeta["dt"], "dt"), "file"
+    elif nested:
+        dt, source = nested[0][1], "file"
     else:
         dt, source = DEFAULT_DT, "default"
+    if source == "file":   # (one step for every node: the nested graphs' dt must agree)
+        said = "the graph metadata" if "dt" in gmeta else f"the nested graph {nested[0][0]!r}"
+        for where, d in nested:
+            if not np.isclose(d, dt, rtol=1e-6, atol=0):
+                raise UserError(f"the nested graph {where!r} says dt = {d:g}, {said} dt = "
+                                f"{dt:g}: one time step holds for the whole graph; fix the "
+                                "metadata, or pass --dt to choose one")
     dt = check_dt(dt)
     if source == "file" and _text(gmeta.get("nircompile.producer", "")).startswith("nircompile") \
             and _text(gmeta.get("nircompile.if_r", "")) != "1/dt":
         source = "default"   # nircompile's earlier files wrote IF with r = 1 (v += I)
     return _Converter(ng, dt, input_shape, source).run()
+
+
+def _nested_dts(ng) -> list[tuple[str, float]]:
+    """``(path, dt)`` of every nested graph whose metadata holds a ``dt`` (a graph put
+    together from separately exported ones carries its step there), outermost first."""
+    import nir
+    out, todo = [], [(ng, "")]
+    while todo:
+        g, path = todo.pop(0)
+        for k, n in g.nodes.items():
+            if isinstance(n, nir.NIRGraph):
+                p = f"{path}{k}"
+                if "dt" in _meta(n):
+                    out.append((p, _one_number(_meta(n)["dt"], f"dt of the nested graph {p}")))
+                todo.append((n, p + "."))
+    return out
 
 
 def _one_number(v, key: str) -> float:

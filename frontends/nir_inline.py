@@ -266,12 +266,15 @@ def per_sample_shape(shape: tuple, consumers: list, readers=None) -> tuple:
     that every consumer's parameters show it does not take (Affine/Linear ``(N,)`` with
     ``N = in_features``, Conv2d ``(C, H, W)`` with ``C = C_in`` (Conv1d ``(C, L)``), pools
     ``(C, H, W)``, a Flatten its input type, a neuron or Scale the shape of its
-    parameters); ``shape`` itself when any consumer says nothing or takes it whole. With
+    parameters); ``shape`` itself when any consumer says nothing or takes it whole. An
+    Output takes any shape, so it decides nothing beside other consumers. With
     ``readers`` (node -> the nodes reading it), a consumer that keeps the shape and says
     nothing about it (one value per parameter: a Delay, a scalar Scale or neuron; a
     Flatten of one axis) is read through to its readers."""
     import nir
     consumers = _telling(consumers, readers)
+    if not all(isinstance(n, nir.Output) for n in consumers):
+        consumers = [n for n in consumers if not isinstance(n, nir.Output)]
     ranks = set()
     for n in consumers:
         if isinstance(n, (nir.Affine, nir.Linear)):
@@ -290,22 +293,33 @@ def per_sample_shape(shape: tuple, consumers: list, readers=None) -> tuple:
         elif isinstance(n, (nir.SumPool2d, nir.AvgPool2d)):
             r, ok = 3, len(shape) >= 3
         elif isinstance(n, nir.Flatten) and _flatten_type(n) is not None:
-            it = _flatten_type(n)    # its input type is its input's shape
-            r = len(it)
-            ok = len(shape) >= r and tuple(shape[len(shape) - r:]) == it
+            # its input type is its input's shape, up to leading batch/time axes of either
+            # (the Input's (T, C, H, W) read by a Flatten typed (T, B, C, H, W)): the tail
+            # both share, when the flatten leaves the type's axes before it alone
+            it = _flatten_type(n)
+            r = _common_tail(shape, it)
+            ok = r == len(it) or (r >= 1 and _dim(n.start_dim, len(it)) >= len(it) - r)
+            if not r and readers is not None:
+                # a type that shares no axis with the input (sinabs writes (0, 0, 0, 0)):
+                # nirtorch runs it as torch.nn.Flatten on the batched tensor, so its
+                # readers decide: Affine/Linear of N inputs take the tail of N values
+                r = _tail_of_size(shape, n, readers(n))
+                ok = r is not None
         else:
-            dims = [np.shape(v) for k, v in vars(n).items()
-                    if k not in ("input_type", "output_type", "metadata")
-                    and isinstance(v, np.ndarray) and v.ndim]
+            arrays = [v for k, v in vars(n).items()
+                      if k not in ("input_type", "output_type", "metadata")
+                      and isinstance(v, np.ndarray) and v.ndim]
+            dims = [np.shape(v) for v in arrays]
             if not dims or type(n).__name__ not in NEURON_TYPES + ("LI", "I", "Threshold",
                                                                    "Scale", "Delay"):
                 return tuple(shape)
             r = max(len(d) for d in dims)
             top = [d for d in dims if len(d) == r]
-            lead = min(len(d) - len(np.trim_zeros(np.array(d) - 1, "f")) for d in top)
+            lead = min(_copy_axes(a) for a in arrays if a.ndim == r)
             if lead and readers is not None and readers(n):
-                # (1, C, H, W) parameters of a (1, C, H, W) type: rank 4 or 3 (the leading
-                # ones a batch axis, as fit() reads them); its readers decide when they can
+                # (1, C, H, W) parameters of a (1, C, H, W) type, or sinabs' (B, C, H, W) of
+                # B copies for a (B, C, H, W) type: rank 4 or 3 (the leading axes a batch, as
+                # fit() reads them); its readers decide when they can
                 sub = len(per_sample_shape(shape, readers(n), readers))
                 if r - lead <= sub < r:
                     top = [d[r - sub:] for d in top]
@@ -322,6 +336,47 @@ def per_sample_shape(shape: tuple, consumers: list, readers=None) -> tuple:
         return tuple(shape)
     r = ranks.pop()
     return tuple(shape[len(shape) - r:]) if r < len(shape) else tuple(shape)
+
+
+def _tail_of_size(shape: tuple, flat, readers: list) -> int | None:
+    """The rank of the shortest tail of ``shape`` that a Flatten to its last axis (``flat``)
+    turns into the input of every one of ``readers``, all Affine/Linear of one width; None
+    when there is none."""
+    import nir
+    if not readers or not all(isinstance(c, (nir.Affine, nir.Linear))
+                              and np.ndim(c.weight) == 2 for c in readers):
+        return None
+    widths = {int(np.shape(c.weight)[1]) for c in readers}
+    if len(widths) != 1 or int(np.asarray(flat.end_dim)) != -1:
+        return None
+    (need,) = widths
+    for k in range(1, len(shape) + 1):
+        if int(np.prod(shape[len(shape) - k:])) == need:
+            return k
+    return None
+
+
+def _copy_axes(a: np.ndarray) -> int:
+    """The number of leading axes of ``a`` (all but its last) along which every slice is
+    the same: axes of size 1, or a batch of copies (``nir_params.fit`` drops them)."""
+    k = 0
+    while k < a.ndim - 1 and (a.shape[k] == 1 or np.array_equal(
+            a, np.broadcast_to(a[(slice(None),) * k + (slice(0, 1),)], a.shape))):
+        k += 1
+    return k
+
+
+def _common_tail(a: tuple, b: tuple) -> int:
+    """The number of trailing axes ``a`` and ``b`` share."""
+    k = 0
+    while k < min(len(a), len(b)) and a[len(a) - 1 - k] == b[len(b) - 1 - k]:
+        k += 1
+    return k
+
+
+def _dim(d, rank: int) -> int:
+    """A (numpy-style, possibly negative) dim of a type of ``rank`` axes as 0..rank-1."""
+    return int(np.asarray(d)) % max(rank, 1)
 
 
 def _flatten_type(node):
@@ -475,9 +530,10 @@ def flatten_reading(node, shape: tuple, consumers: list):
     node's own ``input_type`` has two axes): ``("whole" | "same", out_shape, note)``, or
     ``("partial", out_shape, None)`` for a flatten the IR cannot hold.
 
-    The dims count the axes of the node's ``input_type``; one with a leading batch axis
-    (nirtorch-based exporters write ``torch.nn.Flatten(1, -1)`` with the batched type) is
-    read per sample. Without such a type, a per-sample reading whose result no consumer can
+    The dims count the axes of the node's ``input_type``; one with leading batch or time
+    axes (nirtorch-based exporters write ``torch.nn.Flatten(1, -1)`` with the batched type;
+    a ``(T, B, ...)`` type has two) is read per sample: its axes beyond the input's rank
+    lead. Without such a type, a per-sample reading whose result no consumer can
     take while every consumer (an Affine/Linear) takes the input's whole size is read as
     nirtorch's interpreter and snnTorch's and norse's importers run it, ``torch.nn.Flatten(
     start_dim, end_dim)`` on the batched tensor (``note`` says so)."""
@@ -498,7 +554,7 @@ def flatten_reading(node, shape: tuple, consumers: list):
             return None
         return nshape[:sd] + (int(np.prod(nshape[sd:ed + 1])),) + nshape[ed + 1:]
 
-    lead = 1 if rank_it is not None and rank_it == n + 1 else 0   # one leading batch axis
+    lead = rank_it - n if rank_it is not None and rank_it > n else 0   # batch/time axes
     out = read(lead)
     note = None
     size = int(np.prod(nshape))
