@@ -9,8 +9,15 @@ padding (numbers, pairs, ``'same'``, ``'valid'``), stride, dilation and groups f
 ``Delay``, ``LIF``/``CubaLIF``/``IF``/``Threshold`` spiking neurons with scalar,
 per-channel, per-neuron and leading-axis parameters, ``v_reset``/``v_leak``, the readouts
 ``LI``/``CubaLI``/``I`` (and spyx's ``LI -> Threshold``), recurrent subgraphs (snnTorch's
-``RLeaky`` layout: a ``NIRGraph`` node ``input -> lif <-> w_rec``, ``lif -> output``), edges
-fanning in and out, a repeated edge and nodes nothing depends on.
+``RLeaky`` layout: a ``NIRGraph`` node ``input -> lif <-> w_rec``, ``lif -> output``; a
+signal's loop through a ``Conv1d``), edges fanning in and out, a repeated edge and nodes
+nothing depends on. Also: a layer or its synapse chain nested in a ``NIRGraph`` of its own
+(its Input typed with or without a batch axis; now and then nested twice), parameters of a
+batch of copies (sinabs writes the state's shape, ``(B, ...)``) and an Input with a batch of
+2, pools with rectangular windows and a padding per axis, a ``Flatten`` typed with time and
+batch axes ``(T, B, ...)`` or all zeros (sinabs), an Output the next layer reads, an Output
+fed by several nodes, and files rewritten as nir 0.2's writer wrote them (no Conv
+``input_shape``, no zero ``v_reset``, no unit ``w_in``, no metadata: :func:`legacy`).
 
 Each graph is written with ``nir.write`` and loaded from the file. It is either imported,
 and then the float target equals NIR's own equations (``tests/nir_reference.py``, float64):
@@ -88,7 +95,7 @@ class _Builder:
 
     # parameters of a population of NIR shape ``shape``, in one of the forms exporters write
     def param(self, shape, lo, hi, form=None):
-        form = form or self.pick(["scalar", "full", "channel", "lead"])
+        form = form or self.pick(["scalar", "full", "channel", "lead", "batch"])
         if form == "scalar":   # (1,): nir.write cannot write a 0-d array
             return np.full(1, self.rng.uniform(lo, hi), np.float32)
         if form == "channel" and len(shape) > 1:
@@ -96,6 +103,9 @@ class _Builder:
             return self.rng.uniform(lo, hi, sub).astype(np.float32)
         if form == "lead":
             return self.rng.uniform(lo, hi, (1,) + tuple(shape)).astype(np.float32)
+        if form == "batch":    # sinabs: its state's shape, a batch of 2 copies
+            one = self.rng.uniform(lo, hi, shape).astype(np.float32)
+            return np.ascontiguousarray(np.broadcast_to(one, (2,) + tuple(shape)))
         return self.rng.uniform(lo, hi, shape).astype(np.float32)
 
     # synapses --------------------------------------------------------------------------------
@@ -175,9 +185,9 @@ class _Builder:
 
     def pool(self, src, shape):
         c, h, wd = shape
-        k = self.pick([1, 2, 3, (2, 1)])
-        s = self.pick([1, 2, (1, 2)])
-        p = self.pick([0, 0, 1])
+        k = self.pick([1, 2, 3, (2, 1), (3, 1), (1, 3)])
+        s = self.pick([1, 2, (1, 2), (2, 1)])
+        p = self.pick([0, 0, 1, (1, 0), (0, 1)])
         k2, s2, p2 = (np.broadcast_to(np.asarray(v), 2) for v in (k, s, p))
         out = tuple((n + 2 * int(pp) - int(kk)) // int(ss) + 1
                     for n, pp, kk, ss in zip((h, wd), p2, k2, s2))
@@ -194,10 +204,18 @@ class _Builder:
     def flatten(self, src, shape):
         """To ``(N,)`` mostly; now and then a flatten that changes nothing or a partial one
         (which the IR refuses)."""
-        form = self.pick(["plain", "batched", "same", "partial"])
+        form = self.pick(["plain", "batched", "same", "partial", "timebatch", "sinabs"])
         it = np.array(shape)
         if form == "plain":
             node = nir.Flatten(input_type={"input": it}, start_dim=0, end_dim=-1)
+            out = (int(np.prod(shape)),)
+        elif form == "sinabs":   # sinabs' to_nir: torch.nn.Flatten(1, -1) typed all zeros
+            node = nir.Flatten(input_type={"input": np.zeros(len(shape) + 1, np.int64)},
+                               start_dim=1, end_dim=-1)
+            out = (int(np.prod(shape)),)
+        elif form == "timebatch":   # the type with a time and a batch axis, (T, B, ...)
+            node = nir.Flatten(input_type={"input": np.array((T, 1) + tuple(shape))},
+                               start_dim=2, end_dim=-1)
             out = (int(np.prod(shape)),)
         elif form == "batched":   # nirtorch: torch.nn.Flatten(1, -1) with the batched type
             node = nir.Flatten(input_type={"input": np.array((1,) + tuple(shape))},
@@ -267,7 +285,7 @@ class _Builder:
     def neuron(self, shape, kind=None):
         """A spiking neuron; NIR wants all its parameters of one shape, so one form."""
         kind = kind or self.pick(["LIF", "LIF", "CubaLIF", "IF", "Threshold"])
-        form = self.pick(["scalar", "full", "channel", "lead"])
+        form = self.pick(["scalar", "full", "channel", "lead", "batch"])
         p = lambda lo, hi: self.param(shape, lo, hi, form)  # noqa: E731
         thr = p(0.2, 1.0)
         if kind == "Threshold":
@@ -291,7 +309,7 @@ class _Builder:
 
     def readout(self, shape):
         kind = self.pick(["LI", "CubaLI", "I"])
-        form = self.pick(["scalar", "full", "channel", "lead"])
+        form = self.pick(["scalar", "full", "channel", "lead", "batch"])
         p = lambda lo, hi: self.param(shape, lo, hi, form)  # noqa: E731
         tau = p(2e-4, 1e-3)
         zero = np.zeros_like(tau)
@@ -318,6 +336,11 @@ class _Builder:
             w_rec = nir.Conv2d(input_shape=shape[1:], weight=self.w(c, c, 3, 3, scale=0.3),
                                stride=1, padding=pad, dilation=1, groups=1,
                                bias=self.w(c, scale=0.05))
+        elif len(shape) == 2 and self.flag(0.6):   # a signal's loop through a Conv1d
+            c = shape[0]
+            w_rec = nir.Conv1d(input_shape=shape[1], weight=self.w(c, c, 3, scale=0.3),
+                               stride=1, padding=self.pick([1, "same"]), dilation=1, groups=1,
+                               bias=self.w(c, scale=0.05))
         else:
             sc = self.param(shape, -0.5, 0.5, "channel" if len(shape) > 1 else "full")
             w_rec = nir.Scale(sc)
@@ -329,6 +352,31 @@ class _Builder:
                            edges=[("input", first), ("lif", "w_rec"), ("w_rec", "lif"),
                                   ("lif", "output")], type_check=False)
         return self.add("rec", sub, srcs)
+
+    def nest(self, src, in_shape, first, e0, last, out_shape):
+        """nirtorch's export of a nested module (a block of a model, norse's
+        ``SequentialState``): the nodes added since ``first`` (``self.edges[e0:]``, reading
+        only ``src`` from outside) moved into a ``NIRGraph`` of their own with a typed Input
+        (the edges from ``src`` enter it) and an Output reading ``last``; now and then that
+        block nested once more. Returns the name that stands for ``last``."""
+        names = list(self.nodes)[first:]
+        inner = set(names)
+        new = self.edges[e0:]
+        if not names or any(a not in inner and a != src for a, _ in new) or any(
+                b not in inner for _, b in new):
+            return last
+        lead = (1,) if self.flag(0.2) else ()
+        nodes = {"input": nir.Input(np.array(lead + tuple(in_shape)))}
+        nodes.update({k: self.nodes.pop(k) for k in names})
+        nodes["output"] = nir.Output(np.array(out_shape))
+        edges = [("input" if a == src else a, b) for a, b in new] + [(last, "output")]
+        blk = self.name("blk")
+        self.nodes[blk] = nir.NIRGraph(nodes=nodes, edges=edges, type_check=False)
+        self.edges[e0:] = [(src, blk)]
+        if self.flag(0.3):
+            return self.nest(src, in_shape, len(self.nodes) - 1, len(self.edges) - 1, blk,
+                             out_shape)
+        return blk
 
 
 @st.composite
@@ -342,28 +390,39 @@ def nir_graphs(draw):
         shape = (draw(st.integers(1, 4)), draw(st.integers(3, 6)), draw(st.integers(3, 6)))
     else:
         shape = (draw(st.integers(1, 3)), draw(st.integers(4, 8)))
-    lead = draw(st.sampled_from([(), (), (1,), (T,)]))
+    lead = draw(st.sampled_from([(), (), (1,), (T,), (2,)]))   # (2,): sinabs' batch of 2
     b.nodes["input"] = nir.Input(np.array(lead + shape))
     src, spiking = "input", []
     for _ in range(draw(st.integers(1, 3))):
+        first, e0, in_shape = len(b.nodes), len(b.edges), shape
         srcs, shape = b.synapse(src, shape)
         if len(shape) == 2 and b.nodes[srcs[0]].__class__ is nir.Flatten:
             src = srcs[0]      # a partial flatten: an Output reads it (refused)
             break
+        nest = b.pick(["none", "none", "none", "layer", "synapse"])
+        if nest == "synapse" and len(srcs) == 1 and srcs[0] != src:
+            srcs = [b.nest(src, in_shape, first, e0, srcs[0], shape)]
         if b.flag(0.2):
-            src = b.recurrent(srcs, shape)
+            new = b.recurrent(srcs, shape)
         else:
-            src = b.add("lif", b.neuron(shape), srcs)
+            new = b.add("lif", b.neuron(shape), srcs)
+        src = b.nest(src, in_shape, first, e0, new, shape) if nest == "layer" else new
         spiking.append((src, tuple(shape)))
         b.pops.append((src, tuple(shape)))
+        if b.flag(0.08):   # an Output the next layer reads too (an edge is an identity)
+            src = b.add("tap", nir.Output(np.array(shape)), [src])
     end = draw(st.sampled_from(["spikes", "readout", "spyx", "readout_flat", "synapse",
                                 "li_inside"]))
+    outs = None
     if end == "spikes" or src == "input":
         out = src
     elif end == "synapse":    # an Output reading graded values
         srcs, shape = b.synapse(src, shape)
-        out = srcs[0] if len(srcs) == 1 else b.add("scale", nir.Scale(
-            np.ones(1, np.float32)), srcs)
+        if len(srcs) > 1 and b.flag():   # both edges into the Output (summed)
+            out, outs = srcs[0], srcs
+        else:
+            out = srcs[0] if len(srcs) == 1 else b.add("scale", nir.Scale(
+                np.ones(1, np.float32)), srcs)
     elif end == "li_inside":  # a readout read by a synapse (refused: membranes only to Outputs)
         srcs, shape = b.synapse(src, shape)
         li = b.add("li", b.readout(shape), srcs)
@@ -378,7 +437,10 @@ def nir_graphs(draw):
             out = b.add("flat", nir.Flatten(input_type={"input": np.array(shape)},
                                             start_dim=0, end_dim=-1), [out])
     b.nodes["output"] = nir.Output(np.array([1]))
-    b.edges.append((out, "output"))
+    b.edges += [(o, "output") for o in outs or [out]]
+    same = [n for n, shp in spiking if shp == tuple(shape) and n != out]
+    if same and end != "readout_flat" and b.flag(0.2):   # another population into it too
+        b.edges.append((same[-1], "output"))
     if spiking and b.flag(0.25):      # a second Output on an earlier population
         n, _ = spiking[draw(st.integers(0, len(spiking) - 1))]
         b.nodes["output2"] = nir.Output(np.array([1]))
@@ -391,7 +453,7 @@ def nir_graphs(draw):
         b.edges.append(b.edges[-1])
     meta = {"dt": DT} if b.flag(0.9) else {}
     return nir.NIRGraph(nodes=b.nodes, edges=b.edges, metadata=meta, type_check=False), \
-        shape_of(b.nodes["input"], lead)
+        shape_of(b.nodes["input"], lead), b.flag(0.15)
 
 
 def shape_of(inp, lead):
@@ -485,11 +547,44 @@ def _nir_shape(ng, ir_shape) -> tuple:
     return ir_shape
 
 
-def check_file(ng, shape, tmp: Path, sim: bool = True) -> str:
+def legacy(path: Path) -> None:
+    """Rewrite the file ``nir.write`` made as nir 0.2's writer wrote the same graph
+    (github:neuromorphs/NIR, tag v0.2, ``nir/write.py``): no ``input_shape`` on a Conv, no
+    ``v_reset`` (then zero) and no ``w_in`` (then one) on a neuron, no metadata, the version
+    ``0.2``."""
+    import h5py
+
+    def visit(g):
+        if "type" in g and isinstance(g.get("type"), h5py.Dataset):
+            t = g["type"][()]
+            t = t.decode() if isinstance(t, bytes) else str(t)
+            if t in ("Conv1d", "Conv2d") and "input_shape" in g:
+                del g["input_shape"]
+            if t in ("LIF", "IF", "CubaLIF") and "v_reset" in g and not np.any(g["v_reset"][()]):
+                del g["v_reset"]
+            if t in ("CubaLIF", "CubaLI") and "w_in" in g and np.all(g["w_in"][()] == 1):
+                del g["w_in"]
+            if "metadata" in g:
+                del g["metadata"]
+        for k in list(g.keys()):
+            if isinstance(g.get(k), h5py.Group):
+                visit(g[k])
+    with h5py.File(path, "r+") as f:
+        visit(f["node"])
+        if "version" in f:
+            del f["version"]
+        f.create_dataset("version", data="0.2")
+
+
+def check_file(ng, shape, tmp: Path, sim: bool = True, old: bool = False) -> str:
     """The whole property for one graph: ``"refused"``, ``"fragile"`` (imported, the oracle
-    too close to a threshold to compare), ``"exact"`` or ``"exact+sim"``."""
+    too close to a threshold to compare), ``"exact"`` or ``"exact+sim"``. With ``old`` the
+    file is rewritten as nir 0.2 wrote it (:func:`legacy`): the same equations (what it
+    drops holds its default), and no dt (the default, :data:`DT`)."""
     path = tmp / "m.nir"
     nir.write(str(path), ng)
+    if old:
+        legacy(path)
     try:
         loaded = load(path)
     except UserError as exc:
@@ -532,9 +627,9 @@ def check_file(ng, shape, tmp: Path, sim: bool = True) -> str:
 @FUZZ
 @given(case=nir_graphs())
 def test_random_exporter_graphs_are_exact_or_refused_in_one_line(case):
-    ng, shape = case
+    ng, shape, old = case
     with tempfile.TemporaryDirectory() as d:
-        check_file(ng, shape, Path(d))
+        check_file(ng, shape, Path(d), old=old)
 
 
 # --- regressions: what the fuzzer found -----------------------------------------------------
