@@ -441,9 +441,13 @@ class _Converter:
                 shape = tuple(self.input_shape)
             else:
                 ids = {id(v): k for k, v in self.nodes.items()}
+
+                def readers(n):   # (a neuron's own loop through weights reads it too)
+                    k = ids.get(id(n))
+                    return [self.nodes[j] for j in self.post.get(k, [])] + [
+                        w for _, w in self.recurrent.get(k, []) if not isinstance(w, nir.Scale)]
                 per = per_sample_shape(
-                    shape, [self.nodes[k] for k in self.succ.get(name, [])],
-                    lambda n: [self.nodes[k] for k in self.post.get(ids[id(n)], [])])
+                    shape, [self.nodes[k] for k in self.succ.get(name, [])], readers)
                 if per != shape:
                     self.warnings.append(
                         f"NIR import: the Input {name}'s type {list(shape)} has "

@@ -37,7 +37,11 @@ Defects fixed here (before -> after):
   the shape, so an Input's batch axis stayed (``expects a (C, H, W) input, got (1, 1, 4,
   3)``) -> an Output takes any shape and decides nothing;
 * a ``Scale`` that varies within a channel: refused at import -> the IR's elementwise
-  ``Scale`` (exact on the float target; the integer targets refuse it in one line).
+  ``Scale`` (exact on the float target; the integer targets refuse it in one line);
+* an Input with a batch axis read by a recurrent layer whose loop is a Conv2d and whose
+  neuron has one-value parameters: the loop, taken out as the neuron's recurrent synapse,
+  no longer told the rank, so the batch axis stayed (refused) -> the loop's weights are a
+  reader of the neuron.
 """
 
 from __future__ import annotations
@@ -357,3 +361,29 @@ def test_scale_varying_within_a_channel_runs_on_the_float_target(tmp_path, capsy
                      capsys)
     lines = [ln for ln in err.splitlines() if "error" in ln]
     assert code == 2 and len(lines) == 1 and "s:" in lines[0] and "Traceback" not in err, err
+
+
+def test_batched_input_read_by_a_recurrent_conv_layer(tmp_path, capsys):
+    """An Input typed ``(1, C, H, W)`` read (through a Scale of one value) by snnTorch's
+    ``RLeaky`` subgraph with a convolutional loop and one-value LIF parameters (found by the
+    fuzzer): refused before (the loop's Conv2d, taken out as the LIF's recurrent synapse, was
+    no reader any more, so nothing said the rank and the batch axis stayed: ``recurrent
+    synapse rec.w_rec does not map the population (1, 4, 3, 3) to itself``); the loop's
+    weights now count as a reader of the neuron."""
+    rng = np.random.default_rng(11)
+    c = 4
+    sub = nir.NIRGraph(
+        nodes={"input": nir.Input(np.array([c, 3, 3])), "lif": _lif((1,), 0.3),
+               "w_rec": nir.Conv2d(input_shape=np.array([3, 3]), weight=_w(rng, c, c, 3, 3,
+                                                                          scale=0.3),
+                                   bias=np.zeros(c, np.float32), stride=1, padding=1,
+                                   dilation=1, groups=1),
+               "output": nir.Output(np.array([c, 3, 3]))},
+        edges=[("input", "lif"), ("lif", "w_rec"), ("w_rec", "lif"), ("lif", "output")],
+        type_check=False)
+    ng = _chain({"input": nir.Input(np.array([1, c, 3, 3])),
+                 "s": nir.Scale(np.full(1, 0.9, np.float32)), "rec": sub,
+                 "output": nir.Output(np.array([c, 3, 3]))})
+    assert _input_shape(ng, tmp_path) == (c, 3, 3)
+    x = (rng.random((2, c, 3, 3)) * 0.6).astype(np.float32)
+    _deploys(ng, x, tmp_path, capsys)
