@@ -52,9 +52,11 @@ class LoopError(UserError):
 #: per neuron type, the positions of its state arguments and of its outputs they come from
 #: (snnTorch's signatures: ``Leaky(input_, mem) -> spk, mem``, ``Synaptic(input_, syn, mem)
 #: -> spk, syn, mem``, ``RLeaky(input_, spk, mem) -> spk, mem`` and ``RSynaptic(input_, spk,
-#: syn, mem) -> spk, syn, mem``: the recurrent neurons are passed back their spikes too)
+#: syn, mem) -> spk, syn, mem``: the recurrent neurons are passed back their spikes too;
+#: ``Alpha(input_, syn_exc, syn_inh, mem) -> spk, syn_exc, syn_inh, mem``, so that a loop
+#: of it reaches the translator, which refuses the neuron by name)
 _STATE = {"Synaptic": ((1, 2), (1, 2)), "RLeaky": ((1, 2), (0, 1)),
-          "RSynaptic": ((1, 2, 3), (0, 1, 2))}
+          "RSynaptic": ((1, 2, 3), (0, 1, 2)), "Alpha": ((1, 2, 3), (1, 2, 3))}
 _DEFAULT_STATE = ((1,), (1,))
 
 

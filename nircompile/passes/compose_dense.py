@@ -8,8 +8,10 @@ group (a form every target runs). ``compose-dense`` (after the structured compos
 the composite has one) takes every chain that is left:
 
 * a chain holding an :class:`~nircompile.ir.IndexMap` (a reshape, unflatten, permute,
-  transpose or index map between layers) or an :class:`~nircompile.ir.Interpolate` (a
-  bilinear resampling), or
+  transpose or index map between layers), an :class:`~nircompile.ir.Interpolate` (a
+  bilinear resampling) or an :class:`~nircompile.ir.AdaptiveAvgPool2d` whose windows do
+  not tile its input (``canonicalize`` made every tiling one an ``AvgPool2d``; one read by
+  ``Flatten -> Linear`` was folded into the Linear), or
 * a synapse reading another linear node that no structured pass could compose (an
   overlapping pool into a padded conv, two convolutions whose outer padding makes them
   inexact as one conv, ``Linear -> Unflatten -> Conv``).
@@ -201,11 +203,11 @@ class ComposeDense:
 
     @staticmethod
     def _next(graph: Graph) -> str | None:
-        """The next node to compose: an IndexMap or a bilinear resampling, or a synapse
-        reading a linear node."""
+        """The next node to compose: an IndexMap, a bilinear resampling or an adaptive
+        average pool that does not tile its input, or a synapse reading a linear node."""
         for n in graph.topo_order():
             node = graph.node(n)
-            if isinstance(node, (IndexMap, Interpolate)):
+            if isinstance(node, (IndexMap, Interpolate, AdaptiveAvgPool2d)):
                 return n
             if isinstance(node, LINEAR_NODES) and node.is_synapse and len(graph.inputs(n)) == 1:
                 (src,) = graph.inputs(n)

@@ -10,8 +10,12 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
   ``graded_spikes_factor``) multiplies the consumer's weight along its input channels (a
   pool becomes a depthwise convolution); a scaled tensor added to another (``a - spk`` is
   ``a + (-1) * spk``) is a synapse of its own: a depthwise 1x1 convolution (a diagonal
-  ``Linear`` for a flat tensor) with weight ``c``, exact. A factor that varies within a
-  channel, or a scaled tensor feeding anything else, is refused naming the node.
+  ``Linear`` for a flat tensor) with weight ``c``, exact, and so is a scaled tensor a neuron
+  reads where no synapse computes it (``lif(c * x)`` of the input, a max pool or a neuron's
+  spikes: ``snn.Lapicque``'s factors after a ``MaxPool2d``); a factor of a factor is one
+  factor, their product (``Lapicque``'s ``R``, ``1 / (R C)``, ``dt`` in a row). A factor
+  that varies within a channel, or a scaled tensor feeding anything else, is refused naming
+  the node.
 * ``lower-reset-none`` — a LIF with ``reset="none"`` whose only consumers are membrane
   outputs (the leaky-integrator readout returning ``mem``) becomes a
   :class:`~nircompile.ir.LeakyReadout` (it never spikes, so it never resets: the same
@@ -164,8 +168,10 @@ class FoldScale:
                        and m not in self.keep]
             if not pending:
                 break
-            n = pending[0]
             shapes = graph.infer_shapes()
+            if self._merge_chain(graph, pending, shapes):
+                continue
+            n = pending[0]
             (src,) = graph.inputs(n)
             v = _per_channel(graph.node(n).value, shapes[n], n)
             if isinstance(graph.node(src), SumPool2d) and graph.consumers(src) == [n]:
@@ -176,11 +182,13 @@ class FoldScale:
                 except UserError:
                     self._into_source(graph, n, src, v)
             elif not self._into_source(graph, n, src, v):
-                adds = [d for d in graph.consumers(n) if isinstance(graph.node(d), Add)]
-                if adds:   # a term of a sum: no consumer weights to fold it into
+                # a term of a sum, or a neuron's input: no consumer weights to fold it into
+                direct = list(dict.fromkeys(d for d in graph.consumers(n)
+                                            if isinstance(graph.node(d), (Add, LIF))))
+                if direct:
                     diag = graph.unique_name(f"{n}.diagonal")
                     graph.add(diag, _diagonal_synapse(v, shapes[n], n), [src])
-                    for d in adds:
+                    for d in direct:
                         graph.replace_input(d, n, diag)
                 if graph.consumers(n):
                     self._into_consumers(graph, n, src, v, shapes)
@@ -189,6 +197,24 @@ class FoldScale:
             done.append(n)
         self.report = {"folded": done}
         return graph, bool(done)
+
+    def _merge_chain(self, graph: Graph, pending: list[str], shapes) -> bool:
+        """One factor ``b`` of a factor ``a`` read by ``b`` alone made the one factor
+        ``a * b`` (per channel, the product in float64 rounded to float32, as every fold
+        rounds); False where there is none."""
+        for b in pending:
+            (a,) = graph.inputs(b)
+            if (not isinstance(graph.node(a), Scale) or a in self.keep
+                    or graph.consumers(a) != [b]):
+                continue
+            va = _per_channel(graph.node(a).value, shapes[a], a)
+            vb = _per_channel(graph.node(b).value, shapes[b], b)
+            shp = (-1,) + (1,) * (len(shapes[a]) - 1)
+            graph.node(a).value = (va * vb).astype(np.float32).reshape(shp)
+            graph.redirect(b, a)
+            graph.remove(b)
+            return True
+        return False
 
     def _into_source(self, graph: Graph, n: str, src: str, v) -> bool:
         node = graph.node(src)

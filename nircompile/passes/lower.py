@@ -332,6 +332,11 @@ class LowerConcat:
                             graph.add(flats[-1], Flatten(), [s])
                         split[lin] = _column_groups(graph, lin, srcs, flats, bounds, hw)
                     graph.remove(d)
+                elif isinstance(node, Output):
+                    raise UserError(f"{d} returns the concatenation {c} of "
+                                    f"{', '.join(srcs)}; the chip returns each population as "
+                                    "it is: return them as separate outputs (return "
+                                    f"{', '.join(srcs)}) and concatenate them after the run")
                 else:
                     raise UserError(f"{d} ({node.op}) reads the concatenation {c}; only "
                                     "Conv2d, ConvTranspose2d, Linear and Flatten->Linear can be "

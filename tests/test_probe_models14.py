@@ -1,0 +1,146 @@
+"""What the snnTorch fuzzer (``tests/test_torch_fuzz.py``) found, one regression each.
+
+Each accepted model: the float target is the module's own snnTorch forward bit for bit, and
+the loihi2-sim lowering (fast engine == reference engine) follows the folded float graph
+(``helpers.snn.deploys_like_snntorch`` / ``loop_deploys``); each refused one is refused in
+one line naming the problem and the fix. The models are the fuzzer's shapes, cut down to
+the form that failed.
+"""
+
+import snntorch as snn
+import torch
+from helpers.snn import (deploys_like_snntorch, refused_at_compile, refused_at_trace,
+                         same_as_snntorch)
+from torch import nn
+
+from nircompile.ir import AdaptiveAvgPool2d, Linear
+
+T = 5
+
+
+def _lk(**kw):
+    kw.setdefault("threshold", 0.5)
+    return snn.Leaky(beta=kw.pop("beta", 0.9), init_hidden=True, **kw)
+
+
+# --- an adaptive average pool that does not tile its input, read by a neuron -----------------
+
+class AdaptivePools(nn.Module):
+    """``AdaptiveAvgPool2d(3)`` of a 5 x 5 map of spikes (windows of 2 and 3 rows that
+    overlap) read by a Leaky, then ``AdaptiveAvgPool2d(2)`` of a convolution's current (with
+    or without its bias) read by a Leaky."""
+
+    def __init__(self, bias=True):
+        super().__init__()
+        self.conv1, self.lif1 = nn.Conv2d(2, 3, 3, padding=1), _lk()
+        self.pool, self.lif2 = nn.AdaptiveAvgPool2d(3), _lk()
+        self.conv2 = nn.Conv2d(3, 3, 3, padding=1, bias=bias)
+        self.ap2, self.lif3 = nn.AdaptiveAvgPool2d(2), _lk()
+
+    def forward(self, x):
+        s2 = self.lif2(self.pool(self.lif1(self.conv1(x))))
+        return self.lif3(self.ap2(self.conv2(s2)))
+
+
+def test_non_tiling_adaptive_average_pools_read_by_neurons_deploy():
+    """Refused before (``pool (AdaptiveAvgPool2d): not allowed in the lowered graph``, and
+    with the conv's bias ``conv2 (Conv2d) with a bias feeds ap2``): a linear map between two
+    populations, so one dense synapse group (``compose-dense``), exact."""
+    for bias in (True, False):
+        _, x, g = deploys_like_snntorch(AdaptivePools(bias), (2, 5, 5), T)
+        assert len(g.of_type(AdaptiveAvgPool2d)) == 2
+
+
+# --- constant factors with no synapse on either side ---------------------------------------
+
+class LapicqueAfterMaxPool(nn.Module):
+    """``snn.Lapicque(R, C)`` reading ``MaxPool2d(2)`` of spikes: the Lapicque's input
+    factors ``R``, ``1 / (R C)``, ``dt`` (three Scales in snnTorch's order) follow the max
+    pool, which lowers to a relay population, not a synapse."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv1, self.lif1 = nn.Conv2d(2, 3, 3, padding=1), _lk()
+        self.pool = nn.MaxPool2d(2)
+        self.lif2 = snn.Lapicque(R=5.0, C=0.002, time_step=0.01, threshold=0.6,
+                                 init_hidden=True)
+
+    def forward(self, x):
+        return self.lif2(self.pool(self.lif1(self.conv1(x))))
+
+
+class ScaledInputAndSpikes(nn.Module):
+    """``lif1(x * 0.75)`` (a factor of the graded input, no synapse between), a conv, and a
+    Lapicque reading the spikes of the Leaky before it directly (its factors on spikes)."""
+
+    def __init__(self):
+        super().__init__()
+        self.lif1 = _lk()
+        self.conv, self.lif2 = nn.Conv2d(2, 3, 3, padding=1), _lk()
+        self.lif3 = snn.Lapicque(R=5.0, C=0.002, time_step=0.01, threshold=0.6,
+                                 init_hidden=True)
+
+    def forward(self, x):
+        return self.lif3(self.lif2(self.conv(self.lif1(x * 0.75))))
+
+
+def test_lapicque_factors_after_a_max_pool_deploy():
+    """Refused before (``lif2.in0 (a constant factor ... on pool) feeds lif2.in1 (Scale);
+    it folds only into a Conv2d ...``): a factor of a factor is their product, and a
+    scaled tensor a neuron reads with no synapse to fold into is a depthwise 1x1 synapse
+    group of its own (as a scaled term of a sum already was)."""
+    deploys_like_snntorch(LapicqueAfterMaxPool(), (2, 4, 4), T)
+
+
+def test_a_neuron_reading_a_scaled_input_or_scaled_spikes_deploys():
+    """Refused before (``mul (a constant factor ... on input) feeds lif1 (LIF)``)."""
+    _, _, g = deploys_like_snntorch(ScaledInputAndSpikes(), (2, 4, 4), T, tune=False)
+    assert not g.of_type(Linear)
+
+
+# --- refusals that now name the problem ----------------------------------------------------
+
+class AlphaLoop(nn.Module):
+    """snnTorch's tutorial loop of an ``snn.Alpha``: ``spk, syn_exc, syn_inh, mem =
+    lif(cur, syn_exc, syn_inh, mem)``."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1, self.lif1 = nn.Linear(4, 3), snn.Alpha(alpha=0.9, beta=0.8)
+
+    def forward(self, x):
+        se, si, mem = self.lif1.init_alpha()
+        rec = []
+        for _ in range(T):
+            spk, se, si, mem = self.lif1(self.fc1(x), se, si, mem)
+            rec.append(spk)
+        return torch.stack(rec, dim=0)
+
+
+def test_an_alpha_neuron_in_a_time_loop_is_refused_by_name():
+    """Refused before as ``the forward loops over time but model_lif1_1 of step 1 reads
+    getitem_2 where step 0 reads model_lif1_syn_inh: a value carried between steps other
+    than neuron state`` (the loop check did not know Alpha's three states)."""
+    refused_at_trace(AlphaLoop(), (4,), "lif1: snn.Alpha", "use snn.Synaptic")
+
+
+class CatOutput(nn.Module):
+    """Returns ``torch.cat([spk2, spk1], dim=1)``: the spikes of two populations of one
+    size, concatenated."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv1, self.lif1 = nn.Conv2d(2, 3, 3, padding=1), _lk()
+        self.conv2, self.lif2 = nn.Conv2d(3, 2, 3, padding=1), _lk()
+
+    def forward(self, x):
+        s1 = self.lif1(self.conv1(x))
+        return torch.cat([self.lif2(self.conv2(s1)), s1], dim=1)
+
+
+def test_a_returned_concatenation_of_populations_is_refused_naming_the_fix():
+    """The float target is snnTorch's; the lowering refused with a fix for a synapse
+    reading a concatenation (``put one of them after the concat``), not for an output."""
+    _, x, g = same_as_snntorch(CatOutput(), (2, 4, 4), T)
+    refused_at_compile(g, x, T, "returns the concatenation", "separate outputs",
+                       "lif2, lif1")
