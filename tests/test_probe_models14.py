@@ -7,8 +7,10 @@ one line naming the problem and the fix. The models are the fuzzer's shapes, cut
 the form that failed.
 """
 
+import pytest
 import snntorch as snn
 import torch
+import torch.nn.functional as F
 from helpers.snn import (deploys_like_snntorch, refused_at_compile, refused_at_trace,
                          same_as_snntorch)
 from torch import nn
@@ -144,3 +146,69 @@ def test_a_returned_concatenation_of_populations_is_refused_naming_the_fix():
     _, x, g = same_as_snntorch(CatOutput(), (2, 4, 4), T)
     refused_at_compile(g, x, T, "returns the concatenation", "separate outputs",
                        "lif2, lif1")
+
+
+# --- a nearest upsampling read by a neuron -------------------------------------------------
+
+class Upsampled(nn.Module):
+    """``lif2(F.interpolate(conv2(spk1), scale_factor=2))`` with ``conv2`` of stride 2 (no
+    transposed-conv form of the pair) or with ``conv2`` over ``torch.cat([spk1, spk0])`` (the
+    concatenation is split into one group per source before the upsampling is composed), or
+    ``lif2(F.interpolate(spk1, scale_factor=2))``: upsampled spikes with no synapse
+    between."""
+
+    def __init__(self, form):
+        super().__init__()
+        self.form = form
+        self.conv0, self.lif0 = nn.Conv2d(1, 2, 3, padding=1), _lk()
+        self.conv1, self.lif1 = nn.Conv2d(2, 3, 3, padding=1), _lk()
+        cin = 5 if form == "cat" else 3
+        stride = 2 if form == "stride" else 1
+        self.conv2 = nn.Conv2d(cin, 2, 3, stride=stride, padding=1, bias=False)
+        self.lif2 = _lk()
+
+    def forward(self, x):
+        s0 = self.lif0(self.conv0(x))
+        s1 = self.lif1(self.conv1(s0))
+        if self.form == "spikes":
+            return self.lif2(F.interpolate(s1, scale_factor=2))
+        if self.form == "cat":
+            s1 = torch.cat([s1, s0], dim=1)
+        return self.lif2(F.interpolate(self.conv2(s1), scale_factor=2))
+
+
+@pytest.mark.parametrize("form", ["stride", "cat", "spikes"])
+def test_a_nearest_upsampling_read_by_a_neuron_deploys(form):
+    """Refused before: ``interpolate (nearest upsampling x(2, 2)) feeds lif2 (LIF) with no
+    structured composite form`` (stride, spikes), ``conv2 (Conv2d) feeds interpolate
+    (Upsample); after a split only a LIF (or an Add feeding one) may read a synapse``
+    (cat). The chain from the spike source to the neuron is linear: one dense group where
+    no structured form exists, and the upsampling of a sum is the sum of the upsamplings."""
+    deploys_like_snntorch(Upsampled(form), (1, 4, 4), T)
+
+
+# --- a BatchNorm1d of flattened spikes ------------------------------------------------------
+
+class NormOfFlatSpikes(nn.Module):
+    """``fc(bn(spk.view(spk.size(0), -1)))``: a ``BatchNorm1d`` of a conv layer's flattened
+    spikes (or of the flattened input: ``form="input"``) read by a Linear."""
+
+    def __init__(self, form="spikes"):
+        super().__init__()
+        self.form = form
+        self.conv1, self.lif1 = nn.Conv2d(2, 3, 3, padding=1), _lk()
+        n = 2 * 16 if form == "input" else 3 * 16
+        self.bn, self.fc, self.lif2 = nn.BatchNorm1d(n), nn.Linear(n, 5), _lk()
+
+    def forward(self, x):
+        s = x if self.form == "input" else self.lif1(self.conv1(x))
+        return self.lif2(self.fc(self.bn(s.view(s.size(0), -1))))
+
+
+@pytest.mark.parametrize("form", ["spikes", "input"])
+def test_a_batchnorm1d_of_flattened_spikes_deploys(form):
+    """Refused before: ``bn (BatchNorm2d) follows view (Flatten); only a norm right after a
+    Conv2d, ... can be folded``; the flattening of spikes is still spikes, so the norm folds
+    into the Linear reading it (``W diag(A)``, bias ``b + W B``), as a norm of a flat
+    population already did."""
+    deploys_like_snntorch(NormOfFlatSpikes(form), (2, 4, 4), T)

@@ -11,7 +11,9 @@ the composite has one) takes every chain that is left:
   transpose or index map between layers), an :class:`~nircompile.ir.Interpolate` (a
   bilinear resampling) or an :class:`~nircompile.ir.AdaptiveAvgPool2d` whose windows do
   not tile its input (``canonicalize`` made every tiling one an ``AvgPool2d``; one read by
-  ``Flatten -> Linear`` was folded into the Linear), or
+  ``Flatten -> Linear`` was folded into the Linear) or an :class:`~nircompile.ir.Upsample`
+  that ``compose-upsample`` could not compose (a neuron reads the upsampled spikes, or the
+  upsampled current of a conv with no transposed-conv form), or
 * a synapse reading another linear node that no structured pass could compose (an
   overlapping pool into a padded conv, two convolutions whose outer padding makes them
   inexact as one conv, ``Linear -> Unflatten -> Conv``).
@@ -203,11 +205,12 @@ class ComposeDense:
 
     @staticmethod
     def _next(graph: Graph) -> str | None:
-        """The next node to compose: an IndexMap, a bilinear resampling or an adaptive
-        average pool that does not tile its input, or a synapse reading a linear node."""
+        """The next node to compose: an IndexMap, a bilinear resampling, an adaptive
+        average pool that does not tile its input or a nearest upsampling that
+        ``compose-upsample`` left (a neuron reads it), or a synapse reading a linear node."""
         for n in graph.topo_order():
             node = graph.node(n)
-            if isinstance(node, (IndexMap, Interpolate, AdaptiveAvgPool2d)):
+            if isinstance(node, (IndexMap, Interpolate, AdaptiveAvgPool2d, Upsample)):
                 return n
             if isinstance(node, LINEAR_NODES) and node.is_synapse and len(graph.inputs(n)) == 1:
                 (src,) = graph.inputs(n)

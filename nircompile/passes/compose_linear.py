@@ -466,8 +466,12 @@ class ComposeUpsample:
                     self._into_linear(graph, u, d, shapes)
                     done.append(f"{u}+{d}")
                     continue
-                if not self.strict or node.is_synapse:
-                    continue  # a synapse reading it: compose-dense makes the pair one matrix
+                if not self.strict or node.is_synapse or isinstance(node, LIF):
+                    # a synapse reading it: compose-dense makes the pair one matrix; a
+                    # neuron reading it (the upsampling of spikes, or of a current this
+                    # pass could not compose into its conv): the chain from the spike
+                    # source is one dense group there
+                    continue
                 raise UserError(
                     f"{u} (nearest upsampling x{up.scale}) feeds {d} ({node.op}) with no "
                     "structured composite form (supported: a Conv2d of stride 1 with padding "

@@ -215,7 +215,8 @@ def _reader_problem(graph: Graph, norm_name: str, norm, src: str, reader: str) -
 class FoldBatchNorm:
     """Fold every BatchNorm2d into the preceding conv / transposed conv / linear (exact),
     also through an unpadded average pool or a nearest upsampling between them; a norm of
-    spikes (or of the input) into the Linear / unpadded Conv2d layers reading it."""
+    spikes (or of the input), also of their flattening (``BatchNorm1d`` of ``spk.view(B,
+    -1)``), into the Linear / unpadded Conv2d layers reading it."""
 
     name = "fold-batchnorm"
 
@@ -229,6 +230,10 @@ class FoldBatchNorm:
             A = bn.weight.astype(np.float64) / np.sqrt(bn.var.astype(np.float64) + bn.eps)
             B = bn.bias.astype(np.float64) - bn.mean.astype(np.float64) * A
             (src,) = graph.inputs(n)
+            if isinstance(graph.node(src), Flatten) and len(graph.inputs(src)) == 1:
+                (spikes,) = graph.inputs(src)   # BatchNorm1d of flattened spikes or input
+                if isinstance(graph.node(spikes), (LIF, Input)):
+                    src = spikes
             if isinstance(graph.node(src), (LIF, Input)):
                 fold_into_readers(graph, n, A, B)
             else:

@@ -23,8 +23,8 @@ import numpy as np
 
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, SYNAPSE_TYPES, AdaptiveAvgPool2d, Add, Concat, Conv2d,
-                           ConvTranspose2d, Delay, Flatten, Graph, IndexMap, Input, Linear,
-                           Output, Upsample)
+                           ConvTranspose2d, Delay, Flatten, Graph, IndexMap, Input, Interpolate,
+                           Linear, Output, SumPool2d, Upsample)
 
 from .compose_dense import ComposeDense, chain_through
 
@@ -59,9 +59,23 @@ def _column_groups(graph, lin: str, srcs, inputs, bounds, hw: int) -> list[str]:
     return groups
 
 
+#: linear maps of one tensor with no bias: ``f(a + b) = f(a) + f(b)``, so a split synapse's
+#: reader of this kind is one copy per group (a nearest upsampling of a conv over a
+#: concatenation: the upsampling of each group, composed with it later)
+_DISTRIBUTIVE = (Upsample, Interpolate, SumPool2d, AdaptiveAvgPool2d, IndexMap)
+
+
 def _move_consumers_to_groups(graph: Graph, syn: str, groups: list[str]) -> None:
-    for dst in graph.consumers(syn):
+    for dst in list(dict.fromkeys(graph.consumers(syn))):
         node = graph.node(dst)
+        if isinstance(node, _DISTRIBUTIVE) and graph.inputs(dst) == [syn]:
+            copies = []
+            for g in groups:
+                copies.append(graph.unique_name(f"{dst}[{g}]"))
+                graph.add(copies[-1], _group_copy(node), [g])
+            _move_consumers_to_groups(graph, dst, copies)
+            graph.remove(dst)
+            continue
         if not isinstance(node, (LIF, Add)):
             raise UserError(f"{syn} ({graph.node(syn).op}) feeds {dst} ({node.op}); after a "
                             "split only a LIF (or an Add feeding one) may read a synapse; put "
