@@ -506,14 +506,35 @@ class NormBesideSpikes(nn.Module):
         return self.lif2(self.conv2(torch.cat([self.bn(x), self.lif1(self.conv1(x))], 1)))
 
 
-def test_an_input_norm_through_a_concat_into_a_padded_conv_is_refused_in_one_line():
-    g = trace(NormBesideSpikes().eval(), (2, 8, 8))
+def test_an_input_norm_through_a_concat_into_a_padded_conv_deploys():
+    """Refused before (``bn (BatchNorm2d) after input (Input) is read by conv2 through cat
+    (Concat), a convolution with zero padding``): the norm's shift through the padded conv
+    is one value per output position, the per-neuron bias of ``lif2`` (found by
+    ``tests/test_torch_fuzz.py``, ``tests/test_probe_models14.py``); the folded graph is
+    the traced one up to float rounding."""
+    model = NormBesideSpikes().eval()
+    x, g = _loop_traced_frame(model)
+    comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
+    lifs = g.lif_names()
+    traced, folded = run_float(g, x, T, lifs), run_float(comp.folded_graph, x, T, lifs)
+    for n in lifs:
+        want = traced.mems[n]
+        assert np.array_equal(traced.spikes[n], folded.spikes[n].reshape(want.shape)), n
+        np.testing.assert_allclose(folded.mems[n].reshape(want.shape), want, atol=1e-5)
+    assert_sim_follows(comp.graph, x, T, folded.spikes, 0.95)
+
+
+def _loop_traced_frame(model):
+    """``(x, graph)``: ``model`` (its weights scaled up so that both layers fire) traced,
+    its float target equal to snnTorch's forward bit for bit on a seeded U[0, 1) batch."""
+    from public_zoo.runner import snntorch_outputs
+    model = scale_weights(model, 6.0, 0)
     x = np.random.default_rng(0).random((2, 2, 8, 8)).astype(np.float32)
-    with pytest.raises(UserError, match=r"bn \(BatchNorm2d\) after input \(Input\) is read by "
-                                        r"conv2 through cat\w* \(Concat\), a convolution with "
-                                        r"zero padding") as e:
-        compile_graph(g, calib=None, x_default=x, timesteps=T)
-    assert "\n" not in str(e.value)
+    g = trace(model, (2, 8, 8))
+    ref = snntorch_outputs(model, x, T)
+    got = list(run_float(g, x, T).outputs.values())
+    assert all(np.array_equal(a.reshape(b.shape), b) for a, b in zip(got, ref))
+    return x, g
 
 
 # --- a first state made with the input's sizes --------------------------------------------

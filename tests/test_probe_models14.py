@@ -7,6 +7,7 @@ one line naming the problem and the fix. The models are the fuzzer's shapes, cut
 the form that failed.
 """
 
+import numpy as np
 import pytest
 import snntorch as snn
 import torch
@@ -15,7 +16,9 @@ from helpers.snn import (deploys_like_snntorch, refused_at_compile, refused_at_t
                          same_as_snntorch)
 from torch import nn
 
+from nircompile.executor import run_float
 from nircompile.ir import AdaptiveAvgPool2d, Linear
+from nircompile.passes.pipelines import compile_graph
 
 T = 5
 
@@ -212,3 +215,42 @@ def test_a_batchnorm1d_of_flattened_spikes_deploys(form):
     into the Linear reading it (``W diag(A)``, bias ``b + W B``), as a norm of a flat
     population already did."""
     deploys_like_snntorch(NormOfFlatSpikes(form), (2, 4, 4), T)
+
+
+# --- a norm of spikes (or of the input) read by a zero-padded convolution -------------------
+
+class NormThenPaddedConv(nn.Module):
+    """``lif2(conv2(bn(spk1)))`` with ``conv2`` zero-padded (a pre-activation block; with
+    ``form="input"`` the norm of the input frame, ``conv1(bn(x))``); ``form="lapicque"``:
+    the neuron reading ``conv2`` is an ``snn.Lapicque`` (its input factors between)."""
+
+    def __init__(self, form="spikes"):
+        super().__init__()
+        self.form = form
+        self.bn0 = nn.BatchNorm2d(2)
+        self.conv1, self.lif1 = nn.Conv2d(2, 3, 3, padding=1), _lk()
+        self.bn = nn.BatchNorm2d(3)
+        self.conv2 = nn.Conv2d(3, 2, 3, padding=1)
+        self.lif2 = (snn.Lapicque(R=2.0, C=0.01, time_step=0.01, threshold=0.6,
+                                  init_hidden=True) if form == "lapicque" else _lk())
+
+    def forward(self, x):
+        if self.form == "input":
+            return self.lif1(self.conv1(self.bn0(x)))
+        return self.lif2(self.conv2(self.bn(self.lif1(self.conv1(x)))))
+
+
+@pytest.mark.parametrize("form", ["spikes", "input", "lapicque"])
+def test_a_norm_read_by_a_zero_padded_conv_deploys(form):
+    """Refused before: ``bn (BatchNorm2d) after lif1 (LIF) is read by conv2, a convolution
+    with zero padding (1, 1): its border taps read zeros where the norm gives its shift ...,
+    so no bias reproduces it``. No per-channel bias does, but the shift's contribution
+    ``conv2(pad(B))`` is one value per output position: the neurons' per-neuron bias."""
+    _, x, g = deploys_like_snntorch(NormThenPaddedConv(form), (2, 5, 5), T)
+    folded = compile_graph(g, calib=None, x_default=x, timesteps=T).folded_graph
+    lifs = g.lif_names()
+    traced, after = run_float(g, x, T, lifs), run_float(folded, x, T, lifs)
+    for n in lifs:       # the fold is the same function, up to float rounding
+        want = traced.mems[n]
+        assert np.array_equal(traced.spikes[n], after.spikes[n].reshape(want.shape)), n
+        np.testing.assert_allclose(after.mems[n].reshape(want.shape), want, atol=1e-5)

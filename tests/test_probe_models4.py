@@ -113,13 +113,14 @@ def test_a_norm_of_spikes_folds_into_the_layers_reading_it(make, shape):
     assert "bn1" not in comp.folded_graph                   # folded forward
 
 
-def test_a_norm_of_spikes_before_a_zero_padded_conv_is_refused_naming_it():
-    model = _trained_norms(scale_weights(SpikeNormPaddedConv(), 3.0, 0))
-    g = trace(model, (2, 8, 8))
-    x = np.random.default_rng(0).random((2, 2, 8, 8)).astype(np.float32)
-    with pytest.raises(UserError, match=r"bn \(BatchNorm2d\) after l1 \(LIF\) is read by c2, "
-                       r"a convolution with zero padding"):
-        compile_graph(g, calib=None, x_default=x, timesteps=T)
+def test_a_norm_of_spikes_before_a_zero_padded_conv_folds_into_per_neuron_biases():
+    """Refused before (the padded border reads zeros where the norm gives its shift, which
+    no per-channel bias reproduces); the shift's contribution ``c2(pad(B))`` is one value
+    per output position, the per-neuron bias of ``l2`` (``tests/test_probe_models14.py``,
+    found by ``tests/test_torch_fuzz.py``)."""
+    g, comp = _deploys(SpikeNormPaddedConv(), (2, 8, 8))
+    assert "bn" not in comp.folded_graph and np.shape(comp.folded_graph.node("l2").bias) == (
+        6, 8, 8)
 
 
 # --- torch.cat along a spatial axis --------------------------------------------------------

@@ -36,7 +36,7 @@ import numpy as np
 from nircompile.errors import UserError
 from nircompile.ir import (LIF, Add, AvgPool2d, BatchNorm2d, Concat, Conv2d,
                            ConvTranspose2d, Flatten, Graph, GroupNorm, Input, Linear, MaxPool2d,
-                           Upsample)
+                           Scale, Upsample)
 
 from .calibrate import run_with_stats
 from .fidelity import fidelity_report, keypoint_layer
@@ -144,8 +144,12 @@ def fold_into_readers(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray
     norm's channels of the concatenation are scaled and shifted, the others kept.
 
     Exact up to float rounding (weights and bias computed in float64). A zero-padded
-    convolution reads zeros at the border where the norm gives ``B``, so no bias reproduces
-    it; that case (and any other reader) is refused by name unless ``B`` is zero."""
+    convolution reads zeros at the border where the norm gives ``B``, so no per-channel bias
+    reproduces it: where only neurons read that conv (also through constant factors), the
+    shift's contribution
+    ``conv(pad(B))`` (one value per output position) becomes their per-neuron bias; a
+    padded conv read by anything else (and any other reader) is refused by name unless
+    ``B`` is zero."""
     (src,) = graph.inputs(norm_name)
     norm = graph.node(norm_name)
     shapes = graph.infer_shapes()
@@ -164,7 +168,8 @@ def fold_into_readers(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray
                     readers.append((lin, np.repeat(a, hw), np.repeat(b, hw)))
             elif isinstance(node, (Linear, Conv2d)) and graph.inputs(r) == [value]:
                 if isinstance(node, Conv2d) and np.any(b) and any(
-                        int(p) for p in np.atleast_1d(node.padding)):
+                        int(p) for p in np.atleast_1d(node.padding)) and \
+                        _neurons_reading(graph, r) is None:
                     raise UserError(
                         f"{norm_name} ({norm.op}) after {src} ({graph.node(src).op}) is read "
                         f"by {r}{via}, a convolution with zero padding {node.padding}: its "
@@ -199,10 +204,55 @@ def fold_into_readers(graph: Graph, norm_name: str, A: np.ndarray, B: np.ndarray
             chans = grp[:, None] * cin_g + np.arange(cin_g)[None, :]     # (cout, cin_g)
             syn.weight = (w * a[chans][:, :, None, None]).astype(np.float32)
             shift = (w * b[chans][:, :, None, None]).sum(axis=(1, 2, 3))
+            if np.any(b) and any(int(p) for p in np.atleast_1d(syn.padding)):
+                # the border taps read the padding's zeros, not B: the shift differs by
+                # position, so it goes to the neurons reading the conv, per neuron
+                _shift_into_neurons(graph, r, syn, w, b, shapes[graph.inputs(r)[0]])
+                shift = np.zeros_like(shift)
         if syn.bias is not None or np.any(shift):
             syn.bias = (bias + shift).astype(np.float32)
     graph.redirect(norm_name, src)
     graph.remove(norm_name)
+
+
+def _shift_into_neurons(graph: Graph, conv_name: str, conv, w, b, in_shape) -> None:
+    """The shift ``B`` of a norm read by the zero-padded ``conv`` (original weights ``w``,
+    float64): its contribution ``conv(pad(B))`` to each output position, computed with the
+    conv's own geometry in float64, added to the bias of every neuron reading the conv (a
+    per-neuron bias: the same current, as a synapse bias is the neuron's)."""
+    import torch
+    import torch.nn.functional as F
+    const = torch.as_tensor(np.broadcast_to(b.reshape(-1, 1, 1), tuple(in_shape)).copy())
+    with torch.no_grad():
+        field = F.conv2d(const[None], torch.as_tensor(w), None, tuple(conv.stride),
+                         tuple(conv.padding), tuple(conv.dilation), conv.groups)[0].numpy()
+    for lif_name, factor in _neurons_reading(graph, conv_name):
+        lif = graph.node(lif_name)
+        old = 0.0 if lif.bias is None else np.asarray(lif.bias, np.float64)
+        lif.bias = (old + field * factor).astype(np.float32)
+
+
+def _neurons_reading(graph: Graph, n: str, factor=1.0):
+    """``[(neuron, factor)]``: the neurons that read ``n``'s output directly or through
+    constant factors (``Scale``: ``snn.Lapicque``'s input factors), each with the product
+    of the factors on its way (float64); None where anything else reads it."""
+    out = []
+    cons = graph.consumers(n)
+    if not cons:
+        return None
+    for c in cons:
+        node = graph.node(c)
+        if isinstance(node, LIF):
+            out.append((c, factor))
+        elif isinstance(node, Scale) and graph.inputs(c) == [n]:
+            v = np.asarray(node.value, np.float64)
+            more = _neurons_reading(graph, c, factor * (v if v.ndim else float(v)))
+            if more is None:
+                return None
+            out += more
+        else:
+            return None
+    return out
 
 
 def _reader_problem(graph: Graph, norm_name: str, norm, src: str, reader: str) -> str:
