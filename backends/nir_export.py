@@ -765,7 +765,7 @@ def nir_float_graph(graph: Graph) -> Graph:
         from nircompile.passes.compose_dense import ComposeDense
         try:
             g2 = _lower_add_concat(g)
-            g2, _ = ComposeDense()(g2)
+            g2, _ = ComposeDense(upsampling=False)(g2)
             g = g2
         except (UserError, GraphError):
             pass      # graph_to_nir names the map it cannot hold

@@ -450,14 +450,19 @@ def upsample(mode, scale_factor, size, align_corners, where: str, problems: list
     return ("upsample", tuple(int(v) for v in f))
 
 
-def upsample_node(factors: tuple[int, ...], shape: tuple) -> Upsample | None:
+def upsample_node(factors: tuple[int, ...], shape: tuple, signal: bool | None = None
+                  ) -> Upsample | None:
     """The Upsample of per-axis integer ``factors`` for a tensor of per-sample ``shape``
-    (``(C, H, W)``; a 1-d signal is ``(C, 1, L)`` and takes one factor)."""
+    (``(C, H, W)``; a 1-d signal is ``(C, 1, L)`` and takes one factor). ``signal``: whether
+    a ``(C, 1, L)`` tensor is a signal (default) or an image of height 1 (the traced step
+    tells: its height is upsampled too)."""
     if len(shape) != 3:
         return None
+    if signal is None:
+        signal = shape[1] == 1
     if len(factors) == 1:
         f = factors[0]
-        return Upsample(scale=(1, f) if shape[1] == 1 else (f, f))
+        return Upsample(scale=(1, f) if signal else (f, f))
     if len(factors) == 2:
         return Upsample(scale=factors)
     return None

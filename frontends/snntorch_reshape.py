@@ -201,8 +201,10 @@ class ReshapeMixin:
             return self._interpolate(src, traced_rank, where, *ir[1:])
         if ir[0] in ("upsample", "upsample_size"):
             f = ir[1]
+            # a (C, 1, L) tensor is a signal unless the traced step held it as an image of
+            # height 1 (rank 4: torch upsamples its height too)
+            signal = len(shp) == 3 and shp[1] == 1 and traced_rank != 4
             if ir[0] == "upsample_size":
-                signal = len(shp) == 3 and shp[1] == 1
                 size = tuple(f) if isinstance(f, (tuple, list)) else (
                     (f,) if signal else (f, f))
                 spatial = shp[2:] if len(size) == 1 else shp[1:]
@@ -211,7 +213,7 @@ class ReshapeMixin:
                     return self._nearest_map(src, traced_rank, where,
                                              ir[2] if len(ir) > 2 else "nearest", ir[1])
                 f = tuple(int(a) // int(b) for a, b in zip(size, spatial))
-            up = ops.upsample_node(tuple(f), shp)
+            up = ops.upsample_node(tuple(f), shp, signal)
             if up is None:
                 self._fail(f"{where}: nearest upsampling of a {shp} tensor by {f} is not "
                            "supported (supported: (C, H, W) images and (C, L) signals)")

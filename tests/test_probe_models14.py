@@ -56,6 +56,17 @@ def test_non_tiling_adaptive_average_pools_read_by_neurons_deploy():
         assert len(g.of_type(AdaptiveAvgPool2d)) == 2
 
 
+def test_non_tiling_adaptive_average_pools_export_to_nir():
+    """The NIR export (no adaptive pool in NIR) writes each as the dense Linear of its chain
+    (refused before: ``cannot export pool (AdaptiveAvgPool2d)``); the file reads back
+    equal to the folded float graph (``public_zoo.runner``'s nir check)."""
+    from public_zoo import ZooCase
+    from public_zoo.runner import run_case
+    res = run_case(ZooCase("adaptive", AdaptivePools, "fuzz", (2, 5, 5), timesteps=T),
+                   targets=("float", "nir"))
+    assert res["float"][0] and res["nir"][0], res
+
+
 # --- constant factors with no synapse on either side ---------------------------------------
 
 class LapicqueAfterMaxPool(nn.Module):
@@ -254,3 +265,35 @@ def test_a_norm_read_by_a_zero_padded_conv_deploys(form):
         want = traced.mems[n]
         assert np.array_equal(traced.spikes[n], after.spikes[n].reshape(want.shape)), n
         np.testing.assert_allclose(after.mems[n].reshape(want.shape), want, atol=1e-5)
+
+
+# --- a nearest upsampling of an image of height 1 ------------------------------------------
+
+class UpsampleHeightOne(nn.Module):
+    """A stride-2 conv of a 4 x 6 frame (a ``(4, 1, 2)`` map: an image of height 1) upsampled
+    by 2, ``F.interpolate(.., scale_factor=2)``, ``nn.Upsample(scale_factor=2)`` or
+    ``F.interpolate(.., size=(2, 4))``, read by a Leaky."""
+
+    def __init__(self, form):
+        super().__init__()
+        self.form = form
+        self.conv1, self.lif1 = nn.Conv2d(3, 4, 3, stride=2), _lk(threshold=0.2)
+        self.up = nn.Upsample(scale_factor=2)
+
+    def forward(self, x):
+        c = self.conv1(x)
+        if self.form == "module":
+            return self.lif1(self.up(c))
+        if self.form == "size":
+            return self.lif1(F.interpolate(c, size=(2, 4)))
+        return self.lif1(F.interpolate(c, scale_factor=2))
+
+
+@pytest.mark.parametrize("form", ["functional", "module", "size"])
+def test_a_nearest_upsampling_of_an_image_of_height_one_is_exact(form):
+    """Accepted and wrong before: the IR holds a 1-d signal as ``(C, 1, L)``, and a ``(C, 1,
+    W)`` map was taken for one whatever its torch rank, so only its width was upsampled
+    (the float target returned ``(4, 1, 4)`` spikes where snnTorch returns ``(4, 2, 4)``);
+    the traced step's rank (4: an image) now decides, as it did for bilinear resampling."""
+    _, _, g = deploys_like_snntorch(UpsampleHeightOne(form), (3, 4, 6), T)
+    assert g.infer_shapes()["lif1"] == (4, 2, 4)

@@ -141,6 +141,10 @@ def check_model(spec: ModelSpec, tmp: Path, sim: bool = True, cli: bool = True) 
         comp = compile_graph(g, calib=None, x_default=x, timesteps=T)
     except UserError as exc:
         _one_line(exc)
+        if cli:
+            ck = save_checkpoint(model, tmp / "m.pt", spec.input_shape, T,
+                                 arch=f"{spec.name}:Net")
+            _cli_refuses(ck, tmp / "cli", "loihi2-sim")
         return "exact"
     want = run_float(comp.folded_graph, x, T).spikes
     sim_follows(comp.graph, x, T, want)

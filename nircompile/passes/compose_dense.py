@@ -174,8 +174,11 @@ class ComposeDense:
 
     name = "compose-dense"
 
-    def __init__(self, max_entries: int = MAX_ENTRIES):
+    def __init__(self, max_entries: int = MAX_ENTRIES, upsampling: bool = True):
         self.max_entries = int(max_entries)
+        #: also compose the nearest upsamplings ``compose-upsample`` left (the chip's
+        #: pipeline; an exporter with an upsampling node of its own keeps them)
+        self.upsampling = upsampling
         self.report = {}
 
     def __call__(self, graph: Graph):
@@ -203,14 +206,14 @@ class ComposeDense:
         self.report = {"composed": done, "flattened_populations": flattened}
         return graph, bool(done)
 
-    @staticmethod
-    def _next(graph: Graph) -> str | None:
+    def _next(self, graph: Graph) -> str | None:
         """The next node to compose: an IndexMap, a bilinear resampling, an adaptive
         average pool that does not tile its input or a nearest upsampling that
         ``compose-upsample`` left (a neuron reads it), or a synapse reading a linear node."""
         for n in graph.topo_order():
             node = graph.node(n)
-            if isinstance(node, (IndexMap, Interpolate, AdaptiveAvgPool2d, Upsample)):
+            if isinstance(node, (IndexMap, Interpolate, AdaptiveAvgPool2d)) or (
+                    self.upsampling and isinstance(node, Upsample)):
                 return n
             if isinstance(node, LINEAR_NODES) and node.is_synapse and len(graph.inputs(n)) == 1:
                 (src,) = graph.inputs(n)

@@ -54,9 +54,9 @@ import torch
 import torch.nn.functional as F
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, Conv2d, ConvTranspose2d, Flatten, Graph, GraphError,
-                           IndexMap, Interpolate, LeakyReadout, Linear, MembraneOutput, Scale,
-                           SumPool2d, Upsample)
+from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, Conv2d, ConvTranspose2d, Flatten,
+                           Graph, GraphError, IndexMap, Interpolate, LeakyReadout, Linear,
+                           MembraneOutput, Scale, SumPool2d, Upsample)
 
 from .compose_dense import MAX_ENTRIES, ComposeDense
 from .fold import _out_channels_of
@@ -685,15 +685,17 @@ class ComposeConvs:
 
 def exact_linear_forms(graph: Graph) -> Graph:
     """``graph`` with constant factors folded, nearest upsampling composed where a
-    composite synapse exists and index-map chains composed into dense groups (exact; what
-    is left keeps its node), for exporters that read the float graph (NIR)."""
+    composite synapse exists and index-map chains (and adaptive average pools that do not
+    tile their input) composed into dense groups (exact; what is left keeps its node), for
+    exporters that read the float graph (NIR)."""
     if graph.of_type(Scale):
         graph, _ = FoldScale(keep=_rounding_factors(graph))(graph)
     if graph.of_type(Upsample):
         graph, _ = ComposeUpsample(strict=False)(graph)
-    if graph.of_type(IndexMap) or graph.of_type(Interpolate):
+    if graph.of_type(IndexMap) or graph.of_type(Interpolate) or graph.of_type(
+            AdaptiveAvgPool2d):
         try:
-            graph, _ = ComposeDense()(graph.copy())
+            graph, _ = ComposeDense(upsampling=False)(graph.copy())
         except (UserError, GraphError):
             # a chain with no dense form, or one whose flat population would meet a
             # spatial one (a Concat of a sliced branch): the exporter names the index
