@@ -237,7 +237,17 @@ class FloatExecutor:
 
     def _op_BatchNorm2d(self, n, node, args, x):
         p = self.params[n]
-        return F.batch_norm(args[0], p["mean"], p["var"], p["weight"], p["bias"], False, 0.0,
+        a = args[0]
+        if node.__dict__.get("strided_input") and a.ndim > 1 and a.shape[0] > 1 and \
+                a.is_contiguous():
+            # the model normed a strided view of its input (``x[:, step]`` of a batch-first
+            # sequence): torch's batch_norm takes another kernel for a tensor that is not
+            # contiguous, whose float32 results differ in the last bit; the same layout
+            # gives the same kernel
+            buf = a.new_empty((a.shape[0], 2) + tuple(a.shape[1:]))
+            buf[:, 0] = a
+            a = buf[:, 0]
+        return F.batch_norm(a, p["mean"], p["var"], p["weight"], p["bias"], False, 0.0,
                             node.eps)
 
     def _op_GroupNorm(self, n, node, args, x):

@@ -442,7 +442,9 @@ def torch_models(draw) -> ModelSpec:
     g = _Gen(draw, draw(st.integers(0, 2**31 - 1)), loop)
     kind = draw(st.sampled_from(["img", "img", "img", "flat", "sig"]))
     if kind == "img":
-        shape = (draw(st.integers(1, 3)), draw(st.integers(3, 7)), draw(st.integers(3, 7)))
+        # now and then an image of height 1 or 2 (a (C, 1, W) map is not a 1-d signal)
+        h = draw(st.sampled_from([1, 2, 3, 4, 5, 6, 7, 4, 5, 6]))
+        shape = (draw(st.integers(1, 3)), h, draw(st.integers(3, 7)))
     elif kind == "sig":
         shape = (draw(st.integers(1, 3)), draw(st.integers(5, 10)))
     else:

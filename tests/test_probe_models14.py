@@ -297,3 +297,38 @@ def test_a_nearest_upsampling_of_an_image_of_height_one_is_exact(form):
     the traced step's rank (4: an image) now decides, as it did for bilinear resampling."""
     _, _, g = deploys_like_snntorch(UpsampleHeightOne(form), (3, 4, 6), T)
     assert g.infer_shapes()["lif1"] == (4, 2, 4)
+
+
+# --- a norm of the input in a loop over a batch-first sequence ------------------------------
+
+class NormOfBatchFirstSteps(nn.Module):
+    """``lif(fc(bn(x[:, step])))`` (``BatchNorm1d`` of a flat frame) or ``lif(conv(bn(x[:,
+    step])))`` (``BatchNorm2d`` of an image), the tutorials' loop over a batch-first
+    ``[B, T, ...]`` sequence."""
+
+    def __init__(self, image):
+        super().__init__()
+        self.image = image
+        self.bn = nn.BatchNorm2d(2) if image else nn.BatchNorm1d(5)
+        self.syn = nn.Conv2d(2, 3, 3) if image else nn.Linear(5, 3)
+        self.lif = snn.Leaky(beta=0.9, threshold=0.5)
+
+    def forward(self, x):
+        mem = self.lif.init_leaky()
+        spk_rec, mem_rec = [], []
+        for step in range(T):
+            spk, mem = self.lif(self.syn(self.bn(x[:, step])), mem)
+            spk_rec.append(spk)
+            mem_rec.append(mem)
+        return torch.stack(spk_rec), torch.stack(mem_rec)
+
+
+@pytest.mark.parametrize("image", [False, True])
+def test_a_norm_of_batch_first_steps_is_bit_exact(image):
+    """Accepted and a last bit off before: ``x[:, step]`` of a batch of two is a strided
+    view, which torch's ``batch_norm`` computes with another kernel than the contiguous
+    frame the float target normed (membranes 1 ULP apart); the norm now reads the same
+    layout."""
+    from helpers.snn import loop_deploys
+    loop_deploys(NormOfBatchFirstSteps(image), (2, 4, 4) if image else (5,), T,
+                 layout="x[:, step]")
