@@ -332,3 +332,35 @@ def test_a_norm_of_batch_first_steps_is_bit_exact(image):
     from helpers.snn import loop_deploys
     loop_deploys(NormOfBatchFirstSteps(image), (2, 4, 4) if image else (5,), T,
                  layout="x[:, step]")
+
+
+# --- constant factors of a concatenation ------------------------------------------------------
+
+class LapicqueOfConcats(nn.Module):
+    """Two ``snn.Lapicque`` layers reading a concatenation: of two populations' spikes
+    (``torch.cat([spk1, spk0], 1)``, a skip) and of two 1x1 convolutions' currents."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv0, self.lif0 = nn.Conv2d(2, 2, 3, padding=1), _lk()
+        self.conv1, self.lif1 = nn.Conv2d(2, 3, 3, padding=1), _lk()
+        self.conva, self.convb = nn.Conv2d(2, 2, 1), nn.Conv2d(2, 1, 1)
+        self.lif2 = snn.Lapicque(R=2.0, C=0.01, time_step=0.01, threshold=0.6,
+                                 init_hidden=True)
+        self.lif3 = snn.Lapicque(R=2.0, C=0.01, time_step=0.01, threshold=0.6,
+                                 init_hidden=True)
+
+    def forward(self, x):
+        s0 = self.lif0(self.conv0(x))
+        s1 = self.lif1(self.conv1(s0))
+        s2 = self.lif2(torch.cat([s1, s0], dim=1))
+        return s2, self.lif3(torch.cat([self.conva(s0), self.convb(s0)], dim=1))
+
+
+def test_lapicque_factors_of_a_concatenation_deploy():
+    """After the diagonal-synapse rule above, refused as ``lif2.in0.diagonal: a grouped
+    convolution (groups=5) reads the concatenation cat; not supported`` (spikes) and the
+    factor of concatenated currents as a factor feeding a neuron: a factor of a
+    concatenation is each part's factor (``c cat(a, b) = cat(c_a a, c_b b)``), folded into
+    the synapse computing the part, or a diagonal group of each part."""
+    deploys_like_snntorch(LapicqueOfConcats(), (2, 4, 4), T)

@@ -13,7 +13,9 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
   ``Linear`` for a flat tensor) with weight ``c``, exact, and so is a scaled tensor a neuron
   reads where no synapse computes it (``lif(c * x)`` of the input, a max pool or a neuron's
   spikes: ``snn.Lapicque``'s factors after a ``MaxPool2d``); a factor of a factor is one
-  factor, their product (``Lapicque``'s ``R``, ``1 / (R C)``, ``dt`` in a row). A factor
+  factor, their product (``Lapicque``'s ``R``, ``1 / (R C)``, ``dt`` in a row), and a factor
+  of a concatenation is each part's channels of it (into the synapse computing the part,
+  or a diagonal synapse per part). A factor
   that varies within a channel, or a scaled tensor feeding anything else, is refused naming
   the node.
 * ``lower-reset-none`` — a LIF with ``reset="none"`` whose only consumers are membrane
@@ -54,8 +56,8 @@ import torch
 import torch.nn.functional as F
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, Conv2d, ConvTranspose2d, Flatten,
-                           Graph, GraphError, IndexMap, Interpolate, LeakyReadout, Linear,
+from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, Concat, Conv2d, ConvTranspose2d,
+                           Flatten, Graph, GraphError, IndexMap, Interpolate, LeakyReadout, Linear,
                            MembraneOutput, Scale, SumPool2d, Upsample)
 
 from .compose_dense import MAX_ENTRIES, ComposeDense
@@ -186,17 +188,39 @@ class FoldScale:
                 direct = list(dict.fromkeys(d for d in graph.consumers(n)
                                             if isinstance(graph.node(d), (Add, LIF))))
                 if direct:
-                    diag = graph.unique_name(f"{n}.diagonal")
-                    graph.add(diag, _diagonal_synapse(v, shapes[n], n), [src])
+                    diag = self._diagonal(graph, n, src, v, shapes)
                     for d in direct:
                         graph.replace_input(d, n, diag)
                 if graph.consumers(n):
                     self._into_consumers(graph, n, src, v, shapes)
             graph.redirect(n, src)
             graph.remove(n)
+            if isinstance(graph.node(src), Concat) and not graph.consumers(src):
+                graph.remove(src)     # its parts now feed the diagonal synapses
             done.append(n)
         self.report = {"folded": done}
         return graph, bool(done)
+
+    @staticmethod
+    def _diagonal(graph: Graph, n: str, src: str, v, shapes) -> str:
+        """The diagonal synapse of ``src * v``; of a concatenation, the concatenation of
+        each part's diagonal synapse (its channels of ``v``), which ``lower-concat`` makes
+        the sum of widened groups as for any concatenation of currents."""
+        parts = graph.inputs(src) if isinstance(graph.node(src), Concat) and len(
+            shapes[src]) == 3 else None
+        if not parts:
+            diag = graph.unique_name(f"{n}.diagonal")
+            graph.add(diag, _diagonal_synapse(v, shapes[n], n), [src])
+            return diag
+        names, off = [], 0
+        for p in parts:
+            c = shapes[p][0]
+            names.append(graph.unique_name(f"{n}.diagonal[{p}]"))
+            graph.add(names[-1], _diagonal_synapse(v[off:off + c], shapes[p], n), [p])
+            off += c
+        cat = graph.unique_name(f"{n}.diagonal")
+        graph.add(cat, Concat(), names)
+        return cat
 
     def _merge_chain(self, graph: Graph, pending: list[str], shapes) -> bool:
         """One factor ``b`` of a factor ``a`` read by ``b`` alone made the one factor
@@ -235,6 +259,20 @@ class FoldScale:
                     graph.inputs(src)):
             for b in graph.inputs(src):
                 self._into_source(graph, src, b, v)
+            return True
+        if isinstance(node, Concat) and len(set(graph.inputs(src))) == len(graph.inputs(src)):
+            # c * cat(a, b) = cat(c_a * a, c_b * b): each part's channels of the factor into
+            # the synapse that computes the part
+            parts = graph.inputs(src)
+            shapes = graph.infer_shapes()
+            if not all(graph.consumers(b) == [src] and isinstance(
+                    graph.node(b), _WEIGHTED + (SumPool2d,)) for b in parts):
+                return False
+            off = 0
+            for b in parts:
+                c = shapes[b][0]
+                self._into_source(graph, src, b, v[off:off + c])
+                off += c
             return True
         return False
 
