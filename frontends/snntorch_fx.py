@@ -1210,20 +1210,6 @@ def uninitialised(model: nn.Module) -> str | None:
     return None
 
 
-def _note_strided_norms(graph: Graph, loop: dict) -> None:
-    """Mark the norms of the input in a loop that reads the input by a step on an axis
-    after the batch axis (``x[:, step]``, ``x[..., step]``): each step's frame is a strided
-    view there, which torch's batch_norm computes with another kernel (float32 results a
-    last bit apart); the executor gives the norm the same layout (``strided_input``)."""
-    from nircompile.ir import BatchNorm2d
-    index = loop.get("time_index")
-    if not index or index == "x[step]":
-        return
-    for n in graph.of_type(BatchNorm2d):
-        if all(i in graph.input_names() for i in graph.inputs(n)):
-            graph.node(n).__dict__["strided_input"] = True
-
-
 def trace(model: nn.Module, input_shape) -> Graph:
     """Trace one timestep of ``model`` (see module docstring) into an IR graph.
 
@@ -1293,7 +1279,6 @@ def trace(model: nn.Module, input_shape) -> Graph:
                                f"{tuple(input_shape)} frame{frame_hint(loop)}")
     if step is not None:
         graph.meta["time_loop"] = loop
-        _note_strided_norms(graph, loop)
     graph.check()
     roles = getattr(model, "output_roles", None) or ()
     graph.meta["output_roles"] = {o: str(r) for o, r in zip(graph.output_names(), roles) if r}

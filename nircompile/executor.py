@@ -237,17 +237,7 @@ class FloatExecutor:
 
     def _op_BatchNorm2d(self, n, node, args, x):
         p = self.params[n]
-        a = args[0]
-        if node.__dict__.get("strided_input") and a.ndim > 1 and a.shape[0] > 1 and \
-                a.is_contiguous():
-            # the model normed a strided view of its input (``x[:, step]`` of a batch-first
-            # sequence): torch's batch_norm takes another kernel for a tensor that is not
-            # contiguous, whose float32 results differ in the last bit; the same layout
-            # gives the same kernel
-            buf = a.new_empty((a.shape[0], 2) + tuple(a.shape[1:]))
-            buf[:, 0] = a
-            a = buf[:, 0]
-        return F.batch_norm(a, p["mean"], p["var"], p["weight"], p["bias"], False, 0.0,
+        return F.batch_norm(args[0], p["mean"], p["var"], p["weight"], p["bias"], False, 0.0,
                             node.eps)
 
     def _op_GroupNorm(self, n, node, args, x):
@@ -478,6 +468,28 @@ def frames_view(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return x
 
 
+#: how a traced time loop reads its step's frame, by ``graph.meta["time_loop"]["time_index"]``:
+#: the axis of the sequence the step indexes
+_STEP_AXIS = {"x[step]": 0, "x[:, step]": 1}
+
+
+def step_inputs(graph: Graph, xt: torch.Tensor, timesteps: int):
+    """The input tensor of each step ``t``, a function of ``t``: ``xt`` itself, or, where
+    the model's traced loop reads its input by the step (``x[step]``, ``x[:, step]``),
+    that step's view of ``xt`` repeated along the time axis, the same memory layout
+    (offset and strides) the model's own forward reads from the repeated frame. torch's
+    kernels pick their paths by layout (a GEMM by the alignment of the view, batch_norm by
+    contiguity), and their float32 results differ in the last bit between paths."""
+    loop = graph.meta.get("time_loop") or {}
+    axis = _STEP_AXIS.get(loop.get("time_index")) if isinstance(loop, dict) else None
+    if axis is None or timesteps < 2:
+        return lambda t: xt
+    reps = [1] * (xt.dim() + 1)
+    reps[axis] = timesteps
+    seq = xt.unsqueeze(axis).repeat(*reps)
+    return lambda t: seq.select(axis, t)
+
+
 def run_float(graph: Graph, x, timesteps: int, record_mem: list[str] | None = None,
               device: str = "cpu", progress=None) -> FloatRun:
     """Run ``graph`` for ``timesteps`` steps on the frame ``x`` (same frame every step).
@@ -497,8 +509,9 @@ def run_float(graph: Graph, x, timesteps: int, record_mem: list[str] | None = No
     spikes: dict[str, np.ndarray] = {}
     outputs = {n: [] for n in outs}
     mems = {n: [] for n in record_mem}
+    frame = step_inputs(graph, xt, timesteps)
     for t in range(timesteps):
-        vals = ex.step(xt)
+        vals = ex.step(frame(t))
         for n in lifs:
             u8 = ex.spikes_u8.get(n)   # readouts (no spikes) have none: their zeros
             u8 = (vals[n].to(torch.uint8) if u8 is None else u8).cpu().numpy()

@@ -12,8 +12,8 @@ import pytest
 import snntorch as snn
 import torch
 import torch.nn.functional as F
-from helpers.snn import (deploys_like_snntorch, refused_at_compile, refused_at_trace,
-                         same_as_snntorch)
+from helpers.snn import (deploys_like_snntorch, loop_deploys, refused_at_compile,
+                         refused_at_trace, same_as_snntorch)
 from torch import nn
 
 from nircompile.executor import run_float
@@ -327,11 +327,47 @@ class NormOfBatchFirstSteps(nn.Module):
 def test_a_norm_of_batch_first_steps_is_bit_exact(image):
     """Accepted and a last bit off before: ``x[:, step]`` of a batch of two is a strided
     view, which torch's ``batch_norm`` computes with another kernel than the contiguous
-    frame the float target normed (membranes 1 ULP apart); the norm now reads the same
-    layout."""
-    from helpers.snn import loop_deploys
+    frame the float target normed (membranes 1 ULP apart); each step now reads its view of
+    the repeated frame, the model's own layout (``executor.step_inputs``)."""
     loop_deploys(NormOfBatchFirstSteps(image), (2, 4, 4) if image else (5,), T,
                  layout="x[:, step]")
+
+
+class TimeMajorMLP(nn.Module):
+    """The tutorials' MLP loop over a time-major ``[T, B, 7]`` sequence, ``fc1(x[step])``,
+    returning stacked spikes and membranes (the fuzzer's case)."""
+
+    def __init__(self):
+        super().__init__()
+        self.fc1 = nn.Linear(7, 6)
+        self.lif1 = snn.Leaky(beta=torch.linspace(0.75, 0.9, 6), threshold=0.5)
+
+    def forward(self, x):
+        mem = self.lif1.init_leaky()
+        spk_rec, mem_rec = [], []
+        for step in range(T):
+            spk, mem = self.lif1(self.fc1(x[step]), mem)
+            spk_rec.append(spk)
+            mem_rec.append(mem)
+        return torch.stack(spk_rec), torch.stack(mem_rec)
+
+
+def test_a_linear_of_time_major_steps_is_bit_exact():
+    """Accepted and a last bit off before: ``x[step]`` of the repeated frame starts at an
+    offset of ``step`` frames, and torch's GEMM takes its path by the view's alignment
+    (``fc(buf[1]) != fc(x)`` in the last bit for about a third of random 7 -> 6 layers), so
+    the float target's membranes differed from snnTorch's on some steps."""
+    gen = torch.Generator().manual_seed(0)
+    bad = 0
+    for _ in range(20):   # (the layer whose GEMM differs is found by trying; any seed does)
+        fc = nn.Linear(7, 6)
+        with torch.no_grad():
+            fc.weight.copy_(torch.rand(6, 7, generator=gen) * 2 - 1)
+        x = torch.rand(2, 7, generator=gen)
+        seq = x[None].repeat(T, 1, 1)
+        bad += any(bool((fc(seq[k]) != fc(x)).any()) for k in range(T))
+    assert bad      # the premise: the layout changes the float32 result
+    loop_deploys(TimeMajorMLP(), (7,), T, layout="x[step]")
 
 
 # --- constant factors of a concatenation ------------------------------------------------------

@@ -48,7 +48,7 @@ from nircompile.errors import UserError
 from nircompile.executor import run_float
 from nircompile.frontends.snntorch_fx import trace
 
-EXAMPLES = int(os.environ.get("TORCH_FUZZ_EXAMPLES", "40"))
+EXAMPLES = int(os.environ.get("TORCH_FUZZ_EXAMPLES", "100"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
                 suppress_health_check=list(HealthCheck))
 

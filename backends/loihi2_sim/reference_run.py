@@ -30,7 +30,7 @@ import time
 import numpy as np
 import torch
 
-from nircompile.executor import FloatExecutor, FloatRun, as_batch
+from nircompile.executor import FloatExecutor, FloatRun, as_batch, step_inputs
 from nircompile.passes.fidelity import memory_order
 from nircompile.ir import LIF, MembraneOutput, Readout
 
@@ -92,9 +92,10 @@ class ReferenceRun:
             ex = FloatExecutor(self.graph, self.device, spikes_uint8=True,
                                channels_last=self.channels_last)
             xt = self.x.to(ex.device)
+            frame = step_inputs(self.graph, xt, self.timesteps)
             keep = set(self.lifs) | set(self.value_names)
             vals_t = {o: [] for o in self.value_names}
-            for _ in range(self.timesteps):
+            for t in range(self.timesteps):
                 with (slots.step(self._cancel) if slots is not None
                       else contextlib.nullcontext()):
                     if self._cancel.is_set():
@@ -102,7 +103,7 @@ class ReferenceRun:
                     n = threads() if callable(threads) else threads
                     if n and n != torch.get_num_threads():
                         torch.set_num_threads(n)
-                    vals = ex.step(xt, keep=keep if self.steps_done >= self.early
+                    vals = ex.step(frame(t), keep=keep if self.steps_done >= self.early
                                    else keep | set(self.early_values))
                     for name in self.lifs:    # the uint8 spikes the fused update wrote
                         u8 = ex.spikes_u8.get(name)
