@@ -485,7 +485,9 @@ def step_inputs(graph: Graph, xt: torch.Tensor, timesteps: int):
     if axis is None or timesteps < 2:
         return lambda t: xt
     reps = [1] * (xt.dim() + 1)
-    reps[axis] = timesteps
+    # as long as the loop the model runs (its strides: a batch-first sequence's batch
+    # stride is its length), at least the steps asked for
+    reps[axis] = max(timesteps, int(loop.get("steps") or 0))
     seq = xt.unsqueeze(axis).repeat(*reps)
     return lambda t: seq.select(axis, t)
 
