@@ -205,21 +205,24 @@ def test_a_nearest_upsampling_read_by_a_neuron_deploys(form):
 
 class NormOfFlatSpikes(nn.Module):
     """``fc(bn(spk.view(spk.size(0), -1)))``: a ``BatchNorm1d`` of a conv layer's flattened
-    spikes (or of the flattened input: ``form="input"``) read by a Linear."""
+    spikes (of the flattened input: ``form="input"``; of the flattened concatenation of the
+    spikes and the input: ``form="skip"``) read by a Linear."""
 
     def __init__(self, form="spikes"):
         super().__init__()
         self.form = form
         self.conv1, self.lif1 = nn.Conv2d(2, 3, 3, padding=1), _lk()
-        n = 2 * 16 if form == "input" else 3 * 16
+        n = {"input": 2, "spikes": 3, "skip": 5}[form] * 16
         self.bn, self.fc, self.lif2 = nn.BatchNorm1d(n), nn.Linear(n, 5), _lk()
 
     def forward(self, x):
         s = x if self.form == "input" else self.lif1(self.conv1(x))
+        if self.form == "skip":     # a skip: the spikes beside the input, then flattened
+            s = torch.cat([s, x], dim=1)
         return self.lif2(self.fc(self.bn(s.view(s.size(0), -1))))
 
 
-@pytest.mark.parametrize("form", ["spikes", "input"])
+@pytest.mark.parametrize("form", ["spikes", "input", "skip"])
 def test_a_batchnorm1d_of_flattened_spikes_deploys(form):
     """Refused before: ``bn (BatchNorm2d) follows view (Flatten); only a norm right after a
     Conv2d, ... can be folded``; the flattening of spikes is still spikes, so the norm folds

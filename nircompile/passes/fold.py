@@ -262,11 +262,25 @@ def _reader_problem(graph: Graph, norm_name: str, norm, src: str, reader: str) -
             "it; move the norm before the neuron or remove it")
 
 
+def _of_spikes(graph: Graph, n: str) -> bool:
+    """Whether ``n`` holds spikes or the input, not a synapse's output: a neuron population,
+    the Input, or a flattening or concatenation of such values (``BatchNorm1d`` of
+    ``torch.cat([spk_a, spk_b], 1).flatten(1)``)."""
+    node = graph.node(n)
+    if isinstance(node, (LIF, Input)):
+        return True
+    if isinstance(node, Flatten) and len(graph.inputs(n)) == 1:
+        return _of_spikes(graph, graph.inputs(n)[0])
+    if isinstance(node, Concat) and graph.inputs(n):
+        return all(_of_spikes(graph, i) for i in graph.inputs(n))
+    return False
+
+
 class FoldBatchNorm:
     """Fold every BatchNorm2d into the preceding conv / transposed conv / linear (exact),
     also through an unpadded average pool or a nearest upsampling between them; a norm of
-    spikes (or of the input), also of their flattening (``BatchNorm1d`` of ``spk.view(B,
-    -1)``), into the Linear / unpadded Conv2d layers reading it."""
+    spikes (or of the input), also of their flattening or concatenation (``BatchNorm1d``
+    of ``spk.view(B, -1)``), into the Linear / Conv2d layers reading it."""
 
     name = "fold-batchnorm"
 
@@ -280,11 +294,7 @@ class FoldBatchNorm:
             A = bn.weight.astype(np.float64) / np.sqrt(bn.var.astype(np.float64) + bn.eps)
             B = bn.bias.astype(np.float64) - bn.mean.astype(np.float64) * A
             (src,) = graph.inputs(n)
-            if isinstance(graph.node(src), Flatten) and len(graph.inputs(src)) == 1:
-                (spikes,) = graph.inputs(src)   # BatchNorm1d of flattened spikes or input
-                if isinstance(graph.node(spikes), (LIF, Input)):
-                    src = spikes
-            if isinstance(graph.node(src), (LIF, Input)):
+            if _of_spikes(graph, src):
                 fold_into_readers(graph, n, A, B)
             else:
                 fold_affine(graph, n, A, B)
