@@ -18,14 +18,15 @@ does) is either
 1. traced, its float target equal to the module's own snnTorch forward bit for bit on every
    output (the run's trace check agrees), and its loihi2-sim lowering (fast engine equal to
    the reference engine) following the folded float graph, or refused by the lowering in
-   one line; or
+   one line (the CLI's loihi2-sim run too: exit 2, one line); or
 2. refused in ONE line (an ``UnsupportedModel`` / ``UserError``; through the CLI: exit 2,
    one line, no traceback).
 
 Never accepted-and-wrong, never a traceback.
 
-The fixed profile (derandomized, ``max_examples`` below) keeps the file fast; set
-``TORCH_FUZZ_EXAMPLES`` to hunt with more.
+The fixed profile (derandomized, ``max_examples`` below: about 30 s on 2 cores) keeps the
+file fast; set ``TORCH_FUZZ_EXAMPLES`` to hunt with more. What the hunts found is in
+``tests/test_probe_models14.py``, one regression each.
 """
 
 from __future__ import annotations
