@@ -8,8 +8,12 @@ group (a form every target runs). ``compose-dense`` (after the structured compos
 the composite has one) takes every chain that is left:
 
 * a chain holding an :class:`~nircompile.ir.IndexMap` (a reshape, unflatten, permute,
-  transpose or index map between layers) or an :class:`~nircompile.ir.Interpolate` (a
-  bilinear resampling), or
+  transpose or index map between layers), an :class:`~nircompile.ir.Interpolate` (a
+  bilinear resampling) or an :class:`~nircompile.ir.AdaptiveAvgPool2d` whose windows do
+  not tile its input (``canonicalize`` made every tiling one an ``AvgPool2d``; one read by
+  ``Flatten -> Linear`` was folded into the Linear) or an :class:`~nircompile.ir.Upsample`
+  that ``compose-upsample`` could not compose (a neuron reads the upsampled spikes, or the
+  upsampled current of a conv with no transposed-conv form), or
 * a synapse reading another linear node that no structured pass could compose (an
   overlapping pool into a padded conv, two convolutions whose outer padding makes them
   inexact as one conv, ``Linear -> Unflatten -> Conv``).
@@ -170,8 +174,11 @@ class ComposeDense:
 
     name = "compose-dense"
 
-    def __init__(self, max_entries: int = MAX_ENTRIES):
+    def __init__(self, max_entries: int = MAX_ENTRIES, upsampling: bool = True):
         self.max_entries = int(max_entries)
+        #: also compose the nearest upsamplings ``compose-upsample`` left (the chip's
+        #: pipeline; an exporter with an upsampling node of its own keeps them)
+        self.upsampling = upsampling
         self.report = {}
 
     def __call__(self, graph: Graph):
@@ -199,13 +206,14 @@ class ComposeDense:
         self.report = {"composed": done, "flattened_populations": flattened}
         return graph, bool(done)
 
-    @staticmethod
-    def _next(graph: Graph) -> str | None:
-        """The next node to compose: an IndexMap or a bilinear resampling, or a synapse
-        reading a linear node."""
+    def _next(self, graph: Graph) -> str | None:
+        """The next node to compose: an IndexMap, a bilinear resampling, an adaptive
+        average pool that does not tile its input or a nearest upsampling that
+        ``compose-upsample`` left (a neuron reads it), or a synapse reading a linear node."""
         for n in graph.topo_order():
             node = graph.node(n)
-            if isinstance(node, (IndexMap, Interpolate)):
+            if isinstance(node, (IndexMap, Interpolate, AdaptiveAvgPool2d)) or (
+                    self.upsampling and isinstance(node, Upsample)):
                 return n
             if isinstance(node, LINEAR_NODES) and node.is_synapse and len(graph.inputs(n)) == 1:
                 (src,) = graph.inputs(n)

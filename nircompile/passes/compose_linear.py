@@ -10,8 +10,14 @@ synapse groups next to them, keeping the structured form (conv, transposed conv,
   ``graded_spikes_factor``) multiplies the consumer's weight along its input channels (a
   pool becomes a depthwise convolution); a scaled tensor added to another (``a - spk`` is
   ``a + (-1) * spk``) is a synapse of its own: a depthwise 1x1 convolution (a diagonal
-  ``Linear`` for a flat tensor) with weight ``c``, exact. A factor that varies within a
-  channel, or a scaled tensor feeding anything else, is refused naming the node.
+  ``Linear`` for a flat tensor) with weight ``c``, exact, and so is a scaled tensor a neuron
+  reads where no synapse computes it (``lif(c * x)`` of the input, a max pool or a neuron's
+  spikes: ``snn.Lapicque``'s factors after a ``MaxPool2d``); a factor of a factor is one
+  factor, their product (``Lapicque``'s ``R``, ``1 / (R C)``, ``dt`` in a row), and a factor
+  of a concatenation is each part's channels of it (into the synapse computing the part,
+  or a diagonal synapse per part). A factor
+  that varies within a channel, or a scaled tensor feeding anything else, is refused naming
+  the node.
 * ``lower-reset-none`` — a LIF with ``reset="none"`` whose only consumers are membrane
   outputs (the leaky-integrator readout returning ``mem``) becomes a
   :class:`~nircompile.ir.LeakyReadout` (it never spikes, so it never resets: the same
@@ -50,9 +56,9 @@ import torch
 import torch.nn.functional as F
 
 from nircompile.errors import UserError
-from nircompile.ir import (LIF, Add, Conv2d, ConvTranspose2d, Flatten, Graph, GraphError,
-                           IndexMap, Interpolate, LeakyReadout, Linear, MembraneOutput, Scale,
-                           SumPool2d, Upsample)
+from nircompile.ir import (LIF, AdaptiveAvgPool2d, Add, Concat, Conv2d, ConvTranspose2d,
+                           Flatten, Graph, GraphError, IndexMap, Interpolate, LeakyReadout, Linear,
+                           MembraneOutput, Scale, SumPool2d, Upsample)
 
 from .compose_dense import MAX_ENTRIES, ComposeDense
 from .fold import _out_channels_of
@@ -164,8 +170,10 @@ class FoldScale:
                        and m not in self.keep]
             if not pending:
                 break
-            n = pending[0]
             shapes = graph.infer_shapes()
+            if self._merge_chain(graph, pending, shapes):
+                continue
+            n = pending[0]
             (src,) = graph.inputs(n)
             v = _per_channel(graph.node(n).value, shapes[n], n)
             if isinstance(graph.node(src), SumPool2d) and graph.consumers(src) == [n]:
@@ -176,19 +184,61 @@ class FoldScale:
                 except UserError:
                     self._into_source(graph, n, src, v)
             elif not self._into_source(graph, n, src, v):
-                adds = [d for d in graph.consumers(n) if isinstance(graph.node(d), Add)]
-                if adds:   # a term of a sum: no consumer weights to fold it into
-                    diag = graph.unique_name(f"{n}.diagonal")
-                    graph.add(diag, _diagonal_synapse(v, shapes[n], n), [src])
-                    for d in adds:
+                # a term of a sum, or a neuron's input: no consumer weights to fold it into
+                direct = list(dict.fromkeys(d for d in graph.consumers(n)
+                                            if isinstance(graph.node(d), (Add, LIF))))
+                if direct:
+                    diag = self._diagonal(graph, n, src, v, shapes)
+                    for d in direct:
                         graph.replace_input(d, n, diag)
                 if graph.consumers(n):
                     self._into_consumers(graph, n, src, v, shapes)
             graph.redirect(n, src)
             graph.remove(n)
+            if isinstance(graph.node(src), Concat) and not graph.consumers(src):
+                graph.remove(src)     # its parts now feed the diagonal synapses
             done.append(n)
         self.report = {"folded": done}
         return graph, bool(done)
+
+    @staticmethod
+    def _diagonal(graph: Graph, n: str, src: str, v, shapes) -> str:
+        """The diagonal synapse of ``src * v``; of a concatenation, the concatenation of
+        each part's diagonal synapse (its channels of ``v``), which ``lower-concat`` makes
+        the sum of widened groups as for any concatenation of currents."""
+        parts = graph.inputs(src) if isinstance(graph.node(src), Concat) and len(
+            shapes[src]) == 3 else None
+        if not parts:
+            diag = graph.unique_name(f"{n}.diagonal")
+            graph.add(diag, _diagonal_synapse(v, shapes[n], n), [src])
+            return diag
+        names, off = [], 0
+        for p in parts:
+            c = shapes[p][0]
+            names.append(graph.unique_name(f"{n}.diagonal[{p}]"))
+            graph.add(names[-1], _diagonal_synapse(v[off:off + c], shapes[p], n), [p])
+            off += c
+        cat = graph.unique_name(f"{n}.diagonal")
+        graph.add(cat, Concat(), names)
+        return cat
+
+    def _merge_chain(self, graph: Graph, pending: list[str], shapes) -> bool:
+        """One factor ``b`` of a factor ``a`` read by ``b`` alone made the one factor
+        ``a * b`` (per channel, the product in float64 rounded to float32, as every fold
+        rounds); False where there is none."""
+        for b in pending:
+            (a,) = graph.inputs(b)
+            if (not isinstance(graph.node(a), Scale) or a in self.keep
+                    or graph.consumers(a) != [b]):
+                continue
+            va = _per_channel(graph.node(a).value, shapes[a], a)
+            vb = _per_channel(graph.node(b).value, shapes[b], b)
+            shp = (-1,) + (1,) * (len(shapes[a]) - 1)
+            graph.node(a).value = (va * vb).astype(np.float32).reshape(shp)
+            graph.redirect(b, a)
+            graph.remove(b)
+            return True
+        return False
 
     def _into_source(self, graph: Graph, n: str, src: str, v) -> bool:
         node = graph.node(src)
@@ -209,6 +259,20 @@ class FoldScale:
                     graph.inputs(src)):
             for b in graph.inputs(src):
                 self._into_source(graph, src, b, v)
+            return True
+        if isinstance(node, Concat) and len(set(graph.inputs(src))) == len(graph.inputs(src)):
+            # c * cat(a, b) = cat(c_a * a, c_b * b): each part's channels of the factor into
+            # the synapse that computes the part
+            parts = graph.inputs(src)
+            shapes = graph.infer_shapes()
+            if not all(graph.consumers(b) == [src] and isinstance(
+                    graph.node(b), _WEIGHTED + (SumPool2d,)) for b in parts):
+                return False
+            off = 0
+            for b in parts:
+                c = shapes[b][0]
+                self._into_source(graph, src, b, v[off:off + c])
+                off += c
             return True
         return False
 
@@ -440,8 +504,12 @@ class ComposeUpsample:
                     self._into_linear(graph, u, d, shapes)
                     done.append(f"{u}+{d}")
                     continue
-                if not self.strict or node.is_synapse:
-                    continue  # a synapse reading it: compose-dense makes the pair one matrix
+                if not self.strict or node.is_synapse or isinstance(node, LIF):
+                    # a synapse reading it: compose-dense makes the pair one matrix; a
+                    # neuron reading it (the upsampling of spikes, or of a current this
+                    # pass could not compose into its conv): the chain from the spike
+                    # source is one dense group there
+                    continue
                 raise UserError(
                     f"{u} (nearest upsampling x{up.scale}) feeds {d} ({node.op}) with no "
                     "structured composite form (supported: a Conv2d of stride 1 with padding "
@@ -655,15 +723,17 @@ class ComposeConvs:
 
 def exact_linear_forms(graph: Graph) -> Graph:
     """``graph`` with constant factors folded, nearest upsampling composed where a
-    composite synapse exists and index-map chains composed into dense groups (exact; what
-    is left keeps its node), for exporters that read the float graph (NIR)."""
+    composite synapse exists and index-map chains (and adaptive average pools that do not
+    tile their input) composed into dense groups (exact; what is left keeps its node), for
+    exporters that read the float graph (NIR)."""
     if graph.of_type(Scale):
         graph, _ = FoldScale(keep=_rounding_factors(graph))(graph)
     if graph.of_type(Upsample):
         graph, _ = ComposeUpsample(strict=False)(graph)
-    if graph.of_type(IndexMap) or graph.of_type(Interpolate):
+    if graph.of_type(IndexMap) or graph.of_type(Interpolate) or graph.of_type(
+            AdaptiveAvgPool2d):
         try:
-            graph, _ = ComposeDense()(graph.copy())
+            graph, _ = ComposeDense(upsampling=False)(graph.copy())
         except (UserError, GraphError):
             # a chain with no dense form, or one whose flat population would meet a
             # spatial one (a Concat of a sliced branch): the exporter names the index
