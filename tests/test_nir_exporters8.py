@@ -52,7 +52,7 @@ import h5py
 import nir
 import numpy as np
 import pytest
-from helpers.nir_nodes import assert_follows_nir, nir_lif, normal_weights
+from helpers.nir_nodes import cli, deploys_via_cli, nir_lif, normal_weights
 
 from nircompile.errors import UserError
 from nircompile.executor import run_float
@@ -83,10 +83,7 @@ def _frames(rng, *shape, scale=2.0):
 
 
 def _cli(args, capsys):
-    from nircompile.cli import main
-    code = main([str(a) for a in args])
-    err = capsys.readouterr().err
-    return code, err
+    return cli(args, capsys)
 
 
 def _refused(path, capsys, tmp_path, *match, target="loihi2-sim"):
@@ -102,23 +99,8 @@ def _refused(path, capsys, tmp_path, *match, target="loihi2-sim"):
 
 
 def _deploys(ng, x, tmp_path, capsys, ref=None):
-    """``ng`` written with ``nir.write`` imports to NIR's equations on ``ref`` (default
-    ``ng``; its spikes bit for bit, loihi2-sim follows the folded float graph); float and
-    loihi2-sim run from the CLI; ``--target nir`` reads back to the same outputs."""
-    path = tmp_path / "m.nir"
-    nir.write(str(path), ng)
-    g = load(path).graph
-    r = assert_follows_nir(g, ng if ref is None else ref, x, T, DT)
-    np.save(tmp_path / "x.npy", x[:1])
-    for target in ("float", "loihi2-sim", "nir"):
-        code, err = _cli([path, "--target", target, "-o", tmp_path / f"o-{target}", "--input",
-                          tmp_path / "x.npy", "--timesteps", T], capsys)
-        assert code == 0 and "error" not in err, (target, err)
-    b = run_float(load(tmp_path / "o-nir" / "model.nir").graph, x, T)
-    assert set(b.outputs) == set(r.outputs)
-    for o in r.outputs:
-        np.testing.assert_array_equal(b.outputs[o].reshape(r.outputs[o].shape), r.outputs[o])
-    return g
+    """:func:`helpers.nir_nodes.deploys_via_cli` at this file's ``T`` and ``DT``."""
+    return deploys_via_cli(ng, x, tmp_path, capsys, T, DT, ref)
 
 
 # --- hand-written forms of the exporters' node kinds ---------------------------------------

@@ -49,10 +49,10 @@ from __future__ import annotations
 import nir
 import numpy as np
 import pytest
-from helpers.nir_nodes import assert_follows_nir, nir_lif, normal_weights
+from helpers.nir_nodes import (assert_follows_nir, cli, deploys_via_cli, nir_lif,
+                               normal_weights)
 
 from nircompile.errors import UserError
-from nircompile.executor import run_float
 from nircompile.frontends.nir_import import load
 
 T = 14
@@ -80,29 +80,12 @@ def _conv(rng, cin, cout, hw, scale=0.9):
 
 
 def _cli(args, capsys):
-    from nircompile.cli import main
-    code = main([str(a) for a in args])
-    return code, capsys.readouterr().err
+    return cli(args, capsys)
 
 
 def _deploys(ng, x, tmp_path, capsys):
-    """``ng`` written with ``nir.write`` imports to NIR's equations (spikes bit for bit,
-    every neuron fires; loihi2-sim follows the folded float graph); float, loihi2-sim and nir
-    run from the CLI; the nir target's file reads back to the same outputs."""
-    path = tmp_path / "m.nir"
-    nir.write(str(path), ng)
-    g = load(path).graph
-    r = assert_follows_nir(g, ng, x, T, DT)
-    np.save(tmp_path / "x.npy", x[:1])
-    for target in ("float", "loihi2-sim", "nir"):
-        code, err = _cli([path, "--target", target, "-o", tmp_path / f"o-{target}", "--input",
-                          tmp_path / "x.npy", "--timesteps", T], capsys)
-        assert code == 0 and "error" not in err, (target, err)
-    b = run_float(load(tmp_path / "o-nir" / "model.nir").graph, x, T)
-    assert set(b.outputs) == set(r.outputs)
-    for o in r.outputs:
-        np.testing.assert_array_equal(b.outputs[o].reshape(r.outputs[o].shape), r.outputs[o])
-    return g
+    """:func:`helpers.nir_nodes.deploys_via_cli` at this file's ``T`` and ``DT``."""
+    return deploys_via_cli(ng, x, tmp_path, capsys, T, DT)
 
 
 def _refused(ng, tmp_path, capsys, *match):

@@ -66,3 +66,33 @@ def assert_follows_nir(g, ng, x, timesteps: int, dt: float, sim: bool = True):
         assert_sim_follows(comp.graph, x, timesteps, run_float(comp.folded_graph, x,
                                                                timesteps).spikes, 0.9)
     return r
+
+
+def cli(args, capsys):
+    """``nircompile ARGS`` in-process: ``(exit code, stderr)``."""
+    from nircompile.cli import main
+    code = main([str(a) for a in args])
+    return code, capsys.readouterr().err
+
+
+def deploys_via_cli(ng, x, tmp_path, capsys, timesteps: int, dt: float, ref=None):
+    """``ng`` written with ``nir.write`` imports to NIR's equations on ``ref`` (default
+    ``ng``; its spikes bit for bit, loihi2-sim follows the folded float graph); the float,
+    loihi2-sim and nir targets run from the CLI; the nir target's file reads back to the same
+    outputs. Returns the imported graph."""
+    from nircompile.executor import run_float
+    from nircompile.frontends.nir_import import load
+    path = tmp_path / "m.nir"
+    nir.write(str(path), ng)
+    g = load(path).graph
+    r = assert_follows_nir(g, ng if ref is None else ref, x, timesteps, dt)
+    np.save(tmp_path / "x.npy", x[:1])
+    for target in ("float", "loihi2-sim", "nir"):
+        code, err = cli([path, "--target", target, "-o", tmp_path / f"o-{target}", "--input",
+                         tmp_path / "x.npy", "--timesteps", timesteps], capsys)
+        assert code == 0 and "error" not in err, (target, err)
+    b = run_float(load(tmp_path / "o-nir" / "model.nir").graph, x, timesteps)
+    assert set(b.outputs) == set(r.outputs)
+    for o in r.outputs:
+        np.testing.assert_array_equal(b.outputs[o].reshape(r.outputs[o].shape), r.outputs[o])
+    return g
