@@ -47,6 +47,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from helpers.nir_nodes import nir_lif, normal_weights
+from helpers.snn import assert_random_sim_follows
 from nir_reference import simulate_nir
 
 from nircompile.errors import UserError
@@ -508,31 +509,6 @@ def _cli_refuses(path: Path, outdir: Path) -> str:
     return lines[0]
 
 
-def sim_follows(graph, x, want: dict, min_agreement: float = 0.85) -> None:
-    """``helpers.snn.assert_sim_follows``' rule where a random graph may have a population
-    that never spikes: both engines bit for bit; all neuron-steps of the populations the
-    float graph makes spike agree over ``min_agreement``, each population of 8 neurons or
-    more over 80 % (a population of two neurons behind a recurrent one drifts by
-    quantization: 84 % seen) with its firing rate within 0.1 of the float graph's.
-    ``min_agreement`` 0.85, not the helper's 0.9: three recurrent populations of 4 neurons
-    in a chain drift to 90 % by quantization over 14 steps, their rates within 0.03."""
-    from nircompile.backends.loihi2_sim import build_network, simulate
-    net = build_network(graph)
-    slow = simulate(net, x, T, engine="reference")
-    fast = simulate(net, x, T)
-    same = total = 0
-    for n in net.pops:
-        assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
-        if n in want and n not in net.readouts and want[n].any():
-            w = want[n].reshape(fast.spikes[n].shape)
-            eq = fast.spikes[n] == w
-            if w[0, 0].size >= 8:     # (one neuron of two near its threshold: 75 %)
-                assert eq.mean() > 0.8, (n, eq.mean())
-                assert abs(float(fast.spikes[n].mean()) - float(w.mean())) < 0.1, n
-            same, total = same + eq.sum(), total + eq.size
-    assert not total or same / total > min_agreement, same / total
-
-
 def _nir_shape(ng, ir_shape) -> tuple:
     """The per-sample shape in NIR's coordinates of the import's input ``ir_shape``: the
     longest tail of the file's Input type that is ``ir_shape`` (or, for the IR's ``(C, 1,
@@ -620,7 +596,7 @@ def check_file(ng, shape, tmp: Path, sim: bool = True, old: bool = False) -> str
         _one_line(exc)
         return "exact"
     want = run_float(comp.folded_graph, x, T).spikes
-    sim_follows(comp.graph, x, want)
+    assert_random_sim_follows(comp.graph, x, T, want)
     return "exact+sim"
 
 

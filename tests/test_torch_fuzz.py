@@ -40,7 +40,8 @@ import numpy as np
 import pytest
 import torch
 from hypothesis import HealthCheck, given, note, settings
-from helpers.snn import assert_trace_check_passes, loop_reference, save_checkpoint
+from helpers.snn import (assert_random_sim_follows, assert_trace_check_passes,
+                         loop_reference, save_checkpoint)
 from public_zoo.common import scale_weights, tune_rates
 from public_zoo.runner import snntorch_outputs
 from snngen import ModelSpec, load, torch_models
@@ -71,28 +72,6 @@ def _cli_refuses(path: Path, outdir: Path, target: str = "float") -> str:
     assert code == 2, (code, err.getvalue())
     assert len(lines) == 1 and "Traceback" not in lines[0], lines
     return lines[0]
-
-
-def sim_follows(graph, x, timesteps: int, want: dict, min_agreement: float = 0.85) -> None:
-    """``helpers.snn.assert_sim_follows``' rule where a random model may have a population
-    that never spikes: both engines bit for bit; all neuron-steps of the populations the
-    float graph makes spike agree over ``min_agreement``, each population of 8 neurons or
-    more over 80 % with its firing rate within 0.1 of the float graph's."""
-    from nircompile.backends.loihi2_sim import build_network, simulate
-    net = build_network(graph)
-    slow = simulate(net, x, timesteps, engine="reference")
-    fast = simulate(net, x, timesteps)
-    same = total = 0
-    for n in net.pops:
-        assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
-        if n in want and n not in net.readouts and want[n].any():
-            w = want[n].reshape(fast.spikes[n].shape)
-            eq = fast.spikes[n] == w
-            if w[0, 0].size >= 8:
-                assert eq.mean() > 0.8, (n, eq.mean())
-                assert abs(float(fast.spikes[n].mean()) - float(w.mean())) < 0.1, n
-            same, total = same + eq.sum(), total + eq.size
-    assert not total or same / total > min_agreement, same / total
 
 
 def built(spec: ModelSpec, folder: Path | None = None, seed: int = 0):
@@ -148,7 +127,7 @@ def check_model(spec: ModelSpec, tmp: Path, sim: bool = True, cli: bool = True) 
             _cli_refuses(ck, tmp / "cli", "loihi2-sim")
         return "exact"
     want = run_float(comp.folded_graph, x, T).spikes
-    sim_follows(comp.graph, x, T, want)
+    assert_random_sim_follows(comp.graph, x, T, want)
     return "exact+sim"
 
 

@@ -198,3 +198,29 @@ def loop_deploys(model, shape, timesteps: int, layout: str = "loop", gain: float
                        min_agreement)
     return g
 
+
+def assert_random_sim_follows(graph, x, timesteps: int, want: dict,
+                              min_agreement: float = 0.85) -> None:
+    """:func:`assert_sim_follows`' rule where a random model or graph (the fuzzers'
+    ``tests/test_torch_fuzz.py``, ``tests/test_nir_fuzz.py``) may have a population that
+    never spikes: both engines bit for bit; all neuron-steps of the populations the float
+    graph makes spike agree over ``min_agreement``, each population of 8 neurons or more
+    over 80 % (a population of two neurons behind a recurrent one drifts by quantization:
+    84 % seen) with its firing rate within 0.1 of the float graph's. ``min_agreement``
+    0.85, not 0.9: three recurrent populations of 4 neurons in a chain drift to 90 % by
+    quantization over 14 steps, their rates within 0.03."""
+    from nircompile.backends.loihi2_sim import build_network, simulate
+    net = build_network(graph)
+    slow = simulate(net, x, timesteps, engine="reference")
+    fast = simulate(net, x, timesteps)
+    same = total = 0
+    for n in net.pops:
+        assert np.array_equal(fast.spikes[n], slow.spikes[n]), n
+        if n in want and n not in net.readouts and want[n].any():
+            w = want[n].reshape(fast.spikes[n].shape)
+            eq = fast.spikes[n] == w
+            if w[0, 0].size >= 8:     # (one neuron of two near its threshold: 75 %)
+                assert eq.mean() > 0.8, (n, eq.mean())
+                assert abs(float(fast.spikes[n].mean()) - float(w.mean())) < 0.1, n
+            same, total = same + eq.sum(), total + eq.size
+    assert not total or same / total > min_agreement, same / total
