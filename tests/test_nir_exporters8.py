@@ -52,7 +52,7 @@ import h5py
 import nir
 import numpy as np
 import pytest
-from helpers.nir_nodes import cli, deploys_via_cli, nir_lif, normal_weights
+from helpers.nir_nodes import cli_refuses, deploys_via_cli, nir_lif, normal_weights
 
 from nircompile.errors import UserError
 from nircompile.executor import run_float
@@ -82,20 +82,9 @@ def _frames(rng, *shape, scale=2.0):
     return (rng.random((2,) + shape) * scale).astype(np.float32)
 
 
-def _cli(args, capsys):
-    return cli(args, capsys)
-
-
 def _refused(path, capsys, tmp_path, *match, target="loihi2-sim"):
     """The CLI refuses ``path`` with exit 2 and ONE error line holding every ``match``."""
-    code, err = _cli([path, "--target", target, "-o", tmp_path / "refused", "--timesteps", T],
-                     capsys)
-    lines = [ln for ln in err.splitlines() if "error" in ln]
-    assert code == 2 and len(lines) == 1, (code, err)
-    assert "Traceback" not in err and "internal error" not in err, err
-    for m in match:
-        assert m in lines[0], (m, lines[0])
-    return lines[0]
+    return cli_refuses(path, capsys, tmp_path / "refused", T, *match, target=target)
 
 
 def _deploys(ng, x, tmp_path, capsys, ref=None):

@@ -49,8 +49,8 @@ from __future__ import annotations
 import nir
 import numpy as np
 import pytest
-from helpers.nir_nodes import (assert_follows_nir, cli, deploys_via_cli, nir_lif,
-                               normal_weights)
+from helpers.nir_nodes import (assert_follows_nir, cli, cli_refuses, deploys_via_cli,
+                               nir_lif, normal_weights)
 
 from nircompile.errors import UserError
 from nircompile.frontends.nir_import import load
@@ -79,10 +79,6 @@ def _conv(rng, cin, cout, hw, scale=0.9):
                       groups=1)
 
 
-def _cli(args, capsys):
-    return cli(args, capsys)
-
-
 def _deploys(ng, x, tmp_path, capsys):
     """:func:`helpers.nir_nodes.deploys_via_cli` at this file's ``T`` and ``DT``."""
     return deploys_via_cli(ng, x, tmp_path, capsys, T, DT)
@@ -95,13 +91,7 @@ def _refused(ng, tmp_path, capsys, *match):
     with pytest.raises(UserError) as e:
         load(path)
     assert "\n" not in str(e.value).strip()
-    code, err = _cli([path, "--target", "float", "-o", tmp_path / "r", "--timesteps", T], capsys)
-    lines = [ln for ln in err.splitlines() if "error" in ln]
-    assert code == 2 and len(lines) == 1, (code, err)
-    assert "Traceback" not in err and "internal error" not in err, err
-    for m in match:
-        assert m in lines[0], (m, lines[0])
-    return lines[0]
+    return cli_refuses(path, capsys, tmp_path / "r", T, *match, target="float")
 
 
 # --- a Flatten typed with time and batch axes ------------------------------------------------
@@ -340,7 +330,7 @@ def test_scale_varying_within_a_channel_runs_on_the_float_target(tmp_path, capsy
     nir.write(str(path), ng)
     x = (rng.random((2, 2, 4, 4)) * 2).astype(np.float32)
     assert_follows_nir(load(path).graph, ng, x, T, DT, sim=False)
-    code, err = _cli([path, "--target", "loihi2-sim", "-o", tmp_path / "o", "--timesteps", T],
+    code, err = cli([path, "--target", "loihi2-sim", "-o", tmp_path / "o", "--timesteps", T],
                      capsys)
     lines = [ln for ln in err.splitlines() if "error" in ln]
     assert code == 2 and len(lines) == 1 and "s:" in lines[0] and "Traceback" not in err, err

@@ -75,6 +75,18 @@ def cli(args, capsys):
     return code, capsys.readouterr().err
 
 
+def cli_refuses(path, capsys, out, timesteps: int, *match, target: str = "loihi2-sim") -> str:
+    """``nircompile PATH --target TARGET`` refuses with exit 2 and ONE error line (no
+    traceback, no internal error) holding every ``match``; returns that line."""
+    code, err = cli([path, "--target", target, "-o", out, "--timesteps", timesteps], capsys)
+    lines = [ln for ln in err.splitlines() if "error" in ln]
+    assert code == 2 and len(lines) == 1, (code, err)
+    assert "Traceback" not in err and "internal error" not in err, err
+    for m in match:
+        assert m in lines[0], (m, lines[0])
+    return lines[0]
+
+
 def deploys_via_cli(ng, x, tmp_path, capsys, timesteps: int, dt: float, ref=None):
     """``ng`` written with ``nir.write`` imports to NIR's equations on ``ref`` (default
     ``ng``; its spikes bit for bit, loihi2-sim follows the folded float graph); the float,
